@@ -1,0 +1,17 @@
+"""The ``postcal`` command line: a thin layer over the library, one module per command."""
+
+from __future__ import annotations
+
+import click
+
+from .. import __version__
+from .solve import solve_cmd
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="postcal")
+def main() -> None:
+    """Post-calibration of independent-model photogrammetric blocks."""
+
+
+main.add_command(solve_cmd)

@@ -1,0 +1,69 @@
+"""``postcal solve``: direct post-calibration of a block, corrected coordinates and a report."""
+
+from __future__ import annotations
+
+import logging
+import warnings
+
+import click
+
+from ..correction import corrected_table
+from ..pipeline import solve
+from ..reading import check_writable, read_block, read_config, write_csv, write_json
+from .errors import user_errors
+from .options import (config_opt, focal_opt, force_opt, pairs_opt, params_opt, quiet_opt,
+                      setup_logging, verbose_opt)
+
+log = logging.getLogger("postcal")
+
+
+@click.command("solve")
+@click.argument("block", type=click.Path(dir_okay=False, allow_dash=True))
+@config_opt
+@focal_opt
+@pairs_opt
+@params_opt
+@click.option("-o", "--output", type=click.Path(dir_okay=False, allow_dash=True),
+              help="Corrected block file (same rows and columns, plus dx, dy, dz); '-' = stdout.")
+@click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
+              help="Machine-readable report (JSON); '-' = stdout.")
+@click.option("--method", type=click.Choice(["direct"]), default="direct", show_default=True,
+              help="direct: the paper's fit of the tie-point discrepancies.")
+@force_opt
+@verbose_opt
+@quiet_opt
+def solve_cmd(block, config_path, focal_length, pairs, params, output, report_path, method,
+              force, verbose, quiet):
+    """Estimate the model deformation of BLOCK ('-' = stdin) and correct its coordinates.
+
+    The summary goes to stdout unless an output is written there.
+    """
+    setup_logging(verbose, quiet)
+    with user_errors():
+        if output is not None and output == report_path:
+            raise click.UsageError("--output and --report name the same file")
+        for path in (output, report_path):
+            check_writable(path, force, inputs=(block, config_path or "-"))
+        cfg = read_config(config_path)
+        overrides = {}
+        if focal_length is not None:
+            overrides["camera"] = {"focal_length": focal_length}
+        est = {k: v for k, v in (("pairs", pairs), ("params", params)) if v is not None}
+        if est:
+            overrides["estimation"] = est
+        if overrides:
+            cfg = cfg.with_overrides(**overrides)
+        data = read_block(block)
+        log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
+                 data.n_strips)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # they are in the report and the summary
+            result = solve(data, cfg)
+        if output is not None:
+            write_csv(output, corrected_table(data, result.corrections))
+        if report_path is not None:
+            write_json(report_path, result.to_dict())
+    for w in result.warnings:
+        log.warning(w)
+    if "-" not in (output, report_path):
+        click.echo(result.summary(), nl=False)

@@ -1,0 +1,169 @@
+"""Configuration: frozen dataclasses with a comment on every field, overlaid by a mapping.
+
+The YAML file (``postcal.yaml``) has one section per dataclass below; every key is optional and
+unknown keys are an error (a misspelt key must never be silently ignored).  Reading the file is
+the I/O stage's job (:func:`postcal.io.read_config`); this module only validates mappings.
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from .errors import InputError
+from .parameters import RO_NAMES, parameterisation
+
+ANGLE_UNITS = {"rad": 1.0, "mrad": 1e3, "urad": 1e6, "mgon": 200e3 / 3.141592653589793,
+               "cc": 2e6 / 3.141592653589793, "arcsec": 648000 / 3.141592653589793}
+
+
+@dataclass(frozen=True)
+class Camera:
+    focal_length: float | None = None  # camera constant f in mm; required (here or --focal-length)
+
+
+@dataclass(frozen=True)
+class ModelFormation:
+    y_convention: str = "left"  # model Y from the left ray ("left", as the paper) or the mean of both rays ("mean")
+
+
+@dataclass(frozen=True)
+class PField:
+    rows: int = 3  # number of p-field rows: 3 (high, nadiral, low) or 5 (adds the quarter rows)
+    x_node: float | None = None  # image x of the s/d columns in mm; default: median image base f b/|h|
+    y_node: float | None = None  # image y of rows 1/R in mm; default: median |y| of off-axis tie points
+
+
+@dataclass(frozen=True)
+class Estimation:
+    pairs: str = "same-strip"  # tie pairs used block-wide: "same-strip" (the paper) or "all" (adds cross-strip pairs)
+    params: str | tuple[str, ...] = "auto"  # "auto" (largest estimable set), "paper" (the 9 unknowns) or a list of names
+    sd_xy: float = 1.0  # a priori sd of a planimetric discrepancy DX, DY in metres (weights; only the ratio matters for the values)
+    sd_z: float = 1.0  # a priori sd of a height discrepancy DZ in metres
+    rank_tolerance: float = 0.03  # a direction is estimable if its singular value exceeds this share of the largest (design in tangent units: rad, p/f)
+    alpha: float = 0.05  # significance level of the congruency F tests
+    block_from: str = "congruent"  # strips used block-wide: "congruent" (those passing the strip test) or "all"
+    correct_with: str = "block"  # parameters applied to correct each model: "block" or "strip" (its own strip's)
+
+
+@dataclass(frozen=True)
+class Display:
+    angle_unit: str = "mgon"  # unit of angles in the printed summary (rad, mrad, urad, mgon, cc, arcsec)
+
+
+@dataclass(frozen=True)
+class Config:
+    camera: Camera = field(default_factory=Camera)
+    model: ModelFormation = field(default_factory=ModelFormation)
+    p_field: PField = field(default_factory=PField)
+    estimation: Estimation = field(default_factory=Estimation)
+    display: Display = field(default_factory=Display)
+
+    def with_overrides(self, **sections: dict[str, Any]) -> "Config":
+        """A copy with some keys replaced, e.g. ``with_overrides(camera={"focal_length": 152})``."""
+        return config_from_mapping(sections, base=self, source="options")
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        for sec in fields(self):
+            obj = getattr(self, sec.name)
+            out[sec.name] = {
+                f.name: list(v) if isinstance(v := getattr(obj, f.name), tuple) else v
+                for f in fields(obj)
+            }
+        return out
+
+
+_CHOICES = {
+    ("model", "y_convention"): ("left", "mean"),
+    ("estimation", "pairs"): ("same-strip", "all"),
+    ("estimation", "block_from"): ("congruent", "all"),
+    ("estimation", "correct_with"): ("block", "strip"),
+    ("display", "angle_unit"): tuple(ANGLE_UNITS),
+}
+_POSITIVE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node"),
+             ("estimation", "sd_xy"), ("estimation", "sd_z")}
+
+
+def _unknown(key: str, known: list[str], where: str, source: str) -> InputError:
+    close = difflib.get_close_matches(key, known, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return InputError(f"{source}: unknown key {where}{key!r}{hint}; known keys: {', '.join(known)}")
+
+
+def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
+    where = f"{source}: {sec}.{key}"
+    if (sec, key) in _CHOICES:
+        if value not in _CHOICES[(sec, key)]:
+            raise InputError(f"{where} must be one of {', '.join(_CHOICES[(sec, key)])}, not {value!r}")
+        return value
+    if (sec, key) == ("estimation", "params"):
+        if value in ("auto", "paper"):
+            return value
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise InputError(f"{where} must be 'auto', 'paper' or a list of parameter names")
+        return tuple(value)
+    if (sec, key) == ("p_field", "rows"):
+        if value not in (3, 5):
+            raise InputError(f"{where} must be 3 or 5, not {value!r}")
+        return value
+    if value is None and (sec, key) in _POSITIVE and key != "sd_xy" and key != "sd_z":
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"{where} must be a number, not {value!r}")
+    value = float(value)
+    if (sec, key) in _POSITIVE and not value > 0:
+        raise InputError(f"{where} must be positive, not {value}")
+    if key == "rank_tolerance" and not 0 < value < 1:
+        raise InputError(f"{where} must lie between 0 and 1, not {value}")
+    if key == "alpha" and not 0 < value < 0.5:
+        raise InputError(f"{where} must lie between 0 and 0.5, not {value}")
+    return value
+
+
+def config_from_mapping(data: Any, base: Config | None = None, source: str = "config") -> Config:
+    """Overlay a nested mapping (as read from YAML) on ``base`` (default: the defaults)."""
+    cfg = base or Config()
+    if data is None:
+        return cfg
+    if not isinstance(data, dict):
+        raise InputError(f"{source}: the configuration must be a mapping of sections")
+    sections = {f.name: f for f in fields(cfg)}
+    for sec, values in data.items():
+        if sec not in sections:
+            raise _unknown(str(sec), list(sections), "", source)
+        current = getattr(cfg, sec)
+        if values is None:
+            continue
+        if not isinstance(values, dict):
+            raise InputError(f"{source}: section {sec!r} must be a mapping of keys")
+        known = [f.name for f in fields(current)]
+        updates = {}
+        for key, value in values.items():
+            if key not in known:
+                raise _unknown(str(key), known, f"{sec}.", source)
+            updates[key] = _check_value(sec, key, value, source)
+        cfg = replace(cfg, **{sec: replace(current, **updates)})
+    params = cfg.estimation.params
+    if isinstance(params, tuple):
+        try:
+            parameterisation(params, cfg.p_field.rows)
+        except InputError as exc:
+            raise InputError(f"{source}: estimation.params: {exc}") from None
+    return cfg
+
+
+def require_focal_length(cfg: Config) -> float:
+    """The camera constant, or an InputError that says where to give it."""
+    if cfg.camera.focal_length is None:
+        raise InputError(
+            "no focal length: give camera.focal_length (mm) in the configuration or --focal-length"
+        )
+    return cfg.camera.focal_length
+
+
+__all__ = ["Config", "Camera", "ModelFormation", "PField", "Estimation", "Display",
+           "config_from_mapping", "require_focal_length", "ANGLE_UNITS", "RO_NAMES"]

@@ -1,0 +1,133 @@
+"""Design: the 3 x K Jacobian of every model point, tie pairs and their discrepancies.
+
+For a point with tangents m_L, n_L, m_R, n_R, height h and t = h^2/b (model.md section 2):
+
+    dm_L = -(1+m_L^2) phi1 + n_L kappa1                   - p(x_L, y_L)/f
+    dn_L = -m_L n_L phi1 - m_L kappa1
+    dm_R = -(1+m_R^2) phi2 - m_R n_R omega2 + n_R kappa2  - p(x_R, y_R)/f
+    dn_R = -m_R n_R phi2 - (1+n_R^2) omega2 - m_R kappa2
+    dZ = dh = t (dm_R - dm_L),  dX = h dm_L + m_L dh,
+    dY = h dn_L + n_L dh (left ray)  or  (h/2)(dn_L + dn_R) + (n_L + n_R)/2 dh (mean).
+
+The Jacobian is in the base parameters (phi1..kappa2 in rad, pa/pb in um); R_k J gives it in the
+ground frame.  A tie pair (rows a, b; a in the earlier model) has the discrepancy
+D = P_a - P_b, modelled as (R_a J_a - R_b J_b) u.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import DataWarning, InputError
+from .geometry import Geometry
+from .parameters import p_basis
+from .reading import KIND_PC, Block
+
+from .parameters import UM_PER_MM
+
+
+def tangent_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarray, f: float,
+                     x_node: float, y_nodes: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Derivatives of the four tangents with respect to the base parameters, each (n, K).
+
+    The p terms use the image positions x = -f m, y = -f n; p is in um, f in mm.
+    """
+    n = mL.size
+    rows = y_nodes.size
+    zeros = np.zeros(n)
+    bl = p_basis(-f * mL, -f * nL, x_node, y_nodes) / (f * UM_PER_MM)
+    br = p_basis(-f * mR, -f * nR, x_node, y_nodes) / (f * UM_PER_MM)
+    zp = np.zeros((n, 2 * rows))
+    dmL = np.column_stack([-(1 + mL * mL), nL, zeros, zeros, zeros, -bl])
+    dnL = np.column_stack([-mL * nL, -mL, zeros, zeros, zeros, zp])
+    dmR = np.column_stack([zeros, zeros, -(1 + mR * mR), -mR * nR, nR, -br])
+    dnR = np.column_stack([zeros, zeros, -mR * nR, -(1 + nR * nR), -mR, zp])
+    return dmL, dnL, dmR, dnR
+
+
+def model_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarray, h: np.ndarray,
+                   b: np.ndarray, f: float, x_node: float, y_nodes: np.ndarray,
+                   y_convention: str = "left") -> np.ndarray:
+    """Jacobian (n, 3, K) of model coordinates (X, Y, Z) in the model frame."""
+    dmL, dnL, dmR, dnR = tangent_jacobian(mL, nL, mR, nR, f, x_node, y_nodes)
+    t = (h * h / b)[:, None]
+    dh = t * (dmR - dmL)
+    dX = h[:, None] * dmL + mL[:, None] * dh
+    if y_convention == "left":
+        dY = h[:, None] * dnL + nL[:, None] * dh
+    else:
+        dY = h[:, None] / 2 * (dnL + dnR) + ((nL + nR) / 2)[:, None] * dh
+    return np.stack([dX, dY, dh], axis=1)
+
+
+def ground_jacobian(geom: Geometry, block: Block, y_convention: str,
+                    rows: np.ndarray | None = None) -> np.ndarray:
+    """Jacobian (len(rows), 3, K) in the ground frame of the given rows (default: all rows).
+
+    Projection centres have J = 0.
+    """
+    rows = np.arange(block.kind.size) if rows is None else np.asarray(rows)
+    m = block.row_model[rows]
+    J = model_jacobian(geom.mL[rows], geom.nL[rows], geom.mR[rows], geom.nR[rows], geom.h[rows],
+                       geom.base[m], geom.focal_length, geom.x_node, geom.y_nodes, y_convention)
+    J = np.einsum("nij,njk->nik", geom.R[m], J)
+    J[~geom.active[rows]] = 0.0
+    return J
+
+
+@dataclass(frozen=True)
+class TiePairs:
+    """Pairs of rows that hold the same point in two models (a chain per point)."""
+
+    row_a: np.ndarray  # (p,) row in the earlier model
+    row_b: np.ndarray  # (p,) row in the later model
+    same_strip: np.ndarray  # (p,) both models in one strip
+    strip: np.ndarray  # (p,) strip index of model a
+    n_single: int  # model points (not pc) seen in one model only: kept, not used
+    n_pc_pairs: int  # pairs of projection centres (J = 0: no information on u)
+
+    @property
+    def size(self) -> int:
+        return int(self.row_a.size)
+
+    def select(self, mask: np.ndarray) -> "TiePairs":
+        return TiePairs(self.row_a[mask], self.row_b[mask], self.same_strip[mask],
+                        self.strip[mask], self.n_single, self.n_pc_pairs)
+
+
+def tie_pairs(block: Block) -> TiePairs:
+    """Chain the models that share a point: sorted by model (strip, flight order), each
+    consecutive pair of one point is a tie pair.  A point in n models gives n - 1 pairs
+    (independent differences); same-strip pairs are the paper's, the others cross strips."""
+    order = np.lexsort((block.row_model, block.row_point))
+    point = block.row_point[order]
+    link = point[1:] == point[:-1]
+    a, b = order[:-1][link], order[1:][link]
+    pc = block.kind[a] == KIND_PC
+    counts = np.bincount(block.row_point, minlength=block.point_ids.size)
+    single = int(((counts[block.row_point] == 1) & (block.kind != KIND_PC)).sum())
+    if single:
+        warnings.warn(f"{block.source}: {single} model point(s) seen in one model only: kept in "
+                      "the output, not used for estimation", DataWarning, stacklevel=2)
+    a, b = a[~pc], b[~pc]
+    ma, mb = block.row_model[a], block.row_model[b]
+    sa = block.model_strip[ma]
+    return TiePairs(a, b, sa == block.model_strip[mb], sa, single, int(pc.sum()))
+
+
+def pair_design(J_rows: np.ndarray, row_pos: np.ndarray, pairs: TiePairs,
+                xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Design (p, 3, K) and discrepancies (p, 3) of tie pairs.
+
+    ``J_rows`` holds the ground Jacobian of the rows listed in ``row_pos`` order: ``row_pos[r]`` is
+    the position of row r in ``J_rows`` (or -1).
+    """
+    if pairs.size == 0:
+        raise InputError("no tie pairs: no point is seen in two models; post-calibration needs "
+                         "tie points shared by neighbouring models (same point id)")
+    A = J_rows[row_pos[pairs.row_a]] - J_rows[row_pos[pairs.row_b]]
+    D = xyz[pairs.row_a] - xyz[pairs.row_b]
+    return A, D

@@ -1,0 +1,199 @@
+"""Estimation: estimability, weighted least squares and the congruency tests.
+
+Everything works on normal equations N = A^T P A, n = A^T P l of the *base* parameters, so one
+Jacobian serves every parameterisation (u_base = T u, N_T = T^T N T) and every method (the direct
+fit of discrepancies here, the self-calibrating adjustment elsewhere).
+
+Estimability is judged on the column-scaled normal matrix S = D N_T D, D = diag(N_T)^-1/2: its
+eigenvalues are the squared singular values of the column-equilibrated design, and a direction
+whose singular value is below ``tol`` times the largest is not determined by the data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from .parameters import Parameterisation, candidate_groups
+
+
+@dataclass(frozen=True)
+class Normals:
+    """Normal equations of one group of observations, in base parameters."""
+
+    N: np.ndarray  # (K, K) A^T P A
+    n: np.ndarray  # (K,) A^T P l
+    lPl: float  # l^T P l
+    n_obs: int  # number of scalar observations
+
+    def __add__(self, other: "Normals") -> "Normals":
+        return Normals(self.N + other.N, self.n + other.n, self.lPl + other.lPl,
+                       self.n_obs + other.n_obs)
+
+    def __sub__(self, other: "Normals") -> "Normals":
+        return Normals(self.N - other.N, self.n - other.n, self.lPl - other.lPl,
+                       self.n_obs - other.n_obs)
+
+
+def weighted_rows(A: np.ndarray, D: np.ndarray, sd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flatten pair designs (p, 3, K) and discrepancies (p, 3) into whitened rows (3p, K), (3p,)."""
+    w = 1.0 / np.asarray(sd, dtype=float)
+    Aw = (A * w[None, :, None]).reshape(-1, A.shape[2])
+    lw = (D * w[None, :]).reshape(-1)
+    return Aw, lw
+
+
+def normals(Aw: np.ndarray, lw: np.ndarray) -> Normals:
+    """Normal equations of whitened rows."""
+    return Normals(Aw.T @ Aw, Aw.T @ lw, float(lw @ lw), int(lw.size))
+
+
+def scaled_spectrum(N: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (ascending, clipped at 0) and eigenvectors of diag(s) N diag(s)."""
+    ev, vec = np.linalg.eigh(N * scale[:, None] * scale[None, :])
+    return np.clip(ev, 0, None), vec
+
+
+def relative_singular_values(ev: np.ndarray) -> np.ndarray:
+    """Singular values of the scaled design relative to the largest, from eigenvalues of S."""
+    top = ev[-1] if ev.size and ev[-1] > 0 else 0.0
+    return np.sqrt(ev / top) if top > 0 else np.zeros_like(ev)
+
+
+def full_rank(N: np.ndarray, param: Parameterisation, f: float, tol: float) -> bool:
+    """True if every named parameter of ``param`` is determined (singular values above tol)."""
+    NT = param.T.T @ N @ param.T
+    ev, _ = scaled_spectrum(NT, param.tangent_scale(f))
+    return bool(relative_singular_values(ev)[0] > tol)
+
+
+def select_auto(N: np.ndarray, rows: int, f: float, tol: float) -> Parameterisation:
+    """The largest estimable set of named parameters, built group by group.
+
+    Groups are tried in the order of :func:`postcal.parameters.candidate_groups`; a pair of
+    mirrored rows (e.g. pa1, pa3) is taken separately if both are determined, else tied (pa13:
+    pa1 = pa3 assumed), else left out.
+    """
+    names: list[str] = []
+    cols: list[np.ndarray] = []
+    for group in candidate_groups(rows):
+        options = [list(group)]
+        if len(group) == 2:
+            kind = group[0][:2]
+            options.append([f"{kind}{group[0][2:]}{group[1][2:]}"])
+        for option in options:
+            trial = Parameterisation.of(names + option, rows)
+            if full_rank(N, trial, f, tol):
+                names += option
+                break
+    return Parameterisation.of(names, rows)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Least-squares estimate of named parameters from one set of normal equations."""
+
+    param: Parameterisation  # the named parameters and their T matrix
+    values: np.ndarray  # (k,) estimates (minimum-norm where not estimable)
+    cofactor: np.ndarray  # (k, k) Q = N_T^+ (pseudo-inverse on the estimable subspace)
+    estimable: np.ndarray  # (k,) bool: the parameter is determined by the data
+    rank: int  # number of determined directions
+    null_space: np.ndarray  # (k, k - rank) undetermined directions in parameter units (shares < 0.02 dropped)
+    singular_values: np.ndarray  # relative singular values of the column-scaled design, ascending
+
+    @property
+    def base_values(self) -> np.ndarray:
+        """Base parameter vector u_base = T u (used for corrections)."""
+        return self.param.T @ self.values
+
+
+def solve_normals(neq: Normals, param: Parameterisation, f: float, tol: float) -> Estimate:
+    """Solve the normal equations of ``param`` on the subspace the data determine.
+
+    The columns are scaled to tangent units (rad; p/f for p terms) so that the singular values
+    compare like with like; directions below ``tol`` times the largest are left undetermined
+    (pseudo-inverse), and a parameter with a component along them is not estimable.
+    """
+    T = param.T
+    NT, nT = T.T @ neq.N @ T, T.T @ neq.n
+    d = param.tangent_scale(f)
+    ev, vec = scaled_spectrum(NT, d)
+    sv = relative_singular_values(ev)
+    keep = sv > tol
+    V = vec[:, keep]
+    Qs = (V / ev[keep]) @ V.T  # pseudo-inverse of the scaled matrix
+    Q = Qs * d[:, None] * d[None, :]
+    values = Q @ nT
+    # a parameter is estimable if it has no share in the undetermined directions: the norm of
+    # its unit vector projected on them (scaled space).  Linearising at the deformed
+    # coordinates leaves shares of the order of the parameters (1e-4); a real share is > 0.1.
+    share = np.sqrt((vec[:, ~keep] ** 2).sum(axis=1))
+    estimable = (share < 0.02) & (np.diag(NT) > 0)
+    null = np.where(np.abs(vec[:, ~keep]) < 0.02, 0.0, vec[:, ~keep]) * d[:, None]
+    return Estimate(param, values, Q, estimable, int(keep.sum()), null, sv)
+
+
+def describe_null(null: np.ndarray, names: tuple[str, ...]) -> list[str]:
+    """Undetermined combinations in named terms, e.g. ['pd13 - ps13', 'pd2 - ps2'].
+
+    The null space is brought to reduced row-echelon form so that each combination leads with
+    its own parameter (a canonical basis, independent of the eigen-solver's rotation).
+    """
+    M = np.array(null.T, dtype=float)
+    M /= np.abs(M).max(axis=1, keepdims=True)
+    lead = 0
+    for i in range(M.shape[0]):
+        while lead < M.shape[1] and np.abs(M[i:, lead]).max() < 1e-2:
+            lead += 1
+        if lead == M.shape[1]:
+            break
+        j = i + int(np.argmax(np.abs(M[i:, lead])))
+        M[[i, j]] = M[[j, i]]
+        M[i] /= M[i, lead]
+        others = np.arange(M.shape[0]) != i
+        M[others] -= np.outer(M[others, lead], M[i])
+        lead += 1
+    out = []
+    for z in M:
+        terms = []
+        for coef, name in zip(z, names):
+            if abs(coef) < 0.01:
+                continue
+            sign = "-" if coef < 0 else "+"
+            mag = "" if abs(abs(coef) - 1) < 0.005 else f"{abs(coef):.3g} "
+            terms.append(f"{sign} {mag}{name}")
+        text = " ".join(terms)
+        out.append(text[2:] if text.startswith("+ ") else text)
+    return out
+
+
+@dataclass(frozen=True)
+class FTest:
+    """F test of a hypothesis that removes ``df1`` parameters, against ``df2`` residual dof."""
+
+    F: float | None  # test statistic (None when there is no residual scatter to test against)
+    df1: int
+    df2: int
+    p_value: float | None
+    alpha: float
+    passed: bool | None  # True: the hypothesis of congruency is kept
+
+    def to_dict(self) -> dict:
+        return {"F": self.F, "df1": self.df1, "df2": self.df2, "p_value": self.p_value,
+                "alpha": self.alpha, "congruent": self.passed}
+
+
+def residual_ss(neq: Normals, est: Estimate) -> float:
+    """v^T P v = l^T P l - u^T n (normal-equation form; clipped at zero)."""
+    return max(neq.lPl - float(est.values @ (est.param.T.T @ neq.n)), 0.0)
+
+
+def f_test(omega_h: float, omega: float, df1: int, df2: int, alpha: float) -> FTest:
+    """F = ((Omega_H - Omega)/df1) / (Omega/df2) for a restricted fit Omega_H of a full fit Omega."""
+    if df1 <= 0 or df2 <= 0 or omega <= 0:
+        return FTest(None, df1, df2, None, alpha, None)
+    F = max(omega_h - omega, 0.0) / df1 / (omega / df2)
+    p = float(stats.f.sf(F, df1, df2))
+    return FTest(float(F), df1, df2, p, alpha, bool(p >= alpha))

@@ -1,0 +1,115 @@
+"""Model geometry: model frames, direction tangents, heights and image positions (model.md s.1).
+
+Model frame of model k: origin at its left projection centre C_L, e_x = (C_R - C_L)/b,
+e_z = ground up made orthogonal to e_x, e_y = e_z x e_x; R_k = [e_x e_y e_z] maps model to
+ground.  A point with model coordinates (X, Y, Z) has the direction tangents
+
+    m_L = X/Z, n_L = Y/Z, m_R = (X - b)/Z, n_R = Y/Z,    h = Z (< 0),   t = h^2 / b,
+
+and (vertical-photo approximation) image coordinates x_j = -f m_j, y_j = -f n_j in mm.
+Everything is computed for all rows at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import Config, require_focal_length
+from .errors import InputError
+from .parameters import row_positions
+from .reading import KIND_PC, Block
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Per-model frames and per-row tangents of a block.  Rows of kind pc carry zeros."""
+
+    focal_length: float  # camera constant f, mm
+    origin: np.ndarray  # (M, 3) left projection centre of every model, ground, m
+    R: np.ndarray  # (M, 3, 3) rotation model -> ground, columns e_x, e_y, e_z
+    base: np.ndarray  # (M,) base length b, m
+    active: np.ndarray  # (n,) True for model points (every kind but pc)
+    q: np.ndarray  # (n, 3) model-frame coordinates, m
+    mL: np.ndarray  # (n,) direction tangents of the left and right rays
+    nL: np.ndarray
+    mR: np.ndarray
+    nR: np.ndarray
+    h: np.ndarray  # (n,) height below the base (negative), m
+    t: np.ndarray  # (n,) h^2 / b, m
+    x_node: float  # image x of the p-field columns s/d, mm
+    y_nodes: np.ndarray  # image y of the p-field rows, mm
+
+    @property
+    def image_left(self) -> tuple[np.ndarray, np.ndarray]:
+        """Image coordinates (x, y) in mm of every row in the left photo."""
+        return -self.focal_length * self.mL, -self.focal_length * self.nL
+
+    @property
+    def image_right(self) -> tuple[np.ndarray, np.ndarray]:
+        return -self.focal_length * self.mR, -self.focal_length * self.nR
+
+
+def model_frames(c_left: np.ndarray, c_right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation matrices (M, 3, 3) and base lengths (M,) from the two projection centres."""
+    d = c_right - c_left
+    b = np.linalg.norm(d, axis=1)
+    ex = d / np.where(b > 0, b, 1.0)[:, None]
+    up = np.array([0.0, 0.0, 1.0])
+    ez = up - ex[:, 2:3] * ex
+    ez /= np.linalg.norm(ez, axis=1)[:, None]
+    ey = np.cross(ez, ex)
+    return np.stack([ex, ey, ez], axis=2), b
+
+
+def build_geometry(block: Block, config: Config) -> Geometry:
+    """Model frames and tangents of every row of ``block``.
+
+    Raises InputError for a zero base, a vertical base, or a model point at or above the base.
+    """
+    f = require_focal_length(config)
+    c_left, c_right = block.xyz[block.left_pc_row], block.xyz[block.right_pc_row]
+    R, b = model_frames(c_left, c_right)
+    scale = np.maximum(np.abs(c_left).max(axis=1), 1.0)
+    flat = b <= 1e-9 * scale
+    if flat.any():
+        raise InputError(f"{block.source}: model {', '.join(block.model_ids[flat][:5])}: the two "
+                         "projection centres coincide (zero base); check the pc rows")
+    steep = np.abs(R[:, 2, 0]) > 0.5  # base inclined by more than 30 degrees
+    if steep.any():
+        raise InputError(f"{block.source}: model {', '.join(block.model_ids[steep][:5])}: the base "
+                         "is steeper than 30 degrees; the pc rows are not those of an aerial model")
+    m = block.row_model
+    active = block.kind != KIND_PC
+    q = np.einsum("nji,nj->ni", R[m], block.xyz - c_left[m])  # R^T (P - C_L)
+    Z = q[:, 2]
+    above = active & (Z >= -1e-6 * b[m])
+    if above.any():
+        raise InputError(block.describe_rows(np.flatnonzero(above), "point at or above the base "
+                         "(model height >= 0); check its coordinates, its model or its kind"))
+    Zs = np.where(active, Z, -1.0)
+    mL, nL = np.where(active, q[:, 0] / Zs, 0.0), np.where(active, q[:, 1] / Zs, 0.0)
+    mR = np.where(active, (q[:, 0] - b[m]) / Zs, 0.0)
+    h = np.where(active, Z, 0.0)
+    t = h * h / b[m]
+    x_node, y_nodes = _p_nodes(config, f, b[m], h, nL, active)
+    return Geometry(f, c_left, R, b, active, q, mL, nL, mR, nL.copy(), h, t, x_node, y_nodes)
+
+
+def _p_nodes(config: Config, f: float, b_row: np.ndarray, h: np.ndarray, n: np.ndarray,
+             active: np.ndarray) -> tuple[float, np.ndarray]:
+    """Node positions of the p field: image base x_n and row offset y_n (mm), block-wide."""
+    pf = config.p_field
+    x_node = pf.x_node
+    if x_node is None:
+        x_node = float(np.median(f * b_row[active] / np.abs(h[active])))
+    y_node = pf.y_node
+    if y_node is None:
+        ay = np.abs(f * n[active])
+        off = ay[ay > 0.3 * np.percentile(ay, 95)] if ay.size else ay
+        if off.size == 0:
+            raise InputError("cannot place the p-field rows: no off-axis tie points; "
+                             "give p_field.y_node (mm) in the configuration")
+        y_node = float(np.median(off))
+    return x_node, row_positions(pf.rows, y_node)

@@ -1,0 +1,366 @@
+"""Reading and writing: the only stage that touches files.
+
+:func:`read_block` parses and validates ``block.csv`` (one row per model point, see README) into a
+:class:`Block`; every problem is an :class:`~postcal.errors.InputError` naming the file, the row
+(file line, header = line 1) or the model and point ids, and what to do.  Writers put outputs in
+place atomically (temporary file in the same folder, then rename) and never replace an existing
+file unless asked to.
+"""
+
+from __future__ import annotations
+
+import difflib
+import io
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from .config import Config, config_from_mapping
+from .errors import InputError
+
+REQUIRED = ("strip", "model", "point", "x", "y", "z")
+KINDS = ("tie", "control", "check", "pc")
+KIND_TIE, KIND_CONTROL, KIND_CHECK, KIND_PC = range(4)
+_MAX_LISTED = 5
+
+
+@dataclass(frozen=True)
+class Block:
+    """A validated block-adjustment output.
+
+    Models are numbered 0..M-1 strip by strip in flight order (the order of the file).
+    """
+
+    source: str  # file name used in messages
+    table: pd.DataFrame  # the rows as read; id and extra columns are strings, exactly as in the file
+    xyz: np.ndarray  # (n, 3) ground coordinates in metres, float64
+    kind: np.ndarray  # (n,) kind code, index into KINDS
+    row_model: np.ndarray  # (n,) model index of every row
+    row_point: np.ndarray  # (n,) point index of every row, into point_ids
+    point_ids: np.ndarray  # (P,) point ids (str)
+    model_ids: np.ndarray  # (M,) model ids (str), strip by strip in flight order
+    model_strip: np.ndarray  # (M,) strip index of every model
+    strip_ids: np.ndarray  # (S,) strip ids (str) in order of first appearance
+    left_pc_row: np.ndarray  # (M,) row of the left (earlier) projection centre of every model
+    right_pc_row: np.ndarray  # (M,) row of the right projection centre
+
+    @property
+    def n_models(self) -> int:
+        return int(self.model_ids.size)
+
+    @property
+    def n_strips(self) -> int:
+        return int(self.strip_ids.size)
+
+    def line(self, row: int | np.ndarray) -> Any:
+        """File line number of a row (the header is line 1)."""
+        return np.asarray(row) + 2
+
+    def describe_rows(self, rows: np.ndarray, what: str) -> str:
+        """'model M point P (line L)' for the first few rows."""
+        rows = np.asarray(rows)
+        items = [
+            f"model {self.model_ids[self.row_model[r]]} point {self.point_ids[self.row_point[r]]}"
+            f" (line {r + 2})"
+            for r in rows[:_MAX_LISTED]
+        ]
+        more = f" and {rows.size - _MAX_LISTED} more" if rows.size > _MAX_LISTED else ""
+        return f"{self.source}: {what}: {'; '.join(items)}{more}"
+
+
+def _listing(values: Any) -> str:
+    values = list(values)
+    more = f" and {len(values) - _MAX_LISTED} more" if len(values) > _MAX_LISTED else ""
+    return ", ".join(str(v) for v in values[:_MAX_LISTED]) + more
+
+
+def _fail_rows(source: str, rows: np.ndarray, what: str, todo: str) -> InputError:
+    lines = _listing(np.asarray(rows) + 2)
+    return InputError(f"{source}: line {lines}: {what}; {todo}")
+
+
+def _open_text(src: str | os.PathLike | IO[str]) -> tuple[Any, str]:
+    if isinstance(src, (str, os.PathLike)):
+        path = Path(src)
+        if str(src) == "-":
+            return io.StringIO(sys.stdin.read()), "<stdin>"
+        if not path.is_file():
+            raise InputError(f"{path}: no such file")
+        return path, str(path)
+    return src, getattr(src, "name", "<stream>")
+
+
+def _check_header(columns: list[str], source: str) -> None:
+    if len(columns) == 1 and any(d in columns[0] for d in ";\t|"):
+        raise InputError(
+            f"{source}: the header has one column {columns[0][:60]!r}: the file seems to use "
+            "another delimiter (';' or tab, perhaps with decimal commas); postcal reads "
+            "comma-separated files with decimal points"
+        )
+    missing = [c for c in REQUIRED if c not in columns]
+    if missing:
+        hints = []
+        for c in missing:
+            close = difflib.get_close_matches(c, [str(k).strip().lower() for k in columns], n=1)
+            near = [k for k in columns if str(k).strip().lower() == (close[0] if close else None)]
+            hints.append(f"{c!r}" + (f" (found {near[0]!r})" if near else ""))
+        raise InputError(
+            f"{source}: missing column {', '.join(hints)}; the header must name "
+            f"{', '.join(REQUIRED)} (and optionally kind); found {', '.join(map(repr, columns))}"
+        )
+    dup = sorted({c for c in columns if columns.count(c) > 1})
+    if dup:
+        raise InputError(f"{source}: column {', '.join(dup)} appears more than once in the header")
+
+
+def _read_table(src: Any, source: str) -> pd.DataFrame:
+    try:
+        header = pd.read_csv(src, nrows=0).columns.tolist()
+    except pd.errors.EmptyDataError:
+        raise InputError(f"{source}: the file is empty; it needs a header line and rows") from None
+    if hasattr(src, "seek"):
+        src.seek(0)
+    _check_header(header, source)
+    dtypes = {c: str for c in header}
+    dtypes.update({"x": "float64", "y": "float64", "z": "float64"})
+    try:
+        table = pd.read_csv(src, dtype=dtypes, keep_default_na=False, na_values={
+            "x": [""], "y": [""], "z": [""]}, float_precision="round_trip")
+    except ValueError as exc:  # a non-numeric coordinate: find the row the slow way
+        if hasattr(src, "seek"):
+            src.seek(0)
+        table = pd.read_csv(src, dtype=str, keep_default_na=False)
+        for c in ("x", "y", "z"):
+            bad = pd.to_numeric(table[c], errors="coerce").isna().to_numpy()
+            if bad.any():
+                first = np.flatnonzero(bad)
+                raise _fail_rows(
+                    source, first, f"column {c} is not a number ({table[c].iloc[first[0]]!r})",
+                    "coordinates must be numbers with a decimal point, in metres") from None
+        raise InputError(f"{source}: {exc}") from None
+    except pd.errors.ParserError as exc:
+        raise InputError(
+            f"{source}: {exc}; check the delimiter (',') and that numbers use a decimal point"
+        ) from None
+    if table.empty:
+        raise InputError(f"{source}: the file has a header but no rows")
+    return table
+
+
+def _codes(values: pd.Series) -> tuple[np.ndarray, np.ndarray]:
+    codes, uniques = pd.factorize(values, sort=False)
+    return codes.astype(np.int64), np.asarray(uniques, dtype=object)
+
+
+def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str) -> np.ndarray:
+    for c in ("strip", "model", "point"):
+        empty = (table[c].str.strip() == "").to_numpy()
+        if empty.any():
+            raise _fail_rows(source, np.flatnonzero(empty), f"empty {c} id", f"give every row a {c} id")
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        raise _fail_rows(source, np.flatnonzero(bad), "missing, NaN or infinite coordinate",
+                         "every row needs finite x, y, z in metres")
+    if "kind" in table:
+        kind_text = table["kind"].str.strip().str.lower().replace("", "tie")
+    else:
+        kind_text = pd.Series("tie", index=table.index)
+    kind = pd.Categorical(kind_text, categories=KINDS).codes.astype(np.int8)
+    if (kind < 0).any():
+        rows = np.flatnonzero(kind < 0)
+        raise _fail_rows(source, rows, f"unknown kind {table['kind'].iloc[rows[0]]!r}",
+                         f"kind must be one of {', '.join(KINDS)} (empty means tie)")
+    dup = table.duplicated(["model", "point"], keep="first").to_numpy()
+    if dup.any():
+        rows = np.flatnonzero(dup)
+        r = rows[0]
+        raise InputError(
+            f"{source}: line {_listing(rows + 2)}: duplicate (model, point): model "
+            f"{table['model'].iloc[r]} point {table['point'].iloc[r]} appears more than once; "
+            "keep one row per model and point")
+    return kind
+
+
+def _model_order(table: pd.DataFrame, source: str) -> tuple[np.ndarray, ...]:
+    """Strip and model indices; models renumbered strip by strip in file order."""
+    strip_code, strip_ids = _codes(table["strip"])
+    model_code, model_raw = _codes(table["model"])
+    first = np.full(model_raw.size, -1)
+    first[model_code[::-1]] = np.arange(model_code.size)[::-1]
+    m_strip = strip_code[first]
+    strips_per_model = pd.Series(strip_code).groupby(model_code).nunique().to_numpy()
+    if (strips_per_model > 1).any():
+        bad = model_raw[strips_per_model > 1]
+        raise InputError(f"{source}: model {_listing(bad)} is listed under more than one strip; "
+                         "a model belongs to one strip")
+    order = np.lexsort((first, m_strip))  # strip by strip, then order of appearance
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return strip_ids, model_raw[order], m_strip[order], rank[model_code]
+
+
+def _photo_chain(block_rows: dict[str, np.ndarray], model_ids: np.ndarray, model_strip: np.ndarray,
+                 point_ids: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right projection-centre rows of every model from the chain of shared photos."""
+    kind, row_model, row_point = block_rows["kind"], block_rows["row_model"], block_rows["row_point"]
+    n_models = model_ids.size
+    pc_rows = np.flatnonzero(kind == KIND_PC)
+    counts = np.bincount(row_model[pc_rows], minlength=n_models)
+    if (counts != 2).any():
+        bad = np.flatnonzero(counts != 2)
+        detail = ", ".join(f"{model_ids[m]} ({counts[m]})" for m in bad[:_MAX_LISTED])
+        raise InputError(f"{source}: model {detail}: every model needs exactly two rows of kind pc "
+                         "(its projection centres, point id = photo id)")
+    pc_rows = pc_rows[np.argsort(row_model[pc_rows], kind="stable")]
+    pair = pc_rows.reshape(n_models, 2)  # two pc rows per model, models in order
+    photo = row_point[pair]
+    strips_of_photo = pd.Series(model_strip[row_model[pair.ravel()]]).groupby(photo.ravel()).nunique()
+    if (strips_of_photo > 1).any():
+        bad = point_ids[strips_of_photo.index[strips_of_photo.to_numpy() > 1]]
+        raise InputError(f"{source}: photo {_listing(bad)} is a projection centre in models of "
+                         "different strips; a photo belongs to one strip (check the strip ids)")
+    sizes = np.bincount(model_strip, minlength=model_strip.max() + 1)
+    if (sizes == 1).any():
+        lone = model_ids[np.isin(model_strip, np.flatnonzero(sizes == 1))]
+        raise InputError(f"{source}: model {_listing(lone)} is alone in its strip; a strip needs at "
+                         "least two models (the shared photo orders the two photos of a model)")
+    same = model_strip[1:] == model_strip[:-1]
+    a, b = photo[:-1], photo[1:]
+    shared = (a[:, :, None] == b[:, None, :])  # (M-1, 2, 2)
+    n_shared = shared.sum(axis=(1, 2))
+    broken = same & (n_shared != 1)
+    if broken.any():
+        k = np.flatnonzero(broken)
+        detail = "; ".join(f"{model_ids[i]} and {model_ids[i + 1]} share {n_shared[i]}"
+                           for i in k[:_MAX_LISTED])
+        raise InputError(f"{source}: consecutive models of a strip must share exactly one photo: "
+                         f"{detail}; list the models of each strip in flight order")
+    # index (0/1) of the photo of model k shared with model k+1
+    next_slot = np.full(n_models, -1)
+    prev_slot = np.full(n_models, -1)
+    idx = np.flatnonzero(same)
+    next_slot[idx] = shared[idx].any(axis=2).argmax(axis=1)
+    prev_slot[idx + 1] = shared[idx].any(axis=1).argmax(axis=1)
+    clash = (next_slot >= 0) & (prev_slot >= 0) & (next_slot == prev_slot)
+    if clash.any():
+        bad = model_ids[clash]
+        raise InputError(f"{source}: model {_listing(bad)} shares the same photo with the models "
+                         "before and after it; list the models of each strip in flight order")
+    right_slot = np.where(next_slot >= 0, next_slot, 1 - prev_slot)
+    left_slot = 1 - right_slot
+    ar = np.arange(n_models)
+    return pair[ar, left_slot], pair[ar, right_slot]
+
+
+def read_block(src: str | os.PathLike | IO[str]) -> Block:
+    """Read and validate a block file (path, ``'-'`` for stdin, or an open text stream).
+
+    Raises
+    ------
+    InputError
+        For every problem of the file, naming the file, the lines or ids, and what to do.
+    """
+    handle, source = _open_text(src)
+    table = _read_table(handle, source)
+    xyz = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
+    kind = _validate_values(table, xyz, source)
+    strip_ids, model_ids, model_strip, row_model = _model_order(table, source)
+    row_point, point_ids = _codes(table["point"])
+    rows = {"kind": kind, "row_model": row_model, "row_point": row_point}
+    left, right = _photo_chain(rows, model_ids, model_strip, point_ids, source)
+    return Block(source, table, xyz, kind, row_model, row_point, point_ids, model_ids,
+                 model_strip, strip_ids, left, right)
+
+
+def read_config(path: str | os.PathLike | None, base: Config | None = None) -> Config:
+    """Read a postcal.yaml file and overlay it on ``base`` (default: the defaults)."""
+    if path is None:
+        return base or Config()
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such configuration file")
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        raise InputError(f"{p}: not valid YAML: {exc}") from None
+    return config_from_mapping(data, base=base, source=str(p))
+
+
+def check_writable(path: str | os.PathLike | None, force: bool, inputs: tuple[str, ...] = ()) -> None:
+    """Fail early (before any computation) if an output would replace a file or the input."""
+    if path is None or str(path) == "-":
+        return
+    p = Path(path)
+    for src in inputs:
+        if src != "-" and Path(src).exists() and p.exists() and p.resolve() == Path(src).resolve():
+            raise InputError(f"{p}: this is an input file; postcal never overwrites its input")
+    if p.exists() and not force:
+        raise InputError(f"{p}: exists already; use --force to replace it")
+    if not p.parent.exists():
+        raise InputError(f"{p}: the folder {p.parent} does not exist")
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> None:
+    """Write through ``write(handle)`` into a temporary file beside ``path``, then rename."""
+    if str(path) == "-":
+        write(sys.stdout.buffer)
+        sys.stdout.buffer.flush()
+        return
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            write(handle)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output is an ordinary file
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
+    """Write a table as CSV (pyarrow's writer: about 6x faster than DataFrame.to_csv).
+
+    Values are written unquoted, as a person would type them; only if some text value holds a
+    comma, quote or line break is every text value quoted (pyarrow knows no per-value choice).
+    Floats are written in the shortest form that reads back to the same number.
+    """
+    import csv
+
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    arrow = pa.Table.from_pandas(table, preserve_index=False)
+    line = io.StringIO()
+    csv.writer(line, lineterminator="\n").writerow(table.columns)
+    header = line.getvalue().encode("utf-8")
+
+    def write(handle: IO[bytes]) -> None:
+        for style in ("none", "needed"):
+            try:
+                handle.write(header)
+                pacsv.write_csv(arrow, handle, pacsv.WriteOptions(
+                    include_header=False, quoting_style=style))
+                return
+            except pa.ArrowInvalid:
+                handle.seek(0)
+                handle.truncate()
+
+    atomic_write(path, write)
+
+
+def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
+    """Write a JSON document (sorted keys are not used: the report's order is its reading order)."""
+    text = json.dumps(data, indent=2, allow_nan=False) + "\n"
+    atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))

@@ -1,0 +1,138 @@
+"""The human report, rendered from the JSON report mapping alone (angles rad -> display unit)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .config import ANGLE_UNITS
+
+CORRELATION_SHOWN = 0.5
+
+
+def _scale(unit: str, angle_unit: str) -> tuple[float, str]:
+    return (ANGLE_UNITS[angle_unit], angle_unit) if unit == "rad" else (1.0, unit)
+
+
+def _num(v: float | None, width: int = 10, digits: int = 3) -> str:
+    return f"{'-':>{width}}" if v is None else f"{v:>{width}.{digits}f}"
+
+
+def _xyz(d: dict[str, float]) -> str:
+    return "  ".join(f"{k} {1000 * v:8.1f}" for k, v in d.items())
+
+
+def render_parameters(params: dict[str, dict], angle_unit: str) -> list[str]:
+    """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing."""
+    lines = [f"  {'name':<8}{'value':>11}{'sd':>10}{'t':>8}  unit    status"]
+    for name, p in params.items():
+        k, unit = _scale(p["unit"], angle_unit)
+        val = None if p["value"] is None else p["value"] * k
+        sd = None if p["sigma"] is None else p["sigma"] * k
+        t = p.get("t")
+        note = f"  ({p['note']})" if p.get("note") else ""
+        lines.append(f"  {name:<8}{_num(val, 11)}{_num(sd)}{_num(t, 8, 1)}  {unit:<7} "
+                     f"{p['status']}{note}")
+    return lines
+
+
+def render_correlations(corr: dict[str, Any]) -> list[str]:
+    names, C = corr["names"], corr["matrix"]
+    pairs = [(names[i], names[j], C[i][j]) for i in range(len(names))
+             for j in range(i + 1, len(names)) if abs(C[i][j]) > CORRELATION_SHOWN]
+    if not pairs:
+        return [f"  none above {CORRELATION_SHOWN}"]
+    pairs.sort(key=lambda x: -abs(x[2]))
+    return [f"  C({a}, {b}) = {c:+.3f}" for a, b, c in pairs]
+
+
+def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
+    """A solution's statistics, parameters and correlations."""
+    s0 = sol["sigma0"]
+    lines = [f"[[Statistics]] {label}",
+             f"  tie pairs {sol['tie_pairs']}, observations {sol['observations']}, "
+             f"degrees of freedom {sol['dof']}",
+             f"  sigma0 a posteriori {'-' if s0 is None else f'{s0:.4g}'} (unit weight; the a priori "
+             "sd of DX, DY, DZ have weight 1)",
+             f"  discrepancy RMS before (mm)  {_xyz(sol['rms_before'])}",
+             f"  discrepancy RMS after  (mm)  {_xyz(sol['rms_after'])}"]
+    if sol.get("message"):
+        lines.append(f"  no estimate: {sol['message']}")
+    if "estimability" in sol:
+        e = sol["estimability"]
+        lines.append(f"  estimability: rank {e['rank']}; smallest relative singular value "
+                     f"{e['relative_singular_values'][0]:.3g}")
+    lines += ["[[Parameters]]"] + render_parameters(sol["parameters"], angle_unit)
+    lines += [f"[[Correlations]] (above {CORRELATION_SHOWN})"] + render_correlations(
+        sol["correlations"])
+    return "\n".join(lines)
+
+
+def _strip_table(report: dict[str, Any], angle_unit: str) -> list[str]:
+    names = [n for n, p in report["block"]["parameters"].items() if p["status"] == "estimated"]
+    for sol in report["strips"].values():
+        names += [n for n, p in sol["parameters"].items()
+                  if p["status"] == "estimated" and n not in names]
+    head = f"  {'strip':<8}{'pairs':>6}{'sigma0':>9}" + "".join(f"{n:>16}" for n in names)
+    lines = [head]
+    for sid, sol in report["strips"].items():
+        s0 = "-" if sol["sigma0"] is None else f"{sol['sigma0']:.3g}"
+        cells = []
+        for n in names:
+            p = sol["parameters"].get(n)
+            if p is None or p["value"] is None:
+                cells.append(f"{'-':>16}")
+                continue
+            k, _ = _scale(p["unit"], angle_unit)
+            sd = "" if p["sigma"] is None else f"({p['sigma'] * k:.2f})"
+            cells.append(f"{p['value'] * k:>9.2f}{sd:<7}")
+        lines.append(f"  {sid:<8}{sol['tie_pairs']:>6}{s0:>9}" + "".join(cells))
+    return lines
+
+
+def _congruency(c: dict[str, Any] | None) -> list[str]:
+    if c is None:
+        return ["  one strip: nothing to compare"]
+    o = c["overall"]
+    if o["F"] is None:
+        lines = [f"  overall: not testable (df {o['df1']}, {o['df2']})"]
+    else:
+        verdict = "congruent" if o["congruent"] else "NOT congruent"
+        lines = [f"  common set {', '.join(c['parameters'])}",
+                 f"  overall F({o['df1']}, {o['df2']}) = {o['F']:.3f}, p = {o['p_value']:.3g}: "
+                 f"{verdict} at alpha = {o['alpha']}"]
+    for sid, t in c["strips"].items():
+        if t["F"] is not None:
+            verdict = "congruent" if t["congruent"] else "NOT congruent"
+            lines.append(f"  strip {sid} vs the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
+                         f"p = {t['p_value']:.3g}: {verdict}")
+    for sid, why in c["excluded"].items():
+        lines.append(f"  strip {sid} not tested: {why}")
+    lines.append(f"  block-wide from strips {', '.join(c['strips_used'])}")
+    return lines
+
+
+def render_text(report: dict[str, Any]) -> str:
+    """The printed summary of a solve report."""
+    unit = report["config"]["display"]["angle_unit"]
+    c, p = report["counts"], report["p_field"]
+    pairs = report["config"]["estimation"]["pairs"]
+    lines = [f"postcal solve ({report['method']} method): {report['source']}",
+             "", "[[Input]]",
+             f"  {c['rows']} rows: {c['strips']} strips, {c['models']} models, {c['points']} points "
+             f"({c['tie']} tie, {c['control']} control, {c['check']} check, {c['pc']} pc rows)",
+             f"  tie pairs: {c['pairs_same_strip']} same-strip, {c['pairs_cross_strip']} cross-strip "
+             f"(block-wide uses: {pairs}); {c['pc_pairs']} projection-centre pairs carry no "
+             "deformation and are not used",
+             f"  model points seen in one model only: {c['points_in_one_model']} (kept, not used)",
+             f"  p field: x_n = {p['x_node']:.2f} mm, rows at y = "
+             + ", ".join(f"{y:+.2f}" for y in p["y_nodes"]) + " mm",
+             "", f"[[Strips]] (same-strip pairs; angles in {unit}, p in um; value(sd))"]
+    lines += _strip_table(report, unit)
+    lines += ["", "[[Congruency]]"] + _congruency(report["congruency"])
+    lines += ["", render_solution("block", report["block"], unit)]
+    corr = report["correction"]
+    lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
+              + _xyz(corr["max_abs"])]
+    if report["warnings"]:
+        lines += ["", "[[Warnings]]"] + [f"  {w}" for w in report["warnings"]]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,159 @@
+"""Result objects: frozen dataclasses with named, unit-bearing fields and a ``summary()``.
+
+``to_dict()`` gives the JSON report (angles in rad, p in um, lengths in m); the printed summary is
+rendered from that mapping (:mod:`postcal.report`), so both always say the same thing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .estimation import Estimate, FTest
+
+
+@dataclass(frozen=True)
+class ParameterResult:
+    """One named parameter of one solution."""
+
+    name: str
+    value: float | None  # rad for angles, um for p terms; None when not estimated
+    sigma: float | None  # standard deviation a posteriori, same unit
+    unit: str
+    status: str  # "estimated", "fixed" (held at 0 by the parameter list) or "not_estimable"
+    note: str = ""  # why a number is missing, or how the value was derived
+
+    @property
+    def t_value(self) -> float | None:
+        if self.value is None or not self.sigma:
+            return None
+        return self.value / self.sigma
+
+    def to_dict(self) -> dict:
+        out = {"value": self.value, "sigma": self.sigma, "unit": self.unit, "status": self.status}
+        if self.t_value is not None:
+            out["t"] = self.t_value
+        if self.note:
+            out["note"] = self.note
+        return out
+
+
+@dataclass(frozen=True)
+class Solution:
+    """A least-squares solution of one group of tie pairs (a strip or the block)."""
+
+    label: str  # "block" or the strip id
+    estimate: Estimate | None  # None when nothing is estimable
+    parameters: tuple[ParameterResult, ...]
+    sigma0: float | None  # a posteriori sd of unit weight (None without redundancy)
+    dof: int  # degrees of freedom (observations - determined directions)
+    n_obs: int  # scalar observations (3 per tie pair)
+    n_pairs: int  # tie pairs
+    rms_before: tuple[float, float, float]  # discrepancy RMS in X, Y, Z before correction, m
+    rms_after: tuple[float, float, float]  # the same after correction (residuals), m
+    strips: tuple[str, ...] = ()  # strips whose pairs entered
+    message: str = ""  # why there is no estimate
+
+    def parameter(self, name: str) -> ParameterResult:
+        for p in self.parameters:
+            if p.name == name:
+                return p
+        raise KeyError(name)
+
+    @property
+    def values(self) -> dict[str, float]:
+        """Estimated values by name (rad, um)."""
+        return {p.name: p.value for p in self.parameters if p.status == "estimated"}
+
+    def correlations(self) -> tuple[tuple[str, ...], np.ndarray]:
+        """Names and correlation matrix of the estimated (named) parameters."""
+        est = self.estimate
+        if est is None:
+            return (), np.zeros((0, 0))
+        keep = np.flatnonzero(est.estimable)
+        Q = est.cofactor[np.ix_(keep, keep)]
+        s = np.sqrt(np.diag(Q))
+        return tuple(est.param.names[i] for i in keep), Q / np.outer(s, s)
+
+    def to_dict(self) -> dict:
+        names, C = self.correlations()
+        out = {
+            "parameters": {p.name: p.to_dict() for p in self.parameters},
+            "sigma0": self.sigma0, "dof": self.dof, "observations": self.n_obs,
+            "tie_pairs": self.n_pairs,
+            "rms_before": dict(zip("xyz", self.rms_before)),
+            "rms_after": dict(zip("xyz", self.rms_after)),
+            "correlations": {"names": list(names), "matrix": np.round(C, 6).tolist()},
+        }
+        if self.estimate is not None:
+            out["estimability"] = {
+                "rank": self.estimate.rank,
+                "relative_singular_values": [float(f"{v:.4g}") for v in self.estimate.singular_values],
+            }
+        if self.strips:
+            out["strips"] = list(self.strips)
+        if self.message:
+            out["message"] = self.message
+        return out
+
+    def summary(self) -> str:
+        from .report import render_solution
+
+        return render_solution(self.label, self.to_dict(), "mgon")
+
+
+@dataclass(frozen=True)
+class Congruency:
+    """F tests of one common parameter set against strip-wise sets (same-strip pairs)."""
+
+    parameters: tuple[str, ...]  # the common set tested
+    tested: tuple[str, ...]  # strips in the test
+    excluded: dict[str, str]  # strips left out, with the reason
+    overall: FTest  # all strips share one set
+    per_strip: dict[str, FTest]  # each strip against the rest (sharing one set)
+    used: tuple[str, ...]  # strips whose pairs enter the block-wide solution
+
+    def to_dict(self) -> dict:
+        return {"parameters": list(self.parameters), "strips_tested": list(self.tested),
+                "excluded": dict(self.excluded), "overall": self.overall.to_dict(),
+                "strips": {k: v.to_dict() for k, v in self.per_strip.items()},
+                "strips_used": list(self.used)}
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Everything ``postcal solve`` found for one block."""
+
+    method: str  # "direct"
+    source: str  # block file
+    counts: dict[str, int]  # rows, models, strips, points, pairs ...
+    p_nodes: dict[str, object]  # x_node (mm), y_nodes (mm)
+    strips: dict[str, Solution]
+    congruency: Congruency | None
+    block: Solution
+    correct_with: str  # "block" or "strip"
+    corrections: np.ndarray = field(repr=False)  # (n, 3) correction added to every row, m
+    config: dict = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict:
+        return {
+            "postcal_report": 1, "method": self.method, "source": self.source,
+            "counts": dict(self.counts), "p_field": self.p_nodes,
+            "block": self.block.to_dict(),
+            "strips": {k: v.to_dict() for k, v in self.strips.items()},
+            "congruency": self.congruency.to_dict() if self.congruency else None,
+            "discrepancies": {"rms_before": dict(zip("xyz", self.block.rms_before)),
+                              "rms_after": dict(zip("xyz", self.block.rms_after)),
+                              "unit": "m"},
+            "correction": {"parameters": self.correct_with,
+                           "max_abs": dict(zip("xyz", np.abs(self.corrections).max(axis=0)
+                                               .tolist()))},
+            "config": self.config, "warnings": list(self.warnings),
+        }
+
+    def summary(self) -> str:
+        from .report import render_text
+
+        return render_text(self.to_dict())

@@ -1,0 +1,190 @@
+"""An exact nonlinear forward model of deformed independent models, and blocks made with it.
+
+For one model (frame of model.md section 1, C_L = 0, C_R = (b, 0, 0)) and true model
+coordinates (X, Y, Z):
+
+1. true image coordinates x = -f m, y = -f n of both rays (vertical bundles in the model frame);
+2. measured x' = x + p(x, y) (+ noise), y' = y (+ noise), p in um;
+3. the image ray (x', y', -f) rotated by the rotation vector (omega, -phi, -kappa) of its bundle:
+   (0, -phi1, -kappa1) left, (omega2, -phi2, -kappa2) right (exact rotation, Rodrigues);
+4. intersection as in model formation: Z = b / (m_L - m_R), X = m_L Z, Y = n_L Z (left ray)
+   or Y = Z (n_L + n_R)/2 (mean).
+
+Nothing here is linearised: it is the reference the linear model in :mod:`postcal.design` is
+tested against, and what makes the sample blocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from .geometry import model_frames
+from .parameters import base_names, p_basis, row_positions
+
+from .parameters import UM_PER_MM
+
+
+def rotate(v: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """Active rotation of vectors v (n, 3) by one rotation vector (Rodrigues' formula)."""
+    angle = float(np.linalg.norm(rotvec))
+    if angle == 0.0:
+        return v.copy()
+    k = rotvec / angle
+    c, s = np.cos(angle), np.sin(angle)
+    return v * c + np.cross(k, v) * s + np.outer(v @ k, k) * (1 - c)
+
+
+def deform_model(q: np.ndarray, b: float, f: float, u: dict[str, float], x_node: float,
+                 y_nodes: np.ndarray, y_convention: str = "left",
+                 noise: np.ndarray | None = None) -> np.ndarray:
+    """Exact deformed model coordinates (n, 3) of true model coordinates ``q`` (n, 3).
+
+    ``u`` maps base parameter names (phi1 .. kappa2 in rad, pa1.., pb1.. in um) to values;
+    missing names are zero.  ``noise`` (n, 4) adds image errors (xL, yL, xR, yR) in mm.
+    """
+    rows = y_nodes.size
+    names = base_names(rows)
+    vec = np.array([u.get(n, 0.0) for n in names])
+    p_coef = vec[5:]
+    X, Y, Z = q.T
+    xl, yl, xr, yr = -f * X / Z, -f * Y / Z, -f * (X - b) / Z, -f * Y / Z
+    pl = p_basis(xl, yl, x_node, y_nodes) @ p_coef / UM_PER_MM
+    pr = p_basis(xr, yr, x_node, y_nodes) @ p_coef / UM_PER_MM
+    if noise is not None:
+        xl, yl, xr, yr = xl + noise[:, 0], yl + noise[:, 1], xr + noise[:, 2], yr + noise[:, 3]
+    minus_f = np.full_like(X, -f)
+    ray_l = rotate(np.column_stack([xl + pl, yl, minus_f]), np.array([0.0, -vec[0], -vec[1]]))
+    ray_r = rotate(np.column_stack([xr + pr, yr, minus_f]), np.array([vec[3], -vec[2], -vec[4]]))
+    mL, nL = ray_l[:, 0] / ray_l[:, 2], ray_l[:, 1] / ray_l[:, 2]
+    mR, nR = ray_r[:, 0] / ray_r[:, 2], ray_r[:, 1] / ray_r[:, 2]
+    Zd = b / (mL - mR)
+    Yd = nL * Zd if y_convention == "left" else (nL + nR) / 2 * Zd
+    return np.column_stack([mL * Zd, Yd, Zd])
+
+
+@dataclass(frozen=True)
+class BlockSpec:
+    """A simulated block of vertical photographs with tie points at the standard positions."""
+
+    strips: int = 1  # number of strips
+    photos: int = 10  # photos per strip (models = photos - 1)
+    focal_length: float = 152.0  # camera constant, mm
+    height: float = 1520.0  # flying height above the mean ground, m
+    base: float = 920.0  # air base, m (60 % forward overlap for 23 cm at 1:10,000)
+    tie_offset: float = 900.0  # ground distance of tie rows 1/R from the strip axis, m
+    rows: int = 3  # tie rows (3 or 5); adjacent strips share the rows of their side overlap
+    azimuth: float = 0.0  # flight direction of strip 1, degrees from the ground x axis
+    alternate: bool = False  # fly every second strip in the opposite direction
+    relief: float = 0.0  # terrain relief, sd of ground heights in m
+    pc_jitter: float = 0.0  # sd of projection-centre perturbations, m (lateral and height)
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)  # ground offset, e.g. national grid
+    noise: float = 0.0  # sd of image-coordinate noise, um (correlated X, Y, Z after intersection)
+    model_noise: tuple[float, float] = (0.0, 0.0)  # sd of independent model-coordinate noise in XY and Z, m
+    y_convention: str = "left"  # model formation: Y from the left ray or the mean
+    seed: int = 0  # random seed (relief, jitter, noise)
+    params: dict[str, float] = field(default_factory=dict)  # true base parameters (rad, um)
+
+    @property
+    def x_node(self) -> float:
+        return self.focal_length * self.base / self.height
+
+    @property
+    def y_node(self) -> float:
+        return self.focal_length * self.tie_offset / self.height
+
+
+def _terrain(rng: np.random.Generator, relief: float):
+    if relief == 0:
+        return lambda x, y: np.zeros_like(x)
+    k = rng.uniform(1 / 6000, 1 / 2500, size=(4, 2)) * 2 * np.pi
+    ph = rng.uniform(0, 2 * np.pi, size=(4, 2))
+
+    def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        # four products sin*cos of variance 1/4 each: the sum has sd 1
+        z = sum(np.sin(k[i, 0] * x + ph[i, 0]) * np.cos(k[i, 1] * y + ph[i, 1]) for i in range(4))
+        return relief * z
+
+    return height
+
+
+def simulate_block(spec: BlockSpec) -> tuple[pd.DataFrame, dict]:
+    """A block file (DataFrame in the block.csv schema) and its truth.
+
+    Returns the table and a truth mapping (parameters, node positions, true ground points).
+    """
+    rng = np.random.default_rng(spec.seed)
+    terrain = _terrain(rng, spec.relief)
+    half = spec.rows // 2
+    lateral_step = spec.tie_offset / half  # grid of tie rows across the block
+    az = np.radians(spec.azimuth)
+    rot = np.array([[np.cos(az), -np.sin(az)], [np.sin(az), np.cos(az)]])
+    y_nodes = row_positions(spec.rows, spec.y_node)
+    out, truth_points = [], {}
+    for s in range(spec.strips):
+        reverse = spec.alternate and s % 2 == 1
+        photo_idx = np.arange(spec.photos)[::-1] if reverse else np.arange(spec.photos)
+        axis = 2 * half * s  # lateral grid index of the strip axis
+        local = np.column_stack([np.arange(spec.photos) * spec.base,
+                                 np.full(spec.photos, axis * lateral_step),
+                                 np.full(spec.photos, spec.height)])
+        local[:, 1:] += rng.normal(0, spec.pc_jitter, size=(spec.photos, 2))
+        pcs = _to_ground(local, rot, spec.origin)
+        for k in range(spec.photos - 1):
+            il, ir = photo_idx[k], photo_idx[k + 1]
+            out.append(_model_rows(spec, s, k, il, ir, pcs, axis, half, lateral_step, rot,
+                                   terrain, y_nodes, rng, truth_points))
+    table = pd.concat(out, ignore_index=True)
+    truth = {"parameters": {n: float(spec.params.get(n, 0.0)) for n in base_names(spec.rows)},
+             "focal_length": spec.focal_length, "x_node": spec.x_node, "y_node": spec.y_node,
+             "y_convention": spec.y_convention, "spec": _spec_dict(spec),
+             "points": {k: list(v) for k, v in sorted(truth_points.items())}}
+    return table, truth
+
+
+def _spec_dict(spec: BlockSpec) -> dict:
+    d = asdict(spec)
+    d["origin"] = list(spec.origin)
+    d["model_noise"] = list(spec.model_noise)
+    return d
+
+
+def _to_ground(local: np.ndarray, rot: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
+    g = local.copy()
+    g[:, :2] = local[:, :2] @ rot.T
+    return g + np.asarray(origin)
+
+
+def _model_rows(spec: BlockSpec, s: int, k: int, il: int, ir: int, pcs: np.ndarray, axis: int,
+                half: int, step: float, rot: np.ndarray, terrain, y_nodes: np.ndarray,
+                rng: np.random.Generator, truth_points: dict) -> pd.DataFrame:
+    """Rows of one model: its two projection centres and its deformed tie points."""
+    lat = np.arange(axis - half, axis + half + 1)
+    along = np.array([il, ir])
+    ai, li = np.meshgrid(along, lat, indexing="ij")
+    local_xy = np.column_stack([ai.ravel() * spec.base, li.ravel() * step])
+    gx = local_xy @ rot.T
+    zg = terrain(local_xy[:, 0], local_xy[:, 1])
+    ground = np.column_stack([gx, zg]) + np.asarray(spec.origin)
+    ids = [f"T{a:03d}_{b:+03d}" for a, b in zip(ai.ravel(), li.ravel())]
+    for pid, g in zip(ids, ground):
+        truth_points[pid] = tuple(float(v) for v in g)
+    c_l, c_r = pcs[il], pcs[ir]
+    R, b = model_frames(c_l[None], c_r[None])
+    q = (ground - c_l) @ R[0]
+    noise = rng.normal(0, spec.noise / UM_PER_MM, size=(q.shape[0], 4)) if spec.noise else None
+    qd = deform_model(q, float(b[0]), spec.focal_length, spec.params, spec.x_node, y_nodes,
+                      spec.y_convention, noise)
+    sxy, sz = spec.model_noise
+    if sxy or sz:
+        qd = qd + rng.normal(size=qd.shape) * np.array([sxy, sxy, sz])
+    pts = c_l + qd @ R[0].T
+    strip = f"S{s + 1}"
+    model = f"{strip}M{k + 1:02d}"
+    photos = [f"{strip}P{il + 1:02d}", f"{strip}P{ir + 1:02d}"]
+    xyz = np.vstack([c_l, c_r, pts])
+    return pd.DataFrame({"strip": strip, "model": model, "point": photos + ids,
+                         "kind": ["pc", "pc"] + ["tie"] * len(ids),
+                         "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})

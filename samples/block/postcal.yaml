@@ -1,0 +1,13 @@
+# Four strips flown in alternate directions at azimuth 35 deg on a national grid, 40 m relief, 2 cm / 3 cm model noise; cross-strip pairs used.
+camera:
+  focal_length: 152.0
+model:
+  y_convention: left
+p_field:
+  rows: 3
+  x_node: 92.0
+  y_node: 90.0
+estimation:
+  pairs: all
+  sd_xy: 0.028284
+  sd_z: 0.042426
