@@ -144,7 +144,7 @@ def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Confi
     total = sum(strip_neq.values(), start=Normals(0, 0, 0.0, 0)) if strip_neq else None
     if total is None or total.n_obs == 0:
         none = f_test(0, 0, 0, 0, alpha)
-        return Congruency((), (), {}, none, {}, tuple(strip_ids))
+        return Congruency((), (), {}, none, {}, (), none, tuple(strip_ids))
     common = _choose(total, cfg, f)
     k = len(common.names)
     tested, excluded, fits = [], {}, {}
@@ -155,30 +155,46 @@ def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Confi
             continue
         tested.append(s)
         fits[s] = (residual_ss(neq, est), neq.n_obs - k)
+    overall, tests0 = _strip_tests(tested, strip_neq, fits, common, f, cfg)
+    per_strip = {strip_ids[s]: t for s, t in tests0.items()}
+    # backward elimination: drop the least congruent strip until the rest pass together
+    current, rejected, final = list(tested), [], overall
+    while final.passed is False and len(current) > 2:
+        tests = _strip_tests(current, strip_neq, fits, common, f, cfg)[1]
+        worst = min(current, key=lambda s: tests[s].p_value if tests[s].p_value is not None else 1)
+        current.remove(worst)
+        rejected.append(strip_ids[worst])
+        final = _strip_tests(current, strip_neq, fits, common, f, cfg)[0]
+    if cfg.estimation.block_from == "all" or final.passed is False:
+        used = tuple(strip_ids)
+        if final.passed is False:
+            warnings.warn("the strips are not congruent and no subset of them is: block-wide "
+                          "from all strips", CongruencyWarning, stacklevel=3)
+    else:
+        used = tuple(s for s in strip_ids if s not in rejected)
+    return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, overall,
+                      per_strip, tuple(rejected), final, used)
+
+
+def _strip_tests(tested: list[int], strip_neq: dict[int, Normals], fits: dict, common, f: float,
+                 cfg: Config):
+    """Overall F test of one common set for ``tested`` strips, and each one against the rest."""
+    tol, alpha = cfg.estimation.rank_tolerance, cfg.estimation.alpha
+    k = len(common.names)
+    if not tested:
+        return f_test(0, 0, 0, 0, alpha), {}
     used_neq = sum((strip_neq[s] for s in tested), start=Normals(0, 0, 0.0, 0))
-    omega_c = residual_ss(used_neq, solve_normals(used_neq, common, f, tol)) if tested else 0.0
-    omega_s = sum(o for o, _ in fits.values())
-    dof_s = sum(d for _, d in fits.values())
+    omega_c = residual_ss(used_neq, solve_normals(used_neq, common, f, tol))
+    omega_s = sum(fits[s][0] for s in tested)
+    dof_s = sum(fits[s][1] for s in tested)
     overall = f_test(omega_c, omega_s, (len(tested) - 1) * k, dof_s, alpha)
     per_strip = {}
     for s in tested:
         rest = used_neq - strip_neq[s]
         omega_r = residual_ss(rest, solve_normals(rest, common, f, tol))
         o_s, d_s = fits[s]
-        dof = d_s + rest.n_obs - k
-        per_strip[strip_ids[s]] = f_test(omega_c, o_s + omega_r, k, dof, alpha)
-    if cfg.estimation.block_from == "all" or overall.passed in (True, None):
-        used = tuple(strip_ids)
-    else:
-        used = tuple(sid for sid in strip_ids
-                     if sid in excluded or per_strip.get(sid) is None
-                     or per_strip[sid].passed is not False)
-        if not used:
-            warnings.warn("no strip is congruent with the rest: block-wide from all strips",
-                          CongruencyWarning, stacklevel=3)
-            used = tuple(strip_ids)
-    return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, overall,
-                      per_strip, used)
+        per_strip[s] = f_test(omega_c, o_s + omega_r, k, d_s + rest.n_obs - k, alpha)
+    return overall, per_strip
 
 
 def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:
@@ -241,10 +257,11 @@ def _warn(block_sol: Solution, strips: dict[str, Solution], cong: Congruency | N
         warnings.warn(f"requested parameters not estimable block-wide: {', '.join(bad)}",
                       EstimabilityWarning, stacklevel=3)
     if cong is not None:
-        for sid, test in cong.per_strip.items():
-            if test.passed is False:
-                warnings.warn(f"strip {sid} is not congruent with the rest (F = {test.F:.2f}, "
-                              f"p = {test.p_value:.3g})", CongruencyWarning, stacklevel=3)
+        for sid in cong.rejected:
+            test = cong.per_strip[sid]
+            warnings.warn(f"strip {sid} is not congruent with the rest (F = {test.F:.2f}, "
+                          f"p = {test.p_value:.3g}): left out of the block-wide solution",
+                          CongruencyWarning, stacklevel=3)
 
 
 def _correction_parameters(block: Block, block_sol: Solution, strips: dict[str, Solution],

@@ -134,7 +134,7 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
     dtypes.update({"x": "float64", "y": "float64", "z": "float64"})
     try:
         table = pd.read_csv(src, dtype=dtypes, keep_default_na=False, na_values={
-            "x": [""], "y": [""], "z": [""]}, float_precision="round_trip")
+            "x": [""], "y": [""], "z": [""]})
     except ValueError as exc:  # a non-numeric coordinate: find the row the slow way
         if hasattr(src, "seek"):
             src.seek(0)

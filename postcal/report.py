@@ -105,6 +105,10 @@ def _congruency(c: dict[str, Any] | None) -> list[str]:
             verdict = "congruent" if t["congruent"] else "NOT congruent"
             lines.append(f"  strip {sid} vs the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
                          f"p = {t['p_value']:.3g}: {verdict}")
+    if c["rejected"]:
+        fin = c["final"]
+        lines.append(f"  rejected, least congruent first: {', '.join(c['rejected'])}; the rest: "
+                     f"F({fin['df1']}, {fin['df2']}) = {fin['F']:.3f}, p = {fin['p_value']:.3g}")
     for sid, why in c["excluded"].items():
         lines.append(f"  strip {sid} not tested: {why}")
     lines.append(f"  block-wide from strips {', '.join(c['strips_used'])}")

@@ -1,0 +1,49 @@
+"""Shared fixtures: simulated blocks from the exact forward model (postcal.simulate)."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+import postcal
+from postcal.simulate import BlockSpec, simulate_block
+
+# model.md section 5: phi1..kappa2 (rad), pa1 = pa3 = 8 um, pa2 = -5 um
+TRUE = {"phi1": 3e-4, "kappa1": -2e-4, "phi2": 1.5e-4, "omega2": 2.5e-4, "kappa2": -1.8e-4,
+        "pa1": 8.0, "pa2": -5.0, "pa3": 8.0}
+
+
+def block_of(spec: BlockSpec):
+    """Simulate, write to CSV text and read back: the path a user's file takes."""
+    table, truth = simulate_block(spec)
+    text = table.to_csv(index=False)
+    return postcal.read_block(io.StringIO(text)), truth, text
+
+
+def config_for(spec: BlockSpec, **estimation) -> postcal.Config:
+    return postcal.config_from_mapping({
+        "camera": {"focal_length": spec.focal_length},
+        "model": {"y_convention": spec.y_convention},
+        "p_field": {"rows": spec.rows, "x_node": spec.x_node, "y_node": spec.y_node},
+        "estimation": estimation,
+    })
+
+
+def named_truth(name: str, truth: dict[str, float]) -> float:
+    """True value of a named parameter (tied names take the common value of their rows)."""
+    if name in truth:
+        return truth[name]
+    kind, rows = name[:2], name[2:]
+    vals = []
+    for r in rows:
+        pa, pb = truth.get(f"pa{r}", 0.0), truth.get(f"pb{r}", 0.0)
+        vals.append({"pa": pa, "pb": pb, "pd": (pa + pb) / 2, "ps": (pa - pb) / 2}[kind])
+    assert np.allclose(vals, vals[0]), f"{name}: rows differ in the truth"
+    return vals[0]
+
+
+@pytest.fixture
+def strip_spec() -> BlockSpec:
+    return BlockSpec(strips=1, photos=10, params=TRUE)
