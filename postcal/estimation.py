@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from .parameters import Parameterisation, candidate_groups
+from .parameters import Parameterisation, base_names, candidate_groups
 
 
 @dataclass(frozen=True)
@@ -56,17 +56,31 @@ def scaled_spectrum(N: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.nd
     return np.clip(ev, 0, None), vec
 
 
-def relative_singular_values(ev: np.ndarray) -> np.ndarray:
-    """Singular values of the scaled design relative to the largest, from eigenvalues of S."""
-    top = ev[-1] if ev.size and ev[-1] > 0 else 0.0
+def reference_eigenvalue(N: np.ndarray, f: float) -> float:
+    """Largest eigenvalue of the base normal matrix in tangent units.
+
+    Singular values are judged against this one reference, not against the largest of the
+    subset in hand: a lone weak parameter must not look well determined because it is alone.
+    """
+    rows = (N.shape[0] - 5) // 2
+    base = Parameterisation.of(base_names(rows), rows)
+    return float(scaled_spectrum(N, base.tangent_scale(f))[0][-1])
+
+
+def relative_singular_values(ev: np.ndarray, top: float | None = None) -> np.ndarray:
+    """Singular values of the scaled design relative to ``top`` (default: the largest)."""
+    if top is None:
+        top = ev[-1] if ev.size else 0.0
     return np.sqrt(ev / top) if top > 0 else np.zeros_like(ev)
 
 
-def full_rank(N: np.ndarray, param: Parameterisation, f: float, tol: float) -> bool:
+def full_rank(N: np.ndarray, param: Parameterisation, f: float, tol: float,
+              top: float | None = None) -> bool:
     """True if every named parameter of ``param`` is determined (singular values above tol)."""
     NT = param.T.T @ N @ param.T
     ev, _ = scaled_spectrum(NT, param.tangent_scale(f))
-    return bool(relative_singular_values(ev)[0] > tol)
+    top = reference_eigenvalue(N, f) if top is None else top
+    return bool(relative_singular_values(ev, top)[0] > tol)
 
 
 def select_auto(N: np.ndarray, rows: int, f: float, tol: float) -> Parameterisation:
@@ -77,7 +91,7 @@ def select_auto(N: np.ndarray, rows: int, f: float, tol: float) -> Parameterisat
     pa1 = pa3 assumed), else left out.
     """
     names: list[str] = []
-    cols: list[np.ndarray] = []
+    top = reference_eigenvalue(N, f)
     for group in candidate_groups(rows):
         options = [list(group)]
         if len(group) == 2:
@@ -85,7 +99,7 @@ def select_auto(N: np.ndarray, rows: int, f: float, tol: float) -> Parameterisat
             options.append([f"{kind}{group[0][2:]}{group[1][2:]}"])
         for option in options:
             trial = Parameterisation.of(names + option, rows)
-            if full_rank(N, trial, f, tol):
+            if full_rank(N, trial, f, tol, top):
                 names += option
                 break
     return Parameterisation.of(names, rows)
@@ -120,7 +134,7 @@ def solve_normals(neq: Normals, param: Parameterisation, f: float, tol: float) -
     NT, nT = T.T @ neq.N @ T, T.T @ neq.n
     d = param.tangent_scale(f)
     ev, vec = scaled_spectrum(NT, d)
-    sv = relative_singular_values(ev)
+    sv = relative_singular_values(ev, reference_eigenvalue(neq.N, f))
     keep = sv > tol
     V = vec[:, keep]
     Qs = (V / ev[keep]) @ V.T  # pseudo-inverse of the scaled matrix

@@ -7,7 +7,7 @@ a :class:`~postcal.results.SolveResult`; it touches no file.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -128,6 +128,9 @@ def _fit(label: str, rows: _Rows, mask: np.ndarray, cfg: Config, f: float,
     if not param.names:
         return empty, neq
     est = solve_normals(neq, param, f, cfg.estimation.rank_tolerance)
+    if not est.estimable.any():
+        return replace(empty, message="none of the requested parameters is estimable "
+                       f"({', '.join(param.names)})"), neq
     v = D - rows.A[idx] @ est.base_values
     vw = v / np.array([cfg.estimation.sd_xy, cfg.estimation.sd_xy, cfg.estimation.sd_z])
     dof = neq.n_obs - est.rank

@@ -49,7 +49,7 @@ class Block:
     point_ids: np.ndarray  # (P,) point ids (str)
     model_ids: np.ndarray  # (M,) model ids (str), strip by strip in flight order
     model_strip: np.ndarray  # (M,) strip index of every model
-    strip_ids: np.ndarray  # (S,) strip ids (str) in order of first appearance
+    strip_ids: np.ndarray  # (S,) strip ids (str), sorted
     left_pc_row: np.ndarray  # (M,) row of the left (earlier) projection centre of every model
     right_pc_row: np.ndarray  # (M,) row of the right projection centre
 
@@ -127,6 +127,8 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
         header = pd.read_csv(src, nrows=0).columns.tolist()
     except pd.errors.EmptyDataError:
         raise InputError(f"{source}: the file is empty; it needs a header line and rows") from None
+    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+        raise InputError(f"{source}: cannot read the header line: {exc}") from None
     if hasattr(src, "seek"):
         src.seek(0)
     _check_header(header, source)
@@ -135,6 +137,10 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
     try:
         table = pd.read_csv(src, dtype=dtypes, keep_default_na=False, na_values={
             "x": [""], "y": [""], "z": [""]})
+    except pd.errors.ParserError as exc:
+        raise InputError(
+            f"{source}: {exc}; check the delimiter (',') and that numbers use a decimal point"
+        ) from None
     except ValueError as exc:  # a non-numeric coordinate: find the row the slow way
         if hasattr(src, "seek"):
             src.seek(0)
@@ -147,10 +153,6 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
                     source, first, f"column {c} is not a number ({table[c].iloc[first[0]]!r})",
                     "coordinates must be numbers with a decimal point, in metres") from None
         raise InputError(f"{source}: {exc}") from None
-    except pd.errors.ParserError as exc:
-        raise InputError(
-            f"{source}: {exc}; check the delimiter (',') and that numbers use a decimal point"
-        ) from None
     if table.empty:
         raise InputError(f"{source}: the file has a header but no rows")
     return table
@@ -192,7 +194,9 @@ def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str) -> np.nd
 
 def _model_order(table: pd.DataFrame, source: str) -> tuple[np.ndarray, ...]:
     """Strip and model indices; models renumbered strip by strip in file order."""
-    strip_code, strip_ids = _codes(table["strip"])
+    # strips in sorted id order: the result must not depend on the order of the file
+    strip_code, strip_ids = pd.factorize(table["strip"], sort=True)
+    strip_ids = np.asarray(strip_ids, dtype=object)
     model_code, model_raw = _codes(table["model"])
     first = np.full(model_raw.size, -1)
     first[model_code[::-1]] = np.arange(model_code.size)[::-1]
