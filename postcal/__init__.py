@@ -12,8 +12,15 @@ Library use mirrors the command line::
 
 from .config import Config, config_from_mapping
 from .correction import corrected_table
-from .errors import (ComputationError, CongruencyWarning, DataWarning, EstimabilityWarning,
-                     InputError, PostcalError, PostcalWarning)
+from .errors import (
+                     ComputationError,
+                     CongruencyWarning,
+                     DataWarning,
+                     EstimabilityWarning,
+                     InputError,
+                     PostcalError,
+                     PostcalWarning,
+)
 from .pipeline import solve
 from .reading import Block, read_block, read_config, write_csv, write_json
 from .results import ParameterResult, Solution, SolveResult

@@ -38,10 +38,14 @@ class PField:
 @dataclass(frozen=True)
 class Estimation:
     pairs: str = "same-strip"  # tie pairs used block-wide: "same-strip" (the paper) or "all" (adds cross-strip pairs)
-    params: str | tuple[str, ...] = "auto"  # "auto" (largest estimable set), "paper" (the 9 unknowns) or a list of names
-    sd_xy: float = 1.0  # a priori sd of a planimetric discrepancy DX, DY in metres (weights; only the ratio matters for the values)
+    # "auto" (largest estimable set), "paper" (the 9 unknowns) or a list of names
+    params: str | tuple[str, ...] = "auto"
+    # a priori sd of a planimetric discrepancy DX, DY in metres (weights; only the ratio matters for the values)
+    sd_xy: float = 1.0
     sd_z: float = 1.0  # a priori sd of a height discrepancy DZ in metres
-    rank_tolerance: float = 0.03  # a direction is estimable if its singular value exceeds this share of the largest (design in tangent units: rad, p/f)
+    # a direction is estimable if its singular value exceeds this share of the largest one of the
+    # full design in tangent units (rad; p/f)
+    rank_tolerance: float = 0.03
     alpha: float = 0.05  # significance level of the congruency F tests
     block_from: str = "congruent"  # strips used block-wide: "congruent" (those passing the strip test) or "all"
     correct_with: str = "block"  # parameters applied to correct each model: "block" or "strip" (its own strip's)
@@ -60,7 +64,7 @@ class Config:
     estimation: Estimation = field(default_factory=Estimation)
     display: Display = field(default_factory=Display)
 
-    def with_overrides(self, **sections: dict[str, Any]) -> "Config":
+    def with_overrides(self, **sections: dict[str, Any]) -> Config:
         """A copy with some keys replaced, e.g. ``with_overrides(camera={"focal_length": 152})``."""
         return config_from_mapping(sections, base=self, source="options")
 

@@ -23,10 +23,8 @@ import numpy as np
 
 from .errors import DataWarning, InputError
 from .geometry import Geometry
-from .parameters import p_basis
+from .parameters import UM_PER_MM, p_basis
 from .reading import KIND_PC, Block
-
-from .parameters import UM_PER_MM
 
 
 def tangent_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarray, f: float,
@@ -93,7 +91,7 @@ class TiePairs:
     def size(self) -> int:
         return int(self.row_a.size)
 
-    def select(self, mask: np.ndarray) -> "TiePairs":
+    def select(self, mask: np.ndarray) -> TiePairs:
         return TiePairs(self.row_a[mask], self.row_b[mask], self.same_strip[mask],
                         self.strip[mask], self.n_single, self.n_pc_pairs)
 

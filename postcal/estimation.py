@@ -28,11 +28,11 @@ class Normals:
     lPl: float  # l^T P l
     n_obs: int  # number of scalar observations
 
-    def __add__(self, other: "Normals") -> "Normals":
+    def __add__(self, other: Normals) -> Normals:
         return Normals(self.N + other.N, self.n + other.n, self.lPl + other.lPl,
                        self.n_obs + other.n_obs)
 
-    def __sub__(self, other: "Normals") -> "Normals":
+    def __sub__(self, other: Normals) -> Normals:
         return Normals(self.N - other.N, self.n - other.n, self.lPl - other.lPl,
                        self.n_obs - other.n_obs)
 

@@ -94,7 +94,7 @@ class Parameterisation:
         return self.names.index(name)
 
     @classmethod
-    def of(cls, names: list[str] | tuple[str, ...], rows: int) -> "Parameterisation":
+    def of(cls, names: list[str] | tuple[str, ...], rows: int) -> Parameterisation:
         """The parameterisation of a list of names (no checks; see :func:`parameterisation`)."""
         cols = [named_column(n, rows) for n in names]
         K = len(base_names(rows))

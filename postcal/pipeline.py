@@ -15,11 +15,26 @@ from .config import Config
 from .correction import corrected_table, corrections
 from .design import ground_jacobian, pair_design, tie_pairs
 from .errors import ComputationError, CongruencyWarning, EstimabilityWarning
-from .estimation import (Estimate, Normals, describe_null, f_test, normals, residual_ss,
-                         select_auto, solve_normals, weighted_rows)
+from .estimation import (
+    Estimate,
+    Normals,
+    describe_null,
+    f_test,
+    normals,
+    residual_ss,
+    select_auto,
+    solve_normals,
+    weighted_rows,
+)
 from .geometry import build_geometry
-from .parameters import (Parameterisation, base_names, named_column, paper_nine,
-                         parameterisation, unit_of)
+from .parameters import (
+    Parameterisation,
+    base_names,
+    named_column,
+    paper_nine,
+    parameterisation,
+    unit_of,
+)
 from .reading import KIND_PC, Block
 from .results import Congruency, ParameterResult, Solution, SolveResult
 

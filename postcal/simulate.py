@@ -22,9 +22,7 @@ import numpy as np
 import pandas as pd
 
 from .geometry import model_frames
-from .parameters import base_names, p_basis, row_positions
-
-from .parameters import UM_PER_MM
+from .parameters import UM_PER_MM, base_names, p_basis, row_positions
 
 
 def rotate(v: np.ndarray, rotvec: np.ndarray) -> np.ndarray:

@@ -11,8 +11,16 @@ from ..correction import corrected_table
 from ..pipeline import solve
 from ..reading import check_writable, read_block, read_config, write_csv, write_json
 from .errors import user_errors
-from .options import (config_opt, focal_opt, force_opt, pairs_opt, params_opt, quiet_opt,
-                      setup_logging, verbose_opt)
+from .options import (
+    config_opt,
+    focal_opt,
+    force_opt,
+    pairs_opt,
+    params_opt,
+    quiet_opt,
+    setup_logging,
+    verbose_opt,
+)
 
 log = logging.getLogger("postcal")
 
