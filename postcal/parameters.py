@@ -13,6 +13,7 @@ u_base = T u_named.  The Jacobian is built once for the base vector and every me
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -106,11 +107,19 @@ class Parameterisation:
         return np.array([1.0 if n in RO_NAMES else UM_PER_MM * f for n in self.names])
 
 
+@functools.lru_cache(maxsize=1024)
 def named_column(name: str, rows: int) -> np.ndarray:
     """The base-space column of a named parameter (RO name, pa/pb/pd/ps with one or more rows).
 
     ``pd13`` means pd1 = pd3 = value (rows tied), ``pa2`` is pa of row 2, and so on.
+    The array is cached and read-only.
     """
+    col = _named_column(name, rows)
+    col.setflags(write=False)
+    return col
+
+
+def _named_column(name: str, rows: int) -> np.ndarray:
     base = base_names(rows)
     col = np.zeros(len(base))
     if name in RO_NAMES:
