@@ -86,6 +86,7 @@ _CHOICES = {
     ("estimation", "correct_with"): ("block", "strip"),
     ("display", "angle_unit"): tuple(ANGLE_UNITS),
 }
+_NULLABLE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node")}  # None = default
 _POSITIVE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node"),
              ("estimation", "sd_xy"), ("estimation", "sd_z")}
 
@@ -114,7 +115,7 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
         if value not in (3, 5):
             raise InputError(f"{where} must be 3 or 5, not {value!r}")
         return value
-    if value is None and (sec, key) in _POSITIVE and key != "sd_xy" and key != "sd_z":
+    if value is None and (sec, key) in _NULLABLE:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(f"{where} must be a number, not {value!r}")

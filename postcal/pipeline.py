@@ -173,16 +173,15 @@ def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Confi
             continue
         tested.append(s)
         fits[s] = (residual_ss(neq, est), neq.n_obs - k)
-    overall, tests0 = _strip_tests(tested, strip_neq, fits, common, f, cfg)
-    per_strip = {strip_ids[s]: t for s, t in tests0.items()}
+    overall, tests = _strip_tests(tested, strip_neq, fits, common, f, cfg)
+    per_strip = {strip_ids[s]: t for s, t in tests.items()}
     # backward elimination: drop the least congruent strip until the rest pass together
     current, rejected, final = list(tested), [], overall
     while final.passed is False and len(current) > 2:
-        tests = _strip_tests(current, strip_neq, fits, common, f, cfg)[1]
         worst = min(current, key=lambda s: tests[s].p_value if tests[s].p_value is not None else 1)
         current.remove(worst)
         rejected.append(strip_ids[worst])
-        final = _strip_tests(current, strip_neq, fits, common, f, cfg)[0]
+        final, tests = _strip_tests(current, strip_neq, fits, common, f, cfg)
     if cfg.estimation.block_from == "all" or final.passed is False:
         used = tuple(strip_ids)
         if final.passed is False:
