@@ -33,16 +33,14 @@ def tangent_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndar
 
     The p terms use the image positions x = -f m, y = -f n; p is in um, f in mm.
     """
-    n = mL.size
-    rows = y_nodes.size
-    zeros = np.zeros(n)
-    bl = p_basis(-f * mL, -f * nL, x_node, y_nodes) / (f * UM_PER_MM)
-    br = p_basis(-f * mR, -f * nR, x_node, y_nodes) / (f * UM_PER_MM)
-    zp = np.zeros((n, 2 * rows))
-    dmL = np.column_stack([-(1 + mL * mL), nL, zeros, zeros, zeros, -bl])
-    dnL = np.column_stack([-mL * nL, -mL, zeros, zeros, zeros, zp])
-    dmR = np.column_stack([zeros, zeros, -(1 + mR * mR), -mR * nR, nR, -br])
-    dnR = np.column_stack([zeros, zeros, -mR * nR, -(1 + nR * nR), -mR, zp])
+    n, K = mL.size, 5 + 2 * y_nodes.size
+    dmL, dnL, dmR, dnR = (np.zeros((n, K)) for _ in range(4))
+    dmL[:, 0], dmL[:, 1] = -(1 + mL * mL), nL
+    dmL[:, 5:] = p_basis(-f * mL, -f * nL, x_node, y_nodes) / (-f * UM_PER_MM)
+    dnL[:, 0], dnL[:, 1] = -mL * nL, -mL
+    dmR[:, 2], dmR[:, 3], dmR[:, 4] = -(1 + mR * mR), -mR * nR, nR
+    dmR[:, 5:] = p_basis(-f * mR, -f * nR, x_node, y_nodes) / (-f * UM_PER_MM)
+    dnR[:, 2], dnR[:, 3], dnR[:, 4] = -mR * nR, -(1 + nR * nR), -mR
     return dmL, dnL, dmR, dnR
 
 
@@ -51,29 +49,36 @@ def model_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarra
                    y_convention: str = "left") -> np.ndarray:
     """Jacobian (n, 3, K) of model coordinates (X, Y, Z) in the model frame."""
     dmL, dnL, dmR, dnR = tangent_jacobian(mL, nL, mR, nR, f, x_node, y_nodes)
-    t = (h * h / b)[:, None]
-    dh = t * (dmR - dmL)
-    dX = h[:, None] * dmL + mL[:, None] * dh
+    J = np.empty((mL.size, 3, dmL.shape[1]))
+    dh = J[:, 2]
+    np.subtract(dmR, dmL, out=dh)
+    dh *= (h * h / b)[:, None]
+    J[:, 0] = h[:, None] * dmL + mL[:, None] * dh
     if y_convention == "left":
-        dY = h[:, None] * dnL + nL[:, None] * dh
+        J[:, 1] = h[:, None] * dnL + nL[:, None] * dh
     else:
-        dY = h[:, None] / 2 * (dnL + dnR) + ((nL + nR) / 2)[:, None] * dh
-    return np.stack([dX, dY, dh], axis=1)
+        J[:, 1] = h[:, None] / 2 * (dnL + dnR) + ((nL + nR) / 2)[:, None] * dh
+    return J
 
 
 def ground_jacobian(geom: Geometry, block: Block, y_convention: str,
-                    rows: np.ndarray | None = None) -> np.ndarray:
+                    rows: np.ndarray | None = None, chunk: int = 65536) -> np.ndarray:
     """Jacobian (len(rows), 3, K) in the ground frame of the given rows (default: all rows).
 
-    Projection centres have J = 0.
+    Projection centres have J = 0.  Computed in chunks of rows to bound the temporaries.
     """
     rows = np.arange(block.kind.size) if rows is None else np.asarray(rows)
-    m = block.row_model[rows]
-    J = model_jacobian(geom.mL[rows], geom.nL[rows], geom.mR[rows], geom.nR[rows], geom.h[rows],
-                       geom.base[m], geom.focal_length, geom.x_node, geom.y_nodes, y_convention)
-    J = np.einsum("nij,njk->nik", geom.R[m], J)
-    J[~geom.active[rows]] = 0.0
-    return J
+    K = 5 + 2 * geom.y_nodes.size
+    out = np.empty((rows.size, 3, K))
+    for start in range(0, rows.size, chunk):
+        r = rows[start:start + chunk]
+        m = block.row_model[r]
+        J = model_jacobian(geom.mL[r], geom.nL[r], geom.mR[r], geom.nR[r], geom.h[r],
+                           geom.base[m], geom.focal_length, geom.x_node, geom.y_nodes,
+                           y_convention)
+        np.matmul(geom.R[m], J, out=out[start:start + chunk])
+    out[~geom.active[rows]] = 0.0
+    return out
 
 
 @dataclass(frozen=True)

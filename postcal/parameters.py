@@ -29,6 +29,7 @@ P_UNIT = "um"
 _P_NAME = re.compile(r"^(pa|pb|pd|ps)([1-9]+)$")
 
 
+@functools.lru_cache(maxsize=16)
 def base_names(rows: int) -> tuple[str, ...]:
     """Names of the base parameters for a p field with ``rows`` rows."""
     return RO_NAMES + tuple(f"pa{r}" for r in range(1, rows + 1)) + tuple(
@@ -97,14 +98,19 @@ class Parameterisation:
     @classmethod
     def of(cls, names: list[str] | tuple[str, ...], rows: int) -> Parameterisation:
         """The parameterisation of a list of names (no checks; see :func:`parameterisation`)."""
-        cols = [named_column(n, rows) for n in names]
-        K = len(base_names(rows))
-        T = np.column_stack(cols) if cols else np.zeros((K, 0))
-        return cls(tuple(names), T, base_names(rows))
+        return _parameterisation_of(tuple(names), rows)
 
     def tangent_scale(self, f: float) -> np.ndarray:
         """Column scale to tangent units: 1 for angles (rad), 1000 f for p terms (um -> p/f)."""
         return np.array([1.0 if n in RO_NAMES else UM_PER_MM * f for n in self.names])
+
+
+@functools.lru_cache(maxsize=4096)
+def _parameterisation_of(names: tuple[str, ...], rows: int) -> Parameterisation:
+    cols = [named_column(n, rows) for n in names]
+    K = len(base_names(rows))
+    T = np.column_stack(cols) if cols else np.zeros((K, 0))
+    return Parameterisation(names, T, base_names(rows))
 
 
 @functools.lru_cache(maxsize=1024)

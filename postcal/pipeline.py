@@ -43,15 +43,17 @@ __all__ = ["solve", "corrected_table"]
 
 @dataclass(frozen=True)
 class _Rows:
-    """Whitened observation rows of the tie pairs (3 per pair) and what they belong to."""
+    """Whitened observation rows of the tie pairs (3 per pair), grouped: the same-strip pairs of
+    strip 0, of strip 1, ..., then the cross-strip pairs, so that each strip is one slice."""
 
     Aw: np.ndarray  # (3p, K) whitened design in base parameters
     lw: np.ndarray  # (3p,) whitened discrepancies
     D: np.ndarray  # (p, 3) discrepancies, m
-    A: np.ndarray  # (p, 3, K) design, m per parameter unit
+    sd: np.ndarray  # (3,) a priori sd of DX, DY, DZ, m (the whitening)
     strip: np.ndarray  # (p,) strip of the earlier model
     strip_b: np.ndarray  # (p,) strip of the later model
     same: np.ndarray  # (p,) same-strip pair
+    bounds: np.ndarray  # (S + 1,) pairs of strip s are bounds[s]:bounds[s + 1]
 
 
 def _choose(neq: Normals, cfg: Config, f: float) -> Parameterisation:
@@ -128,16 +130,18 @@ def _rms(D: np.ndarray) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.sqrt(np.mean(D * D, axis=0)))
 
 
-def _fit(label: str, rows: _Rows, mask: np.ndarray, cfg: Config, f: float,
+def _fit(label: str, rows: _Rows, sel: slice | np.ndarray, cfg: Config, f: float,
          strips: tuple[str, ...] = ()) -> tuple[Solution, Normals]:
-    """Least-squares solution of the pairs selected by ``mask``."""
-    idx = np.flatnonzero(mask)
-    obs = (3 * idx[:, None] + np.arange(3)).ravel()
-    neq = normals(rows.Aw[obs], rows.lw[obs])
-    D = rows.D[idx]
-    empty = Solution(label, None, (), None, 0, neq.n_obs, idx.size, _rms(D), _rms(D), strips,
-                     "no tie pairs" if idx.size == 0 else "nothing is estimable")
-    if idx.size == 0:
+    """Least-squares solution of the pairs selected by ``sel`` (a slice or pair indices)."""
+    D = rows.D[sel]
+    n_pairs = D.shape[0]
+    obs = (slice(3 * sel.start, 3 * sel.stop) if isinstance(sel, slice)
+           else (3 * sel[:, None] + np.arange(3)).ravel())
+    Aw, lw = rows.Aw[obs], rows.lw[obs]
+    neq = normals(Aw, lw)
+    empty = Solution(label, None, (), None, 0, neq.n_obs, n_pairs, _rms(D), _rms(D), strips,
+                     "no tie pairs" if n_pairs == 0 else "nothing is estimable")
+    if n_pairs == 0:
         return empty, neq
     param = _choose(neq, cfg, f)
     if not param.names:
@@ -146,13 +150,12 @@ def _fit(label: str, rows: _Rows, mask: np.ndarray, cfg: Config, f: float,
     if not est.estimable.any():
         return replace(empty, message="none of the requested parameters is estimable "
                        f"({', '.join(param.names)})"), neq
-    v = D - rows.A[idx] @ est.base_values
-    vw = v / np.array([cfg.estimation.sd_xy, cfg.estimation.sd_xy, cfg.estimation.sd_z])
+    vw = (lw - Aw @ est.base_values).reshape(-1, 3)
     dof = neq.n_obs - est.rank
     sigma0 = float(np.sqrt((vw * vw).sum() / dof)) if dof > 0 else None
     table = _parameter_table(est, sigma0, cfg)
-    return Solution(label, est, table, sigma0, dof, neq.n_obs, idx.size, _rms(D), _rms(v),
-                    strips), neq
+    return Solution(label, est, table, sigma0, dof, neq.n_obs, n_pairs, _rms(D),
+                    _rms(vw * rows.sd), strips), neq
 
 
 def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Config,
@@ -216,6 +219,10 @@ def _strip_tests(tested: list[int], strip_neq: dict[int, Normals], fits: dict, c
 
 def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:
     pairs = tie_pairs(block)
+    S = block.n_strips
+    group = np.where(pairs.same_strip, pairs.strip, S)  # cross-strip pairs last
+    pairs = pairs.select(np.argsort(group, kind="stable"))
+    bounds = np.searchsorted(np.sort(group), np.arange(S + 1))
     active = np.flatnonzero(block.kind != KIND_PC)
     row_pos = np.full(block.kind.size, -1)
     row_pos[active] = np.arange(active.size)
@@ -223,8 +230,9 @@ def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:
     A, D = pair_design(J, row_pos, pairs, block.xyz)
     sd = np.array([cfg.estimation.sd_xy, cfg.estimation.sd_xy, cfg.estimation.sd_z])
     Aw, lw = weighted_rows(A, D, sd)
+    del A
     strip_b = block.model_strip[block.row_model[pairs.row_b]]
-    return _Rows(Aw, lw, D, A, pairs.strip, strip_b, pairs.same_strip), J, pairs
+    return _Rows(Aw, lw, D, sd, pairs.strip, strip_b, pairs.same_strip, bounds), J, pairs
 
 
 def solve(block: Block, config: Config) -> SolveResult:
@@ -239,14 +247,16 @@ def solve(block: Block, config: Config) -> SolveResult:
         rows, J, pairs = _rows(block, geom, config)
         strips, strip_neq = {}, {}
         for s, sid in enumerate(block.strip_ids):
-            sol, neq = _fit(str(sid), rows, rows.same & (rows.strip == s), config, f, (str(sid),))
+            part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
+            sol, neq = _fit(str(sid), rows, part, config, f, (str(sid),))
             strips[str(sid)], strip_neq[s] = sol, neq
         cong = _congruency(block.strip_ids, strip_neq, config, f) if block.n_strips > 1 else None
         used = set(cong.used) if cong else set(map(str, block.strip_ids))
         in_used = np.isin(block.strip_ids.astype(str), list(used))
         both = in_used[rows.strip] & in_used[rows.strip_b]
         mask = both & (rows.same if config.estimation.pairs == "same-strip" else True)
-        block_sol, _ = _fit("block", rows, mask, config, f, tuple(sorted(used, key=_order(block))))
+        block_sol, _ = _fit("block", rows, np.flatnonzero(mask), config, f,
+                            tuple(sorted(used, key=_order(block))))
         _warn(block_sol, strips, cong)
     for w in caught:  # pass them on to the caller, and keep them for the report
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)

@@ -123,27 +123,67 @@ def _check_header(columns: list[str], source: str) -> None:
 
 
 def _read_table(src: Any, source: str) -> pd.DataFrame:
-    try:
-        header = pd.read_csv(src, nrows=0).columns.tolist()
-    except pd.errors.EmptyDataError:
-        raise InputError(f"{source}: the file is empty; it needs a header line and rows") from None
-    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
-        raise InputError(f"{source}: cannot read the header line: {exc}") from None
-    if hasattr(src, "seek"):
-        src.seek(0)
+    """Parse the file: pyarrow's multi-threaded reader first, pandas to diagnose a failure.
+
+    Id and extra columns are read as text exactly as written, x, y, z as float64.
+    """
+    data = src.read_bytes() if isinstance(src, Path) else _stream_bytes(src)
+    header = _header(data, source)
     _check_header(header, source)
+    table = _read_arrow(data, header)
+    if table is None:  # pyarrow refused the file: pandas says why, or reads what it accepts
+        table = _read_pandas(io.BytesIO(data), header, source)
+    if table.empty:
+        raise InputError(f"{source}: the file has a header but no rows")
+    return table
+
+
+def _stream_bytes(src: Any) -> bytes:
+    text = src.read()
+    return text.encode("utf-8") if isinstance(text, str) else bytes(text)
+
+
+def _header(data: bytes, source: str) -> list[str]:
+    import csv
+
+    first = data[:data.find(b"\n")] if b"\n" in data[:1 << 16] else data[:1 << 16]
+    try:
+        line = first.decode("utf-8-sig").rstrip("\r")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{source}: cannot read the header line: {exc}; postcal reads UTF-8 "
+                         "text") from None
+    if not line.strip():
+        raise InputError(f"{source}: the file is empty; it needs a header line and rows")
+    return next(csv.reader([line]))
+
+
+def _read_arrow(data: bytes, header: list[str]) -> pd.DataFrame | None:
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    types = {c: (pa.float64() if c in ("x", "y", "z") else pa.string()) for c in header}
+    try:
+        arrow = pacsv.read_csv(pa.BufferReader(data), convert_options=pacsv.ConvertOptions(
+            column_types=types, strings_can_be_null=False, quoted_strings_can_be_null=False))
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return None
+    return arrow.to_pandas()
+
+
+def _read_pandas(src: Any, header: list[str], source: str) -> pd.DataFrame:
     dtypes = {c: str for c in header}
     dtypes.update({"x": "float64", "y": "float64", "z": "float64"})
     try:
         table = pd.read_csv(src, dtype=dtypes, keep_default_na=False, na_values={
             "x": [""], "y": [""], "z": [""]})
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{source}: not UTF-8 text: {exc}") from None
     except pd.errors.ParserError as exc:
         raise InputError(
             f"{source}: {exc}; check the delimiter (',') and that numbers use a decimal point"
         ) from None
     except ValueError as exc:  # a non-numeric coordinate: find the row the slow way
-        if hasattr(src, "seek"):
-            src.seek(0)
+        src.seek(0)
         table = pd.read_csv(src, dtype=str, keep_default_na=False)
         for c in ("x", "y", "z"):
             bad = pd.to_numeric(table[c], errors="coerce").isna().to_numpy()
@@ -153,59 +193,73 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
                     source, first, f"column {c} is not a number ({table[c].iloc[first[0]]!r})",
                     "coordinates must be numbers with a decimal point, in metres") from None
         raise InputError(f"{source}: {exc}") from None
-    if table.empty:
-        raise InputError(f"{source}: the file has a header but no rows")
     return table
 
 
-def _codes(values: pd.Series) -> tuple[np.ndarray, np.ndarray]:
-    codes, uniques = pd.factorize(values, sort=False)
-    return codes.astype(np.int64), np.asarray(uniques, dtype=object)
+def _codes(values: pd.Series, sort: bool = False) -> tuple[np.ndarray, pd.Index]:
+    codes, uniques = pd.factorize(values, sort=sort)
+    return codes.astype(np.int64), pd.Index(uniques)
+
+
+def _id_codes(table: pd.DataFrame, source: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Integer codes and distinct values of the id columns; strips in sorted id order (the
+    result must not depend on the order of the file)."""
+    out = {}
+    for c in ("strip", "model", "point"):
+        codes, uniques = _codes(table[c], sort=c == "strip")
+        empty = np.asarray(uniques.str.strip() == "", dtype=bool)
+        if empty.any():
+            rows = np.flatnonzero(empty[codes])
+            raise _fail_rows(source, rows, f"empty {c} id", f"give every row a {c} id")
+        out[c] = (codes, np.asarray(uniques, dtype=object))
+    return out
 
 
 def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str) -> np.ndarray:
-    for c in ("strip", "model", "point"):
-        empty = (table[c].str.strip() == "").to_numpy()
-        if empty.any():
-            raise _fail_rows(source, np.flatnonzero(empty), f"empty {c} id", f"give every row a {c} id")
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
         raise _fail_rows(source, np.flatnonzero(bad), "missing, NaN or infinite coordinate",
                          "every row needs finite x, y, z in metres")
-    if "kind" in table:
-        kind_text = table["kind"].str.strip().str.lower().replace("", "tie")
-    else:
-        kind_text = pd.Series("tie", index=table.index)
-    kind = pd.Categorical(kind_text, categories=KINDS).codes.astype(np.int8)
+    if "kind" not in table:
+        return np.zeros(len(table), dtype=np.int8)
+    codes, uniques = _codes(table["kind"])
+    known = {k: i for i, k in enumerate(KINDS)} | {"": KIND_TIE}
+    kind = np.array([known.get(u.strip().lower(), -1) for u in uniques], dtype=np.int8)[codes]
     if (kind < 0).any():
         rows = np.flatnonzero(kind < 0)
         raise _fail_rows(source, rows, f"unknown kind {table['kind'].iloc[rows[0]]!r}",
                          f"kind must be one of {', '.join(KINDS)} (empty means tie)")
-    dup = table.duplicated(["model", "point"], keep="first").to_numpy()
-    if dup.any():
+    return kind
+
+
+def _check_duplicates(table: pd.DataFrame, model_code: np.ndarray, point_code: np.ndarray,
+                      source: str) -> None:
+    key = model_code * (int(point_code.max()) + 1) + point_code
+    _, first = np.unique(key, return_index=True)
+    if first.size < key.size:
+        dup = np.ones(key.size, dtype=bool)
+        dup[first] = False  # np.unique gives the first occurrence of each key
         rows = np.flatnonzero(dup)
         r = rows[0]
         raise InputError(
             f"{source}: line {_listing(rows + 2)}: duplicate (model, point): model "
             f"{table['model'].iloc[r]} point {table['point'].iloc[r]} appears more than once; "
             "keep one row per model and point")
-    return kind
 
 
-def _model_order(table: pd.DataFrame, source: str) -> tuple[np.ndarray, ...]:
+def _model_order(strips: tuple[np.ndarray, np.ndarray], models: tuple[np.ndarray, np.ndarray],
+                 source: str) -> tuple[np.ndarray, ...]:
     """Strip and model indices; models renumbered strip by strip in file order."""
-    # strips in sorted id order: the result must not depend on the order of the file
-    strip_code, strip_ids = pd.factorize(table["strip"], sort=True)
-    strip_ids = np.asarray(strip_ids, dtype=object)
-    model_code, model_raw = _codes(table["model"])
+    strip_code, strip_ids = strips
+    model_code, model_raw = models
     first = np.full(model_raw.size, -1)
     first[model_code[::-1]] = np.arange(model_code.size)[::-1]
     m_strip = strip_code[first]
-    strips_per_model = pd.Series(strip_code).groupby(model_code).nunique().to_numpy()
-    if (strips_per_model > 1).any():
-        bad = model_raw[strips_per_model > 1]
-        raise InputError(f"{source}: model {_listing(bad)} is listed under more than one strip; "
-                         "a model belongs to one strip")
+    elsewhere = strip_code != m_strip[model_code]
+    if elsewhere.any():
+        bad = np.unique(model_code[elsewhere])
+        raise InputError(f"{source}: model {_listing(model_raw[bad])} is listed under more than one "
+                         "strip; a model belongs to one strip")
     order = np.lexsort((first, m_strip))  # strip by strip, then order of appearance
     rank = np.empty_like(order)
     rank[order] = np.arange(order.size)
@@ -276,9 +330,11 @@ def read_block(src: str | os.PathLike | IO[str]) -> Block:
     handle, source = _open_text(src)
     table = _read_table(handle, source)
     xyz = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
+    ids = _id_codes(table, source)
     kind = _validate_values(table, xyz, source)
-    strip_ids, model_ids, model_strip, row_model = _model_order(table, source)
-    row_point, point_ids = _codes(table["point"])
+    row_point, point_ids = ids["point"]
+    _check_duplicates(table, ids["model"][0], row_point, source)
+    strip_ids, model_ids, model_strip, row_model = _model_order(ids["strip"], ids["model"], source)
     rows = {"kind": kind, "row_model": row_model, "row_point": row_point}
     left, right = _photo_chain(rows, model_ids, model_strip, point_ids, source)
     return Block(source, table, xyz, kind, row_model, row_point, point_ids, model_ids,
@@ -338,12 +394,13 @@ def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
 
     Values are written unquoted, as a person would type them; only if some text value holds a
     comma, quote or line break is every text value quoted (pyarrow knows no per-value choice).
-    Floats are written in the shortest form that reads back to the same number.
+    Floats are written in the shortest form that reads back to the same number.  Formatting
+    floats is most of the cost, so slices of rows are formatted in parallel threads (pyarrow
+    releases the GIL) and joined in order: the bytes do not depend on the number of threads.
     """
     import csv
 
     import pyarrow as pa
-    import pyarrow.csv as pacsv
 
     arrow = pa.Table.from_pandas(table, preserve_index=False)
     line = io.StringIO()
@@ -353,15 +410,33 @@ def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
     def write(handle: IO[bytes]) -> None:
         for style in ("none", "needed"):
             try:
-                handle.write(header)
-                pacsv.write_csv(arrow, handle, pacsv.WriteOptions(
-                    include_header=False, quoting_style=style))
-                return
+                parts = _csv_parts(arrow, style)
             except pa.ArrowInvalid:
-                handle.seek(0)
-                handle.truncate()
+                continue
+            handle.write(header)
+            for part in parts:
+                handle.write(part)
+            return
 
     atomic_write(path, write)
+
+
+def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> list[bytes]:
+    """CSV bytes (no header) of consecutive row slices, formatted in parallel."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import pyarrow.csv as pacsv
+
+    options = pacsv.WriteOptions(include_header=False, quoting_style=style)
+
+    def one(start: int) -> bytes:
+        sink = io.BytesIO()
+        pacsv.write_csv(arrow.slice(start, rows_per_part), sink, options)
+        return sink.getvalue()
+
+    starts = range(0, max(arrow.num_rows, 1), rows_per_part)
+    with ThreadPoolExecutor(max_workers=min(os.cpu_count() or 1, 8)) as pool:
+        return list(pool.map(one, starts))
 
 
 def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
