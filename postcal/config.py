@@ -52,6 +52,16 @@ class Estimation:
 
 
 @dataclass(frozen=True)
+class Adjustment:
+    sd_xy: float = 0.1  # a priori sd of a model coordinate X, Y in metres (independent-model adjustment)
+    sd_z: float = 0.15  # a priori sd of a model coordinate Z in metres
+    control_sd_xy: float = 0.05  # sd of control X, Y in metres where control.csv gives no sx, sy
+    control_sd_z: float = 0.05  # sd of control Z in metres where control.csv gives no sz
+    max_iterations: int = 20  # Gauss-Newton iterations at most
+    tolerance: float = 1e-7  # convergence: largest change below this share of the block extent
+
+
+@dataclass(frozen=True)
 class Display:
     angle_unit: str = "mgon"  # unit of angles in the printed summary (rad, mrad, urad, mgon, cc, arcsec)
 
@@ -62,6 +72,7 @@ class Config:
     model: ModelFormation = field(default_factory=ModelFormation)
     p_field: PField = field(default_factory=PField)
     estimation: Estimation = field(default_factory=Estimation)
+    adjustment: Adjustment = field(default_factory=Adjustment)
     display: Display = field(default_factory=Display)
 
     def with_overrides(self, **sections: dict[str, Any]) -> Config:
@@ -88,7 +99,9 @@ _CHOICES = {
 }
 _NULLABLE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node")}  # None = default
 _POSITIVE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node"),
-             ("estimation", "sd_xy"), ("estimation", "sd_z")}
+             ("estimation", "sd_xy"), ("estimation", "sd_z"), ("adjustment", "sd_xy"),
+             ("adjustment", "sd_z"), ("adjustment", "control_sd_xy"), ("adjustment", "control_sd_z"),
+             ("adjustment", "tolerance")}
 
 
 def _unknown(key: str, known: list[str], where: str, source: str) -> InputError:
@@ -117,6 +130,10 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
         return value
     if value is None and (sec, key) in _NULLABLE:
         return None
+    if (sec, key) == ("adjustment", "max_iterations"):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise InputError(f"{where} must be a positive whole number, not {value!r}")
+        return value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(f"{where} must be a number, not {value!r}")
     value = float(value)
@@ -170,5 +187,5 @@ def require_focal_length(cfg: Config) -> float:
     return cfg.camera.focal_length
 
 
-__all__ = ["Config", "Camera", "ModelFormation", "PField", "Estimation", "Display",
+__all__ = ["Config", "Camera", "ModelFormation", "PField", "Estimation", "Adjustment", "Display",
            "config_from_mapping", "require_focal_length", "ANGLE_UNITS", "RO_NAMES"]

@@ -11,6 +11,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .adjustment import adjust_block, control_map, iterate, observations, reduce
 from .config import Config
 from .correction import corrected_table, corrections
 from .design import ground_jacobian, pair_design, tie_pairs
@@ -36,7 +37,7 @@ from .parameters import (
     unit_of,
 )
 from .reading import KIND_PC, Block
-from .results import Congruency, ParameterResult, Solution, SolveResult
+from .results import AdjustResult, Congruency, ParameterResult, Solution, SolveResult
 
 __all__ = ["solve", "corrected_table"]
 
@@ -132,30 +133,38 @@ def _rms(D: np.ndarray) -> tuple[float, float, float]:
 
 def _fit(label: str, rows: _Rows, sel: slice | np.ndarray, cfg: Config, f: float,
          strips: tuple[str, ...] = ()) -> tuple[Solution, Normals]:
-    """Least-squares solution of the pairs selected by ``sel`` (a slice or pair indices)."""
-    D = rows.D[sel]
-    n_pairs = D.shape[0]
+    """Direct method: least-squares solution of the pairs selected by ``sel`` (slice or indices)."""
     obs = (slice(3 * sel.start, 3 * sel.stop) if isinstance(sel, slice)
            else (3 * sel[:, None] + np.arange(3)).ravel())
-    Aw, lw = rows.Aw[obs], rows.lw[obs]
-    neq = normals(Aw, lw)
-    empty = Solution(label, None, (), None, 0, neq.n_obs, n_pairs, _rms(D), _rms(D), strips,
+    neq = normals(rows.Aw[obs], rows.lw[obs])
+    return _estimate(label, neq, rows, sel, cfg, f, strips, neq.n_obs), neq
+
+
+def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cfg: Config,
+              f: float, strips: tuple[str, ...], n_obs: int) -> Solution:
+    """Choose the parameters, solve ``neq`` (either method), and evaluate on the tie pairs ``sel``:
+    discrepancy RMS before and after the correction with the estimate."""
+    D = rows.D[sel]
+    n_pairs = D.shape[0]
+    empty = Solution(label, None, (), None, 0, n_obs, n_pairs, _rms(D), _rms(D), strips,
                      "no tie pairs" if n_pairs == 0 else "nothing is estimable")
     if n_pairs == 0:
-        return empty, neq
+        return empty
     param = _choose(neq, cfg, f)
     if not param.names:
-        return empty, neq
+        return empty
     est = solve_normals(neq, param, f, cfg.estimation.rank_tolerance)
     if not est.estimable.any():
         return replace(empty, message="none of the requested parameters is estimable "
-                       f"({', '.join(param.names)})"), neq
-    vw = (lw - Aw @ est.base_values).reshape(-1, 3)
+                       f"({', '.join(param.names)})")
     dof = neq.n_obs - est.rank
-    sigma0 = float(np.sqrt((vw * vw).sum() / dof)) if dof > 0 else None
+    sigma0 = float(np.sqrt(residual_ss(neq, est) / dof)) if dof > 0 else None
     table = _parameter_table(est, sigma0, cfg)
-    return Solution(label, est, table, sigma0, dof, neq.n_obs, n_pairs, _rms(D),
-                    _rms(vw * rows.sd), strips), neq
+    obs = (slice(3 * sel.start, 3 * sel.stop) if isinstance(sel, slice)
+           else (3 * sel[:, None] + np.arange(3)).ravel())
+    vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
+    return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D), _rms(vw * rows.sd),
+                    strips)
 
 
 def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Config,
@@ -235,41 +244,112 @@ def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:
     return _Rows(Aw, lw, D, sd, pairs.strip, strip_b, pairs.same_strip, bounds), J, pairs
 
 
-def solve(block: Block, config: Config) -> SolveResult:
-    """Direct post-calibration (the paper's method) of a block: strip-wise, congruency, block.
+METHODS = ("direct", "rigorous")
+
+
+class _Direct:
+    """Normal equations of the paper's method: the tie-pair discrepancies fitted directly."""
+
+    def __init__(self, rows: _Rows) -> None:
+        self.rows = rows
+
+    def strip_normals(self, s: int, part: slice) -> tuple[Normals, int]:
+        neq = normals(self.rows.Aw[3 * part.start:3 * part.stop], self.rows.lw[3 * part.start:3 * part.stop])
+        return neq, neq.n_obs
+
+    def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> tuple[Normals, int]:
+        obs = (3 * pairs[:, None] + np.arange(3)).ravel()
+        neq = normals(self.rows.Aw[obs], self.rows.lw[obs])
+        return neq, neq.n_obs
+
+
+class _Rigorous:
+    """Normal equations of the self-calibrating independent-model adjustment (model.md s. 5, 7):
+    models and points eliminated, the deformation parameters left.  Strip-wise: each strip
+    adjusted on its own (its control, or a free datum); block-wide: the whole block with one
+    parameter set for the strips in ``used``."""
+
+    def __init__(self, block: Block, control, cfg: Config, J_active: np.ndarray) -> None:
+        self.block, self.cfg = block, cfg
+        self.ctrl, self.check = control_map(block, control, cfg.adjustment)
+        self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
+        self.J[block.kind != KIND_PC] = J_active
+        self.row_strip = block.model_strip[block.row_model]
+        self.before = None  # AdjustResult of the input (plain adjustment)
+
+    def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None):
+        a = self.cfg.adjustment
+        obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
+                           self.ctrl, (a.sd_xy, a.sd_z))
+        state, red0, it, converged = iterate(obs, None, a.max_iterations, a.tolerance)
+        G = self.J[obs.rows]
+        if apply is not None:
+            G = G * apply[self.row_strip[obs.rows]][:, None, None]
+        red = reduce(obs, state, G)
+        n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
+        return red.normals, n_obs, (obs, state, red0, it, converged)
+
+    def strip_normals(self, s: int, part: slice) -> tuple[Normals, int]:
+        neq, n_obs, _ = self._reduce(np.flatnonzero(self.row_strip == s))
+        return neq, n_obs
+
+    def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> tuple[Normals, int]:
+        neq, n_obs, plain = self._reduce(np.arange(self.block.kind.size), used.astype(float))
+        obs, state, red0, it, converged = plain
+        self.before = AdjustResult.build(self.block, obs, state, red0, it, converged, self.ctrl,
+                                         self.check)
+        return neq, n_obs
+
+
+def solve(block: Block, config: Config, method: str = "direct", control=None) -> SolveResult:
+    """Post-calibration of a block: strip-wise, congruency of the strips, block-wide.
+
+    ``method`` "direct" is the paper's (tie-pair discrepancies fitted directly; biased after a
+    real block adjustment, model.md section 5); "rigorous" estimates the parameters jointly with
+    the independent-model adjustment (``control``: a :class:`~postcal.adjustment.Control`, or
+    None for a free datum) and re-adjusts the corrected block to report check-point RMSE.
 
     Raises ComputationError when nothing is estimable block-wide.
     """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, not {method!r}")
     geom = build_geometry(block, config)
     f = geom.focal_length
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         rows, J, pairs = _rows(block, geom, config)
+        fitter = _Direct(rows) if method == "direct" else _Rigorous(block, control, config, J)
         strips, strip_neq = {}, {}
         for s, sid in enumerate(block.strip_ids):
             part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
-            sol, neq = _fit(str(sid), rows, part, config, f, (str(sid),))
-            strips[str(sid)], strip_neq[s] = sol, neq
+            neq, n_obs = fitter.strip_normals(s, part)
+            strips[str(sid)] = _estimate(str(sid), neq, rows, part, config, f, (str(sid),), n_obs)
+            strip_neq[s] = neq
         cong = _congruency(block.strip_ids, strip_neq, config, f) if block.n_strips > 1 else None
         used = set(cong.used) if cong else set(map(str, block.strip_ids))
         in_used = np.isin(block.strip_ids.astype(str), list(used))
         both = in_used[rows.strip] & in_used[rows.strip_b]
-        mask = both & (rows.same if config.estimation.pairs == "same-strip" else True)
-        block_sol, _ = _fit("block", rows, np.flatnonzero(mask), config, f,
-                            tuple(sorted(used, key=_order(block))))
+        sel = np.flatnonzero(both & (rows.same if config.estimation.pairs == "same-strip" else True))
+        neq, n_obs = fitter.block_normals(in_used, sel)
+        block_sol = _estimate("block", neq, rows, sel, config, f,
+                              tuple(sorted(used, key=_order(block))), n_obs)
         _warn(block_sol, strips, cong)
+        if block_sol.estimate is not None:
+            u_model = _correction_parameters(block, block_sol, strips, config)
+            corr = corrections(J, u_model, block)
+            after = (None if method == "direct" else
+                     adjust_block(replace(block, xyz=block.xyz + corr), control, config))
     for w in caught:  # pass them on to the caller, and keep them for the report
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if block_sol.estimate is None:
         raise ComputationError(f"{block.source}: {block_sol.message} block-wide "
                                f"({block_sol.n_pairs} tie pairs); nothing to correct")
-    u_model = _correction_parameters(block, block_sol, strips, config)
-    corr = corrections(J, u_model, block)
     counts = _counts(block, pairs, rows)
-    return SolveResult("direct", block.source, counts,
+    return SolveResult(method, block.source, counts,
                        {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
                        strips, cong, block_sol, config.estimation.correct_with, corr,
-                       config.to_dict(), tuple(dict.fromkeys(str(w.message) for w in caught)))
+                       config.to_dict(), tuple(dict.fromkeys(str(w.message) for w in caught)),
+                       getattr(fitter, "before", None), after)
 
 
 def _order(block: Block):

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from .adjustment import Control
 from .config import Config, config_from_mapping
 from .errors import InputError
 
@@ -328,7 +329,11 @@ def read_block(src: str | os.PathLike | IO[str]) -> Block:
         For every problem of the file, naming the file, the lines or ids, and what to do.
     """
     handle, source = _open_text(src)
-    table = _read_table(handle, source)
+    return block_from_table(_read_table(handle, source), source)
+
+
+def block_from_table(table: pd.DataFrame, source: str = "<table>") -> Block:
+    """Validate a table in the block.csv schema (id columns as text) into a :class:`Block`."""
     xyz = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
     ids = _id_codes(table, source)
     kind = _validate_values(table, xyz, source)
@@ -341,18 +346,99 @@ def read_block(src: str | os.PathLike | IO[str]) -> Block:
                  model_strip, strip_ids, left, right)
 
 
+CONTROL_COLUMNS = ("point", "x", "y", "z")
+
+
+def read_control(src: str | os.PathLike | IO[str], block: Block | None = None) -> Control:
+    """Read control.csv: columns point, x, y, z and optional sx, sy, sz (m).
+
+    An empty sd means that coordinate is not controlled (e.g. a height-only point: sx, sy empty);
+    without the sd columns every coordinate is controlled with the configured default sd (NaN
+    here, filled in by the adjustment).  With ``block``, every control point must be in it.
+    """
+    handle, source = _open_text(src)
+    data = handle.read_bytes() if isinstance(handle, Path) else _stream_bytes(handle)
+    header = [c.strip() for c in _header(data, source)]
+    missing = [c for c in CONTROL_COLUMNS if c not in header]
+    if missing:
+        raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; a control "
+                         "file has columns point, x, y, z and optionally sx, sy, sz (metres)")
+    try:
+        table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
+                            skipinitialspace=True)
+    except pd.errors.ParserError as exc:
+        raise InputError(f"{source}: {exc}; check the delimiter (',')") from None
+    table.columns = header
+    if table.empty:
+        raise InputError(f"{source}: the file has a header but no rows")
+    ids = table["point"].str.strip()
+    if (ids == "").any():
+        raise _fail_rows(source, np.flatnonzero((ids == "").to_numpy()), "empty point id",
+                         "give every control point its id")
+    dup = ids.duplicated().to_numpy()
+    if dup.any():
+        raise _fail_rows(source, np.flatnonzero(dup), f"point {ids[dup].iloc[0]} listed twice",
+                         "give each control point once")
+    xyz = _numbers(table, ("x", "y", "z"), source, allow_empty=False)
+    sd = np.full(xyz.shape, np.nan)
+    if any(c in header for c in ("sx", "sy", "sz")):
+        sd = _numbers(table, ("sx", "sy", "sz"), source, allow_empty=True)
+        bad = (sd <= 0).any(axis=1)
+        if bad.any():
+            raise _fail_rows(source, np.flatnonzero(bad), "a standard deviation is not positive",
+                             "give sd in metres > 0, or leave it empty for an uncontrolled coordinate")
+        sd = np.where(np.isnan(sd), np.inf, sd)  # empty: not controlled
+    if block is not None:
+        unknown = ~ids.isin(block.point_ids).to_numpy()
+        if unknown.any():
+            raise _fail_rows(source, np.flatnonzero(unknown), f"point {_listing(ids[unknown])} is "
+                             f"not in the block {block.source}",
+                             "check the point ids (control.csv must use the ids of block.csv)")
+    return Control(source, ids.to_numpy(dtype=object), xyz, sd)
+
+
+def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empty: bool) -> np.ndarray:
+    out = np.full((len(table), len(cols)), np.nan)
+    for i, c in enumerate(cols):
+        if c not in table:
+            continue
+        text = table[c].str.strip()
+        values = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype=float)
+        bad = (np.isnan(values) & (text != "").to_numpy()) | np.isinf(values)
+        if not allow_empty:
+            bad |= (text == "").to_numpy()
+        if bad.any():
+            rows = np.flatnonzero(bad)
+            raise _fail_rows(source, rows, f"column {c} is not a number ({table[c].iloc[rows[0]]!r})",
+                             "coordinates and sd must be numbers with a decimal point, in metres")
+        out[:, i] = values
+    return out
+
+
+def read_yaml(path: str | os.PathLike) -> Any:
+    """The content of a YAML file; InputError if it is missing or not YAML."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    try:
+        return yaml.safe_load(p.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise InputError(f"{p}: not valid YAML: {exc}") from None
+
+
 def read_config(path: str | os.PathLike | None, base: Config | None = None) -> Config:
     """Read a postcal.yaml file and overlay it on ``base`` (default: the defaults)."""
     if path is None:
         return base or Config()
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such configuration file")
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise InputError(f"{p}: not valid YAML: {exc}") from None
-    return config_from_mapping(data, base=base, source=str(p))
+    if not Path(path).is_file():
+        raise InputError(f"{path}: no such configuration file")
+    return config_from_mapping(read_yaml(path), base=base, source=str(path))
+
+
+def write_yaml(path: str | os.PathLike, data: Any) -> None:
+    """Write a mapping as YAML (keys in the given order)."""
+    text = yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
+    atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
 
 
 def check_writable(path: str | os.PathLike | None, force: bool, inputs: tuple[str, ...] = ()) -> None:

@@ -137,6 +137,57 @@ def render_text(report: dict[str, Any]) -> str:
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
               + _xyz(corr["max_abs"])]
+    if "adjustment" in report:
+        lines += ["", "[[Adjustment]] independent models, before and after the correction"]
+        lines += _before_after(report["adjustment"])
     if report["warnings"]:
         lines += ["", "[[Warnings]]"] + [f"  {w}" for w in report["warnings"]]
     return "\n".join(lines) + "\n"
+
+
+def render_adjustment(rep: dict[str, Any]) -> str:
+    """The printed summary of an independent-model adjustment."""
+    c = rep["counts"]
+    s0 = rep["sigma0"]
+    lines = ["[[Adjustment]] independent models, 7 parameters each",
+             f"  {rep['source']}: {c['models']} models, {c['points']} points, {c['rows']} model "
+             f"points used; control {c['control_points']}, check {c['check_points']}",
+             f"  datum: {rep['datum']}" + ("" if rep["datum"] == "control" else
+                                          " (first model held fixed; control not used)"),
+             f"  iterations {rep['iterations']}" + ("" if rep["converged"] else " (NOT converged)"),
+             f"  sigma0 a posteriori {'-' if s0 is None else f'{s0:.4g}'}, degrees of freedom "
+             f"{rep['dof']}"]
+    if rep.get("residual_rms"):
+        lines.append(f"  model-coordinate residual RMS (mm)  {_xyz(rep['residual_rms'])}")
+    chk = rep["check_points"]
+    if chk["rmse"]:
+        lines.append(f"  check-point RMSE (mm) over {chk['count']}  {_xyz(chk['rmse'])}")
+    else:
+        lines.append("  check-point RMSE: no check points with reference coordinates")
+    return "\n".join(lines)
+
+
+def _before_after(adj: dict[str, Any]) -> list[str]:
+    b, a = adj["before"], adj["after"]
+    lines = [f"  datum: {b['datum']}" + ("" if b["datum"] == "control" else
+                                         " (first model held fixed; no usable control)"),
+             f"  {'':<28}{'before':>22}{'after':>22}"]
+
+    def s0(x):
+        return "-" if x["sigma0"] is None else f"{x['sigma0']:.4g}"
+
+    lines.append(f"  {'sigma0':<28}{s0(b):>22}{s0(a):>22}")
+    for label, key in (("residual RMS (mm)", "residual_rms"),):
+        if b.get(key) and a.get(key):
+            for k in "xyz":
+                lines.append(f"  {label + ' ' + k:<28}{1000 * b[key][k]:>22.1f}"
+                             f"{1000 * a[key][k]:>22.1f}")
+    cb, ca = b["check_points"]["rmse"], a["check_points"]["rmse"]
+    if cb and ca:
+        for k in "xyz":
+            lines.append(f"  {'check-point RMSE (mm) ' + k:<28}{1000 * cb[k]:>22.1f}"
+                         f"{1000 * ca[k]:>22.1f}")
+        lines.append(f"  over {a['check_points']['count']} check points")
+    else:
+        lines.append("  check-point RMSE: no check points with reference coordinates")
+    return lines

@@ -139,6 +139,8 @@ class SolveResult:
     corrections: np.ndarray = field(repr=False)  # (n, 3) correction added to every row, m
     config: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    adjustment_before: AdjustResult | None = None  # rigorous: plain adjustment of the input
+    adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
 
     def to_dict(self) -> dict:
         return {
@@ -154,9 +156,99 @@ class SolveResult:
                            "max_abs": dict(zip("xyz", np.abs(self.corrections).max(axis=0)
                                                .tolist()))},
             "config": self.config, "warnings": list(self.warnings),
+            **self._adjustments(),
         }
+
+    def _adjustments(self) -> dict:
+        if self.adjustment_before is None:
+            return {}
+        before, after = self.adjustment_before.to_dict(), self.adjustment_after.to_dict()
+        keep = ("datum", "iterations", "converged", "sigma0", "dof", "observations", "counts",
+                "residual_rms", "check_points")
+        return {"adjustment": {"before": {k: before[k] for k in keep},
+                               "after": {k: after[k] for k in keep}},
+                "check_points": {"rmse_before": before["check_points"]["rmse"],
+                                 "rmse_after": after["check_points"]["rmse"],
+                                 "count": after["check_points"]["count"]}}
 
     def summary(self) -> str:
         from .report import render_text
 
         return render_text(self.to_dict())
+
+
+@dataclass(frozen=True)
+class AdjustResult:
+    """An independent-model block adjustment (``postcal adjust``, or inside the rigorous method)."""
+
+    source: str  # block file
+    datum: str  # "control", or "free" (first model held fixed, control not used)
+    iterations: int
+    converged: bool
+    sigma0: float | None  # a posteriori sd of unit weight (model coordinates: config.adjustment sd)
+    dof: int  # observations - unknowns
+    n_obs: int  # scalar observations (model coordinates and controlled coordinates)
+    counts: dict[str, int]  # models, points, rows used, control and check points
+    transformed: np.ndarray = field(repr=False)  # (n, 3) every row moved by its model's similarity, m
+    residuals: np.ndarray = field(repr=False)  # (n, 3) X_P - S_k(x) per row, m (NaN: row not adjusted)
+    point_ids: np.ndarray = field(repr=False)  # (P,) every point of the block
+    points: np.ndarray = field(repr=False)  # (P, 3) adjusted coordinates, m
+    n_models: np.ndarray = field(repr=False)  # (P,) models holding the point
+    control_residuals: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
+    check_errors: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
+
+    @classmethod
+    def build(cls, block, obs, state, red, iterations, converged, ctrl, check) -> AdjustResult:
+        from .adjustment import transformed_rows
+
+        placed = transformed_rows(block, obs, state)
+        res = np.full((block.kind.size, 3), np.nan)
+        X = state.X + obs.centre
+        res[obs.rows] = X[obs.point] - placed[obs.rows]
+        P = block.point_ids.size
+        cnt = np.bincount(block.row_point, minlength=P)
+        points = np.column_stack([np.bincount(block.row_point, placed[:, i], P) for i in range(3)])
+        points /= np.maximum(cnt, 1)[:, None]
+        points[obs.point_ids] = X
+        dof = red.normals.n_obs
+        s0 = float(np.sqrt(max(red.normals.lPl, 0.0) / dof)) if dof > 0 else None
+        ctrl_res = {str(block.point_ids[p]): tuple(float(v) for v in
+                                                    np.where(np.isnan(sd), np.nan, points[p] - xyz))
+                    for p, (xyz, sd) in ctrl.items()} if obs.datum == "control" else {}
+        errors = {str(block.point_ids[p]): tuple(float(v) for v in points[p] - xyz)
+                  for p, xyz in check.items()}
+        counts = {"models": obs.n_models, "points": int(obs.point_ids.size),
+                  "rows": int(obs.rows.size), "control_points": len(ctrl),
+                  "check_points": len(check)}
+        return cls(block.source, obs.datum, iterations, converged, s0, dof,
+                   dof + 7 * obs.n_models + 3 * int(obs.point_ids.size), counts, placed, res,
+                   block.point_ids, points, cnt, ctrl_res, errors)
+
+    @property
+    def check_rmse(self) -> tuple[float, float, float] | None:
+        """RMSE of the check points in X, Y, Z (m), None without check points."""
+        if not self.check_errors:
+            return None
+        e = np.array(list(self.check_errors.values()))
+        return tuple(float(v) for v in np.sqrt(np.mean(e * e, axis=0)))
+
+    def to_dict(self) -> dict:
+        rmse = self.check_rmse
+        used = self.residuals[np.isfinite(self.residuals[:, 0])]
+        return {
+            "postcal_report": 1, "method": "adjust", "source": self.source, "datum": self.datum,
+            "iterations": self.iterations, "converged": self.converged, "sigma0": self.sigma0,
+            "dof": self.dof, "observations": self.n_obs, "counts": dict(self.counts),
+            "residual_rms": dict(zip("xyz", np.sqrt(np.mean(used * used, axis=0)).tolist()))
+            if used.size else None,
+            "check_points": {"rmse": dict(zip("xyz", rmse)) if rmse else None,
+                             "count": len(self.check_errors),
+                             "errors": {k: list(v) for k, v in self.check_errors.items()}},
+            "control_residuals": {k: [None if np.isnan(x) else x for x in v]
+                                  for k, v in self.control_residuals.items()},
+        }
+
+    def summary(self) -> str:
+        from .report import render_adjustment
+
+        return render_adjustment(self.to_dict())

@@ -5,6 +5,8 @@ from __future__ import annotations
 import click
 
 from .. import __version__
+from .adjust import adjust_cmd
+from .simulate import simulate_cmd
 from .solve import solve_cmd
 
 
@@ -15,3 +17,5 @@ def main() -> None:
 
 
 main.add_command(solve_cmd)
+main.add_command(adjust_cmd)
+main.add_command(simulate_cmd)

@@ -1,4 +1,5 @@
-"""``postcal solve``: direct post-calibration of a block, corrected coordinates and a report."""
+"""``postcal solve``: post-calibration of a block (direct or rigorous), corrected coordinates
+and a report."""
 
 from __future__ import annotations
 
@@ -9,7 +10,14 @@ import click
 
 from ..correction import corrected_table
 from ..pipeline import solve
-from ..reading import check_writable, read_block, read_config, write_csv, write_json
+from ..reading import (
+    check_writable,
+    read_block,
+    read_config,
+    read_control,
+    write_csv,
+    write_json,
+)
 from .errors import user_errors
 from .options import (
     config_opt,
@@ -35,13 +43,18 @@ log = logging.getLogger("postcal")
               help="Corrected block file (same rows and columns, plus dx, dy, dz); '-' = stdout.")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
               help="Machine-readable report (JSON); '-' = stdout.")
-@click.option("--method", type=click.Choice(["direct"]), default="direct", show_default=True,
-              help="direct: the paper's fit of the tie-point discrepancies.")
+@click.option("--method", type=click.Choice(["direct", "rigorous"]), default="direct",
+              show_default=True,
+              help="direct: the paper's fit of the tie-point discrepancies; rigorous: jointly with "
+                   "the independent-model adjustment (unbiased after a real adjustment).")
+@click.option("--control", "control_path", type=click.Path(dir_okay=False),
+              help="control.csv (point, x, y, z, optional sx, sy, sz) for --method rigorous; "
+                   "without it the datum is free.")
 @force_opt
 @verbose_opt
 @quiet_opt
 def solve_cmd(block, config_path, focal_length, pairs, params, output, report_path, method,
-              force, verbose, quiet):
+              control_path, force, verbose, quiet):
     """Estimate the model deformation of BLOCK ('-' = stdin) and correct its coordinates.
 
     The summary goes to stdout unless an output is written there.
@@ -61,12 +74,16 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             overrides["estimation"] = est
         if overrides:
             cfg = cfg.with_overrides(**overrides)
+        if control_path is not None and method != "rigorous":
+            raise click.UsageError("--control needs --method rigorous (the direct method uses "
+                                   "only the tie-point discrepancies)")
         data = read_block(block)
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)
+        control = read_control(control_path, data) if control_path else None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # they are in the report and the summary
-            result = solve(data, cfg)
+            result = solve(data, cfg, method=method, control=control)
         if output is not None:
             write_csv(output, corrected_table(data, result.corrections))
         if report_path is not None:

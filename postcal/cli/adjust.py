@@ -1,0 +1,85 @@
+"""``postcal adjust``: independent-model block adjustment of a block file."""
+
+from __future__ import annotations
+
+import logging
+
+import click
+import pandas as pd
+
+from ..adjustment import adjust_block
+from ..reading import (
+    check_writable,
+    read_block,
+    read_config,
+    read_control,
+    write_csv,
+    write_json,
+)
+from .errors import user_errors
+from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
+
+log = logging.getLogger("postcal")
+
+
+@click.command("adjust")
+@click.argument("block", type=click.Path(dir_okay=False, allow_dash=True))
+@click.option("--control", "control_path", type=click.Path(dir_okay=False),
+              help="control.csv: point, x, y, z and optional sx, sy, sz (m). Without it the "
+                   "datum is free (first model held fixed).")
+@config_opt
+@click.option("-o", "--output", type=click.Path(dir_okay=False, allow_dash=True),
+              help="Transformed model coordinates in the block.csv schema, plus residuals "
+                   "vx, vy, vz (input of postcal solve); '-' = stdout.")
+@click.option("--points", "points_path", type=click.Path(dir_okay=False),
+              help="Adjusted points: point, kind, models, x, y, z.")
+@click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
+              help="Machine-readable report (JSON): sigma0, dof, check-point RMSE, residuals.")
+@force_opt
+@verbose_opt
+@quiet_opt
+def adjust_cmd(block, control_path, config_path, output, points_path, report_path, force,
+               verbose, quiet):
+    """Adjust the independent models of BLOCK ('-' = stdin): a 3-D similarity per model, tie
+    points as unknowns, control as weighted observations."""
+    setup_logging(verbose, quiet)
+    with user_errors():
+        outs = [p for p in (output, points_path, report_path) if p is not None]
+        if len(set(outs)) < len(outs):
+            raise click.UsageError("two outputs name the same file")
+        for path in outs:
+            check_writable(path, force, inputs=(block, config_path or "-", control_path or "-"))
+        cfg = read_config(config_path)
+        data = read_block(block)
+        control = read_control(control_path, data) if control_path else None
+        if control is None:
+            log.warning("no control: free datum (the first model is held fixed)")
+        result = adjust_block(data, control, cfg)
+        if not result.converged:
+            log.warning("the adjustment did not converge in %d iterations", result.iterations)
+        if output is not None:
+            write_csv(output, adjusted_table(data, result))
+        if points_path is not None:
+            write_csv(points_path, points_table(data, result))
+        if report_path is not None:
+            write_json(report_path, result.to_dict())
+    if "-" not in (output, report_path):
+        click.echo(result.summary())
+
+
+def adjusted_table(block, result) -> pd.DataFrame:
+    """The input rows with transformed x, y, z and the residuals vx, vy, vz (empty: not adjusted)."""
+    table = block.table.copy()
+    for i, c in enumerate("xyz"):
+        table[c] = result.transformed[:, i]
+        table["v" + c] = result.residuals[:, i]
+    return table
+
+
+def points_table(block, result) -> pd.DataFrame:
+    from ..reading import KINDS
+
+    kind = pd.Series(block.kind).groupby(block.row_point).max().to_numpy()
+    return pd.DataFrame({"point": result.point_ids, "kind": [KINDS[k] for k in kind],
+                         "models": result.n_models, "x": result.points[:, 0],
+                         "y": result.points[:, 1], "z": result.points[:, 2]})

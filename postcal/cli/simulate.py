@@ -1,0 +1,52 @@
+"""``postcal simulate``: a block simulated from photographs, with its control and its truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ..photosim import postcal_yaml, simulate, spec_from_mapping
+from ..reading import check_writable, read_yaml, write_csv, write_json, write_yaml
+from .errors import user_errors
+from .options import force_opt, quiet_opt, setup_logging, verbose_opt
+
+OUTPUTS = ("block.csv", "control.csv", "truth.json", "sim.yaml", "postcal.yaml")
+
+
+@click.command("simulate")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False),
+              help="sim.yaml: flight, points, errors, formation, seed (defaults for what it omits).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Folder for block.csv, control.csv, truth.json, sim.yaml, postcal.yaml.")
+@click.option("--without-systematic-errors", "clean", is_flag=True,
+              help="The same block, noise and seed without the systematic errors (the reference "
+                   "for what post-calibration can reach).")
+@force_opt
+@verbose_opt
+@quiet_opt
+def simulate_cmd(config_path, out_dir, clean, force, verbose, quiet):
+    """Simulate photos, image errors, relative orientation, model formation and the block
+    adjustment; write the adjusted block (input of postcal solve) and its truth."""
+    setup_logging(verbose, quiet)
+    with user_errors():
+        spec = spec_from_mapping(read_yaml(config_path) if config_path else None,
+                                 config_path or "defaults")
+        if clean:
+            spec = spec.without_systematic_errors()
+        out = Path(out_dir)
+        if out.exists() and not out.is_dir():
+            raise click.UsageError(f"{out} exists and is not a folder")
+        out.mkdir(parents=True, exist_ok=True)
+        for name in OUTPUTS:
+            check_writable(out / name, force, inputs=(config_path or "-",))
+        sim = simulate(spec)
+        write_csv(out / "block.csv", sim.block)
+        write_csv(out / "control.csv", sim.control)
+        write_json(out / "truth.json", sim.truth)
+        write_yaml(out / "sim.yaml", spec.to_dict())
+        write_yaml(out / "postcal.yaml", postcal_yaml(spec))
+    a = sim.adjustment
+    click.echo(f"simulated {sim.block['model'].nunique()} models in {spec.flight.strips} strips, "
+               f"{len(sim.block)} rows -> {out}/")
+    click.echo(a.summary())

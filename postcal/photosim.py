@@ -1,0 +1,595 @@
+"""A block simulated from photographs: flight, image errors, relative orientation, intersection
+and the independent-model block adjustment (``postcal simulate``).
+
+1. Flight: strips of photos with forward and side overlap at a flying height, any azimuth,
+   alternate directions, random attitudes and projection-centre perturbations; terrain with relief.
+2. Points on a grid: one column per photo nadir, rows across the strips at the strip axis and in
+   the side overlaps (3 or 5 rows per strip), so that the standard tie positions are shared by
+   the three photos of a column and the side rows by neighbouring strips; random pass points;
+   control at the strip ends (``ends``) or also along the block edges (``perimeter``); check points.
+3. Image coordinates by collinearity, plus systematic errors (x and y fields given at the
+   9 positions of the paper's Fig. 1 and interpolated, radial distortion, affine film
+   deformation), random noise and optional blunders.
+4. Relative orientation of every model (symmetric: phi1, kappa1 left, phi2, omega2, kappa2 right,
+   rotation vectors (omega, -phi, -kappa) as in model.md section 1) by Gauss-Newton on the
+   coplanarity condition, for all models at once; model coordinates by intersection (Y
+   convention a setting), model base = the nominal air base.
+5. Models placed near the ground (start values from the known truth: the adjustment converges to
+   its own solution whatever the start) and adjusted as independent models with the control.
+
+The relative-orientation errors that the image errors cause are the differences of the
+orientation from the erroneous images and from error-free images of the same photos (rotation
+error Delta R = R_est R_true^T of each bundle, expressed in the model's parameters, the common
+rotation about the base removed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .errors import InputError
+from .parameters import UM_PER_MM, lagrange_rows, row_positions
+
+RO = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
+
+
+@dataclass(frozen=True)
+class Flight:
+    strips: int = 2  # number of strips
+    photos: int = 8  # photos per strip
+    focal_length: float = 152.0  # camera constant, mm
+    format: float = 230.0  # image format (square), mm
+    height: float = 1520.0  # flying height above the mean terrain, m
+    forward_overlap: float = 0.6  # share of the format along the strip
+    side_overlap: float = 0.25  # share of the format across the strips
+    azimuth: float = 0.0  # flight direction of the first strip, degrees from ground x
+    alternate: bool = True  # every second strip flown in the opposite direction
+    attitude_sd: float = 1.0  # sd of random omega, phi, kappa of each photo, gon
+    position_sd: float = 5.0  # sd of projection-centre perturbations, m
+    origin: tuple[float, float, float] = (500000.0, 5200000.0, 400.0)  # ground offset of the block, m
+
+
+@dataclass(frozen=True)
+class Points:
+    rows: int = 3  # tie rows per strip (3 or 5); the outer rows lie in the side overlap
+    pass_points: int = 0  # extra random points per model
+    relief: float = 30.0  # sd of the terrain heights, m
+    control: str = "perimeter"  # "ends" (full control at both strip ends) or "perimeter" (also along the block edges)
+    control_every: int = 3  # perimeter: full control every n-th column along the outer edges
+    height_only: bool = True  # control points inside the strip ends are height-only
+    check_every: int = 2  # every n-th interior grid point (not control) is a check point; 0: none
+
+
+@dataclass(frozen=True)
+class ImageErrors:
+    noise: float = 3.0  # sd of random image-coordinate errors, um
+    blunder_share: float = 0.0  # share of image measurements with a gross error
+    blunder_size: float = 60.0  # size of a gross error, um
+    # systematic x (p) and y (v) errors at the 9 positions of Fig. 1, um: rows top (+y),
+    # middle, bottom (-y); columns s (-x), m (0), d (+x); interpolated quadratically
+    p: tuple[tuple[float, float, float], ...] = ((6.0, 0.0, 10.0), (-4.0, 0.0, -6.0), (6.0, 0.0, 10.0))
+    v: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    radial: float = 0.0  # radial distortion at 100 mm radius, um (cubic: dr = radial (r/100)^3)
+    affine_scale: float = 0.0  # film: scale difference of y against x, ppm
+    affine_shear: float = 0.0  # film: shear, ppm
+
+
+@dataclass(frozen=True)
+class Formation:
+    y_convention: str = "left"  # model Y from the left ray ("left") or the mean of both ("mean")
+    model_sd_xy: float = 0.1  # sd of model coordinates X, Y used in the adjustment, m
+    model_sd_z: float = 0.15  # sd of model coordinates Z, m
+    control_sd: float = 0.02  # sd of the control coordinates, m (also written to control.csv)
+    # systematic errors of the relative orientation itself (e.g. a mis-set instrument), added to
+    # every model's orientation: phi1, kappa1, phi2, omega2, kappa2 in microradians
+    ro_bias: tuple[float, float, float, float, float] = (300.0, -200.0, 150.0, 250.0, -180.0)
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    flight: Flight = field(default_factory=Flight)
+    points: Points = field(default_factory=Points)
+    errors: ImageErrors = field(default_factory=ImageErrors)
+    formation: Formation = field(default_factory=Formation)
+    seed: int = 1  # random seed: the same seed gives the same noise with or without systematic errors
+
+    @property
+    def base(self) -> float:
+        """Air base B, m."""
+        f = self.flight
+        return (1 - f.forward_overlap) * f.format / f.focal_length * f.height
+
+    @property
+    def spacing(self) -> float:
+        """Strip spacing, m."""
+        f = self.flight
+        return (1 - f.side_overlap) * f.format / f.focal_length * f.height
+
+    @property
+    def x_node(self) -> float:
+        return self.flight.focal_length * self.base / self.flight.height
+
+    @property
+    def y_node(self) -> float:
+        return self.flight.focal_length * self.spacing / 2 / self.flight.height
+
+    def without_systematic_errors(self) -> SimSpec:
+        zero = ((0.0,) * 3,) * 3
+        e = replace(self.errors, p=zero, v=zero, radial=0.0, affine_scale=0.0, affine_shear=0.0)
+        return replace(self, errors=e, formation=replace(self.formation, ro_bias=(0.0,) * 5))
+
+    def to_dict(self) -> dict[str, Any]:
+        def plain(v: Any) -> Any:
+            return [plain(x) for x in v] if isinstance(v, (tuple, list)) else v
+
+        return {k: ({kk: plain(vv) for kk, vv in v.items()} if isinstance(v, dict) else v)
+                for k, v in asdict(self).items()}
+
+
+def spec_from_mapping(data: Any, source: str = "sim.yaml") -> SimSpec:
+    """Overlay a mapping (as read from sim.yaml) on the defaults; unknown keys are an error."""
+    spec = SimSpec()
+    if data is None:
+        return spec
+    if not isinstance(data, dict):
+        raise InputError(f"{source}: the simulation settings must be a mapping of sections")
+    for sec, values in data.items():
+        if sec == "seed":
+            if isinstance(values, bool) or not isinstance(values, int):
+                raise InputError(f"{source}: seed must be a whole number, not {values!r}")
+            spec = replace(spec, seed=values)
+            continue
+        known = [f.name for f in fields(spec) if f.name != "seed"]
+        if sec not in known:
+            raise InputError(f"{source}: unknown section {sec!r}; known: {', '.join(known)}, seed")
+        current = getattr(spec, sec)
+        if not isinstance(values, dict):
+            raise InputError(f"{source}: section {sec!r} must be a mapping of keys")
+        updates = {}
+        for key, value in values.items():
+            proto = {f.name: f for f in fields(current)}.get(key)
+            if proto is None:
+                raise InputError(f"{source}: unknown key {sec}.{key}; known keys: "
+                                 f"{', '.join(f.name for f in fields(current))}")
+            updates[key] = _typed(getattr(current, key), value, f"{source}: {sec}.{key}")
+        spec = replace(spec, **{sec: replace(current, **updates)})
+    _check_spec(spec, source)
+    return spec
+
+
+def _typed(default: Any, value: Any, where: str) -> Any:
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise InputError(f"{where} must be true or false, not {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{where} must be a whole number, not {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(f"{where} must be a number, not {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        return str(value)
+    if isinstance(default, tuple):
+        arr = np.asarray(value, dtype=float) if isinstance(value, (list, tuple)) else None
+        if arr is None or arr.shape != np.asarray(default).shape or not np.isfinite(arr).all():
+            raise InputError(f"{where} must be a list of numbers shaped like {list(default)}")
+        return tuple(map(tuple, arr.tolist())) if arr.ndim == 2 else tuple(arr.tolist())
+    return value
+
+
+def _check_spec(spec: SimSpec, source: str) -> None:
+    f, p = spec.flight, spec.points
+    if f.strips < 1 or f.photos < 3:
+        raise InputError(f"{source}: a block needs at least 1 strip of 3 photos")
+    if not 0.5 < f.forward_overlap < 0.67:
+        raise InputError(f"{source}: flight.forward_overlap must lie between 0.5 and 0.67 so that "
+                         "the tie points of a photo lie in its two models only")
+    if not 0.1 <= f.side_overlap <= 0.4:
+        raise InputError(f"{source}: flight.side_overlap must lie between 0.1 and 0.4")
+    if p.rows not in (3, 5):
+        raise InputError(f"{source}: points.rows must be 3 or 5")
+    if p.control not in ("ends", "perimeter"):
+        raise InputError(f"{source}: points.control must be 'ends' or 'perimeter'")
+    if spec.formation.y_convention not in ("left", "mean"):
+        raise InputError(f"{source}: formation.y_convention must be 'left' or 'mean'")
+
+
+# --- flight and points ---------------------------------------------------------------------------
+
+
+def _rotvec_matrix(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of rotation vectors (n, 3)."""
+    from .adjustment import _rodrigues
+
+    return _rodrigues(np.atleast_2d(w))
+
+
+def _angles_to_rotvec(omega: np.ndarray, phi: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+    return np.column_stack([omega, -phi, -kappa])
+
+
+@dataclass(frozen=True)
+class _Layout:
+    C: np.ndarray  # (F, 3) projection centres, ground
+    R: np.ndarray  # (F, 3, 3) camera -> ground rotations
+    photo_ids: list[str]
+    models: list[tuple[int, int, int]]  # (strip, left photo, right photo) in flight order
+    point_ids: list[str]
+    P: np.ndarray  # (N, 3) ground points
+    role: np.ndarray  # (N,) "tie", "control", "height", "check"
+
+
+def _layout(spec: SimSpec, rng: np.random.Generator) -> _Layout:
+    f, pt = spec.flight, spec.points
+    B, S = spec.base, spec.spacing
+    az = np.radians(f.azimuth)
+    rot2 = np.array([[np.cos(az), -np.sin(az)], [np.sin(az), np.cos(az)]])
+    origin = np.asarray(f.origin, dtype=float)
+    terrain = _terrain(rng, pt.relief, S)
+    C, R, photo_ids, models = [], [], [], []
+    attitude = np.radians(f.attitude_sd * 0.9)  # gon -> degrees -> rad
+    for s in range(f.strips):
+        reverse = f.alternate and s % 2 == 1
+        local = np.column_stack([np.arange(f.photos) * B, np.full(f.photos, s * S),
+                                 np.full(f.photos, f.height)])
+        local += rng.normal(0, f.position_sd, size=local.shape)
+        w = _angles_to_rotvec(*rng.normal(0, attitude, size=(3, f.photos)))
+        Rl = _rotvec_matrix(w)
+        heading = np.eye(3)
+        if reverse:
+            heading = np.diag([-1.0, -1.0, 1.0])  # kappa = 200 gon: image x along the flight
+        Raz = np.eye(3)
+        Raz[:2, :2] = rot2
+        base_index = len(C)
+        for i in range(f.photos):
+            g = local[i].copy()
+            g[:2] = rot2 @ local[i, :2]
+            C.append(g + origin)
+            R.append(Raz @ heading @ Rl[i])
+            photo_ids.append(f"S{s + 1}F{i + 1:03d}")
+        order = list(range(f.photos))[::-1] if reverse else list(range(f.photos))
+        for k in range(f.photos - 1):
+            models.append((s, base_index + order[k], base_index + order[k + 1]))
+    lat_per_strip = pt.rows - 1
+    n_lat = lat_per_strip * f.strips + 1
+    lat = (np.arange(n_lat) / lat_per_strip - 0.5) * S  # from half a spacing below strip 1
+    cols = np.arange(f.photos) * B
+    gx, gy = np.meshgrid(cols, lat, indexing="ij")
+    ids = [f"P{i + 1:03d}_{j + 1:02d}" for i in range(f.photos) for j in range(n_lat)]
+    role = _roles(spec, f.photos, n_lat)
+    xy = np.column_stack([gx.ravel(), gy.ravel()])
+    if pt.pass_points:
+        n_models = (f.photos - 1) * f.strips
+        px = rng.uniform(0.15, 0.85, size=(n_models, pt.pass_points)) * B
+        py = rng.uniform(-0.4, 0.4, size=(n_models, pt.pass_points)) * S
+        k = np.arange(n_models)
+        ox = (k % (f.photos - 1)) * B
+        oy = (k // (f.photos - 1)) * S
+        xy = np.vstack([xy, np.column_stack([(px + ox[:, None]).ravel(), (py + oy[:, None]).ravel()])])
+        ids += [f"Q{m + 1:04d}_{j + 1}" for m in range(n_models) for j in range(pt.pass_points)]
+        role = np.concatenate([role, np.full(n_models * pt.pass_points, "tie")])
+    z = terrain(xy[:, 0], xy[:, 1])
+    ground = np.column_stack([xy @ rot2.T, z]) + origin
+    return _Layout(np.array(C), np.array(R), photo_ids, models, ids, ground, role)
+
+
+def _roles(spec: SimSpec, n_cols: int, n_lat: int) -> np.ndarray:
+    pt = spec.points
+    role = np.full((n_cols, n_lat), "tie", dtype=object)
+    ends = [0, n_cols - 1]
+    for i in ends:
+        role[i, :] = "control"
+        if pt.height_only and n_lat > 2:
+            role[i, 1:-1] = "height"
+    if pt.control == "perimeter":
+        for i in range(0, n_cols, max(pt.control_every, 1)):
+            role[i, 0] = role[i, -1] = "control"
+    if pt.check_every:
+        inner = [(i, j) for i in range(1, n_cols - 1) for j in range(1, n_lat - 1)]
+        for idx, (i, j) in enumerate(inner):
+            if idx % pt.check_every == 0:
+                role[i, j] = "check"
+    return role.ravel()
+
+
+def _terrain(rng: np.random.Generator, relief: float, scale: float):
+    k = rng.uniform(0.4, 1.0, size=(4, 2)) * 2 * np.pi / (2.5 * scale)
+    ph = rng.uniform(0, 2 * np.pi, size=(4, 2))
+
+    def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        if relief == 0:
+            return np.zeros_like(x)
+        return relief * sum(np.sin(k[i, 0] * x + ph[i, 0]) * np.cos(k[i, 1] * y + ph[i, 1])
+                            for i in range(4))
+
+    return height
+
+
+# --- images ------------------------------------------------------------------------------------
+
+
+def project(C: np.ndarray, R: np.ndarray, P: np.ndarray, f: float) -> np.ndarray:
+    """Image coordinates (n, 2) in mm of points P (n, 3) in photos (C, R) given per row."""
+    v = np.einsum("nji,nj->ni", R, P - C)  # R^T (P - C): camera frame
+    return -f * v[:, :2] / v[:, 2:3]
+
+
+def image_errors(xy: np.ndarray, e: ImageErrors, x_node: float, y_node: float) -> np.ndarray:
+    """Systematic image errors (n, 2) in mm at image points (n, 2) in mm."""
+    x, y = xy[:, 0], xy[:, 1]
+    ly = lagrange_rows(y, np.array([y_node, 0.0, -y_node]))  # rows top, middle, bottom
+    lx = lagrange_rows(x, np.array([-x_node, 0.0, x_node]))  # columns s, m, d
+    dx = np.einsum("nr,rc,nc->n", ly, np.asarray(e.p), lx)
+    dy = np.einsum("nr,rc,nc->n", ly, np.asarray(e.v), lx)
+    r2 = (x * x + y * y) / 100.0**2
+    dx = dx + e.radial * r2 * x / 100.0
+    dy = dy + e.radial * r2 * y / 100.0
+    dx = dx + e.affine_shear * 1e-6 * y * UM_PER_MM
+    dy = dy + e.affine_scale * 1e-6 * y * UM_PER_MM
+    return np.column_stack([dx, dy]) / UM_PER_MM
+
+
+# --- relative orientation and intersection -----------------------------------------------------
+
+
+def _rays(xy: np.ndarray, rotvec: np.ndarray, f: float) -> np.ndarray:
+    v = np.column_stack([xy, np.full(len(xy), -f)])
+    return np.einsum("nij,nj->ni", _rotvec_matrix(rotvec), v)
+
+
+def _bundle_rotvecs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation vectors of the left (0, -phi1, -kappa1) and right (omega2, -phi2, -kappa2) bundles."""
+    zero = np.zeros(theta.shape[0])
+    left = np.column_stack([zero, -theta[:, 0], -theta[:, 1]])
+    right = np.column_stack([theta[:, 3], -theta[:, 2], -theta[:, 4]])
+    return left, right
+
+
+def _coplanarity(theta: np.ndarray, model: np.ndarray, xl: np.ndarray, xr: np.ndarray,
+                 f: float) -> np.ndarray:
+    left, right = _bundle_rotvecs(theta)
+    rl, rr = _rays(xl, left[model], f), _rays(xr, right[model], f)
+    # det[b, rl, rr] with b = (1, 0, 0), scaled to a y-parallax in mm at the image
+    return f * (rl[:, 1] * rr[:, 2] - rl[:, 2] * rr[:, 1]) / (rl[:, 2] * rr[:, 2])
+
+
+def relative_orientation(model: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float,
+                         n_models: int, iterations: int = 15) -> np.ndarray:
+    """Symmetric relative orientation (M, 5) of every model by Gauss-Newton on coplanarity.
+
+    ``model`` (n,) the model of each orientation point, ``xl``, ``xr`` (n, 2) its left and right
+    image coordinates in mm.  Starts from zero angles; all models at once.
+    """
+    theta = np.zeros((n_models, 5))
+    h = 1e-7
+    for _ in range(iterations):
+        F = _coplanarity(theta, model, xl, xr, f)
+        Jc = np.empty((F.size, 5))
+        for j in range(5):
+            step = np.zeros(5)
+            step[j] = h
+            Jc[:, j] = (_coplanarity(theta + step, model, xl, xr, f)
+                        - _coplanarity(theta - step, model, xl, xr, f)) / (2 * h)
+        N = np.zeros((n_models, 5, 5))
+        np.add.at(N, model, Jc[:, :, None] * Jc[:, None, :])
+        g = np.zeros((n_models, 5))
+        np.add.at(g, model, Jc * F[:, None])
+        d = -np.linalg.solve(N, g[..., None])[..., 0]
+        theta = theta + d
+        if np.abs(d).max() < 1e-13:
+            break
+    return theta
+
+
+def intersect(theta: np.ndarray, model: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float,
+              b: float, y_convention: str) -> np.ndarray:
+    """Model coordinates (n, 3) by intersection: Z = b/(m_L - m_R), X = m_L Z, Y as set."""
+    left, right = _bundle_rotvecs(theta)
+    rl, rr = _rays(xl, left[model], f), _rays(xr, right[model], f)
+    mL, nL = rl[:, 0] / rl[:, 2], rl[:, 1] / rl[:, 2]
+    mR, nR = rr[:, 0] / rr[:, 2], rr[:, 1] / rr[:, 2]
+    Z = b / (mL - mR)
+    Y = nL * Z if y_convention == "left" else (nL + nR) / 2 * Z
+    return np.column_stack([mL * Z, Y, Z])
+
+
+def ro_errors(theta_est: np.ndarray, theta_true: np.ndarray) -> np.ndarray:
+    """Orientation errors (M, 5) in the model's parameters: Delta R = R_est R_true^T per bundle
+    as rotation vector (omega, -phi, -kappa), the left bundle's omega (a rotation of the whole
+    model about the base) taken off the right bundle's."""
+    le, re_ = _bundle_rotvecs(theta_est)
+    lt, rt = _bundle_rotvecs(theta_true)
+    dl = _rotvec_of(_rotvec_matrix(le) @ _rotvec_matrix(lt).transpose(0, 2, 1))
+    dr = _rotvec_of(_rotvec_matrix(re_) @ _rotvec_matrix(rt).transpose(0, 2, 1))
+    return np.column_stack([-dl[:, 1], -dl[:, 2], -dr[:, 1], dr[:, 0] - dl[:, 0], -dr[:, 2]])
+
+
+def _rotvec_of(Rm: np.ndarray) -> np.ndarray:
+    angle = np.arccos(np.clip((np.trace(Rm, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    axis = np.stack([Rm[:, 2, 1] - Rm[:, 1, 2], Rm[:, 0, 2] - Rm[:, 2, 0],
+                     Rm[:, 1, 0] - Rm[:, 0, 1]], axis=1)
+    s = np.sin(angle)
+    k = np.where(s[:, None] > 1e-15, angle[:, None] / (2 * np.where(s > 1e-15, s, 1.0))[:, None], 0.5)
+    return axis * k
+
+
+# --- the whole simulation ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """What ``postcal simulate`` writes."""
+
+    block: pd.DataFrame  # block.csv: the adjusted independent models
+    control: pd.DataFrame  # control.csv: control and check points with sd
+    truth: dict  # truth.json
+    adjustment: Any  # AdjustResult of the simulated block adjustment
+
+
+def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
+    """Image coordinates of every (model, point) seen in both photos: true and measured."""
+    f = spec.flight.focal_length
+    half = spec.flight.format / 2 - 3.0
+    n_pts = lay.P.shape[0]
+    rows_m, rows_p, true_l, true_r = [], [], [], []
+    for k, (_, il, ir) in enumerate(lay.models):
+        xl = project(np.repeat(lay.C[il][None], n_pts, 0), np.repeat(lay.R[il][None], n_pts, 0), lay.P, f)
+        xr = project(np.repeat(lay.C[ir][None], n_pts, 0), np.repeat(lay.R[ir][None], n_pts, 0), lay.P, f)
+        seen = (np.abs(xl) < half).all(axis=1) & (np.abs(xr) < half).all(axis=1)
+        idx = np.flatnonzero(seen)
+        rows_m.append(np.full(idx.size, k))
+        rows_p.append(idx)
+        true_l.append(xl[idx])
+        true_r.append(xr[idx])
+    model, point = np.concatenate(rows_m), np.concatenate(rows_p)
+    tl, tr = np.vstack(true_l), np.vstack(true_r)
+    e = spec.errors
+    # random draws first and always, so that the same seed gives the same noise with or
+    # without systematic errors
+    noise = rng.normal(0, e.noise / UM_PER_MM, size=(model.size, 4))
+    blunder = rng.random(model.size) < e.blunder_share
+    sign = rng.choice([-1.0, 1.0], size=(model.size, 4))
+    which = rng.integers(0, 4, size=model.size)
+    gross = np.zeros((model.size, 4))
+    gross[np.arange(model.size), which] = e.blunder_size / UM_PER_MM
+    gross *= sign * blunder[:, None]
+    xn, yn = spec.x_node, spec.y_node
+    rl = tl + noise[:, :2] + gross[:, :2]  # what the photos would give without systematic errors
+    rr = tr + noise[:, 2:] + gross[:, 2:]
+    ml, mr = rl + image_errors(tl, e, xn, yn), rr + image_errors(tr, e, xn, yn)
+    return model, point, tl, tr, rl, rr, ml, mr, blunder
+
+
+def simulate(spec: SimSpec, config=None) -> Simulation:
+    """Run the whole simulation; ``config`` (a postcal Config) gives the adjustment settings."""
+    from .adjustment import Control, adjust_block
+    from .config import config_from_mapping
+    from .reading import block_from_table
+
+    rng = np.random.default_rng(spec.seed)
+    lay = _layout(spec, rng)
+    model, point, tl, tr, rl, rr, ml, mr, blunder = _measure(spec, lay, rng)
+    f, n_models = spec.flight.focal_length, len(lay.models)
+    theta = relative_orientation(model, ml, mr, f, n_models)
+    theta += np.asarray(spec.formation.ro_bias) * 1e-6
+    theta_random = relative_orientation(model, rl, rr, f, n_models)  # random errors only
+    theta_true = relative_orientation(model, tl, tr, f, n_models)
+    q = intersect(theta, model, ml, mr, f, spec.base, spec.formation.y_convention)
+    table = _placed_table(spec, lay, model, point, q)
+    form = spec.formation
+    config = config or config_from_mapping({"adjustment": {"sd_xy": form.model_sd_xy,
+                                                           "sd_z": form.model_sd_z}})
+    control = _control_table(spec, lay)
+    ctrl = Control("control.csv", control["point"].to_numpy(dtype=object),
+                   control[["x", "y", "z"]].to_numpy(), _control_sd(control))
+    block = block_from_table(table, "simulated block")
+    adj = adjust_block(block, ctrl, config)
+    out = table.copy()
+    out[["x", "y", "z"]] = adj.transformed
+    truth = _truth(spec, lay, ro_errors(theta, theta_random), ro_errors(theta_random, theta_true),
+                   blunder, model, point)
+    return Simulation(out, control, truth, adj)
+
+
+def _placed_table(spec: SimSpec, lay: _Layout, model: np.ndarray, point: np.ndarray,
+                  q: np.ndarray) -> pd.DataFrame:
+    """Block table with each model placed near the ground by a similarity fitted to the truth."""
+    frames = []
+    b = spec.base
+    for k, (s, il, ir) in enumerate(lay.models):
+        sel = np.flatnonzero(model == k)
+        src = np.vstack([[0.0, 0.0, 0.0], [b, 0.0, 0.0], q[sel]])
+        dst = np.vstack([lay.C[il], lay.C[ir], lay.P[point[sel]]])
+        placed = _similarity_fit(src, dst)
+        kinds = ["pc", "pc"] + [_kind(lay.role[p]) for p in point[sel]]
+        frames.append(pd.DataFrame({
+            "strip": f"S{s + 1}", "model": f"S{s + 1}M{k + 1:03d}",
+            "point": [lay.photo_ids[il], lay.photo_ids[ir]] + [lay.point_ids[p] for p in point[sel]],
+            "kind": kinds, "x": placed[:, 0], "y": placed[:, 1], "z": placed[:, 2]}))
+    return pd.concat(frames, ignore_index=True)
+
+
+def _kind(role: str) -> str:
+    return {"height": "control"}.get(role, role)
+
+
+def _similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """src moved by the least-squares similarity onto dst (Umeyama)."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, c = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(c.T @ a)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.diag([1.0, 1.0, d])
+    Rm = U @ D @ Vt
+    scale = np.trace(np.diag(S) @ D) / (a * a).sum()
+    return md + scale * a @ Rm.T
+
+
+def _control_table(spec: SimSpec, lay: _Layout) -> pd.DataFrame:
+    roles = lay.role
+    keep = np.isin(roles, ["control", "height", "check"])
+    sd = spec.formation.control_sd
+    idx = np.flatnonzero(keep)
+    P = lay.P[idx]
+    planim = np.where(roles[idx] == "height", "", f"{sd}")
+    return pd.DataFrame({"point": [lay.point_ids[i] for i in idx], "x": P[:, 0], "y": P[:, 1],
+                         "z": P[:, 2], "sx": planim, "sy": planim, "sz": f"{sd}"})
+
+
+def _control_sd(control: pd.DataFrame) -> np.ndarray:
+    sd = control[["sx", "sy", "sz"]].replace("", np.nan).astype(float).to_numpy()
+    return np.where(np.isnan(sd), np.inf, sd)
+
+
+def _truth(spec: SimSpec, lay: _Layout, err: np.ndarray, random: np.ndarray, blunder: np.ndarray,
+           model: np.ndarray, point: np.ndarray) -> dict:
+    p = np.asarray(spec.errors.p)
+    rows = spec.points.rows
+    # the model's parameters: pd = p_d - p_m, ps = p_s - p_m per row (gauge p_m = 0),
+    # pa = pd + ps, pb = pd - ps; rows 1 top, 2 middle, 3 bottom (5 rows: interpolated)
+    y3 = np.array([spec.y_node, 0.0, -spec.y_node])
+    ly = lagrange_rows(row_positions(rows, spec.y_node), y3)
+    pd_r = ly @ (p[:, 2] - p[:, 1])
+    ps_r = ly @ (p[:, 0] - p[:, 1])
+    params = {n: float(v) for n, v in zip(RO, err.mean(axis=0))}
+    params.update({f"pa{r + 1}": float(pd_r[r] + ps_r[r]) for r in range(rows)})
+    params.update({f"pb{r + 1}": float(pd_r[r] - ps_r[r]) for r in range(rows)})
+    return {
+        "parameters": params,
+        "units": {"phi1..kappa2": "rad", "pa, pb": "um"},
+        "ro_errors_systematic": {"mean": dict(zip(RO, err.mean(axis=0).tolist())),
+                                 "sd": dict(zip(RO, err.std(axis=0).tolist()))},
+        "ro_errors_random": {"mean": dict(zip(RO, random.mean(axis=0).tolist())),
+                             "sd": dict(zip(RO, random.std(axis=0).tolist()))},
+        "note": ("phi1..kappa2: the relative-orientation errors caused by the systematic errors "
+                 "(orientation bias and image-error fields; mean over models, orientation from the "
+                 "erroneous images against the orientation from the same images without the "
+                 "systematic errors); the random image errors cause random orientation errors per "
+                 "model besides (ro_errors_random). pa, pb: the injected x errors in the model's "
+                 "gauge (middle column 0). y errors, radial distortion and film deformation have no "
+                 "parameter of their own: they act through the orientation errors and leave the rest "
+                 "unmodelled."),
+        "focal_length": spec.flight.focal_length, "x_node": spec.x_node, "y_node": spec.y_node,
+        "y_convention": spec.formation.y_convention,
+        "blunders": [{"model": int(m), "point": lay.point_ids[p]}
+                     for m, p in zip(model[blunder], point[blunder])],
+        "points": {pid: lay.P[i].tolist() for i, pid in enumerate(lay.point_ids)},
+        "photos": {pid: {"centre": lay.C[i].tolist()} for i, pid in enumerate(lay.photo_ids)},
+        "spec": spec.to_dict(),
+    }
+
+
+def postcal_yaml(spec: SimSpec) -> dict:
+    """The postcal.yaml that fits a simulated block."""
+    return {"camera": {"focal_length": spec.flight.focal_length},
+            "model": {"y_convention": spec.formation.y_convention},
+            "p_field": {"rows": spec.points.rows, "x_node": round(spec.x_node, 3),
+                        "y_node": round(spec.y_node, 3)},
+            "adjustment": {"sd_xy": spec.formation.model_sd_xy, "sd_z": spec.formation.model_sd_z}}
