@@ -197,6 +197,7 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
     except RuntimeError as exc:  # exactly singular
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                "to the rest, or the control does not fix the datum") from None
+    _check_rank(lu, free, obs)
     b_m = b_red[free]
     lPl = float(r @ r + (wc * dX * dX).sum() - b_p @ (b_p / d_p) - b_m @ lu.solve(b_m))
     n_obs = 3 * obs.model.size + int((wc > 0).sum()) - 3 * P - free.size
@@ -209,6 +210,20 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
         N_mu, N_u, b_u = np.zeros((free.size, 0)), np.zeros((0, 0)), np.zeros(0)
     return Reduced(Normals(0.5 * (N_u + N_u.T), b_u, lPl, n_obs), lu, N_mu, b_m, N_ap, b_p, d_p,
                    free)
+
+
+def _check_rank(lu, free: np.ndarray, obs: Observations, tol: float = 1e-10) -> None:
+    """A (numerically) zero pivot: a model whose position is not fixed by its ties."""
+    piv = np.abs(lu.U.diagonal())
+    weak = np.flatnonzero(piv < tol * piv.max())
+    if weak.size:
+        cols = free[lu.perm_c[weak]]
+        models = sorted(set((cols // 7).tolist()))
+        raise ComputationError(
+            f"the block adjustment is singular: {len(models)} model(s) not fixed by their tie "
+            "points (fewer than three well-spread points shared with the rest, or the control "
+            "does not fix the datum); local model number(s) "
+            f"{', '.join(map(str, models[:5]))}")
 
 
 def back_substitute(red: Reduced, du: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:

@@ -507,7 +507,7 @@ def _placed_table(spec: SimSpec, lay: _Layout, model: np.ndarray, point: np.ndar
         sel = np.flatnonzero(model == k)
         src = np.vstack([[0.0, 0.0, 0.0], [b, 0.0, 0.0], q[sel]])
         dst = np.vstack([lay.C[il], lay.C[ir], lay.P[point[sel]]])
-        placed = _similarity_fit(src, dst)
+        placed = similarity_fit(src, dst)
         kinds = ["pc", "pc"] + [_kind(lay.role[p]) for p in point[sel]]
         frames.append(pd.DataFrame({
             "strip": f"S{s + 1}", "model": f"S{s + 1}M{k + 1:03d}",
@@ -520,7 +520,7 @@ def _kind(role: str) -> str:
     return {"height": "control"}.get(role, role)
 
 
-def _similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+def similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """src moved by the least-squares similarity onto dst (Umeyama)."""
     ms, md = src.mean(0), dst.mean(0)
     a, c = src - ms, dst - md

@@ -1,0 +1,147 @@
+"""The rigorous (self-calibrating) method against the direct one, on adjusted blocks."""
+
+from __future__ import annotations
+
+import functools
+import io
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import postcal
+from postcal import photosim
+from postcal.adjustment import Control, adjust_block
+from postcal.reading import block_from_table
+from postcal.simulate import BlockSpec, simulate_block
+
+from .conftest import TRUE, config_for, named_truth
+
+warnings.simplefilter("ignore", postcal.PostcalWarning)
+RO = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
+
+
+def _estimated(sol):
+    return {p.name: p for p in sol.parameters
+            if p.status == "estimated" and not p.note.startswith("derived")}
+
+
+def _adjusted_strip():
+    """model.md section 5: one strip of 10 photos from the exact forward model, full control on
+    the points of the first and last photo, adjusted as independent models."""
+    spec = BlockSpec(strips=1, photos=10, params=TRUE)
+    table, truth = simulate_block(spec)
+    ends = table["point"].str.startswith(("T000", "T009"))
+    table.loc[ends, "kind"] = "control"
+    ids = sorted(set(table.loc[ends, "point"]))
+    ctrl = Control("control.csv", np.array(ids, dtype=object),
+                   np.array([truth["points"][i] for i in ids]), np.full((len(ids), 3), 0.001))
+    # equal weights of model X, Y, Z: the setting the figures of model.md section 5 were made with
+    cfg = config_for(spec).with_overrides(adjustment={"sd_xy": 0.1, "sd_z": 0.1})
+    first = adjust_block(postcal.read_block(io.StringIO(table.to_csv(index=False))), ctrl, cfg)
+    table[["x", "y", "z"]] = first.transformed
+    return postcal.read_block(io.StringIO(table.to_csv(index=False))), ctrl, cfg, truth
+
+
+def test_direct_is_biased_rigorous_is_not_after_an_adjustment():
+    block, ctrl, cfg, truth = _adjusted_strip()
+    direct = _estimated(postcal.solve(block, cfg).block)
+    rigorous = _estimated(postcal.solve(block, cfg, method="rigorous", control=ctrl).block)
+    ratio_d = {n: p.value / named_truth(n, truth["parameters"]) for n, p in direct.items()}
+    # model.md section 5: -0.15, -0.17, -0.32, 1.07, -0.30 for the orientation, pa13 2.00
+    assert ratio_d["phi1"] == pytest.approx(-0.15, abs=0.02)
+    assert ratio_d["kappa2"] == pytest.approx(-0.30, abs=0.02)
+    assert ratio_d["pa13"] == pytest.approx(2.00, abs=0.02)
+    assert sum(r < 0 for r in ratio_d.values()) >= 5  # five of seven wrong in sign
+    for n in RO + ("pa2",):
+        assert rigorous[n].value == pytest.approx(named_truth(n, truth["parameters"]), rel=0.01)
+    pa = rigorous.get("pa13") or rigorous["pa1"]
+    assert pa.value == pytest.approx(8.0, rel=0.01)
+
+
+def test_free_datum_loses_what_the_similarities_absorb():
+    """Without control (model.md section 5): phi2, kappa2 and the common part of pa go."""
+    block, _, cfg, truth = _adjusted_strip()
+    result = postcal.solve(block, cfg, method="rigorous", control=None)
+    assert result.adjustment_before.datum == "free"
+    est = _estimated(result.block)
+    assert "phi2" not in est and "kappa2" not in est
+    assert result.block.parameter("phi2").status == "not_estimable"
+    for n in ("phi1", "kappa1", "omega2"):
+        assert est[n].value == pytest.approx(named_truth(n, truth["parameters"]), rel=0.02)
+
+
+@functools.lru_cache(maxsize=None)
+def _photo_block(seed: int, strips: int, photos: int, noise: float, attitude: float = 1.0):
+    spec = photosim.SimSpec(seed=seed)
+    spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=photos,
+                                        attitude_sd=attitude),
+                   errors=replace(spec.errors, noise=noise))
+    sim = photosim.simulate(spec)
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    ctrl = Control("control.csv", sim.control["point"].to_numpy(dtype=object),
+                   sim.control[["x", "y", "z"]].to_numpy(), photosim._control_sd(sim.control))
+    block = block_from_table(sim.block, "simulated")
+    return spec, sim, block, ctrl, cfg
+
+
+def _truth_of(name: str, truth: dict) -> float:
+    return named_truth(name, truth)
+
+
+def test_noise_free_photo_block_within_two_percent():
+    """Vertical photos, relief, image x-error field, orientation bias: every estimated parameter
+    within 2 % of the largest true value of its kind (the linearisation)."""
+    _, sim, block, ctrl, cfg = _photo_block(2, 4, 12, 0.0, attitude=0.0)
+    truth = sim.truth["parameters"]
+    est = _estimated(postcal.solve(block, cfg, method="rigorous", control=ctrl).block)
+    assert set(RO) <= set(est) and {"pa2", "pa13"} <= set(est)
+    scale_ro = max(abs(truth[n]) for n in RO)
+    scale_p = max(abs(v) for n, v in truth.items() if n[:2] in ("pa", "pb"))
+    for n, p in est.items():
+        scale = scale_ro if n in RO else scale_p
+        assert abs(p.value - _truth_of(n, truth)) < 0.02 * scale, n
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_noisy_photo_block_within_three_sigma(seed):
+    _, sim, block, ctrl, cfg = _photo_block(seed, 4, 16, 3.0)
+    truth = sim.truth["parameters"]
+    result = postcal.solve(block, cfg, method="rigorous", control=ctrl)
+    est = _estimated(result.block)
+    assert set(RO) <= set(est)
+    for n, p in est.items():
+        assert abs(p.value - _truth_of(n, truth)) < 3 * p.sigma, n
+    direct = _estimated(postcal.solve(block, cfg).block)
+    worst = max(abs(p.value - _truth_of(n, truth)) / p.sigma for n, p in direct.items())
+    assert worst > 5  # the direct method on the same data is far off
+
+
+def test_check_points_reach_the_error_free_block():
+    """After correction and re-adjustment the check-point RMSE is close to that of the same block
+    simulated without systematic errors (same noise): within 1.2 times, as the RMS over 6
+    seeds, in X, Y and Z (single seeds scatter, see the README)."""
+    after, base, before = [], [], []
+    for seed in range(1, 7):
+        spec, sim, block, ctrl, cfg = _photo_block(seed, 4, 16, 3.0)
+        clean = photosim.simulate(spec.without_systematic_errors())
+        result = postcal.solve(block, cfg, method="rigorous", control=ctrl)
+        after.append(result.adjustment_after.check_rmse)
+        before.append(result.adjustment_before.check_rmse)
+        base.append(clean.adjustment.check_rmse)
+    rms = [np.sqrt(np.mean(np.square(v), axis=0)) for v in (after, base, before)]
+    ratio = rms[0] / rms[1]
+    assert (ratio < 1.2).all(), ratio
+    assert rms[2][2] > 2.5 * rms[1][2]  # the systematic errors mattered in the first place
+
+
+def test_rigorous_report_has_the_direct_schema_and_the_adjustment():
+    _, _, block, ctrl, cfg = _photo_block(1, 2, 8, 3.0)
+    rep = postcal.solve(block, cfg, method="rigorous", control=ctrl).to_dict()
+    assert rep["method"] == "rigorous"
+    for key in ("block", "strips", "congruency", "discrepancies", "correction"):
+        assert key in rep
+    assert rep["block"]["parameters"]["phi1"]["status"] == "estimated"
+    assert set(rep["adjustment"]) == {"before", "after"}
+    assert rep["check_points"]["rmse_after"]["z"] < rep["check_points"]["rmse_before"]["z"]
