@@ -72,7 +72,7 @@ def test_free_datum_loses_what_the_similarities_absorb():
         assert est[n].value == pytest.approx(named_truth(n, truth["parameters"]), rel=0.02)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _photo_block(seed: int, strips: int, photos: int, noise: float, attitude: float = 1.0):
     spec = photosim.SimSpec(seed=seed)
     spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=photos,
