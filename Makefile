@@ -51,6 +51,7 @@ demo-loop: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_solve.py
+	$(BIN)/python bench/bench_adjust.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check postcal tests bench samples

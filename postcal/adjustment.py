@@ -197,7 +197,7 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
     except RuntimeError as exc:  # exactly singular
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                "to the rest, or the control does not fix the datum") from None
-    _check_rank(lu, free, obs)
+    _check_rank(lu, N_mm.diagonal(), free)
     b_m = b_red[free]
     lPl = float(r @ r + (wc * dX * dX).sum() - b_p @ (b_p / d_p) - b_m @ lu.solve(b_m))
     n_obs = 3 * obs.model.size + int((wc > 0).sum()) - 3 * P - free.size
@@ -212,10 +212,14 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
                    free)
 
 
-def _check_rank(lu, free: np.ndarray, obs: Observations, tol: float = 1e-10) -> None:
-    """A (numerically) zero pivot: a model whose position is not fixed by its ties."""
-    piv = np.abs(lu.U.diagonal())
-    weak = np.flatnonzero(piv < tol * piv.max())
+def _check_rank(lu, diag: np.ndarray, free: np.ndarray, tol: float = 1e-12) -> None:
+    """A (numerically) zero pivot: a model whose position is not fixed by its ties.
+
+    Each pivot is compared with the diagonal of its own unknown (the scales of shifts, rotations
+    and scale differ by orders of magnitude): a determined unknown keeps a fair share of it.
+    """
+    piv = np.abs(lu.U.diagonal()) / np.maximum(np.abs(diag[lu.perm_c]), 1e-300)
+    weak = np.flatnonzero(piv < tol)
     if weak.size:
         cols = free[lu.perm_c[weak]]
         models = sorted(set((cols // 7).tolist()))

@@ -435,19 +435,23 @@ class Simulation:
 
 def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
     """Image coordinates of every (model, point) seen in both photos: true and measured."""
+    from scipy.spatial import cKDTree
+
     f = spec.flight.focal_length
     half = spec.flight.format / 2 - 3.0
-    n_pts = lay.P.shape[0]
-    rows_m, rows_p, true_l, true_r = [], [], [], []
-    for k, (_, il, ir) in enumerate(lay.models):
-        xl = project(np.repeat(lay.C[il][None], n_pts, 0), np.repeat(lay.R[il][None], n_pts, 0), lay.P, f)
-        xr = project(np.repeat(lay.C[ir][None], n_pts, 0), np.repeat(lay.R[ir][None], n_pts, 0), lay.P, f)
-        seen = (np.abs(xl) < half).all(axis=1) & (np.abs(xr) < half).all(axis=1)
-        idx = np.flatnonzero(seen)
-        rows_m.append(np.full(idx.size, k))
-        rows_p.append(idx)
-        true_l.append(xl[idx])
-        true_r.append(xr[idx])
+    # candidates: points within the ground footprint radius of the model's centre
+    reach = 0.75 * spec.flight.format / f * spec.flight.height
+    il, ir = np.array([m[1] for m in lay.models]), np.array([m[2] for m in lay.models])
+    centre = (lay.C[il] + lay.C[ir])[:, :2] / 2
+    near = cKDTree(lay.P[:, :2]).query_ball_point(centre, reach)
+    cand_m = np.repeat(np.arange(len(lay.models)), [len(n) for n in near])
+    cand_p = np.concatenate([np.asarray(n, dtype=int) for n in near])
+    xl = project(lay.C[il[cand_m]], lay.R[il[cand_m]], lay.P[cand_p], f)
+    xr = project(lay.C[ir[cand_m]], lay.R[ir[cand_m]], lay.P[cand_p], f)
+    seen = (np.abs(xl) < half).all(axis=1) & (np.abs(xr) < half).all(axis=1)
+    order = np.lexsort((cand_p[seen], cand_m[seen]))  # by model, then point
+    rows_m, rows_p = [cand_m[seen][order]], [cand_p[seen][order]]
+    true_l, true_r = [xl[seen][order]], [xr[seen][order]]
     model, point = np.concatenate(rows_m), np.concatenate(rows_p)
     tl, tr = np.vstack(true_l), np.vstack(true_r)
     e = spec.errors
@@ -501,19 +505,26 @@ def simulate(spec: SimSpec, config=None) -> Simulation:
 def _placed_table(spec: SimSpec, lay: _Layout, model: np.ndarray, point: np.ndarray,
                   q: np.ndarray) -> pd.DataFrame:
     """Block table with each model placed near the ground by a similarity fitted to the truth."""
-    frames = []
     b = spec.base
+    n_models = len(lay.models)
+    starts = np.searchsorted(model, np.arange(n_models + 1))
+    placed, names, kinds, strips, models = [], [], [], [], []
+    roles = np.array([_kind(r) for r in lay.role], dtype=object)
+    pids = np.array(lay.point_ids, dtype=object)
     for k, (s, il, ir) in enumerate(lay.models):
-        sel = np.flatnonzero(model == k)
+        sel = slice(starts[k], starts[k + 1])
         src = np.vstack([[0.0, 0.0, 0.0], [b, 0.0, 0.0], q[sel]])
         dst = np.vstack([lay.C[il], lay.C[ir], lay.P[point[sel]]])
-        placed = similarity_fit(src, dst)
-        kinds = ["pc", "pc"] + [_kind(lay.role[p]) for p in point[sel]]
-        frames.append(pd.DataFrame({
-            "strip": f"S{s + 1}", "model": f"S{s + 1}M{k + 1:03d}",
-            "point": [lay.photo_ids[il], lay.photo_ids[ir]] + [lay.point_ids[p] for p in point[sel]],
-            "kind": kinds, "x": placed[:, 0], "y": placed[:, 1], "z": placed[:, 2]}))
-    return pd.concat(frames, ignore_index=True)
+        placed.append(similarity_fit(src, dst))
+        names += [lay.photo_ids[il], lay.photo_ids[ir]]
+        names += list(pids[point[sel]])
+        kinds += ["pc", "pc"] + list(roles[point[sel]])
+        n = 2 + starts[k + 1] - starts[k]
+        strips += [f"S{s + 1}"] * n
+        models += [f"S{s + 1}M{k + 1:04d}"] * n
+    xyz = np.vstack(placed)
+    return pd.DataFrame({"strip": strips, "model": models, "point": names, "kind": kinds,
+                         "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})
 
 
 def _kind(role: str) -> str:
