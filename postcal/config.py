@@ -38,7 +38,8 @@ class PField:
 @dataclass(frozen=True)
 class Estimation:
     pairs: str = "same-strip"  # tie pairs used block-wide: "same-strip" (the paper) or "all" (adds cross-strip pairs)
-    # "auto" (largest estimable set), "paper" (the 9 unknowns) or a list of names
+    # "auto" (largest estimable set), "auto-significant" (then insignificant ones removed, smallest
+    # |t| first, by t tests at level alpha), "paper" (the 9 unknowns) or a list of names
     params: str | tuple[str, ...] = "auto"
     # a priori sd of a planimetric discrepancy DX, DY in metres (weights; only the ratio matters for the values)
     sd_xy: float = 1.0
@@ -49,6 +50,9 @@ class Estimation:
     alpha: float = 0.05  # significance level of the congruency F tests
     block_from: str = "congruent"  # strips used block-wide: "congruent" (those passing the strip test) or "all"
     correct_with: str = "block"  # parameters applied to correct each model: "block" or "strip" (its own strip's)
+    snooping: bool = True  # data snooping (Baarda, with the a posteriori sigma0) of the tie pairs, direct method
+    snooping_alpha: float = 0.001  # significance level of the snooping test of one tie pair (critical |w| = 3.59)
+    correlation_warning: float = 0.9  # warn about estimated parameters correlated above this
 
 
 @dataclass(frozen=True)
@@ -117,16 +121,21 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
             raise InputError(f"{where} must be one of {', '.join(_CHOICES[(sec, key)])}, not {value!r}")
         return value
     if (sec, key) == ("estimation", "params"):
-        if value in ("auto", "paper"):
+        if value in ("auto", "auto-significant", "paper"):
             return value
         if isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
         if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            raise InputError(f"{where} must be 'auto', 'paper' or a list of parameter names")
+            raise InputError(f"{where} must be 'auto', 'auto-significant', 'paper' or a list of "
+                             "parameter names")
         return tuple(value)
     if (sec, key) == ("p_field", "rows"):
         if value not in (3, 5):
             raise InputError(f"{where} must be 3 or 5, not {value!r}")
+        return value
+    if (sec, key) == ("estimation", "snooping"):
+        if not isinstance(value, bool):
+            raise InputError(f"{where} must be true or false, not {value!r}")
         return value
     if value is None and (sec, key) in _NULLABLE:
         return None
@@ -141,7 +150,9 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
         raise InputError(f"{where} must be positive, not {value}")
     if key == "rank_tolerance" and not 0 < value < 1:
         raise InputError(f"{where} must lie between 0 and 1, not {value}")
-    if key == "alpha" and not 0 < value < 0.5:
+    if key == "correlation_warning" and not 0 < value <= 1:
+        raise InputError(f"{where} must lie in (0, 1], not {value}")
+    if key in ("alpha", "snooping_alpha") and not 0 < value < 0.5:
         raise InputError(f"{where} must lie between 0 and 0.5, not {value}")
     return value
 

@@ -39,3 +39,11 @@ class CongruencyWarning(PostcalWarning):
 
 class DataWarning(PostcalWarning):
     """Something in the data is unusual but not fatal (e.g. a tie point seen in one model)."""
+
+
+class CorrelationWarning(PostcalWarning):
+    """Two estimated parameters are correlated above the configured limit."""
+
+
+class BlunderWarning(PostcalWarning):
+    """Data snooping rejected observations as gross errors."""

@@ -211,3 +211,75 @@ def f_test(omega_h: float, omega: float, df1: int, df2: int, alpha: float) -> FT
     F = max(omega_h - omega, 0.0) / df1 / (omega / df2)
     p = float(stats.f.sf(F, df1, df2))
     return FTest(float(F), df1, df2, p, alpha, bool(p >= alpha))
+
+
+# --- data snooping and reliability ---------------------------------------------------------------
+
+#: non-centrality of Baarda's B method for alpha0 = 0.001 and power 0.80
+DELTA0 = 4.13
+
+
+@dataclass(frozen=True)
+class Snooping:
+    """Data snooping of grouped observations (3 whitened rows per tie pair)."""
+
+    keep: np.ndarray  # (g,) bool: the group is kept
+    rejected: tuple[tuple[int, float, np.ndarray, np.ndarray], ...]  # (group, w, v_w (3,), r (3,)), in order
+    threshold: float  # critical |w|
+    redundancy: np.ndarray  # (3g,) redundancy numbers r_i = 1 - h_ii at the final solution (0 for rejected)
+    sigma0: float | None  # final a posteriori sd of unit weight
+
+
+def _hat_diagonal(Aw: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """h_ii = a_i Q a_i^T for every whitened row (the redundancy is 1 - h_ii)."""
+    return np.einsum("ij,jk,ik->i", Aw, Q, Aw)
+
+
+def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
+          alpha0: float, keep: np.ndarray | None = None, max_rejections: int | None = None,
+          group: int = 3, eligible: np.ndarray | None = None) -> Snooping:
+    """Data snooping (Baarda; normalised with the a posteriori sigma0, i.e. Pope's tau variant,
+    because the a priori weights of the discrepancies are often only relative).
+
+    One test per group (a tie pair, ``group`` rows) at level ``alpha0``: the largest of its
+    normalised residuals |w_i| = |v_i| / (s0 sqrt(r_i)) against the two-sided normal quantile of
+    alpha0 / group (Bonferroni), so that a good pair is rejected with probability alpha0.  One
+    group is rejected per iteration, the largest |w| first; then the solution is repeated
+    without it.  Rows with r_i < 0.05 cannot be tested and are skipped, and so are groups not
+    ``eligible`` (already tested in another solution: testing twice doubles the false alarms).
+    """
+    n_groups = lw.size // group
+    keep = np.ones(n_groups, dtype=bool) if keep is None else keep.copy()
+    k = float(stats.norm.isf(alpha0 / (2 * group)))
+    limit = n_groups if max_rejections is None else max_rejections
+    rejected = []
+    while True:
+        rows = np.repeat(keep, group)
+        est = solve_normals(normals(Aw[rows], lw[rows]), param, f, tol)
+        Qb = param.T @ est.cofactor @ param.T.T
+        v = lw - Aw @ est.base_values
+        r = np.where(rows, 1.0 - _hat_diagonal(Aw, Qb), 0.0)
+        dof = int(rows.sum()) - est.rank
+        if dof <= 0:
+            return Snooping(keep, tuple(rejected), k, r, None)
+        s0 = float(np.sqrt((v[rows] ** 2).sum() / dof))
+        testable = rows & (r > 0.05)
+        if eligible is not None:
+            testable &= np.repeat(eligible, group)
+        w = np.zeros_like(v)
+        w[testable] = v[testable] / (s0 * np.sqrt(r[testable]))
+        worst = int(np.argmax(np.abs(w)))
+        if abs(w[worst]) <= k or len(rejected) >= limit or s0 == 0:
+            return Snooping(keep, tuple(rejected), k, r, s0)
+        g = worst // group
+        sl = slice(group * g, group * g + group)
+        rejected.append((g, float(abs(w[worst])), v[sl].copy(), r[sl].copy()))
+        keep[g] = False
+
+
+def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float) -> np.ndarray:
+    """Baarda's internal reliability: MDB = delta0 s0 sd / sqrt(r) (same unit as sd; inf where
+    r ~ 0: a blunder there cannot be detected)."""
+    with np.errstate(divide="ignore"):
+        return np.where(redundancy > 1e-6, DELTA0 * s0 * sd / np.sqrt(np.maximum(redundancy, 1e-300)),
+                        np.inf)

@@ -10,20 +10,31 @@ import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy import stats
 
 from .adjustment import adjust_block, control_map, iterate, observations, reduce
 from .config import Config
 from .correction import corrected_table, corrections
 from .design import ground_jacobian, pair_design, tie_pairs
-from .errors import ComputationError, CongruencyWarning, EstimabilityWarning
+from .errors import (
+    BlunderWarning,
+    ComputationError,
+    CongruencyWarning,
+    CorrelationWarning,
+    DataWarning,
+    EstimabilityWarning,
+)
 from .estimation import (
+    DELTA0,
     Estimate,
     Normals,
     describe_null,
     f_test,
+    minimal_detectable_blunder,
     normals,
     residual_ss,
     select_auto,
+    snoop,
     solve_normals,
     weighted_rows,
 )
@@ -62,22 +73,48 @@ def _choose(neq: Normals, cfg: Config, f: float) -> Parameterisation:
     params = cfg.estimation.params
     if params == "auto":
         return select_auto(neq.N, rows, f, tol)
+    if params == "auto-significant":
+        return _significant(neq, select_auto(neq.N, rows, f, tol), cfg, f)
     if params == "paper":
         return parameterisation(paper_nine(rows), rows)
     return parameterisation(list(params), rows)
 
 
-def _parameter_table(est: Estimate, sigma0: float | None, cfg: Config) -> tuple[ParameterResult, ...]:
+def _significant(neq: Normals, param: Parameterisation, cfg: Config, f: float) -> Parameterisation:
+    """Backward elimination by t tests: drop the parameter of smallest |t| while it is not
+    significant at ``alpha`` (two-sided), re-solving after each removal."""
+    tol, alpha = cfg.estimation.rank_tolerance, cfg.estimation.alpha
+    names = list(param.names)
+    while names:
+        param = Parameterisation.of(names, cfg.p_field.rows)
+        est = solve_normals(neq, param, f, tol)
+        dof = neq.n_obs - est.rank
+        if dof <= 0:
+            return param
+        s0 = np.sqrt(residual_ss(neq, est) / dof)
+        t = np.abs(est.values) / np.maximum(s0 * np.sqrt(np.diag(est.cofactor)), 1e-300)
+        t[~est.estimable] = np.inf
+        worst = int(np.argmin(t))
+        if t[worst] >= stats.t.isf(alpha / 2, dof):
+            return param
+        names.pop(worst)
+    return Parameterisation.of(names, cfg.p_field.rows)
+
+
+def _parameter_table(est: Estimate, sigma0: float | None, cfg: Config,
+                     dof: int = 0) -> tuple[ParameterResult, ...]:
     """Named results: the chosen parameters, the base ones they leave out, derived pd/ps."""
     names = est.param.names
+    t_crit = stats.t.isf(cfg.estimation.alpha / 2, dof) if dof > 0 else np.inf
     undetermined = describe_null(est.null_space, names) if est.null_space.size else []
     out = []
     s0 = sigma0 if sigma0 is not None else np.nan
     for i, name in enumerate(names):
         if est.estimable[i]:
             sd = float(s0 * np.sqrt(est.cofactor[i, i])) if sigma0 is not None else None
+            sig = (bool(abs(est.values[i]) > sd * t_crit) if sd and dof > 0 else None)
             out.append(ParameterResult(name, float(est.values[i]), sd, unit_of(name), "estimated",
-                                       _tie_note(name)))
+                                       _tie_note(name), sig))
         else:
             out.append(ParameterResult(name, None, None, unit_of(name), "not_estimable",
                                        "the data do not determine: " + "; ".join(undetermined)))
@@ -131,15 +168,6 @@ def _rms(D: np.ndarray) -> tuple[float, float, float]:
     return tuple(float(v) for v in np.sqrt(np.mean(D * D, axis=0)))
 
 
-def _fit(label: str, rows: _Rows, sel: slice | np.ndarray, cfg: Config, f: float,
-         strips: tuple[str, ...] = ()) -> tuple[Solution, Normals]:
-    """Direct method: least-squares solution of the pairs selected by ``sel`` (slice or indices)."""
-    obs = (slice(3 * sel.start, 3 * sel.stop) if isinstance(sel, slice)
-           else (3 * sel[:, None] + np.arange(3)).ravel())
-    neq = normals(rows.Aw[obs], rows.lw[obs])
-    return _estimate(label, neq, rows, sel, cfg, f, strips, neq.n_obs), neq
-
-
 def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cfg: Config,
               f: float, strips: tuple[str, ...], n_obs: int) -> Solution:
     """Choose the parameters, solve ``neq`` (either method), and evaluate on the tie pairs ``sel``:
@@ -158,13 +186,24 @@ def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cf
         return replace(empty, message="none of the requested parameters is estimable "
                        f"({', '.join(param.names)})")
     dof = neq.n_obs - est.rank
-    sigma0 = float(np.sqrt(residual_ss(neq, est) / dof)) if dof > 0 else None
-    table = _parameter_table(est, sigma0, cfg)
+    omega = residual_ss(neq, est)
+    sigma0 = float(np.sqrt(omega / dof)) if dof > 0 else None
+    table = _parameter_table(est, sigma0, cfg, dof)
     obs = (slice(3 * sel.start, 3 * sel.stop) if isinstance(sel, slice)
            else (3 * sel[:, None] + np.arange(3)).ravel())
     vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
     return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D), _rms(vw * rows.sd),
-                    strips)
+                    strips, global_test=_global_test(omega, dof, cfg.estimation.alpha))
+
+
+def _global_test(omega: float, dof: int, alpha: float) -> dict | None:
+    """Chi-square test of v^T P v against its expectation dof (a priori sd of unit weight 1)."""
+    if dof <= 0:
+        return None
+    p_low, p_high = stats.chi2.cdf(omega, dof), stats.chi2.sf(omega, dof)
+    return {"statistic": float(omega), "dof": int(dof), "sigma0_ratio": float(np.sqrt(omega / dof)),
+            "p_value": float(min(1.0, 2 * min(p_low, p_high))), "alpha": alpha,
+            "passed": bool(2 * min(p_low, p_high) >= alpha)}
 
 
 def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Config,
@@ -248,19 +287,66 @@ METHODS = ("direct", "rigorous")
 
 
 class _Direct:
-    """Normal equations of the paper's method: the tie-pair discrepancies fitted directly."""
+    """Normal equations of the paper's method: the tie-pair discrepancies fitted directly, after
+    data snooping of the pairs (each strip, then the block with what the strips kept)."""
 
-    def __init__(self, rows: _Rows) -> None:
-        self.rows = rows
+    def __init__(self, rows: _Rows, block: Block, cfg: Config, f: float) -> None:
+        self.rows, self.blk, self.cfg, self.f = rows, block, cfg, f
+        self.rejected = np.zeros(rows.D.shape[0], dtype=bool)
+        self.tested = np.zeros(rows.D.shape[0], dtype=bool)  # pairs tested in a strip solution
+        self.blunders: list[dict] = []
+        self.reliability: dict | None = None
 
-    def strip_normals(self, s: int, part: slice) -> tuple[Normals, int]:
-        neq = normals(self.rows.Aw[3 * part.start:3 * part.stop], self.rows.lw[3 * part.start:3 * part.stop])
-        return neq, neq.n_obs
+    def _snooped(self, idx: np.ndarray, label: str, record: bool) -> tuple[Normals, int, np.ndarray]:
+        obs = (3 * idx[:, None] + np.arange(3)).ravel()
+        Aw, lw = self.rows.Aw[obs], self.rows.lw[obs]
+        keep = ~self.rejected[idx]
+        first = normals(Aw[np.repeat(keep, 3)], lw[np.repeat(keep, 3)])
+        est = self.cfg.estimation
+        param = _choose(first, self.cfg, self.f) if idx.size else None
+        if not est.snooping or param is None or not param.names:
+            return first, first.n_obs, idx[keep]
+        res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
+                    eligible=~self.tested[idx])
+        self.tested[idx] = True
+        for g, w, v, r in res.rejected:
+            self.rejected[idx[g]] = True
+            self.blunders.append(self._blunder(int(idx[g]), w, v, r, label))
+        if record and res.sigma0:
+            self.reliability = _reliability(self.rows, idx, res)
+        rows = np.repeat(res.keep, 3)
+        neq = normals(Aw[rows], lw[rows])
+        return neq, neq.n_obs, idx[res.keep]
 
-    def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> tuple[Normals, int]:
-        obs = (3 * pairs[:, None] + np.arange(3)).ravel()
-        neq = normals(self.rows.Aw[obs], self.rows.lw[obs])
-        return neq, neq.n_obs
+    def _blunder(self, pair: int, w: float, v: np.ndarray, r: np.ndarray, label: str) -> dict:
+        a, b = self.pairs.row_a[pair], self.pairs.row_b[pair]
+        blk = self.blk
+        return {"point": str(blk.point_ids[blk.row_point[a]]),
+                "models": [str(blk.model_ids[blk.row_model[a]]), str(blk.model_ids[blk.row_model[b]])],
+                "residual": (v * self.rows.sd).tolist(), "normalised_residual": w,
+                "redundancy": r.tolist(), "found_in": label}
+
+    def strip_normals(self, s: int, part: slice) -> tuple[Normals, int, np.ndarray]:
+        return self._snooped(np.arange(part.start, part.stop), str(self.blk.strip_ids[s]), False)
+
+    def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> tuple[Normals, int, np.ndarray]:
+        return self._snooped(pairs, "block", True)
+
+
+def _reliability(rows: _Rows, idx: np.ndarray, res) -> dict:
+    """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution."""
+    r = res.redundancy.reshape(-1, 3)[res.keep]
+    mdb = minimal_detectable_blunder(r, rows.sd[None, :], res.sigma0)
+    finite = np.where(np.isfinite(mdb), mdb, np.nan)
+    out = {"delta0": DELTA0, "critical_w": res.threshold, "sigma0": res.sigma0, "pairs": int(r.shape[0]),
+           "redundancy": {"mean": float(r.mean()), "min": float(r.min()), "max": float(r.max())},
+           "mdb_m": {k: {"median": float(np.nanmedian(finite[:, i])), "max": float(np.nanmax(finite[:, i]))}
+                     for i, k in enumerate("xyz")} if r.size else {},
+           "undetectable": int((~np.isfinite(mdb)).any(axis=1).sum())}
+    if r.shape[0] <= 10_000:  # per pair only where the report stays readable
+        out["per_pair"] = {"index": idx[res.keep].tolist(), "redundancy": np.round(r, 4).tolist(),
+                           "mdb_m": np.round(np.where(np.isfinite(mdb), mdb, -1), 4).tolist()}
+    return out
 
 
 class _Rigorous:
@@ -289,16 +375,16 @@ class _Rigorous:
         n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
         return red.normals, n_obs, (obs, state, red0, it, converged)
 
-    def strip_normals(self, s: int, part: slice) -> tuple[Normals, int]:
+    def strip_normals(self, s: int, part: slice) -> tuple[Normals, int, np.ndarray]:
         neq, n_obs, _ = self._reduce(np.flatnonzero(self.row_strip == s))
-        return neq, n_obs
+        return neq, n_obs, np.arange(part.start, part.stop)
 
-    def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> tuple[Normals, int]:
+    def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> tuple[Normals, int, np.ndarray]:
         neq, n_obs, plain = self._reduce(np.arange(self.block.kind.size), used.astype(float))
         obs, state, red0, it, converged = plain
         self.before = AdjustResult.build(self.block, obs, state, red0, it, converged, self.ctrl,
                                          self.check)
-        return neq, n_obs
+        return neq, n_obs, pairs
 
 
 def solve(block: Block, config: Config, method: str = "direct", control=None) -> SolveResult:
@@ -318,22 +404,25 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         rows, J, pairs = _rows(block, geom, config)
-        fitter = _Direct(rows) if method == "direct" else _Rigorous(block, control, config, J)
+        fitter = (_Direct(rows, block, config, f) if method == "direct"
+                  else _Rigorous(block, control, config, J))
+        fitter.pairs = pairs
         strips, strip_neq = {}, {}
         for s, sid in enumerate(block.strip_ids):
             part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
-            neq, n_obs = fitter.strip_normals(s, part)
-            strips[str(sid)] = _estimate(str(sid), neq, rows, part, config, f, (str(sid),), n_obs)
+            neq, n_obs, kept = fitter.strip_normals(s, part)
+            strips[str(sid)] = _estimate(str(sid), neq, rows, kept, config, f, (str(sid),), n_obs)
             strip_neq[s] = neq
         cong = _congruency(block.strip_ids, strip_neq, config, f) if block.n_strips > 1 else None
         used = set(cong.used) if cong else set(map(str, block.strip_ids))
         in_used = np.isin(block.strip_ids.astype(str), list(used))
         both = in_used[rows.strip] & in_used[rows.strip_b]
         sel = np.flatnonzero(both & (rows.same if config.estimation.pairs == "same-strip" else True))
-        neq, n_obs = fitter.block_normals(in_used, sel)
+        neq, n_obs, sel = fitter.block_normals(in_used, sel)
         block_sol = _estimate("block", neq, rows, sel, config, f,
                               tuple(sorted(used, key=_order(block))), n_obs)
         _warn(block_sol, strips, cong)
+        _warn_statistics(block_sol, fitter, config)
         if block_sol.estimate is not None:
             u_model = _correction_parameters(block, block_sol, strips, config)
             corr = corrections(J, u_model, block)
@@ -349,12 +438,35 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
                        {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
                        strips, cong, block_sol, config.estimation.correct_with, corr,
                        config.to_dict(), tuple(dict.fromkeys(str(w.message) for w in caught)),
+                       tuple(getattr(fitter, "blunders", ())), getattr(fitter, "reliability", None),
                        getattr(fitter, "before", None), after)
 
 
 def _order(block: Block):
     pos = {str(s): i for i, s in enumerate(block.strip_ids)}
     return lambda sid: pos[sid]
+
+
+def _warn_statistics(block_sol: Solution, fitter, cfg: Config) -> None:
+    names, C = block_sol.correlations()
+    limit = cfg.estimation.correlation_warning
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if abs(C[i, j]) > limit:
+                warnings.warn(f"block-wide parameters {names[i]} and {names[j]} are correlated "
+                              f"{C[i, j]:+.3f} (above {limit}); read them together",
+                              CorrelationWarning, stacklevel=3)
+    blunders = getattr(fitter, "blunders", [])
+    if blunders:
+        warnings.warn(f"data snooping rejected {len(blunders)} tie pair(s) as gross errors "
+                      f"(largest |w| {max(b['normalised_residual'] for b in blunders):.1f}); "
+                      "see [[Blunders]]", BlunderWarning, stacklevel=3)
+    test = block_sol.global_test
+    if test is not None and not test["passed"]:
+        warnings.warn(f"global test: sigma0 = {test['sigma0_ratio']:.3g} times the a priori sd "
+                      f"(chi2 = {test['statistic']:.1f}, dof {test['dof']}, p = {test['p_value']:.3g}); "
+                      "the a priori sd of the discrepancies do not fit the data", DataWarning,
+                      stacklevel=3)
 
 
 def _warn(block_sol: Solution, strips: dict[str, Solution], cong: Congruency | None) -> None:

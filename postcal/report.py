@@ -23,14 +23,15 @@ def _xyz(d: dict[str, float]) -> str:
 
 def render_parameters(params: dict[str, dict], angle_unit: str) -> list[str]:
     """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing."""
-    lines = [f"  {'name':<8}{'value':>11}{'sd':>10}{'t':>8}  unit    status"]
+    lines = [f"  {'name':<8}{'value':>11}{'sd':>10}{'t':>8}  unit    status  (* significant)"]
     for name, p in params.items():
         k, unit = _scale(p["unit"], angle_unit)
         val = None if p["value"] is None else p["value"] * k
         sd = None if p["sigma"] is None else p["sigma"] * k
         t = p.get("t")
         note = f"  ({p['note']})" if p.get("note") else ""
-        lines.append(f"  {name:<8}{_num(val, 11)}{_num(sd)}{_num(t, 8, 1)}  {unit:<7} "
+        star = "*" if p.get("significant") else " "
+        lines.append(f"  {name:<8}{_num(val, 11)}{_num(sd)}{_num(t, 8, 1)}{star} {unit:<7} "
                      f"{p['status']}{note}")
     return lines
 
@@ -55,6 +56,12 @@ def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
              "sd of DX, DY, DZ have weight 1)",
              f"  discrepancy RMS before (mm)  {_xyz(sol['rms_before'])}",
              f"  discrepancy RMS after  (mm)  {_xyz(sol['rms_after'])}"]
+    g = sol.get("global_test")
+    if g is not None:
+        verdict = "passed" if g["passed"] else "FAILED"
+        lines.append(f"  global test: chi2 = {g['statistic']:.1f} with {g['dof']} dof, p = "
+                     f"{g['p_value']:.3g}: {verdict} at alpha = {g['alpha']} (sigma0 against the "
+                     "a priori sd)")
     if sol.get("message"):
         lines.append(f"  no estimate: {sol['message']}")
     if "estimability" in sol:
@@ -137,6 +144,7 @@ def render_text(report: dict[str, Any]) -> str:
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
               + _xyz(corr["max_abs"])]
+    lines += ["", "[[Blunders]] (data snooping of the tie pairs)"] + _blunders(report)
     if "adjustment" in report:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
         lines += _before_after(report["adjustment"])
@@ -190,4 +198,28 @@ def _before_after(adj: dict[str, Any]) -> list[str]:
         lines.append(f"  over {a['check_points']['count']} check points")
     else:
         lines.append("  check-point RMSE: no check points with reference coordinates")
+    return lines
+
+
+def _blunders(report: dict[str, Any]) -> list[str]:
+    snoop = report["config"]["estimation"].get("snooping", True)
+    if report["method"] != "direct":
+        return ["  not run: the rigorous method does not snoop the model coordinates yet"]
+    if not snoop:
+        return ["  off (estimation.snooping: false)"]
+    found = report.get("blunders") or []
+    lines = [f"  {len(found)} tie pair(s) rejected" + (":" if found else "")]
+    for b in found[:20]:
+        res = "  ".join(f"{k} {1000 * v:8.1f}" for k, v in zip("xyz", b["residual"]))
+        lines.append(f"  point {b['point']} in {b['models'][0]} / {b['models'][1]}: |w| = "
+                     f"{b['normalised_residual']:.1f}, residual (mm) {res}  ({b['found_in']})")
+    if len(found) > 20:
+        lines.append(f"  ... and {len(found) - 20} more (see the JSON report)")
+    rel = report.get("reliability")
+    if rel:
+        m = rel["mdb_m"]
+        lines.append(f"  reliability: redundancy mean {rel['redundancy']['mean']:.2f} (min "
+                     f"{rel['redundancy']['min']:.2f}); minimal detectable blunder, median (mm): "
+                     + "  ".join(f"{k} {1000 * m[k]['median']:.0f}" for k in "xyz")
+                     + f"; {rel['undetectable']} pair(s) where a blunder is undetectable")
     return lines

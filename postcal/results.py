@@ -23,6 +23,7 @@ class ParameterResult:
     unit: str
     status: str  # "estimated", "fixed" (held at 0 by the parameter list) or "not_estimable"
     note: str = ""  # why a number is missing, or how the value was derived
+    significant: bool | None = None  # t test: |value/sigma| above the two-sided t quantile at alpha
 
     @property
     def t_value(self) -> float | None:
@@ -34,6 +35,7 @@ class ParameterResult:
         out = {"value": self.value, "sigma": self.sigma, "unit": self.unit, "status": self.status}
         if self.t_value is not None:
             out["t"] = self.t_value
+            out["significant"] = self.significant
         if self.note:
             out["note"] = self.note
         return out
@@ -54,6 +56,7 @@ class Solution:
     rms_after: tuple[float, float, float]  # the same after correction (residuals), m
     strips: tuple[str, ...] = ()  # strips whose pairs entered
     message: str = ""  # why there is no estimate
+    global_test: dict | None = None  # chi-square test of sigma0 against the a priori sd (=1)
 
     def parameter(self, name: str) -> ParameterResult:
         for p in self.parameters:
@@ -91,6 +94,8 @@ class Solution:
                 "rank": self.estimate.rank,
                 "relative_singular_values": [float(f"{v:.4g}") for v in self.estimate.singular_values],
             }
+        if self.global_test is not None:
+            out["global_test"] = dict(self.global_test)
         if self.strips:
             out["strips"] = list(self.strips)
         if self.message:
@@ -139,6 +144,8 @@ class SolveResult:
     corrections: np.ndarray = field(repr=False)  # (n, 3) correction added to every row, m
     config: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    blunders: tuple[dict, ...] = ()  # tie pairs rejected by data snooping, in order of rejection
+    reliability: dict | None = None  # redundancy numbers and minimal detectable blunders (block-wide)
     adjustment_before: AdjustResult | None = None  # rigorous: plain adjustment of the input
     adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
 
@@ -155,6 +162,7 @@ class SolveResult:
             "correction": {"parameters": self.correct_with,
                            "max_abs": dict(zip("xyz", np.abs(self.corrections).max(axis=0)
                                                .tolist()))},
+            "blunders": list(self.blunders), "reliability": self.reliability,
             "config": self.config, "warnings": list(self.warnings),
             **self._adjustments(),
         }
