@@ -51,6 +51,8 @@ class Estimation:
     block_from: str = "congruent"  # strips used block-wide: "congruent" (those passing the strip test) or "all"
     correct_with: str = "block"  # parameters applied to correct each model: "block" or "strip" (its own strip's)
     snooping: bool = True  # data snooping (Baarda, with the a posteriori sigma0) of the tie pairs, direct method
+    # instead of snooping: "none", or a robust reweighting of the tie pairs, "huber" or "danish"
+    robust: str = "none"
     snooping_alpha: float = 0.001  # significance level of the snooping test of one tie pair (critical |w| = 3.59)
     correlation_warning: float = 0.9  # warn about estimated parameters correlated above this
 
@@ -99,6 +101,7 @@ _CHOICES = {
     ("estimation", "pairs"): ("same-strip", "all"),
     ("estimation", "block_from"): ("congruent", "all"),
     ("estimation", "correct_with"): ("block", "strip"),
+    ("estimation", "robust"): ("none", "huber", "danish"),
     ("display", "angle_unit"): tuple(ANGLE_UNITS),
 }
 _NULLABLE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node")}  # None = default

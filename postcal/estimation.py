@@ -283,3 +283,37 @@ def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float
     with np.errstate(divide="ignore"):
         return np.where(redundancy > 1e-6, DELTA0 * s0 * sd / np.sqrt(np.maximum(redundancy, 1e-300)),
                         np.inf)
+
+
+def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
+                   method: str, keep: np.ndarray, group: int = 3, iterations: int = 30,
+                   c: float | None = None) -> tuple[np.ndarray, float | None]:
+    """Iteratively reweighted least squares; returns weight factors (one per row) and sigma0.
+
+    Standardised residual u = v / (s0 sqrt(r)) with s0 from the median absolute residual
+    (1.4826 MAD, not inflated by the outliers).  Huber: w = min(1, c/|u|), c = 1.5; Danish
+    (Krarup): w = 1 for |u| <= c, exp(1 - (u/c)^2) beyond, c = 2.5.  Rows of groups not kept
+    have weight 0.
+    """
+    c = c if c is not None else (1.5 if method == "huber" else 2.5)
+    base = np.repeat(keep, group).astype(float)
+    w = base.copy()
+    s0 = None
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        est = solve_normals(normals(Aw * sw[:, None], lw * sw), param, f, tol)
+        Qb = param.T @ est.cofactor @ param.T.T
+        v = lw - Aw @ est.base_values
+        r = np.clip(1.0 - w * _hat_diagonal(Aw, Qb), 0.05, 1.0)
+        live = base > 0
+        s0 = float(1.4826 * np.median(np.abs(v[live]))) or 1e-300
+        u = np.abs(v) / (s0 * np.sqrt(r))
+        if method == "huber":
+            new = np.minimum(1.0, c / np.maximum(u, 1e-300))
+        else:
+            new = np.where(u <= c, 1.0, np.exp(1.0 - (u / c) ** 2))
+        new *= base
+        if np.abs(new - w).max() < 1e-4:
+            return new, s0
+        w = new
+    return w, s0

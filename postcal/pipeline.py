@@ -33,6 +33,7 @@ from .estimation import (
     minimal_detectable_blunder,
     normals,
     residual_ss,
+    robust_weights,
     select_auto,
     snoop,
     solve_normals,
@@ -304,8 +305,10 @@ class _Direct:
         first = normals(Aw[np.repeat(keep, 3)], lw[np.repeat(keep, 3)])
         est = self.cfg.estimation
         param = _choose(first, self.cfg, self.f) if idx.size else None
-        if not est.snooping or param is None or not param.names:
+        if (not est.snooping and est.robust == "none") or param is None or not param.names:
             return first, first.n_obs, idx[keep]
+        if est.robust != "none":
+            return self._reweighted(idx, Aw, lw, param, keep, label)
         res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
                     eligible=~self.tested[idx])
         self.tested[idx] = True
@@ -317,6 +320,23 @@ class _Direct:
         rows = np.repeat(res.keep, 3)
         neq = normals(Aw[rows], lw[rows])
         return neq, neq.n_obs, idx[res.keep]
+
+    def _reweighted(self, idx, Aw, lw, param, keep, label) -> tuple[Normals, int, np.ndarray]:
+        """Robust IRLS: pairs whose weight falls below 0.1 are reported as blunders."""
+        est = self.cfg.estimation
+        w, s0 = robust_weights(Aw, lw, param, self.f, est.rank_tolerance, est.robust, keep)
+        wp = w.reshape(-1, 3)
+        for g in np.flatnonzero(keep & (wp.min(axis=1) < 0.1)):
+            if not self.rejected[idx[g]]:
+                self.rejected[idx[g]] = True
+                v = (lw[3 * g:3 * g + 3] - Aw[3 * g:3 * g + 3] @ solve_normals(
+                    normals(Aw * np.sqrt(w)[:, None], lw * np.sqrt(w)), param, self.f,
+                    est.rank_tolerance).base_values)
+                self.blunders.append(self._blunder(int(idx[g]), float(np.abs(v).max() / s0), v,
+                                                   wp[g], label + f" ({est.robust}: weights)"))
+        sw = np.sqrt(w)
+        neq = normals(Aw * sw[:, None], lw * sw)
+        return neq, int((w > 0).sum()), idx[(wp > 0).all(axis=1)]
 
     def _blunder(self, pair: int, w: float, v: np.ndarray, r: np.ndarray, label: str) -> dict:
         a, b = self.pairs.row_a[pair], self.pairs.row_b[pair]

@@ -132,3 +132,15 @@ def test_strong_correlation_is_a_warning():
     with pytest.warns(postcal.PostcalWarning) as record:
         postcal.solve(block, _config(correlation_warning=0.5))
     assert any("correlated" in str(w.message) for w in record)
+
+
+@pytest.mark.parametrize("method", ["huber", "danish"])
+def test_robust_alternative(method):
+    block, truth, bad, _ = _blundered()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = postcal.solve(block, _config(snooping=False, robust=method))
+    z = _within_3_sigma(result.block, truth["parameters"])
+    assert max(z.values()) < 3, z
+    if method == "danish":  # redescending: the gross errors end with (almost) no weight
+        assert bad <= {b["point"] for b in result.blunders}
