@@ -232,7 +232,7 @@ class Snooping:
 
 def _hat_diagonal(Aw: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """h_ii = a_i Q a_i^T for every whitened row (the redundancy is 1 - h_ii)."""
-    return np.einsum("ij,jk,ik->i", Aw, Q, Aw)
+    return ((Aw @ Q) * Aw).sum(axis=1)
 
 
 def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
@@ -253,9 +253,11 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
     k = float(stats.norm.isf(alpha0 / (2 * group)))
     limit = n_groups if max_rejections is None else max_rejections
     rejected = []
+    rows = np.repeat(keep, group)
+    neq = normals(Aw[rows], lw[rows])
     while True:
         rows = np.repeat(keep, group)
-        est = solve_normals(normals(Aw[rows], lw[rows]), param, f, tol)
+        est = solve_normals(neq, param, f, tol)
         Qb = param.T @ est.cofactor @ param.T.T
         v = lw - Aw @ est.base_values
         r = np.where(rows, 1.0 - _hat_diagonal(Aw, Qb), 0.0)
@@ -275,6 +277,7 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
         sl = slice(group * g, group * g + group)
         rejected.append((g, float(abs(w[worst])), v[sl].copy(), r[sl].copy()))
         keep[g] = False
+        neq = neq - normals(Aw[sl], lw[sl])  # downdate: the pair leaves the normal equations
 
 
 def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float) -> np.ndarray:

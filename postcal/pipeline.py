@@ -170,7 +170,8 @@ def _rms(D: np.ndarray) -> tuple[float, float, float]:
 
 
 def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cfg: Config,
-              f: float, strips: tuple[str, ...], n_obs: int) -> Solution:
+              f: float, strips: tuple[str, ...], n_obs: int,
+              param: Parameterisation | None = None) -> Solution:
     """Choose the parameters, solve ``neq`` (either method), and evaluate on the tie pairs ``sel``:
     discrepancy RMS before and after the correction with the estimate."""
     D = rows.D[sel]
@@ -179,7 +180,7 @@ def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cf
                      "no tie pairs" if n_pairs == 0 else "nothing is estimable")
     if n_pairs == 0:
         return empty
-    param = _choose(neq, cfg, f)
+    param = param if param is not None else _choose(neq, cfg, f)
     if not param.names:
         return empty
     est = solve_normals(neq, param, f, cfg.estimation.rank_tolerance)
@@ -302,6 +303,7 @@ class _Direct:
         obs = (3 * idx[:, None] + np.arange(3)).ravel()
         Aw, lw = self.rows.Aw[obs], self.rows.lw[obs]
         keep = ~self.rejected[idx]
+        self.param = None
         first = normals(Aw[np.repeat(keep, 3)], lw[np.repeat(keep, 3)])
         est = self.cfg.estimation
         param = _choose(first, self.cfg, self.f) if idx.size else None
@@ -319,6 +321,7 @@ class _Direct:
             self.reliability = _reliability(self.rows, idx, res)
         rows = np.repeat(res.keep, 3)
         neq = normals(Aw[rows], lw[rows])
+        self.param = param if not res.rejected else None  # still the choice for these normals
         return neq, neq.n_obs, idx[res.keep]
 
     def _reweighted(self, idx, Aw, lw, param, keep, label) -> tuple[Normals, int, np.ndarray]:
@@ -431,7 +434,8 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
         for s, sid in enumerate(block.strip_ids):
             part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
             neq, n_obs, kept = fitter.strip_normals(s, part)
-            strips[str(sid)] = _estimate(str(sid), neq, rows, kept, config, f, (str(sid),), n_obs)
+            strips[str(sid)] = _estimate(str(sid), neq, rows, kept, config, f, (str(sid),), n_obs,
+                                         getattr(fitter, "param", None))
             strip_neq[s] = neq
         cong = _congruency(block.strip_ids, strip_neq, config, f) if block.n_strips > 1 else None
         used = set(cong.used) if cong else set(map(str, block.strip_ids))
@@ -440,7 +444,8 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
         sel = np.flatnonzero(both & (rows.same if config.estimation.pairs == "same-strip" else True))
         neq, n_obs, sel = fitter.block_normals(in_used, sel)
         block_sol = _estimate("block", neq, rows, sel, config, f,
-                              tuple(sorted(used, key=_order(block))), n_obs)
+                              tuple(sorted(used, key=_order(block))), n_obs,
+                              getattr(fitter, "param", None))
         _warn(block_sol, strips, cong)
         _warn_statistics(block_sol, fitter, config)
         if block_sol.estimate is not None:

@@ -128,12 +128,16 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
 
     Id and extra columns are read as text exactly as written, x, y, z as float64.
     """
-    data = src.read_bytes() if isinstance(src, Path) else _stream_bytes(src)
+    if isinstance(src, Path):  # pyarrow reads the file itself: no copy of it in memory
+        with open(src, "rb") as handle:
+            data = handle.read(1 << 16)
+    else:
+        data = _stream_bytes(src)
     header = _header(data, source)
     _check_header(header, source)
-    table = _read_arrow(data, header)
+    table = _read_arrow(str(src) if isinstance(src, Path) else data, header)
     if table is None:  # pyarrow refused the file: pandas says why, or reads what it accepts
-        table = _read_pandas(io.BytesIO(data), header, source)
+        table = _read_pandas(src if isinstance(src, Path) else io.BytesIO(data), header, source)
     if table.empty:
         raise InputError(f"{source}: the file has a header but no rows")
     return table
@@ -158,13 +162,14 @@ def _header(data: bytes, source: str) -> list[str]:
     return next(csv.reader([line]))
 
 
-def _read_arrow(data: bytes, header: list[str]) -> pd.DataFrame | None:
+def _read_arrow(data: bytes | str, header: list[str]) -> pd.DataFrame | None:
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
     types = {c: (pa.float64() if c in ("x", "y", "z") else pa.string()) for c in header}
     try:
-        arrow = pacsv.read_csv(pa.BufferReader(data), convert_options=pacsv.ConvertOptions(
+        source = data if isinstance(data, str) else pa.BufferReader(data)
+        arrow = pacsv.read_csv(source, convert_options=pacsv.ConvertOptions(
             column_types=types, strings_can_be_null=False, quoted_strings_can_be_null=False))
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
@@ -184,7 +189,8 @@ def _read_pandas(src: Any, header: list[str], source: str) -> pd.DataFrame:
             f"{source}: {exc}; check the delimiter (',') and that numbers use a decimal point"
         ) from None
     except ValueError as exc:  # a non-numeric coordinate: find the row the slow way
-        src.seek(0)
+        if hasattr(src, "seek"):
+            src.seek(0)
         table = pd.read_csv(src, dtype=str, keep_default_na=False)
         for c in ("x", "y", "z"):
             bad = pd.to_numeric(table[c], errors="coerce").isna().to_numpy()

@@ -138,6 +138,10 @@ def test_paper_params_report_not_estimable(work):
     ("", "empty"),
     ("strip;model;point;x;y;z\n1;2;3;4;5;6\n", "delimiter"),
     ("strip,model,point,x,y\n1,2,3,4,5\n", "missing column 'z'"),
+    ("strip,model,point,kind,x,y,z\nS1,M1,P1,pc,0,0,1520\nS1,M1,P2,pc,abc,0,1520\n",
+     "line 3: column x is not a number"),
+    ("strip,model,point,kind,x,y,z\nS1,M1,P1,pc,0,0,1520\nS1,M1,P2,pc,1,0\n", "line 3"),
+    ("strip,model,point,x,y,z\nS1,M1,P1,0,0,\n", "missing, NaN or infinite"),
 ])
 def test_bad_files_exit_2_without_traceback(work, content, message):
     bad = work / "bad.csv"
