@@ -48,7 +48,18 @@ def model_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarra
                    b: np.ndarray, f: float, x_node: float, y_nodes: np.ndarray,
                    y_convention: str = "left") -> np.ndarray:
     """Jacobian (n, 3, K) of model coordinates (X, Y, Z) in the model frame."""
-    dmL, dnL, dmR, dnR = tangent_jacobian(mL, nL, mR, nR, f, x_node, y_nodes)
+    return displacement(*tangent_jacobian(mL, nL, mR, nR, f, x_node, y_nodes), mL, nL, nR, h, b,
+                        y_convention)
+
+
+def displacement(dmL: np.ndarray, dnL: np.ndarray, dmR: np.ndarray, dnR: np.ndarray,
+                 mL: np.ndarray, nL: np.ndarray, nR: np.ndarray, h: np.ndarray, b: np.ndarray,
+                 y_convention: str = "left") -> np.ndarray:
+    """Model-frame displacement (n, 3, K) of points whose ray tangents change by dm, dn (n, K):
+    dh = t (dm_R - dm_L), dX = h dm_L + m_L dh, dY by the Y convention (model.md section 2).
+
+    Columns may be parameters (the Jacobian) or any image-error field (dm = -dx/f, dn = -dy/f).
+    """
     J = np.empty((mL.size, 3, dmL.shape[1]))
     dh = J[:, 2]
     np.subtract(dmR, dmL, out=dh)

@@ -421,6 +421,24 @@ def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empt
     return out
 
 
+def read_points(src: str | os.PathLike | IO[str]) -> pd.DataFrame:
+    """A point file for ``postcal predict``: columns x, y (numbers) and optionally id."""
+    handle, source = _open_text(src)
+    data = handle.read_bytes() if isinstance(handle, Path) else _stream_bytes(handle)
+    header = [c.strip() for c in _header(data, source)]
+    missing = [c for c in ("x", "y") if c not in header]
+    if missing:
+        raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; a point file "
+                         "has columns x, y (and optionally id)")
+    table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False, skipinitialspace=True)
+    table.columns = header
+    if table.empty:
+        raise InputError(f"{source}: the file has a header but no rows")
+    xy = _numbers(table, ("x", "y"), source, allow_empty=False)
+    return pd.DataFrame({"id": table["id"] if "id" in table else np.arange(len(table)) + 1,
+                         "x": xy[:, 0], "y": xy[:, 1]})
+
+
 def read_yaml(path: str | os.PathLike) -> Any:
     """The content of a YAML file; InputError if it is missing or not YAML."""
     p = Path(path)

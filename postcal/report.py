@@ -223,3 +223,56 @@ def _blunders(report: dict[str, Any]) -> list[str]:
                      + "  ".join(f"{k} {1000 * m[k]['median']:.0f}" for k in "xyz")
                      + f"; {rel['undetectable']} pair(s) where a blunder is undetectable")
     return lines
+
+
+_RO = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
+
+
+def _unit_scale(name: str, angle_unit: str) -> float:
+    return _scale("rad" if name in _RO else "um", angle_unit)[0]
+
+
+def render_prediction(rep: dict[str, Any]) -> str:
+    """The printed summary of ``postcal predict block``."""
+    unit = rep["config"]["display"]["angle_unit"]
+    lines = [f"postcal predict block: {rep['source']}",
+             "a priori sd from the sd of a model coordinate (adjustment.sd_xy, sd_z; a "
+             "discrepancy has sqrt(2) times it)"]
+    for key in ("direct", "rigorous"):
+        m = rep.get(key)
+        if not m:
+            continue
+        lines += ["", f"[[{key.capitalize()} method]]",
+                  f"  {'name':<8}{'sd':>12}  unit"]
+        for n, sd in m["sd"].items():
+            k, u = _scale("rad" if n in _RO else "um", unit)
+            lines.append(f"  {n:<8}{_num(None if sd is None else sd * k, 12, 4)}  {u}"
+                         + ("" if sd is not None else "  not estimable"))
+        lines.append(f"  not determined separately: {', '.join(m['not_estimable']) or 'none'}")
+        lines.append("  leakage of unmodelled effects into the estimates (per unit of the effect):")
+        for eff, g in m["leakage"].items():
+            cells = ", ".join(f"{n} {v * _unit_scale(n, unit):+.3g}" for n, v in g.items()
+                              if abs(v) > 1e-12)
+            lines.append(f"    {eff}: {cells or 'none'}")
+        worst = [(abs(v), t, n) for t, g in m.get("wrong_y_convention", {}).items()
+                 for n, v in g.items() if (t in _RO) == (n in _RO)]
+        if worst:
+            v, t, n = max(worst)
+            lines.append(f"    model formed with the other Y convention: largest leakage {v:.3g} of "
+                         f"the true {t} into {n} (full matrix in the JSON report)")
+    if rep.get("schemes"):
+        lines += ["", f"[[Schemes]] a priori sd (angles {unit}, p um) of the planned block"]
+        names = list(rep["schemes"][0]["direct"])
+        lines.append(f"  {'rows':>4} {'pairs':<10} {'control':<9} {'method':<8}"
+                     + "".join(f"{n:>9}" for n in names[:9]))
+        for s in rep["schemes"]:
+            for meth in ("direct", "rigorous"):
+                sd = s[meth]
+                cells = []
+                for n in names[:9]:
+                    v = sd.get(n)
+                    k = _unit_scale(n, unit)
+                    cells.append(f"{'-':>9}" if v is None else f"{v * k:>9.3f}")
+                lines.append(f"  {s['rows']:>4} {s['pairs']:<10} {s['control']:<9} {meth:<8}"
+                             + "".join(cells))
+    return "\n".join(lines) + "\n"

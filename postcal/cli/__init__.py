@@ -6,6 +6,7 @@ import click
 
 from .. import __version__
 from .adjust import adjust_cmd
+from .predict import predict_cmd
 from .simulate import simulate_cmd
 from .solve import solve_cmd
 
@@ -19,3 +20,4 @@ def main() -> None:
 main.add_command(solve_cmd)
 main.add_command(adjust_cmd)
 main.add_command(simulate_cmd)
+main.add_command(predict_cmd)

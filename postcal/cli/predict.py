@@ -1,0 +1,160 @@
+"""``postcal predict``: a priori accuracy (polynomials, the resection of one photo, a block)."""
+
+from __future__ import annotations
+
+import click
+import numpy as np
+
+from .. import accuracy
+from ..reading import check_writable, read_block, read_config, read_control, read_points, read_yaml, write_json
+from .errors import InputProblem, user_errors
+from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
+
+json_opt = click.option("--json", "json_path", type=click.Path(dir_okay=False),
+                        help="Also write the prediction as JSON.")
+
+
+@click.group("predict")
+def predict_cmd():
+    """A priori accuracy and the influence of unmodelled errors (model.md section 6)."""
+
+
+def _terms(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        return [accuracy.parse_term(t) for t in value.split(",") if t.strip()]
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
+@predict_cmd.command("polynomial")
+@click.option("--degree", type=click.IntRange(0, 8), required=True, help="Degree of the polynomial.")
+@click.option("--points", "points_path", type=click.Path(dir_okay=False), required=True,
+              help="CSV with columns x, y (optional id).")
+@click.option("--unmodelled", callback=_terms, help="Unmodelled terms, e.g. xy3,x2y2,x3y,x4,y4.")
+@click.option("--unmodelled-degree", type=click.IntRange(1, 10),
+              help="All terms of this degree are the unmodelled ones.")
+@json_opt
+@force_opt
+@verbose_opt
+@quiet_opt
+def polynomial_cmd(degree, points_path, unmodelled, unmodelled_degree, json_path, force, verbose,
+                   quiet):
+    """Q_xi, D_v and G_u_xi of a power polynomial fitted to the points (the paper's section 2)."""
+    setup_logging(verbose, quiet)
+    if unmodelled and unmodelled_degree:
+        raise click.UsageError("give --unmodelled or --unmodelled-degree, not both")
+    with user_errors():
+        check_writable(json_path, force, inputs=(points_path,))
+        pts = read_points(points_path)
+        terms = unmodelled or ([(unmodelled_degree - j, j) for j in range(unmodelled_degree + 1)]
+                               if unmodelled_degree else [])
+        pred = accuracy.predict_polynomial(pts["x"].to_numpy(), pts["y"].to_numpy(), degree, terms)
+        if json_path:
+            write_json(json_path, pred.to_dict())
+    click.echo(accuracy.format_polynomial(pred))
+
+
+@predict_cmd.command("resection")
+@click.option("--points", "points_path", type=click.Path(dir_okay=False), required=True,
+              help="CSV with image coordinates x, y in mm (optional id).")
+@click.option("--focal-length", type=click.FloatRange(min=0, min_open=True), required=True,
+              help="Camera constant in mm.")
+@click.option("--height", type=click.FloatRange(min=0, min_open=True), required=True,
+              help="Flying height above the ground in m.")
+@click.option("--sd", type=click.FloatRange(min=0, min_open=True), default=0.005, show_default=True,
+              help="sd of an image coordinate in mm.")
+@json_opt
+@force_opt
+@verbose_opt
+@quiet_opt
+def resection_cmd(points_path, focal_length, height, sd, json_path, force, verbose, quiet):
+    """Covariance of the exterior orientation of one vertical photo: numerically and, for a
+    layout symmetric about both axes, by the closed form (13)-(15)."""
+    setup_logging(verbose, quiet)
+    with user_errors():
+        check_writable(json_path, force, inputs=(points_path,))
+        pts = read_points(points_path)
+        x, y = pts["x"].to_numpy(), pts["y"].to_numpy()
+        A = accuracy.resection_design(x, y, focal_length, height)
+        Q = accuracy.cofactor(A)
+        closed = accuracy.resection_closed_form(x, y, focal_length, height) \
+            if accuracy.is_symmetric_layout(x, y) else None
+    K = sd ** 2 * Q
+    lines = [f"[[Resection]] {len(x)} points, f = {focal_length} mm, H = {height} m, image sd "
+             f"{sd * 1000:.1f} um", f"  {'':<7}" + "".join(f"{n:>12}" for n in accuracy.EO_NAMES)]
+    for n, row in zip(accuracy.EO_NAMES, K):
+        lines.append(f"  {n:<7}" + "".join(f"{v:>12.4g}" for v in row))
+    sdv = np.sqrt(np.diag(K))
+    lines.append("  sd: " + ", ".join(f"{n} {v:.4g} {'m' if i < 3 else 'rad'}"
+                                      for i, (n, v) in enumerate(zip(accuracy.EO_NAMES, sdv))))
+    out = {"names": list(accuracy.EO_NAMES), "covariance": K.tolist(), "sd": sdv.tolist(),
+           "symmetric": closed is not None}
+    if closed is not None:
+        diff = float(np.abs(Q - closed).max() / np.abs(Q).max())
+        agree = diff < 1e-9
+        lines.append(f"  closed form (13)-(15): {'agrees' if agree else 'DISAGREES'} with the "
+                     f"numerical inverse (largest relative difference {diff:.2g})")
+        out["closed_form"] = (sd ** 2 * closed).tolist()
+        out["closed_form_difference"] = diff
+    else:
+        lines.append("  closed form (13)-(15): not applicable (the layout is not symmetric about "
+                     "both axes)")
+    if json_path:
+        with user_errors():
+            write_json(json_path, out)
+    click.echo("\n".join(lines))
+
+
+@predict_cmd.command("block")
+@click.argument("block", type=click.Path(dir_okay=False, allow_dash=True), required=False)
+@click.option("--sim", "sim_path", type=click.Path(dir_okay=False),
+              help="sim.yaml of a planned block (instead of BLOCK): also compares tie-point schemes.")
+@click.option("--control", "control_path", type=click.Path(dir_okay=False),
+              help="control.csv for the rigorous method (without it: free datum).")
+@config_opt
+@json_opt
+@force_opt
+@verbose_opt
+@quiet_opt
+def block_cmd(block, sim_path, control_path, config_path, json_path, force, verbose, quiet):
+    """A priori sd, correlations and leakage of unmodelled effects for the direct and the
+    rigorous method, for BLOCK or a planned block (--sim)."""
+    import warnings
+
+    from ..prediction import compare_schemes, predict_block
+
+    setup_logging(verbose, quiet)
+    if (block is None) == (sim_path is None):
+        raise click.UsageError("give BLOCK or --sim sim.yaml (one of them)")
+    with user_errors(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_writable(json_path, force, inputs=tuple(p for p in (block, sim_path) if p))
+        if sim_path:
+            from ..adjustment import Control
+            from ..config import config_from_mapping
+            from ..photosim import _control_sd, postcal_yaml, simulate, spec_from_mapping
+            from ..reading import block_from_table
+
+            spec = spec_from_mapping(read_yaml(sim_path), sim_path)
+            cfg = read_config(config_path, config_from_mapping(postcal_yaml(spec)))
+            sim = simulate(spec)
+            data = block_from_table(sim.block, f"planned block ({sim_path})")
+            control = Control("control.csv", sim.control["point"].to_numpy(dtype=object),
+                              sim.control[["x", "y", "z"]].to_numpy(), _control_sd(sim.control))
+        else:
+            cfg = read_config(config_path)
+            data = read_block(block)
+            control = read_control(control_path, data) if control_path else None
+        pred = predict_block(data, cfg, control)
+        if sim_path:
+            from dataclasses import replace
+
+            pred = replace(pred, schemes=compare_schemes(spec, cfg))
+        if json_path:
+            write_json(json_path, pred.to_dict())
+    click.echo(pred.summary(), nl=False)
+
+
+__all__ = ["predict_cmd", "InputProblem"]
