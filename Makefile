@@ -52,6 +52,7 @@ demo-loop: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/bench_solve.py
 	$(BIN)/python bench/bench_adjust.py
+	$(BIN)/python bench/bench_batch.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check postcal tests bench samples

@@ -6,6 +6,7 @@ import click
 
 from .. import __version__
 from .adjust import adjust_cmd
+from .batch import batch_cmd
 from .predict import predict_cmd
 from .simulate import simulate_cmd
 from .solve import solve_cmd
@@ -21,3 +22,4 @@ main.add_command(solve_cmd)
 main.add_command(adjust_cmd)
 main.add_command(simulate_cmd)
 main.add_command(predict_cmd)
+main.add_command(batch_cmd)
