@@ -25,6 +25,8 @@ demo: $(STAMP)
 	    -o $(DEMO)/corrected.csv --report $(DEMO)/report.json --force
 	@echo "corrected coordinates: $(DEMO)/corrected.csv, report: $(DEMO)/report.json"
 	$(MAKE) --no-print-directory demo-loop
+	$(BIN)/postcal report $(DEMO)/report.json --out $(DEMO)/figures
+	@echo "report of samples/block: $(DEMO)/figures/report.html"
 
 # The whole loop on a block simulated from photos: simulate, adjust, solve (direct and rigorous),
 # correct, re-adjust; then a before/after table of sigma0 and check-point RMSE.

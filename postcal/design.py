@@ -145,3 +145,41 @@ def pair_design(J_rows: np.ndarray, row_pos: np.ndarray, pairs: TiePairs,
     A = J_rows[row_pos[pairs.row_a]] - J_rows[row_pos[pairs.row_b]]
     D = xyz[pairs.row_a] - xyz[pairs.row_b]
     return A, D
+
+
+@dataclass(frozen=True)
+class Junctions:
+    """Tie triplets: where consecutive models of a strip meet, the pairs of the top, nadiral and
+    bottom tie point in the shared photo (the paper's points 1, 2, 3)."""
+
+    top: np.ndarray  # (j,) pair index of point 1 (image y > 0 in the shared photo)
+    middle: np.ndarray  # (j,) pair index of point 2 (near the nadir)
+    bottom: np.ndarray  # (j,) pair index of point 3 (image y < 0)
+    model_a: np.ndarray  # (j,) the earlier model of the junction
+    strip: np.ndarray  # (j,) strip index
+
+
+def junctions(block: Block, geom: Geometry, pairs: TiePairs) -> Junctions:
+    """Same-strip tie pairs at the standard positions of the shared photo, grouped per junction.
+
+    A pair is at a standard position if its point lies within x_n/2 of the shared photo's nadir
+    in image x (later model's left ray); its row is top/middle/bottom by image y against
+    +-y_n/2.  A junction counts only with one point of each (the nearest to the nadir column).
+    """
+    same = np.flatnonzero(pairs.same_strip)
+    rb = pairs.row_b[same]
+    x = -geom.focal_length * geom.mL[rb]
+    y = -geom.focal_length * geom.nL[rb]
+    yn = np.abs(geom.y_nodes).max()
+    near = np.abs(x) < geom.x_node / 2
+    cls = np.where(y > yn / 2, 0, np.where(y < -yn / 2, 2, 1))
+    ma = block.row_model[pairs.row_a[same]]
+    sel = np.flatnonzero(near)
+    order = sel[np.lexsort((np.abs(x[sel]), cls[sel], ma[sel]))]  # by model, row, |x|
+    key = ma[order] * 3 + cls[order]
+    first = order[np.r_[True, key[1:] != key[:-1]]]  # the nearest to the nadir per (model, row)
+    grid = np.full((block.n_models, 3), -1)
+    grid[ma[first], cls[first]] = same[first]
+    models = np.flatnonzero((grid >= 0).all(axis=1))
+    tri = grid[models]
+    return Junctions(tri[:, 0], tri[:, 1], tri[:, 2], models, block.model_strip[models])

@@ -15,7 +15,7 @@ from scipy import stats
 from .adjustment import adjust_block, control_map, iterate, observations, reduce
 from .config import Config
 from .correction import corrected_table, corrections
-from .design import ground_jacobian, pair_design, tie_pairs
+from .design import ground_jacobian, junctions, pair_design, tie_pairs
 from .errors import (
     BlunderWarning,
     ComputationError,
@@ -459,12 +459,13 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
         raise ComputationError(f"{block.source}: {block_sol.message} block-wide "
                                f"({block_sol.n_pairs} tie pairs); nothing to correct")
     counts = _counts(block, pairs, rows)
+    figures = figure_data(block, geom, pairs, rows, corr)
     return SolveResult(method, block.source, counts,
                        {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
                        strips, cong, block_sol, config.estimation.correct_with, corr,
                        config.to_dict(), tuple(dict.fromkeys(str(w.message) for w in caught)),
                        tuple(getattr(fitter, "blunders", ())), getattr(fitter, "reliability", None),
-                       getattr(fitter, "before", None), after)
+                       getattr(fitter, "before", None), after, figures)
 
 
 def _order(block: Block):
@@ -528,3 +529,44 @@ def _counts(block: Block, pairs, rows: _Rows) -> dict[str, int]:
             "check": int(kinds[2]), "pc": int(kinds[3]),
             "pairs_same_strip": int(rows.same.sum()), "pairs_cross_strip": int((~rows.same).sum()),
             "pc_pairs": pairs.n_pc_pairs, "points_in_one_model": pairs.n_single}
+
+
+MAX_FIGURE_PAIRS = 20_000
+JUNCTION_QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
+
+
+def figure_data(block: Block, geom, pairs, rows: _Rows, corr: np.ndarray) -> dict:
+    """What the figures of ``postcal report`` need, so that they can be drawn from the JSON
+    report alone: the paper's junction quantities (model frame of the earlier model) before and
+    after the correction and as predicted by the parameters, a sample of the tie-pair
+    discrepancies with their positions, and a nominal model geometry (m, mm)."""
+    D = rows.D
+    after = D + corr[pairs.row_a] - corr[pairs.row_b]
+    j = junctions(block, geom, pairs)
+    Ra = geom.R[j.model_a]
+
+    def quantities(V: np.ndarray) -> dict[str, list[float]]:
+        top, mid, bot = (np.einsum("nji,nj->ni", Ra, V[k]) for k in (j.top, j.middle, j.bottom))
+        vals = {"DZ3-DZ1": bot[:, 2] - top[:, 2], "DX1-DX3": top[:, 0] - bot[:, 0],
+                "DY3-DY1": bot[:, 1] - top[:, 1], "DY2": mid[:, 1]}
+        return {k: np.round(v, 5).tolist() for k, v in vals.items()}
+
+    step = max(1, int(np.ceil(D.shape[0] / MAX_FIGURE_PAIRS)))
+    sample = np.arange(0, D.shape[0], step)
+    pos = (block.xyz[pairs.row_a[sample]] + block.xyz[pairs.row_b[sample]]) / 2
+    active = geom.active
+    m = block.row_model
+    return {
+        "geometry": {"base": float(np.median(geom.base)),
+                     "height": float(np.median(geom.h[active])) if active.any() else None,
+                     "focal_length": geom.focal_length, "x_node": geom.x_node,
+                     "y_nodes": geom.y_nodes.tolist(), "unit": "m, mm"},
+        "junctions": {"strip": [str(block.strip_ids[s]) for s in j.strip],
+                      "model": [str(block.model_ids[k]) for k in j.model_a],
+                      "before": quantities(D), "after": quantities(after),
+                      "predicted": quantities(D - after), "unit": "m"},
+        "pairs": {"x": np.round(pos[:, 0], 2).tolist(), "y": np.round(pos[:, 1], 2).tolist(),
+                  "strip": [str(block.strip_ids[block.model_strip[m[r]]]) for r in pairs.row_a[sample]],
+                  "before": np.round(D[sample], 5).tolist(), "after": np.round(after[sample], 5).tolist(),
+                  "total": int(D.shape[0]), "every": step, "unit": "m"},
+    }

@@ -148,6 +148,7 @@ class SolveResult:
     reliability: dict | None = None  # redundancy numbers and minimal detectable blunders (block-wide)
     adjustment_before: AdjustResult | None = None  # rigorous: plain adjustment of the input
     adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
+    figures: dict | None = None  # data for the figures of postcal report (see pipeline.figure_data)
 
     def to_dict(self) -> dict:
         return {
@@ -163,6 +164,7 @@ class SolveResult:
                            "max_abs": dict(zip("xyz", np.abs(self.corrections).max(axis=0)
                                                .tolist()))},
             "blunders": list(self.blunders), "reliability": self.reliability,
+            "figures": self.figures,
             "config": self.config, "warnings": list(self.warnings),
             **self._adjustments(),
         }
@@ -172,7 +174,7 @@ class SolveResult:
             return {}
         before, after = self.adjustment_before.to_dict(), self.adjustment_after.to_dict()
         keep = ("datum", "iterations", "converged", "sigma0", "dof", "observations", "counts",
-                "residual_rms", "check_points")
+                "residual_rms", "check_points", "control_residuals", "positions")
         return {"adjustment": {"before": {k: before[k] for k in keep},
                                "after": {k: after[k] for k in keep}},
                 "check_points": {"rmse_before": before["check_points"]["rmse"],
@@ -254,7 +256,14 @@ class AdjustResult:
                              "errors": {k: list(v) for k, v in self.check_errors.items()}},
             "control_residuals": {k: [None if np.isnan(x) else x for x in v]
                                   for k, v in self.control_residuals.items()},
+            "positions": self._positions(),
         }
+
+    def _positions(self) -> dict[str, list[float]]:
+        """Adjusted x, y of the control and check points (for the residual plots)."""
+        index = {p: i for i, p in enumerate(self.point_ids)}
+        names = list(self.check_errors) + list(self.control_residuals)
+        return {n: np.round(self.points[index[n], :2], 3).tolist() for n in names if n in index}
 
     def summary(self) -> str:
         from .report import render_adjustment

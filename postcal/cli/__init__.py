@@ -8,6 +8,7 @@ from .. import __version__
 from .adjust import adjust_cmd
 from .batch import batch_cmd
 from .predict import predict_cmd
+from .report import report_cmd
 from .simulate import simulate_cmd
 from .solve import solve_cmd
 
@@ -23,3 +24,4 @@ main.add_command(adjust_cmd)
 main.add_command(simulate_cmd)
 main.add_command(predict_cmd)
 main.add_command(batch_cmd)
+main.add_command(report_cmd)

@@ -50,11 +50,13 @@ log = logging.getLogger("postcal")
 @click.option("--control", "control_path", type=click.Path(dir_okay=False),
               help="control.csv (point, x, y, z, optional sx, sy, sz) for --method rigorous; "
                    "without it the datum is free.")
+@click.option("--plots", "plots_dir", type=click.Path(file_okay=False),
+              help="Also draw the figures and report.html into this folder (needs matplotlib).")
 @force_opt
 @verbose_opt
 @quiet_opt
 def solve_cmd(block, config_path, focal_length, pairs, params, output, report_path, method,
-              control_path, force, verbose, quiet):
+              control_path, plots_dir, force, verbose, quiet):
     """Estimate the model deformation of BLOCK ('-' = stdin) and correct its coordinates.
 
     The summary goes to stdout unless an output is written there.
@@ -65,6 +67,10 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             raise click.UsageError("--output and --report name the same file")
         for path in (output, report_path):
             check_writable(path, force, inputs=(block, config_path or "-"))
+        if plots_dir is not None:
+            from ..figures import require_matplotlib
+
+            require_matplotlib()  # before any work: without it, nothing else changes
         cfg = read_config(config_path)
         overrides = {}
         if focal_length is not None:
@@ -88,6 +94,11 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             write_csv(output, corrected_table(data, result.corrections))
         if report_path is not None:
             write_json(report_path, result.to_dict())
+        if plots_dir is not None:
+            from ..figures import write_report
+
+            page, _ = write_report(result.to_dict(), plots_dir)
+            log.info("figures and %s", page)
     for w in result.warnings:
         log.warning(w)
     if "-" not in (output, report_path):
