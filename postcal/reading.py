@@ -208,12 +208,27 @@ def _codes(values: pd.Series, sort: bool = False) -> tuple[np.ndarray, pd.Index]
     return codes.astype(np.int64), pd.Index(uniques)
 
 
+def _natural_key(text: str) -> list:
+    import re
+
+    return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", str(text)) if t]
+
+
+def _natural_order(codes: np.ndarray, uniques: pd.Index) -> tuple[np.ndarray, pd.Index]:
+    order = sorted(range(len(uniques)), key=lambda i: (_natural_key(uniques[i]), str(uniques[i])))
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    return rank[codes], uniques[order]
+
+
 def _id_codes(table: pd.DataFrame, source: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Integer codes and distinct values of the id columns; strips in sorted id order (the
     result must not depend on the order of the file)."""
     out = {}
     for c in ("strip", "model", "point"):
-        codes, uniques = _codes(table[c], sort=c == "strip")
+        codes, uniques = _codes(table[c])
+        if c == "strip":  # natural order (S2 before S10), whatever the order of the file
+            codes, uniques = _natural_order(codes, uniques)
         empty = np.asarray(uniques.str.strip() == "", dtype=bool)
         if empty.any():
             rows = np.flatnonzero(empty[codes])
