@@ -385,8 +385,31 @@ class _Rigorous:
         self.J[block.kind != KIND_PC] = J_active
         self.row_strip = block.model_strip[block.row_model]
         self.before = None  # AdjustResult of the input (plain adjustment)
+        self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
+        self.blunders: list[dict] = []
+
+    def screen(self, rows_: _Rows, pairs, f: float) -> None:
+        """Blunders first: data snooping (or robust weights) of the tie-pair discrepancies, as in
+        the direct method; both model points of a rejected pair leave the adjustment.  (The
+        direct fit's parameters are biased after an adjustment, its residuals are not: a gross
+        error shows in them all the same.)"""
+        est = self.cfg.estimation
+        if not est.snooping and est.robust == "none":
+            return
+        direct = _Direct(rows_, self.block, self.cfg, f)
+        direct.pairs = pairs
+        for s in range(self.block.n_strips):
+            direct.strip_normals(s, slice(int(rows_.bounds[s]), int(rows_.bounds[s + 1])))
+        everything = np.flatnonzero(rows_.same if est.pairs == "same-strip" else np.ones_like(rows_.same))
+        direct.block_normals(np.ones(self.block.n_strips, dtype=bool), everything)
+        bad = np.flatnonzero(direct.rejected)
+        self.excluded[pairs.row_a[bad]] = True
+        self.excluded[pairs.row_b[bad]] = True
+        self.blunders = [dict(b, found_in=b["found_in"] + " (tie-pair screening)")
+                         for b in direct.blunders]
 
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None):
+        rows = rows[~self.excluded[rows]]
         a = self.cfg.adjustment
         obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
                            self.ctrl, (a.sd_xy, a.sd_z))
@@ -430,6 +453,8 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
         fitter = (_Direct(rows, block, config, f) if method == "direct"
                   else _Rigorous(block, control, config, J))
         fitter.pairs = pairs
+        if method == "rigorous":
+            fitter.screen(rows, pairs, f)
         strips, strip_neq = {}, {}
         for s, sid in enumerate(block.strip_ids):
             part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
@@ -452,7 +477,8 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
             u_model = _correction_parameters(block, block_sol, strips, config)
             corr = corrections(J, u_model, block)
             after = (None if method == "direct" else
-                     adjust_block(replace(block, xyz=block.xyz + corr), control, config))
+                     adjust_block(replace(block, xyz=block.xyz + corr), control, config,
+                                  rows=np.flatnonzero(~fitter.excluded)))
     for w in caught:  # pass them on to the caller, and keep them for the report
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if block_sol.estimate is None:

@@ -203,12 +203,14 @@ def _before_after(adj: dict[str, Any]) -> list[str]:
 
 def _blunders(report: dict[str, Any]) -> list[str]:
     snoop = report["config"]["estimation"].get("snooping", True)
-    if report["method"] != "direct":
-        return ["  not run: the rigorous method does not snoop the model coordinates yet"]
-    if not snoop:
+    robust = report["config"]["estimation"].get("robust", "none")
+    if not snoop and robust == "none":
         return ["  off (estimation.snooping: false)"]
     found = report.get("blunders") or []
     lines = [f"  {len(found)} tie pair(s) rejected" + (":" if found else "")]
+    if report["method"] == "rigorous":
+        lines.insert(0, "  screened on the tie-pair discrepancies; both model points of a rejected "
+                        "pair left the adjustment")
     for b in found[:20]:
         res = "  ".join(f"{k} {1000 * v:8.1f}" for k, v in zip("xyz", b["residual"]))
         lines.append(f"  point {b['point']} in {b['models'][0]} / {b['models'][1]}: |w| = "

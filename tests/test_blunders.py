@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -144,3 +145,34 @@ def test_robust_alternative(method):
     assert max(z.values()) < 3, z
     if method == "danish":  # redescending: the gross errors end with (almost) no weight
         assert bad <= {b["point"] for b in result.blunders}
+
+
+def test_rigorous_method_screens_blunders_first():
+    """A gross error in an adjusted block: found on the tie pairs, its model points left out of
+    the self-calibrating adjustment, the parameters unharmed."""
+    from postcal import photosim
+    from postcal.adjustment import Control
+    from postcal.reading import block_from_table
+
+    spec = photosim.SimSpec(seed=3)
+    spec = replace(spec, flight=replace(spec.flight, strips=3, photos=12),
+                   errors=replace(spec.errors, noise=0.5))
+    sim = photosim.simulate(spec)
+    table = sim.block.copy()
+    tie = np.flatnonzero((table["kind"] == "tie").to_numpy())
+    hit = tie[len(tie) // 2]
+    table.iloc[hit, table.columns.get_loc("z")] += 1.5  # metres
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    ctrl = Control("control.csv", sim.control["point"].to_numpy(dtype=object),
+                   sim.control[["x", "y", "z"]].to_numpy(), photosim._control_sd(sim.control))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        clean = postcal.solve(block_from_table(sim.block, "clean"), cfg, method="rigorous", control=ctrl)
+        bad = postcal.solve(block_from_table(table, "blunder"), cfg, method="rigorous", control=ctrl)
+        off = postcal.solve(block_from_table(table, "blunder"), cfg.with_overrides(
+            estimation={"snooping": False}), method="rigorous", control=ctrl)
+    assert table["point"].iloc[hit] in {b["point"] for b in bad.blunders}
+    for n in ("phi1", "kappa1", "omega2"):
+        ref = clean.block.parameter(n)
+        assert abs(bad.block.parameter(n).value - ref.value) < ref.sigma
+    assert off.block.sigma0 > 1.5 * bad.block.sigma0

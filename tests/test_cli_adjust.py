@@ -64,13 +64,24 @@ def test_adjust_without_control_is_free(sim):
 
 
 def test_solve_rigorous(sim, tmp_path):
-    rep = tmp_path / "r.json"
+    rep, pts = tmp_path / "r.json", tmp_path / "points.csv"
     r = run("solve", sim / "block.csv", "--config", sim / "postcal.yaml", "--method", "rigorous",
-            "--control", sim / "control.csv", "--report", rep)
+            "--control", sim / "control.csv", "--report", rep, "--points", pts)
     assert r.exit_code == 0, r.output
+    points = pd.read_csv(pts)
+    truth = json.loads((sim / "truth.json").read_text())["points"]
+    ties = points[points["point"].isin(truth)]
+    err = ties[["x", "y", "z"]].to_numpy() - [truth[p] for p in ties["point"]]
+    assert len(ties) > 20 and abs(err).max() < 1.0  # adjusted points near the truth (m)
     assert "rigorous method" in r.output and "check-point RMSE (mm) z" in r.output
     report = json.loads(rep.read_text())
     assert report["check_points"]["rmse_after"]["z"] < report["check_points"]["rmse_before"]["z"]
+
+
+def test_points_need_rigorous(sim, tmp_path):
+    r = run("solve", sim / "block.csv", "--config", sim / "postcal.yaml", "--points",
+            tmp_path / "p.csv")
+    assert r.exit_code == 2 and "--method rigorous" in r.output
 
 
 def test_control_needs_rigorous(sim):

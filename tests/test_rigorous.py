@@ -121,10 +121,13 @@ def test_noisy_photo_block_within_three_sigma(seed):
 def test_check_points_reach_the_error_free_block():
     """After correction and re-adjustment the check-point RMSE is close to that of the same block
     simulated without systematic errors (same noise): within 1.2 times, as the RMS over 6
-    seeds, in X, Y and Z (single seeds scatter, see the README)."""
+    seeds, in X, Y and Z (single seeds scatter, see the README).  The blocks hold no blunders;
+    snooping is off here because on these blocks (image noise correlated through the relative
+    orientation) it also rejects 2-3 % of the good tie pairs, which costs some accuracy (README)."""
     after, base, before = [], [], []
     for seed in range(1, 7):
         spec, sim, block, ctrl, cfg = _photo_block(seed, 4, 16, 3.0)
+        cfg = cfg.with_overrides(estimation={"snooping": False})
         clean = photosim.simulate(spec.without_systematic_errors())
         result = postcal.solve(block, cfg, method="rigorous", control=ctrl)
         after.append(result.adjustment_after.check_rmse)

@@ -50,13 +50,16 @@ log = logging.getLogger("postcal")
 @click.option("--control", "control_path", type=click.Path(dir_okay=False),
               help="control.csv (point, x, y, z, optional sx, sy, sz) for --method rigorous; "
                    "without it the datum is free.")
+@click.option("--points", "points_path", type=click.Path(dir_okay=False),
+              help="--method rigorous: the adjusted points after correction and re-adjustment "
+                   "(point, kind, models, x, y, z).")
 @click.option("--plots", "plots_dir", type=click.Path(file_okay=False),
               help="Also draw the figures and report.html into this folder (needs matplotlib).")
 @force_opt
 @verbose_opt
 @quiet_opt
 def solve_cmd(block, config_path, focal_length, pairs, params, output, report_path, method,
-              control_path, plots_dir, force, verbose, quiet):
+              control_path, points_path, plots_dir, force, verbose, quiet):
     """Estimate the model deformation of BLOCK ('-' = stdin) and correct its coordinates.
 
     The summary goes to stdout unless an output is written there.
@@ -80,6 +83,10 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             overrides["estimation"] = est
         if overrides:
             cfg = cfg.with_overrides(**overrides)
+        if points_path is not None and method != "rigorous":
+            raise click.UsageError("--points needs --method rigorous (the direct method does not "
+                                   "adjust the points)")
+        check_writable(points_path, force, inputs=(block,))
         if control_path is not None and method != "rigorous":
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
@@ -94,6 +101,10 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             write_csv(output, corrected_table(data, result.corrections))
         if report_path is not None:
             write_json(report_path, result.to_dict())
+        if points_path is not None:
+            from .adjust import points_table
+
+            write_csv(points_path, points_table(data, result.adjustment_after))
         if plots_dir is not None:
             from ..figures import write_report
 
