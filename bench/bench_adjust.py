@@ -25,7 +25,7 @@ MODELS_PER_STRIP = 25
 def measure(n_models: int) -> dict:
     import postcal
     from postcal import photosim
-    from postcal.adjustment import Control, adjust_block
+    from postcal.adjustment import adjust_block
     from postcal.reading import block_from_table
 
     warnings.simplefilter("ignore")
@@ -37,8 +37,7 @@ def measure(n_models: int) -> dict:
     t_sim = time.perf_counter() - t0
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
     block = block_from_table(sim.block, "bench")
-    ctrl = Control("control.csv", sim.control["point"].to_numpy(dtype=object),
-                   sim.control[["x", "y", "z"]].to_numpy(), photosim._control_sd(sim.control))
+    ctrl = sim.control_points()
     runs = 1 if os.environ.get("POSTCAL_BENCH_QUICK") else 3
     t_adj, t_rig = [], []
     for _ in range(runs):

@@ -432,6 +432,11 @@ class Simulation:
     truth: dict  # truth.json
     adjustment: Any  # AdjustResult of the simulated block adjustment
 
+    def control_points(self):
+        """control.csv as the :class:`~postcal.adjustment.Control` that read_control would give."""
+
+        return self.control_points()
+
 
 def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
     """Image coordinates of every (model, point) seen in both photos: true and measured."""

@@ -177,9 +177,8 @@ def compare_schemes(spec, config: Config | None = None) -> tuple[dict, ...]:
     """A priori sd of the main parameters for tie-point schemes of a planned block (a sim spec):
     3 or 5 tie rows, same-strip or all pairs (direct method), control at the strip ends or along
     the perimeter (rigorous method).  The planned block is simulated without any error."""
-    from .adjustment import Control
     from .config import config_from_mapping
-    from .photosim import _control_sd, postcal_yaml, simulate
+    from .photosim import postcal_yaml, simulate
     from .reading import block_from_table
 
     out = []
@@ -193,8 +192,7 @@ def compare_schemes(spec, config: Config | None = None) -> tuple[dict, ...]:
                                   base=config)
         cfg = cfg.with_overrides(p_field={"rows": scheme["rows"], "x_node": s.x_node,
                                           "y_node": s.y_node})
-        ctrl = Control("control.csv", sim.control["point"].to_numpy(dtype=object),
-                       sim.control[["x", "y", "z"]].to_numpy(), _control_sd(sim.control))
+        ctrl = sim.control_points()
         pred = predict_block(block_from_table(sim.block, "planned"), cfg, ctrl)
         out.append({**scheme, "direct": pred.direct.sd, "rigorous": pred.rigorous.sd})
     return tuple(out)

@@ -151,7 +151,6 @@ def test_rigorous_method_screens_blunders_first():
     """A gross error in an adjusted block: found on the tie pairs, its model points left out of
     the self-calibrating adjustment, the parameters unharmed."""
     from postcal import photosim
-    from postcal.adjustment import Control
     from postcal.reading import block_from_table
 
     spec = photosim.SimSpec(seed=3)
@@ -163,8 +162,7 @@ def test_rigorous_method_screens_blunders_first():
     hit = tie[len(tie) // 2]
     table.iloc[hit, table.columns.get_loc("z")] += 1.5  # metres
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
-    ctrl = Control("control.csv", sim.control["point"].to_numpy(dtype=object),
-                   sim.control[["x", "y", "z"]].to_numpy(), photosim._control_sd(sim.control))
+    ctrl = sim.control_points()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         clean = postcal.solve(block_from_table(sim.block, "clean"), cfg, method="rigorous", control=ctrl)

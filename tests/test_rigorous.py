@@ -80,8 +80,7 @@ def _photo_block(seed: int, strips: int, photos: int, noise: float, attitude: fl
                    errors=replace(spec.errors, noise=noise))
     sim = photosim.simulate(spec)
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
-    ctrl = Control("control.csv", sim.control["point"].to_numpy(dtype=object),
-                   sim.control[["x", "y", "z"]].to_numpy(), photosim._control_sd(sim.control))
+    ctrl = sim.control_points()
     block = block_from_table(sim.block, "simulated")
     return spec, sim, block, ctrl, cfg
 

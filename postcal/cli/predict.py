@@ -132,17 +132,15 @@ def block_cmd(block, sim_path, control_path, config_path, json_path, force, verb
         warnings.simplefilter("ignore")
         check_writable(json_path, force, inputs=tuple(p for p in (block, sim_path) if p))
         if sim_path:
-            from ..adjustment import Control
             from ..config import config_from_mapping
-            from ..photosim import _control_sd, postcal_yaml, simulate, spec_from_mapping
+            from ..photosim import postcal_yaml, simulate, spec_from_mapping
             from ..reading import block_from_table
 
             spec = spec_from_mapping(read_yaml(sim_path), sim_path)
             cfg = read_config(config_path, config_from_mapping(postcal_yaml(spec)))
             sim = simulate(spec)
             data = block_from_table(sim.block, f"planned block ({sim_path})")
-            control = Control("control.csv", sim.control["point"].to_numpy(dtype=object),
-                              sim.control[["x", "y", "z"]].to_numpy(), _control_sd(sim.control))
+            control = sim.control_points()
         else:
             cfg = read_config(config_path)
             data = read_block(block)
