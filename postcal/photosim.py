@@ -434,8 +434,10 @@ class Simulation:
 
     def control_points(self):
         """control.csv as the :class:`~postcal.adjustment.Control` that read_control would give."""
+        from .adjustment import Control
 
-        return self.control_points()
+        return Control("control.csv", self.control["point"].to_numpy(dtype=object),
+                       self.control[["x", "y", "z"]].to_numpy(), _control_sd(self.control))
 
 
 def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
