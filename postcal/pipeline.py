@@ -296,6 +296,7 @@ class _Direct:
         self.rows, self.blk, self.cfg, self.f = rows, block, cfg, f
         self.rejected = np.zeros(rows.D.shape[0], dtype=bool)
         self.tested = np.zeros(rows.D.shape[0], dtype=bool)  # pairs tested in a strip solution
+        self.rejected_order: list[int] = []  # rejected pairs, in the order of self.blunders
         self.blunders: list[dict] = []
         self.reliability: dict | None = None
 
@@ -316,6 +317,7 @@ class _Direct:
         self.tested[idx] = True
         for g, w, v, r in res.rejected:
             self.rejected[idx[g]] = True
+            self.rejected_order.append(int(idx[g]))
             self.blunders.append(self._blunder(int(idx[g]), w, v, r, label))
         if record and res.sigma0:
             self.reliability = _reliability(self.rows, idx, res)
@@ -332,6 +334,7 @@ class _Direct:
         for g in np.flatnonzero(keep & (wp.min(axis=1) < 0.1)):
             if not self.rejected[idx[g]]:
                 self.rejected[idx[g]] = True
+                self.rejected_order.append(int(idx[g]))
                 v = (lw[3 * g:3 * g + 3] - Aw[3 * g:3 * g + 3] @ solve_normals(
                     normals(Aw * np.sqrt(w)[:, None], lw * np.sqrt(w)), param, self.f,
                     est.rank_tolerance).base_values)
@@ -402,11 +405,37 @@ class _Rigorous:
             direct.strip_normals(s, slice(int(rows_.bounds[s]), int(rows_.bounds[s + 1])))
         everything = np.flatnonzero(rows_.same if est.pairs == "same-strip" else np.ones_like(rows_.same))
         direct.block_normals(np.ones(self.block.n_strips, dtype=bool), everything)
-        bad = np.flatnonzero(direct.rejected)
+        bad = self._keep_models_tied(np.flatnonzero(direct.rejected), pairs)
         self.excluded[pairs.row_a[bad]] = True
         self.excluded[pairs.row_b[bad]] = True
-        self.blunders = [dict(b, found_in=b["found_in"] + " (tie-pair screening)")
-                         for b in direct.blunders]
+        kept = set(bad.tolist())
+        for b, pair in zip(direct.blunders, direct.rejected_order):
+            note = " (tie-pair screening)" if pair in kept else \
+                " (tie-pair screening; kept in the adjustment: its models need the point)"
+            self.blunders.append(dict(b, found_in=b["found_in"] + note))
+
+    def _keep_models_tied(self, bad: np.ndarray, pairs) -> np.ndarray:
+        """Rejected pairs whose removal leaves every junction of two consecutive models of a
+        strip with two shared points besides the projection centre; a pair whose removal
+        would leave a junction hinged (the centre and the nadir point lie on one vertical: the
+        strip's tail could turn about it) stays in: a gross error is better reported than a
+        block that cannot be adjusted."""
+        blk = self.block
+        same = pairs.same_strip
+        ma, mb = blk.row_model[pairs.row_a], blk.row_model[pairs.row_b]
+        _, key = np.unique(ma * blk.n_models + mb, return_inverse=True)  # junction of each pair
+        full = np.bincount(key[same], minlength=key.max() + 1 if key.size else 1)
+        bad = list(bad)
+        while bad:
+            keep = same.copy()
+            keep[bad] = False
+            left = np.bincount(key[keep], minlength=full.size)
+            hinged = (left < 2) & (full >= 2)
+            cut = [p for p in bad if same[p] and hinged[key[p]]]
+            if not cut:
+                break
+            bad.remove(cut[-1])  # restore the last rejected first (the weakest evidence)
+        return np.array(bad, dtype=int)
 
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None):
         rows = rows[~self.excluded[rows]]

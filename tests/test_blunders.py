@@ -174,3 +174,21 @@ def test_rigorous_method_screens_blunders_first():
         ref = clean.block.parameter(n)
         assert abs(bad.block.parameter(n).value - ref.value) < ref.sigma
     assert off.block.sigma0 > 1.5 * bad.block.sigma0
+
+
+def test_screening_never_leaves_a_junction_hinged():
+    """Gross errors in both side points of one junction: rejecting both would leave the two
+    models tied by the nadir point and the projection centre only (one vertical line) and the
+    free strip's tail could turn; one of them stays in, reported as such."""
+    spec = BlockSpec(strips=1, photos=10, params=TRUE, model_noise=(0.01, 0.01), seed=4)
+    table, _ = simulate_block(spec)
+    hit = (table["model"] == "S1M05") & table["point"].isin(["T005_-01", "T005_+01"])
+    table.loc[hit, "z"] += 2.0
+    block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
+    cfg = _config().with_overrides(p_field={"x_node": spec.x_node, "y_node": spec.y_node})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = postcal.solve(block, cfg, method="rigorous", control=None)
+    notes = {b["point"]: b["found_in"] for b in result.blunders}
+    assert {"T005_-01", "T005_+01"} <= set(notes)
+    assert sum("kept in the adjustment" in n for n in notes.values()) == 1
