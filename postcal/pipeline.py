@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import stats
 
-from .adjustment import adjust_block, control_map, iterate, observations, reduce
+from .adjustment import adjust_block, control_map, iterate, observations
 from .config import Config
 from .correction import corrected_table, corrections
 from .design import ground_jacobian, junctions, pair_design, tie_pairs
@@ -425,28 +425,28 @@ class _Rigorous:
         ma, mb = blk.row_model[pairs.row_a], blk.row_model[pairs.row_b]
         _, key = np.unique(ma * blk.n_models + mb, return_inverse=True)  # junction of each pair
         full = np.bincount(key[same], minlength=key.max() + 1 if key.size else 1)
-        bad = list(bad)
-        while bad:
-            keep = same.copy()
-            keep[bad] = False
-            left = np.bincount(key[keep], minlength=full.size)
-            hinged = (left < 2) & (full >= 2)
-            cut = [p for p in bad if same[p] and hinged[key[p]]]
-            if not cut:
-                break
-            bad.remove(cut[-1])  # restore the last rejected first (the weakest evidence)
-        return np.array(bad, dtype=int)
+        keep = same.copy()
+        keep[bad] = False
+        left = np.bincount(key[keep], minlength=full.size)
+        restore = set()
+        for j in np.flatnonzero((left < 2) & (full >= 2)):
+            # restore the junction's last rejected pairs first (the weakest evidence)
+            mine = [p for p in bad if same[p] and key[p] == j]
+            restore.update(mine[::-1][:2 - left[j]])
+        return np.array([p for p in bad if p not in restore], dtype=int)
 
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None):
         rows = rows[~self.excluded[rows]]
         a = self.cfg.adjustment
         obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
                            self.ctrl, (a.sd_xy, a.sd_z))
-        state, red0, it, converged = iterate(obs, None, a.max_iterations, a.tolerance)
         G = self.J[obs.rows]
         if apply is not None:
             G = G * apply[self.row_strip[obs.rows]][:, None, None]
-        red = reduce(obs, state, G)
+        # the reduced system at the converged plain adjustment, with the deformation columns;
+        # its Omega and redundancy (u = 0) are those of the plain adjustment
+        state, red, it, converged = iterate(obs, None, a.max_iterations, a.tolerance, G)
+        red0 = red
         n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
         return red.normals, n_obs, (obs, state, red0, it, converged)
 
