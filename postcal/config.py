@@ -55,6 +55,9 @@ class Estimation:
     robust: str = "none"
     snooping_alpha: float = 0.001  # significance level of the snooping test of one tie pair (critical |w| = 3.59)
     correlation_warning: float = 0.9  # warn about estimated parameters correlated above this
+    # estimate separate variance factors of the planimetric (DX, DY) and height (DZ) discrepancies
+    # and reweight with them (direct method, each solution)
+    variance_components: bool = False
 
 
 @dataclass(frozen=True)
@@ -136,7 +139,7 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
         if value not in (3, 5):
             raise InputError(f"{where} must be 3 or 5, not {value!r}")
         return value
-    if (sec, key) == ("estimation", "snooping"):
+    if (sec, key) in (("estimation", "snooping"), ("estimation", "variance_components")):
         if not isinstance(value, bool):
             raise InputError(f"{where} must be true or false, not {value!r}")
         return value

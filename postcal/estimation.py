@@ -320,3 +320,27 @@ def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: f
             return new, s0
         w = new
     return w, s0
+
+
+def variance_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
+                        tol: float, group: np.ndarray, n_groups: int,
+                        iterations: int = 30) -> np.ndarray:
+    """Variance components of observation groups (e.g. planimetric and height discrepancies),
+    by iterated estimation: s_g^2 <- s_g^2 (v_g^T v_g / r_g) with r_g the sum of the redundancy
+    numbers of the group, until the factors settle (Foerstner's simplification of Helmert's
+    estimator).  Returns the sd factors s_g: the a posteriori sd of group g is s_g times its
+    a priori sd."""
+    s2 = np.ones(n_groups)
+    for _ in range(iterations):
+        w = 1.0 / np.sqrt(s2[group])
+        A, l = Aw * w[:, None], lw * w
+        est = solve_normals(normals(A, l), param, f, tol)
+        Qb = param.T @ est.cofactor @ param.T.T
+        v = l - A @ est.base_values
+        r = 1.0 - _hat_diagonal(A, Qb)
+        ratio = np.array([(v[group == g] ** 2).sum() / max(r[group == g].sum(), 1e-12)
+                          for g in range(n_groups)])
+        s2 = s2 * ratio
+        if np.abs(ratio - 1).max() < 1e-6:
+            break
+    return np.sqrt(s2)

@@ -37,6 +37,7 @@ from .estimation import (
     select_auto,
     snoop,
     solve_normals,
+    variance_components,
     weighted_rows,
 )
 from .geometry import build_geometry
@@ -297,6 +298,7 @@ class _Direct:
         self.rejected = np.zeros(rows.D.shape[0], dtype=bool)
         self.tested = np.zeros(rows.D.shape[0], dtype=bool)  # pairs tested in a strip solution
         self.rejected_order: list[int] = []  # rejected pairs, in the order of self.blunders
+        self.components: dict[str, dict] = {}  # variance components per solution label
         self.blunders: list[dict] = []
         self.reliability: dict | None = None
 
@@ -308,10 +310,12 @@ class _Direct:
         first = normals(Aw[np.repeat(keep, 3)], lw[np.repeat(keep, 3)])
         est = self.cfg.estimation
         param = _choose(first, self.cfg, self.f) if idx.size else None
-        if (not est.snooping and est.robust == "none") or param is None or not param.names:
+        if param is None or not param.names:
             return first, first.n_obs, idx[keep]
         if est.robust != "none":
             return self._reweighted(idx, Aw, lw, param, keep, label)
+        if not est.snooping:
+            return self._components(Aw, lw, param, keep, idx, label)
         res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
                     eligible=~self.tested[idx])
         self.tested[idx] = True
@@ -321,10 +325,25 @@ class _Direct:
             self.blunders.append(self._blunder(int(idx[g]), w, v, r, label))
         if record and res.sigma0:
             self.reliability = _reliability(self.rows, idx, res)
-        rows = np.repeat(res.keep, 3)
-        neq = normals(Aw[rows], lw[rows])
         self.param = param if not res.rejected else None  # still the choice for these normals
-        return neq, neq.n_obs, idx[res.keep]
+        return self._components(Aw, lw, param, res.keep, idx, label)
+
+    def _components(self, Aw, lw, param, keep, idx, label) -> tuple[Normals, int, np.ndarray]:
+        """Normal equations of the kept pairs, reweighted by the variance components of the
+        planimetric and height discrepancies if configured."""
+        rows = np.repeat(keep, 3)
+        Aw, lw = Aw[rows], lw[rows]
+        est = self.cfg.estimation
+        if est.variance_components and lw.size > len(param.names) + 2:
+            comp = np.tile([0, 0, 1], lw.size // 3)
+            s = variance_components(Aw, lw, param, self.f, est.rank_tolerance, comp, 2)
+            self.components[label] = {"xy": float(s[0]), "z": float(s[1]),
+                                      "sd_xy_m": float(s[0] * self.rows.sd[0]),
+                                      "sd_z_m": float(s[1] * self.rows.sd[2])}
+            w = 1.0 / s[comp]
+            Aw, lw = Aw * w[:, None], lw * w
+        neq = normals(Aw, lw)
+        return neq, neq.n_obs, idx[keep]
 
     def _reweighted(self, idx, Aw, lw, param, keep, label) -> tuple[Normals, int, np.ndarray]:
         """Robust IRLS: pairs whose weight falls below 0.1 are reported as blunders."""
@@ -520,7 +539,8 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
                        strips, cong, block_sol, config.estimation.correct_with, corr,
                        config.to_dict(), tuple(dict.fromkeys(str(w.message) for w in caught)),
                        tuple(getattr(fitter, "blunders", ())), getattr(fitter, "reliability", None),
-                       getattr(fitter, "before", None), after, figures)
+                       getattr(fitter, "before", None), after, figures,
+                       getattr(fitter, "components", None) or None)
 
 
 def _order(block: Block):

@@ -141,6 +141,11 @@ def render_text(report: dict[str, Any]) -> str:
     lines += _strip_table(report, unit)
     lines += ["", "[[Congruency]]"] + _congruency(report["congruency"])
     lines += ["", render_solution("block", report["block"], unit)]
+    vc = (report.get("variance_components") or {}).get("block")
+    if vc:
+        lines.append(f"[[Variance components]] a posteriori sd of DX, DY {1000 * vc['sd_xy_m']:.1f} mm "
+                     f"({vc['xy']:.3f} x a priori), of DZ {1000 * vc['sd_z_m']:.1f} mm "
+                     f"({vc['z']:.3f} x a priori); the block solution is weighted with them")
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
               + _xyz(corr["max_abs"])]

@@ -149,6 +149,7 @@ class SolveResult:
     adjustment_before: AdjustResult | None = None  # rigorous: plain adjustment of the input
     adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
     figures: dict | None = None  # data for the figures of postcal report (see pipeline.figure_data)
+    variance_components: dict | None = None  # per solution: sd factors of DX/DY and DZ (if estimated)
 
     def to_dict(self) -> dict:
         return {
@@ -164,7 +165,7 @@ class SolveResult:
                            "max_abs": dict(zip("xyz", np.abs(self.corrections).max(axis=0)
                                                .tolist()))},
             "blunders": list(self.blunders), "reliability": self.reliability,
-            "figures": self.figures,
+            "figures": self.figures, "variance_components": self.variance_components,
             "config": self.config, "warnings": list(self.warnings),
             **self._adjustments(),
         }

@@ -192,3 +192,22 @@ def test_screening_never_leaves_a_junction_hinged():
     notes = {b["point"]: b["found_in"] for b in result.blunders}
     assert {"T005_-01", "T005_+01"} <= set(notes)
     assert sum("kept in the adjustment" in n for n in notes.values()) == 1
+
+
+def test_variance_components_recover_the_noise_of_each_group():
+    """Model noise 2 cm in XY and 6 cm in Z, equal a priori weights: the components give the
+    two sd (a discrepancy has sqrt(2) times them) and sigma0 near 1 after reweighting."""
+    spec = BlockSpec(strips=3, photos=30, params=TRUE, model_noise=(0.02, 0.06), seed=8)
+    table, truth = simulate_block(spec)
+    block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
+    cfg = config_for(spec, sd_xy=0.05, sd_z=0.05, variance_components=True, snooping=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = postcal.solve(block, cfg)
+    vc = result.variance_components["block"]
+    assert vc["sd_xy_m"] == pytest.approx(np.sqrt(2) * 0.02, rel=0.1)
+    assert vc["sd_z_m"] == pytest.approx(np.sqrt(2) * 0.06, rel=0.1)
+    assert 0.9 < result.block.sigma0 < 1.1
+    z = _within_3_sigma(result.block, truth["parameters"])
+    assert max(z.values()) < 3
+    assert "[[Variance components]]" in result.summary()
