@@ -72,7 +72,7 @@ def up_to_date(job: Job, out_dir: str, common_config: str | None) -> bool:
 
 
 def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "direct",
-            overrides: dict | None = None) -> dict:
+            overrides: dict | None = None, plots: bool = False) -> dict:
     """Solve one block and write its outputs; returns its summary row (never raises for a
     problem of the block itself)."""
     from .correction import corrected_table
@@ -96,6 +96,10 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "di
         folder.mkdir(parents=True, exist_ok=True)
         write_csv(folder / "corrected.csv", corrected_table(block, result.corrections))
         write_json(folder / "report.json", result.to_dict())
+        if plots:  # what postcal solve --plots writes
+            from .figures import write_report
+
+            write_report(result.to_dict(), folder / "figures")
         row.update(summary_of(result.to_dict()))
     except PostcalError as exc:
         row.update(status="failed", message=str(exc))
@@ -130,7 +134,8 @@ def resumed(job: Job, out_dir: str) -> dict:
 
 def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: str = "direct",
               n_jobs: int = 1, scheduler: str | None = None, resume: bool = False,
-              progress: Callable[[int], None] | None = None, overrides: dict | None = None) -> pd.DataFrame:
+              progress: Callable[[int], None] | None = None, overrides: dict | None = None,
+              plots: bool = False) -> pd.DataFrame:
     """Run every job; rows in the order of ``jobs`` whatever the order of completion."""
     rows: dict[int, dict] = {}
     todo = []
@@ -141,7 +146,7 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
                 progress(1)
         else:
             todo.append(i)
-    args = [(jobs[i], out_dir, common_config, method, overrides) for i in todo]
+    args = [(jobs[i], out_dir, common_config, method, overrides, plots) for i in todo]
     for i, row in zip(todo, _execute(args, n_jobs, scheduler, progress)):
         rows[i] = row
     return summary_table([rows[i] for i in range(len(jobs))])

@@ -221,26 +221,36 @@ def correlations(report: dict):
     return fig, {"size": len(names)}
 
 
-def check_points(report: dict):
-    """Errors at the check points before and after the correction (rigorous method)."""
+def check_points(report: dict, kind: str = "check"):
+    """Errors at the check points (residuals at the control points, ``kind="control"``) before
+    and after the correction and re-adjustment (rigorous method)."""
     plt = require_matplotlib()
     adj = report["adjustment"]
-    before = adj["before"]["check_points"]["errors"]
-    after = adj["after"]["check_points"]["errors"]
-    names = sorted(before)
+    if kind == "check":
+        before = adj["before"]["check_points"]["errors"]
+        after = adj["after"]["check_points"]["errors"]
+    else:
+        before = adj["before"].get("control_residuals") or {}
+        after = adj["after"].get("control_residuals") or {}
+    names = sorted(set(before) & set(after))
+
+    def mm(v):
+        return np.nan if v is None else 1000 * v
+
     fig, axes = plt.subplots(3, 1, figsize=(10, 7), dpi=DPI, sharex=True)
     for i, (ax, k) in enumerate(zip(axes, "XYZ")):
-        ax.bar(np.arange(len(names)) - 0.2, [1000 * before[n][i] for n in names], 0.4,
+        ax.bar(np.arange(len(names)) - 0.2, [mm(before[n][i]) for n in names], 0.4,
                color="0.7", label="before")
-        ax.bar(np.arange(len(names)) + 0.2, [1000 * after[n][i] for n in names], 0.4,
+        ax.bar(np.arange(len(names)) + 0.2, [mm(after[n][i]) for n in names], 0.4,
                color="C0", label="after")
-        ax.set_ylabel(f"{k} error (mm)")
+        ax.set_ylabel(f"{k} {'error' if kind == 'check' else 'residual'} (mm)")
         ax.axhline(0, color="k", linewidth=0.5)
     axes[0].legend(fontsize=8, frameon=False, ncol=2)
     step = max(1, len(names) // 40)
     axes[-1].set_xticks(range(0, len(names), step))
     axes[-1].set_xticklabels(names[::step], rotation=90, fontsize=7)
-    fig.suptitle(_title(report, "check-point errors before and after correction and re-adjustment"))
+    what = "check-point errors" if kind == "check" else "control-point residuals (empty: not controlled)"
+    fig.suptitle(_title(report, f"{what} before and after correction and re-adjustment"))
     fig.tight_layout()
     return fig, {"points": len(names)}
 
@@ -265,6 +275,9 @@ def render(report: dict, out_dir: str | Path) -> list[Figure]:
              ("correlations.png", "Correlations", lambda: correlations(report))]
     if "adjustment" in report and report["adjustment"]["before"]["check_points"]["errors"]:
         jobs.append(("check_points.png", "Check-point errors", lambda: check_points(report)))
+    if "adjustment" in report and report["adjustment"]["after"].get("control_residuals"):
+        jobs.append(("control_points.png", "Control-point residuals",
+                     lambda: check_points(report, "control")))
     figures = []
     for name, caption, make in jobs:
         fig, data = make()

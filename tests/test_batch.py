@@ -116,3 +116,10 @@ def test_without_dask_a_clear_message(blocks, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
     r = run("batch", blocks / "blockA", "--out", tmp_path / "o", "--scheduler", "tcp://x:1")
     assert r.exit_code == 2 and "pip install 'postcal[dask]'" in r.output
+
+
+def test_plots_per_block(blocks, tmp_path):
+    pytest.importorskip("matplotlib")
+    r = run("batch", blocks / "stripB", "--out", tmp_path / "o", "--jobs", 1, "--plots")
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "o" / "stripB" / "figures" / "report.html").is_file()

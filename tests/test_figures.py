@@ -94,8 +94,8 @@ def test_rigorous_report_has_check_point_figure(tmp_path):
     r = run("solve", sim / "block.csv", "--config", sim / "postcal.yaml", "--method", "rigorous",
             "--control", sim / "control.csv", "--plots", tmp_path / "plots")
     assert r.exit_code == 0, r.output
-    w, h = png_size((tmp_path / "plots" / "check_points.png").read_bytes())
-    assert (w, h) == (1000, 700)
+    for name in ("check_points.png", "control_points.png"):
+        assert png_size((tmp_path / "plots" / name).read_bytes()) == (1000, 700), name
 
 
 def test_without_matplotlib_a_clear_message_and_nothing_written(tmp_path, monkeypatch):
