@@ -37,14 +37,6 @@ class Normals:
                        self.n_obs - other.n_obs)
 
 
-def weighted_rows(A: np.ndarray, D: np.ndarray, sd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flatten pair designs (p, 3, K) and discrepancies (p, 3) into whitened rows (3p, K), (3p,)."""
-    w = 1.0 / np.asarray(sd, dtype=float)
-    Aw = (A * w[None, :, None]).reshape(-1, A.shape[2])  # a copy: A is not changed
-    lw = (D * w[None, :]).reshape(-1)
-    return Aw, lw
-
-
 def normals(Aw: np.ndarray, lw: np.ndarray) -> Normals:
     """Normal equations of whitened rows."""
     return Normals(Aw.T @ Aw, Aw.T @ lw, float(lw @ lw), int(lw.size))

@@ -38,7 +38,6 @@ from .estimation import (
     snoop,
     solve_normals,
     variance_components,
-    weighted_rows,
 )
 from .geometry import build_geometry
 from .parameters import (
@@ -280,8 +279,9 @@ def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:
     J = ground_jacobian(geom, block, cfg.model.y_convention, rows=active)
     A, D = pair_design(J, row_pos, pairs, block.xyz)
     sd = np.array([cfg.estimation.sd_xy, cfg.estimation.sd_xy, cfg.estimation.sd_z])
-    Aw, lw = weighted_rows(A, D, sd)
-    del A
+    A *= (1.0 / sd)[None, :, None]  # whiten in place: no second copy of the design
+    Aw = A.reshape(-1, A.shape[2])
+    lw = (D / sd[None, :]).reshape(-1)
     strip_b = block.model_strip[block.row_model[pairs.row_b]]
     return _Rows(Aw, lw, D, sd, pairs.strip, strip_b, pairs.same_strip, bounds), J, pairs
 
