@@ -210,18 +210,22 @@ def summary_table(rows: list[dict]) -> pd.DataFrame:
 
 def format_summary(table: pd.DataFrame, angle_unit_scale: float = 1.0, angle_unit: str = "rad") -> str:
     """The printed table: block, status, models, pairs, sigma0, RMS z before/after, the RO
-    parameters in the display unit, seconds; failures with their message below."""
+    parameters with their sd in the display unit, seconds (every parameter and RMS component
+    is in summary.csv); failures with their message below."""
     ro = [c for c in ("phi1", "kappa1", "phi2", "omega2", "kappa2") if c in table]
     head = (f"{'block':<20}{'status':<8}{'models':>7}{'pairs':>7}{'sigma0':>8}"
-            f"{'RMS z before':>13}{'after (mm)':>11}" + "".join(f"{c + ' ' + angle_unit:>14}" for c in ro)
-            + f"{'s':>7}")
+            f"{'RMS z before':>13}{'after (mm)':>11}"
+            + "".join(f"{c + ' ' + angle_unit + ' (sd)':>20}" for c in ro) + f"{'s':>7}")
     lines = [head]
     def num(v, width: int, digits: int) -> str:
         ok = isinstance(v, (int, float, np.floating)) and np.isfinite(v)
         return f"{v:>{width}.{digits}f}" if ok else f"{'-':>{width}}"
 
     for _, r in table.iterrows():
-        cells = "".join(num(r[c] * angle_unit_scale, 14, 3) for c in ro)
+        cells = "".join(num(r[c] * angle_unit_scale, 11, 3)
+                        + (f"({r[c + '_sd'] * angle_unit_scale:.3f})".rjust(9)
+                           if np.isfinite(r.get(c + "_sd", np.nan)) else f"{'':>9}")
+                        for c in ro)
         lines.append(f"{str(r['block'])[:19]:<20}{r['status']:<8}{num(r.get('models'), 7, 0)}"
                      f"{num(r.get('tie_pairs'), 7, 0)}{num(r.get('sigma0'), 8, 3)}"
                      f"{num(1000 * r.get('rms_before_z', np.nan), 13, 1)}"
