@@ -6,7 +6,7 @@ BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed-stamp
 DEMO   ?= demo-out
 
-.PHONY: install test demo demo-loop bench lint samples clean
+.PHONY: install test demo demo-loop bench accuracy lint samples clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv --system-site-packages $(VENV)
@@ -55,6 +55,10 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_solve.py
 	$(BIN)/python bench/bench_adjust.py
 	$(BIN)/python bench/bench_batch.py
+
+# what limits the rigorous method on photo-simulated blocks (figures quoted in the README)
+accuracy: $(STAMP)
+	$(BIN)/python bench/rigorous_accuracy.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check postcal tests bench samples

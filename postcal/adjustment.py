@@ -196,8 +196,7 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
         # N_mm is symmetric positive definite once the datum is fixed: no pivoting, and the
         # models in their natural order (strip by strip, flight order) make it banded, with a
         # band of one strip's models: the factorisation grows linearly with the number of
-        # strips (measured 0.13 s -> 1.19 s for 500 -> 5,000 models, where SuperLU's COLAMD
-        # default took 3x longer and a minimum-degree order grew x 17)
+        # strips (SuperLU's default COLAMD order was slower and grew faster; make bench times it)
         lu = spla.splu(N_mm.tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})
     except RuntimeError as exc:  # exactly singular

@@ -11,17 +11,15 @@ import base64
 import html
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from .config import ANGLE_UNITS
 from .errors import InputError
+from .parameters import RO_NAMES
 
 CMAP = "RdBu_r"  # one diverging colour map for every signed quantity
 DPI = 100
 QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
-RO = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
 
 
 def require_matplotlib():
@@ -48,8 +46,10 @@ def _title(report: dict, what: str) -> str:
 
 
 def _unit_scale(name: str, report: dict) -> tuple[float, str]:
-    unit = report["config"]["display"]["angle_unit"]
-    return (ANGLE_UNITS[unit], unit) if name in RO else (1.0, "um")
+    """Display factor and unit of a parameter (the summary's: angle unit of the report, um)."""
+    from .report import _scale
+
+    return _scale("rad" if name in RO_NAMES else "um", report["config"]["display"]["angle_unit"])
 
 
 def histograms(report: dict, strip: str | None = None):
@@ -278,11 +278,11 @@ def render(report: dict, out_dir: str | Path) -> list[Figure]:
     if "adjustment" in report and report["adjustment"]["after"].get("control_residuals"):
         jobs.append(("control_points.png", "Control-point residuals",
                      lambda: check_points(report, "control")))
+    from .reading import atomic_write
+
     figures = []
     for name, caption, make in jobs:
         fig, data = make()
-        from .reading import atomic_write
-
         atomic_write(out / name, lambda h, fig=fig: fig.savefig(h, format="png", dpi=DPI))
         plt.close(fig)
         figures.append(Figure(name, caption, data))
@@ -356,4 +356,4 @@ def png_size(data: bytes) -> tuple[int, int]:
 
 
 __all__ = ["render", "write_report", "html_page", "png_size", "histograms", "vectors",
-           "deformation", "parameters", "correlations", "check_points", "Any"]
+           "deformation", "parameters", "correlations", "check_points"]

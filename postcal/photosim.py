@@ -32,9 +32,9 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError
-from .parameters import UM_PER_MM, lagrange_rows, row_positions
+from .parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
 
-RO = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
+RO = RO_NAMES  # the orientation parameters, in the order of the model
 
 
 @dataclass(frozen=True)
@@ -434,10 +434,7 @@ class Simulation:
 
     def control_points(self):
         """control.csv as the :class:`~postcal.adjustment.Control` that read_control would give."""
-        from .adjustment import Control
-
-        return Control("control.csv", self.control["point"].to_numpy(dtype=object),
-                       self.control[["x", "y", "z"]].to_numpy(), _control_sd(self.control))
+        return _control_of(self.control)
 
 
 def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
@@ -456,11 +453,8 @@ def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
     xl = project(lay.C[il[cand_m]], lay.R[il[cand_m]], lay.P[cand_p], f)
     xr = project(lay.C[ir[cand_m]], lay.R[ir[cand_m]], lay.P[cand_p], f)
     seen = (np.abs(xl) < half).all(axis=1) & (np.abs(xr) < half).all(axis=1)
-    order = np.lexsort((cand_p[seen], cand_m[seen]))  # by model, then point
-    rows_m, rows_p = [cand_m[seen][order]], [cand_p[seen][order]]
-    true_l, true_r = [xl[seen][order]], [xr[seen][order]]
-    model, point = np.concatenate(rows_m), np.concatenate(rows_p)
-    tl, tr = np.vstack(true_l), np.vstack(true_r)
+    keep = np.flatnonzero(seen)[np.lexsort((cand_p[seen], cand_m[seen]))]  # by model, then point
+    model, point, tl, tr = cand_m[keep], cand_p[keep], xl[keep], xr[keep]
     e = spec.errors
     # random draws first and always, so that the same seed gives the same noise with or
     # without systematic errors
@@ -480,7 +474,7 @@ def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
 
 def simulate(spec: SimSpec, config=None) -> Simulation:
     """Run the whole simulation; ``config`` (a postcal Config) gives the adjustment settings."""
-    from .adjustment import Control, adjust_block
+    from .adjustment import adjust_block
     from .config import config_from_mapping
     from .reading import block_from_table
 
@@ -498,8 +492,7 @@ def simulate(spec: SimSpec, config=None) -> Simulation:
     config = config or config_from_mapping({"adjustment": {"sd_xy": form.model_sd_xy,
                                                            "sd_z": form.model_sd_z}})
     control = _control_table(spec, lay)
-    ctrl = Control("control.csv", control["point"].to_numpy(dtype=object),
-                   control[["x", "y", "z"]].to_numpy(), _control_sd(control))
+    ctrl = _control_of(control)
     block = block_from_table(table, "simulated block")
     adj = adjust_block(block, ctrl, config)
     out = table.copy()
@@ -559,6 +552,14 @@ def _control_table(spec: SimSpec, lay: _Layout) -> pd.DataFrame:
     planim = np.where(roles[idx] == "height", "", f"{sd}")
     return pd.DataFrame({"point": [lay.point_ids[i] for i in idx], "x": P[:, 0], "y": P[:, 1],
                          "z": P[:, 2], "sx": planim, "sy": planim, "sz": f"{sd}"})
+
+
+def _control_of(control: pd.DataFrame):
+    """The Control of a control table (what read_control gives for control.csv)."""
+    from .adjustment import Control
+
+    return Control("control.csv", control["point"].to_numpy(dtype=object),
+                   control[["x", "y", "z"]].to_numpy(), _control_sd(control))
 
 
 def _control_sd(control: pd.DataFrame) -> np.ndarray:

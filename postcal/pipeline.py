@@ -350,17 +350,15 @@ class _Direct:
         est = self.cfg.estimation
         w, s0 = robust_weights(Aw, lw, param, self.f, est.rank_tolerance, est.robust, keep)
         wp = w.reshape(-1, 3)
+        sw = np.sqrt(w)
+        neq = normals(Aw * sw[:, None], lw * sw)
+        v = (lw - Aw @ solve_normals(neq, param, self.f, est.rank_tolerance).base_values).reshape(-1, 3)
         for g in np.flatnonzero(keep & (wp.min(axis=1) < 0.1)):
             if not self.rejected[idx[g]]:
                 self.rejected[idx[g]] = True
                 self.rejected_order.append(int(idx[g]))
-                v = (lw[3 * g:3 * g + 3] - Aw[3 * g:3 * g + 3] @ solve_normals(
-                    normals(Aw * np.sqrt(w)[:, None], lw * np.sqrt(w)), param, self.f,
-                    est.rank_tolerance).base_values)
-                self.blunders.append(self._blunder(int(idx[g]), float(np.abs(v).max() / s0), v,
+                self.blunders.append(self._blunder(int(idx[g]), float(np.abs(v[g]).max() / s0), v[g],
                                                    wp[g], label + f" ({est.robust}: weights)"))
-        sw = np.sqrt(w)
-        neq = normals(Aw * sw[:, None], lw * sw)
         return neq, int((w > 0).sum()), idx[(wp > 0).all(axis=1)]
 
     def _blunder(self, pair: int, w: float, v: np.ndarray, r: np.ndarray, label: str) -> dict:

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .adjustment import control_map, iterate, observations, reduce
+from .adjustment import control_map, iterate, observations
 from .config import Config
-from .design import displacement, ground_jacobian
+from .design import displacement, ground_jacobian, pair_design
 from .estimation import Normals, normals, select_auto, solve_normals
 from .geometry import Geometry, build_geometry
 from .parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
@@ -151,9 +151,9 @@ def predict_block(block: Block, config: Config, control=None, rigorous: bool = T
     pos = np.full(block.kind.size, -1)
     pos[active] = np.arange(active.size)
     use = rows_.same if (method_pairs or config.estimation.pairs) == "same-strip" else np.ones_like(rows_.same)
-    a, b = pos[pairs.row_a[use]], pos[pairs.row_b[use]]
     full = np.concatenate([J, extra], axis=2)
-    Aw = ((full[a] - full[b]) / rows_.sd[None, :, None]).reshape(-1, full.shape[2])
+    A, _ = pair_design(full, pos, pairs.select(use), block.xyz)
+    Aw = (A / rows_.sd[None, :, None]).reshape(-1, full.shape[2])
     direct = _method_prediction("direct", normals(Aw, np.zeros(Aw.shape[0])).N, config, f, K)
     rig = None
     if rigorous:
@@ -161,10 +161,9 @@ def predict_block(block: Block, config: Config, control=None, rigorous: bool = T
         ctrl, _ = control_map(block, control, adj)
         obs = observations(block.xyz, block.row_model, block.row_point,
                            np.arange(block.kind.size), ctrl, (adj.sd_xy, adj.sd_z))
-        state, _, _, _ = iterate(obs, None, adj.max_iterations, adj.tolerance)
         G = np.zeros((block.kind.size, 3, full.shape[2]))
         G[active] = full
-        red = reduce(obs, state, G[obs.rows])
+        _, red, _, _ = iterate(obs, None, adj.max_iterations, adj.tolerance, G[obs.rows])
         rig = _method_prediction("rigorous", red.normals.N, config, f, K)
     return BlockPrediction(block.source, direct, rig, config.to_dict())
 

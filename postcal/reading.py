@@ -377,21 +377,8 @@ def read_control(src: str | os.PathLike | IO[str], block: Block | None = None) -
     without the sd columns every coordinate is controlled with the configured default sd (NaN
     here, filled in by the adjustment).  With ``block``, every control point must be in it.
     """
-    handle, source = _open_text(src)
-    data = handle.read_bytes() if isinstance(handle, Path) else _stream_bytes(handle)
-    header = [c.strip() for c in _header(data, source)]
-    missing = [c for c in CONTROL_COLUMNS if c not in header]
-    if missing:
-        raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; a control "
-                         "file has columns point, x, y, z and optionally sx, sy, sz (metres)")
-    try:
-        table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
-                            skipinitialspace=True)
-    except pd.errors.ParserError as exc:
-        raise InputError(f"{source}: {exc}; check the delimiter (',')") from None
-    table.columns = header
-    if table.empty:
-        raise InputError(f"{source}: the file has a header but no rows")
+    table, source = _small_csv(src, CONTROL_COLUMNS, "a control file has columns point, x, y, z "
+                               "and optionally sx, sy, sz (metres)")
     ids = table["point"].str.strip()
     if (ids == "").any():
         raise _fail_rows(source, np.flatnonzero((ids == "").to_numpy()), "empty point id",
@@ -402,7 +389,7 @@ def read_control(src: str | os.PathLike | IO[str], block: Block | None = None) -
                          "give each control point once")
     xyz = _numbers(table, ("x", "y", "z"), source, allow_empty=False)
     sd = np.full(xyz.shape, np.nan)
-    if any(c in header for c in ("sx", "sy", "sz")):
+    if any(c in table.columns for c in ("sx", "sy", "sz")):
         sd = _numbers(table, ("sx", "sy", "sz"), source, allow_empty=True)
         bad = (sd <= 0).any(axis=1)
         if bad.any():
@@ -416,6 +403,26 @@ def read_control(src: str | os.PathLike | IO[str], block: Block | None = None) -
                              f"not in the block {block.source}",
                              "check the point ids (control.csv must use the ids of block.csv)")
     return Control(source, ids.to_numpy(dtype=object), xyz, sd)
+
+
+def _small_csv(src: str | os.PathLike | IO[str], required: tuple[str, ...],
+               schema: str) -> tuple[pd.DataFrame, str]:
+    """A small CSV file as text columns (stripped header), with its required columns and rows."""
+    handle, source = _open_text(src)
+    data = handle.read_bytes() if isinstance(handle, Path) else _stream_bytes(handle)
+    header = [c.strip() for c in _header(data, source)]
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; {schema}")
+    try:
+        table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
+                            skipinitialspace=True)
+    except pd.errors.ParserError as exc:
+        raise InputError(f"{source}: {exc}; check the delimiter (',')") from None
+    table.columns = header
+    if table.empty:
+        raise InputError(f"{source}: the file has a header but no rows")
+    return table, source
 
 
 def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empty: bool) -> np.ndarray:
@@ -438,17 +445,7 @@ def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empt
 
 def read_points(src: str | os.PathLike | IO[str]) -> pd.DataFrame:
     """A point file for ``postcal predict``: columns x, y (numbers) and optionally id."""
-    handle, source = _open_text(src)
-    data = handle.read_bytes() if isinstance(handle, Path) else _stream_bytes(handle)
-    header = [c.strip() for c in _header(data, source)]
-    missing = [c for c in ("x", "y") if c not in header]
-    if missing:
-        raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; a point file "
-                         "has columns x, y (and optionally id)")
-    table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False, skipinitialspace=True)
-    table.columns = header
-    if table.empty:
-        raise InputError(f"{source}: the file has a header but no rows")
+    table, source = _small_csv(src, ("x", "y"), "a point file has columns x, y (and optionally id)")
     xy = _numbers(table, ("x", "y"), source, allow_empty=False)
     return pd.DataFrame({"id": table["id"] if "id" in table else np.arange(len(table)) + 1,
                          "x": xy[:, 0], "y": xy[:, 1]})

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from .config import ANGLE_UNITS
+from .parameters import RO_NAMES
 
 CORRELATION_SHOWN = 0.5
 
@@ -232,11 +233,8 @@ def _blunders(report: dict[str, Any]) -> list[str]:
     return lines
 
 
-_RO = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
-
-
 def _unit_scale(name: str, angle_unit: str) -> float:
-    return _scale("rad" if name in _RO else "um", angle_unit)[0]
+    return _scale("rad" if name in RO_NAMES else "um", angle_unit)[0]
 
 
 def render_prediction(rep: dict[str, Any]) -> str:
@@ -252,7 +250,7 @@ def render_prediction(rep: dict[str, Any]) -> str:
         lines += ["", f"[[{key.capitalize()} method]]",
                   f"  {'name':<8}{'sd':>12}  unit"]
         for n, sd in m["sd"].items():
-            k, u = _scale("rad" if n in _RO else "um", unit)
+            k, u = _scale("rad" if n in RO_NAMES else "um", unit)
             lines.append(f"  {n:<8}{_num(None if sd is None else sd * k, 12, 4)}  {u}"
                          + ("" if sd is not None else "  not estimable"))
         lines.append(f"  not determined separately: {', '.join(m['not_estimable']) or 'none'}")
@@ -262,7 +260,7 @@ def render_prediction(rep: dict[str, Any]) -> str:
                               if abs(v) > 1e-12)
             lines.append(f"    {eff}: {cells or 'none'}")
         worst = [(abs(v), t, n) for t, g in m.get("wrong_y_convention", {}).items()
-                 for n, v in g.items() if (t in _RO) == (n in _RO)]
+                 for n, v in g.items() if (t in RO_NAMES) == (n in RO_NAMES)]
         if worst:
             v, t, n = max(worst)
             lines.append(f"    model formed with the other Y convention: largest leakage {v:.3g} of "
