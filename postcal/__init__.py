@@ -13,31 +13,71 @@ Library use mirrors the command line::
     rigorous = postcal.solve(block, config, method="rigorous", control=control)
     adjusted = postcal.adjust_block(block, control, config)    # independent-model adjustment
     prediction = postcal.predict_block(block, config, control)  # a priori accuracy
+
+The names are exported lazily (PEP 562 module ``__getattr__``): ``import postcal`` loads none of
+numpy, scipy or pandas (scipy.stats alone takes 0.7 s), each name's module is imported on first
+use.
 """
 
-from .adjustment import Control, adjust_block
-from .config import Config, config_from_mapping
-from .correction import corrected_table
-from .errors import (
-    BlunderWarning,
-    ComputationError,
-    CongruencyWarning,
-    CorrelationWarning,
-    DataWarning,
-    EstimabilityWarning,
-    InputError,
-    PostcalError,
-    PostcalWarning,
-)
-from .pipeline import solve
-from .prediction import predict_block
-from .reading import Block, read_block, read_config, read_control, write_csv, write_json
-from .results import AdjustResult, ParameterResult, Solution, SolveResult
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.2.0"
+
+# exported name -> submodule that defines it
+_EXPORTS = {
+    "Control": "adjustment", "adjust_block": "adjustment",
+    "Config": "config", "config_from_mapping": "config",
+    "corrected_table": "correction",
+    "BlunderWarning": "errors", "ComputationError": "errors", "CongruencyWarning": "errors",
+    "CorrelationWarning": "errors", "DataWarning": "errors", "EstimabilityWarning": "errors",
+    "InputError": "errors", "PostcalError": "errors", "PostcalWarning": "errors",
+    "solve": "pipeline",
+    "predict_block": "prediction",
+    "Block": "reading", "read_block": "reading", "read_config": "reading",
+    "read_control": "reading", "write_csv": "reading", "write_json": "reading",
+    "AdjustResult": "results", "ParameterResult": "results", "Solution": "results",
+    "SolveResult": "results",
+}
 
 __all__ = ["AdjustResult", "Block", "BlunderWarning", "ComputationError", "Config", "Control",
            "CongruencyWarning", "CorrelationWarning", "DataWarning", "EstimabilityWarning",
            "InputError", "ParameterResult", "PostcalError", "PostcalWarning", "Solution",
            "SolveResult", "adjust_block", "config_from_mapping", "corrected_table", "predict_block",
            "read_block", "read_config", "read_control", "solve", "write_csv", "write_json"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'postcal' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # cache: __getattr__ runs once per name
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
+    from .adjustment import Control, adjust_block
+    from .config import Config, config_from_mapping
+    from .correction import corrected_table
+    from .errors import (
+        BlunderWarning,
+        ComputationError,
+        CongruencyWarning,
+        CorrelationWarning,
+        DataWarning,
+        EstimabilityWarning,
+        InputError,
+        PostcalError,
+        PostcalWarning,
+    )
+    from .pipeline import solve
+    from .prediction import predict_block
+    from .reading import Block, read_block, read_config, read_control, write_csv, write_json
+    from .results import AdjustResult, ParameterResult, Solution, SolveResult

@@ -13,7 +13,7 @@ rotations composed (Q <- exp([dw]x) Q).
 
 The normal equations are sparse: the point blocks are diagonal and eliminated first (Schur
 complement), the reduced model system (banded along strips, coupled across strips) is factorised
-with SuperLU, and the few deformation columns are eliminated last into a K x K system
+by :mod:`postcal.sparse`, and the few deformation columns are eliminated last into a K x K system
 (:class:`~postcal.estimation.Normals`), which the estimator shared with the direct method solves.
 """
 
@@ -23,10 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from .errors import ComputationError
 from .estimation import Normals
+from .sparse import SingularError, factorize
 
 
 @dataclass(frozen=True)
@@ -78,7 +78,7 @@ class Reduced:
     """Normal equations after eliminating points and models: those of u, and the back-substitution."""
 
     normals: Normals  # in the u columns given (K or K x groups)
-    lu: object  # SuperLU factor of the model system
+    lu: object  # postcal.sparse.Factor of the model system
     N_mu: np.ndarray  # (7M_free, k) coupling of models and u
     b_m: np.ndarray  # (7M_free,) reduced right-hand side of the models
     N_ap: sp.csr_matrix  # coupling of (models, u) with points
@@ -193,13 +193,10 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
     free = np.arange(7 * M) if obs.datum == "control" else np.arange(7, 7 * M)
     N_mm = N_red[free][:, free]
     try:
-        # N_mm is symmetric positive definite once the datum is fixed: no pivoting, and the
-        # models in their natural order (strip by strip, flight order) make it banded, with a
-        # band of one strip's models: the factorisation grows linearly with the number of
-        # strips (SuperLU's default COLAMD order was slower and grew faster; make bench times it)
-        lu = spla.splu(N_mm.tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                       options={"SymmetricMode": True})
-    except RuntimeError as exc:  # exactly singular
+        # N_mm is symmetric positive definite once the datum is fixed: a sparse Cholesky in a
+        # fill-reducing order, reused over the iterations (postcal.sparse; make bench times it)
+        lu = factorize(N_mm)
+    except SingularError as exc:  # not positive definite
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                "to the rest, or the control does not fix the datum") from None
     _check_rank(lu, N_mm.diagonal(), free)
@@ -223,10 +220,9 @@ def _check_rank(lu, diag: np.ndarray, free: np.ndarray, tol: float = 1e-14) -> N
     Each pivot is compared with the diagonal of its own unknown (the scales of shifts, rotations
     and scale differ by orders of magnitude): a determined unknown keeps a fair share of it.
     """
-    piv = np.abs(lu.U.diagonal()) / np.maximum(np.abs(diag[lu.perm_c]), 1e-300)
-    weak = np.flatnonzero(piv < tol)
+    weak = lu.weak(tol)
     if weak.size:
-        cols = free[lu.perm_c[weak]]
+        cols = free[weak]
         models = sorted(set((cols // 7).tolist()))
         raise ComputationError(
             f"the block adjustment is singular: {len(models)} model(s) not fixed by their tie "

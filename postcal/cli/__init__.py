@@ -1,27 +1,70 @@
-"""The ``postcal`` command line: a thin layer over the library, one module per command."""
+"""The ``postcal`` command line: a thin layer over the library, one module per command.
+
+Each command's module is imported only when that command runs (or its help is shown):
+``postcal --help`` loads click and nothing of numpy, scipy or pandas.
+"""
 
 from __future__ import annotations
+
+import importlib
+import os
 
 import click
 
 from .. import __version__
-from .adjust import adjust_cmd
-from .batch import batch_cmd
-from .predict import predict_cmd
-from .report import report_cmd
-from .simulate import simulate_cmd
-from .solve import solve_cmd
+from ..threads import ENV as THREADS_ENV
+from ..threads import blas_threads, requested
+
+# command name -> (module, attribute, one-line help for ``postcal --help``)
+COMMANDS = {
+    "solve": ("solve", "solve_cmd", "Estimate the model deformation of BLOCK and correct its coordinates."),
+    "adjust": ("adjust", "adjust_cmd", "Independent-model block adjustment of BLOCK."),
+    "simulate": ("simulate", "simulate_cmd", "Simulate a block from photographs."),
+    "predict": ("predict", "predict_cmd", "A priori accuracy of a block or a polynomial correction."),
+    "batch": ("batch", "batch_cmd", "Post-calibrate many blocks, in parallel."),
+    "report": ("report", "report_cmd", "Figures and an HTML page from a JSON report."),
+}
+
+# the BLAS libraries read these when numpy loads: set here (before any import of numpy) they also
+# reach worker processes of postcal batch
+_BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class LazyGroup(click.Group):
+    """A click group that imports a command's module only when the command is used."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(COMMANDS)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in COMMANDS:
+            return None
+        module, attr, _ = COMMANDS[cmd_name]
+        return getattr(importlib.import_module(f".{module}", __name__), attr)
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        # the short help without importing every command (and numpy with it)
+        with formatter.section("Commands"):
+            formatter.write_dl([(name, short) for name, (_, _, short) in COMMANDS.items()])
+
+
+def _threads(ctx: click.Context, param: click.Parameter, value: str | None) -> int:
+    try:
+        return requested(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="postcal")
-def main() -> None:
+@click.option("--threads", callback=_threads, metavar="N",
+              help=f"BLAS threads (0 or 'auto': all cores; default 1, or ${THREADS_ENV}). One "
+                   "thread is fastest for postcal's small products on a shared machine.")
+@click.pass_context
+def main(ctx: click.Context, threads: int) -> None:
     """Post-calibration of independent-model photogrammetric blocks."""
-
-
-main.add_command(solve_cmd)
-main.add_command(adjust_cmd)
-main.add_command(simulate_cmd)
-main.add_command(predict_cmd)
-main.add_command(batch_cmd)
-main.add_command(report_cmd)
+    if threads:
+        for name in _BLAS_ENV:
+            os.environ.setdefault(name, str(threads))
+    # held until the command returns (the group's context closes after its subcommand)
+    ctx.with_resource(blas_threads(threads))

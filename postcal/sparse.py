@@ -1,0 +1,305 @@
+"""Factorisation of the sparse symmetric positive definite systems of the block adjustment.
+
+The reduced model system of the independent-model adjustment (7 unknowns per model, couplings
+between models that share points) is banded along the strips and coupled across them.  Its
+factorisation used to be SuperLU in the natural order, which costs the square of the number of
+models per strip; this module orders the unknowns first (once per sparsity pattern: the ordering
+is reused over the Gauss-Newton iterations) and then factorises with one of
+
+* ``"banded"``: reverse Cuthill-McKee order and LAPACK's banded Cholesky (dpbtrf) -- the fastest
+  where the band is narrow (strips of up to a few hundred models, or few strips), pure scipy;
+* ``"superlu"``: SuperLU in its minimum-degree order (MMD on A^T + A), symmetric mode without
+  pivoting -- for blocks that are long in both directions, where any band is wide, pure scipy;
+* ``"cholmod"``: CHOLMOD's supernodal Cholesky through the optional ``cholespy`` wheel, used
+  only when asked for (it does not give the pivots, so the rank check is limited to CHOLMOD's
+  own "not positive definite").
+
+``"auto"`` (the default) takes ``"banded"`` when its band storage stays under
+:data:`BAND_BYTES` and ``"superlu"`` otherwise.  The measurements behind the choice are in the
+README (Benchmark) and ``bench/bench_factor.py``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+
+METHODS = ("auto", "banded", "superlu", "cholmod")
+ENV = "POSTCAL_FACTOR"  # overrides the method of "auto" (e.g. for benchmarks)
+BAND_BYTES = 768 * 2**20  # banded storage above this: the band is too wide, use SuperLU
+_CACHE_SIZE = 8
+
+
+class SingularError(ValueError):
+    """The matrix is not (numerically) positive definite.
+
+    ``unknowns`` holds the unknowns (original numbering) at which the factorisation broke down,
+    when the method can tell.
+    """
+
+    def __init__(self, message: str, unknowns: np.ndarray | None = None) -> None:
+        super().__init__(message)
+        self.unknowns = np.zeros(0, dtype=int) if unknowns is None else np.asarray(unknowns)
+
+
+@dataclass(frozen=True)
+class Ordering:
+    """Symbolic analysis of one sparsity pattern: the method and the elimination order.
+
+    ``perm[i]`` is the original unknown eliminated i-th (None: "superlu" before its first
+    factorisation, which takes SuperLU's own minimum-degree order; "cholmod" orders itself);
+    ``bandwidth`` is that of the permuted pattern (for "banded").
+    """
+
+    n: int
+    method: str
+    perm: np.ndarray | None
+    bandwidth: int
+    key: bytes  # digest of the pattern it was made for
+
+
+def _pattern_key(N: sp.csc_matrix) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.asarray(N.shape, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(N.indptr).tobytes())
+    h.update(np.ascontiguousarray(N.indices).tobytes())
+    return h.digest()
+
+
+def _bandwidth(N: sp.spmatrix, perm: np.ndarray) -> int:
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(perm.size)
+    A = N.tocoo()
+    return int(np.abs(inv[A.row] - inv[A.col]).max(initial=0))
+
+
+def _csc(N) -> sp.csc_matrix:
+    N = sp.csc_matrix(N)
+    if not N.has_sorted_indices:
+        N = N.sorted_indices()
+    return N
+
+
+def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
+    """Order the unknowns of the symmetric pattern of ``N`` and choose the method.
+
+    Parameters
+    ----------
+    N : sparse matrix (n, n)
+        Only its pattern matters (it must be symmetric).
+    method : {"auto", "banded", "superlu", "cholmod"}
+        "auto": banded Cholesky if the band of the reverse Cuthill-McKee order fits in
+        :data:`BAND_BYTES`, else SuperLU; ``$POSTCAL_FACTOR`` overrides "auto".
+
+    Returns
+    -------
+    Ordering
+        Reusable by :func:`factorize` for every matrix of the same pattern.
+    """
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, not {method!r}")
+    N = _csc(N)
+    n = N.shape[0]
+    if method == "auto":
+        method = os.environ.get(ENV, "auto")
+    perm, bw = None, -1
+    if method in ("auto", "banded"):
+        perm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True), dtype=np.intp)
+        bw = _bandwidth(N, perm) if n else 0
+        if method == "auto":
+            method = "banded" if 8 * n * (bw + 1) <= BAND_BYTES else "superlu"
+    if method != "banded":
+        # superlu: its MMD order comes from the first factorisation (scipy does not expose the
+        # ordering alone), which factorize() keeps for the next ones
+        perm = None
+    return Ordering(n, method, perm, bw, _pattern_key(N))
+
+
+_orderings: OrderedDict[bytes, Ordering] = OrderedDict()
+
+
+def _cache_key(N: sp.csc_matrix, method: str) -> bytes:
+    return _pattern_key(N) + method.encode()
+
+
+def _ordering_for(N: sp.csc_matrix, method: str) -> Ordering:
+    """The cached ordering of N's pattern (the Gauss-Newton iterations share it)."""
+    key = _cache_key(N, method)
+    o = _orderings.get(key)
+    if o is None:
+        o = analyse(N, method)
+        _orderings[key] = o
+        while len(_orderings) > _CACHE_SIZE:
+            _orderings.popitem(last=False)
+    else:
+        _orderings.move_to_end(key)
+    return o
+
+
+class Factor:
+    """Cholesky-type factor of an SPD matrix: solves and the pivots of the rank check."""
+
+    def __init__(self, ordering: Ordering, diag: np.ndarray, pivots: np.ndarray | None,
+                 solver) -> None:
+        self.ordering = ordering
+        self.method = ordering.method
+        self.n = ordering.n
+        self._diag = diag  # diagonal of N (original numbering)
+        self._pivots = pivots  # pivot of each unknown (original numbering), or None
+        self._solve = solver
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        """x = N^-1 B for a vector (n,) or a matrix (n, k) of right-hand sides."""
+        B = np.asarray(B, dtype=float)
+        if B.shape[0] != self.n:
+            raise ValueError(f"right-hand side has {B.shape[0]} rows, the matrix {self.n}")
+        if B.size == 0:
+            return np.zeros(B.shape)
+        return self._solve(B)
+
+    def pivots(self) -> np.ndarray | None:
+        """Pivot of each unknown (original numbering; D of N = L D L^T in the elimination
+        order), or None where the method does not give them (cholmod)."""
+        return self._pivots
+
+    def weak(self, tol: float = 1e-14) -> np.ndarray:
+        """Unknowns (original numbering, ascending) whose pivot is below ``tol`` times their
+        own diagonal: not determined by the others (a singular or nearly singular system).
+
+        Each pivot is compared with the diagonal of its own unknown because the scales of the
+        unknowns (shifts, rotations, scale) differ by orders of magnitude.
+        """
+        if self._pivots is None:
+            return np.zeros(0, dtype=int)
+        rel = np.abs(self._pivots) / np.maximum(np.abs(self._diag), 1e-300)
+        return np.flatnonzero(rel < tol)
+
+
+def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "auto") -> Factor:
+    """Factorise the sparse symmetric positive definite ``N``.
+
+    Parameters
+    ----------
+    N : sparse matrix (n, n)
+        Symmetric (both triangles stored), positive definite.
+    ordering : Ordering, optional
+        From :func:`analyse` on the same pattern; by default taken from a small cache keyed by
+        the pattern, so that repeated factorisations of one pattern order it once.
+    method : str
+        For :func:`analyse` when ``ordering`` is not given.
+
+    Returns
+    -------
+    Factor
+
+    Raises
+    ------
+    SingularError
+        When the factorisation breaks down (a pivot not positive, or exactly zero).
+    """
+    N = _csc(N)
+    if N.shape[0] != N.shape[1]:
+        raise ValueError(f"not a square matrix: {N.shape}")
+    cached = ordering is None
+    if cached:
+        ordering = _ordering_for(N, method)
+    elif ordering.n != N.shape[0] or ordering.key != _pattern_key(N):
+        raise ValueError("the ordering was made for another sparsity pattern")
+    diag = N.diagonal()
+    if ordering.n == 0:
+        return Factor(ordering, diag, np.zeros(0), lambda B: np.zeros(B.shape))
+    if ordering.method == "banded":
+        return _banded(N, ordering, diag)
+    if ordering.method == "superlu":
+        f = _superlu(N, ordering, diag)
+        if cached and ordering.perm is None:  # keep SuperLU's order for this pattern
+            _orderings[_cache_key(N, method)] = f.ordering
+        return f
+    if ordering.method == "cholmod":
+        return _cholmod(N, ordering, diag)
+    raise ValueError(f"unknown method {ordering.method!r}")
+
+
+def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
+    p, n, bw = o.perm, o.n, o.bandwidth
+    inv = np.empty_like(p)
+    inv[p] = np.arange(n)
+    A = N.tocoo()
+    r, c = inv[A.row], inv[A.col]
+    low = r >= c
+    ab = np.zeros((bw + 1, n))  # LAPACK lower band storage: ab[i - j, j] = A[i, j]
+    ab[r[low] - c[low], c[low]] = A.data[low]
+    try:
+        cb = sla.cholesky_banded(ab, lower=True, overwrite_ab=True, check_finite=False)
+    except np.linalg.LinAlgError as exc:
+        # "k-th leading minor not positive definite": the k-th unknown in elimination order
+        k = [int(s) for s in str(exc).replace("-", " ").split() if s.isdigit()]
+        bad = p[[k[0] - 1]] if k and 0 < k[0] <= n else None
+        raise SingularError(f"not positive definite ({exc})", bad) from None
+    piv = np.empty(n)
+    piv[p] = cb[0] ** 2  # D of L D L^T = squared diagonal of the Cholesky factor
+
+    def solve(B: np.ndarray) -> np.ndarray:
+        X = np.empty_like(B)
+        X[p] = sla.cho_solve_banded((cb, True), B[p], check_finite=False)
+        return X
+
+    return Factor(o, diag, piv, solve)
+
+
+def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
+    import scipy.sparse.linalg as spla
+
+    first = o.perm is None
+    A = N if first else N[o.perm][:, o.perm].tocsc()
+    try:
+        # symmetric mode without pivoting (diag_pivot_thresh=0): perm_r == perm_c, and U's
+        # diagonal is D of L D L^T
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A" if first else "NATURAL",
+                       diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    except RuntimeError as exc:  # "Factor is exactly singular"
+        raise SingularError(f"not positive definite ({exc})") from None
+    # column i of the matrix factorised is eliminated at position perm_c[i]
+    at = np.argsort(lu.perm_c).astype(np.intp)
+    order = at if first else o.perm[at]
+    piv = np.empty(o.n)
+    piv[order] = lu.U.diagonal()
+    o = Ordering(o.n, o.method, order, -1, o.key) if first else o
+
+    def solve(B: np.ndarray) -> np.ndarray:
+        if first:
+            return lu.solve(np.ascontiguousarray(B))
+        X = np.empty_like(B)
+        X[o.perm] = lu.solve(np.ascontiguousarray(B[o.perm]))
+        return X
+
+    return Factor(o, diag, piv, solve)
+
+
+def _cholmod(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
+    try:
+        import cholespy
+    except ImportError:
+        raise ImportError("method 'cholmod' needs the cholespy package (pip install cholespy)") from None
+    try:
+        s = cholespy.CholeskySolverD(o.n, N.indptr.astype(np.int32), N.indices.astype(np.int32),
+                                     np.ascontiguousarray(N.data, dtype=float),
+                                     cholespy.MatrixType.CSC)
+    except (RuntimeError, ValueError) as exc:
+        raise SingularError(f"not positive definite ({exc})") from None
+
+    def solve(B: np.ndarray) -> np.ndarray:
+        B = np.ascontiguousarray(B)
+        X = np.empty_like(B)
+        s.solve(B, X)
+        return X
+
+    return Factor(o, diag, None, solve)

@@ -1,0 +1,57 @@
+"""BLAS thread control for the command line.
+
+numpy's OpenBLAS starts as many threads as there are cores, even for the tiny products postcal
+makes (7 x 7 blocks, K x K normals): on a shared machine, when another process holds a core, a
+2-thread product waits for it and loses up to 40 times.  The command line therefore runs BLAS
+with one thread unless told otherwise (``--threads`` or the ``POSTCAL_THREADS`` environment
+variable).  postcal's results do not depend on the thread count: its sums and factorisations are
+the same with one thread or several up to floating-point rounding of BLAS's blocked kernels, and
+the default of one thread makes them bit-reproducible from run to run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+
+ENV = "POSTCAL_THREADS"
+DEFAULT = 1
+
+
+def requested(value: int | str | None = None) -> int:
+    """The thread count to use: ``value`` if given, else ``$POSTCAL_THREADS``, else 1.
+
+    0 or "auto" means: leave BLAS's own choice (all cores).
+
+    Raises ValueError for anything else than a non-negative integer or "auto".
+    """
+    raw = value if value is not None else os.environ.get(ENV, DEFAULT)
+    if isinstance(raw, str):
+        raw = raw.strip().lower()
+        if raw == "auto":
+            return 0
+        try:
+            raw = int(raw)
+        except ValueError:
+            raise ValueError(f"threads must be a non-negative integer or 'auto', not {raw!r}") from None
+    if raw < 0:
+        raise ValueError(f"the number of threads must be >= 0 (0: all cores), not {raw}")
+    return int(raw)
+
+
+@contextlib.contextmanager
+def blas_threads(value: int | str | None = None) -> Iterator[int]:
+    """Limit the BLAS (and OpenMP) thread pools inside the ``with`` block.
+
+    Yields the limit in force (0: unlimited).  threadpoolctl is imported here, not at module
+    level, so that ``postcal --help`` does not load numpy's BLAS to print help.
+    """
+    n = requested(value)
+    if n == 0:
+        yield 0
+        return
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=n):
+        yield n

@@ -1,0 +1,114 @@
+"""Import structure: ``import postcal`` and ``postcal --help`` stay light (modules checked in a
+fresh interpreter; the times are in make bench), the lazy exports and commands are complete, and
+the BLAS thread setting."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import click
+import pytest
+
+import postcal
+from postcal import threads
+from postcal.cli import COMMANDS, main
+
+HEAVY = ("scipy.stats", "matplotlib", "pandas", "dask")
+
+
+def loaded_after(code: str) -> set[str]:
+    """Top-level and dotted module names present after running ``code`` in a new interpreter."""
+    out = subprocess.run([sys.executable, "-c", code + "\nimport sys, json\n"
+                          "print(json.dumps(sorted(sys.modules)))"],
+                         check=True, capture_output=True, text=True).stdout
+    return set(json.loads(out.strip().splitlines()[-1]))
+
+
+def test_import_postcal_loads_no_heavy_module():
+    mods = loaded_after("import postcal")
+    for heavy in HEAVY:
+        assert heavy not in mods, heavy
+    assert "numpy" not in mods and "scipy" not in mods
+
+
+def test_help_loads_no_numpy_consumer():
+    code = ("import sys\nsys.argv = ['postcal', '--help']\nfrom postcal.cli import main\n"
+            "try:\n    main()\nexcept SystemExit:\n    pass\n")
+    mods = loaded_after(code)
+    for heavy in (*HEAVY, "numpy", "scipy", "yaml", "pyarrow", "postcal.pipeline",
+                  "postcal.reading"):
+        assert heavy not in mods, heavy
+
+
+def test_lazy_exports_resolve_to_the_defining_modules():
+    assert sorted(postcal.__all__) == sorted(postcal._EXPORTS)
+    for name in postcal.__all__:
+        obj = getattr(postcal, name)
+        assert obj.__module__ == f"postcal.{postcal._EXPORTS[name]}", name
+    assert set(postcal.__all__) <= set(dir(postcal))
+    with pytest.raises(AttributeError):
+        postcal.no_such_name  # noqa: B018
+
+
+def test_lazy_commands_are_the_real_ones():
+    ctx = click.Context(main)
+    for name in COMMANDS:
+        cmd = main.get_command(ctx, name)
+        assert isinstance(cmd, click.Command) and cmd.name == name
+    assert main.get_command(ctx, "nope") is None
+
+
+def test_threads_setting(monkeypatch):
+    monkeypatch.delenv(threads.ENV, raising=False)
+    assert threads.requested() == 1
+    monkeypatch.setenv(threads.ENV, "3")
+    assert threads.requested() == 3
+    assert threads.requested("auto") == 0 and threads.requested(2) == 2
+    for bad in ("x", -1):
+        with pytest.raises(ValueError):
+            threads.requested(bad)
+
+
+def test_blas_threads_limits_the_pool():
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import numpy  # noqa: F401  (loads the BLAS library)
+
+    with threads.blas_threads(1) as n:
+        assert n == 1
+        info = threadpoolctl.threadpool_info()
+        assert info and all(p["num_threads"] == 1 for p in info if p["user_api"] == "blas")
+
+
+def test_cli_threads_option():
+    from click.testing import CliRunner
+
+    r = CliRunner().invoke(main, ["--threads", "x", "solve", "--help"])
+    assert r.exit_code == 2 and "threads" in r.output
+    r = CliRunner().invoke(main, ["--threads", "2", "solve", "--help"])
+    assert r.exit_code == 0, r.output
+
+
+def test_results_do_not_depend_on_the_thread_count(tmp_path):
+    """The same report with 1 and 2 BLAS threads (the default 1 is not a different answer)."""
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    sample = Path(__file__).resolve().parent.parent / "samples" / "block"
+    reports = []
+    for n in ("1", "2"):
+        out = tmp_path / f"report{n}.json"
+        r = CliRunner().invoke(main, ["--threads", n, "solve", str(sample / "block.csv"), "--config",
+                                      str(sample / "postcal.yaml"), "--report", str(out), "-q"])
+        assert r.exit_code == 0, r.output
+        reports.append(json.loads(out.read_text()))
+    a, b = (r["block"]["parameters"] for r in reports)
+    assert list(a) == list(b)
+    estimated = [name for name in a if a[name]["value"] is not None]
+    assert estimated
+    for name in estimated:
+        assert a[name]["value"] == pytest.approx(b[name]["value"], rel=1e-12, abs=1e-15), name
+        assert a[name]["sigma"] == pytest.approx(b[name]["sigma"], rel=1e-12), name
+    assert reports[0]["block"]["sigma0"] == pytest.approx(reports[1]["block"]["sigma0"], rel=1e-12)
