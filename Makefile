@@ -6,7 +6,7 @@ BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.installed-stamp
 DEMO   ?= demo-out
 
-.PHONY: install test demo demo-loop bench accuracy lint samples clean
+.PHONY: install test demo demo-loop bench bench-full bench-factor bench-batch accuracy lint samples clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv --system-site-packages $(VENV)
@@ -51,9 +51,19 @@ demo-loop: $(STAMP)
 	$(BIN)/python samples/loop_table.py $(LOOP)
 	@echo "loop outputs in $(LOOP)/ (solve-rigorous.json holds the rigorous parameters)"
 
+# the scale table of the README (Benchmark): --quick under 10 minutes; bench-full adds the
+# 1,000,000-model direct and 100,000-model rigorous blocks (about an hour)
 bench: $(STAMP)
-	$(BIN)/python bench/bench_solve.py
-	$(BIN)/python bench/bench_adjust.py
+	$(BIN)/python bench/run.py --quick
+
+bench-full: $(STAMP)
+	$(BIN)/python bench/run.py --full
+
+# the factorisation candidates of postcal.sparse on the real reduced model system
+bench-factor: $(STAMP)
+	$(BIN)/python bench/bench_factor.py
+
+bench-batch: $(STAMP)
 	$(BIN)/python bench/bench_batch.py
 
 # what limits the rigorous method on photo-simulated blocks (figures quoted in the README)

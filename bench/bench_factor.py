@@ -1,0 +1,186 @@
+"""make bench-factor: the candidates for postcal.sparse on the real reduced model system N_mm.
+
+    python bench/bench_factor.py [--full] [--work DIR]
+
+N_mm is taken from adjustment.reduce on photo-simulated blocks (postcal.photosim, seed 1) at
+the first Gauss-Newton iteration: 5,000 models as 200 strips of 25 and 50 strips of 100
+(--full: also 20 strips of 250 and 800 strips of 25, 20,000 models).  Each candidate runs in its
+own process (BLAS at 1 thread) for its peak RSS; the table gives the factorisation time
+(ordering included), one solve with 1 and with 10 right-hand sides, the relative residual and
+the peak RSS.  Candidates: SuperLU in natural order (what adjustment.py used), SuperLU with
+MMD_AT_PLUS_A and COLAMD, reverse Cuthill-McKee + LAPACK banded Cholesky, the same through
+postcal.sparse with its cached ordering (second factorisation of the pattern), and, if
+installed, CHOLMOD (cholespy) and QDLDL (qdldl).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+CANDIDATES = ("splu:NATURAL", "splu:MMD_AT_PLUS_A", "splu:COLAMD", "rcm+banded",
+              "postcal.sparse (reused ordering)", "cholmod (cholespy)", "qdldl")
+
+
+def extract(block_dir: Path, out: Path) -> Path:
+    """N_mm of the first iteration of the block adjustment of ``block_dir``, saved as .npz."""
+    if out.exists():
+        return out
+    import scipy.sparse as sp
+
+    import postcal
+    import postcal.adjustment as adj
+
+    class Got(Exception):
+        pass
+
+    def capture(N, *args, **kwargs):
+        sp.save_npz(out, sp.csc_matrix(N))
+        raise Got
+
+    cfg = postcal.read_config(block_dir / "postcal.yaml")
+    block = postcal.read_block(block_dir / "block.csv")
+    ctrl = postcal.read_control(block_dir / "control.csv", block)
+    adj.factorize = capture
+    try:
+        adj.adjust_block(block, ctrl, cfg)
+    except Got:
+        pass
+    return out
+
+
+def measure(path: Path, which: str) -> dict:
+    import resource
+
+    import numpy as np
+    import scipy.linalg as sla
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    N = sp.load_npz(path).tocsc()
+    n = N.shape[0]
+    B = np.random.default_rng(0).normal(size=(n, 10))
+    extra = ""
+    if which == "postcal.sparse (reused ordering)":
+        from postcal import sparse
+
+        sparse.factorize(N)  # first factorisation: orders the pattern
+    t0 = time.perf_counter()
+    if which.startswith("splu:"):
+        lu = spla.splu(N, permc_spec=which[5:], diag_pivot_thresh=0.0,
+                       options={"SymmetricMode": True})
+        solve = lu.solve
+        extra = f"nnz(L+U) {(lu.L.nnz + lu.U.nnz) / 1e6:.1f} M"
+    elif which == "rcm+banded":
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        p = reverse_cuthill_mckee(N, symmetric_mode=True)
+        A = N[p][:, p].tocoo()
+        low = A.row >= A.col
+        bw = int((A.row - A.col)[low].max())
+        ab = np.zeros((bw + 1, n))
+        ab[(A.row - A.col)[low], A.col[low]] = A.data[low]
+        cb = sla.cholesky_banded(ab, lower=True, overwrite_ab=True, check_finite=False)
+
+        def solve(b):
+            x = np.empty_like(b)
+            x[p] = sla.cho_solve_banded((cb, True), b[p], check_finite=False)
+            return x
+
+        extra = f"band {bw}"
+    elif which == "postcal.sparse (reused ordering)":
+        f = sparse.factorize(N)
+        solve = f.solve
+        extra = f"method {f.method}"
+    elif which == "cholmod (cholespy)":
+        import cholespy
+
+        s = cholespy.CholeskySolverD(n, N.indptr.astype(np.int32), N.indices.astype(np.int32),
+                                     N.data, cholespy.MatrixType.CSC)
+
+        def solve(b):
+            b = np.ascontiguousarray(b)
+            x = np.empty_like(b)
+            s.solve(b, x)
+            return x
+    elif which == "qdldl":
+        import qdldl
+
+        s = qdldl.Solver(N)
+
+        def solve(b):  # one right-hand side at a time: its API
+            return s.solve(b) if b.ndim == 1 else np.column_stack([s.solve(c) for c in b.T])
+    t_f = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    solve(B[:, 0])
+    t_1 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    X = solve(B)
+    t_10 = time.perf_counter() - t0
+    res = float(np.linalg.norm(N @ X - B) / np.linalg.norm(B))
+    return {"factor_s": t_f, "solve1_ms": 1e3 * t_1, "solve10_ms": 1e3 * t_10, "residual": res,
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "note": extra}
+
+
+def available(which: str) -> bool:
+    mod = {"cholmod (cholespy)": "cholespy", "qdldl": "qdldl"}.get(which)
+    if mod is None:
+        return True
+    import importlib.util
+
+    return importlib.util.find_spec(mod) is not None
+
+
+def main() -> None:
+    if len(sys.argv) == 4 and sys.argv[1] == "--measure":
+        print(json.dumps(measure(Path(sys.argv[2]), sys.argv[3])))
+        return
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--full", action="store_true")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/postcal-bench"))
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    from blocks import rigorous_block
+
+    shapes = [(200, 25), (50, 100)] + ([(20, 250), (800, 25)] if args.full else [])
+    results = []
+    print(f"{'block':>14} {'unknowns':>8} {'candidate':>33} {'factor s':>9} {'solve1 ms':>9} "
+          f"{'solve10 ms':>10} {'residual':>9} {'peak MB':>8}  note", flush=True)
+    for strips, per in shapes:
+        folder = args.work / f"rigorous-{strips}x{per}"
+        rigorous_block(strips, per, folder)
+        path = extract(folder, args.work / f"nmm-{strips}x{per}.npz")
+        for which in CANDIDATES:
+            if not available(which):
+                continue
+            try:
+                out = subprocess.run([sys.executable, __file__, "--measure", str(path), which],
+                                     check=True, capture_output=True, text=True,
+                                     timeout=900).stdout
+                r = json.loads(out.strip().splitlines()[-1])
+            except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
+                print(f"{strips}x{per} {which}: failed ({type(exc).__name__})", flush=True)
+                continue
+            import scipy.sparse as sp
+
+            n = sp.load_npz(path).shape[0]
+            r.update(block=f"{strips}x{per}", unknowns=n, candidate=which)
+            results.append(r)
+            print(f"{r['block']:>14} {n:>8} {which:>33} {r['factor_s']:>9.2f} "
+                  f"{r['solve1_ms']:>9.1f} {r['solve10_ms']:>10.1f} {r['residual']:>9.1e} "
+                  f"{r['rss_mb']:>8.0f}  {r['note']}", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

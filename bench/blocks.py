@@ -1,0 +1,75 @@
+"""Blocks for make bench: synthetic blocks for the direct method, photo-simulated ones for the
+rigorous method, written as block.csv (+ control.csv) and postcal.yaml in a folder."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+PARAMS = {"phi1": 3e-4, "kappa1": -2e-4, "omega2": 2.5e-4, "pa2": -5.0}
+GROUP = 2  # strips simulated together (they share their side-overlap tie rows), then repeated
+
+
+def direct_block(strips: int, per_strip: int, out: Path) -> Path:
+    """``strips`` strips of ``per_strip`` models: a simulated group of two strips (exact forward
+    model, noise; postcal.simulate) repeated side by side with new ids.
+
+    postcal.simulate builds one DataFrame per model (17 s for 10,000 models), so the block is
+    made of copies of a small one; only the ids and the lateral position differ, which is all
+    the solver's cost depends on.  Returns the block file.
+    """
+    from postcal.reading import write_csv
+    from postcal.simulate import BlockSpec, simulate_block
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "block.csv"
+    if path.exists():
+        return path
+    group = min(GROUP, strips)
+    spec = BlockSpec(strips=group, photos=per_strip + 1, model_noise=(0.02, 0.03), seed=1,
+                     params=PARAMS)
+    base, _ = simulate_block(spec)
+    copies = strips // group
+    n = len(base)
+    prefix = pd.Series(np.repeat([f"G{k:05d}" for k in range(copies)], n))
+    table = pd.DataFrame({
+        "strip": prefix + np.tile(base["strip"].to_numpy(dtype=object), copies),
+        "model": prefix + np.tile(base["model"].to_numpy(dtype=object), copies),
+        "point": prefix + np.tile(base["point"].to_numpy(dtype=object), copies),
+        "kind": np.tile(base["kind"].to_numpy(dtype=object), copies),
+        "x": np.tile(base["x"].to_numpy(), copies),
+        # one group beside the other: 2 x tie_offset between strip axes
+        "y": np.tile(base["y"].to_numpy(), copies) + np.repeat(
+            np.arange(copies) * group * 2 * spec.tie_offset, n),
+        "z": np.tile(base["z"].to_numpy(), copies),
+    })
+    write_csv(path, table)
+    (out / "postcal.yaml").write_text(json.dumps({
+        "camera": {"focal_length": spec.focal_length},
+        "p_field": {"x_node": spec.x_node, "y_node": spec.y_node}}))  # JSON is YAML
+    return path
+
+
+def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
+    """A block simulated from photos (postcal.photosim, seed 1): block.csv, control.csv and
+    postcal.yaml in ``out``.  Returns the block file."""
+    from postcal import photosim
+    from postcal.reading import write_csv, write_yaml
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "block.csv"
+    if path.exists():
+        return path
+    warnings.simplefilter("ignore")
+    spec = photosim.SimSpec(seed=1)
+    spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=per_strip + 1))
+    sim = photosim.simulate(spec)
+    write_csv(out / "control.csv", sim.control)
+    write_yaml(out / "postcal.yaml", photosim.postcal_yaml(spec))
+    write_csv(path, sim.block)
+    return path
