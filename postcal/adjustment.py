@@ -25,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .config import model_sd
 from .errors import ComputationError
 from .estimation import Normals
 
@@ -325,7 +326,7 @@ def adjust_block(block, control: Control | None, config, rows: np.ndarray | None
     ctrl, check = control_map(block, control, settings)
     rows = np.arange(block.kind.size) if rows is None else rows
     obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl,
-                       (settings.sd_xy, settings.sd_z))
+                       model_sd(config))
     state, red, it, converged = iterate(obs, None, settings.max_iterations, settings.tolerance)
     return AdjustResult.build(block, obs, state, red, it, converged, ctrl, check)
 

@@ -21,11 +21,19 @@ ANGLE_UNITS = {"rad": 1.0, "mrad": 1e3, "urad": 1e6, "mgon": 200e3 / 3.141592653
 @dataclass(frozen=True)
 class Camera:
     focal_length: float | None = None  # camera constant f in mm; required (here or --focal-length)
+    # sd of one image coordinate (x and y) in mm, e.g. 0.005, propagated through each model's relative
+    # orientation and intersection into the covariance of its coordinates (rigorous method);
+    # null: estimated as a variance component; 0: image noise not modelled
+    image_sd: float | None = None
 
 
 @dataclass(frozen=True)
 class ModelFormation:
     y_convention: str = "left"  # model Y from the left ray ("left", as the paper) or the mean of both rays ("mean")
+    # sd of one model coordinate X or Y in m, the part that is independent from point to point
+    # (a tie-pair discrepancy DX, DY has sqrt(2) times it); null: estimated as a variance component
+    sd_xy: float | None = None
+    sd_z: float | None = None  # the same for a model coordinate Z in m; null: estimated
 
 
 @dataclass(frozen=True)
@@ -41,9 +49,6 @@ class Estimation:
     # "auto" (largest estimable set), "auto-significant" (then insignificant ones removed, smallest
     # |t| first, by t tests at level alpha), "paper" (the 9 unknowns) or a list of names
     params: str | tuple[str, ...] = "auto"
-    # a priori sd of a planimetric discrepancy DX, DY in metres (weights; only the ratio matters for the values)
-    sd_xy: float = 1.0
-    sd_z: float = 1.0  # a priori sd of a height discrepancy DZ in metres
     # a direction is estimable if its singular value exceeds this share of the largest one of the
     # full design in tangent units (rad; p/f)
     rank_tolerance: float = 0.03
@@ -55,15 +60,10 @@ class Estimation:
     robust: str = "none"
     snooping_alpha: float = 0.001  # significance level of the snooping test of one tie pair (critical |w| = 3.59)
     correlation_warning: float = 0.9  # warn about estimated parameters correlated above this
-    # estimate separate variance factors of the planimetric (DX, DY) and height (DZ) discrepancies
-    # and reweight with them (direct method, each solution)
-    variance_components: bool = False
 
 
 @dataclass(frozen=True)
 class Adjustment:
-    sd_xy: float = 0.1  # a priori sd of a model coordinate X, Y in metres (independent-model adjustment)
-    sd_z: float = 0.15  # a priori sd of a model coordinate Z in metres
     control_sd_xy: float = 0.05  # sd of control X, Y in metres where control.csv gives no sx, sy
     control_sd_z: float = 0.05  # sd of control Z in metres where control.csv gives no sz
     max_iterations: int = 20  # Gauss-Newton iterations at most
@@ -107,10 +107,11 @@ _CHOICES = {
     ("estimation", "robust"): ("none", "huber", "danish"),
     ("display", "angle_unit"): tuple(ANGLE_UNITS),
 }
-_NULLABLE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node")}  # None = default
+_NULLABLE = {("camera", "focal_length"), ("camera", "image_sd"), ("p_field", "x_node"),
+             ("p_field", "y_node"), ("model", "sd_xy"), ("model", "sd_z")}  # None = default
 _POSITIVE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node"),
-             ("estimation", "sd_xy"), ("estimation", "sd_z"), ("adjustment", "sd_xy"),
-             ("adjustment", "sd_z"), ("adjustment", "control_sd_xy"), ("adjustment", "control_sd_z"),
+             ("model", "sd_xy"), ("model", "sd_z"), ("adjustment", "control_sd_xy"),
+             ("adjustment", "control_sd_z"),
              ("adjustment", "tolerance")}
 
 
@@ -118,6 +119,20 @@ def _unknown(key: str, known: list[str], where: str, source: str) -> InputError:
     close = difflib.get_close_matches(key, known, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return InputError(f"{source}: unknown key {where}{key!r}{hint}; known keys: {', '.join(known)}")
+
+
+# keys of version 0.2 that changed meaning: one vocabulary for the sd (the sd of one model
+# coordinate, whatever the method), so an old key is refused with where its value now goes
+_MOVED = {
+    ("estimation", "sd_xy"): "model.sd_xy (the sd of one model coordinate X, Y in m; the old key "
+                             "held the sd of a discrepancy, sqrt(2) times it)",
+    ("estimation", "sd_z"): "model.sd_z (the sd of one model coordinate Z in m; the old key held "
+                            "the sd of a discrepancy, sqrt(2) times it)",
+    ("adjustment", "sd_xy"): "model.sd_xy (the sd of one model coordinate X, Y in m)",
+    ("adjustment", "sd_z"): "model.sd_z (the sd of one model coordinate Z in m)",
+    ("estimation", "variance_components"): "nothing: variance components are estimated for every "
+                                           "sd left null (model.sd_xy, model.sd_z, camera.image_sd)",
+}
 
 
 def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
@@ -139,7 +154,11 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
         if value not in (3, 5):
             raise InputError(f"{where} must be 3 or 5, not {value!r}")
         return value
-    if (sec, key) in (("estimation", "snooping"), ("estimation", "variance_components")):
+    if (sec, key) == ("camera", "image_sd") and value is not None and not (isinstance(value, (int, float))
+                                                     and not isinstance(value, bool) and value >= 0):
+        raise InputError(f"{where} must be a number >= 0 (mm; 0: not modelled) or null (estimated), "
+                         f"not {value!r}")
+    if (sec, key) == ("estimation", "snooping"):
         if not isinstance(value, bool):
             raise InputError(f"{where} must be true or false, not {value!r}")
         return value
@@ -182,6 +201,9 @@ def config_from_mapping(data: Any, base: Config | None = None, source: str = "co
         known = [f.name for f in fields(current)]
         updates = {}
         for key, value in values.items():
+            if (sec, key) in _MOVED:
+                raise InputError(f"{source}: {sec}.{key} is no longer a key; use "
+                                 f"{_MOVED[(sec, key)]}")
             if key not in known:
                 raise _unknown(str(key), known, f"{sec}.", source)
             updates[key] = _check_value(sec, key, value, source)
@@ -195,6 +217,18 @@ def config_from_mapping(data: Any, base: Config | None = None, source: str = "co
     return cfg
 
 
+# starting values of the sd of a model coordinate (m) where they are estimated: only their ratio
+# matters to the first solution, and the variance components replace them
+START_SD_XY, START_SD_Z = 0.1, 0.15
+
+
+def model_sd(cfg: Config) -> tuple[float, float]:
+    """The sd of one model coordinate (X/Y, Z) in m: as configured, or the starting values
+    where they are estimated."""
+    m = cfg.model
+    return (START_SD_XY if m.sd_xy is None else m.sd_xy, START_SD_Z if m.sd_z is None else m.sd_z)
+
+
 def require_focal_length(cfg: Config) -> float:
     """The camera constant, or an InputError that says where to give it."""
     if cfg.camera.focal_length is None:
@@ -205,4 +239,4 @@ def require_focal_length(cfg: Config) -> float:
 
 
 __all__ = ["Config", "Camera", "ModelFormation", "PField", "Estimation", "Adjustment", "Display",
-           "config_from_mapping", "require_focal_length", "ANGLE_UNITS", "RO_NAMES"]
+           "config_from_mapping", "require_focal_length", "model_sd", "ANGLE_UNITS", "RO_NAMES"]

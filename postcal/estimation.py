@@ -27,14 +27,26 @@ class Normals:
     n: np.ndarray  # (K,) A^T P l
     lPl: float  # l^T P l
     n_obs: int  # number of scalar observations
+    # (K, K) the normal matrix with the a priori weights, where N carries estimated variance
+    # components: what is estimable is judged on it, so that a variance factor (which may
+    # collapse on noise-free data) cannot change the parameter set; None: N itself
+    N_rank: np.ndarray | None = None
+
+    @property
+    def rank_matrix(self) -> np.ndarray:
+        return self.N if self.N_rank is None else self.N_rank
 
     def __add__(self, other: Normals) -> Normals:
+        both = self.N_rank is not None or other.N_rank is not None
         return Normals(self.N + other.N, self.n + other.n, self.lPl + other.lPl,
-                       self.n_obs + other.n_obs)
+                       self.n_obs + other.n_obs,
+                       self.rank_matrix + other.rank_matrix if both else None)
 
     def __sub__(self, other: Normals) -> Normals:
+        both = self.N_rank is not None or other.N_rank is not None
         return Normals(self.N - other.N, self.n - other.n, self.lPl - other.lPl,
-                       self.n_obs - other.n_obs)
+                       self.n_obs - other.n_obs,
+                       self.rank_matrix - other.rank_matrix if both else None)
 
 
 def normals(Aw: np.ndarray, lw: np.ndarray) -> Normals:
@@ -125,18 +137,23 @@ def solve_normals(neq: Normals, param: Parameterisation, f: float, tol: float) -
     T = param.T
     NT, nT = T.T @ neq.N @ T, T.T @ neq.n
     d = param.tangent_scale(f)
-    ev, vec = scaled_spectrum(NT, d)
-    sv = relative_singular_values(ev, reference_eigenvalue(neq.N, f))
+    Nr = neq.rank_matrix
+    ev, vec = scaled_spectrum(T.T @ Nr @ T, d)
+    sv = relative_singular_values(ev, reference_eigenvalue(Nr, f))
     keep = sv > tol
     V = vec[:, keep]
-    Qs = (V / ev[keep]) @ V.T  # pseudo-inverse of the scaled matrix
+    if neq.N_rank is None:
+        Qs = (V / ev[keep]) @ V.T  # pseudo-inverse of the scaled matrix
+    else:  # the inverse of N on the subspace that the a priori normals determine
+        M = V.T @ (NT * d[:, None] * d[None, :]) @ V
+        Qs = V @ np.linalg.solve(M, V.T) if V.size else np.zeros((d.size, d.size))
     Q = Qs * d[:, None] * d[None, :]
     values = Q @ nT
     # a parameter is estimable if it has no share in the undetermined directions: the norm of
     # its unit vector projected on them (scaled space).  Linearising at the deformed
     # coordinates leaves shares of the order of the parameters (1e-4); a real share is > 0.1.
     share = np.sqrt((vec[:, ~keep] ** 2).sum(axis=1))
-    estimable = (share < 0.02) & (np.diag(NT) > 0)
+    estimable = (share < 0.02) & (np.diag(T.T @ Nr @ T) > 0)
     null = np.where(np.abs(vec[:, ~keep]) < 0.02, 0.0, vec[:, ~keep]) * d[:, None]
     return Estimate(param, values, Q, estimable, int(keep.sum()), null, sv)
 
@@ -330,9 +347,16 @@ def variance_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation,
         Qb = param.T @ est.cofactor @ param.T.T
         v = l - A @ est.base_values
         r = 1.0 - _hat_diagonal(A, Qb)
+        if (v @ v) <= 1e-18 * (l @ l):
+            break  # noise-free at rounding level: the residuals say nothing about the ratio
         ratio = np.array([(v[group == g] ** 2).sum() / max(r[group == g].sum(), 1e-12)
                           for g in range(n_groups)])
-        s2 = s2 * ratio
+        new = s2 * ratio
+        if not np.isfinite(new).all() or new.max() <= 0:
+            break
+        # a component at zero would get infinite weight: sd factors more than 10 apart are not
+        # data but rounding or linearisation error (noise-free blocks)
+        s2 = np.maximum(new, 1e-2 * new.max())
         if np.abs(ratio - 1).max() < 1e-6:
             break
     return np.sqrt(s2)

@@ -489,8 +489,8 @@ def simulate(spec: SimSpec, config=None) -> Simulation:
     q = intersect(theta, model, ml, mr, f, spec.base, spec.formation.y_convention)
     table = _placed_table(spec, lay, model, point, q)
     form = spec.formation
-    config = config or config_from_mapping({"adjustment": {"sd_xy": form.model_sd_xy,
-                                                           "sd_z": form.model_sd_z}})
+    config = config or config_from_mapping({"model": {"sd_xy": form.model_sd_xy,
+                                                      "sd_z": form.model_sd_z}})
     control = _control_table(spec, lay)
     ctrl = _control_of(control)
     block = block_from_table(table, "simulated block")
@@ -610,5 +610,4 @@ def postcal_yaml(spec: SimSpec) -> dict:
     return {"camera": {"focal_length": spec.flight.focal_length},
             "model": {"y_convention": spec.formation.y_convention},
             "p_field": {"rows": spec.points.rows, "x_node": round(spec.x_node, 3),
-                        "y_node": round(spec.y_node, 3)},
-            "adjustment": {"sd_xy": spec.formation.model_sd_xy, "sd_z": spec.formation.model_sd_z}}
+                        "y_node": round(spec.y_node, 3)}}

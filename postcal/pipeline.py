@@ -13,7 +13,7 @@ import numpy as np
 from scipy import stats
 
 from .adjustment import adjust_block, control_map, iterate, observations
-from .config import Config
+from .config import Config, model_sd
 from .correction import corrected_table, corrections
 from .design import ground_jacobian, junctions, pair_design, tie_pairs
 from .errors import (
@@ -73,9 +73,9 @@ def _choose(neq: Normals, cfg: Config, f: float) -> Parameterisation:
     rows, tol = cfg.p_field.rows, cfg.estimation.rank_tolerance
     params = cfg.estimation.params
     if params == "auto":
-        return select_auto(neq.N, rows, f, tol)
+        return select_auto(neq.rank_matrix, rows, f, tol)
     if params == "auto-significant":
-        return _significant(neq, select_auto(neq.N, rows, f, tol), cfg, f)
+        return _significant(neq, select_auto(neq.rank_matrix, rows, f, tol), cfg, f)
     if params == "paper":
         return parameterisation(paper_nine(rows), rows)
     return parameterisation(list(params), rows)
@@ -278,7 +278,9 @@ def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:
     row_pos[active] = np.arange(active.size)
     J = ground_jacobian(geom, block, cfg.model.y_convention, rows=active)
     A, D = pair_design(J, row_pos, pairs, block.xyz)
-    sd = np.array([cfg.estimation.sd_xy, cfg.estimation.sd_xy, cfg.estimation.sd_z])
+    # a discrepancy of two independent model coordinates has sqrt(2) times their sd
+    sd_xy, sd_z = model_sd(cfg)
+    sd = np.sqrt(2.0) * np.array([sd_xy, sd_xy, sd_z])
     A *= (1.0 / sd)[None, :, None]  # whiten in place: no second copy of the design
     Aw = A.reshape(-1, A.shape[2])
     lw = (D / sd[None, :]).reshape(-1)
@@ -334,15 +336,20 @@ class _Direct:
         rows = np.repeat(keep, 3)
         Aw, lw = Aw[rows], lw[rows]
         est = self.cfg.estimation
-        if est.variance_components and lw.size > len(param.names) + 2:
+        estimated = self.cfg.model.sd_xy is None or self.cfg.model.sd_z is None
+        if estimated and lw.size > len(param.names) + 2:
             comp = np.tile([0, 0, 1], lw.size // 3)
             s = variance_components(Aw, lw, param, self.f, est.rank_tolerance, comp, 2)
             self.components[label] = {"xy": float(s[0]), "z": float(s[1]),
-                                      "sd_xy_m": float(s[0] * self.rows.sd[0]),
-                                      "sd_z_m": float(s[1] * self.rows.sd[2])}
+                                      # sd of one model coordinate: 1/sqrt(2) of a discrepancy's
+                                      "sd_xy_m": float(s[0] * self.rows.sd[0] / np.sqrt(2)),
+                                      "sd_z_m": float(s[1] * self.rows.sd[2] / np.sqrt(2))}
             w = 1.0 / s[comp]
+            N_rank = Aw.T @ Aw
             Aw, lw = Aw * w[:, None], lw * w
-        neq = normals(Aw, lw)
+            neq = replace(normals(Aw, lw), N_rank=N_rank)
+        else:
+            neq = normals(Aw, lw)
         return neq, neq.n_obs, idx[keep]
 
     def _reweighted(self, idx, Aw, lw, param, keep, label) -> tuple[Normals, int, np.ndarray]:
@@ -456,7 +463,7 @@ class _Rigorous:
         rows = rows[~self.excluded[rows]]
         a = self.cfg.adjustment
         obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
-                           self.ctrl, (a.sd_xy, a.sd_z))
+                           self.ctrl, model_sd(self.cfg))
         G = self.J[obs.rows]
         if apply is not None:
             G = G * apply[self.row_strip[obs.rows]][:, None, None]

@@ -15,6 +15,7 @@ import numpy as np
 
 from .adjustment import control_map, iterate, observations
 from .config import Config
+from .errors import InputError
 from .design import displacement, ground_jacobian, pair_design
 from .estimation import Normals, normals, select_auto, solve_normals
 from .geometry import Geometry, build_geometry
@@ -131,16 +132,15 @@ def predict_block(block: Block, config: Config, control=None, rigorous: bool = T
                   method_pairs: str | None = None) -> BlockPrediction:
     """A priori precision and leakage for the direct and (if ``rigorous``) the rigorous method.
 
-    The a priori sd are those of the model coordinates (config.adjustment.sd_xy, sd_z); the
-    direct method's discrepancies have sqrt(2) times them.
+    The a priori sd are those of one model coordinate (model.sd_xy, sd_z, the same settings
+    ``solve`` reads); the direct method's discrepancies have sqrt(2) times them.
     """
     from .pipeline import _rows
 
-    # both methods from the same a priori sd: a model coordinate has adjustment.sd_xy/sd_z, a
-    # discrepancy of two independent model coordinates sqrt(2) times that
-    adj = config.adjustment
-    config = config.with_overrides(estimation={"sd_xy": np.sqrt(2) * adj.sd_xy,
-                                               "sd_z": np.sqrt(2) * adj.sd_z})
+    if config.model.sd_xy is None or config.model.sd_z is None:
+        raise InputError("predict needs the a priori sd of one model coordinate: give model.sd_xy "
+                         "and model.sd_z (m) in the configuration")
+    sd_xy, sd_z = config.model.sd_xy, config.model.sd_z
     geom = build_geometry(block, config)
     f = geom.focal_length
     K = 5 + 2 * config.p_field.rows
@@ -160,7 +160,7 @@ def predict_block(block: Block, config: Config, control=None, rigorous: bool = T
         adj = config.adjustment
         ctrl, _ = control_map(block, control, adj)
         obs = observations(block.xyz, block.row_model, block.row_point,
-                           np.arange(block.kind.size), ctrl, (adj.sd_xy, adj.sd_z))
+                           np.arange(block.kind.size), ctrl, (sd_xy, sd_z))
         G = np.zeros((block.kind.size, 3, full.shape[2]))
         G[active] = full
         _, red, _, _ = iterate(obs, None, adj.max_iterations, adj.tolerance, G[obs.rows])

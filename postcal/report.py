@@ -144,8 +144,8 @@ def render_text(report: dict[str, Any]) -> str:
     lines += ["", render_solution("block", report["block"], unit)]
     vc = (report.get("variance_components") or {}).get("block")
     if vc:
-        lines.append(f"[[Variance components]] a posteriori sd of DX, DY {1000 * vc['sd_xy_m']:.1f} mm "
-                     f"({vc['xy']:.3f} x a priori), of DZ {1000 * vc['sd_z_m']:.1f} mm "
+        lines.append(f"[[Variance components]] sd of a model coordinate X, Y {1000 * vc['sd_xy_m']:.1f} mm "
+                     f"({vc['xy']:.3f} x a priori), Z {1000 * vc['sd_z_m']:.1f} mm "
                      f"({vc['z']:.3f} x a priori); the block solution is weighted with them")
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
@@ -241,7 +241,7 @@ def render_prediction(rep: dict[str, Any]) -> str:
     """The printed summary of ``postcal predict block``."""
     unit = rep["config"]["display"]["angle_unit"]
     lines = [f"postcal predict block: {rep['source']}",
-             "a priori sd from the sd of a model coordinate (adjustment.sd_xy, sd_z; a "
+             "a priori sd from the sd of a model coordinate (model.sd_xy, sd_z; a "
              "discrepancy has sqrt(2) times it)"]
     for key in ("direct", "rigorous"):
         m = rep.get(key)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import yaml
@@ -42,12 +41,10 @@ def main() -> None:
         sxy, sz = spec.model_noise
         config = {
             "camera": {"focal_length": spec.focal_length},
-            "model": {"y_convention": spec.y_convention},
+            "model": {"y_convention": spec.y_convention, "sd_xy": sxy, "sd_z": sz},
             "p_field": {"rows": spec.rows, "x_node": round(spec.x_node, 6),
                         "y_node": round(spec.y_node, 6)},
-            # a discrepancy is the difference of two model points: sd * sqrt(2)
-            "estimation": {"pairs": pairs, "sd_xy": round(sxy * math.sqrt(2), 6),
-                           "sd_z": round(sz * math.sqrt(2), 6)},
+            "estimation": {"pairs": pairs},
         }
         (out / "postcal.yaml").write_text(f"# {text}\n" + yaml.safe_dump(config, sort_keys=False))
 

@@ -22,10 +22,13 @@ def block_of(spec: BlockSpec):
     return postcal.read_block(io.StringIO(text)), truth, text
 
 
-def config_for(spec: BlockSpec, **estimation) -> postcal.Config:
+def config_for(spec: BlockSpec, sd_xy: float | None = None, sd_z: float | None = None,
+               **estimation) -> postcal.Config:
+    """The configuration of a simulated block; ``sd_xy``, ``sd_z``: sd of one model coordinate
+    (m), None: estimated."""
     return postcal.config_from_mapping({
         "camera": {"focal_length": spec.focal_length},
-        "model": {"y_convention": spec.y_convention},
+        "model": {"y_convention": spec.y_convention, "sd_xy": sd_xy, "sd_z": sd_z},
         "p_field": {"rows": spec.rows, "x_node": spec.x_node, "y_node": spec.y_node},
         "estimation": estimation,
     })

@@ -20,7 +20,7 @@ SPEC = BlockSpec(strips=4, photos=40, params=TRUE, model_noise=SD, relief=20.0, 
 
 def _config(**estimation):
     # the discrepancy of two independent model points has sqrt(2) times their sd
-    return config_for(SPEC, sd_xy=np.sqrt(2) * SD[0], sd_z=np.sqrt(2) * SD[1], **estimation)
+    return config_for(SPEC, sd_xy=SD[0], sd_z=SD[1], **estimation)
 
 
 def _blundered(share=0.01, seed=5):
@@ -98,7 +98,7 @@ def test_clean_block_rejects_almost_nothing():
 def test_global_test_flags_wrong_a_priori_sd():
     table, _ = simulate_block(SPEC)
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
-    cfg = config_for(SPEC, sd_xy=0.02, sd_z=0.03)  # far too optimistic
+    cfg = config_for(SPEC, sd_xy=0.02 / np.sqrt(2), sd_z=0.03 / np.sqrt(2))  # far too optimistic
     with pytest.warns(postcal.DataWarning, match="global test"):
         result = postcal.solve(block, cfg)
     assert not result.block.global_test["passed"]
@@ -200,13 +200,13 @@ def test_variance_components_recover_the_noise_of_each_group():
     spec = BlockSpec(strips=3, photos=30, params=TRUE, model_noise=(0.02, 0.06), seed=8)
     table, truth = simulate_block(spec)
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
-    cfg = config_for(spec, sd_xy=0.05, sd_z=0.05, variance_components=True, snooping=False)
+    cfg = config_for(spec, snooping=False)  # sd not given: estimated
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = postcal.solve(block, cfg)
     vc = result.variance_components["block"]
-    assert vc["sd_xy_m"] == pytest.approx(np.sqrt(2) * 0.02, rel=0.1)
-    assert vc["sd_z_m"] == pytest.approx(np.sqrt(2) * 0.06, rel=0.1)
+    assert vc["sd_xy_m"] == pytest.approx(0.02, rel=0.1)  # sd of one model coordinate
+    assert vc["sd_z_m"] == pytest.approx(0.06, rel=0.1)
     assert 0.9 < result.block.sigma0 < 1.1
     z = _within_3_sigma(result.block, truth["parameters"])
     assert max(z.values()) < 3

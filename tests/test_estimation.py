@@ -83,7 +83,7 @@ def test_noisy_recovery_within_three_sigma():
         spec = BlockSpec(strips=3, photos=10, params=TRUE, relief=30.0, alternate=True,
                          model_noise=(0.03, 0.05), seed=seed)
         block, truth, _ = block_of(spec)
-        cfg = config_for(spec, sd_xy=0.03 * 2**0.5, sd_z=0.05 * 2**0.5)
+        cfg = config_for(spec, sd_xy=0.03, sd_z=0.05)
         result = postcal.solve(block, cfg)
         for name, p in _estimated(result.block).items():
             z.append((p.value - named_truth(name, truth["parameters"])) / p.sigma)
@@ -120,7 +120,7 @@ def test_congruency_flags_a_strip_with_other_parameters():
         line.replace("S1", "S9") for line in odd_text.splitlines()[1:]) + "\n"
     # strip S9 lies on top of S1's ground area with other ids: a separate strip of its own
     merged_block = postcal.read_block(io.StringIO(merged.replace("T0", "U0")))
-    cfg = config_for(specs[0], sd_xy=0.028, sd_z=0.042)
+    cfg = config_for(specs[0], sd_xy=0.02, sd_z=0.03)
     result = postcal.solve(merged_block, cfg)
     cong = result.congruency
     assert cong.overall.passed is False

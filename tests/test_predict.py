@@ -112,8 +112,7 @@ def test_block_prediction_matches_the_scatter_of_solutions(method):
     """Predicted sd within 20 % of the sd of the estimates over 40 noisy simulations."""
     sd = (0.03, 0.05)
     spec = BlockSpec(strips=1, photos=10, params=TRUE, model_noise=sd, seed=0)
-    cfg = config_for(spec, sd_xy=np.sqrt(2) * sd[0], sd_z=np.sqrt(2) * sd[1], snooping=False)
-    cfg = cfg.with_overrides(adjustment={"sd_xy": sd[0], "sd_z": sd[1]})
+    cfg = config_for(spec, sd_xy=sd[0], sd_z=sd[1], snooping=False)
     pred = predict_block(_noisy_block(0, spec), cfg, None, rigorous=method == "rigorous")
     pm = pred.direct if method == "direct" else pred.rigorous
     values = []
@@ -169,7 +168,7 @@ def test_cli_resection_and_block(tmp_path):
     block = tmp_path / "block.csv"
     table.to_csv(block, index=False)
     cfg = tmp_path / "postcal.yaml"
-    cfg.write_text("camera: {focal_length: 152}\n")
+    cfg.write_text("camera: {focal_length: 152}\nmodel: {sd_xy: 0.02, sd_z: 0.03}\n")
     out = tmp_path / "pred.json"
     r = run("predict", "block", block, "--config", cfg, "--json", out)
     assert r.exit_code == 0, r.output

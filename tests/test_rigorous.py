@@ -38,7 +38,7 @@ def _adjusted_strip():
     ctrl = Control("control.csv", np.array(ids, dtype=object),
                    np.array([truth["points"][i] for i in ids]), np.full((len(ids), 3), 0.001))
     # equal weights of model X, Y, Z: the setting the figures of model.md section 5 were made with
-    cfg = config_for(spec).with_overrides(adjustment={"sd_xy": 0.1, "sd_z": 0.1})
+    cfg = config_for(spec, sd_xy=0.1, sd_z=0.1)
     first = adjust_block(postcal.read_block(io.StringIO(table.to_csv(index=False))), ctrl, cfg)
     table[["x", "y", "z"]] = first.transformed
     return postcal.read_block(io.StringIO(table.to_csv(index=False))), ctrl, cfg, truth

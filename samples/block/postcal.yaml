@@ -3,11 +3,11 @@ camera:
   focal_length: 152.0
 model:
   y_convention: left
+  sd_xy: 0.02
+  sd_z: 0.03
 p_field:
   rows: 3
   x_node: 92.0
   y_node: 90.0
 estimation:
   pairs: all
-  sd_xy: 0.028284
-  sd_z: 0.042426
