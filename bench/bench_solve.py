@@ -59,7 +59,7 @@ def measure(path: Path) -> dict:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             block = postcal.read_block(path)
-            result = postcal.solve(block, cfg)
+            result = postcal.solve(block, cfg, method="direct")
             postcal.write_csv(out, postcal.corrected_table(block, result.corrections))
         solves.append(time.perf_counter() - t0)
     return {"rows": int(block.kind.size), "models": block.n_models,

@@ -28,6 +28,7 @@ import scipy.sparse.linalg as spla
 from .config import model_sd
 from .errors import ComputationError
 from .estimation import Normals
+from .stochastic import ImageNoise
 
 
 @dataclass(frozen=True)
@@ -52,9 +53,32 @@ class Observations:
     point_ids: np.ndarray  # (P,) block point index of each local point
     ctrl_xyz: np.ndarray  # (P, 3) reference coordinates (centred), NaN where not controlled
     ctrl_w: np.ndarray  # (P, 3) weights 1/sd^2 of the control, 0 where not controlled
-    w: np.ndarray  # (3,) weights 1/sd^2 of a model coordinate in X, Y, Z
+    w: np.ndarray  # (3,) weights 1/sd^2 of the independent part of a model coordinate in X, Y, Z
     centre: np.ndarray  # (3,) block centroid subtracted from every coordinate
     datum: str  # "control" or "free"
+    # image noise through the relative orientation (postcal.stochastic), None: not modelled
+    ro_L: np.ndarray | None = None  # (n, 3, 5) loading of each model's RO error, m per rad
+    ro_W: np.ndarray | None = None  # (M, 5, 5) prior weight of each model's RO error, 1/rad^2
+    img_cov: np.ndarray | None = None  # (n, 3, 3) image-noise part of each row's covariance, m^2
+
+    @property
+    def n_model_unknowns(self) -> int:
+        """Unknowns per model: the similarity (7), and its RO error (5) with image noise."""
+        return 7 if self.ro_L is None else 12
+
+    def row_covariance(self) -> np.ndarray:
+        """(n, 3, 3) covariance of each row's independent part, m^2."""
+        cov = np.zeros((self.model.size, 3, 3))
+        cov[:, [0, 1, 2], [0, 1, 2]] = 1.0 / self.w
+        if self.img_cov is not None:
+            cov += self.img_cov
+        return cov
+
+    def whitening(self) -> np.ndarray:
+        """(n, 3, 3) W with W^T W = the inverse row covariance (upper Cholesky of it)."""
+        if self.img_cov is None:
+            return np.broadcast_to(np.diag(np.sqrt(self.w)), (self.model.size, 3, 3))
+        return np.linalg.cholesky(np.linalg.inv(self.row_covariance())).transpose(0, 2, 1)
 
 
 @dataclass
@@ -66,12 +90,19 @@ class State:
     s: np.ndarray  # (M,) scale
     c: np.ndarray  # (M, 3) centroid of each model's rows, m
     X: np.ndarray  # (P, 3) points, m
+    z: np.ndarray | None = None  # (M, 5) RO error of each model (image noise), rad
 
     def place(self, obs: Observations, y: np.ndarray) -> np.ndarray:
         """S_k(y) for every row: the model coordinates y moved by their model's similarity."""
         k = obs.model
         return self.c[k] + self.t[k] + self.s[k, None] * np.einsum(
             "nij,nj->ni", self.Q[k], y - self.c[k])
+
+    def observed(self, obs: Observations) -> np.ndarray:
+        """The model coordinates freed of the estimated RO error of their model, x - L z."""
+        if self.z is None or obs.ro_L is None:
+            return obs.x
+        return obs.x - np.einsum("nij,nj->ni", obs.ro_L, self.z[obs.model])
 
 
 @dataclass(frozen=True)
@@ -80,18 +111,23 @@ class Reduced:
 
     normals: Normals  # in the u columns given (K or K x groups)
     lu: object  # SuperLU factor of the model system
-    N_mu: np.ndarray  # (7M_free, k) coupling of models and u
-    b_m: np.ndarray  # (7M_free,) reduced right-hand side of the models
+    N_mu: np.ndarray  # (free model unknowns, k) coupling of models and u
+    b_m: np.ndarray  # (free model unknowns,) reduced right-hand side of the models
     N_ap: sp.csr_matrix  # coupling of (models, u) with points
     b_p: np.ndarray  # (3P,) point right-hand side
-    d_p: np.ndarray  # (3P,) diagonal point normal matrix
+    d_inv: np.ndarray  # (P, 3, 3) inverse point blocks of the normal matrix
     free: np.ndarray  # indices of the model unknowns that are not fixed by the datum
 
 
 def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
                  rows: np.ndarray, control: dict[int, tuple[np.ndarray, np.ndarray]],
-                 sd: tuple[float, float]) -> Observations:
+                 sd: tuple[float, float], noise: ImageNoise | None = None,
+                 sigma_t: float = 0.0) -> Observations:
     """Select the rows that tie (point in two or more models, or controlled) and renumber.
+
+    ``sd``: sd of the independent part of a model coordinate (X/Y, Z) in m; ``noise`` and
+    ``sigma_t`` (the sd of an image coordinate divided by the focal length): the image noise
+    propagated through each model's relative orientation (:mod:`postcal.stochastic`).
 
     ``control`` maps block point index -> (reference xyz, sd xyz with NaN = not controlled).
     The datum is "control" when the control fixes a similarity (two planimetric and three
@@ -120,8 +156,14 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
     centre = xyz[keep].mean(axis=0)
     w_ctrl = np.where(has, 1.0 / np.where(has, ctrl_sd, 1.0) ** 2, 0.0)
     w = 1.0 / np.array([sd[0], sd[0], sd[1]]) ** 2
+    ro = {}
+    if noise is not None and sigma_t > 0:
+        usable = noise.usable[model_ids]
+        # a model without an overdetermined RO keeps its RO error at 0 (a stiff prior)
+        W = np.where(usable[:, None, None], noise.W[model_ids], 1e6 * np.eye(5)) / sigma_t ** 2
+        ro = {"ro_L": noise.L[keep], "ro_W": W, "img_cov": noise.R[keep] * sigma_t ** 2}
     return Observations(keep, model, point, xyz[keep] - centre, model_ids.size, point_ids,
-                        np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum)
+                        np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum, **ro)
 
 
 def initial_state(obs: Observations) -> State:
@@ -133,42 +175,81 @@ def initial_state(obs: Observations) -> State:
     X = np.column_stack([np.bincount(obs.point, obs.x[:, i], P) for i in range(3)]) / npt
     ctrl = obs.ctrl_w > 0
     X[ctrl] = obs.ctrl_xyz[ctrl]
-    return State(np.zeros((M, 3)), np.tile(np.eye(3), (M, 1, 1)), np.ones(M), c, X)
+    z = None if obs.ro_L is None else np.zeros((M, 5))
+    return State(np.zeros((M, 3)), np.tile(np.eye(3), (M, 1, 1)), np.ones(M), c, X, z)
 
 
 def _design(obs: Observations, state: State, G: np.ndarray | None, group: np.ndarray | None,
             n_groups: int) -> tuple[sp.csr_matrix, np.ndarray, int]:
-    """Whitened design [models | u | points] and residuals at ``state`` (u = 0)."""
+    """Whitened design [models | u | points] and residuals at ``state`` (u = 0).
+
+    Each row's three equations are whitened by the 3 x 3 factor of its covariance; with image
+    noise each model has 12 unknowns (similarity, RO error) and 5 prior equations of its RO
+    error, appended after the rows.
+    """
     n, M, P = obs.model.size, obs.n_models, obs.point_ids.size
-    sw = np.sqrt(obs.w)
-    g = state.place(obs, obs.x) - state.c[obs.model] - state.t[obs.model]  # s Q (x - c)
+    nm = obs.n_model_unknowns
+    Wh = obs.whitening()  # (n, 3, 3)
+    y = state.observed(obs)
+    g = state.s[obs.model, None] * np.einsum("nij,nj->ni", state.Q[obs.model], y - state.c[obs.model])
     zero, one = np.zeros(n), np.ones(n)
     gx, gy, gz = g.T
     # d(pred)/d(dt, dw, dl): [I, -[g]x, g]
     Am = np.stack([
         np.stack([one, zero, zero, zero, gz, -gy, gx], axis=1),
         np.stack([zero, one, zero, -gz, zero, gx, gy], axis=1),
-        np.stack([zero, zero, one, gy, -gx, zero, gz], axis=1)], axis=1) * sw[None, :, None]
+        np.stack([zero, zero, one, gy, -gx, zero, gz], axis=1)], axis=1)
+    if nm == 12:  # d(pred)/d(z) = -s Q L
+        Az = -state.s[obs.model, None, None] * (state.Q[obs.model] @ obs.ro_L)
+        Am = np.concatenate([Am, Az], axis=2)
+    Am = Wh @ Am
     eq = (3 * np.arange(n)[:, None] + np.arange(3)).ravel()  # (3n,)
-    rows = [np.repeat(eq, 7)]
-    cols = [(7 * obs.model[:, None, None] + np.arange(7)[None, None, :]).repeat(3, axis=1).ravel()]
+    rows = [np.repeat(eq, nm)]
+    cols = [(nm * obs.model[:, None, None] + np.arange(nm)[None, None, :]).repeat(3, axis=1).ravel()]
     data = [Am.ravel()]
     K = 0 if G is None else G.shape[2]
     if G is not None:
         Au = -state.s[obs.model, None, None] * np.einsum("nij,njk->nik", state.Q[obs.model], G)
-        Au *= sw[None, :, None]
+        Au = Wh @ Au
         rows.append(np.repeat(eq, K))
-        cols.append((7 * M + K * group[:, None, None] + np.arange(K)[None, None, :])
+        cols.append((nm * M + K * group[:, None, None] + np.arange(K)[None, None, :])
                     .repeat(3, axis=1).ravel())
         data.append(Au.ravel())
     n_u = K * n_groups
-    rows.append(eq)
-    cols.append(7 * M + n_u + (3 * obs.point[:, None] + np.arange(3)).ravel())
-    data.append(np.tile(-sw, n))
+    rows.append(np.repeat(eq, 3))
+    cols.append(nm * M + n_u + (3 * obs.point[:, None, None] + np.arange(3)[None, None, :])
+                .repeat(3, axis=1).ravel())
+    data.append((-Wh).ravel())
+    r = np.einsum("nij,nj->ni", Wh, state.place(obs, y) - state.X[obs.point]).ravel()
+    n_rows = 3 * n
+    if nm == 12:  # prior equations of the RO errors: Wz z = 0 + v, Wz^T Wz = ro_W
+        Wz = np.linalg.cholesky(obs.ro_W).transpose(0, 2, 1)  # (M, 5, 5)
+        peq = 3 * n + (5 * np.arange(M)[:, None] + np.arange(5)).ravel()
+        rows.append(np.repeat(peq, 5))
+        cols.append((nm * np.arange(M)[:, None, None] + 7 + np.arange(5)[None, None, :])
+                    .repeat(5, axis=1).ravel())
+        data.append(Wz.ravel())
+        r = np.concatenate([r, np.einsum("kij,kj->ki", Wz, state.z).ravel()])
+        n_rows += 5 * M
     A = sp.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(3 * n, 7 * M + n_u + 3 * P))
-    r = ((state.place(obs, obs.x) - state.X[obs.point]) * sw).ravel()
+                      shape=(n_rows, nm * M + n_u + 3 * P))
     return A, r, n_u
+
+
+def _point_blocks(N: sp.csr_matrix, na: int, P: int, ctrl_w: np.ndarray) -> np.ndarray:
+    """(P, 3, 3) normal-matrix blocks of the points (control weights added)."""
+    D = N[na:, na:].tocoo()
+    blocks = np.zeros((P, 3, 3))
+    same = D.row // 3 == D.col // 3
+    np.add.at(blocks, (D.row[same] // 3, D.row[same] % 3, D.col[same] % 3), D.data[same])
+    blocks[:, [0, 1, 2], [0, 1, 2]] += ctrl_w
+    return blocks
+
+
+def _block_diag(blocks: np.ndarray) -> sp.csr_matrix:
+    """Sparse block-diagonal matrix of (P, 3, 3) blocks."""
+    P = blocks.shape[0]
+    return sp.bsr_matrix((blocks, np.arange(P), np.arange(P + 1)), shape=(3 * P, 3 * P)).tocsr()
 
 
 def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
@@ -180,18 +261,21 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
     """
     A, r, n_u = _design(obs, state, G, group if group is not None else np.zeros(obs.model.size,
                                                                                  dtype=int), n_groups)
-    M, P = obs.n_models, obs.point_ids.size
-    na = 7 * M + n_u
+    M, P, nm = obs.n_models, obs.point_ids.size, obs.n_model_unknowns
+    na = nm * M + n_u
     N = (A.T @ A).tocsr()
     b = -(A.T @ r)
     dX = (state.X - np.nan_to_num(obs.ctrl_xyz)).ravel()  # control residuals X - X_ref
     wc = obs.ctrl_w.ravel()
-    d_p = N.diagonal()[na:] + wc
+    d_inv = np.linalg.inv(_point_blocks(N, na, P, obs.ctrl_w))  # (P, 3, 3)
     b_p = b[na:] - wc * dX
     N_ap = N[:na, na:]
-    N_red = (N[:na, :na] - N_ap @ sp.diags(1.0 / d_p) @ N_ap.T).tocsc()
-    b_red = b[:na] - N_ap @ (b_p / d_p)
-    free = np.arange(7 * M) if obs.datum == "control" else np.arange(7, 7 * M)
+    D_inv = _block_diag(d_inv)
+    N_red = (N[:na, :na] - N_ap @ D_inv @ N_ap.T).tocsc()
+    Db = D_inv @ b_p
+    b_red = b[:na] - N_ap @ Db
+    fixed = 0 if obs.datum == "control" else 7  # the free datum holds the first model's similarity
+    free = np.setdiff1d(np.arange(nm * M), np.arange(fixed))
     N_mm = N_red[free][:, free]
     try:
         # N_mm is symmetric positive definite once the datum is fixed: no pivoting, and the
@@ -203,22 +287,22 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
     except RuntimeError as exc:  # exactly singular
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                "to the rest, or the control does not fix the datum") from None
-    _check_rank(lu, N_mm.diagonal(), free)
+    _check_rank(lu, N_mm.diagonal(), free, nm)
     b_m = b_red[free]
-    lPl = float(r @ r + (wc * dX * dX).sum() - b_p @ (b_p / d_p) - b_m @ lu.solve(b_m))
-    n_obs = 3 * obs.model.size + int((wc > 0).sum()) - 3 * P - free.size
+    lPl = float(r @ r + (wc * dX * dX).sum() - b_p @ Db - b_m @ lu.solve(b_m))
+    n_obs = r.size + int((wc > 0).sum()) - 3 * P - free.size
     if n_u:
-        N_mu = N_red[free][:, 7 * M:].toarray()
+        N_mu = N_red[free][:, nm * M:].toarray()
         X = lu.solve(N_mu)
-        N_u = N_red[7 * M:, 7 * M:].toarray() - N_mu.T @ X
-        b_u = b_red[7 * M:] - N_mu.T @ lu.solve(b_m)
+        N_u = N_red[nm * M:, nm * M:].toarray() - N_mu.T @ X
+        b_u = b_red[nm * M:] - N_mu.T @ lu.solve(b_m)
     else:
         N_mu, N_u, b_u = np.zeros((free.size, 0)), np.zeros((0, 0)), np.zeros(0)
-    return Reduced(Normals(0.5 * (N_u + N_u.T), b_u, lPl, n_obs), lu, N_mu, b_m, N_ap, b_p, d_p,
+    return Reduced(Normals(0.5 * (N_u + N_u.T), b_u, lPl, n_obs), lu, N_mu, b_m, N_ap, b_p, d_inv,
                    free)
 
 
-def _check_rank(lu, diag: np.ndarray, free: np.ndarray, tol: float = 1e-14) -> None:
+def _check_rank(lu, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol: float = 1e-14) -> None:
     """A (numerically) zero pivot: a model whose position is not fixed by its ties.
 
     Each pivot is compared with the diagonal of its own unknown (the scales of shifts, rotations
@@ -228,7 +312,7 @@ def _check_rank(lu, diag: np.ndarray, free: np.ndarray, tol: float = 1e-14) -> N
     weak = np.flatnonzero(piv < tol)
     if weak.size:
         cols = free[lu.perm_c[weak]]
-        models = sorted(set((cols // 7).tolist()))
+        models = sorted(set((cols // nm).tolist()))
         raise ComputationError(
             f"the block adjustment is singular: {len(models)} model(s) not fixed by their tie "
             "points (fewer than three well-spread points shared with the rest, or the control "
@@ -237,13 +321,14 @@ def _check_rank(lu, diag: np.ndarray, free: np.ndarray, tol: float = 1e-14) -> N
 
 
 def back_substitute(red: Reduced, du: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
-    """Model increments (M, 7) and point increments (P, 3) for a given du."""
+    """Model increments (M, 7 or 12) and point increments (P, 3) for a given du."""
+    nm = (red.N_ap.shape[0] - du.size) // M
     dm_free = red.lu.solve(red.b_m - red.N_mu @ du) if red.free.size else np.zeros(0)
-    da = np.zeros(7 * M + du.size)
+    da = np.zeros(nm * M + du.size)
     da[red.free] = dm_free
-    da[7 * M:] = du
-    dp = (red.b_p - red.N_ap.T @ da) / red.d_p
-    return da[:7 * M].reshape(M, 7), dp.reshape(-1, 3)
+    da[nm * M:] = du
+    dp = np.einsum("pij,pj->pi", red.d_inv, (red.b_p - red.N_ap.T @ da).reshape(-1, 3))
+    return da[:nm * M].reshape(M, nm), dp
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
@@ -259,8 +344,9 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
 
 def update(state: State, dm: np.ndarray, dp: np.ndarray) -> State:
     """Apply increments: shift, composed rotation, scale, points."""
+    z = None if state.z is None else state.z + dm[:, 7:12]
     return State(state.t + dm[:, :3], _rodrigues(dm[:, 3:6]) @ state.Q, state.s * (1 + dm[:, 6]),
-                 state.c, state.X + dp)
+                 state.c, state.X + dp, z)
 
 
 def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,

@@ -486,7 +486,7 @@ class _Rigorous:
         return neq, n_obs, pairs
 
 
-def solve(block: Block, config: Config, method: str = "direct", control=None) -> SolveResult:
+def solve(block: Block, config: Config, method: str = "rigorous", control=None) -> SolveResult:
     """Post-calibration of a block: strip-wise, congruency of the strips, block-wide.
 
     ``method`` "direct" is the paper's (tie-pair discrepancies fitted directly; biased after a

@@ -56,7 +56,7 @@ def test_snooping_finds_the_blunders_and_keeps_the_good_points():
     block, truth, bad, n_tie = _blundered()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = postcal.solve(block, _config())
+        result = postcal.solve(block, _config(), method="direct")
     found = {b["point"] for b in result.blunders}
     assert bad <= found, f"missed {bad - found}"
     false = found - bad
@@ -75,7 +75,7 @@ def test_without_snooping_the_same_block_fails():
     block, truth, bad, _ = _blundered()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = postcal.solve(block, _config(snooping=False))
+        result = postcal.solve(block, _config(snooping=False), method="direct")
     assert result.blunders == ()
     assert result.block.sigma0 > 1.2  # inflated by the gross errors
     assert not result.block.global_test["passed"]
@@ -86,7 +86,7 @@ def test_clean_block_rejects_almost_nothing():
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = postcal.solve(block, _config())
+        result = postcal.solve(block, _config(), method="direct")
     assert len(result.blunders) <= 0.005 * (table["kind"] == "tie").sum()
     rel = result.reliability
     assert 0.5 < rel["redundancy"]["mean"] <= 1.0
@@ -100,7 +100,7 @@ def test_global_test_flags_wrong_a_priori_sd():
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
     cfg = config_for(SPEC, sd_xy=0.02 / np.sqrt(2), sd_z=0.03 / np.sqrt(2))  # far too optimistic
     with pytest.warns(postcal.DataWarning, match="global test"):
-        result = postcal.solve(block, cfg)
+        result = postcal.solve(block, cfg, method="direct")
     assert not result.block.global_test["passed"]
     assert result.block.global_test["sigma0_ratio"] > 2
 
@@ -113,8 +113,8 @@ def test_t_tests_and_auto_significant():
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        auto = postcal.solve(block, config_for(spec, pairs="all"))
-        sig = postcal.solve(block, config_for(spec, pairs="all", params="auto-significant"))
+        auto = postcal.solve(block, config_for(spec, pairs="all"), method="direct")
+        sig = postcal.solve(block, config_for(spec, pairs="all", params="auto-significant"), method="direct")
     pb = auto.block.parameter("pb13")
     assert pb.status == "estimated" and pb.significant is False
     assert auto.block.parameter("phi1").significant is True
@@ -131,7 +131,7 @@ def test_strong_correlation_is_a_warning():
     table, _ = simulate_block(SPEC)
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
     with pytest.warns(postcal.PostcalWarning) as record:
-        postcal.solve(block, _config(correlation_warning=0.5))
+        postcal.solve(block, _config(correlation_warning=0.5), method="direct")
     assert any("correlated" in str(w.message) for w in record)
 
 
@@ -140,7 +140,7 @@ def test_robust_alternative(method):
     block, truth, bad, _ = _blundered()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = postcal.solve(block, _config(snooping=False, robust=method))
+        result = postcal.solve(block, _config(snooping=False, robust=method), method="direct")
     z = _within_3_sigma(result.block, truth["parameters"])
     assert max(z.values()) < 3, z
     if method == "danish":  # redescending: the gross errors end with (almost) no weight
@@ -203,7 +203,7 @@ def test_variance_components_recover_the_noise_of_each_group():
     cfg = config_for(spec, snooping=False)  # sd not given: estimated
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = postcal.solve(block, cfg)
+        result = postcal.solve(block, cfg, method="direct")
     vc = result.variance_components["block"]
     assert vc["sd_xy_m"] == pytest.approx(0.02, rel=0.1)  # sd of one model coordinate
     assert vc["sd_z_m"] == pytest.approx(0.06, rel=0.1)

@@ -28,7 +28,7 @@ def run(*args, input=None):
 
 
 def test_solve_prints_summary(work):
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml")
     assert r.exit_code == 0, r.output
     for section in ("[[Input]]", "[[Strips]]", "[[Congruency]]", "[[Statistics]] block",
                     "[[Parameters]]", "[[Correlations]]", "mgon"):
@@ -38,7 +38,7 @@ def test_solve_prints_summary(work):
 def test_outputs_schema_and_values(work):
     out, rep = work / "corrected.csv", work / "report.json"
     before = (work / "block.csv").read_bytes()
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o", out,
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-o", out,
             "--report", rep)
     assert r.exit_code == 0, r.output
     assert (work / "block.csv").read_bytes() == before  # the input is never modified
@@ -65,7 +65,7 @@ def test_outputs_schema_and_values(work):
     assert set(report["discrepancies"]["rms_after"]) == {"x", "y", "z"}
     assert report["discrepancies"]["rms_after"]["z"] < 0.2 * report["discrepancies"]["rms_before"]["z"]
     # the corrected file is itself valid input, and correcting it again changes little
-    r2 = run("solve", out, "--config", work / "postcal.yaml", "-o", work / "again.csv")
+    r2 = run("solve", out, "--method", "direct", "--config", work / "postcal.yaml", "-o", work / "again.csv")
     assert r2.exit_code == 0, r2.output
     again = pd.read_csv(work / "again.csv")
     assert np.abs(again["dz"] - cor["dz"]).max() < 0.1 * np.abs(cor["dz"]).max()
@@ -73,7 +73,7 @@ def test_outputs_schema_and_values(work):
 
 def test_same_input_gives_byte_identical_outputs(work):
     for k in (1, 2):
-        r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o",
+        r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-o",
                 work / f"c{k}.csv", "--report", work / f"r{k}.json")
         assert r.exit_code == 0
     assert (work / "c1.csv").read_bytes() == (work / "c2.csv").read_bytes()
@@ -83,37 +83,37 @@ def test_same_input_gives_byte_identical_outputs(work):
 def test_existing_output_needs_force(work):
     out = work / "corrected.csv"
     out.write_text("keep me\n")
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o", out)
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-o", out)
     assert r.exit_code == 2 and "--force" in r.output
     assert out.read_text() == "keep me\n"
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o", out, "--force")
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-o", out, "--force")
     assert r.exit_code == 0 and out.read_text().startswith("strip,model,point")
 
 
 def test_never_overwrites_the_input(work):
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o",
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-o",
             work / "block.csv", "--force")
     assert r.exit_code == 2 and "input" in r.output
 
 
 def test_stdin_and_stdout(work):
     text = (work / "block.csv").read_text()
-    r = run("solve", "-", "--config", work / "postcal.yaml", "--report", "-", input=text)
+    r = run("solve", "-", "--method", "direct", "--config", work / "postcal.yaml", "--report", "-", input=text)
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["block"]["dof"] > 0
 
 
 def test_focal_length_option_and_missing(work):
-    r = run("solve", work / "block.csv")
+    r = run("solve", work / "block.csv", "--method", "direct")
     assert r.exit_code == 2 and "focal length" in r.output and "Traceback" not in r.output
-    r = run("solve", work / "block.csv", "--focal-length", "152")
+    r = run("solve", work / "block.csv", "--method", "direct", "--focal-length", "152")
     assert r.exit_code == 0, r.output
-    r = run("solve", work / "block.csv", "--focal-length", "-3")
+    r = run("solve", work / "block.csv", "--method", "direct", "--focal-length", "-3")
     assert r.exit_code == 2 and "must be positive" in r.output
 
 
 def test_pairs_and_params_options(work):
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--pairs",
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--pairs",
             "same-strip", "--params", "phi1,kappa1,phi2,omega2,kappa2,pa13,pa2", "--report",
             work / "r.json")
     assert r.exit_code == 0, r.output
@@ -121,14 +121,14 @@ def test_pairs_and_params_options(work):
     params = report["block"]["parameters"]
     assert params["pa13"]["status"] == "estimated" and params["pb2"]["status"] == "fixed"
     assert report["config"]["estimation"]["pairs"] == "same-strip"
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--params", "phi7")
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--params", "phi7")
     assert r.exit_code == 2 and "unknown parameter" in r.output
-    r = run("solve", work / "block.csv", "--pairs", "some")
+    r = run("solve", work / "block.csv", "--method", "direct", "--pairs", "some")
     assert r.exit_code == 2
 
 
 def test_paper_params_report_not_estimable(work):
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--params", "paper",
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--params", "paper",
             "--pairs", "same-strip")
     assert r.exit_code == 0, r.output
     assert "pd13" in r.output and "not_estimable" in r.output
@@ -146,7 +146,7 @@ def test_paper_params_report_not_estimable(work):
 def test_bad_files_exit_2_without_traceback(work, content, message):
     bad = work / "bad.csv"
     bad.write_text(content)
-    r = run("solve", bad, "--config", work / "postcal.yaml", "-o", work / "out.csv")
+    r = run("solve", bad, "--method", "direct", "--config", work / "postcal.yaml", "-o", work / "out.csv")
     assert r.exit_code == 2 and message in r.output and str(bad) in r.output
     assert "Traceback" not in r.output
     assert not (work / "out.csv").exists()
@@ -155,20 +155,20 @@ def test_bad_files_exit_2_without_traceback(work, content, message):
 def test_bad_config_exit_2(work):
     cfg = work / "bad.yaml"
     cfg.write_text("camera:\n  focal_lenght: 152\n")
-    r = run("solve", work / "block.csv", "--config", cfg)
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", cfg)
     assert r.exit_code == 2 and "focal_length" in r.output and str(cfg) in r.output
-    r = run("solve", work / "block.csv", "--config", work / "nope.yaml")
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "nope.yaml")
     assert r.exit_code == 2 and "no such" in r.output
 
 
 def test_missing_block_file(work):
-    r = run("solve", work / "nope.csv", "--focal-length", "152")
+    r = run("solve", work / "nope.csv", "--method", "direct", "--focal-length", "152")
     assert r.exit_code == 2 and "no such file" in r.output
 
 
 def test_nothing_estimable_exits_1(work):
     strip = SAMPLES / "strip"
-    r = run("solve", strip / "block.csv", "--config", strip / "postcal.yaml", "--params", "pb2")
+    r = run("solve", strip / "block.csv", "--method", "direct", "--config", strip / "postcal.yaml", "--params", "pb2")
     assert r.exit_code == 1 and "none of the requested parameters is estimable" in r.output
     assert "Traceback" not in r.output
 
@@ -178,7 +178,7 @@ def test_no_tie_pairs_exits_2(work):
     tie = src["kind"] != "pc"
     src.loc[tie, "point"] = src.loc[tie, "point"] + "_" + src.loc[tie, "model"]
     src.to_csv(work / "lonely.csv", index=False)
-    r = run("solve", work / "lonely.csv", "--config", work / "postcal.yaml")
+    r = run("solve", work / "lonely.csv", "--method", "direct", "--config", work / "postcal.yaml")
     assert r.exit_code == 2 and "no tie pairs" in r.output
 
 

@@ -53,7 +53,7 @@ def test_adjust_outputs(sim, tmp_path):
     points = pd.read_csv(pts)
     assert set(points.columns) == {"point", "kind", "models", "x", "y", "z"}
     # the output is valid input
-    r = run("solve", out, "--config", sim / "postcal.yaml")
+    r = run("solve", out, "--method", "direct", "--config", sim / "postcal.yaml")
     assert r.exit_code == 0, r.output
 
 
@@ -79,13 +79,13 @@ def test_solve_rigorous(sim, tmp_path):
 
 
 def test_points_need_rigorous(sim, tmp_path):
-    r = run("solve", sim / "block.csv", "--config", sim / "postcal.yaml", "--points",
+    r = run("solve", sim / "block.csv", "--method", "direct", "--config", sim / "postcal.yaml", "--points",
             tmp_path / "p.csv")
     assert r.exit_code == 2 and "--method rigorous" in r.output
 
 
 def test_control_needs_rigorous(sim):
-    r = run("solve", sim / "block.csv", "--config", sim / "postcal.yaml", "--control",
+    r = run("solve", sim / "block.csv", "--method", "direct", "--config", sim / "postcal.yaml", "--control",
             sim / "control.csv")
     assert r.exit_code == 2 and "--method rigorous" in r.output
 

@@ -28,7 +28,7 @@ def _estimated(sol):
 def test_auto_selects_the_estimable_set(strips, pairs, relief, expected):
     spec = BlockSpec(strips=strips, photos=10, params=TRUE, relief=relief)
     block, _, _ = block_of(spec)
-    result = postcal.solve(block, config_for(spec, pairs=pairs))
+    result = postcal.solve(block, config_for(spec, pairs=pairs), method="direct")
     assert set(_estimated(result.block)) == expected
     statuses = {p.name: p.status for p in result.block.parameters}
     if "pa13" in expected:
@@ -48,7 +48,7 @@ def test_auto_selects_the_estimable_set(strips, pairs, relief, expected):
 ], ids=["strip", "relief-alternate", "azimuth-grid-jitter", "mean-y-5-rows"])
 def test_noise_free_recovery_within_one_percent(spec):
     block, truth, _ = block_of(spec)
-    result = postcal.solve(block, config_for(spec))
+    result = postcal.solve(block, config_for(spec), method="direct")
     est = _estimated(result.block)
     assert len(est) >= 7
     for name, p in est.items():
@@ -69,7 +69,7 @@ def test_same_parameters_whatever_the_azimuth_direction_and_grid():
     values = []
     for spec in (base, moved):
         block, _, _ = block_of(spec)
-        values.append(postcal.solve(block, config_for(spec)).block.values)
+        values.append(postcal.solve(block, config_for(spec), method="direct").block.values)
     assert values[0].keys() == values[1].keys()
     for name in values[0]:
         assert values[1][name] == pytest.approx(values[0][name], rel=1e-6, abs=1e-9), name
@@ -84,7 +84,7 @@ def test_noisy_recovery_within_three_sigma():
                          model_noise=(0.03, 0.05), seed=seed)
         block, truth, _ = block_of(spec)
         cfg = config_for(spec, sd_xy=0.03, sd_z=0.05)
-        result = postcal.solve(block, cfg)
+        result = postcal.solve(block, cfg, method="direct")
         for name, p in _estimated(result.block).items():
             z.append((p.value - named_truth(name, truth["parameters"])) / p.sigma)
         assert 0.8 < result.block.sigma0 < 1.2
@@ -96,7 +96,7 @@ def test_noisy_recovery_within_three_sigma():
 def test_paper_nine_reports_what_is_not_estimable():
     spec = BlockSpec(strips=1, photos=10, params=TRUE)
     block, _, _ = block_of(spec)
-    result = postcal.solve(block, config_for(spec, params="paper"))
+    result = postcal.solve(block, config_for(spec, params="paper"), method="direct")
     sol = result.block
     for name in ("phi1", "kappa1", "phi2", "omega2", "kappa2"):
         assert sol.parameter(name).status == "estimated"
@@ -121,7 +121,7 @@ def test_congruency_flags_a_strip_with_other_parameters():
     # strip S9 lies on top of S1's ground area with other ids: a separate strip of its own
     merged_block = postcal.read_block(io.StringIO(merged.replace("T0", "U0")))
     cfg = config_for(specs[0], sd_xy=0.02, sd_z=0.03)
-    result = postcal.solve(merged_block, cfg)
+    result = postcal.solve(merged_block, cfg, method="direct")
     cong = result.congruency
     assert cong.overall.passed is False
     assert cong.per_strip["S9"].passed is False

@@ -23,7 +23,7 @@ CFG = config_for(SPEC, pairs="all")
 
 def _solve(table: pd.DataFrame) -> dict[str, float]:
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
-    return postcal.solve(block, CFG).block.values
+    return postcal.solve(block, CFG, method="direct").block.values
 
 
 REFERENCE = _solve(TABLE)
@@ -78,6 +78,6 @@ def test_corrupting_one_cell_gives_an_input_error_or_a_result(row, col, value):
     text = t.to_csv(index=False)
     try:
         block = postcal.read_block(io.StringIO(text))
-        postcal.solve(block, CFG)
+        postcal.solve(block, CFG, method="direct")
     except (postcal.InputError, postcal.ComputationError):
         pass

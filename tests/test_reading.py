@@ -139,7 +139,7 @@ def test_point_above_the_base():
     rows[3] = ",".join(parts)
     block = read(join(rows))
     with pytest.raises(InputError, match="above the base.*line 4"):
-        postcal.solve(block, config_for(SPEC))
+        postcal.solve(block, config_for(SPEC), method="direct")
 
 
 def test_zero_base():
@@ -150,12 +150,12 @@ def test_zero_base():
     b[4:7] = a[4:7]
     rows[pc[1]] = ",".join(b)
     with pytest.raises(InputError, match="zero base"):
-        postcal.solve(read(join(rows)), config_for(SPEC))
+        postcal.solve(read(join(rows)), config_for(SPEC), method="direct")
 
 
 def test_missing_focal_length():
     with pytest.raises(InputError, match="focal length"):
-        postcal.solve(read(GOOD), postcal.Config())
+        postcal.solve(read(GOOD), postcal.Config(), method="direct")
 
 
 def test_no_tie_pairs():
@@ -164,13 +164,13 @@ def test_no_tie_pairs():
     rows = [r if ",pc," in r or r == lines()[0] else r.replace(",T", ",X" + r.split(",")[1] + "_")
             for r in rows]
     with pytest.raises(InputError, match="no tie pairs"):
-        postcal.solve(read(join(rows)), config_for(SPEC))
+        postcal.solve(read(join(rows)), config_for(SPEC), method="direct")
 
 
 def test_single_model_points_are_kept_and_noted():
     block = read(GOOD)
     with pytest.warns(postcal.DataWarning, match="seen in one model only"):
-        result = postcal.solve(block, config_for(SPEC))
+        result = postcal.solve(block, config_for(SPEC), method="direct")
     # 3 rows at both ends of 2 strips, less the 2 x 2 side-overlap points seen by both strips
     assert result.counts["points_in_one_model"] == 8
     assert result.corrections.shape == (block.kind.size, 3)

@@ -46,7 +46,7 @@ def _adjusted_strip():
 
 def test_direct_is_biased_rigorous_is_not_after_an_adjustment():
     block, ctrl, cfg, truth = _adjusted_strip()
-    direct = _estimated(postcal.solve(block, cfg).block)
+    direct = _estimated(postcal.solve(block, cfg, method="direct").block)
     rigorous = _estimated(postcal.solve(block, cfg, method="rigorous", control=ctrl).block)
     ratio_d = {n: p.value / named_truth(n, truth["parameters"]) for n, p in direct.items()}
     # model.md section 5: -0.15, -0.17, -0.32, 1.07, -0.30 for the orientation, pa13 2.00
@@ -112,7 +112,7 @@ def test_noisy_photo_block_within_three_sigma(seed):
     assert set(RO) <= set(est)
     for n, p in est.items():
         assert abs(p.value - _truth_of(n, truth)) < 3 * p.sigma, n
-    direct = _estimated(postcal.solve(block, cfg).block)
+    direct = _estimated(postcal.solve(block, cfg, method="direct").block)
     worst = max(abs(p.value - _truth_of(n, truth)) / p.sigma for n, p in direct.items())
     assert worst > 5  # the direct method on the same data is far off
 

@@ -43,13 +43,14 @@ log = logging.getLogger("postcal")
               help="Corrected block file (same rows and columns, plus dx, dy, dz); '-' = stdout.")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
               help="Machine-readable report (JSON); '-' = stdout.")
-@click.option("--method", type=click.Choice(["direct", "rigorous"]), default="direct",
+@click.option("--method", type=click.Choice(["direct", "rigorous"]), default="rigorous",
               show_default=True,
-              help="direct: the paper's fit of the tie-point discrepancies; rigorous: jointly with "
-                   "the independent-model adjustment (unbiased after a real adjustment).")
+              help="rigorous (default): the parameters jointly with the independent-model "
+                   "adjustment, unbiased after a real block adjustment; direct: the paper's fit "
+                   "of the tie-point discrepancies, for models that were not adjusted.")
 @click.option("--control", "control_path", type=click.Path(dir_okay=False),
-              help="control.csv (point, x, y, z, optional sx, sy, sz) for --method rigorous; "
-                   "without it the datum is free.")
+              help="control.csv (point, x, y, z, optional sx, sy, sz) for the rigorous method; "
+                   "without it the datum is free (fewer parameters are estimable).")
 @click.option("--points", "points_path", type=click.Path(dir_okay=False),
               help="--method rigorous: the adjusted points after correction and re-adjustment "
                    "(point, kind, models, x, y, z).")
