@@ -100,8 +100,9 @@ def test_results_do_not_depend_on_the_thread_count(tmp_path):
     reports = []
     for n in ("1", "2"):
         out = tmp_path / f"report{n}.json"
-        r = CliRunner().invoke(main, ["--threads", n, "solve", str(sample / "block.csv"), "--config",
-                                      str(sample / "postcal.yaml"), "--report", str(out), "-q"])
+        r = CliRunner().invoke(main, ["--threads", n, "solve", str(sample / "block.csv"), "--method",
+                                      "direct", "--config", str(sample / "postcal.yaml"),
+                                      "--report", str(out), "-q"])
         assert r.exit_code == 0, r.output
         reports.append(json.loads(out.read_text()))
     a, b = (r["block"]["parameters"] for r in reports)
