@@ -56,9 +56,16 @@ def extract(block_dir: Path, out: Path) -> Path:
     return out
 
 
-def measure(path: Path, which: str) -> dict:
-    import resource
+def peak_mb() -> float:
+    """Peak RSS of this process since its exec (VmHWM; ru_maxrss would include the parent's)."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
 
+
+def measure(path: Path, which: str) -> dict:
     import numpy as np
     import scipy.linalg as sla
     import scipy.sparse as sp
@@ -127,8 +134,8 @@ def measure(path: Path, which: str) -> dict:
     X = solve(B)
     t_10 = time.perf_counter() - t0
     res = float(np.linalg.norm(N @ X - B) / np.linalg.norm(B))
-    return {"factor_s": t_f, "solve1_ms": 1e3 * t_1, "solve10_ms": 1e3 * t_10, "residual": res,
-            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "note": extra}
+    return {"n": n, "factor_s": t_f, "solve1_ms": 1e3 * t_1, "solve10_ms": 1e3 * t_10, "residual": res,
+            "rss_mb": peak_mb(), "note": extra}
 
 
 def available(which: str) -> bool:
@@ -144,12 +151,15 @@ def main() -> None:
     if len(sys.argv) == 4 and sys.argv[1] == "--measure":
         print(json.dumps(measure(Path(sys.argv[2]), sys.argv[3])))
         return
+    if len(sys.argv) == 4 and sys.argv[1] == "--extract":
+        extract(Path(sys.argv[2]), Path(sys.argv[3]))
+        return
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--work", type=Path, default=Path("/tmp/postcal-bench"))
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    from blocks import rigorous_block
+    from blocks import make
 
     shapes = [(200, 25), (50, 100)] + ([(20, 250), (800, 25)] if args.full else [])
     results = []
@@ -157,8 +167,11 @@ def main() -> None:
           f"{'solve10 ms':>10} {'residual':>9} {'peak MB':>8}  note", flush=True)
     for strips, per in shapes:
         folder = args.work / f"rigorous-{strips}x{per}"
-        rigorous_block(strips, per, folder)
-        path = extract(folder, args.work / f"nmm-{strips}x{per}.npz")
+        make("rigorous", strips, per, folder)
+        path = args.work / f"nmm-{strips}x{per}.npz"
+        if not path.exists():  # in its own process, as the measurements
+            subprocess.run([sys.executable, __file__, "--extract", str(folder), str(path)],
+                           check=True)
         for which in CANDIDATES:
             if not available(which):
                 continue
@@ -170,9 +183,7 @@ def main() -> None:
             except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
                 print(f"{strips}x{per} {which}: failed ({type(exc).__name__})", flush=True)
                 continue
-            import scipy.sparse as sp
-
-            n = sp.load_npz(path).shape[0]
+            n = r.pop("n")
             r.update(block=f"{strips}x{per}", unknowns=n, candidate=which)
             results.append(r)
             print(f"{r['block']:>14} {n:>8} {which:>33} {r['factor_s']:>9.2f} "

@@ -4,6 +4,7 @@ rigorous method, written as block.csv (+ control.csv) and postcal.yaml in a fold
 from __future__ import annotations
 
 import json
+import sys
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -73,3 +74,23 @@ def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
     write_yaml(out / "postcal.yaml", photosim.postcal_yaml(spec))
     write_csv(path, sim.block)
     return path
+
+
+def make(kind: str, strips: int, per_strip: int, out: Path) -> Path:
+    """The block of ``kind`` ("direct" or "rigorous") in ``out``, made in a separate process.
+
+    The benchmark's own process stays small: a child's peak RSS (ru_maxrss) starts from its
+    parent's at fork time on Linux, so a parent that had simulated 5,000 models would inflate
+    every measured peak.
+    """
+    import subprocess
+
+    if not (out / "block.csv").exists():
+        subprocess.run([sys.executable, __file__, kind, str(strips), str(per_strip), str(out)],
+                       check=True)
+    return out / "block.csv"
+
+
+if __name__ == "__main__":
+    kind, strips, per, folder = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
+    (direct_block if kind == "direct" else rigorous_block)(strips, per, folder)

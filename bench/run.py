@@ -138,7 +138,13 @@ def main() -> None:
     args = ap.parse_args()
     quick = not args.full
     only = set(args.only.split(",")) if args.only else None
-    from blocks import direct_block, rigorous_block
+    from blocks import make
+
+    def direct_block(strips: int, per: int, folder: Path) -> Path:
+        return make("direct", strips, per, folder)
+
+    def rigorous_block(strips: int, per: int, folder: Path) -> Path:
+        return make("rigorous", strips, per, folder)
 
     w = args.work
     res: dict = {"mode": "quick" if quick else "full", "cpus": os.cpu_count(),
@@ -213,7 +219,7 @@ def main() -> None:
         grow = []
         for method, strips, per in sizes:
             folder = w / f"{method}-{strips}x{per}"
-            (direct_block if method == "direct" else rigorous_block)(strips, per, folder)
+            make(method, strips, per, folder)
             st = stages(folder, method)
             st["method"] = method
             grow.append(st)
