@@ -3,7 +3,7 @@
     python bench/bench_factor.py [--full] [--work DIR]
 
 N_mm is taken from adjustment.reduce on photo-simulated blocks (postcal.photosim, seed 1) at
-the first Gauss-Newton iteration: 5,000 models as 200 strips of 25 and 50 strips of 100
+the first block-wide Gauss-Newton iteration of the rigorous solve: 5,000 models as 200 strips of 25 and 50 strips of 100
 (--full: also 20 strips of 250 and 800 strips of 25, 20,000 models).  Each candidate runs in its
 own process (BLAS at 1 thread) for its peak RSS; the table gives the factorisation time
 (ordering included), one solve with 1 and with 10 right-hand sides, the relative residual and
@@ -30,9 +30,12 @@ CANDIDATES = ("splu:NATURAL", "splu:MMD_AT_PLUS_A", "splu:COLAMD", "rcm+banded",
 
 
 def extract(block_dir: Path, out: Path) -> Path:
-    """N_mm of the first iteration of the block adjustment of ``block_dir``, saved as .npz."""
+    """N_mm of the first block-wide reduction of the rigorous solve of ``block_dir`` (12 unknowns
+    per model with the image noise of photo-simulated blocks), saved as .npz."""
     if out.exists():
         return out
+    import warnings
+
     import scipy.sparse as sp
 
     import postcal
@@ -41,16 +44,21 @@ def extract(block_dir: Path, out: Path) -> Path:
     class Got(Exception):
         pass
 
-    def capture(N, *args, **kwargs):
-        sp.save_npz(out, sp.csc_matrix(N))
-        raise Got
-
     cfg = postcal.read_config(block_dir / "postcal.yaml")
     block = postcal.read_block(block_dir / "block.csv")
     ctrl = postcal.read_control(block_dir / "control.csv", block)
+    real = adj.factorize
+
+    def capture(N, *args, **kwargs):
+        if N.shape[0] >= 7 * (block.n_models - 1):  # block-wide, not a strip
+            sp.save_npz(out, sp.csc_matrix(N))
+            raise Got
+        return real(N, *args, **kwargs)
+
     adj.factorize = capture
+    warnings.simplefilter("ignore")
     try:
-        adj.adjust_block(block, ctrl, cfg)
+        postcal.solve(block, cfg, method="rigorous", control=ctrl)
     except Got:
         pass
     return out

@@ -62,6 +62,9 @@ class Ordering:
     perm: np.ndarray | None
     bandwidth: int
     key: bytes  # digest of the pattern it was made for
+    # "banded": positions in N.data of the lower triangle and their flat (Fortran-order) index in
+    # the band storage; fixed by the pattern, so each factorisation is one gather-scatter
+    scatter: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def _pattern_key(N: sp.csc_matrix) -> bytes:
@@ -119,8 +122,22 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
     if method != "banded":
         # superlu: its MMD order comes from the first factorisation (scipy does not expose the
         # ordering alone), which factorize() keeps for the next ones
-        perm = None
-    return Ordering(n, method, perm, bw, _pattern_key(N))
+        return Ordering(n, method, None, bw, _pattern_key(N))
+    return Ordering(n, method, perm, bw, _pattern_key(N), _band_scatter(N, perm, bw))
+
+
+def _band_scatter(N: sp.csc_matrix, perm: np.ndarray, bw: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where each lower-triangle entry of N goes in LAPACK's lower band storage of the permuted
+    matrix: ab[i - j, j] = A[i, j] (ab of shape (bw + 1, n) in Fortran order, as dpbtrf reads
+    it: no copy in the wrapper)."""
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(perm.size)
+    col = np.repeat(np.arange(N.shape[1]), np.diff(N.indptr))
+    r, c = inv[N.indices], inv[col]
+    src = np.flatnonzero(r >= c)
+    dst = (r[src] - c[src]) + (bw + 1) * c[src].astype(np.int64)
+    order = np.argsort(dst, kind="stable")  # write the band in memory order
+    return src[order], dst[order]
 
 
 _orderings: OrderedDict[bytes, Ordering] = OrderedDict()
@@ -230,13 +247,9 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
 
 def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
     p, n, bw = o.perm, o.n, o.bandwidth
-    inv = np.empty_like(p)
-    inv[p] = np.arange(n)
-    A = N.tocoo()
-    r, c = inv[A.row], inv[A.col]
-    low = r >= c
-    ab = np.zeros((bw + 1, n))  # LAPACK lower band storage: ab[i - j, j] = A[i, j]
-    ab[r[low] - c[low], c[low]] = A.data[low]
+    src, dst = o.scatter if o.scatter is not None else _band_scatter(N, p, bw)
+    ab = np.zeros((bw + 1, n), order="F")  # LAPACK lower band storage: ab[i - j, j] = A[i, j]
+    ab.reshape(-1, order="F")[dst] = N.data[src]
     try:
         cb = sla.cholesky_banded(ab, lower=True, overwrite_ab=True, check_finite=False)
     except np.linalg.LinAlgError as exc:
