@@ -113,3 +113,29 @@ def test_results_do_not_depend_on_the_thread_count(tmp_path):
         assert a[name]["value"] == pytest.approx(b[name]["value"], rel=1e-12, abs=1e-15), name
         assert a[name]["sigma"] == pytest.approx(b[name]["sigma"], rel=1e-12), name
     assert reports[0]["block"]["sigma0"] == pytest.approx(reports[1]["block"]["sigma0"], rel=1e-12)
+
+
+@pytest.mark.parametrize(("env", "expected"), [(None, 1), ("2", 2)])
+def test_every_blas_library_of_a_command_runs_the_requested_threads(env, expected):
+    """In a fresh process, as `postcal solve` runs: numpy's and scipy's OpenBLAS both limited."""
+    pytest.importorskip("threadpoolctl")
+    import os
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parent.parent / "samples" / "block"
+    code = ("import sys\nimport postcal.pipeline as p\nreal = p.solve\n"
+            "def spy(*a, **k):\n    from threadpoolctl import threadpool_info\n"
+            "    print('THREADS', sorted({i['num_threads'] for i in threadpool_info()"
+            " if i['user_api'] == 'blas'}), file=sys.stderr)\n    return real(*a, **k)\n"
+            "import postcal.cli.solve as s\ns.solve = spy\nfrom postcal.cli import main\n"
+            "main()\n")
+    environ = {k: v for k, v in os.environ.items()
+               if k not in ("POSTCAL_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    if env is not None:
+        environ["POSTCAL_THREADS"] = env
+    r = subprocess.run([sys.executable, "-c", code, "solve", str(sample / "block.csv"), "--method",
+                        "direct", "--config", str(sample / "postcal.yaml"), "-q"],
+                       capture_output=True, text=True, env=environ)
+    assert r.returncode == 0, r.stderr
+    line = [x for x in r.stderr.splitlines() if x.startswith("THREADS")][0]
+    assert line == f"THREADS [{expected}]"

@@ -25,9 +25,22 @@ COMMANDS = {
     "report": ("report", "report_cmd", "Figures and an HTML page from a JSON report."),
 }
 
-# the BLAS libraries read these when numpy loads: set here (before any import of numpy) they also
-# reach worker processes of postcal batch
+# the BLAS libraries read these when they load (numpy's and scipy's OpenBLAS are two libraries,
+# and scipy's may load late): set before any import of numpy, they cover every library of this
+# process and reach the worker processes of postcal batch; threadpoolctl (postcal.threads) then
+# holds the limit for what was loaded before
 _BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _blas_env(threads: int | None) -> None:
+    if threads is None:  # not parsed (e.g. help of the group itself)
+        try:
+            threads = requested()
+        except ValueError:
+            return
+    if threads > 0:
+        for name in _BLAS_ENV:
+            os.environ[name] = str(threads)
 
 
 class LazyGroup(click.Group):
@@ -39,6 +52,9 @@ class LazyGroup(click.Group):
     def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
         if cmd_name not in COMMANDS:
             return None
+        # before the command's module loads numpy (and with it the BLAS libraries, which read
+        # these variables once); the group's options are parsed by now
+        _blas_env(ctx.params.get("threads"))
         module, attr, _ = COMMANDS[cmd_name]
         return getattr(importlib.import_module(f".{module}", __name__), attr)
 
@@ -63,8 +79,6 @@ def _threads(ctx: click.Context, param: click.Parameter, value: str | None) -> i
 @click.pass_context
 def main(ctx: click.Context, threads: int) -> None:
     """Post-calibration of independent-model photogrammetric blocks."""
-    if threads:
-        for name in _BLAS_ENV:
-            os.environ.setdefault(name, str(threads))
+    _blas_env(threads)
     # held until the command returns (the group's context closes after its subcommand)
     ctx.with_resource(blas_threads(threads))
