@@ -36,8 +36,11 @@ POSTCAL = str(Path(PY).parent / "postcal")
 READ_CSV = [PY, "-c", "import sys, pandas; pandas.read_csv(sys.argv[1])"]
 
 
-def run_once(cmd: list[str]) -> tuple[float, float]:
-    """Wall time (s) and peak RSS (MB) of one process."""
+def run_once(cmd: list[str]) -> tuple[float, float, float]:
+    """Wall time (s), peak RSS (MB) and CPU time (s, user + system) of one process.
+
+    The CPU time is less sensitive than the wall time to the other processes of a shared
+    machine (it still pays for their use of the caches)."""
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
@@ -47,28 +50,32 @@ def run_once(cmd: list[str]) -> tuple[float, float]:
     p.stderr.close()
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({p.returncode}):\n{err[-2000:]}")
-    return wall, usage.ru_maxrss / 1024
+    return wall, usage.ru_maxrss / 1024, usage.ru_utime + usage.ru_stime
 
 
 def timed(cmd: list[str], quick: bool, runs: int = 3) -> dict:
     """Median wall time and largest peak RSS over ``runs`` runs."""
-    times, rss = [], []
+    times, rss, cpu = [], [], []
     for i in range(runs):
-        t, m = run_once(cmd)
+        t, m, c = run_once(cmd)
         times.append(t)
         rss.append(m)
+        cpu.append(c)
         if quick and i == 0 and t > 20:
             break
-    return {"s": statistics.median(times), "runs": len(times), "rss_mb": max(rss)}
+    return {"s": statistics.median(times), "runs": len(times), "rss_mb": max(rss),
+            "cpu_s": statistics.median(cpu)}
 
 
 def row(label: str, cmd: list[str], csv: Path, quick: bool, target: str, **extra) -> dict:
     r = timed(cmd, quick)
     base = timed([*READ_CSV, str(csv)], False)
-    out = {"row": label, "postcal_s": r["s"], "runs": r["runs"], "rss_mb": r["rss_mb"],
-           "read_csv_s": base["s"], "ratio": r["s"] / base["s"], "target": target, **extra}
-    print(f"  {label}: {r['s']:.2f} s ({r['runs']} run{'s' if r['runs'] > 1 else ''}), "
-          f"read_csv {base['s']:.2f} s, ratio {out['ratio']:.1f}, peak {r['rss_mb']:.0f} MB",
+    out = {"row": label, "postcal_s": r["s"], "postcal_cpu_s": r["cpu_s"], "runs": r["runs"],
+           "rss_mb": r["rss_mb"], "read_csv_s": base["s"], "read_csv_cpu_s": base["cpu_s"],
+           "ratio": r["s"] / base["s"], "target": target, **extra}
+    print(f"  {label}: {r['s']:.2f} s (cpu {r['cpu_s']:.2f} s; {r['runs']} "
+          f"run{'s' if r['runs'] > 1 else ''}), read_csv {base['s']:.2f} s (cpu "
+          f"{base['cpu_s']:.2f} s), ratio {out['ratio']:.1f}, peak {r['rss_mb']:.0f} MB",
           flush=True)
     return out
 

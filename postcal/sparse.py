@@ -113,6 +113,8 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
     n = N.shape[0]
     if method == "auto":
         method = os.environ.get(ENV, "auto")
+        if method not in METHODS:
+            raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
     perm, bw = None, -1
     if method in ("auto", "banded"):
         perm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True), dtype=np.intp)
@@ -152,13 +154,29 @@ def _ordering_for(N: sp.csc_matrix, method: str) -> Ordering:
     key = _cache_key(N, method)
     o = _orderings.get(key)
     if o is None:
-        o = analyse(N, method)
+        o = _similar(N, method, key) or analyse(N, method)
         _orderings[key] = o
         while len(_orderings) > _CACHE_SIZE:
             _orderings.popitem(last=False)
     else:
         _orderings.move_to_end(key)
     return o
+
+
+def _similar(N: sp.csc_matrix, method: str, key: bytes) -> Ordering | None:
+    """A cached banded ordering of the same size whose band also holds N's pattern.
+
+    scipy's sparse products drop entries that come out exactly zero, so the pattern of the
+    reduced system can change between Gauss-Newton iterations (the first one starts from exact
+    identity rotations) while the elimination order stays as good: only the scatter is redone.
+    """
+    if method not in ("auto", "banded") or os.environ.get(ENV, "auto") not in ("auto", "banded"):
+        return None
+    for o in reversed(_orderings.values()):
+        if o.method == "banded" and o.n == N.shape[0] and _bandwidth(N, o.perm) <= o.bandwidth:
+            return Ordering(o.n, "banded", o.perm, o.bandwidth, key[:-len(method.encode())],
+                            _band_scatter(N, o.perm, o.bandwidth))
+    return None
 
 
 class Factor:

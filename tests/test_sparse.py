@@ -162,3 +162,19 @@ def test_cholmod_if_installed():
     f = sparse.factorize(N, method="cholmod")
     np.testing.assert_allclose(f.solve(b), np.linalg.solve(N.toarray(), b), rtol=1e-8)
     assert f.pivots() is None and f.weak().size == 0
+
+
+def test_a_pattern_that_lost_entries_reuses_the_banded_order():
+    """Exact zeros dropped by a sparse product: same order, new scatter, same solution."""
+    N = strip_block(4, 5)
+    f = sparse.factorize(N, method="banded")
+    M = N.tolil()
+    M[0, 7] = M[7, 0] = 0.0  # a coupling that came out exactly zero this iteration
+    M = sp.csc_matrix(M)
+    M.eliminate_zeros()
+    g = sparse.factorize(M, method="banded")
+    assert g.ordering is not f.ordering
+    np.testing.assert_array_equal(g.ordering.perm, f.ordering.perm)
+    b = np.linspace(0.0, 1.0, N.shape[0])
+    np.testing.assert_allclose(g.solve(b), np.linalg.solve(M.toarray(), b), rtol=1e-8)
+    assert g.ordering.key == sparse.analyse(M, "banded").key
