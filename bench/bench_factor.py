@@ -89,7 +89,7 @@ def measure(path: Path, which: str) -> dict:
         from postcal import sparse
 
         sparse.factorize(N)  # first factorisation: orders the pattern
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if which.startswith("splu:"):
         lu = spla.splu(N, permc_spec=which[5:], diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})
@@ -134,7 +134,7 @@ def measure(path: Path, which: str) -> dict:
 
         def solve(b):  # one right-hand side at a time: its API
             return s.solve(b) if b.ndim == 1 else np.column_stack([s.solve(c) for c in b.T])
-    t_f = time.perf_counter() - t0
+    t_f, c_f = time.perf_counter() - t0, time.process_time() - c0
     t0 = time.perf_counter()
     solve(B[:, 0])
     t_1 = time.perf_counter() - t0
@@ -142,8 +142,8 @@ def measure(path: Path, which: str) -> dict:
     X = solve(B)
     t_10 = time.perf_counter() - t0
     res = float(np.linalg.norm(N @ X - B) / np.linalg.norm(B))
-    return {"n": n, "factor_s": t_f, "solve1_ms": 1e3 * t_1, "solve10_ms": 1e3 * t_10, "residual": res,
-            "rss_mb": peak_mb(), "note": extra}
+    return {"n": n, "factor_s": t_f, "factor_cpu_s": c_f, "solve1_ms": 1e3 * t_1,
+            "solve10_ms": 1e3 * t_10, "residual": res, "rss_mb": peak_mb(), "note": extra}
 
 
 def available(which: str) -> bool:
@@ -171,7 +171,7 @@ def main() -> None:
 
     shapes = [(200, 25), (50, 100)] + ([(20, 250), (800, 25)] if args.full else [])
     results = []
-    print(f"{'block':>14} {'unknowns':>8} {'candidate':>33} {'factor s':>9} {'solve1 ms':>9} "
+    print(f"{'block':>7} {'unknowns':>8} {'candidate':>33} {'factor s':>9} {'cpu s':>6} {'solve1 ms':>9} "
           f"{'solve10 ms':>10} {'residual':>9} {'peak MB':>8}  note", flush=True)
     for strips, per in shapes:
         folder = args.work / f"rigorous-{strips}x{per}"
@@ -194,7 +194,7 @@ def main() -> None:
             n = r.pop("n")
             r.update(block=f"{strips}x{per}", unknowns=n, candidate=which)
             results.append(r)
-            print(f"{r['block']:>14} {n:>8} {which:>33} {r['factor_s']:>9.2f} "
+            print(f"{r['block']:>7} {n:>8} {which:>33} {r['factor_s']:>9.2f} {r['factor_cpu_s']:>6.2f} "
                   f"{r['solve1_ms']:>9.1f} {r['solve10_ms']:>10.1f} {r['residual']:>9.1e} "
                   f"{r['rss_mb']:>8.0f}  {r['note']}", flush=True)
     if args.json:
