@@ -429,3 +429,110 @@ def transformed_rows(block, obs: Observations, state: State) -> np.ndarray:
     out[rows] = (state.c[k] + state.t[k] + state.s[k, None] *
                  np.einsum("nij,nj->ni", state.Q[k], y - state.c[k])) + obs.centre
     return out
+
+
+# --- variance components of the model coordinates ------------------------------------------------
+
+COMPONENTS = ("xy", "z", "image")
+
+
+@dataclass(frozen=True)
+class Components:
+    """Variance components of the model coordinates: sd and which were estimated."""
+
+    sd_xy: float  # sd of the independent part of a model coordinate X, Y, m
+    sd_z: float  # the same for Z, m
+    sigma_t: float  # sd of an image coordinate divided by the focal length (0: not modelled)
+    estimated: tuple[str, ...] = ()  # names (COMPONENTS) of the estimated ones
+    redundancy: tuple[float, ...] = ()  # redundancy share r_i of each component (its precision)
+    iterations: int = 0
+
+    def sd_of_sd(self, i: int, value: float) -> float | None:
+        """sd of an estimated sd: sigma / sqrt(2 r_i) (Helmert; the redundancy share r_i)."""
+        r = self.redundancy[i] if i < len(self.redundancy) else 0.0
+        return float(value / np.sqrt(2 * r)) if r > 0 else None
+
+
+def _hat_traces(obs: Observations, red: Reduced, A: sp.csr_matrix, V: list[np.ndarray],
+                n_probe: int, rng: np.random.Generator) -> np.ndarray:
+    """tr(V_i H) of each whitened component matrix V_i (rows of A, blocks of 3 or 5) with H the
+    hat matrix of the (whitened, control-free part of the) adjustment, by Hutchinson probes:
+    E[g^T V_i H g] with g = +-1.  Their sum is calibrated to tr(H restricted to these rows)."""
+    M, nm = obs.n_models, obs.n_model_unknowns
+    na = nm * M
+    g = rng.choice([-1.0, 1.0], size=(A.shape[0], n_probe))
+    y = A.T @ g  # N x = A^T g, solved through the reduction
+    y_a, y_p = y[:na], y[na:]
+    Dy = np.einsum("pij,pjk->pik", red.d_inv, y_p.reshape(-1, 3, n_probe)).reshape(-1, n_probe)
+    x_a = np.zeros((na, n_probe))
+    if red.free.size:
+        x_a[red.free] = red.lu.solve(np.ascontiguousarray((y_a - red.N_ap @ Dy)[red.free]))
+    x_p = np.einsum("pij,pjk->pik", red.d_inv,
+                    (y_p - red.N_ap.T @ x_a).reshape(-1, 3, n_probe)).reshape(-1, n_probe)
+    Hg = A @ np.concatenate([x_a, x_p])
+    return np.array([float(np.einsum("ij,ij->", g, Vi @ Hg)) / n_probe for Vi in V])
+
+
+def _component_matrices(obs: Observations, sd: tuple[float, float, float]) -> list[np.ndarray]:
+    """Whitened component covariances W V_i W^T as sparse block matrices over the rows (and the
+    RO priors): their sum is the identity."""
+    n, M = obs.model.size, obs.n_models
+    Wh = obs.whitening()
+    parts = []
+    for i in range(3):
+        Vi = np.zeros((n, 3, 3))
+        if i < 2:
+            axes = [0, 1] if i == 0 else [2]
+            Vi[:, axes, axes] = sd[i] ** 2
+        elif obs.img_cov is not None:
+            Vi = obs.img_cov
+        Wv = Wh @ Vi @ Wh.transpose(0, 2, 1)
+        blocks = [_block_diag(np.ascontiguousarray(Wv))] if n else []
+        if obs.ro_L is not None:  # the RO priors belong to the image component alone
+            blocks.append(sp.identity(5 * M, format="csr") * (1.0 if i == 2 else 0.0))
+        parts.append(sp.block_diag(blocks, format="csr"))
+    return parts
+
+
+def estimate_components(obs_of, start: tuple[float, float, float], estimate: tuple[bool, ...],
+                        G: np.ndarray | None, max_iter: int = 10, tol: float = 0.02,
+                        n_probe: int = 24, seed: int = 0, **kw) -> tuple[Components, object]:
+    """Variance components of the model coordinates by iterated estimation (Foerstner):
+    sigma_i^2 <- sigma_i^2 (v^T P V_i P v) / r_i,  r_i = tr(P V_i) - tr(V_i P A N^-1 A^T P),
+    over the adjustment with the deformation columns ``G`` (u estimated by least squares),
+    until every factor changes by less than ``tol``.  ``obs_of(sd_xy, sd_z, sigma_t)`` builds
+    the observations.  Returns the components and the last (obs, state, red)."""
+    sd = np.array(start, dtype=float)
+    rng = np.random.default_rng(seed)
+    state, floor = None, np.array([1e-4, 1e-4, 1e-10])  # 0.1 mm; 0.01 um at f = 100 mm
+    red_r = np.zeros(3)
+    for it in range(1, max_iter + 1):
+        obs = obs_of(*sd)
+        state, red, _, _ = iterate(obs, state, G=G, **kw)
+        du = np.zeros(0)
+        if G is not None:
+            N_u = red.normals.N
+            du = np.linalg.pinv(N_u, rcond=1e-10, hermitian=True) @ red.normals.n
+        A, r, _ = _design(obs, state, G, np.zeros(obs.model.size, dtype=int), 1)
+        dm, dp = back_substitute(red, du, obs.n_models)
+        da = np.concatenate([dm.ravel(), du, dp.ravel()])
+        v = A @ da + r  # whitened residuals of the rows and priors after the estimate
+        A_nou = A[:, np.r_[0:obs.n_model_unknowns * obs.n_models,
+                           obs.n_model_unknowns * obs.n_models + du.size:A.shape[1]]]
+        V = _component_matrices(obs, tuple(sd))
+        tr_PV = np.array([Vi.diagonal().sum() for Vi in V])
+        red0 = reduce(obs, state)  # the system without u, for the traces
+        tr_VH = _hat_traces(obs, red0, A_nou, V, n_probe, rng)
+        # (the few u columns are left out of the traces: their share of the redundancy, at
+        # most K of thousands, is neglected)
+        r_i = np.clip(tr_PV - tr_VH, 1e-9, None)
+        quad = np.array([float(v @ (Vi @ v)) for Vi in V])
+        ratio = np.where(np.array(estimate) & (tr_PV > 0), quad / r_i, 1.0)
+        sd = np.maximum(sd * np.sqrt(ratio), floor)
+        red_r = r_i
+        if np.abs(ratio - 1).max() < tol:
+            break
+    names = tuple(n for n, e in zip(COMPONENTS, estimate) if e)
+    comp = Components(float(sd[0]), float(sd[1]), float(sd[2]), names, tuple(map(float, red_r)), it)
+    obs = obs_of(*sd)
+    return comp, obs

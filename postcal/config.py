@@ -220,6 +220,7 @@ def config_from_mapping(data: Any, base: Config | None = None, source: str = "co
 # starting values of the sd of a model coordinate (m) where they are estimated: only their ratio
 # matters to the first solution, and the variance components replace them
 START_SD_XY, START_SD_Z = 0.1, 0.15
+START_IMAGE_SD = 0.005  # mm, where camera.image_sd is estimated
 
 
 def model_sd(cfg: Config) -> tuple[float, float]:

@@ -12,8 +12,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import stats
 
-from .adjustment import adjust_block, control_map, iterate, observations
-from .config import Config, model_sd
+from .adjustment import COMPONENTS, Components, control_map, estimate_components, iterate, observations
+from .config import START_IMAGE_SD, Config, model_sd
 from .correction import corrected_table, corrections
 from .design import ground_jacobian, junctions, pair_design, tie_pairs
 from .errors import (
@@ -40,6 +40,7 @@ from .estimation import (
     variance_components,
 )
 from .geometry import build_geometry
+from .stochastic import image_noise
 from .parameters import (
     Parameterisation,
     base_names,
@@ -405,7 +406,7 @@ class _Rigorous:
     adjusted on its own (its control, or a free datum); block-wide: the whole block with one
     parameter set for the strips in ``used``."""
 
-    def __init__(self, block: Block, control, cfg: Config, J_active: np.ndarray) -> None:
+    def __init__(self, block: Block, control, cfg: Config, J_active: np.ndarray, geom) -> None:
         self.block, self.cfg = block, cfg
         self.ctrl, self.check = control_map(block, control, cfg.adjustment)
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
@@ -414,6 +415,58 @@ class _Rigorous:
         self.before = None  # AdjustResult of the input (plain adjustment)
         self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
         self.blunders: list[dict] = []
+        self.f = geom.focal_length
+        image_sd = cfg.camera.image_sd
+        self.noise = (None if image_sd == 0 else
+                      image_noise(geom, block.row_model, block.n_models, cfg.model.y_convention))
+        if self.noise is not None and not self.noise.usable.any():
+            self.noise = None  # no model has an overdetermined relative orientation
+        sd_xy, sd_z = model_sd(cfg)
+        sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
+        self.comp = Components(sd_xy, sd_z, sigma_t)
+        self.components: dict[str, dict] = {}
+
+    def _observations(self, rows: np.ndarray, comp: Components | None = None, block=None):
+        comp = comp or self.comp
+        xyz = (block or self.block).xyz
+        return observations(xyz, self.block.row_model, self.block.row_point, rows, self.ctrl,
+                            (comp.sd_xy, comp.sd_z), self.noise, comp.sigma_t)
+
+    def estimate_variance(self) -> None:
+        """Variance components of the model coordinates (those whose sd the configuration
+        leaves null), block-wide with one parameter set, before the strip solutions."""
+        cfg, comp = self.cfg, self.comp
+        estimate = (cfg.model.sd_xy is None, cfg.model.sd_z is None,
+                    cfg.camera.image_sd is None and self.noise is not None)
+        if not any(estimate):
+            return
+        rows = np.flatnonzero(~self.excluded)
+        G = self.J[self._observations(rows).rows]
+        a = cfg.adjustment
+        self.comp, _ = estimate_components(
+            lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
+            (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=a.max_iterations,
+            tol=0.02)
+        c = self.comp
+        out = {"method": "Foerstner, with the rigorous adjustment", "estimated": list(c.estimated),
+               "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
+               "sd_xy_m": c.sd_xy, "sd_xy_sd_m": c.sd_of_sd(0, c.sd_xy),
+               "sd_z_m": c.sd_z, "sd_z_sd_m": c.sd_of_sd(1, c.sd_z),
+               "xy": c.sd_xy / comp.sd_xy, "z": c.sd_z / comp.sd_z}
+        if self.noise is not None:
+            out.update(image_sd_mm=c.sigma_t * self.f, image_sd_sd_mm=c.sd_of_sd(2, c.sigma_t * self.f))
+        self.components["block"] = out
+
+    def plain(self, block: Block) -> AdjustResult:
+        """The plain independent-model adjustment (a similarity per model, independent model
+        coordinates with the configured sd, or their starting values) that a user runs before
+        and after the correction: the numbers the re-adjustment will show."""
+        a = self.cfg.adjustment
+        rows = np.flatnonzero(~self.excluded)
+        obs = observations(block.xyz, block.row_model, block.row_point, rows, self.ctrl,
+                           model_sd(self.cfg))
+        state, red, it, converged = iterate(obs, None, a.max_iterations, a.tolerance)
+        return AdjustResult.build(block, obs, state, red, it, converged, self.ctrl, self.check)
 
     def screen(self, rows_: _Rows, pairs, f: float) -> None:
         """Blunders first: data snooping (or robust weights) of the tie-pair discrepancies, as in
@@ -462,8 +515,7 @@ class _Rigorous:
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None):
         rows = rows[~self.excluded[rows]]
         a = self.cfg.adjustment
-        obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
-                           self.ctrl, model_sd(self.cfg))
+        obs = self._observations(rows)
         G = self.J[obs.rows]
         if apply is not None:
             G = G * apply[self.row_strip[obs.rows]][:, None, None]
@@ -480,9 +532,7 @@ class _Rigorous:
 
     def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> tuple[Normals, int, np.ndarray]:
         neq, n_obs, plain = self._reduce(np.arange(self.block.kind.size), used.astype(float))
-        obs, state, red0, it, converged = plain
-        self.before = AdjustResult.build(self.block, obs, state, red0, it, converged, self.ctrl,
-                                         self.check)
+        self.before = self.plain(self.block)
         return neq, n_obs, pairs
 
 
@@ -504,10 +554,11 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
         warnings.simplefilter("always")
         rows, J, pairs = _rows(block, geom, config)
         fitter = (_Direct(rows, block, config, f) if method == "direct"
-                  else _Rigorous(block, control, config, J))
+                  else _Rigorous(block, control, config, J, geom))
         fitter.pairs = pairs
         if method == "rigorous":
             fitter.screen(rows, pairs, f)
+            fitter.estimate_variance()
         strips, strip_neq = {}, {}
         for s, sid in enumerate(block.strip_ids):
             part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
@@ -530,8 +581,7 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
             u_model = _correction_parameters(block, block_sol, strips, config)
             corr = corrections(J, u_model, block)
             after = (None if method == "direct" else
-                     adjust_block(replace(block, xyz=block.xyz + corr), control, config,
-                                  rows=np.flatnonzero(~fitter.excluded)))
+                     fitter.plain(replace(block, xyz=block.xyz + corr)))
     for w in caught:  # pass them on to the caller, and keep them for the report
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if block_sol.estimate is None:
