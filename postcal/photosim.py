@@ -352,35 +352,50 @@ def _bundle_rotvecs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return left, right
 
 
-def _coplanarity(theta: np.ndarray, model: np.ndarray, xl: np.ndarray, xr: np.ndarray,
-                 f: float) -> np.ndarray:
+def coplanarity(theta: np.ndarray, model: np.ndarray, xl: np.ndarray, xr: np.ndarray,
+                f: float) -> np.ndarray:
+    """Coplanarity misclosure (n,) of every orientation point as a y-parallax in mm.
+
+    f (n_L - n_R) with the tangents n = r_y / r_z of the left and right rays in the model frame
+    (base along x), i.e. f det[b, r_L, r_R] / (r_Lz r_Rz) with b = (1, 0, 0).
+    """
     left, right = _bundle_rotvecs(theta)
     rl, rr = _rays(xl, left[model], f), _rays(xr, right[model], f)
     # det[b, rl, rr] with b = (1, 0, 0), scaled to a y-parallax in mm at the image
     return f * (rl[:, 1] * rr[:, 2] - rl[:, 2] * rr[:, 1]) / (rl[:, 2] * rr[:, 2])
 
 
+def coplanarity_jacobian(theta: np.ndarray, model: np.ndarray, xl: np.ndarray, xr: np.ndarray,
+                         f: float, h: float = 1e-7) -> np.ndarray:
+    """Derivatives (n, 5) of :func:`coplanarity` by the model's 5 angles (mm/rad), central
+    differences with step ``h`` rad."""
+    Jc = np.empty((model.size, 5))
+    for j in range(5):
+        step = np.zeros(5)
+        step[j] = h
+        Jc[:, j] = (coplanarity(theta + step, model, xl, xr, f)
+                    - coplanarity(theta - step, model, xl, xr, f)) / (2 * h)
+    return Jc
+
+
 def relative_orientation(model: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float,
-                         n_models: int, iterations: int = 15) -> np.ndarray:
+                         n_models: int, iterations: int = 15,
+                         weight: np.ndarray | None = None) -> np.ndarray:
     """Symmetric relative orientation (M, 5) of every model by Gauss-Newton on coplanarity.
 
     ``model`` (n,) the model of each orientation point, ``xl``, ``xr`` (n, 2) its left and right
-    image coordinates in mm.  Starts from zero angles; all models at once.
+    image coordinates in mm, ``weight`` (n,) optional weights of the y-parallaxes (1/mm^2; equal
+    weights without).  Starts from zero angles; all models at once.
     """
     theta = np.zeros((n_models, 5))
-    h = 1e-7
+    w = np.ones(model.size) if weight is None else np.asarray(weight, dtype=float)
     for _ in range(iterations):
-        F = _coplanarity(theta, model, xl, xr, f)
-        Jc = np.empty((F.size, 5))
-        for j in range(5):
-            step = np.zeros(5)
-            step[j] = h
-            Jc[:, j] = (_coplanarity(theta + step, model, xl, xr, f)
-                        - _coplanarity(theta - step, model, xl, xr, f)) / (2 * h)
+        F = coplanarity(theta, model, xl, xr, f)
+        Jc = coplanarity_jacobian(theta, model, xl, xr, f)
         N = np.zeros((n_models, 5, 5))
-        np.add.at(N, model, Jc[:, :, None] * Jc[:, None, :])
+        np.add.at(N, model, w[:, None, None] * Jc[:, :, None] * Jc[:, None, :])
         g = np.zeros((n_models, 5))
-        np.add.at(g, model, Jc * F[:, None])
+        np.add.at(g, model, (w * F)[:, None] * Jc)
         d = -np.linalg.solve(N, g[..., None])[..., 0]
         theta = theta + d
         if np.abs(d).max() < 1e-13:
@@ -533,6 +548,15 @@ def _kind(role: str) -> str:
 
 def similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """src moved by the least-squares similarity onto dst (Umeyama)."""
+    scale, Rm, ms, md = similarity(src, dst)
+    return md + scale * (src - ms) @ Rm.T
+
+
+def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares similarity (Umeyama) dst ~ md + scale Rm (src - ms).
+
+    Returns (scale, Rm (3, 3), ms (3,), md (3,)), ms and md the centroids of src and dst.
+    """
     ms, md = src.mean(0), dst.mean(0)
     a, c = src - ms, dst - md
     U, S, Vt = np.linalg.svd(c.T @ a)
@@ -540,7 +564,7 @@ def similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     D = np.diag([1.0, 1.0, d])
     Rm = U @ D @ Vt
     scale = np.trace(np.diag(S) @ D) / (a * a).sum()
-    return md + scale * a @ Rm.T
+    return scale, Rm, ms, md
 
 
 def _control_table(spec: SimSpec, lay: _Layout) -> pd.DataFrame:
