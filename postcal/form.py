@@ -608,30 +608,35 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
     norm = np.full(n, np.nan)
     s0 = np.full(M, np.nan)
     crit = np.full(M, np.nan)
+    inmodel = ok[k]
     if use.any():
-        kk = k[use]
-        F = photosim.coplanarity(th, kk, xl[use], xr[use], f)
-        A = photosim.coplanarity_jacobian(th, kk, xl[use], xr[use], f)
-        ww = 1.0 / _py_variance(th, kk, xl[use], xr[use], f, var[use])
+        # residuals of every point of an oriented model; a point left out is tested against
+        # the orientation of the others: r_i = 1 + w_i a_i^T N^-1 a_i
+        kk = k[inmodel]
+        F = photosim.coplanarity(th, kk, xl[inmodel], xr[inmodel], f)
+        A = photosim.coplanarity_jacobian(th, kk, xl[inmodel], xr[inmodel], f)
+        ww = 1.0 / _py_variance(th, kk, xl[inmodel], xr[inmodel], f, var[inmodel])
+        act = active[inmodel]
+        wa = np.where(act, ww, 0.0)
         N = np.zeros((M, 5, 5))
-        np.add.at(N, kk, ww[:, None, None] * A[:, :, None] * A[:, None, :])
+        np.add.at(N, kk, wa[:, None, None] * A[:, :, None] * A[:, None, :])
         g = np.zeros((M, 5))
-        np.add.at(g, kk, (ww * F)[:, None] * A)
+        np.add.at(g, kk, (wa * F)[:, None] * A)
         N[~ok] = np.eye(5)
         Ninv = np.linalg.inv(N)
         step = np.einsum("mij,mj->mi", Ninv, g)
         unconverged = ok & (np.abs(step).max(axis=1) > 1e-8)
         for m in np.flatnonzero(unconverged):
             note[m] = "the relative orientation did not converge"
-        rr = 1.0 - ww * np.einsum("ni,nij,nj->n", A, Ninv[kk], A)
-        rr = np.clip(rr, 0.0, 1.0)
-        vpv = np.bincount(kk, ww * F * F, M)
-        dof = np.bincount(kk, minlength=M) - 5
+        aNa = ww * np.einsum("ni,nij,nj->n", A, Ninv[kk], A)
+        rr = np.where(act, np.clip(1.0 - aNa, 0.0, 1.0), 1.0 + aNa)
+        vpv = np.bincount(kk, wa * F * F, M)
+        cnt = np.bincount(kk[act], minlength=M)
+        dof = cnt - 5
         s0 = np.where(dof > 0, np.sqrt(vpv / np.maximum(dof, 1)), np.nan)
         sigma = np.ones(M) if a_priori else s0
         nm = np.where(rr > 1e-10, F * np.sqrt(ww) / (sigma[kk] * np.sqrt(np.maximum(rr, 1e-300))),
                       0.0)
-        cnt = np.bincount(kk, minlength=M)
         q = 1 - alpha / (2 * np.maximum(cnt, 1))
         if a_priori:
             crit = stats.norm.ppf(q)
@@ -640,7 +645,7 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
             t = stats.t.ppf(q, r - 1)
             crit = np.where(dof >= 2, np.sqrt(r) * t / np.sqrt(r - 1 + t * t), np.inf)
         crit = np.where(ok, crit, np.nan)
-        v[use], w[use], red[use], norm[use] = F, ww, rr, nm
+        v[inmodel], w[inmodel], red[inmodel], norm[inmodel] = F, ww, rr, nm
         ok = ok & ~unconverged
     return _RO(np.where(ok[:, None], th, np.nan), ok, note, v, w, red, norm, s0, crit)
 

@@ -7,6 +7,7 @@ import click
 from .. import __version__
 from .adjust import adjust_cmd
 from .batch import batch_cmd
+from .form import form_cmd
 from .predict import predict_cmd
 from .report import report_cmd
 from .simulate import simulate_cmd
@@ -25,3 +26,4 @@ main.add_command(simulate_cmd)
 main.add_command(predict_cmd)
 main.add_command(batch_cmd)
 main.add_command(report_cmd)
+main.add_command(form_cmd)

@@ -1,0 +1,129 @@
+"""``postcal form``: from image measurements to a block (relative orientation, residual tests,
+intersection, placement), written in the block.csv schema with the per-model RO statistics."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import click
+
+from ..form import (
+    Flight,
+    FormSettings,
+    camera_from_mapping,
+    form_block,
+    read_centres,
+    read_control_kinds,
+    read_measurements,
+    read_strips,
+    strips_from_positions,
+)
+from ..reading import check_writable, read_yaml, write_csv, write_json
+from .errors import user_errors
+from .options import force_opt, quiet_opt, setup_logging, verbose_opt
+
+
+@click.command("form")
+@click.argument("measurements", type=click.Path(exists=False, allow_dash=False))
+@click.option("--camera", "camera_path", type=click.Path(dir_okay=False),
+              help="camera.yaml: focal_length, principal_point [x0, y0], radial [k1, k2, k3], sd "
+                   "(mm); pixel_size (mm) for COLMAP.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, allow_dash=True), required=True,
+              help="The block (block.csv schema, with the pc rows); '-' = stdout.")
+@click.option("--format", "fmt", type=click.Choice(["auto", "csv", "colmap"]), default="auto",
+              show_default=True, help="MEASUREMENTS is a CSV (photo, point, x, y[, sd]) or a "
+                                      "COLMAP text model folder (auto: a folder is COLMAP).")
+@click.option("--strips", "strips_path", type=click.Path(dir_okay=False),
+              help="strips.csv: strip, photo; each strip's photos in flight order.")
+@click.option("--centres", "centres_path", type=click.Path(dir_okay=False),
+              help="centres.csv: photo, x, y, z (m): approximate projection centres; without "
+                   "--strips the strips are found from them.")
+@click.option("--control", "control_path", type=click.Path(dir_okay=False),
+              help="control.csv (as for postcal adjust, optional column kind: control | check): "
+                   "marks those points in the block; places a chained block on the control.")
+@click.option("--placement", type=click.Choice(["auto", "centres", "chain"]), default="auto",
+              show_default=True, help="Models on the approximate centres, or chained along the "
+                                      "strips (auto: centres when every photo has one).")
+@click.option("--y-convention", type=click.Choice(["left", "mean"]), default="left",
+              show_default=True, help="Model Y from the left ray or the mean of both.")
+@click.option("--alpha", type=float, default=0.001, show_default=True,
+              help="Level of the RO residual test of one model.")
+@click.option("--no-snooping", is_flag=True, help="Keep every point (no RO residual test).")
+@click.option("--models", "models_path", type=click.Path(dir_okay=False),
+              help="Per-model RO statistics [default: models.csv beside -o].")
+@click.option("--residuals", "residuals_path", type=click.Path(dir_okay=False),
+              help="Per-point RO residuals: model, point, left, right, py (um), normalised, "
+                   "redundancy, rejected.")
+@click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
+              help="JSON report: RO sigma0, per-model statistics, rejected points.")
+@force_opt
+@verbose_opt
+@quiet_opt
+def form_cmd(measurements, camera_path, output, fmt, strips_path, centres_path, control_path,
+             placement, y_convention, alpha, no_snooping, models_path, residuals_path,
+             report_path, force, verbose, quiet):
+    """Form the models of a block from the image measurements MEASUREMENTS: relative
+    orientation per model by least squares, residual tests, intersection, placement; write the
+    block (input of postcal adjust and postcal solve) and models.csv."""
+    setup_logging(verbose, quiet)
+    with user_errors():
+        if not 0 < alpha < 1:
+            raise click.BadParameter(f"must lie between 0 and 1, not {alpha}", param_hint="--alpha")
+        if models_path is None:
+            models_path = str((Path(".") if output == "-" else Path(output).parent) / "models.csv")
+        outs = [p for p in (output, models_path, residuals_path, report_path) if p is not None]
+        if len(set(outs)) < len(outs):
+            raise click.UsageError("two outputs name the same file")
+        inputs = tuple(p for p in (measurements, camera_path, strips_path, centres_path,
+                                   control_path) if p)
+        for path in outs:
+            check_writable(path, force, inputs=inputs)
+        src = Path(measurements)
+        if not src.exists():
+            raise click.BadParameter(f"{src}: no such file or folder", param_hint="MEASUREMENTS")
+        colmap = fmt == "colmap" or (fmt == "auto" and src.is_dir())
+        cam_data = read_yaml(camera_path) if camera_path else None
+        source = str(camera_path or "camera.yaml")
+        if colmap:
+            from ..colmap import read_colmap
+
+            meas, camera, flight = read_colmap(src, cam_data, source)
+        else:
+            if src.is_dir():
+                raise click.BadParameter(f"{src} is a folder; --format csv needs a file",
+                                         param_hint="MEASUREMENTS")
+            if camera_path is None:
+                raise click.UsageError("--camera camera.yaml is needed (focal length, principal "
+                                       "point, distortion) for a CSV of image measurements")
+            camera = camera_from_mapping(cam_data, source)
+            meas = read_measurements(src)
+            flight = None
+        centres = read_centres(centres_path) if centres_path else None
+        strips = read_strips(strips_path) if strips_path else None
+        if flight is None:
+            if strips is None and centres is None:
+                raise click.UsageError("give the strips (--strips strips.csv) or the approximate "
+                                       "projection centres (--centres centres.csv)")
+            if strips is None:
+                strips = strips_from_positions(centres, str(centres_path))
+                flight = Flight(str(centres_path), strips, centres, inferred=True)
+            else:
+                flight = Flight(str(strips_path), strips, centres or {})
+        else:  # COLMAP: the files given override what the model says
+            if centres is not None:
+                flight = replace(flight, centres=centres, up=(0.0, 0.0, 1.0))
+            if strips is not None:
+                flight = replace(flight, source=str(strips_path), strips=strips, inferred=False)
+        control = read_control_kinds(control_path) if control_path else None
+        settings = FormSettings(y_convention=y_convention, alpha=alpha, snooping=not no_snooping,
+                                placement=placement)
+        result = form_block(meas, camera, flight, settings, control)
+        write_csv(output, result.block)
+        write_csv(models_path, result.models)
+        if residuals_path:
+            write_csv(residuals_path, result.residuals)
+        if report_path:
+            write_json(report_path, result.to_dict())
+    if "-" not in (output, report_path):
+        click.echo(result.summary())
