@@ -542,6 +542,7 @@ class _RO:
     normalised: np.ndarray  # (n,)
     sigma0: np.ndarray  # (M,)
     critical: np.ndarray  # (M,)
+    a_priori: bool  # tests with sigma = 1 (else the model's sigma0)
 
 
 def _py_variance(theta: np.ndarray, k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float,
@@ -647,7 +648,8 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
         crit = np.where(ok, crit, np.nan)
         v[inmodel], w[inmodel], red[inmodel], norm[inmodel] = F, ww, rr, nm
         ok = ok & ~unconverged
-    return _RO(np.where(ok[:, None], th, np.nan), ok, note, v, w, red, norm, s0, crit)
+    return _RO(np.where(ok[:, None], th, np.nan), ok, note, v, w, red, norm, s0, crit,
+               a_priori)
 
 
 def form_block(meas: Measurements, camera: Camera, flight: Flight,
@@ -701,6 +703,7 @@ def form_block(meas: Measurements, camera: Camera, flight: Flight,
     active = np.ones(k.size, dtype=bool)
     ok = np.ones(M, dtype=bool)
     failed: dict[int, str] = {}
+    readmitted = 0
     while True:
         ro = _orient(k, xl, xr, f, M, var, active, ok.copy(), a_priori, settings.alpha)
         if not settings.snooping:
@@ -710,7 +713,14 @@ def form_block(meas: Measurements, camera: Camera, flight: Flight,
         worst = pd.Series(score).groupby(k).idxmax().to_numpy() if k.size else np.zeros(0, int)
         worst = worst[score[worst] > 0]
         if worst.size == 0:
-            break
+            # a point left out early (its residual raised by a blunder found later) comes back
+            # if it passes the test against the final orientation of the others
+            back = ~active & ro.ok[k] & (np.abs(ro.normalised) < ro.critical[k])
+            if not back.any() or readmitted >= 3:
+                break
+            active[back] = True
+            readmitted += 1
+            continue
         left = np.bincount(k[active], minlength=M)
         for i in worst:
             m = k[i]
@@ -746,7 +756,7 @@ def form_block(meas: Measurements, camera: Camera, flight: Flight,
         "model": models["model"].to_numpy()[k], "point": pts["point"].to_numpy(),
         "left": models["left"].to_numpy()[k], "right": models["right"].to_numpy()[k],
         "py": ro.v * 1000.0, "normalised": ro.normalised, "redundancy": ro.redundancy,
-        "rejected": ~active})
+        "mdb": _mdb(ro, k, active), "rejected": ~active})
     residuals = residuals[ro.ok[k]].reset_index(drop=True)
     pooled_dof = int((count - 5)[ro.ok].sum())
     vpv = np.nansum(np.where(used, ro.weight * ro.v ** 2, 0.0))
@@ -756,6 +766,16 @@ def form_block(meas: Measurements, camera: Camera, flight: Flight,
     table_models = table_models.assign(base=_bases(models, flight, placement))
     return FormResult(block, table_models, residuals, sigma0, a_priori, placement,
                       settings.alpha, tuple(warns))
+
+
+def _mdb(ro: _RO, k: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Minimal detectable blunder of every y-parallax in um (Baarda): (k + z_0.8) sigma_py /
+    sqrt(r), k the model's critical value, sigma_py = sigma0_ref / sqrt(w); NaN when left out
+    or without redundancy."""
+    sigma = np.ones(ro.sigma0.size) if ro.a_priori else ro.sigma0
+    r = np.where(active & (ro.redundancy > 1e-6), ro.redundancy, np.nan)
+    delta = ro.critical[k] + stats.norm.ppf(0.8)
+    return 1000.0 * delta * sigma[k] / np.sqrt(ro.weight * r)
 
 
 def _bases(models: pd.DataFrame, flight: Flight, placement: str) -> np.ndarray:

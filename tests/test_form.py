@@ -1,0 +1,391 @@
+"""postcal form: image measurements of the photo simulator, written as a CSV and as a COLMAP
+text model, formed, adjusted and solved, against the simulator's own block and its truth."""
+
+from __future__ import annotations
+
+import functools
+import json
+import re
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
+
+import postcal
+from postcal import form, photosim
+from postcal.cli import main
+from postcal.errors import InputError
+
+from .conftest import named_truth
+
+warnings.simplefilter("ignore", postcal.PostcalWarning)
+RO = photosim.RO
+PIXEL = 0.01  # mm
+K1 = 5e-9  # radial distortion, mm^-2: 17 um at 150 mm
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def _spec(noise: float, systematic: bool, strips: int = 2, photos: int = 8, seed: int = 3,
+          pass_points: int = 0) -> photosim.SimSpec:
+    spec = photosim.SimSpec(seed=seed)
+    spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=photos),
+                   points=replace(spec.points, pass_points=pass_points))
+    if not systematic:
+        spec = spec.without_systematic_errors()
+    # the orientation bias is an instrument error: image measurements do not have it
+    return replace(spec, errors=replace(spec.errors, noise=noise),
+                   formation=replace(spec.formation, ro_bias=(0.0,) * 5))
+
+
+@functools.cache
+def _simulated(spec: photosim.SimSpec, radial: float = 0.0, blunders: float = 0.0):
+    """The simulator's block and the image measurements of its photos: one per (photo, point)
+    inside the format, with the simulator's systematic image errors, noise, radial distortion
+    ``radial`` (mm^-2) and y blunders of 50 um in a share ``blunders`` of the measurements."""
+    sim = photosim.simulate(spec)
+    lay = photosim._layout(spec, np.random.default_rng(spec.seed))  # the simulator's photos
+    f, half = spec.flight.focal_length, spec.flight.format / 2 - 3.0
+    ip, jp = (a.ravel() for a in np.meshgrid(np.arange(len(lay.photo_ids)),
+                                             np.arange(len(lay.point_ids)), indexing="ij"))
+    xy = photosim.project(lay.C[ip], lay.R[ip], lay.P[jp], f)
+    seen = (np.abs(xy) < half).all(axis=1)
+    ip, jp, xy = ip[seen], jp[seen], xy[seen]
+    rng = np.random.default_rng(spec.seed + 100)
+    xy = xy + photosim.image_errors(xy, spec.errors, spec.x_node, spec.y_node)
+    xy = xy + rng.normal(0, spec.errors.noise / 1000, xy.shape)
+    xy = xy * (1 + radial * (xy * xy).sum(axis=1, keepdims=True))
+    blunder = rng.random(ip.size) < blunders
+    xy[blunder, 1] += rng.choice([-0.05, 0.05], blunder.sum())
+    meas = pd.DataFrame({"photo": np.array(lay.photo_ids)[ip], "point": np.array(lay.point_ids)[jp],
+                         "x": xy[:, 0], "y": xy[:, 1]})
+    return sim, lay, meas, blunder
+
+
+def _files(tmp: Path, spec, sim, lay, meas, radial=0.0, sd=0.003, ids=None):
+    """measurements.csv, centres.csv (2 m off), control.csv (with kind), camera.yaml,
+    postcal.yaml."""
+    ids = ids or {}
+    meas.assign(point=meas["point"].map(lambda p: ids.get(p, p))).to_csv(
+        tmp / "measurements.csv", index=False)
+    rng = np.random.default_rng(0)
+    C = lay.C + rng.normal(0, 2.0, lay.C.shape)
+    pd.DataFrame({"photo": lay.photo_ids, "x": C[:, 0], "y": C[:, 1], "z": C[:, 2]}).to_csv(
+        tmp / "centres.csv", index=False)
+    roles = dict(zip(lay.point_ids, lay.role))
+    ctrl = sim.control.assign(kind=[("check" if roles[p] == "check" else "control")
+                                    for p in sim.control["point"]])
+    ctrl.assign(point=ctrl["point"].map(lambda p: ids.get(p, p))).to_csv(
+        tmp / "control.csv", index=False)
+    cam = {"focal_length": spec.flight.focal_length, "sd": sd}
+    if radial:
+        cam["radial"] = [radial]
+    (tmp / "camera.yaml").write_text(yaml.safe_dump(cam))
+    (tmp / "postcal.yaml").write_text(yaml.safe_dump(photosim.postcal_yaml(spec)))
+
+
+def _colmap(folder: Path, spec, lay, meas, radial: float, world) -> dict[str, str]:
+    """The measurements as a COLMAP text model in the frame X_w = s R X + t of ``world``
+    (pixels of PIXEL mm, y down; SIMPLE_RADIAL); returns point id -> POINT3D_ID."""
+    folder.mkdir()
+    s, Rw, tw = world
+    f_mm = spec.flight.focal_length
+    fpx, cx, cy = f_mm / PIXEL, 11500.3, 11499.7
+    (folder / "cameras.txt").write_text(
+        "# Camera list with one line of data per camera:\n"
+        f"1 SIMPLE_RADIAL 23000 23000 {float(fpx)!r} {float(cx)!r} {float(cy)!r} {float(radial * f_mm ** 2)!r}\n")
+    ids = {p: str(i + 1) for i, p in enumerate(lay.point_ids)}
+    P = s * lay.P @ Rw.T + tw
+    lines = [f"{ids[p]} {float(x)!r} {float(y)!r} {float(z)!r} 128 128 128 0.5 1 0" for p, (x, y, z) in
+             zip(lay.point_ids, P)]
+    (folder / "points3D.txt").write_text("# 3D point list\n" + "\n".join(lines) + "\n")
+    D = np.diag([1.0, -1.0, -1.0])  # photogrammetric camera (z back, y up) -> COLMAP (z, y)
+    out = ["# Image list with two lines of data per image:"]
+    for i, photo in enumerate(lay.photo_ids):
+        Rcw = D @ (Rw @ lay.R[i]).T  # world -> COLMAP camera
+        t = -Rcw @ (s * Rw @ lay.C[i] + tw)
+        q = Rotation.from_matrix(Rcw).as_quat()  # x, y, z, w
+        out.append(f"{i + 1} {float(q[3])!r} {float(q[0])!r} {float(q[1])!r} {float(q[2])!r} {float(t[0])!r} {float(t[1])!r} {float(t[2])!r} 1 "
+                   f"{photo}.tif")
+        m = meas[meas["photo"] == photo]
+        u, v = cx + m["x"] / PIXEL, cy - m["y"] / PIXEL
+        out.append(" ".join(f"{float(a)!r} {float(b)!r} {ids[p]}" for a, b, p in zip(u, v, m["point"]))
+                   + " 100.0 200.0 -1")  # an untriangulated point is ignored
+    (folder / "images.txt").write_text("\n".join(out) + "\n")
+    return ids
+
+
+def _keyed(table: pd.DataFrame, ids: dict[str, str] | None = None) -> pd.DataFrame:
+    """x, y, z by (the model's two photos, point): independent of the model ids."""
+    back = {v: k for k, v in (ids or {}).items()}
+    t = table.assign(point=table["point"].astype(str).map(lambda p: back.get(p, p)))
+    pcs = t[t["kind"] == "pc"].groupby("model")["point"].agg(lambda s: "|".join(sorted(s)))
+    key = t["model"].map(pcs) + "/" + t["point"]
+    return t.assign(key=key).set_index("key")[["x", "y", "z"]]
+
+
+def _form_adjust(tmp: Path, source, *options) -> tuple[pd.DataFrame, pd.DataFrame, str]:
+    r = run("form", source, "--camera", tmp / "camera.yaml", "-o", tmp / "block.csv",
+            "--control", tmp / "control.csv", "--report", tmp / "form.json", *options)
+    assert r.exit_code == 0, r.output
+    # control points left in no model (all their measurements rejected) are named by form and
+    # must leave control.csv for adjust
+    block = pd.read_csv(tmp / "block.csv", dtype={"point": str})
+    ctrl = pd.read_csv(tmp / "control.csv", dtype=str, keep_default_na=False)
+    ctrl[ctrl["point"].isin(block["point"])].to_csv(tmp / "control.csv", index=False)
+    r2 = run("adjust", tmp / "block.csv", "--control", tmp / "control.csv", "--config",
+             tmp / "postcal.yaml", "-o", tmp / "adjusted.csv")
+    assert r2.exit_code == 0, r2.output
+    return (pd.read_csv(tmp / "adjusted.csv", dtype={"point": str}),
+            pd.read_csv(tmp / "models.csv"), r.output)
+
+
+def _largest_difference(formed: pd.DataFrame, sim_block: pd.DataFrame, ids=None) -> float:
+    a, b = _keyed(formed, ids), _keyed(sim_block)
+    assert len(a) == len(b) and a.index.sort_values().equals(b.index.sort_values())
+    return float(np.abs(a.loc[b.index].to_numpy() - b.to_numpy()).max())
+
+
+def test_noise_free_csv_round_trip(tmp_path):
+    """CSV + approximate centres (2 m off), radial distortion in the camera file: the formed
+    and adjusted block is the simulator's own block."""
+    spec = _spec(0.0, False)
+    sim, lay, meas, _ = _simulated(spec, K1)
+    _files(tmp_path, spec, sim, lay, meas, radial=K1)
+    formed, models, out = _form_adjust(tmp_path, tmp_path / "measurements.csv",
+                                       "--centres", tmp_path / "centres.csv")
+    assert "formed 14 of 14 models in 2 strips (centres)" in out
+    assert _largest_difference(formed, sim.block) < 1e-6
+    assert (models["status"] == "ok").all() and (models["sigma0"] < 1e-3).all()
+    assert set(formed.loc[formed["kind"] == "check", "point"]) == set(
+        sim.block.loc[sim.block["kind"] == "check", "point"])
+    r = run("solve", tmp_path / "adjusted.csv", "--config", tmp_path / "postcal.yaml")
+    assert r.exit_code == 0, r.output
+
+
+def test_noise_free_colmap_round_trip_in_its_own_frame(tmp_path):
+    """COLMAP model in an arbitrary frame (scale 0.01, rotated, shifted), SIMPLE_RADIAL,
+    pixels with y down: strips found from the positions (the second flown backwards), models
+    chained and moved onto the control; adjusted, the simulator's block."""
+    spec = _spec(0.0, False)
+    sim, lay, meas, _ = _simulated(spec, K1)
+    world = (0.01, Rotation.from_euler("xyz", [20, -35, 110], degrees=True).as_matrix(),
+             np.array([3.0, -7.0, 11.0]))
+    ids = _colmap(tmp_path / "colmap", spec, lay, meas, K1, world)
+    _files(tmp_path, spec, sim, lay, meas, ids=ids)
+    (tmp_path / "camera.yaml").write_text(yaml.safe_dump({"pixel_size": PIXEL, "sd": 0.003}))
+    formed, models, out = _form_adjust(tmp_path, tmp_path / "colmap", "--placement", "chain")
+    assert "(chain)" in out
+    assert list(models["left"][:2]) == ["S1F001", "S1F002"]
+    assert list(models.loc[models["strip"] == "S2", "left"][:2]) == ["S2F008", "S2F007"]
+    assert _largest_difference(formed, sim.block, ids) < 1e-6
+
+
+def test_colmap_on_its_centres(tmp_path):
+    """A georeferenced COLMAP model: the models are placed on its projection centres."""
+    spec = _spec(0.0, False)
+    sim, lay, meas, _ = _simulated(spec)
+    ids = _colmap(tmp_path / "colmap", spec, lay, meas, 0.0, (1.0, np.eye(3), np.zeros(3)))
+    _files(tmp_path, spec, sim, lay, meas, ids=ids)
+    (tmp_path / "camera.yaml").write_text(yaml.safe_dump({"pixel_size": PIXEL, "sd": 0.003}))
+    formed, _, out = _form_adjust(tmp_path, tmp_path / "colmap")
+    assert "(centres)" in out
+    assert _largest_difference(formed, sim.block, ids) < 1e-6
+
+
+def _noisy(tmp: Path):
+    spec = _spec(3.0, True, strips=4, photos=16, seed=2, pass_points=6)
+    sim, lay, meas, blunder = _simulated(spec, 0.0, 0.01)
+    _files(tmp, spec, sim, lay, meas)
+    formed, models, out = _form_adjust(tmp, tmp / "measurements.csv", "--centres",
+                                       tmp / "centres.csv", "--residuals", tmp / "res.csv")
+    return spec, sim, meas, blunder, formed, models, out
+
+
+def test_noisy_round_trip_within_three_sigma(tmp_path):
+    """3 um noise, the simulator's x-error field, 1 % y blunders of 50 um: RO sigma0 near 1,
+    every blunder found and nothing else, the rigorous solution within 3 sigma of the truth."""
+    spec, sim, meas, blunder, formed, models, out = _noisy(tmp_path)
+    report = json.loads((tmp_path / "form.json").read_text())
+    assert 0.9 < report["ro_sigma0"] < 1.1 and report["ro_sigma0_unit"] == "1"
+    assert (models["status"] == "ok").all() and models["sigma0"].between(0.3, 2.0).all()
+    assert (models["redundancy"] == models["points"] - 5).all()
+    res = pd.read_csv(tmp_path / "res.csv", dtype={"point": str})
+    bad = set(zip(meas["photo"][blunder], meas["point"][blunder]))
+    is_blunder = [(lft, p) in bad or (rgt, p) in bad
+                  for lft, rgt, p in zip(res["left"], res["right"], res["point"])]
+    is_blunder = np.array(is_blunder)
+    assert is_blunder.sum() > 10
+    assert not (res["rejected"] & ~is_blunder).any()  # no good point rejected
+    # every blunder the geometry lets one find (minimal detectable blunder below 35 um) found
+    detectable = is_blunder & (res["mdb"] < 35) | res["rejected"]
+    assert res.loc[detectable, "rejected"].all() and detectable.sum() >= 0.8 * is_blunder.sum()
+    assert (res.loc[res["rejected"], "normalised"].abs() > 5).all()
+    # the rejected points are out of their models in the block
+    rej = set(zip(res.loc[res["rejected"], "model"], res.loc[res["rejected"], "point"]))
+    assert not rej & set(zip(formed["model"], formed["point"]))
+    block = postcal.read_block(tmp_path / "adjusted.csv")
+    cfg = postcal.read_config(tmp_path / "postcal.yaml")
+    ctrl = postcal.read_control(tmp_path / "control.csv", block)
+    result = postcal.solve(block, cfg, method="rigorous", control=ctrl)
+    truth = sim.truth["parameters"]
+    est = {p.name: p for p in result.block.parameters
+           if p.status == "estimated" and not p.note.startswith("derived")}
+    assert set(RO) <= set(est) and "pa2" in est
+    for n, p in est.items():
+        assert abs(p.value - named_truth(n, truth)) < 3 * p.sigma, n
+    assert abs(est["pa2"].value - named_truth("pa2", truth)) < 0.3 * abs(named_truth("pa2", truth))
+
+
+def test_without_snooping_the_blunders_stay_and_sigma0_shows_them(tmp_path):
+    spec = _spec(3.0, False, strips=2, photos=8, seed=4, pass_points=4)
+    sim, lay, meas, blunder = _simulated(spec, 0.0, 0.03)
+    _files(tmp_path, spec, sim, lay, meas)
+    r = run("form", tmp_path / "measurements.csv", "--camera", tmp_path / "camera.yaml",
+            "--centres", tmp_path / "centres.csv", "-o", tmp_path / "b.csv", "--no-snooping")
+    assert r.exit_code == 0, r.output
+    models = pd.read_csv(tmp_path / "models.csv")
+    assert (models["rejected"] == 0).all() and models["sigma0"].max() > 3
+    assert "high sigma0" in set(models["status"])
+
+
+def test_strip_file_and_a_failed_model(tmp_path):
+    """Strips from a file (the second listed in flight order), no centres: chained.  A model
+    left with 5 common points fails, is reported, and splits its strip."""
+    spec = _spec(0.0, False, strips=1, photos=8, pass_points=0)
+    sim, lay, meas, _ = _simulated(spec)
+    _files(tmp_path, spec, sim, lay, meas)
+    pd.DataFrame({"strip": "A", "photo": lay.photo_ids}).to_csv(tmp_path / "strips.csv",
+                                                                index=False)
+    # model F004-F005 keeps 5 of its common points
+    common = sorted(set(meas.loc[meas["photo"] == "S1F004", "point"])
+                    & set(meas.loc[meas["photo"] == "S1F005", "point"]))
+    drop = (meas["photo"] == "S1F005") & meas["point"].isin(common[5:])
+    meas[~drop].to_csv(tmp_path / "measurements.csv", index=False)
+    r = run("form", tmp_path / "measurements.csv", "--camera", tmp_path / "camera.yaml",
+            "--strips", tmp_path / "strips.csv", "-o", tmp_path / "b.csv")
+    assert r.exit_code == 0, r.output
+    models = pd.read_csv(tmp_path / "models.csv").set_index("model")
+    assert models.loc["AM004", "status"] == "failed"
+    assert "5 orientation points" in models.loc["AM004", "note"]
+    assert "AM004" in r.output and "split" in r.output
+    block = postcal.read_block(tmp_path / "b.csv")
+    assert set(block.strip_ids) == {"A", "A.2"} and block.n_models == 6
+
+
+def test_camera_correction_inverts_the_distortion():
+    cam = form.Camera("c", 152.0, (0.01, -0.02), (K1, 1e-13, 0.0))
+    true = np.random.default_rng(1).uniform(-110, 110, (50, 2))
+    r2 = (true * true).sum(axis=1, keepdims=True)
+    measured = true * (1 + K1 * r2 + 1e-13 * r2 ** 2) + [0.01, -0.02]
+    assert np.abs(cam.correct(measured) - true).max() < 1e-12
+
+
+def test_strips_from_positions_splits_at_turns_and_jumps():
+    B, S = 920.0, 1700.0
+    pos = {f"IMG_{i + 1}": np.array([i * B, 0.0, 1500.0]) for i in range(5)}
+    pos |= {f"IMG_{i + 6}": np.array([(4 - i) * B, S, 1500.0]) for i in range(5)}  # back
+    pos |= {f"IMG_{i + 11}": np.array([i * B, 2 * S, 1500.0]) for i in range(4)}
+    strips = form.strips_from_positions(pos, "c")
+    assert [len(p) for _, p in strips] == [5, 5, 4]
+    assert strips[1][1][0] == "IMG_6" and strips[2][1][-1] == "IMG_14"  # natural order
+
+
+# --- bad input: exit 2 with the file, the line and what to do -----------------------------------
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("good")
+    spec = _spec(0.0, False)
+    sim, lay, meas, _ = _simulated(spec)
+    _files(tmp, spec, sim, lay, meas)
+    return tmp, meas
+
+
+def _form(tmp, meas_file, *extra, camera=None):
+    return run("form", meas_file, "--camera", camera or tmp / "camera.yaml", "--centres",
+               tmp / "centres.csv", "-o", tmp / "out.csv", "--force", *extra)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace(t.splitlines()[5].split(",")[2], "abc", 1), r"line 6: column x is not a "
+                                                                    r"number \('abc'\)"),
+    (lambda t: t + t.splitlines()[3] + "\n", r"line 4.*, line \d+ .*measured more than once"),
+    (lambda t: t.replace("photo,point,x,y", "photo,pt,x,y"), "missing column 'point'"),
+    (lambda t: t.replace("photo,point,x,y", "photo;point;x;y").replace(",", ";"),
+     "another delimiter"),
+    (lambda t: t.replace(t.splitlines()[2].split(",")[1], "S1F003"), "also a photo id"),
+    (lambda t: t.replace(t.splitlines()[7], t.splitlines()[7] + ",9"), "line 8"),
+    (lambda t: t.replace("S2F004", "S2F04"), "S2F004 has no measurement"),
+])
+def test_malformed_measurements(good, tmp_path, edit, message):
+    tmp, _ = good
+    text = (tmp / "measurements.csv").read_text()
+    bad = tmp_path / "bad.csv"
+    bad.write_text(edit(text))
+    r = _form(tmp, bad)
+    assert r.exit_code == 2, r.output
+    assert str(bad) in r.output or "centres.csv" in r.output
+    assert re.search(message, r.output), r.output
+    assert "Traceback" not in r.output
+
+
+def test_bad_camera_and_outputs(good, tmp_path):
+    tmp, _ = good
+    cam = tmp_path / "camera.yaml"
+    cam.write_text("focal: 152\n")
+    r = _form(tmp, tmp / "measurements.csv", camera=cam)
+    assert r.exit_code == 2 and "unknown key focal" in r.output
+    cam.write_text("sd: 0.003\n")
+    r = _form(tmp, tmp / "measurements.csv", camera=cam)
+    assert r.exit_code == 2 and "focal_length (mm) is missing" in r.output
+    r = run("form", tmp / "measurements.csv", "--camera", tmp / "camera.yaml", "-o",
+            tmp / "o2.csv")
+    assert r.exit_code == 2 and "--strips" in r.output and "--centres" in r.output
+    (tmp_path / "b.csv").write_text("x")
+    r = run("form", tmp / "measurements.csv", "--camera", tmp / "camera.yaml", "--centres",
+            tmp / "centres.csv", "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2 and "exists already" in r.output
+    r = run("form", tmp / "measurements.csv", "--camera", tmp / "camera.yaml", "--centres",
+            tmp / "centres.csv", "-o", tmp / "measurements.csv", "--force")
+    assert r.exit_code == 2 and "never overwrites its input" in r.output
+
+
+def test_bad_colmap(good, tmp_path):
+    tmp, meas = good
+    spec = _spec(0.0, False)
+    _, lay, _, _ = _simulated(spec)
+    folder = tmp_path / "colmap"
+    _colmap(folder, spec, lay, meas, 0.0, (1.0, np.eye(3), np.zeros(3)))
+    cam = tmp_path / "camera.yaml"
+    cam.write_text("sd: 0.003\n")
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2 and "pixel_size" in r.output
+    cam.write_text("pixel_size: 0.01\n")
+    pts = folder / "points3D.txt"
+    lines = pts.read_text().splitlines()
+    pts.write_text("\n".join(lines[:1] + lines[2:]) + "\n")  # point 1 gone
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2 and "images.txt: line" in r.output and "point 1 " in r.output
+    assert "not in points3D.txt" in r.output
+    cams = folder / "cameras.txt"
+    cams.write_text("1 FISHEYE 100 100 1 2 3\n")
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2 and "cameras.txt: line 1: camera model FISHEYE" in r.output
+
+
+def test_library_errors_name_the_file():
+    meas = form.Measurements("m.csv", np.array(["a", "a"], dtype=object),
+                             np.array(["1", "2"], dtype=object), np.array([[1.0, 2.0], [3.0, 4e4]]),
+                             np.full(2, np.nan), np.array([2, 3]))
+    with pytest.raises(InputError, match=r"m.csv: line 3 \(photo a, point 2\).*in mm"):
+        form.check_measurements(meas)
