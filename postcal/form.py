@@ -580,12 +580,11 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
 
     def solve(sel_models: np.ndarray) -> None:
         sel = use & np.isin(k, sel_models)
-        kk = k[sel]
+        here, kk = np.unique(k[sel], return_inverse=True)  # the models solved, numbered 0..
         # weights at the unweighted solution (they hardly depend on the angles)
-        t0 = photosim.relative_orientation(kk, xl[sel], xr[sel], f, M)
+        t0 = photosim.relative_orientation(kk, xl[sel], xr[sel], f, here.size)
         w = 1.0 / _py_variance(t0, kk, xl[sel], xr[sel], f, var[sel])
-        theta[sel_models] = photosim.relative_orientation(kk, xl[sel], xr[sel], f, M,
-                                                          weight=w)[sel_models]
+        theta[here] = photosim.relative_orientation(kk, xl[sel], xr[sel], f, here.size, weight=w)
 
     models = np.flatnonzero(ok)
     try:

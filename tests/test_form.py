@@ -265,10 +265,9 @@ def test_strip_file_and_a_failed_model(tmp_path):
     _files(tmp_path, spec, sim, lay, meas)
     pd.DataFrame({"strip": "A", "photo": lay.photo_ids}).to_csv(tmp_path / "strips.csv",
                                                                 index=False)
-    # model F004-F005 keeps 5 of its common points
-    common = sorted(set(meas.loc[meas["photo"] == "S1F004", "point"])
-                    & set(meas.loc[meas["photo"] == "S1F005", "point"]))
-    drop = (meas["photo"] == "S1F005") & meas["point"].isin(common[5:])
+    # model F004-F005 keeps 5 of its 6 points (the points at the nadir of F004 are in no
+    # other model of F005)
+    drop = (meas["photo"] == "S1F005") & (meas["point"] == "P004_01")
     meas[~drop].to_csv(tmp_path / "measurements.csv", index=False)
     r = run("form", tmp_path / "measurements.csv", "--camera", tmp_path / "camera.yaml",
             "--strips", tmp_path / "strips.csv", "-o", tmp_path / "b.csv")
@@ -279,6 +278,7 @@ def test_strip_file_and_a_failed_model(tmp_path):
     assert "AM004" in r.output and "split" in r.output
     block = postcal.read_block(tmp_path / "b.csv")
     assert set(block.strip_ids) == {"A", "A.2"} and block.n_models == 6
+    assert (models.drop("AM004")["status"] == "ok").all()
 
 
 def test_camera_correction_inverts_the_distortion():
