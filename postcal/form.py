@@ -197,7 +197,7 @@ def _small_table(src: str | os.PathLike | IO[str], required: tuple[str, ...],
         table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
                             skipinitialspace=True)
     except pd.errors.ParserError as exc:
-        raise InputError(f"{source}: {exc}; check the delimiter (',') and that every row has "
+        raise InputError(f"{source}: {str(exc).strip()}; check the delimiter (',') and that every row has "
                          "as many fields as the header") from None
     except UnicodeDecodeError as exc:
         raise InputError(f"{source}: not UTF-8 text: {exc}") from None
@@ -680,6 +680,11 @@ def form_block(meas: Measurements, camera: Camera, flight: Flight,
         raise InputError(f"y_convention must be 'left' or 'mean', not {settings.y_convention!r}")
     if not 0 < settings.alpha < 1:
         raise InputError(f"alpha must lie between 0 and 1, not {settings.alpha}")
+    short = [sid for sid, photos in flight.strips if len(photos) < 3]
+    if short:
+        raise InputError(f"{flight.source}: strip {_listing(short)} has fewer than 3 photos; a "
+                         "strip needs two models (three photos) for block.csv: leave it out or "
+                         "join it to its neighbour")
     _check_photos(meas, flight)
     flight = _orient_strips(meas, flight, camera)
     f = camera.focal_length

@@ -101,11 +101,11 @@ def _colmap(folder: Path, spec, lay, meas, radial: float, world) -> dict[str, st
     fpx, cx, cy = f_mm / PIXEL, 11500.3, 11499.7
     (folder / "cameras.txt").write_text(
         "# Camera list with one line of data per camera:\n"
-        f"1 SIMPLE_RADIAL 23000 23000 {float(fpx)!r} {float(cx)!r} {float(cy)!r} {float(radial * f_mm ** 2)!r}\n")
+        f"1 SIMPLE_RADIAL 23000 23000 {fpx!r} {cx!r} {cy!r} {float(radial * f_mm ** 2)!r}\n")
     ids = {p: str(i + 1) for i, p in enumerate(lay.point_ids)}
     P = s * lay.P @ Rw.T + tw
-    lines = [f"{ids[p]} {float(x)!r} {float(y)!r} {float(z)!r} 128 128 128 0.5 1 0" for p, (x, y, z) in
-             zip(lay.point_ids, P)]
+    lines = [f"{ids[p]} {float(x)!r} {float(y)!r} {float(z)!r} 128 128 128 0.5 1 0"
+             for p, (x, y, z) in zip(lay.point_ids, P)]
     (folder / "points3D.txt").write_text("# 3D point list\n" + "\n".join(lines) + "\n")
     D = np.diag([1.0, -1.0, -1.0])  # photogrammetric camera (z back, y up) -> COLMAP (z, y)
     out = ["# Image list with two lines of data per image:"]
@@ -113,8 +113,8 @@ def _colmap(folder: Path, spec, lay, meas, radial: float, world) -> dict[str, st
         Rcw = D @ (Rw @ lay.R[i]).T  # world -> COLMAP camera
         t = -Rcw @ (s * Rw @ lay.C[i] + tw)
         q = Rotation.from_matrix(Rcw).as_quat()  # x, y, z, w
-        out.append(f"{i + 1} {float(q[3])!r} {float(q[0])!r} {float(q[1])!r} {float(q[2])!r} {float(t[0])!r} {float(t[1])!r} {float(t[2])!r} 1 "
-                   f"{photo}.tif")
+        pose = " ".join(repr(float(v)) for v in (q[3], q[0], q[1], q[2], *t))
+        out.append(f"{i + 1} {pose} 1 {photo}.tif")
         m = meas[meas["photo"] == photo]
         u, v = cx + m["x"] / PIXEL, cy - m["y"] / PIXEL
         out.append(" ".join(f"{float(a)!r} {float(b)!r} {ids[p]}" for a, b, p in zip(u, v, m["point"]))
