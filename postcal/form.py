@@ -401,8 +401,9 @@ class FormResult:
     used), rejected (left out by the residual test), redundancy (points - 5), sigma0 (RO sigma0:
     a priori sd known: dimensionless, near 1; else the sd of unit weight in mm), phi1 .. kappa2
     (rad), image_rotation (gon, the rotation of both images that put x along the base) and
-    base (m).  ``residuals``: model, point, py (y-parallax residual, um), normalised,
-    redundancy, rejected.
+    base (m).  ``residuals``: model, point, left, right, py (y-parallax residual, um),
+    normalised, redundancy (number r_i; 1 + w a^T N^-1 a for a point left out), mdb (minimal
+    detectable blunder of the y-parallax, um) and rejected.
     """
 
     block: pd.DataFrame  # block.csv: strip, model, point, kind, x, y, z (m)
