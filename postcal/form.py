@@ -890,10 +890,11 @@ def _chained(models, mods, strip_of, k, q, ids, ctrl_xyz):
     warns = []
     X = q.copy()
     done = np.zeros(k.size, dtype=bool)
+    start = np.searchsorted(k, np.arange(len(models) + 1))  # the rows are sorted by model
     for sid in pd.unique(strip_of[mods]):
         part = [m for m in mods if strip_of[m] == sid]
         for prev, m in zip(part[:-1], part[1:]):
-            a, bm = np.flatnonzero(k == prev), np.flatnonzero(k == m)
+            a, bm = np.arange(start[prev], start[prev + 1]), np.arange(start[m], start[m + 1])
             common, ia, ib = np.intersect1d(ids[a], ids[bm], return_indices=True)
             if common.size < 3:
                 warns.append(f"models {models['model'][prev]} and {models['model'][m]} share "
@@ -906,7 +907,7 @@ def _chained(models, mods, strip_of, k, q, ids, ctrl_xyz):
                 X[bm] = md + s * (X[bm] - ms) @ Rm.T
             else:
                 X[bm] += X[a[ia]].mean(0) - X[bm[ib]].mean(0)
-        rows = np.flatnonzero(np.isin(k, part))
+        rows = np.concatenate([np.arange(start[m], start[m + 1]) for m in part])
         if done.any():  # join onto what is placed: by the points they share
             placed = pd.DataFrame({"id": ids[done], "x": X[done, 0], "y": X[done, 1],
                                    "z": X[done, 2]}).groupby("id").mean()

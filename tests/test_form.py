@@ -25,6 +25,7 @@ from postcal.errors import InputError
 from .conftest import named_truth
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)
+pytestmark = pytest.mark.filterwarnings("ignore::postcal.PostcalWarning")
 RO = photosim.RO
 PIXEL = 0.01  # mm
 K1 = 5e-9  # radial distortion, mm^-2: 17 um at 150 mm
@@ -243,6 +244,19 @@ def test_noisy_round_trip_within_three_sigma(tmp_path):
     for n, p in est.items():
         assert abs(p.value - named_truth(n, truth)) < 3 * p.sigma, n
     assert abs(est["pa2"].value - named_truth("pa2", truth)) < 0.3 * abs(named_truth("pa2", truth))
+    # the same measurements as a COLMAP model give the same block, so the same solution
+    sub = tmp_path / "colmap_run"
+    sub.mkdir()
+    ids = _colmap(sub / "colmap", spec, _simulated(spec, 0.0, 0.01)[1], meas, 0.0,
+                  (1.0, np.eye(3), np.zeros(3)))
+    _files(sub, spec, sim, _simulated(spec, 0.0, 0.01)[1], meas, ids=ids)
+    (sub / "camera.yaml").write_text(yaml.safe_dump({"pixel_size": PIXEL, "sd": 0.003}))
+    (sub / "centres.csv").replace(sub / "unused_centres.csv")
+    colmap, _, out = _form_adjust(sub, sub / "colmap")
+    assert "formed 60 of 60 models in 4 strips (centres)" in out
+    a, b = _keyed(colmap, ids), _keyed(formed)
+    assert a.index.sort_values().equals(b.index.sort_values())
+    assert np.abs(a.loc[b.index].to_numpy() - b.to_numpy()).max() < 1e-6
 
 
 def test_without_snooping_the_blunders_stay_and_sigma0_shows_them(tmp_path):
