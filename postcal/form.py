@@ -18,10 +18,13 @@ For every model (two consecutive photos of a strip, left = earlier exposure):
    variances (sd of the measurement file, else the camera's ``sd``).
 4. Residual test (data snooping, one point per model and iteration): normalised residual
    ``w_i = v_i sqrt(w_i) / (sigma sqrt(r_i))`` with the redundancy number
-   ``r_i = 1 - w_i a_i^T N^-1 a_i``; sigma = 1 with a priori sd (Baarda), or the model's
-   a posteriori sigma0 without (Pope's tau).  Critical value: the two-sided normal (tau)
-   quantile at alpha / n (Bonferroni over the n points of the model).  The largest failing
-   point is left out of that model and the model re-oriented, until none fails.
+   ``r_i = 1 - w_i a_i^T N^-1 a_i``; sigma = 1 with a priori sd (Baarda), without them one
+   sd of unit weight for the whole block, estimated robustly as 1.4826 median |v sqrt(w/r)|
+   (a model's own sigma0 has too few degrees of freedom: a blunder inflates it and hides
+   itself).  Critical value: the two-sided normal quantile at alpha / n (Bonferroni over the
+   n points of the model).  The largest failing point is left out of that model and the
+   model re-oriented, until none fails; then a point left out comes back if it passes
+   against the final orientation of the others.
 5. Intersection (:func:`postcal.photosim.intersect`) with the model base b: the distance of
    the approximate projection centres, or 1 m when the models are chained.
 6. Placement: on the approximate projection centres (model x along C_R - C_L, model z the
@@ -543,7 +546,7 @@ class _RO:
     normalised: np.ndarray  # (n,)
     sigma0: np.ndarray  # (M,)
     critical: np.ndarray  # (M,)
-    a_priori: bool  # tests with sigma = 1 (else the model's sigma0)
+    sigma: float  # sd of unit weight of the tests: 1 (a priori sd) or estimated block-wide
 
 
 def _py_variance(theta: np.ndarray, k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float,
@@ -609,6 +612,7 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
     norm = np.full(n, np.nan)
     s0 = np.full(M, np.nan)
     crit = np.full(M, np.nan)
+    sigma = 1.0 if a_priori else np.nan
     inmodel = ok[k]
     if use.any():
         # residuals of every point of an oriented model; a point left out is tested against
@@ -635,21 +639,19 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
         cnt = np.bincount(kk[act], minlength=M)
         dof = cnt - 5
         s0 = np.where(dof > 0, np.sqrt(vpv / np.maximum(dof, 1)), np.nan)
-        sigma = np.ones(M) if a_priori else s0
-        nm = np.where(rr > 1e-10, F * np.sqrt(ww) / (sigma[kk] * np.sqrt(np.maximum(rr, 1e-300))),
-                      0.0)
-        q = 1 - alpha / (2 * np.maximum(cnt, 1))
+        unit = np.where(rr > 1e-10, F * np.sqrt(ww) / np.sqrt(np.maximum(rr, 1e-300)), 0.0)
         if a_priori:
-            crit = stats.norm.ppf(q)
-        else:  # Pope's tau with r = dof: tau = sqrt(r) t / sqrt(r - 1 + t^2), t ~ t(r - 1)
-            r = np.maximum(dof, 2).astype(float)
-            t = stats.t.ppf(q, r - 1)
-            crit = np.where(dof >= 2, np.sqrt(r) * t / np.sqrt(r - 1 + t * t), np.inf)
-        crit = np.where(ok, crit, np.nan)
+            sigma = 1.0
+        else:  # one sd of unit weight for the block, robust: 1.4826 median |v sqrt(w / r)|
+            good = act & (rr > 1e-3)
+            sigma = 1.4826 * float(np.median(np.abs(unit[good]))) if good.any() else np.nan
+        nm = unit / sigma
+        q = 1 - alpha / (2 * np.maximum(cnt, 1))
+        crit = np.where(ok, stats.norm.ppf(q), np.nan)
         v[inmodel], w[inmodel], red[inmodel], norm[inmodel] = F, ww, rr, nm
         ok = ok & ~unconverged
     return _RO(np.where(ok[:, None], th, np.nan), ok, note, v, w, red, norm, s0, crit,
-               a_priori)
+               sigma)
 
 
 def form_block(meas: Measurements, camera: Camera, flight: Flight,
@@ -777,10 +779,9 @@ def _mdb(ro: _RO, k: np.ndarray, active: np.ndarray) -> np.ndarray:
     """Minimal detectable blunder of every y-parallax in um (Baarda): (k + z_0.8) sigma_py /
     sqrt(r), k the model's critical value, sigma_py = sigma0_ref / sqrt(w); NaN when left out
     or without redundancy."""
-    sigma = np.ones(ro.sigma0.size) if ro.a_priori else ro.sigma0
     r = np.where(active & (ro.redundancy > 1e-6), ro.redundancy, np.nan)
     delta = ro.critical[k] + stats.norm.ppf(0.8)
-    return 1000.0 * delta * sigma[k] / np.sqrt(ro.weight * r)
+    return 1000.0 * delta * ro.sigma / np.sqrt(ro.weight * r)
 
 
 def _bases(models: pd.DataFrame, flight: Flight, placement: str) -> np.ndarray:

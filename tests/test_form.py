@@ -271,6 +271,27 @@ def test_without_snooping_the_blunders_stay_and_sigma0_shows_them(tmp_path):
     assert "high sigma0" in set(models["status"])
 
 
+def test_without_sd_sigma0_is_the_image_sd_in_mm():
+    """No sd anywhere: equal weights, sigma0 in mm estimates the sd of an image coordinate
+    (3 um) and the tests use each model's own sigma0 (tau); the y blunders are still found."""
+    spec = _spec(3.0, False, strips=2, photos=8, seed=5, pass_points=6)
+    sim, lay, m, blunder = _simulated(spec, 0.0, 0.01)
+    meas = form.Measurements("m.csv", m["photo"].to_numpy(object), m["point"].to_numpy(object),
+                             m[["x", "y"]].to_numpy(), np.full(len(m), np.nan),
+                             np.arange(len(m)) + 2)
+    centres = dict(zip(lay.photo_ids, lay.C))
+    flight = form.Flight("c", form.strips_from_positions(centres, "c"), centres, inferred=True)
+    result = form.form_block(meas, form.Camera("camera.yaml", 152.0), flight)
+    assert not result.a_priori and result.to_dict()["ro_sigma0_unit"] == "mm"
+    assert 0.0027 < result.sigma0 < 0.0033
+    bad = set(zip(m["photo"][blunder], m["point"][blunder]))
+    rej = result.rejected
+    assert len(rej) >= 3
+    assert all((a, p) in bad or (b, p) in bad for a, b, p in zip(rej["left"], rej["right"],
+                                                                 rej["point"]))
+    assert "point" in result.summary() and "left out" in result.summary()
+
+
 def test_strip_file_and_a_failed_model(tmp_path):
     """Strips from a file (the second listed in flight order), no centres: chained.  A model
     left with 5 common points fails, is reported, and splits its strip."""
