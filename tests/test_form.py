@@ -286,7 +286,7 @@ def test_without_sd_sigma0_is_the_image_sd_in_mm():
     assert 0.0027 < result.sigma0 < 0.0033
     bad = set(zip(m["photo"][blunder], m["point"][blunder]))
     rej = result.rejected
-    assert len(rej) >= 3
+    assert len(rej) >= 5
     assert all((a, p) in bad or (b, p) in bad for a, b, p in zip(rej["left"], rej["right"],
                                                                  rej["point"]))
     assert "point" in result.summary() and "left out" in result.summary()
