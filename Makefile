@@ -61,7 +61,8 @@ accuracy: $(STAMP)
 	$(BIN)/python bench/rigorous_accuracy.py
 
 lint: $(STAMP)
-	$(BIN)/ruff check postcal tests bench samples
+	$(BIN)/ruff check postcal tests bench samples docs
+	$(BIN)/mypy --strict postcal
 
 samples: $(STAMP)
 	$(BIN)/python samples/make_samples.py

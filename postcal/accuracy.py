@@ -1,4 +1,4 @@
-"""A priori accuracy of linear models and the influence of unmodelled terms (model.md section 6).
+"""A priori accuracy of linear models and the influence of unmodelled terms (docs/method.md section 9).
 
 For a design A (n x u), weights P and unit-weight sd s:
 
@@ -11,7 +11,9 @@ Used by ``postcal predict`` (polynomials, the resection of one photo, a block).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 import scipy.linalg as sla
@@ -39,12 +41,14 @@ class Apriori:
     @property
     def correlation(self) -> np.ndarray:
         d = np.sqrt(np.diag(self.Q))
-        return self.Q / np.outer(d, d)
+        out: np.ndarray = self.Q / np.outer(d, d)
+        return out
 
     def dispersion(self, rows: np.ndarray) -> np.ndarray:
         """s^2 a Q a^T for each design row a (the variance of the fitted value there)."""
         rows = np.atleast_2d(rows)
-        return self.s ** 2 * ((rows @ self.Q) * rows).sum(axis=1)
+        out: np.ndarray = self.s ** 2 * ((rows @ self.Q) * rows).sum(axis=1)
+        return out
 
 
 def cofactor(A: np.ndarray, P: np.ndarray | None = None) -> np.ndarray:
@@ -55,15 +59,19 @@ def cofactor(A: np.ndarray, P: np.ndarray | None = None) -> np.ndarray:
     except np.linalg.LinAlgError:
         raise ComputationError("the design is rank deficient: the unknowns are not all "
                                "determined by these points") from None
-    return sla.cho_solve(c, np.eye(N.shape[0]))
+    Q: np.ndarray = sla.cho_solve(c, np.eye(N.shape[0]))
+    return Q
 
 
 def _normal(A: np.ndarray, P: np.ndarray | None, B: np.ndarray) -> np.ndarray:
+    N: np.ndarray
     if P is None:
-        return A.T @ B
-    if P.ndim == 1:
-        return A.T @ (P[:, None] * B)
-    return A.T @ P @ B
+        N = A.T @ B
+    elif P.ndim == 1:
+        N = A.T @ (P[:, None] * B)
+    else:
+        N = A.T @ P @ B
+    return N
 
 
 def apriori(A: np.ndarray, P: np.ndarray | None = None, s: float = 1.0,
@@ -80,7 +88,8 @@ def residual_covariance(A: np.ndarray, P: np.ndarray | None = None, s: float = 1
     """K_v = s^2 (P^-1 - A Q A^T) (n x n: for small designs)."""
     Q = cofactor(A, P)
     Pinv = np.eye(A.shape[0]) if P is None else (np.diag(1 / P) if P.ndim == 1 else np.linalg.inv(P))
-    return s ** 2 * (Pinv - A @ Q @ A.T)
+    K: np.ndarray = s ** 2 * (Pinv - A @ Q @ A.T)
+    return K
 
 
 # --- power polynomials (the paper's section 2) -----------------------------------------------
@@ -113,7 +122,8 @@ def parse_term(name: str) -> tuple[int, int]:
 
 
 def polynomial_design(x: np.ndarray, y: np.ndarray, terms: list[tuple[int, int]]) -> np.ndarray:
-    return np.column_stack([x ** k * y ** l for k, l in terms])
+    A: np.ndarray = np.column_stack([x ** k * y ** l for k, l in terms])
+    return A
 
 
 @dataclass(frozen=True)
@@ -126,7 +136,7 @@ class PolynomialPrediction:
     G: np.ndarray  # (terms, unmodelled) G_u_xi = Q_xi A_xi^T A_p_xi
     residual_share: np.ndarray  # (points, unmodelled) A_p_xi - A_xi G
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"terms": self.terms, "Q": self.Q.tolist(), "Dv": self.Dv, "c": self.c,
                 "unmodelled": self.unmodelled, "G": self.G.tolist(),
                 "G_column_sums": self.G.sum(axis=0).tolist(),
@@ -134,7 +144,7 @@ class PolynomialPrediction:
 
 
 def predict_polynomial(x: np.ndarray, y: np.ndarray, degree: int,
-                       unmodelled: list[tuple[int, int]] = ()) -> PolynomialPrediction:
+                       unmodelled: Sequence[tuple[int, int]] = ()) -> PolynomialPrediction:
     """The paper's polynomial prediction: coordinates normalised by c = max |coordinate|."""
     c = float(max(np.abs(x).max(), np.abs(y).max()))
     if c == 0:
@@ -148,7 +158,8 @@ def predict_polynomial(x: np.ndarray, y: np.ndarray, degree: int,
     Ap = polynomial_design(xi, eta, list(unmodelled)) if unmodelled else np.zeros((len(x), 0))
     pred = apriori(A, None, 1.0, Ap)
     return PolynomialPrediction([term_name(*t) for t in terms], pred.Q, float(pred.Q.sum()), c,
-                                [term_name(*t) for t in unmodelled], pred.G, pred.residual_share)
+                                [term_name(*t) for t in unmodelled], cast(np.ndarray, pred.G),
+                                cast(np.ndarray, pred.residual_share))
 
 
 def format_polynomial(p: PolynomialPrediction) -> str:
@@ -182,7 +193,7 @@ def resection_design(x: np.ndarray, y: np.ndarray, f: float, H: float) -> np.nda
     """Design (2n, 6) of the image coordinates of a vertical photo at height H (m) above flat
     ground, unknowns Xs, Ys, Zs (m), phi, omega, kappa (rad), image coordinates in mm.
 
-    With m = -x/f, n = -y/f and the rotation signs of model.md section 1 (a rotation of the
+    With m = -x/f, n = -y/f and the rotation signs of docs/method.md section 1 (a rotation of the
     bundle moves its rays by eq. (3); the image point of a fixed ground point moves the other way):
     dx = -f [dXs/H - m dZs/H + (1+m^2) dphi + m n domega - n dkappa],
     dy = -f [dYs/H - n dZs/H + m n dphi + (1+n^2) domega + m dkappa].
@@ -200,7 +211,7 @@ def resection_closed_form(x: np.ndarray, y: np.ndarray, f: float, H: float) -> n
 
     r = (f^4/c^4) n + (2 f^2/c^2) sum xi^2 + sum xi^4 + sum xi^2 eta^2,
     t = (f^2/c^2) n + sum xi^2,  D = n r - t^2,
-    Q(Xs) = (H^2/f^2) r/D, Q(Xs, phi) = -(H/c^2) t/D (as model.md; (Ys, omega) alike),
+    Q(Xs) = (H^2/f^2) r/D, Q(Xs, phi) = -(H/c^2) t/D (as docs/method.md section 9; (Ys, omega) alike),
     Q(phi) = (f^2/c^4) n/D,
     Q(Zs) = (H^2/c^2)/sum(xi^2 + eta^2), Q(kappa) = (1/c^2)/sum(xi^2 + eta^2),
 

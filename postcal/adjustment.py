@@ -1,4 +1,4 @@
-"""The independent-model block adjustment, plain or self-calibrating (model.md section 7).
+"""The independent-model block adjustment, plain or self-calibrating (docs/method.md section 6).
 
 Observation equation of model point P in model k (3 components, ground frame, centred)::
 

@@ -1,4 +1,4 @@
-"""Correction of the model coordinates: P_corrected = P - R_m J u (model.md section 2)."""
+"""Correction of the model coordinates: P_corrected = P - R_m J u (docs/method.md section 4)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Design: the 3 x K Jacobian of every model point, tie pairs and their discrepancies.
 
-For a point with tangents m_L, n_L, m_R, n_R, height h and t = h^2/b (model.md section 2):
+For a point with tangents m_L, n_L, m_R, n_R, height h and t = h^2/b (docs/method.md section 2):
 
     dm_L = -(1+m_L^2) phi1 + n_L kappa1                   - p(x_L, y_L)/f
     dn_L = -m_L n_L phi1 - m_L kappa1
@@ -56,7 +56,7 @@ def displacement(dmL: np.ndarray, dnL: np.ndarray, dmR: np.ndarray, dnR: np.ndar
                  mL: np.ndarray, nL: np.ndarray, nR: np.ndarray, h: np.ndarray, b: np.ndarray,
                  y_convention: str = "left") -> np.ndarray:
     """Model-frame displacement (n, 3, K) of points whose ray tangents change by dm, dn (n, K):
-    dh = t (dm_R - dm_L), dX = h dm_L + m_L dh, dY by the Y convention (model.md section 2).
+    dh = t (dm_R - dm_L), dX = h dm_L + m_L dh, dY by the Y convention (docs/method.md section 2).
 
     Columns may be parameters (the Jacobian) or any image-error field (dm = -dx/f, dn = -dy/f).
     """

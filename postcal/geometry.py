@@ -1,4 +1,4 @@
-"""Model geometry: model frames, direction tangents, heights and image positions (model.md s.1).
+"""Model geometry: model frames, direction tangents, heights and image positions (docs/method.md s. 1).
 
 Model frame of model k: origin at its left projection centre C_L, e_x = (C_R - C_L)/b,
 e_z = ground up made orthogonal to e_x, e_y = e_z x e_x; R_k = [e_x e_y e_z] maps model to

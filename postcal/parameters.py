@@ -1,4 +1,4 @@
-"""Named deformation parameters and the x-parallax field p (docs/model.md section 3).
+"""Named deformation parameters and the x-parallax field p (docs/method.md section 3).
 
 The *base* parameter vector has K = 5 + 2 R entries for R p-field rows::
 

@@ -11,7 +11,7 @@ and the independent-model block adjustment (``postcal simulate``).
    9 positions of the paper's Fig. 1 and interpolated, radial distortion, affine film
    deformation), random noise and optional blunders.
 4. Relative orientation of every model (symmetric: phi1, kappa1 left, phi2, omega2, kappa2 right,
-   rotation vectors (omega, -phi, -kappa) as in model.md section 1) by Gauss-Newton on the
+   rotation vectors (omega, -phi, -kappa) as in docs/method.md section 1) by Gauss-Newton on the
    coplanarity condition, for all models at once; model coordinates by intersection (Y
    convention a setting), model base = the nominal air base.
 5. Models placed near the ground (start values from the known truth: the adjustment converges to

@@ -393,7 +393,7 @@ def _reliability(rows: _Rows, idx: np.ndarray, res) -> dict:
 
 
 class _Rigorous:
-    """Normal equations of the self-calibrating independent-model adjustment (model.md s. 5, 7):
+    """Normal equations of the self-calibrating independent-model adjustment (docs/method.md s. 6):
     models and points eliminated, the deformation parameters left.  Strip-wise: each strip
     adjusted on its own (its control, or a free datum); block-wide: the whole block with one
     parameter set for the strips in ``used``."""
@@ -483,7 +483,7 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
     """Post-calibration of a block: strip-wise, congruency of the strips, block-wide.
 
     ``method`` "direct" is the paper's (tie-pair discrepancies fitted directly; biased after a
-    real block adjustment, model.md section 5); "rigorous" estimates the parameters jointly with
+    real block adjustment, docs/method.md section 6); "rigorous" estimates the parameters jointly with
     the independent-model adjustment (``control``: a :class:`~postcal.adjustment.Control`, or
     None for a free datum) and re-adjusts the corrected block to report check-point RMSE.
 

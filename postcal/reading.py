@@ -1,6 +1,6 @@
 """Reading and writing: the only stage that touches files.
 
-:func:`read_block` parses and validates ``block.csv`` (one row per model point, see README) into a
+:func:`read_block` parses and validates ``block.csv`` (one row per model point, see docs/formats.md) into a
 :class:`Block`; every problem is an :class:`~postcal.errors.InputError` naming the file, the row
 (file line, header = line 1) or the model and point ids, and what to do.  Writers put outputs in
 place atomically (temporary file in the same folder, then rename) and never replace an existing

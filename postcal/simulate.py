@@ -1,6 +1,6 @@
 """An exact nonlinear forward model of deformed independent models, and blocks made with it.
 
-For one model (frame of model.md section 1, C_L = 0, C_R = (b, 0, 0)) and true model
+For one model (frame of docs/method.md section 1, C_L = 0, C_R = (b, 0, 0)) and true model
 coordinates (X, Y, Z):
 
 1. true image coordinates x = -f m, y = -f n of both rays (vertical bundles in the model frame);

@@ -16,7 +16,7 @@ json_opt = click.option("--json", "json_path", type=click.Path(dir_okay=False),
 
 @click.group("predict")
 def predict_cmd():
-    """A priori accuracy and the influence of unmodelled errors (model.md section 6)."""
+    """A priori accuracy and the influence of unmodelled errors (docs/method.md section 9)."""
 
 
 def _terms(ctx, param, value):
