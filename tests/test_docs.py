@@ -1,0 +1,80 @@
+"""The documentation stands on its own: docs/config.md is generated from postcal/config.py and
+must match it, and no document points outside the repository."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import re
+from pathlib import Path
+
+import yaml
+
+from postcal.config import Config, config_from_mapping
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = ROOT / "docs"
+
+
+def _generator():
+    spec = importlib.util.spec_from_file_location("gen_config", DOCS / "gen_config.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_config_md_is_generated_from_the_dataclasses():
+    expected = _generator().render()
+    current = (DOCS / "config.md").read_text(encoding="utf-8")
+    assert current == expected, "docs/config.md is out of date: run python docs/gen_config.py"
+
+
+def test_config_md_lists_every_key_with_a_comment():
+    text = _generator().render()
+    for sec in dataclasses.fields(Config):
+        for f in dataclasses.fields(getattr(Config(), sec.name)):
+            row = next((line for line in text.splitlines() if line.startswith(f"| `{sec.name}.{f.name}` ")),
+                       None)
+            assert row is not None, f"{sec.name}.{f.name} missing from docs/config.md"
+            assert "(no comment in postcal/config.py)" not in row, f"{sec.name}.{f.name} has no comment"
+
+
+def test_the_defaults_block_reads_back_as_the_defaults():
+    text = _generator().render()
+    block = text.split("```yaml")[-1].split("```")[0]
+    assert config_from_mapping(yaml.safe_load(block)) == Config()
+
+
+def test_field_comments_above_and_trailing_are_both_found():
+    docs = _generator()._field_docs(
+        "class A:\n"
+        "    # first line\n"
+        "    # second line\n"
+        "    x: int = 1\n"
+        "    y: int = 2  # trailing\n"
+        "\n"
+        "    # not attached: a blank line follows\n"
+        "\n"
+        "    z: int = 3\n")
+    assert docs["A"] == {"x": "first line second line", "y": "trailing", "z": ""}
+
+
+def test_no_reference_outside_the_repository():
+    files = [ROOT / "README.md", *DOCS.rglob("*.md"), *(ROOT / "postcal").rglob("*.py")]
+    bad = []
+    for path in files:
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            if re.search(r"model\.md|\.\./shared|shared/docs|shared/seeds", line):
+                bad.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()}")
+    assert not bad, "references outside the repository:\n" + "\n".join(bad)
+
+
+def test_relative_links_of_the_docs_resolve():
+    bad = []
+    for path in [ROOT / "README.md", *DOCS.rglob("*.md")]:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text(encoding="utf-8")):
+            if re.match(r"[a-z]+://", target):
+                continue
+            if not (path.parent / target).exists():
+                bad.append(f"{path.relative_to(ROOT)}: {target}")
+    assert not bad, "links to missing files:\n" + "\n".join(bad)
