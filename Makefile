@@ -56,7 +56,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_adjust.py
 	$(BIN)/python bench/bench_batch.py
 
-# what limits the rigorous method on photo-simulated blocks (figures quoted in the README)
+# what limits the rigorous method on photo-simulated blocks (figures quoted in docs/validation.md)
 accuracy: $(STAMP)
 	$(BIN)/python bench/rigorous_accuracy.py
 

@@ -4,7 +4,7 @@ For seeds 1-6 of samples/photo/sim.yaml (4 strips of 16 photos): the check-point
 correction and re-adjustment divided by that of the same block simulated without systematic
 errors (same noise), in X, Y, Z, with data snooping on (the default) and off, and with the true
 parameters instead of the estimated ones; the good tie pairs snooping rejected; the largest
-|estimate - truth| / sd of the parameters.  Prints the figures the README quotes.
+|estimate - truth| / sd of the parameters.  Prints the figures docs/validation.md quotes.
 """
 
 from __future__ import annotations
