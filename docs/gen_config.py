@@ -69,7 +69,7 @@ def _comments(source: str) -> tuple[dict[int, str], dict[int, str]]:
         if tok.type != tokenize.COMMENT:
             continue
         line = tok.start[0]
-        text = tok.string.lstrip("#").strip()
+        text = tok.string.lstrip("#").lstrip(":").strip()  # "# text" or "#: text"
         if lines[line - 1].strip().startswith("#"):
             whole[line] = text
         else:
