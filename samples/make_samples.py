@@ -13,7 +13,7 @@ from postcal.simulate import BlockSpec, simulate_block
 
 HERE = Path(__file__).parent
 
-# the parameters of model.md section 5 (rad, um): pa13 = 8 um means pa1 = pa3 = 8 um
+# the parameters of docs/method.md section 6.3 (rad, um): pa13 = 8 um means pa1 = pa3 = 8 um
 TRUE = {"phi1": 3e-4, "kappa1": -2e-4, "phi2": 1.5e-4, "omega2": 2.5e-4, "kappa2": -1.8e-4,
         "pa1": 8.0, "pa2": -5.0, "pa3": 8.0}
 
