@@ -871,7 +871,7 @@ def _place(models, pts, used, ro, xl, xr, f, flight, settings, control, table_mo
 
 def _on_centres(models: pd.DataFrame, k: np.ndarray, q: np.ndarray, flight: Flight) -> np.ndarray:
     """Ground coordinates: X = C_L + R_m q, R_m = [e_x e_y e_z], e_x along C_R - C_L, e_z the
-    ground up made orthogonal to e_x, e_y = e_z x e_x (model.md's model frame)."""
+    ground up made orthogonal to e_x, e_y = e_z x e_x (the model frame of docs/method.md)."""
     CL = np.array([flight.centres[p] for p in models["left"]])
     CR = np.array([flight.centres[p] for p in models["right"]])
     ex = CR - CL

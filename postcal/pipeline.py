@@ -445,8 +445,7 @@ class _Rigorous:
         a = cfg.adjustment
         self.comp, _ = estimate_components(
             lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
-            (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=a.max_iterations,
-            tol=0.02)
+            (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05)
         c = self.comp
         out = {"method": "Foerstner, with the rigorous adjustment", "estimated": list(c.estimated),
                "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
@@ -575,6 +574,11 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
         block_sol = _estimate("block", neq, rows, sel, config, f,
                               tuple(sorted(used, key=_order(block))), n_obs,
                               getattr(fitter, "param", None))
+        if method == "rigorous" and fitter.comp.estimated:
+            na = {"applicable": False, "passed": None,
+                  "reason": "the variance components were estimated from these data"}
+            block_sol = replace(block_sol, global_test=na)
+            strips = {k: replace(v, global_test=na) for k, v in strips.items()}
         _warn(block_sol, strips, cong)
         _warn_statistics(block_sol, fitter, config)
         if block_sol.estimate is not None:
@@ -595,7 +599,26 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
                        config.to_dict(), tuple(dict.fromkeys(str(w.message) for w in caught)),
                        tuple(getattr(fitter, "blunders", ())), getattr(fitter, "reliability", None),
                        getattr(fitter, "before", None), after, figures,
-                       getattr(fitter, "components", None) or None)
+                       getattr(fitter, "components", None) or None,
+                       _method_notes(method, control, block_sol))
+
+
+def _method_notes(method: str, control, block_sol: Solution) -> tuple[str, ...]:
+    """Which method ran and why; without control, what control would add."""
+    if method == "direct":
+        return ("method: direct (the paper's fit of the tie-pair discrepancies; right for models "
+                "that were not adjusted, biased after a block adjustment)",)
+    notes = ["method: rigorous (the parameters estimated with the independent-model adjustment, "
+             "unbiased after a block adjustment)"]
+    if control is None:
+        lost = [p.name for p in block_sol.parameters if p.status == "not_estimable"
+                and p.name in ("phi1", "kappa1", "phi2", "omega2", "kappa2")
+                or p.status == "not_estimable" and p.name.startswith("pa")]
+        notes.append("datum: free (no --control): the similarity-like part of the deformation "
+                     "is not estimable" + (f" ({', '.join(lost)} here)" if lost else "") +
+                     "; control at the strip ends (--control control.csv) makes phi2, kappa2 and "
+                     "the common x-parallax estimable")
+    return tuple(notes)
 
 
 def _order(block: Block):
@@ -618,7 +641,7 @@ def _warn_statistics(block_sol: Solution, fitter, cfg: Config) -> None:
                       f"(largest |w| {max(b['normalised_residual'] for b in blunders):.1f}); "
                       "see [[Blunders]]", BlunderWarning, stacklevel=3)
     test = block_sol.global_test
-    if test is not None and not test["passed"]:
+    if test is not None and test.get("applicable", True) and not test["passed"]:
         warnings.warn(f"global test: sigma0 = {test['sigma0_ratio']:.3g} times the a priori sd "
                       f"(chi2 = {test['statistic']:.1f}, dof {test['dof']}, p = {test['p_value']:.3g}); "
                       "the a priori sd of the discrepancies do not fit the data", DataWarning,

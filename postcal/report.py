@@ -58,7 +58,9 @@ def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
              f"  discrepancy RMS before (mm)  {_xyz(sol['rms_before'])}",
              f"  discrepancy RMS after  (mm)  {_xyz(sol['rms_after'])}"]
     g = sol.get("global_test")
-    if g is not None:
+    if g is not None and g.get("applicable") is False:
+        lines.append(f"  global test: not applicable ({g['reason']})")
+    elif g is not None:
         verdict = "passed" if g["passed"] else "FAILED"
         lines.append(f"  global test: chi2 = {g['statistic']:.1f} with {g['dof']} dof, p = "
                      f"{g['p_value']:.3g}: {verdict} at alpha = {g['alpha']} (sigma0 against the "
@@ -128,8 +130,9 @@ def render_text(report: dict[str, Any]) -> str:
     unit = report["config"]["display"]["angle_unit"]
     c, p = report["counts"], report["p_field"]
     pairs = report["config"]["estimation"]["pairs"]
-    lines = [f"postcal solve ({report['method']} method): {report['source']}",
-             "", "[[Input]]",
+    lines = [f"postcal solve ({report['method']} method): {report['source']}"]
+    lines += [f"  {n}" for n in report.get("notes", [])]
+    lines += ["", "[[Input]]",
              f"  {c['rows']} rows: {c['strips']} strips, {c['models']} models, {c['points']} points "
              f"({c['tie']} tie, {c['control']} control, {c['check']} check, {c['pc']} pc rows)",
              f"  tie pairs: {c['pairs_same_strip']} same-strip, {c['pairs_cross_strip']} cross-strip "

@@ -150,6 +150,7 @@ class SolveResult:
     adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
     figures: dict | None = None  # data for the figures of postcal report (see pipeline.figure_data)
     variance_components: dict | None = None  # per solution: sd factors of DX/DY and DZ (if estimated)
+    notes: tuple[str, ...] = ()  # which method ran and why, what control would add
 
     def to_dict(self) -> dict:
         return {
@@ -166,7 +167,7 @@ class SolveResult:
                                                .tolist()))},
             "blunders": list(self.blunders), "reliability": self.reliability,
             "figures": self.figures, "variance_components": self.variance_components,
-            "config": self.config, "warnings": list(self.warnings),
+            "config": self.config, "warnings": list(self.warnings), "notes": list(self.notes),
             **self._adjustments(),
         }
 
