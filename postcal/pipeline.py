@@ -591,8 +591,18 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
     if block_sol.estimate is None:
         raise ComputationError(f"{block.source}: {block_sol.message} block-wide "
                                f"({block_sol.n_pairs} tie pairs); nothing to correct")
+    D_after = None
+    if after is not None:
+        # after means after: the discrepancies of the corrected block re-adjusted, the numbers
+        # the re-adjustment shows (not the direct model's residuals at the rigorous estimate)
+        T = after.transformed
+        D_after = T[pairs.row_a] - T[pairs.row_b]
+        block_sol = replace(block_sol, rms_after=_rms(D_after[sel]))
+        strips = {str(sid): replace(strips[str(sid)], rms_after=_rms(
+            D_after[int(rows.bounds[s]):int(rows.bounds[s + 1])]))
+            for s, sid in enumerate(block.strip_ids)}
     counts = _counts(block, pairs, rows)
-    figures = figure_data(block, geom, pairs, rows, corr)
+    figures = figure_data(block, geom, pairs, rows, corr, D_after)
     return SolveResult(method, block.source, counts,
                        {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
                        strips, cong, block_sol, config.estimation.correct_with, corr,
@@ -688,13 +698,15 @@ MAX_FIGURE_PAIRS = 20_000
 JUNCTION_QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
 
 
-def figure_data(block: Block, geom, pairs, rows: _Rows, corr: np.ndarray) -> dict:
+def figure_data(block: Block, geom, pairs, rows: _Rows, corr: np.ndarray,
+                D_after: np.ndarray | None = None) -> dict:
     """What the figures of ``postcal report`` need, so that they can be drawn from the JSON
     report alone: the paper's junction quantities (model frame of the earlier model) before and
     after the correction and as predicted by the parameters, a sample of the tie-pair
     discrepancies with their positions, and a nominal model geometry (m, mm)."""
     D = rows.D
-    after = D + corr[pairs.row_a] - corr[pairs.row_b]
+    # after the correction (direct), or after correction and re-adjustment (rigorous)
+    after = D + corr[pairs.row_a] - corr[pairs.row_b] if D_after is None else D_after
     j = junctions(block, geom, pairs)
     Ra = geom.R[j.model_a]
 

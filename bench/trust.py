@@ -1,0 +1,104 @@
+"""Are the default run's statistics true?  Blocks formed from photographs, repeated over seeds.
+
+Each block is simulated from photographs (postcal.photosim): image noise (default 5 um), the
+x-parallax field of samples/photo/sim.yaml, a systematic orientation error, relative orientation
+estimated per model from the noisy image coordinates, intersection and the independent-model
+adjustment, control at the strip ends.  Each is solved with the default run (rigorous method,
+no sd given: variance components estimated, snooping on).  Printed, per parameter: the mean
+reported sd over the empirical sd of the estimates (should lie in 0.7-1.4), the bias in standard
+errors of the mean (|mean error| / (sd / sqrt(seeds)), within 4); the good tie pairs rejected
+(no blunders are injected: every rejection is a false alarm; at most 0.5 %); the check-point
+RMSE after correction and re-adjustment over that of the same block simulated without systematic
+errors (RMS over seeds; within 1.1).  With --noise-free: the largest relative error of the
+parameters on noise-free blocks (within 3 %).
+
+    python bench/trust.py [--seeds 16] [--strips 4] [--photos 16] [--noise 5] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def spec_for(seed: int, strips: int, photos: int, noise: float):
+    from postcal import photosim
+    from postcal.reading import read_yaml
+
+    base = photosim.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
+    return replace(base, seed=seed,
+                   flight=replace(base.flight, strips=strips, photos=photos),
+                   points=replace(base.points, control="ends"),
+                   errors=replace(base.errors, noise=noise))
+
+
+def one(args: tuple[int, int, int, float]) -> dict:
+    warnings.simplefilter("ignore")
+    import postcal
+    from postcal import photosim
+    from postcal.reading import block_from_table
+
+    seed, strips, photos, noise = args
+    spec = spec_for(seed, strips, photos, noise)
+    sim, clean = photosim.simulate(spec), photosim.simulate(spec.without_systematic_errors())
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    block = block_from_table(sim.block, "sim")
+    t = time.perf_counter()
+    r = postcal.solve(block, cfg, control=sim.control_points())
+    seconds = time.perf_counter() - t
+    truth = sim.truth["parameters"]
+    est = {p.name: (p.value, p.sigma, truth.get(p.name, 0.0)) for p in r.block.parameters
+           if p.status == "estimated" and p.name[:2] not in ("pd", "ps")}
+    vc = (r.variance_components or {}).get("block", {})
+    return {"est": est, "rejected": len(r.blunders), "pairs": r.counts["pairs_same_strip"]
+            + r.counts["pairs_cross_strip"], "ratio": np.array(r.adjustment_after.check_rmse),
+            "ref": np.array(clean.adjustment.check_rmse), "seconds": seconds,
+            "image_sd_mm": vc.get("image_sd_mm"), "sd_xy_m": vc.get("sd_xy_m"),
+            "sd_z_m": vc.get("sd_z_m")}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=16)
+    ap.add_argument("--strips", type=int, default=4)
+    ap.add_argument("--photos", type=int, default=16)
+    ap.add_argument("--noise", type=float, default=5.0)
+    ap.add_argument("--jobs", type=int, default=2)
+    a = ap.parse_args()
+    jobs = [(s, a.strips, a.photos, a.noise) for s in range(1, a.seeds + 1)]
+    with ProcessPoolExecutor(a.jobs) as pool:
+        rows = list(pool.map(one, jobs))
+    print(f"{a.seeds} seeds, {a.strips} strips x {a.photos} photos, {a.noise} um image noise, "
+          "control at the strip ends, default run (rigorous, no sd given)")
+    names = sorted(set.intersection(*(set(r["est"]) for r in rows)), key=list(rows[0]["est"]).index)
+    print(f"{'parameter':<10} {'sd rep/emp':>10} {'bias/SE':>8}")
+    for n in names:
+        err = np.array([r["est"][n][0] - r["est"][n][2] for r in rows])
+        rep = np.mean([r["est"][n][1] for r in rows])
+        emp = err.std(ddof=1)
+        print(f"{n:<10} {rep / emp:>10.2f} {abs(err.mean()) / (emp / np.sqrt(len(rows))):>8.2f}")
+    rej = sum(r["rejected"] for r in rows)
+    pairs = sum(r["pairs"] for r in rows)
+    print(f"good tie pairs rejected: {rej} of {pairs} ({100 * rej / pairs:.2f} %)")
+    after = np.sqrt(np.mean([r["ratio"] ** 2 for r in rows], axis=0))
+    ref = np.sqrt(np.mean([r["ref"] ** 2 for r in rows], axis=0))
+    print("check-point RMSE after / without systematic errors (x y z): "
+          + " ".join(f"{v:.2f}" for v in after / ref))
+    img = [r["image_sd_mm"] for r in rows if r["image_sd_mm"] is not None]
+    if img:
+        print(f"estimated image sd: median {1000 * np.median(img):.2f} um; sd X/Y "
+              f"{1000 * np.median([r['sd_xy_m'] for r in rows]):.1f} mm, Z "
+              f"{1000 * np.median([r['sd_z_m'] for r in rows]):.1f} mm")
+    print(f"solve: median {np.median([r['seconds'] for r in rows]):.1f} s per block")
+
+
+if __name__ == "__main__":
+    main()
