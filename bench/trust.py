@@ -29,25 +29,32 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def spec_for(seed: int, strips: int, photos: int, noise: float):
+# x-parallax fields (um at the 9 positions: rows top/middle/bottom, columns s/m/d): that of
+# samples/photo/sim.yaml holds pb13 = pd13 - ps13 = 4 um, which control at the strip ends
+# cannot separate from phi2 and pa2; "symmetric" has pd = ps in every row (pb = 0)
+FIELDS = {"sample": None, "symmetric": ((8.0, 0.0, 8.0), (-5.0, 0.0, -5.0), (8.0, 0.0, 8.0))}
+
+
+def spec_for(seed: int, strips: int, photos: int, noise: float, control: str = "ends",
+             field: str = "sample"):
     from postcal import photosim
     from postcal.reading import read_yaml
 
     base = photosim.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
+    p = FIELDS[field] or base.errors.p
     return replace(base, seed=seed,
                    flight=replace(base.flight, strips=strips, photos=photos),
-                   points=replace(base.points, control="ends"),
-                   errors=replace(base.errors, noise=noise))
+                   points=replace(base.points, control=control),
+                   errors=replace(base.errors, noise=noise, p=p))
 
 
-def one(args: tuple[int, int, int, float]) -> dict:
+def one(args: tuple) -> dict:
     warnings.simplefilter("ignore")
     import postcal
     from postcal import photosim
     from postcal.reading import block_from_table
 
-    seed, strips, photos, noise = args
-    spec = spec_for(seed, strips, photos, noise)
+    spec = spec_for(*args)
     sim, clean = photosim.simulate(spec), photosim.simulate(spec.without_systematic_errors())
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
     block = block_from_table(sim.block, "sim")
@@ -72,12 +79,14 @@ def main() -> None:
     ap.add_argument("--photos", type=int, default=16)
     ap.add_argument("--noise", type=float, default=5.0)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--control", choices=("ends", "perimeter"), default="ends")
+    ap.add_argument("--field", choices=tuple(FIELDS), default="sample")
     a = ap.parse_args()
-    jobs = [(s, a.strips, a.photos, a.noise) for s in range(1, a.seeds + 1)]
+    jobs = [(s, a.strips, a.photos, a.noise, a.control, a.field) for s in range(1, a.seeds + 1)]
     with ProcessPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(one, jobs))
     print(f"{a.seeds} seeds, {a.strips} strips x {a.photos} photos, {a.noise} um image noise, "
-          "control at the strip ends, default run (rigorous, no sd given)")
+          f"control: {a.control}, x-parallax field: {a.field}; default run (rigorous, no sd given)")
     names = sorted(set.intersection(*(set(r["est"]) for r in rows)), key=list(rows[0]["est"]).index)
     print(f"{'parameter':<10} {'sd rep/emp':>10} {'bias/SE':>8}")
     for n in names:

@@ -496,15 +496,20 @@ def _component_matrices(obs: Observations, sd: tuple[float, float, float]) -> li
 
 def estimate_components(obs_of, start: tuple[float, float, float], estimate: tuple[bool, ...],
                         G: np.ndarray | None, max_iter: int = 10, tol: float = 0.02,
-                        n_probe: int = 24, seed: int = 0, **kw) -> tuple[Components, object]:
+                        n_probe: int = 24, seed: int = 0, floor: tuple[float, ...] = (1e-4, 1e-4, 1e-9),
+                        **kw) -> tuple[Components, object]:
     """Variance components of the model coordinates by iterated estimation (Foerstner):
     sigma_i^2 <- sigma_i^2 (v^T P V_i P v) / r_i,  r_i = tr(P V_i) - tr(V_i P A N^-1 A^T P),
     over the adjustment with the deformation columns ``G`` (u estimated by least squares),
     until every factor changes by less than ``tol``.  ``obs_of(sd_xy, sd_z, sigma_t)`` builds
-    the observations.  Returns the components and the last (obs, state, red)."""
+    the observations.  ``floor``: the smallest sd of each component (noise-free data would drive
+    them to zero); no estimated factor sd_i / start_i falls below 1/100 of the largest (a
+    component that the data cannot tell from the others must not take infinite weight).
+    Returns the components and the observations built with them."""
     sd = np.array(start, dtype=float)
+    start_sd = sd.copy()
     rng = np.random.default_rng(seed)
-    state, floor = None, np.array([1e-4, 1e-4, 1e-10])  # 0.1 mm; 0.01 um at f = 100 mm
+    state, floor_sd = None, np.asarray(floor, dtype=float)
     red_r = np.zeros(3)
     for it in range(1, max_iter + 1):
         obs = obs_of(*sd)
@@ -528,7 +533,11 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
         r_i = np.clip(tr_PV - tr_VH, 1e-9, None)
         quad = np.array([float(v @ (Vi @ v)) for Vi in V])
         ratio = np.where(np.array(estimate) & (tr_PV > 0), quad / r_i, 1.0)
-        sd = np.maximum(sd * np.sqrt(ratio), floor)
+        sd = np.maximum(sd * np.sqrt(ratio), floor_sd)
+        factor = sd / np.where(start_sd > 0, start_sd, 1.0)
+        est = np.array(estimate) & (start_sd > 0)
+        if est.any():
+            sd = np.where(est, np.maximum(factor, factor[est].max() / 100) * start_sd, sd)
         red_r = r_i
         if np.abs(ratio - 1).max() < tol:
             break

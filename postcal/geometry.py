@@ -113,3 +113,38 @@ def _p_nodes(config: Config, f: float, b_row: np.ndarray, h: np.ndarray, n: np.n
                              "give p_field.y_node (mm) in the configuration")
         y_node = float(np.median(off))
     return x_node, row_positions(pf.rows, y_node)
+
+
+def flight_directions(block: Block) -> dict[str, dict[str, object]]:
+    """Per strip the photo order found and the flight direction.
+
+    The models of a strip are read in flight order: the left photo of a model is the one it does
+    not share with the next model (the earlier exposure).  The flight direction is the azimuth
+    of the line from the strip's first to its last projection centre, in degrees clockwise from
+    ground +y (north on a grid), and the photos are listed first and last.
+    """
+    out: dict[str, dict[str, object]] = {}
+    pid = block.point_ids[block.row_point]
+    for s, sid in enumerate(block.strip_ids):
+        models = np.flatnonzero(block.model_strip == s)
+        if models.size == 0:
+            continue
+        first, last = block.left_pc_row[models[0]], block.right_pc_row[models[-1]]
+        d = block.xyz[last] - block.xyz[first]
+        azimuth = float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
+        out[str(sid)] = {"first_photo": str(pid[first]), "last_photo": str(pid[last]),
+                         "photos": int(models.size + 1), "azimuth_deg": round(azimuth, 2)}
+    return out
+
+
+def describe_flights(flights: dict[str, dict[str, object]]) -> str:
+    """One line: the strips grouped by flight direction (to 1 degree)."""
+    groups: dict[int, list[str]] = {}
+    for sid, f in flights.items():
+        groups.setdefault(int(round(float(f["azimuth_deg"]))) % 360, []).append(sid)
+    parts = []
+    for az, sids in sorted(groups.items()):
+        names = ", ".join(sids[:4]) + (f" and {len(sids) - 4} more" if len(sids) > 4 else "")
+        parts.append(f"azimuth {az} deg: {names}")
+    return "flight directions (left photo = earlier exposure, models in file order): " + \
+        "; ".join(parts)

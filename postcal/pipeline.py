@@ -39,7 +39,7 @@ from .estimation import (
     solve_normals,
     variance_components,
 )
-from .geometry import build_geometry
+from .geometry import build_geometry, describe_flights, flight_directions
 from .stochastic import image_noise
 from .parameters import (
     Parameterisation,
@@ -416,6 +416,7 @@ class _Rigorous:
         self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
         self.blunders: list[dict] = []
         self.f = geom.focal_length
+        self.height = float(np.median(np.abs(geom.h[geom.active]))) if geom.active.any() else 1.0
         image_sd = cfg.camera.image_sd
         self.noise = (None if image_sd == 0 else
                       image_noise(geom, block.row_model, block.n_models, cfg.model.y_convention))
@@ -445,7 +446,10 @@ class _Rigorous:
         a = cfg.adjustment
         self.comp, _ = estimate_components(
             lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
-            (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05)
+            (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05,
+            # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
+            # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
+            floor=(1e-6 * self.height, 1e-6 * self.height, 2e-4 / self.f))
         c = self.comp
         out = {"method": "Foerstner, with the rigorous adjustment", "estimated": list(c.estimated),
                "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
@@ -602,6 +606,7 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
             D_after[int(rows.bounds[s]):int(rows.bounds[s + 1])]))
             for s, sid in enumerate(block.strip_ids)}
     counts = _counts(block, pairs, rows)
+    flights = flight_directions(block)
     figures = figure_data(block, geom, pairs, rows, corr, D_after)
     return SolveResult(method, block.source, counts,
                        {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
@@ -610,7 +615,8 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
                        tuple(getattr(fitter, "blunders", ())), getattr(fitter, "reliability", None),
                        getattr(fitter, "before", None), after, figures,
                        getattr(fitter, "components", None) or None,
-                       _method_notes(method, control, block_sol))
+                       _method_notes(method, control, block_sol) + (describe_flights(flights),),
+                       flights)
 
 
 def _method_notes(method: str, control, block_sol: Solution) -> tuple[str, ...]:

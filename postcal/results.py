@@ -151,6 +151,7 @@ class SolveResult:
     figures: dict | None = None  # data for the figures of postcal report (see pipeline.figure_data)
     variance_components: dict | None = None  # per solution: sd factors of DX/DY and DZ (if estimated)
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
+    flights: dict | None = None  # per strip: first and last photo, photos, azimuth (deg)
 
     def to_dict(self) -> dict:
         return {
@@ -168,6 +169,7 @@ class SolveResult:
             "blunders": list(self.blunders), "reliability": self.reliability,
             "figures": self.figures, "variance_components": self.variance_components,
             "config": self.config, "warnings": list(self.warnings), "notes": list(self.notes),
+            "flights": self.flights,
             **self._adjustments(),
         }
 
