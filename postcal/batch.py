@@ -1,19 +1,43 @@
-"""Many blocks in one run (``postcal batch``): locally in processes or on a Dask cluster.
+"""Many blocks in one run (``postcal batch``): locally in worker processes or on a Dask cluster.
 
 A block is a file (``name.csv``) or a folder holding ``block.csv`` and optionally
-``postcal.yaml`` (overlaid on the common configuration) and ``control.csv``.  Every block is
-solved by :func:`run_one` in a worker; a failing block becomes a row with its message and never
-stops the others.  The outputs of a block do not depend on where or in which order it ran.
+``postcal.yaml`` (overlaid on the common configuration) and ``control.csv``.  Its name (the
+folder name or the file's stem) names its output folder ``<out>/<name>/``; two blocks of one
+batch with the same name are a usage error, so that a name never depends on the order of the
+arguments.
+
+Every block is solved by :func:`run_one` in a worker process; a failing block becomes a row with
+its message and never stops the others, and so does a worker that dies (``worker died``): the
+dead worker is replaced and the batch goes on.  Workers die with the parent (``PR_SET_PDEATHSIG``
+on Linux, and a watchdog thread polling the parent elsewhere) and use one BLAS thread, so that
+the outputs of a block do not depend on where, with how many workers or in which order it ran.
+
+Each block's outputs are written atomically (a temporary file in the same folder, then
+``os.replace``) and last of all ``job.json``: the job key (a hash of the block's input files, the
+common configuration, the method and the options) and a hash of every output.  ``--resume``
+skips a block only if its ``job.json`` holds the same key and its outputs are intact, so a run
+killed at any moment is completed by ``--resume`` without redoing finished blocks.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
+import math
 import os
+import shutil
+import signal
+import sys
+import textwrap
+import threading
 import time
 import warnings
-from collections.abc import Callable, Iterable
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -21,67 +45,281 @@ import pandas as pd
 from .errors import InputError, PostcalError
 
 OUTPUTS = ("corrected.csv", "report.json")
+JOB_FILE = "job.json"
+SUMMARY = "summary.csv"
+JOB_FORMAT = 1  # version of job.json and of the job key; bump when either changes
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
+WIDTH = 100  # of the printed summary
+
+Progress = Callable[[int, int], None]  # (blocks finished, blocks in all); also called to tick
 
 
 @dataclass(frozen=True)
 class Job:
-    """One block of a batch."""
+    """One block of a batch.
 
-    name: str  # output folder name (unique within the batch)
-    block: str  # block file
-    config: str | None  # the block's own postcal.yaml
-    control: str | None  # the block's control.csv
+    Attributes
+    ----------
+    name : str
+        Output folder name (unique within the batch).
+    block : str
+        The block file (absolute path).
+    config : str or None
+        The block's own postcal.yaml.
+    control : str or None
+        The block's control.csv.
+    problem : str or None
+        Why the block cannot be run (missing path, folder without block.csv); the block's
+        failure row carries it.
+    """
 
-    def inputs(self, common_config: str | None) -> list[str]:
+    name: str
+    block: str
+    config: str | None = None
+    control: str | None = None
+    problem: str | None = None
+
+    def inputs(self, common_config: str | None = None) -> list[str]:
+        """The input files of the block (and the common configuration, if given)."""
         return [p for p in (self.block, self.config, self.control, common_config) if p]
 
 
-def discover(paths: Iterable[str]) -> list[Job]:
-    """Jobs for files and folders; names made unique with a numeric suffix where they clash."""
-    jobs, seen = [], {}
+def discover(paths: Iterable[str | os.PathLike]) -> list[Job]:
+    """Jobs for block files and folders, in the order given.
+
+    Parameters
+    ----------
+    paths : iterable of path-like
+        Block files and block folders.
+
+    Returns
+    -------
+    list of Job
+        One job per path; a missing path or a folder without block.csv is a job with a
+        ``problem`` (the block's failure row), not an exception.
+
+    Raises
+    ------
+    InputError
+        No paths, or two paths giving blocks of the same name (naming both paths).
+    """
+    jobs: list[Job] = []
+    where: dict[str, str] = {}
     for raw in paths:
         p = Path(raw)
         if p.is_dir():
-            block = p / "block.csv"
-            if not block.is_file():
-                raise InputError(f"{p}: a block folder needs a block.csv")
-            cfg, ctrl = p / "postcal.yaml", p / "control.csv"
             name = p.resolve().name
-            job = (str(block), str(cfg) if cfg.is_file() else None,
-                   str(ctrl) if ctrl.is_file() else None)
+            block, cfg, ctrl = p / "block.csv", p / "postcal.yaml", p / "control.csv"
+            if block.is_file():
+                job = Job(name, str(block.resolve()), str(cfg.resolve()) if cfg.is_file() else None,
+                          str(ctrl.resolve()) if ctrl.is_file() else None)
+            else:
+                job = Job(name, str(block.absolute()), problem=f"{p}: a block folder needs a block.csv")
         elif p.is_file():
-            name, job = p.stem, (str(p), None, None)
+            job = Job(p.stem, str(p.resolve()))
         else:
-            raise InputError(f"{p}: no such block file or folder")
-        n = seen.get(name, 0)
-        seen[name] = n + 1
-        jobs.append(Job(name if n == 0 else f"{name}-{n + 1}", *job))
+            job = Job(p.stem or p.name, str(p.absolute()), problem=f"{p}: no such block file or folder")
+        if job.name in where:
+            same = "the same block given twice" if where[job.name] == str(p) else "the same name"
+            raise InputError(f"{where[job.name]} and {p}: {same} ({job.name!r}); the output folder of "
+                             f"a block is its folder or file name, so block names must be unique")
+        where[job.name] = str(p)
+        jobs.append(job)
     if not jobs:
         raise InputError("no blocks given")
     return jobs
 
 
-def up_to_date(job: Job, out_dir: str, common_config: str | None) -> bool:
-    """True if every output of the block exists and is newer than every input."""
-    folder = Path(out_dir) / job.name
-    outs = [folder / o for o in OUTPUTS]
-    if not all(o.is_file() for o in outs):
-        return False
-    newest_in = max(os.path.getmtime(p) for p in job.inputs(common_config))
-    return min(o.stat().st_mtime for o in outs) > newest_in
+def check_outputs(jobs: list[Job], out_dir: str | os.PathLike, common_config: str | None = None,
+                  force: bool = False, resume: bool = False) -> None:
+    """Refuse (before any work) outputs that would replace an input or, without ``force`` or
+    ``resume``, an earlier output.
+
+    Parameters
+    ----------
+    jobs : list of Job
+        The blocks of the batch.
+    out_dir : path-like
+        The output folder: ``summary.csv`` and one folder per block.
+    common_config : str, optional
+        The common configuration (an input too).
+    force : bool
+        Replace existing outputs.
+    resume : bool
+        Keep up-to-date blocks and replace the others (not an overwrite).
+
+    Raises
+    ------
+    InputError
+        Naming the file: an output is an input, an output folder holds an input, ``out_dir`` is
+        the folder of an input block file, or (without ``force``/``resume``) outputs exist.
+    """
+    out = Path(out_dir)
+    root = out.resolve()
+    inputs = {Path(p).resolve(): job.name for job in jobs for p in job.inputs() if Path(p).exists()}
+    if common_config and Path(common_config).exists():
+        inputs.setdefault(Path(common_config).resolve(), "common configuration")
+    summary = root / SUMMARY
+    if summary in inputs:
+        raise InputError(f"{out / SUMMARY}: this is an input; postcal never overwrites its input "
+                         f"(choose another --out)")
+    for job in jobs:
+        folder = root / job.name
+        for src in inputs:
+            if src == folder or folder in src.parents:
+                raise InputError(f"{out / job.name}: the output folder of block {job.name!r} holds "
+                                 f"the input {src}; choose another --out")
+        for src in job.inputs():
+            if Path(src).exists() and Path(src).parent.resolve() == root:
+                raise InputError(f"{out}: this is the folder of the input {src}; choose another "
+                                 f"--out (outputs there would be taken for blocks next time)")
+    if force or resume:
+        return
+    existing = [out / SUMMARY] if summary.exists() else []
+    existing += [out / j.name for j in jobs if (root / j.name).is_dir() and any((root / j.name).iterdir())]
+    if existing:
+        more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
+        raise InputError(f"{existing[0]}: exists already{more}; use --force to replace the outputs, "
+                         f"or --resume to rerun only the blocks whose inputs changed")
+
+
+def _sha256_file(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def job_key(job: Job, common_config: str | None, method: str = "direct",
+            overrides: dict | None = None, plots: bool = False) -> str:
+    """The job key: a hash of everything the outputs of a block depend on.
+
+    The content (not the names or times) of block.csv, the block's postcal.yaml and
+    control.csv and of the common configuration, the method, the configuration overrides, whether
+    figures are drawn, the postcal version and the job format.
+
+    Parameters
+    ----------
+    job : Job
+        The block.
+    common_config : str, optional
+        The common configuration file.
+    method : str
+        ``"direct"`` or ``"rigorous"``.
+    overrides : dict, optional
+        Configuration sections overriding the files.
+    plots : bool
+        Figures are drawn.
+
+    Returns
+    -------
+    str
+        Hexadecimal SHA-256.
+
+    Raises
+    ------
+    OSError
+        An input cannot be read.
+    """
+    from . import __version__
+
+    def content(path: str | None) -> str | None:
+        return _sha256_file(path) if path else None
+
+    parts = {"job_format": JOB_FORMAT, "postcal": __version__, "method": method,
+             "overrides": overrides or {}, "plots": bool(plots),
+             "block.csv": content(job.block), "postcal.yaml": content(job.config),
+             "control.csv": content(job.control), "common_config": content(common_config)}
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
+    """``write(tmp)`` to a temporary file beside ``path`` (same suffix), then ``os.replace``:
+    a killed run leaves the old file or none, never a part."""
+    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+
+    _replace_atomically(path, write)
+
+
+def _replace_folder(folder: Path, write: Callable[[Path], Any]) -> None:
+    """``write(tmp_folder)``, then swap it in for ``folder`` (the old one removed after)."""
+    tmp = folder.with_name(f".tmp-{os.getpid()}-{folder.name}")
+    old = folder.with_name(f".old-{os.getpid()}-{folder.name}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        write(tmp)
+        if folder.exists():
+            os.replace(folder, old)
+        os.replace(tmp, folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _output_hashes(folder: Path) -> dict[str, str]:
+    return {p.relative_to(folder).as_posix(): _sha256_file(p)
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.name != JOB_FILE
+            and not p.name.startswith((".tmp-", ".old-"))}
 
 
 def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "direct",
-            overrides: dict | None = None, plots: bool = False) -> dict:
-    """Solve one block and write its outputs; returns its summary row (never raises for a
-    problem of the block itself)."""
-    from .correction import corrected_table
-    from .pipeline import solve
-    from .reading import read_block, read_config, read_control, write_csv, write_json
+            overrides: dict | None = None, plots: bool = False, key: str | None = None) -> dict:
+    """Solve one block and write its outputs, ``job.json`` last.
 
+    Parameters
+    ----------
+    job : Job
+        The block.
+    out_dir : str
+        The batch's output folder; the block's outputs go to ``out_dir/job.name``.
+    common_config : str, optional
+        The common configuration.
+    method : str
+        ``"direct"`` or ``"rigorous"`` (with the folder's control.csv).
+    overrides : dict, optional
+        Configuration sections overriding the files.
+    plots : bool
+        Also the figures (``figures/``, as ``postcal solve --plots``).
+    key : str, optional
+        The job key stored in ``job.json`` (default: computed here).
+
+    Returns
+    -------
+    dict
+        The block's summary row (raw units: rad, um, m).  It never raises for a problem of the
+        block: status ``"failed"`` for an input or computation error, ``"error"`` for an internal
+        error (message ``internal error: <type>: <message>``).
+    """
     t0 = time.perf_counter()
-    row = {"block": job.name, "status": "ok", "message": ""}
+    row: dict[str, Any] = {"block": job.name, "status": "ok", "message": ""}
+    folder = Path(out_dir) / job.name
     try:
+        if job.problem:
+            raise InputError(job.problem)
+        from .correction import corrected_table
+        from .pipeline import solve
+        from .reading import read_block, read_config, read_control, write_csv, write_json
+
+        if key is None:
+            key = job_key(job, common_config, method, overrides, plots)
+        (folder / JOB_FILE).unlink(missing_ok=True)  # from here on the block is not up to date
         cfg = read_config(common_config)
         if job.config:
             cfg = read_config(job.config, base=cfg)
@@ -92,31 +330,59 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "di
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # kept in the report
             result = solve(block, cfg, method=method, control=control)
-        folder = Path(out_dir) / job.name
+        report = result.to_dict()
         folder.mkdir(parents=True, exist_ok=True)
-        write_csv(folder / "corrected.csv", corrected_table(block, result.corrections))
-        write_json(folder / "report.json", result.to_dict())
+        _replace_atomically(folder / "corrected.csv",
+                            lambda tmp: write_csv(tmp, corrected_table(block, result.corrections)))
+        _replace_atomically(folder / "report.json", lambda tmp: write_json(tmp, report))
         if plots:  # what postcal solve --plots writes
             from .figures import write_report
 
-            write_report(result.to_dict(), folder / "figures")
-        row.update(summary_of(result.to_dict()))
-    except PostcalError as exc:
+            _replace_folder(folder / "figures", lambda tmp: write_report(report, tmp))
+        record = {"postcal_job": JOB_FORMAT, "key": key, "block": job.name, "method": method,
+                  "outputs": _output_hashes(folder)}
+        _write_bytes(folder / JOB_FILE, (json.dumps(record, indent=2) + "\n").encode("utf-8"))
+        row.update(summary_of(report))
+    except (PostcalError, OSError) as exc:
         row.update(status="failed", message=str(exc))
+        _remove_outputs(folder)
     except Exception as exc:  # a bug must not stop the batch either; say what it was
-        row.update(status="failed", message=f"internal error: {type(exc).__name__}: {exc}")
-    row["seconds"] = round(time.perf_counter() - t0, 3)
+        row.update(status="error", message=f"internal error: {type(exc).__name__}: {exc}")
+        _remove_outputs(folder)
+    row["seconds"] = time.perf_counter() - t0
     return row
 
 
+def _remove_outputs(folder: Path) -> None:
+    """After a failure: no outputs that do not belong to the current inputs."""
+    for name in (JOB_FILE, *OUTPUTS):
+        with contextlib.suppress(OSError):
+            (folder / name).unlink(missing_ok=True)
+
+
+RUNNER: Callable[..., dict] = run_one  # what the workers call (replaceable for fault tests)
+
+
 def summary_of(report: dict) -> dict:
-    """The summary columns of one block from its report."""
+    """The summary columns of one block from its report (raw units: rad, um, m).
+
+    Parameters
+    ----------
+    report : dict
+        A block's report (``report.json``).
+
+    Returns
+    -------
+    dict
+        models, tie_pairs, sigma0, rms_{x,y,z}_{before,after} (m) and every estimated
+        parameter (not derived) as ``name`` and ``name_sd``.
+    """
     blk = report["block"]
-    out = {"models": report["counts"]["models"], "tie_pairs": blk["tie_pairs"],
-           "sigma0": blk["sigma0"]}
-    for k in "xyz":
-        out[f"rms_before_{k}"] = report["discrepancies"]["rms_before"][k]
-        out[f"rms_after_{k}"] = report["discrepancies"]["rms_after"][k]
+    out: dict[str, Any] = {"models": report["counts"]["models"], "tie_pairs": blk["tie_pairs"],
+                           "sigma0": blk["sigma0"]}
+    for when in ("before", "after"):
+        for k in "xyz":
+            out[f"rms_{k}_{when}"] = report["discrepancies"][f"rms_{when}"][k]
     for name, p in blk["parameters"].items():
         if p["status"] == "estimated" and "derived" not in p.get("note", ""):
             out[name] = p["value"]
@@ -124,115 +390,479 @@ def summary_of(report: dict) -> dict:
     return out
 
 
-def resumed(job: Job, out_dir: str) -> dict:
-    import json
+def up_to_date(job: Job, out_dir: str | os.PathLike, key: str) -> dict | None:
+    """The summary row of a block whose outputs belong to ``key`` and are intact, else None.
 
-    report = json.loads((Path(out_dir) / job.name / "report.json").read_text(encoding="utf-8"))
-    return {"block": job.name, "status": "ok", "message": "up to date (--resume)",
-            **summary_of(report), "seconds": 0.0}
+    Parameters
+    ----------
+    job : Job
+        The block.
+    out_dir : path-like
+        The batch's output folder.
+    key : str
+        The block's current job key (:func:`job_key`).
+
+    Returns
+    -------
+    dict or None
+        Status ``"skipped"``, message ``"up to date"``, the values of its report.
+    """
+    folder = Path(out_dir) / job.name
+    try:
+        record = json.loads((folder / JOB_FILE).read_text(encoding="utf-8"))
+        if record.get("postcal_job") != JOB_FORMAT or record.get("key") != key:
+            return None
+        outputs = record["outputs"]
+        if not set(OUTPUTS) <= set(outputs):
+            return None
+        for rel, digest in outputs.items():
+            if _sha256_file(folder / rel) != digest:
+                return None
+        report = json.loads((folder / "report.json").read_text(encoding="utf-8"))
+        values = summary_of(report)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return {"block": job.name, "status": "skipped", "message": "up to date", **values,
+            "seconds": np.nan}
 
 
 def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: str = "direct",
               n_jobs: int = 1, scheduler: str | None = None, resume: bool = False,
-              progress: Callable[[int], None] | None = None, overrides: dict | None = None,
-              plots: bool = False) -> pd.DataFrame:
-    """Run every job; rows in the order of ``jobs`` whatever the order of completion."""
+              progress: Progress | None = None, overrides: dict | None = None,
+              plots: bool = False, angle_unit: str = "mgon",
+              runner: Callable[..., dict] | None = None) -> pd.DataFrame:
+    """Run every job; rows in the order of ``jobs`` whatever the order of completion.
+
+    Parameters
+    ----------
+    jobs : list of Job
+        From :func:`discover`.
+    out_dir : str
+        The output folder (created).
+    common_config : str, optional
+        The common configuration.
+    method : str
+        ``"direct"`` or ``"rigorous"``.
+    n_jobs : int
+        Worker processes on this machine (each block runs in a worker, also for 1).
+    scheduler : str, optional
+        Address of a Dask distributed scheduler instead of local workers.
+    resume : bool
+        Skip the blocks that are up to date (:func:`up_to_date`).
+    progress : callable, optional
+        ``progress(finished, total)``, called at each finished block and a few times a second.
+    overrides : dict, optional
+        Configuration sections overriding the files.
+    plots : bool
+        Also each block's figures.
+    angle_unit : str
+        Unit of the angles in the summary (a key of :data:`postcal.config.ANGLE_UNITS`).
+    runner : callable, optional
+        What a worker calls for a block, with :func:`run_one`'s arguments (default
+        :data:`RUNNER`).
+
+    Returns
+    -------
+    pandas.DataFrame
+        The summary (:func:`summary_table`).
+    """
+    runner = runner or RUNNER
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
     rows: dict[int, dict] = {}
-    todo = []
+    todo: list[tuple[int, tuple]] = []
     for i, job in enumerate(jobs):
-        if resume and up_to_date(job, out_dir, common_config):
-            rows[i] = resumed(job, out_dir)
-            if progress:
-                progress(1)
-        else:
-            todo.append(i)
-    args = [(jobs[i], out_dir, common_config, method, overrides, plots) for i in todo]
-    for i, row in zip(todo, _execute(args, n_jobs, scheduler, progress)):
-        rows[i] = row
-    return summary_table([rows[i] for i in range(len(jobs))])
+        if job.problem:
+            rows[i] = _failed_row(job, job.problem)
+            continue
+        try:
+            key = job_key(job, common_config, method, overrides, plots)
+        except OSError as exc:
+            rows[i] = _failed_row(job, f"cannot read an input: {exc}")
+            continue
+        if resume and (row := up_to_date(job, out_dir, key)) is not None:
+            rows[i] = row
+            continue
+        todo.append((i, (job, str(out_dir), common_config, method, overrides, plots, key)))
+    total = len(jobs)
 
+    def done(n: int) -> None:
+        if progress:
+            progress(len(rows) + n, total)
 
-def _execute(args: list[tuple], n_jobs: int, scheduler: str | None,
-             progress: Callable[[int], None] | None) -> list[dict]:
-    out: list[dict | None] = [None] * len(args)
+    done(0)
     if scheduler:
-        return _execute_dask(args, scheduler, progress)
-    if n_jobs <= 1 or len(args) <= 1:
-        for k, a in enumerate(args):
-            out[k] = run_one(*a)
-            if progress:
-                progress(1)
-        return out
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+        rows.update(_execute_dask(todo, scheduler, runner, done))
+    else:
+        rows.update(_execute_local(todo, n_jobs, runner, done))
+    return summary_table([rows[i] for i in range(total)], angle_unit)
 
-    with ProcessPoolExecutor(max_workers=n_jobs) as pool:
-        futures = {pool.submit(run_one, *a): k for k, a in enumerate(args)}
-        for fut in as_completed(futures):
-            out[futures[fut]] = fut.result()
-            if progress:
-                progress(1)
+
+def _failed_row(job: Job, message: str, status: str = "failed") -> dict:
+    return {"block": job.name, "status": status, "message": message, "seconds": np.nan}
+
+
+# -- local workers ---------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """Temporarily set environment variables (inherited by processes started meanwhile)."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _context() -> Any:
+    """The multiprocessing context of the workers: a fork server started with one BLAS thread
+    and postcal loaded (cheap workers, clean state); spawn where there is no fork server."""
+    import multiprocessing as mp
+
+    if "forkserver" in mp.get_all_start_methods():
+        from multiprocessing import forkserver
+
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["postcal.batch", "postcal.pipeline", "postcal.reading"])
+        with _environment(WORKER_ENV):
+            forkserver.ensure_running()  # a no-op if it runs already
+        return ctx
+    return mp.get_context("spawn")
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker end when the batch's process ends, however it ends."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG of the direct parent
+    first_ppid = os.getppid()
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except OSError:
+            return True
+        return True
+
+    def watch() -> None:  # also when the parent died before prctl, or on other systems
+        while True:
+            if os.getppid() != first_ppid or not alive(parent_pid):
+                os._exit(1)
+            time.sleep(0.5)
+
+    if not alive(parent_pid):
+        os._exit(1)
+    threading.Thread(target=watch, name="postcal-parent-watch", daemon=True).start()
+
+
+def _worker_main(conn: Any, parent_pid: int) -> None:
+    """A worker: receive (index, runner, args), send (index, row), until None or EOF."""
+    _die_with_parent(parent_pid)
+    os.environ.update(WORKER_ENV)  # for libraries loaded from here on
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):
+            return
+        if task is None:
+            return
+        index, runner, args = task
+        try:
+            row = runner(*args)
+        except Exception as exc:  # the runner itself failed: an internal error of this block
+            row = _failed_row(args[0], f"internal error: {type(exc).__name__}: {exc}", "error")
+        try:
+            conn.send((index, row))
+        except Exception as exc:  # e.g. a row that does not pickle
+            conn.send((index, _failed_row(args[0], f"internal error: {type(exc).__name__}: {exc}",
+                                          "error")))
+
+
+class _Worker:
+    def __init__(self, ctx: Any) -> None:
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, os.getpid()), daemon=True,
+                                name="postcal-batch-worker")
+        if ctx.get_start_method() == "spawn":
+            with _environment(WORKER_ENV):
+                self.proc.start()
+        else:
+            self.proc.start()
+        child.close()
+        self.task: tuple[int, Job] | None = None
+
+    def stop(self) -> None:
+        with contextlib.suppress(Exception):
+            self.conn.send(None)
+        self.proc.join(timeout=2)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(timeout=2)
+        self.conn.close()
+
+
+def _died(job: Job, exitcode: int | None) -> dict:
+    if exitcode is not None and exitcode < 0:
+        try:
+            how = f"killed by signal {signal.Signals(-exitcode).name}"
+        except ValueError:
+            how = f"killed by signal {-exitcode}"
+    else:
+        how = f"exit status {exitcode}"
+    return _failed_row(job, f"worker died ({how}) while solving this block")
+
+
+def _execute_local(todo: list[tuple[int, tuple]], n_jobs: int, runner: Callable[..., dict],
+                   done: Callable[[int], None]) -> dict[int, dict]:
+    """Run the tasks on ``n_jobs`` worker processes, one block at a time each; a worker that
+    dies is that block's failure row and is replaced."""
+    from multiprocessing.connection import wait
+
+    out: dict[int, dict] = {}
+    if not todo:
+        return out
+    ctx = _context()
+    pending = deque(todo)
+    workers: list[_Worker] = []
+    try:
+        while pending or any(w.task for w in workers):
+            while pending and len(workers) < min(n_jobs, len(todo)):
+                workers.append(_Worker(ctx))
+            for w in workers:
+                if w.task is None and pending:
+                    index, args = pending.popleft()
+                    w.task = (index, args[0])
+                    w.conn.send((index, runner, args))
+            busy = [w for w in workers if w.task]
+            ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=0.25))
+            for w in busy:
+                index, job = w.task
+                if w.conn in ready or w.proc.sentinel in ready:
+                    try:
+                        got, row = w.conn.recv() if w.conn.poll() else (None, None)
+                    except (EOFError, OSError):
+                        got, row = None, None
+                    if got == index:
+                        out[index] = row
+                        w.task = None
+                    elif not w.proc.is_alive() or w.proc.sentinel in ready:
+                        w.proc.join(timeout=5)
+                        out[index] = _died(job, w.proc.exitcode)
+                        w.task = None
+                        w.conn.close()
+                        workers.remove(w)
+            done(len(out))
+    finally:
+        for w in workers:
+            w.stop()
     return out
 
 
-def _execute_dask(args: list[tuple], scheduler: str, progress) -> list[dict]:
+def _execute_dask(todo: list[tuple[int, tuple]], scheduler: str, runner: Callable[..., dict],
+                  done: Callable[[int], None]) -> dict[int, dict]:
     try:
         from distributed import Client, as_completed
     except ImportError:
         raise InputError("--scheduler needs Dask: pip install 'postcal[dask]'") from None
-    out: list[dict | None] = [None] * len(args)
+    out: dict[int, dict] = {}
+    if not todo:
+        return out
     try:
         client = Client(scheduler, timeout="3s")
     except (OSError, TimeoutError) as exc:
         raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     try:
-        futures = [client.submit(run_one, *a, pure=False) for a in args]
-        index = {f.key: k for k, f in enumerate(futures)}
+        futures = {client.submit(runner, *args, pure=False): (i, args[0]) for i, args in todo}
         for fut in as_completed(futures):
-            out[index[fut.key]] = fut.result()
-            if progress:
-                progress(1)
+            index, job = futures[fut]
+            try:
+                out[index] = fut.result()
+            except Exception as exc:  # KilledWorker and the like: this block only
+                died = type(exc).__name__ == "KilledWorker"
+                out[index] = _failed_row(job, "worker died (Dask KilledWorker)" if died else
+                                         f"internal error: {type(exc).__name__}: {exc}",
+                                         "failed" if died else "error")
+            done(len(out))
     finally:
         client.close()
     return out
 
 
-FIRST = ["block", "status", "models", "tie_pairs", "sigma0", "rms_before_x", "rms_before_y",
-         "rms_before_z", "rms_after_x", "rms_after_y", "rms_after_z"]
+# -- the summary -----------------------------------------------------------------------------
+
+FIRST = ["block", "status", "models", "tie_pairs", "sigma0"]
+RMS = [f"rms_{k}_{when}" for when in ("before", "after") for k in "xyz"]
+_P_ORDER = ("pa", "pb", "pd", "ps")
 
 
-def summary_table(rows: list[dict]) -> pd.DataFrame:
-    """One row per block: fixed columns first, then parameters (value, sd), message, seconds."""
-    table = pd.DataFrame(rows)
-    params = [c for c in table.columns if c not in FIRST + ["message", "seconds"]]
-    order = [c for c in FIRST if c in table] + params + ["message", "seconds"]
-    return table.reindex(columns=order)
+def _param_order(name: str) -> tuple:
+    from .parameters import RO_NAMES
+
+    if name in RO_NAMES:
+        return (0, RO_NAMES.index(name), "")
+    kind = _P_ORDER.index(name[:2]) if name[:2] in _P_ORDER else len(_P_ORDER)
+    return (1 + kind, 0, name[2:])
 
 
-def format_summary(table: pd.DataFrame, angle_unit_scale: float = 1.0, angle_unit: str = "rad") -> str:
-    """The printed table: block, status, models, pairs, sigma0, RMS z before/after, the RO
-    parameters with their sd in the display unit, seconds (every parameter and RMS component
-    is in summary.csv); failures with their message below."""
-    ro = [c for c in ("phi1", "kappa1", "phi2", "omega2", "kappa2") if c in table]
-    head = (f"{'block':<20}{'status':<8}{'models':>7}{'pairs':>7}{'sigma0':>8}"
-            f"{'RMS z before':>13}{'after (mm)':>11}"
-            + "".join(f"{c + ' ' + angle_unit + ' (sd)':>20}" for c in ro) + f"{'s':>7}")
-    lines = [head]
-    def num(v, width: int, digits: int) -> str:
-        ok = isinstance(v, (int, float, np.floating)) and np.isfinite(v)
-        return f"{v:>{width}.{digits}f}" if ok else f"{'-':>{width}}"
+def _decimals_sig(x: float, digits: int) -> int:
+    """Decimals that leave ``digits`` significant digits of x (at least 0)."""
+    if not np.isfinite(x) or x == 0:
+        return digits
+    return max(0, digits - 1 - math.floor(math.log10(abs(x))))
 
-    for _, r in table.iterrows():
-        cells = "".join(num(r[c] * angle_unit_scale, 11, 3)
-                        + (f"({r[c + '_sd'] * angle_unit_scale:.3f})".rjust(9)
-                           if np.isfinite(r.get(c + "_sd", np.nan)) else f"{'':>9}")
-                        for c in ro)
-        lines.append(f"{str(r['block'])[:19]:<20}{r['status']:<8}{num(r.get('models'), 7, 0)}"
-                     f"{num(r.get('tie_pairs'), 7, 0)}{num(r.get('sigma0'), 8, 3)}"
-                     f"{num(1000 * r.get('rms_before_z', np.nan), 13, 1)}"
-                     f"{num(1000 * r.get('rms_after_z', np.nan), 11, 1)}"
-                     f"{cells}{num(r['seconds'], 7, 2)}")
-    failed = table[table["status"] == "failed"]
-    if len(failed):
-        lines += ["", f"{len(failed)} block(s) failed:"]
-        lines += [f"  {r['block']}: {r['message']}" for _, r in failed.iterrows()]
+
+def _decimals_sd(sd: float) -> int:
+    """Decimals of a value with standard deviation ``sd``: two significant digits of the sd."""
+    return _decimals_sig(sd, 2) if np.isfinite(sd) and sd > 0 else 6
+
+
+def _round(x: Any, decimals: int) -> float:
+    return round(float(x), decimals) if x is not None and np.isfinite(float(x)) else np.nan
+
+
+def summary_table(rows: list[dict], angle_unit: str = "mgon") -> pd.DataFrame:
+    """One row per block in display units with unit-bearing column names, values rounded to
+    their precision.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Rows of :func:`run_one` or :func:`up_to_date` (raw units).
+    angle_unit : str
+        Unit of the orientation parameters (a key of :data:`postcal.config.ANGLE_UNITS`).
+
+    Returns
+    -------
+    pandas.DataFrame
+        block, status, models, tie_pairs, sigma0 (3 significant digits),
+        rms_{x,y,z}_{before,after}_mm (3 significant digits), every estimated parameter as
+        ``<name>_<unit>`` and ``<name>_sd_<unit>`` (two significant digits of the sd),
+        message, seconds (0.01 s).
+    """
+    from .config import ANGLE_UNITS
+    from .parameters import unit_of
+
+    scale_angle = ANGLE_UNITS[angle_unit]
+    params = sorted({k for r in rows for k in r if k + "_sd" in r}, key=_param_order)
+    out = []
+    for r in rows:
+        o: dict[str, Any] = {"block": r["block"], "status": r["status"]}
+        o["models"] = r.get("models", pd.NA)
+        o["tie_pairs"] = r.get("tie_pairs", pd.NA)
+        s0 = r.get("sigma0", np.nan)
+        o["sigma0"] = _round(s0, _decimals_sig(s0, 3))
+        for c in RMS:
+            mm = 1000.0 * r.get(c, np.nan) if r.get(c) is not None else np.nan
+            o[f"{c}_mm"] = _round(mm, _decimals_sig(mm, 3))
+        for name in params:
+            unit = angle_unit if unit_of(name) == "rad" else unit_of(name)
+            scale = scale_angle if unit_of(name) == "rad" else 1.0
+            v, sd = r.get(name), r.get(name + "_sd")
+            v = np.nan if v is None else v * scale
+            sd = np.nan if sd is None else sd * scale
+            d = _decimals_sd(sd)
+            o[f"{name}_{unit}"] = _round(v, d)
+            o[f"{name}_sd_{unit}"] = _round(sd, d)
+        o["message"] = r.get("message", "")
+        sec = r.get("seconds", np.nan)
+        o["seconds"] = _round(sec, 2)
+        out.append(o)
+    table = pd.DataFrame(out)
+    for c in ("models", "tie_pairs"):
+        table[c] = table[c].astype("Int64")
+    return table
+
+
+def _param_columns(table: pd.DataFrame) -> list[tuple[str, str, str]]:
+    """(name, value column, sd column) of the parameters in a summary table."""
+    out = []
+    for c in table.columns:
+        if "_sd_" in c:
+            name, unit = c.split("_sd_", 1)
+            out.append((f"{name} {unit}", f"{name}_{unit}", c))
+    return out
+
+
+def _cell(v: Any, decimals: int) -> str:
+    return f"{v:.{decimals}f}" if v is not None and not pd.isna(v) else "-"
+
+
+def format_summary(table: pd.DataFrame, width: int = WIDTH) -> str:
+    """The printed summary, at most ``width`` characters a line.
+
+    Panels of columns, each starting with the block name: first status, models, tie pairs,
+    sigma0, RMS z before and after (mm) and seconds, then every estimated parameter as
+    ``value +- sd`` in its display unit, as many as fit beside each other; failures with their
+    message below.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        From :func:`summary_table`.
+    width : int
+        Largest line length.
+
+    Returns
+    -------
+    str
+        The text (no trailing newline).
+    """
+    names = [str(b) if len(str(b)) <= 24 else str(b)[:23] + "~" for b in table["block"]]
+    name_w = max([5] + [len(n) for n in names]) + 2
+    fixed: list[tuple[str, list[str]]] = [
+        ("status", [str(s) for s in table["status"]]),
+        ("models", [_cell(v, 0) for v in table["models"]]),
+        ("pairs", [_cell(v, 0) for v in table["tie_pairs"]]),
+        ("sigma0", [_cell(v, 3) for v in table["sigma0"]]),
+        ("RMS z mm", [_cell(v, 1) for v in table["rms_z_before_mm"]]),
+        ("after", [_cell(v, 1) for v in table["rms_z_after_mm"]]),
+        ("s", [_cell(v, 2) for v in table["seconds"]]),
+    ]
+    params = []
+    for head, vc, sc in _param_columns(table):
+        cells = []
+        for v, sd in zip(table[vc], table[sc]):
+            if pd.isna(v):
+                cells.append("-")
+            else:
+                d = _decimals_sd(sd if not pd.isna(sd) else np.nan)
+                cells.append(f"{v:.{d}f} +- {_cell(sd, d)}")
+        params.append((head, cells))
+    columns = [(h, c, max(len(h), *(len(x) for x in c)) + 2) for h, c in fixed + params]
+    panels: list[list[tuple[str, list[str], int]]] = [[]]
+    used = name_w
+    for col in columns:
+        if panels[-1] and used + col[2] > width:
+            panels.append([])
+            used = name_w
+        panels[-1].append(col)
+        used += col[2]
+    lines: list[str] = []
+    for k, panel in enumerate(panels):
+        if k:
+            lines.append("")
+        lines.append(f"{'block':<{name_w}}" + "".join(f"{h:>{w}}"[-w:] for h, _, w in panel))
+        for i, n in enumerate(names):
+            lines.append(f"{n:<{name_w}}" + "".join(f"{c[i]:>{w}}" for _, c, w in panel))
+    bad = table[table["status"].isin(["failed", "error"])]
+    if len(bad):
+        lines += ["", f"{len(bad)} block(s) failed:"]
+        for _, r in bad.iterrows():
+            lines += textwrap.wrap(f"{r['block']}: {r['message']}", width, initial_indent="  ",
+                                   subsequent_indent="    ", break_long_words=True)
     return "\n".join(lines)
+
+
+def counts(table: pd.DataFrame) -> dict[str, int]:
+    """Blocks by status: ok, skipped, failed (input or computation, worker died), error
+    (internal)."""
+    return {s: int((table["status"] == s).sum()) for s in ("ok", "skipped", "failed", "error")}

@@ -1,42 +1,97 @@
-"""``postcal batch``: many blocks in one run, locally in processes or on a Dask cluster."""
+"""``postcal batch``: many blocks in one run, locally in worker processes or on a Dask cluster."""
 
 from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 import click
 
-from ..batch import discover, format_summary, run_batch
-from ..config import ANGLE_UNITS
+from ..batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
 from ..reading import read_config, write_csv
 from .errors import user_errors
-from .options import config_opt, quiet_opt, setup_logging, verbose_opt
+from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
+
+
+class ProgressBar:
+    """Blocks finished, on stderr, once the batch has run for ``delay`` seconds.
+
+    On a terminal one line redrawn in place; otherwise a line at most every ``every`` seconds
+    (and at the end).
+
+    Parameters
+    ----------
+    enabled : bool
+        False (``-q``) to show nothing.
+    delay : float
+        Seconds before the first display.
+    every : float
+        Seconds between two lines when stderr is not a terminal.
+    """
+
+    def __init__(self, enabled: bool = True, delay: float = 1.0, every: float = 5.0) -> None:
+        self.enabled, self.delay, self.every = enabled, delay, every
+        self.t0 = time.monotonic()
+        self.last: float | None = None
+        self.shown = (-1, -1)
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, finished: int, total: int) -> None:
+        now = time.monotonic()
+        if not self.enabled or now - self.t0 < self.delay:
+            return
+        if not self.tty and (finished, total) == self.shown and now - (self.last or 0) < self.every:
+            return
+        if not self.tty and self.last is not None and finished < total and now - self.last < self.every:
+            return
+        elapsed = now - self.t0
+        bar_w = 30
+        fill = bar_w * finished // max(total, 1)
+        eta = f", about {elapsed / finished * (total - finished):.0f} s left" if 0 < finished < total else ""
+        text = (f"blocks [{'#' * fill}{'-' * (bar_w - fill)}] {finished}/{total}, {elapsed:.0f} s"
+                f"{eta}")
+        if self.tty:
+            sys.stderr.write("\r" + text.ljust(79)[:79])
+        else:
+            sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+        self.last, self.shown = now, (finished, total)
+
+    def close(self) -> None:
+        """End the redrawn line."""
+        if self.tty and self.last is not None:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
 
 
 @click.command("batch")
 @click.argument("blocks", nargs=-1, required=True, type=click.Path())
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
-              help="Output folder: one sub-folder per block and summary.csv.")
+              help="Output folder: one sub-folder per block (named after the block's folder or "
+                   "file) and summary.csv.")
 @config_opt
 @click.option("--method", type=click.Choice(["direct", "rigorous"]), default="direct",
               show_default=True, help="As for postcal solve (rigorous uses a folder's control.csv).")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1), default=None,
-              help="Parallel processes on this machine (default: the number of cores).")
+              help="Worker processes on this machine (default: the number of cores).")
 @click.option("--scheduler", help="Address of a Dask distributed scheduler (needs postcal[dask]).")
 @click.option("--plots", is_flag=True,
               help="Also the figures and report.html of each block (needs matplotlib; about "
                    "5 s a block).")
 @click.option("--resume", is_flag=True,
-              help="Skip blocks whose outputs are complete and newer than their inputs.")
+              help="Rerun only the blocks whose inputs, configuration, method or options changed "
+                   "since their outputs were written (or that failed); keep the others.")
+@force_opt
 @verbose_opt
 @quiet_opt
-def batch_cmd(blocks, out_dir, config_path, method, n_jobs, scheduler, plots, resume, verbose,
-              quiet):
+def batch_cmd(blocks, out_dir, config_path, method, n_jobs, scheduler, plots, resume, force,
+              verbose, quiet):
     """Post-calibrate BLOCKS (files, or folders with block.csv, postcal.yaml, control.csv).
 
-    Exit status 0 when every block succeeded, 1 when some failed, 2 for a usage error.
+    Exit status 0 when every block succeeded or was up to date, 1 when some failed (input
+    errors, worker deaths, internal errors), 2 for a usage error.
     """
     setup_logging(verbose, quiet)
     if scheduler and n_jobs:
@@ -48,14 +103,26 @@ def batch_cmd(blocks, out_dir, config_path, method, n_jobs, scheduler, plots, re
             require_matplotlib()
         jobs = discover(blocks)
         cfg = read_config(config_path)  # fail early on a bad common configuration
+        common = str(Path(config_path).resolve()) if config_path else None
         out = Path(out_dir)
+        check_outputs(jobs, out, common, force=force, resume=resume)
         out.mkdir(parents=True, exist_ok=True)
-        with click.progressbar(length=len(jobs), label="blocks", file=sys.stderr) as bar:
-            table = run_batch(jobs, str(out), config_path, method, n_jobs or os.cpu_count() or 1,
-                              scheduler, resume, bar.update, plots=plots)
-        write_csv(out / "summary.csv", table)
-    unit = cfg.display.angle_unit
-    click.echo(format_summary(table, ANGLE_UNITS[unit], unit))
-    failed = int((table["status"] == "failed").sum())
-    click.echo(f"{len(table) - failed} of {len(table)} blocks done; summary: {out / 'summary.csv'}")
-    sys.exit(1 if failed else 0)
+        bar = ProgressBar(enabled=quiet == 0)
+        try:
+            table = run_batch(jobs, str(out.resolve()), common, method,
+                              n_jobs or os.cpu_count() or 1, scheduler, resume, bar, plots=plots,
+                              angle_unit=cfg.display.angle_unit)
+        finally:
+            bar.close()
+        write_csv(out / SUMMARY, table)
+    click.echo(format_summary(table))
+    n = counts(table)
+    parts = [f"{n['ok']} ok"]
+    if n["skipped"]:
+        parts.append(f"{n['skipped']} skipped (up to date)")
+    if n["failed"]:
+        parts.append(f"{n['failed']} failed")
+    if n["error"]:
+        parts.append(f"{n['error']} internal error(s)")
+    click.echo(f"{len(table)} blocks: {', '.join(parts)}; summary: {out / SUMMARY}")
+    sys.exit(1 if n["failed"] or n["error"] else 0)
