@@ -124,5 +124,5 @@ def batch_cmd(blocks, out_dir, config_path, method, n_jobs, scheduler, plots, re
         parts.append(f"{n['failed']} failed")
     if n["error"]:
         parts.append(f"{n['error']} internal error(s)")
-    click.echo(f"{len(table)} blocks: {', '.join(parts)}; summary: {out / SUMMARY}")
+    click.echo(f"{len(table)} block(s): {', '.join(parts)}; summary: {out / SUMMARY}")
     sys.exit(1 if n["failed"] or n["error"] else 0)
