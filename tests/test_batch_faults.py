@@ -1,0 +1,188 @@
+"""postcal batch under faults: dying workers, a killed parent, interrupted writes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from postcal.batch import _replace_atomically, discover, run_batch, run_one
+from postcal.cli import main
+
+from .test_batch import small_blocks
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+
+
+@dataclass(frozen=True)
+class Faulty:
+    """A runner (what a worker calls for a block) that misbehaves for some blocks.
+
+    ``exit``: os._exit; ``kill``: SIGKILL of its own process; ``hang``: writes its pid to
+    ``marker`` and sleeps.
+    """
+
+    exit: frozenset = field(default_factory=frozenset)
+    kill: frozenset = field(default_factory=frozenset)
+    hang: frozenset = field(default_factory=frozenset)
+    marker: str = ""
+
+    def __call__(self, job, *args, **kwargs) -> dict:
+        if job.name in self.exit:
+            os._exit(3)
+        if job.name in self.kill:
+            os.kill(os.getpid(), signal.SIGKILL)
+        if job.name in self.hang:
+            Path(self.marker).write_text(str(os.getpid()))
+            time.sleep(600)
+        return run_one(job, *args, **kwargs)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie is dead
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True
+
+
+def test_a_dying_worker_is_its_blocks_failure_and_the_batch_goes_on(tmp_path):
+    paths = small_blocks(tmp_path / "in", 6)
+    jobs = discover(paths)
+    faulty = Faulty(exit=frozenset({"b01"}), kill=frozenset({"b03"}))
+    for n in (1, 2):
+        table = run_batch(jobs, str(tmp_path / f"o{n}"), str(tmp_path / "in" / "common.yaml"),
+                          n_jobs=n, runner=faulty)
+        assert list(table["block"]) == [p.name for p in paths]
+        assert list(table["status"]) == ["ok", "failed", "ok", "failed", "ok", "ok"]
+        assert table.loc[1, "message"].startswith("worker died (exit status 3)")
+        assert table.loc[3, "message"].startswith("worker died (killed by signal SIGKILL)")
+
+
+def test_worker_death_through_the_cli_exit_1(tmp_path, monkeypatch):
+    paths = small_blocks(tmp_path / "in", 3)
+    monkeypatch.setattr("postcal.batch.RUNNER", Faulty(kill=frozenset({"b00"})))
+    r = CliRunner().invoke(main, ["batch", *map(str, paths), "--out", str(tmp_path / "o"),
+                                  "--config", str(tmp_path / "in" / "common.yaml"), "--jobs", "2"])
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert "b00: worker died (killed by signal SIGKILL)" in r.output
+    assert "2 ok, 1 failed" in r.output
+
+
+PARENT = """
+import sys
+sys.path.insert(0, {root!r})
+import postcal.batch
+from tests.test_batch_faults import Faulty
+postcal.batch.RUNNER = Faulty(kill=frozenset({{"b05"}}), hang=frozenset({{"b15"}}), marker={marker!r})
+from postcal.cli import main
+main(sys.argv[1:], prog_name="postcal")
+"""
+
+
+def test_killed_worker_then_killed_parent_then_resume(tmp_path):
+    """24 blocks: one worker killed (b05), then the parent killed while b15 runs (its worker must
+    die with it); --resume completes with the summary of an undisturbed run."""
+    paths = small_blocks(tmp_path / "in", 24)
+    common = str(tmp_path / "in" / "common.yaml")
+    out, marker = tmp_path / "out", tmp_path / "hanging.pid"
+    args = ["batch", *map(str, paths), "--out", str(out), "--config", common, "--jobs", "2", "-q"]
+    script = PARENT.format(root=str(ROOT), marker=str(marker))
+    parent = subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while not marker.exists() or not marker.read_text():
+        assert parent.poll() is None, parent.stderr.read().decode()
+        assert time.monotonic() < deadline, "b15 never started"
+        time.sleep(0.05)
+    worker = int(marker.read_text())
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while _alive(worker):  # the parent's death takes its workers with it
+        assert time.monotonic() < deadline, f"worker {worker} outlived the parent"
+        time.sleep(0.05)
+    assert not (out / "summary.csv").exists()
+    finished = {p.parent.name for p in out.glob("*/job.json")}
+    assert "b05" not in finished and "b15" not in finished and finished
+    assert not list(out.glob("*/.tmp-*"))  # no half-written outputs under their names
+
+    r = CliRunner().invoke(main, [*args[:-1], "--resume"])
+    assert r.exit_code == 0, r.output
+    table = pd.read_csv(out / "summary.csv")
+    assert list(table["block"]) == [p.name for p in paths]
+    assert set(table.loc[table["block"].isin(finished), "status"]) == {"skipped"}
+    assert set(table.loc[~table["block"].isin(finished), "status"]) == {"ok"}
+    assert f"{len(finished)} skipped (up to date)" in r.output
+
+    reference = run_batch(discover(paths), str(tmp_path / "ref"), common, n_jobs=2)
+    values = [c for c in table.columns if c not in ("status", "message", "seconds")]
+    pd.testing.assert_frame_equal(table[values], _reread(reference)[values], check_dtype=False)
+    for p in paths:
+        assert (out / p.name / "report.json").read_bytes() == \
+            (tmp_path / "ref" / p.name / "report.json").read_bytes()
+
+
+def _reread(table: pd.DataFrame) -> pd.DataFrame:
+    """A summary table as read back from summary.csv."""
+    import io
+
+    return pd.read_csv(io.StringIO(table.to_csv(index=False)))
+
+
+def test_interrupted_write_leaves_the_old_file(tmp_path):
+    target = tmp_path / "report.json"
+    target.write_text("old")
+
+    def half(tmp: Path) -> None:
+        tmp.write_text("new, but not fin")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _replace_atomically(target, half)
+    assert target.read_text() == "old" and list(tmp_path.iterdir()) == [target]
+
+
+def test_a_block_killed_while_writing_is_not_up_to_date(tmp_path, monkeypatch):
+    """The worker dies after corrected.csv and before report.json: --resume reruns it."""
+    paths = small_blocks(tmp_path / "in", 2)
+    common = str(tmp_path / "in" / "common.yaml")
+    jobs = discover(paths)
+    first = run_batch(jobs, str(tmp_path / "o"), common, n_jobs=1)
+    assert set(first["status"]) == {"ok"}
+    (paths[0] / "postcal.yaml").write_text("estimation:\n  pairs: all\n")  # b00 must rerun
+    jobs = discover(paths)
+    table = run_batch(jobs, str(tmp_path / "o"), common, n_jobs=1, resume=True,
+                      runner=die_after_corrected)
+    assert list(table["status"]) == ["failed", "skipped"]
+    assert not (tmp_path / "o" / "b00" / "job.json").exists()
+    table = run_batch(jobs, str(tmp_path / "o"), common, n_jobs=1, resume=True)
+    assert list(table["status"]) == ["ok", "skipped"]
+
+
+def die_after_corrected(job, *args, **kwargs) -> dict:
+    """A runner whose worker dies between writing corrected.csv and report.json."""
+    import postcal.reading
+
+    real = postcal.reading.write_json
+
+    def dying(*a, **k):
+        os._exit(9)
+
+    postcal.reading.write_json = dying
+    try:
+        return run_one(job, *args, **kwargs)
+    finally:
+        postcal.reading.write_json = real
