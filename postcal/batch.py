@@ -518,6 +518,28 @@ def _environment(values: dict[str, str]) -> Iterator[None]:
                 os.environ[k] = v
 
 
+@contextlib.contextmanager
+def _without_main() -> Iterator[None]:
+    """Start processes that do not import the parent's ``__main__``: the worker code lives in
+    postcal, and a script without ``if __name__ == "__main__"`` must not run again in each
+    worker (as it would with the spawn and forkserver start methods)."""
+    from multiprocessing import spawn
+
+    real = spawn.get_preparation_data
+
+    def preparation(name: str) -> dict:
+        data = real(name)
+        data.pop("init_main_from_path", None)
+        data.pop("init_main_from_name", None)
+        return data
+
+    spawn.get_preparation_data = preparation
+    try:
+        yield
+    finally:
+        spawn.get_preparation_data = real
+
+
 def _context() -> Any:
     """The multiprocessing context of the workers: a fork server started with one BLAS thread
     and postcal loaded (cheap workers, clean state); spawn where there is no fork server."""
@@ -528,7 +550,7 @@ def _context() -> Any:
 
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(["postcal.batch", "postcal.pipeline", "postcal.reading"])
-        with _environment(WORKER_ENV):
+        with _without_main(), _environment(WORKER_ENV):
             forkserver.ensure_running()  # a no-op if it runs already
         return ctx
     return mp.get_context("spawn")
@@ -592,10 +614,7 @@ class _Worker:
         self.conn, child = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_worker_main, args=(child, os.getpid()), daemon=True,
                                 name="postcal-batch-worker")
-        if ctx.get_start_method() == "spawn":
-            with _environment(WORKER_ENV):
-                self.proc.start()
-        else:
+        with _without_main(), _environment(WORKER_ENV):
             self.proc.start()
         child.close()
         self.task: tuple[int, Job] | None = None
