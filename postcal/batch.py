@@ -590,6 +590,10 @@ def _worker_main(conn: Any, parent_pid: int) -> None:
     """A worker: receive (index, runner, args), send (index, row), until None or EOF."""
     _die_with_parent(parent_pid)
     os.environ.update(WORKER_ENV)  # for libraries loaded from here on
+    with contextlib.suppress(ImportError):  # BLAS loaded before (a fork server started elsewhere)
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
     while True:
         try:
             task = conn.recv()

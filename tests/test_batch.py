@@ -94,6 +94,13 @@ def test_usage_error_exit_2(blocks, tmp_path):
     assert r.exit_code == 2
 
 
+def test_unusable_output_folder_is_a_usage_error(blocks, tmp_path):
+    (tmp_path / "file").write_text("")
+    r = run("batch", blocks / "stripB", "--out", tmp_path / "file" / "o")
+    assert r.exit_code == 2 and str(tmp_path / "file") in r.output
+    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit)
+
+
 def test_missing_or_bad_path_is_a_failure_row_not_an_abort(blocks, tmp_path):
     (blocks / "empty").mkdir()
     out = tmp_path / "o"

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import click
 
 from ..batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
 from ..reading import read_config, write_csv
-from .errors import user_errors
+from .errors import InputProblem, user_errors
 from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
 
 
@@ -66,6 +68,17 @@ class ProgressBar:
             sys.stderr.flush()
 
 
+@contextlib.contextmanager
+def _os_errors() -> Iterator[None]:
+    """A file-system error of the batch itself (the output folder, summary.csv): exit 2 naming
+    the file, no traceback."""
+    try:
+        yield
+    except OSError as exc:
+        where = exc.filename or "postcal batch"
+        raise InputProblem(f"{where}: {exc.strerror or exc}") from None
+
+
 @click.command("batch")
 @click.argument("blocks", nargs=-1, required=True, type=click.Path())
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
@@ -96,7 +109,7 @@ def batch_cmd(blocks, out_dir, config_path, method, n_jobs, scheduler, plots, re
     setup_logging(verbose, quiet)
     if scheduler and n_jobs:
         raise click.UsageError("--jobs and --scheduler exclude each other")
-    with user_errors():
+    with user_errors(), _os_errors():
         if plots:
             from ..figures import require_matplotlib
 
