@@ -320,6 +320,7 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "di
         if key is None:
             key = job_key(job, common_config, method, overrides, plots)
         (folder / JOB_FILE).unlink(missing_ok=True)  # from here on the block is not up to date
+        _remove_leftovers(folder)
         cfg = read_config(common_config)
         if job.config:
             cfg = read_config(job.config, base=cfg)
@@ -351,6 +352,15 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "di
         _remove_outputs(folder)
     row["seconds"] = time.perf_counter() - t0
     return row
+
+
+def _remove_leftovers(folder: Path) -> None:
+    """Temporary files and folders of a run that was killed while writing this block."""
+    if folder.is_dir():
+        for p in folder.glob(".tmp-*"):
+            shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
+        for p in folder.glob(".old-*"):
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def _remove_outputs(folder: Path) -> None:
@@ -670,15 +680,19 @@ def _execute_local(todo: list[tuple[int, tuple]], n_jobs: int, runner: Callable[
             for w in busy:
                 index, job = w.task
                 if w.conn in ready or w.proc.sentinel in ready:
+                    broken = False
                     try:
                         got, row = w.conn.recv() if w.conn.poll() else (None, None)
-                    except (EOFError, OSError):
-                        got, row = None, None
+                    except (EOFError, OSError):  # the worker's end is closed: it is dying
+                        got, row, broken = None, None, True
                     if got == index:
                         out[index] = row
                         w.task = None
-                    elif not w.proc.is_alive() or w.proc.sentinel in ready:
+                    elif broken or not w.proc.is_alive() or w.proc.sentinel in ready:
                         w.proc.join(timeout=5)
+                        if w.proc.is_alive():
+                            w.proc.kill()
+                            w.proc.join(timeout=5)
                         out[index] = _died(job, w.proc.exitcode)
                         w.task = None
                         w.conn.close()

@@ -117,7 +117,9 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
     assert not (out / "summary.csv").exists()
     finished = {p.parent.name for p in out.glob("*/job.json")}
     assert "b05" not in finished and "b15" not in finished and finished
-    assert not list(out.glob("*/.tmp-*"))  # no half-written outputs under their names
+    for name in ("corrected.csv", "report.json"):  # no half-written output under its name
+        for path in out.glob(f"*/{name}"):
+            assert path.read_bytes().endswith(b"\n"), path
 
     r = CliRunner().invoke(main, [*args[:-1], "--resume"])
     assert r.exit_code == 0, r.output
@@ -126,6 +128,7 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
     assert set(table.loc[table["block"].isin(finished), "status"]) == {"skipped"}
     assert set(table.loc[~table["block"].isin(finished), "status"]) == {"ok"}
     assert f"{len(finished)} skipped (up to date)" in r.output
+    assert not list(out.glob("*/.tmp-*"))  # what the killed run was writing is cleaned up
 
     reference = run_batch(discover(paths), str(tmp_path / "ref"), common, n_jobs=2)
     values = [c for c in table.columns if c not in ("status", "message", "seconds")]
