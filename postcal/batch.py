@@ -598,6 +598,7 @@ def _die_with_parent(parent_pid: int) -> None:
 
 def _worker_main(conn: Any, parent_pid: int) -> None:
     """A worker: receive (index, runner, args), send (index, row), until None or EOF."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     _die_with_parent(parent_pid)
     os.environ.update(WORKER_ENV)  # for libraries loaded from here on
     with contextlib.suppress(ImportError):  # BLAS loaded before (a fork server started elsewhere)
@@ -618,9 +619,12 @@ def _worker_main(conn: Any, parent_pid: int) -> None:
             row = _failed_row(args[0], f"internal error: {type(exc).__name__}: {exc}", "error")
         try:
             conn.send((index, row))
+        except OSError:  # the parent is gone
+            return
         except Exception as exc:  # e.g. a row that does not pickle
-            conn.send((index, _failed_row(args[0], f"internal error: {type(exc).__name__}: {exc}",
-                                          "error")))
+            with contextlib.suppress(OSError):
+                conn.send((index, _failed_row(args[0], f"internal error: {type(exc).__name__}: "
+                                              f"{exc}", "error")))
 
 
 class _Worker:
@@ -670,11 +674,17 @@ def _execute_local(todo: list[tuple[int, tuple]], n_jobs: int, runner: Callable[
         while pending or any(w.task for w in workers):
             while pending and len(workers) < min(n_jobs, len(todo)):
                 workers.append(_Worker(ctx))
-            for w in workers:
+            for w in list(workers):
                 if w.task is None and pending:
-                    index, args = pending.popleft()
+                    index, args = pending[0]
+                    try:
+                        w.conn.send((index, runner, args))
+                    except OSError:  # died while idle: the block did not start; a new worker
+                        w.stop()
+                        workers.remove(w)
+                        continue
+                    pending.popleft()
                     w.task = (index, args[0])
-                    w.conn.send((index, runner, args))
             busy = [w for w in workers if w.task]
             ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=0.25))
             for w in busy:
