@@ -249,13 +249,8 @@ def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
 
 
 def _write_bytes(path: Path, data: bytes) -> None:
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-
-    _replace_atomically(path, write)
+    _replace_atomically(path, lambda tmp: tmp.write_bytes(data))  # no fsync: safe against a
+    # killed process (the page cache survives it), not against a power cut
 
 
 def _replace_folder(folder: Path, write: Callable[[Path], Any]) -> None:
