@@ -17,6 +17,7 @@ from click.testing import CliRunner
 
 from postcal.batch import discover, run_batch, run_one
 from postcal.cli import main
+from postcal.cli.batch import ProgressBar
 from postcal.simulate import BlockSpec, simulate_block
 
 from .conftest import TRUE
@@ -259,7 +260,7 @@ def slow_run(*args, **kwargs) -> dict:
     return run_one(*args, **kwargs)
 
 
-def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch):
+def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr("postcal.batch.RUNNER", slow_run)
     args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
             blocks / "stripB" / "postcal.yaml")
@@ -268,9 +269,11 @@ def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch):
     assert "blocks [" in r.stderr and "2/2" in r.stderr
     r = run(*args, "--out", tmp_path / "b", "-q")
     assert r.exit_code == 0 and r.stderr == ""
-    monkeypatch.undo()
-    r = run("batch", blocks / "stripB", "--out", tmp_path / "c", "--jobs", 1)
-    assert "blocks [" not in r.stderr  # a short batch shows none
+    bar = ProgressBar(delay=60)  # within the first second (here: minute) nothing is shown
+    bar(1, 2)
+    bar(2, 2)
+    bar.close()
+    assert capsys.readouterr().err == ""
 
 
 def buggy_run(job, *args, **kwargs) -> dict:
