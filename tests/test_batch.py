@@ -256,7 +256,7 @@ def test_printed_table_every_parameter_at_most_100_columns(blocks, tmp_path):
 
 def slow_run(*args, **kwargs) -> dict:
     """A runner that takes a while (the progress display starts after one second)."""
-    time.sleep(0.7)
+    time.sleep(0.55)
     return run_one(*args, **kwargs)
 
 
