@@ -36,7 +36,7 @@ FIELDS = {"sample": None, "symmetric": ((8.0, 0.0, 8.0), (-5.0, 0.0, -5.0), (8.0
 
 
 def spec_for(seed: int, strips: int, photos: int, noise: float, control: str = "ends",
-             field: str = "sample"):
+             field: str = "sample", image_sd: float | None = None):
     from postcal import photosim
     from postcal.reading import read_yaml
 
@@ -56,7 +56,8 @@ def one(args: tuple) -> dict:
 
     spec = spec_for(*args)
     sim, clean = photosim.simulate(spec), photosim.simulate(spec.without_systematic_errors())
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
+        camera={"image_sd": args[6]})
     block = block_from_table(sim.block, "sim")
     t = time.perf_counter()
     r = postcal.solve(block, cfg, control=sim.control_points())
@@ -81,8 +82,11 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--control", choices=("ends", "perimeter"), default="ends")
     ap.add_argument("--field", choices=tuple(FIELDS), default="sample")
+    ap.add_argument("--image-sd", type=float, default=None,
+                    help="camera.image_sd in mm (default: estimated; 0: image noise not modelled)")
     a = ap.parse_args()
-    jobs = [(s, a.strips, a.photos, a.noise, a.control, a.field) for s in range(1, a.seeds + 1)]
+    jobs = [(s, a.strips, a.photos, a.noise, a.control, a.field, a.image_sd)
+            for s in range(1, a.seeds + 1)]
     with ProcessPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(one, jobs))
     print(f"{a.seeds} seeds, {a.strips} strips x {a.photos} photos, {a.noise} um image noise, "
