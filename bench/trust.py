@@ -36,7 +36,7 @@ FIELDS = {"sample": None, "symmetric": ((8.0, 0.0, 8.0), (-5.0, 0.0, -5.0), (8.0
 
 
 def spec_for(seed: int, strips: int, photos: int, noise: float, control: str = "ends",
-             field: str = "sample", image_sd: float | None = None):
+             field: str = "sample"):
     from postcal import photosim
     from postcal.reading import read_yaml
 
@@ -54,10 +54,10 @@ def one(args: tuple) -> dict:
     from postcal import photosim
     from postcal.reading import block_from_table
 
-    spec = spec_for(*args)
+    spec = spec_for(*args[:6])
     sim, clean = photosim.simulate(spec), photosim.simulate(spec.without_systematic_errors())
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
-        camera={"image_sd": args[6]})
+        camera={"image_sd": args[6]}, estimation={"snooping": args[7]})
     block = block_from_table(sim.block, "sim")
     t = time.perf_counter()
     r = postcal.solve(block, cfg, control=sim.control_points())
@@ -84,8 +84,9 @@ def main() -> None:
     ap.add_argument("--field", choices=tuple(FIELDS), default="sample")
     ap.add_argument("--image-sd", type=float, default=None,
                     help="camera.image_sd in mm (default: estimated; 0: image noise not modelled)")
+    ap.add_argument("--no-snooping", action="store_true")
     a = ap.parse_args()
-    jobs = [(s, a.strips, a.photos, a.noise, a.control, a.field, a.image_sd)
+    jobs = [(s, a.strips, a.photos, a.noise, a.control, a.field, a.image_sd, not a.no_snooping)
             for s in range(1, a.seeds + 1)]
     with ProcessPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(one, jobs))

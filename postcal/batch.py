@@ -192,7 +192,7 @@ def _sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def job_key(job: Job, common_config: str | None, method: str = "direct",
+def job_key(job: Job, common_config: str | None, method: str = "rigorous",
             overrides: dict | None = None, plots: bool = False) -> str:
     """The job key: a hash of everything the outputs of a block depend on.
 
@@ -274,7 +274,7 @@ def _output_hashes(folder: Path) -> dict[str, str]:
             and not p.name.startswith((".tmp-", ".old-"))}
 
 
-def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "direct",
+def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "rigorous",
             overrides: dict | None = None, plots: bool = False, key: str | None = None) -> dict:
     """Solve one block and write its outputs, ``job.json`` last.
 
@@ -431,7 +431,7 @@ def up_to_date(job: Job, out_dir: str | os.PathLike, key: str) -> dict | None:
             "seconds": np.nan}
 
 
-def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: str = "direct",
+def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: str = "rigorous",
               n_jobs: int = 1, scheduler: str | None = None, resume: bool = False,
               progress: Progress | None = None, overrides: dict | None = None,
               plots: bool = False, angle_unit: str = "mgon",

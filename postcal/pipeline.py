@@ -23,6 +23,7 @@ from .errors import (
     CorrelationWarning,
     DataWarning,
     EstimabilityWarning,
+    PostcalWarning,
 )
 from .estimation import (
     DELTA0,
@@ -611,7 +612,11 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
     return SolveResult(method, block.source, counts,
                        {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
                        strips, cong, block_sol, config.estimation.correct_with, corr,
-                       config.to_dict(), tuple(dict.fromkeys(str(w.message) for w in caught)),
+                       config.to_dict(),
+                       # only postcal's own diagnostics are report data (a numpy warning is a
+                       # defect to fix at its source, not a message to the user)
+                       tuple(dict.fromkeys(str(w.message) for w in caught
+                                           if issubclass(w.category, PostcalWarning))),
                        tuple(getattr(fitter, "blunders", ())), getattr(fitter, "reliability", None),
                        getattr(fitter, "before", None), after, figures,
                        getattr(fitter, "components", None) or None,

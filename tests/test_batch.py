@@ -24,7 +24,7 @@ from .conftest import TRUE
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 COMMON = ("camera:\n  focal_length: 152.0\np_field:\n  x_node: 92.0\n  y_node: 90.0\n"
-          "estimation:\n  sd_xy: 0.02\n  sd_z: 0.03\n")
+          "model:\n  sd_xy: 0.014\n  sd_z: 0.021\n")
 
 
 def small_blocks(folder: Path, n: int, photos: int = 5) -> list[Path]:
@@ -148,7 +148,7 @@ def test_resume_reruns_exactly_what_changed(tmp_path):
     paths = small_blocks(tmp_path / "in", 5)
     common = tmp_path / "in" / "common.yaml"
     out = tmp_path / "out"
-    args = ("batch", *paths, "--out", out, "--config", common, "--jobs", 2)
+    args = ("batch", *paths, "--out", out, "--config", common, "--jobs", 2, "--method", "direct")
     assert run(*args).exit_code == 0
     stamps = {p.name: (out / p.name / "report.json").stat().st_mtime_ns for p in paths}
     # b00: new content; b01: its own postcal.yaml; b02: only touched; b03: a control.csv
@@ -245,7 +245,7 @@ def test_summary_units_and_rounding(blocks, tmp_path):
 
 def test_printed_table_every_parameter_at_most_100_columns(blocks, tmp_path):
     r = run("batch", blocks / "blockA", blocks / "stripB", blocks / "broken.csv", "--out",
-            tmp_path / "o")
+            tmp_path / "o", "--method", "direct")
     assert r.exit_code == 1
     lines = r.stdout.splitlines()[:-1]  # the last one names the summary's path
     assert max(len(line) for line in lines) <= 100, max(lines, key=len)

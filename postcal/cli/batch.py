@@ -85,7 +85,7 @@ def _os_errors() -> Iterator[None]:
               help="Output folder: one sub-folder per block (named after the block's folder or "
                    "file) and summary.csv.")
 @config_opt
-@click.option("--method", type=click.Choice(["direct", "rigorous"]), default="direct",
+@click.option("--method", type=click.Choice(["direct", "rigorous"]), default="rigorous",
               show_default=True, help="As for postcal solve (rigorous uses a folder's control.csv).")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1), default=None,
               help="Worker processes on this machine (default: the number of cores).")
