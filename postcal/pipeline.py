@@ -12,8 +12,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import stats
 
-from .adjustment import adjust_block, control_map, iterate, observations
-from .config import Config, model_sd
+from .adjustment import COMPONENTS, Components, control_map, estimate_components, iterate, observations
+from .config import START_IMAGE_SD, Config, model_sd
 from .correction import corrected_table, corrections
 from .design import ground_jacobian, junctions, pair_design, tie_pairs
 from .errors import (
@@ -23,6 +23,7 @@ from .errors import (
     CorrelationWarning,
     DataWarning,
     EstimabilityWarning,
+    PostcalWarning,
 )
 from .estimation import (
     DELTA0,
@@ -39,7 +40,8 @@ from .estimation import (
     solve_normals,
     variance_components,
 )
-from .geometry import build_geometry
+from .geometry import build_geometry, describe_flights, flight_directions
+from .stochastic import image_noise
 from .parameters import (
     Parameterisation,
     base_names,
@@ -400,12 +402,12 @@ def _reliability(rows: _Rows, idx: np.ndarray, res) -> dict:
 
 
 class _Rigorous:
-    """Normal equations of the self-calibrating independent-model adjustment (model.md s. 5, 7):
+    """Normal equations of the self-calibrating independent-model adjustment (docs/method.md s. 6):
     models and points eliminated, the deformation parameters left.  Strip-wise: each strip
     adjusted on its own (its control, or a free datum); block-wide: the whole block with one
     parameter set for the strips in ``used``."""
 
-    def __init__(self, block: Block, control, cfg: Config, J_active: np.ndarray) -> None:
+    def __init__(self, block: Block, control, cfg: Config, J_active: np.ndarray, geom) -> None:
         self.block, self.cfg = block, cfg
         self.ctrl, self.check = control_map(block, control, cfg.adjustment)
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
@@ -414,6 +416,61 @@ class _Rigorous:
         self.before = None  # AdjustResult of the input (plain adjustment)
         self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
         self.blunders: list[dict] = []
+        self.f = geom.focal_length
+        self.height = float(np.median(np.abs(geom.h[geom.active]))) if geom.active.any() else 1.0
+        image_sd = cfg.camera.image_sd
+        self.noise = (None if image_sd == 0 else
+                      image_noise(geom, block.row_model, block.n_models, cfg.model.y_convention))
+        if self.noise is not None and not self.noise.usable.any():
+            self.noise = None  # no model has an overdetermined relative orientation
+        sd_xy, sd_z = model_sd(cfg)
+        sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
+        self.comp = Components(sd_xy, sd_z, sigma_t)
+        self.components: dict[str, dict] = {}
+
+    def _observations(self, rows: np.ndarray, comp: Components | None = None, block=None):
+        comp = comp or self.comp
+        xyz = (block or self.block).xyz
+        return observations(xyz, self.block.row_model, self.block.row_point, rows, self.ctrl,
+                            (comp.sd_xy, comp.sd_z), self.noise, comp.sigma_t)
+
+    def estimate_variance(self) -> None:
+        """Variance components of the model coordinates (those whose sd the configuration
+        leaves null), block-wide with one parameter set, before the strip solutions."""
+        cfg, comp = self.cfg, self.comp
+        estimate = (cfg.model.sd_xy is None, cfg.model.sd_z is None,
+                    cfg.camera.image_sd is None and self.noise is not None)
+        if not any(estimate):
+            return
+        rows = np.flatnonzero(~self.excluded)
+        G = self.J[self._observations(rows).rows]
+        a = cfg.adjustment
+        self.comp, _ = estimate_components(
+            lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
+            (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05,
+            # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
+            # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
+            floor=(1e-6 * self.height, 1e-6 * self.height, 2e-4 / self.f))
+        c = self.comp
+        out = {"method": "Foerstner, with the rigorous adjustment", "estimated": list(c.estimated),
+               "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
+               "sd_xy_m": c.sd_xy, "sd_xy_sd_m": c.sd_of_sd(0, c.sd_xy),
+               "sd_z_m": c.sd_z, "sd_z_sd_m": c.sd_of_sd(1, c.sd_z),
+               "xy": c.sd_xy / comp.sd_xy, "z": c.sd_z / comp.sd_z}
+        if self.noise is not None:
+            out.update(image_sd_mm=c.sigma_t * self.f, image_sd_sd_mm=c.sd_of_sd(2, c.sigma_t * self.f))
+        self.components["block"] = out
+
+    def plain(self, block: Block) -> AdjustResult:
+        """The plain independent-model adjustment (a similarity per model, independent model
+        coordinates with the configured sd, or their starting values) that a user runs before
+        and after the correction: the numbers the re-adjustment will show."""
+        a = self.cfg.adjustment
+        rows = np.flatnonzero(~self.excluded)
+        obs = observations(block.xyz, block.row_model, block.row_point, rows, self.ctrl,
+                           model_sd(self.cfg))
+        state, red, it, converged = iterate(obs, None, a.max_iterations, a.tolerance)
+        return AdjustResult.build(block, obs, state, red, it, converged, self.ctrl, self.check)
 
     def screen(self, rows_: _Rows, pairs, f: float) -> None:
         """Blunders first: data snooping (or robust weights) of the tie-pair discrepancies, as in
@@ -462,8 +519,7 @@ class _Rigorous:
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None):
         rows = rows[~self.excluded[rows]]
         a = self.cfg.adjustment
-        obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
-                           self.ctrl, model_sd(self.cfg))
+        obs = self._observations(rows)
         G = self.J[obs.rows]
         if apply is not None:
             G = G * apply[self.row_strip[obs.rows]][:, None, None]
@@ -480,9 +536,7 @@ class _Rigorous:
 
     def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> tuple[Normals, int, np.ndarray]:
         neq, n_obs, plain = self._reduce(np.arange(self.block.kind.size), used.astype(float))
-        obs, state, red0, it, converged = plain
-        self.before = AdjustResult.build(self.block, obs, state, red0, it, converged, self.ctrl,
-                                         self.check)
+        self.before = self.plain(self.block)
         return neq, n_obs, pairs
 
 
@@ -490,7 +544,7 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
     """Post-calibration of a block: strip-wise, congruency of the strips, block-wide.
 
     ``method`` "direct" is the paper's (tie-pair discrepancies fitted directly; biased after a
-    real block adjustment, model.md section 5); "rigorous" estimates the parameters jointly with
+    real block adjustment, docs/method.md section 6); "rigorous" estimates the parameters jointly with
     the independent-model adjustment (``control``: a :class:`~postcal.adjustment.Control`, or
     None for a free datum) and re-adjusts the corrected block to report check-point RMSE.
 
@@ -504,10 +558,11 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
         warnings.simplefilter("always")
         rows, J, pairs = _rows(block, geom, config)
         fitter = (_Direct(rows, block, config, f) if method == "direct"
-                  else _Rigorous(block, control, config, J))
+                  else _Rigorous(block, control, config, J, geom))
         fitter.pairs = pairs
         if method == "rigorous":
             fitter.screen(rows, pairs, f)
+            fitter.estimate_variance()
         strips, strip_neq = {}, {}
         for s, sid in enumerate(block.strip_ids):
             part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
@@ -524,28 +579,67 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
         block_sol = _estimate("block", neq, rows, sel, config, f,
                               tuple(sorted(used, key=_order(block))), n_obs,
                               getattr(fitter, "param", None))
+        if method == "rigorous" and fitter.comp.estimated:
+            na = {"applicable": False, "passed": None,
+                  "reason": "the variance components were estimated from these data"}
+            block_sol = replace(block_sol, global_test=na)
+            strips = {k: replace(v, global_test=na) for k, v in strips.items()}
         _warn(block_sol, strips, cong)
         _warn_statistics(block_sol, fitter, config)
         if block_sol.estimate is not None:
             u_model = _correction_parameters(block, block_sol, strips, config)
             corr = corrections(J, u_model, block)
             after = (None if method == "direct" else
-                     adjust_block(replace(block, xyz=block.xyz + corr), control, config,
-                                  rows=np.flatnonzero(~fitter.excluded)))
+                     fitter.plain(replace(block, xyz=block.xyz + corr)))
     for w in caught:  # pass them on to the caller, and keep them for the report
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if block_sol.estimate is None:
         raise ComputationError(f"{block.source}: {block_sol.message} block-wide "
                                f"({block_sol.n_pairs} tie pairs); nothing to correct")
+    D_after = None
+    if after is not None:
+        # after means after: the discrepancies of the corrected block re-adjusted, the numbers
+        # the re-adjustment shows (not the direct model's residuals at the rigorous estimate)
+        T = after.transformed
+        D_after = T[pairs.row_a] - T[pairs.row_b]
+        block_sol = replace(block_sol, rms_after=_rms(D_after[sel]))
+        strips = {str(sid): replace(strips[str(sid)], rms_after=_rms(
+            D_after[int(rows.bounds[s]):int(rows.bounds[s + 1])]))
+            for s, sid in enumerate(block.strip_ids)}
     counts = _counts(block, pairs, rows)
-    figures = figure_data(block, geom, pairs, rows, corr)
+    flights = flight_directions(block)
+    figures = figure_data(block, geom, pairs, rows, corr, D_after)
     return SolveResult(method, block.source, counts,
                        {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
                        strips, cong, block_sol, config.estimation.correct_with, corr,
-                       config.to_dict(), tuple(dict.fromkeys(str(w.message) for w in caught)),
+                       config.to_dict(),
+                       # only postcal's own diagnostics are report data (a numpy warning is a
+                       # defect to fix at its source, not a message to the user)
+                       tuple(dict.fromkeys(str(w.message) for w in caught
+                                           if issubclass(w.category, PostcalWarning))),
                        tuple(getattr(fitter, "blunders", ())), getattr(fitter, "reliability", None),
                        getattr(fitter, "before", None), after, figures,
-                       getattr(fitter, "components", None) or None)
+                       getattr(fitter, "components", None) or None,
+                       _method_notes(method, control, block_sol) + (describe_flights(flights),),
+                       flights)
+
+
+def _method_notes(method: str, control, block_sol: Solution) -> tuple[str, ...]:
+    """Which method ran and why; without control, what control would add."""
+    if method == "direct":
+        return ("method: direct (the paper's fit of the tie-pair discrepancies; right for models "
+                "that were not adjusted, biased after a block adjustment)",)
+    notes = ["method: rigorous (the parameters estimated with the independent-model adjustment, "
+             "unbiased after a block adjustment)"]
+    if control is None:
+        lost = [p.name for p in block_sol.parameters if p.status == "not_estimable"
+                and p.name in ("phi1", "kappa1", "phi2", "omega2", "kappa2")
+                or p.status == "not_estimable" and p.name.startswith("pa")]
+        notes.append("datum: free (no --control): the similarity-like part of the deformation "
+                     "is not estimable" + (f" ({', '.join(lost)} here)" if lost else "") +
+                     "; control at the strip ends (--control control.csv) makes phi2, kappa2 and "
+                     "the common x-parallax estimable")
+    return tuple(notes)
 
 
 def _order(block: Block):
@@ -568,7 +662,7 @@ def _warn_statistics(block_sol: Solution, fitter, cfg: Config) -> None:
                       f"(largest |w| {max(b['normalised_residual'] for b in blunders):.1f}); "
                       "see [[Blunders]]", BlunderWarning, stacklevel=3)
     test = block_sol.global_test
-    if test is not None and not test["passed"]:
+    if test is not None and test.get("applicable", True) and not test["passed"]:
         warnings.warn(f"global test: sigma0 = {test['sigma0_ratio']:.3g} times the a priori sd "
                       f"(chi2 = {test['statistic']:.1f}, dof {test['dof']}, p = {test['p_value']:.3g}); "
                       "the a priori sd of the discrepancies do not fit the data", DataWarning,
@@ -615,13 +709,15 @@ MAX_FIGURE_PAIRS = 20_000
 JUNCTION_QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
 
 
-def figure_data(block: Block, geom, pairs, rows: _Rows, corr: np.ndarray) -> dict:
+def figure_data(block: Block, geom, pairs, rows: _Rows, corr: np.ndarray,
+                D_after: np.ndarray | None = None) -> dict:
     """What the figures of ``postcal report`` need, so that they can be drawn from the JSON
     report alone: the paper's junction quantities (model frame of the earlier model) before and
     after the correction and as predicted by the parameters, a sample of the tie-pair
     discrepancies with their positions, and a nominal model geometry (m, mm)."""
     D = rows.D
-    after = D + corr[pairs.row_a] - corr[pairs.row_b]
+    # after the correction (direct), or after correction and re-adjustment (rigorous)
+    after = D + corr[pairs.row_a] - corr[pairs.row_b] if D_after is None else D_after
     j = junctions(block, geom, pairs)
     Ra = geom.R[j.model_a]
 

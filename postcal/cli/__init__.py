@@ -23,6 +23,7 @@ COMMANDS = {
     "predict": ("predict", "predict_cmd", "A priori accuracy of a block or a polynomial correction."),
     "batch": ("batch", "batch_cmd", "Post-calibrate many blocks, in parallel."),
     "report": ("report", "report_cmd", "Figures and an HTML page from a JSON report."),
+    "form": ("form", "form_cmd", "Form a block from image measurements (relative orientation, intersection)."),
 }
 
 # the BLAS libraries read these when they load (numpy's and scipy's OpenBLAS are two libraries,
