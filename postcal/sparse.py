@@ -24,7 +24,9 @@ from __future__ import annotations
 import hashlib
 import os
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
@@ -82,7 +84,7 @@ def _bandwidth(N: sp.spmatrix, perm: np.ndarray) -> int:
     return int(np.abs(inv[A.row] - inv[A.col]).max(initial=0))
 
 
-def _csc(N) -> sp.csc_matrix:
+def _csc(N: Any) -> sp.csc_matrix:
     N = sp.csc_matrix(N)
     if not N.has_sorted_indices:
         N = N.sorted_indices()
@@ -121,7 +123,7 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
         bw = _bandwidth(N, perm) if n else 0
         if method == "auto":
             method = "banded" if 8 * n * (bw + 1) <= BAND_BYTES else "superlu"
-    if method != "banded":
+    if method != "banded" or perm is None:
         # superlu: its MMD order comes from the first factorisation (scipy does not expose the
         # ordering alone), which factorize() keeps for the next ones
         return Ordering(n, method, None, bw, _pattern_key(N))
@@ -173,7 +175,8 @@ def _similar(N: sp.csc_matrix, method: str, key: bytes) -> Ordering | None:
     if method not in ("auto", "banded") or os.environ.get(ENV, "auto") not in ("auto", "banded"):
         return None
     for o in reversed(_orderings.values()):
-        if o.method == "banded" and o.n == N.shape[0] and _bandwidth(N, o.perm) <= o.bandwidth:
+        if (o.method == "banded" and o.perm is not None and o.n == N.shape[0]
+                and _bandwidth(N, o.perm) <= o.bandwidth):
             return Ordering(o.n, "banded", o.perm, o.bandwidth, key[:-len(method.encode())],
                             _band_scatter(N, o.perm, o.bandwidth))
     return None
@@ -183,7 +186,7 @@ class Factor:
     """Cholesky-type factor of an SPD matrix: solves and the pivots of the rank check."""
 
     def __init__(self, ordering: Ordering, diag: np.ndarray, pivots: np.ndarray | None,
-                 solver) -> None:
+                 solver: Callable[[np.ndarray], np.ndarray]) -> None:
         self.ordering = ordering
         self.method = ordering.method
         self.n = ordering.n
@@ -198,7 +201,7 @@ class Factor:
             raise ValueError(f"right-hand side has {B.shape[0]} rows, the matrix {self.n}")
         if B.size == 0:
             return np.zeros(B.shape)
-        return self._solve(B)
+        return np.asarray(self._solve(B))
 
     def pivots(self) -> np.ndarray | None:
         """Pivot of each unknown (original numbering; D of N = L D L^T in the elimination
@@ -244,7 +247,7 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
     if N.shape[0] != N.shape[1]:
         raise ValueError(f"not a square matrix: {N.shape}")
     cached = ordering is None
-    if cached:
+    if ordering is None:
         ordering = _ordering_for(N, method)
     elif ordering.n != N.shape[0] or ordering.key != _pattern_key(N):
         raise ValueError("the ordering was made for another sparsity pattern")
@@ -265,6 +268,7 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
 
 def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
     p, n, bw = o.perm, o.n, o.bandwidth
+    assert p is not None  # a banded ordering always has its permutation
     src, dst = o.scatter if o.scatter is not None else _band_scatter(N, p, bw)
     ab = np.zeros((bw + 1, n), order="F")  # LAPACK lower band storage: ab[i - j, j] = A[i, j]
     ab.reshape(-1, order="F")[dst] = N.data[src]
@@ -300,14 +304,14 @@ def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
         raise SingularError(f"not positive definite ({exc})") from None
     # column i of the matrix factorised is eliminated at position perm_c[i]
     at = np.argsort(lu.perm_c).astype(np.intp)
-    order = at if first else o.perm[at]
+    order = at if o.perm is None else o.perm[at]
     piv = np.empty(o.n)
     piv[order] = lu.U.diagonal()
     o = Ordering(o.n, o.method, order, -1, o.key) if first else o
 
     def solve(B: np.ndarray) -> np.ndarray:
-        if first:
-            return lu.solve(np.ascontiguousarray(B))
+        if o.perm is None or first:
+            return np.asarray(lu.solve(np.ascontiguousarray(B)))
         X = np.empty_like(B)
         X[o.perm] = lu.solve(np.ascontiguousarray(B[o.perm]))
         return X

@@ -57,7 +57,8 @@ class LazyGroup(click.Group):
         # these variables once); the group's options are parsed by now
         _blas_env(ctx.params.get("threads"))
         module, attr, _ = COMMANDS[cmd_name]
-        return getattr(importlib.import_module(f".{module}", __name__), attr)
+        cmd: click.Command = getattr(importlib.import_module(f".{module}", __name__), attr)
+        return cmd
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         # the short help without importing every command (and numpy with it)
