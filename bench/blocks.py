@@ -1,5 +1,8 @@
 """Blocks for make bench: synthetic blocks for the direct method, photo-simulated ones for the
-rigorous method, written as block.csv (+ control.csv) and postcal.yaml in a folder."""
+rigorous method, written as block.csv (+ control.csv) and postcal.yaml in a folder.
+
+numpy and pandas are imported inside the functions: the benchmark's parent process imports this
+module and must stay small (see :func:`make`)."""
 
 from __future__ import annotations
 
@@ -8,9 +11,6 @@ import sys
 import warnings
 from dataclasses import replace
 from pathlib import Path
-
-import numpy as np
-import pandas as pd
 
 PARAMS = {"phi1": 3e-4, "kappa1": -2e-4, "omega2": 2.5e-4, "pa2": -5.0}
 GROUP = 2  # strips simulated together (they share their side-overlap tie rows), then repeated
@@ -24,6 +24,9 @@ def direct_block(strips: int, per_strip: int, out: Path) -> Path:
     made of copies of a small one; only the ids and the lateral position differ, which is all
     the solver's cost depends on.  Returns the block file.
     """
+    import numpy as np
+    import pandas as pd
+
     from postcal.reading import write_csv
     from postcal.simulate import BlockSpec, simulate_block
 
