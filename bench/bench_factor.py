@@ -3,8 +3,9 @@
     python bench/bench_factor.py [--full] [--work DIR]
 
 N_mm is taken from adjustment.reduce on photo-simulated blocks (postcal.photosim, seed 1) at
-the first block-wide Gauss-Newton iteration of the rigorous solve: 5,000 models as 200 strips of 25 and 50 strips of 100
-(--full: also 20 strips of 250 and 800 strips of 25, 20,000 models).  Each candidate runs in its
+the first block-wide reduction of the rigorous solve with the RO-error unknowns (12 per model):
+5,000 models as 200 strips of 25 and 50 strips of 100 (--full: also 20 strips of 250 and 800
+strips of 25, 20,000 models).  Each candidate runs in its
 own process (BLAS at 1 thread) for its peak RSS; the table gives the factorisation time
 (ordering included), one solve with 1 and with 10 right-hand sides, the relative residual and
 the peak RSS.  Candidates: SuperLU in natural order (what adjustment.py used), SuperLU with
@@ -30,8 +31,9 @@ CANDIDATES = ("splu:NATURAL", "splu:MMD_AT_PLUS_A", "splu:COLAMD", "rcm+banded",
 
 
 def extract(block_dir: Path, out: Path) -> Path:
-    """N_mm of the first block-wide reduction of the rigorous solve of ``block_dir`` (12 unknowns
-    per model with the image noise of photo-simulated blocks), saved as .npz."""
+    """N_mm of the first block-wide reduction of the rigorous solve of ``block_dir`` with the
+    RO-error unknowns (12 per model: the image noise of photo-simulated blocks), else of the first
+    block-wide one (7 per model), saved as .npz."""
     if out.exists():
         return out
     import warnings
@@ -49,16 +51,21 @@ def extract(block_dir: Path, out: Path) -> Path:
     ctrl = postcal.read_control(block_dir / "control.csv", block)
     real = adj.factorize
 
+    first = []
+
     def capture(N, *args, **kwargs):
-        if N.shape[0] >= 7 * (block.n_models - 1):  # block-wide, not a strip
+        if N.shape[0] >= 12 * (block.n_models - 1):  # block-wide with the RO-error unknowns
             sp.save_npz(out, sp.csc_matrix(N))
             raise Got
+        if N.shape[0] >= 7 * (block.n_models - 1) and not first:  # block-wide, similarity only
+            first.append(sp.csc_matrix(N))
         return real(N, *args, **kwargs)
 
     adj.factorize = capture
     warnings.simplefilter("ignore")
     try:
         postcal.solve(block, cfg, method="rigorous", control=ctrl)
+        sp.save_npz(out, first[0])  # no reduction with RO-error unknowns
     except Got:
         pass
     return out
