@@ -156,30 +156,13 @@ def _ordering_for(N: sp.csc_matrix, method: str) -> Ordering:
     key = _cache_key(N, method)
     o = _orderings.get(key)
     if o is None:
-        o = _similar(N, method, key) or analyse(N, method)
+        o = analyse(N, method)
         _orderings[key] = o
         while len(_orderings) > _CACHE_SIZE:
             _orderings.popitem(last=False)
     else:
         _orderings.move_to_end(key)
     return o
-
-
-def _similar(N: sp.csc_matrix, method: str, key: bytes) -> Ordering | None:
-    """A cached banded ordering of the same size whose band also holds N's pattern.
-
-    scipy's sparse products drop entries that come out exactly zero, so the pattern of the
-    reduced system can change between Gauss-Newton iterations (the first one starts from exact
-    identity rotations) while the elimination order stays as good: only the scatter is redone.
-    """
-    if method not in ("auto", "banded") or os.environ.get(ENV, "auto") not in ("auto", "banded"):
-        return None
-    for o in reversed(_orderings.values()):
-        if (o.method == "banded" and o.perm is not None and o.n == N.shape[0]
-                and _bandwidth(N, o.perm) <= o.bandwidth):
-            return Ordering(o.n, "banded", o.perm, o.bandwidth, key[:-len(method.encode())],
-                            _band_scatter(N, o.perm, o.bandwidth))
-    return None
 
 
 class Factor:
@@ -293,27 +276,29 @@ def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
 def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
     import scipy.sparse.linalg as spla
 
-    first = o.perm is None
-    A = N if first else N[o.perm][:, o.perm].tocsc()
+    # symmetric mode without pivoting (diag_pivot_thresh=0): perm_r == perm_c, and U's diagonal
+    # is D of L D L^T
+    opts = {"SymmetricMode": True}
     try:
-        # symmetric mode without pivoting (diag_pivot_thresh=0): perm_r == perm_c, and U's
-        # diagonal is D of L D L^T
-        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A" if first else "NATURAL",
-                       diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        if o.perm is None:  # the first of this pattern: SuperLU's MMD order (scipy gives no
+            # ordering alone), then the same path as every later factorisation, so that the
+            # result is a function of the matrix only, not of what was factorised before
+            mmd = spla.splu(N, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=opts)
+            # column i of the matrix factorised is eliminated at position perm_c[i]
+            o = Ordering(o.n, o.method, np.argsort(mmd.perm_c).astype(np.intp), -1, o.key)
+            del mmd
+        perm = o.perm
+        assert perm is not None
+        lu = spla.splu(N[perm][:, perm].tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                       options=opts)
     except RuntimeError as exc:  # "Factor is exactly singular"
         raise SingularError(f"not positive definite ({exc})") from None
-    # column i of the matrix factorised is eliminated at position perm_c[i]
-    at = np.argsort(lu.perm_c).astype(np.intp)
-    order = at if o.perm is None else o.perm[at]
     piv = np.empty(o.n)
-    piv[order] = lu.U.diagonal()
-    o = Ordering(o.n, o.method, order, -1, o.key) if first else o
+    piv[perm[np.argsort(lu.perm_c)]] = lu.U.diagonal()
 
     def solve(B: np.ndarray) -> np.ndarray:
-        if o.perm is None or first:
-            return np.asarray(lu.solve(np.ascontiguousarray(B)))
         X = np.empty_like(B)
-        X[o.perm] = lu.solve(np.ascontiguousarray(B[o.perm]))
+        X[perm] = lu.solve(np.ascontiguousarray(B[perm]))
         return X
 
     return Factor(o, diag, piv, solve)

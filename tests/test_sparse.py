@@ -164,17 +164,22 @@ def test_cholmod_if_installed():
     assert f.pivots() is None and f.weak().size == 0
 
 
-def test_a_pattern_that_lost_entries_reuses_the_banded_order():
-    """Exact zeros dropped by a sparse product: same order, new scatter, same solution."""
-    N = strip_block(4, 5)
-    f = sparse.factorize(N, method="banded")
+@pytest.mark.parametrize("method", METHODS)
+def test_result_does_not_depend_on_what_was_factorised_before(method):
+    """Bitwise the same solution fresh and after other matrices of the same size (a batch worker
+    solves block after block: its reports must not depend on the order)."""
+    N = strip_block(4, 5, seed=1)
+    other = strip_block(5, 4, seed=2)  # same size, other pattern
+    b = np.linspace(-1.0, 1.0, N.shape[0])
+    fresh = sparse.factorize(N, method=method).solve(b)
+    again = sparse.factorize(N, method=method).solve(b)  # cached ordering
+    sparse._orderings.clear()
+    sparse.factorize(other, method=method)
     M = N.tolil()
-    M[0, 7] = M[7, 0] = 0.0  # a coupling that came out exactly zero this iteration
+    M[0, 7] = M[7, 0] = 0.0  # a near pattern seen before
     M = sp.csc_matrix(M)
     M.eliminate_zeros()
-    g = sparse.factorize(M, method="banded")
-    assert g.ordering is not f.ordering
-    np.testing.assert_array_equal(g.ordering.perm, f.ordering.perm)
-    b = np.linspace(0.0, 1.0, N.shape[0])
-    np.testing.assert_allclose(g.solve(b), np.linalg.solve(M.toarray(), b), rtol=1e-8)
-    assert g.ordering.key == sparse.analyse(M, "banded").key
+    sparse.factorize(M, method=method)
+    after = sparse.factorize(N, method=method).solve(b)
+    np.testing.assert_array_equal(fresh, again)
+    np.testing.assert_array_equal(fresh, after)
