@@ -505,7 +505,7 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
     the observations.  ``floor``: the smallest sd of each component (noise-free data would drive
     them to zero); no estimated factor sd_i / start_i falls below 1/100 of the largest (a
     component that the data cannot tell from the others must not take infinite weight).
-    Returns the components and the observations built with them."""
+    Returns the components and the last converged state (a warm start for what follows)."""
     sd = np.array(start, dtype=float)
     start_sd = sd.copy()
     rng = np.random.default_rng(seed)
@@ -543,5 +543,4 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
             break
     names = tuple(n for n, e in zip(COMPONENTS, estimate) if e)
     comp = Components(float(sd[0]), float(sd[1]), float(sd[2]), names, tuple(map(float, red_r)), it)
-    obs = obs_of(*sd)
-    return comp, obs
+    return comp, state

@@ -274,6 +274,8 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
         if dof <= 0:
             return Snooping(keep, tuple(rejected), k, r, None)
         s0 = float(np.sqrt((v[rows] ** 2).sum() / dof))
+        if s0 == 0:  # noise-free: nothing to test against
+            return Snooping(keep, tuple(rejected), k, r, s0)
         testable = rows & (r > 0.05)
         if eligible is not None:
             testable &= np.repeat(eligible, group)

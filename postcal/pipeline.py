@@ -427,6 +427,7 @@ class _Rigorous:
         sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
         self.comp = Components(sd_xy, sd_z, sigma_t)
         self.components: dict[str, dict] = {}
+        self.state = None  # converged state of the whole block: a warm start (same rows)
 
     def _observations(self, rows: np.ndarray, comp: Components | None = None, block=None):
         comp = comp or self.comp
@@ -445,7 +446,7 @@ class _Rigorous:
         rows = np.flatnonzero(~self.excluded)
         G = self.J[self._observations(rows).rows]
         a = cfg.adjustment
-        self.comp, _ = estimate_components(
+        self.comp, self.state = estimate_components(
             lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
             (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05,
             # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
@@ -469,7 +470,8 @@ class _Rigorous:
         rows = np.flatnonzero(~self.excluded)
         obs = observations(block.xyz, block.row_model, block.row_point, rows, self.ctrl,
                            model_sd(self.cfg))
-        state, red, it, converged = iterate(obs, None, a.max_iterations, a.tolerance)
+        warm = None if self.state is None or block is not self.block else replace(self.state, z=None)
+        state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance)
         return AdjustResult.build(block, obs, state, red, it, converged, self.ctrl, self.check)
 
     def screen(self, rows_: _Rows, pairs, f: float) -> None:
@@ -525,7 +527,11 @@ class _Rigorous:
             G = G * apply[self.row_strip[obs.rows]][:, None, None]
         # the reduced system at the converged plain adjustment, with the deformation columns;
         # its Omega and redundancy (u = 0) are those of the plain adjustment
-        state, red, it, converged = iterate(obs, None, a.max_iterations, a.tolerance, G)
+        warm = self.state if self.state is not None and self.state.X.shape[0] == \
+            obs.point_ids.size and rows.size == int((~self.excluded).sum()) else None
+        state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance, G)
+        if warm is not None or self.state is None and rows.size == int((~self.excluded).sum()):
+            self.state = state
         red0 = red
         n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
         return red.normals, n_obs, (obs, state, red0, it, converged)

@@ -110,6 +110,7 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
     worker = int(marker.read_text())
     parent.send_signal(signal.SIGKILL)
     parent.wait()
+    parent.stderr.close()
     deadline = time.monotonic() + 10
     while _alive(worker):  # the parent's death takes its workers with it
         assert time.monotonic() < deadline, f"worker {worker} outlived the parent"
