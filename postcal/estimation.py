@@ -14,7 +14,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+
+# scipy.special, not scipy.stats: the distribution functions are all we need, and importing
+# scipy.stats costs 0.7 s on every start of the CLI
+from scipy.special import chdtr, chdtrc, fdtrc, ndtri, stdtrit
 
 from .parameters import Parameterisation, base_names, candidate_groups
 
@@ -202,10 +205,16 @@ class FTest:
     p_value: float | None
     alpha: float
     passed: bool | None  # True: the hypothesis of congruency is kept
+    # p value adjusted for multiplicity (one test of a family, e.g. each strip against the rest);
+    # ``passed`` then compares it, not ``p_value``, with ``alpha``
+    p_adjusted: float | None = None
 
     def to_dict(self) -> dict:
-        return {"F": self.F, "df1": self.df1, "df2": self.df2, "p_value": self.p_value,
-                "alpha": self.alpha, "congruent": self.passed}
+        out = {"F": self.F, "df1": self.df1, "df2": self.df2, "p_value": self.p_value,
+               "alpha": self.alpha, "congruent": self.passed}
+        if self.p_adjusted is not None:
+            out["p_adjusted"] = self.p_adjusted
+        return out
 
 
 def residual_ss(neq: Normals, est: Estimate) -> float:
@@ -218,14 +227,164 @@ def f_test(omega_h: float, omega: float, df1: int, df2: int, alpha: float) -> FT
     if df1 <= 0 or df2 <= 0 or omega <= 0:
         return FTest(None, df1, df2, None, alpha, None)
     F = max(omega_h - omega, 0.0) / df1 / (omega / df2)
-    p = float(stats.f.sf(F, df1, df2))
+    p = float(fdtrc(df1, df2, F))  # P(F(df1, df2) > F)
     return FTest(float(F), df1, df2, p, alpha, bool(p >= alpha))
+
+
+# --- distributions and critical values (scipy.special) -------------------------------------------
+
+def normal_critical(alpha: float) -> float:
+    """Two-sided critical value of the standard normal: z with P(|N(0,1)| > z) = alpha."""
+    return float(-ndtri(alpha / 2))
+
+
+def t_critical(alpha: float, dof: int | float) -> float:
+    """Two-sided critical value of Student's t: t with P(|t_dof| > t) = alpha."""
+    return float(stdtrit(dof, 1.0 - alpha / 2))
+
+
+def chi2_two_sided(omega: float, dof: int) -> float:
+    """Two-sided p value of a chi-square statistic: 2 min(P(X <= omega), P(X >= omega))."""
+    return float(min(1.0, 2.0 * min(chdtr(dof, omega), chdtrc(dof, omega))))
+
+
+def sidak_level(alpha: float, m: int) -> float:
+    """Per-test level of m independent tests whose family has level alpha (Sidak):
+    1 - (1 - alpha)^(1/m)."""
+    return float(-np.expm1(np.log1p(-alpha) / m))
+
+
+def snooping_critical_value(alpha0: float, group: int = 3) -> float:
+    """Critical |w| of the snooping test of one group (tie pair) of ``group`` rows at level alpha0.
+
+    The group is rejected if any of its normalised residuals exceeds k; with the Sidak rule the
+    per-row level is alpha_r = 1 - (1 - alpha0)^(1/group) and k = Phi^-1(1 - alpha_r/2)
+    (3.59 for alpha0 = 0.001 and 3 rows), so that a good pair is rejected with probability alpha0.
+    """
+    return normal_critical(sidak_level(alpha0, group))
+
+
+def baarda_delta0(alpha0: float, beta0: float = 0.20) -> float:
+    """Non-centrality of Baarda's B method: delta0 = Phi^-1(1 - alpha0/2) + Phi^-1(1 - beta0),
+    the shift of a normalised residual that the two-sided test at level alpha0 detects with
+    power 1 - beta0 (4.13 for alpha0 = 0.001, beta0 = 0.20)."""
+    return float(-ndtri(alpha0 / 2) - ndtri(beta0))
+
+
+def holm(p: np.ndarray) -> np.ndarray:
+    """Holm's step-down adjusted p values (family-wise error rate): with p sorted ascending,
+    p~_(i) = max_{j <= i} min(1, (m - j + 1) p_(j)); reject where p~ < alpha."""
+    p = np.asarray(p, dtype=float)
+    m = p.size
+    order = np.argsort(p, kind="stable")
+    adj = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    out = np.empty(m)
+    out[order] = adj
+    return out
+
+
+def benjamini_hochberg(p: np.ndarray) -> np.ndarray:
+    """Benjamini-Hochberg adjusted p values (false discovery rate): with p sorted ascending,
+    p~_(i) = min_{j >= i} min(1, m p_(j) / j); reject where p~ < alpha."""
+    p = np.asarray(p, dtype=float)
+    m = p.size
+    order = np.argsort(p, kind="stable")
+    scaled = m * p[order] / np.arange(1, m + 1)
+    adj = np.minimum(1.0, np.minimum.accumulate(scaled[::-1])[::-1])
+    out = np.empty(m)
+    out[order] = adj
+    return out
+
+
+MULTIPLE_TESTS = {"holm": holm, "fdr": benjamini_hochberg}
+
+
+# --- variance components ---------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class VarianceComponents:
+    """Estimated variance factors of observation groups (Helmert, Foerstner's iteration).
+
+    The a posteriori sd of an observation of group g is ``factor[g]`` times its a priori sd.
+    """
+
+    variance: np.ndarray  # (G,) variance factors s_g^2
+    redundancy: np.ndarray  # (G,) partial redundancies r_g = sum of the redundancy numbers of group g
+
+    @property
+    def factor(self) -> np.ndarray:
+        """sd factors s_g."""
+        return np.sqrt(self.variance)
+
+    @property
+    def variance_sd(self) -> np.ndarray:
+        """sd of the variance factors, s_g^2 sqrt(2 / r_g) (the estimator is a chi-square
+        with r_g degrees of freedom scaled by s_g^2 / r_g); inf without redundancy."""
+        r = self.redundancy
+        return np.where(r > 0, self.variance * np.sqrt(2.0 / np.where(r > 0, r, 1.0)), np.inf)
+
+    @property
+    def factor_sd(self) -> np.ndarray:
+        """sd of the sd factors by linear propagation: s_g / sqrt(2 r_g)."""
+        r = self.redundancy
+        return np.where(r > 0, self.factor / np.sqrt(2.0 * np.where(r > 0, r, 1.0)), np.inf)
+
+
+def _component_sums(v: np.ndarray, r: np.ndarray, group: np.ndarray,
+                    n_groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per group: v^T v and the partial redundancy sum(r_i)."""
+    return (np.bincount(group, weights=v * v, minlength=n_groups),
+            np.bincount(group, weights=r, minlength=n_groups))
+
+
+def estimate_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
+                        tol: float, group: np.ndarray, n_groups: int, iterations: int = 30,
+                        start: np.ndarray | None = None, rtol: float = 1e-5) -> VarianceComponents:
+    """Variance components of observation groups (e.g. planimetric and height discrepancies).
+
+    Iterated estimation s_g^2 <- s_g^2 (v_g^T P_g v_g / r_g), with v and the redundancy numbers
+    r_i = 1 - h_ii of the solution weighted by 1/s_g^2 and r_g = sum_{i in g} r_i, until the
+    ratios are 1 within ``rtol`` (Foerstner's form of Helmert's estimator; at convergence it is
+    Helmert's).  Groups whose redundancy vanishes keep their factor.
+    """
+    s2 = np.ones(n_groups) if start is None else np.asarray(start, dtype=float).copy()
+    red = np.zeros(n_groups)
+    for _ in range(iterations):
+        w = 1.0 / np.sqrt(s2[group])
+        A, l = Aw * w[:, None], lw * w
+        est = solve_normals(normals(A, l), param, f, tol)
+        Qb = param.T @ est.cofactor @ param.T.T
+        v = l - A @ est.base_values
+        vv, red = _component_sums(v, 1.0 - _hat_diagonal(A, Qb), group, n_groups)
+        if (v @ v) <= 1e-18 * (l @ l):
+            break  # noise-free at rounding level: the residuals say nothing about the ratio
+        live = red > 1e-9
+        ratio = np.ones(n_groups)
+        ratio[live] = vv[live] / red[live]
+        new = s2 * ratio
+        if not np.isfinite(new).all() or new.max() <= 0:
+            break
+        # a component at zero would get infinite weight: sd factors more than 10 apart are not
+        # data but rounding or linearisation error (noise-free blocks)
+        s2 = np.maximum(new, 1e-2 * new.max())
+        if np.abs(ratio - 1).max() < rtol:
+            break
+    return VarianceComponents(s2, red)
+
+
+def variance_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
+                        tol: float, group: np.ndarray, n_groups: int,
+                        iterations: int = 30) -> np.ndarray:
+    """The sd factors s_g of :func:`estimate_components` (the a posteriori sd of group g is
+    s_g times its a priori sd)."""
+    return estimate_components(Aw, lw, param, f, tol, group, n_groups, iterations).factor
 
 
 # --- data snooping and reliability ---------------------------------------------------------------
 
-#: non-centrality of Baarda's B method for alpha0 = 0.001 and power 0.80
-DELTA0 = 4.13
+#: non-centrality of Baarda's B method for alpha0 = 0.001 and power 0.80 (4.13)
+DELTA0 = baarda_delta0(0.001, 0.20)
+BETA0 = 0.20  # type II error of the reliability measures (power 0.80)
 
 
 @dataclass(frozen=True)
@@ -236,7 +395,9 @@ class Snooping:
     rejected: tuple[tuple[int, float, np.ndarray, np.ndarray], ...]  # (group, w, v_w (3,), r (3,)), in order
     threshold: float  # critical |w|
     redundancy: np.ndarray  # (3g,) redundancy numbers r_i = 1 - h_ii at the final solution (0 for rejected)
-    sigma0: float | None  # final a posteriori sd of unit weight
+    sigma0: float | None  # final a posteriori sd of unit weight (of the rows weighted by the components)
+    components: VarianceComponents | None = None  # estimated during the snooping, if asked for
+    rounds: int = 1  # estimate-test rounds (variance components re-estimated after rejections)
 
 
 def _hat_diagonal(Aw: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -246,55 +407,108 @@ def _hat_diagonal(Aw: np.ndarray, Q: np.ndarray) -> np.ndarray:
 
 def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
           alpha0: float, keep: np.ndarray | None = None, max_rejections: int | None = None,
-          group: int = 3, eligible: np.ndarray | None = None) -> Snooping:
-    """Data snooping (Baarda; normalised with the a posteriori sigma0, i.e. Pope's tau variant,
+          group: int = 3, eligible: np.ndarray | None = None,
+          components: np.ndarray | None = None, n_components: int = 0) -> Snooping:
+    """Data snooping (Baarda; normalised with the a posteriori variance, i.e. Pope's tau variant,
     because the a priori weights of the discrepancies are often only relative).
 
     One test per group (a tie pair, ``group`` rows) at level ``alpha0``: the largest of its
-    normalised residuals |w_i| = |v_i| / (s0 sqrt(r_i)) against the two-sided normal quantile of
-    alpha0 / group (Bonferroni), so that a good pair is rejected with probability alpha0.  One
-    group is rejected per iteration, the largest |w| first; then the solution is repeated
-    without it.  Rows with r_i < 0.05 cannot be tested and are skipped, and so are groups not
-    ``eligible`` (already tested in another solution: testing twice doubles the false alarms).
+    normalised residuals |w_i| = |v_i| / (s_c sqrt(r_i)) against
+    :func:`snooping_critical_value` (Sidak over the rows of the group).  s_c^2 = v_c^T v_c / r_c
+    is the a posteriori variance of the row's component c (one component, the usual sigma0^2,
+    when ``components`` is None).  One group is rejected per step, the largest |w| first.
+
+    Rows with r_i < 0.05 cannot be tested and are skipped, and so are groups not ``eligible``
+    (already tested in another solution: testing twice doubles the false alarms).
+
+    Cost: the solution is not repeated after a rejection; the cofactor matrix, the estimate, the
+    residuals and the redundancy numbers are downdated by Sherman-Morrison-Woodbury on the
+    group's rows a_g (M = I - a_g Q a_g^T, B = A Q a_g^T):
+    Q' = Q + Q a_g^T M^-1 a_g Q,  v' = v + B M^-1 v_g,  h'_i = h_i + (B M^-1 B^T)_ii,
+    which is O(n K) per rejection.  With ``components`` (row -> component index), the variance
+    components are estimated first (:func:`estimate_components`), the rows weighted with them,
+    the snooping run, and after rejections the components re-estimated and the snooping repeated,
+    until a round rejects nothing (estimate, test, re-estimate).
     """
     n_groups = lw.size // group
     keep = np.ones(n_groups, dtype=bool) if keep is None else keep.copy()
-    k = float(stats.norm.isf(alpha0 / (2 * group)))
+    k = snooping_critical_value(alpha0, group)
     limit = n_groups if max_rejections is None else max_rejections
-    rejected = []
-    rows = np.repeat(keep, group)
-    neq = normals(Aw[rows], lw[rows])
+    comp = np.zeros(lw.size, dtype=int) if components is None else np.asarray(components)
+    n_comp = 1 if components is None else n_components
+    testable_groups = np.ones(n_groups, dtype=bool) if eligible is None else eligible
+    rejected: list = []
+    vc = None
+    rounds = 0
     while True:
+        rounds += 1
         rows = np.repeat(keep, group)
-        est = solve_normals(neq, param, f, tol)
+        if components is not None:
+            vc = estimate_components(Aw[rows], lw[rows], param, f, tol, comp[rows], n_comp,
+                                     start=None if vc is None else vc.variance)
+            w_row = 1.0 / np.sqrt(vc.variance[comp])
+            A, l = Aw * w_row[:, None], lw * w_row
+        else:
+            A, l, w_row = Aw, lw, np.ones(lw.size)
+        est = solve_normals(normals(A[rows], l[rows]), param, f, tol)
         Qb = param.T @ est.cofactor @ param.T.T
-        v = lw - Aw @ est.base_values
-        r = np.where(rows, 1.0 - _hat_diagonal(Aw, Qb), 0.0)
+        x = est.base_values
+        v = l - A @ x
+        h = _hat_diagonal(A, Qb)
         dof = int(rows.sum()) - est.rank
         if dof <= 0:
-            return Snooping(keep, tuple(rejected), k, r, None)
-        s0 = float(np.sqrt((v[rows] ** 2).sum() / dof))
-        testable = rows & (r > 0.05)
-        if eligible is not None:
-            testable &= np.repeat(eligible, group)
-        w = np.zeros_like(v)
-        w[testable] = v[testable] / (s0 * np.sqrt(r[testable]))
-        worst = int(np.argmax(np.abs(w)))
-        if abs(w[worst]) <= k or len(rejected) >= limit or s0 == 0:
-            return Snooping(keep, tuple(rejected), k, r, s0)
-        g = worst // group
-        sl = slice(group * g, group * g + group)
-        rejected.append((g, float(abs(w[worst])), v[sl].copy(), r[sl].copy()))
-        keep[g] = False
-        neq = neq - normals(Aw[sl], lw[sl])  # downdate: the pair leaves the normal equations
+            return Snooping(keep, tuple(rejected), k, np.where(rows, 1.0 - h, 0.0), None, vc, rounds)
+        before = len(rejected)
+        while True:
+            rows = np.repeat(keep, group)
+            r = np.where(rows, 1.0 - h, 0.0)
+            vv, red = _component_sums(np.where(rows, v, 0.0), r, comp, n_comp)
+            # a posteriori variance per component (1 with converged components, before any
+            # rejection of this round); a component without redundancy cannot be tested
+            s2 = np.full(n_comp, np.inf)
+            live = red > 1e-9
+            s2[live] = vv[live] / red[live]
+            sigma0 = float(np.sqrt(vv.sum() / dof))
+            testable = rows & (r > 0.05) & np.repeat(testable_groups, group) & np.isfinite(s2[comp])
+            testable &= s2[comp] > 0
+            w = np.zeros_like(v)
+            w[testable] = v[testable] / np.sqrt(s2[comp[testable]] * r[testable])
+            worst = int(np.argmax(np.abs(w)))
+            if abs(w[worst]) <= k or len(rejected) >= limit or sigma0 == 0:
+                break
+            g = worst // group
+            sl = slice(group * g, group * g + group)
+            # residuals in the units of the given rows (before the component weights)
+            rejected.append((g, float(abs(w[worst])), v[sl] / w_row[sl], r[sl].copy()))
+            keep[g] = False
+            # downdate (Sherman-Morrison-Woodbury on the group's rows), no new solution
+            ag = A[sl]
+            Qa = Qb @ ag.T  # (K, group)
+            B = A @ Qa  # (n, group)
+            M = np.eye(group) - B[sl]
+            Minv_vg = np.linalg.solve(M, v[sl])
+            Minv_Bt = np.linalg.solve(M, B.T)  # (group, n)
+            v = v + B @ Minv_vg
+            h = h + (B * Minv_Bt.T).sum(axis=1)
+            Qb = Qb + Qa @ np.linalg.solve(M, Qa.T)
+            dof -= group
+            if dof <= 0:
+                rows = np.repeat(keep, group)
+                return Snooping(keep, tuple(rejected), k, np.where(rows, 1.0 - h, 0.0), None, vc,
+                                rounds)
+        rows = np.repeat(keep, group)
+        r = np.where(rows, 1.0 - h, 0.0)
+        if components is None or len(rejected) == before or len(rejected) >= limit or rounds >= 20:
+            return Snooping(keep, tuple(rejected), k, r, sigma0, vc, rounds)
 
 
-def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float) -> np.ndarray:
+def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float,
+                               delta0: float = DELTA0) -> np.ndarray:
     """Baarda's internal reliability: MDB = delta0 s0 sd / sqrt(r) (same unit as sd; inf where
     r ~ 0: a blunder there cannot be detected)."""
-    with np.errstate(divide="ignore"):
-        return np.where(redundancy > 1e-6, DELTA0 * s0 * sd / np.sqrt(np.maximum(redundancy, 1e-300)),
-                        np.inf)
+    r = np.asarray(redundancy, dtype=float)
+    ok = r > 1e-6
+    return np.where(ok, delta0 * s0 * sd / np.sqrt(np.where(ok, r, 1.0)), np.inf)
 
 
 def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
@@ -329,34 +543,3 @@ def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: f
             return new, s0
         w = new
     return w, s0
-
-
-def variance_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
-                        tol: float, group: np.ndarray, n_groups: int,
-                        iterations: int = 30) -> np.ndarray:
-    """Variance components of observation groups (e.g. planimetric and height discrepancies),
-    by iterated estimation: s_g^2 <- s_g^2 (v_g^T v_g / r_g) with r_g the sum of the redundancy
-    numbers of the group, until the factors settle (Foerstner's simplification of Helmert's
-    estimator).  Returns the sd factors s_g: the a posteriori sd of group g is s_g times its
-    a priori sd."""
-    s2 = np.ones(n_groups)
-    for _ in range(iterations):
-        w = 1.0 / np.sqrt(s2[group])
-        A, l = Aw * w[:, None], lw * w
-        est = solve_normals(normals(A, l), param, f, tol)
-        Qb = param.T @ est.cofactor @ param.T.T
-        v = l - A @ est.base_values
-        r = 1.0 - _hat_diagonal(A, Qb)
-        if (v @ v) <= 1e-18 * (l @ l):
-            break  # noise-free at rounding level: the residuals say nothing about the ratio
-        ratio = np.array([(v[group == g] ** 2).sum() / max(r[group == g].sum(), 1e-12)
-                          for g in range(n_groups)])
-        new = s2 * ratio
-        if not np.isfinite(new).all() or new.max() <= 0:
-            break
-        # a component at zero would get infinite weight: sd factors more than 10 apart are not
-        # data but rounding or linearisation error (noise-free blocks)
-        s2 = np.maximum(new, 1e-2 * new.max())
-        if np.abs(ratio - 1).max() < 1e-6:
-            break
-    return np.sqrt(s2)

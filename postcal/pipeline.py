@@ -10,8 +10,6 @@ import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import stats
-
 from .adjustment import adjust_block, control_map, iterate, observations
 from .config import Config, model_sd
 from .correction import corrected_table, corrections
@@ -25,19 +23,26 @@ from .errors import (
     EstimabilityWarning,
 )
 from .estimation import (
-    DELTA0,
+    BETA0,
+    MULTIPLE_TESTS,
     Estimate,
+    FTest,
     Normals,
+    VarianceComponents,
+    baarda_delta0,
+    chi2_two_sided,
     describe_null,
+    estimate_components,
     f_test,
     minimal_detectable_blunder,
     normals,
     residual_ss,
     robust_weights,
     select_auto,
+    sidak_level,
     snoop,
     solve_normals,
-    variance_components,
+    t_critical,
 )
 from .geometry import build_geometry
 from .parameters import (
@@ -96,7 +101,7 @@ def _significant(neq: Normals, param: Parameterisation, cfg: Config, f: float) -
         t = np.abs(est.values) / np.maximum(s0 * np.sqrt(np.diag(est.cofactor)), 1e-300)
         t[~est.estimable] = np.inf
         worst = int(np.argmin(t))
-        if t[worst] >= stats.t.isf(alpha / 2, dof):
+        if t[worst] >= t_critical(alpha, dof):
             return param
         names.pop(worst)
     return Parameterisation.of(names, cfg.p_field.rows)
@@ -106,7 +111,7 @@ def _parameter_table(est: Estimate, sigma0: float | None, cfg: Config,
                      dof: int = 0) -> tuple[ParameterResult, ...]:
     """Named results: the chosen parameters, the base ones they leave out, derived pd/ps."""
     names = est.param.names
-    t_crit = stats.t.isf(cfg.estimation.alpha / 2, dof) if dof > 0 else np.inf
+    t_crit = t_critical(cfg.estimation.alpha, dof) if dof > 0 else np.inf
     undetermined = describe_null(est.null_space, names) if est.null_space.size else []
     out = []
     s0 = sigma0 if sigma0 is not None else np.nan
@@ -195,17 +200,34 @@ def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cf
            else (3 * sel[:, None] + np.arange(3)).ravel())
     vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
     return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D), _rms(vw * rows.sd),
-                    strips, global_test=_global_test(omega, dof, cfg.estimation.alpha))
+                    strips, global_test=_global_test(omega, dof, cfg.estimation.alpha,
+                                                     _variance_estimated(cfg)))
 
 
-def _global_test(omega: float, dof: int, alpha: float) -> dict | None:
-    """Chi-square test of v^T P v against its expectation dof (a priori sd of unit weight 1)."""
+def _variance_estimated(cfg: Config) -> bool:
+    """True where the sd of the model coordinates are not given (estimated as variance
+    components): sigma0 then says nothing about them."""
+    return cfg.model.sd_xy is None or cfg.model.sd_z is None
+
+
+def _global_test(omega: float, dof: int, alpha: float, estimated: bool = False) -> dict | None:
+    """Two-sided chi-square test of v^T P v against its expectation dof (a priori sd of unit
+    weight 1): p = 2 min(P(chi2_dof <= Omega), P(chi2_dof >= Omega)), failed if p < alpha (too
+    small a sigma0 fails as well as too large a one).
+
+    Not applicable where the variances were estimated (``estimated``): then Omega/dof = 1 by
+    construction, and the test is reported as such (``passed`` None), never as failed.
+    """
     if dof <= 0:
         return None
-    p_low, p_high = stats.chi2.cdf(omega, dof), stats.chi2.sf(omega, dof)
-    return {"statistic": float(omega), "dof": int(dof), "sigma0_ratio": float(np.sqrt(omega / dof)),
-            "p_value": float(min(1.0, 2 * min(p_low, p_high))), "alpha": alpha,
-            "passed": bool(2 * min(p_low, p_high) >= alpha)}
+    out = {"statistic": float(omega), "dof": int(dof), "sigma0_ratio": float(np.sqrt(omega / dof)),
+           "alpha": alpha}
+    if estimated:
+        return {**out, "p_value": None, "passed": None, "applicable": False,
+                "reason": "the variance was estimated (variance components of the model "
+                          "coordinates): sigma0 = 1 by construction"}
+    p = chi2_two_sided(omega, dof)
+    return {**out, "p_value": p, "passed": bool(p >= alpha), "applicable": True}
 
 
 def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Config,
@@ -316,40 +338,58 @@ class _Direct:
             return first, first.n_obs, idx[keep]
         if est.robust != "none":
             return self._reweighted(idx, Aw, lw, param, keep, label)
+        estimated = _variance_estimated(self.cfg) and keep.sum() * 3 > len(param.names) + 2
+        comp = np.tile([0, 0, 1], idx.size) if estimated else None  # DX, DY: xy; DZ: z
         if not est.snooping:
-            return self._components(Aw, lw, param, keep, idx, label)
+            vc = None
+            if estimated:
+                rows = np.repeat(keep, 3)
+                vc = estimate_components(Aw[rows], lw[rows], param, self.f, est.rank_tolerance,
+                                         comp[rows], 2)
+            return self._weighted(Aw, lw, keep, idx, label, vc)
+        # with the sd not given the components are estimated inside the snooping, before the
+        # first test and again after rejections: a wrong ratio of the planimetric and height
+        # sd would otherwise flag the pairs of the worse-fitting component
         res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
-                    eligible=~self.tested[idx])
+                    eligible=~self.tested[idx], components=comp, n_components=2)
         self.tested[idx] = True
         for g, w, v, r in res.rejected:
             self.rejected[idx[g]] = True
             self.rejected_order.append(int(idx[g]))
             self.blunders.append(self._blunder(int(idx[g]), w, v, r, label))
         if record and res.sigma0:
-            self.reliability = _reliability(self.rows, idx, res)
+            self.reliability = _reliability(self.rows, idx, res, est.snooping_alpha)
         self.param = param if not res.rejected else None  # still the choice for these normals
-        return self._components(Aw, lw, param, res.keep, idx, label)
+        return self._weighted(Aw, lw, res.keep, idx, label, res.components)
 
-    def _components(self, Aw, lw, param, keep, idx, label) -> tuple[Normals, int, np.ndarray]:
+    @staticmethod
+    def _factor(vc: VarianceComponents | None) -> np.ndarray:
+        """Weight factor 1/s_c of the rows DX, DY, DZ (ones without components)."""
+        return np.ones(3) if vc is None else 1.0 / vc.factor[[0, 0, 1]]
+
+    def _weighted(self, Aw, lw, keep, idx, label,
+                  vc: VarianceComponents | None) -> tuple[Normals, int, np.ndarray]:
         """Normal equations of the kept pairs, reweighted by the variance components of the
-        planimetric and height discrepancies if configured."""
+        planimetric and height discrepancies where they were estimated (the a priori normals
+        kept as N_rank: estimability does not depend on the estimated factors)."""
         rows = np.repeat(keep, 3)
         Aw, lw = Aw[rows], lw[rows]
-        est = self.cfg.estimation
-        estimated = self.cfg.model.sd_xy is None or self.cfg.model.sd_z is None
-        if estimated and lw.size > len(param.names) + 2:
-            comp = np.tile([0, 0, 1], lw.size // 3)
-            s = variance_components(Aw, lw, param, self.f, est.rank_tolerance, comp, 2)
-            self.components[label] = {"xy": float(s[0]), "z": float(s[1]),
-                                      # sd of one model coordinate: 1/sqrt(2) of a discrepancy's
-                                      "sd_xy_m": float(s[0] * self.rows.sd[0] / np.sqrt(2)),
-                                      "sd_z_m": float(s[1] * self.rows.sd[2] / np.sqrt(2))}
-            w = 1.0 / s[comp]
-            N_rank = Aw.T @ Aw
-            Aw, lw = Aw * w[:, None], lw * w
-            neq = replace(normals(Aw, lw), N_rank=N_rank)
-        else:
+        if vc is None:
             neq = normals(Aw, lw)
+            return neq, neq.n_obs, idx[keep]
+        s, s_sd, v_sd = vc.factor, vc.factor_sd, vc.variance_sd
+        sd = self.rows.sd / np.sqrt(2)  # a priori sd of one model coordinate (start values)
+        self.components[label] = {
+            "xy": float(s[0]), "z": float(s[1]),
+            # sd of one model coordinate: 1/sqrt(2) of a discrepancy's, with its precision
+            "sd_xy_m": float(s[0] * sd[0]), "sd_z_m": float(s[1] * sd[2]),
+            "sd_xy_m_sd": float(s_sd[0] * sd[0]), "sd_z_m_sd": float(s_sd[1] * sd[2]),
+            # the variance factors s^2 and their sd s^2 sqrt(2/r) (r: partial redundancy)
+            "variance_factor": {"xy": float(vc.variance[0]), "z": float(vc.variance[1])},
+            "variance_factor_sd": {"xy": float(v_sd[0]), "z": float(v_sd[1])},
+            "redundancy": {"xy": float(vc.redundancy[0]), "z": float(vc.redundancy[1])}}
+        w = np.tile(self._factor(vc), lw.size // 3)
+        neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return neq, neq.n_obs, idx[keep]
 
     def _reweighted(self, idx, Aw, lw, param, keep, label) -> tuple[Normals, int, np.ndarray]:
@@ -383,12 +423,21 @@ class _Direct:
         return self._snooped(pairs, "block", True)
 
 
-def _reliability(rows: _Rows, idx: np.ndarray, res) -> dict:
-    """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution."""
+def _reliability(rows: _Rows, idx: np.ndarray, res, alpha0: float) -> dict:
+    """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution.
+
+    delta0 belongs to the test actually made: the per-row level of the snooping (Sidak over the
+    3 rows of a pair, so that delta0 = critical |w| + Phi^-1(1 - beta0)) and beta0 = 0.20.  With
+    estimated variance components the sd of a discrepancy is the a priori one times its factor.
+    """
     r = res.redundancy.reshape(-1, 3)[res.keep]
-    mdb = minimal_detectable_blunder(r, rows.sd[None, :], res.sigma0)
+    sd = rows.sd if res.components is None else rows.sd * res.components.factor[[0, 0, 1]]
+    alpha_row = sidak_level(alpha0, 3)
+    delta0 = baarda_delta0(alpha_row, BETA0)
+    mdb = minimal_detectable_blunder(r, sd[None, :], res.sigma0, delta0)
     finite = np.where(np.isfinite(mdb), mdb, np.nan)
-    out = {"delta0": DELTA0, "critical_w": res.threshold, "sigma0": res.sigma0, "pairs": int(r.shape[0]),
+    out = {"delta0": delta0, "alpha_row": alpha_row, "beta0": BETA0, "critical_w": res.threshold,
+           "sigma0": res.sigma0, "pairs": int(r.shape[0]),
            "redundancy": {"mean": float(r.mean()), "min": float(r.min()), "max": float(r.max())},
            "mdb_m": {k: {"median": float(np.nanmedian(finite[:, i])), "max": float(np.nanmax(finite[:, i]))}
                      for i, k in enumerate("xyz")} if r.size else {},
@@ -568,7 +617,7 @@ def _warn_statistics(block_sol: Solution, fitter, cfg: Config) -> None:
                       f"(largest |w| {max(b['normalised_residual'] for b in blunders):.1f}); "
                       "see [[Blunders]]", BlunderWarning, stacklevel=3)
     test = block_sol.global_test
-    if test is not None and not test["passed"]:
+    if test is not None and test["passed"] is False:
         warnings.warn(f"global test: sigma0 = {test['sigma0_ratio']:.3g} times the a priori sd "
                       f"(chi2 = {test['statistic']:.1f}, dof {test['dof']}, p = {test['p_value']:.3g}); "
                       "the a priori sd of the discrepancies do not fit the data", DataWarning,

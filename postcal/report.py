@@ -58,7 +58,9 @@ def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
              f"  discrepancy RMS before (mm)  {_xyz(sol['rms_before'])}",
              f"  discrepancy RMS after  (mm)  {_xyz(sol['rms_after'])}"]
     g = sol.get("global_test")
-    if g is not None:
+    if g is not None and g.get("applicable") is False:
+        lines.append(f"  global test: not applicable ({g['reason']})")
+    elif g is not None:
         verdict = "passed" if g["passed"] else "FAILED"
         lines.append(f"  global test: chi2 = {g['statistic']:.1f} with {g['dof']} dof, p = "
                      f"{g['p_value']:.3g}: {verdict} at alpha = {g['alpha']} (sigma0 against the "

@@ -1,0 +1,70 @@
+"""Acceptance of the direct method on blunder-free blocks (issue "Right answers by default").
+
+A block of S strips x P photos with 1 cm planimetric and 2.5 cm height independent model
+noise, no sd given (variance components estimated): how many tie pairs does data snooping
+flag, how many strips does the congruency test reject, does the global test fail, and how
+long does it take.  Acceptance: <= 0.3 % of the pairs flagged, <= 3 strips rejected (60 x 50),
+and strip rejections within the stated error rate (1000 strips).
+
+    python bench/trust_direct.py            # 60 x 50 and 1000 x 50
+    python bench/trust_direct.py 60 50      # one size
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+
+import numpy as np
+
+import postcal
+from postcal.reading import block_from_table
+from postcal.simulate import BlockSpec, simulate_block
+
+
+def block_and_config(strips: int, photos: int, seed: int = 1):
+    spec = BlockSpec(strips=strips, photos=photos, model_noise=(0.01, 0.025), seed=seed)
+    table, _ = simulate_block(spec)
+    block = block_from_table(table, f"simulated {strips}x{photos}")
+    cfg = postcal.config_from_mapping({
+        "camera": {"focal_length": spec.focal_length},
+        "p_field": {"rows": spec.rows, "x_node": spec.x_node, "y_node": spec.y_node}})
+    return block, cfg
+
+
+def figures(result) -> dict:
+    pairs = result.counts["pairs_same_strip"] + (
+        result.counts["pairs_cross_strip"] if result.config["estimation"]["pairs"] == "all" else 0)
+    cong = result.congruency
+    test = result.block.global_test or {}
+    return {"pairs": pairs, "flagged": len(result.blunders),
+            "flagged_share": len(result.blunders) / max(pairs, 1),
+            "strips_rejected": len(cong.rejected) if cong else 0,
+            "global_test": ("not applicable" if test.get("applicable") is False
+                            else "passed" if test.get("passed") else "FAILED"),
+            "components": (result.variance_components or {}).get("block")}
+
+
+def run(strips: int, photos: int, method: str = "direct") -> dict:
+    block, cfg = block_and_config(strips, photos)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = postcal.solve(block, cfg, method=method)
+    out = figures(result)
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def main(argv: list[str]) -> None:
+    sizes = [(int(argv[0]), int(argv[1]))] if argv else [(60, 50), (1000, 50)]
+    for strips, photos in sizes:
+        r = run(strips, photos)
+        print(f"{strips} strips x {photos} photos: {r['flagged']} of {r['pairs']} pairs flagged "
+              f"({100 * r['flagged_share']:.3f} %), {r['strips_rejected']} strips rejected, "
+              f"global test {r['global_test']}, {r['seconds']:.1f} s; components {r['components']}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
