@@ -16,8 +16,6 @@ import sys
 import time
 import warnings
 
-import numpy as np
-
 import postcal
 from postcal.reading import block_from_table
 from postcal.simulate import BlockSpec, simulate_block

@@ -53,6 +53,10 @@ class Estimation:
     # full design in tangent units (rad; p/f)
     rank_tolerance: float = 0.03
     alpha: float = 0.05  # significance level of the congruency F tests
+    # multiple-test control of the per-strip F tests (each strip against the rest) at level alpha:
+    # "holm" (family-wise error rate: no clean strip rejected with probability 1 - alpha) or "fdr"
+    # (Benjamini-Hochberg: at most a share alpha of the rejected strips is clean, on average)
+    strip_tests: str = "holm"
     block_from: str = "congruent"  # strips used block-wide: "congruent" (those passing the strip test) or "all"
     correct_with: str = "block"  # parameters applied to correct each model: "block" or "strip" (its own strip's)
     snooping: bool = True  # data snooping (Baarda, with the a posteriori sigma0) of the tie pairs, direct method
@@ -103,6 +107,7 @@ _CHOICES = {
     ("model", "y_convention"): ("left", "mean"),
     ("estimation", "pairs"): ("same-strip", "all"),
     ("estimation", "block_from"): ("congruent", "all"),
+    ("estimation", "strip_tests"): ("holm", "fdr"),
     ("estimation", "correct_with"): ("block", "strip"),
     ("estimation", "robust"): ("none", "huber", "danish"),
     ("display", "angle_unit"): tuple(ANGLE_UNITS),

@@ -222,6 +222,67 @@ def residual_ss(neq: Normals, est: Estimate) -> float:
     return max(neq.lPl - float(est.values @ (est.param.T.T @ neq.n)), 0.0)
 
 
+@dataclass(frozen=True)
+class StackedNormals:
+    """Normal equations of S groups (e.g. strips) in one parameterisation, stacked for batched
+    solves: what :class:`Normals` holds, with a leading axis of length S."""
+
+    N: np.ndarray  # (S, k, k) T^T N_s T
+    n: np.ndarray  # (S, k) T^T n_s
+    lPl: np.ndarray  # (S,)
+    n_obs: np.ndarray  # (S,)
+
+    @classmethod
+    def of(cls, groups: list[Normals], param: Parameterisation) -> StackedNormals:
+        T = param.T
+        N = np.stack([T.T @ g.N @ T for g in groups])
+        n = np.stack([T.T @ g.n for g in groups])
+        return cls(N, n, np.array([g.lPl for g in groups], dtype=float),
+                   np.array([g.n_obs for g in groups], dtype=int))
+
+    def take(self, which: np.ndarray) -> StackedNormals:
+        """The groups ``which`` (index or mask)."""
+        return StackedNormals(self.N[which], self.n[which], self.lPl[which], self.n_obs[which])
+
+    def total(self) -> StackedNormals:
+        """The sum over the groups, as a stack of one."""
+        return StackedNormals(self.N.sum(0)[None], self.n.sum(0)[None], self.lPl.sum(keepdims=True),
+                              self.n_obs.sum(keepdims=True))
+
+    def minus(self, total: StackedNormals) -> StackedNormals:
+        """For every group the total of the others: total - group (normal equations add)."""
+        return StackedNormals(total.N - self.N, total.n - self.n, total.lPl - self.lPl,
+                              total.n_obs - self.n_obs)
+
+    def residual_ss(self) -> np.ndarray:
+        """Omega_s = l^T P l - n^T N^-1 n of every group, by one batched solve (the groups must
+        determine all k parameters; clipped at zero)."""
+        if self.N.shape[1] == 0:
+            return np.maximum(self.lPl, 0.0)
+        x = np.linalg.solve(self.N, self.n[..., None])[..., 0]
+        return np.maximum(self.lPl - (x * self.n).sum(axis=1), 0.0)
+
+
+def stacked_rank(groups: list[Normals], param: Parameterisation, f: float, tol: float) -> np.ndarray:
+    """Number of determined directions of ``param`` in each group, judged as
+    :func:`solve_normals` does (relative singular values of the column-scaled a priori normals
+    against the group's own reference eigenvalue), by batched eigenvalue problems."""
+    Nr = np.stack([g.rank_matrix for g in groups])
+    rows = (Nr.shape[1] - 5) // 2
+    b = Parameterisation.of(base_names(rows), rows).tangent_scale(f)
+    top = np.linalg.eigvalsh(Nr * b[:, None] * b[None, :])[:, -1]
+    T, d = param.T, param.tangent_scale(f)
+    NT = T.T @ Nr @ T  # (S, k, k)
+    ev = np.clip(np.linalg.eigvalsh(NT * d[:, None] * d[None, :]), 0, None)
+    sv = np.sqrt(ev / np.where(top > 0, top, np.inf)[:, None])
+    return (sv > tol).sum(axis=1)
+
+
+def f_sf(F: np.ndarray, df1: np.ndarray, df2: np.ndarray) -> np.ndarray:
+    """P(F(df1, df2) > F), vectorised."""
+    return fdtrc(df1, df2, F)
+
+
 def f_test(omega_h: float, omega: float, df1: int, df2: int, alpha: float) -> FTest:
     """F = ((Omega_H - Omega)/df1) / (Omega/df2) for a restricted fit Omega_H of a full fit Omega."""
     if df1 <= 0 or df2 <= 0 or omega <= 0:

@@ -10,6 +10,7 @@ import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
+
 from .adjustment import adjust_block, control_map, iterate, observations
 from .config import Config, model_sd
 from .correction import corrected_table, corrections
@@ -28,11 +29,13 @@ from .estimation import (
     Estimate,
     FTest,
     Normals,
+    StackedNormals,
     VarianceComponents,
     baarda_delta0,
     chi2_two_sided,
     describe_null,
     estimate_components,
+    f_sf,
     f_test,
     minimal_detectable_blunder,
     normals,
@@ -42,6 +45,7 @@ from .estimation import (
     sidak_level,
     snoop,
     solve_normals,
+    stacked_rank,
     t_critical,
 )
 from .geometry import build_geometry
@@ -232,61 +236,107 @@ def _global_test(omega: float, dof: int, alpha: float, estimated: bool = False) 
 
 def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Config,
                 f: float) -> Congruency:
-    """F tests: one common set for all strips, and each strip against the rest."""
+    """F tests of congruency: one common set for all strips (overall), and each strip against the
+    rest, decided under a multiple-test control so that the error rate holds however many strips
+    there are.
+
+    Each strip s is tested against the others sharing one set (:func:`_strip_tests`); the p values
+    of the strips tested are adjusted by ``estimation.strip_tests`` (Holm: family-wise error rate
+    alpha; fdr: Benjamini-Hochberg, false discovery rate alpha); the strip of smallest p is
+    rejected if its adjusted p is below alpha, and the tests are repeated on the strips that
+    remain (a step-down: the rejected strip no longer pulls the solution of the rest) until none
+    is rejected; at least two strips remain.  Everything runs on the normal equations: the rest is the total minus the
+    strip, and the k x k systems of all strips are solved in one batch (O(strips) per round).
+    """
     tol, alpha = cfg.estimation.rank_tolerance, cfg.estimation.alpha
+    procedure = cfg.estimation.strip_tests
+    control = {"procedure": procedure, "alpha": alpha,
+               "controls": ("family-wise error rate (Holm step-down)" if procedure == "holm"
+                            else "false discovery rate (Benjamini-Hochberg)"),
+               "rounds": 0}
     total = sum(strip_neq.values(), start=Normals(0, 0, 0.0, 0)) if strip_neq else None
     if total is None or total.n_obs == 0:
         none = f_test(0, 0, 0, 0, alpha)
-        return Congruency((), (), {}, none, {}, (), none, tuple(strip_ids))
+        return Congruency((), (), {}, none, {}, (), none, tuple(strip_ids), control)
     common = _choose(total, cfg, f)
     k = len(common.names)
-    tested, excluded, fits = [], {}, {}
-    for s, neq in strip_neq.items():
-        est = solve_normals(neq, common, f, tol)
-        if neq.n_obs == 0 or est.rank < k or neq.n_obs <= k:
-            excluded[strip_ids[s]] = "cannot determine the common parameter set on its own"
-            continue
-        tested.append(s)
-        fits[s] = (residual_ss(neq, est), neq.n_obs - k)
-    overall, tests = _strip_tests(tested, strip_neq, fits, common, f, cfg)
-    per_strip = {strip_ids[s]: t for s, t in tests.items()}
-    # backward elimination: drop the least congruent strip until the rest pass together
-    current, rejected, final = list(tested), [], overall
-    while final.passed is False and len(current) > 2:
-        worst = min(current, key=lambda s: tests[s].p_value if tests[s].p_value is not None else 1)
-        current.remove(worst)
-        rejected.append(strip_ids[worst])
-        final, tests = _strip_tests(current, strip_neq, fits, common, f, cfg)
-    if cfg.estimation.block_from == "all" or final.passed is False:
+    order = list(strip_neq)
+    groups = [strip_neq[s] for s in order]
+    stack = StackedNormals.of(groups, common)
+    rank = stacked_rank(groups, common, f, tol) if k else np.zeros(len(order), dtype=int)
+    ok = (stack.n_obs > k) & (rank >= k)
+    excluded = {strip_ids[s]: "cannot determine the common parameter set on its own"
+                for s, good in zip(order, ok) if not good}
+    tested = [s for s, good in zip(order, ok) if good]
+    fits = stack.take(ok)
+    omega_s = fits.residual_ss()  # each strip with its own set
+    current = np.arange(len(tested))
+    tests: dict[int, FTest] = {}
+    rejected: list[str] = []
+    overall = None
+    while True:
+        control["rounds"] += 1
+        final, round_tests = _strip_tests(fits.take(current), omega_s[current], k, alpha, procedure)
+        overall = final if overall is None else overall
+        for pos, t in zip(current, round_tests):
+            tests[tested[pos]] = t
+        p_adj = np.array([t.p_adjusted if t.p_adjusted is not None else 1.0 for t in round_tests])
+        # one strip per round, the least congruent: an incongruent strip pulls the solution of
+        # the rest of every other strip, which would make clean strips look incongruent with it
+        # (with two strips left, each against the other is one and the same test)
+        worst = int(np.argmin(p_adj)) if p_adj.size else -1
+        if worst < 0 or p_adj[worst] >= alpha or current.size <= 2:
+            break
+        rejected.append(strip_ids[tested[current[worst]]])
+        current = np.delete(current, worst)
+    per_strip = {strip_ids[s]: tests[s] for s in tested}
+    if cfg.estimation.block_from == "all":
         used = tuple(strip_ids)
-        if final.passed is False:
-            warnings.warn("the strips are not congruent and no subset of them is: block-wide "
-                          "from all strips", CongruencyWarning, stacklevel=3)
     else:
         used = tuple(s for s in strip_ids if s not in rejected)
+        if final.passed is False:
+            warnings.warn("the strips are not congruent as a whole (overall F test of the "
+                          f"remaining strips, p = {final.p_value:.3g}) but no single strip is "
+                          f"identified at {control['controls']} {alpha}: block-wide from the "
+                          "strips not rejected", CongruencyWarning, stacklevel=3)
     return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, overall,
-                      per_strip, tuple(rejected), final, used)
+                      per_strip, tuple(rejected), final, used, control)
 
 
-def _strip_tests(tested: list[int], strip_neq: dict[int, Normals], fits: dict, common, f: float,
-                 cfg: Config):
-    """Overall F test of one common set for ``tested`` strips, and each one against the rest."""
-    tol, alpha = cfg.estimation.rank_tolerance, cfg.estimation.alpha
-    k = len(common.names)
-    if not tested:
-        return f_test(0, 0, 0, 0, alpha), {}
-    used_neq = sum((strip_neq[s] for s in tested), start=Normals(0, 0, 0.0, 0))
-    omega_c = residual_ss(used_neq, solve_normals(used_neq, common, f, tol))
-    omega_s = sum(fits[s][0] for s in tested)
-    dof_s = sum(fits[s][1] for s in tested)
-    overall = f_test(omega_c, omega_s, (len(tested) - 1) * k, dof_s, alpha)
-    per_strip = {}
-    for s in tested:
-        rest = used_neq - strip_neq[s]
-        omega_r = residual_ss(rest, solve_normals(rest, common, f, tol))
-        o_s, d_s = fits[s]
-        per_strip[s] = f_test(omega_c, o_s + omega_r, k, d_s + rest.n_obs - k, alpha)
-    return overall, per_strip
+def _strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float,
+                 procedure: str) -> tuple[FTest, list[FTest]]:
+    """One round of congruency tests of the strips stacked in ``fits`` (each determining the k
+    common parameters), ``omega_s`` their residual sums with their own sets.
+
+    Overall: F = ((Omega_c - sum Omega_s) / ((S - 1) k)) / (sum Omega_s / sum (n_s - k)).
+    Strip s against the rest r (all other strips sharing one set, fitted on total - s):
+    F_s = ((Omega_c - Omega_s - Omega_r) / k) / ((Omega_s + Omega_r) / (n_s - k + n_r - k)),
+    p_s = P(F(k, df2) > F_s), adjusted over the strips by ``procedure``.
+    """
+    S = omega_s.size
+    if S == 0:
+        return f_test(0, 0, 0, 0, alpha), []
+    tot = fits.total()
+    omega_c = float(tot.residual_ss()[0])
+    dof_s = fits.n_obs - k
+    overall = f_test(omega_c, float(omega_s.sum()), (S - 1) * k, int(dof_s.sum()), alpha)
+    if S < 2 or k == 0:
+        return overall, [f_test(0, 0, k, 0, alpha) for _ in range(S)]
+    rest = fits.minus(tot)
+    omega_r = rest.residual_ss()
+    om = omega_s + omega_r
+    df2 = dof_s + rest.n_obs - k
+    valid = (om > 0) & (df2 > 0)
+    F = np.zeros(S)
+    F[valid] = np.maximum(omega_c - om[valid], 0.0) / k / (om[valid] / df2[valid])
+    p = np.ones(S)
+    p[valid] = f_sf(F[valid], k, df2[valid])
+    adj = np.ones(S)
+    adj[valid] = MULTIPLE_TESTS[procedure](p[valid])
+    out = [FTest(float(F[j]), k, int(df2[j]), float(p[j]), alpha, bool(adj[j] >= alpha),
+                 float(adj[j])) if valid[j] else f_test(0, 0, k, int(df2[j]), alpha)
+           for j in range(S)]
+    return overall, out
 
 
 def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:

@@ -110,11 +110,17 @@ def _congruency(c: dict[str, Any] | None) -> list[str]:
         lines = [f"  common set {', '.join(c['parameters'])}",
                  f"  overall F({o['df1']}, {o['df2']}) = {o['F']:.3f}, p = {o['p_value']:.3g}: "
                  f"{verdict} at alpha = {o['alpha']}"]
+    mt = c.get("multiple_testing")
+    if mt and mt.get("procedure"):
+        lines.append(f"  each strip against the rest: {mt['controls']} at alpha = {mt['alpha']} "
+                     f"over the strips tested, {mt['rounds']} round(s); p adjusted in brackets")
     for sid, t in c["strips"].items():
         if t["F"] is not None:
             verdict = "congruent" if t["congruent"] else "NOT congruent"
             lines.append(f"  strip {sid} vs the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
-                         f"p = {t['p_value']:.3g}: {verdict}")
+                         f"p = {t['p_value']:.3g}"
+                         + (f" [{t['p_adjusted']:.3g}]" if t.get("p_adjusted") is not None else "")
+                         + f": {verdict}")
     if c["rejected"]:
         fin = c["final"]
         lines.append(f"  rejected, least congruent first: {', '.join(c['rejected'])}; the rest: "

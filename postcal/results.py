@@ -117,16 +117,18 @@ class Congruency:
     excluded: dict[str, str]  # strips left out, with the reason
     overall: FTest  # all strips share one set
     per_strip: dict[str, FTest]  # each strip against the rest (sharing one set)
-    rejected: tuple[str, ...]  # strips dropped one by one, least congruent first
+    rejected: tuple[str, ...]  # strips rejected, round by round, least congruent first
     final: FTest  # overall test of the strips that remain
     used: tuple[str, ...]  # strips whose pairs enter the block-wide solution
+    # the multiple-test control of the per-strip tests: procedure, alpha, what it controls, rounds
+    control: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {"parameters": list(self.parameters), "strips_tested": list(self.tested),
                 "excluded": dict(self.excluded), "overall": self.overall.to_dict(),
                 "strips": {k: v.to_dict() for k, v in self.per_strip.items()},
                 "rejected": list(self.rejected), "final": self.final.to_dict(),
-                "strips_used": list(self.used)}
+                "strips_used": list(self.used), "multiple_testing": dict(self.control)}
 
 
 @dataclass(frozen=True)
