@@ -373,6 +373,9 @@ class _Direct:
         self.tested = np.zeros(rows.D.shape[0], dtype=bool)  # pairs tested in a strip solution
         self.rejected_order: list[int] = []  # rejected pairs, in the order of self.blunders
         self.components: dict[str, dict] = {}  # variance components per solution label
+        # per strip: a priori normals of the kept DX, DY rows and of the DZ rows, and the strip's
+        # components (what the congruency tests reweight with one pooled set)
+        self.split: dict[str, tuple[Normals, Normals, VarianceComponents]] = {}
         self.blunders: list[dict] = []
         self.reliability: dict | None = None
 
@@ -438,6 +441,9 @@ class _Direct:
             "variance_factor": {"xy": float(vc.variance[0]), "z": float(vc.variance[1])},
             "variance_factor_sd": {"xy": float(v_sd[0]), "z": float(v_sd[1])},
             "redundancy": {"xy": float(vc.redundancy[0]), "z": float(vc.redundancy[1])}}
+        z = np.tile([False, False, True], lw.size // 3)
+        if label != "block":
+            self.split[label] = (normals(Aw[~z], lw[~z]), normals(Aw[z], lw[z]), vc)
         w = np.tile(self._factor(vc), lw.size // 3)
         neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return neq, neq.n_obs, idx[keep]
@@ -465,6 +471,37 @@ class _Direct:
                 "models": [str(blk.model_ids[blk.row_model[a]]), str(blk.model_ids[blk.row_model[b]])],
                 "residual": (v * self.rows.sd).tolist(), "normalised_residual": w,
                 "redundancy": r.tolist(), "found_in": label}
+
+    def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
+        """The strips' normal equations with one weighting for all of them.
+
+        Each strip is weighted by its own variance components in its own solution; an F test
+        comparing strips needs one variance model for all, or a strip whose (few) residuals
+        happen to be small gets too large a weight and looks incongruent.  The pooled factors are
+        those of the strip-wise fits (the alternative hypothesis of the tests):
+        s_c^2 = sum_s s_sc^2 r_sc / sum_s r_sc (at convergence v_sc^T P v_sc = s_sc^2 r_sc).
+        """
+        labels = {s: str(self.blk.strip_ids[s]) for s in strip_neq}
+        have = [lab for s, lab in labels.items() if strip_neq[s].n_obs > 0]
+        if not have or any(lab not in self.split for lab in have):
+            return strip_neq  # sd given (or no components anywhere): the a priori weights
+        red = np.array([self.split[lab][2].redundancy for lab in have])
+        var = np.array([self.split[lab][2].variance for lab in have])
+        s2 = (var * red).sum(axis=0) / np.maximum(red.sum(axis=0), 1e-300)
+        sd = self.rows.sd / np.sqrt(2)
+        self.components["congruency"] = {
+            "xy": float(np.sqrt(s2[0])), "z": float(np.sqrt(s2[1])),
+            "sd_xy_m": float(np.sqrt(s2[0]) * sd[0]), "sd_z_m": float(np.sqrt(s2[1]) * sd[2]),
+            "pooled_from": "the strip-wise solutions",
+            "redundancy": {"xy": float(red[:, 0].sum()), "z": float(red[:, 1].sum())}}
+        out = dict(strip_neq)
+        for s, lab in labels.items():
+            if lab in self.split:
+                xy, z, _ = self.split[lab]
+                w = Normals(xy.N / s2[0] + z.N / s2[1], xy.n / s2[0] + z.n / s2[1],
+                            xy.lPl / s2[0] + z.lPl / s2[1], xy.n_obs + z.n_obs)
+                out[s] = replace(w, N_rank=xy.N + z.N)
+        return out
 
     def strip_normals(self, s: int, part: slice) -> tuple[Normals, int, np.ndarray]:
         return self._snooped(np.arange(part.start, part.stop), str(self.blk.strip_ids[s]), False)
@@ -614,7 +651,12 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
             strips[str(sid)] = _estimate(str(sid), neq, rows, kept, config, f, (str(sid),), n_obs,
                                          getattr(fitter, "param", None))
             strip_neq[s] = neq
-        cong = _congruency(block.strip_ids, strip_neq, config, f) if block.n_strips > 1 else None
+        if block.n_strips > 1:
+            # one weighting for all strips where each was weighted by its own components
+            same = getattr(fitter, "congruency_normals", None)
+            cong = _congruency(block.strip_ids, same(strip_neq) if same else strip_neq, config, f)
+        else:
+            cong = None
         used = set(cong.used) if cong else set(map(str, block.strip_ids))
         in_used = np.isin(block.strip_ids.astype(str), list(used))
         both = in_used[rows.strip] & in_used[rows.strip_b]
