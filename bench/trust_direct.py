@@ -13,17 +13,29 @@ and strip rejections within the stated error rate (1000 strips).
 from __future__ import annotations
 
 import sys
+import tempfile
 import time
 import warnings
+from pathlib import Path
+
+import pandas as pd
 
 import postcal
 from postcal.reading import block_from_table
 from postcal.simulate import BlockSpec, simulate_block
 
 
-def block_and_config(strips: int, photos: int, seed: int = 1):
+def block_and_config(strips: int, photos: int, seed: int = 1, cache: bool = False):
+    """The simulated block and its configuration (no sd given).  ``cache``: keep the simulated
+    table in the temporary directory (1000 strips take minutes to simulate)."""
     spec = BlockSpec(strips=strips, photos=photos, model_noise=(0.01, 0.025), seed=seed)
-    table, _ = simulate_block(spec)
+    path = Path(tempfile.gettempdir()) / f"postcal-trust-{strips}x{photos}-{seed}.pkl"
+    if cache and path.exists():
+        table = pd.read_pickle(path)
+    else:
+        table, _ = simulate_block(spec)
+        if cache:
+            table.to_pickle(path)
     block = block_from_table(table, f"simulated {strips}x{photos}")
     cfg = postcal.config_from_mapping({
         "camera": {"focal_length": spec.focal_length},
@@ -45,7 +57,7 @@ def figures(result) -> dict:
 
 
 def run(strips: int, photos: int, method: str = "direct") -> dict:
-    block, cfg = block_and_config(strips, photos)
+    block, cfg = block_and_config(strips, photos, cache=True)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -469,7 +469,8 @@ def _hat_diagonal(Aw: np.ndarray, Q: np.ndarray) -> np.ndarray:
 def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
           alpha0: float, keep: np.ndarray | None = None, max_rejections: int | None = None,
           group: int = 3, eligible: np.ndarray | None = None,
-          components: np.ndarray | None = None, n_components: int = 0) -> Snooping:
+          components: np.ndarray | None = None, n_components: int = 0,
+          start: np.ndarray | None = None) -> Snooping:
     """Data snooping (Baarda; normalised with the a posteriori variance, i.e. Pope's tau variant,
     because the a priori weights of the discrepancies are often only relative).
 
@@ -489,7 +490,8 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
     which is O(n K) per rejection.  With ``components`` (row -> component index), the variance
     components are estimated first (:func:`estimate_components`), the rows weighted with them,
     the snooping run, and after rejections the components re-estimated and the snooping repeated,
-    until a round rejects nothing (estimate, test, re-estimate).
+    until a round rejects nothing (estimate, test, re-estimate); ``start``: starting variance
+    factors of the components (e.g. pooled from the strips, for the block).
     """
     n_groups = lw.size // group
     keep = np.ones(n_groups, dtype=bool) if keep is None else keep.copy()
@@ -499,7 +501,8 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
     n_comp = 1 if components is None else n_components
     testable_groups = np.ones(n_groups, dtype=bool) if eligible is None else eligible
     rejected: list = []
-    vc = None
+    vc = None if start is None else VarianceComponents(np.asarray(start, dtype=float),
+                                                       np.zeros(n_comp))
     rounds = 0
     while True:
         rounds += 1

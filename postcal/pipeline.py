@@ -376,6 +376,7 @@ class _Direct:
         # per strip: a priori normals of the kept DX, DY rows and of the DZ rows, and the strip's
         # components (what the congruency tests reweight with one pooled set)
         self.split: dict[str, tuple[Normals, Normals, VarianceComponents]] = {}
+        self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
         self.blunders: list[dict] = []
         self.reliability: dict | None = None
 
@@ -404,7 +405,8 @@ class _Direct:
         # first test and again after rejections: a wrong ratio of the planimetric and height
         # sd would otherwise flag the pairs of the worse-fitting component
         res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
-                    eligible=~self.tested[idx], components=comp, n_components=2)
+                    eligible=~self.tested[idx], components=comp, n_components=2,
+                    start=self._start() if estimated else None)
         self.tested[idx] = True
         for g, w, v, r in res.rejected:
             self.rejected[idx[g]] = True
@@ -444,6 +446,7 @@ class _Direct:
         z = np.tile([False, False, True], lw.size // 3)
         if label != "block":
             self.split[label] = (normals(Aw[~z], lw[~z]), normals(Aw[z], lw[z]), vc)
+            self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])  # running sums
         w = np.tile(self._factor(vc), lw.size // 3)
         neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return neq, neq.n_obs, idx[keep]
@@ -472,6 +475,17 @@ class _Direct:
                 "residual": (v * self.rows.sd).tolist(), "normalised_residual": w,
                 "redundancy": r.tolist(), "found_in": label}
 
+    def _start(self) -> np.ndarray | None:
+        """Starting variance factors: pooled from the strips done so far (only the iterations
+        needed depend on the start, not the converged components)."""
+        return self._pooled()
+
+    def _pooled(self) -> np.ndarray | None:
+        """Variance factors pooled over the strip solutions: sum s_sc^2 r_sc / sum r_sc."""
+        if not self.split:
+            return None
+        return self._pool[0] / np.maximum(self._pool[1], 1e-300)
+
     def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
         """The strips' normal equations with one weighting for all of them.
 
@@ -485,15 +499,13 @@ class _Direct:
         have = [lab for s, lab in labels.items() if strip_neq[s].n_obs > 0]
         if not have or any(lab not in self.split for lab in have):
             return strip_neq  # sd given (or no components anywhere): the a priori weights
-        red = np.array([self.split[lab][2].redundancy for lab in have])
-        var = np.array([self.split[lab][2].variance for lab in have])
-        s2 = (var * red).sum(axis=0) / np.maximum(red.sum(axis=0), 1e-300)
+        s2, red = self._pooled(), self._pool[1]
         sd = self.rows.sd / np.sqrt(2)
         self.components["congruency"] = {
             "xy": float(np.sqrt(s2[0])), "z": float(np.sqrt(s2[1])),
             "sd_xy_m": float(np.sqrt(s2[0]) * sd[0]), "sd_z_m": float(np.sqrt(s2[1]) * sd[2]),
             "pooled_from": "the strip-wise solutions",
-            "redundancy": {"xy": float(red[:, 0].sum()), "z": float(red[:, 1].sum())}}
+            "redundancy": {"xy": float(red[0]), "z": float(red[1])}}
         out = dict(strip_neq)
         for s, lab in labels.items():
             if lab in self.split:
