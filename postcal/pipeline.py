@@ -228,8 +228,8 @@ def _global_test(omega: float, dof: int, alpha: float, estimated: bool = False) 
            "alpha": alpha}
     if estimated:
         return {**out, "p_value": None, "passed": None, "applicable": False,
-                "reason": "the variance was estimated (variance components of the model "
-                          "coordinates): sigma0 = 1 by construction"}
+                "reason": "the variance was estimated: variance components of the model "
+                          "coordinates, sigma0 = 1 by construction"}
     p = chi2_two_sided(omega, dof)
     return {**out, "p_value": p, "passed": bool(p >= alpha), "applicable": True}
 

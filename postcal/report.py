@@ -152,8 +152,9 @@ def render_text(report: dict[str, Any]) -> str:
     lines += ["", render_solution("block", report["block"], unit)]
     vc = (report.get("variance_components") or {}).get("block")
     if vc:
-        lines.append(f"[[Variance components]] sd of a model coordinate X, Y {1000 * vc['sd_xy_m']:.1f} mm "
-                     f"({vc['xy']:.3f} x a priori), Z {1000 * vc['sd_z_m']:.1f} mm "
+        pm = {k: f" +- {1000 * vc[f'sd_{k}_m_sd']:.1f}" if f"sd_{k}_m_sd" in vc else "" for k in ("xy", "z")}
+        lines.append(f"[[Variance components]] sd of a model coordinate X, Y {1000 * vc['sd_xy_m']:.1f}"
+                     f"{pm['xy']} mm ({vc['xy']:.3f} x a priori), Z {1000 * vc['sd_z_m']:.1f}{pm['z']} mm "
                      f"({vc['z']:.3f} x a priori); the block solution is weighted with them")
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
