@@ -25,7 +25,8 @@ from postcal.reading import block_from_table
 from postcal.simulate import BlockSpec, simulate_block
 
 
-def block_and_config(strips: int, photos: int, seed: int = 1, cache: bool = False):
+def block_and_config(strips: int, photos: int, seed: int = 1, cache: bool = False,
+                     sd: tuple[float, float] | None = None):
     """The simulated block and its configuration (no sd given).  ``cache``: keep the simulated
     table in the temporary directory (1000 strips take minutes to simulate)."""
     spec = BlockSpec(strips=strips, photos=photos, model_noise=(0.01, 0.025), seed=seed)
@@ -39,6 +40,7 @@ def block_and_config(strips: int, photos: int, seed: int = 1, cache: bool = Fals
     block = block_from_table(table, f"simulated {strips}x{photos}")
     cfg = postcal.config_from_mapping({
         "camera": {"focal_length": spec.focal_length},
+        "model": {"sd_xy": sd[0], "sd_z": sd[1]} if sd else {},
         "p_field": {"rows": spec.rows, "x_node": spec.x_node, "y_node": spec.y_node}})
     return block, cfg
 
@@ -51,13 +53,19 @@ def figures(result) -> dict:
     return {"pairs": pairs, "flagged": len(result.blunders),
             "flagged_share": len(result.blunders) / max(pairs, 1),
             "strips_rejected": len(cong.rejected) if cong else 0,
+            # what a decision per strip at alpha (no multiple-test control) would reject
+            "strips_raw_p_below_alpha": sum(1 for t in cong.per_strip.values()
+                                            if t.p_value is not None and t.p_value < t.alpha)
+            if cong else 0,
+            "strip_tests": getattr(cong, "control", {}).get("controls") if cong else None,
             "global_test": ("not applicable" if test.get("applicable") is False
                             else "passed" if test.get("passed") else "FAILED"),
             "components": (result.variance_components or {}).get("block")}
 
 
-def run(strips: int, photos: int, method: str = "direct") -> dict:
-    block, cfg = block_and_config(strips, photos, cache=True)
+def run(strips: int, photos: int, method: str = "direct",
+        sd: tuple[float, float] | None = None) -> dict:
+    block, cfg = block_and_config(strips, photos, cache=True, sd=sd)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -70,10 +78,17 @@ def run(strips: int, photos: int, method: str = "direct") -> dict:
 def main(argv: list[str]) -> None:
     sizes = [(int(argv[0]), int(argv[1]))] if argv else [(60, 50), (1000, 50)]
     for strips, photos in sizes:
-        r = run(strips, photos)
-        print(f"{strips} strips x {photos} photos: {r['flagged']} of {r['pairs']} pairs flagged "
-              f"({100 * r['flagged_share']:.3f} %), {r['strips_rejected']} strips rejected, "
-              f"global test {r['global_test']}, {r['seconds']:.1f} s; components {r['components']}")
+        for sd in (None, (0.01, 0.025)):
+            r = run(strips, photos, sd=sd)
+            given = "no sd given" if sd is None else f"sd given {sd}"
+            vc = r["components"] or {}
+            comp = (f"; sd_xy {1000 * vc['sd_xy_m']:.2f} +- {1000 * vc['sd_xy_m_sd']:.2f} mm, "
+                    f"sd_z {1000 * vc['sd_z_m']:.2f} +- {1000 * vc['sd_z_m_sd']:.2f} mm"
+                    if "sd_xy_m_sd" in vc else "")
+            print(f"{strips} strips x {photos} photos, {given}: {r['flagged']} of {r['pairs']} pairs "
+                  f"flagged ({100 * r['flagged_share']:.3f} %), {r['strips_rejected']} strips "
+                  f"rejected ({r['strip_tests']}; {r['strips_raw_p_below_alpha']} with raw p < "
+                  f"alpha), global test {r['global_test']}, {r['seconds']:.1f} s{comp}")
 
 
 if __name__ == "__main__":

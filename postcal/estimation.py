@@ -17,7 +17,7 @@ import numpy as np
 
 # scipy.special, not scipy.stats: the distribution functions are all we need, and importing
 # scipy.stats costs 0.7 s on every start of the CLI
-from scipy.special import chdtr, chdtrc, fdtrc, ndtri, stdtrit
+from scipy.special import chdtr, chdtrc, fdtrc, ndtr, ndtri, stdtrit
 
 from .parameters import Parameterisation, base_names, candidate_groups
 
@@ -330,6 +330,20 @@ def baarda_delta0(alpha0: float, beta0: float = 0.20) -> float:
     the shift of a normalised residual that the two-sided test at level alpha0 detects with
     power 1 - beta0 (4.13 for alpha0 = 0.001, beta0 = 0.20)."""
     return float(-ndtri(alpha0 / 2) - ndtri(beta0))
+
+
+def snooping_truncation(alpha0: float, group: int = 3) -> float:
+    """Expected v^T P v per redundancy left after data snooping of clean data, relative to 1.
+
+    Snooping removes the groups with a normalised residual beyond k (:func:`snooping_critical_value`):
+    the kept rows are normal variates truncated at +-k, whose mean square is
+    tau = 1 - 2 k phi(k) / (2 Phi(k) - 1) (0.9954 for alpha0 = 0.001 and 3 rows).  Over 10^5
+    observations that 0.5 % would fail a global test of correct a priori sd; the test divides
+    Omega by tau.
+    """
+    k = snooping_critical_value(alpha0, group)
+    phi = np.exp(-0.5 * k * k) / np.sqrt(2 * np.pi)
+    return float(1.0 - 2.0 * k * phi / (2.0 * ndtr(k) - 1.0))
 
 
 def holm(p: np.ndarray) -> np.ndarray:

@@ -44,6 +44,7 @@ from .estimation import (
     select_auto,
     sidak_level,
     snoop,
+    snooping_truncation,
     solve_normals,
     stacked_rank,
     t_critical,
@@ -180,9 +181,10 @@ def _rms(D: np.ndarray) -> tuple[float, float, float]:
 
 def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cfg: Config,
               f: float, strips: tuple[str, ...], n_obs: int,
-              param: Parameterisation | None = None) -> Solution:
+              param: Parameterisation | None = None, truncation: float = 1.0) -> Solution:
     """Choose the parameters, solve ``neq`` (either method), and evaluate on the tie pairs ``sel``:
-    discrepancy RMS before and after the correction with the estimate."""
+    discrepancy RMS before and after the correction with the estimate.  ``truncation``: the
+    expected Omega/dof of clean data after the data snooping (see :func:`_global_test`)."""
     D = rows.D[sel]
     n_pairs = D.shape[0]
     empty = Solution(label, None, (), None, 0, n_obs, n_pairs, _rms(D), _rms(D), strips,
@@ -205,7 +207,16 @@ def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cf
     vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
     return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D), _rms(vw * rows.sd),
                     strips, global_test=_global_test(omega, dof, cfg.estimation.alpha,
-                                                     _variance_estimated(cfg)))
+                                                     _variance_estimated(cfg), truncation))
+
+
+def _truncation(cfg: Config, method: str) -> float:
+    """Mean square of the residuals of clean data kept by the snooping of the direct method
+    (1 where nothing is snooped or the residuals are not those of the snooped pairs)."""
+    est = cfg.estimation
+    if method != "direct" or not est.snooping or est.robust != "none":
+        return 1.0
+    return snooping_truncation(est.snooping_alpha, 3)
 
 
 def _variance_estimated(cfg: Config) -> bool:
@@ -214,10 +225,16 @@ def _variance_estimated(cfg: Config) -> bool:
     return cfg.model.sd_xy is None or cfg.model.sd_z is None
 
 
-def _global_test(omega: float, dof: int, alpha: float, estimated: bool = False) -> dict | None:
+def _global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
+                 truncation: float = 1.0) -> dict | None:
     """Two-sided chi-square test of v^T P v against its expectation dof (a priori sd of unit
-    weight 1): p = 2 min(P(chi2_dof <= Omega), P(chi2_dof >= Omega)), failed if p < alpha (too
-    small a sigma0 fails as well as too large a one).
+    weight 1): p = 2 min(P(chi2_dof <= X), P(chi2_dof >= X)) with X = Omega / tau, failed if
+    p < alpha (too small a sigma0 fails as well as too large a one).
+
+    tau (``truncation``) is the mean square of the residuals that data snooping keeps of clean
+    data (:func:`~postcal.estimation.snooping_truncation`, 0.9954 at snooping_alpha 0.001; 1
+    without snooping): the pairs it removes as false alarms are the largest, and on 10^5
+    observations the 0.5 % they take from Omega would fail the test of correct sd.
 
     Not applicable where the variances were estimated (``estimated``): then Omega/dof = 1 by
     construction, and the test is reported as such (``passed`` None), never as failed.
@@ -230,8 +247,9 @@ def _global_test(omega: float, dof: int, alpha: float, estimated: bool = False) 
         return {**out, "p_value": None, "passed": None, "applicable": False,
                 "reason": "the variance was estimated: variance components of the model "
                           "coordinates, sigma0 = 1 by construction"}
-    p = chi2_two_sided(omega, dof)
-    return {**out, "p_value": p, "passed": bool(p >= alpha), "applicable": True}
+    p = chi2_two_sided(omega / truncation, dof)
+    return {**out, "p_value": p, "passed": bool(p >= alpha), "applicable": True,
+            "truncation": truncation}
 
 
 def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Config,
@@ -661,7 +679,7 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
             part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
             neq, n_obs, kept = fitter.strip_normals(s, part)
             strips[str(sid)] = _estimate(str(sid), neq, rows, kept, config, f, (str(sid),), n_obs,
-                                         getattr(fitter, "param", None))
+                                         getattr(fitter, "param", None), _truncation(config, method))
             strip_neq[s] = neq
         if block.n_strips > 1:
             # one weighting for all strips where each was weighted by its own components
@@ -676,7 +694,7 @@ def solve(block: Block, config: Config, method: str = "direct", control=None) ->
         neq, n_obs, sel = fitter.block_normals(in_used, sel)
         block_sol = _estimate("block", neq, rows, sel, config, f,
                               tuple(sorted(used, key=_order(block))), n_obs,
-                              getattr(fitter, "param", None))
+                              getattr(fitter, "param", None), _truncation(config, method))
         _warn(block_sol, strips, cong)
         _warn_statistics(block_sol, fitter, config)
         if block_sol.estimate is not None:

@@ -29,6 +29,7 @@ from postcal.estimation import (
     sidak_level,
     snoop,
     snooping_critical_value,
+    snooping_truncation,
     t_critical,
 )
 from postcal.parameters import Parameterisation, base_names
@@ -102,6 +103,25 @@ def test_global_test_is_two_sided(q, passed):
     assert chi2_two_sided(omega, dof) == pytest.approx(g["p_value"])
 
 
+def test_snooping_truncation_is_the_mean_square_of_the_kept_normal_variates():
+    from scipy.integrate import quad
+
+    for alpha0 in (0.001, 0.05):
+        k = snooping_critical_value(alpha0)
+        mass = quad(stats.norm.pdf, -k, k)[0]
+        second = quad(lambda x: x * x * stats.norm.pdf(x), -k, k)[0]
+        assert snooping_truncation(alpha0) == pytest.approx(second / mass, rel=1e-9)
+    assert snooping_truncation(0.001) == pytest.approx(0.99541, abs=1e-5)
+
+
+def test_global_test_divides_omega_by_the_truncation():
+    dof, tau = 100_000, 0.99
+    omega = tau * stats.chi2.ppf(0.3, dof)
+    g = _global_test(omega, dof, 0.05, truncation=tau)
+    assert g["p_value"] == pytest.approx(0.6, rel=1e-6) and g["passed"] is True
+    assert _global_test(omega, dof, 0.05)["passed"] is False  # 1 % low on 10^5 dof
+
+
 def test_global_test_not_applicable_when_the_variance_is_estimated():
     g = _global_test(1000.0, 10, 0.05, estimated=True)  # would fail badly if it were tested
     assert g["applicable"] is False and g["passed"] is None and g["p_value"] is None
@@ -127,7 +147,9 @@ def test_global_test_fails_for_a_wrong_sd_on_either_side(factor, side):
     res, caught = _solve(sd_xy=0.02 * factor, sd_z=0.04 * factor)
     g = res.block.global_test
     assert g["applicable"] is True and g["passed"] is False
-    p = 2 * min(stats.chi2.cdf(g["statistic"], g["dof"]), stats.chi2.sf(g["statistic"], g["dof"]))
+    assert g["truncation"] == snooping_truncation(0.001)  # direct method, snooping on
+    x = g["statistic"] / g["truncation"]
+    p = 2 * min(stats.chi2.cdf(x, g["dof"]), stats.chi2.sf(x, g["dof"]))
     assert g["p_value"] == pytest.approx(min(p, 1.0), rel=1e-6, abs=1e-300)
     assert (g["sigma0_ratio"] > 1) == (side == "large")
     assert any("global test" in str(w.message) for w in caught)
