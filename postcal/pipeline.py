@@ -450,15 +450,20 @@ class _Direct:
         if vc is None:
             neq = normals(Aw, lw)
             return neq, neq.n_obs, idx[keep]
-        s, s_sd, v_sd = vc.factor, vc.factor_sd, vc.variance_sd
+        # the snooping keeps the clean residuals inside +-k: their mean square is tau < 1, so the
+        # components of the kept pairs are tau times the variance of the data
+        tau = _truncation(self.cfg, "direct")
+        rep = VarianceComponents(vc.variance / tau, vc.redundancy)
+        s, s_sd, v_sd = rep.factor, rep.factor_sd, rep.variance_sd
         sd = self.rows.sd / np.sqrt(2)  # a priori sd of one model coordinate (start values)
         self.components[label] = {
+            "snooping_truncation": tau,
             "xy": float(s[0]), "z": float(s[1]),
             # sd of one model coordinate: 1/sqrt(2) of a discrepancy's, with its precision
             "sd_xy_m": float(s[0] * sd[0]), "sd_z_m": float(s[1] * sd[2]),
             "sd_xy_m_sd": float(s_sd[0] * sd[0]), "sd_z_m_sd": float(s_sd[1] * sd[2]),
             # the variance factors s^2 and their sd s^2 sqrt(2/r) (r: partial redundancy)
-            "variance_factor": {"xy": float(vc.variance[0]), "z": float(vc.variance[1])},
+            "variance_factor": {"xy": float(rep.variance[0]), "z": float(rep.variance[1])},
             "variance_factor_sd": {"xy": float(v_sd[0]), "z": float(v_sd[1])},
             "redundancy": {"xy": float(vc.redundancy[0]), "z": float(vc.redundancy[1])}}
         z = np.tile([False, False, True], lw.size // 3)
