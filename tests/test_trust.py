@@ -46,3 +46,24 @@ def test_clean_block_components_recover_the_noise(clean):
     g = clean.block.global_test
     assert g["applicable"] is False and g["passed"] is None
     assert not any("global test" in w for w in clean.warnings)
+
+
+def test_blundered_block_without_sd_finds_the_blunders_and_the_noise():
+    """Gross errors and no sd given: the components are estimated before the first test and
+    again after the rejections, so the blunders neither hide in inflated components nor leave
+    them inflated."""
+    from .conftest import config_for
+    from .test_blunders import SD, SPEC, _blundered
+
+    block, truth, bad, n_tie = _blundered()
+    cfg = config_for(SPEC)  # sd_xy, sd_z null: estimated
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = postcal.solve(block, cfg)
+    found = {b["point"] for b in result.blunders}
+    assert bad <= found, f"missed {bad - found}"
+    assert len(found - bad) <= 0.005 * n_tie
+    vc = result.variance_components["block"]
+    for key, true in (("xy", SD[0]), ("z", SD[1])):
+        assert abs(vc[f"sd_{key}_m"] - true) < 4 * vc[f"sd_{key}_m_sd"], (key, vc)
+    assert result.block.global_test["applicable"] is False
