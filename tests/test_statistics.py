@@ -422,3 +422,24 @@ def test_the_statistics_do_not_load_scipy_stats():
             "print('scipy.stats' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_step_down_rejects_the_odd_strip_and_only_it():
+    """40 strips, one of them with other orientation errors: it is rejected (first round), the
+    clean ones survive the rounds after it (it no longer pulls the rest's solution)."""
+    base = BlockSpec(strips=40, photos=8, params=TRUE, model_noise=(0.01, 0.025), seed=9)
+    odd = BlockSpec(**{**base.__dict__, "params": {**TRUE, "phi1": -3e-4, "omega2": -2.5e-4}})
+    a, _ = simulate_block(base)
+    b, _ = simulate_block(odd)
+    table = a.copy()
+    table.loc[table["strip"] == "S7"] = b.loc[b["strip"] == "S7"]
+    block = postcal.reading.block_from_table(table)
+    for procedure in ("holm", "fdr"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = postcal.solve(block, config_for(base, strip_tests=procedure))
+        cong = res.congruency
+        assert cong.rejected == ("S7",), procedure
+        assert cong.per_strip["S7"].p_adjusted < 1e-6 and cong.final.passed
+        assert "S7" not in cong.used and len(cong.used) == 39
+        assert cong.control["rounds"] == 2
