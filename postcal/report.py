@@ -136,8 +136,9 @@ def render_text(report: dict[str, Any]) -> str:
     unit = report["config"]["display"]["angle_unit"]
     c, p = report["counts"], report["p_field"]
     pairs = report["config"]["estimation"]["pairs"]
-    lines = [f"postcal solve ({report['method']} method): {report['source']}",
-             "", "[[Input]]",
+    lines = [f"postcal solve ({report['method']} method): {report['source']}"]
+    lines += [f"  {n}" for n in report.get("notes", [])]
+    lines += ["", "[[Input]]",
              f"  {c['rows']} rows: {c['strips']} strips, {c['models']} models, {c['points']} points "
              f"({c['tie']} tie, {c['control']} control, {c['check']} check, {c['pc']} pc rows)",
              f"  tie pairs: {c['pairs_same_strip']} same-strip, {c['pairs_cross_strip']} cross-strip "

@@ -136,7 +136,7 @@ def _solve(spec=SPEC, **kw):
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = postcal.solve(block, config_for(spec, **kw))
+        res = postcal.solve(block, config_for(spec, **kw), method="direct")
     return res, [w for w in caught]
 
 
@@ -333,7 +333,7 @@ def test_congruency_reports_its_procedure_and_holds_its_level_with_many_strips()
     block = postcal.reading.block_from_table(table)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = postcal.solve(block, config_for(spec))
+        res = postcal.solve(block, config_for(spec), method="direct")
     cong = res.congruency
     raw = [t.p_value for t in cong.per_strip.values() if t.p_value is not None]
     assert len(raw) == 150
@@ -342,7 +342,7 @@ def test_congruency_reports_its_procedure_and_holds_its_level_with_many_strips()
     mt = res.to_dict()["congruency"]["multiple_testing"]
     assert mt["procedure"] == "holm" and mt["alpha"] == 0.05 and "family-wise" in mt["controls"]
     assert "Holm" in res.summary()
-    fdr = postcal.solve(block, config_for(spec, strip_tests="fdr")).congruency
+    fdr = postcal.solve(block, config_for(spec, strip_tests="fdr"), method="direct").congruency
     assert fdr.control["procedure"] == "fdr" and len(fdr.rejected) <= 2
 
 
@@ -437,7 +437,7 @@ def test_step_down_rejects_the_odd_strip_and_only_it():
     for procedure in ("holm", "fdr"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = postcal.solve(block, config_for(base, strip_tests=procedure))
+            res = postcal.solve(block, config_for(base, strip_tests=procedure), method="direct")
         cong = res.congruency
         assert cong.rejected == ("S7",), procedure
         assert cong.per_strip["S7"].p_adjusted < 1e-6 and cong.final.passed

@@ -59,7 +59,7 @@ def test_blundered_block_without_sd_finds_the_blunders_and_the_noise():
     cfg = config_for(SPEC)  # sd_xy, sd_z null: estimated
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = postcal.solve(block, cfg)
+        result = postcal.solve(block, cfg, method="direct")
     found = {b["point"] for b in result.blunders}
     assert bad <= found, f"missed {bad - found}"
     assert len(found - bad) <= 0.005 * n_tie
