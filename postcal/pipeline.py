@@ -10,7 +10,6 @@ import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import stats
 
 from .adjustment import COMPONENTS, Components, control_map, estimate_components, iterate, observations
 from .config import START_IMAGE_SD, Config, model_sd
@@ -26,22 +25,32 @@ from .errors import (
     PostcalWarning,
 )
 from .estimation import (
-    DELTA0,
+    BETA0,
+    MULTIPLE_TESTS,
     Estimate,
+    FTest,
     Normals,
+    StackedNormals,
+    VarianceComponents,
+    baarda_delta0,
+    chi2_two_sided,
     describe_null,
+    f_sf,
     f_test,
     minimal_detectable_blunder,
     normals,
     residual_ss,
     robust_weights,
     select_auto,
+    sidak_level,
     snoop,
+    snooping_truncation,
     solve_normals,
-    variance_components,
+    stacked_rank,
+    t_critical,
 )
+from .estimation import estimate_components as pair_components
 from .geometry import build_geometry, describe_flights, flight_directions
-from .stochastic import image_noise
 from .parameters import (
     Parameterisation,
     base_names,
@@ -52,6 +61,7 @@ from .parameters import (
 )
 from .reading import KIND_PC, Block
 from .results import AdjustResult, Congruency, ParameterResult, Solution, SolveResult
+from .stochastic import image_noise
 
 __all__ = ["solve", "corrected_table"]
 
@@ -98,7 +108,7 @@ def _significant(neq: Normals, param: Parameterisation, cfg: Config, f: float) -
         t = np.abs(est.values) / np.maximum(s0 * np.sqrt(np.diag(est.cofactor)), 1e-300)
         t[~est.estimable] = np.inf
         worst = int(np.argmin(t))
-        if t[worst] >= stats.t.isf(alpha / 2, dof):
+        if t[worst] >= t_critical(alpha, dof):
             return param
         names.pop(worst)
     return Parameterisation.of(names, cfg.p_field.rows)
@@ -108,7 +118,7 @@ def _parameter_table(est: Estimate, sigma0: float | None, cfg: Config,
                      dof: int = 0) -> tuple[ParameterResult, ...]:
     """Named results: the chosen parameters, the base ones they leave out, derived pd/ps."""
     names = est.param.names
-    t_crit = stats.t.isf(cfg.estimation.alpha / 2, dof) if dof > 0 else np.inf
+    t_crit = t_critical(cfg.estimation.alpha, dof) if dof > 0 else np.inf
     undetermined = describe_null(est.null_space, names) if est.null_space.size else []
     out = []
     s0 = sigma0 if sigma0 is not None else np.nan
@@ -173,9 +183,10 @@ def _rms(D: np.ndarray) -> tuple[float, float, float]:
 
 def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cfg: Config,
               f: float, strips: tuple[str, ...], n_obs: int,
-              param: Parameterisation | None = None) -> Solution:
+              param: Parameterisation | None = None, truncation: float = 1.0) -> Solution:
     """Choose the parameters, solve ``neq`` (either method), and evaluate on the tie pairs ``sel``:
-    discrepancy RMS before and after the correction with the estimate."""
+    discrepancy RMS before and after the correction with the estimate.  ``truncation``: the
+    expected Omega/dof of clean data after the data snooping (see :func:`_global_test`)."""
     D = rows.D[sel]
     n_pairs = D.shape[0]
     empty = Solution(label, None, (), None, 0, n_obs, n_pairs, _rms(D), _rms(D), strips,
@@ -197,76 +208,155 @@ def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cf
            else (3 * sel[:, None] + np.arange(3)).ravel())
     vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
     return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D), _rms(vw * rows.sd),
-                    strips, global_test=_global_test(omega, dof, cfg.estimation.alpha))
+                    strips, global_test=_global_test(omega, dof, cfg.estimation.alpha,
+                                                     _variance_estimated(cfg), truncation))
 
 
-def _global_test(omega: float, dof: int, alpha: float) -> dict | None:
-    """Chi-square test of v^T P v against its expectation dof (a priori sd of unit weight 1)."""
+def _truncation(cfg: Config, method: str) -> float:
+    """Mean square of the residuals of clean data kept by the snooping of the direct method
+    (1 where nothing is snooped or the residuals are not those of the snooped pairs)."""
+    est = cfg.estimation
+    if method != "direct" or not est.snooping or est.robust != "none":
+        return 1.0
+    return snooping_truncation(est.snooping_alpha, 3)
+
+
+def _variance_estimated(cfg: Config) -> bool:
+    """True where the sd of the model coordinates are not given (estimated as variance
+    components): sigma0 then says nothing about them."""
+    return cfg.model.sd_xy is None or cfg.model.sd_z is None
+
+
+def _global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
+                 truncation: float = 1.0) -> dict | None:
+    """Two-sided chi-square test of v^T P v against its expectation dof (a priori sd of unit
+    weight 1): p = 2 min(P(chi2_dof <= X), P(chi2_dof >= X)) with X = Omega / tau, failed if
+    p < alpha (too small a sigma0 fails as well as too large a one).
+
+    tau (``truncation``) is the mean square of the residuals that data snooping keeps of clean
+    data (:func:`~postcal.estimation.snooping_truncation`, 0.9954 at snooping_alpha 0.001; 1
+    without snooping): the pairs it removes as false alarms are the largest, and on 10^5
+    observations the 0.5 % they take from Omega would fail the test of correct sd.
+
+    Not applicable where the variances were estimated (``estimated``): then Omega/dof = 1 by
+    construction, and the test is reported as such (``passed`` None), never as failed.
+    """
     if dof <= 0:
         return None
-    p_low, p_high = stats.chi2.cdf(omega, dof), stats.chi2.sf(omega, dof)
-    return {"statistic": float(omega), "dof": int(dof), "sigma0_ratio": float(np.sqrt(omega / dof)),
-            "p_value": float(min(1.0, 2 * min(p_low, p_high))), "alpha": alpha,
-            "passed": bool(2 * min(p_low, p_high) >= alpha)}
+    out = {"statistic": float(omega), "dof": int(dof), "sigma0_ratio": float(np.sqrt(omega / dof)),
+           "alpha": alpha}
+    if estimated:
+        return {**out, "p_value": None, "passed": None, "applicable": False,
+                "reason": "the variance was estimated: variance components of the model "
+                          "coordinates, sigma0 = 1 by construction"}
+    p = chi2_two_sided(omega / truncation, dof)
+    return {**out, "p_value": p, "passed": bool(p >= alpha), "applicable": True,
+            "truncation": truncation}
 
 
 def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Config,
                 f: float) -> Congruency:
-    """F tests: one common set for all strips, and each strip against the rest."""
+    """F tests of congruency: one common set for all strips (overall), and each strip against the
+    rest, decided under a multiple-test control so that the error rate holds however many strips
+    there are.
+
+    Each strip s is tested against the others sharing one set (:func:`_strip_tests`); the p values
+    of the strips tested are adjusted by ``estimation.strip_tests`` (Holm: family-wise error rate
+    alpha; fdr: Benjamini-Hochberg, false discovery rate alpha); the strip of smallest p is
+    rejected if its adjusted p is below alpha, and the tests are repeated on the strips that
+    remain (a step-down: the rejected strip no longer pulls the solution of the rest) until none
+    is rejected; at least two strips remain.  Everything runs on the normal equations: the rest is the total minus the
+    strip, and the k x k systems of all strips are solved in one batch (O(strips) per round).
+    """
     tol, alpha = cfg.estimation.rank_tolerance, cfg.estimation.alpha
+    procedure = cfg.estimation.strip_tests
+    control = {"procedure": procedure, "alpha": alpha,
+               "controls": ("family-wise error rate (Holm step-down)" if procedure == "holm"
+                            else "false discovery rate (Benjamini-Hochberg)"),
+               "rounds": 0}
     total = sum(strip_neq.values(), start=Normals(0, 0, 0.0, 0)) if strip_neq else None
     if total is None or total.n_obs == 0:
         none = f_test(0, 0, 0, 0, alpha)
-        return Congruency((), (), {}, none, {}, (), none, tuple(strip_ids))
+        return Congruency((), (), {}, none, {}, (), none, tuple(strip_ids), control)
     common = _choose(total, cfg, f)
     k = len(common.names)
-    tested, excluded, fits = [], {}, {}
-    for s, neq in strip_neq.items():
-        est = solve_normals(neq, common, f, tol)
-        if neq.n_obs == 0 or est.rank < k or neq.n_obs <= k:
-            excluded[strip_ids[s]] = "cannot determine the common parameter set on its own"
-            continue
-        tested.append(s)
-        fits[s] = (residual_ss(neq, est), neq.n_obs - k)
-    overall, tests = _strip_tests(tested, strip_neq, fits, common, f, cfg)
-    per_strip = {strip_ids[s]: t for s, t in tests.items()}
-    # backward elimination: drop the least congruent strip until the rest pass together
-    current, rejected, final = list(tested), [], overall
-    while final.passed is False and len(current) > 2:
-        worst = min(current, key=lambda s: tests[s].p_value if tests[s].p_value is not None else 1)
-        current.remove(worst)
-        rejected.append(strip_ids[worst])
-        final, tests = _strip_tests(current, strip_neq, fits, common, f, cfg)
-    if cfg.estimation.block_from == "all" or final.passed is False:
+    order = list(strip_neq)
+    groups = [strip_neq[s] for s in order]
+    stack = StackedNormals.of(groups, common)
+    rank = stacked_rank(groups, common, f, tol) if k else np.zeros(len(order), dtype=int)
+    ok = (stack.n_obs > k) & (rank >= k)
+    excluded = {strip_ids[s]: "cannot determine the common parameter set on its own"
+                for s, good in zip(order, ok) if not good}
+    tested = [s for s, good in zip(order, ok) if good]
+    fits = stack.take(ok)
+    omega_s = fits.residual_ss()  # each strip with its own set
+    current = np.arange(len(tested))
+    tests: dict[int, FTest] = {}
+    rejected: list[str] = []
+    overall = None
+    while True:
+        control["rounds"] += 1
+        final, round_tests = _strip_tests(fits.take(current), omega_s[current], k, alpha, procedure)
+        overall = final if overall is None else overall
+        for pos, t in zip(current, round_tests):
+            tests[tested[pos]] = t
+        p_adj = np.array([t.p_adjusted if t.p_adjusted is not None else 1.0 for t in round_tests])
+        # one strip per round, the least congruent: an incongruent strip pulls the solution of
+        # the rest of every other strip, which would make clean strips look incongruent with it
+        # (with two strips left, each against the other is one and the same test)
+        worst = int(np.argmin(p_adj)) if p_adj.size else -1
+        if worst < 0 or p_adj[worst] >= alpha or current.size <= 2:
+            break
+        rejected.append(strip_ids[tested[current[worst]]])
+        current = np.delete(current, worst)
+    per_strip = {strip_ids[s]: tests[s] for s in tested}
+    if cfg.estimation.block_from == "all":
         used = tuple(strip_ids)
-        if final.passed is False:
-            warnings.warn("the strips are not congruent and no subset of them is: block-wide "
-                          "from all strips", CongruencyWarning, stacklevel=3)
     else:
         used = tuple(s for s in strip_ids if s not in rejected)
+        if final.passed is False:
+            warnings.warn("the strips are not congruent as a whole (overall F test of the "
+                          f"remaining strips, p = {final.p_value:.3g}) but no single strip is "
+                          f"identified at {control['controls']} {alpha}: block-wide from the "
+                          "strips not rejected", CongruencyWarning, stacklevel=3)
     return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, overall,
-                      per_strip, tuple(rejected), final, used)
+                      per_strip, tuple(rejected), final, used, control)
 
 
-def _strip_tests(tested: list[int], strip_neq: dict[int, Normals], fits: dict, common, f: float,
-                 cfg: Config):
-    """Overall F test of one common set for ``tested`` strips, and each one against the rest."""
-    tol, alpha = cfg.estimation.rank_tolerance, cfg.estimation.alpha
-    k = len(common.names)
-    if not tested:
-        return f_test(0, 0, 0, 0, alpha), {}
-    used_neq = sum((strip_neq[s] for s in tested), start=Normals(0, 0, 0.0, 0))
-    omega_c = residual_ss(used_neq, solve_normals(used_neq, common, f, tol))
-    omega_s = sum(fits[s][0] for s in tested)
-    dof_s = sum(fits[s][1] for s in tested)
-    overall = f_test(omega_c, omega_s, (len(tested) - 1) * k, dof_s, alpha)
-    per_strip = {}
-    for s in tested:
-        rest = used_neq - strip_neq[s]
-        omega_r = residual_ss(rest, solve_normals(rest, common, f, tol))
-        o_s, d_s = fits[s]
-        per_strip[s] = f_test(omega_c, o_s + omega_r, k, d_s + rest.n_obs - k, alpha)
-    return overall, per_strip
+def _strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float,
+                 procedure: str) -> tuple[FTest, list[FTest]]:
+    """One round of congruency tests of the strips stacked in ``fits`` (each determining the k
+    common parameters), ``omega_s`` their residual sums with their own sets.
+
+    Overall: F = ((Omega_c - sum Omega_s) / ((S - 1) k)) / (sum Omega_s / sum (n_s - k)).
+    Strip s against the rest r (all other strips sharing one set, fitted on total - s):
+    F_s = ((Omega_c - Omega_s - Omega_r) / k) / ((Omega_s + Omega_r) / (n_s - k + n_r - k)),
+    p_s = P(F(k, df2) > F_s), adjusted over the strips by ``procedure``.
+    """
+    S = omega_s.size
+    if S == 0:
+        return f_test(0, 0, 0, 0, alpha), []
+    tot = fits.total()
+    omega_c = float(tot.residual_ss()[0])
+    dof_s = fits.n_obs - k
+    overall = f_test(omega_c, float(omega_s.sum()), (S - 1) * k, int(dof_s.sum()), alpha)
+    if S < 2 or k == 0:
+        return overall, [f_test(0, 0, k, 0, alpha) for _ in range(S)]
+    rest = fits.minus(tot)
+    omega_r = rest.residual_ss()
+    om = omega_s + omega_r
+    df2 = dof_s + rest.n_obs - k
+    valid = (om > 0) & (df2 > 0)
+    F = np.zeros(S)
+    F[valid] = np.maximum(omega_c - om[valid], 0.0) / k / (om[valid] / df2[valid])
+    p = np.ones(S)
+    p[valid] = f_sf(F[valid], k, df2[valid])
+    adj = np.ones(S)
+    adj[valid] = MULTIPLE_TESTS[procedure](p[valid])
+    out = [FTest(float(F[j]), k, int(df2[j]), float(p[j]), alpha, bool(adj[j] >= alpha),
+                 float(adj[j])) if valid[j] else f_test(0, 0, k, int(df2[j]), alpha)
+           for j in range(S)]
+    return overall, out
 
 
 def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:
@@ -303,6 +393,10 @@ class _Direct:
         self.tested = np.zeros(rows.D.shape[0], dtype=bool)  # pairs tested in a strip solution
         self.rejected_order: list[int] = []  # rejected pairs, in the order of self.blunders
         self.components: dict[str, dict] = {}  # variance components per solution label
+        # per strip: a priori normals of the kept DX, DY rows and of the DZ rows, and the strip's
+        # components (what the congruency tests reweight with one pooled set)
+        self.split: dict[str, tuple[Normals, Normals, VarianceComponents]] = {}
+        self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
         self.blunders: list[dict] = []
         self.reliability: dict | None = None
 
@@ -318,40 +412,68 @@ class _Direct:
             return first, first.n_obs, idx[keep]
         if est.robust != "none":
             return self._reweighted(idx, Aw, lw, param, keep, label)
+        estimated = _variance_estimated(self.cfg) and keep.sum() * 3 > len(param.names) + 2
+        comp = np.tile([0, 0, 1], idx.size) if estimated else None  # DX, DY: xy; DZ: z
         if not est.snooping:
-            return self._components(Aw, lw, param, keep, idx, label)
+            vc = None
+            if estimated:
+                rows = np.repeat(keep, 3)
+                vc = pair_components(Aw[rows], lw[rows], param, self.f, est.rank_tolerance,
+                                     comp[rows], 2)
+            return self._weighted(Aw, lw, keep, idx, label, vc)
+        # with the sd not given the components are estimated inside the snooping, before the
+        # first test and again after rejections: a wrong ratio of the planimetric and height
+        # sd would otherwise flag the pairs of the worse-fitting component
         res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
-                    eligible=~self.tested[idx])
+                    eligible=~self.tested[idx], components=comp, n_components=2,
+                    start=self._start() if estimated else None)
         self.tested[idx] = True
         for g, w, v, r in res.rejected:
             self.rejected[idx[g]] = True
             self.rejected_order.append(int(idx[g]))
             self.blunders.append(self._blunder(int(idx[g]), w, v, r, label))
         if record and res.sigma0:
-            self.reliability = _reliability(self.rows, idx, res)
+            self.reliability = _reliability(self.rows, idx, res, est.snooping_alpha)
         self.param = param if not res.rejected else None  # still the choice for these normals
-        return self._components(Aw, lw, param, res.keep, idx, label)
+        return self._weighted(Aw, lw, res.keep, idx, label, res.components)
 
-    def _components(self, Aw, lw, param, keep, idx, label) -> tuple[Normals, int, np.ndarray]:
+    @staticmethod
+    def _factor(vc: VarianceComponents | None) -> np.ndarray:
+        """Weight factor 1/s_c of the rows DX, DY, DZ (ones without components)."""
+        return np.ones(3) if vc is None else 1.0 / vc.factor[[0, 0, 1]]
+
+    def _weighted(self, Aw, lw, keep, idx, label,
+                  vc: VarianceComponents | None) -> tuple[Normals, int, np.ndarray]:
         """Normal equations of the kept pairs, reweighted by the variance components of the
-        planimetric and height discrepancies if configured."""
+        planimetric and height discrepancies where they were estimated (the a priori normals
+        kept as N_rank: estimability does not depend on the estimated factors)."""
         rows = np.repeat(keep, 3)
         Aw, lw = Aw[rows], lw[rows]
-        est = self.cfg.estimation
-        estimated = self.cfg.model.sd_xy is None or self.cfg.model.sd_z is None
-        if estimated and lw.size > len(param.names) + 2:
-            comp = np.tile([0, 0, 1], lw.size // 3)
-            s = variance_components(Aw, lw, param, self.f, est.rank_tolerance, comp, 2)
-            self.components[label] = {"xy": float(s[0]), "z": float(s[1]),
-                                      # sd of one model coordinate: 1/sqrt(2) of a discrepancy's
-                                      "sd_xy_m": float(s[0] * self.rows.sd[0] / np.sqrt(2)),
-                                      "sd_z_m": float(s[1] * self.rows.sd[2] / np.sqrt(2))}
-            w = 1.0 / s[comp]
-            N_rank = Aw.T @ Aw
-            Aw, lw = Aw * w[:, None], lw * w
-            neq = replace(normals(Aw, lw), N_rank=N_rank)
-        else:
+        if vc is None:
             neq = normals(Aw, lw)
+            return neq, neq.n_obs, idx[keep]
+        # the snooping keeps the clean residuals inside +-k: their mean square is tau < 1, so the
+        # components of the kept pairs are tau times the variance of the data
+        tau = _truncation(self.cfg, "direct")
+        rep = VarianceComponents(vc.variance / tau, vc.redundancy)
+        s, s_sd, v_sd = rep.factor, rep.factor_sd, rep.variance_sd
+        sd = self.rows.sd / np.sqrt(2)  # a priori sd of one model coordinate (start values)
+        self.components[label] = {
+            "snooping_truncation": tau,
+            "xy": float(s[0]), "z": float(s[1]),
+            # sd of one model coordinate: 1/sqrt(2) of a discrepancy's, with its precision
+            "sd_xy_m": float(s[0] * sd[0]), "sd_z_m": float(s[1] * sd[2]),
+            "sd_xy_m_sd": float(s_sd[0] * sd[0]), "sd_z_m_sd": float(s_sd[1] * sd[2]),
+            # the variance factors s^2 and their sd s^2 sqrt(2/r) (r: partial redundancy)
+            "variance_factor": {"xy": float(rep.variance[0]), "z": float(rep.variance[1])},
+            "variance_factor_sd": {"xy": float(v_sd[0]), "z": float(v_sd[1])},
+            "redundancy": {"xy": float(vc.redundancy[0]), "z": float(vc.redundancy[1])}}
+        z = np.tile([False, False, True], lw.size // 3)
+        if label != "block":
+            self.split[label] = (normals(Aw[~z], lw[~z]), normals(Aw[z], lw[z]), vc)
+            self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])  # running sums
+        w = np.tile(self._factor(vc), lw.size // 3)
+        neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return neq, neq.n_obs, idx[keep]
 
     def _reweighted(self, idx, Aw, lw, param, keep, label) -> tuple[Normals, int, np.ndarray]:
@@ -378,6 +500,46 @@ class _Direct:
                 "residual": (v * self.rows.sd).tolist(), "normalised_residual": w,
                 "redundancy": r.tolist(), "found_in": label}
 
+    def _start(self) -> np.ndarray | None:
+        """Starting variance factors: pooled from the strips done so far (only the iterations
+        needed depend on the start, not the converged components)."""
+        return self._pooled()
+
+    def _pooled(self) -> np.ndarray | None:
+        """Variance factors pooled over the strip solutions: sum s_sc^2 r_sc / sum r_sc."""
+        if not self.split:
+            return None
+        return self._pool[0] / np.maximum(self._pool[1], 1e-300)
+
+    def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
+        """The strips' normal equations with one weighting for all of them.
+
+        Each strip is weighted by its own variance components in its own solution; an F test
+        comparing strips needs one variance model for all, or a strip whose (few) residuals
+        happen to be small gets too large a weight and looks incongruent.  The pooled factors are
+        those of the strip-wise fits (the alternative hypothesis of the tests):
+        s_c^2 = sum_s s_sc^2 r_sc / sum_s r_sc (at convergence v_sc^T P v_sc = s_sc^2 r_sc).
+        """
+        labels = {s: str(self.blk.strip_ids[s]) for s in strip_neq}
+        have = [lab for s, lab in labels.items() if strip_neq[s].n_obs > 0]
+        if not have or any(lab not in self.split for lab in have):
+            return strip_neq  # sd given (or no components anywhere): the a priori weights
+        s2, red = self._pooled(), self._pool[1]
+        sd = self.rows.sd / np.sqrt(2)
+        self.components["congruency"] = {
+            "xy": float(np.sqrt(s2[0])), "z": float(np.sqrt(s2[1])),
+            "sd_xy_m": float(np.sqrt(s2[0]) * sd[0]), "sd_z_m": float(np.sqrt(s2[1]) * sd[2]),
+            "pooled_from": "the strip-wise solutions",
+            "redundancy": {"xy": float(red[0]), "z": float(red[1])}}
+        out = dict(strip_neq)
+        for s, lab in labels.items():
+            if lab in self.split:
+                xy, z, _ = self.split[lab]
+                w = Normals(xy.N / s2[0] + z.N / s2[1], xy.n / s2[0] + z.n / s2[1],
+                            xy.lPl / s2[0] + z.lPl / s2[1], xy.n_obs + z.n_obs)
+                out[s] = replace(w, N_rank=xy.N + z.N)
+        return out
+
     def strip_normals(self, s: int, part: slice) -> tuple[Normals, int, np.ndarray]:
         return self._snooped(np.arange(part.start, part.stop), str(self.blk.strip_ids[s]), False)
 
@@ -385,12 +547,21 @@ class _Direct:
         return self._snooped(pairs, "block", True)
 
 
-def _reliability(rows: _Rows, idx: np.ndarray, res) -> dict:
-    """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution."""
+def _reliability(rows: _Rows, idx: np.ndarray, res, alpha0: float) -> dict:
+    """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution.
+
+    delta0 belongs to the test actually made: the per-row level of the snooping (Sidak over the
+    3 rows of a pair, so that delta0 = critical |w| + Phi^-1(1 - beta0)) and beta0 = 0.20.  With
+    estimated variance components the sd of a discrepancy is the a priori one times its factor.
+    """
     r = res.redundancy.reshape(-1, 3)[res.keep]
-    mdb = minimal_detectable_blunder(r, rows.sd[None, :], res.sigma0)
+    sd = rows.sd if res.components is None else rows.sd * res.components.factor[[0, 0, 1]]
+    alpha_row = sidak_level(alpha0, 3)
+    delta0 = baarda_delta0(alpha_row, BETA0)
+    mdb = minimal_detectable_blunder(r, sd[None, :], res.sigma0, delta0)
     finite = np.where(np.isfinite(mdb), mdb, np.nan)
-    out = {"delta0": DELTA0, "critical_w": res.threshold, "sigma0": res.sigma0, "pairs": int(r.shape[0]),
+    out = {"delta0": delta0, "alpha_row": alpha_row, "beta0": BETA0, "critical_w": res.threshold,
+           "sigma0": res.sigma0, "pairs": int(r.shape[0]),
            "redundancy": {"mean": float(r.mean()), "min": float(r.min()), "max": float(r.max())},
            "mdb_m": {k: {"median": float(np.nanmedian(finite[:, i])), "max": float(np.nanmax(finite[:, i]))}
                      for i, k in enumerate("xyz")} if r.size else {},
@@ -574,9 +745,14 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
             part = slice(int(rows.bounds[s]), int(rows.bounds[s + 1]))
             neq, n_obs, kept = fitter.strip_normals(s, part)
             strips[str(sid)] = _estimate(str(sid), neq, rows, kept, config, f, (str(sid),), n_obs,
-                                         getattr(fitter, "param", None))
+                                         getattr(fitter, "param", None), _truncation(config, method))
             strip_neq[s] = neq
-        cong = _congruency(block.strip_ids, strip_neq, config, f) if block.n_strips > 1 else None
+        if block.n_strips > 1:
+            # one weighting for all strips where each was weighted by its own components
+            same = getattr(fitter, "congruency_normals", None)
+            cong = _congruency(block.strip_ids, same(strip_neq) if same else strip_neq, config, f)
+        else:
+            cong = None
         used = set(cong.used) if cong else set(map(str, block.strip_ids))
         in_used = np.isin(block.strip_ids.astype(str), list(used))
         both = in_used[rows.strip] & in_used[rows.strip_b]
@@ -584,7 +760,7 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
         neq, n_obs, sel = fitter.block_normals(in_used, sel)
         block_sol = _estimate("block", neq, rows, sel, config, f,
                               tuple(sorted(used, key=_order(block))), n_obs,
-                              getattr(fitter, "param", None))
+                              getattr(fitter, "param", None), _truncation(config, method))
         if method == "rigorous" and fitter.comp.estimated:
             na = {"applicable": False, "passed": None,
                   "reason": "the variance components were estimated from these data"}
@@ -668,7 +844,7 @@ def _warn_statistics(block_sol: Solution, fitter, cfg: Config) -> None:
                       f"(largest |w| {max(b['normalised_residual'] for b in blunders):.1f}); "
                       "see [[Blunders]]", BlunderWarning, stacklevel=3)
     test = block_sol.global_test
-    if test is not None and test.get("applicable", True) and not test["passed"]:
+    if test is not None and test.get("applicable", True) and test["passed"] is False:
         warnings.warn(f"global test: sigma0 = {test['sigma0_ratio']:.3g} times the a priori sd "
                       f"(chi2 = {test['statistic']:.1f}, dof {test['dof']}, p = {test['p_value']:.3g}); "
                       "the a priori sd of the discrepancies do not fit the data", DataWarning,

@@ -110,11 +110,17 @@ def _congruency(c: dict[str, Any] | None) -> list[str]:
         lines = [f"  common set {', '.join(c['parameters'])}",
                  f"  overall F({o['df1']}, {o['df2']}) = {o['F']:.3f}, p = {o['p_value']:.3g}: "
                  f"{verdict} at alpha = {o['alpha']}"]
+    mt = c.get("multiple_testing")
+    if mt and mt.get("procedure"):
+        lines.append(f"  each strip against the rest: {mt['controls']} at alpha = {mt['alpha']} "
+                     f"over the strips tested, {mt['rounds']} round(s); p adjusted in brackets")
     for sid, t in c["strips"].items():
         if t["F"] is not None:
             verdict = "congruent" if t["congruent"] else "NOT congruent"
             lines.append(f"  strip {sid} vs the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
-                         f"p = {t['p_value']:.3g}: {verdict}")
+                         f"p = {t['p_value']:.3g}"
+                         + (f" [{t['p_adjusted']:.3g}]" if t.get("p_adjusted") is not None else "")
+                         + f": {verdict}")
     if c["rejected"]:
         fin = c["final"]
         lines.append(f"  rejected, least congruent first: {', '.join(c['rejected'])}; the rest: "
@@ -147,8 +153,9 @@ def render_text(report: dict[str, Any]) -> str:
     lines += ["", render_solution("block", report["block"], unit)]
     vc = (report.get("variance_components") or {}).get("block")
     if vc:
-        lines.append(f"[[Variance components]] sd of a model coordinate X, Y {1000 * vc['sd_xy_m']:.1f} mm "
-                     f"({vc['xy']:.3f} x a priori), Z {1000 * vc['sd_z_m']:.1f} mm "
+        pm = {k: f" +- {1000 * vc[f'sd_{k}_m_sd']:.1f}" if f"sd_{k}_m_sd" in vc else "" for k in ("xy", "z")}
+        lines.append(f"[[Variance components]] sd of a model coordinate X, Y {1000 * vc['sd_xy_m']:.1f}"
+                     f"{pm['xy']} mm ({vc['xy']:.3f} x a priori), Z {1000 * vc['sd_z_m']:.1f}{pm['z']} mm "
                      f"({vc['z']:.3f} x a priori); the block solution is weighted with them")
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
