@@ -133,14 +133,33 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
             data = handle.read(1 << 16)
     else:
         data = _stream_bytes(src)
-    header = _header(data, source)
+    raw = _header(data, source)
+    header = normal_header(raw)
     _check_header(header, source)
-    table = _read_arrow(str(src) if isinstance(src, Path) else data, header)
+    spaced = any(c != c.lstrip() for c in raw[1:])  # ", " separators: pandas skips the spaces
+    table = None if spaced else _read_arrow(str(src) if isinstance(src, Path) else data, raw)
     if table is None:  # pyarrow refused the file: pandas says why, or reads what it accepts
-        table = _read_pandas(src if isinstance(src, Path) else io.BytesIO(data), header, source)
+        table = _read_pandas(src if isinstance(src, Path) else io.BytesIO(data), header, source,
+                             spaced)
+    table.columns = header
     if table.empty:
         raise InputError(f"{source}: the file has a header but no rows")
     return table
+
+
+KNOWN_COLUMNS = frozenset(REQUIRED + ("kind", "sx", "sy", "sz", "id", "dx", "dy", "dz"))
+
+
+def normal_header(columns: list[str]) -> list[str]:
+    """Header names stripped of spaces; postcal's own column names in any case (``Strip``).
+
+    Extra columns keep their spelling (stripped), so that they are carried through as given.
+    """
+    out = []
+    for c in columns:
+        name = str(c).strip()
+        out.append(name.lower() if name.lower() in KNOWN_COLUMNS else name)
+    return out
 
 
 def _stream_bytes(src: Any) -> bytes:
@@ -166,7 +185,7 @@ def _read_arrow(data: bytes | str, header: list[str]) -> pd.DataFrame | None:
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
-    types = {c: (pa.float64() if c in ("x", "y", "z") else pa.string()) for c in header}
+    types = {c: (pa.float64() if c.strip().lower() in ("x", "y", "z") else pa.string()) for c in header}
     try:
         source = data if isinstance(data, str) else pa.BufferReader(data)
         arrow = pacsv.read_csv(source, convert_options=pacsv.ConvertOptions(
@@ -176,12 +195,12 @@ def _read_arrow(data: bytes | str, header: list[str]) -> pd.DataFrame | None:
     return arrow.to_pandas()
 
 
-def _read_pandas(src: Any, header: list[str], source: str) -> pd.DataFrame:
+def _read_pandas(src: Any, header: list[str], source: str, spaced: bool = False) -> pd.DataFrame:
     dtypes = {c: str for c in header}
     dtypes.update({"x": "float64", "y": "float64", "z": "float64"})
     try:
-        table = pd.read_csv(src, dtype=dtypes, keep_default_na=False, na_values={
-            "x": [""], "y": [""], "z": [""]})
+        table = pd.read_csv(src, dtype=dtypes, keep_default_na=False, header=0, names=header,
+                            skipinitialspace=spaced, na_values={"x": [""], "y": [""], "z": [""]})
     except UnicodeDecodeError as exc:
         raise InputError(f"{source}: not UTF-8 text: {exc}") from None
     except pd.errors.ParserError as exc:
@@ -191,7 +210,8 @@ def _read_pandas(src: Any, header: list[str], source: str) -> pd.DataFrame:
     except ValueError as exc:  # a non-numeric coordinate: find the row the slow way
         if hasattr(src, "seek"):
             src.seek(0)
-        table = pd.read_csv(src, dtype=str, keep_default_na=False)
+        table = pd.read_csv(src, dtype=str, keep_default_na=False, header=0, names=header,
+                            skipinitialspace=spaced)
         for c in ("x", "y", "z"):
             bad = pd.to_numeric(table[c], errors="coerce").isna().to_numpy()
             if bad.any():
@@ -410,7 +430,8 @@ def _small_csv(src: str | os.PathLike | IO[str], required: tuple[str, ...],
     """A small CSV file as text columns (stripped header), with its required columns and rows."""
     handle, source = _open_text(src)
     data = handle.read_bytes() if isinstance(handle, Path) else _stream_bytes(handle)
-    header = [c.strip() for c in _header(data, source)]
+    raw = _header(data, source)
+    header = normal_header(raw)
     missing = [c for c in required if c not in header]
     if missing:
         raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; {schema}")
@@ -516,7 +537,10 @@ def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
 
     Values are written unquoted, as a person would type them; only if some text value holds a
     comma, quote or line break is every text value quoted (pyarrow knows no per-value choice).
-    Floats are written in the shortest form that reads back to the same number.  Formatting
+    Floats are rounded to :data:`CSV_DIGITS` significant digits of their column's largest
+    magnitude (coordinates of 5e6 m to 1e-5 m; a correction column to 1e-12 of its largest
+    value, so a computed 1.4e-17 is written 0) and then in the shortest form that reads back to
+    that number (docs/cli.md, number formatting).  Formatting
     floats is most of the cost, so slices of rows are formatted in parallel threads (pyarrow
     releases the GIL) and joined in order: the bytes do not depend on the number of threads.
     """
@@ -524,7 +548,7 @@ def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
 
     import pyarrow as pa
 
-    arrow = pa.Table.from_pandas(table, preserve_index=False)
+    arrow = pa.Table.from_pandas(_rounded(table), preserve_index=False)
     line = io.StringIO()
     csv.writer(line, lineterminator="\n").writerow(table.columns)
     header = line.getvalue().encode("utf-8")
@@ -541,6 +565,24 @@ def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
             return
 
     atomic_write(path, write)
+
+
+CSV_DIGITS = 12  # significant digits of a float column's largest magnitude in CSV outputs
+
+
+def _rounded(table: pd.DataFrame) -> pd.DataFrame:
+    """Float columns rounded to :data:`CSV_DIGITS` digits of their largest magnitude."""
+    floats = [c for c in table.columns if pd.api.types.is_float_dtype(table[c].dtype)]
+    if not floats:
+        return table
+    out = table.copy(deep=False)
+    for c in floats:
+        v = table[c].to_numpy()
+        finite = np.abs(v[np.isfinite(v)])
+        top = float(finite.max()) if finite.size else 0.0
+        if top > 0:
+            out[c] = np.round(v, int(np.clip(CSV_DIGITS - np.ceil(np.log10(top)), 0, 300)))
+    return out
 
 
 def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> list[bytes]:
@@ -563,5 +605,5 @@ def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> list[byt
 
 def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
     """Write a JSON document (sorted keys are not used: the report's order is its reading order)."""
-    text = json.dumps(data, indent=2, allow_nan=False) + "\n"
+    text = json.dumps(data, separators=(",", ":"), allow_nan=False) + "\n"  # compact: no indent
     atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))

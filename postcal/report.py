@@ -1,17 +1,94 @@
-"""The human report, rendered from the JSON report mapping alone (angles rad -> display unit)."""
+"""The human report, rendered from the JSON report mapping alone (angles rad -> display unit).
+
+Conventions (docs/cli.md): every line at most :data:`WIDTH` characters; a value with its sd is
+written with the decimals of the sd at two significant digits (``19.10(0.11)``); sigma0 and
+other ratios with three decimals; lengths on screen in mm with one decimal.  Blocks of more
+than :data:`COMPACT_STRIPS` strips get a compact summary (block result, the strips that fail a
+test, the worst blunders, counts) unless ``full`` is asked for.
+"""
 
 from __future__ import annotations
 
+import math
+import textwrap
 from typing import Any
 
 from .config import ANGLE_UNITS
 from .parameters import RO_NAMES
 
 CORRELATION_SHOWN = 0.5
+WIDTH = 100  # screen width of every line of a summary
+COMPACT_STRIPS = 12  # more strips than this: compact summary unless full
+SHOWN_STRIPS = 10  # compact: at most this many flagged strips in the strip table
+SHOWN_BLUNDERS = 10  # compact: the worst blunders listed (full: 20)
+SHOWN_IDS = 8  # ids listed before "and N more"
 
 
 def _scale(unit: str, angle_unit: str) -> tuple[float, str]:
     return (ANGLE_UNITS[angle_unit], angle_unit) if unit == "rad" else (1.0, unit)
+
+
+def decimals(sd: float | None, digits: int = 2) -> int:
+    """Decimals that show ``sd`` with ``digits`` significant digits (0 to 6).
+
+    Parameters
+    ----------
+    sd : float or None
+        A standard deviation (display unit); None or 0 gives 3 decimals.
+    digits : int
+        Significant digits of the sd.
+
+    Returns
+    -------
+    int
+        Number of decimals for the sd and for the value it belongs to.
+    """
+    if sd is None or not math.isfinite(sd) or sd <= 0:
+        return 3
+    return max(0, min(6, digits - 1 - math.floor(math.log10(sd))))
+
+
+def value_sd(value: float | None, sd: float | None) -> str:
+    """``value(sd)`` with the decimals of the sd (``-`` without a value).
+
+    Parameters
+    ----------
+    value, sd : float or None
+        In the display unit.
+
+    Returns
+    -------
+    str
+        E.g. ``19.10(0.11)``, ``-8.7(3.8)``, ``5.2`` without an sd.
+    """
+    if value is None:
+        return "-"
+    d = decimals(sd)
+    return f"{value:.{d}f}" + ("" if sd is None else f"({sd:.{d}f})")
+
+
+def ratio(v: float | None) -> str:
+    """sigma0 and other dimensionless ratios: three decimals (``-`` for None)."""
+    return "-" if v is None else f"{v:.3f}"
+
+
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """``1 strip``, ``2 strips``."""
+    return f"{n} {word if n == 1 else (many or word + 's')}"
+
+
+def id_list(ids: list[str], shown: int = SHOWN_IDS) -> str:
+    """At most ``shown`` ids, then ``and N more``."""
+    ids = [str(i) for i in ids]
+    if len(ids) <= shown:
+        return ", ".join(ids)
+    return ", ".join(ids[:shown]) + f" and {len(ids) - shown} more"
+
+
+def wrap(text: str, indent: str = "  ", hang: str = "    ") -> list[str]:
+    """One logical line wrapped to :data:`WIDTH` (continuation lines indented further)."""
+    return textwrap.wrap(text, WIDTH, initial_indent=indent, subsequent_indent=hang,
+                         break_on_hyphens=False, break_long_words=True) or [indent]
 
 
 def _num(v: float | None, width: int = 10, digits: int = 3) -> str:
@@ -22,18 +99,36 @@ def _xyz(d: dict[str, float]) -> str:
     return "  ".join(f"{k} {1000 * v:8.1f}" for k, v in d.items())
 
 
+def _note(text: str) -> str:
+    """A note to be put in parentheses: its own parentheses become commas."""
+    return text.replace(" (", ", ").replace("(", "").replace(")", "")
+
+
 def render_parameters(params: dict[str, dict], angle_unit: str) -> list[str]:
-    """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing."""
-    lines = [f"  {'name':<8}{'value':>11}{'sd':>10}{'t':>8}  unit    status  (* significant)"]
+    """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing.
+
+    Value and sd have the decimals of the sd (two significant digits); t one decimal.
+    """
+    lines = [f"  {'name':<8}{'value':>11}{'sd':>10}{'t':>8}  {'unit':<6}status  (* significant)"]
     for name, p in params.items():
         k, unit = _scale(p["unit"], angle_unit)
         val = None if p["value"] is None else p["value"] * k
         sd = None if p["sigma"] is None else p["sigma"] * k
+        d = decimals(sd)
         t = p.get("t")
-        note = f"  ({p['note']})" if p.get("note") else ""
         star = "*" if p.get("significant") else " "
-        lines.append(f"  {name:<8}{_num(val, 11)}{_num(sd)}{_num(t, 8, 1)}{star} {unit:<7} "
-                     f"{p['status']}{note}")
+        sval = "-" if val is None else f"{val:.{d}f}"
+        ssd = "-" if sd is None else f"{sd:.{d}f}"
+        st = "-" if t is None else f"{t:.1f}"
+        status = p["status"]
+        first = f"  {name:<8}{sval:>11}{ssd:>10}{st:>8}{star} {unit:<6}{status}"
+        note = _note(p["note"]) if p.get("note") else ""
+        if note and len(first) + 3 + len(note) <= WIDTH:
+            lines.append(f"{first} ({note})")
+        else:
+            lines.append(first)
+            if note:
+                lines += wrap(f"({note})", " " * 12, " " * 12)
     return lines
 
 
@@ -44,133 +139,261 @@ def render_correlations(corr: dict[str, Any]) -> list[str]:
     if not pairs:
         return [f"  none above {CORRELATION_SHOWN}"]
     pairs.sort(key=lambda x: -abs(x[2]))
-    return [f"  C({a}, {b}) = {c:+.3f}" for a, b, c in pairs]
+    return pack([f"C({a}, {b}) {c:+.2f}" for a, b, c in pairs])
+
+
+def pack(cells: list[str], sep: str = ";  ", indent: str = "  ") -> list[str]:
+    """Cells joined by ``sep`` into lines of at most :data:`WIDTH`, never breaking a cell."""
+    lines, cur = [], ""
+    for c in cells:
+        if cur and len(indent) + len(cur) + len(sep) + len(c) > WIDTH:
+            lines.append(indent + cur)
+            cur = c
+        else:
+            cur = c if not cur else cur + sep + c
+    return lines + ([indent + cur] if cur else [])
+
+
+def _global(g: dict[str, Any]) -> str:
+    verdict = "passed" if g["passed"] else "FAILED"
+    return (f"global test: chi2 {g['statistic']:.1f}, {g['dof']} dof, p = {g['p_value']:.2g}: "
+            f"{verdict} at alpha {g['alpha']} (sigma0 against the a priori sd)")
 
 
 def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
     """A solution's statistics, parameters and correlations."""
-    s0 = sol["sigma0"]
     lines = [f"[[Statistics]] {label}",
              f"  tie pairs {sol['tie_pairs']}, observations {sol['observations']}, "
              f"degrees of freedom {sol['dof']}",
-             f"  sigma0 a posteriori {'-' if s0 is None else f'{s0:.4g}'} (unit weight; the a priori "
-             "sd of DX, DY, DZ have weight 1)",
+             f"  sigma0 a posteriori {ratio(sol['sigma0'])} (unit weight: the a priori sd of DX, "
+             "DY, DZ have weight 1)",
              f"  discrepancy RMS before (mm)  {_xyz(sol['rms_before'])}",
              f"  discrepancy RMS after  (mm)  {_xyz(sol['rms_after'])}"]
     g = sol.get("global_test")
     if g is not None:
-        verdict = "passed" if g["passed"] else "FAILED"
-        lines.append(f"  global test: chi2 = {g['statistic']:.1f} with {g['dof']} dof, p = "
-                     f"{g['p_value']:.3g}: {verdict} at alpha = {g['alpha']} (sigma0 against the "
-                     "a priori sd)")
+        lines += wrap(_global(g))
     if sol.get("message"):
-        lines.append(f"  no estimate: {sol['message']}")
+        lines += wrap(f"no estimate: {sol['message']}")
     if "estimability" in sol:
         e = sol["estimability"]
         lines.append(f"  estimability: rank {e['rank']}; smallest relative singular value "
-                     f"{e['relative_singular_values'][0]:.3g}")
+                     f"{e['relative_singular_values'][0]:.2g}")
     lines += ["[[Parameters]]"] + render_parameters(sol["parameters"], angle_unit)
-    lines += [f"[[Correlations]] (above {CORRELATION_SHOWN})"] + render_correlations(
+    lines += [f"[[Correlations]] above {CORRELATION_SHOWN}"] + render_correlations(
         sol["correlations"])
     return "\n".join(lines)
 
 
-def _strip_table(report: dict[str, Any], angle_unit: str) -> list[str]:
-    names = [n for n, p in report["block"]["parameters"].items() if p["status"] == "estimated"]
-    for sol in report["strips"].values():
-        names += [n for n, p in sol["parameters"].items()
-                  if p["status"] == "estimated" and n not in names]
-    head = f"  {'strip':<8}{'pairs':>6}{'sigma0':>9}" + "".join(f"{n:>16}" for n in names)
-    lines = [head]
+def _base_estimated(params: dict[str, dict]) -> list[str]:
+    return [n for n, p in params.items()
+            if p["status"] == "estimated" and not p.get("note", "").startswith("derived")]
+
+
+def strip_flags(report: dict[str, Any]) -> dict[str, str]:
+    """The strips that fail a test, worst first, with what failed.
+
+    A strip fails when the congruency test rejected it or found it not congruent with the rest,
+    or when its global test failed; congruency failures come first, then by how far sigma0 is
+    from the a priori sd.
+
+    Parameters
+    ----------
+    report : dict
+        A solve report mapping.
+
+    Returns
+    -------
+    dict
+        Strip id -> reason, ordered worst first.
+    """
+    c = report.get("congruency") or {}
+    rejected = list(c.get("rejected") or [])
+    bad: list[tuple[tuple[int, float], str, str]] = []
     for sid, sol in report["strips"].items():
-        s0 = "-" if sol["sigma0"] is None else f"{sol['sigma0']:.3g}"
-        cells = []
-        for n in names:
-            p = sol["parameters"].get(n)
-            if p is None or p["value"] is None:
-                cells.append(f"{'-':>16}")
-                continue
-            k, _ = _scale(p["unit"], angle_unit)
-            sd = "" if p["sigma"] is None else f"({p['sigma'] * k:.2f})"
-            cells.append(f"{p['value'] * k:>9.2f}{sd:<7}")
-        lines.append(f"  {sid:<8}{sol['tie_pairs']:>6}{s0:>9}" + "".join(cells))
+        why, key = [], (2, 0.0)
+        t = (c.get("strips") or {}).get(sid)
+        if sid in rejected:
+            why.append("F: rejected by the congruency test")
+            key = (0, float(rejected.index(sid)))
+        elif t and t.get("F") is not None and not t.get("congruent", True):
+            why.append(f"F: not congruent, p = {t['p_value']:.2g}")
+            key = (1, t["p_value"])
+        g = sol.get("global_test")
+        if g is not None and not g["passed"]:
+            why.append(f"chi2: global test failed, p = {g['p_value']:.2g}")
+            if key[0] == 2:
+                key = (2, -abs(math.log(max(g.get("sigma0_ratio") or sol["sigma0"] or 1, 1e-9))))
+        if why:
+            bad.append((key, sid, "; ".join(why)))
+    bad.sort(key=lambda x: x[0])
+    return {sid: why for _, sid, why in bad}
+
+
+def _strip_table(report: dict[str, Any], angle_unit: str, strips: list[str] | None = None,
+                 flags: dict[str, str] | None = None) -> list[str]:
+    """Strip, pairs, sigma0, test flag and the parameters as value(sd), split into blocks of
+    columns that fit :data:`WIDTH` (angles, then p terms)."""
+    sel = list(report["strips"]) if strips is None else strips
+    names = _base_estimated(report["block"]["parameters"])
+    for sid in sel:
+        names += [n for n in _base_estimated(report["strips"][sid]["parameters"]) if n not in names]
+    if not sel:
+        return ["  none"]
+    idw = max(5, *(len(str(s)) for s in sel)) + 1
+    cell = 13
+    per_line = max(1, (WIDTH - 2 - idw - 6 - 8 - 7) // cell)
+    groups = [[n for n in names if n in RO_NAMES], [n for n in names if n not in RO_NAMES]]
+    chunks = [g[i:i + per_line] for g in groups for i in range(0, len(g), per_line) if g]
+    flags = flags or {}
+    lines = []
+    for ci, chunk in enumerate(chunks):
+        if ci:
+            lines.append("")
+        lines.append(f"  {'strip':<{idw}}{'pairs':>6}{'sigma0':>8}{'fails':>7}"
+                     + "".join(f"{n:>{cell}}" for n in chunk))
+        for sid in sel:
+            sol = report["strips"][sid]
+            cells = []
+            for n in chunk:
+                p = sol["parameters"].get(n)
+                if p is None or p["value"] is None:
+                    cells.append(f"{'-':>{cell}}")
+                    continue
+                k, _ = _scale(p["unit"], angle_unit)
+                txt = value_sd(p["value"] * k, None if p["sigma"] is None else p["sigma"] * k)
+                cells.append(f"{txt:>{cell}}")
+            flag = ",".join(w.split(":")[0] for w in flags[sid].split("; ")) if sid in flags else "ok"
+            lines.append(f"  {str(sid):<{idw}}{sol['tie_pairs']:>6}{ratio(sol['sigma0']):>8}"
+                         f"{flag:>7}" + "".join(cells))
     return lines
 
 
-def _congruency(c: dict[str, Any] | None) -> list[str]:
+def _congruency(c: dict[str, Any] | None, n_strips: int, full: bool) -> list[str]:
     if c is None:
         return ["  one strip: nothing to compare"]
     o = c["overall"]
+    lines = wrap(f"common set {', '.join(c['parameters'])}")
     if o["F"] is None:
-        lines = [f"  overall: not testable (df {o['df1']}, {o['df2']})"]
+        lines.append(f"  overall: not testable (df {o['df1']}, {o['df2']})")
     else:
         verdict = "congruent" if o["congruent"] else "NOT congruent"
-        lines = [f"  common set {', '.join(c['parameters'])}",
-                 f"  overall F({o['df1']}, {o['df2']}) = {o['F']:.3f}, p = {o['p_value']:.3g}: "
-                 f"{verdict} at alpha = {o['alpha']}"]
-    for sid, t in c["strips"].items():
-        if t["F"] is not None:
-            verdict = "congruent" if t["congruent"] else "NOT congruent"
-            lines.append(f"  strip {sid} vs the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
-                         f"p = {t['p_value']:.3g}: {verdict}")
+        lines.append(f"  overall F({o['df1']}, {o['df2']}) = {o['F']:.3f}, p = {o['p_value']:.2g}: "
+                     f"{verdict} at alpha {o['alpha']}")
+    tested = {sid: t for sid, t in c["strips"].items() if t["F"] is not None}
+    bad = {sid: t for sid, t in tested.items() if not t["congruent"]}
+    shown = tested if full else bad
+    for sid, t in shown.items():
+        verdict = "congruent" if t["congruent"] else "NOT congruent"
+        lines.append(f"  strip {sid} against the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
+                     f"p = {t['p_value']:.2g}: {verdict}")
+    if not full and tested:
+        lines.append(f"  {plural(len(tested), 'strip')} tested one by one against the rest, "
+                     f"{len(bad)} not congruent")
     if c["rejected"]:
         fin = c["final"]
-        lines.append(f"  rejected, least congruent first: {', '.join(c['rejected'])}; the rest: "
-                     f"F({fin['df1']}, {fin['df2']}) = {fin['F']:.3f}, p = {fin['p_value']:.3g}")
+        rest = "" if fin.get("F") is None else (f"; the rest: F({fin['df1']}, {fin['df2']}) = "
+                                               f"{fin['F']:.3f}, p = {fin['p_value']:.2g}")
+        lines += wrap(f"rejected, least congruent first: {id_list(c['rejected'])}{rest}")
+    by_reason: dict[str, list[str]] = {}
     for sid, why in c["excluded"].items():
-        lines.append(f"  strip {sid} not tested: {why}")
-    lines.append(f"  block-wide from strips {', '.join(c['strips_used'])}")
+        by_reason.setdefault(why, []).append(sid)
+    for why, ids in by_reason.items():
+        if full:
+            lines += wrap(f"not tested ({why}): {', '.join(ids)}")
+        else:
+            lines += wrap(f"{plural(len(ids), 'strip')} not tested ({why}): {id_list(ids)}")
+    used = c["strips_used"]
+    if len(used) == n_strips:
+        lines.append(f"  block-wide from all {plural(n_strips, 'strip')}")
+    else:
+        left = [s for s in c["strips_tested"] + list(c["excluded"]) if s not in used]
+        lines += wrap(f"block-wide from {len(used)} of {plural(n_strips, 'strip')}"
+                      + (f"; left out: {id_list(left) if not full else ', '.join(left)}"
+                         if left else ""))
     return lines
 
 
-def render_text(report: dict[str, Any]) -> str:
-    """The printed summary of a solve report."""
+def render_text(report: dict[str, Any], full: bool | None = None) -> str:
+    """The printed summary of a solve report.
+
+    Parameters
+    ----------
+    report : dict
+        The JSON report mapping of ``postcal solve``.
+    full : bool or None
+        True: every table in full; False: compact; None: compact above
+        :data:`COMPACT_STRIPS` strips.
+
+    Returns
+    -------
+    str
+        Lines of at most :data:`WIDTH` characters.
+    """
     unit = report["config"]["display"]["angle_unit"]
     c, p = report["counts"], report["p_field"]
+    n_strips = len(report["strips"])
+    if full is None:
+        full = n_strips <= COMPACT_STRIPS
     pairs = report["config"]["estimation"]["pairs"]
-    lines = [f"postcal solve ({report['method']} method): {report['source']}",
-             "", "[[Input]]",
-             f"  {c['rows']} rows: {c['strips']} strips, {c['models']} models, {c['points']} points "
-             f"({c['tie']} tie, {c['control']} control, {c['check']} check, {c['pc']} pc rows)",
-             f"  tie pairs: {c['pairs_same_strip']} same-strip, {c['pairs_cross_strip']} cross-strip "
-             f"(block-wide uses: {pairs}); {c['pc_pairs']} projection-centre pairs carry no "
-             "deformation and are not used",
-             f"  model points seen in one model only: {c['points_in_one_model']} (kept, not used)",
-             f"  p field: x_n = {p['x_node']:.2f} mm, rows at y = "
-             + ", ".join(f"{y:+.2f}" for y in p["y_nodes"]) + " mm",
-             "", f"[[Strips]] (same-strip pairs; angles in {unit}, p in um; value(sd))"]
-    lines += _strip_table(report, unit)
-    lines += ["", "[[Congruency]]"] + _congruency(report["congruency"])
+    lines = [f"postcal solve, {report['method']} method: {report['source']}", "", "[[Input]]"]
+    lines += wrap(f"{c['rows']} rows: {plural(c['strips'], 'strip')}, {plural(c['models'], 'model')}, "
+                  f"{plural(c['points'], 'point')}; rows by kind: {c['tie']} tie, {c['control']} "
+                  f"control, {c['check']} check, {c['pc']} projection centre")
+    lines += wrap(f"tie pairs: {c['pairs_same_strip']} same-strip, {c['pairs_cross_strip']} "
+                  f"cross-strip, block-wide uses {pairs}; {c['pc_pairs']} projection-centre pairs "
+                  "carry no deformation and are not used")
+    lines.append(f"  model points seen in one model only: {c['points_in_one_model']} (kept, not used)")
+    lines += wrap(f"p field: x_n = {p['x_node']:.2f} mm, rows at y = "
+                  + ", ".join(f"{y:+.2f}" for y in p["y_nodes"]) + " mm")
+    flags = strip_flags(report)
+    head = f"[[Strips]] same-strip pairs; angles in {unit}, p in um; value(sd)"
+    if full:
+        lines += ["", head] + _strip_table(report, unit, None, flags)
+        if flags:
+            lines.append("  fails: F the congruency test, chi2 the strip's global test")
+    else:
+        shown = list(flags)[:SHOWN_STRIPS]
+        lines += ["", head + "; only strips that fail a test"]
+        n_f = sum("F:" in w for w in flags.values())
+        n_g = sum("chi2:" in w for w in flags.values())
+        lines += wrap(f"{len(flags)} of {plural(n_strips, 'strip')} fail a test ({n_f} the congruency "
+                      f"F test, {n_g} their global chi2 test)"
+                      + (f", the worst {len(shown)} shown" if len(shown) < len(flags) else "")
+                      + "; every strip: --full or postcal report")
+        if shown:
+            lines += _strip_table(report, unit, shown, flags)
+    lines += ["", "[[Congruency]]"] + _congruency(report["congruency"], n_strips, full)
     lines += ["", render_solution("block", report["block"], unit)]
     vc = (report.get("variance_components") or {}).get("block")
     if vc:
-        lines.append(f"[[Variance components]] a posteriori sd of DX, DY {1000 * vc['sd_xy_m']:.1f} mm "
-                     f"({vc['xy']:.3f} x a priori), of DZ {1000 * vc['sd_z_m']:.1f} mm "
-                     f"({vc['z']:.3f} x a priori); the block solution is weighted with them")
+        lines += wrap(f"[[Variance components]] a posteriori sd of DX, DY {1000 * vc['sd_xy_m']:.1f} "
+                      f"mm, {ratio(vc['xy'])} x a priori; of DZ {1000 * vc['sd_z_m']:.1f} mm, "
+                      f"{ratio(vc['z'])} x a priori; the block solution is weighted with them", "")
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
               + _xyz(corr["max_abs"])]
-    lines += ["", "[[Blunders]] (data snooping of the tie pairs)"] + _blunders(report)
+    lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(report, full)
     if "adjustment" in report:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
         lines += _before_after(report["adjustment"])
     if report["warnings"]:
-        lines += ["", "[[Warnings]]"] + [f"  {w}" for w in report["warnings"]]
+        lines += ["", "[[Warnings]]"]
+        for w in report["warnings"]:
+            lines += wrap(w)
     return "\n".join(lines) + "\n"
 
 
 def render_adjustment(rep: dict[str, Any]) -> str:
     """The printed summary of an independent-model adjustment."""
     c = rep["counts"]
-    s0 = rep["sigma0"]
-    lines = ["[[Adjustment]] independent models, 7 parameters each",
-             f"  {rep['source']}: {c['models']} models, {c['points']} points, {c['rows']} model "
-             f"points used; control {c['control_points']}, check {c['check_points']}",
-             f"  datum: {rep['datum']}" + ("" if rep["datum"] == "control" else
-                                          " (first model held fixed; control not used)"),
-             f"  iterations {rep['iterations']}" + ("" if rep["converged"] else " (NOT converged)"),
-             f"  sigma0 a posteriori {'-' if s0 is None else f'{s0:.4g}'}, degrees of freedom "
-             f"{rep['dof']}"]
+    lines = ["[[Adjustment]] independent models, 7 parameters each"]
+    lines += wrap(f"{rep['source']}: {plural(c['models'], 'model')}, {plural(c['points'], 'point')}, "
+                  f"{c['rows']} model points used; control {c['control_points']}, "
+                  f"check {c['check_points']}")
+    lines += [f"  datum: {rep['datum']}" + ("" if rep["datum"] == "control" else
+                                           ", first model held fixed; control not used"),
+              f"  iterations {rep['iterations']}" + ("" if rep["converged"] else ", NOT converged"),
+              f"  sigma0 a posteriori {ratio(rep['sigma0'])}, degrees of freedom {rep['dof']}"]
     if rep.get("residual_rms"):
         lines.append(f"  model-coordinate residual RMS (mm)  {_xyz(rep['residual_rms'])}")
     chk = rep["check_points"]
@@ -184,52 +407,60 @@ def render_adjustment(rep: dict[str, Any]) -> str:
 def _before_after(adj: dict[str, Any]) -> list[str]:
     b, a = adj["before"], adj["after"]
     lines = [f"  datum: {b['datum']}" + ("" if b["datum"] == "control" else
-                                         " (first model held fixed; no usable control)"),
-             f"  {'':<28}{'before':>22}{'after':>22}"]
-
-    def s0(x):
-        return "-" if x["sigma0"] is None else f"{x['sigma0']:.4g}"
-
-    lines.append(f"  {'sigma0':<28}{s0(b):>22}{s0(a):>22}")
+                                         ", first model held fixed: no usable control"),
+             f"  {'':<28}{'before':>14}{'after':>14}"]
+    lines.append(f"  {'sigma0':<28}{ratio(b['sigma0']):>14}{ratio(a['sigma0']):>14}")
     for label, key in (("residual RMS (mm)", "residual_rms"),):
         if b.get(key) and a.get(key):
             for k in "xyz":
-                lines.append(f"  {label + ' ' + k:<28}{1000 * b[key][k]:>22.1f}"
-                             f"{1000 * a[key][k]:>22.1f}")
+                lines.append(f"  {label + ' ' + k:<28}{1000 * b[key][k]:>14.1f}"
+                             f"{1000 * a[key][k]:>14.1f}")
     cb, ca = b["check_points"]["rmse"], a["check_points"]["rmse"]
     if cb and ca:
         for k in "xyz":
-            lines.append(f"  {'check-point RMSE (mm) ' + k:<28}{1000 * cb[k]:>22.1f}"
-                         f"{1000 * ca[k]:>22.1f}")
-        lines.append(f"  over {a['check_points']['count']} check points")
+            lines.append(f"  {'check-point RMSE (mm) ' + k:<28}{1000 * cb[k]:>14.1f}"
+                         f"{1000 * ca[k]:>14.1f}")
+        lines.append(f"  over {plural(a['check_points']['count'], 'check point')}")
     else:
         lines.append("  check-point RMSE: no check points with reference coordinates")
     return lines
 
 
-def _blunders(report: dict[str, Any]) -> list[str]:
+def _blunders(report: dict[str, Any], full: bool = True) -> list[str]:
     snoop = report["config"]["estimation"].get("snooping", True)
     robust = report["config"]["estimation"].get("robust", "none")
     if not snoop and robust == "none":
         return ["  off (estimation.snooping: false)"]
-    found = report.get("blunders") or []
-    lines = [f"  {len(found)} tie pair(s) rejected" + (":" if found else "")]
+    found = list(report.get("blunders") or [])
+    limit = 20 if full else SHOWN_BLUNDERS
+    lines = []
     if report["method"] == "rigorous":
-        lines.insert(0, "  screened on the tie-pair discrepancies; both model points of a rejected "
-                        "pair left the adjustment")
-    for b in found[:20]:
-        res = "  ".join(f"{k} {1000 * v:8.1f}" for k, v in zip("xyz", b["residual"]))
-        lines.append(f"  point {b['point']} in {b['models'][0]} / {b['models'][1]}: |w| = "
-                     f"{b['normalised_residual']:.1f}, residual (mm) {res}  ({b['found_in']})")
-    if len(found) > 20:
-        lines.append(f"  ... and {len(found) - 20} more (see the JSON report)")
+        lines += wrap("screened on the tie-pair discrepancies; both model points of a rejected pair "
+                      "left the adjustment")
+    worst = sorted(found, key=lambda b: -b["normalised_residual"])[:limit]
+    lines.append(f"  {plural(len(found), 'tie pair')} rejected"
+                 + (f", the worst {len(worst)} shown" if len(worst) < len(found) else "")
+                 + (":" if found else ""))
+    if worst:
+        lines.append(f"  {'point':<10}{'models':<22}{'|w|':>5}{'x':>8}{'y':>8}{'z':>8}  found in")
+        lines.append(f"  {'':<10}{'':<22}{'':>5}{'residual (mm)':>24}")
+    for b in worst:
+        models = f"{b['models'][0]} / {b['models'][1]}"
+        res = "".join(f"{1000 * v:8.1f}" for v in b["residual"])
+        where = b["found_in"].split(" (")[0] + (" (kept)" if "kept in" in b["found_in"] else "")
+        lines.append(f"  {str(b['point']):<10}{models:<22}{b['normalised_residual']:>5.1f}{res}  {where}")
+    if any("kept in" in b["found_in"] for b in worst):
+        lines += wrap("(kept): the pair is rejected but its point stays in the adjustment, which "
+                      "its models need")
+    if len(found) > len(worst):
+        lines.append(f"  ... {len(found) - len(worst)} more in the JSON report (blunders)")
     rel = report.get("reliability")
     if rel:
         m = rel["mdb_m"]
-        lines.append(f"  reliability: redundancy mean {rel['redundancy']['mean']:.2f} (min "
-                     f"{rel['redundancy']['min']:.2f}); minimal detectable blunder, median (mm): "
-                     + "  ".join(f"{k} {1000 * m[k]['median']:.0f}" for k in "xyz")
-                     + f"; {rel['undetectable']} pair(s) where a blunder is undetectable")
+        lines += wrap(f"reliability: redundancy mean {rel['redundancy']['mean']:.2f}, min "
+                      f"{rel['redundancy']['min']:.2f}; minimal detectable blunder, median (mm): "
+                      + "  ".join(f"{k} {1000 * m[k]['median']:.0f}" for k in "xyz")
+                      + f"; {plural(rel['undetectable'], 'pair')} where a blunder is undetectable")
     return lines
 
 

@@ -182,10 +182,12 @@ class SolveResult:
                                  "rmse_after": after["check_points"]["rmse"],
                                  "count": after["check_points"]["count"]}}
 
-    def summary(self) -> str:
+    def summary(self, full: bool | None = None) -> str:
+        """The printed summary: full for small blocks, compact above ``report.COMPACT_STRIPS``
+        strips unless ``full``."""
         from .report import render_text
 
-        return render_text(self.to_dict())
+        return render_text(self.to_dict(), full)
 
 
 @dataclass(frozen=True)

@@ -50,9 +50,9 @@ def test_header_only():
 
 def test_missing_or_misspelt_column():
     rows = lines()
-    rows[0] = rows[0].replace(",z", ",Z")
+    rows[0] = rows[0].replace(",z", ",zz")  # a case difference is accepted (test_cli_conventions)
     msg = _error(join(rows))
-    assert "missing column 'z'" in msg and "found 'Z'" in msg
+    assert "missing column 'z'" in msg and "found 'zz'" in msg
 
 
 def test_other_delimiter():

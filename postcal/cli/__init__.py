@@ -1,22 +1,68 @@
-"""The ``postcal`` command line: a thin layer over the library, one module per command."""
+"""The ``postcal`` command line: a thin layer over the library, one module per command.
+
+Conventions every command keeps (docs/cli.md): -v/-q/-V on the group, results on stdout and
+diagnostics and progress on stderr, ``-`` for stdin/stdout, ``--force`` to replace an output,
+exit status 0/1/2, errors as ``postcal: error: ...`` without a traceback.
+"""
 
 from __future__ import annotations
+
+import sys
 
 import click
 
 from .. import __version__
 from .adjust import adjust_cmd
 from .batch import batch_cmd
+from .errors import show_error
 from .predict import predict_cmd
 from .report import report_cmd
 from .simulate import simulate_cmd
 from .solve import solve_cmd
 
+CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="postcal")
-def main() -> None:
-    """Post-calibration of independent-model photogrammetric blocks."""
+
+class PostcalGroup(click.Group):
+    """A click group that prints every error with the ``postcal: error:`` prefix."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.Exit as exc:
+            sys.exit(exc.exit_code)
+        except click.ClickException as exc:
+            show_error(exc)
+            sys.exit(exc.exit_code)
+        except (click.exceptions.Abort, KeyboardInterrupt):
+            click.echo("postcal: error: interrupted", file=sys.stderr)
+            sys.exit(130)
+        except BrokenPipeError:  # e.g. postcal solve ... | head
+            sys.exit(0)
+        sys.exit(0)
+
+
+@click.group(cls=PostcalGroup, context_settings=CONTEXT, epilog="""\b
+Examples (on the sample blocks of the repository):
+  postcal solve samples/block/block.csv --config samples/block/postcal.yaml
+  postcal -q solve samples/block/block.csv --config samples/block/postcal.yaml \\
+      -o corrected.csv --report report.json
+  postcal report report.json --out figures
+  postcal simulate --config samples/photo/sim.yaml --out sim
+
+'postcal COMMAND -h' shows the options and examples of a command.""")
+@click.option("-v", "--verbose", count=True, help="More messages on stderr (-vv: debug).")
+@click.option("-q", "--quiet", count=True,
+              help="Fewer messages on stderr: no warnings, no progress (-qq: errors only).")
+@click.version_option(__version__, "-V", "--version", prog_name="postcal")
+def main(verbose: int, quiet: int) -> None:
+    """Post-calibration of independent-model photogrammetric blocks.
+
+    Results go to stdout, messages and progress to stderr. Angles are shown in the display unit
+    (display.angle_unit, default mgon), files hold SI units (rad, m; p in um).
+    """
 
 
 main.add_command(solve_cmd)

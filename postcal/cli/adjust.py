@@ -17,7 +17,7 @@ from ..reading import (
     write_json,
 )
 from .errors import user_errors
-from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
+from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
 log = logging.getLogger("postcal")
 
@@ -32,7 +32,7 @@ log = logging.getLogger("postcal")
               help="Transformed model coordinates in the block.csv schema, plus residuals "
                    "vx, vy, vz (input of postcal solve); '-' = stdout.")
 @click.option("--points", "points_path", type=click.Path(dir_okay=False),
-              help="Adjusted points: point, kind, models, x, y, z.")
+              help="Output: the adjusted points (point, kind, models, x, y, z).")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
               help="Machine-readable report (JSON): sigma0, dof, check-point RMSE, residuals.")
 @force_opt
@@ -41,7 +41,16 @@ log = logging.getLogger("postcal")
 def adjust_cmd(block, control_path, config_path, output, points_path, report_path, force,
                verbose, quiet):
     """Adjust the independent models of BLOCK ('-' = stdin): a 3-D similarity per model, tie
-    points as unknowns, control as weighted observations."""
+    points as unknowns, control as weighted observations.
+
+    The summary goes to stdout; when -o or --report is '-' it goes to stderr (not with -q).
+
+    \b
+    Examples:
+      postcal simulate --config samples/photo/sim.yaml --out sim
+      postcal adjust sim/block.csv --control sim/control.csv --config sim/postcal.yaml \\
+          -o adjusted.csv --points points.csv --report adjust.json
+    """
     setup_logging(verbose, quiet)
     with user_errors():
         outs = [p for p in (output, points_path, report_path) if p is not None]
@@ -65,6 +74,8 @@ def adjust_cmd(block, control_path, config_path, output, points_path, report_pat
             write_json(report_path, result.to_dict())
     if "-" not in (output, report_path):
         click.echo(result.summary())
+    elif verbosity() >= 0:
+        click.echo(result.summary(), err=True)
 
 
 def adjusted_table(block, result) -> pd.DataFrame:

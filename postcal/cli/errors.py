@@ -1,13 +1,20 @@
-"""Map library errors to click exceptions: input errors exit 2, computation errors exit 1."""
+"""Map library errors to click exceptions and print every error as ``postcal: error: ...``.
+
+Exit status (docs/cli.md): 0 done, 1 a computation that cannot be done (or, for ``batch``, some
+block failed), 2 bad input or usage.  Never a traceback.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Iterator
 
 import click
 
 from ..errors import ComputationError, InputError
+
+PREFIX = "postcal"
 
 
 class InputProblem(click.ClickException):
@@ -15,12 +22,39 @@ class InputProblem(click.ClickException):
 
     exit_code = 2
 
+    def show(self, file=None) -> None:  # noqa: D102 - click's signature
+        show_error(self)
+
+
+class ComputationProblem(click.ClickException):
+    """A computation that cannot be done: exit status 1."""
+
+    def show(self, file=None) -> None:  # noqa: D102
+        show_error(self)
+
+
+def show_error(exc: click.ClickException) -> None:
+    """Print a click exception on stderr with the ``postcal: error:`` prefix of the warnings.
+
+    Parameters
+    ----------
+    exc : click.ClickException
+        The exception; a usage error also prints the usage line and the help hint.
+    """
+    err = sys.stderr
+    if isinstance(exc, click.UsageError) and exc.ctx is not None:
+        click.echo(exc.ctx.get_usage(), file=err)
+        if exc.ctx.command.get_help_option(exc.ctx) is not None:
+            click.echo(f"Try '{exc.ctx.command_path} -h' for help.", file=err)
+    click.echo(f"{PREFIX}: error: {exc.format_message()}", file=err)
+
 
 @contextlib.contextmanager
 def user_errors() -> Iterator[None]:
+    """Turn :class:`InputError` into exit status 2 and :class:`ComputationError` into 1."""
     try:
         yield
     except InputError as exc:
         raise InputProblem(str(exc)) from None
     except ComputationError as exc:
-        raise click.ClickException(str(exc)) from None
+        raise ComputationProblem(str(exc)) from None

@@ -26,14 +26,33 @@ def _params(ctx: click.Context, param: click.Parameter, value: str | None):
     return names
 
 
-config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=False),
-                          help="postcal.yaml with camera, p-field and estimation settings.")
+def _config_path(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
+    """``--config -``: the YAML from stdin, kept in a temporary file for the command's run."""
+    if value != "-":
+        return value
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    folder = tempfile.TemporaryDirectory(prefix="postcal-")
+    ctx.call_on_close(folder.cleanup)
+    path = Path(folder.name) / "stdin.yaml"
+    path.write_text(sys.stdin.read(), encoding="utf-8")
+    return str(path)
+
+
+config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=False, allow_dash=True),
+                          callback=_config_path,
+                          help="postcal.yaml with camera, p-field and estimation settings; '-' = stdin.")
 focal_opt = click.option("--focal-length", type=float, callback=_positive,
                          help="Camera constant in mm (overrides camera.focal_length).")
 force_opt = click.option("--force", is_flag=True, help="Replace existing output files.")
-verbose_opt = click.option("-v", "--verbose", count=True,
-                           help="More log messages on stderr (repeatable).")
-quiet_opt = click.option("-q", "--quiet", count=True, help="Fewer messages on stderr.")
+# -v/-q belong to the group (``postcal -v solve ...``); the commands accept them too, hidden, so
+# that ``postcal solve ... -q`` keeps working and means the same (docs/cli.md).
+verbose_opt = click.option("-v", "--verbose", count=True, hidden=True,
+                           help="More messages on stderr (repeatable).")
+quiet_opt = click.option("-q", "--quiet", count=True, hidden=True,
+                         help="Fewer messages on stderr: warnings and progress off (-qq: errors only).")
 params_opt = click.option("--params", callback=_params,
                           help="'auto', 'paper' (the 9 unknowns) or a comma-separated list "
                                "such as phi1,kappa1,phi2,omega2,kappa2,pa13,pa2.")
@@ -41,7 +60,51 @@ pairs_opt = click.option("--pairs", type=click.Choice(["same-strip", "all"]),
                          help="Tie pairs used block-wide (overrides estimation.pairs).")
 
 
-def setup_logging(verbose: int, quiet: int) -> None:
-    """-v/-q to a logging level on stderr (default WARNING)."""
-    level = max(logging.DEBUG, min(logging.CRITICAL, logging.WARNING - 10 * (verbose - quiet)))
-    logging.basicConfig(level=level, format="postcal: %(levelname)s: %(message)s", force=True)
+class _Formatter(logging.Formatter):
+    """``postcal: warning: ...``, the prefix of the errors (cli/errors.py)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"postcal: {record.levelname.lower()}: {record.getMessage()}"
+
+
+def verbosity(verbose: int = 0, quiet: int = 0) -> int:
+    """-v count minus -q count, the group's and the command's added.
+
+    Parameters
+    ----------
+    verbose, quiet : int
+        The counts, used only outside a click context (inside one they are read from every
+        context, the group's and the command's).
+
+    Returns
+    -------
+    int
+        0 by default, > 0 more messages, < 0 fewer.
+    """
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        return verbose - quiet
+    total = 0
+    while ctx is not None:
+        total += int(ctx.params.get("verbose") or 0) - int(ctx.params.get("quiet") or 0)
+        ctx = ctx.parent
+    return total
+
+
+def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
+    """-v/-q (of the group and the command) to a logging level on stderr (default WARNING).
+
+    Parameters
+    ----------
+    verbose, quiet : int
+        The counts given to the command itself (added to the group's).
+    """
+    level = max(logging.DEBUG, min(logging.CRITICAL, logging.WARNING - 10 * verbosity(verbose, quiet)))
+    handler = logging.StreamHandler()
+    handler.setFormatter(_Formatter())
+    logging.basicConfig(level=level, handlers=[handler], force=True)
+
+
+def progress_enabled() -> bool:
+    """Progress on stderr unless -q."""
+    return verbosity() >= 0

@@ -18,6 +18,7 @@ from ..reading import (
     write_csv,
     write_json,
 )
+from ..report import COMPACT_STRIPS
 from .errors import user_errors
 from .options import (
     config_opt,
@@ -28,6 +29,7 @@ from .options import (
     quiet_opt,
     setup_logging,
     verbose_opt,
+    verbosity,
 )
 
 log = logging.getLogger("postcal")
@@ -51,18 +53,30 @@ log = logging.getLogger("postcal")
               help="control.csv (point, x, y, z, optional sx, sy, sz) for --method rigorous; "
                    "without it the datum is free.")
 @click.option("--points", "points_path", type=click.Path(dir_okay=False),
-              help="--method rigorous: the adjusted points after correction and re-adjustment "
-                   "(point, kind, models, x, y, z).")
+              help="Output, --method rigorous: the adjusted points after correction and "
+                   "re-adjustment (point, kind, models, x, y, z).")
 @click.option("--plots", "plots_dir", type=click.Path(file_okay=False),
               help="Also draw the figures and report.html into this folder (needs matplotlib).")
+@click.option("--full", is_flag=True,
+              help="The full summary (every strip, every test) also for a large block; by "
+                   f"default blocks of more than {COMPACT_STRIPS} strips get a compact one.")
 @force_opt
 @verbose_opt
 @quiet_opt
 def solve_cmd(block, config_path, focal_length, pairs, params, output, report_path, method,
-              control_path, points_path, plots_dir, force, verbose, quiet):
+              control_path, points_path, plots_dir, full, force, verbose, quiet):
     """Estimate the model deformation of BLOCK ('-' = stdin) and correct its coordinates.
 
-    The summary goes to stdout unless an output is written there.
+    The summary goes to stdout; when -o or --report is '-' it goes to stderr (not with -q).
+    The warnings are printed once, in its [[Warnings]].
+
+    \b
+    Examples:
+      postcal solve samples/block/block.csv --config samples/block/postcal.yaml
+      postcal solve samples/block/block.csv --config samples/block/postcal.yaml \\
+          -o corrected.csv --report report.json --plots figures
+      postcal solve block.csv --method rigorous --control control.csv --points points.csv
+      cat block.csv | postcal solve - -o - > corrected.csv
     """
     setup_logging(verbose, quiet)
     with user_errors():
@@ -110,7 +124,8 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
 
             page, _ = write_report(result.to_dict(), plots_dir)
             log.info("figures and %s", page)
-    for w in result.warnings:
-        log.warning(w)
+    text = result.summary(full=full or None)
     if "-" not in (output, report_path):
-        click.echo(result.summary(), nl=False)
+        click.echo(text, nl=False)
+    elif verbosity() >= 0:
+        click.echo(text, nl=False, err=True)
