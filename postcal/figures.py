@@ -19,6 +19,8 @@ from .parameters import RO_NAMES
 
 CMAP = "RdBu_r"  # one diverging colour map for every signed quantity
 DPI = 100
+MAX_STRIP_FIGURES = 8  # per-strip figures by default: the worst flagged strips only
+MAX_TICK_LABELS = 25  # strip labels on an axis at most
 QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
 
 
@@ -41,8 +43,33 @@ class Figure:
     data: dict  # the numbers drawn
 
 
+def block_label(report: dict) -> str:
+    """The block's name for titles: the file name, with its folder when the file has the
+    generic name block.csv (every block of a batch is a ``block.csv``)."""
+    src = Path(str(report["source"]))
+    if src.name == "block.csv" and src.parent.name not in ("", "."):
+        return f"{src.parent.name}/{src.name}"
+    return src.name
+
+
 def _title(report: dict, what: str) -> str:
-    return f"{Path(report['source']).name}: {report['method']} method - {what}"
+    """Two lines (never cut off): what is drawn, then block and method."""
+    return f"{what}\n{block_label(report)}, {report['method']} method"
+
+
+def _plan_height(x: np.ndarray, y: np.ndarray, width: float) -> float:
+    """Figure height (in) for a plan view of ``width`` in (colour bar included) that fits the
+    block's aspect ratio, between 4 and 9 in."""
+    if x.size < 2:
+        return 7.0
+    ratio = max(float(np.ptp(y)), 1.0) / max(float(np.ptp(x)), 1.0)
+    return float(np.clip(width * ratio + 2.0, 4.0, 9.0))
+
+
+def _integer_counts(ax, axis: str = "y") -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    (ax.yaxis if axis == "y" else ax.xaxis).set_major_locator(MaxNLocator(integer=True))
 
 
 def _unit_scale(name: str, report: dict) -> tuple[float, str]:
@@ -52,62 +79,78 @@ def _unit_scale(name: str, report: dict) -> tuple[float, str]:
     return _scale("rad" if name in RO_NAMES else "um", report["config"]["display"]["angle_unit"])
 
 
+def _junctions(report: dict) -> dict:
+    from .results import junction_histograms
+
+    return junction_histograms(report["figures"]["junctions"])
+
+
 def histograms(report: dict, strip: str | None = None):
     """DZ3-DZ1, DX1-DX3, DY3-DY1, DY2 before and after the correction (mm), with the mean
-    value the parameters predict marked; one count per tie triplet."""
+    value the parameters predict marked; one count per tie triplet, fixed bins."""
+    from .results import unpack_hist
+
     plt = require_matplotlib()
-    j = report["figures"]["junctions"]
-    sel = np.array([strip is None or s == strip for s in j["strip"]], dtype=bool)
+    j = _junctions(report)
+    cell = j["block"] if strip is None else j["strips"].get(str(strip), {})
+    n_trip = j["triplets"] if strip is None else int(cell.get("triplets", 0))
     fig, axes = plt.subplots(2, 2, figsize=(9, 6.5), dpi=DPI)
     counts = {}
     for ax, q in zip(axes.ravel(), QUANTITIES):
-        before = 1000 * np.asarray(j["before"][q])[sel]
-        after = 1000 * np.asarray(j["after"][q])[sel]
-        pred = 1000 * np.asarray(j["predicted"][q])[sel]
-        both = np.concatenate([before, after]) if before.size else np.zeros(1)
-        bins = np.histogram_bin_edges(both, bins=min(30, max(5, before.size // 3)))
-        hb, _, _ = ax.hist(before, bins=bins, histtype="stepfilled", color="0.75", label="before")
-        ha, _, _ = ax.hist(after, bins=bins, histtype="step", color="C0", linewidth=1.8,
-                           label="after")
-        if pred.size:
-            ax.axvline(pred.mean(), color="C3", linestyle="--", label=f"predicted {pred.mean():.0f}")
+        edges = 1000 * np.asarray(j["bins"][q])
+        n = edges.size - 1
+        c = cell.get(q, {"before": [0], "after": [0], "predicted_mean": None})
+        hb, ha = unpack_hist(c["before"], n), unpack_hist(c["after"], n)
+        ax.stairs(hb, edges, fill=True, color="0.75", label="before")
+        ax.stairs(ha, edges, color="C0", linewidth=1.8, label="after")
+        if c.get("predicted_mean") is not None:
+            pm = 1000 * c["predicted_mean"]
+            ax.axvline(pm, color="C3", linestyle="--", label=f"predicted mean {pm:.0f} mm")
         ax.set_xlabel(f"{q} (mm)")
-        ax.set_ylabel("tie triplets")
+        ax.set_ylabel("tie triplets (count)")
+        _integer_counts(ax)
         ax.legend(fontsize=8, frameon=False)
         counts[q] = {"before": int(hb.sum()), "after": int(ha.sum())}
     where = "block" if strip is None else f"strip {strip}"
-    fig.suptitle(_title(report, f"junction discrepancies, {where} ({int(sel.sum())} tie triplets)"))
+    fig.suptitle(_title(report, f"Junction discrepancies, {where} ({n_trip} tie triplets; end bins "
+                                "hold the values outside)"), fontsize=11)
     fig.tight_layout()
-    return fig, {"counts": counts, "triplets": int(sel.sum())}
+    return fig, {"counts": counts, "triplets": n_trip}
 
 
 def vectors(report: dict, which: str):
-    """Tie-pair discrepancies over the block: planimetric arrows, height as colour (mm)."""
+    """Tie-pair discrepancies over the block: planimetric arrows, height as colour (mm).
+
+    Each figure has its own arrow scale (the 90th percentile arrow is 4 % of the block) and
+    its own colour range, given in the key: after the correction the discrepancies are small
+    and would vanish at the scale of before."""
     plt = require_matplotlib()
     p = report["figures"]["pairs"]
-    x, y = np.asarray(p["x"]), np.asarray(p["y"])
-    V = 1000 * np.asarray(p[which]).reshape(-1, 3)
-    both = 1000 * np.vstack([np.asarray(p["before"]).reshape(-1, 3), np.asarray(p["after"]).reshape(-1, 3)])
+    x, y = np.asarray(p["x"], dtype=float), np.asarray(p["y"], dtype=float)
+    V = 1000 * np.asarray(p[which], dtype=float).reshape(-1, 3)
     x0, y0 = (np.floor(x.min() / 1000) * 1000, np.floor(y.min() / 1000) * 1000) if x.size else (0, 0)
-    zlim = float(np.percentile(np.abs(both[:, 2]), 98)) or 1.0
-    plen = float(np.percentile(np.hypot(both[:, 0], both[:, 1]), 90)) or 1.0
-    extent = max(np.ptp(x), np.ptp(y), 1.0)
-    scale = plen / (0.04 * extent)  # the 90th percentile arrow is 4 % of the block
-    fig, ax = plt.subplots(figsize=(9, 7), dpi=DPI)
+    zlim = float(np.percentile(np.abs(V[:, 2]), 98)) if x.size else 1.0
+    zlim = zlim or 1.0
+    plen = float(np.percentile(np.hypot(V[:, 0], V[:, 1]), 90)) if x.size else 1.0
+    plen = plen or 1.0
+    extent = max(float(np.ptp(x)) if x.size else 1.0, float(np.ptp(y)) if y.size else 1.0, 1.0)
+    scale = plen / (0.04 * extent)  # mm per m of the plot
+    fig, ax = plt.subplots(figsize=(9, _plan_height(x, y, 7.5)), dpi=DPI)
     q = ax.quiver(x - x0, y - y0, V[:, 0], V[:, 1], V[:, 2], cmap=CMAP, clim=(-zlim, zlim),
                   angles="xy", scale_units="xy", scale=scale, width=0.002)
     key = float(f"{plen:.1g}")
-    ax.quiverkey(q, 0.80, 0.04, key, f"{key:g} mm", labelpos="E", coordinates="axes",
-                 fontproperties={"size": 8})
+    ax.quiverkey(q, 0.78, 1.02, key, f"{key:g} mm (X, Y)", labelpos="E", coordinates="axes",
+                 fontproperties={"size": 9})
     cb = fig.colorbar(q, ax=ax, shrink=0.8)
     cb.set_label("DZ (mm)")
     ax.set_aspect("equal")
     ax.set_xlabel(f"X - {x0:.0f} (m)")
     ax.set_ylabel(f"Y - {y0:.0f} (m)")
     shown = f"every {p['every']}th of {p['total']}" if p["every"] > 1 else f"all {p['total']}"
-    ax.set_title(_title(report, f"tie-pair discrepancies {which} correction ({shown})"), fontsize=10)
+    ax.set_title(_title(report, f"Tie-pair discrepancies {which} correction ({shown}); "
+                                "own arrow scale"), fontsize=10, loc="left")
     fig.tight_layout()
-    return fig, {"arrows": int(x.size), "scale_mm": key}
+    return fig, {"arrows": int(x.size), "scale_mm": key, "dz_limit_mm": zlim}
 
 
 def _base_values(params: dict, rows: int) -> np.ndarray:
@@ -154,13 +197,17 @@ def deformation(report: dict, strip: str | None = None):
     ax.set_xlabel("model X along the base (m)")
     ax.set_ylabel("model Y (m)")
     where = "block-wide parameters" if strip is None else f"strip {strip}"
-    ax.set_title(_title(report, f"deformation of one model, {where}"), fontsize=10)
+    ax.set_title(_title(report, f"Deformation of one model, {where}"), fontsize=10)
     fig.tight_layout()
     return fig, {"max_dz_mm": float(np.abs(d[:, 2]).max()), "max_dxy_mm": plen}
 
 
 def parameters(report: dict):
-    """Each parameter per strip with its error bar, beside the block-wide value."""
+    """Each parameter per strip with its error bar, beside the block-wide value.
+
+    Strips are in report order along x (labels thinned to at most :data:`MAX_TICK_LABELS`).
+    A parameter that only the strips estimate (e.g. ``pa13`` where the block separates pa1 and
+    pa3) says so in its panel: the strip set and the block set differ."""
     plt = require_matplotlib()
     blk = report["block"]["parameters"]
 
@@ -172,58 +219,78 @@ def parameters(report: dict):
     for sol in report["strips"].values():  # strips may tie rows that the block separates
         names += [n for n in estimated(sol["parameters"]) if n not in names]
     strips = list(report["strips"])
+    many = len(strips) > 30
     ncol = 3
     nrow = max(1, int(np.ceil(len(names) / ncol)))
     fig, axes = plt.subplots(nrow, ncol, figsize=(11, 2.6 * nrow + 0.8), dpi=DPI, squeeze=False)
     drawn = {}
+    step = max(1, int(np.ceil(len(strips) / MAX_TICK_LABELS)))
     for ax, n in zip(axes.ravel(), names):
         k, unit = _unit_scale(n, report)
         vals = [report["strips"][s]["parameters"].get(n, {}) for s in strips]
         xs = [i for i, v in enumerate(vals) if v.get("value") is not None]
         ys = [vals[i]["value"] * k for i in xs]
         es = [(vals[i]["sigma"] or 0) * k for i in xs]
-        ax.errorbar(xs, ys, yerr=es, fmt="o", color="C0", capsize=3, markersize=4)
+        ax.errorbar(xs, ys, yerr=es, fmt="o", color="C0", capsize=0 if many else 3,
+                    markersize=2 if many else 4, elinewidth=0.6 if many else 1.0,
+                    label="strips (sd)")
         if blk.get(n, {}).get("value") is not None:
             bv, bs = blk[n]["value"] * k, (blk[n]["sigma"] or 0) * k
-            ax.axhline(bv, color="C3")
+            ax.axhline(bv, color="C3", label="block-wide")
             ax.axhspan(bv - bs, bv + bs, color="C3", alpha=0.15)
+            ax.set_title(f"{n} ({unit})", fontsize=9)
         else:
-            ax.text(0.5, 0.92, "not estimated block-wide", transform=ax.transAxes, ha="center",
-                    fontsize=7, color="C3")
-        ax.set_title(f"{n} ({unit})", fontsize=9)
-        ax.set_xticks(range(len(strips)))
-        ax.set_xticklabels(strips, rotation=90 if len(strips) > 6 else 0, fontsize=7)
+            ax.set_title(f"{n} ({unit}): strip set only, not in the block set", fontsize=9,
+                         color="C3")
+        ax.set_ylabel(unit, fontsize=8)
+        ticks = list(range(0, len(strips), step))
+        ax.set_xticks(ticks)
+        ax.set_xticklabels([strips[i] for i in ticks], rotation=90 if len(strips) > 6 else 0,
+                           fontsize=7)
         ax.set_xlim(-0.6, len(strips) - 0.4)
+        ax.set_xlabel(f"strip ({len(xs)} of {len(strips)} estimate it)", fontsize=8)
         drawn[n] = len(xs)
+    if names:
+        axes.ravel()[0].legend(fontsize=7, frameon=False, loc="best")
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
-    fig.suptitle(_title(report, "parameters per strip (error bars: sd) and block-wide (red)"))
+    fig.suptitle(_title(report, "Parameters per strip (dots, error bars: sd) and block-wide (red "
+                                "line, band: sd)"), fontsize=11)
     fig.tight_layout()
     return fig, {"parameters": drawn}
 
 
 def correlations(report: dict):
+    """The block-wide correlation matrix, numbers in white on dark cells."""
     plt = require_matplotlib()
     c = report["block"]["correlations"]
     names, C = c["names"], np.asarray(c["matrix"], dtype=float)
     fig, ax = plt.subplots(figsize=(6.5, 5.5), dpi=DPI)
     im = ax.imshow(C if C.size else np.zeros((1, 1)), cmap=CMAP, vmin=-1, vmax=1)
-    fig.colorbar(im, ax=ax, shrink=0.8).set_label("correlation")
+    fig.colorbar(im, ax=ax, shrink=0.8).set_label("correlation coefficient (-1 to 1)")
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels(names, rotation=90, fontsize=8)
     ax.set_yticks(range(len(names)))
     ax.set_yticklabels(names, fontsize=8)
+    ax.set_xlabel("parameter")
+    ax.set_ylabel("parameter")
+    dark = 0
     for i in range(len(names)):
         for j in range(len(names)):
-            ax.text(j, i, f"{C[i, j]:.2f}", ha="center", va="center", fontsize=6)
-    ax.set_title(_title(report, "correlations, block-wide"), fontsize=10)
+            white = abs(C[i, j]) > 0.55
+            dark += white
+            ax.text(j, i, f"{C[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                    color="white" if white else "black")
+    ax.set_title(_title(report, "Correlations of the block-wide parameters"), fontsize=10)
     fig.tight_layout()
-    return fig, {"size": len(names)}
+    return fig, {"size": len(names), "white_labels": int(dark)}
 
 
 def check_points(report: dict, kind: str = "check"):
-    """Errors at the check points (residuals at the control points, ``kind="control"``) before
-    and after the correction and re-adjustment (rigorous method)."""
+    """Check-point errors (control-point residuals, ``kind="control"``) before and after the
+    correction and re-adjustment (rigorous method): plan views with the planimetric error as an
+    arrow and the height error as colour, on the same scales before and after, beside
+    histograms of the X, Y, Z errors."""
     plt = require_matplotlib()
     adj = report["adjustment"]
     if kind == "check":
@@ -232,60 +299,137 @@ def check_points(report: dict, kind: str = "check"):
     else:
         before = adj["before"].get("control_residuals") or {}
         after = adj["after"].get("control_residuals") or {}
+    pos = adj["after"].get("positions") or {}
     names = sorted(set(before) & set(after))
+    placed = [n for n in names if n in pos]
 
-    def mm(v):
-        return np.nan if v is None else 1000 * v
+    def mm(d: dict, ns: list[str]) -> np.ndarray:
+        return np.array([[np.nan if v is None else 1000 * v for v in d[n]] for n in ns],
+                        dtype=float).reshape(-1, 3)
 
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7), dpi=DPI, sharex=True)
-    for i, (ax, k) in enumerate(zip(axes, "XYZ")):
-        ax.bar(np.arange(len(names)) - 0.2, [mm(before[n][i]) for n in names], 0.4,
-               color="0.7", label="before")
-        ax.bar(np.arange(len(names)) + 0.2, [mm(after[n][i]) for n in names], 0.4,
-               color="C0", label="after")
-        ax.set_ylabel(f"{k} {'error' if kind == 'check' else 'residual'} (mm)")
-        ax.axhline(0, color="k", linewidth=0.5)
-    axes[0].legend(fontsize=8, frameon=False, ncol=2)
-    step = max(1, len(names) // 40)
-    axes[-1].set_xticks(range(0, len(names), step))
-    axes[-1].set_xticklabels(names[::step], rotation=90, fontsize=7)
-    what = "check-point errors" if kind == "check" else "control-point residuals (empty: not controlled)"
-    fig.suptitle(_title(report, f"{what} before and after correction and re-adjustment"))
-    fig.tight_layout()
-    return fig, {"points": len(names)}
+    B, A = mm(before, names), mm(after, names)
+    Bp, Ap = mm(before, placed), mm(after, placed)
+    P = np.array([pos[n] for n in placed], dtype=float).reshape(-1, 2)
+    tall = P.size and np.ptp(P[:, 1]) > np.ptp(P[:, 0])
+    fig = plt.figure(figsize=(13, 8), dpi=DPI)
+    if tall:  # plan views side by side, histograms in a third column
+        grid = fig.add_gridspec(6, 3, width_ratios=[1.2, 1.2, 1])
+        plan_cells = [grid[:, 0], grid[:, 1]]
+    else:  # a long block: plan views one above the other
+        grid = fig.add_gridspec(6, 2, width_ratios=[2.2, 1])
+        plan_cells = [grid[:3, 0], grid[3:, 0]]
+    hist_cells = [grid[2 * i:2 * i + 2, -1] for i in range(3)]
+    what = "error" if kind == "check" else "residual"
+    both = np.vstack([Bp, Ap]) if Bp.size else np.zeros((1, 3))
+    plen = float(np.nanpercentile(np.hypot(both[:, 0], both[:, 1]), 90)) if Bp.size else 1.0
+    plen = plen if np.isfinite(plen) and plen > 0 else 1.0
+    zl = float(np.nanpercentile(np.abs(both[:, 2]), 98)) if Bp.size else 1.0
+    zl = zl if np.isfinite(zl) and zl > 0 else 1.0
+    x0, y0 = ((np.floor(P[:, 0].min() / 1000) * 1000, np.floor(P[:, 1].min() / 1000) * 1000)
+              if P.size else (0.0, 0.0))
+    extent = max(float(np.ptp(P[:, 0])) if P.size else 1.0, float(np.ptp(P[:, 1])) if P.size else 1.0,
+                 1.0)
+    scale = plen / (0.05 * extent)
+    key = float(f"{plen:.1g}")
+    for col, (label, E) in enumerate((("before", Bp), ("after", Ap))):
+        ax = fig.add_subplot(plan_cells[col])
+        if P.size:
+            q = ax.quiver(P[:, 0] - x0, P[:, 1] - y0, np.nan_to_num(E[:, 0]), np.nan_to_num(E[:, 1]),
+                          np.nan_to_num(E[:, 2]), cmap=CMAP, clim=(-zl, zl), angles="xy",
+                          scale_units="xy", scale=scale, width=0.003)
+            ax.scatter(P[:, 0] - x0, P[:, 1] - y0, s=6, c=np.nan_to_num(E[:, 2]), cmap=CMAP,
+                       vmin=-zl, vmax=zl, edgecolors="0.3", linewidths=0.3)
+            ax.quiverkey(q, 0.55, 1.02, key, f"{key:g} mm (X, Y)", labelpos="E",
+                         coordinates="axes", fontproperties={"size": 9})
+        ax.set_aspect("equal")
+        ax.set_xlabel(f"X - {x0:.0f} (m)")
+        ax.set_ylabel(f"Y - {y0:.0f} (m)")
+        ax.set_title(f"{label} correction", fontsize=10, loc="left")
+    if P.size:
+        cax = fig.add_axes((0.1, 0.075, 0.45, 0.018))
+        cb = fig.colorbar(q, cax=cax, orientation="horizontal")
+        cb.set_label(f"Z {what} (mm): colour of the arrows and dots")
+    for i, k in enumerate("XYZ"):
+        ax = fig.add_subplot(hist_cells[i])
+        vals = np.concatenate([B[:, i], A[:, i]])
+        vals = vals[np.isfinite(vals)]
+        if vals.size:
+            lo, hi = np.percentile(vals, [0.5, 99.5])
+            edges = np.linspace(lo, hi if hi > lo else lo + 1, 31)
+            ax.hist(np.clip(B[:, i], edges[0], edges[-1]), bins=edges, color="0.75", label="before")
+            ax.hist(np.clip(A[:, i], edges[0], edges[-1]), bins=edges, histtype="step", color="C0",
+                    linewidth=1.6, label="after")
+        ax.set_xlabel(f"{k} {what} (mm)")
+        ax.set_ylabel("points (count)")
+        _integer_counts(ax)
+        if i == 0:
+            ax.legend(fontsize=8, frameon=False)
+    points = "check points" if kind == "check" else "control points (empty: not controlled)"
+    fig.suptitle(_title(report, f"{what.capitalize()}s at {len(names)} {points}, before and "
+                                "after correction and re-adjustment"), fontsize=11)
+    fig.subplots_adjust(left=0.08, right=0.97, top=0.88, bottom=0.18, hspace=1.2, wspace=0.3)
+    return fig, {"points": len(names), "placed": len(placed), "scale_mm": key}
 
 
-def render(report: dict, out_dir: str | Path) -> list[Figure]:
-    """Every figure of a report as PNG files in ``out_dir``."""
+def render(report: dict, out_dir: str | Path, per_strip: bool | None = None,
+           progress=None) -> list[Figure]:
+    """The figures of a report as PNG files in ``out_dir``.
+
+    Parameters
+    ----------
+    report : dict
+        A solve report mapping.
+    out_dir : str or Path
+        An existing folder.
+    per_strip : bool or None
+        True: the per-strip figures of every strip; None (default): only of the strips that fail
+        a test, the worst :data:`MAX_STRIP_FIGURES`; False: none.
+    progress : callable or None
+        Called with (done, total, name) after each figure.
+
+    Returns
+    -------
+    list of Figure
+    """
+    from .report import strip_flags
+
     plt = require_matplotlib()
     out = Path(out_dir)
+    if per_strip:
+        strips = list(report["strips"])
+    elif per_strip is None:
+        strips = list(strip_flags(report))[:MAX_STRIP_FIGURES]
+    else:
+        strips = []
     jobs = [("histograms_block.png", "Junction discrepancies, block", lambda: histograms(report))]
-    for s in report["strips"]:
-        jobs.append((f"histograms_strip_{_safe(s)}.png", f"Junction discrepancies, strip {s}",
-                     lambda s=s: histograms(report, s)))
     jobs += [("vectors_before.png", "Discrepancies before correction", lambda: vectors(report, "before")),
              ("vectors_after.png", "Discrepancies after correction", lambda: vectors(report, "after")),
              ("deformation_block.png", "Deformation of one model, block-wide",
-              lambda: deformation(report))]
-    for s, sol in report["strips"].items():
-        if any(p["status"] == "estimated" for p in sol["parameters"].values()):
-            jobs.append((f"deformation_strip_{_safe(s)}.png", f"Deformation of one model, strip {s}",
-                         lambda s=s: deformation(report, s)))
-    jobs += [("parameters.png", "Parameters per strip and block-wide", lambda: parameters(report)),
+              lambda: deformation(report)),
+             ("parameters.png", "Parameters per strip and block-wide", lambda: parameters(report)),
              ("correlations.png", "Correlations", lambda: correlations(report))]
     if "adjustment" in report and report["adjustment"]["before"]["check_points"]["errors"]:
         jobs.append(("check_points.png", "Check-point errors", lambda: check_points(report)))
     if "adjustment" in report and report["adjustment"]["after"].get("control_residuals"):
         jobs.append(("control_points.png", "Control-point residuals",
                      lambda: check_points(report, "control")))
+    for s in strips:
+        jobs.append((f"histograms_strip_{_safe(s)}.png", f"Junction discrepancies, strip {s}",
+                     lambda s=s: histograms(report, s)))
+        sol = report["strips"][s]
+        if any(p["status"] == "estimated" for p in sol["parameters"].values()):
+            jobs.append((f"deformation_strip_{_safe(s)}.png", f"Deformation of one model, strip {s}",
+                         lambda s=s: deformation(report, s)))
     from .reading import atomic_write
 
     figures = []
-    for name, caption, make in jobs:
+    for i, (name, caption, make) in enumerate(jobs):
         fig, data = make()
         atomic_write(out / name, lambda h, fig=fig: fig.savefig(h, format="png", dpi=DPI))
         plt.close(fig)
         figures.append(Figure(name, caption, data))
+        if progress is not None:
+            progress(i + 1, len(jobs), name)
     return figures
 
 
@@ -293,60 +437,142 @@ def _safe(s: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(s))
 
 
+def _section_links(text: str, sections: set[str]) -> str:
+    """Escaped text whose ``[[Name]]`` become links to the page's section of that name (to the
+    text summary when the page has none)."""
+    import re
+
+    def link(m):
+        key = m.group(1).lower().replace(" ", "-")
+        target = key if key in sections else "summary"
+        return f'<a href="#{target}">{m.group(1)}</a>'
+
+    return re.sub(r"\[\[([A-Za-z ]+)\]\]", link, html.escape(text))
+
+
+def _headline(report: dict) -> list[tuple[str, str]]:
+    """The results a reader looks for first: sigma0, global test, check-point RMSE."""
+    from .report import plural, ratio, strip_flags
+
+    blk = report["block"]
+    rows = [("sigma0 a posteriori, block", f"{ratio(blk['sigma0'])} with {blk['dof']} degrees of "
+                                           "freedom")]
+    g = blk.get("global_test")
+    if g:
+        rows.append(("global test", f"{'passed' if g['passed'] else 'FAILED'}: chi2 "
+                                    f"{g['statistic']:.1f}, p = {g['p_value']:.2g}, alpha {g['alpha']}"))
+    cp = report.get("check_points")
+    if cp and cp.get("rmse_after"):
+        b, a = cp["rmse_before"], cp["rmse_after"]
+        rows.append((f"check-point RMSE before / after (mm), {cp['count']} points",
+                     "  ".join(f"{k.upper()} {1000 * b[k]:.1f} / {1000 * a[k]:.1f}" for k in "xyz")))
+    rb, ra = blk["rms_before"], blk["rms_after"]
+    rows.append(("discrepancy RMS before / after (mm)",
+                 "  ".join(f"{k.upper()} {1000 * rb[k]:.1f} / {1000 * ra[k]:.1f}" for k in "xyz")))
+    c = report["counts"]
+    rows.append(("block", f"{plural(c['strips'], 'strip')}, {plural(c['models'], 'model')}, "
+                          f"{plural(c['points'], 'point')}"))
+    flags = strip_flags(report)
+    rows.append(("strips that fail a test", f"{len(flags)} of {len(report['strips'])}"))
+    rows.append(("tie pairs rejected as blunders", str(len(report.get("blunders") or []))))
+    return rows
+
+
 def html_page(report: dict, figures: list[Figure], folder: str | Path) -> str:
-    """One self-contained page: the summary tables, the warnings, every figure embedded."""
-    from .report import render_text
+    """One self-contained page: the headline results, the parameter table (value, sd with the
+    sd's decimals, t, significance), the strips that fail a test, the blunders, the warnings
+    (linked to their sections), every figure embedded, and the full text summary."""
+    from .report import _strip_table, decimals, render_text, strip_flags
 
     folder = Path(folder)
     esc = html.escape
+    unit_a = report["config"]["display"]["angle_unit"]
+    head = "".join(f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in _headline(report))
     rows = []
     for n, p in report["block"]["parameters"].items():
         k, unit = _unit_scale(n, report)
-        v = "-" if p["value"] is None else f"{p['value'] * k:.4g}"
-        sd = "-" if p["sigma"] is None else f"{p['sigma'] * k:.3g}"
-        rows.append(f"<tr><td>{esc(n)}</td><td>{v}</td><td>{sd}</td><td>{unit}</td>"
-                    f"<td>{esc(p['status'])}</td><td>{esc(p.get('note', ''))}</td></tr>")
-    warn = "".join(f"<li>{esc(w)}</li>" for w in report["warnings"]) or "<li>none</li>"
+        sd = None if p["sigma"] is None else p["sigma"] * k
+        d = decimals(sd)
+        v = "-" if p["value"] is None else f"{p['value'] * k:.{d}f}"
+        s = "-" if sd is None else f"{sd:.{d}f}"
+        t = "-" if p.get("t") is None else f"{p['t']:.1f}"
+        sig = {True: "yes", False: "no"}.get(p.get("significant"), "-")
+        rows.append(f"<tr><td>{esc(n)}</td><td class=n>{v}</td><td class=n>{s}</td>"
+                    f"<td class=n>{t}</td><td>{sig}</td><td>{unit}</td><td>{esc(p['status'])}</td>"
+                    f"<td>{esc(p.get('note', ''))}</td></tr>")
+    flags = strip_flags(report)
+    strips = ("<pre>" + esc("\n".join(_strip_table(report, unit_a, list(flags), flags))) + "</pre>"
+              + "".join(f"<p>{esc(s)}: {esc(w)}</p>" for s, w in list(flags.items())[:50])
+              if flags else "<p>none</p>")
+    found = sorted(report.get("blunders") or [], key=lambda b: -b["normalised_residual"])
+    brows = "".join(
+        f"<tr><td>{esc(str(b['point']))}</td><td>{esc(' / '.join(map(str, b['models'])))}</td>"
+        f"<td class=n>{b['normalised_residual']:.1f}</td>"
+        + "".join(f"<td class=n>{1000 * v:.1f}</td>" for v in b["residual"])
+        + f"<td>{esc(b['found_in'])}</td></tr>" for b in found[:50])
+    blunders = (f"<p>{len(found)} tie pairs rejected" + (", the worst 50 shown" if len(found) > 50
+                                                          else "") + "</p>"
+                + ("<table><tr><th>point</th><th>models</th><th>|w|</th><th>x (mm)</th>"
+                   f"<th>y (mm)</th><th>z (mm)</th><th>found in</th></tr>{brows}</table>"
+                   if found else ""))
+    sections = {"result", "parameters", "strips", "blunders", "warnings", "figures", "summary"}
+    warn = "".join(f"<li>{_section_links(w, sections)}</li>" for w in report["warnings"]) \
+        or "<li>none</li>"
     figs = []
     for f in figures:
         data = base64.b64encode((folder / f.name).read_bytes()).decode("ascii")
         figs.append(f'<figure><img alt="{esc(f.caption)}" src="data:image/png;base64,{data}">'
                     f"<figcaption>{esc(f.caption)}</figcaption></figure>")
-    title = f"postcal: {Path(report['source']).name} ({report['method']} method)"
+    n_strips = len(report["strips"])
+    shown = sum(f.name.startswith("histograms_strip_") for f in figures)
+    strip_note = (f"<p>Per-strip figures of {shown} of {n_strips} strips (those that fail a test, "
+                  "worst first; <code>postcal report --per-strip</code> draws every strip).</p>"
+                  if shown < n_strips else "")
+    title = f"postcal: {block_label(report)} ({report['method']} method)"
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{esc(title)}</title>
 <style>
-body {{ font-family: sans-serif; margin: 2em; color: #222; background: #fff; }}
+body {{ font-family: sans-serif; margin: 2em; color: #222; background: #fff; max-width: 80em; }}
 table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #bbb; padding: 2px 8px; }}
+th {{ text-align: left; background: #f0f0f0; }} td.n {{ text-align: right;
+font-variant-numeric: tabular-nums; }}
 pre {{ background: #f4f4f4; padding: 1em; overflow-x: auto; font-size: 12px; }}
 figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 </style></head><body>
 <h1>{esc(title)}</h1>
-<h2>Block-wide parameters</h2>
-<table><tr><th>name</th><th>value</th><th>sd</th><th>unit</th><th>status</th><th>note</th></tr>
+<h2 id="result">Result</h2>
+<table>{head}</table>
+<h2 id="parameters">Block-wide parameters (angles in {esc(unit_a)}, p in um)</h2>
+<table><tr><th>name</th><th>value</th><th>sd</th><th>t</th><th>significant</th><th>unit</th>
+<th>status</th><th>note</th></tr>
 {''.join(rows)}</table>
-<h2>Warnings</h2><ul>{warn}</ul>
-<h2>Figures</h2>
+<h2 id="strips">Strips that fail a test</h2>
+{strips}
+<h2 id="blunders">Blunders</h2>
+{blunders}
+<h2 id="warnings">Warnings</h2><ul>{warn}</ul>
+<h2 id="figures">Figures</h2>
+{strip_note}
 {''.join(figs)}
-<h2>Summary</h2><pre>{esc(render_text(report))}</pre>
+<h2 id="summary">Summary</h2><pre>{esc(render_text(report, full=True))}</pre>
 </body></html>
 """
 
 
-def write_report(report: dict, out_dir: str | Path) -> tuple[Path, list[Figure]]:
-    """Figures and report.html in ``out_dir`` (created)."""
+def write_report(report: dict, out_dir: str | Path, per_strip: bool | None = None,
+                 progress=None) -> tuple[Path, list[Figure]]:
+    """Figures and report.html in ``out_dir`` (created); see :func:`render`."""
     from .reading import atomic_write
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     if not report.get("figures"):
         raise InputError("the report holds no figure data (it was written by an older postcal); "
                          "solve the block again")
-    figures = render(report, out)
+    out.mkdir(parents=True, exist_ok=True)
+    figures = render(report, out, per_strip, progress)
     page = html_page(report, figures, out)
     atomic_write(out / "report.html", lambda h: h.write(page.encode("utf-8")))
     return out / "report.html", figures
-
 
 def png_size(data: bytes) -> tuple[int, int]:
     """Width and height of a PNG from its IHDR chunk (ValueError if it is not a PNG)."""
@@ -355,5 +581,5 @@ def png_size(data: bytes) -> tuple[int, int]:
     return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
 
 
-__all__ = ["render", "write_report", "html_page", "png_size", "histograms", "vectors",
+__all__ = ["render", "write_report", "html_page", "png_size", "block_label", "histograms", "vectors",
            "deformation", "parameters", "correlations", "check_points"]

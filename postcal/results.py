@@ -12,6 +12,118 @@ import numpy as np
 
 from .estimation import Estimate, FTest
 
+HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report
+MAX_REPORT_PAIRS = 5_000  # tie pairs kept (every k-th) for the vector figures
+
+
+def _hist(values: np.ndarray, edges: np.ndarray) -> list[int]:
+    """Counts in fixed bins; values outside go to the end bins.  Leading and trailing zeros are
+    dropped: ``[first bin, count, count, ...]``."""
+    if values.size == 0:
+        return [0]
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, edges.size - 2)
+    counts = np.bincount(idx, minlength=edges.size - 1)
+    nz = np.flatnonzero(counts)
+    return [int(nz[0])] + counts[nz[0]:nz[-1] + 1].tolist()
+
+
+def unpack_hist(packed: list[int], n_bins: int) -> np.ndarray:
+    """The counts of all ``n_bins`` bins from :func:`_hist`'s ``[first, counts...]``."""
+    out = np.zeros(n_bins, dtype=int)
+    if len(packed) > 1:
+        out[packed[0]:packed[0] + len(packed) - 1] = packed[1:]
+    return out
+
+
+def _hist_cell(before: np.ndarray, after: np.ndarray, pred: np.ndarray, edges: np.ndarray) -> dict:
+    return {"before": _hist(before, edges), "after": _hist(after, edges),
+            "predicted_mean": float(f"{pred.mean():.6g}") if pred.size else None}
+
+
+def junction_histograms(j: dict) -> dict:
+    """Junction quantities (one value per tie triplet) as histograms with fixed bins.
+
+    The bins (:data:`HISTOGRAM_BINS`, the same for before and after and for every strip) span
+    the 0.5 to 99.5 percentiles of the block's values before and after; values outside are
+    counted in the end bins.  Per quantity: the counts before and after and the mean value the
+    parameters predict, block-wide and per strip.
+
+    Parameters
+    ----------
+    j : dict
+        ``figures.junctions`` as computed by the pipeline (lists of values per triplet, m), or
+        already in this form (returned unchanged).
+
+    Returns
+    -------
+    dict
+        ``{"form": "histograms", "bins": {q: edges}, "block": {...}, "strips": {...},
+        "triplets": n, "unit": "m"}``.
+    """
+    if j.get("form") == "histograms":
+        return j
+    strips = np.asarray(j["strip"], dtype=object)
+    ids = list(dict.fromkeys(strips.tolist()))
+    out: dict = {"form": "histograms", "bins": {}, "block": {}, "strips": {s: {} for s in ids},
+                 "triplets": int(strips.size), "unit": j.get("unit", "m")}
+    masks = {s: strips == s for s in ids}
+    for s in ids:
+        out["strips"][s]["triplets"] = int(masks[s].sum())
+    for q in j["before"]:
+        before = np.asarray(j["before"][q], dtype=float)
+        after = np.asarray(j["after"][q], dtype=float)
+        pred = np.asarray(j["predicted"][q], dtype=float)
+        both = np.concatenate([before, after])
+        if both.size:
+            lo, hi = np.percentile(both, [0.5, 99.5])
+        else:
+            lo, hi = -1e-3, 1e-3
+        if not hi > lo:
+            lo, hi = lo - 1e-3, hi + 1e-3
+        edges = np.linspace(lo, hi, HISTOGRAM_BINS + 1)
+        out["bins"][q] = [float(f"{e:.6g}") for e in edges]
+        edges = np.asarray(out["bins"][q])
+
+        out["block"][q] = _hist_cell(before, after, pred, edges)
+        for s in ids:
+            m = masks[s]
+            out["strips"][s][q] = _hist_cell(before[m], after[m], pred[m], edges)
+    return out
+
+
+def compact_figures(fig: dict | None) -> dict | None:
+    """The figure data of a report, compact: junction histograms with fixed bins and at most
+    :data:`MAX_REPORT_PAIRS` tie pairs (every k-th) rounded to 1 cm in position and 0.01 mm
+    in discrepancy.  A mapping already compact is returned unchanged.
+
+    Parameters
+    ----------
+    fig : dict or None
+        ``SolveResult.figures``.
+
+    Returns
+    -------
+    dict or None
+        The mapping stored under ``figures`` in report.json.
+    """
+    if not fig:
+        return fig
+    out = dict(fig)
+    if "junctions" in fig:
+        out["junctions"] = junction_histograms(fig["junctions"])
+    p = fig.get("pairs")
+    if p and len(p["x"]) > MAX_REPORT_PAIRS or (p and not p.get("compact")):
+        k = max(1, int(np.ceil(len(p["x"]) / MAX_REPORT_PAIRS)))
+        V = {w: np.asarray(p[w], dtype=float).reshape(-1, 3)[::k] for w in ("before", "after")}
+        out["pairs"] = {"x": np.round(np.asarray(p["x"])[::k], 2).tolist(),
+                        "y": np.round(np.asarray(p["y"])[::k], 2).tolist(),
+                        "strip": list(p["strip"][::k]),
+                        "before": np.round(V["before"], 5).tolist(),
+                        "after": np.round(V["after"], 5).tolist(),
+                        "total": p["total"], "every": p["every"] * k, "unit": p.get("unit", "m"),
+                        "compact": True}
+    return out
+
 
 @dataclass(frozen=True)
 class ParameterResult:
@@ -165,7 +277,8 @@ class SolveResult:
                            "max_abs": dict(zip("xyz", np.abs(self.corrections).max(axis=0)
                                                .tolist()))},
             "blunders": list(self.blunders), "reliability": self.reliability,
-            "figures": self.figures, "variance_components": self.variance_components,
+            "figures": compact_figures(self.figures),
+            "variance_components": self.variance_components,
             "config": self.config, "warnings": list(self.warnings),
             **self._adjustments(),
         }

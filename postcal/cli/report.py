@@ -3,22 +3,27 @@
 from __future__ import annotations
 
 import json
+import sys
+import time
 from pathlib import Path
 
 import click
 
 from ..errors import InputError
 from ..figures import write_report
+from ..reading import check_writable
 from .errors import user_errors
-from .options import quiet_opt, setup_logging, verbose_opt
+from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
 
 def load_report(path: str) -> dict:
+    """A report.json of postcal solve as a mapping ('-' = stdin); InputError otherwise."""
     p = Path(path)
-    if not p.is_file():
+    if str(path) != "-" and not p.is_file():
         raise InputError(f"{p}: no such report")
     try:
-        report = json.loads(p.read_text(encoding="utf-8"))
+        text = sys.stdin.read() if str(path) == "-" else p.read_text(encoding="utf-8")
+        report = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{p}: not a JSON report: {exc}") from None
     if not isinstance(report, dict) or report.get("postcal_report") != 1 or "block" not in report:
@@ -26,16 +31,48 @@ def load_report(path: str) -> dict:
     return report
 
 
-@click.command("report")
-@click.argument("report_path", type=click.Path(dir_okay=False))
+@click.command("report", short_help="Figures and one HTML page from a report.json.")
+@click.argument("report_path", type=click.Path(dir_okay=False, allow_dash=True))
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
-              help="Folder for the PNG figures and report.html.")
+              help="Folder for the PNG figures and report.html (created).")
+@click.option("--per-strip", is_flag=True,
+              help="The per-strip figures of every strip (default: only of the strips that fail a "
+                   "test, the worst 8).")
+@force_opt
 @verbose_opt
 @quiet_opt
-def report_cmd(report_path, out_dir, verbose, quiet):
-    """Draw the figures of REPORT (report.json of postcal solve) and one self-contained HTML
-    page; needs matplotlib (pip install 'postcal[plot]')."""
+def report_cmd(report_path, out_dir, per_strip, force, verbose, quiet):
+    """Draw the figures of REPORT_PATH (report.json of postcal solve; '-' = stdin) and one
+    self-contained report.html. Needs matplotlib: in the project's .venv
+    `pip install -e '.[plot]'` (from a clone) or `pip install matplotlib`.
+
+    Block-level figures always; per-strip figures for the strips that fail a test, or for all
+    with --per-strip. Progress on stderr when it takes more than a second (not with -q).
+    An existing report.html is replaced only with --force.
+
+    \b
+    Examples:
+      postcal solve samples/block/block.csv --config samples/block/postcal.yaml \\
+          --report report.json
+      postcal report report.json --out figures
+      postcal report report.json --out figures --per-strip --force
+    """
     setup_logging(verbose, quiet)
     with user_errors():
-        page, figures = write_report(load_report(report_path), out_dir)
+        from ..figures import require_matplotlib
+
+        require_matplotlib()
+        if Path(out_dir).is_dir():
+            check_writable(Path(out_dir) / "report.html", force)
+        report = load_report(report_path)
+        t0 = time.perf_counter()
+        show = verbosity() >= 0
+
+        def progress(done: int, total: int, name: str) -> None:
+            if show and time.perf_counter() - t0 > 1.0:
+                click.echo(f"\rpostcal: report: figure {done} of {total} ({name})".ljust(70),
+                           nl=done == total, err=True)
+
+        page, figures = write_report(report, out_dir, per_strip=per_strip or None,
+                                     progress=progress)
     click.echo(f"{len(figures)} figures and {page}")

@@ -88,6 +88,10 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             from ..figures import require_matplotlib
 
             require_matplotlib()  # before any work: without it, nothing else changes
+            from pathlib import Path
+
+            if Path(plots_dir).is_dir():
+                check_writable(Path(plots_dir) / "report.html", force)
         cfg = read_config(config_path)
         overrides = {}
         if focal_length is not None:
