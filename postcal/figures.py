@@ -19,7 +19,7 @@ from .parameters import RO_NAMES
 
 CMAP = "RdBu_r"  # one diverging colour map for every signed quantity
 DPI = 100
-MAX_STRIP_FIGURES = 8  # per-strip figures by default: the worst flagged strips only
+MAX_STRIP_FIGURES = 6  # per-strip figures by default: the worst flagged strips only
 MAX_TICK_LABELS = 25  # strip labels on an axis at most
 QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
 
@@ -63,7 +63,60 @@ def _plan_height(x: np.ndarray, y: np.ndarray, width: float) -> float:
     if x.size < 2:
         return 7.0
     ratio = max(float(np.ptp(y)), 1.0) / max(float(np.ptp(x)), 1.0)
+    ratio = float(np.clip(ratio, 1 / MAX_EQUAL_ASPECT, MAX_EQUAL_ASPECT))
     return float(np.clip(width * ratio + 2.0, 4.0, 9.0))
+
+
+MAX_EQUAL_ASPECT = 4.0  # a plan view keeps X and Y to one scale up to this length/width ratio
+ARROW_INCHES = 0.3  # length on paper of the 90th-percentile arrow
+
+
+def _plan_aspect(ax, x: np.ndarray, y: np.ndarray) -> bool:
+    """X and Y to one scale, unless the block is so long that it would be a thin line: then the
+    axes are stretched (and the x label says so).  Arrows are drawn in paper units (their
+    direction on paper is their direction on the ground either way).  True if to scale."""
+    ratio = (max(float(np.ptp(y)), 1.0) / max(float(np.ptp(x)), 1.0)) if x.size > 1 else 1.0
+    if max(ratio, 1 / ratio) <= MAX_EQUAL_ASPECT:
+        ax.set_aspect("equal")
+        return True
+    ax.set_aspect("auto")
+    return False
+
+
+MAX_ARROWS = 600  # more points than this: arrows of cell means on a grid
+
+
+def grid_means(x: np.ndarray, y: np.ndarray, V: np.ndarray, max_cells: int = MAX_ARROWS
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Mean vectors on a grid of at most ``max_cells`` cells (shaped like the block) when there
+    are more points than that; else the points themselves.
+
+    Returns
+    -------
+    x, y, V, n_cells
+        Cell centres (mean position of the points in a cell), mean vectors (NaN ignored) and the
+        number of cells (0: no aggregation).
+    """
+    if x.size <= max_cells:
+        return x, y, V, 0
+    w, h = max(float(np.ptp(x)), 1.0), max(float(np.ptp(y)), 1.0)
+    shown = float(np.clip(h / w, 1 / MAX_EQUAL_ASPECT, MAX_EQUAL_ASPECT))  # as drawn (_plan_aspect)
+    nx = int(np.clip(np.sqrt(max_cells / shown), 1, max_cells))
+    ny = max(1, max_cells // nx)
+    ix = np.minimum(((x - x.min()) / w * nx).astype(int), nx - 1)
+    iy = np.minimum(((y - y.min()) / h * ny).astype(int), ny - 1)
+    cell = iy * nx + ix
+    used, inv = np.unique(cell, return_inverse=True)
+    cnt = np.bincount(inv)
+    mx = np.bincount(inv, x) / cnt
+    my = np.bincount(inv, y) / cnt
+    out = np.empty((used.size, V.shape[1]))
+    for k in range(V.shape[1]):
+        ok = np.isfinite(V[:, k])
+        n = np.bincount(inv[ok], minlength=used.size)
+        out[:, k] = np.where(n > 0, np.bincount(inv[ok], V[ok, k], minlength=used.size)
+                             / np.maximum(n, 1), np.nan)
+    return mx, my, out, int(used.size)
 
 
 def _integer_counts(ax, axis: str = "y") -> None:
@@ -128,29 +181,33 @@ def vectors(report: dict, which: str):
     p = report["figures"]["pairs"]
     x, y = np.asarray(p["x"], dtype=float), np.asarray(p["y"], dtype=float)
     V = 1000 * np.asarray(p[which], dtype=float).reshape(-1, 3)
+    n_drawn = x.size
+    x, y, V, cells = grid_means(x, y, V)
     x0, y0 = (np.floor(x.min() / 1000) * 1000, np.floor(y.min() / 1000) * 1000) if x.size else (0, 0)
     zlim = float(np.percentile(np.abs(V[:, 2]), 98)) if x.size else 1.0
     zlim = zlim or 1.0
     plen = float(np.percentile(np.hypot(V[:, 0], V[:, 1]), 90)) if x.size else 1.0
     plen = plen or 1.0
-    extent = max(float(np.ptp(x)) if x.size else 1.0, float(np.ptp(y)) if y.size else 1.0, 1.0)
-    scale = plen / (0.04 * extent)  # mm per m of the plot
     fig, ax = plt.subplots(figsize=(9, _plan_height(x, y, 7.5)), dpi=DPI)
     q = ax.quiver(x - x0, y - y0, V[:, 0], V[:, 1], V[:, 2], cmap=CMAP, clim=(-zlim, zlim),
-                  angles="xy", scale_units="xy", scale=scale, width=0.002)
+                  angles="uv", scale_units="inches", scale=plen / ARROW_INCHES, width=0.002,
+                  edgecolor="0.3", linewidth=0.3)
     key = float(f"{plen:.1g}")
     ax.quiverkey(q, 0.78, 1.02, key, f"{key:g} mm (X, Y)", labelpos="E", coordinates="axes",
                  fontproperties={"size": 9})
     cb = fig.colorbar(q, ax=ax, shrink=0.8)
     cb.set_label("DZ (mm)")
-    ax.set_aspect("equal")
-    ax.set_xlabel(f"X - {x0:.0f} (m)")
+    to_scale = _plan_aspect(ax, x, y)
+    ax.set_xlabel(f"X - {x0:.0f} (m)" + ("" if to_scale else "; X and Y not to one scale"))
     ax.set_ylabel(f"Y - {y0:.0f} (m)")
     shown = f"every {p['every']}th of {p['total']}" if p["every"] > 1 else f"all {p['total']}"
+    if cells:
+        shown += f"; mean in each of {cells} cells"
     ax.set_title(_title(report, f"Tie-pair discrepancies {which} correction ({shown}); "
                                 "own arrow scale"), fontsize=10, loc="left")
     fig.tight_layout()
-    return fig, {"arrows": int(x.size), "scale_mm": key, "dz_limit_mm": zlim}
+    return fig, {"arrows": int(n_drawn), "drawn": int(x.size), "cells": cells, "scale_mm": key,
+                 "dz_limit_mm": zlim}
 
 
 def _base_values(params: dict, rows: int) -> np.ndarray:
@@ -225,15 +282,29 @@ def parameters(report: dict):
     fig, axes = plt.subplots(nrow, ncol, figsize=(11, 2.6 * nrow + 0.8), dpi=DPI, squeeze=False)
     drawn = {}
     step = max(1, int(np.ceil(len(strips) / MAX_TICK_LABELS)))
+    block_set = set(estimated(blk))
+    same = np.array([set(estimated(report["strips"][st]["parameters"])) == block_set
+                     for st in strips], dtype=bool)
+    pad = max(0.6, 0.02 * len(strips))
     for ax, n in zip(axes.ravel(), names):
         k, unit = _unit_scale(n, report)
-        vals = [report["strips"][s]["parameters"].get(n, {}) for s in strips]
-        xs = [i for i, v in enumerate(vals) if v.get("value") is not None]
-        ys = [vals[i]["value"] * k for i in xs]
-        es = [(vals[i]["sigma"] or 0) * k for i in xs]
-        ax.errorbar(xs, ys, yerr=es, fmt="o", color="C0", capsize=0 if many else 3,
-                    markersize=2 if many else 4, elinewidth=0.6 if many else 1.0,
-                    label="strips (sd)")
+        vals = [report["strips"][st]["parameters"].get(n, {}) for st in strips]
+        xs = np.array([i for i, v in enumerate(vals) if v.get("value") is not None], dtype=int)
+        ys = np.array([vals[i]["value"] * k for i in xs], dtype=float)
+        es = np.array([(vals[i]["sigma"] or 0) * k for i in xs], dtype=float)
+        for sel, filled, label in ((same[xs], True, "strip, same set as the block (sd)"),
+                                   (~same[xs], False, "strip, another parameter set (sd)")):
+            if not sel.any():
+                continue
+            face = "C0" if filled else "white"
+            if many:  # one collection of bars and one of dots: fast and readable at 200 strips
+                ax.vlines(xs[sel], ys[sel] - es[sel], ys[sel] + es[sel], color="C0", linewidth=0.6,
+                          alpha=0.7)
+                ax.plot(xs[sel], ys[sel], "o", color="C0", markerfacecolor=face, markersize=3,
+                        label=label)
+            else:
+                ax.errorbar(xs[sel], ys[sel], yerr=es[sel], fmt="o", color="C0", capsize=3,
+                            markersize=5, markerfacecolor=face, label=label)
         if blk.get(n, {}).get("value") is not None:
             bv, bs = blk[n]["value"] * k, (blk[n]["sigma"] or 0) * k
             ax.axhline(bv, color="C3", label="block-wide")
@@ -247,17 +318,22 @@ def parameters(report: dict):
         ax.set_xticks(ticks)
         ax.set_xticklabels([strips[i] for i in ticks], rotation=90 if len(strips) > 6 else 0,
                            fontsize=7)
-        ax.set_xlim(-0.6, len(strips) - 0.4)
+        ax.set_xlim(-pad, len(strips) - 1 + pad)
         ax.set_xlabel(f"strip ({len(xs)} of {len(strips)} estimate it)", fontsize=8)
         drawn[n] = len(xs)
     if names:
-        axes.ravel()[0].legend(fontsize=7, frameon=False, loc="best")
+        handles: dict = {}
+        for ax in axes.ravel()[:len(names)]:
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                handles.setdefault(lab, h)
+        fig.legend(list(handles.values()), list(handles), loc="lower right", fontsize=8,
+                   frameon=False, ncol=3)
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
     fig.suptitle(_title(report, "Parameters per strip (dots, error bars: sd) and block-wide (red "
                                 "line, band: sd)"), fontsize=11)
-    fig.tight_layout()
-    return fig, {"parameters": drawn}
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    return fig, {"parameters": drawn, "other_set": int((~same).sum())}
 
 
 def correlations(report: dict):
@@ -310,7 +386,7 @@ def check_points(report: dict, kind: str = "check"):
     B, A = mm(before, names), mm(after, names)
     Bp, Ap = mm(before, placed), mm(after, placed)
     P = np.array([pos[n] for n in placed], dtype=float).reshape(-1, 2)
-    tall = P.size and np.ptp(P[:, 1]) > np.ptp(P[:, 0])
+    tall = bool(P.size) and np.ptp(P[:, 1]) > np.ptp(P[:, 0])
     fig = plt.figure(figsize=(13, 8), dpi=DPI)
     if tall:  # plan views side by side, histograms in a third column
         grid = fig.add_gridspec(6, 3, width_ratios=[1.2, 1.2, 1])
@@ -321,34 +397,35 @@ def check_points(report: dict, kind: str = "check"):
     hist_cells = [grid[2 * i:2 * i + 2, -1] for i in range(3)]
     what = "error" if kind == "check" else "residual"
     both = np.vstack([Bp, Ap]) if Bp.size else np.zeros((1, 3))
-    plen = float(np.nanpercentile(np.hypot(both[:, 0], both[:, 1]), 90)) if Bp.size else 1.0
-    plen = plen if np.isfinite(plen) and plen > 0 else 1.0
     zl = float(np.nanpercentile(np.abs(both[:, 2]), 98)) if Bp.size else 1.0
     zl = zl if np.isfinite(zl) and zl > 0 else 1.0
+    cells = 0
     x0, y0 = ((np.floor(P[:, 0].min() / 1000) * 1000, np.floor(P[:, 1].min() / 1000) * 1000)
               if P.size else (0.0, 0.0))
-    extent = max(float(np.ptp(P[:, 0])) if P.size else 1.0, float(np.ptp(P[:, 1])) if P.size else 1.0,
-                 1.0)
-    scale = plen / (0.05 * extent)
-    key = float(f"{plen:.1g}")
+    keys = []
     for col, (label, E) in enumerate((("before", Bp), ("after", Ap))):
         ax = fig.add_subplot(plan_cells[col])
         if P.size:
-            q = ax.quiver(P[:, 0] - x0, P[:, 1] - y0, np.nan_to_num(E[:, 0]), np.nan_to_num(E[:, 1]),
-                          np.nan_to_num(E[:, 2]), cmap=CMAP, clim=(-zl, zl), angles="xy",
-                          scale_units="xy", scale=scale, width=0.003)
-            ax.scatter(P[:, 0] - x0, P[:, 1] - y0, s=6, c=np.nan_to_num(E[:, 2]), cmap=CMAP,
-                       vmin=-zl, vmax=zl, edgecolors="0.3", linewidths=0.3)
-            ax.quiverkey(q, 0.55, 1.02, key, f"{key:g} mm (X, Y)", labelpos="E",
+            gx, gy, E, cells = grid_means(P[:, 0], P[:, 1], E, 400)
+            plen = float(np.nanpercentile(np.hypot(E[:, 0], E[:, 1]), 90))
+            plen = plen if np.isfinite(plen) and plen > 0 else 1.0
+            key = float(f"{plen:.1g}")
+            keys.append(key)
+            ax.plot(P[:, 0] - x0, P[:, 1] - y0, ".", color="0.6", markersize=1)
+            q = ax.quiver(gx - x0, gy - y0, np.nan_to_num(E[:, 0]), np.nan_to_num(E[:, 1]),
+                          np.nan_to_num(E[:, 2]), cmap=CMAP, clim=(-zl, zl), angles="uv",
+                          scale_units="inches", scale=plen / ARROW_INCHES, width=0.003,
+                          edgecolor="0.3", linewidth=0.3)
+            ax.quiverkey(q, 0.62, 1.03, key, f"{key:g} mm (X, Y)", labelpos="E",
                          coordinates="axes", fontproperties={"size": 9})
-        ax.set_aspect("equal")
-        ax.set_xlabel(f"X - {x0:.0f} (m)")
+        to_scale = _plan_aspect(ax, P[:, 0], P[:, 1]) if P.size else True
+        ax.set_xlabel(f"X - {x0:.0f} (m)" + ("" if to_scale else ", X and Y not to one scale"))
         ax.set_ylabel(f"Y - {y0:.0f} (m)")
         ax.set_title(f"{label} correction", fontsize=10, loc="left")
     if P.size:
         cax = fig.add_axes((0.1, 0.075, 0.45, 0.018))
         cb = fig.colorbar(q, cax=cax, orientation="horizontal")
-        cb.set_label(f"Z {what} (mm): colour of the arrows and dots")
+        cb.set_label(f"Z {what} (mm): colour of the arrows")
     for i, k in enumerate("XYZ"):
         ax = fig.add_subplot(hist_cells[i])
         vals = np.concatenate([B[:, i], A[:, i]])
@@ -365,10 +442,11 @@ def check_points(report: dict, kind: str = "check"):
         if i == 0:
             ax.legend(fontsize=8, frameon=False)
     points = "check points" if kind == "check" else "control points (empty: not controlled)"
+    mean = f"; arrows: mean of the points in each of {cells} cells" if cells else ""
     fig.suptitle(_title(report, f"{what.capitalize()}s at {len(names)} {points}, before and "
-                                "after correction and re-adjustment"), fontsize=11)
+                                f"after correction and re-adjustment{mean}"), fontsize=11)
     fig.subplots_adjust(left=0.08, right=0.97, top=0.88, bottom=0.18, hspace=1.2, wspace=0.3)
-    return fig, {"points": len(names), "placed": len(placed), "scale_mm": key}
+    return fig, {"points": len(names), "placed": len(placed), "scale_mm": keys, "cells": cells}
 
 
 def render(report: dict, out_dir: str | Path, per_strip: bool | None = None,

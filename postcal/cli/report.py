@@ -37,7 +37,7 @@ def load_report(path: str) -> dict:
               help="Folder for the PNG figures and report.html (created).")
 @click.option("--per-strip", is_flag=True,
               help="The per-strip figures of every strip (default: only of the strips that fail a "
-                   "test, the worst 8).")
+                   "test, the worst 6).")
 @force_opt
 @verbose_opt
 @quiet_opt
