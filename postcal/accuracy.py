@@ -175,6 +175,54 @@ def format_polynomial(p: PolynomialPrediction) -> str:
 
 # --- resection of one vertical photo (the paper's (13)-(15)) ---------------------------------
 
+
+def format_resection(K: np.ndarray, n_points: int, f: float, H: float, sd_image: float,
+                     closed_difference: float | None, angle_unit: str = "mgon") -> str:
+    """The printed result of ``postcal predict resection``: sd in mm and the display unit and
+    the correlation matrix (dimensionless; |r| < 1e-9 is written 0).  The covariance itself, in
+    mixed SI units (m, rad), is in the JSON output.
+
+    Parameters
+    ----------
+    K : ndarray (6, 6)
+        Covariance of Xs, Ys, Zs (m), phi, omega, kappa (rad).
+    n_points : int
+    f, H, sd_image : float
+        Camera constant (mm), flying height (m), sd of an image coordinate (mm).
+    closed_difference : float or None
+        Largest relative difference of the closed form (13)-(15); None: not applicable.
+    angle_unit : str
+        Display unit of the angles.
+
+    Returns
+    -------
+    str
+    """
+    from .config import ANGLE_UNITS
+
+    k = ANGLE_UNITS[angle_unit]
+    sd = np.sqrt(np.diag(K))
+    shown = [(1000 * v, "mm") if i < 3 else (k * v, angle_unit) for i, v in enumerate(sd)]
+    lines = [f"[[Resection]] {n_points} points, f = {f:g} mm, H = {H:g} m, image sd "
+             f"{sd_image * 1000:.1f} um", "  a priori sd:"]
+    lines.append("    " + ", ".join(f"{n} {v:.3g} {u}" for n, (v, u) in zip(EO_NAMES[:3], shown[:3])))
+    lines.append("    " + ", ".join(f"{n} {v:.3g} {u}" for n, (v, u) in zip(EO_NAMES[3:], shown[3:])))
+    C = K / np.outer(sd, sd)
+    C[np.abs(C) < 1e-9] = 0.0
+    lines.append("  correlations (dimensionless; the covariance in m and rad: --json):")
+    lines.append(f"  {'':<7}" + "".join(f"{n:>8}" for n in EO_NAMES))
+    for n, row in zip(EO_NAMES, C):
+        lines.append(f"  {n:<7}" + "".join(f"{v + 0.0:>8.3f}" for v in row))
+    if closed_difference is not None:
+        agree = closed_difference < 1e-9
+        lines.append(f"  closed form (13)-(15): {'agrees' if agree else 'DISAGREES'} with the "
+                     f"numerical inverse (largest relative difference {closed_difference:.2g})")
+    else:
+        lines.append("  closed form (13)-(15): not applicable (the layout is not symmetric about "
+                     "both axes)")
+    return "\n".join(lines)
+
+
 EO_NAMES = ("Xs", "Ys", "Zs", "phi", "omega", "kappa")
 
 

@@ -1,6 +1,6 @@
 """Figures and the HTML page of ``postcal report``, drawn from the JSON report alone.
 
-matplotlib is an optional dependency (``pip install 'postcal[plot]'``); :func:`require_matplotlib`
+matplotlib is an optional dependency (extra ``plot``); :func:`require_matplotlib`
 says how to get it.  Every plotting function takes the report mapping and returns the figure and
 the numbers it drew (so that tests can check the figure against its data).
 """
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import html
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,8 +32,10 @@ def require_matplotlib():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise InputError("figures need matplotlib: pip install 'postcal[plot]' (nothing else "
-                         "changes without it)") from None
+        raise InputError("figures need matplotlib, which is not installed in this Python "
+                         f"({sys.executable}): install it there with `pip install matplotlib` "
+                         "(in a clone of postcal: `pip install -e '.[plot]'`); nothing else "
+                         "changes without it") from None
     return plt
 
 
@@ -247,7 +250,7 @@ def deformation(report: dict, strip: str | None = None):
     qv = ax.quiver(X, Y, d[:, 0].reshape(X.shape), d[:, 1].reshape(X.shape), angles="xy",
                    scale_units="xy", scale=plen / (0.08 * b))
     key = float(f"{plen:.1g}")
-    ax.quiverkey(qv, 0.06, 0.03, key, f"{key:g} mm (X, Y)", labelpos="E", coordinates="axes",
+    ax.quiverkey(qv, 0.74, -0.085, key, f"{key:g} mm (X, Y)", labelpos="E", coordinates="axes",
                  fontproperties={"size": 8})
     ax.plot([0, b], [0, 0], "k^", markersize=9)
     ax.set_aspect("equal")
@@ -313,7 +316,7 @@ def parameters(report: dict):
         else:
             ax.set_title(f"{n} ({unit}): strip set only, not in the block set", fontsize=9,
                          color="C3")
-        ax.set_ylabel(unit, fontsize=8)
+        ax.set_ylabel(f"{n} ({unit})", fontsize=8)
         ticks = list(range(0, len(strips), step))
         ax.set_xticks(ticks)
         ax.set_xticklabels([strips[i] for i in ticks], rotation=90 if len(strips) > 6 else 0,
@@ -343,7 +346,7 @@ def correlations(report: dict):
     names, C = c["names"], np.asarray(c["matrix"], dtype=float)
     fig, ax = plt.subplots(figsize=(6.5, 5.5), dpi=DPI)
     im = ax.imshow(C if C.size else np.zeros((1, 1)), cmap=CMAP, vmin=-1, vmax=1)
-    fig.colorbar(im, ax=ax, shrink=0.8).set_label("correlation coefficient (-1 to 1)")
+    fig.colorbar(im, ax=ax, shrink=0.8).set_label("correlation coefficient (dimensionless, -1 to 1)")
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels(names, rotation=90, fontsize=8)
     ax.set_yticks(range(len(names)))
@@ -353,9 +356,11 @@ def correlations(report: dict):
     dark = 0
     for i in range(len(names)):
         for j in range(len(names)):
-            white = abs(C[i, j]) > 0.55
+            r, g, b, _ = im.cmap(im.norm(C[i, j]))
+            lum = 0.2126 * r + 0.7152 * g + 0.0722 * b  # the colour with more contrast
+            white = (1.05 / (lum + 0.05)) > ((lum + 0.05) / 0.05)
             dark += white
-            ax.text(j, i, f"{C[i, j]:.2f}", ha="center", va="center", fontsize=7,
+            ax.text(j, i, f"{round(C[i, j], 2) + 0.0:.2f}", ha="center", va="center", fontsize=7,
                     color="white" if white else "black")
     ax.set_title(_title(report, "Correlations of the block-wide parameters"), fontsize=10)
     fig.tight_layout()

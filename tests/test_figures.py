@@ -1,22 +1,33 @@
-"""Figures and the HTML page of postcal report, drawn from the JSON report alone."""
+"""Figures and the HTML page of postcal report, drawn from the JSON report alone.
+
+Every figure is rendered at 4 strips (samples/block), 50 and 200 strips (simulated), and checked
+for what makes it readable: labelled axes with units, a title inside the figure, integer ticks
+on count axes, at most 25 strip labels, arrow keys, and contrast of the numbers on the
+correlation cells.
+"""
 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
 
+import postcal
 from postcal.cli import main
 from postcal.figures import png_size
+from postcal.simulate import BlockSpec, simulate_block
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 pytest.importorskip("matplotlib")
+UNIT = re.compile(r"\((mm|m|um|mgon|count|dimensionless)[),;]|\b(mm|mgon|um)\b")
 
 
 def run(*args):
@@ -32,6 +43,216 @@ def direct(tmp_path_factory):
     return d
 
 
+def _simulated_report(strips: int) -> dict:
+    spec = BlockSpec(strips=strips, photos=8, relief=20.0, noise=3.0, seed=strips,
+                     params={"phi1": 3e-4, "kappa1": -2e-4, "phi2": 1.5e-4, "omega2": 2.5e-4,
+                             "kappa2": -1.8e-4, "pa1": 8.0, "pa2": -5.0, "pa3": 8.0})
+    table, _ = simulate_block(spec)
+    block = postcal.reading.block_from_table(table.astype({c: str for c in ("strip", "model", "point")}),
+                                             f"sim{strips}/block.csv")
+    cfg = postcal.config_from_mapping({
+        "camera": {"focal_length": spec.focal_length},
+        "p_field": {"rows": spec.rows, "x_node": spec.x_node, "y_node": spec.y_node},
+        "estimation": {"sd_xy": 0.02, "sd_z": 0.03}})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        report = postcal.solve(block, cfg).to_dict()
+    return json.loads(json.dumps(report))  # what report.json holds
+
+
+def _with_points(report: dict, n: int, seed: int = 0) -> dict:
+    """The report with an ``adjustment`` section of n check points and n // 4 control points
+    spread over the block (what the rigorous method writes)."""
+    rng = np.random.default_rng(seed)
+    p = report["figures"]["pairs"]
+    x, y = np.asarray(p["x"]), np.asarray(p["y"])
+    idx = rng.choice(x.size, size=n + n // 4, replace=x.size < n + n // 4)
+
+    def side(scale: float, names: list[str]) -> dict:
+        return {k: (rng.normal(0, scale, 3)).tolist() for k in names}
+
+    check = [f"C{i}" for i in range(n)]
+    ctrl = [f"G{i}" for i in range(n // 4)]
+    pos = {k: [float(x[i]), float(y[i])] for k, i in zip(check + ctrl, idx)}
+
+    def adj(scale: float) -> dict:
+        return {"check_points": {"errors": side(scale, check), "rmse": None, "count": n},
+                "control_residuals": side(scale / 3, ctrl), "positions": pos}
+
+    out = dict(report)
+    out["adjustment"] = {"before": adj(0.3), "after": adj(0.05)}
+    return out
+
+
+@pytest.fixture(scope="module")
+def reports(direct) -> dict[int, dict]:
+    four = json.loads((direct / "report.json").read_text())
+    return {4: _with_points(four, 60), 50: _with_points(_simulated_report(50), 200),
+            200: _with_points(_simulated_report(200), 500)}
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    import matplotlib.pyplot as plt
+
+    plt.close("all")
+
+
+def _canvas(fig):
+    fig.canvas.draw()
+    return fig.canvas.get_renderer()
+
+
+def _check_readable(fig, what: str) -> None:
+    """Every axes with data has x and y labels with a unit; every text is inside the figure and
+    at least 6 pt; at most 25 labelled ticks on an axis."""
+    renderer = _canvas(fig)
+    W, H = fig.bbox.width, fig.bbox.height
+    for ax in fig.axes:
+        if not ax.axison:
+            continue
+        is_colourbar = ax.get_label() == "<colorbar>" or hasattr(ax, "_colorbar")
+        labels = [ax.get_xlabel(), ax.get_ylabel()]
+        if is_colourbar:
+            assert any(UNIT.search(t) for t in labels if t), (what, "colour bar without a unit", labels)
+            continue
+        assert ax.get_xlabel() and ax.get_ylabel(), (what, "unlabelled axis", labels)
+        for label in labels:  # a unit, or a categorical axis (strips, parameters) said so
+            assert UNIT.search(label) or label.split()[0] in ("strip", "parameter"), (what, labels)
+        for axis in (ax.xaxis, ax.yaxis):
+            shown = [t for t in axis.get_ticklabels() if t.get_text()]
+            assert len(shown) <= 25, (what, "too many tick labels", len(shown))
+            assert all(t.get_fontsize() >= 6 for t in shown), what
+    texts = list(fig.texts)
+    for ax in fig.axes:
+        texts += [ax.title, ax._left_title, ax._right_title, ax.xaxis.label, ax.yaxis.label, *ax.texts]
+        if ax.get_legend():
+            texts += ax.get_legend().get_texts()
+        for axis, (lo, hi) in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+            lo, hi = min(lo, hi), max(lo, hi)
+            texts += [t.label1 for t in axis.get_major_ticks()
+                      if lo - 1e-9 * abs(hi - lo) <= t.get_loc() <= hi + 1e-9 * abs(hi - lo)]
+    for leg in fig.legends:
+        texts += leg.get_texts()
+    texts = [t for t in texts if t.get_visible() and t.get_text().strip()]
+    for t in texts:
+        box = t.get_window_extent(renderer)
+        assert box.x0 >= -1 and box.y0 >= -1 and box.x1 <= W + 1 and box.y1 <= H + 1, \
+            (what, "text outside the figure", t.get_text()[:60])
+
+
+def _count_axes_are_integer(fig, what: str) -> None:
+    _canvas(fig)
+    for ax in fig.axes:
+        if "count" in ax.get_ylabel():
+            ticks = ax.get_yticks()
+            assert np.allclose(ticks, np.round(ticks)), (what, ticks)
+
+
+@pytest.mark.parametrize("strips", [4, 50, 200])
+def test_histograms_readable_with_integer_counts(reports, strips):
+    from postcal.figures import histograms
+
+    fig, data = histograms(reports[strips])
+    _check_readable(fig, f"histograms {strips}")
+    _count_axes_are_integer(fig, "histograms")
+    assert all(c["before"] == data["triplets"] for c in data["counts"].values())
+    strip = next(iter(reports[strips]["strips"]))
+    fig, d = histograms(reports[strips], strip)
+    _check_readable(fig, "histograms strip")
+    _count_axes_are_integer(fig, "histograms strip")
+    assert 0 < d["triplets"] < data["triplets"] or strips == 1
+
+
+@pytest.mark.parametrize("strips", [4, 50, 200])
+def test_vectors_after_have_their_own_scale(reports, strips):
+    from postcal.figures import MAX_ARROWS, vectors
+
+    figs = {w: vectors(reports[strips], w) for w in ("before", "after")}
+    for w, (fig, data) in figs.items():
+        _check_readable(fig, f"vectors {w} {strips}")
+        assert data["drawn"] <= MAX_ARROWS
+        quiver = [c for c in fig.axes[0].collections if hasattr(c, "U")][0]
+        length = np.hypot(quiver.U, quiver.V) / quiver.scale  # inches on paper
+        assert 0.15 < np.percentile(length, 90) < 0.5, (w, "arrows not of a readable length")
+    # after the correction the discrepancies are smaller: a scale of their own, not the before one
+    assert figs["after"][1]["scale_mm"] <= figs["before"][1]["scale_mm"] or strips == 4
+
+
+@pytest.mark.parametrize("strips", [4, 50, 200])
+def test_parameters_readable_at_many_strips(reports, strips):
+    from postcal.figures import parameters
+
+    fig, data = parameters(reports[strips])
+    _check_readable(fig, f"parameters {strips}")
+    assert data["parameters"]
+
+
+def test_parameters_say_when_the_strip_set_differs(reports):
+    from postcal.figures import parameters
+
+    report = json.loads(json.dumps(reports[4]))
+    blk = report["block"]["parameters"]
+    strip = next(iter(report["strips"].values()))["parameters"]
+    strip["pa13x"] = dict(blk["phi1"], unit="um")  # a parameter only the strips estimate
+    fig, data = parameters(report)
+    titles = [ax.get_title() for ax in fig.axes]
+    assert any("strip set only" in t for t in titles), titles
+    assert data["other_set"] >= 1
+
+
+@pytest.mark.parametrize("strips", [4, 200])
+def test_correlation_numbers_contrast_with_their_cells(reports, strips):
+    from matplotlib.colors import to_rgb
+
+    from postcal.figures import correlations
+
+    fig, data = correlations(reports[strips])
+    _check_readable(fig, "correlations")
+    ax = fig.axes[0]
+    im = ax.images[0]
+
+    def lum(c):
+        r, g, b = to_rgb(c)
+        return 0.2126 * r + 0.7152 * g + 0.0722 * b
+
+    for t in ax.texts:
+        x, y = t.get_position()
+        cell = im.cmap(im.norm(im.get_array()[int(round(y)), int(round(x))]))
+        a, b = sorted((lum(cell), lum(t.get_color())))
+        assert (b + 0.05) / (a + 0.05) >= 3.0, (t.get_text(), cell, t.get_color())
+
+
+@pytest.mark.parametrize("strips", [4, 50, 200])
+def test_deformation_readable(reports, strips):
+    from postcal.figures import deformation
+
+    fig, data = deformation(reports[strips])
+    _check_readable(fig, "deformation")
+    assert data["max_dxy_mm"] > 0
+
+
+@pytest.mark.parametrize("strips", [4, 200])
+@pytest.mark.parametrize("kind", ["check", "control"])
+def test_check_point_plan_view_and_histograms(reports, strips, kind):
+    from postcal.figures import MAX_ARROWS, check_points
+
+    fig, data = check_points(reports[strips], kind)
+    _check_readable(fig, f"check points {kind} {strips}")
+    _count_axes_are_integer(fig, "check points")
+    plans = [ax for ax in fig.axes if ax.get_xlabel().startswith("X - ")]
+    assert len(plans) == 2  # before and after, on the block
+    for ax in plans:
+        q = [c for c in ax.collections if hasattr(c, "U")][0]
+        assert len(q.U) <= MAX_ARROWS
+    assert data["points"] == len(reports[strips]["adjustment"]["after"]["check_points"]["errors"]
+                                 if kind == "check" else
+                                 reports[strips]["adjustment"]["after"]["control_residuals"])
+
+
 def _triplets(block_csv: Path) -> int:
     """Tie triplets counted from the block file itself: consecutive models of a strip sharing
     the three tie points of the shared photo's column."""
@@ -42,26 +263,6 @@ def _triplets(block_csv: Path) -> int:
         pts = {m: set(s.loc[(s["model"] == m) & (s["kind"] != "pc"), "point"]) for m in models}
         n += sum(len(pts[a] & pts[b]) == 3 for a, b in zip(models, models[1:]))
     return n
-
-
-EXPECTED = {"histograms_block.png": (900, 650), "vectors_before.png": (900, 700),
-            "vectors_after.png": (900, 700), "deformation_block.png": (650, 800),
-            "correlations.png": (650, 550)}
-
-
-def test_every_figure_is_a_png_of_its_size(direct):
-    plots = direct / "plots"
-    for name, size in EXPECTED.items():
-        assert png_size((plots / name).read_bytes()) == size, name
-    from postcal.figures import parameters
-
-    report = json.loads((direct / "report.json").read_text())
-    n = len(parameters(report)[1]["parameters"])  # panels: three per row, 2.6 in each + title
-    assert png_size((plots / "parameters.png").read_bytes()) == (1100, round(100 * (2.6 * -(-n // 3) + 0.8)))
-    for s in ("S1", "S2", "S3", "S4"):
-        assert png_size((plots / f"histograms_strip_{s}.png").read_bytes()) == (900, 650)
-        assert (plots / f"deformation_strip_{s}.png").is_file()
-    assert (plots / "report.html").is_file()
 
 
 def test_histogram_counts_are_the_tie_triplets(direct):
@@ -77,6 +278,22 @@ def test_histogram_counts_are_the_tie_triplets(direct):
     assert per_strip == expected
 
 
+def test_report_holds_histograms_not_raw_series(direct):
+    report = json.loads((direct / "report.json").read_text())
+    j = report["figures"]["junctions"]
+    assert j["form"] == "histograms" and "before" not in j
+    assert len(report["figures"]["pairs"]["x"]) <= 5000
+    assert "\n" not in (direct / "report.json").read_text().strip()  # compact encoding
+
+
+def test_figure_titles_name_the_folder_of_a_block_csv(reports):
+    from postcal.figures import block_label
+
+    assert block_label({"source": "results/b017/block.csv"}) == "b017/block.csv"
+    assert block_label({"source": "blocks/north.csv"}) == "north.csv"
+    assert block_label(reports[50]) == "sim50/block.csv"
+
+
 def test_vectors_draw_every_pair_and_report_rerenders(direct, tmp_path):
     report = json.loads((direct / "report.json").read_text())
     from postcal.figures import vectors
@@ -86,6 +303,37 @@ def test_vectors_draw_every_pair_and_report_rerenders(direct, tmp_path):
     r = run("report", direct / "report.json", "--out", tmp_path / "again")
     assert r.exit_code == 0, r.output
     assert (tmp_path / "again" / "report.html").read_bytes() == (direct / "plots" / "report.html").read_bytes()
+    r = run("report", direct / "report.json", "--out", tmp_path / "again")
+    assert r.exit_code == 2 and "--force" in r.output
+    assert run("report", direct / "report.json", "--out", tmp_path / "again", "--force").exit_code == 0
+
+
+def test_per_strip_figures_only_for_failing_strips_unless_asked(tmp_path, reports):
+    from postcal.figures import MAX_STRIP_FIGURES
+    from postcal.report import strip_flags
+
+    report = {k: v for k, v in reports[50].items() if k != "adjustment"}  # as solve writes it
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(report))
+    r = run("-q", "report", path, "--out", tmp_path / "o")
+    assert r.exit_code == 0, r.output
+    flagged = list(strip_flags(report))[:MAX_STRIP_FIGURES]
+    made = sorted(p.name for p in (tmp_path / "o").glob("histograms_strip_*.png"))
+    assert made == sorted(f"histograms_strip_{s}.png" for s in flagged)
+    four = {k: v for k, v in reports[4].items() if k != "adjustment"}
+    path.write_text(json.dumps(four))
+    r = run("-q", "report", path, "--out", tmp_path / "all", "--per-strip")
+    assert len(list((tmp_path / "all").glob("histograms_strip_*.png"))) == 4
+
+
+def test_html_has_headline_t_and_working_anchors(direct):
+    page = (direct / "plots" / "report.html").read_text()
+    assert "sigma0 a posteriori" in page and "global test" in page
+    assert "<th>t</th>" in page and "<th>significant</th>" in page
+    ids = set(re.findall(r'id="([a-z-]+)"', page))
+    for target in re.findall(r'href="#([a-z-]+)"', page):
+        assert target in ids, target
+    assert ">1<" not in page  # 1.004 is not shown as 1 (values with the decimals of their sd)
 
 
 def test_rigorous_report_has_check_point_figure(tmp_path):
@@ -95,7 +343,9 @@ def test_rigorous_report_has_check_point_figure(tmp_path):
             "--control", sim / "control.csv", "--plots", tmp_path / "plots")
     assert r.exit_code == 0, r.output
     for name in ("check_points.png", "control_points.png"):
-        assert png_size((tmp_path / "plots" / name).read_bytes()) == (1000, 700), name
+        assert png_size((tmp_path / "plots" / name).read_bytes()) == (1300, 800), name
+    page = (tmp_path / "plots" / "report.html").read_text()
+    assert "check-point RMSE before / after" in page
 
 
 def test_without_matplotlib_a_clear_message_and_nothing_written(tmp_path, monkeypatch):
@@ -103,7 +353,7 @@ def test_without_matplotlib_a_clear_message_and_nothing_written(tmp_path, monkey
     out = tmp_path / "corrected.csv"
     r = run("solve", SAMPLES / "block" / "block.csv", "--config", SAMPLES / "block" / "postcal.yaml",
             "-o", out, "--plots", tmp_path / "plots")
-    assert r.exit_code == 2 and "pip install 'postcal[plot]'" in r.output
+    assert r.exit_code == 2 and "matplotlib" in r.output and "postcal: error:" in r.output
     assert not out.exists() and not (tmp_path / "plots").exists()
 
 

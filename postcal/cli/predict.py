@@ -8,15 +8,29 @@ import numpy as np
 from .. import accuracy
 from ..reading import check_writable, read_block, read_config, read_control, read_points, read_yaml, write_json
 from .errors import InputProblem, user_errors
-from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
+from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
-json_opt = click.option("--json", "json_path", type=click.Path(dir_okay=False),
-                        help="Also write the prediction as JSON.")
+json_opt = click.option("--json", "json_path", type=click.Path(dir_okay=False, allow_dash=True),
+                        help="Also write the prediction as JSON (SI units: m, rad, um); '-' = stdout.")
 
 
-@click.group("predict")
+@click.group("predict", short_help="A priori accuracy: polynomial, resection, block.")
 def predict_cmd():
-    """A priori accuracy and the influence of unmodelled errors (model.md section 6)."""
+    """A priori accuracy and the influence of unmodelled errors (model.md section 6).
+
+    \b
+    Examples:
+      postcal predict block --sim samples/photo/sim.yaml
+      postcal predict resection --points image_points.csv --focal-length 152 --height 1520
+    """
+
+
+def _result(text: str, json_path: str | None) -> None:
+    """The printed result on stdout, or on stderr (not with -q) when the JSON goes to stdout."""
+    if json_path != "-":
+        click.echo(text, nl=False)
+    elif verbosity() >= 0:
+        click.echo(text, nl=False, err=True)
 
 
 def _terms(ctx, param, value):
@@ -31,7 +45,7 @@ def _terms(ctx, param, value):
 @predict_cmd.command("polynomial")
 @click.option("--degree", type=click.IntRange(0, 8), required=True, help="Degree of the polynomial.")
 @click.option("--points", "points_path", type=click.Path(dir_okay=False), required=True,
-              help="CSV with columns x, y (optional id).")
+              help="Input: CSV with columns x, y (optional id).")
 @click.option("--unmodelled", callback=_terms, help="Unmodelled terms, e.g. xy3,x2y2,x3y,x4,y4.")
 @click.option("--unmodelled-degree", type=click.IntRange(1, 10),
               help="All terms of this degree are the unmodelled ones.")
@@ -41,7 +55,12 @@ def _terms(ctx, param, value):
 @quiet_opt
 def polynomial_cmd(degree, points_path, unmodelled, unmodelled_degree, json_path, force, verbose,
                    quiet):
-    """Q_xi, D_v and G_u_xi of a power polynomial fitted to the points (the paper's section 2)."""
+    """Q_xi, D_v and G_u_xi of a power polynomial fitted to the points (the paper's section 2).
+
+    \b
+    Example:
+      postcal predict polynomial --degree 3 --points points.csv --unmodelled xy3,x2y2,x3y,x4,y4
+    """
     setup_logging(verbose, quiet)
     if unmodelled and unmodelled_degree:
         raise click.UsageError("give --unmodelled or --unmodelled-degree, not both")
@@ -53,27 +72,38 @@ def polynomial_cmd(degree, points_path, unmodelled, unmodelled_degree, json_path
         pred = accuracy.predict_polynomial(pts["x"].to_numpy(), pts["y"].to_numpy(), degree, terms)
         if json_path:
             write_json(json_path, pred.to_dict())
-    click.echo(accuracy.format_polynomial(pred))
+    _result(accuracy.format_polynomial(pred) + "\n", json_path)
 
 
 @predict_cmd.command("resection")
 @click.option("--points", "points_path", type=click.Path(dir_okay=False), required=True,
-              help="CSV with image coordinates x, y in mm (optional id).")
+              help="Input: CSV with image coordinates x, y in mm (optional id).")
 @click.option("--focal-length", type=click.FloatRange(min=0, min_open=True), required=True,
               help="Camera constant in mm.")
 @click.option("--height", type=click.FloatRange(min=0, min_open=True), required=True,
               help="Flying height above the ground in m.")
 @click.option("--sd", type=click.FloatRange(min=0, min_open=True), default=0.005, show_default=True,
               help="sd of an image coordinate in mm.")
+@config_opt
 @json_opt
 @force_opt
 @verbose_opt
 @quiet_opt
-def resection_cmd(points_path, focal_length, height, sd, json_path, force, verbose, quiet):
+def resection_cmd(points_path, focal_length, height, sd, config_path, json_path, force, verbose,
+                  quiet):
     """Covariance of the exterior orientation of one vertical photo: numerically and, for a
-    layout symmetric about both axes, by the closed form (13)-(15)."""
+    layout symmetric about both axes, by the closed form (13)-(15).
+
+    Prints the sd (mm, display unit) and the correlations; --json has the covariance (m, rad).
+    --config is read only for display.angle_unit.
+
+    \b
+    Example:
+      postcal predict resection --points image_points.csv --focal-length 152 --height 1520
+    """
     setup_logging(verbose, quiet)
     with user_errors():
+        cfg = read_config(config_path)
         check_writable(json_path, force, inputs=(points_path,))
         pts = read_points(points_path)
         x, y = pts["x"].to_numpy(), pts["y"].to_numpy()
@@ -82,29 +112,19 @@ def resection_cmd(points_path, focal_length, height, sd, json_path, force, verbo
         closed = accuracy.resection_closed_form(x, y, focal_length, height) \
             if accuracy.is_symmetric_layout(x, y) else None
     K = sd ** 2 * Q
-    lines = [f"[[Resection]] {len(x)} points, f = {focal_length} mm, H = {height} m, image sd "
-             f"{sd * 1000:.1f} um", f"  {'':<7}" + "".join(f"{n:>12}" for n in accuracy.EO_NAMES)]
-    for n, row in zip(accuracy.EO_NAMES, K):
-        lines.append(f"  {n:<7}" + "".join(f"{v:>12.4g}" for v in row))
     sdv = np.sqrt(np.diag(K))
-    lines.append("  sd: " + ", ".join(f"{n} {v:.4g} {'m' if i < 3 else 'rad'}"
-                                      for i, (n, v) in enumerate(zip(accuracy.EO_NAMES, sdv))))
-    out = {"names": list(accuracy.EO_NAMES), "covariance": K.tolist(), "sd": sdv.tolist(),
-           "symmetric": closed is not None}
+    out = {"names": list(accuracy.EO_NAMES), "units": ["m", "m", "m", "rad", "rad", "rad"],
+           "covariance": K.tolist(), "sd": sdv.tolist(), "symmetric": closed is not None}
+    diff = None
     if closed is not None:
         diff = float(np.abs(Q - closed).max() / np.abs(Q).max())
-        agree = diff < 1e-9
-        lines.append(f"  closed form (13)-(15): {'agrees' if agree else 'DISAGREES'} with the "
-                     f"numerical inverse (largest relative difference {diff:.2g})")
         out["closed_form"] = (sd ** 2 * closed).tolist()
         out["closed_form_difference"] = diff
-    else:
-        lines.append("  closed form (13)-(15): not applicable (the layout is not symmetric about "
-                     "both axes)")
+    text = accuracy.format_resection(K, len(x), focal_length, height, sd, diff, cfg.display.angle_unit)
     if json_path:
         with user_errors():
             write_json(json_path, out)
-    click.echo("\n".join(lines))
+    _result(text + "\n", json_path)
 
 
 @predict_cmd.command("block")
@@ -120,7 +140,13 @@ def resection_cmd(points_path, focal_length, height, sd, json_path, force, verbo
 @quiet_opt
 def block_cmd(block, sim_path, control_path, config_path, json_path, force, verbose, quiet):
     """A priori sd, correlations and leakage of unmodelled effects for the direct and the
-    rigorous method, for BLOCK or a planned block (--sim)."""
+    rigorous method, for BLOCK or a planned block (--sim).
+
+    \b
+    Examples:
+      postcal predict block samples/block/block.csv --config samples/block/postcal.yaml
+      postcal predict block --sim samples/photo/sim.yaml
+    """
     import warnings
 
     from ..prediction import compare_schemes, predict_block
@@ -152,7 +178,7 @@ def block_cmd(block, sim_path, control_path, config_path, json_path, force, verb
             pred = replace(pred, schemes=compare_schemes(spec, cfg))
         if json_path:
             write_json(json_path, pred.to_dict())
-    click.echo(pred.summary(), nl=False)
+    _result(pred.summary(), json_path)
 
 
 __all__ = ["predict_cmd", "InputProblem"]
