@@ -1,69 +1,85 @@
 # postcal: `make demo` runs the main job on the sample blocks, `make test` runs the tests.
-# Both create the virtual environment .venv and install postcal into it when needed.
+# Both create the virtual environment .venv (without the system's packages) and install postcal
+# into it when needed: demo the runtime dependencies and matplotlib, test the dev set.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN     = $(VENV)/bin
-STAMP   = $(VENV)/.installed-stamp
 DEMO   ?= demo-out
+PIP     = $(BIN)/python -m pip install --quiet --disable-pip-version-check
+# Two installs into one virtual environment that does NOT see the system's packages, so that
+# what the targets run proves the declared dependencies suffice:
+#   RUN: postcal's runtime dependencies + matplotlib (extra `plot`): demo, samples, bench, accuracy
+#   DEV: the extra `dev` (tests, ruff, dask; includes plot): test, lint
+RUN = $(VENV)/.installed-plot
+DEV = $(VENV)/.installed-dev
 
 .PHONY: install test demo demo-loop bench accuracy lint samples clean
 
-$(STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PYTHON) -m venv --system-site-packages $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
-	touch $(STAMP)
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
 
-install: $(STAMP)
+$(RUN): pyproject.toml | $(BIN)/python
+	@if grep -qi 'include-system-site-packages *= *true' $(VENV)/pyvenv.cfg; then \
+	  echo "$(VENV) sees the system's packages (not made by this Makefile): 'make clean' first"; \
+	  exit 2; fi
+	$(PIP) -e '.[plot]'
+	touch $@
 
-test: $(STAMP)
+$(DEV): $(RUN)
+	$(PIP) -e '.[dev]'
+	touch $@
+
+install: $(RUN)
+
+test: $(DEV)
 	$(BIN)/python -m pytest -q
 
-demo: $(STAMP)
+demo: $(RUN)
 	$(BIN)/postcal solve samples/strip/block.csv --config samples/strip/postcal.yaml
 	mkdir -p $(DEMO)
 	$(BIN)/postcal solve samples/block/block.csv --config samples/block/postcal.yaml \
 	    -o $(DEMO)/corrected.csv --report $(DEMO)/report.json --force
 	@echo "corrected coordinates: $(DEMO)/corrected.csv, report: $(DEMO)/report.json"
 	$(MAKE) --no-print-directory demo-loop
-	$(BIN)/postcal report $(DEMO)/report.json --out $(DEMO)/figures
+	$(BIN)/postcal -q report $(DEMO)/report.json --out $(DEMO)/figures --force
 	@echo "report of samples/block: $(DEMO)/figures/report.html"
 
 # The whole loop on a block simulated from photos: simulate, adjust, solve (direct and rigorous),
 # correct, re-adjust; then a before/after table of sigma0 and check-point RMSE.
 LOOP = $(DEMO)/loop
-demo-loop: $(STAMP)
+demo-loop: $(RUN)
 	mkdir -p $(LOOP)
-	$(BIN)/postcal simulate --config samples/photo/sim.yaml --out $(LOOP)/sim --force -q
-	$(BIN)/postcal simulate --config samples/photo/sim.yaml --out $(LOOP)/reference --force -q \
+	$(BIN)/postcal -q simulate --config samples/photo/sim.yaml --out $(LOOP)/sim --force
+	$(BIN)/postcal -q simulate --config samples/photo/sim.yaml --out $(LOOP)/reference --force \
 	    --without-systematic-errors > /dev/null
-	$(BIN)/postcal adjust $(LOOP)/sim/block.csv --control $(LOOP)/sim/control.csv \
-	    --config $(LOOP)/sim/postcal.yaml --report $(LOOP)/adjust-input.json --force -q > /dev/null
-	$(BIN)/postcal adjust $(LOOP)/reference/block.csv --control $(LOOP)/reference/control.csv \
-	    --config $(LOOP)/reference/postcal.yaml --report $(LOOP)/adjust-reference.json --force -q > /dev/null
+	$(BIN)/postcal -q adjust $(LOOP)/sim/block.csv --control $(LOOP)/sim/control.csv \
+	    --config $(LOOP)/sim/postcal.yaml --report $(LOOP)/adjust-input.json --force > /dev/null
+	$(BIN)/postcal -q adjust $(LOOP)/reference/block.csv --control $(LOOP)/reference/control.csv \
+	    --config $(LOOP)/reference/postcal.yaml --report $(LOOP)/adjust-reference.json --force > /dev/null
 	for m in direct rigorous; do \
-	  $(BIN)/postcal solve $(LOOP)/sim/block.csv --config $(LOOP)/sim/postcal.yaml --method $$m \
+	  $(BIN)/postcal -q solve $(LOOP)/sim/block.csv --config $(LOOP)/sim/postcal.yaml --method $$m \
 	      $$( [ $$m = rigorous ] && echo --control $(LOOP)/sim/control.csv ) \
-	      -o $(LOOP)/corrected-$$m.csv --report $(LOOP)/solve-$$m.json --force -q > /dev/null && \
-	  $(BIN)/postcal adjust $(LOOP)/corrected-$$m.csv --control $(LOOP)/sim/control.csv \
+	      -o $(LOOP)/corrected-$$m.csv --report $(LOOP)/solve-$$m.json --force > /dev/null && \
+	  $(BIN)/postcal -q adjust $(LOOP)/corrected-$$m.csv --control $(LOOP)/sim/control.csv \
 	      --config $(LOOP)/sim/postcal.yaml -o $(LOOP)/readjusted-$$m.csv \
-	      --report $(LOOP)/adjust-$$m.json --force -q > /dev/null || exit 1; \
+	      --report $(LOOP)/adjust-$$m.json --force > /dev/null || exit 1; \
 	done
 	$(BIN)/python samples/loop_table.py $(LOOP)
 	@echo "loop outputs in $(LOOP)/ (solve-rigorous.json holds the rigorous parameters)"
 
-bench: $(STAMP)
+bench: $(RUN)
 	$(BIN)/python bench/bench_solve.py
 	$(BIN)/python bench/bench_adjust.py
 	$(BIN)/python bench/bench_batch.py
 
 # what limits the rigorous method on photo-simulated blocks (figures quoted in the README)
-accuracy: $(STAMP)
+accuracy: $(RUN)
 	$(BIN)/python bench/rigorous_accuracy.py
 
-lint: $(STAMP)
+lint: $(DEV)
 	$(BIN)/ruff check postcal tests bench samples
 
-samples: $(STAMP)
+samples: $(RUN)
 	$(BIN)/python samples/make_samples.py
 
 clean:

@@ -65,6 +65,13 @@ def main(verbose: int, quiet: int) -> None:
     """
 
 
+# batch is maintained in cli/batch.py; its one-line help and examples are set here, with the others
+batch_cmd.short_help = "Post-calibrate many blocks, locally or on a Dask cluster."
+batch_cmd.epilog = """\b
+Examples:
+  postcal batch blocks/* --out results --jobs 2
+  postcal batch blocks/* --out results --method rigorous --resume"""
+
 main.add_command(solve_cmd)
 main.add_command(adjust_cmd)
 main.add_command(simulate_cmd)

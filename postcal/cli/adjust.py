@@ -22,7 +22,7 @@ from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_op
 log = logging.getLogger("postcal")
 
 
-@click.command("adjust")
+@click.command("adjust", short_help="Independent-model block adjustment.")
 @click.argument("block", type=click.Path(dir_okay=False, allow_dash=True))
 @click.option("--control", "control_path", type=click.Path(dir_okay=False),
               help="control.csv: point, x, y, z and optional sx, sy, sz (m). Without it the "

@@ -42,7 +42,7 @@ def _terms(ctx, param, value):
         raise click.BadParameter(str(exc)) from None
 
 
-@predict_cmd.command("polynomial")
+@predict_cmd.command("polynomial", short_help="Q_xi, D_v, G_u_xi of a fitted polynomial.")
 @click.option("--degree", type=click.IntRange(0, 8), required=True, help="Degree of the polynomial.")
 @click.option("--points", "points_path", type=click.Path(dir_okay=False), required=True,
               help="Input: CSV with columns x, y (optional id).")
@@ -75,7 +75,7 @@ def polynomial_cmd(degree, points_path, unmodelled, unmodelled_degree, json_path
     _result(accuracy.format_polynomial(pred) + "\n", json_path)
 
 
-@predict_cmd.command("resection")
+@predict_cmd.command("resection", short_help="sd and correlations of one photo's orientation.")
 @click.option("--points", "points_path", type=click.Path(dir_okay=False), required=True,
               help="Input: CSV with image coordinates x, y in mm (optional id).")
 @click.option("--focal-length", type=click.FloatRange(min=0, min_open=True), required=True,
@@ -127,7 +127,7 @@ def resection_cmd(points_path, focal_length, height, sd, config_path, json_path,
     _result(text + "\n", json_path)
 
 
-@predict_cmd.command("block")
+@predict_cmd.command("block", short_help="A priori sd and leakage for a block or a plan.")
 @click.argument("block", type=click.Path(dir_okay=False, allow_dash=True), required=False)
 @click.option("--sim", "sim_path", type=click.Path(dir_okay=False),
               help="sim.yaml of a planned block (instead of BLOCK): also compares tie-point schemes.")

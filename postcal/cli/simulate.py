@@ -14,7 +14,7 @@ from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 OUTPUTS = ("block.csv", "control.csv", "truth.json", "sim.yaml", "postcal.yaml")
 
 
-@click.command("simulate")
+@click.command("simulate", short_help="Simulate a block from photographs, with its truth.")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False),
               help="sim.yaml: flight, points, errors, formation, seed (defaults for what it omits).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
@@ -27,7 +27,14 @@ OUTPUTS = ("block.csv", "control.csv", "truth.json", "sim.yaml", "postcal.yaml")
 @quiet_opt
 def simulate_cmd(config_path, out_dir, clean, force, verbose, quiet):
     """Simulate photos, image errors, relative orientation, model formation and the block
-    adjustment; write the adjusted block (input of postcal solve) and its truth."""
+    adjustment; write the adjusted block (input of postcal solve) and its truth.
+
+    \b
+    Examples:
+      postcal simulate --config samples/photo/sim.yaml --out sim
+      postcal solve sim/block.csv --config sim/postcal.yaml --method rigorous \\
+          --control sim/control.csv
+    """
     setup_logging(verbose, quiet)
     with user_errors():
         spec = spec_from_mapping(read_yaml(config_path) if config_path else None,
@@ -47,6 +54,7 @@ def simulate_cmd(config_path, out_dir, clean, force, verbose, quiet):
         write_yaml(out / "sim.yaml", spec.to_dict())
         write_yaml(out / "postcal.yaml", postcal_yaml(spec))
     a = sim.adjustment
-    click.echo(f"simulated {sim.block['model'].nunique()} models in {spec.flight.strips} strips, "
-               f"{len(sim.block)} rows -> {out}/")
+    strips = spec.flight.strips
+    click.echo(f"simulated {sim.block['model'].nunique()} models in {strips} "
+               f"strip{'s' if strips != 1 else ''}, {len(sim.block)} rows -> {out}/")
     click.echo(a.summary())

@@ -35,7 +35,7 @@ from .options import (
 log = logging.getLogger("postcal")
 
 
-@click.command("solve")
+@click.command("solve", short_help="Post-calibrate a block: parameters, corrected coordinates.")
 @click.argument("block", type=click.Path(dir_okay=False, allow_dash=True))
 @config_opt
 @focal_opt
