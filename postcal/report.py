@@ -281,14 +281,15 @@ def _congruency(c: dict[str, Any] | None, n_strips: int, full: bool) -> list[str
                      f"{verdict} at alpha {o['alpha']}")
     tested = {sid: t for sid, t in c["strips"].items() if t["F"] is not None}
     bad = {sid: t for sid, t in tested.items() if not t["congruent"]}
-    shown = tested if full else bad
+    shown = tested if full else dict(sorted(bad.items(), key=lambda kv: kv[1]["p_value"])[:SHOWN_STRIPS])
     for sid, t in shown.items():
         verdict = "congruent" if t["congruent"] else "NOT congruent"
         lines.append(f"  strip {sid} against the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
                      f"p = {t['p_value']:.2g}: {verdict}")
     if not full and tested:
         lines.append(f"  {plural(len(tested), 'strip')} tested one by one against the rest, "
-                     f"{len(bad)} not congruent")
+                     f"{len(bad)} not congruent" + (f", the worst {len(shown)} shown above"
+                                                    if len(shown) < len(bad) else ""))
     if c["rejected"]:
         fin = c["final"]
         rest = "" if fin.get("F") is None else (f"; the rest: F({fin['df1']}, {fin['df2']}) = "
@@ -378,9 +379,30 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
         lines += _before_after(report["adjustment"])
     if report["warnings"]:
         lines += ["", "[[Warnings]]"]
-        for w in report["warnings"]:
+        for w in (report["warnings"] if full else grouped_warnings(report["warnings"])):
             lines += wrap(w)
     return "\n".join(lines) + "\n"
+
+
+def grouped_warnings(warnings: list[str], at_least: int = 4) -> list[str]:
+    """Warnings that differ only in a strip id and numbers, collapsed into one line when there
+    are ``at_least`` of them (the compact summary; the full one and the report list each)."""
+    import re
+
+    def key(w: str) -> str:
+        return re.sub(r"[-+]?\d[\d.e+-]*", "#", re.sub(r"\bstrip \S+", "strip *", w))
+
+    groups: dict[str, list[str]] = {}
+    for w in warnings:
+        groups.setdefault(key(w), []).append(w)
+    out = []
+    for k, ws in groups.items():
+        if len(ws) < at_least or "strip *" not in k:
+            out += ws
+            continue
+        ids = [re.search(r"\bstrip (\S+)", w).group(1) for w in ws]
+        out.append(f"{len(ws)} strips: {ws[0]}; the same for {id_list(ids[1:])}")
+    return out
 
 
 def render_adjustment(rep: dict[str, Any]) -> str:
