@@ -240,7 +240,7 @@ def _strip_table(report: dict[str, Any], angle_unit: str, strips: list[str] | No
     if not sel:
         return ["  none"]
     idw = max(5, *(len(str(s)) for s in sel)) + 1
-    cell = 13
+    cell = 14
     per_line = max(1, (WIDTH - 2 - idw - 6 - 8 - 7) // cell)
     groups = [[n for n in names if n in RO_NAMES], [n for n in names if n not in RO_NAMES]]
     chunks = [g[i:i + per_line] for g in groups for i in range(0, len(g), per_line) if g]
