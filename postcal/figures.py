@@ -165,12 +165,12 @@ def histograms(report: dict, strip: str | None = None):
         ax.set_xlabel(f"{q} (mm)")
         ax.set_ylabel("tie triplets (count)")
         _integer_counts(ax)
-        ax.legend(fontsize=8, frameon=False)
+        ax.legend(fontsize=8, loc="upper right", framealpha=0.85, edgecolor="none")
         counts[q] = {"before": int(hb.sum()), "after": int(ha.sum())}
     where = "block" if strip is None else f"strip {strip}"
     fig.suptitle(_title(report, f"Junction discrepancies, {where} ({n_trip} tie triplets; end bins "
                                 "hold the values outside)"), fontsize=11)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.88, bottom=0.09, hspace=0.32, wspace=0.22)
     return fig, {"counts": counts, "triplets": n_trip}
 
 
@@ -258,7 +258,7 @@ def deformation(report: dict, strip: str | None = None):
     ax.set_ylabel("model Y (m)")
     where = "block-wide parameters" if strip is None else f"strip {strip}"
     ax.set_title(_title(report, f"Deformation of one model, {where}"), fontsize=10)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.13, right=0.97, top=0.92, bottom=0.09)
     return fig, {"max_dz_mm": float(np.abs(d[:, 2]).max()), "max_dxy_mm": plen}
 
 
@@ -503,17 +503,49 @@ def render(report: dict, out_dir: str | Path, per_strip: bool | None = None,
         if any(p["status"] == "estimated" for p in sol["parameters"].values()):
             jobs.append((f"deformation_strip_{_safe(s)}.png", f"Deformation of one model, strip {s}",
                          lambda s=s: deformation(report, s)))
+    global _JOBS
+    _JOBS = [(out / name, make) for name, _, make in jobs]
+    figures = []
+    try:
+        for i, data in enumerate(_map_jobs(len(jobs))):
+            name, caption, _ = jobs[i]
+            figures.append(Figure(name, caption, data))
+            if progress is not None:
+                progress(i + 1, len(jobs), name)
+    finally:
+        _JOBS = []
+    plt.close("all")
+    return figures
+
+
+_JOBS: list = []  # (path, make) of the figures being rendered (read by forked workers)
+PARALLEL_FROM = 8  # figures; fewer are drawn in this process
+
+
+def _draw(i: int) -> dict:
+    """Draw figure ``i`` of :data:`_JOBS` into its PNG; the numbers it drew."""
     from .reading import atomic_write
 
-    figures = []
-    for i, (name, caption, make) in enumerate(jobs):
-        fig, data = make()
-        atomic_write(out / name, lambda h, fig=fig: fig.savefig(h, format="png", dpi=DPI))
-        plt.close(fig)
-        figures.append(Figure(name, caption, data))
-        if progress is not None:
-            progress(i + 1, len(jobs), name)
-    return figures
+    plt = require_matplotlib()
+    path, make = _JOBS[i]
+    fig, data = make()
+    atomic_write(path, lambda h: fig.savefig(h, format="png", dpi=DPI))
+    plt.close(fig)
+    return data
+
+
+def _map_jobs(n: int):
+    """The figures in order, drawn by two forked processes when there are many and the machine
+    has two cores (the PNG bytes do not depend on it), else here."""
+    import multiprocessing as mp
+    import os
+
+    workers = min(2, os.cpu_count() or 1)
+    if n < PARALLEL_FROM or workers < 2 or "fork" not in mp.get_all_start_methods():
+        yield from map(_draw, range(n))
+        return
+    with mp.get_context("fork").Pool(workers) as pool:
+        yield from pool.imap(_draw, range(n))
 
 
 def _safe(s: str) -> str:

@@ -388,3 +388,19 @@ def test_html_page_in_headless_chromium(direct, tmp_path):
     assert img.shape[:2] == (1600, 1200)
     dark = (img.mean(axis=2) < 0.6).mean()
     assert dark > 0.01 and img.std() > 0.05  # text, tables and figures: not a blank page
+
+
+def test_parallel_drawing_gives_the_same_pngs(direct, tmp_path, monkeypatch):
+    import postcal.figures as F
+
+    report = json.loads((direct / "report.json").read_text())
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    monkeypatch.setattr(F, "PARALLEL_FROM", 10_000)
+    serial = F.render(report, tmp_path / "a", per_strip=True)
+    monkeypatch.setattr(F, "PARALLEL_FROM", 1)
+    parallel = F.render(report, tmp_path / "b", per_strip=True)
+    assert [f.name for f in serial] == [f.name for f in parallel]
+    assert [f.data for f in serial] == [f.data for f in parallel]
+    for f in serial:
+        assert (tmp_path / "a" / f.name).read_bytes() == (tmp_path / "b" / f.name).read_bytes(), f.name
