@@ -417,6 +417,8 @@ def check_points(report: dict, kind: str = "check"):
             key = float(f"{plen:.1g}")
             keys.append(key)
             ax.plot(P[:, 0] - x0, P[:, 1] - y0, ".", color="0.6", markersize=1)
+            ax.scatter(gx - x0, gy - y0, s=12, c=np.nan_to_num(E[:, 2]), cmap=CMAP, vmin=-zl,
+                       vmax=zl, linewidths=0)  # Z also where there is no planimetric arrow
             q = ax.quiver(gx - x0, gy - y0, np.nan_to_num(E[:, 0]), np.nan_to_num(E[:, 1]),
                           np.nan_to_num(E[:, 2]), cmap=CMAP, clim=(-zl, zl), angles="uv",
                           scale_units="inches", scale=plen / ARROW_INCHES, width=0.003,
@@ -430,7 +432,7 @@ def check_points(report: dict, kind: str = "check"):
     if P.size:
         cax = fig.add_axes((0.1, 0.075, 0.45, 0.018))
         cb = fig.colorbar(q, cax=cax, orientation="horizontal")
-        cb.set_label(f"Z {what} (mm): colour of the arrows")
+        cb.set_label(f"Z {what} (mm): colour of the dots and arrows")
     for i, k in enumerate("XYZ"):
         ax = fig.add_subplot(hist_cells[i])
         vals = np.concatenate([B[:, i], A[:, i]])
