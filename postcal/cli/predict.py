@@ -21,7 +21,8 @@ def predict_cmd():
     \b
     Examples:
       postcal predict block --sim samples/photo/sim.yaml
-      postcal predict resection --points image_points.csv --focal-length 152 --height 1520
+      postcal predict resection --points samples/photo/image_points.csv --focal-length 152 \\
+          --height 1520
     """
 
 
@@ -59,7 +60,8 @@ def polynomial_cmd(degree, points_path, unmodelled, unmodelled_degree, json_path
 
     \b
     Example:
-      postcal predict polynomial --degree 3 --points points.csv --unmodelled xy3,x2y2,x3y,x4,y4
+      postcal predict polynomial --degree 3 --points samples/photo/image_points.csv \\
+          --unmodelled xy3,x2y2,x3y,x4,y4
     """
     setup_logging(verbose, quiet)
     if unmodelled and unmodelled_degree:
@@ -99,7 +101,8 @@ def resection_cmd(points_path, focal_length, height, sd, config_path, json_path,
 
     \b
     Example:
-      postcal predict resection --points image_points.csv --focal-length 152 --height 1520
+      postcal predict resection --points samples/photo/image_points.csv --focal-length 152 \\
+          --height 1520
     """
     setup_logging(verbose, quiet)
     with user_errors():
