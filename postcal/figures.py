@@ -618,8 +618,9 @@ def html_page(report: dict, figures: list[Figure], folder: str | Path) -> str:
                     f"<td class=n>{t}</td><td>{sig}</td><td>{unit}</td><td>{esc(p['status'])}</td>"
                     f"<td>{esc(p.get('note', ''))}</td></tr>")
     flags = strip_flags(report)
-    strips = ("<pre>" + esc("\n".join(_strip_table(report, unit_a, list(flags), flags))) + "</pre>"
-              + "".join(f"<p>{esc(s)}: {esc(w)}</p>" for s, w in list(flags.items())[:50])
+    strips = ("<pre class=scroll>" + esc("\n".join(_strip_table(report, unit_a, list(flags), flags))) + "</pre>"
+              + "<p>fails: F the congruency test, chi2 the strip's global test</p><pre class=scroll>"
+              + esc("\n".join(f"{s}: {w}" for s, w in flags.items())) + "</pre>"
               if flags else "<p>none</p>")
     found = sorted(report.get("blunders") or [], key=lambda b: -b["normalised_residual"])
     brows = "".join(
@@ -654,6 +655,7 @@ table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #bbb; padding
 th {{ text-align: left; background: #f0f0f0; }} td.n {{ text-align: right;
 font-variant-numeric: tabular-nums; }}
 pre {{ background: #f4f4f4; padding: 1em; overflow-x: auto; font-size: 12px; }}
+pre.scroll {{ max-height: 30em; overflow-y: auto; }}
 figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 </style></head><body>
 <h1>{esc(title)}</h1>
@@ -663,11 +665,11 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 <table><tr><th>name</th><th>value</th><th>sd</th><th>t</th><th>significant</th><th>unit</th>
 <th>status</th><th>note</th></tr>
 {''.join(rows)}</table>
+<h2 id="warnings">Warnings</h2><ul>{warn}</ul>
 <h2 id="strips">Strips that fail a test</h2>
 {strips}
 <h2 id="blunders">Blunders</h2>
 {blunders}
-<h2 id="warnings">Warnings</h2><ul>{warn}</ul>
 <h2 id="figures">Figures</h2>
 {strip_note}
 {''.join(figs)}
