@@ -10,8 +10,10 @@ from __future__ import annotations
 import base64
 import html
 import sys
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,7 +76,7 @@ MAX_EQUAL_ASPECT = 4.0  # a plan view keeps X and Y to one scale up to this leng
 ARROW_INCHES = 0.3  # length on paper of the 90th-percentile arrow
 
 
-def _plan_aspect(ax, x: np.ndarray, y: np.ndarray) -> bool:
+def _plan_aspect(ax: Any, x: np.ndarray, y: np.ndarray) -> bool:
     """X and Y to one scale, unless the block is so long that it would be a thin line: then the
     axes are stretched (and the x label says so).  Arrows are drawn in paper units (their
     direction on paper is their direction on the ground either way).  True if to scale."""
@@ -122,7 +124,7 @@ def grid_means(x: np.ndarray, y: np.ndarray, V: np.ndarray, max_cells: int = MAX
     return mx, my, out, int(used.size)
 
 
-def _integer_counts(ax, axis: str = "y") -> None:
+def _integer_counts(ax: Any, axis: str = "y") -> None:
     from matplotlib.ticker import MaxNLocator
 
     (ax.yaxis if axis == "y" else ax.xaxis).set_major_locator(MaxNLocator(integer=True))
@@ -457,7 +459,7 @@ def check_points(report: dict, kind: str = "check"):
 
 
 def render(report: dict, out_dir: str | Path, per_strip: bool | None = None,
-           progress=None) -> list[Figure]:
+           progress: Callable[[int, int, str], None] | None = None) -> list[Figure]:
     """The figures of a report as PNG files in ``out_dir``.
 
     Parameters
@@ -536,7 +538,7 @@ def _draw(i: int) -> dict:
     return data
 
 
-def _map_jobs(n: int):
+def _map_jobs(n: int) -> Iterator[dict]:
     """The figures in order, drawn by two forked processes when there are many and the machine
     has two cores (the PNG bytes do not depend on it), else here."""
     import multiprocessing as mp
@@ -679,7 +681,8 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 
 
 def write_report(report: dict, out_dir: str | Path, per_strip: bool | None = None,
-                 progress=None) -> tuple[Path, list[Figure]]:
+                 progress: Callable[[int, int, str], None] | None = None
+                 ) -> tuple[Path, list[Figure]]:
     """Figures and report.html in ``out_dir`` (created); see :func:`render`."""
     from .reading import atomic_write
 

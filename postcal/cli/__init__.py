@@ -26,7 +26,9 @@ CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 class PostcalGroup(click.Group):
     """A click group that prints every error with the ``postcal: error:`` prefix."""
 
-    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+    def main(self, args: list[str] | None = None, prog_name: str | None = None,  # type: ignore[override]
+             complete_var: str | None = None, standalone_mode: bool = True, **extra: object) -> object:
+        """Run the command line; a click error becomes ``postcal: error: ...`` and its exit code."""
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         try:

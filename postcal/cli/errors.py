@@ -22,14 +22,14 @@ class InputProblem(click.ClickException):
 
     exit_code = 2
 
-    def show(self, file=None) -> None:  # noqa: D102 - click's signature
+    def show(self, file: object = None) -> None:  # click's signature
         show_error(self)
 
 
 class ComputationProblem(click.ClickException):
     """A computation that cannot be done: exit status 1."""
 
-    def show(self, file=None) -> None:  # noqa: D102
+    def show(self, file: object = None) -> None:
         show_error(self)
 
 
