@@ -68,10 +68,16 @@ def report_cmd(report_path, out_dir, per_strip, force, verbose, quiet):
         t0 = time.perf_counter()
         show = verbosity() >= 0
 
+        tty = sys.stderr.isatty()
+
         def progress(done: int, total: int, name: str) -> None:
-            if show and time.perf_counter() - t0 > 1.0:
-                click.echo(f"\rpostcal: report: figure {done} of {total} ({name})".ljust(70),
-                           nl=done == total, err=True)
+            if not show or time.perf_counter() - t0 <= 1.0:
+                return
+            text = f"postcal: report: figure {done} of {total} ({name})"
+            if tty:  # one line, rewritten
+                click.echo("\r" + text.ljust(70), nl=done == total, err=True)
+            else:
+                click.echo(text, err=True)
 
         page, figures = write_report(report, out_dir, per_strip=per_strip or None,
                                      progress=progress)
