@@ -1,5 +1,9 @@
 """The ``postcal`` command line: a thin layer over the library, one module per command.
 
+Conventions every command keeps (docs/cli.md): -v/-q/-V on the group, results on stdout and
+diagnostics and progress on stderr, ``-`` for stdin/stdout, ``--force`` to replace an output,
+exit status 0/1/2, errors as ``postcal: error: ...`` without a traceback.
+
 Each command's module is imported only when that command runs (or its help is shown):
 ``postcal --help`` loads click and nothing of numpy, scipy or pandas.
 """
@@ -8,22 +12,26 @@ from __future__ import annotations
 
 import importlib
 import os
+import sys
 
 import click
 
 from .. import __version__
 from ..threads import ENV as THREADS_ENV
 from ..threads import blas_threads, requested
+from .errors import show_error
+
+CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 # command name -> (module, attribute, one-line help for ``postcal --help``)
 COMMANDS = {
-    "solve": ("solve", "solve_cmd", "Estimate the model deformation of BLOCK and correct its coordinates."),
-    "adjust": ("adjust", "adjust_cmd", "Independent-model block adjustment of BLOCK."),
-    "simulate": ("simulate", "simulate_cmd", "Simulate a block from photographs."),
-    "predict": ("predict", "predict_cmd", "A priori accuracy of a block or a polynomial correction."),
-    "batch": ("batch", "batch_cmd", "Post-calibrate many blocks, in parallel."),
-    "report": ("report", "report_cmd", "Figures and an HTML page from a JSON report."),
-    "form": ("form", "form_cmd", "Form a block from image measurements (relative orientation, intersection)."),
+    "solve": ("solve", "solve_cmd", "Post-calibrate a block: parameters, corrected coordinates."),
+    "adjust": ("adjust", "adjust_cmd", "Independent-model block adjustment."),
+    "simulate": ("simulate", "simulate_cmd", "Simulate a block from photographs, with its truth."),
+    "predict": ("predict", "predict_cmd", "A priori accuracy: polynomial, resection, block."),
+    "batch": ("batch", "batch_cmd", "Post-calibrate many blocks, locally or on a Dask cluster."),
+    "report": ("report", "report_cmd", "Figures and one HTML page from a report.json."),
+    "form": ("form", "form_cmd", "Form the models of a block from the image measurements."),
 }
 
 # the BLAS libraries read these when they load (numpy's and scipy's OpenBLAS are two libraries,
@@ -44,8 +52,29 @@ def _blas_env(threads: int | None) -> None:
             os.environ[name] = str(threads)
 
 
-class LazyGroup(click.Group):
-    """A click group that imports a command's module only when the command is used."""
+
+class PostcalGroup(click.Group):
+    """A click group that prints every error with the ``postcal: error:`` prefix and imports a
+    command's module only when the command is used."""
+
+    def main(self, args: list[str] | None = None, prog_name: str | None = None,  # type: ignore[override]
+             complete_var: str | None = None, standalone_mode: bool = True, **extra: object) -> object:
+        """Run the command line; a click error becomes ``postcal: error: ...`` and its exit code."""
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.Exit as exc:
+            sys.exit(exc.exit_code)
+        except click.ClickException as exc:
+            show_error(exc)
+            sys.exit(exc.exit_code)
+        except (click.exceptions.Abort, KeyboardInterrupt):
+            click.echo("postcal: error: interrupted", file=sys.stderr)
+            sys.exit(130)
+        except BrokenPipeError:  # e.g. postcal solve ... | head
+            sys.exit(0)
+        sys.exit(0)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return list(COMMANDS)
@@ -58,12 +87,23 @@ class LazyGroup(click.Group):
         _blas_env(ctx.params.get("threads"))
         module, attr, _ = COMMANDS[cmd_name]
         cmd: click.Command = getattr(importlib.import_module(f".{module}", __name__), attr)
+        if cmd_name == "batch":
+            # batch is maintained in cli/batch.py; its one-line help and examples are set here,
+            # with the others
+            cmd.short_help = COMMANDS["batch"][2]
+            cmd.epilog = BATCH_EPILOG
         return cmd
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         # the short help without importing every command (and numpy with it)
         with formatter.section("Commands"):
             formatter.write_dl([(name, short) for name, (_, _, short) in COMMANDS.items()])
+
+
+BATCH_EPILOG = """\b
+Examples:
+  postcal batch blocks/* --out results --jobs 2
+  postcal batch blocks/* --out results --method rigorous --resume"""
 
 
 def _threads(ctx: click.Context, param: click.Parameter, value: str | None) -> int:
@@ -73,14 +113,29 @@ def _threads(ctx: click.Context, param: click.Parameter, value: str | None) -> i
         raise click.BadParameter(str(exc)) from None
 
 
-@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="postcal")
+@click.group(cls=PostcalGroup, context_settings=CONTEXT, epilog="""\b
+Examples (on the sample blocks of the repository):
+  postcal solve samples/block/block.csv --config samples/block/postcal.yaml
+  postcal -q solve samples/block/block.csv --config samples/block/postcal.yaml \\
+      -o corrected.csv --report report.json
+  postcal report report.json --out figures
+  postcal simulate --config samples/photo/sim.yaml --out sim
+
+'postcal COMMAND -h' shows the options and examples of a command.""")
+@click.option("-v", "--verbose", count=True, help="More messages on stderr (-vv: debug).")
+@click.option("-q", "--quiet", count=True,
+              help="Fewer messages on stderr: no warnings, no progress (-qq: errors only).")
 @click.option("--threads", callback=_threads, metavar="N",
               help=f"BLAS threads (0 or 'auto': all cores; default 1, or ${THREADS_ENV}). One "
                    "thread is fastest for postcal's small products on a shared machine.")
+@click.version_option(__version__, "-V", "--version", prog_name="postcal")
 @click.pass_context
-def main(ctx: click.Context, threads: int) -> None:
-    """Post-calibration of independent-model photogrammetric blocks."""
+def main(ctx: click.Context, verbose: int, quiet: int, threads: int) -> None:
+    """Post-calibration of independent-model photogrammetric blocks.
+
+    Results go to stdout, messages and progress to stderr. Angles are shown in the display unit
+    (display.angle_unit, default mgon), files hold SI units (rad, m; p in um).
+    """
     _blas_env(threads)
     # held until the command returns (the group's context closes after its subcommand)
     ctx.with_resource(blas_threads(threads))
