@@ -577,7 +577,9 @@ def _headline(report: dict) -> list[tuple[str, str]]:
     rows = [("sigma0 a posteriori, block", f"{ratio(blk['sigma0'])} with {blk['dof']} degrees of "
                                            "freedom")]
     g = blk.get("global_test")
-    if g:
+    if g and g.get("applicable") is False:
+        rows.append(("global test", f"not applicable ({g['reason']})"))
+    elif g:
         rows.append(("global test", f"{'passed' if g['passed'] else 'FAILED'}: chi2 "
                                     f"{g['statistic']:.1f}, p = {g['p_value']:.2g}, alpha {g['alpha']}"))
     cp = report.get("check_points")

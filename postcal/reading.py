@@ -538,7 +538,7 @@ def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
     Values are written unquoted, as a person would type them; only if some text value holds a
     comma, quote or line break is every text value quoted (pyarrow knows no per-value choice).
     Floats are rounded to :data:`CSV_DIGITS` significant digits of their column's largest
-    magnitude (coordinates of 5e6 m to 1e-5 m; a correction column to 1e-12 of its largest
+    magnitude (coordinates of 5e6 m to 1e-7 m; a correction column to 1e-14 of its largest
     value, so a computed 1.4e-17 is written 0) and then in the shortest form that reads back to
     that number (docs/cli.md, number formatting).  Formatting
     floats is most of the cost, so slices of rows are formatted in parallel threads (pyarrow
@@ -567,7 +567,7 @@ def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
     atomic_write(path, write)
 
 
-CSV_DIGITS = 12  # significant digits of a float column's largest magnitude in CSV outputs
+CSV_DIGITS = 14  # significant digits of a float column's largest magnitude in CSV outputs
 
 
 def _rounded(table: pd.DataFrame) -> pd.DataFrame:

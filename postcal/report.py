@@ -237,7 +237,7 @@ def strip_flags(report: dict[str, Any]) -> dict[str, str]:
             why.append(f"F: not congruent, p = {t['p_value']:.2g}")
             key = (1, t["p_value"])
         g = sol.get("global_test")
-        if g is not None and not g["passed"]:
+        if g is not None and g.get("passed") is False:
             why.append(f"chi2: global test failed, p = {g['p_value']:.2g}")
             if key[0] == 2:
                 key = (2, -abs(math.log(max(g.get("sigma0_ratio") or sol["sigma0"] or 1, 1e-9))))

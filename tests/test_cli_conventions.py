@@ -40,7 +40,7 @@ def test_verbosity_and_version_on_the_group(work):
     r = run("-V")
     assert r.exit_code == 0 and __version__ in r.stdout
     # the command still accepts them (the same meaning)
-    assert run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-q").exit_code == 0
+    assert run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-q").exit_code == 0
 
 
 def test_quiet_silences_warnings_and_verbose_adds_info(work):
@@ -65,7 +65,7 @@ def test_top_level_help_lists_every_command_untruncated():
     assert r.exit_code == 0
     block = r.stdout.split("Commands:")[1].split("Examples")[0]
     lines = [line for line in block.splitlines() if line.strip()]
-    assert len(lines) == 6
+    assert len(lines) == 7  # adjust, batch, form, predict, report, simulate, solve
     assert not any(line.rstrip().endswith("...") for line in lines), lines
     assert "-V, --version" in r.stdout and "-q, --quiet" in r.stdout
 
@@ -88,21 +88,21 @@ def test_headers_in_any_case_and_with_spaces(work):
     src = (work / "block.csv").read_text().splitlines()
     header = ", ".join(c.capitalize() for c in src[0].split(","))
     (work / "spaced.csv").write_text("\n".join([header] + [r.replace(",", ", ") for r in src[1:]]) + "\n")
-    a = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--report", work / "a.json")
-    b = run("solve", work / "spaced.csv", "--config", work / "postcal.yaml", "--report", work / "b.json")
+    a = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--report", work / "a.json")
+    b = run("solve", work / "spaced.csv", "--method", "direct", "--config", work / "postcal.yaml", "--report", work / "b.json")
     assert a.exit_code == 0 and b.exit_code == 0, b.output
     ra, rb = (json.loads((work / f).read_text()) for f in ("a.json", "b.json"))
     assert ra["block"]["parameters"] == rb["block"]["parameters"]
 
 
 def test_config_from_stdin(work):
-    r = run("solve", work / "block.csv", "--config", "-", input=(work / "postcal.yaml").read_text())
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", "-", input=(work / "postcal.yaml").read_text())
     assert r.exit_code == 0, r.output
     assert "[[Parameters]]" in r.stdout
 
 
 def test_dash_output_moves_the_summary_to_stderr(work):
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o", "-")
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-o", "-")
     assert r.exit_code == 0, r.output
     assert r.stdout.splitlines()[0].startswith("strip,model,point")
     assert "[[Parameters]]" in r.stderr and "[[Parameters]]" not in r.stdout
@@ -115,21 +115,21 @@ def test_dash_output_moves_the_summary_to_stderr(work):
 
 def test_csv_numbers_without_float_noise(work):
     out = work / "corrected.csv"
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o", out)
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-o", out)
     assert r.exit_code == 0, r.output
     text = out.read_text()
     assert "e-1" not in text  # no 1.3877787807814457e-17 for a zero
     t = pd.read_csv(out)
     assert (t.loc[t["kind"] == "pc", ["dx", "dy", "dz"]] == 0).all().all()
     longest = max(len(v) for line in text.splitlines()[1:] for v in line.split(",")[4:])
-    assert longest <= 16, longest
+    assert longest <= 17, longest  # 14 significant digits, a sign and "0."
 
 
 @pytest.mark.parametrize("make", ["solve", "adjust", "simulate", "predict", "report"])
 def test_force_protects_every_output(work, make):
     def cmd(*extra):
         if make == "solve":
-            return run("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o",
+            return run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-o",
                        work / "out.csv", *extra)
         if make == "adjust":
             return run("adjust", work / "block.csv", "-o", work / "out.csv", *extra)
@@ -142,7 +142,7 @@ def test_force_protects_every_output(work, make):
 
     if make == "report":
         pytest.importorskip("matplotlib")
-        assert run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--report",
+        assert run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--report",
                    work / "r.json").exit_code == 0
     assert cmd().exit_code == 0
     again = cmd()
@@ -151,7 +151,7 @@ def test_force_protects_every_output(work, make):
 
 
 def test_angles_on_screen_in_the_display_unit_and_si_in_files(work):
-    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--report", work / "r.json")
+    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--report", work / "r.json")
     rep = json.loads((work / "r.json").read_text())
     phi1 = rep["block"]["parameters"]["phi1"]
     assert phi1["unit"] == "rad" and abs(phi1["value"]) < 0.01

@@ -53,12 +53,12 @@ def _simulated_report(strips: int) -> dict:
     cfg = postcal.config_from_mapping({
         "camera": {"focal_length": spec.focal_length},
         "p_field": {"rows": spec.rows, "x_node": spec.x_node, "y_node": spec.y_node},
-        "estimation": {"sd_xy": 0.02, "sd_z": 0.03}})
+        "model": {"sd_xy": 0.014, "sd_z": 0.021}})
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        report = postcal.solve(block, cfg).to_dict()
+        report = postcal.solve(block, cfg, method="direct").to_dict()
     return json.loads(json.dumps(report))  # what report.json holds
 
 

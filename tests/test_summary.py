@@ -30,10 +30,10 @@ def _report(strips: int, **estimation) -> dict:
     cfg = postcal.config_from_mapping({
         "camera": {"focal_length": spec.focal_length},
         "p_field": {"rows": spec.rows, "x_node": spec.x_node, "y_node": spec.y_node},
-        "estimation": {"sd_xy": 0.02, "sd_z": 0.03, **estimation}})
+        "model": {"sd_xy": 0.014, "sd_z": 0.021}, "estimation": dict(estimation)})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return json.loads(json.dumps(postcal.solve(block, cfg).to_dict()))
+        return json.loads(json.dumps(postcal.solve(block, cfg, method="direct").to_dict()))
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +112,7 @@ def test_parameter_table_does_not_round_away_the_value(reports):
 
 
 def test_warnings_printed_once(tmp_path):
-    r = CliRunner().invoke(main, ["solve", str(SAMPLES / "strip" / "block.csv"), "--config",
+    r = CliRunner().invoke(main, ["solve", str(SAMPLES / "strip" / "block.csv"), "--method", "direct", "--config",
                                   str(SAMPLES / "strip" / "postcal.yaml")])
     assert r.exit_code == 0, r.output
     assert "[[Warnings]]" in r.stdout
@@ -129,9 +129,9 @@ def test_full_flag_of_solve(tmp_path):
     cfg = tmp_path / "postcal.yaml"
     cfg.write_text(f"camera: {{focal_length: {spec.focal_length}}}\n"
                    f"p_field: {{rows: 3, x_node: {spec.x_node}, y_node: {spec.y_node}}}\n"
-                   "estimation: {sd_xy: 0.02, sd_z: 0.03}\n")
-    compact = CliRunner().invoke(main, ["solve", str(path), "--config", str(cfg)])
-    full = CliRunner().invoke(main, ["solve", str(path), "--config", str(cfg), "--full"])
+                   "model: {sd_xy: 0.014, sd_z: 0.021}\n")
+    compact = CliRunner().invoke(main, ["solve", str(path), "--method", "direct", "--config", str(cfg)])
+    full = CliRunner().invoke(main, ["solve", str(path), "--method", "direct", "--config", str(cfg), "--full"])
     assert compact.exit_code == 0 and full.exit_code == 0, compact.output + full.output
     assert "only strips that fail a test" in compact.stdout
     assert "only strips that fail a test" not in full.stdout

@@ -24,7 +24,7 @@ from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 
 
-@click.command("form")
+@click.command("form", short_help="Form a block.csv from image measurements (CSV or COLMAP).")
 @click.argument("measurements", type=click.Path(exists=False, allow_dash=False))
 @click.option("--camera", "camera_path", type=click.Path(dir_okay=False),
               help="camera.yaml: focal_length, principal_point [x0, y0], radial [k1, k2, k3], sd "
