@@ -463,12 +463,13 @@ def _hat_traces(obs: Observations, red: Reduced, A: sp.csr_matrix, V: list[np.nd
     g = rng.choice([-1.0, 1.0], size=(A.shape[0], n_probe))
     y = A.T @ g  # N x = A^T g, solved through the reduction
     y_a, y_p = y[:na], y[na:]
+    N_ap = red.N_ap[:na]  # the model rows (a reduction with u columns has them below)
     Dy = np.einsum("pij,pjk->pik", red.d_inv, y_p.reshape(-1, 3, n_probe)).reshape(-1, n_probe)
     x_a = np.zeros((na, n_probe))
     if red.free.size:
-        x_a[red.free] = red.lu.solve(np.ascontiguousarray((y_a - red.N_ap @ Dy)[red.free]))
+        x_a[red.free] = red.lu.solve(np.ascontiguousarray((y_a - N_ap @ Dy)[red.free]))
     x_p = np.einsum("pij,pjk->pik", red.d_inv,
-                    (y_p - red.N_ap.T @ x_a).reshape(-1, 3, n_probe)).reshape(-1, n_probe)
+                    (y_p - N_ap.T @ x_a).reshape(-1, 3, n_probe)).reshape(-1, n_probe)
     Hg = A @ np.concatenate([x_a, x_p])
     return np.array([float(np.einsum("ij,ij->", g, Vi @ Hg)) / n_probe for Vi in V])
 
@@ -513,7 +514,9 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
     red_r = np.zeros(3)
     for it in range(1, max_iter + 1):
         obs = obs_of(*sd)
-        state, red, _, _ = iterate(obs, state, G=G, **kw)
+        # from the second round on the state is converged for nearly the same weights: two
+        # Gauss-Newton steps at most
+        state, red, _, _ = iterate(obs, state, G=G, **(kw if it == 1 else {**kw, "max_iter": 2}))
         du = np.zeros(0)
         if G is not None:
             N_u = red.normals.N
@@ -526,8 +529,9 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
                            obs.n_model_unknowns * obs.n_models + du.size:A.shape[1]]]
         V = _component_matrices(obs, tuple(sd))
         tr_PV = np.array([Vi.diagonal().sum() for Vi in V])
-        red0 = reduce(obs, state)  # the system without u, for the traces
-        tr_VH = _hat_traces(obs, red0, A_nou, V, n_probe, rng)
+        # the model factorisation and point blocks do not depend on the u columns: the traces
+        # (of the system without u) reuse them
+        tr_VH = _hat_traces(obs, red, A_nou, V, n_probe, rng)
         # (the few u columns are left out of the traces: their share of the redundancy, at
         # most K of thousands, is neglected)
         r_i = np.clip(tr_PV - tr_VH, 1e-9, None)

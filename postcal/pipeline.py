@@ -572,6 +572,9 @@ def _reliability(rows: _Rows, idx: np.ndarray, res, alpha0: float) -> dict:
     return out
 
 
+COMPONENT_MODELS = 250  # models of the sub-block that estimates the variance components
+
+
 class _Rigorous:
     """Normal equations of the self-calibrating independent-model adjustment (docs/method.md s. 6):
     models and points eliminated, the deformation parameters left.  Strip-wise: each strip
@@ -615,14 +618,19 @@ class _Rigorous:
         if not any(estimate):
             return
         rows = np.flatnonzero(~self.excluded)
+        sub = self._component_rows(rows)
+        if sub.size < rows.size:
+            rows = sub
         G = self.J[self._observations(rows).rows]
         a = cfg.adjustment
-        self.comp, self.state = estimate_components(
+        self.comp, state = estimate_components(
             lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
             (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05,
             # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
             # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
             floor=(1e-6 * self.height, 1e-6 * self.height, 2e-4 / self.f))
+        if sub.size == int((~self.excluded).sum()):
+            self.state = state  # the whole block: a warm start for the block solution
         c = self.comp
         out = {"method": "Foerstner, with the rigorous adjustment", "estimated": list(c.estimated),
                "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
@@ -632,6 +640,15 @@ class _Rigorous:
         if self.noise is not None:
             out.update(image_sd_mm=c.sigma_t * self.f, image_sd_sd_mm=c.sd_of_sd(2, c.sigma_t * self.f))
         self.components["block"] = out
+
+    def _component_rows(self, rows: np.ndarray) -> np.ndarray:
+        """The rows on which the variance components are estimated: the whole block, or for
+        large blocks its first strips up to COMPONENT_MODELS models (a sub-block of that size
+        has a redundancy of thousands: the components to about 1 %, at a fixed cost)."""
+        strip_of_row = self.row_strip[rows]
+        models = np.bincount(self.block.model_strip, minlength=self.block.n_strips)
+        upto = int(np.searchsorted(np.cumsum(models), COMPONENT_MODELS)) + 1
+        return rows[strip_of_row < upto]
 
     def plain(self, block: Block) -> AdjustResult:
         """The plain independent-model adjustment (a similarity per model, independent model
