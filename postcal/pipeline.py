@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .adjustment import COMPONENTS, Components, control_map, estimate_components, iterate, observations
-from .config import START_IMAGE_SD, Config, model_sd
+from .config import ANGLE_UNITS, START_IMAGE_SD, Config, model_sd
 from .correction import corrected_table, corrections
 from .design import ground_jacobian, junctions, pair_design, tie_pairs
 from .errors import (
@@ -150,6 +150,52 @@ def _parameter_table(est: Estimate, sigma0: float | None, cfg: Config,
     return tuple(out)
 
 
+# what a parameter of each kind typically amounts to (rad; um): leakages smaller than a fifth of
+# the estimate's own typical size per typical size of the missing one are not worth a note
+_TYPICAL = {"rad": 1e-4, "um": 5.0}
+
+
+def _with_leakage(table: tuple[ParameterResult, ...], est: Estimate, N: np.ndarray,
+                  cfg: Config) -> tuple[ParameterResult, ...]:
+    """Note on every estimate how much of each base parameter held at 0 it absorbs.
+
+    A base parameter b left out (not estimable, or not in the list) is assumed 0; if it is not,
+    the estimates move by g b with g = Q T^T N e_b (Q the cofactor of the chosen parameters, N
+    the base normal matrix): in a free datum, for example, pa2 then stands for pa2 - pa13.
+    """
+    rows = cfg.p_field.rows
+    unit = cfg.display.angle_unit
+    scale = ANGLE_UNITS[unit]
+    missing = [p.name for p in table if p.status in ("not_estimable", "fixed")
+               and p.name in base_names(rows)]
+    if not missing or not est.estimable.any():
+        return table
+    T = est.param.T
+    cols = np.column_stack([named_column(b, rows) for b in missing])
+    G = est.cofactor @ (T.T @ N @ cols)  # (k, missing)
+    index = {n: i for i, n in enumerate(est.param.names)}
+    out = []
+    for p in table:
+        i = index.get(p.name)
+        if p.status != "estimated" or i is None or not est.estimable[i]:
+            out.append(p)
+            continue
+        parts = []
+        for j, b in enumerate(missing):
+            ub = unit_of(b)
+            rel = abs(G[i, j]) * _TYPICAL[ub] / _TYPICAL[p.unit]
+            if rel > 0.2:
+                g = G[i, j] * (scale if p.unit == "rad" else 1.0) / (scale if ub == "rad" else 1.0)
+                shown = unit if p.unit == "rad" else p.unit
+                per = unit if ub == "rad" else ub
+                parts.append(f"{g:+.2g} {shown} per {per} of {b}")
+        if parts:
+            note = "absorbs the base parameters held at 0: " + ", ".join(parts)
+            p = replace(p, note=f"{p.note}; {note}" if p.note else note)
+        out.append(p)
+    return tuple(out)
+
+
 def _tie_note(name: str) -> str:
     digits = name[2:]
     if name[:2] in ("pa", "pb", "pd", "ps") and len(digits) > 1:
@@ -203,7 +249,7 @@ def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cf
     dof = neq.n_obs - est.rank
     omega = residual_ss(neq, est)
     sigma0 = float(np.sqrt(omega / dof)) if dof > 0 else None
-    table = _parameter_table(est, sigma0, cfg, dof)
+    table = _with_leakage(_parameter_table(est, sigma0, cfg, dof), est, neq.N, cfg)
     obs = (slice(3 * sel.start, 3 * sel.stop) if isinstance(sel, slice)
            else (3 * sel[:, None] + np.arange(3)).ravel())
     vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
