@@ -105,7 +105,7 @@ def test_parameter_table_does_not_round_away_the_value(reports):
     block = text[text.index("[[Parameters]]"):text.index("[[Correlations]]")]
     for line in block.splitlines()[2:]:
         cells = line.split()
-        if cells[1] == "-":
+        if line.startswith("     ") or cells[1] == "-":  # a note under a parameter, or no value
             continue
         v, sd = cells[1], cells[2]
         assert len(v.split(".")[-1]) == len(sd.split(".")[-1]) if "." in sd else "." not in v
