@@ -107,3 +107,35 @@ def test_flight_direction_and_photo_order_are_reported():
     pid = block.point_ids[block.row_point]
     assert first["first_photo"] == str(pid[block.left_pc_row[0]])
     assert any(n.startswith("flight directions") for n in res.notes)
+
+
+def test_leakage_note_predicts_the_shift_of_the_estimates():
+    """With pa1 = pa3 = 8 um left out of the parameter list (noise-free block), each estimate
+    is off its true value by the g b its note states (2 significant digits)."""
+    import re
+
+    from postcal.simulate import BlockSpec
+
+    from .conftest import TRUE, block_of, config_for
+
+    spec = BlockSpec(strips=3, photos=8, params=TRUE, seed=4, relief=20.0)
+    block, truth, _ = block_of(spec)
+    truth = truth["parameters"]
+    names = "phi1,kappa1,phi2,omega2,kappa2,pa2"
+    res = postcal.solve(block, config_for(spec, pairs="all", params=names), method="direct")
+    checked, largest = 0, 0.0
+    for p in res.block.parameters:
+        if p.status != "estimated" or "absorbs" not in p.note:
+            continue
+        shift, size = 0.0, 0.0
+        for g, unit, b in re.findall(r"([+-][0-9.e+-]+) \S+ per (\S+) of (\w+)", p.note):
+            shift += float(g) * truth.get(b, 0.0)  # p terms per um; angles would need units
+            size += abs(float(g) * truth.get(b, 0.0))
+            assert unit == "um"
+        value = p.value * (200e3 / np.pi if p.unit == "rad" else 1.0)
+        true = truth[p.name] * (200e3 / np.pi if p.unit == "rad" else 1.0)
+        # g is printed to 2 significant digits: 1 % of each term
+        assert value == pytest.approx(true + shift, abs=0.01 * size + 2e-3)
+        checked += 1
+        largest = max(largest, abs(value - true))
+    assert checked >= 2 and largest > 5  # pa2 is off by (pa1 + pa3) / 2 = 8 um, as its note says
