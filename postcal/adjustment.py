@@ -28,6 +28,7 @@ import scipy.sparse.linalg as spla
 from .config import model_sd
 from .errors import ComputationError
 from .estimation import Normals
+from .rotations import rodrigues
 from .stochastic import ImageNoise
 
 
@@ -331,21 +332,10 @@ def back_substitute(red: Reduced, du: np.ndarray, M: int) -> tuple[np.ndarray, n
     return da[:nm * M].reshape(M, nm), dp
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices (M, 3, 3) of rotation vectors (M, 3)."""
-    angle = np.linalg.norm(w, axis=1)
-    k = w / np.where(angle > 0, angle, 1.0)[:, None]
-    Kx = np.zeros((w.shape[0], 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx -= Kx.transpose(0, 2, 1)
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
-
-
 def update(state: State, dm: np.ndarray, dp: np.ndarray) -> State:
     """Apply increments: shift, composed rotation, scale, points."""
     z = None if state.z is None else state.z + dm[:, 7:12]
-    return State(state.t + dm[:, :3], _rodrigues(dm[:, 3:6]) @ state.Q, state.s * (1 + dm[:, 6]),
+    return State(state.t + dm[:, :3], rodrigues(dm[:, 3:6]) @ state.Q, state.s * (1 + dm[:, 6]),
                  state.c, state.X + dp, z)
 
 

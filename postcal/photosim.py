@@ -33,6 +33,7 @@ import pandas as pd
 
 from .errors import InputError
 from .parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
+from .rotations import rodrigues, similarity
 
 RO = RO_NAMES  # the orientation parameters, in the order of the model
 
@@ -204,11 +205,7 @@ def _check_spec(spec: SimSpec, source: str) -> None:
 # --- flight and points ---------------------------------------------------------------------------
 
 
-def _rotvec_matrix(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices (n, 3, 3) of rotation vectors (n, 3)."""
-    from .adjustment import _rodrigues
-
-    return _rodrigues(np.atleast_2d(w))
+_rotvec_matrix = rodrigues  # rotation matrices (n, 3, 3) of rotation vectors (n, 3)
 
 
 def _angles_to_rotvec(omega: np.ndarray, phi: np.ndarray, kappa: np.ndarray) -> np.ndarray:
@@ -552,19 +549,6 @@ def similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return md + scale * (src - ms) @ Rm.T
 
 
-def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares similarity (Umeyama) dst ~ md + scale Rm (src - ms).
-
-    Returns (scale, Rm (3, 3), ms (3,), md (3,)), ms and md the centroids of src and dst.
-    """
-    ms, md = src.mean(0), dst.mean(0)
-    a, c = src - ms, dst - md
-    U, S, Vt = np.linalg.svd(c.T @ a)
-    d = np.sign(np.linalg.det(U @ Vt))
-    D = np.diag([1.0, 1.0, d])
-    Rm = U @ D @ Vt
-    scale = np.trace(np.diag(S) @ D) / (a * a).sum()
-    return scale, Rm, ms, md
 
 
 def _control_table(spec: SimSpec, lay: _Layout) -> pd.DataFrame:
