@@ -172,15 +172,28 @@ def test_estimated_variances_direct_global_test_not_applicable(validators, photo
     assert_valid(validators["report"], report)
 
 
-@pytest.mark.parametrize("method", ["direct", "rigorous"])
-def test_report_with_blunders(validators, photo, method):
+@pytest.fixture(scope="module")
+def blunder_photo(photo):
+    """The same block with gross errors in 2 % of the image measurements."""
     spec, _, _, cfg = photo
-    spec = replace(spec, errors=replace(spec.errors, blunder_share=0.02))
-    sim = photosim.simulate(spec)
-    block = block_from_table(sim.block, "sim/blunders.csv")
+    sim = photosim.simulate(replace(spec, errors=replace(spec.errors, blunder_share=0.02)))
+    return sim, block_from_table(sim.block, "sim/blunders.csv"), cfg
+
+
+@pytest.mark.parametrize("method", ["direct", "rigorous"])
+def test_report_with_blunders(validators, blunder_photo, method):
+    sim, block, cfg = blunder_photo
     control = sim.control_points() if method == "rigorous" else None
     report = _quiet_solve(block, cfg, method=method, control=control)
     assert report["blunders"], "the simulated gross errors were not found"
+    assert_valid(validators["report"], report)
+
+
+def test_report_of_robust_reweighting(validators, blunder_photo):
+    """Robust weights instead of snooping: blunders from the weights, no reliability."""
+    _, block, cfg = blunder_photo
+    report = _quiet_solve(block, cfg.with_overrides(estimation={"robust": "danish"}), method="direct")
+    assert report["reliability"] is None and report["config"]["estimation"]["robust"] == "danish"
     assert_valid(validators["report"], report)
 
 
