@@ -680,11 +680,11 @@ class _Rigorous:
         c = self.comp
         out = {"method": "Foerstner, with the rigorous adjustment", "estimated": list(c.estimated),
                "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
-               "sd_xy_m": c.sd_xy, "sd_xy_sd_m": c.sd_of_sd(0, c.sd_xy),
-               "sd_z_m": c.sd_z, "sd_z_sd_m": c.sd_of_sd(1, c.sd_z),
+               "sd_xy_m": c.sd_xy, "sd_xy_m_sd": c.sd_of_sd(0, c.sd_xy),
+               "sd_z_m": c.sd_z, "sd_z_m_sd": c.sd_of_sd(1, c.sd_z),
                "xy": c.sd_xy / comp.sd_xy, "z": c.sd_z / comp.sd_z}
         if self.noise is not None:
-            out.update(image_sd_mm=c.sigma_t * self.f, image_sd_sd_mm=c.sd_of_sd(2, c.sigma_t * self.f))
+            out.update(image_sd_mm=c.sigma_t * self.f, image_sd_mm_sd=c.sd_of_sd(2, c.sigma_t * self.f))
         self.components["block"] = out
 
     def _component_rows(self, rows: np.ndarray) -> np.ndarray:

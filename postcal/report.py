@@ -157,14 +157,14 @@ def pack(cells: list[str], sep: str = ";  ", indent: str = "  ") -> list[str]:
 def _components(vc: dict[str, Any]) -> str:
     """The estimated variance components, each with its sd."""
     def pm(key: str, scale: float) -> str:
-        sd = vc.get(f"{key}_sd") if f"{key}_sd" in vc else vc.get(key.replace("_m", "_sd_m"))
+        sd = vc.get(f"{key}_sd")
         return f" +- {scale * sd:.2g}" if sd else ""
 
     text = (f"[[Variance components]] estimated: sd of a model coordinate X, Y "
             f"{1000 * vc['sd_xy_m']:.1f}{pm('sd_xy_m', 1000)} mm, Z {1000 * vc['sd_z_m']:.1f}"
             f"{pm('sd_z_m', 1000)} mm")
     if vc.get("image_sd_mm") is not None:
-        sd = vc.get("image_sd_sd_mm")
+        sd = vc.get("image_sd_mm_sd")
         text += (f", image coordinate {1000 * vc['image_sd_mm']:.2f}"
                  + (f" +- {1000 * sd:.2g}" if sd else "") + " um (through the relative orientation)")
     return text + "; the solutions are weighted with them"

@@ -291,7 +291,7 @@ RIGOROUS_MUTATIONS = {
     "datum": _set("adjustment/after/datum", "fixed"),
     "control residual of two": _set("adjustment/after/control_residuals", {"P": [0.0, None]}),
     "not applicable but passed": _set("block/global_test/passed", True),
-    "component key": _set("variance_components/block/sd_xy_m_sd", 0.01),
+    "component key": _set("variance_components/block/sd_xy_sd_m", 0.01),
 }
 
 
