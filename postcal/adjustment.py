@@ -343,17 +343,21 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
             tol: float = 1e-7, G: np.ndarray | None = None) -> tuple[State, Reduced, int, bool]:
     """Plain adjustment (u = 0) to convergence: the largest change below ``tol`` times the
     block extent.  Returns the state, the reduced system at it (with the deformation columns
-    ``G`` if given: one factorisation saved), iterations and convergence."""
+    ``G`` if given), iterations and convergence.  Every reduction carries the deformation
+    columns, and the last one, whose increments are below the tolerance, is returned with its
+    state: the output of a real block adjustment (near the solution already) costs one
+    factorisation, not two."""
     state = state or initial_state(obs)
     extent = max(float(np.ptp(obs.x, axis=0).max()), 1.0)
+    n_u = 0 if G is None else G.shape[2]
     for it in range(1, max_iter + 1):
-        red = reduce(obs, state)
-        dm, dp = back_substitute(red, np.zeros(0), obs.n_models)
-        state = update(state, dm, dp)
+        red = reduce(obs, state, G)
+        dm, dp = back_substitute(red, np.zeros(n_u), obs.n_models)
         change = max(np.abs(dm[:, :3]).max(initial=0), np.abs(dp).max(initial=0),
                      extent * np.abs(dm[:, 3:]).max(initial=0))
         if change < tol * extent:
-            return state, reduce(obs, state, G), it, True
+            return state, red, it, True
+        state = update(state, dm, dp)
     return state, reduce(obs, state, G), max_iter, False
 
 
