@@ -11,6 +11,8 @@ import difflib
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+import numpy as np
+
 from .errors import InputError
 from .parameters import RO_NAMES, parameterisation
 
@@ -115,9 +117,37 @@ _POSITIVE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_n
 
 
 def _unknown(key: str, known: list[str], where: str, source: str) -> InputError:
+    return InputError(f"{source}: {_unknown_text(key, known, where)}")
+
+
+def _unknown_text(key: str, known: list[str], where: str) -> str:
     close = difflib.get_close_matches(key, known, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return InputError(f"{source}: unknown key {where}{key!r}{hint}; known keys: {', '.join(known)}")
+    return f"unknown key {where}{key!r}{hint}; known keys: {', '.join(known)}"
+
+
+# Plausible ranges (inclusive) beyond mere positivity: a value outside is a typing error or a
+# wrong unit, and would only reach the solver as an ill-conditioned system.
+_RANGES: dict[tuple[str, str], tuple[float, float, str]] = {
+    ("camera", "focal_length"): (1.0, 5000.0, "mm"),
+    ("p_field", "x_node"): (1.0, 1000.0, "mm"),
+    ("p_field", "y_node"): (1.0, 1000.0, "mm"),
+    ("adjustment", "tolerance"): (1e-15, 0.1, ""),
+}
+_SD_RANGE = (1e-6, 1e4)  # any key named *sd*: a standard deviation (m or mm)
+_MAX_ITERATIONS = 1000
+
+
+def _is_sd(key: str) -> bool:
+    return "sd" in key.split("_")
+
+
+def _check_range(where: str, key: str, value: float, rule: tuple[float, float, str] | None) -> None:
+    if rule is None and _is_sd(key):
+        rule = (*_SD_RANGE, "")
+    if rule is not None and not rule[0] <= value <= rule[1]:
+        unit = f" {rule[2]}" if rule[2] else ""
+        raise InputError(f"{where} must lie between {rule[0]:g} and {rule[1]:g}{unit}, not {value:g}")
 
 
 def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
@@ -136,7 +166,7 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
                              "parameter names")
         return tuple(value)
     if (sec, key) == ("p_field", "rows"):
-        if value not in (3, 5):
+        if isinstance(value, bool) or not isinstance(value, int) or value not in (3, 5):
             raise InputError(f"{where} must be 3 or 5, not {value!r}")
         return value
     if (sec, key) in (("estimation", "snooping"), ("estimation", "variance_components")):
@@ -146,14 +176,17 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
     if value is None and (sec, key) in _NULLABLE:
         return None
     if (sec, key) == ("adjustment", "max_iterations"):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise InputError(f"{where} must be a positive whole number, not {value!r}")
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= _MAX_ITERATIONS:
+            raise InputError(f"{where} must be a whole number from 1 to {_MAX_ITERATIONS}, not {value!r}")
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(f"{where} must be a number, not {value!r}")
     value = float(value)
+    if not np.isfinite(value):
+        raise InputError(f"{where} must be a finite number, not {value}")
     if (sec, key) in _POSITIVE and not value > 0:
         raise InputError(f"{where} must be positive, not {value}")
+    _check_range(where, key, value, _RANGES.get((sec, key)))
     if key == "rank_tolerance" and not 0 < value < 1:
         raise InputError(f"{where} must lie between 0 and 1, not {value}")
     if key == "correlation_warning" and not 0 < value <= 1:
@@ -171,20 +204,21 @@ def config_from_mapping(data: Any, base: Config | None = None, source: str = "co
     if not isinstance(data, dict):
         raise InputError(f"{source}: the configuration must be a mapping of sections")
     sections = {f.name: f for f in fields(cfg)}
+    unknown = [_unknown_text(str(sec), list(sections), "") for sec in data if sec not in sections]
+    for sec, values in data.items():  # every unknown key at once: one run finds every misspelling
+        if sec in sections and isinstance(values, dict):
+            known = [f.name for f in fields(getattr(cfg, sec))]
+            unknown += [_unknown_text(str(k), known, f"{sec}.") for k in values if k not in known]
+    if unknown:
+        raise InputError(f"{source}: " + "; ".join(unknown) if len(unknown) == 1 else
+                         f"{source}: {len(unknown)} unknown keys:\n  " + "\n  ".join(unknown))
     for sec, values in data.items():
-        if sec not in sections:
-            raise _unknown(str(sec), list(sections), "", source)
         current = getattr(cfg, sec)
         if values is None:
             continue
         if not isinstance(values, dict):
             raise InputError(f"{source}: section {sec!r} must be a mapping of keys")
-        known = [f.name for f in fields(current)]
-        updates = {}
-        for key, value in values.items():
-            if key not in known:
-                raise _unknown(str(key), known, f"{sec}.", source)
-            updates[key] = _check_value(sec, key, value, source)
+        updates = {key: _check_value(sec, key, value, source) for key, value in values.items()}
         cfg = replace(cfg, **{sec: replace(current, **updates)})
     params = cfg.estimation.params
     if isinstance(params, tuple):

@@ -131,34 +131,75 @@ class SimSpec:
 
 
 def spec_from_mapping(data: Any, source: str = "sim.yaml") -> SimSpec:
-    """Overlay a mapping (as read from sim.yaml) on the defaults; unknown keys are an error."""
+    """Overlay a mapping (as read from sim.yaml) on the defaults; unknown keys are an error.
+
+    Every value is type- and range-checked (:data:`_SPEC_RANGES`); the message names the file,
+    the key and the allowed range.
+    """
     spec = SimSpec()
     if data is None:
         return spec
     if not isinstance(data, dict):
         raise InputError(f"{source}: the simulation settings must be a mapping of sections")
+    known = [f.name for f in fields(spec) if f.name != "seed"]
+    unknown = [f"unknown section {sec!r}; known: {', '.join(known)}, seed"
+               for sec in data if sec != "seed" and sec not in known]
+    for sec, values in data.items():  # every unknown key at once
+        if sec in known and isinstance(values, dict):
+            names = [f.name for f in fields(getattr(spec, sec))]
+            unknown += [f"unknown key {sec}.{k}; known keys: {', '.join(names)}"
+                        for k in values if k not in names]
+    if unknown:
+        raise InputError(f"{source}: " + "; ".join(unknown))
     for sec, values in data.items():
         if sec == "seed":
-            if isinstance(values, bool) or not isinstance(values, int):
-                raise InputError(f"{source}: seed must be a whole number, not {values!r}")
+            if isinstance(values, bool) or not isinstance(values, int) or not 0 <= values < 2**63:
+                raise InputError(f"{source}: seed must be a whole number from 0 to 2**63 - 1, "
+                                 f"not {values!r}")
             spec = replace(spec, seed=values)
             continue
-        known = [f.name for f in fields(spec) if f.name != "seed"]
-        if sec not in known:
-            raise InputError(f"{source}: unknown section {sec!r}; known: {', '.join(known)}, seed")
         current = getattr(spec, sec)
         if not isinstance(values, dict):
             raise InputError(f"{source}: section {sec!r} must be a mapping of keys")
         updates = {}
         for key, value in values.items():
-            proto = {f.name: f for f in fields(current)}.get(key)
-            if proto is None:
-                raise InputError(f"{source}: unknown key {sec}.{key}; known keys: "
-                                 f"{', '.join(f.name for f in fields(current))}")
-            updates[key] = _typed(getattr(current, key), value, f"{source}: {sec}.{key}")
+            where = f"{source}: {sec}.{key}"
+            updates[key] = _typed(getattr(current, key), value, where)
+            _spec_range(sec, key, updates[key], where)
         spec = replace(spec, **{sec: replace(current, **updates)})
     _check_spec(spec, source)
     return spec
+
+
+# allowed (inclusive) range of every number of sim.yaml, and its unit; lists: each element
+_SPEC_RANGES: dict[tuple[str, str], tuple[float, float, str]] = {
+    ("flight", "strips"): (1, 100, ""), ("flight", "photos"): (3, 500, ""),
+    ("flight", "focal_length"): (1.0, 5000.0, "mm"), ("flight", "format"): (10.0, 1000.0, "mm"),
+    ("flight", "height"): (1.0, 1e5, "m"), ("flight", "azimuth"): (-360.0, 360.0, "degrees"),
+    ("flight", "attitude_sd"): (0.0, 50.0, "gon"), ("flight", "position_sd"): (0.0, 1e4, "m"),
+    ("flight", "origin"): (-1e8, 1e8, "m"),
+    ("points", "pass_points"): (0, 1000, ""), ("points", "relief"): (0.0, 1e4, "m"),
+    ("points", "control_every"): (1, 1000, ""), ("points", "check_every"): (0, 1000, ""),
+    ("errors", "noise"): (0.0, 1e3, "um"), ("errors", "blunder_share"): (0.0, 1.0, ""),
+    ("errors", "blunder_size"): (0.0, 1e5, "um"), ("errors", "p"): (-1e4, 1e4, "um"),
+    ("errors", "v"): (-1e4, 1e4, "um"), ("errors", "radial"): (-1e4, 1e4, "um"),
+    ("errors", "affine_scale"): (-1e5, 1e5, "ppm"), ("errors", "affine_shear"): (-1e5, 1e5, "ppm"),
+    ("formation", "model_sd_xy"): (1e-6, 1e4, "m"), ("formation", "model_sd_z"): (1e-6, 1e4, "m"),
+    ("formation", "control_sd"): (1e-6, 1e4, "m"), ("formation", "ro_bias"): (-1e5, 1e5, "urad"),
+}
+
+
+def _spec_range(sec: str, key: str, value: Any, where: str) -> None:
+    rule = _SPEC_RANGES.get((sec, key))
+    if rule is None or isinstance(value, (bool, str)):
+        return
+    lo, hi, unit = rule
+    arr = np.asarray(value, dtype=float)
+    if not (np.isfinite(arr).all() and (arr >= lo).all() and (arr <= hi).all()):
+        unit = f" {unit}" if unit else ""
+        each = "every element of " if arr.ndim else ""
+        raise InputError(f"{where}: {each}the value must lie between {lo:g} and {hi:g}{unit}, "
+                         f"not {value!r}")
 
 
 def _typed(default: Any, value: Any, where: str) -> Any:
@@ -175,13 +216,26 @@ def _typed(default: Any, value: Any, where: str) -> Any:
             raise InputError(f"{where} must be a number, not {value!r}")
         return float(value)
     if isinstance(default, str):
-        return str(value)
+        if not isinstance(value, str):
+            raise InputError(f"{where} must be text, not {value!r}")
+        return value
     if isinstance(default, tuple):
-        arr = np.asarray(value, dtype=float) if isinstance(value, (list, tuple)) else None
-        if arr is None or arr.shape != np.asarray(default).shape or not np.isfinite(arr).all():
+        shape = np.asarray(default).shape
+        try:  # a ragged list or one with text is not an array of numbers
+            ok = _numeric_list(value) and np.asarray(value, dtype=float).shape == shape
+        except (TypeError, ValueError):
+            ok = False
+        arr = np.asarray(value, dtype=float) if ok else None
+        if arr is None or not np.isfinite(arr).all():
             raise InputError(f"{where} must be a list of numbers shaped like {list(default)}")
         return tuple(map(tuple, arr.tolist())) if arr.ndim == 2 else tuple(arr.tolist())
     return value
+
+
+def _numeric_list(value: Any) -> bool:
+    if isinstance(value, (list, tuple)):
+        return all(_numeric_list(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _check_spec(spec: SimSpec, source: str) -> None:

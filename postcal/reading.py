@@ -452,14 +452,13 @@ def read_points(src: str | os.PathLike | IO[str]) -> pd.DataFrame:
 
 
 def read_yaml(path: str | os.PathLike) -> Any:
-    """The content of a YAML file; InputError if it is missing or not YAML."""
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such file")
-    try:
-        return yaml.safe_load(p.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise InputError(f"{p}: not valid YAML: {exc}") from None
+    """The content of a YAML file; InputError if it is missing or not YAML.
+
+    The strict loader (:mod:`postcal.yamlsafe`): no aliases, YAML 1.2 numbers, unique keys.
+    """
+    from .yamlsafe import load_yaml
+
+    return load_yaml(path)
 
 
 def read_config(path: str | os.PathLike | None, base: Config | None = None) -> Config:
