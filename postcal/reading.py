@@ -14,7 +14,6 @@ import io
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -477,37 +476,22 @@ def write_yaml(path: str | os.PathLike, data: Any) -> None:
 
 
 def check_writable(path: str | os.PathLike | None, force: bool, inputs: tuple[str, ...] = ()) -> None:
-    """Fail early (before any computation) if an output would replace a file or the input."""
-    if path is None or str(path) == "-":
-        return
-    p = Path(path)
-    for src in inputs:
-        if src != "-" and Path(src).exists() and p.exists() and p.resolve() == Path(src).resolve():
-            raise InputError(f"{p}: this is an input file; postcal never overwrites its input")
-    if p.exists() and not force:
-        raise InputError(f"{p}: exists already; use --force to replace it")
-    if not p.parent.exists():
-        raise InputError(f"{p}: the folder {p.parent} does not exist")
+    """Fail early (before any computation) if an output would replace a file or an input.
+
+    One output; a command with several builds one :class:`~postcal.outputs.OutputPlan`.
+    """
+    from .outputs import OutputPlan
+
+    plan = OutputPlan([("an input file", s) for s in inputs], force)
+    plan.add("output", path)
+    plan.check()
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> None:
-    """Write through ``write(handle)`` into a temporary file beside ``path``, then rename."""
-    if str(path) == "-":
-        write(sys.stdout.buffer)
-        sys.stdout.buffer.flush()
-        return
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; an output is an ordinary file
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write through ``write(handle)`` atomically (see :func:`postcal.outputs.atomic_write`)."""
+    from .outputs import atomic_write as write_atomically
+
+    write_atomically(path, write)
 
 
 def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:

@@ -7,13 +7,14 @@ import click
 from .. import __version__
 from .adjust import adjust_cmd
 from .batch import batch_cmd
+from .errors import PostcalGroup
 from .predict import predict_cmd
 from .report import report_cmd
 from .simulate import simulate_cmd
 from .solve import solve_cmd
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=PostcalGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="postcal")
 def main() -> None:
     """Post-calibration of independent-model photogrammetric blocks."""

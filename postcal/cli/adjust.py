@@ -8,8 +8,8 @@ import click
 import pandas as pd
 
 from ..adjustment import adjust_block
+from ..outputs import OutputPlan
 from ..reading import (
-    check_writable,
     read_block,
     read_config,
     read_control,
@@ -44,11 +44,12 @@ def adjust_cmd(block, control_path, config_path, output, points_path, report_pat
     points as unknowns, control as weighted observations."""
     setup_logging(verbose, quiet)
     with user_errors():
-        outs = [p for p in (output, points_path, report_path) if p is not None]
-        if len(set(outs)) < len(outs):
-            raise click.UsageError("two outputs name the same file")
-        for path in outs:
-            check_writable(path, force, inputs=(block, config_path or "-", control_path or "-"))
+        plan = OutputPlan([("the block file", block), ("the configuration", config_path),
+                           ("the control file", control_path)], force)
+        plan.add("-o", output)
+        plan.add("--points", points_path)
+        plan.add("--report", report_path)
+        plan.check()  # every output before any work
         cfg = read_config(config_path)
         data = read_block(block)
         control = read_control(control_path, data) if control_path else None
@@ -57,12 +58,13 @@ def adjust_cmd(block, control_path, config_path, output, points_path, report_pat
         result = adjust_block(data, control, cfg)
         if not result.converged:
             log.warning("the adjustment did not converge in %d iterations", result.iterations)
-        if output is not None:
-            write_csv(output, adjusted_table(data, result))
-        if points_path is not None:
-            write_csv(points_path, points_table(data, result))
-        if report_path is not None:
-            write_json(report_path, result.to_dict())
+        with plan:  # outputs appear together at the end, or not at all
+            if output is not None:
+                write_csv(output, adjusted_table(data, result))
+            if points_path is not None:
+                write_csv(points_path, points_table(data, result))
+            if report_path is not None:
+                write_json(report_path, result.to_dict())
     if "-" not in (output, report_path):
         click.echo(result.summary())
 

@@ -130,7 +130,8 @@ def block_cmd(block, sim_path, control_path, config_path, json_path, force, verb
         raise click.UsageError("give BLOCK or --sim sim.yaml (one of them)")
     with user_errors(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        check_writable(json_path, force, inputs=tuple(p for p in (block, sim_path) if p))
+        check_writable(json_path, force, inputs=tuple(p for p in (block, sim_path, control_path,
+                                                                  config_path) if p))
         if sim_path:
             from ..config import config_from_mapping
             from ..photosim import postcal_yaml, simulate, spec_from_mapping

@@ -9,6 +9,7 @@ import click
 
 from ..errors import InputError
 from ..figures import write_report
+from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from .errors import user_errors
 from .options import quiet_opt, setup_logging, verbose_opt
 
@@ -37,5 +38,10 @@ def report_cmd(report_path, out_dir, verbose, quiet):
     page; needs matplotlib (pip install 'postcal[plot]')."""
     setup_logging(verbose, quiet)
     with user_errors():
-        page, figures = write_report(load_report(report_path), out_dir)
+        plan = OutputPlan([("the report", report_path)], force=True)  # it redraws by design
+        plan.add("--out", out_dir, kind="dir", names=FIGURE_NAMES, patterns=FIGURE_PATTERNS)
+        plan.check()
+        report = load_report(report_path)
+        with plan, plan.immediate_dir(out_dir):
+            page, figures = write_report(report, out_dir)
     click.echo(f"{len(figures)} figures and {page}")

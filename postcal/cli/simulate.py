@@ -6,8 +6,9 @@ from pathlib import Path
 
 import click
 
+from ..outputs import OutputPlan
 from ..photosim import postcal_yaml, simulate, spec_from_mapping
-from ..reading import check_writable, read_yaml, write_csv, write_json, write_yaml
+from ..reading import read_yaml, write_csv, write_json, write_yaml
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 
@@ -30,22 +31,24 @@ def simulate_cmd(config_path, out_dir, clean, force, verbose, quiet):
     adjustment; write the adjusted block (input of postcal solve) and its truth."""
     setup_logging(verbose, quiet)
     with user_errors():
+        plan = OutputPlan([("the configuration", config_path)], force)
+        plan.add("--out", out_dir, kind="dir", names=OUTPUTS)
+        plan.check()  # before any work: a file in the way, an input among the outputs, no folder
         spec = spec_from_mapping(read_yaml(config_path) if config_path else None,
                                  config_path or "defaults")
         if clean:
             spec = spec.without_systematic_errors()
         out = Path(out_dir)
-        if out.exists() and not out.is_dir():
-            raise click.UsageError(f"{out} exists and is not a folder")
-        out.mkdir(parents=True, exist_ok=True)
-        for name in OUTPUTS:
-            check_writable(out / name, force, inputs=(config_path or "-",))
         sim = simulate(spec)
-        write_csv(out / "block.csv", sim.block)
-        write_csv(out / "control.csv", sim.control)
-        write_json(out / "truth.json", sim.truth)
-        write_yaml(out / "sim.yaml", spec.to_dict())
-        write_yaml(out / "postcal.yaml", postcal_yaml(spec))
+        with plan:  # the five files appear together, or not at all
+            if not out.exists():
+                out.mkdir()
+                plan.dir_created(out)
+            write_csv(out / "block.csv", sim.block)
+            write_csv(out / "control.csv", sim.control)
+            write_json(out / "truth.json", sim.truth)
+            write_yaml(out / "sim.yaml", spec.to_dict())
+            write_yaml(out / "postcal.yaml", postcal_yaml(spec))
     a = sim.adjustment
     click.echo(f"simulated {sim.block['model'].nunique()} models in {spec.flight.strips} strips, "
                f"{len(sim.block)} rows -> {out}/")

@@ -9,9 +9,9 @@ import warnings
 import click
 
 from ..correction import corrected_table
+from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from ..pipeline import solve
 from ..reading import (
-    check_writable,
     read_block,
     read_config,
     read_control,
@@ -66,10 +66,13 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
     """
     setup_logging(verbose, quiet)
     with user_errors():
-        if output is not None and output == report_path:
-            raise click.UsageError("--output and --report name the same file")
-        for path in (output, report_path):
-            check_writable(path, force, inputs=(block, config_path or "-"))
+        plan = OutputPlan([("the block file", block), ("the configuration", config_path),
+                           ("the control file", control_path)], force)
+        plan.add("-o", output)
+        plan.add("--report", report_path)
+        plan.add("--points", points_path)
+        plan.add("--plots", plots_dir, kind="dir", names=FIGURE_NAMES, patterns=FIGURE_PATTERNS)
+        plan.check()  # every output before any work: nothing is written if one cannot be
         if plots_dir is not None:
             from ..figures import require_matplotlib
 
@@ -86,7 +89,6 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
         if points_path is not None and method != "rigorous":
             raise click.UsageError("--points needs --method rigorous (the direct method does not "
                                    "adjust the points)")
-        check_writable(points_path, force, inputs=(block,))
         if control_path is not None and method != "rigorous":
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
@@ -97,19 +99,21 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # they are in the report and the summary
             result = solve(data, cfg, method=method, control=control)
-        if output is not None:
-            write_csv(output, corrected_table(data, result.corrections))
-        if report_path is not None:
-            write_json(report_path, result.to_dict())
-        if points_path is not None:
-            from .adjust import points_table
+        with plan:  # outputs appear together at the end, or not at all
+            if output is not None:
+                write_csv(output, corrected_table(data, result.corrections))
+            if report_path is not None:
+                write_json(report_path, result.to_dict())
+            if points_path is not None:
+                from .adjust import points_table
 
-            write_csv(points_path, points_table(data, result.adjustment_after))
-        if plots_dir is not None:
-            from ..figures import write_report
+                write_csv(points_path, points_table(data, result.adjustment_after))
+            if plots_dir is not None:
+                from ..figures import write_report
 
-            page, _ = write_report(result.to_dict(), plots_dir)
-            log.info("figures and %s", page)
+                with plan.immediate_dir(plots_dir):  # report.html embeds the figures read back
+                    page, _ = write_report(result.to_dict(), plots_dir)
+                log.info("figures and %s", page)
     for w in result.warnings:
         log.warning(w)
     if "-" not in (output, report_path):
