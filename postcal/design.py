@@ -177,7 +177,7 @@ def junctions(block: Block, geom: Geometry, pairs: TiePairs) -> Junctions:
     sel = np.flatnonzero(near)
     order = sel[np.lexsort((np.abs(x[sel]), cls[sel], ma[sel]))]  # by model, row, |x|
     key = ma[order] * 3 + cls[order]
-    first = order[np.r_[True, key[1:] != key[:-1]]]  # the nearest to the nadir per (model, row)
+    first = order[np.r_[True, key[1:] != key[:-1]]] if order.size else order  # nearest per (model, row)
     grid = np.full((block.n_models, 3), -1)
     grid[ma[first], cls[first]] = same[first]
     models = np.flatnonzero((grid >= 0).all(axis=1))

@@ -13,6 +13,7 @@ import difflib
 import io
 import json
 import os
+import re
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,6 +32,11 @@ REQUIRED = ("strip", "model", "point", "x", "y", "z")
 KINDS = ("tie", "control", "check", "pc")
 KIND_TIE, KIND_CONTROL, KIND_CHECK, KIND_PC = range(4)
 _MAX_LISTED = 5
+MAX_COORDINATE = 1e8  # m: beyond any projected or geocentric coordinate on Earth
+FAR_FACTOR = 1000.0  # a row farther from the block's centre than this many block extents: an error
+CONTROL_SD_RANGE = (1e-6, 1e4)  # m: a control sd outside is a wrong unit (and a singular system)
+MIN_SPREAD = 1e-4  # a model whose points span less than this share of the block's extent: an error
+_BLANK_LINE = re.compile(rb"\n[ \t\r]*\n")  # an empty or white line between two rows
 
 
 @dataclass(frozen=True)
@@ -52,6 +58,8 @@ class Block:
     strip_ids: np.ndarray  # (S,) strip ids (str), sorted
     left_pc_row: np.ndarray  # (M,) row of the left (earlier) projection centre of every model
     right_pc_row: np.ndarray  # (M,) row of the right projection centre
+    # (n,) physical file line of every row where blank lines make it differ from row + 2
+    row_line: np.ndarray | None = None
 
     @property
     def n_models(self) -> int:
@@ -62,15 +70,15 @@ class Block:
         return int(self.strip_ids.size)
 
     def line(self, row: int | np.ndarray) -> Any:
-        """File line number of a row (the header is line 1)."""
-        return np.asarray(row) + 2
+        """File line number of a row (the header is line 1; blank lines count)."""
+        return _lines_of(row, self.row_line)
 
     def describe_rows(self, rows: np.ndarray, what: str) -> str:
         """'model M point P (line L)' for the first few rows."""
         rows = np.asarray(rows)
         items = [
             f"model {self.model_ids[self.row_model[r]]} point {self.point_ids[self.row_point[r]]}"
-            f" (line {r + 2})"
+            f" (line {self.line(r)})"
             for r in rows[:_MAX_LISTED]
         ]
         more = f" and {rows.size - _MAX_LISTED} more" if rows.size > _MAX_LISTED else ""
@@ -83,16 +91,23 @@ def _listing(values: Any) -> str:
     return ", ".join(str(v) for v in values[:_MAX_LISTED]) + more
 
 
-def _fail_rows(source: str, rows: np.ndarray, what: str, todo: str) -> InputError:
-    lines = _listing(np.asarray(rows) + 2)
+def _lines_of(rows: Any, row_line: np.ndarray | None) -> Any:
+    """Physical file line(s) of data row(s): row + 2, or the map where blank lines intervene."""
+    return np.asarray(rows) + 2 if row_line is None else row_line[np.asarray(rows)]
+
+
+def _fail_rows(source: str, rows: np.ndarray, what: str, todo: str,
+               row_line: np.ndarray | None = None) -> InputError:
+    lines = _listing(_lines_of(rows, row_line))
     return InputError(f"{source}: line {lines}: {what}; {todo}")
 
 
 def _open_text(src: str | os.PathLike | IO[str]) -> tuple[Any, str]:
     if isinstance(src, (str, os.PathLike)):
         path = Path(src)
-        if str(src) == "-":
-            return io.StringIO(sys.stdin.read()), "<stdin>"
+        if str(src) == "-":  # bytes: a non-UTF-8 stdin is a message, not a decoding crash
+            stdin = getattr(sys.stdin, "buffer", sys.stdin)
+            return io.BytesIO(_as_bytes(stdin.read())), "<stdin>"
         if not path.is_file():
             raise InputError(f"{path}: no such file")
         return path, str(path)
@@ -132,6 +147,8 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
             data = handle.read(1 << 16)
     else:
         data = _stream_bytes(src)
+    if not isinstance(src, Path):
+        _check_text(data, source)
     header = _header(data, source)
     _check_header(header, source)
     table = _read_arrow(str(src) if isinstance(src, Path) else data, header)
@@ -139,18 +156,66 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
         table = _read_pandas(src if isinstance(src, Path) else io.BytesIO(data), header, source)
     if table.empty:
         raise InputError(f"{source}: the file has a header but no rows")
-    return table
+    lines = _file_row_lines(src) if isinstance(src, Path) else _row_lines(data)
+    return table, (lines if lines is not None and lines.size == len(table) else None)
+
+
+def _as_bytes(data: Any) -> bytes:
+    return data.encode("utf-8", "surrogateescape") if isinstance(data, str) else bytes(data)
 
 
 def _stream_bytes(src: Any) -> bytes:
-    text = src.read()
-    return text.encode("utf-8") if isinstance(text, str) else bytes(text)
+    return _as_bytes(src.read())
+
+
+def _check_text(data: bytes, source: str) -> None:
+    """Refuse compressed, binary and non-UTF-8 data with a message saying what it is."""
+    if data[:2] == b"\x1f\x8b":
+        raise InputError(f"{source}: the data are gzip-compressed; decompress them first (gunzip)")
+    if data[:4] in (b"PK\x03\x04", b"BZh9") or data[:6] == b"\xfd7zXZ\x00":
+        raise InputError(f"{source}: the data are a compressed archive, not CSV text; unpack it first")
+    if b"\x00" in data[:1 << 16]:
+        raise InputError(f"{source}: the data hold NUL bytes: a binary file, not CSV text")
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise InputError(f"{source}: line {line}: not UTF-8 text (byte {data[exc.start]:#04x}); "
+                         "save the file as UTF-8 (e.g. iconv -f latin1 -t utf-8)") from None
+
+
+def _row_lines(data: bytes) -> np.ndarray | None:
+    """Physical line of every data row if the file has blank lines (the readers skip them)."""
+    body = data.rstrip(b" \t\r\n")
+    if not _BLANK_LINE.search(body):
+        return None
+    lines = body.split(b"\n")
+    return np.array([i for i, text in enumerate(lines[1:], start=2) if text.strip()],
+                    dtype=np.int64)
+
+
+def _file_row_lines(path: Path) -> np.ndarray | None:
+    """:func:`_row_lines` of a file, reading it whole only if it has blank lines."""
+    tail = b""
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 24):
+            last = len(chunk) < 1 << 24
+            if _BLANK_LINE.search(tail + (chunk.rstrip(b" \t\r\n") if last else chunk)):
+                return _row_lines(path.read_bytes())
+            tail = chunk[-64:]
+    return None
 
 
 def _header(data: bytes, source: str) -> list[str]:
     import csv
 
-    first = data[:data.find(b"\n")] if b"\n" in data[:1 << 16] else data[:1 << 16]
+    head = data[:1 << 16]
+    if head[:2] == b"\x1f\x8b":
+        raise InputError(f"{source}: the file is gzip-compressed; decompress it first (gunzip)")
+    if b"\n" not in head and b"\r" in head.rstrip(b"\r"):
+        raise InputError(f"{source}: the lines end in CR only (old Mac text); save the file with "
+                         "LF or CRLF line endings")
+    first = head[:head.find(b"\n")] if b"\n" in head else head
     try:
         line = first.decode("utf-8-sig").rstrip("\r")
     except UnicodeDecodeError as exc:
@@ -158,7 +223,11 @@ def _header(data: bytes, source: str) -> list[str]:
                          "text") from None
     if not line.strip():
         raise InputError(f"{source}: the file is empty; it needs a header line and rows")
-    return next(csv.reader([line]))
+    try:
+        return next(csv.reader([line]))
+    except csv.Error as exc:
+        raise InputError(f"{source}: cannot read the header line ({exc}); postcal reads "
+                         "comma-separated UTF-8 text") from None
 
 
 def _read_arrow(data: bytes | str, header: list[str]) -> pd.DataFrame | None:
@@ -195,9 +264,11 @@ def _read_pandas(src: Any, header: list[str], source: str) -> pd.DataFrame:
             bad = pd.to_numeric(table[c], errors="coerce").isna().to_numpy()
             if bad.any():
                 first = np.flatnonzero(bad)
+                lines = _file_row_lines(src) if isinstance(src, Path) else _row_lines(src.getvalue())
                 raise _fail_rows(
                     source, first, f"column {c} is not a number ({table[c].iloc[first[0]]!r})",
-                    "coordinates must be numbers with a decimal point, in metres") from None
+                    "coordinates must be numbers with a decimal point, in metres",
+                    lines if lines is not None and lines.size == len(table) else None) from None
         raise InputError(f"{source}: {exc}") from None
     return table
 
@@ -220,7 +291,8 @@ def _natural_order(codes: np.ndarray, uniques: pd.Index) -> tuple[np.ndarray, pd
     return rank[codes], uniques[order]
 
 
-def _id_codes(table: pd.DataFrame, source: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def _id_codes(table: pd.DataFrame, source: str,
+              row_line: np.ndarray | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Integer codes and distinct values of the id columns; strips in sorted id order (the
     result must not depend on the order of the file)."""
     out = {}
@@ -231,16 +303,25 @@ def _id_codes(table: pd.DataFrame, source: str) -> dict[str, tuple[np.ndarray, n
         empty = np.asarray(uniques.str.strip() == "", dtype=bool)
         if empty.any():
             rows = np.flatnonzero(empty[codes])
-            raise _fail_rows(source, rows, f"empty {c} id", f"give every row a {c} id")
+            raise _fail_rows(source, rows, f"empty {c} id", f"give every row a {c} id", row_line)
         out[c] = (codes, np.asarray(uniques, dtype=object))
     return out
 
 
-def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str) -> np.ndarray:
+def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str,
+                     row_line: np.ndarray | None = None) -> np.ndarray:
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
         raise _fail_rows(source, np.flatnonzero(bad), "missing, NaN or infinite coordinate",
-                         "every row needs finite x, y, z in metres")
+                         "every row needs finite x, y, z in metres", row_line)
+    huge = np.abs(xyz) > MAX_COORDINATE
+    if huge.any():
+        rows = np.flatnonzero(huge.any(axis=1))
+        c = "xyz"[int(np.argmax(huge[rows[0]]))]
+        raise _fail_rows(source, rows, f"column {c} is {xyz[rows[0], 'xyz'.index(c)]:g}, beyond "
+                         f"{MAX_COORDINATE:g} m", "coordinates are ground coordinates in metres; "
+                         "check for a typing error, a missing decimal point or a wrong unit",
+                         row_line)
     if "kind" not in table:
         return np.zeros(len(table), dtype=np.int8)
     codes, uniques = _codes(table["kind"])
@@ -249,12 +330,12 @@ def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str) -> np.nd
     if (kind < 0).any():
         rows = np.flatnonzero(kind < 0)
         raise _fail_rows(source, rows, f"unknown kind {table['kind'].iloc[rows[0]]!r}",
-                         f"kind must be one of {', '.join(KINDS)} (empty means tie)")
+                         f"kind must be one of {', '.join(KINDS)} (empty means tie)", row_line)
     return kind
 
 
 def _check_duplicates(table: pd.DataFrame, model_code: np.ndarray, point_code: np.ndarray,
-                      source: str) -> None:
+                      source: str, row_line: np.ndarray | None = None) -> None:
     key = model_code * (int(point_code.max()) + 1) + point_code
     _, first = np.unique(key, return_index=True)
     if first.size < key.size:
@@ -263,7 +344,7 @@ def _check_duplicates(table: pd.DataFrame, model_code: np.ndarray, point_code: n
         rows = np.flatnonzero(dup)
         r = rows[0]
         raise InputError(
-            f"{source}: line {_listing(rows + 2)}: duplicate (model, point): model "
+            f"{source}: line {_listing(_lines_of(rows, row_line))}: duplicate (model, point): model "
             f"{table['model'].iloc[r]} point {table['point'].iloc[r]} appears more than once; "
             "keep one row per model and point")
 
@@ -349,21 +430,68 @@ def read_block(src: str | os.PathLike | IO[str]) -> Block:
         For every problem of the file, naming the file, the lines or ids, and what to do.
     """
     handle, source = _open_text(src)
-    return block_from_table(_read_table(handle, source), source)
+    table, row_line = _read_table(handle, source)
+    return block_from_table(table, source, row_line)
 
 
-def block_from_table(table: pd.DataFrame, source: str = "<table>") -> Block:
-    """Validate a table in the block.csv schema (id columns as text) into a :class:`Block`."""
+def block_from_table(table: pd.DataFrame, source: str = "<table>",
+                     row_line: np.ndarray | None = None) -> Block:
+    """Validate a table in the block.csv schema (id columns as text) into a :class:`Block`.
+
+    ``row_line``: the physical file line of every row, if not row + 2 (blank lines).
+    """
     xyz = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
-    ids = _id_codes(table, source)
-    kind = _validate_values(table, xyz, source)
+    ids = _id_codes(table, source, row_line)
+    kind = _validate_values(table, xyz, source, row_line)
     row_point, point_ids = ids["point"]
-    _check_duplicates(table, ids["model"][0], row_point, source)
+    _check_duplicates(table, ids["model"][0], row_point, source, row_line)
     strip_ids, model_ids, model_strip, row_model = _model_order(ids["strip"], ids["model"], source)
     rows = {"kind": kind, "row_model": row_model, "row_point": row_point}
     left, right = _photo_chain(rows, model_ids, model_strip, point_ids, source)
-    return Block(source, table, xyz, kind, row_model, row_point, point_ids, model_ids,
-                 model_strip, strip_ids, left, right)
+    block = Block(source, table, xyz, kind, row_model, row_point, point_ids, model_ids,
+                  model_strip, strip_ids, left, right, row_line)
+    _check_extent(block)
+    return block
+
+
+def _check_extent(block: Block) -> None:
+    """Coordinates plausible against the block's own extent, every model spread over an area.
+
+    A row thousands of block sizes away is a typing error or another coordinate system, not a
+    blunder to snoop; a model whose points coincide has no geometry to estimate from.  Both
+    would reach the solvers only as overflow or a singular system.
+    """
+    xyz = block.xyz
+    centre = np.median(xyz, axis=0)
+    lo, hi = np.percentile(xyz[:, :2], [10, 90], axis=0)
+    extent = max(float((hi - lo).max()), 1.0)  # robust: one wild row does not widen it
+    dist = np.sqrt(((xyz - centre) ** 2).sum(axis=1))
+    far = dist > FAR_FACTOR * extent
+    if far.any():
+        rows = np.flatnonzero(far)
+        raise InputError(block.describe_rows(
+            rows, f"{dist[rows[0]]:.3g} m from the centre of the block, more than {FAR_FACTOR:g} "
+            f"times its extent ({extent:.3g} m)") + "; check the coordinates (a typing error, a "
+            "missing decimal point, another coordinate system)")
+    points = np.flatnonzero(block.kind != KIND_PC)
+    if points.size == 0:
+        return
+    m = block.row_model[points]
+    spread = np.zeros(block.n_models)
+    for axis in (0, 1):
+        v = xyz[points, axis]
+        top = np.full(block.n_models, -np.inf)
+        low = np.full(block.n_models, np.inf)
+        np.maximum.at(top, m, v)
+        np.minimum.at(low, m, v)
+        spread = np.maximum(spread, np.where(np.isfinite(top), top - low, np.inf))
+    flat = np.flatnonzero(spread < MIN_SPREAD * extent)
+    if flat.size:
+        detail = ", ".join(f"{block.model_ids[k]} ({spread[k]:.3g} m)" for k in flat[:_MAX_LISTED])
+        raise InputError(f"{block.source}: model {detail}: its points lie (nearly) on top of each "
+                         f"other, over less than {MIN_SPREAD:g} of the block's extent "
+                         f"({extent:.3g} m); a model needs points spread over its area (check "
+                         "the coordinates of these models)")
 
 
 CONTROL_COLUMNS = ("point", "x", "y", "z")
@@ -376,55 +504,70 @@ def read_control(src: str | os.PathLike | IO[str], block: Block | None = None) -
     without the sd columns every coordinate is controlled with the configured default sd (NaN
     here, filled in by the adjustment).  With ``block``, every control point must be in it.
     """
-    table, source = _small_csv(src, CONTROL_COLUMNS, "a control file has columns point, x, y, z "
-                               "and optionally sx, sy, sz (metres)")
+    table, source, lines = _small_csv(src, CONTROL_COLUMNS, "a control file has columns point, "
+                                      "x, y, z and optionally sx, sy, sz (metres)")
     ids = table["point"].str.strip()
     if (ids == "").any():
         raise _fail_rows(source, np.flatnonzero((ids == "").to_numpy()), "empty point id",
-                         "give every control point its id")
+                         "give every control point its id", lines)
     dup = ids.duplicated().to_numpy()
     if dup.any():
         raise _fail_rows(source, np.flatnonzero(dup), f"point {ids[dup].iloc[0]} listed twice",
-                         "give each control point once")
-    xyz = _numbers(table, ("x", "y", "z"), source, allow_empty=False)
+                         "give each control point once", lines)
+    xyz = _numbers(table, ("x", "y", "z"), source, allow_empty=False, row_line=lines,
+                   limits=(-MAX_COORDINATE, MAX_COORDINATE))
     sd = np.full(xyz.shape, np.nan)
     if any(c in table.columns for c in ("sx", "sy", "sz")):
-        sd = _numbers(table, ("sx", "sy", "sz"), source, allow_empty=True)
+        sd = _numbers(table, ("sx", "sy", "sz"), source, allow_empty=True, row_line=lines)
         bad = (sd <= 0).any(axis=1)
         if bad.any():
             raise _fail_rows(source, np.flatnonzero(bad), "a standard deviation is not positive",
-                             "give sd in metres > 0, or leave it empty for an uncontrolled coordinate")
+                             "give sd in metres > 0, or leave it empty for an uncontrolled "
+                             "coordinate", lines)
+        _numbers(table, ("sx", "sy", "sz"), source, allow_empty=True, row_line=lines,
+                 limits=CONTROL_SD_RANGE)
         sd = np.where(np.isnan(sd), np.inf, sd)  # empty: not controlled
     if block is not None:
         unknown = ~ids.isin(block.point_ids).to_numpy()
         if unknown.any():
             raise _fail_rows(source, np.flatnonzero(unknown), f"point {_listing(ids[unknown])} is "
                              f"not in the block {block.source}",
-                             "check the point ids (control.csv must use the ids of block.csv)")
+                             "check the point ids (control.csv must use the ids of block.csv)",
+                             lines)
     return Control(source, ids.to_numpy(dtype=object), xyz, sd)
 
 
 def _small_csv(src: str | os.PathLike | IO[str], required: tuple[str, ...],
-               schema: str) -> tuple[pd.DataFrame, str]:
-    """A small CSV file as text columns (stripped header), with its required columns and rows."""
+               schema: str) -> tuple[pd.DataFrame, str, np.ndarray | None]:
+    """A small CSV file as text columns (stripped header), with its required columns and rows,
+    and the physical line of every row where blank lines make it differ from row + 2."""
     handle, source = _open_text(src)
     data = handle.read_bytes() if isinstance(handle, Path) else _stream_bytes(handle)
+    _check_text(data, source)
     header = [c.strip() for c in _header(data, source)]
     missing = [c for c in required if c not in header]
     if missing:
         raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; {schema}")
     try:
         table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
-                            skipinitialspace=True)
-    except pd.errors.ParserError as exc:
+                            skipinitialspace=True, index_col=False)
+    except (pd.errors.ParserError, ValueError) as exc:
         raise InputError(f"{source}: {exc}; check the delimiter (',')") from None
+    dup = sorted({c for c in header if header.count(c) > 1})
+    if dup or len(table.columns) != len(header):
+        raise InputError(f"{source}: the header names {', '.join(dup) or 'a column'} more than "
+                         "once or does not match the rows; give each column once")
     table.columns = header
     if table.empty:
         raise InputError(f"{source}: the file has a header but no rows")
-    return table, source
+    lines = _row_lines(data)
+    return table, source, (lines if lines is not None and lines.size == len(table) else None)
 
 
-def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empty: bool) -> np.ndarray:
+def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empty: bool,
+             row_line: np.ndarray | None = None,
+             limits: tuple[float, float] | None = None) -> np.ndarray:
+    """The columns as floats; not a number, or outside ``limits``: an error naming the line."""
     out = np.full((len(table), len(cols)), np.nan)
     for i, c in enumerate(cols):
         if c not in table:
@@ -437,15 +580,25 @@ def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empt
         if bad.any():
             rows = np.flatnonzero(bad)
             raise _fail_rows(source, rows, f"column {c} is not a number ({table[c].iloc[rows[0]]!r})",
-                             "coordinates and sd must be numbers with a decimal point, in metres")
+                             "coordinates and sd must be numbers with a decimal point, in metres",
+                             row_line)
+        if limits is not None:
+            bad = (values < limits[0]) | (values > limits[1])
+            if bad.any():
+                rows = np.flatnonzero(bad)
+                raise _fail_rows(source, rows, f"column {c} is {values[rows[0]]:g}, outside "
+                                 f"[{limits[0]:g}, {limits[1]:g}] m", "check the value and its "
+                                 "unit (metres)", row_line)
         out[:, i] = values
     return out
 
 
 def read_points(src: str | os.PathLike | IO[str]) -> pd.DataFrame:
     """A point file for ``postcal predict``: columns x, y (numbers) and optionally id."""
-    table, source = _small_csv(src, ("x", "y"), "a point file has columns x, y (and optionally id)")
-    xy = _numbers(table, ("x", "y"), source, allow_empty=False)
+    table, source, lines = _small_csv(src, ("x", "y"), "a point file has columns x, y (and "
+                                      "optionally id)")
+    xy = _numbers(table, ("x", "y"), source, allow_empty=False, row_line=lines,
+                  limits=(-MAX_COORDINATE, MAX_COORDINATE))
     return pd.DataFrame({"id": table["id"] if "id" in table else np.arange(len(table)) + 1,
                          "x": xy[:, 0], "y": xy[:, 1]})
 

@@ -102,3 +102,127 @@ def test_yaml_not_utf8(work):
     (work / "c.yaml").write_bytes(b"camera:\n  focal_length: 152 # \xe9\n")
     with pytest.raises(InputError, match="c.yaml: not UTF-8"):
         postcal.read_config(work / "c.yaml")
+
+
+# --- block and control files ---------------------------------------------------------------------
+
+
+def edit_row(path: Path, line: int, **values) -> None:
+    """Set columns of the row on physical ``line`` (1 = header)."""
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    fields = lines[line - 1].split(",")
+    for k, v in values.items():
+        fields[header.index(k)] = str(v)
+    lines[line - 1] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("value", ["1e100", "1e200", "1e300", "1e12", "-1e12"])
+@pytest.mark.parametrize("method", ["direct", "rigorous"])
+def test_absurd_coordinate_is_an_input_error(work, value, method):
+    edit_row(work / "block.csv", 5, x=value)
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--method", method,
+            "-o", work / "o.csv", "--report", work / "r.json")
+    assert_message(r, 2, "block.csv", "line 5", "column x")
+    assert not (work / "o.csv").exists() and not (work / "r.json").exists()
+
+
+def test_coordinate_far_outside_the_block_is_an_input_error(work):
+    edit_row(work / "block.csv", 5, y="5e7")  # within 1e8 m, but 6000 block extents away
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
+    assert_message(r, 2, "block.csv", "line 5", "extent")
+
+
+def test_model_with_coincident_points(work):
+    lines = (work / "block.csv").read_text().splitlines()
+    model = lines[3].split(",")[1]
+    out = [lines[0]]
+    for text in lines[1:]:
+        f = text.split(",")
+        if f[1] == model and f[3] != "pc":
+            f[4:7] = ["1000.0", "2000.0", "3.0"]
+        out.append(",".join(f))
+    (work / "block.csv").write_text("\n".join(out) + "\n")
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
+    assert_message(r, 2, "block.csv", f"model {model}", "on top of each other")
+
+
+def test_cr_only_line_endings(work):
+    (work / "block.csv").write_bytes((work / "block.csv").read_bytes().replace(b"\n", b"\r"))
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
+    assert_message(r, 2, "block.csv", "CR only")
+
+
+@pytest.mark.parametrize("mangle, words", [
+    (lambda b: b.replace(b"S1", b"S\xe91", 3), ["<stdin>", "line 2", "UTF-8"]),
+    (lambda b: __import__("gzip").compress(b), ["<stdin>", "gzip"]),
+    (lambda b: bytes(range(256)) * 4, ["<stdin>"]),
+])
+def test_non_utf8_stdin_is_a_message(work, mangle, words):
+    data = mangle((work / "block.csv").read_bytes())
+    r = run("solve", "-", "--config", work / "postcal.yaml", input=data)
+    assert_message(r, 2, *words)
+    (work / "bad.csv").write_bytes(data)  # the same bytes from a file: a message too
+    assert_message(run("solve", work / "bad.csv", "--config", work / "postcal.yaml"), 2, "bad.csv")
+
+
+def test_line_numbers_are_physical_lines_with_blank_lines(work):
+    lines = (work / "block.csv").read_text().splitlines()
+    lines[30] = lines[30].rsplit(",", 1)[0] + ",abc"  # row on line 31 before blank lines
+    text = "\n".join(lines[:3] + ["", "   ", ""] + lines[3:10] + [""] + lines[10:]) + "\n"
+    (work / "block.csv").write_text(text)
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
+    assert_message(r, 2, "block.csv", "line 35:", "column z")
+    # a semantic error found after parsing: a duplicate row
+    lines = (work / "block.csv").read_text().splitlines()
+    lines[34] = lines[34].rsplit(",", 1)[0] + ",1.0"
+    lines[35] = lines[34]
+    (work / "block.csv").write_text("\n".join(lines) + "\n")
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
+    assert_message(r, 2, "block.csv", "line 36:", "duplicate")
+
+
+CONTROL = "point,x,y,z,sx,sy,sz\nT000_-01,0.58,-900.05,-0.03,0.05,0.05,0.05\n\n" \
+          "T000_+01,0.32,899.76,0.36,{sd},0.05,0.05\nT009_+00,8281.7,-0.2,0.3,0.05,0.05,0.05\n"
+
+
+@pytest.mark.parametrize("sd", ["1e300", "1e-300", "1e-9"])
+def test_control_sd_out_of_range(work, sd):
+    (work / "control.csv").write_text(CONTROL.format(sd=sd))
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--method",
+            "rigorous", "--control", work / "control.csv")
+    assert_message(r, 2, "control.csv", "line 4:", "column sx", "outside")
+
+
+def test_computation_messages_name_the_file(work):
+    import pandas as pd
+
+    t = pd.read_csv(work / "block.csv", dtype=str)
+    last = (t["model"] == t["model"].iloc[-1]) & (t["kind"] != "pc")
+    t.loc[last, "point"] = t.loc[last, "point"] + "_x"  # tied by one projection centre only
+    t.to_csv(work / "lone.csv", index=False)
+    assert_message(run("adjust", work / "lone.csv"), 1, "lone.csv", "singular")
+    t = pd.read_csv(work / "block.csv", dtype=str)
+    tie = t["kind"] != "pc"
+    t.loc[tie, "point"] = t.loc[tie, "point"] + "_" + t.loc[tie, "model"]
+    t.to_csv(work / "lonely.csv", index=False)
+    assert_message(run("solve", work / "lonely.csv", "--config", work / "postcal.yaml"), 2,
+                   "lonely.csv", "no tie pairs")
+    assert_message(run("solve", work / "block.csv"), 2, "no --config", "no focal length")
+    (work / "c.yaml").write_text("p_field: {rows: 3}\n")
+    assert_message(run("solve", work / "block.csv", "--config", work / "c.yaml"), 2, "c.yaml",
+                   "no focal length")
+
+
+def test_a_numerical_failure_is_a_stated_computation_error(work, monkeypatch):
+    import numpy as np
+
+    import postcal.cli.solve
+
+    def fail(*args, **kwargs):
+        raise np.linalg.LinAlgError("Eigenvalues did not converge")
+
+    monkeypatch.setattr(postcal.cli.solve, "solve", fail)
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
+    assert_message(r, 1, "postcal:", "numerically", "Eigenvalues did not converge")

@@ -16,7 +16,7 @@ from ..reading import (
     write_csv,
     write_json,
 )
-from .errors import user_errors
+from .errors import naming, user_errors
 from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
 
 log = logging.getLogger("postcal")
@@ -55,7 +55,8 @@ def adjust_cmd(block, control_path, config_path, output, points_path, report_pat
         control = read_control(control_path, data) if control_path else None
         if control is None:
             log.warning("no control: free datum (the first model is held fixed)")
-        result = adjust_block(data, control, cfg)
+        with naming(data.source):
+            result = adjust_block(data, control, cfg)
         if not result.converged:
             log.warning("the adjustment did not converge in %d iterations", result.iterations)
         with plan:  # outputs appear together at the end, or not at all

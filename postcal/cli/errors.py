@@ -63,3 +63,14 @@ class PostcalGroup(click.Group):
     def invoke(self, ctx: click.Context) -> Any:
         with user_errors():
             return super().invoke(ctx)
+
+
+@contextlib.contextmanager
+def naming(source: str) -> Iterator[None]:
+    """Errors of a computation on ``source`` name it (e.g. "no tie pairs", "singular")."""
+    try:
+        yield
+    except (InputError, ComputationError) as exc:
+        if source and source not in str(exc):
+            raise type(exc)(f"{source}: {exc}") from None
+        raise

@@ -9,6 +9,7 @@ import warnings
 import click
 
 from ..correction import corrected_table
+from ..errors import InputError
 from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from ..pipeline import solve
 from ..reading import (
@@ -18,7 +19,7 @@ from ..reading import (
     write_csv,
     write_json,
 )
-from .errors import user_errors
+from .errors import naming, user_errors
 from .options import (
     config_opt,
     focal_opt,
@@ -86,6 +87,9 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             overrides["estimation"] = est
         if overrides:
             cfg = cfg.with_overrides(**overrides)
+        if cfg.camera.focal_length is None:
+            raise InputError(f"{config_path or 'no --config given'}: no focal length: give "
+                             "camera.focal_length (mm) in the configuration or --focal-length")
         if points_path is not None and method != "rigorous":
             raise click.UsageError("--points needs --method rigorous (the direct method does not "
                                    "adjust the points)")
@@ -96,7 +100,7 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)
         control = read_control(control_path, data) if control_path else None
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), naming(data.source):
             warnings.simplefilter("ignore")  # they are in the report and the summary
             result = solve(data, cfg, method=method, control=control)
         with plan:  # outputs appear together at the end, or not at all
