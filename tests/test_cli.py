@@ -43,7 +43,7 @@ def test_outputs_schema_and_values(work):
     assert r.exit_code == 0, r.output
     assert (work / "block.csv").read_bytes() == before  # the input is never modified
     src, cor = pd.read_csv(work / "block.csv"), pd.read_csv(out)
-    assert list(cor.columns) == list(src.columns) + ["dx", "dy", "dz"]
+    assert list(cor.columns) == list(src.columns) + ["dx", "dy", "dz", "correction_flag"]
     assert len(cor) == len(src) and (cor["point"] == src["point"]).all()
     np.testing.assert_allclose(cor[["x", "y", "z"]].to_numpy(),
                                src[["x", "y", "z"]].to_numpy() + cor[["dx", "dy", "dz"]].to_numpy(),

@@ -226,3 +226,41 @@ def test_a_numerical_failure_is_a_stated_computation_error(work, monkeypatch):
     monkeypatch.setattr(postcal.cli.solve, "solve", fail)
     r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
     assert_message(r, 1, "postcal:", "numerically", "Eigenvalues did not converge")
+
+
+# --- corrections of blunders -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["direct", "rigorous"])
+def test_a_blunder_10_km_off_is_written_uncorrected_and_flagged(work, method):
+    import json
+
+    import pandas as pd
+
+    t = pd.read_csv(work / "block.csv", dtype=str)
+    row = 20
+    point, model = t.loc[row, "point"], t.loc[row, "model"]
+    t.loc[row, "x"] = repr(float(t.loc[row, "x"]) + 10_000.0)
+    t.to_csv(work / "far.csv", index=False)
+    r = run("solve", work / "far.csv", "--config", work / "postcal.yaml", "--method", method,
+            "-o", work / "o.csv", "--report", work / "r.json")
+    assert_message(r, 0)
+    out = pd.read_csv(work / "o.csv", dtype={"correction_flag": str}, keep_default_na=False)
+    assert out.loc[row, "correction_flag"] == "outside_model"
+    assert (out.loc[row, ["dx", "dy", "dz"]] == 0).all()
+    assert out.loc[row, "x"] == pytest.approx(float(t.loc[row, "x"]))  # uncorrected
+    partner = (out["point"] == point) & (out["model"] != model)
+    assert (out.loc[partner, "correction_flag"] == "blunder").all()
+    assert out.loc[out["correction_flag"] == "", ["dx", "dy", "dz"]].abs().max().max() < 5.0
+    report = json.loads((work / "r.json").read_text())
+    assert report["uncorrected_rows"] == {"blunder": int(partner.sum()), "outside_model": 1}
+
+
+def test_clean_blocks_have_no_flags(work):
+    import pandas as pd
+
+    block = SAMPLES / "block"
+    r = run("solve", block / "block.csv", "--config", block / "postcal.yaml", "-o", work / "o.csv")
+    assert_message(r, 0)
+    out = pd.read_csv(work / "o.csv", dtype={"correction_flag": str}, keep_default_na=False)
+    assert (out["correction_flag"] == "").all()

@@ -8,7 +8,7 @@ import warnings
 
 import click
 
-from ..correction import corrected_table
+from ..correction import FLAG_COLUMN, corrected_table, flag_counts
 from ..errors import InputError
 from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from ..pipeline import solve
@@ -103,11 +103,16 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
         with warnings.catch_warnings(), naming(data.source):
             warnings.simplefilter("ignore")  # they are in the report and the summary
             result = solve(data, cfg, method=method, control=control)
+        corrected = corrected_table(data, result.corrections, result.blunders)
+        flags = flag_counts(corrected[FLAG_COLUMN].to_numpy())
+        if any(flags.values()):
+            log.warning("%d row(s) written uncorrected (%s); see the column %s", sum(flags.values()),
+                        ", ".join(f"{k}: {v}" for k, v in flags.items() if v), FLAG_COLUMN)
         with plan:  # outputs appear together at the end, or not at all
             if output is not None:
-                write_csv(output, corrected_table(data, result.corrections))
+                write_csv(output, corrected)
             if report_path is not None:
-                write_json(report_path, result.to_dict())
+                write_json(report_path, dict(result.to_dict(), uncorrected_rows=flags))
             if points_path is not None:
                 from .adjust import points_table
 
