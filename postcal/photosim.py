@@ -242,6 +242,14 @@ def _check_spec(spec: SimSpec, source: str) -> None:
     f, p = spec.flight, spec.points
     if f.strips < 1 or f.photos < 3:
         raise InputError(f"{source}: a block needs at least 1 strip of 3 photos")
+    if spec.points.relief + f.position_sd > f.height / 10:  # terrain and camera must not meet
+        raise InputError(f"{source}: points.relief + flight.position_sd ({spec.points.relief:g} + "
+                         f"{f.position_sd:g} m) must not exceed a tenth of flight.height "
+                         f"({f.height:g} m)")
+    if not 0.05 <= f.format / f.focal_length <= 5.0:  # beyond: no aerial camera, no stable geometry
+        raise InputError(f"{source}: flight.format / flight.focal_length is "
+                         f"{f.format / f.focal_length:.3g}; it must lie between 0.05 and 5 "
+                         "(a super-wide-angle camera has 2.6)")
     if not 0.5 < f.forward_overlap < 0.67:
         raise InputError(f"{source}: flight.forward_overlap must lie between 0.5 and 0.67 so that "
                          "the tie points of a photo lie in its two models only")
@@ -421,6 +429,13 @@ def relative_orientation(model: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: f
     ``model`` (n,) the model of each orientation point, ``xl``, ``xr`` (n, 2) its left and right
     image coordinates in mm.  Starts from zero angles; all models at once.
     """
+    seen = np.bincount(model, minlength=n_models)
+    if (seen < 6).any():  # five unknowns per model: fewer points leave it undetermined
+        bad = np.flatnonzero(seen < 6)
+        raise InputError(f"simulated model(s) {', '.join(map(str, bad[:5] + 1))} have fewer than 6 "
+                         "points seen in both photos; the attitudes or positions scatter the photos "
+                         "too much for the overlap: lower flight.attitude_sd or flight.position_sd, "
+                         "or raise flight.forward_overlap")
     theta = np.zeros((n_models, 5))
     h = 1e-7
     for _ in range(iterations):

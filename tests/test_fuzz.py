@@ -217,6 +217,63 @@ def test_mutants_never_crash_and_never_lose_data(mutant):
         shutil.rmtree(d, ignore_errors=True)
 
 
+SIM_BASE = {"flight": {"strips": 2, "photos": 4}, "points": {"rows": 3}, "seed": 5}
+SIM_KEYS = ["flight.strips", "flight.photos", "flight.focal_length", "flight.format",
+            "flight.height", "flight.forward_overlap", "flight.side_overlap", "flight.azimuth",
+            "flight.alternate", "flight.attitude_sd", "flight.position_sd", "flight.origin",
+            "points.rows", "points.pass_points", "points.relief", "points.control",
+            "points.control_every", "points.height_only", "points.check_every", "errors.noise",
+            "errors.blunder_share", "errors.blunder_size", "errors.p", "errors.v", "errors.radial",
+            "errors.affine_scale", "errors.affine_shear", "formation.y_convention",
+            "formation.model_sd_xy", "formation.model_sd_z", "formation.control_sd",
+            "formation.ro_bias", "flight.nonsense", "seed"]
+SIM_VALUES = CONFIG_VALUES + ["1", "2", "0.6", "0.3", "1e5", "100000", "0.0001", "1e4", "-1e-300",
+                              "[1, 2, 3]", "[[1, 2, 3], [1, 2, 3], [1, 2, 3]]", "[[1, 2], [3]]",
+                              "[500000, 5200000, 400]", "[1e300, 0, 0]", "ends", "perimeter",
+                              "[1, 2, 3, 4, 5]", "[1e9, 0, 0, 0, 0]", "mean"]
+
+
+@st.composite
+def sim_mutant(draw) -> str:
+    sections = {k: dict(v) if isinstance(v, dict) else v for k, v in SIM_BASE.items()}
+    for _ in range(draw(st.integers(1, 3))):
+        key = draw(st.sampled_from(SIM_KEYS))
+        value = draw(st.sampled_from(SIM_VALUES))
+        if key == "seed":
+            sections["seed"] = value
+        else:
+            sec, name = key.split(".")
+            sections.setdefault(sec, {})[name] = value
+    return "".join(f"{sec}: {keys}\n" if not isinstance(keys, dict) else
+                   f"{sec}:\n" + "".join(f"  {k}: {v}\n" for k, v in keys.items())
+                   for sec, keys in sections.items())
+
+
+@seed(20261216)
+@settings(max_examples=N_MUTANTS // 4, derandomize=True, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck), print_blob=True)
+@given(sim_mutant())
+def test_sim_yaml_mutants_never_crash(text):
+    if not STARTED:
+        STARTED.append(time.perf_counter())
+    d = Path(tempfile.mkdtemp(prefix="postcal-fuzz-"))
+    try:
+        (d / "sim.yaml").write_text(text)
+        r = CliRunner().invoke(main, ["simulate", "--config", str(d / "sim.yaml"), "--out",
+                                      str(d / "out")])
+        crashed = r.exception is not None and not isinstance(r.exception, SystemExit)
+        assert not crashed, f"traceback: {r.exception!r}\n{r.output}"
+        assert r.exit_code in (0, 1, 2) and "Traceback" not in r.output, r.output
+        assert (d / "sim.yaml").read_text() == text
+        if r.exit_code:
+            assert any(line.startswith("postcal: ") for line in r.output.splitlines()), r.output
+            assert "numerically" not in r.output, r.output
+            assert not (d / "out").exists(), r.output
+        OUTCOMES[("simulate", r.exit_code)] += 1
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
 def test_fuzz_figures():
     """Run after the fuzz test: enough mutants, in time, and a mix of outcomes."""
     total = sum(OUTCOMES.values())
@@ -225,7 +282,7 @@ def test_fuzz_figures():
     seconds = time.perf_counter() - STARTED[0]
     print(f"\nfuzz: {total} mutants in {seconds:.1f} s: "
           + ", ".join(f"{c} exit {e}: {n}" for (c, e), n in sorted(OUTCOMES.items())))
-    assert total >= 500
-    assert seconds < 120
+    assert total >= 500 + N_MUTANTS // 4 - 100  # (hypothesis may stop early on duplicates)
+    assert seconds < 120 * max(1.0, total / 600)  # two minutes for the default 600
     exits = collections.Counter(e for (_, e), n in OUTCOMES.items() for _ in range(n))
     assert exits[0] > 0 and exits[2] > 0  # the mutants reach the solvers and the checks

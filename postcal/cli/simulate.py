@@ -5,7 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+import numpy as np
 
+from ..errors import InputError
 from ..outputs import OutputPlan
 from ..photosim import postcal_yaml, simulate, spec_from_mapping
 from ..reading import read_yaml, write_csv, write_json, write_yaml
@@ -39,7 +41,14 @@ def simulate_cmd(config_path, out_dir, clean, force, verbose, quiet):
         if clean:
             spec = spec.without_systematic_errors()
         out = Path(out_dir)
-        sim = simulate(spec)
+        try:
+            sim = simulate(spec)
+        except InputError as exc:  # a degenerate simulated block: the settings are to blame
+            raise InputError(f"{config_path or 'default settings'}: {exc}") from None
+        except np.linalg.LinAlgError as exc:
+            raise InputError(f"{config_path or 'default settings'}: the simulated block is "
+                             f"degenerate for these settings ({exc}); moderate the attitudes, "
+                             "positions, relief or overlaps") from None
         with plan:  # the five files appear together, or not at all
             if not out.exists():
                 out.mkdir()
