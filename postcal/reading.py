@@ -698,6 +698,34 @@ def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> list[byt
 
 
 def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
-    """Write a JSON document (sorted keys are not used: the report's order is its reading order)."""
-    text = json.dumps(data, indent=2, allow_nan=False) + "\n"
+    """Write a JSON document (sorted keys are not used: the report's order is its reading order).
+
+    JSON has no NaN or infinity: such a value (a quantity that could not be computed) is written
+    as null, and a warning names where.
+    """
+    try:
+        text = json.dumps(data, indent=2, allow_nan=False) + "\n"
+    except ValueError:  # the slow path only when needed
+        bad: list[str] = []
+        text = json.dumps(_finite(data, "", bad), indent=2, allow_nan=False) + "\n"
+        import logging
+
+        logging.getLogger("postcal").warning(
+            "%s: %d value(s) not finite, written as null: %s", path, len(bad), _listing(bad))
     atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
+
+
+def _finite(value: Any, where: str, bad: list[str]) -> Any:
+    """A copy of a JSON-like value with non-finite floats replaced by None (paths in ``bad``)."""
+    if isinstance(value, dict):
+        return {k: _finite(v, f"{where}.{k}" if where else str(k), bad) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v, f"{where}[{i}]", bad) for i, v in enumerate(value)]
+    if isinstance(value, np.ndarray):
+        return _finite(value.tolist(), where, bad)
+    if isinstance(value, (float, np.floating)) and not np.isfinite(value):
+        bad.append(where)
+        return None
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

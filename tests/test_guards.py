@@ -264,3 +264,13 @@ def test_clean_blocks_have_no_flags(work):
     assert_message(r, 0)
     out = pd.read_csv(work / "o.csv", dtype={"correction_flag": str}, keep_default_na=False)
     assert (out["correction_flag"] == "").all()
+
+
+def test_non_finite_report_values_are_null_not_a_crash(tmp_path):
+    import json
+
+    from postcal.reading import write_json
+
+    write_json(tmp_path / "r.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2}})
+    assert json.loads((tmp_path / "r.json").read_text()) == {"a": None, "b": [1.0, None],
+                                                               "c": {"d": 2}}
