@@ -274,3 +274,9 @@ def test_non_finite_report_values_are_null_not_a_crash(tmp_path):
     write_json(tmp_path / "r.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2}})
     assert json.loads((tmp_path / "r.json").read_text()) == {"a": None, "b": [1.0, None],
                                                                "c": {"d": 2}}
+
+
+@pytest.mark.parametrize("value", ["1e-9", "nan", "1e9"])
+def test_focal_length_option_range(work, value):
+    r = run("solve", work / "block.csv", "--focal-length", value)
+    assert_message(r, 2, "--focal-length", "between 1 and 5000 mm")

@@ -9,12 +9,6 @@ import click
 from ..parameters import parameterisation
 
 
-def _positive(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:
-    if value is not None and not value > 0:
-        raise click.BadParameter(f"must be positive, not {value}")
-    return value
-
-
 def _params(ctx: click.Context, param: click.Parameter, value: str | None):
     if value is None or value in ("auto", "paper"):
         return value
@@ -28,7 +22,16 @@ def _params(ctx: click.Context, param: click.Parameter, value: str | None):
 
 config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=False),
                           help="postcal.yaml with camera, p-field and estimation settings.")
-focal_opt = click.option("--focal-length", type=float, callback=_positive,
+def _focal_length(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:
+    from ..config import _RANGES
+
+    lo, hi, unit = _RANGES[("camera", "focal_length")]
+    if value is not None and not lo <= value <= hi:  # NaN fails too
+        raise click.BadParameter(f"must lie between {lo:g} and {hi:g} {unit}, not {value:g}")
+    return value
+
+
+focal_opt = click.option("--focal-length", type=float, callback=_focal_length,
                          help="Camera constant in mm (overrides camera.focal_length).")
 force_opt = click.option("--force", is_flag=True, help="Replace existing output files.")
 verbose_opt = click.option("-v", "--verbose", count=True,
