@@ -112,6 +112,13 @@ class OutputPlan:
                 if not special and (real == oreal or (ident is not None and ident == oident)):
                     raise InputError(f"{t.path}: {t.option} and {other.option} ({other.path}) name "
                                      "the same file; give each output its own name")
+            for other, oreal, _ in seen:  # a file among the files a folder output will write
+                for folder, dreal, file, freal in ((t, real, other, oreal), (other, oreal, t, real)):
+                    if folder.kind == "dir" and file.kind == "file" and \
+                            os.path.dirname(freal) == dreal and _writes(folder, os.path.basename(freal)):
+                        raise InputError(f"{file.path}: {file.option} names a file that "
+                                         f"{folder.option} ({folder.path}) writes too; give each "
+                                         "output its own name")
             seen.append((t, real, ident))
             if t.kind == "dir":
                 self._check_dir(t, inputs)
@@ -223,6 +230,13 @@ class OutputPlan:
             with contextlib.suppress(OSError):
                 p.rmdir() if p.is_dir() else p.unlink()
         self._created.clear()
+
+
+def _writes(folder: _Target, name: str) -> bool:
+    """Whether a folder output writes a file of this name."""
+    import fnmatch
+
+    return name in folder.names or any(fnmatch.fnmatch(name, p) for p in folder.patterns)
 
 
 def _identity(path: str) -> tuple[int, int] | None:

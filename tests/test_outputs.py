@@ -239,3 +239,17 @@ def test_sigkill_during_a_large_write_keeps_the_old_file(tmp_path):
     p.kill()
     p.wait(timeout=30)
     assert not fresh.exists()
+
+
+def test_an_output_among_the_files_of_a_folder_output(work):
+    (work / "plots").mkdir()
+    refused(solve(work, "--report", work / "plots" / "report.html", "--plots", work / "plots"),
+            "writes too")
+
+
+def test_an_output_through_a_symlink_keeps_the_link(work):
+    (work / "real.csv").write_text("old\n")
+    os.symlink(work / "real.csv", work / "link.csv")
+    assert solve(work, "-o", work / "link.csv", "--force").exit_code == 0
+    assert (work / "link.csv").is_symlink()
+    assert (work / "real.csv").read_text().startswith("strip,model,point")
