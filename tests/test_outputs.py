@@ -171,10 +171,11 @@ def _postcal(*args, **kw) -> subprocess.Popen:
                              *map(str, args)], **kw)
 
 
-def test_closed_stdout_is_an_error_exit(work):
+@pytest.mark.parametrize("extra", [("-o", "-"), ()], ids=["output", "summary"])
+def test_closed_stdout_is_an_error_exit(work, extra):
     err = work / "stderr.txt"
     with open(err, "wb") as e:
-        p = _postcal("solve", work / "block.csv", "--config", work / "postcal.yaml", "-o", "-",
+        p = _postcal("solve", work / "block.csv", "--config", work / "postcal.yaml", *extra,
                      stdout=subprocess.PIPE, stderr=e)
         p.stdout.close()  # the reader is gone before the first byte: like `| head -0`
         code = p.wait(timeout=120)
