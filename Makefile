@@ -56,12 +56,13 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_adjust.py
 	$(BIN)/python bench/bench_batch.py
 
-# what limits the rigorous method on photo-simulated blocks (figures quoted in the README)
+# what limits the rigorous method on photo-simulated blocks (figures quoted in docs/validation.md)
 accuracy: $(STAMP)
 	$(BIN)/python bench/rigorous_accuracy.py
 
 lint: $(STAMP)
-	$(BIN)/ruff check postcal tests bench samples
+	$(BIN)/ruff check postcal tests bench samples docs
+	$(BIN)/mypy --strict postcal
 
 samples: $(STAMP)
 	$(BIN)/python samples/make_samples.py

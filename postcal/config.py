@@ -23,11 +23,19 @@ ANGLE_UNITS = {"rad": 1.0, "mrad": 1e3, "urad": 1e6, "mgon": 200e3 / 3.141592653
 @dataclass(frozen=True)
 class Camera:
     focal_length: float | None = None  # camera constant f in mm; required (here or --focal-length)
+    # sd of one image coordinate (x and y) in mm, e.g. 0.005, propagated through each model's relative
+    # orientation and intersection into the covariance of its coordinates (rigorous method);
+    # null: estimated as a variance component; 0: image noise not modelled
+    image_sd: float | None = None
 
 
 @dataclass(frozen=True)
 class ModelFormation:
     y_convention: str = "left"  # model Y from the left ray ("left", as the paper) or the mean of both rays ("mean")
+    # sd of one model coordinate X or Y in m, the part that is independent from point to point
+    # (a tie-pair discrepancy DX, DY has sqrt(2) times it); null: estimated as a variance component
+    sd_xy: float | None = None
+    sd_z: float | None = None  # the same for a model coordinate Z in m; null: estimated
 
 
 @dataclass(frozen=True)
@@ -43,9 +51,6 @@ class Estimation:
     # "auto" (largest estimable set), "auto-significant" (then insignificant ones removed, smallest
     # |t| first, by t tests at level alpha), "paper" (the 9 unknowns) or a list of names
     params: str | tuple[str, ...] = "auto"
-    # a priori sd of a planimetric discrepancy DX, DY in metres (weights; only the ratio matters for the values)
-    sd_xy: float = 1.0
-    sd_z: float = 1.0  # a priori sd of a height discrepancy DZ in metres
     # a direction is estimable if its singular value exceeds this share of the largest one of the
     # full design in tangent units (rad; p/f)
     rank_tolerance: float = 0.03
@@ -57,15 +62,10 @@ class Estimation:
     robust: str = "none"
     snooping_alpha: float = 0.001  # significance level of the snooping test of one tie pair (critical |w| = 3.59)
     correlation_warning: float = 0.9  # warn about estimated parameters correlated above this
-    # estimate separate variance factors of the planimetric (DX, DY) and height (DZ) discrepancies
-    # and reweight with them (direct method, each solution)
-    variance_components: bool = False
 
 
 @dataclass(frozen=True)
 class Adjustment:
-    sd_xy: float = 0.1  # a priori sd of a model coordinate X, Y in metres (independent-model adjustment)
-    sd_z: float = 0.15  # a priori sd of a model coordinate Z in metres
     control_sd_xy: float = 0.05  # sd of control X, Y in metres where control.csv gives no sx, sy
     control_sd_z: float = 0.05  # sd of control Z in metres where control.csv gives no sz
     max_iterations: int = 20  # Gauss-Newton iterations at most
@@ -109,10 +109,11 @@ _CHOICES = {
     ("estimation", "robust"): ("none", "huber", "danish"),
     ("display", "angle_unit"): tuple(ANGLE_UNITS),
 }
-_NULLABLE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node")}  # None = default
+_NULLABLE = {("camera", "focal_length"), ("camera", "image_sd"), ("p_field", "x_node"),
+             ("p_field", "y_node"), ("model", "sd_xy"), ("model", "sd_z")}  # None = default
 _POSITIVE = {("camera", "focal_length"), ("p_field", "x_node"), ("p_field", "y_node"),
-             ("estimation", "sd_xy"), ("estimation", "sd_z"), ("adjustment", "sd_xy"),
-             ("adjustment", "sd_z"), ("adjustment", "control_sd_xy"), ("adjustment", "control_sd_z"),
+             ("model", "sd_xy"), ("model", "sd_z"), ("adjustment", "control_sd_xy"),
+             ("adjustment", "control_sd_z"),
              ("adjustment", "tolerance")}
 
 
@@ -142,12 +143,29 @@ def _is_sd(key: str) -> bool:
     return "sd" in key.split("_")
 
 
-def _check_range(where: str, key: str, value: float, rule: tuple[float, float, str] | None) -> None:
+def _check_range(where: str, key: str, value: float, rule: tuple[float, float, str] | None,
+                 zero_ok: bool = False) -> None:
     if rule is None and _is_sd(key):
+        if value == 0 and zero_ok:  # an sd that may be 0 means "not modelled"
+            return
         rule = (*_SD_RANGE, "")
     if rule is not None and not rule[0] <= value <= rule[1]:
         unit = f" {rule[2]}" if rule[2] else ""
         raise InputError(f"{where} must lie between {rule[0]:g} and {rule[1]:g}{unit}, not {value:g}")
+
+
+# keys of version 0.2 that changed meaning: one vocabulary for the sd (the sd of one model
+# coordinate, whatever the method), so an old key is refused with where its value now goes
+_MOVED = {
+    ("estimation", "sd_xy"): "model.sd_xy (the sd of one model coordinate X, Y in m; the old key "
+                             "held the sd of a discrepancy, sqrt(2) times it)",
+    ("estimation", "sd_z"): "model.sd_z (the sd of one model coordinate Z in m; the old key held "
+                            "the sd of a discrepancy, sqrt(2) times it)",
+    ("adjustment", "sd_xy"): "model.sd_xy (the sd of one model coordinate X, Y in m)",
+    ("adjustment", "sd_z"): "model.sd_z (the sd of one model coordinate Z in m)",
+    ("estimation", "variance_components"): "nothing: variance components are estimated for every "
+                                           "sd left null (model.sd_xy, model.sd_z, camera.image_sd)",
+}
 
 
 def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
@@ -169,7 +187,11 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int) or value not in (3, 5):
             raise InputError(f"{where} must be 3 or 5, not {value!r}")
         return value
-    if (sec, key) in (("estimation", "snooping"), ("estimation", "variance_components")):
+    if (sec, key) == ("camera", "image_sd") and value is not None and not (isinstance(value, (int, float))
+                                                     and not isinstance(value, bool) and value >= 0):
+        raise InputError(f"{where} must be a number >= 0 (mm; 0: not modelled) or null (estimated), "
+                         f"not {value!r}")
+    if (sec, key) == ("estimation", "snooping"):
         if not isinstance(value, bool):
             raise InputError(f"{where} must be true or false, not {value!r}")
         return value
@@ -186,7 +208,7 @@ def _check_value(sec: str, key: str, value: Any, source: str) -> Any:
         raise InputError(f"{where} must be a finite number, not {value}")
     if (sec, key) in _POSITIVE and not value > 0:
         raise InputError(f"{where} must be positive, not {value}")
-    _check_range(where, key, value, _RANGES.get((sec, key)))
+    _check_range(where, key, value, _RANGES.get((sec, key)), zero_ok=(sec, key) not in _POSITIVE)
     if key == "rank_tolerance" and not 0 < value < 1:
         raise InputError(f"{where} must lie between 0 and 1, not {value}")
     if key == "correlation_warning" and not 0 < value <= 1:
@@ -208,10 +230,11 @@ def config_from_mapping(data: Any, base: Config | None = None, source: str = "co
     for sec, values in data.items():  # every unknown key at once: one run finds every misspelling
         if sec in sections and isinstance(values, dict):
             known = [f.name for f in fields(getattr(cfg, sec))]
-            unknown += [_unknown_text(str(k), known, f"{sec}.") for k in values if k not in known]
+            unknown += [f"{sec}.{k} is no longer a key; use {_MOVED[(sec, k)]}" if (sec, k) in _MOVED
+                        else _unknown_text(str(k), known, f"{sec}.") for k in values if k not in known]
     if unknown:
         raise InputError(f"{source}: " + "; ".join(unknown) if len(unknown) == 1 else
-                         f"{source}: {len(unknown)} unknown keys:\n  " + "\n  ".join(unknown))
+                         f"{source}: {len(unknown)} unknown or moved keys:\n  " + "\n  ".join(unknown))
     for sec, values in data.items():
         current = getattr(cfg, sec)
         if values is None:
@@ -229,6 +252,19 @@ def config_from_mapping(data: Any, base: Config | None = None, source: str = "co
     return cfg
 
 
+# starting values of the sd of a model coordinate (m) where they are estimated: only their ratio
+# matters to the first solution, and the variance components replace them
+START_SD_XY, START_SD_Z = 0.1, 0.15
+START_IMAGE_SD = 0.005  # mm, where camera.image_sd is estimated
+
+
+def model_sd(cfg: Config) -> tuple[float, float]:
+    """The sd of one model coordinate (X/Y, Z) in m: as configured, or the starting values
+    where they are estimated."""
+    m = cfg.model
+    return (START_SD_XY if m.sd_xy is None else m.sd_xy, START_SD_Z if m.sd_z is None else m.sd_z)
+
+
 def require_focal_length(cfg: Config) -> float:
     """The camera constant, or an InputError that says where to give it."""
     if cfg.camera.focal_length is None:
@@ -239,4 +275,4 @@ def require_focal_length(cfg: Config) -> float:
 
 
 __all__ = ["Config", "Camera", "ModelFormation", "PField", "Estimation", "Adjustment", "Display",
-           "config_from_mapping", "require_focal_length", "ANGLE_UNITS", "RO_NAMES"]
+           "config_from_mapping", "require_focal_length", "model_sd", "ANGLE_UNITS", "RO_NAMES"]

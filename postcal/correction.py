@@ -1,4 +1,4 @@
-"""Correction of the model coordinates: P_corrected = P - R_m J u (model.md section 2).
+"""Correction of the model coordinates: P_corrected = P - R_m J u (docs/method.md section 4).
 
 The correction is a smooth field fitted to the model area.  It is not applied where it means
 nothing: to the rows of a tie pair rejected as a gross error (the point is wrong, correcting it

@@ -49,8 +49,8 @@ def test_yaml_aliases_are_refused_quickly(work):
 def test_yaml_12_numbers(work):
     (work / "c.yaml").write_text("camera:\n  focal_length: 1.52e2\n")
     assert postcal.read_config(work / "c.yaml").camera.focal_length == 152.0
-    (work / "c.yaml").write_text("estimation:\n  sd_xy: 1e-2\n")
-    assert postcal.read_config(work / "c.yaml").estimation.sd_xy == 0.01
+    (work / "c.yaml").write_text("model:\n  sd_xy: 1e-2\n")
+    assert postcal.read_config(work / "c.yaml").model.sd_xy == 0.01
 
 
 def test_yaml_duplicate_key(work):
@@ -58,6 +58,11 @@ def test_yaml_duplicate_key(work):
     r = run("solve", work / "block.csv", "--config", work / "c.yaml")
     assert_message(r, 2, "c.yaml", "duplicate key 'camera'", "line 3")
     assert "<unicode string>" not in r.output
+
+
+def test_an_image_sd_of_zero_is_allowed(work):
+    (work / "c.yaml").write_text("camera:\n  image_sd: 0\n")
+    assert postcal.read_config(work / "c.yaml").camera.image_sd == 0
 
 
 def test_every_unknown_key_is_reported(work):
@@ -70,8 +75,10 @@ def test_every_unknown_key_is_reported(work):
     ("p_field:\n  rows: 3.0\n", ["p_field.rows", "3 or 5"]),
     ("p_field:\n  x_node: 1e-9\n", ["p_field.x_node", "between 1 and 1000 mm"]),
     ("camera:\n  focal_length: 1e-9\n", ["camera.focal_length", "between 1 and 5000 mm"]),
-    ("estimation:\n  sd_xy: 1.0e-300\n", ["estimation.sd_xy", "between"]),
-    ("adjustment:\n  sd_z: 1e300\n", ["adjustment.sd_z", "between"]),
+    ("model:\n  sd_xy: 1.0e-300\n", ["model.sd_xy", "between"]),
+    ("model:\n  sd_z: 1e300\n", ["model.sd_z", "between"]),
+    ("camera:\n  image_sd: 1e-300\n", ["camera.image_sd", "between"]),
+    ("adjustment:\n  control_sd_z: 1e300\n", ["adjustment.control_sd_z", "between"]),
     ("adjustment:\n  max_iterations: 1000000000\n", ["adjustment.max_iterations"]),
     ("estimation:\n  alpha: .nan\n", ["estimation.alpha", "finite"]),
 ])
@@ -280,3 +287,4 @@ def test_non_finite_report_values_are_null_not_a_crash(tmp_path):
 def test_focal_length_option_range(work, value):
     r = run("solve", work / "block.csv", "--focal-length", value)
     assert_message(r, 2, "--focal-length", "between 1 and 5000 mm")
+    assert "--focal-length" in r.output

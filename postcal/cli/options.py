@@ -26,7 +26,10 @@ def _focal_length(ctx: click.Context, param: click.Parameter, value: float | Non
     from ..config import _RANGES
 
     lo, hi, unit = _RANGES[("camera", "focal_length")]
-    if value is not None and not lo <= value <= hi:  # NaN fails too
+    if value is not None and not value > 0:  # NaN fails too
+        raise click.BadParameter(f"must be positive, not {value:g} (it lies between {lo:g} and "
+                                 f"{hi:g} {unit})")
+    if value is not None and not lo <= value <= hi:
         raise click.BadParameter(f"must lie between {lo:g} and {hi:g} {unit}, not {value:g}")
     return value
 
