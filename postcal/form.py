@@ -103,6 +103,7 @@ class Camera:
 
 
 CAMERA_KEYS = ("focal_length", "principal_point", "radial", "sd", "pixel_size")
+CAMERA_RANGES = {"focal_length": (1.0, 5000.0), "sd": (1e-6, 1.0), "pixel_size": (1e-5, 1.0)}  # mm
 
 
 def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
@@ -126,6 +127,9 @@ def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
                 positive and v <= 0):
             raise InputError(f"{source}: {key} must be a {'positive ' if positive else ''}"
                              f"number (mm), not {v!r}")
+        lo, hi = CAMERA_RANGES.get(key, (-np.inf, np.inf))
+        if not lo <= v <= hi:  # a wrong unit or a typing error, not a camera
+            raise InputError(f"{source}: {key} must lie between {lo:g} and {hi:g} mm, not {v!r}")
         return float(v)
 
     def numbers(key: str, n_max: int) -> tuple[float, ...] | None:

@@ -288,3 +288,31 @@ def test_focal_length_option_range(work, value):
     r = run("solve", work / "block.csv", "--focal-length", value)
     assert_message(r, 2, "--focal-length", "between 1 and 5000 mm")
     assert "--focal-length" in r.output
+
+
+# --- form: camera files and outputs ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, key", [("focal_length: 1e-9\n", "focal_length"),
+                                       ("focal_length: 152\nsd: 1e300\n", "sd"),
+                                       ("focal_length: 152\npixel_size: 1e6\n", "pixel_size")])
+def test_camera_file_values_range_checked(tmp_path, text, key):
+    (tmp_path / "m.csv").write_text("photo,point,x,y\n")
+    (tmp_path / "camera.yaml").write_text(text)
+    r = run("form", tmp_path / "m.csv", "--camera", tmp_path / "camera.yaml", "-o",
+            tmp_path / "out.csv")
+    assert_message(r, 2, "camera.yaml", key, "must lie between")
+
+
+def test_form_outputs_checked_as_a_plan(tmp_path):
+    (tmp_path / "m.csv").write_text("photo,point,x,y\n")
+    (tmp_path / "camera.yaml").write_text("focal_length: 152\n")
+    before = (tmp_path / "camera.yaml").read_bytes()
+    r = run("form", tmp_path / "m.csv", "--camera", tmp_path / "camera.yaml", "-o",
+            tmp_path / "out.csv", "--report", tmp_path / "camera.yaml", "--force")
+    assert_message(r, 2, "camera file")
+    r = run("form", tmp_path / "m.csv", "--camera", tmp_path / "camera.yaml", "-o",
+            tmp_path / "out.csv", "--models", f"{tmp_path}/./out.csv")
+    assert_message(r, 2, "same file")
+    assert (tmp_path / "camera.yaml").read_bytes() == before
+    assert not (tmp_path / "out.csv").exists()

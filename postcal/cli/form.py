@@ -19,7 +19,8 @@ from ..form import (
     read_strips,
     strips_from_positions,
 )
-from ..reading import check_writable, read_yaml, write_csv, write_json
+from ..outputs import OutputPlan
+from ..reading import read_yaml, write_csv, write_json
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 
@@ -72,13 +73,17 @@ def form_cmd(measurements, camera_path, output, fmt, strips_path, centres_path, 
             raise click.BadParameter(f"must lie between 0 and 1, not {alpha}", param_hint="--alpha")
         if models_path is None:
             models_path = str((Path(".") if output == "-" else Path(output).parent) / "models.csv")
-        outs = [p for p in (output, models_path, residuals_path, report_path) if p is not None]
-        if len(set(outs)) < len(outs):
-            raise click.UsageError("two outputs name the same file")
-        inputs = tuple(p for p in (measurements, camera_path, strips_path, centres_path,
-                                   control_path) if p)
-        for path in outs:
-            check_writable(path, force, inputs=inputs)
+        inputs = [("the measurements", measurements), ("the camera file", camera_path),
+                  ("the strips file", strips_path), ("the centres file", centres_path),
+                  ("the control file", control_path)]
+        if Path(measurements).is_dir():  # a COLMAP model: its files are inputs too
+            inputs += [("a file of the measurements", str(p)) for p in Path(measurements).iterdir()
+                       if p.is_file()]
+        plan = OutputPlan(inputs, force)
+        for option, path in (("-o", output), ("--models", models_path),
+                             ("--residuals", residuals_path), ("--report", report_path)):
+            plan.add(option, path)
+        plan.check()  # every output before any work
         src = Path(measurements)
         if not src.exists():
             raise click.BadParameter(f"{src}: no such file or folder", param_hint="MEASUREMENTS")
@@ -119,11 +124,12 @@ def form_cmd(measurements, camera_path, output, fmt, strips_path, centres_path, 
         settings = FormSettings(y_convention=y_convention, alpha=alpha, snooping=not no_snooping,
                                 placement=placement)
         result = form_block(meas, camera, flight, settings, control)
-        write_csv(output, result.block)
-        write_csv(models_path, result.models)
-        if residuals_path:
-            write_csv(residuals_path, result.residuals)
-        if report_path:
-            write_json(report_path, result.to_dict())
+        with plan:  # the outputs appear together at the end, or not at all
+            write_csv(output, result.block)
+            write_csv(models_path, result.models)
+            if residuals_path:
+                write_csv(residuals_path, result.residuals)
+            if report_path:
+                write_json(report_path, result.to_dict())
     if "-" not in (output, report_path):
         click.echo(result.summary())
