@@ -24,7 +24,9 @@ from postcal.cli import main
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 BLOCK = (SAMPLES / "strip" / "block.csv").read_bytes()
-CONFIG = (SAMPLES / "strip" / "postcal.yaml").read_bytes()
+# image_sd 0: no variance-component iterations, a rigorous solve in a fifth of the time
+CONFIG = (SAMPLES / "strip" / "postcal.yaml").read_bytes().replace(
+    b"camera:\n", b"camera:\n  image_sd: 0\n", 1)
 CONTROL = (b"point,x,y,z,sx,sy,sz\n"
            b"T000_-01,0.58,-900.05,-0.03,0.05,0.05,0.05\n"
            b"T000_+01,0.32,899.76,0.36,0.05,0.05,0.05\n"
@@ -144,7 +146,7 @@ def config_mutant(draw) -> bytes:
     return (text + tail).encode("utf-8")
 
 
-COMMANDS = ["solve", "rigorous", "adjust"]
+COMMANDS = ["solve", "solve", "rigorous", "adjust"]  # the rigorous solve is the slowest
 
 
 class Mutant(tuple):
@@ -173,8 +175,8 @@ def case(draw) -> Mutant:
 def _args(command: str, d: Path) -> list[str]:
     common = [str(d / "block.csv")]
     if command == "solve":
-        return ["solve", *common, "--config", str(d / "postcal.yaml"), "-o", str(d / "o.csv"),
-                "--report", str(d / "r.json")]
+        return ["solve", *common, "--method", "direct", "--config", str(d / "postcal.yaml"), "-o",
+                str(d / "o.csv"), "--report", str(d / "r.json")]
     if command == "rigorous":
         return ["solve", *common, "--config", str(d / "postcal.yaml"), "--method", "rigorous",
                 "--control", str(d / "control.csv"), "-o", str(d / "o.csv"), "--report",
