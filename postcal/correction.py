@@ -15,6 +15,7 @@ from collections.abc import Iterable
 import numpy as np
 import pandas as pd
 
+from .errors import ComputationError
 from .reading import KIND_PC, Block
 
 FLAG_COLUMN = "correction_flag"
@@ -98,6 +99,11 @@ def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[dict] = (
     """
     flags = correction_flags(block, blunders)
     corr = np.where((flags == "")[:, None], corr, 0.0)
+    bad = ~np.isfinite(corr).all(axis=1)
+    if bad.any():  # an ill-conditioned solve: never write it
+        raise ComputationError(block.describe_rows(np.flatnonzero(bad), "the correction is not "
+                                                   "finite (an ill-conditioned solution)")
+                               + "; check the settings (sd, p_field) and the data of these models")
     table = block.table.copy()
     xyz = block.xyz + corr
     for i, c in enumerate("xyz"):

@@ -316,3 +316,16 @@ def test_form_outputs_checked_as_a_plan(tmp_path):
     assert_message(r, 2, "same file")
     assert (tmp_path / "camera.yaml").read_bytes() == before
     assert not (tmp_path / "out.csv").exists()
+
+
+def test_a_non_finite_correction_is_never_written(work):
+    import numpy as np
+
+    from postcal.correction import corrected_table
+    from postcal.errors import ComputationError
+
+    block = postcal.read_block(work / "block.csv")
+    corr = np.zeros((block.kind.size, 3))
+    corr[5, 1] = np.nan
+    with pytest.raises(ComputationError, match="not finite.*line 7"):
+        corrected_table(block, corr)
