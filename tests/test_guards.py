@@ -329,3 +329,43 @@ def test_a_non_finite_correction_is_never_written(work):
     corr[5, 1] = np.nan
     with pytest.raises(ComputationError, match="not finite.*line 7"):
         corrected_table(block, corr)
+
+
+def _leaves(obj):
+    from dataclasses import fields, is_dataclass
+
+    for sec in fields(obj):
+        value = getattr(obj, sec.name)
+        if is_dataclass(value):
+            yield from ((sec.name, f.name) for f in fields(value))
+
+
+@pytest.mark.parametrize("value", [1e300, -1e300, float("nan"), "abc", [1]])
+def test_every_configuration_key_refuses_absurd_values(value):
+    """Generic: a key added later is range-checked too, or this test names it."""
+    from postcal.config import Config, config_from_mapping
+
+    accepted = []
+    for sec, key in _leaves(Config()):
+        try:
+            config_from_mapping({sec: {key: value}}, source="c.yaml")
+        except InputError as exc:
+            assert f"{sec}.{key}" in str(exc) and "c.yaml" in str(exc)
+        else:
+            accepted.append(f"{sec}.{key}")
+    assert not accepted
+
+
+@pytest.mark.parametrize("value", [1e300, -1e300, float("nan"), "abc", [1]])
+def test_every_sim_yaml_key_refuses_absurd_values(value):
+    from postcal.photosim import SimSpec, spec_from_mapping
+
+    accepted = []
+    for sec, key in _leaves(SimSpec()):
+        try:
+            spec_from_mapping({sec: {key: value}}, source="sim.yaml")
+        except InputError as exc:
+            assert "sim.yaml" in str(exc)
+        else:
+            accepted.append(f"{sec}.{key}")
+    assert not accepted
