@@ -254,3 +254,35 @@ def test_an_output_through_a_symlink_keeps_the_link(work):
     assert solve(work, "-o", work / "link.csv", "--force").exit_code == 0
     assert (work / "link.csv").is_symlink()
     assert (work / "real.csv").read_text().startswith("strip,model,point")
+
+
+SLOW_SOLVE = """
+import sys, time
+def slow_write(path, table):  # a large -o: writing takes a while
+    from postcal.outputs import atomic_write
+    def write(handle):
+        for _ in range(3000):
+            handle.write(b"1,2,3\\n" * 20_000)
+            time.sleep(0.005)
+    atomic_write(path, write)
+import postcal.cli.solve as solve
+solve.write_csv = slow_write
+from postcal.cli import main
+main(sys.argv[1:])
+"""
+
+
+def test_sigkill_during_the_write_of_a_large_output_of_solve(work):
+    target = work / "corrected.csv"
+    target.write_text("old\n")
+    p = subprocess.Popen([sys.executable, "-c", SLOW_SOLVE, "solve", str(work / "block.csv"),
+                          "--method", "direct", "--config", str(work / "postcal.yaml"), "-o",
+                          str(target), "--force"], stdout=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not list(work.glob(".corrected.csv.*.tmp")):
+        assert time.time() < deadline and p.poll() is None, "the write never started"
+        time.sleep(0.05)
+    time.sleep(0.5)
+    p.kill()
+    p.wait(timeout=30)
+    assert target.read_text() == "old\n"
