@@ -28,6 +28,7 @@ import scipy.sparse.linalg as spla
 from .config import model_sd
 from .errors import ComputationError
 from .estimation import Normals
+from .rotations import rodrigues
 from .stochastic import ImageNoise
 
 
@@ -331,21 +332,10 @@ def back_substitute(red: Reduced, du: np.ndarray, M: int) -> tuple[np.ndarray, n
     return da[:nm * M].reshape(M, nm), dp
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices (M, 3, 3) of rotation vectors (M, 3)."""
-    angle = np.linalg.norm(w, axis=1)
-    k = w / np.where(angle > 0, angle, 1.0)[:, None]
-    Kx = np.zeros((w.shape[0], 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx -= Kx.transpose(0, 2, 1)
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
-
-
 def update(state: State, dm: np.ndarray, dp: np.ndarray) -> State:
     """Apply increments: shift, composed rotation, scale, points."""
     z = None if state.z is None else state.z + dm[:, 7:12]
-    return State(state.t + dm[:, :3], _rodrigues(dm[:, 3:6]) @ state.Q, state.s * (1 + dm[:, 6]),
+    return State(state.t + dm[:, :3], rodrigues(dm[:, 3:6]) @ state.Q, state.s * (1 + dm[:, 6]),
                  state.c, state.X + dp, z)
 
 
@@ -463,12 +453,13 @@ def _hat_traces(obs: Observations, red: Reduced, A: sp.csr_matrix, V: list[np.nd
     g = rng.choice([-1.0, 1.0], size=(A.shape[0], n_probe))
     y = A.T @ g  # N x = A^T g, solved through the reduction
     y_a, y_p = y[:na], y[na:]
+    N_ap = red.N_ap[:na]  # the model rows (a reduction with u columns has them below)
     Dy = np.einsum("pij,pjk->pik", red.d_inv, y_p.reshape(-1, 3, n_probe)).reshape(-1, n_probe)
     x_a = np.zeros((na, n_probe))
     if red.free.size:
-        x_a[red.free] = red.lu.solve(np.ascontiguousarray((y_a - red.N_ap @ Dy)[red.free]))
+        x_a[red.free] = red.lu.solve(np.ascontiguousarray((y_a - N_ap @ Dy)[red.free]))
     x_p = np.einsum("pij,pjk->pik", red.d_inv,
-                    (y_p - red.N_ap.T @ x_a).reshape(-1, 3, n_probe)).reshape(-1, n_probe)
+                    (y_p - N_ap.T @ x_a).reshape(-1, 3, n_probe)).reshape(-1, n_probe)
     Hg = A @ np.concatenate([x_a, x_p])
     return np.array([float(np.einsum("ij,ij->", g, Vi @ Hg)) / n_probe for Vi in V])
 
@@ -505,7 +496,7 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
     the observations.  ``floor``: the smallest sd of each component (noise-free data would drive
     them to zero); no estimated factor sd_i / start_i falls below 1/100 of the largest (a
     component that the data cannot tell from the others must not take infinite weight).
-    Returns the components and the observations built with them."""
+    Returns the components and the last converged state (a warm start for what follows)."""
     sd = np.array(start, dtype=float)
     start_sd = sd.copy()
     rng = np.random.default_rng(seed)
@@ -513,7 +504,9 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
     red_r = np.zeros(3)
     for it in range(1, max_iter + 1):
         obs = obs_of(*sd)
-        state, red, _, _ = iterate(obs, state, G=G, **kw)
+        # from the second round on the state is converged for nearly the same weights: two
+        # Gauss-Newton steps at most
+        state, red, _, _ = iterate(obs, state, G=G, **(kw if it == 1 else {**kw, "max_iter": 2}))
         du = np.zeros(0)
         if G is not None:
             N_u = red.normals.N
@@ -526,8 +519,9 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
                            obs.n_model_unknowns * obs.n_models + du.size:A.shape[1]]]
         V = _component_matrices(obs, tuple(sd))
         tr_PV = np.array([Vi.diagonal().sum() for Vi in V])
-        red0 = reduce(obs, state)  # the system without u, for the traces
-        tr_VH = _hat_traces(obs, red0, A_nou, V, n_probe, rng)
+        # the model factorisation and point blocks do not depend on the u columns: the traces
+        # (of the system without u) reuse them
+        tr_VH = _hat_traces(obs, red, A_nou, V, n_probe, rng)
         # (the few u columns are left out of the traces: their share of the redundancy, at
         # most K of thousands, is neglected)
         r_i = np.clip(tr_PV - tr_VH, 1e-9, None)
@@ -543,5 +537,4 @@ def estimate_components(obs_of, start: tuple[float, float, float], estimate: tup
             break
     names = tuple(n for n, e in zip(COMPONENTS, estimate) if e)
     comp = Components(float(sd[0]), float(sd[1]), float(sd[2]), names, tuple(map(float, red_r)), it)
-    obs = obs_of(*sd)
-    return comp, obs
+    return comp, state

@@ -1,15 +1,14 @@
-"""Map library errors to click exceptions: input errors exit 2, computation errors exit 1.
+"""Map library errors to click exceptions and print every error as ``postcal: error: ...``.
 
-Every message is one ``postcal: ...`` line on stderr, never a traceback.  Numerical failures
-that escape the solvers' own guards (numpy's LinAlgError, an overflow) are computation errors
-with a stated reason; a closed output pipe is an error too (the output is cut).
+Exit status (docs/cli.md): 0 done, 1 a computation that cannot be done (or, for ``batch``, some
+block failed), 2 bad input or usage.  Never a traceback.
 """
 
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Iterator
-from typing import IO, Any
 
 import click
 import numpy as np
@@ -17,22 +16,39 @@ import numpy as np
 from ..errors import ComputationError, InputError
 from ..outputs import silence_stdout
 
-
-class _Problem(click.ClickException):
-    def show(self, file: IO[Any] | None = None) -> None:
-        click.echo(f"postcal: {self.format_message()}", file=file, err=True)
+PREFIX = "postcal"
 
 
-class InputProblem(_Problem):
+class InputProblem(click.ClickException):
     """Bad input (file, configuration, option value): exit status 2, no traceback."""
 
     exit_code = 2
 
+    def show(self, file: object = None) -> None:  # click's signature
+        show_error(self)
 
-class ComputationProblem(_Problem):
-    """Valid input, but the computation cannot be done: exit status 1, with the reason."""
 
-    exit_code = 1
+class ComputationProblem(click.ClickException):
+    """A computation that cannot be done: exit status 1."""
+
+    def show(self, file: object = None) -> None:
+        show_error(self)
+
+
+def show_error(exc: click.ClickException) -> None:
+    """Print a click exception on stderr with the ``postcal: error:`` prefix of the warnings.
+
+    Parameters
+    ----------
+    exc : click.ClickException
+        The exception; a usage error also prints the usage line and the help hint.
+    """
+    err = sys.stderr
+    if isinstance(exc, click.UsageError) and exc.ctx is not None:
+        click.echo(exc.ctx.get_usage(), file=err)
+        if exc.ctx.command.get_help_option(exc.ctx) is not None:
+            click.echo(f"Try '{exc.ctx.command_path} -h' for help.", file=err)
+    click.echo(f"{PREFIX}: error: {exc.format_message()}", file=err)
 
 
 _NUMERIC = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError)
@@ -40,6 +56,12 @@ _NUMERIC = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisi
 
 @contextlib.contextmanager
 def user_errors() -> Iterator[None]:
+    """Turn :class:`InputError` into exit status 2 and :class:`ComputationError` into 1.
+
+    Numerical failures that escape the solvers' own guards (numpy's LinAlgError, an overflow)
+    are computation errors with a stated reason; a closed output pipe is exit 1 too (the output
+    is cut).
+    """
     try:
         yield
     except InputError as exc:
@@ -55,14 +77,6 @@ def user_errors() -> Iterator[None]:
         silence_stdout()
         raise ComputationProblem("standard output: the reader closed the pipe before the output "
                                  "was complete; the output is cut") from None
-
-
-class PostcalGroup(click.Group):
-    """The command group; a closed stdout (``postcal solve ... | head -1``) is exit 1."""
-
-    def invoke(self, ctx: click.Context) -> Any:
-        with user_errors():
-            return super().invoke(ctx)
 
 
 @contextlib.contextmanager
