@@ -17,9 +17,10 @@ import sys
 import click
 
 from .. import __version__
+from ..outputs import silence_stdout
 from ..threads import ENV as THREADS_ENV
 from ..threads import blas_threads, requested
-from .errors import show_error
+from .errors import PREFIX, ComputationProblem, show_error
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
@@ -57,6 +58,15 @@ class PostcalGroup(click.Group):
     """A click group that prints every error with the ``postcal: error:`` prefix and imports a
     command's module only when the command is used."""
 
+    def invoke(self, ctx: click.Context) -> object:
+        """Run the command; a closed stdout is exit 1 with a message (click would exit silently)."""
+        try:
+            return super().invoke(ctx)
+        except BrokenPipeError:
+            silence_stdout()
+            raise ComputationProblem("standard output: the reader closed the pipe before the "
+                                     "output was complete; the output is cut") from None
+
     def main(self, args: list[str] | None = None, prog_name: str | None = None,  # type: ignore[override]
              complete_var: str | None = None, standalone_mode: bool = True, **extra: object) -> object:
         """Run the command line; a click error becomes ``postcal: error: ...`` and its exit code."""
@@ -72,8 +82,12 @@ class PostcalGroup(click.Group):
         except (click.exceptions.Abort, KeyboardInterrupt):
             click.echo("postcal: error: interrupted", file=sys.stderr)
             sys.exit(130)
-        except BrokenPipeError:  # e.g. postcal solve ... | head
-            sys.exit(0)
+        except BrokenPipeError:  # e.g. postcal solve ... | head: the output is cut, an error
+            # (normally caught in invoke, before click's own silent exit 1)
+            silence_stdout()
+            click.echo(f"{PREFIX}: error: standard output: the reader closed the pipe before the "
+                       "output was complete; the output is cut", file=sys.stderr)
+            sys.exit(1)
         sys.exit(0)
 
     def list_commands(self, ctx: click.Context) -> list[str]:

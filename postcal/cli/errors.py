@@ -11,8 +11,10 @@ import sys
 from collections.abc import Iterator
 
 import click
+import numpy as np
 
 from ..errors import ComputationError, InputError
+from ..outputs import silence_stdout
 
 PREFIX = "postcal"
 
@@ -49,12 +51,40 @@ def show_error(exc: click.ClickException) -> None:
     click.echo(f"{PREFIX}: error: {exc.format_message()}", file=err)
 
 
+_NUMERIC = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError)
+
+
 @contextlib.contextmanager
 def user_errors() -> Iterator[None]:
-    """Turn :class:`InputError` into exit status 2 and :class:`ComputationError` into 1."""
+    """Turn :class:`InputError` into exit status 2 and :class:`ComputationError` into 1.
+
+    Numerical failures that escape the solvers' own guards (numpy's LinAlgError, an overflow)
+    are computation errors with a stated reason; a closed output pipe is exit 1 too (the output
+    is cut).
+    """
     try:
         yield
     except InputError as exc:
         raise InputProblem(str(exc)) from None
     except ComputationError as exc:
         raise ComputationProblem(str(exc)) from None
+    except _NUMERIC as exc:  # the last guard: a solver met numbers it cannot handle
+        raise ComputationProblem(
+            f"the computation failed numerically ({type(exc).__name__}: {exc}); the data or the "
+            "settings are degenerate (coincident points, an extreme sd or focal length); check "
+            "them, or run with -v to see the stage") from None
+    except BrokenPipeError:
+        silence_stdout()
+        raise ComputationProblem("standard output: the reader closed the pipe before the output "
+                                 "was complete; the output is cut") from None
+
+
+@contextlib.contextmanager
+def naming(source: str) -> Iterator[None]:
+    """Errors of a computation on ``source`` name it (e.g. "no tie pairs", "singular")."""
+    try:
+        yield
+    except (InputError, ComputationError) as exc:
+        if source and source not in str(exc):
+            raise type(exc)(f"{source}: {exc}") from None
+        raise

@@ -44,7 +44,19 @@ def _config_path(ctx: click.Context, param: click.Parameter, value: str | None) 
 config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=False, allow_dash=True),
                           callback=_config_path,
                           help="postcal.yaml with camera, p-field and estimation settings; '-' = stdin.")
-focal_opt = click.option("--focal-length", type=float, callback=_positive,
+def _focal_length(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:
+    from ..config import _RANGES
+
+    lo, hi, unit = _RANGES[("camera", "focal_length")]
+    if value is not None and not value > 0:  # NaN fails too
+        raise click.BadParameter(f"must be positive, not {value:g} (it lies between {lo:g} and "
+                                 f"{hi:g} {unit})")
+    if value is not None and not lo <= value <= hi:
+        raise click.BadParameter(f"must lie between {lo:g} and {hi:g} {unit}, not {value:g}")
+    return value
+
+
+focal_opt = click.option("--focal-length", type=float, callback=_focal_length,
                          help="Camera constant in mm (overrides camera.focal_length).")
 force_opt = click.option("--force", is_flag=True, help="Replace existing output files.")
 # -v/-q belong to the group (``postcal -v solve ...``); the commands accept them too, hidden, so

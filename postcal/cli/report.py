@@ -11,7 +11,7 @@ import click
 
 from ..errors import InputError
 from ..figures import write_report
-from ..reading import check_writable
+from ..outputs import OutputPlan
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
@@ -62,8 +62,9 @@ def report_cmd(report_path, out_dir, per_strip, force, verbose, quiet):
         from ..figures import require_matplotlib
 
         require_matplotlib()
-        if Path(out_dir).is_dir():
-            check_writable(Path(out_dir) / "report.html", force)
+        plan = OutputPlan([("the report", report_path)], force)
+        plan.add("--out", out_dir, kind="dir", names=("report.html",))
+        plan.check()  # before any work: an input among the outputs, no parent folder, read-only
         report = load_report(report_path)
         t0 = time.perf_counter()
         show = verbosity() >= 0
@@ -79,6 +80,7 @@ def report_cmd(report_path, out_dir, per_strip, force, verbose, quiet):
             else:
                 click.echo(text, err=True)
 
-        page, figures = write_report(report, out_dir, per_strip=per_strip or None,
-                                     progress=progress)
+        with plan, plan.immediate_dir(out_dir):  # what a failed run drew is removed again
+            page, figures = write_report(report, out_dir, per_strip=per_strip or None,
+                                         progress=progress)
     click.echo(f"{len(figures)} figures and {page}")

@@ -8,10 +8,11 @@ import warnings
 
 import click
 
-from ..correction import corrected_table
+from ..correction import FLAG_COLUMN, corrected_table, flag_counts
+from ..errors import InputError
+from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from ..pipeline import solve
 from ..reading import (
-    check_writable,
     read_block,
     read_config,
     read_control,
@@ -19,7 +20,7 @@ from ..reading import (
     write_json,
 )
 from ..report import COMPACT_STRIPS
-from .errors import user_errors
+from .errors import naming, user_errors
 from .options import (
     config_opt,
     focal_opt,
@@ -81,18 +82,17 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
     """
     setup_logging(verbose, quiet)
     with user_errors():
-        if output is not None and output == report_path:
-            raise click.UsageError("--output and --report name the same file")
-        for path in (output, report_path):
-            check_writable(path, force, inputs=(block, config_path or "-"))
+        plan = OutputPlan([("the block file", block), ("the configuration", config_path),
+                           ("the control file", control_path)], force)
+        plan.add("-o", output)
+        plan.add("--report", report_path)
+        plan.add("--points", points_path)
+        plan.add("--plots", plots_dir, kind="dir", names=FIGURE_NAMES, patterns=FIGURE_PATTERNS)
+        plan.check()  # every output before any work: nothing is written if one cannot be
         if plots_dir is not None:
             from ..figures import require_matplotlib
 
             require_matplotlib()  # before any work: without it, nothing else changes
-            from pathlib import Path
-
-            if Path(plots_dir).is_dir():
-                check_writable(Path(plots_dir) / "report.html", force)
         cfg = read_config(config_path)
         overrides = {}
         if focal_length is not None:
@@ -102,10 +102,12 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             overrides["estimation"] = est
         if overrides:
             cfg = cfg.with_overrides(**overrides)
+        if cfg.camera.focal_length is None:
+            raise InputError(f"{config_path or 'no --config given'}: no focal length: give "
+                             "camera.focal_length (mm) in the configuration or --focal-length")
         if points_path is not None and method != "rigorous":
             raise click.UsageError("--points needs --method rigorous (the direct method does not "
                                    "adjust the points)")
-        check_writable(points_path, force, inputs=(block,))
         if control_path is not None and method != "rigorous":
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
@@ -113,22 +115,29 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)
         control = read_control(control_path, data) if control_path else None
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), naming(data.source):
             warnings.simplefilter("ignore")  # they are in the report and the summary
             result = solve(data, cfg, method=method, control=control)
-        if output is not None:
-            write_csv(output, corrected_table(data, result.corrections))
-        if report_path is not None:
-            write_json(report_path, result.to_dict())
-        if points_path is not None:
-            from .adjust import points_table
+        corrected = corrected_table(data, result.corrections, result.blunders)
+        flags = flag_counts(corrected[FLAG_COLUMN].to_numpy())
+        if any(flags.values()):
+            log.warning("%d row(s) written uncorrected (%s); see the column %s", sum(flags.values()),
+                        ", ".join(f"{k}: {v}" for k, v in flags.items() if v), FLAG_COLUMN)
+        with plan:  # outputs appear together at the end, or not at all
+            if output is not None:
+                write_csv(output, corrected)
+            if report_path is not None:
+                write_json(report_path, dict(result.to_dict(), uncorrected_rows=flags))
+            if points_path is not None:
+                from .adjust import points_table
 
-            write_csv(points_path, points_table(data, result.adjustment_after))
-        if plots_dir is not None:
-            from ..figures import write_report
+                write_csv(points_path, points_table(data, result.adjustment_after))
+            if plots_dir is not None:
+                from ..figures import write_report
 
-            page, _ = write_report(result.to_dict(), plots_dir)
-            log.info("figures and %s", page)
+                with plan.immediate_dir(plots_dir):  # report.html embeds the figures read back
+                    page, _ = write_report(result.to_dict(), plots_dir)
+                log.info("figures and %s", page)
     text = result.summary(full=full or None)
     if "-" not in (output, report_path):
         click.echo(text, nl=False)
