@@ -85,7 +85,7 @@ class Job:
         return [p for p in (self.block, self.config, self.control, common_config) if p]
 
 
-def discover(paths: Iterable[str | os.PathLike]) -> list[Job]:
+def discover(paths: Iterable[str | os.PathLike[str]]) -> list[Job]:
     """Jobs for block files and folders, in the order given.
 
     Parameters
@@ -131,7 +131,7 @@ def discover(paths: Iterable[str | os.PathLike]) -> list[Job]:
     return jobs
 
 
-def check_outputs(jobs: list[Job], out_dir: str | os.PathLike, common_config: str | None = None,
+def check_outputs(jobs: list[Job], out_dir: str | os.PathLike[str], common_config: str | None = None,
                   force: bool = False, resume: bool = False) -> None:
     """Refuse (before any work) outputs that would replace an input or, without ``force`` or
     ``resume``, an earlier output.
@@ -184,7 +184,7 @@ def check_outputs(jobs: list[Job], out_dir: str | os.PathLike, common_config: st
                          f"or --resume to rerun only the blocks whose inputs changed")
 
 
-def _sha256_file(path: str | os.PathLike) -> str:
+def _sha256_file(path: str | os.PathLike[str]) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as handle:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
@@ -193,7 +193,7 @@ def _sha256_file(path: str | os.PathLike) -> str:
 
 
 def job_key(job: Job, common_config: str | None, method: str = "rigorous",
-            overrides: dict | None = None, plots: bool = False) -> str:
+            overrides: dict[str, Any] | None = None, plots: bool = False) -> str:
     """The job key: a hash of everything the outputs of a block depend on.
 
     The content (not the names or times) of block.csv, the block's postcal.yaml and
@@ -275,7 +275,7 @@ def _output_hashes(folder: Path) -> dict[str, str]:
 
 
 def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "rigorous",
-            overrides: dict | None = None, plots: bool = False, key: str | None = None) -> dict:
+            overrides: dict[str, Any] | None = None, plots: bool = False, key: str | None = None) -> dict[str, Any]:
     """Solve one block and write its outputs, ``job.json`` last.
 
     Parameters
@@ -365,10 +365,10 @@ def _remove_outputs(folder: Path) -> None:
             (folder / name).unlink(missing_ok=True)
 
 
-RUNNER: Callable[..., dict] = run_one  # what the workers call (replaceable for fault tests)
+RUNNER: Callable[..., dict[str, Any]] = run_one  # what the workers call (replaceable for fault tests)
 
 
-def summary_of(report: dict) -> dict:
+def summary_of(report: dict[str, Any]) -> dict[str, Any]:
     """The summary columns of one block from its report (raw units: rad, um, m).
 
     Parameters
@@ -395,7 +395,7 @@ def summary_of(report: dict) -> dict:
     return out
 
 
-def up_to_date(job: Job, out_dir: str | os.PathLike, key: str) -> dict | None:
+def up_to_date(job: Job, out_dir: str | os.PathLike[str], key: str) -> dict[str, Any] | None:
     """The summary row of a block whose outputs belong to ``key`` and are intact, else None.
 
     Parameters
@@ -433,9 +433,9 @@ def up_to_date(job: Job, out_dir: str | os.PathLike, key: str) -> dict | None:
 
 def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: str = "rigorous",
               n_jobs: int = 1, scheduler: str | None = None, resume: bool = False,
-              progress: Progress | None = None, overrides: dict | None = None,
+              progress: Progress | None = None, overrides: dict[str, Any] | None = None,
               plots: bool = False, angle_unit: str = "mgon",
-              runner: Callable[..., dict] | None = None) -> pd.DataFrame:
+              runner: Callable[..., dict[str, Any]] | None = None) -> pd.DataFrame:
     """Run every job; rows in the order of ``jobs`` whatever the order of completion.
 
     Parameters
@@ -473,8 +473,8 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
     """
     runner = runner or RUNNER
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    rows: dict[int, dict] = {}
-    todo: list[tuple[int, tuple]] = []
+    rows: dict[int, dict[str, Any]] = {}
+    todo: list[tuple[int, tuple[Any, ...]]] = []
     for i, job in enumerate(jobs):
         if job.problem:
             rows[i] = _failed_row(job, job.problem)
@@ -502,7 +502,7 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
     return summary_table([rows[i] for i in range(total)], angle_unit)
 
 
-def _failed_row(job: Job, message: str, status: str = "failed") -> dict:
+def _failed_row(job: Job, message: str, status: str = "failed") -> dict[str, Any]:
     return {"block": job.name, "status": status, "message": message, "seconds": np.nan}
 
 
@@ -532,7 +532,7 @@ def _without_main() -> Iterator[None]:
 
     real = spawn.get_preparation_data
 
-    def preparation(name: str) -> dict:
+    def preparation(name: str) -> dict[str, Any]:
         data = real(name)
         data.pop("init_main_from_path", None)
         data.pop("init_main_from_name", None)
@@ -642,7 +642,7 @@ class _Worker:
         self.conn.close()
 
 
-def _died(job: Job, exitcode: int | None) -> dict:
+def _died(job: Job, exitcode: int | None) -> dict[str, Any]:
     if exitcode is not None and exitcode < 0:
         try:
             how = f"killed by signal {signal.Signals(-exitcode).name}"
@@ -653,13 +653,13 @@ def _died(job: Job, exitcode: int | None) -> dict:
     return _failed_row(job, f"worker died ({how}) while solving this block")
 
 
-def _execute_local(todo: list[tuple[int, tuple]], n_jobs: int, runner: Callable[..., dict],
-                   done: Callable[[int], None]) -> dict[int, dict]:
+def _execute_local(todo: list[tuple[int, tuple[Any, ...]]], n_jobs: int, runner: Callable[..., dict[str, Any]],
+                   done: Callable[[int], None]) -> dict[int, dict[str, Any]]:
     """Run the tasks on ``n_jobs`` worker processes, one block at a time each; a worker that
     dies is that block's failure row and is replaced."""
     from multiprocessing.connection import wait
 
-    out: dict[int, dict] = {}
+    out: dict[int, dict[str, Any]] = {}
     if not todo:
         return out
     ctx = _context()
@@ -709,13 +709,13 @@ def _execute_local(todo: list[tuple[int, tuple]], n_jobs: int, runner: Callable[
     return out
 
 
-def _execute_dask(todo: list[tuple[int, tuple]], scheduler: str, runner: Callable[..., dict],
-                  done: Callable[[int], None]) -> dict[int, dict]:
+def _execute_dask(todo: list[tuple[int, tuple[Any, ...]]], scheduler: str, runner: Callable[..., dict[str, Any]],
+                  done: Callable[[int], None]) -> dict[int, dict[str, Any]]:
     try:
         from distributed import Client, as_completed
     except ImportError:
         raise InputError("--scheduler needs Dask: pip install 'postcal[dask]'") from None
-    out: dict[int, dict] = {}
+    out: dict[int, dict[str, Any]] = {}
     if not todo:
         return out
     try:
@@ -746,7 +746,7 @@ RMS = [f"rms_{k}_{when}" for when in ("before", "after") for k in "xyz"]
 _P_ORDER = ("pa", "pb", "pd", "ps")
 
 
-def _param_order(name: str) -> tuple:
+def _param_order(name: str) -> tuple[Any, ...]:
     from .parameters import RO_NAMES
 
     if name in RO_NAMES:
@@ -771,7 +771,7 @@ def _round(x: Any, decimals: int) -> float:
     return round(float(x), decimals) if x is not None and np.isfinite(float(x)) else np.nan
 
 
-def summary_table(rows: list[dict], angle_unit: str = "mgon") -> pd.DataFrame:
+def summary_table(rows: list[dict[str, Any]], angle_unit: str = "mgon") -> pd.DataFrame:
     """One row per block in display units with unit-bearing column names, values rounded to
     their precision.
 

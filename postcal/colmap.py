@@ -137,7 +137,7 @@ def read_points3d(path: Path) -> set[int]:
     return ids
 
 
-def read_colmap(folder: str | os.PathLike, camera: Mapping[str, Any] | None = None,
+def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None = None,
                 camera_source: str = "camera.yaml") -> tuple[Measurements, Camera, Flight]:
     """Read a COLMAP text model: the measurements (mm), the camera and the approximate
     projection centres (strips found from them, see :func:`postcal.form.strips_from_positions`).

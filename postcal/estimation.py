@@ -12,6 +12,7 @@ whose singular value is below ``tol`` times the largest is not determined by the
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -209,7 +210,7 @@ class FTest:
     # ``passed`` then compares it, not ``p_value``, with ``alpha``
     p_adjusted: float | None = None
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         out = {"F": self.F, "df1": self.df1, "df2": self.df2, "p_value": self.p_value,
                "alpha": self.alpha, "congruent": self.passed}
         if self.p_adjusted is not None:
@@ -514,7 +515,7 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
     comp = np.zeros(lw.size, dtype=int) if components is None else np.asarray(components)
     n_comp = 1 if components is None else n_components
     testable_groups = np.ones(n_groups, dtype=bool) if eligible is None else eligible
-    rejected: list = []
+    rejected: list[Any] = []
     vc = None if start is None else VarianceComponents(np.asarray(start, dtype=float),
                                                        np.zeros(n_comp))
     rounds = 0

@@ -45,10 +45,10 @@ def require_matplotlib():
 class Figure:
     name: str  # file name (png)
     caption: str
-    data: dict  # the numbers drawn
+    data: dict[str, Any]  # the numbers drawn
 
 
-def block_label(report: dict) -> str:
+def block_label(report: dict[str, Any]) -> str:
     """The block's name for titles: the file name, with its folder when the file has the
     generic name block.csv (every block of a batch is a ``block.csv``)."""
     src = Path(str(report["source"]))
@@ -57,7 +57,7 @@ def block_label(report: dict) -> str:
     return src.name
 
 
-def _title(report: dict, what: str) -> str:
+def _title(report: dict[str, Any], what: str) -> str:
     """Two lines (never cut off): what is drawn, then block and method."""
     return f"{what}\n{block_label(report)}, {report['method']} method"
 
@@ -130,20 +130,20 @@ def _integer_counts(ax: Any, axis: str = "y") -> None:
     (ax.yaxis if axis == "y" else ax.xaxis).set_major_locator(MaxNLocator(integer=True))
 
 
-def _unit_scale(name: str, report: dict) -> tuple[float, str]:
+def _unit_scale(name: str, report: dict[str, Any]) -> tuple[float, str]:
     """Display factor and unit of a parameter (the summary's: angle unit of the report, um)."""
     from .report import _scale
 
     return _scale("rad" if name in RO_NAMES else "um", report["config"]["display"]["angle_unit"])
 
 
-def _junctions(report: dict) -> dict:
+def _junctions(report: dict[str, Any]) -> dict[str, Any]:
     from .results import junction_histograms
 
     return junction_histograms(report["figures"]["junctions"])
 
 
-def histograms(report: dict, strip: str | None = None):
+def histograms(report: dict[str, Any], strip: str | None = None):
     """DZ3-DZ1, DX1-DX3, DY3-DY1, DY2 before and after the correction (mm), with the mean
     value the parameters predict marked; one count per tie triplet, fixed bins."""
     from .results import unpack_hist
@@ -176,7 +176,7 @@ def histograms(report: dict, strip: str | None = None):
     return fig, {"counts": counts, "triplets": n_trip}
 
 
-def vectors(report: dict, which: str):
+def vectors(report: dict[str, Any], which: str):
     """Tie-pair discrepancies over the block: planimetric arrows, height as colour (mm).
 
     Each figure has its own arrow scale (the 90th percentile arrow is 4 % of the block) and
@@ -215,7 +215,7 @@ def vectors(report: dict, which: str):
                  "dz_limit_mm": zlim}
 
 
-def _base_values(params: dict, rows: int) -> np.ndarray:
+def _base_values(params: dict[str, Any], rows: int) -> np.ndarray:
     from .parameters import base_names, parameterisation
 
     names = [n for n, p in params.items() if p["status"] == "estimated"
@@ -226,7 +226,7 @@ def _base_values(params: dict, rows: int) -> np.ndarray:
     return T @ np.array([params[n]["value"] for n in names])
 
 
-def deformation(report: dict, strip: str | None = None):
+def deformation(report: dict[str, Any], strip: str | None = None):
     """The estimated deformation of one model (flat, nominal geometry) over the model area:
     X, Y arrows and Z contours, in mm."""
     from .design import model_jacobian
@@ -264,7 +264,7 @@ def deformation(report: dict, strip: str | None = None):
     return fig, {"max_dz_mm": float(np.abs(d[:, 2]).max()), "max_dxy_mm": plen}
 
 
-def parameters(report: dict):
+def parameters(report: dict[str, Any]):
     """Each parameter per strip with its error bar, beside the block-wide value.
 
     Strips are in report order along x (labels thinned to at most :data:`MAX_TICK_LABELS`).
@@ -273,7 +273,7 @@ def parameters(report: dict):
     plt = require_matplotlib()
     blk = report["block"]["parameters"]
 
-    def estimated(params: dict) -> list[str]:
+    def estimated(params: dict[str, Any]) -> list[str]:
         return [n for n, p in params.items()
                 if p["status"] == "estimated" and not p.get("note", "").startswith("derived")]
 
@@ -327,7 +327,7 @@ def parameters(report: dict):
         ax.set_xlabel(f"strip ({len(xs)} of {len(strips)} estimate it)", fontsize=8)
         drawn[n] = len(xs)
     if names:
-        handles: dict = {}
+        handles: dict[str, Any] = {}
         for ax in axes.ravel()[:len(names)]:
             for h, lab in zip(*ax.get_legend_handles_labels()):
                 handles.setdefault(lab, h)
@@ -341,7 +341,7 @@ def parameters(report: dict):
     return fig, {"parameters": drawn, "other_set": int((~same).sum())}
 
 
-def correlations(report: dict):
+def correlations(report: dict[str, Any]):
     """The block-wide correlation matrix, numbers in white on dark cells."""
     plt = require_matplotlib()
     c = report["block"]["correlations"]
@@ -369,7 +369,7 @@ def correlations(report: dict):
     return fig, {"size": len(names), "white_labels": int(dark)}
 
 
-def check_points(report: dict, kind: str = "check"):
+def check_points(report: dict[str, Any], kind: str = "check"):
     """Check-point errors (control-point residuals, ``kind="control"``) before and after the
     correction and re-adjustment (rigorous method): plan views with the planimetric error as an
     arrow and the height error as colour, on the same scales before and after, beside
@@ -386,7 +386,7 @@ def check_points(report: dict, kind: str = "check"):
     names = sorted(set(before) & set(after))
     placed = [n for n in names if n in pos]
 
-    def mm(d: dict, ns: list[str]) -> np.ndarray:
+    def mm(d: dict[str, Any], ns: list[str]) -> np.ndarray:
         return np.array([[np.nan if v is None else 1000 * v for v in d[n]] for n in ns],
                         dtype=float).reshape(-1, 3)
 
@@ -458,7 +458,7 @@ def check_points(report: dict, kind: str = "check"):
     return fig, {"points": len(names), "placed": len(placed), "scale_mm": keys, "cells": cells}
 
 
-def render(report: dict, out_dir: str | Path, per_strip: bool | None = None,
+def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None = None,
            progress: Callable[[int, int, str], None] | None = None) -> list[Figure]:
     """The figures of a report as PNG files in ``out_dir``.
 
@@ -522,11 +522,11 @@ def render(report: dict, out_dir: str | Path, per_strip: bool | None = None,
     return figures
 
 
-_JOBS: list = []  # (path, make) of the figures being rendered (read by forked workers)
+_JOBS: list[Any] = []  # (path, make) of the figures being rendered (read by forked workers)
 PARALLEL_FROM = 8  # figures; fewer are drawn in this process
 
 
-def _draw(i: int) -> dict:
+def _draw(i: int) -> dict[str, Any]:
     """Draw figure ``i`` of :data:`_JOBS` into its PNG; the numbers it drew."""
     from .reading import atomic_write
 
@@ -538,7 +538,7 @@ def _draw(i: int) -> dict:
     return data
 
 
-def _map_jobs(n: int) -> Iterator[dict]:
+def _map_jobs(n: int) -> Iterator[dict[str, Any]]:
     """The figures in order, drawn by two forked processes when there are many and the machine
     has two cores (the PNG bytes do not depend on it), else here."""
     import multiprocessing as mp
@@ -569,7 +569,7 @@ def _section_links(text: str, sections: set[str]) -> str:
     return re.sub(r"\[\[([A-Za-z ]+)\]\]", link, html.escape(text))
 
 
-def _headline(report: dict) -> list[tuple[str, str]]:
+def _headline(report: dict[str, Any]) -> list[tuple[str, str]]:
     """The results a reader looks for first: sigma0, global test, check-point RMSE."""
     from .report import plural, ratio, strip_flags
 
@@ -599,7 +599,7 @@ def _headline(report: dict) -> list[tuple[str, str]]:
     return rows
 
 
-def html_page(report: dict, figures: list[Figure], folder: str | Path) -> str:
+def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path) -> str:
     """One self-contained page: the headline results, the parameter table (value, sd with the
     sd's decimals, t, significance), the strips that fail a test, the blunders, the warnings
     (linked to their sections), every figure embedded, and the full text summary."""
@@ -682,7 +682,7 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 """
 
 
-def write_report(report: dict, out_dir: str | Path, per_strip: bool | None = None,
+def write_report(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None = None,
                  progress: Callable[[int, int, str], None] | None = None
                  ) -> tuple[Path, list[Figure]]:
     """Figures and report.html in ``out_dir`` (created); see :func:`render`."""

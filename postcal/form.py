@@ -156,7 +156,7 @@ def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
                   number("pixel_size") if "pixel_size" in data else base.pixel_size)
 
 
-def read_camera(path: str | os.PathLike, require_focal: bool = True,
+def read_camera(path: str | os.PathLike[str], require_focal: bool = True,
                 base: Camera | None = None) -> Camera:
     """Read camera.yaml: focal_length (mm), principal_point [x0, y0] (mm), radial [k1, k2, k3]
     (mm^-2, mm^-4, mm^-6), sd (mm), pixel_size (mm, COLMAP)."""
@@ -180,7 +180,7 @@ class Measurements:
                         for r in rows)
 
 
-def _small_table(src: str | os.PathLike | IO[str], required: tuple[str, ...],
+def _small_table(src: str | os.PathLike[str] | IO[str], required: tuple[str, ...],
                  schema: str) -> tuple[pd.DataFrame, str]:
     """A CSV file as stripped text columns (header = line 1), its required columns checked."""
     handle, source = _open_text(src)
@@ -237,7 +237,7 @@ def _ids(table: pd.DataFrame, col: str, source: str) -> np.ndarray:
     return ids
 
 
-def read_measurements(src: str | os.PathLike | IO[str]) -> Measurements:
+def read_measurements(src: str | os.PathLike[str] | IO[str]) -> Measurements:
     """Read a CSV of image measurements: columns photo, point, x, y (mm) and optionally sd (mm).
 
     x, y are in the fiducial (or principal-point) frame of the photo, image x along the flight.
@@ -285,7 +285,7 @@ class Flight:
     inferred: bool = False  # strips found from the positions (direction from the images)
 
 
-def read_strips(src: str | os.PathLike | IO[str]) -> tuple[tuple[str, tuple[str, ...]], ...]:
+def read_strips(src: str | os.PathLike[str] | IO[str]) -> tuple[tuple[str, tuple[str, ...]], ...]:
     """strips.csv: columns strip, photo; the photos of each strip in flight order (earlier first)."""
     table, source = _small_table(src, ("strip", "photo"), "the strip file has columns strip, "
                                  "photo, one row per photo, in flight order within each strip")
@@ -305,7 +305,7 @@ def read_strips(src: str | os.PathLike | IO[str]) -> tuple[tuple[str, tuple[str,
     return tuple(out)
 
 
-def read_centres(src: str | os.PathLike | IO[str]) -> dict[str, np.ndarray]:
+def read_centres(src: str | os.PathLike[str] | IO[str]) -> dict[str, np.ndarray]:
     """centres.csv: columns photo, x, y, z (m): approximate projection centres (e.g. GNSS)."""
     table, source = _small_table(src, ("photo", "x", "y", "z"), "the centre file has columns "
                                  "photo, x, y, z (approximate projection centres, m)")
@@ -359,7 +359,7 @@ def strips_from_positions(centres: dict[str, np.ndarray], source: str,
     return tuple((f"S{k + 1}", tuple(ids[i] for i in s)) for k, s in enumerate(strips))
 
 
-def read_control_kinds(src: str | os.PathLike | IO[str]) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+def read_control_kinds(src: str | os.PathLike[str] | IO[str]) -> tuple[dict[str, str], dict[str, np.ndarray]]:
     """control.csv (the file ``postcal adjust --control`` reads): point ids, their kind
     (optional column ``kind``: control | check, default control) and full x, y, z (m) where
     sx, sy, sz are not empty (used to place a chained block)."""
@@ -539,7 +539,7 @@ def _orient_strips(meas: Measurements, flight: Flight, camera: Camera) -> Flight
 class _RO:
     theta: np.ndarray  # (M, 5) rad
     ok: np.ndarray  # (M,) bool: oriented
-    note: list  # (M,) why not
+    note: list[Any]  # (M,) why not
     v: np.ndarray  # (n,) residual y-parallax, mm
     weight: np.ndarray  # (n,) 1/mm^2
     redundancy: np.ndarray  # (n,) redundancy numbers

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -203,7 +204,7 @@ def _tie_note(name: str) -> str:
     return ""
 
 
-def _derived(params: list[ParameterResult], est: Estimate, s0: float, have_sd: bool) -> list:
+def _derived(params: list[ParameterResult], est: Estimate, s0: float, have_sd: bool) -> list[Any]:
     """pd = (pa + pb)/2 and ps = (pa - pb)/2 where both pa and pb of a row set are estimated."""
     names = est.param.names
     done = {p.name for p in params if p.status == "estimated"}
@@ -274,7 +275,7 @@ def _variance_estimated(cfg: Config) -> bool:
 
 
 def _global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
-                 truncation: float = 1.0) -> dict | None:
+                 truncation: float = 1.0) -> dict[str, Any] | None:
     """Two-sided chi-square test of v^T P v against its expectation dof (a priori sd of unit
     weight 1): p = 2 min(P(chi2_dof <= X), P(chi2_dof >= X)) with X = Omega / tau, failed if
     p < alpha (too small a sigma0 fails as well as too large a one).
@@ -438,13 +439,13 @@ class _Direct:
         self.rejected = np.zeros(rows.D.shape[0], dtype=bool)
         self.tested = np.zeros(rows.D.shape[0], dtype=bool)  # pairs tested in a strip solution
         self.rejected_order: list[int] = []  # rejected pairs, in the order of self.blunders
-        self.components: dict[str, dict] = {}  # variance components per solution label
+        self.components: dict[str, dict[str, Any]] = {}  # variance components per solution label
         # per strip: a priori normals of the kept DX, DY rows and of the DZ rows, and the strip's
         # components (what the congruency tests reweight with one pooled set)
         self.split: dict[str, tuple[Normals, Normals, VarianceComponents]] = {}
         self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
-        self.blunders: list[dict] = []
-        self.reliability: dict | None = None
+        self.blunders: list[dict[str, Any]] = []
+        self.reliability: dict[str, Any] | None = None
 
     def _snooped(self, idx: np.ndarray, label: str, record: bool) -> tuple[Normals, int, np.ndarray]:
         obs = (3 * idx[:, None] + np.arange(3)).ravel()
@@ -538,7 +539,7 @@ class _Direct:
                                                    wp[g], label + f" ({est.robust}: weights)"))
         return neq, int((w > 0).sum()), idx[(wp > 0).all(axis=1)]
 
-    def _blunder(self, pair: int, w: float, v: np.ndarray, r: np.ndarray, label: str) -> dict:
+    def _blunder(self, pair: int, w: float, v: np.ndarray, r: np.ndarray, label: str) -> dict[str, Any]:
         a, b = self.pairs.row_a[pair], self.pairs.row_b[pair]
         blk = self.blk
         return {"point": str(blk.point_ids[blk.row_point[a]]),
@@ -593,7 +594,7 @@ class _Direct:
         return self._snooped(pairs, "block", True)
 
 
-def _reliability(rows: _Rows, idx: np.ndarray, res, alpha0: float) -> dict:
+def _reliability(rows: _Rows, idx: np.ndarray, res, alpha0: float) -> dict[str, Any]:
     """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution.
 
     delta0 belongs to the test actually made: the per-row level of the snooping (Sidak over the
@@ -635,7 +636,7 @@ class _Rigorous:
         self.row_strip = block.model_strip[block.row_model]
         self.before = None  # AdjustResult of the input (plain adjustment)
         self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
-        self.blunders: list[dict] = []
+        self.blunders: list[dict[str, Any]] = []
         self.f = geom.focal_length
         self.height = float(np.median(np.abs(geom.h[geom.active]))) if geom.active.any() else 1.0
         image_sd = cfg.camera.image_sd
@@ -646,7 +647,7 @@ class _Rigorous:
         sd_xy, sd_z = model_sd(cfg)
         sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
         self.comp = Components(sd_xy, sd_z, sigma_t)
-        self.components: dict[str, dict] = {}
+        self.components: dict[str, dict[str, Any]] = {}
         self.state = None  # converged state of the whole block: a warm start (same rows)
 
     def _observations(self, rows: np.ndarray, comp: Components | None = None, block=None):
@@ -955,7 +956,7 @@ JUNCTION_QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
 
 
 def figure_data(block: Block, geom, pairs, rows: _Rows, corr: np.ndarray,
-                D_after: np.ndarray | None = None) -> dict:
+                D_after: np.ndarray | None = None) -> dict[str, Any]:
     """What the figures of ``postcal report`` need, so that they can be drawn from the JSON
     report alone: the paper's junction quantities (model frame of the earlier model) before and
     after the correction and as predicted by the parameters, a sample of the tie-pair

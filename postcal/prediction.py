@@ -10,6 +10,7 @@ together), radial distortion, and a model formed with the other Y convention.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,7 @@ class MethodPrediction:
     leakage: dict[str, dict[str, float]] = field(default_factory=dict)  # effect -> parameter -> bias per unit
     y_convention_leakage: dict[str, dict[str, float]] = field(default_factory=dict)  # true base param -> estimated
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"method": self.method, "parameters": list(self.names), "sd": dict(self.sd),
                 "correlation": np.round(self.correlation, 4).tolist(),
                 "not_estimable": list(self.not_estimable), "leakage": self.leakage,
@@ -49,10 +50,10 @@ class BlockPrediction:
     source: str
     direct: MethodPrediction
     rigorous: MethodPrediction | None
-    config: dict
-    schemes: tuple[dict, ...] = ()  # comparison of tie-point schemes (planned blocks)
+    config: dict[str, Any]
+    schemes: tuple[dict[str, Any], ...] = ()  # comparison of tie-point schemes (planned blocks)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "direct": self.direct.to_dict(),
                 "rigorous": self.rigorous.to_dict() if self.rigorous else None,
                 "schemes": list(self.schemes), "config": self.config}
@@ -172,7 +173,7 @@ SCHEMES = [{"rows": r, "pairs": p, "control": c} for r in (3, 5) for p in ("same
            for c in ("ends", "perimeter")]
 
 
-def compare_schemes(spec, config: Config | None = None) -> tuple[dict, ...]:
+def compare_schemes(spec, config: Config | None = None) -> tuple[dict[str, Any], ...]:
     """A priori sd of the main parameters for tie-point schemes of a planned block (a sim spec):
     3 or 5 tie rows, same-strip or all pairs (direct method), control at the strip ends or along
     the perimeter (rigorous method).  The planned block is simulated without any error."""

@@ -104,7 +104,7 @@ def _note(text: str) -> str:
     return text.replace(" (", ", ").replace("(", "").replace(")", "")
 
 
-def render_parameters(params: dict[str, dict], angle_unit: str) -> list[str]:
+def render_parameters(params: dict[str, dict[str, Any]], angle_unit: str) -> list[str]:
     """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing.
 
     Value and sd have the decimals of the sd (two significant digits); t one decimal.
@@ -202,7 +202,7 @@ def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
     return "\n".join(lines)
 
 
-def _base_estimated(params: dict[str, dict]) -> list[str]:
+def _base_estimated(params: dict[str, dict[str, Any]]) -> list[str]:
     return [n for n, p in params.items()
             if p["status"] == "estimated" and not p.get("note", "").startswith("derived")]
 

@@ -7,6 +7,7 @@ rendered from that mapping (:mod:`postcal.report`), so both always say the same 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -35,12 +36,12 @@ def unpack_hist(packed: list[int], n_bins: int) -> np.ndarray:
     return out
 
 
-def _hist_cell(before: np.ndarray, after: np.ndarray, pred: np.ndarray, edges: np.ndarray) -> dict:
+def _hist_cell(before: np.ndarray, after: np.ndarray, pred: np.ndarray, edges: np.ndarray) -> dict[str, Any]:
     return {"before": _hist(before, edges), "after": _hist(after, edges),
             "predicted_mean": float(f"{pred.mean():.6g}") if pred.size else None}
 
 
-def junction_histograms(j: dict) -> dict:
+def junction_histograms(j: dict[str, Any]) -> dict[str, Any]:
     """Junction quantities (one value per tie triplet) as histograms with fixed bins.
 
     The bins (:data:`HISTOGRAM_BINS`, the same for before and after and for every strip) span
@@ -64,7 +65,7 @@ def junction_histograms(j: dict) -> dict:
         return j
     strips = np.asarray(j["strip"], dtype=object)
     ids = list(dict.fromkeys(strips.tolist()))
-    out: dict = {"form": "histograms", "bins": {}, "block": {}, "strips": {s: {} for s in ids},
+    out: dict[str, Any] = {"form": "histograms", "bins": {}, "block": {}, "strips": {s: {} for s in ids},
                  "triplets": int(strips.size), "unit": j.get("unit", "m")}
     masks = {s: strips == s for s in ids}
     for s in ids:
@@ -91,7 +92,7 @@ def junction_histograms(j: dict) -> dict:
     return out
 
 
-def compact_figures(fig: dict | None) -> dict | None:
+def compact_figures(fig: dict[str, Any] | None) -> dict[str, Any] | None:
     """The figure data of a report, compact: junction histograms with fixed bins and at most
     :data:`MAX_REPORT_PAIRS` tie pairs (every k-th) rounded to 1 cm in position and 0.01 mm
     in discrepancy.  A mapping already compact is returned unchanged.
@@ -143,7 +144,7 @@ class ParameterResult:
             return None
         return self.value / self.sigma
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         out = {"value": self.value, "sigma": self.sigma, "unit": self.unit, "status": self.status}
         if self.t_value is not None:
             out["t"] = self.t_value
@@ -168,7 +169,7 @@ class Solution:
     rms_after: tuple[float, float, float]  # the same after correction (residuals), m
     strips: tuple[str, ...] = ()  # strips whose pairs entered
     message: str = ""  # why there is no estimate
-    global_test: dict | None = None  # chi-square test of sigma0 against the a priori sd (=1)
+    global_test: dict[str, Any] | None = None  # chi-square test of sigma0 against the a priori sd (=1)
 
     def parameter(self, name: str) -> ParameterResult:
         for p in self.parameters:
@@ -191,7 +192,7 @@ class Solution:
         s = np.sqrt(np.diag(Q))
         return tuple(est.param.names[i] for i in keep), Q / np.outer(s, s)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         names, C = self.correlations()
         out = {
             "parameters": {p.name: p.to_dict() for p in self.parameters},
@@ -233,9 +234,9 @@ class Congruency:
     final: FTest  # overall test of the strips that remain
     used: tuple[str, ...]  # strips whose pairs enter the block-wide solution
     # the multiple-test control of the per-strip tests: procedure, alpha, what it controls, rounds
-    control: dict = field(default_factory=dict)
+    control: dict[str, Any] = field(default_factory=dict)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"parameters": list(self.parameters), "strips_tested": list(self.tested),
                 "excluded": dict(self.excluded), "overall": self.overall.to_dict(),
                 "strips": {k: v.to_dict() for k, v in self.per_strip.items()},
@@ -256,18 +257,18 @@ class SolveResult:
     block: Solution
     correct_with: str  # "block" or "strip"
     corrections: np.ndarray = field(repr=False)  # (n, 3) correction added to every row, m
-    config: dict = field(default_factory=dict)
+    config: dict[str, Any] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
-    blunders: tuple[dict, ...] = ()  # tie pairs rejected by data snooping, in order of rejection
-    reliability: dict | None = None  # redundancy numbers and minimal detectable blunders (block-wide)
+    blunders: tuple[dict[str, Any], ...] = ()  # tie pairs rejected by data snooping, in order of rejection
+    reliability: dict[str, Any] | None = None  # redundancy numbers and minimal detectable blunders (block-wide)
     adjustment_before: AdjustResult | None = None  # rigorous: plain adjustment of the input
     adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
-    figures: dict | None = None  # data for the figures of postcal report (see pipeline.figure_data)
-    variance_components: dict | None = None  # per solution: sd factors of DX/DY and DZ (if estimated)
+    figures: dict[str, Any] | None = None  # data for the figures of postcal report (see pipeline.figure_data)
+    variance_components: dict[str, Any] | None = None  # per solution: sd factors of DX/DY and DZ (if estimated)
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
-    flights: dict | None = None  # per strip: first and last photo, photos, azimuth (deg)
+    flights: dict[str, Any] | None = None  # per strip: first and last photo, photos, azimuth (deg)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {
             "postcal_report": 1, "method": self.method, "source": self.source,
             "counts": dict(self.counts), "p_field": self.p_nodes,
@@ -288,7 +289,7 @@ class SolveResult:
             **self._adjustments(),
         }
 
-    def _adjustments(self) -> dict:
+    def _adjustments(self) -> dict[str, Any]:
         if self.adjustment_before is None:
             return {}
         before, after = self.adjustment_before.to_dict(), self.adjustment_after.to_dict()
@@ -363,7 +364,7 @@ class AdjustResult:
         e = np.array(list(self.check_errors.values()))
         return tuple(float(v) for v in np.sqrt(np.mean(e * e, axis=0)))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         rmse = self.check_rmse
         used = self.residuals[np.isfinite(self.residuals[:, 0])]
         return {

@@ -17,6 +17,7 @@ tested against, and what makes the sample blocks.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -108,7 +109,7 @@ def _terrain(rng: np.random.Generator, relief: float):
     return height
 
 
-def simulate_block(spec: BlockSpec) -> tuple[pd.DataFrame, dict]:
+def simulate_block(spec: BlockSpec) -> tuple[pd.DataFrame, dict[str, Any]]:
     """A block file (DataFrame in the block.csv schema) and its truth.
 
     Returns the table and a truth mapping (parameters, node positions, true ground points).
@@ -142,7 +143,7 @@ def simulate_block(spec: BlockSpec) -> tuple[pd.DataFrame, dict]:
     return table, truth
 
 
-def _spec_dict(spec: BlockSpec) -> dict:
+def _spec_dict(spec: BlockSpec) -> dict[str, Any]:
     d = asdict(spec)
     d["origin"] = list(spec.origin)
     d["model_noise"] = list(spec.model_noise)
@@ -157,7 +158,7 @@ def _to_ground(local: np.ndarray, rot: np.ndarray, origin: tuple[float, float, f
 
 def _model_rows(spec: BlockSpec, s: int, k: int, il: int, ir: int, pcs: np.ndarray, axis: int,
                 half: int, step: float, rot: np.ndarray, terrain, y_nodes: np.ndarray,
-                rng: np.random.Generator, truth_points: dict) -> pd.DataFrame:
+                rng: np.random.Generator, truth_points: dict[str, Any]) -> pd.DataFrame:
     """Rows of one model: its two projection centres and its deformed tie points."""
     lat = np.arange(axis - half, axis + half + 1)
     along = np.array([il, ir])

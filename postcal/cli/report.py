@@ -6,6 +6,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -16,7 +17,7 @@ from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
 
-def load_report(path: str) -> dict:
+def load_report(path: str) -> dict[str, Any]:
     """A report.json of postcal solve as a mapping ('-' = stdin); InputError otherwise."""
     p = Path(path)
     if str(path) != "-" and not p.is_file():
