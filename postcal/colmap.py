@@ -157,6 +157,7 @@ def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None
     known_points = read_points3d(root / "points3D.txt")
     path = root / "images.txt"
     lines = _lines(path)
+    names: dict[str, Any]
     photo, point, xy, row_line, names, centres, views, used_cams = [], [], [], [], {}, {}, [], set()
     i = 0
     while i < len(lines):

@@ -28,7 +28,7 @@ from .reading import KIND_PC, Block
 
 
 def tangent_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarray, f: float,
-                     x_node: float, y_nodes: np.ndarray) -> tuple[np.ndarray, ...]:
+                     x_node: float, y_nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Derivatives of the four tangents with respect to the base parameters, each (n, K).
 
     The p terms use the image positions x = -f m, y = -f n; p is in um, f in mm.

@@ -20,7 +20,7 @@ import numpy as np
 # scipy.stats costs 0.7 s on every start of the CLI
 from scipy.special import chdtr, chdtrc, fdtrc, ndtr, ndtri, stdtrit
 
-from .parameters import Parameterisation, base_names, candidate_groups
+from .parameters import FloatArray, Parameterisation, base_names, candidate_groups
 
 
 @dataclass(frozen=True)
@@ -128,7 +128,8 @@ class Estimate:
     @property
     def base_values(self) -> np.ndarray:
         """Base parameter vector u_base = T u (used for corrections)."""
-        return self.param.T @ self.values
+        u: FloatArray = self.param.T @ self.values
+        return u
 
 
 def solve_normals(neq: Normals, param: Parameterisation, f: float, tol: float) -> Estimate:
@@ -259,9 +260,11 @@ class StackedNormals:
         """Omega_s = l^T P l - n^T N^-1 n of every group, by one batched solve (the groups must
         determine all k parameters; clipped at zero)."""
         if self.N.shape[1] == 0:
-            return np.maximum(self.lPl, 0.0)
+            omega: FloatArray = np.maximum(self.lPl, 0.0)
+            return omega
         x = np.linalg.solve(self.N, self.n[..., None])[..., 0]
-        return np.maximum(self.lPl - (x * self.n).sum(axis=1), 0.0)
+        omega = np.maximum(self.lPl - (x * self.n).sum(axis=1), 0.0)
+        return omega
 
 
 def stacked_rank(groups: list[Normals], param: Parameterisation, f: float, tol: float) -> np.ndarray:
@@ -276,12 +279,14 @@ def stacked_rank(groups: list[Normals], param: Parameterisation, f: float, tol: 
     NT = T.T @ Nr @ T  # (S, k, k)
     ev = np.clip(np.linalg.eigvalsh(NT * d[:, None] * d[None, :]), 0, None)
     sv = np.sqrt(ev / np.where(top > 0, top, np.inf)[:, None])
-    return (sv > tol).sum(axis=1)
+    ranks: np.ndarray = (sv > tol).sum(axis=1)
+    return ranks
 
 
 def f_sf(F: np.ndarray, df1: np.ndarray, df2: np.ndarray) -> np.ndarray:
     """P(F(df1, df2) > F), vectorised."""
-    return fdtrc(df1, df2, F)
+    p: np.ndarray = fdtrc(df1, df2, F)  # scipy.special has no stubs
+    return p
 
 
 def f_test(omega_h: float, omega: float, df1: int, df2: int, alpha: float) -> FTest:
@@ -390,7 +395,8 @@ class VarianceComponents:
     @property
     def factor(self) -> np.ndarray:
         """sd factors s_g."""
-        return np.sqrt(self.variance)
+        s: FloatArray = np.sqrt(self.variance)
+        return s
 
     @property
     def variance_sd(self) -> np.ndarray:
@@ -478,7 +484,8 @@ class Snooping:
 
 def _hat_diagonal(Aw: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """h_ii = a_i Q a_i^T for every whitened row (the redundancy is 1 - h_ii)."""
-    return ((Aw @ Q) * Aw).sum(axis=1)
+    h: FloatArray = ((Aw @ Q) * Aw).sum(axis=1)
+    return h
 
 
 def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,

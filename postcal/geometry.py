@@ -13,6 +13,7 @@ Everything is computed for all rows at once.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -137,7 +138,7 @@ def flight_directions(block: Block) -> dict[str, dict[str, object]]:
     return out
 
 
-def describe_flights(flights: dict[str, dict[str, object]]) -> str:
+def describe_flights(flights: dict[str, dict[str, Any]]) -> str:
     """One line: the strips grouped by flight direction (to 1 degree)."""
     groups: dict[int, list[str]] = {}
     for sid, f in flights.items():

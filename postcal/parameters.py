@@ -18,8 +18,11 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from .errors import InputError
+
+FloatArray = npt.NDArray[np.float64]  # the float arrays of the package (shared alias for annotations)
 
 RO_NAMES = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
 UM_PER_MM = 1000.0

@@ -16,6 +16,7 @@ tested against, and what makes the sample blocks.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -23,17 +24,19 @@ import numpy as np
 import pandas as pd
 
 from .geometry import model_frames
-from .parameters import UM_PER_MM, base_names, p_basis, row_positions
+from .parameters import UM_PER_MM, FloatArray, base_names, p_basis, row_positions
 
 
 def rotate(v: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
     """Active rotation of vectors v (n, 3) by one rotation vector (Rodrigues' formula)."""
     angle = float(np.linalg.norm(rotvec))
     if angle == 0.0:
-        return v.copy()
+        same: FloatArray = v.copy()
+        return same
     k = rotvec / angle
     c, s = np.cos(angle), np.sin(angle)
-    return v * c + np.cross(k, v) * s + np.outer(v @ k, k) * (1 - c)
+    out: FloatArray = v * c + np.cross(k, v) * s + np.outer(v @ k, k) * (1 - c)
+    return out
 
 
 def deform_model(q: np.ndarray, b: float, f: float, u: dict[str, float], x_node: float,
@@ -95,7 +98,7 @@ class BlockSpec:
         return self.focal_length * self.tie_offset / self.height
 
 
-def _terrain(rng: np.random.Generator, relief: float):
+def _terrain(rng: np.random.Generator, relief: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     if relief == 0:
         return lambda x, y: np.zeros_like(x)
     k = rng.uniform(1 / 6000, 1 / 2500, size=(4, 2)) * 2 * np.pi
@@ -104,7 +107,8 @@ def _terrain(rng: np.random.Generator, relief: float):
     def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         # four products sin*cos of variance 1/4 each: the sum has sd 1
         z = sum(np.sin(k[i, 0] * x + ph[i, 0]) * np.cos(k[i, 1] * y + ph[i, 1]) for i in range(4))
-        return relief * z
+        zr: FloatArray = relief * z
+        return zr
 
     return height
 
@@ -121,6 +125,7 @@ def simulate_block(spec: BlockSpec) -> tuple[pd.DataFrame, dict[str, Any]]:
     az = np.radians(spec.azimuth)
     rot = np.array([[np.cos(az), -np.sin(az)], [np.sin(az), np.cos(az)]])
     y_nodes = row_positions(spec.rows, spec.y_node)
+    truth_points: dict[str, Any]
     out, truth_points = [], {}
     for s in range(spec.strips):
         reverse = spec.alternate and s % 2 == 1
@@ -153,11 +158,13 @@ def _spec_dict(spec: BlockSpec) -> dict[str, Any]:
 def _to_ground(local: np.ndarray, rot: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
     g = local.copy()
     g[:, :2] = local[:, :2] @ rot.T
-    return g + np.asarray(origin)
+    out: FloatArray = g + np.asarray(origin)
+    return out
 
 
 def _model_rows(spec: BlockSpec, s: int, k: int, il: int, ir: int, pcs: np.ndarray, axis: int,
-                half: int, step: float, rot: np.ndarray, terrain, y_nodes: np.ndarray,
+                half: int, step: float, rot: np.ndarray,
+                terrain: Callable[[np.ndarray, np.ndarray], np.ndarray], y_nodes: np.ndarray,
                 rng: np.random.Generator, truth_points: dict[str, Any]) -> pd.DataFrame:
     """Rows of one model: its two projection centres and its deformed tie points."""
     lat = np.arange(axis - half, axis + half + 1)
@@ -184,6 +191,7 @@ def _model_rows(spec: BlockSpec, s: int, k: int, il: int, ir: int, pcs: np.ndarr
     model = f"{strip}M{k + 1:02d}"
     photos = [f"{strip}P{il + 1:02d}", f"{strip}P{ir + 1:02d}"]
     xyz = np.vstack([c_l, c_r, pts])
-    return pd.DataFrame({"strip": strip, "model": model, "point": photos + ids,
-                         "kind": ["pc", "pc"] + ["tie"] * len(ids),
-                         "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})
+    rows: pd.DataFrame = pd.DataFrame({"strip": strip, "model": model, "point": photos + ids,
+                                       "kind": ["pc", "pc"] + ["tie"] * len(ids),
+                                       "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})
+    return rows

@@ -111,7 +111,7 @@ def model_covariance(noise: ImageNoise, rows: np.ndarray, model: int) -> np.ndar
     L = noise.L[rows].reshape(-1, 5)
     W = noise.W[model]
     prior = np.linalg.inv(W) if noise.usable[model] else np.zeros((5, 5))
-    out = L @ prior @ L.T
+    out: np.ndarray = L @ prior @ L.T
     for i, r in enumerate(rows):
         out[3 * i:3 * i + 3, 3 * i:3 * i + 3] += noise.R[r]
     return out
