@@ -283,7 +283,7 @@ def stacked_rank(groups: list[Normals], param: Parameterisation, f: float, tol: 
     return ranks
 
 
-def f_sf(F: np.ndarray, df1: np.ndarray, df2: np.ndarray) -> np.ndarray:
+def f_sf(F: np.ndarray, df1: np.ndarray | float, df2: np.ndarray | float) -> np.ndarray:
     """P(F(df1, df2) > F), vectorised."""
     p: np.ndarray = fdtrc(df1, df2, F)  # scipy.special has no stubs
     return p

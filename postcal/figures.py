@@ -8,17 +8,24 @@ the numbers it drew (so that tests can check the figure against its data).
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
 from .errors import InputError
 from .parameters import RO_NAMES
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure as MplFigure
+
+    Drawing = tuple[MplFigure, dict[str, Any]]  # a figure and the numbers it draws
 
 CMAP = "RdBu_r"  # one diverging colour map for every signed quantity
 DPI = 100
@@ -27,7 +34,7 @@ MAX_TICK_LABELS = 25  # strip labels on an axis at most
 QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
 
 
-def require_matplotlib():
+def require_matplotlib() -> ModuleType:
     try:
         import matplotlib
 
@@ -143,7 +150,7 @@ def _junctions(report: dict[str, Any]) -> dict[str, Any]:
     return junction_histograms(report["figures"]["junctions"])
 
 
-def histograms(report: dict[str, Any], strip: str | None = None):
+def histograms(report: dict[str, Any], strip: str | None = None) -> Drawing:
     """DZ3-DZ1, DX1-DX3, DY3-DY1, DY2 before and after the correction (mm), with the mean
     value the parameters predict marked; one count per tie triplet, fixed bins."""
     from .results import unpack_hist
@@ -176,7 +183,7 @@ def histograms(report: dict[str, Any], strip: str | None = None):
     return fig, {"counts": counts, "triplets": n_trip}
 
 
-def vectors(report: dict[str, Any], which: str):
+def vectors(report: dict[str, Any], which: str) -> Drawing:
     """Tie-pair discrepancies over the block: planimetric arrows, height as colour (mm).
 
     Each figure has its own arrow scale (the 90th percentile arrow is 4 % of the block) and
@@ -223,10 +230,11 @@ def _base_values(params: dict[str, Any], rows: int) -> np.ndarray:
     if not names:
         return np.zeros(len(base_names(rows)))
     T = parameterisation(names, rows).T
-    return T @ np.array([params[n]["value"] for n in names])
+    values: np.ndarray = T @ np.array([params[n]["value"] for n in names])
+    return values
 
 
-def deformation(report: dict[str, Any], strip: str | None = None):
+def deformation(report: dict[str, Any], strip: str | None = None) -> Drawing:
     """The estimated deformation of one model (flat, nominal geometry) over the model area:
     X, Y arrows and Z contours, in mm."""
     from .design import model_jacobian
@@ -264,7 +272,7 @@ def deformation(report: dict[str, Any], strip: str | None = None):
     return fig, {"max_dz_mm": float(np.abs(d[:, 2]).max()), "max_dxy_mm": plen}
 
 
-def parameters(report: dict[str, Any]):
+def parameters(report: dict[str, Any]) -> Drawing:
     """Each parameter per strip with its error bar, beside the block-wide value.
 
     Strips are in report order along x (labels thinned to at most :data:`MAX_TICK_LABELS`).
@@ -341,7 +349,7 @@ def parameters(report: dict[str, Any]):
     return fig, {"parameters": drawn, "other_set": int((~same).sum())}
 
 
-def correlations(report: dict[str, Any]):
+def correlations(report: dict[str, Any]) -> Drawing:
     """The block-wide correlation matrix, numbers in white on dark cells."""
     plt = require_matplotlib()
     c = report["block"]["correlations"]
@@ -369,7 +377,7 @@ def correlations(report: dict[str, Any]):
     return fig, {"size": len(names), "white_labels": int(dark)}
 
 
-def check_points(report: dict[str, Any], kind: str = "check"):
+def check_points(report: dict[str, Any], kind: str = "check") -> Drawing:
     """Check-point errors (control-point residuals, ``kind="control"``) before and after the
     correction and re-adjustment (rigorous method): plan views with the planimetric error as an
     arrow and the height error as colour, on the same scales before and after, beside
@@ -488,6 +496,7 @@ def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None =
         strips = list(strip_flags(report))[:MAX_STRIP_FIGURES]
     else:
         strips = []
+    jobs: list[tuple[str, str, Callable[[], Drawing]]]
     jobs = [("histograms_block.png", "Junction discrepancies, block", lambda: histograms(report))]
     jobs += [("vectors_before.png", "Discrepancies before correction", lambda: vectors(report, "before")),
              ("vectors_after.png", "Discrepancies after correction", lambda: vectors(report, "after")),
@@ -502,11 +511,11 @@ def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None =
                      lambda: check_points(report, "control")))
     for s in strips:
         jobs.append((f"histograms_strip_{_safe(s)}.png", f"Junction discrepancies, strip {s}",
-                     lambda s=s: histograms(report, s)))
+                     functools.partial(histograms, report, s)))
         sol = report["strips"][s]
         if any(p["status"] == "estimated" for p in sol["parameters"].values()):
             jobs.append((f"deformation_strip_{_safe(s)}.png", f"Deformation of one model, strip {s}",
-                         lambda s=s: deformation(report, s)))
+                         functools.partial(deformation, report, s)))
     global _JOBS
     _JOBS = [(out / name, make) for name, _, make in jobs]
     figures = []
@@ -522,7 +531,7 @@ def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None =
     return figures
 
 
-_JOBS: list[Any] = []  # (path, make) of the figures being rendered (read by forked workers)
+_JOBS: list[tuple[Path, Callable[[], Drawing]]] = []  # (path, make) of the figures being rendered (forked workers)
 PARALLEL_FROM = 8  # figures; fewer are drawn in this process
 
 
@@ -561,7 +570,7 @@ def _section_links(text: str, sections: set[str]) -> str:
     text summary when the page has none)."""
     import re
 
-    def link(m):
+    def link(m: re.Match[str]) -> str:
         key = m.group(1).lower().replace(" ", "-")
         target = key if key in sections else "summary"
         return f'<a href="#{target}">{m.group(1)}</a>'
@@ -695,7 +704,10 @@ def write_report(report: dict[str, Any], out_dir: str | Path, per_strip: bool | 
     out.mkdir(parents=True, exist_ok=True)
     figures = render(report, out, per_strip, progress)
     page = html_page(report, figures, out)
-    atomic_write(out / "report.html", lambda h: h.write(page.encode("utf-8")))
+    def write(h: IO[bytes]) -> None:
+        h.write(page.encode("utf-8"))
+
+    atomic_write(out / "report.html", write)
     return out / "report.html", figures
 
 def png_size(data: bytes) -> tuple[int, int]:

@@ -50,7 +50,7 @@ from scipy import stats
 
 from . import photosim
 from .errors import InputError
-from .parameters import RO_NAMES
+from .parameters import RO_NAMES, FloatArray
 from .reading import _MAX_LISTED, _header, _natural_key, _open_text, _stream_bytes, read_yaml
 
 log = logging.getLogger("postcal")
@@ -85,11 +85,11 @@ class Camera:
 
     def correct(self, xy: np.ndarray) -> np.ndarray:
         """Image coordinates (n, 2) in mm reduced to the principal point, distortion removed."""
-        d = np.asarray(xy, dtype=float) - np.asarray(self.principal_point)
+        d: FloatArray = np.asarray(xy, dtype=float) - np.asarray(self.principal_point)
         if not any(self.radial):
             return d
         k1, k2, k3 = self.radial
-        u = d.copy()
+        u: FloatArray = d.copy()
         for _ in range(10):  # u = d / (1 + k1 r_u^2 + ...): converges fast for |dr/r| << 1
             r2 = (u * u).sum(axis=1, keepdims=True)
             u = d / (1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3)
@@ -213,7 +213,7 @@ def _small_table(src: str | os.PathLike[str] | IO[str], required: tuple[str, ...
 def _column_numbers(table: pd.DataFrame, col: str, source: str, unit: str,
                     allow_empty: bool = False, positive: bool = False) -> np.ndarray:
     text = table[col]
-    values = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype=float)
+    values: FloatArray = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype=float)
     bad = (np.isnan(values) & (text != "").to_numpy()) | np.isinf(values)
     if not allow_empty:
         bad |= (text == "").to_numpy()
@@ -425,7 +425,8 @@ class FormResult:
     @property
     def rejected(self) -> pd.DataFrame:
         """The orientation points left out by the residual test."""
-        return self.residuals[self.residuals["rejected"]]
+        rejected: pd.DataFrame = self.residuals[self.residuals["rejected"]]
+        return rejected
 
     def to_dict(self) -> dict[str, Any]:
         def plain(v: Any) -> Any:
@@ -781,7 +782,8 @@ def _mdb(ro: _RO, k: np.ndarray, active: np.ndarray) -> np.ndarray:
     or without redundancy."""
     r = np.where(active & (ro.redundancy > 1e-6), ro.redundancy, np.nan)
     delta = ro.critical[k] + stats.norm.ppf(0.8)
-    return 1000.0 * delta * ro.sigma / np.sqrt(ro.weight * r)
+    mdb: FloatArray = 1000.0 * delta * ro.sigma / np.sqrt(ro.weight * r)
+    return mdb
 
 
 def _bases(models: pd.DataFrame, flight: Flight, placement: str) -> np.ndarray:
@@ -881,7 +883,8 @@ def _on_centres(models: pd.DataFrame, k: np.ndarray, q: np.ndarray, flight: Flig
     ez /= np.linalg.norm(ez, axis=1, keepdims=True)
     ey = np.cross(ez, ex)
     R = np.stack([ex, ey, ez], axis=2)  # columns
-    return CL[k] + np.einsum("nij,nj->ni", R[k], q)
+    X: FloatArray = CL[k] + np.einsum("nij,nj->ni", R[k], q)
+    return X
 
 
 def _chained(models, mods, strip_of, k, q, ids, ctrl_xyz):

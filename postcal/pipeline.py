@@ -7,15 +7,27 @@ a :class:`~postcal.results.SolveResult`; it touches no file.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from .adjustment import COMPONENTS, Components, control_map, estimate_components, iterate, observations
+from .adjustment import (
+    COMPONENTS,
+    Components,
+    Control,
+    Observations,
+    Reduced,
+    State,
+    control_map,
+    estimate_components,
+    iterate,
+    observations,
+)
 from .config import ANGLE_UNITS, START_IMAGE_SD, Config, model_sd
 from .correction import corrected_table, corrections
-from .design import ground_jacobian, junctions, pair_design, tie_pairs
+from .design import TiePairs, ground_jacobian, junctions, pair_design, tie_pairs
 from .errors import (
     BlunderWarning,
     ComputationError,
@@ -31,6 +43,7 @@ from .estimation import (
     Estimate,
     FTest,
     Normals,
+    Snooping,
     StackedNormals,
     VarianceComponents,
     baarda_delta0,
@@ -51,7 +64,7 @@ from .estimation import (
     t_critical,
 )
 from .estimation import estimate_components as pair_components
-from .geometry import build_geometry, describe_flights, flight_directions
+from .geometry import Geometry, build_geometry, describe_flights, flight_directions
 from .parameters import (
     Parameterisation,
     base_names,
@@ -317,7 +330,7 @@ def _congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals], cfg: Confi
     """
     tol, alpha = cfg.estimation.rank_tolerance, cfg.estimation.alpha
     procedure = cfg.estimation.strip_tests
-    control = {"procedure": procedure, "alpha": alpha,
+    control: dict[str, Any] = {"procedure": procedure, "alpha": alpha,
                "controls": ("family-wise error rate (Holm step-down)" if procedure == "holm"
                             else "false discovery rate (Benjamini-Hochberg)"),
                "rounds": 0}
@@ -406,7 +419,7 @@ def _strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float
     return overall, out
 
 
-def _rows(block: Block, geom, cfg: Config) -> tuple[_Rows, np.ndarray, object]:
+def _rows(block: Block, geom: Geometry, cfg: Config) -> tuple[_Rows, np.ndarray, TiePairs]:
     pairs = tie_pairs(block)
     S = block.n_strips
     group = np.where(pairs.same_strip, pairs.strip, S)  # cross-strip pairs last
@@ -433,6 +446,8 @@ METHODS = ("direct", "rigorous")
 class _Direct:
     """Normal equations of the paper's method: the tie-pair discrepancies fitted directly, after
     data snooping of the pairs (each strip, then the block with what the strips kept)."""
+
+    pairs: TiePairs  # the tie pairs of the rows (set by the caller)
 
     def __init__(self, rows: _Rows, block: Block, cfg: Config, f: float) -> None:
         self.rows, self.blk, self.cfg, self.f = rows, block, cfg, f
@@ -489,7 +504,7 @@ class _Direct:
         """Weight factor 1/s_c of the rows DX, DY, DZ (ones without components)."""
         return np.ones(3) if vc is None else 1.0 / vc.factor[[0, 0, 1]]
 
-    def _weighted(self, Aw, lw, keep, idx, label,
+    def _weighted(self, Aw: np.ndarray, lw: np.ndarray, keep: np.ndarray, idx: np.ndarray, label: str,
                   vc: VarianceComponents | None) -> tuple[Normals, int, np.ndarray]:
         """Normal equations of the kept pairs, reweighted by the variance components of the
         planimetric and height discrepancies where they were estimated (the a priori normals
@@ -523,7 +538,8 @@ class _Direct:
         neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return neq, neq.n_obs, idx[keep]
 
-    def _reweighted(self, idx, Aw, lw, param, keep, label) -> tuple[Normals, int, np.ndarray]:
+    def _reweighted(self, idx: np.ndarray, Aw: np.ndarray, lw: np.ndarray, param: Parameterisation,
+                    keep: np.ndarray, label: str) -> tuple[Normals, int, np.ndarray]:
         """Robust IRLS: pairs whose weight falls below 0.1 are reported as blunders."""
         est = self.cfg.estimation
         w, s0 = robust_weights(Aw, lw, param, self.f, est.rank_tolerance, est.robust, keep)
@@ -556,7 +572,8 @@ class _Direct:
         """Variance factors pooled over the strip solutions: sum s_sc^2 r_sc / sum r_sc."""
         if not self.split:
             return None
-        return self._pool[0] / np.maximum(self._pool[1], 1e-300)
+        pooled: np.ndarray = self._pool[0] / np.maximum(self._pool[1], 1e-300)
+        return pooled
 
     def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
         """The strips' normal equations with one weighting for all of them.
@@ -594,7 +611,7 @@ class _Direct:
         return self._snooped(pairs, "block", True)
 
 
-def _reliability(rows: _Rows, idx: np.ndarray, res, alpha0: float) -> dict[str, Any]:
+def _reliability(rows: _Rows, idx: np.ndarray, res: Snooping, alpha0: float) -> dict[str, Any]:
     """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution.
 
     delta0 belongs to the test actually made: the per-row level of the snooping (Sidak over the
@@ -628,13 +645,16 @@ class _Rigorous:
     adjusted on its own (its control, or a free datum); block-wide: the whole block with one
     parameter set for the strips in ``used``."""
 
-    def __init__(self, block: Block, control, cfg: Config, J_active: np.ndarray, geom) -> None:
+    pairs: TiePairs  # the tie pairs of the block (set by the caller)
+
+    def __init__(self, block: Block, control: Control | None, cfg: Config, J_active: np.ndarray,
+                 geom: Geometry) -> None:
         self.block, self.cfg = block, cfg
         self.ctrl, self.check = control_map(block, control, cfg.adjustment)
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
         self.J[block.kind != KIND_PC] = J_active
         self.row_strip = block.model_strip[block.row_model]
-        self.before = None  # AdjustResult of the input (plain adjustment)
+        self.before: AdjustResult | None = None  # AdjustResult of the input (plain adjustment)
         self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
         self.blunders: list[dict[str, Any]] = []
         self.f = geom.focal_length
@@ -648,9 +668,10 @@ class _Rigorous:
         sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
         self.comp = Components(sd_xy, sd_z, sigma_t)
         self.components: dict[str, dict[str, Any]] = {}
-        self.state = None  # converged state of the whole block: a warm start (same rows)
+        self.state: State | None = None  # converged state of the whole block: a warm start (same rows)
 
-    def _observations(self, rows: np.ndarray, comp: Components | None = None, block=None):
+    def _observations(self, rows: np.ndarray, comp: Components | None = None,
+                      block: Block | None = None) -> Observations:
         comp = comp or self.comp
         xyz = (block or self.block).xyz
         return observations(xyz, self.block.row_model, self.block.row_point, rows, self.ctrl,
@@ -669,7 +690,6 @@ class _Rigorous:
         if sub.size < rows.size:
             rows = sub
         G = self.J[self._observations(rows).rows]
-        a = cfg.adjustment
         self.comp, state = estimate_components(
             lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
             (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05,
@@ -695,7 +715,8 @@ class _Rigorous:
         strip_of_row = self.row_strip[rows]
         models = np.bincount(self.block.model_strip, minlength=self.block.n_strips)
         upto = int(np.searchsorted(np.cumsum(models), COMPONENT_MODELS)) + 1
-        return rows[strip_of_row < upto]
+        sub: np.ndarray = rows[strip_of_row < upto]
+        return sub
 
     def plain(self, block: Block) -> AdjustResult:
         """The plain independent-model adjustment (a similarity per model, independent model
@@ -709,7 +730,7 @@ class _Rigorous:
         state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance)
         return AdjustResult.build(block, obs, state, red, it, converged, self.ctrl, self.check)
 
-    def screen(self, rows_: _Rows, pairs, f: float) -> None:
+    def screen(self, rows_: _Rows, pairs: TiePairs, f: float) -> None:
         """Blunders first: data snooping (or robust weights) of the tie-pair discrepancies, as in
         the direct method; both model points of a rejected pair leave the adjustment.  (The
         direct fit's parameters are biased after an adjustment, its residuals are not: a gross
@@ -732,7 +753,7 @@ class _Rigorous:
                 " (tie-pair screening; kept in the adjustment: its models need the point)"
             self.blunders.append(dict(b, found_in=b["found_in"] + note))
 
-    def _keep_models_tied(self, bad: np.ndarray, pairs) -> np.ndarray:
+    def _keep_models_tied(self, bad: np.ndarray, pairs: TiePairs) -> np.ndarray:
         """Rejected pairs whose removal leaves every junction of two consecutive models of a
         strip with two shared points besides the projection centre; a pair whose removal
         would leave a junction hinged (the centre and the nadir point lie on one vertical: the
@@ -753,7 +774,8 @@ class _Rigorous:
             restore.update(mine[::-1][:2 - left[j]])
         return np.array([p for p in bad if p not in restore], dtype=int)
 
-    def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None):
+    def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None
+                ) -> tuple[Normals, int, tuple[Observations, State, Reduced, int, bool]]:
         rows = rows[~self.excluded[rows]]
         a = self.cfg.adjustment
         obs = self._observations(rows)
@@ -781,7 +803,7 @@ class _Rigorous:
         return neq, n_obs, pairs
 
 
-def solve(block: Block, config: Config, method: str = "rigorous", control=None) -> SolveResult:
+def solve(block: Block, config: Config, method: str = "rigorous", control: Control | None = None) -> SolveResult:
     """Post-calibration of a block: strip-wise, congruency of the strips, block-wide.
 
     ``method`` "direct" is the paper's (tie-pair discrepancies fitted directly; biased after a
@@ -870,7 +892,7 @@ def solve(block: Block, config: Config, method: str = "rigorous", control=None) 
                        flights)
 
 
-def _method_notes(method: str, control, block_sol: Solution) -> tuple[str, ...]:
+def _method_notes(method: str, control: Control | None, block_sol: Solution) -> tuple[str, ...]:
     """Which method ran and why; without control, what control would add."""
     if method == "direct":
         return ("method: direct (the paper's fit of the tie-pair discrepancies; right for models "
@@ -888,12 +910,12 @@ def _method_notes(method: str, control, block_sol: Solution) -> tuple[str, ...]:
     return tuple(notes)
 
 
-def _order(block: Block):
+def _order(block: Block) -> Callable[[str], int]:
     pos = {str(s): i for i, s in enumerate(block.strip_ids)}
     return lambda sid: pos[sid]
 
 
-def _warn_statistics(block_sol: Solution, fitter, cfg: Config) -> None:
+def _warn_statistics(block_sol: Solution, fitter: _Direct | _Rigorous, cfg: Config) -> None:
     names, C = block_sol.correlations()
     limit = cfg.estimation.correlation_warning
     for i in range(len(names)):
@@ -942,7 +964,7 @@ def _correction_parameters(block: Block, block_sol: Solution, strips: dict[str, 
     return u
 
 
-def _counts(block: Block, pairs, rows: _Rows) -> dict[str, int]:
+def _counts(block: Block, pairs: TiePairs, rows: _Rows) -> dict[str, int]:
     kinds = np.bincount(block.kind, minlength=4)
     return {"rows": int(block.kind.size), "strips": block.n_strips, "models": block.n_models,
             "points": int(block.point_ids.size), "tie": int(kinds[0]), "control": int(kinds[1]),
@@ -955,7 +977,7 @@ MAX_FIGURE_PAIRS = 20_000
 JUNCTION_QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
 
 
-def figure_data(block: Block, geom, pairs, rows: _Rows, corr: np.ndarray,
+def figure_data(block: Block, geom: Geometry, pairs: TiePairs, rows: _Rows, corr: np.ndarray,
                 D_after: np.ndarray | None = None) -> dict[str, Any]:
     """What the figures of ``postcal report`` need, so that they can be drawn from the JSON
     report alone: the paper's junction quantities (model frame of the earlier model) before and

@@ -7,11 +7,15 @@ rendered from that mapping (:mod:`postcal.report`), so both always say the same 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .estimation import Estimate, FTest
+
+if TYPE_CHECKING:
+    from .adjustment import Observations, Reduced, State
+    from .reading import Block
 
 HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report
 MAX_REPORT_PAIRS = 5_000  # tie pairs kept (every k-th) for the vector figures
@@ -25,7 +29,8 @@ def _hist(values: np.ndarray, edges: np.ndarray) -> list[int]:
     idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, edges.size - 2)
     counts = np.bincount(idx, minlength=edges.size - 1)
     nz = np.flatnonzero(counts)
-    return [int(nz[0])] + counts[nz[0]:nz[-1] + 1].tolist()
+    rest: list[int] = counts[nz[0]:nz[-1] + 1].tolist()
+    return [int(nz[0])] + rest
 
 
 def unpack_hist(packed: list[int], n_bins: int) -> np.ndarray:
@@ -194,7 +199,7 @@ class Solution:
 
     def to_dict(self) -> dict[str, Any]:
         names, C = self.correlations()
-        out = {
+        out: dict[str, Any] = {
             "parameters": {p.name: p.to_dict() for p in self.parameters},
             "sigma0": self.sigma0, "dof": self.dof, "observations": self.n_obs,
             "tie_pairs": self.n_pairs,
@@ -330,7 +335,9 @@ class AdjustResult:
     check_errors: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
 
     @classmethod
-    def build(cls, block, obs, state, red, iterations, converged, ctrl, check) -> AdjustResult:
+    def build(cls, block: Block, obs: Observations, state: State, red: Reduced, iterations: int,
+              converged: bool, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
+              check: dict[int, np.ndarray]) -> AdjustResult:
         from .adjustment import transformed_rows
 
         placed = transformed_rows(block, obs, state)
@@ -339,7 +346,7 @@ class AdjustResult:
         res[obs.rows] = X[obs.point] - placed[obs.rows]
         P = block.point_ids.size
         cnt = np.bincount(block.row_point, minlength=P)
-        points = np.column_stack([np.bincount(block.row_point, placed[:, i], P) for i in range(3)])
+        points: np.ndarray = np.column_stack([np.bincount(block.row_point, placed[:, i], P) for i in range(3)])
         points /= np.maximum(cnt, 1)[:, None]
         points[obs.point_ids] = X
         dof = red.normals.n_obs
