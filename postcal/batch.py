@@ -597,7 +597,7 @@ def _worker_main(conn: Any, parent_pid: int) -> None:
     _die_with_parent(parent_pid)
     os.environ.update(WORKER_ENV)  # for libraries loaded from here on
     with contextlib.suppress(ImportError):  # BLAS loaded before (a fork server started elsewhere)
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import threadpool_limits  # type: ignore[import-not-found, unused-ignore]  # optional, untyped
 
         threadpool_limits(1)
     while True:
@@ -719,12 +719,12 @@ def _execute_dask(todo: list[tuple[int, tuple[Any, ...]]], scheduler: str, runne
     if not todo:
         return out
     try:
-        client = Client(scheduler, timeout="3s")
+        client = Client(scheduler, timeout="3s")  # type: ignore[no-untyped-call]  # distributed: no annotations
     except (OSError, TimeoutError) as exc:
         raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     try:
         futures = {client.submit(runner, *args, pure=False): (i, args[0]) for i, args in todo}
-        for fut in as_completed(futures):
+        for fut in as_completed(futures):  # type: ignore[no-untyped-call]  # distributed: no annotations
             index, job = futures[fut]
             try:
                 out[index] = fut.result()
@@ -735,7 +735,7 @@ def _execute_dask(todo: list[tuple[int, tuple[Any, ...]]], scheduler: str, runne
                                          "failed" if died else "error")
             done(len(out))
     finally:
-        client.close()
+        client.close()  # type: ignore[no-untyped-call]  # distributed: no annotations
     return out
 
 
@@ -818,7 +818,7 @@ def summary_table(rows: list[dict[str, Any]], angle_unit: str = "mgon") -> pd.Da
         sec = r.get("seconds", np.nan)
         o["seconds"] = _round(sec, 2)
         out.append(o)
-    table = pd.DataFrame(out)
+    table: pd.DataFrame = pd.DataFrame(out)
     for c in ("models", "tie_pairs"):
         table[c] = table[c].astype("Int64")
     return table

@@ -10,18 +10,21 @@ together), radial distortion, and a model formed with the other Y convention.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .adjustment import control_map, iterate, observations
+from .adjustment import Control, control_map, iterate, observations
 from .config import Config
-from .errors import InputError
 from .design import displacement, ground_jacobian, pair_design
+from .errors import InputError
 from .estimation import Normals, normals, select_auto, solve_normals
 from .geometry import Geometry, build_geometry
 from .parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
 from .reading import KIND_PC, Block
+
+if TYPE_CHECKING:
+    from .photosim import SimSpec
 
 RADIAL = "radial distortion (1 um at r = 100 mm)"
 
@@ -129,7 +132,7 @@ def _method_prediction(method: str, N: np.ndarray, cfg: Config, f: float, K: int
     return MethodPrediction(method, tuple(param.names), sd, corr, not_est, leak, yleak)
 
 
-def predict_block(block: Block, config: Config, control=None, rigorous: bool = True,
+def predict_block(block: Block, config: Config, control: Control | None = None, rigorous: bool = True,
                   method_pairs: str | None = None) -> BlockPrediction:
     """A priori precision and leakage for the direct and (if ``rigorous``) the rigorous method.
 
@@ -169,11 +172,11 @@ def predict_block(block: Block, config: Config, control=None, rigorous: bool = T
     return BlockPrediction(block.source, direct, rig, config.to_dict())
 
 
-SCHEMES = [{"rows": r, "pairs": p, "control": c} for r in (3, 5) for p in ("same-strip", "all")
+SCHEMES: list[dict[str, Any]] = [{"rows": r, "pairs": p, "control": c} for r in (3, 5) for p in ("same-strip", "all")
            for c in ("ends", "perimeter")]
 
 
-def compare_schemes(spec, config: Config | None = None) -> tuple[dict[str, Any], ...]:
+def compare_schemes(spec: SimSpec, config: Config | None = None) -> tuple[dict[str, Any], ...]:
     """A priori sd of the main parameters for tie-point schemes of a planned block (a sim spec):
     3 or 5 tie rows, same-strip or all pairs (direct method), control at the strip ends or along
     the perimeter (rigorous method).  The planned block is simulated without any error."""
