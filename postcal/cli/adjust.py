@@ -9,6 +9,7 @@ import pandas as pd
 
 from ..adjustment import adjust_block
 from ..reading import (
+    Block,
     check_writable,
     read_block,
     read_config,
@@ -16,6 +17,7 @@ from ..reading import (
     write_csv,
     write_json,
 )
+from ..results import AdjustResult
 from .errors import user_errors
 from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
@@ -38,8 +40,9 @@ log = logging.getLogger("postcal")
 @force_opt
 @verbose_opt
 @quiet_opt
-def adjust_cmd(block, control_path, config_path, output, points_path, report_path, force,
-               verbose, quiet):
+def adjust_cmd(block: str, control_path: str | None, config_path: str | None, output: str | None,
+               points_path: str | None, report_path: str | None, force: bool,
+               verbose: int, quiet: int) -> None:
     """Adjust the independent models of BLOCK ('-' = stdin): a 3-D similarity per model, tie
     points as unknowns, control as weighted observations.
 
@@ -78,19 +81,20 @@ def adjust_cmd(block, control_path, config_path, output, points_path, report_pat
         click.echo(result.summary(), err=True)
 
 
-def adjusted_table(block, result) -> pd.DataFrame:
+def adjusted_table(block: Block, result: AdjustResult) -> pd.DataFrame:
     """The input rows with transformed x, y, z and the residuals vx, vy, vz (empty: not adjusted)."""
-    table = block.table.copy()
+    table: pd.DataFrame = block.table.copy()
     for i, c in enumerate("xyz"):
         table[c] = result.transformed[:, i]
         table["v" + c] = result.residuals[:, i]
     return table
 
 
-def points_table(block, result) -> pd.DataFrame:
+def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:
     from ..reading import KINDS
 
     kind = pd.Series(block.kind).groupby(block.row_point).max().to_numpy()
-    return pd.DataFrame({"point": result.point_ids, "kind": [KINDS[k] for k in kind],
-                         "models": result.n_models, "x": result.points[:, 0],
-                         "y": result.points[:, 1], "z": result.points[:, 2]})
+    table: pd.DataFrame = pd.DataFrame({"point": result.point_ids, "kind": [KINDS[k] for k in kind],
+                                        "models": result.n_models, "x": result.points[:, 0],
+                                        "y": result.points[:, 1], "z": result.points[:, 2]})
+    return table

@@ -99,8 +99,9 @@ def _os_errors() -> Iterator[None]:
 @force_opt
 @verbose_opt
 @quiet_opt
-def batch_cmd(blocks, out_dir, config_path, method, n_jobs, scheduler, plots, resume, force,
-              verbose, quiet):
+def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, method: str,
+              n_jobs: int | None, scheduler: str | None, plots: bool, resume: bool, force: bool,
+              verbose: int, quiet: int) -> None:
     """Post-calibrate BLOCKS (files, or folders with block.csv, postcal.yaml, control.csv).
 
     Exit status 0 when every block succeeded or was up to date, 1 when some failed (input

@@ -60,9 +60,11 @@ from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 @force_opt
 @verbose_opt
 @quiet_opt
-def form_cmd(measurements, camera_path, output, fmt, strips_path, centres_path, control_path,
-             placement, y_convention, alpha, no_snooping, models_path, residuals_path,
-             report_path, force, verbose, quiet):
+def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
+             strips_path: str | None, centres_path: str | None, control_path: str | None,
+             placement: str, y_convention: str, alpha: float, no_snooping: bool,
+             models_path: str | None, residuals_path: str | None, report_path: str | None,
+             force: bool, verbose: int, quiet: int) -> None:
     """Form the models of a block from the image measurements MEASUREMENTS: relative
     orientation per model by least squares, residual tests, intersection, placement; write the
     block (input of postcal adjust and postcal solve) and models.csv."""

@@ -15,7 +15,7 @@ json_opt = click.option("--json", "json_path", type=click.Path(dir_okay=False, a
 
 
 @click.group("predict", short_help="A priori accuracy: polynomial, resection, block.")
-def predict_cmd():
+def predict_cmd() -> None:
     """A priori accuracy and the influence of unmodelled errors (docs/method.md section 9).
 
     \b
@@ -34,7 +34,7 @@ def _result(text: str, json_path: str | None) -> None:
         click.echo(text, nl=False, err=True)
 
 
-def _terms(ctx, param, value):
+def _terms(ctx: click.Context, param: click.Parameter, value: str | None) -> list[tuple[int, int]] | None:
     if value is None:
         return None
     try:
@@ -54,8 +54,9 @@ def _terms(ctx, param, value):
 @force_opt
 @verbose_opt
 @quiet_opt
-def polynomial_cmd(degree, points_path, unmodelled, unmodelled_degree, json_path, force, verbose,
-                   quiet):
+def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, int]] | None,
+                   unmodelled_degree: int | None, json_path: str | None, force: bool, verbose: int,
+                   quiet: int) -> None:
     """Q_xi, D_v and G_u_xi of a power polynomial fitted to the points (the paper's section 2).
 
     \b
@@ -91,8 +92,9 @@ def polynomial_cmd(degree, points_path, unmodelled, unmodelled_degree, json_path
 @force_opt
 @verbose_opt
 @quiet_opt
-def resection_cmd(points_path, focal_length, height, sd, config_path, json_path, force, verbose,
-                  quiet):
+def resection_cmd(points_path: str, focal_length: float, height: float, sd: float,
+                  config_path: str | None, json_path: str | None, force: bool, verbose: int,
+                  quiet: int) -> None:
     """Covariance of the exterior orientation of one vertical photo: numerically and, for a
     layout symmetric about both axes, by the closed form (13)-(15).
 
@@ -141,7 +143,8 @@ def resection_cmd(points_path, focal_length, height, sd, config_path, json_path,
 @force_opt
 @verbose_opt
 @quiet_opt
-def block_cmd(block, sim_path, control_path, config_path, json_path, force, verbose, quiet):
+def block_cmd(block: str | None, sim_path: str | None, control_path: str | None, config_path: str | None,
+              json_path: str | None, force: bool, verbose: int, quiet: int) -> None:
     """A priori sd, correlations and leakage of unmodelled effects for the direct and the
     rigorous method, for BLOCK or a planned block (--sim).
 

@@ -42,7 +42,8 @@ def load_report(path: str) -> dict[str, Any]:
 @force_opt
 @verbose_opt
 @quiet_opt
-def report_cmd(report_path, out_dir, per_strip, force, verbose, quiet):
+def report_cmd(report_path: str, out_dir: str, per_strip: bool, force: bool, verbose: int,
+               quiet: int) -> None:
     """Draw the figures of REPORT_PATH (report.json of postcal solve; '-' = stdin) and one
     self-contained report.html. Needs matplotlib: in the project's .venv
     `pip install -e '.[plot]'` (from a clone) or `pip install matplotlib`.

@@ -25,7 +25,8 @@ OUTPUTS = ("block.csv", "control.csv", "truth.json", "sim.yaml", "postcal.yaml")
 @force_opt
 @verbose_opt
 @quiet_opt
-def simulate_cmd(config_path, out_dir, clean, force, verbose, quiet):
+def simulate_cmd(config_path: str | None, out_dir: str, clean: bool, force: bool, verbose: int,
+                 quiet: int) -> None:
     """Simulate photos, image errors, relative orientation, model formation and the block
     adjustment; write the adjusted block (input of postcal solve) and its truth.
 

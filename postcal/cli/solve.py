@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import warnings
+from typing import Any
 
 import click
 
@@ -64,8 +65,10 @@ log = logging.getLogger("postcal")
 @force_opt
 @verbose_opt
 @quiet_opt
-def solve_cmd(block, config_path, focal_length, pairs, params, output, report_path, method,
-              control_path, points_path, plots_dir, full, force, verbose, quiet):
+def solve_cmd(block: str, config_path: str | None, focal_length: float | None, pairs: str | None,
+              params: str | tuple[str, ...] | None, output: str | None, report_path: str | None,
+              method: str, control_path: str | None, points_path: str | None, plots_dir: str | None,
+              full: bool, force: bool, verbose: int, quiet: int) -> None:
     """Estimate the model deformation of BLOCK ('-' = stdin) and correct its coordinates.
 
     The summary goes to stdout; when -o or --report is '-' it goes to stderr (not with -q).
@@ -94,7 +97,7 @@ def solve_cmd(block, config_path, focal_length, pairs, params, output, report_pa
             if Path(plots_dir).is_dir():
                 check_writable(Path(plots_dir) / "report.html", force)
         cfg = read_config(config_path)
-        overrides = {}
+        overrides: dict[str, dict[str, Any]] = {}
         if focal_length is not None:
             overrides["camera"] = {"focal_length": focal_length}
         est = {k: v for k, v in (("pairs", pairs), ("params", params)) if v is not None}
