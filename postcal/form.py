@@ -820,7 +820,10 @@ def _segments(models: pd.DataFrame, ok: np.ndarray) -> tuple[np.ndarray, list[st
     return out, warns
 
 
-def _place(models, pts, used, ro, xl, xr, f, flight, settings, control, table_models):
+def _place(models: pd.DataFrame, pts: pd.DataFrame, used: np.ndarray, ro: _RO, xl: np.ndarray,
+           xr: np.ndarray, f: float, flight: Flight, settings: FormSettings,
+           control: tuple[dict[str, str], dict[str, np.ndarray]],
+           table_models: pd.DataFrame) -> tuple[pd.DataFrame, str, list[str]]:
     kinds, ctrl_xyz = control
     photos = set(models["left"]) | set(models["right"])
     placement = settings.placement
@@ -887,7 +890,9 @@ def _on_centres(models: pd.DataFrame, k: np.ndarray, q: np.ndarray, flight: Flig
     return X
 
 
-def _chained(models, mods, strip_of, k, q, ids, ctrl_xyz):
+def _chained(models: pd.DataFrame, mods: np.ndarray, strip_of: np.ndarray, k: np.ndarray,
+             q: np.ndarray, ids: np.ndarray, ctrl_xyz: dict[str, np.ndarray]
+             ) -> tuple[np.ndarray, list[str]]:
     """Chain the models of each strip part by similarities on their common points (the shared
     projection centre and the points seen in three photos), join the strips by their common
     points, move the whole onto the full control if it holds three points."""
