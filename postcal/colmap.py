@@ -137,7 +137,7 @@ def read_points3d(path: Path) -> set[int]:
     return ids
 
 
-def read_colmap(folder: str | os.PathLike, camera: Mapping[str, Any] | None = None,
+def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None = None,
                 camera_source: str = "camera.yaml") -> tuple[Measurements, Camera, Flight]:
     """Read a COLMAP text model: the measurements (mm), the camera and the approximate
     projection centres (strips found from them, see :func:`postcal.form.strips_from_positions`).
@@ -157,6 +157,7 @@ def read_colmap(folder: str | os.PathLike, camera: Mapping[str, Any] | None = No
     known_points = read_points3d(root / "points3D.txt")
     path = root / "images.txt"
     lines = _lines(path)
+    names: dict[str, Any]
     photo, point, xy, row_line, names, centres, views, used_cams = [], [], [], [], {}, {}, [], set()
     i = 0
     while i < len(lines):

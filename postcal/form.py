@@ -50,7 +50,7 @@ from scipy import stats
 
 from . import photosim
 from .errors import InputError
-from .parameters import RO_NAMES
+from .parameters import RO_NAMES, FloatArray
 from .reading import _MAX_LISTED, _header, _natural_key, _open_text, _stream_bytes, read_yaml
 
 log = logging.getLogger("postcal")
@@ -85,11 +85,11 @@ class Camera:
 
     def correct(self, xy: np.ndarray) -> np.ndarray:
         """Image coordinates (n, 2) in mm reduced to the principal point, distortion removed."""
-        d = np.asarray(xy, dtype=float) - np.asarray(self.principal_point)
+        d: FloatArray = np.asarray(xy, dtype=float) - np.asarray(self.principal_point)
         if not any(self.radial):
             return d
         k1, k2, k3 = self.radial
-        u = d.copy()
+        u: FloatArray = d.copy()
         for _ in range(10):  # u = d / (1 + k1 r_u^2 + ...): converges fast for |dr/r| << 1
             r2 = (u * u).sum(axis=1, keepdims=True)
             u = d / (1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3)
@@ -160,7 +160,7 @@ def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
                   number("pixel_size") if "pixel_size" in data else base.pixel_size)
 
 
-def read_camera(path: str | os.PathLike, require_focal: bool = True,
+def read_camera(path: str | os.PathLike[str], require_focal: bool = True,
                 base: Camera | None = None) -> Camera:
     """Read camera.yaml: focal_length (mm), principal_point [x0, y0] (mm), radial [k1, k2, k3]
     (mm^-2, mm^-4, mm^-6), sd (mm), pixel_size (mm, COLMAP)."""
@@ -184,7 +184,7 @@ class Measurements:
                         for r in rows)
 
 
-def _small_table(src: str | os.PathLike | IO[str], required: tuple[str, ...],
+def _small_table(src: str | os.PathLike[str] | IO[str], required: tuple[str, ...],
                  schema: str) -> tuple[pd.DataFrame, str]:
     """A CSV file as stripped text columns (header = line 1), its required columns checked."""
     handle, source = _open_text(src)
@@ -217,7 +217,7 @@ def _small_table(src: str | os.PathLike | IO[str], required: tuple[str, ...],
 def _column_numbers(table: pd.DataFrame, col: str, source: str, unit: str,
                     allow_empty: bool = False, positive: bool = False) -> np.ndarray:
     text = table[col]
-    values = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype=float)
+    values: FloatArray = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype=float)
     bad = (np.isnan(values) & (text != "").to_numpy()) | np.isinf(values)
     if not allow_empty:
         bad |= (text == "").to_numpy()
@@ -241,7 +241,7 @@ def _ids(table: pd.DataFrame, col: str, source: str) -> np.ndarray:
     return ids
 
 
-def read_measurements(src: str | os.PathLike | IO[str]) -> Measurements:
+def read_measurements(src: str | os.PathLike[str] | IO[str]) -> Measurements:
     """Read a CSV of image measurements: columns photo, point, x, y (mm) and optionally sd (mm).
 
     x, y are in the fiducial (or principal-point) frame of the photo, image x along the flight.
@@ -289,7 +289,7 @@ class Flight:
     inferred: bool = False  # strips found from the positions (direction from the images)
 
 
-def read_strips(src: str | os.PathLike | IO[str]) -> tuple[tuple[str, tuple[str, ...]], ...]:
+def read_strips(src: str | os.PathLike[str] | IO[str]) -> tuple[tuple[str, tuple[str, ...]], ...]:
     """strips.csv: columns strip, photo; the photos of each strip in flight order (earlier first)."""
     table, source = _small_table(src, ("strip", "photo"), "the strip file has columns strip, "
                                  "photo, one row per photo, in flight order within each strip")
@@ -309,7 +309,7 @@ def read_strips(src: str | os.PathLike | IO[str]) -> tuple[tuple[str, tuple[str,
     return tuple(out)
 
 
-def read_centres(src: str | os.PathLike | IO[str]) -> dict[str, np.ndarray]:
+def read_centres(src: str | os.PathLike[str] | IO[str]) -> dict[str, np.ndarray]:
     """centres.csv: columns photo, x, y, z (m): approximate projection centres (e.g. GNSS)."""
     table, source = _small_table(src, ("photo", "x", "y", "z"), "the centre file has columns "
                                  "photo, x, y, z (approximate projection centres, m)")
@@ -363,7 +363,7 @@ def strips_from_positions(centres: dict[str, np.ndarray], source: str,
     return tuple((f"S{k + 1}", tuple(ids[i] for i in s)) for k, s in enumerate(strips))
 
 
-def read_control_kinds(src: str | os.PathLike | IO[str]) -> tuple[dict[str, str], dict[str, np.ndarray]]:
+def read_control_kinds(src: str | os.PathLike[str] | IO[str]) -> tuple[dict[str, str], dict[str, np.ndarray]]:
     """control.csv (the file ``postcal adjust --control`` reads): point ids, their kind
     (optional column ``kind``: control | check, default control) and full x, y, z (m) where
     sx, sy, sz are not empty (used to place a chained block)."""
@@ -429,7 +429,8 @@ class FormResult:
     @property
     def rejected(self) -> pd.DataFrame:
         """The orientation points left out by the residual test."""
-        return self.residuals[self.residuals["rejected"]]
+        rejected: pd.DataFrame = self.residuals[self.residuals["rejected"]]
+        return rejected
 
     def to_dict(self) -> dict[str, Any]:
         def plain(v: Any) -> Any:
@@ -543,7 +544,7 @@ def _orient_strips(meas: Measurements, flight: Flight, camera: Camera) -> Flight
 class _RO:
     theta: np.ndarray  # (M, 5) rad
     ok: np.ndarray  # (M,) bool: oriented
-    note: list  # (M,) why not
+    note: list[Any]  # (M,) why not
     v: np.ndarray  # (n,) residual y-parallax, mm
     weight: np.ndarray  # (n,) 1/mm^2
     redundancy: np.ndarray  # (n,) redundancy numbers
@@ -785,7 +786,8 @@ def _mdb(ro: _RO, k: np.ndarray, active: np.ndarray) -> np.ndarray:
     or without redundancy."""
     r = np.where(active & (ro.redundancy > 1e-6), ro.redundancy, np.nan)
     delta = ro.critical[k] + stats.norm.ppf(0.8)
-    return 1000.0 * delta * ro.sigma / np.sqrt(ro.weight * r)
+    mdb: FloatArray = 1000.0 * delta * ro.sigma / np.sqrt(ro.weight * r)
+    return mdb
 
 
 def _bases(models: pd.DataFrame, flight: Flight, placement: str) -> np.ndarray:
@@ -822,7 +824,10 @@ def _segments(models: pd.DataFrame, ok: np.ndarray) -> tuple[np.ndarray, list[st
     return out, warns
 
 
-def _place(models, pts, used, ro, xl, xr, f, flight, settings, control, table_models):
+def _place(models: pd.DataFrame, pts: pd.DataFrame, used: np.ndarray, ro: _RO, xl: np.ndarray,
+           xr: np.ndarray, f: float, flight: Flight, settings: FormSettings,
+           control: tuple[dict[str, str], dict[str, np.ndarray]],
+           table_models: pd.DataFrame) -> tuple[pd.DataFrame, str, list[str]]:
     kinds, ctrl_xyz = control
     photos = set(models["left"]) | set(models["right"])
     placement = settings.placement
@@ -885,10 +890,13 @@ def _on_centres(models: pd.DataFrame, k: np.ndarray, q: np.ndarray, flight: Flig
     ez /= np.linalg.norm(ez, axis=1, keepdims=True)
     ey = np.cross(ez, ex)
     R = np.stack([ex, ey, ez], axis=2)  # columns
-    return CL[k] + np.einsum("nij,nj->ni", R[k], q)
+    X: FloatArray = CL[k] + np.einsum("nij,nj->ni", R[k], q)
+    return X
 
 
-def _chained(models, mods, strip_of, k, q, ids, ctrl_xyz):
+def _chained(models: pd.DataFrame, mods: np.ndarray, strip_of: np.ndarray, k: np.ndarray,
+             q: np.ndarray, ids: np.ndarray, ctrl_xyz: dict[str, np.ndarray]
+             ) -> tuple[np.ndarray, list[str]]:
     """Chain the models of each strip part by similarities on their common points (the shared
     projection centre and the points seen in three photos), join the strips by their common
     points, move the whole onto the full control if it holds three points."""

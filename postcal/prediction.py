@@ -10,17 +10,21 @@ together), radial distortion, and a model formed with the other Y convention.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .adjustment import control_map, iterate, observations
+from .adjustment import Control, control_map, iterate, observations
 from .config import Config
-from .errors import InputError
 from .design import displacement, ground_jacobian, pair_design
+from .errors import InputError
 from .estimation import Normals, normals, select_auto, solve_normals
 from .geometry import Geometry, build_geometry
 from .parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
 from .reading import KIND_PC, Block
+
+if TYPE_CHECKING:
+    from .photosim import SimSpec
 
 RADIAL = "radial distortion (1 um at r = 100 mm)"
 
@@ -37,7 +41,7 @@ class MethodPrediction:
     leakage: dict[str, dict[str, float]] = field(default_factory=dict)  # effect -> parameter -> bias per unit
     y_convention_leakage: dict[str, dict[str, float]] = field(default_factory=dict)  # true base param -> estimated
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"method": self.method, "parameters": list(self.names), "sd": dict(self.sd),
                 "correlation": np.round(self.correlation, 4).tolist(),
                 "not_estimable": list(self.not_estimable), "leakage": self.leakage,
@@ -49,10 +53,10 @@ class BlockPrediction:
     source: str
     direct: MethodPrediction
     rigorous: MethodPrediction | None
-    config: dict
-    schemes: tuple[dict, ...] = ()  # comparison of tie-point schemes (planned blocks)
+    config: dict[str, Any]
+    schemes: tuple[dict[str, Any], ...] = ()  # comparison of tie-point schemes (planned blocks)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "direct": self.direct.to_dict(),
                 "rigorous": self.rigorous.to_dict() if self.rigorous else None,
                 "schemes": list(self.schemes), "config": self.config}
@@ -128,7 +132,7 @@ def _method_prediction(method: str, N: np.ndarray, cfg: Config, f: float, K: int
     return MethodPrediction(method, tuple(param.names), sd, corr, not_est, leak, yleak)
 
 
-def predict_block(block: Block, config: Config, control=None, rigorous: bool = True,
+def predict_block(block: Block, config: Config, control: Control | None = None, rigorous: bool = True,
                   method_pairs: str | None = None) -> BlockPrediction:
     """A priori precision and leakage for the direct and (if ``rigorous``) the rigorous method.
 
@@ -168,11 +172,11 @@ def predict_block(block: Block, config: Config, control=None, rigorous: bool = T
     return BlockPrediction(block.source, direct, rig, config.to_dict())
 
 
-SCHEMES = [{"rows": r, "pairs": p, "control": c} for r in (3, 5) for p in ("same-strip", "all")
+SCHEMES: list[dict[str, Any]] = [{"rows": r, "pairs": p, "control": c} for r in (3, 5) for p in ("same-strip", "all")
            for c in ("ends", "perimeter")]
 
 
-def compare_schemes(spec, config: Config | None = None) -> tuple[dict, ...]:
+def compare_schemes(spec: SimSpec, config: Config | None = None) -> tuple[dict[str, Any], ...]:
     """A priori sd of the main parameters for tie-point schemes of a planned block (a sim spec):
     3 or 5 tie rows, same-strip or all pairs (direct method), control at the strip ends or along
     the perimeter (rigorous method).  The planned block is simulated without any error."""

@@ -6,6 +6,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -16,7 +17,7 @@ from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
 
-def load_report(path: str) -> dict:
+def load_report(path: str) -> dict[str, Any]:
     """A report.json of postcal solve as a mapping ('-' = stdin); InputError otherwise."""
     p = Path(path)
     if str(path) != "-" and not p.is_file():
@@ -41,7 +42,8 @@ def load_report(path: str) -> dict:
 @force_opt
 @verbose_opt
 @quiet_opt
-def report_cmd(report_path, out_dir, per_strip, force, verbose, quiet):
+def report_cmd(report_path: str, out_dir: str, per_strip: bool, force: bool, verbose: int,
+               quiet: int) -> None:
     """Draw the figures of REPORT_PATH (report.json of postcal solve; '-' = stdin) and one
     self-contained report.html. Needs matplotlib: in the project's .venv
     `pip install -e '.[plot]'` (from a clone) or `pip install matplotlib`.
