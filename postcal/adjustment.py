@@ -351,9 +351,11 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
         dm, dp = back_substitute(red, np.zeros(n_u), obs.n_models)
         change = max(np.abs(dm[:, :3]).max(initial=0), np.abs(dp).max(initial=0),
                      extent * np.abs(dm[:, 3:]).max(initial=0))
-        if change < tol * extent:
-            return state, red, it, True
         state = update(state, dm, dp)
+        if change < tol * extent:
+            # the reduction of the last step serves (its increments are below the tolerance);
+            # the state takes the step
+            return state, red, it, True
     return state, reduce(obs, state, G), max_iter, False
 
 

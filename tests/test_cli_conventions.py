@@ -40,7 +40,8 @@ def test_verbosity_and_version_on_the_group(work):
     r = run("-V")
     assert r.exit_code == 0 and __version__ in r.stdout
     # the command still accepts them (the same meaning)
-    assert run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "-q").exit_code == 0
+    assert run("solve", work / "block.csv", "--method", "direct",
+        "--config", work / "postcal.yaml", "-q").exit_code == 0
 
 
 def test_quiet_silences_warnings_and_verbose_adds_info(work):
@@ -88,15 +89,18 @@ def test_headers_in_any_case_and_with_spaces(work):
     src = (work / "block.csv").read_text().splitlines()
     header = ", ".join(c.capitalize() for c in src[0].split(","))
     (work / "spaced.csv").write_text("\n".join([header] + [r.replace(",", ", ") for r in src[1:]]) + "\n")
-    a = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--report", work / "a.json")
-    b = run("solve", work / "spaced.csv", "--method", "direct", "--config", work / "postcal.yaml", "--report", work / "b.json")
+    a = run("solve", work / "block.csv", "--method", "direct",
+        "--config", work / "postcal.yaml", "--report", work / "a.json")
+    b = run("solve", work / "spaced.csv", "--method", "direct",
+        "--config", work / "postcal.yaml", "--report", work / "b.json")
     assert a.exit_code == 0 and b.exit_code == 0, b.output
     ra, rb = (json.loads((work / f).read_text()) for f in ("a.json", "b.json"))
     assert ra["block"]["parameters"] == rb["block"]["parameters"]
 
 
 def test_config_from_stdin(work):
-    r = run("solve", work / "block.csv", "--method", "direct", "--config", "-", input=(work / "postcal.yaml").read_text())
+    r = run("solve", work / "block.csv", "--method", "direct",
+        "--config", "-", input=(work / "postcal.yaml").read_text())
     assert r.exit_code == 0, r.output
     assert "[[Parameters]]" in r.stdout
 
@@ -151,7 +155,8 @@ def test_force_protects_every_output(work, make):
 
 
 def test_angles_on_screen_in_the_display_unit_and_si_in_files(work):
-    r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--report", work / "r.json")
+    r = run("solve", work / "block.csv", "--method", "direct",
+        "--config", work / "postcal.yaml", "--report", work / "r.json")
     rep = json.loads((work / "r.json").read_text())
     phi1 = rep["block"]["parameters"]["phi1"]
     assert phi1["unit"] == "rad" and abs(phi1["value"]) < 0.01

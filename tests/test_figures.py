@@ -37,7 +37,8 @@ def run(*args):
 @pytest.fixture(scope="module")
 def direct(tmp_path_factory):
     d = tmp_path_factory.mktemp("direct")
-    r = run("solve", SAMPLES / "block" / "block.csv", "--method", "direct", "--config", SAMPLES / "block" / "postcal.yaml",
+    r = run("solve", SAMPLES / "block" / "block.csv", "--method", "direct",
+        "--config", SAMPLES / "block" / "postcal.yaml",
             "--report", d / "report.json", "--plots", d / "plots")
     assert r.exit_code == 0, r.output
     return d
@@ -351,7 +352,8 @@ def test_rigorous_report_has_check_point_figure(tmp_path):
 def test_without_matplotlib_a_clear_message_and_nothing_written(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     out = tmp_path / "corrected.csv"
-    r = run("solve", SAMPLES / "block" / "block.csv", "--method", "direct", "--config", SAMPLES / "block" / "postcal.yaml",
+    r = run("solve", SAMPLES / "block" / "block.csv", "--method", "direct",
+        "--config", SAMPLES / "block" / "postcal.yaml",
             "-o", out, "--plots", tmp_path / "plots")
     assert r.exit_code == 2 and "matplotlib" in r.output and "postcal: error:" in r.output
     assert not out.exists() and not (tmp_path / "plots").exists()

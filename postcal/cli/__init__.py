@@ -17,7 +17,6 @@ import sys
 import click
 
 from .. import __version__
-from ..outputs import silence_stdout
 from ..threads import ENV as THREADS_ENV
 from ..threads import blas_threads, requested
 from .errors import PREFIX, ComputationProblem, show_error
@@ -63,6 +62,8 @@ class PostcalGroup(click.Group):
         try:
             return super().invoke(ctx)
         except BrokenPipeError:
+            from ..outputs import silence_stdout  # numpy-free help: loaded when needed
+
             silence_stdout()
             raise ComputationProblem("standard output: the reader closed the pipe before the "
                                      "output was complete; the output is cut") from None
@@ -84,6 +85,8 @@ class PostcalGroup(click.Group):
             sys.exit(130)
         except BrokenPipeError:  # e.g. postcal solve ... | head: the output is cut, an error
             # (normally caught in invoke, before click's own silent exit 1)
+            from ..outputs import silence_stdout
+
             silence_stdout()
             click.echo(f"{PREFIX}: error: standard output: the reader closed the pipe before the "
                        "output was complete; the output is cut", file=sys.stderr)

@@ -11,10 +11,8 @@ import sys
 from collections.abc import Iterator
 
 import click
-import numpy as np
 
 from ..errors import ComputationError, InputError
-from ..outputs import silence_stdout
 
 PREFIX = "postcal"
 
@@ -51,7 +49,13 @@ def show_error(exc: click.ClickException) -> None:
     click.echo(f"{PREFIX}: error: {exc.format_message()}", file=err)
 
 
-_NUMERIC = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError)
+def _numeric(exc: BaseException) -> bool:
+    """A numerical failure (numpy is imported only when one is possible: ``--help`` stays
+    numpy-free)."""
+    if isinstance(exc, (FloatingPointError, OverflowError, ZeroDivisionError)):
+        return True
+    np = sys.modules.get("numpy")
+    return np is not None and isinstance(exc, np.linalg.LinAlgError)
 
 
 @contextlib.contextmanager
@@ -68,15 +72,20 @@ def user_errors() -> Iterator[None]:
         raise InputProblem(str(exc)) from None
     except ComputationError as exc:
         raise ComputationProblem(str(exc)) from None
-    except _NUMERIC as exc:  # the last guard: a solver met numbers it cannot handle
+    except BrokenPipeError:
+        from ..outputs import silence_stdout
+
+        silence_stdout()
+        raise ComputationProblem("standard output: the reader closed the pipe before the output "
+                                 "was complete; the output is cut") from None
+    except Exception as exc:
+        if not _numeric(exc):
+            raise
+        # the last guard: a solver met numbers it cannot handle
         raise ComputationProblem(
             f"the computation failed numerically ({type(exc).__name__}: {exc}); the data or the "
             "settings are degenerate (coincident points, an extreme sd or focal length); check "
             "them, or run with -v to see the stage") from None
-    except BrokenPipeError:
-        silence_stdout()
-        raise ComputationProblem("standard output: the reader closed the pipe before the output "
-                                 "was complete; the output is cut") from None
 
 
 @contextlib.contextmanager
