@@ -48,6 +48,15 @@ def spec_for(seed: int, strips: int, photos: int, noise: float, control: str = "
                    errors=replace(base.errors, noise=noise, p=p))
 
 
+def true_value(name: str, truth: dict[str, float]) -> float:
+    """The true value of a named parameter; a tied name (pa13: pa1 = pa3 assumed) takes the
+    mean of its rows (equal in the simulated fields)."""
+    if name in truth:
+        return truth[name]
+    kind, rows = name[:2], name[2:]
+    return float(np.mean([truth[f"{kind}{r}"] for r in rows]))
+
+
 def one(args: tuple) -> dict:
     warnings.simplefilter("ignore")
     import postcal
@@ -63,7 +72,7 @@ def one(args: tuple) -> dict:
     r = postcal.solve(block, cfg, control=sim.control_points())
     seconds = time.perf_counter() - t
     truth = sim.truth["parameters"]
-    est = {p.name: (p.value, p.sigma, truth.get(p.name, 0.0)) for p in r.block.parameters
+    est = {p.name: (p.value, p.sigma, true_value(p.name, truth)) for p in r.block.parameters
            if p.status == "estimated" and p.name[:2] not in ("pd", "ps")}
     vc = (r.variance_components or {}).get("block", {})
     return {"est": est, "rejected": len(r.blunders), "pairs": r.counts["pairs_same_strip"]

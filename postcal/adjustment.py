@@ -19,7 +19,9 @@ by :mod:`postcal.sparse`, and the few deformation columns are eliminated last in
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -28,8 +30,13 @@ from .config import model_sd
 from .errors import ComputationError
 from .estimation import Normals
 from .rotations import rodrigues
-from .sparse import SingularError, factorize
+from .sparse import Factor, SingularError, factorize
 from .stochastic import ImageNoise
+
+if TYPE_CHECKING:  # the reader imports this module (Control)
+    from .config import Adjustment, Config
+    from .reading import Block
+    from .results import AdjustResult
 
 
 @dataclass(frozen=True)
@@ -79,7 +86,8 @@ class Observations:
         """(n, 3, 3) W with W^T W = the inverse row covariance (upper Cholesky of it)."""
         if self.img_cov is None:
             return np.broadcast_to(np.diag(np.sqrt(self.w)), (self.model.size, 3, 3))
-        return np.linalg.cholesky(np.linalg.inv(self.row_covariance())).transpose(0, 2, 1)
+        W: np.ndarray = np.linalg.cholesky(np.linalg.inv(self.row_covariance())).transpose(0, 2, 1)
+        return W
 
 
 @dataclass
@@ -96,14 +104,16 @@ class State:
     def place(self, obs: Observations, y: np.ndarray) -> np.ndarray:
         """S_k(y) for every row: the model coordinates y moved by their model's similarity."""
         k = obs.model
-        return self.c[k] + self.t[k] + self.s[k, None] * np.einsum(
+        placed: np.ndarray = self.c[k] + self.t[k] + self.s[k, None] * np.einsum(
             "nij,nj->ni", self.Q[k], y - self.c[k])
+        return placed
 
     def observed(self, obs: Observations) -> np.ndarray:
         """The model coordinates freed of the estimated RO error of their model, x - L z."""
         if self.z is None or obs.ro_L is None:
             return obs.x
-        return obs.x - np.einsum("nij,nj->ni", obs.ro_L, self.z[obs.model])
+        freed: np.ndarray = obs.x - np.einsum("nij,nj->ni", obs.ro_L, self.z[obs.model])
+        return freed
 
 
 @dataclass(frozen=True)
@@ -111,7 +121,7 @@ class Reduced:
     """Normal equations after eliminating points and models: those of u, and the back-substitution."""
 
     normals: Normals  # in the u columns given (K or K x groups)
-    lu: object  # postcal.sparse.Factor of the model system
+    lu: Factor  # the factorisation of the model system
     N_mu: np.ndarray  # (free model unknowns, k) coupling of models and u
     b_m: np.ndarray  # (free model unknowns,) reduced right-hand side of the models
     N_ap: sp.csr_matrix  # coupling of (models, u) with points
@@ -213,6 +223,7 @@ def _design(obs: Observations, state: State, G: np.ndarray | None, group: np.nda
         Au = -state.s[obs.model, None, None] * np.einsum("nij,njk->nik", state.Q[obs.model], G)
         Au = Wh @ Au
         rows.append(np.repeat(eq, K))
+        assert group is not None
         cols.append((nm * M + K * group[:, None, None] + np.arange(K)[None, None, :])
                     .repeat(3, axis=1).ravel())
         data.append(Au.ravel())
@@ -224,6 +235,7 @@ def _design(obs: Observations, state: State, G: np.ndarray | None, group: np.nda
     r = np.einsum("nij,nj->ni", Wh, state.place(obs, y) - state.X[obs.point]).ravel()
     n_rows = 3 * n
     if nm == 12:  # prior equations of the RO errors: Wz z = 0 + v, Wz^T Wz = ro_W
+        assert obs.ro_W is not None and state.z is not None
         Wz = np.linalg.cholesky(obs.ro_W).transpose(0, 2, 1)  # (M, 5, 5)
         peq = 3 * n + (5 * np.arange(M)[:, None] + np.arange(5)).ravel()
         rows.append(np.repeat(peq, 5))
@@ -300,7 +312,7 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
                    free)
 
 
-def _check_rank(lu, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol: float = 1e-14) -> None:
+def _check_rank(lu: Factor, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol: float = 1e-14) -> None:
     """A (numerically) zero pivot: a model whose position is not fixed by its ties.
 
     Each pivot is compared with the diagonal of its own unknown (the scales of shifts, rotations
@@ -362,7 +374,8 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
 # --- the adjustment of a whole block -------------------------------------------------------------
 
 
-def control_map(block, control: Control | None, settings) -> tuple[dict, dict]:
+def control_map(block: Block, control: Control | None, settings: Adjustment
+                ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[int, np.ndarray]]:
     """Control observations and check references by block point index.
 
     Points of kind control are observations; points of kind check only evaluate.  Default sd
@@ -392,7 +405,8 @@ def control_map(block, control: Control | None, settings) -> tuple[dict, dict]:
     return ctrl, check
 
 
-def adjust_block(block, control: Control | None, config, rows: np.ndarray | None = None):
+def adjust_block(block: Block, control: Control | None, config: Config,
+                 rows: np.ndarray | None = None) -> AdjustResult:
     """Plain independent-model adjustment of ``block`` (or of its ``rows``).
 
     Returns an :class:`~postcal.results.AdjustResult` with the transformed model coordinates of
@@ -409,10 +423,10 @@ def adjust_block(block, control: Control | None, config, rows: np.ndarray | None
     return AdjustResult.build(block, obs, state, red, it, converged, ctrl, check)
 
 
-def transformed_rows(block, obs: Observations, state: State) -> np.ndarray:
+def transformed_rows(block: Block, obs: Observations, state: State) -> np.ndarray:
     """Every row of the block moved by its model's similarity (rows of models outside the
     adjustment unchanged)."""
-    out = block.xyz.copy()
+    out: np.ndarray = block.xyz.copy()
     local = np.full(block.n_models, -1)
     local[np.unique(block.row_model[obs.rows])] = np.arange(obs.n_models)
     rows = np.flatnonzero(local[block.row_model] >= 0)
@@ -487,10 +501,10 @@ def _component_matrices(obs: Observations, sd: tuple[float, float, float]) -> li
     return parts
 
 
-def estimate_components(obs_of, start: tuple[float, float, float], estimate: tuple[bool, ...],
+def estimate_components(obs_of: Callable[[float, float, float], Observations], start: tuple[float, float, float], estimate: tuple[bool, ...],
                         G: np.ndarray | None, max_iter: int = 10, tol: float = 0.02,
                         n_probe: int = 24, seed: int = 0, floor: tuple[float, ...] = (1e-4, 1e-4, 1e-9),
-                        **kw) -> tuple[Components, object]:
+                        **kw: Any) -> tuple[Components, State | None]:
     """Variance components of the model coordinates by iterated estimation (Foerstner):
     sigma_i^2 <- sigma_i^2 (v^T P V_i P v) / r_i,  r_i = tr(P V_i) - tr(V_i P A N^-1 A^T P),
     over the adjustment with the deformation columns ``G`` (u estimated by least squares),

@@ -15,7 +15,8 @@ def rodrigues(w: np.ndarray) -> np.ndarray:
     Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
     Kx -= Kx.transpose(0, 2, 1)
     s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+    R: np.ndarray = np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+    return R
 
 
 def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
