@@ -501,7 +501,8 @@ def _component_matrices(obs: Observations, sd: tuple[float, float, float]) -> li
     return parts
 
 
-def estimate_components(obs_of: Callable[[float, float, float], Observations], start: tuple[float, float, float], estimate: tuple[bool, ...],
+def estimate_components(obs_of: Callable[[float, float, float], Observations],
+                        start: tuple[float, float, float], estimate: tuple[bool, ...],
                         G: np.ndarray | None, max_iter: int = 10, tol: float = 0.02,
                         n_probe: int = 24, seed: int = 0, floor: tuple[float, ...] = (1e-4, 1e-4, 1e-9),
                         **kw: Any) -> tuple[Components, State | None]:
