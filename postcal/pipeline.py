@@ -238,7 +238,8 @@ def _derived(params: list[ParameterResult], est: Estimate, s0: float, have_sd: b
 def _rms(D: np.ndarray) -> tuple[float, float, float]:
     if D.size == 0:
         return (0.0, 0.0, 0.0)
-    return tuple(float(v) for v in np.sqrt(np.mean(D * D, axis=0)))
+    x, y, z = (float(v) for v in np.sqrt(np.mean(D * D, axis=0)))
+    return (x, y, z)
 
 
 def _estimate(label: str, neq: Normals, rows: _Rows, sel: slice | np.ndarray, cfg: Config,
@@ -823,7 +824,7 @@ def solve(block: Block, config: Config, method: str = "rigorous", control: Contr
         fitter = (_Direct(rows, block, config, f) if method == "direct"
                   else _Rigorous(block, control, config, J, geom))
         fitter.pairs = pairs
-        if method == "rigorous":
+        if isinstance(fitter, _Rigorous):
             fitter.screen(rows, pairs, f)
             fitter.estimate_variance()
         strips, strip_neq = {}, {}
@@ -847,7 +848,7 @@ def solve(block: Block, config: Config, method: str = "rigorous", control: Contr
         block_sol = _estimate("block", neq, rows, sel, config, f,
                               tuple(sorted(used, key=_order(block))), n_obs,
                               getattr(fitter, "param", None), _truncation(config, method))
-        if method == "rigorous" and fitter.comp.estimated:
+        if isinstance(fitter, _Rigorous) and fitter.comp.estimated:
             na = {"applicable": False, "passed": None,
                   "reason": "the variance components were estimated from these data"}
             block_sol = replace(block_sol, global_test=na)
@@ -857,8 +858,8 @@ def solve(block: Block, config: Config, method: str = "rigorous", control: Contr
         if block_sol.estimate is not None:
             u_model = _correction_parameters(block, block_sol, strips, config)
             corr = corrections(J, u_model, block)
-            after = (None if method == "direct" else
-                     fitter.plain(replace(block, xyz=block.xyz + corr)))
+            after = (fitter.plain(replace(block, xyz=block.xyz + corr))
+                     if isinstance(fitter, _Rigorous) else None)
     for w in caught:  # pass them on to the caller, and keep them for the report
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if block_sol.estimate is None:
@@ -954,6 +955,7 @@ def _warn(block_sol: Solution, strips: dict[str, Solution], cong: Congruency | N
 def _correction_parameters(block: Block, block_sol: Solution, strips: dict[str, Solution],
                            cfg: Config) -> np.ndarray:
     """Base parameter vector applied to every model (M, K)."""
+    assert block_sol.estimate is not None  # the caller checks that the block was solved
     u_block = block_sol.estimate.base_values
     u = np.tile(u_block, (block.n_models, 1))
     if cfg.estimation.correct_with == "strip":
