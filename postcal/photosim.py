@@ -682,9 +682,13 @@ def _truth(spec: SimSpec, lay: _Layout, err: np.ndarray, random: np.ndarray, blu
     }
 
 
-def postcal_yaml(spec: SimSpec) -> dict:
-    """The postcal.yaml that fits a simulated block."""
+def postcal_yaml(spec: SimSpec, with_sd: bool = False) -> dict:
+    """The postcal.yaml that fits a simulated block.  The sd of a model coordinate are left
+    out (estimated by solve), unless ``with_sd`` (a priori prediction of a planned block: the
+    sd the simulation forms its models with)."""
+    sd = ({"sd_xy": spec.formation.model_sd_xy, "sd_z": spec.formation.model_sd_z}
+          if with_sd else {})
     return {"camera": {"focal_length": spec.flight.focal_length},
-            "model": {"y_convention": spec.formation.y_convention},
+            "model": {"y_convention": spec.formation.y_convention, **sd},
             "p_field": {"rows": spec.points.rows, "x_node": round(spec.x_node, 3),
                         "y_node": round(spec.y_node, 3)}}

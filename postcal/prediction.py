@@ -191,8 +191,9 @@ def compare_schemes(spec: SimSpec, config: Config | None = None) -> tuple[dict[s
         s = replace(clean, points=replace(clean.points, rows=scheme["rows"],
                                           control=scheme["control"]))
         sim = simulate(s)
-        cfg = config_from_mapping({**postcal_yaml(s), "estimation": {"pairs": scheme["pairs"]}},
-                                  base=config)
+        base = config if config is not None and config.model.sd_xy is not None else None
+        cfg = config_from_mapping({**postcal_yaml(s, with_sd=base is None),
+                                   "estimation": {"pairs": scheme["pairs"]}}, base=config)
         cfg = cfg.with_overrides(p_field={"rows": scheme["rows"], "x_node": s.x_node,
                                           "y_node": s.y_node})
         ctrl = sim.control_points()

@@ -527,7 +527,7 @@ def render_prediction(rep: dict[str, Any]) -> str:
     """
     unit = rep["config"]["display"]["angle_unit"]
     lines = [f"postcal predict block: {rep['source']}"]
-    lines += wrap("a priori sd from the sd of a model coordinate (adjustment.sd_xy, sd_z; a "
+    lines += wrap("a priori sd from the sd of a model coordinate (model.sd_xy, sd_z; a "
                   "discrepancy has sqrt(2) times it)", "")
     for key in ("direct", "rigorous"):
         m = rep.get(key)

@@ -139,3 +139,9 @@ def test_leakage_note_predicts_the_shift_of_the_estimates():
         checked += 1
         largest = max(largest, abs(value - true))
     assert checked >= 2 and largest > 5  # pa2 is off by (pa1 + pa3) / 2 = 8 um, as its note says
+
+
+def test_predict_a_planned_block_takes_the_sd_of_the_simulation():
+    r = run("predict", "block", "--sim", SAMPLES / "photo" / "sim.yaml")
+    assert r.exit_code == 0, r.output
+    assert "model.sd_xy" in r.output and "[[Direct method]]" in r.output

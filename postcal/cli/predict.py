@@ -170,7 +170,9 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
             from ..reading import block_from_table
 
             spec = spec_from_mapping(read_yaml(sim_path), sim_path)
-            cfg = read_config(config_path, config_from_mapping(postcal_yaml(spec)))
+            # a planned block: the sd the simulation forms its models with, unless the
+            # configuration gives others
+            cfg = read_config(config_path, config_from_mapping(postcal_yaml(spec, with_sd=True)))
             sim = simulate(spec)
             data = block_from_table(sim.block, f"planned block ({sim_path})")
             control = sim.control_points()
