@@ -115,3 +115,39 @@ def test_rigorous_default_estimates_the_image_noise():
     assert 0.002 < vc["image_sd_mm"] < 0.008
     assert result.block.global_test["applicable"] is False
     assert result.method == "rigorous"
+
+
+def _one_photo_seed(seed: int) -> dict[str, tuple[float, float]]:
+    from dataclasses import replace
+
+    from postcal import photosim
+    from postcal.reading import block_from_table
+
+    spec = photosim.SimSpec(seed=seed)
+    spec = replace(spec, flight=replace(spec.flight, strips=3, photos=10),
+                   errors=replace(spec.errors, noise=5.0))
+    sim = photosim.simulate(spec)
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    res = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
+    truth = sim.truth["parameters"]
+    return {p.name: (p.value - truth[p.name], p.sigma) for p in res.block.parameters
+            if p.status == "estimated" and p.name in truth}
+
+
+def test_reported_sd_agree_with_the_scatter_over_seeds():
+    """The default run's sd (rigorous, image noise through the RO, components estimated) against
+    the scatter of its estimates over 10 seeded photo blocks: within a factor 2 for the
+    orientation elements other than phi1 and for pa2 (10 seeds leave about 25 % on the
+    empirical sd).  phi1 is reported about 2x too pessimistic (docs/validation.md 4a: the
+    correlation of neighbouring models through their shared photo is not modelled); the test
+    holds that it is not optimistic."""
+    rows = [_one_photo_seed(s) for s in range(1, 11)]
+    names = set.intersection(*(set(r) for r in rows))
+    assert {"phi1", "kappa1", "omega2", "kappa2", "pa2"} <= names
+    for name in ("kappa1", "omega2", "kappa2", "pa2"):
+        err = np.array([r[name][0] for r in rows])
+        ratio = np.mean([r[name][1] for r in rows]) / err.std(ddof=1)
+        assert 0.5 < ratio < 2.0, (name, ratio)
+        assert abs(err.mean()) < 4 * err.std(ddof=1) / np.sqrt(len(rows)), name  # no bias
+    phi1 = np.array([r["phi1"][0] for r in rows])
+    assert np.mean([r["phi1"][1] for r in rows]) / phi1.std(ddof=1) > 0.8
