@@ -75,7 +75,8 @@ def test_worker_death_through_the_cli_exit_1(tmp_path, monkeypatch):
     paths = small_blocks(tmp_path / "in", 3)
     monkeypatch.setattr("postcal.batch.RUNNER", Faulty(kill=frozenset({"b00"})))
     r = CliRunner().invoke(main, ["batch", *map(str, paths), "--out", str(tmp_path / "o"),
-                                  "--config", str(tmp_path / "in" / "common.yaml"), "--jobs", "2"])
+                                  "--config", str(tmp_path / "in" / "common.yaml"), "--jobs", "2",
+                                  "--method", "direct"])
     assert r.exit_code == 1 and "Traceback" not in r.output
     assert "b00: worker died (killed by signal SIGKILL)" in r.output
     assert "2 ok, 1 failed" in r.output
@@ -98,7 +99,10 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
     paths = small_blocks(tmp_path / "in", 24)
     common = str(tmp_path / "in" / "common.yaml")
     out, marker = tmp_path / "out", tmp_path / "hanging.pid"
-    args = ["batch", *map(str, paths), "--out", str(out), "--config", common, "--jobs", "2", "-q"]
+    # the direct method: this test is about faults, and it must run well within its deadlines
+    # on a loaded machine
+    args = ["batch", *map(str, paths), "--out", str(out), "--config", common, "--jobs", "2",
+            "--method", "direct", "-q"]
     script = PARENT.format(root=str(ROOT), marker=str(marker))
     parent = subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE)
@@ -131,7 +135,7 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
     assert f"{len(finished)} skipped (up to date)" in r.output
     assert not list(out.glob("*/.tmp-*"))  # what the killed run was writing is cleaned up
 
-    reference = run_batch(discover(paths), str(tmp_path / "ref"), common, n_jobs=2)
+    reference = run_batch(discover(paths), str(tmp_path / "ref"), common, "direct", n_jobs=2)
     values = [c for c in table.columns if c not in ("status", "message", "seconds")]
     pd.testing.assert_frame_equal(table[values], _reread(reference)[values], check_dtype=False)
     for p in paths:
