@@ -549,12 +549,18 @@ def _draw(i: int) -> dict[str, Any]:
 
 def _map_jobs(n: int) -> Iterator[dict[str, Any]]:
     """The figures in order, drawn by two forked processes when there are many and the machine
-    has two cores (the PNG bytes do not depend on it), else here."""
+    has two cores (the PNG bytes do not depend on it), else here.
+
+    Only a process with a single thread forks: a fork copies the locks other threads hold, and
+    a child that needs one of them waits for ever (seen in the test suite, where earlier tests
+    leave threads behind); ``postcal report`` itself runs one thread."""
     import multiprocessing as mp
     import os
+    import threading
 
     workers = min(2, os.cpu_count() or 1)
-    if n < PARALLEL_FROM or workers < 2 or "fork" not in mp.get_all_start_methods():
+    if (n < PARALLEL_FROM or workers < 2 or "fork" not in mp.get_all_start_methods()
+            or threading.active_count() > 1):
         yield from map(_draw, range(n))
         return
     with mp.get_context("fork").Pool(workers) as pool:
