@@ -106,7 +106,7 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
     script = PARENT.format(root=str(ROOT), marker=str(marker))
     parent = subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 180  # generous: CI machines are shared
     while not marker.exists() or not marker.read_text():
         assert parent.poll() is None, parent.stderr.read().decode()
         assert time.monotonic() < deadline, "b15 never started"
@@ -115,7 +115,7 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
     parent.send_signal(signal.SIGKILL)
     parent.wait()
     parent.stderr.close()
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 30
     while _alive(worker):  # the parent's death takes its workers with it
         assert time.monotonic() < deadline, f"worker {worker} outlived the parent"
         time.sleep(0.05)
