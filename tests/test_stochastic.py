@@ -9,7 +9,13 @@ import postcal
 from postcal.design import ground_jacobian
 from postcal.geometry import build_geometry
 from postcal.simulate import BlockSpec
-from postcal.stochastic import S, image_noise, intersection_jacobian, tangent_jacobian
+from postcal.stochastic import (
+    S,
+    image_noise,
+    intersection_jacobian,
+    model_covariance,
+    tangent_jacobian,
+)
 
 from .conftest import block_of, config_for
 
@@ -62,10 +68,7 @@ def test_split_keeps_the_point_blocks_and_the_ro_part_exactly(model):
     Rot = geom.R[k]
     big = np.kron(np.eye(rows.size), Rot)
     exact_g = big @ exact @ big.T
-    L = noise.L[rows].reshape(-1, 5)
-    split = L @ np.linalg.inv(noise.W[k]) @ L.T
-    for i, r in enumerate(rows):
-        split[3 * i:3 * i + 3, 3 * i:3 * i + 3] += noise.R[r]
+    split = model_covariance(noise, rows, k)
     scale = np.abs(exact_g).max()
     for i in range(rows.size):
         blk = slice(3 * i, 3 * i + 3)
