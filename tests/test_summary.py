@@ -117,7 +117,10 @@ def test_warnings_printed_once(tmp_path):
     assert r.exit_code == 0, r.output
     assert "[[Warnings]]" in r.stdout
     first = r.stdout.split("[[Warnings]]")[1].strip().splitlines()[0].strip()
-    assert r.output.count(first[:40]) == 1  # not also on stderr
+    # the message without the file name (which the header also prints, whatever the clone's path)
+    message = first.split("block.csv: ", 1)[-1][:30]
+    assert len(message) >= 20
+    assert r.output.count(message) == 1  # not also on stderr
     assert "warning" not in r.stderr
 
 
