@@ -66,7 +66,8 @@ def one(args: tuple) -> dict:
     spec = spec_for(*args[:6])
     sim, clean = photosim.simulate(spec), photosim.simulate(spec.without_systematic_errors())
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
-        camera={"image_sd": args[6]}, estimation={"snooping": args[7]})
+        camera={"image_sd": args[6]}, estimation={"snooping": args[7]},
+        model={"sd_xy": args[8], "sd_z": args[8]})
     block = block_from_table(sim.block, "sim")
     t = time.perf_counter()
     r = postcal.solve(block, cfg, control=sim.control_points())
@@ -94,8 +95,11 @@ def main() -> None:
     ap.add_argument("--image-sd", type=float, default=None,
                     help="camera.image_sd in mm (default: estimated; 0: image noise not modelled)")
     ap.add_argument("--no-snooping", action="store_true")
+    ap.add_argument("--model-sd", type=float, default=None,
+                    help="model.sd_xy = sd_z in m (default: estimated)")
     a = ap.parse_args()
-    jobs = [(s, a.strips, a.photos, a.noise, a.control, a.field, a.image_sd, not a.no_snooping)
+    jobs = [(s, a.strips, a.photos, a.noise, a.control, a.field, a.image_sd, not a.no_snooping,
+             a.model_sd)
             for s in range(1, a.seeds + 1)]
     with ProcessPoolExecutor(a.jobs) as pool:
         rows = list(pool.map(one, jobs))

@@ -452,11 +452,24 @@ class Components:
     estimated: tuple[str, ...] = ()  # names (COMPONENTS) of the estimated ones
     redundancy: tuple[float, ...] = ()  # redundancy share r_i of each component (its precision)
     iterations: int = 0
+    held: tuple[str, ...] = ()  # estimated ones held at their floor: not significant
 
     def sd_of_sd(self, i: int, value: float) -> float | None:
         """sd of an estimated sd: sigma / sqrt(2 r_i) (Helmert; the redundancy share r_i)."""
         r = self.redundancy[i] if i < len(self.redundancy) else 0.0
         return float(value / np.sqrt(2 * r)) if r > 0 else None
+
+
+def _scaled_pinv(N: np.ndarray, rcond: float = 1e-10) -> np.ndarray:
+    """Pseudo-inverse of a normal matrix after equilibration (unit diagonal).
+
+    The u columns mix units: an angle in rad moves a point by about the flying height (~1e3 m),
+    one um of x-parallax by about h/f 1e-3 (~1e-2 m), so the raw eigenvalues span 1e10 and
+    more; a relative cut-off on the raw matrix would drop the x-parallax directions."""
+    d = np.sqrt(np.clip(np.diag(N), 0.0, None))
+    d = np.where(d > 0, d, 1.0)
+    out: np.ndarray = np.linalg.pinv(N / np.outer(d, d), rcond=rcond, hermitian=True) / np.outer(d, d)
+    return out
 
 
 def _hat_traces(obs: Observations, red: Reduced, A: sp.csr_matrix, V: list[np.ndarray],
@@ -526,8 +539,7 @@ def estimate_components(obs_of: Callable[[float, float, float], Observations],
         state, red, _, _ = iterate(obs, state, G=G, **(kw if it == 1 else {**kw, "max_iter": 2}))
         du = np.zeros(0)
         if G is not None:
-            N_u = red.normals.N
-            du = np.linalg.pinv(N_u, rcond=1e-10, hermitian=True) @ red.normals.n
+            du = _scaled_pinv(red.normals.N) @ red.normals.n
         A, r, _ = _design(obs, state, G, np.zeros(obs.model.size, dtype=int), 1)
         dm, dp = back_substitute(red, du, obs.n_models)
         da = np.concatenate([dm.ravel(), du, dp.ravel()])

@@ -84,7 +84,7 @@ class Formation:
     y_convention: str = "left"  # model Y from the left ray ("left") or the mean of both ("mean")
     model_sd_xy: float = 0.1  # sd of model coordinates X, Y used in the adjustment, m
     model_sd_z: float = 0.15  # sd of model coordinates Z, m
-    control_sd: float = 0.02  # sd of the control coordinates, m (also written to control.csv)
+    control_sd: float = 0.02  # sd of the control coordinates, m: their simulated errors, also written to control.csv
     # systematic errors of the relative orientation itself (e.g. a mis-set instrument), added to
     # every model's orientation: phi1, kappa1, phi2, omega2, kappa2 in microradians
     ro_bias: tuple[float, float, float, float, float] = (300.0, -200.0, 150.0, 250.0, -180.0)
@@ -572,7 +572,8 @@ def simulate(spec: SimSpec, config=None) -> Simulation:
     form = spec.formation
     config = config or config_from_mapping({"model": {"sd_xy": form.model_sd_xy,
                                                       "sd_z": form.model_sd_z}})
-    control = _control_table(spec, lay)
+    # control errors drawn after the image noise, so that the seeds keep their image noise
+    control = _control_table(spec, lay, rng.normal(0.0, spec.formation.control_sd, size=lay.P.shape))
     ctrl = _control_of(control)
     block = block_from_table(table, "simulated block")
     adj = adjust_block(block, ctrl, config)
@@ -620,12 +621,17 @@ def similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 
-def _control_table(spec: SimSpec, lay: _Layout) -> pd.DataFrame:
+def _control_table(spec: SimSpec, lay: _Layout, error: np.ndarray) -> pd.DataFrame:
+    """control.csv: control points measured with errors of sd control_sd (``error``, one row
+    per point, m; height points only in Z), check points exact (they are the truth compared)."""
     roles = lay.role
     keep = np.isin(roles, ["control", "height", "check"])
     sd = spec.formation.control_sd
     idx = np.flatnonzero(keep)
-    P = lay.P[idx]
+    role = roles[idx]
+    err = error[idx] * (role != "check")[:, None]
+    err[role == "height", :2] = 0.0
+    P = lay.P[idx] + err
     planim = np.where(roles[idx] == "height", "", f"{sd}")
     return pd.DataFrame({"point": [lay.point_ids[i] for i in idx], "x": P[:, 0], "y": P[:, 1],
                          "z": P[:, 2], "sx": planim, "sy": planim, "sz": f"{sd}"})

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from . import variance
 from .adjustment import (
     COMPONENTS,
     Components,
@@ -21,7 +22,6 @@ from .adjustment import (
     Reduced,
     State,
     control_map,
-    estimate_components,
     iterate,
     observations,
 )
@@ -75,7 +75,7 @@ from .parameters import (
 )
 from .reading import KIND_PC, Block
 from .results import AdjustResult, Congruency, ParameterResult, Solution, SolveResult
-from .stochastic import image_noise
+from .stochastic import exact_covariances, image_noise
 
 __all__ = ["solve", "corrected_table"]
 
@@ -659,6 +659,7 @@ class _Rigorous:
         self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
         self.blunders: list[dict[str, Any]] = []
         self.f = geom.focal_length
+        self.geom = geom
         self.height = float(np.median(np.abs(geom.h[geom.active]))) if geom.active.any() else 1.0
         image_sd = cfg.camera.image_sd
         self.noise = (None if image_sd == 0 else
@@ -690,17 +691,25 @@ class _Rigorous:
         sub = self._component_rows(rows)
         if sub.size < rows.size:
             rows = sub
-        G = self.J[self._observations(rows).rows]
-        self.comp, state = estimate_components(
-            lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
-            (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05,
+        obs = self._observations(rows)
+        G = self.J[obs.rows]
+        # the linearisation point: the adjustment with the starting components
+        state, _, _, _ = iterate(obs, None, self.cfg.adjustment.max_iterations,
+                                 self.cfg.adjustment.tolerance, G=G)
+        plain = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
+                             self.ctrl, (1.0, 1.0))
+        blocks = exact_covariances(self.geom, self.block.row_model, plain.rows,
+                                   cfg.model.y_convention)
+        self.comp = variance.estimate(
+            plain, state, G, blocks, comp, estimate,
             # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
             # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
             floor=(1e-6 * self.height, 1e-6 * self.height, 2e-4 / self.f))
         if sub.size == int((~self.excluded).sum()):
             self.state = state  # the whole block: a warm start for the block solution
         c = self.comp
-        out = {"method": "Foerstner, with the rigorous adjustment", "estimated": list(c.estimated),
+        out = {"method": "BIQUE (REML) with the exact covariance of the image noise per model",
+               "estimated": list(c.estimated), "held": list(c.held),
                "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
                "sd_xy_m": c.sd_xy, "sd_xy_m_sd": c.sd_of_sd(0, c.sd_xy),
                "sd_z_m": c.sd_z, "sd_z_m_sd": c.sd_of_sd(1, c.sd_z),

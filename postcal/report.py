@@ -155,19 +155,24 @@ def pack(cells: list[str], sep: str = ";  ", indent: str = "  ") -> list[str]:
 
 
 def _components(vc: dict[str, Any]) -> str:
-    """The estimated variance components, each with its sd."""
-    def pm(key: str, scale: float) -> str:
-        sd = vc.get(f"{key}_sd")
-        return f" +- {scale * sd:.2g}" if sd else ""
+    """The variance components: each estimated one with its sd, or why it has none."""
+    estimated, held = set(vc.get("estimated") or ()), set(vc.get("held") or ())
 
-    text = (f"[[Variance components]] estimated: sd of a model coordinate X, Y "
-            f"{1000 * vc['sd_xy_m']:.1f}{pm('sd_xy_m', 1000)} mm, Z {1000 * vc['sd_z_m']:.1f}"
-            f"{pm('sd_z_m', 1000)} mm")
+    def part(name: str, label: str, key: str, scale: float, fmt: str, unit: str) -> str:
+        value = f"{label} {scale * vc[key]:{fmt}} {unit}"
+        if name in held:
+            return value + " (not significant: held at its floor)"
+        if name not in estimated:
+            return value + " (given)"
+        sd = vc.get(f"{key}_sd")
+        return value.replace(f" {unit}", f" +- {scale * sd:.2g} {unit}") if sd else value
+
+    parts = [part("xy", "sd of a model coordinate X, Y", "sd_xy_m", 1000, ".1f", "mm"),
+             part("z", "Z", "sd_z_m", 1000, ".1f", "mm")]
     if vc.get("image_sd_mm") is not None:
-        sd = vc.get("image_sd_mm_sd")
-        text += (f", image coordinate {1000 * vc['image_sd_mm']:.2f}"
-                 + (f" +- {1000 * sd:.2g}" if sd else "") + " um (through the relative orientation)")
-    return text + "; the solutions are weighted with them"
+        parts.append(part("image", "image coordinate (through the relative orientation)",
+                          "image_sd_mm", 1000, ".2f", "um"))
+    return "[[Variance components]] " + ", ".join(parts) + "; the solutions are weighted with them"
 
 
 def _global(g: dict[str, Any]) -> str:

@@ -115,3 +115,53 @@ def model_covariance(noise: ImageNoise, rows: np.ndarray, model: int) -> np.ndar
     for i, r in enumerate(rows):
         out[3 * i:3 * i + 3, 3 * i:3 * i + 3] += noise.R[r]
     return out
+
+
+def exact_covariances(geom: Geometry, row_model: np.ndarray, rows: np.ndarray,
+                      y_convention: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The exact covariance of the model coordinates of ``rows`` within each of their models,
+    per unit sigma_t^2, ground frame: [(positions into ``rows``, (3n, 3n) covariance), ...].
+
+    With dX_P = A_P e_P + C_P rho and rho = -N^-1 sum_Q b_Q s^T e_Q (the RO of every active row
+    of the model, also those not in ``rows``), for rows P, Q of one model:
+
+        Cov(dX_P, dX_Q) = d_PQ A_P A_P^T - a_P b_P^T N^-1 C_Q^T - C_P N^-1 b_Q a_Q^T
+                          + 2 C_P N^-1 C_Q^T,
+
+    whose diagonal blocks are those of the split (:func:`image_noise`); the off-diagonal blocks
+    are what the split neglects (about the RO hat matrix).  Projection centres: zero.
+    """
+    act = geom.active
+    mL, nL, mR, nR = geom.mL, geom.nL, geom.mR, geom.nR
+    all_rows = np.flatnonzero(act)
+    B_all = np.column_stack([-mL * nL, -mL, mR * nR, 1 + nR ** 2, mR])
+    N = np.zeros((int(row_model.max()) + 1 if row_model.size else 0, 5, 5))
+    np.add.at(N, row_model[all_rows], B_all[all_rows, :, None] * B_all[all_rows, None, :])
+    count = np.bincount(row_model[all_rows], minlength=N.shape[0])
+    rows = np.asarray(rows)
+    A = intersection_jacobian(mL[rows], nL[rows], mR[rows], nR[rows], geom.h[rows], geom.t[rows],
+                              y_convention)
+    A[~act[rows]] = 0.0
+    Rot = geom.R[row_model[rows]]
+    Ag = Rot @ A  # (n, 3, 4)
+    Cg = Ag @ tangent_jacobian(mL[rows], nL[rows], mR[rows], nR[rows])  # (n, 3, 5)
+    ag = Ag @ S  # (n, 3)
+    B = B_all[rows] * act[rows, None]
+    out = []
+    models = row_model[rows]
+    order = np.argsort(models, kind="stable")
+    bounds = np.flatnonzero(np.diff(models[order])) + 1
+    for pos in np.split(order, bounds):
+        if pos.size == 0:
+            continue
+        k, n = int(models[pos[0]]), pos.size
+        cov = np.zeros((n, 3, n, 3))
+        cov[np.arange(n), :, np.arange(n), :] = Ag[pos] @ Ag[pos].transpose(0, 2, 1)
+        if count[k] >= 6:  # an overdetermined RO: its error is modelled
+            Ninv = np.linalg.inv(N[k])
+            C = Cg[pos].reshape(3 * n, 5)
+            U = (ag[pos, :, None] * B[pos, None, :]).reshape(3 * n, 5)
+            cross = U @ Ninv @ C.T
+            cov = cov.reshape(3 * n, 3 * n) + 2 * C @ Ninv @ C.T - cross - cross.T
+        out.append((pos, cov.reshape(3 * n, 3 * n)))
+    return out

@@ -173,7 +173,11 @@ def test_rigorous_method_screens_blunders_first():
     for n in ("phi1", "kappa1", "omega2"):
         ref = clean.block.parameter(n)
         assert abs(bad.block.parameter(n).value - ref.value) < ref.sigma
-    assert off.block.sigma0 > 1.5 * bad.block.sigma0
+    # left in, the gross error is taken for height noise (the components are estimated): the
+    # height component and the sd of the parameters grow
+    vc_off, vc_bad = off.variance_components["block"], bad.variance_components["block"]
+    assert vc_off["sd_z_m"] > 5 * vc_bad["sd_z_m"]
+    assert off.block.parameter("phi1").sigma > 3 * bad.block.parameter("phi1").sigma
 
 
 def test_screening_never_leaves_a_junction_hinged():

@@ -62,7 +62,8 @@ def _spec(**kw):
 
 def test_error_free_block_adjusts_to_the_truth():
     spec = _spec().without_systematic_errors()
-    spec = replace(spec, errors=replace(spec.errors, noise=0.0))
+    spec = replace(spec, errors=replace(spec.errors, noise=0.0),
+                   formation=replace(spec.formation, control_sd=1e-6))  # exact control
     sim = photosim.simulate(spec)
     assert max(sim.adjustment.check_rmse) < 1e-4
     assert sim.adjustment.sigma0 < 1e-4

@@ -78,6 +78,8 @@ def _photo_block(seed: int, strips: int, photos: int, noise: float, attitude: fl
     spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=photos,
                                         attitude_sd=attitude),
                    errors=replace(spec.errors, noise=noise))
+    if noise == 0:  # noise-free: the control exact too
+        spec = replace(spec, formation=replace(spec.formation, control_sd=1e-6))
     sim = photosim.simulate(spec)
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
     ctrl = sim.control_points()

@@ -138,19 +138,52 @@ def _one_photo_seed(seed: int) -> dict[str, tuple[float, float]]:
 
 
 def test_reported_sd_agree_with_the_scatter_over_seeds():
-    """The default run's sd (rigorous, image noise through the RO, components estimated) against
-    the scatter of its estimates over 10 seeded photo blocks: within a factor 2 for the
-    orientation elements other than phi1 and for pa2 (10 seeds leave about 25 % on the
-    empirical sd).  phi1 is reported about 2x too pessimistic (docs/validation.md 4a: the
-    correlation of neighbouring models through their shared photo is not modelled); the test
-    holds that it is not optimistic."""
+    """The default run's sd (rigorous, image noise through the RO, components estimated with
+    the exact covariance per model) against the scatter of its estimates over 10 seeded photo
+    blocks: every orientation element and pa2 within a factor 2 (10 seeds leave about 25 % on
+    the empirical sd), no bias.  (With the components estimated on the split covariance, phi1
+    was reported 2x too pessimistic: planimetric and height components took up variance that
+    was not there.)"""
     rows = [_one_photo_seed(s) for s in range(1, 11)]
     names = set.intersection(*(set(r) for r in rows))
-    assert {"phi1", "kappa1", "omega2", "kappa2", "pa2"} <= names
-    for name in ("kappa1", "omega2", "kappa2", "pa2"):
+    assert {"phi1", "kappa1", "phi2", "omega2", "kappa2", "pa2"} <= names
+    for name in ("phi1", "kappa1", "phi2", "omega2", "kappa2", "pa2"):
         err = np.array([r[name][0] for r in rows])
         ratio = np.mean([r[name][1] for r in rows]) / err.std(ddof=1)
         assert 0.5 < ratio < 2.0, (name, ratio)
         assert abs(err.mean()) < 4 * err.std(ddof=1) / np.sqrt(len(rows)), name  # no bias
-    phi1 = np.array([r["phi1"][0] for r in rows])
-    assert np.mean([r["phi1"][1] for r in rows]) / phi1.std(ddof=1) > 0.8
+
+
+def test_scaled_pinv_keeps_directions_of_small_units():
+    """An angle column (~1e3 m per rad) next to an x-parallax column (~1e-2 m per um): the raw
+    eigenvalues differ by 1e10 and more, the equilibrated pseudo-inverse is the inverse."""
+    from postcal.adjustment import _scaled_pinv
+
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(50, 3)) * np.array([1e3, 1e-2, 3e-3])
+    N = J.T @ J
+    assert np.allclose(_scaled_pinv(N) @ N, np.eye(3), atol=1e-8)
+    singular = np.column_stack([J, 2 * J[:, 1]])  # a direction that is not estimable
+    P = _scaled_pinv(singular.T @ singular)
+    assert np.isfinite(P).all() and np.abs(P).max() < 1e20
+
+
+def test_components_are_not_inflated_by_the_x_parallax_field():
+    """Noise-free photo block with an x-parallax field of 6-10 um: the deformation columns fit
+    it, so the image component stays near its floor.  (A cut-off on the raw normal matrix
+    dropped the um columns against the rad ones: the field went into the image component,
+    4.3 um.)"""
+    from dataclasses import replace
+
+    from postcal import photosim
+    from postcal.reading import block_from_table
+
+    spec = photosim.SimSpec(seed=1)
+    spec = replace(spec, flight=replace(spec.flight, strips=2, photos=8),
+                   errors=replace(spec.errors, noise=0.0),
+                   formation=replace(spec.formation, ro_bias=(0.0,) * 5))
+    sim = photosim.simulate(spec)
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
+        model={"sd_xy": 0.001, "sd_z": 0.001})
+    result = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
+    assert result.variance_components["block"]["image_sd_mm"] < 0.001  # mm: under 1 um
