@@ -28,7 +28,7 @@ __version__ = "0.2.0"
 
 # exported name -> submodule that defines it
 _EXPORTS = {
-    "Control": "adjustment", "adjust_block": "adjustment",
+    "Control": "core.block", "adjust_block": "adjustment",
     "Config": "config", "config_from_mapping": "config",
     "corrected_table": "correction",
     "BlunderWarning": "errors", "ComputationError": "errors", "CongruencyWarning": "errors",
@@ -36,7 +36,7 @@ _EXPORTS = {
     "InputError": "errors", "PostcalError": "errors", "PostcalWarning": "errors",
     "solve": "pipeline",
     "predict_block": "prediction",
-    "Block": "reading", "read_block": "reading", "read_config": "reading",
+    "Block": "core.block", "read_block": "reading", "read_config": "reading",
     "read_control": "reading", "write_csv": "reading", "write_json": "reading",
     "AdjustResult": "results", "ParameterResult": "results", "Solution": "results",
     "SolveResult": "results",
@@ -63,8 +63,9 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
-    from .adjustment import Control, adjust_block
+    from .adjustment import adjust_block
     from .config import Config, config_from_mapping
+    from .core.block import Block, Control
     from .correction import corrected_table
     from .errors import (
         BlunderWarning,
@@ -79,5 +80,5 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
     )
     from .pipeline import solve
     from .prediction import predict_block
-    from .reading import Block, read_block, read_config, read_control, write_csv, write_json
+    from .reading import read_block, read_config, read_control, write_csv, write_json
     from .results import AdjustResult, ParameterResult, Solution, SolveResult

@@ -27,26 +27,16 @@ import numpy as np
 import scipy.sparse as sp
 
 from .config import model_sd
+from .core.block import KIND_CHECK, KIND_CONTROL, Block, Control
+from .core.rotations import rodrigues
 from .errors import ComputationError
 from .estimation import Normals
-from .rotations import rodrigues
 from .sparse import Factor, SingularError, factorize
 from .stochastic import ImageNoise
 
-if TYPE_CHECKING:  # the reader imports this module (Control)
+if TYPE_CHECKING:
     from .config import Adjustment, Config
-    from .reading import Block
     from .results import AdjustResult
-
-
-@dataclass(frozen=True)
-class Control:
-    """Reference coordinates of control and check points (control.csv)."""
-
-    source: str  # file name for messages
-    point_ids: np.ndarray  # (c,) point ids (str)
-    xyz: np.ndarray  # (c, 3) reference coordinates, m
-    sd: np.ndarray  # (c, 3) sd of each coordinate, m; NaN: that coordinate is not controlled
 
 
 @dataclass(frozen=True)
@@ -382,8 +372,6 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
     from ``settings`` (config.adjustment) where control.csv has no sd columns; an empty sd
     means not controlled.
     """
-    from .reading import KIND_CHECK, KIND_CONTROL
-
     if control is None:
         return {}, {}
     index = {pid: i for i, pid in enumerate(block.point_ids)}

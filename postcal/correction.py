@@ -15,8 +15,8 @@ from collections.abc import Iterable
 import numpy as np
 import pandas as pd
 
+from .core.block import KIND_PC, Block
 from .errors import ComputationError
-from .reading import KIND_PC, Block
 
 FLAG_COLUMN = "correction_flag"
 BLUNDER, OUTSIDE = "blunder", "outside_model"

@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 
 from .config import Config, require_focal_length
+from .core.block import KIND_PC, Block
 from .errors import InputError
 from .parameters import row_positions
-from .reading import KIND_PC, Block
 
 
 @dataclass(frozen=True)

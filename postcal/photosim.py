@@ -31,9 +31,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .core.block import Control
+from .core.rotations import rodrigues, similarity
 from .errors import InputError
 from .parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
-from .rotations import rodrigues, similarity
 
 RO = RO_NAMES  # the orientation parameters, in the order of the model
 
@@ -633,8 +634,6 @@ def _control_table(spec: SimSpec, lay: _Layout) -> pd.DataFrame:
 
 def _control_of(control: pd.DataFrame):
     """The Control of a control table (what read_control gives for control.csv)."""
-    from .adjustment import Control
-
     return Control("control.csv", control["point"].to_numpy(dtype=object),
                    control[["x", "y", "z"]].to_numpy(), _control_sd(control))
 

@@ -14,14 +14,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .adjustment import Control, control_map, iterate, observations
+from .adjustment import control_map, iterate, observations
 from .config import Config
+from .core.block import KIND_PC, Block, Control
 from .design import displacement, ground_jacobian, pair_design
 from .errors import InputError
 from .estimation import Normals, normals, select_auto, solve_normals
 from .geometry import Geometry, build_geometry
 from .parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
-from .reading import KIND_PC, Block
 
 if TYPE_CHECKING:
     from .photosim import SimSpec

@@ -16,7 +16,6 @@ import os
 import re
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
@@ -24,14 +23,19 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from .adjustment import Control
 from .config import Config, config_from_mapping
+from .core.block import (
+    KIND_PC,
+    KIND_TIE,
+    KINDS,
+    Block,
+    Control,
+)
+from .core.block import MAX_LISTED as _MAX_LISTED
+from .core.block import lines_of as _lines_of
 from .errors import InputError
 
 REQUIRED = ("strip", "model", "point", "x", "y", "z")
-KINDS = ("tie", "control", "check", "pc")
-KIND_TIE, KIND_CONTROL, KIND_CHECK, KIND_PC = range(4)
-_MAX_LISTED = 5
 MAX_COORDINATE = 1e8  # m: beyond any projected or geocentric coordinate on Earth
 FAR_FACTOR = 1000.0  # a row farther from the block's centre than this many block extents: an error
 CONTROL_SD_RANGE = (1e-6, 1e4)  # m: a control sd outside is a wrong unit (and a singular system)
@@ -39,61 +43,10 @@ MIN_SPREAD = 1e-4  # a model whose points span less than this share of the block
 _BLANK_LINE = re.compile(rb"\n[ \t\r]*\n")  # an empty or white line between two rows
 
 
-@dataclass(frozen=True)
-class Block:
-    """A validated block-adjustment output.
-
-    Models are numbered 0..M-1 strip by strip in flight order (the order of the file).
-    """
-
-    source: str  # file name used in messages
-    table: pd.DataFrame  # the rows as read; id and extra columns are strings, exactly as in the file
-    xyz: np.ndarray  # (n, 3) ground coordinates in metres, float64
-    kind: np.ndarray  # (n,) kind code, index into KINDS
-    row_model: np.ndarray  # (n,) model index of every row
-    row_point: np.ndarray  # (n,) point index of every row, into point_ids
-    point_ids: np.ndarray  # (P,) point ids (str)
-    model_ids: np.ndarray  # (M,) model ids (str), strip by strip in flight order
-    model_strip: np.ndarray  # (M,) strip index of every model
-    strip_ids: np.ndarray  # (S,) strip ids (str), sorted
-    left_pc_row: np.ndarray  # (M,) row of the left (earlier) projection centre of every model
-    right_pc_row: np.ndarray  # (M,) row of the right projection centre
-    # (n,) physical file line of every row where blank lines make it differ from row + 2
-    row_line: np.ndarray | None = None
-
-    @property
-    def n_models(self) -> int:
-        return int(self.model_ids.size)
-
-    @property
-    def n_strips(self) -> int:
-        return int(self.strip_ids.size)
-
-    def line(self, row: int | np.ndarray) -> Any:
-        """File line number of a row (the header is line 1; blank lines count)."""
-        return _lines_of(row, self.row_line)
-
-    def describe_rows(self, rows: np.ndarray, what: str) -> str:
-        """'model M point P (line L)' for the first few rows."""
-        rows = np.asarray(rows)
-        items = [
-            f"model {self.model_ids[self.row_model[r]]} point {self.point_ids[self.row_point[r]]}"
-            f" (line {self.line(r)})"
-            for r in rows[:_MAX_LISTED]
-        ]
-        more = f" and {rows.size - _MAX_LISTED} more" if rows.size > _MAX_LISTED else ""
-        return f"{self.source}: {what}: {'; '.join(items)}{more}"
-
-
 def _listing(values: Any) -> str:
     values = list(values)
     more = f" and {len(values) - _MAX_LISTED} more" if len(values) > _MAX_LISTED else ""
     return ", ".join(str(v) for v in values[:_MAX_LISTED]) + more
-
-
-def _lines_of(rows: Any, row_line: np.ndarray | None) -> Any:
-    """Physical file line(s) of data row(s): row + 2, or the map where blank lines intervene."""
-    return np.asarray(rows) + 2 if row_line is None else row_line[np.asarray(rows)]
 
 
 def _fail_rows(source: str, rows: np.ndarray, what: str, todo: str,

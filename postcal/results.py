@@ -15,7 +15,7 @@ from .estimation import Estimate, FTest
 
 if TYPE_CHECKING:
     from .adjustment import Observations, Reduced, State
-    from .reading import Block
+    from .core.block import Block
 
 HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report
 MAX_REPORT_PAIRS = 5_000  # tie pairs kept (every k-th) for the vector figures

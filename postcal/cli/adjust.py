@@ -8,9 +8,9 @@ import click
 import pandas as pd
 
 from ..adjustment import adjust_block
+from ..core.block import KINDS, Block
 from ..outputs import OutputPlan
 from ..reading import (
-    Block,
     read_block,
     read_config,
     read_control,
@@ -94,8 +94,6 @@ def adjusted_table(block: Block, result: AdjustResult) -> pd.DataFrame:
 
 
 def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:
-    from ..reading import KINDS
-
     kind = pd.Series(block.kind).groupby(block.row_point).max().to_numpy()
     table: pd.DataFrame = pd.DataFrame({"point": result.point_ids, "kind": [KINDS[k] for k in kind],
                                         "models": result.n_models, "x": result.points[:, 0],

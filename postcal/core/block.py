@@ -1,0 +1,85 @@
+"""The domain types of a block: its rows, their kinds, and the control of its points.
+
+A :class:`Block` is what :func:`postcal.reading.read_block` makes of ``block.csv`` (validated:
+every later stage relies on it); a :class:`Control` is what
+:func:`postcal.reading.read_control` makes of ``control.csv``.  This module does no I/O and
+imports neither pandas nor the reader.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:  # the type of Block.table only: the reader makes the table
+    import pandas as pd
+
+__all__ = ["KINDS", "KIND_CHECK", "KIND_CONTROL", "KIND_PC", "KIND_TIE", "MAX_LISTED", "Block",
+           "Control", "lines_of"]
+
+KINDS = ("tie", "control", "check", "pc")
+KIND_TIE, KIND_CONTROL, KIND_CHECK, KIND_PC = range(4)
+MAX_LISTED = 5  # ids or lines listed in a message before "and N more"
+
+
+def lines_of(rows: Any, row_line: np.ndarray | None) -> Any:
+    """Physical file line(s) of data row(s): row + 2, or the map where blank lines intervene."""
+    return np.asarray(rows) + 2 if row_line is None else row_line[np.asarray(rows)]
+
+
+@dataclass(frozen=True)
+class Block:
+    """A validated block-adjustment output.
+
+    Models are numbered 0..M-1 strip by strip in flight order (the order of the file).
+    """
+
+    source: str  # file name used in messages
+    table: pd.DataFrame  # the rows as read; id and extra columns are strings, exactly as in the file
+    xyz: np.ndarray  # (n, 3) ground coordinates in metres, float64
+    kind: np.ndarray  # (n,) kind code, index into KINDS
+    row_model: np.ndarray  # (n,) model index of every row
+    row_point: np.ndarray  # (n,) point index of every row, into point_ids
+    point_ids: np.ndarray  # (P,) point ids (str)
+    model_ids: np.ndarray  # (M,) model ids (str), strip by strip in flight order
+    model_strip: np.ndarray  # (M,) strip index of every model
+    strip_ids: np.ndarray  # (S,) strip ids (str), sorted
+    left_pc_row: np.ndarray  # (M,) row of the left (earlier) projection centre of every model
+    right_pc_row: np.ndarray  # (M,) row of the right projection centre
+    # (n,) physical file line of every row where blank lines make it differ from row + 2
+    row_line: np.ndarray | None = None
+
+    @property
+    def n_models(self) -> int:
+        return int(self.model_ids.size)
+
+    @property
+    def n_strips(self) -> int:
+        return int(self.strip_ids.size)
+
+    def line(self, row: int | np.ndarray) -> Any:
+        """File line number of a row (the header is line 1; blank lines count)."""
+        return lines_of(row, self.row_line)
+
+    def describe_rows(self, rows: np.ndarray, what: str) -> str:
+        """'model M point P (line L)' for the first few rows."""
+        rows = np.asarray(rows)
+        items = [
+            f"model {self.model_ids[self.row_model[r]]} point {self.point_ids[self.row_point[r]]}"
+            f" (line {self.line(r)})"
+            for r in rows[:MAX_LISTED]
+        ]
+        more = f" and {rows.size - MAX_LISTED} more" if rows.size > MAX_LISTED else ""
+        return f"{self.source}: {what}: {'; '.join(items)}{more}"
+
+
+@dataclass(frozen=True)
+class Control:
+    """Reference coordinates of control and check points (control.csv)."""
+
+    source: str  # file name for messages
+    point_ids: np.ndarray  # (c,) point ids (str)
+    xyz: np.ndarray  # (c, 3) reference coordinates, m
+    sd: np.ndarray  # (c, 3) sd of each coordinate, m; NaN: that coordinate is not controlled
