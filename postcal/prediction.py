@@ -139,7 +139,7 @@ def predict_block(block: Block, config: Config, control: Control | None = None, 
     The a priori sd are those of one model coordinate (model.sd_xy, sd_z, the same settings
     ``solve`` reads); the direct method's discrepancies have sqrt(2) times them.
     """
-    from .pipeline import _rows
+    from .fit.fitter import tie_rows as _rows
 
     if config.model.sd_xy is None or config.model.sd_z is None:
         raise InputError("predict needs the a priori sd of one model coordinate: give model.sd_xy "

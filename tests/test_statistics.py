@@ -32,8 +32,8 @@ from postcal.estimation import (
     snooping_truncation,
     t_critical,
 )
+from postcal.fit.statistics import global_test, strip_tests
 from postcal.parameters import Parameterisation, base_names
-from postcal.pipeline import _global_test, _strip_tests
 from postcal.simulate import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for
@@ -96,7 +96,7 @@ def test_mdb_formula_and_zero_redundancy():
 def test_global_test_is_two_sided(q, passed):
     dof = 40
     omega = stats.chi2.ppf(q, dof)  # q = P(chi2 <= omega)
-    g = _global_test(omega, dof, 0.05)
+    g = global_test(omega, dof, 0.05)
     assert g["p_value"] == pytest.approx(2 * min(q, 1 - q), rel=1e-6)
     assert g["passed"] is passed
     assert g["sigma0_ratio"] == pytest.approx(math.sqrt(omega / dof))
@@ -117,13 +117,13 @@ def test_snooping_truncation_is_the_mean_square_of_the_kept_normal_variates():
 def test_global_test_divides_omega_by_the_truncation():
     dof, tau = 100_000, 0.99
     omega = tau * stats.chi2.ppf(0.3, dof)
-    g = _global_test(omega, dof, 0.05, truncation=tau)
+    g = global_test(omega, dof, 0.05, truncation=tau)
     assert g["p_value"] == pytest.approx(0.6, rel=1e-6) and g["passed"] is True
-    assert _global_test(omega, dof, 0.05)["passed"] is False  # 1 % low on 10^5 dof
+    assert global_test(omega, dof, 0.05)["passed"] is False  # 1 % low on 10^5 dof
 
 
 def test_global_test_not_applicable_when_the_variance_is_estimated():
-    g = _global_test(1000.0, 10, 0.05, estimated=True)  # would fail badly if it were tested
+    g = global_test(1000.0, 10, 0.05, estimated=True)  # would fail badly if it were tested
     assert g["applicable"] is False and g["passed"] is None and g["p_value"] is None
     assert "estimated" in g["reason"]
 
@@ -293,7 +293,7 @@ def test_strip_tests_equal_a_dense_computation():
     base = [Normals(T @ g.N @ T.T, T @ g.n, g.lPl, g.n_obs) for g in neq]
     fits = StackedNormals.of(base, param)
     omega_s = np.array([_omega(a, y) for a, y in zip(A, l)])
-    overall, tests = _strip_tests(fits, fits.residual_ss(), k, 0.05, "holm")
+    overall, tests = strip_tests(fits, fits.residual_ss(), k, 0.05, "holm")
     assert fits.residual_ss() == pytest.approx(omega_s)
     omega_c = _omega(np.vstack(A), np.concatenate(l))
     n = sum(y.size for y in l)

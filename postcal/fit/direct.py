@@ -1,0 +1,229 @@
+"""The direct fitter: the paper's method, the tie-pair discrepancies fitted directly.
+
+Right for models that were not adjusted; biased after a block adjustment (docs/method.md
+section 6), where :mod:`postcal.fit.rigorous` is the method.  Its data snooping of the tie pairs
+also screens the blunders for the rigorous fitter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from ..core.block import Block
+from ..design import TiePairs
+from ..estimation import (
+    Normals,
+    VarianceComponents,
+    normals,
+    robust_weights,
+    snoop,
+)
+from ..estimation import estimate_components as pair_components
+from ..parameters import Parameterisation
+from ..results import AdjustResult
+from .fitter import Diagnostics, Fit, Rows
+from .selection import Setup, choose
+from .statistics import reliability, truncation, variance_estimated
+
+__all__ = ["Direct"]
+
+
+class Direct:
+    """Normal equations of the paper's method: the tie-pair discrepancies fitted directly, after
+    data snooping of the pairs (each strip, then the block with what the strips kept)."""
+
+    def __init__(self, rows: Rows, pairs: TiePairs, block: Block, setup: Setup) -> None:
+        self.rows, self.pairs, self.blk, self.setup = rows, pairs, block, setup
+        self.cfg, self.f = setup.config, setup.focal_length
+        self.rejected = np.zeros(rows.D.shape[0], dtype=bool)
+        self.tested = np.zeros(rows.D.shape[0], dtype=bool)  # pairs tested in a strip solution
+        self.rejected_order: list[int] = []  # rejected pairs, in the order of self.blunders
+        self.components: dict[str, dict[str, Any]] = {}  # variance components per solution label
+        # per strip: a priori normals of the kept DX, DY rows and of the DZ rows, and the strip's
+        # components (what the congruency tests reweight with one pooled set)
+        self.split: dict[str, tuple[Normals, Normals, VarianceComponents]] = {}
+        self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
+        self.blunders: list[dict[str, Any]] = []
+        self.reliability: dict[str, Any] | None = None
+
+    # --- the Fitter interface -------------------------------------------------------------
+
+    def prepare(self) -> None:
+        """Nothing before the strip solutions: the snooping runs in each of them."""
+
+    def strip_normals(self, s: int, part: slice) -> Fit:
+        return self._snooped(np.arange(part.start, part.stop), str(self.blk.strip_ids[s]), False)
+
+    def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> Fit:
+        return self._snooped(pairs, "block", True)
+
+    @property
+    def variance_estimated(self) -> bool:
+        """False: the direct solutions report their own global tests (with components estimated
+        the test is marked not applicable in each solution)."""
+        return False
+
+    def readjust(self, block: Block) -> AdjustResult | None:
+        """None: the direct method does not re-adjust."""
+        return None
+
+    def diagnostics(self) -> Diagnostics:
+        return Diagnostics(tuple(self.blunders), self.reliability, None, self.components or None)
+
+    def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
+        """The strips' normal equations with one weighting for all of them.
+
+        Each strip is weighted by its own variance components in its own solution; an F test
+        comparing strips needs one variance model for all, or a strip whose (few) residuals
+        happen to be small gets too large a weight and looks incongruent.  The pooled factors are
+        those of the strip-wise fits (the alternative hypothesis of the tests):
+        s_c^2 = sum_s s_sc^2 r_sc / sum_s r_sc (at convergence v_sc^T P v_sc = s_sc^2 r_sc).
+        """
+        labels = {s: str(self.blk.strip_ids[s]) for s in strip_neq}
+        have = [lab for s, lab in labels.items() if strip_neq[s].n_obs > 0]
+        s2 = self._pooled()
+        if s2 is None or not have or any(lab not in self.split for lab in have):
+            return strip_neq  # sd given (or no components anywhere): the a priori weights
+        red = self._pool[1]
+        sd = self.rows.sd / np.sqrt(2)
+        self.components["congruency"] = {
+            "xy": float(np.sqrt(s2[0])), "z": float(np.sqrt(s2[1])),
+            "sd_xy_m": float(np.sqrt(s2[0]) * sd[0]), "sd_z_m": float(np.sqrt(s2[1]) * sd[2]),
+            "pooled_from": "the strip-wise solutions",
+            "redundancy": {"xy": float(red[0]), "z": float(red[1])}}
+        out = dict(strip_neq)
+        for s, lab in labels.items():
+            if lab in self.split:
+                xy, z, _ = self.split[lab]
+                w = Normals(xy.N / s2[0] + z.N / s2[1], xy.n / s2[0] + z.n / s2[1],
+                            xy.lPl / s2[0] + z.lPl / s2[1], xy.n_obs + z.n_obs)
+                out[s] = replace(w, N_rank=xy.N + z.N)
+        return out
+
+    # --- the snooping and the weights ----------------------------------------------------------
+
+    def _snooped(self, idx: np.ndarray, label: str, record: bool) -> Fit:
+        """Normal equations of the tie pairs ``idx`` after data snooping (or robust weights),
+        reweighted by variance components where the sd are not given; with the parameter set
+        chosen where the snooping rejected nothing (it is still the choice for these normals)."""
+        obs = (3 * idx[:, None] + np.arange(3)).ravel()
+        Aw, lw = self.rows.Aw[obs], self.rows.lw[obs]
+        keep = ~self.rejected[idx]
+        first = normals(Aw[np.repeat(keep, 3)], lw[np.repeat(keep, 3)])
+        est = self.cfg.estimation
+        param = choose(first, self.setup) if idx.size else None
+        if param is None or not param.names:
+            return Fit(first, first.n_obs, idx[keep])
+        if est.robust != "none":
+            return self._reweighted(idx, Aw, lw, param, keep, label)
+        estimated = variance_estimated(self.cfg) and keep.sum() * 3 > len(param.names) + 2
+        comp = np.tile([0, 0, 1], idx.size) if estimated else None  # DX, DY: xy; DZ: z
+        if not est.snooping:
+            vc = None
+            if estimated:
+                rows = np.repeat(keep, 3)
+                vc = pair_components(Aw[rows], lw[rows], param, self.f, est.rank_tolerance,
+                                     comp[rows], 2)
+            return self._weighted(Aw, lw, keep, idx, label, vc)
+        # with the sd not given the components are estimated inside the snooping, before the
+        # first test and again after rejections: a wrong ratio of the planimetric and height
+        # sd would otherwise flag the pairs of the worse-fitting component
+        res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
+                    eligible=~self.tested[idx], components=comp, n_components=2,
+                    start=self._start() if estimated else None)
+        self.tested[idx] = True
+        for g, w, v, r in res.rejected:
+            self._reject(int(idx[g]), self._blunder(int(idx[g]), w, v, r, label))
+        if record and res.sigma0:
+            self.reliability = reliability(self.rows, idx, res, est.snooping_alpha)
+        fit = self._weighted(Aw, lw, res.keep, idx, label, res.components)
+        return fit if res.rejected else replace(fit, param=param)
+
+    def _reject(self, pair: int, blunder: dict[str, Any]) -> None:
+        self.rejected[pair] = True
+        self.rejected_order.append(pair)
+        self.blunders.append(blunder)
+
+    @staticmethod
+    def _factor(vc: VarianceComponents | None) -> np.ndarray:
+        """Weight factor 1/s_c of the rows DX, DY, DZ (ones without components)."""
+        return np.ones(3) if vc is None else 1.0 / vc.factor[[0, 0, 1]]
+
+    def _weighted(self, Aw: np.ndarray, lw: np.ndarray, keep: np.ndarray, idx: np.ndarray,
+                  label: str, vc: VarianceComponents | None) -> Fit:
+        """Normal equations of the kept pairs, reweighted by the variance components of the
+        planimetric and height discrepancies where they were estimated (the a priori normals
+        kept as N_rank: estimability does not depend on the estimated factors)."""
+        rows = np.repeat(keep, 3)
+        Aw, lw = Aw[rows], lw[rows]
+        if vc is None:
+            neq = normals(Aw, lw)
+            return Fit(neq, neq.n_obs, idx[keep])
+        self.components[label] = self._components(vc)
+        z = np.tile([False, False, True], lw.size // 3)
+        if label != "block":
+            self.split[label] = (normals(Aw[~z], lw[~z]), normals(Aw[z], lw[z]), vc)
+            self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])  # running sums
+        w = np.tile(self._factor(vc), lw.size // 3)
+        neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
+        return Fit(neq, neq.n_obs, idx[keep])
+
+    def _components(self, vc: VarianceComponents) -> dict[str, Any]:
+        """The report of the variance components of one solution."""
+        # the snooping keeps the clean residuals inside +-k: their mean square is tau < 1, so the
+        # components of the kept pairs are tau times the variance of the data
+        tau = truncation(self.cfg, "direct")
+        rep = VarianceComponents(vc.variance / tau, vc.redundancy)
+        s, s_sd, v_sd = rep.factor, rep.factor_sd, rep.variance_sd
+        sd = self.rows.sd / np.sqrt(2)  # a priori sd of one model coordinate (start values)
+        return {
+            "snooping_truncation": tau,
+            "xy": float(s[0]), "z": float(s[1]),
+            # sd of one model coordinate: 1/sqrt(2) of a discrepancy's, with its precision
+            "sd_xy_m": float(s[0] * sd[0]), "sd_z_m": float(s[1] * sd[2]),
+            "sd_xy_m_sd": float(s_sd[0] * sd[0]), "sd_z_m_sd": float(s_sd[1] * sd[2]),
+            # the variance factors s^2 and their sd s^2 sqrt(2/r) (r: partial redundancy)
+            "variance_factor": {"xy": float(rep.variance[0]), "z": float(rep.variance[1])},
+            "variance_factor_sd": {"xy": float(v_sd[0]), "z": float(v_sd[1])},
+            "redundancy": {"xy": float(vc.redundancy[0]), "z": float(vc.redundancy[1])}}
+
+    def _reweighted(self, idx: np.ndarray, Aw: np.ndarray, lw: np.ndarray,
+                    param: Parameterisation, keep: np.ndarray, label: str) -> Fit:
+        """Robust IRLS: pairs whose weight falls below 0.1 are reported as blunders."""
+        est = self.cfg.estimation
+        w, s0 = robust_weights(Aw, lw, param, self.f, est.rank_tolerance, est.robust, keep)
+        wp = w.reshape(-1, 3)
+        sw = np.sqrt(w)
+        neq = normals(Aw * sw[:, None], lw * sw)
+        v = (lw - Aw @ self.setup.solve(neq, param).base_values).reshape(-1, 3)
+        for g in np.flatnonzero(keep & (wp.min(axis=1) < 0.1)):
+            if not self.rejected[idx[g]]:
+                self._reject(int(idx[g]), self._blunder(
+                    int(idx[g]), float(np.abs(v[g]).max() / s0), v[g], wp[g],
+                    label + f" ({est.robust}: weights)"))
+        return Fit(neq, int((w > 0).sum()), idx[(wp > 0).all(axis=1)])
+
+    def _blunder(self, pair: int, w: float, v: np.ndarray, r: np.ndarray,
+                 label: str) -> dict[str, Any]:
+        a, b = self.pairs.row_a[pair], self.pairs.row_b[pair]
+        blk = self.blk
+        return {"point": str(blk.point_ids[blk.row_point[a]]),
+                "models": [str(blk.model_ids[blk.row_model[a]]),
+                           str(blk.model_ids[blk.row_model[b]])],
+                "residual": (v * self.rows.sd).tolist(), "normalised_residual": w,
+                "redundancy": r.tolist(), "found_in": label}
+
+    def _start(self) -> np.ndarray | None:
+        """Starting variance factors: pooled from the strips done so far (only the iterations
+        needed depend on the start, not the converged components)."""
+        return self._pooled()
+
+    def _pooled(self) -> np.ndarray | None:
+        """Variance factors pooled over the strip solutions: sum s_sc^2 r_sc / sum r_sc."""
+        if not self.split:
+            return None
+        pooled: np.ndarray = self._pool[0] / np.maximum(self._pool[1], 1e-300)
+        return pooled

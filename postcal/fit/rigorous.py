@@ -1,0 +1,227 @@
+"""The rigorous fitter: the deformation parameters estimated with the independent-model
+adjustment (docs/method.md section 6), unbiased after a block adjustment.
+
+Blunders are screened first by the direct fitter's data snooping (:mod:`postcal.fit.direct`);
+the variance components of the model coordinates are estimated block-wide where the
+configuration leaves their sd null; the corrected block is re-adjusted for the report.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from ..adjustment import (
+    COMPONENTS,
+    Components,
+    Observations,
+    Reduced,
+    State,
+    control_map,
+    estimate_components,
+    iterate,
+    observations,
+)
+from ..config import START_IMAGE_SD, Config, model_sd
+from ..core.block import KIND_PC, Block, Control
+from ..design import TiePairs
+from ..estimation import Normals
+from ..geometry import Geometry
+from ..results import AdjustResult
+from ..stochastic import image_noise
+from .direct import Direct
+from .fitter import Diagnostics, Fit, Rows
+from .selection import Setup
+
+__all__ = ["COMPONENT_MODELS", "Rigorous"]
+
+COMPONENT_MODELS = 250  # models of the sub-block that estimates the variance components
+
+
+class Rigorous:
+    """Normal equations of the self-calibrating independent-model adjustment (docs/method.md s. 6):
+    models and points eliminated, the deformation parameters left.  Strip-wise: each strip
+    adjusted on its own (its control, or a free datum); block-wide: the whole block with one
+    parameter set for the strips in ``used``."""
+
+    def __init__(self, block: Block, control: Control | None, cfg: Config, J_active: np.ndarray,
+                 geom: Geometry, rows: Rows, pairs: TiePairs) -> None:
+        self.block, self.cfg = block, cfg
+        self.rows, self.pairs = rows, pairs  # the tie pairs, for the blunder screening
+        self.ctrl, self.check = control_map(block, control, cfg.adjustment)
+        self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
+        self.J[block.kind != KIND_PC] = J_active
+        self.row_strip = block.model_strip[block.row_model]
+        self.before: AdjustResult | None = None  # AdjustResult of the input (plain adjustment)
+        self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
+        self.blunders: list[dict[str, Any]] = []
+        self.f = geom.focal_length
+        self.height = float(np.median(np.abs(geom.h[geom.active]))) if geom.active.any() else 1.0
+        image_sd = cfg.camera.image_sd
+        self.noise = (None if image_sd == 0 else
+                      image_noise(geom, block.row_model, block.n_models, cfg.model.y_convention))
+        if self.noise is not None and not self.noise.usable.any():
+            self.noise = None  # no model has an overdetermined relative orientation
+        sd_xy, sd_z = model_sd(cfg)
+        sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
+        self.comp = Components(sd_xy, sd_z, sigma_t)
+        self.components: dict[str, dict[str, Any]] = {}
+        self.state: State | None = None  # converged state of the whole block: a warm start (same rows)
+
+    def _observations(self, rows: np.ndarray, comp: Components | None = None,
+                      block: Block | None = None) -> Observations:
+        comp = comp or self.comp
+        xyz = (block or self.block).xyz
+        return observations(xyz, self.block.row_model, self.block.row_point, rows, self.ctrl,
+                            (comp.sd_xy, comp.sd_z), self.noise, comp.sigma_t)
+
+    def estimate_variance(self) -> None:
+        """Variance components of the model coordinates (those whose sd the configuration
+        leaves null), block-wide with one parameter set, before the strip solutions."""
+        cfg, comp = self.cfg, self.comp
+        estimate = (cfg.model.sd_xy is None, cfg.model.sd_z is None,
+                    cfg.camera.image_sd is None and self.noise is not None)
+        if not any(estimate):
+            return
+        rows = np.flatnonzero(~self.excluded)
+        sub = self._component_rows(rows)
+        if sub.size < rows.size:
+            rows = sub
+        G = self.J[self._observations(rows).rows]
+        self.comp, state = estimate_components(
+            lambda sxy, sz, st: self._observations(rows, Components(sxy, sz, st)),
+            (comp.sd_xy, comp.sd_z, comp.sigma_t), estimate, G, max_iter=8, tol=0.05,
+            # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
+            # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
+            floor=(1e-6 * self.height, 1e-6 * self.height, 2e-4 / self.f))
+        if sub.size == int((~self.excluded).sum()):
+            self.state = state  # the whole block: a warm start for the block solution
+        c = self.comp
+        out = {"method": "Foerstner, with the rigorous adjustment", "estimated": list(c.estimated),
+               "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
+               "sd_xy_m": c.sd_xy, "sd_xy_m_sd": c.sd_of_sd(0, c.sd_xy),
+               "sd_z_m": c.sd_z, "sd_z_m_sd": c.sd_of_sd(1, c.sd_z),
+               "xy": c.sd_xy / comp.sd_xy, "z": c.sd_z / comp.sd_z}
+        if self.noise is not None:
+            out.update(image_sd_mm=c.sigma_t * self.f, image_sd_mm_sd=c.sd_of_sd(2, c.sigma_t * self.f))
+        self.components["block"] = out
+
+    def _component_rows(self, rows: np.ndarray) -> np.ndarray:
+        """The rows on which the variance components are estimated: the whole block, or for
+        large blocks its first strips up to COMPONENT_MODELS models (a sub-block of that size
+        has a redundancy of thousands: the components to about 1 %, at a fixed cost)."""
+        strip_of_row = self.row_strip[rows]
+        models = np.bincount(self.block.model_strip, minlength=self.block.n_strips)
+        upto = int(np.searchsorted(np.cumsum(models), COMPONENT_MODELS)) + 1
+        sub: np.ndarray = rows[strip_of_row < upto]
+        return sub
+
+    def plain(self, block: Block) -> AdjustResult:
+        """The plain independent-model adjustment (a similarity per model, independent model
+        coordinates with the configured sd, or their starting values) that a user runs before
+        and after the correction: the numbers the re-adjustment will show."""
+        a = self.cfg.adjustment
+        rows = np.flatnonzero(~self.excluded)
+        obs = observations(block.xyz, block.row_model, block.row_point, rows, self.ctrl,
+                           model_sd(self.cfg))
+        warm = None if self.state is None or block is not self.block else replace(self.state, z=None)
+        state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance)
+        return AdjustResult.build(block, obs, state, red, it, converged, self.ctrl, self.check)
+
+    # --- the Fitter interface -------------------------------------------------------------
+
+    def prepare(self) -> None:
+        """Blunders screened out, then the variance components estimated."""
+        self.screen(self.rows, self.pairs, self.f)
+        self.estimate_variance()
+
+    def strip_normals(self, s: int, part: slice) -> Fit:
+        neq, n_obs, _ = self._reduce(np.flatnonzero(self.row_strip == s))
+        return Fit(neq, n_obs, np.arange(part.start, part.stop))
+
+    def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
+        """The strips' normal equations as they are (one weighting for all strips already)."""
+        return strip_neq
+
+    def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> Fit:
+        neq, n_obs, plain = self._reduce(np.arange(self.block.kind.size), used.astype(float))
+        self.before = self.plain(self.block)
+        return Fit(neq, n_obs, pairs)
+
+    @property
+    def variance_estimated(self) -> bool:
+        """True where the variance components were estimated from these data."""
+        return bool(self.comp.estimated)
+
+    def readjust(self, block: Block) -> AdjustResult:
+        """The corrected ``block`` adjusted plainly: what the re-adjustment will show."""
+        return self.plain(block)
+
+    def diagnostics(self) -> Diagnostics:
+        return Diagnostics(tuple(self.blunders), None, self.before, self.components or None)
+
+    # --- the steps ----------------------------------------------------------------------------
+
+    def screen(self, rows_: Rows, pairs: TiePairs, f: float) -> None:
+        """Blunders first: data snooping (or robust weights) of the tie-pair discrepancies, as in
+        the direct method; both model points of a rejected pair leave the adjustment.  (The
+        direct fit's parameters are biased after an adjustment, its residuals are not: a gross
+        error shows in them all the same.)"""
+        est = self.cfg.estimation
+        if not est.snooping and est.robust == "none":
+            return
+        direct = Direct(rows_, pairs, self.block, Setup(self.cfg, f))
+        for s in range(self.block.n_strips):
+            direct.strip_normals(s, slice(int(rows_.bounds[s]), int(rows_.bounds[s + 1])))
+        everything = np.flatnonzero(rows_.same if est.pairs == "same-strip" else np.ones_like(rows_.same))
+        direct.block_normals(np.ones(self.block.n_strips, dtype=bool), everything)
+        bad = self._keep_models_tied(np.flatnonzero(direct.rejected), pairs)
+        self.excluded[pairs.row_a[bad]] = True
+        self.excluded[pairs.row_b[bad]] = True
+        kept = set(bad.tolist())
+        for b, pair in zip(direct.blunders, direct.rejected_order):
+            note = " (tie-pair screening)" if pair in kept else \
+                " (tie-pair screening; kept in the adjustment: its models need the point)"
+            self.blunders.append(dict(b, found_in=b["found_in"] + note))
+
+    def _keep_models_tied(self, bad: np.ndarray, pairs: TiePairs) -> np.ndarray:
+        """Rejected pairs whose removal leaves every junction of two consecutive models of a
+        strip with two shared points besides the projection centre; a pair whose removal
+        would leave a junction hinged (the centre and the nadir point lie on one vertical: the
+        strip's tail could turn about it) stays in: a gross error is better reported than a
+        block that cannot be adjusted."""
+        blk = self.block
+        same = pairs.same_strip
+        ma, mb = blk.row_model[pairs.row_a], blk.row_model[pairs.row_b]
+        _, key = np.unique(ma * blk.n_models + mb, return_inverse=True)  # junction of each pair
+        full = np.bincount(key[same], minlength=key.max() + 1 if key.size else 1)
+        keep = same.copy()
+        keep[bad] = False
+        left = np.bincount(key[keep], minlength=full.size)
+        restore = set()
+        for j in np.flatnonzero((left < 2) & (full >= 2)):
+            # restore the junction's last rejected pairs first (the weakest evidence)
+            mine = [p for p in bad if same[p] and key[p] == j]
+            restore.update(mine[::-1][:2 - left[j]])
+        return np.array([p for p in bad if p not in restore], dtype=int)
+
+    def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None
+                ) -> tuple[Normals, int, tuple[Observations, State, Reduced, int, bool]]:
+        rows = rows[~self.excluded[rows]]
+        a = self.cfg.adjustment
+        obs = self._observations(rows)
+        G = self.J[obs.rows]
+        if apply is not None:
+            G = G * apply[self.row_strip[obs.rows]][:, None, None]
+        # the reduced system at the converged plain adjustment, with the deformation columns;
+        # its Omega and redundancy (u = 0) are those of the plain adjustment
+        warm = self.state if self.state is not None and self.state.X.shape[0] == \
+            obs.point_ids.size and rows.size == int((~self.excluded).sum()) else None
+        state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance, G)
+        if warm is not None or self.state is None and rows.size == int((~self.excluded).sum()):
+            self.state = state
+        red0 = red
+        n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
+        return red.normals, n_obs, (obs, state, red0, it, converged)

@@ -1,0 +1,222 @@
+"""Which parameters to estimate, and the named tables of the estimates.
+
+:func:`choose` picks the parameter set of a solution from its normal equations (the configured
+list, the paper's nine, or the automatic choice, optionally reduced to the significant ones);
+:func:`parameter_table` names the estimates, the base parameters they leave out and the
+derived pd/ps; :func:`with_leakage` notes how much of each left-out parameter an estimate
+absorbs.  :class:`Setup` is what all of them take besides the normal equations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from ..config import ANGLE_UNITS, Config
+from ..estimation import (
+    Estimate,
+    Normals,
+    describe_null,
+    residual_ss,
+    select_auto,
+    solve_normals,
+    t_critical,
+)
+from ..parameters import (
+    Parameterisation,
+    base_names,
+    named_column,
+    paper_nine,
+    parameterisation,
+    unit_of,
+)
+from ..results import ParameterResult
+
+__all__ = ["Setup", "choose", "parameter_table", "with_leakage"]
+
+
+@dataclass(frozen=True)
+class Setup:
+    """The configuration and the focal length (mm): what choosing and solving the parameters
+    takes besides the normal equations (the focal length scales the p parameters against the
+    angles in the rank decisions)."""
+
+    config: Config
+    focal_length: float
+
+    @property
+    def rows(self) -> int:
+        """Rows of the p field (the row sets of the p parameters)."""
+        return self.config.p_field.rows
+
+    @property
+    def tolerance(self) -> float:
+        """Relative rank tolerance."""
+        return self.config.estimation.rank_tolerance
+
+    def solve(self, neq: Normals, param: Parameterisation) -> Estimate:
+        """The estimate of ``param`` from ``neq``."""
+        return solve_normals(neq, param, self.focal_length, self.tolerance)
+
+
+def choose(neq: Normals, setup: Setup) -> Parameterisation:
+    """The parameter set of a solution with normal equations ``neq`` (``estimation.params``)."""
+    rows, tol, f = setup.rows, setup.tolerance, setup.focal_length
+    params = setup.config.estimation.params
+    if params == "auto":
+        return select_auto(neq.rank_matrix, rows, f, tol)
+    if params == "auto-significant":
+        return significant(neq, select_auto(neq.rank_matrix, rows, f, tol), setup)
+    if params == "paper":
+        return parameterisation(paper_nine(rows), rows)
+    return parameterisation(list(params), rows)
+
+
+def significant(neq: Normals, param: Parameterisation, setup: Setup) -> Parameterisation:
+    """Backward elimination by t tests: drop the parameter of smallest |t| while it is not
+    significant at ``alpha`` (two-sided), re-solving after each removal."""
+    alpha = setup.config.estimation.alpha
+    names = list(param.names)
+    while names:
+        param = Parameterisation.of(names, setup.rows)
+        est = setup.solve(neq, param)
+        dof = neq.n_obs - est.rank
+        if dof <= 0:
+            return param
+        s0 = np.sqrt(residual_ss(neq, est) / dof)
+        t = np.abs(est.values) / np.maximum(s0 * np.sqrt(np.diag(est.cofactor)), 1e-300)
+        t[~est.estimable] = np.inf
+        worst = int(np.argmin(t))
+        if t[worst] >= t_critical(alpha, dof):
+            return param
+        names.pop(worst)
+    return Parameterisation.of(names, setup.rows)
+
+
+def parameter_table(est: Estimate, sigma0: float | None, cfg: Config,
+                    dof: int = 0) -> tuple[ParameterResult, ...]:
+    """Named results: the chosen parameters, the base ones they leave out, derived pd/ps."""
+    s0 = sigma0 if sigma0 is not None else np.nan
+    out = _chosen(est, sigma0, cfg, dof) + _left_out(est, cfg)
+    out += _derived(out, est, s0, sigma0 is not None)
+    return tuple(out)
+
+
+def _chosen(est: Estimate, sigma0: float | None, cfg: Config, dof: int) -> list[ParameterResult]:
+    """The rows of the chosen parameters: estimated (value, sd, significance) or not."""
+    names = est.param.names
+    t_crit = t_critical(cfg.estimation.alpha, dof) if dof > 0 else np.inf
+    undetermined = describe_null(est.null_space, names) if est.null_space.size else []
+    out = []
+    s0 = sigma0 if sigma0 is not None else np.nan
+    for i, name in enumerate(names):
+        if est.estimable[i]:
+            sd = float(s0 * np.sqrt(est.cofactor[i, i])) if sigma0 is not None else None
+            sig = (bool(abs(est.values[i]) > sd * t_crit) if sd and dof > 0 else None)
+            out.append(ParameterResult(name, float(est.values[i]), sd, unit_of(name), "estimated",
+                                       _tie_note(name), sig))
+        else:
+            out.append(ParameterResult(name, None, None, unit_of(name), "not_estimable",
+                                       "the data do not determine: " + "; ".join(undetermined)))
+    return out
+
+
+def _left_out(est: Estimate, cfg: Config) -> list[ParameterResult]:
+    """The rows of the base parameters the chosen set leaves out (held at 0)."""
+    names = est.param.names
+    rows = cfg.p_field.rows
+    explicit = cfg.estimation.params != "auto"
+    out = []
+    for base in base_names(rows):
+        if base in names:
+            continue
+        col = named_column(base, rows)
+        carriers = [n for j, n in enumerate(names) if abs(est.param.T[:, j] @ col) > 0]
+        if explicit:
+            note = (f"enters through {', '.join(carriers)}" if carriers
+                    else "not in the parameter list: held at 0")
+            out.append(ParameterResult(base, None, None, unit_of(base), "fixed", note))
+        else:
+            note = (f"not separable: estimated only as {', '.join(carriers)}" if carriers
+                    else "not determined by these data: held at 0")
+            out.append(ParameterResult(base, None, None, unit_of(base), "not_estimable", note))
+    return out
+
+
+# what a parameter of each kind typically amounts to (rad; um): leakages smaller than a fifth of
+# the estimate's own typical size per typical size of the missing one are not worth a note
+_TYPICAL = {"rad": 1e-4, "um": 5.0}
+
+
+def with_leakage(table: tuple[ParameterResult, ...], est: Estimate, N: np.ndarray,
+                 cfg: Config) -> tuple[ParameterResult, ...]:
+    """Note on every estimate how much of each base parameter held at 0 it absorbs.
+
+    A base parameter b left out (not estimable, or not in the list) is assumed 0; if it is not,
+    the estimates move by g b with g = Q T^T N e_b (Q the cofactor of the chosen parameters, N
+    the base normal matrix): in a free datum, for example, pa2 then stands for pa2 - pa13.
+    """
+    rows = cfg.p_field.rows
+    missing = [p.name for p in table if p.status in ("not_estimable", "fixed")
+               and p.name in base_names(rows)]
+    if not missing or not est.estimable.any():
+        return table
+    T = est.param.T
+    cols = np.column_stack([named_column(b, rows) for b in missing])
+    G = est.cofactor @ (T.T @ N @ cols)  # (k, missing)
+    index = {n: i for i, n in enumerate(est.param.names)}
+    out = []
+    for p in table:
+        i = index.get(p.name)
+        if p.status != "estimated" or i is None or not est.estimable[i]:
+            out.append(p)
+            continue
+        parts = _leakages(p, G[i], missing, cfg.display.angle_unit)
+        if parts:
+            note = "absorbs the base parameters held at 0: " + ", ".join(parts)
+            p = replace(p, note=f"{p.note}; {note}" if p.note else note)
+        out.append(p)
+    return tuple(out)
+
+
+def _leakages(p: ParameterResult, g_row: np.ndarray, missing: list[str], unit: str) -> list[str]:
+    """'g unit per unit of b' for the left-out base parameters b that ``p`` absorbs noticeably
+    (``g_row``: its row of G)."""
+    scale = ANGLE_UNITS[unit]
+    parts = []
+    for j, b in enumerate(missing):
+        ub = unit_of(b)
+        rel = abs(g_row[j]) * _TYPICAL[ub] / _TYPICAL[p.unit]
+        if rel > 0.2:
+            g = g_row[j] * (scale if p.unit == "rad" else 1.0) / (scale if ub == "rad" else 1.0)
+            shown = unit if p.unit == "rad" else p.unit
+            per = unit if ub == "rad" else ub
+            parts.append(f"{g:+.2g} {shown} per {per} of {b}")
+    return parts
+
+
+def _tie_note(name: str) -> str:
+    digits = name[2:]
+    if name[:2] in ("pa", "pb", "pd", "ps") and len(digits) > 1:
+        return f"rows {', '.join(digits)} tied ({' = '.join(name[:2] + d for d in digits)} assumed)"
+    return ""
+
+
+def _derived(params: list[ParameterResult], est: Estimate, s0: float, have_sd: bool) -> list[Any]:
+    """pd = (pa + pb)/2 and ps = (pa - pb)/2 where both pa and pb of a row set are estimated."""
+    names = est.param.names
+    done = {p.name for p in params if p.status == "estimated"}
+    out = []
+    for name in names:
+        if not name.startswith("pa") or name not in done or "pb" + name[2:] not in done:
+            continue
+        i, j = names.index(name), names.index("pb" + name[2:])
+        for kind, sign in (("pd", 1.0), ("ps", -1.0)):
+            g = np.zeros(len(names))
+            g[i], g[j] = 0.5, 0.5 * sign
+            sd = float(s0 * np.sqrt(g @ est.cofactor @ g)) if have_sd else None
+            out.append(ParameterResult(kind + name[2:], float(g @ est.values), sd, "um",
+                                       "estimated", f"derived from {name} and pb{name[2:]}"))
+    return out

@@ -1,0 +1,216 @@
+"""The statistical tests of a post-calibration.
+
+- :func:`global_test`: the chi-square test of a solution's v^T P v against its redundancy;
+- :func:`congruency` and :func:`strip_tests`: do the strips share one parameter set (F tests,
+  under a multiple-test control)?
+- :func:`reliability`: redundancy numbers and minimal detectable blunders of the tie pairs.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+
+from ..config import Config
+from ..errors import CongruencyWarning
+from ..estimation import (
+    BETA0,
+    MULTIPLE_TESTS,
+    FTest,
+    Normals,
+    Snooping,
+    StackedNormals,
+    baarda_delta0,
+    chi2_two_sided,
+    f_sf,
+    f_test,
+    minimal_detectable_blunder,
+    sidak_level,
+    snooping_truncation,
+    stacked_rank,
+)
+from ..results import Congruency
+from .fitter import Rows
+from .selection import Setup, choose
+
+__all__ = ["congruency", "global_test", "reliability", "strip_tests", "truncation",
+           "variance_estimated"]
+
+
+def truncation(cfg: Config, method: str) -> float:
+    """Mean square of the residuals of clean data kept by the snooping of the direct method
+    (1 where nothing is snooped or the residuals are not those of the snooped pairs)."""
+    est = cfg.estimation
+    if method != "direct" or not est.snooping or est.robust != "none":
+        return 1.0
+    return snooping_truncation(est.snooping_alpha, 3)
+
+
+def variance_estimated(cfg: Config) -> bool:
+    """True where the sd of the model coordinates are not given (estimated as variance
+    components): sigma0 then says nothing about them."""
+    return cfg.model.sd_xy is None or cfg.model.sd_z is None
+
+
+def global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
+                truncation: float = 1.0) -> dict[str, Any] | None:
+    """Two-sided chi-square test of v^T P v against its expectation dof (a priori sd of unit
+    weight 1): p = 2 min(P(chi2_dof <= X), P(chi2_dof >= X)) with X = Omega / tau, failed if
+    p < alpha (too small a sigma0 fails as well as too large a one).
+
+    tau (``truncation``) is the mean square of the residuals that data snooping keeps of clean
+    data (:func:`~postcal.estimation.snooping_truncation`, 0.9954 at snooping_alpha 0.001; 1
+    without snooping): the pairs it removes as false alarms are the largest, and on 10^5
+    observations the 0.5 % they take from Omega would fail the test of correct sd.
+
+    Not applicable where the variances were estimated (``estimated``): then Omega/dof = 1 by
+    construction, and the test is reported as such (``passed`` None), never as failed.
+    """
+    if dof <= 0:
+        return None
+    out = {"statistic": float(omega), "dof": int(dof), "sigma0_ratio": float(np.sqrt(omega / dof)),
+           "alpha": alpha}
+    if estimated:
+        return {**out, "p_value": None, "passed": None, "applicable": False,
+                "reason": "the variance was estimated: variance components of the model "
+                          "coordinates, sigma0 = 1 by construction"}
+    p = chi2_two_sided(omega / truncation, dof)
+    return {**out, "p_value": p, "passed": bool(p >= alpha), "applicable": True,
+            "truncation": truncation}
+
+
+def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
+               setup: Setup) -> Congruency:
+    """F tests of congruency: one common set for all strips (overall), and each strip against the
+    rest, decided under a multiple-test control so that the error rate holds however many strips
+    there are.
+
+    Each strip s is tested against the others sharing one set (:func:`strip_tests`); the p values
+    of the strips tested are adjusted by ``estimation.strip_tests`` (Holm: family-wise error rate
+    alpha; fdr: Benjamini-Hochberg, false discovery rate alpha); the strip of smallest p is
+    rejected if its adjusted p is below alpha, and the tests are repeated on the strips that
+    remain (a step-down: the rejected strip no longer pulls the solution of the rest) until none
+    is rejected; at least two strips remain.  Everything runs on the normal equations: the rest
+    is the total minus the strip, and the k x k systems of all strips are solved in one batch
+    (O(strips) per round).
+    """
+    cfg = setup.config
+    alpha = cfg.estimation.alpha
+    procedure = cfg.estimation.strip_tests
+    control: dict[str, Any] = {"procedure": procedure, "alpha": alpha,
+               "controls": ("family-wise error rate (Holm step-down)" if procedure == "holm"
+                            else "false discovery rate (Benjamini-Hochberg)"),
+               "rounds": 0}
+    total = sum(strip_neq.values(), start=Normals(0, 0, 0.0, 0)) if strip_neq else None
+    if total is None or total.n_obs == 0:
+        none = f_test(0, 0, 0, 0, alpha)
+        return Congruency((), (), {}, none, {}, (), none, tuple(strip_ids), control)
+    common = choose(total, setup)
+    k = len(common.names)
+    order = list(strip_neq)
+    groups = [strip_neq[s] for s in order]
+    stack = StackedNormals.of(groups, common)
+    rank = (stacked_rank(groups, common, setup.focal_length, setup.tolerance) if k
+            else np.zeros(len(order), dtype=int))
+    ok = (stack.n_obs > k) & (rank >= k)
+    excluded = {strip_ids[s]: "cannot determine the common parameter set on its own"
+                for s, good in zip(order, ok) if not good}
+    tested = [s for s, good in zip(order, ok) if good]
+    fits = stack.take(ok)
+    omega_s = fits.residual_ss()  # each strip with its own set
+    current = np.arange(len(tested))
+    tests: dict[int, FTest] = {}
+    rejected: list[str] = []
+    overall = None
+    while True:
+        control["rounds"] += 1
+        final, round_tests = strip_tests(fits.take(current), omega_s[current], k, alpha, procedure)
+        overall = final if overall is None else overall
+        for pos, t in zip(current, round_tests):
+            tests[tested[pos]] = t
+        p_adj = np.array([t.p_adjusted if t.p_adjusted is not None else 1.0 for t in round_tests])
+        # one strip per round, the least congruent: an incongruent strip pulls the solution of
+        # the rest of every other strip, which would make clean strips look incongruent with it
+        # (with two strips left, each against the other is one and the same test)
+        worst = int(np.argmin(p_adj)) if p_adj.size else -1
+        if worst < 0 or p_adj[worst] >= alpha or current.size <= 2:
+            break
+        rejected.append(strip_ids[tested[current[worst]]])
+        current = np.delete(current, worst)
+    per_strip = {strip_ids[s]: tests[s] for s in tested}
+    if cfg.estimation.block_from == "all":
+        used = tuple(strip_ids)
+    else:
+        used = tuple(s for s in strip_ids if s not in rejected)
+        if final.passed is False:
+            warnings.warn("the strips are not congruent as a whole (overall F test of the "
+                          f"remaining strips, p = {final.p_value:.3g}) but no single strip is "
+                          f"identified at {control['controls']} {alpha}: block-wide from the "
+                          "strips not rejected", CongruencyWarning,
+                          stacklevel=4)  # the caller of pipeline.solve
+    return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, overall,
+                      per_strip, tuple(rejected), final, used, control)
+
+
+def strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float,
+                procedure: str) -> tuple[FTest, list[FTest]]:
+    """One round of congruency tests of the strips stacked in ``fits`` (each determining the k
+    common parameters), ``omega_s`` their residual sums with their own sets.
+
+    Overall: F = ((Omega_c - sum Omega_s) / ((S - 1) k)) / (sum Omega_s / sum (n_s - k)).
+    Strip s against the rest r (all other strips sharing one set, fitted on total - s):
+    F_s = ((Omega_c - Omega_s - Omega_r) / k) / ((Omega_s + Omega_r) / (n_s - k + n_r - k)),
+    p_s = P(F(k, df2) > F_s), adjusted over the strips by ``procedure``.
+    """
+    S = omega_s.size
+    if S == 0:
+        return f_test(0, 0, 0, 0, alpha), []
+    tot = fits.total()
+    omega_c = float(tot.residual_ss()[0])
+    dof_s = fits.n_obs - k
+    overall = f_test(omega_c, float(omega_s.sum()), (S - 1) * k, int(dof_s.sum()), alpha)
+    if S < 2 or k == 0:
+        return overall, [f_test(0, 0, k, 0, alpha) for _ in range(S)]
+    rest = fits.minus(tot)
+    omega_r = rest.residual_ss()
+    om = omega_s + omega_r
+    df2 = dof_s + rest.n_obs - k
+    valid = (om > 0) & (df2 > 0)
+    F = np.zeros(S)
+    F[valid] = np.maximum(omega_c - om[valid], 0.0) / k / (om[valid] / df2[valid])
+    p = np.ones(S)
+    p[valid] = f_sf(F[valid], k, df2[valid])
+    adj = np.ones(S)
+    adj[valid] = MULTIPLE_TESTS[procedure](p[valid])
+    out = [FTest(float(F[j]), k, int(df2[j]), float(p[j]), alpha, bool(adj[j] >= alpha),
+                 float(adj[j])) if valid[j] else f_test(0, 0, k, int(df2[j]), alpha)
+           for j in range(S)]
+    return overall, out
+
+
+def reliability(rows: Rows, idx: np.ndarray, res: Snooping, alpha0: float) -> dict[str, Any]:
+    """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution.
+
+    delta0 belongs to the test actually made: the per-row level of the snooping (Sidak over the
+    3 rows of a pair, so that delta0 = critical |w| + Phi^-1(1 - beta0)) and beta0 = 0.20.  With
+    estimated variance components the sd of a discrepancy is the a priori one times its factor.
+    """
+    r = res.redundancy.reshape(-1, 3)[res.keep]
+    sd = rows.sd if res.components is None else rows.sd * res.components.factor[[0, 0, 1]]
+    alpha_row = sidak_level(alpha0, 3)
+    delta0 = baarda_delta0(alpha_row, BETA0)
+    mdb = minimal_detectable_blunder(r, sd[None, :], res.sigma0, delta0)
+    finite = np.where(np.isfinite(mdb), mdb, np.nan)
+    out = {"delta0": delta0, "alpha_row": alpha_row, "beta0": BETA0, "critical_w": res.threshold,
+           "sigma0": res.sigma0, "pairs": int(r.shape[0]),
+           "redundancy": {"mean": float(r.mean()), "min": float(r.min()), "max": float(r.max())},
+           "mdb_m": {k: {"median": float(np.nanmedian(finite[:, i])),
+                         "max": float(np.nanmax(finite[:, i]))}
+                     for i, k in enumerate("xyz")} if r.size else {},
+           "undetectable": int((~np.isfinite(mdb)).any(axis=1).sum())}
+    if r.shape[0] <= 10_000:  # per pair only where the report stays readable
+        out["per_pair"] = {"index": idx[res.keep].tolist(), "redundancy": np.round(r, 4).tolist(),
+                           "mdb_m": np.round(np.where(np.isfinite(mdb), mdb, -1), 4).tolist()}
+    return out
