@@ -17,8 +17,8 @@ import numpy as np
 
 import postcal
 from postcal import correction, design, geometry, photosim
-from postcal.adjustment import adjust_block
 from postcal.parameters import base_names
+from postcal.pipeline import adjust_block
 from postcal.reading import KIND_PC, block_from_table, read_yaml
 
 ROOT = Path(__file__).resolve().parent.parent

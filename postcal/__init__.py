@@ -28,7 +28,7 @@ __version__ = "0.2.0"
 
 # exported name -> submodule that defines it
 _EXPORTS = {
-    "Control": "core.block", "adjust_block": "adjustment",
+    "Control": "core.block", "adjust_block": "pipeline",
     "Config": "config", "config_from_mapping": "config",
     "corrected_table": "correction",
     "BlunderWarning": "errors", "ComputationError": "errors", "CongruencyWarning": "errors",
@@ -63,7 +63,6 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
-    from .adjustment import adjust_block
     from .config import Config, config_from_mapping
     from .core.block import Block, Control
     from .correction import corrected_table
@@ -78,7 +77,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
         PostcalError,
         PostcalWarning,
     )
-    from .pipeline import solve
+    from .pipeline import adjust_block, solve
     from .prediction import predict_block
     from .reading import read_block, read_config, read_control, write_csv, write_json
     from .results import AdjustResult, ParameterResult, Solution, SolveResult

@@ -26,7 +26,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import scipy.sparse as sp
 
-from .config import model_sd
 from .core.block import KIND_CHECK, KIND_CONTROL, Block, Control
 from .core.rotations import rodrigues
 from .errors import ComputationError
@@ -35,8 +34,7 @@ from .sparse import Factor, SingularError, factorize
 from .stochastic import ImageNoise
 
 if TYPE_CHECKING:
-    from .config import Adjustment, Config
-    from .results import AdjustResult
+    from .config import Adjustment
 
 
 @dataclass(frozen=True)
@@ -391,24 +389,6 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
         elif kind_of[p] == KIND_CHECK:
             check[p] = xyz
     return ctrl, check
-
-
-def adjust_block(block: Block, control: Control | None, config: Config,
-                 rows: np.ndarray | None = None) -> AdjustResult:
-    """Plain independent-model adjustment of ``block`` (or of its ``rows``).
-
-    Returns an :class:`~postcal.results.AdjustResult` with the transformed model coordinates of
-    every row, residuals, adjusted points, sigma0 and the check-point RMSE.
-    """
-    from .results import AdjustResult
-
-    settings = config.adjustment
-    ctrl, check = control_map(block, control, settings)
-    rows = np.arange(block.kind.size) if rows is None else rows
-    obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl,
-                       model_sd(config))
-    state, red, it, converged = iterate(obs, None, settings.max_iterations, settings.tolerance)
-    return AdjustResult.build(block, obs, state, red, it, converged, ctrl, check)
 
 
 def transformed_rows(block: Block, obs: Observations, state: State) -> np.ndarray:

@@ -31,10 +31,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .config import config_from_mapping
 from .core.block import Control
 from .core.rotations import rodrigues, similarity
 from .errors import InputError
 from .parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
+from .pipeline import adjust_block
+from .reading import block_from_table
 
 RO = RO_NAMES  # the orientation parameters, in the order of the model
 
@@ -556,10 +559,6 @@ def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
 
 def simulate(spec: SimSpec, config=None) -> Simulation:
     """Run the whole simulation; ``config`` (a postcal Config) gives the adjustment settings."""
-    from .adjustment import adjust_block
-    from .config import config_from_mapping
-    from .reading import block_from_table
-
     rng = np.random.default_rng(spec.seed)
     lay = _layout(spec, rng)
     model, point, tl, tr, rl, rr, ml, mr, blunder = _measure(spec, lay, rng)

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from .config import Config
+from .adjustment import control_map, iterate, observations
+from .config import Config, model_sd
 from .core.block import Block, Control
 from .correction import corrected_table, corrections
 from .design import TiePairs, junctions
@@ -40,7 +41,7 @@ from .fit.statistics import congruency, global_test, truncation, variance_estima
 from .geometry import Geometry, build_geometry, describe_flights, flight_directions
 from .results import AdjustResult, Congruency, Solution, SolveResult
 
-__all__ = ["METHODS", "corrected_table", "solve"]
+__all__ = ["METHODS", "adjust_block", "corrected_table", "solve"]
 
 METHODS = ("direct", "rigorous")
 
@@ -188,6 +189,22 @@ def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarr
               for s, sid in enumerate(block.strip_ids)}
     return replace(solved, strips=strips,
                    block=replace(solved.block, rms_after=_rms(D_after[solved.pairs])))
+
+
+def adjust_block(block: Block, control: Control | None, config: Config,
+                 rows: np.ndarray | None = None) -> AdjustResult:
+    """Plain independent-model adjustment of ``block`` (or of its ``rows``).
+
+    Returns an :class:`~postcal.results.AdjustResult` with the transformed model coordinates of
+    every row, residuals, adjusted points, sigma0 and the check-point RMSE.
+    """
+    settings = config.adjustment
+    ctrl, check = control_map(block, control, settings)
+    rows = np.arange(block.kind.size) if rows is None else rows
+    obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl,
+                       model_sd(config))
+    state, red, it, converged = iterate(obs, None, settings.max_iterations, settings.tolerance)
+    return AdjustResult.build(block, obs, state, red, it, converged, ctrl, check)
 
 
 def _method_notes(method: str, control: Control | None, block_sol: Solution) -> tuple[str, ...]:

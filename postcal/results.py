@@ -11,7 +11,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .adjustment import transformed_rows
 from .estimation import Estimate, FTest
+from .report import render_adjustment, render_solution, render_text
 
 if TYPE_CHECKING:
     from .adjustment import Observations, Reduced, State
@@ -221,8 +223,6 @@ class Solution:
         return out
 
     def summary(self) -> str:
-        from .report import render_solution
-
         return render_solution(self.label, self.to_dict(), "mgon")
 
 
@@ -309,8 +309,6 @@ class SolveResult:
     def summary(self, full: bool | None = None) -> str:
         """The printed summary: full for small blocks, compact above ``report.COMPACT_STRIPS``
         strips unless ``full``."""
-        from .report import render_text
-
         return render_text(self.to_dict(), full)
 
 
@@ -338,8 +336,6 @@ class AdjustResult:
     def build(cls, block: Block, obs: Observations, state: State, red: Reduced, iterations: int,
               converged: bool, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
               check: dict[int, np.ndarray]) -> AdjustResult:
-        from .adjustment import transformed_rows
-
         placed = transformed_rows(block, obs, state)
         res = np.full((block.kind.size, 3), np.nan)
         X = state.X + obs.centre
@@ -395,6 +391,4 @@ class AdjustResult:
         return {n: np.round(self.points[index[n], :2], 3).tolist() for n in names if n in index}
 
     def summary(self) -> str:
-        from .report import render_adjustment
-
         return render_adjustment(self.to_dict())

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal.adjustment import Control, adjust_block
+from postcal.core.block import Control
 from postcal.photosim import similarity_fit
+from postcal.pipeline import adjust_block
 from postcal.simulate import BlockSpec, rotate, simulate_block
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)

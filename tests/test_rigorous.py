@@ -12,7 +12,8 @@ import pytest
 
 import postcal
 from postcal import photosim
-from postcal.adjustment import Control, adjust_block
+from postcal.core.block import Control
+from postcal.pipeline import adjust_block
 from postcal.reading import block_from_table
 from postcal.simulate import BlockSpec, simulate_block
 

@@ -22,8 +22,8 @@ from jsonschema import Draft202012Validator
 
 import postcal
 from postcal import photosim
-from postcal.adjustment import adjust_block
 from postcal.cli import main
+from postcal.pipeline import adjust_block
 from postcal.reading import block_from_table, write_csv
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -7,9 +7,9 @@ import logging
 import click
 import pandas as pd
 
-from ..adjustment import adjust_block
 from ..core.block import KINDS, Block
 from ..outputs import OutputPlan
+from ..pipeline import adjust_block
 from ..reading import (
     read_block,
     read_config,
