@@ -523,3 +523,14 @@ def estimate_components(obs_of: Callable[[float, float, float], Observations],
     names = tuple(n for n, e in zip(COMPONENTS, estimate) if e)
     comp = Components(float(sd[0]), float(sd[1]), float(sd[2]), names, tuple(map(float, red_r)), it)
     return comp, state
+
+
+def __getattr__(name: str) -> Any:
+    """``adjust_block`` moved to :mod:`postcal.pipeline` (it builds a result object, which sits
+    above this module); still importable from here, on first use (PEP 562), without an import
+    cycle at load time."""
+    if name == "adjust_block":
+        from .pipeline import adjust_block  # lazy: pipeline imports this module
+
+        return adjust_block
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
