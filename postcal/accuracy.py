@@ -18,6 +18,7 @@ from typing import Any, cast
 import numpy as np
 import scipy.linalg as sla
 
+from .config import ANGLE_UNITS
 from .errors import ComputationError
 
 
@@ -209,8 +210,6 @@ def format_resection(K: np.ndarray, n_points: int, f: float, H: float, sd_image:
     -------
     str
     """
-    from .config import ANGLE_UNITS
-
     k = ANGLE_UNITS[angle_unit]
     sd = np.sqrt(np.diag(K))
     shown = [(1000 * v, "mm") if i < 3 else (k * v, angle_unit) for i, v in enumerate(sd)]

@@ -19,8 +19,11 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
+from .design import model_jacobian
 from .errors import InputError
-from .parameters import RO_NAMES
+from .outputs import atomic_write
+from .parameters import RO_NAMES, base_names, parameterisation
+from .report import _scale, _strip_table, decimals, plural, ratio, render_text, strip_flags
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure as MplFigure
@@ -139,13 +142,11 @@ def _integer_counts(ax: Any, axis: str = "y") -> None:
 
 def _unit_scale(name: str, report: dict[str, Any]) -> tuple[float, str]:
     """Display factor and unit of a parameter (the summary's: angle unit of the report, um)."""
-    from .report import _scale
-
     return _scale("rad" if name in RO_NAMES else "um", report["config"]["display"]["angle_unit"])
 
 
 def _junctions(report: dict[str, Any]) -> dict[str, Any]:
-    from .results import junction_histograms
+    from .results import junction_histograms  # lazy: keeps postcal report light (no scipy)
 
     return junction_histograms(report["figures"]["junctions"])
 
@@ -153,7 +154,7 @@ def _junctions(report: dict[str, Any]) -> dict[str, Any]:
 def histograms(report: dict[str, Any], strip: str | None = None) -> Drawing:
     """DZ3-DZ1, DX1-DX3, DY3-DY1, DY2 before and after the correction (mm), with the mean
     value the parameters predict marked; one count per tie triplet, fixed bins."""
-    from .results import unpack_hist
+    from .results import unpack_hist  # lazy: keeps postcal report light (no scipy)
 
     plt = require_matplotlib()
     j = _junctions(report)
@@ -223,8 +224,6 @@ def vectors(report: dict[str, Any], which: str) -> Drawing:
 
 
 def _base_values(params: dict[str, Any], rows: int) -> np.ndarray:
-    from .parameters import base_names, parameterisation
-
     names = [n for n, p in params.items() if p["status"] == "estimated"
              and not p.get("note", "").startswith("derived")]
     if not names:
@@ -237,8 +236,6 @@ def _base_values(params: dict[str, Any], rows: int) -> np.ndarray:
 def deformation(report: dict[str, Any], strip: str | None = None) -> Drawing:
     """The estimated deformation of one model (flat, nominal geometry) over the model area:
     X, Y arrows and Z contours, in mm."""
-    from .design import model_jacobian
-
     plt = require_matplotlib()
     g = report["figures"]["geometry"]
     rows = report["config"]["p_field"]["rows"]
@@ -486,8 +483,6 @@ def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None =
     -------
     list of Figure
     """
-    from .report import strip_flags
-
     plt = require_matplotlib()
     out = Path(out_dir)
     if per_strip:
@@ -537,8 +532,6 @@ PARALLEL_FROM = 8  # figures; fewer are drawn in this process
 
 def _draw(i: int) -> dict[str, Any]:
     """Draw figure ``i`` of :data:`_JOBS` into its PNG; the numbers it drew."""
-    from .reading import atomic_write
-
     plt = require_matplotlib()
     path, make = _JOBS[i]
     fig, data = make()
@@ -586,8 +579,6 @@ def _section_links(text: str, sections: set[str]) -> str:
 
 def _headline(report: dict[str, Any]) -> list[tuple[str, str]]:
     """The results a reader looks for first: sigma0, global test, check-point RMSE."""
-    from .report import plural, ratio, strip_flags
-
     blk = report["block"]
     rows = [("sigma0 a posteriori, block", f"{ratio(blk['sigma0'])} with {blk['dof']} degrees of "
                                            "freedom")]
@@ -618,8 +609,6 @@ def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path)
     """One self-contained page: the headline results, the parameter table (value, sd with the
     sd's decimals, t, significance), the strips that fail a test, the blunders, the warnings
     (linked to their sections), every figure embedded, and the full text summary."""
-    from .report import _strip_table, decimals, render_text, strip_flags
-
     folder = Path(folder)
     esc = html.escape
     unit_a = report["config"]["display"]["angle_unit"]
@@ -701,8 +690,6 @@ def write_report(report: dict[str, Any], out_dir: str | Path, per_strip: bool | 
                  progress: Callable[[int, int, str], None] | None = None
                  ) -> tuple[Path, list[Figure]]:
     """Figures and report.html in ``out_dir`` (created); see :func:`render`."""
-    from .reading import atomic_write
-
     out = Path(out_dir)
     if not report.get("figures"):
         raise InputError("the report holds no figure data (it was written by an older postcal); "

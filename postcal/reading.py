@@ -34,6 +34,9 @@ from .core.block import (
 from .core.block import MAX_LISTED as _MAX_LISTED
 from .core.block import lines_of as _lines_of
 from .errors import InputError
+from .outputs import OutputPlan
+from .outputs import atomic_write as write_atomically
+from .yamlsafe import load_yaml
 
 REQUIRED = ("strip", "model", "point", "x", "y", "z")
 MAX_COORDINATE = 1e8  # m: beyond any projected or geocentric coordinate on Earth
@@ -581,8 +584,6 @@ def read_yaml(path: str | os.PathLike) -> Any:
 
     The strict loader (:mod:`postcal.yamlsafe`): no aliases, YAML 1.2 numbers, unique keys.
     """
-    from .yamlsafe import load_yaml
-
     return load_yaml(path)
 
 
@@ -606,8 +607,6 @@ def check_writable(path: str | os.PathLike | None, force: bool, inputs: tuple[st
 
     One output; a command with several builds one :class:`~postcal.outputs.OutputPlan`.
     """
-    from .outputs import OutputPlan
-
     plan = OutputPlan([("an input file", s) for s in inputs], force)
     plan.add("output", path)
     plan.check()
@@ -615,8 +614,6 @@ def check_writable(path: str | os.PathLike | None, force: bool, inputs: tuple[st
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> None:
     """Write through ``write(handle)`` atomically (see :func:`postcal.outputs.atomic_write`)."""
-    from .outputs import atomic_write as write_atomically
-
     write_atomically(path, write)
 
 
