@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 
 from ..batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
+from ..figures import require_matplotlib
 from ..reading import read_config, write_csv
 from .errors import InputProblem, user_errors
 from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
@@ -112,8 +113,6 @@ def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, me
         raise click.UsageError("--jobs and --scheduler exclude each other")
     with user_errors(), _os_errors():
         if plots:
-            from ..figures import require_matplotlib
-
             require_matplotlib()
         jobs = discover(blocks)
         cfg = read_config(config_path)  # fail early on a bad common configuration

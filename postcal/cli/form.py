@@ -8,6 +8,7 @@ from pathlib import Path
 
 import click
 
+from ..colmap import read_colmap
 from ..form import (
     Flight,
     FormSettings,
@@ -93,8 +94,6 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
         cam_data = read_yaml(camera_path) if camera_path else None
         source = str(camera_path or "camera.yaml")
         if colmap:
-            from ..colmap import read_colmap
-
             meas, camera, flight = read_colmap(src, cam_data, source)
         else:
             if src.is_dir():

@@ -6,7 +6,17 @@ import click
 import numpy as np
 
 from .. import accuracy
-from ..reading import check_writable, read_block, read_config, read_control, read_points, read_yaml, write_json
+from ..config import config_from_mapping
+from ..reading import (
+    block_from_table,
+    check_writable,
+    read_block,
+    read_config,
+    read_control,
+    read_points,
+    read_yaml,
+    write_json,
+)
 from .errors import InputProblem, user_errors
 from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
@@ -155,7 +165,7 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
     """
     import warnings
 
-    from ..prediction import compare_schemes, predict_block
+    from ..prediction import compare_schemes, predict_block  # lazy: predict resection without it
 
     setup_logging(verbose, quiet)
     if (block is None) == (sim_path is None):
@@ -165,9 +175,11 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
         check_writable(json_path, force, inputs=tuple(p for p in (block, sim_path, control_path,
                                                                   config_path) if p))
         if sim_path:
-            from ..config import config_from_mapping
-            from ..photosim import postcal_yaml, simulate, spec_from_mapping
-            from ..reading import block_from_table
+            from ..photosim import (  # lazy: the simulator and the pipeline only for --sim
+                postcal_yaml,
+                simulate,
+                spec_from_mapping,
+            )
 
             spec = spec_from_mapping(read_yaml(sim_path), sim_path)
             # a planned block: the sd the simulation forms its models with, unless the

@@ -11,7 +11,7 @@ from typing import Any
 import click
 
 from ..errors import InputError
-from ..figures import write_report
+from ..figures import require_matplotlib, write_report
 from ..outputs import OutputPlan
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
@@ -61,8 +61,6 @@ def report_cmd(report_path: str, out_dir: str, per_strip: bool, force: bool, ver
     """
     setup_logging(verbose, quiet)
     with user_errors():
-        from ..figures import require_matplotlib
-
         require_matplotlib()
         plan = OutputPlan([("the report", report_path)], force)
         plan.add("--out", out_dir, kind="dir", names=("report.html",))

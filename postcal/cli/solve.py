@@ -11,6 +11,7 @@ import click
 
 from ..correction import FLAG_COLUMN, corrected_table, flag_counts
 from ..errors import InputError
+from ..figures import require_matplotlib, write_report
 from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from ..pipeline import solve
 from ..reading import (
@@ -21,6 +22,7 @@ from ..reading import (
     write_json,
 )
 from ..report import COMPACT_STRIPS
+from .adjust import points_table
 from .errors import naming, user_errors
 from .options import (
     config_opt,
@@ -93,8 +95,6 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
         plan.add("--plots", plots_dir, kind="dir", names=FIGURE_NAMES, patterns=FIGURE_PATTERNS)
         plan.check()  # every output before any work: nothing is written if one cannot be
         if plots_dir is not None:
-            from ..figures import require_matplotlib
-
             require_matplotlib()  # before any work: without it, nothing else changes
         cfg = read_config(config_path)
         overrides: dict[str, dict[str, Any]] = {}
@@ -132,12 +132,8 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
             if report_path is not None:
                 write_json(report_path, dict(result.to_dict(), uncorrected_rows=flags))
             if points_path is not None:
-                from .adjust import points_table
-
                 write_csv(points_path, points_table(data, result.adjustment_after))
             if plots_dir is not None:
-                from ..figures import write_report
-
                 with plan.immediate_dir(plots_dir):  # report.html embeds the figures read back
                     page, _ = write_report(result.to_dict(), plots_dir)
                 log.info("figures and %s", page)
