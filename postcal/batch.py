@@ -42,7 +42,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from . import __version__
+from .config import ANGLE_UNITS
 from .errors import InputError, PostcalError
+from .figures import write_report
+from .parameters import RO_NAMES, unit_of
 
 OUTPUTS = ("corrected.csv", "report.json")
 JOB_FILE = "job.json"
@@ -223,8 +227,6 @@ def job_key(job: Job, common_config: str | None, method: str = "rigorous",
     OSError
         An input cannot be read.
     """
-    from . import __version__
-
     def content(path: str | None) -> str | None:
         return _sha256_file(path) if path else None
 
@@ -308,6 +310,8 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
     try:
         if job.problem:
             raise InputError(job.problem)
+        # looked up per job, in the worker: a test replaces postcal.pipeline.solve and
+        # postcal.reading.write_json there
         from .correction import corrected_table
         from .pipeline import solve
         from .reading import read_block, read_config, read_control, write_csv, write_json
@@ -332,8 +336,6 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
                             lambda tmp: write_csv(tmp, corrected_table(block, result.corrections)))
         _replace_atomically(folder / "report.json", lambda tmp: write_json(tmp, report))
         if plots:  # what postcal solve --plots writes
-            from .figures import write_report
-
             _replace_folder(folder / "figures", lambda tmp: write_report(report, tmp))
         record = {"postcal_job": JOB_FORMAT, "key": key, "block": job.name, "method": method,
                   "outputs": _output_hashes(folder)}
@@ -747,8 +749,6 @@ _P_ORDER = ("pa", "pb", "pd", "ps")
 
 
 def _param_order(name: str) -> tuple[Any, ...]:
-    from .parameters import RO_NAMES
-
     if name in RO_NAMES:
         return (0, RO_NAMES.index(name), "")
     kind = _P_ORDER.index(name[:2]) if name[:2] in _P_ORDER else len(_P_ORDER)
@@ -790,9 +790,6 @@ def summary_table(rows: list[dict[str, Any]], angle_unit: str = "mgon") -> pd.Da
         ``<name>_<unit>`` and ``<name>_sd_<unit>`` (two significant digits of the sd),
         message, seconds (0.01 s).
     """
-    from .config import ANGLE_UNITS
-    from .parameters import unit_of
-
     scale_angle = ANGLE_UNITS[angle_unit]
     params = sorted({k for r in rows for k in r if k + "_sd" in r}, key=_param_order)
     out = []

@@ -10,21 +10,22 @@ together), radial distortion, and a model formed with the other Y convention.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from .adjustment import control_map, iterate, observations
-from .config import Config
+from .config import Config, config_from_mapping
 from .core.block import KIND_PC, Block, Control
 from .design import displacement, ground_jacobian, pair_design
 from .errors import InputError
 from .estimation import Normals, normals, select_auto, solve_normals
+from .fit.fitter import tie_rows as _rows
 from .geometry import Geometry, build_geometry
 from .parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
-
-if TYPE_CHECKING:
-    from .photosim import SimSpec
+from .photosim import SimSpec, postcal_yaml, simulate
+from .reading import block_from_table
+from .report import render_prediction
 
 RADIAL = "radial distortion (1 um at r = 100 mm)"
 
@@ -62,8 +63,6 @@ class BlockPrediction:
                 "schemes": list(self.schemes), "config": self.config}
 
     def summary(self) -> str:
-        from .report import render_prediction
-
         return render_prediction(self.to_dict())
 
 
@@ -139,8 +138,6 @@ def predict_block(block: Block, config: Config, control: Control | None = None, 
     The a priori sd are those of one model coordinate (model.sd_xy, sd_z, the same settings
     ``solve`` reads); the direct method's discrepancies have sqrt(2) times them.
     """
-    from .fit.fitter import tie_rows as _rows
-
     if config.model.sd_xy is None or config.model.sd_z is None:
         raise InputError("predict needs the a priori sd of one model coordinate: give model.sd_xy "
                          "and model.sd_z (m) in the configuration")
@@ -180,10 +177,6 @@ def compare_schemes(spec: SimSpec, config: Config | None = None) -> tuple[dict[s
     """A priori sd of the main parameters for tie-point schemes of a planned block (a sim spec):
     3 or 5 tie rows, same-strip or all pairs (direct method), control at the strip ends or along
     the perimeter (rigorous method).  The planned block is simulated without any error."""
-    from .config import config_from_mapping
-    from .photosim import postcal_yaml, simulate
-    from .reading import block_from_table
-
     out = []
     clean = spec.without_systematic_errors()
     clean = replace(clean, errors=replace(clean.errors, noise=0.0))
