@@ -21,20 +21,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
+from .config import Adjustment
 from .core.block import KIND_CHECK, KIND_CONTROL, Block, Control
 from .core.rotations import rodrigues
 from .errors import ComputationError
 from .estimation import Normals
 from .sparse import Factor, SingularError, factorize
 from .stochastic import ImageNoise
-
-if TYPE_CHECKING:
-    from .config import Adjustment
 
 
 @dataclass(frozen=True)

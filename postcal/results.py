@@ -7,17 +7,14 @@ rendered from that mapping (:mod:`postcal.report`), so both always say the same 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from .adjustment import transformed_rows
+from .adjustment import Observations, Reduced, State, transformed_rows
+from .core.block import Block
 from .estimation import Estimate, FTest
 from .report import render_adjustment, render_solution, render_text
-
-if TYPE_CHECKING:
-    from .adjustment import Observations, Reduced, State
-    from .core.block import Block
 
 HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report
 MAX_REPORT_PAIRS = 5_000  # tie pairs kept (every k-th) for the vector figures

@@ -30,12 +30,10 @@ Everything is in the ground frame (rotated by the model's R) and per unit sigma_
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-if TYPE_CHECKING:  # geometry imports the reader, which imports the adjustment
-    from .geometry import Geometry
+from .geometry import Geometry
 
 S = np.array([0.0, 1.0, 0.0, -1.0])  # the y-parallax n_L - n_R of the tangent errors
 

@@ -10,7 +10,7 @@ of a fitter, nothing more: :class:`~postcal.fit.direct.Direct` and
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -20,9 +20,7 @@ from ..design import TiePairs, ground_jacobian, pair_design, tie_pairs
 from ..estimation import Normals
 from ..geometry import Geometry
 from ..parameters import Parameterisation
-
-if TYPE_CHECKING:  # the result type only: results is above the fit
-    from ..results import AdjustResult
+from ..results import AdjustResult
 
 __all__ = ["Diagnostics", "Fit", "Fitter", "Rows", "tie_rows"]
 
