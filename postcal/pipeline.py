@@ -1,11 +1,12 @@
-"""The orchestration of a post-calibration: :func:`solve`.
+"""The jobs on a block: :func:`solve` (the post-calibration) and :func:`adjust_block` (the plain
+independent-model adjustment); neither touches a file.
 
 :func:`solve` takes a validated :class:`~postcal.core.block.Block` and a configuration and
-returns a :class:`~postcal.results.SolveResult`; it touches no file.  It builds the geometry and
-the whitened tie-pair rows, lets a fitter (:mod:`postcal.fit`: ``rigorous``, the default, or the
-paper's ``direct``) make the normal equations of every strip and of the block, chooses and
-solves the parameters the same way for both (:mod:`postcal.fit.selection`), tests the strips'
-congruency and the solutions (:mod:`postcal.fit.statistics`), and corrects the block
+returns a :class:`~postcal.results.SolveResult`.  It builds the geometry and the whitened
+tie-pair rows, lets a fitter (:mod:`postcal.fit`: ``rigorous``, the default, or the paper's
+``direct``) make the normal equations of every strip and of the block, chooses and solves the
+parameters the same way for both (:mod:`postcal.fit.selection`), tests the strips' congruency
+and the solutions (:mod:`postcal.fit.statistics`), and corrects the block
 (:mod:`postcal.correction`).
 """
 
