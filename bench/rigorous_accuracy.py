@@ -17,7 +17,7 @@ import numpy as np
 
 import postcal
 from postcal import correction, design, geometry, photosim
-from postcal.parameters import base_names
+from postcal.core.parameters import base_names
 from postcal.pipeline import adjust_block
 from postcal.reading import KIND_PC, block_from_table, read_yaml
 

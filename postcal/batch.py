@@ -44,9 +44,9 @@ import pandas as pd
 
 from . import __version__
 from .config import ANGLE_UNITS
+from .core.parameters import RO_NAMES, unit_of
 from .errors import InputError, PostcalError
 from .figures import write_report
-from .parameters import RO_NAMES, unit_of
 
 OUTPUTS = ("corrected.csv", "report.json")
 JOB_FILE = "job.json"

@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from .core.parameters import RO_NAMES, parameterisation
 from .errors import InputError
-from .parameters import RO_NAMES, parameterisation
 
 ANGLE_UNITS = {"rad": 1.0, "mrad": 1e3, "urad": 1e6, "mgon": 200e3 / 3.141592653589793,
                "cc": 2e6 / 3.141592653589793, "arcsec": 648000 / 3.141592653589793}

@@ -20,7 +20,7 @@ import numpy as np
 # scipy.stats costs 0.7 s on every start of the CLI
 from scipy.special import chdtr, chdtrc, fdtrc, ndtr, ndtri, stdtrit
 
-from .parameters import FloatArray, Parameterisation, base_names, candidate_groups
+from .core.parameters import FloatArray, Parameterisation, base_names, candidate_groups
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,7 @@ def full_rank(N: np.ndarray, param: Parameterisation, f: float, tol: float,
 def select_auto(N: np.ndarray, rows: int, f: float, tol: float) -> Parameterisation:
     """The largest estimable set of named parameters, built group by group.
 
-    Groups are tried in the order of :func:`postcal.parameters.candidate_groups`; a pair of
+    Groups are tried in the order of :func:`postcal.core.parameters.candidate_groups`; a pair of
     mirrored rows (e.g. pa1, pa3) is taken separately if both are determined, else tied (pa13:
     pa1 = pa3 assumed), else left out.
     """

@@ -50,8 +50,8 @@ from scipy import stats
 
 from . import photosim
 from .core.block import MAX_LISTED as _MAX_LISTED
+from .core.parameters import RO_NAMES, FloatArray
 from .errors import InputError
-from .parameters import RO_NAMES, FloatArray
 from .reading import _header, _natural_key, _open_text, _stream_bytes, read_yaml
 
 log = logging.getLogger("postcal")

@@ -19,8 +19,8 @@ import numpy as np
 
 from .config import Config, require_focal_length
 from .core.block import KIND_PC, Block
+from .core.parameters import row_positions
 from .errors import InputError
-from .parameters import row_positions
 
 
 @dataclass(frozen=True)

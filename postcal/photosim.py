@@ -33,9 +33,9 @@ import pandas as pd
 
 from .config import config_from_mapping
 from .core.block import Control
+from .core.parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
 from .core.rotations import rodrigues, similarity
 from .errors import InputError
-from .parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
 from .pipeline import adjust_block
 from .reading import block_from_table
 

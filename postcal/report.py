@@ -14,7 +14,7 @@ import textwrap
 from typing import Any
 
 from .config import ANGLE_UNITS
-from .parameters import RO_NAMES
+from .core.parameters import RO_NAMES
 
 CORRELATION_SHOWN = 0.5
 WIDTH = 100  # screen width of every line of a summary

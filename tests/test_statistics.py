@@ -15,6 +15,7 @@ import pytest
 from scipy import stats
 
 import postcal
+from postcal.core.parameters import Parameterisation, base_names
 from postcal.estimation import (
     DELTA0,
     Normals,
@@ -33,7 +34,6 @@ from postcal.estimation import (
     t_critical,
 )
 from postcal.fit.statistics import global_test, strip_tests
-from postcal.parameters import Parameterisation, base_names
 from postcal.simulate import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for

@@ -6,7 +6,7 @@ import logging
 
 import click
 
-from ..parameters import parameterisation
+from ..core.parameters import parameterisation
 
 
 def _positive(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:

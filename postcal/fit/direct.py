@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..core.block import Block
+from ..core.parameters import Parameterisation
 from ..design import TiePairs
 from ..estimation import (
     Normals,
@@ -22,7 +23,6 @@ from ..estimation import (
     snoop,
 )
 from ..estimation import estimate_components as pair_components
-from ..parameters import Parameterisation
 from ..results import AdjustResult
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose

@@ -15,6 +15,14 @@ from typing import Any
 import numpy as np
 
 from ..config import ANGLE_UNITS, Config
+from ..core.parameters import (
+    Parameterisation,
+    base_names,
+    named_column,
+    paper_nine,
+    parameterisation,
+    unit_of,
+)
 from ..estimation import (
     Estimate,
     Normals,
@@ -23,14 +31,6 @@ from ..estimation import (
     select_auto,
     solve_normals,
     t_critical,
-)
-from ..parameters import (
-    Parameterisation,
-    base_names,
-    named_column,
-    paper_nine,
-    parameterisation,
-    unit_of,
 )
 from ..results import ParameterResult
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from .errors import InputError
+from ..errors import InputError
 
 FloatArray = npt.NDArray[np.float64]  # the float arrays of the package (shared alias for annotations)
 
