@@ -22,6 +22,7 @@ import numpy as np
 from .adjustment import control_map, iterate, observations
 from .config import Config, model_sd
 from .core.block import Block, Control
+from .core.geometry import Geometry, build_geometry, describe_flights, flight_directions
 from .correction import corrected_table, corrections
 from .design import TiePairs, junctions
 from .errors import (
@@ -39,7 +40,6 @@ from .fit.fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
 from .fit.rigorous import Rigorous
 from .fit.selection import Setup, choose, parameter_table, with_leakage
 from .fit.statistics import congruency, global_test, truncation, variance_estimated
-from .geometry import Geometry, build_geometry, describe_flights, flight_directions
 from .results import AdjustResult, Congruency, Solution, SolveResult
 
 __all__ = ["METHODS", "adjust_block", "corrected_table", "solve"]

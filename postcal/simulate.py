@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .core.geometry import model_frames
 from .core.parameters import UM_PER_MM, FloatArray, base_names, p_basis, row_positions
-from .geometry import model_frames
 
 
 def rotate(v: np.ndarray, rotvec: np.ndarray) -> np.ndarray:

@@ -5,7 +5,7 @@ orientation (RO) estimated from the y-parallaxes of those same points.  Image no
 reaches the model coordinates twice: directly through the intersection, and through the RO
 estimate, which moves every point of the model coherently.  With the vertical-photo
 approximation and the model geometry (tangents m, n, height h, t = h^2/b) of
-:mod:`postcal.geometry`, for a point P of model k with tangent errors e_P = (dm_L, dn_L, dm_R,
+:mod:`postcal.core.geometry`, for a point P of model k with tangent errors e_P = (dm_L, dn_L, dm_R,
 dn_R) (sd sigma_t = image_sd / f each, independent):
 
     dX_P = A_P e_P + C_P rho_k
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Geometry
+from .core.geometry import Geometry
 
 S = np.array([0.0, 1.0, 0.0, -1.0])  # the y-parallax n_L - n_R of the tangent errors
 

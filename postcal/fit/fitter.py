@@ -16,10 +16,10 @@ import numpy as np
 
 from ..config import Config, model_sd
 from ..core.block import KIND_PC, Block
+from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
 from ..design import TiePairs, ground_jacobian, pair_design, tie_pairs
 from ..estimation import Normals
-from ..geometry import Geometry
 from ..results import AdjustResult
 
 __all__ = ["Diagnostics", "Fit", "Fitter", "Rows", "tie_rows"]

@@ -26,9 +26,9 @@ from ..adjustment import (
 )
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block, Control
+from ..core.geometry import Geometry
 from ..design import TiePairs
 from ..estimation import Normals
-from ..geometry import Geometry
 from ..results import AdjustResult
 from ..stochastic import image_noise
 from .direct import Direct

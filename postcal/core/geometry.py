@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from .config import Config, require_focal_length
-from .core.block import KIND_PC, Block
-from .core.parameters import row_positions
-from .errors import InputError
+from ..config import Config, require_focal_length
+from ..errors import InputError
+from .block import KIND_PC, Block
+from .parameters import row_positions
 
 
 @dataclass(frozen=True)
