@@ -19,8 +19,8 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
+from .core.design import model_jacobian
 from .core.parameters import RO_NAMES, base_names, parameterisation
-from .design import model_jacobian
 from .errors import InputError
 from .outputs import atomic_write
 from .report import _scale, _strip_table, decimals, plural, ratio, render_text, strip_flags

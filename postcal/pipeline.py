@@ -22,9 +22,9 @@ import numpy as np
 from .adjustment import control_map, iterate, observations
 from .config import Config, model_sd
 from .core.block import Block, Control
+from .core.design import TiePairs, junctions
 from .core.geometry import Geometry, build_geometry, describe_flights, flight_directions
 from .correction import corrected_table, corrections
-from .design import TiePairs, junctions
 from .errors import (
     BlunderWarning,
     ComputationError,

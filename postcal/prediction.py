@@ -17,9 +17,9 @@ import numpy as np
 from .adjustment import control_map, iterate, observations
 from .config import Config, config_from_mapping
 from .core.block import KIND_PC, Block, Control
+from .core.design import displacement, ground_jacobian, pair_design
 from .core.geometry import Geometry, build_geometry
 from .core.parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
-from .design import displacement, ground_jacobian, pair_design
 from .errors import InputError
 from .estimation import Normals, normals, select_auto, solve_normals
 from .fit.fitter import tie_rows as _rows

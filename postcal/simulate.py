@@ -10,7 +10,7 @@ coordinates (X, Y, Z):
 4. intersection as in model formation: Z = b / (m_L - m_R), X = m_L Z, Y = n_L Z (left ray)
    or Y = Z (n_L + n_R)/2 (mean).
 
-Nothing here is linearised: it is the reference the linear model in :mod:`postcal.design` is
+Nothing here is linearised: it is the reference the linear model in :mod:`postcal.core.design` is
 tested against, and what makes the sample blocks.
 """
 

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 import postcal
 from postcal import photosim
 from postcal.cli import main
-from postcal.design import tie_pairs
+from postcal.core.design import tie_pairs
 from postcal.reading import block_from_table
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from postcal.core.design import ground_jacobian, model_jacobian, pair_design, tie_pairs
 from postcal.core.geometry import build_geometry
 from postcal.core.parameters import base_names, p_basis, row_positions
-from postcal.design import ground_jacobian, model_jacobian, pair_design, tie_pairs
 from postcal.simulate import BlockSpec, deform_model, rotate
 
 from .conftest import block_of, config_for

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import postcal
+from postcal.core.design import ground_jacobian
 from postcal.core.geometry import build_geometry
-from postcal.design import ground_jacobian
 from postcal.simulate import BlockSpec
 from postcal.stochastic import (
     S,

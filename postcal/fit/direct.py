@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from ..core.block import Block
+from ..core.design import TiePairs
 from ..core.parameters import Parameterisation
-from ..design import TiePairs
 from ..estimation import (
     Normals,
     VarianceComponents,

@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .core.block import KIND_PC, Block
-from .core.geometry import Geometry
-from .core.parameters import UM_PER_MM, p_basis
-from .errors import DataWarning, InputError
+from ..errors import DataWarning, InputError
+from .block import KIND_PC, Block
+from .geometry import Geometry
+from .parameters import UM_PER_MM, p_basis
 
 
 def tangent_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarray, f: float,
