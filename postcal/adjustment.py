@@ -14,7 +14,7 @@ rotations composed (Q <- exp([dw]x) Q).
 The normal equations are sparse: the point blocks are diagonal and eliminated first (Schur
 complement), the reduced model system (banded along strips, coupled across strips) is factorised
 by :mod:`postcal.sparse`, and the few deformation columns are eliminated last into a K x K system
-(:class:`~postcal.estimation.Normals`), which the estimator shared with the direct method solves.
+(:class:`~postcal.core.estimation.Normals`), which the estimator shared with the direct method solves.
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ import scipy.sparse as sp
 
 from .config import Adjustment
 from .core.block import KIND_CHECK, KIND_CONTROL, Block, Control
+from .core.estimation import Normals
 from .core.rotations import rodrigues
 from .errors import ComputationError
-from .estimation import Normals
 from .sparse import Factor, SingularError, factorize
 from .stochastic import ImageNoise
 

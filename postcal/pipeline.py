@@ -23,6 +23,7 @@ from .adjustment import control_map, iterate, observations
 from .config import Config, model_sd
 from .core.block import Block, Control
 from .core.design import TiePairs, junctions
+from .core.estimation import Normals, residual_ss
 from .core.geometry import Geometry, build_geometry, describe_flights, flight_directions
 from .correction import corrected_table, corrections
 from .errors import (
@@ -34,7 +35,6 @@ from .errors import (
     EstimabilityWarning,
     PostcalWarning,
 )
-from .estimation import Normals, residual_ss
 from .fit.direct import Direct
 from .fit.fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
 from .fit.rigorous import Rigorous

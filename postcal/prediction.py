@@ -18,10 +18,10 @@ from .adjustment import control_map, iterate, observations
 from .config import Config, config_from_mapping
 from .core.block import KIND_PC, Block, Control
 from .core.design import displacement, ground_jacobian, pair_design
+from .core.estimation import Normals, normals, select_auto, solve_normals
 from .core.geometry import Geometry, build_geometry
 from .core.parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
 from .errors import InputError
-from .estimation import Normals, normals, select_auto, solve_normals
 from .fit.fitter import tie_rows as _rows
 from .photosim import SimSpec, postcal_yaml, simulate
 from .reading import block_from_table

@@ -13,7 +13,7 @@ import numpy as np
 
 from .adjustment import Observations, Reduced, State, transformed_rows
 from .core.block import Block
-from .estimation import Estimate, FTest
+from .core.estimation import Estimate, FTest
 from .report import render_adjustment, render_solution, render_text
 
 HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report

@@ -15,8 +15,7 @@ import pytest
 from scipy import stats
 
 import postcal
-from postcal.core.parameters import Parameterisation, base_names
-from postcal.estimation import (
+from postcal.core.estimation import (
     DELTA0,
     Normals,
     StackedNormals,
@@ -33,6 +32,7 @@ from postcal.estimation import (
     snooping_truncation,
     t_critical,
 )
+from postcal.core.parameters import Parameterisation, base_names
 from postcal.fit.statistics import global_test, strip_tests
 from postcal.simulate import BlockSpec, simulate_block
 
@@ -418,7 +418,7 @@ def test_snooping_without_redundancy_raises_no_warning():
 
 
 def test_the_statistics_do_not_load_scipy_stats():
-    code = ("import sys, postcal, postcal.pipeline, postcal.estimation; "
+    code = ("import sys, postcal, postcal.pipeline, postcal.core.estimation; "
             "print('scipy.stats' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

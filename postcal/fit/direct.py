@@ -14,15 +14,15 @@ import numpy as np
 
 from ..core.block import Block
 from ..core.design import TiePairs
-from ..core.parameters import Parameterisation
-from ..estimation import (
+from ..core.estimation import (
     Normals,
     VarianceComponents,
     normals,
     robust_weights,
     snoop,
 )
-from ..estimation import estimate_components as pair_components
+from ..core.estimation import estimate_components as pair_components
+from ..core.parameters import Parameterisation
 from ..results import AdjustResult
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose

@@ -17,9 +17,9 @@ import numpy as np
 from ..config import Config, model_sd
 from ..core.block import KIND_PC, Block
 from ..core.design import TiePairs, ground_jacobian, pair_design, tie_pairs
+from ..core.estimation import Normals
 from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
-from ..estimation import Normals
 from ..results import AdjustResult
 
 __all__ = ["Diagnostics", "Fit", "Fitter", "Rows", "tie_rows"]

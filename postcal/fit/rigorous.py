@@ -27,8 +27,8 @@ from ..adjustment import (
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block, Control
 from ..core.design import TiePairs
+from ..core.estimation import Normals
 from ..core.geometry import Geometry
-from ..estimation import Normals
 from ..results import AdjustResult
 from ..stochastic import image_noise
 from .direct import Direct

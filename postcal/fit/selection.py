@@ -15,15 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..config import ANGLE_UNITS, Config
-from ..core.parameters import (
-    Parameterisation,
-    base_names,
-    named_column,
-    paper_nine,
-    parameterisation,
-    unit_of,
-)
-from ..estimation import (
+from ..core.estimation import (
     Estimate,
     Normals,
     describe_null,
@@ -31,6 +23,14 @@ from ..estimation import (
     select_auto,
     solve_normals,
     t_critical,
+)
+from ..core.parameters import (
+    Parameterisation,
+    base_names,
+    named_column,
+    paper_nine,
+    parameterisation,
+    unit_of,
 )
 from ..results import ParameterResult
 

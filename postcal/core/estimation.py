@@ -20,7 +20,7 @@ import numpy as np
 # scipy.stats costs 0.7 s on every start of the CLI
 from scipy.special import chdtr, chdtrc, fdtrc, ndtr, ndtri, stdtrit
 
-from .core.parameters import FloatArray, Parameterisation, base_names, candidate_groups
+from .parameters import FloatArray, Parameterisation, base_names, candidate_groups
 
 
 @dataclass(frozen=True)
