@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 import postcal
-from postcal import correction, design, geometry, photosim
+from postcal import correction, photosim
+from postcal.core import design, geometry
 from postcal.core.parameters import base_names
 from postcal.pipeline import adjust_block
 from postcal.reading import KIND_PC, block_from_table, read_yaml
