@@ -139,3 +139,13 @@ def test_every_blas_library_of_a_command_runs_the_requested_threads(env, expecte
     assert r.returncode == 0, r.stderr
     line = [x for x in r.stderr.splitlines() if x.startswith("THREADS")][0]
     assert line == f"THREADS [{expected}]"
+
+
+def test_the_core_does_no_io():
+    """postcal.core (the domain types and their math) loads neither pandas, pyarrow nor yaml,
+    nor the reading and writing modules."""
+    mods = loaded_after("import postcal.core.block, postcal.core.rotations, postcal.core.parameters, "
+                        "postcal.core.geometry, postcal.core.design, postcal.core.estimation")
+    for io_module in ("pandas", "pyarrow", "yaml", "postcal.reading", "postcal.outputs",
+                      "postcal.yamlsafe"):
+        assert io_module not in mods, io_module

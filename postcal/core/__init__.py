@@ -1,5 +1,12 @@
-"""The ground floor: domain types and their math, without I/O.
+"""The ground floor: the domain types and their math, without I/O.
 
-Nothing here imports pandas, pyarrow, yaml or the reading and writing modules: the block and
-its control (:mod:`postcal.core.block`), rotations and similarities (:mod:`postcal.core.rotations`).
+Nothing here imports pandas, pyarrow, yaml or the reading and writing modules:
+
+- :mod:`~postcal.core.block`: the block and its control (Block, Control, the row kinds);
+- :mod:`~postcal.core.rotations`: rotations and similarities;
+- :mod:`~postcal.core.parameters`: the named deformation parameters and the p field;
+- :mod:`~postcal.core.geometry`: model frames, direction tangents, heights;
+- :mod:`~postcal.core.design`: the Jacobians, the tie pairs and their discrepancies;
+- :mod:`~postcal.core.estimation`: least squares, estimability, the distributions of the
+  tests, data snooping.
 """
