@@ -21,6 +21,7 @@ import pytest
 from click.testing import CliRunner
 
 import postcal
+import postcal.reading  # postcal.reading.block_from_table below (postcal loads it lazily)
 from postcal.cli import main
 from postcal.figures import png_size
 from postcal.simulate import BlockSpec, simulate_block

@@ -15,6 +15,7 @@ import pytest
 from scipy import stats
 
 import postcal
+import postcal.reading  # postcal.reading.block_from_table below (postcal loads it lazily)
 from postcal.core.estimation import (
     DELTA0,
     Normals,
