@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -118,40 +119,58 @@ def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
     excluded = {strip_ids[s]: "cannot determine the common parameter set on its own"
                 for s, good in zip(order, ok) if not good}
     tested = [s for s, good in zip(order, ok) if good]
-    fits = stack.take(ok)
+    steps = _step_down(stack.take(ok), len(tested), k, alpha, procedure, control)
+    per_strip = {strip_ids[tested[pos]]: t for pos, t in sorted(steps.tests.items())}
+    rejected = [strip_ids[tested[pos]] for pos in steps.rejected]
+    if cfg.estimation.block_from == "all":
+        used = tuple(strip_ids)
+    else:
+        used = tuple(s for s in strip_ids if s not in rejected)
+        if steps.final.passed is False:
+            warnings.warn("the strips are not congruent as a whole (overall F test of the "
+                          f"remaining strips, p = {steps.final.p_value:.3g}) but no single strip "
+                          f"is identified at {control['controls']} {alpha}: block-wide from the "
+                          "strips not rejected", CongruencyWarning,
+                          stacklevel=4)  # the caller of pipeline.solve
+    return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, steps.first,
+                      per_strip, tuple(rejected), steps.final, used, control)
+
+
+@dataclass(frozen=True)
+class _StepDown:
+    """The outcome of the step-down congruency tests."""
+
+    first: FTest  # the overall test of the first round (all strips tested)
+    final: FTest  # the overall test of the last round (the strips not rejected)
+    tests: dict[int, FTest]  # the last test of each strip, by its position among those tested
+    rejected: list[int]  # positions of the rejected strips, in the order of rejection
+
+
+def _step_down(fits: StackedNormals, n: int, k: int, alpha: float, procedure: str,
+               control: dict[str, Any]) -> _StepDown:
+    """Test the ``n`` strips of ``fits``, reject the least congruent one if its adjusted p is
+    below alpha, and test again without it, until none is rejected or two are left (rounds
+    counted in ``control``)."""
     omega_s = fits.residual_ss()  # each strip with its own set
-    current = np.arange(len(tested))
+    current = np.arange(n)
     tests: dict[int, FTest] = {}
-    rejected: list[str] = []
-    overall = None
+    rejected: list[int] = []
+    first = None
     while True:
         control["rounds"] += 1
         final, round_tests = strip_tests(fits.take(current), omega_s[current], k, alpha, procedure)
-        overall = final if overall is None else overall
+        first = final if first is None else first
         for pos, t in zip(current, round_tests):
-            tests[tested[pos]] = t
+            tests[int(pos)] = t
         p_adj = np.array([t.p_adjusted if t.p_adjusted is not None else 1.0 for t in round_tests])
         # one strip per round, the least congruent: an incongruent strip pulls the solution of
         # the rest of every other strip, which would make clean strips look incongruent with it
         # (with two strips left, each against the other is one and the same test)
         worst = int(np.argmin(p_adj)) if p_adj.size else -1
         if worst < 0 or p_adj[worst] >= alpha or current.size <= 2:
-            break
-        rejected.append(strip_ids[tested[current[worst]]])
+            return _StepDown(first, final, tests, rejected)
+        rejected.append(int(current[worst]))
         current = np.delete(current, worst)
-    per_strip = {strip_ids[s]: tests[s] for s in tested}
-    if cfg.estimation.block_from == "all":
-        used = tuple(strip_ids)
-    else:
-        used = tuple(s for s in strip_ids if s not in rejected)
-        if final.passed is False:
-            warnings.warn("the strips are not congruent as a whole (overall F test of the "
-                          f"remaining strips, p = {final.p_value:.3g}) but no single strip is "
-                          f"identified at {control['controls']} {alpha}: block-wide from the "
-                          "strips not rejected", CongruencyWarning,
-                          stacklevel=4)  # the caller of pipeline.solve
-    return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, overall,
-                      per_strip, tuple(rejected), final, used, control)
 
 
 def strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float,
