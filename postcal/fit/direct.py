@@ -123,7 +123,7 @@ class Direct:
         comp = np.tile([0, 0, 1], idx.size) if estimated else None  # DX, DY: xy; DZ: z
         if not est.snooping:
             vc = None
-            if estimated:
+            if comp is not None:  # estimated
                 rows = np.repeat(keep, 3)
                 vc = pair_components(Aw[rows], lw[rows], param, self.f, est.rank_tolerance,
                                      comp[rows], 2)

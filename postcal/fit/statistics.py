@@ -104,7 +104,8 @@ def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
                "controls": ("family-wise error rate (Holm step-down)" if procedure == "holm"
                             else "false discovery rate (Benjamini-Hochberg)"),
                "rounds": 0}
-    total = sum(strip_neq.values(), start=Normals(0, 0, 0.0, 0)) if strip_neq else None
+    zero = Normals(np.zeros(()), np.zeros(()), 0.0, 0)  # broadcasts to any K
+    total = sum(strip_neq.values(), start=zero) if strip_neq else None
     if total is None or total.n_obs == 0:
         none = f_test(0, 0, 0, 0, alpha)
         return Congruency((), (), {}, none, {}, (), none, tuple(strip_ids), control)
@@ -216,6 +217,8 @@ def reliability(rows: Rows, idx: np.ndarray, res: Snooping, alpha0: float) -> di
     3 rows of a pair, so that delta0 = critical |w| + Phi^-1(1 - beta0)) and beta0 = 0.20.  With
     estimated variance components the sd of a discrepancy is the a priori one times its factor.
     """
+    if res.sigma0 is None:
+        raise ValueError("reliability needs the sigma0 of the snooping")
     r = res.redundancy.reshape(-1, 3)[res.keep]
     sd = rows.sd if res.components is None else rows.sd * res.components.factor[[0, 0, 1]]
     alpha_row = sidak_level(alpha0, 3)
