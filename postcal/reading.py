@@ -38,6 +38,12 @@ from .outputs import OutputPlan
 from .outputs import atomic_write as write_atomically
 from .yamlsafe import load_yaml
 
+# Block, Control and the kinds live in postcal.core.block; they stay importable from here
+__all__ = ["CONTROL_COLUMNS", "CSV_DIGITS", "KINDS", "KIND_PC", "KNOWN_COLUMNS", "REQUIRED", "Block",
+           "Control", "atomic_write", "block_from_table", "check_writable", "normal_header",
+           "read_block", "read_config", "read_control", "read_points", "read_yaml", "write_csv",
+           "write_json", "write_yaml"]
+
 REQUIRED = ("strip", "model", "point", "x", "y", "z")
 MAX_COORDINATE = 1e8  # m: beyond any projected or geocentric coordinate on Earth
 FAR_FACTOR = 1000.0  # a row farther from the block's centre than this many block extents: an error
