@@ -27,7 +27,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .config import Adjustment
-from .core.block import KIND_CHECK, KIND_CONTROL, Block, Control
+from .core.block import KIND_CHECK, KIND_CONTROL, Block
+from .core.block import Control as Control  # re-exported: users import it from here
 from .core.estimation import Normals
 from .core.rotations import rodrigues
 from .errors import ComputationError
