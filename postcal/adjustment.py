@@ -14,39 +14,26 @@ rotations composed (Q <- exp([dw]x) Q).
 The normal equations are sparse: the point blocks are diagonal and eliminated first (Schur
 complement), the reduced model system (banded along strips, coupled across strips) is factorised
 by :mod:`postcal.sparse`, and the few deformation columns are eliminated last into a K x K system
-(:class:`~postcal.estimation.Normals`), which the estimator shared with the direct method solves.
+(:class:`~postcal.core.estimation.Normals`), which the estimator shared with the direct method solves.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from .config import model_sd
+from .config import Adjustment
+from .core.block import KIND_CHECK, KIND_CONTROL, Block
+from .core.block import Control as Control  # re-exported: users import it from here
+from .core.estimation import Normals
+from .core.rotations import rodrigues
 from .errors import ComputationError
-from .estimation import Normals
-from .rotations import rodrigues
 from .sparse import Factor, SingularError, factorize
 from .stochastic import ImageNoise
-
-if TYPE_CHECKING:  # the reader imports this module (Control)
-    from .config import Adjustment, Config
-    from .reading import Block
-    from .results import AdjustResult
-
-
-@dataclass(frozen=True)
-class Control:
-    """Reference coordinates of control and check points (control.csv)."""
-
-    source: str  # file name for messages
-    point_ids: np.ndarray  # (c,) point ids (str)
-    xyz: np.ndarray  # (c, 3) reference coordinates, m
-    sd: np.ndarray  # (c, 3) sd of each coordinate, m; NaN: that coordinate is not controlled
 
 
 @dataclass(frozen=True)
@@ -382,8 +369,6 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
     from ``settings`` (config.adjustment) where control.csv has no sd columns; an empty sd
     means not controlled.
     """
-    from .reading import KIND_CHECK, KIND_CONTROL
-
     if control is None:
         return {}, {}
     index = {pid: i for i, pid in enumerate(block.point_ids)}
@@ -403,24 +388,6 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
         elif kind_of[p] == KIND_CHECK:
             check[p] = xyz
     return ctrl, check
-
-
-def adjust_block(block: Block, control: Control | None, config: Config,
-                 rows: np.ndarray | None = None) -> AdjustResult:
-    """Plain independent-model adjustment of ``block`` (or of its ``rows``).
-
-    Returns an :class:`~postcal.results.AdjustResult` with the transformed model coordinates of
-    every row, residuals, adjusted points, sigma0 and the check-point RMSE.
-    """
-    from .results import AdjustResult
-
-    settings = config.adjustment
-    ctrl, check = control_map(block, control, settings)
-    rows = np.arange(block.kind.size) if rows is None else rows
-    obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl,
-                       model_sd(config))
-    state, red, it, converged = iterate(obs, None, settings.max_iterations, settings.tolerance)
-    return AdjustResult.build(block, obs, state, red, it, converged, ctrl, check)
 
 
 def transformed_rows(block: Block, obs: Observations, state: State) -> np.ndarray:
@@ -567,3 +534,14 @@ def estimate_components(obs_of: Callable[[float, float, float], Observations],
     names = tuple(n for n, e in zip(COMPONENTS, estimate) if e)
     comp = Components(float(sd[0]), float(sd[1]), float(sd[2]), names, tuple(map(float, red_r)), it)
     return comp, state
+
+
+def __getattr__(name: str) -> Any:
+    """``adjust_block`` moved to :mod:`postcal.pipeline` (it builds a result object, which sits
+    above this module); still importable from here, on first use (PEP 562), without an import
+    cycle at load time."""
+    if name == "adjust_block":
+        from .pipeline import adjust_block  # lazy: pipeline imports this module
+
+        return adjust_block
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -31,9 +31,13 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .config import config_from_mapping
+from .core.block import Control
+from .core.parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
+from .core.rotations import rodrigues, similarity
 from .errors import InputError
-from .parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
-from .rotations import rodrigues, similarity
+from .pipeline import adjust_block
+from .reading import block_from_table
 
 RO = RO_NAMES  # the orientation parameters, in the order of the model
 
@@ -555,10 +559,6 @@ def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
 
 def simulate(spec: SimSpec, config=None) -> Simulation:
     """Run the whole simulation; ``config`` (a postcal Config) gives the adjustment settings."""
-    from .adjustment import adjust_block
-    from .config import config_from_mapping
-    from .reading import block_from_table
-
     rng = np.random.default_rng(spec.seed)
     lay = _layout(spec, rng)
     model, point, tl, tr, rl, rr, ml, mr, blunder = _measure(spec, lay, rng)
@@ -639,8 +639,6 @@ def _control_table(spec: SimSpec, lay: _Layout, error: np.ndarray) -> pd.DataFra
 
 def _control_of(control: pd.DataFrame):
     """The Control of a control table (what read_control gives for control.csv)."""
-    from .adjustment import Control
-
     return Control("control.csv", control["point"].to_numpy(dtype=object),
                    control[["x", "y", "z"]].to_numpy(), _control_sd(control))
 

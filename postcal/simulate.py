@@ -10,7 +10,7 @@ coordinates (X, Y, Z):
 4. intersection as in model formation: Z = b / (m_L - m_R), X = m_L Z, Y = n_L Z (left ray)
    or Y = Z (n_L + n_R)/2 (mean).
 
-Nothing here is linearised: it is the reference the linear model in :mod:`postcal.design` is
+Nothing here is linearised: it is the reference the linear model in :mod:`postcal.core.design` is
 tested against, and what makes the sample blocks.
 """
 
@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .geometry import model_frames
-from .parameters import UM_PER_MM, FloatArray, base_names, p_basis, row_positions
+from .core.geometry import model_frames
+from .core.parameters import UM_PER_MM, FloatArray, base_names, p_basis, row_positions
 
 
 def rotate(v: np.ndarray, rotvec: np.ndarray) -> np.ndarray:

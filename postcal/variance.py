@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from .adjustment import Components, Observations, State, _design
+from .adjustment import COMPONENTS, Components, Observations, State, _design
 from .errors import ComputationError
 
 N_PROBE = 32  # Hutchinson probes for the traces: about 1-3 % on each S_ij
@@ -190,8 +190,6 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
         Var(s_i) (so that :meth:`Components.sd_of_sd` gives sd(s_i)^(1/2) by the delta method);
         0 for a component held at its floor or given.
     """
-    from .adjustment import COMPONENTS
-
     est = np.array(estimate, dtype=bool)
     var = np.array([start.sd_xy, start.sd_z, start.sigma_t], dtype=float) ** 2
     low = np.asarray(floor, dtype=float) ** 2

@@ -9,7 +9,7 @@ import pytest
 
 import postcal
 from postcal import photosim
-from postcal.geometry import build_geometry
+from postcal.core.geometry import build_geometry
 from postcal.reading import block_from_table
 from postcal.simulate import BlockSpec
 from postcal.stochastic import S, exact_covariances, intersection_jacobian, tangent_jacobian
