@@ -337,8 +337,10 @@ def test_dask_local_cluster_equals_local_run(blocks, tmp_path):
     distributed = pytest.importorskip("distributed")
     jobs = discover([blocks / "blockA", blocks / "stripB"])
     local = run_batch(jobs, str(tmp_path / "local"), None, n_jobs=1)
+    # dashboard on a free port: None still binds the default 8787, which another run on a shared
+    # machine may hold (the cluster then fails to start)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
+                                  dashboard_address=":0") as cluster:
         remote = run_batch(jobs, str(tmp_path / "dask"), None, scheduler=cluster.scheduler_address)
     assert _reports(tmp_path / "local") == _reports(tmp_path / "dask")
     pd.testing.assert_frame_equal(local.drop(columns="seconds"), remote.drop(columns="seconds"))
