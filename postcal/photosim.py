@@ -25,15 +25,21 @@ rotation about the base removed).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 
 from .errors import InputError
-from .parameters import RO_NAMES, UM_PER_MM, lagrange_rows, row_positions
+from .parameters import RO_NAMES, UM_PER_MM, FloatArray, lagrange_rows, row_positions
 from .rotations import rodrigues, similarity
+
+if TYPE_CHECKING:  # for the annotations; the functions import them where used
+    from .adjustment import Control
+    from .config import Config
+    from .results import AdjustResult
 
 RO = RO_NAMES  # the orientation parameters, in the order of the model
 
@@ -292,7 +298,10 @@ def _layout(spec: SimSpec, rng: np.random.Generator) -> _Layout:
     rot2 = np.array([[np.cos(az), -np.sin(az)], [np.sin(az), np.cos(az)]])
     origin = np.asarray(f.origin, dtype=float)
     terrain = _terrain(rng, pt.relief, S)
-    C, R, photo_ids, models = [], [], [], []
+    C: list[FloatArray] = []
+    R: list[FloatArray] = []
+    photo_ids: list[str] = []
+    models: list[tuple[int, int, int]] = []
     attitude = np.radians(f.attitude_sd * 0.9)  # gon -> degrees -> rad
     for s in range(f.strips):
         reverse = f.alternate and s % 2 == 1
@@ -328,9 +337,9 @@ def _layout(spec: SimSpec, rng: np.random.Generator) -> _Layout:
         n_models = (f.photos - 1) * f.strips
         px = rng.uniform(0.15, 0.85, size=(n_models, pt.pass_points)) * B
         py = rng.uniform(-0.4, 0.4, size=(n_models, pt.pass_points)) * S
-        k = np.arange(n_models)
-        ox = (k % (f.photos - 1)) * B
-        oy = (k // (f.photos - 1)) * S
+        mi = np.arange(n_models)
+        ox = (mi % (f.photos - 1)) * B
+        oy = (mi // (f.photos - 1)) * S
         xy = np.vstack([xy, np.column_stack([(px + ox[:, None]).ravel(), (py + oy[:, None]).ravel()])])
         ids += [f"Q{m + 1:04d}_{j + 1}" for m in range(n_models) for j in range(pt.pass_points)]
         role = np.concatenate([role, np.full(n_models * pt.pass_points, "tie")])
@@ -358,15 +367,17 @@ def _roles(spec: SimSpec, n_cols: int, n_lat: int) -> np.ndarray:
     return role.ravel()
 
 
-def _terrain(rng: np.random.Generator, relief: float, scale: float):
+def _terrain(rng: np.random.Generator, relief: float,
+             scale: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     k = rng.uniform(0.4, 1.0, size=(4, 2)) * 2 * np.pi / (2.5 * scale)
     ph = rng.uniform(0, 2 * np.pi, size=(4, 2))
 
     def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         if relief == 0:
             return np.zeros_like(x)
-        return relief * sum(np.sin(k[i, 0] * x + ph[i, 0]) * np.cos(k[i, 1] * y + ph[i, 1])
-                            for i in range(4))
+        z: FloatArray = relief * sum(np.sin(k[i, 0] * x + ph[i, 0]) * np.cos(k[i, 1] * y + ph[i, 1])
+                                     for i in range(4))
+        return z
 
     return height
 
@@ -376,7 +387,7 @@ def _terrain(rng: np.random.Generator, relief: float, scale: float):
 
 def project(C: np.ndarray, R: np.ndarray, P: np.ndarray, f: float) -> np.ndarray:
     """Image coordinates (n, 2) in mm of points P (n, 3) in photos (C, R) given per row."""
-    v = np.einsum("nji,nj->ni", R, P - C)  # R^T (P - C): camera frame
+    v: FloatArray = np.einsum("nji,nj->ni", R, P - C)  # R^T (P - C): camera frame
     return -f * v[:, :2] / v[:, 2:3]
 
 
@@ -398,9 +409,10 @@ def image_errors(xy: np.ndarray, e: ImageErrors, x_node: float, y_node: float) -
 # --- relative orientation and intersection -----------------------------------------------------
 
 
-def _rays(xy: np.ndarray, rotvec: np.ndarray, f: float) -> np.ndarray:
+def _rays(xy: np.ndarray, rotvec: np.ndarray, f: float) -> FloatArray:
     v = np.column_stack([xy, np.full(len(xy), -f)])
-    return np.einsum("nij,nj->ni", _rotvec_matrix(rotvec), v)
+    rays: FloatArray = np.einsum("nij,nj->ni", _rotvec_matrix(rotvec), v)
+    return rays
 
 
 def _bundle_rotvecs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -510,15 +522,19 @@ class Simulation:
 
     block: pd.DataFrame  # block.csv: the adjusted independent models
     control: pd.DataFrame  # control.csv: control and check points with sd
-    truth: dict  # truth.json
-    adjustment: Any  # AdjustResult of the simulated block adjustment
+    truth: dict[str, Any]  # truth.json (a JSON document)
+    adjustment: AdjustResult  # the simulated block adjustment
 
-    def control_points(self):
+    def control_points(self) -> Control:
         """control.csv as the :class:`~postcal.adjustment.Control` that read_control would give."""
         return _control_of(self.control)
 
 
-def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
+_Measured = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                  np.ndarray, np.ndarray, np.ndarray]  # what _measure gives: see its return
+
+
+def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator) -> _Measured:
     """Image coordinates of every (model, point) seen in both photos: true and measured."""
     from scipy.spatial import cKDTree
 
@@ -553,7 +569,7 @@ def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator):
     return model, point, tl, tr, rl, rr, ml, mr, blunder
 
 
-def simulate(spec: SimSpec, config=None) -> Simulation:
+def simulate(spec: SimSpec, config: Config | None = None) -> Simulation:
     """Run the whole simulation; ``config`` (a postcal Config) gives the adjustment settings."""
     from .adjustment import adjust_block
     from .config import config_from_mapping
@@ -615,7 +631,8 @@ def _kind(role: str) -> str:
 def similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """src moved by the least-squares similarity onto dst (Umeyama)."""
     scale, Rm, ms, md = similarity(src, dst)
-    return md + scale * (src - ms) @ Rm.T
+    moved: FloatArray = md + scale * (src - ms) @ Rm.T
+    return moved
 
 
 
@@ -631,7 +648,7 @@ def _control_table(spec: SimSpec, lay: _Layout) -> pd.DataFrame:
                          "z": P[:, 2], "sx": planim, "sy": planim, "sz": f"{sd}"})
 
 
-def _control_of(control: pd.DataFrame):
+def _control_of(control: pd.DataFrame) -> Control:
     """The Control of a control table (what read_control gives for control.csv)."""
     from .adjustment import Control
 
@@ -645,7 +662,7 @@ def _control_sd(control: pd.DataFrame) -> np.ndarray:
 
 
 def _truth(spec: SimSpec, lay: _Layout, err: np.ndarray, random: np.ndarray, blunder: np.ndarray,
-           model: np.ndarray, point: np.ndarray) -> dict:
+           model: np.ndarray, point: np.ndarray) -> dict[str, Any]:
     p = np.asarray(spec.errors.p)
     rows = spec.points.rows
     # the model's parameters: pd = p_d - p_m, ps = p_s - p_m per row (gauge p_m = 0),
@@ -682,7 +699,7 @@ def _truth(spec: SimSpec, lay: _Layout, err: np.ndarray, random: np.ndarray, blu
     }
 
 
-def postcal_yaml(spec: SimSpec, with_sd: bool = False) -> dict:
+def postcal_yaml(spec: SimSpec, with_sd: bool = False) -> dict[str, Any]:
     """The postcal.yaml that fits a simulated block.  The sd of a model coordinate are left
     out (estimated by solve), unless ``with_sd`` (a priori prediction of a planned block: the
     sd the simulation forms its models with)."""
