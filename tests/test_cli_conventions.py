@@ -77,6 +77,7 @@ def test_top_level_help_lists_every_command_untruncated():
     (["adjust", "missing.csv"], 2),
     (["report", "missing.json", "--out", "x"], 2),
     (["predict", "block"], 2),
+    (["predict", "block", "--sim", ""], 2),  # an empty path: was read_block(None), a traceback
 ])
 def test_errors_have_the_prefix_and_no_traceback(tmp_path, args, code):
     r = CliRunner().invoke(main, args)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import click
 import numpy as np
 
@@ -9,6 +11,9 @@ from .. import accuracy
 from ..reading import check_writable, read_block, read_config, read_control, read_points, read_yaml, write_json
 from .errors import InputProblem, user_errors
 from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
+
+if TYPE_CHECKING:
+    from ..adjustment import Control
 
 json_opt = click.option("--json", "json_path", type=click.Path(dir_okay=False, allow_dash=True),
                         help="Also write the prediction as JSON (SI units: m, rad, um); '-' = stdout.")
@@ -164,7 +169,8 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
         warnings.simplefilter("ignore")
         check_writable(json_path, force, inputs=tuple(p for p in (block, sim_path, control_path,
                                                                   config_path) if p))
-        if sim_path:
+        control: Control | None
+        if sim_path is not None:  # not its truth value: --sim "" is given too (a missing file)
             from ..config import config_from_mapping
             from ..photosim import postcal_yaml, simulate, spec_from_mapping
             from ..reading import block_from_table
@@ -177,11 +183,12 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
             data = block_from_table(sim.block, f"planned block ({sim_path})")
             control = sim.control_points()
         else:
+            assert block is not None  # one of BLOCK and --sim, checked above
             cfg = read_config(config_path)
             data = read_block(block)
             control = read_control(control_path, data) if control_path else None
         pred = predict_block(data, cfg, control)
-        if sim_path:
+        if sim_path is not None:
             from dataclasses import replace
 
             pred = replace(pred, schemes=compare_schemes(spec, cfg))
