@@ -52,6 +52,7 @@ from . import photosim
 from .errors import InputError
 from .parameters import RO_NAMES, FloatArray
 from .reading import _MAX_LISTED, _header, _natural_key, _open_text, _stream_bytes, read_yaml
+from .rotations import similarity
 
 log = logging.getLogger("postcal")
 
@@ -152,10 +153,11 @@ def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
     pp = numbers("principal_point", 2)
     if pp is not None and len(data["principal_point"]) != 2:
         raise InputError(f"{source}: principal_point must be [x0, y0] in mm")
+    k = numbers("radial", 3)  # padded with zeros to k1, k2, k3
     base = base or Camera(source, f or 1.0)
     return Camera(source, f if f is not None else base.focal_length,
-                  pp if pp is not None else base.principal_point,
-                  numbers("radial", 3) or base.radial,
+                  (pp[0], pp[1]) if pp is not None else base.principal_point,
+                  (k[0], k[1], k[2]) if k is not None else base.radial,
                   number("sd") if "sd" in data else base.sd,
                   number("pixel_size") if "pixel_size" in data else base.pixel_size)
 
@@ -233,7 +235,7 @@ def _column_numbers(table: pd.DataFrame, col: str, source: str, unit: str,
 
 
 def _ids(table: pd.DataFrame, col: str, source: str) -> np.ndarray:
-    ids = table[col].to_numpy(dtype=object)
+    ids: np.ndarray = table[col].to_numpy(dtype=object)
     empty = table[col].to_numpy() == ""
     if empty.any():
         raise InputError(f"{source}: line {_listing(np.flatnonzero(empty) + 2)}: empty {col} id; "
@@ -916,7 +918,7 @@ def _chained(models: pd.DataFrame, mods: np.ndarray, strip_of: np.ndarray, k: np
                 if common.size == 0:
                     continue
             if common.size >= 3:
-                s, Rm, ms, md = photosim.similarity(X[bm[ib]], X[a[ia]])
+                s, Rm, ms, md = similarity(X[bm[ib]], X[a[ia]])
                 X[bm] = md + s * (X[bm] - ms) @ Rm.T
             else:
                 X[bm] += X[a[ia]].mean(0) - X[bm[ib]].mean(0)
@@ -928,8 +930,8 @@ def _chained(models: pd.DataFrame, mods: np.ndarray, strip_of: np.ndarray, k: np
                                  "z": X[rows, 2]}).groupby("id").mean()
             common = here.index.intersection(placed.index)
             if common.size >= 3:
-                s, Rm, ms, md = photosim.similarity(here.loc[common].to_numpy(),
-                                                    placed.loc[common].to_numpy())
+                s, Rm, ms, md = similarity(here.loc[common].to_numpy(),
+                                           placed.loc[common].to_numpy())
                 X[rows] = md + s * (X[rows] - ms) @ Rm.T
             else:
                 warns.append(f"strip {sid} shares fewer than 3 points with the strips before it: "
@@ -937,10 +939,10 @@ def _chained(models: pd.DataFrame, mods: np.ndarray, strip_of: np.ndarray, k: np
         done[rows] = True
     if ctrl_xyz:
         here = pd.DataFrame({"id": ids, "x": X[:, 0], "y": X[:, 1], "z": X[:, 2]}).groupby("id").mean()
-        common = [p for p in here.index if p in ctrl_xyz]
-        if len(common) >= 3:
-            s, Rm, ms, md = photosim.similarity(here.loc[common].to_numpy(),
-                                                np.array([ctrl_xyz[p] for p in common]))
+        controlled = [p for p in here.index if p in ctrl_xyz]
+        if len(controlled) >= 3:
+            s, Rm, ms, md = similarity(here.loc[controlled].to_numpy(),
+                                       np.array([ctrl_xyz[p] for p in controlled]))
             X = md + s * (X - ms) @ Rm.T
         else:
             warns.append("fewer than 3 full control points in the block: the chained block is "

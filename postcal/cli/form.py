@@ -109,14 +109,14 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
         centres = read_centres(centres_path) if centres_path else None
         strips = read_strips(strips_path) if strips_path else None
         if flight is None:
-            if strips is None and centres is None:
+            if strips is not None:
+                flight = Flight(str(strips_path), strips, centres or {})
+            elif centres is not None:
+                flight = Flight(str(centres_path), strips_from_positions(centres, str(centres_path)),
+                                centres, inferred=True)
+            else:
                 raise click.UsageError("give the strips (--strips strips.csv) or the approximate "
                                        "projection centres (--centres centres.csv)")
-            if strips is None:
-                strips = strips_from_positions(centres, str(centres_path))
-                flight = Flight(str(centres_path), strips, centres, inferred=True)
-            else:
-                flight = Flight(str(strips_path), strips, centres or {})
         else:  # COLMAP: the files given override what the model says
             if centres is not None:
                 flight = replace(flight, centres=centres, up=(0.0, 0.0, 1.0))
