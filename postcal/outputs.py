@@ -33,11 +33,14 @@ import threading
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from types import FrameType, TracebackType
+from typing import IO, TYPE_CHECKING
 
 from .errors import ComputationError, InputError
 
 Writer = Callable[[IO[bytes]], None]
+if TYPE_CHECKING:  # what signal.signal takes and gives back
+    _Handler = Callable[[int, FrameType | None], object] | int | signal.Handlers | None
 
 # what --plots and postcal report write (postcal.figures): an existing one needs --force
 FIGURE_NAMES = ("report.html", "parameters.png", "correlations.png", "check_points.png",
@@ -74,14 +77,14 @@ class OutputPlan:
         Whether existing outputs may be replaced.
     """
 
-    inputs: Iterable[tuple[str, str | os.PathLike | None]] = ()
+    inputs: Iterable[tuple[str, str | os.PathLike[str] | None]] = ()
     force: bool = False
     targets: list[_Target] = field(default_factory=list)
     _pending: list[tuple[str, str]] = field(default_factory=list)  # (temporary, target)
     _deferred: list[tuple[str, Writer]] = field(default_factory=list)  # stdout, FIFO, device
     _created: list[Path] = field(default_factory=list)  # files and folders new in dir outputs
 
-    def add(self, option: str, path: str | os.PathLike | None, kind: str = "file",
+    def add(self, option: str, path: str | os.PathLike[str] | None, kind: str = "file",
             names: Iterable[str] = (), patterns: Iterable[str] = ()) -> None:
         """Register an output (None: not requested)."""
         if path is not None:
@@ -162,7 +165,8 @@ class OutputPlan:
         _install_handlers()
         return self
 
-    def __exit__(self, kind, exc, tb) -> None:
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         _ACTIVE.remove(self)
         try:
             if exc is None:
@@ -173,7 +177,7 @@ class OutputPlan:
             _restore_handlers()
 
     @contextlib.contextmanager
-    def immediate_dir(self, folder: str | os.PathLike) -> Iterator[None]:
+    def immediate_dir(self, folder: str | os.PathLike[str]) -> Iterator[None]:
         """Writes into ``folder`` happen at once (files read back while writing, e.g. the
         figures embedded in report.html); what they create is removed if the run fails."""
         p = Path(folder)
@@ -272,7 +276,7 @@ def _check_folder(folder: Path, t: _Target) -> None:
 # --- writing -------------------------------------------------------------------------------------
 
 
-def atomic_write(path: str | os.PathLike, write: Writer) -> None:
+def atomic_write(path: str | os.PathLike[str], write: Writer) -> None:
     """Write through ``write(handle)`` so that ``path`` is either complete or untouched.
 
     ``-`` is standard output; a FIFO or character device is written directly.  A regular file
@@ -379,7 +383,7 @@ def _alive(pid: int) -> bool:
 # --- signals -------------------------------------------------------------------------------------
 
 _SIGNALS = (signal.SIGTERM, signal.SIGINT)
-_saved: list[dict[int, object]] = []
+_saved: list[dict[signal.Signals, _Handler]] = []
 
 
 def _on_signal(signum: int, frame: object) -> None:
@@ -393,7 +397,7 @@ def _install_handlers() -> None:
     if threading.current_thread() is not threading.main_thread():
         _saved.append({})
         return
-    saved = {}
+    saved: dict[signal.Signals, _Handler] = {}
     for s in _SIGNALS:
         with contextlib.suppress(ValueError, OSError):
             saved[s] = signal.signal(s, _on_signal)
