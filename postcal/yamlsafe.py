@@ -10,6 +10,7 @@ keys, and names the file and line in every message.
 from __future__ import annotations
 
 import re
+from collections.abc import Hashable
 from pathlib import Path
 from typing import Any
 
@@ -31,13 +32,13 @@ class StrictLoader(yaml.SafeLoader):
     """SafeLoader without anchors or aliases, with YAML 1.2 floats and unique keys."""
 
     def compose_node(self, parent: Any, index: Any) -> Any:
-        event = self.peek_event()
+        event = self.peek_event()  # type: ignore[no-untyped-call]  # unannotated in types-PyYAML
         if isinstance(event, AliasEvent) or getattr(event, "anchor", None) is not None:
             raise ConstructorError(None, None, "anchors and aliases (& and *) are not allowed in a "
                                    "postcal file; write the values out", event.start_mark)
         return super().compose_node(parent, index)
 
-    def construct_mapping(self, node: Any, deep: bool = False) -> dict:
+    def construct_mapping(self, node: Any, deep: bool = False) -> dict[Hashable, Any]:
         if isinstance(node, yaml.MappingNode):
             seen: dict[Any, Any] = {}
             for key_node, _ in node.value:
