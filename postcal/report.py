@@ -421,10 +421,12 @@ def grouped_warnings(warnings: list[str], at_least: int = 4) -> list[str]:
         groups.setdefault(key(w), []).append(w)
     out = []
     for k, ws in groups.items():
-        if len(ws) < at_least or "strip *" not in k:
+        found = [re.search(r"\bstrip (\S+)", w) for w in ws]
+        ids = [m.group(1) for m in found if m is not None]
+        # "strip *" in the key without a strip in each warning: "xstrip *" (no word start)
+        if len(ws) < at_least or "strip *" not in k or len(ids) < len(ws):
             out += ws
             continue
-        ids = [re.search(r"\bstrip (\S+)", w).group(1) for w in ws]
         out.append(f"{len(ws)} strips: {ws[0]}; the same for {id_list(ids[1:])}")
     return out
 

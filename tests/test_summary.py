@@ -14,7 +14,7 @@ from click.testing import CliRunner
 import postcal
 from postcal.cli import main
 from postcal.reading import block_from_table
-from postcal.report import COMPACT_STRIPS, WIDTH, decimals, render_text, value_sd
+from postcal.report import COMPACT_STRIPS, WIDTH, decimals, grouped_warnings, render_text, value_sd
 from postcal.simulate import BlockSpec, simulate_block
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
@@ -98,6 +98,16 @@ def test_value_and_sd_share_the_decimals_of_the_sd():
     assert value_sd(-8.71, 3.82) == "-8.7(3.8)"
     assert value_sd(1.004, 0.0021) == "1.0040(0.0021)"
     assert value_sd(None, 1.0) == "-"
+
+
+def test_grouped_warnings():
+    ws = [f"strip S{i} is not congruent with the rest (F = {i}.50)" for i in range(1, 5)]
+    assert grouped_warnings(ws) == ["4 strips: strip S1 is not congruent with the rest (F = 1.50); "
+                                    "the same for S2, S3, S4"]
+    assert grouped_warnings(ws[:3]) == ws[:3]
+    # "strip *" in the grouping key but no strip named in the warning: listed, not a crash
+    odd = ["mainstrip * 1"] * 4
+    assert grouped_warnings(odd) == odd
 
 
 def test_parameter_table_does_not_round_away_the_value(reports):
