@@ -10,7 +10,8 @@ uncorrected with the reason in the column ``correction_flag``: ``blunder`` or ``
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -72,7 +73,7 @@ def outside_model(block: Block, margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     return out
 
 
-def correction_flags(block: Block, blunders: Iterable[dict] = (),
+def correction_flags(block: Block, blunders: Iterable[Mapping[str, Any]] = (),
                      margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     """Per row: "" (corrected), "blunder" (a row of a rejected tie pair) or "outside_model"."""
     flags = np.full(block.kind.size, "", dtype=object)
@@ -88,7 +89,7 @@ def correction_flags(block: Block, blunders: Iterable[dict] = (),
     return flags
 
 
-def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[dict] = ()) -> pd.DataFrame:
+def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[Mapping[str, Any]] = ()) -> pd.DataFrame:
     """The input rows, in order, with corrected x, y, z, the correction dx, dy, dz and the
     column ``correction_flag``.
 

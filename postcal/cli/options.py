@@ -15,7 +15,8 @@ def _positive(ctx: click.Context, param: click.Parameter, value: float | None) -
     return value
 
 
-def _params(ctx: click.Context, param: click.Parameter, value: str | None):
+def _params(ctx: click.Context, param: click.Parameter,
+            value: str | None) -> str | tuple[str, ...] | None:
     if value is None or value in ("auto", "paper"):
         return value
     names = tuple(v.strip() for v in value.split(",") if v.strip())
