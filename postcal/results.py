@@ -21,6 +21,11 @@ HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report
 MAX_REPORT_PAIRS = 5_000  # tie pairs kept (every k-th) for the vector figures
 
 
+def _xyz(v: np.ndarray) -> tuple[float, float, float]:
+    """X, Y, Z of a 3-vector as floats."""
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 def _hist(values: np.ndarray, edges: np.ndarray) -> list[int]:
     """Counts in fixed bins; values outside go to the end bins.  Leading and trailing zeros are
     dropped: ``[first bin, count, count, ...]``."""
@@ -185,7 +190,8 @@ class Solution:
     @property
     def values(self) -> dict[str, float]:
         """Estimated values by name (rad, um)."""
-        return {p.name: p.value for p in self.parameters if p.status == "estimated"}
+        return {p.name: p.value for p in self.parameters
+                if p.status == "estimated" and p.value is not None}  # estimated: always a value
 
     def correlations(self) -> tuple[tuple[str, ...], np.ndarray]:
         """Names and correlation matrix of the estimated (named) parameters."""
@@ -295,8 +301,8 @@ class SolveResult:
         }
 
     def _adjustments(self) -> dict[str, Any]:
-        if self.adjustment_before is None:
-            return {}
+        if self.adjustment_before is None or self.adjustment_after is None:
+            return {}  # the direct method (the rigorous one gives both)
         before, after = self.adjustment_before.to_dict(), self.adjustment_after.to_dict()
         keep = ("datum", "iterations", "converged", "sigma0", "dof", "observations", "counts",
                 "residual_rms", "check_points", "control_residuals", "positions")
@@ -351,11 +357,9 @@ class AdjustResult:
         points[obs.point_ids] = X
         dof = red.normals.n_obs
         s0 = float(np.sqrt(max(red.normals.lPl, 0.0) / dof)) if dof > 0 else None
-        ctrl_res = {str(block.point_ids[p]): tuple(float(v) for v in
-                                                    np.where(np.isnan(sd), np.nan, points[p] - xyz))
+        ctrl_res = {str(block.point_ids[p]): _xyz(np.where(np.isnan(sd), np.nan, points[p] - xyz))
                     for p, (xyz, sd) in ctrl.items()} if obs.datum == "control" else {}
-        errors = {str(block.point_ids[p]): tuple(float(v) for v in points[p] - xyz)
-                  for p, xyz in check.items()}
+        errors = {str(block.point_ids[p]): _xyz(points[p] - xyz) for p, xyz in check.items()}
         counts = {"models": obs.n_models, "points": int(obs.point_ids.size),
                   "rows": int(obs.rows.size), "control_points": len(ctrl),
                   "check_points": len(check)}
@@ -369,7 +373,7 @@ class AdjustResult:
         if not self.check_errors:
             return None
         e = np.array(list(self.check_errors.values()))
-        return tuple(float(v) for v in np.sqrt(np.mean(e * e, axis=0)))
+        return _xyz(np.sqrt(np.mean(e * e, axis=0)))
 
     def to_dict(self) -> dict[str, Any]:
         rmse = self.check_rmse

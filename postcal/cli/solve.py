@@ -134,6 +134,8 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
             if points_path is not None:
                 from .adjust import points_table
 
+                # --points needs the rigorous method (checked above), which re-adjusts
+                assert result.adjustment_after is not None
                 write_csv(points_path, points_table(data, result.adjustment_after))
             if plots_dir is not None:
                 from ..figures import write_report
