@@ -170,9 +170,9 @@ def check_outputs(jobs: list[Job], out_dir: str | os.PathLike[str], common_confi
             if src == folder or folder in src.parents:
                 raise InputError(f"{out / job.name}: the output folder of block {job.name!r} holds "
                                  f"the input {src}; choose another --out")
-        for src in job.inputs():
-            if Path(src).exists() and Path(src).parent.resolve() == root:
-                raise InputError(f"{out}: this is the folder of the input {src}; choose another "
+        for given in job.inputs():
+            if Path(given).exists() and Path(given).parent.resolve() == root:
+                raise InputError(f"{out}: this is the folder of the input {given}; choose another "
                                  f"--out (outputs there would be taken for blocks next time)")
     if force or resume:
         return
@@ -680,18 +680,20 @@ def _execute_local(todo: list[tuple[int, tuple[Any, ...]]], n_jobs: int, runner:
                         continue
                     pending.popleft()
                     w.task = (index, args[0])
-            busy = [w for w in workers if w.task]
-            ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout=0.25))
-            for w in busy:
-                index, job = w.task
+            busy = [(w, w.task) for w in workers if w.task]
+            ready = set(wait([w.conn for w, _ in busy] + [w.proc.sentinel for w, _ in busy],
+                             timeout=0.25))
+            for w, (index, job) in busy:
                 if w.conn in ready or w.proc.sentinel in ready:
                     broken = False
+                    reply: tuple[int, dict[str, Any]] | None = None  # what _worker_main sends
                     try:
-                        got, row = w.conn.recv() if w.conn.poll() else (None, None)
+                        if w.conn.poll():
+                            reply = w.conn.recv()
                     except (EOFError, OSError):  # the worker's end is closed: it is dying
-                        got, row, broken = None, None, True
-                    if got == index:
-                        out[index] = row
+                        broken = True
+                    if reply is not None and reply[0] == index:
+                        out[index] = reply[1]
                         w.task = None
                     elif broken or not w.proc.is_alive() or w.proc.sentinel in ready:
                         w.proc.join(timeout=5)
