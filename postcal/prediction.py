@@ -198,5 +198,6 @@ def compare_schemes(spec: SimSpec, config: Config | None = None) -> tuple[dict[s
                                           "y_node": s.y_node})
         ctrl = sim.control_points()
         pred = predict_block(block_from_table(sim.block, "planned"), cfg, ctrl)
+        assert pred.rigorous is not None  # predict_block(..., rigorous=True), the default
         out.append({**scheme, "direct": pred.direct.sd, "rigorous": pred.rigorous.sd})
     return tuple(out)
