@@ -38,7 +38,7 @@ from typing import IO, TYPE_CHECKING
 
 from .errors import ComputationError, InputError
 
-Writer = Callable[[IO[bytes]], None]
+Writer = Callable[[IO[bytes]], object]  # what it returns is ignored (e.g. a lambda of handle.write)
 if TYPE_CHECKING:  # what signal.signal takes and gives back
     _Handler = Callable[[int, FrameType | None], object] | int | signal.Handlers | None
 

@@ -9,6 +9,7 @@ keys, and names the file and line in every message.
 
 from __future__ import annotations
 
+import os
 import re
 from collections.abc import Hashable
 from pathlib import Path
@@ -78,7 +79,7 @@ def loads(text: str, source: str) -> Any:
         loader.dispose()
 
 
-def load_yaml(path: str | Path) -> Any:
+def load_yaml(path: str | os.PathLike[str]) -> Any:
     """The content of a YAML file; InputError if it is missing, too large, not UTF-8 or not YAML."""
     p = Path(path)
     if not p.is_file():
