@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -530,8 +530,18 @@ class Simulation:
         return _control_of(self.control)
 
 
-_Measured = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                  np.ndarray, np.ndarray, np.ndarray]  # what _measure gives: see its return
+class _Measured(NamedTuple):
+    """Every (model, point) seen in both photos: image coordinates (n, 2) in mm, left and right."""
+
+    model: np.ndarray  # (n,) model index
+    point: np.ndarray  # (n,) point index
+    tl: np.ndarray  # true
+    tr: np.ndarray
+    rl: np.ndarray  # with the random errors (noise, blunders): without systematic errors
+    rr: np.ndarray
+    ml: np.ndarray  # measured: with the systematic errors too
+    mr: np.ndarray
+    blunder: np.ndarray  # (n,) bool: a blunder in one of the four coordinates
 
 
 def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator) -> _Measured:
@@ -566,7 +576,7 @@ def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator) -> _Measured
     rl = tl + noise[:, :2] + gross[:, :2]  # what the photos would give without systematic errors
     rr = tr + noise[:, 2:] + gross[:, 2:]
     ml, mr = rl + image_errors(tl, e, xn, yn), rr + image_errors(tr, e, xn, yn)
-    return model, point, tl, tr, rl, rr, ml, mr, blunder
+    return _Measured(model, point, tl, tr, rl, rr, ml, mr, blunder)
 
 
 def simulate(spec: SimSpec, config: Config | None = None) -> Simulation:
