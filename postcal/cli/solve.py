@@ -132,6 +132,8 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
             if report_path is not None:
                 write_json(report_path, dict(result.to_dict(), uncorrected_rows=flags))
             if points_path is not None:
+                # --points needs the rigorous method (checked above), which re-adjusts
+                assert result.adjustment_after is not None
                 write_csv(points_path, points_table(data, result.adjustment_after))
             if plots_dir is not None:
                 with plan.immediate_dir(plots_dir):  # report.html embeds the figures read back
