@@ -6,8 +6,9 @@ flag, how many strips does the congruency test reject, does the global test fail
 long does it take.  Acceptance: <= 0.3 % of the pairs flagged, <= 3 strips rejected (60 x 50),
 and strip rejections within the stated error rate (1000 strips).
 
-    python bench/trust_direct.py            # 60 x 50 and 1000 x 50
-    python bench/trust_direct.py 60 50      # one size
+    python bench/trust_direct.py                     # 60 x 50 and 1000 x 50, direct method
+    python bench/trust_direct.py 60 50               # one size
+    python bench/trust_direct.py 60 50 rigorous      # the default method
 """
 
 from __future__ import annotations
@@ -77,15 +78,23 @@ def run(strips: int, photos: int, method: str = "direct",
 
 def main(argv: list[str]) -> None:
     sizes = [(int(argv[0]), int(argv[1]))] if argv else [(60, 50), (1000, 50)]
+    method = argv[2] if len(argv) > 2 else "direct"
     for strips, photos in sizes:
         for sd in (None, (0.01, 0.025)):
-            r = run(strips, photos, sd=sd)
+            r = run(strips, photos, method, sd=sd)
             given = "no sd given" if sd is None else f"sd given {sd}"
             vc = r["components"] or {}
-            comp = (f"; sd_xy {1000 * vc['sd_xy_m']:.2f} +- {1000 * vc['sd_xy_m_sd']:.2f} mm, "
-                    f"sd_z {1000 * vc['sd_z_m']:.2f} +- {1000 * vc['sd_z_m_sd']:.2f} mm"
-                    if "sd_xy_m_sd" in vc else "")
-            print(f"{strips} strips x {photos} photos, {given}: {r['flagged']} of {r['pairs']} pairs "
+            def pm(key: str, vc: dict = vc) -> str:
+                sd_ = vc.get(f"{key}_sd")
+                return f" +- {1000 * sd_:.2f}" if sd_ else ""
+
+            comp = (f"; sd_xy {1000 * vc['sd_xy_m']:.2f}{pm('sd_xy_m')} mm, "
+                    f"sd_z {1000 * vc['sd_z_m']:.2f}{pm('sd_z_m')} mm"
+                    + (f", image {1000 * vc['image_sd_mm']:.2f}{pm('image_sd_mm')} um"
+                       if vc.get("image_sd_mm") is not None else "")
+                    + (f" (held: {', '.join(vc['held'])})" if vc.get("held") else "")
+                    if "sd_xy_m" in vc else "")
+            print(f"{method}, {strips} strips x {photos} photos, {given}: {r['flagged']} of {r['pairs']} pairs "
                   f"flagged ({100 * r['flagged_share']:.3f} %), {r['strips_rejected']} strips "
                   f"rejected ({r['strip_tests']}; {r['strips_raw_p_below_alpha']} with raw p < "
                   f"alpha), global test {r['global_test']}, {r['seconds']:.1f} s{comp}")

@@ -223,7 +223,26 @@ def _method_notes(method: str, control: Control | None, block_sol: Solution) -> 
                      "is not estimable" + (f" ({', '.join(lost)} here)" if lost else "") +
                      "; control at the strip ends (--control control.csv) makes phi2, kappa2 and "
                      "the common x-parallax estimable")
+    elif lost := _not_determined(block_sol):
+        notes.append(f"with this control, {', '.join(lost)} cannot be determined (held at 0; the "
+                     "estimated parameters absorb them, see their notes): height control inside "
+                     "the strips, e.g. along the block edges every few models, would determine "
+                     "them")
     return tuple(notes)
+
+
+def _not_determined(block_sol: Solution) -> list[str]:
+    """Base parameters (orientation, pa, pb) neither estimated nor part of an estimated tied
+    parameter (pb13 covers pb1 and pb3)."""
+    est = [p.name for p in block_sol.parameters if p.status == "estimated"]
+
+    def covered(name: str) -> bool:
+        return any(e == name or (e[:2] == name[:2] and e[2:].isdigit() and name[2:] in e[2:])
+                   for e in est)
+
+    return [p.name for p in block_sol.parameters if p.status == "not_estimable"
+            and (p.name in ("phi1", "kappa1", "phi2", "omega2", "kappa2") or p.name[:2] in ("pa", "pb"))
+            and not covered(p.name)]
 
 
 def _order(block: Block) -> Callable[[str], int]:

@@ -150,3 +150,22 @@ def test_rigorous_report_has_the_direct_schema_and_the_adjustment():
     assert rep["block"]["parameters"]["phi1"]["status"] == "estimated"
     assert set(rep["adjustment"]) == {"before", "after"}
     assert rep["check_points"]["rmse_after"]["z"] < rep["check_points"]["rmse_before"]["z"]
+
+
+@pytest.mark.parametrize("control, lost", [("ends", ["pb1", "pb3"]), ("perimeter", [])])
+def test_the_run_says_what_more_control_would_determine(control, lost):
+    """Control at the strip ends cannot fix the bending of the strips (pb13 against phi2, pa2,
+    pb2): the notes name pb1, pb3 and what control would determine them; with control along the
+    block edges nothing is missing and nothing is said."""
+    spec = photosim.SimSpec(seed=1)
+    spec = replace(spec, flight=replace(spec.flight, strips=2, photos=10),
+                   points=replace(spec.points, control=control))
+    sim = photosim.simulate(spec)
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    res = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
+    notes = [n for n in res.notes if "cannot be determined" in n]
+    if lost:
+        assert len(notes) == 1 and f"{', '.join(lost)} cannot be determined" in notes[0]
+        assert "height control inside the strips" in notes[0]
+    else:
+        assert notes == []
