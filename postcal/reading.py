@@ -15,11 +15,11 @@ import json
 import os
 import re
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import numpy.typing as npt
 import pandas as pd
 import yaml
 
@@ -34,7 +34,7 @@ from .core.block import (
 from .core.block import MAX_LISTED as _MAX_LISTED
 from .core.block import lines_of as _lines_of
 from .errors import InputError
-from .outputs import OutputPlan
+from .outputs import OutputPlan, Writer
 from .outputs import atomic_write as write_atomically
 from .yamlsafe import load_yaml
 
@@ -64,7 +64,7 @@ def _fail_rows(source: str, rows: np.ndarray, what: str, todo: str,
     return InputError(f"{source}: line {lines}: {what}; {todo}")
 
 
-def _open_text(src: str | os.PathLike | IO[str]) -> tuple[Any, str]:
+def _open_text(src: str | os.PathLike[str] | IO[str]) -> tuple[Any, str]:
     if isinstance(src, (str, os.PathLike)):
         path = Path(src)
         if str(src) == "-":  # bytes: a non-UTF-8 stdin is a message, not a decoding crash
@@ -226,7 +226,7 @@ def _read_arrow(data: bytes | str, header: list[str]) -> pd.DataFrame | None:
 
 
 def _read_pandas(src: Any, header: list[str], source: str, spaced: bool = False) -> pd.DataFrame:
-    dtypes = {c: str for c in header}
+    dtypes: dict[str, type[str] | str] = {c: str for c in header}  # ids as text, xyz float64
     dtypes.update({"x": "float64", "y": "float64", "z": "float64"})
     try:
         table = pd.read_csv(src, dtype=dtypes, keep_default_na=False, header=0, names=header,
@@ -260,7 +260,7 @@ def _codes(values: pd.Series, sort: bool = False) -> tuple[np.ndarray, pd.Index]
     return codes.astype(np.int64), pd.Index(uniques)
 
 
-def _natural_key(text: str) -> list:
+def _natural_key(text: str) -> list[tuple[int, int, str]]:
     import re
 
     return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", str(text)) if t]
@@ -291,7 +291,7 @@ def _id_codes(table: pd.DataFrame, source: str,
 
 
 def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str,
-                     row_line: np.ndarray | None = None) -> np.ndarray:
+                     row_line: np.ndarray | None = None) -> npt.NDArray[np.int8]:
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
         raise _fail_rows(source, np.flatnonzero(bad), "missing, NaN or infinite coordinate",
@@ -308,7 +308,8 @@ def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str,
         return np.zeros(len(table), dtype=np.int8)
     codes, uniques = _codes(table["kind"])
     known = {k: i for i, k in enumerate(KINDS)} | {"": KIND_TIE}
-    kind = np.array([known.get(u.strip().lower(), -1) for u in uniques], dtype=np.int8)[codes]
+    kind: npt.NDArray[np.int8] = np.array([known.get(u.strip().lower(), -1) for u in uniques],
+                                          dtype=np.int8)[codes]
     if (kind < 0).any():
         rows = np.flatnonzero(kind < 0)
         raise _fail_rows(source, rows, f"unknown kind {table['kind'].iloc[rows[0]]!r}",
@@ -403,7 +404,7 @@ def _photo_chain(block_rows: dict[str, np.ndarray], model_ids: np.ndarray, model
     return pair[ar, left_slot], pair[ar, right_slot]
 
 
-def read_block(src: str | os.PathLike | IO[str]) -> Block:
+def read_block(src: str | os.PathLike[str] | IO[str]) -> Block:
     """Read and validate a block file (path, ``'-'`` for stdin, or an open text stream).
 
     Raises
@@ -479,7 +480,7 @@ def _check_extent(block: Block) -> None:
 CONTROL_COLUMNS = ("point", "x", "y", "z")
 
 
-def read_control(src: str | os.PathLike | IO[str], block: Block | None = None) -> Control:
+def read_control(src: str | os.PathLike[str] | IO[str], block: Block | None = None) -> Control:
     """Read control.csv: columns point, x, y, z and optional sx, sy, sz (m).
 
     An empty sd means that coordinate is not controlled (e.g. a height-only point: sx, sy empty);
@@ -519,7 +520,7 @@ def read_control(src: str | os.PathLike | IO[str], block: Block | None = None) -
     return Control(source, ids.to_numpy(dtype=object), xyz, sd)
 
 
-def _small_csv(src: str | os.PathLike | IO[str], required: tuple[str, ...],
+def _small_csv(src: str | os.PathLike[str] | IO[str], required: tuple[str, ...],
                schema: str) -> tuple[pd.DataFrame, str, np.ndarray | None]:
     """A small CSV file as text columns (stripped header), with its required columns and rows,
     and the physical line of every row where blank lines make it differ from row + 2."""
@@ -575,7 +576,7 @@ def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empt
     return out
 
 
-def read_points(src: str | os.PathLike | IO[str]) -> pd.DataFrame:
+def read_points(src: str | os.PathLike[str] | IO[str]) -> pd.DataFrame:
     """A point file for ``postcal predict``: columns x, y (numbers) and optionally id."""
     table, source, lines = _small_csv(src, ("x", "y"), "a point file has columns x, y (and "
                                       "optionally id)")
@@ -585,7 +586,7 @@ def read_points(src: str | os.PathLike | IO[str]) -> pd.DataFrame:
                          "x": xy[:, 0], "y": xy[:, 1]})
 
 
-def read_yaml(path: str | os.PathLike) -> Any:
+def read_yaml(path: str | os.PathLike[str]) -> Any:
     """The content of a YAML file; InputError if it is missing or not YAML.
 
     The strict loader (:mod:`postcal.yamlsafe`): no aliases, YAML 1.2 numbers, unique keys.
@@ -593,7 +594,7 @@ def read_yaml(path: str | os.PathLike) -> Any:
     return load_yaml(path)
 
 
-def read_config(path: str | os.PathLike | None, base: Config | None = None) -> Config:
+def read_config(path: str | os.PathLike[str] | None, base: Config | None = None) -> Config:
     """Read a postcal.yaml file and overlay it on ``base`` (default: the defaults)."""
     if path is None:
         return base or Config()
@@ -602,13 +603,13 @@ def read_config(path: str | os.PathLike | None, base: Config | None = None) -> C
     return config_from_mapping(read_yaml(path), base=base, source=str(path))
 
 
-def write_yaml(path: str | os.PathLike, data: Any) -> None:
+def write_yaml(path: str | os.PathLike[str], data: Any) -> None:
     """Write a mapping as YAML (keys in the given order)."""
     text = yaml.safe_dump(data, sort_keys=False, default_flow_style=None)
     atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
 
 
-def check_writable(path: str | os.PathLike | None, force: bool, inputs: tuple[str, ...] = ()) -> None:
+def check_writable(path: str | os.PathLike[str] | None, force: bool, inputs: tuple[str, ...] = ()) -> None:
     """Fail early (before any computation) if an output would replace a file or an input.
 
     One output; a command with several builds one :class:`~postcal.outputs.OutputPlan`.
@@ -618,12 +619,12 @@ def check_writable(path: str | os.PathLike | None, force: bool, inputs: tuple[st
     plan.check()
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> None:
+def atomic_write(path: str | os.PathLike[str], write: Writer) -> None:
     """Write through ``write(handle)`` atomically (see :func:`postcal.outputs.atomic_write`)."""
     write_atomically(path, write)
 
 
-def write_csv(path: str | os.PathLike, table: pd.DataFrame) -> None:
+def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:
     """Write a table as CSV (pyarrow's writer: about 6x faster than DataFrame.to_csv).
 
     Values are written unquoted, as a person would type them; only if some text value holds a
@@ -694,7 +695,7 @@ def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> list[byt
         return list(pool.map(one, starts))
 
 
-def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
+def write_json(path: str | os.PathLike[str], data: dict[str, Any]) -> None:
     """Write a JSON document (sorted keys are not used: the report's order is its reading order).
 
     JSON has no NaN or infinity: such a value (a quantity that could not be computed) is written
