@@ -169,3 +169,27 @@ def test_the_run_says_what_more_control_would_determine(control, lost):
         assert "height control inside the strips" in notes[0]
     else:
         assert notes == []
+
+
+@pytest.mark.parametrize("strips, photos", [(3, 120), (30, 6), (1, 150)])
+def test_component_sub_block_stays_small_and_spans_strips(strips, photos):
+    """The variance components are estimated on a corner of a large block: about
+    COMPONENT_MODELS models, two strips or more where there are two, whatever the strip length
+    (the exact covariance is dense per model: its cost must not grow with the block)."""
+    from types import SimpleNamespace
+
+    from postcal.fit.rigorous import COMPONENT_MODELS, Rigorous
+
+    table, _ = simulate_block(BlockSpec(strips=strips, photos=photos, seed=1))
+    block = block_from_table(table, "sim")
+    rows = np.arange(block.kind.size)
+    sub = Rigorous._component_rows(SimpleNamespace(block=block), rows)  # type: ignore[arg-type]
+    models = np.unique(block.row_model[sub])
+    assert 0.8 * COMPONENT_MODELS <= models.size <= 1.2 * COMPONENT_MODELS
+    assert np.unique(block.model_strip[models]).size == min(strips, max(2, round(COMPONENT_MODELS / (photos - 1))))
+    # whole models, and the first ones of their strips
+    assert set(np.flatnonzero(np.isin(block.row_model, models))) == set(sub)
+    for s in np.unique(block.model_strip[models]):
+        in_strip = np.flatnonzero(block.model_strip == s)
+        assert np.array_equal(np.sort(models[block.model_strip[models] == s]),
+                              in_strip[:np.sum(block.model_strip[models] == s)])

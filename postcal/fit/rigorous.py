@@ -37,7 +37,7 @@ from .selection import Setup
 
 __all__ = ["COMPONENT_MODELS", "Rigorous"]
 
-COMPONENT_MODELS = 250  # models of the sub-block that estimates the variance components
+COMPONENT_MODELS = 100  # models of the sub-block that estimates the variance components
 
 
 class Rigorous:
@@ -119,12 +119,23 @@ class Rigorous:
 
     def _component_rows(self, rows: np.ndarray) -> np.ndarray:
         """The rows on which the variance components are estimated: the whole block, or for
-        large blocks its first strips up to COMPONENT_MODELS models (a sub-block of that size
-        has a redundancy of thousands: the components to about 1 %, at a fixed cost)."""
-        strip_of_row = self.row_strip[rows]
-        models = np.bincount(self.block.model_strip, minlength=self.block.n_strips)
-        upto = int(np.searchsorted(np.cumsum(models), COMPONENT_MODELS)) + 1
-        sub: np.ndarray = rows[strip_of_row < upto]
+        large blocks a corner of it of about COMPONENT_MODELS models: the first models of the
+        first strips, at least two strips where there are two (a sub-block of that size has a
+        redundancy of a thousand and more: the components to a few %, at a fixed cost; the
+        exact covariance is dense per model, so its cost grows faster than the models)."""
+        b = self.block
+        if b.n_models <= COMPONENT_MODELS:
+            return rows
+        per_strip = np.bincount(b.model_strip, minlength=b.n_strips)
+        n_strips = int(min(b.n_strips, max(2, round(COMPONENT_MODELS / max(np.median(per_strip), 1)))))
+        length = int(np.ceil(COMPONENT_MODELS / n_strips))
+        # position of every model in its strip (models in file order)
+        order = np.argsort(b.model_strip, kind="stable")
+        start = np.searchsorted(b.model_strip[order], np.arange(b.n_strips))
+        position = np.empty(b.n_models, dtype=int)
+        position[order] = np.arange(b.n_models) - start[b.model_strip[order]]
+        model = b.row_model[rows]
+        sub: np.ndarray = rows[(b.model_strip[model] < n_strips) & (position[model] < length)]
         return sub
 
     def plain(self, block: Block) -> AdjustResult:
