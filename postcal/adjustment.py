@@ -288,8 +288,8 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
     Db = D_inv @ b_p
     b_red = b[:na] - N_ap @ Db
     fixed = 0 if obs.datum == "control" else 7  # the free datum holds the first model's similarity
-    free = np.setdiff1d(np.arange(nm * M), np.arange(fixed))
-    N_mm = N_red[free][:, free]
+    free = np.arange(fixed, nm * M)
+    N_mm = N_red[fixed:nm * M, fixed:nm * M]  # a slice: free is a range (fancy indexing costs)
     try:
         # N_mm is symmetric positive definite once the datum is fixed: a sparse Cholesky in a
         # fill-reducing order, reused over the iterations (postcal.sparse; make bench times it)
@@ -299,15 +299,16 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
                                "to the rest, or the control does not fix the datum") from None
     _check_rank(lu, N_mm.diagonal(), free, nm)
     b_m = b_red[free]
-    lPl = float(r @ r + (wc * dX * dX).sum() - b_p @ Db - b_m @ lu.solve(b_m))
     n_obs = r.size + int((wc > 0).sum()) - 3 * P - free.size
+    N_mu = N_red[fixed:nm * M, nm * M:].toarray() if n_u else np.zeros((free.size, 0))
+    # [N_mu b_m]^T N_mm^-1 [N_mu b_m] in one go (one triangular solve per column, banded)
+    Q = lu.quadratic(np.column_stack([N_mu, b_m]))
+    lPl = float(r @ r + (wc * dX * dX).sum() - b_p @ Db - Q[n_u, n_u])
     if n_u:
-        N_mu = N_red[free][:, nm * M:].toarray()
-        X = lu.solve(N_mu)
-        N_u = N_red[nm * M:, nm * M:].toarray() - N_mu.T @ X
-        b_u = b_red[nm * M:] - N_mu.T @ lu.solve(b_m)
+        N_u = N_red[nm * M:, nm * M:].toarray() - Q[:n_u, :n_u]
+        b_u = b_red[nm * M:] - Q[:n_u, n_u]
     else:
-        N_mu, N_u, b_u = np.zeros((free.size, 0)), np.zeros((0, 0)), np.zeros(0)
+        N_u, b_u = np.zeros((0, 0)), np.zeros(0)
     return Reduced(Normals(0.5 * (N_u + N_u.T), b_u, lPl, n_obs), lu, N_mu, b_m, N_ap, b_p, d_inv,
                    free)
 

@@ -169,13 +169,16 @@ class Factor:
     """Cholesky-type factor of an SPD matrix: solves and the pivots of the rank check."""
 
     def __init__(self, ordering: Ordering, diag: np.ndarray, pivots: np.ndarray | None,
-                 solver: Callable[[np.ndarray], np.ndarray]) -> None:
+                 solver: Callable[[np.ndarray], np.ndarray],
+                 lower: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         self.ordering = ordering
         self.method = ordering.method
         self.n = ordering.n
         self._diag = diag  # diagonal of N (original numbering)
         self._pivots = pivots  # pivot of each unknown (original numbering), or None
         self._solve = solver
+        # Y = L^-1 P B with N = P^T L L^T P, where the method gives its triangular factor
+        self._lower = lower
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """x = N^-1 B for a vector (n,) or a matrix (n, k) of right-hand sides."""
@@ -185,6 +188,25 @@ class Factor:
         if B.size == 0:
             return np.zeros(B.shape)
         return np.asarray(self._solve(B))
+
+    def quadratic(self, B: np.ndarray) -> np.ndarray:
+        """B^T N^-1 B (k, k) for a matrix (n, k).
+
+        With a triangular factor (banded) it is Y^T Y with Y = L^-1 P B: one triangular solve
+        per column instead of two, and every column in one LAPACK call.
+        """
+        B = np.asarray(B, dtype=float)
+        if B.ndim != 2 or B.shape[0] != self.n:
+            raise ValueError(f"need a matrix of {self.n} rows, not shape {B.shape}")
+        if B.size == 0:
+            return np.zeros((B.shape[1], B.shape[1]))
+        if self._lower is None:
+            Q = B.T @ self._solve(B)
+        else:
+            Y = self._lower(B)
+            Q = Y.T @ Y
+        out: np.ndarray = 0.5 * (Q + Q.T)
+        return out
 
     def pivots(self) -> np.ndarray | None:
         """Pivot of each unknown (original numbering; D of N = L D L^T in the elimination
@@ -270,7 +292,15 @@ def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
         X[p] = sla.cho_solve_banded((cb, True), B[p], check_finite=False)
         return X
 
-    return Factor(o, diag, piv, solve)
+    def lower(B: np.ndarray) -> np.ndarray:
+        Y, info = sla.lapack.dtbtrs(cb, np.asfortranarray(B[p]), uplo="L", trans="N", diag="N",
+                                    overwrite_b=1)
+        if info != 0:  # a zero pivot: factorize() would have raised
+            raise SingularError(f"triangular solve failed (info {info})")
+        out: np.ndarray = Y
+        return out
+
+    return Factor(o, diag, piv, solve, lower)
 
 
 def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:

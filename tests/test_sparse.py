@@ -45,6 +45,21 @@ def _fresh_cache():
 
 
 @pytest.mark.parametrize("method", METHODS)
+def test_quadratic_matches_dense(method):
+    """B^T N^-1 B by the triangular factor (banded) or by solves equals the dense product."""
+    N = strip_block(4, 6)
+    B = np.random.default_rng(2).normal(size=(N.shape[0], 6))
+    f = sparse.factorize(N, method=method)
+    Q = f.quadratic(B)
+    want = B.T @ np.linalg.solve(N.toarray(), B)
+    np.testing.assert_allclose(Q, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+    np.testing.assert_array_equal(Q, Q.T)
+    assert f.quadratic(np.zeros((N.shape[0], 0))).shape == (0, 0)
+    with pytest.raises(ValueError):
+        f.quadratic(B[:-1])
+
+
+@pytest.mark.parametrize("method", METHODS)
 def test_solves_match_spsolve_and_dense(method):
     N = strip_block(4, 6)
     rng = np.random.default_rng(1)
