@@ -36,6 +36,7 @@ METHODS = ("auto", "banded", "superlu", "cholmod")
 ENV = "POSTCAL_FACTOR"  # overrides the method of "auto" (e.g. for benchmarks)
 BAND_BYTES = 768 * 2**20  # banded storage above this: the band is too wide, use SuperLU
 _CACHE_SIZE = 8
+EDGE_CM_BAND = 2**20  # band entries of RCM above which the edge-rooted order is tried too
 
 
 class SingularError(ValueError):
@@ -121,6 +122,14 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
     if method in ("auto", "banded"):
         perm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True), dtype=np.intp)
         bw = _bandwidth(N, perm) if n else 0
+        # Cuthill-McKee rooted at the far edge of the block: up to half RCM's band (the
+        # factorisation costs the band squared); the narrower of the two is kept.  Tried
+        # where the band is worth it (a strip's small system keeps RCM, ordered in a few ms)
+        edge = _edge_rooted_cm(N) if n * (bw + 1) > EDGE_CM_BAND else None
+        if edge is not None:
+            bw_edge = _bandwidth(N, edge)
+            if bw_edge < bw:
+                perm, bw = edge, bw_edge
         if method == "auto":
             method = "banded" if 8 * n * (bw + 1) <= BAND_BYTES else "superlu"
     if method != "banded" or perm is None:
@@ -128,6 +137,80 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
         # ordering alone), which factorize() keeps for the next ones
         return Ordering(n, method, None, bw, _pattern_key(N))
     return Ordering(n, method, perm, bw, _pattern_key(N), _band_scatter(N, perm, bw))
+
+
+def _bfs_levels(N: sp.csc_matrix, roots: np.ndarray) -> np.ndarray:
+    """Breadth-first distance (number of edges) of every unknown from the set ``roots``
+    (-1: not reached)."""
+    n = N.shape[0]
+    dist = np.full(n, -1, dtype=np.int64)
+    dist[roots] = 0
+    front, level = np.asarray(roots), 0
+    indptr, indices = N.indptr, N.indices
+    while front.size:
+        level += 1
+        nbr = indices[_ranges(indptr[front], indptr[front + 1])]
+        nbr = np.unique(nbr[dist[nbr] < 0])
+        dist[nbr] = level
+        front = nbr
+    return dist
+
+
+def _ranges(start: np.ndarray, stop: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(start[i], stop[i]) over i (vectorised)."""
+    length = stop - start
+    total = int(length.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offs = np.repeat(start - np.concatenate([[0], np.cumsum(length)[:-1]]), length)
+    out: np.ndarray = np.arange(total, dtype=np.int64) + offs
+    return out
+
+
+def _edge_rooted_cm(N: sp.csc_matrix) -> np.ndarray | None:
+    """Cuthill-McKee order whose first level is the whole far edge of the graph.
+
+    RCM starts from one (pseudo-peripheral) unknown, and on a block of strips its levels are
+    diagonals about two strips of models wide.  Here the first level is the set of unknowns
+    farthest from a peripheral one (on a block longer across the strips than along them: the
+    last strip), ordered along itself; each following level is ordered by its earliest
+    neighbour in the level before (Cuthill-McKee), so the band is about one level.
+    None for a disconnected or trivial pattern (RCM is kept).
+    """
+    n = N.shape[0]
+    if n < 3:
+        return None
+    deg = np.diff(N.indptr)
+    d0 = _bfs_levels(N, np.array([int(np.argmin(deg))]))
+    if (d0 < 0).any():
+        return None  # disconnected (e.g. independent strips): RCM orders each component
+    start = int(np.argmax(d0))  # a peripheral unknown
+    d1 = _bfs_levels(N, np.array([start]))
+    edge = np.flatnonzero(d1 == d1.max())  # the far edge: every unknown at the largest distance
+    # order the edge along itself: by the distance from one of its ends
+    d2 = _bfs_levels(N, edge[:1])
+    end = edge[int(np.argmax(d2[edge]))]
+    d3 = _bfs_levels(N, np.array([end]))
+    level = _bfs_levels(N, edge)
+    pos = np.full(n, n, dtype=np.int64)  # position in the order (n: not yet placed)
+    first = edge[np.lexsort((deg[edge], d3[edge]))]
+    pos[first] = np.arange(first.size)
+    placed = first.size
+    order = np.argsort(level, kind="stable")
+    bounds = np.searchsorted(level[order], np.arange(int(level.max()) + 2))
+    for lv in range(1, int(level.max()) + 1):
+        nodes = order[bounds[lv]:bounds[lv + 1]]
+        cnt = deg[nodes]
+        nb = N.indices[_ranges(N.indptr[nodes], N.indptr[nodes + 1])]
+        # earliest placed neighbour (every node of a level has one in the level before)
+        starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        key = np.minimum.reduceat(pos[nb], starts)
+        nodes = nodes[np.lexsort((nodes, cnt, key))]
+        pos[nodes] = placed + np.arange(nodes.size)
+        placed += nodes.size
+    perm = np.empty(n, dtype=np.intp)
+    perm[pos] = np.arange(n)
+    return perm
 
 
 def _band_scatter(N: sp.csc_matrix, perm: np.ndarray, bw: int) -> tuple[np.ndarray, np.ndarray]:

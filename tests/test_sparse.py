@@ -13,13 +13,19 @@ from postcal import sparse
 METHODS = ["banded", "superlu"]
 
 
-def strip_block(strips: int, per: int, seed: int = 0) -> sp.csc_matrix:
+def strip_block(strips: int, per: int, seed: int = 0, overlap: bool = False) -> sp.csc_matrix:
     """SPD matrix with the pattern of a reduced model system: 7 x 7 blocks per model, coupled
-    with the next model of its strip and with the same model of the next strip."""
+    with the next model of its strip and with the same model of the next strip (``overlap``:
+    also with the second next model of its strip and with the neighbours of the same model in
+    the next strip, as with 60 % forward and 30 % side overlap)."""
     rng = np.random.default_rng(seed)
     M = strips * per
     pairs = [(k, k + 1) for k in range(M) if (k + 1) % per]
     pairs += [(k, k + per) for k in range(M - per)]
+    if overlap:
+        pairs += [(k, k + 2) for k in range(M) if k % per < per - 2]
+        pairs += [(k, k + per + d) for k in range(M - per - 1) for d in (-1, 1)
+                  if 0 <= k % per + d < per]
     A = sp.lil_matrix((7 * M, 7 * M))
     for a, b in pairs:  # each tie adds a positive semi-definite 14 x 14 term
         J = rng.normal(size=(6, 14))
@@ -42,6 +48,28 @@ def ldl_pivots(N: np.ndarray, order: np.ndarray) -> np.ndarray:
 @pytest.fixture(autouse=True)
 def _fresh_cache():
     sparse._orderings.clear()
+
+
+def test_edge_rooted_order_narrows_the_band(monkeypatch):
+    """On a block longer across the strips than along them, Cuthill-McKee rooted at the far
+    edge gives a narrower band than RCM; analyse() keeps the narrower, and the solve is that
+    of the matrix."""
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    N = strip_block(30, 6, overlap=True)
+    edge = sparse._edge_rooted_cm(N)
+    assert edge is not None
+    np.testing.assert_array_equal(np.sort(edge), np.arange(N.shape[0]))
+    rcm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True))
+    assert sparse._bandwidth(N, edge) < sparse._bandwidth(N, rcm)
+    monkeypatch.setattr(sparse, "EDGE_CM_BAND", 0)
+    o = sparse.analyse(N, "banded")
+    assert o.bandwidth == min(sparse._bandwidth(N, edge), sparse._bandwidth(N, rcm))
+    b = np.random.default_rng(3).normal(size=N.shape[0])
+    np.testing.assert_allclose(sparse.factorize(N, o).solve(b), np.linalg.solve(N.toarray(), b),
+                               rtol=1e-8)
+    # two independent strips: not connected, RCM is kept
+    assert sparse._edge_rooted_cm(sp.block_diag([strip_block(1, 4), strip_block(1, 4)]).tocsc()) is None
 
 
 @pytest.mark.parametrize("method", METHODS)
