@@ -19,6 +19,8 @@ by :mod:`postcal.sparse`, and the few deformation columns are eliminated last in
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -30,7 +32,7 @@ from .config import model_sd
 from .errors import ComputationError
 from .estimation import Normals
 from .rotations import rodrigues
-from .sparse import Factor, SingularError, factorize
+from .sparse import Factor, SingularError, _ranges, factorize
 from .stochastic import ImageNoise
 
 if TYPE_CHECKING:  # the reader imports this module (Control)
@@ -190,15 +192,23 @@ def initial_state(obs: Observations) -> State:
     return State(np.zeros((M, 3)), np.tile(np.eye(3), (M, 1, 1)), np.ones(M), c, X, z)
 
 
-def _design(obs: Observations, state: State, G: np.ndarray | None, group: np.ndarray | None,
-            n_groups: int) -> tuple[sp.csr_matrix, np.ndarray, int]:
-    """Whitened design [models | u | points] and residuals at ``state`` (u = 0).
+@dataclass(frozen=True)
+class _Rows:
+    """The whitened blocks of every row of a design at a state (u = 0)."""
 
-    Each row's three equations are whitened by the 3 x 3 factor of its covariance; with image
+    Wh: np.ndarray  # (n, 3, 3) whitening of each row (the point columns are -Wh)
+    Am: np.ndarray  # (n, 3, nm) model columns (similarity, RO error)
+    Au: np.ndarray | None  # (n, 3, K) deformation columns
+    r: np.ndarray  # (n, 3) residuals
+    Wz: np.ndarray | None  # (M, 5, 5) prior equations of the RO errors, Wz^T Wz = ro_W
+    rz: np.ndarray | None  # (M, 5) their residuals
+
+
+def _row_blocks(obs: Observations, state: State, G: np.ndarray | None) -> _Rows:
+    """Each row's three equations whitened by the 3 x 3 factor of its covariance; with image
     noise each model has 12 unknowns (similarity, RO error) and 5 prior equations of its RO
-    error, appended after the rows.
-    """
-    n, M, P = obs.model.size, obs.n_models, obs.point_ids.size
+    error."""
+    n = obs.model.size
     nm = obs.n_model_unknowns
     Wh = obs.whitening()  # (n, 3, 3)
     y = state.observed(obs)
@@ -214,35 +224,50 @@ def _design(obs: Observations, state: State, G: np.ndarray | None, group: np.nda
         Az = -state.s[obs.model, None, None] * (state.Q[obs.model] @ obs.ro_L)
         Am = np.concatenate([Am, Az], axis=2)
     Am = Wh @ Am
+    Au = None
+    if G is not None:
+        Au = Wh @ (-state.s[obs.model, None, None] * np.einsum("nij,njk->nik", state.Q[obs.model], G))
+    r = np.einsum("nij,nj->ni", Wh, state.place(obs, y) - state.X[obs.point])
+    Wz = rz = None
+    if nm == 12:  # prior equations of the RO errors: Wz z = 0 + v, Wz^T Wz = ro_W
+        assert obs.ro_W is not None and state.z is not None
+        Wz = np.linalg.cholesky(obs.ro_W).transpose(0, 2, 1)  # (M, 5, 5)
+        rz = np.einsum("kij,kj->ki", Wz, state.z)
+    return _Rows(Wh, Am, Au, r, Wz, rz)
+
+
+def _design(obs: Observations, state: State, G: np.ndarray | None, group: np.ndarray | None,
+            n_groups: int) -> tuple[sp.csr_matrix, np.ndarray, int]:
+    """Whitened design [models | u | points] and residuals at ``state`` (u = 0): the blocks of
+    :func:`_row_blocks` as one sparse matrix, the RO priors appended after the rows."""
+    n, M, P = obs.model.size, obs.n_models, obs.point_ids.size
+    nm = obs.n_model_unknowns
+    b = _row_blocks(obs, state, G)
     eq = (3 * np.arange(n)[:, None] + np.arange(3)).ravel()  # (3n,)
     rows = [np.repeat(eq, nm)]
     cols = [(nm * obs.model[:, None, None] + np.arange(nm)[None, None, :]).repeat(3, axis=1).ravel()]
-    data = [Am.ravel()]
+    data = [b.Am.ravel()]
     K = 0 if G is None else G.shape[2]
-    if G is not None:
-        Au = -state.s[obs.model, None, None] * np.einsum("nij,njk->nik", state.Q[obs.model], G)
-        Au = Wh @ Au
+    if b.Au is not None:
         rows.append(np.repeat(eq, K))
         assert group is not None
         cols.append((nm * M + K * group[:, None, None] + np.arange(K)[None, None, :])
                     .repeat(3, axis=1).ravel())
-        data.append(Au.ravel())
+        data.append(b.Au.ravel())
     n_u = K * n_groups
     rows.append(np.repeat(eq, 3))
     cols.append(nm * M + n_u + (3 * obs.point[:, None, None] + np.arange(3)[None, None, :])
                 .repeat(3, axis=1).ravel())
-    data.append((-Wh).ravel())
-    r = np.einsum("nij,nj->ni", Wh, state.place(obs, y) - state.X[obs.point]).ravel()
+    data.append((-b.Wh).ravel())
+    r = b.r.ravel()
     n_rows = 3 * n
-    if nm == 12:  # prior equations of the RO errors: Wz z = 0 + v, Wz^T Wz = ro_W
-        assert obs.ro_W is not None and state.z is not None
-        Wz = np.linalg.cholesky(obs.ro_W).transpose(0, 2, 1)  # (M, 5, 5)
+    if b.Wz is not None and b.rz is not None:
         peq = 3 * n + (5 * np.arange(M)[:, None] + np.arange(5)).ravel()
         rows.append(np.repeat(peq, 5))
         cols.append((nm * np.arange(M)[:, None, None] + 7 + np.arange(5)[None, None, :])
                     .repeat(5, axis=1).ravel())
-        data.append(Wz.ravel())
-        r = np.concatenate([r, np.einsum("kij,kj->ki", Wz, state.z).ravel()])
+        data.append(b.Wz.ravel())
+        r = np.concatenate([r, b.rz.ravel()])
         n_rows += 5 * M
     A = sp.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
                       shape=(n_rows, nm * M + n_u + 3 * P))
@@ -271,7 +296,18 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
 
     ``G`` (n, 3, K) is the ground Jacobian of the deformation of every row of ``obs`` and
     ``group`` (n,) the parameter group of each row (e.g. its strip), giving K x n_groups columns.
+    With one group the normal equations are formed block by block (:func:`_reduce_blocks`),
+    else from the sparse design (:func:`_reduce_assembled`); both give the same system.
     """
+    if n_groups == 1:
+        return _reduce_blocks(obs, state, G)
+    return _reduce_assembled(obs, state, G, group, n_groups)
+
+
+def _reduce_assembled(obs: Observations, state: State, G: np.ndarray | None = None,
+                      group: np.ndarray | None = None, n_groups: int = 1) -> Reduced:
+    """:func:`reduce` through the sparse design A: N = A^T A, points eliminated by sparse
+    products."""
     A, r, n_u = _design(obs, state, G, group if group is not None else np.zeros(obs.model.size,
                                                                                  dtype=int), n_groups)
     M, P, nm = obs.n_models, obs.point_ids.size, obs.n_model_unknowns
@@ -288,8 +324,25 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
     Db = D_inv @ b_p
     b_red = b[:na] - N_ap @ Db
     fixed = 0 if obs.datum == "control" else 7  # the free datum holds the first model's similarity
-    free = np.arange(fixed, nm * M)
     N_mm = N_red[fixed:nm * M, fixed:nm * M]  # a slice: free is a range (fancy indexing costs)
+    N_mu = N_red[fixed:nm * M, nm * M:].toarray() if n_u else np.zeros((nm * M - fixed, 0))
+    N_uu = N_red[nm * M:, nm * M:].toarray()
+    lPl0 = float(r @ r + (wc * dX * dX).sum() - b_p @ Db)
+    return _eliminate_models(obs, N_mm, N_mu, N_uu, b_red[fixed:nm * M], b_red[nm * M:], lPl0,
+                             r.size + int((wc > 0).sum()) - 3 * P, N_ap, b_p, d_inv)
+
+
+def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_uu: np.ndarray,
+                      b_m: np.ndarray, b_u: np.ndarray, lPl0: float, n_obs0: int,
+                      N_ap: sp.csr_matrix, b_p: np.ndarray, d_inv: np.ndarray) -> Reduced:
+    """Factorise the model system (free unknowns) and eliminate it from the u columns.
+
+    ``lPl0``: l^T P l less the points' share; ``n_obs0``: observations less the point unknowns.
+    """
+    M, nm = obs.n_models, obs.n_model_unknowns
+    n_u = N_uu.shape[0]
+    fixed = 0 if obs.datum == "control" else 7  # the free datum holds the first model's similarity
+    free = np.arange(fixed, nm * M)
     try:
         # N_mm is symmetric positive definite once the datum is fixed: a sparse Cholesky in a
         # fill-reducing order, reused over the iterations (postcal.sparse; make bench times it)
@@ -298,19 +351,152 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                "to the rest, or the control does not fix the datum") from None
     _check_rank(lu, N_mm.diagonal(), free, nm)
-    b_m = b_red[free]
-    n_obs = r.size + int((wc > 0).sum()) - 3 * P - free.size
-    N_mu = N_red[fixed:nm * M, nm * M:].toarray() if n_u else np.zeros((free.size, 0))
+    n_obs = n_obs0 - free.size
     # [N_mu b_m]^T N_mm^-1 [N_mu b_m] in one go (one triangular solve per column, banded)
     Q = lu.quadratic(np.column_stack([N_mu, b_m]))
-    lPl = float(r @ r + (wc * dX * dX).sum() - b_p @ Db - Q[n_u, n_u])
-    if n_u:
-        N_u = N_red[nm * M:, nm * M:].toarray() - Q[:n_u, :n_u]
-        b_u = b_red[nm * M:] - Q[:n_u, n_u]
-    else:
-        N_u, b_u = np.zeros((0, 0)), np.zeros(0)
+    lPl = lPl0 - float(Q[n_u, n_u])
+    N_u = N_uu - Q[:n_u, :n_u]
+    b_u = b_u - Q[:n_u, n_u]
     return Reduced(Normals(0.5 * (N_u + N_u.T), b_u, lPl, n_obs), lu, N_mu, b_m, N_ap, b_p, d_inv,
                    free)
+
+
+def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    """Sum of ``values`` (n, ...) over the rows with the same ``index`` (n,): (size, ...).
+
+    As a product with the 0/1 matrix of the index (C; np.add.at and np.add.reduceat are slow
+    on many short segments)."""
+    flat = values.reshape(index.size, -1)
+    S = sp.csr_matrix((np.ones(index.size), (index, np.arange(index.size))), shape=(size, index.size))
+    out: np.ndarray = np.asarray(S @ flat).reshape((size,) + values.shape[1:])
+    return out
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """The pairs of rows (i, j) of one point, both orders and each row with itself: where the
+    elimination of the points couples models k_i and k_j.  Sorted by the model block (k_i, k_j)
+    they fill, block rows in order."""
+
+    i: np.ndarray  # (q,) rows
+    j: np.ndarray  # (q,)
+    starts: np.ndarray  # (b,) first pair of each block
+    block_col: np.ndarray  # (b,) k_j of each block
+    indptr: np.ndarray  # (M + 1,) blocks of each block row k_i
+    diag: np.ndarray  # (M,) the block (k, k) of each model
+
+
+_pairs_cache: OrderedDict[bytes, _Pairs] = OrderedDict()
+
+
+def _pairs(obs: Observations) -> _Pairs:
+    """The row pairs of ``obs`` (cached by its model and point numbering: the Gauss-Newton
+    iterations share them)."""
+    M, P = obs.n_models, obs.point_ids.size
+    h = hashlib.blake2b(digest_size=16)
+    for a in (np.asarray([M, P]), obs.model, obs.point):
+        h.update(np.ascontiguousarray(a, dtype=np.int64).tobytes())
+    key = h.digest()
+    got = _pairs_cache.get(key)
+    if got is not None:
+        _pairs_cache.move_to_end(key)
+        return got
+    model, point = obs.model.astype(np.int64), obs.point.astype(np.int64)
+    order = np.argsort(point, kind="stable")
+    ps = point[order]
+    cnt = np.bincount(point, minlength=P)
+    first = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    i = np.repeat(order, cnt[ps])
+    j = order[_ranges(first[ps], first[ps] + cnt[ps])]
+    bkey = model[i] * M + model[j]
+    srt = np.argsort(bkey, kind="stable")
+    i, j, bkey = i[srt], j[srt], bkey[srt]
+    starts = np.flatnonzero(np.r_[True, bkey[1:] != bkey[:-1]])
+    ukey = bkey[starts]
+    brow = ukey // M
+    got = _Pairs(i, j, starts, ukey % M, np.searchsorted(brow, np.arange(M + 1)),
+                 np.searchsorted(ukey, np.arange(M) * (M + 1)))
+    _pairs_cache[key] = got
+    while len(_pairs_cache) > 4:
+        _pairs_cache.popitem(last=False)
+    return got
+
+
+def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Reduced:
+    """:func:`reduce` block by block: the normal equations of each row are 3 x 3 (point),
+    nm x 3 (model-point) and nm x nm (model) blocks, and eliminating point p couples the models
+    of every pair of its rows, N_kl -= E_i D_p^-1 E_j^T (E_i the model-point block of row i).
+    The model system is assembled from these blocks only (no sparse products)."""
+    n, M, P, nm = obs.model.size, obs.n_models, obs.point_ids.size, obs.n_model_unknowns
+    k, p = obs.model, obs.point
+    rb = _row_blocks(obs, state, G)
+    Wh, Am, r = rb.Wh, rb.Am, rb.r
+    K = 0 if rb.Au is None else rb.Au.shape[2]
+    Au = rb.Au if rb.Au is not None else np.zeros((n, 3, 0))
+    WtW = Wh.transpose(0, 2, 1) @ Wh
+    D = _sum_by(p, WtW, P)
+    D[:, [0, 1, 2], [0, 1, 2]] += obs.ctrl_w
+    d_inv = np.linalg.inv(D)  # (P, 3, 3)
+    E = -(Am.transpose(0, 2, 1) @ Wh)  # (n, nm, 3) model-point blocks
+    Eu = _sum_by(p, -(Au.transpose(0, 2, 1) @ Wh), P)  # (P, K, 3) u-point blocks
+    dX = state.X - np.nan_to_num(obs.ctrl_xyz)  # control residuals X - X_ref
+    b_p = _sum_by(p, np.einsum("nki,nk->ni", Wh, r), P) - obs.ctrl_w * dX  # (P, 3)
+    Db = np.einsum("pij,pj->pi", d_inv, b_p)
+    b_m = -_sum_by(k, np.einsum("nka,nk->na", Am, r), M)  # (M, nm)
+    b_u = -np.einsum("nka,nk->a", Au, r)
+    AmT = Am.transpose(0, 2, 1)
+    Nd = _sum_by(k, AmT @ Am, M)  # (M, nm, nm) model blocks
+    N_mu = _sum_by(k, AmT @ Au, M)  # (M, nm, K)
+    N_uu = np.einsum("nka,nkb->ab", Au, Au)
+    lPl0 = float((r * r).sum() + (obs.ctrl_w * dX * dX).sum())
+    n_obs0 = 3 * n + int((obs.ctrl_w > 0).sum()) - 3 * P
+    if rb.Wz is not None and rb.rz is not None:  # the RO priors of the model blocks
+        assert obs.ro_W is not None and state.z is not None
+        Nd[:, 7:, 7:] += np.einsum("kia,kib->kab", rb.Wz, rb.Wz)
+        b_m[:, 7:] -= np.einsum("kia,ki->ka", rb.Wz, rb.rz)
+        lPl0 += float((rb.rz * rb.rz).sum())
+        n_obs0 += 5 * M
+    H = E @ d_inv[p]  # (n, nm, 3) E_i D_p^-1
+    # eliminate the points from the u columns and the right-hand sides
+    N_mu -= _sum_by(k, H @ Eu[p].transpose(0, 2, 1), M)
+    N_uu = N_uu - np.einsum("pai,pbi->ab", Eu @ d_inv, Eu)
+    b_m -= _sum_by(k, np.einsum("nai,ni->na", H, b_p[p]), M)
+    b_u = b_u - np.einsum("pai,pi->a", Eu, Db)
+    lPl0 -= float((b_p * Db).sum())
+    # ... and from the model blocks, pair by pair, in chunks (the products of all pairs at once
+    # would be the largest array of the adjustment)
+    pr = _pairs(obs)
+    blocks = np.zeros((pr.starts.size, nm, nm))
+    q = pr.i.size
+    chunk = max(1, 2**22 // (nm * nm))
+    for c0 in range(0, q, chunk):
+        c1 = min(q, c0 + chunk)
+        prod = (H[pr.i[c0:c1]] @ E[pr.j[c0:c1]].transpose(0, 2, 1)).reshape(c1 - c0, -1)
+        b0 = int(np.searchsorted(pr.starts, c0, side="right")) - 1
+        b1 = int(np.searchsorted(pr.starts, c1, side="left"))
+        # the sum over the pairs of each block: a 0/1 matrix times the products (a sparse
+        # product runs in C; np.add.reduceat is slow on many short segments)
+        bounds = np.concatenate([np.maximum(pr.starts[b0:b1], c0) - c0, [c1 - c0]])
+        S = sp.csr_matrix((np.ones(c1 - c0), np.arange(c1 - c0), bounds), shape=(b1 - b0, c1 - c0))
+        blocks[b0:b1] -= (S @ prod).reshape(b1 - b0, nm, nm)
+    blocks[pr.diag] += Nd
+    # CSR of the symmetric N_mm is its CSC (the factorisation takes CSC)
+    csr = sp.bsr_matrix((blocks, pr.block_col, pr.indptr), shape=(nm * M, nm * M)).tocsr()
+    fixed = 0 if obs.datum == "control" else 7
+    if fixed:
+        csr = csr[fixed:, fixed:]
+    N_mm = sp.csc_matrix((csr.data, csr.indices, csr.indptr), shape=csr.shape)
+    # the coupling of (models, u) with the points, for the back-substitution
+    rows_m = (nm * k[:, None, None] + np.arange(nm)[None, :, None]).repeat(3, axis=2)
+    cols_m = (3 * p[:, None, None] + np.arange(3)[None, None, :]).repeat(nm, axis=1)
+    rows_u = np.broadcast_to(nm * M + np.arange(K)[None, :, None], (P, K, 3))
+    cols_u = np.broadcast_to(3 * np.arange(P)[:, None, None] + np.arange(3), (P, K, 3))
+    N_ap = sp.csr_matrix((np.concatenate([E.ravel(), Eu.ravel()]),
+                          (np.concatenate([rows_m.ravel(), rows_u.ravel()]),
+                           np.concatenate([cols_m.ravel(), cols_u.ravel()]))),
+                         shape=(nm * M + K, 3 * P))
+    return _eliminate_models(obs, N_mm, N_mu.reshape(nm * M, K)[fixed:], N_uu,
+                             b_m.ravel()[fixed:], b_u, lPl0, n_obs0, N_ap, b_p.ravel(), d_inv)
 
 
 def _check_rank(lu: Factor, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol: float = 1e-14) -> None:

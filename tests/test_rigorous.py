@@ -147,3 +147,40 @@ def test_rigorous_report_has_the_direct_schema_and_the_adjustment():
     assert rep["block"]["parameters"]["phi1"]["status"] == "estimated"
     assert set(rep["adjustment"]) == {"before", "after"}
     assert rep["check_points"]["rmse_after"]["z"] < rep["check_points"]["rmse_before"]["z"]
+
+
+@pytest.mark.parametrize("control", [True, False])
+def test_block_wise_reduction_equals_the_assembled_one(control, monkeypatch):
+    """reduce() forms the normal equations block by block; on every reduction of a rigorous
+    solve (12 unknowns per model with the RO errors, 7 in the plain adjustments; control or free
+    datum) it equals the reduction through the sparse design (N = A^T A)."""
+    from postcal import adjustment as adj
+
+    _, _, block, ctrl, cfg = _photo_block(1, 3, 8, 3.0)
+    seen = []
+    real = adj._reduce_blocks
+
+    def both(obs, state, G):
+        red = real(obs, state, G)
+        ref = adj._reduce_assembled(obs, state, G)
+        seen.append((obs.n_model_unknowns, obs.datum, G is not None))
+        scale = np.abs(ref.normals.N).max(initial=1.0)
+        np.testing.assert_allclose(red.normals.N, ref.normals.N, rtol=0, atol=1e-10 * scale)
+        np.testing.assert_allclose(red.normals.n, ref.normals.n, rtol=0,
+                                   atol=1e-10 * np.abs(ref.normals.n).max(initial=1.0))
+        assert red.normals.lPl == pytest.approx(ref.normals.lPl, rel=1e-9)
+        assert red.normals.n_obs == ref.normals.n_obs
+        np.testing.assert_array_equal(red.free, ref.free)
+        for a, b in ((red.b_m, ref.b_m), (red.N_mu, ref.N_mu), (red.b_p, ref.b_p),
+                     (red.d_inv, ref.d_inv), (red.N_ap.toarray(), ref.N_ap.toarray())):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(b).max(initial=1.0))
+        du = np.zeros(red.normals.n.size)
+        for x, y in zip(adj.back_substitute(red, du, obs.n_models),
+                        adj.back_substitute(ref, du, obs.n_models)):
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-6 * np.abs(y).max(initial=1e-12))
+        return red
+
+    monkeypatch.setattr(adj, "_reduce_blocks", both)
+    postcal.solve(block, cfg, method="rigorous", control=ctrl if control else None)
+    assert {(12, "control" if control else "free", True), (7, "control" if control else "free",
+                                                            False)} <= set(seen)
