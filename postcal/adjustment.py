@@ -22,7 +22,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -361,15 +361,17 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
                    free)
 
 
-def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
-    """Sum of ``values`` (n, ...) over the rows with the same ``index`` (n,): (size, ...).
+def _summing(index: np.ndarray, size: int) -> sp.csr_matrix:
+    """The 0/1 matrix (size, n) that sums rows with the same ``index``: S @ values is the sum
+    by index in C (np.add.at and np.add.reduceat are slow on many short segments)."""
+    return sp.csr_matrix((np.ones(index.size), (index, np.arange(index.size))),
+                         shape=(size, index.size))
 
-    As a product with the 0/1 matrix of the index (C; np.add.at and np.add.reduceat are slow
-    on many short segments)."""
-    flat = values.reshape(index.size, -1)
-    S = sp.csr_matrix((np.ones(index.size), (index, np.arange(index.size))), shape=(size, index.size))
-    out: np.ndarray = np.asarray(S @ flat).reshape((size,) + values.shape[1:])
-    return out
+
+def _sum_by(S: sp.csr_matrix, values: np.ndarray) -> np.ndarray:
+    """Sum of ``values`` (n, ...) by the index of the summing matrix ``S``: (size, ...)."""
+    out: np.ndarray = np.asarray(S @ values.reshape(values.shape[0], -1))
+    return out.reshape((S.shape[0],) + values.shape[1:])
 
 
 @dataclass(frozen=True)
@@ -384,6 +386,11 @@ class _Pairs:
     block_col: np.ndarray  # (b,) k_j of each block
     indptr: np.ndarray  # (M + 1,) blocks of each block row k_i
     diag: np.ndarray  # (M,) the block (k, k) of each model
+    by_model: sp.csr_matrix  # (M, n) sums rows by model
+    by_point: sp.csr_matrix  # (P, n) sums rows by point
+    # CSR pattern of N_ap by (nm, K): order of the entries, column indices, row pointers
+    coupling: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = \
+        field(default_factory=dict)
 
 
 _pairs_cache: OrderedDict[bytes, _Pairs] = OrderedDict()
@@ -415,11 +422,42 @@ def _pairs(obs: Observations) -> _Pairs:
     ukey = bkey[starts]
     brow = ukey // M
     got = _Pairs(i, j, starts, ukey % M, np.searchsorted(brow, np.arange(M + 1)),
-                 np.searchsorted(ukey, np.arange(M) * (M + 1)))
+                 np.searchsorted(ukey, np.arange(M) * (M + 1)), _summing(model, M),
+                 _summing(point, P))
     _pairs_cache[key] = got
     while len(_pairs_cache) > 4:
         _pairs_cache.popitem(last=False)
     return got
+
+
+def _coupling(obs: Observations, pr: _Pairs, E: np.ndarray, Eu: np.ndarray) -> sp.csr_matrix:
+    """N_ap (nm M + K, 3P), the coupling of (models, u) with the points, for the
+    back-substitution: the model-point blocks E (n, nm, 3) of every row and the u-point blocks
+    Eu (P, K, 3).  Its CSR pattern is fixed by the numbering (kept with the pairs)."""
+    n, M, P, nm = obs.model.size, obs.n_models, obs.point_ids.size, obs.n_model_unknowns
+    K = Eu.shape[1]
+    shape = (nm * M + K, 3 * P)
+    data = np.concatenate([E.ravel(), Eu.ravel()])
+    cached = pr.coupling.get((nm, K))
+    if cached is None:
+        k, p = obs.model, obs.point
+        rows_m = (nm * k[:, None, None] + np.arange(nm)[None, :, None]).repeat(3, axis=2)
+        cols_m = (3 * p[:, None, None] + np.arange(3)[None, None, :]).repeat(nm, axis=1)
+        rows_u = np.broadcast_to(nm * M + np.arange(K)[None, :, None], (P, K, 3))
+        cols_u = np.broadcast_to(3 * np.arange(P)[:, None, None] + np.arange(3), (P, K, 3))
+        rows = np.concatenate([rows_m.ravel(), rows_u.ravel()])
+        cols = np.concatenate([cols_m.ravel(), cols_u.ravel()])
+        # where each entry goes: its position after sorting by row, then column
+        order = np.lexsort((cols, rows))
+        if np.any((np.diff(rows[order]) == 0) & (np.diff(cols[order]) == 0)):
+            # a point twice in one model: the entries add up (no fixed pattern kept)
+            return sp.csr_matrix((data, (rows, cols)), shape=shape)
+        indptr = np.searchsorted(rows[order], np.arange(shape[0] + 1))
+        cached = (order, cols[order], indptr)
+        pr.coupling[(nm, K)] = cached
+    order, indices, indptr = cached
+    assert data.size == order.size == 3 * n * nm + 3 * P * K
+    return sp.csr_matrix((data[order], indices, indptr), shape=shape)
 
 
 def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Reduced:
@@ -428,25 +466,27 @@ def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Red
     of every pair of its rows, N_kl -= E_i D_p^-1 E_j^T (E_i the model-point block of row i).
     The model system is assembled from these blocks only (no sparse products)."""
     n, M, P, nm = obs.model.size, obs.n_models, obs.point_ids.size, obs.n_model_unknowns
-    k, p = obs.model, obs.point
+    p = obs.point
     rb = _row_blocks(obs, state, G)
+    pr = _pairs(obs)
+    Sk, Sp = pr.by_model, pr.by_point
     Wh, Am, r = rb.Wh, rb.Am, rb.r
     K = 0 if rb.Au is None else rb.Au.shape[2]
     Au = rb.Au if rb.Au is not None else np.zeros((n, 3, 0))
     WtW = Wh.transpose(0, 2, 1) @ Wh
-    D = _sum_by(p, WtW, P)
+    D = _sum_by(Sp, WtW)
     D[:, [0, 1, 2], [0, 1, 2]] += obs.ctrl_w
     d_inv = np.linalg.inv(D)  # (P, 3, 3)
     E = -(Am.transpose(0, 2, 1) @ Wh)  # (n, nm, 3) model-point blocks
-    Eu = _sum_by(p, -(Au.transpose(0, 2, 1) @ Wh), P)  # (P, K, 3) u-point blocks
+    Eu = _sum_by(Sp, -(Au.transpose(0, 2, 1) @ Wh))  # (P, K, 3) u-point blocks
     dX = state.X - np.nan_to_num(obs.ctrl_xyz)  # control residuals X - X_ref
-    b_p = _sum_by(p, np.einsum("nki,nk->ni", Wh, r), P) - obs.ctrl_w * dX  # (P, 3)
+    b_p = _sum_by(Sp, np.einsum("nki,nk->ni", Wh, r)) - obs.ctrl_w * dX  # (P, 3)
     Db = np.einsum("pij,pj->pi", d_inv, b_p)
-    b_m = -_sum_by(k, np.einsum("nka,nk->na", Am, r), M)  # (M, nm)
+    b_m = -_sum_by(Sk, np.einsum("nka,nk->na", Am, r))  # (M, nm)
     b_u = -np.einsum("nka,nk->a", Au, r)
     AmT = Am.transpose(0, 2, 1)
-    Nd = _sum_by(k, AmT @ Am, M)  # (M, nm, nm) model blocks
-    N_mu = _sum_by(k, AmT @ Au, M)  # (M, nm, K)
+    Nd = _sum_by(Sk, AmT @ Am)  # (M, nm, nm) model blocks
+    N_mu = _sum_by(Sk, AmT @ Au)  # (M, nm, K)
     N_uu = np.einsum("nka,nkb->ab", Au, Au)
     lPl0 = float((r * r).sum() + (obs.ctrl_w * dX * dX).sum())
     n_obs0 = 3 * n + int((obs.ctrl_w > 0).sum()) - 3 * P
@@ -458,14 +498,13 @@ def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Red
         n_obs0 += 5 * M
     H = E @ d_inv[p]  # (n, nm, 3) E_i D_p^-1
     # eliminate the points from the u columns and the right-hand sides
-    N_mu -= _sum_by(k, H @ Eu[p].transpose(0, 2, 1), M)
+    N_mu -= _sum_by(Sk, H @ Eu[p].transpose(0, 2, 1))
     N_uu = N_uu - np.einsum("pai,pbi->ab", Eu @ d_inv, Eu)
-    b_m -= _sum_by(k, np.einsum("nai,ni->na", H, b_p[p]), M)
+    b_m -= _sum_by(Sk, np.einsum("nai,ni->na", H, b_p[p]))
     b_u = b_u - np.einsum("pai,pi->a", Eu, Db)
     lPl0 -= float((b_p * Db).sum())
     # ... and from the model blocks, pair by pair, in chunks (the products of all pairs at once
     # would be the largest array of the adjustment)
-    pr = _pairs(obs)
     blocks = np.zeros((pr.starts.size, nm, nm))
     q = pr.i.size
     chunk = max(1, 2**22 // (nm * nm))
@@ -486,15 +525,7 @@ def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Red
     if fixed:
         csr = csr[fixed:, fixed:]
     N_mm = sp.csc_matrix((csr.data, csr.indices, csr.indptr), shape=csr.shape)
-    # the coupling of (models, u) with the points, for the back-substitution
-    rows_m = (nm * k[:, None, None] + np.arange(nm)[None, :, None]).repeat(3, axis=2)
-    cols_m = (3 * p[:, None, None] + np.arange(3)[None, None, :]).repeat(nm, axis=1)
-    rows_u = np.broadcast_to(nm * M + np.arange(K)[None, :, None], (P, K, 3))
-    cols_u = np.broadcast_to(3 * np.arange(P)[:, None, None] + np.arange(3), (P, K, 3))
-    N_ap = sp.csr_matrix((np.concatenate([E.ravel(), Eu.ravel()]),
-                          (np.concatenate([rows_m.ravel(), rows_u.ravel()]),
-                           np.concatenate([cols_m.ravel(), cols_u.ravel()]))),
-                         shape=(nm * M + K, 3 * P))
+    N_ap = _coupling(obs, pr, E, Eu)
     return _eliminate_models(obs, N_mm, N_mu.reshape(nm * M, K)[fixed:], N_uu,
                              b_m.ravel()[fixed:], b_u, lPl0, n_obs0, N_ap, b_p.ravel(), d_inv)
 
