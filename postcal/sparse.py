@@ -79,10 +79,19 @@ def _pattern_key(N: sp.csc_matrix) -> bytes:
 
 
 def _bandwidth(N: sp.spmatrix, perm: np.ndarray) -> int:
+    """Bandwidth of N permuted by ``perm``: the largest |i - j| of an entry (CSC/CSR arrays
+    directly, per column by reduceat: no COO copy of the pattern)."""
+    N = N if sp.isspmatrix_csc(N) or sp.isspmatrix_csr(N) else sp.csc_matrix(N)
     inv = np.empty_like(perm)
     inv[perm] = np.arange(perm.size)
-    A = N.tocoo()
-    return int(np.abs(inv[A.row] - inv[A.col]).max(initial=0))
+    live = np.flatnonzero(np.diff(N.indptr))  # columns (rows, CSR) with entries
+    if live.size == 0:
+        return 0
+    at = inv[N.indices]
+    lo = np.minimum.reduceat(at, N.indptr[live])
+    hi = np.maximum.reduceat(at, N.indptr[live])
+    own = inv[live]
+    return int(max((hi - own).max(), (own - lo).max(), 0))
 
 
 def _csc(N: Any) -> sp.csc_matrix:
