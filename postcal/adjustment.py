@@ -346,7 +346,8 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
     try:
         # N_mm is symmetric positive definite once the datum is fixed: a sparse Cholesky in a
         # fill-reducing order, reused over the iterations (postcal.sparse; make bench times it)
-        lu = factorize(N_mm)
+        # ordered model by model (the unknowns of a model share their couplings)
+        lu = factorize(N_mm, groups=free // nm)
     except SingularError as exc:  # not positive definite
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                "to the rest, or the control does not fix the datum") from None

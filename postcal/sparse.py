@@ -101,7 +101,7 @@ def _csc(N: Any) -> sp.csc_matrix:
     return N
 
 
-def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
+def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = None) -> Ordering:
     """Order the unknowns of the symmetric pattern of ``N`` and choose the method.
 
     Parameters
@@ -111,14 +111,17 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
     method : {"auto", "banded", "superlu", "cholmod"}
         "auto": banded Cholesky if the band of the reverse Cuthill-McKee order fits in
         :data:`BAND_BYTES`, else SuperLU; ``$POSTCAL_FACTOR`` overrides "auto".
+    groups : array (n,) of int, optional
+        The group of each unknown (e.g. its model): the banded order is then found on the
+        graph of the groups (one node per group: the 12 unknowns of a model share their
+        couplings) and each group's unknowns kept together, in their own order -- the same
+        band for a fraction of the work.
 
     Returns
     -------
     Ordering
         Reusable by :func:`factorize` for every matrix of the same pattern.
     """
-    from scipy.sparse.csgraph import reverse_cuthill_mckee
-
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
     N = _csc(N)
@@ -129,16 +132,11 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
             raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
     perm, bw = None, -1
     if method in ("auto", "banded"):
-        perm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True), dtype=np.intp)
-        bw = _bandwidth(N, perm) if n else 0
-        # Cuthill-McKee rooted at the far edge of the block: up to half RCM's band (the
-        # factorisation costs the band squared); the narrower of the two is kept.  Tried
-        # where the band is worth it (a strip's small system keeps RCM, ordered in a few ms)
-        edge = _edge_rooted_cm(N) if n * (bw + 1) > EDGE_CM_BAND else None
-        if edge is not None:
-            bw_edge = _bandwidth(N, edge)
-            if bw_edge < bw:
-                perm, bw = edge, bw_edge
+        if groups is not None and n:
+            perm = _grouped_order(N, np.asarray(groups))
+            bw = _bandwidth(N, perm)
+        else:
+            perm, bw = _band_order(N, lambda bw: n * (bw + 1) > EDGE_CM_BAND)
         if method == "auto":
             method = "banded" if 8 * n * (bw + 1) <= BAND_BYTES else "superlu"
     if method != "banded" or perm is None:
@@ -222,6 +220,40 @@ def _edge_rooted_cm(N: sp.csc_matrix) -> np.ndarray | None:
     return perm
 
 
+def _band_order(N: sp.csc_matrix, try_edge: Callable[[int], bool]) -> tuple[np.ndarray, int]:
+    """Reverse Cuthill-McKee, or Cuthill-McKee rooted at the far edge of the pattern where
+    ``try_edge(RCM's band)`` and its band is narrower: up to half RCM's band on a block of
+    strips (the factorisation costs the band squared).  Returns the order and its band."""
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    perm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True), dtype=np.intp)
+    bw = _bandwidth(N, perm) if N.shape[0] else 0
+    edge = _edge_rooted_cm(N) if try_edge(bw) else None
+    if edge is not None:
+        bw_edge = _bandwidth(N, edge)
+        if bw_edge < bw:
+            perm, bw = edge, bw_edge
+    return perm, bw
+
+
+def _grouped_order(N: sp.csc_matrix, groups: np.ndarray) -> np.ndarray:
+    """The band order of the quotient graph of ``groups`` (two groups adjacent where any of
+    their unknowns are), expanded to the unknowns: each group's together, in their order."""
+    n = N.shape[0]
+    if groups.shape != (n,):
+        raise ValueError(f"groups must have one entry per unknown ({n}), not shape {groups.shape}")
+    _, g = np.unique(groups, return_inverse=True)
+    n_g = int(g.max()) + 1
+    member = sp.csr_matrix((np.ones(n), (np.arange(n), g)), shape=(n, n_g))
+    pattern = sp.csc_matrix((np.ones(N.indices.size), N.indices, N.indptr), shape=N.shape)
+    Q = _csc(member.T @ pattern @ member)
+    qperm, _ = _band_order(Q, lambda bw: True)  # a few thousand nodes: both orders are cheap
+    rank = np.empty(n_g, dtype=np.int64)
+    rank[qperm] = np.arange(n_g)
+    perm: np.ndarray = np.lexsort((np.arange(n), rank[g])).astype(np.intp)
+    return perm
+
+
 def _band_scatter(N: sp.csc_matrix, perm: np.ndarray, bw: int) -> tuple[np.ndarray, np.ndarray]:
     """Where each lower-triangle entry of N goes in LAPACK's lower band storage of the permuted
     matrix: ab[i - j, j] = A[i, j] (ab of shape (bw + 1, n) in Fortran order, as dpbtrf reads
@@ -239,16 +271,20 @@ def _band_scatter(N: sp.csc_matrix, perm: np.ndarray, bw: int) -> tuple[np.ndarr
 _orderings: OrderedDict[bytes, Ordering] = OrderedDict()
 
 
-def _cache_key(N: sp.csc_matrix, method: str) -> bytes:
-    return _pattern_key(N) + method.encode()
+def _cache_key(N: sp.csc_matrix, method: str, groups: np.ndarray | None = None) -> bytes:
+    key = _pattern_key(N) + method.encode()
+    if groups is not None:
+        key += hashlib.blake2b(np.ascontiguousarray(groups, dtype=np.int64).tobytes(),
+                               digest_size=16).digest()
+    return key
 
 
-def _ordering_for(N: sp.csc_matrix, method: str) -> Ordering:
+def _ordering_for(N: sp.csc_matrix, method: str, groups: np.ndarray | None = None) -> Ordering:
     """The cached ordering of N's pattern (the Gauss-Newton iterations share it)."""
-    key = _cache_key(N, method)
+    key = _cache_key(N, method, groups)
     o = _orderings.get(key)
     if o is None:
-        o = analyse(N, method)
+        o = analyse(N, method, groups)
         _orderings[key] = o
         while len(_orderings) > _CACHE_SIZE:
             _orderings.popitem(last=False)
@@ -318,7 +354,8 @@ class Factor:
         return np.flatnonzero(rel < tol)
 
 
-def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "auto") -> Factor:
+def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "auto",
+              groups: np.ndarray | None = None) -> Factor:
     """Factorise the sparse symmetric positive definite ``N``.
 
     Parameters
@@ -330,6 +367,9 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
         the pattern, so that repeated factorisations of one pattern order it once.
     method : str
         For :func:`analyse` when ``ordering`` is not given.
+    groups : array (n,) of int, optional
+        For :func:`analyse` when ``ordering`` is not given: unknowns that share their
+        couplings (e.g. those of one model), ordered as one.
 
     Returns
     -------
@@ -345,7 +385,7 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
         raise ValueError(f"not a square matrix: {N.shape}")
     cached = ordering is None
     if ordering is None:
-        ordering = _ordering_for(N, method)
+        ordering = _ordering_for(N, method, groups)
     elif ordering.n != N.shape[0] or ordering.key != _pattern_key(N):
         raise ValueError("the ordering was made for another sparsity pattern")
     diag = N.diagonal()
@@ -356,7 +396,7 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
     if ordering.method == "superlu":
         f = _superlu(N, ordering, diag)
         if cached and ordering.perm is None:  # keep SuperLU's order for this pattern
-            _orderings[_cache_key(N, method)] = f.ordering
+            _orderings[_cache_key(N, method, groups)] = f.ordering
         return f
     if ordering.method == "cholmod":
         return _cholmod(N, ordering, diag)

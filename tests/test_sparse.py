@@ -72,6 +72,24 @@ def test_edge_rooted_order_narrows_the_band(monkeypatch):
     assert sparse._edge_rooted_cm(sp.block_diag([strip_block(1, 4), strip_block(1, 4)]).tocsc()) is None
 
 
+def test_grouped_order_keeps_groups_together_and_the_band():
+    """Ordered on the graph of the models (groups of 7 unknowns): each model's unknowns stay
+    together and in order, the band is no wider than ordering the unknowns one by one, and the
+    factorisation solves the same system."""
+    N = strip_block(12, 6, overlap=True)
+    groups = np.arange(N.shape[0]) // 7
+    o = sparse.analyse(N, "banded", groups=groups)
+    assert (np.diff(groups[o.perm])[np.diff(groups[o.perm]) != 0] != 0).all()
+    blocks = o.perm.reshape(-1, 7)
+    np.testing.assert_array_equal(blocks - blocks[:, :1], np.tile(np.arange(7), (blocks.shape[0], 1)))
+    assert o.bandwidth <= sparse.analyse(N, "banded").bandwidth
+    b = np.random.default_rng(4).normal(size=N.shape[0])
+    np.testing.assert_allclose(sparse.factorize(N, groups=groups).solve(b),
+                               np.linalg.solve(N.toarray(), b), rtol=1e-8)
+    with pytest.raises(ValueError):
+        sparse.analyse(N, groups=groups[:-1])
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_quadratic_matches_dense(method):
     """B^T N^-1 B by the triangular factor (banded) or by solves equals the dense product."""
