@@ -23,6 +23,7 @@ import hashlib
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -122,7 +123,6 @@ class State:
 class Reduced:
     """Normal equations after eliminating points and models: those of u, and the back-substitution."""
 
-    normals: Normals  # in the u columns given (K or K x groups)
     lu: Factor  # the factorisation of the model system
     N_mu: np.ndarray  # (free model unknowns, k) coupling of models and u
     b_m: np.ndarray  # (free model unknowns,) reduced right-hand side of the models
@@ -130,6 +130,26 @@ class Reduced:
     b_p: np.ndarray  # (3P,) point right-hand side
     d_inv: np.ndarray  # (P, 3, 3) inverse point blocks of the normal matrix
     free: np.ndarray  # indices of the model unknowns that are not fixed by the datum
+    # the u block and l^T P l with the points eliminated (the models not yet), observations
+    # less the unknowns: what ``normals`` is made of
+    N_uu: np.ndarray
+    b_u: np.ndarray
+    lPl0: float
+    n_obs: int
+
+    @cached_property
+    def normals(self) -> Normals:
+        """Normal equations of u (K or K x groups columns), the models eliminated.
+
+        Made when first asked for: a Gauss-Newton step uses only the back-substitution, and
+        the elimination of the models from the u columns (a triangular solve per column) is
+        needed at the last step alone."""
+        n_u = self.N_uu.shape[0]
+        # [N_mu b_m]^T N_mm^-1 [N_mu b_m] in one go (one triangular solve per column, banded)
+        Q = self.lu.quadratic(np.column_stack([self.N_mu, self.b_m]))
+        N_u = self.N_uu - Q[:n_u, :n_u]
+        return Normals(0.5 * (N_u + N_u.T), self.b_u - Q[:n_u, n_u],
+                       self.lPl0 - float(Q[n_u, n_u]), self.n_obs)
 
 
 def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
@@ -340,7 +360,6 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
     ``lPl0``: l^T P l less the points' share; ``n_obs0``: observations less the point unknowns.
     """
     M, nm = obs.n_models, obs.n_model_unknowns
-    n_u = N_uu.shape[0]
     fixed = 0 if obs.datum == "control" else 7  # the free datum holds the first model's similarity
     free = np.arange(fixed, nm * M)
     try:
@@ -352,14 +371,7 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                "to the rest, or the control does not fix the datum") from None
     _check_rank(lu, N_mm.diagonal(), free, nm)
-    n_obs = n_obs0 - free.size
-    # [N_mu b_m]^T N_mm^-1 [N_mu b_m] in one go (one triangular solve per column, banded)
-    Q = lu.quadratic(np.column_stack([N_mu, b_m]))
-    lPl = lPl0 - float(Q[n_u, n_u])
-    N_u = N_uu - Q[:n_u, :n_u]
-    b_u = b_u - Q[:n_u, n_u]
-    return Reduced(Normals(0.5 * (N_u + N_u.T), b_u, lPl, n_obs), lu, N_mu, b_m, N_ap, b_p, d_inv,
-                   free)
+    return Reduced(lu, N_mu, b_m, N_ap, b_p, d_inv, free, N_uu, b_u, lPl0, n_obs0 - free.size)
 
 
 def _summing(index: np.ndarray, size: int) -> sp.csr_matrix:
