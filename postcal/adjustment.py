@@ -460,13 +460,13 @@ def _coupling(obs: Observations, pr: _Pairs, E: np.ndarray, Eu: np.ndarray) -> s
         cols_u = np.broadcast_to(3 * np.arange(P)[:, None, None] + np.arange(3), (P, K, 3))
         rows = np.concatenate([rows_m.ravel(), rows_u.ravel()])
         cols = np.concatenate([cols_m.ravel(), cols_u.ravel()])
-        # where each entry goes: its position after sorting by row, then column
-        order = np.lexsort((cols, rows))
-        if np.any((np.diff(rows[order]) == 0) & (np.diff(cols[order]) == 0)):
+        # where each entry goes: the CSR of the entries' own numbers (exact in float64)
+        where = sp.csr_matrix((np.arange(data.size, dtype=float), (rows, cols)), shape=shape)
+        if where.nnz != data.size:
             # a point twice in one model: the entries add up (no fixed pattern kept)
             return sp.csr_matrix((data, (rows, cols)), shape=shape)
-        indptr = np.searchsorted(rows[order], np.arange(shape[0] + 1))
-        cached = (order, cols[order], indptr)
+        where.sort_indices()
+        cached = (where.data.astype(np.int64), where.indices, where.indptr)
         pr.coupling[(nm, K)] = cached
     order, indices, indptr = cached
     assert data.size == order.size == 3 * n * nm + 3 * P * K

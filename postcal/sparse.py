@@ -260,12 +260,15 @@ def _band_scatter(N: sp.csc_matrix, perm: np.ndarray, bw: int) -> tuple[np.ndarr
     it: no copy in the wrapper)."""
     inv = np.empty_like(perm)
     inv[perm] = np.arange(perm.size)
-    col = np.repeat(np.arange(N.shape[1]), np.diff(N.indptr))
-    r, c = inv[N.indices], inv[col]
-    src = np.flatnonzero(r >= c)
-    dst = (r[src] - c[src]) + (bw + 1) * c[src].astype(np.int64)
-    order = np.argsort(dst, kind="stable")  # write the band in memory order
-    return src[order], dst[order]
+    # the columns in elimination order, so that the band is written column after column
+    # (nearly in memory order, without sorting the entries)
+    indptr = N.indptr.astype(np.int64)
+    src = _ranges(indptr[perm], indptr[perm + 1])
+    c = np.repeat(np.arange(perm.size, dtype=np.int64), np.diff(indptr)[perm])
+    r = inv[N.indices[src]]
+    low = r >= c
+    src, r, c = src[low], r[low], c[low]
+    return src, (r - c) + (bw + 1) * c
 
 
 _orderings: OrderedDict[bytes, Ordering] = OrderedDict()
