@@ -538,6 +538,7 @@ def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Red
     if fixed:
         csr = csr[fixed:, fixed:]
     N_mm = sp.csc_matrix((csr.data, csr.indices, csr.indptr), shape=csr.shape)
+    del blocks, csr  # N_mm holds the entries (no copy kept through the factorisation)
     N_ap = _coupling(obs, pr, E, Eu)
     return _eliminate_models(obs, N_mm, N_mu.reshape(nm * M, K)[fixed:], N_uu,
                              b_m.ravel()[fixed:], b_u, lPl0, n_obs0, N_ap, b_p.ravel(), d_inv)
@@ -599,6 +600,7 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
             # the reduction of the last step serves (its increments are below the tolerance);
             # the state takes the step
             return state, red, it, True
+        del red  # not kept while the next is formed (the band of a large block is GBs)
     return state, reduce(obs, state, G), max_iter, False
 
 
@@ -754,6 +756,7 @@ def estimate_components(obs_of: Callable[[float, float, float], Observations],
         obs = obs_of(*sd)
         # from the second round on the state is converged for nearly the same weights: two
         # Gauss-Newton steps at most
+        red = None  # the last round's reduction is not kept while the next is formed
         state, red, _, _ = iterate(obs, state, G=G, **(kw if it == 1 else {**kw, "max_iter": 2}))
         du = np.zeros(0)
         if G is not None:
