@@ -258,17 +258,15 @@ def _band_scatter(N: sp.csc_matrix, perm: np.ndarray, bw: int) -> tuple[np.ndarr
     """Where each lower-triangle entry of N goes in LAPACK's lower band storage of the permuted
     matrix: ab[i - j, j] = A[i, j] (ab of shape (bw + 1, n) in Fortran order, as dpbtrf reads
     it: no copy in the wrapper)."""
-    inv = np.empty_like(perm)
+    inv = np.empty(perm.size, dtype=np.int64)
     inv[perm] = np.arange(perm.size)
-    # the columns in elimination order, so that the band is written column after column
-    # (nearly in memory order, without sorting the entries)
-    indptr = N.indptr.astype(np.int64)
-    src = _ranges(indptr[perm], indptr[perm + 1])
-    c = np.repeat(np.arange(perm.size, dtype=np.int64), np.diff(indptr)[perm])
-    r = inv[N.indices[src]]
-    low = r >= c
-    src, r, c = src[low], r[low], c[low]
-    return src, (r - c) + (bw + 1) * c
+    # in the stored order (N.data read in sequence; a model's columns are consecutive in the
+    # band too): faster to fill than sorted by the destination, and no sort
+    c = np.repeat(inv, np.diff(N.indptr))
+    r = inv[N.indices]
+    src = np.flatnonzero(r >= c)
+    c = c[src]
+    return src, (r[src] - c) + (bw + 1) * c
 
 
 _orderings: OrderedDict[bytes, Ordering] = OrderedDict()
