@@ -6,8 +6,11 @@ factorisation used to be SuperLU in the natural order, which costs the square of
 models per strip; this module orders the unknowns first (once per sparsity pattern: the ordering
 is reused over the Gauss-Newton iterations) and then factorises with one of
 
-* ``"banded"``: reverse Cuthill-McKee order and LAPACK's banded Cholesky (dpbtrf) -- the fastest
-  where the band is narrow (strips of up to a few hundred models, or few strips), pure scipy;
+* ``"banded"``: a band-reducing order and LAPACK's banded Cholesky (dpbtrf) -- the fastest
+  where the band is narrow (strips of up to a few hundred models, or few strips), pure scipy.
+  The order is the narrower of reverse Cuthill-McKee and Cuthill-McKee rooted at the far edge
+  of the pattern (about half RCM's band on a block of strips), found on the graph of the
+  models when the caller gives each unknown's model (``groups``);
 * ``"superlu"``: SuperLU in its minimum-degree order (MMD on A^T + A), symmetric mode without
   pivoting -- for blocks that are long in both directions, where any band is wide, pure scipy;
 * ``"cholmod"``: CHOLMOD's supernodal Cholesky through the optional ``cholespy`` wheel, used
