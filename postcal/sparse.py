@@ -6,8 +6,11 @@ factorisation used to be SuperLU in the natural order, which costs the square of
 models per strip; this module orders the unknowns first (once per sparsity pattern: the ordering
 is reused over the Gauss-Newton iterations) and then factorises with one of
 
-* ``"banded"``: reverse Cuthill-McKee order and LAPACK's banded Cholesky (dpbtrf) -- the fastest
-  where the band is narrow (strips of up to a few hundred models, or few strips), pure scipy;
+* ``"banded"``: a band-reducing order and LAPACK's banded Cholesky (dpbtrf) -- the fastest
+  where the band is narrow (strips of up to a few hundred models, or few strips), pure scipy.
+  The order is the narrower of reverse Cuthill-McKee and Cuthill-McKee rooted at the far edge
+  of the pattern (about half RCM's band on a block of strips), found on the graph of the
+  models when the caller gives each unknown's model (``groups``);
 * ``"superlu"``: SuperLU in its minimum-degree order (MMD on A^T + A), symmetric mode without
   pivoting -- for blocks that are long in both directions, where any band is wide, pure scipy;
 * ``"cholmod"``: CHOLMOD's supernodal Cholesky through the optional ``cholespy`` wheel, used
@@ -36,6 +39,7 @@ METHODS = ("auto", "banded", "superlu", "cholmod")
 ENV = "POSTCAL_FACTOR"  # overrides the method of "auto" (e.g. for benchmarks)
 BAND_BYTES = 768 * 2**20  # banded storage above this: the band is too wide, use SuperLU
 _CACHE_SIZE = 8
+EDGE_CM_BAND = 2**20  # band entries of RCM above which the edge-rooted order is tried too
 
 
 class SingularError(ValueError):
@@ -78,10 +82,19 @@ def _pattern_key(N: sp.csc_matrix) -> bytes:
 
 
 def _bandwidth(N: sp.spmatrix, perm: np.ndarray) -> int:
+    """Bandwidth of N permuted by ``perm``: the largest |i - j| of an entry (CSC/CSR arrays
+    directly, per column by reduceat: no COO copy of the pattern)."""
+    N = N if sp.isspmatrix_csc(N) or sp.isspmatrix_csr(N) else sp.csc_matrix(N)
     inv = np.empty_like(perm)
     inv[perm] = np.arange(perm.size)
-    A = N.tocoo()
-    return int(np.abs(inv[A.row] - inv[A.col]).max(initial=0))
+    live = np.flatnonzero(np.diff(N.indptr))  # columns (rows, CSR) with entries
+    if live.size == 0:
+        return 0
+    at = inv[N.indices]
+    lo = np.minimum.reduceat(at, N.indptr[live])
+    hi = np.maximum.reduceat(at, N.indptr[live])
+    own = inv[live]
+    return int(max((hi - own).max(), (own - lo).max(), 0))
 
 
 def _csc(N: Any) -> sp.csc_matrix:
@@ -91,7 +104,7 @@ def _csc(N: Any) -> sp.csc_matrix:
     return N
 
 
-def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
+def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = None) -> Ordering:
     """Order the unknowns of the symmetric pattern of ``N`` and choose the method.
 
     Parameters
@@ -101,14 +114,17 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
     method : {"auto", "banded", "superlu", "cholmod"}
         "auto": banded Cholesky if the band of the reverse Cuthill-McKee order fits in
         :data:`BAND_BYTES`, else SuperLU; ``$POSTCAL_FACTOR`` overrides "auto".
+    groups : array (n,) of int, optional
+        The group of each unknown (e.g. its model): the banded order is then found on the
+        graph of the groups (one node per group: the 12 unknowns of a model share their
+        couplings) and each group's unknowns kept together, in their own order -- the same
+        band for a fraction of the work.
 
     Returns
     -------
     Ordering
         Reusable by :func:`factorize` for every matrix of the same pattern.
     """
-    from scipy.sparse.csgraph import reverse_cuthill_mckee
-
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
     N = _csc(N)
@@ -119,8 +135,11 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
             raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
     perm, bw = None, -1
     if method in ("auto", "banded"):
-        perm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True), dtype=np.intp)
-        bw = _bandwidth(N, perm) if n else 0
+        if groups is not None and n:
+            perm = _grouped_order(N, np.asarray(groups))
+            bw = _bandwidth(N, perm)
+        else:
+            perm, bw = _band_order(N, lambda bw: n * (bw + 1) > EDGE_CM_BAND)
         if method == "auto":
             method = "banded" if 8 * n * (bw + 1) <= BAND_BYTES else "superlu"
     if method != "banded" or perm is None:
@@ -130,33 +149,146 @@ def analyse(N: sp.spmatrix, method: str = "auto") -> Ordering:
     return Ordering(n, method, perm, bw, _pattern_key(N), _band_scatter(N, perm, bw))
 
 
+def _bfs_levels(N: sp.csc_matrix, roots: np.ndarray) -> np.ndarray:
+    """Breadth-first distance (number of edges) of every unknown from the set ``roots``
+    (-1: not reached)."""
+    n = N.shape[0]
+    dist = np.full(n, -1, dtype=np.int64)
+    dist[roots] = 0
+    front, level = np.asarray(roots), 0
+    indptr, indices = N.indptr, N.indices
+    while front.size:
+        level += 1
+        nbr = indices[_ranges(indptr[front], indptr[front + 1])]
+        nbr = np.unique(nbr[dist[nbr] < 0])
+        dist[nbr] = level
+        front = nbr
+    return dist
+
+
+def _ranges(start: np.ndarray, stop: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(start[i], stop[i]) over i (vectorised)."""
+    length = stop - start
+    total = int(length.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offs = np.repeat(start - np.concatenate([[0], np.cumsum(length)[:-1]]), length)
+    out: np.ndarray = np.arange(total, dtype=np.int64) + offs
+    return out
+
+
+def _edge_rooted_cm(N: sp.csc_matrix) -> np.ndarray | None:
+    """Cuthill-McKee order whose first level is the whole far edge of the graph.
+
+    RCM starts from one (pseudo-peripheral) unknown, and on a block of strips its levels are
+    diagonals about two strips of models wide.  Here the first level is the set of unknowns
+    farthest from a peripheral one (on a block longer across the strips than along them: the
+    last strip), ordered along itself; each following level is ordered by its earliest
+    neighbour in the level before (Cuthill-McKee), so the band is about one level.
+    None for a disconnected or trivial pattern (RCM is kept).
+    """
+    n = N.shape[0]
+    if n < 3:
+        return None
+    deg = np.diff(N.indptr)
+    d0 = _bfs_levels(N, np.array([int(np.argmin(deg))]))
+    if (d0 < 0).any():
+        return None  # disconnected (e.g. independent strips): RCM orders each component
+    start = int(np.argmax(d0))  # a peripheral unknown
+    d1 = _bfs_levels(N, np.array([start]))
+    edge = np.flatnonzero(d1 == d1.max())  # the far edge: every unknown at the largest distance
+    # order the edge along itself: by the distance from one of its ends
+    d2 = _bfs_levels(N, edge[:1])
+    end = edge[int(np.argmax(d2[edge]))]
+    d3 = _bfs_levels(N, np.array([end]))
+    level = _bfs_levels(N, edge)
+    pos = np.full(n, n, dtype=np.int64)  # position in the order (n: not yet placed)
+    first = edge[np.lexsort((deg[edge], d3[edge]))]
+    pos[first] = np.arange(first.size)
+    placed = first.size
+    order = np.argsort(level, kind="stable")
+    bounds = np.searchsorted(level[order], np.arange(int(level.max()) + 2))
+    for lv in range(1, int(level.max()) + 1):
+        nodes = order[bounds[lv]:bounds[lv + 1]]
+        cnt = deg[nodes]
+        nb = N.indices[_ranges(N.indptr[nodes], N.indptr[nodes + 1])]
+        # earliest placed neighbour (every node of a level has one in the level before)
+        starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        key = np.minimum.reduceat(pos[nb], starts)
+        nodes = nodes[np.lexsort((nodes, cnt, key))]
+        pos[nodes] = placed + np.arange(nodes.size)
+        placed += nodes.size
+    perm = np.empty(n, dtype=np.intp)
+    perm[pos] = np.arange(n)
+    return perm
+
+
+def _band_order(N: sp.csc_matrix, try_edge: Callable[[int], bool]) -> tuple[np.ndarray, int]:
+    """Reverse Cuthill-McKee, or Cuthill-McKee rooted at the far edge of the pattern where
+    ``try_edge(RCM's band)`` and its band is narrower: up to half RCM's band on a block of
+    strips (the factorisation costs the band squared).  Returns the order and its band."""
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    perm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True), dtype=np.intp)
+    bw = _bandwidth(N, perm) if N.shape[0] else 0
+    edge = _edge_rooted_cm(N) if try_edge(bw) else None
+    if edge is not None:
+        bw_edge = _bandwidth(N, edge)
+        if bw_edge < bw:
+            perm, bw = edge, bw_edge
+    return perm, bw
+
+
+def _grouped_order(N: sp.csc_matrix, groups: np.ndarray) -> np.ndarray:
+    """The band order of the quotient graph of ``groups`` (two groups adjacent where any of
+    their unknowns are), expanded to the unknowns: each group's together, in their order."""
+    n = N.shape[0]
+    if groups.shape != (n,):
+        raise ValueError(f"groups must have one entry per unknown ({n}), not shape {groups.shape}")
+    _, g = np.unique(groups, return_inverse=True)
+    n_g = int(g.max()) + 1
+    member = sp.csr_matrix((np.ones(n), (np.arange(n), g)), shape=(n, n_g))
+    pattern = sp.csc_matrix((np.ones(N.indices.size), N.indices, N.indptr), shape=N.shape)
+    Q = _csc(member.T @ pattern @ member)
+    qperm, _ = _band_order(Q, lambda bw: True)  # a few thousand nodes: both orders are cheap
+    rank = np.empty(n_g, dtype=np.int64)
+    rank[qperm] = np.arange(n_g)
+    perm: np.ndarray = np.lexsort((np.arange(n), rank[g])).astype(np.intp)
+    return perm
+
+
 def _band_scatter(N: sp.csc_matrix, perm: np.ndarray, bw: int) -> tuple[np.ndarray, np.ndarray]:
     """Where each lower-triangle entry of N goes in LAPACK's lower band storage of the permuted
     matrix: ab[i - j, j] = A[i, j] (ab of shape (bw + 1, n) in Fortran order, as dpbtrf reads
     it: no copy in the wrapper)."""
-    inv = np.empty_like(perm)
+    inv = np.empty(perm.size, dtype=np.int64)
     inv[perm] = np.arange(perm.size)
-    col = np.repeat(np.arange(N.shape[1]), np.diff(N.indptr))
-    r, c = inv[N.indices], inv[col]
+    # in the stored order (N.data read in sequence; a model's columns are consecutive in the
+    # band too): faster to fill than sorted by the destination, and no sort
+    c = np.repeat(inv, np.diff(N.indptr))
+    r = inv[N.indices]
     src = np.flatnonzero(r >= c)
-    dst = (r[src] - c[src]) + (bw + 1) * c[src].astype(np.int64)
-    order = np.argsort(dst, kind="stable")  # write the band in memory order
-    return src[order], dst[order]
+    c = c[src]
+    return src, (r[src] - c) + (bw + 1) * c
 
 
 _orderings: OrderedDict[bytes, Ordering] = OrderedDict()
 
 
-def _cache_key(N: sp.csc_matrix, method: str) -> bytes:
-    return _pattern_key(N) + method.encode()
+def _cache_key(N: sp.csc_matrix, method: str, groups: np.ndarray | None = None) -> bytes:
+    key = _pattern_key(N) + method.encode()
+    if groups is not None:
+        key += hashlib.blake2b(np.ascontiguousarray(groups, dtype=np.int64).tobytes(),
+                               digest_size=16).digest()
+    return key
 
 
-def _ordering_for(N: sp.csc_matrix, method: str) -> Ordering:
+def _ordering_for(N: sp.csc_matrix, method: str, groups: np.ndarray | None = None) -> Ordering:
     """The cached ordering of N's pattern (the Gauss-Newton iterations share it)."""
-    key = _cache_key(N, method)
+    key = _cache_key(N, method, groups)
     o = _orderings.get(key)
     if o is None:
-        o = analyse(N, method)
+        o = analyse(N, method, groups)
         _orderings[key] = o
         while len(_orderings) > _CACHE_SIZE:
             _orderings.popitem(last=False)
@@ -169,13 +301,16 @@ class Factor:
     """Cholesky-type factor of an SPD matrix: solves and the pivots of the rank check."""
 
     def __init__(self, ordering: Ordering, diag: np.ndarray, pivots: np.ndarray | None,
-                 solver: Callable[[np.ndarray], np.ndarray]) -> None:
+                 solver: Callable[[np.ndarray], np.ndarray],
+                 lower: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         self.ordering = ordering
         self.method = ordering.method
         self.n = ordering.n
         self._diag = diag  # diagonal of N (original numbering)
         self._pivots = pivots  # pivot of each unknown (original numbering), or None
         self._solve = solver
+        # Y = L^-1 P B with N = P^T L L^T P, where the method gives its triangular factor
+        self._lower = lower
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """x = N^-1 B for a vector (n,) or a matrix (n, k) of right-hand sides."""
@@ -185,6 +320,25 @@ class Factor:
         if B.size == 0:
             return np.zeros(B.shape)
         return np.asarray(self._solve(B))
+
+    def quadratic(self, B: np.ndarray) -> np.ndarray:
+        """B^T N^-1 B (k, k) for a matrix (n, k).
+
+        With a triangular factor (banded) it is Y^T Y with Y = L^-1 P B: one triangular solve
+        per column instead of two, and every column in one LAPACK call.
+        """
+        B = np.asarray(B, dtype=float)
+        if B.ndim != 2 or B.shape[0] != self.n:
+            raise ValueError(f"need a matrix of {self.n} rows, not shape {B.shape}")
+        if B.size == 0:
+            return np.zeros((B.shape[1], B.shape[1]))
+        if self._lower is None:
+            Q = B.T @ self._solve(B)
+        else:
+            Y = self._lower(B)
+            Q = Y.T @ Y
+        out: np.ndarray = 0.5 * (Q + Q.T)
+        return out
 
     def pivots(self) -> np.ndarray | None:
         """Pivot of each unknown (original numbering; D of N = L D L^T in the elimination
@@ -204,7 +358,8 @@ class Factor:
         return np.flatnonzero(rel < tol)
 
 
-def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "auto") -> Factor:
+def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "auto",
+              groups: np.ndarray | None = None) -> Factor:
     """Factorise the sparse symmetric positive definite ``N``.
 
     Parameters
@@ -216,6 +371,9 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
         the pattern, so that repeated factorisations of one pattern order it once.
     method : str
         For :func:`analyse` when ``ordering`` is not given.
+    groups : array (n,) of int, optional
+        For :func:`analyse` when ``ordering`` is not given: unknowns that share their
+        couplings (e.g. those of one model), ordered as one.
 
     Returns
     -------
@@ -231,7 +389,7 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
         raise ValueError(f"not a square matrix: {N.shape}")
     cached = ordering is None
     if ordering is None:
-        ordering = _ordering_for(N, method)
+        ordering = _ordering_for(N, method, groups)
     elif ordering.n != N.shape[0] or ordering.key != _pattern_key(N):
         raise ValueError("the ordering was made for another sparsity pattern")
     diag = N.diagonal()
@@ -242,7 +400,7 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
     if ordering.method == "superlu":
         f = _superlu(N, ordering, diag)
         if cached and ordering.perm is None:  # keep SuperLU's order for this pattern
-            _orderings[_cache_key(N, method)] = f.ordering
+            _orderings[_cache_key(N, method, groups)] = f.ordering
         return f
     if ordering.method == "cholmod":
         return _cholmod(N, ordering, diag)
@@ -270,7 +428,15 @@ def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
         X[p] = sla.cho_solve_banded((cb, True), B[p], check_finite=False)
         return X
 
-    return Factor(o, diag, piv, solve)
+    def lower(B: np.ndarray) -> np.ndarray:
+        Y, info = sla.lapack.dtbtrs(cb, np.asfortranarray(B[p]), uplo="L", trans="N", diag="N",
+                                    overwrite_b=1)
+        if info != 0:  # a zero pivot: factorize() would have raised
+            raise SingularError(f"triangular solve failed (info {info})")
+        out: np.ndarray = Y
+        return out
+
+    return Factor(o, diag, piv, solve, lower)
 
 
 def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
