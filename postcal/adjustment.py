@@ -51,7 +51,7 @@ class Observations:
     point_ids: np.ndarray  # (P,) block point index of each local point
     ctrl_xyz: np.ndarray  # (P, 3) reference coordinates (centred), NaN where not controlled
     ctrl_w: np.ndarray  # (P, 3) weights 1/sd^2 of the control, 0 where not controlled
-    w: np.ndarray  # (3,) weights 1/sd^2 of the independent part of a model coordinate in X, Y, Z
+    w: np.ndarray  # (n, 3) or (3,) weights 1/sd^2 of the independent part of each row in X, Y, Z
     centre: np.ndarray  # (3,) block centroid subtracted from every coordinate
     datum: str  # "control" or "free"
     # image noise through the relative orientation (postcal.stochastic), None: not modelled
@@ -75,7 +75,9 @@ class Observations:
     def whitening(self) -> np.ndarray:
         """(n, 3, 3) W with W^T W = the inverse row covariance (upper Cholesky of it)."""
         if self.img_cov is None:
-            return np.broadcast_to(np.diag(np.sqrt(self.w)), (self.model.size, 3, 3))
+            W0 = np.zeros((self.model.size, 3, 3))
+            W0[:, [0, 1, 2], [0, 1, 2]] = np.sqrt(np.broadcast_to(self.w, (self.model.size, 3)))
+            return W0
         W: np.ndarray = np.linalg.cholesky(np.linalg.inv(self.row_covariance())).transpose(0, 2, 1)
         return W
 
@@ -142,12 +144,15 @@ class Reduced:
 def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
                  rows: np.ndarray, control: dict[int, tuple[np.ndarray, np.ndarray]],
                  sd: tuple[float, float], noise: ImageNoise | None = None,
-                 sigma_t: float = 0.0) -> Observations:
+                 sigma_t: float = 0.0, exact: np.ndarray | None = None,
+                 exact_sd: float = 0.0) -> Observations:
     """Select the rows that tie (point in two or more models, or controlled) and renumber.
 
     ``sd``: sd of the independent part of a model coordinate (X/Y, Z) in m; ``noise`` and
     ``sigma_t`` (the sd of an image coordinate divided by the focal length): the image noise
-    propagated through each model's relative orientation (:mod:`postcal.stochastic`).
+    propagated through each model's relative orientation (:mod:`postcal.stochastic`);
+    ``exact`` (bool, one per block row) marks rows without an independent error, weighted with
+    ``exact_sd`` (m) instead of ``sd``.
 
     ``control`` maps block point index -> (reference xyz, sd xyz with NaN = not controlled).
     The datum is "control" when the control fixes a similarity (two planimetric and three
@@ -176,6 +181,10 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
     centre = xyz[keep].mean(axis=0)
     w_ctrl = np.where(has, 1.0 / np.where(has, ctrl_sd, 1.0) ** 2, 0.0)
     w = 1.0 / np.array([sd[0], sd[0], sd[1]]) ** 2
+    if exact is not None and exact[keep].any():
+        # rows without an independent error of their own (projection centres: fixed points
+        # of their model's frame) get the small sd exact_sd instead
+        w = np.where(exact[keep][:, None], 1.0 / exact_sd ** 2, w[None, :])
     ro = {}
     if noise is not None and sigma_t > 0:
         usable = noise.usable[model_ids]

@@ -45,17 +45,20 @@ class _Whitened:
     V: tuple[sp.csr_matrix, ...]  # whitened component matrices per unit variance (n_rows square)
 
 
-def _factors(blocks: list[tuple[np.ndarray, np.ndarray]], var: np.ndarray, n: int
-             ) -> tuple[sp.csr_matrix, tuple[sp.csr_matrix, ...]]:
-    """The whitening F (F Sigma F^T = I, per model) and the whitened component matrices."""
+def _factors(blocks: list[tuple[np.ndarray, np.ndarray]], var: np.ndarray, n: int,
+             exact: np.ndarray, exact_var: float) -> tuple[sp.csr_matrix, tuple[sp.csr_matrix, ...]]:
+    """The whitening F (F Sigma F^T = I, per model) and the whitened component matrices; the
+    ``exact`` rows (projection centres) have the fixed variance ``exact_var`` and no share in
+    the X/Y and Z components."""
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []
     data: list[list[np.ndarray]] = [[], [], [], []]  # F, then V_xy, V_z, V_image
     for pos, img in blocks:
         eq = (3 * pos[:, None] + np.arange(3)).ravel()
-        d_xy = np.tile([1.0, 1.0, 0.0], pos.size)
-        d_z = 1.0 - d_xy
-        cov = var[2] * img + np.diag(var[0] * d_xy + var[1] * d_z)
+        free = np.repeat(~exact[pos], 3).astype(float)
+        d_xy = np.tile([1.0, 1.0, 0.0], pos.size) * free
+        d_z = np.tile([0.0, 0.0, 1.0], pos.size) * free
+        cov = var[2] * img + np.diag(var[0] * d_xy + var[1] * d_z + exact_var * (1.0 - free))
         try:
             F = np.linalg.inv(np.linalg.cholesky(cov))
         except np.linalg.LinAlgError:
@@ -73,12 +76,13 @@ def _factors(blocks: list[tuple[np.ndarray, np.ndarray]], var: np.ndarray, n: in
 
 
 def _whitened(obs: Observations, state: State, G: np.ndarray | None,
-              blocks: list[tuple[np.ndarray, np.ndarray]], var: np.ndarray) -> _Whitened:
+              blocks: list[tuple[np.ndarray, np.ndarray]], var: np.ndarray,
+              exact: np.ndarray, exact_var: float) -> _Whitened:
     """The linearised adjustment at ``state`` (similarity per model, points, deformation columns
     ``G``, control) whitened with the exact covariance for the variances ``var``."""
     n, M = obs.model.size, obs.n_models
     A, r, n_u = _design(obs, state, G, np.zeros(n, dtype=int), 1)  # unit weights: unwhitened
-    F, V = _factors(blocks, var, n)
+    F, V = _factors(blocks, var, n, exact, exact_var)
     A_rows, r_rows = F @ A, F @ r
     # the control as observations of the point coordinates
     ctrl = np.flatnonzero(obs.ctrl_w.ravel() > 0)
@@ -93,17 +97,25 @@ def _whitened(obs: Observations, state: State, G: np.ndarray | None,
 
 
 class _Solver:
-    """Least squares of a whitened system: the normal matrix factorised once (the deformation
-    columns with a small ridge: directions the block cannot estimate stay at zero)."""
+    """Least squares of a whitened system: the normal matrix factorised once.  The columns are
+    equilibrated first (an angle moves a point by ~1e3 m, one um of x-parallax by ~1e-2 m: the
+    raw normal matrix would span 1e10 and more), and the deformation columns get a small ridge
+    (directions the block cannot estimate stay at zero)."""
 
     def __init__(self, sys_: _Whitened, n_u: int, first_u: int) -> None:
         A = sys_.A
+        norm = np.sqrt(np.asarray(A.multiply(A).sum(axis=0)).ravel())
+        A = A @ sp.diags(1.0 / np.where(norm > 0, norm, 1.0))
         N = (A.T @ A).tocsc()
         ridge = np.zeros(N.shape[0])
-        u = np.arange(first_u, first_u + n_u)
-        ridge[u] = 1e-10 * N.diagonal()[u]
-        self.A = A
+        ridge[first_u:first_u + n_u] = 1e-9
+        self.A = A.tocsr()
         self.lu = splu((N + sp.diags(ridge)).tocsc())
+
+    def fit(self, r: np.ndarray) -> np.ndarray:
+        """The residuals A x + r of the least-squares x."""
+        out: np.ndarray = self.A @ self.lu.solve(-(self.A.T @ r)) + r
+        return out
 
     def hat(self, X: np.ndarray) -> np.ndarray:
         """H X = A N^-1 A^T X."""
@@ -121,8 +133,7 @@ def _bique(sys_: _Whitened, solver: _Solver, rng: np.random.Generator
            ) -> tuple[np.ndarray, np.ndarray]:
     """S (3 x 3) and q (3) of the BIQUE equations at the current weights."""
     n_all, n_rows = sys_.A.shape[0], sys_.n_rows
-    dx = solver.lu.solve(-(sys_.A.T @ sys_.r))
-    v = (sys_.A @ dx + sys_.r)[:n_rows]
+    v = solver.fit(sys_.r)[:n_rows]
     q = np.array([float(v @ (Vi @ v)) for Vi in sys_.V])
     g = rng.choice([-1.0, 1.0], size=(n_all, N_PROBE))
     Rg = g - solver.hat(g)
@@ -161,6 +172,7 @@ def _solve_components(S: np.ndarray, q: np.ndarray, var: np.ndarray, estimate: n
 def estimate(obs: Observations, state: State, G: np.ndarray | None,
              blocks: list[tuple[np.ndarray, np.ndarray]], start: Components,
              estimate: tuple[bool, bool, bool], floor: tuple[float, float, float],
+             exact: np.ndarray | None = None, exact_sd: float = 0.0,
              max_iter: int = 12, tol: float = 0.01, seed: int = 0) -> Components:
     """The variance components (sd) of the model coordinates by iterated BIQUE.
 
@@ -182,6 +194,9 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
         Which of xy, z, image are estimated.
     floor : (3,) float
         The smallest sd of each (noise-free data would drive them to zero).
+    exact : (n,) bool or None
+        Rows without an error of their own (projection centres): the sd ``exact_sd`` (m), no
+        share in the X/Y and Z components (noise-free rows in them would pull them down).
 
     Returns
     -------
@@ -194,7 +209,8 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
     var = np.array([start.sd_xy, start.sd_z, start.sigma_t], dtype=float) ** 2
     low = np.asarray(floor, dtype=float) ** 2
     var = np.where(est, np.maximum(var, low), var)
-    run = _Rounds(obs, state, G, blocks, low, max_iter, tol, seed)
+    exact_rows = np.zeros(obs.model.size, dtype=bool) if exact is None else np.asarray(exact)
+    run = _Rounds(obs, state, G, blocks, low, max_iter, tol, seed, exact_rows, exact_sd ** 2)
     if est[2] and est[:2].any():
         # the image component alone first: from a free start the iteration can settle where
         # the image component is at its floor and a model component holds its variance
@@ -224,8 +240,9 @@ class _Rounds:
 
     def __init__(self, obs: Observations, state: State, G: np.ndarray | None,
                  blocks: list[tuple[np.ndarray, np.ndarray]], low: np.ndarray, max_iter: int,
-                 tol: float, seed: int) -> None:
+                 tol: float, seed: int, exact: np.ndarray, exact_var: float) -> None:
         self.obs, self.state, self.G, self.blocks = obs, state, G, blocks
+        self.exact, self.exact_var = exact, exact_var
         self.low, self.max_iter, self.tol, self.seed = low, max_iter, tol, seed
         self.n_u = 0 if G is None else G.shape[2]
         self.first_u = 7 * obs.n_models - (0 if obs.datum == "control" else 7)
@@ -237,7 +254,8 @@ class _Rounds:
         free, S = est, np.eye(3)
         for _ in range(self.max_iter):
             self.rounds += 1
-            sys_ = _whitened(self.obs, self.state, self.G, self.blocks, var)
+            sys_ = _whitened(self.obs, self.state, self.G, self.blocks, var, self.exact,
+                             self.exact_var)
             # the same probes in every round: the iteration is then a fixed map and converges
             S, q = _bique(sys_, _Solver(sys_, self.n_u, self.first_u),
                           np.random.default_rng(self.seed))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -40,9 +41,10 @@ def test_exact_covariance_is_the_propagation_of_the_image_noise():
         assert np.allclose(cov, T @ T.T, rtol=1e-9, atol=1e-9 * np.abs(cov).max())
 
 
-def _photo(seed: int, noise: float, model_noise: tuple[float, float] = (0.0, 0.0)):
+def _photo(seed: int, noise: float, model_noise: tuple[float, float] = (0.0, 0.0),
+           strips: int = 2, photos: int = 8):
     spec = photosim.SimSpec(seed=seed)
-    spec = replace(spec, flight=replace(spec.flight, strips=2, photos=8),
+    spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=photos),
                    errors=replace(spec.errors, noise=noise))
     sim = photosim.simulate(spec.without_systematic_errors())
     table = sim.block.copy()
@@ -71,8 +73,11 @@ def test_image_noise_alone_leaves_the_model_components_at_their_floor():
 
 def test_added_model_noise_is_found_beside_the_image_noise():
     """Image noise 3 um and independent model-coordinate noise of 4 cm in X, Y and 8 cm in Z
-    (a plotter's own noise): all three components recovered within 3 of their sd."""
-    vc = _photo(4, 3.0, (0.04, 0.08))
+    (a plotter's own noise), 4 strips of 12 photos: all three components recovered within 3 of
+    their sd.  (On 2 strips of 8 photos the image and model components cannot be told apart:
+    one of them takes the other's variance.)"""
+    vc = _photo(4, 3.0, (0.04, 0.08), strips=4, photos=12)
+    assert vc["held"] == []
     assert abs(vc["image_sd_mm"] - 0.003) < 3 * vc["image_sd_mm_sd"]
     assert abs(vc["sd_xy_m"] - 0.04) < 3 * vc["sd_xy_m_sd"]
     assert abs(vc["sd_z_m"] - 0.08) < 3 * vc["sd_z_m_sd"]
@@ -89,3 +94,20 @@ def test_precision_of_the_image_component_matches_its_scatter(noise):
     ratio = rep / est.std(ddof=1)
     assert 1 / 1.8 < ratio < 1.8, ratio
     assert abs(est.mean() - noise / 1000) < 4 * est.std(ddof=1) / np.sqrt(len(est))
+
+
+def test_model_noise_of_a_plain_block_is_found_by_the_rigorous_default():
+    """A block with 1 cm / 2.5 cm of independent model-coordinate noise and nothing else (exact
+    projection centres, no deformation, free datum): the default run finds both within 3 of
+    their sd and holds the image component.  (Counted into the components, the noise-free
+    projection centres pulled them to 5 and 6 mm; all eleven deformation columns, most of them
+    not estimable in a free datum, took up the rest of the noise.)"""
+    spec = BlockSpec(strips=6, photos=20, model_noise=(0.01, 0.025), seed=1)
+    block, _, _ = block_of(spec)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = postcal.solve(block, config_for(spec))
+    vc = res.variance_components["block"]
+    assert abs(vc["sd_xy_m"] - 0.01) < 3 * vc["sd_xy_m_sd"] and vc["sd_xy_m_sd"] < 0.001
+    assert abs(vc["sd_z_m"] - 0.025) < 3 * vc["sd_z_m_sd"] and vc["sd_z_m_sd"] < 0.003
+    assert vc["held"] == ["image"]

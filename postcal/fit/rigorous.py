@@ -33,7 +33,7 @@ from ..results import AdjustResult
 from ..stochastic import exact_covariances, image_noise
 from .direct import Direct
 from .fitter import Diagnostics, Fit, Rows
-from .selection import Setup
+from .selection import Setup, choose
 
 __all__ = ["COMPONENT_MODELS", "Rigorous"]
 
@@ -60,6 +60,7 @@ class Rigorous:
         self.f = geom.focal_length
         self.geom = geom
         self.height = float(np.median(np.abs(geom.h[geom.active]))) if geom.active.any() else 1.0
+        self.exact_sd = 1e-6 * self.height  # sd of a projection centre (1.5 mm at 1,500 m)
         image_sd = cfg.camera.image_sd
         self.noise = (None if image_sd == 0 else
                       image_noise(geom, block.row_model, block.n_models, cfg.model.y_convention))
@@ -75,8 +76,10 @@ class Rigorous:
                       block: Block | None = None) -> Observations:
         comp = comp or self.comp
         xyz = (block or self.block).xyz
+        # the projection centres are fixed points of their model's frame: no error of their own
         return observations(xyz, self.block.row_model, self.block.row_point, rows, self.ctrl,
-                            (comp.sd_xy, comp.sd_z), self.noise, comp.sigma_t)
+                            (comp.sd_xy, comp.sd_z), self.noise, comp.sigma_t,
+                            exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd)
 
     def estimate_variance(self) -> None:
         """Variance components of the model coordinates (those whose sd the configuration
@@ -93,14 +96,19 @@ class Rigorous:
         obs = self._observations(rows)
         G = self.J[obs.rows]
         # the linearisation point: the adjustment with the starting components
-        state, _, _, _ = iterate(obs, None, self.cfg.adjustment.max_iterations,
-                                 self.cfg.adjustment.tolerance, G=G)
+        state, red, _, _ = iterate(obs, None, self.cfg.adjustment.max_iterations,
+                                   self.cfg.adjustment.tolerance, G=G)
+        # the deformation columns the sub-block can estimate (as the solutions choose them): a
+        # direction it cannot would fit noise through the weak remainder of its column
+        param = choose(red.normals, Setup(self.cfg, self.f))
+        G = np.einsum("nik,kj->nij", G, param.T)
         plain = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
                              self.ctrl, (1.0, 1.0))
         blocks = exact_covariances(self.geom, self.block.row_model, plain.rows,
                                    cfg.model.y_convention)
         self.comp = variance.estimate(
             plain, state, G, blocks, comp, estimate,
+            exact=self.block.kind[plain.rows] == KIND_PC, exact_sd=self.exact_sd,
             # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
             # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
             floor=(1e-6 * self.height, 1e-6 * self.height, 2e-4 / self.f))
