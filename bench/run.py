@@ -203,7 +203,7 @@ def main() -> None:
         if not rep.exists():
             run_once(solve_cmd(r25, "rigorous"))
         res["report"] = [row("postcal report, 5,000 models (rigorous report)",
-                             [POSTCAL, "report", str(rep), "--out", str(r25 / "figures")],
+                             [POSTCAL, "report", str(rep), "--out", str(r25 / "figures"), "--force"],
                              r25 / "block.csv", quick, "<= 15 s")]
         drep = d100 / "report-direct.json"
         if not drep.exists():
