@@ -47,6 +47,17 @@ class Faulty:
         return run_one(job, *args, **kwargs)
 
 
+def _children(pid: int) -> set[int]:
+    """The child processes of ``pid`` (Linux /proc; empty elsewhere)."""
+    out: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out |= {int(c) for c in (task / "children").read_text().split()}
+        except OSError:
+            pass
+    return out
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -112,12 +123,15 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
         assert time.monotonic() < deadline, "b15 never started"
         time.sleep(0.05)
     worker = int(marker.read_text())
+    workers = _children(parent.pid) | {worker}
     parent.send_signal(signal.SIGKILL)
     parent.wait()
     parent.stderr.close()
     deadline = time.monotonic() + 30
-    while _alive(worker):  # the parent's death takes its workers with it
-        assert time.monotonic() < deadline, f"worker {worker} outlived the parent"
+    # the parent's death takes its workers with it; wait for all of them before looking at
+    # what finished (a worker may complete the block it is on while it notices)
+    while alive := [w for w in workers if _alive(w)]:
+        assert time.monotonic() < deadline, f"worker(s) {alive} outlived the parent"
         time.sleep(0.05)
     assert not (out / "summary.csv").exists()
     finished = {p.parent.name for p in out.glob("*/job.json")}
