@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
@@ -659,124 +658,15 @@ class Components:
     sd_z: float  # the same for Z, m
     sigma_t: float  # sd of an image coordinate divided by the focal length (0: not modelled)
     estimated: tuple[str, ...] = ()  # names (COMPONENTS) of the estimated ones
-    redundancy: tuple[float, ...] = ()  # redundancy share r_i of each component (its precision)
+    redundancy: tuple[float, ...] = ()  # effective redundancy r_i = 2 s_i^2 / Var(s_i) of each
     iterations: int = 0
     held: tuple[str, ...] = ()  # estimated ones held at their floor: not significant
 
     def sd_of_sd(self, i: int, value: float) -> float | None:
-        """sd of an estimated sd: sigma / sqrt(2 r_i) (Helmert; the redundancy share r_i)."""
+        """sd of an estimated sd: sigma / sqrt(2 r_i) (r_i the effective redundancy: the delta
+        method on Var(s_i) = 2 s_i^2 / r_i)."""
         r = self.redundancy[i] if i < len(self.redundancy) else 0.0
         return float(value / np.sqrt(2 * r)) if r > 0 else None
-
-
-def _scaled_pinv(N: np.ndarray, rcond: float = 1e-10) -> np.ndarray:
-    """Pseudo-inverse of a normal matrix after equilibration (unit diagonal).
-
-    The u columns mix units: an angle in rad moves a point by about the flying height (~1e3 m),
-    one um of x-parallax by about h/f 1e-3 (~1e-2 m), so the raw eigenvalues span 1e10 and
-    more; a relative cut-off on the raw matrix would drop the x-parallax directions."""
-    d = np.sqrt(np.clip(np.diag(N), 0.0, None))
-    d = np.where(d > 0, d, 1.0)
-    out: np.ndarray = np.linalg.pinv(N / np.outer(d, d), rcond=rcond, hermitian=True) / np.outer(d, d)
-    return out
-
-
-def _hat_traces(obs: Observations, red: Reduced, A: sp.csr_matrix, V: list[np.ndarray],
-                n_probe: int, rng: np.random.Generator) -> np.ndarray:
-    """tr(V_i H) of each whitened component matrix V_i (rows of A, blocks of 3 or 5) with H the
-    hat matrix of the (whitened, control-free part of the) adjustment, by Hutchinson probes:
-    E[g^T V_i H g] with g = +-1.  Their sum is calibrated to tr(H restricted to these rows)."""
-    M, nm = obs.n_models, obs.n_model_unknowns
-    na = nm * M
-    g = rng.choice([-1.0, 1.0], size=(A.shape[0], n_probe))
-    y = A.T @ g  # N x = A^T g, solved through the reduction
-    y_a, y_p = y[:na], y[na:]
-    N_ap = red.N_ap[:na]  # the model rows (a reduction with u columns has them below)
-    Dy = np.einsum("pij,pjk->pik", red.d_inv, y_p.reshape(-1, 3, n_probe)).reshape(-1, n_probe)
-    x_a = np.zeros((na, n_probe))
-    if red.free.size:
-        x_a[red.free] = red.lu.solve(np.ascontiguousarray((y_a - N_ap @ Dy)[red.free]))
-    x_p = np.einsum("pij,pjk->pik", red.d_inv,
-                    (y_p - N_ap.T @ x_a).reshape(-1, 3, n_probe)).reshape(-1, n_probe)
-    Hg = A @ np.concatenate([x_a, x_p])
-    return np.array([float(np.einsum("ij,ij->", g, Vi @ Hg)) / n_probe for Vi in V])
-
-
-def _component_matrices(obs: Observations, sd: tuple[float, float, float]) -> list[np.ndarray]:
-    """Whitened component covariances W V_i W^T as sparse block matrices over the rows (and the
-    RO priors): their sum is the identity."""
-    n, M = obs.model.size, obs.n_models
-    Wh = obs.whitening()
-    parts = []
-    for i in range(3):
-        Vi = np.zeros((n, 3, 3))
-        if i < 2:
-            axes = [0, 1] if i == 0 else [2]
-            Vi[:, axes, axes] = sd[i] ** 2
-        elif obs.img_cov is not None:
-            Vi = obs.img_cov
-        Wv = Wh @ Vi @ Wh.transpose(0, 2, 1)
-        blocks = [_block_diag(np.ascontiguousarray(Wv))] if n else []
-        if obs.ro_L is not None:  # the RO priors belong to the image component alone
-            blocks.append(sp.identity(5 * M, format="csr") * (1.0 if i == 2 else 0.0))
-        parts.append(sp.block_diag(blocks, format="csr"))
-    return parts
-
-
-def estimate_components(obs_of: Callable[[float, float, float], Observations],
-                        start: tuple[float, float, float], estimate: tuple[bool, ...],
-                        G: np.ndarray | None, max_iter: int = 10, tol: float = 0.02,
-                        n_probe: int = 24, seed: int = 0, floor: tuple[float, ...] = (1e-4, 1e-4, 1e-9),
-                        **kw: Any) -> tuple[Components, State | None]:
-    """Variance components of the model coordinates by iterated estimation (Foerstner):
-    sigma_i^2 <- sigma_i^2 (v^T P V_i P v) / r_i,  r_i = tr(P V_i) - tr(V_i P A N^-1 A^T P),
-    over the adjustment with the deformation columns ``G`` (u estimated by least squares),
-    until every factor changes by less than ``tol``.  ``obs_of(sd_xy, sd_z, sigma_t)`` builds
-    the observations.  ``floor``: the smallest sd of each component (noise-free data would drive
-    them to zero); no estimated factor sd_i / start_i falls below 1/100 of the largest (a
-    component that the data cannot tell from the others must not take infinite weight).
-    Returns the components and the last converged state (a warm start for what follows)."""
-    sd = np.array(start, dtype=float)
-    start_sd = sd.copy()
-    rng = np.random.default_rng(seed)
-    state, floor_sd = None, np.asarray(floor, dtype=float)
-    red_r = np.zeros(3)
-    for it in range(1, max_iter + 1):
-        obs = obs_of(*sd)
-        # from the second round on the state is converged for nearly the same weights: two
-        # Gauss-Newton steps at most
-        red = None  # the last round's reduction is not kept while the next is formed
-        state, red, _, _ = iterate(obs, state, G=G, **(kw if it == 1 else {**kw, "max_iter": 2}))
-        du = np.zeros(0)
-        if G is not None:
-            du = _scaled_pinv(red.normals.N) @ red.normals.n
-        A, r, _ = _design(obs, state, G, np.zeros(obs.model.size, dtype=int), 1)
-        dm, dp = back_substitute(red, du, obs.n_models)
-        da = np.concatenate([dm.ravel(), du, dp.ravel()])
-        v = A @ da + r  # whitened residuals of the rows and priors after the estimate
-        A_nou = A[:, np.r_[0:obs.n_model_unknowns * obs.n_models,
-                           obs.n_model_unknowns * obs.n_models + du.size:A.shape[1]]]
-        V = _component_matrices(obs, tuple(sd))
-        tr_PV = np.array([Vi.diagonal().sum() for Vi in V])
-        # the model factorisation and point blocks do not depend on the u columns: the traces
-        # (of the system without u) reuse them
-        tr_VH = _hat_traces(obs, red, A_nou, V, n_probe, rng)
-        # (the few u columns are left out of the traces: their share of the redundancy, at
-        # most K of thousands, is neglected)
-        r_i = np.clip(tr_PV - tr_VH, 1e-9, None)
-        quad = np.array([float(v @ (Vi @ v)) for Vi in V])
-        ratio = np.where(np.array(estimate) & (tr_PV > 0), quad / r_i, 1.0)
-        sd = np.maximum(sd * np.sqrt(ratio), floor_sd)
-        factor = sd / np.where(start_sd > 0, start_sd, 1.0)
-        est = np.array(estimate) & (start_sd > 0)
-        if est.any():
-            sd = np.where(est, np.maximum(factor, factor[est].max() / 100) * start_sd, sd)
-        red_r = r_i
-        if np.abs(ratio - 1).max() < tol:
-            break
-    names = tuple(n for n, e in zip(COMPONENTS, estimate) if e)
-    comp = Components(float(sd[0]), float(sd[1]), float(sd[2]), names, tuple(map(float, red_r)), it)
-    return comp, state
 
 
 def __getattr__(name: str) -> Any:

@@ -154,25 +154,11 @@ def test_reported_sd_agree_with_the_scatter_over_seeds():
         assert abs(err.mean()) < 4 * err.std(ddof=1) / np.sqrt(len(rows)), name  # no bias
 
 
-def test_scaled_pinv_keeps_directions_of_small_units():
-    """An angle column (~1e3 m per rad) next to an x-parallax column (~1e-2 m per um): the raw
-    eigenvalues differ by 1e10 and more, the equilibrated pseudo-inverse is the inverse."""
-    from postcal.adjustment import _scaled_pinv
-
-    rng = np.random.default_rng(0)
-    J = rng.normal(size=(50, 3)) * np.array([1e3, 1e-2, 3e-3])
-    N = J.T @ J
-    assert np.allclose(_scaled_pinv(N) @ N, np.eye(3), atol=1e-8)
-    singular = np.column_stack([J, 2 * J[:, 1]])  # a direction that is not estimable
-    P = _scaled_pinv(singular.T @ singular)
-    assert np.isfinite(P).all() and np.abs(P).max() < 1e20
-
-
 def test_components_are_not_inflated_by_the_x_parallax_field():
     """Noise-free photo block with an x-parallax field of 6-10 um: the deformation columns fit
-    it, so the image component stays near its floor.  (A cut-off on the raw normal matrix
-    dropped the um columns against the rad ones: the field went into the image component,
-    4.3 um.)"""
+    it, so the image component stays near its floor.  (A cut-off on the raw normal matrix of the
+    deformation columns dropped the um columns against the rad ones: the field went into the
+    image component, 4.3 um; the solver of postcal.variance equilibrates the columns.)"""
     from dataclasses import replace
 
     from postcal import photosim
