@@ -47,6 +47,7 @@ from .config import ANGLE_UNITS
 from .core.parameters import RO_NAMES, unit_of
 from .errors import InputError, PostcalError
 from .figures import write_report
+from .outputs import pid_alive
 
 OUTPUTS = ("corrected.csv", "report.json")
 JOB_FILE = "job.json"
@@ -573,22 +574,13 @@ def _die_with_parent(parent_pid: int) -> None:
             libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG of the direct parent
     first_ppid = os.getppid()
 
-    def alive(pid: int) -> bool:
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return False
-        except OSError:
-            return True
-        return True
-
     def watch() -> None:  # also when the parent died before prctl, or on other systems
         while True:
-            if os.getppid() != first_ppid or not alive(parent_pid):
+            if os.getppid() != first_ppid or not pid_alive(parent_pid):
                 os._exit(1)
             time.sleep(0.5)
 
-    if not alive(parent_pid):
+    if not pid_alive(parent_pid):
         os._exit(1)
     threading.Thread(target=watch, name="postcal-parent-watch", daemon=True).start()
 

@@ -365,12 +365,13 @@ def _remove_stale(p: Path) -> None:
         return
     for c in candidates:
         pid = c.name[len(p.name) + 2:].split("-", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+        if pid.isdigit() and int(pid) != os.getpid() and not pid_alive(int(pid)):
             with contextlib.suppress(OSError):
                 c.unlink()
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (also when it belongs to someone else)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -159,13 +159,11 @@ def _components(vc: dict[str, Any]) -> str:
     estimated, held = set(vc.get("estimated") or ()), set(vc.get("held") or ())
 
     def part(name: str, label: str, key: str, scale: float, fmt: str, unit: str) -> str:
-        value = f"{label} {scale * vc[key]:{fmt}} {unit}"
-        if name in held:
-            return value + " (not significant: held at its floor)"
-        if name not in estimated:
-            return value + " (given)"
         sd = vc.get(f"{key}_sd")
-        return value.replace(f" {unit}", f" +- {scale * sd:.2g} {unit}") if sd else value
+        pm = f" +- {scale * sd:.2g}" if sd and name in estimated and name not in held else ""
+        why = (" (not significant: held at its floor)" if name in held
+               else " (given)" if name not in estimated else "")
+        return f"{label} {scale * vc[key]:{fmt}}{pm} {unit}{why}"
 
     parts = [part("xy", "sd of a model coordinate X, Y", "sd_xy_m", 1000, ".1f", "mm"),
              part("z", "Z", "sd_z_m", 1000, ".1f", "mm")]

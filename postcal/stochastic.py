@@ -64,6 +64,12 @@ def intersection_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np
     return A
 
 
+def parallax_design(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarray) -> np.ndarray:
+    """B (n, 5): the y-parallax n_L - n_R by the RO errors (phi1, kappa1, phi2, omega2, kappa2)."""
+    out: np.ndarray = np.column_stack([-mL * nL, -mL, mR * nR, 1 + nR ** 2, mR])
+    return out
+
+
 def tangent_jacobian(mL: np.ndarray, nL: np.ndarray, mR: np.ndarray, nR: np.ndarray) -> np.ndarray:
     """J_t (n, 4, 5): tangent changes by the RO errors (phi1, kappa1, phi2, omega2, kappa2)."""
     J = np.zeros((mL.size, 4, 5))
@@ -80,8 +86,7 @@ def image_noise(geom: Geometry, row_model: np.ndarray, n_models: int,
     act = geom.active
     A = intersection_jacobian(geom.mL, geom.nL, geom.mR, geom.nR, geom.h, geom.t, y_convention)
     A[~act] = 0.0
-    B = np.column_stack([-geom.mL * geom.nL, -geom.mL, geom.mR * geom.nR, 1 + geom.nR ** 2,
-                         geom.mR]) * act[:, None]
+    B = parallax_design(geom.mL, geom.nL, geom.mR, geom.nR) * act[:, None]
     N = np.zeros((n_models, 5, 5))
     np.add.at(N, row_model, B[:, :, None] * B[:, None, :])
     count = np.bincount(row_model, weights=act.astype(float), minlength=n_models)
@@ -132,7 +137,7 @@ def exact_covariances(geom: Geometry, row_model: np.ndarray, rows: np.ndarray,
     act = geom.active
     mL, nL, mR, nR = geom.mL, geom.nL, geom.mR, geom.nR
     all_rows = np.flatnonzero(act)
-    B_all = np.column_stack([-mL * nL, -mL, mR * nR, 1 + nR ** 2, mR])
+    B_all = parallax_design(mL, nL, mR, nR)
     N = np.zeros((int(row_model.max()) + 1 if row_model.size else 0, 5, 5))
     np.add.at(N, row_model[all_rows], B_all[all_rows, :, None] * B_all[all_rows, None, :])
     count = np.bincount(row_model[all_rows], minlength=N.shape[0])
