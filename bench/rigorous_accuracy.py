@@ -45,7 +45,7 @@ def one(spec: photosim.SimSpec) -> dict:
             truth = sim.truth["parameters"]
             out["max_z"] = max(abs(p.value - truth_of(p.name, truth)) / p.sigma
                                for p in r.block.parameters
-                               if p.status == "estimated" and not p.note.startswith("derived"))
+                               if p.status.is_unknown)
     geom = geometry.build_geometry(block, cfg)
     J = design.ground_jacobian(geom, block, cfg.model.y_convention,
                                rows=np.flatnonzero(block.kind != KIND_PC))

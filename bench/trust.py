@@ -74,8 +74,9 @@ def one(args: tuple) -> dict:
     seconds = time.perf_counter() - t
     truth = sim.truth["parameters"]
     est = {p.name: (p.value, p.sigma, true_value(p.name, truth)) for p in r.block.parameters
-           if p.status == "estimated" and p.name[:2] not in ("pd", "ps")}
-    vc = (r.variance_components or {}).get("block", {})
+           if p.status.is_unknown}
+    rec = (r.variance_components or {}).get("block")
+    vc = rec.to_dict() if rec is not None else {}
     return {"est": est, "rejected": len(r.blunders), "pairs": r.counts["pairs_same_strip"]
             + r.counts["pairs_cross_strip"], "ratio": np.array(r.adjustment_after.check_rmse),
             "ref": np.array(clean.adjustment.check_rmse), "seconds": seconds,

@@ -50,7 +50,7 @@ def figures(result) -> dict:
     pairs = result.counts["pairs_same_strip"] + (
         result.counts["pairs_cross_strip"] if result.config["estimation"]["pairs"] == "all" else 0)
     cong = result.congruency
-    test = result.block.global_test or {}
+    test = result.block.global_test
     return {"pairs": pairs, "flagged": len(result.blunders),
             "flagged_share": len(result.blunders) / max(pairs, 1),
             "strips_rejected": len(cong.rejected) if cong else 0,
@@ -59,8 +59,8 @@ def figures(result) -> dict:
                                             if t.p_value is not None and t.p_value < t.alpha)
             if cong else 0,
             "strip_tests": getattr(cong, "control", {}).get("controls") if cong else None,
-            "global_test": ("not applicable" if test.get("applicable") is False
-                            else "passed" if test.get("passed") else "FAILED"),
+            "global_test": ("none" if test is None else "not applicable" if not test.applicable
+                            else "passed" if test.passed else "FAILED"),
             "components": (result.variance_components or {}).get("block")}
 
 
@@ -83,7 +83,7 @@ def main(argv: list[str]) -> None:
         for sd in (None, (0.01, 0.025)):
             r = run(strips, photos, method, sd=sd)
             given = "no sd given" if sd is None else f"sd given {sd}"
-            vc = r["components"] or {}
+            vc = r["components"].to_dict() if r["components"] is not None else {}
             def pm(key: str, vc: dict = vc) -> str:
                 sd_ = vc.get(f"{key}_sd")
                 return f" +- {1000 * sd_:.2f}" if sd_ else ""

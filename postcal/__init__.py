@@ -5,9 +5,10 @@ Library use mirrors the command line::
     import postcal
     block = postcal.read_block("block.csv")
     config = postcal.read_config("postcal.yaml")
-    result = postcal.solve(block, config)                      # the paper's direct method
+    result = postcal.solve(block, config)                      # rigorous method (default)
     print(result.summary())
-    postcal.write_csv("corrected.csv", postcal.corrected_table(block, result.corrections))
+    table = postcal.corrected_table(block, result.corrections, result.blunders)
+    postcal.write_csv("corrected.csv", table)
 
     control = postcal.read_control("control.csv", block)
     rigorous = postcal.solve(block, config, method="rigorous", control=control)
@@ -38,14 +39,15 @@ _EXPORTS = {
     "predict_block": "prediction",
     "Block": "core.block", "read_block": "reading", "read_config": "reading",
     "read_control": "reading", "write_csv": "reading", "write_json": "reading",
-    "AdjustResult": "results", "ParameterResult": "results", "Solution": "results",
+    "AdjustResult": "results", "ParameterResult": "records", "Solution": "results",
+    "Status": "records",
     "SolveResult": "results",
 }
 
 __all__ = ["AdjustResult", "Block", "BlunderWarning", "ComputationError", "Config", "Control",
            "CongruencyWarning", "CorrelationWarning", "DataWarning", "EstimabilityWarning",
            "InputError", "ParameterResult", "PostcalError", "PostcalWarning", "Solution",
-           "SolveResult", "adjust_block", "config_from_mapping", "corrected_table", "predict_block",
+           "SolveResult", "Status", "adjust_block", "config_from_mapping", "corrected_table", "predict_block",
            "read_block", "read_config", "read_control", "solve", "write_csv", "write_json"]
 
 

@@ -48,6 +48,7 @@ from .core.parameters import RO_NAMES, unit_of
 from .errors import InputError, PostcalError
 from .figures import write_report
 from .outputs import pid_alive
+from .records import parameters_from_dict
 
 OUTPUTS = ("corrected.csv", "report.json")
 JOB_FILE = "job.json"
@@ -391,10 +392,10 @@ def summary_of(report: dict[str, Any]) -> dict[str, Any]:
     for when in ("before", "after"):
         for k in "xyz":
             out[f"rms_{k}_{when}"] = report["discrepancies"][f"rms_{when}"][k]
-    for name, p in blk["parameters"].items():
-        if p["status"] == "estimated" and "derived" not in p.get("note", ""):
-            out[name] = p["value"]
-            out[f"{name}_sd"] = p["sigma"]
+    for p in parameters_from_dict(blk["parameters"]):
+        if p.status.is_unknown:
+            out[p.name] = p.value
+            out[f"{p.name}_sd"] = p.sigma
     return out
 
 

@@ -10,14 +10,14 @@ uncorrected with the reason in the column ``correction_flag``: ``blunder`` or ``
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
-from typing import Any
+from collections.abc import Iterable
 
 import numpy as np
 import pandas as pd
 
 from .core.block import KIND_PC, Block
 from .errors import ComputationError
+from .records import Blunder
 
 FLAG_COLUMN = "correction_flag"
 BLUNDER, OUTSIDE = "blunder", "outside_model"
@@ -73,15 +73,15 @@ def outside_model(block: Block, margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     return out
 
 
-def correction_flags(block: Block, blunders: Iterable[Mapping[str, Any]] = (),
+def correction_flags(block: Block, blunders: Iterable[Blunder] = (),
                      margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     """Per row: "" (corrected), "blunder" (a row of a rejected tie pair) or "outside_model"."""
     flags = np.full(block.kind.size, "", dtype=object)
     models = {str(m): i for i, m in enumerate(block.model_ids)}
     points = {str(p): i for i, p in enumerate(block.point_ids)}
     for b in blunders:
-        p = points.get(str(b.get("point")))
-        for name in b.get("models", ()):
+        p = points.get(b.point)
+        for name in b.models:
             k = models.get(str(name))
             if p is not None and k is not None:
                 flags[(block.row_point == p) & (block.row_model == k)] = BLUNDER
@@ -89,7 +89,7 @@ def correction_flags(block: Block, blunders: Iterable[Mapping[str, Any]] = (),
     return flags
 
 
-def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[Mapping[str, Any]] = ()) -> pd.DataFrame:
+def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[Blunder] = ()) -> pd.DataFrame:
     """The input rows, in order, with corrected x, y, z, the correction dx, dy, dz and the
     column ``correction_flag``.
 

@@ -23,7 +23,17 @@ from .core.design import model_jacobian
 from .core.parameters import RO_NAMES, base_names, parameterisation
 from .errors import InputError
 from .outputs import atomic_write
-from .report import _scale, _strip_table, decimals, plural, ratio, render_text, strip_flags
+from .records import Blunder, GlobalTest, SolutionRecord
+from .report import (
+    _scale,
+    _strip_table,
+    decimals,
+    plural,
+    ratio,
+    render_text,
+    solutions,
+    strip_flags,
+)
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure as MplFigure
@@ -223,14 +233,20 @@ def vectors(report: dict[str, Any], which: str) -> Drawing:
                  "dz_limit_mm": zlim}
 
 
-def _base_values(params: dict[str, Any], rows: int) -> np.ndarray:
-    names = [n for n, p in params.items() if p["status"] == "estimated"
-             and not p.get("note", "").startswith("derived")]
+def _base_values(sol: SolutionRecord, rows: int) -> np.ndarray:
+    """The base parameters (every row) of a solution's unknowns, rad and um."""
+    names = sol.unknowns
     if not names:
         return np.zeros(len(base_names(rows)))
     T = parameterisation(names, rows).T
-    values: np.ndarray = T @ np.array([params[n]["value"] for n in names])
+    values: np.ndarray = T @ np.array([_value(sol, n) for n in names])
     return values
+
+
+def _value(sol: SolutionRecord, name: str) -> float:
+    """The value of a parameter the solution has (0 where it has none)."""
+    p = sol.parameter(name)
+    return 0.0 if p is None or p.value is None else p.value
 
 
 def deformation(report: dict[str, Any], strip: str | None = None) -> Drawing:
@@ -239,8 +255,8 @@ def deformation(report: dict[str, Any], strip: str | None = None) -> Drawing:
     plt = require_matplotlib()
     g = report["figures"]["geometry"]
     rows = report["config"]["p_field"]["rows"]
-    params = (report["block"] if strip is None else report["strips"][strip])["parameters"]
-    u = _base_values(params, rows)
+    u = _base_values(SolutionRecord.from_dict(report["block"] if strip is None
+                                              else report["strips"][strip]), rows)
     b, h, f = g["base"], g["height"], g["focal_length"]
     half = 1.15 * max(abs(v) for v in g["y_nodes"]) * abs(h) / f
     X, Y = np.meshgrid(np.linspace(-0.1 * b, 1.1 * b, 25), np.linspace(-half, half, 25))
@@ -276,32 +292,28 @@ def parameters(report: dict[str, Any]) -> Drawing:
     A parameter that only the strips estimate (e.g. ``pa13`` where the block separates pa1 and
     pa3) says so in its panel: the strip set and the block set differ."""
     plt = require_matplotlib()
-    blk = report["block"]["parameters"]
-
-    def estimated(params: dict[str, Any]) -> list[str]:
-        return [n for n, p in params.items()
-                if p["status"] == "estimated" and not p.get("note", "").startswith("derived")]
-
-    names = estimated(blk)
-    for sol in report["strips"].values():  # strips may tie rows that the block separates
-        names += [n for n in estimated(sol["parameters"]) if n not in names]
-    strips = list(report["strips"])
+    blk = SolutionRecord.from_dict(report["block"])
+    sols = solutions(report)
+    names = blk.unknowns
+    for sol in sols.values():  # strips may tie rows that the block separates
+        names += [n for n in sol.unknowns if n not in names]
+    strips = list(sols)
     many = len(strips) > 30
     ncol = 3
     nrow = max(1, int(np.ceil(len(names) / ncol)))
     fig, axes = plt.subplots(nrow, ncol, figsize=(11, 2.6 * nrow + 0.8), dpi=DPI, squeeze=False)
     drawn = {}
     step = max(1, int(np.ceil(len(strips) / MAX_TICK_LABELS)))
-    block_set = set(estimated(blk))
-    same = np.array([set(estimated(report["strips"][st]["parameters"])) == block_set
-                     for st in strips], dtype=bool)
+    block_set = set(blk.unknowns)
+    same = np.array([set(sols[st].unknowns) == block_set for st in strips], dtype=bool)
     pad = max(0.6, 0.02 * len(strips))
     for ax, n in zip(axes.ravel(), names):
         k, unit = _unit_scale(n, report)
-        vals = [report["strips"][st]["parameters"].get(n, {}) for st in strips]
-        xs = np.array([i for i, v in enumerate(vals) if v.get("value") is not None], dtype=int)
-        ys = np.array([vals[i]["value"] * k for i in xs], dtype=float)
-        es = np.array([(vals[i]["sigma"] or 0) * k for i in xs], dtype=float)
+        vals = [sols[st].parameter(n) for st in strips]
+        xs = np.array([i for i, v in enumerate(vals) if v is not None and v.value is not None],
+                      dtype=int)
+        ys = np.array([_value(sols[strips[i]], n) * k for i in xs], dtype=float)
+        es = np.array([(getattr(vals[i], "sigma", None) or 0) * k for i in xs], dtype=float)
         for sel, filled, label in ((same[xs], True, "strip, same set as the block (sd)"),
                                    (~same[xs], False, "strip, another parameter set (sd)")):
             if not sel.any():
@@ -315,8 +327,9 @@ def parameters(report: dict[str, Any]) -> Drawing:
             else:
                 ax.errorbar(xs[sel], ys[sel], yerr=es[sel], fmt="o", color="C0", capsize=3,
                             markersize=5, markerfacecolor=face, label=label)
-        if blk.get(n, {}).get("value") is not None:
-            bv, bs = blk[n]["value"] * k, (blk[n]["sigma"] or 0) * k
+        bp = blk.parameter(n)
+        if bp is not None and bp.value is not None:
+            bv, bs = bp.value * k, (bp.sigma or 0) * k
             ax.axhline(bv, color="C3", label="block-wide")
             ax.axhspan(bv - bs, bv + bs, color="C3", alpha=0.15)
             ax.set_title(f"{n} ({unit})", fontsize=9)
@@ -507,8 +520,7 @@ def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None =
     for s in strips:
         jobs.append((f"histograms_strip_{_safe(s)}.png", f"Junction discrepancies, strip {s}",
                      functools.partial(histograms, report, s)))
-        sol = report["strips"][s]
-        if any(p["status"] == "estimated" for p in sol["parameters"].values()):
+        if SolutionRecord.from_dict(report["strips"][s]).unknowns:
             jobs.append((f"deformation_strip_{_safe(s)}.png", f"Deformation of one model, strip {s}",
                          functools.partial(deformation, report, s)))
     global _JOBS
@@ -582,12 +594,12 @@ def _headline(report: dict[str, Any]) -> list[tuple[str, str]]:
     blk = report["block"]
     rows = [("sigma0 a posteriori, block", f"{ratio(blk['sigma0'])} with {blk['dof']} degrees of "
                                            "freedom")]
-    g = blk.get("global_test")
-    if g and g.get("applicable") is False:
-        rows.append(("global test", f"not applicable ({g['reason']})"))
-    elif g:
-        rows.append(("global test", f"{'passed' if g['passed'] else 'FAILED'}: chi2 "
-                                    f"{g['statistic']:.1f}, p = {g['p_value']:.2g}, alpha {g['alpha']}"))
+    g = None if blk.get("global_test") is None else GlobalTest.from_dict(blk["global_test"])
+    if g is not None and not g.applicable:
+        rows.append(("global test", f"not applicable ({g.reason})"))
+    elif g is not None:
+        rows.append(("global test", f"{'passed' if g.passed else 'FAILED'}: chi2 "
+                                    f"{g.statistic:.1f}, p = {g.p_value:.2g}, alpha {g.alpha}"))
     cp = report.get("check_points")
     if cp and cp.get("rmse_after"):
         b, a = cp["rmse_before"], cp["rmse_after"]
@@ -614,28 +626,29 @@ def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path)
     unit_a = report["config"]["display"]["angle_unit"]
     head = "".join(f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in _headline(report))
     rows = []
-    for n, p in report["block"]["parameters"].items():
-        k, unit = _unit_scale(n, report)
-        sd = None if p["sigma"] is None else p["sigma"] * k
+    for p in SolutionRecord.from_dict(report["block"]).parameters:
+        k, unit = _unit_scale(p.name, report)
+        sd = None if p.sigma is None else p.sigma * k
         d = decimals(sd)
-        v = "-" if p["value"] is None else f"{p['value'] * k:.{d}f}"
+        v = "-" if p.value is None else f"{p.value * k:.{d}f}"
         s = "-" if sd is None else f"{sd:.{d}f}"
-        t = "-" if p.get("t") is None else f"{p['t']:.1f}"
-        sig = {True: "yes", False: "no"}.get(p.get("significant"), "-")
-        rows.append(f"<tr><td>{esc(n)}</td><td class=n>{v}</td><td class=n>{s}</td>"
-                    f"<td class=n>{t}</td><td>{sig}</td><td>{unit}</td><td>{esc(p['status'])}</td>"
-                    f"<td>{esc(p.get('note', ''))}</td></tr>")
+        t = "-" if p.t_value is None else f"{p.t_value:.1f}"
+        sig = "-" if p.significant is None else "yes" if p.significant else "no"
+        rows.append(f"<tr><td>{esc(p.name)}</td><td class=n>{v}</td><td class=n>{s}</td>"
+                    f"<td class=n>{t}</td><td>{sig}</td><td>{unit}</td>"
+                    f"<td>{esc(p.status.value)}</td><td>{esc(p.note)}</td></tr>")
     flags = strip_flags(report)
     strips = ("<pre class=scroll>" + esc("\n".join(_strip_table(report, unit_a, list(flags), flags))) + "</pre>"
               + "<p>fails: F the congruency test, chi2 the strip's global test</p><pre class=scroll>"
               + esc("\n".join(f"{s}: {w}" for s, w in flags.items())) + "</pre>"
               if flags else "<p>none</p>")
-    found = sorted(report.get("blunders") or [], key=lambda b: -b["normalised_residual"])
+    found = sorted((Blunder.from_dict(b) for b in report.get("blunders") or []),
+                   key=lambda b: -b.normalised_residual)
     brows = "".join(
-        f"<tr><td>{esc(str(b['point']))}</td><td>{esc(' / '.join(map(str, b['models'])))}</td>"
-        f"<td class=n>{b['normalised_residual']:.1f}</td>"
-        + "".join(f"<td class=n>{1000 * v:.1f}</td>" for v in b["residual"])
-        + f"<td>{esc(b['found_in'])}</td></tr>" for b in found[:50])
+        f"<tr><td>{esc(b.point)}</td><td>{esc(' / '.join(b.models))}</td>"
+        f"<td class=n>{b.normalised_residual:.1f}</td>"
+        + "".join(f"<td class=n>{1000 * v:.1f}</td>" for v in b.residual)
+        + f"<td>{esc(b.found_in)}</td></tr>" for b in found[:50])
     blunders = (f"<p>{len(found)} tie pairs rejected" + (", the worst 50 shown" if len(found) > 50
                                                           else "") + "</p>"
                 + ("<table><tr><th>point</th><th>models</th><th>|w|</th><th>x (mm)</th>"

@@ -40,6 +40,7 @@ from .fit.fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
 from .fit.rigorous import Rigorous
 from .fit.selection import Setup, choose, parameter_table, with_leakage
 from .fit.statistics import congruency, global_test, truncation, variance_estimated
+from .records import GlobalTest, Status
 from .results import AdjustResult, Congruency, Solution, SolveResult
 
 __all__ = ["METHODS", "adjust_block", "corrected_table", "solve"]
@@ -121,8 +122,7 @@ def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: floa
     fit = fitter.block_normals(in_used, sel)
     block_sol = _estimate("block", fit, rows, setup, tuple(sorted(used, key=_order(block))), tau)
     if fitter.variance_estimated:
-        na = {"applicable": False, "passed": None,
-              "reason": "the variance components were estimated from these data"}
+        na = GlobalTest(False, None, reason="the variance components were estimated from these data")
         block_sol = replace(block_sol, global_test=na)
         strips = {k: replace(v, global_test=na) for k, v in strips.items()}
     return _Solved(strips, cong, block_sol, fit.pairs)
@@ -216,9 +216,9 @@ def _method_notes(method: str, control: Control | None, block_sol: Solution) -> 
     notes = ["method: rigorous (the parameters estimated with the independent-model adjustment, "
              "unbiased after a block adjustment)"]
     if control is None:
-        lost = [p.name for p in block_sol.parameters if p.status == "not_estimable"
+        lost = [p.name for p in block_sol.parameters if p.status is Status.NOT_ESTIMABLE
                 and p.name in ("phi1", "kappa1", "phi2", "omega2", "kappa2")
-                or p.status == "not_estimable" and p.name.startswith("pa")]
+                or p.status is Status.NOT_ESTIMABLE and p.name.startswith("pa")]
         notes.append("datum: free (no --control): the similarity-like part of the deformation "
                      "is not estimable" + (f" ({', '.join(lost)} here)" if lost else "") +
                      "; control at the strip ends (--control control.csv) makes phi2, kappa2 and "
@@ -234,13 +234,13 @@ def _method_notes(method: str, control: Control | None, block_sol: Solution) -> 
 def _not_determined(block_sol: Solution) -> list[str]:
     """Base parameters (orientation, pa, pb) neither estimated nor part of an estimated tied
     parameter (pb13 covers pb1 and pb3)."""
-    est = [p.name for p in block_sol.parameters if p.status == "estimated"]
+    est = [p.name for p in block_sol.parameters if p.status.has_value]
 
     def covered(name: str) -> bool:
         return any(e == name or (e[:2] == name[:2] and e[2:].isdigit() and name[2:] in e[2:])
                    for e in est)
 
-    return [p.name for p in block_sol.parameters if p.status == "not_estimable"
+    return [p.name for p in block_sol.parameters if p.status is Status.NOT_ESTIMABLE
             and (p.name in ("phi1", "kappa1", "phi2", "omega2", "kappa2") or p.name[:2] in ("pa", "pb"))
             and not covered(p.name)]
 
@@ -262,18 +262,18 @@ def _warn_statistics(block_sol: Solution, diag: Diagnostics, cfg: Config) -> Non
     blunders = diag.blunders
     if blunders:
         warnings.warn(f"data snooping rejected {len(blunders)} tie pair(s) as gross errors "
-                      f"(largest |w| {max(b['normalised_residual'] for b in blunders):.1f}); "
+                      f"(largest |w| {max(b.normalised_residual for b in blunders):.1f}); "
                       "see [[Blunders]]", BlunderWarning, stacklevel=3)
     test = block_sol.global_test
-    if test is not None and test.get("applicable", True) and test["passed"] is False:
-        warnings.warn(f"global test: sigma0 = {test['sigma0_ratio']:.3g} times the a priori sd "
-                      f"(chi2 = {test['statistic']:.1f}, dof {test['dof']}, p = {test['p_value']:.3g}); "
+    if test is not None and test.failed:
+        warnings.warn(f"global test: sigma0 = {test.sigma0_ratio:.3g} times the a priori sd "
+                      f"(chi2 = {test.statistic:.1f}, dof {test.dof}, p = {test.p_value:.3g}); "
                       "the a priori sd of the discrepancies do not fit the data", DataWarning,
                       stacklevel=3)
 
 
 def _warn(block_sol: Solution, cong: Congruency | None) -> None:
-    bad = [p.name for p in block_sol.parameters if p.status == "not_estimable"
+    bad = [p.name for p in block_sol.parameters if p.status is Status.NOT_ESTIMABLE
            and block_sol.estimate is not None and p.name in block_sol.estimate.param.names]
     if bad:
         warnings.warn(f"requested parameters not estimable block-wide: {', '.join(bad)}",

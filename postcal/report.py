@@ -11,10 +11,18 @@ from __future__ import annotations
 
 import math
 import textwrap
+from collections.abc import Mapping
 from typing import Any
 
 from .config import ANGLE_UNITS
 from .core.parameters import RO_NAMES
+from .records import (
+    Blunder,
+    ComponentsRecord,
+    ParameterResult,
+    Reliability,
+    SolutionRecord,
+)
 
 CORRELATION_SHOWN = 0.5
 WIDTH = 100  # screen width of every line of a summary
@@ -95,7 +103,7 @@ def _num(v: float | None, width: int = 10, digits: int = 3) -> str:
     return f"{'-':>{width}}" if v is None else f"{v:>{width}.{digits}f}"
 
 
-def _xyz(d: dict[str, float]) -> str:
+def _xyz(d: Mapping[str, float]) -> str:
     return "  ".join(f"{k} {1000 * v:8.1f}" for k, v in d.items())
 
 
@@ -104,25 +112,24 @@ def _note(text: str) -> str:
     return text.replace(" (", ", ").replace("(", "").replace(")", "")
 
 
-def render_parameters(params: dict[str, dict[str, Any]], angle_unit: str) -> list[str]:
+def render_parameters(params: tuple[ParameterResult, ...], angle_unit: str) -> list[str]:
     """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing.
 
     Value and sd have the decimals of the sd (two significant digits); t one decimal.
     """
     lines = [f"  {'name':<8}{'value':>11}{'sd':>10}{'t':>8}  {'unit':<6}status  (* significant)"]
-    for name, p in params.items():
-        k, unit = _scale(p["unit"], angle_unit)
-        val = None if p["value"] is None else p["value"] * k
-        sd = None if p["sigma"] is None else p["sigma"] * k
+    for p in params:
+        k, unit = _scale(p.unit, angle_unit)
+        val = None if p.value is None else p.value * k
+        sd = None if p.sigma is None else p.sigma * k
         d = decimals(sd)
-        t = p.get("t")
-        star = "*" if p.get("significant") else " "
+        t = p.t_value
+        star = "*" if p.significant else " "
         sval = "-" if val is None else f"{val:.{d}f}"
         ssd = "-" if sd is None else f"{sd:.{d}f}"
         st = "-" if t is None else f"{t:.1f}"
-        status = p["status"]
-        first = f"  {name:<8}{sval:>11}{ssd:>10}{st:>8}{star} {unit:<6}{status}"
-        note = _note(p["note"]) if p.get("note") else ""
+        first = f"  {p.name:<8}{sval:>11}{ssd:>10}{st:>8}{star} {unit:<6}{p.status.value}"
+        note = _note(p.note) if p.note else ""
         if note and len(first) + 3 + len(note) <= WIDTH:
             lines.append(f"{first} ({note})")
         else:
@@ -154,60 +161,33 @@ def pack(cells: list[str], sep: str = ";  ", indent: str = "  ") -> list[str]:
     return lines + ([indent + cur] if cur else [])
 
 
-def _components(vc: dict[str, Any]) -> str:
-    """The variance components: each estimated one with its sd, or why it has none."""
-    estimated, held = set(vc.get("estimated") or ()), set(vc.get("held") or ())
-
-    def part(name: str, label: str, key: str, scale: float, fmt: str, unit: str) -> str:
-        sd = vc.get(f"{key}_sd")
-        pm = f" +- {scale * sd:.2g}" if sd and name in estimated and name not in held else ""
-        why = (" (not significant: held at its floor)" if name in held
-               else " (given)" if name not in estimated else "")
-        return f"{label} {scale * vc[key]:{fmt}}{pm} {unit}{why}"
-
-    parts = [part("xy", "sd of a model coordinate X, Y", "sd_xy_m", 1000, ".1f", "mm"),
-             part("z", "Z", "sd_z_m", 1000, ".1f", "mm")]
-    if vc.get("image_sd_mm") is not None:
-        parts.append(part("image", "image coordinate (through the relative orientation)",
-                          "image_sd_mm", 1000, ".2f", "um"))
-    return "[[Variance components]] " + ", ".join(parts) + "; the solutions are weighted with them"
-
-
-def _global(g: dict[str, Any]) -> str:
-    if g.get("applicable") is False:
-        return f"global test: not applicable ({g['reason']})"
-    verdict = "passed" if g["passed"] else "FAILED"
-    return (f"global test: chi2 {g['statistic']:.1f}, {g['dof']} dof, p = {g['p_value']:.2g}: "
-            f"{verdict} at alpha {g['alpha']} (sigma0 against the a priori sd)")
-
-
 def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
     """A solution's statistics, parameters and correlations."""
+    rec = SolutionRecord.from_dict(sol)
     lines = [f"[[Statistics]] {label}",
-             f"  tie pairs {sol['tie_pairs']}, observations {sol['observations']}, "
-             f"degrees of freedom {sol['dof']}",
-             f"  sigma0 a posteriori {ratio(sol['sigma0'])} (unit weight: the a priori sd of DX, "
+             f"  tie pairs {rec.tie_pairs}, observations {rec.observations}, "
+             f"degrees of freedom {rec.dof}",
+             f"  sigma0 a posteriori {ratio(rec.sigma0)} (unit weight: the a priori sd of DX, "
              "DY, DZ have weight 1)",
-             f"  discrepancy RMS before (mm)  {_xyz(sol['rms_before'])}",
-             f"  discrepancy RMS after  (mm)  {_xyz(sol['rms_after'])}"]
-    g = sol.get("global_test")
-    if g is not None:
-        lines += wrap(_global(g))
-    if sol.get("message"):
-        lines += wrap(f"no estimate: {sol['message']}")
-    if "estimability" in sol:
-        e = sol["estimability"]
+             f"  discrepancy RMS before (mm)  {_xyz(rec.rms_before)}",
+             f"  discrepancy RMS after  (mm)  {_xyz(rec.rms_after)}"]
+    if rec.global_test is not None:
+        lines += wrap(rec.global_test.summary())
+    if rec.message:
+        lines += wrap(f"no estimate: {rec.message}")
+    if rec.estimability is not None:
+        e = rec.estimability
         lines.append(f"  estimability: rank {e['rank']}; smallest relative singular value "
                      f"{e['relative_singular_values'][0]:.2g}")
-    lines += ["[[Parameters]]"] + render_parameters(sol["parameters"], angle_unit)
+    lines += ["[[Parameters]]"] + render_parameters(rec.parameters, angle_unit)
     lines += [f"[[Correlations]] above {CORRELATION_SHOWN}"] + render_correlations(
-        sol["correlations"])
+        dict(rec.correlations))
     return "\n".join(lines)
 
 
-def _base_estimated(params: dict[str, dict[str, Any]]) -> list[str]:
-    return [n for n, p in params.items()
-            if p["status"] == "estimated" and not p.get("note", "").startswith("derived")]
+def solutions(report: dict[str, Any]) -> dict[str, SolutionRecord]:
+    """The strip solutions of a solve report, typed, by strip id."""
+    return {sid: SolutionRecord.from_dict(sol) for sid, sol in report["strips"].items()}
 
 
 def strip_flags(report: dict[str, Any]) -> dict[str, str]:
@@ -230,7 +210,7 @@ def strip_flags(report: dict[str, Any]) -> dict[str, str]:
     c = report.get("congruency") or {}
     rejected = list(c.get("rejected") or [])
     bad: list[tuple[tuple[int, float], str, str]] = []
-    for sid, sol in report["strips"].items():
+    for sid, sol in solutions(report).items():
         why, key = [], (2, 0.0)
         t = (c.get("strips") or {}).get(sid)
         if sid in rejected:
@@ -239,11 +219,11 @@ def strip_flags(report: dict[str, Any]) -> dict[str, str]:
         elif t and t.get("F") is not None and not t.get("congruent", True):
             why.append(f"F: not congruent, p = {t['p_value']:.2g}")
             key = (1, t["p_value"])
-        g = sol.get("global_test")
-        if g is not None and g.get("passed") is False:
-            why.append(f"chi2: global test failed, p = {g['p_value']:.2g}")
+        g = sol.global_test
+        if g is not None and g.failed:
+            why.append(f"chi2: global test failed, p = {g.p_value:.2g}")
             if key[0] == 2:
-                key = (2, -abs(math.log(max(g.get("sigma0_ratio") or sol["sigma0"] or 1, 1e-9))))
+                key = (2, -abs(math.log(max(g.sigma0_ratio or sol.sigma0 or 1, 1e-9))))
         if why:
             bad.append((key, sid, "; ".join(why)))
     bad.sort(key=lambda x: x[0])
@@ -255,9 +235,10 @@ def _strip_table(report: dict[str, Any], angle_unit: str, strips: list[str] | No
     """Strip, pairs, sigma0, test flag and the parameters as value(sd), split into blocks of
     columns that fit :data:`WIDTH` (angles, then p terms)."""
     sel = list(report["strips"]) if strips is None else strips
-    names = _base_estimated(report["block"]["parameters"])
+    sols = solutions(report)
+    names = SolutionRecord.from_dict(report["block"]).unknowns
     for sid in sel:
-        names += [n for n in _base_estimated(report["strips"][sid]["parameters"]) if n not in names]
+        names += [n for n in sols[sid].unknowns if n not in names]
     if not sel:
         return ["  none"]
     idw = max(5, *(len(str(s)) for s in sel)) + 1
@@ -273,18 +254,18 @@ def _strip_table(report: dict[str, Any], angle_unit: str, strips: list[str] | No
         lines.append(f"  {'strip':<{idw}}{'pairs':>6}{'sigma0':>8}{'fails':>7}"
                      + "".join(f"{n:>{cell}}" for n in chunk))
         for sid in sel:
-            sol = report["strips"][sid]
+            sol = sols[sid]
             cells = []
             for n in chunk:
-                p = sol["parameters"].get(n)
-                if p is None or p["value"] is None:
+                p = sol.parameter(n)
+                if p is None or p.value is None:
                     cells.append(f"{'-':>{cell}}")
                     continue
-                k, _ = _scale(p["unit"], angle_unit)
-                txt = value_sd(p["value"] * k, None if p["sigma"] is None else p["sigma"] * k)
+                k, _ = _scale(p.unit, angle_unit)
+                txt = value_sd(p.value * k, None if p.sigma is None else p.sigma * k)
                 cells.append(f"{txt:>{cell}}")
             flag = ",".join(w.split(":")[0] for w in flags[sid].split("; ")) if sid in flags else "ok"
-            lines.append(f"  {str(sid):<{idw}}{sol['tie_pairs']:>6}{ratio(sol['sigma0']):>8}"
+            lines.append(f"  {str(sid):<{idw}}{sol.tie_pairs:>6}{ratio(sol.sigma0):>8}"
                          f"{flag:>7}" + "".join(cells))
     return lines
 
@@ -396,7 +377,7 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
     lines += ["", render_solution("block", report["block"], unit)]
     vc = (report.get("variance_components") or {}).get("block")
     if vc:
-        lines += wrap(_components(vc), "")
+        lines += wrap(ComponentsRecord.from_dict(vc).summary(), "")
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
               + _xyz(corr["max_abs"])]
@@ -482,13 +463,13 @@ def _blunders(report: dict[str, Any], full: bool = True) -> list[str]:
     robust = report["config"]["estimation"].get("robust", "none")
     if not snoop and robust == "none":
         return ["  off (estimation.snooping: false)"]
-    found = list(report.get("blunders") or [])
+    found = [Blunder.from_dict(b) for b in report.get("blunders") or []]
     limit = 20 if full else SHOWN_BLUNDERS
     lines = []
     if report["method"] == "rigorous":
         lines += wrap("screened on the tie-pair discrepancies; both model points of a rejected pair "
                       "left the adjustment")
-    worst = sorted(found, key=lambda b: -b["normalised_residual"])[:limit]
+    worst = sorted(found, key=lambda b: -b.normalised_residual)[:limit]
     lines.append(f"  {plural(len(found), 'tie pair')} rejected"
                  + (f", the worst {len(worst)} shown" if len(worst) < len(found) else "")
                  + (":" if found else ""))
@@ -496,22 +477,18 @@ def _blunders(report: dict[str, Any], full: bool = True) -> list[str]:
         lines.append(f"  {'point':<10}{'models':<22}{'|w|':>5}{'x':>8}{'y':>8}{'z':>8}  found in")
         lines.append(f"  {'':<10}{'':<22}{'':>5}{'residual (mm)':>24}")
     for b in worst:
-        models = f"{b['models'][0]} / {b['models'][1]}"
-        res = "".join(f"{1000 * v:8.1f}" for v in b["residual"])
-        where = b["found_in"].split(" (")[0] + (" (kept)" if "kept in" in b["found_in"] else "")
-        lines.append(f"  {str(b['point']):<10}{models:<22}{b['normalised_residual']:>5.1f}{res}  {where}")
-    if any("kept in" in b["found_in"] for b in worst):
+        models = f"{b.models[0]} / {b.models[1]}"
+        res = "".join(f"{1000 * v:8.1f}" for v in b.residual)
+        where = b.solution + (" (kept)" if b.kept else "")
+        lines.append(f"  {b.point:<10}{models:<22}{b.normalised_residual:>5.1f}{res}  {where}")
+    if any(b.kept for b in worst):
         lines += wrap("(kept): the pair is rejected but its point stays in the adjustment, which "
                       "its models need")
     if len(found) > len(worst):
         lines.append(f"  ... {len(found) - len(worst)} more in the JSON report (blunders)")
     rel = report.get("reliability")
     if rel:
-        m = rel["mdb_m"]
-        lines += wrap(f"reliability: redundancy mean {rel['redundancy']['mean']:.2f}, min "
-                      f"{rel['redundancy']['min']:.2f}; minimal detectable blunder, median (mm): "
-                      + "  ".join(f"{k} {1000 * m[k]['median']:.0f}" for k in "xyz")
-                      + f"; {plural(rel['undetectable'], 'pair')} where a blunder is undetectable")
+        lines += wrap(Reliability.from_dict(rel).summary())
     return lines
 
 

@@ -14,6 +14,13 @@ import numpy as np
 from .adjustment import Observations, Reduced, State, transformed_rows
 from .core.block import Block
 from .core.estimation import Estimate, FTest
+from .records import (
+    Blunder,
+    ComponentsRecord,
+    GlobalTest,
+    ParameterResult,
+    Reliability,
+)
 from .report import render_adjustment, render_solution, render_text
 
 HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report
@@ -136,34 +143,6 @@ def compact_figures(fig: dict[str, Any] | None) -> dict[str, Any] | None:
 
 
 @dataclass(frozen=True)
-class ParameterResult:
-    """One named parameter of one solution."""
-
-    name: str
-    value: float | None  # rad for angles, um for p terms; None when not estimated
-    sigma: float | None  # standard deviation a posteriori, same unit
-    unit: str
-    status: str  # "estimated", "fixed" (held at 0 by the parameter list) or "not_estimable"
-    note: str = ""  # why a number is missing, or how the value was derived
-    significant: bool | None = None  # t test: |value/sigma| above the two-sided t quantile at alpha
-
-    @property
-    def t_value(self) -> float | None:
-        if self.value is None or not self.sigma:
-            return None
-        return self.value / self.sigma
-
-    def to_dict(self) -> dict[str, Any]:
-        out = {"value": self.value, "sigma": self.sigma, "unit": self.unit, "status": self.status}
-        if self.t_value is not None:
-            out["t"] = self.t_value
-            out["significant"] = self.significant
-        if self.note:
-            out["note"] = self.note
-        return out
-
-
-@dataclass(frozen=True)
 class Solution:
     """A least-squares solution of one group of tie pairs (a strip or the block)."""
 
@@ -178,7 +157,7 @@ class Solution:
     rms_after: tuple[float, float, float]  # the same after correction (residuals), m
     strips: tuple[str, ...] = ()  # strips whose pairs entered
     message: str = ""  # why there is no estimate
-    global_test: dict[str, Any] | None = None  # chi-square test of sigma0 against the a priori sd (=1)
+    global_test: GlobalTest | None = None  # chi-square test of sigma0 against the a priori sd (=1)
 
     def parameter(self, name: str) -> ParameterResult:
         for p in self.parameters:
@@ -190,7 +169,7 @@ class Solution:
     def values(self) -> dict[str, float]:
         """Estimated values by name (rad, um)."""
         return {p.name: p.value for p in self.parameters
-                if p.status == "estimated" and p.value is not None}  # estimated: always a value
+                if p.status.has_value and p.value is not None}  # has_value: always a value
 
     def correlations(self) -> tuple[tuple[str, ...], np.ndarray]:
         """Names and correlation matrix of the estimated (named) parameters."""
@@ -218,7 +197,7 @@ class Solution:
                 "relative_singular_values": [float(f"{v:.4g}") for v in self.estimate.singular_values],
             }
         if self.global_test is not None:
-            out["global_test"] = dict(self.global_test)
+            out["global_test"] = self.global_test.to_dict()
         if self.strips:
             out["strips"] = list(self.strips)
         if self.message:
@@ -267,12 +246,13 @@ class SolveResult:
     corrections: np.ndarray = field(repr=False)  # (n, 3) correction added to every row, m
     config: dict[str, Any] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
-    blunders: tuple[dict[str, Any], ...] = ()  # tie pairs rejected by data snooping, in order of rejection
-    reliability: dict[str, Any] | None = None  # redundancy numbers and minimal detectable blunders (block-wide)
+    blunders: tuple[Blunder, ...] = ()  # tie pairs rejected by data snooping, in order of rejection
+    reliability: Reliability | None = None  # redundancy numbers and minimal detectable blunders (block-wide)
     adjustment_before: AdjustResult | None = None  # rigorous: plain adjustment of the input
     adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
     figures: dict[str, Any] | None = None  # data for the figures of postcal report (see pipeline.figure_data)
-    variance_components: dict[str, Any] | None = None  # per solution: sd factors of DX/DY and DZ (if estimated)
+    # per solution ("block", strip ids, "congruency"): the estimated sd (None: sd given)
+    variance_components: dict[str, ComponentsRecord] | None = None
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
     flights: dict[str, Any] | None = None  # per strip: first and last photo, photos, azimuth (deg)
 
@@ -289,9 +269,11 @@ class SolveResult:
             "correction": {"parameters": self.correct_with,
                            "max_abs": dict(zip("xyz", np.abs(self.corrections).max(axis=0)
                                                .tolist()))},
-            "blunders": list(self.blunders), "reliability": self.reliability,
+            "blunders": [b.to_dict() for b in self.blunders],
+            "reliability": None if self.reliability is None else self.reliability.to_dict(),
             "figures": compact_figures(self.figures),
-            "variance_components": self.variance_components,
+            "variance_components": None if self.variance_components is None else
+            {k: v.to_dict() for k, v in self.variance_components.items()},
             "config": self.config, "warnings": list(self.warnings), "notes": list(self.notes),
             "flights": self.flights,
             **self._adjustments(),

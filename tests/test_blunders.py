@@ -47,7 +47,7 @@ def _blundered(share=0.01, seed=5):
 def _within_3_sigma(sol, truth):
     out = {}
     for p in sol.parameters:
-        if p.status == "estimated" and not p.note.startswith("derived"):
+        if p.status.is_unknown:
             out[p.name] = abs(p.value - named_truth(p.name, truth)) / p.sigma
     return out
 
@@ -57,18 +57,18 @@ def test_snooping_finds_the_blunders_and_keeps_the_good_points():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = postcal.solve(block, _config(), method="direct")
-    found = {b["point"] for b in result.blunders}
+    found = {b.point for b in result.blunders}
     assert bad <= found, f"missed {bad - found}"
     false = found - bad
     assert len(false) <= 0.005 * n_tie
     z = _within_3_sigma(result.block, truth["parameters"])
     assert max(z.values()) < 3, z
     assert 0.85 < result.block.sigma0 < 1.15
-    assert result.block.global_test["passed"]
+    assert result.block.global_test.passed
     b = result.blunders[0]
-    assert set(b) == {"point", "models", "residual", "normalised_residual", "redundancy",
-                      "found_in"}
-    assert b["normalised_residual"] > 3.59 and len(b["models"]) == 2
+    assert set(b.to_dict()) == {"point", "models", "residual", "normalised_residual",
+                                "redundancy", "found_in"}
+    assert b.normalised_residual > 3.59 and len(b.models) == 2
 
 
 def test_without_snooping_the_same_block_fails():
@@ -78,7 +78,7 @@ def test_without_snooping_the_same_block_fails():
         result = postcal.solve(block, _config(snooping=False), method="direct")
     assert result.blunders == ()
     assert result.block.sigma0 > 1.2  # inflated by the gross errors
-    assert not result.block.global_test["passed"]
+    assert not result.block.global_test.passed
 
 
 def test_clean_block_rejects_almost_nothing():
@@ -89,10 +89,10 @@ def test_clean_block_rejects_almost_nothing():
         result = postcal.solve(block, _config(), method="direct")
     assert len(result.blunders) <= 0.005 * (table["kind"] == "tie").sum()
     rel = result.reliability
-    assert 0.5 < rel["redundancy"]["mean"] <= 1.0
+    assert 0.5 < rel.redundancy["mean"] <= 1.0
     # MDB = delta0 sigma0 sd / sqrt(r): about 4.13 * 0.07 m for a redundancy near 1
-    assert 0.25 < rel["mdb_m"]["x"]["median"] < 0.5
-    assert len(rel["per_pair"]["index"]) == rel["pairs"]
+    assert 0.25 < rel.mdb_m["x"]["median"] < 0.5
+    assert rel.per_pair is not None and len(rel.per_pair["index"]) == rel.pairs
 
 
 def test_global_test_flags_wrong_a_priori_sd():
@@ -101,8 +101,8 @@ def test_global_test_flags_wrong_a_priori_sd():
     cfg = config_for(SPEC, sd_xy=0.02 / np.sqrt(2), sd_z=0.03 / np.sqrt(2))  # far too optimistic
     with pytest.warns(postcal.DataWarning, match="global test"):
         result = postcal.solve(block, cfg, method="direct")
-    assert not result.block.global_test["passed"]
-    assert result.block.global_test["sigma0_ratio"] > 2
+    assert not result.block.global_test.passed
+    assert result.block.global_test.sigma0_ratio > 2
 
 
 def test_t_tests_and_auto_significant():
@@ -116,15 +116,15 @@ def test_t_tests_and_auto_significant():
         auto = postcal.solve(block, config_for(spec, pairs="all"), method="direct")
         sig = postcal.solve(block, config_for(spec, pairs="all", params="auto-significant"), method="direct")
     pb = auto.block.parameter("pb13")
-    assert pb.status == "estimated" and pb.significant is False
+    assert pb.status == "tied" and pb.significant is False
     assert auto.block.parameter("phi1").significant is True
-    kept = {p.name for p in sig.block.parameters if p.status == "estimated"}
+    kept = {p.name for p in sig.block.parameters if p.status.has_value}
     assert "pb13" not in kept and {"phi1", "kappa1", "omega2", "kappa2"} <= kept
     dropped = {p.name for p in auto.block.parameters
-               if p.status == "estimated" and not p.note.startswith("derived")} - kept
+               if p.status.is_unknown} - kept
     assert all(auto.block.parameter(n).significant is False for n in dropped)
     assert all(p.significant for p in sig.block.parameters
-               if p.status == "estimated" and not p.note.startswith("derived"))
+               if p.status.is_unknown)
 
 
 def test_strong_correlation_is_a_warning():
@@ -144,7 +144,7 @@ def test_robust_alternative(method):
     z = _within_3_sigma(result.block, truth["parameters"])
     assert max(z.values()) < 3, z
     if method == "danish":  # redescending: the gross errors end with (almost) no weight
-        assert bad <= {b["point"] for b in result.blunders}
+        assert bad <= {b.point for b in result.blunders}
 
 
 def test_rigorous_method_screens_blunders_first():
@@ -169,14 +169,14 @@ def test_rigorous_method_screens_blunders_first():
         bad = postcal.solve(block_from_table(table, "blunder"), cfg, method="rigorous", control=ctrl)
         off = postcal.solve(block_from_table(table, "blunder"), cfg.with_overrides(
             estimation={"snooping": False}), method="rigorous", control=ctrl)
-    assert table["point"].iloc[hit] in {b["point"] for b in bad.blunders}
+    assert table["point"].iloc[hit] in {b.point for b in bad.blunders}
     for n in ("phi1", "kappa1", "omega2"):
         ref = clean.block.parameter(n)
         assert abs(bad.block.parameter(n).value - ref.value) < ref.sigma
     # left in, the gross error is taken for height noise (the components are estimated): the
     # height component and the sd of the parameters grow
     vc_off, vc_bad = off.variance_components["block"], bad.variance_components["block"]
-    assert vc_off["sd_z_m"] > 5 * vc_bad["sd_z_m"]
+    assert vc_off.sd_z_m > 5 * vc_bad.sd_z_m
     assert off.block.parameter("phi1").sigma > 3 * bad.block.parameter("phi1").sigma
 
 
@@ -193,7 +193,7 @@ def test_screening_never_leaves_a_junction_hinged():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = postcal.solve(block, cfg, method="rigorous", control=None)
-    notes = {b["point"]: b["found_in"] for b in result.blunders}
+    notes = {b.point: b.found_in for b in result.blunders}
     assert {"T005_-01", "T005_+01"} <= set(notes)
     assert sum("kept in the adjustment" in n for n in notes.values()) == 1
 
@@ -209,8 +209,8 @@ def test_variance_components_recover_the_noise_of_each_group():
         warnings.simplefilter("ignore")
         result = postcal.solve(block, cfg, method="direct")
     vc = result.variance_components["block"]
-    assert vc["sd_xy_m"] == pytest.approx(0.02, rel=0.1)  # sd of one model coordinate
-    assert vc["sd_z_m"] == pytest.approx(0.06, rel=0.1)
+    assert vc.sd_xy_m == pytest.approx(0.02, rel=0.1)  # sd of one model coordinate
+    assert vc.sd_z_m == pytest.approx(0.06, rel=0.1)
     assert 0.9 < result.block.sigma0 < 1.1
     z = _within_3_sigma(result.block, truth["parameters"])
     assert max(z.values()) < 3

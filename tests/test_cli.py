@@ -119,7 +119,7 @@ def test_pairs_and_params_options(work):
     assert r.exit_code == 0, r.output
     report = json.loads((work / "r.json").read_text())
     params = report["block"]["parameters"]
-    assert params["pa13"]["status"] == "estimated" and params["pb2"]["status"] == "fixed"
+    assert params["pa13"]["status"] == "tied" and params["pb2"]["status"] == "fixed"
     assert report["config"]["estimation"]["pairs"] == "same-strip"
     r = run("solve", work / "block.csv", "--method", "direct", "--config", work / "postcal.yaml", "--params", "phi7")
     assert r.exit_code == 2 and "unknown parameter" in r.output

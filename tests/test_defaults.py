@@ -125,7 +125,7 @@ def test_leakage_note_predicts_the_shift_of_the_estimates():
     res = postcal.solve(block, config_for(spec, pairs="all", params=names), method="direct")
     checked, largest = 0, 0.0
     for p in res.block.parameters:
-        if p.status != "estimated" or "absorbs" not in p.note:
+        if not p.status.is_unknown or "absorbs" not in p.note:
             continue
         shift, size = 0.0, 0.0
         for g, unit, b in re.findall(r"([+-][0-9.e+-]+) \S+ per (\S+) of (\w+)", p.note):

@@ -16,7 +16,7 @@ warnings.simplefilter("ignore", postcal.PostcalWarning)
 
 
 def _estimated(sol):
-    return {p.name: p for p in sol.parameters if p.status == "estimated" and "derived" not in p.note}
+    return {p.name: p for p in sol.parameters if p.status.is_unknown}
 
 
 @pytest.mark.parametrize("strips, pairs, relief, expected", [

@@ -239,7 +239,7 @@ def test_noisy_round_trip_within_three_sigma(tmp_path):
     result = postcal.solve(block, cfg, method="rigorous", control=ctrl)
     truth = sim.truth["parameters"]
     est = {p.name: p for p in result.block.parameters
-           if p.status == "estimated" and not p.note.startswith("derived")}
+           if p.status.is_unknown}
     assert set(RO) <= set(est) and "pa2" in est
     for n, p in est.items():
         assert abs(p.value - named_truth(n, truth)) < 3 * p.sigma, n

@@ -25,7 +25,7 @@ RO = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
 
 def _estimated(sol):
     return {p.name: p for p in sol.parameters
-            if p.status == "estimated" and not p.note.startswith("derived")}
+            if p.status.is_unknown}
 
 
 def _adjusted_strip():

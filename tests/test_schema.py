@@ -25,6 +25,7 @@ from postcal import photosim
 from postcal.cli import main
 from postcal.pipeline import adjust_block
 from postcal.reading import block_from_table, write_csv
+from postcal.records import Blunder, ComponentsRecord, Reliability, SolutionRecord, Status
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT / "samples"
@@ -180,13 +181,58 @@ def blunder_photo(photo):
     return sim, block_from_table(sim.block, "sim/blunders.csv"), cfg
 
 
-@pytest.mark.parametrize("method", ["direct", "rigorous"])
-def test_report_with_blunders(validators, blunder_photo, method):
+@pytest.fixture(scope="module")
+def blunder_reports(blunder_photo) -> dict[str, dict]:
     sim, block, cfg = blunder_photo
-    control = sim.control_points() if method == "rigorous" else None
-    report = _quiet_solve(block, cfg, method=method, control=control)
+    return {method: _quiet_solve(block, cfg, method=method,
+                                 control=sim.control_points() if method == "rigorous" else None)
+            for method in ("direct", "rigorous")}
+
+
+@pytest.mark.parametrize("method", ["direct", "rigorous"])
+def test_report_with_blunders(validators, blunder_reports, method):
+    report = blunder_reports[method]
     assert report["blunders"], "the simulated gross errors were not found"
     assert_valid(validators["report"], report)
+
+
+def _read_back(report: dict) -> set[str]:
+    """Every typed record of a report read back from its JSON form gives that form again;
+    returns the statuses seen."""
+    doc = json.loads(json.dumps(report, allow_nan=False))
+    seen = set()
+    for sol in [doc["block"], *doc["strips"].values()]:
+        rec = SolutionRecord.from_dict(sol)
+        assert [p.name for p in rec.parameters] == list(sol["parameters"])
+        for p in rec.parameters:
+            assert p.to_dict() == sol["parameters"][p.name]
+            seen.add(p.status.value)
+            # the status says what the name says: pd, ps derived; several rows tied
+            if p.name[:2] in ("pd", "ps") and p.value is not None:
+                assert p.status is Status.DERIVED and p.significant is None
+            elif p.value is not None and p.name[:2] in ("pa", "pb") and len(p.name) > 3:
+                assert p.status is Status.TIED
+            assert p.status.has_value == (p.value is not None)
+        if sol.get("global_test") is not None:
+            assert rec.global_test is not None and rec.global_test.to_dict() == sol["global_test"]
+    assert [Blunder.from_dict(b).to_dict() for b in doc["blunders"]] == doc["blunders"]
+    if doc["reliability"] is not None:
+        assert Reliability.from_dict(doc["reliability"]).to_dict() == doc["reliability"]
+    for vc in (doc["variance_components"] or {}).values():
+        assert ComponentsRecord.from_dict(vc).to_dict() == vc
+    return seen
+
+
+def test_typed_records_read_back_every_kind_of_report(request):
+    """The records the summary, the HTML page and the figures read (postcal.records) lose
+    nothing of report.json, for every kind of report; tied and derived parameters have a
+    status of their own."""
+    seen: set[str] = set()
+    for name in ("direct_strip", "rigorous_free", "blunder_reports"):
+        value = request.getfixturevalue(name)
+        for report in (value.values() if name == "blunder_reports" else [value]):
+            seen |= _read_back(report)
+    assert {"estimated", "tied", "derived", "not_estimable"} <= seen
 
 
 def test_report_of_robust_reweighting(validators, blunder_photo):

@@ -98,10 +98,10 @@ def test_global_test_is_two_sided(q, passed):
     dof = 40
     omega = stats.chi2.ppf(q, dof)  # q = P(chi2 <= omega)
     g = global_test(omega, dof, 0.05)
-    assert g["p_value"] == pytest.approx(2 * min(q, 1 - q), rel=1e-6)
-    assert g["passed"] is passed
-    assert g["sigma0_ratio"] == pytest.approx(math.sqrt(omega / dof))
-    assert chi2_two_sided(omega, dof) == pytest.approx(g["p_value"])
+    assert g.p_value == pytest.approx(2 * min(q, 1 - q), rel=1e-6)
+    assert g.passed is passed
+    assert g.sigma0_ratio == pytest.approx(math.sqrt(omega / dof))
+    assert chi2_two_sided(omega, dof) == pytest.approx(g.p_value)
 
 
 def test_snooping_truncation_is_the_mean_square_of_the_kept_normal_variates():
@@ -119,14 +119,14 @@ def test_global_test_divides_omega_by_the_truncation():
     dof, tau = 100_000, 0.99
     omega = tau * stats.chi2.ppf(0.3, dof)
     g = global_test(omega, dof, 0.05, truncation=tau)
-    assert g["p_value"] == pytest.approx(0.6, rel=1e-6) and g["passed"] is True
-    assert global_test(omega, dof, 0.05)["passed"] is False  # 1 % low on 10^5 dof
+    assert g.p_value == pytest.approx(0.6, rel=1e-6) and g.passed is True
+    assert global_test(omega, dof, 0.05).passed is False  # 1 % low on 10^5 dof
 
 
 def test_global_test_not_applicable_when_the_variance_is_estimated():
     g = global_test(1000.0, 10, 0.05, estimated=True)  # would fail badly if it were tested
-    assert g["applicable"] is False and g["passed"] is None and g["p_value"] is None
-    assert "estimated" in g["reason"]
+    assert g.applicable is False and g.passed is None and g.p_value is None
+    assert "estimated" in g.reason
 
 
 SPEC = BlockSpec(strips=3, photos=14, params=TRUE, model_noise=(0.02, 0.04), seed=23)
@@ -147,21 +147,21 @@ def test_global_test_fails_for_a_wrong_sd_on_either_side(factor, side):
     chi-square of Omega."""
     res, caught = _solve(sd_xy=0.02 * factor, sd_z=0.04 * factor)
     g = res.block.global_test
-    assert g["applicable"] is True and g["passed"] is False
-    assert g["truncation"] == snooping_truncation(0.001)  # direct method, snooping on
-    x = g["statistic"] / g["truncation"]
-    p = 2 * min(stats.chi2.cdf(x, g["dof"]), stats.chi2.sf(x, g["dof"]))
-    assert g["p_value"] == pytest.approx(min(p, 1.0), rel=1e-6, abs=1e-300)
-    assert (g["sigma0_ratio"] > 1) == (side == "large")
+    assert g.applicable is True and g.passed is False
+    assert g.truncation == snooping_truncation(0.001)  # direct method, snooping on
+    x = g.statistic / g.truncation
+    p = 2 * min(stats.chi2.cdf(x, g.dof), stats.chi2.sf(x, g.dof))
+    assert g.p_value == pytest.approx(min(p, 1.0), rel=1e-6, abs=1e-300)
+    assert (g.sigma0_ratio > 1) == (side == "large")
     assert any("global test" in str(w.message) for w in caught)
 
 
 def test_global_test_passes_with_the_true_sd_and_is_not_applicable_without():
     res, _ = _solve(sd_xy=0.02, sd_z=0.04)
-    assert res.block.global_test["passed"] is True
+    assert res.block.global_test.passed is True
     est, caught = _solve()
     g = est.block.global_test
-    assert g["applicable"] is False and g["passed"] is None
+    assert g.applicable is False and g.passed is None
     assert not any("global test" in str(w.message) for w in caught)
     assert "global test: not applicable" in est.summary()
 
@@ -182,7 +182,7 @@ def test_parameter_t_tests_and_derived_pd_ps():
     names = est.param.names
     t = stats.t.isf(0.05 / 2, sol.dof)
     for p in sol.parameters:
-        if p.status == "estimated" and not p.note.startswith("derived"):
+        if p.status.is_unknown:
             i = names.index(p.name)
             assert p.sigma == pytest.approx(sol.sigma0 * math.sqrt(est.cofactor[i, i]))
             assert p.significant is bool(abs(p.value) / p.sigma > t)

@@ -114,9 +114,9 @@ def test_rigorous_default_estimates_the_image_noise():
     block = block_from_table(sim.block, "simulated")
     result = postcal.solve(block, cfg, control=sim.control_points())
     vc = result.variance_components["block"]
-    assert "image" in vc["estimated"]
-    assert 0.002 < vc["image_sd_mm"] < 0.008
-    assert result.block.global_test["applicable"] is False
+    assert "image" in vc.estimated
+    assert 0.002 < vc.image_sd_mm < 0.008
+    assert result.block.global_test.applicable is False
     assert result.method == "rigorous"
 
 
@@ -134,7 +134,7 @@ def _one_photo_seed(seed: int) -> dict[str, tuple[float, float]]:
     res = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
     truth = sim.truth["parameters"]
     return {p.name: (p.value - truth[p.name], p.sigma) for p in res.block.parameters
-            if p.status == "estimated" and p.name in truth}
+            if p.status.has_value and p.name in truth}
 
 
 def test_reported_sd_agree_with_the_scatter_over_seeds():
@@ -172,4 +172,4 @@ def test_components_are_not_inflated_by_the_x_parallax_field():
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
         model={"sd_xy": 0.001, "sd_z": 0.001})
     result = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
-    assert result.variance_components["block"]["image_sd_mm"] < 0.001  # mm: under 1 um
+    assert result.variance_components["block"].image_sd_mm < 0.001  # mm: under 1 um

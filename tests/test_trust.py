@@ -40,11 +40,11 @@ def test_clean_block_flags_at_most_the_snooping_level(clean):
 def test_clean_block_components_recover_the_noise(clean):
     vc = clean.variance_components["block"]
     for key, true in (("xy", NOISE[0]), ("z", NOISE[1])):
-        est, sd = vc[f"sd_{key}_m"], vc[f"sd_{key}_m_sd"]
+        est, sd = getattr(vc, f"sd_{key}_m"), getattr(vc, f"sd_{key}_m_sd")
         assert 0 < sd < 0.05 * true
         assert abs(est - true) < 4 * sd, (key, est, sd)
     g = clean.block.global_test
-    assert g["applicable"] is False and g["passed"] is None
+    assert g.applicable is False and g.passed is None
     assert not any("global test" in w for w in clean.warnings)
 
 
@@ -60,10 +60,10 @@ def test_blundered_block_without_sd_finds_the_blunders_and_the_noise():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = postcal.solve(block, cfg, method="direct")
-    found = {b["point"] for b in result.blunders}
+    found = {b.point for b in result.blunders}
     assert bad <= found, f"missed {bad - found}"
     assert len(found - bad) <= 0.005 * n_tie
     vc = result.variance_components["block"]
     for key, true in (("xy", SD[0]), ("z", SD[1])):
-        assert abs(vc[f"sd_{key}_m"] - true) < 4 * vc[f"sd_{key}_m_sd"], (key, vc)
-    assert result.block.global_test["applicable"] is False
+        assert abs(getattr(vc, f"sd_{key}_m") - true) < 4 * getattr(vc, f"sd_{key}_m_sd"), (key, vc)
+    assert result.block.global_test.applicable is False

@@ -55,7 +55,7 @@ def _photo(seed: int, noise: float, model_noise: tuple[float, float] = (0.0, 0.0
     cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
         estimation={"snooping": False})
     res = postcal.solve(block_from_table(table, "sim"), cfg, control=sim.control_points())
-    vc: dict[str, float] = res.variance_components["block"]
+    vc = res.variance_components["block"]
     return vc
 
 
@@ -65,10 +65,11 @@ def test_image_noise_alone_leaves_the_model_components_at_their_floor():
     2-3 cm for each)."""
     for seed in (1, 2, 3):
         vc = _photo(seed, 5.0)
-        assert abs(vc["image_sd_mm"] - 0.005) < 3 * vc["image_sd_mm_sd"], seed
+        assert abs(vc.image_sd_mm - 0.005) < 3 * vc.image_sd_mm_sd, seed
         for k in ("sd_xy_m", "sd_z_m"):
-            sd = vc[f"{k}_sd"]
-            assert vc[k] < 0.003 or (sd is not None and vc[k] < 2.5 * sd), (seed, k, vc[k], sd)
+            sd = getattr(vc, f"{k}_sd")
+            v = getattr(vc, k)
+            assert v < 0.003 or (sd is not None and v < 2.5 * sd), (seed, k, v, sd)
 
 
 def test_added_model_noise_is_found_beside_the_image_noise():
@@ -77,11 +78,11 @@ def test_added_model_noise_is_found_beside_the_image_noise():
     their sd.  (On 2 strips of 8 photos the image and model components cannot be told apart:
     one of them takes the other's variance.)"""
     vc = _photo(4, 3.0, (0.04, 0.08), strips=4, photos=12)
-    assert vc["held"] == []
-    assert abs(vc["image_sd_mm"] - 0.003) < 3 * vc["image_sd_mm_sd"]
-    assert abs(vc["sd_xy_m"] - 0.04) < 3 * vc["sd_xy_m_sd"]
-    assert abs(vc["sd_z_m"] - 0.08) < 3 * vc["sd_z_m_sd"]
-    assert vc["sd_xy_m_sd"] < 0.02 and vc["sd_z_m_sd"] < 0.04  # and not vacuously wide
+    assert vc.held == ()
+    assert abs(vc.image_sd_mm - 0.003) < 3 * vc.image_sd_mm_sd
+    assert abs(vc.sd_xy_m - 0.04) < 3 * vc.sd_xy_m_sd
+    assert abs(vc.sd_z_m - 0.08) < 3 * vc.sd_z_m_sd
+    assert vc.sd_xy_m_sd < 0.02 and vc.sd_z_m_sd < 0.04  # and not vacuously wide
 
 
 @pytest.mark.parametrize("noise", [5.0])
@@ -89,8 +90,8 @@ def test_precision_of_the_image_component_matches_its_scatter(noise):
     """The reported sd of the image component against its scatter over 12 seeds: within a
     factor 1.8 (12 seeds leave about 20 % on the empirical sd)."""
     got = [_photo(s, noise) for s in range(10, 22)]
-    est = np.array([g["image_sd_mm"] for g in got])
-    rep = np.mean([g["image_sd_mm_sd"] for g in got])
+    est = np.array([g.image_sd_mm for g in got])
+    rep = np.mean([g.image_sd_mm_sd for g in got])
     ratio = rep / est.std(ddof=1)
     assert 1 / 1.8 < ratio < 1.8, ratio
     assert abs(est.mean() - noise / 1000) < 4 * est.std(ddof=1) / np.sqrt(len(est))
@@ -108,6 +109,6 @@ def test_model_noise_of_a_plain_block_is_found_by_the_rigorous_default():
         warnings.simplefilter("ignore")
         res = postcal.solve(block, config_for(spec))
     vc = res.variance_components["block"]
-    assert abs(vc["sd_xy_m"] - 0.01) < 3 * vc["sd_xy_m_sd"] and vc["sd_xy_m_sd"] < 0.001
-    assert abs(vc["sd_z_m"] - 0.025) < 3 * vc["sd_z_m_sd"] and vc["sd_z_m_sd"] < 0.003
-    assert vc["held"] == ["image"]
+    assert abs(vc.sd_xy_m - 0.01) < 3 * vc.sd_xy_m_sd and vc.sd_xy_m_sd < 0.001
+    assert abs(vc.sd_z_m - 0.025) < 3 * vc.sd_z_m_sd and vc.sd_z_m_sd < 0.003
+    assert vc.held == ("image",)

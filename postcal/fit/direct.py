@@ -8,7 +8,6 @@ also screens the blunders for the rigorous fitter.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
 
 import numpy as np
 
@@ -23,6 +22,7 @@ from ..core.estimation import (
 )
 from ..core.estimation import estimate_components as pair_components
 from ..core.parameters import Parameterisation
+from ..records import Blunder, ComponentsRecord, Reliability
 from ..results import AdjustResult
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose
@@ -41,13 +41,13 @@ class Direct:
         self.rejected = np.zeros(rows.D.shape[0], dtype=bool)
         self.tested = np.zeros(rows.D.shape[0], dtype=bool)  # pairs tested in a strip solution
         self.rejected_order: list[int] = []  # rejected pairs, in the order of self.blunders
-        self.components: dict[str, dict[str, Any]] = {}  # variance components per solution label
+        self.components: dict[str, ComponentsRecord] = {}  # variance components per solution label
         # per strip: a priori normals of the kept DX, DY rows and of the DZ rows, and the strip's
         # components (what the congruency tests reweight with one pooled set)
         self.split: dict[str, tuple[Normals, Normals, VarianceComponents]] = {}
         self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
-        self.blunders: list[dict[str, Any]] = []
-        self.reliability: dict[str, Any] | None = None
+        self.blunders: list[Blunder] = []
+        self.reliability: Reliability | None = None
 
     # --- the Fitter interface -------------------------------------------------------------
 
@@ -89,11 +89,11 @@ class Direct:
             return strip_neq  # sd given (or no components anywhere): the a priori weights
         red = self._pool[1]
         sd = self.rows.sd / np.sqrt(2)
-        self.components["congruency"] = {
-            "xy": float(np.sqrt(s2[0])), "z": float(np.sqrt(s2[1])),
-            "sd_xy_m": float(np.sqrt(s2[0]) * sd[0]), "sd_z_m": float(np.sqrt(s2[1]) * sd[2]),
-            "pooled_from": "the strip-wise solutions",
-            "redundancy": {"xy": float(red[0]), "z": float(red[1])}}
+        self.components["congruency"] = ComponentsRecord(
+            "pooled", sd_xy_m=float(np.sqrt(s2[0]) * sd[0]), sd_z_m=float(np.sqrt(s2[1]) * sd[2]),
+            xy=float(np.sqrt(s2[0])), z=float(np.sqrt(s2[1])),
+            redundancy={"xy": float(red[0]), "z": float(red[1])},
+            pooled_from="the strip-wise solutions")
         out = dict(strip_neq)
         for s, lab in labels.items():
             if lab in self.split:
@@ -142,7 +142,7 @@ class Direct:
         fit = self._weighted(Aw, lw, res.keep, idx, label, res.components)
         return fit if res.rejected else replace(fit, param=param)
 
-    def _reject(self, pair: int, blunder: dict[str, Any]) -> None:
+    def _reject(self, pair: int, blunder: Blunder) -> None:
         self.rejected[pair] = True
         self.rejected_order.append(pair)
         self.blunders.append(blunder)
@@ -171,7 +171,7 @@ class Direct:
         neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return Fit(neq, neq.n_obs, idx[keep])
 
-    def _components(self, vc: VarianceComponents) -> dict[str, Any]:
+    def _components(self, vc: VarianceComponents) -> ComponentsRecord:
         """The report of the variance components of one solution."""
         # the snooping keeps the clean residuals inside +-k: their mean square is tau < 1, so the
         # components of the kept pairs are tau times the variance of the data
@@ -179,16 +179,15 @@ class Direct:
         rep = VarianceComponents(vc.variance / tau, vc.redundancy)
         s, s_sd, v_sd = rep.factor, rep.factor_sd, rep.variance_sd
         sd = self.rows.sd / np.sqrt(2)  # a priori sd of one model coordinate (start values)
-        return {
-            "snooping_truncation": tau,
-            "xy": float(s[0]), "z": float(s[1]),
+        return ComponentsRecord(
+            "direct", snooping_truncation=tau, xy=float(s[0]), z=float(s[1]),
             # sd of one model coordinate: 1/sqrt(2) of a discrepancy's, with its precision
-            "sd_xy_m": float(s[0] * sd[0]), "sd_z_m": float(s[1] * sd[2]),
-            "sd_xy_m_sd": float(s_sd[0] * sd[0]), "sd_z_m_sd": float(s_sd[1] * sd[2]),
+            sd_xy_m=float(s[0] * sd[0]), sd_z_m=float(s[1] * sd[2]),
+            sd_xy_m_sd=float(s_sd[0] * sd[0]), sd_z_m_sd=float(s_sd[1] * sd[2]),
             # the variance factors s^2 and their sd s^2 sqrt(2/r) (r: partial redundancy)
-            "variance_factor": {"xy": float(rep.variance[0]), "z": float(rep.variance[1])},
-            "variance_factor_sd": {"xy": float(v_sd[0]), "z": float(v_sd[1])},
-            "redundancy": {"xy": float(vc.redundancy[0]), "z": float(vc.redundancy[1])}}
+            variance_factor={"xy": float(rep.variance[0]), "z": float(rep.variance[1])},
+            variance_factor_sd={"xy": float(v_sd[0]), "z": float(v_sd[1])},
+            redundancy={"xy": float(vc.redundancy[0]), "z": float(vc.redundancy[1])})
 
     def _reweighted(self, idx: np.ndarray, Aw: np.ndarray, lw: np.ndarray,
                     param: Parameterisation, keep: np.ndarray, label: str) -> Fit:
@@ -207,14 +206,14 @@ class Direct:
         return Fit(neq, int((w > 0).sum()), idx[(wp > 0).all(axis=1)])
 
     def _blunder(self, pair: int, w: float, v: np.ndarray, r: np.ndarray,
-                 label: str) -> dict[str, Any]:
+                 label: str) -> Blunder:
         a, b = self.pairs.row_a[pair], self.pairs.row_b[pair]
         blk = self.blk
-        return {"point": str(blk.point_ids[blk.row_point[a]]),
-                "models": [str(blk.model_ids[blk.row_model[a]]),
-                           str(blk.model_ids[blk.row_model[b]])],
-                "residual": (v * self.rows.sd).tolist(), "normalised_residual": w,
-                "redundancy": r.tolist(), "found_in": label}
+        res, red = v * self.rows.sd, r
+        return Blunder(str(blk.point_ids[blk.row_point[a]]),
+                       (str(blk.model_ids[blk.row_model[a]]), str(blk.model_ids[blk.row_model[b]])),
+                       (float(res[0]), float(res[1]), float(res[2])), float(w),
+                       (float(red[0]), float(red[1]), float(red[2])), label)
 
     def _start(self) -> np.ndarray | None:
         """Starting variance factors: pooled from the strips done so far (only the iterations

@@ -10,7 +10,7 @@ of a fitter, nothing more: :class:`~postcal.fit.direct.Direct` and
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
@@ -20,6 +20,7 @@ from ..core.design import TiePairs, ground_jacobian, pair_design, tie_pairs
 from ..core.estimation import Normals
 from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
+from ..records import Blunder, ComponentsRecord, Reliability
 from ..results import AdjustResult
 
 __all__ = ["Diagnostics", "Fit", "Fitter", "Rows", "tie_rows"]
@@ -82,10 +83,10 @@ class Fit:
 class Diagnostics:
     """What a fitter found besides the normal equations, for the report."""
 
-    blunders: tuple[dict[str, Any], ...] = ()  # the rejected tie pairs (or screened-out points)
-    reliability: dict[str, Any] | None = None  # redundancy numbers and MDB of the tie pairs
+    blunders: tuple[Blunder, ...] = ()  # the rejected tie pairs (or screened-out points)
+    reliability: Reliability | None = None  # redundancy numbers and MDB of the tie pairs
     before: AdjustResult | None = None  # the plain adjustment of the input (rigorous)
-    components: dict[str, dict[str, Any]] | None = None  # variance components per solution
+    components: dict[str, ComponentsRecord] | None = None  # variance components per solution
 
 
 class Fitter(Protocol):

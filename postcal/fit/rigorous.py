@@ -9,7 +9,6 @@ configuration leaves their sd null; the corrected block is re-adjusted for the r
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
 
 import numpy as np
 
@@ -29,6 +28,7 @@ from ..core.block import KIND_PC, Block, Control
 from ..core.design import TiePairs
 from ..core.estimation import Normals
 from ..core.geometry import Geometry
+from ..records import Blunder, ComponentsRecord
 from ..results import AdjustResult
 from ..stochastic import exact_covariances, image_noise
 from .direct import Direct
@@ -56,7 +56,7 @@ class Rigorous:
         self.row_strip = block.model_strip[block.row_model]
         self.before: AdjustResult | None = None  # AdjustResult of the input (plain adjustment)
         self.excluded = np.zeros(block.kind.size, dtype=bool)  # rows of screened-out blunders
-        self.blunders: list[dict[str, Any]] = []
+        self.blunders: list[Blunder] = []
         self.f = geom.focal_length
         self.geom = geom
         self.height = float(np.median(np.abs(geom.h[geom.active]))) if geom.active.any() else 1.0
@@ -69,7 +69,7 @@ class Rigorous:
         sd_xy, sd_z = model_sd(cfg)
         sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
         self.comp = Components(sd_xy, sd_z, sigma_t)
-        self.components: dict[str, dict[str, Any]] = {}
+        self.components: dict[str, ComponentsRecord] = {}
         self.state: State | None = None  # converged state of the whole block: a warm start (same rows)
 
     def _observations(self, rows: np.ndarray, comp: Components | None = None,
@@ -115,15 +115,16 @@ class Rigorous:
         if sub.size == int((~self.excluded).sum()):
             self.state = state  # the whole block: a warm start for the block solution
         c = self.comp
-        out = {"method": "BIQUE (REML) with the exact covariance of the image noise per model",
-               "estimated": list(c.estimated), "held": list(c.held),
-               "iterations": c.iterations, "redundancy": dict(zip(COMPONENTS, c.redundancy)),
-               "sd_xy_m": c.sd_xy, "sd_xy_m_sd": c.sd_of_sd(0, c.sd_xy),
-               "sd_z_m": c.sd_z, "sd_z_m_sd": c.sd_of_sd(1, c.sd_z),
-               "xy": c.sd_xy / comp.sd_xy, "z": c.sd_z / comp.sd_z}
-        if self.noise is not None:
-            out.update(image_sd_mm=c.sigma_t * self.f, image_sd_mm_sd=c.sd_of_sd(2, c.sigma_t * self.f))
-        self.components["block"] = out
+        image = self.noise is not None
+        self.components["block"] = ComponentsRecord(
+            "rigorous", method="BIQUE (REML) with the exact covariance of the image noise per model",
+            estimated=tuple(c.estimated), held=tuple(c.held), iterations=c.iterations,
+            redundancy=dict(zip(COMPONENTS, c.redundancy)),
+            sd_xy_m=c.sd_xy, sd_xy_m_sd=c.sd_of_sd(0, c.sd_xy),
+            sd_z_m=c.sd_z, sd_z_m_sd=c.sd_of_sd(1, c.sd_z),
+            xy=c.sd_xy / comp.sd_xy, z=c.sd_z / comp.sd_z,
+            image_sd_mm=c.sigma_t * self.f if image else None,
+            image_sd_mm_sd=c.sd_of_sd(2, c.sigma_t * self.f) if image else None)
 
     def _component_rows(self, rows: np.ndarray) -> np.ndarray:
         """The rows on which the variance components are estimated: the whole block, or for
@@ -212,7 +213,7 @@ class Rigorous:
         for b, pair in zip(direct.blunders, direct.rejected_order):
             note = " (tie-pair screening)" if pair in kept else \
                 " (tie-pair screening; kept in the adjustment: its models need the point)"
-            self.blunders.append(dict(b, found_in=b["found_in"] + note))
+            self.blunders.append(replace(b, found_in=b.found_in + note))
 
     def _keep_models_tied(self, bad: np.ndarray, pairs: TiePairs) -> np.ndarray:
         """Rejected pairs whose removal leaves every junction of two consecutive models of a

@@ -32,7 +32,7 @@ from ..core.parameters import (
     parameterisation,
     unit_of,
 )
-from ..results import ParameterResult
+from ..records import ParameterResult, Status
 
 __all__ = ["Setup", "choose", "parameter_table", "with_leakage"]
 
@@ -115,10 +115,11 @@ def _chosen(est: Estimate, sigma0: float | None, cfg: Config, dof: int) -> list[
         if est.estimable[i]:
             sd = float(s0 * np.sqrt(est.cofactor[i, i])) if sigma0 is not None else None
             sig = (bool(abs(est.values[i]) > sd * t_crit) if sd and dof > 0 else None)
-            out.append(ParameterResult(name, float(est.values[i]), sd, unit_of(name), "estimated",
-                                       _tie_note(name), sig))
+            tie = _tie_note(name)
+            out.append(ParameterResult(name, float(est.values[i]), sd, unit_of(name),
+                                       Status.TIED if tie else Status.ESTIMATED, tie, sig))
         else:
-            out.append(ParameterResult(name, None, None, unit_of(name), "not_estimable",
+            out.append(ParameterResult(name, None, None, unit_of(name), Status.NOT_ESTIMABLE,
                                        "the data do not determine: " + "; ".join(undetermined)))
     return out
 
@@ -137,11 +138,11 @@ def _left_out(est: Estimate, cfg: Config) -> list[ParameterResult]:
         if explicit:
             note = (f"enters through {', '.join(carriers)}" if carriers
                     else "not in the parameter list: held at 0")
-            out.append(ParameterResult(base, None, None, unit_of(base), "fixed", note))
+            out.append(ParameterResult(base, None, None, unit_of(base), Status.FIXED, note))
         else:
             note = (f"not separable: estimated only as {', '.join(carriers)}" if carriers
                     else "not determined by these data: held at 0")
-            out.append(ParameterResult(base, None, None, unit_of(base), "not_estimable", note))
+            out.append(ParameterResult(base, None, None, unit_of(base), Status.NOT_ESTIMABLE, note))
     return out
 
 
@@ -159,7 +160,7 @@ def with_leakage(table: tuple[ParameterResult, ...], est: Estimate, N: np.ndarra
     the base normal matrix): in a free datum, for example, pa2 then stands for pa2 - pa13.
     """
     rows = cfg.p_field.rows
-    missing = [p.name for p in table if p.status in ("not_estimable", "fixed")
+    missing = [p.name for p in table if p.status in (Status.NOT_ESTIMABLE, Status.FIXED)
                and p.name in base_names(rows)]
     if not missing or not est.estimable.any():
         return table
@@ -170,7 +171,7 @@ def with_leakage(table: tuple[ParameterResult, ...], est: Estimate, N: np.ndarra
     out = []
     for p in table:
         i = index.get(p.name)
-        if p.status != "estimated" or i is None or not est.estimable[i]:
+        if not p.status.is_unknown or i is None or not est.estimable[i]:
             out.append(p)
             continue
         parts = _leakages(p, G[i], missing, cfg.display.angle_unit)
@@ -207,7 +208,7 @@ def _tie_note(name: str) -> str:
 def _derived(params: list[ParameterResult], est: Estimate, s0: float, have_sd: bool) -> list[Any]:
     """pd = (pa + pb)/2 and ps = (pa - pb)/2 where both pa and pb of a row set are estimated."""
     names = est.param.names
-    done = {p.name for p in params if p.status == "estimated"}
+    done = {p.name for p in params if p.status.is_unknown}
     out = []
     for name in names:
         if not name.startswith("pa") or name not in done or "pb" + name[2:] not in done:
@@ -218,5 +219,5 @@ def _derived(params: list[ParameterResult], est: Estimate, s0: float, have_sd: b
             g[i], g[j] = 0.5, 0.5 * sign
             sd = float(s0 * np.sqrt(g @ est.cofactor @ g)) if have_sd else None
             out.append(ParameterResult(kind + name[2:], float(g @ est.values), sd, "um",
-                                       "estimated", f"derived from {name} and pb{name[2:]}"))
+                                       Status.DERIVED, f"derived from {name} and pb{name[2:]}"))
     return out

@@ -9,7 +9,7 @@
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -32,6 +32,7 @@ from ..core.estimation import (
     stacked_rank,
 )
 from ..errors import CongruencyWarning
+from ..records import GlobalTest, Reliability
 from ..results import Congruency
 from .fitter import Rows
 from .selection import Setup, choose
@@ -56,7 +57,7 @@ def variance_estimated(cfg: Config) -> bool:
 
 
 def global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
-                truncation: float = 1.0) -> dict[str, Any] | None:
+                truncation: float = 1.0) -> GlobalTest | None:
     """Two-sided chi-square test of v^T P v against its expectation dof (a priori sd of unit
     weight 1): p = 2 min(P(chi2_dof <= X), P(chi2_dof >= X)) with X = Omega / tau, failed if
     p < alpha (too small a sigma0 fails as well as too large a one).
@@ -71,15 +72,13 @@ def global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
     """
     if dof <= 0:
         return None
-    out = {"statistic": float(omega), "dof": int(dof), "sigma0_ratio": float(np.sqrt(omega / dof)),
-           "alpha": alpha}
+    test = GlobalTest(True, None, float(omega), int(dof), float(np.sqrt(omega / dof)), alpha)
     if estimated:
-        return {**out, "p_value": None, "passed": None, "applicable": False,
-                "reason": "the variance was estimated: variance components of the model "
-                          "coordinates, sigma0 = 1 by construction"}
+        return replace(test, applicable=False,
+                       reason="the variance was estimated: variance components of the model "
+                              "coordinates, sigma0 = 1 by construction")
     p = chi2_two_sided(omega / truncation, dof)
-    return {**out, "p_value": p, "passed": bool(p >= alpha), "applicable": True,
-            "truncation": truncation}
+    return replace(test, passed=bool(p >= alpha), p_value=p, truncation=truncation)
 
 
 def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
@@ -210,7 +209,7 @@ def strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float,
     return overall, out
 
 
-def reliability(rows: Rows, idx: np.ndarray, res: Snooping, alpha0: float) -> dict[str, Any]:
+def reliability(rows: Rows, idx: np.ndarray, res: Snooping, alpha0: float) -> Reliability:
     """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution.
 
     delta0 belongs to the test actually made: the per-row level of the snooping (Sidak over the
@@ -225,14 +224,13 @@ def reliability(rows: Rows, idx: np.ndarray, res: Snooping, alpha0: float) -> di
     delta0 = baarda_delta0(alpha_row, BETA0)
     mdb = minimal_detectable_blunder(r, sd[None, :], res.sigma0, delta0)
     finite = np.where(np.isfinite(mdb), mdb, np.nan)
-    out = {"delta0": delta0, "alpha_row": alpha_row, "beta0": BETA0, "critical_w": res.threshold,
-           "sigma0": res.sigma0, "pairs": int(r.shape[0]),
-           "redundancy": {"mean": float(r.mean()), "min": float(r.min()), "max": float(r.max())},
-           "mdb_m": {k: {"median": float(np.nanmedian(finite[:, i])),
-                         "max": float(np.nanmax(finite[:, i]))}
-                     for i, k in enumerate("xyz")} if r.size else {},
-           "undetectable": int((~np.isfinite(mdb)).any(axis=1).sum())}
+    per_pair = None
     if r.shape[0] <= 10_000:  # per pair only where the report stays readable
-        out["per_pair"] = {"index": idx[res.keep].tolist(), "redundancy": np.round(r, 4).tolist(),
-                           "mdb_m": np.round(np.where(np.isfinite(mdb), mdb, -1), 4).tolist()}
-    return out
+        per_pair = {"index": idx[res.keep].tolist(), "redundancy": np.round(r, 4).tolist(),
+                    "mdb_m": np.round(np.where(np.isfinite(mdb), mdb, -1), 4).tolist()}
+    return Reliability(
+        delta0, alpha_row, BETA0, res.threshold, res.sigma0, int(r.shape[0]),
+        {"mean": float(r.mean()), "min": float(r.min()), "max": float(r.max())},
+        {k: {"median": float(np.nanmedian(finite[:, i])), "max": float(np.nanmax(finite[:, i]))}
+         for i, k in enumerate("xyz")} if r.size else {},
+        int((~np.isfinite(mdb)).any(axis=1).sum()), per_pair)
