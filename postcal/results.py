@@ -32,16 +32,26 @@ def _xyz(v: np.ndarray) -> tuple[float, float, float]:
     return float(v[0]), float(v[1]), float(v[2])
 
 
-def _hist(values: np.ndarray, edges: np.ndarray) -> list[int]:
-    """Counts in fixed bins; values outside go to the end bins.  Leading and trailing zeros are
-    dropped: ``[first bin, count, count, ...]``."""
-    if values.size == 0:
-        return [0]
-    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, edges.size - 2)
-    counts = np.bincount(idx, minlength=edges.size - 1)
+def _bin_index(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The bin of each value in fixed bins; values outside go to the end bins."""
+    idx: np.ndarray = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, edges.size - 2)
+    return idx
+
+
+def _pack(counts: np.ndarray) -> list[int]:
+    """Counts of fixed bins without their leading and trailing zeros: ``[first bin, count, ...]``."""
     nz = np.flatnonzero(counts)
+    if nz.size == 0:
+        return [0]
     rest: list[int] = counts[nz[0]:nz[-1] + 1].tolist()
     return [int(nz[0])] + rest
+
+
+def _hist(values: np.ndarray, edges: np.ndarray) -> list[int]:
+    """Counts in fixed bins (values outside in the end bins), packed by :func:`_pack`."""
+    if values.size == 0:
+        return [0]
+    return _pack(np.bincount(_bin_index(values, edges), minlength=edges.size - 1))
 
 
 def unpack_hist(packed: list[int], n_bins: int) -> np.ndarray:
@@ -50,6 +60,16 @@ def unpack_hist(packed: list[int], n_bins: int) -> np.ndarray:
     if len(packed) > 1:
         out[packed[0]:packed[0] + len(packed) - 1] = packed[1:]
     return out
+
+
+def _grouped_hists(values: np.ndarray, codes: np.ndarray, n_groups: int,
+                   edges: np.ndarray) -> list[list[int]]:
+    """:func:`_hist` of each group at once (``codes``: the group of each value): one bincount
+    over (group, bin), O(values + groups x bins) whatever the number of groups."""
+    nb = edges.size - 1
+    flat = codes * nb + _bin_index(values, edges)
+    counts = np.bincount(flat, minlength=n_groups * nb).reshape(n_groups, nb)
+    return [_pack(row) for row in counts]
 
 
 def _hist_cell(before: np.ndarray, after: np.ndarray, pred: np.ndarray, edges: np.ndarray) -> dict[str, Any]:
@@ -81,11 +101,14 @@ def junction_histograms(j: dict[str, Any]) -> dict[str, Any]:
         return j
     strips = np.asarray(j["strip"], dtype=object)
     ids = list(dict.fromkeys(strips.tolist()))
-    out: dict[str, Any] = {"form": "histograms", "bins": {}, "block": {}, "strips": {s: {} for s in ids},
-                 "triplets": int(strips.size), "unit": j.get("unit", "m")}
-    masks = {s: strips == s for s in ids}
-    for s in ids:
-        out["strips"][s]["triplets"] = int(masks[s].sum())
+    # each triplet's strip as an integer code in the order of first appearance (one pass)
+    position = {s: i for i, s in enumerate(ids)}
+    codes = np.fromiter((position[s] for s in strips.tolist()), dtype=np.intp, count=strips.size)
+    n = len(ids)
+    sizes = np.bincount(codes, minlength=n)
+    out: dict[str, Any] = {"form": "histograms", "bins": {}, "block": {},
+                           "strips": {s: {"triplets": int(sizes[i])} for i, s in enumerate(ids)},
+                           "triplets": int(strips.size), "unit": j.get("unit", "m")}
     for q in j["before"]:
         before = np.asarray(j["before"][q], dtype=float)
         after = np.asarray(j["after"][q], dtype=float)
@@ -102,9 +125,12 @@ def junction_histograms(j: dict[str, Any]) -> dict[str, Any]:
         edges = np.asarray(out["bins"][q])
 
         out["block"][q] = _hist_cell(before, after, pred, edges)
-        for s in ids:
-            m = masks[s]
-            out["strips"][s][q] = _hist_cell(before[m], after[m], pred[m], edges)
+        hb = _grouped_hists(before, codes, n, edges)
+        ha = _grouped_hists(after, codes, n, edges)
+        sums = np.bincount(codes, weights=pred, minlength=n) if pred.size else np.zeros(n)
+        for i, s in enumerate(ids):
+            mean = float(f"{sums[i] / sizes[i]:.6g}") if sizes[i] and pred.size else None
+            out["strips"][s][q] = {"before": hb[i], "after": ha[i], "predicted_mean": mean}
     return out
 
 
@@ -256,7 +282,9 @@ class SolveResult:
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
     flights: dict[str, Any] | None = None  # per strip: first and last photo, photos, azimuth (deg)
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, figures: bool = True) -> dict[str, Any]:
+        """The JSON report; ``figures`` False leaves out the figure data (``figures`` null: what
+        the printed summary needs, without binning every junction of the block)."""
         return {
             "postcal_report": 1, "method": self.method, "source": self.source,
             "counts": dict(self.counts), "p_field": self.p_nodes,
@@ -271,7 +299,7 @@ class SolveResult:
                                                .tolist()))},
             "blunders": [b.to_dict() for b in self.blunders],
             "reliability": None if self.reliability is None else self.reliability.to_dict(),
-            "figures": compact_figures(self.figures),
+            "figures": compact_figures(self.figures) if figures else None,
             "variance_components": None if self.variance_components is None else
             {k: v.to_dict() for k, v in self.variance_components.items()},
             "config": self.config, "warnings": list(self.warnings), "notes": list(self.notes),
@@ -294,7 +322,7 @@ class SolveResult:
     def summary(self, full: bool | None = None) -> str:
         """The printed summary: full for small blocks, compact above ``report.COMPACT_STRIPS``
         strips unless ``full``."""
-        return render_text(self.to_dict(), full)
+        return render_text(self.to_dict(figures=False), full)
 
 
 @dataclass(frozen=True)

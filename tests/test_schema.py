@@ -358,3 +358,34 @@ def test_a_mutated_adjust_report_fails(validators, photo):
         report = copy.deepcopy(good)
         mutate(report)
         assert _errors(validators["adjust"], report), "the schema accepts a mutated adjust report"
+
+
+def test_junction_histograms_per_strip_equal_the_histograms_of_each_strip_alone():
+    """The per-strip histograms of report.json (one bincount over strip and bin) against each
+    strip's values binned on their own, on strips of uneven size with values outside the bins."""
+    import numpy as np
+
+    from postcal.results import HISTOGRAM_BINS, junction_histograms, unpack_hist
+
+    rng = np.random.default_rng(5)
+    strips = rng.choice(["S10", "S2", "S3", "empty-free"], size=3000, p=[0.6, 0.3, 0.09, 0.01])
+    j = {"strip": strips.tolist(), "unit": "m",
+         "before": {"dz": (rng.standard_t(3, 3000) * 0.02).tolist()},
+         "after": {"dz": (rng.standard_normal(3000) * 0.01).tolist()},
+         "predicted": {"dz": (rng.standard_normal(3000) * 0.005).tolist()}}
+    h = junction_histograms(j)
+    edges = np.asarray(h["bins"]["dz"])
+    assert len(h["strips"]) == 4 and h["triplets"] == 3000
+    for sid in set(strips.tolist()):
+        m = strips == sid
+        for when in ("before", "after"):
+            v = np.asarray(j[when]["dz"])[m]
+            idx = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, HISTOGRAM_BINS - 1)
+            want = np.bincount(idx, minlength=HISTOGRAM_BINS)
+            got = unpack_hist(h["strips"][sid]["dz"][when], HISTOGRAM_BINS)
+            assert (got == want).all(), (sid, when)
+        assert h["strips"][sid]["triplets"] == int(m.sum())
+        mean = np.asarray(j["predicted"]["dz"])[m].mean()
+        assert h["strips"][sid]["dz"]["predicted_mean"] == pytest.approx(mean, rel=1e-5)
+    total = sum(unpack_hist(h["strips"][s]["dz"]["before"], HISTOGRAM_BINS) for s in h["strips"])
+    assert (total == unpack_hist(h["block"]["dz"]["before"], HISTOGRAM_BINS)).all()
