@@ -73,7 +73,7 @@ class Adjustment:
     control_sd_xy: float = 0.05  # sd of control X, Y in metres where control.csv gives no sx, sy
     control_sd_z: float = 0.05  # sd of control Z in metres where control.csv gives no sz
     max_iterations: int = 20  # Gauss-Newton iterations at most
-    tolerance: float = 1e-7  # convergence: largest change below this share of the block extent
+    tolerance: float = 1e-7  # convergence: largest move of a coordinate below this share of the block extent
 
 
 @dataclass(frozen=True)

@@ -220,7 +220,9 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
         sd_var = np.zeros(3)
         if free.any():
             sd_var[free] = np.sqrt(np.abs(np.diag(2.0 * np.linalg.inv(S[np.ix_(free, free)]))))
-        weak = free & (var < 2.0 * sd_var)
+        # so is one within twice its floor's sd: near the floor sd(s_i) shrinks with s_i (the
+        # information grows as 1/s_i^2), and the test alone keeps a component that is zero
+        weak = free & ((var < 2.0 * sd_var) | (var < 4.0 * low))
         if not weak.any():
             break
         var, free, S = run(np.where(weak, low, var), free & ~weak)

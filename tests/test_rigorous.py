@@ -171,6 +171,33 @@ def test_the_run_says_what_more_control_would_determine(control, lost):
         assert notes == []
 
 
+def test_component_sub_block_is_a_corner_on_the_ground_with_alternate_directions():
+    """Strips flown in alternate directions: the sub-block of the variance components takes,
+    in the second strip, the models beside those of the first (in file order its first models
+    lie at the other end of the block: two half strips joined by the few ties at the middle,
+    whose adjustment did not converge on a 50 x 100 block), and it converges."""
+    from types import SimpleNamespace
+
+    from postcal.adjustment import control_map, iterate, observations
+    from postcal.config import model_sd
+    from postcal.fit.rigorous import COMPONENT_MODELS, Rigorous
+
+    spec = photosim.SimSpec(seed=2)
+    spec = replace(spec, flight=replace(spec.flight, strips=2, photos=121, alternate=True))
+    sim = photosim.simulate(spec)
+    block = block_from_table(sim.block, "sim")
+    sub = Rigorous._component_rows(SimpleNamespace(block=block), np.arange(block.kind.size))  # type: ignore[arg-type]
+    models = np.unique(block.row_model[sub])
+    assert 0.8 * COMPONENT_MODELS <= models.size <= 1.2 * COMPONENT_MODELS
+    xs = [block.xyz[sub][block.model_strip[block.row_model[sub]] == s, 0] for s in (0, 1)]
+    lo, hi = max(x.min() for x in xs), min(x.max() for x in xs)
+    assert hi - lo > 0.8 * min(np.ptp(x) for x in xs)  # side by side, not end to end
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    ctrl, _ = control_map(block, sim.control_points(), cfg.adjustment)
+    obs = observations(block.xyz, block.row_model, block.row_point, sub, ctrl, model_sd(cfg))
+    assert iterate(obs, None, 20, 1e-7)[3]
+
+
 @pytest.mark.parametrize("strips, photos", [(3, 120), (30, 6), (1, 150)])
 def test_component_sub_block_stays_small_and_spans_strips(strips, photos):
     """The variance components are estimated on a corner of a large block: about

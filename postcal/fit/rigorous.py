@@ -89,15 +89,17 @@ class Rigorous:
                     cfg.camera.image_sd is None and self.noise is not None)
         if not any(estimate):
             return
-        rows = np.flatnonzero(~self.excluded)
-        sub = self._component_rows(rows)
-        if sub.size < rows.size:
-            rows = sub
-        obs = self._observations(rows)
-        G = self.J[obs.rows]
-        # the linearisation point: the adjustment with the starting components
-        state, red, _, _ = iterate(obs, None, self.cfg.adjustment.max_iterations,
-                                   self.cfg.adjustment.tolerance, G=G)
+        every = np.flatnonzero(~self.excluded)
+        sub = self._component_rows(every)
+        a = self.cfg.adjustment
+        # the linearisation point: the adjustment with the starting components (on the whole
+        # block where the corner's adjustment does not converge: its components would be noise)
+        for rows in ((sub, every) if sub.size < every.size else (every,)):
+            obs = self._observations(rows)
+            G = self.J[obs.rows]
+            state, red, _, converged = iterate(obs, None, a.max_iterations, a.tolerance, G=G)
+            if converged:
+                break
         # the deformation columns the sub-block can estimate (as the solutions choose them): a
         # direction it cannot would fit noise through the weak remainder of its column
         param = choose(red.normals, Setup(self.cfg, self.f))
@@ -112,7 +114,7 @@ class Rigorous:
             # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
             # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
             floor=(1e-6 * self.height, 1e-6 * self.height, 2e-4 / self.f))
-        if sub.size == int((~self.excluded).sum()):
+        if rows.size == every.size:
             self.state = state  # the whole block: a warm start for the block solution
         c = self.comp
         image = self.noise is not None
@@ -128,23 +130,34 @@ class Rigorous:
 
     def _component_rows(self, rows: np.ndarray) -> np.ndarray:
         """The rows on which the variance components are estimated: the whole block, or for
-        large blocks a corner of it of about COMPONENT_MODELS models: the first models of the
-        first strips, at least two strips where there are two (a sub-block of that size has a
-        redundancy of a thousand and more: the components to a few %, at a fixed cost; the
-        exact covariance is dense per model, so its cost grows faster than the models)."""
+        large blocks a corner of it of about COMPONENT_MODELS models: in each of the first
+        strips (at least two where there are two) the models nearest to the start of the first
+        strip along its flight line (a sub-block of that size has a redundancy of a thousand and
+        more: the components to a few %, at a fixed cost; the exact covariance is dense per
+        model, so its cost grows faster than the models).
+
+        The corner is chosen on the ground, not in file order: with alternate flight
+        directions the first models of the second strip lie at the other end of the block, and
+        two half strips joined by the few ties at the middle of the block make a hinge whose
+        adjustment does not converge."""
         b = self.block
         if b.n_models <= COMPONENT_MODELS:
             return rows
         per_strip = np.bincount(b.model_strip, minlength=b.n_strips)
         n_strips = int(min(b.n_strips, max(2, round(COMPONENT_MODELS / max(np.median(per_strip), 1)))))
         length = int(np.ceil(COMPONENT_MODELS / n_strips))
-        # position of every model in its strip (models in file order)
-        order = np.argsort(b.model_strip, kind="stable")
-        start = np.searchsorted(b.model_strip[order], np.arange(b.n_strips))
-        position = np.empty(b.n_models, dtype=int)
-        position[order] = np.arange(b.n_models) - start[b.model_strip[order]]
-        model = b.row_model[rows]
-        sub: np.ndarray = rows[(b.model_strip[model] < n_strips) & (position[model] < length)]
+        cnt = np.maximum(np.bincount(b.row_model, minlength=b.n_models), 1)
+        centre = np.column_stack([np.bincount(b.row_model, b.xyz[:, i], b.n_models)
+                                  for i in range(2)]) / cnt[:, None]
+        first = np.flatnonzero(b.model_strip == 0)
+        axis = centre[first[-1]] - centre[first[0]]
+        axis = axis / max(float(np.hypot(*axis)), 1e-9)
+        along = np.abs((centre - centre[first[0]]) @ axis)  # distance from the corner along the line
+        chosen = np.zeros(b.n_models, dtype=bool)
+        for s in range(n_strips):
+            mine = np.flatnonzero(b.model_strip == s)
+            chosen[mine[np.argsort(along[mine], kind="stable")[:length]]] = True
+        sub: np.ndarray = rows[chosen[b.row_model[rows]]]
         return sub
 
     def plain(self, block: Block) -> AdjustResult:
