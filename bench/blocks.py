@@ -18,9 +18,9 @@ GROUP = 2  # strips simulated together (they share their side-overlap tie rows),
 
 def direct_block(strips: int, per_strip: int, out: Path) -> Path:
     """``strips`` strips of ``per_strip`` models: a simulated group of two strips (exact forward
-    model, noise; postcal.simulate) repeated side by side with new ids.
+    model, noise; postcal.simulation.simulate_block) repeated side by side with new ids.
 
-    postcal.simulate builds one DataFrame per model (17 s for 10,000 models), so the block is
+    simulate_block builds one DataFrame per model (17 s for 10,000 models), so the block is
     made of copies of a small one; only the ids and the lateral position differ, which is all
     the solver's cost depends on.  Returns the block file.
     """
@@ -28,7 +28,7 @@ def direct_block(strips: int, per_strip: int, out: Path) -> Path:
     import pandas as pd
 
     from postcal.reading import write_csv
-    from postcal.simulate import BlockSpec, simulate_block
+    from postcal.simulation import BlockSpec, simulate_block
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "block.csv"
@@ -60,9 +60,9 @@ def direct_block(strips: int, per_strip: int, out: Path) -> Path:
 
 
 def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
-    """A block simulated from photos (postcal.photosim, seed 1): block.csv, control.csv and
+    """A block simulated from photos (postcal.simulation, seed 1): block.csv, control.csv and
     postcal.yaml in ``out``.  Returns the block file."""
-    from postcal import photosim
+    from postcal import simulation
     from postcal.reading import write_csv, write_yaml
 
     out.mkdir(parents=True, exist_ok=True)
@@ -70,11 +70,11 @@ def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
     if path.exists():
         return path
     warnings.simplefilter("ignore")
-    spec = photosim.SimSpec(seed=1)
+    spec = simulation.SimSpec(seed=1)
     spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=per_strip + 1))
-    sim = photosim.simulate(spec)
+    sim = simulation.simulate(spec)
     write_csv(out / "control.csv", sim.control)
-    write_yaml(out / "postcal.yaml", photosim.postcal_yaml(spec))
+    write_yaml(out / "postcal.yaml", simulation.postcal_yaml(spec))
     write_csv(path, sim.block)
     return path
 

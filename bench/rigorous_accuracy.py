@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 import postcal
-from postcal import correction, photosim
+from postcal import correction, simulation
 from postcal.core import design, geometry
 from postcal.core.parameters import base_names
 from postcal.pipeline import adjust_block
@@ -29,9 +29,9 @@ def truth_of(name: str, truth: dict) -> float:
     return truth[name[:3]] if name[:2] in ("pa", "pb") and len(name) == 4 else truth[name]
 
 
-def one(spec: photosim.SimSpec) -> dict:
-    sim, clean = photosim.simulate(spec), photosim.simulate(spec.without_systematic_errors())
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+def one(spec: simulation.SimSpec) -> dict:
+    sim, clean = simulation.simulate(spec), simulation.simulate(spec.without_systematic_errors())
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     block, ctrl = block_from_table(sim.block, "sim"), sim.control_points()
     ref = np.array(clean.adjustment.check_rmse)
     out = {}
@@ -58,7 +58,7 @@ def one(spec: photosim.SimSpec) -> dict:
 
 def main() -> None:
     warnings.simplefilter("ignore")
-    base = photosim.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
+    base = simulation.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
     rows = {s: one(replace(base, seed=s)) for s in range(1, 7)}
     print("check-point RMSE / reference (same block without systematic errors), x y z")
     print(f"{'seed':>4}  {'snooping on':>17}  {'snooping off':>17}  {'true parameters':>17}"

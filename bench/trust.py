@@ -1,6 +1,6 @@
 """Are the default run's statistics true?  Blocks formed from photographs, repeated over seeds.
 
-Each block is simulated from photographs (postcal.photosim): image noise (default 5 um), the
+Each block is simulated from photographs (postcal.simulation): image noise (default 5 um), the
 x-parallax field of samples/photo/sim.yaml, a systematic orientation error, relative orientation
 estimated per model from the noisy image coordinates, intersection and the independent-model
 adjustment, control at the strip ends.  Each is solved with the default run (rigorous method,
@@ -37,10 +37,10 @@ FIELDS = {"sample": None, "symmetric": ((8.0, 0.0, 8.0), (-5.0, 0.0, -5.0), (8.0
 
 def spec_for(seed: int, strips: int, photos: int, noise: float, control: str = "ends",
              field: str = "sample"):
-    from postcal import photosim
+    from postcal import simulation
     from postcal.reading import read_yaml
 
-    base = photosim.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
+    base = simulation.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
     p = FIELDS[field] or base.errors.p
     return replace(base, seed=seed,
                    flight=replace(base.flight, strips=strips, photos=photos),
@@ -60,12 +60,12 @@ def true_value(name: str, truth: dict[str, float]) -> float:
 def one(args: tuple) -> dict:
     warnings.simplefilter("ignore")
     import postcal
-    from postcal import photosim
+    from postcal import simulation
     from postcal.reading import block_from_table
 
     spec = spec_for(*args[:6])
-    sim, clean = photosim.simulate(spec), photosim.simulate(spec.without_systematic_errors())
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
+    sim, clean = simulation.simulate(spec), simulation.simulate(spec.without_systematic_errors())
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec)).with_overrides(
         camera={"image_sd": args[6]}, estimation={"snooping": args[7]},
         model={"sd_xy": args[8], "sd_z": args[8]})
     block = block_from_table(sim.block, "sim")

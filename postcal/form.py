@@ -12,7 +12,7 @@ For every model (two consecutive photos of a strip, left = earlier exposure):
    vector x_L - x_R, so that image x lies along the base (a start value of kappa; the model
    coordinates do not depend on it).
 3. Symmetric relative orientation (phi1, kappa1 left; phi2, omega2, kappa2 right) by weighted
-   Gauss-Newton on the coplanarity condition (:func:`postcal.photosim.relative_orientation`),
+   Gauss-Newton on the coplanarity condition (:func:`postcal.simulation.relative_orientation`),
    the misclosure expressed as a y-parallax py = f (n_L - n_R) in mm.  Weight of a y-parallax
    w = 1 / (g^T Sigma g), g the derivative of py by the 4 image coordinates, Sigma their
    variances (sd of the measurement file, else the camera's ``sd``).
@@ -25,7 +25,7 @@ For every model (two consecutive photos of a strip, left = earlier exposure):
    n points of the model).  The largest failing point is left out of that model and the
    model re-oriented, until none fails; then a point left out comes back if it passes
    against the final orientation of the others.
-5. Intersection (:func:`postcal.photosim.intersect`) with the model base b: the distance of
+5. Intersection (:func:`postcal.simulation.intersect`) with the model base b: the distance of
    the approximate projection centres, or 1 m when the models are chained.
 6. Placement: on the approximate projection centres (model x along C_R - C_L, model z the
    ground up made orthogonal to it), or chained along the strip by a similarity on the shared
@@ -48,12 +48,12 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from . import photosim
 from .core.block import MAX_LISTED as _MAX_LISTED
 from .core.parameters import RO_NAMES, FloatArray
 from .core.rotations import similarity
 from .errors import InputError
 from .reading import _header, _natural_key, _open_text, _stream_bytes, read_yaml
+from .simulation import orientation
 
 log = logging.getLogger("postcal")
 
@@ -568,11 +568,11 @@ def _py_variance(theta: np.ndarray, k: np.ndarray, xl: np.ndarray, xr: np.ndarra
             e = np.zeros(2)
             e[j] = h
             if side == 0:
-                g = (photosim.coplanarity(theta, k, xl + e, xr, f)
-                     - photosim.coplanarity(theta, k, xl - e, xr, f)) / (2 * h)
+                g = (orientation.coplanarity(theta, k, xl + e, xr, f)
+                     - orientation.coplanarity(theta, k, xl - e, xr, f)) / (2 * h)
             else:
-                g = (photosim.coplanarity(theta, k, xl, xr + e, f)
-                     - photosim.coplanarity(theta, k, xl, xr - e, f)) / (2 * h)
+                g = (orientation.coplanarity(theta, k, xl, xr + e, f)
+                     - orientation.coplanarity(theta, k, xl, xr - e, f)) / (2 * h)
             out += g * g * var[:, side]
     return out
 
@@ -594,9 +594,9 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
         sel = use & np.isin(k, sel_models)
         here, kk = np.unique(k[sel], return_inverse=True)  # the models solved, numbered 0..
         # weights at the unweighted solution (they hardly depend on the angles)
-        t0 = photosim.relative_orientation(kk, xl[sel], xr[sel], f, here.size)
+        t0 = orientation.relative_orientation(kk, xl[sel], xr[sel], f, here.size)
         w = 1.0 / _py_variance(t0, kk, xl[sel], xr[sel], f, var[sel])
-        theta[here] = photosim.relative_orientation(kk, xl[sel], xr[sel], f, here.size, weight=w)
+        theta[here] = orientation.relative_orientation(kk, xl[sel], xr[sel], f, here.size, weight=w)
 
     models = np.flatnonzero(ok)
     try:
@@ -626,8 +626,8 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
         # residuals of every point of an oriented model; a point left out is tested against
         # the orientation of the others: r_i = 1 + w_i a_i^T N^-1 a_i
         kk = k[inmodel]
-        F = photosim.coplanarity(th, kk, xl[inmodel], xr[inmodel], f)
-        A = photosim.coplanarity_jacobian(th, kk, xl[inmodel], xr[inmodel], f)
+        F = orientation.coplanarity(th, kk, xl[inmodel], xr[inmodel], f)
+        A = orientation.coplanarity_jacobian(th, kk, xl[inmodel], xr[inmodel], f)
         ww = 1.0 / _py_variance(th, kk, xl[inmodel], xr[inmodel], f, var[inmodel])
         act = active[inmodel]
         wa = np.where(act, ww, 0.0)
@@ -850,7 +850,7 @@ def _place(models: pd.DataFrame, pts: pd.DataFrame, used: np.ndarray, ro: _RO, x
     k = pts["k"].to_numpy()
     b = _bases(models, flight, placement)
     sel = used & keep[k]
-    q = photosim.intersect(np.nan_to_num(ro.theta), k[sel], xl[sel], xr[sel], f, b[k[sel]],
+    q = orientation.intersect(np.nan_to_num(ro.theta), k[sel], xl[sel], xr[sel], f, b[k[sel]],
                            settings.y_convention)
     kk, pid = k[sel], pts["point"].to_numpy()[sel]
     # model coordinates incl. the projection centres (0, 0, 0) and (b, 0, 0)

@@ -23,9 +23,9 @@ from .core.geometry import Geometry, build_geometry
 from .core.parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
 from .errors import InputError
 from .fit.fitter import tie_rows as _rows
-from .photosim import SimSpec, postcal_yaml, simulate
 from .reading import block_from_table
 from .report import render_prediction
+from .simulation import SimSpec, postcal_yaml, simulate
 
 RADIAL = "radial distortion (1 um at r = 100 mm)"
 

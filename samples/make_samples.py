@@ -8,7 +8,7 @@ from pathlib import Path
 import yaml
 
 from postcal.reading import write_csv
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 HERE = Path(__file__).parent
 

@@ -1,4 +1,4 @@
-"""Shared fixtures: simulated blocks from the exact forward model (postcal.simulate)."""
+"""Shared fixtures: simulated blocks from the exact forward model (postcal.simulation.simulate_block)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 # model.md section 5: phi1..kappa2 (rad), pa1 = pa3 = 8 um, pa2 = -5 um
 TRUE = {"phi1": 3e-4, "kappa1": -2e-4, "phi2": 1.5e-4, "omega2": 2.5e-4, "kappa2": -1.8e-4,

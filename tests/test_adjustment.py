@@ -11,9 +11,9 @@ import pytest
 
 import postcal
 from postcal.core.block import Control
-from postcal.photosim import similarity_fit
+from postcal.core.rotations import rotate
 from postcal.pipeline import adjust_block
-from postcal.simulate import BlockSpec, rotate, simulate_block
+from postcal.simulation import BlockSpec, similarity_fit, simulate_block
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)
 

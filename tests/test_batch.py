@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from postcal.batch import discover, run_batch, run_one
 from postcal.cli import main
 from postcal.cli.batch import ProgressBar
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for, named_truth
 
@@ -150,18 +150,18 @@ def test_robust_alternative(method):
 def test_rigorous_method_screens_blunders_first():
     """A gross error in an adjusted block: found on the tie pairs, its model points left out of
     the self-calibrating adjustment, the parameters unharmed."""
-    from postcal import photosim
+    from postcal import simulation
     from postcal.reading import block_from_table
 
-    spec = photosim.SimSpec(seed=3)
+    spec = simulation.SimSpec(seed=3)
     spec = replace(spec, flight=replace(spec.flight, strips=3, photos=12),
                    errors=replace(spec.errors, noise=0.5))
-    sim = photosim.simulate(spec)
+    sim = simulation.simulate(spec)
     table = sim.block.copy()
     tie = np.flatnonzero((table["kind"] == "tie").to_numpy())
     hit = tie[len(tie) // 2]
     table.iloc[hit, table.columns.get_loc("z")] += 1.5  # metres
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     ctrl = sim.control_points()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 import postcal
-from postcal import photosim
+from postcal import simulation
 from postcal.cli import main
 from postcal.core.design import tie_pairs
 from postcal.reading import block_from_table
@@ -25,11 +25,11 @@ def run(*args):
 
 @pytest.fixture(scope="module")
 def photo_block():
-    spec = photosim.SimSpec(seed=3)
+    spec = simulation.SimSpec(seed=3)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=8),
                    errors=replace(spec.errors, noise=3.0))
-    sim = photosim.simulate(spec)
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    sim = simulation.simulate(spec)
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     return block_from_table(sim.block, "sim/block.csv"), sim.control_points(), cfg
 
 
@@ -114,7 +114,7 @@ def test_leakage_note_predicts_the_shift_of_the_estimates():
     is off its true value by the g b its note states (2 significant digits)."""
     import re
 
-    from postcal.simulate import BlockSpec
+    from postcal.simulation import BlockSpec
 
     from .conftest import TRUE, block_of, config_for
 

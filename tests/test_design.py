@@ -8,7 +8,8 @@ import pytest
 from postcal.core.design import ground_jacobian, model_jacobian, pair_design, tie_pairs
 from postcal.core.geometry import build_geometry
 from postcal.core.parameters import base_names, p_basis, row_positions
-from postcal.simulate import BlockSpec, deform_model, rotate
+from postcal.core.rotations import rotate
+from postcal.simulation import BlockSpec, deform_model
 
 from .conftest import block_of, config_for
 

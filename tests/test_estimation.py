@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal.simulate import BlockSpec
+from postcal.simulation import BlockSpec
 
 from .conftest import TRUE, block_of, config_for, named_truth
 

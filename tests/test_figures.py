@@ -24,7 +24,7 @@ import postcal
 import postcal.reading  # postcal.reading.block_from_table below (postcal loads it lazily)
 from postcal.cli import main
 from postcal.figures import png_size
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 pytest.importorskip("matplotlib")

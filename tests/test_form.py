@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
 import postcal
-from postcal import form, photosim
+from postcal import form, simulation
 from postcal.cli import main
 from postcal.errors import InputError
 
@@ -26,7 +26,7 @@ from .conftest import named_truth
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)
 pytestmark = pytest.mark.filterwarnings("ignore::postcal.PostcalWarning")
-RO = photosim.RO
+RO = simulation.RO
 PIXEL = 0.01  # mm
 K1 = 5e-9  # radial distortion, mm^-2: 17 um at 150 mm
 
@@ -36,8 +36,8 @@ def run(*args):
 
 
 def _spec(noise: float, systematic: bool, strips: int = 2, photos: int = 8, seed: int = 3,
-          pass_points: int = 0) -> photosim.SimSpec:
-    spec = photosim.SimSpec(seed=seed)
+          pass_points: int = 0) -> simulation.SimSpec:
+    spec = simulation.SimSpec(seed=seed)
     spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=photos),
                    points=replace(spec.points, pass_points=pass_points))
     if not systematic:
@@ -48,20 +48,20 @@ def _spec(noise: float, systematic: bool, strips: int = 2, photos: int = 8, seed
 
 
 @functools.cache
-def _simulated(spec: photosim.SimSpec, radial: float = 0.0, blunders: float = 0.0):
+def _simulated(spec: simulation.SimSpec, radial: float = 0.0, blunders: float = 0.0):
     """The simulator's block and the image measurements of its photos: one per (photo, point)
     inside the format, with the simulator's systematic image errors, noise, radial distortion
     ``radial`` (mm^-2) and y blunders of 50 um in a share ``blunders`` of the measurements."""
-    sim = photosim.simulate(spec)
-    lay = photosim._layout(spec, np.random.default_rng(spec.seed))  # the simulator's photos
+    sim = simulation.simulate(spec)
+    lay = simulation.photo_layout(spec, np.random.default_rng(spec.seed))  # the simulator's photos
     f, half = spec.flight.focal_length, spec.flight.format / 2 - 3.0
     ip, jp = (a.ravel() for a in np.meshgrid(np.arange(len(lay.photo_ids)),
                                              np.arange(len(lay.point_ids)), indexing="ij"))
-    xy = photosim.project(lay.C[ip], lay.R[ip], lay.P[jp], f)
+    xy = simulation.project(lay.C[ip], lay.R[ip], lay.P[jp], f)
     seen = (np.abs(xy) < half).all(axis=1)
     ip, jp, xy = ip[seen], jp[seen], xy[seen]
     rng = np.random.default_rng(spec.seed + 100)
-    xy = xy + photosim.image_errors(xy, spec.errors, spec.x_node, spec.y_node)
+    xy = xy + simulation.image_errors(xy, spec.errors, spec.x_node, spec.y_node)
     xy = xy + rng.normal(0, spec.errors.noise / 1000, xy.shape)
     xy = xy * (1 + radial * (xy * xy).sum(axis=1, keepdims=True))
     blunder = rng.random(ip.size) < blunders
@@ -90,7 +90,7 @@ def _files(tmp: Path, spec, sim, lay, meas, radial=0.0, sd=0.003, ids=None):
     if radial:
         cam["radial"] = [radial]
     (tmp / "camera.yaml").write_text(yaml.safe_dump(cam))
-    (tmp / "postcal.yaml").write_text(yaml.safe_dump(photosim.postcal_yaml(spec)))
+    (tmp / "postcal.yaml").write_text(yaml.safe_dump(simulation.postcal_yaml(spec)))
 
 
 def _colmap(folder: Path, spec, lay, meas, radial: float, world) -> dict[str, str]:

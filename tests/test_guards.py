@@ -358,7 +358,7 @@ def test_every_configuration_key_refuses_absurd_values(value):
 
 @pytest.mark.parametrize("value", [1e300, -1e300, float("nan"), "abc", [1]])
 def test_every_sim_yaml_key_refuses_absurd_values(value):
-    from postcal.photosim import SimSpec, spec_from_mapping
+    from postcal.simulation import SimSpec, spec_from_mapping
 
     accepted = []
     for sec, key in _leaves(SimSpec()):

@@ -16,7 +16,7 @@ import postcal
 from postcal import accuracy
 from postcal.cli import main
 from postcal.prediction import predict_block
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for
 
@@ -73,7 +73,8 @@ def test_resection_closed_form_against_the_inverse():
 
 def test_resection_design_against_exact_collinearity():
     """Central differences of the exact projection of a vertical photo at height H."""
-    from postcal.photosim import _rotvec_matrix, project
+    from postcal.core.rotations import rodrigues
+    from postcal.simulation import project
 
     f, H = 152.0, 1520.0
     pts = np.array([[-90.0, 60.0], [70.0, -80.0], [30.0, 40.0]])
@@ -82,7 +83,7 @@ def test_resection_design_against_exact_collinearity():
 
     def images(p):
         C = np.array([p[0], p[1], H + p[2]])
-        R = _rotvec_matrix(np.array([p[4], -p[3], -p[5]]))[0]  # (omega, -phi, -kappa)
+        R = rodrigues(np.array([p[4], -p[3], -p[5]]))[0]  # (omega, -phi, -kappa)
         xy = project(np.tile(C, (3, 1)), np.repeat(R[None], 3, 0), ground, f)
         return np.concatenate([xy[:, 0], xy[:, 1]])
 

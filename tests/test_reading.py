@@ -8,7 +8,7 @@ import pytest
 
 import postcal
 from postcal.errors import InputError
-from postcal.simulate import BlockSpec
+from postcal.simulation import BlockSpec
 
 from .conftest import block_of, config_for
 

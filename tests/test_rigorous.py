@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal import photosim
+from postcal import simulation
 from postcal.core.block import Control
 from postcal.pipeline import adjust_block
 from postcal.reading import block_from_table
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for, named_truth
 
@@ -75,14 +75,14 @@ def test_free_datum_loses_what_the_similarities_absorb():
 
 @functools.cache
 def _photo_block(seed: int, strips: int, photos: int, noise: float, attitude: float = 1.0):
-    spec = photosim.SimSpec(seed=seed)
+    spec = simulation.SimSpec(seed=seed)
     spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=photos,
                                         attitude_sd=attitude),
                    errors=replace(spec.errors, noise=noise))
     if noise == 0:  # noise-free: the control exact too
         spec = replace(spec, formation=replace(spec.formation, control_sd=1e-6))
-    sim = photosim.simulate(spec)
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    sim = simulation.simulate(spec)
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     ctrl = sim.control_points()
     block = block_from_table(sim.block, "simulated")
     return spec, sim, block, ctrl, cfg
@@ -130,7 +130,7 @@ def test_check_points_reach_the_error_free_block():
     for seed in range(1, 7):
         spec, sim, block, ctrl, cfg = _photo_block(seed, 4, 16, 3.0)
         cfg = cfg.with_overrides(estimation={"snooping": False})
-        clean = photosim.simulate(spec.without_systematic_errors())
+        clean = simulation.simulate(spec.without_systematic_errors())
         result = postcal.solve(block, cfg, method="rigorous", control=ctrl)
         after.append(result.adjustment_after.check_rmse)
         before.append(result.adjustment_before.check_rmse)
@@ -157,11 +157,11 @@ def test_the_run_says_what_more_control_would_determine(control, lost):
     """Control at the strip ends cannot fix the bending of the strips (pb13 against phi2, pa2,
     pb2): the notes name pb1, pb3 and what control would determine them; with control along the
     block edges nothing is missing and nothing is said."""
-    spec = photosim.SimSpec(seed=1)
+    spec = simulation.SimSpec(seed=1)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=10),
                    points=replace(spec.points, control=control))
-    sim = photosim.simulate(spec)
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    sim = simulation.simulate(spec)
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     res = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
     notes = [n for n in res.notes if "cannot be determined" in n]
     if lost:

@@ -21,7 +21,7 @@ from click.testing import CliRunner
 from jsonschema import Draft202012Validator
 
 import postcal
-from postcal import photosim
+from postcal import simulation
 from postcal.cli import main
 from postcal.pipeline import adjust_block
 from postcal.reading import block_from_table, write_csv
@@ -74,10 +74,10 @@ def _quiet_solve(block, cfg, **kw) -> dict:
 @pytest.fixture(scope="module")
 def photo():
     """A small photo-simulated block: 2 strips of 8 photos, control and check points."""
-    spec = photosim.SimSpec(seed=3)
+    spec = simulation.SimSpec(seed=3)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=8))
-    sim = photosim.simulate(spec)
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))  # sd null: estimated
+    sim = simulation.simulate(spec)
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))  # sd null: estimated
     return spec, sim, block_from_table(sim.block, "sim/block.csv"), cfg
 
 
@@ -176,7 +176,7 @@ def test_estimated_variances_direct_global_test_not_applicable(validators, photo
 def blunder_photo(photo):
     """The same block with gross errors in 2 % of the image measurements."""
     spec, _, _, cfg = photo
-    sim = photosim.simulate(replace(spec, errors=replace(spec.errors, blunder_share=0.02)))
+    sim = simulation.simulate(replace(spec, errors=replace(spec.errors, blunder_share=0.02)))
     return sim, block_from_table(sim.block, "sim/blunders.csv"), cfg
 
 
@@ -213,7 +213,7 @@ def test_adjust_report(validators, photo, tmp_path, control):
     spec, sim, _, _ = photo
     write_csv(tmp_path / "block.csv", sim.block)
     write_csv(tmp_path / "control.csv", sim.control)
-    (tmp_path / "postcal.yaml").write_text(yaml.safe_dump(photosim.postcal_yaml(spec)))
+    (tmp_path / "postcal.yaml").write_text(yaml.safe_dump(simulation.postcal_yaml(spec)))
     rep = tmp_path / "adjust.json"
     args = ["adjust", tmp_path / "block.csv", "--config", tmp_path / "postcal.yaml", "--report", rep]
     if control:

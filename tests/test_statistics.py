@@ -35,7 +35,7 @@ from postcal.core.estimation import (
 )
 from postcal.core.parameters import Parameterisation, base_names
 from postcal.fit.statistics import global_test, strip_tests
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for
 

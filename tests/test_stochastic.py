@@ -8,7 +8,7 @@ import pytest
 import postcal
 from postcal.core.design import ground_jacobian
 from postcal.core.geometry import build_geometry
-from postcal.simulate import BlockSpec
+from postcal.simulation import BlockSpec
 from postcal.stochastic import (
     S,
     image_noise,
@@ -102,14 +102,14 @@ def test_rigorous_default_estimates_the_image_noise():
     image-noise component near the simulated noise (other image errors add a little)."""
     from dataclasses import replace
 
-    from postcal import photosim
+    from postcal import simulation
     from postcal.reading import block_from_table
 
-    spec = photosim.SimSpec(seed=2)
+    spec = simulation.SimSpec(seed=2)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=10),
                    errors=replace(spec.errors, noise=3.0))
-    sim = photosim.simulate(spec)
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
+    sim = simulation.simulate(spec)
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec)).with_overrides(
         estimation={"snooping": False})
     block = block_from_table(sim.block, "simulated")
     result = postcal.solve(block, cfg, control=sim.control_points())
@@ -123,14 +123,14 @@ def test_rigorous_default_estimates_the_image_noise():
 def _one_photo_seed(seed: int) -> dict[str, tuple[float, float]]:
     from dataclasses import replace
 
-    from postcal import photosim
+    from postcal import simulation
     from postcal.reading import block_from_table
 
-    spec = photosim.SimSpec(seed=seed)
+    spec = simulation.SimSpec(seed=seed)
     spec = replace(spec, flight=replace(spec.flight, strips=3, photos=10),
                    errors=replace(spec.errors, noise=5.0))
-    sim = photosim.simulate(spec)
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    sim = simulation.simulate(spec)
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     res = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
     truth = sim.truth["parameters"]
     return {p.name: (p.value - truth[p.name], p.sigma) for p in res.block.parameters
@@ -161,15 +161,15 @@ def test_components_are_not_inflated_by_the_x_parallax_field():
     image component, 4.3 um; the solver of postcal.variance equilibrates the columns.)"""
     from dataclasses import replace
 
-    from postcal import photosim
+    from postcal import simulation
     from postcal.reading import block_from_table
 
-    spec = photosim.SimSpec(seed=1)
+    spec = simulation.SimSpec(seed=1)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=8),
                    errors=replace(spec.errors, noise=0.0),
                    formation=replace(spec.formation, ro_bias=(0.0,) * 5))
-    sim = photosim.simulate(spec)
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
+    sim = simulation.simulate(spec)
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec)).with_overrides(
         model={"sd_xy": 0.001, "sd_z": 0.001})
     result = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
     assert result.variance_components["block"]["image_sd_mm"] < 0.001  # mm: under 1 um

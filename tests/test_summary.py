@@ -15,7 +15,7 @@ import postcal
 from postcal.cli import main
 from postcal.reading import block_from_table
 from postcal.report import COMPACT_STRIPS, WIDTH, decimals, grouped_warnings, render_text, value_sd
-from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 TRUE = {"phi1": 3e-4, "kappa1": -2e-4, "phi2": 1.5e-4, "omega2": 2.5e-4, "kappa2": -1.8e-4,

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal import photosim
+from postcal import simulation
 from postcal.core.geometry import build_geometry
 from postcal.reading import block_from_table
-from postcal.simulate import BlockSpec
+from postcal.simulation import BlockSpec
 from postcal.stochastic import S, exact_covariances, intersection_jacobian, tangent_jacobian
 
 from .conftest import block_of, config_for
@@ -43,16 +43,16 @@ def test_exact_covariance_is_the_propagation_of_the_image_noise():
 
 def _photo(seed: int, noise: float, model_noise: tuple[float, float] = (0.0, 0.0),
            strips: int = 2, photos: int = 8):
-    spec = photosim.SimSpec(seed=seed)
+    spec = simulation.SimSpec(seed=seed)
     spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=photos),
                    errors=replace(spec.errors, noise=noise))
-    sim = photosim.simulate(spec.without_systematic_errors())
+    sim = simulation.simulate(spec.without_systematic_errors())
     table = sim.block.copy()
     pts = (table["kind"] != "pc").to_numpy()
     rng = np.random.default_rng(100 + seed)
     sd = np.array([model_noise[0], model_noise[0], model_noise[1]])
     table.loc[pts, ["x", "y", "z"]] += rng.normal(size=(int(pts.sum()), 3)) * sd
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec)).with_overrides(
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec)).with_overrides(
         estimation={"snooping": False})
     res = postcal.solve(block_from_table(table, "sim"), cfg, control=sim.control_points())
     vc: dict[str, float] = res.variance_components["block"]

@@ -181,7 +181,7 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
                                                                   config_path) if p))
         control: Control | None
         if sim_path is not None:  # not its truth value: --sim "" is given too (a missing file)
-            from ..photosim import (  # lazy: the simulator and the pipeline only for --sim
+            from ..simulation import (  # lazy: the simulator and the pipeline only for --sim
                 postcal_yaml,
                 simulate,
                 spec_from_mapping,

@@ -32,3 +32,9 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     Rm = U @ D @ Vt
     scale = np.trace(np.diag(S) @ D) / (a * a).sum()
     return scale, Rm, ms, md
+
+
+def rotate(v: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """Active rotation of vectors v (n, 3) by one rotation vector (3,) (:func:`rodrigues`)."""
+    out: np.ndarray = np.asarray(v, dtype=float) @ rodrigues(np.asarray(rotvec, dtype=float))[0].T
+    return out

@@ -11,32 +11,34 @@ coordinates (X, Y, Z):
    or Y = Z (n_L + n_R)/2 (mean).
 
 Nothing here is linearised: it is the reference the linear model in :mod:`postcal.core.design` is
-tested against, and what makes the sample blocks.
+tested against, and what makes the sample blocks.  The model-level stage of the simulator: the
+flight of :mod:`.layout`, the intersection of :mod:`.orientation`; no photographs, no relative
+orientation (the photo stage, :mod:`.photos`, has both).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from .core.geometry import model_frames
-from .core.parameters import UM_PER_MM, FloatArray, base_names, p_basis, row_positions
-
-
-def rotate(v: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
-    """Active rotation of vectors v (n, 3) by one rotation vector (Rodrigues' formula)."""
-    angle = float(np.linalg.norm(rotvec))
-    if angle == 0.0:
-        same: FloatArray = v.copy()
-        return same
-    k = rotvec / angle
-    c, s = np.cos(angle), np.sin(angle)
-    out: FloatArray = v * c + np.cross(k, v) * s + np.outer(v @ k, k) * (1 - c)
-    return out
+from ..core.geometry import model_frames
+from ..core.parameters import UM_PER_MM, base_names, p_basis, row_positions
+from .layout import (
+    Surface,
+    flat,
+    flight_order,
+    heading,
+    lateral_rows,
+    reversed_strip,
+    strip_centres,
+    terrain,
+    to_ground,
+    truth_document,
+)
+from .orientation import intersect
 
 
 def deform_model(q: np.ndarray, b: float, f: float, u: dict[str, float], x_node: float,
@@ -57,14 +59,9 @@ def deform_model(q: np.ndarray, b: float, f: float, u: dict[str, float], x_node:
     pr = p_basis(xr, yr, x_node, y_nodes) @ p_coef / UM_PER_MM
     if noise is not None:
         xl, yl, xr, yr = xl + noise[:, 0], yl + noise[:, 1], xr + noise[:, 2], yr + noise[:, 3]
-    minus_f = np.full_like(X, -f)
-    ray_l = rotate(np.column_stack([xl + pl, yl, minus_f]), np.array([0.0, -vec[0], -vec[1]]))
-    ray_r = rotate(np.column_stack([xr + pr, yr, minus_f]), np.array([vec[3], -vec[2], -vec[4]]))
-    mL, nL = ray_l[:, 0] / ray_l[:, 2], ray_l[:, 1] / ray_l[:, 2]
-    mR, nR = ray_r[:, 0] / ray_r[:, 2], ray_r[:, 1] / ray_r[:, 2]
-    Zd = b / (mL - mR)
-    Yd = nL * Zd if y_convention == "left" else (nL + nR) / 2 * Zd
-    return np.column_stack([mL * Zd, Yd, Zd])
+    model = np.zeros(X.size, dtype=int)  # one model: the intersection of model formation
+    return intersect(vec[None, :5], model, np.column_stack([xl + pl, yl]),
+                     np.column_stack([xr + pr, yr]), f, b, y_convention)
 
 
 @dataclass(frozen=True)
@@ -98,85 +95,51 @@ class BlockSpec:
         return self.focal_length * self.tie_offset / self.height
 
 
-def _terrain(rng: np.random.Generator, relief: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    if relief == 0:
-        return lambda x, y: np.zeros_like(x)
-    k = rng.uniform(1 / 6000, 1 / 2500, size=(4, 2)) * 2 * np.pi
-    ph = rng.uniform(0, 2 * np.pi, size=(4, 2))
-
-    def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        # four products sin*cos of variance 1/4 each: the sum has sd 1
-        z = sum(np.sin(k[i, 0] * x + ph[i, 0]) * np.cos(k[i, 1] * y + ph[i, 1]) for i in range(4))
-        zr: FloatArray = relief * z
-        return zr
-
-    return height
-
-
 def simulate_block(spec: BlockSpec) -> tuple[pd.DataFrame, dict[str, Any]]:
     """A block file (DataFrame in the block.csv schema) and its truth.
 
     Returns the table and a truth mapping (parameters, node positions, true ground points).
     """
     rng = np.random.default_rng(spec.seed)
-    terrain = _terrain(rng, spec.relief)
+    # no draws for a flat terrain: the seeds of flat blocks keep their jitter and noise
+    surface = terrain(rng, spec.relief, (1 / 6000, 1 / 2500)) if spec.relief else flat
     half = spec.rows // 2
-    lateral_step = spec.tie_offset / half  # grid of tie rows across the block
-    az = np.radians(spec.azimuth)
-    rot = np.array([[np.cos(az), -np.sin(az)], [np.sin(az), np.cos(az)]])
+    rot = heading(spec.azimuth)
+    lat = lateral_rows(spec.rows, spec.strips, 2 * spec.tie_offset)
     y_nodes = row_positions(spec.rows, spec.y_node)
-    truth_points: dict[str, Any]
-    out, truth_points = [], {}
+    truth_points: dict[str, list[float]] = {}
+    out = []
     for s in range(spec.strips):
-        reverse = spec.alternate and s % 2 == 1
-        photo_idx = np.arange(spec.photos)[::-1] if reverse else np.arange(spec.photos)
-        axis = 2 * half * s  # lateral grid index of the strip axis
-        local = np.column_stack([np.arange(spec.photos) * spec.base,
-                                 np.full(spec.photos, axis * lateral_step),
-                                 np.full(spec.photos, spec.height)])
+        photo_idx = flight_order(spec.photos, reversed_strip(spec.alternate, s))
+        rows = np.arange(2 * half * s, 2 * half * (s + 1) + 1)  # the strip's lateral rows
+        local = strip_centres(spec.photos, spec.base, lat[rows[half]], spec.height)
         local[:, 1:] += rng.normal(0, spec.pc_jitter, size=(spec.photos, 2))
-        pcs = _to_ground(local, rot, spec.origin)
+        pcs = to_ground(local, rot, spec.origin)
         for k in range(spec.photos - 1):
             il, ir = photo_idx[k], photo_idx[k + 1]
-            out.append(_model_rows(spec, s, k, il, ir, pcs, axis, half, lateral_step, rot,
-                                   terrain, y_nodes, rng, truth_points))
+            out.append(_model_rows(spec, s, k, il, ir, pcs, rows, lat, rot, surface, y_nodes, rng,
+                                   truth_points))
     table = pd.concat(out, ignore_index=True)
-    truth = {"parameters": {n: float(spec.params.get(n, 0.0)) for n in base_names(spec.rows)},
-             "focal_length": spec.focal_length, "x_node": spec.x_node, "y_node": spec.y_node,
-             "y_convention": spec.y_convention, "spec": _spec_dict(spec),
-             "points": {k: list(v) for k, v in sorted(truth_points.items())}}
+    truth = truth_document({n: float(spec.params.get(n, 0.0)) for n in base_names(spec.rows)},
+                           spec.focal_length, spec.x_node, spec.y_node, spec.y_convention,
+                           dict(sorted(truth_points.items())), spec)
     return table, truth
 
 
-def _spec_dict(spec: BlockSpec) -> dict[str, Any]:
-    d = asdict(spec)
-    d["origin"] = list(spec.origin)
-    d["model_noise"] = list(spec.model_noise)
-    return d
-
-
-def _to_ground(local: np.ndarray, rot: np.ndarray, origin: tuple[float, float, float]) -> np.ndarray:
-    g = local.copy()
-    g[:, :2] = local[:, :2] @ rot.T
-    out: FloatArray = g + np.asarray(origin)
-    return out
-
-
-def _model_rows(spec: BlockSpec, s: int, k: int, il: int, ir: int, pcs: np.ndarray, axis: int,
-                half: int, step: float, rot: np.ndarray,
-                terrain: Callable[[np.ndarray, np.ndarray], np.ndarray], y_nodes: np.ndarray,
-                rng: np.random.Generator, truth_points: dict[str, Any]) -> pd.DataFrame:
+def _model_rows(spec: BlockSpec, s: int, k: int, il: int, ir: int, pcs: np.ndarray,
+                rows: np.ndarray, lat: np.ndarray, rot: np.ndarray, surface: Surface,
+                y_nodes: np.ndarray, rng: np.random.Generator,
+                truth_points: dict[str, list[float]]) -> pd.DataFrame:
     """Rows of one model: its two projection centres and its deformed tie points."""
-    lat = np.arange(axis - half, axis + half + 1)
     along = np.array([il, ir])
-    ai, li = np.meshgrid(along, lat, indexing="ij")
-    local_xy = np.column_stack([ai.ravel() * spec.base, li.ravel() * step])
-    gx = local_xy @ rot.T
-    zg = terrain(local_xy[:, 0], local_xy[:, 1])
-    ground = np.column_stack([gx, zg]) + np.asarray(spec.origin)
-    ids = [f"T{a:03d}_{b:+03d}" for a, b in zip(ai.ravel(), li.ravel())]
+    ai, li = np.meshgrid(along, rows, indexing="ij")
+    local_xy = np.column_stack([ai.ravel() * spec.base, lat[li.ravel()]])
+    zg = surface(local_xy[:, 0], local_xy[:, 1])
+    ground = to_ground(np.column_stack([local_xy, zg]), rot, spec.origin)
+    half = spec.rows // 2
+    ids = [f"T{a:03d}_{b - half:+03d}" for a, b in zip(ai.ravel(), li.ravel())]
     for pid, g in zip(ids, ground):
-        truth_points[pid] = tuple(float(v) for v in g)
+        truth_points[pid] = [float(v) for v in g]
     c_l, c_r = pcs[il], pcs[ir]
     R, b = model_frames(c_l[None], c_r[None])
     q = (ground - c_l) @ R[0]
@@ -191,7 +154,6 @@ def _model_rows(spec: BlockSpec, s: int, k: int, il: int, ir: int, pcs: np.ndarr
     model = f"{strip}M{k + 1:02d}"
     photos = [f"{strip}P{il + 1:02d}", f"{strip}P{ir + 1:02d}"]
     xyz = np.vstack([c_l, c_r, pts])
-    rows: pd.DataFrame = pd.DataFrame({"strip": strip, "model": model, "point": photos + ids,
-                                       "kind": ["pc", "pc"] + ["tie"] * len(ids),
-                                       "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})
-    return rows
+    return pd.DataFrame({"strip": strip, "model": model, "point": photos + ids,
+                         "kind": ["pc", "pc"] + ["tie"] * len(ids),
+                         "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})

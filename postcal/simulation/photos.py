@@ -25,21 +25,32 @@ rotation about the base removed).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
 
-from .config import Config, config_from_mapping
-from .core.block import Control
-from .core.parameters import RO_NAMES, UM_PER_MM, FloatArray, lagrange_rows, row_positions
-from .core.rotations import rodrigues, similarity
-from .errors import InputError
-from .pipeline import adjust_block
-from .reading import block_from_table
-from .results import AdjustResult
+from ..config import Config, config_from_mapping
+from ..core.block import Control
+from ..core.parameters import RO_NAMES, UM_PER_MM, FloatArray, lagrange_rows, row_positions
+from ..core.rotations import rodrigues, similarity
+from ..errors import InputError
+from ..pipeline import adjust_block
+from ..reading import block_from_table
+from ..results import AdjustResult
+from .layout import (
+    flight_order,
+    heading,
+    lateral_rows,
+    reversed_strip,
+    spec_dict,
+    strip_centres,
+    terrain,
+    to_ground,
+    truth_document,
+)
+from .orientation import intersect, project, relative_orientation, ro_errors
 
 RO = RO_NAMES  # the orientation parameters, in the order of the model
 
@@ -130,11 +141,7 @@ class SimSpec:
         return replace(self, errors=e, formation=replace(self.formation, ro_bias=(0.0,) * 5))
 
     def to_dict(self) -> dict[str, Any]:
-        def plain(v: Any) -> Any:
-            return [plain(x) for x in v] if isinstance(v, (tuple, list)) else v
-
-        return {k: ({kk: plain(vv) for kk, vv in v.items()} if isinstance(v, dict) else v)
-                for k, v in asdict(self).items()}
+        return spec_dict(self)
 
 
 def spec_from_mapping(data: Any, source: str = "sim.yaml") -> SimSpec:
@@ -273,15 +280,14 @@ def _check_spec(spec: SimSpec, source: str) -> None:
 # --- flight and points ---------------------------------------------------------------------------
 
 
-_rotvec_matrix = rodrigues  # rotation matrices (n, 3, 3) of rotation vectors (n, 3)
-
-
 def _angles_to_rotvec(omega: np.ndarray, phi: np.ndarray, kappa: np.ndarray) -> np.ndarray:
     return np.column_stack([omega, -phi, -kappa])
 
 
 @dataclass(frozen=True)
-class _Layout:
+class Layout:
+    """The photos and the ground points of a simulated block."""
+
     C: np.ndarray  # (F, 3) projection centres, ground
     R: np.ndarray  # (F, 3, 3) camera -> ground rotations
     photo_ids: list[str]
@@ -291,43 +297,37 @@ class _Layout:
     role: np.ndarray  # (N,) "tie", "control", "height", "check"
 
 
-def _layout(spec: SimSpec, rng: np.random.Generator) -> _Layout:
+def photo_layout(spec: SimSpec, rng: np.random.Generator) -> Layout:
+    """The flight of :mod:`.layout` with random positions and attitudes, the grid of points on
+    the terrain, pass points and the roles of the points (the first draws of a simulation)."""
     f, pt = spec.flight, spec.points
     B, S = spec.base, spec.spacing
-    az = np.radians(f.azimuth)
-    rot2 = np.array([[np.cos(az), -np.sin(az)], [np.sin(az), np.cos(az)]])
-    origin = np.asarray(f.origin, dtype=float)
-    terrain = _terrain(rng, pt.relief, S)
+    rot2 = heading(f.azimuth)
+    surface = terrain(rng, pt.relief, (0.4, 1.0), 2.5 * S)
     C: list[FloatArray] = []
     R: list[FloatArray] = []
     photo_ids: list[str] = []
     models: list[tuple[int, int, int]] = []
     attitude = np.radians(f.attitude_sd * 0.9)  # gon -> degrees -> rad
+    Raz = np.eye(3)
+    Raz[:2, :2] = rot2
     for s in range(f.strips):
-        reverse = f.alternate and s % 2 == 1
-        local = np.column_stack([np.arange(f.photos) * B, np.full(f.photos, s * S),
-                                 np.full(f.photos, f.height)])
+        reverse = reversed_strip(f.alternate, s)
+        local = strip_centres(f.photos, B, s * S, f.height)
         local += rng.normal(0, f.position_sd, size=local.shape)
         w = _angles_to_rotvec(*rng.normal(0, attitude, size=(3, f.photos)))
-        Rl = _rotvec_matrix(w)
-        heading = np.eye(3)
-        if reverse:
-            heading = np.diag([-1.0, -1.0, 1.0])  # kappa = 200 gon: image x along the flight
-        Raz = np.eye(3)
-        Raz[:2, :2] = rot2
+        Rl = rodrigues(w)
+        # kappa = 200 gon on a strip flown back: image x along the flight
+        turn = np.diag([-1.0, -1.0, 1.0]) if reverse else np.eye(3)
         base_index = len(C)
-        for i in range(f.photos):
-            g = local[i].copy()
-            g[:2] = rot2 @ local[i, :2]
-            C.append(g + origin)
-            R.append(Raz @ heading @ Rl[i])
-            photo_ids.append(f"S{s + 1}F{i + 1:03d}")
-        order = list(range(f.photos))[::-1] if reverse else list(range(f.photos))
-        for k in range(f.photos - 1):
-            models.append((s, base_index + order[k], base_index + order[k + 1]))
-    lat_per_strip = pt.rows - 1
-    n_lat = lat_per_strip * f.strips + 1
-    lat = (np.arange(n_lat) / lat_per_strip - 0.5) * S  # from half a spacing below strip 1
+        C += list(to_ground(local, rot2, f.origin))
+        R += [Raz @ turn @ Rl[i] for i in range(f.photos)]
+        photo_ids += [f"S{s + 1}F{i + 1:03d}" for i in range(f.photos)]
+        order = flight_order(f.photos, reverse)
+        models += [(s, base_index + int(order[k]), base_index + int(order[k + 1]))
+                   for k in range(f.photos - 1)]
+    lat = lateral_rows(pt.rows, f.strips, S)  # from half a spacing below strip 1
+    n_lat = lat.size
     cols = np.arange(f.photos) * B
     gx, gy = np.meshgrid(cols, lat, indexing="ij")
     ids = [f"P{i + 1:03d}_{j + 1:02d}" for i in range(f.photos) for j in range(n_lat)]
@@ -343,9 +343,9 @@ def _layout(spec: SimSpec, rng: np.random.Generator) -> _Layout:
         xy = np.vstack([xy, np.column_stack([(px + ox[:, None]).ravel(), (py + oy[:, None]).ravel()])])
         ids += [f"Q{m + 1:04d}_{j + 1}" for m in range(n_models) for j in range(pt.pass_points)]
         role = np.concatenate([role, np.full(n_models * pt.pass_points, "tie")])
-    z = terrain(xy[:, 0], xy[:, 1])
-    ground = np.column_stack([xy @ rot2.T, z]) + origin
-    return _Layout(np.array(C), np.array(R), photo_ids, models, ids, ground, role)
+    z = surface(xy[:, 0], xy[:, 1])
+    ground = to_ground(np.column_stack([xy, z]), rot2, f.origin)
+    return Layout(np.array(C), np.array(R), photo_ids, models, ids, ground, role)
 
 
 def _roles(spec: SimSpec, n_cols: int, n_lat: int) -> np.ndarray:
@@ -367,28 +367,7 @@ def _roles(spec: SimSpec, n_cols: int, n_lat: int) -> np.ndarray:
     return role.ravel()
 
 
-def _terrain(rng: np.random.Generator, relief: float,
-             scale: float) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    k = rng.uniform(0.4, 1.0, size=(4, 2)) * 2 * np.pi / (2.5 * scale)
-    ph = rng.uniform(0, 2 * np.pi, size=(4, 2))
-
-    def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        if relief == 0:
-            return np.zeros_like(x)
-        z: FloatArray = relief * sum(np.sin(k[i, 0] * x + ph[i, 0]) * np.cos(k[i, 1] * y + ph[i, 1])
-                                     for i in range(4))
-        return z
-
-    return height
-
-
 # --- images ------------------------------------------------------------------------------------
-
-
-def project(C: np.ndarray, R: np.ndarray, P: np.ndarray, f: float) -> np.ndarray:
-    """Image coordinates (n, 2) in mm of points P (n, 3) in photos (C, R) given per row."""
-    v: FloatArray = np.einsum("nji,nj->ni", R, P - C)  # R^T (P - C): camera frame
-    return -f * v[:, :2] / v[:, 2:3]
 
 
 def image_errors(xy: np.ndarray, e: ImageErrors, x_node: float, y_node: float) -> np.ndarray:
@@ -403,114 +382,8 @@ def image_errors(xy: np.ndarray, e: ImageErrors, x_node: float, y_node: float) -
     dy = dy + e.radial * r2 * y / 100.0
     dx = dx + e.affine_shear * 1e-6 * y * UM_PER_MM
     dy = dy + e.affine_scale * 1e-6 * y * UM_PER_MM
-    return np.column_stack([dx, dy]) / UM_PER_MM
-
-
-# --- relative orientation and intersection -----------------------------------------------------
-
-
-def _rays(xy: np.ndarray, rotvec: np.ndarray, f: float) -> FloatArray:
-    v = np.column_stack([xy, np.full(len(xy), -f)])
-    rays: FloatArray = np.einsum("nij,nj->ni", _rotvec_matrix(rotvec), v)
-    return rays
-
-
-def _bundle_rotvecs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation vectors of the left (0, -phi1, -kappa1) and right (omega2, -phi2, -kappa2) bundles."""
-    zero = np.zeros(theta.shape[0])
-    left = np.column_stack([zero, -theta[:, 0], -theta[:, 1]])
-    right = np.column_stack([theta[:, 3], -theta[:, 2], -theta[:, 4]])
-    return left, right
-
-
-def coplanarity(theta: np.ndarray, model: np.ndarray, xl: np.ndarray, xr: np.ndarray,
-                f: float) -> np.ndarray:
-    """Coplanarity misclosure (n,) of every orientation point as a y-parallax in mm.
-
-    f (n_L - n_R) with the tangents n = r_y / r_z of the left and right rays in the model frame
-    (base along x), i.e. f det[b, r_L, r_R] / (r_Lz r_Rz) with b = (1, 0, 0).
-    """
-    left, right = _bundle_rotvecs(theta)
-    rl, rr = _rays(xl, left[model], f), _rays(xr, right[model], f)
-    # det[b, rl, rr] with b = (1, 0, 0), scaled to a y-parallax in mm at the image
-    return f * (rl[:, 1] * rr[:, 2] - rl[:, 2] * rr[:, 1]) / (rl[:, 2] * rr[:, 2])
-
-
-def coplanarity_jacobian(theta: np.ndarray, model: np.ndarray, xl: np.ndarray, xr: np.ndarray,
-                         f: float, h: float = 1e-7) -> np.ndarray:
-    """Derivatives (n, 5) of :func:`coplanarity` by the model's 5 angles (mm/rad), central
-    differences with step ``h`` rad."""
-    Jc = np.empty((model.size, 5))
-    for j in range(5):
-        step = np.zeros(5)
-        step[j] = h
-        Jc[:, j] = (coplanarity(theta + step, model, xl, xr, f)
-                    - coplanarity(theta - step, model, xl, xr, f)) / (2 * h)
-    return Jc
-
-
-def relative_orientation(model: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float,
-                         n_models: int, iterations: int = 15,
-                         weight: np.ndarray | None = None) -> np.ndarray:
-    """Symmetric relative orientation (M, 5) of every model by Gauss-Newton on coplanarity.
-
-    ``model`` (n,) the model of each orientation point, ``xl``, ``xr`` (n, 2) its left and right
-    image coordinates in mm, ``weight`` (n,) optional weights of the y-parallaxes (1/mm^2; equal
-    weights without).  Starts from zero angles; all models at once.
-    """
-    seen = np.bincount(model, minlength=n_models)
-    if (seen < 6).any():  # five unknowns per model: fewer points leave it undetermined
-        bad = np.flatnonzero(seen < 6)
-        raise InputError(f"simulated model(s) {', '.join(map(str, bad[:5] + 1))} have fewer than 6 "
-                         "points seen in both photos; the attitudes or positions scatter the photos "
-                         "too much for the overlap: lower flight.attitude_sd or flight.position_sd, "
-                         "or raise flight.forward_overlap")
-    theta = np.zeros((n_models, 5))
-    w = np.ones(model.size) if weight is None else np.asarray(weight, dtype=float)
-    for _ in range(iterations):
-        F = coplanarity(theta, model, xl, xr, f)
-        Jc = coplanarity_jacobian(theta, model, xl, xr, f)
-        N = np.zeros((n_models, 5, 5))
-        np.add.at(N, model, w[:, None, None] * Jc[:, :, None] * Jc[:, None, :])
-        g = np.zeros((n_models, 5))
-        np.add.at(g, model, (w * F)[:, None] * Jc)
-        d = -np.linalg.solve(N, g[..., None])[..., 0]
-        theta = theta + d
-        if np.abs(d).max() < 1e-13:
-            break
-    return theta
-
-
-def intersect(theta: np.ndarray, model: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float,
-              b: float, y_convention: str) -> np.ndarray:
-    """Model coordinates (n, 3) by intersection: Z = b/(m_L - m_R), X = m_L Z, Y as set."""
-    left, right = _bundle_rotvecs(theta)
-    rl, rr = _rays(xl, left[model], f), _rays(xr, right[model], f)
-    mL, nL = rl[:, 0] / rl[:, 2], rl[:, 1] / rl[:, 2]
-    mR, nR = rr[:, 0] / rr[:, 2], rr[:, 1] / rr[:, 2]
-    Z = b / (mL - mR)
-    Y = nL * Z if y_convention == "left" else (nL + nR) / 2 * Z
-    return np.column_stack([mL * Z, Y, Z])
-
-
-def ro_errors(theta_est: np.ndarray, theta_true: np.ndarray) -> np.ndarray:
-    """Orientation errors (M, 5) in the model's parameters: Delta R = R_est R_true^T per bundle
-    as rotation vector (omega, -phi, -kappa), the left bundle's omega (a rotation of the whole
-    model about the base) taken off the right bundle's."""
-    le, re_ = _bundle_rotvecs(theta_est)
-    lt, rt = _bundle_rotvecs(theta_true)
-    dl = _rotvec_of(_rotvec_matrix(le) @ _rotvec_matrix(lt).transpose(0, 2, 1))
-    dr = _rotvec_of(_rotvec_matrix(re_) @ _rotvec_matrix(rt).transpose(0, 2, 1))
-    return np.column_stack([-dl[:, 1], -dl[:, 2], -dr[:, 1], dr[:, 0] - dl[:, 0], -dr[:, 2]])
-
-
-def _rotvec_of(Rm: np.ndarray) -> np.ndarray:
-    angle = np.arccos(np.clip((np.trace(Rm, axis1=1, axis2=2) - 1) / 2, -1, 1))
-    axis = np.stack([Rm[:, 2, 1] - Rm[:, 1, 2], Rm[:, 0, 2] - Rm[:, 2, 0],
-                     Rm[:, 1, 0] - Rm[:, 0, 1]], axis=1)
-    s = np.sin(angle)
-    k = np.where(s[:, None] > 1e-15, angle[:, None] / (2 * np.where(s > 1e-15, s, 1.0))[:, None], 0.5)
-    return axis * k
+    errors: FloatArray = np.column_stack([dx, dy]) / UM_PER_MM
+    return errors
 
 
 # --- the whole simulation ----------------------------------------------------------------------
@@ -544,7 +417,7 @@ class _Measured(NamedTuple):
     blunder: np.ndarray  # (n,) bool: a blunder in one of the four coordinates
 
 
-def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator) -> _Measured:
+def _measure(spec: SimSpec, lay: Layout, rng: np.random.Generator) -> _Measured:
     """Image coordinates of every (model, point) seen in both photos: true and measured."""
     from scipy.spatial import cKDTree
 
@@ -582,7 +455,7 @@ def _measure(spec: SimSpec, lay: _Layout, rng: np.random.Generator) -> _Measured
 def simulate(spec: SimSpec, config: Config | None = None) -> Simulation:
     """Run the whole simulation; ``config`` (a postcal Config) gives the adjustment settings."""
     rng = np.random.default_rng(spec.seed)
-    lay = _layout(spec, rng)
+    lay = photo_layout(spec, rng)
     model, point, tl, tr, rl, rr, ml, mr, blunder = _measure(spec, lay, rng)
     f, n_models = spec.flight.focal_length, len(lay.models)
     theta = relative_orientation(model, ml, mr, f, n_models)
@@ -606,7 +479,7 @@ def simulate(spec: SimSpec, config: Config | None = None) -> Simulation:
     return Simulation(out, control, truth, adj)
 
 
-def _placed_table(spec: SimSpec, lay: _Layout, model: np.ndarray, point: np.ndarray,
+def _placed_table(spec: SimSpec, lay: Layout, model: np.ndarray, point: np.ndarray,
                   q: np.ndarray) -> pd.DataFrame:
     """Block table with each model placed near the ground by a similarity fitted to the truth."""
     b = spec.base
@@ -644,7 +517,7 @@ def similarity_fit(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 
-def _control_table(spec: SimSpec, lay: _Layout, error: np.ndarray) -> pd.DataFrame:
+def _control_table(spec: SimSpec, lay: Layout, error: np.ndarray) -> pd.DataFrame:
     """control.csv: control points measured with errors of sd control_sd (``error``, one row
     per point, m; height points only in Z), check points exact (they are the truth compared)."""
     roles = lay.role
@@ -671,7 +544,7 @@ def _control_sd(control: pd.DataFrame) -> np.ndarray:
     return np.where(np.isnan(sd), np.inf, sd)
 
 
-def _truth(spec: SimSpec, lay: _Layout, err: np.ndarray, random: np.ndarray, blunder: np.ndarray,
+def _truth(spec: SimSpec, lay: Layout, err: np.ndarray, random: np.ndarray, blunder: np.ndarray,
            model: np.ndarray, point: np.ndarray) -> dict[str, Any]:
     p = np.asarray(spec.errors.p)
     rows = spec.points.rows
@@ -684,29 +557,25 @@ def _truth(spec: SimSpec, lay: _Layout, err: np.ndarray, random: np.ndarray, blu
     params = {n: float(v) for n, v in zip(RO, err.mean(axis=0))}
     params.update({f"pa{r + 1}": float(pd_r[r] + ps_r[r]) for r in range(rows)})
     params.update({f"pb{r + 1}": float(pd_r[r] - ps_r[r]) for r in range(rows)})
-    return {
-        "parameters": params,
-        "units": {"phi1..kappa2": "rad", "pa, pb": "um"},
-        "ro_errors_systematic": {"mean": dict(zip(RO, err.mean(axis=0).tolist())),
-                                 "sd": dict(zip(RO, err.std(axis=0).tolist()))},
-        "ro_errors_random": {"mean": dict(zip(RO, random.mean(axis=0).tolist())),
-                             "sd": dict(zip(RO, random.std(axis=0).tolist()))},
-        "note": ("phi1..kappa2: the relative-orientation errors caused by the systematic errors "
-                 "(orientation bias and image-error fields; mean over models, orientation from the "
-                 "erroneous images against the orientation from the same images without the "
-                 "systematic errors); the random image errors cause random orientation errors per "
-                 "model besides (ro_errors_random). pa, pb: the injected x errors in the model's "
-                 "gauge (middle column 0). y errors, radial distortion and film deformation have no "
-                 "parameter of their own: they act through the orientation errors and leave the rest "
-                 "unmodelled."),
-        "focal_length": spec.flight.focal_length, "x_node": spec.x_node, "y_node": spec.y_node,
-        "y_convention": spec.formation.y_convention,
-        "blunders": [{"model": int(m), "point": lay.point_ids[p]}
-                     for m, p in zip(model[blunder], point[blunder])],
-        "points": {pid: lay.P[i].tolist() for i, pid in enumerate(lay.point_ids)},
-        "photos": {pid: {"centre": lay.C[i].tolist()} for i, pid in enumerate(lay.photo_ids)},
-        "spec": spec.to_dict(),
-    }
+    return truth_document(
+        params, spec.flight.focal_length, spec.x_node, spec.y_node, spec.formation.y_convention,
+        {pid: lay.P[i].tolist() for i, pid in enumerate(lay.point_ids)}, spec,
+        units={"phi1..kappa2": "rad", "pa, pb": "um"},
+        ro_errors_systematic={"mean": dict(zip(RO, err.mean(axis=0).tolist())),
+                              "sd": dict(zip(RO, err.std(axis=0).tolist()))},
+        ro_errors_random={"mean": dict(zip(RO, random.mean(axis=0).tolist())),
+                          "sd": dict(zip(RO, random.std(axis=0).tolist()))},
+        note=("phi1..kappa2: the relative-orientation errors caused by the systematic errors "
+              "(orientation bias and image-error fields; mean over models, orientation from the "
+              "erroneous images against the orientation from the same images without the "
+              "systematic errors); the random image errors cause random orientation errors per "
+              "model besides (ro_errors_random). pa, pb: the injected x errors in the model's "
+              "gauge (middle column 0). y errors, radial distortion and film deformation have no "
+              "parameter of their own: they act through the orientation errors and leave the rest "
+              "unmodelled."),
+        blunders=[{"model": int(m), "point": lay.point_ids[p]}
+                  for m, p in zip(model[blunder], point[blunder])],
+        photos={pid: {"centre": lay.C[i].tolist()} for i, pid in enumerate(lay.photo_ids)})
 
 
 def postcal_yaml(spec: SimSpec, with_sd: bool = False) -> dict[str, Any]:
