@@ -32,7 +32,6 @@ import sys
 import textwrap
 import threading
 import time
-import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -43,16 +42,18 @@ import numpy as np
 import pandas as pd
 
 from . import __version__
+from .actions import read_settings, solve_file, write_outputs
 from .config import ANGLE_UNITS
 from .core.parameters import RO_NAMES, unit_of
 from .errors import InputError, PostcalError
-from .figures import write_report
 from .outputs import pid_alive
 
 OUTPUTS = ("corrected.csv", "report.json")
 JOB_FILE = "job.json"
 SUMMARY = "summary.csv"
-JOB_FORMAT = 1  # version of job.json and of the job key; bump when either changes
+# version of job.json, the job key and the outputs; bump when one changes (2: the outputs of
+# postcal solve: rows of rejected tie pairs flagged, report.json with uncorrected_rows)
+JOB_FORMAT = 2
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
 WIDTH = 100  # of the printed summary
@@ -239,9 +240,10 @@ def job_key(job: Job, common_config: str | None, method: str = "rigorous",
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def _replace_atomically(path: Path, write: Callable[[Path], Any]) -> None:
-    """``write(tmp)`` to a temporary file beside ``path`` (same suffix), then ``os.replace``:
+def _replace_atomically(target: str | os.PathLike[str], write: Callable[[Path], Any]) -> None:
+    """``write(tmp)`` to a temporary file beside ``target`` (same suffix), then ``os.replace``:
     a killed run leaves the old file or none, never a part."""
+    path = Path(target)
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
     try:
         write(tmp)
@@ -256,8 +258,9 @@ def _write_bytes(path: Path, data: bytes) -> None:
     # killed process (the page cache survives it), not against a power cut
 
 
-def _replace_folder(folder: Path, write: Callable[[Path], Any]) -> None:
-    """``write(tmp_folder)``, then swap it in for ``folder`` (the old one removed after)."""
+def _replace_folder(target: str | os.PathLike[str], write: Callable[[Path], Any]) -> None:
+    """``write(tmp_folder)``, then swap it in for ``target`` (the old one removed after)."""
+    folder = Path(target)
     tmp = folder.with_name(f".tmp-{os.getpid()}-{folder.name}")
     old = folder.with_name(f".old-{os.getpid()}-{folder.name}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -311,33 +314,18 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
     try:
         if job.problem:
             raise InputError(job.problem)
-        # looked up per job, in the worker: a test replaces postcal.pipeline.solve and
-        # postcal.reading.write_json there
-        from .correction import corrected_table
-        from .pipeline import solve
-        from .reading import read_block, read_config, read_control, write_csv, write_json
-
         if key is None:
             key = job_key(job, common_config, method, overrides, plots)
         (folder / JOB_FILE).unlink(missing_ok=True)  # from here on the block is not up to date
         _remove_leftovers(folder)
-        cfg = read_config(common_config)
-        if job.config:
-            cfg = read_config(job.config, base=cfg)
-        if overrides:
-            cfg = cfg.with_overrides(**overrides)
-        block = read_block(job.block)
-        control = read_control(job.control, block) if job.control and method == "rigorous" else None
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # kept in the report
-            result = solve(block, cfg, method=method, control=control)
-        report = result.to_dict()
+        cfg = read_settings([common_config, job.config], overrides)
+        solved = solve_file(job.block, cfg, method=method,
+                            control=job.control if job.control and method == "rigorous" else None)
+        report = solved.report()
         folder.mkdir(parents=True, exist_ok=True)
-        _replace_atomically(folder / "corrected.csv",
-                            lambda tmp: write_csv(tmp, corrected_table(block, result.corrections)))
-        _replace_atomically(folder / "report.json", lambda tmp: write_json(tmp, report))
-        if plots:  # what postcal solve --plots writes
-            _replace_folder(folder / "figures", lambda tmp: write_report(report, tmp))
+        write_outputs(solved, corrected=folder / "corrected.csv", report=folder / "report.json",
+                      figures=folder / "figures" if plots else None,  # as postcal solve --plots
+                      put_file=_replace_atomically, put_folder=_replace_folder)
         record = {"postcal_job": JOB_FORMAT, "key": key, "block": job.name, "method": method,
                   "outputs": _output_hashes(folder)}
         _write_bytes(folder / JOB_FILE, (json.dumps(record, indent=2) + "\n").encode("utf-8"))

@@ -12,6 +12,9 @@ Warnings derive from :class:`PostcalWarning` so that a pipeline can filter them 
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 
 class PostcalError(Exception):
     """Base class of all postcal errors."""
@@ -47,3 +50,14 @@ class CorrelationWarning(PostcalWarning):
 
 class BlunderWarning(PostcalWarning):
     """Data snooping rejected observations as gross errors."""
+
+
+@contextlib.contextmanager
+def naming(source: str) -> Iterator[None]:
+    """Errors of a computation on ``source`` name it (e.g. "no tie pairs", "singular")."""
+    try:
+        yield
+    except (InputError, ComputationError) as exc:
+        if source and source not in str(exc):
+            raise type(exc)(f"{source}: {exc}") from None
+        raise

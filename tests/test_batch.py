@@ -366,3 +366,24 @@ def test_plots_per_block(blocks, tmp_path):
     assert (tmp_path / "o" / "stripB" / "figures" / "report.html").is_file()
     job = json.loads((tmp_path / "o" / "stripB" / "job.json").read_text())
     assert "figures/report.html" in job["outputs"]
+
+
+def test_a_block_gives_what_postcal_solve_writes(tmp_path):
+    """One solve action: batch's corrected.csv and report.json are those of postcal solve, with
+    the rows of a rejected tie pair written uncorrected and counted (batch used to correct them)."""
+    d = tmp_path / "in" / "far"
+    d.mkdir(parents=True)
+    shutil.copy(SAMPLES / "strip" / "postcal.yaml", d / "postcal.yaml")
+    t = pd.read_csv(SAMPLES / "strip" / "block.csv", dtype=str)
+    t.loc[20, "x"] = repr(float(t.loc[20, "x"]) + 10_000.0)
+    t.to_csv(d / "block.csv", index=False)
+    r = run("solve", d / "block.csv", "--config", d / "postcal.yaml", "-o", tmp_path / "c.csv",
+            "--report", tmp_path / "r.json")
+    assert r.exit_code == 0, r.output
+    r = run("batch", d, "--out", tmp_path / "out", "--jobs", 1)
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "out" / "far" / "corrected.csv").read_bytes() == (tmp_path / "c.csv").read_bytes()
+    solved = json.loads((tmp_path / "r.json").read_text())
+    batched = json.loads((tmp_path / "out" / "far" / "report.json").read_text())
+    assert batched["uncorrected_rows"]["blunder"] > 0
+    assert batched == solved

@@ -225,12 +225,12 @@ def test_computation_messages_name_the_file(work):
 def test_a_numerical_failure_is_a_stated_computation_error(work, monkeypatch):
     import numpy as np
 
-    import postcal.cli.solve
+    import postcal.pipeline
 
     def fail(*args, **kwargs):
         raise np.linalg.LinAlgError("Eigenvalues did not converge")
 
-    monkeypatch.setattr(postcal.cli.solve, "solve", fail)
+    monkeypatch.setattr(postcal.pipeline, "solve", fail)
     r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
     assert_message(r, 1, "postcal:", "numerically", "Eigenvalues did not converge")
 

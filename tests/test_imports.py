@@ -127,7 +127,7 @@ def test_every_blas_library_of_a_command_runs_the_requested_threads(env, expecte
             "def spy(*a, **k):\n    from threadpoolctl import threadpool_info\n"
             "    print('THREADS', sorted({i['num_threads'] for i in threadpool_info()"
             " if i['user_api'] == 'blas'}), file=sys.stderr)\n    return real(*a, **k)\n"
-            "import postcal.cli.solve as s\ns.solve = spy\nfrom postcal.cli import main\n"
+            "p.solve = spy\nfrom postcal.cli import main\n"
             "main()\n")
     environ = {k: v for k, v in os.environ.items()
                if k not in ("POSTCAL_THREADS", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}

@@ -124,7 +124,7 @@ def test_a_failing_later_write_takes_the_earlier_outputs_with_it(work, monkeypat
     def broken(path, data):
         raise ValueError("Out of range float values are not JSON compliant")
 
-    monkeypatch.setattr(postcal.cli.solve, "write_json", broken)
+    monkeypatch.setattr(postcal.reading, "write_json", broken)
     r = solve(work, "-o", work / "o.csv", "--report", work / "r.json")
     assert r.exit_code != 0 and postcal.reading  # the error itself is another test's business
     assert not (work / "o.csv").exists() and not list(work.glob(".*"))
@@ -265,8 +265,8 @@ def slow_write(path, table):  # a large -o: writing takes a while
             handle.write(b"1,2,3\\n" * 20_000)
             time.sleep(0.005)
     atomic_write(path, write)
-import postcal.cli.solve as solve
-solve.write_csv = slow_write
+import postcal.reading as reading
+reading.write_csv = slow_write
 from postcal.cli import main
 main(sys.argv[1:])
 """

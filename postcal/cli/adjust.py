@@ -7,7 +7,9 @@ import logging
 import click
 import pandas as pd
 
-from ..core.block import KINDS, Block
+from ..actions import points_table
+from ..core.block import Block
+from ..errors import naming
 from ..outputs import OutputPlan
 from ..pipeline import adjust_block
 from ..reading import (
@@ -18,7 +20,7 @@ from ..reading import (
     write_json,
 )
 from ..results import AdjustResult
-from .errors import naming, user_errors
+from .errors import user_errors
 from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
 log = logging.getLogger("postcal")
@@ -90,12 +92,4 @@ def adjusted_table(block: Block, result: AdjustResult) -> pd.DataFrame:
     for i, c in enumerate("xyz"):
         table[c] = result.transformed[:, i]
         table["v" + c] = result.residuals[:, i]
-    return table
-
-
-def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:
-    kind = pd.Series(block.kind).groupby(block.row_point).max().to_numpy()
-    table: pd.DataFrame = pd.DataFrame({"point": result.point_ids, "kind": [KINDS[k] for k in kind],
-                                        "models": result.n_models, "x": result.points[:, 0],
-                                        "y": result.points[:, 1], "z": result.points[:, 2]})
     return table

@@ -86,14 +86,3 @@ def user_errors() -> Iterator[None]:
             f"the computation failed numerically ({type(exc).__name__}: {exc}); the data or the "
             "settings are degenerate (coincident points, an extreme sd or focal length); check "
             "them, or run with -v to see the stage") from None
-
-
-@contextlib.contextmanager
-def naming(source: str) -> Iterator[None]:
-    """Errors of a computation on ``source`` name it (e.g. "no tie pairs", "singular")."""
-    try:
-        yield
-    except (InputError, ComputationError) as exc:
-        if source and source not in str(exc):
-            raise type(exc)(f"{source}: {exc}") from None
-        raise

@@ -4,26 +4,17 @@ and a report."""
 from __future__ import annotations
 
 import logging
-import warnings
 from typing import Any
 
 import click
 
-from ..correction import FLAG_COLUMN, corrected_table, flag_counts
+from ..actions import PathLike, read_settings, solve_file, write_outputs
+from ..correction import FLAG_COLUMN
 from ..errors import InputError
-from ..figures import require_matplotlib, write_report
+from ..figures import require_matplotlib
 from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
-from ..pipeline import solve
-from ..reading import (
-    read_block,
-    read_config,
-    read_control,
-    write_csv,
-    write_json,
-)
 from ..report import COMPACT_STRIPS
-from .adjust import points_table
-from .errors import naming, user_errors
+from .errors import user_errors
 from .options import (
     config_opt,
     focal_opt,
@@ -96,15 +87,13 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
         plan.check()  # every output before any work: nothing is written if one cannot be
         if plots_dir is not None:
             require_matplotlib()  # before any work: without it, nothing else changes
-        cfg = read_config(config_path)
         overrides: dict[str, dict[str, Any]] = {}
         if focal_length is not None:
             overrides["camera"] = {"focal_length": focal_length}
         est = {k: v for k, v in (("pairs", pairs), ("params", params)) if v is not None}
         if est:
             overrides["estimation"] = est
-        if overrides:
-            cfg = cfg.with_overrides(**overrides)
+        cfg = read_settings([config_path], overrides)
         if cfg.camera.focal_length is None:
             raise InputError(f"{config_path or 'no --config given'}: no focal length: give "
                              "camera.focal_length (mm) in the configuration or --focal-length")
@@ -114,31 +103,24 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
         if control_path is not None and method != "rigorous":
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
-        data = read_block(block)
+        solved = solve_file(block, cfg, method=method, control=control_path)
+        data, flags = solved.block, solved.uncorrected
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)
-        control = read_control(control_path, data) if control_path else None
-        with warnings.catch_warnings(), naming(data.source):
-            warnings.simplefilter("ignore")  # they are in the report and the summary
-            result = solve(data, cfg, method=method, control=control)
-        corrected = corrected_table(data, result.corrections, result.blunders)
-        flags = flag_counts(corrected[FLAG_COLUMN].to_numpy())
         if any(flags.values()):
             log.warning("%d row(s) written uncorrected (%s); see the column %s", sum(flags.values()),
                         ", ".join(f"{k}: {v}" for k, v in flags.items() if v), FLAG_COLUMN)
+
+        def figures_now(folder: PathLike, write: Any) -> None:
+            with plan.immediate_dir(folder):  # report.html embeds the figures read back
+                write(folder)
+
         with plan:  # outputs appear together at the end, or not at all
-            if output is not None:
-                write_csv(output, corrected)
-            if report_path is not None:
-                write_json(report_path, dict(result.to_dict(), uncorrected_rows=flags))
-            if points_path is not None:
-                # --points needs the rigorous method (checked above), which re-adjusts
-                assert result.adjustment_after is not None
-                write_csv(points_path, points_table(data, result.adjustment_after))
-            if plots_dir is not None:
-                with plan.immediate_dir(plots_dir):  # report.html embeds the figures read back
-                    page, _ = write_report(result.to_dict(), plots_dir)
-                log.info("figures and %s", page)
+            page = write_outputs(solved, corrected=output, report=report_path, points=points_path,
+                                 figures=plots_dir, put_folder=figures_now)
+        if page is not None:
+            log.info("figures and %s", page)
+    result = solved.result
     text = result.summary(full=full or None)
     if "-" not in (output, report_path):
         click.echo(text, nl=False)
