@@ -4,8 +4,9 @@ Every key of postcal.yaml is a field of one of the section dataclasses, and ever
 its documentation as a comment: a trailing comment on the field's line, or comment lines right
 above it (both are joined when both exist).  This script reads the sections from the fields of
 the top-level ``Config`` dataclass, the keys, types and defaults from the dataclasses
-themselves, the comments from the source text, and the allowed values from the module's
-``_CHOICES`` mapping where it has one, so it documents whatever the dataclasses hold.
+themselves, the comments from the source text, and the allowed values from each field's rule
+(postcal.settings: the choices, or the range and its unit, that the checker enforces), so it
+documents whatever the dataclasses hold.
 
     python docs/gen_config.py          # rewrite docs/config.md
     python docs/gen_config.py --check  # exit 1 if docs/config.md is not up to date
@@ -26,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
+from postcal.settings import rule_of
 
 DOCS = Path(__file__).resolve().parent
 TARGET = DOCS / "config.md"
@@ -137,7 +140,6 @@ def render() -> str:
     module = importlib.import_module(MODULE)
     source = Path(module.__file__ or "").read_text(encoding="utf-8")
     docs = _field_docs(source)
-    choices: dict[tuple[str, str], tuple[Any, ...]] = getattr(module, "_CHOICES", {})
     root = getattr(module, ROOT_CLASS)
     parts = [HEADER]
     index = []
@@ -157,10 +159,12 @@ def render() -> str:
         lines += ["| key | type | default | meaning |", "|---|---|---|---|"]
         for f in dataclasses.fields(cls):
             text = docs.get(name, {}).get(f.name, "") or "(no comment in postcal/config.py)"
-            allowed = choices.get((sec.name, f.name))
+            rule = rule_of(f)
+            allowed = (", ".join(f"`{v}`" for v in rule.choices) if rule.choices
+                       else rule.allowed())
             if allowed:
                 text = text.rstrip() + ("" if text.rstrip().endswith(".") else ".")
-                text += " Allowed: " + ", ".join(f"`{v}`" for v in allowed) + "."
+                text += " Allowed: " + allowed + "."
             default = _default(f)
             shown = "(required)" if default is dataclasses.MISSING else f"`{_value(default)}`"
             type_name = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))

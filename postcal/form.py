@@ -37,10 +37,11 @@ Units: image coordinates and their sd in mm, angles in rad, ground in m.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import logging
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -53,6 +54,7 @@ from .core.parameters import RO_NAMES, FloatArray
 from .core.rotations import similarity
 from .errors import InputError
 from .reading import _header, _natural_key, _open_text, _stream_bytes, read_yaml
+from .settings import key, overlay
 from .simulation import orientation
 
 log = logging.getLogger("postcal")
@@ -79,11 +81,13 @@ class Camera:
     """
 
     source: str  # file name for messages
-    focal_length: float  # camera constant f, mm
+    focal_length: float = key(dataclasses.MISSING, lo=1.0, hi=5000.0, unit="mm")  # camera constant f, mm
     principal_point: tuple[float, float] = (0.0, 0.0)  # x0, y0 in the fiducial frame, mm
-    radial: tuple[float, float, float] = (0.0, 0.0, 0.0)  # k1 (mm^-2), k2 (mm^-4), k3 (mm^-6)
-    sd: float | None = None  # sd of an image coordinate where the measurements give none, mm
-    pixel_size: float | None = None  # mm per pixel (COLMAP input only)
+    # k1 (mm^-2), k2 (mm^-4), k3 (mm^-6); fewer: the others 0
+    radial: tuple[float, float, float] = key((0.0, 0.0, 0.0), pad=True)
+    # sd of an image coordinate where the measurements give none, mm
+    sd: float | None = key(None, lo=1e-6, hi=1.0, unit="mm")
+    pixel_size: float | None = key(None, lo=1e-5, hi=1.0, unit="mm")  # mm per pixel (COLMAP input only)
 
     def correct(self, xy: np.ndarray) -> np.ndarray:
         """Image coordinates (n, 2) in mm reduced to the principal point, distortion removed."""
@@ -104,63 +108,20 @@ class Camera:
                 + (f", sd {self.sd * 1000:.2f} um" if self.sd else ""))
 
 
-CAMERA_KEYS = ("focal_length", "principal_point", "radial", "sd", "pixel_size")
-CAMERA_RANGES = {"focal_length": (1.0, 5000.0), "sd": (1e-6, 1.0), "pixel_size": (1e-5, 1.0)}  # mm
-
-
 def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
                         base: Camera | None = None) -> Camera:
-    """A :class:`Camera` from a mapping (camera.yaml); unknown keys are an error."""
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise InputError(f"{source}: the camera file must be a mapping of keys "
-                         f"({', '.join(CAMERA_KEYS)})")
-    unknown = [k for k in data if k not in CAMERA_KEYS]
-    if unknown:
-        raise InputError(f"{source}: unknown key {', '.join(map(str, unknown))}; known keys: "
-                         f"{', '.join(CAMERA_KEYS)}")
-
-    def number(key: str, positive: bool = True) -> float | None:
-        v = data.get(key)
-        if v is None:
-            return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or (
-                positive and v <= 0):
-            raise InputError(f"{source}: {key} must be a {'positive ' if positive else ''}"
-                             f"number (mm), not {v!r}")
-        lo, hi = CAMERA_RANGES.get(key, (-np.inf, np.inf))
-        if not lo <= v <= hi:  # a wrong unit or a typing error, not a camera
-            raise InputError(f"{source}: {key} must lie between {lo:g} and {hi:g} mm, not {v!r}")
-        return float(v)
-
-    def numbers(key: str, n_max: int) -> tuple[float, ...] | None:
-        v = data.get(key)
-        if v is None:
-            return None
-        ok = isinstance(v, (list, tuple)) and 0 < len(v) <= n_max and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)
-        if not ok:
-            raise InputError(f"{source}: {key} must be a list of at most {n_max} numbers, not {v!r}")
-        return tuple(float(x) for x in v) + (0.0,) * (n_max - len(v))
-
-    f = number("focal_length")
-    if f is None:
-        if base is not None:
-            f = base.focal_length
-        elif require_focal:
-            raise InputError(f"{source}: focal_length (mm) is missing; give the calibrated "
-                             "camera constant, e.g. 'focal_length: 152.0'")
-    pp = numbers("principal_point", 2)
-    if pp is not None and len(data["principal_point"]) != 2:
-        raise InputError(f"{source}: principal_point must be [x0, y0] in mm")
-    k = numbers("radial", 3)  # padded with zeros to k1, k2, k3
-    base = base or Camera(source, f or 1.0)
-    return Camera(source, f if f is not None else base.focal_length,
-                  (pp[0], pp[1]) if pp is not None else base.principal_point,
-                  (k[0], k[1], k[2]) if k is not None else base.radial,
-                  number("sd") if "sd" in data else base.sd,
-                  number("pixel_size") if "pixel_size" in data else base.pixel_size)
+    """A :class:`Camera` from a mapping (camera.yaml; :func:`postcal.settings.overlay`: unknown
+    keys are an error, every value type- and range-checked); keys not given are ``base``'s.  A
+    focal length of null is not given."""
+    if isinstance(data, dict) and data.get("focal_length", 0) is None:
+        data = {k: v for k, v in data.items() if k != "focal_length"}
+    given = isinstance(data, dict) and "focal_length" in data
+    if not given and base is None and require_focal:
+        overlay(Camera(source, 1.0), data, source, "camera file", skip=("source",))  # its errors first
+        raise InputError(f"{source}: focal_length (mm) is missing; give the calibrated "
+                         "camera constant, e.g. 'focal_length: 152.0'")
+    start = replace(base, source=source) if base is not None else Camera(source, 1.0)
+    return overlay(start, data, source, "camera file", skip=("source",))
 
 
 def read_camera(path: str | os.PathLike[str], require_focal: bool = True,

@@ -4,6 +4,7 @@ never tracebacks; configuration files are read strictly; outputs never destroy i
 from __future__ import annotations
 
 import shutil
+from dataclasses import fields
 from pathlib import Path
 
 import pytest
@@ -68,7 +69,7 @@ def test_an_image_sd_of_zero_is_allowed(work):
 def test_every_unknown_key_is_reported(work):
     (work / "c.yaml").write_text("camera:\n  focal_length: 152\n  foo: 1\n  bar: 2\nbaz: {}\n")
     r = run("solve", work / "block.csv", "--config", work / "c.yaml")
-    assert_message(r, 2, "c.yaml", "camera.'foo'", "camera.'bar'", "'baz'")
+    assert_message(r, 2, "c.yaml", "camera.foo", "camera.bar", "section baz")
 
 
 @pytest.mark.parametrize("text, words", [
@@ -332,7 +333,7 @@ def test_a_non_finite_correction_is_never_written(work):
 
 
 def _leaves(obj):
-    from dataclasses import fields, is_dataclass
+    from dataclasses import is_dataclass
 
     for sec in fields(obj):
         value = getattr(obj, sec.name)
@@ -369,3 +370,40 @@ def test_every_sim_yaml_key_refuses_absurd_values(value):
         else:
             accepted.append(f"{sec}.{key}")
     assert not accepted
+
+
+@pytest.mark.parametrize("value", [1e300, -1e300, float("nan"), "abc"])
+def test_every_camera_file_key_refuses_absurd_values(value):
+    from postcal.form import Camera, camera_from_mapping
+
+    accepted = []
+    for f in fields(Camera):
+        if f.name == "source":
+            continue
+        data = {"focal_length": 152.0, f.name: value}
+        try:
+            camera_from_mapping(data, "camera.yaml")
+        except InputError as exc:
+            assert f.name in str(exc) and "camera.yaml" in str(exc)
+        else:
+            accepted.append(f.name)
+    assert not accepted
+
+
+def test_one_checker_reports_every_unknown_key_of_every_file():
+    """postcal.yaml, sim.yaml and camera files: the same checker, every unknown key at once."""
+    from postcal.config import config_from_mapping
+    from postcal.form import camera_from_mapping
+    from postcal.simulation import spec_from_mapping
+
+    for read, data, words in (
+            (config_from_mapping, {"camera": {"focal": 1, "sd": 2}, "cam": {}},
+             ["camera.focal", "camera.sd", "section cam"]),
+            (spec_from_mapping, {"flight": {"strip": 1}, "points": {"row": 3}, "seeds": 1},
+             ["flight.strip", "points.row", "section seeds"]),
+            (camera_from_mapping, {"focal": 152, "pp": [0, 0]}, ["key focal", "key pp"])):
+        with pytest.raises(InputError) as exc:
+            read(data, source="f.yaml")
+        assert str(exc.value).startswith("f.yaml: ")
+        for w in words:
+            assert w in str(exc.value), (w, str(exc.value))

@@ -46,15 +46,17 @@ config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=Fa
                           callback=_config_path,
                           help="postcal.yaml with camera, p-field and estimation settings; '-' = stdin.")
 def _focal_length(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:
-    from ..config import _RANGES
+    if value is None:
+        return None
+    from ..config import Camera  # here: postcal --help loads no numpy consumer
+    from ..errors import InputError
+    from ..settings import check_key
 
-    lo, hi, unit = _RANGES[("camera", "focal_length")]
-    if value is not None and not value > 0:  # NaN fails too
-        raise click.BadParameter(f"must be positive, not {value:g} (it lies between {lo:g} and "
-                                 f"{hi:g} {unit})")
-    if value is not None and not lo <= value <= hi:
-        raise click.BadParameter(f"must lie between {lo:g} and {hi:g} {unit}, not {value:g}")
-    return value
+    try:
+        checked: float = check_key(Camera(), "focal_length", value, "the value")
+    except InputError as exc:
+        raise click.BadParameter(str(exc)) from None
+    return checked
 
 
 focal_opt = click.option("--focal-length", type=float, callback=_focal_length,

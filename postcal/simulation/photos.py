@@ -25,13 +25,13 @@ rotation about the base removed).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
 
-from ..config import Config, config_from_mapping
+from ..config import SD, Config, config_from_mapping
 from ..core.block import Control
 from ..core.parameters import RO_NAMES, UM_PER_MM, FloatArray, lagrange_rows, row_positions
 from ..core.rotations import rodrigues, similarity
@@ -39,6 +39,7 @@ from ..errors import InputError
 from ..pipeline import adjust_block
 from ..reading import block_from_table
 from ..results import AdjustResult
+from ..settings import key, overlay
 from .layout import (
     flight_order,
     heading,
@@ -57,54 +58,69 @@ RO = RO_NAMES  # the orientation parameters, in the order of the model
 
 @dataclass(frozen=True)
 class Flight:
-    strips: int = 2  # number of strips
-    photos: int = 8  # photos per strip
-    focal_length: float = 152.0  # camera constant, mm
-    format: float = 230.0  # image format (square), mm
-    height: float = 1520.0  # flying height above the mean terrain, m
-    forward_overlap: float = 0.6  # share of the format along the strip
-    side_overlap: float = 0.25  # share of the format across the strips
-    azimuth: float = 0.0  # flight direction of the first strip, degrees from ground x
+    strips: int = key(2, lo=1, hi=100)  # number of strips
+    photos: int = key(8, lo=3, hi=500)  # photos per strip
+    focal_length: float = key(152.0, lo=1.0, hi=5000.0, unit="mm")  # camera constant, mm
+    format: float = key(230.0, lo=10.0, hi=1000.0, unit="mm")  # image format (square), mm
+    height: float = key(1520.0, lo=1.0, hi=1e5, unit="m")  # flying height above the mean terrain, m
+    # share of the format along the strip
+    forward_overlap: float = key(0.6, lo=0.5, hi=0.67, open=(True, True),
+                                 why="so that the tie points of a photo lie in its two models only")
+    side_overlap: float = key(0.25, lo=0.1, hi=0.4)  # share of the format across the strips
+    # flight direction of the first strip, degrees from ground x
+    azimuth: float = key(0.0, lo=-360.0, hi=360.0, unit="degrees")
     alternate: bool = True  # every second strip flown in the opposite direction
-    attitude_sd: float = 1.0  # sd of random omega, phi, kappa of each photo, gon
-    position_sd: float = 5.0  # sd of projection-centre perturbations, m
-    origin: tuple[float, float, float] = (500000.0, 5200000.0, 400.0)  # ground offset of the block, m
+    attitude_sd: float = key(1.0, lo=0.0, hi=50.0, unit="gon")  # sd of random omega, phi, kappa of each photo, gon
+    position_sd: float = key(5.0, lo=0.0, hi=1e4, unit="m")  # sd of projection-centre perturbations, m
+    # ground offset of the block, m
+    origin: tuple[float, float, float] = key((500000.0, 5200000.0, 400.0), lo=-1e8, hi=1e8, unit="m")
 
 
 @dataclass(frozen=True)
 class Points:
-    rows: int = 3  # tie rows per strip (3 or 5); the outer rows lie in the side overlap
-    pass_points: int = 0  # extra random points per model
-    relief: float = 30.0  # sd of the terrain heights, m
-    control: str = "perimeter"  # "ends" (full control at both strip ends) or "perimeter" (also along the block edges)
-    control_every: int = 3  # perimeter: full control every n-th column along the outer edges
+    rows: int = key(3, choices=(3, 5))  # tie rows per strip (3 or 5); the outer rows lie in the side overlap
+    pass_points: int = key(0, lo=0, hi=1000)  # extra random points per model
+    relief: float = key(30.0, lo=0.0, hi=1e4, unit="m")  # sd of the terrain heights, m
+    # "ends" (full control at both strip ends) or "perimeter" (also along the block edges)
+    control: str = key("perimeter", choices=("ends", "perimeter"))
+    control_every: int = key(3, lo=1, hi=1000)  # perimeter: full control every n-th column along the outer edges
     height_only: bool = True  # control points inside the strip ends are height-only
-    check_every: int = 2  # every n-th interior grid point (not control) is a check point; 0: none
+    # every n-th interior grid point (not control) is a check point; 0: none
+    check_every: int = key(2, lo=0, hi=1000)
+
+
+IMAGE_UM = {"lo": -1e4, "hi": 1e4, "unit": "um"}  # an image error
 
 
 @dataclass(frozen=True)
 class ImageErrors:
-    noise: float = 3.0  # sd of random image-coordinate errors, um
-    blunder_share: float = 0.0  # share of image measurements with a gross error
-    blunder_size: float = 60.0  # size of a gross error, um
+    noise: float = key(3.0, lo=0.0, hi=1e3, unit="um")  # sd of random image-coordinate errors, um
+    blunder_share: float = key(0.0, lo=0.0, hi=1.0)  # share of image measurements with a gross error
+    blunder_size: float = key(60.0, lo=0.0, hi=1e5, unit="um")  # size of a gross error, um
     # systematic x (p) and y (v) errors at the 9 positions of Fig. 1, um: rows top (+y),
     # middle, bottom (-y); columns s (-x), m (0), d (+x); interpolated quadratically
-    p: tuple[tuple[float, float, float], ...] = ((6.0, 0.0, 10.0), (-4.0, 0.0, -6.0), (6.0, 0.0, 10.0))
-    v: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    radial: float = 0.0  # radial distortion at 100 mm radius, um (cubic: dr = radial (r/100)^3)
-    affine_scale: float = 0.0  # film: scale difference of y against x, ppm
-    affine_shear: float = 0.0  # film: shear, ppm
+    p: tuple[tuple[float, float, float], ...] = key(((6.0, 0.0, 10.0), (-4.0, 0.0, -6.0), (6.0, 0.0, 10.0)),
+                                                    **IMAGE_UM)
+    v: tuple[tuple[float, float, float], ...] = key(((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+                                                    **IMAGE_UM)
+    # radial distortion at 100 mm radius, um (cubic: dr = radial (r/100)^3)
+    radial: float = key(0.0, **IMAGE_UM)
+    affine_scale: float = key(0.0, lo=-1e5, hi=1e5, unit="ppm")  # film: scale difference of y against x, ppm
+    affine_shear: float = key(0.0, lo=-1e5, hi=1e5, unit="ppm")  # film: shear, ppm
 
 
 @dataclass(frozen=True)
 class Formation:
-    y_convention: str = "left"  # model Y from the left ray ("left") or the mean of both ("mean")
-    model_sd_xy: float = 0.1  # sd of model coordinates X, Y used in the adjustment, m
-    model_sd_z: float = 0.15  # sd of model coordinates Z, m
-    control_sd: float = 0.02  # sd of the control coordinates, m: their simulated errors, also written to control.csv
+    # model Y from the left ray ("left") or the mean of both ("mean")
+    y_convention: str = key("left", choices=("left", "mean"))
+    model_sd_xy: float = key(0.1, **SD, unit="m")  # sd of model coordinates X, Y used in the adjustment, m
+    model_sd_z: float = key(0.15, **SD, unit="m")  # sd of model coordinates Z, m
+    # sd of the control coordinates, m: their simulated errors, also written to control.csv
+    control_sd: float = key(0.02, **SD, unit="m")
     # systematic errors of the relative orientation itself (e.g. a mis-set instrument), added to
     # every model's orientation: phi1, kappa1, phi2, omega2, kappa2 in microradians
-    ro_bias: tuple[float, float, float, float, float] = (300.0, -200.0, 150.0, 250.0, -180.0)
+    ro_bias: tuple[float, float, float, float, float] = key((300.0, -200.0, 150.0, 250.0, -180.0),
+                                                            lo=-1e5, hi=1e5, unit="urad")
 
 
 @dataclass(frozen=True)
@@ -113,7 +129,8 @@ class SimSpec:
     points: Points = field(default_factory=Points)
     errors: ImageErrors = field(default_factory=ImageErrors)
     formation: Formation = field(default_factory=Formation)
-    seed: int = 1  # random seed: the same seed gives the same noise with or without systematic errors
+    # random seed: the same seed gives the same noise with or without systematic errors
+    seed: int = key(1, lo=0, hi=2**63 - 1)
 
     @property
     def base(self) -> float:
@@ -145,117 +162,16 @@ class SimSpec:
 
 
 def spec_from_mapping(data: Any, source: str = "sim.yaml") -> SimSpec:
-    """Overlay a mapping (as read from sim.yaml) on the defaults; unknown keys are an error.
-
-    Every value is type- and range-checked (:data:`_SPEC_RANGES`); the message names the file,
-    the key and the allowed range.
-    """
-    spec = SimSpec()
-    if data is None:
-        return spec
-    if not isinstance(data, dict):
-        raise InputError(f"{source}: the simulation settings must be a mapping of sections")
-    known = [f.name for f in fields(spec) if f.name != "seed"]
-    unknown = [f"unknown section {sec!r}; known: {', '.join(known)}, seed"
-               for sec in data if sec != "seed" and sec not in known]
-    for sec, values in data.items():  # every unknown key at once
-        if sec in known and isinstance(values, dict):
-            names = [f.name for f in fields(getattr(spec, sec))]
-            unknown += [f"unknown key {sec}.{k}; known keys: {', '.join(names)}"
-                        for k in values if k not in names]
-    if unknown:
-        raise InputError(f"{source}: " + "; ".join(unknown))
-    for sec, values in data.items():
-        if sec == "seed":
-            if isinstance(values, bool) or not isinstance(values, int) or not 0 <= values < 2**63:
-                raise InputError(f"{source}: seed must be a whole number from 0 to 2**63 - 1, "
-                                 f"not {values!r}")
-            spec = replace(spec, seed=values)
-            continue
-        current = getattr(spec, sec)
-        if not isinstance(values, dict):
-            raise InputError(f"{source}: section {sec!r} must be a mapping of keys")
-        updates = {}
-        for key, value in values.items():
-            where = f"{source}: {sec}.{key}"
-            updates[key] = _typed(getattr(current, key), value, where)
-            _spec_range(sec, key, updates[key], where)
-        spec = replace(spec, **{sec: replace(current, **updates)})
+    """Overlay a mapping (as read from sim.yaml) on the defaults (:func:`postcal.settings.overlay`:
+    every unknown key at once, every value type- and range-checked, the message naming the file,
+    the key and the allowed range); then the checks that span keys."""
+    spec = overlay(SimSpec(), data, source, "simulation settings")
     _check_spec(spec, source)
     return spec
 
 
-# allowed (inclusive) range of every number of sim.yaml, and its unit; lists: each element
-_SPEC_RANGES: dict[tuple[str, str], tuple[float, float, str]] = {
-    ("flight", "strips"): (1, 100, ""), ("flight", "photos"): (3, 500, ""),
-    ("flight", "focal_length"): (1.0, 5000.0, "mm"), ("flight", "format"): (10.0, 1000.0, "mm"),
-    ("flight", "height"): (1.0, 1e5, "m"), ("flight", "azimuth"): (-360.0, 360.0, "degrees"),
-    ("flight", "attitude_sd"): (0.0, 50.0, "gon"), ("flight", "position_sd"): (0.0, 1e4, "m"),
-    ("flight", "origin"): (-1e8, 1e8, "m"),
-    ("points", "pass_points"): (0, 1000, ""), ("points", "relief"): (0.0, 1e4, "m"),
-    ("points", "control_every"): (1, 1000, ""), ("points", "check_every"): (0, 1000, ""),
-    ("errors", "noise"): (0.0, 1e3, "um"), ("errors", "blunder_share"): (0.0, 1.0, ""),
-    ("errors", "blunder_size"): (0.0, 1e5, "um"), ("errors", "p"): (-1e4, 1e4, "um"),
-    ("errors", "v"): (-1e4, 1e4, "um"), ("errors", "radial"): (-1e4, 1e4, "um"),
-    ("errors", "affine_scale"): (-1e5, 1e5, "ppm"), ("errors", "affine_shear"): (-1e5, 1e5, "ppm"),
-    ("formation", "model_sd_xy"): (1e-6, 1e4, "m"), ("formation", "model_sd_z"): (1e-6, 1e4, "m"),
-    ("formation", "control_sd"): (1e-6, 1e4, "m"), ("formation", "ro_bias"): (-1e5, 1e5, "urad"),
-}
-
-
-def _spec_range(sec: str, key: str, value: Any, where: str) -> None:
-    rule = _SPEC_RANGES.get((sec, key))
-    if rule is None or isinstance(value, (bool, str)):
-        return
-    lo, hi, unit = rule
-    arr = np.asarray(value, dtype=float)
-    if not (np.isfinite(arr).all() and (arr >= lo).all() and (arr <= hi).all()):
-        unit = f" {unit}" if unit else ""
-        each = "every element of " if arr.ndim else ""
-        raise InputError(f"{where}: {each}the value must lie between {lo:g} and {hi:g}{unit}, "
-                         f"not {value!r}")
-
-
-def _typed(default: Any, value: Any, where: str) -> Any:
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise InputError(f"{where} must be true or false, not {value!r}")
-        return value
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise InputError(f"{where} must be a whole number, not {value!r}")
-        return value
-    if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(f"{where} must be a number, not {value!r}")
-        return float(value)
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise InputError(f"{where} must be text, not {value!r}")
-        return value
-    if isinstance(default, tuple):
-        shape = np.asarray(default).shape
-        try:  # a ragged list or one with text is not an array of numbers
-            ok = _numeric_list(value) and np.asarray(value, dtype=float).shape == shape
-        except (TypeError, ValueError):
-            ok = False
-        arr = np.asarray(value, dtype=float) if ok else None
-        if arr is None or not np.isfinite(arr).all():
-            raise InputError(f"{where} must be a list of numbers shaped like {list(default)}")
-        return tuple(map(tuple, arr.tolist())) if arr.ndim == 2 else tuple(arr.tolist())
-    return value
-
-
-def _numeric_list(value: Any) -> bool:
-    if isinstance(value, (list, tuple)):
-        return all(_numeric_list(v) for v in value)
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 def _check_spec(spec: SimSpec, source: str) -> None:
-    f, p = spec.flight, spec.points
-    if f.strips < 1 or f.photos < 3:
-        raise InputError(f"{source}: a block needs at least 1 strip of 3 photos")
+    f = spec.flight
     if spec.points.relief + f.position_sd > f.height / 10:  # terrain and camera must not meet
         raise InputError(f"{source}: points.relief + flight.position_sd ({spec.points.relief:g} + "
                          f"{f.position_sd:g} m) must not exceed a tenth of flight.height "
@@ -264,17 +180,6 @@ def _check_spec(spec: SimSpec, source: str) -> None:
         raise InputError(f"{source}: flight.format / flight.focal_length is "
                          f"{f.format / f.focal_length:.3g}; it must lie between 0.05 and 5 "
                          "(a super-wide-angle camera has 2.6)")
-    if not 0.5 < f.forward_overlap < 0.67:
-        raise InputError(f"{source}: flight.forward_overlap must lie between 0.5 and 0.67 so that "
-                         "the tie points of a photo lie in its two models only")
-    if not 0.1 <= f.side_overlap <= 0.4:
-        raise InputError(f"{source}: flight.side_overlap must lie between 0.1 and 0.4")
-    if p.rows not in (3, 5):
-        raise InputError(f"{source}: points.rows must be 3 or 5")
-    if p.control not in ("ends", "perimeter"):
-        raise InputError(f"{source}: points.control must be 'ends' or 'perimeter'")
-    if spec.formation.y_convention not in ("left", "mean"):
-        raise InputError(f"{source}: formation.y_convention must be 'left' or 'mean'")
 
 
 # --- flight and points ---------------------------------------------------------------------------
