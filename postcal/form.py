@@ -12,7 +12,7 @@ For every model (two consecutive photos of a strip, left = earlier exposure):
    vector x_L - x_R, so that image x lies along the base (a start value of kappa; the model
    coordinates do not depend on it).
 3. Symmetric relative orientation (phi1, kappa1 left; phi2, omega2, kappa2 right) by weighted
-   Gauss-Newton on the coplanarity condition (:func:`postcal.photosim.relative_orientation`),
+   Gauss-Newton on the coplanarity condition (:func:`postcal.simulation.relative_orientation`),
    the misclosure expressed as a y-parallax py = f (n_L - n_R) in mm.  Weight of a y-parallax
    w = 1 / (g^T Sigma g), g the derivative of py by the 4 image coordinates, Sigma their
    variances (sd of the measurement file, else the camera's ``sd``).
@@ -25,7 +25,7 @@ For every model (two consecutive photos of a strip, left = earlier exposure):
    n points of the model).  The largest failing point is left out of that model and the
    model re-oriented, until none fails; then a point left out comes back if it passes
    against the final orientation of the others.
-5. Intersection (:func:`postcal.photosim.intersect`) with the model base b: the distance of
+5. Intersection (:func:`postcal.simulation.intersect`) with the model base b: the distance of
    the approximate projection centres, or 1 m when the models are chained.
 6. Placement: on the approximate projection centres (model x along C_R - C_L, model z the
    ground up made orthogonal to it), or chained along the strip by a similarity on the shared
@@ -37,10 +37,11 @@ Units: image coordinates and their sd in mm, angles in rad, ground in m.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import logging
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -48,12 +49,13 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from . import photosim
 from .core.block import MAX_LISTED as _MAX_LISTED
 from .core.parameters import RO_NAMES, FloatArray
 from .core.rotations import similarity
 from .errors import InputError
 from .reading import _header, _natural_key, _open_text, _stream_bytes, read_yaml
+from .settings import key, overlay
+from .simulation import orientation
 
 log = logging.getLogger("postcal")
 
@@ -79,11 +81,13 @@ class Camera:
     """
 
     source: str  # file name for messages
-    focal_length: float  # camera constant f, mm
+    focal_length: float = key(dataclasses.MISSING, lo=1.0, hi=5000.0, unit="mm")  # camera constant f, mm
     principal_point: tuple[float, float] = (0.0, 0.0)  # x0, y0 in the fiducial frame, mm
-    radial: tuple[float, float, float] = (0.0, 0.0, 0.0)  # k1 (mm^-2), k2 (mm^-4), k3 (mm^-6)
-    sd: float | None = None  # sd of an image coordinate where the measurements give none, mm
-    pixel_size: float | None = None  # mm per pixel (COLMAP input only)
+    # k1 (mm^-2), k2 (mm^-4), k3 (mm^-6); fewer: the others 0
+    radial: tuple[float, float, float] = key((0.0, 0.0, 0.0), pad=True)
+    # sd of an image coordinate where the measurements give none, mm
+    sd: float | None = key(None, lo=1e-6, hi=1.0, unit="mm")
+    pixel_size: float | None = key(None, lo=1e-5, hi=1.0, unit="mm")  # mm per pixel (COLMAP input only)
 
     def correct(self, xy: np.ndarray) -> np.ndarray:
         """Image coordinates (n, 2) in mm reduced to the principal point, distortion removed."""
@@ -104,63 +108,20 @@ class Camera:
                 + (f", sd {self.sd * 1000:.2f} um" if self.sd else ""))
 
 
-CAMERA_KEYS = ("focal_length", "principal_point", "radial", "sd", "pixel_size")
-CAMERA_RANGES = {"focal_length": (1.0, 5000.0), "sd": (1e-6, 1.0), "pixel_size": (1e-5, 1.0)}  # mm
-
-
 def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
                         base: Camera | None = None) -> Camera:
-    """A :class:`Camera` from a mapping (camera.yaml); unknown keys are an error."""
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise InputError(f"{source}: the camera file must be a mapping of keys "
-                         f"({', '.join(CAMERA_KEYS)})")
-    unknown = [k for k in data if k not in CAMERA_KEYS]
-    if unknown:
-        raise InputError(f"{source}: unknown key {', '.join(map(str, unknown))}; known keys: "
-                         f"{', '.join(CAMERA_KEYS)}")
-
-    def number(key: str, positive: bool = True) -> float | None:
-        v = data.get(key)
-        if v is None:
-            return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or (
-                positive and v <= 0):
-            raise InputError(f"{source}: {key} must be a {'positive ' if positive else ''}"
-                             f"number (mm), not {v!r}")
-        lo, hi = CAMERA_RANGES.get(key, (-np.inf, np.inf))
-        if not lo <= v <= hi:  # a wrong unit or a typing error, not a camera
-            raise InputError(f"{source}: {key} must lie between {lo:g} and {hi:g} mm, not {v!r}")
-        return float(v)
-
-    def numbers(key: str, n_max: int) -> tuple[float, ...] | None:
-        v = data.get(key)
-        if v is None:
-            return None
-        ok = isinstance(v, (list, tuple)) and 0 < len(v) <= n_max and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)
-        if not ok:
-            raise InputError(f"{source}: {key} must be a list of at most {n_max} numbers, not {v!r}")
-        return tuple(float(x) for x in v) + (0.0,) * (n_max - len(v))
-
-    f = number("focal_length")
-    if f is None:
-        if base is not None:
-            f = base.focal_length
-        elif require_focal:
-            raise InputError(f"{source}: focal_length (mm) is missing; give the calibrated "
-                             "camera constant, e.g. 'focal_length: 152.0'")
-    pp = numbers("principal_point", 2)
-    if pp is not None and len(data["principal_point"]) != 2:
-        raise InputError(f"{source}: principal_point must be [x0, y0] in mm")
-    k = numbers("radial", 3)  # padded with zeros to k1, k2, k3
-    base = base or Camera(source, f or 1.0)
-    return Camera(source, f if f is not None else base.focal_length,
-                  (pp[0], pp[1]) if pp is not None else base.principal_point,
-                  (k[0], k[1], k[2]) if k is not None else base.radial,
-                  number("sd") if "sd" in data else base.sd,
-                  number("pixel_size") if "pixel_size" in data else base.pixel_size)
+    """A :class:`Camera` from a mapping (camera.yaml; :func:`postcal.settings.overlay`: unknown
+    keys are an error, every value type- and range-checked); keys not given are ``base``'s.  A
+    focal length of null is not given."""
+    if isinstance(data, dict) and data.get("focal_length", 0) is None:
+        data = {k: v for k, v in data.items() if k != "focal_length"}
+    given = isinstance(data, dict) and "focal_length" in data
+    if not given and base is None and require_focal:
+        overlay(Camera(source, 1.0), data, source, "camera file", skip=("source",))  # its errors first
+        raise InputError(f"{source}: focal_length (mm) is missing; give the calibrated "
+                         "camera constant, e.g. 'focal_length: 152.0'")
+    start = replace(base, source=source) if base is not None else Camera(source, 1.0)
+    return overlay(start, data, source, "camera file", skip=("source",))
 
 
 def read_camera(path: str | os.PathLike[str], require_focal: bool = True,
@@ -568,11 +529,11 @@ def _py_variance(theta: np.ndarray, k: np.ndarray, xl: np.ndarray, xr: np.ndarra
             e = np.zeros(2)
             e[j] = h
             if side == 0:
-                g = (photosim.coplanarity(theta, k, xl + e, xr, f)
-                     - photosim.coplanarity(theta, k, xl - e, xr, f)) / (2 * h)
+                g = (orientation.coplanarity(theta, k, xl + e, xr, f)
+                     - orientation.coplanarity(theta, k, xl - e, xr, f)) / (2 * h)
             else:
-                g = (photosim.coplanarity(theta, k, xl, xr + e, f)
-                     - photosim.coplanarity(theta, k, xl, xr - e, f)) / (2 * h)
+                g = (orientation.coplanarity(theta, k, xl, xr + e, f)
+                     - orientation.coplanarity(theta, k, xl, xr - e, f)) / (2 * h)
             out += g * g * var[:, side]
     return out
 
@@ -594,9 +555,9 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
         sel = use & np.isin(k, sel_models)
         here, kk = np.unique(k[sel], return_inverse=True)  # the models solved, numbered 0..
         # weights at the unweighted solution (they hardly depend on the angles)
-        t0 = photosim.relative_orientation(kk, xl[sel], xr[sel], f, here.size)
+        t0 = orientation.relative_orientation(kk, xl[sel], xr[sel], f, here.size)
         w = 1.0 / _py_variance(t0, kk, xl[sel], xr[sel], f, var[sel])
-        theta[here] = photosim.relative_orientation(kk, xl[sel], xr[sel], f, here.size, weight=w)
+        theta[here] = orientation.relative_orientation(kk, xl[sel], xr[sel], f, here.size, weight=w)
 
     models = np.flatnonzero(ok)
     try:
@@ -626,8 +587,8 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
         # residuals of every point of an oriented model; a point left out is tested against
         # the orientation of the others: r_i = 1 + w_i a_i^T N^-1 a_i
         kk = k[inmodel]
-        F = photosim.coplanarity(th, kk, xl[inmodel], xr[inmodel], f)
-        A = photosim.coplanarity_jacobian(th, kk, xl[inmodel], xr[inmodel], f)
+        F = orientation.coplanarity(th, kk, xl[inmodel], xr[inmodel], f)
+        A = orientation.coplanarity_jacobian(th, kk, xl[inmodel], xr[inmodel], f)
         ww = 1.0 / _py_variance(th, kk, xl[inmodel], xr[inmodel], f, var[inmodel])
         act = active[inmodel]
         wa = np.where(act, ww, 0.0)
@@ -850,7 +811,7 @@ def _place(models: pd.DataFrame, pts: pd.DataFrame, used: np.ndarray, ro: _RO, x
     k = pts["k"].to_numpy()
     b = _bases(models, flight, placement)
     sel = used & keep[k]
-    q = photosim.intersect(np.nan_to_num(ro.theta), k[sel], xl[sel], xr[sel], f, b[k[sel]],
+    q = orientation.intersect(np.nan_to_num(ro.theta), k[sel], xl[sel], xr[sel], f, b[k[sel]],
                            settings.y_convention)
     kk, pid = k[sel], pts["point"].to_numpy()[sel]
     # model coordinates incl. the projection centres (0, 0, 0) and (b, 0, 0)
