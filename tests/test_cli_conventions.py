@@ -168,3 +168,48 @@ def test_angles_on_screen_in_the_display_unit_and_si_in_files(work):
     d = decimals(phi1["sigma"] * k)
     row = f"phi1 {phi1['value'] * k:.{d}f} {phi1['sigma'] * k:.{d}f}"
     assert row in " ".join(r.stdout.split()), row
+
+
+def _options(group, path=()):
+    """(command path, option) for every visible option of every command below ``group``."""
+    import click
+
+    ctx = click.Context(group)
+    for name in group.list_commands(ctx):
+        cmd = group.get_command(ctx, name)
+        if isinstance(cmd, click.Group):
+            yield from _options(cmd, (*path, name))
+            continue
+        for p in cmd.params:
+            if isinstance(p, click.Option) and not p.hidden:
+                yield (*path, name), p
+
+
+def test_points_is_an_output_on_every_command():
+    """--points was an output in solve/adjust and an input in predict: one flag, one meaning."""
+    seen = [(cmd, p.help or "") for cmd, p in _options(main) if "--points" in p.opts]
+    assert {c for c, _ in seen} >= {("solve",), ("adjust",)}
+    for cmd, text in seen:
+        assert text.startswith("Output"), (cmd, text)
+    inputs = {cmd for cmd, p in _options(main) if "--image-points" in p.opts}
+    assert inputs == {("predict", "polynomial"), ("predict", "resection")}
+
+
+@pytest.mark.parametrize("sub", ["polynomial", "resection"])
+def test_points_given_to_predict_names_the_input_flag(tmp_path, sub):
+    pts = tmp_path / "p.csv"
+    pts.write_text("x,y\n-90,-60\n0,-60\n90,-60\n-90,0\n0,0\n90,0\n-90,60\n0,60\n90,60\n")
+    extra = ["--degree", "1"] if sub == "polynomial" else ["--focal-length", "152", "--height", "1520"]
+    r = run("predict", sub, "--points", pts, *extra)
+    assert r.exit_code == 2 and "--image-points" in r.stderr and "Traceback" not in r.output
+    assert run("predict", sub, "--image-points", pts, *extra).exit_code == 0
+
+
+@pytest.mark.parametrize("value", ["1e-9", "1e9"])
+def test_focal_length_has_one_range_on_every_command(work, value):
+    pts = work / "p.csv"
+    pts.write_text("x,y\n-90,-60\n0,-60\n90,-60\n-90,0\n0,0\n90,0\n-90,60\n0,60\n90,60\n")
+    for args in (["solve", work / "block.csv"],
+                 ["predict", "resection", "--image-points", pts, "--height", "1520"]):
+        r = run(*args, "--focal-length", value)
+        assert r.exit_code == 2 and "between 1 and 5000 mm" in r.stderr, (args, r.output)

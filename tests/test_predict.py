@@ -135,7 +135,7 @@ def test_cli_polynomial_json(tmp_path):
     pts.write_text("id,x,y\n" + "".join(f"{i},{a},{b}\n" for i, (a, b) in enumerate(
         itertools.product([-1.0, -0.5, 0.0, 0.5, 1.0], repeat=2))))
     out = tmp_path / "p.json"
-    r = run("predict", "polynomial", "--degree", 3, "--points", pts, "--unmodelled",
+    r = run("predict", "polynomial", "--degree", 3, "--image-points", pts, "--unmodelled",
             "xy3,x2y2,x3y,x4,y4", "--json", out)
     assert r.exit_code == 0, r.output
     data = json.loads(out.read_text())
@@ -143,7 +143,7 @@ def test_cli_polynomial_json(tmp_path):
     assert data["unmodelled"] == ["xy3", "x2y2", "x3y", "x4", "y4"]
     assert np.array(data["G"]).shape == (10, 5) and np.array(data["Q"]).shape == (10, 10)
     assert data["Dv"] == pytest.approx(np.sum(data["Q"]))
-    r = run("predict", "polynomial", "--degree", 2, "--points", pts, "--unmodelled-degree", 3)
+    r = run("predict", "polynomial", "--degree", 2, "--image-points", pts, "--unmodelled-degree", 3)
     assert r.exit_code == 0 and "x2y" in r.output
 
 
@@ -154,14 +154,14 @@ def test_cli_polynomial_json(tmp_path):
 def test_cli_polynomial_errors(tmp_path, args, message):
     pts = tmp_path / "points.csv"
     pts.write_text("x,y\n1,2\n3,4\n5,6\n-1,0\n")
-    r = run("predict", "polynomial", "--points", pts, *args)
+    r = run("predict", "polynomial", "--image-points", pts, *args)
     assert r.exit_code in (1, 2) and message in r.output
 
 
 def test_cli_resection_and_block(tmp_path):
     pts = tmp_path / "points.csv"
     pts.write_text("x,y\n" + "".join(f"{a},{b}\n" for a, b in GRID))
-    r = run("predict", "resection", "--points", pts, "--focal-length", 152, "--height", 1520)
+    r = run("predict", "resection", "--image-points", pts, "--focal-length", 152, "--height", 1520)
     assert r.exit_code == 0 and "agrees" in r.output
     spec = BlockSpec(strips=2, photos=6, params=TRUE)
     table, _ = simulate_block(spec)
@@ -175,3 +175,37 @@ def test_cli_resection_and_block(tmp_path):
     rep = json.loads(out.read_text())
     assert rep["direct"]["sd"]["phi1"] > 0 and "radial distortion (1 um at r = 100 mm)" in rep["direct"]["leakage"]
     assert rep["rigorous"]["not_estimable"]  # free datum: some parameters go
+
+
+def test_cli_resection_labels_units_and_no_float_noise(tmp_path):
+    """Was an unlabelled 6 x 6 covariance in m and rad with 1e-18 for the zeros."""
+    pts = tmp_path / "points.csv"
+    pts.write_text("x,y\n" + "".join(f"{a},{b}\n" for a, b in GRID))
+    r = run("predict", "resection", "--image-points", pts, "--focal-length", 152, "--height", 1520)
+    assert r.exit_code == 0, r.output
+    sd = r.stdout.split("a priori sd:")[1].split("correlations")[0]
+    assert sd.count("mm") == 3 and sd.count("mgon") == 3  # lengths in mm, angles in the display unit
+    table = r.stdout.split("correlations")[1].splitlines()[1:8]
+    assert table[0].split() == ["Xs", "Ys", "Zs", "phi", "omega", "kappa"]  # labelled columns
+    assert [row.split()[0] for row in table[1:]] == table[0].split()  # and rows
+    cells = [c for row in table[1:] for c in row.split()[1:]]
+    assert all(len(c.split(".")[-1]) == 3 and "e" not in c for c in cells), cells  # no 1e-18
+    assert all(abs(float(c)) <= 1 for c in cells)  # correlations, not a covariance
+
+
+def test_cli_block_leakage_units_and_every_parameter_of_the_schemes():
+    """predict block --sim: the leakage numbers name their units; the scheme tables show every
+    parameter (pa1, pa3 and the pb terms were hidden)."""
+    from pathlib import Path
+
+    sim = Path(__file__).resolve().parent.parent / "samples" / "photo" / "sim.yaml"
+    r = run("predict", "block", "--sim", sim)
+    assert r.exit_code == 0, r.output
+    for line in r.stdout.splitlines():
+        if line.strip().startswith("leakage:"):
+            assert "mgon" in line and "um" in line, line
+    assert r.stdout.count("leakage:") == 2
+    schemes = r.stdout.split("[[Schemes]]")[1]
+    header = " ".join(line for line in schemes.splitlines() if line.strip().startswith("rows"))
+    for name in ("phi1", "kappa2", "pa1", "pa3", "pa13", "pb1", "pb2", "pb13"):
+        assert f" {name} " in f" {header} ", name

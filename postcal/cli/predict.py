@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import click
@@ -20,13 +21,39 @@ from ..reading import (
     write_json,
 )
 from .errors import InputProblem, user_errors
-from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
+from .options import (
+    _focal_length,
+    config_opt,
+    force_opt,
+    quiet_opt,
+    setup_logging,
+    verbose_opt,
+    verbosity,
+)
 
 if TYPE_CHECKING:
     from ..adjustment import Control
 
 json_opt = click.option("--json", "json_path", type=click.Path(dir_okay=False, allow_dash=True),
                         help="Also write the prediction as JSON (SI units: m, rad, um); '-' = stdout.")
+
+
+def _points_is_an_output(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
+    """``--points`` given to predict: refused, it is an output of solve and adjust (docs/cli.md:
+    one flag, one meaning on every command)."""
+    if value is not None:
+        raise click.UsageError("--points is an output of postcal solve and adjust (the adjusted "
+                               "points); predict reads its image points with --image-points FILE")
+
+
+def image_points_opt(help: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """``--image-points FILE`` (required input) and a hidden ``--points`` that says so."""
+    def decorate(f: Callable[..., None]) -> Callable[..., None]:
+        f = click.option("--points", "points_output", hidden=True, expose_value=False,
+                         callback=_points_is_an_output, is_eager=True)(f)
+        return click.option("--image-points", "points_path", type=click.Path(dir_okay=False),
+                            required=True, help=help)(f)
+    return decorate
 
 
 @click.group("predict", short_help="A priori accuracy: polynomial, resection, block.")
@@ -36,7 +63,7 @@ def predict_cmd() -> None:
     \b
     Examples:
       postcal predict block --sim samples/photo/sim.yaml
-      postcal predict resection --points samples/photo/image_points.csv --focal-length 152 \\
+      postcal predict resection --image-points samples/photo/image_points.csv --focal-length 152 \\
           --height 1520
     """
 
@@ -60,8 +87,8 @@ def _terms(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 
 @predict_cmd.command("polynomial", short_help="Q_xi, D_v, G_u_xi of a fitted polynomial.")
 @click.option("--degree", type=click.IntRange(0, 8), required=True, help="Degree of the polynomial.")
-@click.option("--points", "points_path", type=click.Path(dir_okay=False), required=True,
-              help="Input: CSV with columns x, y (optional id).")
+@image_points_opt("Input: CSV of points with columns x, y in any unit (they are "
+                  "normalised; optional id).")
 @click.option("--unmodelled", callback=_terms, help="Unmodelled terms, e.g. xy3,x2y2,x3y,x4,y4.")
 @click.option("--unmodelled-degree", type=click.IntRange(1, 10),
               help="All terms of this degree are the unmodelled ones.")
@@ -76,7 +103,7 @@ def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, in
 
     \b
     Example:
-      postcal predict polynomial --degree 3 --points samples/photo/image_points.csv \\
+      postcal predict polynomial --degree 3 --image-points samples/photo/image_points.csv \\
           --unmodelled xy3,x2y2,x3y,x4,y4
     """
     setup_logging(verbose, quiet)
@@ -94,9 +121,8 @@ def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, in
 
 
 @predict_cmd.command("resection", short_help="sd and correlations of one photo's orientation.")
-@click.option("--points", "points_path", type=click.Path(dir_okay=False), required=True,
-              help="Input: CSV with image coordinates x, y in mm (optional id).")
-@click.option("--focal-length", type=click.FloatRange(min=0, min_open=True), required=True,
+@image_points_opt("Input: CSV with image coordinates x, y in mm (optional id).")
+@click.option("--focal-length", type=float, required=True, callback=_focal_length,
               help="Camera constant in mm.")
 @click.option("--height", type=click.FloatRange(min=0, min_open=True), required=True,
               help="Flying height above the ground in m.")
@@ -118,7 +144,7 @@ def resection_cmd(points_path: str, focal_length: float, height: float, sd: floa
 
     \b
     Example:
-      postcal predict resection --points samples/photo/image_points.csv --focal-length 152 \\
+      postcal predict resection --image-points samples/photo/image_points.csv --focal-length 152 \\
           --height 1520
     """
     setup_logging(verbose, quiet)
