@@ -263,6 +263,22 @@ def test_a_blunder_10_km_off_is_written_uncorrected_and_flagged(work, method):
     assert report["uncorrected_rows"] == {"blunder": int(partner.sum()), "outside_model": 1}
 
 
+def test_the_uncorrected_rows_warning_only_when_a_file_is_written(work):
+    """'N row(s) written uncorrected' is said of -o; without -o nothing is written."""
+    import pandas as pd
+
+    t = pd.read_csv(work / "block.csv", dtype=str)
+    t.loc[20, "x"] = repr(float(t.loc[20, "x"]) + 10_000.0)
+    t.to_csv(work / "far.csv", index=False)
+    args = ("solve", work / "far.csv", "--config", work / "postcal.yaml", "--method", "direct")
+    r = run(*args, "--report", work / "r.json")
+    assert_message(r, 0)
+    assert "written uncorrected" not in r.stderr
+    r = run(*args, "-o", work / "o.csv")
+    assert_message(r, 0)
+    assert "written uncorrected (blunder: 1, outside_model: 1)" in r.stderr, r.stderr
+
+
 def test_clean_blocks_have_no_flags(work):
     import pandas as pd
 

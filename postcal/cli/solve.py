@@ -123,7 +123,7 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
             result = solve(data, cfg, method=method, control=control)
         corrected = corrected_table(data, result.corrections, result.blunders)
         flags = flag_counts(corrected[FLAG_COLUMN].to_numpy())
-        if any(flags.values()):
+        if output is not None and any(flags.values()):  # said of the file -o writes
             log.warning("%d row(s) written uncorrected (%s); see the column %s", sum(flags.values()),
                         ", ".join(f"{k}: {v}" for k, v in flags.items() if v), FLAG_COLUMN)
         with plan:  # outputs appear together at the end, or not at all
