@@ -149,3 +149,31 @@ def test_the_core_does_no_io():
     for io_module in ("pandas", "pyarrow", "yaml", "postcal.reading", "postcal.outputs",
                       "postcal.yamlsafe"):
         assert io_module not in mods, io_module
+
+
+def test_written_files_are_byte_identical_with_1_and_2_threads(tmp_path):
+    """What a rigorous solve writes (-o, --points, --report) does not depend on the BLAS thread
+    count (docs/validation.md, BLAS threads)."""
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    sample = Path(__file__).resolve().parent.parent / "samples" / "photo" / "sim.yaml"
+    # 450 models: before the thread control, report.json differed in the last digits of the sd
+    # between 1 and 2 OpenBLAS threads at this size (not at 20 strips)
+    sim = tmp_path / "sim.yaml"
+    sim.write_text(sample.read_text().replace("strips: 4", "strips: 50").replace("photos: 16", "photos: 10"))
+    r = CliRunner().invoke(main, ["-q", "simulate", "--config", str(sim), "--out", str(tmp_path / "sim")])
+    assert r.exit_code == 0, r.output
+    s = tmp_path / "sim"
+    written = {}
+    for n in ("1", "2"):
+        names = (f"o{n}.csv", f"p{n}.csv", f"r{n}.json")
+        r = CliRunner().invoke(main, ["-q", "--threads", n, "solve", str(s / "block.csv"), "--config",
+                                      str(s / "postcal.yaml"), "--control", str(s / "control.csv"),
+                                      "-o", str(tmp_path / names[0]), "--points",
+                                      str(tmp_path / names[1]), "--report", str(tmp_path / names[2])])
+        assert r.exit_code == 0, r.output
+        written[n] = [(tmp_path / name).read_bytes() for name in names]
+    for one, two, what in zip(written["1"], written["2"], ("-o", "--points", "--report")):
+        assert one == two, what
