@@ -255,6 +255,43 @@ def test_check_point_plan_view_and_histograms(reports, strips, kind):
                                  reports[strips]["adjustment"]["after"]["control_residuals"])
 
 
+def _overlaps(fig) -> list[tuple[str, str]]:
+    """Pairs of texts of different axes that overlap on the canvas (a panel title on the x label
+    or tick labels of the panel above, say)."""
+    renderer = _canvas(fig)
+
+    def texts(ax):
+        ts = [ax.title, ax._left_title, ax._right_title, ax.xaxis.label]
+        ts += [t for t in ax.get_xticklabels()]
+        return [t for t in ts if t.get_visible() and t.get_text().strip()]
+
+    axes = [ax for ax in fig.axes if ax.axison]
+    found = []
+    for i, a in enumerate(axes):
+        for b in axes[i + 1:]:
+            for s in texts(a):
+                for t in texts(b):
+                    if s.get_window_extent(renderer).overlaps(t.get_window_extent(renderer)):
+                        found.append((s.get_text()[:30], t.get_text()[:30]))
+    return found
+
+
+@pytest.mark.xfail(strict=True, reason="postcal/figures.py check_points: with the plan views "
+                   "one above the other (a block wider than long) the lower view's title sits on "
+                   "the upper view's x label; see the report of branch ux2")
+def test_check_point_plan_views_do_not_overlap_when_stacked(reports):
+    from postcal.figures import check_points
+
+    pos = reports[4]["adjustment"]["after"]["positions"]
+    xy = np.array(list(pos.values()))
+    wide = {k: [float(y), float(x)] for k, (x, y) in pos.items()} if np.ptp(xy[:, 1]) > np.ptp(xy[:, 0]) else pos
+    wider = json.loads(json.dumps(reports[4]))
+    for side in ("before", "after"):
+        wider["adjustment"][side]["positions"] = wide  # a block wider than long: stacked views
+    fig, _ = check_points(wider, "check")
+    assert not _overlaps(fig)
+
+
 def _triplets(block_csv: Path) -> int:
     """Tie triplets counted from the block file itself: consecutive models of a strip sharing
     the three tie points of the shared photo's column."""
