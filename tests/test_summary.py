@@ -150,3 +150,29 @@ def test_full_flag_of_solve(tmp_path):
     assert "only strips that fail a test" not in full.stdout
     assert len(full.stdout.splitlines()) > len(compact.stdout.splitlines())
     assert max(len(line) for line in full.stdout.splitlines()) <= WIDTH
+
+
+def test_rigorous_summary_fits_and_is_compact_for_many_strips():
+    """The default method adds the control note, variance components and the adjustment before
+    and after: at 30 strips its summary still fits 100 columns, compact and with --full."""
+    from dataclasses import replace
+
+    from postcal import photosim
+
+    spec = photosim.SimSpec(seed=2)
+    spec = replace(spec, flight=replace(spec.flight, strips=30, photos=4))
+    sim = photosim.simulate(spec)
+    block = block_from_table(sim.block, "sim30/block.csv")
+    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        report = json.loads(json.dumps(postcal.solve(block, cfg, method="rigorous",
+                                                     control=sim.control_points()).to_dict()))
+    compact, full = render_text(report), render_text(report, full=True)
+    for text in (compact, full):
+        long = [line for line in text.splitlines() if len(line) > WIDTH]
+        assert not long, long[:3]
+    assert "[[Adjustment]]" in compact and "check-point RMSE" in compact
+    assert "only strips that fail a test" in compact
+    assert len(compact.splitlines()) < len(full.splitlines())
+    assert len(compact.splitlines()) < 150
