@@ -710,7 +710,9 @@ def _execute_dask(todo: list[tuple[int, tuple[Any, ...]]], scheduler: str, runne
     try:
         from distributed import Client, as_completed
     except ImportError:
-        raise InputError("--scheduler needs Dask: pip install 'postcal[dask]'") from None
+        raise InputError("--scheduler needs Dask (the package distributed), which is not installed "
+                         f"in this Python ({sys.executable}): `pip install 'dask[distributed]'` (in a "
+                         "clone of postcal: `pip install -e '.[dask]'`)") from None
     out: dict[int, dict[str, Any]] = {}
     if not todo:
         return out

@@ -356,7 +356,8 @@ def test_without_dask_a_clear_message(blocks, tmp_path, monkeypatch):
 
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
     r = run("batch", blocks / "blockA", "--out", tmp_path / "o", "--scheduler", "tcp://x:1")
-    assert r.exit_code == 2 and "pip install 'postcal[dask]'" in r.output
+    assert r.exit_code == 2 and "pip install -e '.[dask]'" in r.output
+    assert "postcal[" not in r.output  # cannot be installed from an index: not published
 
 
 def test_plots_per_block(blocks, tmp_path):

@@ -69,6 +69,17 @@ def test_no_reference_outside_the_repository():
     assert not bad, "references outside the repository:\n" + "\n".join(bad)
 
 
+def test_install_hints_work_for_a_clone():
+    """`pip install 'postcal[...]'` cannot work while postcal is not on an index: the docs and the
+    messages say `pip install -e '.[...]'` (README: once, saying when the other would work)."""
+    bad = []
+    for path in [ROOT / "README.md", *DOCS.rglob("*.md"), *(ROOT / "postcal").rglob("*.py")]:
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            if re.search(r"pip install '?postcal\[", line) and "works only once" not in line:
+                bad.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()}")
+    assert not bad, "install hints that do not work from a clone:\n" + "\n".join(bad)
+
+
 def test_relative_links_of_the_docs_resolve():
     bad = []
     for path in [ROOT / "README.md", *DOCS.rglob("*.md")]:

@@ -90,7 +90,8 @@ def _os_errors() -> Iterator[None]:
               show_default=True, help="As for postcal solve (rigorous uses a folder's control.csv).")
 @click.option("--jobs", "n_jobs", type=click.IntRange(min=1), default=None,
               help="Worker processes on this machine (default: the number of cores).")
-@click.option("--scheduler", help="Address of a Dask distributed scheduler (needs postcal[dask]).")
+@click.option("--scheduler", help="Address of a Dask distributed scheduler (needs Dask: in a "
+                                  "clone `pip install -e '.[dask]'`).")
 @click.option("--plots", is_flag=True,
               help="Also the figures and report.html of each block (needs matplotlib; about "
                    "5 s a block).")
