@@ -171,6 +171,9 @@ def check_outputs(jobs: list[Job], out_dir: str | os.PathLike[str], common_confi
                          f"(choose another --out)")
     for job in jobs:
         folder = root / job.name
+        if folder == summary:  # a block folder named summary.csv: its outputs would be the summary
+            raise InputError(f"{out / job.name}: the output folder of block {job.name!r} would be "
+                             f"the batch summary {SUMMARY}; rename the block's folder")
         for src in inputs:
             if src == folder or folder in src.parents:
                 raise InputError(f"{out / job.name}: the output folder of block {job.name!r} holds "

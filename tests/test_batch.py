@@ -221,6 +221,19 @@ def test_summary_never_overwrites_an_input(blocks, tmp_path):
     assert (blocks / "summary.csv").read_bytes() == original
 
 
+def test_a_block_folder_named_like_the_summary_is_refused_before_any_work(blocks, tmp_path):
+    """A block folder named summary.csv: its output folder would be OUT/summary.csv, so the
+    summary could not be written (after every block had run)."""
+    folder = tmp_path / "in" / "summary.csv"
+    shutil.copytree(blocks / "stripB", folder)
+    out = tmp_path / "out"
+    r = run("batch", folder, blocks / "loose.csv", "--out", out, "--config",
+            blocks / "stripB" / "postcal.yaml", "--jobs", 1)
+    assert r.exit_code == 2, r.output
+    assert "summary.csv" in r.stderr and "rename" in r.stderr and "Traceback" not in r.output
+    assert not out.exists() or not any(out.iterdir())  # nothing ran
+
+
 def test_summary_units_and_rounding(blocks, tmp_path):
     out = tmp_path / "out"
     assert run("batch", blocks / "blockA", blocks / "stripB", "--out", out).exit_code == 0
