@@ -289,6 +289,16 @@ def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch, capsys)
     assert capsys.readouterr().err == ""
 
 
+def test_quiet_of_the_group_hides_the_progress_too(blocks, tmp_path, monkeypatch):
+    """`postcal -q batch` means what `postcal batch -q` means (the bar read only the command's)."""
+    monkeypatch.setattr("postcal.batch.RUNNER", slow_run)
+    args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
+            blocks / "stripB" / "postcal.yaml")
+    r = run("-q", *args, "--out", tmp_path / "c")
+    assert r.exit_code == 0, r.output
+    assert r.stderr == "", r.stderr
+
+
 def buggy_run(job, *args, **kwargs) -> dict:
     """A runner with a bug in the pipeline for the block named stripB."""
     import postcal.pipeline

@@ -15,7 +15,14 @@ from ..batch import SUMMARY, check_outputs, counts, discover, format_summary, ru
 from ..figures import require_matplotlib
 from ..reading import read_config, write_csv
 from .errors import InputProblem, user_errors
-from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt
+from .options import (
+    config_opt,
+    force_opt,
+    progress_enabled,
+    quiet_opt,
+    setup_logging,
+    verbose_opt,
+)
 
 
 class ProgressBar:
@@ -121,7 +128,7 @@ def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, me
         out = Path(out_dir)
         check_outputs(jobs, out, common, force=force, resume=resume)
         out.mkdir(parents=True, exist_ok=True)
-        bar = ProgressBar(enabled=quiet == 0)
+        bar = ProgressBar(enabled=progress_enabled())  # -q of the group or the command
         try:
             table = run_batch(jobs, str(out.resolve()), common, method,
                               n_jobs or os.cpu_count() or 1, scheduler, resume, bar, plots=plots,
