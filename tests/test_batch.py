@@ -187,6 +187,21 @@ def test_resume_reruns_exactly_what_changed(tmp_path):
     assert _statuses(out)["b04"] == "ok" and _statuses(out)["b03"] in ("skipped", "failed")
 
 
+def test_resume_reruns_when_an_option_changes(blocks, tmp_path):
+    """--plots is part of the job key: asked for on --resume, the block reruns (its figures did
+    not exist), then it is up to date."""
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "out"
+    args = ("batch", blocks / "stripB", "--out", out, "--jobs", 1, "--method", "direct")
+    assert run(*args).exit_code == 0
+    r = run(*args, "--resume", "--plots")
+    assert r.exit_code == 0, r.output
+    assert _statuses(out) == {"stripB": "ok"}
+    assert (out / "stripB" / "figures" / "report.html").is_file()
+    assert run(*args, "--resume", "--plots").exit_code == 0
+    assert _statuses(out) == {"stripB": "skipped"}
+
+
 def test_outputs_are_not_overwritten_without_force(blocks, tmp_path):
     out = tmp_path / "out"
     assert run("batch", blocks / "stripB", "--out", out).exit_code == 0
