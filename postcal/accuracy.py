@@ -33,11 +33,13 @@ class Apriori:
 
     @property
     def K_u(self) -> np.ndarray:
-        return self.s ** 2 * self.Q
+        K: np.ndarray = self.s ** 2 * self.Q
+        return K
 
     @property
     def sd(self) -> np.ndarray:
-        return self.s * np.sqrt(np.diag(self.Q))
+        sd: np.ndarray = self.s * np.sqrt(np.diag(self.Q))
+        return sd
 
     @property
     def correlation(self) -> np.ndarray:

@@ -263,8 +263,8 @@ class StackedNormals:
             omega: FloatArray = np.maximum(self.lPl, 0.0)
             return omega
         x = np.linalg.solve(self.N, self.n[..., None])[..., 0]
-        omega = np.maximum(self.lPl - (x * self.n).sum(axis=1), 0.0)
-        return omega
+        clipped: FloatArray = np.maximum(self.lPl - (x * self.n).sum(axis=1), 0.0)
+        return clipped
 
 
 def stacked_rank(groups: list[Normals], param: Parameterisation, f: float, tol: float) -> np.ndarray:
