@@ -52,7 +52,8 @@ from .outputs import pid_alive
 OUTPUTS = ("corrected.csv", "report.json")
 JOB_FILE = "job.json"
 SUMMARY = "summary.csv"
-JOB_FORMAT = 1  # version of job.json and of the job key; bump when either changes
+JOB_FORMAT = 2  # version of job.json and of the job key; bump when either changes (2: blunder
+# rows written uncorrected, so the outputs of format 1 are stale)
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
 WIDTH = 100  # of the printed summary
@@ -316,7 +317,7 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
             raise InputError(job.problem)
         # looked up per job, in the worker: a test replaces postcal.pipeline.solve and
         # postcal.reading.write_json there
-        from .correction import corrected_table
+        from .correction import FLAG_COLUMN, corrected_table, flag_counts
         from .pipeline import solve
         from .reading import read_block, read_config, read_control, write_csv, write_json
 
@@ -334,10 +335,11 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # kept in the report
             result = solve(block, cfg, method=method, control=control)
-        report = result.to_dict()
+        # as postcal solve -o: the rows of rejected tie pairs (and outside their model) uncorrected
+        corrected = corrected_table(block, result.corrections, result.blunders)
+        report = dict(result.to_dict(), uncorrected_rows=flag_counts(corrected[FLAG_COLUMN].to_numpy()))
         folder.mkdir(parents=True, exist_ok=True)
-        _replace_atomically(folder / "corrected.csv",
-                            lambda tmp: write_csv(tmp, corrected_table(block, result.corrections)))
+        _replace_atomically(folder / "corrected.csv", lambda tmp: write_csv(tmp, corrected))
         _replace_atomically(folder / "report.json", lambda tmp: write_json(tmp, report))
         if plots:  # what postcal solve --plots writes
             _replace_folder(folder / "figures", lambda tmp: write_report(report, tmp))

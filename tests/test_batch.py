@@ -405,3 +405,27 @@ def test_plots_per_block(blocks, tmp_path):
     assert (tmp_path / "o" / "stripB" / "figures" / "report.html").is_file()
     job = json.loads((tmp_path / "o" / "stripB" / "job.json").read_text())
     assert "figures/report.html" in job["outputs"]
+
+
+@pytest.mark.parametrize("method", ["direct", "rigorous"])
+def test_batch_writes_blunders_uncorrected_as_solve_does(blocks, tmp_path, method):
+    """A tie point 10 km off: batch's corrected.csv is solve's -o (the rejected pair's rows and
+    the point outside its model uncorrected, with correction_flag), and its report counts them."""
+    folder = tmp_path / "far"
+    shutil.copytree(blocks / "stripB", folder)
+    t = pd.read_csv(folder / "block.csv", dtype=str)
+    t.loc[20, "x"] = repr(float(t.loc[20, "x"]) + 10_000.0)
+    t.to_csv(folder / "block.csv", index=False)
+    out = tmp_path / "out"
+    r = run("batch", folder, "--out", out, "--jobs", 1, "--method", method)
+    assert r.exit_code == 0, r.output
+    s = run("solve", folder / "block.csv", "--config", folder / "postcal.yaml", "--method", method,
+            "-o", tmp_path / "solve.csv", "--report", tmp_path / "solve.json")
+    assert s.exit_code == 0, s.output
+    assert (out / "far" / "corrected.csv").read_bytes() == (tmp_path / "solve.csv").read_bytes()
+    flags = pd.read_csv(out / "far" / "corrected.csv", dtype={"correction_flag": str},
+                        keep_default_na=False)["correction_flag"]
+    assert (flags == "blunder").any() and (flags == "outside_model").sum() == 1
+    counts = json.loads((out / "far" / "report.json").read_text())["uncorrected_rows"]
+    assert counts == json.loads((tmp_path / "solve.json").read_text())["uncorrected_rows"]
+    assert counts == {"blunder": int((flags == "blunder").sum()), "outside_model": 1}
