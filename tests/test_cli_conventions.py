@@ -17,7 +17,7 @@ from postcal.cli import main
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 STRIP = SAMPLES / "strip"
-COMMANDS = (["solve"], ["adjust"], ["simulate"], ["report"], ["batch"], ["predict"],
+COMMANDS = (["solve"], ["adjust"], ["simulate"], ["report"], ["batch"], ["form"], ["predict"],
             ["predict", "block"], ["predict", "polynomial"], ["predict", "resection"])
 
 
@@ -53,12 +53,22 @@ def test_quiet_silences_warnings_and_verbose_adds_info(work):
     assert "postcal: info:" in info.stderr
 
 
+def test_every_command_is_in_the_list():
+    import click
+
+    ctx = click.Context(main)
+    listed = {tuple(c) for c in COMMANDS}
+    for name in main.list_commands(ctx):
+        assert (name,) in listed, name  # form had no examples and was not checked
+
+
 @pytest.mark.parametrize("cmd", COMMANDS, ids=" ".join)
 def test_every_help_has_examples_and_fits(cmd):
     r = run(*cmd, "-h")
     assert r.exit_code == 0, r.output
     assert "Example" in r.stdout, cmd
     assert "-v, --verbose" not in r.stdout  # on the group only
+    assert max(len(line) for line in r.stdout.splitlines()) <= 100
 
 
 def test_top_level_help_lists_every_command_untruncated():

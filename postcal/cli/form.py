@@ -69,7 +69,15 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
              force: bool, verbose: int, quiet: int) -> None:
     """Form the models of a block from the image measurements MEASUREMENTS: relative
     orientation per model by least squares, residual tests, intersection, placement; write the
-    block (input of postcal adjust and postcal solve) and models.csv."""
+    block (input of postcal adjust and postcal solve) and models.csv.
+
+    \b
+    Examples:
+      postcal form measurements.csv --camera camera.yaml --centres centres.csv -o block.csv \\
+          --control control.csv
+      postcal form measurements.csv --camera camera.yaml --strips strips.csv -o block.csv
+      postcal form colmap/sparse/0 --camera camera.yaml -o block.csv --placement chain
+    """
     setup_logging(verbose, quiet)
     with user_errors():
         if not 0 < alpha < 1:
