@@ -30,6 +30,7 @@ from .core.block import KINDS, Block
 from .correction import FLAG_COLUMN, corrected_table, flag_counts
 from .errors import naming
 from .figures import write_report
+from .report import render_text
 from .results import AdjustResult, SolveResult
 
 PathLike = str | os.PathLike[str]
@@ -61,6 +62,11 @@ class Solved:
     def report(self) -> dict[str, Any]:
         """The JSON report (report.json)."""
         return dict(self.result.to_dict(), uncorrected_rows=self.uncorrected)
+
+    def summary(self, full: bool | None = None) -> str:
+        """The printed summary, with the rows left uncorrected."""
+        doc = dict(self.result.to_dict(figures=False), uncorrected_rows=self.uncorrected)
+        return render_text(doc, full)
 
 
 def solve_file(block: Source, cfg: Config, method: str = "rigorous",

@@ -173,6 +173,9 @@ def check_outputs(jobs: list[Job], out_dir: str | os.PathLike[str], common_confi
                          f"(choose another --out)")
     for job in jobs:
         folder = root / job.name
+        if folder == summary:  # a block folder named summary.csv: its outputs would be the summary
+            raise InputError(f"{out / job.name}: the output folder of block {job.name!r} would be "
+                             f"the batch summary {SUMMARY}; rename the block's folder")
         for src in inputs:
             if src == folder or folder in src.parents:
                 raise InputError(f"{out / job.name}: the output folder of block {job.name!r} holds "
@@ -699,7 +702,9 @@ def _execute_dask(todo: list[tuple[int, tuple[Any, ...]]], scheduler: str, runne
     try:
         from distributed import Client, as_completed
     except ImportError:
-        raise InputError("--scheduler needs Dask: pip install 'postcal[dask]'") from None
+        raise InputError("--scheduler needs Dask (the package distributed), which is not installed "
+                         f"in this Python ({sys.executable}): `pip install 'dask[distributed]'` (in a "
+                         "clone of postcal: `pip install -e '.[dask]'`)") from None
     out: dict[int, dict[str, Any]] = {}
     if not todo:
         return out

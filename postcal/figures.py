@@ -33,6 +33,7 @@ from .report import (
     render_text,
     solutions,
     strip_flags,
+    uncorrected,
 )
 
 if TYPE_CHECKING:
@@ -223,7 +224,7 @@ def vectors(report: dict[str, Any], which: str) -> Drawing:
     to_scale = _plan_aspect(ax, x, y)
     ax.set_xlabel(f"X - {x0:.0f} (m)" + ("" if to_scale else "; X and Y not to one scale"))
     ax.set_ylabel(f"Y - {y0:.0f} (m)")
-    shown = f"every {p['every']}th of {p['total']}" if p["every"] > 1 else f"all {p['total']}"
+    shown = f"1 in {p['every']} of {p['total']}" if p["every"] > 1 else f"all {p['total']}"
     if cells:
         shown += f"; mean in each of {cells} cells"
     ax.set_title(_title(report, f"Tie-pair discrepancies {which} correction ({shown}); "
@@ -418,7 +419,8 @@ def check_points(report: dict[str, Any], kind: str = "check") -> Drawing:
         plan_cells = [grid[:, 0], grid[:, 1]]
     else:  # a long block: plan views one above the other
         grid = fig.add_gridspec(6, 2, width_ratios=[2.2, 1])
-        plan_cells = [grid[:3, 0], grid[3:, 0]]
+        column = grid[:, 0].subgridspec(2, 1, hspace=0.45)  # room for the lower title
+        plan_cells = [column[0], column[1]]
     hist_cells = [grid[2 * i:2 * i + 2, -1] for i in range(3)]
     what = "error" if kind == "check" else "residual"
     both = np.vstack([Bp, Ap]) if Bp.size else np.zeros((1, 3))
@@ -614,6 +616,8 @@ def _headline(report: dict[str, Any]) -> list[tuple[str, str]]:
     flags = strip_flags(report)
     rows.append(("strips that fail a test", f"{len(flags)} of {len(report['strips'])}"))
     rows.append(("tie pairs rejected as blunders", str(len(report.get("blunders") or []))))
+    if left := uncorrected(report):
+        rows.append(("corrected file", left + " (column correction_flag)"))
     return rows
 
 

@@ -381,6 +381,8 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
     corr = report["correction"]
     lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
               + _xyz(corr["max_abs"])]
+    if left := uncorrected(report):
+        lines += wrap(left + " (column correction_flag of the corrected file)")
     lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(report, full)
     if "adjustment" in report:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
@@ -390,6 +392,16 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
         for w in (report["warnings"] if full else grouped_warnings(report["warnings"])):
             lines += wrap(w)
     return "\n".join(lines) + "\n"
+
+
+def uncorrected(report: dict[str, Any]) -> str:
+    """'N rows left uncorrected: blunder a, outside model b', or '' where none are."""
+    counts = report.get("uncorrected_rows") or {}
+    total = sum(counts.values())
+    if not total:
+        return ""
+    parts = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in counts.items() if v)
+    return f"{plural(total, 'row')} left uncorrected: {parts}"
 
 
 def grouped_warnings(warnings: list[str], at_least: int = 4) -> list[str]:

@@ -187,6 +187,21 @@ def test_resume_reruns_exactly_what_changed(tmp_path):
     assert _statuses(out)["b04"] == "ok" and _statuses(out)["b03"] in ("skipped", "failed")
 
 
+def test_resume_reruns_when_an_option_changes(blocks, tmp_path):
+    """--plots is part of the job key: asked for on --resume, the block reruns (its figures did
+    not exist), then it is up to date."""
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "out"
+    args = ("batch", blocks / "stripB", "--out", out, "--jobs", 1, "--method", "direct")
+    assert run(*args).exit_code == 0
+    r = run(*args, "--resume", "--plots")
+    assert r.exit_code == 0, r.output
+    assert _statuses(out) == {"stripB": "ok"}
+    assert (out / "stripB" / "figures" / "report.html").is_file()
+    assert run(*args, "--resume", "--plots").exit_code == 0
+    assert _statuses(out) == {"stripB": "skipped"}
+
+
 def test_outputs_are_not_overwritten_without_force(blocks, tmp_path):
     out = tmp_path / "out"
     assert run("batch", blocks / "stripB", "--out", out).exit_code == 0
@@ -219,6 +234,19 @@ def test_summary_never_overwrites_an_input(blocks, tmp_path):
     assert (out / "summary" / "report.json").is_file()
     assert list(pd.read_csv(out / "summary.csv")["block"]) == ["summary"]
     assert (blocks / "summary.csv").read_bytes() == original
+
+
+def test_a_block_folder_named_like_the_summary_is_refused_before_any_work(blocks, tmp_path):
+    """A block folder named summary.csv: its output folder would be OUT/summary.csv, so the
+    summary could not be written (after every block had run)."""
+    folder = tmp_path / "in" / "summary.csv"
+    shutil.copytree(blocks / "stripB", folder)
+    out = tmp_path / "out"
+    r = run("batch", folder, blocks / "loose.csv", "--out", out, "--config",
+            blocks / "stripB" / "postcal.yaml", "--jobs", 1)
+    assert r.exit_code == 2, r.output
+    assert "summary.csv" in r.stderr and "rename" in r.stderr and "Traceback" not in r.output
+    assert not out.exists() or not any(out.iterdir())  # nothing ran
 
 
 def test_summary_units_and_rounding(blocks, tmp_path):
@@ -274,6 +302,16 @@ def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch, capsys)
     bar(2, 2)
     bar.close()
     assert capsys.readouterr().err == ""
+
+
+def test_quiet_of_the_group_hides_the_progress_too(blocks, tmp_path, monkeypatch):
+    """`postcal -q batch` means what `postcal batch -q` means (the bar read only the command's)."""
+    monkeypatch.setattr("postcal.batch.RUNNER", slow_run)
+    args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
+            blocks / "stripB" / "postcal.yaml")
+    r = run("-q", *args, "--out", tmp_path / "c")
+    assert r.exit_code == 0, r.output
+    assert r.stderr == "", r.stderr
 
 
 def buggy_run(job, *args, **kwargs) -> dict:
@@ -356,7 +394,8 @@ def test_without_dask_a_clear_message(blocks, tmp_path, monkeypatch):
 
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
     r = run("batch", blocks / "blockA", "--out", tmp_path / "o", "--scheduler", "tcp://x:1")
-    assert r.exit_code == 2 and "pip install 'postcal[dask]'" in r.output
+    assert r.exit_code == 2 and "pip install -e '.[dask]'" in r.output
+    assert "postcal[" not in r.output  # cannot be installed from an index: not published
 
 
 def test_plots_per_block(blocks, tmp_path):
@@ -387,3 +426,27 @@ def test_a_block_gives_what_postcal_solve_writes(tmp_path):
     batched = json.loads((tmp_path / "out" / "far" / "report.json").read_text())
     assert batched["uncorrected_rows"]["blunder"] > 0
     assert batched == solved
+
+
+@pytest.mark.parametrize("method", ["direct", "rigorous"])
+def test_batch_writes_blunders_uncorrected_as_solve_does(blocks, tmp_path, method):
+    """A tie point 10 km off: batch's corrected.csv is solve's -o (the rejected pair's rows and
+    the point outside its model uncorrected, with correction_flag), and its report counts them."""
+    folder = tmp_path / "far"
+    shutil.copytree(blocks / "stripB", folder)
+    t = pd.read_csv(folder / "block.csv", dtype=str)
+    t.loc[20, "x"] = repr(float(t.loc[20, "x"]) + 10_000.0)
+    t.to_csv(folder / "block.csv", index=False)
+    out = tmp_path / "out"
+    r = run("batch", folder, "--out", out, "--jobs", 1, "--method", method)
+    assert r.exit_code == 0, r.output
+    s = run("solve", folder / "block.csv", "--config", folder / "postcal.yaml", "--method", method,
+            "-o", tmp_path / "solve.csv", "--report", tmp_path / "solve.json")
+    assert s.exit_code == 0, s.output
+    assert (out / "far" / "corrected.csv").read_bytes() == (tmp_path / "solve.csv").read_bytes()
+    flags = pd.read_csv(out / "far" / "corrected.csv", dtype={"correction_flag": str},
+                        keep_default_na=False)["correction_flag"]
+    assert (flags == "blunder").any() and (flags == "outside_model").sum() == 1
+    counts = json.loads((out / "far" / "report.json").read_text())["uncorrected_rows"]
+    assert counts == json.loads((tmp_path / "solve.json").read_text())["uncorrected_rows"]
+    assert counts == {"blunder": int((flags == "blunder").sum()), "outside_model": 1}

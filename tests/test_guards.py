@@ -262,6 +262,28 @@ def test_a_blunder_10_km_off_is_written_uncorrected_and_flagged(work, method):
     assert out.loc[out["correction_flag"] == "", ["dx", "dy", "dz"]].abs().max().max() < 5.0
     report = json.loads((work / "r.json").read_text())
     assert report["uncorrected_rows"] == {"blunder": int(partner.sum()), "outside_model": 1}
+    # the summary and the HTML headline count them too
+    assert f"{int(partner.sum()) + 1} rows left uncorrected: blunder {int(partner.sum())}, " \
+           "outside model 1" in " ".join(r.output.split())
+    from postcal.figures import _headline
+
+    assert dict(_headline(report))["corrected file"].startswith(f"{int(partner.sum()) + 1} rows left")
+
+
+def test_the_uncorrected_rows_warning_only_when_a_file_is_written(work):
+    """'N row(s) written uncorrected' is said of -o; without -o nothing is written."""
+    import pandas as pd
+
+    t = pd.read_csv(work / "block.csv", dtype=str)
+    t.loc[20, "x"] = repr(float(t.loc[20, "x"]) + 10_000.0)
+    t.to_csv(work / "far.csv", index=False)
+    args = ("solve", work / "far.csv", "--config", work / "postcal.yaml", "--method", "direct")
+    r = run(*args, "--report", work / "r.json")
+    assert_message(r, 0)
+    assert "written uncorrected" not in r.stderr
+    r = run(*args, "-o", work / "o.csv")
+    assert_message(r, 0)
+    assert "written uncorrected (blunder: 1, outside_model: 1)" in r.stderr, r.stderr
 
 
 def test_clean_blocks_have_no_flags(work):

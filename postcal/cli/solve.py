@@ -107,7 +107,7 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
         data, flags = solved.block, solved.uncorrected
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)
-        if any(flags.values()):
+        if output is not None and any(flags.values()):  # said of the file -o writes
             log.warning("%d row(s) written uncorrected (%s); see the column %s", sum(flags.values()),
                         ", ".join(f"{k}: {v}" for k, v in flags.items() if v), FLAG_COLUMN)
 
@@ -120,8 +120,7 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
                                  figures=plots_dir, put_folder=figures_now)
         if page is not None:
             log.info("figures and %s", page)
-    result = solved.result
-    text = result.summary(full=full or None)
+    text = solved.summary(full=full or None)
     if "-" not in (output, report_path):
         click.echo(text, nl=False)
     elif verbosity() >= 0:
