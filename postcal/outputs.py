@@ -14,7 +14,8 @@ Inside ``with plan:`` every :func:`atomic_write` is staged: the data go to a hid
 file beside the target (``.NAME.PID-XXXX.tmp``), and only when the block ends without error are
 all temporaries renamed onto their targets; on an error every temporary is removed, so a failed
 run leaves neither outputs nor temporaries.  SIGTERM and SIGINT remove the registered
-temporaries and exit with status 128 + signal number; temporaries of a process killed by SIGKILL
+temporaries of the process they reach (a forked child does not inherit its parent's) and exit
+with status 128 + signal number; temporaries of a process killed by SIGKILL
 are removed by the next write to the same target.  Standard output (``-``), FIFOs and character
 devices (``/dev/null``) are written directly, never replaced by a regular file.
 """
@@ -385,6 +386,19 @@ def pid_alive(pid: int) -> bool:
 
 _SIGNALS = (signal.SIGTERM, signal.SIGINT)
 _saved: list[dict[signal.Signals, _Handler]] = []
+
+
+def _forget_parent_temporaries() -> None:
+    """In a forked child: the parent's temporaries are the parent's to rename or remove.
+
+    A child inherits :data:`_TEMPS` and the SIGTERM handler; without this, a worker that a
+    pool ends with SIGTERM (the figures of ``--plots``) would remove the outputs its parent
+    has staged."""
+    _TEMPS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_parent_temporaries)
 
 
 def _on_signal(signum: int, frame: object) -> None:

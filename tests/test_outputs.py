@@ -286,3 +286,23 @@ def test_sigkill_during_the_write_of_a_large_output_of_solve(work):
     p.kill()
     p.wait(timeout=30)
     assert target.read_text() == "old\n"
+
+
+def test_a_forked_child_ended_by_sigterm_keeps_the_parents_temporaries(tmp_path):
+    """The figures of --plots are drawn by forked workers, and the pool ends them with SIGTERM.
+    A worker's signal handler must not remove the outputs its parent has staged: before the
+    fix ``solve -o c.csv --report r.json --plots f`` lost them now and then and exited 1 with
+    a FileNotFoundError traceback from the final rename."""
+    from postcal.outputs import OutputPlan, atomic_write
+
+    with OutputPlan():
+        atomic_write(tmp_path / "a.csv", lambda h: h.write(b"data\n"))
+        pid = os.fork()
+        if pid == 0:  # the child: what Pool.terminate does to an idle worker
+            os.kill(os.getpid(), signal.SIGTERM)
+            os._exit(0)
+        _, status = os.waitpid(pid, 0)
+        assert os.waitstatus_to_exitcode(status) == 128 + signal.SIGTERM  # its handler ran
+        assert len(list(tmp_path.glob(".a.csv.*.tmp"))) == 1
+    assert (tmp_path / "a.csv").read_bytes() == b"data\n"
+    assert not list(tmp_path.glob(".*"))
