@@ -306,3 +306,25 @@ def test_a_forked_child_ended_by_sigterm_keeps_the_parents_temporaries(tmp_path)
         assert len(list(tmp_path.glob(".a.csv.*.tmp"))) == 1
     assert (tmp_path / "a.csv").read_bytes() == b"data\n"
     assert not list(tmp_path.glob(".*"))
+
+
+def test_byte_identical_outputs_and_figures_across_processes(work):
+    """Two separate runs (different hash seeds, figures drawn by forked workers): -o, --report
+    (with the figures' data), --points and every file of --plots byte for byte the same."""
+    pytest.importorskip("matplotlib")
+    for k in (1, 2):
+        out = work / f"run{k}"
+        out.mkdir()
+        p = _postcal("solve", work / "block.csv", "--config", work / "postcal.yaml", "--method",
+                     "rigorous", "--control", work / "control.csv", "-o", out / "c.csv",
+                     "--report", out / "r.json", "--points", out / "p.csv", "--plots",
+                     out / "plots", stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                     env={**os.environ, "PYTHONHASHSEED": str(k * 1000 + 7)})
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err.decode()
+    one, two = ({q.relative_to(work / f"run{k}").as_posix(): q.read_bytes()
+                 for q in sorted((work / f"run{k}").rglob("*")) if q.is_file()} for k in (1, 2))
+    assert {"c.csv", "r.json", "p.csv", "plots/report.html", "plots/parameters.png"} <= set(one)
+    assert b'"figures"' in one["r.json"]
+    assert one.keys() == two.keys()
+    assert [n for n in one if one[n] != two[n]] == []
