@@ -208,3 +208,88 @@ def die_after_corrected(job, *args, **kwargs) -> dict:
         return run_one(job, *args, **kwargs)
     finally:
         postcal.reading.write_json = real
+
+
+@dataclass(frozen=True)
+class SlowWrite:
+    """A runner whose block ``slow`` writes a large corrected.csv slowly (about 30 s)."""
+
+    slow: str
+
+    def __call__(self, job, *args, **kwargs) -> dict:
+        if job.name != self.slow:
+            return run_one(job, *args, **kwargs)
+        import postcal.reading
+
+        real = postcal.reading.write_csv
+
+        def slow(path, table):
+            real(path, table)
+            with open(path, "ab") as handle:
+                for _ in range(3000):
+                    handle.write(b"0,0,0\n" * 200)
+                    handle.flush()
+                    time.sleep(0.01)
+
+        postcal.reading.write_csv = slow
+        try:
+            return run_one(job, *args, **kwargs)
+        finally:
+            postcal.reading.write_csv = real
+
+
+SLOW_PARENT = """
+import sys
+sys.path.insert(0, {root!r})
+import postcal.batch
+from tests.test_batch_faults import SlowWrite
+postcal.batch.RUNNER = SlowWrite({slow!r})
+from postcal.cli import main
+main(sys.argv[1:], prog_name="postcal")
+"""
+
+
+def test_sigkill_of_a_batch_during_a_large_write_then_resume(tmp_path):
+    """b01 changed since the last run; the batch and its worker are killed (SIGKILL) while
+    b01's new corrected.csv is half written: the old file stays, whole; --resume reruns b01
+    only, cleans up the temporary and gives the outputs of an undisturbed run."""
+    paths = small_blocks(tmp_path / "in", 4)
+    common = str(tmp_path / "in" / "common.yaml")
+    out = tmp_path / "out"
+    args = ["batch", *map(str, paths), "--out", str(out), "--config", common, "--jobs", "2",
+            "--method", "direct", "-q"]
+    assert CliRunner().invoke(main, args).exit_code == 0
+    old = {p.name: (out / p.name / "corrected.csv").read_bytes() for p in paths}
+    table = pd.read_csv(paths[1] / "block.csv")
+    table.loc[3, "x"] += 0.05
+    table.to_csv(paths[1] / "block.csv", index=False)
+    parent = subprocess.Popen([sys.executable, "-c", SLOW_PARENT.format(root=str(ROOT), slow="b01"),
+                               *args, "--resume"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 180
+    while not (tmps := list((out / "b01").glob(".tmp-*-corrected.csv"))) or \
+            tmps[0].stat().st_size < 100_000:  # well inside the write
+        assert parent.poll() is None, parent.stderr.read().decode()
+        assert time.monotonic() < deadline, "the write of b01 never started"
+        time.sleep(0.05)
+    worker = int(tmps[0].name.split("-")[1])
+    parent.send_signal(signal.SIGKILL)
+    os.kill(worker, signal.SIGKILL)
+    parent.wait()
+    parent.stderr.close()
+    deadline = time.monotonic() + 30
+    while _alive(worker):
+        assert time.monotonic() < deadline, "the worker outlived its kill"
+        time.sleep(0.05)
+    assert (out / "b01" / "corrected.csv").read_bytes() == old["b01"]  # the old file, whole
+    assert not (out / "b01" / "job.json").exists()  # ... and not taken as up to date
+    r = CliRunner().invoke(main, [*args, "--resume"])
+    assert r.exit_code == 0, r.output
+    table = pd.read_csv(out / "summary.csv")
+    assert dict(zip(table["block"], table["status"])) == {"b00": "skipped", "b01": "ok",
+                                                          "b02": "skipped", "b03": "skipped"}
+    assert not list(out.glob("*/.tmp-*"))
+    run_batch(discover(paths), str(tmp_path / "ref"), common, "direct", n_jobs=1)
+    for p in paths:
+        for name in ("corrected.csv", "report.json"):
+            assert (out / p.name / name).read_bytes() == (tmp_path / "ref" / p.name / name).read_bytes()
+    assert (out / "b01" / "corrected.csv").read_bytes() != old["b01"]
