@@ -30,6 +30,7 @@ import numpy as np
 
 from .errors import InputError
 from .form import (
+    CAMERA_RANGES,
     Camera,
     Flight,
     Measurements,
@@ -109,6 +110,11 @@ def read_cameras(path: Path, pixel_size: float) -> dict[int, tuple[Camera, np.nd
         if not fpx > 0:
             raise InputError(f"{path}: line {line}: the focal length must be positive")
         fmm = fpx * pixel_size
+        lo, hi = CAMERA_RANGES["focal_length"]
+        if not lo <= fmm <= hi:
+            raise InputError(f"{path}: line {line}: the focal length {fpx:g} px times the pixel "
+                             f"size {pixel_size:g} mm is {fmm:g} mm, outside {lo:g} to {hi:g} mm; "
+                             "check pixel_size (mm) in the camera file")
         cam = Camera(str(path), float(fmm), (0.0, 0.0),
                      (float(k[0] / fmm ** 2), float(k[1] / fmm ** 4), 0.0), None, pixel_size)
         out[cid] = (cam, np.array([cx, cy]))
@@ -171,6 +177,10 @@ def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None
                              f"CAMERA_ID NAME, found {text[:80]!r}")
         _int(f[0], path, line, "IMAGE_ID")
         pose = _floats(f[1:8], path, line, "QW QX QY QZ TX TY TZ")
+        if not np.linalg.norm(pose[:4]) > 1e-6:
+            raise InputError(f"{path}: line {line}: the quaternion QW QX QY QZ of image "
+                             f"{' '.join(f[9:])} is zero; the file must be COLMAP's text export "
+                             "of a reconstructed model")
         cid = _int(f[8], path, line, "CAMERA_ID")
         if cid not in cams:
             raise InputError(f"{path}: line {line}: camera {cid} is not in cameras.txt")

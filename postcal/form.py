@@ -53,7 +53,7 @@ from .core.block import MAX_LISTED as _MAX_LISTED
 from .core.parameters import RO_NAMES, FloatArray
 from .core.rotations import similarity
 from .errors import InputError
-from .reading import _header, _natural_key, _open_text, _stream_bytes, read_yaml
+from .reading import _header, _natural_key, _open_text, _row_lines, _stream_bytes, read_yaml
 
 log = logging.getLogger("postcal")
 
@@ -78,7 +78,7 @@ class Camera:
     radius by the lens; :meth:`correct` removes it.
     """
 
-    source: str  # file name for messages
+    source: str  # file name for messages (the file of the radial distortion)
     focal_length: float  # camera constant f, mm
     principal_point: tuple[float, float] = (0.0, 0.0)  # x0, y0 in the fiducial frame, mm
     radial: tuple[float, float, float] = (0.0, 0.0, 0.0)  # k1 (mm^-2), k2 (mm^-4), k3 (mm^-6)
@@ -91,10 +91,27 @@ class Camera:
         if not any(self.radial):
             return d
         k1, k2, k3 = self.radial
+
+        def scale(v: FloatArray) -> FloatArray:
+            r2 = (v * v).sum(axis=1, keepdims=True)
+            out: FloatArray = 1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
+            return out
+
         u: FloatArray = d.copy()
-        for _ in range(10):  # u = d / (1 + k1 r_u^2 + ...): converges fast for |dr/r| << 1
-            r2 = (u * u).sum(axis=1, keepdims=True)
-            u = d / (1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3)
+        with np.errstate(all="ignore"):
+            for _ in range(10):  # u = d / (1 + k1 r_u^2 + ...): converges fast for |dr/r| << 1
+                u = d / scale(u)
+            s = scale(u)
+            bad = ~(np.isfinite(u).all(axis=1) & (np.abs(s[:, 0] - 1) < 0.5)
+                    & (np.abs(u * s - d).max(axis=1) < 1e-6))
+        if bad.any():  # a wrong unit or sign, or a lens model postcal does not have
+            i = int(np.flatnonzero(bad)[0])
+            radius = float(np.hypot(*d[i]))
+            raise InputError(f"{self.source}: the radial distortion k1..k3 "
+                             f"{', '.join(f'{k:g}' for k in self.radial)} cannot be removed at "
+                             f"the image radius {radius:.1f} mm (it would change the radius by "
+                             "half or more); give k1, k2, k3 in mm^-2, mm^-4, mm^-6 of the "
+                             "radius in mm, or undistort the images first")
         return u
 
     def summary(self) -> str:
@@ -156,7 +173,9 @@ def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
         raise InputError(f"{source}: principal_point must be [x0, y0] in mm")
     k = numbers("radial", 3)  # padded with zeros to k1, k2, k3
     base = base or Camera(source, f or 1.0)
-    return Camera(source, f if f is not None else base.focal_length,
+    # the file named in messages about the distortion: where the coefficients come from
+    return Camera(source if k is not None else base.source,
+                  f if f is not None else base.focal_length,
                   (pp[0], pp[1]) if pp is not None else base.principal_point,
                   (k[0], k[1], k[2]) if k is not None else base.radial,
                   number("sd") if "sd" in data else base.sd,
@@ -194,15 +213,17 @@ def _small_table(src: str | os.PathLike[str] | IO[str], required: tuple[str, ...
     data = handle.read_bytes() if isinstance(handle, Path) else _stream_bytes(handle)
     header = [c.strip() for c in _header(data, source)]
     if len(header) == 1 and any(d in header[0] for d in ";\t|"):
-        raise InputError(f"{source}: the header has one column {header[0][:60]!r}: the file seems "
-                         "to use another delimiter; postcal reads comma-separated files with "
+        raise InputError(f"{source}: line 1: the header has one column {header[0][:60]!r}: the "
+                         "file seems to use another delimiter; postcal reads comma-separated files with "
                          "decimal points")
     missing = [c for c in required if c not in header]
     if missing:
-        raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; {schema}")
+        raise InputError(f"{source}: line 1: missing column {', '.join(map(repr, missing))}; "
+                         f"{schema}")
     dup = sorted({c for c in header if header.count(c) > 1})
     if dup:
-        raise InputError(f"{source}: column {', '.join(dup)} appears more than once in the header")
+        raise InputError(f"{source}: line 1: column {', '.join(dup)} appears more than once in "
+                         "the header; keep one column of each name")
     try:
         table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
                             skipinitialspace=True)
@@ -214,7 +235,17 @@ def _small_table(src: str | os.PathLike[str] | IO[str], required: tuple[str, ...
     table.columns = header
     if table.empty:
         raise InputError(f"{source}: the file has a header but no rows")
-    return table.apply(lambda c: c.str.strip()), source
+    table = table.apply(lambda c: c.str.strip())
+    lines = _row_lines(data)  # the readers skip blank lines: messages name physical lines
+    table.attrs["lines"] = (lines if lines is not None and len(lines) == len(table)
+                            else np.arange(len(table), dtype=np.int64) + 2)
+    return table, source
+
+
+def _lines(table: pd.DataFrame) -> np.ndarray:
+    """The physical file line of every row of a :func:`_small_table` (header = line 1)."""
+    lines: np.ndarray = table.attrs["lines"]
+    return lines
 
 
 def _column_numbers(table: pd.DataFrame, col: str, source: str, unit: str,
@@ -228,7 +259,7 @@ def _column_numbers(table: pd.DataFrame, col: str, source: str, unit: str,
         bad |= values <= 0
     if bad.any():
         rows = np.flatnonzero(bad)
-        raise InputError(f"{source}: line {_listing(rows + 2)}: column {col} is not a "
+        raise InputError(f"{source}: line {_listing(_lines(table)[rows])}: column {col} is not a "
                          f"{'positive ' if positive else ''}number ({text.iloc[rows[0]]!r}); "
                          f"give {col} as a number with a decimal point, in {unit}"
                          + (" (or leave it empty)" if allow_empty else ""))
@@ -239,7 +270,7 @@ def _ids(table: pd.DataFrame, col: str, source: str) -> np.ndarray:
     ids: np.ndarray = table[col].to_numpy(dtype=object)
     empty = table[col].to_numpy() == ""
     if empty.any():
-        raise InputError(f"{source}: line {_listing(np.flatnonzero(empty) + 2)}: empty {col} id; "
+        raise InputError(f"{source}: line {_listing(_lines(table)[empty])}: empty {col} id; "
                          f"give every row a {col} id")
     return ids
 
@@ -256,13 +287,13 @@ def read_measurements(src: str | os.PathLike[str] | IO[str]) -> Measurements:
     xy = np.column_stack([_column_numbers(table, c, source, "mm") for c in ("x", "y")])
     sd = (_column_numbers(table, "sd", source, "mm", allow_empty=True, positive=True)
           if "sd" in table else np.full(len(table), np.nan))
-    meas = Measurements(source, photo, point, xy, sd, np.arange(len(table)) + 2)
+    meas = Measurements(source, photo, point, xy, sd, _lines(table))
     check_measurements(meas)
     return meas
 
 
 def check_measurements(meas: Measurements) -> None:
-    """Duplicates and ids that would clash in block.csv."""
+    """Duplicates, ids that would clash in block.csv, implausible coordinates and sd."""
     key = pd.Series(meas.photo).astype(str) + "\x00" + pd.Series(meas.point).astype(str)
     dup = key.duplicated(keep=False).to_numpy()
     if dup.any():
@@ -279,6 +310,13 @@ def check_measurements(meas: Measurements) -> None:
     if big.any():
         raise InputError(f"{meas.source}: {meas.describe(np.flatnonzero(big))}: image coordinate "
                          "beyond 1000 mm; give x, y in mm (not pixels or micrometres)")
+    lo, hi = CAMERA_RANGES["sd"]
+    odd = np.isfinite(meas.sd) & ((meas.sd < lo) | (meas.sd > hi))
+    if odd.any():
+        rows = np.flatnonzero(odd)
+        raise InputError(f"{meas.source}: {meas.describe(rows)}: sd {meas.sd[rows[0]]:g} mm is "
+                         f"outside {lo:g} to {hi:g} mm; give the sd of an image coordinate in mm "
+                         "(a few micrometres are 0.002 to 0.01 mm)")
 
 
 @dataclass(frozen=True)
@@ -299,14 +337,14 @@ def read_strips(src: str | os.PathLike[str] | IO[str]) -> tuple[tuple[str, tuple
     strip, photo = _ids(table, "strip", source), _ids(table, "photo", source)
     dup = pd.Series(photo).duplicated(keep=False).to_numpy()
     if dup.any():
-        raise InputError(f"{source}: line {_listing(np.flatnonzero(dup) + 2)}: photo "
+        raise InputError(f"{source}: line {_listing(_lines(table)[dup])}: photo "
                          f"{photo[dup][0]} is listed more than once; a photo belongs to one strip "
                          "and is listed once")
     out = []
     for s in pd.unique(strip):
         rows = np.flatnonzero(strip == s)
         if np.any(np.diff(rows) != 1):
-            raise InputError(f"{source}: line {_listing(rows + 2)}: the rows of strip {s} are not "
+            raise InputError(f"{source}: line {_listing(_lines(table)[rows])}: the rows of strip {s} are not "
                              "together; list each strip's photos in one block, in flight order")
         out.append((str(s), tuple(str(p) for p in photo[rows])))
     return tuple(out)
@@ -320,7 +358,7 @@ def read_centres(src: str | os.PathLike[str] | IO[str]) -> dict[str, np.ndarray]
     xyz = np.column_stack([_column_numbers(table, c, source, "m") for c in ("x", "y", "z")])
     dup = pd.Series(photo).duplicated(keep=False).to_numpy()
     if dup.any():
-        raise InputError(f"{source}: line {_listing(np.flatnonzero(dup) + 2)}: photo "
+        raise InputError(f"{source}: line {_listing(_lines(table)[dup])}: photo "
                          f"{photo[dup][0]} has more than one centre; give one row per photo")
     return {str(p): c for p, c in zip(photo, xyz)}
 
@@ -377,7 +415,7 @@ def read_control_kinds(src: str | os.PathLike[str] | IO[str]) -> tuple[dict[str,
         np.full(len(table), "control", dtype=object)
     bad = ~np.isin(kind, ["control", "check"])
     if bad.any():
-        raise InputError(f"{source}: line {_listing(np.flatnonzero(bad) + 2)}: unknown kind "
+        raise InputError(f"{source}: line {_listing(_lines(table)[bad])}: unknown kind "
                          f"{kind[bad][0]!r}; kind is control or check (empty: control)")
     xyz = np.column_stack([_column_numbers(table, c, source, "m") for c in ("x", "y", "z")])
     full = np.ones(len(table), dtype=bool)

@@ -316,6 +316,15 @@ def test_strip_file_and_a_failed_model(tmp_path):
     assert (models.drop("AM004")["status"] == "ok").all()
 
 
+def test_an_absurd_radial_distortion_is_an_input_error():
+    """k1 in the wrong unit (mm^-2 taken for um^-2): the fixed-point iteration cannot remove it;
+    an error naming the camera file, not a block formed of garbage."""
+    cam = form.Camera("camera.yaml", 152.0, (0.0, 0.0), (5e-3, 0.0, 0.0))
+    with pytest.raises(InputError, match=r"camera.yaml: the radial distortion k1..k3 0.005, 0, 0 "
+                                         r"cannot be removed at the image radius 100.0 mm"):
+        cam.correct(np.array([[1.0, 0.0], [100.0, 0.0]]))
+
+
 def test_camera_correction_inverts_the_distortion():
     cam = form.Camera("c", 152.0, (0.01, -0.02), (K1, 1e-13, 0.0))
     true = np.random.default_rng(1).uniform(-110, 110, (50, 2))
@@ -351,27 +360,51 @@ def _form(tmp, meas_file, *extra, camera=None):
                tmp / "centres.csv", "-o", tmp / "out.csv", "--force", *extra)
 
 
-@pytest.mark.parametrize("edit, message", [
+def _with_sd(t: str, sd: str) -> str:
+    lines = t.splitlines()
+    return "\n".join([lines[0] + ",sd"] + [line + "," + sd for line in lines[1:]]) + "\n"
+
+
+def _blank_lines(t: str) -> str:
+    """Two blank lines after line 3, then x of physical line 9 made 'abc'."""
+    lines = t.splitlines()
+    lines[3:3] = ["", "   "]
+    f = lines[8].split(",")
+    lines[8] = ",".join(f[:2] + ["abc"] + f[3:])
+    return "\n".join(lines) + "\n"
+
+
+# (edit of measurements.csv, what the message says, the file it names first): every message has
+# the file, the line and, after '; ', what to do
+@pytest.mark.parametrize("edit, message, where", [
     (lambda t: t.replace(t.splitlines()[5].split(",")[2], "abc", 1), r"line 6: column x is not a "
-                                                                    r"number \('abc'\)"),
-    (lambda t: t + t.splitlines()[3] + "\n", r"line 4.*, line \d+ .*measured more than once"),
-    (lambda t: t.replace("photo,point,x,y", "photo,pt,x,y"), "missing column 'point'"),
+                                                                    r"number \('abc'\)", "bad"),
+    (lambda t: t + t.splitlines()[3] + "\n", r"line 4.*, line \d+ .*measured more than once", "bad"),
+    (lambda t: t.replace("photo,point,x,y", "photo,pt,x,y"), "line 1: missing column 'point'", "bad"),
     (lambda t: t.replace("photo,point,x,y", "photo;point;x;y").replace(",", ";"),
-     "another delimiter"),
-    (lambda t: t.replace(t.splitlines()[2].split(",")[1], "S1F003"), "also a photo id"),
-    (lambda t: t.replace(t.splitlines()[7], t.splitlines()[7] + ",9"), "line 8"),
-    (lambda t: t.replace("S2F004", "S2F04"), "S2F004 has no measurement"),
+     "line 1: .*another delimiter", "bad"),
+    (lambda t: t.replace(t.splitlines()[2].split(",")[1], "S1F003"), r"line 3 .*also a photo id",
+     "bad"),
+    (lambda t: t.replace(t.splitlines()[7], t.splitlines()[7] + ",9"), "line 8", "bad"),
+    (_blank_lines, r"line 9: column x is not a number", "bad"),  # physical lines
+    (lambda t: _with_sd(t, "1e-300"), r"line 2 \(photo S1F001, point P001_01\).*sd 1e-300 mm "
+                                      r"is outside 1e-06 to 1 mm", "bad"),
+    (lambda t: _with_sd(t, "1e300"), r"line 2 \(photo .*sd 1e\+300 mm is outside", "bad"),
+    (lambda t: t.replace("S2F004", "S2F04"), "S2F004 has no measurement in .*bad.csv", "centres"),
 ])
-def test_malformed_measurements(good, tmp_path, edit, message):
+def test_malformed_measurements(good, tmp_path, edit, message, where):
     tmp, _ = good
     text = (tmp / "measurements.csv").read_text()
     bad = tmp_path / "bad.csv"
     bad.write_text(edit(text))
     r = _form(tmp, bad)
     assert r.exit_code == 2, r.output
-    assert str(bad) in r.output or "centres.csv" in r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    named = str(bad) if where == "bad" else str(tmp / "centres.csv")
+    assert r.output.startswith(f"postcal: error: {named}: "), r.output
     assert re.search(message, r.output), r.output
-    assert "Traceback" not in r.output
+    assert re.search(r"; .*\b(give|keep|check|rename|has columns|postcal reads)\b", r.output)
+    assert "Traceback" not in r.output and "Warning" not in r.output
 
 
 def test_bad_camera_and_outputs(good, tmp_path):
@@ -416,6 +449,25 @@ def test_bad_colmap(good, tmp_path):
     cams.write_text("1 FISHEYE 100 100 1 2 3\n")
     r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
     assert r.exit_code == 2 and "cameras.txt: line 1: camera model FISHEYE" in r.output
+    pts.write_text("\n".join(lines) + "\n")
+    camera_line = cams.read_text()
+    cams.write_text("1 SIMPLE_PINHOLE 23000 23000 1e-9 11500 11500\n")  # 1e-11 mm
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2 and "cameras.txt: line 1: the focal length 1e-09 px" in r.output
+    assert "outside 1 to 5000 mm; check pixel_size" in r.output
+    cams.write_text("1 SIMPLE_RADIAL 23000 23000 15200 11500 11500 1e300\n")
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2 and "cameras.txt: the radial distortion" in r.output, r.output
+    assert "cannot be removed" in r.output
+    cams.write_text("1 SIMPLE_PINHOLE 23000 23000 15200 11500 11500\n")
+    images = folder / "images.txt"
+    text = images.read_text()
+    first = text.splitlines()[1].split()
+    images.write_text(text.replace(" ".join(first), " ".join(first[:1] + ["0"] * 4 + first[5:])))
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2, r.output
+    assert "images.txt: line 2: the quaternion QW QX QY QZ of image S1F001.tif is zero" in r.output
+    assert "Warning" not in r.output and camera_line
 
 
 def test_library_errors_name_the_file():
