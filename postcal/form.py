@@ -649,7 +649,10 @@ def _orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var
                 ok[m] = False
                 note[m] = "the relative orientation is singular (points on a line?)"
         use = active & ok[k]
-    ok &= np.isfinite(theta).all(axis=1)
+    infinite = ok & ~np.isfinite(theta).all(axis=1)
+    for m in np.flatnonzero(infinite):
+        note[m] = "the relative orientation has no finite solution (check the image coordinates)"
+    ok &= ~infinite
     use = active & ok[k]
     th = np.where(np.isfinite(theta), theta, 0.0)
     v = np.full(n, np.nan)

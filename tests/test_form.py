@@ -168,8 +168,20 @@ def test_noise_free_csv_round_trip(tmp_path):
     assert (models["status"] == "ok").all() and (models["sigma0"] < 1e-3).all()
     assert set(formed.loc[formed["kind"] == "check", "point"]) == set(
         sim.block.loc[sim.block["kind"] == "check", "point"])
-    r = run("solve", tmp_path / "adjusted.csv", "--config", tmp_path / "postcal.yaml")
-    assert r.exit_code == 0, r.output
+    # solved: the simulator's own solution (the truth, 0, up to its control errors)
+    sim.block.to_csv(tmp_path / "sim_block.csv", index=False)
+    reports = []
+    for name in ("adjusted.csv", "sim_block.csv"):
+        r = run("solve", tmp_path / name, "--config", tmp_path / "postcal.yaml", "--control",
+                tmp_path / "control.csv", "--report", tmp_path / f"{name}.json")
+        assert r.exit_code == 0, r.output
+        params = json.loads((tmp_path / f"{name}.json").read_text())["block"]["parameters"]
+        reports.append({n: p for n, p in params.items() if p["status"] == "estimated"})
+    got, own = reports
+    assert set(got) == set(own) and set(RO) <= set(got) and {"pa2", "pb2"} <= set(got)
+    for n, p in got.items():
+        assert abs(p["value"] - own[n]["value"]) < 1e-3 * own[n]["sigma"], n
+        assert abs(p["value"]) < 3 * p["sigma"], n  # the truth is 0: no systematic errors
 
 
 def test_noise_free_colmap_round_trip_in_its_own_frame(tmp_path):
@@ -325,6 +337,29 @@ def test_an_absurd_radial_distortion_is_an_input_error():
         cam.correct(np.array([[1.0, 0.0], [100.0, 0.0]]))
 
 
+def test_a_blunder_in_a_six_point_model_fails_the_model(tmp_path):
+    """100 um in y of one measurement of a 6-point model (redundancy 1): the blunder cannot be
+    left out, so the model fails, is reported and is not in block.csv (never kept silently)."""
+    spec = _spec(3.0, False, seed=6)
+    sim, lay, meas, _ = _simulated(spec)
+    m = meas.copy()
+    m.loc[(m["photo"] == "S1F003") & (m["point"] == "P004_01"), "y"] += 0.1
+    _files(tmp_path, spec, sim, lay, m)
+    r = run("form", tmp_path / "measurements.csv", "--camera", tmp_path / "camera.yaml",
+            "--centres", tmp_path / "centres.csv", "-o", tmp_path / "b.csv")
+    assert r.exit_code == 0, r.output
+    models = pd.read_csv(tmp_path / "models.csv").set_index("model")
+    assert (models["points"].drop("S1M003") == 6).all()
+    assert models.loc["S1M003", "status"] == "failed"
+    assert "fails the residual test" in models.loc["S1M003", "note"]
+    assert "too few points to leave it out" in models.loc["S1M003", "note"]
+    assert (models.drop("S1M003")["status"] == "ok").all()
+    assert "model S1M003 (S1F003-S1F004): failed: point" in r.output
+    block = pd.read_csv(tmp_path / "b.csv")
+    pcs = block[block["kind"] == "pc"].groupby("model")["point"].agg(frozenset)
+    assert frozenset({"S1F003", "S1F004"}) not in set(pcs) and len(pcs) == 13
+
+
 def test_camera_correction_inverts_the_distortion():
     cam = form.Camera("c", 152.0, (0.01, -0.02), (K1, 1e-13, 0.0))
     true = np.random.default_rng(1).uniform(-110, 110, (50, 2))
@@ -476,3 +511,18 @@ def test_library_errors_name_the_file():
                              np.full(2, np.nan), np.array([2, 3]))
     with pytest.raises(InputError, match=r"m.csv: line 3 \(photo a, point 2\).*in mm"):
         form.check_measurements(meas)
+
+
+def test_a_model_without_a_finite_orientation_says_why():
+    """sd of 1e-300 mm (past the reader's range check, through the library): the weights
+    overflow and no orientation is finite; every model names the reason (before: empty)."""
+    spec = _spec(0.0, False)
+    sim, lay, m, _ = _simulated(spec)
+    meas = form.Measurements("m.csv", m["photo"].to_numpy(object), m["point"].to_numpy(object),
+                             m[["x", "y"]].to_numpy(), np.full(len(m), 1e-300),
+                             np.arange(len(m)) + 2)
+    centres = dict(zip(lay.photo_ids, lay.C))
+    flight = form.Flight("c", form.strips_from_positions(centres, "c"), centres, inferred=True)
+    with pytest.raises(InputError, match=r"no model could be formed: S1M001: the relative "
+                                         r"orientation has no finite solution"):
+        form.form_block(meas, form.Camera("camera.yaml", 152.0), flight)
