@@ -109,7 +109,7 @@ class Camera:
             radius = float(np.hypot(*d[i]))
             raise InputError(f"{self.source}: the radial distortion k1..k3 "
                              f"{', '.join(f'{k:g}' for k in self.radial)} cannot be removed at "
-                             f"the image radius {radius:.1f} mm (it would change the radius by "
+                             f"the image radius {radius:.1f} mm (the correction diverges or changes the radius by "
                              "half or more); give k1, k2, k3 in mm^-2, mm^-4, mm^-6 of the "
                              "radius in mm, or undistort the images first")
         return u
