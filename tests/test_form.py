@@ -168,8 +168,20 @@ def test_noise_free_csv_round_trip(tmp_path):
     assert (models["status"] == "ok").all() and (models["sigma0"] < 1e-3).all()
     assert set(formed.loc[formed["kind"] == "check", "point"]) == set(
         sim.block.loc[sim.block["kind"] == "check", "point"])
-    r = run("solve", tmp_path / "adjusted.csv", "--config", tmp_path / "postcal.yaml")
-    assert r.exit_code == 0, r.output
+    # solved: the simulator's own solution (the truth, 0, up to its control errors)
+    sim.block.to_csv(tmp_path / "sim_block.csv", index=False)
+    reports = []
+    for name in ("adjusted.csv", "sim_block.csv"):
+        r = run("solve", tmp_path / name, "--config", tmp_path / "postcal.yaml", "--control",
+                tmp_path / "control.csv", "--report", tmp_path / f"{name}.json")
+        assert r.exit_code == 0, r.output
+        params = json.loads((tmp_path / f"{name}.json").read_text())["block"]["parameters"]
+        reports.append({n: p for n, p in params.items() if p["status"] == "estimated"})
+    got, own = reports
+    assert set(got) == set(own) and set(RO) <= set(got) and {"pa2", "pb2"} <= set(got)
+    for n, p in got.items():
+        assert abs(p["value"] - own[n]["value"]) < 1e-3 * own[n]["sigma"], n
+        assert abs(p["value"]) < 3 * p["sigma"], n  # the truth is 0: no systematic errors
 
 
 def test_noise_free_colmap_round_trip_in_its_own_frame(tmp_path):
@@ -244,6 +256,9 @@ def test_noisy_round_trip_within_three_sigma(tmp_path):
     for n, p in est.items():
         assert abs(p.value - named_truth(n, truth)) < 3 * p.sigma, n
     assert abs(est["pa2"].value - named_truth("pa2", truth)) < 0.3 * abs(named_truth("pa2", truth))
+    # the image noise propagated through the RO of the formed models is the simulator's 3 um
+    vc = result.to_dict()["variance_components"]["block"]
+    assert abs(vc["image_sd_mm"] - 0.003) < 3 * vc["image_sd_mm_sd"] < 0.0005
     # the same measurements as a COLMAP model give the same block, so the same solution
     sub = tmp_path / "colmap_run"
     sub.mkdir()
@@ -316,6 +331,38 @@ def test_strip_file_and_a_failed_model(tmp_path):
     assert (models.drop("AM004")["status"] == "ok").all()
 
 
+def test_an_absurd_radial_distortion_is_an_input_error():
+    """k1 in the wrong unit (mm^-2 taken for um^-2): the fixed-point iteration cannot remove it;
+    an error naming the camera file, not a block formed of garbage."""
+    cam = form.Camera("camera.yaml", 152.0, (0.0, 0.0), (5e-3, 0.0, 0.0))
+    with pytest.raises(InputError, match=r"camera.yaml: the radial distortion k1..k3 0.005, 0, 0 "
+                                         r"cannot be removed at the image radius 100.0 mm"):
+        cam.correct(np.array([[1.0, 0.0], [100.0, 0.0]]))
+
+
+def test_a_blunder_in_a_six_point_model_fails_the_model(tmp_path):
+    """100 um in y of one measurement of a 6-point model (redundancy 1): the blunder cannot be
+    left out, so the model fails, is reported and is not in block.csv (never kept silently)."""
+    spec = _spec(3.0, False, seed=6)
+    sim, lay, meas, _ = _simulated(spec)
+    m = meas.copy()
+    m.loc[(m["photo"] == "S1F003") & (m["point"] == "P004_01"), "y"] += 0.1
+    _files(tmp_path, spec, sim, lay, m)
+    r = run("form", tmp_path / "measurements.csv", "--camera", tmp_path / "camera.yaml",
+            "--centres", tmp_path / "centres.csv", "-o", tmp_path / "b.csv")
+    assert r.exit_code == 0, r.output
+    models = pd.read_csv(tmp_path / "models.csv").set_index("model")
+    assert (models["points"].drop("S1M003") == 6).all()
+    assert models.loc["S1M003", "status"] == "failed"
+    assert "fails the residual test" in models.loc["S1M003", "note"]
+    assert "too few points to leave it out" in models.loc["S1M003", "note"]
+    assert (models.drop("S1M003")["status"] == "ok").all()
+    assert "model S1M003 (S1F003-S1F004): failed: point" in r.output
+    block = pd.read_csv(tmp_path / "b.csv")
+    pcs = block[block["kind"] == "pc"].groupby("model")["point"].agg(frozenset)
+    assert frozenset({"S1F003", "S1F004"}) not in set(pcs) and len(pcs) == 13
+
+
 def test_camera_correction_inverts_the_distortion():
     cam = form.Camera("c", 152.0, (0.01, -0.02), (K1, 1e-13, 0.0))
     true = np.random.default_rng(1).uniform(-110, 110, (50, 2))
@@ -351,27 +398,51 @@ def _form(tmp, meas_file, *extra, camera=None):
                tmp / "centres.csv", "-o", tmp / "out.csv", "--force", *extra)
 
 
-@pytest.mark.parametrize("edit, message", [
+def _with_sd(t: str, sd: str) -> str:
+    lines = t.splitlines()
+    return "\n".join([lines[0] + ",sd"] + [line + "," + sd for line in lines[1:]]) + "\n"
+
+
+def _blank_lines(t: str) -> str:
+    """Two blank lines after line 3, then x of physical line 9 made 'abc'."""
+    lines = t.splitlines()
+    lines[3:3] = ["", "   "]
+    f = lines[8].split(",")
+    lines[8] = ",".join(f[:2] + ["abc"] + f[3:])
+    return "\n".join(lines) + "\n"
+
+
+# (edit of measurements.csv, what the message says, the file it names first): every message has
+# the file, the line and, after '; ', what to do
+@pytest.mark.parametrize("edit, message, where", [
     (lambda t: t.replace(t.splitlines()[5].split(",")[2], "abc", 1), r"line 6: column x is not a "
-                                                                    r"number \('abc'\)"),
-    (lambda t: t + t.splitlines()[3] + "\n", r"line 4.*, line \d+ .*measured more than once"),
-    (lambda t: t.replace("photo,point,x,y", "photo,pt,x,y"), "missing column 'point'"),
+                                                                    r"number \('abc'\)", "bad"),
+    (lambda t: t + t.splitlines()[3] + "\n", r"line 4.*, line \d+ .*measured more than once", "bad"),
+    (lambda t: t.replace("photo,point,x,y", "photo,pt,x,y"), "line 1: missing column 'point'", "bad"),
     (lambda t: t.replace("photo,point,x,y", "photo;point;x;y").replace(",", ";"),
-     "another delimiter"),
-    (lambda t: t.replace(t.splitlines()[2].split(",")[1], "S1F003"), "also a photo id"),
-    (lambda t: t.replace(t.splitlines()[7], t.splitlines()[7] + ",9"), "line 8"),
-    (lambda t: t.replace("S2F004", "S2F04"), "S2F004 has no measurement"),
+     "line 1: .*another delimiter", "bad"),
+    (lambda t: t.replace(t.splitlines()[2].split(",")[1], "S1F003"), r"line 3 .*also a photo id",
+     "bad"),
+    (lambda t: t.replace(t.splitlines()[7], t.splitlines()[7] + ",9"), "line 8", "bad"),
+    (_blank_lines, r"line 9: column x is not a number", "bad"),  # physical lines
+    (lambda t: _with_sd(t, "1e-300"), r"line 2 \(photo S1F001, point P001_01\).*sd 1e-300 mm "
+                                      r"is outside 1e-06 to 1 mm", "bad"),
+    (lambda t: _with_sd(t, "1e300"), r"line 2 \(photo .*sd 1e\+300 mm is outside", "bad"),
+    (lambda t: t.replace("S2F004", "S2F04"), "S2F004 has no measurement in .*bad.csv", "centres"),
 ])
-def test_malformed_measurements(good, tmp_path, edit, message):
+def test_malformed_measurements(good, tmp_path, edit, message, where):
     tmp, _ = good
     text = (tmp / "measurements.csv").read_text()
     bad = tmp_path / "bad.csv"
     bad.write_text(edit(text))
     r = _form(tmp, bad)
     assert r.exit_code == 2, r.output
-    assert str(bad) in r.output or "centres.csv" in r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    named = str(bad) if where == "bad" else str(tmp / "centres.csv")
+    assert r.output.startswith(f"postcal: error: {named}: "), r.output
     assert re.search(message, r.output), r.output
-    assert "Traceback" not in r.output
+    assert re.search(r"; .*\b(give|keep|check|rename|has columns|postcal reads)\b", r.output)
+    assert "Traceback" not in r.output and "Warning" not in r.output
 
 
 def test_bad_camera_and_outputs(good, tmp_path):
@@ -416,6 +487,25 @@ def test_bad_colmap(good, tmp_path):
     cams.write_text("1 FISHEYE 100 100 1 2 3\n")
     r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
     assert r.exit_code == 2 and "cameras.txt: line 1: camera model FISHEYE" in r.output
+    pts.write_text("\n".join(lines) + "\n")
+    camera_line = cams.read_text()
+    cams.write_text("1 SIMPLE_PINHOLE 23000 23000 1e-9 11500 11500\n")  # 1e-11 mm
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2 and "cameras.txt: line 1: the focal length 1e-09 px" in r.output
+    assert "outside 1 to 5000 mm; check pixel_size" in r.output
+    cams.write_text("1 SIMPLE_RADIAL 23000 23000 15200 11500 11500 1e300\n")
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2 and "cameras.txt: the radial distortion" in r.output, r.output
+    assert "cannot be removed" in r.output
+    cams.write_text("1 SIMPLE_PINHOLE 23000 23000 15200 11500 11500\n")
+    images = folder / "images.txt"
+    text = images.read_text()
+    first = text.splitlines()[1].split()
+    images.write_text(text.replace(" ".join(first), " ".join(first[:1] + ["0"] * 4 + first[5:])))
+    r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
+    assert r.exit_code == 2, r.output
+    assert "images.txt: line 2: the quaternion QW QX QY QZ of image S1F001.tif is zero" in r.output
+    assert "Warning" not in r.output and camera_line
 
 
 def test_library_errors_name_the_file():
@@ -424,3 +514,18 @@ def test_library_errors_name_the_file():
                              np.full(2, np.nan), np.array([2, 3]))
     with pytest.raises(InputError, match=r"m.csv: line 3 \(photo a, point 2\).*in mm"):
         form.check_measurements(meas)
+
+
+def test_a_model_without_a_finite_orientation_says_why():
+    """sd of 1e-300 mm (past the reader's range check, through the library): the weights
+    overflow and no orientation is finite; every model names the reason (before: empty)."""
+    spec = _spec(0.0, False)
+    sim, lay, m, _ = _simulated(spec)
+    meas = form.Measurements("m.csv", m["photo"].to_numpy(object), m["point"].to_numpy(object),
+                             m[["x", "y"]].to_numpy(), np.full(len(m), 1e-300),
+                             np.arange(len(m)) + 2)
+    centres = dict(zip(lay.photo_ids, lay.C))
+    flight = form.Flight("c", form.strips_from_positions(centres, "c"), centres, inferred=True)
+    with pytest.raises(InputError, match=r"no model could be formed: S1M001: the relative "
+                                         r"orientation has no finite solution"):
+        form.form_block(meas, form.Camera("camera.yaml", 152.0), flight)

@@ -286,3 +286,45 @@ def test_sigkill_during_the_write_of_a_large_output_of_solve(work):
     p.kill()
     p.wait(timeout=30)
     assert target.read_text() == "old\n"
+
+
+def test_a_forked_child_ended_by_sigterm_keeps_the_parents_temporaries(tmp_path):
+    """The figures of --plots are drawn by forked workers, and the pool ends them with SIGTERM.
+    A worker's signal handler must not remove the outputs its parent has staged: before the
+    fix ``solve -o c.csv --report r.json --plots f`` lost them now and then and exited 1 with
+    a FileNotFoundError traceback from the final rename."""
+    from postcal.outputs import OutputPlan, atomic_write
+
+    with OutputPlan():
+        atomic_write(tmp_path / "a.csv", lambda h: h.write(b"data\n"))
+        pid = os.fork()
+        if pid == 0:  # the child: what Pool.terminate does to an idle worker
+            os.kill(os.getpid(), signal.SIGTERM)
+            os._exit(0)
+        _, status = os.waitpid(pid, 0)
+        assert os.waitstatus_to_exitcode(status) == 128 + signal.SIGTERM  # its handler ran
+        assert len(list(tmp_path.glob(".a.csv.*.tmp"))) == 1
+    assert (tmp_path / "a.csv").read_bytes() == b"data\n"
+    assert not list(tmp_path.glob(".*"))
+
+
+def test_byte_identical_outputs_and_figures_across_processes(work):
+    """Two separate runs (different hash seeds, figures drawn by forked workers): -o, --report
+    (with the figures' data), --points and every file of --plots byte for byte the same."""
+    pytest.importorskip("matplotlib")
+    for k in (1, 2):
+        out = work / f"run{k}"
+        out.mkdir()
+        p = _postcal("solve", work / "block.csv", "--config", work / "postcal.yaml", "--method",
+                     "rigorous", "--control", work / "control.csv", "-o", out / "c.csv",
+                     "--report", out / "r.json", "--points", out / "p.csv", "--plots",
+                     out / "plots", stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                     env={**os.environ, "PYTHONHASHSEED": str(k * 1000 + 7)})
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err.decode()
+    one, two = ({q.relative_to(work / f"run{k}").as_posix(): q.read_bytes()
+                 for q in sorted((work / f"run{k}").rglob("*")) if q.is_file()} for k in (1, 2))
+    assert {"c.csv", "r.json", "p.csv", "plots/report.html", "plots/parameters.png"} <= set(one)
+    assert b'"figures"' in one["r.json"]
+    assert one.keys() == two.keys()
+    assert [n for n in one if one[n] != two[n]] == []
