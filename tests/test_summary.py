@@ -157,13 +157,13 @@ def test_rigorous_summary_fits_and_is_compact_for_many_strips():
     and after: at 30 strips its summary still fits 100 columns, compact and with --full."""
     from dataclasses import replace
 
-    from postcal import photosim
+    from postcal import simulation
 
-    spec = photosim.SimSpec(seed=2)
+    spec = simulation.SimSpec(seed=2)
     spec = replace(spec, flight=replace(spec.flight, strips=30, photos=4))
-    sim = photosim.simulate(spec)
+    sim = simulation.simulate(spec)
     block = block_from_table(sim.block, "sim30/block.csv")
-    cfg = postcal.config_from_mapping(photosim.postcal_yaml(spec))
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         report = json.loads(json.dumps(postcal.solve(block, cfg, method="rigorous",
