@@ -82,4 +82,5 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
     from .pipeline import adjust_block, solve
     from .prediction import predict_block
     from .reading import read_block, read_config, read_control, write_csv, write_json
-    from .results import AdjustResult, ParameterResult, Solution, SolveResult
+    from .records import ParameterResult, Status
+    from .results import AdjustResult, Solution, SolveResult
