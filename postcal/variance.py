@@ -222,10 +222,16 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
             sd_var[free] = np.sqrt(np.abs(np.diag(2.0 * np.linalg.inv(S[np.ix_(free, free)]))))
         # so is one within twice its floor's sd: near the floor sd(s_i) shrinks with s_i (the
         # information grows as 1/s_i^2), and the test alone keeps a component that is zero
-        weak = free & ((var < 2.0 * sd_var) | (var < 4.0 * low))
-        if not weak.any():
+        floored = free & (var < 4.0 * low)
+        weak = free & (var < 2.0 * sd_var)
+        if not (weak | floored).any():
             break
-        var, free, S = run(np.where(weak, low, var), free & ~weak)
+        if not (weak & ~floored).any():
+            # only components at their floor already: held there, the others stay as they are
+            # (moving a variance by less than three floors does not move them; no new round)
+            var, free = np.where(floored, low, var), free & ~floored
+            break
+        var, free, S = run(np.where(weak | floored, low, var), free & ~(weak | floored))
     redundancy = np.zeros(3)
     if free.any():
         cov = 2.0 * np.linalg.inv(S[np.ix_(free, free)])
