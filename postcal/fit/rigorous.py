@@ -92,14 +92,11 @@ class Rigorous:
         every = np.flatnonzero(~self.excluded)
         sub = self._component_rows(every)
         a = self.cfg.adjustment
-        # the linearisation point: the adjustment with the starting components (on the whole
-        # block where the corner's adjustment does not converge: its components would be noise)
-        for rows in ((sub, every) if sub.size < every.size else (every,)):
-            obs = self._observations(rows)
-            G = self.J[obs.rows]
-            state, red, _, converged = iterate(obs, None, a.max_iterations, a.tolerance, G=G)
-            if converged:
-                break
+        # the linearisation point: the adjustment with the starting components
+        rows = sub
+        obs = self._observations(rows)
+        G = self.J[obs.rows]
+        state, red, _, _ = iterate(obs, None, a.max_iterations, a.tolerance, G=G)
         # the deformation columns the sub-block can estimate (as the solutions choose them): a
         # direction it cannot would fit noise through the weak remainder of its column
         param = choose(red.normals, Setup(self.cfg, self.f))
