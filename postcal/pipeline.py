@@ -81,9 +81,11 @@ def _estimate(label: str, fit: Fit, rows: Rows, setup: Setup, strips: tuple[str,
     table = with_leakage(parameter_table(est, sigma0, cfg, dof), est, neq.N, cfg)
     obs = (3 * sel[:, None] + np.arange(3)).ravel()
     vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
-    return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D), _rms(vw * rows.sd),
-                    strips, global_test=global_test(omega, dof, cfg.estimation.alpha,
-                                                    variance_estimated(cfg), truncation))
+    estimated = variance_estimated(cfg) or rows.image_estimated
+    return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D),
+                    _rms(rows.unwhiten(sel, vw)), strips,
+                    global_test=global_test(omega, dof, cfg.estimation.alpha, estimated,
+                                            truncation))
 
 
 @dataclass(frozen=True)

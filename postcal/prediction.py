@@ -145,7 +145,7 @@ def predict_block(block: Block, config: Config, control: Control | None = None, 
     geom = build_geometry(block, config)
     f = geom.focal_length
     K = 5 + 2 * config.p_field.rows
-    rows_, J, pairs = _rows(block, geom, config)
+    rows_, J, pairs = _rows(block, geom, config, image=False)  # the sd alone
     active = np.flatnonzero(block.kind != KIND_PC)
     extra = _extra_columns(geom, block, active, config.model.y_convention)
     # direct: the pair design with the extra columns, whitened with the a priori sd

@@ -239,7 +239,7 @@ class ComponentsRecord:
     redundancy: Mapping[str, float]  # (effective) redundancy of each component
     sd_xy_m_sd: float | None = None  # sd of sd_xy_m, m (None: not estimated)
     sd_z_m_sd: float | None = None  # sd of sd_z_m, m
-    image_sd_mm: float | None = None  # rigorous: sd of an image coordinate, mm
+    image_sd_mm: float | None = None  # sd of an image coordinate, mm (where it is modelled)
     image_sd_mm_sd: float | None = None  # its sd, mm
     estimated: tuple[str, ...] = ("xy", "z")  # the components estimated from the data
     held: tuple[str, ...] = ()  # estimated but not significant: held at their floor
@@ -255,8 +255,12 @@ class ComponentsRecord:
         for k in _COMPONENT_KEYS[self.kind]:
             v = getattr(self, k)
             out[k] = list(v) if isinstance(v, tuple) else dict(v) if isinstance(v, Mapping) else v
-        if self.kind == "rigorous" and self.image_sd_mm is not None:
+        if self.kind in ("rigorous", "direct") and self.image_sd_mm is not None:
             out.update(image_sd_mm=self.image_sd_mm, image_sd_mm_sd=self.image_sd_mm_sd)
+        if self.kind == "direct" and self.image_sd_mm is not None:
+            out.update(estimated=list(self.estimated), held=list(self.held))
+        if self.kind == "pooled" and self.image_sd_mm is not None:
+            out.update(image_sd_mm=self.image_sd_mm)
         return out
 
     @classmethod
@@ -268,6 +272,9 @@ class ComponentsRecord:
                 given[k] = tuple(given[k])
         if "image_sd_mm" in d:
             given.update(image_sd_mm=d["image_sd_mm"], image_sd_mm_sd=d.get("image_sd_mm_sd"))
+        for k in ("estimated", "held"):
+            if k in d and k not in given:
+                given[k] = tuple(d[k])
         return cls(kind=kind, **given)
 
     def summary(self) -> str:

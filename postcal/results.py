@@ -18,9 +18,9 @@ from .records import (
     Blunder,
     ComponentsRecord,
     GlobalTest,
-    ParameterResult,
     Reliability,
 )
+from .records import ParameterResult as ParameterResult  # re-exported (postcal.ParameterResult)
 from .report import render_adjustment, render_solution, render_text
 
 HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report

@@ -480,6 +480,7 @@ class Snooping:
     sigma0: float | None  # final a posteriori sd of unit weight (of the rows weighted by the components)
     components: VarianceComponents | None = None  # estimated during the snooping, if asked for
     rounds: int = 1  # estimate-test rounds (variance components re-estimated after rejections)
+    pair_components: PairComponents | None = None  # the same with 3 x 3 pair covariances
 
 
 def _hat_diagonal(Aw: np.ndarray, Q: np.ndarray) -> np.ndarray:
@@ -492,7 +493,9 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
           alpha0: float, keep: np.ndarray | None = None, max_rejections: int | None = None,
           group: int = 3, eligible: np.ndarray | None = None,
           components: np.ndarray | None = None, n_components: int = 0,
-          start: np.ndarray | None = None) -> Snooping:
+          start: np.ndarray | None = None, pair_cov: np.ndarray | None = None,
+          pair_estimate: np.ndarray | None = None,
+          pair_floor: np.ndarray | None = None) -> Snooping:
     """Data snooping (Baarda; normalised with the a posteriori variance, i.e. Pope's tau variant,
     because the a priori weights of the discrepancies are often only relative).
 
@@ -514,6 +517,12 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
     the snooping run, and after rejections the components re-estimated and the snooping repeated,
     until a round rejects nothing (estimate, test, re-estimate); ``start``: starting variance
     factors of the components (e.g. pooled from the strips, for the block).
+
+    With ``pair_cov`` (3, g, 3, 3) instead, each group's covariance is the 3 x 3 sum of the
+    components xy, z and image relative to the given rows (:func:`estimate_pair_components`,
+    those of ``pair_estimate`` estimated, ``pair_floor`` their floors, ``start`` the starting
+    factors): the rows are whitened pair by pair with the estimated covariance and tested as one
+    component, and the components re-estimated after rejections in the same way.
     """
     n_groups = lw.size // group
     keep = np.ones(n_groups, dtype=bool) if keep is None else keep.copy()
@@ -523,7 +532,9 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
     n_comp = 1 if components is None else n_components
     testable_groups = np.ones(n_groups, dtype=bool) if eligible is None else eligible
     rejected: list[Any] = []
-    vc = None if start is None else VarianceComponents(np.asarray(start, dtype=float),
+    pc: PairComponents | None = None
+    pair_start = None if start is None else np.asarray(start, dtype=float)
+    vc = None if start is None or pair_cov is not None else VarianceComponents(np.asarray(start, dtype=float),
                                                        np.zeros(n_comp))
     rounds = 0
     while True:
@@ -534,6 +545,15 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
                                      start=None if vc is None else vc.variance)
             w_row = 1.0 / np.sqrt(vc.variance[comp])
             A, l = Aw * w_row[:, None], lw * w_row
+        elif pair_cov is not None:
+            pc = estimate_pair_components(
+                Aw[rows], lw[rows], pair_cov[:, keep], param, f, tol,
+                np.ones(3, dtype=bool) if pair_estimate is None else pair_estimate,
+                np.zeros(3) if pair_floor is None else pair_floor,
+                start=pair_start if pc is None else pc.variance)
+            Fp, chol = pair_whitening(pair_cov, pc.variance)
+            A, l = whiten_pairs(Fp, Aw, lw)
+            w_row = np.ones(lw.size)
         else:
             A, l, w_row = Aw, lw, np.ones(lw.size)
         est = solve_normals(normals(A[rows], l[rows]), param, f, tol)
@@ -543,7 +563,8 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
         h = _hat_diagonal(A, Qb)
         dof = int(rows.sum()) - est.rank
         if dof <= 0:
-            return Snooping(keep, tuple(rejected), k, np.where(rows, 1.0 - h, 0.0), None, vc, rounds)
+            return Snooping(keep, tuple(rejected), k, np.where(rows, 1.0 - h, 0.0), None, vc, rounds,
+                            pc)
         before = len(rejected)
         while True:
             rows = np.repeat(keep, group)
@@ -565,7 +586,8 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
             g = worst // group
             sl = slice(group * g, group * g + group)
             # residuals in the units of the given rows (before the component weights)
-            rejected.append((g, float(abs(w[worst])), v[sl] / w_row[sl], r[sl].copy()))
+            given = v[sl] / w_row[sl] if pc is None else chol[g] @ v[sl]
+            rejected.append((g, float(abs(w[worst])), given, r[sl].copy()))
             keep[g] = False
             # downdate (Sherman-Morrison-Woodbury on the group's rows), no new solution
             ag = A[sl]
@@ -581,11 +603,12 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
             if dof <= 0:
                 rows = np.repeat(keep, group)
                 return Snooping(keep, tuple(rejected), k, np.where(rows, 1.0 - h, 0.0), None, vc,
-                                rounds)
+                                rounds, pc)
         rows = np.repeat(keep, group)
         r = np.where(rows, 1.0 - h, 0.0)
-        if components is None or len(rejected) == before or len(rejected) >= limit or rounds >= 20:
-            return Snooping(keep, tuple(rejected), k, r, sigma0, vc, rounds)
+        estimated = components is not None or pair_cov is not None
+        if not estimated or len(rejected) == before or len(rejected) >= limit or rounds >= 20:
+            return Snooping(keep, tuple(rejected), k, r, sigma0, vc, rounds, pc)
 
 
 def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float,
@@ -629,3 +652,180 @@ def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: f
             return new, s0
         w = new
     return w, s0
+
+
+# --- variance components of correlated tie pairs (image noise) ----------------------------------
+
+@dataclass(frozen=True)
+class PairComponents:
+    """Variance factors s_k of a pair covariance Sigma_p = sum_k s_k V_k,p (3 x 3 blocks per tie
+    pair; k = xy, z, image), estimated or held (:func:`estimate_pair_components`)."""
+
+    variance: np.ndarray  # (3,) s_k
+    cov: np.ndarray  # (3, 3) covariance of the free s_k (2 S^-1; zero rows for the others)
+    free: np.ndarray  # (3,) bool: estimated and significant
+    estimated: np.ndarray  # (3,) bool: asked to be estimated (the others given)
+    share: np.ndarray  # (3,) s_k tr(R U_k): the redundancy of the rows taken by component k
+    iterations: int = 0
+
+    @property
+    def variance_sd(self) -> np.ndarray:
+        """sd of s_k (0 where not free)."""
+        out: FloatArray = np.sqrt(np.abs(np.diag(self.cov)))
+        return out
+
+    @property
+    def factor(self) -> np.ndarray:
+        s: FloatArray = np.sqrt(self.variance)
+        return s
+
+    @property
+    def factor_sd(self) -> np.ndarray:
+        """sd of sqrt(s_k) by the delta method, sd(s_k) / (2 sqrt(s_k))."""
+        out: FloatArray = self.variance_sd / (2.0 * np.sqrt(np.maximum(self.variance, 1e-300)))
+        return out
+
+    @property
+    def redundancy(self) -> np.ndarray:
+        """Effective redundancy 2 s_k^2 / Var(s_k) of each free component (0 for the others)."""
+        var = np.diag(self.cov)
+        out: FloatArray = np.where(self.free & (var > 0),
+                                   2.0 * self.variance ** 2 / np.where(var > 0, var, 1.0), 0.0)
+        return out
+
+
+def cholesky3(a: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factors of a stack (g, 3, 3) of positive definite matrices, in closed
+    form (np.linalg.cholesky loops in C per matrix: many times slower for 3 x 3 stacks)."""
+    out = np.zeros_like(a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l00 = np.sqrt(a[:, 0, 0])
+        l10, l20 = a[:, 1, 0] / l00, a[:, 2, 0] / l00
+        l11 = np.sqrt(a[:, 1, 1] - l10 * l10)
+        l21 = (a[:, 2, 1] - l20 * l10) / l11
+        l22 = np.sqrt(a[:, 2, 2] - l20 * l20 - l21 * l21)
+    if not (np.isfinite(l22).all() and (l22 > 0).all() and (l11 > 0).all() and (l00 > 0).all()):
+        raise np.linalg.LinAlgError("a pair covariance is not positive definite")
+    out[:, 0, 0], out[:, 1, 0], out[:, 2, 0] = l00, l10, l20
+    out[:, 1, 1], out[:, 2, 1], out[:, 2, 2] = l11, l21, l22
+    return out
+
+
+def inverse_lower3(c: np.ndarray) -> np.ndarray:
+    """Inverses of a stack (g, 3, 3) of lower triangular matrices, in closed form."""
+    out = np.zeros_like(c)
+    i00, i11, i22 = 1.0 / c[:, 0, 0], 1.0 / c[:, 1, 1], 1.0 / c[:, 2, 2]
+    out[:, 0, 0], out[:, 1, 1], out[:, 2, 2] = i00, i11, i22
+    out[:, 1, 0] = -c[:, 1, 0] * i00 * i11
+    out[:, 2, 1] = -c[:, 2, 1] * i11 * i22
+    out[:, 2, 0] = (c[:, 1, 0] * c[:, 2, 1] - c[:, 1, 1] * c[:, 2, 0]) * i00 * i11 * i22
+    return out
+
+
+def pair_whitening(V: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """F (g, 3, 3) with F Sigma_p F^T = I and its inverse, the Cholesky factor of
+    Sigma_p = sum_k s_k V[k, p] (V: (3, g, 3, 3))."""
+    sigma = s[0] * V[0] + s[1] * V[1] + s[2] * V[2]
+    chol = cholesky3(sigma)
+    return inverse_lower3(chol), chol
+
+
+def whiten_pairs(F: np.ndarray, Aw: np.ndarray, lw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows (3 per pair) multiplied pair by pair by F (g, 3, 3)."""
+    g = F.shape[0]
+    A = (F @ Aw.reshape(g, 3, -1)).reshape(3 * g, -1)
+    l = (F @ lw.reshape(g, 3, 1)).reshape(-1)
+    return A, l
+
+
+def estimate_pair_components(Aw: np.ndarray, lw: np.ndarray, V: np.ndarray,
+                             param: Parameterisation, f: float, tol: float,
+                             estimate: np.ndarray, floor: np.ndarray,
+                             start: np.ndarray | None = None, iterations: int = 30,
+                             rtol: float = 1e-3) -> PairComponents:
+    """Variance factors of tie pairs whose 3 x 3 covariance is a sum of components,
+    Sigma_p = sum_k s_k V_k,p (rows ``Aw``, ``lw`` relative to which V is given: V = I at s = 1
+    for a priori whitened rows).
+
+    Helmert's estimate with full 3 x 3 blocks: with the rows whitened pair by pair
+    (F Sigma_p F^T = I), U_k = F V_k F^T, the whitened residuals v and the hat blocks H_p of the
+    pairs,
+
+        q_k = sum_p v_p^T U_k,p v_p,   r_k = sum_p tr((I - H_p) U_k,p),
+        S_ab = sum_p tr((I - H_p) U_a,p (I - H_p) U_b,p)
+
+    (the off-diagonal hat blocks, of the order of parameters / pairs, neglected), the free s
+    move by S^-1 (q - r) until q = r: the fixed point of Foerstner's s_k <- s_k v^T P V_k P v /
+    tr(R V_k P) generalised to the 3 x 3 blocks (unbiased: E q_k = r_k), reached in a few steps
+    where that iteration creeps.  The covariance of the s_k is 2 S^-1.  A
+    component that would fall below its ``floor`` is held there for the step; after convergence
+    one whose estimate is under twice its sd, or under four times its floor, is not significant:
+    held at its floor and the others re-estimated (noise-free data would drive a component to
+    zero).  Components not in ``estimate`` keep their ``start`` (default 1).
+    """
+    est_mask = np.asarray(estimate, dtype=bool)
+    low = np.asarray(floor, dtype=float)
+    s = np.ones(3) if start is None else np.asarray(start, dtype=float).copy()
+    s = np.where(est_mask, np.maximum(s, low), s)
+    free = est_mask.copy()
+    g = lw.size // 3
+    eye = np.eye(3)
+    total = 0
+    S = np.eye(3)
+    share = np.zeros(3)
+    for _ in range(3):
+        for _ in range(iterations):
+            total += 1
+            F, _ = pair_whitening(V, s)
+            A, l = whiten_pairs(F, Aw, lw)
+            sol = solve_normals(normals(A, l), param, f, tol)
+            Qb = param.T @ sol.cofactor @ param.T.T
+            v = (l - A @ sol.base_values).reshape(g, 3)
+            A3 = A.reshape(g, 3, -1)
+            Rb = eye - (A @ Qb).reshape(g, 3, -1) @ A3.transpose(0, 2, 1)
+            U = F[None] @ V @ F.transpose(0, 2, 1)[None]  # (3, g, 3, 3)
+            RU = Rb[None] @ U
+            r = np.trace(RU, axis1=2, axis2=3).sum(axis=1)
+            q = (v[None] * (U @ v[None, :, :, None])[..., 0]).sum(axis=(1, 2))
+            flat = RU.reshape(3, -1)
+            S = flat @ RU.transpose(0, 1, 3, 2).reshape(3, -1).T
+            S = 0.5 * (S + S.T)
+            share = s * r
+            if float((v * v).sum()) <= 1e-18 * float(l @ l) or not free.any():
+                break  # noise-free at rounding level, or nothing to estimate
+            # the step s + S^-1 (q - r) on the free components (S is the derivative of
+            # E q - r in s): its fixed point q = r is Foerstner's, unbiased with the hat blocks
+            # (S s = q would be biased by their neglected off-diagonal part)
+            new, step_free = s.copy(), free.copy()
+            for _ in range(3):  # one that would fall below its floor is held there
+                trial = new.copy()
+                if step_free.any():
+                    ff = np.ix_(step_free, step_free)
+                    trial[step_free] = s[step_free] + np.linalg.solve(S[ff], (q - r)[step_free])
+                below = step_free & (trial < low)
+                new = np.where(below, low, trial)
+                if not below.any():
+                    break
+                step_free = step_free & ~below
+            new = np.where(free, np.maximum(new, low), s)
+            if not np.isfinite(new).all():
+                break
+            # converged when no component moves by more than rtol of its value (one at its
+            # floor does not move)
+            done = bool((np.abs(new - s) <= rtol * np.maximum(new, s)).all())
+            s = new
+            if done:
+                break
+        cov = np.zeros((3, 3))
+        if free.any():
+            cov[np.ix_(free, free)] = 2.0 * np.linalg.inv(S[np.ix_(free, free)])
+        sd = np.sqrt(np.abs(np.diag(cov)))
+        weak = free & ((s < 2.0 * sd) | (s < 4.0 * low))
+        if not weak.any():
+            return PairComponents(s, cov, free, est_mask, share, total)
+        s = np.where(weak, low, s)
+        free = free & ~weak
+    cov = np.zeros((3, 3))
+    if free.any():
+        cov[np.ix_(free, free)] = 2.0 * np.linalg.inv(S[np.ix_(free, free)])
+    return PairComponents(s, cov, free, est_mask, share, total)

@@ -15,10 +15,14 @@ from ..core.block import Block
 from ..core.design import TiePairs
 from ..core.estimation import (
     Normals,
+    PairComponents,
     VarianceComponents,
+    estimate_pair_components,
     normals,
+    pair_whitening,
     robust_weights,
     snoop,
+    whiten_pairs,
 )
 from ..core.estimation import estimate_components as pair_components
 from ..core.parameters import Parameterisation
@@ -46,6 +50,10 @@ class Direct:
         # components (what the congruency tests reweight with one pooled set)
         self.split: dict[str, tuple[Normals, Normals, VarianceComponents]] = {}
         self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
+        # with image noise: per strip the kept pairs and their components; sum of s_k r_k s_k
+        # and of s_k r_k (the redundancy each component takes) over those strips
+        self.split_image: dict[str, tuple[np.ndarray, PairComponents]] = {}
+        self._pool_image = np.zeros((2, 3))
         self.blunders: list[Blunder] = []
         self.reliability: Reliability | None = None
 
@@ -84,6 +92,8 @@ class Direct:
         """
         labels = {s: str(self.blk.strip_ids[s]) for s in strip_neq}
         have = [lab for s, lab in labels.items() if strip_neq[s].n_obs > 0]
+        if self.rows.image is not None:
+            return self._congruency_image(strip_neq, labels, have)
         s2 = self._pooled()
         if s2 is None or not have or any(lab not in self.split for lab in have):
             return strip_neq  # sd given (or no components anywhere): the a priori weights
@@ -119,6 +129,8 @@ class Direct:
             return Fit(first, first.n_obs, idx[keep])
         if est.robust != "none":
             return self._reweighted(idx, Aw, lw, param, keep, label)
+        if self.rows.image is not None:
+            return self._snooped_image(idx, Aw, lw, param, keep, label, record)
         estimated = variance_estimated(self.cfg) and keep.sum() * 3 > len(param.names) + 2
         comp = np.tile([0, 0, 1], idx.size) if estimated else None  # DX, DY: xy; DZ: z
         if not est.snooping:
@@ -141,6 +153,124 @@ class Direct:
             self.reliability = reliability(self.rows, idx, res, est.snooping_alpha)
         fit = self._weighted(Aw, lw, res.keep, idx, label, res.components)
         return fit if res.rejected else replace(fit, param=param)
+
+    def _image_mask(self) -> np.ndarray:
+        """Which of the components xy, z, image are estimated (the model sd as now: both where
+        either is not given)."""
+        m = self.cfg.model
+        noise = self.rows.image
+        model = m.sd_xy is None or m.sd_z is None
+        return np.array([model, model, noise is not None and noise.estimated])
+
+    def _snooped_image(self, idx: np.ndarray, Aw: np.ndarray, lw: np.ndarray,
+                       param: Parameterisation, keep: np.ndarray, label: str,
+                       record: bool) -> Fit:
+        """:meth:`_snooped` where image noise is modelled: the rows are whitened pair by pair
+        (:class:`~postcal.fit.fitter.PairNoise`); with the sd not given the components xy, z
+        and image are estimated inside the snooping (estimate, test, re-estimate) with the 3 x 3
+        pair blocks (:func:`~postcal.core.estimation.estimate_pair_components`)."""
+        est = self.cfg.estimation
+        noise = self.rows.image
+        assert noise is not None
+        mask = self._image_mask()
+        estimated = bool(mask.any()) and keep.sum() * 3 > len(param.names) + 3
+        V = noise.components(idx) if estimated else None
+        if not est.snooping:
+            pc = None
+            if V is not None:
+                rows = np.repeat(keep, 3)
+                pc = estimate_pair_components(Aw[rows], lw[rows], V[:, keep], param, self.f,
+                                              est.rank_tolerance, mask, noise.floor,
+                                              start=self._pooled_image())
+            return self._weighted_image(Aw, lw, keep, idx, label, pc, V)
+        res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
+                    eligible=~self.tested[idx], pair_cov=V, pair_estimate=mask,
+                    pair_floor=noise.floor, start=self._pooled_image() if estimated else None)
+        self.tested[idx] = True
+        for g, w, v, r in res.rejected:
+            self._reject(int(idx[g]), self._blunder(int(idx[g]), w, v, r, label))
+        if record and res.sigma0:
+            self.reliability = reliability(self.rows, idx, res, est.snooping_alpha)
+        fit = self._weighted_image(Aw, lw, res.keep, idx, label, res.pair_components, V)
+        return fit if res.rejected else replace(fit, param=param)
+
+    def _weighted_image(self, Aw: np.ndarray, lw: np.ndarray, keep: np.ndarray, idx: np.ndarray,
+                        label: str, pc: PairComponents | None, V: np.ndarray | None) -> Fit:
+        """Normal equations of the kept pairs whitened with the estimated pair covariances
+        (the a priori normals kept as N_rank)."""
+        rows = np.repeat(keep, 3)
+        Ak, lk = Aw[rows], lw[rows]
+        if pc is None or V is None:
+            neq = normals(Ak, lk)
+            return Fit(neq, neq.n_obs, idx[keep])
+        self.components[label] = self._components_image(pc)
+        if label != "block":
+            self.split_image[label] = (idx[keep], pc)
+            self._pool_image += np.array([pc.variance * pc.share, pc.share])
+        F, _ = pair_whitening(V[:, keep], pc.variance)
+        A, l = whiten_pairs(F, Ak, lk)
+        neq = replace(normals(A, l), N_rank=Ak.T @ Ak)
+        return Fit(neq, neq.n_obs, idx[keep])
+
+    def _pooled_image(self) -> np.ndarray | None:
+        """The factors xy, z, image pooled over the strips done so far:
+        sum_s s_k r_sk / sum_s r_sk with r_sk = s_k tr(R U_k) the redundancy share."""
+        if not self.split_image:
+            return None
+        pooled: np.ndarray = np.where(self._pool_image[1] > 0, self._pool_image[0] / np.maximum(
+            self._pool_image[1], 1e-300), 1.0)
+        return pooled
+
+    def _congruency_image(self, strip_neq: dict[int, Normals], labels: dict[int, str],
+                          have: list[str]) -> dict[int, Normals]:
+        """:meth:`congruency_normals` with image noise: each strip's kept pairs whitened with
+        the pooled factors of the three components."""
+        s2 = self._pooled_image()
+        noise = self.rows.image
+        if s2 is None or noise is None or not have or any(lab not in self.split_image
+                                                          for lab in have):
+            return strip_neq
+        sd = self.rows.sd / np.sqrt(2)
+        red = self._pool_image[1]
+        self.components["congruency"] = ComponentsRecord(
+            "pooled", sd_xy_m=float(np.sqrt(s2[0]) * sd[0]), sd_z_m=float(np.sqrt(s2[1]) * sd[2]),
+            xy=float(np.sqrt(s2[0])), z=float(np.sqrt(s2[1])),
+            image_sd_mm=float(np.sqrt(s2[2]) * noise.sigma_t * self.f),
+            redundancy={"xy": float(red[0]), "z": float(red[1]), "image": float(red[2])},
+            pooled_from="the strip-wise solutions")
+        out = dict(strip_neq)
+        for s, lab in labels.items():
+            if lab in self.split_image:
+                pairs = self.split_image[lab][0]
+                obs = (3 * pairs[:, None] + np.arange(3)).ravel()
+                Ak, lk = self.rows.Aw[obs], self.rows.lw[obs]
+                F, _ = pair_whitening(noise.components(pairs), s2)
+                A, l = whiten_pairs(F, Ak, lk)
+                out[s] = replace(normals(A, l), N_rank=Ak.T @ Ak)
+        return out
+
+    def _components_image(self, pc: PairComponents) -> ComponentsRecord:
+        """The report of the components xy, z, image of one solution."""
+        noise = self.rows.image
+        assert noise is not None
+        tau = truncation(self.cfg, "direct")
+        var, var_sd = pc.variance / tau, pc.variance_sd / tau
+        s = np.sqrt(var)
+        s_sd = var_sd / (2.0 * np.maximum(s, 1e-300))
+        sd = self.rows.sd / np.sqrt(2)
+        names = ("xy", "z", "image")
+        red = pc.redundancy
+        return ComponentsRecord(
+            "direct", snooping_truncation=tau, xy=float(s[0]), z=float(s[1]),
+            sd_xy_m=float(s[0] * sd[0]), sd_z_m=float(s[1] * sd[2]),
+            sd_xy_m_sd=float(s_sd[0] * sd[0]), sd_z_m_sd=float(s_sd[1] * sd[2]),
+            image_sd_mm=float(s[2] * noise.sigma_t * self.f),
+            image_sd_mm_sd=float(s_sd[2] * noise.sigma_t * self.f),
+            estimated=tuple(n for n, e in zip(names, pc.estimated) if e),
+            held=tuple(n for n, e, f in zip(names, pc.estimated, pc.free) if e and not f),
+            variance_factor=dict(zip(names, map(float, var))),
+            variance_factor_sd=dict(zip(names, map(float, var_sd))),
+            redundancy=dict(zip(names, map(float, red))))
 
     def _reject(self, pair: int, blunder: Blunder) -> None:
         self.rejected[pair] = True
@@ -209,7 +339,7 @@ class Direct:
                  label: str) -> Blunder:
         a, b = self.pairs.row_a[pair], self.pairs.row_b[pair]
         blk = self.blk
-        res, red = v * self.rows.sd, r
+        res, red = self.rows.unwhiten(np.array([pair]), v[None, :])[0], r
         return Blunder(str(blk.point_ids[blk.row_point[a]]),
                        (str(blk.model_ids[blk.row_model[a]]), str(blk.model_ids[blk.row_model[b]])),
                        (float(res[0]), float(res[1]), float(res[2])), float(w),
