@@ -214,3 +214,21 @@ def test_blunders_found_on_photo_blocks():
     assert len(found - set(chosen)) <= 0.005 * tie_pairs(block).size + 1
     vc = res.variance_components["block"]
     assert vc.image_sd_mm is not None and abs(vc.image_sd_mm / 0.005 - 1) < 0.3
+
+
+def test_direct_report_gives_the_image_component_and_matches_the_schema():
+    """report.json of a direct run that carries the image noise: the image sd with its sd per
+    solution, the pooled one for the congruency tests, valid against report.schema.json."""
+    import json
+
+    from jsonschema import Draft202012Validator
+
+    from .test_schema import _schema, assert_valid
+
+    res, _ = _solve(*_photo_block(2, 5.0))
+    report = json.loads(json.dumps(res.to_dict(), allow_nan=False))
+    vc = report["variance_components"]
+    assert vc["block"]["image_sd_mm"] > 0 and vc["block"]["image_sd_mm_sd"] > 0
+    assert "image" in vc["block"]["estimated"] and "image" in vc["block"]["redundancy"]
+    assert vc["congruency"]["image_sd_mm"] > 0
+    assert_valid(Draft202012Validator(_schema("report")), report)

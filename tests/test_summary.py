@@ -157,7 +157,7 @@ def test_rigorous_summary_fits_and_is_compact_for_many_strips():
     and after: at 30 strips its summary still fits 100 columns, compact and with --full."""
     from dataclasses import replace
 
-    from postcal import photosim
+    from postcal import simulation as photosim
 
     spec = photosim.SimSpec(seed=2)
     spec = replace(spec, flight=replace(spec.flight, strips=30, photos=4))

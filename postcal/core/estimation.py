@@ -495,7 +495,7 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
           components: np.ndarray | None = None, n_components: int = 0,
           start: np.ndarray | None = None, pair_cov: np.ndarray | None = None,
           pair_estimate: np.ndarray | None = None,
-          pair_floor: np.ndarray | None = None) -> Snooping:
+          pair_floor: np.ndarray | None = None, pair_hold: bool = True) -> Snooping:
     """Data snooping (Baarda; normalised with the a posteriori variance, i.e. Pope's tau variant,
     because the a priori weights of the discrepancies are often only relative).
 
@@ -520,9 +520,10 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
 
     With ``pair_cov`` (3, g, 3, 3) instead, each group's covariance is the 3 x 3 sum of the
     components xy, z and image relative to the given rows (:func:`estimate_pair_components`,
-    those of ``pair_estimate`` estimated, ``pair_floor`` their floors, ``start`` the starting
-    factors): the rows are whitened pair by pair with the estimated covariance and tested as one
-    component, and the components re-estimated after rejections in the same way.
+    those of ``pair_estimate`` estimated, ``pair_floor`` their floors, ``pair_hold`` whether one
+    not significant is held there, ``start`` the starting factors): the rows are whitened pair
+    by pair with the estimated covariance and tested as one component, and the components
+    re-estimated after rejections in the same way.
     """
     n_groups = lw.size // group
     keep = np.ones(n_groups, dtype=bool) if keep is None else keep.copy()
@@ -550,7 +551,7 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
                 Aw[rows], lw[rows], pair_cov[:, keep], param, f, tol,
                 np.ones(3, dtype=bool) if pair_estimate is None else pair_estimate,
                 np.zeros(3) if pair_floor is None else pair_floor,
-                start=pair_start if pc is None else pc.variance)
+                start=pair_start if pc is None else pc.variance, hold=pair_hold)
             Fp, chol = pair_whitening(pair_cov, pc.variance)
             A, l = whiten_pairs(Fp, Aw, lw)
             w_row = np.ones(lw.size)
@@ -742,7 +743,7 @@ def estimate_pair_components(Aw: np.ndarray, lw: np.ndarray, V: np.ndarray,
                              param: Parameterisation, f: float, tol: float,
                              estimate: np.ndarray, floor: np.ndarray,
                              start: np.ndarray | None = None, iterations: int = 30,
-                             rtol: float = 1e-3) -> PairComponents:
+                             rtol: float = 1e-3, hold: bool = True) -> PairComponents:
     """Variance factors of tie pairs whose 3 x 3 covariance is a sum of components,
     Sigma_p = sum_k s_k V_k,p (rows ``Aw``, ``lw`` relative to which V is given: V = I at s = 1
     for a priori whitened rows).
@@ -761,7 +762,9 @@ def estimate_pair_components(Aw: np.ndarray, lw: np.ndarray, V: np.ndarray,
     component that would fall below its ``floor`` is held there for the step; after convergence
     one whose estimate is under twice its sd, or under four times its floor, is not significant:
     held at its floor and the others re-estimated (noise-free data would drive a component to
-    zero).  Components not in ``estimate`` keep their ``start`` (default 1).
+    zero).  Components not in ``estimate`` keep their ``start`` (default 1).  Without ``hold``
+    (small solutions, e.g. one strip, where a real component can miss the test) every component
+    keeps its estimate.
     """
     est_mask = np.asarray(estimate, dtype=bool)
     low = np.asarray(floor, dtype=float)
@@ -796,17 +799,17 @@ def estimate_pair_components(Aw: np.ndarray, lw: np.ndarray, V: np.ndarray,
             # the step s + S^-1 (q - r) on the free components (S is the derivative of
             # E q - r in s): its fixed point q = r is Foerstner's, unbiased with the hat blocks
             # (S s = q would be biased by their neglected off-diagonal part)
-            new, step_free = s.copy(), free.copy()
-            for _ in range(3):  # one that would fall below its floor is held there
-                trial = new.copy()
-                if step_free.any():
-                    ff = np.ix_(step_free, step_free)
-                    trial[step_free] = s[step_free] + np.linalg.solve(S[ff], (q - r)[step_free])
-                below = step_free & (trial < low)
-                new = np.where(below, low, trial)
-                if not below.any():
-                    break
-                step_free = step_free & ~below
+            new = s.copy()
+            ff = np.ix_(free, free)
+            new[free] = s[free] + np.linalg.solve(S[ff], (q - r)[free])
+            if not (np.isfinite(new).all() and (new[free] > 0.25 * s[free]).all()
+                    and (new[free] < 4.0 * s[free]).all()):
+                # far from the fixed point (a blunder, a poor start): Foerstner's own step,
+                # s_k q_k / r_k, which keeps every factor positive and moves it by its own data
+                # (the step above can throw a component to its floor, where the significance
+                # test would then hold it)
+                live = free & (r > 1e-9)
+                new = np.where(live, s * q / np.where(live, r, 1.0), s)
             new = np.where(free, np.maximum(new, low), s)
             if not np.isfinite(new).all():
                 break
@@ -821,7 +824,7 @@ def estimate_pair_components(Aw: np.ndarray, lw: np.ndarray, V: np.ndarray,
             cov[np.ix_(free, free)] = 2.0 * np.linalg.inv(S[np.ix_(free, free)])
         sd = np.sqrt(np.abs(np.diag(cov)))
         weak = free & ((s < 2.0 * sd) | (s < 4.0 * low))
-        if not weak.any():
+        if not weak.any() or not hold:
             return PairComponents(s, cov, free, est_mask, share, total)
         s = np.where(weak, low, s)
         free = free & ~weak

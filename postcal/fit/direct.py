@@ -168,7 +168,10 @@ class Direct:
         """:meth:`_snooped` where image noise is modelled: the rows are whitened pair by pair
         (:class:`~postcal.fit.fitter.PairNoise`); with the sd not given the components xy, z
         and image are estimated inside the snooping (estimate, test, re-estimate) with the 3 x 3
-        pair blocks (:func:`~postcal.core.estimation.estimate_pair_components`)."""
+        pair blocks (:func:`~postcal.core.estimation.estimate_pair_components`); a component
+        that is not significant is held at its floor block-wide only (in a strip of a few dozen
+        pairs a real component can miss the test, and held at its floor it would weight its
+        rows a hundred times too much)."""
         est = self.cfg.estimation
         noise = self.rows.image
         assert noise is not None
@@ -181,11 +184,12 @@ class Direct:
                 rows = np.repeat(keep, 3)
                 pc = estimate_pair_components(Aw[rows], lw[rows], V[:, keep], param, self.f,
                                               est.rank_tolerance, mask, noise.floor,
-                                              start=self._pooled_image())
+                                              start=self._pooled_image(), hold=label == "block")
             return self._weighted_image(Aw, lw, keep, idx, label, pc, V)
         res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
                     eligible=~self.tested[idx], pair_cov=V, pair_estimate=mask,
-                    pair_floor=noise.floor, start=self._pooled_image() if estimated else None)
+                    pair_floor=noise.floor, pair_hold=label == "block",
+                    start=self._pooled_image() if estimated else None)
         self.tested[idx] = True
         for g, w, v, r in res.rejected:
             self._reject(int(idx[g]), self._blunder(int(idx[g]), w, v, r, label))
@@ -236,6 +240,7 @@ class Direct:
             "pooled", sd_xy_m=float(np.sqrt(s2[0]) * sd[0]), sd_z_m=float(np.sqrt(s2[1]) * sd[2]),
             xy=float(np.sqrt(s2[0])), z=float(np.sqrt(s2[1])),
             image_sd_mm=float(np.sqrt(s2[2]) * noise.sigma_t * self.f),
+            estimated=tuple(n for n, e in zip(("xy", "z", "image"), self._image_mask()) if e),
             redundancy={"xy": float(red[0]), "z": float(red[1]), "image": float(red[2])},
             pooled_from="the strip-wise solutions")
         out = dict(strip_neq)
