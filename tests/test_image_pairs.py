@@ -128,7 +128,7 @@ def test_model_noise_blocks_keep_the_sd_whitening():
 def test_photo_block_pairs_carry_the_image_noise():
     """On a block formed from photos the pair covariance predicts the scatter of the
     discrepancies after the block adjustment: per axis within 25 % (the marginal covariance of
-    the model points, without taking out what each model's similarity absorbs, predicts 3-6x
+    the model points, without taking out what each model's similarity absorbs, predicts 3-5x
     the sd)."""
     table, cfg = _photo_block(1, 5.0)
     cfg = cfg.with_overrides(camera={"image_sd": 0.005})
