@@ -23,10 +23,7 @@ import pandas as pd
 
 import postcal
 from postcal.reading import block_from_table
-try:
-    from postcal.simulation import BlockSpec, simulate_block
-except ImportError:
-    from postcal.simulate import BlockSpec, simulate_block
+from postcal.simulation import BlockSpec, simulate_block
 
 
 def block_and_config(strips: int, photos: int, seed: int = 1, cache: bool = False,
