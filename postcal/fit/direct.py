@@ -16,6 +16,7 @@ from ..core.design import TiePairs
 from ..core.estimation import (
     Normals,
     PairComponents,
+    Snooping,
     VarianceComponents,
     estimate_pair_components,
     normals,
@@ -146,13 +147,18 @@ class Direct:
         res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
                     eligible=~self.tested[idx], components=comp, n_components=2,
                     start=self._start() if estimated else None)
+        self._record(res, idx, label, record)
+        fit = self._weighted(Aw, lw, res.keep, idx, label, res.components)
+        return fit if res.rejected else replace(fit, param=param)
+
+    def _record(self, res: Snooping, idx: np.ndarray, label: str, record: bool) -> None:
+        """What a snooping of the pairs ``idx`` found: its pairs tested, its blunders, and (for
+        the solution that ``record``s it) the reliability."""
         self.tested[idx] = True
         for g, w, v, r in res.rejected:
             self._reject(int(idx[g]), self._blunder(int(idx[g]), w, v, r, label))
         if record and res.sigma0:
-            self.reliability = reliability(self.rows, idx, res, est.snooping_alpha)
-        fit = self._weighted(Aw, lw, res.keep, idx, label, res.components)
-        return fit if res.rejected else replace(fit, param=param)
+            self.reliability = reliability(self.rows, idx, res, self.cfg.estimation.snooping_alpha)
 
     def _image_mask(self) -> np.ndarray:
         """Which of the components xy, z, image are estimated (the model sd as now: both where
@@ -190,11 +196,7 @@ class Direct:
                     eligible=~self.tested[idx], pair_cov=V, pair_estimate=mask,
                     pair_floor=noise.floor, pair_hold=label == "block",
                     start=self._pooled_image() if estimated else None)
-        self.tested[idx] = True
-        for g, w, v, r in res.rejected:
-            self._reject(int(idx[g]), self._blunder(int(idx[g]), w, v, r, label))
-        if record and res.sigma0:
-            self.reliability = reliability(self.rows, idx, res, est.snooping_alpha)
+        self._record(res, idx, label, record)
         fit = self._weighted_image(Aw, lw, res.keep, idx, label, res.pair_components, V)
         return fit if res.rejected else replace(fit, param=param)
 
