@@ -4,9 +4,9 @@ numpy's OpenBLAS starts as many threads as there are cores, even for the tiny pr
 makes (7 x 7 blocks, K x K normals): on a shared machine, when another process holds a core, a
 2-thread product waits for it and loses up to 40 times.  The command line therefore runs BLAS
 with one thread unless told otherwise (``--threads`` or the ``POSTCAL_THREADS`` environment
-variable).  postcal's results do not depend on the thread count: its sums and factorisations are
-the same with one thread or several up to floating-point rounding of BLAS's blocked kernels, and
-the default of one thread makes them bit-reproducible from run to run.
+variable).  The same thread count writes the same bytes from run to run; another thread count
+the same numbers up to the rounding of BLAS's blocked kernels, which sum in another order (1e-9
+relative in the CSV files, 1e-6 in report.json: docs/validation.md, BLAS threads).
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@ the BLAS thread setting."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -151,29 +152,84 @@ def test_the_core_does_no_io():
         assert io_module not in mods, io_module
 
 
-def test_written_files_are_byte_identical_with_1_and_2_threads(tmp_path):
-    """What a rigorous solve writes (-o, --points, --report) does not depend on the BLAS thread
-    count (docs/validation.md, BLAS threads)."""
+def _numbers_of(text: str) -> list[tuple[str, float, float]]:
+    """Every number of a written file with the tolerance of its writing: (token, value, one unit
+    of the last digit written, or 0 for a number written in full precision)."""
+    out = []
+    for tok in re.findall(r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?", text):
+        mant, _, exp = tok.lower().partition("e")
+        places = len(mant.partition(".")[2]) - (int(exp) if exp else 0)
+        # 12 or more significant digits: repr() of a float, not rounded for the reader
+        digits = len(mant.replace("-", "").replace(".", "").lstrip("0"))
+        out.append((tok, float(tok), 0.0 if digits >= 12 else 10.0 ** -places))
+    return out
+
+
+def _equal_numbers(one: bytes, two: bytes, rel: float, floor: float = 0.0) -> list[str]:
+    """Where two written files differ by more than ``rel`` relative (or ``floor`` absolute), or
+    by more than a flip of the last written digit (a value on a rounding boundary), or in their
+    text."""
+    a, b = one.decode(), two.decode()
+    pattern = r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?"
+    if re.sub(pattern, "#", a) != re.sub(pattern, "#", b):
+        return ["the text around the numbers differs"]
+    bad = []
+    for (ta, va, ua), (tb, vb, ub) in zip(_numbers_of(a), _numbers_of(b)):
+        if abs(va - vb) > rel * max(abs(va), abs(vb)) + 1.01 * max(ua, ub) + floor:
+            bad.append(f"{ta} against {tb}")
+    return bad
+
+
+def _rigorous_runs(tmp_path, threads):
+    """Simulate 450 models (50 strips of 9) and solve them once per entry of ``threads``;
+    the bytes of -o, --points and --report of each run."""
     from pathlib import Path
 
     from click.testing import CliRunner
 
     sample = Path(__file__).resolve().parent.parent / "samples" / "photo" / "sim.yaml"
-    # 450 models: before the thread control, report.json differed in the last digits of the sd
-    # between 1 and 2 OpenBLAS threads at this size (not at 20 strips)
     sim = tmp_path / "sim.yaml"
     sim.write_text(sample.read_text().replace("strips: 4", "strips: 50").replace("photos: 16", "photos: 10"))
     r = CliRunner().invoke(main, ["-q", "simulate", "--config", str(sim), "--out", str(tmp_path / "sim")])
     assert r.exit_code == 0, r.output
     s = tmp_path / "sim"
-    written = {}
-    for n in ("1", "2"):
-        names = (f"o{n}.csv", f"p{n}.csv", f"r{n}.json")
+    written = []
+    for k, n in enumerate(threads):
+        names = (f"o{k}.csv", f"p{k}.csv", f"r{k}.json")
         r = CliRunner().invoke(main, ["-q", "--threads", n, "solve", str(s / "block.csv"), "--config",
                                       str(s / "postcal.yaml"), "--control", str(s / "control.csv"),
                                       "-o", str(tmp_path / names[0]), "--points",
                                       str(tmp_path / names[1]), "--report", str(tmp_path / names[2])])
         assert r.exit_code == 0, r.output
-        written[n] = [(tmp_path / name).read_bytes() for name in names]
-    for one, two, what in zip(written["1"], written["2"], ("-o", "--points", "--report")):
-        assert one == two, what
+        written.append([(tmp_path / name).read_bytes() for name in names])
+    return written
+
+
+def test_reruns_are_byte_identical_and_thread_counts_agree(tmp_path):
+    """The determinism promise (docs/validation.md, BLAS threads): the same settings write the
+    same bytes.  1 and 2 BLAS threads (a blocked kernel may sum in another order) write the same
+    coordinates and corrections to 1e-9 relative or 1e-10 m (measured: 6e-12 m on a 3 mm
+    correction, 3e-13 relative on a coordinate), and the same report.json numbers to 1e-6
+    relative (measured: 3.2e-8 at most, on the iterated statistics); a value on a rounding
+    boundary of the written digits may flip its last digit.  Nothing more."""
+    first, again, two = _rigorous_runs(tmp_path, ("1", "1", "2"))
+    for a, b, what in zip(first, again, ("-o", "--points", "--report")):
+        assert a == b, f"{what}: a rerun with the same settings wrote other bytes"
+    for a, b, what, rel, floor in zip(first, two, ("-o", "--points", "--report"), (1e-9, 1e-9, 1e-6),
+                                      (1e-10, 1e-10, 0.0)):
+        bad = _equal_numbers(a, b, rel, floor)
+        assert not bad, f"{what}: {len(bad)} numbers differ by more than {rel:g} relative: {bad[:5]}"
+
+
+def test_the_thread_comparison_can_fail():
+    """A difference of 1e-8 relative in a full-precision number, or of ten units of the last
+    written digit of a coordinate, is found; a flip of the last digit is allowed; the floor is
+    absolute."""
+    base = b"x,y\n452311.1234,0.12345678901234567\n"
+    assert _equal_numbers(base, base, 1e-9) == []
+    assert _equal_numbers(base, b"x,y\n452311.1235,0.12345678901234567\n", 1e-9) == []
+    assert _equal_numbers(base, b"x,y\n452311.1244,0.12345678901234567\n", 1e-9)
+    assert _equal_numbers(base, b"x,y\n452311.1234,0.12345679901234567\n", 1e-9)
+    assert _equal_numbers(base, b"x,z\n452311.1234,0.12345678901234567\n", 1e-9)
+    assert _equal_numbers(base, b"x,y\n452311.1234,0.12345678911234567\n", 1e-9, 1e-10) == []
+    assert _equal_numbers(base, b"x,y\n452311.1234,0.12345679001234567\n", 1e-9, 1e-10)
