@@ -61,7 +61,12 @@ def direct_block(strips: int, per_strip: int, out: Path) -> Path:
 
 def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
     """A block simulated from photos (postcal.simulation, seed 1): block.csv, control.csv and
-    postcal.yaml in ``out``.  Returns the block file."""
+    postcal.yaml in ``out``.  Returns the block file.
+
+    Above 20,000 models the photos' attitude sd is 0.5 gon instead of 1: at 1 gon, 2 of 100,000
+    models (seed 1, 1000 strips of 100) drew attitudes that leave fewer than 6 points in their
+    overlap, and the simulator refuses such a model.  The cost of a solve does not depend on it.
+    """
     from postcal import simulation
     from postcal.reading import write_csv, write_yaml
 
@@ -71,7 +76,9 @@ def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
         return path
     warnings.simplefilter("ignore")
     spec = simulation.SimSpec(seed=1)
-    spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=per_strip + 1))
+    attitude = spec.flight.attitude_sd if strips * per_strip <= 20_000 else 0.5
+    spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=per_strip + 1,
+                                        attitude_sd=attitude))
     sim = simulation.simulate(spec)
     write_csv(out / "control.csv", sim.control)
     write_yaml(out / "postcal.yaml", simulation.postcal_yaml(spec))
