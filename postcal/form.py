@@ -53,6 +53,7 @@ from .core.block import MAX_LISTED as _MAX_LISTED
 from .core.parameters import RO_NAMES, FloatArray
 from .core.rotations import similarity
 from .errors import InputError
+from .photo_noise import RECORD
 from .reading import _header, _natural_key, _open_text, _row_lines, _stream_bytes, read_yaml
 from .settings import key, overlay, rule_of
 from .simulation import orientation
@@ -790,6 +791,13 @@ def form_block(meas: Measurements, camera: Camera, flight: Flight,
     block, placement, warns = _place(models, pts, used, ro, xl, xr, f, flight, settings,
                                      control or ({}, {}), table_models)
     table_models = table_models.assign(base=_bases(models, flight, placement))
+    # the record of one measurement per photo and point: the models that share a photo share
+    # its measurements (postcal.photo_noise); the sd of an image coordinate of each model, mm
+    # (empty where the measurements give none)
+    row_sd = 0.5 * (sd[rl] + sd[rr_]) if a_priori else np.full(k.size, np.nan)
+    model_sd = pd.Series(np.where(used, row_sd, np.nan)).groupby(k).median()
+    by_id = dict(zip(models["model"].to_numpy()[model_sd.index.to_numpy()], model_sd.to_numpy()))
+    block = block.assign(**{RECORD: block["model"].map(by_id).to_numpy(dtype=float)})
     return FormResult(block, table_models, residuals, sigma0, a_priori, placement,
                       settings.alpha, tuple(warns))
 

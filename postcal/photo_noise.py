@@ -24,14 +24,20 @@ through both ROs).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.linalg import splu
 
 from .core.block import Block
+from .core.estimation import Normals
 from .core.geometry import Geometry
 from .stochastic import intersection_jacobian, parallax_design, tangent_jacobian
+
+if TYPE_CHECKING:
+    from .adjustment import Observations, State
 
 
 @dataclass(frozen=True)
@@ -50,6 +56,16 @@ class PhotoNoise:
             J = J[eq]
         out: sp.csr_matrix = (J @ J.T).tocsr()
         return out
+
+
+RECORD = "image_sd"  # the block.csv column that postcal form writes: sd of the image coordinates, mm
+
+
+def formed_from_photos(block: Block) -> bool:
+    """The block was formed from one measurement per photo and point (``postcal form`` wrote
+    the column :data:`RECORD`): two models whose pc rows name the same photo share its
+    measurements."""
+    return RECORD in block.table.columns
 
 
 def model_photos(block: Block) -> tuple[np.ndarray, np.ndarray]:
@@ -118,3 +134,77 @@ def photo_noise(block: Block, geom: Geometry, y_convention: str) -> PhotoNoise:
                       shape=(3 * block.kind.size, 2 * n_meas))
     J.sum_duplicates()
     return PhotoNoise(ph[first], pt[first], J)
+
+
+def photo_normals(obs: Observations, state: State, G: np.ndarray, noise: PhotoNoise,
+                  sigma_t: float, sd: tuple[float, float], exact: np.ndarray,
+                  exact_sd: float) -> Normals:
+    """Normal equations of the deformation parameters with the photo-level image noise.
+
+    The model coordinates of the rows of ``obs`` are observed as
+
+        x_i = S_k(X_P) - G_i u + sigma_t J_i e + eps_i,   e ~ N(0, I),
+
+    with S_k the similarity of model k, J the propagation of the photo measurements
+    (:func:`photo_noise`, per unit tangent sd), e the tangent errors of every measurement in
+    units of sigma_t and eps the independent part of a model coordinate (sd ``sd`` = (X/Y, Z) in
+    m; ``exact_sd`` for the ``exact`` rows, the projection centres).  The measurement errors are
+    unknowns with the prior e = 0 + v (unit weight): eliminating them weights the rows with the
+    inverse of sigma_t^2 J J^T + Cov(eps), the covariance in which the models that share a photo
+    are correlated.  The similarities, the points and e are eliminated (sparse LU of their
+    normal matrix); what remains are the normal equations of u at ``state`` (u = 0).
+
+    Parameters
+    ----------
+    obs : the rows (their numbering, control and datum; its weights and image-noise fields are
+        not used).
+    state : the linearisation point (similarities and points; its RO errors are not used).
+    G : (n, 3, K) ground Jacobian of the deformation parameters of the rows.
+    noise : the photo measurements of the block (:func:`photo_noise`).
+    sigma_t : sd of an image coordinate divided by the focal length, rad.
+    """
+    from .adjustment import _design
+
+    n, M = obs.model.size, obs.n_models
+    K = G.shape[2]
+    unit = replace(obs, w=np.ones(3), ro_L=None, ro_W=None, img_cov=None)
+    plain = replace(state, z=None)
+    A, r, _ = _design(unit, plain, G, np.zeros(n, dtype=int), 1)  # unit weights: unwhitened
+    eq = (3 * obs.rows[:, None] + np.arange(3)).ravel()
+    Je = sigma_t * noise.J[eq]
+    keep = np.flatnonzero(np.asarray(abs(Je).sum(axis=0)).ravel() > 0)  # measurements used
+    Je = Je[:, keep]
+    m = keep.size
+    w = np.where(np.repeat(exact, 3), 1.0 / exact_sd, np.tile(1.0 / np.array([sd[0], sd[0], sd[1]]), n))
+    Wr = sp.diags(w)
+    ctrl = np.flatnonzero(obs.ctrl_w.ravel() > 0)
+    n_cols = A.shape[1]
+    wc = np.sqrt(obs.ctrl_w.ravel()[ctrl])
+    C = sp.csr_matrix((wc, (np.arange(ctrl.size), n_cols - 3 * obs.point_ids.size + ctrl)),
+                      shape=(ctrl.size, n_cols))
+    r_c = wc * (state.X.ravel()[ctrl] - np.nan_to_num(obs.ctrl_xyz).ravel()[ctrl])
+    Afull = sp.vstack([sp.hstack([Wr @ A, Wr @ Je]), sp.hstack([C, sp.csr_matrix((ctrl.size, m))]),
+                       sp.hstack([sp.csr_matrix((m, n_cols)), sp.identity(m)])], format="csc")
+    rfull = np.concatenate([w * r, r_c, np.zeros(m)])
+    first_u = 7 * M
+    cols = np.arange(Afull.shape[1])
+    fixed = 0 if obs.datum == "control" else 7
+    is_u = (cols >= first_u) & (cols < first_u + K)
+    rest = cols[(cols >= fixed) & ~is_u]
+    ucols = cols[is_u]
+    Ar, Au = Afull[:, rest], Afull[:, ucols]
+    # equilibrated columns: shifts, rotations and measurement errors differ by orders of magnitude
+    norm = np.sqrt(np.asarray(Ar.multiply(Ar).sum(axis=0)).ravel())
+    D = sp.diags(1.0 / np.where(norm > 0, norm, 1.0))
+    Ars = (Ar @ D).tocsc()
+    lu = splu((Ars.T @ Ars).tocsc())
+    Nru = np.asarray((Ars.T @ Au).todense())
+    br = -(Ars.T @ rfull)
+    X = lu.solve(np.column_stack([Nru, br]))
+    Nuu = np.asarray((Au.T @ Au).todense())
+    bu = -(Au.T @ rfull)
+    N_u = Nuu - Nru.T @ X[:, :K]
+    n_u = bu - Nru.T @ X[:, K]
+    lPl = float(rfull @ rfull - br @ X[:, K])
+    n_obs = 3 * n + ctrl.size - 3 * obs.point_ids.size - (7 * M - fixed)
+    return Normals(0.5 * (N_u + N_u.T), n_u, lPl, n_obs)

@@ -30,6 +30,7 @@ from ..core.estimation import Normals
 from ..core.geometry import Geometry
 from ..records import Blunder, ComponentsRecord
 from ..results import AdjustResult
+from ..photo_noise import formed_from_photos, photo_noise, photo_normals
 from ..stochastic import exact_covariances, image_noise
 from .direct import Direct
 from .fitter import Diagnostics, Fit, Rows
@@ -66,6 +67,10 @@ class Rigorous:
                       image_noise(geom, block.row_model, block.n_models, cfg.model.y_convention))
         if self.noise is not None and not self.noise.usable.any():
             self.noise = None  # no model has an overdetermined relative orientation
+        # a block formed from one measurement per photo and point (postcal form): the models
+        # that share a photo share its image noise (postcal.photo_noise)
+        self.photos = (photo_noise(block, geom, cfg.model.y_convention)
+                       if self.noise is not None and formed_from_photos(block) else None)
         sd_xy, sd_z = model_sd(cfg)
         sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
         self.comp = Components(sd_xy, sd_z, sigma_t)
@@ -263,4 +268,9 @@ class Rigorous:
             self.state = state
         red0 = red
         n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
-        return red.normals, n_obs, (obs, state, red0, it, converged)
+        neq = red.normals
+        if self.photos is not None:
+            c = self.comp
+            neq = photo_normals(obs, state, G, self.photos, c.sigma_t, (c.sd_xy, c.sd_z),
+                                self.block.kind[obs.rows] == KIND_PC, self.exact_sd)
+        return neq, n_obs, (obs, state, red0, it, converged)
