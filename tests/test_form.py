@@ -168,20 +168,26 @@ def test_noise_free_csv_round_trip(tmp_path):
     assert (models["status"] == "ok").all() and (models["sigma0"] < 1e-3).all()
     assert set(formed.loc[formed["kind"] == "check", "point"]) == set(
         sim.block.loc[sim.block["kind"] == "check", "point"])
-    # solved: the simulator's own solution (the truth, 0, up to its control errors)
+    # solved: the simulator's own solution (the truth, 0, up to its control errors); the
+    # formed block without form's record of the shared photos is weighted like the simulator's
+    # (one measurement per model), with it by the photo-level image noise (within 3 sd of 0)
     sim.block.to_csv(tmp_path / "sim_block.csv", index=False)
+    pd.read_csv(tmp_path / "adjusted.csv", dtype=str, keep_default_na=False).drop(
+        columns="image_sd").to_csv(tmp_path / "plain.csv", index=False)
     reports = []
-    for name in ("adjusted.csv", "sim_block.csv"):
+    for name in ("plain.csv", "sim_block.csv", "adjusted.csv"):
         r = run("solve", tmp_path / name, "--config", tmp_path / "postcal.yaml", "--control",
                 tmp_path / "control.csv", "--report", tmp_path / f"{name}.json")
         assert r.exit_code == 0, r.output
         params = json.loads((tmp_path / f"{name}.json").read_text())["block"]["parameters"]
         reports.append({n: p for n, p in params.items() if p["status"] == "estimated"})
-    got, own = reports
+    got, own, photo = reports
     assert set(got) == set(own) and set(RO) <= set(got) and {"pa2", "pb2"} <= set(got)
     for n, p in got.items():
         assert abs(p["value"] - own[n]["value"]) < 1e-3 * own[n]["sigma"], n
         assert abs(p["value"]) < 3 * p["sigma"], n  # the truth is 0: no systematic errors
+    for n, p in photo.items():
+        assert abs(p["value"]) < 3 * p["sigma"], n
 
 
 def test_noise_free_colmap_round_trip_in_its_own_frame(tmp_path):

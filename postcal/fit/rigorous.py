@@ -28,9 +28,9 @@ from ..core.block import KIND_PC, Block, Control
 from ..core.design import TiePairs
 from ..core.estimation import Normals
 from ..core.geometry import Geometry
+from ..photo_noise import formed_from_photos, photo_noise, photo_normals
 from ..records import Blunder, ComponentsRecord
 from ..results import AdjustResult
-from ..photo_noise import formed_from_photos, photo_noise, photo_normals
 from ..stochastic import exact_covariances, image_noise
 from .direct import Direct
 from .fitter import Diagnostics, Fit, Rows
