@@ -39,6 +39,7 @@ from .selection import Setup, choose
 __all__ = ["COMPONENT_MODELS", "Rigorous"]
 
 COMPONENT_MODELS = 100  # models of the sub-block that estimates the variance components
+PHOTO_RUN = 10  # consecutive models of a strip in one photo-level covariance block
 
 
 class Rigorous:
@@ -108,8 +109,11 @@ class Rigorous:
         G = np.einsum("nik,kj->nij", G, param.T)
         plain = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
                              self.ctrl, (1.0, 1.0))
-        blocks = exact_covariances(self.geom, self.block.row_model, plain.rows,
-                                   cfg.model.y_convention)
+        if self.photos is None:
+            blocks = exact_covariances(self.geom, self.block.row_model, plain.rows,
+                                       cfg.model.y_convention)
+        else:  # the models of a strip share photos: one covariance per run of models
+            blocks = self._photo_blocks(plain.rows)
         self.comp = variance.estimate(
             plain, state, G, blocks, comp, estimate,
             exact=self.block.kind[plain.rows] == KIND_PC, exact_sd=self.exact_sd,
@@ -121,7 +125,9 @@ class Rigorous:
         c = self.comp
         image = self.noise is not None
         self.components["block"] = ComponentsRecord(
-            "rigorous", method="BIQUE (REML) with the exact covariance of the image noise per model",
+            "rigorous", method="BIQUE (REML) with the exact covariance of the image noise per model"
+            if self.photos is None else "BIQUE (REML) with the covariance of the image noise of the "
+            f"photo measurements (runs of {PHOTO_RUN} models of a strip)",
             estimated=tuple(c.estimated), held=tuple(c.held), iterations=c.iterations,
             redundancy=dict(zip(COMPONENTS, c.redundancy)),
             sd_xy_m=c.sd_xy, sd_xy_m_sd=c.sd_of_sd(0, c.sd_xy),
@@ -129,6 +135,23 @@ class Rigorous:
             xy=c.sd_xy / comp.sd_xy, z=c.sd_z / comp.sd_z,
             image_sd_mm=c.sigma_t * self.f if image else None,
             image_sd_mm_sd=c.sd_of_sd(2, c.sigma_t * self.f) if image else None)
+
+    def _photo_blocks(self, rows: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The photo-level covariance of ``rows`` (per unit sigma_t^2) as dense blocks of
+        PHOTO_RUN consecutive models of a strip: [(positions into ``rows``, covariance), ...].
+        Consecutive models share a photo; the correlation of the two models at the boundary of
+        two runs is left out (the cost of a block grows with the cube of its rows)."""
+        assert self.photos is not None
+        b = self.block
+        model = b.row_model[rows]
+        first = np.searchsorted(b.model_strip, b.model_strip)  # first model of each model's strip
+        run = b.model_strip.astype(np.int64) * b.n_models + (np.arange(b.n_models) - first) // PHOTO_RUN
+        key = run[model]
+        out = []
+        for k in np.unique(key):
+            pos = np.flatnonzero(key == k)
+            out.append((pos, self.photos.covariance(rows[pos]).toarray()))
+        return out
 
     def _component_rows(self, rows: np.ndarray) -> np.ndarray:
         """The rows on which the variance components are estimated: the whole block, or for
