@@ -28,6 +28,7 @@ from ..core.block import KIND_PC, Block, Control
 from ..core.design import TiePairs
 from ..core.estimation import Normals
 from ..core.geometry import Geometry
+from ..photo_noise import formed_from_photos, photo_noise, photo_normals
 from ..records import Blunder, ComponentsRecord
 from ..results import AdjustResult
 from ..stochastic import exact_covariances, image_noise
@@ -38,6 +39,7 @@ from .selection import Setup, choose
 __all__ = ["COMPONENT_MODELS", "Rigorous"]
 
 COMPONENT_MODELS = 100  # models of the sub-block that estimates the variance components
+PHOTO_RUN = 10  # consecutive models of a strip in one photo-level covariance block
 
 
 class Rigorous:
@@ -66,6 +68,10 @@ class Rigorous:
                       image_noise(geom, block.row_model, block.n_models, cfg.model.y_convention))
         if self.noise is not None and not self.noise.usable.any():
             self.noise = None  # no model has an overdetermined relative orientation
+        # a block formed from one measurement per photo and point (postcal form): the models
+        # that share a photo share its image noise (postcal.photo_noise)
+        self.photos = (photo_noise(block, geom, cfg.model.y_convention)
+                       if self.noise is not None and formed_from_photos(block) else None)
         sd_xy, sd_z = model_sd(cfg)
         sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
         self.comp = Components(sd_xy, sd_z, sigma_t)
@@ -103,8 +109,11 @@ class Rigorous:
         G = np.einsum("nik,kj->nij", G, param.T)
         plain = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
                              self.ctrl, (1.0, 1.0))
-        blocks = exact_covariances(self.geom, self.block.row_model, plain.rows,
-                                   cfg.model.y_convention)
+        if self.photos is None:
+            blocks = exact_covariances(self.geom, self.block.row_model, plain.rows,
+                                       cfg.model.y_convention)
+        else:  # the models of a strip share photos: one covariance per run of models
+            blocks = self._photo_blocks(plain.rows)
         self.comp = variance.estimate(
             plain, state, G, blocks, comp, estimate,
             exact=self.block.kind[plain.rows] == KIND_PC, exact_sd=self.exact_sd,
@@ -116,7 +125,9 @@ class Rigorous:
         c = self.comp
         image = self.noise is not None
         self.components["block"] = ComponentsRecord(
-            "rigorous", method="BIQUE (REML) with the exact covariance of the image noise per model",
+            "rigorous", method="BIQUE (REML) with the exact covariance of the image noise per model"
+            if self.photos is None else "BIQUE (REML) with the covariance of the image noise of the "
+            f"photo measurements (runs of {PHOTO_RUN} models of a strip)",
             estimated=tuple(c.estimated), held=tuple(c.held), iterations=c.iterations,
             redundancy=dict(zip(COMPONENTS, c.redundancy)),
             sd_xy_m=c.sd_xy, sd_xy_m_sd=c.sd_of_sd(0, c.sd_xy),
@@ -124,6 +135,23 @@ class Rigorous:
             xy=c.sd_xy / comp.sd_xy, z=c.sd_z / comp.sd_z,
             image_sd_mm=c.sigma_t * self.f if image else None,
             image_sd_mm_sd=c.sd_of_sd(2, c.sigma_t * self.f) if image else None)
+
+    def _photo_blocks(self, rows: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The photo-level covariance of ``rows`` (per unit sigma_t^2) as dense blocks of
+        PHOTO_RUN consecutive models of a strip: [(positions into ``rows``, covariance), ...].
+        Consecutive models share a photo; the correlation of the two models at the boundary of
+        two runs is left out (the cost of a block grows with the cube of its rows)."""
+        assert self.photos is not None
+        b = self.block
+        model = b.row_model[rows]
+        first = np.searchsorted(b.model_strip, b.model_strip)  # first model of each model's strip
+        run = b.model_strip.astype(np.int64) * b.n_models + (np.arange(b.n_models) - first) // PHOTO_RUN
+        key = run[model]
+        out = []
+        for k in np.unique(key):
+            pos = np.flatnonzero(key == k)
+            out.append((pos, self.photos.covariance(rows[pos]).toarray()))
+        return out
 
     def _component_rows(self, rows: np.ndarray) -> np.ndarray:
         """The rows on which the variance components are estimated: the whole block, or for
@@ -263,4 +291,9 @@ class Rigorous:
             self.state = state
         red0 = red
         n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
-        return red.normals, n_obs, (obs, state, red0, it, converged)
+        neq = red.normals
+        if self.photos is not None:
+            c = self.comp
+            neq = photo_normals(obs, state, G, self.photos, c.sigma_t, (c.sd_xy, c.sd_z),
+                                self.block.kind[obs.rows] == KIND_PC, self.exact_sd)
+        return neq, n_obs, (obs, state, red0, it, converged)
