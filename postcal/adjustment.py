@@ -28,12 +28,14 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from . import progress
 from .config import Adjustment
 from .core.block import KIND_CHECK, KIND_CONTROL, Block
 from .core.block import Control as Control  # re-exported: users import it from here
 from .core.estimation import Normals
 from .core.rotations import rodrigues
 from .errors import ComputationError
+from .factors import record_factorisation
 from .sparse import Factor, SingularError, _ranges, factorize
 from .stochastic import ImageNoise
 
@@ -72,12 +74,19 @@ class Observations:
         return cov
 
     def whitening(self) -> np.ndarray:
-        """(n, 3, 3) W with W^T W = the inverse row covariance (upper Cholesky of it)."""
+        """(n, 3, 3) W with W^T W = the inverse row covariance (upper Cholesky of it); made once
+        per set of observations (every Gauss-Newton iteration whitens with it; read only)."""
+        return self._whitening
+
+    @cached_property
+    def _whitening(self) -> np.ndarray:
         if self.img_cov is None:
             W0 = np.zeros((self.model.size, 3, 3))
             W0[:, [0, 1, 2], [0, 1, 2]] = np.sqrt(np.broadcast_to(self.w, (self.model.size, 3)))
+            W0.flags.writeable = False
             return W0
         W: np.ndarray = np.linalg.cholesky(np.linalg.inv(self.row_covariance())).transpose(0, 2, 1)
+        W.flags.writeable = False
         return W
 
 
@@ -362,6 +371,7 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
         # fill-reducing order, reused over the iterations (postcal.sparse; make bench times it)
         # ordered model by model (the unknowns of a model share their couplings)
         lu = factorize(N_mm, groups=free // nm)
+        record_factorisation(lu)
     except SingularError as exc:  # not positive definite
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                "to the rest, or the control does not fix the datum") from None
@@ -398,6 +408,9 @@ class _Pairs:
     by_point: sp.csr_matrix  # (P, n) sums rows by point
     # CSR pattern of N_ap by (nm, K): order of the entries, column indices, row pointers
     coupling: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = \
+        field(default_factory=dict)
+    # the same for the model system N_mm by (nm, unknowns held by the datum)
+    system: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = \
         field(default_factory=dict)
 
 
@@ -527,16 +540,36 @@ def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Red
         S = sp.csr_matrix((np.ones(c1 - c0), np.arange(c1 - c0), bounds), shape=(b1 - b0, c1 - c0))
         blocks[b0:b1] -= (S @ prod).reshape(b1 - b0, nm, nm)
     blocks[pr.diag] += Nd
-    # CSR of the symmetric N_mm is its CSC (the factorisation takes CSC)
-    csr = sp.bsr_matrix((blocks, pr.block_col, pr.indptr), shape=(nm * M, nm * M)).tocsr()
     fixed = 0 if obs.datum == "control" else 7
-    if fixed:
-        csr = csr[fixed:, fixed:]
-    N_mm = sp.csc_matrix((csr.data, csr.indices, csr.indptr), shape=csr.shape)
-    del blocks, csr  # N_mm holds the entries (no copy kept through the factorisation)
+    N_mm = _model_system(pr, blocks, fixed)
+    del blocks  # N_mm holds the entries (no copy kept through the factorisation)
     N_ap = _coupling(obs, pr, E, Eu)
     return _eliminate_models(obs, N_mm, N_mu.reshape(nm * M, K)[fixed:], N_uu,
                              b_m.ravel()[fixed:], b_u, lPl0, n_obs0, N_ap, b_p.ravel(), d_inv)
+
+
+def _model_system(pr: _Pairs, blocks: np.ndarray, fixed: int) -> sp.csc_matrix:
+    """The model system from its (b, nm, nm) blocks, the first ``fixed`` unknowns (held by the
+    datum) left out, as CSC (the CSR of the symmetric matrix).
+
+    Its CSR pattern is fixed by the numbering: where each block entry goes is found once (the
+    CSR of the entries' own numbers, exact in float64) and kept with the pairs, so that each
+    reduction fills it by one gather -- the same matrix, entry for entry, as the CSR of the
+    block matrix sliced, without the conversion and the slice (a quarter of a reduction at
+    5,000 models)."""
+    nb, nm = blocks.shape[0], blocks.shape[1]
+    M = pr.diag.size
+    n = nm * M - fixed
+    cached = pr.system.get((nm, fixed))
+    if cached is None:
+        number = np.arange(nb * nm * nm, dtype=float).reshape(nb, nm, nm)
+        where = sp.bsr_matrix((number, pr.block_col, pr.indptr), shape=(nm * M, nm * M)).tocsr()
+        if fixed:
+            where = where[fixed:, fixed:]
+        cached = (where.data.astype(np.int64), where.indices.copy(), where.indptr.copy())
+        pr.system[(nm, fixed)] = cached
+    order, indices, indptr = cached
+    return sp.csc_matrix((blocks.reshape(-1)[order], indices, indptr), shape=(n, n))
 
 
 def _check_rank(lu: Factor, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol: float = 1e-14) -> None:
@@ -610,17 +643,22 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
     extent = max(float(np.ptp(obs.x, axis=0).max()), 1.0)
     radius = model_radius(obs)
     n_u = 0 if G is None else G.shape[2]
-    for it in range(1, max_iter + 1):
-        red = reduce(obs, state, G)
-        dm, dp = back_substitute(red, np.zeros(n_u), obs.n_models)
-        change = largest_change(obs, radius, dm, dp)
-        state = update(state, dm, dp)
-        if change < tol * extent:
-            # the reduction of the last step serves (its increments are below the tolerance);
-            # the state takes the step
-            return state, red, it, True
-        del red  # not kept while the next is formed (the band of a large block is GBs)
-    return state, reduce(obs, state, G), max_iter, False
+    n_unknowns = obs.n_model_unknowns * obs.n_models
+    with progress.stage(f"adjustment of {obs.n_models:,} models",
+                        large=obs.n_models >= progress.LARGE) as say:
+        for it in range(1, max_iter + 1):
+            say(f"iteration {it}, factorising {n_unknowns:,} unknowns")
+            red = reduce(obs, state, G)
+            dm, dp = back_substitute(red, np.zeros(n_u), obs.n_models)
+            change = largest_change(obs, radius, dm, dp)
+            state = update(state, dm, dp)
+            if change < tol * extent:
+                # the reduction of the last step serves (its increments are below the
+                # tolerance); the state takes the step
+                return state, red, it, True
+            say(f"iteration {it}, largest change {change:.3g} m")
+            del red  # not kept while the next is formed (the band of a large block is GBs)
+        return state, reduce(obs, state, G), max_iter, False
 
 
 # --- the adjustment of a whole block -------------------------------------------------------------

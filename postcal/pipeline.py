@@ -35,6 +35,7 @@ from .errors import (
     EstimabilityWarning,
     PostcalWarning,
 )
+from .factors import recording
 from .fit.direct import Direct
 from .fit.fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
 from .fit.rigorous import Rigorous
@@ -146,7 +147,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     geom = build_geometry(block, config)
     setup = Setup(config, geom.focal_length)
     after: AdjustResult | None = None
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, recording() as log:
         warnings.simplefilter("always")
         rows, J, pairs = tie_rows(block, geom, config)
         fitter = _make_fitter(method, block, control, geom, J, rows, pairs, setup)
@@ -183,7 +184,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
                        diag.blunders, diag.reliability, diag.before, after,
                        figure_data(block, geom, pairs, rows, corr, D_after), diag.components,
                        _method_notes(method, control, solved.block) + (describe_flights(flights),),
-                       flights)
+                       flights, log.record() if method == "rigorous" else None)
 
 
 def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarray) -> _Solved:

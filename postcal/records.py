@@ -17,7 +17,7 @@ from enum import Enum
 from typing import Any
 
 __all__ = ["Blunder", "ComponentsRecord", "GlobalTest", "ParameterResult", "Reliability",
-           "SolutionRecord", "Status", "parameters_from_dict"]
+           "SolutionRecord", "SolverRecord", "Status", "parameters_from_dict"]
 
 XYZ = tuple[float, float, float]
 
@@ -332,3 +332,41 @@ class SolutionRecord:
     def unknowns(self) -> list[str]:
         """Names of the estimated and tied parameters (not the derived ones)."""
         return [p.name for p in self.parameters if p.status.is_unknown]
+
+
+@dataclass(frozen=True)
+class SolverRecord:
+    """The solver of the block-wide systems of a rigorous solve: report.json's ``solver``.
+
+    The reduced model system (7 unknowns per model, 12 where the image noise gives each model
+    its RO error) is factorised by :mod:`postcal.sparse`; this records how, for the largest
+    system of the solve, and how many numeric factorisations the whole solve made (strips,
+    variance-component sub-block, the block, the adjustments before and after).
+    """
+
+    library: str | None  # the library that factorised the largest system
+    method: str | None  # postcal.sparse's method: "banded", "superlu", "cholmod" (None: none)
+    ordering: str | None  # the fill- or band-reducing order of that system
+    factorisations: int  # numeric factorisations of a reduced model system, all of the solve
+    peak_unknowns: int  # unknowns of the largest system factorised
+    bandwidth: int | None = None  # "banded": the band of the largest system, unknowns
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"library": self.library, "method": self.method, "ordering": self.ordering,
+                "factorisations": self.factorisations, "peak_unknowns": self.peak_unknowns,
+                "bandwidth": self.bandwidth}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> SolverRecord:
+        return cls(d.get("library"), d.get("method"), d.get("ordering"),
+                   int(d.get("factorisations", 0)), int(d.get("peak_unknowns", 0)),
+                   d.get("bandwidth"))
+
+    def summary(self) -> str:
+        """One line: the largest system and how it was solved."""
+        if self.method is None:
+            return "solver: no model system was factorised"
+        band = f", band {self.bandwidth}" if self.bandwidth is not None else ""
+        return (f"solver: {self.library} ({self.method}; {self.ordering}), "
+                f"{self.factorisations} factorisation(s), largest system "
+                f"{self.peak_unknowns:,} unknowns{band}")

@@ -22,6 +22,7 @@ from .records import (
     ParameterResult,
     Reliability,
     SolutionRecord,
+    SolverRecord,
 )
 
 CORRELATION_SHOWN = 0.5
@@ -387,6 +388,8 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
     if "adjustment" in report:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
         lines += _before_after(report["adjustment"])
+        if report.get("solver"):
+            lines += wrap(SolverRecord.from_dict(report["solver"]).summary())
     if report["warnings"]:
         lines += ["", "[[Warnings]]"]
         for w in (report["warnings"] if full else grouped_warnings(report["warnings"])):

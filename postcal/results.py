@@ -19,6 +19,7 @@ from .records import (
     ComponentsRecord,
     GlobalTest,
     Reliability,
+    SolverRecord,
 )
 from .records import ParameterResult as ParameterResult  # re-exported (postcal.ParameterResult)
 from .report import render_adjustment, render_solution, render_text
@@ -281,6 +282,7 @@ class SolveResult:
     variance_components: dict[str, ComponentsRecord] | None = None
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
     flights: dict[str, Any] | None = None  # per strip: first and last photo, photos, azimuth (deg)
+    solver: SolverRecord | None = None  # rigorous: how the reduced model systems were solved
 
     def to_dict(self, figures: bool = True) -> dict[str, Any]:
         """The JSON report; ``figures`` False leaves out the figure data (``figures`` null: what
@@ -304,6 +306,7 @@ class SolveResult:
             {k: v.to_dict() for k, v in self.variance_components.items()},
             "config": self.config, "warnings": list(self.warnings), "notes": list(self.notes),
             "flights": self.flights,
+            "solver": None if self.solver is None else self.solver.to_dict(),
             **self._adjustments(),
         }
 

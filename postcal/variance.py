@@ -77,11 +77,16 @@ def _factors(blocks: list[tuple[np.ndarray, np.ndarray]], var: np.ndarray, n: in
 
 def _whitened(obs: Observations, state: State, G: np.ndarray | None,
               blocks: list[tuple[np.ndarray, np.ndarray]], var: np.ndarray,
-              exact: np.ndarray, exact_var: float) -> _Whitened:
+              exact: np.ndarray, exact_var: float,
+              design: tuple[sp.csr_matrix, np.ndarray, int] | None = None) -> _Whitened:
     """The linearised adjustment at ``state`` (similarity per model, points, deformation columns
-    ``G``, control) whitened with the exact covariance for the variances ``var``."""
+    ``G``, control) whitened with the exact covariance for the variances ``var``; ``design``:
+    the unwhitened design at ``state`` (:func:`postcal.adjustment._design`, unit weights),
+    where the caller keeps it over the rounds (it does not depend on ``var``)."""
     n, M = obs.model.size, obs.n_models
-    A, r, n_u = _design(obs, state, G, np.zeros(n, dtype=int), 1)  # unit weights: unwhitened
+    if design is None:
+        design = _design(obs, state, G, np.zeros(n, dtype=int), 1)  # unit weights: unwhitened
+    A, r, n_u = design
     F, V = _factors(blocks, var, n, exact, exact_var)
     A_rows, r_rows = F @ A, F @ r
     # the control as observations of the point coordinates
@@ -255,6 +260,8 @@ class _Rounds:
         self.n_u = 0 if G is None else G.shape[2]
         self.first_u = 7 * obs.n_models - (0 if obs.datum == "control" else 7)
         self.rounds = 0  # over all calls
+        # the design at the state, unweighted: the same in every round (only the weights move)
+        self.design = _design(obs, state, G, np.zeros(obs.model.size, dtype=int), 1)
 
     def __call__(self, var: np.ndarray, est: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -263,7 +270,7 @@ class _Rounds:
         for _ in range(self.max_iter):
             self.rounds += 1
             sys_ = _whitened(self.obs, self.state, self.G, self.blocks, var, self.exact,
-                             self.exact_var)
+                             self.exact_var, self.design)
             # the same probes in every round: the iteration is then a fixed map and converges
             S, q = _bique(sys_, _Solver(sys_, self.n_u, self.first_u),
                           np.random.default_rng(self.seed))

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import click
 
+from .. import progress
 from ..batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
 from ..figures import require_matplotlib
 from ..reading import read_config, write_csv
@@ -117,6 +118,7 @@ def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, me
     errors, worker deaths, internal errors), 2 for a usage error.
     """
     setup_logging(verbose, quiet)
+    progress.enable(False)  # the jobs' bar below; no stage lines from inside the jobs
     if scheduler and n_jobs:
         raise click.UsageError("--jobs and --scheduler exclude each other")
     with user_errors(), _os_errors():

@@ -6,6 +6,7 @@ import logging
 
 import click
 
+from .. import progress
 from ..core.parameters import parameterisation
 
 
@@ -115,6 +116,7 @@ def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
         The counts given to the command itself (added to the group's).
     """
     level = max(logging.DEBUG, min(logging.CRITICAL, logging.WARNING - 10 * verbosity(verbose, quiet)))
+    progress.enable(verbosity(verbose, quiet) >= 0)  # the stage lines of a long solve (not -q)
     handler = logging.StreamHandler()
     handler.setFormatter(_Formatter())
     logging.basicConfig(level=level, handlers=[handler], force=True)
