@@ -409,9 +409,6 @@ class _Pairs:
     # CSR pattern of N_ap by (nm, K): order of the entries, column indices, row pointers
     coupling: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = \
         field(default_factory=dict)
-    # the same for the model system N_mm by (nm, unknowns held by the datum)
-    system: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = \
-        field(default_factory=dict)
 
 
 _pairs_cache: OrderedDict[bytes, _Pairs] = OrderedDict()
@@ -552,24 +549,31 @@ def _model_system(pr: _Pairs, blocks: np.ndarray, fixed: int) -> sp.csc_matrix:
     """The model system from its (b, nm, nm) blocks, the first ``fixed`` unknowns (held by the
     datum) left out, as CSC (the CSR of the symmetric matrix).
 
-    Its CSR pattern is fixed by the numbering: where each block entry goes is found once (the
-    CSR of the entries' own numbers, exact in float64) and kept with the pairs, so that each
-    reduction fills it by one gather -- the same matrix, entry for entry, as the CSR of the
-    block matrix sliced, without the conversion and the slice (a quarter of a reduction at
-    5,000 models)."""
-    nb, nm = blocks.shape[0], blocks.shape[1]
+    The same matrix, entry for entry, as the CSR of the block matrix sliced ``[fixed:, fixed:]``,
+    but the slice is made by dropping the first rows and, in the few rows of the first model's
+    neighbours, the leading entries (sorted columns below ``fixed``): scipy's general slice took
+    a quarter of a 12-per-model reduction at 5,000 models."""
+    nm = blocks.shape[1]
     M = pr.diag.size
+    csr = sp.bsr_matrix((blocks, pr.block_col, pr.indptr), shape=(nm * M, nm * M)).tocsr()
     n = nm * M - fixed
-    cached = pr.system.get((nm, fixed))
-    if cached is None:
-        number = np.arange(nb * nm * nm, dtype=float).reshape(nb, nm, nm)
-        where = sp.bsr_matrix((number, pr.block_col, pr.indptr), shape=(nm * M, nm * M)).tocsr()
-        if fixed:
-            where = where[fixed:, fixed:]
-        cached = (where.data.astype(np.int64), where.indices.copy(), where.indptr.copy())
-        pr.system[(nm, fixed)] = cached
-    order, indices, indptr = cached
-    return sp.csc_matrix((blocks.reshape(-1)[order], indices, indptr), shape=(n, n))
+    if not fixed:
+        return sp.csc_matrix((csr.data, csr.indices, csr.indptr), shape=(n, n))
+    indptr, indices = csr.indptr, csr.indices
+    start = int(indptr[fixed])
+    tail = indptr[fixed:] - start  # row pointers of the rows kept, into the entries after start
+    ind = indices[start:]
+    # columns are sorted within each row: those below fixed lead; count them in the rows whose
+    # first column is below fixed (the first model's neighbours)
+    lead_rows = np.flatnonzero((np.diff(tail) > 0) & (ind[np.minimum(tail[:-1], ind.size - 1)] < fixed))
+    keep = np.ones(ind.size, dtype=bool)
+    drop = np.zeros(n + 1, dtype=np.int64)
+    for r in lead_rows:  # at most nm times the first model's neighbours
+        k = int(np.searchsorted(ind[tail[r]:tail[r + 1]], fixed))
+        keep[tail[r]:tail[r] + k] = False
+        drop[r + 1] = k
+    new_indptr = tail - np.cumsum(drop)
+    return sp.csc_matrix((csr.data[start:][keep], ind[keep] - fixed, new_indptr), shape=(n, n))
 
 
 def _check_rank(lu: Factor, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol: float = 1e-14) -> None:
