@@ -2,9 +2,11 @@
 
 A block is a file (``name.csv``) or a folder holding ``block.csv`` and optionally
 ``postcal.yaml`` (overlaid on the common configuration) and ``control.csv``.  Its name (the
-folder name or the file's stem) names its output folder ``<out>/<name>/``; two blocks of one
-batch with the same name are a usage error, so that a name never depends on the order of the
-arguments.
+folder name or the file's stem) names its output folder ``<out>/<name>/``; a name that could
+leave ``--out`` or hide there (``..`` from ``...csv``, ``.`` from ``..csv``, any name starting
+with a dot, control characters) names it by a slug and a hash instead (:func:`folder_name`);
+two blocks of one batch with the same output folder are a usage error, so that a name never
+depends on the order of the arguments.
 
 Every block is solved by :func:`run_one` in a worker process; a failing block becomes a row with
 its message and never stops the others, and so does a worker that dies (``worker died``): the
@@ -12,8 +14,9 @@ dead worker is replaced and the batch goes on.  Workers die with the parent (``P
 on Linux, and a watchdog thread polling the parent elsewhere) and use one BLAS thread, so that
 the outputs of a block do not depend on where, with how many workers or in which order it ran.
 
-Each block's outputs are written atomically (a temporary file in the same folder, then
-``os.replace``) and last of all ``job.json``: the job key (a hash of the block's input files, the
+Each block's outputs are written through one output plan (:mod:`postcal.outputs`: temporary
+files and a staging folder for the figures, moved into place together when the block is done)
+and last of all ``job.json``: the job key (a hash of the block's input files, the
 common configuration, the method and the options) and a hash of every output.  ``--resume``
 skips a block only if its ``job.json`` holds the same key and its outputs are intact, so a run
 killed at any moment is completed by ``--resume`` without redoing finished blocks.
@@ -26,6 +29,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -46,10 +50,11 @@ from .actions import read_settings, solve_file, write_outputs
 from .config import ANGLE_UNITS
 from .core.parameters import RO_NAMES, unit_of
 from .errors import InputError, PostcalError
-from .outputs import pid_alive
+from .outputs import OutputPlan, atomic_write, pid_alive
 from .records import parameters_from_dict
 
 OUTPUTS = ("corrected.csv", "report.json")
+FIGURES = "figures"  # the folder of --plots in a block's output folder
 JOB_FILE = "job.json"
 SUMMARY = "summary.csv"
 # version of job.json, the job key and the outputs; bump when one changes (2: the outputs of
@@ -91,6 +96,41 @@ class Job:
         """The input files of the block (and the common configuration, if given)."""
         return [p for p in (self.block, self.config, self.control, common_config) if p]
 
+    @property
+    def folder(self) -> str:
+        """The name of the block's output folder in ``--out`` (:func:`folder_name`)."""
+        return folder_name(self.name)
+
+
+_PLAIN = re.compile(r"[^./\x00-\x1f\x7f][^/\x00-\x1f\x7f]*")
+
+
+def folder_name(name: str) -> str:
+    """The output folder of a block called ``name``: a name that stays inside ``--out``.
+
+    The name itself when it is a plain folder name: not empty, not starting with a dot (``.``,
+    ``..``, hidden names, postcal's temporaries), no slash or control character, at most 100
+    bytes.  Otherwise a slug (letters, digits, ``.``, ``_``, ``-``; leading dots dropped; at
+    most 60 characters; ``block`` if nothing is left) and the first 8 hexadecimal digits of
+    the name's SHA-256: ``...csv`` (stem ``..``) is written to ``block-<hash>/``, never to the
+    parent of ``--out``.
+
+    Parameters
+    ----------
+    name : str
+        The block's name (its folder's name or its file's stem).
+
+    Returns
+    -------
+    str
+        One path component, never ``.`` or ``..``.
+    """
+    if _PLAIN.fullmatch(name) and len(name.encode("utf-8", "surrogateescape")) <= 100:
+        return name
+    slug = re.sub(r"[^A-Za-z0-9._-]", "_", name).lstrip(".")[:60] or "block"
+    digest = hashlib.sha256(name.encode("utf-8", "surrogateescape")).hexdigest()[:8]
+    return f"{slug}-{digest}"
+
 
 def discover(paths: Iterable[str | os.PathLike[str]]) -> list[Job]:
     """Jobs for block files and folders, in the order given.
@@ -112,7 +152,7 @@ def discover(paths: Iterable[str | os.PathLike[str]]) -> list[Job]:
         No paths, or two paths giving blocks of the same name (naming both paths).
     """
     jobs: list[Job] = []
-    where: dict[str, str] = {}
+    where: dict[str, str] = {}  # output folder -> the path given
     for raw in paths:
         p = Path(raw)
         if p.is_dir():
@@ -127,11 +167,12 @@ def discover(paths: Iterable[str | os.PathLike[str]]) -> list[Job]:
             job = Job(p.stem, str(p.resolve()))
         else:
             job = Job(p.stem or p.name, str(p.absolute()), problem=f"{p}: no such block file or folder")
-        if job.name in where:
-            same = "the same block given twice" if where[job.name] == str(p) else "the same name"
-            raise InputError(f"{where[job.name]} and {p}: {same} ({job.name!r}); the output folder of "
-                             f"a block is its folder or file name, so block names must be unique")
-        where[job.name] = str(p)
+        if job.folder in where:
+            same = "the same block given twice" if where[job.folder] == str(p) else "the same name"
+            raise InputError(f"{where[job.folder]} and {p}: {same} ({job.folder!r}); the output "
+                             "folder of a block is its folder or file name, so block names must be "
+                             "unique")
+        where[job.folder] = str(p)
         jobs.append(job)
     if not jobs:
         raise InputError("no blocks given")
@@ -172,14 +213,17 @@ def check_outputs(jobs: list[Job], out_dir: str | os.PathLike[str], common_confi
         raise InputError(f"{out / SUMMARY}: this is an input; postcal never overwrites its input "
                          f"(choose another --out)")
     for job in jobs:
-        folder = root / job.name
+        folder = root / job.folder
+        if folder.parent != root:  # folder_name gives one plain component: never happens
+            raise InputError(f"{job.block}: block name {job.name!r} gives no output folder "
+                             "inside --out; rename the block")
         if folder == summary:  # a block folder named summary.csv: its outputs would be the summary
-            raise InputError(f"{out / job.name}: the output folder of block {job.name!r} would be "
-                             f"the batch summary {SUMMARY}; rename the block's folder")
+            raise InputError(f"{out / job.folder}: the output folder of block {job.name!r} would "
+                             f"be the batch summary {SUMMARY}; rename the block's folder")
         for src in inputs:
             if src == folder or folder in src.parents:
-                raise InputError(f"{out / job.name}: the output folder of block {job.name!r} holds "
-                                 f"the input {src}; choose another --out")
+                raise InputError(f"{out / job.folder}: the output folder of block {job.name!r} "
+                                 f"holds the input {src}; choose another --out")
         for given in job.inputs():
             if Path(given).exists() and Path(given).parent.resolve() == root:
                 raise InputError(f"{out}: this is the folder of the input {given}; choose another "
@@ -187,7 +231,8 @@ def check_outputs(jobs: list[Job], out_dir: str | os.PathLike[str], common_confi
     if force or resume:
         return
     existing = [out / SUMMARY] if summary.exists() else []
-    existing += [out / j.name for j in jobs if (root / j.name).is_dir() and any((root / j.name).iterdir())]
+    existing += [out / j.folder for j in jobs
+                 if (root / j.folder).is_dir() and any((root / j.folder).iterdir())]
     if existing:
         more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
         raise InputError(f"{existing[0]}: exists already{more}; use --force to replace the outputs, "
@@ -244,44 +289,10 @@ def job_key(job: Job, common_config: str | None, method: str = "rigorous",
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def _replace_atomically(target: str | os.PathLike[str], write: Callable[[Path], Any]) -> None:
-    """``write(tmp)`` to a temporary file beside ``target`` (same suffix), then ``os.replace``:
-    a killed run leaves the old file or none, never a part."""
-    path = Path(target)
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _write_bytes(path: Path, data: bytes) -> None:
-    _replace_atomically(path, lambda tmp: tmp.write_bytes(data))  # no fsync: safe against a
-    # killed process (the page cache survives it), not against a power cut
-
-
-def _replace_folder(target: str | os.PathLike[str], write: Callable[[Path], Any]) -> None:
-    """``write(tmp_folder)``, then swap it in for ``target`` (the old one removed after)."""
-    folder = Path(target)
-    tmp = folder.with_name(f".tmp-{os.getpid()}-{folder.name}")
-    old = folder.with_name(f".old-{os.getpid()}-{folder.name}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        write(tmp)
-        if folder.exists():
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def _output_hashes(folder: Path) -> dict[str, str]:
     return {p.relative_to(folder).as_posix(): _sha256_file(p)
             for p in sorted(folder.rglob("*")) if p.is_file() and p.name != JOB_FILE
-            and not p.name.startswith((".tmp-", ".old-"))}
+            and not any(part.startswith(".") for part in p.relative_to(folder).parts)}
 
 
 def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "rigorous",
@@ -293,7 +304,7 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
     job : Job
         The block.
     out_dir : str
-        The batch's output folder; the block's outputs go to ``out_dir/job.name``.
+        The batch's output folder; the block's outputs go to ``out_dir/job.folder``.
     common_config : str, optional
         The common configuration.
     method : str
@@ -314,10 +325,13 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
     """
     t0 = time.perf_counter()
     row: dict[str, Any] = {"block": job.name, "status": "ok", "message": ""}
-    folder = Path(out_dir) / job.name
+    folder = Path(out_dir) / job.folder
     try:
         if job.problem:
             raise InputError(job.problem)
+        if folder.resolve().parent != Path(out_dir).resolve():  # folder_name: never
+            raise InputError(f"{job.block}: block name {job.name!r} gives no output folder inside "
+                             "--out; rename the block")
         if key is None:
             key = job_key(job, common_config, method, overrides, plots)
         (folder / JOB_FILE).unlink(missing_ok=True)  # from here on the block is not up to date
@@ -327,13 +341,26 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
                             control=job.control if job.control and method == "rigorous" else None)
         report = solved.report()
         folder.mkdir(parents=True, exist_ok=True)
-        write_outputs(solved, corrected=folder / "corrected.csv", report=folder / "report.json",
-                      figures=folder / "figures" if plots else None,  # as postcal solve --plots
-                      put_file=_replace_atomically, put_folder=_replace_folder)
+        plan = OutputPlan(force=True)  # the batch replaces a block's outputs (checked before)
+
+        def figures_staged(target: str | os.PathLike[str], write: Callable[[Path], Any]) -> None:
+            with plan.staged_dir(target, whole=True) as stage:  # the old figures go
+                write(stage)
+
+        with plan:  # every output of the block appears together, or none
+            write_outputs(solved, corrected=folder / "corrected.csv",
+                          report=folder / "report.json",
+                          figures=folder / FIGURES if plots else None,  # as postcal solve --plots
+                          put_folder=figures_staged)
+        if not plots:
+            shutil.rmtree(folder / FIGURES, ignore_errors=True)  # of an earlier run with --plots
         record = {"postcal_job": JOB_FORMAT, "key": key, "block": job.name, "method": method,
                   "outputs": _output_hashes(folder)}
-        _write_bytes(folder / JOB_FILE, (json.dumps(record, indent=2) + "\n").encode("utf-8"))
+        data = (json.dumps(record, indent=2) + "\n").encode("utf-8")
+        atomic_write(folder / JOB_FILE, lambda handle: handle.write(data))
         row.update(summary_of(report))
+        if job.folder != job.name:
+            row["message"] = f"outputs in {job.folder}/"
     except (PostcalError, OSError) as exc:
         row.update(status="failed", message=str(exc))
         _remove_outputs(folder)
@@ -345,19 +372,25 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
 
 
 def _remove_leftovers(folder: Path) -> None:
-    """Temporary files and folders of a run that was killed while writing this block."""
-    if folder.is_dir():
-        for p in folder.glob(".tmp-*"):
-            shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
-        for p in folder.glob(".old-*"):
-            shutil.rmtree(p, ignore_errors=True)
+    """Temporary files and staging folders (``.NAME.PID-XXXX.tmp``) of a run that was killed
+    while writing this block, and those of older versions (``.tmp-*``, ``.old-*``)."""
+    if not folder.is_dir():
+        return
+    for p in [*folder.glob(".*.tmp"), *folder.glob(".tmp-*"), *folder.glob(".old-*")]:
+        pid = p.name[:-len(".tmp")].rsplit(".", 1)[-1].split("-", 1)[0] \
+            if p.name.endswith(".tmp") else ""
+        if pid.isdigit() and int(pid) != os.getpid() and pid_alive(int(pid)):
+            continue  # a running process's (another batch on the same --out)
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
 
 def _remove_outputs(folder: Path) -> None:
-    """After a failure: no outputs that do not belong to the current inputs."""
+    """After a failure: no outputs that do not belong to the current inputs (the figures and
+    report.html of an earlier run with --plots included)."""
     for name in (JOB_FILE, *OUTPUTS):
         with contextlib.suppress(OSError):
             (folder / name).unlink(missing_ok=True)
+    shutil.rmtree(folder / FIGURES, ignore_errors=True)
 
 
 RUNNER: Callable[..., dict[str, Any]] = run_one  # what the workers call (replaceable for fault tests)
@@ -407,7 +440,7 @@ def up_to_date(job: Job, out_dir: str | os.PathLike[str], key: str) -> dict[str,
     dict or None
         Status ``"skipped"``, message ``"up to date"``, the values of its report.
     """
-    folder = Path(out_dir) / job.name
+    folder = Path(out_dir) / job.folder
     try:
         record = json.loads((folder / JOB_FILE).read_text(encoding="utf-8"))
         if record.get("postcal_job") != JOB_FORMAT or record.get("key") != key:

@@ -8,6 +8,7 @@ the numbers it drew (so that tests can check the figure against its data).
 from __future__ import annotations
 
 import base64
+import contextlib
 import functools
 import html
 import sys
@@ -21,7 +22,7 @@ import numpy as np
 
 from .core.design import model_jacobian
 from .core.parameters import RO_NAMES, base_names, parameterisation
-from .errors import InputError
+from .errors import ComputationError, InputError
 from .outputs import atomic_write
 from .records import Blunder, GlobalTest, SolutionRecord
 from .report import (
@@ -519,11 +520,12 @@ def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None =
     if "adjustment" in report and report["adjustment"]["after"].get("control_residuals"):
         jobs.append(("control_points.png", "Control-point residuals",
                      lambda: check_points(report, "control")))
+    names = strip_file_names(list(report["strips"]))
     for s in strips:
-        jobs.append((f"histograms_strip_{_safe(s)}.png", f"Junction discrepancies, strip {s}",
+        jobs.append((f"histograms_strip_{names[s]}.png", f"Junction discrepancies, strip {s}",
                      functools.partial(histograms, report, s)))
         if SolutionRecord.from_dict(report["strips"][s]).unknowns:
-            jobs.append((f"deformation_strip_{_safe(s)}.png", f"Deformation of one model, strip {s}",
+            jobs.append((f"deformation_strip_{names[s]}.png", f"Deformation of one model, strip {s}",
                          functools.partial(deformation, report, s)))
     global _JOBS
     _JOBS = [(out / name, make) for name, _, make in jobs]
@@ -555,27 +557,181 @@ def _draw(i: int) -> dict[str, Any]:
 
 
 def _map_jobs(n: int) -> Iterator[dict[str, Any]]:
-    """The figures in order, drawn by two forked processes when there are many and the machine
+    """The figures in order, drawn by two forked workers when there are many and the machine
     has two cores (the PNG bytes do not depend on it), else here.
 
     Only a process with a single thread forks: a fork copies the locks other threads hold, and
     a child that needs one of them waits for ever (seen in the test suite, where earlier tests
     leave threads behind); ``postcal report`` itself runs one thread."""
-    import multiprocessing as mp
     import os
     import threading
 
     workers = min(2, os.cpu_count() or 1)
-    if (n < PARALLEL_FROM or workers < 2 or "fork" not in mp.get_all_start_methods()
-            or threading.active_count() > 1):
+    if n < PARALLEL_FROM or workers < 2 or not hasattr(os, "fork") or threading.active_count() > 1:
         yield from map(_draw, range(n))
         return
-    with mp.get_context("fork").Pool(workers) as pool:
-        yield from pool.imap(_draw, range(n))
+    yield from _forked(n, workers)
 
 
-def _safe(s: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(s))
+def _forked(n: int, workers: int) -> Iterator[dict[str, Any]]:
+    """:func:`_draw` of 0 .. n-1 in ``workers`` forked processes, results in order.
+
+    Not multiprocessing's Pool: its end sent SIGTERM to the workers, which had inherited the
+    output plan's SIGTERM handler (a Python function, run only between bytecodes); a worker
+    that had just looped back to wait for a task got the signal before it blocked on the
+    task queue's semaphore (held for ever by the terminating parent), so the handler never ran,
+    the worker never ended, and the parent waited for it for ever (about 1 run in 50).  Here
+    each worker restores the default signal actions, takes one figure index at a time over a
+    pipe and sends back its numbers; the parent gives out the next index as a result comes in,
+    and at the end (or on an error) ends the workers by SIGKILL, which cannot be held off, and
+    reaps them.  The workers are registered with :func:`postcal.outputs.track_child`, so that
+    a SIGTERM or SIGINT of the parent ends them too.
+    """
+    import os
+    import pickle
+    import select
+    import signal
+
+    from .outputs import track_child
+
+    procs: list[tuple[int, int, int]] = []  # (pid, task pipe, result pipe) of each worker
+    try:
+        for _ in range(workers):
+            task_r, task_w = os.pipe()
+            result_r, result_w = os.pipe()
+            pid = os.fork()
+            if pid == 0:  # the worker: never returns
+                code = 0
+                try:
+                    for s in (signal.SIGTERM, signal.SIGINT):
+                        signal.signal(s, signal.SIG_DFL)
+                    for fd in [task_w, result_r] + [f for _, a, b in procs for f in (a, b)]:
+                        os.close(fd)
+                    _serve(task_r, result_w, pickle)
+                except BaseException:
+                    code = 1
+                finally:
+                    os._exit(code)
+            track_child(pid)
+            procs.append((pid, task_w, result_r))
+            os.close(task_r)
+            os.close(result_w)
+        nxt = 0
+        for _, task_w, _ in procs[:n]:
+            _send(task_w, nxt.to_bytes(4, "little"))
+            nxt += 1
+        done: dict[int, dict[str, Any]] = {}
+        yielded = 0
+        owner = {r: w for _, w, r in procs}
+        while yielded < n:
+            ready, _, _ = select.select(list(owner), [], [])
+            for r in ready:
+                kind, i, value = pickle.loads(_receive(r))
+                if kind == "error":
+                    raise value
+                done[i] = value
+                if nxt < n:
+                    _send(owner[r], nxt.to_bytes(4, "little"))
+                    nxt += 1
+            while yielded in done:
+                yield done.pop(yielded)
+                yielded += 1
+    finally:
+        for pid, task_w, result_r in procs:
+            for fd in (task_w, result_r):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(pid, 0)
+            track_child(pid, alive=False)
+
+
+def _serve(task_r: int, result_w: int, pickle: ModuleType) -> None:
+    """A figure worker: draw each index received, send back (kind, index, numbers or error)."""
+    while True:
+        head = _read_exactly(task_r, 4)
+        if head is None:
+            return
+        i = int.from_bytes(head, "little")
+        try:
+            reply = pickle.dumps(("ok", i, _draw(i)))
+        except Exception as exc:  # the parent raises it (an OSError of the write is mapped)
+            try:
+                reply = pickle.dumps(("error", i, exc))
+            except Exception:
+                reply = pickle.dumps(("error", i, RuntimeError(f"{type(exc).__name__}: {exc}")))
+        _send(result_w, len(reply).to_bytes(8, "little") + reply)
+
+
+def _send(fd: int, data: bytes) -> None:
+    import os
+
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _read_exactly(fd: int, size: int) -> bytes | None:
+    """``size`` bytes from a pipe; None at its end before the first byte."""
+    import os
+
+    parts: list[bytes] = []
+    got = 0
+    while got < size:
+        chunk = os.read(fd, size - got)
+        if not chunk:
+            if got:
+                raise EOFError("a figure worker's pipe ended inside a message")
+            return None
+        parts.append(chunk)
+        got += len(chunk)
+    return b"".join(parts)
+
+
+def _receive(fd: int) -> bytes:
+    """One message of a figure worker (length first); a worker that died is an error."""
+    head = _read_exactly(fd, 8)
+    body = None if head is None else _read_exactly(fd, int.from_bytes(head, "little"))
+    if body is None:
+        raise ComputationError("a figure worker ended before it sent its figure")
+    return body
+
+
+def strip_file_names(strips: list[str]) -> dict[str, str]:
+    """The part of a per-strip figure's file name for each strip id: unique and safe.
+
+    The id itself when it is plain ASCII (letters, digits, ``-``, ``_``, at most 40 characters)
+    and no other id has it in any case (case-insensitive file systems); otherwise a slug of
+    the id and the first 8 hexadecimal digits of its SHA-256, so that ``A/B``, ``A_B`` and
+    ``A B`` draw three files (``A_B``, ``A_B-<hash>``, ``A_B-<hash>``).
+    """
+    import hashlib
+
+    out: dict[str, str] = {}
+    used: set[str] = set()
+    slugs = [_slug(s) for s in strips]
+    plain = {s: slug == str(s) and 0 < len(slug) <= 40 for s, slug in zip(strips, slugs)}
+    for s in strips:  # the plain ids first: they keep their names whatever the order
+        if plain[s]:
+            out[s] = str(s)
+            used.add(str(s).lower())
+    for s, slug in zip(strips, slugs):
+        if s in out:
+            continue
+        name = f"{slug[:40]}-{hashlib.sha256(str(s).encode('utf-8')).hexdigest()[:8]}"
+        k = 2
+        while name.lower() in used:  # a plain id that happens to look like a hashed name
+            name = f"{name}-{k}"
+            k += 1
+        used.add(name.lower())
+        out[s] = name
+    return out
+
+
+def _slug(s: str) -> str:
+    return "".join(c if c.isascii() and (c.isalnum() or c in "-_") else "_" for c in str(s))
 
 
 def _section_links(text: str, sections: set[str]) -> str:

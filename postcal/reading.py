@@ -34,8 +34,7 @@ from .core.block import (
 from .core.block import MAX_LISTED as _MAX_LISTED
 from .core.block import lines_of as _lines_of
 from .errors import InputError
-from .outputs import OutputPlan, Writer
-from .outputs import atomic_write as write_atomically
+from .outputs import OutputPlan, atomic_write
 from .yamlsafe import load_yaml
 
 # Block, Control and the kinds live in postcal.core.block; they stay importable from here
@@ -617,11 +616,6 @@ def check_writable(path: str | os.PathLike[str] | None, force: bool, inputs: tup
     plan = OutputPlan([("an input file", s) for s in inputs], force)
     plan.add("output", path)
     plan.check()
-
-
-def atomic_write(path: str | os.PathLike[str], write: Writer) -> None:
-    """Write through ``write(handle)`` atomically (see :func:`postcal.outputs.atomic_write`)."""
-    write_atomically(path, write)
 
 
 def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:

@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from postcal.batch import _replace_atomically, discover, run_batch, run_one
+from postcal.batch import discover, run_batch, run_one
 from postcal.cli import main
 
 from .test_batch import small_blocks
@@ -168,12 +168,14 @@ def test_interrupted_write_leaves_the_old_file(tmp_path):
     target = tmp_path / "report.json"
     target.write_text("old")
 
-    def half(tmp: Path) -> None:
-        tmp.write_text("new, but not fin")
+    def half(handle) -> None:
+        handle.write(b"new, but not fin")
         raise KeyboardInterrupt
 
+    from postcal.outputs import atomic_write  # the one writer, also of postcal batch
+
     with pytest.raises(KeyboardInterrupt):
-        _replace_atomically(target, half)
+        atomic_write(target, half)
     assert target.read_text() == "old" and list(tmp_path.iterdir()) == [target]
 
 

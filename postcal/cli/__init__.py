@@ -13,13 +13,14 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+from typing import NoReturn
 
 import click
 
 from .. import __version__
 from ..threads import ENV as THREADS_ENV
 from ..threads import blas_threads, requested
-from .errors import PREFIX, ComputationProblem, show_error
+from .errors import PREFIX, ComputationProblem, InputProblem, show_error
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
@@ -53,14 +54,41 @@ def _blas_env(threads: int | None) -> None:
 
 
 
+def _exit_flushed(code: int) -> NoReturn:
+    """Exit with ``code`` once what is left for stdout is written; if it cannot be (a closed
+    pipe, a full device), say so and exit 1."""
+    try:
+        sys.stdout.flush()
+    except (OSError, ValueError) as exc:  # a stream without the checks of checked_stdout
+        from ..outputs import silence_stdout, write_error
+
+        silence_stdout()
+        error = write_error(exc, "standard output", "the output is cut") \
+            if isinstance(exc, OSError) else exc
+        click.echo(f"{PREFIX}: error: {error}", file=sys.stderr)
+        sys.exit(code or 1)
+    except Exception as exc:  # a postcal error of checked_stdout's stream
+        click.echo(f"{PREFIX}: error: {exc}", file=sys.stderr)
+        sys.exit(code or 1)
+    sys.exit(code)
+
+
 class PostcalGroup(click.Group):
     """A click group that prints every error with the ``postcal: error:`` prefix and imports a
     command's module only when the command is used."""
 
     def invoke(self, ctx: click.Context) -> object:
-        """Run the command; a closed stdout is exit 1 with a message (click would exit silently)."""
+        """Run the command; a closed stdout is exit 1 with a message (click would exit silently),
+        and so is any other failure to write the results to stdout (a full device)."""
+        from ..errors import InputError, PostcalError
+        from ..outputs import checked_stdout  # numpy-free: loaded when needed
+
+        checked_stdout()  # every byte written or an error (also with PYTHONUNBUFFERED)
         try:
             return super().invoke(ctx)
+        except PostcalError as exc:  # writing the summary failed: outside the command's guard
+            problem = InputProblem if isinstance(exc, InputError) else ComputationProblem
+            raise problem(str(exc)) from None
         except BrokenPipeError:
             from ..outputs import silence_stdout  # numpy-free help: loaded when needed
 
@@ -76,10 +104,12 @@ class PostcalGroup(click.Group):
         try:
             super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except click.exceptions.Exit as exc:
-            sys.exit(exc.exit_code)
+            _exit_flushed(exc.exit_code)
+        except SystemExit as exc:  # a command's own exit status (batch: 1 when a block failed)
+            _exit_flushed(exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 1)
         except click.ClickException as exc:
             show_error(exc)
-            sys.exit(exc.exit_code)
+            _exit_flushed(exc.exit_code)
         except (click.exceptions.Abort, KeyboardInterrupt):
             click.echo("postcal: error: interrupted", file=sys.stderr)
             sys.exit(130)
@@ -91,7 +121,7 @@ class PostcalGroup(click.Group):
             click.echo(f"{PREFIX}: error: standard output: the reader closed the pipe before the "
                        "output was complete; the output is cut", file=sys.stderr)
             sys.exit(1)
-        sys.exit(0)
+        _exit_flushed(0)
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return list(COMMANDS)

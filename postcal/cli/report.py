@@ -12,7 +12,7 @@ import click
 
 from ..errors import InputError
 from ..figures import require_matplotlib, write_report
-from ..outputs import OutputPlan
+from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 
@@ -50,7 +50,7 @@ def report_cmd(report_path: str, out_dir: str, per_strip: bool, force: bool, ver
 
     Block-level figures always; per-strip figures for the strips that fail a test, or for all
     with --per-strip. Progress on stderr when it takes more than a second (not with -q).
-    An existing report.html is replaced only with --force.
+    Existing figures and report.html are replaced only with --force.
 
     \b
     Examples:
@@ -63,7 +63,7 @@ def report_cmd(report_path: str, out_dir: str, per_strip: bool, force: bool, ver
     with user_errors():
         require_matplotlib()
         plan = OutputPlan([("the report", report_path)], force)
-        plan.add("--out", out_dir, kind="dir", names=("report.html",))
+        plan.add("--out", out_dir, kind="dir", names=FIGURE_NAMES, patterns=FIGURE_PATTERNS)
         plan.check()  # before any work: an input among the outputs, no parent folder, read-only
         report = load_report(report_path)
         t0 = time.perf_counter()
@@ -80,7 +80,7 @@ def report_cmd(report_path: str, out_dir: str, per_strip: bool, force: bool, ver
             else:
                 click.echo(text, err=True)
 
-        with plan, plan.immediate_dir(out_dir):  # what a failed run drew is removed again
-            page, figures = write_report(report, out_dir, per_strip=per_strip or None,
+        with plan, plan.staged_dir(out_dir) as stage:  # moved into --out when all are drawn
+            page, figures = write_report(report, stage, per_strip=per_strip or None,
                                          progress=progress)
-    click.echo(f"{len(figures)} figures and {page}")
+        click.echo(f"{len(figures)} figures and {Path(out_dir) / page.name}")

@@ -111,13 +111,13 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
             log.warning("%d row(s) written uncorrected (%s); see the column %s", sum(flags.values()),
                         ", ".join(f"{k}: {v}" for k, v in flags.items() if v), FLAG_COLUMN)
 
-        def figures_now(folder: PathLike, write: Any) -> None:
-            with plan.immediate_dir(folder):  # report.html embeds the figures read back
-                write(folder)
+        def figures_staged(folder: PathLike, write: Any) -> None:
+            with plan.staged_dir(folder) as stage:  # drawn there, moved in with the other outputs
+                write(stage)
 
         with plan:  # outputs appear together at the end, or not at all
             page = write_outputs(solved, corrected=output, report=report_path, points=points_path,
-                                 figures=plots_dir, put_folder=figures_now)
+                                 figures=plots_dir, put_folder=figures_staged)
         if page is not None:
             log.info("figures and %s", page)
     text = solved.summary(full=full or None)
