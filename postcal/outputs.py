@@ -60,7 +60,17 @@ FIGURE_NAMES = ("report.html", "parameters.png", "correlations.png", "check_poin
 FIGURE_PATTERNS = ("histograms_strip_*.png", "deformation_strip_*.png")
 
 _TEMPS: set[str] = set()  # temporaries of this process not yet renamed: removed on a signal
-_ACTIVE: list[OutputPlan] = []  # the plan whose writes are staged (innermost last)
+
+
+class _Plans(threading.local):
+    """The plans of one thread whose writes are staged (innermost last): per thread, so that
+    blocks solved in threads of one process (a Dask worker) never stage into each other's."""
+
+    def __init__(self) -> None:
+        self.stack: list[OutputPlan] = []
+
+
+_PLANS = _Plans()
 
 
 class BrokenOutput(ComputationError):
@@ -172,14 +182,14 @@ class OutputPlan:
     # --- staging ---------------------------------------------------------------------------------
 
     def __enter__(self) -> OutputPlan:
-        _ACTIVE.append(self)
+        _PLANS.stack.append(self)
         _install_handlers()
         return self
 
     def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        if self in _ACTIVE:
-            _ACTIVE.remove(self)
+        if self in _PLANS.stack:
+            _PLANS.stack.remove(self)
         try:
             if exc is None:
                 self._commit()
@@ -216,9 +226,9 @@ class OutputPlan:
         except OSError as exc:
             raise write_error(exc, str(folder)) from None
         _TEMPS.add(stage)
-        active = self in _ACTIVE
+        active = self in _PLANS.stack
         if active:
-            _ACTIVE.remove(self)  # the files of the staging folder are written at once
+            _PLANS.stack.remove(self)  # the files of the staging folder are written at once
         try:
             yield Path(stage)
         except BaseException:
@@ -226,7 +236,7 @@ class OutputPlan:
             raise
         finally:
             if active:
-                _ACTIVE.append(self)
+                _PLANS.stack.append(self)
         self._pending.append(_Staged(stage, str(target), folder=True, whole=whole))
 
     def dir_created(self, path: Path) -> None:
@@ -356,7 +366,7 @@ def atomic_write(path: str | os.PathLike[str], write: Writer) -> None:
         Any other failure to write (a full device, a quota, a file-size limit; a closed pipe
         is a :class:`BrokenOutput`); the target is untouched.
     """
-    plan = _ACTIVE[-1] if _ACTIVE else None
+    plan = _PLANS.stack[-1] if _PLANS.stack else None
     target = str(path)
     if target != "-":
         target = os.path.realpath(target)  # through a symlink: the link keeps pointing there
@@ -638,7 +648,7 @@ def _forget_parent_state() -> None:
     ends by a signal (the figures of ``--plots``) would remove the outputs its parent has
     staged, and a write of the child would be staged in a plan that it never commits."""
     _TEMPS.clear()
-    _ACTIVE.clear()
+    _PLANS.stack.clear()
     _CHILDREN.clear()
 
 
@@ -677,12 +687,12 @@ def _restore_handlers() -> None:
 @contextlib.contextmanager
 def no_plan() -> Iterator[None]:
     """Writes inside are immediate even within a plan (e.g. files that are read back at once)."""
-    saved = list(_ACTIVE)
-    _ACTIVE.clear()
+    saved = list(_PLANS.stack)
+    _PLANS.stack.clear()
     try:
         yield
     finally:
-        _ACTIVE[:] = saved
+        _PLANS.stack[:] = saved
 
 
 __all__ = ["OutputPlan", "atomic_write", "BrokenOutput", "checked_stdout", "silence_stdout",

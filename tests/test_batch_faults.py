@@ -147,7 +147,7 @@ def test_killed_worker_then_killed_parent_then_resume(tmp_path):
     assert set(table.loc[table["block"].isin(finished), "status"]) == {"skipped"}
     assert set(table.loc[~table["block"].isin(finished), "status"]) == {"ok"}
     assert f"{len(finished)} skipped (up to date)" in r.output
-    assert not list(out.glob("*/.tmp-*"))  # what the killed run was writing is cleaned up
+    assert not list(out.glob("*/.*"))  # what the killed run was writing is cleaned up
 
     reference = run_batch(discover(paths), str(tmp_path / "ref"), common, "direct", n_jobs=2)
     values = [c for c in table.columns if c not in ("status", "message", "seconds")]
@@ -222,16 +222,19 @@ class SlowWrite:
         if job.name != self.slow:
             return run_one(job, *args, **kwargs)
         import postcal.reading
+        from postcal.outputs import atomic_write
 
         real = postcal.reading.write_csv
 
         def slow(path, table):
-            real(path, table)
-            with open(path, "ab") as handle:
+            def write(handle):
+                handle.write(table.to_csv(index=False).encode())
                 for _ in range(3000):
                     handle.write(b"0,0,0\n" * 200)
                     handle.flush()
                     time.sleep(0.01)
+
+            atomic_write(path, write)  # the temporary of the one writer grows slowly
 
         postcal.reading.write_csv = slow
         try:
@@ -268,12 +271,12 @@ def test_sigkill_of_a_batch_during_a_large_write_then_resume(tmp_path):
     parent = subprocess.Popen([sys.executable, "-c", SLOW_PARENT.format(root=str(ROOT), slow="b01"),
                                *args, "--resume"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 180
-    while not (tmps := list((out / "b01").glob(".tmp-*-corrected.csv"))) or \
+    while not (tmps := list((out / "b01").glob(".corrected.csv.*-*.tmp"))) or \
             tmps[0].stat().st_size < 100_000:  # well inside the write
         assert parent.poll() is None, parent.stderr.read().decode()
         assert time.monotonic() < deadline, "the write of b01 never started"
         time.sleep(0.05)
-    worker = int(tmps[0].name.split("-")[1])
+    worker = int(tmps[0].name[len(".corrected.csv."):].split("-")[0])
     parent.send_signal(signal.SIGKILL)
     os.kill(worker, signal.SIGKILL)
     parent.wait()
@@ -289,7 +292,7 @@ def test_sigkill_of_a_batch_during_a_large_write_then_resume(tmp_path):
     table = pd.read_csv(out / "summary.csv")
     assert dict(zip(table["block"], table["status"])) == {"b00": "skipped", "b01": "ok",
                                                           "b02": "skipped", "b03": "skipped"}
-    assert not list(out.glob("*/.tmp-*"))
+    assert not list(out.glob("*/.*"))
     run_batch(discover(paths), str(tmp_path / "ref"), common, "direct", n_jobs=1)
     for p in paths:
         for name in ("corrected.csv", "report.json"):

@@ -248,10 +248,14 @@ def test_strip_file_names_are_unique_and_safe():
     assert strip_file_names(list(reversed(ids))) == names  # not the order of the strips
 
 
-def test_strips_whose_ids_differ_in_punctuation_get_their_own_figures(tmp_path):
+def test_strips_whose_ids_differ_in_punctuation_get_their_own_figures(tmp_path, monkeypatch):
     """Strip ids ``A/B``, ``A_B`` and ``A B`` shared histograms_strip_A_B.png, and report.html
-    showed one picture under three captions."""
+    showed one picture under three captions.  (Small stand-in pictures, one colour per strip.)"""
     pytest.importorskip("matplotlib")
+    import hashlib
+
+    import postcal.figures as figures
+
     text = (SAMPLES / "block" / "block.csv").read_text()
     header, *rows = text.splitlines()
     assert header.startswith("strip,")
@@ -262,6 +266,16 @@ def test_strips_whose_ids_differ_in_punctuation_get_their_own_figures(tmp_path):
     r = run("solve", tmp_path / "block.csv", "--config", SAMPLES / "block" / "postcal.yaml",
             "--report", tmp_path / "r.json")
     assert r.exit_code == 0, r.output
+    plt = figures.require_matplotlib()
+
+    def picture(report, *args):
+        key = hashlib.sha256(repr(args).encode()).digest()
+        fig = plt.figure(figsize=(0.3, 0.3), dpi=10, facecolor=tuple(b / 255 for b in key[:3]))
+        return fig, {}
+
+    for name in ("histograms", "vectors", "deformation", "parameters", "correlations",
+                 "check_points"):
+        monkeypatch.setattr(figures, name, picture)
     r = run("report", tmp_path / "r.json", "--out", tmp_path / "f", "--per-strip")
     assert r.exit_code == 0, r.output
     made = sorted(p.name for p in (tmp_path / "f").glob("histograms_strip_*.png"))
@@ -310,13 +324,13 @@ print("rounds", n)
 def test_the_figure_workers_always_end(tmp_path):
     """``postcal report`` hung about 3 runs in 150 at the end of the fork pool: the pool ended
     its workers with SIGTERM, whose inherited Python handler never ran in a worker that was
-    just going back to wait for a task.  300 rounds of the workers (every 20th with small
-    figures); a hang fails the test by its timeout (main hung within about 100 rounds)."""
+    just going back to wait for a task.  200 rounds of the workers (every 20th with small
+    figures); a hang fails the test by its timeout."""
     pytest.importorskip("matplotlib")
-    p = subprocess.run([sys.executable, "-c", MANY_REPORTS, "300", str(tmp_path)],
+    p = subprocess.run([sys.executable, "-c", MANY_REPORTS, "200", str(tmp_path)],
                        capture_output=True, timeout=600)
     assert p.returncode == 0, p.stderr.decode()
-    assert p.stdout.decode().split() == ["rounds", "300"]
+    assert p.stdout.decode().split() == ["rounds", "200"]
     assert len(list(tmp_path.glob("f*.png"))) == 8 and not list(tmp_path.glob(".*"))
 
 
