@@ -144,6 +144,24 @@ def test_a_file_that_appears_during_the_run_is_not_replaced(tmp_path, monkeypatc
     assert other.read_bytes().startswith(b"strip,model,point") and (tmp_path / "r.json").exists()
 
 
+@POSIX
+def test_two_runs_started_together_on_one_output(tmp_path):
+    """The reproduction of the issue: two solves with the same -o and --report, no --force.
+    Whatever the interleaving, one run writes both files and exits 0, the other exits 2 (at
+    the check, or at the final step) and replaces nothing."""
+    args = ["solve", STRIP / "block.csv", "--config", STRIP / "postcal.yaml", "-o",
+            tmp_path / "o.csv", "--report", tmp_path / "r.json"]
+    runs = [_postcal(*args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for _ in range(2)]
+    results = [(p.wait(timeout=300), p.stderr.read().decode()) for p in runs]
+    for p in runs:
+        p.stderr.close()
+    assert sorted(code for code, _ in results) == [0, 2], results
+    loser = next(text for code, text in results if code == 2)
+    assert "Traceback" not in loser and ("exists already" in loser or "another process" in loser)
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["o.csv", "r.json"]
+    assert (tmp_path / "o.csv").read_bytes().startswith(b"strip,model,point")
+
+
 def test_a_figure_that_appears_during_the_run_is_not_replaced(tmp_path, monkeypatch):
     """The staged figures move in like the files: the first conflict undoes every link made."""
     pytest.importorskip("matplotlib")
