@@ -615,14 +615,18 @@ def _remove_stale(folder: Path, name: str) -> None:
 
 
 def pid_alive(pid: int) -> bool:
-    """Whether a process ``pid`` exists (also when it belongs to someone else)."""
+    """Whether a process ``pid`` runs (also when it belongs to someone else); a zombie (killed,
+    not yet reaped: its temporaries are stale) does not."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except OSError:
-        return True  # exists, owned by someone else
-    return True
+        pass  # exists, owned by someone else
+    try:  # Linux: the state after the command name in /proc/PID/stat
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[-1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 # --- signals -------------------------------------------------------------------------------------

@@ -232,16 +232,23 @@ def test_summary_onto_a_full_device_is_an_error(tmp_path):
 
 
 @POSIX
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
-def test_an_interrupted_report_leaves_no_figure_folder(tmp_path, signum):
-    """SIGTERM or SIGINT while drawing: before, a new figure folder with part of its PNGs."""
+@pytest.mark.parametrize("command, signum", [("report", signal.SIGTERM), ("report", signal.SIGINT),
+                                             ("solve", signal.SIGTERM)])
+def test_an_interrupted_drawing_leaves_no_figure_folder(tmp_path, command, signum):
+    """SIGTERM or SIGINT while ``postcal report`` or ``solve --plots`` draws: before, a new
+    figure folder with part of its PNGs.  Now no folder, no other output, no temporary."""
     pytest.importorskip("matplotlib")
-    r = run("solve", SAMPLES / "block" / "block.csv", "--config",
-            SAMPLES / "block" / "postcal.yaml", "--report", tmp_path / "r.json")
+    block = SAMPLES / "block"
+    r = run("solve", block / "block.csv", "--config", block / "postcal.yaml", "--report",
+            tmp_path / "r.json")
     assert r.exit_code == 0, r.output
     out = tmp_path / "figs"
-    p = _postcal("report", tmp_path / "r.json", "--out", out, "--per-strip",
-                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    if command == "report":
+        args = ["report", tmp_path / "r.json", "--out", out, "--per-strip"]
+    else:
+        args = ["solve", block / "block.csv", "--config", block / "postcal.yaml", "-o",
+                tmp_path / "c.csv", "--plots", out]
+    p = _postcal(*args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
     while not (list(tmp_path.glob(".figs.*.tmp/*.png")) or list(out.glob("*.png"))):
         assert time.time() < deadline and p.poll() is None, "no figure was ever drawn"
