@@ -713,6 +713,8 @@ def strip_file_names(strips: list[str]) -> dict[str, str]:
     used: set[str] = set()
     slugs = [_slug(s) for s in strips]
     plain = {s: slug == str(s) and 0 < len(slug) <= 40 for s, slug in zip(strips, slugs)}
+    folded = [str(s).lower() for s in strips if plain[s]]
+    plain = {s: p and folded.count(str(s).lower()) == 1 for s, p in plain.items()}  # S1 and s1
     for s in strips:  # the plain ids first: they keep their names whatever the order
         if plain[s]:
             out[s] = str(s)

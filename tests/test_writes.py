@@ -265,9 +265,10 @@ def test_an_interrupted_drawing_leaves_no_figure_folder(tmp_path, command, signu
 def test_strip_file_names_are_unique_and_safe():
     from postcal.figures import strip_file_names
 
-    ids = ["A/B", "A_B", "A B", "S1", "s1", "..", "é", "A_B-" + "0" * 8]
+    ids = ["A/B", "A_B", "A B", "S1", "s1", "S2", "..", "é", "A_B-" + "0" * 8]
     names = strip_file_names(ids)
-    assert names["A_B"] == "A_B" and names["S1"] == "S1"  # plain ids keep their names
+    assert names["A_B"] == "A_B" and names["S2"] == "S2"  # plain ids keep their names
+    assert names["S1"] != "S1" and names["s1"] != "s1"  # one file on a case-insensitive disk
     assert len({v.lower() for v in names.values()}) == len(ids)
     assert all(re.fullmatch(r"[A-Za-z0-9_-]+", v) for v in names.values()), names
     assert strip_file_names(list(reversed(ids))) == names  # not the order of the strips
