@@ -183,7 +183,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
                        diag.blunders, diag.reliability, diag.before, after,
                        figure_data(block, geom, pairs, rows, corr, D_after), diag.components,
                        _method_notes(method, control, solved.block) + (describe_flights(flights),),
-                       flights)
+                       flights, getattr(fitter, "control_tests", None))
 
 
 def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarray) -> _Solved:

@@ -384,6 +384,7 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
     if left := uncorrected(report):
         lines += wrap(left + " (column correction_flag of the corrected file)")
     lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(report, full)
+    lines += control_lines(report.get("control_tests"))
     if "adjustment" in report:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
         lines += _before_after(report["adjustment"])
@@ -445,6 +446,7 @@ def render_adjustment(rep: dict[str, Any]) -> str:
         lines.append(f"  check-point RMSE (mm) over {chk['count']}  {_xyz(chk['rmse'])}")
     else:
         lines.append("  check-point RMSE: no check points with reference coordinates")
+    lines += control_lines(rep.get("control_tests"))
     return "\n".join(lines)
 
 
@@ -582,3 +584,12 @@ def render_prediction(rep: dict[str, Any]) -> str:
                     lines.append(f"  {sch['rows']:>4} {sch['pairs']:<10} {sch['control']:<9} "
                                  f"{meth:<8}" + "".join(cells))
     return "\n".join(lines) + "\n"
+
+
+def control_lines(doc: Mapping[str, Any] | None) -> list[str]:
+    """The [[Control]] section: the data snooping of the control (none: no lines)."""
+    if not doc:
+        return []
+    from .control_tests import summary_lines  # lazy: the summary of a report without control
+
+    return summary_lines(doc)

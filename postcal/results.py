@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from .adjustment import Observations, Reduced, State, transformed_rows
+from .control_tests import ControlTests
 from .core.block import Block
 from .core.estimation import Estimate, FTest
 from .records import (
@@ -281,6 +282,7 @@ class SolveResult:
     variance_components: dict[str, ComponentsRecord] | None = None
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
     flights: dict[str, Any] | None = None  # per strip: first and last photo, photos, azimuth (deg)
+    control_tests: ControlTests | None = None  # the data snooping of the control (rigorous)
 
     def to_dict(self, figures: bool = True) -> dict[str, Any]:
         """The JSON report; ``figures`` False leaves out the figure data (``figures`` null: what
@@ -304,8 +306,16 @@ class SolveResult:
             {k: v.to_dict() for k, v in self.variance_components.items()},
             "config": self.config, "warnings": list(self.warnings), "notes": list(self.notes),
             "flights": self.flights,
+            "control_tests": self._control_tests(),
             **self._adjustments(),
         }
+
+    def _control_tests(self) -> dict[str, Any] | None:
+        """The control test, the rejected points with their error after the re-adjustment."""
+        t, after = self.control_tests, self.adjustment_after
+        if t is None:
+            return None
+        return (t if after is None else t.with_errors(after.point_ids, after.points)).to_dict()
 
     def _adjustments(self) -> dict[str, Any]:
         if self.adjustment_before is None or self.adjustment_after is None:
@@ -344,6 +354,7 @@ class AdjustResult:
     n_models: np.ndarray = field(repr=False)  # (P,) models holding the point
     control_residuals: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
     check_errors: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
+    control_tests: ControlTests | None = None  # the data snooping of the control (postcal adjust)
 
     @classmethod
     def build(cls, block: Block, obs: Observations, state: State, red: Reduced, iterations: int,
@@ -393,6 +404,8 @@ class AdjustResult:
             "control_residuals": {k: [None if np.isnan(x) else x for x in v]
                                   for k, v in self.control_residuals.items()},
             "positions": self._positions(),
+            "control_tests": None if self.control_tests is None else
+            self.control_tests.with_errors(self.point_ids, self.points).to_dict(),
         }
 
     def _positions(self) -> dict[str, list[float]]:

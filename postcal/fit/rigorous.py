@@ -12,7 +12,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .. import variance
+from .. import control_tests, variance
 from ..adjustment import (
     COMPONENTS,
     Components,
@@ -51,6 +51,8 @@ class Rigorous:
         self.block, self.cfg = block, cfg
         self.rows, self.pairs = rows, pairs  # the tie pairs, for the blunder screening
         self.ctrl, self.check = control_map(block, control, cfg.adjustment)
+        self.control_source = control.source if control is not None else ""
+        self.control_tests: control_tests.ControlTests | None = None
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
         self.J[block.kind != KIND_PC] = J_active
         self.row_strip = block.model_strip[block.row_model]
@@ -175,6 +177,32 @@ class Rigorous:
         """Blunders screened out, then the variance components estimated."""
         self.screen(self.rows, self.pairs, self.f)
         self.estimate_variance()
+        self.test_control()
+
+    def test_control(self) -> None:
+        """Data snooping of the control (:mod:`postcal.control_tests`) in the self-calibrating
+        adjustment of the whole block; a rejected point leaves the datum of every solution."""
+        est = self.cfg.estimation
+        if not self.ctrl or not est.snooping:
+            return
+        rows = np.flatnonzero(~self.excluded)
+        setup, a, c = Setup(self.cfg, self.f), self.cfg.adjustment, self.comp
+
+        def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> control_tests.Fitted:
+            obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
+                               ctrl, (c.sd_xy, c.sd_z), self.noise, c.sigma_t,
+                               exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd)
+            warm = self.state if self.state is not None and \
+                self.state.X.shape[0] == obs.point_ids.size else None
+            state, red, _, converged = iterate(obs, warm, a.max_iterations, a.tolerance,
+                                               self.J[obs.rows])
+            param = choose(red.normals, setup)
+            return control_tests.Fitted(obs, state, red, setup.solve(red.normals, param)
+                                        if param.names else None, converged)
+
+        self.ctrl, self.control_tests, _ = control_tests.snoop_control(
+            fit, self.ctrl, self.block, self.control_source, est.snooping_alpha,
+            "self-calibrating")
 
     def strip_normals(self, s: int, part: slice) -> Fit:
         neq, n_obs, _ = self._reduce(np.flatnonzero(self.row_strip == s))
