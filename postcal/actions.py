@@ -70,14 +70,16 @@ class Solved:
 
 
 def solve_file(block: Source, cfg: Config, method: str = "rigorous",
-               control: Source | None = None) -> Solved:
+               control: Source | None = None, unconverged: bool = False) -> Solved:
     """Read ``block`` (and ``control``, rigorous method), solve and correct it.  Errors of the
-    computation name the block file."""
+    computation name the block file; an adjustment that did not converge is one
+    (``unconverged``: solved and corrected anyway, marked in the report)."""
     data = reading.read_block(block)
     ctrl = reading.read_control(control, data) if control is not None else None
     with warnings.catch_warnings(), naming(data.source):
         warnings.simplefilter("ignore")  # they are in the report and the summary
-        result = pipeline.solve(data, cfg, method=method, control=ctrl)
+        result = pipeline.solve(data, cfg, method=method, control=ctrl,
+                                **({"unconverged": True} if unconverged else {}))
     corrected = corrected_table(data, result.corrections, result.blunders)
     return Solved(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()))
 

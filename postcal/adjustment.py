@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .config import Adjustment
+from .control_datum import datum_check
 from .core.block import KIND_CHECK, KIND_CONTROL, Block
 from .core.block import Control as Control  # re-exported: users import it from here
 from .core.estimation import Normals
@@ -652,6 +653,7 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
             ctrl[p] = (xyz, sd)
         elif kind_of[p] == KIND_CHECK:
             check[p] = xyz
+    datum_check(block, ctrl, control.source)  # another datum, an offset: an error or a warning
     return ctrl, check
 
 

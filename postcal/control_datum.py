@@ -39,14 +39,15 @@ def datum_check(block: Block, ctrl: dict[int, tuple[np.ndarray, np.ndarray]], so
         return
     P = block.point_ids.size
     cnt = np.maximum(np.bincount(block.row_point, minlength=P), 1)
-    own = np.column_stack([np.bincount(block.row_point, block.xyz[:, i], P) for i in range(3)])
-    own /= cnt[:, None]
+    own = np.column_stack([np.bincount(block.row_point, block.xyz[:, i], P)
+                           for i in range(3)]) / cnt[:, None]
     ids = np.fromiter(ctrl, dtype=int, count=len(ctrl))
     ref = np.array([ctrl[p][0] for p in ids])
     sd = np.array([ctrl[p][1] for p in ids])
     d = np.where(np.isfinite(sd), ref - own[ids], np.nan)
     extent = max(float(np.ptp(block.xyz[:, :2], axis=0).max()), 1.0)
-    gross, far = [], []
+    gross: list[str] = []
+    far: list[str] = []
     for i, a in enumerate("xyz"):
         di = d[np.isfinite(d[:, i]), i]
         if di.size < 2:

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from .adjustment import Observations, Reduced, State, back_substitute
+from .adjustment import Observations, Reduced, State, back_substitute, iterate, observations
 from .core.block import MAX_LISTED, Block
 from .core.estimation import (
     Estimate,
@@ -51,7 +51,7 @@ from .core.estimation import (
 from .errors import DataWarning, InputError
 
 __all__ = ["ControlPoint", "ControlTests", "Fitted", "control_statistics", "snoop_control",
-           "summary_lines"]
+           "plain_fit", "summary_lines"]
 
 XYZ = tuple[float, float, float]
 MIN_REDUNDANCY = 1e-5  # below it a control coordinate cannot be tested (its error is absorbed)
@@ -151,15 +151,17 @@ def summary_lines(doc: Mapping[str, Any] | None) -> list[str]:
     """The [[Control]] lines of a printed summary from ``control_tests`` of a report."""
     if not doc:
         return []
+    from .report import wrap  # lazy: the report module renders, this one computes
+
     t = ControlTests.from_dict(doc)
     crit = ", ".join(f"{v:.2f}" for v in t.critical_w.values())
-    lines = ["", f"[[Control]] data snooping of the control ({t.source}, {t.adjustment} "
-                 f"adjustment, alpha0 {t.alpha0:g}, critical |w| {crit})"]
+    lines = [""] + wrap(f"[[Control]] data snooping of the control ({t.source}, {t.adjustment} "
+                        f"adjustment, alpha0 {t.alpha0:g}, critical |w| {crit})", "")
     mdb = "  ".join(f"{k} {1000 * v:.0f}" for k, v in t.mdb_m.items() if v is not None)
-    lines.append(f"  {t.tested} control points tested; minimal detectable blunder, median (mm): "
-                 f"{mdb or '-'}")
+    lines += wrap(f"{t.tested} control points tested; minimal detectable blunder, median (mm): "
+                  f"{mdb or '-'}")
     if t.untestable:
-        lines.append(f"  not testable (redundancy ~ 0): {_listing(list(t.untestable))}")
+        lines += wrap(f"not testable (redundancy ~ 0): {_listing(list(t.untestable))}")
     if not t.rejected:
         lines.append("  none rejected" + ("" if t.largest_kept is None else
                                           f" (largest |w| {t.largest_kept.normalised_residual:.1f}"
@@ -197,6 +199,7 @@ class Fitted:
     red: Reduced
     estimate: Estimate | None = None  # the deformation parameters (None: plain adjustment)
     converged: bool = True
+    iterations: int = 0
 
     @property
     def neq(self) -> Normals:
@@ -310,19 +313,17 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
         cands = np.flatnonzero(failing)
         cands = cands[np.argsort(-(worst[cands] / k[cands]), kind="stable")]
         chosen = None
-        for c in cands:
-            pid = int(obs.point_ids[pts[c]])
-            if _still_fixed(ctrl, pid):
-                chosen = c
+        for i in cands:
+            if _still_fixed(ctrl, int(obs.point_ids[pts[i]])):
+                chosen = int(i)
                 break
-        def entry(c: int) -> ControlPoint:
-            return _point(block, obs, ctrl, int(pts[c]), v[c], r[c], float(worst[c]), s0, sd[c],
-                          rounds, alpha0)
-
         if chosen is None or rounds > limit:
-            kept = None if pts.size == 0 else entry(int(np.argmax(worst / k)))
+            best = int(np.argmax(worst / k)) if pts.size else -1
+            kept = None if best < 0 else _point(block, obs, ctrl, int(pts[best]), v[best],
+                                                r[best], float(worst[best]), s0, sd[best],
+                                                rounds, alpha0)
             if chosen is not None or cands.size:
-                ids = [str(block.point_ids[obs.point_ids[pts[c]]]) for c in cands]
+                ids = [str(block.point_ids[obs.point_ids[pts[i]]]) for i in cands]
                 warnings.warn(f"{source}: control point(s) {_listing(ids)} fail the control test "
                               "but stay in the datum (the rest would not fix it, or too many "
                               "rounds); check them", DataWarning, stacklevel=2)
@@ -330,9 +331,10 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
                           for p, o in zip(pts, ok.any(axis=1)) if not o]
             return ctrl, _record(source, adjustment, alpha0, crit, current, untestable,
                                  rejected, block, kept, r, s0, sd), current
-        rec = entry(chosen)
-        rejected.append(rec)
-        del ctrl[int(obs.point_ids[pts[chosen]])]
+        j = int(chosen)
+        rejected.append(_point(block, obs, ctrl, int(pts[j]), v[j], r[j], float(worst[j]), s0,
+                               sd[j], rounds, alpha0))
+        del ctrl[int(obs.point_ids[pts[j]])]
 
 
 def _still_fixed(ctrl: dict[int, tuple[np.ndarray, np.ndarray]], drop: int) -> bool:
@@ -374,3 +376,16 @@ def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float],
                       DataWarning, stacklevel=3)
     return ControlTests(source, adjustment, alpha0, crit, fit.sigma0(), tested + len(rejected),
                         tuple(untestable), tuple(rejected), kept, mdb_m)
+
+
+def plain_fit(block: Block, rows: np.ndarray, sd: tuple[float, float], max_iterations: int,
+              tolerance: float) -> Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitted]:
+    """The plain adjustment of ``rows`` of ``block`` (model sd ``sd``) with a given control:
+    what ``postcal adjust`` tests its control in."""
+
+    def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> Fitted:
+        obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl, sd)
+        state, red, it, converged = iterate(obs, None, max_iterations, tolerance)
+        return Fitted(obs, state, red, None, converged, it)
+
+    return fit

@@ -19,9 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from .adjustment import control_map, iterate, observations
+from . import control_tests
+from .adjustment import control_map
 from .config import Config, model_sd
-from .core.block import Block, Control
+from .core.block import KIND_CONTROL, Block, Control
 from .core.design import TiePairs, junctions
 from .core.estimation import Normals, residual_ss
 from .core.geometry import Geometry, build_geometry, describe_flights, flight_directions
@@ -40,6 +41,7 @@ from .fit.fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
 from .fit.rigorous import Rigorous
 from .fit.selection import Setup, choose, parameter_table, with_leakage
 from .fit.statistics import congruency, global_test, truncation, variance_estimated
+from .geometry_checks import check_models, not_converged
 from .records import GlobalTest, Status
 from .results import AdjustResult, Congruency, Solution, SolveResult
 
@@ -131,7 +133,7 @@ def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: floa
 
 
 def solve(block: Block, config: Config, method: str = "rigorous",
-          control: Control | None = None) -> SolveResult:
+          control: Control | None = None, unconverged: bool = False) -> SolveResult:
     """Post-calibration of a block: strip-wise, congruency of the strips, block-wide.
 
     ``method`` "direct" is the paper's (tie-pair discrepancies fitted directly; biased after a
@@ -139,10 +141,14 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     with the independent-model adjustment (``control``: a :class:`~postcal.core.block.Control`,
     or None for a free datum) and re-adjusts the corrected block to report check-point RMSE.
 
-    Raises ComputationError when nothing is estimable block-wide.
+    Raises ComputationError when nothing is estimable block-wide, or when an adjustment of the
+    rigorous method did not converge (``unconverged``: return it anyway, marked in the result);
+    InputError for a model whose points cannot fix its similarity.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
+    check_models(block, controlled=np.unique(block.row_point[block.kind == KIND_CONTROL])
+                 if control is not None else None)
     geom = build_geometry(block, config)
     setup = Setup(config, geom.focal_length)
     after: AdjustResult | None = None
@@ -172,6 +178,12 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         solved = _with_rms_after(solved, block, rows, D_after)
     flights = flight_directions(block)
     diag = fitter.diagnostics()
+    failed = tuple(getattr(fitter, "unconverged", ()))
+    if failed and not unconverged:
+        more = f"; and {len(failed) - 3} more adjustment(s)" if len(failed) > 3 else ""
+        raise ComputationError(f"{block.source}: {'; '.join(failed[:3])}{more}: nothing "
+                               "written; check these models (and the control), or write it "
+                               "anyway with --write-unconverged")
     return SolveResult(method, block.source, _counts(block, pairs, rows),
                        {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
                        solved.strips, solved.congruency, solved.block,
@@ -183,7 +195,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
                        diag.blunders, diag.reliability, diag.before, after,
                        figure_data(block, geom, pairs, rows, corr, D_after), diag.components,
                        _method_notes(method, control, solved.block) + (describe_flights(flights),),
-                       flights, getattr(fitter, "control_tests", None))
+                       flights, getattr(fitter, "control_tests", None), failed)
 
 
 def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarray) -> _Solved:
@@ -195,8 +207,12 @@ def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarr
 
 
 def adjust_block(block: Block, control: Control | None, config: Config,
-                 rows: np.ndarray | None = None) -> AdjustResult:
+                 rows: np.ndarray | None = None, unconverged: bool = False) -> AdjustResult:
     """Plain independent-model adjustment of ``block`` (or of its ``rows``).
+
+    The control is tested (:mod:`postcal.control_tests`) and a rejected point left out of the
+    datum.  Raises InputError for a model whose points cannot fix its similarity, and
+    ComputationError when the adjustment does not converge (``unconverged``: return it anyway).
 
     Returns an :class:`~postcal.results.AdjustResult` with the transformed model coordinates of
     every row, residuals, adjusted points, sigma0 and the check-point RMSE.
@@ -204,10 +220,22 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     settings = config.adjustment
     ctrl, check = control_map(block, control, settings)
     rows = np.arange(block.kind.size) if rows is None else rows
-    obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl,
-                       model_sd(config))
-    state, red, it, converged = iterate(obs, None, settings.max_iterations, settings.tolerance)
-    return AdjustResult.build(block, obs, state, red, it, converged, ctrl, check)
+    check_models(block, rows, np.fromiter(ctrl, dtype=int, count=len(ctrl)))
+    fit = control_tests.plain_fit(block, rows, model_sd(config), settings.max_iterations,
+                                  settings.tolerance)
+    tests = None
+    if ctrl and control is not None and config.estimation.snooping:  # the control tested
+        ctrl, tests, f = control_tests.snoop_control(fit, ctrl, block, control.source,
+                                                     config.estimation.snooping_alpha, "plain")
+    else:
+        f = fit(ctrl)
+    if not f.converged and not unconverged:
+        raise ComputationError(f"{block.source}: " + not_converged(
+            "the adjustment", f.iterations, block, f.obs, f.state) + ": nothing written; check "
+            "these models (and the control), or write it anyway with --write-unconverged")
+    result = AdjustResult.build(block, f.obs, f.state, f.red, f.iterations, f.converged, ctrl,
+                                check)
+    return replace(result, control_tests=tests)
 
 
 def _method_notes(method: str, control: Control | None, block_sol: Solution) -> tuple[str, ...]:

@@ -385,6 +385,10 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
         lines += wrap(left + " (column correction_flag of the corrected file)")
     lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(report, full)
     lines += control_lines(report.get("control_tests"))
+    if report.get("unconverged"):
+        lines += ["", "[[Convergence]] NOT converged: written on request (--write-unconverged)"]
+        for u in report["unconverged"]:
+            lines += wrap(u)
     if "adjustment" in report:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
         lines += _before_after(report["adjustment"])

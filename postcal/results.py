@@ -283,6 +283,7 @@ class SolveResult:
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
     flights: dict[str, Any] | None = None  # per strip: first and last photo, photos, azimuth (deg)
     control_tests: ControlTests | None = None  # the data snooping of the control (rigorous)
+    unconverged: tuple[str, ...] = ()  # adjustments that did not converge (written on request)
 
     def to_dict(self, figures: bool = True) -> dict[str, Any]:
         """The JSON report; ``figures`` False leaves out the figure data (``figures`` null: what
@@ -307,6 +308,7 @@ class SolveResult:
             "config": self.config, "warnings": list(self.warnings), "notes": list(self.notes),
             "flights": self.flights,
             "control_tests": self._control_tests(),
+            "unconverged": list(self.unconverged),
             **self._adjustments(),
         }
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import warnings
 
 import click
 import pandas as pd
@@ -21,7 +22,15 @@ from ..reading import (
 )
 from ..results import AdjustResult
 from .errors import user_errors
-from .options import config_opt, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
+from .options import (
+    config_opt,
+    force_opt,
+    quiet_opt,
+    setup_logging,
+    unconverged_opt,
+    verbose_opt,
+    verbosity,
+)
 
 log = logging.getLogger("postcal")
 
@@ -39,12 +48,13 @@ log = logging.getLogger("postcal")
               help="Output: the adjusted points (point, kind, models, x, y, z).")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
               help="Machine-readable report (JSON): sigma0, dof, check-point RMSE, residuals.")
+@unconverged_opt
 @force_opt
 @verbose_opt
 @quiet_opt
 def adjust_cmd(block: str, control_path: str | None, config_path: str | None, output: str | None,
-               points_path: str | None, report_path: str | None, force: bool,
-               verbose: int, quiet: int) -> None:
+               points_path: str | None, report_path: str | None, write_unconverged: bool,
+               force: bool, verbose: int, quiet: int) -> None:
     """Adjust the independent models of BLOCK ('-' = stdin): a 3-D similarity per model, tie
     points as unknowns, control as weighted observations.
 
@@ -69,10 +79,15 @@ def adjust_cmd(block: str, control_path: str | None, config_path: str | None, ou
         control = read_control(control_path, data) if control_path else None
         if control is None:
             log.warning("no control: free datum (the first model is held fixed)")
-        with naming(data.source):
-            result = adjust_block(data, control, cfg)
+        with naming(data.source), warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = adjust_block(data, control, cfg, unconverged=write_unconverged)
+        for w in caught:  # the control test's findings, said once
+            log.warning("%s", w.message)
         if not result.converged:
-            log.warning("the adjustment did not converge in %d iterations", result.iterations)
+            log.warning("the adjustment did not converge in %d iterations: written on request "
+                        "(--write-unconverged), marked converged: false in the report",
+                        result.iterations)
         with plan:  # outputs appear together at the end, or not at all
             if output is not None:
                 write_csv(output, adjusted_table(data, result))

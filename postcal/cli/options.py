@@ -62,6 +62,10 @@ def _focal_length(ctx: click.Context, param: click.Parameter, value: float | Non
 focal_opt = click.option("--focal-length", type=float, callback=_focal_length,
                          help="Camera constant in mm (overrides camera.focal_length).")
 force_opt = click.option("--force", is_flag=True, help="Replace existing output files.")
+unconverged_opt = click.option(
+    "--write-unconverged", is_flag=True,
+    help="Write the outputs even when an adjustment did not converge (marked in the report); "
+         "by default that is an error (exit status 1) and nothing is written.")
 # -v/-q belong to the group (``postcal -v solve ...``); the commands accept them too, hidden, so
 # that ``postcal solve ... -q`` keeps working and means the same (docs/cli.md).
 verbose_opt = click.option("-v", "--verbose", count=True, hidden=True,

@@ -23,6 +23,7 @@ from .options import (
     params_opt,
     quiet_opt,
     setup_logging,
+    unconverged_opt,
     verbose_opt,
     verbosity,
 )
@@ -56,13 +57,14 @@ log = logging.getLogger("postcal")
 @click.option("--full", is_flag=True,
               help="The full summary (every strip, every test) also for a large block; by "
                    f"default blocks of more than {COMPACT_STRIPS} strips get a compact one.")
+@unconverged_opt
 @force_opt
 @verbose_opt
 @quiet_opt
 def solve_cmd(block: str, config_path: str | None, focal_length: float | None, pairs: str | None,
               params: str | tuple[str, ...] | None, output: str | None, report_path: str | None,
               method: str, control_path: str | None, points_path: str | None, plots_dir: str | None,
-              full: bool, force: bool, verbose: int, quiet: int) -> None:
+              full: bool, write_unconverged: bool, force: bool, verbose: int, quiet: int) -> None:
     """Estimate the model deformation of BLOCK ('-' = stdin) and correct its coordinates.
 
     The summary goes to stdout; when -o or --report is '-' it goes to stderr (not with -q).
@@ -103,7 +105,8 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
         if control_path is not None and method != "rigorous":
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
-        solved = solve_file(block, cfg, method=method, control=control_path)
+        solved = solve_file(block, cfg, method=method, control=control_path,
+                            unconverged=write_unconverged)
         data, flags = solved.block, solved.uncorrected
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)

@@ -28,6 +28,7 @@ from ..core.block import KIND_PC, Block, Control
 from ..core.design import TiePairs
 from ..core.estimation import Normals
 from ..core.geometry import Geometry
+from ..geometry_checks import not_converged
 from ..records import Blunder, ComponentsRecord
 from ..results import AdjustResult
 from ..stochastic import exact_covariances, image_noise
@@ -53,6 +54,7 @@ class Rigorous:
         self.ctrl, self.check = control_map(block, control, cfg.adjustment)
         self.control_source = control.source if control is not None else ""
         self.control_tests: control_tests.ControlTests | None = None
+        self.unconverged: list[str] = []  # the adjustments that did not converge, said
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
         self.J[block.kind != KIND_PC] = J_active
         self.row_strip = block.model_strip[block.row_model]
@@ -98,7 +100,8 @@ class Rigorous:
         rows = sub
         obs = self._observations(rows)
         G = self.J[obs.rows]
-        state, red, _, _ = iterate(obs, None, a.max_iterations, a.tolerance, G=G)
+        state, red, it, converged = iterate(obs, None, a.max_iterations, a.tolerance, G=G)
+        self._converged(converged, "the adjustment of the variance sub-block", it, obs, state)
         # the deformation columns the sub-block can estimate (as the solutions choose them): a
         # direction it cannot would fit noise through the weak remainder of its column
         param = choose(red.normals, Setup(self.cfg, self.f))
@@ -169,6 +172,8 @@ class Rigorous:
                            model_sd(self.cfg))
         warm = None if self.state is None or block is not self.block else replace(self.state, z=None)
         state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance)
+        what = "input" if block is self.block else "corrected block"
+        self._converged(converged, f"the plain adjustment of the {what}", it, obs, state)
         return AdjustResult.build(block, obs, state, red, it, converged, self.ctrl, self.check)
 
     # --- the Fitter interface -------------------------------------------------------------
@@ -194,8 +199,9 @@ class Rigorous:
                                exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd)
             warm = self.state if self.state is not None and \
                 self.state.X.shape[0] == obs.point_ids.size else None
-            state, red, _, converged = iterate(obs, warm, a.max_iterations, a.tolerance,
-                                               self.J[obs.rows])
+            state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance,
+                                                self.J[obs.rows])
+            self._converged(converged, "the adjustment of the control test", it, obs, state)
             param = choose(red.normals, setup)
             return control_tests.Fitted(obs, state, red, setup.solve(red.normals, param)
                                         if param.names else None, converged)
@@ -274,6 +280,14 @@ class Rigorous:
             restore.update(mine[::-1][:2 - left[j]])
         return np.array([p for p in bad if p not in restore], dtype=int)
 
+    def _converged(self, converged: bool, what: str, iterations: int, obs: Observations,
+                   state: State) -> None:
+        """Keep what did not converge (:mod:`postcal.geometry_checks`): never a result."""
+        if not converged:
+            msg = not_converged(what, iterations, self.block, obs, state)
+            if msg not in self.unconverged:
+                self.unconverged.append(msg)
+
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None
                 ) -> tuple[Normals, int, tuple[Observations, State, Reduced, int, bool]]:
         rows = rows[~self.excluded[rows]]
@@ -287,6 +301,9 @@ class Rigorous:
         warm = self.state if self.state is not None and self.state.X.shape[0] == \
             obs.point_ids.size and rows.size == int((~self.excluded).sum()) else None
         state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance, G)
+        strips = np.unique(self.row_strip[obs.rows])
+        label = (f"strip {self.block.strip_ids[strips[0]]}" if strips.size == 1 else "the block")
+        self._converged(converged, f"the adjustment of {label}", it, obs, state)
         if warm is not None or self.state is None and rows.size == int((~self.excluded).sum()):
             self.state = state
         red0 = red
