@@ -1,11 +1,12 @@
 """Degenerate model geometry and adjustments that do not converge (docs/method.md section 6.6).
 
 Before adjusting: a model whose points cannot fix its similarity (fewer than three points, or
-its points coincident or on one line) is refused, by id, with exit status 2: its rotation
-about the line is not determined, and an adjustment of it wanders (in one such block the
-coordinates moved by kilometres in 20 iterations).  The points counted are those that enter
-the adjustment (seen in two models or controlled) other than the projection centres: the
-centres are fixed points of their model's frame, not observations of the ground.
+its points coincident or on one line) is refused, by id, with exit status 1 (a singular
+adjustment, as a model not tied to the rest always was): its rotation about the line is not
+determined, and an adjustment of it wanders (in one such block sigma0 came out 340 and the
+residuals 26 m).  The points counted are those that enter the adjustment (seen in two models
+or controlled); a model whose points other than the projection centres lie on a line is
+refused as well (the two centres alone would hold its roll).
 
 After adjusting: an adjustment that did not converge is an error (exit status 1) naming the
 models with the largest residuals; nothing is written unless asked for.
@@ -17,7 +18,7 @@ import numpy as np
 
 from .adjustment import Observations, State
 from .core.block import KIND_PC, MAX_LISTED, Block
-from .errors import InputError
+from .errors import ComputationError
 
 __all__ = ["COLLINEAR", "check_models", "degenerate_models", "not_converged", "worst_models"]
 
@@ -54,42 +55,54 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
         ctl = np.zeros(P, dtype=bool)
         ctl[controlled] = True
         enter |= ctl[pts]
-    ground = rows[enter & (block.kind[rows] != KIND_PC)]
+    used = rows[enter]
+    extent = max(float(np.ptp(block.xyz, axis=0).max()), 1.0)
+    n_all, s_all = _extents(block, used)
+    n_gnd, s_gnd = _extents(block, used[block.kind[used] != KIND_PC])
+    out: list[tuple[int, str]] = []
+    for m in np.unique(block.row_model[rows]):
+        if n_all[m] < 3:
+            out.append((int(m), f"{int(n_all[m])} point(s) shared with other models or controlled"))
+        elif s_all[m, 0] <= COINCIDENT * extent:
+            out.append((int(m), "its points coincide"))
+        elif s_all[m, 1] <= COLLINEAR * s_all[m, 0]:
+            out.append((int(m), f"its points lie on a line (s2/s1 = {s_all[m, 1] / s_all[m, 0]:.1e})"))
+        elif n_gnd[m] >= 3 and s_gnd[m, 1] <= COLLINEAR * s_gnd[m, 0]:
+            out.append((int(m), "its points other than the projection centres lie on a line "
+                                f"(s2/s1 = {s_gnd[m, 1] / max(s_gnd[m, 0], 1e-300):.1e})"))
+    return out
+
+
+def _extents(block: Block, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of each model (M,) and the principal extents (M, 3) of their centred coordinates,
+    descending: the singular values s1 >= s2 >= s3, m."""
     M = block.n_models
-    k = block.row_model[ground]
-    x = block.xyz[ground]
+    k = block.row_model[rows]
+    x = block.xyz[rows]
     cnt = np.bincount(k, minlength=M)
     mean = np.column_stack([np.bincount(k, x[:, i], M) for i in range(3)]) / np.maximum(cnt, 1)[:, None]
     d = x - mean[k]
     S = np.zeros((M, 3, 3))
     np.add.at(S, k, d[:, :, None] * d[:, None, :])
-    s = np.sqrt(np.clip(np.linalg.eigvalsh(S), 0.0, None))[:, ::-1]  # (M, 3) descending
-    extent = max(float(np.ptp(block.xyz, axis=0).max()), 1.0)
-    models = np.unique(block.row_model[rows])
-    out: list[tuple[int, str]] = []
-    for m in models:
-        if cnt[m] < 3:
-            out.append((int(m), f"{int(cnt[m])} point(s) shared with other models or controlled"))
-        elif s[m, 0] <= COINCIDENT * extent:
-            out.append((int(m), "its points coincide"))
-        elif s[m, 1] <= COLLINEAR * s[m, 0]:
-            out.append((int(m), f"its points lie on a line (s2/s1 = {s[m, 1] / s[m, 0]:.1e})"))
-    return out
+    s: np.ndarray = np.sqrt(np.clip(np.linalg.eigvalsh(S), 0.0, None))[:, ::-1]
+    return cnt, s
 
 
 def check_models(block: Block, rows: np.ndarray | None = None,
                  controlled: np.ndarray | None = None) -> None:
-    """Refuse a block with a degenerate model (:func:`degenerate_models`): an
-    :class:`~postcal.errors.InputError` (exit status 2) naming the models and what to do."""
+    """Refuse a block with a degenerate model (:func:`degenerate_models`): a
+    :class:`~postcal.errors.ComputationError` (exit status 1, as every singular adjustment)
+    naming the models by id and what to do."""
     bad = degenerate_models(block, rows, controlled)
     if not bad:
         return
     listed = "; ".join(f"model {block.model_ids[m]}: {why}" for m, why in bad[:MAX_LISTED])
     more = f" and {len(bad) - MAX_LISTED} more" if len(bad) > MAX_LISTED else ""
-    raise InputError(
-        f"{block.source}: {len(bad)} model(s) cannot fix their similarity (at least three points "
-        f"not on one line, besides the projection centres, are needed): {listed}{more}; check "
-        "their coordinates, or remove these models from the block file")
+    raise ComputationError(
+        f"{block.source}: the block adjustment is singular: {len(bad)} model(s) cannot fix their "
+        "similarity (at least three points shared with other models or controlled, not on one "
+        f"line, are needed): {listed}{more}; check their coordinates and point ids, or remove "
+        "these models from the block file")
 
 
 def worst_models(block: Block, obs: Observations, state: State, n: int = 3) -> list[tuple[str, float]]:

@@ -324,7 +324,7 @@ class SolveResult:
             return {}  # the direct method (the rigorous one gives both)
         before, after = self.adjustment_before.to_dict(), self.adjustment_after.to_dict()
         keep = ("datum", "iterations", "converged", "sigma0", "dof", "observations", "counts",
-                "residual_rms", "check_points", "control_residuals", "positions")
+                "residual_rms", "check_points", "control_residuals", "positions", "control_tests")
         return {"adjustment": {"before": {k: before[k] for k in keep},
                                "after": {k: after[k] for k in keep}},
                 "check_points": {"rmse_before": before["check_points"]["rmse"],
