@@ -5,8 +5,9 @@ its points coincident or on one line) is refused, by id, with exit status 1 (a s
 adjustment, as a model not tied to the rest always was): its rotation about the line is not
 determined, and an adjustment of it wanders (in one such block sigma0 came out 340 and the
 residuals 26 m).  The points counted are those that enter the adjustment (seen in two models
-or controlled); a model whose points other than the projection centres lie on a line is
-refused as well (the two centres alone would hold its roll).
+or controlled); a model tied to two or more others whose points other than the projection
+centres lie on one line is refused as well (its centres alone would hold its roll; an end model
+of a strip, tied by one line of points and a centre to its neighbour, is how strips are built).
 
 After adjusting: an adjustment that did not converge is an error (exit status 1) naming the
 models with the largest residuals; nothing is written unless asked for.
@@ -58,7 +59,12 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
     used = rows[enter]
     extent = max(float(np.ptp(block.xyz, axis=0).max()), 1.0)
     n_all, s_all = _extents(block, used)
-    n_gnd, s_gnd = _extents(block, used[block.kind[used] != KIND_PC])
+    ground = used[block.kind[used] != KIND_PC]
+    n_gnd, s_gnd = _extents(block, ground)
+    # the other models each model shares ground points with: an end model of a strip shares one
+    # line of points (and a projection centre) with its neighbour, which is how strips are
+    # built; a model whose points on two or more sides lie on one line is degenerate
+    others = _neighbours(block, ground)
     out: list[tuple[int, str]] = []
     for m in np.unique(block.row_model[rows]):
         if n_all[m] < 3:
@@ -67,9 +73,24 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
             out.append((int(m), "its points coincide"))
         elif s_all[m, 1] <= COLLINEAR * s_all[m, 0]:
             out.append((int(m), f"its points lie on a line (s2/s1 = {s_all[m, 1] / s_all[m, 0]:.1e})"))
-        elif n_gnd[m] >= 3 and s_gnd[m, 1] <= COLLINEAR * s_gnd[m, 0]:
+        elif n_gnd[m] >= 3 and others[m] >= 2 and s_gnd[m, 1] <= COLLINEAR * s_gnd[m, 0]:
             out.append((int(m), "its points other than the projection centres lie on a line "
                                 f"(s2/s1 = {s_gnd[m, 1] / max(s_gnd[m, 0], 1e-300):.1e})"))
+    return out
+
+
+def _neighbours(block: Block, rows: np.ndarray) -> np.ndarray:
+    """(M,) the number of other models each model shares a point of ``rows`` with."""
+    mp = np.unique(np.column_stack([block.row_point[rows], block.row_model[rows]]), axis=0)
+    p, k = mp[:, 0], mp[:, 1]  # sorted by point
+    cnt = np.bincount(p, minlength=block.point_ids.size)[p]  # models of the row's point
+    first = np.searchsorted(p, p)  # first entry of the row's point
+    # every (model, other model of the same point): each entry against its point's entries
+    i = np.repeat(np.arange(p.size), cnt)
+    j = first[i] + (np.arange(i.size) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    links = np.unique(np.column_stack([k[i], k[j]])[k[i] != k[j]], axis=0)
+    out: np.ndarray = np.bincount(links[:, 0], minlength=block.n_models) if links.size else \
+        np.zeros(block.n_models, dtype=int)
     return out
 
 

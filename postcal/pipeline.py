@@ -142,19 +142,20 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     or None for a free datum) and re-adjusts the corrected block to report check-point RMSE.
 
     Raises ComputationError when nothing is estimable block-wide, or when an adjustment of the
-    rigorous method did not converge (``unconverged``: return it anyway, marked in the result);
-    InputError for a model whose points cannot fix its similarity.
+    rigorous method did not converge (``unconverged``: return it anyway, marked in the result),
+    or when a model's points cannot fix its similarity (rigorous, before adjusting).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
-    check_models(block, controlled=np.unique(block.row_point[block.kind == KIND_CONTROL])
-                 if control is not None else None)
     geom = build_geometry(block, config)
     setup = Setup(config, geom.focal_length)
     after: AdjustResult | None = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         rows, J, pairs = tie_rows(block, geom, config)
+        if method == "rigorous":  # before adjusting: every model can fix its similarity
+            check_models(block, controlled=np.unique(block.row_point[block.kind == KIND_CONTROL])
+                         if control is not None else None)
         fitter = _make_fitter(method, block, control, geom, J, rows, pairs, setup)
         fitter.prepare()
         solved = _solutions(fitter, block, rows, setup, truncation(config, method))
