@@ -35,6 +35,7 @@ from .core.block import Control as Control  # re-exported: users import it from 
 from .core.estimation import Normals
 from .core.rotations import rodrigues
 from .errors import ComputationError
+from .hinges import hold_hinges
 from .sparse import Factor, SingularError, _ranges, factorize
 from .stochastic import ImageNoise
 
@@ -58,6 +59,10 @@ class Observations:
     ro_L: np.ndarray | None = None  # (n, 3, 5) loading of each model's RO error, m per rad
     ro_W: np.ndarray | None = None  # (M, 5, 5) prior weight of each model's RO error, 1/rad^2
     img_cov: np.ndarray | None = None  # (n, 3, 3) image-noise part of each row's covariance, m^2
+    # where given: the strip of each local model and the rows that are not projection centres,
+    # for the hinges a free datum holds (postcal.hinges)
+    strip: np.ndarray | None = None  # (M,)
+    ground: np.ndarray | None = None  # (n,) bool
 
     @property
     def n_model_unknowns(self) -> int:
@@ -145,7 +150,8 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
                  rows: np.ndarray, control: dict[int, tuple[np.ndarray, np.ndarray]],
                  sd: tuple[float, float], noise: ImageNoise | None = None,
                  sigma_t: float = 0.0, exact: np.ndarray | None = None,
-                 exact_sd: float = 0.0) -> Observations:
+                 exact_sd: float = 0.0, model_strip: np.ndarray | None = None,
+                 ground: np.ndarray | None = None) -> Observations:
     """Select the rows that tie (point in two or more models, or controlled) and renumber.
 
     ``sd``: sd of the independent part of a model coordinate (X/Y, Z) in m; ``noise`` and
@@ -156,7 +162,10 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
 
     ``control`` maps block point index -> (reference xyz, sd xyz with NaN = not controlled).
     The datum is "control" when the control fixes a similarity (two planimetric and three
-    height coordinates), else "free": the first model is held fixed and the control unused.
+    height coordinates), else "free": the first model is held fixed and the control unused, and
+    with ``model_strip`` (strip of every block model) and ``ground`` (bool, one per block row:
+    not a projection centre) the turn of strips about a line of ties is held too
+    (:mod:`postcal.hinges`).
     """
     rows = np.asarray(rows)
     pts = row_point[rows]
@@ -191,8 +200,11 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
         # a model without an overdetermined RO keeps its RO error at 0 (a stiff prior)
         W = np.where(usable[:, None, None], noise.W[model_ids], 1e6 * np.eye(5)) / sigma_t ** 2
         ro = {"ro_L": noise.L[keep], "ro_W": W, "img_cov": noise.R[keep] * sigma_t ** 2}
+    hinge = {} if model_strip is None or ground is None else \
+        {"strip": model_strip[model_ids], "ground": ground[keep]}
     return Observations(keep, model, point, xyz[keep] - centre, model_ids.size, point_ids,
-                        np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum, **ro)
+                        np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum,
+                        **ro, **hinge)
 
 
 def initial_state(obs: Observations) -> State:
@@ -612,7 +624,7 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
     radius = model_radius(obs)
     n_u = 0 if G is None else G.shape[2]
     for it in range(1, max_iter + 1):
-        red = reduce(obs, state, G)
+        red = hold_hinges(obs, state, reduce(obs, state, G))  # a free datum's hinges held
         dm, dp = back_substitute(red, np.zeros(n_u), obs.n_models)
         change = largest_change(obs, radius, dm, dp)
         state = update(state, dm, dp)
@@ -621,7 +633,7 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
             # the state takes the step
             return state, red, it, True
         del red  # not kept while the next is formed (the band of a large block is GBs)
-    return state, reduce(obs, state, G), max_iter, False
+    return state, hold_hinges(obs, state, reduce(obs, state, G)), max_iter, False
 
 
 # --- the adjustment of a whole block -------------------------------------------------------------

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from .adjustment import Observations, Reduced, State, back_substitute, iterate, observations
-from .core.block import MAX_LISTED, Block
+from .core.block import KIND_PC, MAX_LISTED, Block
 from .core.estimation import (
     Estimate,
     Normals,
@@ -384,7 +384,8 @@ def plain_fit(block: Block, rows: np.ndarray, sd: tuple[float, float], max_itera
     what ``postcal adjust`` tests its control in."""
 
     def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> Fitted:
-        obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl, sd)
+        obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl, sd,
+                           model_strip=block.model_strip, ground=block.kind != KIND_PC)
         state, red, it, converged = iterate(obs, None, max_iterations, tolerance)
         return Fitted(obs, state, red, None, converged, it)
 

@@ -55,6 +55,8 @@ class Rigorous:
         self.control_source = control.source if control is not None else ""
         self.control_tests: control_tests.ControlTests | None = None
         self.unconverged: list[str] = []  # the adjustments that did not converge, said
+        # what a free datum needs to hold the hinges of the block (postcal.hinges)
+        self._hinge_info = {"model_strip": block.model_strip, "ground": block.kind != KIND_PC}
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
         self.J[block.kind != KIND_PC] = J_active
         self.row_strip = block.model_strip[block.row_model]
@@ -83,7 +85,8 @@ class Rigorous:
         # the projection centres are fixed points of their model's frame: no error of their own
         return observations(xyz, self.block.row_model, self.block.row_point, rows, self.ctrl,
                             (comp.sd_xy, comp.sd_z), self.noise, comp.sigma_t,
-                            exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd)
+                            exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
+                            **self._hinge_info)
 
     def estimate_variance(self) -> None:
         """Variance components of the model coordinates (those whose sd the configuration
@@ -169,7 +172,7 @@ class Rigorous:
         a = self.cfg.adjustment
         rows = np.flatnonzero(~self.excluded)
         obs = observations(block.xyz, block.row_model, block.row_point, rows, self.ctrl,
-                           model_sd(self.cfg))
+                           model_sd(self.cfg), **self._hinge_info)
         warm = None if self.state is None or block is not self.block else replace(self.state, z=None)
         state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance)
         what = "input" if block is self.block else "corrected block"
@@ -196,7 +199,8 @@ class Rigorous:
         def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> control_tests.Fitted:
             obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
                                ctrl, (c.sd_xy, c.sd_z), self.noise, c.sigma_t,
-                               exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd)
+                               exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
+                               **self._hinge_info)
             warm = self.state if self.state is not None and \
                 self.state.X.shape[0] == obs.point_ids.size else None
             state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance,
