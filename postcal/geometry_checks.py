@@ -30,7 +30,8 @@ COINCIDENT = 1e-9
 
 
 def degenerate_models(block: Block, rows: np.ndarray | None = None,
-                      controlled: np.ndarray | None = None) -> list[tuple[int, str]]:
+                      controlled: np.ndarray | None = None, few: bool = True
+                      ) -> list[tuple[int, str]]:
     """Models whose entering points cannot fix a similarity: (model index, reason).
 
     Parameters
@@ -40,6 +41,9 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
         The rows of the adjustment (default every row).
     controlled : array of int, optional
         Block point indices that are controlled (they enter even when seen in one model).
+    few : bool
+        Also the models with fewer than three such points (False: only the points on a line
+        or coincident).
 
     Returns
     -------
@@ -68,7 +72,9 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
     out: list[tuple[int, str]] = []
     for m in np.unique(block.row_model[rows]):
         if n_all[m] < 3:
-            out.append((int(m), f"{int(n_all[m])} point(s) shared with other models or controlled"))
+            if few:
+                    out.append((int(m), f"{int(n_all[m])} point(s) shared with other models or "
+                                    "controlled"))
         elif s_all[m, 0] <= COINCIDENT * extent:
             out.append((int(m), "its points coincide"))
         elif s_all[m, 1] <= COLLINEAR * s_all[m, 0]:
@@ -110,11 +116,11 @@ def _extents(block: Block, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def check_models(block: Block, rows: np.ndarray | None = None,
-                 controlled: np.ndarray | None = None) -> None:
+                 controlled: np.ndarray | None = None, few: bool = True) -> None:
     """Refuse a block with a degenerate model (:func:`degenerate_models`): a
     :class:`~postcal.errors.ComputationError` (exit status 1, as every singular adjustment)
     naming the models by id and what to do."""
-    bad = degenerate_models(block, rows, controlled)
+    bad = degenerate_models(block, rows, controlled, few)
     if not bad:
         return
     listed = "; ".join(f"model {block.model_ids[m]}: {why}" for m, why in bad[:MAX_LISTED])

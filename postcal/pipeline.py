@@ -152,10 +152,15 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     after: AdjustResult | None = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        # before adjusting: every model can fix its similarity (points on a line first: they
+        # break the relative orientations of the pair covariances; too few after the tie pairs)
+        held = np.unique(block.row_point[block.kind == KIND_CONTROL]) if control is not None \
+            else None
+        if method == "rigorous":
+            check_models(block, controlled=held, few=False)
         rows, J, pairs = tie_rows(block, geom, config)
-        if method == "rigorous":  # before adjusting: every model can fix its similarity
-            check_models(block, controlled=np.unique(block.row_point[block.kind == KIND_CONTROL])
-                         if control is not None else None)
+        if method == "rigorous":
+            check_models(block, controlled=held)
         fitter = _make_fitter(method, block, control, geom, J, rows, pairs, setup)
         fitter.prepare()
         solved = _solutions(fitter, block, rows, setup, truncation(config, method))
