@@ -242,7 +242,18 @@ def control_statistics(fit: Fitted) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     v = np.where(obs.ctrl_w[pts] > 0, X[pts] - obs.ctrl_xyz[pts], np.nan)
     if pts.size == 0:
         return v, np.zeros((0, 3)), pts
-    # the three columns of each controlled point: B = N_ap[:, point] D_p^-1
+    # the three columns of each controlled point, B = N_ap[:, point] D_p^-1, a chunk of points at
+    # a time (the dense right-hand sides of a large block stay below 2^24 numbers)
+    n = red.N_ap.shape[0]
+    per = max(1, (2**24 // max(n, 1)) // 3)
+    q = np.concatenate([_diagonal(red, Qu, K, pts[i:i + per]) for i in range(0, pts.size, per)])
+    w = obs.ctrl_w[pts]
+    r = np.where(w > 0, 1.0 - w * q.reshape(-1, 3), np.nan)
+    return v, r, pts
+
+
+def _diagonal(red: Reduced, Qu: np.ndarray | None, K: int, pts: np.ndarray) -> np.ndarray:
+    """(Q_XX)_ii of the three coordinates of each point ``pts`` (3 c,): D^-1 + B^T S^-1 B."""
     cols = (3 * pts[:, None] + np.arange(3)).ravel()
     C = red.N_ap[:, cols].toarray()  # (nm M + K, 3c)
     Dinv = red.d_inv[pts]  # (c, 3, 3)
@@ -250,7 +261,7 @@ def control_statistics(fit: Fitted) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     nmM = B.shape[0] - K
     Bm = B[:nmM][red.free]
     Bu = B[nmM:]
-    q = np.einsum("cii->ci", Dinv).ravel().copy()  # D^-1 diagonal
+    q: np.ndarray = np.einsum("cii->ci", Dinv).ravel().copy()  # D^-1 diagonal
     if red.free.size:
         Y = red.lu.solve(Bm)  # N_mm^-1 B_m
         q += np.einsum("ij,ij->j", Bm, Y)
@@ -259,9 +270,7 @@ def control_statistics(fit: Fitted) -> tuple[np.ndarray, np.ndarray, np.ndarray]
             q += np.einsum("ij,ij->j", g, Qu @ g)
     elif Qu is not None:
         q += np.einsum("ij,ij->j", Bu, Qu @ Bu)
-    w = obs.ctrl_w[pts]
-    r = np.where(w > 0, 1.0 - w * q.reshape(-1, 3), np.nan)
-    return v, r, pts
+    return q
 
 
 # --- the snooping ---------------------------------------------------------------------------------
