@@ -302,10 +302,12 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
             return ctrl, _record(source, adjustment, alpha0, crit, current, [], rejected, block,
                                  None), current
         v, r, pts = control_statistics(current)
-        s0 = current.sigma0() or 0.0
+        # Pope's tau where the data are worse than their a priori sd, Baarda's a priori sigma
+        # where better (a noise-free model would otherwise make every control error huge)
+        s0 = max(current.sigma0() or 0.0, 1.0)
         sd = np.sqrt(1.0 / np.where(obs.ctrl_w[pts] > 0, obs.ctrl_w[pts], np.nan))
         ok = np.isfinite(r) & (r > MIN_REDUNDANCY)
-        wn = np.where(ok, np.abs(v) / (max(s0, 1e-300) * sd * np.sqrt(np.where(ok, r, 1.0))), 0.0)
+        wn = np.where(ok, np.abs(v) / (s0 * sd * np.sqrt(np.where(ok, r, 1.0))), 0.0)
         group = np.isfinite(r).sum(axis=1)
         k = np.array([crit[str(max(int(g), 1))] for g in group])
         worst = wn.max(axis=1) if pts.size else np.zeros(0)

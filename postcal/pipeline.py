@@ -213,12 +213,14 @@ def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarr
 
 
 def adjust_block(block: Block, control: Control | None, config: Config,
-                 rows: np.ndarray | None = None, unconverged: bool = False) -> AdjustResult:
+                 rows: np.ndarray | None = None, unconverged: bool = False,
+                 test_control: bool = True) -> AdjustResult:
     """Plain independent-model adjustment of ``block`` (or of its ``rows``).
 
     The control is tested (:mod:`postcal.control_tests`) and a rejected point left out of the
-    datum.  Raises InputError for a model whose points cannot fix its similarity, and
-    ComputationError when the adjustment does not converge (``unconverged``: return it anyway).
+    datum (``test_control`` False: every control point kept, as the simulator's adjustment).
+    Raises ComputationError for a model whose points cannot fix its similarity, and when the
+    adjustment does not converge (``unconverged``: return it anyway).
 
     Returns an :class:`~postcal.results.AdjustResult` with the transformed model coordinates of
     every row, residuals, adjusted points, sigma0 and the check-point RMSE.
@@ -230,7 +232,7 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     fit = control_tests.plain_fit(block, rows, model_sd(config), settings.max_iterations,
                                   settings.tolerance)
     tests = None
-    if ctrl and control is not None and config.estimation.snooping:  # the control tested
+    if ctrl and control is not None and config.estimation.snooping and test_control:
         ctrl, tests, f = control_tests.snoop_control(fit, ctrl, block, control.source,
                                                      config.estimation.snooping_alpha, "plain")
     else:

@@ -210,9 +210,11 @@ class Rigorous:
             return control_tests.Fitted(obs, state, red, setup.solve(red.normals, param)
                                         if param.names else None, converged)
 
-        self.ctrl, self.control_tests, _ = control_tests.snoop_control(
+        self.ctrl, self.control_tests, last = control_tests.snoop_control(
             fit, self.ctrl, self.block, self.control_source, est.snooping_alpha,
             "self-calibrating")
+        if self.control_tests.rejected:  # the warm start without them (a point may be gone)
+            self.state = last.state
 
     def strip_normals(self, s: int, part: slice) -> Fit:
         neq, n_obs, _ = self._reduce(np.flatnonzero(self.row_strip == s))

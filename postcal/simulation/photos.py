@@ -376,7 +376,8 @@ def simulate(spec: SimSpec, config: Config | None = None) -> Simulation:
     control = _control_table(spec, lay, rng.normal(0.0, spec.formation.control_sd, size=lay.P.shape))
     ctrl = _control_of(control)
     block = block_from_table(table, "simulated block")
-    adj = adjust_block(block, ctrl, config)
+    # the earlier adjustment that placed the models: all the control, as simulated
+    adj = adjust_block(block, ctrl, config, test_control=False, unconverged=True)
     out = table.copy()
     out[["x", "y", "z"]] = adj.transformed
     truth = _truth(spec, lay, ro_errors(theta, theta_random), ro_errors(theta_random, theta_true),
