@@ -30,12 +30,14 @@ import scipy.sparse as sp
 
 from . import progress
 from .config import Adjustment
+from .control_datum import datum_check
 from .core.block import KIND_CHECK, KIND_CONTROL, Block
 from .core.block import Control as Control  # re-exported: users import it from here
 from .core.estimation import Normals
 from .core.rotations import rodrigues
 from .errors import ComputationError
 from .factors import record_factorisation
+from .hinges import hold_hinges
 from .sparse import Factor, SingularError, _ranges, factorize
 from .stochastic import ImageNoise
 
@@ -59,6 +61,10 @@ class Observations:
     ro_L: np.ndarray | None = None  # (n, 3, 5) loading of each model's RO error, m per rad
     ro_W: np.ndarray | None = None  # (M, 5, 5) prior weight of each model's RO error, 1/rad^2
     img_cov: np.ndarray | None = None  # (n, 3, 3) image-noise part of each row's covariance, m^2
+    # where given: the strip of each local model and the rows that are not projection centres,
+    # for the hinges a free datum holds (postcal.hinges)
+    strip: np.ndarray | None = None  # (M,)
+    ground: np.ndarray | None = None  # (n,) bool
 
     @property
     def n_model_unknowns(self) -> int:
@@ -153,7 +159,8 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
                  rows: np.ndarray, control: dict[int, tuple[np.ndarray, np.ndarray]],
                  sd: tuple[float, float], noise: ImageNoise | None = None,
                  sigma_t: float = 0.0, exact: np.ndarray | None = None,
-                 exact_sd: float = 0.0) -> Observations:
+                 exact_sd: float = 0.0, model_strip: np.ndarray | None = None,
+                 ground: np.ndarray | None = None) -> Observations:
     """Select the rows that tie (point in two or more models, or controlled) and renumber.
 
     ``sd``: sd of the independent part of a model coordinate (X/Y, Z) in m; ``noise`` and
@@ -164,7 +171,10 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
 
     ``control`` maps block point index -> (reference xyz, sd xyz with NaN = not controlled).
     The datum is "control" when the control fixes a similarity (two planimetric and three
-    height coordinates), else "free": the first model is held fixed and the control unused.
+    height coordinates), else "free": the first model is held fixed and the control unused, and
+    with ``model_strip`` (strip of every block model) and ``ground`` (bool, one per block row:
+    not a projection centre) the turn of strips about a line of ties is held too
+    (:mod:`postcal.hinges`).
     """
     rows = np.asarray(rows)
     pts = row_point[rows]
@@ -199,8 +209,11 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
         # a model without an overdetermined RO keeps its RO error at 0 (a stiff prior)
         W = np.where(usable[:, None, None], noise.W[model_ids], 1e6 * np.eye(5)) / sigma_t ** 2
         ro = {"ro_L": noise.L[keep], "ro_W": W, "img_cov": noise.R[keep] * sigma_t ** 2}
+    hinge = {} if model_strip is None or ground is None else \
+        {"strip": model_strip[model_ids], "ground": ground[keep]}
     return Observations(keep, model, point, xyz[keep] - centre, model_ids.size, point_ids,
-                        np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum, **ro)
+                        np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum,
+                        **ro, **hinge)
 
 
 def initial_state(obs: Observations) -> State:
@@ -652,7 +665,7 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
                         large=obs.n_models >= progress.LARGE) as say:
         for it in range(1, max_iter + 1):
             say(f"iteration {it}, factorising {n_unknowns:,} unknowns")
-            red = reduce(obs, state, G)
+            red = hold_hinges(obs, state, reduce(obs, state, G))  # a free datum's hinges held
             dm, dp = back_substitute(red, np.zeros(n_u), obs.n_models)
             change = largest_change(obs, radius, dm, dp)
             state = update(state, dm, dp)
@@ -662,7 +675,7 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
                 return state, red, it, True
             say(f"iteration {it}, largest change {change:.3g} m")
             del red  # not kept while the next is formed (the band of a large block is GBs)
-        return state, reduce(obs, state, G), max_iter, False
+        return state, hold_hinges(obs, state, reduce(obs, state, G)), max_iter, False
 
 
 # --- the adjustment of a whole block -------------------------------------------------------------
@@ -694,6 +707,7 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
             ctrl[p] = (xyz, sd)
         elif kind_of[p] == KIND_CHECK:
             check[p] = xyz
+    datum_check(block, ctrl, control.source)  # another datum, an offset: an error or a warning
     return ctrl, check
 
 

@@ -385,6 +385,11 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
     if left := uncorrected(report):
         lines += wrap(left + " (column correction_flag of the corrected file)")
     lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(report, full)
+    lines += control_lines(report.get("control_tests"))
+    if report.get("unconverged"):
+        lines += ["", "[[Convergence]] NOT converged: written on request (--write-unconverged)"]
+        for u in report["unconverged"]:
+            lines += wrap(u)
     if "adjustment" in report:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
         lines += _before_after(report["adjustment"])
@@ -448,6 +453,7 @@ def render_adjustment(rep: dict[str, Any]) -> str:
         lines.append(f"  check-point RMSE (mm) over {chk['count']}  {_xyz(chk['rmse'])}")
     else:
         lines.append("  check-point RMSE: no check points with reference coordinates")
+    lines += control_lines(rep.get("control_tests"))
     return "\n".join(lines)
 
 
@@ -585,3 +591,12 @@ def render_prediction(rep: dict[str, Any]) -> str:
                     lines.append(f"  {sch['rows']:>4} {sch['pairs']:<10} {sch['control']:<9} "
                                  f"{meth:<8}" + "".join(cells))
     return "\n".join(lines) + "\n"
+
+
+def control_lines(doc: Mapping[str, Any] | None) -> list[str]:
+    """The [[Control]] section: the data snooping of the control (none: no lines)."""
+    if not doc:
+        return []
+    from .control_tests import summary_lines  # lazy: the summary of a report without control
+
+    return summary_lines(doc)

@@ -12,7 +12,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .. import variance
+from .. import control_tests, variance
 from ..adjustment import (
     COMPONENTS,
     Components,
@@ -28,6 +28,7 @@ from ..core.block import KIND_PC, Block, Control
 from ..core.design import TiePairs
 from ..core.estimation import Normals
 from ..core.geometry import Geometry
+from ..geometry_checks import not_converged
 from ..photo_noise import formed_from_photos, photo_noise, photo_normals
 from ..records import Blunder, ComponentsRecord
 from ..results import AdjustResult
@@ -53,6 +54,11 @@ class Rigorous:
         self.block, self.cfg = block, cfg
         self.rows, self.pairs = rows, pairs  # the tie pairs, for the blunder screening
         self.ctrl, self.check = control_map(block, control, cfg.adjustment)
+        self.control_source = control.source if control is not None else ""
+        self.control_tests: control_tests.ControlTests | None = None
+        self.unconverged: list[str] = []  # the adjustments that did not converge, said
+        # what a free datum needs to hold the hinges of the block (postcal.hinges)
+        self._hinge_info = {"model_strip": block.model_strip, "ground": block.kind != KIND_PC}
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
         self.J[block.kind != KIND_PC] = J_active
         self.row_strip = block.model_strip[block.row_model]
@@ -85,7 +91,8 @@ class Rigorous:
         # the projection centres are fixed points of their model's frame: no error of their own
         return observations(xyz, self.block.row_model, self.block.row_point, rows, self.ctrl,
                             (comp.sd_xy, comp.sd_z), self.noise, comp.sigma_t,
-                            exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd)
+                            exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
+                            **self._hinge_info)
 
     def estimate_variance(self) -> None:
         """Variance components of the model coordinates (those whose sd the configuration
@@ -102,7 +109,8 @@ class Rigorous:
         rows = sub
         obs = self._observations(rows)
         G = self.J[obs.rows]
-        state, red, _, _ = iterate(obs, None, a.max_iterations, a.tolerance, G=G)
+        state, red, it, converged = iterate(obs, None, a.max_iterations, a.tolerance, G=G)
+        self._converged(converged, "the adjustment of the variance sub-block", it, obs, state)
         # the deformation columns the sub-block can estimate (as the solutions choose them): a
         # direction it cannot would fit noise through the weak remainder of its column
         param = choose(red.normals, Setup(self.cfg, self.f))
@@ -192,9 +200,11 @@ class Rigorous:
         a = self.cfg.adjustment
         rows = np.flatnonzero(~self.excluded)
         obs = observations(block.xyz, block.row_model, block.row_point, rows, self.ctrl,
-                           model_sd(self.cfg))
+                           model_sd(self.cfg), **self._hinge_info)
         warm = None if self.state is None or block is not self.block else replace(self.state, z=None)
         state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance)
+        what = "input" if block is self.block else "corrected block"
+        self._converged(converged, f"the plain adjustment of the {what}", it, obs, state)
         return AdjustResult.build(block, obs, state, red, it, converged, self.ctrl, self.check)
 
     # --- the Fitter interface -------------------------------------------------------------
@@ -203,6 +213,36 @@ class Rigorous:
         """Blunders screened out, then the variance components estimated."""
         self.screen(self.rows, self.pairs, self.f)
         self.estimate_variance()
+        self.test_control()
+
+    def test_control(self) -> None:
+        """Data snooping of the control (:mod:`postcal.control_tests`) in the self-calibrating
+        adjustment of the whole block; a rejected point leaves the datum of every solution."""
+        est = self.cfg.estimation
+        if not self.ctrl or not est.snooping:
+            return
+        rows = np.flatnonzero(~self.excluded)
+        setup, a, c = Setup(self.cfg, self.f), self.cfg.adjustment, self.comp
+
+        def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> control_tests.Fitted:
+            obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
+                               ctrl, (c.sd_xy, c.sd_z), self.noise, c.sigma_t,
+                               exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
+                               **self._hinge_info)
+            warm = self.state if self.state is not None and \
+                self.state.X.shape[0] == obs.point_ids.size else None
+            state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance,
+                                                self.J[obs.rows])
+            self._converged(converged, "the adjustment of the control test", it, obs, state)
+            param = choose(red.normals, setup)
+            return control_tests.Fitted(obs, state, red, setup.solve(red.normals, param)
+                                        if param.names else None, converged)
+
+        self.ctrl, self.control_tests, last = control_tests.snoop_control(
+            fit, self.ctrl, self.block, self.control_source, est.snooping_alpha,
+            "self-calibrating")
+        if self.control_tests.rejected:  # the warm start without them (a point may be gone)
+            self.state = last.state
 
     def strip_normals(self, s: int, part: slice) -> Fit:
         neq, n_obs, _ = self._reduce(np.flatnonzero(self.row_strip == s))
@@ -274,6 +314,14 @@ class Rigorous:
             restore.update(mine[::-1][:2 - left[j]])
         return np.array([p for p in bad if p not in restore], dtype=int)
 
+    def _converged(self, converged: bool, what: str, iterations: int, obs: Observations,
+                   state: State) -> None:
+        """Keep what did not converge (:mod:`postcal.geometry_checks`): never a result."""
+        if not converged:
+            msg = not_converged(what, iterations, self.block, obs, state)
+            if msg not in self.unconverged:
+                self.unconverged.append(msg)
+
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None
                 ) -> tuple[Normals, int, tuple[Observations, State, Reduced, int, bool]]:
         rows = rows[~self.excluded[rows]]
@@ -287,6 +335,9 @@ class Rigorous:
         warm = self.state if self.state is not None and self.state.X.shape[0] == \
             obs.point_ids.size and rows.size == int((~self.excluded).sum()) else None
         state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance, G)
+        strips = np.unique(self.row_strip[obs.rows])
+        label = (f"strip {self.block.strip_ids[strips[0]]}" if strips.size == 1 else "the block")
+        self._converged(converged, f"the adjustment of {label}", it, obs, state)
         if warm is not None or self.state is None and rows.size == int((~self.excluded).sum()):
             self.state = state
         red0 = red
