@@ -49,9 +49,13 @@ def _lines(path: Path) -> list[tuple[int, str]]:
         raise InputError(f"{path}: no such file; a COLMAP text model is a folder with "
                          "cameras.txt, images.txt and points3D.txt (File > Export model as text)")
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is not part of line 1
     except UnicodeDecodeError as exc:
         raise InputError(f"{path}: not UTF-8 text: {exc}") from None
+    if "\x00" in text:
+        line = text.count("\n", 0, text.index("\x00")) + 1
+        raise InputError(f"{path}: line {line}: the file holds a NUL byte: a binary file, not "
+                         "COLMAP's text export")
     return [(i + 1, line.rstrip("\r")) for i, line in enumerate(text.split("\n"))
             if not line.lstrip().startswith("#")]
 
@@ -123,15 +127,22 @@ def read_cameras(path: Path, pixel_size: float) -> dict[int, tuple[Camera, np.nd
     return out
 
 
+def _unit(q: np.ndarray) -> np.ndarray:
+    """``q / |q|`` without overflow or underflow of the squares (a quaternion of 1e160)."""
+    scaled = q / np.abs(q).max()
+    out: np.ndarray = scaled / np.linalg.norm(scaled)
+    return out
+
+
 def _rotation(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q / np.linalg.norm(q)
+    w, x, y, z = _unit(q)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def read_points3d(path: Path) -> set[int]:
-    ids = set()
+    ids: dict[int, int] = {}
     for line, text in _lines(path):
         f = text.split()
         if not f:
@@ -139,20 +150,29 @@ def read_points3d(path: Path) -> set[int]:
         if len(f) < 8:
             raise InputError(f"{path}: line {line}: a point line is POINT3D_ID X Y Z R G B ERROR "
                              f"TRACK, found {text[:80]!r}")
-        ids.add(_int(f[0], path, line, "POINT3D_ID"))
-    return ids
+        pid = _int(f[0], path, line, "POINT3D_ID")
+        if pid in ids:
+            raise InputError(f"{path}: line {line}: POINT3D_ID {pid} is also on line {ids[pid]}; "
+                             "each point is listed once (export the model again)")
+        ids[pid] = line
+    return set(ids)
 
 
 def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None = None,
-                camera_source: str = "camera.yaml") -> tuple[Measurements, Camera, Flight]:
+                camera_source: str = "camera.yaml",
+                find_strips: bool = True) -> tuple[Measurements, Camera, Flight]:
     """Read a COLMAP text model: the measurements (mm), the camera and the approximate
     projection centres (strips found from them, see :func:`postcal.form.strips_from_positions`).
 
     ``camera`` (the mapping of camera.yaml) gives the pixel size (mm), required, and optionally
     the sd of an image coordinate (mm) and overrides of focal_length, principal_point and radial
-    (mm) of cameras.txt.
+    (mm) of cameras.txt.  ``find_strips=False``: the strips are given (``--strips``), the
+    flight's strips are left empty.
     """
     root = Path(folder)
+    if camera is not None and not isinstance(camera, Mapping):
+        raise InputError(f"{camera_source}: the camera file must be a mapping of keys (e.g. "
+                         f"'pixel_size: 0.012'), not {type(camera).__name__} {camera!r:.60}")
     camera = dict(camera or {})
     size = camera_from_mapping(camera, camera_source, require_focal=False).pixel_size
     if size is None:
@@ -165,6 +185,7 @@ def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None
     lines = _lines(path)
     names: dict[str, Any]
     photo, point, xy, row_line, names, centres, views, used_cams = [], [], [], [], {}, {}, [], set()
+    image_ids: dict[int, int] = {}
     i = 0
     while i < len(lines):
         line, text = lines[i]
@@ -175,9 +196,14 @@ def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None
         if len(f) < 10:
             raise InputError(f"{path}: line {line}: an image line is IMAGE_ID QW QX QY QZ TX TY TZ "
                              f"CAMERA_ID NAME, found {text[:80]!r}")
-        _int(f[0], path, line, "IMAGE_ID")
+        image_id = _int(f[0], path, line, "IMAGE_ID")
+        if image_id in image_ids:
+            raise InputError(f"{path}: line {line}: IMAGE_ID {image_id} is also on line "
+                             f"{image_ids[image_id]}; each image is listed once (export the model "
+                             "again)")
+        image_ids[image_id] = line
         pose = _floats(f[1:8], path, line, "QW QX QY QZ TX TY TZ")
-        if not np.linalg.norm(pose[:4]) > 1e-6:
+        if not np.abs(pose[:4]).max() > 1e-6:
             raise InputError(f"{path}: line {line}: the quaternion QW QX QY QZ of image "
                              f"{' '.join(f[9:])} is zero; the file must be COLMAP's text export "
                              "of a reconstructed model")
@@ -230,6 +256,6 @@ def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None
     check_measurements(meas)
     up = -np.mean(views, axis=0)
     up /= np.linalg.norm(up)
-    strips = strips_from_positions(centres, f"positions of {path}")
+    strips = strips_from_positions(centres, f"positions of {path}") if find_strips else ()
     flight = Flight(f"positions of {path}", strips, centres, tuple(up.tolist()), inferred=True)
     return meas, cam, flight

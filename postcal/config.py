@@ -28,7 +28,9 @@ class Camera:
     # sd of one image coordinate (x and y) in mm, e.g. 0.005, propagated through each model's relative
     # orientation and intersection into the covariance of its coordinates (rigorous method);
     # null: estimated as a variance component; 0: image noise not modelled
-    image_sd: float | None = key(None, **SD, unit="mm", zero="not modelled")
+    image_sd: float | None = key(None, lo=1e-6, hi=0.1, unit="mm", zero="not modelled",
+                                 why="(an image sd is a few micrometres, 0.002 to 0.01 mm; more is "
+                                     "a wrong unit)")
 
 
 @dataclass(frozen=True)

@@ -34,9 +34,10 @@ from .core.block import (
 from .core.block import MAX_LISTED as _MAX_LISTED
 from .core.block import lines_of as _lines_of
 from .errors import InputError
+from .inputcheck import find_nul, not_a_file, read_bounded
 from .outputs import OutputPlan, Writer
 from .outputs import atomic_write as write_atomically
-from .yamlsafe import load_yaml
+from .yamlsafe import load_yaml, source_name
 
 # Block, Control and the kinds live in postcal.core.block; they stay importable from here
 __all__ = ["CONTROL_COLUMNS", "CSV_DIGITS", "KINDS", "KIND_PC", "KNOWN_COLUMNS", "REQUIRED", "Block",
@@ -68,10 +69,10 @@ def _open_text(src: str | os.PathLike[str] | IO[str]) -> tuple[Any, str]:
     if isinstance(src, (str, os.PathLike)):
         path = Path(src)
         if str(src) == "-":  # bytes: a non-UTF-8 stdin is a message, not a decoding crash
-            stdin = getattr(sys.stdin, "buffer", sys.stdin)
-            return io.BytesIO(_as_bytes(stdin.read())), "<stdin>"
+            stdin = getattr(sys.stdin, "buffer", sys.stdin)  # read with a limit, checked as read
+            return io.BytesIO(read_bounded(stdin, "<stdin>", what="CSV text")), "<stdin>"
         if not path.is_file():
-            raise InputError(f"{path}: no such file")
+            raise InputError(not_a_file(path))
         return path, str(path)
     return src, getattr(src, "name", "<stream>")
 
@@ -111,6 +112,8 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
         data = _stream_bytes(src)
     if not isinstance(src, Path):
         _check_text(data, source)
+    else:
+        _check_file_text(src, source)
     raw = _header(data, source)
     header = normal_header(raw)
     _check_header(header, source)
@@ -163,6 +166,17 @@ def _check_text(data: bytes, source: str) -> None:
         line = data.count(b"\n", 0, exc.start) + 1
         raise InputError(f"{source}: line {line}: not UTF-8 text (byte {data[exc.start]:#04x}); "
                          "save the file as UTF-8 (e.g. iconv -f latin1 -t utf-8)") from None
+
+
+def _check_file_text(path: Path, source: str) -> None:
+    """:func:`_check_text` of the head of a file, and no NUL byte anywhere in it (a NUL would
+    make another id of a point, and be copied into the outputs)."""
+    with open(path, "rb") as handle:
+        _check_text(handle.read(1 << 16).rsplit(b"\n", 1)[0], source)
+    line = find_nul(path)
+    if line is not None:
+        raise InputError(f"{source}: line {line}: the file holds a NUL byte: a binary file or a "
+                         "damaged one, not CSV text; remove the NUL bytes (tr -d '\\000')")
 
 
 def _row_lines(data: bytes) -> np.ndarray | None:
@@ -261,9 +275,22 @@ def _codes(values: pd.Series, sort: bool = False) -> tuple[np.ndarray, pd.Index]
 
 
 def _natural_key(text: str) -> list[tuple[int, int, str]]:
+    """Sort key of an id: its runs of digits compared as numbers (S2 before S10).
+
+    A run is compared by its length without leading zeros and then its digits, which orders
+    whole numbers as ``int`` does without converting them (an id of thousands of digits is
+    beyond Python's integer-string limit).
+    """
     import re
 
-    return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", str(text)) if t]
+    key = []
+    for t in re.split(r"(\d+)", str(text)):
+        if t.isdigit() and t.isascii():
+            digits = t.lstrip("0")
+            key.append((0, len(digits), digits))
+        elif t:
+            key.append((1, 0, t))
+    return key
 
 
 def _natural_order(codes: np.ndarray, uniques: pd.Index) -> tuple[np.ndarray, pd.Index]:
@@ -279,7 +306,7 @@ def _id_codes(table: pd.DataFrame, source: str,
     result must not depend on the order of the file)."""
     out = {}
     for c in ("strip", "model", "point"):
-        codes, uniques = _codes(table[c])
+        codes, uniques = _same_ids(*_codes(table[c]))
         if c == "strip":  # natural order (S2 before S10), whatever the order of the file
             codes, uniques = _natural_order(codes, uniques)
         empty = np.asarray(uniques.str.strip() == "", dtype=bool)
@@ -288,6 +315,38 @@ def _id_codes(table: pd.DataFrame, source: str,
             raise _fail_rows(source, rows, f"empty {c} id", f"give every row a {c} id", row_line)
         out[c] = (codes, np.asarray(uniques, dtype=object))
     return out
+
+
+def _same_ids(codes: np.ndarray, uniques: pd.Index) -> tuple[np.ndarray, pd.Index]:
+    """Codes of the ids by the rule of every input (:func:`postcal.inputcheck.clean_id`): white
+    space around an id is not part of it, so ``"P1 "`` and ``"P1"`` are one point (as in
+    control.csv).  Works on the distinct values only."""
+    stripped = uniques.str.strip()
+    if bool((stripped == uniques).all()):
+        return codes, uniques
+    new, merged = pd.factorize(stripped)
+    return new.astype(np.int64)[codes], pd.Index(merged)
+
+
+CORRECTION_COLUMNS = ("dx", "dy", "dz")
+
+
+def _check_corrections(table: pd.DataFrame, source: str,
+                       row_line: np.ndarray | None = None) -> None:
+    """dx, dy, dz of an earlier correction (they accumulate): numbers in m, or empty."""
+    for c in CORRECTION_COLUMNS:
+        if c not in table:
+            continue
+        text = table[c].astype(str).str.strip()
+        values = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype=float)
+        bad = (np.isnan(values) & (text != "").to_numpy()) | np.isinf(values)
+        bad |= np.abs(np.nan_to_num(values)) > MAX_COORDINATE
+        if bad.any():
+            rows = np.flatnonzero(bad)
+            raise _fail_rows(source, rows, f"column {c} is not a finite number "
+                             f"({table[c].iloc[rows[0]]!r})", "dx, dy, dz hold the correction "
+                             "of an earlier run in metres, to which this one is added: give "
+                             "numbers, leave the cells empty, or remove the columns", row_line)
 
 
 def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str,
@@ -426,6 +485,7 @@ def block_from_table(table: pd.DataFrame, source: str = "<table>",
     xyz = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
     ids = _id_codes(table, source, row_line)
     kind = _validate_values(table, xyz, source, row_line)
+    _check_corrections(table, source, row_line)
     row_point, point_ids = ids["point"]
     _check_duplicates(table, ids["model"][0], row_point, source, row_line)
     strip_ids, model_ids, model_strip, row_model = _model_order(ids["strip"], ids["model"], source)
@@ -599,8 +659,8 @@ def read_config(path: str | os.PathLike[str] | None, base: Config | None = None)
     if path is None:
         return base or Config()
     if not Path(path).is_file():
-        raise InputError(f"{path}: no such configuration file")
-    return config_from_mapping(read_yaml(path), base=base, source=str(path))
+        raise InputError(not_a_file(path, "configuration file"))
+    return config_from_mapping(read_yaml(path), base=base, source=source_name(path))
 
 
 def write_yaml(path: str | os.PathLike[str], data: Any) -> None:

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 
 ENV = "POSTCAL_THREADS"
 DEFAULT = 1
+MAX = 4096  # more threads than any machine has cores: a typing error (and beyond a C int)
 
 
 def requested(value: int | str | None = None) -> int:
@@ -24,7 +25,7 @@ def requested(value: int | str | None = None) -> int:
 
     0 or "auto" means: leave BLAS's own choice (all cores).
 
-    Raises ValueError for anything else than a non-negative integer or "auto".
+    Raises ValueError for anything else than an integer from 0 to :data:`MAX` or "auto".
     """
     raw = value if value is not None else os.environ.get(ENV, DEFAULT)
     if isinstance(raw, str):
@@ -35,8 +36,9 @@ def requested(value: int | str | None = None) -> int:
             raw = int(raw)
         except ValueError:
             raise ValueError(f"threads must be a non-negative integer or 'auto', not {raw!r}") from None
-    if raw < 0:
-        raise ValueError(f"the number of threads must be >= 0 (0: all cores), not {raw}")
+    if not 0 <= raw <= MAX:
+        raise ValueError(f"the number of threads must lie between 0 (all cores) and {MAX}, "
+                         f"not {raw}")
     return int(raw)
 
 

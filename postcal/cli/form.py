@@ -102,7 +102,10 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
         cam_data = read_yaml(camera_path) if camera_path else None
         source = str(camera_path or "camera.yaml")
         if colmap:
-            meas, camera, flight = read_colmap(src, cam_data, source)
+            # with --strips the strips are not found from the positions (the names need not be in
+            # exposure order)
+            meas, camera, flight = read_colmap(src, cam_data, source,
+                                               find_strips=strips_path is None)
         else:
             if src.is_dir():
                 raise click.BadParameter(f"{src} is a folder; --format csv needs a file",

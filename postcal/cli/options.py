@@ -28,17 +28,31 @@ def _params(ctx: click.Context, param: click.Parameter,
 
 
 def _config_path(ctx: click.Context, param: click.Parameter, value: str | None) -> str | None:
-    """``--config -``: the YAML from stdin, kept in a temporary file for the command's run."""
+    """``--config -``: the YAML from stdin, kept in a temporary file for the command's run.
+
+    The bytes are copied as they are (the reader checks the encoding) and at most one byte more
+    than a configuration may have (:data:`postcal.yamlsafe.MAX_BYTES`) is read; messages about the
+    file name it ``<stdin>``."""
     if value != "-":
         return value
     import sys
     import tempfile
     from pathlib import Path
 
+    from ..errors import InputError
+    from ..inputcheck import read_bounded
+    from ..yamlsafe import MAX_BYTES, label
+
+    stdin = getattr(sys.stdin, "buffer", sys.stdin)
+    try:
+        data = read_bounded(stdin, "<stdin>", MAX_BYTES, "a postcal.yaml configuration")
+    except InputError as exc:
+        raise click.BadParameter(str(exc)) from None
     folder = tempfile.TemporaryDirectory(prefix="postcal-")
     ctx.call_on_close(folder.cleanup)
     path = Path(folder.name) / "stdin.yaml"
-    path.write_text(sys.stdin.read(), encoding="utf-8")
+    path.write_bytes(data)
+    label(path, "<stdin>")
     return str(path)
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from .. import accuracy
 from ..config import config_from_mapping
+from ..errors import ComputationError
 from ..reading import (
     block_from_table,
     check_writable,
@@ -33,6 +34,10 @@ from .options import (
 
 if TYPE_CHECKING:
     from ..adjustment import Control
+
+# m: the range of sim.yaml's flight.height; below, above: a wrong unit or a typing error
+HEIGHT_RANGE = (1.0, 1e5)
+SD_RANGE = (1e-6, 1.0)  # mm: the range of an image sd in a camera file (1 nm to 1 mm)
 
 json_opt = click.option("--json", "json_path", type=click.Path(dir_okay=False, allow_dash=True),
                         help="Also write the prediction as JSON (SI units: m, rad, um); '-' = stdout.")
@@ -124,10 +129,11 @@ def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, in
 @image_points_opt("Input: CSV with image coordinates x, y in mm (optional id).")
 @click.option("--focal-length", type=float, required=True, callback=_focal_length,
               help="Camera constant in mm.")
-@click.option("--height", type=click.FloatRange(min=0, min_open=True), required=True,
-              help="Flying height above the ground in m.")
-@click.option("--sd", type=click.FloatRange(min=0, min_open=True), default=0.005, show_default=True,
-              help="sd of an image coordinate in mm.")
+@click.option("--height", type=click.FloatRange(*HEIGHT_RANGE), required=True,
+              help=f"Flying height above the ground in m ({HEIGHT_RANGE[0]:g} to "
+                   f"{HEIGHT_RANGE[1]:g}).")
+@click.option("--sd", type=click.FloatRange(*SD_RANGE), default=0.005, show_default=True,
+              help=f"sd of an image coordinate in mm ({SD_RANGE[0]:g} to {SD_RANGE[1]:g}).")
 @config_opt
 @json_opt
 @force_opt
@@ -158,6 +164,10 @@ def resection_cmd(points_path: str, focal_length: float, height: float, sd: floa
         closed = accuracy.resection_closed_form(x, y, focal_length, height) \
             if accuracy.is_symmetric_layout(x, y) else None
     K = sd ** 2 * Q
+    if not np.isfinite(K).all():  # not reached inside the ranges of the options; never NaN out
+        with user_errors():
+            raise ComputationError("the covariance of the resection is not finite for these "
+                                   "points, focal length and height; check them")
     sdv = np.sqrt(np.diag(K))
     out = {"names": list(accuracy.EO_NAMES), "units": ["m", "m", "m", "rad", "rad", "rad"],
            "covariance": K.tolist(), "sd": sdv.tolist(), "symmetric": closed is not None}

@@ -2,34 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import sys
 import time
-from pathlib import Path
-from typing import Any
 
 import click
 
-from ..errors import InputError
 from ..figures import require_matplotlib, write_report
 from ..outputs import OutputPlan
+from ..reportfile import load_report  # size, JSON, depth, schema, consistency (issue 24)
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
-
-
-def load_report(path: str) -> dict[str, Any]:
-    """A report.json of postcal solve as a mapping ('-' = stdin); InputError otherwise."""
-    p = Path(path)
-    if str(path) != "-" and not p.is_file():
-        raise InputError(f"{p}: no such report")
-    try:
-        text = sys.stdin.read() if str(path) == "-" else p.read_text(encoding="utf-8")
-        report = json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{p}: not a JSON report: {exc}") from None
-    if not isinstance(report, dict) or report.get("postcal_report") != 1 or "block" not in report:
-        raise InputError(f"{p}: not a report of postcal solve (write one with solve --report)")
-    return report
 
 
 @click.command("report", short_help="Figures and one HTML page from a report.json.")
