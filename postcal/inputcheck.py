@@ -59,7 +59,7 @@ def not_a_file(path: str | os.PathLike[str], what: str = "file") -> str:
             f"e.g. '- < {p}')")
 
 
-def read_bounded(stream: IO[bytes] | Any, source: str, limit: int = STDIN_LIMIT,
+def read_bounded(stream: IO[bytes] | Any, source: str, limit: int | None = None,
                  what: str = "input", text: bool = True) -> bytes:
     """All bytes of ``stream``, read in chunks of :data:`CHUNK`, at most ``limit`` of them.
 
@@ -69,8 +69,9 @@ def read_bounded(stream: IO[bytes] | Any, source: str, limit: int = STDIN_LIMIT,
         Typically ``sys.stdin.buffer``.
     source : str
         Its name in messages (``<stdin>``).
-    limit : int
-        Largest accepted size, bytes; more is an :class:`InputError` as soon as it is read.
+    limit : int or None
+        Largest accepted size, bytes (None: :data:`STDIN_LIMIT`); more is an
+        :class:`InputError` as soon as it is read.
     what : str
         What the data should be, for the messages.
     text : bool
@@ -81,6 +82,7 @@ def read_bounded(stream: IO[bytes] | Any, source: str, limit: int = STDIN_LIMIT,
     InputError
         The data are larger than ``limit`` or (``text``) start with binary data.
     """
+    limit = STDIN_LIMIT if limit is None else limit
     parts: list[bytes] = []
     size = 0
     while True:

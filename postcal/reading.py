@@ -159,7 +159,9 @@ def _check_text(data: bytes, source: str) -> None:
     if data[:4] in (b"PK\x03\x04", b"BZh9") or data[:6] == b"\xfd7zXZ\x00":
         raise InputError(f"{source}: the data are a compressed archive, not CSV text; unpack it first")
     if b"\x00" in data[:1 << 16]:
-        raise InputError(f"{source}: the data hold NUL bytes: a binary file, not CSV text")
+        line = data.count(b"\n", 0, data.index(b"\x00")) + 1
+        raise InputError(f"{source}: line {line}: the data hold NUL bytes: a binary file, not CSV "
+                         "text")
     try:
         data.decode("utf-8")
     except UnicodeDecodeError as exc:

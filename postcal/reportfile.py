@@ -110,13 +110,16 @@ def _check_consistent(report: dict[str, Any], source: str) -> None:
     geometry = figures.get("geometry")
     if geometry and not all(math.isfinite(v) for v in geometry["y_nodes"]):
         raise _fail(source, "$.figures.geometry.y_nodes", "must be finite numbers")
-    corr = report.get("correlations")
-    if isinstance(corr, dict) and isinstance(corr.get("names"), list) \
-            and isinstance(corr.get("matrix"), list):
-        size = len(corr["names"])
-        if len(corr["matrix"]) != size or any(len(row) != size for row in corr["matrix"]):
-            raise _fail(source, "$.correlations.matrix", f"must be {size} x {size}, as many rows "
-                        "and columns as $.correlations.names")
+    solutions = [("$.block", report["block"])]
+    solutions += [(f"$.strips.{k}", v) for k, v in report["strips"].items()]
+    for where, sol in solutions:
+        corr = sol.get("correlations") if isinstance(sol, dict) else None
+        if isinstance(corr, dict) and isinstance(corr.get("names"), list) \
+                and isinstance(corr.get("matrix"), list):
+            size = len(corr["names"])
+            if len(corr["matrix"]) != size or any(len(row) != size for row in corr["matrix"]):
+                raise _fail(source, f"{where}.correlations.matrix", f"must be {size} x {size}, "
+                            f"as many rows and columns as {where}.correlations.names")
 
 
 __all__ = ["MAX_BYTES", "load_report", "report_schema"]

@@ -170,8 +170,29 @@ def spec_from_mapping(data: Any, source: str = "sim.yaml") -> SimSpec:
     return spec
 
 
+MAX_MODELS = 5_000  # models of a simulated block (about 30 s on one core)
+MAX_ROWS = 200_000  # estimated rows of block.csv (about 90 s and 1 GB)
+
+
+def estimated_size(spec: SimSpec) -> tuple[int, int]:
+    """(models, rows of block.csv) a spec simulates, estimated before any work.
+
+    Each of the strips x (photos - 1) models has its 2 projection centres, 2 tie points per tie
+    row (the tie rows of its two photos' neighbours) and ``pass_points`` extra points.
+    """
+    models = spec.flight.strips * (spec.flight.photos - 1)
+    return models, models * (2 + 2 * spec.points.rows + spec.points.pass_points)
+
+
 def _check_spec(spec: SimSpec, source: str) -> None:
     f = spec.flight
+    models, rows = estimated_size(spec)
+    if models > MAX_MODELS or rows > MAX_ROWS:
+        raise InputError(f"{source}: flight.strips x (flight.photos - 1) = {models:,} models "
+                         f"with points.pass_points {spec.points.pass_points} give about "
+                         f"{rows:,} rows; postcal simulate makes at most {MAX_MODELS:,} models "
+                         f"and {MAX_ROWS:,} rows (time and memory): fewer strips, photos or pass "
+                         "points")
     if spec.points.relief + f.position_sd > f.height / 10:  # terrain and camera must not meet
         raise InputError(f"{source}: points.relief + flight.position_sd ({spec.points.relief:g} + "
                          f"{f.position_sd:g} m) must not exceed a tenth of flight.height "
