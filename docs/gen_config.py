@@ -47,7 +47,10 @@ misspelt key is never silently ignored.  `null` is YAML for "no value": where a 
 `null`, the text says what postcal does instead.  Command-line options (`--focal-length`,
 `--pairs`, `--params`) override the file.  Units: lengths on the ground and in models in metres
 (m), image quantities in millimetres (mm), x-parallax values in micrometres (um), angles in
-radians inside postcal (the printed unit is `display.angle_unit`).
+radians inside postcal (the printed unit is `display.angle_unit`).  Numbers are read as YAML 1.2
+reads them (the same in sim.yaml and camera files): `1e-8` is a number, `010` is ten (not an
+octal eight), `0o10` and `0x10` are octal and hexadecimal; anchors and aliases, a repeated key and
+control characters (even in a comment) are errors naming the line.
 
 Example:
 

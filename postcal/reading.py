@@ -593,9 +593,17 @@ def _small_csv(src: str | os.PathLike[str] | IO[str], required: tuple[str, ...],
     missing = [c for c in required if c not in header]
     if missing:
         raise InputError(f"{source}: missing column {', '.join(map(repr, missing))}; {schema}")
+    import warnings
+
     try:
-        table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
-                            skipinitialspace=True, index_col=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", pd.errors.ParserWarning)  # a row longer than the header
+            table = pd.read_csv(io.BytesIO(data), dtype=str, keep_default_na=False,
+                                skipinitialspace=True, index_col=False)
+    except pd.errors.ParserWarning:
+        raise InputError(f"{source}: line {_long_row(data, len(header))}: more fields than the "
+                         f"header has columns ({len(header)}); check the delimiter (',') and "
+                         "the decimal point") from None
     except (pd.errors.ParserError, ValueError) as exc:
         raise InputError(f"{source}: {exc}; check the delimiter (',')") from None
     dup = sorted({c for c in header if header.count(c) > 1})
@@ -607,6 +615,17 @@ def _small_csv(src: str | os.PathLike[str] | IO[str], required: tuple[str, ...],
         raise InputError(f"{source}: the file has a header but no rows")
     lines = _row_lines(data)
     return table, source, (lines if lines is not None and lines.size == len(table) else None)
+
+
+def _long_row(data: bytes, width: int) -> int:
+    """The line of the first row with more than ``width`` fields (0 if none)."""
+    import csv
+
+    text = data.decode("utf-8-sig", "replace").splitlines()
+    for i, fields in enumerate(csv.reader(text), start=1):
+        if len(fields) > width:
+            return i
+    return 0
 
 
 def _numbers(table: pd.DataFrame, cols: tuple[str, ...], source: str, allow_empty: bool,

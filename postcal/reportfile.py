@@ -7,8 +7,9 @@
 3. The shipped JSON Schema (postcal/schema/report.schema.json), with the small validator of
    :mod:`postcal.schemacheck` (no runtime dependency): a dropped or retyped field is a message
    naming the file and the JSON path (``$.figures.pairs.x[3]``).
-4. What a schema cannot say: the series the figures draw side by side have equal lengths, a
-   correlation matrix is square and as large as its names, histogram bins are increasing.
+4. What a schema cannot say: every number finite and every integer within 2^53, the series the
+   figures draw side by side of equal lengths, a correlation matrix square and as large as its
+   names, histogram bins increasing, the model height of the figures given.
 
 Every problem is an :class:`~postcal.errors.InputError`: exit status 2, never a traceback.
 """
@@ -77,6 +78,7 @@ def load_report(path: str) -> dict[str, Any]:
         raise InputError(f"{source}: not a JSON report: {exc}") from None
     if not isinstance(report, dict) or report.get("postcal_report") != 1 or "block" not in report:
         raise InputError(f"{source}: not a report of postcal solve (write one with solve --report)")
+    _check_numbers(report, source)
     err = first_error(report, report_schema())
     if err is not None:
         where, what = err
@@ -89,6 +91,25 @@ def load_report(path: str) -> dict[str, Any]:
 def _fail(source: str, where: str, what: str) -> InputError:
     return InputError(f"{source}: {where}: {what}; the file does not match the report format of "
                       "postcal solve (docs/formats.md); write it again with solve --report")
+
+
+MAX_INTEGER = 2 ** 53  # beyond: no count, index or id number of a report (and not a float)
+
+
+def _check_numbers(report: Any, source: str) -> None:
+    """Every number finite (``1e400`` parses to infinity) and every integer within
+    :data:`MAX_INTEGER`; walked without recursion (the depth is checked first)."""
+    stack: list[tuple[Any, str]] = [(report, "$")]
+    while stack:
+        v, where = stack.pop()
+        if isinstance(v, dict):
+            stack.extend((x, f"{where}.{k}") for k, x in v.items())
+        elif isinstance(v, list):
+            stack.extend((x, f"{where}[{i}]") for i, x in enumerate(v))
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise _fail(source, where, f"{v} is not a finite number")
+        elif isinstance(v, int) and not isinstance(v, bool) and abs(v) > MAX_INTEGER:
+            raise _fail(source, where, f"the integer {v:.3g} is beyond {MAX_INTEGER:.3g}")
 
 
 def _check_consistent(report: dict[str, Any], source: str) -> None:
@@ -108,8 +129,9 @@ def _check_consistent(report: dict[str, Any], source: str) -> None:
                 raise _fail(source, f"$.figures.junctions.bins.{q}", "the bin edges must be at "
                             "least two increasing numbers")
     geometry = figures.get("geometry")
-    if geometry and not all(math.isfinite(v) for v in geometry["y_nodes"]):
-        raise _fail(source, "$.figures.geometry.y_nodes", "must be finite numbers")
+    if geometry and geometry["height"] is None:
+        raise _fail(source, "$.figures.geometry.height", "is null (a block without model "
+                    "points): there is no deformation to draw")
     solutions = [("$.block", report["block"])]
     solutions += [(f"$.strips.{k}", v) for k, v in report["strips"].items()]
     for where, sol in solutions:

@@ -1,4 +1,7 @@
-"""Fuzz test (issue 15): mutated blocks, controls and configurations through the CLI in-process.
+"""Fuzz test (issues 15, 24): mutants of every input type of every command through the CLI
+in-process: blocks, controls and configurations (solve, adjust), sim.yaml (simulate), report.json
+(report), predict point files (predict polynomial, resection), the camera file, measurement CSV,
+centres and COLMAP files (form).
 
 Every mutant must end with exit 0, 2 (a message about the input) or 1 (a stated computational
 reason), never a traceback; a failed run writes no output and no temporary; the inputs are
@@ -8,12 +11,19 @@ byte-identical afterwards.  Hypothesis is seeded and derandomized: the same muta
 from __future__ import annotations
 
 import collections
+import copy
+import functools
+import json
 import os
 import shutil
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
+from unittest import mock
 
+import numpy as np
+import pandas as pd
 import pytest
 import yaml
 from click.testing import CliRunner
@@ -199,7 +209,7 @@ def test_mutants_never_crash_and_never_lose_data(mutant):
         inputs = {"block.csv": block, "control.csv": control, "postcal.yaml": config}
         for name, data in inputs.items():
             (d / name).write_bytes(data)
-        r = CliRunner().invoke(main, _args(command, d))
+        r = invoke(_args(command, d))
         crashed = r.exception is not None and not isinstance(r.exception, SystemExit)
         assert not crashed, f"traceback: {r.exception!r}\n{r.output}"
         assert r.exit_code in (0, 1, 2), r.output
@@ -214,6 +224,10 @@ def test_mutants_never_crash_and_never_lose_data(mutant):
             assert not outputs, f"failed run left {outputs}: {r.output}"
         else:
             assert outputs == {"o.csv", "r.json"} | ({"p.csv"} if command != "solve" else set())
+            _finite_csv(d / "o.csv")  # no NaN or inf written
+            _strict_json((d / "r.json").read_bytes())
+            if command != "solve":
+                _finite_csv(d / "p.csv")
         OUTCOMES[(command, r.exit_code)] += 1
     finally:
         shutil.rmtree(d, ignore_errors=True)
@@ -261,8 +275,7 @@ def test_sim_yaml_mutants_never_crash(text):
     d = Path(tempfile.mkdtemp(prefix="postcal-fuzz-"))
     try:
         (d / "sim.yaml").write_text(text)
-        r = CliRunner().invoke(main, ["simulate", "--config", str(d / "sim.yaml"), "--out",
-                                      str(d / "out")])
+        r = invoke(["simulate", "--config", str(d / "sim.yaml"), "--out", str(d / "out")])
         crashed = r.exception is not None and not isinstance(r.exception, SystemExit)
         assert not crashed, f"traceback: {r.exception!r}\n{r.output}"
         assert r.exit_code in (0, 1, 2) and "Traceback" not in r.output, r.output
@@ -276,6 +289,346 @@ def test_sim_yaml_mutants_never_crash(text):
         shutil.rmtree(d, ignore_errors=True)
 
 
+# --- issue 24: every other input type ------------------------------------------------------------
+# report.json (postcal report), predict point files (predict polynomial, resection), the camera
+# file, measurement CSV and centres of postcal form, and the three files of a COLMAP model.  The
+# counts are shares of POSTCAL_FUZZ_EXAMPLES (default 600: 2,050 mutants in all with the above).
+
+
+HANG_SECONDS = 60  # one mutant that runs longer has hung (they take a fraction of a second)
+
+
+class Hang(Exception):
+    """Raised in a mutant's run by the alarm of :func:`invoke`."""
+
+
+def invoke(args: list[str], **kwargs: Any) -> Any:
+    """``CliRunner().invoke(main, args)`` under an alarm: a hang is a failure, not a stuck CI."""
+    import signal
+
+    def alarm(signum: int, frame: Any) -> None:
+        raise Hang(f"no result after {HANG_SECONDS} s: {args}")
+
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.alarm(HANG_SECONDS)
+    try:
+        r = CliRunner().invoke(main, args, **kwargs)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    assert not isinstance(r.exception, Hang), str(r.exception)
+    return r
+
+
+def _strict_json(data: bytes) -> Any:
+    """JSON as postcal must write it: no NaN, no Infinity (they are not JSON)."""
+    def refuse(name: str) -> Any:
+        raise AssertionError(f"{name} written into JSON")
+
+    return json.loads(data, parse_constant=refuse)
+
+
+def _finite_csv(path: Path, columns: tuple[str, ...] = ("x", "y", "z", "dx", "dy", "dz")) -> None:
+    """The numeric columns of a written CSV hold finite numbers (no nan, inf, empty cell)."""
+    table = pd.read_csv(path, dtype=str, keep_default_na=False)
+    for c in columns:
+        if c in table:
+            values = pd.to_numeric(table[c], errors="coerce").to_numpy(dtype=float)
+            assert np.isfinite(values).all(), f"{path.name}: column {c} not finite"
+
+
+def _check_run(r, d: Path, inputs: dict[str, bytes], outputs: set[str], key: str) -> None:
+    """The assertions of every mutant: exit 0/1/2 without a traceback and with a message, the
+    inputs byte-identical, no output after a failure, every output after a success."""
+    crashed = r.exception is not None and not isinstance(r.exception, SystemExit)
+    assert not crashed, f"traceback: {r.exception!r}\n{r.output}"
+    assert r.exit_code in (0, 1, 2) and "Traceback" not in r.output, r.output
+    if r.exit_code:
+        assert any(line.startswith("postcal: ") for line in r.output.splitlines()), r.output
+        assert "numerically" not in r.output, r.output
+    for name, data in inputs.items():
+        p = d / name
+        if p.is_file():
+            assert p.read_bytes() == data, f"{name} changed"
+        else:
+            for f in p.iterdir():
+                assert f.read_bytes() == data[f.name], f"{name}/{f.name} changed"
+    written = {p.name for p in d.iterdir()} - set(inputs)
+    if r.exit_code:
+        assert not written, f"failed run left {written}: {r.output}"
+    else:
+        assert written == outputs, (written, r.output)
+    OUTCOMES[(key, r.exit_code)] += 1
+
+
+def _workdir(files: dict[str, Any]) -> Path:
+    d = Path(tempfile.mkdtemp(prefix="postcal-fuzz-"))
+    for name, data in files.items():
+        if isinstance(data, dict):  # a folder
+            (d / name).mkdir()
+            for sub, content in data.items():
+                (d / name / sub).write_bytes(content)
+        else:
+            (d / name).write_bytes(data)
+    return d
+
+
+def _started() -> None:
+    if not STARTED:
+        STARTED.append(time.perf_counter())
+
+
+# report.json ------------------------------------------------------------------------------------
+
+@functools.cache
+def _report() -> dict[str, Any]:
+    d = Path(tempfile.mkdtemp(prefix="postcal-fuzz-"))
+    try:
+        r = CliRunner().invoke(main, ["-q", "solve", str(SAMPLES / "strip" / "block.csv"),
+                                      "--config", str(SAMPLES / "strip" / "postcal.yaml"),
+                                      "--report", str(d / "r.json")])
+        assert r.exit_code == 0, r.output
+        report: dict[str, Any] = json.loads((d / "r.json").read_text())
+        return report
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _json_paths(v: Any, p: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    out = [p]
+    if isinstance(v, dict):
+        for k, x in v.items():
+            out += _json_paths(x, (*p, k))
+    elif isinstance(v, list):
+        for i, x in enumerate(v[:2]):
+            out += _json_paths(x, (*p, i))
+    return out
+
+
+JSON_VALUES = [None, True, False, 0, -1, 1.5, -1e300, 1e308, "x", "", [], {}, [1, 2], {"a": 1},
+               [[1], [1, 2]], [None], ["a", 1], 2 ** 70]
+
+
+@st.composite
+def report_mutant(draw) -> bytes:
+    """A report.json with fields dropped, retyped, added, lists cut or made ragged, nested
+    deeply, or its text damaged."""
+    doc = copy.deepcopy(_report())
+    paths = _json_paths(doc)[1:]
+    for _ in range(draw(st.integers(1, 3))):
+        how = draw(st.sampled_from(["drop", "set", "set", "set", "add", "cut", "ragged", "deep",
+                                    "text", "nan"]))
+        path = draw(st.sampled_from(paths))
+        parent = doc
+        try:
+            for k in path[:-1]:
+                parent = parent[k]
+            here = parent[path[-1]]
+        except (KeyError, IndexError, TypeError):
+            continue
+        if how == "drop" and isinstance(parent, dict):
+            del parent[path[-1]]
+        elif how == "set":
+            parent[path[-1]] = draw(st.sampled_from(JSON_VALUES))
+        elif how == "add" and isinstance(here, dict):
+            here[draw(st.sampled_from(["extra", "value", "S9", "phi1"]))] = draw(
+                st.sampled_from(JSON_VALUES))
+        elif how == "cut" and isinstance(here, list) and here:
+            del here[draw(st.integers(0, len(here) - 1)):]
+        elif how == "ragged" and isinstance(here, list) and here:
+            here.append(here[0] + [0.0] if isinstance(here[0], list) else [here[0]])
+        elif how == "deep":
+            parent[path[-1]] = json.loads("[" * 200 + "]" * 200)
+    text = json.dumps(doc).encode()
+    if how == "text":
+        pos = draw(st.integers(0, len(text) - 1))
+        text = text[:pos] + draw(st.sampled_from([b"", b"\xff", b"\x00", b"}", b"[", b",",
+                                                   b'"', b"\x1a"])) + text[pos + 1:]
+    elif how == "nan":
+        text = text.replace(b"0.", draw(st.sampled_from([b"NaN", b"Infinity", b"-Infinity"])) + b"0.", 1)
+    return text
+
+
+def _no_drawing(report: dict[str, Any], out_dir: Any, per_strip: Any = None,
+                progress: Any = None) -> list[Any]:
+    """figures.render without matplotlib: drawing is seconds a figure; the figures' data are
+    checked by load_report, the page (every section of the summary) is still written."""
+    return []
+
+
+@seed(20261224)
+@settings(max_examples=N_MUTANTS, derandomize=True, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck), print_blob=True)
+@given(report_mutant())
+def test_report_mutants_never_crash(text):
+    _started()
+    d = _workdir({"r.json": text})
+    try:
+        with mock.patch("postcal.figures.render", _no_drawing), \
+                mock.patch("postcal.figures.require_matplotlib", lambda: None), \
+                mock.patch("postcal.cli.report.require_matplotlib", lambda: None):
+            r = invoke(["report", str(d / "r.json"), "--out", str(d / "fig")])
+        _check_run(r, d, {"r.json": text}, {"fig"}, "report")
+        if r.exit_code == 0:
+            assert (d / "fig" / "report.html").is_file()
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+# predict point files ----------------------------------------------------------------------------
+
+POINTS = (SAMPLES / "photo" / "image_points.csv").read_bytes()
+
+
+@st.composite
+def points_case(draw) -> tuple[str, bytes]:
+    return draw(st.sampled_from(["polynomial", "resection"])), draw(csv_mutant(POINTS))
+
+
+@seed(20261225)
+@settings(max_examples=N_MUTANTS * 2 // 3, derandomize=True, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck), print_blob=True)
+@given(points_case())
+def test_point_file_mutants_never_crash(case):
+    _started()
+    command, points = case
+    d = _workdir({"points.csv": points})
+    try:
+        options = (["--degree", "2"] if command == "polynomial" else
+                   ["--focal-length", "152", "--height", "1520"])
+        r = invoke(["predict", command, "--image-points", str(d / "points.csv"), *options,
+                    "--json", str(d / "p.json")])
+        _check_run(r, d, {"points.csv": points}, {"p.json"}, f"predict {command}")
+        if r.exit_code == 0:
+            _strict_json((d / "p.json").read_bytes())
+            assert "nan" not in r.output.lower().replace("nanmean", ""), r.output
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+# postcal form: camera file, measurement CSV, centres, COLMAP ------------------------------------
+
+@functools.cache
+def _form_inputs() -> dict[str, Any]:
+    """A formed block's inputs: 1 strip of 3 photos (2 models), as CSV and as COLMAP."""
+    from .test_form import _colmap, _files, _simulated, _spec
+
+    spec = _spec(3.0, False, strips=1, photos=3)
+    sim, lay, meas, _ = _simulated(spec)
+    d = Path(tempfile.mkdtemp(prefix="postcal-fuzz-"))
+    try:
+        _files(d, spec, sim, lay, meas)
+        _colmap(d / "colmap", spec, lay, meas, 0.0, (1.0, np.eye(3), np.zeros(3)))
+        out: dict[str, Any] = {n: (d / n).read_bytes() for n in ("measurements.csv", "centres.csv",
+                                                                 "camera.yaml")}
+        out["colmap"] = {p.name: p.read_bytes() for p in (d / "colmap").iterdir()}
+        return out
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+CAMERA_KEYS = ["focal_length", "principal_point", "radial", "sd", "pixel_size", "nonsense"]
+CAMERA_VALUES = CONFIG_VALUES + ["[0.01, -0.02]", "[1e-9]", "[1e300, 0, 0]", "[0, 0, 0, 0]",
+                                 "0.003", "0.01", "1e-5", "152.0", "[[1]]", "\"\\x1a\""]
+
+
+@st.composite
+def camera_mutant(draw, base: bytes) -> bytes:
+    """A camera file with keys set to odd values, or not a mapping at all."""
+    if draw(st.integers(0, 9)) == 0:
+        return draw(st.sampled_from([b"- 1\n- 2\n", b"0.01\n", b"true\n", b"", b"~\n",
+                                     b"[pixel_size: 0.01]\n", b"focal_length: 152\x1a\n"]))
+    keys = {k: str(v) for k, v in yaml.safe_load(base).items()}
+    for _ in range(draw(st.integers(1, 2))):
+        keys[draw(st.sampled_from(CAMERA_KEYS))] = draw(st.sampled_from(CAMERA_VALUES))
+    return "".join(f"{k}: {v}\n" for k, v in keys.items()).encode("utf-8")
+
+
+COLMAP_TOKENS = ["0", "-1", "1", "1e160", "-1e160", "nan", "inf", "abc", "1.5", "",
+                 "99999999999999999999", "7" * 5000, "PINHOLE", "OPENCV", "\ufeff#", "#"]
+
+
+@st.composite
+def colmap_mutant(draw, files: dict[str, bytes]) -> dict[str, bytes]:
+    """A COLMAP model with a token, a line or bytes of one of its files changed."""
+    out = dict(files)
+    name = draw(st.sampled_from(sorted(files)))
+    lines = files[name].decode().split("\n")
+    for _ in range(draw(st.integers(1, 2))):
+        how = draw(st.sampled_from(["token", "token", "token", "drop", "dup", "swap", "bytes",
+                                    "bom", "comment", "truncate"]))
+        i = draw(st.integers(0, max(len(lines) - 2, 0)))
+        if how == "token":
+            f = lines[i].split(" ")
+            f[draw(st.integers(0, len(f) - 1))] = draw(st.sampled_from(COLMAP_TOKENS))
+            lines[i] = " ".join(f)
+        elif how == "drop" and len(lines) > 2:
+            del lines[i]
+        elif how == "dup":
+            lines.insert(i, lines[i])
+        elif how == "swap":
+            j = draw(st.integers(0, max(len(lines) - 2, 0)))
+            lines[i], lines[j] = lines[j], lines[i]
+        elif how == "comment":
+            lines[i] = "# " + lines[i]
+        elif how in ("bytes", "bom", "truncate"):
+            raw = "\n".join(lines).encode("utf-8", "surrogateescape")
+            if how == "bom":
+                out[name] = b"\xef\xbb\xbf" + raw
+            elif how == "truncate":
+                out[name] = raw[:draw(st.integers(0, len(raw)))]
+            else:
+                pos = draw(st.integers(0, len(raw) - 1))
+                out[name] = raw[:pos] + draw(st.sampled_from([b"\xff", b"\x00", b"\r", b"\x1a",
+                                                              b" ", b"\t"])) + raw[pos + 1:]
+            return out
+    out[name] = "\n".join(lines).encode("utf-8", "surrogateescape")
+    return out
+
+
+@st.composite
+def form_case(draw) -> tuple[str, dict[str, Any]]:
+    base = _form_inputs()
+    fmt = draw(st.sampled_from(["csv", "colmap"]))
+    files: dict[str, Any] = {"camera.yaml": base["camera.yaml"] if fmt == "csv"
+                             else b"pixel_size: 0.01\nsd: 0.003\n"}
+    if fmt == "csv":
+        files |= {"measurements.csv": base["measurements.csv"], "centres.csv": base["centres.csv"]}
+        target = draw(st.sampled_from(["measurements.csv", "measurements.csv", "centres.csv",
+                                       "camera.yaml"]))
+    else:
+        files["colmap"] = base["colmap"]
+        target = draw(st.sampled_from(["colmap", "colmap", "colmap", "camera.yaml"]))
+    if target == "camera.yaml":
+        files[target] = draw(camera_mutant(files[target]))
+    elif target == "colmap":
+        files[target] = draw(colmap_mutant(files[target]))
+    else:
+        files[target] = draw(csv_mutant(files[target]))
+    return fmt, files
+
+
+@seed(20261226)
+@settings(max_examples=N_MUTANTS // 2, derandomize=True, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck), print_blob=True)
+@given(form_case())
+def test_form_input_mutants_never_crash(case):
+    _started()
+    fmt, files = case
+    d = _workdir(files)
+    try:
+        source = d / ("measurements.csv" if fmt == "csv" else "colmap")
+        extra = ["--centres", str(d / "centres.csv")] if fmt == "csv" else ["--placement", "chain"]
+        r = invoke(["form", str(source), "--camera", str(d / "camera.yaml"), "-o",
+                    str(d / "block.csv"), "--report", str(d / "f.json"), "--no-snooping", *extra])
+        _check_run(r, d, files, {"block.csv", "models.csv", "f.json"}, f"form {fmt}")
+        if r.exit_code == 0:
+            _finite_csv(d / "block.csv")
+            _strict_json((d / "f.json").read_bytes())
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
 def test_fuzz_figures():
     """Run after the fuzz test: enough mutants, in time, and a mix of outcomes."""
     total = sum(OUTCOMES.values())
@@ -284,7 +637,11 @@ def test_fuzz_figures():
     seconds = time.perf_counter() - STARTED[0]
     print(f"\nfuzz: {total} mutants in {seconds:.1f} s: "
           + ", ".join(f"{c} exit {e}: {n}" for (c, e), n in sorted(OUTCOMES.items())))
-    assert total >= 500 + N_MUTANTS // 4 - 100  # (hypothesis may stop early on duplicates)
-    assert seconds < 120 * max(1.0, total / 600)  # two minutes for the default 600
-    exits = collections.Counter(e for (_, e), n in OUTCOMES.items() for _ in range(n))
-    assert exits[0] > 0 and exits[2] > 0  # the mutants reach the solvers and the checks
+    expected = N_MUTANTS + N_MUTANTS // 4 + N_MUTANTS + N_MUTANTS * 2 // 3 + N_MUTANTS // 2
+    assert total >= expected - 150  # (hypothesis may stop early on duplicates): 2,050 by default
+    assert len({c for c, _ in OUTCOMES}) == 9  # every command and input type ran
+    # a hang is caught per mutant (HANG_SECONDS); this bounds the whole at 0.3 s a mutant (about
+    # 0.05 s on a quiet machine, 0.15 s on a loaded one)
+    assert seconds < 0.3 * max(total, 2050)
+    for command in {c for c, _ in OUTCOMES}:  # every type reaches the computation and the checks
+        assert OUTCOMES[(command, 0)] > 0 and OUTCOMES[(command, 2)] > 0, command
