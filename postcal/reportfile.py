@@ -7,7 +7,8 @@
 3. The shipped JSON Schema (postcal/schema/report.schema.json), with the small validator of
    :mod:`postcal.schemacheck` (no runtime dependency): a dropped or retyped field is a message
    naming the file and the JSON path (``$.figures.pairs.x[3]``).
-4. What a schema cannot say: every number finite and every integer within 2^53, the series the
+4. What a schema cannot say: every number finite and below 1e100 in magnitude, every integer
+   within 2^53, the series the
    figures draw side by side of equal lengths, a correlation matrix square and as large as its
    names, histogram bins increasing, the model height of the figures given.
 
@@ -17,7 +18,6 @@ Every problem is an :class:`~postcal.errors.InputError`: exit status 2, never a 
 from __future__ import annotations
 
 import json
-import math
 import sys
 from functools import lru_cache
 from importlib import resources
@@ -94,11 +94,12 @@ def _fail(source: str, where: str, what: str) -> InputError:
 
 
 MAX_INTEGER = 2 ** 53  # beyond: no count, index or id number of a report (and not a float)
+MAX_MAGNITUDE = 1e100  # beyond: no quantity of a report; the figures square and scale them
 
 
 def _check_numbers(report: Any, source: str) -> None:
-    """Every number finite (``1e400`` parses to infinity) and every integer within
-    :data:`MAX_INTEGER`; walked without recursion (the depth is checked first)."""
+    """Every number finite (``1e400`` parses to infinity) and within :data:`MAX_MAGNITUDE`,
+    every integer within :data:`MAX_INTEGER`; walked without recursion."""
     stack: list[tuple[Any, str]] = [(report, "$")]
     while stack:
         v, where = stack.pop()
@@ -106,8 +107,9 @@ def _check_numbers(report: Any, source: str) -> None:
             stack.extend((x, f"{where}.{k}") for k, x in v.items())
         elif isinstance(v, list):
             stack.extend((x, f"{where}[{i}]") for i, x in enumerate(v))
-        elif isinstance(v, float) and not math.isfinite(v):
-            raise _fail(source, where, f"{v} is not a finite number")
+        elif isinstance(v, float) and not abs(v) <= MAX_MAGNITUDE:
+            raise _fail(source, where, f"{v:g} is not a finite number of magnitude below "
+                        f"{MAX_MAGNITUDE:g}")
         elif isinstance(v, int) and not isinstance(v, bool) and abs(v) > MAX_INTEGER:
             raise _fail(source, where, f"the integer {v:.3g} is beyond {MAX_INTEGER:.3g}")
 

@@ -44,7 +44,7 @@ CONTROL = (b"point,x,y,z,sx,sy,sz\n"
            b"T005_+00,4600.0,0.1,0.2,0.05,0.05,0.05\n")
 N_MUTANTS = int(os.environ.get("POSTCAL_FUZZ_EXAMPLES", "600"))  # more on demand
 OUTCOMES: collections.Counter = collections.Counter()
-STARTED: list[float] = []
+STARTED: list[float] = []  # wall clock and CPU time of this process when the first mutant ran
 
 NUMBERS = ["0", "-0", "1e-300", "-1e-300", "1e-9", "1e12", "-1e12", "1e99", "1e100", "9e307",
            "1e309", "-1e309", "nan", "NaN", "inf", "-inf", "", " ", "abc", "1,5", "0x10", "1e",
@@ -201,8 +201,7 @@ def _args(command: str, d: Path) -> list[str]:
           suppress_health_check=list(HealthCheck), print_blob=True)
 @given(case())
 def test_mutants_never_crash_and_never_lose_data(mutant):
-    if not STARTED:
-        STARTED.append(time.perf_counter())
+    _started()
     command, block, control, config = mutant
     d = Path(tempfile.mkdtemp(prefix="postcal-fuzz-"))
     try:
@@ -270,8 +269,7 @@ def sim_mutant(draw) -> str:
           suppress_health_check=list(HealthCheck), print_blob=True)
 @given(sim_mutant())
 def test_sim_yaml_mutants_never_crash(text):
-    if not STARTED:
-        STARTED.append(time.perf_counter())
+    _started()
     d = Path(tempfile.mkdtemp(prefix="postcal-fuzz-"))
     try:
         (d / "sim.yaml").write_text(text)
@@ -375,7 +373,7 @@ def _workdir(files: dict[str, Any]) -> Path:
 
 def _started() -> None:
     if not STARTED:
-        STARTED.append(time.perf_counter())
+        STARTED.extend((time.perf_counter(), time.process_time()))
 
 
 # report.json ------------------------------------------------------------------------------------
@@ -635,13 +633,14 @@ def test_fuzz_figures():
     if total == 0:
         pytest.skip("the fuzz test did not run in this session")
     seconds = time.perf_counter() - STARTED[0]
-    print(f"\nfuzz: {total} mutants in {seconds:.1f} s: "
+    cpu = time.process_time() - STARTED[1]
+    print(f"\nfuzz: {total} mutants in {seconds:.1f} s ({cpu:.1f} s CPU): "
           + ", ".join(f"{c} exit {e}: {n}" for (c, e), n in sorted(OUTCOMES.items())))
     expected = N_MUTANTS + N_MUTANTS // 4 + N_MUTANTS + N_MUTANTS * 2 // 3 + N_MUTANTS // 2
     assert total >= expected - 150  # (hypothesis may stop early on duplicates): 2,050 by default
     assert len({c for c, _ in OUTCOMES}) == 9  # every command and input type ran
-    # a hang is caught per mutant (HANG_SECONDS); this bounds the whole at 0.3 s a mutant (about
-    # 0.05 s on a quiet machine, 0.15 s on a loaded one)
-    assert seconds < 0.3 * max(total, 2050)
+    # a hang is caught per mutant (HANG_SECONDS); the CPU time (not the wall clock, which
+    # depends on the load of the machine) bounds the whole at 0.15 s a mutant, some five minutes
+    assert cpu < 0.15 * max(total, 2050)
     for command in {c for c, _ in OUTCOMES}:  # every type reaches the computation and the checks
         assert OUTCOMES[(command, 0)] > 0 and OUTCOMES[(command, 2)] > 0, command

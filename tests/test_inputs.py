@@ -205,10 +205,10 @@ def test_simulate_refuses_a_block_it_cannot_make(tmp_path):
     sim = tmp_path / "sim.yaml"
     for text in ("flight: {strips: 100, photos: 500}\n",
                  "flight: {strips: 100, photos: 500}\npoints: {pass_points: 1000}\n",
-                 "flight: {strips: 20, photos: 100}\npoints: {pass_points: 100}\n"):
+                 "flight: {strips: 20, photos: 100}\npoints: {pass_points: 300}\n"):
         sim.write_text(text)
         refused(run("simulate", "--config", sim, "--out", tmp_path / "out"),
-                "models .* rows; postcal simulate makes at most 5,000 models and 200,000 rows")
+                "models .* rows; postcal simulate makes at most 20,000 models and 500,000 rows")
         assert not (tmp_path / "out").exists()
 
 

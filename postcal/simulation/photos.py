@@ -170,8 +170,11 @@ def spec_from_mapping(data: Any, source: str = "sim.yaml") -> SimSpec:
     return spec
 
 
-MAX_MODELS = 5_000  # models of a simulated block (about 30 s on one core)
-MAX_ROWS = 200_000  # estimated rows of block.csv (about 90 s and 1 GB)
+# the size of a block postcal simulate makes (the library itself has no limit: bench/ simulates
+# 100,000 models): about 5 ms a model and 0.5 ms and 2 KB a pass point on one quiet core, so at
+# the limits some 2 and 4 minutes and 1 GB; beyond, hours and all of the memory
+MAX_MODELS = 20_000
+MAX_ROWS = 500_000  # estimated rows of block.csv
 
 
 def estimated_size(spec: SimSpec) -> tuple[int, int]:
