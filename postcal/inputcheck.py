@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import stat
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -60,7 +61,8 @@ def not_a_file(path: str | os.PathLike[str], what: str = "file") -> str:
 
 
 def read_bounded(stream: IO[bytes] | Any, source: str, limit: int | None = None,
-                 what: str = "input", text: bool = True) -> bytes:
+                 what: str = "input", text: bool = True,
+                 head: Callable[[bytes], None] | None = None) -> bytes:
     """All bytes of ``stream``, read in chunks of :data:`CHUNK`, at most ``limit`` of them.
 
     Parameters
@@ -76,6 +78,9 @@ def read_bounded(stream: IO[bytes] | Any, source: str, limit: int | None = None,
         What the data should be, for the messages.
     text : bool
         Refuse NUL bytes in the first chunk (binary data such as ``/dev/zero``) at once.
+    head : callable or None
+        Instead of that: a check of the first chunk of its own (it raises InputError), e.g. one
+        that names compressed data.
 
     Raises
     ------
@@ -91,7 +96,9 @@ def read_bounded(stream: IO[bytes] | Any, source: str, limit: int | None = None,
             break
         if isinstance(chunk, str):
             chunk = chunk.encode("utf-8", "surrogateescape")
-        if text and not parts and b"\x00" in chunk:
+        if head is not None and not parts:
+            head(chunk)
+        elif text and not parts and b"\x00" in chunk:
             line = chunk.count(b"\n", 0, chunk.index(b"\x00")) + 1
             raise InputError(f"{source}: line {line}: the data hold NUL bytes: binary data, "
                              f"not {what}")

@@ -70,7 +70,9 @@ def _open_text(src: str | os.PathLike[str] | IO[str]) -> tuple[Any, str]:
         path = Path(src)
         if str(src) == "-":  # bytes: a non-UTF-8 stdin is a message, not a decoding crash
             stdin = getattr(sys.stdin, "buffer", sys.stdin)  # read with a limit, checked as read
-            return io.BytesIO(read_bounded(stdin, "<stdin>", what="CSV text")), "<stdin>"
+            data = read_bounded(stdin, "<stdin>", what="CSV text",
+                                head=lambda b: _check_text(b, "<stdin>", partial=True))
+            return io.BytesIO(data), "<stdin>"
         if not path.is_file():
             raise InputError(not_a_file(path))
         return path, str(path)
@@ -152,8 +154,9 @@ def _stream_bytes(src: Any) -> bytes:
     return _as_bytes(src.read())
 
 
-def _check_text(data: bytes, source: str) -> None:
-    """Refuse compressed, binary and non-UTF-8 data with a message saying what it is."""
+def _check_text(data: bytes, source: str, partial: bool = False) -> None:
+    """Refuse compressed, binary and non-UTF-8 data with a message saying what it is
+    (``partial``: the data are the head of a stream, perhaps cut inside a character)."""
     if data[:2] == b"\x1f\x8b":
         raise InputError(f"{source}: the data are gzip-compressed; decompress them first (gunzip)")
     if data[:4] in (b"PK\x03\x04", b"BZh9") or data[:6] == b"\xfd7zXZ\x00":
@@ -165,6 +168,8 @@ def _check_text(data: bytes, source: str) -> None:
     try:
         data.decode("utf-8")
     except UnicodeDecodeError as exc:
+        if partial and exc.reason == "unexpected end of data":
+            return
         line = data.count(b"\n", 0, exc.start) + 1
         raise InputError(f"{source}: line {line}: not UTF-8 text (byte {data[exc.start]:#04x}); "
                          "save the file as UTF-8 (e.g. iconv -f latin1 -t utf-8)") from None
@@ -174,7 +179,7 @@ def _check_file_text(path: Path, source: str) -> None:
     """:func:`_check_text` of the head of a file, and no NUL byte anywhere in it (a NUL would
     make another id of a point, and be copied into the outputs)."""
     with open(path, "rb") as handle:
-        _check_text(handle.read(1 << 16).rsplit(b"\n", 1)[0], source)
+        _check_text(handle.read(1 << 16), source, partial=True)
     line = find_nul(path)
     if line is not None:
         raise InputError(f"{source}: line {line}: the file holds a NUL byte: a binary file or a "
