@@ -170,8 +170,32 @@ def spec_from_mapping(data: Any, source: str = "sim.yaml") -> SimSpec:
     return spec
 
 
+# the size of a block postcal simulate makes (the library itself has no limit: bench/ simulates
+# 100,000 models): about 5 ms a model and 0.5 ms and 2 KB a pass point on one quiet core, so at
+# the limits some 2 and 4 minutes and 1 GB; beyond, hours and all of the memory
+MAX_MODELS = 20_000
+MAX_ROWS = 500_000  # estimated rows of block.csv
+
+
+def estimated_size(spec: SimSpec) -> tuple[int, int]:
+    """(models, rows of block.csv) a spec simulates, estimated before any work.
+
+    Each of the strips x (photos - 1) models has its 2 projection centres, 2 tie points per tie
+    row (the tie rows of its two photos' neighbours) and ``pass_points`` extra points.
+    """
+    models = spec.flight.strips * (spec.flight.photos - 1)
+    return models, models * (2 + 2 * spec.points.rows + spec.points.pass_points)
+
+
 def _check_spec(spec: SimSpec, source: str) -> None:
     f = spec.flight
+    models, rows = estimated_size(spec)
+    if models > MAX_MODELS or rows > MAX_ROWS:
+        raise InputError(f"{source}: flight.strips x (flight.photos - 1) = {models:,} models "
+                         f"with points.pass_points {spec.points.pass_points} give about "
+                         f"{rows:,} rows; postcal simulate makes at most {MAX_MODELS:,} models "
+                         f"and {MAX_ROWS:,} rows (time and memory): fewer strips, photos or pass "
+                         "points")
     if spec.points.relief + f.position_sd > f.height / 10:  # terrain and camera must not meet
         raise InputError(f"{source}: points.relief + flight.position_sd ({spec.points.relief:g} + "
                          f"{f.position_sd:g} m) must not exceed a tenth of flight.height "
