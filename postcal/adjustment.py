@@ -363,8 +363,10 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
         # ordered model by model (the unknowns of a model share their couplings)
         lu = factorize(N_mm, groups=free // nm)
     except SingularError as exc:  # not positive definite
+        models = sorted(set((free[exc.unknowns] // nm).tolist())) if exc.unknowns.size else []
+        where = f"; local model number(s) {', '.join(map(str, models[:5]))}" if models else ""
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
-                               "to the rest, or the control does not fix the datum") from None
+                               f"to the rest, or the control does not fix the datum{where}") from None
     _check_rank(lu, N_mm.diagonal(), free, nm)
     return Reduced(lu, N_mu, b_m, N_ap, b_p, d_inv, free, N_uu, b_u, lPl0, n_obs0 - free.size)
 

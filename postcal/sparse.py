@@ -1,34 +1,43 @@
 """Factorisation of the sparse symmetric positive definite systems of the block adjustment.
 
-The reduced model system of the independent-model adjustment (7 unknowns per model, couplings
-between models that share points) is banded along the strips and coupled across them.  Its
-factorisation used to be SuperLU in the natural order, which costs the square of the number of
-models per strip; this module orders the unknowns first (once per sparsity pattern: the ordering
-is reused over the Gauss-Newton iterations) and then factorises with one of
+The reduced model system of the independent-model adjustment (7 or 12 unknowns per model,
+couplings between models that share points) is banded along the strips and coupled across them.
+Its factorisation used to be SuperLU in the natural order, which costs the square of the number
+of models per strip; this module orders the unknowns first (once per sparsity pattern: the
+ordering is reused over the Gauss-Newton iterations) and then factorises with one of
 
 * ``"banded"``: a band-reducing order and LAPACK's banded Cholesky (dpbtrf) -- the fastest
   where the band is narrow (strips of up to a few hundred models, or few strips), pure scipy.
   The order is the narrower of reverse Cuthill-McKee and Cuthill-McKee rooted at the far edge
   of the pattern (about half RCM's band on a block of strips), found on the graph of the
   models when the caller gives each unknown's model (``groups``);
+* ``"cholmod"``: CHOLMOD's supernodal Cholesky N = P^T L L^T P in an approximate minimum degree
+  (AMD) order, through the optional ``cvxopt`` package (``pip install 'postcal[cholmod]'``: a
+  wheel that bundles CHOLMOD and OpenBLAS, no compiler or system library needed) -- for blocks
+  long in both directions, where any band is wide (100 x 100 models with 12 unknowns each:
+  3-5 s instead of 19-37 s with SuperLU, half its memory);
 * ``"superlu"``: SuperLU in its minimum-degree order (MMD on A^T + A), symmetric mode without
-  pivoting -- for blocks that are long in both directions, where any band is wide, pure scipy;
-* ``"cholmod"``: CHOLMOD's supernodal Cholesky through the optional ``cholespy`` wheel, used
-  only when asked for (it does not give the pivots, so the rank check is limited to CHOLMOD's
-  own "not positive definite").
+  pivoting -- what a wide band takes when cvxopt is not installed, pure scipy.
 
-``"auto"`` (the default) takes ``"banded"`` when its band storage stays under
-:data:`BAND_BYTES` and ``"superlu"`` otherwise.  The measurements behind the choice are in the
-README (Benchmark) and ``bench/bench_factor.py``.
+``"auto"`` (the default) takes ``"banded"`` while its band storage stays under
+:data:`BAND_BYTES` and its work n (b + 1)^2 under :data:`BAND_WORK` (n unknowns, band b), else
+``"cholmod"`` if cvxopt is installed and ``"superlu"`` if not (said once on stderr, through the
+``postcal`` logger).  Every factor gives the pivots D of N = L D L^T for the rank check
+(:meth:`Factor.weak`), its :class:`FactorInfo` (library, ordering, method) for the report, and
+the diagonal blocks of N^-1 (:meth:`Factor.inverse_blocks`: Takahashi's recurrences on the
+supernodes of the triangular factor, without forming N^-1).  The measurements behind the
+choice are in the README (Benchmark), docs/validation.md section 7 and ``bench/bench_factor.py``.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+import logging
 import os
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -37,8 +46,15 @@ import scipy.sparse as sp
 
 METHODS = ("auto", "banded", "superlu", "cholmod")
 ENV = "POSTCAL_FACTOR"  # overrides the method of "auto" (e.g. for benchmarks)
-BAND_BYTES = 768 * 2**20  # banded storage above this: the band is too wide, use SuperLU
+BAND_BYTES = 768 * 2**20  # banded storage above this: the band is too wide for "banded"
+# "auto": banded while n (b + 1)^2 (its flops, n unknowns, band b) stays under this, else
+# CHOLMOD where installed.  Measured on the real reduced systems (bench/bench_factor.py):
+# 200 x 25 models (n b^2 = 6e9) banded 0.5 s against CHOLMOD 0.6-0.8 s; 100 x 100 (7e11)
+# banded about 50 s against CHOLMOD 3-5 s
+BAND_WORK = 3e10
 _CACHE_SIZE = 8
+log = logging.getLogger("postcal")
+_said: set[str] = set()  # the solver lines already logged by this process (each said once)
 EDGE_CM_BAND = 2**20  # band entries of RCM above which the edge-rooted order is tried too
 
 
@@ -71,6 +87,10 @@ class Ordering:
     # "banded": positions in N.data of the lower triangle and their flat (Fortran-order) index in
     # the band storage; fixed by the pattern, so each factorisation is one gather-scatter
     scatter: tuple[np.ndarray, np.ndarray] | None = None
+    name: str = ""  # the ordering, as the report names it ("AMD", "reverse Cuthill-McKee", ...)
+    # "cholmod": the cvxopt matrix of the lower triangle of the pattern (its values are replaced
+    # at each factorisation) and the positions in N.data of its entries
+    template: Any = None
 
 
 def _pattern_key(N: sp.csc_matrix) -> bytes:
@@ -112,8 +132,9 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
     N : sparse matrix (n, n)
         Only its pattern matters (it must be symmetric).
     method : {"auto", "banded", "superlu", "cholmod"}
-        "auto": banded Cholesky if the band of the reverse Cuthill-McKee order fits in
-        :data:`BAND_BYTES`, else SuperLU; ``$POSTCAL_FACTOR`` overrides "auto".
+        "auto": banded Cholesky if the band of the band-reducing order fits in
+        :data:`BAND_BYTES` and its work n (b + 1)^2 in :data:`BAND_WORK`, else CHOLMOD if cvxopt
+        is installed, else SuperLU; ``$POSTCAL_FACTOR`` overrides "auto".
     groups : array (n,) of int, optional
         The group of each unknown (e.g. its model): the banded order is then found on the
         graph of the groups (one node per group: the 12 unknowns of a model share their
@@ -124,6 +145,11 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
     -------
     Ordering
         Reusable by :func:`factorize` for every matrix of the same pattern.
+
+    Raises
+    ------
+    ImportError
+        For "cholmod" (asked for by name) when cvxopt is not installed.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
@@ -133,20 +159,58 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
         method = os.environ.get(ENV, "auto")
         if method not in METHODS:
             raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
+    if method == "cholmod" and not cholmod_available():
+        raise ImportError("method 'cholmod' needs the cvxopt package: pip install 'postcal[cholmod]'")
     perm, bw = None, -1
+    name = ""
     if method in ("auto", "banded"):
         if groups is not None and n:
             perm = _grouped_order(N, np.asarray(groups))
             bw = _bandwidth(N, perm)
+            name = "Cuthill-McKee on the graph of the models"
         else:
             perm, bw = _band_order(N, lambda bw: n * (bw + 1) > EDGE_CM_BAND)
+            name = "Cuthill-McKee"
         if method == "auto":
-            method = "banded" if 8 * n * (bw + 1) <= BAND_BYTES else "superlu"
-    if method != "banded" or perm is None:
-        # superlu: its MMD order comes from the first factorisation (scipy does not expose the
-        # ordering alone), which factorize() keeps for the next ones
-        return Ordering(n, method, None, bw, _pattern_key(N))
-    return Ordering(n, method, perm, bw, _pattern_key(N), _band_scatter(N, perm, bw))
+            narrow = 8 * n * (bw + 1) <= BAND_BYTES and n * (bw + 1) ** 2 <= BAND_WORK
+            method = "banded" if narrow else "cholmod" if cholmod_available() else "superlu"
+            if method == "superlu":
+                _say_once("superlu", logging.WARNING,
+                          f"postcal: a model system of {n:,} unknowns with a wide band (b = {bw:,}) "
+                          "is factorised with SuperLU; CHOLMOD is several times faster and needs half "
+                          "the memory: pip install 'postcal[cholmod]' (the cvxopt package)")
+    if method == "banded":
+        assert perm is not None
+        return Ordering(n, method, perm, bw, _pattern_key(N), _band_scatter(N, perm, bw), name)
+    if method == "cholmod":
+        return _cholmod_analyse(N, bw)
+    # superlu: its MMD order comes from the first factorisation (scipy does not expose the
+    # ordering alone), which factorize() keeps for the next ones
+    return Ordering(n, method, None, bw, _pattern_key(N), name="MMD on A^T + A (SuperLU)")
+
+
+def cholmod_available() -> bool:
+    """Whether the optional CHOLMOD binding (the cvxopt package) can be imported."""
+    global _CHOLMOD
+    if _CHOLMOD is None:
+        ok = importlib.util.find_spec("cvxopt") is not None
+        if ok:
+            try:
+                import cvxopt.cholmod  # noqa: F401
+            except ImportError:  # a broken install: the binary part does not load
+                ok = False
+        _CHOLMOD = ok
+    return _CHOLMOD
+
+
+_CHOLMOD: bool | None = None
+
+
+def _say_once(key: str, level: int, message: str) -> None:
+    """Log ``message`` on the ``postcal`` logger the first time ``key`` is seen in this process."""
+    if key not in _said:
+        _said.add(key)
+        log.log(level, message)
 
 
 def _bfs_levels(N: sp.csc_matrix, roots: np.ndarray) -> np.ndarray:
@@ -297,12 +361,48 @@ def _ordering_for(N: sp.csc_matrix, method: str, groups: np.ndarray | None = Non
     return o
 
 
+@dataclass(frozen=True)
+class FactorInfo:
+    """What factorised the model system, for the report's ``solver`` section.
+
+    ``library``: the code that did it (with its version); ``ordering``: the elimination order;
+    ``method``: "banded", "cholmod" or "superlu"; ``unknowns``: n; ``factor_entries``: the
+    entries stored for the factor (the band storage n (b + 1) for "banded", nnz(L + U) for
+    SuperLU; None for CHOLMOD, whose binding does not tell).
+    """
+
+    library: str
+    ordering: str
+    method: str
+    unknowns: int
+    factor_entries: int | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return asdict(self)
+
+
+def _library(method: str) -> str:
+    import scipy
+
+    if method == "banded":
+        return f"LAPACK dpbtrf (scipy {scipy.__version__})"
+    if method == "superlu":
+        return f"SuperLU (scipy {scipy.__version__})"
+    import cvxopt
+
+    return f"CHOLMOD supernodal (cvxopt {cvxopt.__version__})"
+
+
 class Factor:
-    """Cholesky-type factor of an SPD matrix: solves and the pivots of the rank check."""
+    """Cholesky-type factor of an SPD matrix N: solves, the pivots of the rank check, the
+    diagonal blocks of N^-1 and what made it (:attr:`info`)."""
 
     def __init__(self, ordering: Ordering, diag: np.ndarray, pivots: np.ndarray | None,
                  solver: Callable[[np.ndarray], np.ndarray],
-                 lower: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                 lower: Callable[[np.ndarray], np.ndarray] | None = None,
+                 entries: int | None = None,
+                 supernodes: Callable[[], _Supernodes | None] | None = None) -> None:
         self.ordering = ordering
         self.method = ordering.method
         self.n = ordering.n
@@ -311,6 +411,14 @@ class Factor:
         self._solve = solver
         # Y = L^-1 P B with N = P^T L L^T P, where the method gives its triangular factor
         self._lower = lower
+        # the supernodes of L for the selected inverse (None: solves instead)
+        self._supernodes = supernodes
+        self.info = FactorInfo(_library(self.method), ordering.name, self.method, self.n,
+                               None if entries is None else int(entries))
+        if self.n:
+            _say_once("used:" + self.method, logging.INFO,
+                      f"model system: {self.info.library}, {self.info.ordering or 'its own'} "
+                      f"order, {self.n:,} unknowns")
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """x = N^-1 B for a vector (n,) or a matrix (n, k) of right-hand sides."""
@@ -340,9 +448,80 @@ class Factor:
         out: np.ndarray = 0.5 * (Q + Q.T)
         return out
 
+    def inverse_blocks(self, starts: np.ndarray, size: int) -> np.ndarray:
+        """Diagonal blocks of N^-1: (k, size, size), block i at the unknowns starts[i] ...
+        starts[i] + size - 1 (original numbering).
+
+        With a triangular factor (banded, CHOLMOD) these are selected elements of
+        Z = N^-1 found by Takahashi's recurrences on the supernodes of L, from the last to the
+        first: for a supernode of columns J, with the rows R below them in the pattern of L,
+
+            Lbar = L_RJ L_JJ^-1,   Z_RJ = -Z_RR Lbar,   Z_JJ = (L_JJ L_JJ^T)^-1 - Lbar^T Z_RJ
+
+        (Z_RR is known: R is a clique of the filled graph, eliminated later).  Only the entries
+        of Z on the pattern of L are formed (in the elimination order; each supernode's block is
+        dropped once the last supernode that reads it is done), about the work of a
+        factorisation.  Blocks whose unknowns are not all coupled in N, and SuperLU's factor,
+        take solves with unit vectors instead, ``size`` columns per block.
+
+        Parameters
+        ----------
+        starts : array (k,) of int
+            First unknown of each block.
+        size : int
+            Unknowns per block (e.g. 7 or 12, a model's).
+
+        Returns
+        -------
+        array (k, size, size)
+            Symmetric blocks of N^-1, in the units of N^-1 (the inverse of N's units).
+        """
+        starts = np.asarray(starts, dtype=np.int64).reshape(-1)
+        size = int(size)
+        if size < 1:
+            raise ValueError(f"block size must be at least 1, not {size}")
+        if starts.size and (starts.min() < 0 or starts.max() + size > self.n):
+            raise ValueError(f"blocks of {size} unknowns at {starts.min()}..{starts.max()} do not fit "
+                             f"in the {self.n} unknowns")
+        out = np.empty((starts.size, size, size))
+        if starts.size == 0:
+            return out
+        U = starts[:, None] + np.arange(size)  # (k, size) unknowns of each block
+        todo = np.ones(starts.size, dtype=bool)
+        sn = self._supernodes() if self._supernodes is not None else None
+        if sn is not None:
+            inv = np.empty(self.n, dtype=np.int64)
+            inv[sn.perm] = np.arange(self.n)
+            got, ok = _takahashi(sn, inv[U])
+            out[ok] = got[ok]
+            todo = ~ok
+        if todo.any():
+            out[todo] = self._inverse_by_solves(U[todo])
+        sym: np.ndarray = 0.5 * (out + out.transpose(0, 2, 1))
+        return sym
+
+    def _inverse_by_solves(self, U: np.ndarray, columns: int = 240) -> np.ndarray:
+        """Blocks N^-1[U_i, U_i] by solves with the unit vectors of the unknowns, a chunk of
+        about ``columns`` at a time."""
+        k, size = U.shape
+        out = np.empty((k, size, size))
+        per = max(1, columns // size)
+        for i0 in range(0, k, per):
+            blocks = U[i0:i0 + per]
+            cols = blocks.ravel()
+            E = np.zeros((self.n, cols.size))
+            E[cols, np.arange(cols.size)] = 1.0
+            X = self.solve(E)
+            m = blocks.shape[0]
+            # block j: rows U_j of the columns j*size ... (j+1)*size-1
+            out[i0:i0 + m] = X[blocks[:, :, None],
+                               (np.arange(m)[:, None] * size + np.arange(size))[:, None, :]]
+        return out
+
     def pivots(self) -> np.ndarray | None:
         """Pivot of each unknown (original numbering; D of N = L D L^T in the elimination
-        order), or None where the method does not give them (cholmod)."""
+        order: for a Cholesky factor the squared diagonal of L), or None where the method does
+        not give them."""
         return self._pivots
 
     def weak(self, tol: float = 1e-14) -> np.ndarray:
@@ -356,6 +535,101 @@ class Factor:
             return np.zeros(0, dtype=int)
         rel = np.abs(self._pivots) / np.maximum(np.abs(self._diag), 1e-300)
         return np.flatnonzero(rel < tol)
+
+
+@dataclass(frozen=True)
+class _Supernodes:
+    """A lower triangular factor L (elimination order) as dense supernodes, for
+    :func:`_takahashi`.
+
+    Supernode s holds the columns bounds[s] ... bounds[s + 1] - 1; ``rows(s)`` its rows in the
+    pattern of L (ascending, its own columns first); ``block(s)`` the dense (rows, columns)
+    part of L there.  ``perm[i]``: the original unknown eliminated i-th.
+    """
+
+    bounds: np.ndarray
+    rows: Callable[[int], np.ndarray]
+    block: Callable[[int], np.ndarray]
+    perm: np.ndarray
+
+
+def _takahashi(sn: _Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Blocks Z[Q_i, Q_i] of Z = (L L^T)^-1 (elimination numbering, Q of shape (k, size)) by
+    Takahashi's recurrences over the supernodes (see :meth:`Factor.inverse_blocks`).
+
+    Returns the blocks (k, size, size) and which of them were found (a pair of unknowns not in
+    the pattern of L is not: its block is left to solves).
+    """
+    from scipy.linalg import lapack, solve_triangular
+
+    bounds = sn.bounds
+    nsup = bounds.size - 1
+    snode = np.repeat(np.arange(nsup), np.diff(bounds))
+    k, size = Q.shape
+    qa = np.maximum(Q[:, :, None], Q[:, None, :]).ravel()  # row >= column: the stored half
+    qb = np.minimum(Q[:, :, None], Q[:, None, :]).ravel()
+    vals = np.full(qa.size, np.nan)
+    qs = snode[qb]
+    order = np.argsort(qs, kind="stable")
+    qbound = np.searchsorted(qs[order], np.arange(nsup + 1))
+    # the last supernode (in the backward sweep: the one of lowest index) that reads each
+    # supernode's block of Z; after it the block is dropped
+    last = np.arange(nsup)
+    for s in range(nsup):
+        R = sn.rows(s)[bounds[s + 1] - bounds[s]:]
+        if R.size:
+            read = np.unique(snode[R])
+            last[read] = np.minimum(last[read], s)
+    drop = np.argsort(last, kind="stable")
+    dbound = np.searchsorted(last[drop], np.arange(nsup + 1))
+    Z: dict[int, np.ndarray] = {}
+    closed = True
+    for s in range(nsup - 1, -1, -1):
+        c0, w = int(bounds[s]), int(bounds[s + 1] - bounds[s])
+        rows = sn.rows(s)
+        Ls = sn.block(s)
+        LJJ = np.ascontiguousarray(Ls[:w])
+        Sinv, info = lapack.dpotri(LJJ, lower=1)  # (L_JJ L_JJ^T)^-1, lower triangle
+        if info != 0:
+            raise SingularError(f"selected inverse: singular diagonal block (info {info})")
+        Sinv = np.tril(Sinv) + np.tril(Sinv, -1).T
+        R = rows[w:]
+        r = R.size
+        if r:
+            Lbar = solve_triangular(LJJ, Ls[w:].T, lower=True, trans="T", check_finite=False).T
+            ZRR = np.empty((r, r))
+            sr = snode[R]
+            cut = np.flatnonzero(np.diff(sr)) + 1
+            g0s, g1s = np.r_[0, cut], np.r_[cut, r]
+            for g0, g1 in zip(g0s.tolist(), g1s.tolist()):
+                t = int(sr[g0])
+                rt, Zt = sn.rows(t), Z[t]
+                pos = np.searchsorted(rt, R[g0:])
+                if (pos >= rt.size).any() or (rt[np.minimum(pos, rt.size - 1)] != R[g0:]).any():
+                    closed = False  # not the pattern of a Cholesky factor: no recurrence
+                    break
+                ZRR[g0:, g0:g1] = Zt[np.ix_(pos, R[g0:g1] - bounds[t])]
+                ZRR[g0:g1, g1:] = ZRR[g1:, g0:g1].T
+            if not closed:
+                break
+            ZRJ = -(ZRR @ Lbar)
+            ZJJ = Sinv - Lbar.T @ ZRJ
+            Zs = np.vstack([0.5 * (ZJJ + ZJJ.T), ZRJ])
+        else:
+            Zs = Sinv
+        Z[s] = Zs
+        sel = order[qbound[s]:qbound[s + 1]]
+        if sel.size:
+            pos = np.minimum(np.searchsorted(rows, qa[sel]), rows.size - 1)
+            hit = rows[pos] == qa[sel]
+            vals[sel[hit]] = Zs[pos[hit], qb[sel[hit]] - c0]
+        for t in drop[dbound[s]:dbound[s + 1]].tolist():
+            Z.pop(int(t), None)
+    out = vals.reshape(k, size, size)
+    if not closed:
+        return out, np.zeros(k, dtype=bool)
+    ok: np.ndarray = np.asarray(~np.isnan(out).any(axis=(1, 2)))
+    return out, ok
 
 
 def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "auto",
@@ -436,7 +710,33 @@ def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
         out: np.ndarray = Y
         return out
 
-    return Factor(o, diag, piv, solve, lower)
+    return Factor(o, diag, piv, solve, lower, cb.size, lambda: _band_supernodes(cb, p))
+
+
+def _band_supernodes(cb: np.ndarray, perm: np.ndarray) -> _Supernodes:
+    """The banded factor (LAPACK lower band storage ``cb``: L[i, j] = cb[i - j, j]) as dense
+    supernodes of about a band's width: the columns j0 ... j1 - 1 with the rows j0 ...
+    j1 - 1 + b, zeros outside the band (a closed pattern, so Takahashi's recurrences apply)."""
+    b = cb.shape[0] - 1
+    n = cb.shape[1]
+    w = max(64, b)
+    bounds = np.r_[np.arange(0, n, w), n].astype(np.int64)
+
+    def rows(s: int) -> np.ndarray:
+        return np.arange(bounds[s], min(int(bounds[s + 1]) - 1 + b, n - 1) + 1)
+
+    def block(s: int) -> np.ndarray:
+        j0, j1 = int(bounds[s]), int(bounds[s + 1])
+        m = min(j1 - 1 + b, n - 1) + 1 - j0
+        i = np.arange(m)[:, None]
+        c = np.arange(j1 - j0)[None, :]
+        d = i - c  # L[j0 + i, j0 + c] = cb[i - c, j0 + c]
+        inside = (d >= 0) & (d <= b)
+        out = np.zeros((m, j1 - j0))
+        out[inside] = cb[d[inside], (j0 + np.broadcast_to(c, d.shape))[inside]]
+        return out
+
+    return _Supernodes(bounds, rows, block, perm)
 
 
 def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
@@ -451,7 +751,8 @@ def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
             # result is a function of the matrix only, not of what was factorised before
             mmd = spla.splu(N, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=opts)
             # column i of the matrix factorised is eliminated at position perm_c[i]
-            o = Ordering(o.n, o.method, np.argsort(mmd.perm_c).astype(np.intp), -1, o.key)
+            o = Ordering(o.n, o.method, np.argsort(mmd.perm_c).astype(np.intp), -1, o.key,
+                         name=o.name)
             del mmd
         perm = o.perm
         assert perm is not None
@@ -467,25 +768,118 @@ def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
         X[perm] = lu.solve(np.ascontiguousarray(B[perm]))
         return X
 
-    return Factor(o, diag, piv, solve)
+    return Factor(o, diag, piv, solve, entries=lu.L.nnz + lu.U.nnz)
+
+
+def _cholmod_options() -> Any:
+    """cvxopt's CHOLMOD module with postcal's settings: a supernodal LL^T factor in the given
+    order exactly (no other method tried, no postordering of it: AMD's order is postordered
+    already, and the factor's P is then the ordering's, as the pivots and the selected inverse
+    need; the same speed measured).  cvxopt keeps one set of options per process: set before
+    every call."""
+    from cvxopt import cholmod
+
+    cholmod.options["supernodal"] = 2
+    cholmod.options["nmethods"] = 1
+    cholmod.options["postorder"] = False
+    return cholmod
+
+
+def _cholmod_analyse(N: sp.csc_matrix, bw: int) -> Ordering:
+    """AMD order of N's pattern (cvxopt's AMD on the lower triangle) and the cvxopt matrix
+    of the lower triangle that every factorisation of this pattern fills."""
+    from cvxopt import amd, matrix, spmatrix
+
+    n = N.shape[0]
+    cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(N.indptr))
+    src = np.flatnonzero(N.indices >= cols)  # the lower triangle, in CSC order
+    A = spmatrix(matrix(N.data[src]), matrix(N.indices[src].astype(np.int64)),
+                 matrix(cols[src]), (n, n))
+    perm = np.asarray(amd.order(A, "L"), dtype=np.int64).ravel() if n else np.zeros(0, np.int64)
+    return Ordering(n, "cholmod", perm.astype(np.intp), bw, _pattern_key(N), name="AMD",
+                    template=(A, src))
 
 
 def _cholmod(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
-    try:
-        import cholespy
-    except ImportError:
-        raise ImportError("method 'cholmod' needs the cholespy package (pip install cholespy)") from None
-    try:
-        s = cholespy.CholeskySolverD(o.n, N.indptr.astype(np.int32), N.indices.astype(np.int32),
-                                     np.ascontiguousarray(N.data, dtype=float),
-                                     cholespy.MatrixType.CSC)
-    except (RuntimeError, ValueError) as exc:
-        raise SingularError(f"not positive definite ({exc})") from None
+    """CHOLMOD's supernodal N = P^T L L^T P in the ordering's (AMD) order, through cvxopt."""
+    from cvxopt import matrix
+
+    cholmod = _cholmod_options()
+    A, src = o.template
+    assert o.perm is not None
+    perm = o.perm
+    values = np.ascontiguousarray(N.data[src])
+    pm = matrix(perm.astype(np.int64))
+
+    def numeric() -> Any:
+        A.V = matrix(values)
+        F = cholmod.symbolic(A, p=pm)
+        try:
+            cholmod.numeric(A, F)
+        except ArithmeticError as exc:  # the column (elimination order) whose pivot is not > 0
+            k = int(exc.args[0]) if exc.args and isinstance(exc.args[0], int) else -1
+            bad = perm[[k]] if 0 <= k < o.n else None
+            raise SingularError(f"not positive definite at unknown {perm[k] if bad is not None else '?'} "
+                                "(CHOLMOD)", bad) from None
+        return F
+
+    state: dict[str, Any] = {"F": numeric()}
+    d = np.asarray(cholmod.diag(state["F"])).ravel()
+    piv = np.empty(o.n)
+    piv[perm] = d ** 2  # D of L D L^T = squared diagonal of the supernodal Cholesky factor
+
+    def factor() -> Any:
+        if state["F"] is None:  # given up to the selected inverse: factorised again
+            _cholmod_options()
+            state["F"] = numeric()
+        return state["F"]
 
     def solve(B: np.ndarray) -> np.ndarray:
-        B = np.ascontiguousarray(B)
-        X = np.empty_like(B)
-        s.solve(B, X)
-        return X
+        F = factor()
+        _cholmod_options()
+        X = matrix(np.array(B, dtype=float, order="F").reshape(o.n, -1))
+        cholmod.solve(F, X)
+        return np.asarray(X).reshape(B.shape)
 
-    return Factor(o, diag, None, solve)
+    def supernodes() -> _Supernodes:
+        # cvxopt gives L only by converting the factor itself (it is left symbolic): the next
+        # solve factorises again
+        F = factor()
+        _cholmod_options()
+        L = cholmod.getfactor(F)
+        state["F"] = None
+        indptr, indices, data = (np.asarray(x).ravel() for x in L.CCS)
+        del L
+        return _csc_supernodes(indptr, indices, data, perm)
+
+    return Factor(o, diag, piv, solve, supernodes=supernodes)
+
+
+def _csc_supernodes(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
+                    perm: np.ndarray) -> _Supernodes:
+    """The supernodes of a lower triangular CSC factor (rows ascending, the diagonal first):
+    runs of columns j, j + 1, ... whose patterns nest (column j + 1's is column j's without
+    row j)."""
+    n = indptr.size - 1
+    cnt = np.diff(indptr)
+    second = np.full(n, -1, dtype=np.int64)
+    has = cnt > 1
+    second[has] = indices[indptr[:-1][has] + 1]
+    joins = (cnt[1:] == cnt[:-1] - 1) & (second[:-1] == np.arange(1, n))
+    bounds = np.r_[0, np.flatnonzero(~joins) + 1, n].astype(np.int64)
+
+    def rows(s: int) -> np.ndarray:
+        c0 = int(bounds[s])
+        out: np.ndarray = indices[indptr[c0]:indptr[c0 + 1]]
+        return out
+
+    def block(s: int) -> np.ndarray:
+        c0, c1 = int(bounds[s]), int(bounds[s + 1])
+        w, m = c1 - c0, int(cnt[c0])
+        k = np.arange(w, dtype=np.int64)
+        flat = np.zeros(w * m)  # column k of the block, rows k ... m - 1, column after column
+        flat[_ranges(k * m + k, k * m + m)] = data[indptr[c0]:indptr[c1]]
+        out: np.ndarray = flat.reshape(w, m).T
+        return out
+
+    return _Supernodes(bounds, rows, block, perm)

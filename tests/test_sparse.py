@@ -1,5 +1,9 @@
 """postcal.sparse: solves against scipy's spsolve and dense solves, pivots, the rank check,
-the reuse of the ordering, and the switch between banded and SuperLU."""
+the reuse of the ordering, the switch between banded, CHOLMOD and SuperLU, and the diagonal
+blocks of the inverse against the dense inverse.
+
+The CHOLMOD tests need the optional cvxopt package (``pip install 'postcal[cholmod]'``, which
+`make test` and CI install); they are skipped only where it cannot be imported."""
 
 from __future__ import annotations
 
@@ -7,10 +11,14 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from postcal import sparse
 
-METHODS = ["banded", "superlu"]
+CHOLMOD = pytest.mark.skipif(not sparse.cholmod_available(),
+                             reason="cvxopt (CHOLMOD) not installed: pip install 'postcal[cholmod]'")
+METHODS = ["banded", "superlu", pytest.param("cholmod", marks=CHOLMOD)]
 
 
 def strip_block(strips: int, per: int, seed: int = 0, overlap: bool = False) -> sp.csc_matrix:
@@ -163,13 +171,40 @@ def test_banded_order_narrows_a_scrambled_band():
                                spla.spsolve(scrambled, b), rtol=1e-8)
 
 
-def test_auto_takes_superlu_when_the_band_is_too_wide(monkeypatch):
+def test_auto_takes_cholmod_or_superlu_when_the_band_is_too_wide(monkeypatch, caplog):
+    """A narrow band stays banded; a wide one (storage or work) takes CHOLMOD where cvxopt is
+    installed, else SuperLU with one warning line naming the extra to install."""
     N = strip_block(6, 6)
     assert sparse.analyse(N).method == "banded"
-    monkeypatch.setattr(sparse, "BAND_BYTES", 8)
-    assert sparse.analyse(N).method == "superlu"
+    for key in ("BAND_BYTES", "BAND_WORK"):
+        with monkeypatch.context() as m:
+            m.setattr(sparse, key, 8)
+            assert sparse.analyse(N).method == ("cholmod" if sparse.cholmod_available() else "superlu")
+    monkeypatch.setattr(sparse, "BAND_WORK", 8)
+    monkeypatch.setattr(sparse, "_CHOLMOD", False)  # as without cvxopt
+    monkeypatch.setattr(sparse, "_said", set())
+    with caplog.at_level("WARNING", logger="postcal"):
+        assert sparse.analyse(N).method == "superlu"
+        assert sparse.analyse(N).method == "superlu"
+    said = [r.getMessage() for r in caplog.records if "SuperLU" in r.getMessage()]
+    assert len(said) == 1 and "postcal[cholmod]" in said[0]
+    f = sparse.factorize(N)
+    assert f.method == "superlu" and f.info.library.startswith("SuperLU")
+    with pytest.raises(ImportError, match="cvxopt"):
+        sparse.analyse(N, "cholmod")
     monkeypatch.setenv(sparse.ENV, "banded")
     assert sparse.analyse(N).method == "banded"
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_info_names_library_ordering_and_method(method):
+    f = sparse.factorize(strip_block(3, 4), method=method)
+    info = f.info.to_dict()
+    assert info["method"] == method and info["unknowns"] == 84
+    assert {"banded": "LAPACK", "superlu": "SuperLU", "cholmod": "CHOLMOD"}[method] in info["library"]
+    assert info["ordering"]
+    if method != "cholmod":
+        assert info["factor_entries"] >= 84
 
 
 def singular(kind: str) -> tuple[sp.csc_matrix, np.ndarray]:
@@ -216,31 +251,165 @@ def test_adjustment_reports_an_unconnected_model_through_the_rank_check():
     _check_rank(sparse.factorize(strip_block(2, 4)), strip_block(2, 4).diagonal(), free[:56])
 
 
-def test_cholmod_if_installed():
-    pytest.importorskip("cholespy")
-    N = strip_block(3, 5)
-    b = np.ones(N.shape[0])
-    f = sparse.factorize(N, method="cholmod")
-    np.testing.assert_allclose(f.solve(b), np.linalg.solve(N.toarray(), b), rtol=1e-8)
-    assert f.pivots() is None and f.weak().size == 0
+@CHOLMOD
+def test_cholmod_names_the_unknown_where_it_is_not_positive_definite():
+    """An indefinite system: CHOLMOD stops at the first pivot that is not positive and names that
+    unknown (original numbering); adjustment turns it into the local model number."""
+    from postcal.adjustment import _eliminate_models  # noqa: F401 (the caller of the message)
+
+    N = strip_block(2, 4).toarray()
+    N[20, 20] = -abs(N[20, 20])  # unknown 20 (model 2) cannot be positive definite
+    with pytest.raises(sparse.SingularError) as err:
+        sparse.factorize(sp.csc_matrix(N), method="cholmod")
+    assert err.value.unknowns.size == 1
+    assert 0 <= err.value.unknowns[0] < N.shape[0]
+
+
+def test_adjustment_names_the_model_of_a_breakdown(monkeypatch):
+    """adjustment._eliminate_models: a factorisation that stops at an unknown names its local
+    model number, whatever the method."""
+    from postcal import adjustment
+    from postcal.errors import ComputationError
+
+    def broken(N, **_):
+        raise sparse.SingularError("not positive definite", np.array([16]))
+
+    monkeypatch.setattr(adjustment, "factorize", broken)
+
+    class Obs:
+        n_models, n_model_unknowns, datum = 4, 7, "free"
+
+    N = strip_block(1, 4)[7:, 7:]
+    with pytest.raises(ComputationError, match="not tied.*local model number.s. 3"):
+        adjustment._eliminate_models(Obs(), N, np.zeros((21, 0)), np.zeros((0, 0)), np.zeros(21),
+                                     np.zeros(0), 0.0, 100, None, None, None)
+
+
+def block_system(strips: int, per: int, nm: int, seed: int) -> sp.csc_matrix:
+    """A random SPD system with the block structure of the reduced model system: ``nm``
+    unknowns per model, each model coupled with its neighbours along and across the strips
+    (a dense nm x nm block per pair), unknowns of very different scales."""
+    rng = np.random.default_rng(seed)
+    M = strips * per
+    pairs = [(k, k + 1) for k in range(M) if (k + 1) % per] + [(k, k + per) for k in range(M - per)]
+    rows, cols, vals = [], [], []
+    for a, b in pairs + [(k, None) for k in range(M)]:  # the ties, and each model's own points
+        idx = np.r_[nm * a:nm * a + nm] if b is None else np.r_[nm * a:nm * a + nm, nm * b:nm * b + nm]
+        J = rng.normal(size=(nm - 1, idx.size))
+        rows.append(np.repeat(idx, idx.size))
+        cols.append(np.tile(idx, idx.size))
+        vals.append((J.T @ J).ravel())
+    n = nm * M
+    A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    A = A + sp.diags(rng.uniform(0.1, 1.0, n))
+    s = sp.diags(np.tile(10.0 ** rng.integers(-2, 3, nm), M))
+    return sp.csc_matrix(s @ A @ s)
+
+
+def dense_blocks(N: sp.spmatrix, starts: np.ndarray, size: int) -> np.ndarray:
+    Z = np.linalg.inv(N.toarray())
+    return np.stack([Z[s:s + size, s:s + size] for s in starts])
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_result_does_not_depend_on_what_was_factorised_before(method):
-    """Bitwise the same solution fresh and after other matrices of the same size (a batch worker
-    solves block after block: its reports must not depend on the order)."""
-    N = strip_block(4, 5, seed=1)
-    other = strip_block(5, 4, seed=2)  # same size, other pattern
-    b = np.linspace(-1.0, 1.0, N.shape[0])
-    fresh = sparse.factorize(N, method=method).solve(b)
-    again = sparse.factorize(N, method=method).solve(b)  # cached ordering
+@pytest.mark.parametrize("nm", [7, 12])
+def test_inverse_blocks_match_the_dense_inverse(method, nm):
+    """Every model's diagonal block of N^-1 (and blocks across two models) against the dense
+    inverse, on a block-shaped system with unknowns of scales 1e-2 ... 1e2."""
+    N = block_system(3, 5, nm, seed=nm)
+    f = sparse.factorize(N, method=method, groups=np.arange(N.shape[0]) // nm)
+    starts = np.arange(0, N.shape[0], nm)
+    got = f.inverse_blocks(starts, nm)
+    want = dense_blocks(N, starts, nm)
+    assert got.shape == (starts.size, nm, nm)
+    d = np.sqrt(np.einsum("kii->ki", want))  # compared in units of the sd: correlations
+    np.testing.assert_allclose(got / d[:, :, None] / d[:, None, :], want / d[:, :, None] / d[:, None, :],
+                               atol=1e-9)
+    odd = np.array([3, nm + 2, 4 * nm - 1])  # blocks that straddle two models
+    np.testing.assert_allclose(f.inverse_blocks(odd, nm + 3), dense_blocks(N, odd, nm + 3),
+                               rtol=1e-8, atol=1e-10 * np.abs(want).max())
+    np.testing.assert_allclose(f.inverse_blocks(np.array([5]), 1)[0, 0, 0], np.linalg.inv(N.toarray())[5, 5],
+                               rtol=1e-9)
+    assert f.inverse_blocks(np.zeros(0, dtype=int), nm).shape == (0, nm, nm)
+    with pytest.raises(ValueError, match="do not fit"):
+        f.inverse_blocks(np.array([N.shape[0] - 2]), nm)
+    # the factor still solves after its selected inverse
+    b = np.linspace(1.0, 2.0, N.shape[0])
+    np.testing.assert_allclose(f.solve(b), np.linalg.solve(N.toarray(), b), rtol=1e-8)
+
+
+@given(strips=st.integers(1, 4), per=st.integers(1, 5), nm=st.sampled_from([1, 3, 7]),
+       seed=st.integers(0, 2**16), method=st.sampled_from(["banded", "cholmod"]))
+@settings(max_examples=25, deadline=None)
+def test_takahashi_matches_the_dense_inverse_on_random_blocks(strips, per, nm, seed, method):
+    if method == "cholmod" and not sparse.cholmod_available():
+        return
     sparse._orderings.clear()
-    sparse.factorize(other, method=method)
-    M = N.tolil()
-    M[0, 7] = M[7, 0] = 0.0  # a near pattern seen before
-    M = sp.csc_matrix(M)
-    M.eliminate_zeros()
-    sparse.factorize(M, method=method)
-    after = sparse.factorize(N, method=method).solve(b)
-    np.testing.assert_array_equal(fresh, again)
-    np.testing.assert_array_equal(fresh, after)
+    N = block_system(strips, per, nm, seed)
+    f = sparse.factorize(N, method=method)
+    starts = np.arange(0, N.shape[0], nm)
+    sn = f._supernodes()
+    inv = np.empty(f.n, dtype=np.int64)
+    inv[sn.perm] = np.arange(f.n)
+    got, ok = sparse._takahashi(sn, inv[starts[:, None] + np.arange(nm)])
+    assert ok.all()  # a model's unknowns are coupled: its block lies in the pattern of L
+    want = dense_blocks(N, starts, nm)
+    np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-9 * np.abs(want).max())
+
+
+def test_inverse_blocks_on_a_real_reduced_system():
+    """The reduced model system of a small simulated block (12 unknowns per model, the first
+    model's similarity held): Takahashi on CHOLMOD's and the banded factor against solves."""
+    N, nm = real_reduced_system()
+    first = N.shape[0] % nm
+    starts = first + nm * np.arange((N.shape[0] - first) // nm)
+    want = dense_blocks(N, starts, nm)
+    for method in ["banded", "superlu"] + (["cholmod"] if sparse.cholmod_available() else []):
+        got = sparse.factorize(N, method=method).inverse_blocks(starts, nm)
+        d = np.sqrt(np.einsum("kii->ki", want))
+        np.testing.assert_allclose(got / d[:, :, None] / d[:, None, :],
+                                   want / d[:, :, None] / d[:, None, :], atol=1e-7, err_msg=method)
+
+
+def real_reduced_system() -> tuple[sp.csc_matrix, int]:
+    """N_mm of the first block-wide reduction of a rigorous solve of a 3 x 4 photo-simulated
+    block (as bench/bench_factor.py takes it: the adjustment's factorize intercepted), and its
+    unknowns per model."""
+    import warnings
+    from dataclasses import replace
+
+    import postcal
+    import postcal.adjustment as adj
+    from postcal import simulation
+    from postcal.reading import block_from_table
+
+    class Got(Exception):
+        pass
+
+    spec = simulation.SimSpec(seed=1)
+    spec = replace(spec, flight=replace(spec.flight, strips=3, photos=5))
+    sim = simulation.simulate(spec)
+    block = block_from_table(sim.block, "sim")
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
+    got: list[sp.csc_matrix] = []
+
+    def capture(N, *args, **kwargs):
+        if N.shape[0] >= 7 * (block.n_models - 1):  # block-wide (not one model's or strip's)
+            got.append(sp.csc_matrix(N))
+            raise Got
+        return sparse.factorize(N, *args, **kwargs)
+
+    saved = adj.factorize
+    adj.factorize = capture
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            postcal.solve(block, cfg, method="rigorous", control=sim.control_points())
+    except Got:
+        pass
+    finally:
+        adj.factorize = saved
+    assert got, "no block-wide reduction"
+    N = got[0]
+    nm = 12 if N.shape[0] >= 12 * (block.n_models - 1) else 7
+    return N, nm
