@@ -8,7 +8,8 @@ DEMO   ?= demo-out
 PIP     = $(BIN)/python -m pip install --quiet --disable-pip-version-check
 # Two installs into one virtual environment that does NOT see the system's packages, so that
 # what the targets run proves the declared dependencies suffice:
-#   RUN: postcal's runtime dependencies + matplotlib (extra `plot`): demo, samples, bench, accuracy
+#   RUN: postcal's runtime dependencies + matplotlib (extra `plot`) + CHOLMOD (extra `cholmod`, a
+#        binary wheel that bundles its BLAS; without one the SuperLU fallback): demo, samples, bench
 #   DEV: the extra `dev` (tests, ruff, dask; includes plot): test, lint
 RUN = $(VENV)/.installed-plot
 DEV = $(VENV)/.installed-dev
@@ -22,7 +23,11 @@ $(RUN): pyproject.toml | $(BIN)/python
 	@if grep -qi 'include-system-site-packages *= *true' $(VENV)/pyvenv.cfg; then \
 	  echo "$(VENV) sees the system's packages (not made by this Makefile): 'make clean' first"; \
 	  exit 2; fi
-	$(PIP) -e '.[plot]'
+	$(PIP) --only-binary cvxopt -e '.[plot,cholmod]' || { \
+	  echo "note: the extra 'cholmod' (cvxopt: CHOLMOD with its own BLAS, a binary wheel) could not be"; \
+	  echo "      installed here: postcal factorises wide model systems with SuperLU instead (slower;"; \
+	  echo "      README, Install)"; \
+	  $(PIP) -e '.[plot]'; }
 	touch $@
 
 $(DEV): $(RUN)

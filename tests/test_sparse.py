@@ -7,6 +7,8 @@ The CHOLMOD tests need the optional cvxopt package (``pip install 'postcal[cholm
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -16,7 +18,8 @@ from hypothesis import strategies as st
 
 from postcal import sparse
 
-CHOLMOD = pytest.mark.skipif(not sparse.cholmod_available(),
+REQUIRED = os.environ.get("POSTCAL_REQUIRE_CHOLMOD", "") not in ("", "0")  # set by .ci/run
+CHOLMOD = pytest.mark.skipif(not sparse.cholmod_available() and not REQUIRED,
                              reason="cvxopt (CHOLMOD) not installed: pip install 'postcal[cholmod]'")
 METHODS = ["banded", "superlu", pytest.param("cholmod", marks=CHOLMOD)]
 
@@ -56,6 +59,12 @@ def ldl_pivots(N: np.ndarray, order: np.ndarray) -> np.ndarray:
 @pytest.fixture(autouse=True)
 def _fresh_cache():
     sparse._orderings.clear()
+
+
+@CHOLMOD
+def test_cholmod_is_installed():
+    """Skipped where cvxopt is absent, failing where CI requires it ($POSTCAL_REQUIRE_CHOLMOD)."""
+    assert sparse.cholmod_available(), "cvxopt does not import: pip install 'postcal[cholmod]'"
 
 
 def test_edge_rooted_order_narrows_the_band(monkeypatch):
@@ -342,7 +351,7 @@ def test_inverse_blocks_match_the_dense_inverse(method, nm):
        seed=st.integers(0, 2**16), method=st.sampled_from(["banded", "cholmod"]))
 @settings(max_examples=25, deadline=None)
 def test_takahashi_matches_the_dense_inverse_on_random_blocks(strips, per, nm, seed, method):
-    if method == "cholmod" and not sparse.cholmod_available():
+    if method == "cholmod" and not sparse.cholmod_available() and not REQUIRED:
         return
     sparse._orderings.clear()
     N = block_system(strips, per, nm, seed)
@@ -364,7 +373,7 @@ def test_inverse_blocks_on_a_real_reduced_system():
     first = N.shape[0] % nm
     starts = first + nm * np.arange((N.shape[0] - first) // nm)
     want = dense_blocks(N, starts, nm)
-    for method in ["banded", "superlu"] + (["cholmod"] if sparse.cholmod_available() else []):
+    for method in ["banded", "superlu"] + (["cholmod"] if sparse.cholmod_available() or REQUIRED else []):
         got = sparse.factorize(N, method=method).inverse_blocks(starts, nm)
         d = np.sqrt(np.einsum("kii->ki", want))
         np.testing.assert_allclose(got / d[:, :, None] / d[:, None, :],
