@@ -9,9 +9,12 @@ strips of 25, 20,000 models).  Each candidate runs in its
 own process (BLAS at 1 thread) for its peak RSS; the table gives the factorisation time
 (ordering included), one solve with 1 and with 10 right-hand sides, the relative residual and
 the peak RSS.  Candidates: SuperLU in natural order (what adjustment.py used), SuperLU with
-MMD_AT_PLUS_A and COLAMD, reverse Cuthill-McKee + LAPACK banded Cholesky, the same through
-postcal.sparse with its cached ordering (second factorisation of the pattern), and, if
-installed, CHOLMOD (cholespy) and QDLDL (qdldl).
+MMD_AT_PLUS_A and COLAMD, reverse Cuthill-McKee + LAPACK banded Cholesky, postcal.sparse with
+its cached ordering (second factorisation of the pattern) as "auto" chooses and as each of its
+methods (banded, CHOLMOD through cvxopt if installed), the diagonal blocks of N^-1 of every
+model (``Factor.inverse_blocks``, Takahashi on the factor; the time of the selected inverse
+alone, its largest error in sd units against solves for 12 models in the note) and, if
+installed, QDLDL (qdldl).
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 CANDIDATES = ("splu:NATURAL", "splu:MMD_AT_PLUS_A", "splu:COLAMD", "rcm+banded",
-              "postcal.sparse (reused ordering)", "cholmod (cholespy)", "qdldl")
+              "postcal.sparse (reused ordering)", "postcal.sparse banded", "postcal.sparse cholmod",
+              "inverse_blocks auto", "inverse_blocks cholmod", "qdldl")
 
 
 def extract(block_dir: Path, out: Path) -> Path:
@@ -92,10 +96,15 @@ def measure(path: Path, which: str) -> dict:
     n = N.shape[0]
     B = np.random.default_rng(0).normal(size=(n, 10))
     extra = ""
-    if which == "postcal.sparse (reused ordering)":
+    nm = 12 if n % 12 in (0, 5) else 7  # free datum: the first model's 7 held, 5 of its 12 left
+    first = n % nm
+    groups = (np.arange(n) + nm - first) // nm
+    method = which.split()[-1] if which.startswith(("postcal.sparse ", "inverse_blocks ")) else "auto"
+    method = "auto" if method == "ordering)" else method
+    if which.startswith(("postcal.sparse", "inverse_blocks")):
         from postcal import sparse
 
-        sparse.factorize(N)  # first factorisation: orders the pattern
+        f = sparse.factorize(N, method=method, groups=groups)  # first: orders the pattern
     t0, c0 = time.perf_counter(), time.process_time()
     if which.startswith("splu:"):
         lu = spla.splu(N, permc_spec=which[5:], diag_pivot_thresh=0.0,
@@ -119,21 +128,14 @@ def measure(path: Path, which: str) -> dict:
             return x
 
         extra = f"band {bw}"
-    elif which == "postcal.sparse (reused ordering)":
-        f = sparse.factorize(N)
+    elif which.startswith("postcal.sparse"):
+        f = sparse.factorize(N, method=method, groups=groups)
         solve = f.solve
-        extra = f"method {f.method}"
-    elif which == "cholmod (cholespy)":
-        import cholespy
-
-        s = cholespy.CholeskySolverD(n, N.indptr.astype(np.int32), N.indices.astype(np.int32),
-                                     N.data, cholespy.MatrixType.CSC)
-
-        def solve(b):
-            b = np.ascontiguousarray(b)
-            x = np.empty_like(b)
-            s.solve(b, x)
-            return x
+        extra = f"{f.info.library}, {f.info.ordering}"
+    elif which.startswith("inverse_blocks"):
+        starts = first + nm * np.arange((n - first) // nm)
+        Z = f.inverse_blocks(starts, nm)  # timed: the selected inverse alone
+        solve = f.solve
     elif which == "qdldl":
         import qdldl
 
@@ -142,6 +144,12 @@ def measure(path: Path, which: str) -> dict:
         def solve(b):  # one right-hand side at a time: its API
             return s.solve(b) if b.ndim == 1 else np.column_stack([s.solve(c) for c in b.T])
     t_f, c_f = time.perf_counter() - t0, time.process_time() - c0
+    if which.startswith("inverse_blocks"):  # against solves with unit vectors, 12 models
+        pick = np.random.default_rng(0).choice(starts.size, min(12, starts.size), replace=False)
+        ref = f._inverse_by_solves(starts[pick][:, None] + np.arange(nm))
+        d = np.sqrt(np.einsum("kii->ki", ref))
+        err = float(np.abs((Z[pick] - ref) / d[:, :, None] / d[:, None, :]).max())
+        extra = f"{f.method}: {starts.size} blocks of {nm}, error {err:.1e} (sd units)"
     t0 = time.perf_counter()
     solve(B[:, 0])
     t_1 = time.perf_counter() - t0
@@ -154,7 +162,7 @@ def measure(path: Path, which: str) -> dict:
 
 
 def available(which: str) -> bool:
-    mod = {"cholmod (cholespy)": "cholespy", "qdldl": "qdldl"}.get(which)
+    mod = {"postcal.sparse cholmod": "cvxopt", "inverse_blocks cholmod": "cvxopt", "qdldl": "qdldl"}.get(which)
     if mod is None:
         return True
     import importlib.util
