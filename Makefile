@@ -26,7 +26,7 @@ $(RUN): pyproject.toml | $(BIN)/python
 	$(PIP) --only-binary cvxopt -e '.[plot,cholmod]' || { \
 	  echo "note: the extra 'cholmod' (cvxopt: CHOLMOD with its own BLAS, a binary wheel) could not be"; \
 	  echo "      installed here: postcal factorises wide model systems with SuperLU instead (slower;"; \
-	  echo "      README, Install)"; \
+	  echo "      README, section CHOLMOD)"; \
 	  $(PIP) -e '.[plot]'; }
 	touch $@
 

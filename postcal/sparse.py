@@ -12,7 +12,7 @@ ordering is reused over the Gauss-Newton iterations) and then factorises with on
   of the pattern (about half RCM's band on a block of strips), found on the graph of the
   models when the caller gives each unknown's model (``groups``);
 * ``"cholmod"``: CHOLMOD's supernodal Cholesky N = P^T L L^T P in an approximate minimum degree
-  (AMD) order, through the optional ``cvxopt`` package (``pip install 'postcal[cholmod]'``: a
+  (AMD) order, through the optional ``cvxopt`` package (``pip install -e '.[cholmod]'``: a
   wheel that bundles CHOLMOD and OpenBLAS, no compiler or system library needed) -- for blocks
   long in both directions, where any band is wide (100 x 100 models with 12 unknowns each:
   3-5 s instead of 19-37 s with SuperLU, half its memory);
@@ -160,7 +160,8 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
         if method not in METHODS:
             raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
     if method == "cholmod" and not cholmod_available():
-        raise ImportError("method 'cholmod' needs the cvxopt package: pip install 'postcal[cholmod]'")
+        raise ImportError("method 'cholmod' needs the cvxopt package (pip install cvxopt; in a clone "
+                          "pip install -e '.[cholmod]')")
     perm, bw = None, -1
     name = ""
     if method in ("auto", "banded"):
@@ -178,7 +179,7 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
                 _say_once("superlu", logging.WARNING,
                           f"postcal: a model system of {n:,} unknowns with a wide band (b = {bw:,}) "
                           "is factorised with SuperLU; CHOLMOD is several times faster and needs half "
-                          "the memory: pip install 'postcal[cholmod]' (the cvxopt package)")
+                          "the memory: install cvxopt (pip install cvxopt; in a clone pip install -e '.[cholmod]')")
     if method == "banded":
         assert perm is not None
         return Ordering(n, method, perm, bw, _pattern_key(N), _band_scatter(N, perm, bw), name)
@@ -560,7 +561,7 @@ def _takahashi(sn: _Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns the blocks (k, size, size) and which of them were found (a pair of unknowns not in
     the pattern of L is not: its block is left to solves).
     """
-    from scipy.linalg import lapack, solve_triangular
+    from scipy.linalg import lapack
 
     bounds = sn.bounds
     nsup = bounds.size - 1
@@ -588,15 +589,15 @@ def _takahashi(sn: _Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c0, w = int(bounds[s]), int(bounds[s + 1] - bounds[s])
         rows = sn.rows(s)
         Ls = sn.block(s)
-        LJJ = np.ascontiguousarray(Ls[:w])
-        Sinv, info = lapack.dpotri(LJJ, lower=1)  # (L_JJ L_JJ^T)^-1, lower triangle
+        Linv, info = lapack.dtrtri(np.asfortranarray(Ls[:w]), lower=1)  # L_JJ^-1
         if info != 0:
             raise SingularError(f"selected inverse: singular diagonal block (info {info})")
-        Sinv = np.tril(Sinv) + np.tril(Sinv, -1).T
+        Linv = np.tril(Linv)
+        Sinv = Linv.T @ Linv  # (L_JJ L_JJ^T)^-1
         R = rows[w:]
         r = R.size
         if r:
-            Lbar = solve_triangular(LJJ, Ls[w:].T, lower=True, trans="T", check_finite=False).T
+            Lbar = Ls[w:] @ Linv
             ZRR = np.empty((r, r))
             sr = snode[R]
             cut = np.flatnonzero(np.diff(sr)) + 1

@@ -2,7 +2,7 @@
 the reuse of the ordering, the switch between banded, CHOLMOD and SuperLU, and the diagonal
 blocks of the inverse against the dense inverse.
 
-The CHOLMOD tests need the optional cvxopt package (``pip install 'postcal[cholmod]'``, which
+The CHOLMOD tests need the optional cvxopt package (``pip install -e '.[cholmod]'``, which
 `make test` and CI install); they are skipped only where it cannot be imported."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from postcal import sparse
 
 REQUIRED = os.environ.get("POSTCAL_REQUIRE_CHOLMOD", "") not in ("", "0")  # set by .ci/run
 CHOLMOD = pytest.mark.skipif(not sparse.cholmod_available() and not REQUIRED,
-                             reason="cvxopt (CHOLMOD) not installed: pip install 'postcal[cholmod]'")
+                             reason="cvxopt (CHOLMOD) not installed: pip install -e '.[cholmod]'")
 METHODS = ["banded", "superlu", pytest.param("cholmod", marks=CHOLMOD)]
 
 
@@ -64,7 +64,7 @@ def _fresh_cache():
 @CHOLMOD
 def test_cholmod_is_installed():
     """Skipped where cvxopt is absent, failing where CI requires it ($POSTCAL_REQUIRE_CHOLMOD)."""
-    assert sparse.cholmod_available(), "cvxopt does not import: pip install 'postcal[cholmod]'"
+    assert sparse.cholmod_available(), "cvxopt does not import: pip install -e '.[cholmod]'"
 
 
 def test_edge_rooted_order_narrows_the_band(monkeypatch):
@@ -196,7 +196,7 @@ def test_auto_takes_cholmod_or_superlu_when_the_band_is_too_wide(monkeypatch, ca
         assert sparse.analyse(N).method == "superlu"
         assert sparse.analyse(N).method == "superlu"
     said = [r.getMessage() for r in caplog.records if "SuperLU" in r.getMessage()]
-    assert len(said) == 1 and "postcal[cholmod]" in said[0]
+    assert len(said) == 1 and "cvxopt" in said[0] and ".[cholmod]" in said[0]
     f = sparse.factorize(N)
     assert f.method == "superlu" and f.info.library.startswith("SuperLU")
     with pytest.raises(ImportError, match="cvxopt"):
