@@ -48,13 +48,14 @@ METHODS = ("auto", "banded", "superlu", "cholmod")
 ENV = "POSTCAL_FACTOR"  # overrides the method of "auto" (e.g. for benchmarks)
 BAND_BYTES = 768 * 2**20  # banded storage above this: the band is too wide for "banded"
 # "auto": banded while n (b + 1)^2 (its flops, n unknowns, band b) stays under this, else
-# CHOLMOD where installed.  Measured on the real reduced systems (bench/bench_factor.py):
-# 200 x 25 models (n b^2 = 6e9) banded 0.5 s against CHOLMOD 0.6-0.8 s; 100 x 100 (7e11)
-# banded about 50 s against CHOLMOD 3-5 s
-BAND_WORK = 3e10
+# CHOLMOD where installed.  Measured on the real reduced systems (bench/bench_factor.py, cpu s,
+# 12 unknowns per model): 200 x 25 models (n b^2 = 6.3e9) banded 0.64 s against CHOLMOD 1.28 s;
+# 50 x 100 (2.4e10) banded 1.6-1.8 s against 1.2 s; 100 x 100 (6.9e11) CHOLMOD 3.2-4.6 s
+BAND_WORK = 1.2e10
 _CACHE_SIZE = 8
 log = logging.getLogger("postcal")
 _said: set[str] = set()  # the solver lines already logged by this process (each said once)
+_BAND_PANEL = 4  # the selected inverse of a banded factor: panels of a quarter band
 EDGE_CM_BAND = 2**20  # band entries of RCM above which the edge-rooted order is tried too
 
 
@@ -589,7 +590,9 @@ def _takahashi(sn: _Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c0, w = int(bounds[s]), int(bounds[s + 1] - bounds[s])
         rows = sn.rows(s)
         Ls = sn.block(s)
-        Linv, info = lapack.dtrtri(np.asfortranarray(Ls[:w]), lower=1)  # L_JJ^-1
+        # L_JJ^-1 explicitly (LAPACK dtrtri; measured 10x faster here than a triangular solve
+        # per supernode, and as accurate on these factors: 1e-12 in sd units, the tests)
+        Linv, info = lapack.dtrtri(np.asfortranarray(Ls[:w]), lower=1)
         if info != 0:
             raise SingularError(f"selected inverse: singular diagonal block (info {info})")
         Linv = np.tril(Linv)
@@ -720,7 +723,8 @@ def _band_supernodes(cb: np.ndarray, perm: np.ndarray) -> _Supernodes:
     j1 - 1 + b, zeros outside the band (a closed pattern, so Takahashi's recurrences apply)."""
     b = cb.shape[0] - 1
     n = cb.shape[1]
-    w = max(64, b)
+    # panels of w columns: the products cost 2 n b^2 + 2 n b w flops, the gathers n b^2 / w
+    w = max(32, b // _BAND_PANEL)
     bounds = np.r_[np.arange(0, n, w), n].astype(np.int64)
 
     def rows(s: int) -> np.ndarray:
