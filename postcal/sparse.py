@@ -590,8 +590,9 @@ def _takahashi(sn: _Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c0, w = int(bounds[s]), int(bounds[s + 1] - bounds[s])
         rows = sn.rows(s)
         Ls = sn.block(s)
-        # L_JJ^-1 explicitly (LAPACK dtrtri; measured 10x faster here than a triangular solve
-        # per supernode, and as accurate on these factors: 1e-12 in sd units, the tests)
+        # L_JJ^-1 explicitly (LAPACK dtrtri): faster here than a triangular solve per supernode
+        # (3.2 against 3.8 s banded at 200 x 25 models, 12.5 against 13.5 s with CHOLMOD at
+        # 100 x 100) and as accurate on these factors (1e-12 in sd units)
         Linv, info = lapack.dtrtri(np.asfortranarray(Ls[:w]), lower=1)
         if info != 0:
             raise SingularError(f"selected inverse: singular diagonal block (info {info})")
