@@ -157,7 +157,7 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
     N = _csc(N)
     n = N.shape[0]
     if method == "auto":
-        method = os.environ.get(ENV, "auto")
+        method = os.environ.get(ENV) or "auto"  # unset or empty: auto
         if method not in METHODS:
             raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
     if method == "cholmod" and not cholmod_available():
@@ -419,8 +419,8 @@ class Factor:
                                None if entries is None else int(entries))
         if self.n:
             _say_once("used:" + self.method, logging.INFO,
-                      f"model system: {self.info.library}, {self.info.ordering or 'its own'} "
-                      f"order, {self.n:,} unknowns")
+                      f"model system of {self.n:,} unknowns: {self.info.library}, ordered by "
+                      f"{self.info.ordering or 'its own order'}")
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         """x = N^-1 B for a vector (n,) or a matrix (n, k) of right-hand sides."""
