@@ -23,7 +23,7 @@ from .adjustment import control_map, iterate, observations
 from .config import Config, model_sd
 from .core.block import Block, Control
 from .core.design import TiePairs, junctions
-from .core.estimation import Normals, residual_ss
+from .core.estimation import residual_ss
 from .core.geometry import Geometry, build_geometry, describe_flights, flight_directions
 from .correction import corrected_table, corrections
 from .errors import (
@@ -39,6 +39,7 @@ from .fit.direct import Direct
 from .fit.fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
 from .fit.rigorous import Rigorous
 from .fit.selection import Setup, choose, parameter_table, with_leakage
+from .fit.stacked import estimate_fits
 from .fit.statistics import congruency, global_test, truncation, variance_estimated
 from .records import GlobalTest, Status
 from .results import AdjustResult, Congruency, Solution, SolveResult
@@ -108,12 +109,15 @@ def _make_fitter(method: str, block: Block, control: Control | None, geom: Geome
 def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: float) -> _Solved:
     """Strip-wise solutions, the congruency of the strips, the block-wide solution."""
     config = setup.config
-    strips: dict[str, Solution] = {}
-    strip_neq: dict[int, Normals] = {}
-    for s, sid in enumerate(block.strip_ids):
-        fit = fitter.strip_normals(s, rows.strip_slice(s))
-        strips[str(sid)] = _estimate(str(sid), fit, rows, setup, (str(sid),), tau)
-        strip_neq[s] = fit.normals
+    labels = [str(sid) for sid in block.strip_ids]
+    # the direct method solves its strips together; else one after the other
+    fits = fitter.strip_fits() if isinstance(fitter, Direct) else None
+    if fits is None:
+        fits = [fitter.strip_normals(s, rows.strip_slice(s)) for s in range(block.n_strips)]
+    solved = estimate_fits(labels, fits, [(lab,) for lab in labels], rows, setup, tau,
+                           lambda i: _estimate(labels[i], fits[i], rows, setup, (labels[i],), tau))
+    strips = dict(zip(labels, solved))
+    strip_neq = {s: fit.normals for s, fit in enumerate(fits)}
     # one weighting for all strips where each was weighted by its own components
     cong = (congruency(block.strip_ids, fitter.congruency_normals(strip_neq), setup)
             if block.n_strips > 1 else None)
@@ -122,7 +126,9 @@ def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: floa
     both = in_used[rows.strip] & in_used[rows.strip_b]
     sel = np.flatnonzero(both & (rows.same if config.estimation.pairs == "same-strip" else True))
     fit = fitter.block_normals(in_used, sel)
-    block_sol = _estimate("block", fit, rows, setup, tuple(sorted(used, key=_order(block))), tau)
+    names = tuple(sorted(used, key=_order(block)))
+    block_sol = estimate_fits(["block"], [fit], [names], rows, setup, tau,
+                              lambda i: _estimate("block", fit, rows, setup, names, tau))[0]
     if fitter.variance_estimated:
         na = GlobalTest(False, None, reason="the variance components were estimated from these data")
         block_sol = replace(block_sol, global_test=na)

@@ -283,6 +283,176 @@ def stacked_rank(groups: list[Normals], param: Parameterisation, f: float, tol: 
     return ranks
 
 
+# --- the same over a stack of groups (e.g. all strips at once) ----------------------------------
+
+def stacked_reference_eigenvalue(N: np.ndarray, f: float) -> np.ndarray:
+    """:func:`reference_eigenvalue` of every matrix of a stack (S, K, K) of base normal
+    matrices, by one batched eigenvalue problem."""
+    rows = (N.shape[1] - 5) // 2
+    b = Parameterisation.of(base_names(rows), rows).tangent_scale(f)
+    top: FloatArray = np.linalg.eigvalsh(N * b[:, None] * b[None, :])[:, -1]
+    return top
+
+
+def stacked_full_rank(N: np.ndarray, param: Parameterisation, f: float, tol: float,
+                      top: np.ndarray) -> np.ndarray:
+    """:func:`full_rank` of every matrix of a stack (S, K, K) at once (``top``: their
+    reference eigenvalues); bool (S,)."""
+    T, d = param.T, param.tangent_scale(f)
+    NT = T.T @ N @ T
+    ev = np.clip(np.linalg.eigvalsh(NT * d[:, None] * d[None, :]), 0, None)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sv = np.where(top[:, None] > 0, np.sqrt(ev / np.where(top > 0, top, 1.0)[:, None]), 0.0)
+    ok: np.ndarray = sv[:, 0] > tol if ev.shape[1] else np.ones(N.shape[0], dtype=bool)
+    return ok
+
+
+def stacked_select_auto(N: np.ndarray, rows: int, f: float, tol: float) -> list[Parameterisation]:
+    """:func:`select_auto` of every matrix of a stack (S, K, K): the same choice group by
+    group, each trial solved for all the matrices that share the names chosen so far (as a
+    rule all of them) by one batched eigenvalue problem."""
+    S = N.shape[0]
+    names: list[tuple[str, ...]] = [()] * S
+    top = stacked_reference_eigenvalue(N, f)
+    for group in candidate_groups(rows):
+        options = [tuple(group)]
+        if len(group) == 2:
+            kind = group[0][:2]
+            options.append((f"{kind}{group[0][2:]}{group[1][2:]}",))
+        open_ = np.ones(S, dtype=bool)  # not yet decided for this group
+        for option in options:
+            for current in dict.fromkeys(names[i] for i in np.flatnonzero(open_)):
+                who = np.flatnonzero(open_ & np.array([n == current for n in names]))
+                trial = Parameterisation.of(current + option, rows)
+                ok = stacked_full_rank(N[who], trial, f, tol, top[who])
+                for i in who[ok]:
+                    names[i] = current + option
+                open_[who[ok]] = False
+    return [Parameterisation.of(n, rows) for n in names]
+
+
+@dataclass(frozen=True)
+class StackedEstimate:
+    """:func:`solve_normals` of a stack of S normal equations in one parameterisation: what
+    :class:`Estimate` holds, with a leading axis of length S."""
+
+    param: Parameterisation
+    values: np.ndarray  # (S, k)
+    cofactor: np.ndarray  # (S, k, k)
+    estimable: np.ndarray  # (S, k) bool
+    rank: np.ndarray  # (S,) int
+    vectors: np.ndarray  # (S, k, k) eigenvectors of the scaled rank matrix (ascending)
+    kept: np.ndarray  # (S, k) bool: the eigenvector is a determined direction
+    singular_values: np.ndarray  # (S, k) relative singular values, ascending
+    scale: np.ndarray  # (k,) the tangent scale of the parameters
+
+    @property
+    def base_values(self) -> np.ndarray:
+        """(S, K) base parameter vectors T u."""
+        out: FloatArray = self.values @ self.param.T.T
+        return out
+
+    @property
+    def base_cofactor(self) -> np.ndarray:
+        """(S, K, K) T Q T^T."""
+        T = self.param.T
+        out: FloatArray = T @ self.cofactor @ T.T
+        return out
+
+    def estimate(self, i: int) -> Estimate:
+        """Group ``i`` as the :class:`Estimate` :func:`solve_normals` returns."""
+        free = self.vectors[i][:, ~self.kept[i]]
+        null = np.where(np.abs(free) < 0.02, 0.0, free) * self.scale[:, None]
+        return Estimate(self.param, self.values[i], self.cofactor[i], self.estimable[i],
+                        int(self.rank[i]), null, self.singular_values[i])
+
+
+def stacked_solve_normals(N: np.ndarray, n: np.ndarray, param: Parameterisation, f: float,
+                          tol: float, N_rank: np.ndarray | None = None) -> StackedEstimate:
+    """:func:`solve_normals` of a stack of base normal equations N (S, K, K), n (S, K) (with
+    ``N_rank`` (S, K, K): the a priori normal matrices that decide what is determined, as
+    :attr:`Normals.N_rank`), all groups in one parameterisation, by batched eigenvalue
+    problems and solves.  The same numbers as one :func:`solve_normals` per group (rounding
+    aside)."""
+    T = param.T
+    k = T.shape[1]
+    d = param.tangent_scale(f)
+    NT, nT = T.T @ N @ T, n @ T
+    Nr = N if N_rank is None else N_rank
+    ev, vec = np.linalg.eigh((T.T @ Nr @ T) * d[:, None] * d[None, :])
+    ev = np.clip(ev, 0, None)
+    top = stacked_reference_eigenvalue(Nr, f)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sv = np.where(top[:, None] > 0, np.sqrt(ev / np.where(top > 0, top, 1.0)[:, None]), 0.0)
+    keep = sv > tol
+    V = vec * keep[:, None, :]  # the undetermined directions zeroed
+    if N_rank is None:
+        inv = np.where(keep, 1.0 / np.where(keep, ev, 1.0), 0.0)
+        Qs = (V * inv[:, None, :]) @ V.transpose(0, 2, 1)
+    else:  # the inverse of N on the subspace that the a priori normals determine
+        M = V.transpose(0, 2, 1) @ (NT * d[:, None] * d[None, :]) @ V
+        M = M + np.eye(k)[None] * ~keep[:, :, None]  # identity on the zeroed directions
+        Qs = V @ np.linalg.solve(M, V.transpose(0, 2, 1))
+    Q = Qs * d[:, None] * d[None, :]
+    values = (Q @ nT[..., None])[..., 0]
+    share = np.sqrt(((vec * ~keep[:, None, :]) ** 2).sum(axis=2))
+    estimable = (share < 0.02) & (np.diagonal(T.T @ Nr @ T, axis1=1, axis2=2) > 0)
+    return StackedEstimate(param, values, Q, estimable, keep.sum(axis=1), vec, keep, sv, d)
+
+
+def stacked_components(Nc: np.ndarray, nc: np.ndarray, lc: np.ndarray, count: np.ndarray,
+                       param: Parameterisation, f: float, tol: float,
+                       start: np.ndarray | None = None, iterations: int = 30,
+                       rtol: float = 1e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`estimate_components` of S groups at once, from each group's normal equations
+    split by component: Nc (S, C, K, K), nc (S, C, K), lc (S, C) (a priori whitened rows of
+    component c) and ``count`` (S, C) rows per component.
+
+    With the rows of component c weighted by 1/s_c^2 the solution x, its base cofactor Q_b and
+    per component v_c^T v_c = (l_c - 2 x^T n_c + x^T N_c x) / s_c^2 and the partial
+    redundancy r_c = count_c - tr(Q_b N_c) / s_c^2 follow from these sums alone (O(K^2) per
+    group, no pass over the rows); the iteration s_c^2 <- s_c^2 v_c^T v_c / r_c is the same,
+    each group stopping when its ratios are 1 within ``rtol``.
+
+    Returns the factors s^2 (S, C), the partial redundancies (S, C) of the last iteration and a
+    mask (S,) of the groups whose residuals are at the rounding level of these sums (a
+    noise-free group: there :func:`estimate_components` must decide on the rows).
+    """
+    S, C = lc.shape
+    s2 = np.ones((S, C)) if start is None else np.array(start, dtype=float, copy=True)
+    red = np.zeros((S, C))
+    active = np.ones(S, dtype=bool)
+    flat = np.zeros(S, dtype=bool)
+    for _ in range(iterations):
+        a = np.flatnonzero(active)
+        if a.size == 0:
+            break
+        w = 1.0 / s2[a]  # (a, C)
+        N = (Nc[a] * w[:, :, None, None]).sum(axis=1)
+        n = (nc[a] * w[:, :, None]).sum(axis=1)
+        est = stacked_solve_normals(N, n, param, f, tol)
+        x, Qb = est.base_values, est.base_cofactor
+        xNx = np.einsum("ak,acki,ai->ac", x, Nc[a], x)
+        vv = (lc[a] - 2.0 * np.einsum("ak,ack->ac", x, nc[a]) + xNx) * w
+        red[a] = count[a] - np.einsum("aki,acik->ac", Qb, Nc[a]) * w
+        ll = (lc[a] * w).sum(axis=1)
+        # residuals at the rounding level of l^T P l: not resolved by the normal equations
+        low = vv.sum(axis=1) <= 1e-11 * ll
+        flat[a[low]] = True
+        active[a[low]] = False
+        live = red[a] > 1e-9
+        ratio = np.where(live, vv / np.where(live, red[a], 1.0), 1.0)
+        new = s2[a] * ratio
+        bad = ~np.isfinite(new).all(axis=1) | (new.max(axis=1) <= 0) | low
+        upd = ~bad
+        new_ok = new[upd]
+        s2[a[upd]] = np.maximum(new_ok, 1e-2 * new_ok.max(axis=1, keepdims=True))
+        active[a[bad]] = False
+        done = upd & (np.abs(ratio - 1).max(axis=1) < rtol)
+        active[a[done]] = False
+    return s2, red, flat
+
+
 def f_sf(F: np.ndarray, df1: np.ndarray | float, df2: np.ndarray | float) -> np.ndarray:
     """P(F(df1, df2) > F), vectorised."""
     p: np.ndarray = fdtrc(df1, df2, F)  # scipy.special has no stubs

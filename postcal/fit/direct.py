@@ -23,6 +23,10 @@ from ..core.estimation import (
     pair_whitening,
     robust_weights,
     snoop,
+    snooping_critical_value,
+    stacked_components,
+    stacked_select_auto,
+    stacked_solve_normals,
     whiten_pairs,
 )
 from ..core.estimation import estimate_components as pair_components
@@ -31,6 +35,7 @@ from ..records import Blunder, ComponentsRecord, Reliability
 from ..results import AdjustResult
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose
+from .stacked import AxisNormals, Pieces, axis_normals, first_test
 from .statistics import reliability, truncation, variance_estimated
 
 __all__ = ["Direct"]
@@ -66,7 +71,33 @@ class Direct:
     def strip_normals(self, s: int, part: slice) -> Fit:
         return self._snooped(np.arange(part.start, part.stop), str(self.blk.strip_ids[s]), False)
 
+    def strip_fits(self) -> list[Fit] | None:
+        """:meth:`strip_normals` of every strip, the strips solved together
+        (:meth:`_stacked`); a strip whose data snooping rejects a pair (or that the stacked
+        form cannot decide: no pairs, nothing chosen, noise-free residuals) is solved on its
+        own.  None where the configuration has no stacked form (robust weights, no snooping,
+        image noise, ``auto-significant``): then strip by strip."""
+        if not self._stackable():
+            return None
+        S = self.blk.n_strips
+        b = self.rows.bounds
+        groups = [np.arange(b[s], b[s + 1]) for s in range(S)]
+        labels = [str(sid) for sid in self.blk.strip_ids]
+        done = self._stacked(groups, labels, False, None)
+        fits = [done[s] if s in done else self._snooped(groups[s], labels[s], False)
+                for s in range(S)]
+        # the records in strip order, as one solution after the other makes them
+        order = {lab: i for i, lab in enumerate(labels)}
+        self.components = dict(sorted(self.components.items(),
+                                      key=lambda kv: order.get(kv[0], S)))
+        return fits
+
     def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> Fit:
+        if self._stackable():
+            kept = pairs[~self.rejected[pairs]]
+            done = self._stacked([kept], ["block"], True, self._start())
+            if 0 in done:
+                return done[0]
         return self._snooped(pairs, "block", True)
 
     @property
@@ -113,6 +144,112 @@ class Direct:
                             xy.lPl / s2[0] + z.lPl / s2[1], xy.n_obs + z.n_obs)
                 out[s] = replace(w, N_rank=xy.N + z.N)
         return out
+
+    # --- many solutions at once ----------------------------------------------------------------
+
+    def _stackable(self) -> bool:
+        """The solutions have the stacked form of :meth:`_stacked`: data snooping with the sd
+        whitening (no image noise), no robust weights, a parameter choice without t tests."""
+        est = self.cfg.estimation
+        return (est.snooping and est.robust == "none" and self.rows.image is None
+                and est.params != "auto-significant")
+
+    def _stacked(self, groups: list[np.ndarray], labels: list[str], record: bool,
+                 start: np.ndarray | None) -> dict[int, Fit]:
+        """:meth:`_snooped` of the tie pairs of many ``groups`` (all kept) at once.
+
+        The per-axis normal equations of every group are accumulated in one pass over the
+        rows (:func:`~postcal.fit.stacked.axis_normals`); the parameter choice
+        (:func:`~postcal.core.estimation.stacked_select_auto`), the variance components xy and
+        z (:func:`~postcal.core.estimation.stacked_components`, iterated until their ratios are
+        1 within 1e-8, tighter than the group-by-group 1e-5 whose start was pooled from the
+        strips before), the solution of the snooping and its first test (the largest
+        normalised residual |w| = |v| / (s_c sqrt(r)) of each group, a second pass over the
+        rows: :func:`~postcal.fit.stacked.first_test`) are batched over the groups.  A group
+        whose first test rejects nothing is done: its fit, components and record are those of
+        :meth:`_snooped` (which re-estimates and re-tests only after a rejection).  The others
+        are not in the result (and not recorded): :meth:`_snooped` solves them.  ``start``:
+        starting factors (2,) of the components (None: 1)."""
+        rows, est = self.rows, self.cfg.estimation
+        f, tol = self.f, est.rank_tolerance
+        ax = axis_normals(rows.Aw, rows.lw, Pieces.of(groups))
+        N1 = ax.N.sum(axis=1)
+        params = self._choose_stacked(N1, ax)
+        estimated = variance_estimated(self.cfg)
+        by: dict[tuple[str, ...], list[int]] = {}
+        for g, prm in enumerate(params):
+            n_obs = 3 * int(ax.pairs[g])
+            if n_obs == 0 or not prm.names or (estimated and n_obs <= len(prm.names) + 2):
+                continue  # no snooping, or no components: group by group
+            by.setdefault(prm.names, []).append(g)
+        k = snooping_critical_value(est.snooping_alpha, 3)
+        out: dict[int, Fit] = {}
+        for members in by.values():
+            m = np.array(members)
+            prm = params[m[0]]
+            Nc, nc, lc, cnt = AxisNormals(ax.N[m], ax.n[m], ax.lPl[m], ax.pairs[m]).components()
+            if estimated:
+                s0 = None if start is None else np.tile(start, (m.size, 1))
+                s2, red_c, flat = stacked_components(Nc, nc, lc, cnt, prm, f, tol, s0, rtol=1e-8)
+            else:
+                s2, red_c, flat = np.ones((m.size, 2)), np.zeros((m.size, 2)), np.zeros(m.size, bool)
+            w = 1.0 / s2
+            sol = stacked_solve_normals((Nc * w[:, :, None, None]).sum(axis=1),
+                                        (nc * w[:, :, None]).sum(axis=1), prm, f, tol)
+            x, Qb = sol.base_values, sol.base_cofactor
+            vv = (lc - 2.0 * np.einsum("ak,ack->ac", x, nc)
+                  + np.einsum("ak,acki,ai->ac", x, Nc, x)) * w
+            red = cnt - np.einsum("aki,acik->ac", Qb, Nc) * w
+            dof = 3 * ax.pairs[m] - sol.rank
+            # the a posteriori variance of each row's component (one component without them)
+            if estimated:
+                live = red > 1e-9
+                post = np.where(live, vv / np.where(live, red, 1.0), np.inf)
+            else:
+                tot = red.sum(axis=1)
+                post = np.repeat(np.where(tot > 1e-9, vv.sum(axis=1) / np.where(
+                    tot > 1e-9, tot, 1.0), np.inf)[:, None], 2, axis=1)
+                flat = vv.sum(axis=1) <= 1e-11 * lc.sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                sigma0 = np.sqrt(np.maximum(vv.sum(axis=1), 0.0) / np.where(dof > 0, dof, 1))
+            axis = [0, 0, 1]
+            worst, redundancy = first_test(
+                rows.Aw, rows.lw, Pieces.of([groups[g] for g in m]), x, Qb, s2[:, axis],
+                post[:, axis], ~self.tested, np.full(m.size, record))
+            ok = ~flat & (dof > 0) & ((worst <= k) | (sigma0 == 0))
+            for j in np.flatnonzero(ok):
+                g = int(m[j])
+                idx = groups[g]
+                vc = VarianceComponents(s2[j], red_c[j]) if estimated else None
+                res = Snooping(np.ones(idx.size, dtype=bool), (), k,
+                               redundancy.get(j, np.zeros(0)), float(sigma0[j]), vc, 1)
+                self._record(res, idx, labels[g], record)
+                axes = (ax.N[g], ax.n[g], ax.lPl[g])
+                first = ax.normals(g)
+                if vc is None:
+                    out[g] = Fit(first, first.n_obs, idx, prm, axes)
+                    continue
+                label = labels[g]
+                self.components[label] = self._components(vc)
+                if label != "block":
+                    self.split[label] = (ax.normals(g, (0, 1)), ax.normals(g, (2,)), vc)
+                    self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])
+                wg = 1.0 / vc.factor ** 2
+                neq = Normals(Nc[j, 0] * wg[0] + Nc[j, 1] * wg[1],
+                              nc[j, 0] * wg[0] + nc[j, 1] * wg[1],
+                              float(lc[j, 0] * wg[0] + lc[j, 1] * wg[1]), first.n_obs,
+                              N_rank=first.N)
+                out[g] = Fit(neq, neq.n_obs, idx, prm, axes)
+        return out
+
+    def _choose_stacked(self, N: np.ndarray, ax: AxisNormals) -> list[Parameterisation]:
+        """:func:`~postcal.fit.selection.choose` of the normal matrices N (S, K, K) (the
+        automatic choice batched; a given list or the paper's nine are the same for all)."""
+        setup = self.setup
+        if self.cfg.estimation.params == "auto":
+            return stacked_select_auto(N, setup.rows, self.f, setup.tolerance)
+        one = choose(ax.normals(0), setup)
+        return [one] * N.shape[0]
 
     # --- the snooping and the weights ----------------------------------------------------------
 

@@ -227,6 +227,9 @@ class Fit:
     pairs: np.ndarray  # the tie pairs (indices into Rows) on which the solution is evaluated
     # the parameter set already chosen for these normals (None: choose from them)
     param: Parameterisation | None = None
+    # the a priori normal equations of the rows of ``pairs`` per axis (DX, DY, DZ), where the
+    # fit was solved with others (:mod:`postcal.fit.stacked`): N (3, K, K), n (3, K), lPl (3,)
+    axes: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 @dataclass(frozen=True)
