@@ -77,14 +77,14 @@ def correction_flags(block: Block, blunders: Iterable[Blunder] = (),
                      margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     """Per row: "" (corrected), "blunder" (a row of a rejected tie pair) or "outside_model"."""
     flags = np.full(block.kind.size, "", dtype=object)
-    models = {str(m): i for i, m in enumerate(block.model_ids)}
-    points = {str(p): i for i, p in enumerate(block.point_ids)}
-    for b in blunders:
-        p = points.get(b.point)
-        for name in b.models:
-            k = models.get(str(name))
-            if p is not None and k is not None:
-                flags[(block.row_point == p) & (block.row_model == k)] = BLUNDER
+    blunders = list(blunders)
+    if blunders:  # the ids looked up only where there is something to look up
+        models = {str(m): i for i, m in enumerate(block.model_ids)}
+        points = {str(p): i for i, p in enumerate(block.point_ids)}
+        keys = [points[b.point] * block.n_models + models[str(name)] for b in blunders
+                if b.point in points for name in b.models if str(name) in models]
+        row_key = block.row_point.astype(np.int64) * block.n_models + block.row_model
+        flags[np.isin(row_key, np.array(keys, dtype=np.int64))] = BLUNDER
     flags[outside_model(block, margin)] = OUTSIDE  # the more specific reason
     return flags
 

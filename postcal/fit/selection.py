@@ -9,15 +9,18 @@ absorbs.  :class:`Setup` is what all of them take besides the normal equations.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+from scipy.special import stdtrit
 
 from ..config import ANGLE_UNITS, Config
 from ..core.estimation import (
     Estimate,
     Normals,
+    StackedEstimate,
     describe_null,
     residual_ss,
     select_auto,
@@ -34,7 +37,7 @@ from ..core.parameters import (
 )
 from ..records import ParameterResult, Status
 
-__all__ = ["Setup", "choose", "parameter_table", "with_leakage"]
+__all__ = ["Setup", "choose", "parameter_table", "parameter_tables", "with_leakage"]
 
 
 @dataclass(frozen=True)
@@ -221,3 +224,95 @@ def _derived(params: list[ParameterResult], est: Estimate, s0: float, have_sd: b
             out.append(ParameterResult(kind + name[2:], float(g @ est.values), sd, "um",
                                        Status.DERIVED, f"derived from {name} and pb{name[2:]}"))
     return out
+
+
+def parameter_tables(est: StackedEstimate, sigma0: list[float | None], dof: np.ndarray,
+                     N: np.ndarray, cfg: Config) -> list[tuple[ParameterResult, ...] | None]:
+    """:func:`parameter_table` and :func:`with_leakage` of every solution of a stack (one
+    parameterisation; ``sigma0`` and ``dof`` per solution, N (S, K, K) their base normal
+    matrices) whose parameters are all estimable, as arrays: the same rows, values, sd,
+    significance and notes (the text of the notes that depend only on the parameter set made
+    once); None for a solution with a parameter not estimable (its table is made on its own).
+    """
+    param = est.param
+    names, T = param.names, param.T
+    S, k = est.values.shape
+    out: list[tuple[ParameterResult, ...] | None] = [None] * S
+    ok = est.estimable.all(axis=1) if k else np.zeros(S, dtype=bool)
+    if not ok.any():
+        return out
+    alpha = cfg.estimation.alpha
+    have = np.array([s is not None for s in sigma0])
+    s0 = np.array([np.nan if s is None else s for s in sigma0])
+    good = dof > 0
+    t_crit = np.full(S, np.inf)
+    if good.any():
+        t_crit[good] = stdtrit(dof[good], 1.0 - alpha / 2)
+    diagQ = np.diagonal(est.cofactor, axis1=1, axis2=2)
+    sd = s0[:, None] * np.sqrt(diagQ)
+    sig = np.abs(est.values) > sd * t_crit[:, None]
+    ties = [_tie_note(n) for n in names]
+    units = [unit_of(n) for n in names]
+    left = _left_out_rows(names, cfg)
+    missing = [p.name for p in left if p.name in base_names(cfg.p_field.rows)]
+    rel = G = None
+    if missing:
+        cols = np.column_stack([named_column(b, cfg.p_field.rows) for b in missing])
+        G = est.cofactor @ (T.T @ N @ cols)  # (S, k, missing)
+        typical = np.array([[_TYPICAL[unit_of(b)] / _TYPICAL[u] for b in missing] for u in units])
+        rel = np.abs(G) * typical[None] > 0.2 * (1 - 1e-9)  # _leakages decides
+    # the derived pd, ps of the row sets with pa and pb both estimated
+    derived = [(name, names.index(name), names.index("pb" + name[2:])) for name in names
+               if name.startswith("pa") and "pb" + name[2:] in names]
+    values, sds, sigs = est.values.tolist(), sd.tolist(), sig.tolist()
+    unit = cfg.display.angle_unit
+    for j in np.flatnonzero(ok):
+        rows: list[ParameterResult] = []
+        for i, name in enumerate(names):
+            s_ij = sds[j][i] if have[j] else None
+            note = ties[i]
+            if rel is not None and G is not None and rel[j, i].any():
+                parts = _leakages(ParameterResult(name, None, None, units[i], Status.ESTIMATED),
+                                  G[j, i], missing, unit)
+                if parts:
+                    text = "absorbs the base parameters held at 0: " + ", ".join(parts)
+                    note = f"{note}; {text}" if note else text
+            rows.append(ParameterResult(
+                name, values[j][i], s_ij, units[i], Status.TIED if ties[i] else Status.ESTIMATED,
+                note, bool(sigs[j][i]) if s_ij and dof[j] > 0 else None))
+        rows += left
+        for name, a, b in derived:
+            for kind, sign in (("pd", 1.0), ("ps", -1.0)):
+                g = np.zeros(k)
+                g[a], g[b] = 0.5, 0.5 * sign
+                s_d = float(s0[j] * np.sqrt(g @ est.cofactor[j] @ g)) if have[j] else None
+                rows.append(ParameterResult(kind + name[2:], float(g @ est.values[j]), s_d, "um",
+                                            Status.DERIVED, f"derived from {name} and pb{name[2:]}"))
+        out[j] = tuple(rows)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _left_out_cached(names: tuple[str, ...], rows: int, explicit: bool) -> tuple[ParameterResult, ...]:
+    param = Parameterisation.of(names, rows)
+    out = []
+    for base in base_names(rows):
+        if base in names:
+            continue
+        col = named_column(base, rows)
+        carriers = [n for j, n in enumerate(names) if abs(param.T[:, j] @ col) > 0]
+        if explicit:
+            note = (f"enters through {', '.join(carriers)}" if carriers
+                    else "not in the parameter list: held at 0")
+            out.append(ParameterResult(base, None, None, unit_of(base), Status.FIXED, note))
+        else:
+            note = (f"not separable: estimated only as {', '.join(carriers)}" if carriers
+                    else "not determined by these data: held at 0")
+            out.append(ParameterResult(base, None, None, unit_of(base), Status.NOT_ESTIMABLE, note))
+    return tuple(out)
+
+
+def _left_out_rows(names: tuple[str, ...], cfg: Config) -> list[ParameterResult]:
+    """:func:`_left_out` of a parameter set (made once per set: it does not depend on the
+    values)."""
+    return list(_left_out_cached(names, cfg.p_field.rows, cfg.estimation.params != "auto"))

@@ -24,7 +24,7 @@ import numpy as np
 from ..core.estimation import Normals, stacked_solve_normals
 from ..results import Solution
 from .fitter import Fit, Rows
-from .selection import Setup, parameter_table, with_leakage
+from .selection import Setup, parameter_table, parameter_tables, with_leakage
 from .statistics import global_test, variance_estimated
 
 __all__ = ["AxisNormals", "Pieces", "axis_normals", "estimate_fits", "first_test"]
@@ -209,27 +209,32 @@ def estimate_fits(labels: list[str], fits: list[Fit], strips: list[tuple[str, ..
         n = np.stack([g.normals.n for g in group])
         Nr = np.stack([g.normals.rank_matrix for g in group]) if ranked else None
         sol = stacked_solve_normals(N, n, prm, setup.focal_length, setup.tolerance, Nr)
-        nT = n @ prm.T
-        xb_all = sol.base_values
+        lPl = np.array([g.normals.lPl for g in group])
+        n_obs = np.array([g.normals.n_obs for g in group])
+        dof = n_obs - sol.rank
+        omega = np.maximum(lPl - (sol.values * (n @ prm.T)).sum(axis=1), 0.0)
+        sigma0 = [float(np.sqrt(o / d)) if d > 0 else None for o, d in zip(omega, dof)]
+        tables = parameter_tables(sol, sigma0, dof, N, cfg)
+        xb = sol.base_values
+        Na = np.stack([g.axes[0] for g in group if g.axes is not None])
+        na = np.stack([g.axes[1] for g in group if g.axes is not None])
+        la = np.stack([g.axes[2] for g in group if g.axes is not None])
+        ss = sd2 * np.maximum(la - 2.0 * np.einsum("sak,sk->sa", na, xb)
+                              + np.einsum("sk,saki,si->sa", xb, Na, xb), 0.0)
+        pairs = np.array([g.pairs.size for g in group])
+        after = np.sqrt(ss / pairs[:, None]).tolist()
         for j, i in enumerate(members):
             fit = group[j]
             est = sol.estimate(j)
             if not est.estimable.any():
                 out[i] = one(i)
                 continue
-            neq = fit.normals
-            dof = neq.n_obs - est.rank
-            omega = max(neq.lPl - float(est.values @ nT[j]), 0.0)
-            sigma0 = float(np.sqrt(omega / dof)) if dof > 0 else None
-            table = with_leakage(parameter_table(est, sigma0, cfg, dof), est, neq.N, cfg)
-            assert fit.axes is not None
-            Na, na, la = fit.axes
-            xb = xb_all[j]
-            ss = sd2 * np.maximum(la - 2.0 * (na @ xb) + (Na @ xb) @ xb, 0.0)
-            after = np.sqrt(ss / fit.pairs.size)
-            out[i] = Solution(labels[i], est, table, sigma0, dof, fit.n_obs, fit.pairs.size,
-                              _rms(rows.D[fit.pairs]),
-                              (float(after[0]), float(after[1]), float(after[2])), strips[i],
-                              global_test=global_test(omega, dof, cfg.estimation.alpha,
-                                                      estimated, truncation))
+            table = tables[j]
+            if table is None:
+                table = with_leakage(parameter_table(est, sigma0[j], cfg, int(dof[j])), est,
+                                     fit.normals.N, cfg)
+            out[i] = Solution(labels[i], est, table, sigma0[j], int(dof[j]), fit.n_obs,
+                              fit.pairs.size, _rms(rows.D[fit.pairs]), tuple(after[j]), strips[i],
+                              global_test=global_test(float(omega[j]), int(dof[j]),
+                                                      cfg.estimation.alpha, estimated, truncation))
     return [s for s in out if s is not None]
