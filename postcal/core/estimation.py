@@ -359,6 +359,14 @@ class StackedEstimate:
         out: FloatArray = T @ self.cofactor @ T.T
         return out
 
+    def base_root(self) -> np.ndarray:
+        """(S, K, k) R with R R^T = T Q T^T, from the eigen-decomposition of the cofactor
+        in tangent units (well scaled: in base units the p terms are 1e5 times the angles)."""
+        d = self.scale
+        lam, U = np.linalg.eigh(self.cofactor / (d[:, None] * d[None, :]))
+        root: FloatArray = self.param.T @ (d[:, None] * U * np.sqrt(np.clip(lam, 0, None))[:, None, :])
+        return root
+
     def estimate(self, i: int) -> Estimate:
         """Group ``i`` as the :class:`Estimate` :func:`solve_normals` returns."""
         free = self.vectors[i][:, ~self.kept[i]]

@@ -214,32 +214,37 @@ class Direct:
                 sigma0 = np.sqrt(np.maximum(vv.sum(axis=1), 0.0) / np.where(dof > 0, dof, 1))
             axis = [0, 0, 1]
             worst, redundancy = first_test(
-                rows.Aw, rows.lw, Pieces.of([groups[g] for g in m]), x, Qb, s2[:, axis],
+                rows.Aw, rows.lw, Pieces.of([groups[g] for g in m]), x, sol.base_root(), s2[:, axis],
                 post[:, axis], ~self.tested, np.full(m.size, record))
             ok = ~flat & (dof > 0) & ((worst <= k) | (sigma0 == 0))
+            n1 = nc.sum(axis=1)
+            l1 = lc.sum(axis=1)
+            Nw = (Nc * w[:, :, None, None]).sum(axis=1)
+            nw = (nc * w[:, :, None]).sum(axis=1)
+            lw_ = (lc * w).sum(axis=1)
+            records = self._components_many(s2, red_c) if estimated else []
             for j in np.flatnonzero(ok):
                 g = int(m[j])
                 idx = groups[g]
+                n_obs = 3 * int(ax.pairs[g])
                 vc = VarianceComponents(s2[j], red_c[j]) if estimated else None
                 res = Snooping(np.ones(idx.size, dtype=bool), (), k,
                                redundancy.get(j, np.zeros(0)), float(sigma0[j]), vc, 1)
                 self._record(res, idx, labels[g], record)
                 axes = (ax.N[g], ax.n[g], ax.lPl[g])
-                first = ax.normals(g)
+                first = Normals(N1[g], n1[j], float(l1[j]), n_obs)
                 if vc is None:
-                    out[g] = Fit(first, first.n_obs, idx, prm, axes)
+                    out[g] = Fit(first, n_obs, idx, prm, axes)
                     continue
                 label = labels[g]
-                self.components[label] = self._components(vc)
+                self.components[label] = records[j]
                 if label != "block":
-                    self.split[label] = (ax.normals(g, (0, 1)), ax.normals(g, (2,)), vc)
+                    self.split[label] = (Normals(Nc[j, 0], nc[j, 0], float(lc[j, 0]), 2 * n_obs // 3),
+                                         Normals(Nc[j, 1], nc[j, 1], float(lc[j, 1]), n_obs // 3),
+                                         vc)
                     self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])
-                wg = 1.0 / vc.factor ** 2
-                neq = Normals(Nc[j, 0] * wg[0] + Nc[j, 1] * wg[1],
-                              nc[j, 0] * wg[0] + nc[j, 1] * wg[1],
-                              float(lc[j, 0] * wg[0] + lc[j, 1] * wg[1]), first.n_obs,
-                              N_rank=first.N)
-                out[g] = Fit(neq, neq.n_obs, idx, prm, axes)
+                neq = Normals(Nw[j], nw[j], float(lw_[j]), n_obs, N_rank=first.N)
+                out[g] = Fit(neq, n_obs, idx, prm, axes)
         return out
 
     def _choose_stacked(self, N: np.ndarray, ax: AxisNormals) -> list[Parameterisation]:
@@ -444,6 +449,24 @@ class Direct:
         w = np.tile(self._factor(vc), lw.size // 3)
         neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return Fit(neq, neq.n_obs, idx[keep])
+
+    def _components_many(self, s2: np.ndarray, red: np.ndarray) -> list[ComponentsRecord]:
+        """:meth:`_components` of many solutions at once (factors s2 (S, 2), redundancies
+        (S, 2)), the same numbers by array operations."""
+        tau = truncation(self.cfg, "direct")
+        var = s2 / tau
+        s = np.sqrt(var)
+        pos = red > 0
+        safe = np.where(pos, red, 1.0)
+        s_sd = np.where(pos, s / np.sqrt(2.0 * safe), np.inf)
+        v_sd = np.where(pos, var * np.sqrt(2.0 / safe), np.inf)
+        sd = self.rows.sd / np.sqrt(2)
+        rows = np.column_stack([s, s * sd[[0, 2]], s_sd * sd[[0, 2]], var, v_sd, red]).tolist()
+        return [ComponentsRecord(
+            "direct", snooping_truncation=tau, xy=r[0], z=r[1], sd_xy_m=r[2], sd_z_m=r[3],
+            sd_xy_m_sd=r[4], sd_z_m_sd=r[5], variance_factor={"xy": r[6], "z": r[7]},
+            variance_factor_sd={"xy": r[8], "z": r[9]}, redundancy={"xy": r[10], "z": r[11]})
+            for r in rows]
 
     def _components(self, vc: VarianceComponents) -> ComponentsRecord:
         """The report of the variance components of one solution."""

@@ -129,12 +129,12 @@ def axis_normals(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces) -> AxisNormals:
     return AxisNormals(N, n, lPl, count)
 
 
-def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, Qb: np.ndarray,
+def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, root: np.ndarray,
                s2: np.ndarray, post: np.ndarray, eligible: np.ndarray,
                keep_redundancy: np.ndarray) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     """The first test of the data snooping of every group, by one pass over the rows.
 
-    With group g's solution ``x`` (S, K) and base cofactor ``Qb`` (S, K, K) of the rows
+    With group g's solution ``x`` (S, K) and base cofactor Q_b = R R^T (``root`` R (S, K, k)) of the rows
     weighted by 1/s2 per axis (``s2`` (S, 3)), the weighted residual v_i = (l_i - a_i x) / s_i,
     the redundancy number r_i = 1 - a_i Q_b a_i^T / s2_i and the normalised residual
     w_i = v_i / sqrt(post_i r_i) (``post`` (S, 3): the a posteriori variance of the row's
@@ -152,12 +152,16 @@ def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, Qb
     sd = np.sqrt(s2)
     ok_post = np.isfinite(post) & (post > 0)
     safe_post = np.where(ok_post, post, 1.0)
+    # Q_b = R R^T: one product A [x, R] gives the fitted values and a_i R, whose squares sum
+    # to a_i Q_b a_i^T
+    XR = np.concatenate([x[:, :, None], root], axis=2)
     for groups, index in pieces.pieces:
         A, L, mask = _gather(Aw3, lw3, index)
         c, m = mask.shape
-        v = (L - (A @ x[groups][:, None, :, None])[..., 0]) / sd[groups][:, None, :]
         flat = A.reshape(c, 3 * m, K)
-        h = ((flat @ Qb[groups]) * flat).sum(axis=2).reshape(c, m, 3) / s2[groups][:, None, :]
+        P = flat @ XR[groups]  # (c, 3m, 1 + K)
+        v = (L - P[:, :, 0].reshape(c, m, 3)) / sd[groups][:, None, :]
+        h = (P[:, :, 1:] ** 2).sum(axis=2).reshape(c, m, 3) / s2[groups][:, None, :]
         r = 1.0 - h
         elig = mask & eligible[np.where(mask, index, 0)]
         test = elig[..., None] & (r > 0.05) & ok_post[groups][:, None, :]
@@ -223,6 +227,12 @@ def estimate_fits(labels: list[str], fits: list[Fit], strips: list[tuple[str, ..
                               + np.einsum("sk,saki,si->sa", xb, Na, xb), 0.0)
         pairs = np.array([g.pairs.size for g in group])
         after = np.sqrt(ss / pairs[:, None]).tolist()
+        # the RMS before from the discrepancies of the pairs of each fit
+        sel = np.concatenate([g.pairs for g in group])
+        which = np.repeat(np.arange(len(group)), pairs)
+        D2 = rows.D[sel] ** 2
+        before = np.sqrt(np.column_stack([np.bincount(which, D2[:, a], len(group))
+                                          for a in range(3)]) / pairs[:, None]).tolist()
         for j, i in enumerate(members):
             fit = group[j]
             est = sol.estimate(j)
@@ -234,7 +244,7 @@ def estimate_fits(labels: list[str], fits: list[Fit], strips: list[tuple[str, ..
                 table = with_leakage(parameter_table(est, sigma0[j], cfg, int(dof[j])), est,
                                      fit.normals.N, cfg)
             out[i] = Solution(labels[i], est, table, sigma0[j], int(dof[j]), fit.n_obs,
-                              fit.pairs.size, _rms(rows.D[fit.pairs]), tuple(after[j]), strips[i],
+                              fit.pairs.size, tuple(before[j]), tuple(after[j]), strips[i],
                               global_test=global_test(float(omega[j]), int(dof[j]),
                                                       cfg.estimation.alpha, estimated, truncation))
     return [s for s in out if s is not None]
