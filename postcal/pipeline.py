@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 
-from .adjustment import control_map, iterate, observations
 from .config import Config, model_sd
 from .core.block import Block, Control
 from .core.design import TiePairs, junctions
@@ -37,7 +36,6 @@ from .errors import (
 )
 from .fit.direct import Direct
 from .fit.fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
-from .fit.rigorous import Rigorous
 from .fit.selection import Setup, choose, parameter_table, with_leakage
 from .fit.stacked import estimate_fits
 from .fit.statistics import congruency, global_test, truncation, variance_estimated
@@ -103,6 +101,8 @@ def _make_fitter(method: str, block: Block, control: Control | None, geom: Geome
                  J: np.ndarray, rows: Rows, pairs: TiePairs, setup: Setup) -> Fitter:
     if method == "direct":
         return Direct(rows, pairs, block, setup)
+    from .fit.rigorous import Rigorous  # the adjustment is imported only where it runs
+
     return Rigorous(block, control, setup.config, J, geom, rows, pairs)
 
 
@@ -207,6 +207,8 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     Returns an :class:`~postcal.results.AdjustResult` with the transformed model coordinates of
     every row, residuals, adjusted points, sigma0 and the check-point RMSE.
     """
+    from .adjustment import control_map, iterate, observations
+
     settings = config.adjustment
     ctrl, check = control_map(block, control, settings)
     rows = np.arange(block.kind.size) if rows is None else rows
@@ -349,12 +351,12 @@ def figure_data(block: Block, geom: Geometry, pairs: TiePairs, rows: Rows, corr:
                      "height": float(np.median(geom.h[active])) if active.any() else None,
                      "focal_length": geom.focal_length, "x_node": geom.x_node,
                      "y_nodes": geom.y_nodes.tolist(), "unit": "m, mm"},
-        "junctions": {"strip": [str(block.strip_ids[s]) for s in j.strip],
-                      "model": [str(block.model_ids[k]) for k in j.model_a],
+        "junctions": {"strip": block.strip_ids.astype(str)[j.strip].tolist(),
+                      "model": block.model_ids.astype(str)[j.model_a].tolist(),
                       "before": quantities(D), "after": quantities(after),
                       "predicted": quantities(D - after), "unit": "m"},
         "pairs": {"x": np.round(pos[:, 0], 2).tolist(), "y": np.round(pos[:, 1], 2).tolist(),
-                  "strip": [str(block.strip_ids[block.model_strip[m[r]]]) for r in pairs.row_a[sample]],
+                  "strip": block.strip_ids.astype(str)[block.model_strip[m[pairs.row_a[sample]]]].tolist(),
                   "before": np.round(D[sample], 5).tolist(), "after": np.round(after[sample], 5).tolist(),
                   "total": int(D.shape[0]), "every": step, "unit": "m"},
     }

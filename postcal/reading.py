@@ -267,7 +267,8 @@ def _natural_key(text: str) -> list[tuple[int, int, str]]:
 
 
 def _natural_order(codes: np.ndarray, uniques: pd.Index) -> tuple[np.ndarray, pd.Index]:
-    order = sorted(range(len(uniques)), key=lambda i: (_natural_key(uniques[i]), str(uniques[i])))
+    values = uniques.tolist()  # plain str: an arrow-backed index is slow to index one by one
+    order = sorted(range(len(values)), key=lambda i: (_natural_key(values[i]), str(values[i])))
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
     return rank[codes], uniques[order]

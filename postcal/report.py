@@ -19,6 +19,7 @@ from .core.parameters import RO_NAMES
 from .records import (
     Blunder,
     ComponentsRecord,
+    GlobalTest,
     ParameterResult,
     Reliability,
     SolutionRecord,
@@ -210,7 +211,7 @@ def strip_flags(report: dict[str, Any]) -> dict[str, str]:
     c = report.get("congruency") or {}
     rejected = list(c.get("rejected") or [])
     bad: list[tuple[tuple[int, float], str, str]] = []
-    for sid, sol in solutions(report).items():
+    for sid, sol_dict in report["strips"].items():
         why, key = [], (2, 0.0)
         t = (c.get("strips") or {}).get(sid)
         if sid in rejected:
@@ -219,11 +220,14 @@ def strip_flags(report: dict[str, Any]) -> dict[str, str]:
         elif t and t.get("F") is not None and not t.get("congruent", True):
             why.append(f"F: not congruent, p = {t['p_value']:.2g}")
             key = (1, t["p_value"])
-        g = sol.global_test
+        # the global test alone (the strip's parameters are not read: 1000s of strips)
+        gd = sol_dict.get("global_test")
+        g = None if gd is None else GlobalTest.from_dict(gd)
         if g is not None and g.failed:
             why.append(f"chi2: global test failed, p = {g.p_value:.2g}")
             if key[0] == 2:
-                key = (2, -abs(math.log(max(g.sigma0_ratio or sol.sigma0 or 1, 1e-9))))
+                key = (2, -abs(math.log(max(g.sigma0_ratio or sol_dict.get("sigma0") or 1,
+                                            1e-9))))
         if why:
             bad.append((key, sid, "; ".join(why)))
     bad.sort(key=lambda x: x[0])
@@ -235,7 +239,7 @@ def _strip_table(report: dict[str, Any], angle_unit: str, strips: list[str] | No
     """Strip, pairs, sigma0, test flag and the parameters as value(sd), split into blocks of
     columns that fit :data:`WIDTH` (angles, then p terms)."""
     sel = list(report["strips"]) if strips is None else strips
-    sols = solutions(report)
+    sols = {sid: SolutionRecord.from_dict(report["strips"][sid]) for sid in sel}
     names = SolutionRecord.from_dict(report["block"]).unknowns
     for sid in sel:
         names += [n for n in sols[sid].unknowns if n not in names]

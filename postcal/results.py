@@ -7,11 +7,12 @@ rendered from that mapping (:mod:`postcal.report`), so both always say the same 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .adjustment import Observations, Reduced, State, transformed_rows
+if TYPE_CHECKING:  # the adjustment (and scipy.sparse) is imported only where it runs
+    from .adjustment import Observations, Reduced, State
 from .core.block import Block
 from .core.estimation import Estimate, FTest
 from .records import (
@@ -100,10 +101,12 @@ def junction_histograms(j: dict[str, Any]) -> dict[str, Any]:
     if j.get("form") == "histograms":
         return j
     strips = np.asarray(j["strip"], dtype=object)
-    ids = list(dict.fromkeys(strips.tolist()))
     # each triplet's strip as an integer code in the order of first appearance (one pass)
-    position = {s: i for i, s in enumerate(ids)}
-    codes = np.fromiter((position[s] for s in strips.tolist()), dtype=np.intp, count=strips.size)
+    import pandas as pd
+
+    codes, uniques = pd.factorize(strips)
+    codes = codes.astype(np.intp)
+    ids = [str(u) for u in uniques]
     n = len(ids)
     sizes = np.bincount(codes, minlength=n)
     out: dict[str, Any] = {"form": "histograms", "bins": {}, "block": {},
@@ -202,10 +205,14 @@ class Solution:
         est = self.estimate
         if est is None:
             return (), np.zeros((0, 0))
-        keep = np.flatnonzero(est.estimable)
-        Q = est.cofactor[np.ix_(keep, keep)]
+        if est.estimable.all():  # the rule: no subset to take
+            Q, names = est.cofactor, est.param.names
+        else:
+            keep = np.flatnonzero(est.estimable)
+            Q = est.cofactor[np.ix_(keep, keep)]
+            names = tuple(est.param.names[i] for i in keep)
         s = np.sqrt(np.diag(Q))
-        return tuple(est.param.names[i] for i in keep), Q / np.outer(s, s)
+        return names, Q / np.outer(s, s)
 
     def to_dict(self) -> dict[str, Any]:
         names, C = self.correlations()
@@ -349,6 +356,8 @@ class AdjustResult:
     def build(cls, block: Block, obs: Observations, state: State, red: Reduced, iterations: int,
               converged: bool, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
               check: dict[int, np.ndarray]) -> AdjustResult:
+        from .adjustment import transformed_rows
+
         placed = transformed_rows(block, obs, state)
         res = np.full((block.kind.size, 3), np.nan)
         X = state.X + obs.centre
