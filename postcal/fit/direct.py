@@ -229,7 +229,7 @@ class Direct:
                 n_obs = 3 * int(ax.pairs[g])
                 vc = VarianceComponents(s2[j], red_c[j]) if estimated else None
                 res = Snooping(np.ones(idx.size, dtype=bool), (), k,
-                               redundancy.get(j, np.zeros(0)), float(sigma0[j]), vc, 1)
+                               redundancy.get(int(j), np.zeros(0)), float(sigma0[j]), vc, 1)
                 self._record(res, idx, labels[g], record)
                 axes = (ax.N[g], ax.n[g], ax.lPl[g])
                 first = Normals(N1[g], n1[j], float(l1[j]), n_obs)
