@@ -15,6 +15,7 @@ import json
 import os
 import re
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -647,17 +648,36 @@ def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:
     header = line.getvalue().encode("utf-8")
 
     def write(handle: IO[bytes]) -> None:
-        for style in ("none", "needed"):
-            try:
-                parts = _csv_parts(arrow, style)
-            except pa.ArrowInvalid:
-                continue
+        # the quoting decided before the first byte (one scan of the text columns), so that
+        # each part is written as soon as it is formatted: the whole file is never in memory
+        style = "needed" if _needs_quotes(arrow) else "none"
+        try:
             handle.write(header)
-            for part in parts:
+            for part in _csv_parts(arrow, style):
                 handle.write(part)
-            return
+        except pa.ArrowInvalid:
+            if style == "needed" or not handle.seekable():
+                raise
+            handle.seek(0)  # a value the scan let through: write it all again, quoted
+            handle.truncate()
+            handle.write(header)
+            for part in _csv_parts(arrow, "needed"):
+                handle.write(part)
 
     atomic_write(path, write)
+
+
+def _needs_quotes(arrow: Any) -> bool:
+    """Whether a text value of the table holds a comma, a quote or a line break (CSV then
+    quotes every text value; pyarrow knows no per-value choice)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    for col in arrow.columns:
+        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+            if pc.any(pc.match_substring_regex(col, r'[,"\r\n]')).as_py():
+                return True
+    return False
 
 
 CSV_DIGITS = 14  # significant digits of a float column's largest magnitude in CSV outputs
@@ -678,8 +698,10 @@ def _rounded(table: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> list[bytes]:
-    """CSV bytes (no header) of consecutive row slices, formatted in parallel."""
+def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> Iterator[bytes]:
+    """CSV bytes (no header) of consecutive row slices, formatted in parallel (at most a few
+    slices ahead of the one written), in order."""
+    from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
     import pyarrow.csv as pacsv
@@ -691,9 +713,17 @@ def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> list[byt
         pacsv.write_csv(arrow.slice(start, rows_per_part), sink, options)
         return sink.getvalue()
 
-    starts = range(0, max(arrow.num_rows, 1), rows_per_part)
-    with ThreadPoolExecutor(max_workers=min(os.cpu_count() or 1, 8)) as pool:
-        return list(pool.map(one, starts))
+    starts = list(range(0, max(arrow.num_rows, 1), rows_per_part))
+    workers = min(os.cpu_count() or 1, 8)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        queue = deque(pool.submit(one, s) for s in starts[:workers + 1])
+        rest = iter(starts[workers + 1:])
+        while queue:
+            part = queue.popleft().result()
+            nxt = next(rest, None)
+            if nxt is not None:
+                queue.append(pool.submit(one, nxt))
+            yield part
 
 
 def write_json(path: str | os.PathLike[str], data: dict[str, Any]) -> None:
