@@ -339,7 +339,7 @@ def figure_data(block: Block, geom: Geometry, pairs: TiePairs, rows: Rows, corr:
         top, mid, bot = (np.einsum("nji,nj->ni", Ra, V[k]) for k in (j.top, j.middle, j.bottom))
         vals = {"DZ3-DZ1": bot[:, 2] - top[:, 2], "DX1-DX3": top[:, 0] - bot[:, 0],
                 "DY3-DY1": bot[:, 1] - top[:, 1], "DY2": mid[:, 1]}
-        return {k: np.round(v, 5).tolist() for k, v in vals.items()}
+        return {k: np.round(v, 5) for k, v in vals.items()}  # arrays: binned in the report
 
     step = max(1, int(np.ceil(D.shape[0] / MAX_FIGURE_PAIRS)))
     sample = np.arange(0, D.shape[0], step)
@@ -351,8 +351,8 @@ def figure_data(block: Block, geom: Geometry, pairs: TiePairs, rows: Rows, corr:
                      "height": float(np.median(geom.h[active])) if active.any() else None,
                      "focal_length": geom.focal_length, "x_node": geom.x_node,
                      "y_nodes": geom.y_nodes.tolist(), "unit": "m, mm"},
-        "junctions": {"strip": block.strip_ids.astype(str)[j.strip].tolist(),
-                      "model": block.model_ids.astype(str)[j.model_a].tolist(),
+        "junctions": {"strip": block.strip_ids.astype(str)[j.strip],
+                      "model": block.model_ids.astype(str)[j.model_a],
                       "before": quantities(D), "after": quantities(after),
                       "predicted": quantities(D - after), "unit": "m"},
         "pairs": {"x": np.round(pos[:, 0], 2).tolist(), "y": np.round(pos[:, 1], 2).tolist(),
