@@ -83,8 +83,10 @@ class Direct:
         b = self.rows.bounds
         groups = [np.arange(b[s], b[s + 1]) for s in range(S)]
         labels = [str(sid) for sid in self.blk.strip_ids]
-        done = self._stacked(groups, labels, False, None)
-        fits = [done[s] if s in done else self._snooped(groups[s], labels[s], False)
+        hints: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
+        done = self._stacked(groups, labels, False, None, hints)
+        fits = [done[s] if s in done else self._snooped(groups[s], labels[s], False,
+                                                        hints.get(s))
                 for s in range(S)]
         # the records in strip order, as one solution after the other makes them
         order = {lab: i for i, lab in enumerate(labels)}
@@ -155,7 +157,9 @@ class Direct:
                 and est.params != "auto-significant")
 
     def _stacked(self, groups: list[np.ndarray], labels: list[str], record: bool,
-                 start: np.ndarray | None) -> dict[int, Fit]:
+                 start: np.ndarray | None,
+                 hints: dict[int, tuple[Parameterisation, np.ndarray | None]] | None = None
+                 ) -> dict[int, Fit]:
         """:meth:`_snooped` of the tie pairs of many ``groups`` (all kept) at once.
 
         The per-axis normal equations of every group are accumulated in one pass over the
@@ -168,8 +172,9 @@ class Direct:
         rows: :func:`~postcal.fit.stacked.first_test`) are batched over the groups.  A group
         whose first test rejects nothing is done: its fit, components and record are those of
         :meth:`_snooped` (which re-estimates and re-tests only after a rejection).  The others
-        are not in the result (and not recorded): :meth:`_snooped` solves them.  ``start``:
-        starting factors (2,) of the components (None: 1)."""
+        are not in the result (and not recorded): :meth:`_snooped` solves them, from their
+        parameter set and factors put in ``hints``.  ``start``: starting factors (2,) of the
+        components (None: 1)."""
         rows, est = self.rows, self.cfg.estimation
         f, tol = self.f, est.rank_tolerance
         ax = axis_normals(rows.Aw, rows.lw, Pieces.of(groups))
@@ -217,6 +222,9 @@ class Direct:
                 rows.Aw, rows.lw, Pieces.of([groups[g] for g in m]), x, sol.base_root(), s2[:, axis],
                 post[:, axis], ~self.tested, np.full(m.size, record))
             ok = ~flat & (dof > 0) & ((worst <= k) | (sigma0 == 0))
+            if hints is not None:
+                for j in np.flatnonzero(~ok):
+                    hints[int(m[j])] = (prm, s2[j].copy() if estimated and not flat[j] else None)
             n1 = nc.sum(axis=1)
             l1 = lc.sum(axis=1)
             Nw = (Nc * w[:, :, None, None]).sum(axis=1)
@@ -258,16 +266,23 @@ class Direct:
 
     # --- the snooping and the weights ----------------------------------------------------------
 
-    def _snooped(self, idx: np.ndarray, label: str, record: bool) -> Fit:
+    def _snooped(self, idx: np.ndarray, label: str, record: bool,
+                 hint: tuple[Parameterisation, np.ndarray | None] | None = None) -> Fit:
         """Normal equations of the tie pairs ``idx`` after data snooping (or robust weights),
         reweighted by variance components where the sd are not given; with the parameter set
-        chosen where the snooping rejected nothing (it is still the choice for these normals)."""
+        chosen where the snooping rejected nothing (it is still the choice for these normals).
+        ``hint``: the parameter set already chosen for these pairs and the variance factors to
+        start from (what :meth:`_stacked` found before its first test rejected a pair)."""
         obs = (3 * idx[:, None] + np.arange(3)).ravel()
         Aw, lw = self.rows.Aw[obs], self.rows.lw[obs]
         keep = ~self.rejected[idx]
         first = normals(Aw[np.repeat(keep, 3)], lw[np.repeat(keep, 3)])
         est = self.cfg.estimation
-        param = choose(first, self.setup) if idx.size else None
+        param: Parameterisation | None
+        if hint is not None:
+            param = hint[0]
+        else:
+            param = choose(first, self.setup) if idx.size else None
         if param is None or not param.names:
             return Fit(first, first.n_obs, idx[keep])
         if est.robust != "none":
@@ -288,7 +303,8 @@ class Direct:
         # sd would otherwise flag the pairs of the worse-fitting component
         res = snoop(Aw, lw, param, self.f, est.rank_tolerance, est.snooping_alpha, keep,
                     eligible=~self.tested[idx], components=comp, n_components=2,
-                    start=self._start() if estimated else None)
+                    start=(hint[1] if hint is not None and hint[1] is not None else self._start())
+                    if estimated else None)
         self._record(res, idx, label, record)
         fit = self._weighted(Aw, lw, res.keep, idx, label, res.components)
         return fit if res.rejected else replace(fit, param=param)
