@@ -673,10 +673,19 @@ def _needs_quotes(arrow: Any) -> bool:
     import pyarrow as pa
     import pyarrow.compute as pc
 
+    special = np.zeros(256, dtype=bool)
+    special[[ord(","), ord('"'), ord("\r"), ord("\n")]] = True
     for col in arrow.columns:
-        if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
-            if pc.any(pc.match_substring_regex(col, r'[,"\r\n]')).as_py():
-                return True
+        if not (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)):
+            continue
+        # the bytes of the text first (a byte table lookup); only where one of the four is
+        # there (or may be: a buffer can hold bytes outside its slice), the values themselves
+        chunks = [c.buffers()[2] for c in col.chunks]
+        if not any(b is not None and special[np.frombuffer(b, dtype=np.uint8)].any()
+                   for b in chunks):
+            continue
+        if pc.any(pc.match_substring_regex(col, r'[,"\r\n]')).as_py():
+            return True
     return False
 
 
