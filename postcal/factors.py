@@ -13,11 +13,14 @@ import contextvars
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .records import SolverRecord
-from .sparse import Factor
+
+if TYPE_CHECKING:  # scipy.sparse only where a factor is made: not for the direct method
+    from .sparse import Factor
 
 __all__ = ["SolverLog", "inverse_blocks", "recording", "record_factorisation"]
 

@@ -19,12 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from . import control_tests
-from .adjustment import control_map
 from .config import Config, model_sd
 from .core.block import KIND_CONTROL, Block, Control
 from .core.design import TiePairs, junctions
-from .core.estimation import Normals, residual_ss
+from .core.estimation import residual_ss
 from .core.geometry import Geometry, build_geometry, describe_flights, flight_directions
 from .correction import corrected_table, corrections
 from .errors import (
@@ -39,8 +37,8 @@ from .errors import (
 from .factors import recording
 from .fit.direct import Direct
 from .fit.fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
-from .fit.rigorous import Rigorous
 from .fit.selection import Setup, choose, parameter_table, with_leakage
+from .fit.stacked import estimate_fits
 from .fit.statistics import congruency, global_test, truncation, variance_estimated
 from .geometry_checks import check_models, not_converged
 from .records import GlobalTest, Status
@@ -105,18 +103,23 @@ def _make_fitter(method: str, block: Block, control: Control | None, geom: Geome
                  J: np.ndarray, rows: Rows, pairs: TiePairs, setup: Setup) -> Fitter:
     if method == "direct":
         return Direct(rows, pairs, block, setup)
+    from .fit.rigorous import Rigorous  # the adjustment is imported only where it runs
+
     return Rigorous(block, control, setup.config, J, geom, rows, pairs)
 
 
 def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: float) -> _Solved:
     """Strip-wise solutions, the congruency of the strips, the block-wide solution."""
     config = setup.config
-    strips: dict[str, Solution] = {}
-    strip_neq: dict[int, Normals] = {}
-    for s, sid in enumerate(block.strip_ids):
-        fit = fitter.strip_normals(s, rows.strip_slice(s))
-        strips[str(sid)] = _estimate(str(sid), fit, rows, setup, (str(sid),), tau)
-        strip_neq[s] = fit.normals
+    labels = [str(sid) for sid in block.strip_ids]
+    # the direct method solves its strips together; else one after the other
+    fits = fitter.strip_fits() if isinstance(fitter, Direct) else None
+    if fits is None:
+        fits = [fitter.strip_normals(s, rows.strip_slice(s)) for s in range(block.n_strips)]
+    solved = estimate_fits(labels, fits, [(lab,) for lab in labels], rows, setup, tau,
+                           lambda i: _estimate(labels[i], fits[i], rows, setup, (labels[i],), tau))
+    strips = dict(zip(labels, solved))
+    strip_neq = {s: fit.normals for s, fit in enumerate(fits)}
     # one weighting for all strips where each was weighted by its own components
     cong = (congruency(block.strip_ids, fitter.congruency_normals(strip_neq), setup)
             if block.n_strips > 1 else None)
@@ -125,7 +128,9 @@ def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: floa
     both = in_used[rows.strip] & in_used[rows.strip_b]
     sel = np.flatnonzero(both & (rows.same if config.estimation.pairs == "same-strip" else True))
     fit = fitter.block_normals(in_used, sel)
-    block_sol = _estimate("block", fit, rows, setup, tuple(sorted(used, key=_order(block))), tau)
+    names = tuple(sorted(used, key=_order(block)))
+    block_sol = estimate_fits(["block"], [fit], [names], rows, setup, tau,
+                              lambda i: _estimate("block", fit, rows, setup, names, tau))[0]
     if fitter.variance_estimated:
         na = GlobalTest(False, None, reason="the variance components were estimated from these data")
         block_sol = replace(block_sol, global_test=na)
@@ -227,6 +232,9 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     Returns an :class:`~postcal.results.AdjustResult` with the transformed model coordinates of
     every row, residuals, adjusted points, sigma0 and the check-point RMSE.
     """
+    from . import control_tests  # the adjustment (and scipy.sparse): not for the direct method
+    from .adjustment import control_map
+
     settings = config.adjustment
     ctrl, check = control_map(block, control, settings)
     rows = np.arange(block.kind.size) if rows is None else rows
@@ -369,7 +377,7 @@ def figure_data(block: Block, geom: Geometry, pairs: TiePairs, rows: Rows, corr:
         top, mid, bot = (np.einsum("nji,nj->ni", Ra, V[k]) for k in (j.top, j.middle, j.bottom))
         vals = {"DZ3-DZ1": bot[:, 2] - top[:, 2], "DX1-DX3": top[:, 0] - bot[:, 0],
                 "DY3-DY1": bot[:, 1] - top[:, 1], "DY2": mid[:, 1]}
-        return {k: np.round(v, 5).tolist() for k, v in vals.items()}
+        return {k: np.round(v, 5) for k, v in vals.items()}  # arrays: binned in the report
 
     step = max(1, int(np.ceil(D.shape[0] / MAX_FIGURE_PAIRS)))
     sample = np.arange(0, D.shape[0], step)
@@ -381,12 +389,12 @@ def figure_data(block: Block, geom: Geometry, pairs: TiePairs, rows: Rows, corr:
                      "height": float(np.median(geom.h[active])) if active.any() else None,
                      "focal_length": geom.focal_length, "x_node": geom.x_node,
                      "y_nodes": geom.y_nodes.tolist(), "unit": "m, mm"},
-        "junctions": {"strip": [str(block.strip_ids[s]) for s in j.strip],
-                      "model": [str(block.model_ids[k]) for k in j.model_a],
+        "junctions": {"strip": block.strip_ids.astype(str)[j.strip],
+                      "model": block.model_ids.astype(str)[j.model_a],
                       "before": quantities(D), "after": quantities(after),
                       "predicted": quantities(D - after), "unit": "m"},
         "pairs": {"x": np.round(pos[:, 0], 2).tolist(), "y": np.round(pos[:, 1], 2).tolist(),
-                  "strip": [str(block.strip_ids[block.model_strip[m[r]]]) for r in pairs.row_a[sample]],
+                  "strip": block.strip_ids.astype(str)[block.model_strip[m[pairs.row_a[sample]]]].tolist(),
                   "before": np.round(D[sample], 5).tolist(), "after": np.round(after[sample], 5).tolist(),
                   "total": int(D.shape[0]), "every": step, "unit": "m"},
     }
