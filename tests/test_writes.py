@@ -208,7 +208,7 @@ def test_a_pipe_cut_after_100_bytes_is_an_error(tmp_path, extra, unbuffered):
     p = _postcal("solve", block / "block.csv", "--config", block / "postcal.yaml", *extra,
                  stdout=w, stderr=subprocess.PIPE, env=env)
     os.close(w)
-    with os.fdopen(r, "rb") as reader:
+    with os.fdopen(r, "rb", buffering=0) as reader:  # unbuffered: takes 100 bytes, no more
         head = reader.read(100)  # then the reader goes, like head -c 100
     _, err = p.communicate(timeout=300)
     text = err.decode()
