@@ -14,7 +14,7 @@ PIP     = $(BIN)/python -m pip install --quiet --disable-pip-version-check
 RUN = $(VENV)/.installed-plot
 DEV = $(VENV)/.installed-dev
 
-.PHONY: install test demo demo-loop bench bench-full bench-factor bench-batch accuracy lint samples clean
+.PHONY: install test test-slow demo demo-loop bench bench-full bench-factor bench-batch accuracy lint samples clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -37,7 +37,11 @@ $(DEV): $(RUN)
 install: $(RUN)
 
 test: $(DEV)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m 'not slow'
+
+# the slow acceptance tests (fuzz, determinism across threads and processes, ...); CI runs both
+test-slow: $(DEV)
+	$(BIN)/python -m pytest -q -m slow
 
 demo: $(RUN)
 	$(BIN)/postcal solve samples/strip/block.csv --config samples/strip/postcal.yaml

@@ -344,6 +344,7 @@ def test_vectors_draw_every_pair_and_report_rerenders(direct, tmp_path):
     assert run("report", direct / "report.json", "--out", tmp_path / "again", "--force").exit_code == 0
 
 
+@pytest.mark.slow
 def test_per_strip_figures_only_for_failing_strips_unless_asked(tmp_path, reports):
     from postcal.figures import MAX_STRIP_FIGURES
     from postcal.report import strip_flags
@@ -427,6 +428,7 @@ def test_html_page_in_headless_chromium(direct, tmp_path):
     assert dark > 0.01 and img.std() > 0.05  # text, tables and figures: not a blank page
 
 
+@pytest.mark.slow
 def test_parallel_drawing_gives_the_same_pngs(direct, tmp_path, monkeypatch):
     import postcal.figures as F
 

@@ -61,6 +61,9 @@ CONFIG_KEYS = ["camera.focal_length", "p_field.rows", "p_field.x_node", "p_field
                "adjustment.control_sd_xy", "adjustment.max_iterations", "adjustment.tolerance",
                "model.y_convention", "display.angle_unit", "camera.nonsense", "nonsense.key"]
 
+# 2,050 mutants, about a minute: run by `make test-slow` and CI, not by `make test`
+pytestmark = pytest.mark.slow
+
 
 def _rows(data: bytes) -> list[list[str]]:
     return [line.split(",") for line in data.decode().splitlines()]

@@ -205,6 +205,7 @@ def _rigorous_runs(tmp_path, threads):
     return written
 
 
+@pytest.mark.slow
 def test_reruns_are_byte_identical_and_thread_counts_agree(tmp_path):
     """The determinism promise (docs/validation.md, BLAS threads): the same settings write the
     same bytes.  1 and 2 BLAS threads (a blocked kernel may sum in another order) write the same

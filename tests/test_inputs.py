@@ -372,6 +372,7 @@ def test_report_cli_refuses_a_malformed_report_and_stdin_zeros(report, tmp_path)
     refused(run("report", "/dev/zero", "--out", tmp_path / "fig"), "character device")
 
 
+@pytest.mark.slow
 def test_the_small_validator_agrees_with_jsonschema(report):
     """The shipped schemas use only keywords it implements; on 600 seeded mutants of a report
     it accepts exactly what jsonschema accepts."""

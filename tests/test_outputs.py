@@ -308,6 +308,7 @@ def test_a_forked_child_ended_by_sigterm_keeps_the_parents_temporaries(tmp_path)
     assert not list(tmp_path.glob(".*"))
 
 
+@pytest.mark.slow
 def test_byte_identical_outputs_and_figures_across_processes(work):
     """Two separate runs (different hash seeds, figures drawn by forked workers): -o, --report
     (with the figures' data), --points and every file of --plots byte for byte the same."""

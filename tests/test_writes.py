@@ -209,7 +209,13 @@ def test_a_pipe_cut_after_100_bytes_is_an_error(tmp_path, extra, unbuffered):
                  stdout=w, stderr=subprocess.PIPE, env=env)
     os.close(w)
     with os.fdopen(r, "rb", buffering=0) as reader:  # unbuffered: takes 100 bytes, no more
-        head = reader.read(100)  # then the reader goes, like head -c 100
+        head = b""
+        while len(head) < 100:  # a pipe may return less than asked
+            part = reader.read(100 - len(head))
+            if not part:
+                break
+            head += part
+        # then the reader goes, like head -c 100
     _, err = p.communicate(timeout=300)
     text = err.decode()
     assert len(head) == 100
