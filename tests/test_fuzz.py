@@ -631,7 +631,9 @@ def test_form_input_mutants_never_crash(case):
 
 
 def test_fuzz_figures():
-    """Run after the fuzz test: enough mutants, in time, and a mix of outcomes."""
+    """Run after the fuzz test: enough mutants, and a mix of outcomes (the time is printed, not
+    asserted: a hang is caught per mutant by HANG_SECONDS, and a CPU-time bound would depend on
+    the machine CI runs on)."""
     total = sum(OUTCOMES.values())
     if total == 0:
         pytest.skip("the fuzz test did not run in this session")
@@ -642,8 +644,5 @@ def test_fuzz_figures():
     expected = N_MUTANTS + N_MUTANTS // 4 + N_MUTANTS + N_MUTANTS * 2 // 3 + N_MUTANTS // 2
     assert total >= expected - 150  # (hypothesis may stop early on duplicates): 2,050 by default
     assert len({c for c, _ in OUTCOMES}) == 9  # every command and input type ran
-    # a hang is caught per mutant (HANG_SECONDS); the CPU time (not the wall clock, which
-    # depends on the load of the machine) bounds the whole at 0.15 s a mutant, some five minutes
-    assert cpu < 0.15 * max(total, 2050)
     for command in {c for c, _ in OUTCOMES}:  # every type reaches the computation and the checks
         assert OUTCOMES[(command, 0)] > 0 and OUTCOMES[(command, 2)] > 0, command

@@ -129,24 +129,7 @@ def _chosen(est: Estimate, sigma0: float | None, cfg: Config, dof: int) -> list[
 
 def _left_out(est: Estimate, cfg: Config) -> list[ParameterResult]:
     """The rows of the base parameters the chosen set leaves out (held at 0)."""
-    names = est.param.names
-    rows = cfg.p_field.rows
-    explicit = cfg.estimation.params != "auto"
-    out = []
-    for base in base_names(rows):
-        if base in names:
-            continue
-        col = named_column(base, rows)
-        carriers = [n for j, n in enumerate(names) if abs(est.param.T[:, j] @ col) > 0]
-        if explicit:
-            note = (f"enters through {', '.join(carriers)}" if carriers
-                    else "not in the parameter list: held at 0")
-            out.append(ParameterResult(base, None, None, unit_of(base), Status.FIXED, note))
-        else:
-            note = (f"not separable: estimated only as {', '.join(carriers)}" if carriers
-                    else "not determined by these data: held at 0")
-            out.append(ParameterResult(base, None, None, unit_of(base), Status.NOT_ESTIMABLE, note))
-    return out
+    return _left_out_rows(tuple(est.param.names), cfg)
 
 
 # what a parameter of each kind typically amounts to (rad; um): leakages smaller than a fifth of
