@@ -84,7 +84,7 @@ bench: $(RUN)
 bench-full: $(RUN)
 	$(BIN)/python bench/run.py --full
 
-# the factorisation candidates of postcal.sparse on the real reduced model system
+# the factorisation candidates of postcal.linalg.sparse on the real reduced model system
 bench-factor: $(RUN)
 	$(BIN)/python bench/bench_factor.py
 

@@ -1,4 +1,4 @@
-"""make bench-factor: the candidates for postcal.sparse on the real reduced model system N_mm.
+"""make bench-factor: the candidates for postcal.linalg.sparse on the real reduced model system N_mm.
 
     python bench/bench_factor.py [--full] [--work DIR]
 
@@ -9,7 +9,7 @@ strips of 25, 20,000 models).  Each candidate runs in its
 own process (BLAS at 1 thread) for its peak RSS; the table gives the factorisation time
 (ordering included), one solve with 1 and with 10 right-hand sides, the relative residual and
 the peak RSS.  Candidates: SuperLU in natural order (what adjustment.py used), SuperLU with
-MMD_AT_PLUS_A and COLAMD, reverse Cuthill-McKee + LAPACK banded Cholesky, postcal.sparse with
+MMD_AT_PLUS_A and COLAMD, reverse Cuthill-McKee + LAPACK banded Cholesky, postcal.linalg.sparse with
 its cached ordering (second factorisation of the pattern) as "auto" chooses and as each of its
 methods (banded, CHOLMOD through cvxopt if installed), the diagonal blocks of N^-1 of every
 model (``Factor.inverse_blocks``, Takahashi on the factor; the time of the selected inverse
@@ -30,7 +30,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 CANDIDATES = ("splu:NATURAL", "splu:MMD_AT_PLUS_A", "splu:COLAMD", "rcm+banded",
-              "postcal.sparse (reused ordering)", "postcal.sparse banded", "postcal.sparse cholmod",
+              "postcal.linalg.sparse (reused ordering)",
+              "postcal.linalg.sparse banded", "postcal.linalg.sparse cholmod",
               "inverse_blocks auto", "inverse_blocks cholmod", "qdldl")
 
 
@@ -45,7 +46,7 @@ def extract(block_dir: Path, out: Path) -> Path:
     import scipy.sparse as sp
 
     import postcal
-    import postcal.adjustment as adj
+    import postcal.adjustment.adjust as adj
 
     class Got(Exception):
         pass
@@ -99,10 +100,10 @@ def measure(path: Path, which: str) -> dict:
     nm = 12 if n % 12 in (0, 5) else 7  # free datum: the first model's 7 held, 5 of its 12 left
     first = n % nm
     groups = (np.arange(n) + nm - first) // nm
-    method = which.split()[-1] if which.startswith(("postcal.sparse ", "inverse_blocks ")) else "auto"
+    method = which.split()[-1] if which.startswith(("postcal.linalg.sparse ", "inverse_blocks ")) else "auto"
     method = "auto" if method == "ordering)" else method
-    if which.startswith(("postcal.sparse", "inverse_blocks")):
-        from postcal import sparse
+    if which.startswith(("postcal.linalg.sparse", "inverse_blocks")):
+        from postcal.linalg import sparse
 
         f = sparse.factorize(N, method=method, groups=groups)  # first: orders the pattern
     t0, c0 = time.perf_counter(), time.process_time()
@@ -128,7 +129,7 @@ def measure(path: Path, which: str) -> dict:
             return x
 
         extra = f"band {bw}"
-    elif which.startswith("postcal.sparse"):
+    elif which.startswith("postcal.linalg.sparse"):
         f = sparse.factorize(N, method=method, groups=groups)
         solve = f.solve
         extra = f"{f.info.library}, {f.info.ordering}"
@@ -162,7 +163,7 @@ def measure(path: Path, which: str) -> dict:
 
 
 def available(which: str) -> bool:
-    mod = {"postcal.sparse cholmod": "cvxopt", "inverse_blocks cholmod": "cvxopt", "qdldl": "qdldl"}.get(which)
+    mod = {"postcal.linalg.sparse cholmod": "cvxopt", "inverse_blocks cholmod": "cvxopt", "qdldl": "qdldl"}.get(which)
     if mod is None:
         return True
     import importlib.util

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 
 import postcal
-from postcal import correction, simulation
-from postcal.core import design, geometry
+from postcal import simulation
+from postcal.core import correction, design, geometry
 from postcal.core.parameters import base_names
-from postcal.pipeline import adjust_block
-from postcal.reading import KIND_PC, block_from_table, read_yaml
+from postcal.fit.solve import adjust_block
+from postcal.io.reading import KIND_PC, block_from_table, read_yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -46,7 +46,7 @@ def one(spec: simulation.SimSpec) -> dict:
             out["max_z"] = max(abs(p.value - truth_of(p.name, truth)) / p.sigma
                                for p in r.block.parameters
                                if p.status.is_unknown)
-    geom = geometry.build_geometry(block, cfg)
+    geom = geometry.build_geometry(block, cfg.camera.focal_length, cfg.p_field)
     J = design.ground_jacobian(geom, block, cfg.model.y_convention,
                                rows=np.flatnonzero(block.kind != KIND_PC))
     u = np.array([sim.truth["parameters"][n] for n in base_names(cfg.p_field.rows)])

@@ -99,7 +99,8 @@ f = Path({str(folder)!r})
 t = {{}}
 t0 = time.perf_counter()
 import postcal
-from postcal import correction, reading
+from postcal.core import correction
+from postcal.io import reading
 t['import'] = time.perf_counter() - t0
 with blas_threads(1), warnings.catch_warnings():
     warnings.simplefilter('ignore')

@@ -29,19 +29,19 @@ __version__ = "0.2.0"
 
 # exported name -> submodule that defines it
 _EXPORTS = {
-    "Control": "core.block", "adjust_block": "pipeline",
+    "Control": "core.block", "adjust_block": "fit.solve",
     "Config": "config", "config_from_mapping": "config",
-    "corrected_table": "correction",
+    "corrected_table": "core.correction",
     "BlunderWarning": "errors", "ComputationError": "errors", "CongruencyWarning": "errors",
     "CorrelationWarning": "errors", "DataWarning": "errors", "EstimabilityWarning": "errors",
     "InputError": "errors", "PostcalError": "errors", "PostcalWarning": "errors",
-    "solve": "pipeline",
-    "predict_block": "prediction",
-    "Block": "core.block", "read_block": "reading", "read_config": "reading",
-    "read_control": "reading", "write_csv": "reading", "write_json": "reading",
-    "AdjustResult": "results", "ParameterResult": "records", "Solution": "results",
-    "Status": "records",
-    "SolveResult": "results",
+    "solve": "fit.solve",
+    "predict_block": "actions.predict",
+    "Block": "core.block", "read_block": "io.reading", "read_config": "io.reading",
+    "read_control": "io.reading", "write_csv": "io.reading", "write_json": "io.reading",
+    "AdjustResult": "report.results", "ParameterResult": "core.records", "Solution": "report.results",
+    "Status": "core.records",
+    "SolveResult": "report.results",
 }
 
 __all__ = ["AdjustResult", "Block", "BlunderWarning", "ComputationError", "Config", "Control",
@@ -65,9 +65,11 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
+    from .actions.predict import predict_block
     from .config import Config, config_from_mapping
     from .core.block import Block, Control
-    from .correction import corrected_table
+    from .core.correction import corrected_table
+    from .core.records import ParameterResult, Status
     from .errors import (
         BlunderWarning,
         ComputationError,
@@ -79,8 +81,6 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
         PostcalError,
         PostcalWarning,
     )
-    from .pipeline import adjust_block, solve
-    from .prediction import predict_block
-    from .reading import read_block, read_config, read_control, write_csv, write_json
-    from .records import ParameterResult, Status
-    from .results import AdjustResult, Solution, SolveResult
+    from .fit.solve import adjust_block, solve
+    from .io.reading import read_block, read_config, read_control, write_csv, write_json
+    from .report.results import AdjustResult, Solution, SolveResult

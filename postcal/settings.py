@@ -1,5 +1,5 @@
 """Settings files as dataclasses, checked by one function: postcal.yaml (:mod:`postcal.config`),
-sim.yaml (:mod:`postcal.simulation.photos`) and camera files (:mod:`postcal.form`).
+sim.yaml (:mod:`postcal.simulation.photos`) and camera files (:mod:`postcal.formation.form`).
 
 Every key is a field of a frozen dataclass; a section is a field whose value is a dataclass.  A
 key's type is its annotation (``float | None``: a number or null), a tuple key's shape that of

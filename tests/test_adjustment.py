@@ -12,7 +12,7 @@ import pytest
 import postcal
 from postcal.core.block import Control
 from postcal.core.rotations import rotate
-from postcal.pipeline import adjust_block
+from postcal.fit.solve import adjust_block
 from postcal.simulation import BlockSpec, similarity_fit, simulate_block
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)

@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from postcal.batch import discover, run_batch, run_one
+from postcal.batch.batch import discover, run_batch, run_one
 from postcal.cli import main
 from postcal.cli.batch import ProgressBar
 from postcal.simulation import BlockSpec, simulate_block
@@ -289,7 +289,7 @@ def slow_run(*args, **kwargs) -> dict:
 
 
 def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("postcal.batch.RUNNER", slow_run)
+    monkeypatch.setattr("postcal.batch.batch.RUNNER", slow_run)
     args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
             blocks / "stripB" / "postcal.yaml")
     r = run(*args, "--out", tmp_path / "a")
@@ -306,7 +306,7 @@ def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch, capsys)
 
 def test_quiet_of_the_group_hides_the_progress_too(blocks, tmp_path, monkeypatch):
     """`postcal -q batch` means what `postcal batch -q` means (the bar read only the command's)."""
-    monkeypatch.setattr("postcal.batch.RUNNER", slow_run)
+    monkeypatch.setattr("postcal.batch.batch.RUNNER", slow_run)
     args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
             blocks / "stripB" / "postcal.yaml")
     r = run("-q", *args, "--out", tmp_path / "c")
@@ -316,19 +316,19 @@ def test_quiet_of_the_group_hides_the_progress_too(blocks, tmp_path, monkeypatch
 
 def buggy_run(job, *args, **kwargs) -> dict:
     """A runner with a bug in the pipeline for the block named stripB."""
-    import postcal.pipeline
+    import postcal.fit.solve
 
-    real = postcal.pipeline.solve
+    real = postcal.fit.solve.solve
     if job.name == "stripB":
-        postcal.pipeline.solve = lambda *a, **k: {}["no such key"]
+        postcal.fit.solve.solve = lambda *a, **k: {}["no such key"]
     try:
         return run_one(job, *args, **kwargs)
     finally:
-        postcal.pipeline.solve = real
+        postcal.fit.solve.solve = real
 
 
 def test_internal_error_is_distinct_from_input_error(blocks, tmp_path, monkeypatch):
-    monkeypatch.setattr("postcal.batch.RUNNER", buggy_run)
+    monkeypatch.setattr("postcal.batch.batch.RUNNER", buggy_run)
     out = tmp_path / "o"
     r = run("batch", blocks / "stripB", blocks / "broken.csv", blocks / "loose.csv", "--out", out,
             "--jobs", 1, "--config", blocks / "stripB" / "postcal.yaml")

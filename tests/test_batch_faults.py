@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from postcal.batch import discover, run_batch, run_one
+from postcal.batch.batch import discover, run_batch, run_one
 from postcal.cli import main
 
 from .test_batch import small_blocks
@@ -84,7 +84,7 @@ def test_a_dying_worker_is_its_blocks_failure_and_the_batch_goes_on(tmp_path):
 
 def test_worker_death_through_the_cli_exit_1(tmp_path, monkeypatch):
     paths = small_blocks(tmp_path / "in", 3)
-    monkeypatch.setattr("postcal.batch.RUNNER", Faulty(kill=frozenset({"b00"})))
+    monkeypatch.setattr("postcal.batch.batch.RUNNER", Faulty(kill=frozenset({"b00"})))
     r = CliRunner().invoke(main, ["batch", *map(str, paths), "--out", str(tmp_path / "o"),
                                   "--config", str(tmp_path / "in" / "common.yaml"), "--jobs", "2",
                                   "--method", "direct"])
@@ -96,9 +96,9 @@ def test_worker_death_through_the_cli_exit_1(tmp_path, monkeypatch):
 PARENT = """
 import sys
 sys.path.insert(0, {root!r})
-import postcal.batch
+import postcal.batch.batch
 from tests.test_batch_faults import Faulty
-postcal.batch.RUNNER = Faulty(kill=frozenset({{"b05"}}), hang=frozenset({{"b15"}}), marker={marker!r})
+postcal.batch.batch.RUNNER = Faulty(kill=frozenset({{"b05"}}), hang=frozenset({{"b15"}}), marker={marker!r})
 from postcal.cli import main
 main(sys.argv[1:], prog_name="postcal")
 """
@@ -172,7 +172,7 @@ def test_interrupted_write_leaves_the_old_file(tmp_path):
         handle.write(b"new, but not fin")
         raise KeyboardInterrupt
 
-    from postcal.outputs import atomic_write  # the one writer, also of postcal batch
+    from postcal.io.outputs import atomic_write  # the one writer, also of postcal batch
 
     with pytest.raises(KeyboardInterrupt):
         atomic_write(target, half)
@@ -198,18 +198,18 @@ def test_a_block_killed_while_writing_is_not_up_to_date(tmp_path, monkeypatch):
 
 def die_after_corrected(job, *args, **kwargs) -> dict:
     """A runner whose worker dies between writing corrected.csv and report.json."""
-    import postcal.reading
+    import postcal.io.reading
 
-    real = postcal.reading.write_json
+    real = postcal.io.reading.write_json
 
     def dying(*a, **k):
         os._exit(9)
 
-    postcal.reading.write_json = dying
+    postcal.io.reading.write_json = dying
     try:
         return run_one(job, *args, **kwargs)
     finally:
-        postcal.reading.write_json = real
+        postcal.io.reading.write_json = real
 
 
 @dataclass(frozen=True)
@@ -221,10 +221,10 @@ class SlowWrite:
     def __call__(self, job, *args, **kwargs) -> dict:
         if job.name != self.slow:
             return run_one(job, *args, **kwargs)
-        import postcal.reading
-        from postcal.outputs import atomic_write
+        import postcal.io.reading
+        from postcal.io.outputs import atomic_write
 
-        real = postcal.reading.write_csv
+        real = postcal.io.reading.write_csv
 
         def slow(path, table):
             def write(handle):
@@ -236,19 +236,19 @@ class SlowWrite:
 
             atomic_write(path, write)  # the temporary of the one writer grows slowly
 
-        postcal.reading.write_csv = slow
+        postcal.io.reading.write_csv = slow
         try:
             return run_one(job, *args, **kwargs)
         finally:
-            postcal.reading.write_csv = real
+            postcal.io.reading.write_csv = real
 
 
 SLOW_PARENT = """
 import sys
 sys.path.insert(0, {root!r})
-import postcal.batch
+import postcal.batch.batch
 from tests.test_batch_faults import SlowWrite
-postcal.batch.RUNNER = SlowWrite({slow!r})
+postcal.batch.batch.RUNNER = SlowWrite({slow!r})
 from postcal.cli import main
 main(sys.argv[1:], prog_name="postcal")
 """

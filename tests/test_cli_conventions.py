@@ -172,7 +172,7 @@ def test_angles_on_screen_in_the_display_unit_and_si_in_files(work):
     phi1 = rep["block"]["parameters"]["phi1"]
     assert phi1["unit"] == "rad" and abs(phi1["value"]) < 0.01
     assert "mgon" in r.stdout
-    from postcal.report import decimals
+    from postcal.report.text import decimals
 
     k = 200e3 / 3.141592653589793
     d = decimals(phi1["sigma"] * k)

@@ -16,11 +16,11 @@ import yaml
 from click.testing import CliRunner
 
 import postcal
-from postcal import control_tests
-from postcal.adjustment import _design, control_map, iterate, observations
+from postcal.adjustment import control_tests
+from postcal.adjustment.adjust import _design, control_map, iterate, observations
 from postcal.cli import main
 from postcal.fit.selection import Setup, choose
-from postcal.reading import read_block, read_config, read_control
+from postcal.io.reading import read_block, read_config, read_control
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -161,7 +161,7 @@ def test_redundancy_numbers_are_the_diagonal_of_the_dense_inverse(sim):
     from postcal.core.geometry import build_geometry
     from postcal.fit.fitter import tie_rows
 
-    geom = build_geometry(block, cfg)
+    geom = build_geometry(block, cfg.camera.focal_length, cfg.p_field)
     _, J, _ = tie_rows(block, geom, cfg)
     Jall = np.zeros((block.kind.size,) + J.shape[1:])
     Jall[block.kind != 3] = J

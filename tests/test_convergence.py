@@ -18,9 +18,9 @@ import pytest
 from click.testing import CliRunner
 
 import postcal
+from postcal.adjustment.geometry_checks import degenerate_models
 from postcal.cli import main
-from postcal.geometry_checks import degenerate_models
-from postcal.pipeline import adjust_block
+from postcal.fit.solve import adjust_block
 from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for

@@ -63,7 +63,7 @@ def _flat_triplet_design():
     spec = BlockSpec(strips=1, photos=10)
     block, _, _ = block_of(spec)
     cfg = config_for(spec)
-    geom = build_geometry(block, cfg)
+    geom = build_geometry(block, cfg.camera.focal_length, cfg.p_field)
     pairs = tie_pairs(block)
     J = ground_jacobian(geom, block, "left")
     A, D = pair_design(J, np.arange(J.shape[0]), pairs, block.xyz)

@@ -21,9 +21,9 @@ import pytest
 from click.testing import CliRunner
 
 import postcal
-import postcal.reading  # postcal.reading.block_from_table below (postcal loads it lazily)
+import postcal.io.reading  # postcal.io.reading.block_from_table below (postcal loads it lazily)
 from postcal.cli import main
-from postcal.figures import png_size
+from postcal.report.figures import png_size
 from postcal.simulation import BlockSpec, simulate_block
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
@@ -50,7 +50,7 @@ def _simulated_report(strips: int) -> dict:
                      params={"phi1": 3e-4, "kappa1": -2e-4, "phi2": 1.5e-4, "omega2": 2.5e-4,
                              "kappa2": -1.8e-4, "pa1": 8.0, "pa2": -5.0, "pa3": 8.0})
     table, _ = simulate_block(spec)
-    block = postcal.reading.block_from_table(table.astype({c: str for c in ("strip", "model", "point")}),
+    block = postcal.io.reading.block_from_table(table.astype({c: str for c in ("strip", "model", "point")}),
                                              f"sim{strips}/block.csv")
     cfg = postcal.config_from_mapping({
         "camera": {"focal_length": spec.focal_length},
@@ -156,7 +156,7 @@ def _count_axes_are_integer(fig, what: str) -> None:
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_histograms_readable_with_integer_counts(reports, strips):
-    from postcal.figures import histograms
+    from postcal.report.figures import histograms
 
     fig, data = histograms(reports[strips])
     _check_readable(fig, f"histograms {strips}")
@@ -171,7 +171,7 @@ def test_histograms_readable_with_integer_counts(reports, strips):
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_vectors_after_have_their_own_scale(reports, strips):
-    from postcal.figures import MAX_ARROWS, vectors
+    from postcal.report.figures import MAX_ARROWS, vectors
 
     figs = {w: vectors(reports[strips], w) for w in ("before", "after")}
     for w, (fig, data) in figs.items():
@@ -186,7 +186,7 @@ def test_vectors_after_have_their_own_scale(reports, strips):
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_parameters_readable_at_many_strips(reports, strips):
-    from postcal.figures import parameters
+    from postcal.report.figures import parameters
 
     fig, data = parameters(reports[strips])
     _check_readable(fig, f"parameters {strips}")
@@ -194,7 +194,7 @@ def test_parameters_readable_at_many_strips(reports, strips):
 
 
 def test_parameters_say_when_the_strip_set_differs(reports):
-    from postcal.figures import parameters
+    from postcal.report.figures import parameters
 
     report = json.loads(json.dumps(reports[4]))
     blk = report["block"]["parameters"]
@@ -210,7 +210,7 @@ def test_parameters_say_when_the_strip_set_differs(reports):
 def test_correlation_numbers_contrast_with_their_cells(reports, strips):
     from matplotlib.colors import to_rgb
 
-    from postcal.figures import correlations
+    from postcal.report.figures import correlations
 
     fig, data = correlations(reports[strips])
     _check_readable(fig, "correlations")
@@ -230,7 +230,7 @@ def test_correlation_numbers_contrast_with_their_cells(reports, strips):
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_deformation_readable(reports, strips):
-    from postcal.figures import deformation
+    from postcal.report.figures import deformation
 
     fig, data = deformation(reports[strips])
     _check_readable(fig, "deformation")
@@ -240,7 +240,7 @@ def test_deformation_readable(reports, strips):
 @pytest.mark.parametrize("strips", [4, 200])
 @pytest.mark.parametrize("kind", ["check", "control"])
 def test_check_point_plan_view_and_histograms(reports, strips, kind):
-    from postcal.figures import MAX_ARROWS, check_points
+    from postcal.report.figures import MAX_ARROWS, check_points
 
     fig, data = check_points(reports[strips], kind)
     _check_readable(fig, f"check points {kind} {strips}")
@@ -277,7 +277,7 @@ def _overlaps(fig) -> list[tuple[str, str]]:
 
 
 def test_check_point_plan_views_do_not_overlap_when_stacked(reports):
-    from postcal.figures import check_points
+    from postcal.report.figures import check_points
 
     pos = reports[4]["adjustment"]["after"]["positions"]
     xy = np.array(list(pos.values()))
@@ -302,7 +302,7 @@ def _triplets(block_csv: Path) -> int:
 
 
 def test_histogram_counts_are_the_tie_triplets(direct):
-    from postcal.figures import histograms
+    from postcal.report.figures import histograms
 
     report = json.loads((direct / "report.json").read_text())
     expected = _triplets(SAMPLES / "block" / "block.csv")
@@ -323,7 +323,7 @@ def test_report_holds_histograms_not_raw_series(direct):
 
 
 def test_figure_titles_name_the_folder_of_a_block_csv(reports):
-    from postcal.figures import block_label
+    from postcal.report.figures import block_label
 
     assert block_label({"source": "results/b017/block.csv"}) == "b017/block.csv"
     assert block_label({"source": "blocks/north.csv"}) == "north.csv"
@@ -332,7 +332,7 @@ def test_figure_titles_name_the_folder_of_a_block_csv(reports):
 
 def test_vectors_draw_every_pair_and_report_rerenders(direct, tmp_path):
     report = json.loads((direct / "report.json").read_text())
-    from postcal.figures import vectors
+    from postcal.report.figures import vectors
 
     _, data = vectors(report, "after")
     assert data["arrows"] == report["figures"]["pairs"]["total"] == report["block"]["tie_pairs"]
@@ -346,8 +346,8 @@ def test_vectors_draw_every_pair_and_report_rerenders(direct, tmp_path):
 
 @pytest.mark.slow
 def test_per_strip_figures_only_for_failing_strips_unless_asked(tmp_path, reports):
-    from postcal.figures import MAX_STRIP_FIGURES
-    from postcal.report import strip_flags
+    from postcal.report.figures import MAX_STRIP_FIGURES
+    from postcal.report.text import strip_flags
 
     report = {k: v for k, v in reports[50].items() if k != "adjustment"}  # as solve writes it
     path = tmp_path / "r.json"
@@ -430,7 +430,7 @@ def test_html_page_in_headless_chromium(direct, tmp_path):
 
 @pytest.mark.slow
 def test_parallel_drawing_gives_the_same_pngs(direct, tmp_path, monkeypatch):
-    import postcal.figures as F
+    import postcal.report.figures as F
 
     report = json.loads((direct / "report.json").read_text())
     (tmp_path / "a").mkdir()

@@ -18,9 +18,10 @@ from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
 import postcal
-from postcal import form, simulation
+from postcal import simulation
 from postcal.cli import main
 from postcal.errors import InputError
+from postcal.formation import form
 
 from .conftest import named_truth
 

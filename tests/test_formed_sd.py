@@ -1,6 +1,6 @@
 """The reported sd of the rigorous solve on blocks formed from one measurement per photo and
 point (postcal form) against the scatter of its estimates over seeds: with the photo-level image
-noise (postcal.photo_noise) they agree; with the noise of every model taken as its own (the
+noise (postcal.adjustment.photo_noise) they agree; with the noise of every model taken as its own (the
 block without form's record) the sd of phi1 is many times its scatter."""
 
 from __future__ import annotations
@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal import form, simulation
-from postcal.photo_noise import RECORD
-from postcal.reading import block_from_table
+from postcal import simulation
+from postcal.adjustment.photo_noise import RECORD
+from postcal.formation import form
+from postcal.io.reading import block_from_table
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)
 pytestmark = pytest.mark.filterwarnings("ignore::postcal.PostcalWarning")

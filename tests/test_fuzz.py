@@ -465,8 +465,8 @@ def test_report_mutants_never_crash(text):
     _started()
     d = _workdir({"r.json": text})
     try:
-        with mock.patch("postcal.figures.render", _no_drawing), \
-                mock.patch("postcal.figures.require_matplotlib", lambda: None), \
+        with mock.patch("postcal.report.figures.render", _no_drawing), \
+                mock.patch("postcal.report.figures.require_matplotlib", lambda: None), \
                 mock.patch("postcal.cli.report.require_matplotlib", lambda: None):
             r = invoke(["report", str(d / "r.json"), "--out", str(d / "fig")])
         _check_run(r, d, {"r.json": text}, {"fig"}, "report")

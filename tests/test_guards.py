@@ -226,12 +226,12 @@ def test_computation_messages_name_the_file(work):
 def test_a_numerical_failure_is_a_stated_computation_error(work, monkeypatch):
     import numpy as np
 
-    import postcal.pipeline
+    import postcal.fit.solve
 
     def fail(*args, **kwargs):
         raise np.linalg.LinAlgError("Eigenvalues did not converge")
 
-    monkeypatch.setattr(postcal.pipeline, "solve", fail)
+    monkeypatch.setattr(postcal.fit.solve, "solve", fail)
     r = run("solve", work / "block.csv", "--config", work / "postcal.yaml")
     assert_message(r, 1, "postcal:", "numerically", "Eigenvalues did not converge")
 
@@ -265,7 +265,7 @@ def test_a_blunder_10_km_off_is_written_uncorrected_and_flagged(work, method):
     # the summary and the HTML headline count them too
     assert f"{int(partner.sum()) + 1} rows left uncorrected: blunder {int(partner.sum())}, " \
            "outside model 1" in " ".join(r.output.split())
-    from postcal.figures import _headline
+    from postcal.report.figures import _headline
 
     assert dict(_headline(report))["corrected file"].startswith(f"{int(partner.sum()) + 1} rows left")
 
@@ -299,7 +299,7 @@ def test_clean_blocks_have_no_flags(work):
 def test_non_finite_report_values_are_null_not_a_crash(tmp_path):
     import json
 
-    from postcal.reading import write_json
+    from postcal.io.reading import write_json
 
     write_json(tmp_path / "r.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2}})
     assert json.loads((tmp_path / "r.json").read_text()) == {"a": None, "b": [1.0, None],
@@ -344,7 +344,7 @@ def test_form_outputs_checked_as_a_plan(tmp_path):
 def test_a_non_finite_correction_is_never_written(work):
     import numpy as np
 
-    from postcal.correction import corrected_table
+    from postcal.core.correction import corrected_table
     from postcal.errors import ComputationError
 
     block = postcal.read_block(work / "block.csv")
@@ -396,7 +396,7 @@ def test_every_sim_yaml_key_refuses_absurd_values(value):
 
 @pytest.mark.parametrize("value", [1e300, -1e300, float("nan"), "abc"])
 def test_every_camera_file_key_refuses_absurd_values(value):
-    from postcal.form import Camera, camera_from_mapping
+    from postcal.formation.form import Camera, camera_from_mapping
 
     accepted = []
     for f in fields(Camera):
@@ -415,7 +415,7 @@ def test_every_camera_file_key_refuses_absurd_values(value):
 def test_one_checker_reports_every_unknown_key_of_every_file():
     """postcal.yaml, sim.yaml and camera files: the same checker, every unknown key at once."""
     from postcal.config import config_from_mapping
-    from postcal.form import camera_from_mapping
+    from postcal.formation.form import camera_from_mapping
     from postcal.simulation import spec_from_mapping
 
     for read, data, words in (

@@ -14,16 +14,16 @@ import pytest
 import postcal
 from postcal import simulation
 from postcal.core.design import tie_pairs
-from postcal.core.estimation import (
+from postcal.core.geometry import build_geometry
+from postcal.core.parameters import Parameterisation, base_names
+from postcal.fit.fitter import tie_rows
+from postcal.io.reading import block_from_table
+from postcal.simulation import BlockSpec, simulate_block
+from postcal.stats.estimation import (
     estimate_components,
     estimate_pair_components,
     pair_whitening,
 )
-from postcal.core.geometry import build_geometry
-from postcal.core.parameters import Parameterisation, base_names
-from postcal.fit.fitter import tie_rows
-from postcal.reading import block_from_table
-from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import config_for
 
@@ -114,14 +114,14 @@ def test_model_noise_blocks_keep_the_sd_whitening():
     table, _ = simulate_block(spec)
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
     cfg = config_for(spec)
-    geom = build_geometry(block, cfg)
+    geom = build_geometry(block, cfg.camera.focal_length, cfg.p_field)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert tie_rows(block, geom, cfg)[0].image is None
         off = cfg.with_overrides(camera={"image_sd": 0.0})
-        assert tie_rows(block, build_geometry(block, off), off)[0].image is None
+        assert tie_rows(block, build_geometry(block, off.camera.focal_length, off.p_field), off)[0].image is None
         on = cfg.with_overrides(camera={"image_sd": 0.004})
-        rows = tie_rows(block, build_geometry(block, on), on)[0]
+        rows = tie_rows(block, build_geometry(block, on.camera.focal_length, on.p_field), on)[0]
     assert rows.image is not None and not rows.image.estimated
 
 
@@ -135,7 +135,7 @@ def test_photo_block_pairs_carry_the_image_noise():
     block = block_from_table(table, "sim")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rows = tie_rows(block, build_geometry(block, cfg), cfg)[0]
+        rows = tie_rows(block, build_geometry(block, cfg.camera.focal_length, cfg.p_field), cfg)[0]
     assert rows.image is not None
     G = rows.image.G * rows.sd[:, None] * rows.sd[None, :]
     pred = np.sqrt(np.array([G[:, i, i].mean() for i in range(3)]))

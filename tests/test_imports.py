@@ -38,8 +38,8 @@ def test_help_loads_no_numpy_consumer():
     code = ("import sys\nsys.argv = ['postcal', '--help']\nfrom postcal.cli import main\n"
             "try:\n    main()\nexcept SystemExit:\n    pass\n")
     mods = loaded_after(code)
-    for heavy in (*HEAVY, "numpy", "scipy", "yaml", "pyarrow", "postcal.pipeline",
-                  "postcal.reading"):
+    for heavy in (*HEAVY, "numpy", "scipy", "yaml", "pyarrow", "postcal.fit.solve",
+                  "postcal.io.reading"):
         assert heavy not in mods, heavy
 
 
@@ -124,7 +124,7 @@ def test_every_blas_library_of_a_command_runs_the_requested_threads(env, expecte
     from pathlib import Path
 
     sample = Path(__file__).resolve().parent.parent / "samples" / "block"
-    code = ("import sys\nimport postcal.pipeline as p\nreal = p.solve\n"
+    code = ("import sys\nimport postcal.fit.solve as p\nreal = p.solve\n"
             "def spy(*a, **k):\n    from threadpoolctl import threadpool_info\n"
             "    print('THREADS', sorted({i['num_threads'] for i in threadpool_info()"
             " if i['user_api'] == 'blas'}), file=sys.stderr)\n    return real(*a, **k)\n"
@@ -146,9 +146,9 @@ def test_the_core_does_no_io():
     """postcal.core (the domain types and their math) loads neither pandas, pyarrow nor yaml,
     nor the reading and writing modules."""
     mods = loaded_after("import postcal.core.block, postcal.core.rotations, postcal.core.parameters, "
-                        "postcal.core.geometry, postcal.core.design, postcal.core.estimation")
-    for io_module in ("pandas", "pyarrow", "yaml", "postcal.reading", "postcal.outputs",
-                      "postcal.yamlsafe"):
+                        "postcal.core.geometry, postcal.core.design, postcal.stats.estimation")
+    for io_module in ("pandas", "pyarrow", "yaml", "postcal.io.reading", "postcal.io.outputs",
+                      "postcal.io.yamlsafe"):
         assert io_module not in mods, io_module
 
 

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-import postcal.inputcheck
+import postcal.io.inputcheck
 from postcal.cli import main
-from postcal.reading import _natural_key, read_block
-from postcal.reportfile import load_report, report_schema
-from postcal.schemacheck import check_schema, first_error
-from postcal.yamlsafe import loads
+from postcal.io.reading import natural_key, read_block
+from postcal.io.reportfile import load_report, report_schema
+from postcal.io.schemacheck import check_schema, first_error
+from postcal.io.yamlsafe import loads
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 STRIP = SAMPLES / "strip"
@@ -110,7 +110,7 @@ def test_stdin_is_read_with_a_limit(work, monkeypatch, src):
             b[:len(row)] = row
             return len(row)
 
-    monkeypatch.setattr(postcal.inputcheck, "STDIN_LIMIT", 1 << 20)
+    monkeypatch.setattr(postcal.io.inputcheck, "STDIN_LIMIT", 1 << 20)
     stream = open(src, "rb") if src == "/dev/zero" else io.BufferedReader(Endless())
     with stream:
         r = CliRunner().invoke(main, ["solve", "-", "--config", str(work / "postcal.yaml")],
@@ -143,12 +143,12 @@ def test_ids_follow_one_rule_in_block_and_control(work):
 
 def test_ids_of_thousands_of_digits_sort_naturally(work):
     long = "9" * 5000
-    assert _natural_key("S2") < _natural_key("S10") < _natural_key("S" + long)
-    assert _natural_key("S" + long + "0") > _natural_key("S" + long)
+    assert natural_key("S2") < natural_key("S10") < natural_key("S" + long)
+    assert natural_key("S" + long + "0") > natural_key("S" + long)
     words = ["S10", "S2", "S02", "A", "S1a", "S1", "7", "007", "10", "x9y10", "x9y9"]
     expect = sorted(words, key=lambda t: ([(0, int(s), "") if s.isdigit() else (1, 0, s)
                                            for s in re.split(r"(\d+)", t) if s], t))
-    assert sorted(words, key=lambda t: (_natural_key(t), t)) == expect
+    assert sorted(words, key=lambda t: (natural_key(t), t)) == expect
     text = BLOCK.decode().replace("S1,", f"S{long},")
     (work / "block.csv").write_text(text)
     r = _solve(work)

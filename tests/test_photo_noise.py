@@ -1,4 +1,4 @@
-"""The photo-level image noise of a formed block (postcal.photo_noise) against a brute-force
+"""The photo-level image noise of a formed block (postcal.adjustment.photo_noise) against a brute-force
 propagation: every photo measurement moved in turn and the block formed again by postcal form."""
 
 from __future__ import annotations
@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal import form, simulation
+from postcal import simulation
+from postcal.adjustment.photo_noise import model_photos, photo_noise
+from postcal.adjustment.stochastic import exact_covariances
 from postcal.core.geometry import build_geometry
-from postcal.photo_noise import model_photos, photo_noise
-from postcal.reading import block_from_table
-from postcal.stochastic import exact_covariances
+from postcal.formation import form
+from postcal.io.reading import block_from_table
 
 F = 152.0
 H = 1e-4  # mm: the step of the finite differences
@@ -81,7 +82,7 @@ def _brute_force(meas, camera, flight, settings, block) -> np.ndarray:
 def test_photo_covariance_matches_a_brute_force_propagation(formed):
     meas, camera, flight, settings, block = formed
     cfg = postcal.config_from_mapping({"camera": {"focal_length": F}})
-    geom = build_geometry(block, cfg)
+    geom = build_geometry(block, cfg.camera.focal_length, cfg.p_field)
     noise = photo_noise(block, geom, "left")
     sd = 0.003
     cov = (sd / F) ** 2 * noise.covariance().toarray()
@@ -118,7 +119,7 @@ def test_photo_covariance_matches_a_brute_force_propagation(formed):
 def test_within_a_model_the_photo_covariance_is_the_model_covariance(formed):
     *_, block = formed
     cfg = postcal.config_from_mapping({"camera": {"focal_length": F}})
-    geom = build_geometry(block, cfg)
+    geom = build_geometry(block, cfg.camera.focal_length, cfg.p_field)
     cov = photo_noise(block, geom, "left").covariance().toarray()
     rows = np.flatnonzero(block.kind != 3)
     for pos, blk in exact_covariances(geom, block.row_model, rows, "left"):

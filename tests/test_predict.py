@@ -13,10 +13,10 @@ import pytest
 from click.testing import CliRunner
 
 import postcal
-from postcal import accuracy
+from postcal.actions.predict import predict_block
 from postcal.cli import main
-from postcal.prediction import predict_block
 from postcal.simulation import BlockSpec, simulate_block
+from postcal.stats import accuracy
 
 from .conftest import TRUE, config_for
 

@@ -23,9 +23,9 @@ from jsonschema import Draft202012Validator
 import postcal
 from postcal import simulation
 from postcal.cli import main
-from postcal.pipeline import adjust_block
-from postcal.reading import block_from_table, write_csv
-from postcal.records import Blunder, ComponentsRecord, Reliability, SolutionRecord, Status
+from postcal.core.records import Blunder, ComponentsRecord, Reliability, SolutionRecord, Status
+from postcal.fit.solve import adjust_block
+from postcal.io.reading import block_from_table, write_csv
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT / "samples"
@@ -224,7 +224,7 @@ def _read_back(report: dict) -> set[str]:
 
 
 def test_typed_records_read_back_every_kind_of_report(request):
-    """The records the summary, the HTML page and the figures read (postcal.records) lose
+    """The records the summary, the HTML page and the figures read (postcal.core.records) lose
     nothing of report.json, for every kind of report; tied and derived parameters have a
     status of their own."""
     seen: set[str] = set()
@@ -365,7 +365,7 @@ def test_junction_histograms_per_strip_equal_the_histograms_of_each_strip_alone(
     strip's values binned on their own, on strips of uneven size with values outside the bins."""
     import numpy as np
 
-    from postcal.results import HISTOGRAM_BINS, junction_histograms, unpack_hist
+    from postcal.report.results import HISTOGRAM_BINS, junction_histograms, unpack_hist
 
     rng = np.random.default_rng(5)
     strips = rng.choice(["S10", "S2", "S3", "empty-free"], size=3000, p=[0.6, 0.3, 0.09, 0.01])

@@ -1,5 +1,5 @@
-"""The solver record of report.json (postcal.factors, records.SolverRecord), the statistics
-adapter postcal.factors.inverse_blocks, and the progress lines (postcal.progress)."""
+"""The solver record of report.json (postcal.linalg.factors, records.SolverRecord), the statistics
+adapter postcal.linalg.factors.inverse_blocks, and the progress lines (postcal.progress)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ import scipy.sparse as sp
 
 import postcal
 from postcal import progress
-from postcal.factors import inverse_blocks, record_factorisation, recording
-from postcal.records import SolverRecord
-from postcal.sparse import factorize
+from postcal.core.records import SolverRecord
+from postcal.linalg.factors import inverse_blocks, record_factorisation, recording
+from postcal.linalg.sparse import factorize
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal.core.estimation import (
+from postcal.core.geometry import build_geometry
+from postcal.core.parameters import Parameterisation, base_names
+from postcal.fit.direct import Direct
+from postcal.fit.fitter import tie_rows
+from postcal.fit.selection import Setup, parameter_table, parameter_tables, with_leakage
+from postcal.simulation import BlockSpec, simulate_block
+from postcal.stats.estimation import (
     Normals,
     estimate_components,
     select_auto,
@@ -20,12 +26,6 @@ from postcal.core.estimation import (
     stacked_select_auto,
     stacked_solve_normals,
 )
-from postcal.core.geometry import build_geometry
-from postcal.core.parameters import Parameterisation, base_names
-from postcal.fit.direct import Direct
-from postcal.fit.fitter import tie_rows
-from postcal.fit.selection import Setup, parameter_table, parameter_tables, with_leakage
-from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for
 
@@ -47,7 +47,7 @@ def _block(blunders: int = 0, seed: int = 2):
 
 
 def _direct(block, cfg):
-    geom = build_geometry(block, cfg)
+    geom = build_geometry(block, cfg.camera.focal_length, cfg.p_field)
     setup = Setup(cfg, geom.focal_length)
     rows, _, pairs = tie_rows(block, geom, cfg)
     return Direct(rows, pairs, block, setup), rows

@@ -15,8 +15,11 @@ import pytest
 from scipy import stats
 
 import postcal
-import postcal.reading  # postcal.reading.block_from_table below (postcal loads it lazily)
-from postcal.core.estimation import (
+import postcal.io.reading  # postcal.io.reading.block_from_table below (postcal loads it lazily)
+from postcal.core.parameters import Parameterisation, base_names
+from postcal.fit.statistics import global_test, strip_tests
+from postcal.simulation import BlockSpec, simulate_block
+from postcal.stats.estimation import (
     DELTA0,
     Normals,
     StackedNormals,
@@ -33,9 +36,6 @@ from postcal.core.estimation import (
     snooping_truncation,
     t_critical,
 )
-from postcal.core.parameters import Parameterisation, base_names
-from postcal.fit.statistics import global_test, strip_tests
-from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for
 
@@ -331,7 +331,7 @@ def test_congruency_reports_its_procedure_and_holds_its_level_with_many_strips()
     rejected; the report says which procedure at which level."""
     spec = BlockSpec(strips=150, photos=5, model_noise=(0.01, 0.025), seed=7)
     table, _ = simulate_block(spec)
-    block = postcal.reading.block_from_table(table)
+    block = postcal.io.reading.block_from_table(table)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = postcal.solve(block, config_for(spec), method="direct")
@@ -419,7 +419,7 @@ def test_snooping_without_redundancy_raises_no_warning():
 
 
 def test_the_statistics_do_not_load_scipy_stats():
-    code = ("import sys, postcal, postcal.pipeline, postcal.core.estimation; "
+    code = ("import sys, postcal, postcal.fit.solve, postcal.stats.estimation; "
             "print('scipy.stats' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
@@ -434,7 +434,7 @@ def test_step_down_rejects_the_odd_strip_and_only_it():
     b, _ = simulate_block(odd)
     table = a.copy()
     table.loc[table["strip"] == "S7"] = b.loc[b["strip"] == "S7"]
-    block = postcal.reading.block_from_table(table)
+    block = postcal.io.reading.block_from_table(table)
     for procedure in ("holm", "fdr"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -1,4 +1,4 @@
-"""The image-noise stochastic model (postcal.stochastic) against independent computations."""
+"""The image-noise stochastic model (postcal.adjustment.stochastic) against independent computations."""
 
 from __future__ import annotations
 
@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 
 import postcal
-from postcal.core.design import ground_jacobian
-from postcal.core.geometry import build_geometry
-from postcal.simulation import BlockSpec
-from postcal.stochastic import (
+from postcal.adjustment.stochastic import (
     S,
     image_noise,
     intersection_jacobian,
     model_covariance,
     tangent_jacobian,
 )
+from postcal.core.design import ground_jacobian
+from postcal.core.geometry import build_geometry
+from postcal.simulation import BlockSpec
 
 from .conftest import block_of, config_for
 
@@ -25,7 +25,7 @@ def model():
     spec = BlockSpec(strips=1, photos=4, relief=40.0, seed=3)
     block, _, _ = block_of(spec)
     cfg = config_for(spec)
-    geom = build_geometry(block, cfg)
+    geom = build_geometry(block, cfg.camera.focal_length, cfg.p_field)
     return block, geom, spec
 
 
@@ -103,7 +103,7 @@ def test_rigorous_default_estimates_the_image_noise():
     from dataclasses import replace
 
     from postcal import simulation
-    from postcal.reading import block_from_table
+    from postcal.io.reading import block_from_table
 
     spec = simulation.SimSpec(seed=2)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=10),
@@ -124,7 +124,7 @@ def _one_photo_seed(seed: int) -> dict[str, tuple[float, float]]:
     from dataclasses import replace
 
     from postcal import simulation
-    from postcal.reading import block_from_table
+    from postcal.io.reading import block_from_table
 
     spec = simulation.SimSpec(seed=seed)
     spec = replace(spec, flight=replace(spec.flight, strips=3, photos=10),
@@ -158,11 +158,11 @@ def test_components_are_not_inflated_by_the_x_parallax_field():
     """Noise-free photo block with an x-parallax field of 6-10 um: the deformation columns fit
     it, so the image component stays near its floor.  (A cut-off on the raw normal matrix of the
     deformation columns dropped the um columns against the rad ones: the field went into the
-    image component, 4.3 um; the solver of postcal.variance equilibrates the columns.)"""
+    image component, 4.3 um; the solver of postcal.adjustment.variance equilibrates the columns.)"""
     from dataclasses import replace
 
     from postcal import simulation
-    from postcal.reading import block_from_table
+    from postcal.io.reading import block_from_table
 
     spec = simulation.SimSpec(seed=1)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=8),

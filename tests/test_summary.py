@@ -13,8 +13,8 @@ from click.testing import CliRunner
 
 import postcal
 from postcal.cli import main
-from postcal.reading import block_from_table
-from postcal.report import COMPACT_STRIPS, WIDTH, decimals, grouped_warnings, render_text, value_sd
+from postcal.io.reading import block_from_table
+from postcal.report.text import COMPACT_STRIPS, WIDTH, decimals, grouped_warnings, render_text, value_sd
 from postcal.simulation import BlockSpec, simulate_block
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"

@@ -1,4 +1,4 @@
-"""Variance components of the rigorous method (postcal.variance) against what was simulated."""
+"""Variance components of the rigorous method (postcal.adjustment.variance) against what was simulated."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import pytest
 
 import postcal
 from postcal import simulation
+from postcal.adjustment.stochastic import S, exact_covariances, intersection_jacobian, tangent_jacobian
 from postcal.core.geometry import build_geometry
-from postcal.reading import block_from_table
+from postcal.io.reading import block_from_table
 from postcal.simulation import BlockSpec
-from postcal.stochastic import S, exact_covariances, intersection_jacobian, tangent_jacobian
 
 from .conftest import block_of, config_for
 
@@ -22,7 +22,7 @@ def test_exact_covariance_is_the_propagation_of_the_image_noise():
     """Against T T^T with T = A - C N^-1 B^T s^T written out densely for each model."""
     spec = BlockSpec(strips=1, photos=4, relief=40.0, seed=3)
     block, _, _ = block_of(spec)
-    geom = build_geometry(block, config_for(spec))
+    geom = build_geometry(block, config_for(spec).camera.focal_length, config_for(spec).p_field)
     rows = np.arange(block.kind.size)
     for pos, cov in exact_covariances(geom, block.row_model, rows, spec.y_convention):
         rr, n = rows[pos], pos.size

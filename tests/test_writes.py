@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from postcal.batch import discover, folder_name, run_one
+from postcal.batch.batch import discover, folder_name, run_one
 from postcal.cli import main
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
@@ -121,16 +121,16 @@ def test_a_file_that_appears_during_the_run_is_not_replaced(tmp_path, monkeypatc
     """Two runs with the same -o and --report, without --force: both passed the "exists
     already" check and one silently replaced the other's outputs.  Here the other run's file
     appears between the check and the final step."""
-    import postcal.reading
+    import postcal.io.reading
 
-    real = postcal.reading.write_json
+    real = postcal.io.reading.write_json
     other = tmp_path / "o.csv"
 
     def write_json_while_another_run_finishes(path, data):
         real(path, data)
         other.write_text("the other run's output\n")
 
-    monkeypatch.setattr(postcal.reading, "write_json", write_json_while_another_run_finishes)
+    monkeypatch.setattr(postcal.io.reading, "write_json", write_json_while_another_run_finishes)
     r = run("solve", STRIP / "block.csv", "--config", STRIP / "postcal.yaml", "-o", other,
             "--report", tmp_path / "r.json")
     assert r.exit_code == 2, r.output
@@ -165,7 +165,7 @@ def test_two_runs_started_together_on_one_output(tmp_path):
 def test_a_figure_that_appears_during_the_run_is_not_replaced(tmp_path, monkeypatch):
     """The staged figures move in like the files: the first conflict undoes every link made."""
     pytest.importorskip("matplotlib")
-    from postcal.outputs import OutputPlan, atomic_write
+    from postcal.io.outputs import OutputPlan, atomic_write
 
     target = tmp_path / "plots"
     plan = OutputPlan([], force=False)
@@ -269,7 +269,7 @@ def test_an_interrupted_drawing_leaves_no_figure_folder(tmp_path, command, signu
 
 
 def test_strip_file_names_are_unique_and_safe():
-    from postcal.figures import strip_file_names
+    from postcal.report.figures import strip_file_names
 
     ids = ["A/B", "A_B", "A B", "S1", "s1", "S2", "..", "é", "A_B-" + "0" * 8]
     names = strip_file_names(ids)
@@ -286,7 +286,7 @@ def test_strips_whose_ids_differ_in_punctuation_get_their_own_figures(tmp_path, 
     pytest.importorskip("matplotlib")
     import hashlib
 
-    import postcal.figures as figures
+    import postcal.report.figures as figures
 
     text = (SAMPLES / "block" / "block.csv").read_text()
     header, *rows = text.splitlines()
@@ -327,8 +327,8 @@ def test_strips_whose_ids_differ_in_punctuation_get_their_own_figures(tmp_path, 
 MANY_REPORTS = """
 import os, sys
 os.cpu_count = lambda: 2  # two workers whatever the machine
-import postcal.figures as figures
-from postcal.outputs import OutputPlan
+import postcal.report.figures as figures
+from postcal.io.outputs import OutputPlan
 plt = figures.require_matplotlib()
 def tiny(k):
     return lambda: (plt.figure(figsize=(0.3, 0.3), dpi=10), {"k": k})
@@ -367,10 +367,10 @@ def test_the_figure_workers_always_end(tmp_path):
 
 
 def test_one_atomic_writer():
-    import postcal.batch
-    import postcal.outputs
-    import postcal.reading
+    import postcal.batch.batch
+    import postcal.io.outputs
+    import postcal.io.reading
 
-    assert postcal.reading.atomic_write is postcal.outputs.atomic_write
-    assert not hasattr(postcal.batch, "_replace_atomically")
-    assert not hasattr(postcal.batch, "_replace_folder")
+    assert postcal.io.reading.atomic_write is postcal.io.outputs.atomic_write
+    assert not hasattr(postcal.batch.batch, "_replace_atomically")
+    assert not hasattr(postcal.batch.batch, "_replace_folder")

@@ -8,19 +8,19 @@ import warnings
 import click
 import pandas as pd
 
-from ..actions import points_table
+from ..actions.solve import points_table
 from ..core.block import Block
 from ..errors import naming
-from ..outputs import OutputPlan
-from ..pipeline import adjust_block
-from ..reading import (
+from ..fit.solve import adjust_block
+from ..io.outputs import OutputPlan
+from ..io.reading import (
     read_block,
     read_config,
     read_control,
     write_csv,
     write_json,
 )
-from ..results import AdjustResult
+from ..report.results import AdjustResult
 from .errors import user_errors
 from .options import (
     config_opt,

@@ -12,9 +12,9 @@ from pathlib import Path
 import click
 
 from .. import progress
-from ..batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
-from ..figures import require_matplotlib
-from ..reading import read_config, write_csv
+from ..batch.batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
+from ..io.reading import read_config, write_csv
+from ..report.figures import require_matplotlib
 from .errors import InputProblem, user_errors
 from .options import (
     config_opt,

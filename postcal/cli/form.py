@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-from ..colmap import read_colmap
-from ..form import (
+from ..formation.colmap import read_colmap
+from ..formation.form import (
     Flight,
     FormSettings,
     camera_from_mapping,
@@ -20,8 +20,8 @@ from ..form import (
     read_strips,
     strips_from_positions,
 )
-from ..outputs import OutputPlan
-from ..reading import read_yaml, write_csv, write_json
+from ..io.outputs import OutputPlan
+from ..io.reading import read_yaml, write_csv, write_json
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 

@@ -32,7 +32,7 @@ def _config_path(ctx: click.Context, param: click.Parameter, value: str | None) 
     """``--config -``: the YAML from stdin, kept in a temporary file for the command's run.
 
     The bytes are copied as they are (the reader checks the encoding) and at most one byte more
-    than a configuration may have (:data:`postcal.yamlsafe.MAX_BYTES`) is read; messages about the
+    than a configuration may have (:data:`postcal.io.yamlsafe.MAX_BYTES`) is read; messages about the
     file name it ``<stdin>``."""
     if value != "-":
         return value
@@ -41,8 +41,8 @@ def _config_path(ctx: click.Context, param: click.Parameter, value: str | None) 
     from pathlib import Path
 
     from ..errors import InputError
-    from ..inputcheck import read_bounded
-    from ..yamlsafe import MAX_BYTES, label
+    from ..io.inputcheck import read_bounded
+    from ..io.yamlsafe import MAX_BYTES, label
 
     stdin = getattr(sys.stdin, "buffer", sys.stdin)
     try:
@@ -60,7 +60,7 @@ def _config_path(ctx: click.Context, param: click.Parameter, value: str | None) 
 config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=False, allow_dash=True),
                           callback=_config_path,
                           help="postcal.yaml with camera, p-field and estimation settings; '-' = stdin.")
-def _focal_length(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:
+def check_focal_length(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:
     if value is None:
         return None
     from ..config import Camera  # here: postcal --help loads no numpy consumer
@@ -74,7 +74,7 @@ def _focal_length(ctx: click.Context, param: click.Parameter, value: float | Non
     return checked
 
 
-focal_opt = click.option("--focal-length", type=float, callback=_focal_length,
+focal_opt = click.option("--focal-length", type=float, callback=check_focal_length,
                          help="Camera constant in mm (overrides camera.focal_length).")
 force_opt = click.option("--force", is_flag=True, help="Replace existing output files.")
 unconverged_opt = click.option(

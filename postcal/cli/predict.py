@@ -8,10 +8,9 @@ from typing import TYPE_CHECKING
 import click
 import numpy as np
 
-from .. import accuracy
 from ..config import config_from_mapping
 from ..errors import ComputationError
-from ..reading import (
+from ..io.reading import (
     block_from_table,
     check_writable,
     read_block,
@@ -21,9 +20,10 @@ from ..reading import (
     read_yaml,
     write_json,
 )
+from ..stats import accuracy
 from .errors import InputProblem, user_errors
 from .options import (
-    _focal_length,
+    check_focal_length,
     config_opt,
     force_opt,
     quiet_opt,
@@ -33,7 +33,7 @@ from .options import (
 )
 
 if TYPE_CHECKING:
-    from ..adjustment import Control
+    from ..adjustment.adjust import Control
 
 # m: the range of sim.yaml's flight.height; below, above: a wrong unit or a typing error
 HEIGHT_RANGE = (1.0, 1e5)
@@ -127,7 +127,7 @@ def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, in
 
 @predict_cmd.command("resection", short_help="sd and correlations of one photo's orientation.")
 @image_points_opt("Input: CSV with image coordinates x, y in mm (optional id).")
-@click.option("--focal-length", type=float, required=True, callback=_focal_length,
+@click.option("--focal-length", type=float, required=True, callback=check_focal_length,
               help="Camera constant in mm.")
 @click.option("--height", type=click.FloatRange(*HEIGHT_RANGE), required=True,
               help=f"Flying height above the ground in m ({HEIGHT_RANGE[0]:g} to "
@@ -206,7 +206,7 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
     """
     import warnings
 
-    from ..prediction import compare_schemes, predict_block  # lazy: predict resection without it
+    from ..actions.predict import compare_schemes, predict_block  # lazy: predict resection without it
 
     setup_logging(verbose, quiet)
     if (block is None) == (sim_path is None):

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import click
 
-from ..figures import require_matplotlib, write_report
-from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
-from ..reportfile import load_report  # size, JSON, depth, schema, consistency (issue 24)
+from ..io.outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
+from ..io.reportfile import load_report  # size, JSON, depth, schema, consistency (issue 24)
+from ..report.figures import require_matplotlib, write_report
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 

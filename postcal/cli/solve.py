@@ -8,12 +8,12 @@ from typing import Any
 
 import click
 
-from ..actions import PathLike, read_settings, solve_file, write_outputs
-from ..correction import FLAG_COLUMN
+from ..actions.solve import PathLike, read_settings, solve_file, write_outputs
+from ..core.correction import FLAG_COLUMN
 from ..errors import InputError
-from ..figures import require_matplotlib
-from ..outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
-from ..report import COMPACT_STRIPS
+from ..io.outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
+from ..report.figures import require_matplotlib
+from ..report.text import COMPACT_STRIPS
 from .errors import user_errors
 from .options import (
     config_opt,

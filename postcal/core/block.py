@@ -1,8 +1,8 @@
 """The domain types of a block: its rows, their kinds, and the control of its points.
 
-A :class:`Block` is what :func:`postcal.reading.read_block` makes of ``block.csv`` (validated:
+A :class:`Block` is what :func:`postcal.io.reading.read_block` makes of ``block.csv`` (validated:
 every later stage relies on it); a :class:`Control` is what
-:func:`postcal.reading.read_control` makes of ``control.csv``.  This module does no I/O and
+:func:`postcal.io.reading.read_control` makes of ``control.csv``.  This module does no I/O and
 imports neither pandas nor the reader.
 """
 
@@ -16,12 +16,19 @@ import numpy as np
 if TYPE_CHECKING:  # the type of Block.table only: the reader makes the table
     import pandas as pd
 
-__all__ = ["KINDS", "KIND_CHECK", "KIND_CONTROL", "KIND_PC", "KIND_TIE", "MAX_LISTED", "Block",
+__all__ = ["KINDS", "KIND_CHECK", "KIND_CONTROL", "KIND_PC", "KIND_TIE", "MAX_LISTED", "Block", "listing",
            "Control", "lines_of"]
 
 KINDS = ("tie", "control", "check", "pc")
 KIND_TIE, KIND_CONTROL, KIND_CHECK, KIND_PC = range(4)
 MAX_LISTED = 5  # ids or lines listed in a message before "and N more"
+
+
+def listing(values: Any) -> str:
+    """The first :data:`MAX_LISTED` of ``values`` for a message, then "and N more"."""
+    values = list(values)
+    more = f" and {len(values) - MAX_LISTED} more" if len(values) > MAX_LISTED else ""
+    return ", ".join(str(v) for v in values[:MAX_LISTED]) + more
 
 
 def lines_of(rows: Any, row_line: np.ndarray | None) -> Any:

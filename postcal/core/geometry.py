@@ -13,11 +13,10 @@ Everything is computed for all rows at once.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from ..config import Config, require_focal_length
 from ..errors import InputError
 from .block import KIND_PC, Block
 from .parameters import row_positions
@@ -64,12 +63,22 @@ def model_frames(c_left: np.ndarray, c_right: np.ndarray) -> tuple[np.ndarray, n
     return np.stack([ex, ey, ez], axis=2), b
 
 
-def build_geometry(block: Block, config: Config) -> Geometry:
-    """Model frames and tangents of every row of ``block``.
+class PFieldNodes(Protocol):
+    """Where the p-field nodes stand (the ``p_field`` section of the configuration)."""
+
+    @property
+    def rows(self) -> int: ...  # 3 or 5 rows of nodes
+    @property
+    def x_node(self) -> float | None: ...  # image x of the s/d columns (mm); None: from the block
+    @property
+    def y_node(self) -> float | None: ...  # image y of rows 1/R (mm); None: from the tie points
+
+
+def build_geometry(block: Block, f: float, p_field: PFieldNodes) -> Geometry:
+    """Model frames and tangents of every row of ``block``, for the camera constant ``f`` (mm).
 
     Raises InputError for a zero base, a vertical base, or a model point at or above the base.
     """
-    f = require_focal_length(config)
     c_left, c_right = block.xyz[block.left_pc_row], block.xyz[block.right_pc_row]
     R, b = model_frames(c_left, c_right)
     scale = np.maximum(np.abs(c_left).max(axis=1), 1.0)
@@ -94,14 +103,13 @@ def build_geometry(block: Block, config: Config) -> Geometry:
     mR = np.where(active, (q[:, 0] - b[m]) / Zs, 0.0)
     h = np.where(active, Z, 0.0)
     t = h * h / b[m]
-    x_node, y_nodes = _p_nodes(config, f, b[m], h, nL, active)
+    x_node, y_nodes = _p_nodes(p_field, f, b[m], h, nL, active)
     return Geometry(f, c_left, R, b, active, q, mL, nL, mR, nL.copy(), h, t, x_node, y_nodes)
 
 
-def _p_nodes(config: Config, f: float, b_row: np.ndarray, h: np.ndarray, n: np.ndarray,
+def _p_nodes(pf: PFieldNodes, f: float, b_row: np.ndarray, h: np.ndarray, n: np.ndarray,
              active: np.ndarray) -> tuple[float, np.ndarray]:
     """Node positions of the p field: image base x_n and row offset y_n (mm), block-wide."""
-    pf = config.p_field
     x_node = pf.x_node
     if x_node is None:
         x_node = float(np.median(f * b_row[active] / np.abs(h[active])))

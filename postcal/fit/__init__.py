@@ -1,4 +1,4 @@
-"""The fit of the deformation parameters, in the parts :func:`postcal.pipeline.solve` combines.
+"""The fit of the deformation parameters, in the parts :func:`postcal.fit.solve.solve` combines.
 
 - :mod:`~postcal.fit.fitter`: the whitened tie-pair rows both methods share, and the one
   interface (:class:`~postcal.fit.fitter.Fitter`) both fitters implement;

@@ -13,7 +13,10 @@ import numpy as np
 
 from ..core.block import Block
 from ..core.design import TiePairs
-from ..core.estimation import (
+from ..core.parameters import Parameterisation
+from ..core.records import Blunder, ComponentsRecord, Reliability
+from ..report.results import AdjustResult
+from ..stats.estimation import (
     Normals,
     PairComponents,
     Snooping,
@@ -29,10 +32,7 @@ from ..core.estimation import (
     stacked_solve_normals,
     whiten_pairs,
 )
-from ..core.estimation import estimate_components as pair_components
-from ..core.parameters import Parameterisation
-from ..records import Blunder, ComponentsRecord, Reliability
-from ..results import AdjustResult
+from ..stats.estimation import estimate_components as pair_components
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose
 from .stacked import AxisNormals, Pieces, axis_normals, first_test
@@ -164,8 +164,8 @@ class Direct:
 
         The per-axis normal equations of every group are accumulated in one pass over the
         rows (:func:`~postcal.fit.stacked.axis_normals`); the parameter choice
-        (:func:`~postcal.core.estimation.stacked_select_auto`), the variance components xy and
-        z (:func:`~postcal.core.estimation.stacked_components`, iterated until their ratios are
+        (:func:`~postcal.stats.estimation.stacked_select_auto`), the variance components xy and
+        z (:func:`~postcal.stats.estimation.stacked_components`, iterated until their ratios are
         1 within 1e-8, tighter than the group-by-group 1e-5 whose start was pooled from the
         strips before), the solution of the snooping and its first test (the largest
         normalised residual |w| = |v| / (s_c sqrt(r)) of each group, a second pass over the
@@ -332,7 +332,7 @@ class Direct:
         """:meth:`_snooped` where image noise is modelled: the rows are whitened pair by pair
         (:class:`~postcal.fit.fitter.PairNoise`); with the sd not given the components xy, z
         and image are estimated inside the snooping (estimate, test, re-estimate) with the 3 x 3
-        pair blocks (:func:`~postcal.core.estimation.estimate_pair_components`); a component
+        pair blocks (:func:`~postcal.stats.estimation.estimate_pair_components`); a component
         that is not significant is held at its floor block-wide only (in a strip of a few dozen
         pairs a real component can miss the test, and held at its floor it would weight its
         rows a hundred times too much)."""

@@ -1,7 +1,7 @@
 """The interface of the two fitters, and the tie-pair rows they share.
 
 A fitter turns the tie pairs of a strip, or of the strips used block-wide, into normal equations
-of the deformation parameters (:class:`Fit`); :func:`postcal.pipeline.solve` chooses and solves
+of the deformation parameters (:class:`Fit`); :func:`postcal.fit.solve.solve` chooses and solves
 the parameters from them the same way for both methods.  :class:`Fitter` is what ``solve`` needs
 of a fitter, nothing more: :class:`~postcal.fit.direct.Direct` and
 :class:`~postcal.fit.rigorous.Rigorous` implement it.
@@ -14,15 +14,15 @@ from typing import Protocol
 
 import numpy as np
 
+from ..adjustment.stochastic import image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block
 from ..core.design import TiePairs, ground_jacobian, pair_design, tie_pairs
-from ..core.estimation import Normals, cholesky3, inverse_lower3, normals, snoop
 from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
-from ..records import Blunder, ComponentsRecord, Reliability
-from ..results import AdjustResult
-from ..stochastic import image_noise
+from ..core.records import Blunder, ComponentsRecord, Reliability
+from ..report.results import AdjustResult
+from ..stats.estimation import Normals, cholesky3, inverse_lower3, normals, snoop
 from .selection import Setup, choose
 
 __all__ = ["Diagnostics", "Fit", "Fitter", "PairNoise", "Rows", "tie_rows"]
@@ -37,7 +37,7 @@ class PairNoise:
         G_p = sigma_t^2 (C_a + C_b) / (sd sd^T),
 
     with C the marginal image-noise covariance of each of its two model points (the independent
-    part and the share of the model's RO error, :mod:`postcal.stochastic`) and s = 1 a priori.
+    part and the share of the model's RO error, :mod:`postcal.adjustment.stochastic`) and s = 1 a priori.
     The RO error of a model is common to all its points, so the pairs of one model are
     correlated; the pair tests neglect that correlation (each pair is whitened with its own
     3 x 3 block)."""
@@ -243,7 +243,7 @@ class Diagnostics:
 
 
 class Fitter(Protocol):
-    """What :func:`postcal.pipeline.solve` needs of a fitter."""
+    """What :func:`postcal.fit.solve.solve` needs of a fitter."""
 
     def prepare(self) -> None:
         """Work before the strip solutions (blunder screening, variance components)."""

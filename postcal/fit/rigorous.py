@@ -12,8 +12,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from .. import control_tests, variance
-from ..adjustment import (
+from ..adjustment import control_tests, variance
+from ..adjustment.adjust import (
     COMPONENTS,
     Components,
     Observations,
@@ -23,16 +23,16 @@ from ..adjustment import (
     iterate,
     observations,
 )
+from ..adjustment.geometry_checks import not_converged
+from ..adjustment.photo_noise import formed_from_photos, photo_noise, photo_normals
+from ..adjustment.stochastic import exact_covariances, image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block, Control
 from ..core.design import TiePairs
-from ..core.estimation import Normals
 from ..core.geometry import Geometry
-from ..geometry_checks import not_converged
-from ..photo_noise import formed_from_photos, photo_noise, photo_normals
-from ..records import Blunder, ComponentsRecord
-from ..results import AdjustResult
-from ..stochastic import exact_covariances, image_noise
+from ..core.records import Blunder, ComponentsRecord
+from ..report.results import AdjustResult
+from ..stats.estimation import Normals
 from .direct import Direct
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose
@@ -57,7 +57,7 @@ class Rigorous:
         self.control_source = control.source if control is not None else ""
         self.control_tests: control_tests.ControlTests | None = None
         self.unconverged: list[str] = []  # the adjustments that did not converge, said
-        # what a free datum needs to hold the hinges of the block (postcal.hinges)
+        # what a free datum needs to hold the hinges of the block (postcal.adjustment.hinges)
         self._hinge_info = {"model_strip": block.model_strip, "ground": block.kind != KIND_PC}
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
         self.J[block.kind != KIND_PC] = J_active
@@ -75,7 +75,7 @@ class Rigorous:
         if self.noise is not None and not self.noise.usable.any():
             self.noise = None  # no model has an overdetermined relative orientation
         # a block formed from one measurement per photo and point (postcal form): the models
-        # that share a photo share its image noise (postcal.photo_noise)
+        # that share a photo share its image noise (postcal.adjustment.photo_noise)
         self.photos = (photo_noise(block, geom, cfg.model.y_convention)
                        if self.noise is not None and formed_from_photos(block) else None)
         sd_xy, sd_z = model_sd(cfg)
@@ -216,7 +216,7 @@ class Rigorous:
         self.test_control()
 
     def test_control(self) -> None:
-        """Data snooping of the control (:mod:`postcal.control_tests`) in the self-calibrating
+        """Data snooping of the control (:mod:`postcal.adjustment.control_tests`) in the self-calibrating
         adjustment of the whole block; a rejected point leaves the datum of every solution."""
         est = self.cfg.estimation
         if not self.ctrl or not est.snooping:
@@ -316,7 +316,7 @@ class Rigorous:
 
     def _converged(self, converged: bool, what: str, iterations: int, obs: Observations,
                    state: State) -> None:
-        """Keep what did not converge (:mod:`postcal.geometry_checks`): never a result."""
+        """Keep what did not converge (:mod:`postcal.adjustment.geometry_checks`): never a result."""
         if not converged:
             msg = not_converged(what, iterations, self.block, obs, state)
             if msg not in self.unconverged:

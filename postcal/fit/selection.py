@@ -17,7 +17,16 @@ import numpy as np
 from scipy.special import stdtrit
 
 from ..config import ANGLE_UNITS, Config
-from ..core.estimation import (
+from ..core.parameters import (
+    Parameterisation,
+    base_names,
+    named_column,
+    paper_nine,
+    parameterisation,
+    unit_of,
+)
+from ..core.records import ParameterResult, Status
+from ..stats.estimation import (
     Estimate,
     Normals,
     StackedEstimate,
@@ -27,15 +36,6 @@ from ..core.estimation import (
     solve_normals,
     t_critical,
 )
-from ..core.parameters import (
-    Parameterisation,
-    base_names,
-    named_column,
-    paper_nine,
-    parameterisation,
-    unit_of,
-)
-from ..records import ParameterResult, Status
 
 __all__ = ["Setup", "choose", "parameter_table", "parameter_tables", "with_leakage"]
 

@@ -11,7 +11,7 @@ over a leading group axis.  A second pass over the rows gives the normalised res
 redundancy numbers of the snooping test.
 
 :func:`axis_normals` and :func:`first_test` are the two row passes; :func:`estimate_stacked`
-is :func:`postcal.pipeline._estimate` for many fits at once.
+is :func:`postcal.fit.solve._estimate` for many fits at once.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.estimation import Normals, stacked_solve_normals
-from ..results import Solution
+from ..report.results import Solution
+from ..stats.estimation import Normals, stacked_solve_normals
 from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage
 from .statistics import global_test, variance_estimated
@@ -186,7 +186,7 @@ def _rms(D: np.ndarray) -> tuple[float, float, float]:
 def estimate_fits(labels: list[str], fits: list[Fit], strips: list[tuple[str, ...]], rows: Rows,
                   setup: Setup, truncation: float,
                   one: Callable[[int], Solution]) -> list[Solution]:
-    """The solutions of many fits (``postcal.pipeline._estimate`` of each), the fits that
+    """The solutions of many fits (``postcal.fit.solve._estimate`` of each), the fits that
     were solved together (their ``axes`` known, their parameter set chosen) by one batched
     solve per parameter set; ``one(i)`` solves fit i on its own (the others).
 

@@ -15,7 +15,10 @@ from typing import Any
 import numpy as np
 
 from ..config import Config
-from ..core.estimation import (
+from ..core.records import GlobalTest, Reliability
+from ..errors import CongruencyWarning
+from ..report.results import Congruency
+from ..stats.estimation import (
     BETA0,
     MULTIPLE_TESTS,
     FTest,
@@ -31,9 +34,6 @@ from ..core.estimation import (
     snooping_truncation,
     stacked_rank,
 )
-from ..errors import CongruencyWarning
-from ..records import GlobalTest, Reliability
-from ..results import Congruency
 from .fitter import Rows
 from .selection import Setup, choose
 
@@ -63,7 +63,7 @@ def global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
     p < alpha (too small a sigma0 fails as well as too large a one).
 
     tau (``truncation``) is the mean square of the residuals that data snooping keeps of clean
-    data (:func:`~postcal.core.estimation.snooping_truncation`, 0.9954 at snooping_alpha 0.001; 1
+    data (:func:`~postcal.stats.estimation.snooping_truncation`, 0.9954 at snooping_alpha 0.001; 1
     without snooping): the pairs it removes as false alarms are the largest, and on 10^5
     observations the 0.5 % they take from Omega would fail the test of correct sd.
 

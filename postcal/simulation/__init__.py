@@ -16,9 +16,7 @@ intersection), simulated to one of two depths:
 
 from __future__ import annotations
 
-from .layout import truth_document
-from .models import BlockSpec, deform_model, simulate_block
-from .orientation import (
+from ..formation.orientation import (
     bundle_rotvecs,
     coplanarity,
     coplanarity_jacobian,
@@ -27,6 +25,8 @@ from .orientation import (
     relative_orientation,
     ro_errors,
 )
+from .layout import truth_document
+from .models import BlockSpec, deform_model, simulate_block
 from .photos import (
     RO,
     Flight,

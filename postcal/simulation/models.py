@@ -26,6 +26,7 @@ import pandas as pd
 
 from ..core.geometry import model_frames
 from ..core.parameters import UM_PER_MM, base_names, p_basis, row_positions
+from ..formation.orientation import intersect
 from .layout import (
     Surface,
     flat,
@@ -38,7 +39,6 @@ from .layout import (
     to_ground,
     truth_document,
 )
-from .orientation import intersect
 
 
 def deform_model(q: np.ndarray, b: float, f: float, u: dict[str, float], x_node: float,

@@ -36,9 +36,10 @@ from ..core.block import Control
 from ..core.parameters import RO_NAMES, UM_PER_MM, FloatArray, lagrange_rows, row_positions
 from ..core.rotations import rodrigues, similarity
 from ..errors import InputError
-from ..pipeline import adjust_block
-from ..reading import block_from_table
-from ..results import AdjustResult
+from ..fit.solve import adjust_block
+from ..formation.orientation import intersect, project, relative_orientation, ro_errors
+from ..io.reading import block_from_table
+from ..report.results import AdjustResult
 from ..settings import key, overlay
 from .layout import (
     flight_order,
@@ -51,7 +52,6 @@ from .layout import (
     to_ground,
     truth_document,
 )
-from .orientation import intersect, project, relative_orientation, ro_errors
 
 RO = RO_NAMES  # the orientation parameters, in the order of the model
 
@@ -328,7 +328,7 @@ class Simulation:
     adjustment: AdjustResult  # the simulated block adjustment
 
     def control_points(self) -> Control:
-        """control.csv as the :class:`~postcal.adjustment.Control` that read_control would give."""
+        """control.csv as the :class:`~postcal.adjustment.adjust.Control` that read_control would give."""
         return _control_of(self.control)
 
 

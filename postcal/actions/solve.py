@@ -1,0 +1,122 @@
+"""The solve action, once for ``postcal solve`` and ``postcal batch``: read a block (and its
+control), solve it, correct it, write its outputs.
+
+:func:`solve_file` reads, solves (:func:`postcal.fit.solve.solve`, its warnings kept in the
+report and the summary, not printed) and corrects (:func:`postcal.core.correction.corrected_table`:
+the rows of rejected tie pairs and rows outside their model written uncorrected and flagged);
+:func:`write_outputs` writes what was asked for: the corrected block, the JSON report (with the
+count of uncorrected rows), the adjusted points and the figures.  How a file or folder reaches
+its place is the caller's: the command writes through its output plan, the batch replaces each
+output atomically.
+
+The solver and the JSON writer are looked up on their modules at each call (``pipeline.solve``,
+``reading.write_json``): tests replace them there to make a block fail.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import pandas as pd
+
+from ..config import Config
+from ..core.block import KINDS, Block
+from ..core.correction import FLAG_COLUMN, corrected_table, flag_counts
+from ..errors import naming
+from ..fit import solve as pipeline
+from ..io import reading
+from ..report.figures import write_report
+from ..report.results import AdjustResult, SolveResult
+from ..report.text import render_text
+
+PathLike = str | os.PathLike[str]
+Source = PathLike | IO[str]
+# put(target, write): write the output at ``target`` by calling ``write`` with the path to
+# write to (the target itself, or a temporary path the caller moves into place)
+Put = Callable[[PathLike, Callable[[PathLike], Any]], None]
+
+
+def read_settings(paths: Sequence[PathLike | None] = (),
+                  overrides: dict[str, dict[str, Any]] | None = None) -> Config:
+    """The configuration: the files in order, each overlaid on the ones before (None: none),
+    then ``overrides`` (sections of keys, as the command-line options give them)."""
+    cfg = Config()
+    for path in paths:
+        cfg = reading.read_config(path, base=cfg)
+    return cfg.with_overrides(**overrides) if overrides else cfg
+
+
+@dataclass(frozen=True)
+class Solved:
+    """A solved block and its corrected table."""
+
+    block: Block
+    result: SolveResult
+    corrected: pd.DataFrame  # the input rows corrected (block.csv schema plus dx, dy, dz, flag)
+    uncorrected: dict[str, int]  # rows written uncorrected, by reason
+
+    def report(self) -> dict[str, Any]:
+        """The JSON report (report.json)."""
+        return dict(self.result.to_dict(), uncorrected_rows=self.uncorrected)
+
+    def summary(self, full: bool | None = None) -> str:
+        """The printed summary, with the rows left uncorrected."""
+        doc = dict(self.result.to_dict(figures=False), uncorrected_rows=self.uncorrected)
+        return render_text(doc, full)
+
+
+def solve_file(block: Source, cfg: Config, method: str = "rigorous",
+               control: Source | None = None, unconverged: bool = False) -> Solved:
+    """Read ``block`` (and ``control``, rigorous method), solve and correct it.  Errors of the
+    computation name the block file; an adjustment that did not converge is one
+    (``unconverged``: solved and corrected anyway, marked in the report)."""
+    data = reading.read_block(block)
+    ctrl = reading.read_control(control, data) if control is not None else None
+    with warnings.catch_warnings(), naming(data.source):
+        warnings.simplefilter("ignore")  # they are in the report and the summary
+        result = pipeline.solve(data, cfg, method=method, control=ctrl,
+                                **({"unconverged": True} if unconverged else {}))
+    corrected = corrected_table(data, result.corrections, result.blunders)
+    return Solved(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()))
+
+
+def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:
+    """The adjusted points (point, kind, models, x, y, z)."""
+    kind = pd.Series(block.kind).groupby(block.row_point).max().to_numpy()
+    table: pd.DataFrame = pd.DataFrame({"point": result.point_ids, "kind": [KINDS[k] for k in kind],
+                                        "models": result.n_models, "x": result.points[:, 0],
+                                        "y": result.points[:, 1], "z": result.points[:, 2]})
+    return table
+
+
+def _in_place(target: PathLike, write: Callable[[PathLike], Any]) -> None:
+    write(target)
+
+
+def write_outputs(solved: Solved, corrected: PathLike | None = None,
+                  report: PathLike | None = None, points: PathLike | None = None,
+                  figures: PathLike | None = None, put_file: Put = _in_place,
+                  put_folder: Put = _in_place) -> Path | None:
+    """Write the outputs asked for, in this order: the corrected block, the report, the points
+    (rigorous method: after correction and re-adjustment), the figures with report.html.
+    Returns the path of report.html (None without ``figures``)."""
+    if corrected is not None:
+        put_file(corrected, lambda p: reading.write_csv(p, solved.corrected))
+    doc = solved.report() if report is not None or figures is not None else {}
+    if report is not None:
+        put_file(report, lambda p: reading.write_json(p, doc))
+    if points is not None:
+        after = solved.result.adjustment_after
+        if after is None:
+            raise ValueError("the adjusted points need the rigorous method")
+        put_file(points, lambda p: reading.write_csv(p, points_table(solved.block, after)))
+    if figures is None:
+        return None
+    pages: list[Path] = []
+    put_folder(figures, lambda p: pages.append(write_report(doc, Path(p))[0]))
+    return Path(figures) / pages[0].name

@@ -1,0 +1,1 @@
+"""The independent-model block adjustment, plain or self-calibrating, and its tests."""

@@ -1,0 +1,156 @@
+"""Degenerate model geometry and adjustments that do not converge (docs/method.md section 6.6).
+
+Before adjusting: a model whose points cannot fix its similarity (fewer than three points, or
+its points coincident or on one line) is refused, by id, with exit status 1 (a singular
+adjustment, as a model not tied to the rest always was): its rotation about the line is not
+determined, and an adjustment of it wanders (in one such block sigma0 came out 340 and the
+residuals 26 m).  The points counted are those that enter the adjustment (seen in two models
+or controlled); a model tied to two or more others whose points other than the projection
+centres lie on one line is refused as well (its centres alone would hold its roll; an end model
+of a strip, tied by one line of points and a centre to its neighbour, is how strips are built).
+
+After adjusting: an adjustment that did not converge is an error (exit status 1) naming the
+models with the largest residuals; nothing is written unless asked for.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..core.block import KIND_PC, MAX_LISTED, Block
+from ..errors import ComputationError
+
+if TYPE_CHECKING:  # the adjustment (and scipy.sparse) only where it runs: not for the direct method
+    from .adjust import Observations, State
+
+__all__ = ["COLLINEAR", "check_models", "degenerate_models", "not_converged", "worst_models"]
+
+# the second principal extent of a model's points below COLLINEAR times the first: on a line
+# (a point 1 m off a line of 1 km); the first below COINCIDENT times the block extent: one place
+COLLINEAR = 1e-3
+COINCIDENT = 1e-9
+
+
+def degenerate_models(block: Block, rows: np.ndarray | None = None,
+                      controlled: np.ndarray | None = None, few: bool = True
+                      ) -> list[tuple[int, str]]:
+    """Models whose entering points cannot fix a similarity: (model index, reason).
+
+    Parameters
+    ----------
+    block : Block
+    rows : array of int, optional
+        The rows of the adjustment (default every row).
+    controlled : array of int, optional
+        Block point indices that are controlled (they enter even when seen in one model).
+    few : bool
+        Also the models with fewer than three such points (False: only the points on a line
+        or coincident).
+
+    Returns
+    -------
+    list of (int, str)
+        The model and why: "n point(s)", "coincident points" or "points on a line" (the
+        ratio s2 / s1 of the principal extents, s_i the singular values of the centred points).
+    """
+    rows = np.arange(block.kind.size) if rows is None else np.asarray(rows)
+    P = block.point_ids.size
+    pts = block.row_point[rows]
+    seen = np.bincount(pts, minlength=P)
+    enter = seen[pts] >= 2
+    if controlled is not None and controlled.size:
+        ctl = np.zeros(P, dtype=bool)
+        ctl[controlled] = True
+        enter |= ctl[pts]
+    used = rows[enter]
+    extent = max(float(np.ptp(block.xyz, axis=0).max()), 1.0)
+    n_all, s_all = _extents(block, used)
+    ground = used[block.kind[used] != KIND_PC]
+    n_gnd, s_gnd = _extents(block, ground)
+    # the other models each model shares ground points with: an end model of a strip shares one
+    # line of points (and a projection centre) with its neighbour, which is how strips are
+    # built; a model whose points on two or more sides lie on one line is degenerate
+    others = _neighbours(block, ground)
+    out: list[tuple[int, str]] = []
+    for m in np.unique(block.row_model[rows]):
+        if n_all[m] < 3:
+            if few:
+                    out.append((int(m), f"{int(n_all[m])} point(s) shared with other models or "
+                                    "controlled"))
+        elif s_all[m, 0] <= COINCIDENT * extent:
+            out.append((int(m), "its points coincide"))
+        elif s_all[m, 1] <= COLLINEAR * s_all[m, 0]:
+            out.append((int(m), f"its points lie on a line (s2/s1 = {s_all[m, 1] / s_all[m, 0]:.1e})"))
+        elif n_gnd[m] >= 3 and others[m] >= 2 and s_gnd[m, 1] <= COLLINEAR * s_gnd[m, 0]:
+            out.append((int(m), "its points other than the projection centres lie on a line "
+                                f"(s2/s1 = {s_gnd[m, 1] / max(s_gnd[m, 0], 1e-300):.1e})"))
+    return out
+
+
+def _neighbours(block: Block, rows: np.ndarray) -> np.ndarray:
+    """(M,) the number of other models each model shares a point of ``rows`` with."""
+    mp = np.unique(np.column_stack([block.row_point[rows], block.row_model[rows]]), axis=0)
+    p, k = mp[:, 0], mp[:, 1]  # sorted by point
+    cnt = np.bincount(p, minlength=block.point_ids.size)[p]  # models of the row's point
+    first = np.searchsorted(p, p)  # first entry of the row's point
+    # every (model, other model of the same point): each entry against its point's entries
+    i = np.repeat(np.arange(p.size), cnt)
+    j = first[i] + (np.arange(i.size) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    links = np.unique(np.column_stack([k[i], k[j]])[k[i] != k[j]], axis=0)
+    out: np.ndarray = np.bincount(links[:, 0], minlength=block.n_models) if links.size else \
+        np.zeros(block.n_models, dtype=int)
+    return out
+
+
+def _extents(block: Block, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of each model (M,) and the principal extents (M, 3) of their centred coordinates,
+    descending: the singular values s1 >= s2 >= s3, m."""
+    M = block.n_models
+    k = block.row_model[rows]
+    x = block.xyz[rows]
+    cnt = np.bincount(k, minlength=M)
+    mean = np.column_stack([np.bincount(k, x[:, i], M) for i in range(3)]) / np.maximum(cnt, 1)[:, None]
+    d = x - mean[k]
+    S = np.zeros((M, 3, 3))
+    np.add.at(S, k, d[:, :, None] * d[:, None, :])
+    s: np.ndarray = np.sqrt(np.clip(np.linalg.eigvalsh(S), 0.0, None))[:, ::-1]
+    return cnt, s
+
+
+def check_models(block: Block, rows: np.ndarray | None = None,
+                 controlled: np.ndarray | None = None, few: bool = True) -> None:
+    """Refuse a block with a degenerate model (:func:`degenerate_models`): a
+    :class:`~postcal.errors.ComputationError` (exit status 1, as every singular adjustment)
+    naming the models by id and what to do."""
+    bad = degenerate_models(block, rows, controlled, few)
+    if not bad:
+        return
+    listed = "; ".join(f"model {block.model_ids[m]}: {why}" for m, why in bad[:MAX_LISTED])
+    more = f" and {len(bad) - MAX_LISTED} more" if len(bad) > MAX_LISTED else ""
+    raise ComputationError(
+        f"{block.source}: the block adjustment is singular: {len(bad)} model(s) cannot fix their "
+        "similarity (at least three points shared with other models or controlled, not on one "
+        f"line, are needed): {listed}{more}; check their coordinates and point ids, or remove "
+        "these models from the block file")
+
+
+def worst_models(block: Block, obs: Observations, state: State, n: int = 3) -> list[tuple[str, float]]:
+    """The ``n`` models of the adjustment with the largest residual RMS (model id, m)."""
+    y = state.observed(obs)
+    v = state.place(obs, y) - state.X[obs.point]
+    M = obs.n_models
+    cnt = np.maximum(np.bincount(obs.model, minlength=M), 1)
+    rms = np.sqrt(np.bincount(obs.model, (v * v).sum(axis=1), M) / cnt)
+    ids = np.unique(block.row_model[obs.rows])  # block model index of each local model
+    order = np.argsort(-rms, kind="stable")[:n]
+    return [(str(block.model_ids[ids[i]]), float(rms[i])) for i in order]
+
+
+def not_converged(what: str, iterations: int, block: Block, obs: Observations,
+                  state: State) -> str:
+    """'<what> did not converge in N iterations; largest residual RMS in models A (x m), ...'."""
+    worst = ", ".join(f"{m} ({v:.3g} m)" for m, v in worst_models(block, obs, state))
+    return (f"{what} did not converge in {iterations} iterations; largest residual RMS in "
+            f"model(s) {worst}")

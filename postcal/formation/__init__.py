@@ -1,0 +1,1 @@
+"""Model formation from image measurements: relative orientation and intersection."""

@@ -1,0 +1,1 @@
+"""Linear algebra of the sparse normal equations: factorisations and their records."""

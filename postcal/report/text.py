@@ -1,0 +1,606 @@
+"""The human report, rendered from the JSON report mapping alone (angles rad -> display unit).
+
+Conventions (docs/cli.md): every line at most :data:`WIDTH` characters; a value with its sd is
+written with the decimals of the sd at two significant digits (``19.10(0.11)``); sigma0 and
+other ratios with three decimals; lengths on screen in mm with one decimal.  Blocks of more
+than :data:`COMPACT_STRIPS` strips get a compact summary (block result, the strips that fail a
+test, the worst blunders, counts) unless ``full`` is asked for.
+"""
+
+from __future__ import annotations
+
+import math
+import textwrap
+from collections.abc import Mapping
+from typing import Any
+
+from ..config import ANGLE_UNITS
+from ..core.parameters import RO_NAMES
+from ..core.records import (
+    Blunder,
+    ComponentsRecord,
+    GlobalTest,
+    ParameterResult,
+    Reliability,
+    SolutionRecord,
+    SolverRecord,
+)
+
+CORRELATION_SHOWN = 0.5
+WIDTH = 100  # screen width of every line of a summary
+COMPACT_STRIPS = 12  # more strips than this: compact summary unless full
+SHOWN_STRIPS = 10  # compact: at most this many flagged strips in the strip table
+SHOWN_BLUNDERS = 10  # compact: the worst blunders listed (full: 20)
+SHOWN_IDS = 8  # ids listed before "and N more"
+
+
+def display_scale(unit: str, angle_unit: str) -> tuple[float, str]:
+    return (ANGLE_UNITS[angle_unit], angle_unit) if unit == "rad" else (1.0, unit)
+
+
+def decimals(sd: float | None, digits: int = 2) -> int:
+    """Decimals that show ``sd`` with ``digits`` significant digits (0 to 6).
+
+    Parameters
+    ----------
+    sd : float or None
+        A standard deviation (display unit); None or 0 gives 3 decimals.
+    digits : int
+        Significant digits of the sd.
+
+    Returns
+    -------
+    int
+        Number of decimals for the sd and for the value it belongs to.
+    """
+    if sd is None or not math.isfinite(sd) or sd <= 0:
+        return 3
+    return max(0, min(6, digits - 1 - math.floor(math.log10(sd))))
+
+
+def value_sd(value: float | None, sd: float | None) -> str:
+    """``value(sd)`` with the decimals of the sd (``-`` without a value).
+
+    Parameters
+    ----------
+    value, sd : float or None
+        In the display unit.
+
+    Returns
+    -------
+    str
+        E.g. ``19.10(0.11)``, ``-8.7(3.8)``, ``5.2`` without an sd.
+    """
+    if value is None:
+        return "-"
+    d = decimals(sd)
+    return f"{value:.{d}f}" + ("" if sd is None else f"({sd:.{d}f})")
+
+
+def ratio(v: float | None) -> str:
+    """sigma0 and other dimensionless ratios: three decimals (``-`` for None)."""
+    return "-" if v is None else f"{v:.3f}"
+
+
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """``1 strip``, ``2 strips``."""
+    return f"{n} {word if n == 1 else (many or word + 's')}"
+
+
+def id_list(ids: list[str], shown: int = SHOWN_IDS) -> str:
+    """At most ``shown`` ids, then ``and N more``."""
+    ids = [str(i) for i in ids]
+    if len(ids) <= shown:
+        return ", ".join(ids)
+    return ", ".join(ids[:shown]) + f" and {len(ids) - shown} more"
+
+
+def wrap(text: str, indent: str = "  ", hang: str = "    ") -> list[str]:
+    """One logical line wrapped to :data:`WIDTH` (continuation lines indented further)."""
+    return textwrap.wrap(text, WIDTH, initial_indent=indent, subsequent_indent=hang,
+                         break_on_hyphens=False, break_long_words=True) or [indent]
+
+
+def _num(v: float | None, width: int = 10, digits: int = 3) -> str:
+    return f"{'-':>{width}}" if v is None else f"{v:>{width}.{digits}f}"
+
+
+def _xyz(d: Mapping[str, float]) -> str:
+    return "  ".join(f"{k} {1000 * v:8.1f}" for k, v in d.items())
+
+
+def _note(text: str) -> str:
+    """A note to be put in parentheses: its own parentheses become commas."""
+    return text.replace(" (", ", ").replace("(", "").replace(")", "")
+
+
+def render_parameters(params: tuple[ParameterResult, ...], angle_unit: str) -> list[str]:
+    """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing.
+
+    Value and sd have the decimals of the sd (two significant digits); t one decimal.
+    """
+    lines = [f"  {'name':<8}{'value':>11}{'sd':>10}{'t':>8}  {'unit':<6}status  (* significant)"]
+    for p in params:
+        k, unit = display_scale(p.unit, angle_unit)
+        val = None if p.value is None else p.value * k
+        sd = None if p.sigma is None else p.sigma * k
+        d = decimals(sd)
+        t = p.t_value
+        star = "*" if p.significant else " "
+        sval = "-" if val is None else f"{val:.{d}f}"
+        ssd = "-" if sd is None else f"{sd:.{d}f}"
+        st = "-" if t is None else f"{t:.1f}"
+        first = f"  {p.name:<8}{sval:>11}{ssd:>10}{st:>8}{star} {unit:<6}{p.status.value}"
+        note = _note(p.note) if p.note else ""
+        if note and len(first) + 3 + len(note) <= WIDTH:
+            lines.append(f"{first} ({note})")
+        else:
+            lines.append(first)
+            if note:
+                lines += wrap(f"({note})", " " * 12, " " * 12)
+    return lines
+
+
+def render_correlations(corr: dict[str, Any]) -> list[str]:
+    names, C = corr["names"], corr["matrix"]
+    pairs = [(names[i], names[j], C[i][j]) for i in range(len(names))
+             for j in range(i + 1, len(names)) if abs(C[i][j]) > CORRELATION_SHOWN]
+    if not pairs:
+        return [f"  none above {CORRELATION_SHOWN}"]
+    pairs.sort(key=lambda x: -abs(x[2]))
+    return pack([f"C({a}, {b}) {c:+.2f}" for a, b, c in pairs])
+
+
+def pack(cells: list[str], sep: str = ";  ", indent: str = "  ") -> list[str]:
+    """Cells joined by ``sep`` into lines of at most :data:`WIDTH`, never breaking a cell."""
+    lines, cur = [], ""
+    for c in cells:
+        if cur and len(indent) + len(cur) + len(sep) + len(c) > WIDTH:
+            lines.append(indent + cur)
+            cur = c
+        else:
+            cur = c if not cur else cur + sep + c
+    return lines + ([indent + cur] if cur else [])
+
+
+def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
+    """A solution's statistics, parameters and correlations."""
+    rec = SolutionRecord.from_dict(sol)
+    lines = [f"[[Statistics]] {label}",
+             f"  tie pairs {rec.tie_pairs}, observations {rec.observations}, "
+             f"degrees of freedom {rec.dof}",
+             f"  sigma0 a posteriori {ratio(rec.sigma0)} (unit weight: the a priori sd of DX, "
+             "DY, DZ have weight 1)",
+             f"  discrepancy RMS before (mm)  {_xyz(rec.rms_before)}",
+             f"  discrepancy RMS after  (mm)  {_xyz(rec.rms_after)}"]
+    if rec.global_test is not None:
+        lines += wrap(rec.global_test.summary())
+    if rec.message:
+        lines += wrap(f"no estimate: {rec.message}")
+    if rec.estimability is not None:
+        e = rec.estimability
+        lines.append(f"  estimability: rank {e['rank']}; smallest relative singular value "
+                     f"{e['relative_singular_values'][0]:.2g}")
+    lines += ["[[Parameters]]"] + render_parameters(rec.parameters, angle_unit)
+    lines += [f"[[Correlations]] above {CORRELATION_SHOWN}"] + render_correlations(
+        dict(rec.correlations))
+    return "\n".join(lines)
+
+
+def solutions(report: dict[str, Any]) -> dict[str, SolutionRecord]:
+    """The strip solutions of a solve report, typed, by strip id."""
+    return {sid: SolutionRecord.from_dict(sol) for sid, sol in report["strips"].items()}
+
+
+def strip_flags(report: dict[str, Any]) -> dict[str, str]:
+    """The strips that fail a test, worst first, with what failed.
+
+    A strip fails when the congruency test rejected it or found it not congruent with the rest,
+    or when its global test failed; congruency failures come first, then by how far sigma0 is
+    from the a priori sd.
+
+    Parameters
+    ----------
+    report : dict
+        A solve report mapping.
+
+    Returns
+    -------
+    dict
+        Strip id -> reason, ordered worst first.
+    """
+    c = report.get("congruency") or {}
+    rejected = list(c.get("rejected") or [])
+    bad: list[tuple[tuple[int, float], str, str]] = []
+    for sid, sol_dict in report["strips"].items():
+        why, key = [], (2, 0.0)
+        t = (c.get("strips") or {}).get(sid)
+        if sid in rejected:
+            why.append("F: rejected by the congruency test")
+            key = (0, float(rejected.index(sid)))
+        elif t and t.get("F") is not None and not t.get("congruent", True):
+            why.append(f"F: not congruent, p = {t['p_value']:.2g}")
+            key = (1, t["p_value"])
+        # the global test alone (the strip's parameters are not read: 1000s of strips)
+        gd = sol_dict.get("global_test")
+        g = None if gd is None else GlobalTest.from_dict(gd)
+        if g is not None and g.failed:
+            why.append(f"chi2: global test failed, p = {g.p_value:.2g}")
+            if key[0] == 2:
+                key = (2, -abs(math.log(max(g.sigma0_ratio or sol_dict.get("sigma0") or 1,
+                                            1e-9))))
+        if why:
+            bad.append((key, sid, "; ".join(why)))
+    bad.sort(key=lambda x: x[0])
+    return {sid: why for _, sid, why in bad}
+
+
+def strip_table(report: dict[str, Any], angle_unit: str, strips: list[str] | None = None,
+                 flags: dict[str, str] | None = None) -> list[str]:
+    """Strip, pairs, sigma0, test flag and the parameters as value(sd), split into blocks of
+    columns that fit :data:`WIDTH` (angles, then p terms)."""
+    sel = list(report["strips"]) if strips is None else strips
+    sols = {sid: SolutionRecord.from_dict(report["strips"][sid]) for sid in sel}
+    names = SolutionRecord.from_dict(report["block"]).unknowns
+    for sid in sel:
+        names += [n for n in sols[sid].unknowns if n not in names]
+    if not sel:
+        return ["  none"]
+    idw = max(5, *(len(str(s)) for s in sel)) + 1
+    cell = 14
+    per_line = max(1, (WIDTH - 2 - idw - 6 - 8 - 7) // cell)
+    groups = [[n for n in names if n in RO_NAMES], [n for n in names if n not in RO_NAMES]]
+    chunks = [g[i:i + per_line] for g in groups for i in range(0, len(g), per_line) if g]
+    flags = flags or {}
+    lines = []
+    for ci, chunk in enumerate(chunks):
+        if ci:
+            lines.append("")
+        lines.append(f"  {'strip':<{idw}}{'pairs':>6}{'sigma0':>8}{'fails':>7}"
+                     + "".join(f"{n:>{cell}}" for n in chunk))
+        for sid in sel:
+            sol = sols[sid]
+            cells = []
+            for n in chunk:
+                p = sol.parameter(n)
+                if p is None or p.value is None:
+                    cells.append(f"{'-':>{cell}}")
+                    continue
+                k, _ = display_scale(p.unit, angle_unit)
+                txt = value_sd(p.value * k, None if p.sigma is None else p.sigma * k)
+                cells.append(f"{txt:>{cell}}")
+            flag = ",".join(w.split(":")[0] for w in flags[sid].split("; ")) if sid in flags else "ok"
+            lines.append(f"  {str(sid):<{idw}}{sol.tie_pairs:>6}{ratio(sol.sigma0):>8}"
+                         f"{flag:>7}" + "".join(cells))
+    return lines
+
+
+def _congruency(c: dict[str, Any] | None, n_strips: int, full: bool) -> list[str]:
+    if c is None:
+        return ["  one strip: nothing to compare"]
+    o = c["overall"]
+    lines = wrap(f"common set {', '.join(c['parameters'])}")
+    if o["F"] is None:
+        lines.append(f"  overall: not testable (df {o['df1']}, {o['df2']})")
+    else:
+        verdict = "congruent" if o["congruent"] else "NOT congruent"
+        lines.append(f"  overall F({o['df1']}, {o['df2']}) = {o['F']:.3f}, p = {o['p_value']:.2g}: "
+                     f"{verdict} at alpha {o['alpha']}")
+    mt = c.get("multiple_testing")
+    if mt and mt.get("procedure"):
+        lines += wrap(f"each strip against the rest: {mt['controls']} at alpha {mt['alpha']} over "
+                      f"the strips tested, {plural(mt['rounds'], 'round')}; p adjusted in brackets")
+    tested = {sid: t for sid, t in c["strips"].items() if t["F"] is not None}
+    bad = {sid: t for sid, t in tested.items() if not t["congruent"]}
+    shown = tested if full else dict(sorted(bad.items(), key=lambda kv: kv[1]["p_value"])[:SHOWN_STRIPS])
+    for sid, t in shown.items():
+        verdict = "congruent" if t["congruent"] else "NOT congruent"
+        adj = f" [{t['p_adjusted']:.2g}]" if t.get("p_adjusted") is not None else ""
+        lines.append(f"  strip {sid} against the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
+                     f"p = {t['p_value']:.2g}{adj}: {verdict}")
+    if not full and tested:
+        lines.append(f"  {plural(len(tested), 'strip')} tested one by one against the rest, "
+                     f"{len(bad)} not congruent" + (f", the worst {len(shown)} shown above"
+                                                    if len(shown) < len(bad) else ""))
+    if c["rejected"]:
+        fin = c["final"]
+        rest = "" if fin.get("F") is None else (f"; the rest: F({fin['df1']}, {fin['df2']}) = "
+                                               f"{fin['F']:.3f}, p = {fin['p_value']:.2g}")
+        lines += wrap(f"rejected, least congruent first: {id_list(c['rejected'])}{rest}")
+    by_reason: dict[str, list[str]] = {}
+    for sid, why in c["excluded"].items():
+        by_reason.setdefault(why, []).append(sid)
+    for why, ids in by_reason.items():
+        if full:
+            lines += wrap(f"not tested ({why}): {', '.join(ids)}")
+        else:
+            lines += wrap(f"{plural(len(ids), 'strip')} not tested ({why}): {id_list(ids)}")
+    used = c["strips_used"]
+    if len(used) == n_strips:
+        lines.append(f"  block-wide from all {plural(n_strips, 'strip')}")
+    else:
+        left = [s for s in c["strips_tested"] + list(c["excluded"]) if s not in used]
+        lines += wrap(f"block-wide from {len(used)} of {plural(n_strips, 'strip')}"
+                      + (f"; left out: {id_list(left) if not full else ', '.join(left)}"
+                         if left else ""))
+    return lines
+
+
+def render_text(report: dict[str, Any], full: bool | None = None) -> str:
+    """The printed summary of a solve report.
+
+    Parameters
+    ----------
+    report : dict
+        The JSON report mapping of ``postcal solve``.
+    full : bool or None
+        True: every table in full; False: compact; None: compact above
+        :data:`COMPACT_STRIPS` strips.
+
+    Returns
+    -------
+    str
+        Lines of at most :data:`WIDTH` characters.
+    """
+    unit = report["config"]["display"]["angle_unit"]
+    c, p = report["counts"], report["p_field"]
+    n_strips = len(report["strips"])
+    if full is None:
+        full = n_strips <= COMPACT_STRIPS
+    pairs = report["config"]["estimation"]["pairs"]
+    lines = [f"postcal solve, {report['method']} method: {report['source']}"]
+    for note in report.get("notes", []):
+        lines += wrap(note)
+    lines += ["", "[[Input]]"]
+    lines += wrap(f"{c['rows']} rows: {plural(c['strips'], 'strip')}, {plural(c['models'], 'model')}, "
+                  f"{plural(c['points'], 'point')}; rows by kind: {c['tie']} tie, {c['control']} "
+                  f"control, {c['check']} check, {c['pc']} projection centre")
+    lines += wrap(f"tie pairs: {c['pairs_same_strip']} same-strip, {c['pairs_cross_strip']} "
+                  f"cross-strip, block-wide uses {pairs}; {c['pc_pairs']} projection-centre pairs "
+                  "carry no deformation and are not used")
+    lines.append(f"  model points seen in one model only: {c['points_in_one_model']} (kept, not used)")
+    lines += wrap(f"p field: x_n = {p['x_node']:.2f} mm, rows at y = "
+                  + ", ".join(f"{y:+.2f}" for y in p["y_nodes"]) + " mm")
+    flags = strip_flags(report)
+    head = f"[[Strips]] same-strip pairs; angles in {unit}, p in um; value(sd)"
+    if full:
+        lines += ["", head] + strip_table(report, unit, None, flags)
+        if flags:
+            lines.append("  fails: F the congruency test, chi2 the strip's global test")
+    else:
+        shown = list(flags)[:SHOWN_STRIPS]
+        lines += ["", head + "; only strips that fail a test"]
+        n_f = sum("F:" in w for w in flags.values())
+        n_g = sum("chi2:" in w for w in flags.values())
+        lines += wrap(f"{len(flags)} of {plural(n_strips, 'strip')} fail a test ({n_f} the congruency "
+                      f"F test, {n_g} their global chi2 test)"
+                      + (f", the worst {len(shown)} shown" if len(shown) < len(flags) else "")
+                      + "; every strip: --full or postcal report")
+        if shown:
+            lines += strip_table(report, unit, shown, flags)
+    lines += ["", "[[Congruency]]"] + _congruency(report["congruency"], n_strips, full)
+    lines += ["", render_solution("block", report["block"], unit)]
+    vc = (report.get("variance_components") or {}).get("block")
+    if vc:
+        lines += wrap(ComponentsRecord.from_dict(vc).summary(), "")
+    corr = report["correction"]
+    lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
+              + _xyz(corr["max_abs"])]
+    if left := uncorrected(report):
+        lines += wrap(left + " (column correction_flag of the corrected file)")
+    lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(report, full)
+    lines += control_lines(report.get("control_tests"))
+    if report.get("unconverged"):
+        lines += ["", "[[Convergence]] NOT converged: written on request (--write-unconverged)"]
+        for u in report["unconverged"]:
+            lines += wrap(u)
+    if "adjustment" in report:
+        lines += ["", "[[Adjustment]] independent models, before and after the correction"]
+        lines += _before_after(report["adjustment"])
+        if report.get("solver"):
+            lines += wrap(SolverRecord.from_dict(report["solver"]).summary())
+    if report["warnings"]:
+        lines += ["", "[[Warnings]]"]
+        for w in (report["warnings"] if full else grouped_warnings(report["warnings"])):
+            lines += wrap(w)
+    return "\n".join(lines) + "\n"
+
+
+def uncorrected(report: dict[str, Any]) -> str:
+    """'N rows left uncorrected: blunder a, outside model b', or '' where none are."""
+    counts = report.get("uncorrected_rows") or {}
+    total = sum(counts.values())
+    if not total:
+        return ""
+    parts = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in counts.items() if v)
+    return f"{plural(total, 'row')} left uncorrected: {parts}"
+
+
+def grouped_warnings(warnings: list[str], at_least: int = 4) -> list[str]:
+    """Warnings that differ only in a strip id and numbers, collapsed into one line when there
+    are ``at_least`` of them (the compact summary; the full one and the report list each)."""
+    import re
+
+    def key(w: str) -> str:
+        return re.sub(r"[-+]?\d[\d.e+-]*", "#", re.sub(r"\bstrip \S+", "strip *", w))
+
+    groups: dict[str, list[str]] = {}
+    for w in warnings:
+        groups.setdefault(key(w), []).append(w)
+    out = []
+    for k, ws in groups.items():
+        found = [re.search(r"\bstrip (\S+)", w) for w in ws]
+        ids = [m.group(1) for m in found if m is not None]
+        # "strip *" in the key without a strip in each warning: "xstrip *" (no word start)
+        if len(ws) < at_least or "strip *" not in k or len(ids) < len(ws):
+            out += ws
+            continue
+        out.append(f"{len(ws)} strips: {ws[0]}; the same for {id_list(ids[1:])}")
+    return out
+
+
+def render_adjustment(rep: dict[str, Any]) -> str:
+    """The printed summary of an independent-model adjustment."""
+    c = rep["counts"]
+    lines = ["[[Adjustment]] independent models, 7 parameters each"]
+    lines += wrap(f"{rep['source']}: {plural(c['models'], 'model')}, {plural(c['points'], 'point')}, "
+                  f"{c['rows']} model points used; control {c['control_points']}, "
+                  f"check {c['check_points']}")
+    lines += [f"  datum: {rep['datum']}" + ("" if rep["datum"] == "control" else
+                                           ", first model held fixed; control not used"),
+              f"  iterations {rep['iterations']}" + ("" if rep["converged"] else ", NOT converged"),
+              f"  sigma0 a posteriori {ratio(rep['sigma0'])}, degrees of freedom {rep['dof']}"]
+    if rep.get("residual_rms"):
+        lines.append(f"  model-coordinate residual RMS (mm)  {_xyz(rep['residual_rms'])}")
+    chk = rep["check_points"]
+    if chk["rmse"]:
+        lines.append(f"  check-point RMSE (mm) over {chk['count']}  {_xyz(chk['rmse'])}")
+    else:
+        lines.append("  check-point RMSE: no check points with reference coordinates")
+    lines += control_lines(rep.get("control_tests"))
+    return "\n".join(lines)
+
+
+def _before_after(adj: dict[str, Any]) -> list[str]:
+    b, a = adj["before"], adj["after"]
+    lines = [f"  datum: {b['datum']}" + ("" if b["datum"] == "control" else
+                                         ", first model held fixed: no usable control"),
+             f"  {'':<28}{'before':>14}{'after':>14}"]
+    lines.append(f"  {'sigma0':<28}{ratio(b['sigma0']):>14}{ratio(a['sigma0']):>14}")
+    for label, key in (("residual RMS (mm)", "residual_rms"),):
+        if b.get(key) and a.get(key):
+            for k in "xyz":
+                lines.append(f"  {label + ' ' + k:<28}{1000 * b[key][k]:>14.1f}"
+                             f"{1000 * a[key][k]:>14.1f}")
+    cb, ca = b["check_points"]["rmse"], a["check_points"]["rmse"]
+    if cb and ca:
+        for k in "xyz":
+            lines.append(f"  {'check-point RMSE (mm) ' + k:<28}{1000 * cb[k]:>14.1f}"
+                         f"{1000 * ca[k]:>14.1f}")
+        lines.append(f"  over {plural(a['check_points']['count'], 'check point')}")
+    else:
+        lines.append("  check-point RMSE: no check points with reference coordinates")
+    return lines
+
+
+def _blunders(report: dict[str, Any], full: bool = True) -> list[str]:
+    snoop = report["config"]["estimation"].get("snooping", True)
+    robust = report["config"]["estimation"].get("robust", "none")
+    if not snoop and robust == "none":
+        return ["  off (estimation.snooping: false)"]
+    found = [Blunder.from_dict(b) for b in report.get("blunders") or []]
+    limit = 20 if full else SHOWN_BLUNDERS
+    lines = []
+    if report["method"] == "rigorous":
+        lines += wrap("screened on the tie-pair discrepancies; both model points of a rejected pair "
+                      "left the adjustment")
+    worst = sorted(found, key=lambda b: -b.normalised_residual)[:limit]
+    lines.append(f"  {plural(len(found), 'tie pair')} rejected"
+                 + (f", the worst {len(worst)} shown" if len(worst) < len(found) else "")
+                 + (":" if found else ""))
+    if worst:
+        lines.append(f"  {'point':<10}{'models':<22}{'|w|':>5}{'x':>8}{'y':>8}{'z':>8}  found in")
+        lines.append(f"  {'':<10}{'':<22}{'':>5}{'residual (mm)':>24}")
+    for b in worst:
+        models = f"{b.models[0]} / {b.models[1]}"
+        res = "".join(f"{1000 * v:8.1f}" for v in b.residual)
+        where = b.solution + (" (kept)" if b.kept else "")
+        lines.append(f"  {b.point:<10}{models:<22}{b.normalised_residual:>5.1f}{res}  {where}")
+    if any(b.kept for b in worst):
+        lines += wrap("(kept): the pair is rejected but its point stays in the adjustment, which "
+                      "its models need")
+    if len(found) > len(worst):
+        lines.append(f"  ... {len(found) - len(worst)} more in the JSON report (blunders)")
+    rel = report.get("reliability")
+    if rel:
+        lines += wrap(Reliability.from_dict(rel).summary())
+    return lines
+
+
+def _unit_scale(name: str, angle_unit: str) -> float:
+    return display_scale("rad" if name in RO_NAMES else "um", angle_unit)[0]
+
+
+LEAKAGE_SHOWN = 0.01  # leakage below this (display units) is not listed
+
+
+def render_prediction(rep: dict[str, Any]) -> str:
+    """The printed summary of ``postcal predict block``.
+
+    Leakage: the bias of each estimate caused by one unit of the effect (named with its size),
+    in the estimate's display unit; values below :data:`LEAKAGE_SHOWN` are counted, not listed.
+    The scheme table of a planned block has every parameter, angles and p terms in two blocks of
+    columns.
+    """
+    unit = rep["config"]["display"]["angle_unit"]
+    lines = [f"postcal predict block: {rep['source']}"]
+    lines += wrap("a priori sd from the sd of a model coordinate (model.sd_xy, sd_z; a "
+                  "discrepancy has sqrt(2) times it)", "")
+    for key in ("direct", "rigorous"):
+        m = rep.get(key)
+        if not m:
+            continue
+        lines += ["", f"[[{key.capitalize()} method]]", f"  {'name':<8}{'sd':>10}  unit"]
+        for n, sd in m["sd"].items():
+            k, u = display_scale("rad" if n in RO_NAMES else "um", unit)
+            v = None if sd is None else sd * k
+            txt = "-" if v is None else f"{v:.{decimals(v)}f}"
+            lines.append((f"  {n:<8}{txt:>10}  {u:<5}" + ("" if sd is not None else " not estimable"))
+                         .rstrip())
+        lines += wrap(f"not determined separately: {', '.join(m['not_estimable']) or 'none'}")
+        lines += wrap(f"leakage: bias of each estimate per unit of an unmodelled effect (angles "
+                      f"{unit}, p um; |bias| < {LEAKAGE_SHOWN} not listed)")
+        for eff, g in m["leakage"].items():
+            cells, small = [], 0
+            for n, v in g.items():
+                k, u = display_scale("rad" if n in RO_NAMES else "um", unit)
+                if abs(v * k) < LEAKAGE_SHOWN:
+                    small += abs(v) > 0
+                    continue
+                cells.append(f"{n} {v * k:+.3g} {u}")
+            if small:
+                cells.append(f"{small} below {LEAKAGE_SHOWN}")
+            lines += wrap(f"{eff}: " + (", ".join(cells) if cells else "none"), "    ", "      ")
+        worst = [(abs(v), t, n) for t, g in m.get("wrong_y_convention", {}).items()
+                 for n, v in g.items() if (t in RO_NAMES) == (n in RO_NAMES)]
+        if worst:
+            v, t, n = max(worst)
+            lines += wrap(f"model formed with the other Y convention: largest leakage {v:.3g} "
+                          f"{unit}/{unit if t in RO_NAMES else 'um'} of the true {t} into {n} "
+                          "(full matrix in the JSON report)", "    ", "      ")
+    if rep.get("schemes"):
+        lines += ["", f"[[Schemes]] a priori sd of the planned block (angles {unit}, p um; "
+                      "-: not estimated)"]
+        names: list[str] = []
+        for sch in rep["schemes"]:
+            for meth in ("direct", "rigorous"):
+                names += [n for n in sch[meth] if n not in names]
+        groups = [[n for n in names if n in RO_NAMES],
+                  sorted((n for n in names if n not in RO_NAMES), key=lambda n: (n[:2], n[2:]))]
+        lead = 2 + 5 + 11 + 10 + 9
+        per = max(1, (WIDTH - lead) // 8)
+        chunks = [g[i:i + per] for g in groups for i in range(0, len(g), per) if g]
+        for ci, chunk in enumerate(chunks):
+            if ci:
+                lines.append("")
+            lines.append(f"  {'rows':>4} {'pairs':<10} {'control':<9} {'method':<8}"
+                         + "".join(f"{n:>8}" for n in chunk))
+            for sch in rep["schemes"]:
+                for meth in ("direct", "rigorous"):
+                    sd = sch[meth]
+                    cells = []
+                    for n in chunk:
+                        v = sd.get(n)
+                        cells.append(f"{'-':>8}" if v is None else f"{v * _unit_scale(n, unit):>8.2f}")
+                    lines.append(f"  {sch['rows']:>4} {sch['pairs']:<10} {sch['control']:<9} "
+                                 f"{meth:<8}" + "".join(cells))
+    return "\n".join(lines) + "\n"
+
+
+def control_lines(doc: Mapping[str, Any] | None) -> list[str]:
+    """The [[Control]] section: the data snooping of the control (none: no lines)."""
+    if not doc:
+        return []
+    from ..adjustment.control_tests import summary_lines  # lazy: the summary of a report without control
+
+    return summary_lines(doc)

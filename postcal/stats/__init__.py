@@ -1,0 +1,1 @@
+"""Statistics: least squares, estimability, distributions, tests, variance components."""
