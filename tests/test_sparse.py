@@ -16,10 +16,10 @@ import scipy.sparse.linalg as spla
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from postcal.linalg import sparse
+from postcal.linalg import ordering, sparse, supernodes
 
 REQUIRED = os.environ.get("POSTCAL_REQUIRE_CHOLMOD", "") not in ("", "0")  # set by .ci/run
-CHOLMOD = pytest.mark.skipif(not sparse.cholmod_available() and not REQUIRED,
+CHOLMOD = pytest.mark.skipif(not ordering.cholmod_available() and not REQUIRED,
                              reason="cvxopt (CHOLMOD) not installed: pip install -e '.[cholmod]'")
 METHODS = ["banded", "superlu", pytest.param("cholmod", marks=CHOLMOD)]
 
@@ -58,13 +58,13 @@ def ldl_pivots(N: np.ndarray, order: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(autouse=True)
 def _fresh_cache():
-    sparse._orderings.clear()
+    ordering._orderings.clear()
 
 
 @CHOLMOD
 def test_cholmod_is_installed():
     """Skipped where cvxopt is absent, failing where CI requires it ($POSTCAL_REQUIRE_CHOLMOD)."""
-    assert sparse.cholmod_available(), "cvxopt does not import: pip install -e '.[cholmod]'"
+    assert ordering.cholmod_available(), "cvxopt does not import: pip install -e '.[cholmod]'"
 
 
 def test_edge_rooted_order_narrows_the_band(monkeypatch):
@@ -74,19 +74,19 @@ def test_edge_rooted_order_narrows_the_band(monkeypatch):
     from scipy.sparse.csgraph import reverse_cuthill_mckee
 
     N = strip_block(30, 6, overlap=True)
-    edge = sparse._edge_rooted_cm(N)
+    edge = ordering._edge_rooted_cm(N)
     assert edge is not None
     np.testing.assert_array_equal(np.sort(edge), np.arange(N.shape[0]))
     rcm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True))
-    assert sparse._bandwidth(N, edge) < sparse._bandwidth(N, rcm)
-    monkeypatch.setattr(sparse, "EDGE_CM_BAND", 0)
-    o = sparse.analyse(N, "banded")
-    assert o.bandwidth == min(sparse._bandwidth(N, edge), sparse._bandwidth(N, rcm))
+    assert ordering.bandwidth(N, edge) < ordering.bandwidth(N, rcm)
+    monkeypatch.setattr(ordering, "EDGE_CM_BAND", 0)
+    o = ordering.analyse(N, "banded")
+    assert o.bandwidth == min(ordering.bandwidth(N, edge), ordering.bandwidth(N, rcm))
     b = np.random.default_rng(3).normal(size=N.shape[0])
     np.testing.assert_allclose(sparse.factorize(N, o).solve(b), np.linalg.solve(N.toarray(), b),
                                rtol=1e-8)
     # two independent strips: not connected, RCM is kept
-    assert sparse._edge_rooted_cm(sp.block_diag([strip_block(1, 4), strip_block(1, 4)]).tocsc()) is None
+    assert ordering._edge_rooted_cm(sp.block_diag([strip_block(1, 4), strip_block(1, 4)]).tocsc()) is None
 
 
 def test_grouped_order_keeps_groups_together_and_the_band():
@@ -95,16 +95,16 @@ def test_grouped_order_keeps_groups_together_and_the_band():
     factorisation solves the same system."""
     N = strip_block(12, 6, overlap=True)
     groups = np.arange(N.shape[0]) // 7
-    o = sparse.analyse(N, "banded", groups=groups)
+    o = ordering.analyse(N, "banded", groups=groups)
     assert (np.diff(groups[o.perm])[np.diff(groups[o.perm]) != 0] != 0).all()
     blocks = o.perm.reshape(-1, 7)
     np.testing.assert_array_equal(blocks - blocks[:, :1], np.tile(np.arange(7), (blocks.shape[0], 1)))
-    assert o.bandwidth <= sparse.analyse(N, "banded").bandwidth
+    assert o.bandwidth <= ordering.analyse(N, "banded").bandwidth
     b = np.random.default_rng(4).normal(size=N.shape[0])
     np.testing.assert_allclose(sparse.factorize(N, groups=groups).solve(b),
                                np.linalg.solve(N.toarray(), b), rtol=1e-8)
     with pytest.raises(ValueError):
-        sparse.analyse(N, groups=groups[:-1])
+        ordering.analyse(N, groups=groups[:-1])
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -153,7 +153,7 @@ def test_pivots_are_those_of_the_elimination_order(method):
 @pytest.mark.parametrize("method", METHODS)
 def test_ordering_is_reused_for_the_same_pattern(method):
     N = strip_block(5, 4)
-    o = sparse.analyse(N, method)
+    o = ordering.analyse(N, method)
     f = sparse.factorize(N, method=method)
     N2 = N.copy()
     N2.data = N2.data * 1.5  # new values, same pattern: the Gauss-Newton iterations
@@ -173,7 +173,7 @@ def test_banded_order_narrows_a_scrambled_band():
     N = strip_block(3, 30)
     p = np.random.default_rng(2).permutation(N.shape[0])
     scrambled = N[p][:, p].tocsc()
-    o = sparse.analyse(scrambled, "banded")
+    o = ordering.analyse(scrambled, "banded")
     assert o.bandwidth < 0.3 * N.shape[0]
     b = np.arange(N.shape[0], dtype=float)
     np.testing.assert_allclose(sparse.factorize(scrambled, o).solve(b),
@@ -184,25 +184,25 @@ def test_auto_takes_cholmod_or_superlu_when_the_band_is_too_wide(monkeypatch, ca
     """A narrow band stays banded; a wide one (storage or work) takes CHOLMOD where cvxopt is
     installed, else SuperLU with one warning line naming the extra to install."""
     N = strip_block(6, 6)
-    assert sparse.analyse(N).method == "banded"
+    assert ordering.analyse(N).method == "banded"
     for key in ("BAND_BYTES", "BAND_WORK"):
         with monkeypatch.context() as m:
-            m.setattr(sparse, key, 8)
-            assert sparse.analyse(N).method == ("cholmod" if sparse.cholmod_available() else "superlu")
-    monkeypatch.setattr(sparse, "BAND_WORK", 8)
-    monkeypatch.setattr(sparse, "_CHOLMOD", False)  # as without cvxopt
-    monkeypatch.setattr(sparse, "_said", set())
+            m.setattr(ordering, key, 8)
+            assert ordering.analyse(N).method == ("cholmod" if ordering.cholmod_available() else "superlu")
+    monkeypatch.setattr(ordering, "BAND_WORK", 8)
+    monkeypatch.setattr(ordering, "_CHOLMOD", False)  # as without cvxopt
+    monkeypatch.setattr(ordering, "_said", set())
     with caplog.at_level("WARNING", logger="postcal"):
-        assert sparse.analyse(N).method == "superlu"
-        assert sparse.analyse(N).method == "superlu"
+        assert ordering.analyse(N).method == "superlu"
+        assert ordering.analyse(N).method == "superlu"
     said = [r.getMessage() for r in caplog.records if "SuperLU" in r.getMessage()]
     assert len(said) == 1 and "cvxopt" in said[0] and ".[cholmod]" in said[0]
     f = sparse.factorize(N)
     assert f.method == "superlu" and f.info.library.startswith("SuperLU")
     with pytest.raises(ImportError, match="cvxopt"):
-        sparse.analyse(N, "cholmod")
-    monkeypatch.setenv(sparse.ENV, "banded")
-    assert sparse.analyse(N).method == "banded"
+        ordering.analyse(N, "cholmod")
+    monkeypatch.setenv(ordering.ENV, "banded")
+    assert ordering.analyse(N).method == "banded"
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -238,7 +238,7 @@ def test_rank_check_names_the_undetermined_unknowns(method, kind):
     N, bad = singular(kind)
     try:
         f = sparse.factorize(N, method=method)
-    except sparse.SingularError as exc:  # a pivot not positive at all
+    except ordering.SingularError as exc:  # a pivot not positive at all
         assert exc.unknowns.size == 0 or np.isin(exc.unknowns, bad).all()
         return
     # the deficient unknowns are named (after a near-zero pivot, elimination without pivoting
@@ -268,7 +268,7 @@ def test_cholmod_names_the_unknown_where_it_is_not_positive_definite():
 
     N = strip_block(2, 4).toarray()
     N[20, 20] = -abs(N[20, 20])  # unknown 20 (model 2) cannot be positive definite
-    with pytest.raises(sparse.SingularError) as err:
+    with pytest.raises(ordering.SingularError) as err:
         sparse.factorize(sp.csc_matrix(N), method="cholmod")
     assert err.value.unknowns.size == 1
     assert 0 <= err.value.unknowns[0] < N.shape[0]
@@ -281,7 +281,7 @@ def test_adjustment_names_the_model_of_a_breakdown(monkeypatch):
     from postcal.errors import ComputationError
 
     def broken(N, **_):
-        raise sparse.SingularError("not positive definite", np.array([16]))
+        raise ordering.SingularError("not positive definite", np.array([16]))
 
     monkeypatch.setattr(adjustment, "factorize", broken)
 
@@ -351,16 +351,16 @@ def test_inverse_blocks_match_the_dense_inverse(method, nm):
        seed=st.integers(0, 2**16), method=st.sampled_from(["banded", "cholmod"]))
 @settings(max_examples=25, deadline=None)
 def test_takahashi_matches_the_dense_inverse_on_random_blocks(strips, per, nm, seed, method):
-    if method == "cholmod" and not sparse.cholmod_available() and not REQUIRED:
+    if method == "cholmod" and not ordering.cholmod_available() and not REQUIRED:
         return
-    sparse._orderings.clear()
+    ordering._orderings.clear()
     N = block_system(strips, per, nm, seed)
     f = sparse.factorize(N, method=method)
     starts = np.arange(0, N.shape[0], nm)
     sn = f._supernodes()
     inv = np.empty(f.n, dtype=np.int64)
     inv[sn.perm] = np.arange(f.n)
-    got, ok = sparse._takahashi(sn, inv[starts[:, None] + np.arange(nm)])
+    got, ok = supernodes.takahashi(sn, inv[starts[:, None] + np.arange(nm)])
     assert ok.all()  # a model's unknowns are coupled: its block lies in the pattern of L
     want = dense_blocks(N, starts, nm)
     np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-9 * np.abs(want).max())
@@ -373,7 +373,7 @@ def test_inverse_blocks_on_a_real_reduced_system():
     first = N.shape[0] % nm
     starts = first + nm * np.arange((N.shape[0] - first) // nm)
     want = dense_blocks(N, starts, nm)
-    for method in ["banded", "superlu"] + (["cholmod"] if sparse.cholmod_available() or REQUIRED else []):
+    for method in ["banded", "superlu"] + (["cholmod"] if ordering.cholmod_available() or REQUIRED else []):
         got = sparse.factorize(N, method=method).inverse_blocks(starts, nm)
         d = np.sqrt(np.einsum("kii->ki", want))
         np.testing.assert_allclose(got / d[:, :, None] / d[:, None, :],

@@ -35,7 +35,8 @@ from ..core.block import Control as Control  # re-exported: users import it from
 from ..core.rotations import rodrigues
 from ..errors import ComputationError
 from ..linalg.factors import record_factorisation
-from ..linalg.sparse import Factor, SingularError, concat_ranges, factorize
+from ..linalg.ordering import SingularError, concat_ranges
+from ..linalg.sparse import Factor, factorize
 from ..stats.estimation import Normals
 from .control_datum import datum_check
 from .hinges import hold_hinges

@@ -31,11 +31,7 @@ choice are in the README (Benchmark), docs/validation.md section 7 and ``bench/b
 
 from __future__ import annotations
 
-import hashlib
-import importlib.util
 import logging
-import os
-from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -44,323 +40,18 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-METHODS = ("auto", "banded", "superlu", "cholmod")
-ENV = "POSTCAL_FACTOR"  # overrides the method of "auto" (e.g. for benchmarks)
-BAND_BYTES = 768 * 2**20  # banded storage above this: the band is too wide for "banded"
-# "auto": banded while n (b + 1)^2 (its flops, n unknowns, band b) stays under this, else
-# CHOLMOD where installed.  Measured on the real reduced systems (bench/bench_factor.py, cpu s,
-# 12 unknowns per model): 200 x 25 models (n b^2 = 6.3e9) banded 0.64 s against CHOLMOD 1.28 s;
-# 50 x 100 (2.4e10) banded 1.6-1.8 s against 1.2 s; 100 x 100 (6.9e11) CHOLMOD 3.2-4.6 s
-BAND_WORK = 1.2e10
-_CACHE_SIZE = 8
-log = logging.getLogger("postcal")
-_said: set[str] = set()  # the solver lines already logged by this process (each said once)
-_BAND_PANEL = 4  # the selected inverse of a banded factor: panels of a quarter band
-EDGE_CM_BAND = 2**20  # band entries of RCM above which the edge-rooted order is tried too
-
-
-class SingularError(ValueError):
-    """The matrix is not (numerically) positive definite.
-
-    ``unknowns`` holds the unknowns (original numbering) at which the factorisation broke down,
-    when the method can tell.
-    """
-
-    def __init__(self, message: str, unknowns: np.ndarray | None = None) -> None:
-        super().__init__(message)
-        self.unknowns = np.zeros(0, dtype=int) if unknowns is None else np.asarray(unknowns)
-
-
-@dataclass(frozen=True)
-class Ordering:
-    """Symbolic analysis of one sparsity pattern: the method and the elimination order.
-
-    ``perm[i]`` is the original unknown eliminated i-th (None: "superlu" before its first
-    factorisation, which takes SuperLU's own minimum-degree order; "cholmod" orders itself);
-    ``bandwidth`` is that of the permuted pattern (for "banded").
-    """
-
-    n: int
-    method: str
-    perm: np.ndarray | None
-    bandwidth: int
-    key: bytes  # digest of the pattern it was made for
-    # "banded": positions in N.data of the lower triangle and their flat (Fortran-order) index in
-    # the band storage; fixed by the pattern, so each factorisation is one gather-scatter
-    scatter: tuple[np.ndarray, np.ndarray] | None = None
-    name: str = ""  # the ordering, as the report names it ("AMD", "reverse Cuthill-McKee", ...)
-    # "cholmod": the cvxopt matrix of the lower triangle of the pattern (its values are replaced
-    # at each factorisation) and the positions in N.data of its entries
-    template: Any = None
-
-
-def _pattern_key(N: sp.csc_matrix) -> bytes:
-    h = hashlib.blake2b(digest_size=16)
-    h.update(np.asarray(N.shape, dtype=np.int64).tobytes())
-    h.update(np.ascontiguousarray(N.indptr).tobytes())
-    h.update(np.ascontiguousarray(N.indices).tobytes())
-    return h.digest()
-
-
-def _bandwidth(N: sp.spmatrix, perm: np.ndarray) -> int:
-    """Bandwidth of N permuted by ``perm``: the largest |i - j| of an entry (CSC/CSR arrays
-    directly, per column by reduceat: no COO copy of the pattern)."""
-    N = N if sp.isspmatrix_csc(N) or sp.isspmatrix_csr(N) else sp.csc_matrix(N)
-    inv = np.empty_like(perm)
-    inv[perm] = np.arange(perm.size)
-    live = np.flatnonzero(np.diff(N.indptr))  # columns (rows, CSR) with entries
-    if live.size == 0:
-        return 0
-    at = inv[N.indices]
-    lo = np.minimum.reduceat(at, N.indptr[live])
-    hi = np.maximum.reduceat(at, N.indptr[live])
-    own = inv[live]
-    return int(max((hi - own).max(), (own - lo).max(), 0))
-
-
-def _csc(N: Any) -> sp.csc_matrix:
-    N = sp.csc_matrix(N)
-    if not N.has_sorted_indices:
-        N = N.sorted_indices()
-    return N
-
-
-def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = None) -> Ordering:
-    """Order the unknowns of the symmetric pattern of ``N`` and choose the method.
-
-    Parameters
-    ----------
-    N : sparse matrix (n, n)
-        Only its pattern matters (it must be symmetric).
-    method : {"auto", "banded", "superlu", "cholmod"}
-        "auto": banded Cholesky if the band of the band-reducing order fits in
-        :data:`BAND_BYTES` and its work n (b + 1)^2 in :data:`BAND_WORK`, else CHOLMOD if cvxopt
-        is installed, else SuperLU; ``$POSTCAL_FACTOR`` overrides "auto".
-    groups : array (n,) of int, optional
-        The group of each unknown (e.g. its model): the banded order is then found on the
-        graph of the groups (one node per group: the 12 unknowns of a model share their
-        couplings) and each group's unknowns kept together, in their own order -- the same
-        band for a fraction of the work.
-
-    Returns
-    -------
-    Ordering
-        Reusable by :func:`factorize` for every matrix of the same pattern.
-
-    Raises
-    ------
-    ImportError
-        For "cholmod" (asked for by name) when cvxopt is not installed.
-    """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, not {method!r}")
-    N = _csc(N)
-    n = N.shape[0]
-    if method == "auto":
-        method = os.environ.get(ENV) or "auto"  # unset or empty: auto
-        if method not in METHODS:
-            raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
-    if method == "cholmod" and not cholmod_available():
-        raise ImportError("method 'cholmod' needs the cvxopt package (pip install cvxopt; in a clone "
-                          "pip install -e '.[cholmod]')")
-    perm, bw = None, -1
-    name = ""
-    if method in ("auto", "banded"):
-        if groups is not None and n:
-            perm = _grouped_order(N, np.asarray(groups))
-            bw = _bandwidth(N, perm)
-            name = "Cuthill-McKee on the graph of the models"
-        else:
-            perm, bw = _band_order(N, lambda bw: n * (bw + 1) > EDGE_CM_BAND)
-            name = "Cuthill-McKee"
-        if method == "auto":
-            narrow = 8 * n * (bw + 1) <= BAND_BYTES and n * (bw + 1) ** 2 <= BAND_WORK
-            method = "banded" if narrow else "cholmod" if cholmod_available() else "superlu"
-            if method == "superlu":
-                _say_once("superlu", logging.WARNING,
-                          f"postcal: a model system of {n:,} unknowns with a wide band (b = {bw:,}) "
-                          "is factorised with SuperLU; CHOLMOD is several times faster and needs half "
-                          "the memory: install cvxopt (pip install cvxopt; in a clone pip install -e '.[cholmod]')")
-    if method == "banded":
-        assert perm is not None
-        return Ordering(n, method, perm, bw, _pattern_key(N), _band_scatter(N, perm, bw), name)
-    if method == "cholmod":
-        return _cholmod_analyse(N, bw)
-    # superlu: its MMD order comes from the first factorisation (scipy does not expose the
-    # ordering alone), which factorize() keeps for the next ones
-    return Ordering(n, method, None, bw, _pattern_key(N), name="MMD on A^T + A (SuperLU)")
-
-
-def cholmod_available() -> bool:
-    """Whether the optional CHOLMOD binding (the cvxopt package) can be imported."""
-    global _CHOLMOD
-    if _CHOLMOD is None:
-        ok = importlib.util.find_spec("cvxopt") is not None
-        if ok:
-            try:
-                import cvxopt.cholmod  # noqa: F401
-            except ImportError:  # a broken install: the binary part does not load
-                ok = False
-        _CHOLMOD = ok
-    return _CHOLMOD
-
-
-_CHOLMOD: bool | None = None
-
-
-def _say_once(key: str, level: int, message: str) -> None:
-    """Log ``message`` on the ``postcal`` logger the first time ``key`` is seen in this process."""
-    if key not in _said:
-        _said.add(key)
-        log.log(level, message)
-
-
-def _bfs_levels(N: sp.csc_matrix, roots: np.ndarray) -> np.ndarray:
-    """Breadth-first distance (number of edges) of every unknown from the set ``roots``
-    (-1: not reached)."""
-    n = N.shape[0]
-    dist = np.full(n, -1, dtype=np.int64)
-    dist[roots] = 0
-    front, level = np.asarray(roots), 0
-    indptr, indices = N.indptr, N.indices
-    while front.size:
-        level += 1
-        nbr = indices[concat_ranges(indptr[front], indptr[front + 1])]
-        nbr = np.unique(nbr[dist[nbr] < 0])
-        dist[nbr] = level
-        front = nbr
-    return dist
-
-
-def concat_ranges(start: np.ndarray, stop: np.ndarray) -> np.ndarray:
-    """Concatenation of arange(start[i], stop[i]) over i (vectorised)."""
-    length = stop - start
-    total = int(length.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    offs = np.repeat(start - np.concatenate([[0], np.cumsum(length)[:-1]]), length)
-    out: np.ndarray = np.arange(total, dtype=np.int64) + offs
-    return out
-
-
-def _edge_rooted_cm(N: sp.csc_matrix) -> np.ndarray | None:
-    """Cuthill-McKee order whose first level is the whole far edge of the graph.
-
-    RCM starts from one (pseudo-peripheral) unknown, and on a block of strips its levels are
-    diagonals about two strips of models wide.  Here the first level is the set of unknowns
-    farthest from a peripheral one (on a block longer across the strips than along them: the
-    last strip), ordered along itself; each following level is ordered by its earliest
-    neighbour in the level before (Cuthill-McKee), so the band is about one level.
-    None for a disconnected or trivial pattern (RCM is kept).
-    """
-    n = N.shape[0]
-    if n < 3:
-        return None
-    deg = np.diff(N.indptr)
-    d0 = _bfs_levels(N, np.array([int(np.argmin(deg))]))
-    if (d0 < 0).any():
-        return None  # disconnected (e.g. independent strips): RCM orders each component
-    start = int(np.argmax(d0))  # a peripheral unknown
-    d1 = _bfs_levels(N, np.array([start]))
-    edge = np.flatnonzero(d1 == d1.max())  # the far edge: every unknown at the largest distance
-    # order the edge along itself: by the distance from one of its ends
-    d2 = _bfs_levels(N, edge[:1])
-    end = edge[int(np.argmax(d2[edge]))]
-    d3 = _bfs_levels(N, np.array([end]))
-    level = _bfs_levels(N, edge)
-    pos = np.full(n, n, dtype=np.int64)  # position in the order (n: not yet placed)
-    first = edge[np.lexsort((deg[edge], d3[edge]))]
-    pos[first] = np.arange(first.size)
-    placed = first.size
-    order = np.argsort(level, kind="stable")
-    bounds = np.searchsorted(level[order], np.arange(int(level.max()) + 2))
-    for lv in range(1, int(level.max()) + 1):
-        nodes = order[bounds[lv]:bounds[lv + 1]]
-        cnt = deg[nodes]
-        nb = N.indices[concat_ranges(N.indptr[nodes], N.indptr[nodes + 1])]
-        # earliest placed neighbour (every node of a level has one in the level before)
-        starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        key = np.minimum.reduceat(pos[nb], starts)
-        nodes = nodes[np.lexsort((nodes, cnt, key))]
-        pos[nodes] = placed + np.arange(nodes.size)
-        placed += nodes.size
-    perm = np.empty(n, dtype=np.intp)
-    perm[pos] = np.arange(n)
-    return perm
-
-
-def _band_order(N: sp.csc_matrix, try_edge: Callable[[int], bool]) -> tuple[np.ndarray, int]:
-    """Reverse Cuthill-McKee, or Cuthill-McKee rooted at the far edge of the pattern where
-    ``try_edge(RCM's band)`` and its band is narrower: up to half RCM's band on a block of
-    strips (the factorisation costs the band squared).  Returns the order and its band."""
-    from scipy.sparse.csgraph import reverse_cuthill_mckee
-
-    perm = np.asarray(reverse_cuthill_mckee(N, symmetric_mode=True), dtype=np.intp)
-    bw = _bandwidth(N, perm) if N.shape[0] else 0
-    edge = _edge_rooted_cm(N) if try_edge(bw) else None
-    if edge is not None:
-        bw_edge = _bandwidth(N, edge)
-        if bw_edge < bw:
-            perm, bw = edge, bw_edge
-    return perm, bw
-
-
-def _grouped_order(N: sp.csc_matrix, groups: np.ndarray) -> np.ndarray:
-    """The band order of the quotient graph of ``groups`` (two groups adjacent where any of
-    their unknowns are), expanded to the unknowns: each group's together, in their order."""
-    n = N.shape[0]
-    if groups.shape != (n,):
-        raise ValueError(f"groups must have one entry per unknown ({n}), not shape {groups.shape}")
-    _, g = np.unique(groups, return_inverse=True)
-    n_g = int(g.max()) + 1
-    member = sp.csr_matrix((np.ones(n), (np.arange(n), g)), shape=(n, n_g))
-    pattern = sp.csc_matrix((np.ones(N.indices.size), N.indices, N.indptr), shape=N.shape)
-    Q = _csc(member.T @ pattern @ member)
-    qperm, _ = _band_order(Q, lambda bw: True)  # a few thousand nodes: both orders are cheap
-    rank = np.empty(n_g, dtype=np.int64)
-    rank[qperm] = np.arange(n_g)
-    perm: np.ndarray = np.lexsort((np.arange(n), rank[g])).astype(np.intp)
-    return perm
-
-
-def _band_scatter(N: sp.csc_matrix, perm: np.ndarray, bw: int) -> tuple[np.ndarray, np.ndarray]:
-    """Where each lower-triangle entry of N goes in LAPACK's lower band storage of the permuted
-    matrix: ab[i - j, j] = A[i, j] (ab of shape (bw + 1, n) in Fortran order, as dpbtrf reads
-    it: no copy in the wrapper)."""
-    inv = np.empty(perm.size, dtype=np.int64)
-    inv[perm] = np.arange(perm.size)
-    # in the stored order (N.data read in sequence; a model's columns are consecutive in the
-    # band too): faster to fill than sorted by the destination, and no sort
-    c = np.repeat(inv, np.diff(N.indptr))
-    r = inv[N.indices]
-    src = np.flatnonzero(r >= c)
-    c = c[src]
-    return src, (r[src] - c) + (bw + 1) * c
-
-
-_orderings: OrderedDict[bytes, Ordering] = OrderedDict()
-
-
-def _cache_key(N: sp.csc_matrix, method: str, groups: np.ndarray | None = None) -> bytes:
-    key = _pattern_key(N) + method.encode()
-    if groups is not None:
-        key += hashlib.blake2b(np.ascontiguousarray(groups, dtype=np.int64).tobytes(),
-                               digest_size=16).digest()
-    return key
-
-
-def _ordering_for(N: sp.csc_matrix, method: str, groups: np.ndarray | None = None) -> Ordering:
-    """The cached ordering of N's pattern (the Gauss-Newton iterations share it)."""
-    key = _cache_key(N, method, groups)
-    o = _orderings.get(key)
-    if o is None:
-        o = analyse(N, method, groups)
-        _orderings[key] = o
-        while len(_orderings) > _CACHE_SIZE:
-            _orderings.popitem(last=False)
-    else:
-        _orderings.move_to_end(key)
-    return o
+from .ordering import (
+    Ordering,
+    SingularError,
+    as_csc,
+    band_scatter,
+    cholmod_options,
+    ordering_for,
+    pattern_key,
+    remember,
+    say_once,
+)
+from .supernodes import Supernodes, band_supernodes, csc_supernodes, takahashi
 
 
 @dataclass(frozen=True)
@@ -404,7 +95,7 @@ class Factor:
                  solver: Callable[[np.ndarray], np.ndarray],
                  lower: Callable[[np.ndarray], np.ndarray] | None = None,
                  entries: int | None = None,
-                 supernodes: Callable[[], _Supernodes | None] | None = None) -> None:
+                 supernodes: Callable[[], Supernodes | None] | None = None) -> None:
         self.ordering = ordering
         self.method = ordering.method
         self.n = ordering.n
@@ -418,7 +109,7 @@ class Factor:
         self.info = FactorInfo(_library(self.method), ordering.name, self.method, self.n,
                                None if entries is None else int(entries))
         if self.n:
-            _say_once("used:" + self.method, logging.INFO,
+            say_once("used:" + self.method, logging.INFO,
                       f"model system of {self.n:,} unknowns: {self.info.library}, ordered by "
                       f"{self.info.ordering or 'its own order'}")
 
@@ -494,7 +185,7 @@ class Factor:
         if sn is not None:
             inv = np.empty(self.n, dtype=np.int64)
             inv[sn.perm] = np.arange(self.n)
-            got, ok = _takahashi(sn, inv[U])
+            got, ok = takahashi(sn, inv[U])
             out[ok] = got[ok]
             todo = ~ok
         if todo.any():
@@ -539,104 +230,6 @@ class Factor:
         return np.flatnonzero(rel < tol)
 
 
-@dataclass(frozen=True)
-class _Supernodes:
-    """A lower triangular factor L (elimination order) as dense supernodes, for
-    :func:`_takahashi`.
-
-    Supernode s holds the columns bounds[s] ... bounds[s + 1] - 1; ``rows(s)`` its rows in the
-    pattern of L (ascending, its own columns first); ``block(s)`` the dense (rows, columns)
-    part of L there.  ``perm[i]``: the original unknown eliminated i-th.
-    """
-
-    bounds: np.ndarray
-    rows: Callable[[int], np.ndarray]
-    block: Callable[[int], np.ndarray]
-    perm: np.ndarray
-
-
-def _takahashi(sn: _Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Blocks Z[Q_i, Q_i] of Z = (L L^T)^-1 (elimination numbering, Q of shape (k, size)) by
-    Takahashi's recurrences over the supernodes (see :meth:`Factor.inverse_blocks`).
-
-    Returns the blocks (k, size, size) and which of them were found (a pair of unknowns not in
-    the pattern of L is not: its block is left to solves).
-    """
-    from scipy.linalg import lapack
-
-    bounds = sn.bounds
-    nsup = bounds.size - 1
-    snode = np.repeat(np.arange(nsup), np.diff(bounds))
-    k, size = Q.shape
-    qa = np.maximum(Q[:, :, None], Q[:, None, :]).ravel()  # row >= column: the stored half
-    qb = np.minimum(Q[:, :, None], Q[:, None, :]).ravel()
-    vals = np.full(qa.size, np.nan)
-    qs = snode[qb]
-    order = np.argsort(qs, kind="stable")
-    qbound = np.searchsorted(qs[order], np.arange(nsup + 1))
-    # the last supernode (in the backward sweep: the one of lowest index) that reads each
-    # supernode's block of Z; after it the block is dropped
-    last = np.arange(nsup)
-    for s in range(nsup):
-        R = sn.rows(s)[bounds[s + 1] - bounds[s]:]
-        if R.size:
-            read = np.unique(snode[R])
-            last[read] = np.minimum(last[read], s)
-    drop = np.argsort(last, kind="stable")
-    dbound = np.searchsorted(last[drop], np.arange(nsup + 1))
-    Z: dict[int, np.ndarray] = {}
-    closed = True
-    for s in range(nsup - 1, -1, -1):
-        c0, w = int(bounds[s]), int(bounds[s + 1] - bounds[s])
-        rows = sn.rows(s)
-        Ls = sn.block(s)
-        # L_JJ^-1 explicitly (LAPACK dtrtri): faster here than a triangular solve per supernode
-        # (3.2 against 3.8 s banded at 200 x 25 models, 12.5 against 13.5 s with CHOLMOD at
-        # 100 x 100) and as accurate on these factors (1e-12 in sd units)
-        Linv, info = lapack.dtrtri(np.asfortranarray(Ls[:w]), lower=1)
-        if info != 0:
-            raise SingularError(f"selected inverse: singular diagonal block (info {info})")
-        Linv = np.tril(Linv)
-        Sinv = Linv.T @ Linv  # (L_JJ L_JJ^T)^-1
-        R = rows[w:]
-        r = R.size
-        if r:
-            Lbar = Ls[w:] @ Linv
-            ZRR = np.empty((r, r))
-            sr = snode[R]
-            cut = np.flatnonzero(np.diff(sr)) + 1
-            g0s, g1s = np.r_[0, cut], np.r_[cut, r]
-            for g0, g1 in zip(g0s.tolist(), g1s.tolist()):
-                t = int(sr[g0])
-                rt, Zt = sn.rows(t), Z[t]
-                pos = np.searchsorted(rt, R[g0:])
-                if (pos >= rt.size).any() or (rt[np.minimum(pos, rt.size - 1)] != R[g0:]).any():
-                    closed = False  # not the pattern of a Cholesky factor: no recurrence
-                    break
-                ZRR[g0:, g0:g1] = Zt[np.ix_(pos, R[g0:g1] - bounds[t])]
-                ZRR[g0:g1, g1:] = ZRR[g1:, g0:g1].T
-            if not closed:
-                break
-            ZRJ = -(ZRR @ Lbar)
-            ZJJ = Sinv - Lbar.T @ ZRJ
-            Zs = np.vstack([0.5 * (ZJJ + ZJJ.T), ZRJ])
-        else:
-            Zs = Sinv
-        Z[s] = Zs
-        sel = order[qbound[s]:qbound[s + 1]]
-        if sel.size:
-            pos = np.minimum(np.searchsorted(rows, qa[sel]), rows.size - 1)
-            hit = rows[pos] == qa[sel]
-            vals[sel[hit]] = Zs[pos[hit], qb[sel[hit]] - c0]
-        for t in drop[dbound[s]:dbound[s + 1]].tolist():
-            Z.pop(int(t), None)
-    out = vals.reshape(k, size, size)
-    if not closed:
-        return out, np.zeros(k, dtype=bool)
-    ok: np.ndarray = np.asarray(~np.isnan(out).any(axis=(1, 2)))
-    return out, ok
-
-
 def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "auto",
               groups: np.ndarray | None = None) -> Factor:
     """Factorise the sparse symmetric positive definite ``N``.
@@ -663,13 +256,13 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
     SingularError
         When the factorisation breaks down (a pivot not positive, or exactly zero).
     """
-    N = _csc(N)
+    N = as_csc(N)
     if N.shape[0] != N.shape[1]:
         raise ValueError(f"not a square matrix: {N.shape}")
     cached = ordering is None
     if ordering is None:
-        ordering = _ordering_for(N, method, groups)
-    elif ordering.n != N.shape[0] or ordering.key != _pattern_key(N):
+        ordering = ordering_for(N, method, groups)
+    elif ordering.n != N.shape[0] or ordering.key != pattern_key(N):
         raise ValueError("the ordering was made for another sparsity pattern")
     diag = N.diagonal()
     if ordering.n == 0:
@@ -679,7 +272,7 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
     if ordering.method == "superlu":
         f = _superlu(N, ordering, diag)
         if cached and ordering.perm is None:  # keep SuperLU's order for this pattern
-            _orderings[_cache_key(N, method, groups)] = f.ordering
+            remember(N, method, groups, f.ordering)
         return f
     if ordering.method == "cholmod":
         return _cholmod(N, ordering, diag)
@@ -689,7 +282,7 @@ def factorize(N: sp.spmatrix, ordering: Ordering | None = None, method: str = "a
 def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
     p, n, bw = o.perm, o.n, o.bandwidth
     assert p is not None  # a banded ordering always has its permutation
-    src, dst = o.scatter if o.scatter is not None else _band_scatter(N, p, bw)
+    src, dst = o.scatter if o.scatter is not None else band_scatter(N, p, bw)
     ab = np.zeros((bw + 1, n), order="F")  # LAPACK lower band storage: ab[i - j, j] = A[i, j]
     ab.reshape(-1, order="F")[dst] = N.data[src]
     try:
@@ -715,34 +308,7 @@ def _banded(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
         out: np.ndarray = Y
         return out
 
-    return Factor(o, diag, piv, solve, lower, cb.size, lambda: _band_supernodes(cb, p))
-
-
-def _band_supernodes(cb: np.ndarray, perm: np.ndarray) -> _Supernodes:
-    """The banded factor (LAPACK lower band storage ``cb``: L[i, j] = cb[i - j, j]) as dense
-    supernodes of about a band's width: the columns j0 ... j1 - 1 with the rows j0 ...
-    j1 - 1 + b, zeros outside the band (a closed pattern, so Takahashi's recurrences apply)."""
-    b = cb.shape[0] - 1
-    n = cb.shape[1]
-    # panels of w columns: the products cost 2 n b^2 + 2 n b w flops, the gathers n b^2 / w
-    w = max(32, b // _BAND_PANEL)
-    bounds = np.r_[np.arange(0, n, w), n].astype(np.int64)
-
-    def rows(s: int) -> np.ndarray:
-        return np.arange(bounds[s], min(int(bounds[s + 1]) - 1 + b, n - 1) + 1)
-
-    def block(s: int) -> np.ndarray:
-        j0, j1 = int(bounds[s]), int(bounds[s + 1])
-        m = min(j1 - 1 + b, n - 1) + 1 - j0
-        i = np.arange(m)[:, None]
-        c = np.arange(j1 - j0)[None, :]
-        d = i - c  # L[j0 + i, j0 + c] = cb[i - c, j0 + c]
-        inside = (d >= 0) & (d <= b)
-        out = np.zeros((m, j1 - j0))
-        out[inside] = cb[d[inside], (j0 + np.broadcast_to(c, d.shape))[inside]]
-        return out
-
-    return _Supernodes(bounds, rows, block, perm)
+    return Factor(o, diag, piv, solve, lower, cb.size, lambda: band_supernodes(cb, p))
 
 
 def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
@@ -777,40 +343,11 @@ def _superlu(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
     return Factor(o, diag, piv, solve, entries=lu.L.nnz + lu.U.nnz)
 
 
-def _cholmod_options() -> Any:
-    """cvxopt's CHOLMOD module with postcal's settings: a supernodal LL^T factor in the given
-    order exactly (no other method tried, no postordering of it: AMD's order is postordered
-    already, and the factor's P is then the ordering's, as the pivots and the selected inverse
-    need; the same speed measured).  cvxopt keeps one set of options per process: set before
-    every call."""
-    from cvxopt import cholmod
-
-    cholmod.options["supernodal"] = 2
-    cholmod.options["nmethods"] = 1
-    cholmod.options["postorder"] = False
-    return cholmod
-
-
-def _cholmod_analyse(N: sp.csc_matrix, bw: int) -> Ordering:
-    """AMD order of N's pattern (cvxopt's AMD on the lower triangle) and the cvxopt matrix
-    of the lower triangle that every factorisation of this pattern fills."""
-    from cvxopt import amd, matrix, spmatrix
-
-    n = N.shape[0]
-    cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(N.indptr))
-    src = np.flatnonzero(N.indices >= cols)  # the lower triangle, in CSC order
-    A = spmatrix(matrix(N.data[src]), matrix(N.indices[src].astype(np.int64)),
-                 matrix(cols[src]), (n, n))
-    perm = np.asarray(amd.order(A, "L"), dtype=np.int64).ravel() if n else np.zeros(0, np.int64)
-    return Ordering(n, "cholmod", perm.astype(np.intp), bw, _pattern_key(N), name="AMD",
-                    template=(A, src))
-
-
 def _cholmod(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
     """CHOLMOD's supernodal N = P^T L L^T P in the ordering's (AMD) order, through cvxopt."""
     from cvxopt import matrix
 
-    cholmod = _cholmod_options()
+    cholmod = cholmod_options()
     A, src = o.template
     assert o.perm is not None
     perm = o.perm
@@ -836,56 +373,28 @@ def _cholmod(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Factor:
 
     def factor() -> Any:
         if state["F"] is None:  # given up to the selected inverse: factorised again
-            _cholmod_options()
+            cholmod_options()
             state["F"] = numeric()
         return state["F"]
 
     def solve(B: np.ndarray) -> np.ndarray:
         F = factor()
-        _cholmod_options()
+        cholmod_options()
         X = matrix(np.array(B, dtype=float, order="F").reshape(o.n, -1))
         cholmod.solve(F, X)
         return np.asarray(X).reshape(B.shape)
 
-    def supernodes() -> _Supernodes:
+    def supernodes() -> Supernodes:
         # cvxopt gives L only by converting the factor itself (it is left symbolic): the next
         # solve factorises again
         F = factor()
-        _cholmod_options()
+        cholmod_options()
         L = cholmod.getfactor(F)
         state["F"] = None
         indptr, indices, data = (np.asarray(x).ravel() for x in L.CCS)
         del L
-        return _csc_supernodes(indptr, indices, data, perm)
+        return csc_supernodes(indptr, indices, data, perm)
 
     return Factor(o, diag, piv, solve, supernodes=supernodes)
 
 
-def _csc_supernodes(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
-                    perm: np.ndarray) -> _Supernodes:
-    """The supernodes of a lower triangular CSC factor (rows ascending, the diagonal first):
-    runs of columns j, j + 1, ... whose patterns nest (column j + 1's is column j's without
-    row j)."""
-    n = indptr.size - 1
-    cnt = np.diff(indptr)
-    second = np.full(n, -1, dtype=np.int64)
-    has = cnt > 1
-    second[has] = indices[indptr[:-1][has] + 1]
-    joins = (cnt[1:] == cnt[:-1] - 1) & (second[:-1] == np.arange(1, n))
-    bounds = np.r_[0, np.flatnonzero(~joins) + 1, n].astype(np.int64)
-
-    def rows(s: int) -> np.ndarray:
-        c0 = int(bounds[s])
-        out: np.ndarray = indices[indptr[c0]:indptr[c0 + 1]]
-        return out
-
-    def block(s: int) -> np.ndarray:
-        c0, c1 = int(bounds[s]), int(bounds[s + 1])
-        w, m = c1 - c0, int(cnt[c0])
-        k = np.arange(w, dtype=np.int64)
-        flat = np.zeros(w * m)  # column k of the block, rows k ... m - 1, column after column
-        flat[concat_ranges(k * m + k, k * m + m)] = data[indptr[c0]:indptr[c1]]
-        out: np.ndarray = flat.reshape(w, m).T
-        return out
-
-    return _Supernodes(bounds, rows, block, perm)
