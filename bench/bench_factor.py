@@ -46,7 +46,7 @@ def extract(block_dir: Path, out: Path) -> Path:
     import scipy.sparse as sp
 
     import postcal
-    import postcal.adjustment.adjust as adj
+    import postcal.adjustment.normals as adj
 
     class Got(Exception):
         pass

@@ -17,9 +17,9 @@ import numpy as np
 
 import postcal
 from postcal import simulation
+from postcal.adjustment.plain import adjust_block
 from postcal.core import correction, design, geometry
 from postcal.core.parameters import base_names
-from postcal.fit.solve import adjust_block
 from postcal.io.reading import KIND_PC, block_from_table, read_yaml
 
 ROOT = Path(__file__).resolve().parent.parent

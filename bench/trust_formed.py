@@ -167,7 +167,7 @@ def one(args: tuple) -> dict:
     warnings.simplefilter("ignore")
     import postcal
     from postcal import simulation
-    from postcal.fit.solve import adjust_block
+    from postcal.adjustment.plain import adjust_block
 
     seed, strips, photos, noise, control, pass_points, image_sd, sd_mm = args
     spec = spec_for(seed, strips, photos, noise, control, pass_points)

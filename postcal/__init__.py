@@ -29,7 +29,7 @@ __version__ = "0.2.0"
 
 # exported name -> submodule that defines it
 _EXPORTS = {
-    "Control": "core.block", "adjust_block": "fit.solve",
+    "Control": "core.block", "adjust_block": "adjustment.plain",
     "Config": "config", "config_from_mapping": "config",
     "corrected_table": "core.correction",
     "BlunderWarning": "errors", "ComputationError": "errors", "CongruencyWarning": "errors",
@@ -66,6 +66,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
     from .actions.predict import predict_block
+    from .adjustment.plain import adjust_block
     from .config import Config, config_from_mapping
     from .core.block import Block, Control
     from .core.correction import corrected_table
@@ -81,6 +82,6 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
         PostcalError,
         PostcalWarning,
     )
-    from .fit.solve import adjust_block, solve
+    from .fit.solve import solve
     from .io.reading import read_block, read_config, read_control, write_csv, write_json
     from .report.results import AdjustResult, Solution, SolveResult

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import postcal
+from postcal.adjustment.plain import adjust_block
 from postcal.core.block import Control
 from postcal.core.rotations import rotate
-from postcal.fit.solve import adjust_block
 from postcal.simulation import BlockSpec, similarity_fit, simulate_block
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)

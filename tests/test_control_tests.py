@@ -17,7 +17,9 @@ from click.testing import CliRunner
 
 import postcal
 from postcal.adjustment import control_tests
-from postcal.adjustment.adjust import _design, control_map, iterate, observations
+from postcal.adjustment.adjust import control_map, observations
+from postcal.adjustment.iteration import iterate
+from postcal.adjustment.normals import whitened_design
 from postcal.cli import main
 from postcal.fit.selection import Setup, choose
 from postcal.io.reading import read_block, read_config, read_control
@@ -175,7 +177,7 @@ def test_redundancy_numbers_are_the_diagonal_of_the_dense_inverse(sim):
         fit = control_tests.Fitted(obs, state, red, estimate)
         _, r, pts = control_tests.control_statistics(fit)
         # the dense normal matrix: models, u (the chosen parameters), points
-        A, _, n_u = _design(obs, state, G, np.zeros(obs.model.size, dtype=int), 1)
+        A, _, n_u = whitened_design(obs, state, G, np.zeros(obs.model.size, dtype=int), 1)
         A = A.toarray()
         nm = 7 * obs.n_models
         Au = A[:, nm:nm + n_u] @ param.T

@@ -19,8 +19,8 @@ from click.testing import CliRunner
 
 import postcal
 from postcal.adjustment.geometry_checks import degenerate_models
+from postcal.adjustment.plain import adjust_block
 from postcal.cli import main
-from postcal.fit.solve import adjust_block
 from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for

@@ -12,8 +12,8 @@ import pytest
 
 import postcal
 from postcal import simulation
+from postcal.adjustment.plain import adjust_block
 from postcal.core.block import Control
-from postcal.fit.solve import adjust_block
 from postcal.io.reading import block_from_table
 from postcal.simulation import BlockSpec, simulate_block
 
@@ -178,7 +178,8 @@ def test_component_sub_block_is_a_corner_on_the_ground_with_alternate_directions
     whose adjustment did not converge on a 50 x 100 block), and it converges."""
     from types import SimpleNamespace
 
-    from postcal.adjustment.adjust import control_map, iterate, observations
+    from postcal.adjustment.adjust import control_map, observations
+    from postcal.adjustment.iteration import iterate
     from postcal.config import model_sd
     from postcal.fit.rigorous import COMPONENT_MODELS, Rigorous
 
@@ -227,7 +228,7 @@ def test_block_wise_reduction_equals_the_assembled_one(control, monkeypatch):
     """reduce() forms the normal equations block by block; on every reduction of a rigorous
     solve (12 unknowns per model with the RO errors, 7 in the plain adjustments; control or free
     datum) it equals the reduction through the sparse design (N = A^T A)."""
-    from postcal.adjustment import adjust as adj
+    from postcal.adjustment import normals as adj
 
     _, _, block, ctrl, cfg = _photo_block(1, 3, 8, 3.0)
     seen = []

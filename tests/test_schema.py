@@ -22,9 +22,9 @@ from jsonschema import Draft202012Validator
 
 import postcal
 from postcal import simulation
+from postcal.adjustment.plain import adjust_block
 from postcal.cli import main
 from postcal.core.records import Blunder, ComponentsRecord, Reliability, SolutionRecord, Status
-from postcal.fit.solve import adjust_block
 from postcal.io.reading import block_from_table, write_csv
 
 ROOT = Path(__file__).resolve().parent.parent

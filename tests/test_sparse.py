@@ -249,7 +249,7 @@ def test_rank_check_names_the_undetermined_unknowns(method, kind):
 
 def test_adjustment_reports_an_unconnected_model_through_the_rank_check():
     """adjustment._check_rank on a Factor: the local model number of the weak unknowns."""
-    from postcal.adjustment.adjust import _check_rank
+    from postcal.adjustment.normals import _check_rank
     from postcal.errors import ComputationError
 
     N, _ = singular("cut")
@@ -264,7 +264,7 @@ def test_adjustment_reports_an_unconnected_model_through_the_rank_check():
 def test_cholmod_names_the_unknown_where_it_is_not_positive_definite():
     """An indefinite system: CHOLMOD stops at the first pivot that is not positive and names that
     unknown (original numbering); adjustment turns it into the local model number."""
-    from postcal.adjustment.adjust import _eliminate_models  # noqa: F401 (the caller of the message)
+    from postcal.adjustment.normals import _eliminate_models  # noqa: F401 (the caller of the message)
 
     N = strip_block(2, 4).toarray()
     N[20, 20] = -abs(N[20, 20])  # unknown 20 (model 2) cannot be positive definite
@@ -277,7 +277,7 @@ def test_cholmod_names_the_unknown_where_it_is_not_positive_definite():
 def test_adjustment_names_the_model_of_a_breakdown(monkeypatch):
     """adjustment._eliminate_models: a factorisation that stops at an unknown names its local
     model number, whatever the method."""
-    from postcal.adjustment import adjust as adjustment
+    from postcal.adjustment import normals as adjustment
     from postcal.errors import ComputationError
 
     def broken(N, **_):
@@ -388,7 +388,7 @@ def real_reduced_system() -> tuple[sp.csc_matrix, int]:
     from dataclasses import replace
 
     import postcal
-    import postcal.adjustment.adjust as adj
+    import postcal.adjustment.normals as adj
     from postcal import simulation
     from postcal.io.reading import block_from_table
 

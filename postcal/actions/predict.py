@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from ..adjustment.adjust import control_map, iterate, observations
+from ..adjustment.adjust import control_map, observations
+from ..adjustment.iteration import iterate
 from ..config import Config, config_from_mapping, require_focal_length
 from ..core.block import KIND_PC, Block, Control
 from ..core.design import displacement, ground_jacobian, pair_design

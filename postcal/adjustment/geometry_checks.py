@@ -15,15 +15,11 @@ models with the largest residuals; nothing is written unless asked for.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from ..core.block import KIND_PC, MAX_LISTED, Block
 from ..errors import ComputationError
-
-if TYPE_CHECKING:  # the adjustment (and scipy.sparse) only where it runs: not for the direct method
-    from .adjust import Observations, State
+from .adjust import Observations, State  # no scipy.sparse there: the direct method imports this module
 
 __all__ = ["COLLINEAR", "check_models", "degenerate_models", "not_converged", "worst_models"]
 

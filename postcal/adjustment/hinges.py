@@ -21,14 +21,12 @@ numbers of the control) sees the held system.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..linalg.sparse import Factor
-
-if TYPE_CHECKING:  # postcal.adjustment.adjust imports this module
-    from .adjust import Observations, Reduced, State
+from .adjust import Observations, State
+from .normals import Reduced
 
 __all__ = ["HeldFactor", "hinge_modes", "hold_hinges"]
 

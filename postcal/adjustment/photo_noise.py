@@ -25,7 +25,6 @@ through both ROs).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -34,10 +33,9 @@ from scipy.sparse.linalg import splu
 from ..core.block import Block
 from ..core.geometry import Geometry
 from ..stats.estimation import Normals
+from .adjust import Observations, State
+from .normals import whitened_design
 from .stochastic import intersection_jacobian, parallax_design, tangent_jacobian
-
-if TYPE_CHECKING:
-    from .adjust import Observations, State
 
 
 @dataclass(frozen=True)
@@ -163,8 +161,6 @@ def photo_normals(obs: Observations, state: State, G: np.ndarray, noise: PhotoNo
     noise : the photo measurements of the block (:func:`photo_noise`).
     sigma_t : sd of an image coordinate divided by the focal length, rad.
     """
-    from .adjust import whitened_design
-
     n, M = obs.model.size, obs.n_models
     K = G.shape[2]
     unit = replace(obs, w=np.ones(3), ro_L=None, ro_W=None, img_cov=None)

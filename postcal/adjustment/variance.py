@@ -32,7 +32,8 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from ..errors import ComputationError
-from .adjust import COMPONENTS, Components, Observations, State, whitened_design
+from .adjust import COMPONENTS, Components, Observations, State
+from .normals import whitened_design
 
 N_PROBE = 32  # Hutchinson probes for the traces: about 1-3 % on each S_ij
 
@@ -81,7 +82,7 @@ def _whitened(obs: Observations, state: State, G: np.ndarray | None,
               design: tuple[sp.csr_matrix, np.ndarray, int] | None = None) -> _Whitened:
     """The linearised adjustment at ``state`` (similarity per model, points, deformation columns
     ``G``, control) whitened with the exact covariance for the variances ``var``; ``design``:
-    the unwhitened design at ``state`` (:func:`postcal.adjustment.adjust.whitened_design`, unit weights),
+    the unwhitened design at ``state`` (:func:`postcal.adjustment.normals.whitened_design`, unit weights),
     where the caller keeps it over the rounds (it does not depend on ``var``)."""
     n, M = obs.model.size, obs.n_models
     if design is None:

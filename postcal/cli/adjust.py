@@ -9,9 +9,9 @@ import click
 import pandas as pd
 
 from ..actions.solve import points_table
+from ..adjustment.plain import adjust_block
 from ..core.block import Block
 from ..errors import naming
-from ..fit.solve import adjust_block
 from ..io.outputs import OutputPlan
 from ..io.reading import (
     read_block,

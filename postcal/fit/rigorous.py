@@ -17,17 +17,19 @@ from ..adjustment.adjust import (
     COMPONENTS,
     Components,
     Observations,
-    Reduced,
     State,
     control_map,
-    iterate,
     observations,
 )
 from ..adjustment.geometry_checks import not_converged
+from ..adjustment.iteration import iterate
+from ..adjustment.normals import Reduced
 from ..adjustment.photo_noise import formed_from_photos, photo_noise, photo_normals
+from ..adjustment.result import adjust_result
 from ..adjustment.stochastic import exact_covariances, image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block, Control
+from ..core.control_records import ControlTests
 from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from ..core.records import Blunder, ComponentsRecord
@@ -55,7 +57,7 @@ class Rigorous:
         self.rows, self.pairs = rows, pairs  # the tie pairs, for the blunder screening
         self.ctrl, self.check = control_map(block, control, cfg.adjustment)
         self.control_source = control.source if control is not None else ""
-        self.control_tests: control_tests.ControlTests | None = None
+        self.control_tests: ControlTests | None = None
         self.unconverged: list[str] = []  # the adjustments that did not converge, said
         # what a free datum needs to hold the hinges of the block (postcal.adjustment.hinges)
         self._hinge_info = {"model_strip": block.model_strip, "ground": block.kind != KIND_PC}
@@ -205,7 +207,7 @@ class Rigorous:
         state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance)
         what = "input" if block is self.block else "corrected block"
         self._converged(converged, f"the plain adjustment of the {what}", it, obs, state)
-        return AdjustResult.build(block, obs, state, red, it, converged, self.ctrl, self.check)
+        return adjust_result(block, obs, state, red, it, converged, self.ctrl, self.check)
 
     # --- the Fitter interface -------------------------------------------------------------
 

@@ -1,5 +1,5 @@
-"""The jobs on a block: :func:`solve` (the post-calibration) and :func:`adjust_block` (the plain
-independent-model adjustment); neither touches a file.
+"""The job on a block: :func:`solve` (the post-calibration); it touches no file (the plain
+independent-model adjustment is :func:`postcal.adjustment.plain.adjust_block`).
 
 :func:`solve` takes a validated :class:`~postcal.core.block.Block` and a configuration and
 returns a :class:`~postcal.report.results.SolveResult`.  It builds the geometry and the whitened
@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from ..adjustment.geometry_checks import check_models, not_converged
-from ..config import Config, model_sd, require_focal_length
+from ..adjustment.geometry_checks import check_models
+from ..config import Config, require_focal_length
 from ..core.block import KIND_CONTROL, Block, Control
 from ..core.correction import corrected_table, corrections
 from ..core.design import TiePairs, junctions
@@ -44,7 +44,7 @@ from .selection import Setup, choose, parameter_table, with_leakage
 from .stacked import estimate_fits
 from .statistics import congruency, global_test, truncation, variance_estimated
 
-__all__ = ["METHODS", "adjust_block", "corrected_table", "solve"]
+__all__ = ["METHODS", "corrected_table", "solve"]
 
 METHODS = ("direct", "rigorous")
 
@@ -217,43 +217,6 @@ def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarr
               for s, sid in enumerate(block.strip_ids)}
     return replace(solved, strips=strips,
                    block=replace(solved.block, rms_after=_rms(D_after[solved.pairs])))
-
-
-def adjust_block(block: Block, control: Control | None, config: Config,
-                 rows: np.ndarray | None = None, unconverged: bool = False,
-                 test_control: bool = True) -> AdjustResult:
-    """Plain independent-model adjustment of ``block`` (or of its ``rows``).
-
-    The control is tested (:mod:`postcal.adjustment.control_tests`) and a rejected point left out of the
-    datum (``test_control`` False: every control point kept, as the simulator's adjustment).
-    Raises ComputationError for a model whose points cannot fix its similarity, and when the
-    adjustment does not converge (``unconverged``: return it anyway).
-
-    Returns an :class:`~postcal.report.results.AdjustResult` with the transformed model coordinates of
-    every row, residuals, adjusted points, sigma0 and the check-point RMSE.
-    """
-    from ..adjustment import control_tests  # the adjustment (and scipy.sparse): not for the direct method
-    from ..adjustment.adjust import control_map
-
-    settings = config.adjustment
-    ctrl, check = control_map(block, control, settings)
-    rows = np.arange(block.kind.size) if rows is None else rows
-    check_models(block, rows, np.fromiter(ctrl, dtype=int, count=len(ctrl)))
-    fit = control_tests.plain_fit(block, rows, model_sd(config), settings.max_iterations,
-                                  settings.tolerance)
-    tests = None
-    if ctrl and control is not None and config.estimation.snooping and test_control:
-        ctrl, tests, f = control_tests.snoop_control(fit, ctrl, block, control.source,
-                                                     config.estimation.snooping_alpha, "plain")
-    else:
-        f = fit(ctrl)
-    if not f.converged and not unconverged:
-        raise ComputationError(f"{block.source}: " + not_converged(
-            "the adjustment", f.iterations, block, f.obs, f.state) + ": nothing written; check "
-            "these models (and the control), or write it anyway with --write-unconverged")
-    result = AdjustResult.build(block, f.obs, f.state, f.red, f.iterations, f.converged, ctrl,
-                                check)
-    return replace(result, control_tests=tests)
 
 
 def _method_notes(method: str, control: Control | None, block_sol: Solution) -> tuple[str, ...]:

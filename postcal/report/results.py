@@ -7,14 +7,11 @@ rendered from that mapping (:mod:`postcal.report.text`), so both always say the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:  # the adjustment (and scipy.sparse) is imported only where it runs
-    from ..adjustment.adjust import Observations, Reduced, State
-    from ..adjustment.control_tests import ControlTests
-from ..core.block import Block
+from ..core.control_records import ControlTests
 from ..core.records import (
     Blunder,
     ComponentsRecord,
@@ -367,33 +364,6 @@ class AdjustResult:
     control_residuals: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
     check_errors: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
     control_tests: ControlTests | None = None  # the data snooping of the control (postcal adjust)
-
-    @classmethod
-    def build(cls, block: Block, obs: Observations, state: State, red: Reduced, iterations: int,
-              converged: bool, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
-              check: dict[int, np.ndarray]) -> AdjustResult:
-        from ..adjustment.adjust import transformed_rows
-
-        placed = transformed_rows(block, obs, state)
-        res = np.full((block.kind.size, 3), np.nan)
-        X = state.X + obs.centre
-        res[obs.rows] = X[obs.point] - placed[obs.rows]
-        P = block.point_ids.size
-        cnt = np.bincount(block.row_point, minlength=P)
-        points: np.ndarray = np.column_stack([np.bincount(block.row_point, placed[:, i], P) for i in range(3)])
-        points /= np.maximum(cnt, 1)[:, None]
-        points[obs.point_ids] = X
-        dof = red.normals.n_obs
-        s0 = float(np.sqrt(max(red.normals.lPl, 0.0) / dof)) if dof > 0 else None
-        ctrl_res = {str(block.point_ids[p]): _xyz(np.where(np.isnan(sd), np.nan, points[p] - xyz))
-                    for p, (xyz, sd) in ctrl.items()} if obs.datum == "control" else {}
-        errors = {str(block.point_ids[p]): _xyz(points[p] - xyz) for p, xyz in check.items()}
-        counts = {"models": obs.n_models, "points": int(obs.point_ids.size),
-                  "rows": int(obs.rows.size), "control_points": len(ctrl),
-                  "check_points": len(check)}
-        return cls(block.source, obs.datum, iterations, converged, s0, dof,
-                   dof + 7 * obs.n_models + 3 * int(obs.point_ids.size), counts, placed, res,
-                   block.point_ids, points, cnt, ctrl_res, errors)
 
     @property
     def check_rmse(self) -> tuple[float, float, float] | None:

@@ -31,12 +31,12 @@ from typing import Any, NamedTuple
 import numpy as np
 import pandas as pd
 
+from ..adjustment.plain import adjust_block
 from ..config import SD, Config, config_from_mapping
 from ..core.block import Control
 from ..core.parameters import RO_NAMES, UM_PER_MM, FloatArray, lagrange_rows, row_positions
 from ..core.rotations import rodrigues, similarity
 from ..errors import InputError
-from ..fit.solve import adjust_block
 from ..formation.orientation import intersect, project, relative_orientation, ro_errors
 from ..io.reading import block_from_table
 from ..report.results import AdjustResult
