@@ -2,7 +2,7 @@
 
     python bench/bench_factor.py [--full] [--work DIR]
 
-N_mm is taken from adjustment.reduce on photo-simulated blocks (postcal.simulation, seed 1) at
+N_mm is taken from adjustment.normals.reduce on photo-simulated blocks (postcal.simulation, seed 1) at
 the first block-wide reduction of the rigorous solve with the RO-error unknowns (12 per model):
 5,000 models as 200 strips of 25 and 50 strips of 100 (--full: also 20 strips of 250 and 800
 strips of 25, 20,000 models).  Each candidate runs in its
