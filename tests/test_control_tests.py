@@ -17,7 +17,9 @@ from click.testing import CliRunner
 
 import postcal
 from postcal.adjustment import control_tests
-from postcal.adjustment.adjust import control_map, iterate, observations, whitened_design
+from postcal.adjustment.adjust import control_map, observations
+from postcal.adjustment.iteration import iterate
+from postcal.adjustment.normals import whitened_design
 from postcal.cli import main
 from postcal.fit.selection import Setup, choose
 from postcal.io.reading import read_block, read_config, read_control
