@@ -27,7 +27,7 @@ def direct_block(strips: int, per_strip: int, out: Path) -> Path:
     import numpy as np
     import pandas as pd
 
-    from postcal.io.reading import write_csv
+    from postcal.io.writers import write_csv
     from postcal.simulation import BlockSpec, simulate_block
 
     out.mkdir(parents=True, exist_ok=True)
@@ -68,7 +68,7 @@ def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
     overlap, and the simulator refuses such a model.  The cost of a solve does not depend on it.
     """
     from postcal import simulation
-    from postcal.io.reading import write_csv, write_yaml
+    from postcal.io.writers import write_csv, write_yaml
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "block.csv"

@@ -18,9 +18,11 @@ import numpy as np
 import postcal
 from postcal import simulation
 from postcal.core import correction, design, geometry
+from postcal.core.block import KIND_PC
 from postcal.core.parameters import base_names
 from postcal.fit.solve import adjust_block
-from postcal.io.reading import KIND_PC, block_from_table, read_yaml
+from postcal.io.block import block_from_table
+from postcal.io.configfile import read_yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 

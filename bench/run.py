@@ -100,7 +100,7 @@ t = {{}}
 t0 = time.perf_counter()
 import postcal
 from postcal.core import correction
-from postcal.io import reading
+import postcal.io.block, postcal.io.writers
 t['import'] = time.perf_counter() - t0
 with blas_threads(1), warnings.catch_warnings():
     warnings.simplefilter('ignore')

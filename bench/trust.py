@@ -38,7 +38,7 @@ FIELDS = {"sample": None, "symmetric": ((8.0, 0.0, 8.0), (-5.0, 0.0, -5.0), (8.0
 def spec_for(seed: int, strips: int, photos: int, noise: float, control: str = "ends",
              field: str = "sample"):
     from postcal import simulation
-    from postcal.io.reading import read_yaml
+    from postcal.io.configfile import read_yaml
 
     base = simulation.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
     p = FIELDS[field] or base.errors.p
@@ -61,7 +61,7 @@ def one(args: tuple) -> dict:
     warnings.simplefilter("ignore")
     import postcal
     from postcal import simulation
-    from postcal.io.reading import block_from_table
+    from postcal.io.block import block_from_table
 
     spec = spec_for(*args[:6])
     sim, clean = simulation.simulate(spec), simulation.simulate(spec.without_systematic_errors())

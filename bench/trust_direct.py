@@ -22,7 +22,7 @@ from pathlib import Path
 import pandas as pd
 
 import postcal
-from postcal.io.reading import block_from_table
+from postcal.io.block import block_from_table
 from postcal.simulation import BlockSpec, simulate_block
 
 

@@ -43,7 +43,7 @@ PIXEL = 0.01  # mm
 def spec_for(seed: int, strips: int, photos: int, noise: float, control: str = "perimeter",
              pass_points: int = 0):
     from postcal import simulation
-    from postcal.io.reading import read_yaml
+    from postcal.io.configfile import read_yaml
 
     base = simulation.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
     # the orientation bias is an instrument error: image measurements do not have it
@@ -129,7 +129,8 @@ def formed_block(tmp: Path, spec, lay, table: pd.DataFrame, sim_control: pd.Data
     from click.testing import CliRunner
 
     from postcal.cli import main
-    from postcal.io.reading import read_block, read_control
+    from postcal.io.block import read_block
+    from postcal.io.control import read_control
 
     write_colmap(tmp / "colmap", spec, lay, table)
     ids = {p: str(j + 1) for j, p in enumerate(lay.point_ids)}

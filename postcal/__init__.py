@@ -37,8 +37,8 @@ _EXPORTS = {
     "InputError": "errors", "PostcalError": "errors", "PostcalWarning": "errors",
     "solve": "fit.solve",
     "predict_block": "actions.predict",
-    "Block": "core.block", "read_block": "io.reading", "read_config": "io.reading",
-    "read_control": "io.reading", "write_csv": "io.reading", "write_json": "io.reading",
+    "Block": "core.block", "read_block": "io.block", "read_config": "io.configfile",
+    "read_control": "io.control", "write_csv": "io.writers", "write_json": "io.writers",
     "AdjustResult": "report.results", "ParameterResult": "core.records", "Solution": "report.results",
     "Status": "core.records",
     "SolveResult": "report.results",
@@ -82,5 +82,8 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
         PostcalWarning,
     )
     from .fit.solve import adjust_block, solve
-    from .io.reading import read_block, read_config, read_control, write_csv, write_json
+    from .io.block import read_block
+    from .io.configfile import read_config
+    from .io.control import read_control
+    from .io.writers import write_csv, write_json
     from .report.results import AdjustResult, Solution, SolveResult

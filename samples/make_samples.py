@@ -7,7 +7,7 @@ from pathlib import Path
 
 import yaml
 
-from postcal.io.reading import write_csv
+from postcal.io.writers import write_csv
 from postcal.simulation import BlockSpec, simulate_block
 
 HERE = Path(__file__).parent

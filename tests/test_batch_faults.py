@@ -172,7 +172,7 @@ def test_interrupted_write_leaves_the_old_file(tmp_path):
         handle.write(b"new, but not fin")
         raise KeyboardInterrupt
 
-    from postcal.io.outputs import atomic_write  # the one writer, also of postcal batch
+    from postcal.io.atomic import atomic_write  # the one writer, also of postcal batch
 
     with pytest.raises(KeyboardInterrupt):
         atomic_write(target, half)
@@ -198,18 +198,18 @@ def test_a_block_killed_while_writing_is_not_up_to_date(tmp_path, monkeypatch):
 
 def die_after_corrected(job, *args, **kwargs) -> dict:
     """A runner whose worker dies between writing corrected.csv and report.json."""
-    import postcal.io.reading
+    import postcal.io.writers
 
-    real = postcal.io.reading.write_json
+    real = postcal.io.writers.write_json
 
     def dying(*a, **k):
         os._exit(9)
 
-    postcal.io.reading.write_json = dying
+    postcal.io.writers.write_json = dying
     try:
         return run_one(job, *args, **kwargs)
     finally:
-        postcal.io.reading.write_json = real
+        postcal.io.writers.write_json = real
 
 
 @dataclass(frozen=True)
@@ -221,10 +221,10 @@ class SlowWrite:
     def __call__(self, job, *args, **kwargs) -> dict:
         if job.name != self.slow:
             return run_one(job, *args, **kwargs)
-        import postcal.io.reading
-        from postcal.io.outputs import atomic_write
+        import postcal.io.writers
+        from postcal.io.atomic import atomic_write
 
-        real = postcal.io.reading.write_csv
+        real = postcal.io.writers.write_csv
 
         def slow(path, table):
             def write(handle):
@@ -236,11 +236,11 @@ class SlowWrite:
 
             atomic_write(path, write)  # the temporary of the one writer grows slowly
 
-        postcal.io.reading.write_csv = slow
+        postcal.io.writers.write_csv = slow
         try:
             return run_one(job, *args, **kwargs)
         finally:
-            postcal.io.reading.write_csv = real
+            postcal.io.writers.write_csv = real
 
 
 SLOW_PARENT = """

@@ -151,7 +151,7 @@ def test_rigorous_method_screens_blunders_first():
     """A gross error in an adjusted block: found on the tie pairs, its model points left out of
     the self-calibrating adjustment, the parameters unharmed."""
     from postcal import simulation
-    from postcal.io.reading import block_from_table
+    from postcal.io.block import block_from_table
 
     spec = simulation.SimSpec(seed=3)
     spec = replace(spec, flight=replace(spec.flight, strips=3, photos=12),

@@ -20,7 +20,9 @@ from postcal.adjustment import control_tests
 from postcal.adjustment.adjust import _design, control_map, iterate, observations
 from postcal.cli import main
 from postcal.fit.selection import Setup, choose
-from postcal.io.reading import read_block, read_config, read_control
+from postcal.io.block import read_block
+from postcal.io.configfile import read_config
+from postcal.io.control import read_control
 
 ROOT = Path(__file__).resolve().parent.parent
 

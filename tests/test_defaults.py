@@ -14,7 +14,7 @@ import postcal
 from postcal import simulation
 from postcal.cli import main
 from postcal.core.design import tie_pairs
-from postcal.io.reading import block_from_table
+from postcal.io.block import block_from_table
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
 

@@ -21,7 +21,7 @@ import pytest
 from click.testing import CliRunner
 
 import postcal
-import postcal.io.reading  # postcal.io.reading.block_from_table below (postcal loads it lazily)
+import postcal.io.block  # postcal.io.block.block_from_table below (postcal loads it lazily)
 from postcal.cli import main
 from postcal.report.figures import png_size
 from postcal.simulation import BlockSpec, simulate_block
@@ -50,7 +50,7 @@ def _simulated_report(strips: int) -> dict:
                      params={"phi1": 3e-4, "kappa1": -2e-4, "phi2": 1.5e-4, "omega2": 2.5e-4,
                              "kappa2": -1.8e-4, "pa1": 8.0, "pa2": -5.0, "pa3": 8.0})
     table, _ = simulate_block(spec)
-    block = postcal.io.reading.block_from_table(table.astype({c: str for c in ("strip", "model", "point")}),
+    block = postcal.io.block.block_from_table(table.astype({c: str for c in ("strip", "model", "point")}),
                                              f"sim{strips}/block.csv")
     cfg = postcal.config_from_mapping({
         "camera": {"focal_length": spec.focal_length},

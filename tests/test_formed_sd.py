@@ -15,7 +15,7 @@ import postcal
 from postcal import simulation
 from postcal.adjustment.photo_noise import RECORD
 from postcal.formation import form
-from postcal.io.reading import block_from_table
+from postcal.io.block import block_from_table
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)
 pytestmark = pytest.mark.filterwarnings("ignore::postcal.PostcalWarning")

@@ -299,7 +299,7 @@ def test_clean_blocks_have_no_flags(work):
 def test_non_finite_report_values_are_null_not_a_crash(tmp_path):
     import json
 
-    from postcal.io.reading import write_json
+    from postcal.io.writers import write_json
 
     write_json(tmp_path / "r.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2}})
     assert json.loads((tmp_path / "r.json").read_text()) == {"a": None, "b": [1.0, None],

@@ -17,7 +17,7 @@ from postcal.core.design import tie_pairs
 from postcal.core.geometry import build_geometry
 from postcal.core.parameters import Parameterisation, base_names
 from postcal.fit.fitter import tie_rows
-from postcal.io.reading import block_from_table
+from postcal.io.block import block_from_table
 from postcal.simulation import BlockSpec, simulate_block
 from postcal.stats.estimation import (
     estimate_components,

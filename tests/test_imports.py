@@ -39,7 +39,7 @@ def test_help_loads_no_numpy_consumer():
             "try:\n    main()\nexcept SystemExit:\n    pass\n")
     mods = loaded_after(code)
     for heavy in (*HEAVY, "numpy", "scipy", "yaml", "pyarrow", "postcal.fit.solve",
-                  "postcal.io.reading"):
+                  "postcal.io.block"):
         assert heavy not in mods, heavy
 
 
@@ -147,8 +147,9 @@ def test_the_core_does_no_io():
     nor the reading and writing modules."""
     mods = loaded_after("import postcal.core.block, postcal.core.rotations, postcal.core.parameters, "
                         "postcal.core.geometry, postcal.core.design, postcal.stats.estimation")
-    for io_module in ("pandas", "pyarrow", "yaml", "postcal.io.reading", "postcal.io.outputs",
-                      "postcal.io.yamlsafe"):
+    for io_module in ("pandas", "pyarrow", "yaml", "postcal.io.block", "postcal.io.control", "postcal.io.tables",
+                      "postcal.io.text", "postcal.io.writers", "postcal.io.outputs", "postcal.io.atomic",
+                      "postcal.io.configfile", "postcal.io.yamlsafe"):
         assert io_module not in mods, io_module
 
 

@@ -17,9 +17,10 @@ from click.testing import CliRunner
 
 import postcal.io.inputcheck
 from postcal.cli import main
-from postcal.io.reading import natural_key, read_block
+from postcal.io.block import read_block
 from postcal.io.reportfile import load_report, report_schema
 from postcal.io.schemacheck import check_schema, first_error
+from postcal.io.text import natural_key
 from postcal.io.yamlsafe import loads
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"

@@ -119,14 +119,14 @@ def test_a_failed_run_leaves_no_output_and_no_temporary(work):
 
 
 def test_a_failing_later_write_takes_the_earlier_outputs_with_it(work, monkeypatch):
-    import postcal.io.reading
+    import postcal.io.writers
 
     def broken(path, data):
         raise ValueError("Out of range float values are not JSON compliant")
 
-    monkeypatch.setattr(postcal.io.reading, "write_json", broken)
+    monkeypatch.setattr(postcal.io.writers, "write_json", broken)
     r = solve(work, "-o", work / "o.csv", "--report", work / "r.json")
-    assert r.exit_code != 0 and postcal.io.reading  # the error itself is another test's business
+    assert r.exit_code != 0 and postcal.io.writers  # the error itself is another test's business
     assert not (work / "o.csv").exists() and not list(work.glob(".*"))
 
 
@@ -190,7 +190,7 @@ def test_closed_stdout_is_an_error_exit(work, extra):
 
 SLOW_WRITER = """
 import sys, time
-from postcal.io.outputs import atomic_write
+from postcal.io.atomic import atomic_write
 def slow(handle):
     for _ in range(2000):
         handle.write(b"x" * 100_000)
@@ -230,7 +230,7 @@ def test_sigkill_during_a_large_write_keeps_the_old_file(tmp_path):
     assert target.read_text() == "old\n"  # never partial
     stale = list(tmp_path.glob(".big.csv.*.tmp"))
     assert stale  # SIGKILL cannot be caught ...
-    from postcal.io.outputs import atomic_write
+    from postcal.io.atomic import atomic_write
 
     atomic_write(target, lambda h: h.write(b"new\n"))  # ... the next write removes it
     assert target.read_text() == "new\n" and not list(tmp_path.glob(".*"))
@@ -259,14 +259,14 @@ def test_an_output_through_a_symlink_keeps_the_link(work):
 SLOW_SOLVE = """
 import sys, time
 def slow_write(path, table):  # a large -o: writing takes a while
-    from postcal.io.outputs import atomic_write
+    from postcal.io.atomic import atomic_write
     def write(handle):
         for _ in range(3000):
             handle.write(b"1,2,3\\n" * 20_000)
             time.sleep(0.005)
     atomic_write(path, write)
-import postcal.io.reading as reading
-reading.write_csv = slow_write
+import postcal.io.writers as writers
+writers.write_csv = slow_write
 from postcal.cli import main
 main(sys.argv[1:])
 """
@@ -293,7 +293,8 @@ def test_a_forked_child_ended_by_sigterm_keeps_the_parents_temporaries(tmp_path)
     A worker's signal handler must not remove the outputs its parent has staged: before the
     fix ``solve -o c.csv --report r.json --plots f`` lost them now and then and exited 1 with
     a FileNotFoundError traceback from the final rename."""
-    from postcal.io.outputs import OutputPlan, atomic_write
+    from postcal.io.atomic import atomic_write
+    from postcal.io.outputs import OutputPlan
 
     with OutputPlan():
         atomic_write(tmp_path / "a.csv", lambda h: h.write(b"data\n"))

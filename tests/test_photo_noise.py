@@ -14,7 +14,7 @@ from postcal.adjustment.photo_noise import model_photos, photo_noise
 from postcal.adjustment.stochastic import exact_covariances
 from postcal.core.geometry import build_geometry
 from postcal.formation import form
-from postcal.io.reading import block_from_table
+from postcal.io.block import block_from_table
 
 F = 152.0
 H = 1e-4  # mm: the step of the finite differences

@@ -14,7 +14,7 @@ import postcal
 from postcal import simulation
 from postcal.core.block import Control
 from postcal.fit.solve import adjust_block
-from postcal.io.reading import block_from_table
+from postcal.io.block import block_from_table
 from postcal.simulation import BlockSpec, simulate_block
 
 from .conftest import TRUE, config_for, named_truth

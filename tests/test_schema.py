@@ -25,7 +25,8 @@ from postcal import simulation
 from postcal.cli import main
 from postcal.core.records import Blunder, ComponentsRecord, Reliability, SolutionRecord, Status
 from postcal.fit.solve import adjust_block
-from postcal.io.reading import block_from_table, write_csv
+from postcal.io.block import block_from_table
+from postcal.io.writers import write_csv
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT / "samples"

@@ -390,7 +390,7 @@ def real_reduced_system() -> tuple[sp.csc_matrix, int]:
     import postcal
     import postcal.adjustment.adjust as adj
     from postcal import simulation
-    from postcal.io.reading import block_from_table
+    from postcal.io.block import block_from_table
 
     class Got(Exception):
         pass

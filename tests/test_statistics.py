@@ -15,7 +15,7 @@ import pytest
 from scipy import stats
 
 import postcal
-import postcal.io.reading  # postcal.io.reading.block_from_table below (postcal loads it lazily)
+import postcal.io.block  # postcal.io.block.block_from_table below (postcal loads it lazily)
 from postcal.core.parameters import Parameterisation, base_names
 from postcal.fit.statistics import global_test, strip_tests
 from postcal.simulation import BlockSpec, simulate_block
@@ -331,7 +331,7 @@ def test_congruency_reports_its_procedure_and_holds_its_level_with_many_strips()
     rejected; the report says which procedure at which level."""
     spec = BlockSpec(strips=150, photos=5, model_noise=(0.01, 0.025), seed=7)
     table, _ = simulate_block(spec)
-    block = postcal.io.reading.block_from_table(table)
+    block = postcal.io.block.block_from_table(table)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = postcal.solve(block, config_for(spec), method="direct")
@@ -434,7 +434,7 @@ def test_step_down_rejects_the_odd_strip_and_only_it():
     b, _ = simulate_block(odd)
     table = a.copy()
     table.loc[table["strip"] == "S7"] = b.loc[b["strip"] == "S7"]
-    block = postcal.io.reading.block_from_table(table)
+    block = postcal.io.block.block_from_table(table)
     for procedure in ("holm", "fdr"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

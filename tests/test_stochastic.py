@@ -103,7 +103,7 @@ def test_rigorous_default_estimates_the_image_noise():
     from dataclasses import replace
 
     from postcal import simulation
-    from postcal.io.reading import block_from_table
+    from postcal.io.block import block_from_table
 
     spec = simulation.SimSpec(seed=2)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=10),
@@ -124,7 +124,7 @@ def _one_photo_seed(seed: int) -> dict[str, tuple[float, float]]:
     from dataclasses import replace
 
     from postcal import simulation
-    from postcal.io.reading import block_from_table
+    from postcal.io.block import block_from_table
 
     spec = simulation.SimSpec(seed=seed)
     spec = replace(spec, flight=replace(spec.flight, strips=3, photos=10),
@@ -162,7 +162,7 @@ def test_components_are_not_inflated_by_the_x_parallax_field():
     from dataclasses import replace
 
     from postcal import simulation
-    from postcal.io.reading import block_from_table
+    from postcal.io.block import block_from_table
 
     spec = simulation.SimSpec(seed=1)
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=8),

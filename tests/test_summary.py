@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 import postcal
 from postcal.cli import main
-from postcal.io.reading import block_from_table
+from postcal.io.block import block_from_table
 from postcal.report.text import COMPACT_STRIPS, WIDTH, decimals, grouped_warnings, render_text, value_sd
 from postcal.simulation import BlockSpec, simulate_block
 

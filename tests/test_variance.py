@@ -12,7 +12,7 @@ import postcal
 from postcal import simulation
 from postcal.adjustment.stochastic import S, exact_covariances, intersection_jacobian, tangent_jacobian
 from postcal.core.geometry import build_geometry
-from postcal.io.reading import block_from_table
+from postcal.io.block import block_from_table
 from postcal.simulation import BlockSpec
 
 from .conftest import block_of, config_for

@@ -121,16 +121,16 @@ def test_a_file_that_appears_during_the_run_is_not_replaced(tmp_path, monkeypatc
     """Two runs with the same -o and --report, without --force: both passed the "exists
     already" check and one silently replaced the other's outputs.  Here the other run's file
     appears between the check and the final step."""
-    import postcal.io.reading
+    import postcal.io.writers
 
-    real = postcal.io.reading.write_json
+    real = postcal.io.writers.write_json
     other = tmp_path / "o.csv"
 
     def write_json_while_another_run_finishes(path, data):
         real(path, data)
         other.write_text("the other run's output\n")
 
-    monkeypatch.setattr(postcal.io.reading, "write_json", write_json_while_another_run_finishes)
+    monkeypatch.setattr(postcal.io.writers, "write_json", write_json_while_another_run_finishes)
     r = run("solve", STRIP / "block.csv", "--config", STRIP / "postcal.yaml", "-o", other,
             "--report", tmp_path / "r.json")
     assert r.exit_code == 2, r.output
@@ -165,7 +165,8 @@ def test_two_runs_started_together_on_one_output(tmp_path):
 def test_a_figure_that_appears_during_the_run_is_not_replaced(tmp_path, monkeypatch):
     """The staged figures move in like the files: the first conflict undoes every link made."""
     pytest.importorskip("matplotlib")
-    from postcal.io.outputs import OutputPlan, atomic_write
+    from postcal.io.atomic import atomic_write
+    from postcal.io.outputs import OutputPlan
 
     target = tmp_path / "plots"
     plan = OutputPlan([], force=False)
@@ -368,9 +369,9 @@ def test_the_figure_workers_always_end(tmp_path):
 
 def test_one_atomic_writer():
     import postcal.batch.batch
-    import postcal.io.outputs
-    import postcal.io.reading
+    import postcal.io.atomic
+    import postcal.io.writers
 
-    assert postcal.io.reading.atomic_write is postcal.io.outputs.atomic_write
+    assert postcal.io.writers.atomic_write is postcal.io.atomic.atomic_write
     assert not hasattr(postcal.batch.batch, "_replace_atomically")
     assert not hasattr(postcal.batch.batch, "_replace_folder")

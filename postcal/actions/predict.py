@@ -22,7 +22,7 @@ from ..core.geometry import Geometry, build_geometry
 from ..core.parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
 from ..errors import InputError
 from ..fit.fitter import tie_rows as _rows
-from ..io.reading import block_from_table
+from ..io.block import block_from_table
 from ..report.text import render_prediction
 from ..simulation import SimSpec, postcal_yaml, simulate
 from ..stats.estimation import Normals, normals, select_auto, solve_normals

@@ -10,7 +10,7 @@ its place is the caller's: the command writes through its output plan, the batch
 output atomically.
 
 The solver and the JSON writer are looked up on their modules at each call (``pipeline.solve``,
-``reading.write_json``): tests replace them there to make a block fail.
+``writers.write_json``): tests replace them there to make a block fail.
 """
 
 from __future__ import annotations
@@ -29,7 +29,10 @@ from ..core.block import KINDS, Block
 from ..core.correction import FLAG_COLUMN, corrected_table, flag_counts
 from ..errors import naming
 from ..fit import solve as pipeline
-from ..io import reading
+from ..io import writers
+from ..io.block import read_block
+from ..io.configfile import read_config
+from ..io.control import read_control
 from ..report.figures import write_report
 from ..report.results import AdjustResult, SolveResult
 from ..report.text import render_text
@@ -47,7 +50,7 @@ def read_settings(paths: Sequence[PathLike | None] = (),
     then ``overrides`` (sections of keys, as the command-line options give them)."""
     cfg = Config()
     for path in paths:
-        cfg = reading.read_config(path, base=cfg)
+        cfg = read_config(path, base=cfg)
     return cfg.with_overrides(**overrides) if overrides else cfg
 
 
@@ -75,8 +78,8 @@ def solve_file(block: Source, cfg: Config, method: str = "rigorous",
     """Read ``block`` (and ``control``, rigorous method), solve and correct it.  Errors of the
     computation name the block file; an adjustment that did not converge is one
     (``unconverged``: solved and corrected anyway, marked in the report)."""
-    data = reading.read_block(block)
-    ctrl = reading.read_control(control, data) if control is not None else None
+    data = read_block(block)
+    ctrl = read_control(control, data) if control is not None else None
     with warnings.catch_warnings(), naming(data.source):
         warnings.simplefilter("ignore")  # they are in the report and the summary
         result = pipeline.solve(data, cfg, method=method, control=ctrl,
@@ -106,15 +109,15 @@ def write_outputs(solved: Solved, corrected: PathLike | None = None,
     (rigorous method: after correction and re-adjustment), the figures with report.html.
     Returns the path of report.html (None without ``figures``)."""
     if corrected is not None:
-        put_file(corrected, lambda p: reading.write_csv(p, solved.corrected))
+        put_file(corrected, lambda p: writers.write_csv(p, solved.corrected))
     doc = solved.report() if report is not None or figures is not None else {}
     if report is not None:
-        put_file(report, lambda p: reading.write_json(p, doc))
+        put_file(report, lambda p: writers.write_json(p, doc))
     if points is not None:
         after = solved.result.adjustment_after
         if after is None:
             raise ValueError("the adjusted points need the rigorous method")
-        put_file(points, lambda p: reading.write_csv(p, points_table(solved.block, after)))
+        put_file(points, lambda p: writers.write_csv(p, points_table(solved.block, after)))
     if figures is None:
         return None
     pages: list[Path] = []

@@ -51,7 +51,8 @@ from ..config import ANGLE_UNITS
 from ..core.parameters import RO_NAMES, unit_of
 from ..core.records import parameters_from_dict
 from ..errors import InputError, PostcalError
-from ..io.outputs import OutputPlan, atomic_write, pid_alive
+from ..io.atomic import atomic_write, pid_alive
+from ..io.outputs import OutputPlan
 
 OUTPUTS = ("corrected.csv", "report.json")
 FIGURES = "figures"  # the folder of --plots in a block's output folder
@@ -582,7 +583,7 @@ def _context() -> Any:
         from multiprocessing import forkserver
 
         ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["postcal.batch.batch", "postcal.fit.solve", "postcal.io.reading"])
+        ctx.set_forkserver_preload(["postcal.batch.batch", "postcal.fit.solve", "postcal.io.block"])
         with _without_main(), _environment(WORKER_ENV):
             forkserver.ensure_running()  # a no-op if it runs already
         return ctx

@@ -60,7 +60,7 @@ def _exit_flushed(code: int) -> NoReturn:
     try:
         sys.stdout.flush()
     except (OSError, ValueError) as exc:  # a stream without the checks of checked_stdout
-        from ..io.outputs import silence_stdout, write_error
+        from ..io.atomic import silence_stdout, write_error
 
         silence_stdout()
         error = write_error(exc, "standard output", "the output is cut") \
@@ -81,7 +81,7 @@ class PostcalGroup(click.Group):
         """Run the command; a closed stdout is exit 1 with a message (click would exit silently),
         and so is any other failure to write the results to stdout (a full device)."""
         from ..errors import InputError, PostcalError
-        from ..io.outputs import checked_stdout  # numpy-free: loaded when needed
+        from ..io.atomic import checked_stdout  # numpy-free: loaded when needed
 
         checked_stdout()  # every byte written or an error (also with PYTHONUNBUFFERED)
         try:
@@ -90,7 +90,7 @@ class PostcalGroup(click.Group):
             problem = InputProblem if isinstance(exc, InputError) else ComputationProblem
             raise problem(str(exc)) from None
         except BrokenPipeError:
-            from ..io.outputs import silence_stdout  # numpy-free help: loaded when needed
+            from ..io.atomic import silence_stdout  # numpy-free help: loaded when needed
 
             silence_stdout()
             raise ComputationProblem("standard output: the reader closed the pipe before the "
@@ -115,7 +115,7 @@ class PostcalGroup(click.Group):
             sys.exit(130)
         except BrokenPipeError:  # e.g. postcal solve ... | head: the output is cut, an error
             # (normally caught in invoke, before click's own silent exit 1)
-            from ..io.outputs import silence_stdout
+            from ..io.atomic import silence_stdout
 
             silence_stdout()
             click.echo(f"{PREFIX}: error: standard output: the reader closed the pipe before the "

@@ -12,14 +12,11 @@ from ..actions.solve import points_table
 from ..core.block import Block
 from ..errors import naming
 from ..fit.solve import adjust_block
+from ..io.block import read_block
+from ..io.configfile import read_config
+from ..io.control import read_control
 from ..io.outputs import OutputPlan
-from ..io.reading import (
-    read_block,
-    read_config,
-    read_control,
-    write_csv,
-    write_json,
-)
+from ..io.writers import write_csv, write_json
 from ..report.results import AdjustResult
 from .errors import user_errors
 from .options import (

@@ -73,7 +73,7 @@ def user_errors() -> Iterator[None]:
     except ComputationError as exc:
         raise ComputationProblem(str(exc)) from None
     except BrokenPipeError:
-        from ..io.outputs import silence_stdout
+        from ..io.atomic import silence_stdout
 
         silence_stdout()
         raise ComputationProblem("standard output: the reader closed the pipe before the output "

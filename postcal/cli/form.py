@@ -20,8 +20,9 @@ from ..formation.form import (
     read_strips,
     strips_from_positions,
 )
+from ..io.configfile import read_yaml
 from ..io.outputs import OutputPlan
-from ..io.reading import read_yaml, write_csv, write_json
+from ..io.writers import write_csv, write_json
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 

@@ -10,16 +10,11 @@ import numpy as np
 
 from ..config import config_from_mapping
 from ..errors import ComputationError
-from ..io.reading import (
-    block_from_table,
-    check_writable,
-    read_block,
-    read_config,
-    read_control,
-    read_points,
-    read_yaml,
-    write_json,
-)
+from ..io.block import block_from_table, read_block
+from ..io.configfile import read_config, read_yaml
+from ..io.control import read_control, read_points
+from ..io.outputs import check_writable
+from ..io.writers import write_json
 from ..stats import accuracy
 from .errors import InputProblem, user_errors
 from .options import (

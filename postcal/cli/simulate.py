@@ -8,8 +8,9 @@ import click
 import numpy as np
 
 from ..errors import InputError
+from ..io.configfile import read_yaml
 from ..io.outputs import OutputPlan
-from ..io.reading import read_yaml, write_csv, write_json, write_yaml
+from ..io.writers import write_csv, write_json, write_yaml
 from ..simulation import postcal_yaml, simulate, spec_from_mapping
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt

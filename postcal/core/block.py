@@ -1,8 +1,8 @@
 """The domain types of a block: its rows, their kinds, and the control of its points.
 
-A :class:`Block` is what :func:`postcal.io.reading.read_block` makes of ``block.csv`` (validated:
+A :class:`Block` is what :func:`postcal.io.block.read_block` makes of ``block.csv`` (validated:
 every later stage relies on it); a :class:`Control` is what
-:func:`postcal.io.reading.read_control` makes of ``control.csv``.  This module does no I/O and
+:func:`postcal.io.control.read_control` makes of ``control.csv``.  This module does no I/O and
 imports neither pandas nor the reader.
 """
 

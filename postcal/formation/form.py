@@ -54,7 +54,8 @@ from ..core.block import listing
 from ..core.parameters import RO_NAMES, FloatArray
 from ..core.rotations import similarity
 from ..errors import InputError
-from ..io.reading import csv_header, natural_key, open_text, read_yaml, row_lines, stream_bytes
+from ..io.configfile import read_yaml
+from ..io.text import csv_header, natural_key, open_text, row_lines, stream_bytes
 from ..settings import key, overlay, rule_of
 from . import orientation
 

@@ -24,7 +24,7 @@ from ..core.design import model_jacobian
 from ..core.parameters import RO_NAMES, base_names, parameterisation
 from ..core.records import Blunder, GlobalTest, SolutionRecord
 from ..errors import ComputationError, InputError
-from ..io.outputs import atomic_write
+from ..io.atomic import atomic_write
 from .text import (
     decimals,
     display_scale,
@@ -584,7 +584,7 @@ def _forked(n: int, workers: int) -> Iterator[dict[str, Any]]:
     each worker restores the default signal actions, takes one figure index at a time over a
     pipe and sends back its numbers; the parent gives out the next index as a result comes in,
     and at the end (or on an error) ends the workers by SIGKILL, which cannot be held off, and
-    reaps them.  The workers are registered with :func:`postcal.io.outputs.track_child`, so that
+    reaps them.  The workers are registered with :func:`postcal.io.atomic.track_child`, so that
     a SIGTERM or SIGINT of the parent ends them too.
     """
     import os
@@ -592,7 +592,7 @@ def _forked(n: int, workers: int) -> Iterator[dict[str, Any]]:
     import select
     import signal
 
-    from ..io.outputs import track_child
+    from ..io.atomic import track_child
 
     procs: list[tuple[int, int, int]] = []  # (pid, task pipe, result pipe) of each worker
     try:

@@ -38,7 +38,7 @@ from ..core.rotations import rodrigues, similarity
 from ..errors import InputError
 from ..fit.solve import adjust_block
 from ..formation.orientation import intersect, project, relative_orientation, ro_errors
-from ..io.reading import block_from_table
+from ..io.block import block_from_table
 from ..report.results import AdjustResult
 from ..settings import key, overlay
 from .layout import (

@@ -1,0 +1,146 @@
+"""Text of the input files: opening, the checks of raw bytes, the header line, physical lines.
+
+The helpers every CSV reader of postcal shares (:mod:`postcal.io.block`, :mod:`postcal.io.tables`,
+the formation's readers): a path, ``'-'`` (standard input, read with a limit) or a stream opened
+as text; compressed, binary and non-UTF-8 data refused with a message saying what they are; the
+header line parsed; the physical line of every row where blank lines intervene; the natural
+order of ids (S2 before S10).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import sys
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from ..errors import InputError
+from .inputcheck import find_nul, not_a_file, read_bounded
+
+__all__ = ["check_file_text", "check_text", "csv_header", "file_row_lines", "natural_key",
+           "open_text", "row_lines", "stream_bytes"]
+
+_BLANK_LINE = re.compile(rb"\n[ \t\r]*\n")  # an empty or white line between two rows
+
+
+def open_text(src: str | os.PathLike[str] | IO[str]) -> tuple[Any, str]:
+    if isinstance(src, (str, os.PathLike)):
+        path = Path(src)
+        if str(src) == "-":  # bytes: a non-UTF-8 stdin is a message, not a decoding crash
+            stdin = getattr(sys.stdin, "buffer", sys.stdin)  # read with a limit, checked as read
+            data = read_bounded(stdin, "<stdin>", what="CSV text",
+                                head=lambda b: check_text(b, "<stdin>", partial=True))
+            return io.BytesIO(data), "<stdin>"
+        if not path.is_file():
+            raise InputError(not_a_file(path))
+        return path, str(path)
+    return src, getattr(src, "name", "<stream>")
+
+
+def _as_bytes(data: Any) -> bytes:
+    return data.encode("utf-8", "surrogateescape") if isinstance(data, str) else bytes(data)
+
+
+def stream_bytes(src: Any) -> bytes:
+    return _as_bytes(src.read())
+
+
+def check_text(data: bytes, source: str, partial: bool = False) -> None:
+    """Refuse compressed, binary and non-UTF-8 data with a message saying what it is
+    (``partial``: the data are the head of a stream, perhaps cut inside a character)."""
+    if data[:2] == b"\x1f\x8b":
+        raise InputError(f"{source}: the data are gzip-compressed; decompress them first (gunzip)")
+    if data[:4] in (b"PK\x03\x04", b"BZh9") or data[:6] == b"\xfd7zXZ\x00":
+        raise InputError(f"{source}: the data are a compressed archive, not CSV text; unpack it first")
+    if b"\x00" in data[:1 << 16]:
+        line = data.count(b"\n", 0, data.index(b"\x00")) + 1
+        raise InputError(f"{source}: line {line}: the data hold NUL bytes: a binary file, not CSV "
+                         "text")
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        if partial and exc.reason == "unexpected end of data":
+            return
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise InputError(f"{source}: line {line}: not UTF-8 text (byte {data[exc.start]:#04x}); "
+                         "save the file as UTF-8 (e.g. iconv -f latin1 -t utf-8)") from None
+
+
+def check_file_text(path: Path, source: str) -> None:
+    """:func:`check_text` of the head of a file, and no NUL byte anywhere in it (a NUL would
+    make another id of a point, and be copied into the outputs)."""
+    with open(path, "rb") as handle:
+        check_text(handle.read(1 << 16), source, partial=True)
+    line = find_nul(path)
+    if line is not None:
+        raise InputError(f"{source}: line {line}: the file holds a NUL byte: a binary file or a "
+                         "damaged one, not CSV text; remove the NUL bytes (tr -d '\\000')")
+
+
+def row_lines(data: bytes) -> np.ndarray | None:
+    """Physical line of every data row if the file has blank lines (the readers skip them)."""
+    body = data.rstrip(b" \t\r\n")
+    if not _BLANK_LINE.search(body):
+        return None
+    lines = body.split(b"\n")
+    return np.array([i for i, text in enumerate(lines[1:], start=2) if text.strip()],
+                    dtype=np.int64)
+
+
+def file_row_lines(path: Path) -> np.ndarray | None:
+    """:func:`row_lines` of a file, reading it whole only if it has blank lines."""
+    tail = b""
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 24):
+            last = len(chunk) < 1 << 24
+            if _BLANK_LINE.search(tail + (chunk.rstrip(b" \t\r\n") if last else chunk)):
+                return row_lines(path.read_bytes())
+            tail = chunk[-64:]
+    return None
+
+
+def csv_header(data: bytes, source: str) -> list[str]:
+    import csv
+
+    head = data[:1 << 16]
+    if head[:2] == b"\x1f\x8b":
+        raise InputError(f"{source}: the file is gzip-compressed; decompress it first (gunzip)")
+    if b"\n" not in head and b"\r" in head.rstrip(b"\r"):
+        raise InputError(f"{source}: the lines end in CR only (old Mac text); save the file with "
+                         "LF or CRLF line endings")
+    first = head[:head.find(b"\n")] if b"\n" in head else head
+    try:
+        line = first.decode("utf-8-sig").rstrip("\r")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{source}: cannot read the header line: {exc}; postcal reads UTF-8 "
+                         "text") from None
+    if not line.strip():
+        raise InputError(f"{source}: the file is empty; it needs a header line and rows")
+    try:
+        return next(csv.reader([line]))
+    except csv.Error as exc:
+        raise InputError(f"{source}: cannot read the header line ({exc}); postcal reads "
+                         "comma-separated UTF-8 text") from None
+
+
+def natural_key(text: str) -> list[tuple[int, int, str]]:
+    """Sort key of an id: its runs of digits compared as numbers (S2 before S10).
+
+    A run is compared by its length without leading zeros and then its digits, which orders
+    whole numbers as ``int`` does without converting them (an id of thousands of digits is
+    beyond Python's integer-string limit).
+    """
+    import re
+
+    key = []
+    for t in re.split(r"(\d+)", str(text)):
+        if t.isdigit() and t.isascii():
+            digits = t.lstrip("0")
+            key.append((0, len(digits), digits))
+        elif t:
+            key.append((1, 0, t))
+    return key
