@@ -38,7 +38,7 @@ from ..core.parameters import RO_NAMES, UM_PER_MM, FloatArray, lagrange_rows, ro
 from ..core.rotations import rodrigues, similarity
 from ..errors import InputError
 from ..formation.orientation import intersect, project, relative_orientation, ro_errors
-from ..io.reading import block_from_table
+from ..io.block import block_from_table
 from ..report.results import AdjustResult
 from ..settings import key, overlay
 from .layout import (
