@@ -21,7 +21,8 @@ import postcal
 from postcal import simulation
 from postcal.cli import main
 from postcal.errors import InputError
-from postcal.formation import form
+from postcal.formation import form, inputs
+from postcal.formation.camera import Camera
 
 from .conftest import named_truth
 
@@ -303,12 +304,12 @@ def test_without_sd_sigma0_is_the_image_sd_in_mm():
     (3 um) and the tests use each model's own sigma0 (tau); the y blunders are still found."""
     spec = _spec(3.0, False, strips=2, photos=8, seed=5, pass_points=6)
     sim, lay, m, blunder = _simulated(spec, 0.0, 0.01)
-    meas = form.Measurements("m.csv", m["photo"].to_numpy(object), m["point"].to_numpy(object),
+    meas = inputs.Measurements("m.csv", m["photo"].to_numpy(object), m["point"].to_numpy(object),
                              m[["x", "y"]].to_numpy(), np.full(len(m), np.nan),
                              np.arange(len(m)) + 2)
     centres = dict(zip(lay.photo_ids, lay.C))
-    flight = form.Flight("c", form.strips_from_positions(centres, "c"), centres, inferred=True)
-    result = form.form_block(meas, form.Camera("camera.yaml", 152.0), flight)
+    flight = inputs.Flight("c", inputs.strips_from_positions(centres, "c"), centres, inferred=True)
+    result = form.form_block(meas, Camera("camera.yaml", 152.0), flight)
     assert not result.a_priori and result.to_dict()["ro_sigma0_unit"] == "mm"
     assert 0.0027 < result.sigma0 < 0.0033
     bad = set(zip(m["photo"][blunder], m["point"][blunder]))
@@ -346,7 +347,7 @@ def test_strip_file_and_a_failed_model(tmp_path):
 def test_an_absurd_radial_distortion_is_an_input_error():
     """k1 in the wrong unit (mm^-2 taken for um^-2): the fixed-point iteration cannot remove it;
     an error naming the camera file, not a block formed of garbage."""
-    cam = form.Camera("camera.yaml", 152.0, (0.0, 0.0), (5e-3, 0.0, 0.0))
+    cam = Camera("camera.yaml", 152.0, (0.0, 0.0), (5e-3, 0.0, 0.0))
     with pytest.raises(InputError, match=r"camera.yaml: the radial distortion k1..k3 0.005, 0, 0 "
                                          r"cannot be removed at the image radius 100.0 mm"):
         cam.correct(np.array([[1.0, 0.0], [100.0, 0.0]]))
@@ -376,7 +377,7 @@ def test_a_blunder_in_a_six_point_model_fails_the_model(tmp_path):
 
 
 def test_camera_correction_inverts_the_distortion():
-    cam = form.Camera("c", 152.0, (0.01, -0.02), (K1, 1e-13, 0.0))
+    cam = Camera("c", 152.0, (0.01, -0.02), (K1, 1e-13, 0.0))
     true = np.random.default_rng(1).uniform(-110, 110, (50, 2))
     r2 = (true * true).sum(axis=1, keepdims=True)
     measured = true * (1 + K1 * r2 + 1e-13 * r2 ** 2) + [0.01, -0.02]
@@ -388,7 +389,7 @@ def test_strips_from_positions_splits_at_turns_and_jumps():
     pos = {f"IMG_{i + 1}": np.array([i * B, 0.0, 1500.0]) for i in range(5)}
     pos |= {f"IMG_{i + 6}": np.array([(4 - i) * B, S, 1500.0]) for i in range(5)}  # back
     pos |= {f"IMG_{i + 11}": np.array([i * B, 2 * S, 1500.0]) for i in range(4)}
-    strips = form.strips_from_positions(pos, "c")
+    strips = inputs.strips_from_positions(pos, "c")
     assert [len(p) for _, p in strips] == [5, 5, 4]
     assert strips[1][1][0] == "IMG_6" and strips[2][1][-1] == "IMG_14"  # natural order
 
@@ -521,11 +522,11 @@ def test_bad_colmap(good, tmp_path):
 
 
 def test_library_errors_name_the_file():
-    meas = form.Measurements("m.csv", np.array(["a", "a"], dtype=object),
+    meas = inputs.Measurements("m.csv", np.array(["a", "a"], dtype=object),
                              np.array(["1", "2"], dtype=object), np.array([[1.0, 2.0], [3.0, 4e4]]),
                              np.full(2, np.nan), np.array([2, 3]))
     with pytest.raises(InputError, match=r"m.csv: line 3 \(photo a, point 2\).*in mm"):
-        form.check_measurements(meas)
+        inputs.check_measurements(meas)
 
 
 def test_a_model_without_a_finite_orientation_says_why():
@@ -533,11 +534,11 @@ def test_a_model_without_a_finite_orientation_says_why():
     overflow and no orientation is finite; every model names the reason (before: empty)."""
     spec = _spec(0.0, False)
     sim, lay, m, _ = _simulated(spec)
-    meas = form.Measurements("m.csv", m["photo"].to_numpy(object), m["point"].to_numpy(object),
+    meas = inputs.Measurements("m.csv", m["photo"].to_numpy(object), m["point"].to_numpy(object),
                              m[["x", "y"]].to_numpy(), np.full(len(m), 1e-300),
                              np.arange(len(m)) + 2)
     centres = dict(zip(lay.photo_ids, lay.C))
-    flight = form.Flight("c", form.strips_from_positions(centres, "c"), centres, inferred=True)
+    flight = inputs.Flight("c", inputs.strips_from_positions(centres, "c"), centres, inferred=True)
     with pytest.raises(InputError, match=r"no model could be formed: S1M001: the relative "
                                          r"orientation has no finite solution"):
-        form.form_block(meas, form.Camera("camera.yaml", 152.0), flight)
+        form.form_block(meas, Camera("camera.yaml", 152.0), flight)

@@ -14,7 +14,8 @@ import pytest
 import postcal
 from postcal import simulation
 from postcal.adjustment.photo_noise import RECORD
-from postcal.formation import form
+from postcal.formation import form, inputs
+from postcal.formation.camera import Camera
 from postcal.io.reading import block_from_table
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)
@@ -42,17 +43,17 @@ def _formed(seed: int):
     seen = (np.abs(xy) < spec.flight.format / 2 - 3.0).all(axis=1)
     ip, jp, xy = ip[seen], jp[seen], xy[seen]
     xy = xy + np.random.default_rng(seed + 100).normal(0, SD, xy.shape)
-    meas = form.Measurements("m", np.array(lay.photo_ids, dtype=object)[ip],
+    meas = inputs.Measurements("m", np.array(lay.photo_ids, dtype=object)[ip],
                              np.array(lay.point_ids, dtype=object)[jp], xy,
                              np.full(ip.size, SD), np.arange(ip.size) + 2)
     strips = tuple((f"S{s + 1}", tuple(lay.photo_ids[i] for i in
                                        [m[1] for m in lay.models if m[0] == s][:1]
                                        + [m[2] for m in lay.models if m[0] == s]))
                    for s in range(spec.flight.strips))
-    flight = form.Flight("f", strips, {p: c for p, c in zip(lay.photo_ids, lay.C)})
+    flight = inputs.Flight("f", strips, {p: c for p, c in zip(lay.photo_ids, lay.C)})
     kinds = {p: ("check" if r == "check" else "control") for p, r in zip(lay.point_ids, lay.role)
              if r != "tie"}
-    result = form.form_block(meas, form.Camera("c", F), flight, form.FormSettings(snooping=False),
+    result = form.form_block(meas, Camera("c", F), flight, form.FormSettings(snooping=False),
                              (kinds, {}))
     table = result.block.astype({"x": float, "y": float, "z": float})
     table[RECORD] = table[RECORD].map(lambda v: f"{v:g}")

@@ -396,7 +396,7 @@ def test_every_sim_yaml_key_refuses_absurd_values(value):
 
 @pytest.mark.parametrize("value", [1e300, -1e300, float("nan"), "abc"])
 def test_every_camera_file_key_refuses_absurd_values(value):
-    from postcal.formation.form import Camera, camera_from_mapping
+    from postcal.formation.camera import Camera, camera_from_mapping
 
     accepted = []
     for f in fields(Camera):
@@ -415,7 +415,7 @@ def test_every_camera_file_key_refuses_absurd_values(value):
 def test_one_checker_reports_every_unknown_key_of_every_file():
     """postcal.yaml, sim.yaml and camera files: the same checker, every unknown key at once."""
     from postcal.config import config_from_mapping
-    from postcal.formation.form import camera_from_mapping
+    from postcal.formation.camera import camera_from_mapping
     from postcal.simulation import spec_from_mapping
 
     for read, data, words in (

@@ -13,7 +13,8 @@ from postcal import simulation
 from postcal.adjustment.photo_noise import model_photos, photo_noise
 from postcal.adjustment.stochastic import exact_covariances
 from postcal.core.geometry import build_geometry
-from postcal.formation import form
+from postcal.formation import form, inputs
+from postcal.formation.camera import Camera
 from postcal.io.reading import block_from_table
 
 F = 152.0
@@ -31,15 +32,15 @@ def formed():
     xy = simulation.project(lay.C[ip], lay.R[ip], lay.P[jp], F)
     seen = (np.abs(xy) < spec.flight.format / 2 - 3.0).all(axis=1)
     ip, jp, xy = ip[seen], jp[seen], xy[seen]
-    meas = form.Measurements("m", np.array(lay.photo_ids, dtype=object)[ip],
+    meas = inputs.Measurements("m", np.array(lay.photo_ids, dtype=object)[ip],
                              np.array(lay.point_ids, dtype=object)[jp], xy,
                              np.full(ip.size, 0.003), np.arange(ip.size) + 2)
     strips = tuple((f"S{s + 1}", tuple(lay.photo_ids[i] for i in
                                        [m[1] for m in lay.models if m[0] == s][:1]
                                        + [m[2] for m in lay.models if m[0] == s]))
                    for s in range(2))  # in flight order (the second strip flown back)
-    flight = form.Flight("f", strips, {p: c for p, c in zip(lay.photo_ids, lay.C)})
-    camera = form.Camera("c", F)
+    flight = inputs.Flight("f", strips, {p: c for p, c in zip(lay.photo_ids, lay.C)})
+    camera = Camera("c", F)
     settings = form.FormSettings(snooping=False)
     result = form.form_block(meas, camera, flight, settings)
     block = block_from_table(result.block.astype({"x": float, "y": float, "z": float}), "formed")

@@ -8,18 +8,11 @@ from pathlib import Path
 
 import click
 
-from ..formation.colmap import read_colmap
-from ..formation.form import (
-    Flight,
-    FormSettings,
-    camera_from_mapping,
-    form_block,
-    read_centres,
-    read_control_kinds,
-    read_measurements,
-    read_strips,
-    strips_from_positions,
-)
+from ..formation.camera import camera_from_mapping
+from ..formation.form import FormSettings, form_block
+from ..formation.inputs import Flight, strips_from_positions
+from ..io.colmap import read_colmap
+from ..io.measurements import read_centres, read_control_kinds, read_measurements, read_strips
 from ..io.outputs import OutputPlan
 from ..io.reading import read_yaml, write_csv, write_json
 from .errors import user_errors

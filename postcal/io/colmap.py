@@ -30,15 +30,8 @@ import numpy as np
 
 from ..core.block import listing
 from ..errors import InputError
-from .form import (
-    Camera,
-    Flight,
-    Measurements,
-    camera_from_mapping,
-    camera_range,
-    check_measurements,
-    strips_from_positions,
-)
+from ..formation.camera import Camera, camera_from_mapping, camera_range
+from ..formation.inputs import Flight, Measurements, check_measurements, strips_from_positions
 
 SUPPORTED = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
 
@@ -162,7 +155,7 @@ def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None
                 camera_source: str = "camera.yaml",
                 find_strips: bool = True) -> tuple[Measurements, Camera, Flight]:
     """Read a COLMAP text model: the measurements (mm), the camera and the approximate
-    projection centres (strips found from them, see :func:`postcal.formation.form.strips_from_positions`).
+    projection centres (strips found from them, see :func:`postcal.formation.inputs.strips_from_positions`).
 
     ``camera`` (the mapping of camera.yaml) gives the pixel size (mm), required, and optionally
     the sd of an image coordinate (mm) and overrides of focal_length, principal_point and radial
