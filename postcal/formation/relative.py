@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 
 from ..core.block import listing
 from ..core.parameters import FloatArray
 from ..errors import InputError
 from ..io.reading import natural_key
+from ..stats.estimation import BETA0, baarda_delta0, minimal_detectable_blunder, normal_critical
 from . import orientation
 from .camera import Camera
 from .inputs import Flight, Measurements
@@ -100,6 +100,7 @@ class ModelOrientations:
     normalised: np.ndarray  # (n,)
     sigma0: np.ndarray  # (M,)
     critical: np.ndarray  # (M,)
+    delta0: np.ndarray  # (M,) Baarda's non-centrality of the model's test, power 0.80 (the MDB's)
     sigma: float  # sd of unit weight of the tests: 1 (a priori sd) or estimated block-wide
 
 
@@ -169,6 +170,7 @@ def orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var:
     norm = np.full(n, np.nan)
     s0 = np.full(M, np.nan)
     crit = np.full(M, np.nan)
+    delta0 = np.full(M, np.nan)
     sigma = 1.0 if a_priori else np.nan
     inmodel = ok[k]
     if use.any():
@@ -203,19 +205,23 @@ def orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var:
             good = act & (rr > 1e-3)
             sigma = 1.4826 * float(np.median(np.abs(unit[good]))) if good.any() else np.nan
         nm = unit / sigma
-        q = 1 - alpha / (2 * np.maximum(cnt, 1))
-        crit = np.where(ok, stats.norm.ppf(q), np.nan)
+        # two-sided normal test at the level alpha / n of each of the model's n points
+        level = alpha / np.maximum(cnt, 1)
+        crit = np.where(ok, [normal_critical(a) for a in level], np.nan)
+        delta0 = np.where(ok, [baarda_delta0(a, BETA0) for a in level], np.nan)
         v[inmodel], w[inmodel], red[inmodel], norm[inmodel] = F, ww, rr, nm
         ok = ok & ~unconverged
     return ModelOrientations(np.where(ok[:, None], th, np.nan), ok, note, v, w, red, norm, s0,
-                             crit, sigma)
+                             crit, delta0, sigma)
 
 
 def mdb(ro: ModelOrientations, k: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """Minimal detectable blunder of every y-parallax in um (Baarda): (k + z_0.8) sigma_py /
-    sqrt(r), k the model's critical value, sigma_py = sigma0_ref / sqrt(w); NaN when left out
-    or without redundancy."""
-    r = np.where(active & (ro.redundancy > 1e-6), ro.redundancy, np.nan)
-    delta = ro.critical[k] + stats.norm.ppf(0.8)
-    mdb: FloatArray = 1000.0 * delta * ro.sigma / np.sqrt(ro.weight * r)
-    return mdb
+    """Minimal detectable blunder of every y-parallax in um (Baarda): delta0 sigma_py / sqrt(r),
+    delta0 = k + z_0.8 of the model's test (k its critical value), sigma_py = sigma0_ref /
+    sqrt(w); NaN when left out or without redundancy."""
+    use = active & (ro.redundancy > 1e-6)
+    r = np.where(use, ro.redundancy, np.nan)
+    # delta0 differs from model to model (alpha / n): the MDB at delta0 = 1, scaled by it
+    unit: FloatArray = minimal_detectable_blunder(r, 1.0 / np.sqrt(ro.weight), ro.sigma, 1.0)
+    out: FloatArray = np.where(use, 1000.0 * ro.delta0[k] * unit, np.nan)
+    return out
