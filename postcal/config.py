@@ -21,10 +21,17 @@ ANGLE_UNITS = {"rad": 1.0, "mrad": 1e3, "urad": 1e6, "mgon": 200e3 / 3.141592653
 SD = {"lo": 1e-6, "hi": 1e4}  # a standard deviation: below or above is a wrong unit or a typing error
 
 
+FOCAL_LENGTH = {"lo": 1.0, "hi": 5000.0, "unit": "mm"}  # the camera constant: the range of both camera types
+
+
+# The camera section of postcal.yaml: what the adjustment needs of the camera.  The camera file
+# of postcal form (camera.yaml: principal point, radial distortion, a default sd of the
+# measurements) is postcal.formation.camera.InteriorOrientation, a type of its own: one type
+# for both would let each file accept the other's keys and write them into the results.
 @dataclass(frozen=True)
 class Camera:
     # camera constant f in mm; required (here or --focal-length)
-    focal_length: float | None = key(None, lo=1.0, hi=5000.0, unit="mm")
+    focal_length: float | None = key(None, **FOCAL_LENGTH)
     # sd of one image coordinate (x and y) in mm, e.g. 0.005, propagated through each model's relative
     # orientation and intersection into the covariance of its coordinates (rigorous method);
     # null: estimated as a variance component; 0: image noise not modelled

@@ -22,7 +22,7 @@ from postcal import simulation
 from postcal.cli import main
 from postcal.errors import InputError
 from postcal.formation import form, inputs
-from postcal.formation.camera import Camera
+from postcal.formation.camera import InteriorOrientation
 
 from .conftest import named_truth
 
@@ -309,7 +309,7 @@ def test_without_sd_sigma0_is_the_image_sd_in_mm():
                              np.arange(len(m)) + 2)
     centres = dict(zip(lay.photo_ids, lay.C))
     flight = inputs.Flight("c", inputs.strips_from_positions(centres, "c"), centres, inferred=True)
-    result = form.form_block(meas, Camera("camera.yaml", 152.0), flight)
+    result = form.form_block(meas, InteriorOrientation("camera.yaml", 152.0), flight)
     assert not result.a_priori and result.to_dict()["ro_sigma0_unit"] == "mm"
     assert 0.0027 < result.sigma0 < 0.0033
     bad = set(zip(m["photo"][blunder], m["point"][blunder]))
@@ -347,7 +347,7 @@ def test_strip_file_and_a_failed_model(tmp_path):
 def test_an_absurd_radial_distortion_is_an_input_error():
     """k1 in the wrong unit (mm^-2 taken for um^-2): the fixed-point iteration cannot remove it;
     an error naming the camera file, not a block formed of garbage."""
-    cam = Camera("camera.yaml", 152.0, (0.0, 0.0), (5e-3, 0.0, 0.0))
+    cam = InteriorOrientation("camera.yaml", 152.0, (0.0, 0.0), (5e-3, 0.0, 0.0))
     with pytest.raises(InputError, match=r"camera.yaml: the radial distortion k1..k3 0.005, 0, 0 "
                                          r"cannot be removed at the image radius 100.0 mm"):
         cam.correct(np.array([[1.0, 0.0], [100.0, 0.0]]))
@@ -377,7 +377,7 @@ def test_a_blunder_in_a_six_point_model_fails_the_model(tmp_path):
 
 
 def test_camera_correction_inverts_the_distortion():
-    cam = Camera("c", 152.0, (0.01, -0.02), (K1, 1e-13, 0.0))
+    cam = InteriorOrientation("c", 152.0, (0.01, -0.02), (K1, 1e-13, 0.0))
     true = np.random.default_rng(1).uniform(-110, 110, (50, 2))
     r2 = (true * true).sum(axis=1, keepdims=True)
     measured = true * (1 + K1 * r2 + 1e-13 * r2 ** 2) + [0.01, -0.02]
@@ -541,4 +541,4 @@ def test_a_model_without_a_finite_orientation_says_why():
     flight = inputs.Flight("c", inputs.strips_from_positions(centres, "c"), centres, inferred=True)
     with pytest.raises(InputError, match=r"no model could be formed: S1M001: the relative "
                                          r"orientation has no finite solution"):
-        form.form_block(meas, Camera("camera.yaml", 152.0), flight)
+        form.form_block(meas, InteriorOrientation("camera.yaml", 152.0), flight)

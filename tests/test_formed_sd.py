@@ -15,7 +15,7 @@ import postcal
 from postcal import simulation
 from postcal.adjustment.photo_noise import RECORD
 from postcal.formation import form, inputs
-from postcal.formation.camera import Camera
+from postcal.formation.camera import InteriorOrientation
 from postcal.io.reading import block_from_table
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)
@@ -53,7 +53,7 @@ def _formed(seed: int):
     flight = inputs.Flight("f", strips, {p: c for p, c in zip(lay.photo_ids, lay.C)})
     kinds = {p: ("check" if r == "check" else "control") for p, r in zip(lay.point_ids, lay.role)
              if r != "tie"}
-    result = form.form_block(meas, Camera("c", F), flight, form.FormSettings(snooping=False),
+    result = form.form_block(meas, InteriorOrientation("c", F), flight, form.FormSettings(snooping=False),
                              (kinds, {}))
     table = result.block.astype({"x": float, "y": float, "z": float})
     table[RECORD] = table[RECORD].map(lambda v: f"{v:g}")

@@ -396,10 +396,10 @@ def test_every_sim_yaml_key_refuses_absurd_values(value):
 
 @pytest.mark.parametrize("value", [1e300, -1e300, float("nan"), "abc"])
 def test_every_camera_file_key_refuses_absurd_values(value):
-    from postcal.formation.camera import Camera, camera_from_mapping
+    from postcal.formation.camera import InteriorOrientation, camera_from_mapping
 
     accepted = []
-    for f in fields(Camera):
+    for f in fields(InteriorOrientation):
         if f.name == "source":
             continue
         data = {"focal_length": 152.0, f.name: value}

@@ -14,7 +14,7 @@ from postcal.adjustment.photo_noise import model_photos, photo_noise
 from postcal.adjustment.stochastic import exact_covariances
 from postcal.core.geometry import build_geometry
 from postcal.formation import form, inputs
-from postcal.formation.camera import Camera
+from postcal.formation.camera import InteriorOrientation
 from postcal.io.reading import block_from_table
 
 F = 152.0
@@ -40,7 +40,7 @@ def formed():
                                        + [m[2] for m in lay.models if m[0] == s]))
                    for s in range(2))  # in flight order (the second strip flown back)
     flight = inputs.Flight("f", strips, {p: c for p, c in zip(lay.photo_ids, lay.C)})
-    camera = Camera("c", F)
+    camera = InteriorOrientation("c", F)
     settings = form.FormSettings(snooping=False)
     result = form.form_block(meas, camera, flight, settings)
     block = block_from_table(result.block.astype({"x": float, "y": float, "z": float}), "formed")

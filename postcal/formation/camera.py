@@ -3,13 +3,16 @@ camera.yaml keys, checked as settings, and the reduction of image coordinates to
 point free of radial distortion (docs/form.md, the camera file; step 1 of
 :mod:`postcal.formation.form`).
 
-Not :class:`postcal.config.Camera`: that is the ``camera`` section of postcal.yaml, what the
-adjustment needs of the camera (the camera constant, which ``--focal-length`` may give instead,
-and the sd of an image coordinate of its stochastic model: null estimated, 0 not modelled).
-This one is what the image reduction needs (the camera constant required, the principal point,
-the radial distortion, a default sd of the measurements and the pixel size of COLMAP input) and
-names the file its distortion comes from in messages.  One type for both would make either
-file accept the other's keys.  Reading camera.yaml is :func:`postcal.io.measurements.read_camera`.
+Not :class:`postcal.config.Camera`, which differs in meaning: that is the ``camera`` section of
+postcal.yaml, what the adjustment needs of the camera (the camera constant, optional there as
+``--focal-length`` may give it, and the sd of an image coordinate in its stochastic model, null
+estimated and 0 not modelled, up to 0.1 mm).  :class:`InteriorOrientation` is what the image
+reduction needs (the camera constant required, the principal point, the radial distortion, a
+default sd of the measurements up to 1 mm, the pixel size of COLMAP input) and names the file of
+its distortion in messages.  One type for both would let each file accept the other's keys
+(and write them into the results); the camera constant's range is the one
+:data:`postcal.config.FOCAL_LENGTH`.  Reading camera.yaml is
+:func:`postcal.io.measurements.read_camera`.
 """
 
 from __future__ import annotations
@@ -20,13 +23,14 @@ from typing import Any
 
 import numpy as np
 
+from ..config import FOCAL_LENGTH
 from ..core.parameters import FloatArray
 from ..errors import InputError
 from ..settings import key, overlay, rule_of
 
 
 @dataclass(frozen=True)
-class Camera:
+class InteriorOrientation:
     """Interior orientation of the (one) camera.
 
     Radial distortion ``dr = k1 r^3 + k2 r^5 + k3 r^7`` (mm, r in mm) is added to the true image
@@ -34,7 +38,7 @@ class Camera:
     """
 
     source: str  # file name for messages (the file of the radial distortion)
-    focal_length: float = key(dataclasses.MISSING, lo=1.0, hi=5000.0, unit="mm")  # camera constant f, mm
+    focal_length: float = key(dataclasses.MISSING, **FOCAL_LENGTH)  # camera constant f, mm
     principal_point: tuple[float, float] = (0.0, 0.0)  # x0, y0 in the fiducial frame, mm
     # k1 (mm^-2), k2 (mm^-4), k3 (mm^-6); fewer: the others 0
     radial: tuple[float, float, float] = key((0.0, 0.0, 0.0), pad=True)
@@ -80,24 +84,24 @@ class Camera:
 
 def camera_range(name: str) -> tuple[float, float]:
     """The allowed range of a numeric camera key (its settings rule), mm."""
-    rule = rule_of(next(f for f in dataclasses.fields(Camera) if f.name == name))
+    rule = rule_of(next(f for f in dataclasses.fields(InteriorOrientation) if f.name == name))
     return (float(rule.lo) if rule.lo is not None else -np.inf,
             float(rule.hi) if rule.hi is not None else np.inf)
 
 
 def camera_from_mapping(data: Any, source: str, require_focal: bool = True,
-                        base: Camera | None = None) -> Camera:
-    """A :class:`Camera` from a mapping (camera.yaml; :func:`postcal.settings.overlay`: unknown
+                        base: InteriorOrientation | None = None) -> InteriorOrientation:
+    """A :class:`InteriorOrientation` from a mapping (camera.yaml; :func:`postcal.settings.overlay`: unknown
     keys are an error, every value type- and range-checked); keys not given are ``base``'s.  A
     focal length of null is not given."""
     if isinstance(data, dict) and data.get("focal_length", 0) is None:
         data = {k: v for k, v in data.items() if k != "focal_length"}
     given = isinstance(data, dict) and "focal_length" in data
     if not given and base is None and require_focal:
-        overlay(Camera(source, 1.0), data, source, "camera file", skip=("source",))  # its errors first
+        overlay(InteriorOrientation(source, 1.0), data, source, "camera file", skip=("source",))  # its errors first
         raise InputError(f"{source}: focal_length (mm) is missing; give the calibrated "
                          "camera constant, e.g. 'focal_length: 152.0'")
-    start = replace(base, source=source) if base is not None else Camera(source, 1.0)
+    start = replace(base, source=source) if base is not None else InteriorOrientation(source, 1.0)
     camera = overlay(start, data, source, "camera file", skip=("source",))
     if base is not None and not (isinstance(data, dict) and "radial" in data):
         # the file named in messages about the distortion: where the coefficients come from

@@ -12,8 +12,9 @@ For every model (two consecutive photos of a strip, left = earlier exposure):
    vector x_L - x_R, so that image x lies along the base (a start value of kappa; the model
    coordinates do not depend on it).
 3. Symmetric relative orientation (phi1, kappa1 left; phi2, omega2, kappa2 right) by weighted
-   Gauss-Newton on the coplanarity condition (:func:`postcal.simulation.relative_orientation`),
-   the misclosure expressed as a y-parallax py = f (n_L - n_R) in mm.  Weight of a y-parallax
+   Gauss-Newton on the coplanarity condition
+   (:func:`postcal.formation.orientation.relative_orientation`), the misclosure expressed as a
+   y-parallax py = f (n_L - n_R) in mm.  Weight of a y-parallax
    w = 1 / (g^T Sigma g), g the derivative of py by the 4 image coordinates, Sigma their
    variances (sd of the measurement file, else the camera's ``sd``).
 4. Residual test (data snooping, one point per model and iteration): normalised residual
@@ -25,14 +26,18 @@ For every model (two consecutive photos of a strip, left = earlier exposure):
    n points of the model).  The largest failing point is left out of that model and the
    model re-oriented, until none fails; then a point left out comes back if it passes
    against the final orientation of the others.
-5. Intersection (:func:`postcal.simulation.intersect`) with the model base b: the distance of
-   the approximate projection centres, or 1 m when the models are chained.
+5. Intersection (:func:`postcal.formation.orientation.intersect`) with the model base b: the
+   distance of the approximate projection centres, or 1 m when the models are chained.
 6. Placement: on the approximate projection centres (model x along C_R - C_L, model z the
    ground up made orthogonal to it), or chained along the strip by a similarity on the shared
    projection centre and the common points, strips joined by their common points and the
    whole block moved onto the control (similarity) when it holds three points.
 
 Units: image coordinates and their sd in mm, angles in rad, ground in m.
+
+This module holds the settings, the result and :func:`form_block`; step 1 is
+:mod:`.camera`, steps 2 to 4 :mod:`.relative`, steps 5 and 6 :mod:`.placement`, the inputs
+:mod:`.inputs`, and their readers :mod:`postcal.io.measurements` and :mod:`postcal.io.colmap`.
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ from ..adjustment.photo_noise import RECORD
 from ..core.block import listing
 from ..core.parameters import RO_NAMES
 from ..errors import InputError
-from .camera import Camera
+from .camera import InteriorOrientation
 from .inputs import Flight, Measurements
 from .placement import bases, place
 from .relative import (
@@ -156,7 +161,7 @@ class FormResult:
         return "\n".join(lines)
 
 
-def form_block(meas: Measurements, camera: Camera, flight: Flight,
+def form_block(meas: Measurements, camera: InteriorOrientation, flight: Flight,
                settings: FormSettings = FormSettings(),
                control: tuple[dict[str, str], dict[str, np.ndarray]] | None = None) -> FormResult:
     """Relative orientation, residual tests, intersection and placement of every model.

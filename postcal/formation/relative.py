@@ -19,7 +19,7 @@ from ..errors import InputError
 from ..io.reading import natural_key
 from ..stats.estimation import BETA0, baarda_delta0, minimal_detectable_blunder, normal_critical
 from . import orientation
-from .camera import Camera
+from .camera import InteriorOrientation
 from .inputs import Flight, Measurements
 
 log = logging.getLogger("postcal")
@@ -73,7 +73,7 @@ def rotate(xy: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.column_stack([c * xy[:, 0] + s * xy[:, 1], -s * xy[:, 0] + c * xy[:, 1]])
 
 
-def orient_strips(meas: Measurements, flight: Flight, camera: Camera) -> Flight:
+def orient_strips(meas: Measurements, flight: Flight, camera: InteriorOrientation) -> Flight:
     """Inferred strips: reverse a strip whose images say it was flown the other way (image x
     along the flight: the common points lie at +x in the earlier photo)."""
     if not flight.inferred:

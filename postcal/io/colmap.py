@@ -30,7 +30,7 @@ import numpy as np
 
 from ..core.block import listing
 from ..errors import InputError
-from ..formation.camera import Camera, camera_from_mapping, camera_range
+from ..formation.camera import InteriorOrientation, camera_from_mapping, camera_range
 from ..formation.inputs import Flight, Measurements, check_measurements, strips_from_positions
 
 SUPPORTED = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
@@ -73,8 +73,8 @@ def _int(text: str, path: Path, line: int, what: str) -> int:
                          "the file must be COLMAP's text export") from None
 
 
-def read_cameras(path: Path, pixel_size: float) -> dict[int, tuple[Camera, np.ndarray]]:
-    """Camera id -> (Camera in mm, principal point (cx, cy) in pixels)."""
+def read_cameras(path: Path, pixel_size: float) -> dict[int, tuple[InteriorOrientation, np.ndarray]]:
+    """Camera id -> (InteriorOrientation in mm, principal point (cx, cy) in pixels)."""
     out = {}
     for line, text in _lines(path):
         f = text.split()
@@ -112,7 +112,7 @@ def read_cameras(path: Path, pixel_size: float) -> dict[int, tuple[Camera, np.nd
             raise InputError(f"{path}: line {line}: the focal length {fpx:g} px times the pixel "
                              f"size {pixel_size:g} mm is {fmm:g} mm, outside {lo:g} to {hi:g} mm; "
                              "check pixel_size (mm) in the camera file")
-        cam = Camera(str(path), float(fmm), (0.0, 0.0),
+        cam = InteriorOrientation(str(path), float(fmm), (0.0, 0.0),
                      (float(k[0] / fmm ** 2), float(k[1] / fmm ** 4), 0.0), None, pixel_size)
         out[cid] = (cam, np.array([cx, cy]))
     if not out:
@@ -153,7 +153,7 @@ def read_points3d(path: Path) -> set[int]:
 
 def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None = None,
                 camera_source: str = "camera.yaml",
-                find_strips: bool = True) -> tuple[Measurements, Camera, Flight]:
+                find_strips: bool = True) -> tuple[Measurements, InteriorOrientation, Flight]:
     """Read a COLMAP text model: the measurements (mm), the camera and the approximate
     projection centres (strips found from them, see :func:`postcal.formation.inputs.strips_from_positions`).
 

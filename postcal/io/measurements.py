@@ -18,13 +18,13 @@ import pandas as pd
 from ..core.block import listing
 from ..core.parameters import FloatArray
 from ..errors import InputError
-from ..formation.camera import Camera, camera_from_mapping
+from ..formation.camera import InteriorOrientation, camera_from_mapping
 from ..formation.inputs import Measurements, check_measurements
 from .reading import csv_header, open_text, read_yaml, row_lines, stream_bytes
 
 
 def read_camera(path: str | os.PathLike[str], require_focal: bool = True,
-                base: Camera | None = None) -> Camera:
+                base: InteriorOrientation | None = None) -> InteriorOrientation:
     """Read camera.yaml: focal_length (mm), principal_point [x0, y0] (mm), radial [k1, k2, k3]
     (mm^-2, mm^-4, mm^-6), sd (mm), pixel_size (mm, COLMAP)."""
     return camera_from_mapping(read_yaml(path), str(path), require_focal, base)

@@ -1,8 +1,8 @@
 """The simulator: blocks of independent models with a known truth.
 
 One flight (:mod:`.layout`: strips, photos, the grid of tie points, the terrain, the truth
-document) and one photogrammetry (:mod:`.orientation`: projection, relative orientation,
-intersection), simulated to one of two depths:
+document) and one photogrammetry (:mod:`postcal.formation.orientation`: projection, relative
+orientation, intersection), simulated to one of two depths:
 
 - :func:`simulate` (:mod:`.photos`, what ``postcal simulate`` runs): photographs with random and
   systematic image errors, the relative orientation of every model from them, model coordinates
@@ -29,7 +29,7 @@ from .layout import truth_document
 from .models import BlockSpec, deform_model, simulate_block
 from .photos import (
     RO,
-    Flight,
+    FlightPlan,
     Formation,
     ImageErrors,
     Layout,
@@ -44,7 +44,7 @@ from .photos import (
     spec_from_mapping,
 )
 
-__all__ = ["RO", "BlockSpec", "Flight", "Formation", "ImageErrors", "Layout", "Points", "SimSpec",
+__all__ = ["RO", "BlockSpec", "FlightPlan", "Formation", "ImageErrors", "Layout", "Points", "SimSpec",
            "Simulation", "bundle_rotvecs", "coplanarity", "coplanarity_jacobian", "deform_model",
            "image_errors", "intersect", "photo_layout", "postcal_yaml", "project",
            "relative_orientation", "ro_errors", "similarity_fit", "simulate", "simulate_block",

@@ -57,7 +57,12 @@ RO = RO_NAMES  # the orientation parameters, in the order of the model
 
 
 @dataclass(frozen=True)
-class Flight:
+class FlightPlan:
+    """The ``flight`` section of sim.yaml: the flight to simulate, as numbers (strips, photos,
+    overlaps, height, attitude and position scatter).  Not :class:`postcal.formation.inputs.Flight`,
+    the strips flown as ordered photo lists with their approximate projection centres, what
+    model formation reads: the simulator makes its photos from a plan."""
+
     strips: int = key(2, lo=1, hi=100)  # number of strips
     photos: int = key(8, lo=3, hi=500)  # photos per strip
     focal_length: float = key(152.0, lo=1.0, hi=5000.0, unit="mm")  # camera constant, mm
@@ -125,7 +130,7 @@ class Formation:
 
 @dataclass(frozen=True)
 class SimSpec:
-    flight: Flight = field(default_factory=Flight)
+    flight: FlightPlan = field(default_factory=FlightPlan)
     points: Points = field(default_factory=Points)
     errors: ImageErrors = field(default_factory=ImageErrors)
     formation: Formation = field(default_factory=Formation)
