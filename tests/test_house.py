@@ -23,11 +23,11 @@ FLOORS = [
     ["settings"],
     ["config"],
     ["stats"],
+    ["formation"],
     ["io"],
     ["report"],
     ["adjustment"],
     ["fit"],
-    ["formation"],
     ["simulation"],
     ["actions"],
     ["__init__"],  # the lazy public API (and __version__, which batch and cli print)

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from ..core.block import Block
+from ..core.block import IMAGE_SD_COLUMN, Block
 from ..core.geometry import Geometry
 from ..stats.estimation import Normals
 from .adjust import Observations, State
@@ -56,14 +56,13 @@ class PhotoNoise:
         return out
 
 
-RECORD = "image_sd"  # the block.csv column that postcal form writes: sd of the image coordinates, mm
 
 
 def formed_from_photos(block: Block) -> bool:
     """The block was formed from one measurement per photo and point (``postcal form`` wrote
-    the column :data:`RECORD`): two models whose pc rows name the same photo share its
+    the column :data:`~postcal.core.block.IMAGE_SD_COLUMN`): two models whose pc rows name the same photo share its
     measurements."""
-    return RECORD in block.table.columns
+    return IMAGE_SD_COLUMN in block.table.columns
 
 
 def model_photos(block: Block) -> tuple[np.ndarray, np.ndarray]:

@@ -8,6 +8,7 @@ imports neither pandas nor the reader.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -17,11 +18,28 @@ if TYPE_CHECKING:  # the type of Block.table only: the reader makes the table
     import pandas as pd
 
 __all__ = ["KINDS", "KIND_CHECK", "KIND_CONTROL", "KIND_PC", "KIND_TIE", "MAX_LISTED", "Block", "listing",
-           "Control", "lines_of"]
+           "natural_key", "Control", "lines_of", "IMAGE_SD_COLUMN"]
 
 KINDS = ("tie", "control", "check", "pc")
 KIND_TIE, KIND_CONTROL, KIND_CHECK, KIND_PC = range(4)
 MAX_LISTED = 5  # ids or lines listed in a message before "and N more"
+IMAGE_SD_COLUMN = "image_sd"  # the column postcal form writes: sd of the image coordinates, mm
+
+def natural_key(text: str) -> list[tuple[int, int, str]]:
+    """Sort key of an id: its runs of digits compared as numbers (S2 before S10).
+
+    A run is compared by its length without leading zeros and then its digits, which orders
+    whole numbers as ``int`` does without converting them (an id of thousands of digits is
+    beyond Python's integer-string limit).
+    """
+    key = []
+    for t in re.split(r"(\d+)", str(text)):
+        if t.isdigit() and t.isascii():
+            digits = t.lstrip("0")
+            key.append((0, len(digits), digits))
+        elif t:
+            key.append((1, 0, t))
+    return key
 
 
 def listing(values: Any) -> str:

@@ -24,6 +24,7 @@ from ..core.block import (
     KINDS,
     Block,
     listing,
+    natural_key,
 )
 from ..core.block import MAX_LISTED as _MAX_LISTED
 from ..core.block import lines_of as _lines_of
@@ -34,7 +35,6 @@ from .text import (
     check_text,
     csv_header,
     file_row_lines,
-    natural_key,
     open_text,
     row_lines,
     stream_bytes,

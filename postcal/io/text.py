@@ -21,8 +21,7 @@ import numpy as np
 from ..errors import InputError
 from .inputcheck import find_nul, not_a_file, read_bounded
 
-__all__ = ["check_file_text", "check_text", "csv_header", "file_row_lines", "natural_key",
-           "open_text", "row_lines", "stream_bytes"]
+__all__ = ["check_file_text", "check_text", "csv_header", "file_row_lines", "open_text", "row_lines", "stream_bytes"]
 
 _BLANK_LINE = re.compile(rb"\n[ \t\r]*\n")  # an empty or white line between two rows
 
@@ -127,20 +126,3 @@ def csv_header(data: bytes, source: str) -> list[str]:
                          "comma-separated UTF-8 text") from None
 
 
-def natural_key(text: str) -> list[tuple[int, int, str]]:
-    """Sort key of an id: its runs of digits compared as numbers (S2 before S10).
-
-    A run is compared by its length without leading zeros and then its digits, which orders
-    whole numbers as ``int`` does without converting them (an id of thousands of digits is
-    beyond Python's integer-string limit).
-    """
-    import re
-
-    key = []
-    for t in re.split(r"(\d+)", str(text)):
-        if t.isdigit() and t.isascii():
-            digits = t.lstrip("0")
-            key.append((0, len(digits), digits))
-        elif t:
-            key.append((1, 0, t))
-    return key
