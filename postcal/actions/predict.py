@@ -1,4 +1,5 @@
-"""A priori accuracy of post-calibration for a block (``postcal predict block``).
+"""A priori accuracy of post-calibration for a block (``postcal predict block``; docs/method.md
+section 9), and its action :func:`run`: read a block or plan one, predict, write the JSON.
 
 For the direct and the rigorous method: which parameters the block determines, their a priori
 standard deviations and correlations (from the a priori sd of the observations in the
@@ -9,6 +10,7 @@ together), radial distortion, and a model formed with the other Y convention.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -22,10 +24,11 @@ from ..core.geometry import Geometry, build_geometry
 from ..core.parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
 from ..errors import InputError
 from ..fit.fitter import tie_rows as _rows
-from ..io.reading import block_from_table
+from ..io.reading import block_from_table, read_block, read_config, read_control, read_yaml, write_json
 from ..report.text import render_prediction
-from ..simulation import SimSpec, postcal_yaml, simulate
+from ..simulation import SimSpec, postcal_yaml, simulate, spec_from_mapping
 from ..stats.estimation import Normals, normals, select_auto, solve_normals
+from .solve import PathLike, Source
 
 RADIAL = "radial distortion (1 um at r = 100 mm)"
 
@@ -194,3 +197,31 @@ def compare_schemes(spec: SimSpec, config: Config | None = None) -> tuple[dict[s
         assert pred.rigorous is not None  # predict_block(..., rigorous=True), the default
         out.append({**scheme, "direct": pred.direct.sd, "rigorous": pred.rigorous.sd})
     return tuple(out)
+
+
+def run(block: Source | None = None, sim: PathLike | None = None, control: PathLike | None = None,
+        config: PathLike | None = None, json: PathLike | None = None) -> BlockPrediction:
+    """Predict ``block`` (with ``control`` for the rigorous method) or, with ``sim`` (a sim.yaml)
+    instead, the block it plans, then also the tie-point schemes (:func:`compare_schemes`);
+    written to ``json`` if given.  A planned block has the sd the simulation forms its models
+    with, unless the configuration gives others."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ctrl: Control | None
+        if sim is not None:  # not its truth value: --sim "" is given too (a missing file)
+            spec = spec_from_mapping(read_yaml(sim), str(sim))
+            cfg = read_config(config, config_from_mapping(postcal_yaml(spec, with_sd=True)))
+            planned = simulate(spec)
+            data = block_from_table(planned.block, f"planned block ({sim})")
+            ctrl = planned.control_points()
+        else:
+            assert block is not None  # one of block and sim
+            cfg = read_config(config)
+            data = read_block(block)
+            ctrl = read_control(control, data) if control else None
+        pred = predict_block(data, cfg, ctrl)
+        if sim is not None:
+            pred = replace(pred, schemes=compare_schemes(spec, cfg))
+        if json:
+            write_json(json, pred.to_dict())
+    return pred

@@ -3,24 +3,12 @@
 from __future__ import annotations
 
 import logging
-import warnings
 
 import click
-import pandas as pd
 
-from ..actions.solve import points_table
-from ..core.block import Block
-from ..errors import naming
-from ..fit.solve import adjust_block
+from ..actions import adjust
 from ..io.outputs import OutputPlan
-from ..io.reading import (
-    read_block,
-    read_config,
-    read_control,
-    write_csv,
-    write_json,
-)
-from ..report.results import AdjustResult
+from ..io.reading import read_config
 from .errors import user_errors
 from .options import (
     config_opt,
@@ -75,36 +63,18 @@ def adjust_cmd(block: str, control_path: str | None, config_path: str | None, ou
         plan.add("--report", report_path)
         plan.check()  # every output before any work
         cfg = read_config(config_path)
-        data = read_block(block)
-        control = read_control(control_path, data) if control_path else None
-        if control is None:
-            log.warning("no control: free datum (the first model is held fixed)")
-        with naming(data.source), warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            result = adjust_block(data, control, cfg, unconverged=write_unconverged)
-        for w in caught:  # the control test's findings, said once
-            log.warning("%s", w.message)
+        adjusted = adjust.run(block, cfg, control_path, unconverged=write_unconverged)
+        result = adjusted.result
+        for finding in adjusted.findings:  # the control test's findings, said once
+            log.warning("%s", finding)
         if not result.converged:
             log.warning("the adjustment did not converge in %d iterations: written on request "
                         "(--write-unconverged), marked converged: false in the report",
                         result.iterations)
         with plan:  # outputs appear together at the end, or not at all
-            if output is not None:
-                write_csv(output, adjusted_table(data, result))
-            if points_path is not None:
-                write_csv(points_path, points_table(data, result))
-            if report_path is not None:
-                write_json(report_path, result.to_dict())
+            adjust.write_outputs(adjusted, output, points_path, report_path)
     if "-" not in (output, report_path):
         click.echo(result.summary())
     elif verbosity() >= 0:
         click.echo(result.summary(), err=True)
 
-
-def adjusted_table(block: Block, result: AdjustResult) -> pd.DataFrame:
-    """The input rows with transformed x, y, z and the residuals vx, vy, vz (empty: not adjusted)."""
-    table: pd.DataFrame = block.table.copy()
-    for i, c in enumerate("xyz"):
-        table[c] = result.transformed[:, i]
-        table["v" + c] = result.residuals[:, i]
-    return table

@@ -3,25 +3,13 @@ intersection, placement), written in the block.csv schema with the per-model RO 
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import click
 
-from ..formation.colmap import read_colmap
-from ..formation.form import (
-    Flight,
-    FormSettings,
-    camera_from_mapping,
-    form_block,
-    read_centres,
-    read_control_kinds,
-    read_measurements,
-    read_strips,
-    strips_from_positions,
-)
+from ..actions import form
+from ..formation.form import FormSettings
 from ..io.outputs import OutputPlan
-from ..io.reading import read_yaml, write_csv, write_json
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 
@@ -98,50 +86,16 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
         src = Path(measurements)
         if not src.exists():
             raise click.BadParameter(f"{src}: no such file or folder", param_hint="MEASUREMENTS")
-        colmap = fmt == "colmap" or (fmt == "auto" and src.is_dir())
-        cam_data = read_yaml(camera_path) if camera_path else None
-        source = str(camera_path or "camera.yaml")
-        if colmap:
-            # with --strips the strips are not found from the positions (the names need not be in
-            # exposure order)
-            meas, camera, flight = read_colmap(src, cam_data, source,
-                                               find_strips=strips_path is None)
-        else:
-            if src.is_dir():
-                raise click.BadParameter(f"{src} is a folder; --format csv needs a file",
-                                         param_hint="MEASUREMENTS")
-            if camera_path is None:
-                raise click.UsageError("--camera camera.yaml is needed (focal length, principal "
-                                       "point, distortion) for a CSV of image measurements")
-            camera = camera_from_mapping(cam_data, source)
-            meas = read_measurements(src)
-            flight = None
-        centres = read_centres(centres_path) if centres_path else None
-        strips = read_strips(strips_path) if strips_path else None
-        if flight is None:
-            if strips is not None:
-                flight = Flight(str(strips_path), strips, centres or {})
-            elif centres is not None:
-                flight = Flight(str(centres_path), strips_from_positions(centres, str(centres_path)),
-                                centres, inferred=True)
-            else:
-                raise click.UsageError("give the strips (--strips strips.csv) or the approximate "
-                                       "projection centres (--centres centres.csv)")
-        else:  # COLMAP: the files given override what the model says
-            if centres is not None:
-                flight = replace(flight, centres=centres, up=(0.0, 0.0, 1.0))
-            if strips is not None:
-                flight = replace(flight, source=str(strips_path), strips=strips, inferred=False)
-        control = read_control_kinds(control_path) if control_path else None
         settings = FormSettings(y_convention=y_convention, alpha=alpha, snooping=not no_snooping,
                                 placement=placement)
-        result = form_block(meas, camera, flight, settings, control)
+        try:
+            result = form.run(src, camera_path, settings, fmt, strips_path, centres_path,
+                              control_path)
+        except form.FormUsageError as exc:  # a usage error of the options, shown as one
+            if exc.param_hint:
+                raise click.BadParameter(str(exc), param_hint=exc.param_hint) from None
+            raise click.UsageError(str(exc)) from None
         with plan:  # the outputs appear together at the end, or not at all
-            write_csv(output, result.block)
-            write_csv(models_path, result.models)
-            if residuals_path:
-                write_csv(residuals_path, result.residuals)
-            if report_path:
-                write_json(report_path, result.to_dict())
+            form.write_outputs(result, output, models_path, residuals_path, report_path)
     if "-" not in (output, report_path):
         click.echo(result.summary())

@@ -3,23 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
 
 import click
-import numpy as np
 
-from ..config import config_from_mapping
-from ..errors import ComputationError
-from ..io.reading import (
-    block_from_table,
-    check_writable,
-    read_block,
-    read_config,
-    read_control,
-    read_points,
-    read_yaml,
-    write_json,
-)
+from ..actions import polynomial, resection
+from ..io.reading import check_writable, read_config
 from ..stats import accuracy
 from .errors import InputProblem, user_errors
 from .options import (
@@ -31,9 +19,6 @@ from .options import (
     verbose_opt,
     verbosity,
 )
-
-if TYPE_CHECKING:
-    from ..adjustment.adjust import Control
 
 # m: the range of sim.yaml's flight.height; below, above: a wrong unit or a typing error
 HEIGHT_RANGE = (1.0, 1e5)
@@ -116,12 +101,9 @@ def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, in
         raise click.UsageError("give --unmodelled or --unmodelled-degree, not both")
     with user_errors():
         check_writable(json_path, force, inputs=(points_path,))
-        pts = read_points(points_path)
         terms = unmodelled or ([(unmodelled_degree - j, j) for j in range(unmodelled_degree + 1)]
                                if unmodelled_degree else [])
-        pred = accuracy.predict_polynomial(pts["x"].to_numpy(), pts["y"].to_numpy(), degree, terms)
-        if json_path:
-            write_json(json_path, pred.to_dict())
+        pred = polynomial.run(points_path, degree, terms, json_path)
     _result(accuracy.format_polynomial(pred) + "\n", json_path)
 
 
@@ -157,30 +139,8 @@ def resection_cmd(points_path: str, focal_length: float, height: float, sd: floa
     with user_errors():
         cfg = read_config(config_path)
         check_writable(json_path, force, inputs=(points_path,))
-        pts = read_points(points_path)
-        x, y = pts["x"].to_numpy(), pts["y"].to_numpy()
-        A = accuracy.resection_design(x, y, focal_length, height)
-        Q = accuracy.cofactor(A)
-        closed = accuracy.resection_closed_form(x, y, focal_length, height) \
-            if accuracy.is_symmetric_layout(x, y) else None
-    K = sd ** 2 * Q
-    if not np.isfinite(K).all():  # not reached inside the ranges of the options; never NaN out
-        with user_errors():
-            raise ComputationError("the covariance of the resection is not finite for these "
-                                   "points, focal length and height; check them")
-    sdv = np.sqrt(np.diag(K))
-    out = {"names": list(accuracy.EO_NAMES), "units": ["m", "m", "m", "rad", "rad", "rad"],
-           "covariance": K.tolist(), "sd": sdv.tolist(), "symmetric": closed is not None}
-    diff = None
-    if closed is not None:
-        diff = float(np.abs(Q - closed).max() / np.abs(Q).max())
-        out["closed_form"] = (sd ** 2 * closed).tolist()
-        out["closed_form_difference"] = diff
-    text = accuracy.format_resection(K, len(x), focal_length, height, sd, diff, cfg.display.angle_unit)
-    if json_path:
-        with user_errors():
-            write_json(json_path, out)
-    _result(text + "\n", json_path)
+        result = resection.run(points_path, focal_length, height, sd, json_path)
+    _result(result.summary(cfg.display.angle_unit) + "\n", json_path)
 
 
 @predict_cmd.command("block", short_help="A priori sd and leakage for a block or a plan.")
@@ -204,44 +164,15 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
       postcal predict block samples/block/block.csv --config samples/block/postcal.yaml
       postcal predict block --sim samples/photo/sim.yaml
     """
-    import warnings
-
-    from ..actions.predict import compare_schemes, predict_block  # lazy: predict resection without it
+    from ..actions import predict  # lazy: predict resection without it
 
     setup_logging(verbose, quiet)
     if (block is None) == (sim_path is None):
         raise click.UsageError("give BLOCK or --sim sim.yaml (one of them)")
-    with user_errors(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with user_errors():
         check_writable(json_path, force, inputs=tuple(p for p in (block, sim_path, control_path,
                                                                   config_path) if p))
-        control: Control | None
-        if sim_path is not None:  # not its truth value: --sim "" is given too (a missing file)
-            from ..simulation import (  # lazy: the simulator and the pipeline only for --sim
-                postcal_yaml,
-                simulate,
-                spec_from_mapping,
-            )
-
-            spec = spec_from_mapping(read_yaml(sim_path), sim_path)
-            # a planned block: the sd the simulation forms its models with, unless the
-            # configuration gives others
-            cfg = read_config(config_path, config_from_mapping(postcal_yaml(spec, with_sd=True)))
-            sim = simulate(spec)
-            data = block_from_table(sim.block, f"planned block ({sim_path})")
-            control = sim.control_points()
-        else:
-            assert block is not None  # one of BLOCK and --sim, checked above
-            cfg = read_config(config_path)
-            data = read_block(block)
-            control = read_control(control_path, data) if control_path else None
-        pred = predict_block(data, cfg, control)
-        if sim_path is not None:
-            from dataclasses import replace
-
-            pred = replace(pred, schemes=compare_schemes(spec, cfg))
-        if json_path:
-            write_json(json_path, pred.to_dict())
+        pred = predict.run(block, sim_path, control_path, config_path, json_path)
     _result(pred.summary(), json_path)
 
 

@@ -5,16 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
-import numpy as np
 
-from ..errors import InputError
+from ..actions import simulate
+from ..actions.simulate import OUTPUTS
 from ..io.outputs import OutputPlan
-from ..io.reading import read_yaml, write_csv, write_json, write_yaml
-from ..simulation import postcal_yaml, simulate, spec_from_mapping
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
-
-OUTPUTS = ("block.csv", "control.csv", "truth.json", "sim.yaml", "postcal.yaml")
 
 
 @click.command("simulate", short_help="Simulate a block from photographs, with its truth.")
@@ -44,28 +40,11 @@ def simulate_cmd(config_path: str | None, out_dir: str, clean: bool, force: bool
         plan = OutputPlan([("the configuration", config_path)], force)
         plan.add("--out", out_dir, kind="dir", names=OUTPUTS)
         plan.check()  # before any work: a file in the way, an input among the outputs, no folder
-        spec = spec_from_mapping(read_yaml(config_path) if config_path else None,
-                                 config_path or "defaults")
-        if clean:
-            spec = spec.without_systematic_errors()
+        simulated = simulate.run(config_path, clean)
         out = Path(out_dir)
-        try:
-            sim = simulate(spec)
-        except InputError as exc:  # a degenerate simulated block: the settings are to blame
-            raise InputError(f"{config_path or 'default settings'}: {exc}") from None
-        except np.linalg.LinAlgError as exc:
-            raise InputError(f"{config_path or 'default settings'}: the simulated block is "
-                             f"degenerate for these settings ({exc}); moderate the attitudes, "
-                             "positions, relief or overlaps") from None
         with plan:  # the five files appear together, or not at all
-            if not out.exists():
-                out.mkdir()
-                plan.dir_created(out)
-            write_csv(out / "block.csv", sim.block)
-            write_csv(out / "control.csv", sim.control)
-            write_json(out / "truth.json", sim.truth)
-            write_yaml(out / "sim.yaml", spec.to_dict())
-            write_yaml(out / "postcal.yaml", postcal_yaml(spec))
+            simulate.write_outputs(simulated, out, plan)
+    sim, spec = simulated.simulation, simulated.spec
     a = sim.adjustment
     strips = spec.flight.strips
     click.echo(f"simulated {sim.block['model'].nunique()} models in {strips} "

@@ -1,0 +1,70 @@
+"""The adjust action (``postcal adjust``): read a block (and its control), adjust its
+independent models, write the transformed models, the adjusted points and the report.
+
+:func:`run` reads and adjusts (:func:`postcal.fit.solve.adjust_block`; the findings of the
+control test are kept in the result, to be said once by the caller); :func:`write_outputs`
+writes what was asked for, in the caller's output plan.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass
+
+import pandas as pd
+
+from ..config import Config
+from ..core.block import Block
+from ..errors import naming
+from ..fit.solve import adjust_block
+from ..io.reading import read_block, read_control, write_csv, write_json
+from ..report.results import AdjustResult
+from .solve import PathLike, Source, points_table
+
+log = logging.getLogger("postcal")
+
+
+@dataclass(frozen=True)
+class Adjusted:
+    """An adjusted block."""
+
+    block: Block
+    result: AdjustResult
+    findings: tuple[str, ...]  # the warnings of the adjustment (the control test), in order
+
+
+def run(block: Source, cfg: Config, control: PathLike | None = None,
+        unconverged: bool = False) -> Adjusted:
+    """Read ``block`` (and ``control``; without it the datum is free, said as a warning before
+    the work) and adjust it.  Errors of the computation name the block file; an adjustment that
+    did not converge is one (``unconverged``: adjusted anyway, marked in the report)."""
+    data = read_block(block)
+    ctrl = read_control(control, data) if control else None
+    if ctrl is None:
+        log.warning("no control: free datum (the first model is held fixed)")
+    with naming(data.source), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = adjust_block(data, ctrl, cfg, unconverged=unconverged)
+    return Adjusted(data, result, tuple(str(w.message) for w in caught))
+
+
+def adjusted_table(block: Block, result: AdjustResult) -> pd.DataFrame:
+    """The input rows with transformed x, y, z and the residuals vx, vy, vz (empty: not adjusted)."""
+    table: pd.DataFrame = block.table.copy()
+    for i, c in enumerate("xyz"):
+        table[c] = result.transformed[:, i]
+        table["v" + c] = result.residuals[:, i]
+    return table
+
+
+def write_outputs(adjusted: Adjusted, output: PathLike | None = None,
+                  points: PathLike | None = None, report: PathLike | None = None) -> None:
+    """Write the outputs asked for, in this order: the transformed models (``-o``), the
+    adjusted points, the JSON report."""
+    if output is not None:
+        write_csv(output, adjusted_table(adjusted.block, adjusted.result))
+    if points is not None:
+        write_csv(points, points_table(adjusted.block, adjusted.result))
+    if report is not None:
+        write_json(report, adjusted.result.to_dict())

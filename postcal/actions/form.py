@@ -1,0 +1,99 @@
+"""The form action (``postcal form``): read the image measurements, the camera and the flight
+(strips, approximate centres, or what a COLMAP model says), form the block, write it.
+
+:func:`run` works out the flight from the files given and forms the block
+(:func:`postcal.formation.form.form_block`, its :class:`FormResult` returned); :func:`write_outputs` writes the block,
+models.csv, the residuals and the report in the caller's output plan.  A combination of
+inputs that cannot form a block is a :class:`FormUsageError`: the command shows it as a usage
+error of its options.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+from ..errors import InputError
+from ..formation.colmap import read_colmap
+from ..formation.form import (
+    Flight,
+    FormResult,
+    FormSettings,
+    camera_from_mapping,
+    form_block,
+    read_centres,
+    read_control_kinds,
+    read_measurements,
+    read_strips,
+    strips_from_positions,
+)
+from ..io.reading import read_yaml, write_csv, write_json
+from .solve import PathLike
+
+
+class FormUsageError(InputError):
+    """Inputs that do not go together (a folder as a CSV, no camera, no flight).
+
+    Attributes
+    ----------
+    param_hint : str or None
+        The argument to name (``MEASUREMENTS``), None for the command as a whole.
+    """
+
+    def __init__(self, message: str, param_hint: str | None = None) -> None:
+        super().__init__(message)
+        self.param_hint = param_hint
+
+
+def run(measurements: PathLike, camera: PathLike | None, settings: FormSettings,
+        fmt: str = "auto", strips: PathLike | None = None, centres: PathLike | None = None,
+        control: PathLike | None = None) -> FormResult:
+    """Read the measurements (a CSV, or a COLMAP text model folder: ``fmt`` ``"colmap"``, or
+    ``"auto"`` and a folder), the camera, the strips or the approximate centres and the control,
+    and form the block.  The files given override what a COLMAP model says."""
+    src = Path(measurements)
+    colmap = fmt == "colmap" or (fmt == "auto" and src.is_dir())
+    cam_data = read_yaml(camera) if camera else None
+    source = str(camera or "camera.yaml")
+    if colmap:
+        # with --strips the strips are not found from the positions (the names need not be in
+        # exposure order)
+        meas, cam, flight = read_colmap(src, cam_data, source, find_strips=strips is None)
+    else:
+        if src.is_dir():
+            raise FormUsageError(f"{src} is a folder; --format csv needs a file", "MEASUREMENTS")
+        if camera is None:
+            raise FormUsageError("--camera camera.yaml is needed (focal length, principal "
+                                 "point, distortion) for a CSV of image measurements")
+        cam = camera_from_mapping(cam_data, source)
+        meas = read_measurements(src)
+        flight = None
+    centre_xyz = read_centres(centres) if centres else None
+    strip_photos = read_strips(strips) if strips else None
+    if flight is None:
+        if strip_photos is not None:
+            flight = Flight(str(strips), strip_photos, centre_xyz or {})
+        elif centre_xyz is not None:
+            flight = Flight(str(centres), strips_from_positions(centre_xyz, str(centres)),
+                            centre_xyz, inferred=True)
+        else:
+            raise FormUsageError("give the strips (--strips strips.csv) or the approximate "
+                                 "projection centres (--centres centres.csv)")
+    else:  # COLMAP: the files given override what the model says
+        if centre_xyz is not None:
+            flight = replace(flight, centres=centre_xyz, up=(0.0, 0.0, 1.0))
+        if strip_photos is not None:
+            flight = replace(flight, source=str(strips), strips=strip_photos, inferred=False)
+    kinds = read_control_kinds(control) if control else None
+    return form_block(meas, cam, flight, settings, kinds)
+
+
+def write_outputs(result: FormResult, output: PathLike, models: PathLike,
+                  residuals: PathLike | None = None, report: PathLike | None = None) -> None:
+    """Write the block (``-o``), models.csv, and the residuals and the report if asked for."""
+    write_csv(output, result.block)
+    write_csv(models, result.models)
+    if residuals:
+        write_csv(residuals, result.residuals)
+    if report:
+        write_json(report, result.to_dict())
