@@ -15,7 +15,8 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from postcal.batch.batch import discover, run_batch, run_one
+from postcal.batch.jobs import discover
+from postcal.batch.run import run_batch, run_one
 from postcal.cli import main
 from postcal.cli.batch import ProgressBar
 from postcal.simulation import BlockSpec, simulate_block
@@ -289,7 +290,7 @@ def slow_run(*args, **kwargs) -> dict:
 
 
 def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("postcal.batch.batch.RUNNER", slow_run)
+    monkeypatch.setattr("postcal.batch.run.RUNNER", slow_run)
     args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
             blocks / "stripB" / "postcal.yaml")
     r = run(*args, "--out", tmp_path / "a")
@@ -306,7 +307,7 @@ def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch, capsys)
 
 def test_quiet_of_the_group_hides_the_progress_too(blocks, tmp_path, monkeypatch):
     """`postcal -q batch` means what `postcal batch -q` means (the bar read only the command's)."""
-    monkeypatch.setattr("postcal.batch.batch.RUNNER", slow_run)
+    monkeypatch.setattr("postcal.batch.run.RUNNER", slow_run)
     args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
             blocks / "stripB" / "postcal.yaml")
     r = run("-q", *args, "--out", tmp_path / "c")
@@ -328,7 +329,7 @@ def buggy_run(job, *args, **kwargs) -> dict:
 
 
 def test_internal_error_is_distinct_from_input_error(blocks, tmp_path, monkeypatch):
-    monkeypatch.setattr("postcal.batch.batch.RUNNER", buggy_run)
+    monkeypatch.setattr("postcal.batch.run.RUNNER", buggy_run)
     out = tmp_path / "o"
     r = run("batch", blocks / "stripB", blocks / "broken.csv", blocks / "loose.csv", "--out", out,
             "--jobs", 1, "--config", blocks / "stripB" / "postcal.yaml")

@@ -14,7 +14,8 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from postcal.batch.batch import discover, run_batch, run_one
+from postcal.batch.jobs import discover
+from postcal.batch.run import run_batch, run_one
 from postcal.cli import main
 
 from .test_batch import small_blocks
@@ -84,7 +85,7 @@ def test_a_dying_worker_is_its_blocks_failure_and_the_batch_goes_on(tmp_path):
 
 def test_worker_death_through_the_cli_exit_1(tmp_path, monkeypatch):
     paths = small_blocks(tmp_path / "in", 3)
-    monkeypatch.setattr("postcal.batch.batch.RUNNER", Faulty(kill=frozenset({"b00"})))
+    monkeypatch.setattr("postcal.batch.run.RUNNER", Faulty(kill=frozenset({"b00"})))
     r = CliRunner().invoke(main, ["batch", *map(str, paths), "--out", str(tmp_path / "o"),
                                   "--config", str(tmp_path / "in" / "common.yaml"), "--jobs", "2",
                                   "--method", "direct"])
@@ -96,9 +97,9 @@ def test_worker_death_through_the_cli_exit_1(tmp_path, monkeypatch):
 PARENT = """
 import sys
 sys.path.insert(0, {root!r})
-import postcal.batch.batch
+import postcal.batch.run
 from tests.test_batch_faults import Faulty
-postcal.batch.batch.RUNNER = Faulty(kill=frozenset({{"b05"}}), hang=frozenset({{"b15"}}), marker={marker!r})
+postcal.batch.run.RUNNER = Faulty(kill=frozenset({{"b05"}}), hang=frozenset({{"b15"}}), marker={marker!r})
 from postcal.cli import main
 main(sys.argv[1:], prog_name="postcal")
 """
@@ -246,9 +247,9 @@ class SlowWrite:
 SLOW_PARENT = """
 import sys
 sys.path.insert(0, {root!r})
-import postcal.batch.batch
+import postcal.batch.run
 from tests.test_batch_faults import SlowWrite
-postcal.batch.batch.RUNNER = SlowWrite({slow!r})
+postcal.batch.run.RUNNER = SlowWrite({slow!r})
 from postcal.cli import main
 main(sys.argv[1:], prog_name="postcal")
 """

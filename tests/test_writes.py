@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from postcal.batch.batch import discover, folder_name, run_one
+from postcal.batch.jobs import discover, folder_name
+from postcal.batch.run import run_one
 from postcal.cli import main
 
 SAMPLES = Path(__file__).resolve().parent.parent / "samples"
@@ -367,10 +368,10 @@ def test_the_figure_workers_always_end(tmp_path):
 
 
 def test_one_atomic_writer():
-    import postcal.batch.batch
+    import postcal.batch.run
     import postcal.io.outputs
     import postcal.io.reading
 
     assert postcal.io.reading.atomic_write is postcal.io.outputs.atomic_write
-    assert not hasattr(postcal.batch.batch, "_replace_atomically")
-    assert not hasattr(postcal.batch.batch, "_replace_folder")
+    assert not hasattr(postcal.batch.run, "_replace_atomically")
+    assert not hasattr(postcal.batch.run, "_replace_folder")

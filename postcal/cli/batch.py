@@ -12,7 +12,9 @@ from pathlib import Path
 import click
 
 from .. import progress
-from ..batch.batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
+from ..batch.jobs import SUMMARY, check_outputs, discover
+from ..batch.run import run_batch
+from ..batch.summary import counts, format_summary
 from ..io.reading import read_config, write_csv
 from ..report.figures import require_matplotlib
 from .errors import InputProblem, user_errors
