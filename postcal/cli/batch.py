@@ -12,7 +12,9 @@ from pathlib import Path
 import click
 
 from .. import progress
-from ..batch.batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
+from ..batch.jobs import SUMMARY, check_outputs, discover
+from ..batch.run import run_batch
+from ..batch.summary import counts, format_summary
 from ..io.configfile import read_config
 from ..io.writers import write_csv
 from ..report.figures import require_matplotlib
