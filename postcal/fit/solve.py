@@ -15,7 +15,6 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
 
 import numpy as np
 
@@ -23,7 +22,7 @@ from ..adjustment.geometry_checks import check_models, not_converged
 from ..config import Config, model_sd, require_focal_length
 from ..core.block import KIND_CONTROL, Block, Control
 from ..core.correction import corrected_table, corrections
-from ..core.design import TiePairs, junctions
+from ..core.design import TiePairs
 from ..core.geometry import Geometry, build_geometry, describe_flights, flight_directions
 from ..core.records import GlobalTest, Status
 from ..errors import (
@@ -36,6 +35,7 @@ from ..errors import (
     PostcalWarning,
 )
 from ..linalg.factors import recording
+from ..report.figure_data import figure_data
 from ..report.results import AdjustResult, Congruency, Solution, SolveResult
 from ..stats.estimation import residual_ss
 from .direct import Direct
@@ -196,19 +196,21 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         raise ComputationError(f"{block.source}: {'; '.join(failed[:3])}{more}: nothing "
                                "written; check these models (and the control), or write it "
                                "anyway with --write-unconverged")
-    return SolveResult(method, block.source, _counts(block, pairs, rows),
-                       {"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
-                       solved.strips, solved.congruency, solved.block,
-                       config.estimation.correct_with, corr, config.to_dict(),
-                       # only postcal's own diagnostics are report data (a numpy warning is a
-                       # defect to fix at its source, not a message to the user)
-                       tuple(dict.fromkeys(str(w.message) for w in caught
-                                           if issubclass(w.category, PostcalWarning))),
-                       diag.blunders, diag.reliability, diag.before, after,
-                       figure_data(block, geom, pairs, rows, corr, D_after), diag.components,
-                       _method_notes(method, control, solved.block) + (describe_flights(flights),),
-                       flights, log.record() if method == "rigorous" else None,
-                       getattr(fitter, "control_tests", None), failed)
+    return SolveResult(
+        method=method, source=block.source, counts=_counts(block, pairs, rows),
+        p_nodes={"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
+        strips=solved.strips, congruency=solved.congruency, block=solved.block,
+        correct_with=config.estimation.correct_with, corrections=corr, config=config.to_dict(),
+        # only postcal's own diagnostics are report data (a numpy warning is a defect to fix at
+        # its source, not a message to the user)
+        warnings=tuple(dict.fromkeys(str(w.message) for w in caught
+                                     if issubclass(w.category, PostcalWarning))),
+        blunders=diag.blunders, reliability=diag.reliability, adjustment_before=diag.before,
+        adjustment_after=after, figures=figure_data(block, geom, pairs, rows.D, corr, D_after),
+        variance_components=diag.components,
+        notes=_method_notes(method, control, solved.block) + (describe_flights(flights),),
+        flights=flights, solver=log.record() if method == "rigorous" else None,
+        control_tests=getattr(fitter, "control_tests", None), unconverged=failed)
 
 
 def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarray) -> _Solved:
@@ -355,46 +357,3 @@ def _counts(block: Block, pairs: TiePairs, rows: Rows) -> dict[str, int]:
             "check": int(kinds[2]), "pc": int(kinds[3]),
             "pairs_same_strip": int(rows.same.sum()), "pairs_cross_strip": int((~rows.same).sum()),
             "pc_pairs": pairs.n_pc_pairs, "points_in_one_model": pairs.n_single}
-
-
-MAX_FIGURE_PAIRS = 20_000
-JUNCTION_QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
-
-
-def figure_data(block: Block, geom: Geometry, pairs: TiePairs, rows: Rows, corr: np.ndarray,
-                D_after: np.ndarray | None = None) -> dict[str, Any]:
-    """What the figures of ``postcal report`` need, so that they can be drawn from the JSON
-    report alone: the paper's junction quantities (model frame of the earlier model) before and
-    after the correction and as predicted by the parameters, a sample of the tie-pair
-    discrepancies with their positions, and a nominal model geometry (m, mm)."""
-    D = rows.D
-    # after the correction (direct), or after correction and re-adjustment (rigorous)
-    after = D + corr[pairs.row_a] - corr[pairs.row_b] if D_after is None else D_after
-    j = junctions(block, geom, pairs)
-    Ra = geom.R[j.model_a]
-
-    def quantities(V: np.ndarray) -> dict[str, list[float]]:
-        top, mid, bot = (np.einsum("nji,nj->ni", Ra, V[k]) for k in (j.top, j.middle, j.bottom))
-        vals = {"DZ3-DZ1": bot[:, 2] - top[:, 2], "DX1-DX3": top[:, 0] - bot[:, 0],
-                "DY3-DY1": bot[:, 1] - top[:, 1], "DY2": mid[:, 1]}
-        return {k: np.round(v, 5) for k, v in vals.items()}  # arrays: binned in the report
-
-    step = max(1, int(np.ceil(D.shape[0] / MAX_FIGURE_PAIRS)))
-    sample = np.arange(0, D.shape[0], step)
-    pos = (block.xyz[pairs.row_a[sample]] + block.xyz[pairs.row_b[sample]]) / 2
-    active = geom.active
-    m = block.row_model
-    return {
-        "geometry": {"base": float(np.median(geom.base)),
-                     "height": float(np.median(geom.h[active])) if active.any() else None,
-                     "focal_length": geom.focal_length, "x_node": geom.x_node,
-                     "y_nodes": geom.y_nodes.tolist(), "unit": "m, mm"},
-        "junctions": {"strip": block.strip_ids.astype(str)[j.strip],
-                      "model": block.model_ids.astype(str)[j.model_a],
-                      "before": quantities(D), "after": quantities(after),
-                      "predicted": quantities(D - after), "unit": "m"},
-        "pairs": {"x": np.round(pos[:, 0], 2).tolist(), "y": np.round(pos[:, 1], 2).tolist(),
-                  "strip": block.strip_ids.astype(str)[block.model_strip[m[pairs.row_a[sample]]]].tolist(),
-                  "before": np.round(D[sample], 5).tolist(), "after": np.round(after[sample], 5).tolist(),
-                  "total": int(D.shape[0]), "every": step, "unit": "m"},
-    }

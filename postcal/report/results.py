@@ -24,153 +24,13 @@ from ..core.records import (
 )
 from ..core.records import ParameterResult as ParameterResult  # re-exported (postcal.ParameterResult)
 from ..stats.estimation import Estimate, FTest
+from .figure_data import compact_figures
 from .text import render_adjustment, render_solution, render_text
-
-HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report
-MAX_REPORT_PAIRS = 5_000  # tie pairs kept (every k-th) for the vector figures
 
 
 def _xyz(v: np.ndarray) -> tuple[float, float, float]:
     """X, Y, Z of a 3-vector as floats."""
     return float(v[0]), float(v[1]), float(v[2])
-
-
-def _bin_index(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """The bin of each value in fixed bins; values outside go to the end bins."""
-    idx: np.ndarray = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, edges.size - 2)
-    return idx
-
-
-def _pack(counts: np.ndarray) -> list[int]:
-    """Counts of fixed bins without their leading and trailing zeros: ``[first bin, count, ...]``."""
-    nz = np.flatnonzero(counts)
-    if nz.size == 0:
-        return [0]
-    rest: list[int] = counts[nz[0]:nz[-1] + 1].tolist()
-    return [int(nz[0])] + rest
-
-
-def _hist(values: np.ndarray, edges: np.ndarray) -> list[int]:
-    """Counts in fixed bins (values outside in the end bins), packed by :func:`_pack`."""
-    if values.size == 0:
-        return [0]
-    return _pack(np.bincount(_bin_index(values, edges), minlength=edges.size - 1))
-
-
-def unpack_hist(packed: list[int], n_bins: int) -> np.ndarray:
-    """The counts of all ``n_bins`` bins from :func:`_hist`'s ``[first, counts...]``."""
-    out = np.zeros(n_bins, dtype=int)
-    if len(packed) > 1:
-        out[packed[0]:packed[0] + len(packed) - 1] = packed[1:]
-    return out
-
-
-def _grouped_hists(values: np.ndarray, codes: np.ndarray, n_groups: int,
-                   edges: np.ndarray) -> list[list[int]]:
-    """:func:`_hist` of each group at once (``codes``: the group of each value): one bincount
-    over (group, bin), O(values + groups x bins) whatever the number of groups."""
-    nb = edges.size - 1
-    flat = codes * nb + _bin_index(values, edges)
-    counts = np.bincount(flat, minlength=n_groups * nb).reshape(n_groups, nb)
-    return [_pack(row) for row in counts]
-
-
-def _hist_cell(before: np.ndarray, after: np.ndarray, pred: np.ndarray, edges: np.ndarray) -> dict[str, Any]:
-    return {"before": _hist(before, edges), "after": _hist(after, edges),
-            "predicted_mean": float(f"{pred.mean():.6g}") if pred.size else None}
-
-
-def junction_histograms(j: dict[str, Any]) -> dict[str, Any]:
-    """Junction quantities (one value per tie triplet) as histograms with fixed bins.
-
-    The bins (:data:`HISTOGRAM_BINS`, the same for before and after and for every strip) span
-    the 0.5 to 99.5 percentiles of the block's values before and after; values outside are
-    counted in the end bins.  Per quantity: the counts before and after and the mean value the
-    parameters predict, block-wide and per strip.
-
-    Parameters
-    ----------
-    j : dict
-        ``figures.junctions`` as computed by the pipeline (lists of values per triplet, m), or
-        already in this form (returned unchanged).
-
-    Returns
-    -------
-    dict
-        ``{"form": "histograms", "bins": {q: edges}, "block": {...}, "strips": {...},
-        "triplets": n, "unit": "m"}``.
-    """
-    if j.get("form") == "histograms":
-        return j
-    strips = np.asarray(j["strip"], dtype=object)
-    # each triplet's strip as an integer code in the order of first appearance (one pass)
-    import pandas as pd
-
-    codes, uniques = pd.factorize(strips)
-    codes = codes.astype(np.intp)
-    ids = [str(u) for u in uniques]
-    n = len(ids)
-    sizes = np.bincount(codes, minlength=n)
-    out: dict[str, Any] = {"form": "histograms", "bins": {}, "block": {},
-                           "strips": {s: {"triplets": int(sizes[i])} for i, s in enumerate(ids)},
-                           "triplets": int(strips.size), "unit": j.get("unit", "m")}
-    for q in j["before"]:
-        before = np.asarray(j["before"][q], dtype=float)
-        after = np.asarray(j["after"][q], dtype=float)
-        pred = np.asarray(j["predicted"][q], dtype=float)
-        both = np.concatenate([before, after])
-        if both.size:
-            lo, hi = np.percentile(both, [0.5, 99.5])
-        else:
-            lo, hi = -1e-3, 1e-3
-        if not hi > lo:
-            lo, hi = lo - 1e-3, hi + 1e-3
-        edges = np.linspace(lo, hi, HISTOGRAM_BINS + 1)
-        out["bins"][q] = [float(f"{e:.6g}") for e in edges]
-        edges = np.asarray(out["bins"][q])
-
-        out["block"][q] = _hist_cell(before, after, pred, edges)
-        hb = _grouped_hists(before, codes, n, edges)
-        ha = _grouped_hists(after, codes, n, edges)
-        sums = np.bincount(codes, weights=pred, minlength=n) if pred.size else np.zeros(n)
-        for i, s in enumerate(ids):
-            mean = float(f"{sums[i] / sizes[i]:.6g}") if sizes[i] and pred.size else None
-            out["strips"][s][q] = {"before": hb[i], "after": ha[i], "predicted_mean": mean}
-    return out
-
-
-def compact_figures(fig: dict[str, Any] | None) -> dict[str, Any] | None:
-    """The figure data of a report, compact: junction histograms with fixed bins and at most
-    :data:`MAX_REPORT_PAIRS` tie pairs (every k-th) rounded to 1 cm in position and 0.01 mm
-    in discrepancy.  A mapping already compact is returned unchanged.
-
-    Parameters
-    ----------
-    fig : dict or None
-        ``SolveResult.figures``.
-
-    Returns
-    -------
-    dict or None
-        The mapping stored under ``figures`` in report.json.
-    """
-    if not fig:
-        return fig
-    out = dict(fig)
-    if "junctions" in fig:
-        out["junctions"] = junction_histograms(fig["junctions"])
-    p = fig.get("pairs")
-    if p and len(p["x"]) > MAX_REPORT_PAIRS or (p and not p.get("compact")):
-        k = max(1, int(np.ceil(len(p["x"]) / MAX_REPORT_PAIRS)))
-        V = {w: np.asarray(p[w], dtype=float).reshape(-1, 3)[::k] for w in ("before", "after")}
-        out["pairs"] = {"x": np.round(np.asarray(p["x"])[::k], 2).tolist(),
-                        "y": np.round(np.asarray(p["y"])[::k], 2).tolist(),
-                        "strip": list(p["strip"][::k]),
-                        "before": np.round(V["before"], 5).tolist(),
-                        "after": np.round(V["after"], 5).tolist(),
-                        "total": p["total"], "every": p["every"] * k, "unit": p.get("unit", "m"),
-                        "compact": True}
-    return out
 
 
 @dataclass(frozen=True)
@@ -285,7 +145,7 @@ class SolveResult:
     reliability: Reliability | None = None  # redundancy numbers and minimal detectable blunders (block-wide)
     adjustment_before: AdjustResult | None = None  # rigorous: plain adjustment of the input
     adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
-    figures: dict[str, Any] | None = None  # data for the figures of postcal report (see pipeline.figure_data)
+    figures: dict[str, Any] | None = None  # data for the figures of postcal report (see report.figure_data)
     # per solution ("block", strip ids, "congruency"): the estimated sd (None: sd given)
     variance_components: dict[str, ComponentsRecord] | None = None
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
