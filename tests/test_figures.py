@@ -156,7 +156,7 @@ def _count_axes_are_integer(fig, what: str) -> None:
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_histograms_readable_with_integer_counts(reports, strips):
-    from postcal.report.figures import histograms
+    from postcal.report.plots import histograms
 
     fig, data = histograms(reports[strips])
     _check_readable(fig, f"histograms {strips}")
@@ -171,7 +171,8 @@ def test_histograms_readable_with_integer_counts(reports, strips):
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_vectors_after_have_their_own_scale(reports, strips):
-    from postcal.report.figures import MAX_ARROWS, vectors
+    from postcal.report.figure_data import MAX_ARROWS
+    from postcal.report.plots import vectors
 
     figs = {w: vectors(reports[strips], w) for w in ("before", "after")}
     for w, (fig, data) in figs.items():
@@ -186,7 +187,7 @@ def test_vectors_after_have_their_own_scale(reports, strips):
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_parameters_readable_at_many_strips(reports, strips):
-    from postcal.report.figures import parameters
+    from postcal.report.plots import parameters
 
     fig, data = parameters(reports[strips])
     _check_readable(fig, f"parameters {strips}")
@@ -194,7 +195,7 @@ def test_parameters_readable_at_many_strips(reports, strips):
 
 
 def test_parameters_say_when_the_strip_set_differs(reports):
-    from postcal.report.figures import parameters
+    from postcal.report.plots import parameters
 
     report = json.loads(json.dumps(reports[4]))
     blk = report["block"]["parameters"]
@@ -210,7 +211,7 @@ def test_parameters_say_when_the_strip_set_differs(reports):
 def test_correlation_numbers_contrast_with_their_cells(reports, strips):
     from matplotlib.colors import to_rgb
 
-    from postcal.report.figures import correlations
+    from postcal.report.plots import correlations
 
     fig, data = correlations(reports[strips])
     _check_readable(fig, "correlations")
@@ -230,7 +231,7 @@ def test_correlation_numbers_contrast_with_their_cells(reports, strips):
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_deformation_readable(reports, strips):
-    from postcal.report.figures import deformation
+    from postcal.report.plots import deformation
 
     fig, data = deformation(reports[strips])
     _check_readable(fig, "deformation")
@@ -240,7 +241,8 @@ def test_deformation_readable(reports, strips):
 @pytest.mark.parametrize("strips", [4, 200])
 @pytest.mark.parametrize("kind", ["check", "control"])
 def test_check_point_plan_view_and_histograms(reports, strips, kind):
-    from postcal.report.figures import MAX_ARROWS, check_points
+    from postcal.report.figure_data import MAX_ARROWS
+    from postcal.report.plots import check_points
 
     fig, data = check_points(reports[strips], kind)
     _check_readable(fig, f"check points {kind} {strips}")
@@ -277,7 +279,7 @@ def _overlaps(fig) -> list[tuple[str, str]]:
 
 
 def test_check_point_plan_views_do_not_overlap_when_stacked(reports):
-    from postcal.report.figures import check_points
+    from postcal.report.plots import check_points
 
     pos = reports[4]["adjustment"]["after"]["positions"]
     xy = np.array(list(pos.values()))
@@ -302,7 +304,7 @@ def _triplets(block_csv: Path) -> int:
 
 
 def test_histogram_counts_are_the_tie_triplets(direct):
-    from postcal.report.figures import histograms
+    from postcal.report.plots import histograms
 
     report = json.loads((direct / "report.json").read_text())
     expected = _triplets(SAMPLES / "block" / "block.csv")
@@ -323,7 +325,7 @@ def test_report_holds_histograms_not_raw_series(direct):
 
 
 def test_figure_titles_name_the_folder_of_a_block_csv(reports):
-    from postcal.report.figures import block_label
+    from postcal.report.plots import block_label
 
     assert block_label({"source": "results/b017/block.csv"}) == "b017/block.csv"
     assert block_label({"source": "blocks/north.csv"}) == "north.csv"
@@ -332,7 +334,7 @@ def test_figure_titles_name_the_folder_of_a_block_csv(reports):
 
 def test_vectors_draw_every_pair_and_report_rerenders(direct, tmp_path):
     report = json.loads((direct / "report.json").read_text())
-    from postcal.report.figures import vectors
+    from postcal.report.plots import vectors
 
     _, data = vectors(report, "after")
     assert data["arrows"] == report["figures"]["pairs"]["total"] == report["block"]["tie_pairs"]
@@ -431,13 +433,14 @@ def test_html_page_in_headless_chromium(direct, tmp_path):
 @pytest.mark.slow
 def test_parallel_drawing_gives_the_same_pngs(direct, tmp_path, monkeypatch):
     import postcal.report.figures as F
+    import postcal.report.pool as pool
 
     report = json.loads((direct / "report.json").read_text())
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    monkeypatch.setattr(F, "PARALLEL_FROM", 10_000)
+    monkeypatch.setattr(pool, "PARALLEL_FROM", 10_000)
     serial = F.render(report, tmp_path / "a", per_strip=True)
-    monkeypatch.setattr(F, "PARALLEL_FROM", 1)
+    monkeypatch.setattr(pool, "PARALLEL_FROM", 1)
     parallel = F.render(report, tmp_path / "b", per_strip=True)
     assert [f.name for f in serial] == [f.name for f in parallel]
     assert [f.data for f in serial] == [f.data for f in parallel]

@@ -265,9 +265,9 @@ def test_a_blunder_10_km_off_is_written_uncorrected_and_flagged(work, method):
     # the summary and the HTML headline count them too
     assert f"{int(partner.sum()) + 1} rows left uncorrected: blunder {int(partner.sum())}, " \
            "outside model 1" in " ".join(r.output.split())
-    from postcal.report.figures import _headline
+    from postcal.report.html import headline
 
-    assert dict(_headline(report))["corrected file"].startswith(f"{int(partner.sum()) + 1} rows left")
+    assert dict(headline(report))["corrected file"].startswith(f"{int(partner.sum()) + 1} rows left")
 
 
 def test_the_uncorrected_rows_warning_only_when_a_file_is_written(work):

@@ -365,7 +365,7 @@ def test_junction_histograms_per_strip_equal_the_histograms_of_each_strip_alone(
     strip's values binned on their own, on strips of uneven size with values outside the bins."""
     import numpy as np
 
-    from postcal.report.results import HISTOGRAM_BINS, junction_histograms, unpack_hist
+    from postcal.report.figure_data import HISTOGRAM_BINS, junction_histograms, unpack_hist
 
     rng = np.random.default_rng(5)
     strips = rng.choice(["S10", "S2", "S3", "empty-free"], size=3000, p=[0.6, 0.3, 0.09, 0.01])

@@ -328,6 +328,7 @@ MANY_REPORTS = """
 import os, sys
 os.cpu_count = lambda: 2  # two workers whatever the machine
 import postcal.report.figures as figures
+import postcal.report.pool as pool
 from postcal.io.outputs import OutputPlan
 plt = figures.require_matplotlib()
 def tiny(k):
@@ -338,16 +339,16 @@ n, folder = int(sys.argv[1]), sys.argv[2]
 with OutputPlan():  # its SIGTERM handler is what the workers inherit in postcal report
     for it in range(n):
         if it % 20 == 0:  # small figures now and then, as a report draws them
-            figures._JOBS = [(os.path.join(folder, f"f{k}.png"), tiny(k))
-                             for k in range(figures.PARALLEL_FROM)]
-            got = list(figures._map_jobs(figures.PARALLEL_FROM))
-            figures._JOBS = []
+            pool._JOBS = [(os.path.join(folder, f"f{k}.png"), tiny(k))
+                          for k in range(pool.PARALLEL_FROM)]
+            got = list(pool._map_jobs(pool.PARALLEL_FROM))
+            pool._JOBS = []
         else:
-            draw, figures._draw = figures._draw, numbers_only
-            got = list(figures._map_jobs(figures.PARALLEL_FROM))
+            draw, pool._draw = pool._draw, numbers_only
+            got = list(pool._map_jobs(pool.PARALLEL_FROM))
             assert {g["pid"] for g in got} - {os.getpid()}, "drawn here, not by the workers"
-            figures._draw = draw
-        assert [g["k"] for g in got] == list(range(figures.PARALLEL_FROM)), got
+            pool._draw = draw
+        assert [g["k"] for g in got] == list(range(pool.PARALLEL_FROM)), got
 print("rounds", n)
 """
 

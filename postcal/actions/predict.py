@@ -23,7 +23,7 @@ from ..core.parameters import UM_PER_MM, Parameterisation, base_names, paper_nin
 from ..errors import InputError
 from ..fit.fitter import tie_rows as _rows
 from ..io.reading import block_from_table
-from ..report.text import render_prediction
+from ..report.prediction import render_prediction
 from ..simulation import SimSpec, postcal_yaml, simulate
 from ..stats.estimation import Normals, normals, select_auto, solve_normals
 

@@ -51,7 +51,7 @@ from ..stats.estimation import (
 from .adjust import Observations, Reduced, State, back_substitute, iterate, observations
 
 __all__ = ["ControlPoint", "ControlTests", "Fitted", "control_statistics", "snoop_control",
-           "plain_fit", "summary_lines"]
+           "plain_fit"]
 
 XYZ = tuple[float, float, float]
 MIN_REDUNDANCY = 1e-5  # below it a control coordinate cannot be tested (its error is absorbed)
@@ -145,42 +145,6 @@ class ControlTests:
         return ControlTests(self.source, self.adjustment, self.alpha0, self.critical_w,
                             self.sigma0, self.tested, self.untestable, tuple(out),
                             self.largest_kept, self.mdb_m)
-
-
-def summary_lines(doc: Mapping[str, Any] | None) -> list[str]:
-    """The [[Control]] lines of a printed summary from ``control_tests`` of a report."""
-    if not doc:
-        return []
-    from ..report.text import wrap  # lazy: the report module renders, this one computes
-
-    t = ControlTests.from_dict(doc)
-    crit = ", ".join(f"{v:.2f}" for v in t.critical_w.values())
-    lines = [""] + wrap(f"[[Control]] data snooping of the control ({t.source}, {t.adjustment} "
-                        f"adjustment, alpha0 {t.alpha0:g}, critical |w| {crit})", "")
-    mdb = "  ".join(f"{k} {1000 * v:.0f}" for k, v in t.mdb_m.items() if v is not None)
-    lines += wrap(f"{t.tested} control points tested; minimal detectable blunder, median (mm): "
-                  f"{mdb or '-'}")
-    if t.untestable:
-        lines += wrap(f"not testable (redundancy ~ 0): {listing(list(t.untestable))}")
-    if not t.rejected:
-        lines.append("  none rejected" + ("" if t.largest_kept is None else
-                                          f" (largest |w| {t.largest_kept.normalised_residual:.1f}"
-                                          f" at {t.largest_kept.point})"))
-        return lines
-    lines.append(f"  {len(t.rejected)} rejected, left out of the datum:")
-    lines.append(f"  {'point':<12}{'|w|':>7}{'residual x':>12}{'y':>9}{'z':>9}"
-                 f"{'error after x':>15}{'y':>9}{'z':>9}  (mm)")
-    for p in t.rejected:
-        res = "".join(_mm(v, w) for v, w in zip(p.residual, (12, 9, 9)))
-        err = "".join(_mm(v, w) for v, w in zip(p.error_after or (np.nan,) * 3, (15, 9, 9)))
-        lines.append(f"  {p.point:<12}{p.normalised_residual:>7.1f}{res}{err}")
-    return lines
-
-
-def _mm(v: float, width: int) -> str:
-    return f"{'-':>{width}}" if not np.isfinite(v) else f"{1000 * v:>{width}.1f}"
-
-
 
 
 # --- the statistics of one adjustment -------------------------------------------------------------

@@ -14,7 +14,7 @@ import click
 from .. import progress
 from ..batch.batch import SUMMARY, check_outputs, counts, discover, format_summary, run_batch
 from ..io.reading import read_config, write_csv
-from ..report.figures import require_matplotlib
+from ..report.plots import require_matplotlib
 from .errors import InputProblem, user_errors
 from .options import (
     config_opt,

@@ -10,7 +10,8 @@ import click
 
 from ..io.outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from ..io.reportfile import load_report  # size, JSON, depth, schema, consistency (issue 24)
-from ..report.figures import require_matplotlib, write_report
+from ..report.figures import write_report
+from ..report.plots import require_matplotlib
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 

@@ -12,7 +12,7 @@ from ..actions.solve import PathLike, read_settings, solve_file, write_outputs
 from ..core.correction import FLAG_COLUMN
 from ..errors import InputError
 from ..io.outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
-from ..report.figures import require_matplotlib
+from ..report.plots import require_matplotlib
 from ..report.text import COMPACT_STRIPS
 from .errors import user_errors
 from .options import (

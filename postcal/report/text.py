@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from ..config import ANGLE_UNITS
+from ..core.block import listing
 from ..core.parameters import RO_NAMES
 from ..core.records import (
     Blunder,
@@ -38,15 +39,28 @@ def display_scale(unit: str, angle_unit: str) -> tuple[float, str]:
     return (ANGLE_UNITS[angle_unit], angle_unit) if unit == "rad" else (1.0, unit)
 
 
-def decimals(sd: float | None, digits: int = 2) -> int:
-    """Decimals that show ``sd`` with ``digits`` significant digits (0 to 6).
+def decimals(sd: float | None, digits: int = 2, missing: int = 3, most: int | None = 6) -> int:
+    """Decimals that show ``sd`` with ``digits`` significant digits: postcal's one rule for the
+    decimals of a value and its sd (the summary, the HTML page, the batch table).
+
+    Two cases:
+
+    - with an sd (finite, > 0): ``digits - 1 - floor(log10(sd))``, at least 0 and at most
+      ``most`` (6 on screen; None: no upper limit, as the batch table has it);
+    - without an sd (None, 0, negative, NaN or infinite): ``missing`` decimals, 3 on screen (a
+      value alone, as sigma0), 6 in the batch table (``missing=6``).
 
     Parameters
     ----------
     sd : float or None
-        A standard deviation (display unit); None or 0 gives 3 decimals.
+        A standard deviation (display unit), or the value itself for ``digits`` significant
+        digits of it.
     digits : int
         Significant digits of the sd.
+    missing : int
+        Decimals without an sd.
+    most : int or None
+        Most decimals with an sd (None: no limit).
 
     Returns
     -------
@@ -54,8 +68,9 @@ def decimals(sd: float | None, digits: int = 2) -> int:
         Number of decimals for the sd and for the value it belongs to.
     """
     if sd is None or not math.isfinite(sd) or sd <= 0:
-        return 3
-    return max(0, min(6, digits - 1 - math.floor(math.log10(sd))))
+        return missing
+    d = max(0, digits - 1 - math.floor(math.log10(sd)))
+    return d if most is None else min(most, d)
 
 
 def value_sd(value: float | None, sd: float | None) -> str:
@@ -517,90 +532,38 @@ def _blunders(report: dict[str, Any], full: bool = True) -> list[str]:
     return lines
 
 
-def _unit_scale(name: str, angle_unit: str) -> float:
-    return display_scale("rad" if name in RO_NAMES else "um", angle_unit)[0]
-
-
-LEAKAGE_SHOWN = 0.01  # leakage below this (display units) is not listed
-
-
-def render_prediction(rep: dict[str, Any]) -> str:
-    """The printed summary of ``postcal predict block``.
-
-    Leakage: the bias of each estimate caused by one unit of the effect (named with its size),
-    in the estimate's display unit; values below :data:`LEAKAGE_SHOWN` are counted, not listed.
-    The scheme table of a planned block has every parameter, angles and p terms in two blocks of
-    columns.
-    """
-    unit = rep["config"]["display"]["angle_unit"]
-    lines = [f"postcal predict block: {rep['source']}"]
-    lines += wrap("a priori sd from the sd of a model coordinate (model.sd_xy, sd_z; a "
-                  "discrepancy has sqrt(2) times it)", "")
-    for key in ("direct", "rigorous"):
-        m = rep.get(key)
-        if not m:
-            continue
-        lines += ["", f"[[{key.capitalize()} method]]", f"  {'name':<8}{'sd':>10}  unit"]
-        for n, sd in m["sd"].items():
-            k, u = display_scale("rad" if n in RO_NAMES else "um", unit)
-            v = None if sd is None else sd * k
-            txt = "-" if v is None else f"{v:.{decimals(v)}f}"
-            lines.append((f"  {n:<8}{txt:>10}  {u:<5}" + ("" if sd is not None else " not estimable"))
-                         .rstrip())
-        lines += wrap(f"not determined separately: {', '.join(m['not_estimable']) or 'none'}")
-        lines += wrap(f"leakage: bias of each estimate per unit of an unmodelled effect (angles "
-                      f"{unit}, p um; |bias| < {LEAKAGE_SHOWN} not listed)")
-        for eff, g in m["leakage"].items():
-            cells, small = [], 0
-            for n, v in g.items():
-                k, u = display_scale("rad" if n in RO_NAMES else "um", unit)
-                if abs(v * k) < LEAKAGE_SHOWN:
-                    small += abs(v) > 0
-                    continue
-                cells.append(f"{n} {v * k:+.3g} {u}")
-            if small:
-                cells.append(f"{small} below {LEAKAGE_SHOWN}")
-            lines += wrap(f"{eff}: " + (", ".join(cells) if cells else "none"), "    ", "      ")
-        worst = [(abs(v), t, n) for t, g in m.get("wrong_y_convention", {}).items()
-                 for n, v in g.items() if (t in RO_NAMES) == (n in RO_NAMES)]
-        if worst:
-            v, t, n = max(worst)
-            lines += wrap(f"model formed with the other Y convention: largest leakage {v:.3g} "
-                          f"{unit}/{unit if t in RO_NAMES else 'um'} of the true {t} into {n} "
-                          "(full matrix in the JSON report)", "    ", "      ")
-    if rep.get("schemes"):
-        lines += ["", f"[[Schemes]] a priori sd of the planned block (angles {unit}, p um; "
-                      "-: not estimated)"]
-        names: list[str] = []
-        for sch in rep["schemes"]:
-            for meth in ("direct", "rigorous"):
-                names += [n for n in sch[meth] if n not in names]
-        groups = [[n for n in names if n in RO_NAMES],
-                  sorted((n for n in names if n not in RO_NAMES), key=lambda n: (n[:2], n[2:]))]
-        lead = 2 + 5 + 11 + 10 + 9
-        per = max(1, (WIDTH - lead) // 8)
-        chunks = [g[i:i + per] for g in groups for i in range(0, len(g), per) if g]
-        for ci, chunk in enumerate(chunks):
-            if ci:
-                lines.append("")
-            lines.append(f"  {'rows':>4} {'pairs':<10} {'control':<9} {'method':<8}"
-                         + "".join(f"{n:>8}" for n in chunk))
-            for sch in rep["schemes"]:
-                for meth in ("direct", "rigorous"):
-                    sd = sch[meth]
-                    cells = []
-                    for n in chunk:
-                        v = sd.get(n)
-                        cells.append(f"{'-':>8}" if v is None else f"{v * _unit_scale(n, unit):>8.2f}")
-                    lines.append(f"  {sch['rows']:>4} {sch['pairs']:<10} {sch['control']:<9} "
-                                 f"{meth:<8}" + "".join(cells))
-    return "\n".join(lines) + "\n"
-
-
 def control_lines(doc: Mapping[str, Any] | None) -> list[str]:
-    """The [[Control]] section: the data snooping of the control (none: no lines)."""
+    """The [[Control]] section from ``control_tests`` of a report: the data snooping of the
+    control (none: no lines)."""
     if not doc:
         return []
-    from ..adjustment.control_tests import summary_lines  # lazy: the summary of a report without control
+    crit = ", ".join(f"{float(v):.2f}" for v in doc["critical_w"].values())
+    lines = [""] + wrap(f"[[Control]] data snooping of the control ({doc['source']}, "
+                        f"{doc['adjustment']} adjustment, alpha0 {float(doc['alpha0']):g}, "
+                        f"critical |w| {crit})", "")
+    mdb = "  ".join(f"{k} {1000 * v:.0f}" for k, v in doc.get("mdb_m", {}).items() if v is not None)
+    lines += wrap(f"{int(doc['tested'])} control points tested; minimal detectable blunder, "
+                  f"median (mm): {mdb or '-'}")
+    if untestable := list(doc.get("untestable", ())):
+        lines += wrap(f"not testable (redundancy ~ 0): {listing(untestable)}")
+    rejected = list(doc.get("rejected", ()))
+    if not rejected:
+        kept = doc.get("largest_kept")
+        lines.append("  none rejected" + ("" if kept is None else
+                                          f" (largest |w| {float(kept['normalised_residual']):.1f}"
+                                          f" at {kept['point']})"))
+        return lines
+    lines.append(f"  {len(rejected)} rejected, left out of the datum:")
+    lines.append(f"  {'point':<12}{'|w|':>7}{'residual x':>12}{'y':>9}{'z':>9}"
+                 f"{'error after x':>15}{'y':>9}{'z':>9}  (mm)")
+    for p in rejected:
+        res = "".join(_mm(v, w) for v, w in zip(p["residual"], (12, 9, 9)))
+        err = "".join(_mm(v, w) for v, w in zip(p.get("error_after") or (None,) * 3, (15, 9, 9)))
+        lines.append(f"  {str(p['point']):<12}{float(p['normalised_residual']):>7.1f}{res}{err}")
+    return lines
 
-    return summary_lines(doc)
+
+def _mm(v: float | None, width: int) -> str:
+    """A length in m as mm with one decimal (``-``: not given, NaN)."""
+    return (f"{'-':>{width}}" if v is None or not math.isfinite(float(v))
+            else f"{1000 * float(v):>{width}.1f}")
