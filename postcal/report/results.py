@@ -7,13 +7,12 @@ rendered from that mapping (:mod:`postcal.report.text`), so both always say the 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 if TYPE_CHECKING:  # the adjustment (and scipy.sparse) is imported only where it runs
     from ..adjustment.adjust import Observations, Reduced, State
-    from ..adjustment.control_tests import ControlTests
 from ..core.block import Block
 from ..core.records import (
     Blunder,
@@ -31,6 +30,16 @@ from .text import render_adjustment, render_solution, render_text
 def _xyz(v: np.ndarray) -> tuple[float, float, float]:
     """X, Y, Z of a 3-vector as floats."""
     return float(v[0]), float(v[1]), float(v[2])
+
+
+class ControlTestsRecord(Protocol):
+    """What a result needs of the data snooping of the control (the adjustment's
+    :class:`~postcal.adjustment.control_tests.ControlTests`; a protocol: the report package
+    imports nothing of the adjustment)."""
+
+    def with_errors(self, point_ids: np.ndarray, points: np.ndarray) -> ControlTestsRecord: ...
+
+    def to_dict(self) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)
@@ -151,7 +160,7 @@ class SolveResult:
     notes: tuple[str, ...] = ()  # which method ran and why, what control would add
     flights: dict[str, Any] | None = None  # per strip: first and last photo, photos, azimuth (deg)
     solver: SolverRecord | None = None  # rigorous: how the reduced model systems were solved
-    control_tests: ControlTests | None = None  # the data snooping of the control (rigorous)
+    control_tests: ControlTestsRecord | None = None  # the data snooping of the control (rigorous)
     unconverged: tuple[str, ...] = ()  # adjustments that did not converge (written on request)
 
     def to_dict(self, figures: bool = True) -> dict[str, Any]:
@@ -226,7 +235,7 @@ class AdjustResult:
     n_models: np.ndarray = field(repr=False)  # (P,) models holding the point
     control_residuals: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
     check_errors: dict[str, tuple[float, float, float]] = field(default_factory=dict)  # X - X_ref, m
-    control_tests: ControlTests | None = None  # the data snooping of the control (postcal adjust)
+    control_tests: ControlTestsRecord | None = None  # the data snooping of the control (postcal adjust)
 
     @classmethod
     def build(cls, block: Block, obs: Observations, state: State, red: Reduced, iterations: int,
