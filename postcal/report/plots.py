@@ -56,6 +56,8 @@ def require_matplotlib() -> ModuleType:
 
 @dataclass(frozen=True)
 class Figure:
+    """A figure drawn into a PNG file, as the page shows it."""
+
     name: str  # file name (png)
     caption: str
     data: dict[str, Any]  # the numbers drawn
