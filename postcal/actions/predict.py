@@ -29,7 +29,7 @@ from ..io.block import block_from_table, read_block
 from ..io.configfile import read_config, read_yaml
 from ..io.control import read_control
 from ..io.writers import write_json
-from ..report.text import render_prediction
+from ..report.prediction import render_prediction
 from ..simulation import SimSpec, postcal_yaml, simulate, spec_from_mapping
 from ..stats.estimation import Normals, normals, select_auto, solve_normals
 from .solve import PathLike, Source

@@ -17,7 +17,7 @@ from ..batch.run import run_batch
 from ..batch.summary import counts, format_summary
 from ..io.configfile import read_config
 from ..io.writers import write_csv
-from ..report.figures import require_matplotlib
+from ..report.plots import require_matplotlib
 from .errors import InputProblem, user_errors
 from .options import (
     config_opt,
