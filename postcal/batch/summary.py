@@ -5,7 +5,6 @@ in display units written to summary.csv (:func:`summary_table`), and the printed
 
 from __future__ import annotations
 
-import math
 import textwrap
 from typing import Any
 
@@ -15,6 +14,7 @@ import pandas as pd
 from ..config import ANGLE_UNITS
 from ..core.parameters import RO_NAMES, unit_of
 from ..core.records import parameters_from_dict
+from ..report.text import decimals
 
 WIDTH = 100  # of the printed summary
 
@@ -59,19 +59,18 @@ def _param_order(name: str) -> tuple[Any, ...]:
     return (1 + kind, 0, name[2:])
 
 
-# Not postcal.report.text.decimals: summary.csv keeps its own rules, which differ at the edges
-# (that one gives 0 to 6 decimals and 3 without an sd; these are not capped at 6, so a sigma0,
-# an RMS or an sd below 1e-5 keeps its significant digits, and a value without an sd gets 6).
+# summary.csv takes the one rule (postcal.report.text.decimals) without its upper limit, so that
+# a sigma0, an RMS or an sd below 1e-5 keeps its significant digits, and 6 decimals without an sd
 def _decimals_sig(x: float, digits: int) -> int:
-    """Decimals that leave ``digits`` significant digits of x (at least 0)."""
-    if not np.isfinite(x) or x == 0:
-        return digits
-    return max(0, digits - 1 - math.floor(math.log10(abs(x))))
+    """Decimals that leave ``digits`` significant digits of x (the one rule, without a limit)."""
+    return decimals(abs(x), digits, missing=digits, most=None)
 
 
 def _decimals_sd(sd: float) -> int:
-    """Decimals of a value with standard deviation ``sd``: two significant digits of the sd."""
-    return _decimals_sig(sd, 2) if np.isfinite(sd) and sd > 0 else 6
+    """Decimals of a value with standard deviation ``sd``: two significant digits of the sd, 6
+    without one (the one rule; the batch table has no upper limit, so that values below 1e-5
+    keep their digits)."""
+    return decimals(sd, missing=6, most=None)
 
 
 def _round(x: Any, decimals: int) -> float:
