@@ -19,11 +19,8 @@ from postcal.core.parameters import Parameterisation, base_names
 from postcal.fit.fitter import tie_rows
 from postcal.io.reading import block_from_table
 from postcal.simulation import BlockSpec, simulate_block
-from postcal.stats.estimation import (
-    estimate_components,
-    estimate_pair_components,
-    pair_whitening,
-)
+from postcal.stats.components import estimate_components, estimate_pair_components
+from postcal.stats.whitening import pair_whitening
 
 from .conftest import config_for
 

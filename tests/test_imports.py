@@ -146,7 +146,8 @@ def test_the_core_does_no_io():
     """postcal.core (the domain types and their math) loads neither pandas, pyarrow nor yaml,
     nor the reading and writing modules."""
     mods = loaded_after("import postcal.core.block, postcal.core.rotations, postcal.core.parameters, "
-                        "postcal.core.geometry, postcal.core.design, postcal.stats.estimation")
+                        "postcal.core.geometry, postcal.core.design, postcal.stats.snooping, "
+                        "postcal.stats.congruency, postcal.stats.estimability")
     for io_module in ("pandas", "pyarrow", "yaml", "postcal.io.reading", "postcal.io.outputs",
                       "postcal.io.yamlsafe"):
         assert io_module not in mods, io_module

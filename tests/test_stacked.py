@@ -17,15 +17,9 @@ from postcal.fit.direct import Direct
 from postcal.fit.fitter import tie_rows
 from postcal.fit.selection import Setup, parameter_table, parameter_tables, with_leakage
 from postcal.simulation import BlockSpec, simulate_block
-from postcal.stats.estimation import (
-    Normals,
-    estimate_components,
-    select_auto,
-    solve_normals,
-    stacked_components,
-    stacked_select_auto,
-    stacked_solve_normals,
-)
+from postcal.stats.components import estimate_components, stacked_components
+from postcal.stats.estimability import select_auto, stacked_select_auto
+from postcal.stats.normals import Normals, solve_normals, stacked_solve_normals
 
 from .conftest import TRUE, config_for
 

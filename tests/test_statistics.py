@@ -17,25 +17,19 @@ from scipy import stats
 import postcal
 import postcal.io.reading  # postcal.io.reading.block_from_table below (postcal loads it lazily)
 from postcal.core.parameters import Parameterisation, base_names
-from postcal.fit.statistics import global_test, strip_tests
+from postcal.fit.statistics import global_test
 from postcal.simulation import BlockSpec, simulate_block
-from postcal.stats.estimation import (
-    DELTA0,
-    Normals,
-    StackedNormals,
+from postcal.stats.components import estimate_components
+from postcal.stats.congruency import f_test, strip_tests
+from postcal.stats.distributions import (
     baarda_delta0,
-    benjamini_hochberg,
     chi2_two_sided,
-    estimate_components,
-    f_test,
-    holm,
-    minimal_detectable_blunder,
-    sidak_level,
-    snoop,
     snooping_critical_value,
-    snooping_truncation,
     t_critical,
 )
+from postcal.stats.multitest import benjamini_hochberg, holm, sidak_level
+from postcal.stats.normals import Normals, StackedNormals
+from postcal.stats.snooping import DELTA0, minimal_detectable_blunder, snoop, snooping_truncation
 
 from .conftest import TRUE, config_for
 
@@ -419,7 +413,7 @@ def test_snooping_without_redundancy_raises_no_warning():
 
 
 def test_the_statistics_do_not_load_scipy_stats():
-    code = ("import sys, postcal, postcal.fit.solve, postcal.stats.estimation; "
+    code = ("import sys, postcal, postcal.fit.solve, postcal.stats.snooping, postcal.stats.congruency; "
             "print('scipy.stats' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

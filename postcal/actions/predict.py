@@ -25,7 +25,8 @@ from ..fit.fitter import tie_rows as _rows
 from ..io.reading import block_from_table
 from ..report.text import render_prediction
 from ..simulation import SimSpec, postcal_yaml, simulate
-from ..stats.estimation import Normals, normals, select_auto, solve_normals
+from ..stats.estimability import select_auto
+from ..stats.normals import Normals, normals, solve_normals
 
 RADIAL = "radial distortion (1 um at r = 100 mm)"
 

@@ -14,7 +14,7 @@ rotations composed (Q <- exp([dw]x) Q).
 The normal equations are sparse: the point blocks are diagonal and eliminated first (Schur
 complement), the reduced model system (banded along strips, coupled across strips) is factorised
 by :mod:`postcal.linalg.sparse`, and the few deformation columns are eliminated last into a K x K system
-(:class:`~postcal.stats.estimation.Normals`), which the estimator shared with the direct method solves.
+(:class:`~postcal.stats.normals.Normals`), which the estimator shared with the direct method solves.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from ..core.rotations import rodrigues
 from ..errors import ComputationError
 from ..linalg.factors import record_factorisation
 from ..linalg.sparse import Factor, SingularError, concat_ranges, factorize
-from ..stats.estimation import Normals
+from ..stats.normals import Normals
 from .control_datum import datum_check
 from .hinges import hold_hinges
 from .stochastic import ImageNoise

@@ -19,10 +19,10 @@ dense block covariance).
 The test of a control point is the data snooping of the tie pairs (Baarda, normalised with the
 a posteriori sigma0, Pope's tau): w_i = v_i / (s0 sd_i sqrt(r_i)) for each of its controlled
 coordinates, the point rejected when the largest |w_i| exceeds the Sidak critical value of its
-group (:func:`postcal.stats.estimation.snooping_critical_value`: 3.29 for one coordinate, 3.59
+group (:func:`postcal.stats.distributions.snooping_critical_value`: 3.29 for one coordinate, 3.59
 for three at alpha0 = 0.001); one point per round, the largest |w| first, the adjustment
 repeated without it.  Minimal detectable blunders by Baarda's B method
-(:func:`postcal.stats.estimation.minimal_detectable_blunder`).
+(:func:`postcal.stats.snooping.minimal_detectable_blunder`).
 
 A datum problem is diagnosed rather than snooped: control far from the block's own coordinates
 of the same points (block.csv is in the ground frame already: another datum, a false offset,
@@ -40,14 +40,9 @@ import numpy as np
 
 from ..core.block import KIND_PC, Block, listing
 from ..errors import DataWarning, InputError
-from ..stats.estimation import (
-    Estimate,
-    Normals,
-    baarda_delta0,
-    minimal_detectable_blunder,
-    residual_ss,
-    snooping_critical_value,
-)
+from ..stats.distributions import baarda_delta0, snooping_critical_value
+from ..stats.normals import Estimate, Normals, residual_ss
+from ..stats.snooping import minimal_detectable_blunder
 from .adjust import Observations, Reduced, State, back_substitute, iterate, observations
 
 __all__ = ["ControlPoint", "ControlTests", "Fitted", "control_statistics", "snoop_control",

@@ -33,7 +33,7 @@ from scipy.sparse.linalg import splu
 
 from ..core.block import Block
 from ..core.geometry import Geometry
-from ..stats.estimation import Normals
+from ..stats.normals import Normals
 from .stochastic import intersection_jacobian, parallax_design, tangent_jacobian
 
 if TYPE_CHECKING:

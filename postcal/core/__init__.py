@@ -7,6 +7,6 @@ Nothing here imports pandas, pyarrow, yaml or the reading and writing modules:
 - :mod:`~postcal.core.parameters`: the named deformation parameters and the p field;
 - :mod:`~postcal.core.geometry`: model frames, direction tangents, heights;
 - :mod:`~postcal.core.design`: the Jacobians, the tie pairs and their discrepancies;
-- :mod:`~postcal.stats.estimation`: least squares, estimability, the distributions of the
-  tests, data snooping.
+- :mod:`postcal.stats` (the floor above): least squares (:mod:`~postcal.stats.normals`),
+  estimability, the distributions of the tests, data snooping.
 """

@@ -16,23 +16,18 @@ from ..core.design import TiePairs
 from ..core.parameters import Parameterisation
 from ..core.records import Blunder, ComponentsRecord, Reliability
 from ..report.results import AdjustResult
-from ..stats.estimation import (
-    Normals,
+from ..stats.components import (
     PairComponents,
-    Snooping,
     VarianceComponents,
     estimate_pair_components,
-    normals,
-    pair_whitening,
-    robust_weights,
-    snoop,
-    snooping_critical_value,
     stacked_components,
-    stacked_select_auto,
-    stacked_solve_normals,
-    whiten_pairs,
 )
-from ..stats.estimation import estimate_components as pair_components
+from ..stats.components import estimate_components as pair_components
+from ..stats.distributions import snooping_critical_value
+from ..stats.estimability import stacked_select_auto
+from ..stats.normals import Normals, normals, stacked_solve_normals
+from ..stats.snooping import Snooping, robust_weights, snoop
+from ..stats.whitening import pair_whitening, whiten_pairs
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose
 from .stacked import AxisNormals, Pieces, axis_normals, first_test
@@ -164,8 +159,8 @@ class Direct:
 
         The per-axis normal equations of every group are accumulated in one pass over the
         rows (:func:`~postcal.fit.stacked.axis_normals`); the parameter choice
-        (:func:`~postcal.stats.estimation.stacked_select_auto`), the variance components xy and
-        z (:func:`~postcal.stats.estimation.stacked_components`, iterated until their ratios are
+        (:func:`~postcal.stats.estimability.stacked_select_auto`), the variance components xy and
+        z (:func:`~postcal.stats.components.stacked_components`, iterated until their ratios are
         1 within 1e-8, tighter than the group-by-group 1e-5 whose start was pooled from the
         strips before), the solution of the snooping and its first test (the largest
         normalised residual |w| = |v| / (s_c sqrt(r)) of each group, a second pass over the
@@ -332,7 +327,7 @@ class Direct:
         """:meth:`_snooped` where image noise is modelled: the rows are whitened pair by pair
         (:class:`~postcal.fit.fitter.PairNoise`); with the sd not given the components xy, z
         and image are estimated inside the snooping (estimate, test, re-estimate) with the 3 x 3
-        pair blocks (:func:`~postcal.stats.estimation.estimate_pair_components`); a component
+        pair blocks (:func:`~postcal.stats.components.estimate_pair_components`); a component
         that is not significant is held at its floor block-wide only (in a strip of a few dozen
         pairs a real component can miss the test, and held at its floor it would weight its
         rows a hundred times too much)."""

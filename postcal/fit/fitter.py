@@ -22,7 +22,9 @@ from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
 from ..core.records import Blunder, ComponentsRecord, Reliability
 from ..report.results import AdjustResult
-from ..stats.estimation import Normals, cholesky3, inverse_lower3, normals, snoop
+from ..stats.normals import Normals, normals
+from ..stats.snooping import snoop
+from ..stats.whitening import cholesky3, inverse_lower3
 from .selection import Setup, choose
 
 __all__ = ["Diagnostics", "Fit", "Fitter", "PairNoise", "Rows", "tie_rows"]

@@ -32,7 +32,7 @@ from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from ..core.records import Blunder, ComponentsRecord
 from ..report.results import AdjustResult
-from ..stats.estimation import Normals
+from ..stats.normals import Normals
 from .direct import Direct
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose

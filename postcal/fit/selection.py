@@ -26,16 +26,9 @@ from ..core.parameters import (
     unit_of,
 )
 from ..core.records import ParameterResult, Status
-from ..stats.estimation import (
-    Estimate,
-    Normals,
-    StackedEstimate,
-    describe_null,
-    residual_ss,
-    select_auto,
-    solve_normals,
-    t_critical,
-)
+from ..stats.distributions import t_critical
+from ..stats.estimability import describe_null, select_auto
+from ..stats.normals import Estimate, Normals, StackedEstimate, residual_ss, solve_normals
 
 __all__ = ["Setup", "choose", "parameter_table", "parameter_tables", "with_leakage"]
 

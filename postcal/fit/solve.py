@@ -37,7 +37,7 @@ from ..errors import (
 )
 from ..linalg.factors import recording
 from ..report.results import AdjustResult, Congruency, Solution, SolveResult
-from ..stats.estimation import residual_ss
+from ..stats.normals import residual_ss
 from .direct import Direct
 from .fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
 from .selection import Setup, choose, parameter_table, with_leakage

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..report.results import Solution
-from ..stats.estimation import Normals, stacked_solve_normals
+from ..stats.normals import Normals, stacked_solve_normals
 from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage
 from .statistics import global_test, variance_estimated

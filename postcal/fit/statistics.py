@@ -1,15 +1,15 @@
 """The statistical tests of a post-calibration.
 
 - :func:`global_test`: the chi-square test of a solution's v^T P v against its redundancy;
-- :func:`congruency` and :func:`strip_tests`: do the strips share one parameter set (F tests,
-  under a multiple-test control)?
+- :func:`congruency`: do the strips share one parameter set (F tests, under a multiple-test
+  control, :func:`postcal.stats.congruency.strip_tests`)?
 - :func:`reliability`: redundancy numbers and minimal detectable blunders of the tie pairs.
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -18,27 +18,16 @@ from ..config import Config
 from ..core.records import GlobalTest, Reliability
 from ..errors import CongruencyWarning
 from ..report.results import Congruency
-from ..stats.estimation import (
-    BETA0,
-    MULTIPLE_TESTS,
-    FTest,
-    Normals,
-    Snooping,
-    StackedNormals,
-    baarda_delta0,
-    chi2_two_sided,
-    f_sf,
-    f_test,
-    minimal_detectable_blunder,
-    sidak_level,
-    snooping_truncation,
-    stacked_rank,
-)
+from ..stats.congruency import f_test, step_down
+from ..stats.distributions import baarda_delta0, chi2_two_sided
+from ..stats.estimability import stacked_rank
+from ..stats.multitest import sidak_level
+from ..stats.normals import Normals, StackedNormals
+from ..stats.snooping import BETA0, Snooping, minimal_detectable_blunder, snooping_truncation
 from .fitter import Rows
 from .selection import Setup, choose
 
-__all__ = ["congruency", "global_test", "reliability", "strip_tests", "truncation",
-           "variance_estimated"]
+__all__ = ["congruency", "global_test", "reliability", "truncation", "variance_estimated"]
 
 
 def truncation(cfg: Config, method: str) -> float:
@@ -63,7 +52,7 @@ def global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
     p < alpha (too small a sigma0 fails as well as too large a one).
 
     tau (``truncation``) is the mean square of the residuals that data snooping keeps of clean
-    data (:func:`~postcal.stats.estimation.snooping_truncation`, 0.9954 at snooping_alpha 0.001; 1
+    data (:func:`~postcal.stats.snooping.snooping_truncation`, 0.9954 at snooping_alpha 0.001; 1
     without snooping): the pairs it removes as false alarms are the largest, and on 10^5
     observations the 0.5 % they take from Omega would fail the test of correct sd.
 
@@ -87,10 +76,11 @@ def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
     rest, decided under a multiple-test control so that the error rate holds however many strips
     there are.
 
-    Each strip s is tested against the others sharing one set (:func:`strip_tests`); the p values
-    of the strips tested are adjusted by ``estimation.strip_tests`` (Holm: family-wise error rate
-    alpha; fdr: Benjamini-Hochberg, false discovery rate alpha); the strip of smallest p is
-    rejected if its adjusted p is below alpha, and the tests are repeated on the strips that
+    Each strip s is tested against the others sharing one set
+    (:func:`~postcal.stats.congruency.strip_tests`); the p values of the strips tested are
+    adjusted by ``estimation.strip_tests`` (Holm: family-wise error rate alpha; fdr:
+    Benjamini-Hochberg, false discovery rate alpha); the strip of smallest p is rejected if its
+    adjusted p is below alpha, and the tests are repeated on the strips that
     remain (a step-down: the rejected strip no longer pulls the solution of the rest) until none
     is rejected; at least two strips remain.  Everything runs on the normal equations: the rest
     is the total minus the strip, and the k x k systems of all strips are solved in one batch
@@ -119,7 +109,7 @@ def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
     excluded = {strip_ids[s]: "cannot determine the common parameter set on its own"
                 for s, good in zip(order, ok) if not good}
     tested = [s for s, good in zip(order, ok) if good]
-    steps = _step_down(stack.take(ok), len(tested), k, alpha, procedure, control)
+    steps = step_down(stack.take(ok), len(tested), k, alpha, procedure, control)
     per_strip = {strip_ids[tested[pos]]: t for pos, t in sorted(steps.tests.items())}
     rejected = [strip_ids[tested[pos]] for pos in steps.rejected]
     if cfg.estimation.block_from == "all":
@@ -134,79 +124,6 @@ def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
                           stacklevel=4)  # the caller of pipeline.solve
     return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, steps.first,
                       per_strip, tuple(rejected), steps.final, used, control)
-
-
-@dataclass(frozen=True)
-class _StepDown:
-    """The outcome of the step-down congruency tests."""
-
-    first: FTest  # the overall test of the first round (all strips tested)
-    final: FTest  # the overall test of the last round (the strips not rejected)
-    tests: dict[int, FTest]  # the last test of each strip, by its position among those tested
-    rejected: list[int]  # positions of the rejected strips, in the order of rejection
-
-
-def _step_down(fits: StackedNormals, n: int, k: int, alpha: float, procedure: str,
-               control: dict[str, Any]) -> _StepDown:
-    """Test the ``n`` strips of ``fits``, reject the least congruent one if its adjusted p is
-    below alpha, and test again without it, until none is rejected or two are left (rounds
-    counted in ``control``)."""
-    omega_s = fits.residual_ss()  # each strip with its own set
-    current = np.arange(n)
-    tests: dict[int, FTest] = {}
-    rejected: list[int] = []
-    first = None
-    while True:
-        control["rounds"] += 1
-        final, round_tests = strip_tests(fits.take(current), omega_s[current], k, alpha, procedure)
-        first = final if first is None else first
-        for pos, t in zip(current, round_tests):
-            tests[int(pos)] = t
-        p_adj = np.array([t.p_adjusted if t.p_adjusted is not None else 1.0 for t in round_tests])
-        # one strip per round, the least congruent: an incongruent strip pulls the solution of
-        # the rest of every other strip, which would make clean strips look incongruent with it
-        # (with two strips left, each against the other is one and the same test)
-        worst = int(np.argmin(p_adj)) if p_adj.size else -1
-        if worst < 0 or p_adj[worst] >= alpha or current.size <= 2:
-            return _StepDown(first, final, tests, rejected)
-        rejected.append(int(current[worst]))
-        current = np.delete(current, worst)
-
-
-def strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float,
-                procedure: str) -> tuple[FTest, list[FTest]]:
-    """One round of congruency tests of the strips stacked in ``fits`` (each determining the k
-    common parameters), ``omega_s`` their residual sums with their own sets.
-
-    Overall: F = ((Omega_c - sum Omega_s) / ((S - 1) k)) / (sum Omega_s / sum (n_s - k)).
-    Strip s against the rest r (all other strips sharing one set, fitted on total - s):
-    F_s = ((Omega_c - Omega_s - Omega_r) / k) / ((Omega_s + Omega_r) / (n_s - k + n_r - k)),
-    p_s = P(F(k, df2) > F_s), adjusted over the strips by ``procedure``.
-    """
-    S = omega_s.size
-    if S == 0:
-        return f_test(0, 0, 0, 0, alpha), []
-    tot = fits.total()
-    omega_c = float(tot.residual_ss()[0])
-    dof_s = fits.n_obs - k
-    overall = f_test(omega_c, float(omega_s.sum()), (S - 1) * k, int(dof_s.sum()), alpha)
-    if S < 2 or k == 0:
-        return overall, [f_test(0, 0, k, 0, alpha) for _ in range(S)]
-    rest = fits.minus(tot)
-    omega_r = rest.residual_ss()
-    om = omega_s + omega_r
-    df2 = dof_s + rest.n_obs - k
-    valid = (om > 0) & (df2 > 0)
-    F = np.zeros(S)
-    F[valid] = np.maximum(omega_c - om[valid], 0.0) / k / (om[valid] / df2[valid])
-    p = np.ones(S)
-    p[valid] = f_sf(F[valid], k, df2[valid])
-    adj = np.ones(S)
-    adj[valid] = MULTIPLE_TESTS[procedure](p[valid])
-    out = [FTest(float(F[j]), k, int(df2[j]), float(p[j]), alpha, bool(adj[j] >= alpha),
-                 float(adj[j])) if valid[j] else f_test(0, 0, k, int(df2[j]), alpha)
-           for j in range(S)]
-    return overall, out
 
 
 def reliability(rows: Rows, idx: np.ndarray, res: Snooping, alpha0: float) -> Reliability:

@@ -23,7 +23,8 @@ from ..core.records import (
     SolverRecord,
 )
 from ..core.records import ParameterResult as ParameterResult  # re-exported (postcal.ParameterResult)
-from ..stats.estimation import Estimate, FTest
+from ..stats.congruency import FTest
+from ..stats.normals import Estimate
 from .text import render_adjustment, render_solution, render_text
 
 HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report

@@ -1,0 +1,282 @@
+"""Variance components: the factors of observation groups (Helmert, Foerstner's iteration),
+of many groups at once from their normal equations, and of correlated tie pairs whose 3 x 3
+covariance is a sum of components (docs/method.md section 7.4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.parameters import FloatArray, Parameterisation
+from .normals import hat_diagonal, normals, solve_normals, stacked_solve_normals
+from .whitening import pair_whitening, whiten_pairs
+
+
+@dataclass(frozen=True)
+class VarianceComponents:
+    """Estimated variance factors of observation groups (Helmert, Foerstner's iteration).
+
+    The a posteriori sd of an observation of group g is ``factor[g]`` times its a priori sd.
+    """
+
+    variance: np.ndarray  # (G,) variance factors s_g^2
+    redundancy: np.ndarray  # (G,) partial redundancies r_g = sum of the redundancy numbers of group g
+
+    @property
+    def factor(self) -> np.ndarray:
+        """sd factors s_g."""
+        s: FloatArray = np.sqrt(self.variance)
+        return s
+
+    @property
+    def variance_sd(self) -> np.ndarray:
+        """sd of the variance factors, s_g^2 sqrt(2 / r_g) (the estimator is a chi-square
+        with r_g degrees of freedom scaled by s_g^2 / r_g); inf without redundancy."""
+        r = self.redundancy
+        return np.where(r > 0, self.variance * np.sqrt(2.0 / np.where(r > 0, r, 1.0)), np.inf)
+
+    @property
+    def factor_sd(self) -> np.ndarray:
+        """sd of the sd factors by linear propagation: s_g / sqrt(2 r_g)."""
+        r = self.redundancy
+        return np.where(r > 0, self.factor / np.sqrt(2.0 * np.where(r > 0, r, 1.0)), np.inf)
+
+
+def component_sums(v: np.ndarray, r: np.ndarray, group: np.ndarray,
+                    n_groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per group: v^T v and the partial redundancy sum(r_i)."""
+    return (np.bincount(group, weights=v * v, minlength=n_groups),
+            np.bincount(group, weights=r, minlength=n_groups))
+
+
+def estimate_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
+                        tol: float, group: np.ndarray, n_groups: int, iterations: int = 30,
+                        start: np.ndarray | None = None, rtol: float = 1e-5) -> VarianceComponents:
+    """Variance components of observation groups (e.g. planimetric and height discrepancies).
+
+    Iterated estimation s_g^2 <- s_g^2 (v_g^T P_g v_g / r_g), with v and the redundancy numbers
+    r_i = 1 - h_ii of the solution weighted by 1/s_g^2 and r_g = sum_{i in g} r_i, until the
+    ratios are 1 within ``rtol`` (Foerstner's form of Helmert's estimator; at convergence it is
+    Helmert's).  Groups whose redundancy vanishes keep their factor.
+    """
+    s2 = np.ones(n_groups) if start is None else np.asarray(start, dtype=float).copy()
+    red = np.zeros(n_groups)
+    for _ in range(iterations):
+        w = 1.0 / np.sqrt(s2[group])
+        A, l = Aw * w[:, None], lw * w
+        est = solve_normals(normals(A, l), param, f, tol)
+        Qb = param.T @ est.cofactor @ param.T.T
+        v = l - A @ est.base_values
+        vv, red = component_sums(v, 1.0 - hat_diagonal(A, Qb), group, n_groups)
+        if (v @ v) <= 1e-18 * (l @ l):
+            break  # noise-free at rounding level: the residuals say nothing about the ratio
+        live = red > 1e-9
+        ratio = np.ones(n_groups)
+        ratio[live] = vv[live] / red[live]
+        new = s2 * ratio
+        if not np.isfinite(new).all() or new.max() <= 0:
+            break
+        # a component at zero would get infinite weight: sd factors more than 10 apart are not
+        # data but rounding or linearisation error (noise-free blocks)
+        s2 = np.maximum(new, 1e-2 * new.max())
+        if np.abs(ratio - 1).max() < rtol:
+            break
+    return VarianceComponents(s2, red)
+
+
+def variance_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
+                        tol: float, group: np.ndarray, n_groups: int,
+                        iterations: int = 30) -> np.ndarray:
+    """The sd factors s_g of :func:`estimate_components` (the a posteriori sd of group g is
+    s_g times its a priori sd)."""
+    return estimate_components(Aw, lw, param, f, tol, group, n_groups, iterations).factor
+
+
+def stacked_components(Nc: np.ndarray, nc: np.ndarray, lc: np.ndarray, count: np.ndarray,
+                       param: Parameterisation, f: float, tol: float,
+                       start: np.ndarray | None = None, iterations: int = 30,
+                       rtol: float = 1e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`estimate_components` of S groups at once, from each group's normal equations
+    split by component: Nc (S, C, K, K), nc (S, C, K), lc (S, C) (a priori whitened rows of
+    component c) and ``count`` (S, C) rows per component.
+
+    With the rows of component c weighted by 1/s_c^2 the solution x, its base cofactor Q_b and
+    per component v_c^T v_c = (l_c - 2 x^T n_c + x^T N_c x) / s_c^2 and the partial
+    redundancy r_c = count_c - tr(Q_b N_c) / s_c^2 follow from these sums alone (O(K^2) per
+    group, no pass over the rows); the iteration s_c^2 <- s_c^2 v_c^T v_c / r_c is the same,
+    each group stopping when its ratios are 1 within ``rtol``.
+
+    Returns the factors s^2 (S, C), the partial redundancies (S, C) of the last iteration and a
+    mask (S,) of the groups whose residuals are at the rounding level of these sums (a
+    noise-free group: there :func:`estimate_components` must decide on the rows).
+    """
+    S, C = lc.shape
+    s2 = np.ones((S, C)) if start is None else np.array(start, dtype=float, copy=True)
+    red = np.zeros((S, C))
+    active = np.ones(S, dtype=bool)
+    flat = np.zeros(S, dtype=bool)
+    for _ in range(iterations):
+        a = np.flatnonzero(active)
+        if a.size == 0:
+            break
+        w = 1.0 / s2[a]  # (a, C)
+        N = (Nc[a] * w[:, :, None, None]).sum(axis=1)
+        n = (nc[a] * w[:, :, None]).sum(axis=1)
+        est = stacked_solve_normals(N, n, param, f, tol)
+        x, Qb = est.base_values, est.base_cofactor
+        xNx = np.einsum("ak,acki,ai->ac", x, Nc[a], x)
+        vv = (lc[a] - 2.0 * np.einsum("ak,ack->ac", x, nc[a]) + xNx) * w
+        red[a] = count[a] - np.einsum("aki,acik->ac", Qb, Nc[a]) * w
+        ll = (lc[a] * w).sum(axis=1)
+        # residuals at the rounding level of l^T P l: not resolved by the normal equations
+        low = vv.sum(axis=1) <= 1e-11 * ll
+        flat[a[low]] = True
+        active[a[low]] = False
+        live = red[a] > 1e-9
+        ratio = np.where(live, vv / np.where(live, red[a], 1.0), 1.0)
+        new = s2[a] * ratio
+        bad = ~np.isfinite(new).all(axis=1) | (new.max(axis=1) <= 0) | low
+        upd = ~bad
+        new_ok = new[upd]
+        s2[a[upd]] = np.maximum(new_ok, 1e-2 * new_ok.max(axis=1, keepdims=True))
+        active[a[bad]] = False
+        done = upd & (np.abs(ratio - 1).max(axis=1) < rtol)
+        active[a[done]] = False
+    return s2, red, flat
+
+
+# --- variance components of correlated tie pairs (image noise) ----------------------------------
+
+@dataclass(frozen=True)
+class PairComponents:
+    """Variance factors s_k of a pair covariance Sigma_p = sum_k s_k V_k,p (3 x 3 blocks per tie
+    pair; k = xy, z, image), estimated or held (:func:`estimate_pair_components`)."""
+
+    variance: np.ndarray  # (3,) s_k
+    cov: np.ndarray  # (3, 3) covariance of the free s_k (2 S^-1; zero rows for the others)
+    free: np.ndarray  # (3,) bool: estimated and significant
+    estimated: np.ndarray  # (3,) bool: asked to be estimated (the others given)
+    share: np.ndarray  # (3,) s_k tr(R U_k): the redundancy of the rows taken by component k
+    iterations: int = 0
+
+    @property
+    def variance_sd(self) -> np.ndarray:
+        """sd of s_k (0 where not free)."""
+        out: FloatArray = np.sqrt(np.abs(np.diag(self.cov)))
+        return out
+
+    @property
+    def factor(self) -> np.ndarray:
+        s: FloatArray = np.sqrt(self.variance)
+        return s
+
+    @property
+    def factor_sd(self) -> np.ndarray:
+        """sd of sqrt(s_k) by the delta method, sd(s_k) / (2 sqrt(s_k))."""
+        out: FloatArray = self.variance_sd / (2.0 * np.sqrt(np.maximum(self.variance, 1e-300)))
+        return out
+
+    @property
+    def redundancy(self) -> np.ndarray:
+        """Effective redundancy 2 s_k^2 / Var(s_k) of each free component (0 for the others)."""
+        var = np.diag(self.cov)
+        out: FloatArray = np.where(self.free & (var > 0),
+                                   2.0 * self.variance ** 2 / np.where(var > 0, var, 1.0), 0.0)
+        return out
+
+
+def estimate_pair_components(Aw: np.ndarray, lw: np.ndarray, V: np.ndarray,
+                             param: Parameterisation, f: float, tol: float,
+                             estimate: np.ndarray, floor: np.ndarray,
+                             start: np.ndarray | None = None, iterations: int = 30,
+                             rtol: float = 1e-3, hold: bool = True) -> PairComponents:
+    """Variance factors of tie pairs whose 3 x 3 covariance is a sum of components,
+    Sigma_p = sum_k s_k V_k,p (rows ``Aw``, ``lw`` relative to which V is given: V = I at s = 1
+    for a priori whitened rows).
+
+    Helmert's estimate with full 3 x 3 blocks: with the rows whitened pair by pair
+    (F Sigma_p F^T = I), U_k = F V_k F^T, the whitened residuals v and the hat blocks H_p of the
+    pairs,
+
+        q_k = sum_p v_p^T U_k,p v_p,   r_k = sum_p tr((I - H_p) U_k,p),
+        S_ab = sum_p tr((I - H_p) U_a,p (I - H_p) U_b,p)
+
+    (the off-diagonal hat blocks, of the order of parameters / pairs, neglected), the free s
+    move by S^-1 (q - r) until q = r: the fixed point of Foerstner's s_k <- s_k v^T P V_k P v /
+    tr(R V_k P) generalised to the 3 x 3 blocks (unbiased: E q_k = r_k), reached in a few steps
+    where that iteration creeps.  The covariance of the s_k is 2 S^-1.  A
+    component that would fall below its ``floor`` is held there for the step; after convergence
+    one whose estimate is under twice its sd, or under four times its floor, is not significant:
+    held at its floor and the others re-estimated (noise-free data would drive a component to
+    zero).  Components not in ``estimate`` keep their ``start`` (default 1).  Without ``hold``
+    (small solutions, e.g. one strip, where a real component can miss the test) every component
+    keeps its estimate.
+    """
+    est_mask = np.asarray(estimate, dtype=bool)
+    low = np.asarray(floor, dtype=float)
+    s = np.ones(3) if start is None else np.asarray(start, dtype=float).copy()
+    s = np.where(est_mask, np.maximum(s, low), s)
+    free = est_mask.copy()
+    g = lw.size // 3
+    eye = np.eye(3)
+    total = 0
+    S = np.eye(3)
+    share = np.zeros(3)
+    for _ in range(3):
+        for _ in range(iterations):
+            total += 1
+            F, _ = pair_whitening(V, s)
+            A, l = whiten_pairs(F, Aw, lw)
+            sol = solve_normals(normals(A, l), param, f, tol)
+            Qb = param.T @ sol.cofactor @ param.T.T
+            v = (l - A @ sol.base_values).reshape(g, 3)
+            A3 = A.reshape(g, 3, -1)
+            Rb = eye - (A @ Qb).reshape(g, 3, -1) @ A3.transpose(0, 2, 1)
+            U = F[None] @ V @ F.transpose(0, 2, 1)[None]  # (3, g, 3, 3)
+            RU = Rb[None] @ U
+            r = np.trace(RU, axis1=2, axis2=3).sum(axis=1)
+            q = (v[None] * (U @ v[None, :, :, None])[..., 0]).sum(axis=(1, 2))
+            flat = RU.reshape(3, -1)
+            S = flat @ RU.transpose(0, 1, 3, 2).reshape(3, -1).T
+            S = 0.5 * (S + S.T)
+            share = s * r
+            if float((v * v).sum()) <= 1e-18 * float(l @ l) or not free.any():
+                break  # noise-free at rounding level, or nothing to estimate
+            # the step s + S^-1 (q - r) on the free components (S is the derivative of
+            # E q - r in s): its fixed point q = r is Foerstner's, unbiased with the hat blocks
+            # (S s = q would be biased by their neglected off-diagonal part)
+            new = s.copy()
+            ff = np.ix_(free, free)
+            new[free] = s[free] + np.linalg.solve(S[ff], (q - r)[free])
+            if not (np.isfinite(new).all() and (new[free] > 0.25 * s[free]).all()
+                    and (new[free] < 4.0 * s[free]).all()):
+                # far from the fixed point (a blunder, a poor start): Foerstner's own step,
+                # s_k q_k / r_k, which keeps every factor positive and moves it by its own data
+                # (the step above can throw a component to its floor, where the significance
+                # test would then hold it)
+                live = free & (r > 1e-9)
+                new = np.where(live, s * q / np.where(live, r, 1.0), s)
+            new = np.where(free, np.maximum(new, low), s)
+            if not np.isfinite(new).all():
+                break
+            # converged when no component moves by more than rtol of its value (one at its
+            # floor does not move)
+            done = bool((np.abs(new - s) <= rtol * np.maximum(new, s)).all())
+            s = new
+            if done:
+                break
+        cov = np.zeros((3, 3))
+        if free.any():
+            cov[np.ix_(free, free)] = 2.0 * np.linalg.inv(S[np.ix_(free, free)])
+        sd = np.sqrt(np.abs(np.diag(cov)))
+        weak = free & ((s < 2.0 * sd) | (s < 4.0 * low))
+        if not weak.any() or not hold:
+            return PairComponents(s, cov, free, est_mask, share, total)
+        s = np.where(weak, low, s)
+        free = free & ~weak
+    cov = np.zeros((3, 3))
+    if free.any():
+        cov[np.ix_(free, free)] = 2.0 * np.linalg.inv(S[np.ix_(free, free)])
+    return PairComponents(s, cov, free, est_mask, share, total)

@@ -1,0 +1,223 @@
+"""Data snooping and reliability: Baarda's w test of grouped observations (with the
+a posteriori variance, Pope's tau variant), the truncation it leaves in clean residuals, the
+minimal detectable blunder and the robust alternative (docs/method.md section 8: data
+snooping, robust alternative, reliability).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.special import ndtr
+
+from ..core.parameters import Parameterisation
+from .components import (
+    PairComponents,
+    VarianceComponents,
+    component_sums,
+    estimate_components,
+    estimate_pair_components,
+)
+from .distributions import baarda_delta0, snooping_critical_value
+from .normals import hat_diagonal, normals, solve_normals
+from .whitening import pair_whitening, whiten_pairs
+
+#: non-centrality of Baarda's B method for alpha0 = 0.001 and power 0.80 (4.13)
+DELTA0 = baarda_delta0(0.001, 0.20)
+BETA0 = 0.20  # type II error of the reliability measures (power 0.80)
+
+
+@dataclass(frozen=True)
+class Snooping:
+    """Data snooping of grouped observations (3 whitened rows per tie pair)."""
+
+    keep: np.ndarray  # (g,) bool: the group is kept
+    rejected: tuple[tuple[int, float, np.ndarray, np.ndarray], ...]  # (group, w, v_w (3,), r (3,)), in order
+    threshold: float  # critical |w|
+    redundancy: np.ndarray  # (3g,) redundancy numbers r_i = 1 - h_ii at the final solution (0 for rejected)
+    sigma0: float | None  # final a posteriori sd of unit weight (of the rows weighted by the components)
+    components: VarianceComponents | None = None  # estimated during the snooping, if asked for
+    rounds: int = 1  # estimate-test rounds (variance components re-estimated after rejections)
+    pair_components: PairComponents | None = None  # the same with 3 x 3 pair covariances
+
+
+def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
+          alpha0: float, keep: np.ndarray | None = None, max_rejections: int | None = None,
+          group: int = 3, eligible: np.ndarray | None = None,
+          components: np.ndarray | None = None, n_components: int = 0,
+          start: np.ndarray | None = None, pair_cov: np.ndarray | None = None,
+          pair_estimate: np.ndarray | None = None,
+          pair_floor: np.ndarray | None = None, pair_hold: bool = True) -> Snooping:
+    """Data snooping (Baarda; normalised with the a posteriori variance, i.e. Pope's tau variant,
+    because the a priori weights of the discrepancies are often only relative).
+
+    One test per group (a tie pair, ``group`` rows) at level ``alpha0``: the largest of its
+    normalised residuals |w_i| = |v_i| / (s_c sqrt(r_i)) against
+    :func:`snooping_critical_value` (Sidak over the rows of the group).  s_c^2 = v_c^T v_c / r_c
+    is the a posteriori variance of the row's component c (one component, the usual sigma0^2,
+    when ``components`` is None).  One group is rejected per step, the largest |w| first.
+
+    Rows with r_i < 0.05 cannot be tested and are skipped, and so are groups not ``eligible``
+    (already tested in another solution: testing twice doubles the false alarms).
+
+    Cost: the solution is not repeated after a rejection; the cofactor matrix, the estimate, the
+    residuals and the redundancy numbers are downdated by Sherman-Morrison-Woodbury on the
+    group's rows a_g (M = I - a_g Q a_g^T, B = A Q a_g^T):
+    Q' = Q + Q a_g^T M^-1 a_g Q,  v' = v + B M^-1 v_g,  h'_i = h_i + (B M^-1 B^T)_ii,
+    which is O(n K) per rejection.  With ``components`` (row -> component index), the variance
+    components are estimated first (:func:`estimate_components`), the rows weighted with them,
+    the snooping run, and after rejections the components re-estimated and the snooping repeated,
+    until a round rejects nothing (estimate, test, re-estimate); ``start``: starting variance
+    factors of the components (e.g. pooled from the strips, for the block).
+
+    With ``pair_cov`` (3, g, 3, 3) instead, each group's covariance is the 3 x 3 sum of the
+    components xy, z and image relative to the given rows (:func:`estimate_pair_components`,
+    those of ``pair_estimate`` estimated, ``pair_floor`` their floors, ``pair_hold`` whether one
+    not significant is held there, ``start`` the starting factors): the rows are whitened pair
+    by pair with the estimated covariance and tested as one component, and the components
+    re-estimated after rejections in the same way.
+    """
+    n_groups = lw.size // group
+    keep = np.ones(n_groups, dtype=bool) if keep is None else keep.copy()
+    k = snooping_critical_value(alpha0, group)
+    limit = n_groups if max_rejections is None else max_rejections
+    comp = np.zeros(lw.size, dtype=int) if components is None else np.asarray(components)
+    n_comp = 1 if components is None else n_components
+    testable_groups = np.ones(n_groups, dtype=bool) if eligible is None else eligible
+    rejected: list[Any] = []
+    pc: PairComponents | None = None
+    pair_start = None if start is None else np.asarray(start, dtype=float)
+    vc = None if start is None or pair_cov is not None else VarianceComponents(np.asarray(start, dtype=float),
+                                                       np.zeros(n_comp))
+    rounds = 0
+    while True:
+        rounds += 1
+        rows = np.repeat(keep, group)
+        if components is not None:
+            vc = estimate_components(Aw[rows], lw[rows], param, f, tol, comp[rows], n_comp,
+                                     start=None if vc is None else vc.variance)
+            w_row = 1.0 / np.sqrt(vc.variance[comp])
+            A, l = Aw * w_row[:, None], lw * w_row
+        elif pair_cov is not None:
+            pc = estimate_pair_components(
+                Aw[rows], lw[rows], pair_cov[:, keep], param, f, tol,
+                np.ones(3, dtype=bool) if pair_estimate is None else pair_estimate,
+                np.zeros(3) if pair_floor is None else pair_floor,
+                start=pair_start if pc is None else pc.variance, hold=pair_hold)
+            Fp, chol = pair_whitening(pair_cov, pc.variance)
+            A, l = whiten_pairs(Fp, Aw, lw)
+            w_row = np.ones(lw.size)
+        else:
+            A, l, w_row = Aw, lw, np.ones(lw.size)
+        est = solve_normals(normals(A[rows], l[rows]), param, f, tol)
+        Qb = param.T @ est.cofactor @ param.T.T
+        x = est.base_values
+        v = l - A @ x
+        h = hat_diagonal(A, Qb)
+        dof = int(rows.sum()) - est.rank
+        if dof <= 0:
+            return Snooping(keep, tuple(rejected), k, np.where(rows, 1.0 - h, 0.0), None, vc, rounds,
+                            pc)
+        before = len(rejected)
+        while True:
+            rows = np.repeat(keep, group)
+            r = np.where(rows, 1.0 - h, 0.0)
+            vv, red = component_sums(np.where(rows, v, 0.0), r, comp, n_comp)
+            # a posteriori variance per component (1 with converged components, before any
+            # rejection of this round); a component without redundancy cannot be tested
+            s2 = np.full(n_comp, np.inf)
+            live = red > 1e-9
+            s2[live] = vv[live] / red[live]
+            sigma0 = float(np.sqrt(vv.sum() / dof))
+            testable = rows & (r > 0.05) & np.repeat(testable_groups, group) & np.isfinite(s2[comp])
+            testable &= s2[comp] > 0
+            w = np.zeros_like(v)
+            w[testable] = v[testable] / np.sqrt(s2[comp[testable]] * r[testable])
+            worst = int(np.argmax(np.abs(w)))
+            if abs(w[worst]) <= k or len(rejected) >= limit or sigma0 == 0:
+                break
+            g = worst // group
+            sl = slice(group * g, group * g + group)
+            # residuals in the units of the given rows (before the component weights)
+            given = v[sl] / w_row[sl] if pc is None else chol[g] @ v[sl]
+            rejected.append((g, float(abs(w[worst])), given, r[sl].copy()))
+            keep[g] = False
+            # downdate (Sherman-Morrison-Woodbury on the group's rows), no new solution
+            ag = A[sl]
+            Qa = Qb @ ag.T  # (K, group)
+            B = A @ Qa  # (n, group)
+            M = np.eye(group) - B[sl]
+            Minv_vg = np.linalg.solve(M, v[sl])
+            Minv_Bt = np.linalg.solve(M, B.T)  # (group, n)
+            v = v + B @ Minv_vg
+            h = h + (B * Minv_Bt.T).sum(axis=1)
+            Qb = Qb + Qa @ np.linalg.solve(M, Qa.T)
+            dof -= group
+            if dof <= 0:
+                rows = np.repeat(keep, group)
+                return Snooping(keep, tuple(rejected), k, np.where(rows, 1.0 - h, 0.0), None, vc,
+                                rounds, pc)
+        rows = np.repeat(keep, group)
+        r = np.where(rows, 1.0 - h, 0.0)
+        estimated = components is not None or pair_cov is not None
+        if not estimated or len(rejected) == before or len(rejected) >= limit or rounds >= 20:
+            return Snooping(keep, tuple(rejected), k, r, sigma0, vc, rounds, pc)
+
+
+def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float,
+                               delta0: float = DELTA0) -> np.ndarray:
+    """Baarda's internal reliability: MDB = delta0 s0 sd / sqrt(r) (same unit as sd; inf where
+    r ~ 0: a blunder there cannot be detected)."""
+    r = np.asarray(redundancy, dtype=float)
+    ok = r > 1e-6
+    return np.where(ok, delta0 * s0 * sd / np.sqrt(np.where(ok, r, 1.0)), np.inf)
+
+
+def snooping_truncation(alpha0: float, group: int = 3) -> float:
+    """Expected v^T P v per redundancy left after data snooping of clean data, relative to 1.
+
+    Snooping removes the groups with a normalised residual beyond k (:func:`snooping_critical_value`):
+    the kept rows are normal variates truncated at +-k, whose mean square is
+    tau = 1 - 2 k phi(k) / (2 Phi(k) - 1) (0.9954 for alpha0 = 0.001 and 3 rows).  Over 10^5
+    observations that 0.5 % would fail a global test of correct a priori sd; the test divides
+    Omega by tau.
+    """
+    k = snooping_critical_value(alpha0, group)
+    phi = np.exp(-0.5 * k * k) / np.sqrt(2 * np.pi)
+    return float(1.0 - 2.0 * k * phi / (2.0 * ndtr(k) - 1.0))
+
+
+def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
+                   method: str, keep: np.ndarray, group: int = 3, iterations: int = 30,
+                   c: float | None = None) -> tuple[np.ndarray, float | None]:
+    """Iteratively reweighted least squares; returns weight factors (one per row) and sigma0.
+
+    Standardised residual u = v / (s0 sqrt(r)) with s0 from the median absolute residual
+    (1.4826 MAD, not inflated by the outliers).  Huber: w = min(1, c/|u|), c = 1.5; Danish
+    (Krarup): w = 1 for |u| <= c, exp(1 - (u/c)^2) beyond, c = 2.5.  Rows of groups not kept
+    have weight 0.
+    """
+    c = c if c is not None else (1.5 if method == "huber" else 2.5)
+    base = np.repeat(keep, group).astype(float)
+    w = base.copy()
+    s0 = None
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        est = solve_normals(normals(Aw * sw[:, None], lw * sw), param, f, tol)
+        Qb = param.T @ est.cofactor @ param.T.T
+        v = lw - Aw @ est.base_values
+        r = np.clip(1.0 - w * hat_diagonal(Aw, Qb), 0.05, 1.0)
+        live = base > 0
+        s0 = float(1.4826 * np.median(np.abs(v[live]))) or 1e-300
+        u = np.abs(v) / (s0 * np.sqrt(r))
+        if method == "huber":
+            new = np.minimum(1.0, c / np.maximum(u, 1e-300))
+        else:
+            new = np.where(u <= c, 1.0, np.exp(1.0 - (u / c) ** 2))
+        new *= base
+        if np.abs(new - w).max() < 1e-4:
+            return new, s0
+        w = new
+    return w, s0
