@@ -727,30 +727,6 @@ def transformed_rows(block: Block, obs: Observations, state: State) -> np.ndarra
     return out
 
 
-# --- variance components of the model coordinates ------------------------------------------------
-
-COMPONENTS = ("xy", "z", "image")
-
-
-@dataclass(frozen=True)
-class Components:
-    """Variance components of the model coordinates: sd and which were estimated."""
-
-    sd_xy: float  # sd of the independent part of a model coordinate X, Y, m
-    sd_z: float  # the same for Z, m
-    sigma_t: float  # sd of an image coordinate divided by the focal length (0: not modelled)
-    estimated: tuple[str, ...] = ()  # names (COMPONENTS) of the estimated ones
-    redundancy: tuple[float, ...] = ()  # effective redundancy r_i = 2 s_i^2 / Var(s_i) of each
-    iterations: int = 0
-    held: tuple[str, ...] = ()  # estimated ones held at their floor: not significant
-
-    def sd_of_sd(self, i: int, value: float) -> float | None:
-        """sd of an estimated sd: sigma / sqrt(2 r_i) (r_i the effective redundancy: the delta
-        method on Var(s_i) = 2 s_i^2 / r_i)."""
-        r = self.redundancy[i] if i < len(self.redundancy) else 0.0
-        return float(value / np.sqrt(2 * r)) if r > 0 else None
-
-
 def __getattr__(name: str) -> Any:
     """``adjust_block`` moved to :mod:`postcal.fit.solve` (it builds a result object, which sits
     above this module); still importable from here, on first use (PEP 562), without an import

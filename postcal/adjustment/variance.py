@@ -32,7 +32,8 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from ..errors import ComputationError
-from .adjust import COMPONENTS, Components, Observations, State, whitened_design
+from ..stats.components import Components
+from .adjust import Observations, State, whitened_design
 
 N_PROBE = 32  # Hutchinson probes for the traces: about 1-3 % on each S_ij
 
@@ -175,7 +176,7 @@ def _solve_components(S: np.ndarray, q: np.ndarray, var: np.ndarray, estimate: n
 
 
 def estimate(obs: Observations, state: State, G: np.ndarray | None,
-             blocks: list[tuple[np.ndarray, np.ndarray]], start: Components,
+             blocks: list[tuple[np.ndarray, np.ndarray]], start: tuple[float, float, float],
              estimate: tuple[bool, bool, bool], floor: tuple[float, float, float],
              exact: np.ndarray | None = None, exact_sd: float = 0.0,
              max_iter: int = 12, tol: float = 0.01, seed: int = 0) -> Components:
@@ -193,7 +194,7 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
         Ground Jacobian of the deformation parameters of the rows (estimated alongside).
     blocks : list
         :func:`postcal.adjustment.stochastic.exact_covariances` of the rows (per unit sigma_t^2).
-    start : Components
+    start : (3,) float
         Starting sd (m, m, sigma_t in rad); the components not estimated keep theirs.
     estimate : (3,) bool
         Which of xy, z, image are estimated.
@@ -206,12 +207,13 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
     Returns
     -------
     Components
-        The sd, the names estimated, and per component the effective redundancy 2 s_i^2 /
-        Var(s_i) (so that :meth:`Components.sd_of_sd` gives sd(s_i)^(1/2) by the delta method);
-        0 for a component held at its floor or given.
+        The variances s_i^2 (m^2, m^2, rad^2: ``factor`` is the sd), which were estimated and
+        which of them are free, and per component the effective redundancy 2 s_i^2 / Var(s_i)
+        (so that :meth:`Components.sd_of_sd` gives sd(s_i)^(1/2) by the delta method); 0 for a
+        component held at its floor or given.
     """
     est = np.array(estimate, dtype=bool)
-    var = np.array([start.sd_xy, start.sd_z, start.sigma_t], dtype=float) ** 2
+    var = np.array(start, dtype=float) ** 2
     low = np.asarray(floor, dtype=float) ** 2
     var = np.where(est, np.maximum(var, low), var)
     exact_rows = np.zeros(obs.model.size, dtype=bool) if exact is None else np.asarray(exact)
@@ -241,11 +243,7 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
     if free.any():
         cov = 2.0 * np.linalg.inv(S[np.ix_(free, free)])
         redundancy[free] = 2.0 * var[free] ** 2 / np.diag(cov)
-    names = tuple(n for n, e in zip(COMPONENTS, estimate) if e)
-    held = tuple(n for n, e, f in zip(COMPONENTS, est, free) if e and not f)
-    sd = np.sqrt(var)
-    return Components(float(sd[0]), float(sd[1]), float(sd[2]), names,
-                      tuple(map(float, redundancy)), run.rounds, held)
+    return Components(var, redundancy, estimated=est, free=free, iterations=run.rounds)
 
 
 class _Rounds:

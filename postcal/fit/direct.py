@@ -16,13 +16,9 @@ from ..core.design import TiePairs
 from ..core.parameters import Parameterisation
 from ..core.records import Blunder, ComponentsRecord, Reliability
 from ..report.results import AdjustResult
-from ..stats.components import (
-    PairComponents,
-    VarianceComponents,
-    estimate_pair_components,
-    stacked_components,
-)
+from ..stats.components import Components, estimate_pair_components, stacked_components
 from ..stats.components import estimate_components as pair_components
+from ..stats.components import records as component_records
 from ..stats.distributions import snooping_critical_value
 from ..stats.estimability import stacked_select_auto
 from ..stats.normals import Normals, normals, stacked_solve_normals
@@ -49,11 +45,11 @@ class Direct:
         self.components: dict[str, ComponentsRecord] = {}  # variance components per solution label
         # per strip: a priori normals of the kept DX, DY rows and of the DZ rows, and the strip's
         # components (what the congruency tests reweight with one pooled set)
-        self.split: dict[str, tuple[Normals, Normals, VarianceComponents]] = {}
+        self.split: dict[str, tuple[Normals, Normals, Components]] = {}
         self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
         # with image noise: per strip the kept pairs and their components; sum of s_k r_k s_k
         # and of s_k r_k (the redundancy each component takes) over those strips
-        self.split_image: dict[str, tuple[np.ndarray, PairComponents]] = {}
+        self.split_image: dict[str, tuple[np.ndarray, Components]] = {}
         self._pool_image = np.zeros((2, 3))
         self.blunders: list[Blunder] = []
         self.reliability: Reliability | None = None
@@ -128,11 +124,8 @@ class Direct:
             return strip_neq  # sd given (or no components anywhere): the a priori weights
         red = self._pool[1]
         sd = self.rows.sd / np.sqrt(2)
-        self.components["congruency"] = ComponentsRecord(
-            "pooled", sd_xy_m=float(np.sqrt(s2[0]) * sd[0]), sd_z_m=float(np.sqrt(s2[1]) * sd[2]),
-            xy=float(np.sqrt(s2[0])), z=float(np.sqrt(s2[1])),
-            redundancy={"xy": float(red[0]), "z": float(red[1])},
-            pooled_from="the strip-wise solutions")
+        self.components["congruency"] = component_records(
+            Components(s2, red), "pooled", (sd[0], sd[2]), pooled_from="the strip-wise solutions")[0]
         out = dict(strip_neq)
         for s, lab in labels.items():
             if lab in self.split:
@@ -230,7 +223,7 @@ class Direct:
                 g = int(m[j])
                 idx = groups[g]
                 n_obs = 3 * int(ax.pairs[g])
-                vc = VarianceComponents(s2[j], red_c[j]) if estimated else None
+                vc = Components(s2[j], red_c[j]) if estimated else None
                 res = Snooping(np.ones(idx.size, dtype=bool), (), k,
                                redundancy.get(int(j), np.zeros(0)), float(sigma0[j]), vc, 1)
                 self._record(res, idx, labels[g], record)
@@ -354,7 +347,7 @@ class Direct:
         return fit if res.rejected else replace(fit, param=param)
 
     def _weighted_image(self, Aw: np.ndarray, lw: np.ndarray, keep: np.ndarray, idx: np.ndarray,
-                        label: str, pc: PairComponents | None, V: np.ndarray | None) -> Fit:
+                        label: str, pc: Components | None, V: np.ndarray | None) -> Fit:
         """Normal equations of the kept pairs whitened with the estimated pair covariances
         (the a priori normals kept as N_rank)."""
         rows = np.repeat(keep, 3)
@@ -391,13 +384,9 @@ class Direct:
             return strip_neq
         sd = self.rows.sd / np.sqrt(2)
         red = self._pool_image[1]
-        self.components["congruency"] = ComponentsRecord(
-            "pooled", sd_xy_m=float(np.sqrt(s2[0]) * sd[0]), sd_z_m=float(np.sqrt(s2[1]) * sd[2]),
-            xy=float(np.sqrt(s2[0])), z=float(np.sqrt(s2[1])),
-            image_sd_mm=float(np.sqrt(s2[2]) * noise.sigma_t * self.f),
-            estimated=tuple(n for n, e in zip(("xy", "z", "image"), self._image_mask()) if e),
-            redundancy={"xy": float(red[0]), "z": float(red[1]), "image": float(red[2])},
-            pooled_from="the strip-wise solutions")
+        self.components["congruency"] = component_records(
+            Components(s2, red, estimated=self._image_mask()), "pooled", (sd[0], sd[2]),
+            image=(noise.sigma_t, self.f), pooled_from="the strip-wise solutions")[0]
         out = dict(strip_neq)
         for s, lab in labels.items():
             if lab in self.split_image:
@@ -409,28 +398,13 @@ class Direct:
                 out[s] = replace(normals(A, l), N_rank=Ak.T @ Ak)
         return out
 
-    def _components_image(self, pc: PairComponents) -> ComponentsRecord:
+    def _components_image(self, pc: Components) -> ComponentsRecord:
         """The report of the components xy, z, image of one solution."""
         noise = self.rows.image
         assert noise is not None
-        tau = truncation(self.cfg, "direct")
-        var, var_sd = pc.variance / tau, pc.variance_sd / tau
-        s = np.sqrt(var)
-        s_sd = var_sd / (2.0 * np.maximum(s, 1e-300))
         sd = self.rows.sd / np.sqrt(2)
-        names = ("xy", "z", "image")
-        red = pc.redundancy
-        return ComponentsRecord(
-            "direct", snooping_truncation=tau, xy=float(s[0]), z=float(s[1]),
-            sd_xy_m=float(s[0] * sd[0]), sd_z_m=float(s[1] * sd[2]),
-            sd_xy_m_sd=float(s_sd[0] * sd[0]), sd_z_m_sd=float(s_sd[1] * sd[2]),
-            image_sd_mm=float(s[2] * noise.sigma_t * self.f),
-            image_sd_mm_sd=float(s_sd[2] * noise.sigma_t * self.f),
-            estimated=tuple(n for n, e in zip(names, pc.estimated) if e),
-            held=tuple(n for n, e, f in zip(names, pc.estimated, pc.free) if e and not f),
-            variance_factor=dict(zip(names, map(float, var))),
-            variance_factor_sd=dict(zip(names, map(float, var_sd))),
-            redundancy=dict(zip(names, map(float, red))))
+        return component_records(pc, "direct", (sd[0], sd[2]), truncation(self.cfg, "direct"),
+                                 image=(noise.sigma_t, self.f))[0]
 
     def _reject(self, pair: int, blunder: Blunder) -> None:
         self.rejected[pair] = True
@@ -438,12 +412,12 @@ class Direct:
         self.blunders.append(blunder)
 
     @staticmethod
-    def _factor(vc: VarianceComponents | None) -> np.ndarray:
+    def _factor(vc: Components | None) -> np.ndarray:
         """Weight factor 1/s_c of the rows DX, DY, DZ (ones without components)."""
         return np.ones(3) if vc is None else 1.0 / vc.factor[[0, 0, 1]]
 
     def _weighted(self, Aw: np.ndarray, lw: np.ndarray, keep: np.ndarray, idx: np.ndarray,
-                  label: str, vc: VarianceComponents | None) -> Fit:
+                  label: str, vc: Components | None) -> Fit:
         """Normal equations of the kept pairs, reweighted by the variance components of the
         planimetric and height discrepancies where they were estimated (the a priori normals
         kept as N_rank: estimability does not depend on the estimated factors)."""
@@ -464,38 +438,14 @@ class Direct:
     def _components_many(self, s2: np.ndarray, red: np.ndarray) -> list[ComponentsRecord]:
         """:meth:`_components` of many solutions at once (factors s2 (S, 2), redundancies
         (S, 2)), the same numbers by array operations."""
-        tau = truncation(self.cfg, "direct")
-        var = s2 / tau
-        s = np.sqrt(var)
-        pos = red > 0
-        safe = np.where(pos, red, 1.0)
-        s_sd = np.where(pos, s / np.sqrt(2.0 * safe), np.inf)
-        v_sd = np.where(pos, var * np.sqrt(2.0 / safe), np.inf)
         sd = self.rows.sd / np.sqrt(2)
-        rows = np.column_stack([s, s * sd[[0, 2]], s_sd * sd[[0, 2]], var, v_sd, red]).tolist()
-        return [ComponentsRecord(
-            "direct", snooping_truncation=tau, xy=r[0], z=r[1], sd_xy_m=r[2], sd_z_m=r[3],
-            sd_xy_m_sd=r[4], sd_z_m_sd=r[5], variance_factor={"xy": r[6], "z": r[7]},
-            variance_factor_sd={"xy": r[8], "z": r[9]}, redundancy={"xy": r[10], "z": r[11]})
-            for r in rows]
+        return component_records(Components(s2, red), "direct", (sd[0], sd[2]),
+                                 truncation(self.cfg, "direct"))
 
-    def _components(self, vc: VarianceComponents) -> ComponentsRecord:
+    def _components(self, vc: Components) -> ComponentsRecord:
         """The report of the variance components of one solution."""
-        # the snooping keeps the clean residuals inside +-k: their mean square is tau < 1, so the
-        # components of the kept pairs are tau times the variance of the data
-        tau = truncation(self.cfg, "direct")
-        rep = VarianceComponents(vc.variance / tau, vc.redundancy)
-        s, s_sd, v_sd = rep.factor, rep.factor_sd, rep.variance_sd
         sd = self.rows.sd / np.sqrt(2)  # a priori sd of one model coordinate (start values)
-        return ComponentsRecord(
-            "direct", snooping_truncation=tau, xy=float(s[0]), z=float(s[1]),
-            # sd of one model coordinate: 1/sqrt(2) of a discrepancy's, with its precision
-            sd_xy_m=float(s[0] * sd[0]), sd_z_m=float(s[1] * sd[2]),
-            sd_xy_m_sd=float(s_sd[0] * sd[0]), sd_z_m_sd=float(s_sd[1] * sd[2]),
-            # the variance factors s^2 and their sd s^2 sqrt(2/r) (r: partial redundancy)
-            variance_factor={"xy": float(rep.variance[0]), "z": float(rep.variance[1])},
-            variance_factor_sd={"xy": float(v_sd[0]), "z": float(v_sd[1])},
-            redundancy={"xy": float(vc.redundancy[0]), "z": float(vc.redundancy[1])})
+        return component_records(vc, "direct", (sd[0], sd[2]), truncation(self.cfg, "direct"))[0]
 
     def _reweighted(self, idx: np.ndarray, Aw: np.ndarray, lw: np.ndarray,
                     param: Parameterisation, keep: np.ndarray, label: str) -> Fit:

@@ -173,7 +173,7 @@ def _image_modelled(rows: Rows, block: Block, geom: Geometry, cfg: Config,
                 pair_cov=noise.components(np.arange(sub.size)),
                 pair_estimate=np.ones(3, dtype=bool), pair_floor=noise.floor)
     pc = res.pair_components
-    return bool(pc is not None and pc.free[2])
+    return bool(pc is not None and pc.free_mask[2])
 
 
 def _pair_noise(block: Block, geom: Geometry, cfg: Config, pairs: TiePairs,

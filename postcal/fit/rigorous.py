@@ -14,8 +14,6 @@ import numpy as np
 
 from ..adjustment import control_tests, variance
 from ..adjustment.adjust import (
-    COMPONENTS,
-    Components,
     Observations,
     Reduced,
     State,
@@ -32,6 +30,7 @@ from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from ..core.records import Blunder, ComponentsRecord
 from ..report.results import AdjustResult
+from ..stats.components import Components, records
 from ..stats.normals import Normals
 from .direct import Direct
 from .fitter import Diagnostics, Fit, Rows
@@ -80,24 +79,25 @@ class Rigorous:
                        if self.noise is not None and formed_from_photos(block) else None)
         sd_xy, sd_z = model_sd(cfg)
         sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
-        self.comp = Components(sd_xy, sd_z, sigma_t)
+        self.sd = (sd_xy, sd_z, sigma_t)  # the rows' sd: given or starting, then estimated
+        self.comp: Components | None = None  # the estimated variance components
         self.components: dict[str, ComponentsRecord] = {}
         self.state: State | None = None  # converged state of the whole block: a warm start (same rows)
 
-    def _observations(self, rows: np.ndarray, comp: Components | None = None,
+    def _observations(self, rows: np.ndarray, sd: tuple[float, float, float] | None = None,
                       block: Block | None = None) -> Observations:
-        comp = comp or self.comp
+        sd_xy, sd_z, sigma_t = sd or self.sd
         xyz = (block or self.block).xyz
         # the projection centres are fixed points of their model's frame: no error of their own
         return observations(xyz, self.block.row_model, self.block.row_point, rows, self.ctrl,
-                            (comp.sd_xy, comp.sd_z), self.noise, comp.sigma_t,
+                            (sd_xy, sd_z), self.noise, sigma_t,
                             exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
                             **self._hinge_info)
 
     def estimate_variance(self) -> None:
         """Variance components of the model coordinates (those whose sd the configuration
         leaves null), block-wide with one parameter set, before the strip solutions."""
-        cfg, comp = self.cfg, self.comp
+        cfg, start = self.cfg, self.sd
         estimate = (cfg.model.sd_xy is None, cfg.model.sd_z is None,
                     cfg.camera.image_sd is None and self.noise is not None)
         if not any(estimate):
@@ -123,26 +123,21 @@ class Rigorous:
         else:  # the models of a strip share photos: one covariance per run of models
             blocks = self._photo_blocks(plain.rows)
         self.comp = variance.estimate(
-            plain, state, G, blocks, comp, estimate,
+            plain, state, G, blocks, start, estimate,
             exact=self.block.kind[plain.rows] == KIND_PC, exact_sd=self.exact_sd,
             # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
             # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
             floor=(1e-6 * self.height, 1e-6 * self.height, 2e-4 / self.f))
         if rows.size == every.size:
             self.state = state  # the whole block: a warm start for the block solution
-        c = self.comp
+        s = self.comp.factor
+        self.sd = (float(s[0]), float(s[1]), float(s[2]))
         image = self.noise is not None
-        self.components["block"] = ComponentsRecord(
-            "rigorous", method="BIQUE (REML) with the exact covariance of the image noise per model"
+        self.components["block"] = records(
+            self.comp, "rigorous", start=start, image=(1.0, self.f) if image else None,
+            method="BIQUE (REML) with the exact covariance of the image noise per model"
             if self.photos is None else "BIQUE (REML) with the covariance of the image noise of the "
-            f"photo measurements (runs of {PHOTO_RUN} models of a strip)",
-            estimated=tuple(c.estimated), held=tuple(c.held), iterations=c.iterations,
-            redundancy=dict(zip(COMPONENTS, c.redundancy)),
-            sd_xy_m=c.sd_xy, sd_xy_m_sd=c.sd_of_sd(0, c.sd_xy),
-            sd_z_m=c.sd_z, sd_z_m_sd=c.sd_of_sd(1, c.sd_z),
-            xy=c.sd_xy / comp.sd_xy, z=c.sd_z / comp.sd_z,
-            image_sd_mm=c.sigma_t * self.f if image else None,
-            image_sd_mm_sd=c.sd_of_sd(2, c.sigma_t * self.f) if image else None)
+            f"photo measurements (runs of {PHOTO_RUN} models of a strip)")[0]
 
     def _photo_blocks(self, rows: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """The photo-level covariance of ``rows`` (per unit sigma_t^2) as dense blocks of
@@ -222,11 +217,11 @@ class Rigorous:
         if not self.ctrl or not est.snooping:
             return
         rows = np.flatnonzero(~self.excluded)
-        setup, a, c = Setup(self.cfg, self.f), self.cfg.adjustment, self.comp
+        setup, a, c = Setup(self.cfg, self.f), self.cfg.adjustment, self.sd
 
         def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> control_tests.Fitted:
             obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
-                               ctrl, (c.sd_xy, c.sd_z), self.noise, c.sigma_t,
+                               ctrl, (c[0], c[1]), self.noise, c[2],
                                exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
                                **self._hinge_info)
             warm = self.state if self.state is not None and \
@@ -260,7 +255,7 @@ class Rigorous:
     @property
     def variance_estimated(self) -> bool:
         """True where the variance components were estimated from these data."""
-        return bool(self.comp.estimated)
+        return self.comp is not None and bool(self.comp.estimated_names)
 
     def readjust(self, block: Block) -> AdjustResult:
         """The corrected ``block`` adjusted plainly: what the re-adjustment will show."""
@@ -344,7 +339,7 @@ class Rigorous:
         n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
         neq = red.normals
         if self.photos is not None:
-            c = self.comp
-            neq = photo_normals(obs, state, G, self.photos, c.sigma_t, (c.sd_xy, c.sd_z),
+            c = self.sd
+            neq = photo_normals(obs, state, G, self.photos, c[2], (c[0], c[1]),
                                 self.block.kind[obs.rows] == KIND_PC, self.exact_sd)
         return neq, n_obs, (obs, state, red0, it, converged)

@@ -1,51 +1,117 @@
-"""Variance components: the factors of observation groups (Helmert, Foerstner's iteration),
-of many groups at once from their normal equations, and of correlated tie pairs whose 3 x 3
-covariance is a sum of components (docs/method.md section 7.4).
+"""Variance components (docs/method.md section 7.4): the one result type :class:`Components`
+that every estimator returns, the direct method's estimators (the factors of observation
+groups by Helmert's estimate in Foerstner's iteration, of many groups at once from their normal
+equations, and of correlated tie pairs whose 3 x 3 covariance is a sum of components), and
+:func:`records`, the one function that makes their record in report.json.  The rigorous
+method's estimator (BIQUE with the exact covariance) is :func:`postcal.adjustment.variance.estimate`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..core.parameters import FloatArray, Parameterisation
+from ..core.records import ComponentsRecord
 from .normals import hat_diagonal, normals, solve_normals, stacked_solve_normals
 from .whitening import pair_whitening, whiten_pairs
 
+COMPONENTS = ("xy", "z", "image")  # the names of the components, in their order
+
 
 @dataclass(frozen=True)
-class VarianceComponents:
-    """Estimated variance factors of observation groups (Helmert, Foerstner's iteration).
+class Components:
+    """Variance components, as every estimator of postcal returns them: the direct method's
+    factors of the DX, DY and DZ rows (:func:`estimate_components`, :func:`stacked_components`),
+    of its correlated tie pairs (:func:`estimate_pair_components`) and the rigorous method's
+    variances of the model and image coordinates (:func:`postcal.adjustment.variance.estimate`).
 
-    The a posteriori sd of an observation of group g is ``factor[g]`` times its a priori sd.
+    Component c is ``COMPONENTS[c]``.  ``variance`` is s_c^2: a factor of the a priori variance
+    (direct method) or the variance itself (rigorous: m^2, m^2 and (sd of an image coordinate /
+    focal length)^2); the a posteriori sd of an observation of component c is ``factor[c]``
+    times its a priori sd (direct) or ``factor[c]`` itself (rigorous).
+
+    Two precisions, as the estimators give them: without ``cov`` each s_c^2 is a chi-square
+    with r_c (``redundancy``) degrees of freedom scaled by s_c^2 / r_c (Helmert's estimate of
+    groups of independent rows); with ``cov`` (the components of correlated pairs, estimated
+    jointly) the sd of s_c^2 is the root of its diagonal.
     """
 
-    variance: np.ndarray  # (G,) variance factors s_g^2
-    redundancy: np.ndarray  # (G,) partial redundancies r_g = sum of the redundancy numbers of group g
+    variance: np.ndarray  # (C,) s_c^2
+    # (C,) partial redundancy r_c = sum of the redundancy numbers of the rows of c, or the
+    # effective redundancy 2 s_c^2 / Var(s_c^2) of a jointly estimated component (0: not free)
+    redundancy: np.ndarray
+    cov: np.ndarray | None = None  # (C, C) covariance of the free s_c^2 (2 S^-1; zero elsewhere)
+    estimated: np.ndarray | None = None  # (C,) bool: asked to be estimated (None: all)
+    free: np.ndarray | None = None  # (C,) bool: estimated and significant (None: all estimated)
+    # (C,) s_c tr(R U_c): the redundancy of the rows taken by c (jointly estimated components)
+    share: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    iterations: int = 0
+
+    @property
+    def estimated_mask(self) -> np.ndarray:
+        """(C,) bool: the components estimated from the data (the others given)."""
+        if self.estimated is None:
+            return np.ones(np.shape(self.variance)[-1], dtype=bool)
+        return self.estimated
+
+    @property
+    def free_mask(self) -> np.ndarray:
+        """(C,) bool: estimated and significant (the others given or held at their floor)."""
+        return self.estimated_mask if self.free is None else self.free
+
+    @property
+    def estimated_names(self) -> tuple[str, ...]:
+        return tuple(n for n, e in zip(COMPONENTS, self.estimated_mask) if e)
+
+    @property
+    def held_names(self) -> tuple[str, ...]:
+        """Estimated but not significant: held at their floor."""
+        return tuple(n for n, e, f in zip(COMPONENTS, self.estimated_mask, self.free_mask)
+                     if e and not f)
 
     @property
     def factor(self) -> np.ndarray:
-        """sd factors s_g."""
+        """sd factors s_c."""
         s: FloatArray = np.sqrt(self.variance)
         return s
 
     @property
     def variance_sd(self) -> np.ndarray:
-        """sd of the variance factors, s_g^2 sqrt(2 / r_g) (the estimator is a chi-square
-        with r_g degrees of freedom scaled by s_g^2 / r_g); inf without redundancy."""
-        r = self.redundancy
-        return np.where(r > 0, self.variance * np.sqrt(2.0 / np.where(r > 0, r, 1.0)), np.inf)
+        """sd of s_c^2: s_c^2 sqrt(2 / r_c) (inf without redundancy), or from ``cov`` (0 where
+        not free)."""
+        return self.precision()[1]
 
     @property
     def factor_sd(self) -> np.ndarray:
-        """sd of the sd factors by linear propagation: s_g / sqrt(2 r_g)."""
-        r = self.redundancy
-        return np.where(r > 0, self.factor / np.sqrt(2.0 * np.where(r > 0, r, 1.0)), np.inf)
+        """sd of s_c by linear propagation: s_c / sqrt(2 r_c), or sd(s_c^2) / (2 s_c)."""
+        return self.precision()[3]
+
+    def precision(self, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+        """s_c^2 / ``scale``, its sd, the sd factor sqrt(s_c^2 / scale) and its sd (e.g. the
+        components of the kept pairs divided by the mean square tau that the snooping keeps)."""
+        var = self.variance / scale
+        s: FloatArray = np.sqrt(var)
+        if self.cov is None:
+            r = self.redundancy
+            pos = r > 0
+            safe = np.where(pos, r, 1.0)
+            return (var, np.where(pos, var * np.sqrt(2.0 / safe), np.inf), s,
+                    np.where(pos, s / np.sqrt(2.0 * safe), np.inf))
+        var_sd: FloatArray = np.sqrt(np.abs(np.diag(self.cov))) / scale
+        return var, var_sd, s, var_sd / (2.0 * np.maximum(s, 1e-300))
+
+    def sd_of_sd(self, i: int, value: float) -> float | None:
+        """sd of an estimated sd ``value`` of component i: value / sqrt(2 r_i) (the delta method
+        on Var(s_i^2) = 2 s_i^4 / r_i); None without redundancy."""
+        r = float(self.redundancy[i]) if i < len(self.redundancy) else 0.0
+        return float(value / np.sqrt(2 * r)) if r > 0 else None
 
 
 def component_sums(v: np.ndarray, r: np.ndarray, group: np.ndarray,
-                    n_groups: int) -> tuple[np.ndarray, np.ndarray]:
+                   n_groups: int) -> tuple[np.ndarray, np.ndarray]:
     """Per group: v^T v and the partial redundancy sum(r_i)."""
     return (np.bincount(group, weights=v * v, minlength=n_groups),
             np.bincount(group, weights=r, minlength=n_groups))
@@ -53,7 +119,7 @@ def component_sums(v: np.ndarray, r: np.ndarray, group: np.ndarray,
 
 def estimate_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
                         tol: float, group: np.ndarray, n_groups: int, iterations: int = 30,
-                        start: np.ndarray | None = None, rtol: float = 1e-5) -> VarianceComponents:
+                        start: np.ndarray | None = None, rtol: float = 1e-5) -> Components:
     """Variance components of observation groups (e.g. planimetric and height discrepancies).
 
     Iterated estimation s_g^2 <- s_g^2 (v_g^T P_g v_g / r_g), with v and the redundancy numbers
@@ -83,7 +149,7 @@ def estimate_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation,
         s2 = np.maximum(new, 1e-2 * new.max())
         if np.abs(ratio - 1).max() < rtol:
             break
-    return VarianceComponents(s2, red)
+    return Components(s2, red)
 
 
 def variance_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
@@ -149,49 +215,11 @@ def stacked_components(Nc: np.ndarray, nc: np.ndarray, lc: np.ndarray, count: np
 
 # --- variance components of correlated tie pairs (image noise) ----------------------------------
 
-@dataclass(frozen=True)
-class PairComponents:
-    """Variance factors s_k of a pair covariance Sigma_p = sum_k s_k V_k,p (3 x 3 blocks per tie
-    pair; k = xy, z, image), estimated or held (:func:`estimate_pair_components`)."""
-
-    variance: np.ndarray  # (3,) s_k
-    cov: np.ndarray  # (3, 3) covariance of the free s_k (2 S^-1; zero rows for the others)
-    free: np.ndarray  # (3,) bool: estimated and significant
-    estimated: np.ndarray  # (3,) bool: asked to be estimated (the others given)
-    share: np.ndarray  # (3,) s_k tr(R U_k): the redundancy of the rows taken by component k
-    iterations: int = 0
-
-    @property
-    def variance_sd(self) -> np.ndarray:
-        """sd of s_k (0 where not free)."""
-        out: FloatArray = np.sqrt(np.abs(np.diag(self.cov)))
-        return out
-
-    @property
-    def factor(self) -> np.ndarray:
-        s: FloatArray = np.sqrt(self.variance)
-        return s
-
-    @property
-    def factor_sd(self) -> np.ndarray:
-        """sd of sqrt(s_k) by the delta method, sd(s_k) / (2 sqrt(s_k))."""
-        out: FloatArray = self.variance_sd / (2.0 * np.sqrt(np.maximum(self.variance, 1e-300)))
-        return out
-
-    @property
-    def redundancy(self) -> np.ndarray:
-        """Effective redundancy 2 s_k^2 / Var(s_k) of each free component (0 for the others)."""
-        var = np.diag(self.cov)
-        out: FloatArray = np.where(self.free & (var > 0),
-                                   2.0 * self.variance ** 2 / np.where(var > 0, var, 1.0), 0.0)
-        return out
-
-
 def estimate_pair_components(Aw: np.ndarray, lw: np.ndarray, V: np.ndarray,
                              param: Parameterisation, f: float, tol: float,
                              estimate: np.ndarray, floor: np.ndarray,
                              start: np.ndarray | None = None, iterations: int = 30,
-                             rtol: float = 1e-3, hold: bool = True) -> PairComponents:
+                             rtol: float = 1e-3, hold: bool = True) -> Components:
     """Variance factors of tie pairs whose 3 x 3 covariance is a sum of components,
     Sigma_p = sum_k s_k V_k,p (rows ``Aw``, ``lw`` relative to which V is given: V = I at s = 1
     for a priori whitened rows).
@@ -273,10 +301,86 @@ def estimate_pair_components(Aw: np.ndarray, lw: np.ndarray, V: np.ndarray,
         sd = np.sqrt(np.abs(np.diag(cov)))
         weak = free & ((s < 2.0 * sd) | (s < 4.0 * low))
         if not weak.any() or not hold:
-            return PairComponents(s, cov, free, est_mask, share, total)
+            return _pair_components(s, cov, free, est_mask, share, total)
         s = np.where(weak, low, s)
         free = free & ~weak
     cov = np.zeros((3, 3))
     if free.any():
         cov[np.ix_(free, free)] = 2.0 * np.linalg.inv(S[np.ix_(free, free)])
-    return PairComponents(s, cov, free, est_mask, share, total)
+    return _pair_components(s, cov, free, est_mask, share, total)
+
+
+def _pair_components(s: np.ndarray, cov: np.ndarray, free: np.ndarray, estimated: np.ndarray,
+                     share: np.ndarray, iterations: int) -> Components:
+    """The result of :func:`estimate_pair_components`, with the effective redundancy
+    2 s_k^2 / Var(s_k) of each free component (0 for the others)."""
+    var = np.diag(cov)
+    redundancy = np.where(free & (var > 0), 2.0 * s ** 2 / np.where(var > 0, var, 1.0), 0.0)
+    return Components(s, redundancy, cov, estimated, free, share, iterations)
+
+
+# --- the record in report.json --------------------------------------------------------------------
+
+def records(comp: Components, kind: str, sd: tuple[float, float] = (1.0, 1.0), tau: float = 1.0,
+            image: tuple[float, float] | None = None, start: tuple[float, ...] = (),
+            method: str = "", pooled_from: str = "") -> list[ComponentsRecord]:
+    """The :class:`~postcal.core.records.ComponentsRecord` of variance components (one per row
+    where ``comp`` holds a stack (S, C) of the direct method's factors).
+
+    ``kind``: "direct" (one solution's factors; ``tau``: the mean square the snooping keeps,
+    which the components of the kept pairs are divided by), "pooled" (factors pooled over the
+    strips) or "rigorous" (the variances themselves; ``start``: the starting sd, ``method``:
+    the estimator).  ``sd``: the a priori sd (m) of a model coordinate X, Y and Z that the
+    factors scale; ``image``: the a priori sd of an image coordinate / focal length and the
+    focal length (mm), where the image component is modelled.
+    """
+    if kind == "rigorous":
+        s = comp.factor
+        xy, z = float(s[0]), float(s[1])
+        return [ComponentsRecord(
+            "rigorous", method=method, estimated=comp.estimated_names, held=comp.held_names,
+            iterations=comp.iterations, redundancy=dict(zip(COMPONENTS, map(float, comp.redundancy))),
+            sd_xy_m=xy, sd_xy_m_sd=comp.sd_of_sd(0, xy), sd_z_m=z, sd_z_m_sd=comp.sd_of_sd(1, z),
+            xy=xy / start[0], z=z / start[1],
+            image_sd_mm=float(s[2]) * image[1] if image else None,
+            image_sd_mm_sd=comp.sd_of_sd(2, float(s[2]) * image[1]) if image else None)]
+    if kind == "pooled":
+        s2, red = comp.variance, comp.redundancy
+        if image is None:
+            return [ComponentsRecord(
+                "pooled", sd_xy_m=float(np.sqrt(s2[0]) * sd[0]), sd_z_m=float(np.sqrt(s2[1]) * sd[1]),
+                xy=float(np.sqrt(s2[0])), z=float(np.sqrt(s2[1])),
+                redundancy={"xy": float(red[0]), "z": float(red[1])}, pooled_from=pooled_from)]
+        return [ComponentsRecord(
+            "pooled", sd_xy_m=float(np.sqrt(s2[0]) * sd[0]), sd_z_m=float(np.sqrt(s2[1]) * sd[1]),
+            xy=float(np.sqrt(s2[0])), z=float(np.sqrt(s2[1])),
+            image_sd_mm=float(np.sqrt(s2[2]) * image[0] * image[1]),
+            estimated=comp.estimated_names,
+            redundancy={"xy": float(red[0]), "z": float(red[1]), "image": float(red[2])},
+            pooled_from=pooled_from)]
+    # direct: the snooping keeps the clean residuals inside +-k, their mean square is tau < 1,
+    # so the components of the kept pairs are tau times the variance of the data
+    var, var_sd, s, s_sd = comp.precision(tau)
+    if comp.cov is not None:  # the components xy, z, image of correlated pairs
+        assert image is not None
+        names = COMPONENTS
+        return [ComponentsRecord(
+            "direct", snooping_truncation=tau, xy=float(s[0]), z=float(s[1]),
+            sd_xy_m=float(s[0] * sd[0]), sd_z_m=float(s[1] * sd[1]),
+            sd_xy_m_sd=float(s_sd[0] * sd[0]), sd_z_m_sd=float(s_sd[1] * sd[1]),
+            image_sd_mm=float(s[2] * image[0] * image[1]),
+            image_sd_mm_sd=float(s_sd[2] * image[0] * image[1]),
+            estimated=comp.estimated_names, held=comp.held_names,
+            variance_factor=dict(zip(names, map(float, var))),
+            variance_factor_sd=dict(zip(names, map(float, var_sd))),
+            redundancy=dict(zip(names, map(float, comp.redundancy))))]
+    # sd of one model coordinate: 1/sqrt(2) of a discrepancy's, with its precision; the
+    # variance factors s^2 and their sd s^2 sqrt(2/r) (r: partial redundancy)
+    scale = np.asarray(sd, dtype=float)
+    table = np.column_stack([np.atleast_2d(x) for x in (s, s * scale, s_sd * scale, var, var_sd,
+                                                        comp.redundancy)]).tolist()
+    return [ComponentsRecord(
+        "direct", snooping_truncation=tau, xy=r[0], z=r[1], sd_xy_m=r[2], sd_z_m=r[3],
+        sd_xy_m_sd=r[4], sd_z_m_sd=r[5], variance_factor={"xy": r[6], "z": r[7]},
+        variance_factor_sd={"xy": r[8], "z": r[9]}, redundancy={"xy": r[10], "z": r[11]})
+        for r in table]

@@ -14,8 +14,7 @@ from scipy.special import ndtr
 
 from ..core.parameters import Parameterisation
 from .components import (
-    PairComponents,
-    VarianceComponents,
+    Components,
     component_sums,
     estimate_components,
     estimate_pair_components,
@@ -38,9 +37,9 @@ class Snooping:
     threshold: float  # critical |w|
     redundancy: np.ndarray  # (3g,) redundancy numbers r_i = 1 - h_ii at the final solution (0 for rejected)
     sigma0: float | None  # final a posteriori sd of unit weight (of the rows weighted by the components)
-    components: VarianceComponents | None = None  # estimated during the snooping, if asked for
+    components: Components | None = None  # estimated during the snooping, if asked for
     rounds: int = 1  # estimate-test rounds (variance components re-estimated after rejections)
-    pair_components: PairComponents | None = None  # the same with 3 x 3 pair covariances
+    pair_components: Components | None = None  # the same with 3 x 3 pair covariances
 
 
 def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
@@ -87,9 +86,9 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
     n_comp = 1 if components is None else n_components
     testable_groups = np.ones(n_groups, dtype=bool) if eligible is None else eligible
     rejected: list[Any] = []
-    pc: PairComponents | None = None
+    pc: Components | None = None
     pair_start = None if start is None else np.asarray(start, dtype=float)
-    vc = None if start is None or pair_cov is not None else VarianceComponents(np.asarray(start, dtype=float),
+    vc = None if start is None or pair_cov is not None else Components(np.asarray(start, dtype=float),
                                                        np.zeros(n_comp))
     rounds = 0
     while True:
