@@ -118,9 +118,10 @@ def test_stacked_components_are_estimate_components():
         nc.append([A[comp == c].T @ l[comp == c] for c in (0, 1)])
         lc.append([float(l[comp == c] @ l[comp == c]) for c in (0, 1)])
         cnt.append([2 * p, p])
-    s2, red, flat = stacked_components(np.array(Nc), np.array(nc), np.array(lc),
-                                       np.array(cnt, dtype=float), param, F, 1e-6, rtol=1e-10,
-                                       iterations=200)
+    sc, flat = stacked_components(np.array(Nc), np.array(nc), np.array(lc),
+                                  np.array(cnt, dtype=float), param, F, 1e-6, rtol=1e-10,
+                                  iterations=200)
+    s2, red = sc.variance, sc.redundancy
     assert not flat.any()
     for g, vc in enumerate(want):
         np.testing.assert_allclose(s2[g], vc.variance, rtol=1e-7)

@@ -183,7 +183,8 @@ class Direct:
             Nc, nc, lc, cnt = AxisNormals(ax.N[m], ax.n[m], ax.lPl[m], ax.pairs[m]).components()
             if estimated:
                 s0 = None if start is None else np.tile(start, (m.size, 1))
-                s2, red_c, flat = stacked_components(Nc, nc, lc, cnt, prm, f, tol, s0, rtol=1e-8)
+                sc, flat = stacked_components(Nc, nc, lc, cnt, prm, f, tol, s0, rtol=1e-8)
+                s2, red_c = sc.variance, sc.redundancy
             else:
                 s2, red_c, flat = np.ones((m.size, 2)), np.zeros((m.size, 2)), np.zeros(m.size, bool)
             w = 1.0 / s2

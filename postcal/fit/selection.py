@@ -14,7 +14,6 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from scipy.special import stdtrit
 
 from ..config import ANGLE_UNITS, Config
 from ..core.parameters import (
@@ -26,7 +25,7 @@ from ..core.parameters import (
     unit_of,
 )
 from ..core.records import ParameterResult, Status
-from ..stats.distributions import t_critical
+from ..stats.distributions import t_critical, t_criticals
 from ..stats.estimability import describe_null, select_auto
 from ..stats.normals import Estimate, Normals, StackedEstimate, residual_ss, solve_normals
 
@@ -223,7 +222,7 @@ def parameter_tables(est: StackedEstimate, sigma0: list[float | None], dof: np.n
     good = dof > 0
     t_crit = np.full(S, np.inf)
     if good.any():
-        t_crit[good] = stdtrit(dof[good], 1.0 - alpha / 2)
+        t_crit[good] = t_criticals(alpha, dof[good])
     diagQ = np.diagonal(est.cofactor, axis1=1, axis2=2)
     sd = s0[:, None] * np.sqrt(diagQ)
     sig = np.abs(est.values) > sd * t_crit[:, None]

@@ -152,18 +152,10 @@ def estimate_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation,
     return Components(s2, red)
 
 
-def variance_components(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float,
-                        tol: float, group: np.ndarray, n_groups: int,
-                        iterations: int = 30) -> np.ndarray:
-    """The sd factors s_g of :func:`estimate_components` (the a posteriori sd of group g is
-    s_g times its a priori sd)."""
-    return estimate_components(Aw, lw, param, f, tol, group, n_groups, iterations).factor
-
-
 def stacked_components(Nc: np.ndarray, nc: np.ndarray, lc: np.ndarray, count: np.ndarray,
                        param: Parameterisation, f: float, tol: float,
                        start: np.ndarray | None = None, iterations: int = 30,
-                       rtol: float = 1e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       rtol: float = 1e-5) -> tuple[Components, np.ndarray]:
     """:func:`estimate_components` of S groups at once, from each group's normal equations
     split by component: Nc (S, C, K, K), nc (S, C, K), lc (S, C) (a priori whitened rows of
     component c) and ``count`` (S, C) rows per component.
@@ -174,7 +166,8 @@ def stacked_components(Nc: np.ndarray, nc: np.ndarray, lc: np.ndarray, count: np
     group, no pass over the rows); the iteration s_c^2 <- s_c^2 v_c^T v_c / r_c is the same,
     each group stopping when its ratios are 1 within ``rtol``.
 
-    Returns the factors s^2 (S, C), the partial redundancies (S, C) of the last iteration and a
+    Returns the components of every group, a stack (factors s^2 (S, C), the partial
+    redundancies (S, C) of the last iteration; row g is group g's :class:`Components`), and a
     mask (S,) of the groups whose residuals are at the rounding level of these sums (a
     noise-free group: there :func:`estimate_components` must decide on the rows).
     """
@@ -210,7 +203,7 @@ def stacked_components(Nc: np.ndarray, nc: np.ndarray, lc: np.ndarray, count: np
         active[a[bad]] = False
         done = upd & (np.abs(ratio - 1).max(axis=1) < rtol)
         active[a[done]] = False
-    return s2, red, flat
+    return Components(s2, red), flat
 
 
 # --- variance components of correlated tie pairs (image noise) ----------------------------------

@@ -29,6 +29,12 @@ def t_critical(alpha: float, dof: int | float) -> float:
     return float(stdtrit(dof, 1.0 - alpha / 2))
 
 
+def t_criticals(alpha: float, dof: np.ndarray) -> np.ndarray:
+    """:func:`t_critical` of every dof of an array, vectorised."""
+    t: np.ndarray = stdtrit(dof, 1.0 - alpha / 2)  # scipy.special has no stubs
+    return t
+
+
 def chi2_two_sided(omega: float, dof: int) -> float:
     """Two-sided p value of a chi-square statistic: 2 min(P(X <= omega), P(X >= omega))."""
     return float(min(1.0, 2.0 * min(chdtr(dof, omega), chdtrc(dof, omega))))
