@@ -21,13 +21,13 @@ from ..stats.components import estimate_components as pair_components
 from ..stats.components import records as component_records
 from ..stats.distributions import snooping_critical_value
 from ..stats.estimability import stacked_select_auto
-from ..stats.normals import Normals, normals, stacked_solve_normals
-from ..stats.snooping import Snooping, robust_weights, snoop
+from ..stats.normals import Normals, Pieces, normals, stacked_solve_normals
+from ..stats.snooping import Snooping, first_test, reliability, robust_weights, snoop
 from ..stats.whitening import pair_whitening, whiten_pairs
 from .fitter import Diagnostics, Fit, Rows
 from .selection import Setup, choose
-from .stacked import AxisNormals, Pieces, axis_normals, first_test
-from .statistics import reliability, truncation, variance_estimated
+from .stacked import AxisNormals, axis_normals
+from .statistics import truncation, variance_estimated
 
 __all__ = ["Direct"]
 
@@ -157,7 +157,7 @@ class Direct:
         1 within 1e-8, tighter than the group-by-group 1e-5 whose start was pooled from the
         strips before), the solution of the snooping and its first test (the largest
         normalised residual |w| = |v| / (s_c sqrt(r)) of each group, a second pass over the
-        rows: :func:`~postcal.fit.stacked.first_test`) are batched over the groups.  A group
+        rows: :func:`~postcal.stats.snooping.first_test`) are batched over the groups.  A group
         whose first test rejects nothing is done: its fit, components and record are those of
         :meth:`_snooped` (which re-estimates and re-tests only after a rejection).  The others
         are not in the result (and not recorded): :meth:`_snooped` solves them, from their
@@ -305,7 +305,7 @@ class Direct:
         for g, w, v, r in res.rejected:
             self._reject(int(idx[g]), self._blunder(int(idx[g]), w, v, r, label))
         if record and res.sigma0:
-            self.reliability = reliability(self.rows, idx, res, self.cfg.estimation.snooping_alpha)
+            self.reliability = reliability(self.rows.sd, idx, res, self.cfg.estimation.snooping_alpha)
 
     def _image_mask(self) -> np.ndarray:
         """Which of the components xy, z, image are estimated (the model sd as now: both where

@@ -10,8 +10,9 @@ the data snooping, the solution, the RMS after) runs on those sums as batched li
 over a leading group axis.  A second pass over the rows gives the normalised residuals and the
 redundancy numbers of the snooping test.
 
-:func:`axis_normals` and :func:`first_test` are the two row passes; :func:`estimate_stacked`
-is :func:`postcal.fit.solve._estimate` for many fits at once.
+:func:`axis_normals` and :func:`postcal.stats.snooping.first_test` are the two row passes (over
+the rows gathered by :class:`postcal.stats.normals.Pieces`); :func:`estimate_fits` is
+:func:`postcal.fit.solve._estimate` for many fits at once.
 """
 
 from __future__ import annotations
@@ -22,66 +23,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..report.results import Solution
-from ..stats.normals import Normals, stacked_solve_normals
+from ..stats.normals import Normals, Pieces, gather, stacked_solve_normals
 from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage
 from .statistics import global_test, variance_estimated
 
-__all__ = ["AxisNormals", "Pieces", "axis_normals", "estimate_fits", "first_test"]
-
-PIECE_PAIRS = 32_768  # tie pairs (padded) gathered at once: about 10 MB of rows at K = 11
-
-
-@dataclass(frozen=True)
-class Pieces:
-    """Groups of tie pairs (each a contiguous range, or an index array) cut into pieces of at
-    most :data:`PIECE_PAIRS` padded pairs: each piece a few groups' pairs side by side
-    (``index`` (c, m), -1 padding) or a part of one large group."""
-
-    n_groups: int
-    pieces: tuple[tuple[np.ndarray, np.ndarray], ...]  # (group of each row (c,), index (c, m))
-
-    @classmethod
-    def of(cls, groups: list[np.ndarray]) -> Pieces:
-        out: list[tuple[np.ndarray, np.ndarray]] = []
-        batch: list[int] = []
-        width = 0
-
-        def flush() -> None:
-            nonlocal batch, width
-            if batch:
-                idx = np.full((len(batch), width), -1, dtype=np.intp)
-                for j, g in enumerate(batch):
-                    idx[j, :groups[g].size] = groups[g]
-                out.append((np.array(batch, dtype=np.intp), idx))
-            batch, width = [], 0
-
-        for g, pairs in enumerate(groups):
-            if pairs.size > PIECE_PAIRS:
-                flush()
-                for a in range(0, pairs.size, PIECE_PAIRS):
-                    out.append((np.array([g], dtype=np.intp), pairs[None, a:a + PIECE_PAIRS]))
-                continue
-            if (len(batch) + 1) * max(width, pairs.size) > PIECE_PAIRS:
-                flush()
-            batch.append(g)
-            width = max(width, pairs.size)
-        flush()
-        return cls(len(groups), tuple(out))
-
-
-def _gather(Aw3: np.ndarray, lw3: np.ndarray,
-            index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The rows (c, m, 3, K), discrepancies (c, m, 3) and mask (c, m) of a piece (padding 0)."""
-    mask = index >= 0
-    safe = np.where(mask, index, 0)
-    A = Aw3[safe]
-    L = lw3[safe]
-    if not mask.all():
-        A[~mask] = 0.0
-        L[~mask] = 0.0
-    return A, L, mask
-
+__all__ = ["AxisNormals", "axis_normals", "estimate_fits"]
 
 @dataclass(frozen=True)
 class AxisNormals:
@@ -120,60 +67,13 @@ def axis_normals(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces) -> AxisNormals:
     lPl = np.zeros((S, 3))
     count = np.zeros(S, dtype=np.int64)
     for groups, index in pieces.pieces:
-        A, L, mask = _gather(Aw3, lw3, index)
+        A, L, mask = gather(Aw3, lw3, index)
         At = A.transpose(0, 2, 3, 1)  # (c, 3, K, m)
         N[groups] += At @ A.transpose(0, 2, 1, 3)
         n[groups] += (At @ L.transpose(0, 2, 1)[..., None])[..., 0]
         lPl[groups] += (L * L).sum(axis=1)
         count[groups] += mask.sum(axis=1)
     return AxisNormals(N, n, lPl, count)
-
-
-def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, root: np.ndarray,
-               s2: np.ndarray, post: np.ndarray, eligible: np.ndarray,
-               keep_redundancy: np.ndarray) -> tuple[np.ndarray, dict[int, np.ndarray]]:
-    """The first test of the data snooping of every group, by one pass over the rows.
-
-    With group g's solution ``x`` (S, K) and base cofactor Q_b = R R^T (``root`` R (S, K, k)) of the rows
-    weighted by 1/s2 per axis (``s2`` (S, 3)), the weighted residual v_i = (l_i - a_i x) / s_i,
-    the redundancy number r_i = 1 - a_i Q_b a_i^T / s2_i and the normalised residual
-    w_i = v_i / sqrt(post_i r_i) (``post`` (S, 3): the a posteriori variance of the row's
-    component), tested where r_i > 0.05 and the pair is ``eligible`` (bool per tie pair).
-
-    Returns the largest |w| of each group (S,) and the redundancy numbers (3 per pair, in the
-    order of the group's pairs) of the groups in ``keep_redundancy`` (bool (S,)).
-    """
-    K = Aw.shape[1]
-    p = lw.size // 3
-    Aw3, lw3 = Aw.reshape(p, 3, K), lw.reshape(p, 3)
-    S = pieces.n_groups
-    worst = np.zeros(S)
-    red: dict[int, list[np.ndarray]] = {}
-    sd = np.sqrt(s2)
-    ok_post = np.isfinite(post) & (post > 0)
-    safe_post = np.where(ok_post, post, 1.0)
-    # Q_b = R R^T: one product A [x, R] gives the fitted values and a_i R, whose squares sum
-    # to a_i Q_b a_i^T
-    XR = np.concatenate([x[:, :, None], root], axis=2)
-    for groups, index in pieces.pieces:
-        A, L, mask = _gather(Aw3, lw3, index)
-        c, m = mask.shape
-        flat = A.reshape(c, 3 * m, K)
-        P = flat @ XR[groups]  # (c, 3m, 1 + K)
-        v = (L - P[:, :, 0].reshape(c, m, 3)) / sd[groups][:, None, :]
-        h = (P[:, :, 1:] ** 2).sum(axis=2).reshape(c, m, 3) / s2[groups][:, None, :]
-        r = 1.0 - h
-        elig = mask & eligible[np.where(mask, index, 0)]
-        test = elig[..., None] & (r > 0.05) & ok_post[groups][:, None, :]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            w = np.where(test, np.abs(v) / np.sqrt(safe_post[groups][:, None, :]
-                                                  * np.where(test, r, 1.0)), 0.0)
-        np.maximum.at(worst, groups, w.reshape(c, -1).max(axis=1) if w.size else 0.0)
-        for j, g in enumerate(groups):
-            if keep_redundancy[g]:
-                red.setdefault(int(g), []).append(r[j][mask[j]].reshape(-1))
-    return worst, {g: np.concatenate(parts) for g, parts in red.items()}
-
 
 
 def _rms(D: np.ndarray) -> tuple[float, float, float]:

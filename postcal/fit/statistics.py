@@ -3,7 +3,9 @@
 - :func:`global_test`: the chi-square test of a solution's v^T P v against its redundancy;
 - :func:`congruency`: do the strips share one parameter set (F tests, under a multiple-test
   control, :func:`postcal.stats.congruency.strip_tests`)?
-- :func:`reliability`: redundancy numbers and minimal detectable blunders of the tie pairs.
+- :func:`truncation`: the mean square that the snooping of the direct method keeps.
+
+The reliability of the tie pairs is :func:`postcal.stats.snooping.reliability`.
 """
 
 from __future__ import annotations
@@ -15,19 +17,17 @@ from typing import Any
 import numpy as np
 
 from ..config import Config
-from ..core.records import GlobalTest, Reliability
+from ..core.records import GlobalTest
 from ..errors import CongruencyWarning
 from ..report.results import Congruency
 from ..stats.congruency import f_test, step_down
-from ..stats.distributions import baarda_delta0, chi2_two_sided
+from ..stats.distributions import chi2_two_sided
 from ..stats.estimability import stacked_rank
-from ..stats.multitest import sidak_level
 from ..stats.normals import Normals, StackedNormals
-from ..stats.snooping import BETA0, Snooping, minimal_detectable_blunder, snooping_truncation
-from .fitter import Rows
+from ..stats.snooping import snooping_truncation
 from .selection import Setup, choose
 
-__all__ = ["congruency", "global_test", "reliability", "truncation", "variance_estimated"]
+__all__ = ["congruency", "global_test", "truncation", "variance_estimated"]
 
 
 def truncation(cfg: Config, method: str) -> float:
@@ -124,30 +124,3 @@ def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
                           stacklevel=4)  # the caller of pipeline.solve
     return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, steps.first,
                       per_strip, tuple(rejected), steps.final, used, control)
-
-
-def reliability(rows: Rows, idx: np.ndarray, res: Snooping, alpha0: float) -> Reliability:
-    """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution.
-
-    delta0 belongs to the test actually made: the per-row level of the snooping (Sidak over the
-    3 rows of a pair, so that delta0 = critical |w| + Phi^-1(1 - beta0)) and beta0 = 0.20.  With
-    estimated variance components the sd of a discrepancy is the a priori one times its factor.
-    """
-    if res.sigma0 is None:
-        raise ValueError("reliability needs the sigma0 of the snooping")
-    r = res.redundancy.reshape(-1, 3)[res.keep]
-    sd = rows.sd if res.components is None else rows.sd * res.components.factor[[0, 0, 1]]
-    alpha_row = sidak_level(alpha0, 3)
-    delta0 = baarda_delta0(alpha_row, BETA0)
-    mdb = minimal_detectable_blunder(r, sd[None, :], res.sigma0, delta0)
-    finite = np.where(np.isfinite(mdb), mdb, np.nan)
-    per_pair = None
-    if r.shape[0] <= 10_000:  # per pair only where the report stays readable
-        per_pair = {"index": idx[res.keep].tolist(), "redundancy": np.round(r, 4).tolist(),
-                    "mdb_m": np.round(np.where(np.isfinite(mdb), mdb, -1), 4).tolist()}
-    return Reliability(
-        delta0, alpha_row, BETA0, res.threshold, res.sigma0, int(r.shape[0]),
-        {"mean": float(r.mean()), "min": float(r.min()), "max": float(r.max())},
-        {k: {"median": float(np.nanmedian(finite[:, i])), "max": float(np.nanmax(finite[:, i]))}
-         for i, k in enumerate("xyz")} if r.size else {},
-        int((~np.isfinite(mdb)).any(axis=1).sum()), per_pair)

@@ -9,7 +9,7 @@ Estimability is judged on the column-scaled normal matrix S = D N_T D, D = diag(
 eigenvalues are the squared singular values of the column-equilibrated design, and a direction
 whose singular value is below ``tol`` times the largest is not determined by the data.  The
 stacked forms solve S groups (e.g. strips) in one parameterisation by batched eigenvalue
-problems.
+problems; :class:`Pieces` gathers the tie-pair rows of many groups for one pass over them.
 """
 
 from __future__ import annotations
@@ -271,3 +271,59 @@ def hat_diagonal(Aw: np.ndarray, Q: np.ndarray) -> np.ndarray:
     # the row-wise sum over K by einsum: 1.5x faster than (Aw @ Q * Aw).sum(axis=1)
     h: FloatArray = np.einsum("ij,ij->i", Aw @ Q, Aw)
     return h
+
+
+# --- tie-pair rows of many groups, gathered in padded pieces ------------------------------------
+
+PIECE_PAIRS = 32_768  # tie pairs (padded) gathered at once: about 10 MB of rows at K = 11
+
+
+@dataclass(frozen=True)
+class Pieces:
+    """Groups of tie pairs (each a contiguous range, or an index array) cut into pieces of at
+    most :data:`PIECE_PAIRS` padded pairs: each piece a few groups' pairs side by side
+    (``index`` (c, m), -1 padding) or a part of one large group."""
+
+    n_groups: int
+    pieces: tuple[tuple[np.ndarray, np.ndarray], ...]  # (group of each row (c,), index (c, m))
+
+    @classmethod
+    def of(cls, groups: list[np.ndarray]) -> Pieces:
+        out: list[tuple[np.ndarray, np.ndarray]] = []
+        batch: list[int] = []
+        width = 0
+
+        def flush() -> None:
+            nonlocal batch, width
+            if batch:
+                idx = np.full((len(batch), width), -1, dtype=np.intp)
+                for j, g in enumerate(batch):
+                    idx[j, :groups[g].size] = groups[g]
+                out.append((np.array(batch, dtype=np.intp), idx))
+            batch, width = [], 0
+
+        for g, pairs in enumerate(groups):
+            if pairs.size > PIECE_PAIRS:
+                flush()
+                for a in range(0, pairs.size, PIECE_PAIRS):
+                    out.append((np.array([g], dtype=np.intp), pairs[None, a:a + PIECE_PAIRS]))
+                continue
+            if (len(batch) + 1) * max(width, pairs.size) > PIECE_PAIRS:
+                flush()
+            batch.append(g)
+            width = max(width, pairs.size)
+        flush()
+        return cls(len(groups), tuple(out))
+
+
+def gather(Aw3: np.ndarray, lw3: np.ndarray,
+           index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows (c, m, 3, K), discrepancies (c, m, 3) and mask (c, m) of a piece (padding 0)."""
+    mask = index >= 0
+    safe = np.where(mask, index, 0)
+    A = Aw3[safe]
+    L = lw3[safe]
+    if not mask.all():
+        A[~mask] = 0.0
+        L[~mask] = 0.0
+    return A, L, mask

@@ -1,7 +1,8 @@
 """Data snooping and reliability: Baarda's w test of grouped observations (with the
-a posteriori variance, Pope's tau variant), the truncation it leaves in clean residuals, the
-minimal detectable blunder and the robust alternative (docs/method.md section 8: data
-snooping, robust alternative, reliability).
+a posteriori variance, Pope's tau variant; :func:`first_test`: its first test of many groups
+in one pass over the rows), the truncation it leaves in clean residuals, the minimal
+detectable blunder and the reliability record of the tie pairs, and the robust alternative
+(docs/method.md section 8: data snooping, robust alternative, reliability).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from ..core.parameters import Parameterisation
+from ..core.records import Reliability
 from .components import (
     Components,
     component_sums,
@@ -20,7 +22,8 @@ from .components import (
     estimate_pair_components,
 )
 from .distributions import baarda_delta0, snooping_critical_value
-from .normals import hat_diagonal, normals, solve_normals
+from .multitest import sidak_level
+from .normals import Pieces, gather, hat_diagonal, normals, solve_normals
 from .whitening import pair_whitening, whiten_pairs
 
 #: non-centrality of Baarda's B method for alpha0 = 0.001 and power 0.80 (4.13)
@@ -220,3 +223,77 @@ def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: f
             return new, s0
         w = new
     return w, s0
+
+
+def reliability(sd: np.ndarray, idx: np.ndarray, res: Snooping, alpha0: float) -> Reliability:
+    """Redundancy numbers and minimal detectable blunders (m) of the tie pairs of a solution.
+
+    delta0 belongs to the test actually made: the per-row level of the snooping (Sidak over the
+    3 rows of a pair, so that delta0 = critical |w| + Phi^-1(1 - beta0)) and beta0 = 0.20.  With
+    estimated variance components the sd of a discrepancy is the a priori one (``sd``: of DX,
+    DY, DZ, m) times its factor; ``idx``: the tie pairs of the snooped rows.
+    """
+    if res.sigma0 is None:
+        raise ValueError("reliability needs the sigma0 of the snooping")
+    r = res.redundancy.reshape(-1, 3)[res.keep]
+    sd = sd if res.components is None else sd * res.components.factor[[0, 0, 1]]
+    alpha_row = sidak_level(alpha0, 3)
+    delta0 = baarda_delta0(alpha_row, BETA0)
+    mdb = minimal_detectable_blunder(r, sd[None, :], res.sigma0, delta0)
+    finite = np.where(np.isfinite(mdb), mdb, np.nan)
+    per_pair = None
+    if r.shape[0] <= 10_000:  # per pair only where the report stays readable
+        per_pair = {"index": idx[res.keep].tolist(), "redundancy": np.round(r, 4).tolist(),
+                    "mdb_m": np.round(np.where(np.isfinite(mdb), mdb, -1), 4).tolist()}
+    return Reliability(
+        delta0, alpha_row, BETA0, res.threshold, res.sigma0, int(r.shape[0]),
+        {"mean": float(r.mean()), "min": float(r.min()), "max": float(r.max())},
+        {k: {"median": float(np.nanmedian(finite[:, i])), "max": float(np.nanmax(finite[:, i]))}
+         for i, k in enumerate("xyz")} if r.size else {},
+        int((~np.isfinite(mdb)).any(axis=1).sum()), per_pair)
+
+
+def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, root: np.ndarray,
+               s2: np.ndarray, post: np.ndarray, eligible: np.ndarray,
+               keep_redundancy: np.ndarray) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """The first test of the data snooping of every group, by one pass over the rows.
+
+    With group g's solution ``x`` (S, K) and base cofactor Q_b = R R^T (``root`` R (S, K, k)) of the rows
+    weighted by 1/s2 per axis (``s2`` (S, 3)), the weighted residual v_i = (l_i - a_i x) / s_i,
+    the redundancy number r_i = 1 - a_i Q_b a_i^T / s2_i and the normalised residual
+    w_i = v_i / sqrt(post_i r_i) (``post`` (S, 3): the a posteriori variance of the row's
+    component), tested where r_i > 0.05 and the pair is ``eligible`` (bool per tie pair).
+
+    Returns the largest |w| of each group (S,) and the redundancy numbers (3 per pair, in the
+    order of the group's pairs) of the groups in ``keep_redundancy`` (bool (S,)).
+    """
+    K = Aw.shape[1]
+    p = lw.size // 3
+    Aw3, lw3 = Aw.reshape(p, 3, K), lw.reshape(p, 3)
+    S = pieces.n_groups
+    worst = np.zeros(S)
+    red: dict[int, list[np.ndarray]] = {}
+    sd = np.sqrt(s2)
+    ok_post = np.isfinite(post) & (post > 0)
+    safe_post = np.where(ok_post, post, 1.0)
+    # Q_b = R R^T: one product A [x, R] gives the fitted values and a_i R, whose squares sum
+    # to a_i Q_b a_i^T
+    XR = np.concatenate([x[:, :, None], root], axis=2)
+    for groups, index in pieces.pieces:
+        A, L, mask = gather(Aw3, lw3, index)
+        c, m = mask.shape
+        flat = A.reshape(c, 3 * m, K)
+        P = flat @ XR[groups]  # (c, 3m, 1 + K)
+        v = (L - P[:, :, 0].reshape(c, m, 3)) / sd[groups][:, None, :]
+        h = (P[:, :, 1:] ** 2).sum(axis=2).reshape(c, m, 3) / s2[groups][:, None, :]
+        r = 1.0 - h
+        elig = mask & eligible[np.where(mask, index, 0)]
+        test = elig[..., None] & (r > 0.05) & ok_post[groups][:, None, :]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.where(test, np.abs(v) / np.sqrt(safe_post[groups][:, None, :]
+                                                  * np.where(test, r, 1.0)), 0.0)
+        np.maximum.at(worst, groups, w.reshape(c, -1).max(axis=1) if w.size else 0.0)
+        for j, g in enumerate(groups):
+            if keep_redundancy[g]:
+                red.setdefault(int(g), []).append(r[j][mask[j]].reshape(-1))
+    return worst, {g: np.concatenate(parts) for g, parts in red.items()}
