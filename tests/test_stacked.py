@@ -17,15 +17,9 @@ from postcal.fit.direct import Direct
 from postcal.fit.fitter import tie_rows
 from postcal.fit.selection import Setup, parameter_table, parameter_tables, with_leakage
 from postcal.simulation import BlockSpec, simulate_block
-from postcal.stats.estimation import (
-    Normals,
-    estimate_components,
-    select_auto,
-    solve_normals,
-    stacked_components,
-    stacked_select_auto,
-    stacked_solve_normals,
-)
+from postcal.stats.components import estimate_components, stacked_components
+from postcal.stats.estimability import select_auto, stacked_select_auto
+from postcal.stats.normals import Normals, solve_normals, stacked_solve_normals
 
 from .conftest import TRUE, config_for
 
@@ -124,9 +118,10 @@ def test_stacked_components_are_estimate_components():
         nc.append([A[comp == c].T @ l[comp == c] for c in (0, 1)])
         lc.append([float(l[comp == c] @ l[comp == c]) for c in (0, 1)])
         cnt.append([2 * p, p])
-    s2, red, flat = stacked_components(np.array(Nc), np.array(nc), np.array(lc),
-                                       np.array(cnt, dtype=float), param, F, 1e-6, rtol=1e-10,
-                                       iterations=200)
+    sc, flat = stacked_components(np.array(Nc), np.array(nc), np.array(lc),
+                                  np.array(cnt, dtype=float), param, F, 1e-6, rtol=1e-10,
+                                  iterations=200)
+    s2, red = sc.variance, sc.redundancy
     assert not flat.any()
     for g, vc in enumerate(want):
         np.testing.assert_allclose(s2[g], vc.variance, rtol=1e-7)

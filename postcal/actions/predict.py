@@ -31,7 +31,8 @@ from ..io.control import read_control
 from ..io.writers import write_json
 from ..report.prediction import render_prediction
 from ..simulation import SimSpec, postcal_yaml, simulate, spec_from_mapping
-from ..stats.estimation import Normals, normals, select_auto, solve_normals
+from ..stats.estimability import select_auto
+from ..stats.normals import Normals, normals, solve_normals
 from .solve import PathLike, Source
 
 RADIAL = "radial distortion (1 um at r = 100 mm)"

@@ -23,7 +23,7 @@ from ..errors import ComputationError
 from ..linalg.factors import record_factorisation
 from ..linalg.ordering import SingularError, concat_ranges
 from ..linalg.sparse import Factor, factorize
-from ..stats.estimation import Normals
+from ..stats.normals import Normals
 from .adjust import Observations, State
 
 

@@ -32,7 +32,7 @@ from scipy.sparse.linalg import splu
 
 from ..core.block import IMAGE_SD_COLUMN, Block
 from ..core.geometry import Geometry
-from ..stats.estimation import Normals
+from ..stats.normals import Normals
 from .adjust import Observations, State
 from .normals import whitened_design
 from .stochastic import intersection_jacobian, parallax_design, tangent_jacobian

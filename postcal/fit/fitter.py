@@ -22,7 +22,9 @@ from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
 from ..core.records import Blunder, ComponentsRecord, Reliability
 from ..report.results import AdjustResult
-from ..stats.estimation import Normals, cholesky3, inverse_lower3, normals, snoop
+from ..stats.normals import Normals, normals
+from ..stats.snooping import snoop
+from ..stats.whitening import cholesky3, inverse_lower3
 from .selection import Setup, choose
 
 __all__ = ["Diagnostics", "Fit", "Fitter", "PairNoise", "Rows", "tie_rows"]
@@ -171,7 +173,7 @@ def _image_modelled(rows: Rows, block: Block, geom: Geometry, cfg: Config,
                 pair_cov=noise.components(np.arange(sub.size)),
                 pair_estimate=np.ones(3, dtype=bool), pair_floor=noise.floor)
     pc = res.pair_components
-    return bool(pc is not None and pc.free[2])
+    return bool(pc is not None and pc.free_mask[2])
 
 
 def _pair_noise(block: Block, geom: Geometry, cfg: Config, pairs: TiePairs,

@@ -1,7 +1,7 @@
 """The relative orientation of every model and its residual tests (steps 2 to 4 of
 :mod:`postcal.formation.form`): the models of the strips and their orientation points, the
 rotation of the images onto the base, the weighted symmetric relative orientation, data
-snooping with the critical values and MDB of :mod:`postcal.stats.estimation`.
+snooping with the critical values and MDB of :mod:`postcal.stats.distributions` and :mod:`postcal.stats.snooping`.
 """
 
 from __future__ import annotations
@@ -16,7 +16,8 @@ import pandas as pd
 from ..core.block import listing, natural_key
 from ..core.parameters import FloatArray
 from ..errors import InputError
-from ..stats.estimation import BETA0, baarda_delta0, minimal_detectable_blunder, normal_critical
+from ..stats.distributions import baarda_delta0, normal_critical
+from ..stats.snooping import BETA0, minimal_detectable_blunder
 from . import orientation
 from .camera import InteriorOrientation
 from .inputs import Flight, Measurements

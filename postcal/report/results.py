@@ -19,7 +19,8 @@ from ..core.records import (
     SolverRecord,
 )
 from ..core.records import ParameterResult as ParameterResult  # re-exported (postcal.ParameterResult)
-from ..stats.estimation import Estimate, FTest
+from ..stats.congruency import FTest
+from ..stats.normals import Estimate
 from .figure_data import compact_figures
 from .text import render_adjustment, render_solution, render_text
 
