@@ -89,3 +89,19 @@ def test_relative_links_of_the_docs_resolve():
             if not (path.parent / target).exists():
                 bad.append(f"{path.relative_to(ROOT)}: {target}")
     assert not bad, "links to missing files:\n" + "\n".join(bad)
+
+
+def test_each_section_of_the_method_names_the_modules_that_implement_it():
+    """docs/method.md: every numbered section of the method (1 to 9) says in which modules it is
+    computed, and those modules exist."""
+    text = (DOCS / "method.md").read_text(encoding="utf-8")
+    sections = re.split(r"^## ", text, flags=re.M)[1:]
+    numbered = {s.split(".", 1)[0]: s for s in sections if s[:1].isdigit()}
+    assert sorted(numbered, key=int)[:9] == [str(i) for i in range(1, 10)]
+    for number in map(str, range(1, 10)):
+        body = numbered[number]
+        found = re.findall(r"Implemented in ((?:`[^`]+`,?\s*)+)\.", body)
+        assert found, f"section {number} of docs/method.md names no module (Implemented in ...)"
+        for block in found:
+            for path in re.findall(r"`([^`]+)`", block):
+                assert (ROOT / path).is_file(), f"section {number}: {path} does not exist"
