@@ -1,0 +1,1 @@
+"""Tests of the independent-model adjustment, its stochastic model and its tests."""

@@ -1,0 +1,155 @@
+"""Degenerate geometry and non-convergence (docs/method.md section 6.6): a
+model whose points lie on a line is refused by id before adjusting; an adjustment that does not
+converge is exit 1 naming the models, and nothing is written unless --write-unconverged; a free
+datum's hinges are held, so that the free 2-strip block of the model-level simulator
+converges."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+import postcal
+from postcal.adjustment.geometry_checks import degenerate_models
+from postcal.adjustment.plain import adjust_block
+from postcal.cli import main
+from postcal.simulation import BlockSpec, simulate_block
+
+from ..conftest import TRUE, config_for
+
+ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = ROOT / "samples" / "block"
+
+warnings.simplefilter("ignore", postcal.PostcalWarning)
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def _on_a_line(table: pd.DataFrame, model: str) -> pd.DataFrame:
+    """The points of ``model`` other than its projection centres moved onto the line through two
+    of them: a model whose tie points lie on a line."""
+    t = table.copy()
+    rows = np.flatnonzero(((t["model"] == model) & (t["kind"] != "pc")).to_numpy())
+    xyz = t.loc[rows, ["x", "y", "z"]].to_numpy(dtype=float)
+    a, b = xyz[0], xyz[-1]
+    d = (b - a) / np.linalg.norm(b - a)
+    t.loc[rows, ["x", "y", "z"]] = a + ((xyz - a) @ d)[:, None] * d
+    return t
+
+
+@pytest.fixture
+def work(tmp_path):
+    shutil.copy(SAMPLE / "postcal.yaml", tmp_path / "postcal.yaml")
+    table = pd.read_csv(SAMPLE / "block.csv", dtype={"x": float, "y": float, "z": float})
+    table.to_csv(tmp_path / "block.csv", index=False)
+    first = table.loc[table["strip"] == table["strip"].iloc[0], "model"].unique()
+    middle = first[len(first) // 2]  # inside the first strip
+    _on_a_line(table, middle).to_csv(tmp_path / "line.csv", index=False)
+    return tmp_path, middle
+
+
+@pytest.mark.parametrize("command", ["adjust", "solve"])
+def test_a_model_on_a_line_is_refused_by_id_and_nothing_written(work, command):
+    path, model = work
+    r = run(command, path / "line.csv", "--config", path / "postcal.yaml", "-o", path / "o.csv")
+    assert r.exit_code == 1, r.output
+    assert "line.csv" in r.output and f"model {model}" in r.output and "on a line" in r.output
+    assert "singular" in r.output
+    assert not (path / "o.csv").exists()
+
+
+def test_an_end_model_tied_by_one_line_and_a_centre_is_not_degenerate():
+    """The models at the ends of a strip share one column of points and a projection centre
+    with their neighbour: how strips are built, not a degenerate model."""
+    table, _ = simulate_block(BlockSpec(strips=1, photos=10, params=TRUE))
+    block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
+    assert degenerate_models(block) == []
+    line = _on_a_line(table, str(block.model_ids[4]))
+    found = degenerate_models(postcal.read_block(io.StringIO(line.to_csv(index=False))))
+    assert [m for m, _ in found] == [4] and "on a line" in found[0][1]
+
+
+def _one_iteration(path: Path) -> Path:
+    cfg = path / "one.yaml"
+    cfg.write_text((path / "postcal.yaml").read_text() + "adjustment: {max_iterations: 1}\n")
+    return cfg
+
+
+def test_adjust_that_does_not_converge_is_exit_1_and_writes_nothing(work):
+    path, _ = work
+    cfg = _one_iteration(path)
+    r = run("adjust", path / "block.csv", "--config", cfg, "-o", path / "o.csv", "--report",
+            path / "r.json")
+    assert r.exit_code == 1, r.output
+    assert "did not converge in 1 iterations" in r.output and "largest residual RMS in model" in r.output
+    assert "--write-unconverged" in r.output
+    assert not (path / "o.csv").exists() and not (path / "r.json").exists()
+    r = run("adjust", path / "block.csv", "--config", cfg, "-o", path / "o.csv", "--report",
+            path / "r.json", "--write-unconverged")
+    assert r.exit_code == 0, r.output
+    assert (path / "o.csv").exists() and json.loads((path / "r.json").read_text())["converged"] is False
+    assert "NOT converged" in r.output
+
+
+def test_solve_that_does_not_converge_is_exit_1_and_writes_nothing(work):
+    path, _ = work
+    cfg = _one_iteration(path)
+    r = run("solve", path / "block.csv", "--config", cfg, "-o", path / "o.csv", "--report",
+            path / "r.json")
+    assert r.exit_code == 1, r.output
+    assert "did not converge in 1 iterations" in r.output and "model(s)" in r.output
+    assert not (path / "o.csv").exists() and not (path / "r.json").exists()
+    r = run("solve", path / "block.csv", "--config", cfg, "-o", path / "o.csv", "--report",
+            path / "r.json", "--write-unconverged")
+    assert r.exit_code == 0, r.output
+    report = json.loads((path / "r.json").read_text())
+    assert report["unconverged"] and all("did not converge" in u for u in report["unconverged"])
+    assert "[[Convergence]] NOT converged" in r.output
+    # converged: the list is empty
+    r = run("solve", path / "block.csv", "--config", path / "postcal.yaml", "--report",
+            path / "r.json", "--force")
+    assert r.exit_code == 0 and json.loads((path / "r.json").read_text())["unconverged"] == []
+
+
+def test_batch_writes_an_error_row_for_a_block_that_does_not_converge(work, tmp_path):
+    path, _ = work
+    blocks = tmp_path / "blocks"
+    for name, cfg in (("good", path / "postcal.yaml"), ("stuck", _one_iteration(path))):
+        (blocks / name).mkdir(parents=True)
+        shutil.copy(path / "block.csv", blocks / name / "block.csv")
+        shutil.copy(cfg, blocks / name / "postcal.yaml")
+    r = run("batch", blocks / "good", blocks / "stuck", "--out", tmp_path / "out")
+    table = pd.read_csv(tmp_path / "out" / "summary.csv")
+    status = dict(zip(table["block"], table["status"]))
+    assert status == {"good": "ok", "stuck": "failed"}, r.output
+    message = table.loc[table["block"] == "stuck", "message"].iloc[0]
+    assert "did not converge" in message
+    assert not (tmp_path / "out" / "stuck" / "corrected.csv").exists()
+
+
+def test_the_free_datum_of_a_hinged_two_strip_block_converges():
+    """Two strips of the model-level simulator (flat terrain) share one line of points: the
+    second strip can turn about it.  The free datum holds that turn at the block's own
+    coordinates: converged in a few iterations (was: 20 iterations, steps of 30-80 m, not
+    converged), and the residuals are those of the strips themselves."""
+    spec = BlockSpec(strips=2, photos=30, model_noise=(0.01, 0.025), seed=1)
+    table, _ = simulate_block(spec)
+    block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
+    cfg = config_for(spec, sd_xy=0.01, sd_z=0.025)
+    result = adjust_block(block, None, cfg)
+    assert result.datum == "free" and result.converged and result.iterations <= 4
+    assert 0.7 < result.sigma0 < 1.3
+    # the second strip is not turned (it was by 0.036 rad: 65 m at its far edge): the points
+    # stay within the models' own errors of the block file
+    moved = np.abs(result.transformed - block.xyz).max()
+    assert moved < 2.0

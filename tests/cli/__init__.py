@@ -1,0 +1,1 @@
+"""Tests of the command line: each command, its options, exit codes and batch runs."""

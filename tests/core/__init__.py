@@ -1,0 +1,1 @@
+"""Tests of the ground floor: model geometry, the design, invariants (postcal.core)."""

@@ -1,0 +1,1 @@
+"""Tests of model formation from image measurements (postcal form)."""

@@ -1,0 +1,1 @@
+"""Tests of the package as a whole: its plan, its import cost, its documentation."""

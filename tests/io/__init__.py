@@ -1,0 +1,1 @@
+"""Tests of the file layer: every input error, the output plan, every write checked."""

@@ -1,0 +1,1 @@
+"""Tests of the factorisations and the solver record (postcal.linalg)."""
