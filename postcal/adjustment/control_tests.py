@@ -39,7 +39,7 @@ import numpy as np
 
 from ..core.block import KIND_PC, Block, listing
 from ..core.control_records import ControlPoint, ControlTests
-from ..core.records import XYZ
+from ..core.records import as_xyz
 from ..errors import DataWarning, InputError
 from ..stats.distributions import baarda_delta0, snooping_critical_value
 from ..stats.normals import Estimate, Normals, residual_ss
@@ -54,9 +54,6 @@ MIN_REDUNDANCY = 1e-5  # below it a control coordinate cannot be tested (its err
 # more than this share of the tested points failing at once: a datum problem, not blunders
 DATUM_SHARE = 0.5
 
-
-def _xyz(v: np.ndarray) -> XYZ:
-    return float(v[0]), float(v[1]), float(v[2])
 
 
 
@@ -239,8 +236,8 @@ def _point(block: Block, obs: Observations, ctrl: dict[int, tuple[np.ndarray, np
     mdb = minimal_detectable_blunder(np.nan_to_num(r), np.nan_to_num(sd), s0,
                                      baarda_delta0(alpha0))
     mdb = np.where(np.isfinite(r), mdb, np.nan)
-    return ControlPoint(str(block.point_ids[pid]), _xyz(ctrl[pid][0]), _xyz(v), _xyz(r), w,
-                        _xyz(mdb), rounds)
+    return ControlPoint(str(block.point_ids[pid]), as_xyz(ctrl[pid][0]), as_xyz(v), as_xyz(r), w,
+                        as_xyz(mdb), rounds)
 
 
 def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float], fit: Fitted,

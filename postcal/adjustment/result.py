@@ -9,16 +9,13 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.block import Block
+from ..core.records import as_xyz
 from ..report.results import AdjustResult
 from .adjust import Observations, State, transformed_rows
 from .normals import Reduced
 
 __all__ = ["adjust_result"]
 
-
-def _xyz(v: np.ndarray) -> tuple[float, float, float]:
-    """X, Y, Z of a 3-vector as floats."""
-    return float(v[0]), float(v[1]), float(v[2])
 
 
 def adjust_result(block: Block, obs: Observations, state: State, red: Reduced, iterations: int,
@@ -39,9 +36,9 @@ def adjust_result(block: Block, obs: Observations, state: State, red: Reduced, i
     points[obs.point_ids] = X
     dof = red.normals.n_obs
     s0 = float(np.sqrt(max(red.normals.lPl, 0.0) / dof)) if dof > 0 else None
-    ctrl_res = {str(block.point_ids[p]): _xyz(np.where(np.isnan(sd), np.nan, points[p] - xyz))
+    ctrl_res = {str(block.point_ids[p]): as_xyz(np.where(np.isnan(sd), np.nan, points[p] - xyz))
                 for p, (xyz, sd) in ctrl.items()} if obs.datum == "control" else {}
-    errors = {str(block.point_ids[p]): _xyz(points[p] - xyz) for p, xyz in check.items()}
+    errors = {str(block.point_ids[p]): as_xyz(points[p] - xyz) for p, xyz in check.items()}
     counts = {"models": obs.n_models, "points": int(obs.point_ids.size),
               "rows": int(obs.rows.size), "control_points": len(ctrl),
               "check_points": len(check)}

@@ -14,13 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from .records import XYZ
+from .records import XYZ, as_xyz
 
 __all__ = ["ControlPoint", "ControlTests"]
 
-
-def _xyz(v: np.ndarray) -> XYZ:
-    return float(v[0]), float(v[1]), float(v[2])
 
 
 def _nan_list(v: XYZ) -> list[float | None]:
@@ -99,7 +96,7 @@ class ControlTests:
         out = []
         for p in self.rejected:
             i = index.get(p.point)
-            err = None if i is None else _xyz(points[i] - np.asarray(p.reference))
+            err = None if i is None else as_xyz(points[i] - np.asarray(p.reference))
             out.append(ControlPoint(p.point, p.reference, p.residual, p.redundancy,
                                     p.normalised_residual, p.mdb, p.round, err))
         return ControlTests(self.source, self.adjustment, self.alpha0, self.critical_w,

@@ -14,10 +14,13 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # for the annotation only: the records load no numpy
+    import numpy as np
 
 __all__ = ["Blunder", "ComponentsRecord", "GlobalTest", "ParameterResult", "Reliability",
-           "SolutionRecord", "SolverRecord", "Status", "parameters_from_dict"]
+           "SolutionRecord", "SolverRecord", "Status", "as_xyz", "parameters_from_dict"]
 
 XYZ = tuple[float, float, float]
 
@@ -163,11 +166,12 @@ class Blunder:
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> Blunder:
         a, b = d["models"]
-        return cls(str(d["point"]), (str(a), str(b)), _xyz(d["residual"]),
-                   float(d["normalised_residual"]), _xyz(d["redundancy"]), str(d["found_in"]))
+        return cls(str(d["point"]), (str(a), str(b)), as_xyz(d["residual"]),
+                   float(d["normalised_residual"]), as_xyz(d["redundancy"]), str(d["found_in"]))
 
 
-def _xyz(v: Sequence[float]) -> XYZ:
+def as_xyz(v: Sequence[float] | np.ndarray) -> XYZ:
+    """X, Y, Z of a 3-vector as floats."""
     return float(v[0]), float(v[1]), float(v[2])
 
 

@@ -17,17 +17,13 @@ from ..core.records import (
     GlobalTest,
     Reliability,
     SolverRecord,
+    as_xyz,
 )
 from ..core.records import ParameterResult as ParameterResult  # re-exported (postcal.ParameterResult)
 from ..stats.congruency import FTest
 from ..stats.normals import Estimate
 from .figure_data import compact_figures
 from .text import render_adjustment, render_solution, render_text
-
-
-def _xyz(v: np.ndarray) -> tuple[float, float, float]:
-    """X, Y, Z of a 3-vector as floats."""
-    return float(v[0]), float(v[1]), float(v[2])
 
 
 class ControlTestsRecord(Protocol):
@@ -241,7 +237,7 @@ class AdjustResult:
         if not self.check_errors:
             return None
         e = np.array(list(self.check_errors.values()))
-        return _xyz(np.sqrt(np.mean(e * e, axis=0)))
+        return as_xyz(np.sqrt(np.mean(e * e, axis=0)))
 
     def to_dict(self) -> dict[str, Any]:
         rmse = self.check_rmse
