@@ -105,3 +105,15 @@ def test_each_section_of_the_method_names_the_modules_that_implement_it():
         for block in found:
             for path in re.findall(r"`([^`]+)`", block):
                 assert (ROOT / path).is_file(), f"section {number}: {path} does not exist"
+
+
+def test_every_file_the_documents_name_exists():
+    """A path of the repository named in README.md or docs/ (tests/..., postcal/..., bench/...,
+    samples/...) is a file that exists: the documents move with the code."""
+    pattern = re.compile(r"\b((?:tests|postcal|bench|samples)/[\w/.-]+\.(?:py|csv|yaml|json))\b")
+    missing = []
+    for doc in [ROOT / "README.md", *sorted(DOCS.glob("*.md"))]:
+        for path in pattern.findall(doc.read_text(encoding="utf-8")):
+            if not (ROOT / path).exists():
+                missing.append(f"{doc.name}: {path}")
+    assert not missing, "\n".join(missing)
