@@ -75,11 +75,17 @@ def one(args: tuple) -> dict:
     truth = sim.truth["parameters"]
     est = {p.name: (p.value, p.sigma, true_value(p.name, truth)) for p in r.block.parameters
            if p.status.is_unknown}
+    return outcome(r, est, clean.adjustment.check_rmse, seconds)
+
+
+def outcome(r, est: dict, ref_rmse, seconds: float) -> dict:
+    """What one seeded run gives the summary: the estimates with sd and truth, rejections, the
+    check-point RMSE after correction and of the reference, the block's variance components."""
     rec = (r.variance_components or {}).get("block")
     vc = rec.to_dict() if rec is not None else {}
     return {"est": est, "rejected": len(r.blunders), "pairs": r.counts["pairs_same_strip"]
-            + r.counts["pairs_cross_strip"], "ratio": np.array(r.adjustment_after.check_rmse),
-            "ref": np.array(clean.adjustment.check_rmse), "seconds": seconds,
+            + r.counts["pairs_cross_strip"], "after": np.array(r.adjustment_after.check_rmse),
+            "ref": np.array(ref_rmse), "seconds": seconds,
             "image_sd_mm": vc.get("image_sd_mm"), "sd_xy_m": vc.get("sd_xy_m"),
             "sd_z_m": vc.get("sd_z_m")}
 
@@ -116,7 +122,7 @@ def main() -> None:
     rej = sum(r["rejected"] for r in rows)
     pairs = sum(r["pairs"] for r in rows)
     print(f"good tie pairs rejected: {rej} of {pairs} ({100 * rej / pairs:.2f} %)")
-    after = np.sqrt(np.mean([r["ratio"] ** 2 for r in rows], axis=0))
+    after = np.sqrt(np.mean([r["after"] ** 2 for r in rows], axis=0))
     ref = np.sqrt(np.mean([r["ref"] ** 2 for r in rows], axis=0))
     print("check-point RMSE after / without systematic errors (x y z): "
           + " ".join(f"{v:.2f}" for v in after / ref))

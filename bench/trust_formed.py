@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from trust import outcome  # bench/ is the script's folder: python bench/trust_formed.py
 
 ROOT = Path(__file__).resolve().parent.parent
 PIXEL = 0.01  # mm
@@ -59,12 +60,7 @@ def measurements(spec, rng_seed: int, systematic: bool = True):
     from postcal import simulation
 
     lay = simulation.photo_layout(spec, np.random.default_rng(spec.seed))
-    f, half = spec.flight.focal_length, spec.flight.format / 2 - 3.0
-    ip, jp = (a.ravel() for a in np.meshgrid(np.arange(len(lay.photo_ids)),
-                                             np.arange(len(lay.point_ids)), indexing="ij"))
-    xy = simulation.project(lay.C[ip], lay.R[ip], lay.P[jp], f)
-    seen = (np.abs(xy) < half).all(axis=1)
-    ip, jp, true = ip[seen], jp[seen], xy[seen]
+    ip, jp, true = simulation.photo_measurements(spec, lay)
     noise = np.random.default_rng(rng_seed).normal(0, spec.errors.noise / 1000, true.shape)
     random = true + noise
     meas = random + (simulation.image_errors(true, spec.errors, spec.x_node, spec.y_node)
@@ -189,13 +185,7 @@ def one(args: tuple) -> dict:
     ref = adjust_block(clean, ctrl_c, cfg)
     est = {p.name: (p.value, p.sigma, true_value(p.name, truth)) for p in r.block.parameters
            if p.status.is_unknown and true_value(p.name, truth) is not None}
-    rec = (r.variance_components or {}).get("block")
-    vc = rec.to_dict() if rec is not None else {}
-    return {"est": est, "rejected": len(r.blunders), "pairs": r.counts["pairs_same_strip"]
-            + r.counts["pairs_cross_strip"], "after": np.array(r.adjustment_after.check_rmse),
-            "ref": np.array(ref.check_rmse), "seconds": seconds,
-            "image_sd_mm": vc.get("image_sd_mm"), "sd_xy_m": vc.get("sd_xy_m"),
-            "sd_z_m": vc.get("sd_z_m")}
+    return outcome(r, est, ref.check_rmse, seconds)
 
 
 def main() -> None:

@@ -36,8 +36,10 @@ from .photos import (
     Points,
     SimSpec,
     Simulation,
+    flight_of,
     image_errors,
     photo_layout,
+    photo_measurements,
     postcal_yaml,
     similarity_fit,
     simulate,
@@ -46,6 +48,6 @@ from .photos import (
 
 __all__ = ["RO", "BlockSpec", "FlightPlan", "Formation", "ImageErrors", "Layout", "Points", "SimSpec",
            "Simulation", "bundle_rotvecs", "coplanarity", "coplanarity_jacobian", "deform_model",
-           "image_errors", "intersect", "photo_layout", "postcal_yaml", "project",
+           "flight_of", "image_errors", "intersect", "photo_layout", "photo_measurements", "postcal_yaml", "project",
            "relative_orientation", "ro_errors", "similarity_fit", "simulate", "simulate_block",
            "spec_from_mapping", "truth_document"]

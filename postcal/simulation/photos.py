@@ -37,6 +37,7 @@ from ..core.block import Control
 from ..core.parameters import RO_NAMES, UM_PER_MM, FloatArray, lagrange_rows, row_positions
 from ..core.rotations import rodrigues, similarity
 from ..errors import InputError
+from ..formation.inputs import Flight
 from ..formation.orientation import intersect, project, relative_orientation, ro_errors
 from ..io.block import block_from_table
 from ..report.results import AdjustResult
@@ -349,6 +350,28 @@ class _Measured(NamedTuple):
     ml: np.ndarray  # measured: with the systematic errors too
     mr: np.ndarray
     blunder: np.ndarray  # (n,) bool: a blunder in one of the four coordinates
+
+
+def photo_measurements(spec: SimSpec, lay: Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One exact measurement per (photo, point) inside the format (3 mm from its edge), as an
+    image matcher gives them: photo and point indices into ``lay`` and image x, y in mm, photo
+    by photo, points in their order (no noise, no systematic errors)."""
+    ip, jp = (a.ravel() for a in np.meshgrid(np.arange(len(lay.photo_ids)),
+                                             np.arange(len(lay.point_ids)), indexing="ij"))
+    xy = project(lay.C[ip], lay.R[ip], lay.P[jp], spec.flight.focal_length)
+    seen = (np.abs(xy) < spec.flight.format / 2 - 3.0).all(axis=1)
+    return ip[seen], jp[seen], xy[seen]
+
+
+def flight_of(lay: Layout) -> Flight:
+    """The flight of ``lay`` as postcal form reads it: each strip's photos in flight order (the
+    left photo of its first model, then every right photo) and the projection centres."""
+    strips = sorted({m[0] for m in lay.models})
+    order = tuple((f"S{s + 1}", tuple(lay.photo_ids[i] for i in
+                                      [m[1] for m in lay.models if m[0] == s][:1]
+                                      + [m[2] for m in lay.models if m[0] == s]))
+                  for s in strips)
+    return Flight("f", order, {p: c for p, c in zip(lay.photo_ids, lay.C)})
 
 
 def _measure(spec: SimSpec, lay: Layout, rng: np.random.Generator) -> _Measured:

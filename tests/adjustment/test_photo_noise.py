@@ -27,19 +27,11 @@ def formed():
     spec = replace(spec, flight=replace(spec.flight, strips=2, photos=3),
                    points=replace(spec.points, pass_points=1))
     lay = simulation.photo_layout(spec, np.random.default_rng(spec.seed))
-    ip, jp = (a.ravel() for a in np.meshgrid(np.arange(len(lay.photo_ids)),
-                                             np.arange(len(lay.point_ids)), indexing="ij"))
-    xy = simulation.project(lay.C[ip], lay.R[ip], lay.P[jp], F)
-    seen = (np.abs(xy) < spec.flight.format / 2 - 3.0).all(axis=1)
-    ip, jp, xy = ip[seen], jp[seen], xy[seen]
+    ip, jp, xy = simulation.photo_measurements(spec, lay)
     meas = inputs.Measurements("m", np.array(lay.photo_ids, dtype=object)[ip],
                              np.array(lay.point_ids, dtype=object)[jp], xy,
                              np.full(ip.size, 0.003), np.arange(ip.size) + 2)
-    strips = tuple((f"S{s + 1}", tuple(lay.photo_ids[i] for i in
-                                       [m[1] for m in lay.models if m[0] == s][:1]
-                                       + [m[2] for m in lay.models if m[0] == s]))
-                   for s in range(2))  # in flight order (the second strip flown back)
-    flight = inputs.Flight("f", strips, {p: c for p, c in zip(lay.photo_ids, lay.C)})
+    flight = simulation.flight_of(lay)  # in flight order (the second strip flown back)
     camera = InteriorOrientation("c", F)
     settings = form.FormSettings(snooping=False)
     result = form.form_block(meas, camera, flight, settings)

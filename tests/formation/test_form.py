@@ -56,12 +56,7 @@ def _simulated(spec: simulation.SimSpec, radial: float = 0.0, blunders: float = 
     ``radial`` (mm^-2) and y blunders of 50 um in a share ``blunders`` of the measurements."""
     sim = simulation.simulate(spec)
     lay = simulation.photo_layout(spec, np.random.default_rng(spec.seed))  # the simulator's photos
-    f, half = spec.flight.focal_length, spec.flight.format / 2 - 3.0
-    ip, jp = (a.ravel() for a in np.meshgrid(np.arange(len(lay.photo_ids)),
-                                             np.arange(len(lay.point_ids)), indexing="ij"))
-    xy = simulation.project(lay.C[ip], lay.R[ip], lay.P[jp], f)
-    seen = (np.abs(xy) < half).all(axis=1)
-    ip, jp, xy = ip[seen], jp[seen], xy[seen]
+    ip, jp, xy = simulation.photo_measurements(spec, lay)
     rng = np.random.default_rng(spec.seed + 100)
     xy = xy + simulation.image_errors(xy, spec.errors, spec.x_node, spec.y_node)
     xy = xy + rng.normal(0, spec.errors.noise / 1000, xy.shape)

@@ -37,20 +37,12 @@ def _formed(seed: int):
     spec = _spec(seed)
     sim = simulation.simulate(spec)
     lay = simulation.photo_layout(spec, np.random.default_rng(spec.seed))
-    ip, jp = (a.ravel() for a in np.meshgrid(np.arange(len(lay.photo_ids)),
-                                             np.arange(len(lay.point_ids)), indexing="ij"))
-    xy = simulation.project(lay.C[ip], lay.R[ip], lay.P[jp], F)
-    seen = (np.abs(xy) < spec.flight.format / 2 - 3.0).all(axis=1)
-    ip, jp, xy = ip[seen], jp[seen], xy[seen]
+    ip, jp, xy = simulation.photo_measurements(spec, lay)
     xy = xy + np.random.default_rng(seed + 100).normal(0, SD, xy.shape)
     meas = inputs.Measurements("m", np.array(lay.photo_ids, dtype=object)[ip],
                              np.array(lay.point_ids, dtype=object)[jp], xy,
                              np.full(ip.size, SD), np.arange(ip.size) + 2)
-    strips = tuple((f"S{s + 1}", tuple(lay.photo_ids[i] for i in
-                                       [m[1] for m in lay.models if m[0] == s][:1]
-                                       + [m[2] for m in lay.models if m[0] == s]))
-                   for s in range(spec.flight.strips))
-    flight = inputs.Flight("f", strips, {p: c for p, c in zip(lay.photo_ids, lay.C)})
+    flight = simulation.flight_of(lay)
     kinds = {p: ("check" if r == "check" else "control") for p, r in zip(lay.point_ids, lay.role)
              if r != "tie"}
     result = form.form_block(meas, InteriorOrientation("c", F), flight, form.FormSettings(snooping=False),
