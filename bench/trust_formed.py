@@ -54,17 +54,17 @@ def spec_for(seed: int, strips: int, photos: int, noise: float, control: str = "
                    formation=replace(base.formation, ro_bias=(0.0,) * 5))
 
 
-def measurements(spec, rng_seed: int, systematic: bool = True):
+def measurements(spec, rng_seed: int):
     """One measurement per (photo, point) inside the format: (layout, table photo, point, x, y
-    in mm) with noise (and the systematic field), and the same without noise nor field."""
+    in mm) with noise and the systematic field, indices, those coordinates, and the same with the
+    noise alone."""
     from postcal import simulation
 
     lay = simulation.photo_layout(spec, np.random.default_rng(spec.seed))
     ip, jp, true = simulation.photo_measurements(spec, lay)
     noise = np.random.default_rng(rng_seed).normal(0, spec.errors.noise / 1000, true.shape)
     random = true + noise
-    meas = random + (simulation.image_errors(true, spec.errors, spec.x_node, spec.y_node)
-                     if systematic else 0.0)
+    meas = random + simulation.image_errors(true, spec.errors, spec.x_node, spec.y_node)
     table = pd.DataFrame({"photo": np.array(lay.photo_ids)[ip], "point": jp, "x": meas[:, 0],
                           "y": meas[:, 1]})
     return lay, table, ip, jp, meas, random
@@ -170,7 +170,7 @@ def one(args: tuple) -> dict:
     spec = spec_for(seed, strips, photos, noise, control, pass_points)
     sim = simulation.simulate(spec)  # its control table (and errors), and the truth of pa, pb
     lay, table, ip, jp, meas, random = measurements(spec, seed + 100)
-    _, clean_table, *_ = measurements(spec, seed + 100, systematic=False)
+    clean_table = table.assign(x=random[:, 0], y=random[:, 1])  # the same noise, no field
     truth = dict(sim.truth["parameters"])
     truth.update(ro_truth(spec, lay, ip, jp, meas, random))
     cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
@@ -183,8 +183,8 @@ def one(args: tuple) -> dict:
     r = postcal.solve(block, cfg, control=ctrl)
     seconds = time.perf_counter() - t
     ref = adjust_block(clean, ctrl_c, cfg)
-    est = {p.name: (p.value, p.sigma, true_value(p.name, truth)) for p in r.block.parameters
-           if p.status.is_unknown and true_value(p.name, truth) is not None}
+    est = {p.name: (p.value, p.sigma, t) for p in r.block.parameters
+           if p.status.is_unknown and (t := true_value(p.name, truth)) is not None}
     return outcome(r, est, ref.check_rmse, seconds)
 
 

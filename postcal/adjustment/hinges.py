@@ -26,11 +26,11 @@ import numpy as np
 
 from ..linalg.sparse import Factor
 from .adjust import Observations, State
+from .geometry_checks import COLLINEAR  # one rule for "the shared points lie on a line"
 from .normals import Reduced
 
 __all__ = ["HeldFactor", "hinge_modes", "hold_hinges"]
 
-COLLINEAR = 1e-3  # as postcal.adjustment.geometry_checks: s2 / s1 of the shared points below it: one line
 
 
 class HeldFactor(Factor):

@@ -47,7 +47,6 @@ def summary_of(report: dict[str, Any]) -> dict[str, Any]:
 
 
 
-FIRST = ["block", "status", "models", "tie_pairs", "sigma0"]
 RMS = [f"rms_{k}_{when}" for when in ("before", "after") for k in "xyz"]
 _P_ORDER = ("pa", "pb", "pd", "ps")
 

@@ -10,12 +10,6 @@ from .. import progress
 from ..core.parameters import parameterisation
 
 
-def _positive(ctx: click.Context, param: click.Parameter, value: float | None) -> float | None:
-    if value is not None and not value > 0:
-        raise click.BadParameter(f"must be positive, not {value}")
-    return value
-
-
 def _params(ctx: click.Context, param: click.Parameter,
             value: str | None) -> str | tuple[str, ...] | None:
     if value is None or value in ("auto", "paper"):

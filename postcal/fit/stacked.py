@@ -76,11 +76,6 @@ def axis_normals(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces) -> AxisNormals:
     return AxisNormals(N, n, lPl, count)
 
 
-def _rms(D: np.ndarray) -> tuple[float, float, float]:
-    if D.size == 0:
-        return (0.0, 0.0, 0.0)
-    x, y, z = (float(v) for v in np.sqrt(np.mean(D * D, axis=0)))
-    return (x, y, z)
 
 
 def estimate_fits(labels: list[str], fits: list[Fit], strips: list[tuple[str, ...]], rows: Rows,

@@ -87,13 +87,6 @@ def apriori(A: np.ndarray, P: np.ndarray | None = None, s: float = 1.0,
     return Apriori(Q, s, G, A_p - A @ G)
 
 
-def residual_covariance(A: np.ndarray, P: np.ndarray | None = None, s: float = 1.0) -> np.ndarray:
-    """K_v = s^2 (P^-1 - A Q A^T) (n x n: for small designs)."""
-    Q = cofactor(A, P)
-    Pinv = np.eye(A.shape[0]) if P is None else (np.diag(1 / P) if P.ndim == 1 else np.linalg.inv(P))
-    K: np.ndarray = s ** 2 * (Pinv - A @ Q @ A.T)
-    return K
-
 
 # --- power polynomials (the paper's section 2) -----------------------------------------------
 

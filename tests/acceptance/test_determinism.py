@@ -4,10 +4,10 @@ same files."""
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
+import sys
 
 import pytest
 
@@ -100,18 +100,37 @@ def test_byte_identical_outputs_and_figures_across_processes(work):
     assert [n for n in one if one[n] != two[n]] == []
 
 
-def test_parallel_drawing_gives_the_same_pngs(direct, tmp_path, monkeypatch):
-    import postcal.report.figures as F
-    import postcal.report.pool as pool
+PARALLEL = """
+import json, os, sys
+from pathlib import Path
+import postcal.report.figures as F
+import postcal.report.pool as pool
+os.cpu_count = lambda: 2  # two workers whatever the machine
+forked = []
+real = pool._forked
+pool._forked = lambda n, w: forked.append(n) or real(n, w)
+report = json.loads(Path(sys.argv[1]).read_text())
+out = Path(sys.argv[2])
+pool.PARALLEL_FROM = 10_000
+serial = F.render(report, out / "a", per_strip=True)
+pool.PARALLEL_FROM = 1
+parallel = F.render(report, out / "b", per_strip=True)
+assert forked, "the figures were not drawn by forked workers"
+assert [f.name for f in serial] == [f.name for f in parallel]
+assert [f.data for f in serial] == [f.data for f in parallel]
+for f in serial:
+    assert (out / "a" / f.name).read_bytes() == (out / "b" / f.name).read_bytes(), f.name
+print("same", len(serial))
+"""
 
-    report = json.loads((direct / "report.json").read_text())
+
+def test_parallel_drawing_gives_the_same_pngs(direct, tmp_path):
+    """The figures drawn by two forked workers are those drawn in the process, byte for byte.
+    In a process of its own: the pool forks only a process with one thread, and pytest's may
+    have more (the drawing would then stay serial and the test compare serial with serial)."""
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    monkeypatch.setattr(pool, "PARALLEL_FROM", 10_000)
-    serial = F.render(report, tmp_path / "a", per_strip=True)
-    monkeypatch.setattr(pool, "PARALLEL_FROM", 1)
-    parallel = F.render(report, tmp_path / "b", per_strip=True)
-    assert [f.name for f in serial] == [f.name for f in parallel]
-    assert [f.data for f in serial] == [f.data for f in parallel]
-    for f in serial:
-        assert (tmp_path / "a" / f.name).read_bytes() == (tmp_path / "b" / f.name).read_bytes(), f.name
+    p = subprocess.run([sys.executable, "-c", PARALLEL, str(direct / "report.json"), str(tmp_path)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split()[0] == "same" and int(p.stdout.split()[1]) > 1, p.stdout

@@ -41,13 +41,17 @@ def test_per_strip_figures_only_for_failing_strips_unless_asked(tmp_path, report
     from postcal.report.text import strip_flags
 
     report = {k: v for k, v in reports[50].items() if k != "adjustment"}  # as solve writes it
+    # more failing strips than the cap: ten rejected by the congruency test, in this order
+    failing = list(report["strips"])[::-5][:10]
+    report["congruency"] = {**(report.get("congruency") or {}), "rejected": failing}
     path = tmp_path / "r.json"
     path.write_text(json.dumps(report))
     r = run("-q", "report", path, "--out", tmp_path / "o")
     assert r.exit_code == 0, r.output
-    flagged = list(strip_flags(report))[:MAX_STRIP_FIGURES]
+    flagged = list(strip_flags(report))
+    assert flagged[:10] == failing and len(flagged) > MAX_STRIP_FIGURES
     made = sorted(p.name for p in (tmp_path / "o").glob("histograms_strip_*.png"))
-    assert made == sorted(f"histograms_strip_{s}.png" for s in flagged)
+    assert made == sorted(f"histograms_strip_{s}.png" for s in failing[:MAX_STRIP_FIGURES])
     four = {k: v for k, v in reports[4].items() if k != "adjustment"}
     path.write_text(json.dumps(four))
     r = run("-q", "report", path, "--out", tmp_path / "all", "--per-strip")

@@ -92,7 +92,9 @@ def test_cli_threads_option():
 
 
 def test_results_do_not_depend_on_the_thread_count(tmp_path):
-    """The same report with 1 and 2 BLAS threads (the default 1 is not a different answer)."""
+    """The same report with 1 and 2 BLAS threads (the default 1 is not a different answer), to the
+    promise of docs/validation.md ("BLAS threads": report numbers to 1e-6 relative): a blocked
+    kernel may sum in another order, so exact agreement depends on the machine."""
     from pathlib import Path
 
     from click.testing import CliRunner
@@ -111,9 +113,9 @@ def test_results_do_not_depend_on_the_thread_count(tmp_path):
     estimated = [name for name in a if a[name]["value"] is not None]
     assert estimated
     for name in estimated:
-        assert a[name]["value"] == pytest.approx(b[name]["value"], rel=1e-12, abs=1e-15), name
-        assert a[name]["sigma"] == pytest.approx(b[name]["sigma"], rel=1e-12), name
-    assert reports[0]["block"]["sigma0"] == pytest.approx(reports[1]["block"]["sigma0"], rel=1e-12)
+        assert a[name]["value"] == pytest.approx(b[name]["value"], rel=1e-6, abs=1e-15), name
+        assert a[name]["sigma"] == pytest.approx(b[name]["sigma"], rel=1e-6), name
+    assert reports[0]["block"]["sigma0"] == pytest.approx(reports[1]["block"]["sigma0"], rel=1e-6)
 
 
 @pytest.mark.parametrize(("env", "expected"), [(None, 1), ("2", 2)])

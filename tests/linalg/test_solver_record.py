@@ -1,5 +1,5 @@
-"""The solver record of report.json (postcal.linalg.factors, records.SolverRecord), the statistics
-adapter postcal.linalg.factors.inverse_blocks, and the progress lines (postcal.progress)."""
+"""The solver record of report.json (postcal.linalg.factors, records.SolverRecord) and the progress
+lines (postcal.progress)."""
 
 from __future__ import annotations
 
@@ -7,14 +7,13 @@ import io
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 import scipy.sparse as sp
 
 import postcal
 from postcal import progress
 from postcal.core.records import SolverRecord
-from postcal.linalg.factors import inverse_blocks, record_factorisation, recording
+from postcal.linalg.factors import record_factorisation, recording
 from postcal.linalg.sparse import factorize
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -49,17 +48,6 @@ def test_the_record_reads_back_and_says_what_ran() -> None:
     assert "no model system" in none.summary()
 
 
-def test_inverse_blocks_are_those_of_the_inverse() -> None:
-    n = 40
-    A = sp.random(n, n, density=0.1, random_state=4) + sp.identity(n)
-    N = sp.csc_matrix(A @ A.T + sp.identity(n))
-    lu = factorize(N)
-    starts = np.array([0, 7, 33])
-    got = inverse_blocks(lu, starts, 7)
-    inv = np.linalg.inv(N.toarray())
-    for k, s in enumerate(starts):
-        np.testing.assert_allclose(got[k], inv[s:s + 7, s:s + 7], rtol=1e-10, atol=1e-12)
-    assert got.shape == (3, 7, 7) and not np.allclose(got[0], got[1])
 
 
 class _Terminal(io.StringIO):

@@ -239,7 +239,9 @@ def test_rank_check_names_the_undetermined_unknowns(method, kind):
     try:
         f = sparse.factorize(N, method=method)
     except ordering.SingularError as exc:  # a pivot not positive at all
-        assert exc.unknowns.size == 0 or np.isin(exc.unknowns, bad).all()
+        # LAPACK always says which leading minor failed; the others name it when they can
+        assert exc.unknowns.size > 0 or method != "banded"
+        assert np.isin(exc.unknowns, bad).all()
         return
     # the deficient unknowns are named (after a near-zero pivot, elimination without pivoting
     # may spoil a later pivot too: it is named as well, as SuperLU did before)
