@@ -16,6 +16,10 @@ import os
 from collections.abc import Iterator
 
 ENV = "POSTCAL_THREADS"
+# the variables the BLAS and threading libraries read at load time (OpenBLAS, OpenMP, MKL,
+# Accelerate, numexpr): set before numpy is imported, by the CLI and for batch workers
+BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+            "NUMEXPR_NUM_THREADS")
 DEFAULT = 1
 MAX = 4096  # more threads than any machine has cores: a typing error (and beyond a C int)
 

@@ -24,10 +24,10 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.atomic import pid_alive
+from ..threads import BLAS_ENV
 from .jobs import Job
 
-WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-              "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
+WORKER_ENV = dict.fromkeys(BLAS_ENV, "1")  # one BLAS thread per worker: the workers are the parallelism
 
 
 def failed_row(job: Job, message: str, status: str = "failed") -> dict[str, Any]:

@@ -18,8 +18,8 @@ from typing import NoReturn
 import click
 
 from .. import __version__
+from ..threads import BLAS_ENV, blas_threads, requested
 from ..threads import ENV as THREADS_ENV
-from ..threads import blas_threads, requested
 from .errors import PREFIX, ComputationProblem, InputProblem, show_error
 
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
@@ -39,9 +39,6 @@ COMMANDS = {
 # and scipy's may load late): set before any import of numpy, they cover every library of this
 # process and reach the worker processes of postcal batch; threadpoolctl (postcal.threads) then
 # holds the limit for what was loaded before
-_BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-
-
 def _blas_env(threads: int | None) -> None:
     if threads is None:  # not parsed (e.g. help of the group itself)
         try:
@@ -49,7 +46,7 @@ def _blas_env(threads: int | None) -> None:
         except ValueError:
             return
     if threads > 0:
-        for name in _BLAS_ENV:
+        for name in BLAS_ENV:
             os.environ[name] = str(threads)
 
 
