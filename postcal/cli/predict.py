@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 
 import click
@@ -9,7 +10,9 @@ import click
 from ..actions import polynomial, resection
 from ..io.configfile import read_config
 from ..io.outputs import check_writable
+from ..report.prediction import render_polynomial
 from ..stats import accuracy
+from ..stats.accuracy import Point
 from .errors import InputProblem, user_errors
 from .options import (
     check_focal_length,
@@ -54,8 +57,10 @@ def predict_cmd() -> None:
     \b
     Examples:
       postcal predict block --sim samples/photo/sim.yaml
-      postcal predict resection --image-points samples/photo/image_points.csv --focal-length 152 \\
-          --height 1520
+      postcal predict polynomial --degree 3 --image-points samples/photo/scheme2.csv \\
+          --unmodelled-degree 4
+      postcal predict resection --image-points samples/photo/scheme2.csv --focal-length 152 \\
+          --height 1520 --unmodelled 1,x,y,xy,x2,y2,xy2,x2y,x3,y3
     """
 
 
@@ -76,6 +81,33 @@ def _terms(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
         raise click.BadParameter(str(exc)) from None
 
 
+AT_NUMBER = r"\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(mm)?\s*"
+
+
+def _points(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> list[Point]:
+    """``--at XI,ETA`` (normalised by c) or ``--at X,Ymm`` (in the unit of the image points)."""
+    out = []
+    for value in values:
+        m = re.fullmatch(AT_NUMBER + "," + AT_NUMBER, value)
+        if not m:
+            raise click.BadParameter(f"{value!r}: give two numbers, normalised (e.g. 1,1 or "
+                                     "0.5,-1) or in the unit of the image points with mm "
+                                     "(e.g. 90,90mm)")
+        mm = bool(m.group(2)) or bool(m.group(4))
+        if m.group(2) and not m.group(4):
+            raise click.BadParameter(f"{value!r}: mm on x only; give both numbers in mm "
+                                     "(90,45mm) or both normalised (1,0.5)")
+        out.append((float(m.group(1)), float(m.group(3)), not mm))
+    return out
+
+
+def at_opt(what: str) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    return click.option("--at", "at", multiple=True, callback=_points, metavar="X,Y",
+                        help=f"Also {what} at this point (formula (26)): normalised x/c, y/c "
+                             "(1,1 is the corner x = y = c) or with mm in the unit of the image "
+                             "points (90,45mm). Repeatable.")
+
+
 @predict_cmd.command("polynomial", short_help="Q_xi, D_v, G_u_xi of a fitted polynomial.")
 @click.option("--degree", type=click.IntRange(0, 8), required=True, help="Degree of the polynomial.")
 @image_points_opt("Input: CSV of points with columns x, y in any unit (they are "
@@ -83,19 +115,21 @@ def _terms(ctx: click.Context, param: click.Parameter, value: str | None) -> lis
 @click.option("--unmodelled", callback=_terms, help="Unmodelled terms, e.g. xy3,x2y2,x3y,x4,y4.")
 @click.option("--unmodelled-degree", type=click.IntRange(1, 10),
               help="All terms of this degree are the unmodelled ones.")
+@at_opt("give the dispersion and G_u_xi")
 @json_opt
 @force_opt
 @verbose_opt
 @quiet_opt
 def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, int]] | None,
-                   unmodelled_degree: int | None, json_path: str | None, force: bool, verbose: int,
-                   quiet: int) -> None:
-    """Q_xi, D_v and G_u_xi of a power polynomial fitted to the points (the paper's section 2).
+                   unmodelled_degree: int | None, at: list[Point], json_path: str | None,
+                   force: bool, verbose: int, quiet: int) -> None:
+    """Q_xi, D_v, K_V and G_u_xi of a power polynomial fitted to the points (the paper's
+    section 2), and with --at formula (26) at a point.
 
     \b
     Example:
-      postcal predict polynomial --degree 3 --image-points samples/photo/image_points.csv \\
-          --unmodelled xy3,x2y2,x3y,x4,y4
+      postcal predict polynomial --degree 3 --image-points samples/photo/scheme2.csv \\
+          --unmodelled xy3,x2y2,x3y,x4,y4 --at 1,1 --at 0.5,0
     """
     setup_logging(verbose, quiet)
     if unmodelled and unmodelled_degree:
@@ -104,8 +138,8 @@ def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, in
         check_writable(json_path, force, inputs=(points_path,))
         terms = unmodelled or ([(unmodelled_degree - j, j) for j in range(unmodelled_degree + 1)]
                                if unmodelled_degree else [])
-        pred = polynomial.run(points_path, degree, terms, json_path)
-    _result(accuracy.format_polynomial(pred) + "\n", json_path)
+        pred = polynomial.run(points_path, degree, terms, json_path, at)
+    _result(render_polynomial(pred.to_dict()) + "\n", json_path)
 
 
 @predict_cmd.command("resection", short_help="sd and correlations of one photo's orientation.")
@@ -117,30 +151,41 @@ def polynomial_cmd(degree: int, points_path: str, unmodelled: list[tuple[int, in
                    f"{HEIGHT_RANGE[1]:g}).")
 @click.option("--sd", type=click.FloatRange(*SD_RANGE), default=0.005, show_default=True,
               help=f"sd of an image coordinate in mm ({SD_RANGE[0]:g} to {SD_RANGE[1]:g}).")
+@click.option("--unmodelled", callback=_terms,
+              help="Systematic image errors the orientation does not model, as polynomial terms "
+                   "of x and y, e.g. 1,x,y,xy,x2,y2,xy2,x2y,x3,y3: prints G_xi_x and G_xi_y.")
+@at_opt("give the displacement each element absorbs (needs --unmodelled)")
 @config_opt
 @json_opt
 @force_opt
 @verbose_opt
 @quiet_opt
 def resection_cmd(points_path: str, focal_length: float, height: float, sd: float,
+                  unmodelled: list[tuple[int, int]] | None, at: list[Point],
                   config_path: str | None, json_path: str | None, force: bool, verbose: int,
                   quiet: int) -> None:
     """Covariance of the exterior orientation of one vertical photo: numerically and, for a
-    layout symmetric about both axes, by the closed form (13)-(15).
+    layout symmetric about both axes, by the closed form (13)-(15); its normalised form Q_xi
+    (14); with --unmodelled the share of each systematic image error each element absorbs
+    (G_xi_x, G_xi_y, the paper's (25)), with --at at a point (26).
 
-    Prints the sd (mm, display unit) and the correlations; --json has the covariance (m, rad).
-    --config is read only for display.angle_unit.
+    Prints the sd (mm, display unit), the correlations, Q_xi and the leakage tables; --json has
+    the covariance (m, rad) and the tables.  --config is read only for display.angle_unit.
 
     \b
     Example:
-      postcal predict resection --image-points samples/photo/image_points.csv --focal-length 152 \\
-          --height 1520
+      postcal predict resection --image-points samples/photo/scheme2.csv --focal-length 152 \\
+          --height 1520 --unmodelled 1,x,y,xy,x2,y2,xy2,x2y,x3,y3 --at 1,1
     """
     setup_logging(verbose, quiet)
+    if at and not unmodelled:
+        raise click.UsageError("--at gives the leakage at a point: give the unmodelled terms "
+                               "with --unmodelled too")
     with user_errors():
         cfg = read_config(config_path)
         check_writable(json_path, force, inputs=(points_path,))
-        result = resection.run(points_path, focal_length, height, sd, json_path)
+        result = resection.run(points_path, focal_length, height, sd, json_path,
+                               unmodelled or (), at)
     _result(result.summary(cfg.display.angle_unit) + "\n", json_path)
 
 

@@ -12,13 +12,12 @@ Used by ``postcal predict`` (polynomials, the resection of one photo, a block).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import numpy as np
 import scipy.linalg as sla
 
-from ..config import ANGLE_UNITS
 from ..errors import ComputationError
 
 
@@ -122,8 +121,31 @@ def polynomial_design(x: np.ndarray, y: np.ndarray, terms: list[tuple[int, int]]
     return A
 
 
+Point = tuple[float, float, bool]  # (u, v, normalised): --at XI,ETA (True) or X,Y in the points' unit
+
+
+@dataclass(frozen=True)
+class PolynomialAt:
+    """Formula (26) at one point (xi, eta): what each fitted term absorbs of each unmodelled one.
+
+    ``G[j, h] = G_u_xi[j, h] xi^k_j eta^l_j``: the part of term j in the fit of the unmodelled
+    term h, per unit d_h (the value of term h at x = y = c); ``absorbed`` is its sum over j,
+    ``residual`` = xi^k_h eta^l_h - absorbed, what remains of term h there.  ``D`` = a Q_xi a^T
+    with a the design row at the point: the dispersion of the fitted polynomial there (s = 1).
+    """
+
+    xi: float
+    eta: float
+    D: float
+    G: np.ndarray  # (terms, unmodelled)
+    absorbed: np.ndarray  # (unmodelled,)
+    residual: np.ndarray  # (unmodelled,)
+
+
 @dataclass(frozen=True)
 class PolynomialPrediction:
+    """The paper's section 2 for one point scheme: Q_xi (9), D_v (12), K_V (11), G_u_xi (25)."""
+
     terms: list[str]
     Q: np.ndarray  # Q_xi = (A_xi^T A_xi)^-1 in normalised coordinates
     Dv: float  # sum of all elements of Q_xi (dispersion at x = y = c, in units of s^2)
@@ -131,17 +153,63 @@ class PolynomialPrediction:
     unmodelled: list[str]
     G: np.ndarray  # (terms, unmodelled) G_u_xi = Q_xi A_xi^T A_p_xi
     residual_share: np.ndarray  # (points, unmodelled) A_p_xi - A_xi G
+    xi: np.ndarray  # (points,) x / c
+    eta: np.ndarray  # (points,) y / c
+    ids: tuple[str, ...] = ()  # point ids, for the K_V table
+    at: tuple[PolynomialAt, ...] = ()  # formula (26) at the points asked for
+
+    @property
+    def K_V(self) -> np.ndarray:
+        """(11) with s = 1: A_xi Q_xi A_xi^T (points x points), the covariance of the fitted
+        polynomial at the points (the paper's "residual deviations" V_1 = A dU_1)."""
+        A = polynomial_design(self.xi, self.eta, [parse_term(t) for t in self.terms])
+        K: np.ndarray = A @ self.Q @ A.T
+        return K
 
     def to_dict(self) -> dict[str, Any]:
         return {"terms": self.terms, "Q": self.Q.tolist(), "Dv": self.Dv, "c": self.c,
                 "unmodelled": self.unmodelled, "G": self.G.tolist(),
                 "G_column_sums": self.G.sum(axis=0).tolist(),
-                "residual_share": self.residual_share.tolist()}
+                "residual_share": self.residual_share.tolist(),
+                "points": {"id": list(self.ids), "xi": self.xi.tolist(), "eta": self.eta.tolist()},
+                "K_V": self.K_V.tolist(),
+                "at": [{"xi": a.xi, "eta": a.eta, "x": a.xi * self.c, "y": a.eta * self.c,
+                        "D": a.D, "G": named(a.G, self.terms, self.unmodelled),
+                        "absorbed": dict(zip(self.unmodelled, a.absorbed.tolist())),
+                        "residual": dict(zip(self.unmodelled, a.residual.tolist()))}
+                       for a in self.at]}
+
+
+def named(M: np.ndarray, rows: Sequence[str], cols: Sequence[str]) -> dict[str, dict[str, float]]:
+    """A matrix as {row: {column: value}}, for the JSON documents."""
+    return {r: dict(zip(cols, v)) for r, v in zip(rows, M.tolist())}
+
+
+def normalised_point(point: Point, c: float) -> tuple[float, float]:
+    """(xi, eta) of an ``--at`` point: as given when normalised, else divided by c."""
+    u, v, normalised = point
+    return (u, v) if normalised else (u / c, v / c)
+
+
+def polynomial_at(p: PolynomialPrediction, xi: float, eta: float) -> PolynomialAt:
+    """Formula (26), G_(jh)i = G_(jh) xi^k_j eta^l_j, at one normalised point."""
+    def row(names: Sequence[str]) -> np.ndarray:
+        exps = [parse_term(t) for t in names]
+        r: np.ndarray = polynomial_design(np.array([xi]), np.array([eta]), exps)[0] if exps \
+            else np.zeros(0)
+        return r
+
+    a = row(p.terms)
+    G = p.G * a[:, None]
+    absorbed = G.sum(axis=0)
+    return PolynomialAt(xi, eta, float(a @ p.Q @ a), G, absorbed, row(p.unmodelled) - absorbed)
 
 
 def predict_polynomial(x: np.ndarray, y: np.ndarray, degree: int,
-                       unmodelled: Sequence[tuple[int, int]] = ()) -> PolynomialPrediction:
-    """The paper's polynomial prediction: coordinates normalised by c = max |coordinate|."""
+                       unmodelled: Sequence[tuple[int, int]] = (), ids: Sequence[str] = (),
+                       at: Sequence[Point] = ()) -> PolynomialPrediction:
+    """The paper's polynomial prediction: coordinates normalised by c = max |coordinate|;
+    formula (26) at each point of ``at``."""
     c = float(max(np.abs(x).max(), np.abs(y).max()))
     if c == 0:
         raise ComputationError("all points are at the origin: nothing to normalise by")
@@ -153,79 +221,14 @@ def predict_polynomial(x: np.ndarray, y: np.ndarray, degree: int,
     A = polynomial_design(xi, eta, terms)
     Ap = polynomial_design(xi, eta, list(unmodelled)) if unmodelled else np.zeros((len(x), 0))
     pred = apriori(A, None, 1.0, Ap)
-    return PolynomialPrediction([term_name(*t) for t in terms], pred.Q, float(pred.Q.sum()), c,
-                                [term_name(*t) for t in unmodelled], cast(np.ndarray, pred.G),
-                                cast(np.ndarray, pred.residual_share))
-
-
-def format_polynomial(p: PolynomialPrediction) -> str:
-    w = 8
-    degree = max(sum(parse_term(t)) for t in p.terms)
-    lines = [f"[[Polynomial]] degree {degree}, {len(p.terms)} terms; coordinates normalised by "
-             f"c = {p.c:.6g}", "[[Q_xi]] (cofactors of the terms, unit weight 1)",
-             " " * 6 + "".join(f"{t:>{w}}" for t in p.terms)]
-    for t, row in zip(p.terms, p.Q):
-        lines.append(f"{t:<6}" + "".join(f"{v:>{w}.3f}" for v in row))
-    lines.append(f"D_v = sum of Q_xi = {p.Dv:.4f} s^2 (dispersion of the residual deviation at "
-                 "x = y = c)")
-    if p.unmodelled:
-        lines += ["", "[[G_u_xi]] (share of each unmodelled term absorbed by each term)",
-                  " " * 6 + "".join(f"{t:>{w}}" for t in p.unmodelled)]
-        for t, row in zip(p.terms, p.G):
-            lines.append(f"{t:<6}" + "".join(f"{v:>{w}.3f}" for v in row))
-        lines.append(f"{'sum':<6}" + "".join(f"{v:>{w}.3f}" for v in p.G.sum(axis=0)))
-        rms = np.sqrt((p.residual_share ** 2).mean(axis=0))
-        lines.append(f"{'rms v':<6}" + "".join(f"{v:>{w}.3f}" for v in rms)
-                     + "   (residual share A_p - A G at the points, RMS)")
-    return "\n".join(lines)
+    out = PolynomialPrediction([term_name(*t) for t in terms], pred.Q, float(pred.Q.sum()), c,
+                               [term_name(*t) for t in unmodelled], cast(np.ndarray, pred.G),
+                               cast(np.ndarray, pred.residual_share), xi, eta,
+                               tuple(str(i) for i in ids))
+    return replace(out, at=tuple(polynomial_at(out, *normalised_point(pt, c)) for pt in at))
 
 
 # --- resection of one vertical photo (the paper's (13)-(15)) ---------------------------------
-
-
-def format_resection(K: np.ndarray, n_points: int, f: float, H: float, sd_image: float,
-                     closed_difference: float | None, angle_unit: str = "mgon") -> str:
-    """The printed result of ``postcal predict resection``: sd in mm and the display unit and
-    the correlation matrix (dimensionless; |r| < 1e-9 is written 0).  The covariance itself, in
-    mixed SI units (m, rad), is in the JSON output.
-
-    Parameters
-    ----------
-    K : ndarray (6, 6)
-        Covariance of Xs, Ys, Zs (m), phi, omega, kappa (rad).
-    n_points : int
-    f, H, sd_image : float
-        Camera constant (mm), flying height (m), sd of an image coordinate (mm).
-    closed_difference : float or None
-        Largest relative difference of the closed form (13)-(15); None: not applicable.
-    angle_unit : str
-        Display unit of the angles.
-
-    Returns
-    -------
-    str
-    """
-    k = ANGLE_UNITS[angle_unit]
-    sd = np.sqrt(np.diag(K))
-    shown = [(1000 * v, "mm") if i < 3 else (k * v, angle_unit) for i, v in enumerate(sd)]
-    lines = [f"[[Resection]] {n_points} points, f = {f:g} mm, H = {H:g} m, image sd "
-             f"{sd_image * 1000:.1f} um", "  a priori sd:"]
-    lines.append("    " + ", ".join(f"{n} {v:.3g} {u}" for n, (v, u) in zip(EO_NAMES[:3], shown[:3])))
-    lines.append("    " + ", ".join(f"{n} {v:.3g} {u}" for n, (v, u) in zip(EO_NAMES[3:], shown[3:])))
-    C = K / np.outer(sd, sd)
-    C[np.abs(C) < 1e-9] = 0.0
-    lines.append("  correlations (dimensionless; the covariance in m and rad: --json):")
-    lines.append(f"  {'':<7}" + "".join(f"{n:>8}" for n in EO_NAMES))
-    for n, row in zip(EO_NAMES, C):
-        lines.append(f"  {n:<7}" + "".join(f"{v + 0.0:>8.3f}" for v in row))
-    if closed_difference is not None:
-        agree = closed_difference < 1e-9
-        lines.append(f"  closed form (13)-(15): {'agrees' if agree else 'DISAGREES'} with the "
-                     f"numerical inverse (largest relative difference {closed_difference:.2g})")
-    else:
-        lines.append("  closed form (13)-(15): not applicable (the layout is not symmetric about "
-                     "both axes)")
-    return "\n".join(lines)
 
 
 EO_NAMES = ("Xs", "Ys", "Zs", "phi", "omega", "kappa")
@@ -282,3 +285,81 @@ def is_symmetric_layout(x: np.ndarray, y: np.ndarray, tol: float = 1e-6) -> bool
     pts = {(round(a / tol), round(b / tol)) for a, b in zip(x, y)}
     return all(((round(-a / tol), round(b / tol)) in pts) and ((round(a / tol), round(-b / tol)) in pts)
                for a, b in zip(x, y))
+
+
+# --- the resection normalised: Q_xi (14), the leakage G_xi (25), (26) (docs/method.md 11) ------
+
+
+def image_scale(x: np.ndarray, y: np.ndarray) -> float:
+    """c = the largest |image coordinate| (mm), the paper's normalisation (10)."""
+    c = float(max(np.abs(x).max(), np.abs(y).max()))
+    if c == 0:
+        raise ComputationError("all points are at the principal point: nothing to normalise by")
+    return c
+
+
+def resection_scales(f: float, H: float, c: float) -> np.ndarray:
+    """The factors of (13), sqrt(lambda): H/f, H/f, H/c (m per mm) for Xs, Ys, Zs and f/c^2, f/c^2,
+    1/c (rad per mm) for phi, omega, kappa, so that K_u = s^2 diag(sqrt(lambda)) Q_xi
+    diag(sqrt(lambda))."""
+    return np.array([H / f, H / f, H / c, f / c ** 2, f / c ** 2, 1 / c])
+
+
+def normalised_resection_design(x: np.ndarray, y: np.ndarray, f: float, H: float,
+                                c: float) -> np.ndarray:
+    """A_xi = -A diag(sqrt(lambda)) (2n x 6, dimensionless): per point and element, the image
+    correction in units of c.  dx rows: 1, 0, xi, f^2/c^2 + xi^2, xi eta, eta; dy rows: 0, 1,
+    eta, xi eta, f^2/c^2 + eta^2, -xi (xi = x/c, eta = y/c).  The sign makes the constant error
+    +1 in Xs, as the paper prints it (docs/method.md section 11)."""
+    A: np.ndarray = -resection_design(x, y, f, H) * resection_scales(f, H, c)
+    return A
+
+
+def normalised_resection_cofactor(Q: np.ndarray, f: float, H: float, c: float) -> np.ndarray:
+    """Q_xi of (14): Q divided by sqrt(lambda_i lambda_j); dimensionless (unit weight: an image
+    coordinate of sd 1 mm for Q)."""
+    s = resection_scales(f, H, c)
+    Qx: np.ndarray = Q / np.outer(s, s)
+    return Qx
+
+
+@dataclass(frozen=True)
+class ResectionLeakage:
+    """G_xi_x and G_xi_y (25): the normalised orientation absorbed from each unmodelled image
+    error d_h x^k y^l / c^(k+l) in x, respectively in y (d_h = b_h c^(k+l), the error at
+    x = y = c).  Rows :data:`EO_NAMES`, columns ``terms``."""
+
+    terms: list[str]
+    c: float  # mm
+    f: float  # mm
+    H: float  # m
+    G_x: np.ndarray  # (6, terms), errors in x
+    G_y: np.ndarray  # (6, terms), errors in y
+
+    def at(self, xi: float, eta: float) -> dict[str, dict[str, np.ndarray]]:
+        """(26) for the resection at one normalised point: for errors in x and in y
+        (``"x"``, ``"y"``), the image displacement (dx, dy) each element absorbs there,
+        G_xi[j, h] A_xi[point, j], per unit d_h.  Summed over the elements it is the fitted
+        part of the error; at x = y = c the x part of a shift, a scale or a rotation is 1 or
+        1/2 whatever the sign convention."""
+        rows = normalised_resection_design(np.array([xi * self.c]), np.array([eta * self.c]),
+                                           self.f, self.H, self.c)  # (2, 6): dx, dy
+        return {axis: {coord: G * rows[i][:, None] for i, coord in enumerate(("dx", "dy"))}
+                for axis, G in (("x", self.G_x), ("y", self.G_y))}
+
+
+def resection_leakage(x: np.ndarray, y: np.ndarray, f: float, H: float,
+                      terms: Sequence[tuple[int, int]]) -> ResectionLeakage:
+    """G_xi = Q_xi A_xi^T A_p_xi (25) of a vertical photo, A_p_xi the unmodelled terms
+    xi^k eta^l in the x (respectively y) rows and zero in the other."""
+    c = image_scale(x, y)
+    A = normalised_resection_design(x, y, f, H, c)
+    Qx = cofactor(A)
+    n = x.size
+    P = polynomial_design(x / c, y / c, list(terms)) if terms else np.zeros((n, 0))
+    zero = np.zeros_like(P)
+    Gx: np.ndarray = Qx @ (A.T @ np.vstack([P, zero]))
+    Gy: np.ndarray = Qx @ (A.T @ np.vstack([zero, P]))
+    for G in (Gx, Gy):
+        G[np.abs(G) < 1e-12] = 0.0  # the zeros of a symmetric layout, without rounding noise
+    return ResectionLeakage([term_name(*t) for t in terms], c, f, H, Gx, Gy)
