@@ -210,3 +210,86 @@ def test_cli_block_leakage_units_and_every_parameter_of_the_schemes():
     header = " ".join(line for line in schemes.splitlines() if line.strip().startswith("rows"))
     for name in ("phi1", "kappa2", "pa1", "pa3", "pa13", "pb1", "pb2", "pb13"):
         assert f" {name} " in f" {header} ", name
+
+
+SAMPLES = __import__("pathlib").Path(__file__).resolve().parents[2] / "samples" / "photo"
+TEN = "1,x,y,xy,x2,y2,xy2,x2y,x3,y3"
+
+
+def _table(text, title):
+    """The rows of a printed matrix: {row name: [cells]}, from its title to the blank line."""
+    block = text.split(title, 1)[1].split("\n\n", 1)[0].splitlines()
+    start = next(i for i, line in enumerate(block) if line.split() and line.split()[0] == "1")
+    return block[start].split(), {r.split()[0]: r.split()[1:] for r in block[start + 1:] if r.strip()}
+
+
+def test_cli_resection_leakage_tables_and_json(tmp_path):
+    """The Done-when run: both tables printed in the paper's layout and in the JSON, named by
+    axis, element and term, with the paper's zeros."""
+    from ..reference import DM_G_XI_X, DM_G_XI_Y, DM_RESECTION_TERMS
+
+    out = tmp_path / "out.json"
+    r = run("predict", "resection", "--image-points", SAMPLES / "scheme2.csv", "--focal-length", 152,
+            "--height", 1520, "--unmodelled", TEN, "--json", out)
+    assert r.exit_code == 0, r.output
+    assert max(len(line) for line in r.stdout.splitlines()) <= 100
+    data = json.loads(out.read_text())
+    lk = data["leakage"]
+    assert lk["terms"] == list(DM_RESECTION_TERMS) and lk["elements"] == list(accuracy.EO_NAMES)
+    for axis, printed in (("x", DM_G_XI_X), ("y", DM_G_XI_Y)):
+        cols, rows = _table(r.stdout, f"[[G_xi_{axis}]]")
+        assert cols == list(DM_RESECTION_TERMS) and list(rows)[:6] == list(accuracy.EO_NAMES)
+        for i, e in enumerate(accuracy.EO_NAMES):
+            for j, t in enumerate(DM_RESECTION_TERMS):
+                zero = printed[i][j] == 0
+                assert (rows[e][j] == "0") == zero and (lk[axis][e][t] == 0) == zero, (axis, e, t)
+                assert float(rows[e][j]) == pytest.approx(lk[axis][e][t], abs=5e-4)
+        assert [float(v) for v in rows["sum"]] == pytest.approx(list(lk["sums"][axis].values()), abs=5e-4)
+    assert lk["x"]["Xs"]["1"] == pytest.approx(1) and lk["x"]["Zs"]["x"] == pytest.approx(0.5)
+    assert np.array(data["Q_xi"]).shape == (6, 6) and "[[Q_xi]] (14)" in r.stdout
+
+
+def test_cli_resection_at_a_point_normalised_or_mm(tmp_path):
+    """--at 1,1 and --at 90,90mm are the same point (c = 90 mm); the JSON names the coordinate
+    that absorbs; --at without --unmodelled and a malformed point are exit 2."""
+    base = ["predict", "resection", "--image-points", SAMPLES / "scheme2.csv", "--focal-length", 152,
+            "--height", 1520, "--unmodelled", "1,x,y"]
+    docs = []
+    for at in ("1,1", "90,90mm", "90mm,90mm"):
+        out = tmp_path / f"{len(docs)}.json"
+        r = run(*base, "--at", at, "--json", out)
+        assert r.exit_code == 0, r.output
+        docs.append(json.loads(out.read_text())["at"])
+    assert docs[0] == docs[1] == docs[2] and len(docs[0]) == 1
+    a = docs[0][0]
+    assert (a["xi"], a["eta"], a["x"], a["y"]) == (1, 1, 90, 90)
+    assert a["errors_in_x"]["dx"]["kappa"]["y"] == pytest.approx(0.5)  # the shear, half
+    assert a["errors_in_y"]["dy"]["kappa"]["x"] == pytest.approx(0.5)
+    assert a["errors_in_x"]["dy"]["kappa"]["y"] == pytest.approx(-0.5)  # the rotation moves y too
+    r = run(*base[:-2], "--at", "1,1")
+    assert r.exit_code == 2 and "--unmodelled" in r.output
+    for bad in ("1", "1,2,3", "1mm,2", "x,y"):
+        r = run(*base, "--at", bad)
+        assert r.exit_code == 2 and "--at" in r.output and "Traceback" not in r.output, bad
+
+
+def test_cli_polynomial_k_v_and_at(tmp_path):
+    """K_V (11) per point in the summary and whole in the JSON; --at gives (26) and the
+    dispersion there; at the corner (26) is G_u_xi itself."""
+    out = tmp_path / "p.json"
+    r = run("predict", "polynomial", "--degree", 3, "--image-points", SAMPLES / "scheme1.csv",
+            "--unmodelled-degree", 4, "--at", "1,1", "--at", "45,0mm", "--json", out)
+    assert r.exit_code == 0, r.output
+    data = json.loads(out.read_text())
+    K = np.array(data["K_V"])
+    assert K.shape == (16, 16) and np.trace(K) == pytest.approx(10)
+    assert data["points"]["id"] == [str(i) for i in range(1, 17)]
+    kv = r.stdout.split("[[K_V]]")[1].split("\n\n")[0].splitlines()[3:]
+    assert len(kv) == 16 and float(kv[0].split()[3]) == pytest.approx(K[0, 0], abs=5e-4)
+    corner, mid = data["at"]
+    assert (mid["xi"], mid["eta"]) == (0.5, 0.0) and corner["D"] == pytest.approx(data["Dv"])
+    G = np.array(data["G"])
+    for i, t in enumerate(data["terms"]):
+        assert [corner["G"][t][u] for u in data["unmodelled"]] == pytest.approx(G[i])
+    assert "[[At xi = 0.5, eta = 0]]" in r.stdout
+    assert max(len(line) for line in r.stdout.splitlines()) <= 100
