@@ -6,9 +6,8 @@ formula (26)) and ``resection`` (sd, correlations, Q_xi (14), G_xi_x and G_xi_y,
 
 from __future__ import annotations
 
-from typing import Any
-
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -108,8 +107,11 @@ def _cell(v: float, digits: int = 3) -> str:
     return f"{'0':>{CELL}}" if abs(v) < ZERO else f"{v + 0.0:>{CELL}.{digits}f}"
 
 
-def matrix(rows: Sequence[str], cols: Sequence[str], M: Sequence[Sequence[float]],
-           lead: int = 6, indent: str = "", extra: Sequence[tuple[str, Sequence[float]]] = ()) -> list[str]:
+Rows = Sequence[Sequence[float]] | np.ndarray
+
+
+def matrix(rows: Sequence[str], cols: Sequence[str], M: Rows, lead: int = 6, indent: str = "",
+           extra: Sequence[tuple[str, Sequence[float] | np.ndarray]] = ()) -> list[str]:
     """A labelled matrix (exact zeros as 0), the columns in blocks that fit :data:`WIDTH`;
     ``extra`` rows (a sum) follow the rows of each block."""
     per = max(1, (WIDTH - len(indent) - lead) // CELL)
