@@ -20,9 +20,10 @@ from ..stats import accuracy
 from ..stats.accuracy import EO_NAMES, Point, ResectionLeakage, named
 from .solve import PathLike
 
-NORMALISATION = ("Q_xi = Q / (s_i s_j), G_xi = -diag(1/s) G diag(c^-(k+l)), s = (H/f, H/f, H/c, "
-                 "f/c^2, f/c^2, 1/c): the elements in image mm at the distance c, the errors "
-                 "in units of their value at x = y = c (docs/method.md section 11)")
+NORMALISATION = ("Q_xi = Q / (l_i l_j), G_xi = -diag(1/l) G diag(c^-(k+l)), l = (H/f, H/f, H/c, "
+                 "f/c^2, f/c^2, 1/c) (the scales): each element as the image correction it makes "
+                 "(mm at the distance c), each error term in units of its value at x = y = c "
+                 "(docs/method.md section 11)")
 
 
 @dataclass(frozen=True)
