@@ -20,7 +20,7 @@ from ..stats import accuracy
 from ..stats.accuracy import EO_NAMES, Point, ResectionLeakage, named
 from .solve import PathLike
 
-NORMALISATION = ("Q_xi = Q / (l_i l_j), G_xi = -diag(1/l) G diag(c^-(k+l)), l = (H/f, H/f, H/c, "
+NORMALISATION = ("Q_xi = Q / (L_i L_j), G_xi = -diag(1/L) G diag(c^-(k+l)), L = (H/f, H/f, H/c, "
                  "f/c^2, f/c^2, 1/c) (the scales): each element as the image correction it makes "
                  "(mm at the distance c), each error term in units of its value at x = y = c "
                  "(docs/method.md section 11)")

@@ -194,7 +194,7 @@ def render_resection(rep: dict[str, Any], angle_unit: str = "mgon") -> str:
     Qx = np.asarray(rep["Q_xi"])
     Qx = np.where(np.abs(Qx) < 1e-12 * np.abs(Qx).max(), 0.0, Qx)
     lines += ["", f"[[Q_xi]] (14): normalised cofactors, c = {rep['c']:g} mm; K_u(i, j) = s^2 "
-                  "Q_xi(i, j) l_i l_j", "  with l = H/f, H/f, H/c, f/c^2, f/c^2, 1/c for Xs .. kappa"]
+                  "Q_xi(i, j) L_i L_j", "  with L = H/f, H/f, H/c, f/c^2, f/c^2, 1/c for Xs .. kappa"]
     lines += matrix(EO_NAMES, EO_NAMES, Qx, lead=8, indent="  ")
     lk = rep.get("leakage")
     if lk:

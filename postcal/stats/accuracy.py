@@ -299,15 +299,15 @@ def image_scale(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def resection_scales(f: float, H: float, c: float) -> np.ndarray:
-    """The factors of (13), sqrt(lambda): H/f, H/f, H/c (m per mm) for Xs, Ys, Zs and f/c^2, f/c^2,
-    1/c (rad per mm) for phi, omega, kappa, so that K_u = s^2 diag(sqrt(lambda)) Q_xi
-    diag(sqrt(lambda))."""
+    """The factors L of (13) (the square roots of its lambda): H/f, H/f, H/c (m per mm) for Xs,
+    Ys, Zs and f/c^2, f/c^2, 1/c (rad per mm) for phi, omega, kappa, so that
+    K_u = s^2 diag(L) Q_xi diag(L)."""
     return np.array([H / f, H / f, H / c, f / c ** 2, f / c ** 2, 1 / c])
 
 
 def normalised_resection_design(x: np.ndarray, y: np.ndarray, f: float, H: float,
                                 c: float) -> np.ndarray:
-    """A_xi = -A diag(sqrt(lambda)) (2n x 6, dimensionless): per point and element, the image
+    """A_xi = -A diag(L) (2n x 6, dimensionless): per point and element, the image
     correction in units of c.  dx rows: 1, 0, xi, f^2/c^2 + xi^2, xi eta, eta; dy rows: 0, 1,
     eta, xi eta, f^2/c^2 + eta^2, -xi (xi = x/c, eta = y/c).  The sign makes the constant error
     +1 in Xs, as the paper prints it (docs/method.md section 11)."""
@@ -316,7 +316,7 @@ def normalised_resection_design(x: np.ndarray, y: np.ndarray, f: float, H: float
 
 
 def normalised_resection_cofactor(Q: np.ndarray, f: float, H: float, c: float) -> np.ndarray:
-    """Q_xi of (14): Q divided by sqrt(lambda_i lambda_j); dimensionless (unit weight: an image
+    """Q_xi of (14): Q / (L_i L_j); dimensionless (unit weight: an image
     coordinate of sd 1 mm for Q)."""
     s = resection_scales(f, H, c)
     Qx: np.ndarray = Q / np.outer(s, s)
