@@ -153,6 +153,8 @@ DM_G_XI_Y_SUM = [1, -0.5, 0.5, -0.32, 0.54, 0.32, -0.25, -0.25, -0.42, 0.42]
 DM_DIFFERS = {
     # the border identity xi^2 eta^2 = xi^2 + eta^2 - 1 makes these exact: -1 and 1
     ("G_u_xi 2", "1", "x2y2"): -1.0, ("G_u_xi 2 sum", "sum", "x2y2"): 1.0,
+    # cross terms of x4 and y4 0.007 to 0.014 off the print (and so the paper's sums of its
+    # printed entries, 1.00 = -0.20 + 1.13 + 0.07): no layout we tried brings them to it
     ("G_u_xi 2", "1", "x4"): -0.0594, ("G_u_xi 2", "1", "y4"): -0.0594,
     ("G_u_xi 2", "x2", "y4"): -0.0690, ("G_u_xi 2", "y2", "x4"): -0.0690,
     ("G_u_xi 3", "x2", "x4"): 1.1227, ("G_u_xi 3", "y2", "y4"): 1.1227,
