@@ -1,139 +1,256 @@
-"""The free datum held on the block's own coordinates where the ties leave a hinge
-(docs/method.md section 6.6).
+"""The free datum held where the ties leave a hinge (docs/method.md section 6.6).
 
 Strips joined by tie points on one line (flat terrain, one row of points in the sidelap) can
 turn about that line: the free datum (the first model held fixed) does not fix that turn, and
-the data determine it only through the noise (a 2-strip block of the model-level simulator
-turned its second strip by 0.036 rad, the Gauss-Newton steps shrank by a factor 0.64 per
-iteration and stopped at 20).  Since the block file is in the ground frame already, the turn is
-held at the block's own coordinates: for every hinge a linear condition c^T dm = 0 on the model
-increments (c the turn of the far side of the line: dw_k = a, dt_k = a x (p_k - q) for its
-models k, a the line's direction, q a point on it, p_k the model's position), imposed on the
-reduced model system S by
+the data determine it only through the noise.  The junction is a hinge: an edge of the graph of
+the strips that is a bridge (the strips fall apart without it) and whose shared points, the
+projection centres aside, lie on one line.  Its far side is the part without the first model.
 
-    S_c^-1 = S^-1 - S^-1 C (C^T S^-1 C)^-1 C^T S^-1,
+Each hinge is held by its own angle, at the block's own coordinates: one model of the far side
+next to the line (the one nearest the middle of the line) keeps its roll about the line,
 
-which the factor of S gives with one solve per hinge (:class:`HeldFactor`).  Everything that
-solves with the factor (the steps, the normal equations of the deformation, the redundancy
-numbers of the control) sees the held system.
+    a^T dw_k = 0,                                                              (1)
+
+a the line's direction and dw_k the rotation increment of model k.  The condition is local (one
+model's three rotation unknowns), so it is imposed exactly on the reduced model system S without
+touching its sparsity: with Pi_k = I - q q^T (q = a on the rotation unknowns of model k, 0
+elsewhere; several conditions on one model orthonormalised),
+
+    S' = Pi S Pi + s0 q q^T,     x = Pi S'^-1 Pi b,
+
+which is the solution of S x = b on (1) (s0 a pivot of the size of the model's own rotation
+diagonal keeps S' positive definite; the held direction takes no part in Pi S Pi).  Nothing is
+solved per hinge and the factor of S' is as well conditioned as a block without hinges.
+
+Why the angle and not the turn of the whole far side (the condition before 0.3): that turn mixes
+the shifts of the far side (metres, times their distance from the line) with its rotations
+(radians), so holding it held the far side's mean shift along the turn and let the far side roll
+about its own middle; a 100-strip block then rolled up by 0.6 rad in its plain adjustment, and
+the held solve through the factor of S itself cancelled (S is nearly singular along the turns).
+Measured against that condition where it converged (docs/validation.md section 7): the same
+scatter and bias of every parameter over 12 seeds of 16 strips, estimates within 0.13 of their sd
+on single blocks.
 """
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from ..linalg.sparse import Factor
-from .adjust import Observations, State
+from .adjust import Observations, initial_state
 from .geometry_checks import COLLINEAR  # one rule for "the shared points lie on a line"
-from .normals import Reduced
 
-__all__ = ["HeldFactor", "hinge_modes", "hold_hinges"]
-
+__all__ = ["Hinge", "HeldFactor", "Hold", "find_hinges", "hold_for"]
 
 
-class HeldFactor(Factor):
-    """A factor of S with linear conditions C^T x = 0 on its solutions (S_c^-1 above)."""
+@dataclass(frozen=True)
+class Hinge:
+    """A junction of two strips (local strip numbers) that can turn about its line."""
 
-    def __init__(self, base: Factor, C: np.ndarray) -> None:
-        super().__init__(base.ordering, base._diag, base.pivots(), base.solve)
-        self._base = base
-        self._SC = base.solve(C)  # S^-1 C (n, h)
-        self._G = np.linalg.inv(C.T @ self._SC)  # (C^T S^-1 C)^-1
-        self._C = C
-
-    def solve(self, B: np.ndarray) -> np.ndarray:
-        X = self._base.solve(B)
-        corr = self._SC @ (self._G @ (self._C.T @ X))
-        out: np.ndarray = X - (corr if X.ndim == 2 else corr.ravel())
-        return out
-
-    def quadratic(self, B: np.ndarray) -> np.ndarray:
-        B = np.asarray(B, dtype=float)
-        Q = self._base.quadratic(B)
-        W = self._SC.T @ B  # C^T S^-1 B
-        out: np.ndarray = Q - W.T @ self._G @ W
-        sym: np.ndarray = 0.5 * (out + out.T)
-        return sym
+    near: int  # the strip on the side of the first model
+    far: int  # the strip beyond the line
+    direction: np.ndarray  # (3,) unit vector along the line
+    point: np.ndarray  # (3,) a point on it (the middle of the shared points, centred frame), m
+    far_side: np.ndarray  # (M,) bool: the models beyond the line
+    holder: int  # the far-side model whose roll about the line is held
+    n_points: int  # the shared points on the line
 
 
-def hinge_modes(obs: Observations, state: State) -> np.ndarray:
-    """(7 M or 12 M, h) the turn of the far side of every hinge in the model unknowns.
-
-    Two strips are hinged where the points they share (projection centres aside) lie on one
-    line and the strips joined through them fall apart without it (a bridge of the graph of
-    the strips); the far side is the part without the first model (the free datum's fixed one).
-    """
-    M, nm = obs.n_models, obs.n_model_unknowns
-    assert obs.strip is not None and obs.ground is not None
+def find_hinges(obs: Observations) -> list[Hinge]:
+    """The hinges of a free datum, found on the block's own coordinates (the start of every
+    iteration: the datum stays the same while the adjustment moves)."""
+    if obs.datum != "free" or obs.strip is None or obs.ground is None:
+        return []
     strip, ground = obs.strip, obs.ground
-    # the strips of each point: (point, strip) once each, and the strip pairs of a point
+    state = initial_state(obs)
+    # (point, strip) once each, for the ground points seen in two strips or more
     ps = np.unique(np.column_stack([obs.point[ground], strip[obs.model[ground]]]), axis=0)
     n_of = np.bincount(ps[:, 0], minlength=obs.point_ids.size)[ps[:, 0]]
-    ps = ps[n_of >= 2]  # the points of two strips or more (sorted by point)
-    n_of = n_of[n_of >= 2]
-    two = ps[n_of == 2].reshape(-1, 2, 2)  # the common case: a point of two strips
-    shared: dict[tuple[int, int], list[int]] = {}
-    keys, inverse = np.unique(two[:, :, 1], axis=0, return_inverse=True)
-    for g, (s, t) in enumerate(keys.tolist()):
-        shared[(s, t)] = two[inverse.ravel() == g, 0, 0].tolist()
-    more = ps[n_of > 2]
-    for p in np.unique(more[:, 0]).tolist():  # points of three strips or more, rare
-        ts = more[more[:, 0] == p, 1].tolist()
-        for i in range(len(ts)):
-            for j in range(i + 1, len(ts)):
-                shared.setdefault((ts[i], ts[j]), []).append(p)
-    edges = set(shared)
-    modes = []
-    sides: set[bytes] = set()  # the far sides already held
+    ps = ps[n_of >= 2]
+    pairs, owners = _strip_pairs(ps)
+    if not pairs:
+        return []
+    n_strips = int(strip.max()) + 1
+    root = int(strip[0])
+    parent, entry, leave, low = _dfs(n_strips, pairs, root)
+    out = []
     pos = state.c + state.t  # (M, 3) position of each model
-    for (s, t), mine in shared.items():
-        if len(mine) < 2:
-            continue
+    for (s, t), mine in zip(pairs, owners):
+        child = t if parent[t] == s else s if parent[s] == t else -1
+        if child < 0 or len(mine) < 2 or low[child] <= entry[parent[child]]:
+            continue  # not a tree edge, one point, or the strips are joined elsewhere as well
         X = state.X[np.asarray(mine)]
         d = X - X.mean(axis=0)
         _, sv, vt = np.linalg.svd(d, full_matrices=False)
         if sv[0] <= 0 or (sv.size > 1 and sv[1] > COLLINEAR * sv[0]):
             continue
-        near = _reachable(int(strip[0]), edges - {(s, t)})
-        if s in near and t in near:
-            continue  # the strips are joined elsewhere as well: no hinge
-        far = ~np.isin(strip, list(near))
-        if far.tobytes() in sides or not far.any():
-            continue
-        sides.add(far.tobytes())
-        a, q = vt[0], X.mean(axis=0)  # the line: its direction and a point on it
-        e = np.zeros((M, nm))
-        e[far, :3] = np.cross(a, pos[far] - q)
-        e[far, 3:6] = a
-        modes.append(e.ravel())
-    return np.column_stack(modes) if modes else np.zeros((nm * M, 0))
+        inside = (entry[strip] >= entry[child]) & (entry[strip] <= leave[child])  # the subtree
+        a, q = vt[0], X.mean(axis=0)
+        on_line = np.isin(obs.point, np.asarray(mine)) & ground & inside[obs.model]
+        cand = np.unique(obs.model[on_line])
+        holder = int(cand[np.argmin(np.linalg.norm(pos[cand] - q, axis=1))])
+        out.append(Hinge(parent[child], child, a, q, inside, holder, len(mine)))
+    return out
 
 
-def _reachable(start: int, edges: set[tuple[int, int]]) -> set[int]:
-    """The strips joined to ``start`` by ``edges`` (pairs of strips)."""
-    seen, todo = {start}, [start]
-    while todo:
-        u = todo.pop()
-        for a, b in edges:
-            for x, y in ((a, b), (b, a)):
-                if x == u and y not in seen:
-                    seen.add(y)
-                    todo.append(y)
-    return seen
+def _strip_pairs(ps: np.ndarray) -> tuple[list[tuple[int, int]], list[list[int]]]:
+    """The pairs of strips that share ground points, and those points: from (point, strip)
+    rows sorted by point."""
+    pts, start = np.unique(ps[:, 0], return_index=True)
+    stop = np.append(start[1:], ps.shape[0])
+    shared: dict[tuple[int, int], list[int]] = {}
+    two = (stop - start) == 2  # the common case, vectorised
+    a, b = ps[start[two], 1], ps[start[two] + 1, 1]
+    key = np.column_stack([np.minimum(a, b), np.maximum(a, b)])
+    keys, inverse = np.unique(key, axis=0, return_inverse=True)
+    order = np.argsort(inverse.ravel(), kind="stable")
+    bounds = np.searchsorted(inverse.ravel()[order], np.arange(keys.shape[0] + 1))
+    for g, (s, t) in enumerate(keys.tolist()):
+        shared[(s, t)] = pts[two][order[bounds[g]:bounds[g + 1]]].tolist()
+    for i in np.flatnonzero(~two):  # points of three strips or more, rare
+        ts = sorted(ps[start[i]:stop[i], 1].tolist())
+        for x in range(len(ts)):
+            for y in range(x + 1, len(ts)):
+                shared.setdefault((ts[x], ts[y]), []).append(int(pts[i]))
+    pairs = sorted(shared)
+    return pairs, [shared[p] for p in pairs]
 
 
-def hold_hinges(obs: Observations, state: State, red: Reduced) -> Reduced:
-    """``red`` with every hinge of a free datum held at the block's own coordinates (its factor
-    a :class:`HeldFactor`; each held turn is a datum condition, not an unknown: one observation
-    less is subtracted from the redundancy per hinge)."""
-    if obs.datum != "free" or red.free.size == 0 or obs.strip is None:
-        return red
-    E = hinge_modes(obs, state)
-    if E.shape[1] == 0:
-        return red
-    C = E[red.free]
-    # the turns scaled to a common size (the shifts in metres, the rotations in radians)
-    C = C / np.linalg.norm(C, axis=0)
-    return replace(red, lu=HeldFactor(red.lu, C), n_obs=red.n_obs + C.shape[1])
+def _dfs(n: int, pairs: list[tuple[int, int]], root: int
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Parent, entry number, last entry number of the subtree and low link of every strip in a
+    depth-first tree of the strip graph from ``root`` (iterative; strips not reached: entry -1).
+    The tree edge (parent[v], v) is a bridge where low[v] > entry[parent[v]] (Tarjan)."""
+    adj: list[list[int]] = [[] for _ in range(n)]
+    for s, t in pairs:
+        adj[s].append(t)
+        adj[t].append(s)
+    parent = np.full(n, -1)
+    entry = np.full(n, -1)
+    leave = np.full(n, -1)
+    low = np.full(n, -1)
+    clock = 0
+    entry[root] = low[root] = clock
+    stack = [(root, iter(adj[root]))]
+    while stack:
+        u, it = stack[-1]
+        for v in it:
+            if entry[v] < 0:
+                clock += 1
+                entry[v] = low[v] = clock
+                parent[v] = u
+                stack.append((v, iter(adj[v])))
+                break
+            if v != parent[u]:
+                low[u] = min(low[u], entry[v])
+        else:
+            leave[u] = clock
+            stack.pop()
+            if stack:
+                p = stack[-1][0]
+                low[p] = min(low[p], low[u])
+    return parent, entry, leave, low
+
+
+@dataclass(frozen=True)
+class Hold:
+    """The conditions (1) of every hinge on the free model unknowns: for each held model its
+    projector Pi_k and its fill s0 Q Q^T (nm x nm), and where its unknowns start."""
+
+    hinges: tuple[Hinge, ...]
+    models: np.ndarray  # (H,) local model of each held block
+    start: np.ndarray  # (H,) first free unknown of each held model
+    Q: tuple[np.ndarray, ...]  # (nm, c) orthonormal condition vectors of each held model
+    nm: int
+
+    @property
+    def count(self) -> int:
+        """Conditions imposed (one per hinge)."""
+        return len(self.hinges)
+
+    def projectors(self) -> np.ndarray:
+        """(H, nm, nm) Pi_k = I - Q Q^T."""
+        eye = np.eye(self.nm)
+        return np.stack([eye - q @ q.T for q in self.Q])
+
+    def project(self, B: np.ndarray) -> np.ndarray:
+        """Pi B for a vector or matrix over the free unknowns (a copy)."""
+        out = np.array(B, dtype=float, copy=True)
+        M = out.reshape(out.shape[0], -1)
+        for s, q in zip(self.start, self.Q):
+            rows = slice(int(s), int(s) + self.nm)
+            M[rows] -= q @ (q.T @ M[rows])
+        return out
+
+    def system(self, N: sp.spmatrix) -> sp.csc_matrix:
+        """S' = Pi S Pi + s0 Q Q^T (the same sparsity as S)."""
+        n = N.shape[0]
+        rows, cols, vals = [np.arange(n)], [np.arange(n)], [np.ones(n)]
+        frows, fcols, fvals = [], [], []
+        diag = N.diagonal()
+        idx = np.arange(self.nm)
+        for s, q in zip(self.start, self.Q):
+            block = int(s) + idx
+            P = -(q @ q.T)  # Pi - I on the block
+            ii, jj = np.meshgrid(block, block, indexing="ij")
+            rows.append(ii.ravel())
+            cols.append(jj.ravel())
+            vals.append(P.ravel())
+            s0 = float(np.mean(diag[block[3:6]]))  # the size of the model's rotation pivots
+            frows.append(ii.ravel())
+            fcols.append(jj.ravel())
+            fvals.append((s0 * (q @ q.T)).ravel())
+        Pi = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(n, n))
+        fill = sp.csr_matrix((np.concatenate(fvals), (np.concatenate(frows), np.concatenate(fcols))),
+                             shape=(n, n))
+        held: sp.csc_matrix = (Pi @ N @ Pi + fill).tocsc()
+        held.sort_indices()
+        return held
+
+
+def hold_for(obs: Observations, hinges: list[Hinge], first_free: int) -> Hold | None:
+    """The conditions (1) of ``hinges`` on the free unknowns (those from ``first_free`` on)."""
+    if not hinges:
+        return None
+    nm = obs.n_model_unknowns
+    by_model: dict[int, list[np.ndarray]] = {}
+    for h in hinges:
+        g = np.zeros(nm)
+        g[3:6] = h.direction
+        by_model.setdefault(h.holder, []).append(g)
+    models = np.array(sorted(by_model))
+    Q = tuple(np.linalg.qr(np.column_stack(by_model[int(k)]))[0] for k in models)
+    return Hold(tuple(hinges), models, nm * models - first_free, Q, nm)
+
+
+class HeldFactor(Factor):
+    """The factor of S' (:meth:`Hold.system`): solutions of S x = b on the conditions (1)."""
+
+    def __init__(self, base: Factor, hold: Hold) -> None:
+        super().__init__(base.ordering, base._diag, base.pivots(), base.solve)
+        self.info = base.info
+        self._base = base
+        self._hold = hold
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        return self._hold.project(self._base.solve(self._hold.project(B)))
+
+    def quadratic(self, B: np.ndarray) -> np.ndarray:
+        return self._base.quadratic(self._hold.project(np.asarray(B, dtype=float)))
+
+    def inverse_blocks(self, starts: np.ndarray, size: int) -> np.ndarray:
+        """Blocks of the held inverse Pi S'^-1 Pi (the held models' blocks projected)."""
+        out = self._base.inverse_blocks(starts, size)
+        starts = np.asarray(starts, dtype=np.int64).reshape(-1)
+        P = self._hold.projectors()
+        for j, s in enumerate(self._hold.start):
+            for i in np.flatnonzero((starts <= s) & (starts + size >= s + self._hold.nm)):
+                o = int(s - starts[i])
+                W = np.eye(size)
+                W[o:o + self._hold.nm, o:o + self._hold.nm] = P[j]
+                out[i] = W @ out[i] @ W
+        return out

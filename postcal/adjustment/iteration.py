@@ -13,7 +13,7 @@ import numpy as np
 from .. import progress
 from ..core.rotations import rodrigues
 from .adjust import Observations, State, initial_state
-from .hinges import hold_hinges
+from .hinges import find_hinges
 from .normals import Reduced, back_substitute, reduce
 
 
@@ -61,11 +61,12 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
     radius = model_radius(obs)
     n_u = 0 if G is None else G.shape[2]
     n_unknowns = obs.n_model_unknowns * obs.n_models
+    hinges = find_hinges(obs)  # once: the datum stays the same while the adjustment moves
     with progress.stage(f"adjustment of {obs.n_models:,} models",
                         large=obs.n_models >= progress.LARGE) as say:
         for it in range(1, max_iter + 1):
             say(f"iteration {it}, factorising {n_unknowns:,} unknowns")
-            red = hold_hinges(obs, state, reduce(obs, state, G))  # a free datum's hinges held
+            red = reduce(obs, state, G, hinges=hinges)  # a free datum's hinges held
             dm, dp = back_substitute(red, np.zeros(n_u), obs.n_models)
             change = largest_change(obs, radius, dm, dp)
             state = update(state, dm, dp)
@@ -75,4 +76,4 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
                 return state, red, it, True
             say(f"iteration {it}, largest change {change:.3g} m")
             del red  # not kept while the next is formed (the band of a large block is GBs)
-        return state, hold_hinges(obs, state, reduce(obs, state, G)), max_iter, False
+        return state, reduce(obs, state, G, hinges=hinges), max_iter, False

@@ -25,6 +25,7 @@ from ..linalg.ordering import SingularError, concat_ranges
 from ..linalg.sparse import Factor, factorize
 from ..stats.normals import Normals
 from .adjust import Observations, State
+from .hinges import HeldFactor, Hinge, hold_for
 
 
 @dataclass(frozen=True)
@@ -159,21 +160,25 @@ def _block_diag(blocks: np.ndarray) -> sp.csr_matrix:
 
 
 def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
-           group: np.ndarray | None = None, n_groups: int = 1) -> Reduced:
+           group: np.ndarray | None = None, n_groups: int = 1,
+           hinges: list[Hinge] | None = None) -> Reduced:
     """Form the normal equations at ``state`` and eliminate the points, then the models.
 
     ``G`` (n, 3, K) is the ground Jacobian of the deformation of every row of ``obs`` and
     ``group`` (n,) the parameter group of each row (e.g. its strip), giving K x n_groups columns.
     With one group the normal equations are formed block by block (:func:`_reduce_blocks`),
     else from the sparse design (:func:`_reduce_assembled`); both give the same system.
+    ``hinges`` (:func:`postcal.adjustment.hinges.find_hinges`, found once per adjustment) are
+    held by their roll in the model system.
     """
     if n_groups == 1:
-        return _reduce_blocks(obs, state, G)
-    return _reduce_assembled(obs, state, G, group, n_groups)
+        return _reduce_blocks(obs, state, G, hinges or [])
+    return _reduce_assembled(obs, state, G, group, n_groups, hinges or [])
 
 
 def _reduce_assembled(obs: Observations, state: State, G: np.ndarray | None = None,
-                      group: np.ndarray | None = None, n_groups: int = 1) -> Reduced:
+                      group: np.ndarray | None = None, n_groups: int = 1,
+                      hinges: list[Hinge] | None = None) -> Reduced:
     """:func:`reduce` through the sparse design A: N = A^T A, points eliminated by sparse
     products."""
     A, r, n_u = whitened_design(obs, state, G, group if group is not None else np.zeros(obs.model.size,
@@ -197,19 +202,24 @@ def _reduce_assembled(obs: Observations, state: State, G: np.ndarray | None = No
     N_uu = N_red[nm * M:, nm * M:].toarray()
     lPl0 = float(r @ r + (wc * dX * dX).sum() - b_p @ Db)
     return _eliminate_models(obs, N_mm, N_mu, N_uu, b_red[fixed:nm * M], b_red[nm * M:], lPl0,
-                             r.size + int((wc > 0).sum()) - 3 * P, N_ap, b_p, d_inv)
+                             r.size + int((wc > 0).sum()) - 3 * P, N_ap, b_p, d_inv, hinges or [])
 
 
 def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_uu: np.ndarray,
                       b_m: np.ndarray, b_u: np.ndarray, lPl0: float, n_obs0: int,
-                      N_ap: sp.csr_matrix, b_p: np.ndarray, d_inv: np.ndarray) -> Reduced:
-    """Factorise the model system (free unknowns) and eliminate it from the u columns.
+                      N_ap: sp.csr_matrix, b_p: np.ndarray, d_inv: np.ndarray,
+                      hinges: list[Hinge]) -> Reduced:
+    """Factorise the model system (free unknowns, the hinges held) and eliminate it from the u
+    columns.
 
     ``lPl0``: l^T P l less the points' share; ``n_obs0``: observations less the point unknowns.
     """
     M, nm = obs.n_models, obs.n_model_unknowns
     fixed = 0 if obs.datum == "control" else 7  # the free datum holds the first model's similarity
     free = np.arange(fixed, nm * M)
+    hold = hold_for(obs, hinges, fixed)
+    if hold is not None:
+        N_mm = hold.system(N_mm)
     try:
         # N_mm is symmetric positive definite once the datum is fixed: a sparse Cholesky in a
         # fill-reducing order, reused over the iterations (postcal.linalg.sparse; make bench times it)
@@ -222,7 +232,12 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                f"to the rest, or the control does not fix the datum{where}") from None
     _check_rank(lu, N_mm.diagonal(), free, nm)
-    return Reduced(lu, N_mu, b_m, N_ap, b_p, d_inv, free, N_uu, b_u, lPl0, n_obs0 - free.size)
+    held = 0
+    if hold is not None:
+        lu = HeldFactor(lu, hold)
+        held = hold.count  # each held roll is a datum condition: one observation more
+    return Reduced(lu, N_mu, b_m, N_ap, b_p, d_inv, free, N_uu, b_u, lPl0,
+                   n_obs0 - free.size + held)
 
 
 def _summing(index: np.ndarray, size: int) -> sp.csr_matrix:
@@ -324,7 +339,8 @@ def _coupling(obs: Observations, pr: _Pairs, E: np.ndarray, Eu: np.ndarray) -> s
     return sp.csr_matrix((data[order], indices, indptr), shape=shape)
 
 
-def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Reduced:
+def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None,
+                   hinges: list[Hinge]) -> Reduced:
     """:func:`reduce` block by block: the normal equations of each row are 3 x 3 (point),
     nm x 3 (model-point) and nm x nm (model) blocks, and eliminating point p couples the models
     of every pair of its rows, N_kl -= E_i D_p^-1 E_j^T (E_i the model-point block of row i).
@@ -388,7 +404,8 @@ def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None) -> Red
     del blocks  # N_mm holds the entries (no copy kept through the factorisation)
     N_ap = _coupling(obs, pr, E, Eu)
     return _eliminate_models(obs, N_mm, N_mu.reshape(nm * M, K)[fixed:], N_uu,
-                             b_m.ravel()[fixed:], b_u, lPl0, n_obs0, N_ap, b_p.ravel(), d_inv)
+                             b_m.ravel()[fixed:], b_u, lPl0, n_obs0, N_ap, b_p.ravel(), d_inv,
+                             hinges)
 
 
 def _model_system(pr: _Pairs, blocks: np.ndarray, fixed: int) -> sp.csc_matrix:
