@@ -36,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from ..core.block import KIND_PC, Block, listing
 from ..core.control_records import ControlPoint, ControlTests
@@ -114,35 +115,63 @@ def control_statistics(fit: Fitted) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     v = np.where(obs.ctrl_w[pts] > 0, X[pts] - obs.ctrl_xyz[pts], np.nan)
     if pts.size == 0:
         return v, np.zeros((0, 3)), pts
-    # the three columns of each controlled point, B = N_ap[:, point] D_p^-1, a chunk of points at
-    # a time (the dense right-hand sides of a large block stay below 2^24 numbers)
-    n = red.N_ap.shape[0]
-    per = max(1, (2**24 // max(n, 1)) // 3)
-    q = np.concatenate([_diagonal(red, Qu, K, pts[i:i + per]) for i in range(0, pts.size, per)])
+    Q = point_cofactors(red, Qu, K, pts, obs.n_model_unknowns)
     w = obs.ctrl_w[pts]
-    r = np.where(w > 0, 1.0 - w * q.reshape(-1, 3), np.nan)
+    q = np.einsum("cii->ci", Q)
+    r = np.where(w > 0, 1.0 - w * q, np.nan)
     return v, r, pts
 
 
-def _diagonal(red: Reduced, Qu: np.ndarray | None, K: int, pts: np.ndarray) -> np.ndarray:
-    """(Q_XX)_ii of the three coordinates of each point ``pts`` (3 c,): D^-1 + B^T S^-1 B."""
+def point_cofactors(red: Reduced, Qu: np.ndarray | None, K: int, pts: np.ndarray,
+                    nm: int) -> np.ndarray:
+    """(c, 3, 3) the cofactor blocks Q_XX of the points ``pts``:
+
+        Q_XX = D^-1 + B_m^T N_mm^-1 B_m + g^T Q_u g,   B = N_ap[:, point] D^-1,
+        g = B_u - N_mu^T N_mm^-1 B_m,
+
+    the model part from selected elements of N_mm^-1 (the blocks of the models that see each
+    point, Takahashi's recurrences on the factor: about the work of one factorisation for all
+    points together, :meth:`postcal.linalg.sparse.Factor.inverse_sets`), the deformation part
+    from K solves (one per parameter, shared by every point)."""
+    c = pts.size
     cols = (3 * pts[:, None] + np.arange(3)).ravel()
-    C = red.N_ap[:, cols].toarray()  # (nm M + K, 3c)
     Dinv = red.d_inv[pts]  # (c, 3, 3)
-    B = np.einsum("aci,cij->acj", C.reshape(C.shape[0], pts.size, 3), Dinv).reshape(C.shape[0], -1)
+    C = red.N_ap.tocsc()[:, cols]  # (nm M + K, 3c)
+    Dblk = sp.block_diag(list(Dinv), format="csc") if c else sp.csc_matrix((0, 0))
+    B = (C @ Dblk).tocsc()
     nmM = B.shape[0] - K
-    Bm = B[:nmM][red.free]
-    Bu = B[nmM:]
-    q: np.ndarray = np.einsum("cii->ci", Dinv).ravel().copy()  # D^-1 diagonal
-    if red.free.size:
-        Y = red.lu.solve(Bm)  # N_mm^-1 B_m
-        q += np.einsum("ij,ij->j", Bm, Y)
-        if Qu is not None:
-            g = Bu - red.N_mu.T @ Y
-            q += np.einsum("ij,ij->j", g, Qu @ g)
-    elif Qu is not None:
-        q += np.einsum("ij,ij->j", Bu, Qu @ Bu)
-    return q
+    Bm = B[:nmM][red.free]  # (free, 3c)
+    Bu = B[nmM:].toarray()  # (K, 3c)
+    Q = Dinv.copy()
+    if Qu is not None and K:
+        Y = red.lu.solve(red.N_mu) if red.free.size else np.zeros((0, K))  # N_mm^-1 N_mu
+        g = Bu - np.asarray(Bm.T @ Y).T  # (K, 3c)
+        G3 = g.T.reshape(c, 3, K)
+        Q += G3 @ Qu @ G3.transpose(0, 2, 1)
+    if red.free.size == 0:
+        return Q
+    # the models (free numbering) that see each point: the rows of its three columns
+    Bcoo = Bm.tocoo()
+    point_of = Bcoo.col // 3
+    model_of = Bcoo.row // nm
+    pm = np.unique(np.column_stack([point_of, model_of]), axis=0)
+    per = np.bincount(pm[:, 0], minlength=c)
+    rmax = int(per.max(initial=1))
+    first = np.searchsorted(pm[:, 0], np.arange(c))
+    # every point's models, padded to rmax by repeating its last model (its rows of B are 0)
+    slot = np.minimum(np.arange(rmax)[None, :], np.maximum(per, 1)[:, None] - 1)
+    models = pm[np.minimum(first[:, None] + slot, pm.shape[0] - 1), 1]  # (c, rmax)
+    U = (nm * models[:, :, None] + np.arange(nm)).reshape(c, rmax * nm)
+    Z = red.lu.inverse_sets(U)  # (c, rmax nm, rmax nm)
+    # every nonzero of B_m into its point's block: row (slot of its model) x nm + unknown, column
+    key = point_of.astype(np.int64) * (model_of.max(initial=0) + 1) + model_of
+    pkey = pm[:, 0].astype(np.int64) * (model_of.max(initial=0) + 1) + pm[:, 1]
+    slot_of = np.searchsorted(pkey, key) - first[point_of]
+    Bj = np.zeros((c, rmax * nm, 3))
+    Bj[point_of, slot_of * nm + Bcoo.row % nm, Bcoo.col % 3] = Bcoo.data
+    Q += Bj.transpose(0, 2, 1) @ Z @ Bj
+    out: np.ndarray = 0.5 * (Q + Q.transpose(0, 2, 1))
+    return out
 
 
 # --- the snooping ---------------------------------------------------------------------------------

@@ -242,15 +242,22 @@ class HeldFactor(Factor):
     def quadratic(self, B: np.ndarray) -> np.ndarray:
         return self._base.quadratic(self._hold.project(np.asarray(B, dtype=float)))
 
-    def inverse_blocks(self, starts: np.ndarray, size: int) -> np.ndarray:
-        """Blocks of the held inverse Pi S'^-1 Pi (the held models' blocks projected)."""
-        out = self._base.inverse_blocks(starts, size)
-        starts = np.asarray(starts, dtype=np.int64).reshape(-1)
-        P = self._hold.projectors()
-        for j, s in enumerate(self._hold.start):
-            for i in np.flatnonzero((starts <= s) & (starts + size >= s + self._hold.nm)):
-                o = int(s - starts[i])
-                W = np.eye(size)
-                W[o:o + self._hold.nm, o:o + self._hold.nm] = P[j]
-                out[i] = W @ out[i] @ W
+    def inverse_sets(self, U: np.ndarray) -> np.ndarray:
+        """Blocks of the held inverse Pi S'^-1 Pi (the held models' unknowns projected; a set
+        that holds only part of a held model's unknowns takes held solves)."""
+        U = np.asarray(U, dtype=np.int64)
+        out = self._base.inverse_sets(U)
+        h = self._hold
+        P = h.projectors()
+        for j, s in enumerate(h.start.tolist()):
+            own = np.arange(s, s + h.nm)
+            hit = np.isin(U, own)
+            for i in np.flatnonzero(hit.any(axis=1)):
+                pos = [int(np.flatnonzero(U[i] == u)[0]) if (U[i] == u).any() else -1 for u in own]
+                if min(pos) < 0:
+                    out[i] = self._inverse_by_solves(U[i:i + 1])[0]
+                    continue
+                W = np.eye(U.shape[1])
+                W[np.ix_(pos, pos)] = P[j]
+                out[i] = W @ out[i] @ W.T
         return out

@@ -176,11 +176,19 @@ class Factor:
         if starts.size and (starts.min() < 0 or starts.max() + size > self.n):
             raise ValueError(f"blocks of {size} unknowns at {starts.min()}..{starts.max()} do not fit "
                              f"in the {self.n} unknowns")
-        out = np.empty((starts.size, size, size))
-        if starts.size == 0:
+        return self.inverse_sets(starts[:, None] + np.arange(size))
+
+    def inverse_sets(self, U: np.ndarray) -> np.ndarray:
+        """Blocks N^-1[U_i, U_i] (k, size, size) for sets of unknowns U (k, size), original
+        numbering, in any order within a set: with a triangular factor by Takahashi's
+        recurrences where every pair of a set lies in the pattern of L (e.g. the unknowns of two
+        models coupled in N), else by solves (see :meth:`inverse_blocks`)."""
+        U = np.asarray(U, dtype=np.int64)
+        k, size = U.shape
+        out = np.empty((k, size, size))
+        if k == 0:
             return out
-        U = starts[:, None] + np.arange(size)  # (k, size) unknowns of each block
-        todo = np.ones(starts.size, dtype=bool)
+        todo = np.ones(k, dtype=bool)
         sn = self._supernodes() if self._supernodes is not None else None
         if sn is not None:
             inv = np.empty(self.n, dtype=np.int64)
