@@ -103,7 +103,8 @@ class Adjustment:
     control_sd_xy: float = key(0.05, **SD, unit="m")  # sd of control X, Y in metres where control.csv gives no sx, sy
     control_sd_z: float = key(0.05, **SD, unit="m")  # sd of control Z in metres where control.csv gives no sz
     max_iterations: int = key(20, lo=1, hi=1000)  # Gauss-Newton iterations at most
-    tolerance: float = key(1e-7, lo=1e-15, hi=0.1)  # converged: no coordinate moves more than this x block extent
+    # converged: every increment of an adjustment below this share of its sd
+    convergence: float = key(0.01, lo=1e-9, hi=0.5)
 
 
 @dataclass(frozen=True)

@@ -172,7 +172,7 @@ def predict_block(block: Block, config: Config, control: Control | None = None, 
                            np.arange(block.kind.size), ctrl, (sd_xy, sd_z))
         G = np.zeros((block.kind.size, 3, full.shape[2]))
         G[active] = full
-        _, red, _, _ = iterate(obs, None, adj.max_iterations, adj.tolerance, G[obs.rows])
+        red = iterate(obs, None, adj.max_iterations, adj.convergence, G[obs.rows]).red
         rig = _method_prediction("rigorous", red.normals.N, config, f, K)
     return BlockPrediction(block.source, direct, rig, config.to_dict())
 

@@ -25,7 +25,7 @@ result in :mod:`postcal.adjustment.plain`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -61,6 +61,9 @@ class Observations:
     # for the hinges a free datum holds (postcal.adjustment.hinges)
     strip: np.ndarray | None = None  # (M,)
     ground: np.ndarray | None = None  # (n,) bool
+    # datum "strips" (:func:`strip_observations`): every strip on its own; the models whose
+    # similarity is held (the first of each strip without control of its own)
+    held_models: np.ndarray | None = None  # (F,) local models
 
     @property
     def n_model_unknowns(self) -> int:
@@ -177,6 +180,43 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
     return Observations(keep, model, point, xyz[keep] - centre, model_ids.size, point_ids,
                         np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum,
                         **ro, **hinge)
+
+
+def strip_observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
+                       rows: np.ndarray, control: dict[int, tuple[np.ndarray, np.ndarray]],
+                       sd: tuple[float, float], model_strip: np.ndarray,
+                       noise: ImageNoise | None = None, sigma_t: float = 0.0,
+                       exact: np.ndarray | None = None, exact_sd: float = 0.0) -> Observations:
+    """The strips of ``rows`` as independent adjustments in one system (datum "strips"): a point
+    seen in two strips is a point of each, and each strip has its own datum, its control where
+    that fixes a similarity (two planimetric and three height coordinates), else its first
+    model held (and its control unused), as :func:`observations` decides it for one strip."""
+    rows = np.asarray(rows)
+    P = int(row_point.max()) + 1
+    key = model_strip[row_model].astype(np.int64) * P + row_point
+    uniq, inverse = np.unique(key, return_inverse=True)
+    composite = inverse.ravel().astype(np.int64)  # a (strip, point) pair: one local point
+    is_ctrl = np.isin(uniq % P, np.fromiter(control, dtype=np.int64, count=len(control)))
+    ctrl = {int(c): control[int(uniq[c] % P)] for c in np.flatnonzero(is_ctrl)}
+    obs = observations(xyz, row_model, composite, rows, ctrl, sd, noise, sigma_t, exact, exact_sd)
+    model_ids = np.unique(row_model[obs.rows])
+    strip = model_strip[model_ids]
+    # each strip's datum: its own control where it fixes a similarity
+    point_strip = np.zeros(obs.point_ids.size, dtype=np.int64)
+    point_strip[obs.point] = strip[obs.model]
+    has = obs.ctrl_w > 0
+    n_strips = int(model_strip.max()) + 1
+    plan = np.bincount(point_strip, has[:, :2].all(axis=1), n_strips)
+    height = np.bincount(point_strip, has[:, 2], n_strips)
+    fixed = (plan >= 2) & (height >= 3)
+    free_pt = ~fixed[point_strip]
+    w = np.where(free_pt[:, None], 0.0, obs.ctrl_w)
+    ref = np.where(free_pt[:, None], np.nan, obs.ctrl_xyz)
+    seen = np.unique(strip)
+    order = np.argsort(strip, kind="stable")  # the first model of each strip: its lowest index
+    firsts = order[np.searchsorted(strip[order], seen)]
+    held = np.sort(firsts[~fixed[seen]])
+    return replace(obs, ctrl_w=w, ctrl_xyz=ref, datum="strips", strip=strip, held_models=held)
 
 
 def initial_state(obs: Observations) -> State:

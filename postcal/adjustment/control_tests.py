@@ -46,6 +46,7 @@ from ..stats.distributions import baarda_delta0, snooping_critical_value
 from ..stats.normals import Estimate, Normals, residual_ss
 from ..stats.snooping import minimal_detectable_blunder
 from .adjust import Observations, State, observations
+from .geometry_checks import Stalled
 from .iteration import iterate
 from .normals import Reduced, back_substitute
 
@@ -73,6 +74,7 @@ class Fitted:
     estimate: Estimate | None = None  # the deformation parameters (None: plain adjustment)
     converged: bool = True
     iterations: int = 0
+    stalled: Stalled | None = None  # why it did not converge, where it stopped early
 
     @property
     def neq(self) -> Normals:
@@ -291,14 +293,14 @@ def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float],
 
 
 def plain_fit(block: Block, rows: np.ndarray, sd: tuple[float, float], max_iterations: int,
-              tolerance: float) -> Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitted]:
+              convergence: float) -> Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitted]:
     """The plain adjustment of ``rows`` of ``block`` (model sd ``sd``) with a given control:
     what ``postcal adjust`` tests its control in."""
 
     def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> Fitted:
         obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl, sd,
                            model_strip=block.model_strip, ground=block.kind != KIND_PC)
-        state, red, it, converged = iterate(obs, None, max_iterations, tolerance)
-        return Fitted(obs, state, red, None, converged, it)
+        done = iterate(obs, None, max_iterations, convergence)
+        return Fitted(obs, done.state, done.red, None, done.converged, done.iterations, done.stalled)
 
     return fit

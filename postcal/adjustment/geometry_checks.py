@@ -15,13 +15,27 @@ models with the largest residuals; nothing is written unless asked for.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from ..core.block import KIND_PC, MAX_LISTED, Block
+from ..core.block import KIND_PC, MAX_LISTED, Block, listing
 from ..errors import ComputationError
 from .adjust import Observations, State  # no scipy.sparse there: the direct method imports this module
 
-__all__ = ["COLLINEAR", "check_models", "degenerate_models", "not_converged", "worst_models"]
+
+@dataclass(frozen=True)
+class Stalled:
+    """Why an adjustment stopped: its steps did not shrink.  ``models`` (local) moved most in
+    the last step; ``direction`` names their largest increment (a shift, a turn about an axis,
+    the scale or the RO errors)."""
+
+    iterations: int
+    steps: tuple[float, ...]  # the largest move of each step, m
+    models: tuple[int, ...]
+    direction: str
+
+__all__ = ["COLLINEAR", "Stalled", "check_models", "degenerate_models", "not_converged", "worst_models"]
 
 # the second principal extent of a model's points below COLLINEAR times the first: on a line
 # (a point 1 m off a line of 1 km); the first below COINCIDENT times the block extent: one place
@@ -145,8 +159,39 @@ def worst_models(block: Block, obs: Observations, state: State, n: int = 3) -> l
 
 
 def not_converged(what: str, iterations: int, block: Block, obs: Observations,
-                  state: State) -> str:
-    """'<what> did not converge in N iterations; largest residual RMS in models A (x m), ...'."""
-    worst = ", ".join(f"{m} ({v:.3g} m)" for m, v in worst_models(block, obs, state))
-    return (f"{what} did not converge in {iterations} iterations; largest residual RMS in "
-            f"model(s) {worst}")
+                  state: State, stalled: Stalled | None = None) -> str:
+    """Why ``what`` did not converge, in words: where its steps did not shrink, the models that
+    moved most, in which direction and what control would fix it; else (the iterations ran out)
+    the models with the largest residual RMS."""
+    if stalled is None:
+        worst = ", ".join(f"{m} ({v:.3g} m)" for m, v in worst_models(block, obs, state))
+        return (f"{what} did not converge in {iterations} iterations; largest residual RMS in "
+                f"model(s) {worst}")
+    ids = np.unique(block.row_model[obs.rows])  # block model index of each local model
+    models = [int(ids[k]) for k in stalled.models]
+    strips = sorted({int(block.model_strip[m]) for m in models})
+    names = listing([str(block.model_ids[m]) for m in models])
+    where = listing([str(block.strip_ids[s]) for s in strips])
+    steps = ", ".join(f"{x:.3g}" for x in stalled.steps[-STALL_SHOWN:])
+    fix = _remedy(stalled.direction, obs.datum, where)
+    return (f"{what} stopped after {stalled.iterations} iterations: its steps did not shrink "
+            f"(largest moves {steps} m); the models that move most are {names} (strip(s) "
+            f"{where}), by a {stalled.direction}; {fix}")
+
+
+STALL_SHOWN = 4  # the last steps named in the message
+
+
+def _remedy(direction: str, datum: str, strips: str) -> str:
+    """What would hold a direction that the data leave free."""
+    if direction.startswith("turn about x") or direction.startswith("turn about y") \
+            or direction == "shift in z":
+        need = f"height control on both sides of strip(s) {strips}"
+    elif direction == "relative orientation":
+        return ("the models' relative orientation is not determined by their points: check "
+                "their image measurements, or set camera.image_sd to 0")
+    else:
+        need = f"planimetric control in strip(s) {strips}"
+    if datum == "free":
+        return f"a free datum leaves that direction to the noise: {need} would fix it"
+    return f"the control does not hold it: {need} would fix it"

@@ -18,8 +18,8 @@ elsewhere; several conditions on one model orthonormalised),
 
     S' = Pi S Pi + s0 q q^T,     x = Pi S'^-1 Pi b,
 
-which is the solution of S x = b on (1) (s0 a pivot of the size of the model's own rotation
-diagonal keeps S' positive definite; the held direction takes no part in Pi S Pi).  Nothing is
+which is the solution of S x = b on (1) (s0, a pivot of the size of the diagonal along q, keeps
+S' positive definite; the held direction takes no part in Pi S Pi).  Nothing is
 solved per hinge and the factor of S' is as well conditioned as a block without hinges.
 
 Why the angle and not the turn of the whole far side (the condition before 0.3): that turn mixes
@@ -165,11 +165,12 @@ class Hold:
     start: np.ndarray  # (H,) first free unknown of each held model
     Q: tuple[np.ndarray, ...]  # (nm, c) orthonormal condition vectors of each held model
     nm: int
+    fixed: int = 0  # the similarity unknowns held (7 per held model)
 
     @property
     def count(self) -> int:
-        """Conditions imposed (one per hinge)."""
-        return len(self.hinges)
+        """Conditions imposed: one per hinge, one per similarity unknown held."""
+        return len(self.hinges) + self.fixed
 
     def projectors(self) -> np.ndarray:
         """(H, nm, nm) Pi_k = I - Q Q^T."""
@@ -199,10 +200,11 @@ class Hold:
             rows.append(ii.ravel())
             cols.append(jj.ravel())
             vals.append(P.ravel())
-            s0 = float(np.mean(diag[block[3:6]]))  # the size of the model's rotation pivots
+            # a pivot of the size of the diagonal along each held direction
+            s0 = np.maximum((q * q).T @ diag[block], 1e-300)
             frows.append(ii.ravel())
             fcols.append(jj.ravel())
-            fvals.append((s0 * (q @ q.T)).ravel())
+            fvals.append(((q * s0) @ q.T).ravel())
         Pi = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                            shape=(n, n))
         fill = sp.csr_matrix((np.concatenate(fvals), (np.concatenate(frows), np.concatenate(fcols))),
@@ -213,8 +215,11 @@ class Hold:
 
 
 def hold_for(obs: Observations, hinges: list[Hinge], first_free: int) -> Hold | None:
-    """The conditions (1) of ``hinges`` on the free unknowns (those from ``first_free`` on)."""
-    if not hinges:
+    """The conditions (1) of ``hinges`` on the free unknowns (those from ``first_free`` on), and
+    the similarity (7 unknowns) of every model in ``obs.held_models`` held at 0 (the datum of
+    each strip without control where the strips are adjusted together)."""
+    held = obs.held_models if obs.held_models is not None else np.zeros(0, dtype=int)
+    if not hinges and held.size == 0:
         return None
     nm = obs.n_model_unknowns
     by_model: dict[int, list[np.ndarray]] = {}
@@ -222,9 +227,11 @@ def hold_for(obs: Observations, hinges: list[Hinge], first_free: int) -> Hold | 
         g = np.zeros(nm)
         g[3:6] = h.direction
         by_model.setdefault(h.holder, []).append(g)
+    for k in held.tolist():
+        by_model.setdefault(int(k), []).extend(np.eye(nm)[:7])
     models = np.array(sorted(by_model))
     Q = tuple(np.linalg.qr(np.column_stack(by_model[int(k)]))[0] for k in models)
-    return Hold(tuple(hinges), models, nm * models - first_free, Q, nm)
+    return Hold(tuple(hinges), models, nm * models - first_free, Q, nm, 7 * int(held.size))
 
 
 class HeldFactor(Factor):

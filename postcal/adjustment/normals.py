@@ -29,6 +29,18 @@ from .hinges import HeldFactor, Hinge, hold_for
 
 
 @dataclass(frozen=True)
+class GroupSums:
+    """The u block, right-hand side, l^T P l (points eliminated) and observations less
+    unknowns of every strip of a "strips" datum, and the strip of every model."""
+
+    model_group: np.ndarray  # (M,)
+    N_uu: np.ndarray  # (S, K, K)
+    b_u: np.ndarray  # (S, K)
+    lPl0: np.ndarray  # (S,)
+    n_obs: np.ndarray  # (S,)
+
+
+@dataclass(frozen=True)
 class Reduced:
     """Normal equations after eliminating points and models: those of u, and the back-substitution."""
 
@@ -45,6 +57,32 @@ class Reduced:
     b_u: np.ndarray
     lPl0: float
     n_obs: int
+    groups: GroupSums | None = None  # datum "strips": the same, strip by strip
+
+    def group_normals(self) -> list[Normals]:
+        """Datum "strips": the normal equations of u of every strip (its K parameters), the
+        models eliminated, from one solve of K + 1 columns for all strips (the model system is
+        block-diagonal by strip, so the columns of all strips share one right-hand side)."""
+        g = self.groups
+        assert g is not None, "group normals need the datum 'strips'"
+        K = self.N_mu.shape[1]
+        Y = self.lu.solve(np.column_stack([self.N_mu, self.b_m]))
+        nm = self.N_ap.shape[0] // g.model_group.size if K == 0 else \
+            (self.N_ap.shape[0] - K) // g.model_group.size
+        row_group = g.model_group[self.free // nm]
+        S = g.N_uu.shape[0]
+        by = sp.csr_matrix((np.ones(row_group.size), (row_group, np.arange(row_group.size))),
+                           shape=(S, row_group.size))
+        # per strip: sum over its rows of N_mu^T Y and b_m^T y
+        NY = np.asarray(by @ (self.N_mu[:, :, None] * Y[:, None, :]).reshape(row_group.size, -1))
+        NY = NY.reshape(S, K, K + 1)
+        bY = np.asarray(by @ (self.b_m * Y[:, K]))
+        out = []
+        for i in range(S):
+            N_u = g.N_uu[i] - NY[i, :, :K]
+            out.append(Normals(0.5 * (N_u + N_u.T), g.b_u[i] - NY[i, :, K],
+                               float(g.lPl0[i] - bY[i]), int(g.n_obs[i])))
+        return out
 
     @cached_property
     def normals(self) -> Normals:
@@ -161,7 +199,7 @@ def _block_diag(blocks: np.ndarray) -> sp.csr_matrix:
 
 def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
            group: np.ndarray | None = None, n_groups: int = 1,
-           hinges: list[Hinge] | None = None) -> Reduced:
+           hinges: list[Hinge] | None = None, factor: Factor | None = None) -> Reduced:
     """Form the normal equations at ``state`` and eliminate the points, then the models.
 
     ``G`` (n, 3, K) is the ground Jacobian of the deformation of every row of ``obs`` and
@@ -169,16 +207,18 @@ def reduce(obs: Observations, state: State, G: np.ndarray | None = None,
     With one group the normal equations are formed block by block (:func:`_reduce_blocks`),
     else from the sparse design (:func:`_reduce_assembled`); both give the same system.
     ``hinges`` (:func:`postcal.adjustment.hinges.find_hinges`, found once per adjustment) are
-    held by their roll in the model system.
+    held by their roll in the model system.  With ``factor`` (that of an earlier state of the
+    same adjustment) the model system is neither formed nor factorised: the right-hand sides
+    and couplings at ``state`` with that factor, for a simplified Newton step.
     """
     if n_groups == 1:
-        return _reduce_blocks(obs, state, G, hinges or [])
-    return _reduce_assembled(obs, state, G, group, n_groups, hinges or [])
+        return _reduce_blocks(obs, state, G, hinges or [], factor)
+    return _reduce_assembled(obs, state, G, group, n_groups, hinges or [], factor)
 
 
 def _reduce_assembled(obs: Observations, state: State, G: np.ndarray | None = None,
                       group: np.ndarray | None = None, n_groups: int = 1,
-                      hinges: list[Hinge] | None = None) -> Reduced:
+                      hinges: list[Hinge] | None = None, factor: Factor | None = None) -> Reduced:
     """:func:`reduce` through the sparse design A: N = A^T A, points eliminated by sparse
     products."""
     A, r, n_u = whitened_design(obs, state, G, group if group is not None else np.zeros(obs.model.size,
@@ -202,22 +242,28 @@ def _reduce_assembled(obs: Observations, state: State, G: np.ndarray | None = No
     N_uu = N_red[nm * M:, nm * M:].toarray()
     lPl0 = float(r @ r + (wc * dX * dX).sum() - b_p @ Db)
     return _eliminate_models(obs, N_mm, N_mu, N_uu, b_red[fixed:nm * M], b_red[nm * M:], lPl0,
-                             r.size + int((wc > 0).sum()) - 3 * P, N_ap, b_p, d_inv, hinges or [])
+                             r.size + int((wc > 0).sum()) - 3 * P, N_ap, b_p, d_inv, hinges or [],
+                             factor)
 
 
 def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_uu: np.ndarray,
                       b_m: np.ndarray, b_u: np.ndarray, lPl0: float, n_obs0: int,
                       N_ap: sp.csr_matrix, b_p: np.ndarray, d_inv: np.ndarray,
-                      hinges: list[Hinge]) -> Reduced:
+                      hinges: list[Hinge], factor: Factor | None = None,
+                      groups: GroupSums | None = None) -> Reduced:
     """Factorise the model system (free unknowns, the hinges held) and eliminate it from the u
     columns.
 
     ``lPl0``: l^T P l less the points' share; ``n_obs0``: observations less the point unknowns.
     """
     M, nm = obs.n_models, obs.n_model_unknowns
-    fixed = 0 if obs.datum == "control" else 7  # the free datum holds the first model's similarity
+    # the free datum holds the first model's similarity ("strips": a held model per strip)
+    fixed = 0 if obs.datum in ("control", "strips") else 7
     free = np.arange(fixed, nm * M)
     hold = hold_for(obs, hinges, fixed)
+    if factor is not None:  # a simplified Newton step: the factor of an earlier state
+        return Reduced(factor, N_mu, b_m, N_ap, b_p, d_inv, free, N_uu, b_u, lPl0,
+                       n_obs0 - free.size + (hold.count if hold is not None else 0), groups)
     if hold is not None:
         N_mm = hold.system(N_mm)
     try:
@@ -237,7 +283,7 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
         lu = HeldFactor(lu, hold)
         held = hold.count  # each held roll is a datum condition: one observation more
     return Reduced(lu, N_mu, b_m, N_ap, b_p, d_inv, free, N_uu, b_u, lPl0,
-                   n_obs0 - free.size + held)
+                   n_obs0 - free.size + held, groups)
 
 
 def _summing(index: np.ndarray, size: int) -> sp.csr_matrix:
@@ -340,7 +386,7 @@ def _coupling(obs: Observations, pr: _Pairs, E: np.ndarray, Eu: np.ndarray) -> s
 
 
 def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None,
-                   hinges: list[Hinge]) -> Reduced:
+                   hinges: list[Hinge], factor: Factor | None = None) -> Reduced:
     """:func:`reduce` block by block: the normal equations of each row are 3 x 3 (point),
     nm x 3 (model-point) and nm x nm (model) blocks, and eliminating point p couples the models
     of every pair of its rows, N_kl -= E_i D_p^-1 E_j^T (E_i the model-point block of row i).
@@ -383,6 +429,13 @@ def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None,
     b_m -= _sum_by(Sk, np.einsum("nai,ni->na", H, b_p[p]))
     b_u = b_u - np.einsum("pai,pi->a", Eu, Db)
     lPl0 -= float((b_p * Db).sum())
+    fixed = 0 if obs.datum in ("control", "strips") else 7
+    groups = _group_sums(obs, Au, r, Eu, d_inv, Db, b_p, dX, rb.rz) if obs.datum == "strips" else None
+    N_ap = _coupling(obs, pr, E, Eu)
+    if factor is not None:  # no model system: the factor of an earlier state serves
+        return _eliminate_models(obs, sp.csc_matrix((0, 0)), N_mu.reshape(nm * M, K)[fixed:],
+                                 N_uu, b_m.ravel()[fixed:], b_u, lPl0, n_obs0, N_ap, b_p.ravel(),
+                                 d_inv, hinges, factor, groups)
     # ... and from the model blocks, pair by pair, in chunks (the products of all pairs at once
     # would be the largest array of the adjustment)
     blocks = np.zeros((pr.starts.size, nm, nm))
@@ -399,13 +452,38 @@ def _reduce_blocks(obs: Observations, state: State, G: np.ndarray | None,
         S = sp.csr_matrix((np.ones(c1 - c0), np.arange(c1 - c0), bounds), shape=(b1 - b0, c1 - c0))
         blocks[b0:b1] -= (S @ prod).reshape(b1 - b0, nm, nm)
     blocks[pr.diag] += Nd
-    fixed = 0 if obs.datum == "control" else 7
     N_mm = _model_system(pr, blocks, fixed)
     del blocks  # N_mm holds the entries (no copy kept through the factorisation)
-    N_ap = _coupling(obs, pr, E, Eu)
     return _eliminate_models(obs, N_mm, N_mu.reshape(nm * M, K)[fixed:], N_uu,
                              b_m.ravel()[fixed:], b_u, lPl0, n_obs0, N_ap, b_p.ravel(), d_inv,
-                             hinges)
+                             hinges, groups=groups)
+
+
+def _group_sums(obs: Observations, Au: np.ndarray, r: np.ndarray, Eu: np.ndarray,
+                d_inv: np.ndarray, Db: np.ndarray, b_p: np.ndarray, dX: np.ndarray,
+                rz: np.ndarray | None) -> GroupSums:
+    """The u block, right-hand side, l^T P l and redundancy of every strip of a "strips"
+    datum (points eliminated, models not yet): the sums of :func:`_reduce_blocks` by strip."""
+    assert obs.strip is not None
+    S = int(obs.strip.max()) + 1
+    M, nm = obs.n_models, obs.n_model_unknowns
+    gr = obs.strip[obs.model]  # (n,) the strip of each row
+    gp = np.zeros(obs.point_ids.size, dtype=np.int64)
+    gp[obs.point] = gr  # a point belongs to one strip
+    rows, pts = _summing(gr, S), _summing(gp, S)
+    N_uu = _sum_by(rows, np.einsum("nka,nkb->nab", Au, Au)) - _sum_by(pts, (Eu @ d_inv) @ Eu.transpose(0, 2, 1))
+    b_u = -_sum_by(rows, np.einsum("nka,nk->na", Au, r)) - _sum_by(pts, np.einsum("pai,pi->pa", Eu, Db))
+    lPl0 = (np.bincount(gr, (r * r).sum(axis=1), S) + np.bincount(gp, (obs.ctrl_w * dX * dX).sum(axis=1), S)
+            - np.bincount(gp, (b_p * Db).sum(axis=1), S))
+    n_models = np.bincount(obs.strip, minlength=S)
+    n_obs = (3 * np.bincount(gr, minlength=S) + np.bincount(gp, (obs.ctrl_w > 0).sum(axis=1), S)
+             - 3 * np.bincount(gp, minlength=S) - nm * n_models)
+    if rz is not None:  # the RO priors
+        lPl0 += np.bincount(obs.strip, (rz * rz).sum(axis=1), S)
+        n_obs += 5 * n_models
+    if obs.held_models is not None:
+        n_obs += 7 * np.bincount(obs.strip[obs.held_models], minlength=S)
+    return GroupSums(obs.strip, N_uu, b_u, lPl0, n_obs.astype(np.int64))
 
 
 def _model_system(pr: _Pairs, blocks: np.ndarray, fixed: int) -> sp.csc_matrix:

@@ -40,7 +40,7 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     rows = np.arange(block.kind.size) if rows is None else rows
     check_models(block, rows, np.fromiter(ctrl, dtype=int, count=len(ctrl)))
     fit = control_tests.plain_fit(block, rows, model_sd(config), settings.max_iterations,
-                                  settings.tolerance)
+                                  settings.convergence)
     tests = None
     if ctrl and control is not None and config.estimation.snooping and test_control:
         ctrl, tests, f = control_tests.snoop_control(fit, ctrl, block, control.source,
@@ -49,7 +49,7 @@ def adjust_block(block: Block, control: Control | None, config: Config,
         f = fit(ctrl)
     if not f.converged and not unconverged:
         raise ComputationError(f"{block.source}: " + not_converged(
-            "the adjustment", f.iterations, block, f.obs, f.state) + ": nothing written; check "
+            "the adjustment", f.iterations, block, f.obs, f.state, f.stalled) + ": nothing written; check "
             "these models (and the control), or write it anyway with --write-unconverged")
     result = adjust_result(block, f.obs, f.state, f.red, f.iterations, f.converged, ctrl, check)
     return replace(result, control_tests=tests)

@@ -354,17 +354,23 @@ class SolverRecord:
     factorisations: int  # numeric factorisations of a reduced model system, all of the solve
     peak_unknowns: int  # unknowns of the largest system factorised
     bandwidth: int | None = None  # "banded": the band of the largest system, unknowns
+    # each adjustment of the solve: (what, factorisations, iterations), in the order they ran
+    adjustments: tuple[tuple[str, int, int], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {"library": self.library, "method": self.method, "ordering": self.ordering,
                 "factorisations": self.factorisations, "peak_unknowns": self.peak_unknowns,
-                "bandwidth": self.bandwidth}
+                "bandwidth": self.bandwidth,
+                "adjustments": [{"adjustment": a, "factorisations": f, "iterations": i}
+                                for a, f, i in self.adjustments]}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SolverRecord:
+        adj = tuple((str(a.get("adjustment", "")), int(a.get("factorisations", 0)),
+                     int(a.get("iterations", 0))) for a in d.get("adjustments") or ())
         return cls(d.get("library"), d.get("method"), d.get("ordering"),
                    int(d.get("factorisations", 0)), int(d.get("peak_unknowns", 0)),
-                   d.get("bandwidth"))
+                   d.get("bandwidth"), adj)
 
     def summary(self) -> str:
         """One line: the largest system and how it was solved."""

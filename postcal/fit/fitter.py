@@ -253,6 +253,10 @@ class Fitter(Protocol):
     def strip_normals(self, s: int, part: slice) -> Fit:
         """Normal equations of strip ``s`` (its tie pairs ``part`` of the rows)."""
 
+    def strip_fits(self) -> list[Fit] | None:
+        """Every strip's :meth:`strip_normals` made together, or None where the fitter makes
+        them one by one."""
+
     def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
         """The strips' normal equations as the congruency tests compare them."""
 

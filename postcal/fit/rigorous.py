@@ -18,14 +18,17 @@ from ..adjustment.adjust import (
     State,
     control_map,
     observations,
+    strip_observations,
 )
 from ..adjustment.geometry_checks import not_converged
-from ..adjustment.iteration import iterate
+from ..adjustment.iteration import Iterated, iterate
 from ..adjustment.normals import Reduced
 from ..adjustment.photo_noise import formed_from_photos, photo_noise, photo_normals
 from ..adjustment.result import adjust_result
 from ..adjustment.stochastic import exact_covariances, image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
+from ..errors import ComputationError
+from ..linalg.factors import record_adjustment
 from ..core.block import KIND_PC, Block, Control
 from ..core.control_records import ControlTests
 from ..core.design import TiePairs
@@ -51,8 +54,9 @@ class Rigorous:
     parameter set for the strips in ``used``."""
 
     def __init__(self, block: Block, control: Control | None, cfg: Config, J_active: np.ndarray,
-                 geom: Geometry, rows: Rows, pairs: TiePairs) -> None:
+                 geom: Geometry, rows: Rows, pairs: TiePairs, unconverged: bool = False) -> None:
         self.block, self.cfg = block, cfg
+        self.keep_unconverged = unconverged  # False: an adjustment that does not converge stops the solve
         self.rows, self.pairs = rows, pairs  # the tie pairs, for the blunder screening
         self.ctrl, self.check = control_map(block, control, cfg.adjustment)
         self.control_source = control.source if control is not None else ""
@@ -111,8 +115,8 @@ class Rigorous:
         rows = sub
         obs = self._observations(rows)
         G = self.J[obs.rows]
-        state, red, it, converged = iterate(obs, None, a.max_iterations, a.tolerance, G=G)
-        self._converged(converged, "the adjustment of the variance sub-block", it, obs, state)
+        done = self._iterate(obs, None, G, "the adjustment of the variance sub-block")
+        state, red = done.state, done.red
         # the deformation columns the sub-block can estimate (as the solutions choose them): a
         # direction it cannot would fit noise through the weak remainder of its column
         param = choose(red.normals, Setup(self.cfg, self.f))
@@ -199,10 +203,10 @@ class Rigorous:
         obs = observations(block.xyz, block.row_model, block.row_point, rows, self.ctrl,
                            model_sd(self.cfg), **self._hinge_info)
         warm = None if self.state is None or block is not self.block else replace(self.state, z=None)
-        state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance)
         what = "input" if block is self.block else "corrected block"
-        self._converged(converged, f"the plain adjustment of the {what}", it, obs, state)
-        return adjust_result(block, obs, state, red, it, converged, self.ctrl, self.check)
+        done = self._iterate(obs, warm, None, f"the plain adjustment of the {what}")
+        return adjust_result(block, obs, done.state, done.red, done.iterations, done.converged,
+                             self.ctrl, self.check)
 
     # --- the Fitter interface -------------------------------------------------------------
 
@@ -228,18 +232,44 @@ class Rigorous:
                                **self._hinge_info)
             warm = self.state if self.state is not None and \
                 self.state.X.shape[0] == obs.point_ids.size else None
-            state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance,
-                                                self.J[obs.rows])
-            self._converged(converged, "the adjustment of the control test", it, obs, state)
+            done = self._iterate(obs, warm, self.J[obs.rows], "the adjustment of the control test")
+            red = done.red
             param = choose(red.normals, setup)
-            return control_tests.Fitted(obs, state, red, setup.solve(red.normals, param)
-                                        if param.names else None, converged)
+            return control_tests.Fitted(obs, done.state, red, setup.solve(red.normals, param)
+                                        if param.names else None, done.converged)
 
         self.ctrl, self.control_tests, last = control_tests.snoop_control(
             fit, self.ctrl, self.block, self.control_source, est.snooping_alpha,
             "self-calibrating")
         if self.control_tests.rejected:  # the warm start without them (a point may be gone)
             self.state = last.state
+
+    def strip_fits(self) -> list[Fit] | None:
+        """The strips adjusted together: one system, block-diagonal by strip, each strip with
+        its own datum (its control, or its first model held), one factorisation per iteration
+        for all of them and the normal equations of every strip from one solve of K + 1
+        columns.  None where the block is formed from photo measurements (the photo-level
+        normals are made strip by strip)."""
+        if self.photos is not None:
+            return None
+        rows = np.flatnonzero(~self.excluded)
+        b = self.block
+        sd_xy, sd_z, sigma_t = self.sd
+        obs = strip_observations(b.xyz, b.row_model, b.row_point, rows, self.ctrl, (sd_xy, sd_z),
+                                 b.model_strip, self.noise, sigma_t, exact=b.kind == KIND_PC,
+                                 exact_sd=self.exact_sd)
+        done = self._iterate(obs, None, self.J[obs.rows], "the adjustment of the strips")
+        neqs = done.red.group_normals()
+        strip_rows = np.bincount(self.row_strip[obs.rows], minlength=b.n_strips)
+        gp = np.zeros(obs.point_ids.size, dtype=np.int64)
+        gp[obs.point] = obs.strip[obs.model] if obs.strip is not None else 0
+        ctrl = np.bincount(gp, (obs.ctrl_w > 0).sum(axis=1), b.n_strips).astype(int)
+        fits = []
+        for s in range(b.n_strips):
+            part = self.rows.strip_slice(s)
+            n_obs = 3 * int(strip_rows[s]) + int(ctrl[s])
+            fits.append(Fit(neqs[s], n_obs, np.arange(part.start, part.stop)))
+        return fits
 
     def strip_normals(self, s: int, part: slice) -> Fit:
         neq, n_obs, _ = self._reduce(np.flatnonzero(self.row_strip == s))
@@ -311,13 +341,23 @@ class Rigorous:
             restore.update(mine[::-1][:2 - left[j]])
         return np.array([p for p in bad if p not in restore], dtype=int)
 
-    def _converged(self, converged: bool, what: str, iterations: int, obs: Observations,
-                   state: State) -> None:
-        """Keep what did not converge (:mod:`postcal.adjustment.geometry_checks`): never a result."""
-        if not converged:
-            msg = not_converged(what, iterations, self.block, obs, state)
+    def _iterate(self, obs: Observations, warm: State | None, G: np.ndarray | None,
+                 what: str) -> Iterated:
+        """One adjustment to convergence, recorded for the report; one that does not converge
+        stops the solve at once (:mod:`postcal.adjustment.geometry_checks` says why), unless
+        unconverged results were asked for (then it is kept: never a result)."""
+        a = self.cfg.adjustment
+        done = iterate(obs, warm, a.max_iterations, a.convergence, G)
+        record_adjustment(what, done.factorisations, done.iterations)
+        if not done.converged:
+            msg = not_converged(what, done.iterations, self.block, obs, done.state, done.stalled)
+            if not self.keep_unconverged:
+                raise ComputationError(f"{self.block.source}: {msg}: nothing written; check "
+                                       "these models (and the control), or write it anyway "
+                                       "with --write-unconverged")
             if msg not in self.unconverged:
                 self.unconverged.append(msg)
+        return done
 
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None
                 ) -> tuple[Normals, int, tuple[Observations, State, Reduced, int, bool]]:
@@ -331,10 +371,10 @@ class Rigorous:
         # its Omega and redundancy (u = 0) are those of the plain adjustment
         warm = self.state if self.state is not None and self.state.X.shape[0] == \
             obs.point_ids.size and rows.size == int((~self.excluded).sum()) else None
-        state, red, it, converged = iterate(obs, warm, a.max_iterations, a.tolerance, G)
         strips = np.unique(self.row_strip[obs.rows])
         label = (f"strip {self.block.strip_ids[strips[0]]}" if strips.size == 1 else "the block")
-        self._converged(converged, f"the adjustment of {label}", it, obs, state)
+        done = self._iterate(obs, warm, G, f"the adjustment of {label}")
+        state, red, it, converged = done.state, done.red, done.iterations, done.converged
         if warm is not None or self.state is None and rows.size == int((~self.excluded).sum()):
             self.state = state
         red0 = red

@@ -100,20 +100,21 @@ class _Solved:
 
 
 def _make_fitter(method: str, block: Block, control: Control | None, geom: Geometry,
-                 J: np.ndarray, rows: Rows, pairs: TiePairs, setup: Setup) -> Fitter:
+                 J: np.ndarray, rows: Rows, pairs: TiePairs, setup: Setup,
+                 unconverged: bool = False) -> Fitter:
     if method == "direct":
         return Direct(rows, pairs, block, setup)
     from .rigorous import Rigorous  # the adjustment is imported only where it runs
 
-    return Rigorous(block, control, setup.config, J, geom, rows, pairs)
+    return Rigorous(block, control, setup.config, J, geom, rows, pairs, unconverged)
 
 
 def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: float) -> _Solved:
     """Strip-wise solutions, the congruency of the strips, the block-wide solution."""
     config = setup.config
     labels = [str(sid) for sid in block.strip_ids]
-    # the direct method solves its strips together; else one after the other
-    fits = fitter.strip_fits() if isinstance(fitter, Direct) else None
+    # the strips solved together where the fitter can; else one after the other
+    fits = fitter.strip_fits()
     if fits is None:
         fits = [fitter.strip_normals(s, rows.strip_slice(s)) for s in range(block.n_strips)]
     solved = estimate_fits(labels, fits, [(lab,) for lab in labels], rows, setup, tau,
@@ -167,7 +168,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         rows, J, pairs = tie_rows(block, geom, config)
         if method == "rigorous":
             check_models(block, controlled=held)
-        fitter = _make_fitter(method, block, control, geom, J, rows, pairs, setup)
+        fitter = _make_fitter(method, block, control, geom, J, rows, pairs, setup, unconverged)
         fitter.prepare()
         solved = _solutions(fitter, block, rows, setup, truncation(config, method))
         _warn(solved.block, solved.congruency)

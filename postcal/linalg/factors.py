@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextvars
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from ..core.records import SolverRecord
@@ -18,7 +18,7 @@ from ..core.records import SolverRecord
 if TYPE_CHECKING:  # scipy.sparse only where a factor is made: not for the direct method
     from .sparse import Factor
 
-__all__ = ["SolverLog", "recording", "record_factorisation"]
+__all__ = ["SolverLog", "recording", "record_adjustment", "record_factorisation"]
 
 # what the methods of postcal.linalg.sparse are, for the record
 LIBRARY = {"banded": "LAPACK dpbtrf (scipy.linalg.cholesky_banded)",
@@ -37,14 +37,16 @@ class SolverLog:
     unknowns: int = 0  # those of the largest system
     method: str | None = None  # its postcal.linalg.sparse method
     bandwidth: int | None = None  # its band ("banded")
+    adjustments: list[tuple[str, int, int]] = field(default_factory=list)
 
     def record(self) -> SolverRecord:
         """The ``solver`` section of report.json."""
         m = self.method
+        adj = tuple(self.adjustments)
         if m is None:
-            return SolverRecord(None, None, None, self.factorisations, 0)
+            return SolverRecord(None, None, None, self.factorisations, 0, None, adj)
         return SolverRecord(LIBRARY.get(m, m), m, ORDERING.get(m), self.factorisations,
-                            self.unknowns, self.bandwidth)
+                            self.unknowns, self.bandwidth, adj)
 
 
 _current: contextvars.ContextVar[SolverLog | None] = contextvars.ContextVar(
@@ -60,6 +62,13 @@ def recording() -> Iterator[SolverLog]:
         yield rec
     finally:
         _current.reset(token)
+
+
+def record_adjustment(what: str, factorisations: int, iterations: int) -> None:
+    """Note one adjustment of the solve: what it was, its factorisations and iterations."""
+    rec = _current.get()
+    if rec is not None:
+        rec.adjustments.append((what, factorisations, iterations))
 
 
 def record_factorisation(lu: Factor) -> None:

@@ -219,6 +219,10 @@ class Factor:
                                (np.arange(m)[:, None] * size + np.arange(size))[:, None, :]]
         return out
 
+    def diagonal(self) -> np.ndarray:
+        """The diagonal of N (original numbering)."""
+        return self._diag
+
     def pivots(self) -> np.ndarray | None:
         """Pivot of each unknown (original numbering; D of N = L D L^T in the elimination
         order: for a Cholesky factor the squared diagonal of L), or None where the method does

@@ -170,7 +170,8 @@ def test_redundancy_numbers_are_the_diagonal_of_the_dense_inverse(sim):
     Jall = np.zeros((block.kind.size,) + J.shape[1:])
     Jall[block.kind != 3] = J
     G = Jall[obs.rows]
-    state, red, _, converged = iterate(obs, None, 20, 1e-9, G)
+    done = iterate(obs, None, 20, 1e-6, G)
+    state, red, converged = done.state, done.red, done.converged
     assert converged
     param = choose(red.normals, Setup(cfg, geom.focal_length))
     est = Setup(cfg, geom.focal_length).solve(red.normals, param)

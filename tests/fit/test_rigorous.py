@@ -196,7 +196,7 @@ def test_component_sub_block_is_a_corner_on_the_ground_with_alternate_directions
     cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     ctrl, _ = control_map(block, sim.control_points(), cfg.adjustment)
     obs = observations(block.xyz, block.row_model, block.row_point, sub, ctrl, model_sd(cfg))
-    assert iterate(obs, None, 20, 1e-7)[3]
+    assert iterate(obs, None, 20).converged
 
 
 @pytest.mark.parametrize("strips, photos", [(3, 120), (30, 6), (1, 150)])
@@ -234,9 +234,11 @@ def test_block_wise_reduction_equals_the_assembled_one(control, monkeypatch):
     seen = []
     real = adj._reduce_blocks
 
-    def both(obs, state, G):
-        red = real(obs, state, G)
-        ref = adj._reduce_assembled(obs, state, G)
+    def both(obs, state, G, hinges, factor=None):
+        red = real(obs, state, G, hinges, factor)
+        if factor is not None or obs.datum == "strips":
+            return red
+        ref = adj._reduce_assembled(obs, state, G, hinges=hinges)
         seen.append((obs.n_model_unknowns, obs.datum, G is not None))
         scale = np.abs(ref.normals.N).max(initial=1.0)
         # (the projection centres weigh some 4,000 times a model point: the two orders of
@@ -253,7 +255,8 @@ def test_block_wise_reduction_equals_the_assembled_one(control, monkeypatch):
         du = np.zeros(red.normals.n.size)
         for x, y in zip(adj.back_substitute(red, du, obs.n_models),
                         adj.back_substitute(ref, du, obs.n_models)):
-            np.testing.assert_allclose(x, y, rtol=0, atol=1e-6 * np.abs(y).max(initial=1e-12))
+            # (near convergence the steps are of the size of the rounding: 1e-11 m or rad)
+            np.testing.assert_allclose(x, y, rtol=0, atol=max(1e-6 * np.abs(y).max(initial=0), 1e-11))
         return red
 
     monkeypatch.setattr(adj, "_reduce_blocks", both)
