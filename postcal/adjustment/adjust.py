@@ -64,6 +64,17 @@ class Observations:
     # datum "strips" (:func:`strip_observations`): every strip on its own; the models whose
     # similarity is held (the first of each strip without control of its own)
     held_models: np.ndarray | None = None  # (F,) local models
+    block_point: np.ndarray | None = None  # (P,) block point of each local point (None: point_ids)
+
+    @property
+    def block_points(self) -> np.ndarray:
+        """(P,) the block point index of each local point."""
+        return self.point_ids if self.block_point is None else self.block_point
+
+    def block_models(self, row_model: np.ndarray) -> np.ndarray:
+        """(M,) the block model index of each local model (``row_model`` of the block)."""
+        out: np.ndarray = np.unique(row_model[self.rows])
+        return out
 
     @property
     def n_model_unknowns(self) -> int:
@@ -216,7 +227,59 @@ def strip_observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.nda
     order = np.argsort(strip, kind="stable")  # the first model of each strip: its lowest index
     firsts = order[np.searchsorted(strip[order], seen)]
     held = np.sort(firsts[~fixed[seen]])
-    return replace(obs, ctrl_w=w, ctrl_xyz=ref, datum="strips", strip=strip, held_models=held)
+    return replace(obs, ctrl_w=w, ctrl_xyz=ref, datum="strips", strip=strip, held_models=held,
+                   block_point=uniq[obs.point_ids] % P)
+
+
+def warm_state(obs: Observations, block_model: np.ndarray, block_point: np.ndarray,
+               src: Observations, src_model: np.ndarray, src_point: np.ndarray,
+               state: State) -> State:
+    """A start for the adjustment ``obs`` from the solution ``state`` of another adjustment
+    ``src`` of the same block (e.g. the strips from the block, the corrected block from the
+    input): each model's similarity and RO error, each point's coordinates, matched by their
+    block indices (``block_model``, ``block_point``: those of each local model and point of
+    ``obs``; ``src_model``, ``src_point`` of ``src``).  Models or points that ``src`` lacks
+    start as :func:`initial_state` has them.  The similarity of a model maps its coordinates as
+    in ``src`` whatever centroid ``obs`` gives it: t' = c + t - c' + s Q (c' - c)."""
+    start = initial_state(obs)
+    km = _match(block_model, src_model)
+    kp = _match(block_point, src_point)
+    hit, j = km >= 0, km[km >= 0]
+    shift = src.centre - obs.centre  # the two sets of rows may be centred differently
+    C, c = state.c[j] + shift, start.c[hit]  # the source's centroids in this frame
+    start.t[hit] = C + state.t[j] - c + state.s[j, None] * np.einsum(
+        "nij,nj->ni", state.Q[j], c - C)
+    start.Q[hit], start.s[hit] = state.Q[j], state.s[j]
+    if start.z is not None and state.z is not None:
+        start.z[hit] = state.z[j]
+    start.X[kp >= 0] = state.X[kp[kp >= 0]] + shift
+    ctrl = obs.ctrl_w > 0
+    start.X[ctrl] = obs.ctrl_xyz[ctrl]
+    return start
+
+
+def rebase(state: State, obs: Observations, models: np.ndarray, points: np.ndarray,
+           k: int) -> None:
+    """Move ``models`` and ``points`` of ``state`` (in place) by the inverse of model k's
+    similarity, so that model k is where its coordinates put it (identity): a warm start
+    that keeps the datum of an adjustment whose model k is held (its first model):
+
+        f_m' = f_k^-1 o f_m,   f^-1(X) = c + Q^T (X - c - t) / s."""
+    ck, tk, Qk, sk = state.c[k].copy(), state.t[k].copy(), state.Q[k].copy(), float(state.s[k])
+    m = models
+    placed = state.c[m] + state.t[m]  # where each model's centroid goes
+    state.t[m] = ck + np.einsum("ji,nj->ni", Qk, placed - ck - tk) / sk - state.c[m]
+    state.Q[m] = Qk.T[None] @ state.Q[m]
+    state.s[m] = state.s[m] / sk
+    state.X[points] = ck + np.einsum("ji,nj->ni", Qk, state.X[points] - ck - tk) / sk
+
+
+def _match(want: np.ndarray, have: np.ndarray) -> np.ndarray:
+    """Position of every ``want`` in ``have`` (sorted, unique), -1 where missing."""
+    if have.size == 0:
+        return np.full(want.size, -1)
+    pos = np.minimum(np.searchsorted(have, want), have.size - 1)
+    return np.where(have[pos] == want, pos, -1)
 
 
 def initial_state(obs: Observations) -> State:

@@ -101,79 +101,182 @@ def control_statistics(fit: Fitted) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     estimated deformation: X = X_state + dX(du) - dX(0) (the reduced system is that of the
     state before its last step; its back-substitution is linear in du).
     """
-    obs, red, state = fit.obs, fit.red, fit.state
-    M = obs.n_models
-    K = red.N_mu.shape[1]
-    pts = np.flatnonzero((obs.ctrl_w > 0).any(axis=1))
-    X = state.X
-    Qu = None
-    if fit.estimate is not None and K:
-        du = fit.estimate.base_values
-        T = fit.estimate.param.T
-        Qu = T @ fit.estimate.cofactor @ T.T
-        _, dp1 = back_substitute(red, du, M)
-        _, dp0 = back_substitute(red, np.zeros(K), M)
-        X = X + dp1 - dp0
-    v = np.where(obs.ctrl_w[pts] > 0, X[pts] - obs.ctrl_xyz[pts], np.nan)
-    if pts.size == 0:
-        return v, np.zeros((0, 3)), pts
-    Q = point_cofactors(red, Qu, K, pts, obs.n_model_unknowns)
-    w = obs.ctrl_w[pts]
-    q = np.einsum("cii->ci", Q)
-    r = np.where(w > 0, 1.0 - w * q, np.nan)
-    return v, r, pts
+    tested = Tested.of(fit)
+    return tested.v, tested.redundancy(), tested.pts
 
 
-def point_cofactors(red: Reduced, Qu: np.ndarray | None, K: int, pts: np.ndarray,
-                    nm: int) -> np.ndarray:
-    """(c, 3, 3) the cofactor blocks Q_XX of the points ``pts``:
+@dataclass
+class Tested:
+    """The controlled points of an adjustment as the test sees them, kept up to date when
+    points are rejected: residuals v = adjusted - reference (c, 3), cofactor blocks Q_XX (c, 3,
+    3), Omega and the degrees of freedom, and the weights.
+
+    Leaving out the controlled coordinates a of a point (weights W) changes every estimate by
+    Q A^T M v_a and the cofactors by Q A^T M A Q, with M = (W^-1 - Q_aa)^-1, and Omega by
+    -v_a^T M v_a (the rank-|a| downdate of the normal equations): the next round of the test
+    without a new adjustment.  The cross cofactors Q_qp of the point left out come from three
+    solves with the factor (:class:`Cofactors`)."""
+
+    obs: Observations
+    pts: np.ndarray  # (c,) local controlled points
+    v: np.ndarray  # (c, 3)
+    Q: np.ndarray  # (c, 3, 3)
+    w: np.ndarray  # (c, 3) weights, 0 where not controlled (or left out)
+    omega: float
+    dof: int
+    cof: Cofactors | None
+    updates: list[tuple[np.ndarray, np.ndarray]]  # (U (3c, m), M (m, m)) of each point left out
+
+    @classmethod
+    def of(cls, fit: Fitted) -> Tested:
+        obs, red, state = fit.obs, fit.red, fit.state
+        M = obs.n_models
+        K = red.N_mu.shape[1]
+        pts = np.flatnonzero((obs.ctrl_w > 0).any(axis=1))
+        X = state.X
+        Qu = None
+        if fit.estimate is not None and K:
+            du = fit.estimate.base_values
+            T = fit.estimate.param.T
+            Qu = T @ fit.estimate.cofactor @ T.T
+            _, dp1 = back_substitute(red, du, M)
+            _, dp0 = back_substitute(red, np.zeros(K), M)
+            X = X + dp1 - dp0
+        v = np.where(obs.ctrl_w[pts] > 0, X[pts] - obs.ctrl_xyz[pts], np.nan)
+        neq = fit.neq
+        if fit.estimate is None:
+            dof, omega = neq.n_obs, neq.lPl
+        else:
+            dof, omega = neq.n_obs - fit.estimate.rank, residual_ss(neq, fit.estimate)
+        if pts.size == 0:
+            return cls(obs, pts, v, np.zeros((0, 3, 3)), np.zeros((0, 3)), omega, dof, None, [])
+        cof = Cofactors(red, Qu, K, pts, obs.n_model_unknowns)
+        return cls(obs, pts, v, cof.blocks(), obs.ctrl_w[pts].copy(), omega, dof, cof, [])
+
+    def redundancy(self) -> np.ndarray:
+        """(c, 3) r = 1 - w (Q_XX)_ii, NaN where not controlled."""
+        q = np.einsum("cii->ci", self.Q)
+        return np.where(self.w > 0, 1.0 - self.w * q, np.nan)
+
+    def sigma0(self) -> float | None:
+        return float(np.sqrt(max(self.omega, 0.0) / self.dof)) if self.dof > 0 else None
+
+    def _cross(self, j: int) -> np.ndarray:
+        """(3c, 3) the cofactors of every controlled coordinate with point j's three, now."""
+        assert self.cof is not None
+        out = self.cof.cross(j).reshape(-1, 3)  # rows (q, axis), columns j's axes
+        for U, Mx in self.updates:
+            out = out + U @ (Mx @ U[3 * j:3 * j + 3].T)
+        return out
+
+    def leave_out(self, j: int) -> None:
+        """Point j (an index into ``pts``) leaves the control: the downdate above."""
+        a = np.flatnonzero(self.w[j] > 0)
+        C = self._cross(j)[:, a]  # (3c, m): Q columns of its controlled coordinates
+        Qaa = C[3 * j + a]
+        Mx = np.linalg.inv(np.diag(1.0 / self.w[j, a]) - Qaa)
+        va = self.v[j, a]
+        shift = (C @ (Mx @ va)).reshape(-1, 3)
+        self.v = np.where(np.isfinite(self.v), self.v + shift, np.nan)
+        self.Q = self.Q + _diag_blocks(C, Mx)
+        self.omega -= float(va @ Mx @ va)
+        self.dof -= int(a.size)
+        self.updates.append((C, Mx))
+        self.w[j] = 0.0
+        self.v[j] = np.nan
+
+
+def _diag_blocks(C: np.ndarray, Mx: np.ndarray) -> np.ndarray:
+    """(c, 3, 3) the diagonal 3 x 3 blocks of C Mx C^T for C (3c, m)."""
+    Cr = C.reshape(-1, 3, C.shape[1])
+    out: np.ndarray = np.einsum("cim,mn,cjn->cij", Cr, Mx, Cr)
+    return out
+
+
+class Cofactors:
+    """The cofactor blocks Q_XX of the controlled points ``pts`` of a reduced system:
 
         Q_XX = D^-1 + B_m^T N_mm^-1 B_m + g^T Q_u g,   B = N_ap[:, point] D^-1,
         g = B_u - N_mu^T N_mm^-1 B_m,
 
-    the model part from selected elements of N_mm^-1 (the blocks of the models that see each
-    point, Takahashi's recurrences on the factor: about the work of one factorisation for all
-    points together, :meth:`postcal.linalg.sparse.Factor.inverse_sets`), the deformation part
-    from K solves (one per parameter, shared by every point)."""
-    c = pts.size
-    cols = (3 * pts[:, None] + np.arange(3)).ravel()
-    Dinv = red.d_inv[pts]  # (c, 3, 3)
-    C = red.N_ap.tocsc()[:, cols]  # (nm M + K, 3c)
-    Dblk = sp.block_diag(list(Dinv), format="csc") if c else sp.csc_matrix((0, 0))
-    B = (C @ Dblk).tocsc()
-    nmM = B.shape[0] - K
-    Bm = B[:nmM][red.free]  # (free, 3c)
-    Bu = B[nmM:].toarray()  # (K, 3c)
-    Q = Dinv.copy()
-    if Qu is not None and K:
-        Y = red.lu.solve(red.N_mu) if red.free.size else np.zeros((0, K))  # N_mm^-1 N_mu
-        g = Bu - np.asarray(Bm.T @ Y).T  # (K, 3c)
-        G3 = g.T.reshape(c, 3, K)
-        Q += G3 @ Qu @ G3.transpose(0, 2, 1)
-    if red.free.size == 0:
-        return Q
-    # the models (free numbering) that see each point: the rows of its three columns
-    Bcoo = Bm.tocoo()
-    point_of = Bcoo.col // 3
-    model_of = Bcoo.row // nm
-    pm = np.unique(np.column_stack([point_of, model_of]), axis=0)
-    per = np.bincount(pm[:, 0], minlength=c)
-    rmax = int(per.max(initial=1))
-    first = np.searchsorted(pm[:, 0], np.arange(c))
-    # every point's models, padded to rmax by repeating its last model (its rows of B are 0)
-    slot = np.minimum(np.arange(rmax)[None, :], np.maximum(per, 1)[:, None] - 1)
-    models = pm[np.minimum(first[:, None] + slot, pm.shape[0] - 1), 1]  # (c, rmax)
-    U = (nm * models[:, :, None] + np.arange(nm)).reshape(c, rmax * nm)
-    Z = red.lu.inverse_sets(U)  # (c, rmax nm, rmax nm)
-    # every nonzero of B_m into its point's block: row (slot of its model) x nm + unknown, column
-    key = point_of.astype(np.int64) * (model_of.max(initial=0) + 1) + model_of
-    pkey = pm[:, 0].astype(np.int64) * (model_of.max(initial=0) + 1) + pm[:, 1]
-    slot_of = np.searchsorted(pkey, key) - first[point_of]
-    Bj = np.zeros((c, rmax * nm, 3))
-    Bj[point_of, slot_of * nm + Bcoo.row % nm, Bcoo.col % 3] = Bcoo.data
-    Q += Bj.transpose(0, 2, 1) @ Z @ Bj
-    out: np.ndarray = 0.5 * (Q + Q.transpose(0, 2, 1))
-    return out
+    :meth:`blocks` the 3 x 3 block of every point, the model part from selected elements of
+    N_mm^-1 (the blocks of the models that see each point, Takahashi's recurrences on the
+    factor: about the work of one factorisation for all points together,
+    :meth:`postcal.linalg.sparse.Factor.inverse_sets`), the deformation part from K solves
+    (one per parameter, shared by every point); :meth:`cross` the cofactors of every point with
+    one of them (three solves)."""
+
+    def __init__(self, red: Reduced, Qu: np.ndarray | None, K: int, pts: np.ndarray,
+                 nm: int) -> None:
+        c = pts.size
+        self.red, self.Qu, self.K, self.nm, self.c = red, Qu, K, nm, c
+        cols = (3 * pts[:, None] + np.arange(3)).ravel()
+        self.Dinv = red.d_inv[pts]  # (c, 3, 3)
+        C = red.N_ap.tocsc()[:, cols]  # (nm M + K, 3c)
+        Dblk = sp.block_diag(list(self.Dinv), format="csc") if c else sp.csc_matrix((0, 0))
+        B = (C @ Dblk).tocsc()
+        nmM = B.shape[0] - K
+        self.Bm = B[:nmM][red.free].tocsc()  # (free, 3c)
+        Bu = B[nmM:].toarray()  # (K, 3c)
+        self.g: np.ndarray | None = None
+        if Qu is not None and K:
+            Y = red.lu.solve(red.N_mu) if red.free.size else np.zeros((0, K))  # N_mm^-1 N_mu
+            self.g = Bu - np.asarray(self.Bm.T @ Y).T  # (K, 3c)
+
+    def _u_part(self, j: int | None = None) -> np.ndarray:
+        """g^T Q_u g: the (c, 3, 3) diagonal blocks, or the cross blocks with point j."""
+        assert self.g is not None and self.Qu is not None
+        G3 = self.g.T.reshape(self.c, 3, self.K)
+        if j is None:
+            out: np.ndarray = G3 @ self.Qu @ G3.transpose(0, 2, 1)
+            return out
+        cross: np.ndarray = G3 @ (self.Qu @ G3[j].T)
+        return cross
+
+    def cross(self, j: int) -> np.ndarray:
+        """(c, 3, 3) Q_XX between every point (rows: its axes) and point j (columns)."""
+        red = self.red
+        out = np.zeros((self.c, 3, 3))
+        if red.free.size:
+            Bj = self.Bm[:, 3 * j:3 * j + 3].toarray()
+            Y = red.lu.solve(Bj)
+            out += np.asarray(self.Bm.T @ Y).reshape(self.c, 3, 3)
+        if self.g is not None:
+            out += self._u_part(j)
+        out[j] += self.Dinv[j]
+        return out
+
+    def blocks(self) -> np.ndarray:
+        """(c, 3, 3) the cofactor block of every point."""
+        red, nm, c = self.red, self.nm, self.c
+        Q = self.Dinv.copy()
+        if self.g is not None:
+            Q += self._u_part()
+        if red.free.size == 0 or c == 0:
+            return Q
+        # the models (free numbering) that see each point: the rows of its three columns
+        Bcoo = self.Bm.tocoo()
+        point_of = Bcoo.col // 3
+        model_of = Bcoo.row // nm
+        pm = np.unique(np.column_stack([point_of, model_of]), axis=0)
+        per = np.bincount(pm[:, 0], minlength=c)
+        rmax = int(per.max(initial=1))
+        first = np.searchsorted(pm[:, 0], np.arange(c))
+        # every point's models, padded to rmax by repeating its last model (its rows of B are 0)
+        slot = np.minimum(np.arange(rmax)[None, :], np.maximum(per, 1)[:, None] - 1)
+        models = pm[np.minimum(first[:, None] + slot, pm.shape[0] - 1), 1]  # (c, rmax)
+        U = (nm * models[:, :, None] + np.arange(nm)).reshape(c, rmax * nm)
+        Z = red.lu.inverse_sets(U)  # (c, rmax nm, rmax nm)
+        # every nonzero of B_m into its point's block: row (slot of its model) x nm + unknown
+        span = int(model_of.max(initial=0)) + 1
+        key = point_of.astype(np.int64) * span + model_of
+        pkey = pm[:, 0].astype(np.int64) * span + pm[:, 1]
+        slot_of = np.searchsorted(pkey, key) - first[point_of]
+        Bj = np.zeros((c, rmax * nm, 3))
+        Bj[point_of, slot_of * nm + Bcoo.row % nm, Bcoo.col % 3] = Bcoo.data
+        Q += Bj.transpose(0, 2, 1) @ Z @ Bj
+        out: np.ndarray = 0.5 * (Q + Q.transpose(0, 2, 1))
+        return out
 
 
 # --- the snooping ---------------------------------------------------------------------------------
@@ -184,8 +287,9 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
                   alpha0: float, adjustment: str, max_rounds: int | None = None
                   ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], ControlTests, Fitted]:
     """Test the control ``ctrl`` (block point -> (xyz, sd)) at the adjustment ``fit`` makes
-    of it; reject the point of the largest |w| beyond its critical value, adjust again without
-    it, until none is rejected.
+    of it; reject the point of the largest |w| beyond its critical value, test again without
+    it (a downdate of the adjustment, :class:`Tested`), until none is rejected; where points
+    were rejected the control left is adjusted once more.
 
     Returns the control left, the record and the last adjustment.  A point is not rejected
     where the rest would no longer fix the datum (two planimetric and three height coordinates);
@@ -197,30 +301,33 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
     rejected: list[ControlPoint] = []
     rounds = 0
     limit = max_rounds if max_rounds is not None else max(1, len(ctrl) // 3)
+    current = fit(ctrl)
+    obs = current.obs
+    if obs.datum != "control":
+        return ctrl, _record(source, adjustment, alpha0, crit, current.sigma0(), [], [], block,
+                             None), current
+    tested = Tested.of(current)
+    pts = tested.pts
     while True:
         rounds += 1
-        current = fit(ctrl)
-        obs = current.obs
-        if obs.datum != "control":
-            return ctrl, _record(source, adjustment, alpha0, crit, current, [], rejected, block,
-                                 None), current
-        v, r, pts = control_statistics(current)
+        v, r = tested.v, tested.redundancy()
         # Pope's tau where the data are worse than their a priori sd, Baarda's a priori sigma
         # where better (a noise-free model would otherwise make every control error huge)
-        s0 = max(current.sigma0() or 0.0, 1.0)
-        sd = np.sqrt(1.0 / np.where(obs.ctrl_w[pts] > 0, obs.ctrl_w[pts], np.nan))
+        s0 = max(tested.sigma0() or 0.0, 1.0)
+        sd = np.sqrt(1.0 / np.where(tested.w > 0, tested.w, np.nan))
         ok = np.isfinite(r) & (r > MIN_REDUNDANCY)
-        wn = np.where(ok, np.abs(v) / (s0 * sd * np.sqrt(np.where(ok, r, 1.0))), 0.0)
+        wn = np.where(ok, np.abs(np.nan_to_num(v)) / (s0 * np.nan_to_num(sd, nan=1.0)
+                                                      * np.sqrt(np.where(ok, r, 1.0))), 0.0)
         group = np.isfinite(r).sum(axis=1)
         k = np.array([crit[str(max(int(g), 1))] for g in group])
         worst = wn.max(axis=1) if pts.size else np.zeros(0)
         failing = worst > k
-        tested = int(ok.any(axis=1).sum())
-        if tested >= 4 and failing.sum() > DATUM_SHARE * tested and not rejected:
+        n_ok = int(ok.any(axis=1).sum())
+        if n_ok >= 4 and failing.sum() > DATUM_SHARE * n_ok and not rejected:
             bad = [str(block.point_ids[obs.point_ids[p]]) for p in pts[failing]]
             raise InputError(
                 f"{source}: the control fits the block only with large residuals at "
-                f"{int(failing.sum())} of {tested} control points ({listing(bad)}; largest |w| "
+                f"{int(failing.sum())} of {n_ok} control points ({listing(bad)}; largest |w| "
                 f"{float(worst.max()):.0f}, critical {k.max():.2f}): a datum problem, not "
                 "blunders; check that control.csv and the block are in the same datum and "
                 "units, the axis order (x, y, z) and the point ids")
@@ -232,7 +339,8 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
                 chosen = int(i)
                 break
         if chosen is None or rounds > limit:
-            best = int(np.argmax(worst / k)) if pts.size else -1
+            live = np.flatnonzero((tested.w > 0).any(axis=1))
+            best = int(live[np.argmax((worst / k)[live])]) if live.size else -1
             kept = None if best < 0 else _point(block, obs, ctrl, int(pts[best]), v[best],
                                                 r[best], float(worst[best]), s0, sd[best],
                                                 rounds, alpha0)
@@ -242,13 +350,17 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
                               "but stay in the datum (the rest would not fix it, or too many "
                               "rounds); check them", DataWarning, stacklevel=2)
             untestable = [str(block.point_ids[obs.point_ids[p]])
-                          for p, o in zip(pts, ok.any(axis=1)) if not o]
-            return ctrl, _record(source, adjustment, alpha0, crit, current, untestable,
-                                 rejected, block, kept, r, s0, sd), current
+                          for p, o, c in zip(pts, ok.any(axis=1), (tested.w > 0).any(axis=1))
+                          if c and not o]
+            record = _record(source, adjustment, alpha0, crit, tested.sigma0(), untestable,
+                             rejected, block, kept, r[live], s0, sd[live])
+            # the adjustment with the control that is left (the test went on by downdates)
+            return ctrl, record, fit(ctrl) if rejected else current
         j = int(chosen)
         rejected.append(_point(block, obs, ctrl, int(pts[j]), v[j], r[j], float(worst[j]), s0,
                                sd[j], rounds, alpha0))
         del ctrl[int(obs.point_ids[pts[j]])]
+        tested.leave_out(j)
 
 
 def _still_fixed(ctrl: dict[int, tuple[np.ndarray, np.ndarray]], drop: int) -> bool:
@@ -271,7 +383,8 @@ def _point(block: Block, obs: Observations, ctrl: dict[int, tuple[np.ndarray, np
                         as_xyz(mdb), rounds)
 
 
-def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float], fit: Fitted,
+def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float],
+            sigma0: float | None,
             untestable: list[str], rejected: list[ControlPoint], block: Block,
             kept: ControlPoint | None, r: np.ndarray | None = None, s0: float = 0.0,
             sd: np.ndarray | None = None) -> ControlTests:
@@ -288,7 +401,7 @@ def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float],
         warnings.warn(f"{source}: the control test rejected {len(rejected)} control point(s): "
                       f"{ids}; left out of the datum, see [[Control]]; check their coordinates",
                       DataWarning, stacklevel=3)
-    return ControlTests(source, adjustment, alpha0, crit, fit.sigma0(), tested + len(rejected),
+    return ControlTests(source, adjustment, alpha0, crit, sigma0, tested + len(rejected),
                         tuple(untestable), tuple(rejected), kept, mdb_m)
 
 

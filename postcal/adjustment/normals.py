@@ -316,6 +316,9 @@ class _Pairs:
     # CSR pattern of N_ap by (nm, K): order of the entries, column indices, row pointers
     coupling: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = \
         field(default_factory=dict)
+    # the same of the model system by (nm, fixed): where its entries are in the blocks
+    system: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = \
+        field(default_factory=dict)
 
 
 _pairs_cache: OrderedDict[bytes, _Pairs] = OrderedDict()
@@ -490,31 +493,30 @@ def _model_system(pr: _Pairs, blocks: np.ndarray, fixed: int) -> sp.csc_matrix:
     """The model system from its (b, nm, nm) blocks, the first ``fixed`` unknowns (held by the
     datum) left out, as CSC (the CSR of the symmetric matrix).
 
-    The same matrix, entry for entry, as the CSR of the block matrix sliced ``[fixed:, fixed:]``,
-    but the slice is made by dropping the first rows and, in the few rows of the first model's
-    neighbours, the leading entries (sorted columns below ``fixed``): scipy's general slice took
-    a quarter of a 12-per-model reduction at 5,000 models."""
+    The pattern is that of the numbering (kept with the pairs): the CSC is one gather of the
+    blocks' entries into it (scipy's slice and BSR conversion took half a reduction)."""
     nm = blocks.shape[1]
+    cached = pr.system.get((nm, fixed))
+    if cached is None:
+        cached = _system_pattern(pr, nm, fixed)
+        pr.system[(nm, fixed)] = cached
+    take, indices, indptr = cached
+    n = indptr.size - 1
+    return sp.csc_matrix((blocks.reshape(-1)[take], indices, indptr), shape=(n, n))
+
+
+def _system_pattern(pr: _Pairs, nm: int, fixed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each entry of the model system comes from in the flattened blocks, and its CSR
+    pattern (sorted columns), the first ``fixed`` rows and columns left out."""
     M = pr.diag.size
-    csr = sp.bsr_matrix((blocks, pr.block_col, pr.indptr), shape=(nm * M, nm * M)).tocsr()
-    n = nm * M - fixed
-    if not fixed:
-        return sp.csc_matrix((csr.data, csr.indices, csr.indptr), shape=(n, n))
-    indptr, indices = csr.indptr, csr.indices
-    start = int(indptr[fixed])
-    tail = indptr[fixed:] - start  # row pointers of the rows kept, into the entries after start
-    ind = indices[start:]
-    # columns are sorted within each row: those below fixed lead; count them in the rows whose
-    # first column is below fixed (the first model's neighbours)
-    lead_rows = np.flatnonzero((np.diff(tail) > 0) & (ind[np.minimum(tail[:-1], ind.size - 1)] < fixed))
-    keep = np.ones(ind.size, dtype=bool)
-    drop = np.zeros(n + 1, dtype=np.int64)
-    for r in lead_rows:  # at most nm times the first model's neighbours
-        k = int(np.searchsorted(ind[tail[r]:tail[r + 1]], fixed))
-        keep[tail[r]:tail[r] + k] = False
-        drop[r + 1] = k
-    new_indptr = tail - np.cumsum(drop)
-    return sp.csc_matrix((csr.data[start:][keep], ind[keep] - fixed, new_indptr), shape=(n, n))
+    b = pr.block_col.size
+    number = np.arange(b * nm * nm, dtype=np.float64).reshape(b, nm, nm)  # exact in float64
+    csr = sp.bsr_matrix((number, pr.block_col, pr.indptr), shape=(nm * M, nm * M)).tocsr()
+    csr.sort_indices()
+    if fixed:
+        csr = csr[fixed:, fixed:].tocsr()
+        csr.sort_indices()
+    return csr.data.astype(np.int64), csr.indices.copy(), csr.indptr.copy()
 
 
 def _check_rank(lu: Factor, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol: float = 1e-14) -> None:

@@ -18,7 +18,9 @@ from ..adjustment.adjust import (
     State,
     control_map,
     observations,
+    rebase,
     strip_observations,
+    warm_state,
 )
 from ..adjustment.geometry_checks import not_converged
 from ..adjustment.iteration import Iterated, iterate
@@ -89,6 +91,10 @@ class Rigorous:
         self.comp: Components | None = None  # the estimated variance components
         self.components: dict[str, ComponentsRecord] = {}
         self.state: State | None = None  # converged state of the whole block: a warm start (same rows)
+        # the self-calibrating adjustment of the whole block with the final control (that of
+        # the control test, or made for the strips' warm start): the block solution reuses it
+        self._block_fit: tuple[Observations, State, Reduced] | None = None
+        self._plain_fit: tuple[Observations, State] | None = None  # the plain adjustment of the input
 
     def _observations(self, rows: np.ndarray, sd: tuple[float, float, float] | None = None,
                       block: Block | None = None) -> Observations:
@@ -198,13 +204,22 @@ class Rigorous:
         """The plain independent-model adjustment (a similarity per model, independent model
         coordinates with the configured sd, or their starting values) that a user runs before
         and after the correction: the numbers the re-adjustment will show."""
-        a = self.cfg.adjustment
         rows = np.flatnonzero(~self.excluded)
         obs = observations(block.xyz, block.row_model, block.row_point, rows, self.ctrl,
                            model_sd(self.cfg), **self._hinge_info)
-        warm = None if self.state is None or block is not self.block else replace(self.state, z=None)
+        if block is self.block:  # from the self-calibrating solution
+            warm = None if self.state is None else replace(self.state, z=None)
+        elif self._plain_fit is not None:  # the corrected block: from the input's
+            src, state = self._plain_fit
+            bm = obs.block_models(block.row_model)
+            warm = warm_state(obs, bm, obs.block_points, src, src.block_models(block.row_model),
+                              src.block_points, state)
+        else:
+            warm = None
         what = "input" if block is self.block else "corrected block"
         done = self._iterate(obs, warm, None, f"the plain adjustment of the {what}")
+        if block is self.block:
+            self._plain_fit = (obs, done.state)
         return adjust_result(block, obs, done.state, done.red, done.iterations, done.converged,
                              self.ctrl, self.check)
 
@@ -223,16 +238,24 @@ class Rigorous:
         if not self.ctrl or not est.snooping:
             return
         rows = np.flatnonzero(~self.excluded)
-        setup, a, c = Setup(self.cfg, self.f), self.cfg.adjustment, self.sd
+        setup, c = Setup(self.cfg, self.f), self.sd
+        last: list[tuple[Observations, State]] = []
 
         def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> control_tests.Fitted:
             obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
                                ctrl, (c[0], c[1]), self.noise, c[2],
                                exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
                                **self._hinge_info)
-            warm = self.state if self.state is not None and \
-                self.state.X.shape[0] == obs.point_ids.size else None
+            warm = None
+            if last:  # the control left (after rejections): from the adjustment with all of it
+                src, state = last[-1]
+                b = self.block
+                warm = warm_state(obs, obs.block_models(b.row_model), obs.block_points, src,
+                                  src.block_models(b.row_model), src.block_points, state)
+            elif self.state is not None and self.state.X.shape[0] == obs.point_ids.size:
+                warm = self.state
             done = self._iterate(obs, warm, self.J[obs.rows], "the adjustment of the control test")
+            last.append((obs, done.state))
             red = done.red
             param = choose(red.normals, setup)
             return control_tests.Fitted(obs, done.state, red, setup.solve(red.normals, param)
@@ -241,8 +264,22 @@ class Rigorous:
         self.ctrl, self.control_tests, last = control_tests.snoop_control(
             fit, self.ctrl, self.block, self.control_source, est.snooping_alpha,
             "self-calibrating")
-        if self.control_tests.rejected:  # the warm start without them (a point may be gone)
-            self.state = last.state
+        self.state = last.state  # the warm start (without the rejected points)
+        if last.converged:  # the adjustment with the final control: the block solution's
+            self._block_fit = (last.obs, last.state, last.red)
+
+    def _block_adjustment(self) -> tuple[Observations, State, Reduced]:
+        """The self-calibrating adjustment of the whole block (every row not screened out, the
+        final control), made once: the block solution, and the warm start of the strips."""
+        if self._block_fit is None:
+            rows = np.flatnonzero(~self.excluded)
+            obs = self._observations(rows)
+            warm = self.state if self.state is not None and \
+                self.state.X.shape[0] == obs.point_ids.size else None
+            done = self._iterate(obs, warm, self.J[obs.rows], "the adjustment of the block")
+            self._block_fit = (obs, done.state, done.red)
+            self.state = done.state
+        return self._block_fit
 
     def strip_fits(self) -> list[Fit] | None:
         """The strips adjusted together: one system, block-diagonal by strip, each strip with
@@ -258,7 +295,16 @@ class Rigorous:
         obs = strip_observations(b.xyz, b.row_model, b.row_point, rows, self.ctrl, (sd_xy, sd_z),
                                  b.model_strip, self.noise, sigma_t, exact=b.kind == KIND_PC,
                                  exact_sd=self.exact_sd)
-        done = self._iterate(obs, None, self.J[obs.rows], "the adjustment of the strips")
+        bobs, bstate, _ = self._block_adjustment()
+        warm = warm_state(obs, obs.block_models(b.row_model), obs.block_points, bobs,
+                          bobs.block_models(b.row_model), bobs.block_points, bstate)
+        assert obs.strip is not None and obs.held_models is not None
+        point_strip = np.zeros(obs.point_ids.size, dtype=np.int64)
+        point_strip[obs.point] = obs.strip[obs.model]
+        for k in obs.held_models.tolist():  # each free strip where its own datum puts it
+            s = obs.strip[k]
+            rebase(warm, obs, np.flatnonzero(obs.strip == s), np.flatnonzero(point_strip == s), k)
+        done = self._iterate(obs, warm, self.J[obs.rows], "the adjustment of the strips")
         neqs = done.red.group_normals()
         strip_rows = np.bincount(self.row_strip[obs.rows], minlength=b.n_strips)
         gp = np.zeros(obs.point_ids.size, dtype=np.int64)
@@ -362,7 +408,11 @@ class Rigorous:
     def _reduce(self, rows: np.ndarray, apply: np.ndarray | None = None
                 ) -> tuple[Normals, int, tuple[Observations, State, Reduced, int, bool]]:
         rows = rows[~self.excluded[rows]]
-        a = self.cfg.adjustment
+        every = rows.size == int((~self.excluded).sum())
+        if every and (apply is None or bool(np.all(apply == 1))) and self.photos is None:
+            obs, state, red = self._block_adjustment()  # made already: reused
+            n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
+            return red.normals, n_obs, (obs, state, red, 0, True)
         obs = self._observations(rows)
         G = self.J[obs.rows]
         if apply is not None:
