@@ -159,6 +159,7 @@ class Tested:
         return np.where(self.w > 0, 1.0 - self.w * q, np.nan)
 
     def sigma0(self) -> float | None:
+        """sqrt(Omega / dof) of the adjustment, the points left out not counted."""
         return float(np.sqrt(max(self.omega, 0.0) / self.dof)) if self.dof > 0 else None
 
     def _cross(self, j: int) -> np.ndarray:
@@ -249,7 +250,7 @@ class Cofactors:
     def blocks(self) -> np.ndarray:
         """(c, 3, 3) the cofactor block of every point."""
         red, nm, c = self.red, self.nm, self.c
-        Q = self.Dinv.copy()
+        Q: np.ndarray = np.array(self.Dinv, dtype=float, copy=True)
         if self.g is not None:
             Q += self._u_part()
         if red.free.size == 0 or c == 0:
@@ -349,9 +350,10 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
                 warnings.warn(f"{source}: control point(s) {listing(ids)} fail the control test "
                               "but stay in the datum (the rest would not fix it, or too many "
                               "rounds); check them", DataWarning, stacklevel=2)
+            live_any: np.ndarray = np.asarray((tested.w > 0).any(axis=1))
+            testable: np.ndarray = np.asarray(ok.any(axis=1))
             untestable = [str(block.point_ids[obs.point_ids[p]])
-                          for p, o, c in zip(pts, ok.any(axis=1), (tested.w > 0).any(axis=1))
-                          if c and not o]
+                          for p in pts[live_any & ~testable].tolist()]
             record = _record(source, adjustment, alpha0, crit, tested.sigma0(), untestable,
                              rejected, block, kept, r[live], s0, sd[live])
             # the adjustment with the control that is left (the test went on by downdates)

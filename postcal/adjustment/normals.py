@@ -469,7 +469,7 @@ def _group_sums(obs: Observations, Au: np.ndarray, r: np.ndarray, Eu: np.ndarray
     datum (points eliminated, models not yet): the sums of :func:`_reduce_blocks` by strip."""
     assert obs.strip is not None
     S = int(obs.strip.max()) + 1
-    M, nm = obs.n_models, obs.n_model_unknowns
+    _M, nm = obs.n_models, obs.n_model_unknowns
     gr = obs.strip[obs.model]  # (n,) the strip of each row
     gp = np.zeros(obs.point_ids.size, dtype=np.int64)
     gp[obs.point] = gr  # a point belongs to one strip

@@ -29,13 +29,13 @@ from ..adjustment.photo_noise import formed_from_photos, photo_noise, photo_norm
 from ..adjustment.result import adjust_result
 from ..adjustment.stochastic import exact_covariances, image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
-from ..errors import ComputationError
-from ..linalg.factors import record_adjustment
 from ..core.block import KIND_PC, Block, Control
 from ..core.control_records import ControlTests
 from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from ..core.records import Blunder, ComponentsRecord
+from ..errors import ComputationError
+from ..linalg.factors import record_adjustment
 from ..report.results import AdjustResult
 from ..stats.components import Components, records
 from ..stats.normals import Normals
@@ -116,7 +116,6 @@ class Rigorous:
             return
         every = np.flatnonzero(~self.excluded)
         sub = self._component_rows(every)
-        a = self.cfg.adjustment
         # the linearisation point: the adjustment with the starting components
         rows = sub
         obs = self._observations(rows)
@@ -239,7 +238,7 @@ class Rigorous:
             return
         rows = np.flatnonzero(~self.excluded)
         setup, c = Setup(self.cfg, self.f), self.sd
-        last: list[tuple[Observations, State]] = []
+        made: list[tuple[Observations, State]] = []  # the adjustments of the test
 
         def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> control_tests.Fitted:
             obs = observations(self.block.xyz, self.block.row_model, self.block.row_point, rows,
@@ -247,15 +246,15 @@ class Rigorous:
                                exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
                                **self._hinge_info)
             warm = None
-            if last:  # the control left (after rejections): from the adjustment with all of it
-                src, state = last[-1]
+            if made:  # the control left (after rejections): from the adjustment with all of it
+                src, state = made[-1]
                 b = self.block
                 warm = warm_state(obs, obs.block_models(b.row_model), obs.block_points, src,
                                   src.block_models(b.row_model), src.block_points, state)
             elif self.state is not None and self.state.X.shape[0] == obs.point_ids.size:
                 warm = self.state
             done = self._iterate(obs, warm, self.J[obs.rows], "the adjustment of the control test")
-            last.append((obs, done.state))
+            made.append((obs, done.state))
             red = done.red
             param = choose(red.normals, setup)
             return control_tests.Fitted(obs, done.state, red, setup.solve(red.normals, param)

@@ -25,8 +25,9 @@ def test_the_record_counts_every_factorisation_of_an_adjustment() -> None:
     with recording() as log:
         res = postcal.adjust_block(block, None, cfg)
     rec = log.record()
-    # one factorisation per Gauss-Newton iteration (the last one's serves the statistics)
-    assert rec.factorisations == res.iterations >= 2
+    # one factorisation per full Gauss-Newton step (the last one's serves the statistics; a
+    # plain adjustment's last step may be a simplified one, solved with the factor it has)
+    assert res.iterations - 1 <= rec.factorisations <= res.iterations and rec.factorisations >= 2
     # 7 unknowns per model, less the 7 of the first model held by the free datum
     assert rec.peak_unknowns == 7 * block.n_models - 7
     assert rec.method in ("banded", "superlu", "cholmod")

@@ -288,12 +288,12 @@ def test_adjustment_names_the_model_of_a_breakdown(monkeypatch):
     monkeypatch.setattr(adjustment, "factorize", broken)
 
     class Obs:
-        n_models, n_model_unknowns, datum = 4, 7, "free"
+        n_models, n_model_unknowns, datum, held_models = 4, 7, "free", None
 
     N = strip_block(1, 4)[7:, 7:]
     with pytest.raises(ComputationError, match="not tied.*local model number.s. 3"):
         adjustment._eliminate_models(Obs(), N, np.zeros((21, 0)), np.zeros((0, 0)), np.zeros(21),
-                                     np.zeros(0), 0.0, 100, None, None, None)
+                                     np.zeros(0), 0.0, 100, None, None, None, [])
 
 
 def block_system(strips: int, per: int, nm: int, seed: int) -> sp.csc_matrix:
