@@ -6,7 +6,7 @@ Library use mirrors the command line::
     block = postcal.read_block("block.csv")
     config = postcal.read_config("postcal.yaml")
     result = postcal.solve(block, config)                      # rigorous method (default)
-    print(result.summary())
+    print(postcal.summary(result))                             # the printed summary
     table = postcal.corrected_table(block, result.corrections, result.blunders)
     postcal.write_csv("corrected.csv", table)
 
@@ -39,16 +39,16 @@ _EXPORTS = {
     "predict_block": "actions.predict",
     "Block": "core.block", "read_block": "io.block", "read_config": "io.configfile",
     "read_control": "io.control", "write_csv": "io.writers", "write_json": "io.writers",
-    "AdjustResult": "report.results", "ParameterResult": "core.records", "Solution": "report.results",
-    "Status": "core.records",
-    "SolveResult": "report.results",
+    "AdjustResult": "results.adjust_result", "ParameterResult": "results.records",
+    "Solution": "results.solution", "Status": "results.records", "Diagnostic": "results.diagnostics",
+    "SolveResult": "results.solve_result", "summary": "report.text",
 }
 
 __all__ = ["AdjustResult", "Block", "BlunderWarning", "ComputationError", "Config", "Control",
-           "CongruencyWarning", "CorrelationWarning", "DataWarning", "EstimabilityWarning",
+           "CongruencyWarning", "CorrelationWarning", "DataWarning", "Diagnostic", "EstimabilityWarning",
            "InputError", "ParameterResult", "PostcalError", "PostcalWarning", "Solution",
            "SolveResult", "Status", "adjust_block", "config_from_mapping", "corrected_table", "predict_block",
-           "read_block", "read_config", "read_control", "solve", "write_csv", "write_json"]
+           "read_block", "read_config", "read_control", "solve", "summary", "write_csv", "write_json"]
 
 
 def __getattr__(name: str) -> Any:
@@ -70,7 +70,6 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
     from .config import Config, config_from_mapping
     from .core.block import Block, Control
     from .core.correction import corrected_table
-    from .core.records import ParameterResult, Status
     from .errors import (
         BlunderWarning,
         ComputationError,
@@ -87,4 +86,9 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
     from .io.configfile import read_config
     from .io.control import read_control
     from .io.writers import write_csv, write_json
-    from .report.results import AdjustResult, Solution, SolveResult
+    from .report.text import summary
+    from .results.adjust_result import AdjustResult
+    from .results.diagnostics import Diagnostic
+    from .results.records import ParameterResult, Status
+    from .results.solution import Solution
+    from .results.solve_result import SolveResult

@@ -21,7 +21,7 @@ from ..errors import naming
 from ..io.block import read_block
 from ..io.control import read_control
 from ..io.writers import write_csv, write_json
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
 from .solve import PathLike, Source, points_table
 
 log = logging.getLogger("postcal")

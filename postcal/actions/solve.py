@@ -33,9 +33,11 @@ from ..io import writers
 from ..io.block import read_block
 from ..io.configfile import read_config
 from ..io.control import read_control
+from ..report.figure_data import report_figures
 from ..report.figures import write_report
-from ..report.results import AdjustResult, SolveResult
 from ..report.text import render_text
+from ..results.adjust_result import AdjustResult
+from ..results.solve_result import SolveResult
 
 PathLike = str | os.PathLike[str]
 Source = PathLike | IO[str]
@@ -64,12 +66,13 @@ class Solved:
     uncorrected: dict[str, int]  # rows written uncorrected, by reason
 
     def report(self) -> dict[str, Any]:
-        """The JSON report (report.json)."""
-        return dict(self.result.to_dict(), uncorrected_rows=self.uncorrected)
+        """The JSON report (report.json), with the figure data computed from the result."""
+        figures = report_figures(self.block, self.result)
+        return dict(self.result.to_dict(figures), uncorrected_rows=self.uncorrected)
 
     def summary(self, full: bool | None = None) -> str:
         """The printed summary, with the rows left uncorrected."""
-        doc = dict(self.result.to_dict(figures=False), uncorrected_rows=self.uncorrected)
+        doc = dict(self.result.to_dict(), uncorrected_rows=self.uncorrected)
         return render_text(doc, full)
 
 

@@ -38,9 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.block import KIND_PC, Block, listing
-from ..core.control_records import ControlPoint, ControlTests
-from ..core.records import as_xyz
 from ..errors import DataWarning, InputError
+from ..results.control import ControlPoint, ControlTests
+from ..results.records import as_xyz
 from ..stats.distributions import baarda_delta0, snooping_critical_value
 from ..stats.normals import Estimate, Normals, residual_ss
 from ..stats.snooping import minimal_detectable_blunder

@@ -1,7 +1,7 @@
 """The plain independent-model adjustment of a block (``postcal adjust``; docs/method.md
 section 6): :func:`adjust_block` selects the control, adjusts, tests the control
 (:mod:`postcal.adjustment.control_tests`) and returns the
-:class:`~postcal.report.results.AdjustResult`; it touches no file.
+:class:`~postcal.results.adjust_result.AdjustResult`; it touches no file.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 from ..config import Config, model_sd
 from ..core.block import Block, Control
 from ..errors import ComputationError
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
 from . import control_tests
 from .adjust import control_map
 from .geometry_checks import check_models, not_converged
@@ -32,7 +32,7 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     Raises ComputationError for a model whose points cannot fix its similarity, and when the
     adjustment does not converge (``unconverged``: return it anyway).
 
-    Returns an :class:`~postcal.report.results.AdjustResult` with the transformed model coordinates of
+    Returns an :class:`~postcal.results.adjust_result.AdjustResult` with the transformed model coordinates of
     every row, residuals, adjusted points, sigma0 and the check-point RMSE.
     """
     settings = config.adjustment

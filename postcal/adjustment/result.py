@@ -1,5 +1,5 @@
 """The result of an independent-model adjustment: :func:`adjust_result` makes the
-:class:`~postcal.report.results.AdjustResult` (the rows moved by their model's similarity,
+:class:`~postcal.results.adjust_result.AdjustResult` (the rows moved by their model's similarity,
 residuals, adjusted points, sigma0, control residuals and check-point errors) from a converged
 (or stopped) adjustment (docs/method.md section 6).
 """
@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.block import Block
-from ..core.records import as_xyz
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
+from ..results.records import as_xyz
 from .adjust import Observations, State, transformed_rows
 from .normals import Reduced
 
@@ -21,7 +21,7 @@ __all__ = ["adjust_result"]
 def adjust_result(block: Block, obs: Observations, state: State, red: Reduced, iterations: int,
                   converged: bool, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
                   check: dict[int, np.ndarray]) -> AdjustResult:
-    """The :class:`~postcal.report.results.AdjustResult` of the adjustment of ``block`` by the
+    """The :class:`~postcal.results.adjust_result.AdjustResult` of the adjustment of ``block`` by the
     rows ``obs`` at ``state`` (``red`` the reduced system there), with the control ``ctrl``
     and the check references ``check`` by block point index (:func:`postcal.adjustment.adjust.
     control_map`)."""

@@ -13,8 +13,8 @@ import pandas as pd
 
 from ..config import ANGLE_UNITS
 from ..core.parameters import RO_NAMES, unit_of
-from ..core.records import parameters_from_dict
 from ..report.text import decimals
+from ..results.records import parameters_from_dict
 
 WIDTH = 100  # of the printed summary
 

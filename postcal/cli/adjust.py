@@ -9,6 +9,7 @@ import click
 from ..actions import adjust
 from ..io.configfile import read_config
 from ..io.outputs import OutputPlan
+from ..report.text import summary
 from .errors import user_errors
 from .options import (
     config_opt,
@@ -74,7 +75,7 @@ def adjust_cmd(block: str, control_path: str | None, config_path: str | None, ou
         with plan:  # outputs appear together at the end, or not at all
             adjust.write_outputs(adjusted, output, points_path, report_path)
     if "-" not in (output, report_path):
-        click.echo(result.summary())
+        click.echo(summary(result))
     elif verbosity() >= 0:
-        click.echo(result.summary(), err=True)
+        click.echo(summary(result), err=True)
 

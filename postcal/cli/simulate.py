@@ -9,6 +9,7 @@ import click
 from ..actions import simulate
 from ..actions.simulate import OUTPUTS
 from ..io.outputs import OutputPlan
+from ..report.text import summary
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 
@@ -49,4 +50,4 @@ def simulate_cmd(config_path: str | None, out_dir: str, clean: bool, force: bool
     strips = spec.flight.strips
     click.echo(f"simulated {sim.block['model'].nunique()} models in {strips} "
                f"strip{'s' if strips != 1 else ''}, {len(sim.block)} rows -> {out}/")
-    click.echo(a.summary())
+    click.echo(summary(a))

@@ -11,13 +11,25 @@ uncorrected with the reason in the column ``correction_flag``: ``blunder`` or ``
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Protocol
 
 import numpy as np
 import pandas as pd
 
 from ..errors import ComputationError
 from .block import KIND_PC, Block
-from .records import Blunder
+
+
+class RejectedPair(Protocol):
+    """What the correction needs of a rejected tie pair (a
+    :class:`~postcal.results.records.Blunder`): its point and its two models."""
+
+    @property
+    def point(self) -> str: ...
+
+    @property
+    def models(self) -> tuple[str, str]: ...
+
 
 FLAG_COLUMN = "correction_flag"
 BLUNDER, OUTSIDE = "blunder", "outside_model"
@@ -73,7 +85,7 @@ def outside_model(block: Block, margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     return out
 
 
-def correction_flags(block: Block, blunders: Iterable[Blunder] = (),
+def correction_flags(block: Block, blunders: Iterable[RejectedPair] = (),
                      margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     """Per row: "" (corrected), "blunder" (a row of a rejected tie pair) or "outside_model"."""
     flags = np.full(block.kind.size, "", dtype=object)
@@ -89,7 +101,7 @@ def correction_flags(block: Block, blunders: Iterable[Blunder] = (),
     return flags
 
 
-def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[Blunder] = ()) -> pd.DataFrame:
+def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[RejectedPair] = ()) -> pd.DataFrame:
     """The input rows, in order, with corrected x, y, z, the correction dx, dy, dz and the
     column ``correction_flag``.
 

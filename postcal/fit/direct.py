@@ -14,8 +14,8 @@ import numpy as np
 from ..core.block import Block
 from ..core.design import TiePairs
 from ..core.parameters import Parameterisation
-from ..core.records import Blunder, ComponentsRecord, Reliability
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
+from ..results.records import Blunder, ComponentsRecord, Reliability
 from ..stats.components import Components, estimate_pair_components, stacked_components
 from ..stats.components import estimate_components as pair_components
 from ..stats.components import records as component_records

@@ -20,8 +20,8 @@ from ..core.block import KIND_PC, Block
 from ..core.design import TiePairs, ground_jacobian, pair_design, tie_pairs
 from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
-from ..core.records import Blunder, ComponentsRecord, Reliability
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
+from ..results.records import Blunder, ComponentsRecord, Reliability
 from ..stats.normals import Normals, normals
 from ..stats.snooping import snoop
 from ..stats.whitening import cholesky3, inverse_lower3

@@ -27,11 +27,11 @@ from ..adjustment.result import adjust_result
 from ..adjustment.stochastic import exact_covariances, image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block, Control
-from ..core.control_records import ControlTests
 from ..core.design import TiePairs
 from ..core.geometry import Geometry
-from ..core.records import Blunder, ComponentsRecord
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
+from ..results.control import ControlTests
+from ..results.records import Blunder, ComponentsRecord
 from ..stats.components import Components, records
 from ..stats.normals import Normals
 from .direct import Direct

@@ -24,7 +24,7 @@ from ..core.parameters import (
     parameterisation,
     unit_of,
 )
-from ..core.records import ParameterResult, Status
+from ..results.records import ParameterResult, Status
 from ..stats.distributions import t_critical, t_criticals
 from ..stats.estimability import describe_null, select_auto
 from ..stats.normals import Estimate, Normals, StackedEstimate, residual_ss, solve_normals

@@ -2,7 +2,7 @@
 independent-model adjustment is :func:`postcal.adjustment.plain.adjust_block`).
 
 :func:`solve` takes a validated :class:`~postcal.core.block.Block` and a configuration and
-returns a :class:`~postcal.report.results.SolveResult`.  It builds the geometry and the whitened
+returns a :class:`~postcal.results.solve_result.SolveResult`.  It builds the geometry and the whitened
 tie-pair rows, lets a fitter (:mod:`postcal.fit`: ``rigorous``, the default, or the paper's
 ``direct``) make the normal equations of every strip and of the block, chooses and solves the
 parameters the same way for both (:mod:`postcal.fit.selection`), tests the strips' congruency
@@ -24,7 +24,6 @@ from ..core.block import KIND_CONTROL, Block, Control
 from ..core.correction import corrected_table, corrections
 from ..core.design import TiePairs
 from ..core.geometry import Geometry, build_geometry, describe_flights, flight_directions
-from ..core.records import GlobalTest, Status
 from ..errors import (
     BlunderWarning,
     ComputationError,
@@ -35,8 +34,11 @@ from ..errors import (
     PostcalWarning,
 )
 from ..linalg.factors import recording
-from ..report.figure_data import figure_data
-from ..report.results import AdjustResult, Congruency, Solution, SolveResult
+from ..results.adjust_result import AdjustResult
+from ..results.diagnostics import KINDS, Diagnostic, unique
+from ..results.records import GlobalTest, Status
+from ..results.solution import Congruency, Solution
+from ..results.solve_result import SolveResult
 from ..stats.normals import residual_ss
 from .direct import Direct
 from .fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
@@ -181,13 +183,14 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     if solved.block.estimate is None:
         raise ComputationError(f"{block.source}: {solved.block.message} block-wide "
                                f"({solved.block.n_pairs} tie pairs); nothing to correct")
-    D_after = None
     if after is not None:
         # after means after: the discrepancies of the corrected block re-adjusted, the numbers
         # the re-adjustment shows (not the direct model's residuals at the rigorous estimate)
         T = after.transformed
         D_after = T[pairs.row_a] - T[pairs.row_b]
         solved = _with_rms_after(solved, block, rows, D_after)
+    else:
+        D_after = rows.D + corr[pairs.row_a] - corr[pairs.row_b]
     flights = flight_directions(block)
     diag = fitter.diagnostics()
     failed = tuple(getattr(fitter, "unconverged", ()))
@@ -200,13 +203,15 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         method=method, source=block.source, counts=_counts(block, pairs, rows),
         p_nodes={"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
         strips=solved.strips, congruency=solved.congruency, block=solved.block,
-        correct_with=config.estimation.correct_with, corrections=corr, config=config.to_dict(),
+        correct_with=config.estimation.correct_with, corrections=corr, geometry=geom,
+        tie_pairs=pairs, discrepancies=rows.D, discrepancies_after=D_after, config=config.to_dict(),
         # only postcal's own diagnostics are report data (a numpy warning is a defect to fix at
         # its source, not a message to the user)
-        warnings=tuple(dict.fromkeys(str(w.message) for w in caught
-                                     if issubclass(w.category, PostcalWarning))),
+        diagnostics=unique(Diagnostic(next(k for k, c in KINDS.items() if issubclass(w.category, c))
+                                      + ".interim", str(w.message)) for w in caught
+                           if issubclass(w.category, PostcalWarning)),
         blunders=diag.blunders, reliability=diag.reliability, adjustment_before=diag.before,
-        adjustment_after=after, figures=figure_data(block, geom, pairs, rows.D, corr, D_after),
+        adjustment_after=after,
         variance_components=diag.components,
         notes=_method_notes(method, control, solved.block) + (describe_flights(flights),),
         flights=flights, solver=log.record() if method == "rigorous" else None,

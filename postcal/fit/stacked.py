@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..report.results import Solution
+from ..results.solution import Solution
 from ..stats.normals import Normals, Pieces, gather, stacked_solve_normals
 from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 
 from ..config import Config
-from ..core.records import GlobalTest
 from ..errors import CongruencyWarning
-from ..report.results import Congruency
+from ..results.records import GlobalTest
+from ..results.solution import Congruency
 from ..stats.congruency import f_test, step_down
 from ..stats.distributions import chi2_two_sided
 from ..stats.estimability import stacked_rank

@@ -13,7 +13,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from ..core.records import SolverRecord
+from ..results.records import SolverRecord
 
 if TYPE_CHECKING:  # scipy.sparse only where a factor is made: not for the direct method
     from .sparse import Factor

@@ -1,8 +1,9 @@
 """The data every figure of ``postcal report`` needs, in one place.
 
-:func:`figure_data` takes them from the solved block (what ``SolveResult.figures`` holds);
-:func:`compact_figures` makes them compact for report.json (junction histograms with fixed bins,
-a sample of the tie pairs); the rest computes, from the JSON report alone, what a figure draws
+:func:`figure_data` takes them from the result of a solve (its tie pairs, their discrepancies
+before and after, the model geometry), after the fit; :func:`compact_figures` makes them compact
+for report.json (junction histograms with fixed bins, a sample of the tie pairs;
+:func:`report_figures` both); the rest computes, from the JSON report alone, what a figure draws
 (:func:`report_junctions`, :func:`grid_means`, :func:`deformation_field`).  No drawing here
 (:mod:`postcal.report.plots`), no matplotlib.
 """
@@ -14,10 +15,10 @@ from typing import Any
 import numpy as np
 
 from ..core.block import Block
-from ..core.design import TiePairs, junctions, model_jacobian
-from ..core.geometry import Geometry
+from ..core.design import junctions, model_jacobian
 from ..core.parameters import base_names, parameterisation
-from ..core.records import SolutionRecord
+from ..results.records import SolutionRecord
+from ..results.solve_result import SolveResult
 
 HISTOGRAM_BINS = 40  # fixed bins of the junction histograms in the report
 MAX_REPORT_PAIRS = 5_000  # tie pairs kept (every k-th) for the vector figures
@@ -135,7 +136,7 @@ def compact_figures(fig: dict[str, Any] | None) -> dict[str, Any] | None:
     Parameters
     ----------
     fig : dict or None
-        ``SolveResult.figures``.
+        The figure data of :func:`figure_data`.
 
     Returns
     -------
@@ -165,15 +166,22 @@ MAX_FIGURE_PAIRS = 20_000
 JUNCTION_QUANTITIES = ("DZ3-DZ1", "DX1-DX3", "DY3-DY1", "DY2")
 
 
-def figure_data(block: Block, geom: Geometry, pairs: TiePairs, D: np.ndarray, corr: np.ndarray,
-                D_after: np.ndarray | None = None) -> dict[str, Any]:
+def report_figures(block: Block, result: SolveResult) -> dict[str, Any]:
+    """The figure data of report.json: :func:`compact_figures` of :func:`figure_data`."""
+    out = compact_figures(figure_data(block, result))
+    assert out is not None  # figure_data always gives the three parts
+    return out
+
+
+def figure_data(block: Block, result: SolveResult) -> dict[str, Any]:
     """What the figures of ``postcal report`` need, so that they can be drawn from the JSON
     report alone: the paper's junction quantities (model frame of the earlier model) before and
     after the correction and as predicted by the parameters, a sample of the tie-pair
-    discrepancies with their positions, and a nominal model geometry (m, mm).  ``D``: the
-    tie-pair discrepancies (a row per pair, m) before the correction."""
-    # after the correction (direct), or after correction and re-adjustment (rigorous)
-    after = D + corr[pairs.row_a] - corr[pairs.row_b] if D_after is None else D_after
+    discrepancies with their positions, and a nominal model geometry (m, mm), from the
+    ``result`` of a solve of ``block`` (its tie pairs with their discrepancies before and after
+    the correction, a row per pair in m, and the model geometry)."""
+    geom, pairs = result.geometry, result.tie_pairs
+    D, after = result.discrepancies, result.discrepancies_after
     j = junctions(block, geom, pairs)
     Ra = geom.R[j.model_a]
 

@@ -13,9 +13,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from ..core.records import SolutionRecord
 from ..errors import InputError
 from ..io.atomic import atomic_write
+from ..results.records import SolutionRecord
 from .html import html_page
 from .plots import (
     Figure,

@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from ..core.records import Blunder, GlobalTest, SolutionRecord
+from ..results.records import Blunder, GlobalTest, SolutionRecord
 from .plots import Figure, block_label, unit_scale
 from .text import decimals, plural, ratio, render_text, strip_flags, strip_table, uncorrected
 

@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..core.parameters import RO_NAMES
-from ..core.records import SolutionRecord
 from ..errors import InputError
+from ..results.records import SolutionRecord
 from .figure_data import (
     JUNCTION_QUANTITIES,
     MAX_EQUAL_ASPECT,

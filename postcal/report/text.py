@@ -17,7 +17,8 @@ from typing import Any
 from ..config import ANGLE_UNITS
 from ..core.block import listing
 from ..core.parameters import RO_NAMES
-from ..core.records import (
+from ..results.adjust_result import AdjustResult
+from ..results.records import (
     Blunder,
     ComponentsRecord,
     GlobalTest,
@@ -26,6 +27,7 @@ from ..core.records import (
     SolutionRecord,
     SolverRecord,
 )
+from ..results.solve_result import SolveResult
 
 CORRELATION_SHOWN = 0.5
 WIDTH = 100  # screen width of every line of a summary
@@ -339,6 +341,14 @@ def _congruency(c: dict[str, Any] | None, n_strips: int, full: bool) -> list[str
                       + (f"; left out: {id_list(left) if not full else ', '.join(left)}"
                          if left else ""))
     return lines
+
+
+def summary(result: SolveResult | AdjustResult, full: bool | None = None) -> str:
+    """The printed summary of a result: of a solve (``full`` as for :func:`render_text`), or
+    of an adjustment (:func:`render_adjustment`)."""
+    if isinstance(result, AdjustResult):
+        return render_adjustment(result.to_dict())
+    return render_text(result.to_dict(), full)
 
 
 def render_text(report: dict[str, Any], full: bool | None = None) -> str:

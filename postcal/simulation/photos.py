@@ -40,7 +40,7 @@ from ..errors import InputError
 from ..formation.inputs import Flight
 from ..formation.orientation import intersect, project, relative_orientation, ro_errors
 from ..io.block import block_from_table
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
 from ..settings import key, overlay
 from .layout import (
     flight_order,

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.parameters import FloatArray, Parameterisation
-from ..core.records import ComponentsRecord
+from ..results.records import ComponentsRecord
 from .normals import hat_diagonal, normals, solve_normals, stacked_solve_normals
 from .whitening import pair_whitening, whiten_pairs
 
@@ -317,7 +317,7 @@ def _pair_components(s: np.ndarray, cov: np.ndarray, free: np.ndarray, estimated
 def records(comp: Components, kind: str, sd: tuple[float, float] = (1.0, 1.0), tau: float = 1.0,
             image: tuple[float, float] | None = None, start: tuple[float, ...] = (),
             method: str = "", pooled_from: str = "") -> list[ComponentsRecord]:
-    """The :class:`~postcal.core.records.ComponentsRecord` of variance components (one per row
+    """The :class:`~postcal.results.records.ComponentsRecord` of variance components (one per row
     where ``comp`` holds a stack (S, C) of the direct method's factors).
 
     ``kind``: "direct" (one solution's factors; ``tau``: the mean square the snooping keeps,

@@ -12,31 +12,10 @@ from typing import Any
 import numpy as np
 from scipy.special import fdtrc
 
+from ..results.solution import FTest as FTest  # re-exported: the record of a test
 from .distributions import f_sf
 from .multitest import MULTIPLE_TESTS
 from .normals import StackedNormals
-
-
-@dataclass(frozen=True)
-class FTest:
-    """F test of a hypothesis that removes ``df1`` parameters, against ``df2`` residual dof."""
-
-    F: float | None  # test statistic (None when there is no residual scatter to test against)
-    df1: int
-    df2: int
-    p_value: float | None
-    alpha: float
-    passed: bool | None  # True: the hypothesis of congruency is kept
-    # p value adjusted for multiplicity (one test of a family, e.g. each strip against the rest);
-    # ``passed`` then compares it, not ``p_value``, with ``alpha``
-    p_adjusted: float | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        out = {"F": self.F, "df1": self.df1, "df2": self.df2, "p_value": self.p_value,
-               "alpha": self.alpha, "congruent": self.passed}
-        if self.p_adjusted is not None:
-            out["p_adjusted"] = self.p_adjusted
-        return out
 
 
 def f_test(omega_h: float, omega: float, df1: int, df2: int, alpha: float) -> FTest:

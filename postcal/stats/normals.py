@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.parameters import FloatArray, Parameterisation, base_names
+from ..results.solution import Estimate as Estimate  # re-exported: the record of an estimate
 
 
 @dataclass(frozen=True)
@@ -78,25 +79,6 @@ def relative_singular_values(ev: np.ndarray, top: float | None = None) -> np.nda
     if top is None:
         top = ev[-1] if ev.size else 0.0
     return np.sqrt(ev / top) if top > 0 else np.zeros_like(ev)
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """Least-squares estimate of named parameters from one set of normal equations."""
-
-    param: Parameterisation  # the named parameters and their T matrix
-    values: np.ndarray  # (k,) estimates (minimum-norm where not estimable)
-    cofactor: np.ndarray  # (k, k) Q = N_T^+ (pseudo-inverse on the estimable subspace)
-    estimable: np.ndarray  # (k,) bool: the parameter is determined by the data
-    rank: int  # number of determined directions
-    null_space: np.ndarray  # (k, k - rank) undetermined directions in parameter units (shares < 0.02 dropped)
-    singular_values: np.ndarray  # relative singular values of the column-scaled design, ascending
-
-    @property
-    def base_values(self) -> np.ndarray:
-        """Base parameter vector u_base = T u (used for corrections)."""
-        u: FloatArray = self.param.T @ self.values
-        return u
 
 
 def solve_normals(neq: Normals, param: Parameterisation, f: float, tol: float) -> Estimate:

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from ..core.parameters import Parameterisation
-from ..core.records import Reliability
+from ..results.records import Reliability
 from .components import (
     Components,
     component_sums,

@@ -214,4 +214,4 @@ def test_variance_components_recover_the_noise_of_each_group():
     assert 0.9 < result.block.sigma0 < 1.1
     z = _within_3_sigma(result.block, truth["parameters"])
     assert max(z.values()) < 3
-    assert "[[Variance components]]" in result.summary()
+    assert "[[Variance components]]" in postcal.summary(result)

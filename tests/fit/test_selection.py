@@ -16,7 +16,6 @@ from scipy import stats
 import postcal
 from postcal.core.geometry import build_geometry
 from postcal.core.parameters import Parameterisation
-from postcal.core.records import Status
 from postcal.errors import InputError
 from postcal.fit.fitter import tie_rows
 from postcal.fit.selection import (
@@ -27,6 +26,7 @@ from postcal.fit.selection import (
     significant,
     with_leakage,
 )
+from postcal.results.records import Status
 from postcal.simulation import BlockSpec
 from postcal.stats.normals import Normals, normals, residual_ss, stacked_solve_normals
 

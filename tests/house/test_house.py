@@ -19,16 +19,17 @@ PACKAGE = ROOT / "postcal"
 FLOORS = [
     ["errors", "threads", "progress"],
     ["core"],
+    ["results"],  # the records of the results: no rendering, no computing
     ["linalg"],
     ["settings"],
     ["config"],
     ["stats"],
     ["formation"],
     ["io"],
-    ["report"],
     ["adjustment"],
     ["fit"],
     ["simulation"],
+    ["report"],  # the presentation: above the domain, which never imports it
     ["actions"],
     ["__init__"],  # the lazy public API (and __version__, which batch and cli print)
     ["batch"],

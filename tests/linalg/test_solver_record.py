@@ -12,9 +12,9 @@ import scipy.sparse as sp
 
 import postcal
 from postcal import progress
-from postcal.core.records import SolverRecord
 from postcal.linalg.factors import record_factorisation, recording
 from postcal.linalg.sparse import factorize
+from postcal.results.records import SolverRecord
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -23,6 +23,7 @@ from click.testing import CliRunner
 import postcal
 import postcal.io.block  # postcal.io.block.block_from_table below (postcal loads it lazily)
 from postcal.cli import main
+from postcal.report.figure_data import report_figures
 from postcal.report.figures import png_size
 from postcal.simulation import BlockSpec, simulate_block
 
@@ -60,7 +61,8 @@ def simulated_report(strips: int) -> dict:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        report = postcal.solve(block, cfg, method="direct").to_dict()
+        res = postcal.solve(block, cfg, method="direct")
+    report = res.to_dict(report_figures(block, res))  # the figure data built after the fit
     return json.loads(json.dumps(report))  # what report.json holds
 
 

@@ -24,9 +24,10 @@ import postcal
 from postcal import simulation
 from postcal.adjustment.plain import adjust_block
 from postcal.cli import main
-from postcal.core.records import Blunder, ComponentsRecord, Reliability, SolutionRecord, Status
 from postcal.io.block import block_from_table
 from postcal.io.writers import write_csv
+from postcal.report.figure_data import report_figures
+from postcal.results.records import Blunder, ComponentsRecord, Reliability, SolutionRecord, Status
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLES = ROOT / "samples"
@@ -70,7 +71,8 @@ def run(*args):
 def _quiet_solve(block, cfg, **kw) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the warnings are in the report
-        return postcal.solve(block, cfg, **kw).to_dict()
+        res = postcal.solve(block, cfg, **kw)
+    return res.to_dict(report_figures(block, res))  # as report.json: with the figure data
 
 
 @pytest.fixture(scope="module")
@@ -225,7 +227,7 @@ def _read_back(report: dict) -> set[str]:
 
 
 def test_typed_records_read_back_every_kind_of_report(request):
-    """The records the summary, the HTML page and the figures read (postcal.core.records) lose
+    """The records the summary, the HTML page and the figures read (postcal.results.records) lose
     nothing of report.json, for every kind of report; tied and derived parameters have a
     status of their own."""
     seen: set[str] = set()

@@ -1,8 +1,8 @@
 """Typed records of the data snooping of the control (:mod:`postcal.adjustment.control_tests`,
 docs/method.md section 6.5): the points rejected and the test of one adjustment.
 
-As the records of :mod:`postcal.core.records`, each has ``to_dict()`` (its form in report.json)
-and ``from_dict()`` (read back from a report); the result objects of :mod:`postcal.report.results`
+As the records of :mod:`postcal.results.records`, each has ``to_dict()`` (its form in report.json)
+and ``from_dict()`` (read back from a report); the result objects of :mod:`postcal.results`
 carry them, the adjustment builds them.
 """
 

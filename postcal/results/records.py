@@ -3,7 +3,7 @@ the blunders, the reliability and the variance components.
 
 Each record has ``to_dict()`` (its form in report.json, described by
 ``postcal/schema/report.schema.json``) and ``from_dict()`` (the same record read back from a
-report): the fitters build them, :class:`~postcal.report.results.SolveResult` serialises them, and the
+report): the fitters build them, :class:`~postcal.results.solve_result.SolveResult` serialises them, and the
 printed summary, the HTML page and the figures (:mod:`postcal.report.text`, :mod:`postcal.report.figures`)
 read them back from report.json instead of looking up keys.  Units are in the field names or
 comments: angles in rad, p terms in um, lengths in m, image coordinates in mm.
