@@ -1,15 +1,14 @@
 """The adjust action (``postcal adjust``): read a block (and its control), adjust its
 independent models, write the transformed models, the adjusted points and the report.
 
-:func:`run` reads and adjusts (:func:`postcal.adjustment.plain.adjust_block`; the findings of the
-control test are kept in the result, to be said once by the caller); :func:`write_outputs`
+:func:`run` reads and adjusts (:func:`postcal.adjustment.plain.adjust_block`; the diagnostics of the
+datum check and the control test are on the result, to be said once by the caller); :func:`write_outputs`
 writes what was asked for, in the caller's output plan.
 """
 
 from __future__ import annotations
 
 import logging
-import warnings
 from dataclasses import dataclass
 
 import pandas as pd
@@ -32,8 +31,7 @@ class Adjusted:
     """An adjusted block."""
 
     block: Block
-    result: AdjustResult
-    findings: tuple[str, ...]  # the warnings of the adjustment (the control test), in order
+    result: AdjustResult  # its diagnostics: the datum check and the control test, in order
 
 
 def run(block: Source, cfg: Config, control: PathLike | None = None,
@@ -45,10 +43,9 @@ def run(block: Source, cfg: Config, control: PathLike | None = None,
     ctrl = read_control(control, data) if control else None
     if ctrl is None:
         log.warning("no control: free datum (the first model is held fixed)")
-    with naming(data.source), warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    with naming(data.source):
         result = adjust_block(data, ctrl, cfg, unconverged=unconverged)
-    return Adjusted(data, result, tuple(str(w.message) for w in caught))
+    return Adjusted(data, result)
 
 
 def adjusted_table(block: Block, result: AdjustResult) -> pd.DataFrame:

@@ -167,7 +167,7 @@ def predict_block(block: Block, config: Config, control: Control | None = None, 
     rig = None
     if rigorous:
         adj = config.adjustment
-        ctrl, _ = control_map(block, control, adj)
+        ctrl, _, _ = control_map(block, control, adj)  # its findings: not a prediction's
         obs = observations(block.xyz, block.row_model, block.row_point,
                            np.arange(block.kind.size), ctrl, (sd_xy, sd_z))
         G = np.zeros((block.kind.size, 3, full.shape[2]))

@@ -1,22 +1,23 @@
 """The solve action, once for ``postcal solve`` and ``postcal batch``: read a block (and its
 control), solve it, correct it, write its outputs.
 
-:func:`solve_file` reads, solves (:func:`postcal.fit.solve.solve`, its warnings kept in the
-report and the summary, not printed) and corrects (:func:`postcal.core.correction.corrected_table`:
-the rows of rejected tie pairs and rows outside their model written uncorrected and flagged);
+:func:`run` reads, solves (:func:`postcal.fit.solve.solve`: its diagnostics on the result, said
+once by the caller, in the summary and the report) and corrects
+(:func:`postcal.core.correction.corrected_table`: the rows of rejected tie pairs and rows outside
+their model written uncorrected and flagged), giving a :class:`Corrected` block;
 :func:`write_outputs` writes what was asked for: the corrected block, the JSON report (with the
-count of uncorrected rows), the adjusted points and the figures.  How a file or folder reaches
-its place is the caller's: the command writes through its output plan, the batch replaces each
-output atomically.
+figure data computed from the result, :func:`postcal.report.figure_data.report_figures`, and
+the count of uncorrected rows), the adjusted points and the figures.  How a file or folder
+reaches its place is the caller's: the command writes through its output plan, the batch
+replaces each output atomically.
 
-The solver and the JSON writer are looked up on their modules at each call (``pipeline.solve``,
-``writers.write_json``): tests replace them there to make a block fail.
+The solver and the JSON writer are looked up on their modules at each call
+(``fit_solve.solve``, ``writers.write_json``): tests replace them there to make a block fail.
 """
 
 from __future__ import annotations
 
 import os
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,7 @@ from ..config import Config
 from ..core.block import KINDS, Block
 from ..core.correction import FLAG_COLUMN, corrected_table, flag_counts
 from ..errors import naming
-from ..fit import solve as pipeline
+from ..fit import solve as fit_solve
 from ..io import writers
 from ..io.block import read_block
 from ..io.configfile import read_config
@@ -57,18 +58,19 @@ def read_settings(paths: Sequence[PathLike | None] = (),
 
 
 @dataclass(frozen=True)
-class Solved:
-    """A solved block and its corrected table."""
+class Corrected:
+    """A block solved and corrected: the block, the result of the solve, the corrected table."""
 
     block: Block
     result: SolveResult
     corrected: pd.DataFrame  # the input rows corrected (block.csv schema plus dx, dy, dz, flag)
     uncorrected: dict[str, int]  # rows written uncorrected, by reason
 
-    def report(self) -> dict[str, Any]:
-        """The JSON report (report.json), with the figure data computed from the result."""
-        figures = report_figures(self.block, self.result)
-        return dict(self.result.to_dict(figures), uncorrected_rows=self.uncorrected)
+    def report(self, figures: bool = True) -> dict[str, Any]:
+        """The JSON report (report.json), with the figure data computed from the result
+        (``figures`` False: ``figures`` null, what a summary reads)."""
+        data = report_figures(self.block, self.result) if figures else None
+        return dict(self.result.to_dict(data), uncorrected_rows=self.uncorrected)
 
     def summary(self, full: bool | None = None) -> str:
         """The printed summary, with the rows left uncorrected."""
@@ -76,19 +78,18 @@ class Solved:
         return render_text(doc, full)
 
 
-def solve_file(block: Source, cfg: Config, method: str = "rigorous",
-               control: Source | None = None, unconverged: bool = False) -> Solved:
+def run(block: Source, cfg: Config, method: str = "rigorous", control: Source | None = None,
+        unconverged: bool = False) -> Corrected:
     """Read ``block`` (and ``control``, rigorous method), solve and correct it.  Errors of the
     computation name the block file; an adjustment that did not converge is one
     (``unconverged``: solved and corrected anyway, marked in the report)."""
     data = read_block(block)
     ctrl = read_control(control, data) if control is not None else None
-    with warnings.catch_warnings(), naming(data.source):
-        warnings.simplefilter("ignore")  # they are in the report and the summary
-        result = pipeline.solve(data, cfg, method=method, control=ctrl,
-                                **({"unconverged": True} if unconverged else {}))
+    with naming(data.source):
+        result = fit_solve.solve(data, cfg, method=method, control=ctrl,
+                                 **({"unconverged": True} if unconverged else {}))
     corrected = corrected_table(data, result.corrections, result.blunders)
-    return Solved(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()))
+    return Corrected(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()))
 
 
 def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:
@@ -104,7 +105,7 @@ def _in_place(target: PathLike, write: Callable[[PathLike], Any]) -> None:
     write(target)
 
 
-def write_outputs(solved: Solved, corrected: PathLike | None = None,
+def write_outputs(done: Corrected, corrected: PathLike | None = None,
                   report: PathLike | None = None, points: PathLike | None = None,
                   figures: PathLike | None = None, put_file: Put = _in_place,
                   put_folder: Put = _in_place) -> Path | None:
@@ -112,15 +113,15 @@ def write_outputs(solved: Solved, corrected: PathLike | None = None,
     (rigorous method: after correction and re-adjustment), the figures with report.html.
     Returns the path of report.html (None without ``figures``)."""
     if corrected is not None:
-        put_file(corrected, lambda p: writers.write_csv(p, solved.corrected))
-    doc = solved.report() if report is not None or figures is not None else {}
+        put_file(corrected, lambda p: writers.write_csv(p, done.corrected))
+    doc = done.report() if report is not None or figures is not None else {}
     if report is not None:
         put_file(report, lambda p: writers.write_json(p, doc))
     if points is not None:
-        after = solved.result.adjustment_after
+        after = done.result.adjustment_after
         if after is None:
             raise ValueError("the adjusted points need the rigorous method")
-        put_file(points, lambda p: writers.write_csv(p, points_table(solved.block, after)))
+        put_file(points, lambda p: writers.write_csv(p, points_table(done.block, after)))
     if figures is None:
         return None
     pages: list[Path] = []

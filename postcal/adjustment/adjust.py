@@ -34,6 +34,7 @@ from ..config import Adjustment
 from ..core.block import KIND_CHECK, KIND_CONTROL, Block
 from ..core.block import Control as Control  # re-exported: users import it from here
 from ..errors import ComputationError
+from ..results.diagnostics import Diagnostic
 from .control_datum import datum_check
 from .stochastic import ImageNoise
 
@@ -196,15 +197,17 @@ def initial_state(obs: Observations) -> State:
 
 
 def control_map(block: Block, control: Control | None, settings: Adjustment
-                ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[int, np.ndarray]]:
-    """Control observations and check references by block point index.
+                ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[int, np.ndarray],
+                           tuple[Diagnostic, ...]]:
+    """Control observations and check references by block point index, and what the datum
+    check of the control found (:func:`~postcal.adjustment.control_datum.datum_check`).
 
     Points of kind control are observations; points of kind check only evaluate.  Default sd
     from ``settings`` (config.adjustment) where control.csv has no sd columns; an empty sd
     means not controlled.
     """
     if control is None:
-        return {}, {}
+        return {}, {}, ()
     index = {pid: i for i, pid in enumerate(block.point_ids)}
     kind_of = np.full(block.point_ids.size, -1)
     kind_of[block.row_point[block.kind == KIND_CHECK]] = KIND_CHECK
@@ -221,8 +224,8 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
             ctrl[p] = (xyz, sd)
         elif kind_of[p] == KIND_CHECK:
             check[p] = xyz
-    datum_check(block, ctrl, control.source)  # another datum, an offset: an error or a warning
-    return ctrl, check
+    found = datum_check(block, ctrl, control.source)  # another datum, an offset: an error or a finding
+    return ctrl, check, found
 
 
 def transformed_rows(block: Block, obs: Observations, state: State) -> np.ndarray:

@@ -3,18 +3,17 @@
 block.csv is in the ground frame already (an earlier adjustment placed its models), so the
 control of a point and the block's own coordinates of it (the mean of its model coordinates)
 differ by the errors of that adjustment, not by a datum.  A common offset far above the spread
-of the differences is another datum, a false offset or swapped axes: an error or a warning
+of the differences is another datum, a false offset or swapped axes: an error or a diagnostic
 naming the control file and what to check, never a quiet success.
 """
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 
 from ..core.block import Block
-from ..errors import DataWarning, InputError
+from ..errors import InputError
+from ..results.diagnostics import Diagnostic
 
 __all__ = ["OFFSET_EXTENT", "OFFSET_SPREAD", "datum_check"]
 
@@ -25,18 +24,19 @@ OFFSET_SPREAD = 10.0
 OFFSET_EXTENT = 0.01
 
 
-def datum_check(block: Block, ctrl: dict[int, tuple[np.ndarray, np.ndarray]], source: str) -> None:
+def datum_check(block: Block, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
+                source: str) -> tuple[Diagnostic, ...]:
     """Control against the block's own coordinates of the same points (the mean of their model
     coordinates in the block file, which is in the ground frame already).
 
     For each axis the differences d = X_ref - X_own of the controlled coordinates: their median
     (the common offset) and spread (1.4826 times the median absolute deviation, at least the
-    median control sd).  An offset above :data:`OFFSET_SPREAD` times the spread is a
-    :class:`~postcal.errors.DataWarning`; above :data:`OFFSET_EXTENT` of the block's extent as
+    median control sd).  An offset above :data:`OFFSET_SPREAD` times the spread is returned as
+    a diagnostic (``data.control-offset``); above :data:`OFFSET_EXTENT` of the block's extent as
     well, an :class:`~postcal.errors.InputError` (exit status 2) naming ``source``.
     """
     if len(ctrl) < 2:
-        return
+        return ()
     P = block.point_ids.size
     cnt = np.maximum(np.bincount(block.row_point, minlength=P), 1)
     own = np.column_stack([np.bincount(block.row_point, block.xyz[:, i], P)
@@ -65,6 +65,7 @@ def datum_check(block: Block, ctrl: dict[int, tuple[np.ndarray, np.ndarray]], so
                          f"the same points (median control - block: {'; '.join(gross)}); the "
                          f"block file is in the ground frame already: {what}")
     if far:
-        warnings.warn(f"{source}: the control differs from the block's own coordinates of the "
-                      f"same points by a common offset ({'; '.join(far)}); {what}",
-                      DataWarning, stacklevel=2)
+        return (Diagnostic("data.control-offset",
+                           f"{source}: the control differs from the block's own coordinates of "
+                           f"the same points by a common offset ({'; '.join(far)}); {what}"),)
+    return ()

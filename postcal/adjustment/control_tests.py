@@ -31,15 +31,15 @@ swapped axes), or control that fits the block only with large residuals at most 
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..core.block import KIND_PC, Block, listing
-from ..errors import DataWarning, InputError
+from ..errors import InputError
 from ..results.control import ControlPoint, ControlTests
+from ..results.diagnostics import Diagnostic
 from ..results.records import as_xyz
 from ..stats.distributions import baarda_delta0, snooping_critical_value
 from ..stats.normals import Estimate, Normals, residual_ss
@@ -205,15 +205,17 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
             kept = None if best < 0 else _point(block, obs, ctrl, int(pts[best]), v[best],
                                                 r[best], float(worst[best]), s0, sd[best],
                                                 rounds, alpha0)
+            found = []
             if chosen is not None or cands.size:
                 ids = [str(block.point_ids[obs.point_ids[pts[i]]]) for i in cands]
-                warnings.warn(f"{source}: control point(s) {listing(ids)} fail the control test "
-                              "but stay in the datum (the rest would not fix it, or too many "
-                              "rounds); check them", DataWarning, stacklevel=2)
+                found.append(Diagnostic(
+                    "data.control-failing-kept", f"{source}: control point(s) {listing(ids)} "
+                    "fail the control test but stay in the datum (the rest would not fix it, "
+                    "or too many rounds); check them", tuple(ids)))
             untestable = [str(block.point_ids[obs.point_ids[p]])
                           for p, o in zip(pts, ok.any(axis=1)) if not o]
             return ctrl, _record(source, adjustment, alpha0, crit, current, untestable,
-                                 rejected, block, kept, r, s0, sd), current
+                                 rejected, block, kept, r, s0, sd, found), current
         j = int(chosen)
         rejected.append(_point(block, obs, ctrl, int(pts[j]), v[j], r[j], float(worst[j]), s0,
                                sd[j], rounds, alpha0))
@@ -243,7 +245,7 @@ def _point(block: Block, obs: Observations, ctrl: dict[int, tuple[np.ndarray, np
 def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float], fit: Fitted,
             untestable: list[str], rejected: list[ControlPoint], block: Block,
             kept: ControlPoint | None, r: np.ndarray | None = None, s0: float = 0.0,
-            sd: np.ndarray | None = None) -> ControlTests:
+            sd: np.ndarray | None = None, found: list[Diagnostic] | None = None) -> ControlTests:
     mdb_m: dict[str, float | None] = {}
     if r is not None and sd is not None and r.size:
         mdb = minimal_detectable_blunder(np.nan_to_num(r), np.nan_to_num(sd), s0,
@@ -252,13 +254,15 @@ def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float],
             good = np.isfinite(r[:, i]) & np.isfinite(mdb[:, i])
             mdb_m[a] = float(np.median(mdb[good, i])) if good.any() else None
     tested = 0 if r is None else int((np.isfinite(r) & (r > MIN_REDUNDANCY)).any(axis=1).sum())
+    found = list(found or ())
     if rejected:
         ids = ", ".join(f"{p.point} (|w| {p.normalised_residual:.1f})" for p in rejected)
-        warnings.warn(f"{source}: the control test rejected {len(rejected)} control point(s): "
-                      f"{ids}; left out of the datum, see [[Control]]; check their coordinates",
-                      DataWarning, stacklevel=3)
+        found.append(Diagnostic(
+            "data.control-rejected", f"{source}: the control test rejected {len(rejected)} "
+            f"control point(s): {ids}; left out of the datum, see [[Control]]; check their "
+            "coordinates", tuple(p.point for p in rejected)))
     return ControlTests(source, adjustment, alpha0, crit, fit.sigma0(), tested + len(rejected),
-                        tuple(untestable), tuple(rejected), kept, mdb_m)
+                        tuple(untestable), tuple(rejected), kept, mdb_m, tuple(found))
 
 
 def plain_fit(block: Block, rows: np.ndarray, sd: tuple[float, float], max_iterations: int,

@@ -32,11 +32,12 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     Raises ComputationError for a model whose points cannot fix its similarity, and when the
     adjustment does not converge (``unconverged``: return it anyway).
 
-    Returns an :class:`~postcal.results.adjust_result.AdjustResult` with the transformed model coordinates of
-    every row, residuals, adjusted points, sigma0 and the check-point RMSE.
+    Returns an :class:`~postcal.results.adjust_result.AdjustResult` with the transformed model
+    coordinates of every row, residuals, adjusted points, sigma0, the check-point RMSE and what
+    the datum check and the control test found (``diagnostics``; no warning is issued).
     """
     settings = config.adjustment
-    ctrl, check = control_map(block, control, settings)
+    ctrl, check, found = control_map(block, control, settings)
     rows = np.arange(block.kind.size) if rows is None else rows
     check_models(block, rows, np.fromiter(ctrl, dtype=int, count=len(ctrl)))
     fit = control_tests.plain_fit(block, rows, model_sd(config), settings.max_iterations,
@@ -52,4 +53,5 @@ def adjust_block(block: Block, control: Control | None, config: Config,
             "the adjustment", f.iterations, block, f.obs, f.state) + ": nothing written; check "
             "these models (and the control), or write it anyway with --write-unconverged")
     result = adjust_result(block, f.obs, f.state, f.red, f.iterations, f.converged, ctrl, check)
-    return replace(result, control_tests=tests)
+    return replace(result, control_tests=tests,
+                   diagnostics=found + (() if tests is None else tests.diagnostics))

@@ -27,7 +27,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..actions.solve import read_settings, solve_file, write_outputs
+from ..actions import solve as solve_action
+from ..actions.solve import read_settings, write_outputs
 from ..errors import InputError, PostcalError
 from ..io.atomic import atomic_write, pid_alive
 from ..io.outputs import OutputPlan
@@ -86,9 +87,9 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
         (folder / JOB_FILE).unlink(missing_ok=True)  # from here on the block is not up to date
         _remove_leftovers(folder)
         cfg = read_settings([common_config, job.config], overrides)
-        solved = solve_file(job.block, cfg, method=method,
-                            control=job.control if job.control and method == "rigorous" else None)
-        report = solved.report()
+        done = solve_action.run(job.block, cfg, method=method,
+                                control=job.control if job.control and method == "rigorous" else None)
+        report = done.report(figures=False)  # what the summary table reads
         folder.mkdir(parents=True, exist_ok=True)
         plan = OutputPlan(force=True)  # the batch replaces a block's outputs (checked before)
 
@@ -97,7 +98,7 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
                 write(stage)
 
         with plan:  # every output of the block appears together, or none
-            write_outputs(solved, corrected=folder / "corrected.csv",
+            write_outputs(done, corrected=folder / "corrected.csv",
                           report=folder / "report.json",
                           figures=folder / FIGURES if plots else None,  # as postcal solve --plots
                           put_folder=figures_staged)

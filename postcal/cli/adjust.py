@@ -66,8 +66,8 @@ def adjust_cmd(block: str, control_path: str | None, config_path: str | None, ou
         cfg = read_config(config_path)
         adjusted = adjust.run(block, cfg, control_path, unconverged=write_unconverged)
         result = adjusted.result
-        for finding in adjusted.findings:  # the control test's findings, said once
-            log.warning("%s", finding)
+        for finding in result.diagnostics:  # the datum check's and the control test's, said once
+            log.warning("%s", finding.text)
         if not result.converged:
             log.warning("the adjustment did not converge in %d iterations: written on request "
                         "(--write-unconverged), marked converged: false in the report",

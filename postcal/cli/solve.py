@@ -8,7 +8,8 @@ from typing import Any
 
 import click
 
-from ..actions.solve import PathLike, read_settings, solve_file, write_outputs
+from ..actions import solve as solve_action
+from ..actions.solve import PathLike, read_settings, write_outputs
 from ..core.correction import FLAG_COLUMN
 from ..errors import InputError
 from ..io.outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
@@ -105,9 +106,9 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
         if control_path is not None and method != "rigorous":
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
-        solved = solve_file(block, cfg, method=method, control=control_path,
-                            unconverged=write_unconverged)
-        data, flags = solved.block, solved.uncorrected
+        done = solve_action.run(block, cfg, method=method, control=control_path,
+                                unconverged=write_unconverged)
+        data, flags = done.block, done.uncorrected
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)
         if output is not None and any(flags.values()):  # said of the file -o writes
@@ -119,11 +120,11 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
                 write(stage)
 
         with plan:  # outputs appear together at the end, or not at all
-            page = write_outputs(solved, corrected=output, report=report_path, points=points_path,
+            page = write_outputs(done, corrected=output, report=report_path, points=points_path,
                                  figures=plots_dir, put_folder=figures_staged)
         if page is not None:
             log.info("figures and %s", page)
-    text = solved.summary(full=full or None)
+    text = done.summary(full=full or None)
     if "-" not in (output, report_path):
         click.echo(text, nl=False)
     elif verbosity() >= 0:

@@ -16,12 +16,11 @@ D = P_a - P_b, modelled as (R_a J_a - R_b J_b) u.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import DataWarning, InputError
+from ..errors import InputError
 from .block import KIND_PC, Block
 from .geometry import Geometry
 from .parameters import UM_PER_MM, p_basis
@@ -122,10 +121,7 @@ def tie_pairs(block: Block) -> TiePairs:
     a, b = order[:-1][link], order[1:][link]
     pc = block.kind[a] == KIND_PC
     counts = np.bincount(block.row_point, minlength=block.point_ids.size)
-    single = int(((counts[block.row_point] == 1) & (block.kind != KIND_PC)).sum())
-    if single:
-        warnings.warn(f"{block.source}: {single} model point(s) seen in one model only: kept in "
-                      "the output, not used for estimation", DataWarning, stacklevel=2)
+    single = int(((counts[block.row_point] == 1) & (block.kind != KIND_PC)).sum())  # said by the solve
     a, b = a[~pc], b[~pc]
     ma, mb = block.row_model[a], block.row_model[b]
     sa = block.model_strip[ma]

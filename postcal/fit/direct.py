@@ -24,7 +24,7 @@ from ..stats.estimability import stacked_select_auto
 from ..stats.normals import Normals, Pieces, normals, stacked_solve_normals
 from ..stats.snooping import Snooping, first_test, reliability, robust_weights, snoop
 from ..stats.whitening import pair_whitening, whiten_pairs
-from .fitter import Diagnostics, Fit, Rows
+from .fitter import Findings, Fit, Rows
 from .selection import Setup, choose
 from .stacked import AxisNormals, axis_normals
 from .statistics import truncation, variance_estimated
@@ -103,8 +103,8 @@ class Direct:
         """None: the direct method does not re-adjust."""
         return None
 
-    def diagnostics(self) -> Diagnostics:
-        return Diagnostics(tuple(self.blunders), self.reliability, None, self.components or None)
+    def findings(self) -> Findings:
+        return Findings(tuple(self.blunders), self.reliability, None, self.components or None)
 
     def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
         """The strips' normal equations with one weighting for all of them.

@@ -2,9 +2,10 @@
 
 A fitter turns the tie pairs of a strip, or of the strips used block-wide, into normal equations
 of the deformation parameters (:class:`Fit`); :func:`postcal.fit.solve.solve` chooses and solves
-the parameters from them the same way for both methods.  :class:`Fitter` is what ``solve`` needs
-of a fitter, nothing more: :class:`~postcal.fit.direct.Direct` and
-:class:`~postcal.fit.rigorous.Rigorous` implement it.
+the parameters from them the same way for both methods.  :class:`Fitter` is everything ``solve``
+asks of a fitter (it looks at no other attribute and no class): :class:`~postcal.fit.direct.Direct`
+and :class:`~postcal.fit.rigorous.Rigorous` implement it; what a fitter found besides the normal
+equations it gives as one record (:class:`Findings`).
 """
 
 from __future__ import annotations
@@ -21,13 +22,15 @@ from ..core.design import TiePairs, ground_jacobian, pair_design, tie_pairs
 from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
 from ..results.adjust_result import AdjustResult
+from ..results.control import ControlTests
+from ..results.diagnostics import Diagnostic
 from ..results.records import Blunder, ComponentsRecord, Reliability
 from ..stats.normals import Normals, normals
 from ..stats.snooping import snoop
 from ..stats.whitening import cholesky3, inverse_lower3
 from .selection import Setup, choose
 
-__all__ = ["Diagnostics", "Fit", "Fitter", "PairNoise", "Rows", "tie_rows"]
+__all__ = ["Findings", "Fit", "Fitter", "PairNoise", "Rows", "tie_rows"]
 
 
 @dataclass(frozen=True)
@@ -235,13 +238,17 @@ class Fit:
 
 
 @dataclass(frozen=True)
-class Diagnostics:
-    """What a fitter found besides the normal equations, for the report."""
+class Findings:
+    """What a fitter found besides the normal equations, for the result."""
 
     blunders: tuple[Blunder, ...] = ()  # the rejected tie pairs (or screened-out points)
     reliability: Reliability | None = None  # redundancy numbers and MDB of the tie pairs
     before: AdjustResult | None = None  # the plain adjustment of the input (rigorous)
     components: dict[str, ComponentsRecord] | None = None  # variance components per solution
+    control_tests: ControlTests | None = None  # the data snooping of the control (rigorous)
+    unconverged: tuple[str, ...] = ()  # the adjustments that did not converge, said
+    # what it found unusual (the datum of the control, the control test), in order
+    diagnostics: tuple[Diagnostic, ...] = ()
 
 
 class Fitter(Protocol):
@@ -249,6 +256,10 @@ class Fitter(Protocol):
 
     def prepare(self) -> None:
         """Work before the strip solutions (blunder screening, variance components)."""
+
+    def strip_fits(self) -> list[Fit] | None:
+        """The fits of all strips at once (None: the fitter makes them one by one,
+        :meth:`strip_normals`)."""
 
     def strip_normals(self, s: int, part: slice) -> Fit:
         """Normal equations of strip ``s`` (its tie pairs ``part`` of the rows)."""
@@ -268,8 +279,9 @@ class Fitter(Protocol):
     def readjust(self, block: Block) -> AdjustResult | None:
         """The corrected ``block`` adjusted as a user would (None: the method does not)."""
 
-    def diagnostics(self) -> Diagnostics:
-        """Blunders, reliability, the adjustment before, the variance components."""
+    def findings(self) -> Findings:
+        """Blunders, reliability, the adjustment before, the variance components, the control
+        test, the adjustments that did not converge, the diagnostics."""
 
 
 def _similarity_free(R: np.ndarray, L: np.ndarray, xyz: np.ndarray, row_model: np.ndarray,

@@ -31,11 +31,12 @@ from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
+from ..results.diagnostics import Diagnostic
 from ..results.records import Blunder, ComponentsRecord
 from ..stats.components import Components, records
 from ..stats.normals import Normals
 from .direct import Direct
-from .fitter import Diagnostics, Fit, Rows
+from .fitter import Findings, Fit, Rows
 from .selection import Setup, choose
 
 __all__ = ["COMPONENT_MODELS", "Rigorous"]
@@ -54,10 +55,11 @@ class Rigorous:
                  geom: Geometry, rows: Rows, pairs: TiePairs) -> None:
         self.block, self.cfg = block, cfg
         self.rows, self.pairs = rows, pairs  # the tie pairs, for the blunder screening
-        self.ctrl, self.check = control_map(block, control, cfg.adjustment)
+        self.ctrl, self.check, datum = control_map(block, control, cfg.adjustment)
         self.control_source = control.source if control is not None else ""
         self.control_tests: ControlTests | None = None
         self.unconverged: list[str] = []  # the adjustments that did not converge, said
+        self.diagnostics: list[Diagnostic] = list(datum)  # what it found unusual, in order
         # what a free datum needs to hold the hinges of the block (postcal.adjustment.hinges)
         self._hinge_info = {"model_strip": block.model_strip, "ground": block.kind != KIND_PC}
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
@@ -238,8 +240,13 @@ class Rigorous:
         self.ctrl, self.control_tests, last = control_tests.snoop_control(
             fit, self.ctrl, self.block, self.control_source, est.snooping_alpha,
             "self-calibrating")
+        self.diagnostics += self.control_tests.diagnostics
         if self.control_tests.rejected:  # the warm start without them (a point may be gone)
             self.state = last.state
+
+    def strip_fits(self) -> None:
+        """None: the strips are adjusted one after the other (:meth:`strip_normals`)."""
+        return None
 
     def strip_normals(self, s: int, part: slice) -> Fit:
         neq, n_obs, _ = self._reduce(np.flatnonzero(self.row_strip == s))
@@ -263,8 +270,9 @@ class Rigorous:
         """The corrected ``block`` adjusted plainly: what the re-adjustment will show."""
         return self.plain(block)
 
-    def diagnostics(self) -> Diagnostics:
-        return Diagnostics(tuple(self.blunders), None, self.before, self.components or None)
+    def findings(self) -> Findings:
+        return Findings(tuple(self.blunders), None, self.before, self.components or None,
+                        self.control_tests, tuple(self.unconverged), tuple(self.diagnostics))
 
     # --- the steps ----------------------------------------------------------------------------
 

@@ -2,17 +2,17 @@
 independent-model adjustment is :func:`postcal.adjustment.plain.adjust_block`).
 
 :func:`solve` takes a validated :class:`~postcal.core.block.Block` and a configuration and
-returns a :class:`~postcal.results.solve_result.SolveResult`.  It builds the geometry and the whitened
-tie-pair rows, lets a fitter (:mod:`postcal.fit`: ``rigorous``, the default, or the paper's
-``direct``) make the normal equations of every strip and of the block, chooses and solves the
-parameters the same way for both (:mod:`postcal.fit.selection`), tests the strips' congruency
-and the solutions (:mod:`postcal.fit.statistics`), and corrects the block
-(:mod:`postcal.core.correction`).
+returns a :class:`~postcal.results.solve_result.SolveResult`.  It builds the geometry and the
+whitened tie-pair rows, lets a fitter (:class:`~postcal.fit.fitter.Fitter`: ``rigorous``, the
+default, or the paper's ``direct``) make the normal equations of every strip and of the block,
+solves each fit the same way for both (:func:`solution_of`, :func:`postcal.fit.stacked.
+stacked_solutions`), tests the strips' congruency and the solutions
+(:mod:`postcal.fit.statistics`), corrects the block (:mod:`postcal.core.correction`) and says
+what it found unusual as typed diagnostics on the result (:mod:`postcal.fit.findings`).
 """
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -24,29 +24,22 @@ from ..core.block import KIND_CONTROL, Block, Control
 from ..core.correction import corrected_table, corrections
 from ..core.design import TiePairs
 from ..core.geometry import Geometry, build_geometry, describe_flights, flight_directions
-from ..errors import (
-    BlunderWarning,
-    ComputationError,
-    CongruencyWarning,
-    CorrelationWarning,
-    DataWarning,
-    EstimabilityWarning,
-    PostcalWarning,
-)
+from ..errors import ComputationError
 from ..linalg.factors import recording
 from ..results.adjust_result import AdjustResult
-from ..results.diagnostics import KINDS, Diagnostic, unique
-from ..results.records import GlobalTest, Status
+from ..results.diagnostics import unique
+from ..results.records import GlobalTest
 from ..results.solution import Congruency, Solution
 from ..results.solve_result import SolveResult
 from ..stats.normals import residual_ss
 from .direct import Direct
-from .fitter import Diagnostics, Fit, Fitter, Rows, tie_rows
+from .findings import method_notes, pair_diagnostics, solution_diagnostics
+from .fitter import Fit, Fitter, Rows, tie_rows
 from .selection import Setup, choose, parameter_table, with_leakage
-from .stacked import estimate_fits
+from .stacked import stacked_solutions
 from .statistics import congruency, global_test, truncation, variance_estimated
 
-__all__ = ["METHODS", "corrected_table", "solve"]
+__all__ = ["METHODS", "corrected_table", "solution_of", "solve"]
 
 METHODS = ("direct", "rigorous")
 
@@ -58,11 +51,12 @@ def _rms(D: np.ndarray) -> tuple[float, float, float]:
     return (x, y, z)
 
 
-def _estimate(label: str, fit: Fit, rows: Rows, setup: Setup, strips: tuple[str, ...],
-              truncation: float = 1.0) -> Solution:
-    """Choose the parameters, solve ``fit.normals`` (either method), and evaluate on the tie
-    pairs ``fit.pairs``: discrepancy RMS before and after the correction with the estimate.
-    ``truncation``: the expected Omega/dof of clean data after the data snooping (see
+def solution_of(label: str, fit: Fit, rows: Rows, setup: Setup, strips: tuple[str, ...],
+                truncation: float = 1.0) -> Solution:
+    """The :class:`~postcal.results.solution.Solution` of one fit: choose the parameters, solve
+    ``fit.normals`` (either method), and evaluate on the tie pairs ``fit.pairs``: discrepancy
+    RMS before and after the correction with the estimate.  ``truncation``: the expected
+    Omega/dof of clean data after the data snooping (see
     :func:`~postcal.fit.statistics.global_test`)."""
     neq, sel, n_obs, cfg = fit.normals, fit.pairs, fit.n_obs, setup.config
     D = rows.D[sel]
@@ -92,7 +86,7 @@ def _estimate(label: str, fit: Fit, rows: Rows, setup: Setup, strips: tuple[str,
 
 
 @dataclass(frozen=True)
-class _Solved:
+class _Solutions:
     """The solutions of :func:`solve` before the correction is applied."""
 
     strips: dict[str, Solution]
@@ -110,17 +104,19 @@ def _make_fitter(method: str, block: Block, control: Control | None, geom: Geome
     return Rigorous(block, control, setup.config, J, geom, rows, pairs)
 
 
-def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: float) -> _Solved:
+def _strips_then_block(fitter: Fitter, block: Block, rows: Rows, setup: Setup,
+                       tau: float) -> _Solutions:
     """Strip-wise solutions, the congruency of the strips, the block-wide solution."""
     config = setup.config
     labels = [str(sid) for sid in block.strip_ids]
-    # the direct method solves its strips together; else one after the other
-    fits = fitter.strip_fits() if isinstance(fitter, Direct) else None
+    # all strips at once where the fitter can (the direct method); else one after the other
+    fits = fitter.strip_fits()
     if fits is None:
         fits = [fitter.strip_normals(s, rows.strip_slice(s)) for s in range(block.n_strips)]
-    solved = estimate_fits(labels, fits, [(lab,) for lab in labels], rows, setup, tau,
-                           lambda i: _estimate(labels[i], fits[i], rows, setup, (labels[i],), tau))
-    strips = dict(zip(labels, solved))
+    strip_sols = stacked_solutions(
+        labels, fits, [(lab,) for lab in labels], rows, setup, tau,
+        lambda i: solution_of(labels[i], fits[i], rows, setup, (labels[i],), tau))
+    strips = dict(zip(labels, strip_sols))
     strip_neq = {s: fit.normals for s, fit in enumerate(fits)}
     # one weighting for all strips where each was weighted by its own components
     cong = (congruency(block.strip_ids, fitter.congruency_normals(strip_neq), setup)
@@ -131,13 +127,13 @@ def _solutions(fitter: Fitter, block: Block, rows: Rows, setup: Setup, tau: floa
     sel = np.flatnonzero(both & (rows.same if config.estimation.pairs == "same-strip" else True))
     fit = fitter.block_normals(in_used, sel)
     names = tuple(sorted(used, key=_order(block)))
-    block_sol = estimate_fits(["block"], [fit], [names], rows, setup, tau,
-                              lambda i: _estimate("block", fit, rows, setup, names, tau))[0]
+    block_sol = stacked_solutions(["block"], [fit], [names], rows, setup, tau,
+                                  lambda i: solution_of("block", fit, rows, setup, names, tau))[0]
     if fitter.variance_estimated:
         na = GlobalTest(False, None, reason="the variance components were estimated from these data")
         block_sol = replace(block_sol, global_test=na)
         strips = {k: replace(v, global_test=na) for k, v in strips.items()}
-    return _Solved(strips, cong, block_sol, fit.pairs)
+    return _Solutions(strips, cong, block_sol, fit.pairs)
 
 
 def solve(block: Block, config: Config, method: str = "rigorous",
@@ -148,6 +144,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     real block adjustment, docs/method.md section 6); "rigorous" estimates the parameters jointly
     with the independent-model adjustment (``control``: a :class:`~postcal.core.block.Control`,
     or None for a free datum) and re-adjusts the corrected block to report check-point RMSE.
+    What it finds unusual is on the result (``diagnostics``); it issues no warning.
 
     Raises ComputationError when nothing is estimable block-wide, or when an adjustment of the
     rigorous method did not converge (``unconverged``: return it anyway, marked in the result),
@@ -158,8 +155,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     geom = build_geometry(block, require_focal_length(config), config.p_field)
     setup = Setup(config, geom.focal_length)
     after: AdjustResult | None = None
-    with warnings.catch_warnings(record=True) as caught, recording() as log:
-        warnings.simplefilter("always")
+    with recording() as log:
         # before adjusting: every model can fix its similarity (points on a line first: they
         # break the relative orientations of the pair covariances; too few after the tie pairs)
         held = np.unique(block.row_point[block.kind == KIND_CONTROL]) if control is not None \
@@ -171,137 +167,59 @@ def solve(block: Block, config: Config, method: str = "rigorous",
             check_models(block, controlled=held)
         fitter = _make_fitter(method, block, control, geom, J, rows, pairs, setup)
         fitter.prepare()
-        solved = _solutions(fitter, block, rows, setup, truncation(config, method))
-        _warn(solved.block, solved.congruency)
-        _warn_statistics(solved.block, fitter.diagnostics(), config)
-        if solved.block.estimate is not None:
-            u_model = _correction_parameters(block, solved.block, solved.strips, config)
+        sols = _strips_then_block(fitter, block, rows, setup, truncation(config, method))
+        if sols.block.estimate is not None:
+            u_model = _correction_parameters(block, sols.block, sols.strips, config)
             corr = corrections(J, u_model, block)
             after = fitter.readjust(replace(block, xyz=block.xyz + corr))
-    for w in caught:  # pass them on to the caller, and keep them for the report
-        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    if solved.block.estimate is None:
-        raise ComputationError(f"{block.source}: {solved.block.message} block-wide "
-                               f"({solved.block.n_pairs} tie pairs); nothing to correct")
+    if sols.block.estimate is None:
+        raise ComputationError(f"{block.source}: {sols.block.message} block-wide "
+                               f"({sols.block.n_pairs} tie pairs); nothing to correct")
     if after is not None:
         # after means after: the discrepancies of the corrected block re-adjusted, the numbers
         # the re-adjustment shows (not the direct model's residuals at the rigorous estimate)
         T = after.transformed
         D_after = T[pairs.row_a] - T[pairs.row_b]
-        solved = _with_rms_after(solved, block, rows, D_after)
+        sols = _with_rms_after(sols, block, rows, D_after)
     else:
         D_after = rows.D + corr[pairs.row_a] - corr[pairs.row_b]
-    flights = flight_directions(block)
-    diag = fitter.diagnostics()
-    failed = tuple(getattr(fitter, "unconverged", ()))
-    if failed and not unconverged:
+    found = fitter.findings()
+    if found.unconverged and not unconverged:
+        failed = found.unconverged
         more = f"; and {len(failed) - 3} more adjustment(s)" if len(failed) > 3 else ""
         raise ComputationError(f"{block.source}: {'; '.join(failed[:3])}{more}: nothing "
                                "written; check these models (and the control), or write it "
                                "anyway with --write-unconverged")
+    blunders = found.blunders
+    diagnostics = unique(pair_diagnostics(block, pairs) + found.diagnostics + solution_diagnostics(
+        sols.block, sols.congruency, len(blunders),
+        max((b.normalised_residual for b in blunders), default=0.0), config))
+    flights = flight_directions(block)
     return SolveResult(
         method=method, source=block.source, counts=_counts(block, pairs, rows),
         p_nodes={"x_node": geom.x_node, "y_nodes": geom.y_nodes.tolist(), "unit": "mm"},
-        strips=solved.strips, congruency=solved.congruency, block=solved.block,
+        strips=sols.strips, congruency=sols.congruency, block=sols.block,
         correct_with=config.estimation.correct_with, corrections=corr, geometry=geom,
-        tie_pairs=pairs, discrepancies=rows.D, discrepancies_after=D_after, config=config.to_dict(),
-        # only postcal's own diagnostics are report data (a numpy warning is a defect to fix at
-        # its source, not a message to the user)
-        diagnostics=unique(Diagnostic(next(k for k, c in KINDS.items() if issubclass(w.category, c))
-                                      + ".interim", str(w.message)) for w in caught
-                           if issubclass(w.category, PostcalWarning)),
-        blunders=diag.blunders, reliability=diag.reliability, adjustment_before=diag.before,
-        adjustment_after=after,
-        variance_components=diag.components,
-        notes=_method_notes(method, control, solved.block) + (describe_flights(flights),),
+        tie_pairs=pairs, discrepancies=rows.D, discrepancies_after=D_after,
+        config=config.to_dict(), diagnostics=diagnostics, blunders=blunders,
+        reliability=found.reliability, adjustment_before=found.before, adjustment_after=after,
+        variance_components=found.components,
+        notes=method_notes(method, control is not None, sols.block) + (describe_flights(flights),),
         flights=flights, solver=log.record() if method == "rigorous" else None,
-        control_tests=getattr(fitter, "control_tests", None), unconverged=failed)
+        control_tests=found.control_tests, unconverged=found.unconverged)
 
 
-def _with_rms_after(solved: _Solved, block: Block, rows: Rows, D_after: np.ndarray) -> _Solved:
+def _with_rms_after(sols: _Solutions, block: Block, rows: Rows, D_after: np.ndarray) -> _Solutions:
     """The RMS after the correction from the discrepancies of the re-adjusted block."""
-    strips = {str(sid): replace(solved.strips[str(sid)], rms_after=_rms(D_after[rows.strip_slice(s)]))
+    strips = {str(sid): replace(sols.strips[str(sid)], rms_after=_rms(D_after[rows.strip_slice(s)]))
               for s, sid in enumerate(block.strip_ids)}
-    return replace(solved, strips=strips,
-                   block=replace(solved.block, rms_after=_rms(D_after[solved.pairs])))
-
-
-def _method_notes(method: str, control: Control | None, block_sol: Solution) -> tuple[str, ...]:
-    """Which method ran and why; without control, what control would add."""
-    if method == "direct":
-        return ("method: direct (the paper's fit of the tie-pair discrepancies; right for models "
-                "that were not adjusted, biased after a block adjustment)",)
-    notes = ["method: rigorous (the parameters estimated with the independent-model adjustment, "
-             "unbiased after a block adjustment)"]
-    if control is None:
-        lost = [p.name for p in block_sol.parameters if p.status is Status.NOT_ESTIMABLE
-                and p.name in ("phi1", "kappa1", "phi2", "omega2", "kappa2")
-                or p.status is Status.NOT_ESTIMABLE and p.name.startswith("pa")]
-        notes.append("datum: free (no --control): the similarity-like part of the deformation "
-                     "is not estimable" + (f" ({', '.join(lost)} here)" if lost else "") +
-                     "; control at the strip ends (--control control.csv) makes phi2, kappa2 and "
-                     "the common x-parallax estimable")
-    elif lost := _not_determined(block_sol):
-        notes.append(f"with this control, {', '.join(lost)} cannot be determined (held at 0; the "
-                     "estimated parameters absorb them, see their notes): height control inside "
-                     "the strips, e.g. along the block edges every few models, would determine "
-                     "them")
-    return tuple(notes)
-
-
-def _not_determined(block_sol: Solution) -> list[str]:
-    """Base parameters (orientation, pa, pb) neither estimated nor part of an estimated tied
-    parameter (pb13 covers pb1 and pb3)."""
-    est = [p.name for p in block_sol.parameters if p.status.has_value]
-
-    def covered(name: str) -> bool:
-        return any(e == name or (e[:2] == name[:2] and e[2:].isdigit() and name[2:] in e[2:])
-                   for e in est)
-
-    return [p.name for p in block_sol.parameters if p.status is Status.NOT_ESTIMABLE
-            and (p.name in ("phi1", "kappa1", "phi2", "omega2", "kappa2") or p.name[:2] in ("pa", "pb"))
-            and not covered(p.name)]
+    return replace(sols, strips=strips,
+                   block=replace(sols.block, rms_after=_rms(D_after[sols.pairs])))
 
 
 def _order(block: Block) -> Callable[[str], int]:
     pos = {str(s): i for i, s in enumerate(block.strip_ids)}
     return lambda sid: pos[sid]
-
-
-def _warn_statistics(block_sol: Solution, diag: Diagnostics, cfg: Config) -> None:
-    names, C = block_sol.correlations()
-    limit = cfg.estimation.correlation_warning
-    for i in range(len(names)):
-        for j in range(i + 1, len(names)):
-            if abs(C[i, j]) > limit:
-                warnings.warn(f"block-wide parameters {names[i]} and {names[j]} are correlated "
-                              f"{C[i, j]:+.3f} (above {limit}); read them together",
-                              CorrelationWarning, stacklevel=3)
-    blunders = diag.blunders
-    if blunders:
-        warnings.warn(f"data snooping rejected {len(blunders)} tie pair(s) as gross errors "
-                      f"(largest |w| {max(b.normalised_residual for b in blunders):.1f}); "
-                      "see [[Blunders]]", BlunderWarning, stacklevel=3)
-    test = block_sol.global_test
-    if test is not None and test.failed:
-        warnings.warn(f"global test: sigma0 = {test.sigma0_ratio:.3g} times the a priori sd "
-                      f"(chi2 = {test.statistic:.1f}, dof {test.dof}, p = {test.p_value:.3g}); "
-                      "the a priori sd of the discrepancies do not fit the data", DataWarning,
-                      stacklevel=3)
-
-
-def _warn(block_sol: Solution, cong: Congruency | None) -> None:
-    bad = [p.name for p in block_sol.parameters if p.status is Status.NOT_ESTIMABLE
-           and block_sol.estimate is not None and p.name in block_sol.estimate.param.names]
-    if bad:
-        warnings.warn(f"requested parameters not estimable block-wide: {', '.join(bad)}",
-                      EstimabilityWarning, stacklevel=3)
-    if cong is not None:
-        for sid in cong.rejected:
-            test = cong.per_strip[sid]
-            warnings.warn(f"strip {sid} is not congruent with the rest (F = {test.F:.2f}, "
-                          f"p = {test.p_value:.3g}): left out of the block-wide solution",
-                          CongruencyWarning, stacklevel=3)
 
 
 def _correction_parameters(block: Block, block_sol: Solution, strips: dict[str, Solution],

@@ -11,8 +11,8 @@ over a leading group axis.  A second pass over the rows gives the normalised res
 redundancy numbers of the snooping test.
 
 :func:`axis_normals` and :func:`postcal.stats.snooping.first_test` are the two row passes (over
-the rows gathered by :class:`postcal.stats.normals.Pieces`); :func:`estimate_fits` is
-:func:`postcal.fit.solve._estimate` for many fits at once.
+the rows gathered by :class:`postcal.stats.normals.Pieces`); :func:`stacked_solutions` is
+:func:`postcal.fit.solve.solution_of` for many fits at once.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage
 from .statistics import global_test, variance_estimated
 
-__all__ = ["AxisNormals", "axis_normals", "estimate_fits"]
+__all__ = ["AxisNormals", "axis_normals", "stacked_solutions"]
 
 @dataclass(frozen=True)
 class AxisNormals:
@@ -78,10 +78,10 @@ def axis_normals(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces) -> AxisNormals:
 
 
 
-def estimate_fits(labels: list[str], fits: list[Fit], strips: list[tuple[str, ...]], rows: Rows,
-                  setup: Setup, truncation: float,
-                  one: Callable[[int], Solution]) -> list[Solution]:
-    """The solutions of many fits (``postcal.fit.solve._estimate`` of each), the fits that
+def stacked_solutions(labels: list[str], fits: list[Fit], strips: list[tuple[str, ...]],
+                      rows: Rows, setup: Setup, truncation: float,
+                      one: Callable[[int], Solution]) -> list[Solution]:
+    """The solutions of many fits (``postcal.fit.solve.solution_of`` of each), the fits that
     were solved together (their ``axes`` known, their parameter set chosen) by one batched
     solve per parameter set; ``one(i)`` solves fit i on its own (the others).
 

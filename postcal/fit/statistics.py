@@ -10,14 +10,12 @@ The reliability of the tie pairs is :func:`postcal.stats.snooping.reliability`.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from ..config import Config
-from ..errors import CongruencyWarning
 from ..results.records import GlobalTest
 from ..results.solution import Congruency
 from ..stats.congruency import f_test, step_down
@@ -115,12 +113,8 @@ def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],
     if cfg.estimation.block_from == "all":
         used = tuple(strip_ids)
     else:
+        # the strips not congruent as a whole with none rejected: a diagnostic of the solve
+        # (postcal.fit.findings)
         used = tuple(s for s in strip_ids if s not in rejected)
-        if steps.final.passed is False:
-            warnings.warn("the strips are not congruent as a whole (overall F test of the "
-                          f"remaining strips, p = {steps.final.p_value:.3g}) but no single strip "
-                          f"is identified at {control['controls']} {alpha}: block-wide from the "
-                          "strips not rejected", CongruencyWarning,
-                          stacklevel=4)  # the caller of pipeline.solve
     return Congruency(common.names, tuple(strip_ids[s] for s in tested), excluded, steps.first,
                       per_strip, tuple(rejected), steps.final, used, control)

@@ -9,11 +9,12 @@ carry them, the adjustment builds them.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from .diagnostics import Diagnostic
 from .records import XYZ, as_xyz
 
 __all__ = ["ControlPoint", "ControlTests"]
@@ -71,6 +72,9 @@ class ControlTests:
     rejected: tuple[ControlPoint, ...] = ()
     largest_kept: ControlPoint | None = None
     mdb_m: dict[str, float | None] = field(default_factory=dict)  # median MDB per axis, m
+    # what the test found to say (points rejected, points failing but kept), in order; in
+    # report.json among the warnings, not here
+    diagnostics: tuple[Diagnostic, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {"source": self.source, "adjustment": self.adjustment, "alpha0": self.alpha0,
@@ -99,6 +103,4 @@ class ControlTests:
             err = None if i is None else as_xyz(points[i] - np.asarray(p.reference))
             out.append(ControlPoint(p.point, p.reference, p.residual, p.redundancy,
                                     p.normalised_residual, p.mdb, p.round, err))
-        return ControlTests(self.source, self.adjustment, self.alpha0, self.critical_w,
-                            self.sigma0, self.tested, self.untestable, tuple(out),
-                            self.largest_kept, self.mdb_m)
+        return replace(self, rejected=tuple(out))

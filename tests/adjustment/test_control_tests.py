@@ -158,7 +158,7 @@ def test_redundancy_numbers_are_the_diagonal_of_the_dense_inverse(sim):
     normal matrix (models, deformation, points), plain and self-calibrating."""
     block = read_block(sim / "block.csv")
     cfg = read_config(sim / "postcal.yaml")
-    ctrl, _ = control_map(block, read_control(sim / "control.csv", block), cfg.adjustment)
+    ctrl, _, _ = control_map(block, read_control(sim / "control.csv", block), cfg.adjustment)
     obs = observations(block.xyz, block.row_model, block.row_point,
                        np.arange(block.kind.size), ctrl, (0.05, 0.08))
     assert obs.datum == "control"

@@ -99,8 +99,12 @@ def test_global_test_flags_wrong_a_priori_sd():
     table, _ = simulate_block(SPEC)
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
     cfg = config_for(SPEC, sd_xy=0.02 / np.sqrt(2), sd_z=0.03 / np.sqrt(2))  # far too optimistic
-    with pytest.warns(postcal.DataWarning, match="global test"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the library issues no warning: its findings are records
         result = postcal.solve(block, cfg, method="direct")
+    found = [d for d in result.diagnostics if d.code == "data.global-test-failed"]
+    assert len(found) == 1 and "global test" in found[0].text
+    assert found[0].category is postcal.DataWarning
     assert not result.block.global_test.passed
     assert result.block.global_test.sigma0_ratio > 2
 
@@ -130,9 +134,10 @@ def test_t_tests_and_auto_significant():
 def test_strong_correlation_is_a_warning():
     table, _ = simulate_block(SPEC)
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
-    with pytest.warns(postcal.PostcalWarning) as record:
-        postcal.solve(block, _config(correlation_warning=0.5), method="direct")
-    assert any("correlated" in str(w.message) for w in record)
+    result = postcal.solve(block, _config(correlation_warning=0.5), method="direct")
+    found = [d for d in result.diagnostics if d.code == "correlation.above-limit"]
+    assert found and all("correlated" in d.text and len(d.ids) == 2 for d in found)
+    assert all(d.text in result.to_dict()["warnings"] for d in found)
 
 
 @pytest.mark.parametrize("method", ["huber", "danish"])

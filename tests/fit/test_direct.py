@@ -284,7 +284,7 @@ def test_snooping_rejects_a_blunder_in_one_tie_pair_and_names_it():
     assert np.abs(w2).max() <= Z_PAIR_0_001
     # the reliability of the block-wide solution (the same pairs): Baarda's MDB =
     # delta0 sigma0 sd / sqrt(r), delta0 = critical |w| + z(0.80), from these numbers
-    rel = d.diagnostics().reliability
+    rel = d.findings().reliability
     assert rel is not None and rel.pairs == blk.pairs.size
     assert rel.sigma0 == pytest.approx(s2, rel=1e-8)
     assert rel.delta0 == pytest.approx(Z_PAIR_0_001 + Z_POWER_0_80, abs=2e-4)  # 5-digit tables
@@ -294,7 +294,7 @@ def test_snooping_rejects_a_blunder_in_one_tie_pair_and_names_it():
     for i, ax in enumerate("xyz"):
         assert rel.mdb_m[ax]["max"] == pytest.approx(mdb[:, i].max(), rel=1e-8)
         assert rel.mdb_m[ax]["median"] == pytest.approx(np.median(mdb[:, i]), rel=1e-8)
-    assert d.diagnostics().blunders == (b,)
+    assert d.findings().blunders == (b,)
     assert d.variance_estimated is False and d.readjust(block) is None
 
 

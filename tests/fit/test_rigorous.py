@@ -194,7 +194,7 @@ def test_component_sub_block_is_a_corner_on_the_ground_with_alternate_directions
     lo, hi = max(x.min() for x in xs), min(x.max() for x in xs)
     assert hi - lo > 0.8 * min(np.ptp(x) for x in xs)  # side by side, not end to end
     cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
-    ctrl, _ = control_map(block, sim.control_points(), cfg.adjustment)
+    ctrl, _, _ = control_map(block, sim.control_points(), cfg.adjustment)
     obs = observations(block.xyz, block.row_model, block.row_point, sub, ctrl, model_sd(cfg))
     assert iterate(obs, None, 20, 1e-7)[3]
 

@@ -169,8 +169,10 @@ def test_no_tie_pairs():
 
 def test_single_model_points_are_kept_and_noted():
     block = read(GOOD)
-    with pytest.warns(postcal.DataWarning, match="seen in one model only"):
-        result = postcal.solve(block, config_for(SPEC), method="direct")
+    result = postcal.solve(block, config_for(SPEC), method="direct")
+    lone = [d for d in result.diagnostics if d.code == "data.single-model-points"]
+    assert len(lone) == 1 and "8 model point(s) seen in one model only" in lone[0].text
+    assert len(lone[0].ids) == 8  # the points named
     # 3 rows at both ends of 2 strips, less the 2 x 2 side-overlap points seen by both strips
     assert result.counts["points_in_one_model"] == 8
     assert result.corrections.shape == (block.kind.size, 3)

@@ -129,10 +129,8 @@ SPEC = BlockSpec(strips=3, photos=14, params=TRUE, model_noise=(0.02, 0.04), see
 def _solve(spec=SPEC, **kw):
     table, truth = simulate_block(spec)
     block = postcal.read_block(io.StringIO(table.to_csv(index=False)))
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        res = postcal.solve(block, config_for(spec, **kw), method="direct")
-    return res, [w for w in caught]
+    res = postcal.solve(block, config_for(spec, **kw), method="direct")
+    return res, res.warnings  # the texts of its diagnostics
 
 
 @pytest.mark.parametrize("factor, side", [(0.5, "large"), (2.0, "small")])
@@ -147,7 +145,7 @@ def test_global_test_fails_for_a_wrong_sd_on_either_side(factor, side):
     p = 2 * min(stats.chi2.cdf(x, g.dof), stats.chi2.sf(x, g.dof))
     assert g.p_value == pytest.approx(min(p, 1.0), rel=1e-6, abs=1e-300)
     assert (g.sigma0_ratio > 1) == (side == "large")
-    assert any("global test" in str(w.message) for w in caught)
+    assert any("global test" in w for w in caught)
 
 
 def test_global_test_passes_with_the_true_sd_and_is_not_applicable_without():
@@ -156,8 +154,8 @@ def test_global_test_passes_with_the_true_sd_and_is_not_applicable_without():
     est, caught = _solve()
     g = est.block.global_test
     assert g.applicable is False and g.passed is None
-    assert not any("global test" in str(w.message) for w in caught)
-    assert "global test: not applicable" in est.summary()
+    assert not any("global test" in w for w in caught)
+    assert "global test: not applicable" in postcal.summary(est)
 
 
 def test_t_critical_against_scipy_stats():
@@ -336,7 +334,7 @@ def test_congruency_reports_its_procedure_and_holds_its_level_with_many_strips()
     assert cong.rejected == ()
     mt = res.to_dict()["congruency"]["multiple_testing"]
     assert mt["procedure"] == "holm" and mt["alpha"] == 0.05 and "family-wise" in mt["controls"]
-    assert "Holm" in res.summary()
+    assert "Holm" in postcal.summary(res)
     fdr = postcal.solve(block, config_for(spec, strip_tests="fdr"), method="direct").congruency
     assert fdr.control["procedure"] == "fdr" and len(fdr.rejected) <= 2
 
