@@ -40,7 +40,7 @@ _EXPORTS = {
     "Block": "core.block", "read_block": "io.block", "read_config": "io.configfile",
     "read_control": "io.control", "write_csv": "io.writers", "write_json": "io.writers",
     "AdjustResult": "results.adjust_result", "ParameterResult": "results.records",
-    "Solution": "results.solution", "Status": "results.records", "Diagnostic": "results.diagnostics",
+    "Solution": "results.solution", "Status": "results.records", "Diagnostic": "results.messages",
     "SolveResult": "results.solve_result", "summary": "report.text",
 }
 
@@ -88,7 +88,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the eager imports
     from .io.writers import write_csv, write_json
     from .report.text import summary
     from .results.adjust_result import AdjustResult
-    from .results.diagnostics import Diagnostic
+    from .results.messages import Diagnostic
     from .results.records import ParameterResult, Status
     from .results.solution import Solution
     from .results.solve_result import SolveResult

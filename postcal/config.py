@@ -178,8 +178,8 @@ def model_sd(cfg: Config) -> tuple[float, float]:
 def require_focal_length(cfg: Config) -> float:
     """The camera constant, or an InputError that says where to give it."""
     if cfg.camera.focal_length is None:
-        raise InputError(
-            "no focal length: give camera.focal_length (mm) in the configuration or --focal-length"
+        raise InputError.with_settings(
+            "no focal length: give camera.focal_length (mm) in the configuration or {focal_length}"
         )
     return cfg.camera.focal_length
 

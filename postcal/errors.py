@@ -7,17 +7,59 @@ Two families of errors matter to a user:
 * :class:`ComputationError` -- the input is valid but the requested computation cannot be done
   (e.g. nothing is estimable).  The CLI exits with status 1.
 
-Warnings derive from :class:`PostcalWarning` so that a pipeline can filter them as a group.
+A message names the settings it asks for, never a command-line flag: its template holds a field
+``{name}`` per setting (:data:`SETTING_WORDS`), which the library words with its arguments and
+configuration keys and the command line with its flags (:func:`reword`, ``postcal.cli.wording``).
+
+The library issues no warning: what a computation finds unusual is on its result
+(:mod:`postcal.results.messages`); the warning classes below are their categories, for a user who
+issues them (``warnings.warn(d.text, d.category)``) or filters them as a group.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from typing import TypeVar
+
+# the settings a message may name, in the words of the library (a template's field {name})
+SETTING_WORDS: dict[str, str] = {
+    "control": "control given",  # "datum: free (no {control})"
+    "control_file": "the argument control, a control.csv read by postcal.read_control",
+    "unconverged": "the argument unconverged=True",
+    "focal_length": "config.with_overrides(camera={'focal_length': f})",
+    "every_strip": "postcal.summary(result, full=True) or the figures of postcal.report",
+    "strips": "the argument strips, a strips.csv",
+}
+
+E = TypeVar("E", bound="PostcalError")
+
+
+def reword(template: str, words: Mapping[str, str] | None = None) -> str:
+    """``template`` with each field ``{name}`` of a setting replaced by its ``words``
+    (:data:`SETTING_WORDS` by default); other braces are left as they are (a file name may hold
+    them)."""
+    for name, said in (SETTING_WORDS if words is None else words).items():
+        template = template.replace("{" + name + "}", said)
+    return template
 
 
 class PostcalError(Exception):
     """Base class of all postcal errors."""
+
+    template: str | None = None  # the message with its settings as fields (None: no setting)
+
+    @classmethod
+    def with_settings(cls: type[E], template: str) -> E:
+        """The error of a message that names settings (fields ``{name}``): its text in the
+        library's words, its template kept for the command line's."""
+        exc = cls(reword(template))
+        exc.template = template
+        return exc
+
+    def worded(self, words: Mapping[str, str]) -> str:
+        """The message with the settings in ``words`` (the command line's flags)."""
+        return str(self) if self.template is None else reword(self.template, words)
 
 
 class InputError(PostcalError, ValueError):
@@ -59,5 +101,8 @@ def naming(source: str) -> Iterator[None]:
         yield
     except (InputError, ComputationError) as exc:
         if source and source not in str(exc):
-            raise type(exc)(f"{source}: {exc}") from None
+            named = type(exc)(f"{source}: {exc}")
+            if exc.template is not None:
+                named.template = f"{source}: {exc.template}"
+            raise named from None
         raise

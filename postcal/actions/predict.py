@@ -10,7 +10,6 @@ together), radial distortion, and a model formed with the other Y convention.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -210,23 +209,21 @@ def run(block: Source | None = None, sim: PathLike | None = None, control: PathL
     instead, the block it plans, then also the tie-point schemes (:func:`compare_schemes`);
     written to ``json`` if given.  A planned block has the sd the simulation forms its models
     with, unless the configuration gives others."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ctrl: Control | None
-        if sim is not None:  # not its truth value: --sim "" is given too (a missing file)
-            spec = spec_from_mapping(read_yaml(sim), str(sim))
-            cfg = read_config(config, config_from_mapping(postcal_yaml(spec, with_sd=True)))
-            planned = simulate(spec)
-            data = block_from_table(planned.block, f"planned block ({sim})")
-            ctrl = planned.control_points()
-        else:
-            assert block is not None  # one of block and sim
-            cfg = read_config(config)
-            data = read_block(block)
-            ctrl = read_control(control, data) if control else None
-        pred = predict_block(data, cfg, ctrl)
-        if sim is not None:
-            pred = replace(pred, schemes=compare_schemes(spec, cfg))
-        if json:
-            write_json(json, pred.to_dict())
+    ctrl: Control | None
+    if sim is not None:  # not its truth value: --sim "" is given too (a missing file)
+        spec = spec_from_mapping(read_yaml(sim), str(sim))
+        cfg = read_config(config, config_from_mapping(postcal_yaml(spec, with_sd=True)))
+        planned = simulate(spec)
+        data = block_from_table(planned.block, f"planned block ({sim})")
+        ctrl = planned.control_points()
+    else:
+        assert block is not None  # one of block and sim
+        cfg = read_config(config)
+        data = read_block(block)
+        ctrl = read_control(control, data) if control else None
+    pred = predict_block(data, cfg, ctrl)
+    if sim is not None:
+        pred = replace(pred, schemes=compare_schemes(spec, cfg))
+    if json:
+        write_json(json, pred.to_dict())
     return pred

@@ -18,7 +18,7 @@ The solver and the JSON writer are looked up on their modules at each call
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -65,31 +65,35 @@ class Corrected:
     result: SolveResult
     corrected: pd.DataFrame  # the input rows corrected (block.csv schema plus dx, dy, dz, flag)
     uncorrected: dict[str, int]  # rows written uncorrected, by reason
+    # how the report and the summary name settings (None: the library's words; the command
+    # line gives its flags)
+    words: Mapping[str, str] | None = None
 
     def report(self, figures: bool = True) -> dict[str, Any]:
         """The JSON report (report.json), with the figure data computed from the result
         (``figures`` False: ``figures`` null, what a summary reads)."""
         data = report_figures(self.block, self.result) if figures else None
-        return dict(self.result.to_dict(data), uncorrected_rows=self.uncorrected)
+        return dict(self.result.to_dict(data, self.words), uncorrected_rows=self.uncorrected)
 
     def summary(self, full: bool | None = None) -> str:
         """The printed summary, with the rows left uncorrected."""
-        doc = dict(self.result.to_dict(), uncorrected_rows=self.uncorrected)
-        return render_text(doc, full)
+        return render_text(self.report(figures=False), full, self.words)
 
 
 def run(block: Source, cfg: Config, method: str = "rigorous", control: Source | None = None,
-        unconverged: bool = False) -> Corrected:
+        unconverged: bool = False, words: Mapping[str, str] | None = None) -> Corrected:
     """Read ``block`` (and ``control``, rigorous method), solve and correct it.  Errors of the
     computation name the block file; an adjustment that did not converge is one
-    (``unconverged``: solved and corrected anyway, marked in the report)."""
+    (``unconverged``: solved and corrected anyway, marked in the report).  ``words``: how the
+    report and the summary name settings (:func:`postcal.errors.reword`)."""
     data = read_block(block)
     ctrl = read_control(control, data) if control is not None else None
     with naming(data.source):
         result = fit_solve.solve(data, cfg, method=method, control=ctrl,
                                  **({"unconverged": True} if unconverged else {}))
     corrected = corrected_table(data, result.corrections, result.blunders)
-    return Corrected(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()))
+    return Corrected(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()),
+                     words)
 
 
 def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:

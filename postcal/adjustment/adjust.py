@@ -34,7 +34,7 @@ from ..config import Adjustment
 from ..core.block import KIND_CHECK, KIND_CONTROL, Block
 from ..core.block import Control as Control  # re-exported: users import it from here
 from ..errors import ComputationError
-from ..results.diagnostics import Diagnostic
+from ..results.messages import Diagnostic
 from .control_datum import datum_check
 from .stochastic import ImageNoise
 

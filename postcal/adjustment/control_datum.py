@@ -13,7 +13,7 @@ import numpy as np
 
 from ..core.block import Block
 from ..errors import InputError
-from ..results.diagnostics import Diagnostic
+from ..results.messages import Diagnostic
 
 __all__ = ["OFFSET_EXTENT", "OFFSET_SPREAD", "datum_check"]
 

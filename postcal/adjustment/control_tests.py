@@ -39,7 +39,7 @@ import numpy as np
 from ..core.block import KIND_PC, Block, listing
 from ..errors import InputError
 from ..results.control import ControlPoint, ControlTests
-from ..results.diagnostics import Diagnostic
+from ..results.messages import Diagnostic
 from ..results.records import as_xyz
 from ..stats.distributions import baarda_delta0, snooping_critical_value
 from ..stats.normals import Estimate, Normals, residual_ss

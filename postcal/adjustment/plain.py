@@ -49,9 +49,9 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     else:
         f = fit(ctrl)
     if not f.converged and not unconverged:
-        raise ComputationError(f"{block.source}: " + not_converged(
+        raise ComputationError.with_settings(f"{block.source}: " + not_converged(
             "the adjustment", f.iterations, block, f.obs, f.state) + ": nothing written; check "
-            "these models (and the control), or write it anyway with --write-unconverged")
+            "these models (and the control), or write it anyway with {unconverged}")
     result = adjust_result(block, f.obs, f.state, f.red, f.iterations, f.converged, ctrl, check)
     return replace(result, control_tests=tests,
                    diagnostics=found + (() if tests is None else tests.diagnostics))

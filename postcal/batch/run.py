@@ -20,7 +20,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +46,8 @@ def _output_hashes(folder: Path) -> dict[str, str]:
 
 
 def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "rigorous",
-            overrides: dict[str, Any] | None = None, plots: bool = False, key: str | None = None) -> dict[str, Any]:
+            overrides: dict[str, Any] | None = None, plots: bool = False, key: str | None = None,
+            words: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Solve one block and write its outputs, ``job.json`` last.
 
     Parameters
@@ -65,6 +66,9 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
         Also the figures (``figures/``, as ``postcal solve --plots``).
     key : str, optional
         The job key stored in ``job.json`` (default: computed here).
+    words : mapping, optional
+        How the report and the messages name settings (:func:`postcal.errors.reword`; the
+        command line gives its flags).
 
     Returns
     -------
@@ -88,7 +92,8 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
         _remove_leftovers(folder)
         cfg = read_settings([common_config, job.config], overrides)
         done = solve_action.run(job.block, cfg, method=method,
-                                control=job.control if job.control and method == "rigorous" else None)
+                                control=job.control if job.control and method == "rigorous" else None,
+                                words=words)
         report = done.report(figures=False)  # what the summary table reads
         folder.mkdir(parents=True, exist_ok=True)
         plan = OutputPlan(force=True)  # the batch replaces a block's outputs (checked before)
@@ -111,7 +116,10 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
         row.update(summary_of(report))
         if job.folder != job.name:
             row["message"] = f"outputs in {job.folder}/"
-    except (PostcalError, OSError) as exc:
+    except PostcalError as exc:
+        row.update(status="failed", message=exc.worded(words) if words else str(exc))
+        _remove_outputs(folder)
+    except OSError as exc:
         row.update(status="failed", message=str(exc))
         _remove_outputs(folder)
     except Exception as exc:  # a bug must not stop the batch either; say what it was
@@ -186,7 +194,8 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
               n_jobs: int = 1, scheduler: str | None = None, resume: bool = False,
               progress: Progress | None = None, overrides: dict[str, Any] | None = None,
               plots: bool = False, angle_unit: str = "mgon",
-              runner: Callable[..., dict[str, Any]] | None = None) -> pd.DataFrame:
+              runner: Callable[..., dict[str, Any]] | None = None,
+              words: Mapping[str, str] | None = None) -> pd.DataFrame:
     """Run every job; rows in the order of ``jobs`` whatever the order of completion.
 
     Parameters
@@ -216,6 +225,8 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
     runner : callable, optional
         What a worker calls for a block, with :func:`run_one`'s arguments (default
         :data:`RUNNER`).
+    words : mapping, optional
+        How the reports and the messages name settings (:func:`run_one`).
 
     Returns
     -------
@@ -238,7 +249,8 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
         if resume and (row := up_to_date(job, out_dir, key)) is not None:
             rows[i] = row
             continue
-        todo.append((i, (job, str(out_dir), common_config, method, overrides, plots, key)))
+        todo.append((i, (job, str(out_dir), common_config, method, overrides, plots, key,
+                         dict(words) if words else None)))
     total = len(jobs)
 
     def done(n: int) -> None:

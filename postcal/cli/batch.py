@@ -27,6 +27,7 @@ from .options import (
     setup_logging,
     verbose_opt,
 )
+from .wording import FLAGS
 
 
 class ProgressBar:
@@ -137,7 +138,7 @@ def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, me
         try:
             table = run_batch(jobs, str(out.resolve()), common, method,
                               n_jobs or os.cpu_count() or 1, scheduler, resume, bar, plots=plots,
-                              angle_unit=cfg.display.angle_unit)
+                              angle_unit=cfg.display.angle_unit, words=FLAGS)
         finally:
             bar.close()
         write_csv(out / SUMMARY, table)

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 import click
 
 from ..errors import ComputationError, InputError
+from .wording import FLAGS
 
 PREFIX = "postcal"
 
@@ -69,9 +70,9 @@ def user_errors() -> Iterator[None]:
     try:
         yield
     except InputError as exc:
-        raise InputProblem(str(exc)) from None
+        raise InputProblem(exc.worded(FLAGS)) from None
     except ComputationError as exc:
-        raise ComputationProblem(str(exc)) from None
+        raise ComputationProblem(exc.worded(FLAGS)) from None
     except BrokenPipeError:
         from ..io.atomic import silence_stdout
 

@@ -28,6 +28,7 @@ from .options import (
     verbose_opt,
     verbosity,
 )
+from .wording import FLAGS
 
 log = logging.getLogger("postcal")
 
@@ -107,7 +108,7 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
         done = solve_action.run(block, cfg, method=method, control=control_path,
-                                unconverged=write_unconverged)
+                                unconverged=write_unconverged, words=FLAGS)
         data, flags = done.block, done.uncorrected
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)

@@ -1,5 +1,5 @@
 """What a solve says besides its numbers: the diagnostics (typed warnings,
-:class:`~postcal.results.diagnostics.Diagnostic`) and the notes on the method and the datum.
+:class:`~postcal.results.messages.Diagnostic`) and the notes on the method and the datum.
 
 Each is made from the records of the solve (the tie pairs, the solutions, the congruency tests,
 what the fitter found), never caught on the way: :func:`postcal.fit.solve.solve` puts them on
@@ -13,7 +13,7 @@ import numpy as np
 from ..config import Config
 from ..core.block import KIND_PC, Block
 from ..core.design import TiePairs
-from ..results.diagnostics import Diagnostic
+from ..results.messages import Diagnostic, Note
 from ..results.records import Status
 from ..results.solution import Congruency, Solution
 
@@ -89,27 +89,29 @@ def _congruency_as_a_whole(cong: Congruency | None, cfg: Config) -> tuple[Diagno
         "rejected"),)
 
 
-def method_notes(method: str, controlled: bool, block_sol: Solution) -> tuple[str, ...]:
+def method_notes(method: str, controlled: bool, block_sol: Solution) -> tuple[Note, ...]:
     """Which method ran and why; without control (``controlled`` False), what control would
-    add."""
+    add (naming the setting ``control``)."""
     if method == "direct":
-        return ("method: direct (the paper's fit of the tie-pair discrepancies; right for models "
-                "that were not adjusted, biased after a block adjustment)",)
-    notes = ["method: rigorous (the parameters estimated with the independent-model adjustment, "
-             "unbiased after a block adjustment)"]
+        return (Note("method.direct", "method: direct (the paper's fit of the tie-pair "
+                     "discrepancies; right for models that were not adjusted, biased after a "
+                     "block adjustment)"),)
+    notes = [Note("method.rigorous", "method: rigorous (the parameters estimated with the "
+                  "independent-model adjustment, unbiased after a block adjustment)")]
     if not controlled:
         lost = [p.name for p in block_sol.parameters if p.status is Status.NOT_ESTIMABLE
                 and p.name in DATUM_LIKE
                 or p.status is Status.NOT_ESTIMABLE and p.name.startswith("pa")]
-        notes.append("datum: free (no --control): the similarity-like part of the deformation "
-                     "is not estimable" + (f" ({', '.join(lost)} here)" if lost else "") +
-                     "; control at the strip ends (--control control.csv) makes phi2, kappa2 and "
-                     "the common x-parallax estimable")
+        notes.append(Note("datum.free", "datum: free (no {control}): the similarity-like part "
+                          "of the deformation is not estimable"
+                          + (f" ({', '.join(lost)} here)" if lost else "")
+                          + "; control at the strip ends ({control_file}) makes phi2, kappa2 "
+                          "and the common x-parallax estimable"))
     elif lost := not_determined(block_sol):
-        notes.append(f"with this control, {', '.join(lost)} cannot be determined (held at 0; the "
-                     "estimated parameters absorb them, see their notes): height control inside "
-                     "the strips, e.g. along the block edges every few models, would determine "
-                     "them")
+        notes.append(Note("datum.not-determined", f"with this control, {', '.join(lost)} cannot "
+                          "be determined (held at 0; the estimated parameters absorb them, see "
+                          "their notes): height control inside the strips, e.g. along the block "
+                          "edges every few models, would determine them"))
     return tuple(notes)
 
 

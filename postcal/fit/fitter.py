@@ -23,7 +23,7 @@ from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
-from ..results.diagnostics import Diagnostic
+from ..results.messages import Diagnostic
 from ..results.records import Blunder, ComponentsRecord, Reliability
 from ..stats.normals import Normals, normals
 from ..stats.snooping import snoop

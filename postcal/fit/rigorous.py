@@ -31,7 +31,7 @@ from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
-from ..results.diagnostics import Diagnostic
+from ..results.messages import Diagnostic
 from ..results.records import Blunder, ComponentsRecord
 from ..stats.components import Components, records
 from ..stats.normals import Normals

@@ -27,7 +27,7 @@ from ..core.geometry import Geometry, build_geometry, describe_flights, flight_d
 from ..errors import ComputationError
 from ..linalg.factors import recording
 from ..results.adjust_result import AdjustResult
-from ..results.diagnostics import unique
+from ..results.messages import Note, unique
 from ..results.records import GlobalTest
 from ..results.solution import Congruency, Solution
 from ..results.solve_result import SolveResult
@@ -187,9 +187,9 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     if found.unconverged and not unconverged:
         failed = found.unconverged
         more = f"; and {len(failed) - 3} more adjustment(s)" if len(failed) > 3 else ""
-        raise ComputationError(f"{block.source}: {'; '.join(failed[:3])}{more}: nothing "
-                               "written; check these models (and the control), or write it "
-                               "anyway with --write-unconverged")
+        raise ComputationError.with_settings(
+            f"{block.source}: {'; '.join(failed[:3])}{more}: nothing written; check these "
+            "models (and the control), or write it anyway with {unconverged}")
     blunders = found.blunders
     diagnostics = unique(pair_diagnostics(block, pairs) + found.diagnostics + solution_diagnostics(
         sols.block, sols.congruency, len(blunders),
@@ -204,7 +204,8 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         config=config.to_dict(), diagnostics=diagnostics, blunders=blunders,
         reliability=found.reliability, adjustment_before=found.before, adjustment_after=after,
         variance_components=found.components,
-        notes=method_notes(method, control is not None, sols.block) + (describe_flights(flights),),
+        notes=method_notes(method, control is not None, sols.block)
+        + (Note("flights", describe_flights(flights)),),
         flights=flights, solver=log.record() if method == "rigorous" else None,
         control_tests=found.control_tests, unconverged=found.unconverged)
 

@@ -106,8 +106,8 @@ def strips_from_positions(centres: dict[str, np.ndarray], source: str,
     short = [s for s in strips if len(s) < 3]
     if short:
         lone = [ids[i] for s in short for i in s]
-        raise InputError(f"{source}: photo {listing(lone)} form strips of fewer than 3 photos "
-                         "when the strips are found from the positions; give the strips in a "
-                         "file (--strips: columns strip, photo in flight order) or leave those "
-                         "photos out")
+        raise InputError.with_settings(
+            f"{source}: photo {listing(lone)} form strips of fewer than 3 photos when the strips "
+            "are found from the positions; give the strips in a file ({strips}: columns strip, "
+            "photo in flight order) or leave those photos out")
     return tuple((f"S{k + 1}", tuple(ids[i] for i in s)) for k, s in enumerate(strips))

@@ -17,6 +17,7 @@ from typing import Any
 from ..config import ANGLE_UNITS
 from ..core.block import listing
 from ..core.parameters import RO_NAMES
+from ..errors import reword
 from ..results.adjust_result import AdjustResult
 from ..results.records import (
     Blunder,
@@ -343,15 +344,17 @@ def _congruency(c: dict[str, Any] | None, n_strips: int, full: bool) -> list[str
     return lines
 
 
-def summary(result: SolveResult | AdjustResult, full: bool | None = None) -> str:
-    """The printed summary of a result: of a solve (``full`` as for :func:`render_text`), or
-    of an adjustment (:func:`render_adjustment`)."""
+def summary(result: SolveResult | AdjustResult, full: bool | None = None,
+            words: Mapping[str, str] | None = None) -> str:
+    """The printed summary of a result: of a solve (``full`` and ``words`` as for
+    :func:`render_text`), or of an adjustment (:func:`render_adjustment`)."""
     if isinstance(result, AdjustResult):
         return render_adjustment(result.to_dict())
-    return render_text(result.to_dict(), full)
+    return render_text(result.to_dict(words=words), full, words)
 
 
-def render_text(report: dict[str, Any], full: bool | None = None) -> str:
+def render_text(report: dict[str, Any], full: bool | None = None,
+                words: Mapping[str, str] | None = None) -> str:
     """The printed summary of a solve report.
 
     Parameters
@@ -361,6 +364,9 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
     full : bool or None
         True: every table in full; False: compact; None: compact above
         :data:`COMPACT_STRIPS` strips.
+    words : mapping or None
+        How the summary names settings (:func:`postcal.errors.reword`; None: the library's
+        words, the command line gives its flags).
 
     Returns
     -------
@@ -400,7 +406,7 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
         lines += wrap(f"{len(flags)} of {plural(n_strips, 'strip')} fail a test ({n_f} the congruency "
                       f"F test, {n_g} their global chi2 test)"
                       + (f", the worst {len(shown)} shown" if len(shown) < len(flags) else "")
-                      + "; every strip: --full or postcal report")
+                      + reword("; every strip: {every_strip}", words))
         if shown:
             lines += strip_table(report, unit, shown, flags)
     lines += ["", "[[Congruency]]"] + _congruency(report["congruency"], n_strips, full)
@@ -416,7 +422,8 @@ def render_text(report: dict[str, Any], full: bool | None = None) -> str:
     lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(report, full)
     lines += control_lines(report.get("control_tests"))
     if report.get("unconverged"):
-        lines += ["", "[[Convergence]] NOT converged: written on request (--write-unconverged)"]
+        lines += ["", reword("[[Convergence]] NOT converged: written on request ({unconverged})",
+                             words)]
         for u in report["unconverged"]:
             lines += wrap(u)
     if "adjustment" in report:

@@ -7,7 +7,7 @@ presentation that renders them (README, "Code layout").
 - :mod:`~postcal.results.control`: the data snooping of the control;
 - :mod:`~postcal.results.solution`: an estimate, an F test, the solution of a strip or the
   block, the congruency of the strips;
-- :mod:`~postcal.results.diagnostics`: what a computation found unusual (typed warnings);
+- :mod:`~postcal.results.messages`: what a computation found unusual (typed warnings);
 - :mod:`~postcal.results.adjust_result`, :mod:`~postcal.results.solve_result`: the results of
   ``postcal adjust`` and ``postcal solve``;
 - :mod:`~postcal.results.report`: report.json read back into typed records.

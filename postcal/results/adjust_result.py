@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from .control import ControlTests
-from .diagnostics import Diagnostic
+from .messages import Diagnostic
 from .records import as_xyz
 
 __all__ = ["AdjustResult"]

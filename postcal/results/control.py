@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .diagnostics import Diagnostic
+from .messages import Diagnostic
 from .records import XYZ, as_xyz
 
 __all__ = ["ControlPoint", "ControlTests"]

@@ -4,7 +4,7 @@
 It carries what the figures need besides the solutions (the tie pairs, their discrepancies
 before and after the correction, the model geometry), so that the figure data are computed
 from the result after the fit (:func:`postcal.report.figure_data.figure_data`), and what the
-computation found unusual as typed :class:`~postcal.results.diagnostics.Diagnostic` records.
+computation found unusual as typed :class:`~postcal.results.messages.Diagnostic` records.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from .adjust_result import AdjustResult
 from .control import ControlTests
-from .diagnostics import Diagnostic
+from .messages import Diagnostic, Note
 from .records import Blunder, ComponentsRecord, Reliability, SolverRecord
 from .solution import Congruency, Solution
 
@@ -53,7 +53,7 @@ class SolveResult:
     adjustment_after: AdjustResult | None = None  # rigorous: adjustment of the corrected block
     # per solution ("block", strip ids, "congruency"): the estimated sd (None: sd given)
     variance_components: dict[str, ComponentsRecord] | None = None
-    notes: tuple[str, ...] = ()  # which method ran and why, what control would add
+    notes: tuple[Note, ...] = ()  # which method ran and why, what control would add
     flights: dict[str, Any] | None = None  # per strip: first and last photo, photos, azimuth (deg)
     solver: SolverRecord | None = None  # rigorous: how the reduced model systems were solved
     control_tests: ControlTests | None = None  # the data snooping of the control (rigorous)
@@ -64,10 +64,12 @@ class SolveResult:
         """The texts of the diagnostics (report.json's ``warnings``)."""
         return tuple(d.text for d in self.diagnostics)
 
-    def to_dict(self, figures: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    def to_dict(self, figures: Mapping[str, Any] | None = None,
+                words: Mapping[str, str] | None = None) -> dict[str, Any]:
         """The JSON report; ``figures`` the figure data to store in it
         (:func:`postcal.report.figure_data.report_figures`; None: ``figures`` null, what the
-        printed summary needs)."""
+        printed summary needs); ``words`` how the notes name settings (None: the library's,
+        :data:`postcal.errors.SETTING_WORDS`; the command line gives its flags)."""
         return {
             "postcal_report": 1, "method": self.method, "source": self.source,
             "counts": dict(self.counts), "p_field": self.p_nodes,
@@ -85,7 +87,8 @@ class SolveResult:
             "figures": None if figures is None else dict(figures),
             "variance_components": None if self.variance_components is None else
             {k: v.to_dict() for k, v in self.variance_components.items()},
-            "config": self.config, "warnings": list(self.warnings), "notes": list(self.notes),
+            "config": self.config, "warnings": list(self.warnings),
+            "notes": [n.worded(words) for n in self.notes],
             "flights": self.flights,
             "solver": None if self.solver is None else self.solver.to_dict(),
             "control_tests": self._control_tests(),

@@ -153,3 +153,20 @@ def test_the_free_datum_of_a_hinged_two_strip_block_converges():
     # stay within the models' own errors of the block file
     moved = np.abs(result.transformed - block.xyz).max()
     assert moved < 2.0
+
+
+def test_not_converged_names_the_setting_in_the_library_and_the_flag_on_the_command_line(work):
+    """The library's error names its argument (``unconverged``); the command line's names the
+    flag (postcal.cli.wording)."""
+    from postcal.cli.wording import FLAGS
+
+    path, _ = work
+    block = postcal.read_block(path / "block.csv")
+    cfg = postcal.read_config(_one_iteration(path))
+    for call in (lambda: adjust_block(block, None, cfg),
+                 lambda: postcal.solve(block, cfg, method="rigorous")):
+        with pytest.raises(postcal.ComputationError) as err:
+            call()
+        text = str(err.value)
+        assert "did not converge" in text and "unconverged=True" in text and "--" not in text
+        assert err.value.worded(FLAGS).endswith("write it anyway with --write-unconverged")

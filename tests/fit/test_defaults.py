@@ -52,7 +52,7 @@ def test_direct_method_is_named_and_noted():
     block = postcal.read_block(SAMPLES / "strip" / "block.csv")
     cfg = postcal.read_config(SAMPLES / "strip" / "postcal.yaml")
     res = postcal.solve(block, cfg, method="direct")
-    assert res.method == "direct" and res.notes[0].startswith("method: direct")
+    assert res.method == "direct" and res.notes[0].text.startswith("method: direct")
 
 
 def test_after_means_after_for_the_rigorous_method(photo_block):
@@ -106,7 +106,7 @@ def test_flight_direction_and_photo_order_are_reported():
     first = flights[str(block.strip_ids[0])]
     pid = block.point_ids[block.row_point]
     assert first["first_photo"] == str(pid[block.left_pc_row[0]])
-    assert any(n.startswith("flight directions") for n in res.notes)
+    assert any(n.text.startswith("flight directions") for n in res.notes)
 
 
 def test_leakage_note_predicts_the_shift_of_the_estimates():

@@ -8,6 +8,7 @@ These tests read the source with :mod:`ast` and run nothing of postcal.
 from __future__ import annotations
 
 import ast
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,3 +159,84 @@ def test_the_floor_test_can_fail():
     """The checks above see a wrong import: a core module importing the adjustment."""
     assert _floor_of("postcal.adjustment.plain") > _floor_of("postcal.core.geometry")
     assert _floor_of("postcal.errors") == 0
+
+
+# the domain: below the presentation and the command line (README, "Code layout")
+DOMAIN = ("core", "results", "linalg", "settings", "config", "stats", "formation", "adjustment",
+          "fit", "simulation")
+FLAG = re.compile(r"(?<![\w-])--[a-z][a-z-]+")
+
+
+def _in_domain(name: str) -> bool:
+    parts = name.split(".")
+    return len(parts) > 1 and parts[1] in DOMAIN
+
+
+def _strings(tree: ast.AST) -> list[ast.Constant]:
+    """The string constants of a module that are not docstrings (what a user may read)."""
+    docs = {id(n.body[0].value) for n in ast.walk(tree)
+            if isinstance(n, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
+            and n.body and isinstance(n.body[0], ast.Expr)
+            and isinstance(n.body[0].value, ast.Constant)}
+    return [n for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)
+            and id(n) not in docs]
+
+
+def test_the_domain_names_settings_not_flags():
+    """A message of the domain names the setting (postcal.errors.SETTING_WORDS); the command line
+    words it with its flags (postcal.cli.wording)."""
+    found = [f"{name}:{s.lineno}: {FLAG.search(s.value).group()}"  # type: ignore[union-attr]
+             for name, path in _modules().items() if _in_domain(name)
+             for s in _strings(ast.parse(path.read_text(encoding="utf-8")))
+             if FLAG.search(s.value)]
+    assert not found, "\n".join(found)
+
+
+def test_no_warning_is_issued_or_caught_on_the_way_of_a_result():
+    """Diagnostics travel as records on the result (postcal.results.messages), not as Python
+    warnings: no warnings.warn, catch_warnings or simplefilter in postcal, but the CSV reader's
+    one that makes pandas' warning of a row longer than the header an error (io/tables.py)."""
+    allowed = {"postcal.io.tables"}
+    found = []
+    for name, path in _modules().items():
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                    and node.value.id == "warnings"
+                    and node.attr in ("warn", "catch_warnings", "simplefilter", "warn_explicit")
+                    and name not in allowed):
+                found.append(f"{name}:{node.lineno}: warnings.{node.attr}")
+    assert not found, "\n".join(found)
+
+
+def _protocol_members(cls: ast.ClassDef) -> set[str]:
+    return {n.name for n in cls.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+
+
+def test_solve_asks_a_fitter_only_what_the_fitter_contract_says():
+    """postcal.fit.solve uses a fitter through postcal.fit.fitter.Fitter alone: every attribute
+    it reads is a member of the protocol, and it asks no class (isinstance) nor attribute
+    (getattr, hasattr) of anything; both fitters define every member."""
+    fitter = ast.parse((PACKAGE / "fit" / "fitter.py").read_text(encoding="utf-8"))
+    proto = next(n for n in ast.walk(fitter) if isinstance(n, ast.ClassDef) and n.name == "Fitter")
+    members = _protocol_members(proto)
+    assert {"prepare", "strip_fits", "strip_normals", "congruency_normals", "block_normals",
+            "variance_estimated", "readjust", "findings"} <= members
+    solve = ast.parse((PACKAGE / "fit" / "solve.py").read_text(encoding="utf-8"))
+    used = {n.attr for n in ast.walk(solve) if isinstance(n, ast.Attribute)
+            and isinstance(n.value, ast.Name) and n.value.id == "fitter"}
+    assert used and used <= members, used - members
+    asked = [n.func.id for n in ast.walk(solve) if isinstance(n, ast.Call)
+             and isinstance(n.func, ast.Name) and n.func.id in ("isinstance", "getattr", "hasattr")]
+    assert not asked, asked
+    for module, name in (("direct", "Direct"), ("rigorous", "Rigorous")):
+        tree = ast.parse((PACKAGE / "fit" / f"{module}.py").read_text(encoding="utf-8"))
+        cls = next(n for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == name)
+        assert members <= _protocol_members(cls), (name, members - _protocol_members(cls))
+
+
+def test_the_house_checks_can_fail():
+    """The checks above see a flag in a message and a caught warning."""
+    tree = ast.parse('"""Docs may say --force."""\nx = "use --force to replace it"\n')
+    assert [s.value for s in _strings(tree) if FLAG.search(s.value)] == ["use --force to replace it"]
+    assert _in_domain("postcal.fit.solve") and not _in_domain("postcal.cli.solve")

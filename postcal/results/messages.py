@@ -1,4 +1,6 @@
-"""Diagnostics: what a computation found unusual but not fatal, as typed records on its result.
+"""What a computation says besides its numbers, as typed records on its result: diagnostics
+(what it found unusual but not fatal, :class:`Diagnostic`) and notes (which method ran, what
+the datum allows, :class:`Note`).
 
 A :class:`Diagnostic` has a code (``"<kind>.<what>"``, the kind one of :data:`KINDS`), the ids it
 is about (points, strips, parameters) and the text a user reads.  The library returns them on
@@ -8,11 +10,14 @@ wants them as Python warnings issues them::
 
     for d in result.diagnostics:
         warnings.warn(d.text, d.category)
+
+A note may name settings (:func:`postcal.errors.reword`): its ``text`` names them in the
+library's words, :meth:`Note.worded` in others (the command line's flags).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 from ..errors import (
@@ -22,9 +27,10 @@ from ..errors import (
     DataWarning,
     EstimabilityWarning,
     PostcalWarning,
+    reword,
 )
 
-__all__ = ["KINDS", "Diagnostic", "unique"]
+__all__ = ["KINDS", "Diagnostic", "Note", "unique"]
 
 # the kind of a diagnostic (the part of its code before the dot) -> its warning class
 KINDS: dict[str, type[PostcalWarning]] = {
@@ -61,3 +67,24 @@ def unique(diagnostics: Iterable[Diagnostic]) -> tuple[Diagnostic, ...]:
     for d in diagnostics:
         seen.setdefault(d.text, d)
     return tuple(seen.values())
+
+
+@dataclass(frozen=True)
+class Note:
+    """A note of a result: ``code`` (e.g. ``"method"``, ``"datum.free"``) and its text, whose
+    ``template`` names settings as fields ``{name}`` (:data:`postcal.errors.SETTING_WORDS`)."""
+
+    code: str
+    template: str
+
+    @property
+    def text(self) -> str:
+        """In the library's words."""
+        return reword(self.template)
+
+    def worded(self, words: Mapping[str, str] | None = None) -> str:
+        """In ``words`` (None: the library's)."""
+        return reword(self.template, words)
+
+    def __str__(self) -> str:
+        return self.text
