@@ -129,5 +129,5 @@ def write_outputs(done: Corrected, corrected: PathLike | None = None,
     if figures is None:
         return None
     pages: list[Path] = []
-    put_folder(figures, lambda p: pages.append(write_report(doc, Path(p))[0]))
+    put_folder(figures, lambda p: pages.append(write_report(doc, Path(p), words=done.words)[0]))
     return Path(figures) / pages[0].name

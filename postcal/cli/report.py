@@ -14,6 +14,7 @@ from ..report.figures import write_report
 from ..report.plots import require_matplotlib
 from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
+from .wording import FLAGS
 
 
 @click.command("report", short_help="Figures and one HTML page from a report.json.")
@@ -66,5 +67,5 @@ def report_cmd(report_path: str, out_dir: str, per_strip: bool, force: bool, ver
 
         with plan, plan.staged_dir(out_dir) as stage:  # moved into --out when all are drawn
             page, figures = write_report(report, stage, per_strip=per_strip or None,
-                                         progress=progress)
+                                         progress=progress, words=FLAGS)
         click.echo(f"{len(figures)} figures and {Path(out_dir) / page.name}")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -134,16 +134,17 @@ def _slug(s: str) -> str:
 
 
 def write_report(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None = None,
-                 progress: Callable[[int, int, str], None] | None = None
-                 ) -> tuple[Path, list[Figure]]:
-    """Figures and report.html in ``out_dir`` (created); see :func:`render`."""
+                 progress: Callable[[int, int, str], None] | None = None,
+                 words: Mapping[str, str] | None = None) -> tuple[Path, list[Figure]]:
+    """Figures and report.html in ``out_dir`` (created); see :func:`render` (``words``: how
+    the page's summary names settings, :func:`postcal.report.html.html_page`)."""
     out = Path(out_dir)
     if not report.get("figures"):
         raise InputError("the report holds no figure data (it was written by an older postcal); "
                          "solve the block again")
     out.mkdir(parents=True, exist_ok=True)
     figures = render(report, out, per_strip, progress)
-    page = html_page(report, figures, out)
+    page = html_page(report, figures, out, words)
     def write(h: IO[bytes]) -> None:
         h.write(page.encode("utf-8"))
 

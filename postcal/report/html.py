@@ -9,10 +9,11 @@ from __future__ import annotations
 import base64
 import html
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from ..results.records import Blunder, GlobalTest, SolutionRecord
+from ..results.report import SolveReport
 from .plots import Figure, block_label, unit_scale
 from .text import decimals, plural, ratio, render_text, strip_flags, strip_table, uncorrected
 
@@ -28,46 +29,49 @@ def _section_links(text: str, sections: set[str]) -> str:
     return re.sub(r"\[\[([A-Za-z ]+)\]\]", link, html.escape(text))
 
 
-def headline(report: dict[str, Any]) -> list[tuple[str, str]]:
+def headline(rep: SolveReport) -> list[tuple[str, str]]:
     """The results a reader looks for first: sigma0, global test, check-point RMSE."""
-    blk = report["block"]
-    rows = [("sigma0 a posteriori, block", f"{ratio(blk['sigma0'])} with {blk['dof']} degrees of "
+    blk = rep.block
+    rows = [("sigma0 a posteriori, block", f"{ratio(blk.sigma0)} with {blk.dof} degrees of "
                                            "freedom")]
-    g = None if blk.get("global_test") is None else GlobalTest.from_dict(blk["global_test"])
+    g = blk.global_test
     if g is not None and not g.applicable:
         rows.append(("global test", f"not applicable ({g.reason})"))
     elif g is not None:
         rows.append(("global test", f"{'passed' if g.passed else 'FAILED'}: chi2 "
                                     f"{g.statistic:.1f}, p = {g.p_value:.2g}, alpha {g.alpha}"))
-    cp = report.get("check_points")
-    if cp and cp.get("rmse_after"):
-        b, a = cp["rmse_before"], cp["rmse_after"]
-        rows.append((f"check-point RMSE before / after (mm), {cp['count']} points",
+    if rep.before is not None and rep.after is not None and rep.after.check_points.rmse:
+        b, a = rep.before.check_points.rmse or {}, rep.after.check_points.rmse
+        rows.append((f"check-point RMSE before / after (mm), {rep.after.check_points.count} points",
                      "  ".join(f"{k.upper()} {1000 * b[k]:.1f} / {1000 * a[k]:.1f}" for k in "xyz")))
-    rb, ra = blk["rms_before"], blk["rms_after"]
+    rb, ra = blk.rms_before, blk.rms_after
     rows.append(("discrepancy RMS before / after (mm)",
                  "  ".join(f"{k.upper()} {1000 * rb[k]:.1f} / {1000 * ra[k]:.1f}" for k in "xyz")))
-    c = report["counts"]
-    rows.append(("block", f"{plural(c['strips'], 'strip')}, {plural(c['models'], 'model')}, "
-                          f"{plural(c['points'], 'point')}"))
-    flags = strip_flags(report)
-    rows.append(("strips that fail a test", f"{len(flags)} of {len(report['strips'])}"))
-    rows.append(("tie pairs rejected as blunders", str(len(report.get("blunders") or []))))
-    if left := uncorrected(report):
+    c = rep.counts
+    rows.append(("block", f"{plural(c.strips, 'strip')}, {plural(c.models, 'model')}, "
+                          f"{plural(c.points, 'point')}"))
+    flags = strip_flags(rep)
+    rows.append(("strips that fail a test", f"{len(flags)} of {len(rep.strips)}"))
+    rows.append(("tie pairs rejected as blunders", str(len(rep.blunders))))
+    if left := uncorrected(rep):
         rows.append(("corrected file", left + " (column correction_flag)"))
     return rows
 
 
-def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path) -> str:
+def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path,
+              words: Mapping[str, str] | None = None) -> str:
     """One self-contained page: the headline results, the parameter table (value, sd with the
     sd's decimals, t, significance), the strips that fail a test, the blunders, the warnings
-    (linked to their sections), every figure embedded, and the full text summary."""
+    (linked to their sections), every figure embedded, and the full text summary (``words``:
+    how it names settings, :func:`~postcal.report.text.render_text`).  The report is read
+    once, by :meth:`~postcal.results.report.SolveReport.from_dict`."""
     folder = Path(folder)
     esc = html.escape
-    unit_a = report["config"]["display"]["angle_unit"]
-    head = "".join(f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in headline(report))
+    rep = SolveReport.from_dict(report)
+    unit_a = rep.angle_unit
+    head = "".join(f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in headline(rep))
     rows = []
-    for p in SolutionRecord.from_dict(report["block"]).parameters:
+    for p in rep.block.parameters:
         k, unit = unit_scale(p.name, report)
         sd = None if p.sigma is None else p.sigma * k
         d = decimals(sd)
@@ -78,13 +82,12 @@ def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path)
         rows.append(f"<tr><td>{esc(p.name)}</td><td class=n>{v}</td><td class=n>{s}</td>"
                     f"<td class=n>{t}</td><td>{sig}</td><td>{unit}</td>"
                     f"<td>{esc(p.status.value)}</td><td>{esc(p.note)}</td></tr>")
-    flags = strip_flags(report)
-    strips = ("<pre class=scroll>" + esc("\n".join(strip_table(report, unit_a, list(flags), flags))) + "</pre>"
+    flags = strip_flags(rep)
+    strips = ("<pre class=scroll>" + esc("\n".join(strip_table(rep, unit_a, list(flags), flags))) + "</pre>"
               + "<p>fails: F the congruency test, chi2 the strip's global test</p><pre class=scroll>"
               + esc("\n".join(f"{s}: {w}" for s, w in flags.items())) + "</pre>"
               if flags else "<p>none</p>")
-    found = sorted((Blunder.from_dict(b) for b in report.get("blunders") or []),
-                   key=lambda b: -b.normalised_residual)
+    found = sorted(rep.blunders, key=lambda b: -b.normalised_residual)
     brows = "".join(
         f"<tr><td>{esc(b.point)}</td><td>{esc(' / '.join(b.models))}</td>"
         f"<td class=n>{b.normalised_residual:.1f}</td>"
@@ -96,19 +99,19 @@ def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path)
                    f"<th>y (mm)</th><th>z (mm)</th><th>found in</th></tr>{brows}</table>"
                    if found else ""))
     sections = {"result", "parameters", "strips", "blunders", "warnings", "figures", "summary"}
-    warn = "".join(f"<li>{_section_links(w, sections)}</li>" for w in report["warnings"]) \
+    warn = "".join(f"<li>{_section_links(w, sections)}</li>" for w in rep.warnings) \
         or "<li>none</li>"
     figs = []
     for f in figures:
         data = base64.b64encode((folder / f.name).read_bytes()).decode("ascii")
         figs.append(f'<figure><img alt="{esc(f.caption)}" src="data:image/png;base64,{data}">'
                     f"<figcaption>{esc(f.caption)}</figcaption></figure>")
-    n_strips = len(report["strips"])
+    n_strips = len(rep.strips)
     shown = sum(f.name.startswith("histograms_strip_") for f in figures)
     strip_note = (f"<p>Per-strip figures of {shown} of {n_strips} strips (those that fail a test, "
                   "worst first; <code>postcal report --per-strip</code> draws every strip).</p>"
                   if shown < n_strips else "")
-    title = f"postcal: {block_label(report)} ({report['method']} method)"
+    title = f"postcal: {block_label(report)} ({rep.method} method)"
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>{esc(title)}</title>
 <style>
@@ -135,6 +138,6 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 <h2 id="figures">Figures</h2>
 {strip_note}
 {''.join(figs)}
-<h2 id="summary">Summary</h2><pre>{esc(render_text(report, full=True))}</pre>
+<h2 id="summary">Summary</h2><pre>{esc(render_text(rep, full=True, words=words))}</pre>
 </body></html>
 """

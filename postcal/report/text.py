@@ -1,4 +1,7 @@
-"""The human report, rendered from the JSON report mapping alone (angles rad -> display unit).
+"""The human report, rendered from the typed records of a report
+(:class:`~postcal.results.report.SolveReport`, :class:`~postcal.results.report.AdjustmentReport`:
+of a result, or of a saved report.json read by their one reader ``from_dict``; angles rad ->
+display unit).
 
 Conventions (docs/cli.md): every line at most :data:`WIDTH` characters; a value with its sd is
 written with the decimals of the sd at two significant digits (``19.10(0.11)``); sigma0 and
@@ -19,15 +22,9 @@ from ..core.block import listing
 from ..core.parameters import RO_NAMES
 from ..errors import reword
 from ..results.adjust_result import AdjustResult
-from ..results.records import (
-    Blunder,
-    ComponentsRecord,
-    GlobalTest,
-    ParameterResult,
-    Reliability,
-    SolutionRecord,
-    SolverRecord,
-)
+from ..results.control import ControlTests
+from ..results.records import ParameterResult, SolutionRecord
+from ..results.report import AdjustmentReport, CongruencyRecord, SolveReport
 from ..results.solve_result import SolveResult
 
 CORRELATION_SHOWN = 0.5
@@ -181,9 +178,8 @@ def pack(cells: list[str], sep: str = ";  ", indent: str = "  ") -> list[str]:
     return lines + ([indent + cur] if cur else [])
 
 
-def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
+def render_solution(label: str, rec: SolutionRecord, angle_unit: str) -> str:
     """A solution's statistics, parameters and correlations."""
-    rec = SolutionRecord.from_dict(sol)
     lines = [f"[[Statistics]] {label}",
              f"  tie pairs {rec.tie_pairs}, observations {rec.observations}, "
              f"degrees of freedom {rec.dof}",
@@ -205,12 +201,12 @@ def render_solution(label: str, sol: dict[str, Any], angle_unit: str) -> str:
     return "\n".join(lines)
 
 
-def solutions(report: dict[str, Any]) -> dict[str, SolutionRecord]:
-    """The strip solutions of a solve report, typed, by strip id."""
-    return {sid: SolutionRecord.from_dict(sol) for sid, sol in report["strips"].items()}
+def as_report(report: SolveReport | Mapping[str, Any]) -> SolveReport:
+    """The typed report (a mapping, report.json, read by :meth:`SolveReport.from_dict`)."""
+    return report if isinstance(report, SolveReport) else SolveReport.from_dict(report)
 
 
-def strip_flags(report: dict[str, Any]) -> dict[str, str]:
+def strip_flags(report: SolveReport | Mapping[str, Any]) -> dict[str, str]:
     """The strips that fail a test, worst first, with what failed.
 
     A strip fails when the congruency test rejected it or found it not congruent with the rest,
@@ -219,47 +215,46 @@ def strip_flags(report: dict[str, Any]) -> dict[str, str]:
 
     Parameters
     ----------
-    report : dict
-        A solve report mapping.
+    report : SolveReport or mapping
+        A solve report.
 
     Returns
     -------
     dict
         Strip id -> reason, ordered worst first.
     """
-    c = report.get("congruency") or {}
-    rejected = list(c.get("rejected") or [])
+    rep = as_report(report)
+    c = rep.congruency
+    rejected = list(c.rejected) if c is not None else []
     bad: list[tuple[tuple[int, float], str, str]] = []
-    for sid, sol_dict in report["strips"].items():
+    for sid, sol in rep.strips.items():
         why, key = [], (2, 0.0)
-        t = (c.get("strips") or {}).get(sid)
+        t = c.per_strip.get(sid) if c is not None else None
         if sid in rejected:
             why.append("F: rejected by the congruency test")
             key = (0, float(rejected.index(sid)))
-        elif t and t.get("F") is not None and not t.get("congruent", True):
-            why.append(f"F: not congruent, p = {t['p_value']:.2g}")
-            key = (1, t["p_value"])
-        # the global test alone (the strip's parameters are not read: 1000s of strips)
-        gd = sol_dict.get("global_test")
-        g = None if gd is None else GlobalTest.from_dict(gd)
+        elif t is not None and t.F is not None and t.passed is False:
+            why.append(f"F: not congruent, p = {t.p_value:.2g}")
+            key = (1, t.p_value if t.p_value is not None else 0.0)
+        g = sol.global_test
         if g is not None and g.failed:
             why.append(f"chi2: global test failed, p = {g.p_value:.2g}")
             if key[0] == 2:
-                key = (2, -abs(math.log(max(g.sigma0_ratio or sol_dict.get("sigma0") or 1,
-                                            1e-9))))
+                key = (2, -abs(math.log(max(g.sigma0_ratio or sol.sigma0 or 1, 1e-9))))
         if why:
             bad.append((key, sid, "; ".join(why)))
     bad.sort(key=lambda x: x[0])
     return {sid: why for _, sid, why in bad}
 
 
-def strip_table(report: dict[str, Any], angle_unit: str, strips: list[str] | None = None,
-                 flags: dict[str, str] | None = None) -> list[str]:
+def strip_table(report: SolveReport | Mapping[str, Any], angle_unit: str,
+                strips: list[str] | None = None, flags: dict[str, str] | None = None) -> list[str]:
     """Strip, pairs, sigma0, test flag and the parameters as value(sd), split into blocks of
     columns that fit :data:`WIDTH` (angles, then p terms)."""
-    sel = list(report["strips"]) if strips is None else strips
-    sols = {sid: SolutionRecord.from_dict(report["strips"][sid]) for sid in sel}
-    names = SolutionRecord.from_dict(report["block"]).unknowns
+    rep = as_report(report)
+    sel = list(rep.strips) if strips is None else strips
+    sols = {sid: rep.strips[sid] for sid in sel}
+    names = rep.block.unknowns
     for sid in sel:
         names += [n for n in sols[sid].unknowns if n not in names]
     if not sel:
@@ -293,52 +288,52 @@ def strip_table(report: dict[str, Any], angle_unit: str, strips: list[str] | Non
     return lines
 
 
-def _congruency(c: dict[str, Any] | None, n_strips: int, full: bool) -> list[str]:
+def _congruency(c: CongruencyRecord | None, n_strips: int, full: bool) -> list[str]:
     if c is None:
         return ["  one strip: nothing to compare"]
-    o = c["overall"]
-    lines = wrap(f"common set {', '.join(c['parameters'])}")
-    if o["F"] is None:
-        lines.append(f"  overall: not testable (df {o['df1']}, {o['df2']})")
+    o = c.overall
+    lines = wrap(f"common set {', '.join(c.parameters)}")
+    if o.F is None:
+        lines.append(f"  overall: not testable (df {o.df1}, {o.df2})")
     else:
-        verdict = "congruent" if o["congruent"] else "NOT congruent"
-        lines.append(f"  overall F({o['df1']}, {o['df2']}) = {o['F']:.3f}, p = {o['p_value']:.2g}: "
-                     f"{verdict} at alpha {o['alpha']}")
-    mt = c.get("multiple_testing")
+        verdict = "congruent" if o.passed else "NOT congruent"
+        lines.append(f"  overall F({o.df1}, {o.df2}) = {o.F:.3f}, p = {o.p_value:.2g}: "
+                     f"{verdict} at alpha {o.alpha}")
+    mt = c.multiple_testing
     if mt and mt.get("procedure"):
         lines += wrap(f"each strip against the rest: {mt['controls']} at alpha {mt['alpha']} over "
                       f"the strips tested, {plural(mt['rounds'], 'round')}; p adjusted in brackets")
-    tested = {sid: t for sid, t in c["strips"].items() if t["F"] is not None}
-    bad = {sid: t for sid, t in tested.items() if not t["congruent"]}
-    shown = tested if full else dict(sorted(bad.items(), key=lambda kv: kv[1]["p_value"])[:SHOWN_STRIPS])
+    tested = {sid: t for sid, t in c.per_strip.items() if t.F is not None}
+    bad = {sid: t for sid, t in tested.items() if not t.passed}
+    shown = tested if full else dict(sorted(bad.items(), key=lambda kv: kv[1].p_value or 0.0)
+                                     [:SHOWN_STRIPS])
     for sid, t in shown.items():
-        verdict = "congruent" if t["congruent"] else "NOT congruent"
-        adj = f" [{t['p_adjusted']:.2g}]" if t.get("p_adjusted") is not None else ""
-        lines.append(f"  strip {sid} against the rest: F({t['df1']}, {t['df2']}) = {t['F']:.3f}, "
-                     f"p = {t['p_value']:.2g}{adj}: {verdict}")
+        verdict = "congruent" if t.passed else "NOT congruent"
+        adj = f" [{t.p_adjusted:.2g}]" if t.p_adjusted is not None else ""
+        lines.append(f"  strip {sid} against the rest: F({t.df1}, {t.df2}) = {t.F:.3f}, "
+                     f"p = {t.p_value:.2g}{adj}: {verdict}")
     if not full and tested:
         lines.append(f"  {plural(len(tested), 'strip')} tested one by one against the rest, "
                      f"{len(bad)} not congruent" + (f", the worst {len(shown)} shown above"
                                                     if len(shown) < len(bad) else ""))
-    if c["rejected"]:
-        fin = c["final"]
-        rest = "" if fin.get("F") is None else (f"; the rest: F({fin['df1']}, {fin['df2']}) = "
-                                               f"{fin['F']:.3f}, p = {fin['p_value']:.2g}")
-        lines += wrap(f"rejected, least congruent first: {id_list(c['rejected'])}{rest}")
+    if c.rejected:
+        fin = c.final
+        rest = "" if fin.F is None else (f"; the rest: F({fin.df1}, {fin.df2}) = "
+                                         f"{fin.F:.3f}, p = {fin.p_value:.2g}")
+        lines += wrap(f"rejected, least congruent first: {id_list(list(c.rejected))}{rest}")
     by_reason: dict[str, list[str]] = {}
-    for sid, why in c["excluded"].items():
+    for sid, why in c.excluded.items():
         by_reason.setdefault(why, []).append(sid)
     for why, ids in by_reason.items():
         if full:
             lines += wrap(f"not tested ({why}): {', '.join(ids)}")
         else:
             lines += wrap(f"{plural(len(ids), 'strip')} not tested ({why}): {id_list(ids)}")
-    used = c["strips_used"]
-    if len(used) == n_strips:
+    if len(c.used) == n_strips:
         lines.append(f"  block-wide from all {plural(n_strips, 'strip')}")
     else:
-        left = [s for s in c["strips_tested"] + list(c["excluded"]) if s not in used]
-        lines += wrap(f"block-wide from {len(used)} of {plural(n_strips, 'strip')}"
+        left = [s for s in list(c.tested) + list(c.excluded) if s not in c.used]
+        lines += wrap(f"block-wide from {len(c.used)} of {plural(n_strips, 'strip')}"
                       + (f"; left out: {id_list(left) if not full else ', '.join(left)}"
                          if left else ""))
     return lines
@@ -349,18 +344,19 @@ def summary(result: SolveResult | AdjustResult, full: bool | None = None,
     """The printed summary of a result: of a solve (``full`` and ``words`` as for
     :func:`render_text`), or of an adjustment (:func:`render_adjustment`)."""
     if isinstance(result, AdjustResult):
-        return render_adjustment(result.to_dict())
-    return render_text(result.to_dict(words=words), full, words)
+        return render_adjustment(AdjustmentReport.from_dict(result.to_dict()))
+    return render_text(SolveReport.from_dict(result.to_dict(words=words)), full, words)
 
 
-def render_text(report: dict[str, Any], full: bool | None = None,
+def render_text(report: SolveReport | Mapping[str, Any], full: bool | None = None,
                 words: Mapping[str, str] | None = None) -> str:
     """The printed summary of a solve report.
 
     Parameters
     ----------
-    report : dict
-        The JSON report mapping of ``postcal solve``.
+    report : SolveReport or mapping
+        The report of ``postcal solve`` (a mapping: report.json, read by
+        :meth:`SolveReport.from_dict`).
     full : bool or None
         True: every table in full; False: compact; None: compact above
         :data:`COMPACT_STRIPS` strips.
@@ -373,29 +369,30 @@ def render_text(report: dict[str, Any], full: bool | None = None,
     str
         Lines of at most :data:`WIDTH` characters.
     """
-    unit = report["config"]["display"]["angle_unit"]
-    c, p = report["counts"], report["p_field"]
-    n_strips = len(report["strips"])
+    rep = as_report(report)
+    unit = rep.angle_unit
+    c = rep.counts
+    n_strips = len(rep.strips)
     if full is None:
         full = n_strips <= COMPACT_STRIPS
-    pairs = report["config"]["estimation"]["pairs"]
-    lines = [f"postcal solve, {report['method']} method: {report['source']}"]
-    for note in report.get("notes", []):
+    pairs = rep.estimation["pairs"]
+    lines = [f"postcal solve, {rep.method} method: {rep.source}"]
+    for note in rep.notes:
         lines += wrap(note)
     lines += ["", "[[Input]]"]
-    lines += wrap(f"{c['rows']} rows: {plural(c['strips'], 'strip')}, {plural(c['models'], 'model')}, "
-                  f"{plural(c['points'], 'point')}; rows by kind: {c['tie']} tie, {c['control']} "
-                  f"control, {c['check']} check, {c['pc']} projection centre")
-    lines += wrap(f"tie pairs: {c['pairs_same_strip']} same-strip, {c['pairs_cross_strip']} "
-                  f"cross-strip, block-wide uses {pairs}; {c['pc_pairs']} projection-centre pairs "
+    lines += wrap(f"{c.rows} rows: {plural(c.strips, 'strip')}, {plural(c.models, 'model')}, "
+                  f"{plural(c.points, 'point')}; rows by kind: {c.tie} tie, {c.control} "
+                  f"control, {c.check} check, {c.pc} projection centre")
+    lines += wrap(f"tie pairs: {c.pairs_same_strip} same-strip, {c.pairs_cross_strip} "
+                  f"cross-strip, block-wide uses {pairs}; {c.pc_pairs} projection-centre pairs "
                   "carry no deformation and are not used")
-    lines.append(f"  model points seen in one model only: {c['points_in_one_model']} (kept, not used)")
-    lines += wrap(f"p field: x_n = {p['x_node']:.2f} mm, rows at y = "
-                  + ", ".join(f"{y:+.2f}" for y in p["y_nodes"]) + " mm")
-    flags = strip_flags(report)
+    lines.append(f"  model points seen in one model only: {c.points_in_one_model} (kept, not used)")
+    lines += wrap(f"p field: x_n = {rep.x_node:.2f} mm, rows at y = "
+                  + ", ".join(f"{y:+.2f}" for y in rep.y_nodes) + " mm")
+    flags = strip_flags(rep)
     head = f"[[Strips]] same-strip pairs; angles in {unit}, p in um; value(sd)"
     if full:
-        lines += ["", head] + strip_table(report, unit, None, flags)
+        lines += ["", head] + strip_table(rep, unit, None, flags)
         if flags:
             lines.append("  fails: F the congruency test, chi2 the strip's global test")
     else:
@@ -408,39 +405,38 @@ def render_text(report: dict[str, Any], full: bool | None = None,
                       + (f", the worst {len(shown)} shown" if len(shown) < len(flags) else "")
                       + reword("; every strip: {every_strip}", words))
         if shown:
-            lines += strip_table(report, unit, shown, flags)
-    lines += ["", "[[Congruency]]"] + _congruency(report["congruency"], n_strips, full)
-    lines += ["", render_solution("block", report["block"], unit)]
-    vc = (report.get("variance_components") or {}).get("block")
+            lines += strip_table(rep, unit, shown, flags)
+    lines += ["", "[[Congruency]]"] + _congruency(rep.congruency, n_strips, full)
+    lines += ["", render_solution("block", rep.block, unit)]
+    vc = (rep.variance_components or {}).get("block")
     if vc:
-        lines += wrap(ComponentsRecord.from_dict(vc).summary(), "")
-    corr = report["correction"]
-    lines += ["", f"[[Correction]] with the {corr['parameters']} parameters; largest |change| (mm): "
-              + _xyz(corr["max_abs"])]
-    if left := uncorrected(report):
+        lines += wrap(vc.summary(), "")
+    lines += ["", f"[[Correction]] with the {rep.correct_with} parameters; largest |change| (mm): "
+              + _xyz(rep.max_correction)]
+    if left := uncorrected(rep):
         lines += wrap(left + " (column correction_flag of the corrected file)")
-    lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(report, full)
-    lines += control_lines(report.get("control_tests"))
-    if report.get("unconverged"):
+    lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(rep, full)
+    lines += control_lines(rep.control_tests)
+    if rep.unconverged:
         lines += ["", reword("[[Convergence]] NOT converged: written on request ({unconverged})",
                              words)]
-        for u in report["unconverged"]:
+        for u in rep.unconverged:
             lines += wrap(u)
-    if "adjustment" in report:
+    if rep.before is not None and rep.after is not None:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
-        lines += _before_after(report["adjustment"])
-        if report.get("solver"):
-            lines += wrap(SolverRecord.from_dict(report["solver"]).summary())
-    if report["warnings"]:
+        lines += _before_after(rep.before, rep.after)
+        if rep.solver is not None:
+            lines += wrap(rep.solver.summary())
+    if rep.warnings:
         lines += ["", "[[Warnings]]"]
-        for w in (report["warnings"] if full else grouped_warnings(report["warnings"])):
+        for w in (rep.warnings if full else grouped_warnings(list(rep.warnings))):
             lines += wrap(w)
     return "\n".join(lines) + "\n"
 
 
-def uncorrected(report: dict[str, Any]) -> str:
+def uncorrected(report: SolveReport | Mapping[str, Any]) -> str:
     """'N rows left uncorrected: blunder a, outside model b', or '' where none are."""
-    counts = report.get("uncorrected_rows") or {}
+    counts = as_report(report).uncorrected_rows
     total = sum(counts.values())
     if not total:
         return ""
@@ -471,59 +467,58 @@ def grouped_warnings(warnings: list[str], at_least: int = 4) -> list[str]:
     return out
 
 
-def render_adjustment(rep: dict[str, Any]) -> str:
-    """The printed summary of an independent-model adjustment."""
-    c = rep["counts"]
+def render_adjustment(rep: AdjustmentReport | Mapping[str, Any]) -> str:
+    """The printed summary of an independent-model adjustment (its report, typed)."""
+    a = rep if isinstance(rep, AdjustmentReport) else AdjustmentReport.from_dict(rep)
+    c = a.counts
     lines = ["[[Adjustment]] independent models, 7 parameters each"]
-    lines += wrap(f"{rep['source']}: {plural(c['models'], 'model')}, {plural(c['points'], 'point')}, "
+    lines += wrap(f"{a.source}: {plural(c['models'], 'model')}, {plural(c['points'], 'point')}, "
                   f"{c['rows']} model points used; control {c['control_points']}, "
                   f"check {c['check_points']}")
-    lines += [f"  datum: {rep['datum']}" + ("" if rep["datum"] == "control" else
-                                           ", first model held fixed; control not used"),
-              f"  iterations {rep['iterations']}" + ("" if rep["converged"] else ", NOT converged"),
-              f"  sigma0 a posteriori {ratio(rep['sigma0'])}, degrees of freedom {rep['dof']}"]
-    if rep.get("residual_rms"):
-        lines.append(f"  model-coordinate residual RMS (mm)  {_xyz(rep['residual_rms'])}")
-    chk = rep["check_points"]
-    if chk["rmse"]:
-        lines.append(f"  check-point RMSE (mm) over {chk['count']}  {_xyz(chk['rmse'])}")
+    lines += [f"  datum: {a.datum}" + ("" if a.datum == "control" else
+                                       ", first model held fixed; control not used"),
+              f"  iterations {a.iterations}" + ("" if a.converged else ", NOT converged"),
+              f"  sigma0 a posteriori {ratio(a.sigma0)}, degrees of freedom {a.dof}"]
+    if a.residual_rms:
+        lines.append(f"  model-coordinate residual RMS (mm)  {_xyz(a.residual_rms)}")
+    chk = a.check_points
+    if chk.rmse:
+        lines.append(f"  check-point RMSE (mm) over {chk.count}  {_xyz(chk.rmse)}")
     else:
         lines.append("  check-point RMSE: no check points with reference coordinates")
-    lines += control_lines(rep.get("control_tests"))
+    lines += control_lines(a.control_tests)
     return "\n".join(lines)
 
 
-def _before_after(adj: dict[str, Any]) -> list[str]:
-    b, a = adj["before"], adj["after"]
-    lines = [f"  datum: {b['datum']}" + ("" if b["datum"] == "control" else
-                                         ", first model held fixed: no usable control"),
+def _before_after(b: AdjustmentReport, a: AdjustmentReport) -> list[str]:
+    lines = [f"  datum: {b.datum}" + ("" if b.datum == "control" else
+                                     ", first model held fixed: no usable control"),
              f"  {'':<28}{'before':>14}{'after':>14}"]
-    lines.append(f"  {'sigma0':<28}{ratio(b['sigma0']):>14}{ratio(a['sigma0']):>14}")
-    for label, key in (("residual RMS (mm)", "residual_rms"),):
-        if b.get(key) and a.get(key):
-            for k in "xyz":
-                lines.append(f"  {label + ' ' + k:<28}{1000 * b[key][k]:>14.1f}"
-                             f"{1000 * a[key][k]:>14.1f}")
-    cb, ca = b["check_points"]["rmse"], a["check_points"]["rmse"]
+    lines.append(f"  {'sigma0':<28}{ratio(b.sigma0):>14}{ratio(a.sigma0):>14}")
+    if b.residual_rms and a.residual_rms:
+        for k in "xyz":
+            lines.append(f"  {'residual RMS (mm) ' + k:<28}{1000 * b.residual_rms[k]:>14.1f}"
+                         f"{1000 * a.residual_rms[k]:>14.1f}")
+    cb, ca = b.check_points.rmse, a.check_points.rmse
     if cb and ca:
         for k in "xyz":
             lines.append(f"  {'check-point RMSE (mm) ' + k:<28}{1000 * cb[k]:>14.1f}"
                          f"{1000 * ca[k]:>14.1f}")
-        lines.append(f"  over {plural(a['check_points']['count'], 'check point')}")
+        lines.append(f"  over {plural(a.check_points.count, 'check point')}")
     else:
         lines.append("  check-point RMSE: no check points with reference coordinates")
     return lines
 
 
-def _blunders(report: dict[str, Any], full: bool = True) -> list[str]:
-    snoop = report["config"]["estimation"].get("snooping", True)
-    robust = report["config"]["estimation"].get("robust", "none")
+def _blunders(rep: SolveReport, full: bool = True) -> list[str]:
+    snoop = rep.estimation.get("snooping", True)
+    robust = rep.estimation.get("robust", "none")
     if not snoop and robust == "none":
         return ["  off (estimation.snooping: false)"]
-    found = [Blunder.from_dict(b) for b in report.get("blunders") or []]
+    found = rep.blunders
     limit = 20 if full else SHOWN_BLUNDERS
     lines = []
-    if report["method"] == "rigorous":
+    if rep.method == "rigorous":
         lines += wrap("screened on the tie-pair discrepancies; both model points of a rejected pair "
                       "left the adjustment")
     worst = sorted(found, key=lambda b: -b.normalised_residual)[:limit]
@@ -543,40 +538,37 @@ def _blunders(report: dict[str, Any], full: bool = True) -> list[str]:
                       "its models need")
     if len(found) > len(worst):
         lines.append(f"  ... {len(found) - len(worst)} more in the JSON report (blunders)")
-    rel = report.get("reliability")
-    if rel:
-        lines += wrap(Reliability.from_dict(rel).summary())
+    if rep.reliability is not None:
+        lines += wrap(rep.reliability.summary())
     return lines
 
 
-def control_lines(doc: Mapping[str, Any] | None) -> list[str]:
-    """The [[Control]] section from ``control_tests`` of a report: the data snooping of the
-    control (none: no lines)."""
-    if not doc:
+def control_lines(tests: ControlTests | None) -> list[str]:
+    """The [[Control]] section from the data snooping of the control (none: no lines)."""
+    if tests is None:
         return []
-    crit = ", ".join(f"{float(v):.2f}" for v in doc["critical_w"].values())
-    lines = [""] + wrap(f"[[Control]] data snooping of the control ({doc['source']}, "
-                        f"{doc['adjustment']} adjustment, alpha0 {float(doc['alpha0']):g}, "
+    crit = ", ".join(f"{float(v):.2f}" for v in tests.critical_w.values())
+    lines = [""] + wrap(f"[[Control]] data snooping of the control ({tests.source}, "
+                        f"{tests.adjustment} adjustment, alpha0 {float(tests.alpha0):g}, "
                         f"critical |w| {crit})", "")
-    mdb = "  ".join(f"{k} {1000 * v:.0f}" for k, v in doc.get("mdb_m", {}).items() if v is not None)
-    lines += wrap(f"{int(doc['tested'])} control points tested; minimal detectable blunder, "
+    mdb = "  ".join(f"{k} {1000 * v:.0f}" for k, v in tests.mdb_m.items() if v is not None)
+    lines += wrap(f"{int(tests.tested)} control points tested; minimal detectable blunder, "
                   f"median (mm): {mdb or '-'}")
-    if untestable := list(doc.get("untestable", ())):
+    if untestable := list(tests.untestable):
         lines += wrap(f"not testable (redundancy ~ 0): {listing(untestable)}")
-    rejected = list(doc.get("rejected", ()))
-    if not rejected:
-        kept = doc.get("largest_kept")
+    if not tests.rejected:
+        kept = tests.largest_kept
         lines.append("  none rejected" + ("" if kept is None else
-                                          f" (largest |w| {float(kept['normalised_residual']):.1f}"
-                                          f" at {kept['point']})"))
+                                          f" (largest |w| {float(kept.normalised_residual):.1f}"
+                                          f" at {kept.point})"))
         return lines
-    lines.append(f"  {len(rejected)} rejected, left out of the datum:")
+    lines.append(f"  {len(tests.rejected)} rejected, left out of the datum:")
     lines.append(f"  {'point':<12}{'|w|':>7}{'residual x':>12}{'y':>9}{'z':>9}"
                  f"{'error after x':>15}{'y':>9}{'z':>9}  (mm)")
-    for p in rejected:
-        res = "".join(_mm(v, w) for v, w in zip(p["residual"], (12, 9, 9)))
-        err = "".join(_mm(v, w) for v, w in zip(p.get("error_after") or (None,) * 3, (15, 9, 9)))
-        lines.append(f"  {str(p['point']):<12}{float(p['normalised_residual']):>7.1f}{res}{err}")
+    for p in tests.rejected:
+        res = "".join(_mm(v, w) for v, w in zip(p.residual, (12, 9, 9)))
+        err = "".join(_mm(v, w) for v, w in zip(p.error_after or (None,) * 3, (15, 9, 9)))
+        lines.append(f"  {str(p.point):<12}{float(p.normalised_residual):>7.1f}{res}{err}")
     return lines
 
 
