@@ -18,7 +18,7 @@ import numpy as np
 
 from ..core.parameters import RO_NAMES
 from ..errors import InputError
-from ..results.report import SolveReport
+from ..results.records import SolutionRecord
 from .figure_data import (
     JUNCTION_QUANTITIES,
     MAX_EQUAL_ASPECT,
@@ -215,8 +215,8 @@ def parameters(report: dict[str, Any]) -> Drawing:
     A parameter that only the strips estimate (e.g. ``pa13`` where the block separates pa1 and
     pa3) says so in its panel: the strip set and the block set differ."""
     plt = require_matplotlib()
-    typed = SolveReport.from_dict(report)
-    blk, sols = typed.block, typed.strips
+    blk = SolutionRecord.from_dict(report["block"])
+    sols = {sid: SolutionRecord.from_dict(sol) for sid, sol in report["strips"].items()}
     names = blk.unknowns
     for sol in sols.values():  # strips may tie rows that the block separates
         names += [n for n in sol.unknowns if n not in names]

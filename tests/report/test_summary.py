@@ -13,6 +13,7 @@ from click.testing import CliRunner
 
 import postcal
 from postcal.cli import main
+from postcal.cli.wording import FLAGS
 from postcal.io.block import block_from_table
 from postcal.report.text import COMPACT_STRIPS, WIDTH, decimals, grouped_warnings, render_text, value_sd
 from postcal.simulation import BlockSpec, simulate_block
@@ -57,7 +58,9 @@ def test_compact_summary_for_a_large_block(reports):
     strip_rows = [line for line in compact if re.match(r"  S\d+ +\d+ ", line)]
     assert len(strip_rows) <= 2 * 10  # at most 10 flagged strips, in two column blocks
     assert any("fail a test" in line for line in compact)
-    assert "--full" in "\n".join(compact)
+    # where every strip is: the library names its argument, the command line its flag
+    assert "postcal.summary(result, full=True)" in "\n".join(compact)
+    assert "--full" in render_text(reports[200], words=FLAGS)
     small = render_text(reports[4]).splitlines()
     assert sum(bool(re.match(r"  S\d+ +\d+ ", line)) for line in small) == 2 * 4  # all strips
     assert COMPACT_STRIPS >= 4
