@@ -101,6 +101,7 @@ t0 = time.perf_counter()
 import postcal
 from postcal.core import correction
 import postcal.io.block, postcal.io.writers
+from postcal.report.figure_data import report_figures  # the figure data: built after the solve
 t['import'] = time.perf_counter() - t0
 with blas_threads(1), warnings.catch_warnings():
     warnings.simplefilter('ignore')
@@ -113,7 +114,8 @@ with blas_threads(1), warnings.catch_warnings():
     t['correct'] = time.perf_counter() - t0
     t0 = time.perf_counter(); postcal.write_csv(f / 'stage-out.csv', tab)
     t['write_csv'] = time.perf_counter() - t0
-    t0 = time.perf_counter(); d = res.to_dict(); postcal.write_json(f / 'stage-report.json', d)
+    t0 = time.perf_counter(); d = res.to_dict(report_figures(block, res))
+    postcal.write_json(f / 'stage-report.json', d)
     t['report_json'] = time.perf_counter() - t0
 t['models'] = block.n_models; t['strips'] = block.n_strips; t['rows'] = int(block.kind.size)
 t['rss_mb'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

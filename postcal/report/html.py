@@ -15,7 +15,16 @@ from typing import Any
 
 from ..results.report import SolveReport
 from .plots import Figure, block_label, unit_scale
-from .text import decimals, plural, ratio, render_text, strip_flags, strip_table, uncorrected
+from .text import (
+    as_report,
+    decimals,
+    plural,
+    ratio,
+    render_text,
+    strip_flags,
+    strip_table,
+    uncorrected,
+)
 
 
 def _section_links(text: str, sections: set[str]) -> str:
@@ -29,8 +38,9 @@ def _section_links(text: str, sections: set[str]) -> str:
     return re.sub(r"\[\[([A-Za-z ]+)\]\]", link, html.escape(text))
 
 
-def headline(rep: SolveReport) -> list[tuple[str, str]]:
+def headline(report: SolveReport | Mapping[str, Any]) -> list[tuple[str, str]]:
     """The results a reader looks for first: sigma0, global test, check-point RMSE."""
+    rep = as_report(report)
     blk = rep.block
     rows = [("sigma0 a posteriori, block", f"{ratio(blk.sigma0)} with {blk.dof} degrees of "
                                            "freedom")]
