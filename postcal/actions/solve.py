@@ -1,23 +1,24 @@
 """The solve action, once for ``postcal solve`` and ``postcal batch``: read a block (and its
 control), solve it, correct it, write its outputs.
 
-:func:`solve_file` reads, solves (:func:`postcal.fit.solve.solve`, its warnings kept in the
-report and the summary, not printed) and corrects (:func:`postcal.core.correction.corrected_table`:
-the rows of rejected tie pairs and rows outside their model written uncorrected and flagged);
+:func:`run` reads, solves (:func:`postcal.fit.solve.solve`: its diagnostics on the result, said
+once by the caller, in the summary and the report) and corrects
+(:func:`postcal.core.correction.corrected_table`: the rows of rejected tie pairs and rows outside
+their model written uncorrected and flagged), giving a :class:`Corrected` block;
 :func:`write_outputs` writes what was asked for: the corrected block, the JSON report (with the
-count of uncorrected rows), the adjusted points and the figures.  How a file or folder reaches
-its place is the caller's: the command writes through its output plan, the batch replaces each
-output atomically.
+figure data computed from the result, :func:`postcal.report.figure_data.report_figures`, and
+the count of uncorrected rows), the adjusted points and the figures.  How a file or folder
+reaches its place is the caller's: the command writes through its output plan, the batch
+replaces each output atomically.
 
-The solver and the JSON writer are looked up on their modules at each call (``pipeline.solve``,
-``writers.write_json``): tests replace them there to make a block fail.
+The solver and the JSON writer are looked up on their modules at each call
+(``fit_solve.solve``, ``writers.write_json``): tests replace them there to make a block fail.
 """
 
 from __future__ import annotations
 
 import os
-import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -28,14 +29,16 @@ from ..config import Config
 from ..core.block import KINDS, Block
 from ..core.correction import FLAG_COLUMN, corrected_table, flag_counts
 from ..errors import naming
-from ..fit import solve as pipeline
+from ..fit import solve as fit_solve
 from ..io import writers
 from ..io.block import read_block
 from ..io.configfile import read_config
 from ..io.control import read_control
+from ..report.figure_data import report_figures
 from ..report.figures import write_report
-from ..report.results import AdjustResult, SolveResult
 from ..report.text import render_text
+from ..results.adjust_result import AdjustResult
+from ..results.solve_result import SolveResult
 
 PathLike = str | os.PathLike[str]
 Source = PathLike | IO[str]
@@ -55,37 +58,42 @@ def read_settings(paths: Sequence[PathLike | None] = (),
 
 
 @dataclass(frozen=True)
-class Solved:
-    """A solved block and its corrected table."""
+class Corrected:
+    """A block solved and corrected: the block, the result of the solve, the corrected table."""
 
     block: Block
     result: SolveResult
     corrected: pd.DataFrame  # the input rows corrected (block.csv schema plus dx, dy, dz, flag)
     uncorrected: dict[str, int]  # rows written uncorrected, by reason
+    # how the report and the summary name settings (None: the library's words; the command
+    # line gives its flags)
+    words: Mapping[str, str] | None = None
 
-    def report(self) -> dict[str, Any]:
-        """The JSON report (report.json)."""
-        return dict(self.result.to_dict(), uncorrected_rows=self.uncorrected)
+    def report(self, figures: bool = True) -> dict[str, Any]:
+        """The JSON report (report.json), with the figure data computed from the result
+        (``figures`` False: ``figures`` null, what a summary reads)."""
+        data = report_figures(self.block, self.result) if figures else None
+        return dict(self.result.to_dict(data, self.words), uncorrected_rows=self.uncorrected)
 
     def summary(self, full: bool | None = None) -> str:
         """The printed summary, with the rows left uncorrected."""
-        doc = dict(self.result.to_dict(figures=False), uncorrected_rows=self.uncorrected)
-        return render_text(doc, full)
+        return render_text(self.report(figures=False), full, self.words)
 
 
-def solve_file(block: Source, cfg: Config, method: str = "rigorous",
-               control: Source | None = None, unconverged: bool = False) -> Solved:
+def run(block: Source, cfg: Config, method: str = "rigorous", control: Source | None = None,
+        unconverged: bool = False, words: Mapping[str, str] | None = None) -> Corrected:
     """Read ``block`` (and ``control``, rigorous method), solve and correct it.  Errors of the
     computation name the block file; an adjustment that did not converge is one
-    (``unconverged``: solved and corrected anyway, marked in the report)."""
+    (``unconverged``: solved and corrected anyway, marked in the report).  ``words``: how the
+    report and the summary name settings (:func:`postcal.errors.reword`)."""
     data = read_block(block)
     ctrl = read_control(control, data) if control is not None else None
-    with warnings.catch_warnings(), naming(data.source):
-        warnings.simplefilter("ignore")  # they are in the report and the summary
-        result = pipeline.solve(data, cfg, method=method, control=ctrl,
-                                **({"unconverged": True} if unconverged else {}))
+    with naming(data.source):
+        result = fit_solve.solve(data, cfg, method=method, control=ctrl,
+                                 **({"unconverged": True} if unconverged else {}))
     corrected = corrected_table(data, result.corrections, result.blunders)
-    return Solved(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()))
+    return Corrected(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()),
+                     words)
 
 
 def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:
@@ -101,7 +109,7 @@ def _in_place(target: PathLike, write: Callable[[PathLike], Any]) -> None:
     write(target)
 
 
-def write_outputs(solved: Solved, corrected: PathLike | None = None,
+def write_outputs(done: Corrected, corrected: PathLike | None = None,
                   report: PathLike | None = None, points: PathLike | None = None,
                   figures: PathLike | None = None, put_file: Put = _in_place,
                   put_folder: Put = _in_place) -> Path | None:
@@ -109,17 +117,17 @@ def write_outputs(solved: Solved, corrected: PathLike | None = None,
     (rigorous method: after correction and re-adjustment), the figures with report.html.
     Returns the path of report.html (None without ``figures``)."""
     if corrected is not None:
-        put_file(corrected, lambda p: writers.write_csv(p, solved.corrected))
-    doc = solved.report() if report is not None or figures is not None else {}
+        put_file(corrected, lambda p: writers.write_csv(p, done.corrected))
+    doc = done.report() if report is not None or figures is not None else {}
     if report is not None:
         put_file(report, lambda p: writers.write_json(p, doc))
     if points is not None:
-        after = solved.result.adjustment_after
+        after = done.result.adjustment_after
         if after is None:
             raise ValueError("the adjusted points need the rigorous method")
-        put_file(points, lambda p: writers.write_csv(p, points_table(solved.block, after)))
+        put_file(points, lambda p: writers.write_csv(p, points_table(done.block, after)))
     if figures is None:
         return None
     pages: list[Path] = []
-    put_folder(figures, lambda p: pages.append(write_report(doc, Path(p))[0]))
+    put_folder(figures, lambda p: pages.append(write_report(doc, Path(p), words=done.words)[0]))
     return Path(figures) / pages[0].name

@@ -31,7 +31,6 @@ swapped axes), or control that fits the block only with large residuals at most 
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -39,9 +38,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.block import KIND_PC, Block, listing
-from ..core.control_records import ControlPoint, ControlTests
-from ..core.records import as_xyz
-from ..errors import DataWarning, InputError
+from ..errors import InputError
+from ..results.control import ControlPoint, ControlTests
+from ..results.messages import Diagnostic
+from ..results.records import as_xyz
 from ..stats.distributions import baarda_delta0, snooping_critical_value
 from ..stats.normals import Estimate, Normals, residual_ss
 from ..stats.snooping import minimal_detectable_blunder
@@ -345,17 +345,19 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
             kept = None if best < 0 else _point(block, obs, ctrl, int(pts[best]), v[best],
                                                 r[best], float(worst[best]), s0, sd[best],
                                                 rounds, alpha0)
+            found = []
             if chosen is not None or cands.size:
                 ids = [str(block.point_ids[obs.point_ids[pts[i]]]) for i in cands]
-                warnings.warn(f"{source}: control point(s) {listing(ids)} fail the control test "
-                              "but stay in the datum (the rest would not fix it, or too many "
-                              "rounds); check them", DataWarning, stacklevel=2)
+                found.append(Diagnostic(
+                    "data.control-failing-kept", f"{source}: control point(s) {listing(ids)} "
+                    "fail the control test but stay in the datum (the rest would not fix it, "
+                    "or too many rounds); check them", tuple(ids)))
             live_any: np.ndarray = np.asarray((tested.w > 0).any(axis=1))
             testable: np.ndarray = np.asarray(ok.any(axis=1))
             untestable = [str(block.point_ids[obs.point_ids[p]])
                           for p in pts[live_any & ~testable].tolist()]
             record = _record(source, adjustment, alpha0, crit, tested.sigma0(), untestable,
-                             rejected, block, kept, r[live], s0, sd[live])
+                             rejected, block, kept, r[live], s0, sd[live], found)
             # the adjustment with the control that is left (the test went on by downdates)
             return ctrl, record, fit(ctrl) if rejected else current
         j = int(chosen)
@@ -389,7 +391,7 @@ def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float],
             sigma0: float | None,
             untestable: list[str], rejected: list[ControlPoint], block: Block,
             kept: ControlPoint | None, r: np.ndarray | None = None, s0: float = 0.0,
-            sd: np.ndarray | None = None) -> ControlTests:
+            sd: np.ndarray | None = None, found: list[Diagnostic] | None = None) -> ControlTests:
     mdb_m: dict[str, float | None] = {}
     if r is not None and sd is not None and r.size:
         mdb = minimal_detectable_blunder(np.nan_to_num(r), np.nan_to_num(sd), s0,
@@ -398,13 +400,15 @@ def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float],
             good = np.isfinite(r[:, i]) & np.isfinite(mdb[:, i])
             mdb_m[a] = float(np.median(mdb[good, i])) if good.any() else None
     tested = 0 if r is None else int((np.isfinite(r) & (r > MIN_REDUNDANCY)).any(axis=1).sum())
+    found = list(found or ())
     if rejected:
         ids = ", ".join(f"{p.point} (|w| {p.normalised_residual:.1f})" for p in rejected)
-        warnings.warn(f"{source}: the control test rejected {len(rejected)} control point(s): "
-                      f"{ids}; left out of the datum, see [[Control]]; check their coordinates",
-                      DataWarning, stacklevel=3)
+        found.append(Diagnostic(
+            "data.control-rejected", f"{source}: the control test rejected {len(rejected)} "
+            f"control point(s): {ids}; left out of the datum, see [[Control]]; check their "
+            "coordinates", tuple(p.point for p in rejected)))
     return ControlTests(source, adjustment, alpha0, crit, sigma0, tested + len(rejected),
-                        tuple(untestable), tuple(rejected), kept, mdb_m)
+                        tuple(untestable), tuple(rejected), kept, mdb_m, tuple(found))
 
 
 def plain_fit(block: Block, rows: np.ndarray, sd: tuple[float, float], max_iterations: int,

@@ -1,7 +1,7 @@
 """The plain independent-model adjustment of a block (``postcal adjust``; docs/method.md
 section 6): :func:`adjust_block` selects the control, adjusts, tests the control
 (:mod:`postcal.adjustment.control_tests`) and returns the
-:class:`~postcal.report.results.AdjustResult`; it touches no file.
+:class:`~postcal.results.adjust_result.AdjustResult`; it touches no file.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 from ..config import Config, model_sd
 from ..core.block import Block, Control
 from ..errors import ComputationError
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
 from . import control_tests
 from .adjust import control_map
 from .geometry_checks import check_models, not_converged
@@ -32,11 +32,12 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     Raises ComputationError for a model whose points cannot fix its similarity, and when the
     adjustment does not converge (``unconverged``: return it anyway).
 
-    Returns an :class:`~postcal.report.results.AdjustResult` with the transformed model coordinates of
-    every row, residuals, adjusted points, sigma0 and the check-point RMSE.
+    Returns an :class:`~postcal.results.adjust_result.AdjustResult` with the transformed model
+    coordinates of every row, residuals, adjusted points, sigma0, the check-point RMSE and what
+    the datum check and the control test found (``diagnostics``; no warning is issued).
     """
     settings = config.adjustment
-    ctrl, check = control_map(block, control, settings)
+    ctrl, check, found = control_map(block, control, settings)
     rows = np.arange(block.kind.size) if rows is None else rows
     check_models(block, rows, np.fromiter(ctrl, dtype=int, count=len(ctrl)))
     fit = control_tests.plain_fit(block, rows, model_sd(config), settings.max_iterations,
@@ -48,8 +49,9 @@ def adjust_block(block: Block, control: Control | None, config: Config,
     else:
         f = fit(ctrl)
     if not f.converged and not unconverged:
-        raise ComputationError(f"{block.source}: " + not_converged(
-            "the adjustment", f.iterations, block, f.obs, f.state, f.stalled) + ": nothing written; check "
-            "these models (and the control), or write it anyway with --write-unconverged")
+        raise ComputationError.with_settings(f"{block.source}: " + not_converged(
+            "the adjustment", f.iterations, block, f.obs, f.state, f.stalled) + ": nothing written; "
+            "check these models (and the control), or write it anyway with {unconverged}")
     result = adjust_result(block, f.obs, f.state, f.red, f.iterations, f.converged, ctrl, check)
-    return replace(result, control_tests=tests)
+    return replace(result, control_tests=tests,
+                   diagnostics=found + (() if tests is None else tests.diagnostics))

@@ -14,8 +14,8 @@ import numpy as np
 from ..core.block import Block
 from ..core.design import TiePairs
 from ..core.parameters import Parameterisation
-from ..core.records import Blunder, ComponentsRecord, Reliability
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
+from ..results.records import Blunder, ComponentsRecord, Reliability
 from ..stats.components import Components, estimate_pair_components, stacked_components
 from ..stats.components import estimate_components as pair_components
 from ..stats.components import records as component_records
@@ -24,7 +24,7 @@ from ..stats.estimability import stacked_select_auto
 from ..stats.normals import Normals, Pieces, normals, stacked_solve_normals
 from ..stats.snooping import Snooping, first_test, reliability, robust_weights, snoop
 from ..stats.whitening import pair_whitening, whiten_pairs
-from .fitter import Diagnostics, Fit, Rows
+from .fitter import Findings, Fit, Rows
 from .selection import Setup, choose
 from .stacked import AxisNormals, axis_normals
 from .statistics import truncation, variance_estimated
@@ -103,8 +103,8 @@ class Direct:
         """None: the direct method does not re-adjust."""
         return None
 
-    def diagnostics(self) -> Diagnostics:
-        return Diagnostics(tuple(self.blunders), self.reliability, None, self.components or None)
+    def findings(self) -> Findings:
+        return Findings(tuple(self.blunders), self.reliability, None, self.components or None)
 
     def congruency_normals(self, strip_neq: dict[int, Normals]) -> dict[int, Normals]:
         """The strips' normal equations with one weighting for all of them.

@@ -30,17 +30,18 @@ from ..adjustment.result import adjust_result
 from ..adjustment.stochastic import exact_covariances, image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block, Control
-from ..core.control_records import ControlTests
 from ..core.design import TiePairs
 from ..core.geometry import Geometry
-from ..core.records import Blunder, ComponentsRecord
 from ..errors import ComputationError
 from ..linalg.factors import record_adjustment
-from ..report.results import AdjustResult
+from ..results.adjust_result import AdjustResult
+from ..results.control import ControlTests
+from ..results.messages import Diagnostic
+from ..results.records import Blunder, ComponentsRecord
 from ..stats.components import Components, records
 from ..stats.normals import Normals
 from .direct import Direct
-from .fitter import Diagnostics, Fit, Rows
+from .fitter import Findings, Fit, Rows
 from .selection import Setup, choose
 
 __all__ = ["COMPONENT_MODELS", "Rigorous"]
@@ -60,10 +61,11 @@ class Rigorous:
         self.block, self.cfg = block, cfg
         self.keep_unconverged = unconverged  # False: an adjustment that does not converge stops the solve
         self.rows, self.pairs = rows, pairs  # the tie pairs, for the blunder screening
-        self.ctrl, self.check = control_map(block, control, cfg.adjustment)
+        self.ctrl, self.check, datum = control_map(block, control, cfg.adjustment)
         self.control_source = control.source if control is not None else ""
         self.control_tests: ControlTests | None = None
         self.unconverged: list[str] = []  # the adjustments that did not converge, said
+        self.diagnostics: list[Diagnostic] = list(datum)  # what it found unusual, in order
         # what a free datum needs to hold the hinges of the block (postcal.adjustment.hinges)
         self._hinge_info = {"model_strip": block.model_strip, "ground": block.kind != KIND_PC}
         self.J = np.zeros((block.kind.size,) + J_active.shape[1:])
@@ -263,6 +265,7 @@ class Rigorous:
         self.ctrl, self.control_tests, last = control_tests.snoop_control(
             fit, self.ctrl, self.block, self.control_source, est.snooping_alpha,
             "self-calibrating")
+        self.diagnostics += self.control_tests.diagnostics
         self.state = last.state  # the warm start (without the rejected points)
         if last.converged:  # the adjustment with the final control: the block solution's
             self._block_fit = (last.obs, last.state, last.red)
@@ -338,8 +341,9 @@ class Rigorous:
         """The corrected ``block`` adjusted plainly: what the re-adjustment will show."""
         return self.plain(block)
 
-    def diagnostics(self) -> Diagnostics:
-        return Diagnostics(tuple(self.blunders), None, self.before, self.components or None)
+    def findings(self) -> Findings:
+        return Findings(tuple(self.blunders), None, self.before, self.components or None,
+                        self.control_tests, tuple(self.unconverged), tuple(self.diagnostics))
 
     # --- the steps ----------------------------------------------------------------------------
 
@@ -397,9 +401,9 @@ class Rigorous:
         if not done.converged:
             msg = not_converged(what, done.iterations, self.block, obs, done.state, done.stalled)
             if not self.keep_unconverged:
-                raise ComputationError(f"{self.block.source}: {msg}: nothing written; check "
-                                       "these models (and the control), or write it anyway "
-                                       "with --write-unconverged")
+                raise ComputationError.with_settings(
+                    f"{self.block.source}: {msg}: nothing written; check these models (and the "
+                    "control), or write it anyway with {unconverged}")
             if msg not in self.unconverged:
                 self.unconverged.append(msg)
         return done

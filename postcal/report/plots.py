@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..core.parameters import RO_NAMES
-from ..core.records import SolutionRecord
 from ..errors import InputError
+from ..results.records import SolutionRecord
 from .figure_data import (
     JUNCTION_QUANTITIES,
     MAX_EQUAL_ASPECT,
@@ -28,7 +28,7 @@ from .figure_data import (
     report_junctions,
     unpack_hist,
 )
-from .text import display_scale, solutions
+from .text import display_scale
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure as MplFigure
@@ -216,7 +216,7 @@ def parameters(report: dict[str, Any]) -> Drawing:
     pa3) says so in its panel: the strip set and the block set differ."""
     plt = require_matplotlib()
     blk = SolutionRecord.from_dict(report["block"])
-    sols = solutions(report)
+    sols = {sid: SolutionRecord.from_dict(sol) for sid, sol in report["strips"].items()}
     names = blk.unknowns
     for sol in sols.values():  # strips may tie rows that the block separates
         names += [n for n in sol.unknowns if n not in names]

@@ -163,7 +163,7 @@ def test_the_run_says_what_more_control_would_determine(control, lost):
     sim = simulation.simulate(spec)
     cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     res = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
-    notes = [n for n in res.notes if "cannot be determined" in n]
+    notes = [n.text for n in res.notes if "cannot be determined" in n.text]
     if lost:
         assert len(notes) == 1 and f"{', '.join(lost)} cannot be determined" in notes[0]
         assert "height control inside the strips" in notes[0]
@@ -194,7 +194,7 @@ def test_component_sub_block_is_a_corner_on_the_ground_with_alternate_directions
     lo, hi = max(x.min() for x in xs), min(x.max() for x in xs)
     assert hi - lo > 0.8 * min(np.ptp(x) for x in xs)  # side by side, not end to end
     cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
-    ctrl, _ = control_map(block, sim.control_points(), cfg.adjustment)
+    ctrl, _, _ = control_map(block, sim.control_points(), cfg.adjustment)
     obs = observations(block.xyz, block.row_model, block.row_point, sub, ctrl, model_sd(cfg))
     assert iterate(obs, None, 20).converged
 

@@ -64,7 +64,7 @@ def test_a_rejection_by_downdate_gives_the_statistics_of_the_adjustment_without_
     redundancy numbers and sigma0 of the adjustment made again without it (to 1e-3 of the
     control's sd: the adjustment without it is iterated from another linearisation point)."""
     block, cfg, control = photo
-    ctrl, _ = control_map(block, control, cfg.adjustment)
+    ctrl, _, _ = control_map(block, control, cfg.adjustment)
     victim = sorted(ctrl)[len(ctrl) // 2]
     xyz, sd = ctrl[victim]
     ctrl = dict(ctrl)
