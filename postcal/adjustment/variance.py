@@ -20,11 +20,14 @@ whitened residuals v,
 solved for the variances s (the components held by the configuration move q to the right-hand
 side); a component that would fall below its floor is held at the floor and the others
 re-estimated.  Their covariance is 2 S^-1.  The traces are Hutchinson estimates about their
-exact part tr(V_i V_j).
+exact part tr(V_i V_j), with random signs drawn per equation from the ids of its model, its
+point and its axis (:func:`probe_signs`), never from its position: the estimate does not depend
+on the order of the rows, models or strips in the file.
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +39,63 @@ from ..stats.components import Components
 from .adjust import Observations, State
 from .normals import whitened_design
 
-N_PROBE = 32  # Hutchinson probes for the traces: about 1-3 % on each S_ij
+N_PROBE = 64  # Hutchinson probes for the traces (at most 64: the bits of one 64-bit hash)
+_CONTROL_TAG = 0x636F6E74726F6C  # mixed into the key of a control equation ("control")
+
+
+def id_keys(ids: np.ndarray) -> np.ndarray:
+    """A stable 64-bit key of every id (its text hashed with BLAKE2b): the same in every run,
+    process and platform, whatever the position of the id in the file."""
+    return np.array([int.from_bytes(hashlib.blake2b(str(i).encode("utf-8", "surrogatepass"),
+                                                    digest_size=8).digest(), "little")
+                     for i in ids], dtype=np.uint64)
+
+
+def _mix(z: np.ndarray) -> np.ndarray:
+    """SplitMix64's finaliser of every key (uint64 arithmetic wraps modulo 2^64)."""
+    z = np.atleast_1d(z)  # arrays wrap silently; numpy scalars would warn
+    z = z + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    out: np.ndarray = z ^ (z >> np.uint64(31))
+    return out
+
+
+def _combine(a: np.ndarray, b: np.ndarray | int) -> np.ndarray:
+    return _mix(np.asarray(a, dtype=np.uint64) ^ _mix(np.asarray(b, dtype=np.uint64)))
+
+
+def probe_signs(model_key: np.ndarray, point_key: np.ndarray, ctrl_point_key: np.ndarray,
+                ctrl_axis: np.ndarray, seed: int = 0, n_probe: int = N_PROBE) -> np.ndarray:
+    """The Hutchinson probes: a sign +-1 per equation and probe, drawn from the equation's ids.
+
+    Parameters
+    ----------
+    model_key, point_key : (n,) uint64
+        :func:`id_keys` of the model and of the point of each row; the row's equations are
+        its x, y and z (3n, row by row).
+    ctrl_point_key : (c,) uint64
+        :func:`id_keys` of the point of each control equation (they follow the 3n).
+    ctrl_axis : (c,) int
+        Its axis (0, 1, 2 for x, y, z).
+    seed : int
+        Mixed into every key (another seed, other probes).
+    n_probe : int
+        Probes (columns), at most 64: bit k of the equation's hash is the sign of probe k.
+
+    Returns
+    -------
+    (3n + c, n_probe) float
+        +1 or -1, independent between equations (a 64-bit hash per equation) and the same for
+        an equation wherever its row stands in the file.
+    """
+    row = _combine(model_key, point_key)
+    eq = _combine(np.repeat(row, 3), np.tile(np.arange(3, dtype=np.uint64), row.size))
+    ctrl = _combine(_combine(ctrl_point_key, _CONTROL_TAG), np.asarray(ctrl_axis, dtype=np.uint64))
+    h = _combine(np.concatenate([eq, ctrl]), seed)
+    bits = (h[:, None] >> np.arange(n_probe, dtype=np.uint64)[None, :]) & np.uint64(1)
+    signs: np.ndarray = 1.0 - 2.0 * bits.astype(float)
+    return signs
 
 
 @dataclass(frozen=True)
@@ -136,13 +195,12 @@ def _pad(X: sp.csr_matrix | np.ndarray, n_all: int) -> np.ndarray:
     return out
 
 
-def _bique(sys_: _Whitened, solver: _Solver, rng: np.random.Generator
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """S (3 x 3) and q (3) of the BIQUE equations at the current weights."""
+def _bique(sys_: _Whitened, solver: _Solver, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """S (3 x 3) and q (3) of the BIQUE equations at the current weights; ``g``: the probes
+    (:func:`probe_signs`, one row per equation)."""
     n_all, n_rows = sys_.A.shape[0], sys_.n_rows
     v = solver.fit(sys_.r)[:n_rows]
     q = np.array([float(v @ (Vi @ v)) for Vi in sys_.V])
-    g = rng.choice([-1.0, 1.0], size=(n_all, N_PROBE))
     Rg = g - solver.hat(g)
     X = [_pad(Vi @ g[:n_rows], n_all) for Vi in sys_.V]
     RX = [Xj - solver.hat(Xj) for Xj in X]
@@ -152,7 +210,7 @@ def _bique(sys_: _Whitened, solver: _Solver, rng: np.random.Generator
         for j, Vj in enumerate(sys_.V):
             exact = float(Vi.multiply(Vj.T).sum())  # tr(V_i V_j)
             S[i, j] = exact + float(np.einsum("ij,ij->", VRg[i], RX[j]) - np.einsum(
-                "ij,ij->", X[i], X[j])) / N_PROBE
+                "ij,ij->", X[i], X[j])) / g.shape[1]
     return 0.5 * (S + S.T), q
 
 
@@ -180,7 +238,8 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
              blocks: list[tuple[np.ndarray, np.ndarray]], start: tuple[float, float, float],
              estimate: tuple[bool, bool, bool], floor: tuple[float, float, float],
              exact: np.ndarray | None = None, exact_sd: float = 0.0,
-             max_iter: int = 12, tol: float = 0.01, seed: int = 0) -> Components:
+             max_iter: int = 12, tol: float = 0.01, seed: int = 0,
+             ids: tuple[np.ndarray, np.ndarray] | None = None) -> Components:
     """The variance components (sd) of the model coordinates by iterated BIQUE.
 
     Parameters
@@ -204,6 +263,12 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
     exact : (n,) bool or None
         Rows without an error of their own (projection centres): the sd ``exact_sd`` (m), no
         share in the X/Y and Z components (noise-free rows in them would pull them down).
+    seed : int
+        Of the Hutchinson probes.
+    ids : (model ids, point ids) or None
+        The ids (str) of the local models (``obs.n_models``) and points (``obs.point_ids``):
+        the probes are drawn per id (:func:`probe_signs`), so that the components do not
+        depend on the order of the rows; None: the local indices stand for the ids.
 
     Returns
     -------
@@ -218,7 +283,10 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
     low = np.asarray(floor, dtype=float) ** 2
     var = np.where(est, np.maximum(var, low), var)
     exact_rows = np.zeros(obs.model.size, dtype=bool) if exact is None else np.asarray(exact)
-    run = _Rounds(obs, state, G, blocks, low, max_iter, tol, seed, exact_rows, exact_sd ** 2)
+    keys = _keys(obs, ids)
+    blocks = _in_key_order(blocks, _combine(keys[0], keys[1][obs.point]))
+    run = _Rounds(obs, state, G, blocks, low, max_iter, tol, _probes(obs, keys, seed), exact_rows,
+                  exact_sd ** 2)
     if est[2] and est[:2].any():
         # the image component alone first: from a free start the iteration can settle where
         # the image component is at its floor and a model component holds its variance
@@ -247,15 +315,49 @@ def estimate(obs: Observations, state: State, G: np.ndarray | None,
     return Components(var, redundancy, estimated=est, free=free, iterations=run.rounds)
 
 
+def _keys(obs: Observations, ids: tuple[np.ndarray, np.ndarray] | None
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`id_keys` of the model and the point of every row of ``obs`` (None: the local
+    indices)."""
+    if ids is None:
+        model_key = np.arange(obs.n_models, dtype=np.uint64)
+        point_key = np.arange(obs.point_ids.size, dtype=np.uint64)
+    else:
+        model_key, point_key = id_keys(ids[0]), id_keys(ids[1])
+    return model_key[obs.model], point_key
+
+
+def _probes(obs: Observations, keys: tuple[np.ndarray, np.ndarray], seed: int) -> np.ndarray:
+    """:func:`probe_signs` of the equations of ``obs`` (model rows, then the control)."""
+    row_model_key, point_key = keys
+    ctrl = np.flatnonzero(obs.ctrl_w.ravel() > 0)  # as _whitened orders the control equations
+    return probe_signs(row_model_key, point_key[obs.point], point_key[ctrl // 3], ctrl % 3, seed,
+                       N_PROBE)
+
+
+def _in_key_order(blocks: list[tuple[np.ndarray, np.ndarray]], row_key: np.ndarray
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each covariance block with its rows in the order of their keys.  The whitening of a
+    block is its Cholesky factor's inverse, which mixes each equation with those before it:
+    in file order, the whitened equations that the probes sign would depend on the order of
+    the rows within a model."""
+    out = []
+    for pos, cov in blocks:
+        order = np.argsort(row_key[pos], kind="stable")
+        eq = (3 * order[:, None] + np.arange(3)).ravel()
+        out.append((pos[order], cov[np.ix_(eq, eq)]))
+    return out
+
+
 class _Rounds:
     """Rounds of the BIQUE iteration for a given set of estimated components."""
 
     def __init__(self, obs: Observations, state: State, G: np.ndarray | None,
                  blocks: list[tuple[np.ndarray, np.ndarray]], low: np.ndarray, max_iter: int,
-                 tol: float, seed: int, exact: np.ndarray, exact_var: float) -> None:
+                 tol: float, probes: np.ndarray, exact: np.ndarray, exact_var: float) -> None:
         self.obs, self.state, self.G, self.blocks = obs, state, G, blocks
         self.exact, self.exact_var = exact, exact_var
-        self.low, self.max_iter, self.tol, self.seed = low, max_iter, tol, seed
+        self.low, self.max_iter, self.tol, self.probes = low, max_iter, tol, probes
         self.n_u = 0 if G is None else G.shape[2]
         self.first_u = 7 * obs.n_models - (0 if obs.datum == "control" else 7)
         self.rounds = 0  # over all calls
@@ -271,8 +373,7 @@ class _Rounds:
             sys_ = _whitened(self.obs, self.state, self.G, self.blocks, var, self.exact,
                              self.exact_var, self.design)
             # the same probes in every round: the iteration is then a fixed map and converges
-            S, q = _bique(sys_, _Solver(sys_, self.n_u, self.first_u),
-                          np.random.default_rng(self.seed))
+            S, q = _bique(sys_, _Solver(sys_, self.n_u, self.first_u), self.probes)
             new, free = _solve_components(S, q, var, est, self.low)
             # converged when no variance moves by more than tol of its value or of its own sd
             # (a component at the floor moves by a large share of a tiny value)

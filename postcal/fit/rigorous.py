@@ -124,8 +124,10 @@ class Rigorous:
                                        cfg.model.y_convention)
         else:  # the models of a strip share photos: one covariance per run of models
             blocks = self._photo_blocks(plain.rows)
+        b = self.block  # the probes drawn per model and point id: the file's order does not count
+        ids = (b.model_ids[np.unique(b.row_model[plain.rows])], b.point_ids[plain.point_ids])
         self.comp = variance.estimate(
-            plain, state, G, blocks, start, estimate,
+            plain, state, G, blocks, start, estimate, ids=ids,
             exact=self.block.kind[plain.rows] == KIND_PC, exact_sd=self.exact_sd,
             # noise-free data would drive the sd to zero: 1e-6 of the flying height (1.5 mm at
             # 1,500 m) for a model coordinate, 0.2 um for an image coordinate
