@@ -5,16 +5,19 @@
 * :func:`read_bounded`: a stream (stdin) read in chunks up to a size limit, refused as soon as
   it passes the limit or its first chunk shows binary data (``/dev/zero`` on stdin is refused
   after 64 KiB, not after all of the machine's memory).
-* :func:`find_nul`: the line of the first NUL byte of a file, read in chunks.
+* :func:`bad_byte` and :func:`file_bad_byte`: the first NUL byte or byte that is not UTF-8 of
+  data or of a whole file (read in chunks: every byte, whatever the chunk), with its line.
 * :func:`clean_id`: the one rule for ids in every input file: white space around an id (spaces,
   tabs) is not part of it (``"P001_01 "`` is ``P001_01``); everything else is kept as written.
 """
 
 from __future__ import annotations
 
+import codecs
 import os
 import stat
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
@@ -117,17 +120,62 @@ def _size(n: int) -> str:
     return f"{n} bytes"
 
 
-def find_nul(path: str | os.PathLike[str], chunk: int = 1 << 24) -> int | None:
-    """The line (1-based) of the first NUL byte of the file, or None; read in chunks."""
-    offset = 0
+@dataclass(frozen=True)
+class BadByte:
+    """The first byte of a text input that cannot be text: a NUL, or a byte that is not UTF-8."""
+
+    kind: str  # "nul" or "utf8"
+    line: int  # its line, 1-based
+    value: int  # the byte
+    offset: int  # its offset from the start of the data, bytes
+
+
+def _first_bad(chunk: bytes, decoder: codecs.IncrementalDecoder, final: bool
+               ) -> tuple[str, int] | None:
+    """(kind, offset into ``chunk``) of its first NUL or byte that is not UTF-8 (with what the
+    decoder holds of a character begun in the chunk before), or None."""
+    nul = chunk.find(b"\x00")
+    bad = -1
+    if not (chunk.isascii() and not decoder.getstate()[0]):
+        held = len(decoder.getstate()[0])  # bytes of a character begun before this chunk
+        try:
+            decoder.decode(chunk, final)
+        except UnicodeDecodeError as exc:
+            bad = max(exc.start - held, 0)
+    if nul >= 0 and (bad < 0 or nul <= bad):
+        return "nul", nul
+    return ("utf8", bad) if bad >= 0 else None
+
+
+def bad_byte(data: bytes, partial: bool = False) -> BadByte | None:
+    """The first NUL byte or byte that is not UTF-8 of ``data`` (``partial``: the data are the
+    head of a stream, which may end inside a character), or None."""
+    found = _first_bad(data, codecs.getincrementaldecoder("utf-8")(), final=not partial)
+    if found is None:
+        return None
+    kind, at = found
+    at = min(at, len(data) - 1)
+    return BadByte(kind, data.count(b"\n", 0, at) + 1, data[at], at)
+
+
+def file_bad_byte(path: str | os.PathLike[str], chunk: int = 1 << 24) -> BadByte | None:
+    """:func:`bad_byte` of a whole file, read in chunks of ``chunk`` bytes: every byte is
+    checked, a character cut by the end of a chunk is decoded with the next, and the line is
+    counted over every chunk before."""
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    offset, lines = 0, 0
     with open(path, "rb") as handle:
-        while data := handle.read(chunk):
-            at = data.find(b"\x00")
-            if at >= 0:  # only now count the lines before it
-                handle.seek(0)
-                head = handle.read(offset + at)
-                return head.count(b"\n") + 1
+        data = handle.read(chunk)
+        while data:
+            following = handle.read(chunk)
+            found = _first_bad(data, decoder, final=not following)
+            if found is not None:
+                kind, at = found
+                at = min(at, len(data) - 1)
+                return BadByte(kind, lines + data.count(b"\n", 0, at) + 1, data[at], offset + at)
             offset += len(data)
+            lines += data.count(b"\n")
+            data = following
     return None
 
 
@@ -136,5 +184,5 @@ def clean_id(text: str) -> str:
     return text.strip()
 
 
-__all__ = ["CHUNK", "STDIN_LIMIT", "clean_id", "find_nul", "not_a_file",
+__all__ = ["CHUNK", "STDIN_LIMIT", "BadByte", "bad_byte", "clean_id", "file_bad_byte", "not_a_file",
            "read_bounded"]

@@ -19,7 +19,7 @@ from typing import IO, Any
 import numpy as np
 
 from ..errors import InputError
-from .inputcheck import find_nul, not_a_file, read_bounded
+from .inputcheck import BadByte, bad_byte, file_bad_byte, not_a_file, read_bounded
 
 __all__ = ["check_file_text", "check_text", "csv_header", "file_row_lines", "open_text", "row_lines", "stream_bytes"]
 
@@ -49,35 +49,38 @@ def stream_bytes(src: Any) -> bytes:
 
 
 def check_text(data: bytes, source: str, partial: bool = False) -> None:
-    """Refuse compressed, binary and non-UTF-8 data with a message saying what it is
-    (``partial``: the data are the head of a stream, perhaps cut inside a character)."""
+    """Refuse compressed, binary and non-UTF-8 data with a message saying what it is and the
+    line of the first bad byte, wherever it is (``partial``: the data are the head of a stream,
+    perhaps cut inside a character)."""
+    _check_magic(data, source)
+    _refuse(bad_byte(data, partial), source)
+
+
+def _check_magic(data: bytes, source: str) -> None:
     if data[:2] == b"\x1f\x8b":
         raise InputError(f"{source}: the data are gzip-compressed; decompress them first (gunzip)")
     if data[:4] in (b"PK\x03\x04", b"BZh9") or data[:6] == b"\xfd7zXZ\x00":
         raise InputError(f"{source}: the data are a compressed archive, not CSV text; unpack it first")
-    if b"\x00" in data[:1 << 16]:
-        line = data.count(b"\n", 0, data.index(b"\x00")) + 1
-        raise InputError(f"{source}: line {line}: the data hold NUL bytes: a binary file, not CSV "
-                         "text")
-    try:
-        data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        if partial and exc.reason == "unexpected end of data":
-            return
-        line = data.count(b"\n", 0, exc.start) + 1
-        raise InputError(f"{source}: line {line}: not UTF-8 text (byte {data[exc.start]:#04x}); "
-                         "save the file as UTF-8 (e.g. iconv -f latin1 -t utf-8)") from None
+
+
+def _refuse(bad: BadByte | None, source: str) -> None:
+    """The message of the first byte that cannot be CSV text."""
+    if bad is None:
+        return
+    if bad.kind == "nul":
+        raise InputError(f"{source}: line {bad.line}: the data hold NUL bytes: a binary file or "
+                         "a damaged one, not CSV text; remove the NUL bytes (tr -d '\\000')")
+    raise InputError(f"{source}: line {bad.line}: not UTF-8 text (byte {bad.value:#04x}); save "
+                     "the file as UTF-8 (e.g. iconv -f latin1 -t utf-8)")
 
 
 def check_file_text(path: Path, source: str) -> None:
-    """:func:`check_text` of the head of a file, and no NUL byte anywhere in it (a NUL would
-    make another id of a point, and be copied into the outputs)."""
+    """:func:`check_text` of a whole file, read in chunks: compressed data named from its head,
+    then every byte checked (a NUL would make another id of a point and be copied into the
+    outputs; a byte that is not UTF-8 is named with its line, not as a parser's position)."""
     with open(path, "rb") as handle:
-        check_text(handle.read(1 << 16), source, partial=True)
-    line = find_nul(path)
-    if line is not None:
-        raise InputError(f"{source}: line {line}: the file holds a NUL byte: a binary file or a "
-                         "damaged one, not CSV text; remove the NUL bytes (tr -d '\\000')")
+        _check_magic(handle.read(8), source)
+    _refuse(file_bad_byte(path), source)
 
 
 def row_lines(data: bytes) -> np.ndarray | None:

@@ -71,6 +71,65 @@ def test_a_nul_byte_in_a_block_file_is_refused_with_its_line(work):
     assert not (work / "o.csv").exists()
 
 
+def _padded(bad: bytes, line: int = 80) -> bytes:
+    """samples/strip/block.csv with a text column that brings it to about 130 KB, ``bad`` in
+    the point id of line ``line`` (past the first 64 KiB, which were all that was checked)."""
+    lines = BLOCK.rstrip(b"\n").split(b"\n")
+    rows = [lines[0] + b",note"] + [r + b"," + b"x" * 1500 for r in lines[1:]]
+    assert len(rows) > line and sum(map(len, rows[:line - 1])) > 1 << 16
+    f = rows[line - 1].split(b",")
+    rows[line - 1] = b",".join(f[:2] + [f[2] + bad] + f[3:])
+    return b"\n".join(rows) + b"\n"
+
+
+@pytest.mark.parametrize("bad, what", [(b"\x00", "the data hold NUL bytes"),
+                                       (b"\xe9", r"not UTF-8 text \(byte 0xe9\)")])
+@pytest.mark.parametrize("stdin", [False, True])
+def test_every_byte_is_checked_whatever_the_chunk(work, bad, what, stdin):
+    """A NUL byte or a byte that is not UTF-8 on line 80, after the first 64 KiB, of a file
+    or of stdin: exit 2 naming line 80 (R04: a NUL from stdin was copied into corrected.csv
+    as a point id; R05: "byte 0xe9 in position 1")."""
+    data = _padded(bad)
+    (work / "block.csv").write_bytes(data)
+    src = "<stdin>" if stdin else re.escape(str(work / "block.csv"))
+    r = run("solve", "-" if stdin else work / "block.csv", "--config", work / "postcal.yaml",
+            "-o", work / "o.csv", input=data if stdin else None)
+    refused(r, rf"{src}: line 80: {what}")
+    assert not (work / "o.csv").exists()
+
+
+def test_a_nul_byte_late_in_a_small_csv_is_refused_with_its_line(work):
+    """control.csv (THE small-CSV reader) with a NUL byte on line 3,000, past 64 KiB."""
+    rows = CONTROL.rstrip(b"\n").split(b"\n")
+    extra = [b"Q%05d,1.0,2.0,3.0,0.05,0.05,0.05" % i for i in range(3000)]
+    extra[2996] = extra[2996].replace(b"Q", b"Q\x00")
+    (work / "control.csv").write_bytes(b"\n".join(rows + extra) + b"\n")
+    refused(run("adjust", work / "block.csv", "--config", work / "postcal.yaml", "--control",
+                work / "control.csv"), r"control.csv: line 3002: the data hold NUL bytes")
+
+
+def test_the_byte_scan_counts_lines_across_chunks(tmp_path):
+    """A character cut by the end of a chunk is one character; a bad byte in a later chunk is
+    named with its line in the file (chunks of 7 bytes)."""
+    from postcal.io.inputcheck import bad_byte, file_bad_byte
+
+    text = "ab\nc\u00e9d\n\u20ac\u20ac\u20ac\nxyz\n".encode()
+    path = tmp_path / "t.txt"
+    path.write_bytes(text)
+    for chunk in (1, 2, 3, 7, 1 << 16):
+        assert file_bad_byte(path, chunk) is None, chunk
+    for pos, byte, kind in ((9, b"\xff", "utf8"), (14, b"\x00", "nul"), (3, b"\xc3", "utf8")):
+        broken = text[:pos] + byte + text[pos:]
+        path.write_bytes(broken)
+        line = broken.count(b"\n", 0, pos) + 1
+        for chunk in (1, 2, 5, 7, 1 << 16):
+            found = file_bad_byte(path, chunk)
+            assert found is not None and (found.kind, found.line) == (kind, line), (pos, chunk, found)
+        assert (bad_byte(broken).kind, bad_byte(broken).line) == (kind, line)
+    path.write_bytes(text[:-6])  # ends inside the third euro sign
+    assert file_bad_byte(path, 4).kind == "utf8" and bad_byte(text[:-6], partial=True) is None
+
+
 def test_a_text_correction_column_is_an_error_naming_column_and_line(work):
     lines = BLOCK.decode().splitlines()
     rows = [lines[0] + ",dx,dy,dz"] + [line + ",0.001,0,0" for line in lines[1:]]
