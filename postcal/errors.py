@@ -52,6 +52,22 @@ class BlunderWarning(PostcalWarning):
     """Data snooping rejected observations as gross errors."""
 
 
+def printable(text: str) -> str:
+    """``text`` safe to print and to write as UTF-8: the bytes of a file name that are not UTF-8
+    (which Python holds as lone surrogates, ``os.fsdecode``) shown as ``\\xf6``.
+
+    A name that is valid UTF-8 is returned unchanged; ``bl\\udcf6ck.csv`` becomes
+    ``bl\\xf6ck.csv``, the escape of the byte the file system holds.
+    """
+    if text.isascii():
+        return text
+    try:
+        raw = text.encode("utf-8", "surrogateescape")
+    except UnicodeEncodeError:  # a surrogate that no byte gave: escaped as it is
+        return text.encode("utf-8", "backslashreplace").decode("utf-8")
+    return raw.decode("utf-8", "backslashreplace")
+
+
 @contextlib.contextmanager
 def naming(source: str) -> Iterator[None]:
     """Errors of a computation on ``source`` name it (e.g. "no tie pairs", "singular")."""

@@ -14,6 +14,7 @@ import pandas as pd
 from ..config import ANGLE_UNITS
 from ..core.parameters import RO_NAMES, unit_of
 from ..core.records import parameters_from_dict
+from ..errors import printable
 from ..report.text import decimals
 
 WIDTH = 100  # of the printed summary
@@ -99,7 +100,9 @@ def summary_table(rows: list[dict[str, Any]], angle_unit: str = "mgon") -> pd.Da
     params = sorted({k for r in rows for k in r if k + "_sd" in r}, key=_param_order)
     out = []
     for r in rows:
-        o: dict[str, Any] = {"block": r["block"], "status": r["status"]}
+        # a name (and a message naming a file) with bytes that are not UTF-8, escaped: the
+        # table is text, written as UTF-8
+        o: dict[str, Any] = {"block": printable(str(r["block"])), "status": r["status"]}
         o["models"] = r.get("models", pd.NA)
         o["tie_pairs"] = r.get("tie_pairs", pd.NA)
         s0 = r.get("sigma0", np.nan)
@@ -116,7 +119,7 @@ def summary_table(rows: list[dict[str, Any]], angle_unit: str = "mgon") -> pd.Da
             d = _decimals_sd(sd)
             o[f"{name}_{unit}"] = _round(v, d)
             o[f"{name}_sd_{unit}"] = _round(sd, d)
-        o["message"] = r.get("message", "")
+        o["message"] = printable(str(r.get("message", "")))
         sec = r.get("seconds", np.nan)
         o["seconds"] = _round(sec, 2)
         out.append(o)

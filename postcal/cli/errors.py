@@ -12,7 +12,7 @@ from collections.abc import Iterator
 
 import click
 
-from ..errors import ComputationError, InputError
+from ..errors import ComputationError, InputError, printable
 
 PREFIX = "postcal"
 
@@ -46,7 +46,7 @@ def show_error(exc: click.ClickException) -> None:
         click.echo(exc.ctx.get_usage(), file=err)
         if exc.ctx.command.get_help_option(exc.ctx) is not None:
             click.echo(f"Try '{exc.ctx.command_path} -h' for help.", file=err)
-    click.echo(f"{PREFIX}: error: {exc.format_message()}", file=err)
+    click.echo(f"{PREFIX}: error: {printable(exc.format_message())}", file=err)
 
 
 def _numeric(exc: BaseException) -> bool:

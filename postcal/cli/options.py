@@ -7,6 +7,7 @@ import logging
 import click
 
 from .. import progress
+from ..errors import printable
 from ..core.parameters import parameterisation
 
 
@@ -92,7 +93,7 @@ class _Formatter(logging.Formatter):
     """``postcal: warning: ...``, the prefix of the errors (cli/errors.py)."""
 
     def format(self, record: logging.LogRecord) -> str:
-        return f"postcal: {record.levelname.lower()}: {record.getMessage()}"
+        return f"postcal: {record.levelname.lower()}: {printable(record.getMessage())}"
 
 
 def verbosity(verbose: int = 0, quiet: int = 0) -> int:

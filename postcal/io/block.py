@@ -119,9 +119,10 @@ def _read_arrow(data: bytes | str, header: list[str]) -> pd.DataFrame | None:
 
     types = {c: (pa.float64() if c.strip().lower() in ("x", "y", "z") else pa.string()) for c in header}
     try:
-        source = data if isinstance(data, str) else pa.BufferReader(data)
-        arrow = pacsv.read_csv(source, convert_options=pacsv.ConvertOptions(
-            column_types=types, strings_can_be_null=False, quoted_strings_can_be_null=False))
+        # a path as the bytes the system gave (a name that is not UTF-8: pyarrow encodes a str)
+        with (pa.OSFile(os.fsencode(data)) if isinstance(data, str) else pa.BufferReader(data)) as source:
+            arrow = pacsv.read_csv(source, convert_options=pacsv.ConvertOptions(
+                column_types=types, strings_can_be_null=False, quoted_strings_can_be_null=False))
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
     return arrow.to_pandas()

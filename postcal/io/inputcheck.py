@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from ..errors import InputError
+from ..errors import InputError, printable
 
 CHUNK = 1 << 16  # bytes read at a time from a stream
 STDIN_LIMIT = 2 << 30  # bytes: a block from stdin larger than this must be given as a file
@@ -42,9 +42,9 @@ def not_a_file(path: str | os.PathLike[str], what: str = "file") -> str:
     str
         The message, naming the path and what to do.
     """
-    p = Path(path)
+    p = printable(str(path))
     try:
-        mode = os.stat(p).st_mode
+        mode = os.stat(path).st_mode
     except OSError:
         return f"{p}: no such {what}"
     if stat.S_ISDIR(mode):

@@ -24,7 +24,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from ..errors import InputError
+from ..errors import InputError, printable
 from .inputcheck import not_a_file, read_bounded
 from .schemacheck import MAX_DEPTH, first_error
 
@@ -48,7 +48,7 @@ def _read(path: str) -> tuple[bytes, str]:
         raise InputError(not_a_file(p, "report"))
     if p.stat().st_size > MAX_BYTES:
         raise InputError(f"{p}: larger than {MAX_BYTES >> 20} MiB; this is not a postcal report")
-    return p.read_bytes(), str(p)
+    return p.read_bytes(), printable(str(p))
 
 
 def _constant(name: str) -> Any:

@@ -18,7 +18,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, printable
 from .inputcheck import BadByte, bad_byte, file_bad_byte, not_a_file, read_bounded
 
 __all__ = ["check_file_text", "check_text", "csv_header", "file_row_lines", "open_text", "row_lines", "stream_bytes"]
@@ -36,8 +36,8 @@ def open_text(src: str | os.PathLike[str] | IO[str]) -> tuple[Any, str]:
             return io.BytesIO(data), "<stdin>"
         if not path.is_file():
             raise InputError(not_a_file(path))
-        return path, str(path)
-    return src, getattr(src, "name", "<stream>")
+        return path, printable(str(path))  # the name in messages: bytes that are not UTF-8 escaped
+    return src, printable(str(getattr(src, "name", "<stream>")))
 
 
 def _as_bytes(data: Any) -> bytes:

@@ -21,7 +21,7 @@ import yaml
 from yaml.constructor import ConstructorError
 from yaml.events import AliasEvent
 
-from ..errors import InputError
+from ..errors import InputError, printable
 from .inputcheck import not_a_file
 
 MAX_BYTES = 1 << 20  # a configuration is a few hundred bytes; refuse to parse megabytes
@@ -91,7 +91,7 @@ def label(path: str | os.PathLike[str], name: str) -> None:
 
 def source_name(path: str | os.PathLike[str]) -> str:
     """The name of a file in messages: its path, or the label given with :func:`label`."""
-    return _LABELS.get(str(path), str(path))
+    return _LABELS.get(str(path), printable(str(path)))
 
 
 def loads(text: str, source: str) -> Any:

@@ -116,6 +116,22 @@ def test_missing_or_bad_path_is_a_failure_row_not_an_abort(blocks, tmp_path):
     assert "needs a block.csv" in table.loc[2, "message"]
 
 
+def test_a_block_name_that_is_not_utf8_is_a_block_like_any_other(blocks, tmp_path):
+    """``bl\\xf6ck.csv`` beside a plain block (R07: a traceback in batch/summary.py, no
+    summary.csv, exit 1): both solved, the outputs in a folder of those bytes, the name shown
+    escaped in summary.csv and the printed table."""
+    name = os.fsdecode(b"bl\xf6ck")
+    shutil.copy(blocks / "loose.csv", blocks / f"{name}.csv")
+    out = tmp_path / "out"
+    r = run("batch", blocks / f"{name}.csv", blocks / "loose.csv", "--out", out, "--jobs", 1,
+            "--config", blocks / "stripB" / "postcal.yaml")
+    assert r.exit_code == 0, r.output
+    table = pd.read_csv(out / "summary.csv", encoding="utf-8")
+    assert list(table["block"]) == ["bl\\xf6ck", "loose"] and list(table["status"]) == ["ok", "ok"]
+    assert (out / name / "corrected.csv").is_file() and "bl\\xf6ck" in r.output
+    assert table.loc[0, "sigma0"] == table.loc[1, "sigma0"]
+
+
 def test_name_collision_is_a_usage_error_naming_both_paths(blocks, tmp_path):
     shutil.copy(blocks / "loose.csv", blocks / "stripB.csv")
     r = run("batch", blocks / "stripB", blocks / "stripB.csv", "--out", tmp_path / "o")

@@ -130,6 +130,27 @@ def test_the_byte_scan_counts_lines_across_chunks(tmp_path):
     assert file_bad_byte(path, 4).kind == "utf8" and bad_byte(text[:-6], partial=True) is None
 
 
+def test_a_file_name_that_is_not_utf8_is_read_and_printed_safely(work):
+    """block.csv, control.csv and the outputs named ``bl\\xf6ck...`` (Latin-1 bytes, as an old
+    file system gives them): solved (R06: a UnicodeEncodeError traceback through pyarrow), the
+    outputs written under those bytes, the name shown as ``bl\\xf6ck.csv`` in the summary, the
+    report and the messages."""
+    name = os.fsdecode(b"bl\xf6ck")
+    (work / f"{name}.csv").write_bytes(BLOCK)
+    (work / f"{name}-control.csv").write_bytes(CONTROL)
+    args = ("solve", work / f"{name}.csv", "--config", work / "postcal.yaml", "--control",
+            work / f"{name}-control.csv", "-o", work / f"{name}-out.csv", "--report",
+            work / f"{name}.json")
+    r = run(*args)
+    assert r.exit_code == 0, r.output
+    assert "bl\\xf6ck.csv" in r.output and "\udcf6" not in r.output
+    assert os.path.isfile(os.fsencode(work) + b"/bl\xf6ck-out.csv")
+    report = json.loads((work / f"{name}.json").read_bytes())  # strict UTF-8 JSON
+    assert report["source"].endswith("bl\\xf6ck.csv")
+    refused(run(*args), r"bl\\xf6ck-out.csv: exists already")
+    refused(_solve(work, work / os.fsdecode(b"n\xf6ne.csv")), r"n\\xf6ne.csv: no such file")
+
+
 def test_a_text_correction_column_is_an_error_naming_column_and_line(work):
     lines = BLOCK.decode().splitlines()
     rows = [lines[0] + ",dx,dy,dz"] + [line + ",0.001,0,0" for line in lines[1:]]
