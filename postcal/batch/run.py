@@ -29,7 +29,7 @@ import pandas as pd
 
 from ..actions.solve import read_settings, solve_file, write_outputs
 from ..errors import InputError, PostcalError
-from ..io.atomic import atomic_write, pid_alive
+from ..io.atomic import CreatedMeanwhile, atomic_write, pid_alive
 from ..io.outputs import OutputPlan
 from .jobs import FIGURES, JOB_FILE, JOB_FORMAT, OUTPUTS, Job, job_key, sha256_file
 from .summary import summary_of, summary_table
@@ -45,7 +45,8 @@ def _output_hashes(folder: Path) -> dict[str, str]:
 
 
 def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "rigorous",
-            overrides: dict[str, Any] | None = None, plots: bool = False, key: str | None = None) -> dict[str, Any]:
+            overrides: dict[str, Any] | None = None, plots: bool = False, key: str | None = None,
+            replace: bool = True) -> dict[str, Any]:
     """Solve one block and write its outputs, ``job.json`` last.
 
     Parameters
@@ -64,6 +65,12 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
         Also the figures (``figures/``, as ``postcal solve --plots``).
     key : str, optional
         The job key stored in ``job.json`` (default: computed here).
+    replace : bool
+        Whether the block's earlier outputs may be replaced (``--force``, or ``--resume`` of a
+        block with outputs at the start of the batch).  False: the block folder had no
+        outputs when the batch started, and outputs that another run wrote there since are
+        never replaced nor removed (the atomic no-replace step of the output plan); the block
+        fails with a message that says so (:data:`CONFLICT`).
 
     Returns
     -------
@@ -75,6 +82,7 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
     t0 = time.perf_counter()
     row: dict[str, Any] = {"block": job.name, "status": "ok", "message": ""}
     folder = Path(out_dir) / job.folder
+    owned = replace  # whether what the folder holds is this block's to remove after a failure
     try:
         if job.problem:
             raise InputError(job.problem)
@@ -83,41 +91,76 @@ def run_one(job: Job, out_dir: str, common_config: str | None, method: str = "ri
                              "--out; rename the block")
         if key is None:
             key = job_key(job, common_config, method, overrides, plots)
-        (folder / JOB_FILE).unlink(missing_ok=True)  # from here on the block is not up to date
+        if replace:
+            (folder / JOB_FILE).unlink(missing_ok=True)  # from here on: not up to date
+        else:
+            _check_unclaimed(folder)  # another run's outputs: not ours to remove
         _remove_leftovers(folder)
         cfg = read_settings([common_config, job.config], overrides)
         solved = solve_file(job.block, cfg, method=method,
                             control=job.control if job.control and method == "rigorous" else None)
         report = solved.report()
         folder.mkdir(parents=True, exist_ok=True)
-        plan = OutputPlan(force=True)  # the batch replaces a block's outputs (checked before)
-
-        def figures_staged(target: str | os.PathLike[str], write: Callable[[Path], Any]) -> None:
-            with plan.staged_dir(target, whole=True) as stage:  # the old figures go
-                write(stage)
-
-        with plan:  # every output of the block appears together, or none
-            write_outputs(solved, corrected=folder / "corrected.csv",
-                          report=folder / "report.json",
-                          figures=folder / FIGURES if plots else None,  # as postcal solve --plots
-                          put_folder=figures_staged)
-        if not plots:
+        # with replace, the batch replaces a block's outputs (checked before); without, a file
+        # that appeared since the start is never replaced: the plan's no-replace step
+        _write_block(solved, folder, plots, replace)
+        owned = True  # written: this block's outputs
+        if not plots and replace:
             shutil.rmtree(folder / FIGURES, ignore_errors=True)  # of an earlier run with --plots
         record = {"postcal_job": JOB_FORMAT, "key": key, "block": job.name, "method": method,
                   "outputs": _output_hashes(folder)}
         data = (json.dumps(record, indent=2) + "\n").encode("utf-8")
-        atomic_write(folder / JOB_FILE, lambda handle: handle.write(data))
+        with OutputPlan(force=replace):
+            atomic_write(folder / JOB_FILE, lambda handle: handle.write(data))
         row.update(summary_of(report))
         if job.folder != job.name:
             row["message"] = f"outputs in {job.folder}/"
     except (PostcalError, OSError) as exc:
         row.update(status="failed", message=str(exc))
-        _remove_outputs(folder)
+        if isinstance(exc, CreatedMeanwhile):  # another run's files: left as they are
+            row["conflict"] = True
+        elif owned:
+            _remove_outputs(folder)
     except Exception as exc:  # a bug must not stop the batch either; say what it was
         row.update(status="error", message=f"internal error: {type(exc).__name__}: {exc}")
-        _remove_outputs(folder)
+        if owned:
+            _remove_outputs(folder)
     row["seconds"] = time.perf_counter() - t0
     return row
+
+
+CONFLICT = ("another run wrote outputs there after this batch started (two batches on one "
+            "--out?); they were not replaced and this block wrote none of its outputs; use "
+            "--force to replace them, or another --out")
+
+
+class Conflict(CreatedMeanwhile):
+    """A block's folder received another run's outputs after the batch started."""
+
+
+def _check_unclaimed(folder: Path) -> None:
+    """Refuse a block folder that holds outputs of another run (it had none at the start)."""
+    if folder.is_dir() and any((folder / n).exists() for n in (JOB_FILE, *OUTPUTS, FIGURES)):
+        raise Conflict(f"{folder}: {CONFLICT}")
+
+
+def _write_block(solved: Any, folder: Path, plots: bool, replace: bool) -> None:
+    """The outputs of a block, all together or none (one output plan); ``replace``: over the
+    block's earlier outputs, else never over a file that appeared meanwhile."""
+    plan = OutputPlan(force=replace)
+
+    def figures_staged(target: str | os.PathLike[str], write: Callable[[Path], Any]) -> None:
+        with plan.staged_dir(target, whole=replace) as stage:  # the old figures go
+            write(stage)
+
+    try:
+        with plan:  # every output of the block appears together, or none
+            write_outputs(solved, corrected=folder / "corrected.csv",
+                          report=folder / "report.json",
+                          figures=folder / FIGURES if plots else None,  # as postcal solve --plots
+                          put_folder=figures_staged)
+    except CreatedMeanwhile:
+        raise Conflict(f"{folder}: {CONFLICT}") from None
 
 
 def _remove_leftovers(folder: Path) -> None:
@@ -185,7 +228,7 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
               n_jobs: int = 1, scheduler: str | None = None, resume: bool = False,
               progress: Progress | None = None, overrides: dict[str, Any] | None = None,
               plots: bool = False, angle_unit: str = "mgon",
-              runner: Callable[..., dict[str, Any]] | None = None) -> pd.DataFrame:
+              runner: Callable[..., dict[str, Any]] | None = None, force: bool = False) -> pd.DataFrame:
     """Run every job; rows in the order of ``jobs`` whatever the order of completion.
 
     Parameters
@@ -215,11 +258,16 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
     runner : callable, optional
         What a worker calls for a block, with :func:`run_one`'s arguments (default
         :data:`RUNNER`).
+    force : bool
+        Replace any block's outputs; else only those of a block whose folder held outputs at
+        the start (``--resume``): the plan of the start holds to the end (:func:`run_one`,
+        ``replace``).
 
     Returns
     -------
     pandas.DataFrame
-        The summary (:func:`summary_table`).
+        The summary (:func:`summary_table`); ``attrs["conflicts"]``: the blocks refused because
+        another run wrote into their folders meanwhile.
     """
     runner = runner or RUNNER
     Path(out_dir).mkdir(parents=True, exist_ok=True)
@@ -237,7 +285,8 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
         if resume and (row := up_to_date(job, out_dir, key)) is not None:
             rows[i] = row
             continue
-        todo.append((i, (job, str(out_dir), common_config, method, overrides, plots, key)))
+        replace = force or _has_outputs(Path(out_dir) / job.folder)  # as at the start
+        todo.append((i, (job, str(out_dir), common_config, method, overrides, plots, key, replace)))
     total = len(jobs)
 
     def done(n: int) -> None:
@@ -249,4 +298,15 @@ def run_batch(jobs: list[Job], out_dir: str, common_config: str | None, method: 
         rows.update(execute_dask(todo, scheduler, runner, done))
     else:
         rows.update(execute_local(todo, n_jobs, runner, done))
-    return summary_table([rows[i] for i in range(total)], angle_unit)
+    table = summary_table([rows[i] for i in range(total)], angle_unit)
+    table.attrs["conflicts"] = [jobs[i].name for i in range(total) if rows[i].get("conflict")]
+    return table
+
+
+def _has_outputs(folder: Path) -> bool:
+    """A block folder that holds anything (what :func:`check_outputs` refuses without
+    ``--force`` or ``--resume``)."""
+    try:
+        return folder.is_dir() and any(folder.iterdir())
+    except OSError:
+        return False

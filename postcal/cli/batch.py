@@ -15,7 +15,9 @@ from .. import progress
 from ..batch.jobs import SUMMARY, check_outputs, discover
 from ..batch.run import run_batch
 from ..batch.summary import counts, format_summary
+from ..core.block import listing
 from ..io.configfile import read_config
+from ..io.outputs import OutputPlan
 from ..io.writers import write_csv
 from ..report.plots import require_matplotlib
 from .errors import InputProblem, user_errors
@@ -132,15 +134,19 @@ def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, me
         common = str(Path(config_path).resolve()) if config_path else None
         out = Path(out_dir)
         check_outputs(jobs, out, common, force=force, resume=resume)
+        summary_before = (out / SUMMARY).exists()  # then replaced (--force, --resume)
         out.mkdir(parents=True, exist_ok=True)
         bar = ProgressBar(enabled=progress_enabled())  # -q of the group or the command
         try:
+            # the plan of the start holds to the end: a block folder or summary.csv that
+            # another run wrote meanwhile is not replaced without --force
             table = run_batch(jobs, str(out.resolve()), common, method,
                               n_jobs or os.cpu_count() or 1, scheduler, resume, bar, plots=plots,
-                              angle_unit=cfg.display.angle_unit)
+                              angle_unit=cfg.display.angle_unit, force=force)
         finally:
             bar.close()
-        write_csv(out / SUMMARY, table)
+        with OutputPlan(force=force or summary_before):
+            write_csv(out / SUMMARY, table)
     click.echo(format_summary(table))
     n = counts(table)
     parts = [f"{n['ok']} ok"]
@@ -151,4 +157,11 @@ def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, me
     if n["error"]:
         parts.append(f"{n['error']} internal error(s)")
     click.echo(f"{len(table)} block(s): {', '.join(parts)}; summary: {out / SUMMARY}")
+    conflicts = table.attrs.get("conflicts") or []
+    if conflicts:  # two batches on one --out: a usage error, as for postcal solve (docs/cli.md)
+        raise InputProblem(f"{out}: block {listing(conflicts)}: another run wrote into "
+                           f"{'its folder' if len(conflicts) == 1 else 'their folders'} after "
+                           "this batch started (two batches on one --out?); those outputs were "
+                           "not replaced and the rows say so in summary.csv; use --force to "
+                           "replace them, or another --out")
     sys.exit(1 if n["failed"] or n["error"] else 0)

@@ -69,6 +69,10 @@ class BrokenOutput(ComputationError):
     """The reader of an output (a pipe) went away before everything was written."""
 
 
+class CreatedMeanwhile(InputError):
+    """Without ``--force``: an output appeared after the plan's check (another run made it)."""
+
+
 
 @dataclass(frozen=True)
 class Staged:
@@ -216,7 +220,7 @@ def place(items: list[Staged], force: bool) -> None:
             except OSError as exc:
                 if not force and isinstance(exc, FileExistsError):
                     placed.pop()
-                    raise InputError(f"{target}: another process created this file while postcal "
+                    raise CreatedMeanwhile(f"{target}: another process created this file while postcal "
                                      "was running (two runs writing the same output?); it was not "
                                      "replaced and this run wrote none of its outputs; use --force "
                                      "to replace it, or choose another name") from None
@@ -469,6 +473,6 @@ def no_plan() -> Iterator[None]:
 
 
 
-__all__ = ["PLANS", "TEMPS", "BrokenOutput", "Stager", "Staged", "Writer", "atomic_write", "checked_stdout",
+__all__ = ["PLANS", "TEMPS", "BrokenOutput", "CreatedMeanwhile", "Stager", "Staged", "Writer", "atomic_write", "checked_stdout",
            "install_handlers", "is_special", "no_plan", "pid_alive", "place", "remove_stale", "remove_temp",
            "restore_handlers", "silence_stdout", "track_child", "write_direct", "write_error"]

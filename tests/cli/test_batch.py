@@ -8,6 +8,7 @@ import os
 import re
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -231,6 +232,86 @@ def test_outputs_are_not_overwritten_without_force(blocks, tmp_path):
     assert r.exit_code == 2 and str(out / "stripB") in r.output
     assert run("batch", blocks / "stripB", "--out", out, "--force").exit_code == 0
     assert run("batch", blocks / "stripB", "--out", out, "--resume").exit_code == 0
+
+
+@dataclass(frozen=True)
+class Intruder:
+    """A runner (what a worker calls for a block) beside which another run writes into the
+    block's output folder after the batch started: before the block runs (``before``: a
+    report.json) or while it is solved (``during``: a corrected.csv)."""
+
+    before: frozenset = frozenset()
+    during: frozenset = frozenset()
+
+    def __call__(self, job, out_dir, *args, **kwargs) -> dict:
+        import postcal.batch.run
+
+        folder = Path(out_dir) / job.folder
+        if job.name in self.before:
+            folder.mkdir(exist_ok=True)
+            (folder / "report.json").write_text("the other run's\n")
+        real = postcal.batch.run.solve_file
+
+        def solve_and_intrude(*a, **k):
+            solved = real(*a, **k)
+            folder.mkdir(exist_ok=True)
+            (folder / "corrected.csv").write_text("the other run's\n")
+            return solved
+
+        if job.name in self.during:
+            postcal.batch.run.solve_file = solve_and_intrude
+        try:
+            return run_one(job, out_dir, *args, **kwargs)
+        finally:
+            postcal.batch.run.solve_file = real
+
+
+def test_batch_holds_its_plan_to_the_end(tmp_path, monkeypatch):
+    """Block folders that another run (a second batch on the same --out) wrote into after the
+    start: never replaced nor removed without --force (R08: the later batch replaced them and
+    exited 0); the block fails naming its folder, the others are written, and the batch exits
+    2 as postcal solve does (docs/cli.md).  With --force they are replaced."""
+    folders = small_blocks(tmp_path / "in", 3)
+    out = tmp_path / "out"
+    monkeypatch.setattr("postcal.batch.run.RUNNER", Intruder(before=frozenset({"b00"}),
+                                                             during=frozenset({"b01"})))
+    args = ("batch", *folders, "--out", out, "--jobs", 1, "--method", "direct", "--config",
+            tmp_path / "in" / "common.yaml")
+    r = run(*args)
+    assert r.exit_code == 2, r.output
+    assert re.search(r"postcal: error: .*out: block b00, b01: another run wrote into their "
+                     r"folders after this batch started", r.output)
+    assert sorted(p.name for p in (out / "b00").iterdir()) == ["report.json"]
+    assert (out / "b00" / "report.json").read_text() == "the other run's\n"
+    assert sorted(p.name for p in (out / "b01").iterdir()) == ["corrected.csv"]
+    assert (out / "b01" / "corrected.csv").read_text() == "the other run's\n"
+    assert (out / "b02" / "job.json").is_file()
+    assert _statuses(out) == {"b00": "failed", "b01": "failed", "b02": "ok"}
+    message = pd.read_csv(out / "summary.csv")["message"]
+    assert str(out / "b00") in message[0] and "--force" in message[0]
+    r = run(*args, "--force")
+    assert r.exit_code == 0, r.output
+    assert (out / "b01" / "job.json").is_file() and (out / "b00" / "corrected.csv").is_file()
+
+
+def test_a_summary_written_meanwhile_is_not_replaced(tmp_path, monkeypatch):
+    """summary.csv that another batch wrote after this one's start: kept, exit 2 naming it."""
+    folders = small_blocks(tmp_path / "in", 1)
+    out = tmp_path / "out"
+    import postcal.cli.batch as cli_batch
+
+    real = cli_batch.run_batch
+
+    def then_another_summary(*a, **k):
+        table = real(*a, **k)
+        (out / "summary.csv").write_text("the other run's\n")
+        return table
+
+    monkeypatch.setattr(cli_batch, "run_batch", then_another_summary)
+    r = run("batch", *folders, "--out", out, "--jobs", 1, "--method", "direct", "--config",
+            tmp_path / "in" / "common.yaml")
+    assert r.exit_code == 2 and "summary.csv: another process created this file" in r.output, r.output
+    assert (out / "summary.csv").read_text() == "the other run's\n"
 
 
 def test_summary_never_overwrites_an_input(blocks, tmp_path):
