@@ -22,6 +22,10 @@ SD = {"lo": 1e-6, "hi": 1e4}  # a standard deviation: below or above is a wrong 
 
 
 FOCAL_LENGTH = {"lo": 1.0, "hi": 5000.0, "unit": "mm"}  # the camera constant: the range of both camera types
+IMAGE_SD = {"lo": 1e-6, "hi": 0.1, "unit": "mm"}  # camera.image_sd: a few um
+# the sd of a measured image coordinate (the camera file's sd, the sd column of the measurements
+# and the image_sd column that postcal form writes from them): up to 1 mm (a coarse scan)
+MEASUREMENT_SD = {"lo": 1e-6, "hi": 1.0, "unit": "mm"}
 
 
 # The camera section of postcal.yaml: what the adjustment needs of the camera.  The camera file
@@ -35,7 +39,7 @@ class Camera:
     # sd of one image coordinate (x and y) in mm, e.g. 0.005, propagated through each model's relative
     # orientation and intersection into the covariance of its coordinates (rigorous method);
     # null: estimated as a variance component; 0: image noise not modelled
-    image_sd: float | None = key(None, lo=1e-6, hi=0.1, unit="mm", zero="not modelled",
+    image_sd: float | None = key(None, **IMAGE_SD, zero="not modelled",
                                  why="(an image sd is a few micrometres, 0.002 to 0.01 mm; more is "
                                      "a wrong unit)")
 
@@ -185,4 +189,5 @@ def require_focal_length(cfg: Config) -> float:
 
 
 __all__ = ["Config", "Camera", "ModelFormation", "PField", "Estimation", "Adjustment", "Display",
-           "config_from_mapping", "require_focal_length", "model_sd", "ANGLE_UNITS", "RO_NAMES"]
+           "config_from_mapping", "require_focal_length", "model_sd", "ANGLE_UNITS", "RO_NAMES",
+           "IMAGE_SD", "MEASUREMENT_SD"]

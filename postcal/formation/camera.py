@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import FOCAL_LENGTH
+from ..config import FOCAL_LENGTH, MEASUREMENT_SD
 from ..core.parameters import FloatArray
 from ..errors import InputError
 from ..settings import key, overlay, rule_of
@@ -43,7 +43,7 @@ class InteriorOrientation:
     # k1 (mm^-2), k2 (mm^-4), k3 (mm^-6); fewer: the others 0
     radial: tuple[float, float, float] = key((0.0, 0.0, 0.0), pad=True)
     # sd of an image coordinate where the measurements give none, mm
-    sd: float | None = key(None, lo=1e-6, hi=1.0, unit="mm")
+    sd: float | None = key(None, **MEASUREMENT_SD)
     pixel_size: float | None = key(None, lo=1e-5, hi=1.0, unit="mm")  # mm per pixel (COLMAP input only)
 
     def correct(self, xy: np.ndarray) -> np.ndarray:

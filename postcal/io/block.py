@@ -18,7 +18,9 @@ import numpy as np
 import numpy.typing as npt
 import pandas as pd
 
+from ..config import MEASUREMENT_SD
 from ..core.block import (
+    IMAGE_SD_COLUMN,
     KIND_PC,
     KIND_TIE,
     KINDS,
@@ -220,6 +222,30 @@ def _check_corrections(table: pd.DataFrame, source: str,
                              "numbers, leave the cells empty, or remove the columns", row_line)
 
 
+def _check_image_sd(table: pd.DataFrame, source: str, row_line: np.ndarray | None = None) -> None:
+    """The column image_sd of a block formed by postcal form: the sd of an image coordinate
+    in mm within the range of a measurement's sd (:data:`postcal.config.MEASUREMENT_SD`), or
+    empty."""
+    if IMAGE_SD_COLUMN not in table:
+        return
+    text = table[IMAGE_SD_COLUMN].astype(str).str.strip()
+    given = (text != "").to_numpy()
+    values = pd.to_numeric(text.where(given), errors="coerce").to_numpy(dtype=float)
+    lo, hi = MEASUREMENT_SD["lo"], MEASUREMENT_SD["hi"]
+    with np.errstate(invalid="ignore"):
+        bad = given & ~((values >= lo) & (values <= hi))  # NaN, inf, text, out of range
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        v = values[rows[0]]
+        what = (f"is {v:g} mm, outside [{lo:g}, {hi:g}] mm" if np.isfinite(v)
+                else f"is not a finite number ({table[IMAGE_SD_COLUMN].iloc[rows[0]]!r})")
+        raise fail_rows(source, rows, f"column {IMAGE_SD_COLUMN} {what}",
+                        f"{IMAGE_SD_COLUMN} (written by postcal form) is the sd of an image "
+                        "coordinate in mm, a few micrometres (0.002 to 0.01 mm): give that, "
+                        "leave the cell empty, or remove the column for a block whose models "
+                        "were not formed from one measurement per photo and point", row_line)
+
+
 def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str,
                      row_line: np.ndarray | None = None) -> npt.NDArray[np.int8]:
     bad = ~np.isfinite(xyz).all(axis=1)
@@ -357,6 +383,7 @@ def block_from_table(table: pd.DataFrame, source: str = "<table>",
     ids = _id_codes(table, source, row_line)
     kind = _validate_values(table, xyz, source, row_line)
     _check_corrections(table, source, row_line)
+    _check_image_sd(table, source, row_line)
     row_point, point_ids = ids["point"]
     _check_duplicates(table, ids["model"][0], row_point, source, row_line)
     strip_ids, model_ids, model_strip, row_model = _model_order(ids["strip"], ids["model"], source)

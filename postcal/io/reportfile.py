@@ -114,6 +114,30 @@ def _check_numbers(report: Any, source: str) -> None:
             raise _fail(source, where, f"the integer {v:.3g} is beyond {MAX_INTEGER:.3g}")
 
 
+MIN_HEIGHT_SHARE = 1e-6  # |height| / base of the nominal model: below, the model is flat
+
+
+def _check_geometry(geometry: dict[str, Any], report: dict[str, Any], source: str) -> None:
+    """The nominal model of the deformation figure: a height off the base plane, as many
+    p-field rows as the configuration has, not all of them on the x axis (the figure spans
+    the model to 1.15 times the farthest row: zero would be a model without area)."""
+    where = "$.figures.geometry"
+    if geometry["height"] is None:
+        raise _fail(source, f"{where}.height", "is null (a block without model points): there "
+                    "is no deformation to draw")
+    if abs(geometry["height"]) < MIN_HEIGHT_SHARE * geometry["base"]:
+        raise _fail(source, f"{where}.height", f"is {geometry['height']:g} m against a base of "
+                    f"{geometry['base']:g} m: the model points of a stereomodel lie off the "
+                    "plane of its base")
+    rows = ((report.get("config") or {}).get("p_field") or {}).get("rows")
+    if isinstance(rows, int) and len(geometry["y_nodes"]) != rows:
+        raise _fail(source, f"{where}.y_nodes", f"has {len(geometry['y_nodes'])} elements, "
+                    f"$.config.p_field.rows is {rows}; one image y per p-field row")
+    if not any(abs(v) > 0 for v in geometry["y_nodes"]):
+        raise _fail(source, f"{where}.y_nodes", "are all 0: the p-field rows lie off the x "
+                    "axis of the image (above and below it)")
+
+
 def _check_consistent(report: dict[str, Any], source: str) -> None:
     """Lengths and shapes a schema cannot state (the figures draw these series together)."""
     figures = report.get("figures") or {}
@@ -131,9 +155,8 @@ def _check_consistent(report: dict[str, Any], source: str) -> None:
                 raise _fail(source, f"$.figures.junctions.bins.{q}", "the bin edges must be at "
                             "least two increasing numbers")
     geometry = figures.get("geometry")
-    if geometry and geometry["height"] is None:
-        raise _fail(source, "$.figures.geometry.height", "is null (a block without model "
-                    "points): there is no deformation to draw")
+    if geometry:
+        _check_geometry(geometry, report, source)
     solutions = [("$.block", report["block"])]
     solutions += [(f"$.strips.{k}", v) for k, v in report["strips"].items()]
     for where, sol in solutions:

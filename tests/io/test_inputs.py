@@ -171,6 +171,27 @@ def test_a_text_correction_column_is_an_error_naming_column_and_line(work):
     assert out.loc[5, "dx"] == pytest.approx(out.loc[5, "x"] - float(lines[6].split(",")[4]))
 
 
+@pytest.mark.parametrize("cell, what", [
+    ("abc", r"is not a finite number \('abc'\)"), ("NaN", r"is not a finite number \('NaN'\)"),
+    ("inf", r"is not a finite number"), ("-0.003", r"is -0\.003 mm, outside \[1e-06, 1\] mm"),
+    ("0", r"is 0 mm, outside"), ("1e9", r"is 1e\+09 mm, outside")])
+def test_the_image_sd_column_is_checked(work, cell, what):
+    """The documented image_sd column (sd of an image coordinate, mm, written by postcal
+    form): a number within the range of a measurement's sd (1e-6 to 1 mm) or empty; anything else exit 2 naming the
+    file, the line and the column (R12: abc, -0.003, 1e9, NaN were accepted silently)."""
+    lines = BLOCK.decode().splitlines()
+    rows = [lines[0] + ",image_sd"] + [line + ",0.004" for line in lines[1:]]
+    rows[7] = rows[7][:-len("0.004")] + cell  # line 8
+    rows[9] = rows[9][:-len("0.004")]  # line 10: empty, allowed
+    (work / "block.csv").write_text("\n".join(rows) + "\n")
+    refused(_solve(work, None, "-o", work / "o.csv"),
+            rf"{re.escape(str(work / 'block.csv'))}: line 8: column image_sd {what}", "postcal form")
+    rows[7] = rows[7][:-len(cell)] + "0.004"
+    (work / "block.csv").write_text("\n".join(rows) + "\n")
+    r = _solve(work, None, "-o", work / "o.csv")
+    assert r.exit_code == 0, r.output
+
+
 def test_a_fifo_and_a_device_are_named_for_what_they_are(work):
     fifo = work / "pipe.csv"
     os.mkfifo(fifo)
@@ -429,6 +450,30 @@ def test_a_malformed_report_names_the_json_path(report, tmp_path, path, value, w
     f.write_text(json.dumps(doc))
     with pytest.raises(postcal.errors.InputError, match=rf"{f}: {where}"):
         load_report(str(f))
+
+
+@pytest.mark.parametrize("field, value, what", [
+    ("y_nodes", [], r"y_nodes: must have at least 3 elements, not 0"),
+    ("y_nodes", [0.0, 0.0, 0.0], r"y_nodes: are all 0"),
+    ("y_nodes", [90.0, 0.0, -90.0, 45.0, -45.0], r"y_nodes: has 5 elements, \$\.config\.p_field\.rows is 3"),
+    ("focal_length", 0, r"focal_length: must be at least 1\.0, not 0"),
+    ("base", 0, r"base: must be more than 0, not 0"),
+    ("base", -900.0, r"base: must be more than 0"),
+    ("height", 0.0, r"height: is 0 m against a base of"),
+    ("x_node", 0, r"x_node: must be more than 0, not 0"),
+    ("x_node", 1e60, r"x_node: must be at most"),
+])
+def test_report_geometry_that_cannot_be_drawn_is_refused(report, tmp_path, field, value, what):
+    """An edited figures.geometry (R09: y_nodes [] gave a ValueError traceback from the figure
+    worker; R10: focal_length 0 or base 0 gave exit 1 "failed numerically
+    (ZeroDivisionError)"): exit 2 naming the file and the field, nothing drawn."""
+    doc = copy.deepcopy(report)
+    doc["figures"]["geometry"][field] = value
+    f = tmp_path / "r.json"
+    f.write_text(json.dumps(doc))
+    refused(run("report", f, "--out", tmp_path / "fig"),
+            rf"{re.escape(str(f))}: \$\.figures\.geometry\.{what}")
+    assert not (tmp_path / "fig").exists()
 
 
 def test_a_deeply_nested_report_is_refused(tmp_path, report):
