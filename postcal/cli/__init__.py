@@ -18,7 +18,8 @@ from typing import NoReturn
 import click
 
 from .. import __version__
-from ..threads import BLAS_ENV, blas_threads, requested
+from ..errors import InputError
+from ..threads import BLAS_ENV, blas_threads, factor_method, requested
 from ..threads import ENV as THREADS_ENV
 from .errors import PREFIX, ComputationProblem, InputProblem, show_error
 
@@ -153,6 +154,8 @@ Examples:
 def _threads(ctx: click.Context, param: click.Parameter, value: str | None) -> int:
     try:
         return requested(value)
+    except InputError as exc:  # $POSTCAL_THREADS, not the option: the message names it
+        raise InputProblem(str(exc)) from None
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None
 
@@ -180,6 +183,10 @@ def main(ctx: click.Context, verbose: int, quiet: int, threads: int) -> None:
     Results go to stdout, messages and progress to stderr. Angles are shown in the display unit
     (display.angle_unit, default mgon), files hold SI units (rad, m; p in um).
     """
+    try:  # $POSTCAL_THREADS was read by --threads's callback (where the option is not given)
+        factor_method()  # $POSTCAL_FACTOR, before any work (docs/cli.md, Environment)
+    except InputError as exc:
+        raise InputProblem(str(exc)) from None
     _blas_env(threads)
     # held until the command returns (the group's context closes after its subcommand)
     ctx.with_resource(blas_threads(threads))

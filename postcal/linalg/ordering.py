@@ -10,7 +10,6 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import logging
-import os
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -19,10 +18,13 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-METHODS = ("auto", "banded", "superlu", "cholmod")
+from ..errors import InputError
+from ..threads import FACTOR_ENV, FACTOR_METHODS, factor_method
+
+METHODS = FACTOR_METHODS
 
 
-ENV = "POSTCAL_FACTOR"  # overrides the method of "auto" (e.g. for benchmarks)
+ENV = FACTOR_ENV  # overrides the method of "auto" (e.g. for benchmarks): postcal.threads
 
 
 BAND_BYTES = 768 * 2**20  # banded storage above this: the band is too wide for "banded"
@@ -145,9 +147,10 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
     N = as_csc(N)
     n = N.shape[0]
     if method == "auto":
-        method = os.environ.get(ENV) or "auto"  # unset or empty: auto
-        if method not in METHODS:
-            raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
+        method = factor_method()  # $POSTCAL_FACTOR, checked (InputError naming it); unset: auto
+        if method == "cholmod" and not cholmod_available():
+            raise InputError(f"${ENV} is 'cholmod', but cvxopt's CHOLMOD does not load (a broken "
+                             f"install?); reinstall cvxopt, or unset ${ENV}")
     if method == "cholmod" and not cholmod_available():
         raise ImportError("method 'cholmod' needs the cvxopt package (pip install cvxopt; in a clone "
                           "pip install -e '.[cholmod]')")

@@ -223,3 +223,73 @@ def test_focal_length_has_one_range_on_every_command(work, value):
                  ["predict", "resection", "--image-points", pts, "--height", "1520"]):
         r = run(*args, "--focal-length", value)
         assert r.exit_code == 2 and "between 1 and 5000 mm" in r.stderr, (args, r.output)
+
+
+# --- the environment (docs/cli.md, "Environment") ---------------------------------------------
+
+@pytest.mark.parametrize("value", ["abc", "-1", "1e3", "5000", "2.5"])
+def test_a_bad_threads_variable_is_named_not_taken_for_the_option(work, monkeypatch, value):
+    """POSTCAL_THREADS=abc (-1, 1e3, ...): exit 2 naming $POSTCAL_THREADS and its value (R15:
+    "Invalid value for '--threads'", an option never given); --threads given: the variable is
+    not read."""
+    monkeypatch.setenv("POSTCAL_THREADS", value)
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--method", "direct")
+    assert r.exit_code == 2 and r.exception is None or isinstance(r.exception, SystemExit), r.output
+    assert f"postcal: error: $POSTCAL_THREADS is '{value}'" in r.output, r.output
+    assert "--threads" not in r.output and "Traceback" not in r.output
+    r = run("--threads", "1", "solve", work / "block.csv", "--config", work / "postcal.yaml",
+            "--method", "direct")
+    assert r.exit_code == 0, r.output
+
+
+@pytest.mark.parametrize("value", ["", " ", "2", " auto "])
+def test_threads_variable_empty_is_unset(work, monkeypatch, value):
+    monkeypatch.setenv("POSTCAL_THREADS", value)
+    r = run("solve", work / "block.csv", "--config", work / "postcal.yaml", "--method", "direct")
+    assert r.exit_code == 0, r.output
+
+
+def test_a_bad_factor_variable_is_named(work, monkeypatch):
+    """POSTCAL_FACTOR=bogus, or cholmod without cvxopt: exit 2 naming $POSTCAL_FACTOR (R11: a
+    ValueError or ImportError traceback); a valid one runs."""
+    import importlib.util
+
+    args = ("solve", work / "block.csv", "--config", work / "postcal.yaml")
+    monkeypatch.setenv("POSTCAL_FACTOR", "bogus")
+    r = run(*args)
+    assert r.exit_code == 2 and "postcal: error: $POSTCAL_FACTOR is 'bogus'; set it to one of " \
+                                 "auto, banded, superlu, cholmod" in r.output, r.output
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "cvxopt" else real(name, *a))
+    monkeypatch.setenv("POSTCAL_FACTOR", "cholmod")
+    r = run(*args)
+    assert r.exit_code == 2 and "$POSTCAL_FACTOR is 'cholmod', which needs the cvxopt package" \
+        in r.output, r.output
+    monkeypatch.setenv("POSTCAL_FACTOR", "superlu")
+    assert run(*args).exit_code == 0
+
+
+def test_every_environment_variable_is_documented_and_read_in_one_place():
+    """Every variable of postcal.threads.ENVIRONMENT is in the table of docs/cli.md, section
+    Environment, and the package reads the environment nowhere else (writing the BLAS
+    variables, and saving them to restore them, is not reading a setting)."""
+    import ast
+    import re
+
+    from postcal.threads import ENVIRONMENT
+
+    docs = (SAMPLES.parent / "docs" / "cli.md").read_text()
+    section = docs.split("## Environment", 1)[1].split("\n## ", 1)[0]
+    assert set(re.findall(r"^\| `([A-Z_]+)` \|", section, flags=re.M)) == set(ENVIRONMENT)
+    reads = []
+    for path in sorted((SAMPLES.parent / "postcal").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            call = isinstance(node, ast.Call) and ast.unparse(node.func) in ("os.environ.get",
+                                                                             "os.getenv")
+            item = isinstance(node, ast.Subscript) and ast.unparse(node.value) == "os.environ" \
+                and isinstance(node.ctx, ast.Load)
+            if call or item:
+                reads.append(f"{path.relative_to(SAMPLES.parent)}: {ast.unparse(node)}")
+    assert reads == ["postcal/batch/workers.py: os.environ.get(k)",
+                     "postcal/threads.py: os.environ.get(name, '')"], reads
