@@ -12,6 +12,7 @@ from ..io.outputs import OutputPlan
 from .errors import user_errors
 from .options import (
     config_opt,
+    one_stdin,
     force_opt,
     quiet_opt,
     setup_logging,
@@ -55,6 +56,7 @@ def adjust_cmd(block: str, control_path: str | None, config_path: str | None, ou
           -o adjusted.csv --points points.csv --report adjust.json
     """
     setup_logging(verbose, quiet)
+    one_stdin(("BLOCK", block), ("--control", control_path))
     with user_errors():
         plan = OutputPlan([("the block file", block), ("the configuration", config_path),
                            ("the control file", control_path)], force)

@@ -11,7 +11,7 @@ from ..actions import form
 from ..formation.form import FormSettings
 from ..io.outputs import OutputPlan
 from .errors import user_errors
-from .options import force_opt, quiet_opt, setup_logging, verbose_opt
+from .options import force_opt, one_stdin, quiet_opt, setup_logging, verbose_opt
 
 
 @click.command("form", short_help="Form a block.csv from image measurements (CSV or COLMAP).")
@@ -67,6 +67,8 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
       postcal form colmap/sparse/0 --camera camera.yaml -o block.csv --placement chain
     """
     setup_logging(verbose, quiet)
+    one_stdin(("MEASUREMENTS", measurements), ("--camera", camera_path), ("--strips", strips_path),
+              ("--centres", centres_path), ("--control", control_path))
     with user_errors():
         if not 0 < alpha < 1:
             raise click.BadParameter(f"must lie between 0 and 1, not {alpha}", param_hint="--alpha")

@@ -39,6 +39,7 @@ def _config_path(ctx: click.Context, param: click.Parameter, value: str | None) 
     from ..io.inputcheck import read_bounded
     from ..io.yamlsafe import MAX_BYTES, label
 
+    ctx.meta[STDIN_READER] = "--config"  # stdin is read now: no other input may be '-'
     stdin = getattr(sys.stdin, "buffer", sys.stdin)
     try:
         data = read_bounded(stdin, "<stdin>", MAX_BYTES, "a postcal.yaml configuration")
@@ -50,6 +51,30 @@ def _config_path(ctx: click.Context, param: click.Parameter, value: str | None) 
     path.write_bytes(data)
     label(path, "<stdin>")
     return str(path)
+
+
+STDIN_READER = "postcal.stdin"  # ctx.meta: the option whose callback read stdin already
+
+
+def one_stdin(*inputs: tuple[str, str | None]) -> None:
+    """Refuse two inputs from standard input (``'-'``): the first would read it all, the
+    second would find nothing (exit 2, before anything is read).
+
+    Parameters
+    ----------
+    *inputs
+        ``(name, value)`` of each input: its name on the command line (``BLOCK``,
+        ``--control``) and the value given; ``--config -`` is known from its callback, which
+        has read stdin already.
+    """
+    names = [name for name, value in inputs if value == "-"]
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None and ctx.meta.get(STDIN_READER):
+        names.insert(0, ctx.meta[STDIN_READER])
+    if len(names) > 1:
+        raise click.UsageError(f"{' and '.join(names)} {'both' if len(names) == 2 else 'all'} "
+                               "name standard input ('-'): only one input can come from stdin; "
+                               "give the other as a file" + ("s" if len(names) > 2 else ""))
 
 
 config_opt = click.option("--config", "config_path", type=click.Path(dir_okay=False, allow_dash=True),

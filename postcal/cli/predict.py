@@ -17,6 +17,7 @@ from .errors import InputProblem, user_errors
 from .options import (
     check_focal_length,
     config_opt,
+    one_stdin,
     force_opt,
     quiet_opt,
     setup_logging,
@@ -178,6 +179,7 @@ def resection_cmd(points_path: str, focal_length: float, height: float, sd: floa
           --height 1520 --unmodelled 1,x,y,xy,x2,y2,xy2,x2y,x3,y3 --at 1,1
     """
     setup_logging(verbose, quiet)
+    one_stdin(("--image-points", points_path))
     if at and not unmodelled:
         raise click.UsageError("--at gives the leakage at a point: give the unmodelled terms "
                                "with --unmodelled too")
@@ -213,6 +215,7 @@ def block_cmd(block: str | None, sim_path: str | None, control_path: str | None,
     from ..actions import predict  # lazy: predict resection without it
 
     setup_logging(verbose, quiet)
+    one_stdin(("BLOCK", block), ("--sim", sim_path), ("--control", control_path))
     if (block is None) == (sim_path is None):
         raise click.UsageError("give BLOCK or --sim sim.yaml (one of them)")
     with user_errors():

@@ -17,6 +17,7 @@ from ..report.text import COMPACT_STRIPS
 from .errors import user_errors
 from .options import (
     config_opt,
+    one_stdin,
     focal_opt,
     force_opt,
     pairs_opt,
@@ -79,6 +80,7 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
       cat block.csv | postcal solve - -o - > corrected.csv
     """
     setup_logging(verbose, quiet)
+    one_stdin(("BLOCK", block), ("--control", control_path))
     with user_errors():
         plan = OutputPlan([("the block file", block), ("the configuration", config_path),
                            ("the control file", control_path)], force)

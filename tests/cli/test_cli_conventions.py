@@ -293,3 +293,26 @@ def test_every_environment_variable_is_documented_and_read_in_one_place():
                 reads.append(f"{path.relative_to(SAMPLES.parent)}: {ast.unparse(node)}")
     assert reads == ["postcal/batch/workers.py: os.environ.get(k)",
                      "postcal/threads.py: os.environ.get(name, '')"], reads
+
+
+@pytest.mark.parametrize("args, names", [
+    (["solve", "-", "--config", "-"], "--config and BLOCK both"),
+    (["solve", "-", "--config", "{cfg}", "--control", "-"], "BLOCK and --control both"),
+    (["solve", "{block}", "--config", "-", "--control", "-"], "--config and --control both"),
+    (["solve", "-", "--config", "-", "--control", "-"], "--config and BLOCK and --control all"),
+    (["adjust", "-", "--config", "{cfg}", "--control", "-"], "BLOCK and --control both"),
+    (["predict", "block", "-", "--config", "-"], "--config and BLOCK both"),
+    (["predict", "resection", "--image-points", "-", "--focal-length", "152", "--height",
+      "1520", "--config", "-"], "--config and --image-points both"),
+    (["form", "m.csv", "--strips", "-", "--centres", "-", "-o", "o.csv"],
+     "--strips and --centres both"),
+])
+def test_two_inputs_from_stdin_are_refused(work, args, names):
+    """'-' for two inputs (R14: "must be a mapping" or "file is empty", as the first read all
+    of stdin): exit 2 "only one input can come from stdin", naming both, before any work."""
+    args = [a.format(cfg=work / "postcal.yaml", block=work / "block.csv") for a in args]
+    r = run(*args, input=(STRIP / "block.csv").read_bytes())
+    assert r.exit_code == 2, r.output
+    assert f"postcal: error: {names} name standard input ('-'): only one input can come from " \
+           "stdin" in r.output, r.output
+    assert "Traceback" not in r.output
