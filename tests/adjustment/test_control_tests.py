@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 import warnings
 from pathlib import Path
 
@@ -194,3 +195,76 @@ def test_redundancy_numbers_are_the_diagonal_of_the_dense_inverse(sim):
         dense = np.where(obs.ctrl_w[pts].ravel() > 0, dense, 1.0)
         np.testing.assert_allclose(mine, dense, rtol=1e-6, atol=1e-9)
         assert (mine > 0).all() and (mine <= 1).all()
+
+
+def _local(sim: Path, tmp: Path, transform) -> tuple[Path, Path]:
+    """The block and its control in local coordinates (minus 500,000 / 5,200,000 m), the
+    control's planimetric coordinates passed through ``transform(x, y) -> (x, y)`` (and its
+    sx, sy swapped with them where the transform swaps)."""
+    rows = list(csv.DictReader(io.StringIO((sim / "block.csv").read_text())))
+    for r in rows:
+        r["x"], r["y"] = repr(float(r["x"]) - 500000.0), repr(float(r["y"]) - 5200000.0)
+    block = tmp / "local_block.csv"
+    with block.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    ctrl = _control_rows(sim)
+    for r in ctrl:
+        x, y = transform(float(r["x"]) - 500000.0, float(r["y"]) - 5200000.0)
+        r["x"], r["y"] = repr(x), repr(y)
+    control = tmp / "local_control.csv"
+    with control.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(ctrl[0]))
+        w.writeheader()
+        w.writerows(ctrl)
+    return block, control
+
+
+@pytest.mark.parametrize("command", ["solve", "adjust"])
+@pytest.mark.parametrize("name, transform, said", [
+    ("swapped", lambda x, y: (y, x), "the control is the block mirrored.*x and y seem swapped"),
+    ("rotated", lambda x, y: (-y, x), r"rotation \+1e\+05 mgon"),
+    ("feet", lambda x, y: (x / 0.3048, y / 0.3048), r"scale 3\.28"),
+])
+def test_control_that_no_similarity_maps_onto_the_block_is_exit_2(sim, tmp_path, command, name,
+                                                                  transform, said):
+    """In local coordinates (the block centred near the origin) x and y swapped in the
+    control, or turned by 100 gon, or in feet: the median offsets stay small, the similarity
+    does not fit (R02: exit 1 "did not converge" naming the block file; docs/formats.md
+    promises exit 2 naming the control file)."""
+    block, control = _local(sim, tmp_path, transform)
+    r = run(command, block, "--config", sim / "postcal.yaml", "--control", control,
+            "-o", tmp_path / "out.csv")
+    assert r.exit_code == 2, r.output
+    assert re.search(rf"local_control\.csv: {said}" if name == "swapped" else
+                     rf"local_control\.csv: the control does not fit .*{said}", r.output), r.output
+    assert not (tmp_path / "out.csv").exists()
+    block, control = _local(sim, tmp_path, lambda x, y: (x, y))  # the same, not transformed
+    r = run(command, block, "--config", sim / "postcal.yaml", "--control", control)
+    assert r.exit_code == 0 and "similarity" not in r.output, r.output
+
+
+def test_fit_similarity_recovers_scale_and_rotation_and_leaves_bad_points_out():
+    """Against a known similarity (scale 1.002, rotation 0.003 rad, a shift): recovered to
+    1e-9 with exact points; with 2 of 20 points 50 m off they are left out (kept 18) and the
+    residual is the noise's; the mirrored fit of mirrored points has the residual of the
+    proper fit of the originals."""
+    from postcal.adjustment.control_datum import fit_similarity
+
+    rng = np.random.default_rng(3)
+    own = rng.uniform(-5000, 5000, size=(20, 2))
+    s, t = 1.002, 0.003
+    R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    ref = (own - own.mean(axis=0)) @ R.T * s + [100.0, -40.0]
+    fit = fit_similarity(own, ref)
+    assert fit.scale == pytest.approx(s, rel=1e-9) and fit.rotation == pytest.approx(t, rel=1e-9)
+    assert fit.residual < 1e-6 and fit.kept == 20 and not fit.mirrored
+    noisy = ref + rng.normal(0, 0.05, size=ref.shape)
+    noisy[[3, 11]] += [50.0, -30.0]
+    fit = fit_similarity(own, noisy)
+    assert fit.kept == 18 and fit.residual < 0.15
+    assert fit.scale == pytest.approx(s, abs=2e-5) and fit.rotation == pytest.approx(t, abs=2e-5)
+    swapped = noisy[:, ::-1]
+    assert fit_similarity(own, swapped).residual > 1000.0
+    assert fit_similarity(own, swapped, mirrored=True).residual < 0.15
