@@ -115,6 +115,7 @@ def _check_numbers(report: Any, source: str) -> None:
 
 
 MIN_HEIGHT_SHARE = 1e-6  # |height| / base of the nominal model: below, the model is flat
+MIN_NODE = 0.01  # mm: the smallest image y of the first p-field row (and x_node, in the schema)
 
 
 def _check_geometry(geometry: dict[str, Any], report: dict[str, Any], source: str) -> None:
@@ -130,12 +131,18 @@ def _check_geometry(geometry: dict[str, Any], report: dict[str, Any], source: st
                     f"{geometry['base']:g} m: the model points of a stereomodel lie off the "
                     "plane of its base")
     rows = ((report.get("config") or {}).get("p_field") or {}).get("rows")
-    if isinstance(rows, int) and len(geometry["y_nodes"]) != rows:
-        raise _fail(source, f"{where}.y_nodes", f"has {len(geometry['y_nodes'])} elements, "
+    nodes = geometry["y_nodes"]
+    if isinstance(rows, int) and len(nodes) != rows:
+        raise _fail(source, f"{where}.y_nodes", f"has {len(nodes)} elements, "
                     f"$.config.p_field.rows is {rows}; one image y per p-field row")
-    if not any(abs(v) > 0 for v in geometry["y_nodes"]):
+    if not any(abs(v) > 0 for v in nodes):
         raise _fail(source, f"{where}.y_nodes", "are all 0: the p-field rows lie off the x "
                     "axis of the image (above and below it)")
+    expected = [nodes[0] * (1.0 - 2.0 * k / (len(nodes) - 1)) for k in range(len(nodes))]
+    if not nodes[0] >= MIN_NODE or any(abs(v - e) > 1e-9 * nodes[0] for v, e in zip(nodes, expected)):
+        raise _fail(source, f"{where}.y_nodes", f"must be the rows' image y from +y_n to -y_n at "
+                    f"equal steps ({', '.join(f'{e:g}' for e in expected)}), y_n at least "
+                    f"{MIN_NODE:g} mm, not {nodes}")
 
 
 def _check_consistent(report: dict[str, Any], source: str) -> None:

@@ -80,7 +80,8 @@ def csv_mutant(draw, data: bytes) -> bytes:
         n, width = len(rows), len(rows[0])
         kind = draw(st.sampled_from(["cell", "cell", "cell", "offset", "drop_row", "dup_row",
                                      "swap_rows", "drop_col", "extra_col", "blank", "model_same",
-                                     "bytes", "truncate", "crlf", "bom", "header", "id"]))
+                                     "bytes", "truncate", "crlf", "bom", "header", "id",
+                                     "image_sd"]))
         r = draw(st.integers(1, n - 1)) if n > 1 else 0
         c = draw(st.integers(0, width - 1))
         if kind == "cell" and c < len(rows[r]):
@@ -129,6 +130,11 @@ def csv_mutant(draw, data: bytes) -> bytes:
             return b"\xef\xbb\xbf" + _join(rows)
         elif kind == "header":
             rows[0][c] = draw(st.sampled_from(["X", "x", "point", "", "sx", "kind", "strip "]))
+        elif kind == "image_sd" and "strip" in rows[0] and "image_sd" not in rows[0]:
+            # the column of postcal form: valid cells, one (or all) drawn from NUMBERS
+            odd, every = draw(st.sampled_from(NUMBERS)), draw(st.booleans())
+            for i, row in enumerate(rows):
+                row.append("image_sd" if i == 0 else odd if every or i == r else "0.004")
         elif kind == "id" and c < len(rows[r]):
             rows[r][c] = draw(st.sampled_from(["", " ", "S1", "S2", "S1M01", "T000_+00", "pc",
                                                "control", "check", "tie"]))
@@ -407,6 +413,13 @@ def _json_paths(v: Any, p: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
 
 JSON_VALUES = [None, True, False, 0, -1, 1.5, -1e300, 1e308, "x", "", [], {}, [1, 2], {"a": 1},
                [[1], [1, 2]], [None], ["a", 1], 2 ** 70]
+# the nominal model of the deformation figure (R09, R10): numbers from 0 to beyond its limits
+GEOMETRY_FIELDS = ["base", "height", "focal_length", "x_node", "y_nodes"]
+GEOMETRY_NUMBERS = [0, 0.0, -0.0, 1e-300, 1e-9, 1e-6, 0.001, 1.0, 152.0, 900.0, -1520.0, 1e5,
+                    1e7, 1.1e7, 1e99, -1.0, -1e-9]
+GEOMETRY_LISTS = [[], [0.0], [90.0, 0.0, -90.0], [0.0, 0.0, 0.0], [1e-300, 0.0, -1e-300],
+                  [1e5, 0.0, -1e5], [1e6, 0.0, -1e6], [90.0, 45.0, 0.0, -45.0, -90.0],
+                  [90.0, 0.0, -90.0, 5.0, 6.0, 7.0], [90.0, "x", -90.0], [[90.0], 0.0, -90.0]]
 
 
 @st.composite
@@ -417,7 +430,11 @@ def report_mutant(draw) -> bytes:
     paths = _json_paths(doc)[1:]
     for _ in range(draw(st.integers(1, 3))):
         how = draw(st.sampled_from(["drop", "set", "set", "set", "add", "cut", "ragged", "deep",
-                                    "text", "nan"]))
+                                    "text", "nan", "geometry", "geometry"]))
+        if how == "geometry":
+            doc["figures"]["geometry"][draw(st.sampled_from(GEOMETRY_FIELDS))] = draw(
+                st.sampled_from(GEOMETRY_NUMBERS + GEOMETRY_LISTS))
+            continue
         path = draw(st.sampled_from(paths))
         parent = doc
         try:
@@ -471,6 +488,59 @@ def test_report_mutants_never_crash(text):
         _check_run(r, d, {"r.json": text}, {"fig"}, "report")
         if r.exit_code == 0:
             assert (d / "fig" / "report.html").is_file()
+            _deformation_is_finite(d / "r.json")
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _deformation_is_finite(path: Path) -> Any:
+    """The data of the deformation figure of an accepted report: finite, without a warning."""
+    import warnings
+
+    from postcal.io.reportfile import load_report
+    from postcal.report.figure_data import deformation_field
+
+    report = load_report(str(path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # an overflow, a division by zero
+        X, Y, d, b = deformation_field(report)
+    assert np.isfinite(X).all() and np.isfinite(Y).all() and np.isfinite(d).all() and b > 0
+    return report
+
+
+@st.composite
+def geometry_mutant(draw) -> bytes:
+    """A report whose figures.geometry has one to three fields set to odd values."""
+    doc = copy.deepcopy(_report())
+    for _ in range(draw(st.integers(1, 3))):
+        doc["figures"]["geometry"][draw(st.sampled_from(GEOMETRY_FIELDS))] = draw(
+            st.sampled_from(GEOMETRY_NUMBERS + GEOMETRY_LISTS))
+    return json.dumps(doc).encode()
+
+
+@seed(20261225)
+@settings(max_examples=max(N_MUTANTS // 12, 10), derandomize=True, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck), print_blob=True)
+@given(geometry_mutant())
+def test_geometry_mutants_are_refused_or_drawn(text):
+    """The deformation figure drawn with matplotlib (R09: a ValueError from the figure
+    worker) for every geometry that load_report accepts; the others exit 2 naming the field."""
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+
+    from postcal.errors import InputError
+    from postcal.report import plots
+
+    d = _workdir({"r.json": text})
+    try:
+        try:
+            report = _deformation_is_finite(d / "r.json")
+        except InputError as exc:
+            assert "$.figures.geometry" in str(exc), exc
+            return
+        fig, values = plots.deformation(report)
+        plt.close(fig)
+        assert all(np.isfinite(v) for v in values.values()), values
     finally:
         shutil.rmtree(d, ignore_errors=True)
 

@@ -460,7 +460,9 @@ def test_a_malformed_report_names_the_json_path(report, tmp_path, path, value, w
     ("base", 0, r"base: must be more than 0, not 0"),
     ("base", -900.0, r"base: must be more than 0"),
     ("height", 0.0, r"height: is 0 m against a base of"),
-    ("x_node", 0, r"x_node: must be more than 0, not 0"),
+    ("x_node", 0, r"x_node: must be at least 0\.01, not 0"),
+    ("y_nodes", [1e-300, 0.0, -1e-300], r"y_nodes: must be the rows' image y from \+y_n to -y_n"),
+    ("y_nodes", [90.0, 10.0, -90.0], r"y_nodes: must be the rows' image y .*90, 0, -90"),
     ("x_node", 1e60, r"x_node: must be at most"),
 ])
 def test_report_geometry_that_cannot_be_drawn_is_refused(report, tmp_path, field, value, what):
