@@ -13,7 +13,8 @@ differ by the errors of that adjustment, not by a datum.  They are compared twic
   block in local coordinates).
 
 Either is an error or a warning naming the control file and what to check, never a quiet
-success.
+success.  :func:`control_geometry` says which datum directions the control's geometry leaves
+undetermined (all height control on a line: the roll about it; at one point: both tilts).
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ from ..core.block import Block
 from ..errors import DataWarning, InputError
 
 __all__ = ["OFFSET_EXTENT", "OFFSET_SPREAD", "ROTATION_ERROR", "ROTATION_WARNING", "SCALE_ERROR",
-           "SCALE_WARNING", "Similarity", "datum_check", "fit_similarity", "similarity_check"]
+           "SCALE_WARNING", "LINE_TOLERANCE", "POINT_TOLERANCE", "Similarity", "Undetermined",
+           "control_geometry", "datum_check", "fit_similarity", "similarity_check"]
 
 # a common offset of the control from the block's own coordinates is reported when above
 # OFFSET_SPREAD times the spread of the differences (or the control sd), an error when also
@@ -181,3 +183,132 @@ def similarity_check(own: np.ndarray, ref: np.ndarray, sd: float, extent: float,
         warnings.warn(f"{source}: {said}; an adjustment leaves scale 1 and rotation 0 within "
                       f"{SCALE_WARNING:g} and {ROTATION_WARNING * 200e3 / np.pi:.3g} mgon: {WHAT}",
                       DataWarning, stacklevel=3)
+
+
+# --- what the control's geometry leaves undetermined ----------------------------------------------
+
+LINE_TOLERANCE = 0.02  # control whose second principal extent is below this share of its first: a line
+POINT_TOLERANCE = 1e-3  # control within this share of the block's extent of its centre: a point
+
+
+@dataclass(frozen=True)
+class Undetermined:
+    """A direction of the datum (the similarity of the block: 3 shifts, 3 rotations, a scale)
+    that the control leaves undetermined.
+
+    ``kind``: ``"height"`` (no height control: the shift in z and both tilts), ``"tilts"``
+    (the height control at one point: both tilts about it), ``"roll"`` (the height control on
+    one line: the roll about that line), ``"plan"`` (no planimetric control: both shifts, the
+    rotation about the vertical and the scale), ``"rotation_scale"`` (the planimetric control at
+    one point: the rotation about the vertical through it and the scale about it) or
+    ``"plan_combination"`` (planimetric control of single coordinates that leaves
+    ``dimensions`` combinations of shift, rotation and scale).  ``point``: a point on the axis
+    or the centre (m, ground; None for "height" and "plan"); ``direction``: the unit vector of
+    the axis (the line for "roll", the vertical for "rotation_scale"; None for the others).
+    """
+
+    kind: str
+    dimensions: int  # how many datum parameters are left
+    what: str  # for messages
+    point: tuple[float, float, float] | None = None
+    direction: tuple[float, float, float] | None = None
+
+
+def _principal(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre, RMS extents (largest first) and principal directions (rows) of points (n x 2)."""
+    centre = xy.mean(axis=0)
+    _, sv, vt = np.linalg.svd(xy - centre, full_matrices=False)
+    sv = np.concatenate([sv, np.zeros(2 - sv.size)]) / np.sqrt(xy.shape[0])
+    vt = vt if vt.shape[0] == 2 else np.array([vt[0], [-vt[0, 1], vt[0, 0]]])
+    return centre, sv, vt
+
+
+def _height_datum(xyz: np.ndarray, extent: float, line_tol: float,
+                  point_tol: float) -> list[Undetermined]:
+    """What the height control (points ``xyz``) leaves of the shift in z and the two tilts."""
+    if xyz.shape[0] == 0:
+        return [Undetermined("height", 3, "the height datum (no height control): the shift in z "
+                             "and both tilts")]
+    centre, sv, vt = _principal(xyz[:, :2])
+    z = float(np.mean(xyz[:, 2]))
+    if sv[0] <= point_tol * extent:
+        return [Undetermined("tilts", 2, f"both tilts: all height control at one point "
+                             f"({centre[0]:.1f}, {centre[1]:.1f})", (*map(float, centre), z))]
+    if sv[1] <= line_tol * sv[0]:
+        u = vt[0] * np.sign(vt[0][np.argmax(np.abs(vt[0]))])
+        return [Undetermined("roll", 1, f"the roll about the line of the height control (through "
+                             f"({centre[0]:.1f}, {centre[1]:.1f}), azimuth "
+                             f"{round(float(np.degrees(np.arctan2(u[0], u[1]))) % 180, 1) % 180:.1f}"
+                             " deg)",
+                             (*map(float, centre), z), (float(u[0]), float(u[1]), 0.0))]
+    return []
+
+
+def _plan_datum(xy: np.ndarray, axes: np.ndarray, extent: float,
+                point_tol: float) -> list[Undetermined]:
+    """What the planimetric control (coordinates ``xy`` of the points, ``axes``: which of x, y
+    each controls) leaves of the shifts, the rotation about the vertical and the scale: the
+    null space of the linearised similarity dx = tx - k y + s x, dy = ty + k x + s y (about the
+    control's centre, rotation and scale in units of the extent)."""
+    if not axes.any():
+        return [Undetermined("plan", 4, "the planimetric datum (no planimetric control): both "
+                             "shifts, the rotation about the vertical and the scale")]
+    centre = xy[axes.any(axis=1)].mean(axis=0)
+    c = (xy - centre) / extent
+    rows = [np.array([1.0, 0.0, -c[i, 1], c[i, 0]]) for i in np.flatnonzero(axes[:, 0])]
+    rows += [np.array([0.0, 1.0, c[i, 0], c[i, 1]]) for i in np.flatnonzero(axes[:, 1])]
+    sv = np.linalg.svd(np.array(rows), compute_uv=False)
+    k = 4 - int(np.sum(sv > point_tol * max(float(sv[0]), 1.0)))
+    if k == 0:
+        return []
+    used = axes.any(axis=1)
+    if k == 2 and axes[used].all() and np.abs(c[used]).max() <= point_tol:
+        return [Undetermined("rotation_scale", 2, f"the rotation about the vertical and the scale: "
+                             f"all planimetric control at one point ({centre[0]:.1f}, "
+                             f"{centre[1]:.1f})", (float(centre[0]), float(centre[1]), 0.0),
+                             (0.0, 0.0, 1.0))]
+    return [Undetermined("plan_combination", k, f"{k} combination(s) of the planimetric shifts, "
+                         "the rotation about the vertical and the scale (too few planimetric "
+                         "control coordinates)", (float(centre[0]), float(centre[1]), 0.0))]
+
+
+def control_geometry(xyz: np.ndarray, controls: np.ndarray, extent: float | None = None,
+                     line_tol: float = LINE_TOLERANCE,
+                     point_tol: float = POINT_TOLERANCE) -> tuple[Undetermined, ...]:
+    """The datum directions that control at ``xyz`` leaves undetermined.
+
+    The height datum (the shift in z and the two tilts) comes from the height control, the
+    planimetric datum (two shifts, the rotation about the vertical, the scale) from the
+    planimetric control: the coupling of the two through the relief is far too weak to hold a
+    block (an aerial block's relief is a small share of its extent).
+
+    Parameters
+    ----------
+    xyz : (n, 3) float
+        Ground coordinates of the control points, m.
+    controls : (n, 3) bool
+        Which of x, y, z each point controls.
+    extent : float, optional
+        The block's horizontal extent, m (default: the control's own, or 1 m): a spread below
+        ``point_tol`` of it is one point.
+    line_tol : float
+        Height control whose second principal extent (RMS) is below this share of its first
+        lies on a line.
+    point_tol : float
+        Height or planimetric control within this share of ``extent`` of its centre is at one
+        point.
+
+    Returns
+    -------
+    tuple of Undetermined
+        Empty where the control fixes the whole similarity.  Planimetric control on a line
+        fixes the planimetric datum (two points give the rotation and the scale); it is the
+        height control on a line that leaves the roll about it.
+    """
+    xyz = np.asarray(xyz, dtype=float).reshape(-1, 3)
+    controls = np.asarray(controls, dtype=bool).reshape(-1, 3)
+    if extent is None:
+        extent = max(float(np.ptp(xyz[:, :2], axis=0).max()) if xyz.size else 0.0, 1.0)
+    out = _height_datum(xyz[controls[:, 2]], extent, line_tol, point_tol)
+    out += _plan_datum(xyz[:, :2], controls[:, :2], extent, point_tol)
+    return tuple(out)

@@ -1,0 +1,111 @@
+"""What the control's geometry leaves of the datum (postcal.adjustment.control_datum.
+control_geometry): height control on a line leaves the roll about it, at a point both tilts,
+none the height datum; planimetric control at a point leaves the rotation about the vertical
+and the scale; control over an area leaves nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from postcal.adjustment.control_datum import control_geometry
+
+EXTENT = 10_000.0
+FULL = (True, True, True)
+
+
+def _grid(n: int = 4) -> np.ndarray:
+    g = np.linspace(0.0, EXTENT, n)
+    x, y = np.meshgrid(g, g)
+    return np.column_stack([x.ravel() + 500_000.0, y.ravel() + 5_200_000.0,
+                            np.full(x.size, 400.0)])
+
+
+def _kinds(result) -> list[str]:
+    return [u.kind for u in result]
+
+
+def test_control_over_an_area_leaves_nothing():
+    xyz = _grid()
+    assert control_geometry(xyz, np.ones_like(xyz, dtype=bool), EXTENT) == ()
+    # planimetric control on a line still fixes the planimetric datum (two points do)
+    plan = np.zeros_like(xyz, dtype=bool)
+    plan[:4, :2] = True  # the first row of the grid: x, y only
+    plan[:, 2] = True  # heights everywhere
+    assert control_geometry(xyz, plan, EXTENT) == ()
+
+
+@pytest.mark.parametrize("azimuth", [0.0, 35.0, 90.0, 145.0])
+def test_height_control_on_a_line_leaves_the_roll_about_it(azimuth):
+    """Six points along one edge (the strip ends of issue 29, R01), 3 m of scatter across the
+    line over 10 km: one undetermined direction, the roll, about an axis along the line through
+    a point on it."""
+    rng = np.random.default_rng(1)
+    a = np.radians(azimuth)
+    u = np.array([np.sin(a), np.cos(a)])
+    t = np.linspace(0.0, EXTENT, 6)
+    across = rng.normal(0.0, 3.0, t.size)
+    xy = np.array([500_000.0, 5_200_000.0]) + t[:, None] * u + across[:, None] * [u[1], -u[0]]
+    xyz = np.column_stack([xy, 380.0 + rng.normal(0, 10, t.size)])
+    (roll,) = control_geometry(xyz, np.ones_like(xyz, dtype=bool), EXTENT)
+    assert roll.kind == "roll" and roll.dimensions == 1 and "roll" in roll.what
+    d = np.array(roll.direction)
+    assert abs(abs(d[:2] @ u) - 1.0) < 1e-4 and d[2] == 0.0
+    # the point lies on the line: its distance across it is the scatter's mean
+    p = np.array(roll.point[:2]) - xy[0]
+    assert abs(p @ [u[1], -u[0]] - across.mean() + across[0]) < 1e-6
+    assert f"azimuth {azimuth % 180:.1f} deg" in roll.what
+
+
+def test_height_control_at_one_point_leaves_both_tilts_and_none_the_height_datum():
+    xyz = _grid()
+    controls = np.ones_like(xyz, dtype=bool)
+    controls[1:, 2] = False  # one height
+    (tilts,) = control_geometry(xyz, controls, EXTENT)
+    assert tilts.kind == "tilts" and tilts.dimensions == 2
+    assert tilts.point == pytest.approx(tuple(xyz[0]))
+    controls[:, 2] = False
+    (height,) = control_geometry(xyz, controls, EXTENT)
+    assert height.kind == "height" and height.dimensions == 3 and height.point is None
+
+
+def test_planimetric_control_at_one_point_or_none():
+    xyz = _grid()
+    controls = np.zeros_like(xyz, dtype=bool)
+    controls[:, 2] = True
+    controls[5, :2] = True
+    (rs,) = control_geometry(xyz, controls, EXTENT)
+    assert rs.kind == "rotation_scale" and rs.dimensions == 2 and rs.direction == (0.0, 0.0, 1.0)
+    assert rs.point[:2] == pytest.approx(tuple(xyz[5, :2]))
+    controls[6, :2] = True  # a second point: determined
+    assert control_geometry(xyz, controls, EXTENT) == ()
+    controls[:, :2] = False
+    (plan,) = control_geometry(xyz, controls, EXTENT)
+    assert plan.kind == "plan" and plan.dimensions == 4
+
+
+def test_single_coordinates_leave_combinations():
+    """x controlled at two points, y nowhere: the shift in y and one combination of rotation
+    and scale are left (2); a y at a third point fixes one more (1); a y at a fourth point off
+    the diagonal fixes the last, one on the diagonal of the x points does not."""
+    xyz = _grid()
+    controls = np.zeros_like(xyz, dtype=bool)
+    controls[:, 2] = True
+    controls[[0, 15], 0] = True  # x at (0, 0) and (E, E)
+    (left,) = control_geometry(xyz, controls, EXTENT)
+    assert left.kind == "plan_combination" and left.dimensions == 2
+    controls[3, 1] = True  # y at (E, 0)
+    assert control_geometry(xyz, controls, EXTENT)[0].dimensions == 1
+    diagonal = controls.copy()
+    diagonal[12, 1] = True  # y at (0, E): rotation and scale trade off along the diagonal
+    assert control_geometry(xyz, diagonal, EXTENT)[0].dimensions == 1
+    controls[8, 1] = True  # y at (0, 2E/3)
+    assert control_geometry(xyz, controls, EXTENT) == ()
+
+
+def test_both_halves_of_the_datum_are_said_together():
+    """One full control point: both tilts and the rotation and scale, each about it."""
+    xyz = _grid()[:1]
+    got = control_geometry(xyz, np.array([FULL]), EXTENT)
+    assert _kinds(got) == ["tilts", "rotation_scale"]
+    assert all(u.point[:2] == pytest.approx(tuple(xyz[0, :2])) for u in got)
