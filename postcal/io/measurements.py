@@ -17,6 +17,7 @@ from ..core.block import listing
 from ..errors import InputError
 from ..formation.camera import InteriorOrientation, camera_from_mapping
 from ..formation.inputs import Measurements, check_measurements
+from .block import MAX_COORDINATE
 from .configfile import read_yaml
 from .tables import column_ids, column_numbers, read_small_csv, table_lines
 
@@ -78,7 +79,10 @@ def read_centres(src: str | os.PathLike[str] | IO[str]) -> dict[str, np.ndarray]
     table, source = read_small_csv(src, ("photo", "x", "y", "z"), "the centre file has columns "
                                  "photo, x, y, z (approximate projection centres, m)")
     photo = column_ids(table, "photo", source)
-    xyz = np.column_stack([column_numbers(table, c, source, "m") for c in ("x", "y", "z")])
+    # ground coordinates: within those of a block (a value beyond overflows the placement)
+    xyz = np.column_stack([column_numbers(table, c, source, "m", limits=(-MAX_COORDINATE,
+                                                                          MAX_COORDINATE))
+                           for c in ("x", "y", "z")])
     dup = pd.Series(photo).duplicated(keep=False).to_numpy()
     if dup.any():
         raise InputError(f"{source}: line {listing(table_lines(table)[dup])}: photo "
@@ -99,7 +103,9 @@ def read_control_kinds(src: str | os.PathLike[str] | IO[str]) -> tuple[dict[str,
     if bad.any():
         raise InputError(f"{source}: line {listing(table_lines(table)[bad])}: unknown kind "
                          f"{kind[bad][0]!r}; kind is control or check (empty: control)")
-    xyz = np.column_stack([column_numbers(table, c, source, "m") for c in ("x", "y", "z")])
+    xyz = np.column_stack([column_numbers(table, c, source, "m", limits=(-MAX_COORDINATE,
+                                                                          MAX_COORDINATE))
+                           for c in ("x", "y", "z")])
     full = np.ones(len(table), dtype=bool)
     for c in ("sx", "sy", "sz"):
         if c in table:

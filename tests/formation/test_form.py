@@ -453,6 +453,20 @@ def test_malformed_measurements(good, tmp_path, edit, message, where):
     assert "Traceback" not in r.output and "Warning" not in r.output
 
 
+def test_a_centre_beyond_any_coordinate_is_refused(good, tmp_path):
+    """centres.csv with x 9e307 (found by the fuzz campaign: an overflow traceback in the
+    placement): exit 2 naming the file, the line and the limit."""
+    tmp, _ = good
+    lines = (tmp / "centres.csv").read_text().splitlines()
+    f = lines[1].split(",")
+    lines[1] = ",".join([f[0], "9e307", *f[2:]])
+    (tmp_path / "centres.csv").write_text("\n".join(lines) + "\n")
+    r = run("form", tmp / "measurements.csv", "--camera", tmp / "camera.yaml", "--centres",
+            tmp_path / "centres.csv", "-o", tmp_path / "out.csv")
+    assert r.exit_code == 2 and r.output.startswith(f"postcal: error: {tmp_path / 'centres.csv'}: "
+                                                    "line 2: column x is 9e+307, outside"), r.output
+
+
 def test_bad_camera_and_outputs(good, tmp_path):
     tmp, _ = good
     cam = tmp_path / "camera.yaml"
