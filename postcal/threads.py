@@ -58,13 +58,13 @@ def requested(value: int | str | None = None) -> int:
     value came from there.
     """
     if value is None:
-        raw = env_value(ENV)
-        if raw is None:
+        env = env_value(ENV)
+        if env is None:
             return DEFAULT
         try:
-            return requested(raw)
+            return requested(env)
         except ValueError as exc:
-            raise InputError(f"${ENV} is {raw!r}: {exc}; set it to an integer from 0 (all cores) "
+            raise InputError(f"${ENV} is {env!r}: {exc}; set it to an integer from 0 (all cores) "
                              f"to {MAX} or 'auto', or unset it (default {DEFAULT})") from None
     raw = value
     if isinstance(raw, str):

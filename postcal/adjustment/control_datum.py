@@ -233,14 +233,16 @@ def _height_datum(xyz: np.ndarray, extent: float, line_tol: float,
     z = float(np.mean(xyz[:, 2]))
     if sv[0] <= point_tol * extent:
         return [Undetermined("tilts", 2, f"both tilts: all height control at one point "
-                             f"({centre[0]:.1f}, {centre[1]:.1f})", (*map(float, centre), z))]
+                             f"({centre[0]:.1f}, {centre[1]:.1f})",
+                             (float(centre[0]), float(centre[1]), z))]
     if sv[1] <= line_tol * sv[0]:
         u = vt[0] * np.sign(vt[0][np.argmax(np.abs(vt[0]))])
         return [Undetermined("roll", 1, f"the roll about the line of the height control (through "
                              f"({centre[0]:.1f}, {centre[1]:.1f}), azimuth "
                              f"{round(float(np.degrees(np.arctan2(u[0], u[1]))) % 180, 1) % 180:.1f}"
                              " deg)",
-                             (*map(float, centre), z), (float(u[0]), float(u[1]), 0.0))]
+                             (float(centre[0]), float(centre[1]), z),
+                             (float(u[0]), float(u[1]), 0.0))]
     return []
 
 

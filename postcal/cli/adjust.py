@@ -12,8 +12,8 @@ from ..io.outputs import OutputPlan
 from .errors import user_errors
 from .options import (
     config_opt,
-    one_stdin,
     force_opt,
+    one_stdin,
     quiet_opt,
     setup_logging,
     unconverged_opt,

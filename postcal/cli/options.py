@@ -7,8 +7,8 @@ import logging
 import click
 
 from .. import progress
-from ..errors import printable
 from ..core.parameters import parameterisation
+from ..errors import printable
 
 
 def _params(ctx: click.Context, param: click.Parameter,

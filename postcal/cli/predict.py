@@ -17,8 +17,8 @@ from .errors import InputProblem, user_errors
 from .options import (
     check_focal_length,
     config_opt,
-    one_stdin,
     force_opt,
+    one_stdin,
     quiet_opt,
     setup_logging,
     verbose_opt,

@@ -17,9 +17,9 @@ from ..report.text import COMPACT_STRIPS
 from .errors import user_errors
 from .options import (
     config_opt,
-    one_stdin,
     focal_opt,
     force_opt,
+    one_stdin,
     pairs_opt,
     params_opt,
     quiet_opt,

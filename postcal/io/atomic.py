@@ -473,6 +473,7 @@ def no_plan() -> Iterator[None]:
 
 
 
-__all__ = ["PLANS", "TEMPS", "BrokenOutput", "CreatedMeanwhile", "Stager", "Staged", "Writer", "atomic_write", "checked_stdout",
-           "install_handlers", "is_special", "no_plan", "pid_alive", "place", "remove_stale", "remove_temp",
-           "restore_handlers", "silence_stdout", "track_child", "write_direct", "write_error"]
+__all__ = ["PLANS", "TEMPS", "BrokenOutput", "CreatedMeanwhile", "Stager", "Staged", "Writer",
+           "atomic_write", "checked_stdout", "install_handlers", "is_special", "no_plan",
+           "pid_alive", "place", "remove_stale", "remove_temp", "restore_handlers",
+           "silence_stdout", "track_child", "write_direct", "write_error"]
