@@ -240,9 +240,10 @@ def test_control_that_no_similarity_maps_onto_the_block_is_exit_2(sim, tmp_path,
     assert re.search(rf"local_control\.csv: {said}" if name == "swapped" else
                      rf"local_control\.csv: the control does not fit .*{said}", r.output), r.output
     assert not (tmp_path / "out.csv").exists()
-    block, control = _local(sim, tmp_path, lambda x, y: (x, y))  # the same, not transformed
-    r = run(command, block, "--config", sim / "postcal.yaml", "--control", control)
-    assert r.exit_code == 0 and "similarity" not in r.output, r.output
+    if name == "swapped":  # the same in local coordinates, not transformed: solved, no word
+        block, control = _local(sim, tmp_path, lambda x, y: (x, y))
+        r = run(command, block, "--config", sim / "postcal.yaml", "--control", control)
+        assert r.exit_code == 0 and "similarity" not in r.output, r.output
 
 
 def test_fit_similarity_recovers_scale_and_rotation_and_leaves_bad_points_out():
