@@ -14,6 +14,7 @@ from .errors import user_errors
 from .options import (
     config_opt,
     force_opt,
+    one_stdin,
     quiet_opt,
     setup_logging,
     unconverged_opt,
@@ -56,6 +57,7 @@ def adjust_cmd(block: str, control_path: str | None, config_path: str | None, ou
           -o adjusted.csv --points points.csv --report adjust.json
     """
     setup_logging(verbose, quiet)
+    one_stdin(("BLOCK", block), ("--control", control_path))
     with user_errors():
         plan = OutputPlan([("the block file", block), ("the configuration", config_path),
                            ("the control file", control_path)], force)

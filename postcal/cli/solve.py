@@ -20,6 +20,7 @@ from .options import (
     config_opt,
     focal_opt,
     force_opt,
+    one_stdin,
     pairs_opt,
     params_opt,
     quiet_opt,
@@ -81,6 +82,7 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
       cat block.csv | postcal solve - -o - > corrected.csv
     """
     setup_logging(verbose, quiet)
+    one_stdin(("BLOCK", block), ("--control", control_path))
     with user_errors():
         plan = OutputPlan([("the block file", block), ("the configuration", config_path),
                            ("the control file", control_path)], force)

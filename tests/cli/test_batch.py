@@ -8,7 +8,9 @@ import os
 import re
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -116,6 +118,22 @@ def test_missing_or_bad_path_is_a_failure_row_not_an_abort(blocks, tmp_path):
     assert "needs a block.csv" in table.loc[2, "message"]
 
 
+def test_a_block_name_that_is_not_utf8_is_a_block_like_any_other(blocks, tmp_path):
+    """``bl\\xf6ck.csv`` beside a plain block (R07: a traceback in batch/summary.py, no
+    summary.csv, exit 1): both solved, the outputs in a folder of those bytes, the name shown
+    escaped in summary.csv and the printed table."""
+    name = os.fsdecode(b"bl\xf6ck")
+    shutil.copy(blocks / "loose.csv", blocks / f"{name}.csv")
+    out = tmp_path / "out"
+    r = run("batch", blocks / f"{name}.csv", blocks / "loose.csv", "--out", out, "--jobs", 1,
+            "--config", blocks / "stripB" / "postcal.yaml")
+    assert r.exit_code == 0, r.output
+    table = pd.read_csv(out / "summary.csv", encoding="utf-8")
+    assert list(table["block"]) == ["bl\\xf6ck", "loose"] and list(table["status"]) == ["ok", "ok"]
+    assert (out / name / "corrected.csv").is_file() and "bl\\xf6ck" in r.output
+    assert table.loc[0, "sigma0"] == table.loc[1, "sigma0"]
+
+
 def test_name_collision_is_a_usage_error_naming_both_paths(blocks, tmp_path):
     shutil.copy(blocks / "loose.csv", blocks / "stripB.csv")
     r = run("batch", blocks / "stripB", blocks / "stripB.csv", "--out", tmp_path / "o")
@@ -215,6 +233,86 @@ def test_outputs_are_not_overwritten_without_force(blocks, tmp_path):
     assert r.exit_code == 2 and str(out / "stripB") in r.output
     assert run("batch", blocks / "stripB", "--out", out, "--force").exit_code == 0
     assert run("batch", blocks / "stripB", "--out", out, "--resume").exit_code == 0
+
+
+@dataclass(frozen=True)
+class Intruder:
+    """A runner (what a worker calls for a block) beside which another run writes into the
+    block's output folder after the batch started: before the block runs (``before``: a
+    report.json) or while it is solved (``during``: a corrected.csv)."""
+
+    before: frozenset = frozenset()
+    during: frozenset = frozenset()
+
+    def __call__(self, job, out_dir, *args, **kwargs) -> dict:
+        import postcal.batch.run
+
+        folder = Path(out_dir) / job.folder
+        if job.name in self.before:
+            folder.mkdir(exist_ok=True)
+            (folder / "report.json").write_text("the other run's\n")
+        real = postcal.batch.run.solve_action  # the solve action the block is run by
+
+        def solve_and_intrude(*a, **k):
+            solved = real.run(*a, **k)
+            folder.mkdir(exist_ok=True)
+            (folder / "corrected.csv").write_text("the other run's\n")
+            return solved
+
+        if job.name in self.during:
+            postcal.batch.run.solve_action = SimpleNamespace(run=solve_and_intrude)
+        try:
+            return run_one(job, out_dir, *args, **kwargs)
+        finally:
+            postcal.batch.run.solve_action = real
+
+
+def test_batch_holds_its_plan_to_the_end(tmp_path, monkeypatch):
+    """Block folders that another run (a second batch on the same --out) wrote into after the
+    start: never replaced nor removed without --force (R08: the later batch replaced them and
+    exited 0); the block fails naming its folder, the others are written, and the batch exits
+    2 as postcal solve does (docs/cli.md).  With --force they are replaced."""
+    folders = small_blocks(tmp_path / "in", 3)
+    out = tmp_path / "out"
+    monkeypatch.setattr("postcal.batch.run.RUNNER", Intruder(before=frozenset({"b00"}),
+                                                             during=frozenset({"b01"})))
+    args = ("batch", *folders, "--out", out, "--jobs", 1, "--method", "direct", "--config",
+            tmp_path / "in" / "common.yaml")
+    r = run(*args)
+    assert r.exit_code == 2, r.output
+    assert re.search(r"postcal: error: .*out: block b00, b01: another run wrote into their "
+                     r"folders after this batch started", r.output)
+    assert sorted(p.name for p in (out / "b00").iterdir()) == ["report.json"]
+    assert (out / "b00" / "report.json").read_text() == "the other run's\n"
+    assert sorted(p.name for p in (out / "b01").iterdir()) == ["corrected.csv"]
+    assert (out / "b01" / "corrected.csv").read_text() == "the other run's\n"
+    assert (out / "b02" / "job.json").is_file()
+    assert _statuses(out) == {"b00": "failed", "b01": "failed", "b02": "ok"}
+    message = pd.read_csv(out / "summary.csv")["message"]
+    assert str(out / "b00") in message[0] and "--force" in message[0]
+    r = run(*args, "--force")
+    assert r.exit_code == 0, r.output
+    assert (out / "b01" / "job.json").is_file() and (out / "b00" / "corrected.csv").is_file()
+
+
+def test_a_summary_written_meanwhile_is_not_replaced(tmp_path, monkeypatch):
+    """summary.csv that another batch wrote after this one's start: kept, exit 2 naming it."""
+    folders = small_blocks(tmp_path / "in", 1)
+    out = tmp_path / "out"
+    import postcal.cli.batch as cli_batch
+
+    real = cli_batch.run_batch
+
+    def then_another_summary(*a, **k):
+        table = real(*a, **k)
+        (out / "summary.csv").write_text("the other run's\n")
+        return table
+
+    monkeypatch.setattr(cli_batch, "run_batch", then_another_summary)
+    r = run("batch", *folders, "--out", out, "--jobs", 1, "--method", "direct", "--config",
+            tmp_path / "in" / "common.yaml")
+    assert r.exit_code == 2 and "summary.csv: another process created this file" in r.output, r.output
+    assert (out / "summary.csv").read_text() == "the other run's\n"
 
 
 def test_summary_never_overwrites_an_input(blocks, tmp_path):

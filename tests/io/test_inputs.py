@@ -71,6 +71,86 @@ def test_a_nul_byte_in_a_block_file_is_refused_with_its_line(work):
     assert not (work / "o.csv").exists()
 
 
+def _padded(bad: bytes, line: int = 80) -> bytes:
+    """samples/strip/block.csv with a text column that brings it to about 130 KB, ``bad`` in
+    the point id of line ``line`` (past the first 64 KiB, which were all that was checked)."""
+    lines = BLOCK.rstrip(b"\n").split(b"\n")
+    rows = [lines[0] + b",note"] + [r + b"," + b"x" * 1500 for r in lines[1:]]
+    assert len(rows) > line and sum(map(len, rows[:line - 1])) > 1 << 16
+    f = rows[line - 1].split(b",")
+    rows[line - 1] = b",".join(f[:2] + [f[2] + bad] + f[3:])
+    return b"\n".join(rows) + b"\n"
+
+
+@pytest.mark.parametrize("bad, what", [(b"\x00", "the data hold NUL bytes"),
+                                       (b"\xe9", r"not UTF-8 text \(byte 0xe9\)")])
+@pytest.mark.parametrize("stdin", [False, True])
+def test_every_byte_is_checked_whatever_the_chunk(work, bad, what, stdin):
+    """A NUL byte or a byte that is not UTF-8 on line 80, after the first 64 KiB, of a file
+    or of stdin: exit 2 naming line 80 (R04: a NUL from stdin was copied into corrected.csv
+    as a point id; R05: "byte 0xe9 in position 1")."""
+    data = _padded(bad)
+    (work / "block.csv").write_bytes(data)
+    src = "<stdin>" if stdin else re.escape(str(work / "block.csv"))
+    r = run("solve", "-" if stdin else work / "block.csv", "--config", work / "postcal.yaml",
+            "-o", work / "o.csv", input=data if stdin else None)
+    refused(r, rf"{src}: line 80: {what}")
+    assert not (work / "o.csv").exists()
+
+
+def test_a_nul_byte_late_in_a_small_csv_is_refused_with_its_line(work):
+    """control.csv (THE small-CSV reader) with a NUL byte on line 3,000, past 64 KiB."""
+    rows = CONTROL.rstrip(b"\n").split(b"\n")
+    extra = [b"Q%05d,1.0,2.0,3.0,0.05,0.05,0.05" % i for i in range(3000)]
+    extra[2996] = extra[2996].replace(b"Q", b"Q\x00")
+    (work / "control.csv").write_bytes(b"\n".join(rows + extra) + b"\n")
+    refused(run("adjust", work / "block.csv", "--config", work / "postcal.yaml", "--control",
+                work / "control.csv"), r"control.csv: line 3002: the data hold NUL bytes")
+
+
+def test_the_byte_scan_counts_lines_across_chunks(tmp_path):
+    """A character cut by the end of a chunk is one character; a bad byte in a later chunk is
+    named with its line in the file (chunks of 7 bytes)."""
+    from postcal.io.inputcheck import bad_byte, file_bad_byte
+
+    text = "ab\nc\u00e9d\n\u20ac\u20ac\u20ac\nxyz\n".encode()
+    path = tmp_path / "t.txt"
+    path.write_bytes(text)
+    for chunk in (1, 2, 3, 7, 1 << 16):
+        assert file_bad_byte(path, chunk) is None, chunk
+    for pos, byte, kind in ((9, b"\xff", "utf8"), (14, b"\x00", "nul"), (3, b"\xc3", "utf8")):
+        broken = text[:pos] + byte + text[pos:]
+        path.write_bytes(broken)
+        line = broken.count(b"\n", 0, pos) + 1
+        for chunk in (1, 2, 5, 7, 1 << 16):
+            found = file_bad_byte(path, chunk)
+            assert found is not None and (found.kind, found.line) == (kind, line), (pos, chunk, found)
+        assert (bad_byte(broken).kind, bad_byte(broken).line) == (kind, line)
+    path.write_bytes(text[:-6])  # ends inside the third euro sign
+    assert file_bad_byte(path, 4).kind == "utf8" and bad_byte(text[:-6], partial=True) is None
+
+
+def test_a_file_name_that_is_not_utf8_is_read_and_printed_safely(work):
+    """block.csv, control.csv and the outputs named ``bl\\xf6ck...`` (Latin-1 bytes, as an old
+    file system gives them): solved (R06: a UnicodeEncodeError traceback through pyarrow), the
+    outputs written under those bytes, the name shown as ``bl\\xf6ck.csv`` in the summary, the
+    report and the messages."""
+    name = os.fsdecode(b"bl\xf6ck")
+    (work / f"{name}.csv").write_bytes(BLOCK)
+    (work / f"{name}-control.csv").write_bytes(CONTROL)
+    args = ("solve", work / f"{name}.csv", "--config", work / "postcal.yaml", "--control",
+            work / f"{name}-control.csv", "-o", work / f"{name}-out.csv", "--report",
+            work / f"{name}.json")
+    r = run(*args)
+    assert r.exit_code == 0, r.output
+    assert "bl\\xf6ck.csv" in r.output and "\udcf6" not in r.output
+    assert os.path.isfile(os.fsencode(work) + b"/bl\xf6ck-out.csv")
+    report = json.loads((work / f"{name}.json").read_bytes())  # strict UTF-8 JSON
+    assert report["source"].endswith("bl\\xf6ck.csv")
+    refused(run(*args), r"bl\\xf6ck-out.csv: exists already")
+    refused(_solve(work, work / os.fsdecode(b"n\xf6ne.csv")), r"n\\xf6ne.csv: no such file")
+
+
 def test_a_text_correction_column_is_an_error_naming_column_and_line(work):
     lines = BLOCK.decode().splitlines()
     rows = [lines[0] + ",dx,dy,dz"] + [line + ",0.001,0,0" for line in lines[1:]]
@@ -89,6 +169,27 @@ def test_a_text_correction_column_is_an_error_naming_column_and_line(work):
     pc = out["kind"] == "pc"
     assert np.allclose(out.loc[pc, "dx"].to_numpy()[2:], 0.001)  # pc rows: correction 0
     assert out.loc[5, "dx"] == pytest.approx(out.loc[5, "x"] - float(lines[6].split(",")[4]))
+
+
+@pytest.mark.parametrize("cell, what", [
+    ("abc", r"is not a finite number \('abc'\)"), ("NaN", r"is not a finite number \('NaN'\)"),
+    ("inf", r"is not a finite number"), ("-0.003", r"is -0\.003 mm, outside \[1e-06, 1\] mm"),
+    ("0", r"is 0 mm, outside"), ("1e9", r"is 1e\+09 mm, outside")])
+def test_the_image_sd_column_is_checked(work, cell, what):
+    """The documented image_sd column (sd of an image coordinate, mm, written by postcal
+    form): a number within the range of a measurement's sd (1e-6 to 1 mm) or empty; anything else exit 2 naming the
+    file, the line and the column (R12: abc, -0.003, 1e9, NaN were accepted silently)."""
+    lines = BLOCK.decode().splitlines()
+    rows = [lines[0] + ",image_sd"] + [line + ",0.004" for line in lines[1:]]
+    rows[7] = rows[7][:-len("0.004")] + cell  # line 8
+    rows[9] = rows[9][:-len("0.004")]  # line 10: empty, allowed
+    (work / "block.csv").write_text("\n".join(rows) + "\n")
+    refused(_solve(work, None, "-o", work / "o.csv"),
+            rf"{re.escape(str(work / 'block.csv'))}: line 8: column image_sd {what}", "postcal form")
+    rows[7] = rows[7][:-len(cell)] + "0.004"
+    (work / "block.csv").write_text("\n".join(rows) + "\n")
+    r = _solve(work, None, "-o", work / "o.csv")
+    assert r.exit_code == 0, r.output
 
 
 def test_a_fifo_and_a_device_are_named_for_what_they_are(work):
@@ -349,6 +450,32 @@ def test_a_malformed_report_names_the_json_path(report, tmp_path, path, value, w
     f.write_text(json.dumps(doc))
     with pytest.raises(postcal.errors.InputError, match=rf"{f}: {where}"):
         load_report(str(f))
+
+
+@pytest.mark.parametrize("field, value, what", [
+    ("y_nodes", [], r"y_nodes: must have at least 3 elements, not 0"),
+    ("y_nodes", [0.0, 0.0, 0.0], r"y_nodes: are all 0"),
+    ("y_nodes", [90.0, 0.0, -90.0, 45.0, -45.0], r"y_nodes: has 5 elements, \$\.config\.p_field\.rows is 3"),
+    ("focal_length", 0, r"focal_length: must be at least 1\.0, not 0"),
+    ("base", 0, r"base: must be more than 0, not 0"),
+    ("base", -900.0, r"base: must be more than 0"),
+    ("height", 0.0, r"height: is 0 m against a base of"),
+    ("x_node", 0, r"x_node: must be at least 0\.01, not 0"),
+    ("y_nodes", [1e-300, 0.0, -1e-300], r"y_nodes: must be the rows' image y from \+y_n to -y_n"),
+    ("y_nodes", [90.0, 10.0, -90.0], r"y_nodes: must be the rows' image y .*90, 0, -90"),
+    ("x_node", 1e60, r"x_node: must be at most"),
+])
+def test_report_geometry_that_cannot_be_drawn_is_refused(report, tmp_path, field, value, what):
+    """An edited figures.geometry (R09: y_nodes [] gave a ValueError traceback from the figure
+    worker; R10: focal_length 0 or base 0 gave exit 1 "failed numerically
+    (ZeroDivisionError)"): exit 2 naming the file and the field, nothing drawn."""
+    doc = copy.deepcopy(report)
+    doc["figures"]["geometry"][field] = value
+    f = tmp_path / "r.json"
+    f.write_text(json.dumps(doc))
+    refused(run("report", f, "--out", tmp_path / "fig"),
+            rf"{re.escape(str(f))}: \$\.figures\.geometry\.{what}")
+    assert not (tmp_path / "fig").exists()
 
 
 def test_a_deeply_nested_report_is_refused(tmp_path, report):
