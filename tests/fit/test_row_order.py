@@ -197,8 +197,8 @@ def test_row_order_does_not_change_the_report(photo_block):
     on the block as simulated, with its strips reversed, and with its models interleaved and
     every model's and the control's rows shuffled: every number of report.json the same to
     1e-9 relative (a parameter's value and t: of its sd; the strips are adjusted together, so
-    their order is the order of the joint system's rounding).  On f4d1806 the probes lay on the rows in file order: sigma0, the
-    image sd and its sd moved by 1-4 % (issue 29, R03)."""
+    their order is the order of the joint system's rounding).  On f4d1806 the probes lay on
+    the rows in file order: sigma0, the image sd and its sd moved by 1-4 % (issue 29, R03)."""
     block, control, cfg = photo_block
     coords = np.array([[float(v) for v in r[-3:]] for r in _rows(block)[1]])
     floor = 2.0 * float(np.spacing(np.abs(coords).max()))  # 2 ulp of the largest coordinate
