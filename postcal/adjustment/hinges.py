@@ -34,6 +34,7 @@ on single blocks.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +44,11 @@ from ..linalg.sparse import Factor
 from .adjust import Observations, initial_state
 from .geometry_checks import COLLINEAR  # one rule for "the shared points lie on a line"
 
-__all__ = ["Hinge", "HeldFactor", "Hold", "find_hinges", "hold_for"]
+__all__ = ["Hinge", "HeldFactor", "Hold", "WINDOW", "find_hinges", "hold_for"]
+
+# a junction's shared points are tested for a line over windows of this many consecutive points
+# (about five models of a strip with one row of sidelap points)
+WINDOW = 11
 
 
 @dataclass(frozen=True)
@@ -83,17 +88,50 @@ def find_hinges(obs: Observations) -> list[Hinge]:
         if child < 0 or len(mine) < 2 or low[child] <= entry[parent[child]]:
             continue  # not a tree edge, one point, or the strips are joined elsewhere as well
         X = state.X[np.asarray(mine)]
-        d = X - X.mean(axis=0)
-        _, sv, vt = np.linalg.svd(d, full_matrices=False)
-        if sv[0] <= 0 or (sv.size > 1 and sv[1] > COLLINEAR * sv[0]):
+        line = _on_a_line(X)
+        if line is None:
             continue
         inside = (entry[strip] >= entry[child]) & (entry[strip] <= leave[child])  # the subtree
-        a, q = vt[0], X.mean(axis=0)
+        q = X.mean(axis=0)
         on_line = np.isin(obs.point, np.asarray(mine)) & ground & inside[obs.model]
         cand = np.unique(obs.model[on_line])
         holder = int(cand[np.argmin(np.linalg.norm(pos[cand] - q, axis=1))])
+        # the direction of the line where the holder is (a long line may bend)
+        a = line(pos[holder])
         out.append(Hinge(parent[child], child, a, q, inside, holder, len(mine)))
     return out
+
+
+def _on_a_line(X: np.ndarray) -> Callable[[np.ndarray], np.ndarray] | None:
+    """Whether the points X (n, 3) lie on one line, straight over every WINDOW consecutive
+    points (the second principal extent within COLLINEAR of the first): a row of tie points
+    that a block's own deformation bends over tens of kilometres is still a hinge, a row
+    across relief is not.  Returns the line's direction near a position, or None."""
+    if X.shape[0] < 2:
+        return None
+    d = X - X.mean(axis=0)
+    _, sv, vt = np.linalg.svd(d, full_matrices=False)
+    if sv[0] <= 0:
+        return None
+    along = d @ vt[0]
+    order = np.argsort(along, kind="stable")
+    starts = np.arange(0, max(X.shape[0] - WINDOW, 0) + 1, max(WINDOW // 2, 1))
+    dirs, mids = [], []
+    for s0 in starts:
+        W = X[order[s0:s0 + WINDOW]]
+        e = W - W.mean(axis=0)
+        _, sw, vw = np.linalg.svd(e, full_matrices=False)
+        if sw[0] <= 0 or (sw.size > 1 and sw[1] > COLLINEAR * sw[0]):
+            return None
+        dirs.append(vw[0] * np.sign(vw[0] @ vt[0]))
+        mids.append(W.mean(axis=0))
+    D, C = np.array(dirs), np.array(mids)
+
+    def direction(p: np.ndarray) -> np.ndarray:
+        out: np.ndarray = D[int(np.argmin(np.linalg.norm(C - p, axis=1)))]
+        return out
+
+    return direction
 
 
 def _strip_pairs(ps: np.ndarray) -> tuple[list[tuple[int, int]], list[list[int]]]:

@@ -75,6 +75,26 @@ def _flat_relief():
         postcal.config_from_mapping(simulation.postcal_yaml(spec)), sim
 
 
+def test_a_row_of_points_bent_by_the_block_is_still_a_hinge():
+    """The shared points of a long junction are tested for a line over windows of a few
+    models: a row that the block's own deformation bends by tens of metres over its length is a
+    hinge; points spread by relief are not."""
+    from postcal.adjustment.hinges import WINDOW, _on_a_line
+
+    x = np.linspace(0, 92_000, 101)
+    bent = np.column_stack([x, 1e-5 * x, 36.0 * np.sin(np.pi * x / 92_000)])  # 36 m of bow
+    assert _on_a_line(bent) is not None
+    # one window straight, as a whole not: a global test would have refused it
+    d = bent - bent.mean(axis=0)
+    sv = np.linalg.svd(d, compute_uv=False)
+    assert sv[1] > 1e-3 * sv[0]
+    rng = np.random.default_rng(1)
+    relief = bent.copy()
+    relief[:, 2] = rng.normal(0, 30.0, x.size)  # the heights of 30 m of relief
+    assert _on_a_line(relief) is None
+    assert _on_a_line(bent[:WINDOW - 3]) is not None  # a short junction: one window
+
+
 def test_the_held_solve_keeps_every_roll_exactly(flat_12x8):
     """Every step of the free datum keeps each holder's roll about its line: a^T dw_k = 0 to
     1e-8 of the step's largest turn (the conditions of the old formula, S^-1 from the factor of
