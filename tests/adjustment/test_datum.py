@@ -82,7 +82,7 @@ def test_a_row_of_points_bent_by_the_block_is_still_a_hinge():
     from postcal.adjustment.hinges import WINDOW, _on_a_line
 
     x = np.linspace(0, 92_000, 101)
-    bent = np.column_stack([x, 1e-5 * x, 36.0 * np.sin(np.pi * x / 92_000)])  # 36 m of bow
+    bent = np.column_stack([x, 1e-5 * x, 120.0 * np.sin(np.pi * x / 92_000)])  # 120 m of bow
     assert _on_a_line(bent) is not None
     # one window straight, as a whole not: a global test would have refused it
     d = bent - bent.mean(axis=0)
