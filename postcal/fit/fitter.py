@@ -23,7 +23,7 @@ from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
-from ..results.messages import Diagnostic
+from ..results.messages import Diagnostic, Note
 from ..results.records import Blunder, ComponentsRecord, Reliability
 from ..stats.normals import Normals, normals
 from ..stats.snooping import snoop
@@ -249,6 +249,7 @@ class Findings:
     unconverged: tuple[str, ...] = ()  # the adjustments that did not converge, said
     # what it found unusual (the datum of the control, the control test), in order
     diagnostics: tuple[Diagnostic, ...] = ()
+    notes: tuple[Note, ...] = ()  # what the report should say of how it solved (the datum held)
 
 
 class Fitter(Protocol):

@@ -23,20 +23,21 @@ from ..adjustment.adjust import (
     warm_state,
 )
 from ..adjustment.geometry_checks import not_converged
+from ..adjustment.hinges import find_hinges
 from ..adjustment.iteration import Iterated, iterate
 from ..adjustment.normals import Reduced
 from ..adjustment.photo_noise import formed_from_photos, photo_noise, photo_normals
 from ..adjustment.result import adjust_result
 from ..adjustment.stochastic import exact_covariances, image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
-from ..core.block import KIND_PC, Block, Control
+from ..core.block import KIND_PC, Block, Control, listing
 from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from ..errors import ComputationError
 from ..linalg.factors import record_adjustment
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
-from ..results.messages import Diagnostic
+from ..results.messages import Diagnostic, Note
 from ..results.records import Blunder, ComponentsRecord
 from ..stats.components import Components, records
 from ..stats.normals import Normals
@@ -343,7 +344,25 @@ class Rigorous:
 
     def findings(self) -> Findings:
         return Findings(tuple(self.blunders), None, self.before, self.components or None,
-                        self.control_tests, tuple(self.unconverged), tuple(self.diagnostics))
+                        self.control_tests, tuple(self.unconverged), tuple(self.diagnostics),
+                        self._hinge_notes())
+
+    def _hinge_notes(self) -> tuple[Note, ...]:
+        """The hinges that the free datum of the block adjustment held, in words."""
+        if self._block_fit is None:
+            return ()
+        obs = self._block_fit[0]
+        hinges = find_hinges(obs)
+        if not hinges:
+            return ()
+        ids = self.block.strip_ids[np.unique(self.block.model_strip[obs.block_models(
+            self.block.row_model)])]
+        far = sorted({str(ids[h.far]) for h in hinges}, key=lambda s: list(map(str, ids)).index(s))
+        return (Note("datum.hinges", f"datum: free, and {len(hinges)} strip junction(s) tied by "
+                     "one line of points each (the roll of the strips beyond it about that line "
+                     "is not determined by the data): each roll held at the block's own "
+                     f"coordinates (strips {listing(far)} beyond their lines); height control "
+                     "on both sides of the junctions ({control}) would determine them"),)
 
     # --- the steps ----------------------------------------------------------------------------
 

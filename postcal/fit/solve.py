@@ -205,7 +205,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         config=config.to_dict(), diagnostics=diagnostics, blunders=blunders,
         reliability=found.reliability, adjustment_before=found.before, adjustment_after=after,
         variance_components=found.components,
-        notes=method_notes(method, control is not None, sols.block)
+        notes=method_notes(method, control is not None, sols.block) + found.notes
         + (Note("flights", describe_flights(flights)),),
         flights=flights, solver=log.record() if method == "rigorous" else None,
         control_tests=found.control_tests, unconverged=found.unconverged)
