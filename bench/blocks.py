@@ -59,7 +59,12 @@ def direct_block(strips: int, per_strip: int, out: Path) -> Path:
     return path
 
 
-def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
+def flat_block(strips: int, per_strip: int, out: Path) -> Path:
+    """:func:`rigorous_block` on flat ground: neighbouring strips share one line of points."""
+    return rigorous_block(strips, per_strip, out, relief=0.0)
+
+
+def rigorous_block(strips: int, per_strip: int, out: Path, relief: float | None = None) -> Path:
     """A block simulated from photos (postcal.simulation, seed 1): block.csv, control.csv and
     postcal.yaml in ``out``.  Returns the block file.
 
@@ -79,6 +84,8 @@ def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
     attitude = spec.flight.attitude_sd if strips * per_strip <= 20_000 else 0.5
     spec = replace(spec, flight=replace(spec.flight, strips=strips, photos=per_strip + 1,
                                         attitude_sd=attitude))
+    if relief is not None:
+        spec = replace(spec, points=replace(spec.points, relief=relief))
     sim = simulation.simulate(spec)
     write_csv(out / "control.csv", sim.control)
     write_yaml(out / "postcal.yaml", simulation.postcal_yaml(spec))
@@ -87,7 +94,8 @@ def rigorous_block(strips: int, per_strip: int, out: Path) -> Path:
 
 
 def make(kind: str, strips: int, per_strip: int, out: Path) -> Path:
-    """The block of ``kind`` ("direct" or "rigorous") in ``out``, made in a separate process.
+    """The block of ``kind`` ("direct", "rigorous" or "flat") in ``out``, made in a separate
+    process.
 
     The benchmark's own process stays small: a child's peak RSS (ru_maxrss) starts from its
     parent's at fork time on Linux, so a parent that had simulated 5,000 models would inflate
@@ -103,4 +111,4 @@ def make(kind: str, strips: int, per_strip: int, out: Path) -> Path:
 
 if __name__ == "__main__":
     kind, strips, per, folder = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
-    (direct_block if kind == "direct" else rigorous_block)(strips, per, folder)
+    {"direct": direct_block, "rigorous": rigorous_block, "flat": flat_block}[kind](strips, per, folder)

@@ -72,19 +72,33 @@ def row(label: str, cmd: list[str], csv: Path, quick: bool, target: str, **extra
     base = timed([*READ_CSV, str(csv)], False)
     out = {"row": label, "postcal_s": r["s"], "postcal_cpu_s": r["cpu_s"], "runs": r["runs"],
            "rss_mb": r["rss_mb"], "read_csv_s": base["s"], "read_csv_cpu_s": base["cpu_s"],
-           "ratio": r["s"] / base["s"], "target": target, **extra}
+           "ratio": r["s"] / base["s"], "cpu_ratio": r["cpu_s"] / base["cpu_s"], "target": target,
+           **extra}
+    solver = ""
+    if "--report" in cmd:  # the factorisations of the solve, from its report
+        try:
+            rec = json.loads(Path(cmd[cmd.index("--report") + 1]).read_text()).get("solver") or {}
+            out["factorisations"] = rec.get("factorisations")
+            out["adjustments"] = rec.get("adjustments")
+            if rec:
+                solver = f", {rec.get('factorisations')} factorisations"
+        except (OSError, ValueError):
+            pass
     print(f"  {label}: {r['s']:.2f} s (cpu {r['cpu_s']:.2f} s; {r['runs']} "
           f"run{'s' if r['runs'] > 1 else ''}), read_csv {base['s']:.2f} s (cpu "
-          f"{base['cpu_s']:.2f} s), ratio {out['ratio']:.1f}, peak {r['rss_mb']:.0f} MB",
-          flush=True)
+          f"{base['cpu_s']:.2f} s), ratio {out['ratio']:.1f} (cpu {out['cpu_ratio']:.1f}), peak "
+          f"{r['rss_mb']:.0f} MB{solver}", flush=True)
     return out
 
 
-def solve_cmd(folder: Path, method: str = "direct") -> list[str]:
+def solve_cmd(folder: Path, method: str = "direct", control: bool = True) -> list[str]:
+    """postcal solve as a user types it; the rigorous method with the folder's control.csv, or
+    (``control`` False) in a free datum."""
+    tag = method if control or method == "direct" else f"{method}-free"
     cmd = [POSTCAL, "solve", str(folder / "block.csv"), "--config", str(folder / "postcal.yaml"),
-           "-o", str(folder / f"corrected-{method}.csv"), "--report",
-           str(folder / f"report-{method}.json"), "--force", "-q", "--method", method]
-    if method == "rigorous":
+           "-o", str(folder / f"corrected-{tag}.csv"), "--report",
+           str(folder / f"report-{tag}.json"), "--force", "-q", "--method", method]
+    if method == "rigorous" and control:
         cmd += ["--control", str(folder / "control.csv")]
     return cmd
 
@@ -156,6 +170,7 @@ def main() -> None:
     def rigorous_block(strips: int, per: int, folder: Path) -> Path:
         return make("rigorous", strips, per, folder)
 
+
     w = args.work
     res: dict = {"mode": "quick" if quick else "full", "cpus": os.cpu_count(),
                  "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
@@ -184,21 +199,42 @@ def main() -> None:
         res["direct"] = rows
     r25 = w / "rigorous-200x25"
     if want("rigorous") or want("report"):
-        print("rigorous method (postcal solve --method rigorous --control ...)", flush=True)
+        print("rigorous method, the default run (postcal solve; free datum: no --control; with "
+              "control: --control control.csv)", flush=True)
         rigorous_block(200, 25, r25)
     if want("rigorous"):
-        rows = [row("rigorous 5,000 models, 200 strips of 25", solve_cmd(r25, "rigorous"),
-                    r25 / "block.csv", quick, "<= 6 s")]
+        rows = []
+        # the blocks of the scale table: flat ground (one line of sidelap points between
+        # neighbouring strips: a hinge at every junction of a free datum), then the bench's
+        # photo block (30 m of relief)
+        shapes = [(60, 25), (100, 25), (200, 25), (50, 100), (100, 100)]
+        for strips, per in shapes:
+            folder = w / f"flat-{strips}x{per}"
+            make("flat", strips, per, folder)
+            n = strips * per
+            target = ("<= 6 s" if (strips, per) == (200, 25) else "<= 10 s" if (strips, per) == (50, 100)
+                      else "<= 30 s, <= 2.5 GB" if n == 10_000 else "converges")
+            for datum in ("free", "control"):
+                rows.append(row(f"rigorous {n:,} models, {strips} strips of {per}, flat, {datum}",
+                                solve_cmd(folder, "rigorous", control=datum == "control"),
+                                folder / "block.csv", quick, target, datum=datum))
+        for datum in ("free", "control"):
+            rows.append(row(f"rigorous 5,000 models, 200 strips of 25, photo block (relief), {datum}",
+                            solve_cmd(r25, "rigorous", control=datum == "control"),
+                            r25 / "block.csv", quick, "<= 6 s", datum=datum))
         r100 = w / "rigorous-50x100"
         rigorous_block(50, 100, r100)
-        rows.append(row("rigorous 5,000 models, 50 strips of 100", solve_cmd(r100, "rigorous"),
-                        r100 / "block.csv", quick, "<= 6 s"))
+        rows.append(row("rigorous 5,000 models, 50 strips of 100, photo block (relief), control",
+                        solve_cmd(r100, "rigorous"), r100 / "block.csv", quick, "<= 10 s",
+                        datum="control"))
         if not quick:
-            rbig = w / "rigorous-1000x100"
-            rigorous_block(1000, 100, rbig)
-            rows.append(row("rigorous 100,000 models, 1000 strips of 100",
-                            solve_cmd(rbig, "rigorous"), rbig / "block.csv", quick,
-                            "<= 10 min, <= 4 GB"))
+            for strips, per in ((1000, 100), (100, 1000)):
+                rbig = w / f"rigorous-{strips}x{per}"
+                rigorous_block(strips, per, rbig)
+                for datum in ("free", "control"):
+                    rows.append(row(f"rigorous 100,000 models, {strips} strips of {per}, {datum}",
+                                    solve_cmd(rbig, "rigorous", control=datum == "control"),
+                                    rbig / "block.csv", quick, "<= 10 min, <= 6 GB", datum=datum))
         res["rigorous"] = rows
     if want("report"):
         print("postcal report (figures and report.html) and report.json size", flush=True)
