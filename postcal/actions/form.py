@@ -1,5 +1,6 @@
 """The form action (``postcal form``): read the image measurements, the camera and the flight
-(strips, approximate centres, or what a COLMAP model says), form the block, write it.
+(strips, approximate centres, or what a reconstruction says: COLMAP binary or text, OpenSfM,
+Bundler, OpenMVG), form the block, write it.
 
 :func:`run` works out the flight from the files given and forms the block
 (:func:`postcal.formation.form.form_block`, its :class:`FormResult` returned); :func:`write_outputs` writes the block,
@@ -17,11 +18,31 @@ from ..errors import InputError
 from ..formation.camera import camera_from_mapping
 from ..formation.form import FormResult, FormSettings, form_block
 from ..formation.inputs import Flight, strips_from_positions
-from ..io.colmap import read_colmap
+from ..io.bundler import read_bundler
+from ..io.colmap import read_colmap_text
+from ..io.colmap_binary import read_colmap_binary
 from ..io.configfile import read_yaml
 from ..io.measurements import read_centres, read_control_kinds, read_measurements, read_strips
+from ..io.openmvg import read_openmvg
+from ..io.opensfm import read_opensfm
+from ..io.sfm import Reconstruction, find_format, to_inputs
 from ..io.writers import write_csv, write_json
 from .solve import PathLike
+
+FORMATS = ("auto", "csv", "colmap", "colmap-bin", "colmap-text", "opensfm", "bundler", "openmvg")
+
+
+def read_reconstruction(fmt: str, files: dict[str, Path]) -> Reconstruction:
+    """The reconstruction of a format of :data:`postcal.io.sfm.FORMATS` from its files."""
+    if fmt == "colmap-bin":
+        return read_colmap_binary(files["cameras.bin"].parent)
+    if fmt == "colmap-text":
+        return read_colmap_text(files["cameras.txt"].parent)
+    if fmt == "opensfm":
+        return read_opensfm(files["reconstruction.json"], files["tracks.csv"])
+    if fmt == "bundler":
+        return read_bundler(files["bundle.out"], files["list.txt"])
+    return read_openmvg(files["sfm_data.json"])
 
 
 class FormUsageError(InputError):
@@ -41,17 +62,21 @@ class FormUsageError(InputError):
 def run(measurements: PathLike, camera: PathLike | None, settings: FormSettings,
         fmt: str = "auto", strips: PathLike | None = None, centres: PathLike | None = None,
         control: PathLike | None = None) -> FormResult:
-    """Read the measurements (a CSV, or a COLMAP text model folder: ``fmt`` ``"colmap"``, or
-    ``"auto"`` and a folder), the camera, the strips or the approximate centres and the control,
-    and form the block.  The files given override what a COLMAP model says."""
+    """Read the measurements (a CSV, or a reconstruction: ``fmt`` one of :data:`FORMATS`,
+    ``"auto"`` tells them apart by their files, :func:`postcal.io.sfm.find_format`), the camera,
+    the strips or the approximate centres and the control, and form the block.  The files given
+    override what a reconstruction says."""
     src = Path(measurements)
-    colmap = fmt == "colmap" or (fmt == "auto" and src.is_dir())
+    if fmt not in FORMATS:
+        raise FormUsageError(f"--format must be one of {', '.join(FORMATS)}, not {fmt!r}")
+    kind, files = find_format(src, fmt)
     cam_data = read_yaml(camera) if camera else None
     source = str(camera or "camera.yaml")
-    if colmap:
+    if kind != "csv":
         # with --strips the strips are not found from the positions (the names need not be in
         # exposure order)
-        meas, cam, flight = read_colmap(src, cam_data, source, find_strips=strips is None)
+        meas, cam, flight = to_inputs(read_reconstruction(kind, files), cam_data, source,
+                                      find_strips=strips is None)
     else:
         if src.is_dir():
             raise FormUsageError(f"{src} is a folder; --format csv needs a file", "MEASUREMENTS")
@@ -72,7 +97,7 @@ def run(measurements: PathLike, camera: PathLike | None, settings: FormSettings,
         else:
             raise FormUsageError("give the strips (--strips strips.csv) or the approximate "
                                  "projection centres (--centres centres.csv)")
-    else:  # COLMAP: the files given override what the model says
+    else:  # a reconstruction: the files given override what it says
         if centre_xyz is not None:
             flight = replace(flight, centres=centre_xyz, up=(0.0, 0.0, 1.0))
         if strip_photos is not None:

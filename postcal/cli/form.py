@@ -14,18 +14,24 @@ from .errors import user_errors
 from .options import force_opt, quiet_opt, setup_logging, verbose_opt
 
 
-@click.command("form", short_help="Form a block.csv from image measurements (CSV or COLMAP).")
+@click.command("form", short_help="Form a block.csv from image measurements (CSV, COLMAP, OpenSfM, "
+                                  "Bundler, OpenMVG).")
 @click.argument("measurements", type=click.Path(exists=False, allow_dash=False))
 @click.option("--camera", "camera_path", type=click.Path(dir_okay=False),
-              help="camera.yaml: focal_length, principal_point [x0, y0], radial [k1, k2, k3], sd "
-                   "(mm); pixel_size (mm) for COLMAP.")
+              help="camera.yaml: focal_length, principal_point [x0, y0], radial [k1, k2, k3], "
+                   "decentering [p1, p2], affinity [b1, b2], sd (mm); pixel_size (mm) for a "
+                   "reconstruction, 'cameras:' for its cameras one by one.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, allow_dash=True), required=True,
               help="The block (block.csv schema, with the pc rows); '-' = stdout.")
-@click.option("--format", "fmt", type=click.Choice(["auto", "csv", "colmap"]), default="auto",
-              show_default=True, help="MEASUREMENTS is a CSV (photo, point, x, y[, sd]) or a "
-                                      "COLMAP text model folder (auto: a folder is COLMAP).")
+@click.option("--format", "fmt", type=click.Choice(list(form.FORMATS)), default="auto",
+              show_default=True,
+              help="MEASUREMENTS is a CSV (photo, point, x, y[, sd]) or a reconstruction: COLMAP "
+                   "(colmap: binary or text, colmap-bin, colmap-text: a folder), OpenSfM "
+                   "(reconstruction.json + tracks.csv), Bundler (bundle.out + list.txt), "
+                   "OpenMVG (sfm_data.json); auto tells them apart by their files.")
 @click.option("--strips", "strips_path", type=click.Path(dir_okay=False),
-              help="strips.csv: strip, photo; each strip's photos in flight order.")
+              help="strips.csv: strip, photo; each strip's photos in flight order (without it "
+                   "a reconstruction's strips follow from its capture times and positions).")
 @click.option("--centres", "centres_path", type=click.Path(dir_okay=False),
               help="centres.csv: photo, x, y, z (m): approximate projection centres; without "
                    "--strips the strips are found from them.")
@@ -65,6 +71,9 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
           --control control.csv
       postcal form measurements.csv --camera camera.yaml --strips strips.csv -o block.csv
       postcal form colmap/sparse/0 --camera camera.yaml -o block.csv --placement chain
+      postcal form odm_project/opensfm --camera camera.yaml -o block.csv
+      postcal form bundle/bundle.out --camera camera.yaml -o block.csv --strips strips.csv
+      postcal form reconstruction/sfm_data.json --camera camera.yaml -o block.csv
     """
     setup_logging(verbose, quiet)
     with user_errors():
@@ -75,15 +84,17 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
         inputs = [("the measurements", measurements), ("the camera file", camera_path),
                   ("the strips file", strips_path), ("the centres file", centres_path),
                   ("the control file", control_path)]
-        if Path(measurements).is_dir():  # a COLMAP model: its files are inputs too
-            inputs += [("a file of the measurements", str(p)) for p in Path(measurements).iterdir()
+        src = Path(measurements)
+        # a reconstruction: the files of its folder are inputs too
+        folder = src if src.is_dir() else src.parent if src.suffix in (".out", ".json") else None
+        if folder is not None:
+            inputs += [("a file of the measurements", str(p)) for p in folder.iterdir()
                        if p.is_file()]
         plan = OutputPlan(inputs, force)
         for option, path in (("-o", output), ("--models", models_path),
                              ("--residuals", residuals_path), ("--report", report_path)):
             plan.add(option, path)
         plan.check()  # every output before any work
-        src = Path(measurements)
         if not src.exists():
             raise click.BadParameter(f"{src}: no such file or folder", param_hint="MEASUREMENTS")
         settings = FormSettings(y_convention=y_convention, alpha=alpha, snooping=not no_snooping,

@@ -3,11 +3,15 @@ tests, intersection and placement, written as a block in the block.csv schema.
 
 For every model (two consecutive photos of a strip, left = earlier exposure):
 
-1. Image coordinates reduced to the principal point and freed of radial distortion::
+1. Image coordinates reduced to the principal point and freed of the affinity, the radial
+   and the decentering distortion of the photo's camera (:mod:`.camera`)::
 
-       x = x_m - x0 - dx,  dx = (x_m - x0) (k1 r^2 + k2 r^4 + k3 r^6)   (same for y; r in mm)
+       x_m - x0 = (1 + b1) x_d + b2 y_d,  y_m - y0 = y_d
+       x_d = x (1 + k1 r^2 + k2 r^4 + k3 r^6) + p1 (r^2 + 2 x^2) + 2 p2 x y   (y alike; r in mm)
 
-   (the distortion is inverted by fixed-point iteration on the undistorted radius).
+   (the distortion is inverted by fixed-point iteration on the undistorted point); with
+   several cameras each photo's coordinates are then scaled to the camera constant of the
+   block's reference camera, x' = x f / f_photo (the same rays).
 2. Both images rotated about their principal points by the angle a of the mean parallax
    vector x_L - x_R, so that image x lies along the base (a start value of kappa; the model
    coordinates do not depend on it).
@@ -52,7 +56,7 @@ import pandas as pd
 from ..core.block import IMAGE_SD_COLUMN, listing
 from ..core.parameters import RO_NAMES
 from ..errors import InputError
-from .camera import InteriorOrientation
+from .camera import InteriorOrientation, PhotoCameras
 from .inputs import Flight, Measurements
 from .placement import bases, place
 from .relative import (
@@ -103,6 +107,7 @@ class FormResult:
     placement: str  # "centres" or "chain"
     alpha: float  # level of the residual test per model
     warnings: tuple[str, ...] = ()
+    cameras: str = ""  # several cameras: each camera, and the camera constant of the block
 
     @property
     def n_formed(self) -> int:
@@ -133,6 +138,7 @@ class FormResult:
             "rejected": [{k: plain(v) for k, v in r.items()}
                          for r in self.rejected.drop(columns="rejected").to_dict(orient="records")],
             "warnings": list(self.warnings),
+            **({"cameras": self.cameras} if self.cameras else {}),
         }
 
     def summary(self) -> str:
@@ -142,6 +148,8 @@ class FormResult:
         lines = [f"formed {self.n_formed} of {len(m)} models in "
                  f"{self.block['strip'].nunique()} strips ({self.placement}), "
                  f"{len(self.block)} rows"]
+        if self.cameras:
+            lines += self.cameras.splitlines()
         if self.sigma0 is not None:
             lines.append(f"RO sigma0 {self.sigma0:.3f}{unit} (pooled; per model "
                          f"{ok['sigma0'].min():.3f} to {ok['sigma0'].max():.3f}{unit}), "
@@ -160,7 +168,7 @@ class FormResult:
         return "\n".join(lines)
 
 
-def form_block(meas: Measurements, camera: InteriorOrientation, flight: Flight,
+def form_block(meas: Measurements, camera: InteriorOrientation | PhotoCameras, flight: Flight,
                settings: FormSettings = FormSettings(),
                control: tuple[dict[str, str], dict[str, np.ndarray]] | None = None) -> FormResult:
     """Relative orientation, residual tests, intersection and placement of every model.
@@ -168,7 +176,8 @@ def form_block(meas: Measurements, camera: InteriorOrientation, flight: Flight,
     Parameters
     ----------
     meas : image measurements (mm, fiducial frame).
-    camera : the interior orientation (f, principal point, radial distortion, default sd).
+    camera : the interior orientation (f, principal point, distortion, affinity, default sd),
+        or each photo's camera (:class:`~postcal.formation.camera.PhotoCameras`).
     flight : the strips (ordered photo lists) and the approximate projection centres, if any.
     settings : Y convention, test level alpha, placement.
     control : ``read_control_kinds`` of control.csv: the kinds (control | check) written to
@@ -201,8 +210,9 @@ def form_block(meas: Measurements, camera: InteriorOrientation, flight: Flight,
     M = len(models)
     k = pts["k"].to_numpy()
     rl, rr_ = pts["row_l"].to_numpy(), pts["row_r"].to_numpy()
-    xy = camera.correct(meas.xy)
-    sd = np.where(np.isnan(meas.sd), camera.sd if camera.sd else np.nan, meas.sd)
+    xy, scale = camera.reduce(meas.photo, meas.xy)
+    # an sd of the photo's own image scale, at the block's camera constant
+    sd = np.where(np.isnan(meas.sd), camera.default_sd(meas.photo), meas.sd) * scale
     known = np.isfinite(sd)
     if known.any() and not known.all():
         rows = np.flatnonzero(~known)
@@ -285,4 +295,5 @@ def form_block(meas: Measurements, camera: InteriorOrientation, flight: Flight,
     by_id = dict(zip(models["model"].to_numpy()[model_sd.index.to_numpy()], model_sd.to_numpy()))
     block = block.assign(**{IMAGE_SD_COLUMN: block["model"].map(by_id).to_numpy(dtype=float)})
     return FormResult(block, table_models, residuals, sigma0, a_priori, placement,
-                      settings.alpha, tuple(warns))
+                      settings.alpha, tuple(warns),
+                      camera.summary() if isinstance(camera, PhotoCameras) else "")

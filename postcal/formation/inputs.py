@@ -2,7 +2,8 @@
 measurements and their checks, the flight (strips as ordered photo lists, approximate
 projection centres), the strips found from the centres, and the settings.
 
-Reading them from files is :mod:`postcal.io.measurements` (CSV) and :mod:`postcal.io.colmap`.
+Reading them from files is :mod:`postcal.io.measurements` (CSV) and the readers of
+reconstructions (:mod:`postcal.io.sfm` and the modules it names).
 """
 
 from __future__ import annotations
@@ -27,11 +28,12 @@ class Measurements:
     xy: np.ndarray  # (n, 2) image coordinates in the fiducial frame, mm
     sd: np.ndarray  # (n,) sd of x and of y, mm; NaN: the camera's sd
     line: np.ndarray  # (n,) line of the file of each row (for messages)
+    record: str = "line"  # what ``line`` counts: "line", or the record of a binary file
 
     def describe(self, rows: np.ndarray) -> str:
         rows = np.asarray(rows)
-        return listing(f"line {self.line[r]} (photo {self.photo[r]}, point {self.point[r]})"
-                        for r in rows)
+        return listing(f"{self.record} {self.line[r]} (photo {self.photo[r]}, point "
+                       f"{self.point[r]})" for r in rows)
 
 
 def check_measurements(meas: Measurements) -> None:
@@ -73,15 +75,25 @@ class Flight:
 
 
 def strips_from_positions(centres: dict[str, np.ndarray], source: str,
-                          jump: float = 1.6, turn: float = 30.0) -> tuple[tuple[str, tuple[str, ...]], ...]:
-    """Strips from the approximate projection centres, the photos in the natural order of their
-    ids (the exposure order: IMG_9 before IMG_10).
+                          jump: float = 1.6, turn: float = 30.0,
+                          times: dict[str, float] | None = None
+                          ) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """Strips from the approximate projection centres, the photos in the exposure order: that
+    of the capture ``times`` (s) where every photo has one, else the natural order of their ids
+    (IMG_9 before IMG_10).
 
     A new strip starts where the step to the next photo is longer than ``jump`` times the median
-    step, or turns by more than ``turn`` degrees from the direction of the strip so far.  The
-    flight direction of each strip is decided later from the images (image x along the flight).
+    step, or turns by more than ``turn`` degrees from the direction of the strip so far, or
+    (with times) where the time to the next photo is longer than ``jump`` times the median
+    interval: the turn between two flight lines.  Without times the flight direction of each
+    strip is decided later from the images (image x along the flight); with times it is the
+    order of the times.
     """
-    ids = sorted(centres, key=lambda p: (natural_key(p), p))
+    if times is not None and set(centres) <= set(times):
+        ids = sorted(centres, key=lambda p: (times[p], natural_key(p), p))
+    else:
+        ids = sorted(centres, key=lambda p: (natural_key(p), p))
+        times = None
     if len(ids) < 3:
         raise InputError(f"{source}: {len(ids)} photos with a position; a strip needs at least 3")
     C = np.array([centres[p] for p in ids])
@@ -91,10 +103,15 @@ def strips_from_positions(centres: dict[str, np.ndarray], source: str,
     if not med > 0:
         raise InputError(f"{source}: the photos have the same position; give approximate "
                          "projection centres, or a strip file")
+    pause = np.zeros(len(ids) - 1, dtype=bool)
+    if times is not None:
+        dt = np.diff([times[p] for p in ids])
+        typical = float(np.median(dt))
+        pause = dt > jump * typical if typical > 0 else pause
     strips: list[list[int]] = [[0]]
     for i in range(len(ids) - 1):
         cur = strips[-1]
-        ok = length[i] <= jump * med
+        ok = length[i] <= jump * med and not pause[i]
         if ok and len(cur) >= 2:
             u = C[cur[-1]] - C[cur[0]]
             cos = float(step[i] @ u) / (length[i] * np.linalg.norm(u))

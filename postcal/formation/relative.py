@@ -19,7 +19,7 @@ from ..errors import InputError
 from ..stats.distributions import baarda_delta0, normal_critical
 from ..stats.snooping import BETA0, minimal_detectable_blunder
 from . import orientation
-from .camera import InteriorOrientation
+from .camera import InteriorOrientation, PhotoCameras
 from .inputs import Flight, Measurements
 
 log = logging.getLogger("postcal")
@@ -73,13 +73,14 @@ def rotate(xy: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.column_stack([c * xy[:, 0] + s * xy[:, 1], -s * xy[:, 0] + c * xy[:, 1]])
 
 
-def orient_strips(meas: Measurements, flight: Flight, camera: InteriorOrientation) -> Flight:
+def orient_strips(meas: Measurements, flight: Flight,
+                  camera: InteriorOrientation | PhotoCameras) -> Flight:
     """Inferred strips: reverse a strip whose images say it was flown the other way (image x
     along the flight: the common points lie at +x in the earlier photo)."""
     if not flight.inferred:
         return flight
     models, pts = model_pairs(meas, flight)
-    xy = camera.correct(meas.xy)
+    xy = camera.reduce(meas.photo, meas.xy)[0]
     a = parallax_rotation(xy[pts["row_l"]], xy[pts["row_r"]], pts["k"].to_numpy(), len(models))
     forward = np.cos(a)
     out = []

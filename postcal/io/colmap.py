@@ -1,39 +1,95 @@
 """Reader of a COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``) for
-``postcal form``.
+``postcal form``, and COLMAP's camera models, which the binary reader (:mod:`.colmap_binary`)
+shares.
 
-Mapping (see docs/form.md):
+The layout is COLMAP's documentation of its output format (doc/format.rst, "Output Format") and
+its writer (src/colmap/scene/reconstruction_io_text.cc):
 
-- ``cameras.txt`` ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS``: models SIMPLE_PINHOLE (f, cx, cy),
-  PINHOLE (fx, fy, cx, cy; fx = fy needed), SIMPLE_RADIAL (f, cx, cy, k), RADIAL
-  (f, cx, cy, k1, k2), OPENCV (fx, fy, cx, cy, k1, k2, p1, p2; p1 = p2 = 0 needed).  In mm
-  with the pixel size s (camera file): focal length f s; principal point (0, 0) (the image
-  coordinates are reduced to cx, cy); radial k1 / (f s)^2, k2 / (f s)^4 (COLMAP's coefficients
-  act on the normalised radius r / f).
+- ``cameras.txt`` ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS``: the parameters in the order of the
+  model (:data:`MODELS`, src/colmap/sensor/models.h).  SIMPLE_PINHOLE (f, cx, cy), PINHOLE
+  (fx, fy, cx, cy), SIMPLE_RADIAL (f, cx, cy, k), RADIAL (f, cx, cy, k1, k2), OPENCV (fx, fy,
+  cx, cy, k1, k2, p1, p2) and FULL_OPENCV with k4 = k5 = k6 = 0 are OpenCV's model
+  (:func:`postcal.formation.camera.opencv_camera`); the fisheye, FOV, division, EUCM and
+  equirectangular models are refused with the reason.
 - ``images.txt``, two lines per image: ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` then
-  ``X Y POINT3D_ID`` triples.  Photo id: NAME without its extension.  Image measurement of
-  every triple with POINT3D_ID >= 0: x = (X - cx) s, y = -(Y - cy) s in mm (COLMAP's y points
-  down, the photogrammetric y up).  Approximate projection centre C = -R^T t, R the rotation
-  of the unit quaternion (QW, QX, QY, QZ) (world to camera); ground up: the mean viewing
-  direction reversed, -mean(R^T e_z).
+  ``X Y POINT3D_ID`` triples.  Photo id: NAME without its extension.  The pose is world to
+  camera, R of the Hamilton unit quaternion (QW, QX, QY, QZ), the camera's x right, y down, z
+  forward; the projection centre C = -R^T t.  Every triple with POINT3D_ID >= 0 is an
+  observation in pixels (the upper left image corner at (0, 0)).
 - ``points3D.txt`` ``POINT3D_ID X Y Z R G B ERROR TRACK``: the point ids; every POINT3D_ID of
   images.txt must be one of them.  Point id in block.csv: the POINT3D_ID.
 """
 
 from __future__ import annotations
 
-import os
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from ..core.block import listing
 from ..errors import InputError
-from ..formation.camera import InteriorOrientation, camera_from_mapping, camera_range
-from ..formation.inputs import Flight, Measurements, check_measurements, strips_from_positions
+from .sfm import PixelCamera, Reconstruction, finite, photo_id, read_text
 
-SUPPORTED = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
+FISHEYE = ("a fisheye model: its image radius grows with the angle of the ray (equidistant, "
+           "r = f theta), where postcal's camera is central perspective (r = f tan theta); "
+           "undistort the images in COLMAP (colmap image_undistorter) and form the undistorted "
+           "model")
+# COLMAP's camera models: id -> (name, number of parameters, why refused or "")
+MODELS: dict[int, tuple[str, int, str]] = {
+    0: ("SIMPLE_PINHOLE", 3, ""), 1: ("PINHOLE", 4, ""), 2: ("SIMPLE_RADIAL", 4, ""),
+    3: ("RADIAL", 5, ""), 4: ("OPENCV", 8, ""), 5: ("OPENCV_FISHEYE", 8, FISHEYE),
+    6: ("FULL_OPENCV", 12, ""),
+    7: ("FOV", 5, "the FOV model's distortion is an arctangent of the radius, not a polynomial; "
+                  "undistort the images in COLMAP"),
+    8: ("SIMPLE_RADIAL_FISHEYE", 4, FISHEYE), 9: ("RADIAL_FISHEYE", 5, FISHEYE),
+    10: ("THIN_PRISM_FISHEYE", 12, FISHEYE), 11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16, FISHEYE),
+    12: ("SIMPLE_DIVISION", 4, "the division model divides the distorted radius "
+                               "(r = r_d / (1 + k r_d^2)), where postcal's polynomial distorts "
+                               "the true one; undistort the images in COLMAP"),
+    13: ("DIVISION", 5, "the division model divides the distorted radius (r = r_d / (1 + k "
+                        "r_d^2)), where postcal's polynomial distorts the true one; undistort "
+                        "the images in COLMAP"),
+    14: ("SIMPLE_FISHEYE", 3, FISHEYE), 15: ("FISHEYE", 4, FISHEYE),
+    16: ("EUCM", 6, "the enhanced unified camera model is for fisheye and catadioptric images, "
+                    "not central perspective; undistort the images in COLMAP"),
+    17: ("EQUIRECTANGULAR", 2, "a spherical panorama, not a central-perspective photo"),
+}
+BY_NAME = {name: mid for mid, (name, _, _) in MODELS.items()}
+INVALID_POINT = 2 ** 64 - 1  # kInvalidPoint3DId, written -1 in the text files
+
+
+def pixel_camera(cid: str, model: str, params: np.ndarray, where: str) -> PixelCamera:
+    """A COLMAP camera (its model's name and parameters, px) as OpenCV's model."""
+    name, count, refused = MODELS[BY_NAME[model]]
+    if refused:
+        return PixelCamera(cid, name, where, refused=refused)
+    if params.size != count:
+        raise InputError(f"{where}: {name} has {count} parameters, found {params.size}")
+    p = [float(v) for v in params]
+    if name in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        f, cx, cy = p[:3]
+        k = (p[3:] + [0.0, 0.0])[:2]
+        return PixelCamera(cid, name, where, f, f, cx, cy, (k[0], k[1], 0.0))
+    fx, fy, cx, cy = p[:4]
+    if name == "PINHOLE":
+        return PixelCamera(cid, name, where, fx, fy, cx, cy)
+    k1, k2, p1, p2 = p[4:8]
+    k3 = p[8] if name == "FULL_OPENCV" else 0.0
+    if name == "FULL_OPENCV" and any(p[9:12]):
+        return PixelCamera(cid, name, where, refused=(
+            "its rational radial distortion (k4, k5, k6 not 0) is not a polynomial of the "
+            "radius as postcal's k1..k3; calibrate with OPENCV or undistort the images in COLMAP"))
+    return PixelCamera(cid, name, where, fx, fy, cx, cy, (k1, k2, k3), (p1, p2))
+
+
+def quaternion_rotation(q: np.ndarray) -> np.ndarray:
+    """The rotation of the Hamilton quaternion (w, x, y, z) of any non-zero magnitude (scaled
+    first: no overflow or underflow of the squares, a quaternion of 1e160)."""
+    scaled = q / np.abs(q).max()
+    w, x, y, z = scaled / np.linalg.norm(scaled)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _lines(path: Path) -> list[tuple[int, str]]:
@@ -41,14 +97,7 @@ def _lines(path: Path) -> list[tuple[int, str]]:
     if not path.is_file():
         raise InputError(f"{path}: no such file; a COLMAP text model is a folder with "
                          "cameras.txt, images.txt and points3D.txt (File > Export model as text)")
-    try:
-        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is not part of line 1
-    except UnicodeDecodeError as exc:
-        raise InputError(f"{path}: not UTF-8 text: {exc}") from None
-    if "\x00" in text:
-        line = text.count("\n", 0, text.index("\x00")) + 1
-        raise InputError(f"{path}: line {line}: the file holds a NUL byte: a binary file, not "
-                         "COLMAP's text export")
+    text = read_text(path, "COLMAP's text export")
     return [(i + 1, line.rstrip("\r")) for i, line in enumerate(text.split("\n"))
             if not line.lstrip().startswith("#")]
 
@@ -60,9 +109,7 @@ def _floats(fields: list[str], path: Path, line: int, what: str) -> np.ndarray:
         raise InputError(f"{path}: line {line}: {what} must be numbers, found "
                          f"{' '.join(fields)[:80]!r}; the file must be COLMAP's text export"
                          ) from None
-    if not np.isfinite(values).all():
-        raise InputError(f"{path}: line {line}: {what} must be finite numbers")
-    return values
+    return finite(values, f"{path}: line {line}", what)
 
 
 def _int(text: str, path: Path, line: int, what: str) -> int:
@@ -73,9 +120,9 @@ def _int(text: str, path: Path, line: int, what: str) -> int:
                          "the file must be COLMAP's text export") from None
 
 
-def read_cameras(path: Path, pixel_size: float) -> dict[int, tuple[InteriorOrientation, np.ndarray]]:
-    """Camera id -> (InteriorOrientation in mm, principal point (cx, cy) in pixels)."""
-    out = {}
+def read_cameras(path: Path) -> dict[str, PixelCamera]:
+    """Camera id -> camera (px)."""
+    out: dict[str, PixelCamera] = {}
     for line, text in _lines(path):
         f = text.split()
         if not f:
@@ -83,55 +130,19 @@ def read_cameras(path: Path, pixel_size: float) -> dict[int, tuple[InteriorOrien
         if len(f) < 4:
             raise InputError(f"{path}: line {line}: a camera line is CAMERA_ID MODEL WIDTH HEIGHT "
                              f"PARAMS, found {text[:80]!r}")
-        cid, model = _int(f[0], path, line, "CAMERA_ID"), f[1]
-        if model not in SUPPORTED:
-            raise InputError(f"{path}: line {line}: camera model {model} is not supported; "
-                             f"postcal form reads {', '.join(SUPPORTED)} (radial distortion "
-                             "only): undistort the images in COLMAP or use a supported model")
-        p = _floats(f[4:], path, line, f"the {model} parameters")
-        if p.size != SUPPORTED[model]:
-            raise InputError(f"{path}: line {line}: {model} has {SUPPORTED[model]} parameters, "
-                             f"found {p.size}")
-        if model in ("PINHOLE", "OPENCV"):
-            fx, fy, cx, cy = p[:4]
-            if abs(fx - fy) > 1e-6 * fx:
-                raise InputError(f"{path}: line {line}: fx {fx} differs from fy {fy}; postcal "
-                                 "form needs square pixels (one focal length)")
-            fpx, k = fx, p[4:6] if model == "OPENCV" else np.zeros(2)
-            if model == "OPENCV" and np.any(p[6:8] != 0):
-                raise InputError(f"{path}: line {line}: tangential distortion p1, p2 is not "
-                                 "supported; undistort the images or use a radial model")
-        else:
-            fpx, cx, cy = p[:3]
-            k = np.append(p[3:], np.zeros(2))[:2]
-        if not fpx > 0:
-            raise InputError(f"{path}: line {line}: the focal length must be positive")
-        fmm = fpx * pixel_size
-        lo, hi = camera_range("focal_length")
-        if not lo <= fmm <= hi:
-            raise InputError(f"{path}: line {line}: the focal length {fpx:g} px times the pixel "
-                             f"size {pixel_size:g} mm is {fmm:g} mm, outside {lo:g} to {hi:g} mm; "
-                             "check pixel_size (mm) in the camera file")
-        cam = InteriorOrientation(str(path), float(fmm), (0.0, 0.0),
-                     (float(k[0] / fmm ** 2), float(k[1] / fmm ** 4), 0.0), None, pixel_size)
-        out[cid] = (cam, np.array([cx, cy]))
+        cid, model = str(_int(f[0], path, line, "CAMERA_ID")), f[1]
+        if model not in BY_NAME:
+            raise InputError(f"{path}: line {line}: camera model {model} is not a COLMAP camera "
+                             f"model; COLMAP has {', '.join(BY_NAME)}")
+        if cid in out:
+            raise InputError(f"{path}: line {line}: CAMERA_ID {cid} is also on "
+                             f"{out[cid].where.rsplit(': ', 1)[-1]}; each camera is listed once")
+        refused = MODELS[BY_NAME[model]][2]
+        params = np.zeros(0) if refused else _floats(f[4:], path, line, f"the {model} parameters")
+        out[cid] = pixel_camera(cid, model, params, f"{path}: line {line}")
     if not out:
         raise InputError(f"{path}: no camera; the file must be COLMAP's text export")
     return out
-
-
-def _unit(q: np.ndarray) -> np.ndarray:
-    """``q / |q|`` without overflow or underflow of the squares (a quaternion of 1e160)."""
-    scaled = q / np.abs(q).max()
-    out: np.ndarray = scaled / np.linalg.norm(scaled)
-    return out
-
-
-def _rotation(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = _unit(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def read_points3d(path: Path) -> set[int]:
@@ -151,34 +162,24 @@ def read_points3d(path: Path) -> set[int]:
     return set(ids)
 
 
-def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None = None,
-                camera_source: str = "camera.yaml",
-                find_strips: bool = True) -> tuple[Measurements, InteriorOrientation, Flight]:
-    """Read a COLMAP text model: the measurements (mm), the camera and the approximate
-    projection centres (strips found from them, see :func:`postcal.formation.inputs.strips_from_positions`).
-
-    ``camera`` (the mapping of camera.yaml) gives the pixel size (mm), required, and optionally
-    the sd of an image coordinate (mm) and overrides of focal_length, principal_point and radial
-    (mm) of cameras.txt.  ``find_strips=False``: the strips are given (``--strips``), the
-    flight's strips are left empty.
-    """
+def read_colmap_text(folder: str | Path) -> Reconstruction:
+    """Read a COLMAP text model: its cameras, the poses of its images and the observations of
+    its points (see the module docstring)."""
     root = Path(folder)
-    if camera is not None and not isinstance(camera, Mapping):
-        raise InputError(f"{camera_source}: the camera file must be a mapping of keys (e.g. "
-                         f"'pixel_size: 0.012'), not {type(camera).__name__} {camera!r:.60}")
-    camera = dict(camera or {})
-    size = camera_from_mapping(camera, camera_source, require_focal=False).pixel_size
-    if size is None:
-        raise InputError(f"{root}: a COLMAP model is in pixels: give the pixel size in mm in the "
-                         "camera file (--camera camera.yaml with 'pixel_size: 0.012')")
-    s = float(size)
-    cams = read_cameras(root / "cameras.txt", s)
+    cams = read_cameras(root / "cameras.txt")
     known_points = read_points3d(root / "points3D.txt")
     path = root / "images.txt"
     lines = _lines(path)
-    names: dict[str, Any]
-    photo, point, xy, row_line, names, centres, views, used_cams = [], [], [], [], {}, {}, [], set()
+    photo: list[str] = []
+    camera_of: list[str] = []
+    rotation: list[np.ndarray] = []
+    centre: list[np.ndarray] = []
+    obs_photo: list[np.ndarray] = []
+    obs_point: list[np.ndarray] = []
+    obs_uv: list[np.ndarray] = []
+    obs_line: list[np.ndarray] = []
     image_ids: dict[int, int] = {}
+    names: dict[str, int] = {}
     i = 0
     while i < len(lines):
         line, text = lines[i]
@@ -196,24 +197,25 @@ def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None
                              "again)")
         image_ids[image_id] = line
         pose = _floats(f[1:8], path, line, "QW QX QY QZ TX TY TZ")
+        name = " ".join(f[9:])
         if not np.abs(pose[:4]).max() > 1e-6:
             raise InputError(f"{path}: line {line}: the quaternion QW QX QY QZ of image "
-                             f"{' '.join(f[9:])} is zero; the file must be COLMAP's text export "
+                             f"{name} is zero; the file must be COLMAP's text export "
                              "of a reconstructed model")
-        cid = _int(f[8], path, line, "CAMERA_ID")
+        cid = str(_int(f[8], path, line, "CAMERA_ID"))
         if cid not in cams:
             raise InputError(f"{path}: line {line}: camera {cid} is not in cameras.txt")
-        used_cams.add(cid)
-        name = " ".join(f[9:])
-        pid = Path(name).stem if Path(name).suffix else name
+        pid = photo_id(name)
         if pid in names:
             raise InputError(f"{path}: line {line}: image {name} has the photo id {pid} of the "
                              f"image on line {names[pid]}; photo ids (names without extension) "
                              "must be unique")
         names[pid] = line
-        R = _rotation(pose[:4])
-        centres[pid] = -R.T @ pose[4:]
-        views.append(R[2])
+        R = quaternion_rotation(pose[:4])
+        photo.append(pid)
+        camera_of.append(cid)
+        rotation.append(R)
+        centre.append(-R.T @ pose[4:])
         pline, ptext = lines[i + 1] if i + 1 < len(lines) else (line + 1, "")
         obs = ptext.split()
         if len(obs) % 3:
@@ -228,27 +230,15 @@ def read_colmap(folder: str | os.PathLike[str], camera: Mapping[str, Any] | None
                 raise InputError(f"{path}: line {pline}: point {listing(unknown)} of image {name} "
                                  "is not in points3D.txt; export the whole model again (the "
                                  "files do not belong together)")
-            cx, cy = cams[cid][1]
-            uv = t[keep, :2]
-            xy.append(np.column_stack([(uv[:, 0] - cx) * s, -(uv[:, 1] - cy) * s]))
-            photo += [pid] * ids.size
-            point += [str(v) for v in ids]
-            row_line += [pline] * ids.size
+            obs_photo.append(np.full(ids.size, len(photo) - 1))
+            obs_point.append(ids.astype(str).astype(object))
+            obs_uv.append(t[keep, :2])
+            obs_line.append(np.full(ids.size, pline))
         i += 2
-    if not names:
+    if not photo:
         raise InputError(f"{path}: no image; the file must be COLMAP's text export")
-    if len(used_cams) > 1:
-        raise InputError(f"{path}: the images use cameras {listing(sorted(used_cams))}; postcal "
-                         "form handles one camera: form each camera's photos separately")
-    cam = camera_from_mapping(camera, camera_source, base=cams[used_cams.pop()][0])
-    meas = Measurements(str(path), np.array(photo, dtype=object), np.array(point, dtype=object),
-                        np.vstack(xy) if xy else np.zeros((0, 2)), np.full(len(photo), np.nan),
-                        np.array(row_line))
-    if not len(photo):
+    if not obs_photo:
         raise InputError(f"{path}: no image point has a 3-D point (POINT3D_ID >= 0)")
-    check_measurements(meas)
-    up = -np.mean(views, axis=0)
-    up /= np.linalg.norm(up)
-    strips = strips_from_positions(centres, f"positions of {path}") if find_strips else ()
-    flight = Flight(f"positions of {path}", strips, centres, tuple(up.tolist()), inferred=True)
-    return meas, cam, flight
+    return Reconstruction(str(path), cams, tuple(photo), tuple(camera_of), np.array(rotation),
+                          np.array(centre), str(path), np.concatenate(obs_photo),
+                          np.concatenate(obs_point), np.vstack(obs_uv), np.concatenate(obs_line))

@@ -491,11 +491,12 @@ def test_bad_colmap(good, tmp_path):
     r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
     assert r.exit_code == 2 and "images.txt: line" in r.output and "point 1 " in r.output
     assert "not in points3D.txt" in r.output
+    pts.write_text("\n".join(lines) + "\n")
     cams = folder / "cameras.txt"
-    cams.write_text("1 FISHEYE 100 100 1 2 3\n")
+    cams.write_text("1 FISHEYE 100 100 1 2 3\n")  # refused by name, with the reason
     r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
     assert r.exit_code == 2 and "cameras.txt: line 1: camera model FISHEYE" in r.output
-    pts.write_text("\n".join(lines) + "\n")
+    assert "is not supported: a fisheye model" in r.output and "undistort" in r.output
     camera_line = cams.read_text()
     cams.write_text("1 SIMPLE_PINHOLE 23000 23000 1e-9 11500 11500\n")  # 1e-11 mm
     r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
@@ -503,7 +504,7 @@ def test_bad_colmap(good, tmp_path):
     assert "outside 1 to 5000 mm; check pixel_size" in r.output
     cams.write_text("1 SIMPLE_RADIAL 23000 23000 15200 11500 11500 1e300\n")
     r = run("form", folder, "--camera", cam, "-o", tmp_path / "b.csv")
-    assert r.exit_code == 2 and "cameras.txt: the radial distortion" in r.output, r.output
+    assert r.exit_code == 2 and "cameras.txt: line 1: the radial distortion" in r.output, r.output
     assert "cannot be removed" in r.output
     cams.write_text("1 SIMPLE_PINHOLE 23000 23000 15200 11500 11500\n")
     images = folder / "images.txt"
