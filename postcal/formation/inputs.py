@@ -90,7 +90,8 @@ def strips_from_positions(centres: dict[str, np.ndarray], source: str,
     order of the times.
     """
     if times is not None and set(centres) <= set(times):
-        ids = sorted(centres, key=lambda p: (times[p], natural_key(p), p))
+        when = times
+        ids = sorted(centres, key=lambda p: (when[p], natural_key(p), p))
     else:
         ids = sorted(centres, key=lambda p: (natural_key(p), p))
         times = None

@@ -107,7 +107,8 @@ def read_points3d_binary(path: Path) -> np.ndarray:
         where = f"record {i + 1}"
         ids[i], track = f.take("<Q24x3x8xQ", where)
         if int(track) * 8 > f.left():
-            raise f.fail(f"{where}: a track of {track} elements, but {f.left()} bytes are left")
+            raise f.fail(f"{where}: a track of {track} elements, but {f.left()} bytes are left: "
+                         "the file is cut short or the length is wrong")
         f.pos += int(track) * 8
     f.end()
     unique, first, counts = np.unique(ids, return_index=True, return_counts=True)
@@ -137,7 +138,8 @@ def read_colmap_binary(folder: str | Path) -> Reconstruction:
     names: dict[str, int] = {}
     for i in range(f.count(73, "images")):
         where = f"record {i + 1}"
-        image_id, *pose_t, cid = f.take("<I7dI", where)
+        record = f.take("<I7dI", where)
+        image_id, pose_t, cid = int(record[0]), record[1:8], int(record[8])
         end = f.data.find(b"\x00", f.pos)
         if end < 0:
             raise f.fail(f"{where}: the image name has no terminating NUL byte: the file is cut "
@@ -151,7 +153,7 @@ def read_colmap_binary(folder: str | Path) -> Reconstruction:
         pose = finite(pose_t, f"{f.path}: {where}", "the pose qw qx qy qz tx ty tz")
         if image_id in image_ids:
             raise f.fail(f"{where}: image_id {image_id} is also in record {image_ids[image_id]}")
-        image_ids[int(image_id)] = i + 1
+        image_ids[image_id] = i + 1
         if not np.abs(pose[:4]).max() > 1e-6:
             raise f.fail(f"{where}: the quaternion qw qx qy qz is zero")
         if str(cid) not in cams:

@@ -82,10 +82,10 @@ class _Pointers:
         if pid == MSB2:
             name = ""
         elif pid & MSB:
-            name = value.get("polymorphic_name")
-            if not isinstance(name, str):
+            given = value.get("polymorphic_name")
+            if not isinstance(given, str):
                 raise InputError(f"{where}: polymorphic_name is missing")
-            self.names[pid & ~MSB] = name
+            name = self.names[pid & ~MSB] = given
         elif pid in self.names:
             name = self.names[pid]
         else:
@@ -174,7 +174,11 @@ def read_openmvg(scene: str | Path) -> Reconstruction:
             raise InputError(f"{where}: rotation must be a rotation matrix, 3 rows of 3 numbers")
         poses[_index(entry["key"], where, "key")] = (R, _numbers(value, "center", where, 3))
     index: dict[int, int] = {}
-    photo, camera_of, rotation, centre, seen = [], [], [], [], {}
+    photo: list[str] = []
+    camera_of: list[str] = []
+    rotation: list[np.ndarray] = []
+    centre: list[np.ndarray] = []
+    seen: dict[str, int] = {}
     for vid, data in views.items():
         pose = data.get("id_pose")
         if pose not in poses:

@@ -158,6 +158,11 @@ def _bundler_files(path: Path) -> dict[str, Path]:
     return {"bundle.out": path, "list.txt": lst}
 
 
+def _a(fmt: str) -> str:
+    name = FORMATS[fmt][0]
+    return ("an " if name[0] in "AEIOU" else "a ") + name
+
+
 def _files(folder: Path, fmt: str) -> dict[str, Path]:
     return {name: folder / name for name in FORMATS[fmt][1]}
 
@@ -192,7 +197,7 @@ def find_format(path: Path, fmt: str = "auto") -> tuple[str, dict[str, Path]]:
             return find_format(path.parent, fmt)
         missing = _missing(files)
         if missing:
-            raise InputError(f"{path}: a {FORMATS[fmt][0]} is read with "
+            raise InputError(f"{path}: {_a(fmt)} is read with "
                              f"{' and '.join(FORMATS[fmt][1])}; missing: {', '.join(missing)}")
         return fmt, files
     if not path.is_dir():
@@ -209,14 +214,14 @@ def find_format(path: Path, fmt: str = "auto") -> tuple[str, dict[str, Path]]:
     if len(complete) == 1:
         return complete[0], _files(path, complete[0])
     if len(complete) > 1:
-        raise InputError(f"{path}: the folder holds a "
-                         + " and a ".join(FORMATS[f][0] for f in complete)
+        raise InputError(f"{path}: the folder holds "
+                         + " and ".join(_a(f) for f in complete)
                          + "; say which to read with --format " + " or ".join(complete))
     partial = [(f, _missing(_files(path, f))) for f in wanted
                if any(p.is_file() for p in _files(path, f).values())]
     if partial:
         f, missing = partial[0]
-        raise InputError(f"{path}: a {FORMATS[f][0]} needs {', '.join(FORMATS[f][1])}; "
+        raise InputError(f"{path}: {_a(f)} needs {', '.join(FORMATS[f][1])}; "
                          f"missing: {', '.join(Path(m).name for m in missing)} (export the "
                          "whole model into one folder)")
     kinds = "; ".join(f"{name}: {', '.join(files)}" for f, (name, files) in FORMATS.items()
@@ -301,5 +306,6 @@ def to_inputs(rec: Reconstruction, camera: Any, camera_source: str, find_strips:
     strips = (strips_from_positions({p: (gnss or centres)[p] for p in photos}, source,
                                     times=dict(times) if times else None)
               if find_strips else ())
-    flight = Flight(source, strips, centres, tuple(float(v) for v in up), inferred=times is None)
+    flight = Flight(source, strips, centres, (float(up[0]), float(up[1]), float(up[2])),
+                    inferred=times is None)
     return meas, block_cameras(cams, of_photo), flight
