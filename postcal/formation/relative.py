@@ -139,6 +139,8 @@ def orient(k: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: float, M: int, var:
     use = active & ok[k]
 
     def solve(sel_models: np.ndarray) -> None:
+        if not sel_models.size:  # no model with enough points: nothing to orient
+            return
         sel = use & np.isin(k, sel_models)
         here, kk = np.unique(k[sel], return_inverse=True)  # the models solved, numbered 0..
         # weights at the unweighted solution (they hardly depend on the angles)

@@ -80,7 +80,7 @@ def read_bundler(bundle: str | Path, image_list: str | Path) -> Reconstruction:
         raise InputError(f"{path}: line 1: {lines[0][:60]!r}, not {HEADER!r}: postcal reads "
                          "Bundler v0.3 files")
     counts = lines[1].split() if len(lines) > 1 else []
-    if len(counts) != 2 or not all(c.isdigit() for c in counts):
+    if len(counts) != 2 or not all(c.isdigit() and len(c) <= 18 for c in counts):
         raise InputError(f"{path}: line 2: the numbers of cameras and points, two whole "
                          f"numbers, not {lines[1][:60] if len(lines) > 1 else ''!r}")
     n_cam, n_pt = int(counts[0]), int(counts[1])

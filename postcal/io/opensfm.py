@@ -135,7 +135,8 @@ def _tracks(path: Path) -> pd.DataFrame:
         raise InputError(f"{path}: no observation; the file must be OpenSfM's tracks.csv")
     table = pd.read_csv(io.StringIO("\n".join(lines[i] for i in used)), sep="\t", header=None,
                         usecols=[0, 1, 3, 4], names=range(n), dtype=str,
-                        keep_default_na=False, quoting=3, skip_blank_lines=False)
+                        keep_default_na=False, quoting=3, skip_blank_lines=False,
+                        lineterminator="\n")  # a CR inside a line is text, not a line end
     table.columns = ["image", "track", "x", "y"]
     table["line"] = used + 1 + skip
     return table

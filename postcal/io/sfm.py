@@ -243,12 +243,13 @@ def _camera(pix: PixelCamera, keys: dict[str, Any], camera_source: str) -> Inter
                          + ")")
     if not (pix.fx > 0 and pix.fy > 0):
         raise InputError(f"{pix.where}: the focal length must be positive")
-    cam = opencv_camera(pix.fx, pix.fy, pix.radial, pix.tangential, size, pix.where)
     lo, hi = camera_range("focal_length")
-    if not lo <= cam.focal_length <= hi:
-        raise InputError(f"{pix.where}: the focal length {pix.fy:g} px times the pixel size "
-                         f"{size:g} mm is {cam.focal_length:g} mm, outside {lo:g} to {hi:g} mm; "
-                         "check pixel_size (mm) in the camera file")
+    for f in (pix.fy, pix.fx):  # fx is fy (1 + b1), |b1| <= 0.1: both in the range
+        if not lo <= f * size <= hi:
+            raise InputError(f"{pix.where}: the focal length {f:g} px times the pixel size "
+                             f"{size:g} mm is {f * size:g} mm, outside {lo:g} to {hi:g} mm; "
+                             "check pixel_size (mm) in the camera file")
+    cam = opencv_camera(pix.fx, pix.fy, pix.radial, pix.tangential, size, pix.where)
     for name, values in (("decentering", cam.decentering), ("affinity", cam.affinity)):
         lo, hi = camera_range(name)
         if not all(lo <= v <= hi for v in values):

@@ -1,7 +1,8 @@
 """Fuzz test: mutants of every input type of every command through the CLI
 in-process: blocks, controls and configurations (solve, adjust), sim.yaml (simulate), report.json
 (report), predict point files (predict polynomial, resection), the camera file, measurement CSV,
-centres and COLMAP files (form).
+centres and COLMAP text files (form), and the reconstructions of form's other readers: COLMAP
+binary, OpenSfM, Bundler, OpenMVG.
 
 Every mutant must end with exit 0, 2 (a message about the input) or 1 (a stated computational
 reason), never a traceback; a failed run writes no output and no temporary; the inputs are
@@ -61,7 +62,7 @@ CONFIG_KEYS = ["camera.focal_length", "p_field.rows", "p_field.x_node", "p_field
                "adjustment.control_sd_xy", "adjustment.max_iterations", "adjustment.tolerance",
                "model.y_convention", "display.angle_unit", "camera.nonsense", "nonsense.key"]
 
-# 2,050 mutants, about a minute: run by `make test-slow` and CI, not by `make test`
+# 2,350 mutants, about a minute and a half: run by `make test-slow` and CI, not by `make test`
 
 
 def _rows(data: bytes) -> list[list[str]]:
@@ -292,7 +293,7 @@ def test_sim_yaml_mutants_never_crash(text):
 # --- every other input type ------------------------------------------------------------------
 # report.json (postcal report), predict point files (predict polynomial, resection), the camera
 # file, measurement CSV and centres of postcal form, and the three files of a COLMAP model.  The
-# counts are shares of POSTCAL_FUZZ_EXAMPLES (default 600: 2,050 mutants in all with the above).
+# counts are shares of POSTCAL_FUZZ_EXAMPLES (default 600: 2,350 mutants in all with the above).
 
 
 HANG_SECONDS = 60  # one mutant that runs longer has hung (they take a fraction of a second)
@@ -629,6 +630,143 @@ def test_form_input_mutants_never_crash(case):
         shutil.rmtree(d, ignore_errors=True)
 
 
+# postcal form: the reconstructions of COLMAP binary, OpenSfM, Bundler, OpenMVG ----------------
+
+SFM_FORMATS = ("colmap-bin", "opensfm", "bundler", "openmvg")
+BINARY_VALUES = [b"\x00" * 8, b"\xff" * 8, (2 ** 32).to_bytes(8, "little"),
+                 (2 ** 63).to_bytes(8, "little"), (1).to_bytes(8, "little"),
+                 np.float64(np.nan).tobytes(), np.float64(np.inf).tobytes(),
+                 np.float64(1e308).tobytes(), np.float64(-0.0).tobytes(), b"\x07\x00\x00\x00"]
+
+
+@functools.cache
+def _sfm_inputs() -> dict[str, dict[str, bytes]]:
+    """1 strip of 3 photos (2 models) in each format, radial and decentering distortion."""
+    from ..io import sfm_writers as W
+
+    b = W.sim_block([W.SimCamera("1", k=(-0.02, 0.003, 0.0), p=(1e-4, -5e-5))], strips=1,
+                    photos=3)
+    d = Path(tempfile.mkdtemp(prefix="postcal-fuzz-"))
+    try:
+        W.write_colmap_binary(b, d / "colmap-bin")
+        W.write_opensfm(b, d / "opensfm", W.flight_times(b))
+        W.write_bundler(b, d / "bundler")
+        W.write_openmvg(b, d / "openmvg")
+        return {f: {p.name: p.read_bytes() for p in (d / f).iterdir()} for f in SFM_FORMATS}
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+@st.composite
+def binary_mutant(draw, data: bytes) -> bytes:
+    """Bytes overwritten by odd values (counts, ids, NaN), flipped, cut, inserted or appended."""
+    raw = bytearray(data)
+    for _ in range(draw(st.integers(1, 2))):
+        how = draw(st.sampled_from(["value", "value", "flip", "cut", "insert", "append"]))
+        pos = draw(st.integers(0, max(len(raw) - 1, 0)))
+        if how == "value":
+            value = draw(st.sampled_from(BINARY_VALUES))
+            raw[pos:pos + len(value)] = value
+        elif how == "flip" and raw:
+            raw[pos] ^= 1 << draw(st.integers(0, 7))
+        elif how == "cut":
+            del raw[pos:]
+        elif how == "insert":
+            raw[pos:pos] = draw(st.sampled_from([b"\x00", b"\xff\xff\xff\xff", b"abc"]))
+        else:
+            raw += draw(st.sampled_from([b"\x00", b"\x00" * 8, b"\n"]))
+    return bytes(raw)
+
+
+@st.composite
+def json_mutant(draw, data: bytes) -> bytes:
+    """A JSON document with values retyped, dropped, lists cut, or its text damaged."""
+    doc = json.loads(data)
+    paths = _json_paths(doc)[1:]
+    for _ in range(draw(st.integers(1, 3))):
+        how = draw(st.sampled_from(["set", "set", "drop", "cut", "text", "nan"]))
+        path = draw(st.sampled_from(paths))
+        parent = doc
+        try:
+            for k in path[:-1]:
+                parent = parent[k]
+            here = parent[path[-1]]
+        except (KeyError, IndexError, TypeError):
+            continue
+        if how == "set":
+            parent[path[-1]] = draw(st.sampled_from(JSON_VALUES + [2 ** 31, 2 ** 32, -2 ** 31,
+                                                                   "S1F001.JPG", "1"]))
+        elif how == "drop" and isinstance(parent, dict):
+            del parent[path[-1]]
+        elif how == "cut" and isinstance(here, list) and here:
+            del here[draw(st.integers(0, len(here) - 1)):]
+    text = json.dumps(doc).encode()
+    if how == "text":
+        pos = draw(st.integers(0, len(text) - 1))
+        text = text[:pos] + draw(st.sampled_from([b"", b"\xff", b"\x00", b"]", b"{", b'"'])) + text[pos + 1:]
+    elif how == "nan":
+        text = text.replace(b"0.", draw(st.sampled_from([b"NaN", b"Infinity"])) + b"0.", 1)
+    return text
+
+
+@st.composite
+def text_mutant(draw, data: bytes, sep: str) -> bytes:
+    """A text file with a field (``sep``-separated), a line or bytes changed."""
+    lines = data.decode().split("\n")
+    for _ in range(draw(st.integers(1, 2))):
+        how = draw(st.sampled_from(["field", "field", "field", "drop", "dup", "bytes", "truncate"]))
+        i = draw(st.integers(0, max(len(lines) - 2, 0)))
+        if how == "field":
+            f = lines[i].split(sep)
+            f[draw(st.integers(0, len(f) - 1))] = draw(st.sampled_from(COLMAP_TOKENS + ["1e9"]))
+            lines[i] = sep.join(f)
+        elif how == "drop" and len(lines) > 2:
+            del lines[i]
+        elif how == "dup":
+            lines.insert(i, lines[i])
+        else:
+            raw = "\n".join(lines).encode("utf-8", "surrogateescape")
+            if how == "truncate":
+                return raw[:draw(st.integers(0, len(raw)))]
+            pos = draw(st.integers(0, len(raw) - 1))
+            return raw[:pos] + draw(st.sampled_from([b"\xff", b"\x00", b"\r", b"\t", b" "])) + raw[pos + 1:]
+    return "\n".join(lines).encode("utf-8", "surrogateescape")
+
+
+@st.composite
+def sfm_case(draw) -> tuple[str, dict[str, Any]]:
+    fmt = draw(st.sampled_from(SFM_FORMATS))
+    files = dict(_sfm_inputs()[fmt])
+    name = draw(st.sampled_from(sorted(files)))
+    if name.endswith(".bin"):
+        files[name] = draw(binary_mutant(files[name]))
+    elif name.endswith(".json"):
+        files[name] = draw(json_mutant(files[name]))
+    else:
+        files[name] = draw(text_mutant(files[name], "\t" if name == "tracks.csv" else " "))
+    return fmt, {"rec": files, "camera.yaml": b"pixel_size: 0.01\nsd: 0.003\n"}
+
+
+@seed(20261227)
+@settings(max_examples=N_MUTANTS // 2, derandomize=True, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck), print_blob=True)
+@given(sfm_case())
+def test_reconstruction_mutants_never_crash(case):
+    _started()
+    fmt, files = case
+    d = _workdir(files)
+    try:
+        r = invoke(["form", str(d / "rec"), "--format", fmt, "--camera", str(d / "camera.yaml"),
+                    "-o", str(d / "block.csv"), "--report", str(d / "f.json"), "--no-snooping",
+                    "--placement", "chain"])
+        _check_run(r, d, files, {"block.csv", "models.csv", "f.json"}, "form reconstruction")
+        if r.exit_code == 0:
+            _finite_csv(d / "block.csv")
+            _strict_json((d / "f.json").read_bytes())
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
 def test_fuzz_figures():
     """Run after the fuzz test: enough mutants, and a mix of outcomes (the time is printed, not
     asserted: a hang is caught per mutant by HANG_SECONDS, and a CPU-time bound would depend on
@@ -640,8 +778,9 @@ def test_fuzz_figures():
     cpu = time.process_time() - STARTED[1]
     print(f"\nfuzz: {total} mutants in {seconds:.1f} s ({cpu:.1f} s CPU): "
           + ", ".join(f"{c} exit {e}: {n}" for (c, e), n in sorted(OUTCOMES.items())))
-    expected = N_MUTANTS + N_MUTANTS // 4 + N_MUTANTS + N_MUTANTS * 2 // 3 + N_MUTANTS // 2
-    assert total >= expected - 150  # (hypothesis may stop early on duplicates): 2,050 by default
-    assert len({c for c, _ in OUTCOMES}) == 9  # every command and input type ran
+    expected = (N_MUTANTS + N_MUTANTS // 4 + N_MUTANTS + N_MUTANTS * 2 // 3 + N_MUTANTS // 2
+                + N_MUTANTS // 2)
+    assert total >= expected - 150  # (hypothesis may stop early on duplicates): 2,350 by default
+    assert len({c for c, _ in OUTCOMES}) == 10  # every command and input type ran
     for command in {c for c, _ in OUTCOMES}:  # every type reaches the computation and the checks
         assert OUTCOMES[(command, 0)] > 0 and OUTCOMES[(command, 2)] > 0, command
