@@ -65,7 +65,7 @@ class InteriorOrientation:
     sd: float | None = key(None, lo=1e-6, hi=1.0, unit="mm")
     pixel_size: float | None = key(None, lo=1e-5, hi=1.0, unit="mm")  # mm per pixel (SfM input only)
     # decentering p1, p2 (mm^-1): x_d += p1 (r^2 + 2 x^2) + 2 p2 x y, y_d += p2 (r^2 + 2 y^2) + 2 p1 x y
-    decentering: tuple[float, float] = key((0.0, 0.0), pad=True, lo=-0.01, hi=0.01, unit="mm^-1")
+    decentering: tuple[float, float] = key((0.0, 0.0), pad=True, lo=-0.05, hi=0.05, unit="mm^-1")
     # affinity b1 and non-orthogonality b2 (no unit): x_m = x_d + b1 x_d + b2 y_d
     affinity: tuple[float, float] = key((0.0, 0.0), pad=True, lo=-0.1, hi=0.1)
 

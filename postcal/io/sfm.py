@@ -226,8 +226,14 @@ def find_format(path: Path, fmt: str = "auto") -> tuple[str, dict[str, Path]]:
                          "whole model into one folder)")
     kinds = "; ".join(f"{name}: {', '.join(files)}" for f, (name, files) in FORMATS.items()
                       if f in wanted)
+    hint = ""
+    if (path / "sfm_data.bin").is_file():
+        hint = ("; OpenMVG's binary sfm_data.bin is not read: convert it with "
+                "openMVG_main_ConvertSfM_DataFormat -i sfm_data.bin -o sfm_data.json")
+    elif any(path.glob("*.out")):
+        hint = f"; for a Bundler file of another name give the file ({next(path.glob('*.out')).name})"
     raise InputError(f"{path}: no reconstruction in the folder; postcal form reads a CSV file "
-                     f"of measurements or a folder with the files of one of: {kinds}")
+                     f"of measurements or a folder with the files of one of: {kinds}{hint}")
 
 
 # --- the inputs of form --------------------------------------------------------------------

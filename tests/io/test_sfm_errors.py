@@ -262,6 +262,8 @@ def test_a_half_present_folder_names_what_is_missing(written, tmp_path, name, dr
 def test_which_format(written, tmp_path):
     (tmp_path / "empty").mkdir()
     _fails(_form(written, tmp_path, "empty"), "no reconstruction in the folder", "sfm_data.json")
+    (tmp_path / "empty" / "sfm_data.bin").write_bytes(b"\0")
+    _fails(_form(written, tmp_path, "empty"), "sfm_data.bin is not read: convert it")
     # both COLMAP models: the binary one (COLMAP's own preference)
     both = tmp_path / "both"
     shutil.copytree(written / "colmap-bin", both)

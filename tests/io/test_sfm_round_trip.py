@@ -156,3 +156,17 @@ def test_colmap_binary_and_text_give_the_same_block(tmp_path):
     assert np.abs(blocks["bin"].to_numpy() - blocks["txt"].to_numpy()).max() < 1e-9
     d12 = np.abs(blocks["bin"].to_numpy() - blocks["txt12"].loc[blocks["bin"].index].to_numpy())
     assert 1e-9 < d12.max() < 1e-4, d12.max()
+
+
+def test_a_strip_file_replaces_the_flight_of_a_reconstruction(tmp_path):
+    """--strips over OpenSfM's capture times: the strips and their order of the file."""
+    b = _block("one", "opensfm")
+    source, _ = _write("opensfm", b, tmp_path / "rec")
+    photos = list(reversed(b.lay.photo_ids[:5]))  # strip 1 against its times
+    pd.DataFrame({"strip": "A", "photo": photos}).to_csv(tmp_path / "strips.csv", index=False)
+    r = run("form", source, "--camera", tmp_path / "camera_opensfm.yaml", "--strips",
+            tmp_path / "strips.csv", "-o", tmp_path / "block.csv")
+    assert r.exit_code == 0, r.output
+    models = pd.read_csv(tmp_path / "models.csv")
+    assert list(models["left"]) == photos[:-1] and list(models["right"]) == photos[1:]
+    assert set(models["strip"]) == {"A"}
