@@ -16,8 +16,9 @@ Projection (the manual): ``P = R X + t``, ``p = -P / P.z``, ``p' = f r(p) p`` wi
 y up; the camera looks down its -z axis, so its frame is the photogrammetric one (x right,
 y up, z back).  In the common form of the readers (x right, y down, z forward) the pose is
 D R with D = diag(1, -1, -1), the observation (x, -y) and the camera OpenCV's with fx = fy = f,
-cx = cy = 0 and k1, k2.  A camera with f <= 100 px is not reconstructed (Bundler writes zeros;
-its own reader takes such a camera as without information) and its views are left out.
+cx = cy = 0 and k1, k2.  A camera with f <= 100 px is not reconstructed (Bundler writes a
+camera it did not add as lines of zeros, and its reader takes f <= 100 as no information, both
+in src/BundleIO.cpp) and its views are left out.
 Every camera is its own; cameras of the same f, k1, k2 are one camera, named by its first
 photo.  Point id in block.csv: the point's index in the file (0-based, as the view list
 counts cameras).

@@ -134,6 +134,8 @@ def read_colmap_binary(folder: str | Path) -> Reconstruction:
     obs_point: list[np.ndarray] = []
     obs_uv: list[np.ndarray] = []
     obs_record: list[np.ndarray] = []
+    obs_id: list[np.ndarray] = []
+    names_of: dict[int, str] = {}
     image_ids: dict[int, int] = {}
     names: dict[str, int] = {}
     for i in range(f.count(73, "images")):
@@ -170,10 +172,6 @@ def read_colmap_binary(folder: str | Path) -> Reconstruction:
         points = points[points["id"] != INVALID_POINT]
         uv = np.column_stack([points["x"], points["y"]])
         finite(uv, f"{f.path}: {where}", "the image coordinates x, y")
-        unknown = np.setdiff1d(points["id"], known)
-        if unknown.size:
-            raise f.fail(f"{where}: point {listing(unknown)} is not in points3D.bin (the files "
-                         "do not belong together)")
         R = quaternion_rotation(pose[:4])
         photo.append(pid)
         camera_of.append(str(cid))
@@ -181,11 +179,20 @@ def read_colmap_binary(folder: str | Path) -> Reconstruction:
         centre.append(-R.T @ pose[4:])
         obs_photo.append(np.full(len(uv), len(photo) - 1))
         obs_point.append(points["id"].astype(str).astype(object))
+        obs_id.append(points["id"])
+        names_of[i + 1] = name
         obs_uv.append(uv)
         obs_record.append(np.full(len(uv), i + 1))
     f.end()
     if not photo:
         raise f.fail("no image")
+    ids = np.concatenate(obs_id)
+    unknown = ~np.isin(ids, known)  # once for the whole file (known is sorted and unique)
+    if unknown.any():
+        rec = np.concatenate(obs_record)[unknown][0]
+        raise f.fail(f"record {rec} (image {names_of[rec]}): point "
+                     f"{listing(np.unique(ids[unknown]))} is not in points3D.bin (the files do "
+                     "not belong together)")
     return Reconstruction(str(f.path), cams, tuple(photo), tuple(camera_of), np.array(rotation),
                           np.array(centre), str(f.path), np.concatenate(obs_photo),
                           np.concatenate(obs_point), np.vstack(obs_uv),

@@ -214,12 +214,20 @@ def read_openmvg(scene: str | Path) -> Reconstruction:
                 raise InputError(f"{where}: observed in view {vid}, which {state}; the "
                                  f"file must be {WHAT}")
             obs_photo.append(index[vid])
-            obs_uv.append(_numbers(o["value"], "x", where, 2))
+            obs_uv.append(o["value"].get("x"))
             obs_point.append(str(key))
             obs_line.append(key)
+    try:  # all at once; a bad one is then found and named
+        uv = np.array(obs_uv, dtype=float).reshape(-1, 2)
+        ok = len(uv) == len(obs_uv) and bool(np.isfinite(uv).all())
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        for x, key in zip(obs_uv, obs_line):
+            _numbers({"x": x}, "x", f"{path}: landmark {key}", 2)
     gnss = {photo[index[v]]: c for v, c in priors.items() if v in index}
     return Reconstruction(str(path), cams, tuple(photo), tuple(camera_of),
                           np.array(rotation).reshape(-1, 3, 3), np.array(centre).reshape(-1, 3),
                           str(path), np.array(obs_photo, dtype=int),
-                          np.array(obs_point, dtype=object), np.array(obs_uv).reshape(-1, 2),
+                          np.array(obs_point, dtype=object), uv,
                           np.array(obs_line, dtype=np.int64), record="landmark", gnss=gnss)
