@@ -115,8 +115,9 @@ def strips_from_positions(centres: dict[str, np.ndarray], source: str,
         ok = length[i] <= jump * med and not pause[i]
         if ok and len(cur) >= 2:
             u = C[cur[-1]] - C[cur[0]]
-            cos = float(step[i] @ u) / (length[i] * np.linalg.norm(u))
-            ok = cos > np.cos(np.radians(turn))
+            with np.errstate(invalid="ignore", divide="ignore"):  # a photo at the same place: NaN
+                cos = np.float64(step[i] @ u) / (length[i] * np.linalg.norm(u))
+            ok = bool(cos > np.cos(np.radians(turn)))
         if ok:
             cur.append(i + 1)
         else:

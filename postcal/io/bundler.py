@@ -33,7 +33,7 @@ import numpy as np
 
 from ..core.block import listing
 from ..errors import InputError
-from .sfm import PixelCamera, Reconstruction, photo_id, read_text
+from .sfm import PixelCamera, Reconstruction, centre_of, is_rotation, photo_id, read_text
 
 log = logging.getLogger("postcal")
 
@@ -100,7 +100,7 @@ def read_bundler(bundle: str | Path, image_list: str | Path) -> Reconstruction:
                        for j in range(3)])
         t = _numbers(lines[at + 3], path, at + 4, 3, f"t of camera {i}")
         registered.append(fk[0] > MIN_FOCAL)
-        if registered[-1] and not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        if registered[-1] and not is_rotation(R):
             raise InputError(f"{path}: line {at + 1}: R of camera {i} is not a rotation matrix; "
                              "the file must be Bundler's bundle.out")
         key = tuple(fk.tolist())
@@ -110,7 +110,7 @@ def read_bundler(bundle: str | Path, image_list: str | Path) -> Reconstruction:
                                           fk[0], fk[0], 0.0, 0.0, (fk[1], fk[2], 0.0))
         camera_of.append(by_params[key])
         rotation.append(D @ R)
-        centre.append(-R.T @ t)
+        centre.append(centre_of(R, t, f"{path}: line {at + 4}") if registered[-1] else np.zeros(3))
     obs_photo, obs_point, obs_uv, obs_line = [], [], [], []
     first = 2 + 5 * n_cam  # 0-based index of the first point line
     for k in range(n_pt):

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..core.block import listing
 from ..errors import InputError
-from .sfm import PixelCamera, Reconstruction, finite, photo_id, read_text
+from .sfm import PixelCamera, Reconstruction, centre_of, finite, photo_id, read_text
 
 FISHEYE = ("a fisheye model: its image radius grows with the angle of the ray (equidistant, "
            "r = f theta), where postcal's camera is central perspective (r = f tan theta); "
@@ -215,7 +215,7 @@ def read_colmap_text(folder: str | Path) -> Reconstruction:
         photo.append(pid)
         camera_of.append(cid)
         rotation.append(R)
-        centre.append(-R.T @ pose[4:])
+        centre.append(centre_of(R, pose[4:], f"{path}: line {line}"))
         pline, ptext = lines[i + 1] if i + 1 < len(lines) else (line + 1, "")
         obs = ptext.split()
         if len(obs) % 3:
@@ -224,7 +224,11 @@ def read_colmap_text(folder: str | Path) -> Reconstruction:
         if obs:
             t = _floats(obs, path, pline, "X Y POINT3D_ID").reshape(-1, 3)
             keep = t[:, 2] >= 0
-            ids = t[keep, 2].astype(np.int64)
+            whole = t[keep, 2]
+            if not ((whole == np.floor(whole)) & (whole < 2.0 ** 63)).all():
+                raise InputError(f"{path}: line {pline}: a POINT3D_ID of image {name} is not a "
+                                 "whole number (or -1); the file must be COLMAP's text export")
+            ids = whole.astype(np.int64)
             unknown = sorted(set(ids.tolist()) - known_points)
             if unknown:
                 raise InputError(f"{path}: line {pline}: point {listing(unknown)} of image {name} "

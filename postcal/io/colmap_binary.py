@@ -34,7 +34,7 @@ import numpy as np
 from ..core.block import listing
 from ..errors import InputError
 from .colmap import INVALID_POINT, MODELS, pixel_camera, quaternion_rotation
-from .sfm import PixelCamera, Reconstruction, finite, photo_id, read_bytes
+from .sfm import PixelCamera, Reconstruction, centre_of, finite, photo_id, read_bytes
 
 POINT2D = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<u8")])  # one 2-D point of images.bin
 
@@ -176,7 +176,7 @@ def read_colmap_binary(folder: str | Path) -> Reconstruction:
         photo.append(pid)
         camera_of.append(str(cid))
         rotation.append(R)
-        centre.append(-R.T @ pose[4:])
+        centre.append(centre_of(R, pose[4:], f"{f.path}: {where}"))
         obs_photo.append(np.full(len(uv), len(photo) - 1))
         obs_point.append(points["id"].astype(str).astype(object))
         obs_id.append(points["id"])

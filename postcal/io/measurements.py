@@ -78,7 +78,9 @@ def read_centres(src: str | os.PathLike[str] | IO[str]) -> dict[str, np.ndarray]
     table, source = read_small_csv(src, ("photo", "x", "y", "z"), "the centre file has columns "
                                  "photo, x, y, z (approximate projection centres, m)")
     photo = column_ids(table, "photo", source)
-    xyz = np.column_stack([column_numbers(table, c, source, "m") for c in ("x", "y", "z")])
+    # a position beyond 1e9 m of the origin is no position (and its steps would overflow)
+    xyz = np.column_stack([column_numbers(table, c, source, "m", limits=(-1e9, 1e9))
+                           for c in ("x", "y", "z")])
     dup = pd.Series(photo).duplicated(keep=False).to_numpy()
     if dup.any():
         raise InputError(f"{source}: line {listing(table_lines(table)[dup])}: photo "

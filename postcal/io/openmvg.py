@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from .sfm import PixelCamera, Reconstruction, finite, load_json, photo_id
+from .sfm import PixelCamera, Reconstruction, finite, is_rotation, load_json, photo_id, position
 
 MSB, MSB2 = 0x80000000, 0x40000000  # cereal's flags of a new id and of the base type
 WHAT = "OpenMVG's sfm_data.json"
@@ -170,7 +170,7 @@ def read_openmvg(scene: str | Path) -> Reconstruction:
         if not isinstance(value, dict):
             raise InputError(f"{where}: a pose must be an object with rotation and center")
         R = finite(value.get("rotation"), where, "rotation (3 x 3 numbers)")
-        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+        if not is_rotation(R):
             raise InputError(f"{where}: rotation must be a rotation matrix, 3 rows of 3 numbers")
         poses[_index(entry["key"], where, "key")] = (R, _numbers(value, "center", where, 3))
     index: dict[int, int] = {}
@@ -196,7 +196,7 @@ def read_openmvg(scene: str | Path) -> Reconstruction:
         photo.append(pid)
         camera_of.append(cid)
         rotation.append(poses[pose][0])
-        centre.append(poses[pose][1])
+        centre.append(position(poses[pose][1], data["where"], "the pose's center"))
     obs_photo, obs_point, obs_uv, obs_line = [], [], [], []
     for i, entry in enumerate(_list(doc, "structure", path)):
         key = _index(entry["key"], f"{path}: structure[{i}]", "key")

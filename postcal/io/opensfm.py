@@ -40,7 +40,7 @@ import pandas as pd
 
 from ..core.rotations import rodrigues
 from ..errors import InputError
-from .sfm import PixelCamera, Reconstruction, finite, load_json, photo_id, read_text
+from .sfm import PixelCamera, Reconstruction, centre_of, finite, load_json, photo_id, position, read_text
 
 log = logging.getLogger("postcal")
 
@@ -177,18 +177,22 @@ def read_opensfm(reconstruction: str | Path, tracks: str | Path) -> Reconstructi
         t = finite(shot.get("translation", [0.0, 0.0, 0.0]), where, "translation (3 numbers)")
         if r.shape != (3,) or t.shape != (3,):
             raise InputError(f"{where}: rotation and translation must be 3 numbers each")
+        if not np.abs(r).max() <= 100.0:  # rad: OpenSfM writes angles up to pi
+            raise InputError(f"{where}: rotation {r.tolist()} is not an angle-axis vector (rad)")
         R = rodrigues(r)[0]
         names.append(str(name))
         photo.append(pid)
         camera_of.append(cid)
         rotation.append(R)
-        centre.append(-R.T @ t)
+        centre.append(centre_of(R, t, where))
         if shot.get("capture_time") is not None:
             times[pid] = _number(shot, "capture_time", where)
+            if not abs(times[pid]) <= 1e11:  # UNIX seconds: 1e11 s is the year 5138
+                raise InputError(f"{where}: capture_time {times[pid]:g} is not UNIX seconds")
         if shot.get("gps_position") is not None:
             g = finite(shot["gps_position"], where, "gps_position (3 numbers)")
             if g.shape == (3,):
-                gnss[pid] = g
+                gnss[pid] = position(g, where, "gps_position")
     if not photo:
         raise InputError(f"{path}: the first reconstruction has no shot")
     table = _tracks(tpath)

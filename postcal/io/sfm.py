@@ -147,6 +147,31 @@ def finite(values: Any, where: str, what: str) -> np.ndarray:
     return out
 
 
+MAX_POSITION = 1e9  # m: a projection centre or GNSS position farther from the origin is no position
+
+
+def centre_of(R: np.ndarray, t: np.ndarray, where: str) -> np.ndarray:
+    """The projection centre C = -R^T t of a pose (world to camera), within
+    :data:`MAX_POSITION` of the origin."""
+    with np.errstate(all="ignore"):  # a translation of 1e308: checked below, not a warning
+        C: np.ndarray = -R.T @ t
+    return position(C, where, "the projection centre -R^T t")
+
+
+def position(C: np.ndarray, where: str, what: str) -> np.ndarray:
+    if not (np.isfinite(C).all() and np.abs(C).max() <= MAX_POSITION):
+        raise InputError(f"{where}: {what} is {C.tolist()}: not a position within "
+                         f"{MAX_POSITION:g} m of the origin")
+    return C
+
+
+def is_rotation(R: np.ndarray) -> bool:
+    """R (3, 3) is a rotation matrix (orthonormal to 1e-6, determinant +1)."""
+    if R.shape != (3, 3) or not np.abs(R).max() <= 1 + 1e-6:  # bounded first: R R^T cannot overflow
+        return False
+    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0)
+
+
 # --- the format of a path --------------------------------------------------------------------
 
 
