@@ -79,7 +79,8 @@ def read_centres(src: str | os.PathLike[str] | IO[str]) -> dict[str, np.ndarray]
     table, source = read_small_csv(src, ("photo", "x", "y", "z"), "the centre file has columns "
                                  "photo, x, y, z (approximate projection centres, m)")
     photo = column_ids(table, "photo", source)
-    # ground coordinates: within those of a block (a value beyond overflows the placement)
+    # ground coordinates: within those of a block (a value beyond is no position, and would
+    # overflow the placement and the steps between centres)
     xyz = np.column_stack([column_numbers(table, c, source, "m", limits=(-MAX_COORDINATE,
                                                                           MAX_COORDINATE))
                            for c in ("x", "y", "z")])
