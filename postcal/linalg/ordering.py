@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-METHODS = ("auto", "banded", "superlu", "cholmod")
+METHODS = ("auto", "banded", "superlu", "cholmod", "subblocks")
 
 
 ENV = "POSTCAL_FACTOR"  # overrides the method of "auto" (e.g. for benchmarks)
@@ -45,6 +45,22 @@ _said: set[str] = set()  # the solver lines already logged by this process (each
 
 
 EDGE_CM_BAND = 2**20  # band entries of RCM above which the edge-rooted order is tried too
+
+
+# "auto": above this many unknowns one CHOLMOD factor of the whole model system does not fit the
+# memory target, and the system is factorised in sub-blocks (postcal.linalg.subblocks).  Measured
+# on the real reduced systems (12 unknowns per model, AMD, cvxopt 1.3.3): 20,000 models
+# (240,000 unknowns) 120 M entries in L, 1.9 GB resident with one factor alive and 3.6 GB while the
+# next is made; 100,000 models 9.8 GB with one factor.  The target: the whole solve of 100,000
+# models within 6 GB, of which the factor may take about 2 GB
+SUBBLOCKS_ABOVE = 240_000
+
+
+# unknowns per sub-block: the size of one CHOLMOD factorisation of an interior.  Its factor
+# costs about 3,900 entries of L per model (31 kB) at 5,000 models against 4,800 at 10,000
+# and 6,000 at 20,000, and it takes 0.7 s against 2.0 and 7.5 s (cpu): smaller pieces cost
+# less per model, while each one adds a separator of about one strip to the interface
+SUBBLOCK_UNKNOWNS = 60_000
 
 
 class SingularError(ValueError):
@@ -148,12 +164,12 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
         method = os.environ.get(ENV) or "auto"  # unset or empty: auto
         if method not in METHODS:
             raise ValueError(f"${ENV} must be one of {METHODS}, not {method!r}")
-    if method == "cholmod" and not cholmod_available():
-        raise ImportError("method 'cholmod' needs the cvxopt package (pip install cvxopt; in a clone "
+    if method in ("cholmod", "subblocks") and not cholmod_available():
+        raise ImportError(f"method {method!r} needs the cvxopt package (pip install cvxopt; in a clone "
                           "pip install -e '.[cholmod]')")
     perm, bw = None, -1
     name = ""
-    if method in ("auto", "banded"):
+    if method in ("auto", "banded"):  # "subblocks" orders in subblock_plan
         if groups is not None and n:
             perm = _grouped_order(N, np.asarray(groups))
             bw = bandwidth(N, perm)
@@ -164,6 +180,8 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
         if method == "auto":
             narrow = 8 * n * (bw + 1) <= BAND_BYTES and n * (bw + 1) ** 2 <= BAND_WORK
             method = "banded" if narrow else "cholmod" if cholmod_available() else "superlu"
+            if method == "cholmod" and n > SUBBLOCKS_ABOVE and groups is not None:
+                method = "subblocks"
             if method == "superlu":
                 say_once("superlu", logging.WARNING,
                           f"postcal: a model system of {n:,} unknowns with a wide band (b = {bw:,}) "
@@ -174,6 +192,8 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
         return Ordering(n, method, perm, bw, pattern_key(N), band_scatter(N, perm, bw), name)
     if method == "cholmod":
         return _cholmod_analyse(N, bw)
+    if method == "subblocks":
+        return subblock_plan(N, np.arange(n) if groups is None else np.asarray(groups))
     # superlu: its MMD order comes from the first factorisation (scipy does not expose the
     # ordering alone), which factorize() keeps for the next ones
     return Ordering(n, method, None, bw, pattern_key(N), name="MMD on A^T + A (SuperLU)")
@@ -293,9 +313,9 @@ def _band_order(N: sp.csc_matrix, try_edge: Callable[[int], bool]) -> tuple[np.n
     return perm, bw
 
 
-def _grouped_order(N: sp.csc_matrix, groups: np.ndarray) -> np.ndarray:
-    """The band order of the quotient graph of ``groups`` (two groups adjacent where any of
-    their unknowns are), expanded to the unknowns: each group's together, in their order."""
+def _group_graph(N: sp.csc_matrix, groups: np.ndarray) -> tuple[np.ndarray, sp.csc_matrix]:
+    """The group of each unknown (0 ... G - 1) and the quotient graph of ``groups`` (G, G): two
+    groups adjacent where any of their unknowns are."""
     n = N.shape[0]
     if groups.shape != (n,):
         raise ValueError(f"groups must have one entry per unknown ({n}), not shape {groups.shape}")
@@ -303,7 +323,15 @@ def _grouped_order(N: sp.csc_matrix, groups: np.ndarray) -> np.ndarray:
     n_g = int(g.max()) + 1
     member = sp.csr_matrix((np.ones(n), (np.arange(n), g)), shape=(n, n_g))
     pattern = sp.csc_matrix((np.ones(N.indices.size), N.indices, N.indptr), shape=N.shape)
-    Q = as_csc(member.T @ pattern @ member)
+    return g, as_csc(member.T @ pattern @ member)
+
+
+def _grouped_order(N: sp.csc_matrix, groups: np.ndarray) -> np.ndarray:
+    """The band order of the quotient graph of ``groups``, expanded to the unknowns: each
+    group's together, in their order."""
+    n = N.shape[0]
+    g, Q = _group_graph(N, groups)
+    n_g = Q.shape[0]
     qperm, _ = _band_order(Q, lambda bw: True)  # a few thousand nodes: both orders are cheap
     rank = np.empty(n_g, dtype=np.int64)
     rank[qperm] = np.arange(n_g)
@@ -383,3 +411,78 @@ def _cholmod_analyse(N: sp.csc_matrix, bw: int) -> Ordering:
     perm = np.asarray(amd.order(A, "L"), dtype=np.int64).ravel() if n else np.zeros(0, np.int64)
     return Ordering(n, "cholmod", perm.astype(np.intp), bw, pattern_key(N), name="AMD",
                     template=(A, src))
+
+
+@dataclass(frozen=True)
+class SubblockPlan:
+    """The partition of :func:`subblock_plan`: the interior unknowns of each sub-block (in its
+    elimination order) and the interface, separator after separator.
+
+    Separator j (the models of sub-block j coupled to sub-block j + 1) is ``interface[
+    seps[j]:seps[j + 1]]``; sub-block k's boundary is separators k - 1 and k (those that
+    exist), so the interface system is block-tridiagonal in the separators.
+    """
+
+    interiors: tuple[np.ndarray, ...]
+    interface: np.ndarray
+    seps: np.ndarray  # (K,) bounds of the K - 1 separators in ``interface``
+
+    def boundary(self, k: int) -> tuple[int, int]:
+        """Positions in ``interface`` of sub-block k's boundary (its separators k - 1 and k)."""
+        K = len(self.interiors)
+        return int(self.seps[max(k - 1, 0)]), int(self.seps[min(k + 1, K - 1)])
+
+
+def subblock_plan(N: sp.csc_matrix, groups: np.ndarray,
+                  unknowns: int = SUBBLOCK_UNKNOWNS) -> Ordering:
+    """Sub-blocks of consecutive strips, with the interface between them ordered last.
+
+    The graph of the groups (models) is put in its band order (Cuthill-McKee, rooted at the
+    far edge: level after level across the short side of the block, i.e. strip after strip
+    on a block of many short strips and cross-section after cross-section on one of few long
+    strips) and cut into K runs of at least the band's width and about ``unknowns`` unknowns.
+    Separator j is the set of models of run j coupled to a later run; the rest of run j is
+    the interior of sub-block j, coupled only to separators j - 1 and j (a run is wider than
+    the band).  Each interior is ordered by AMD on its graph of models, each model's unknowns
+    kept together; the elimination order is every interior, then the separators in turn.
+    """
+    from cvxopt import amd, matrix, spmatrix
+
+    n = N.shape[0]
+    g, Q = _group_graph(N, groups)
+    G = Q.shape[0]
+    qperm, bw = _band_order(Q, lambda bw: True)
+    rank = np.empty(G, dtype=np.int64)
+    rank[qperm] = np.arange(G)
+    cnt = np.bincount(g, minlength=G)
+    size = max(bw + 1, int(unknowns * G / max(n, 1)))  # groups per run
+    K = max(1, G // size)
+    part = rank * K // G  # consecutive runs of the band order, each at least `size` long
+    Qc = Q.tocoo()
+    if np.abs(part[Qc.row] - part[Qc.col]).max(initial=0) > 1:  # cannot happen: runs > band
+        raise AssertionError("sub-blocks coupled beyond their neighbours")
+    sep = np.zeros(G, dtype=bool)
+    sep[Qc.row[part[Qc.col] > part[Qc.row]]] = True
+    key = np.empty(G, dtype=np.int64)
+    placed = 0
+    for k in range(K):
+        inner = qperm[(part[qperm] == k) & ~sep[qperm]]  # in the band order
+        if inner.size > 1:
+            A = sp.tril(Q[inner][:, inner]).tocoo()
+            A = spmatrix(matrix(np.ones(A.nnz)), matrix(A.row.astype(np.int64)),
+                         matrix(A.col.astype(np.int64)), (inner.size, inner.size))
+            inner = inner[np.asarray(amd.order(A, "L"), dtype=np.int64).ravel()]
+        key[inner] = placed + np.arange(inner.size)
+        placed += inner.size
+    seps = qperm[sep[qperm]]  # by run, each in the band order
+    key[seps] = placed + np.arange(seps.size)
+    perm = np.lexsort((np.arange(n), key[g])).astype(np.intp)
+    inner_cnt = np.bincount(part[~sep], weights=cnt[~sep], minlength=K).astype(np.int64)
+    sep_cnt = np.bincount(part[sep], weights=cnt[sep], minlength=K).astype(np.int64)[:K - 1]
+    cut = np.r_[0, np.cumsum(inner_cnt)]
+    n_in = int(cut[-1])
+    plan = SubblockPlan(tuple(perm[cut[k]:cut[k + 1]] for k in range(K)), perm[n_in:],
+                        np.r_[0, np.cumsum(sep_cnt)].astype(np.int64))
+    name = (f"{K} sub-blocks of consecutive strips (Cuthill-McKee on the graph of the models), "
+            f"AMD in each, the {K - 1} separators between them last")
+    return Ordering(n, "subblocks", perm, bw, pattern_key(N), name=name, template=plan)

@@ -30,9 +30,14 @@ class Supernodes:
     perm: np.ndarray
 
 
-def takahashi(sn: Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def takahashi(sn: Supernodes, Q: np.ndarray,
+              seed: dict[int, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Blocks Z[Q_i, Q_i] of Z = (L L^T)^-1 (elimination numbering, Q of shape (k, size)) by
     Takahashi's recurrences over the supernodes (see :meth:`Factor.inverse_blocks`).
+
+    ``seed``: the blocks Z[rows(s), columns of s] of supernodes whose Z is known already (the
+    interface of a sub-block, from the interface's own selected inverse); the recurrences start
+    from them instead of from L.
 
     Returns the blocks (k, size, size) and which of them were found (a pair of unknowns not in
     the pattern of L is not: its block is left to solves).
@@ -64,6 +69,10 @@ def takahashi(sn: Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     for s in range(nsup - 1, -1, -1):
         c0, w = int(bounds[s]), int(bounds[s + 1] - bounds[s])
         rows = sn.rows(s)
+        if seed is not None and s in seed:
+            Z[s] = seed[s]
+            _pick(Z[s], rows, c0, sel=order[qbound[s]:qbound[s + 1]], qa=qa, qb=qb, vals=vals)
+            continue
         Ls = sn.block(s)
         # L_JJ^-1 explicitly (LAPACK dtrtri): faster here than a triangular solve per supernode
         # (3.2 against 3.8 s banded at 200 x 25 models, 12.5 against 13.5 s with CHOLMOD at
@@ -98,11 +107,7 @@ def takahashi(sn: Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         else:
             Zs = Sinv
         Z[s] = Zs
-        sel = order[qbound[s]:qbound[s + 1]]
-        if sel.size:
-            pos = np.minimum(np.searchsorted(rows, qa[sel]), rows.size - 1)
-            hit = rows[pos] == qa[sel]
-            vals[sel[hit]] = Zs[pos[hit], qb[sel[hit]] - c0]
+        _pick(Zs, rows, c0, sel=order[qbound[s]:qbound[s + 1]], qa=qa, qb=qb, vals=vals)
         for t in drop[dbound[s]:dbound[s + 1]].tolist():
             Z.pop(int(t), None)
     out = vals.reshape(k, size, size)
@@ -110,6 +115,16 @@ def takahashi(sn: Supernodes, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return out, np.zeros(k, dtype=bool)
     ok: np.ndarray = np.asarray(~np.isnan(out).any(axis=(1, 2)))
     return out, ok
+
+
+def _pick(Zs: np.ndarray, rows: np.ndarray, c0: int, sel: np.ndarray, qa: np.ndarray,
+          qb: np.ndarray, vals: np.ndarray) -> None:
+    """vals[sel] <- the entries (qa, qb) of a supernode's block Zs (rows ``rows``, columns from
+    c0) where they are in its pattern."""
+    if sel.size:
+        pos = np.minimum(np.searchsorted(rows, qa[sel]), rows.size - 1)
+        hit = rows[pos] == qa[sel]
+        vals[sel[hit]] = Zs[pos[hit], qb[sel[hit]] - c0]
 
 
 def band_supernodes(cb: np.ndarray, perm: np.ndarray) -> Supernodes:

@@ -1,0 +1,270 @@
+"""The model system of a large block factorised in sub-blocks of strips, the interface last.
+
+One CHOLMOD factor of 100,000 models with 12 unknowns each does not fit a workstation (9.8 GB
+resident, 15 GB while the next one is made).  :func:`postcal.linalg.ordering.subblock_plan`
+cuts the block into K runs of consecutive strips (or, on a block of few long strips, of
+cross-sections) along the band order of its models; the models of each run coupled to the next
+run form a separator, the rest of the run is the interior of a sub-block, coupled only to the
+separators before and after it.  In the elimination order interior 1, ..., interior K, then the
+separators, the Cholesky factor of N is
+
+    L = [ L_1                 ]      N_k = [ N_II  N_IB ] (interior k and its separators)
+        [      ...            ]            [ N_BI  N_BB ]
+        [           L_K       ]
+        [ L_B1 ...  L_BK  L_S ]      L_k L_k^T = N_II,  L_Bk = N_BI L_k^-T,
+
+with L_S L_S^T = S = N_BB - sum_k L_Bk L_Bk^T, the Schur complement of the interiors on the
+interface: block-tridiagonal in the separators.  Each sub-block k is factorised on its own by
+CHOLMOD (AMD within the interior, its separators ordered last), so that the trailing block T_k
+of its factor is its Schur contribution: L_Bk L_Bk^T = N_BB(k) - T_k T_k^T.  The sub-blocks are
+independent of one another (the design of a distributed solver: each could be on its own
+machine, only their Schur contributions are summed); the interface is then factorised densely by
+blocks (LAPACK).
+
+Solves are the two triangular sweeps of L: y_k = L_k^-1 b_k per sub-block, the interface
+r = b_B - sum_k L_Bk y_k, x_B = S^-1 r, then x_k = L_k^-T (y_k - L_Bk^T x_B).  The pivots of the
+rank check are those of L (interiors and interface).  The diagonal blocks of N^-1 are
+Takahashi's recurrences on each sub-block's factor, started from the interface's own selected
+inverse on its separators (``Z_BB``), which makes them the blocks of N^-1 itself, not of the
+sub-block's inverse.
+
+The factors of the interiors are held as dense panels (:class:`postcal.linalg.panels.Panels`),
+taken from CHOLMOD (cvxopt's factor cannot be solved with after its L is read, and it cannot
+give the trailing block otherwise).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg import blas
+
+from .base import Factor
+from .ordering import Ordering, SingularError, SubblockPlan, cholmod_options
+from .panels import BlockTridiagonal, Panels
+from .supernodes import takahashi
+
+__all__ = ["SubblockFactor", "factorize_subblocks"]
+
+
+@dataclass(frozen=True)
+class Piece:
+    """One factorised sub-block: its unknowns (original numbering; the interior, then its
+    boundary: ``plan.interface[lo:hi]``) and the panels of its interior's columns of L."""
+
+    unknowns: np.ndarray
+    interior: int
+    lo: int
+    hi: int
+    panels: Panels
+
+
+def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int) -> tuple[Piece, np.ndarray]:
+    """CHOLMOD's factor of sub-block k in its order (the interior, then its boundary) and the
+    Schur contribution of its interior onto the boundary, T T^T - N_BB (T: the trailing block
+    of the factor)."""
+    from cvxopt import matrix, spmatrix
+
+    lo, hi = plan.boundary(k)
+    inner = plan.interiors[k]
+    loc = np.concatenate([inner, plan.interface[lo:hi]])
+    m, ni = loc.size, inner.size
+    A = N[loc][:, loc]
+    low = sp.tril(A, format="coo")
+    C = spmatrix(matrix(low.data), matrix(low.row.astype(np.int64)),
+                 matrix(low.col.astype(np.int64)), (m, m))
+    del low
+    cholmod = cholmod_options()
+    F = cholmod.symbolic(C, p=matrix(np.arange(m, dtype=np.int64)))  # loc is the order
+    try:
+        cholmod.numeric(C, F)
+    except ArithmeticError as exc:  # the column (local order) whose pivot is not > 0
+        j = int(exc.args[0]) if exc.args and isinstance(exc.args[0], int) else -1
+        bad = loc[[j]] if 0 <= j < m else None
+        raise SingularError(f"not positive definite at unknown {bad[0] if bad is not None else '?'} "
+                            f"(CHOLMOD, sub-block {k + 1})", bad) from None
+    del C
+    L = cholmod.getfactor(F)  # cvxopt's F is symbolic again after this
+    del F
+    indptr, indices, data = (np.asarray(x).ravel() for x in L.CCS)
+    del L
+    panels = Panels.from_csc(indptr, indices, data, ni)
+    nb = m - ni
+    T = np.zeros((nb, nb))
+    cols = np.repeat(np.arange(nb), np.diff(indptr[ni:]))
+    T[indices[indptr[ni]:] - ni, cols] = data[indptr[ni]:]
+    del indptr, indices, data
+    delta = blas.dsyrk(1.0, T, lower=1) if nb else T  # T T^T, lower triangle
+    delta = np.tril(delta) + np.tril(delta, -1).T
+    delta -= A[ni:, ni:].toarray()
+    return Piece(loc, ni, lo, hi, panels), delta
+
+
+def factorize_subblocks(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> SubblockFactor:
+    """Factorise ``N`` in the sub-blocks of ``o`` (:func:`postcal.linalg.ordering.subblock_plan`).
+
+    Raises
+    ------
+    SingularError
+        When a sub-block or the interface is not positive definite (the unknown where it broke
+        down, original numbering).
+    """
+    plan: SubblockPlan = o.template
+    B, seps = plan.interface, plan.seps
+    D = [N[B[a:b]][:, B[a:b]].toarray() for a, b in zip(seps[:-1], seps[1:])]
+    E = [N[B[b:c]][:, B[a:b]].toarray() for a, b, c in zip(seps[:-2], seps[1:-1], seps[2:])]
+    pieces = []
+    piv = np.empty(o.n)
+    for k in range(len(plan.interiors)):
+        piece, delta = _factor_piece(N, plan, k)
+        pieces.append(piece)
+        piv[piece.unknowns[:piece.interior]] = piece.panels.diagonal() ** 2
+        _add(D, E, seps, piece, delta)
+    try:
+        interface = BlockTridiagonal(D, E)
+    except SingularError as exc:
+        raise SingularError(str(exc), B[exc.unknowns]) from None
+    piv[B] = interface.pivots()
+    return SubblockFactor(o, diag, piv, pieces, interface)
+
+
+def _add(D: list[np.ndarray], E: list[np.ndarray], seps: np.ndarray, piece: Piece,
+         delta: np.ndarray) -> None:
+    """Add a sub-block's Schur contribution (on its separators lo ... hi of the interface) to
+    the interface's blocks."""
+    j0 = int(np.searchsorted(seps, piece.lo))  # its first separator
+    at = seps[j0:] - piece.lo
+    for i in range(len(D) - j0):
+        a, b = int(at[i]), int(at[i + 1])
+        if a >= delta.shape[0]:
+            break
+        D[j0 + i] += delta[a:b, a:b]
+        if i and j0 + i - 1 < len(E):
+            E[j0 + i - 1] += delta[a:b, int(at[i - 1]):a]
+
+
+class SubblockFactor(Factor):
+    """The factor of N in sub-blocks (see the module): the panels of each interior and the
+    block-tridiagonal factor of the interface, with the interface of :class:`Factor`."""
+
+    def __init__(self, o: Ordering, diag: np.ndarray, piv: np.ndarray, pieces: list[Piece],
+                 interface: BlockTridiagonal) -> None:
+        self.plan: SubblockPlan = o.template
+        self.pieces = pieces
+        self.interface = interface
+        entries = sum(p.panels.data.size for p in pieces) + interface.nbytes // 8
+        super().__init__(o, diag, piv, self._solve_all, entries=entries)
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the factor (panels and interface), bytes."""
+        return sum(p.panels.nbytes for p in self.pieces) + self.interface.nbytes
+
+    def _forward(self, B: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """y_k = L_k^-1 b_k of every sub-block and r = b_B - sum_k L_Bk y_k."""
+        r = np.array(B[self.plan.interface], dtype=float)
+        ys = []
+        for p in self.pieces:
+            X = np.zeros((p.unknowns.size, B.shape[1]))
+            X[:p.interior] = B[p.unknowns[:p.interior]]
+            p.panels.forward(X)
+            ys.append(X[:p.interior])
+            r[p.lo:p.hi] += X[p.interior:]
+        return ys, r
+
+    def _solve_all(self, B: np.ndarray) -> np.ndarray:
+        B2 = B.reshape(self.n, -1)
+        ys, r = self._forward(B2)
+        xb = self.interface.backward(self.interface.forward(r))
+        X = np.empty(B2.shape)
+        X[self.plan.interface] = xb
+        for p, y in zip(self.pieces, ys):
+            Xl = np.vstack([y, xb[p.lo:p.hi]])
+            p.panels.backward(Xl)
+            X[p.unknowns[:p.interior]] = Xl[:p.interior]
+        return X.reshape(B.shape)
+
+    def quadratic(self, B: np.ndarray) -> np.ndarray:
+        """B^T N^-1 B = sum_k y_k^T y_k + y_B^T y_B: the forward sweeps only."""
+        B = np.asarray(B, dtype=float)
+        if B.ndim != 2 or B.shape[0] != self.n:
+            raise ValueError(f"need a matrix of {self.n} rows, not shape {B.shape}")
+        ys, r = self._forward(B)
+        yb = self.interface.forward(r)
+        Q = yb.T @ yb
+        for y in ys:
+            Q += y.T @ y
+        out: np.ndarray = 0.5 * (Q + Q.T)
+        return out
+
+    def inverse_blocks(self, starts: np.ndarray, size: int) -> np.ndarray:
+        """Diagonal blocks of N^-1 (see :meth:`Factor.inverse_blocks`): Takahashi's recurrences
+        on each sub-block, started from the interface's selected inverse on its separators;
+        the blocks of the interface from that inverse; a block that straddles sub-blocks by
+        solves."""
+        starts = np.asarray(starts, dtype=np.int64).reshape(-1)
+        size = int(size)
+        if size < 1:
+            raise ValueError(f"block size must be at least 1, not {size}")
+        if starts.size and (starts.min() < 0 or starts.max() + size > self.n):
+            raise ValueError(f"blocks of {size} unknowns at {starts.min()}..{starts.max()} do not fit "
+                             f"in the {self.n} unknowns")
+        out = np.full((starts.size, size, size), np.nan)
+        if starts.size == 0:
+            return out
+        U = starts[:, None] + np.arange(size)
+        owner = np.full(self.n, len(self.pieces), dtype=np.int64)  # K: the interface
+        at = np.empty(self.n, dtype=np.int64)  # place in the piece's local order / interface
+        for k, p in enumerate(self.pieces):
+            owner[p.unknowns[:p.interior]] = k
+            at[p.unknowns[:p.interior]] = np.arange(p.interior)
+        at[self.plan.interface] = np.arange(self.plan.interface.size)
+        own = owner[U]
+        whole = (own == own[:, :1]).all(axis=1)
+        Zd, Ze = self.interface.inverse()
+        seps = self.plan.seps
+        for k, p in enumerate(self.pieces):
+            sel = np.flatnonzero(whole & (own[:, 0] == k))
+            if sel.size == 0:
+                continue
+            seed = {}
+            if p.hi > p.lo:
+                seed[p.panels.bounds.size - 1] = _boundary_inverse(Zd, Ze, seps, p.lo, p.hi)
+            sn = p.panels.supernodes(p.unknowns)
+            got, ok = takahashi(sn, at[U[sel]], seed)
+            out[sel[ok]] = got[ok]
+        sel = np.flatnonzero(whole & (own[:, 0] == len(self.pieces)))
+        if sel.size:
+            out[sel] = _interface_entries(Zd, seps, at[U[sel]])
+        todo = np.isnan(out).any(axis=(1, 2))
+        if todo.any():
+            out[todo] = self._inverse_by_solves(U[todo])
+        sym: np.ndarray = 0.5 * (out + out.transpose(0, 2, 1))
+        return sym
+
+
+def _boundary_inverse(Zd: list[np.ndarray], Ze: list[np.ndarray], seps: np.ndarray, lo: int,
+                      hi: int) -> np.ndarray:
+    """The dense block of N^-1 on the interface positions lo ... hi - 1 (one separator or two
+    neighbouring ones), from the interface's selected inverse."""
+    j0 = int(np.searchsorted(seps, lo))
+    j1 = int(np.searchsorted(seps, hi))  # separators j0 ... j1 - 1
+    if j1 - j0 == 1:
+        return Zd[j0]
+    return np.block([[Zd[j0], Ze[j0].T], [Ze[j0], Zd[j0 + 1]]])
+
+
+def _interface_entries(Zd: list[np.ndarray], seps: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Blocks Z[Q_i, Q_i] (interface positions) from the diagonal blocks of the interface's
+    inverse: NaN for a block whose unknowns are not all in one separator (a model's are)."""
+    k, size = Q.shape
+    out = np.full((k, size, size), np.nan)
+    j = np.searchsorted(seps, Q, side="right") - 1  # separator of each unknown
+    one = (j == j[:, :1]).all(axis=1)
+    for s in np.unique(j[one, 0]).tolist():
+        sel = np.flatnonzero(one & (j[:, 0] == s))
+        r = Q[sel] - seps[s]
+        out[sel] = Zd[s][r[:, :, None], r[:, None, :]]
+    return out
