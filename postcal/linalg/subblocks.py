@@ -35,7 +35,7 @@ give the trailing block otherwise).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -46,25 +46,35 @@ from .ordering import Ordering, SingularError, SubblockPlan, cholmod_options
 from .panels import BlockTridiagonal, Panels
 from .supernodes import takahashi
 
-__all__ = ["SubblockFactor", "factorize_subblocks"]
+__all__ = ["KEEP_BYTES", "SubblockFactor", "factorize_subblocks"]
+
+
+# The interiors' factors held in memory at most (bytes of panels); the sub-blocks beyond are
+# factorised again (from N, which the factor then keeps) at each sweep through them: a solve
+# sweeps twice, B^T N^-1 B and the selected inverse once.  The factor of 100,000 models in
+# sub-blocks is about 5 GB of panels (measured, docs/validation.md section 7), the memory target
+# of the whole solve 6 GB, of which N itself takes 1.5 GB
+KEEP_BYTES = 2 * 2**30
 
 
 @dataclass(frozen=True)
 class Piece:
     """One factorised sub-block: its unknowns (original numbering; the interior, then its
-    boundary: ``plan.interface[lo:hi]``) and the panels of its interior's columns of L."""
+    boundary: ``plan.interface[lo:hi]``) and the panels of its interior's columns of L (None:
+    not held, made again where needed)."""
 
     unknowns: np.ndarray
     interior: int
     lo: int
     hi: int
-    panels: Panels
+    panels: Panels | None
 
 
-def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int) -> tuple[Piece, np.ndarray]:
-    """CHOLMOD's factor of sub-block k in its order (the interior, then its boundary) and the
-    Schur contribution of its interior onto the boundary, T T^T - N_BB (T: the trailing block
-    of the factor)."""
+def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int,
+                  schur: bool = True) -> tuple[Piece, np.ndarray | None]:
+    """CHOLMOD's factor of sub-block k in its order (the interior, then its boundary) and
+    (``schur``) the Schur contribution of its interior onto the boundary, T T^T - N_BB (T: the
+    trailing block of the factor)."""
     from cvxopt import matrix, spmatrix
 
     lo, hi = plan.boundary(k)
@@ -91,6 +101,8 @@ def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int) -> tuple[Piece, 
     indptr, indices, data = (np.asarray(x).ravel() for x in L.CCS)
     del L
     panels = Panels.from_csc(indptr, indices, data, ni)
+    if not schur:
+        return Piece(loc, ni, lo, hi, panels), None
     nb = m - ni
     T = np.zeros((nb, nb))
     cols = np.repeat(np.arange(nb), np.diff(indptr[ni:]))
@@ -102,8 +114,10 @@ def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int) -> tuple[Piece, 
     return Piece(loc, ni, lo, hi, panels), delta
 
 
-def factorize_subblocks(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> SubblockFactor:
-    """Factorise ``N`` in the sub-blocks of ``o`` (:func:`postcal.linalg.ordering.subblock_plan`).
+def factorize_subblocks(N: sp.csc_matrix, o: Ordering, diag: np.ndarray,
+                        keep: int = KEEP_BYTES) -> SubblockFactor:
+    """Factorise ``N`` in the sub-blocks of ``o`` (:func:`postcal.linalg.ordering.subblock_plan`),
+    holding the factors of the interiors up to ``keep`` bytes (:data:`KEEP_BYTES`).
 
     Raises
     ------
@@ -117,17 +131,25 @@ def factorize_subblocks(N: sp.csc_matrix, o: Ordering, diag: np.ndarray) -> Subb
     E = [N[B[b:c]][:, B[a:b]].toarray() for a, b, c in zip(seps[:-2], seps[1:-1], seps[2:])]
     pieces = []
     piv = np.empty(o.n)
+    held = 0
     for k in range(len(plan.interiors)):
         piece, delta = _factor_piece(N, plan, k)
-        pieces.append(piece)
+        assert piece.panels is not None and delta is not None
         piv[piece.unknowns[:piece.interior]] = piece.panels.diagonal() ** 2
         _add(D, E, seps, piece, delta)
+        del delta
+        if held + piece.panels.nbytes > keep:
+            piece = replace(piece, panels=None)
+        else:
+            held += piece.panels.nbytes
+        pieces.append(piece)
     try:
         interface = BlockTridiagonal(D, E)
     except SingularError as exc:
         raise SingularError(str(exc), B[exc.unknowns]) from None
     piv[B] = interface.pivots()
-    return SubblockFactor(o, diag, piv, pieces, interface)
+    dropped = any(p.panels is None for p in pieces)
+    return SubblockFactor(o, diag, piv, pieces, interface, N if dropped else None)
 
 
 def _add(D: list[np.ndarray], E: list[np.ndarray], seps: np.ndarray, piece: Piece,
@@ -150,39 +172,68 @@ class SubblockFactor(Factor):
     block-tridiagonal factor of the interface, with the interface of :class:`Factor`."""
 
     def __init__(self, o: Ordering, diag: np.ndarray, piv: np.ndarray, pieces: list[Piece],
-                 interface: BlockTridiagonal) -> None:
+                 interface: BlockTridiagonal, N: sp.csc_matrix | None = None) -> None:
         self.plan: SubblockPlan = o.template
         self.pieces = pieces
         self.interface = interface
-        entries = sum(p.panels.data.size for p in pieces) + interface.nbytes // 8
-        super().__init__(o, diag, piv, self._solve_all, entries=entries)
+        self._N = N  # for the sub-blocks whose factors are not held
+        # the held ones first in a forward sweep, so that the last one made again is still
+        # there for the backward sweep
+        held = [k for k, p in enumerate(pieces) if p.panels is not None]
+        self._order = held + [k for k, p in enumerate(pieces) if p.panels is None]
+        entries = sum(p.panels.data.size for p in pieces if p.panels is not None)
+        super().__init__(o, diag, piv, self._solve_all, entries=entries + interface.nbytes // 8)
 
     @property
     def nbytes(self) -> int:
         """Memory held by the factor (panels and interface), bytes."""
-        return sum(p.panels.nbytes for p in self.pieces) + self.interface.nbytes
+        held = sum(p.panels.nbytes for p in self.pieces if p.panels is not None)
+        return held + self.interface.nbytes
 
-    def _forward(self, B: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
-        """y_k = L_k^-1 b_k of every sub-block and r = b_B - sum_k L_Bk y_k."""
+    @property
+    def held(self) -> int:
+        """How many sub-blocks' factors are held (the others are made again at each sweep)."""
+        return sum(p.panels is not None for p in self.pieces)
+
+    def _panels(self, k: int) -> Panels:
+        p = self.pieces[k]
+        if p.panels is not None:
+            return p.panels
+        assert self._N is not None
+        panels = _factor_piece(self._N, self.plan, k, schur=False)[0].panels
+        assert panels is not None
+        return panels
+
+    def _forward(self, B: np.ndarray) -> tuple[dict[int, np.ndarray], np.ndarray,
+                                               tuple[int, Panels] | None]:
+        """y_k = L_k^-1 b_k of every sub-block, r = b_B - sum_k L_Bk y_k, and the last factor
+        made again in the sweep (k, panels)."""
         r = np.array(B[self.plan.interface], dtype=float)
-        ys = []
-        for p in self.pieces:
+        ys = {}
+        last = None
+        for k in self._order:
+            p = self.pieces[k]
+            panels = self._panels(k)
             X = np.zeros((p.unknowns.size, B.shape[1]))
             X[:p.interior] = B[p.unknowns[:p.interior]]
-            p.panels.forward(X)
-            ys.append(X[:p.interior])
+            panels.forward(X)
+            ys[k] = X[:p.interior]
             r[p.lo:p.hi] += X[p.interior:]
-        return ys, r
+            last = None if p.panels is not None else (k, panels)
+        return ys, r, last
 
     def _solve_all(self, B: np.ndarray) -> np.ndarray:
         B2 = B.reshape(self.n, -1)
-        ys, r = self._forward(B2)
+        ys, r, last = self._forward(B2)
         xb = self.interface.backward(self.interface.forward(r))
         X = np.empty(B2.shape)
         X[self.plan.interface] = xb
-        for p, y in zip(self.pieces, ys):
-            Xl = np.vstack([y, xb[p.lo:p.hi]])
-            p.panels.backward(Xl)
+        for k in self._order[::-1]:
+            p = self.pieces[k]
+            panels = last[1] if last is not None and last[0] == k else self._panels(k)
+            last = None
+            Xl = np.vstack([ys.pop(k), xb[p.lo:p.hi]])
+            panels.backward(Xl)
             X[p.unknowns[:p.interior]] = Xl[:p.interior]
         return X.reshape(B.shape)
 
@@ -191,10 +242,10 @@ class SubblockFactor(Factor):
         B = np.asarray(B, dtype=float)
         if B.ndim != 2 or B.shape[0] != self.n:
             raise ValueError(f"need a matrix of {self.n} rows, not shape {B.shape}")
-        ys, r = self._forward(B)
+        ys, r, _ = self._forward(B)
         yb = self.interface.forward(r)
         Q = yb.T @ yb
-        for y in ys:
+        for y in ys.values():
             Q += y.T @ y
         out: np.ndarray = 0.5 * (Q + Q.T)
         return out
@@ -229,10 +280,11 @@ class SubblockFactor(Factor):
             sel = np.flatnonzero(whole & (own[:, 0] == k))
             if sel.size == 0:
                 continue
+            panels = self._panels(k)
             seed = {}
             if p.hi > p.lo:
-                seed[p.panels.bounds.size - 1] = _boundary_inverse(Zd, Ze, seps, p.lo, p.hi)
-            sn = p.panels.supernodes(p.unknowns)
+                seed[panels.bounds.size - 1] = _boundary_inverse(Zd, Ze, seps, p.lo, p.hi)
+            sn = panels.supernodes(p.unknowns)
             got, ok = takahashi(sn, at[U[sel]], seed)
             out[sel[ok]] = got[ok]
         sel = np.flatnonzero(whole & (own[:, 0] == len(self.pieces)))

@@ -129,3 +129,19 @@ def test_auto_chooses_subblocks_above_the_size(monkeypatch):
     ordering._orderings.clear()
     f = sparse.factorize(N, groups=groups)
     assert f.info.method == "subblocks" and "sub-blocks" in f.info.ordering
+
+
+def test_factors_not_held_are_made_again(monkeypatch):
+    """Above the memory budget the interiors' factors are not held: solves, B^T N^-1 B and the
+    blocks of N^-1 are the same as with every factor held."""
+    N = strip_block(10, 20, overlap=True)
+    o, f = _factor(N)
+    monkeypatch.setattr(subblocks, "KEEP_BYTES", f.pieces[0].panels.nbytes + 1)
+    g = subblocks.factorize_subblocks(N, o, N.diagonal(), keep=subblocks.KEEP_BYTES)
+    assert g.held == 1 and len(g.pieces) > 2 and g.nbytes < f.nbytes
+    B = np.random.default_rng(3).normal(size=(N.shape[0], 2))
+    np.testing.assert_allclose(g.solve(B), f.solve(B), rtol=0, atol=1e-12 * np.abs(f.solve(B)).max())
+    np.testing.assert_allclose(g.quadratic(B), f.quadratic(B), rtol=1e-12)
+    starts = np.arange(0, N.shape[0], 7)
+    np.testing.assert_allclose(g.inverse_blocks(starts, 7), f.inverse_blocks(starts, 7), rtol=1e-10,
+                               atol=1e-14)
