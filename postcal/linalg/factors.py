@@ -23,10 +23,12 @@ __all__ = ["SolverLog", "recording", "record_adjustment", "record_factorisation"
 # what the methods of postcal.linalg.sparse are, for the record
 LIBRARY = {"banded": "LAPACK dpbtrf (scipy.linalg.cholesky_banded)",
            "superlu": "SuperLU (scipy.sparse.linalg.splu)",
-           "cholmod": "CHOLMOD"}
+           "cholmod": "CHOLMOD",
+           "subblocks": "CHOLMOD per sub-block, LAPACK for the interface"}
 ORDERING = {"banded": "Cuthill-McKee on the graph of the models (reverse, or rooted at the far edge)",
             "superlu": "multiple minimum degree (MMD on A^T + A)",
-            "cholmod": "CHOLMOD's own (AMD / METIS)"}
+            "cholmod": "CHOLMOD's own (AMD / METIS)",
+            "subblocks": "sub-blocks of consecutive strips (AMD in each), their separators last"}
 
 
 @dataclass

@@ -136,10 +136,11 @@ def analyse(N: sp.spmatrix, method: str = "auto", groups: np.ndarray | None = No
     ----------
     N : sparse matrix (n, n)
         Only its pattern matters (it must be symmetric).
-    method : {"auto", "banded", "superlu", "cholmod"}
+    method : {"auto", "banded", "superlu", "cholmod", "subblocks"}
         "auto": banded Cholesky if the band of the band-reducing order fits in
         :data:`BAND_BYTES` and its work n (b + 1)^2 in :data:`BAND_WORK`, else CHOLMOD if cvxopt
-        is installed, else SuperLU; ``$POSTCAL_FACTOR`` overrides "auto".
+        is installed (sub-blocks, :func:`subblock_plan`, above :data:`SUBBLOCKS_ABOVE` unknowns
+        when ``groups`` are given), else SuperLU; ``$POSTCAL_FACTOR`` overrides "auto".
     groups : array (n,) of int, optional
         The group of each unknown (e.g. its model): the banded order is then found on the
         graph of the groups (one node per group: the 12 unknowns of a model share their

@@ -54,11 +54,12 @@ class Panels:
         roff = np.r_[0, np.cumsum(m)].astype(np.int64)
         rows = indices[concat_ranges(indptr[first], indptr[first] + m)].astype(np.int64)
         doff = np.r_[0, np.cumsum(w * m)].astype(np.int64)
-        s = np.repeat(np.arange(w.size), w)  # supernode of each column
-        k = np.arange(ncols) - first[s]  # its place in the supernode
-        start = doff[s] + k * m[s] + k  # column k of the panel, rows k ... m - 1
         flat = np.zeros(int(doff[-1]))
-        flat[concat_ranges(start, start + cnt)] = data[indptr[0]:indptr[ncols]]
+        for s in range(w.size):  # a supernode at a time: no index array of every entry
+            ws, ms, c0 = int(w[s]), int(m[s]), int(first[s])
+            panel_t = flat[doff[s]:doff[s + 1]].reshape(ws, ms)  # row k: column k of the panel
+            panel_t[np.arange(ms)[None, :] >= np.arange(ws)[:, None]] = \
+                data[indptr[c0]:indptr[c0 + ws]]
         return cls(bounds, rows, roff, flat, doff, n)
 
     @property

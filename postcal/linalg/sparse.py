@@ -19,9 +19,15 @@ ordering is reused over the Gauss-Newton iterations) and then factorises with on
 * ``"superlu"``: SuperLU in its minimum-degree order (MMD on A^T + A), symmetric mode without
   pivoting -- what a wide band takes when cvxopt is not installed, pure scipy.
 
+* ``"subblocks"``: for the largest blocks (above :data:`SUBBLOCKS_ABOVE` unknowns, where one
+  CHOLMOD factor would not fit the memory target: 9.8 GB at 100,000 models), sub-blocks of
+  consecutive strips, each factorised by CHOLMOD with its boundary last, and the interface of
+  the separators between them (:mod:`postcal.linalg.subblocks`).
+
 ``"auto"`` (the default) takes ``"banded"`` while its band storage stays under
 :data:`BAND_BYTES` and its work n (b + 1)^2 under :data:`BAND_WORK` (n unknowns, band b), else
-``"cholmod"`` if cvxopt is installed and ``"superlu"`` if not (said once on stderr, through the
+``"cholmod"`` if cvxopt is installed (``"subblocks"`` above :data:`SUBBLOCKS_ABOVE` unknowns
+when the caller gives the groups) and ``"superlu"`` if not (said once on stderr, through the
 ``postcal`` logger).  Every factor gives the pivots D of N = L D L^T for the rank check
 (:meth:`Factor.weak`), its :class:`FactorInfo` (library, ordering, method) for the report, and
 the diagonal blocks of N^-1 (:meth:`Factor.inverse_blocks`: Takahashi's recurrences on the
@@ -37,6 +43,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
+from .base import Factor, FactorInfo
 from .ordering import (
     Ordering,
     SingularError,
@@ -46,9 +53,7 @@ from .ordering import (
     ordering_for,
     pattern_key,
     remember,
-    say_once,
 )
-from .base import Factor, FactorInfo
 from .subblocks import factorize_subblocks
 from .supernodes import Supernodes, band_supernodes, csc_supernodes
 

@@ -35,7 +35,9 @@ give the trailing block otherwise).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -60,29 +62,24 @@ KEEP_BYTES = 2 * 2**30
 @dataclass(frozen=True)
 class Piece:
     """One factorised sub-block: its unknowns (original numbering; the interior, then its
-    boundary: ``plan.interface[lo:hi]``) and the panels of its interior's columns of L (None:
-    not held, made again where needed)."""
+    boundary: ``plan.interface[lo:hi]``), the coupling N_BI of its boundary with its interior
+    and the panels of its interior's columns of L (None: not held; its solves then factorise
+    the interior again, :func:`_interior_solver`)."""
 
     unknowns: np.ndarray
     interior: int
     lo: int
     hi: int
+    coupling: sp.csr_matrix
     panels: Panels | None
 
 
-def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int,
-                  schur: bool = True) -> tuple[Piece, np.ndarray | None]:
-    """CHOLMOD's factor of sub-block k in its order (the interior, then its boundary) and
-    (``schur``) the Schur contribution of its interior onto the boundary, T T^T - N_BB (T: the
-    trailing block of the factor)."""
+def _cholmod(N: sp.csc_matrix, loc: np.ndarray, k: int) -> Any:
+    """CHOLMOD's numeric factor of N[loc, loc] in the order of ``loc`` (cvxopt)."""
     from cvxopt import matrix, spmatrix
 
-    lo, hi = plan.boundary(k)
-    inner = plan.interiors[k]
-    loc = np.concatenate([inner, plan.interface[lo:hi]])
-    m, ni = loc.size, inner.size
-    A = N[loc][:, loc]
-    low = sp.tril(A, format="coo")
+    m = loc.size
+    low = sp.tril(N[loc][:, loc], format="coo")
     C = spmatrix(matrix(low.data), matrix(low.row.astype(np.int64)),
                  matrix(low.col.astype(np.int64)), (m, m))
     del low
@@ -95,14 +92,21 @@ def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int,
         bad = loc[[j]] if 0 <= j < m else None
         raise SingularError(f"not positive definite at unknown {bad[0] if bad is not None else '?'} "
                             f"(CHOLMOD, sub-block {k + 1})", bad) from None
-    del C
-    L = cholmod.getfactor(F)  # cvxopt's F is symbolic again after this
-    del F
+    return F
+
+
+def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int) -> tuple[Piece, np.ndarray]:
+    """CHOLMOD's factor of sub-block k in its order (the interior, then its boundary), as
+    panels, and the Schur contribution of its interior onto the boundary, T T^T - N_BB (T:
+    the trailing block of the factor)."""
+    lo, hi = plan.boundary(k)
+    inner = plan.interiors[k]
+    loc = np.concatenate([inner, plan.interface[lo:hi]])
+    m, ni = loc.size, inner.size
+    L = cholmod_options().getfactor(_cholmod(N, loc, k))  # cvxopt's factor is symbolic after it
     indptr, indices, data = (np.asarray(x).ravel() for x in L.CCS)
     del L
     panels = Panels.from_csc(indptr, indices, data, ni)
-    if not schur:
-        return Piece(loc, ni, lo, hi, panels), None
     nb = m - ni
     T = np.zeros((nb, nb))
     cols = np.repeat(np.arange(nb), np.diff(indptr[ni:]))
@@ -110,8 +114,27 @@ def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int,
     del indptr, indices, data
     delta = blas.dsyrk(1.0, T, lower=1) if nb else T  # T T^T, lower triangle
     delta = np.tril(delta) + np.tril(delta, -1).T
-    delta -= A[ni:, ni:].toarray()
-    return Piece(loc, ni, lo, hi, panels), delta
+    bnd = loc[ni:]
+    delta -= N[bnd][:, bnd].toarray()
+    coupling = sp.csr_matrix(N[bnd][:, inner])
+    return Piece(loc, ni, lo, hi, coupling, panels), delta
+
+
+def _interior_solver(N: sp.csc_matrix, piece: Piece, k: int) -> Callable[[np.ndarray], np.ndarray]:
+    """X -> N_II^-1 X for the interior of a sub-block whose panels are not held: CHOLMOD's
+    factor of the interior alone (in its AMD order; a third of the work of the sub-block with
+    its boundary, which the Schur contribution needs), solved by CHOLMOD."""
+    from cvxopt import matrix
+
+    F = _cholmod(N, piece.unknowns[:piece.interior], k)
+
+    def solve(X: np.ndarray) -> np.ndarray:
+        cholmod = cholmod_options()
+        Y = matrix(np.asfortranarray(X, dtype=float))
+        cholmod.solve(F, Y)
+        return np.asarray(Y)
+
+    return solve
 
 
 def factorize_subblocks(N: sp.csc_matrix, o: Ordering, diag: np.ndarray,
@@ -134,14 +157,16 @@ def factorize_subblocks(N: sp.csc_matrix, o: Ordering, diag: np.ndarray,
     held = 0
     for k in range(len(plan.interiors)):
         piece, delta = _factor_piece(N, plan, k)
-        assert piece.panels is not None and delta is not None
-        piv[piece.unknowns[:piece.interior]] = piece.panels.diagonal() ** 2
+        panels = piece.panels
+        assert panels is not None
+        piv[piece.unknowns[:piece.interior]] = panels.diagonal() ** 2
         _add(D, E, seps, piece, delta)
         del delta
-        if held + piece.panels.nbytes > keep:
+        if held + panels.nbytes > keep:
             piece = replace(piece, panels=None)
         else:
-            held += piece.panels.nbytes
+            held += panels.nbytes
+        del panels
         pieces.append(piece)
     try:
         interface = BlockTridiagonal(D, E)
@@ -196,31 +221,39 @@ class SubblockFactor(Factor):
         return sum(p.panels is not None for p in self.pieces)
 
     def _panels(self, k: int) -> Panels:
-        p = self.pieces[k]
-        if p.panels is not None:
-            return p.panels
-        assert self._N is not None
-        panels = _factor_piece(self._N, self.plan, k, schur=False)[0].panels
-        assert panels is not None
+        """The panels of sub-block k, made again if they are not held."""
+        panels = self.pieces[k].panels
+        if panels is None:
+            assert self._N is not None
+            panels = _factor_piece(self._N, self.plan, k)[0].panels
+            assert panels is not None
         return panels
 
-    def _forward(self, B: np.ndarray) -> tuple[dict[int, np.ndarray], np.ndarray,
-                                               tuple[int, Panels] | None]:
-        """y_k = L_k^-1 b_k of every sub-block, r = b_B - sum_k L_Bk y_k, and the last factor
-        made again in the sweep (k, panels)."""
+    def _solver(self, k: int) -> Callable[[np.ndarray], np.ndarray]:
+        assert self._N is not None
+        return _interior_solver(self._N, self.pieces[k], k)
+
+    def _forward(self, B: np.ndarray) -> tuple[dict[int, np.ndarray], np.ndarray, Any]:
+        """The forward sweep through the sub-blocks: r = b_B - sum_k N_BI N_II^-1 b_k and, per
+        sub-block, y_k = L_k^-1 b_k (held) or u_k = N_II^-1 b_k (made again; y_k^T y_k =
+        b_k^T u_k); also the solver of the last sub-block made again, (k, solver)."""
         r = np.array(B[self.plan.interface], dtype=float)
-        ys = {}
+        out = {}
         last = None
         for k in self._order:
             p = self.pieces[k]
-            panels = self._panels(k)
-            X = np.zeros((p.unknowns.size, B.shape[1]))
-            X[:p.interior] = B[p.unknowns[:p.interior]]
-            panels.forward(X)
-            ys[k] = X[:p.interior]
-            r[p.lo:p.hi] += X[p.interior:]
-            last = None if p.panels is not None else (k, panels)
-        return ys, r, last
+            b = B[p.unknowns[:p.interior]]
+            if p.panels is not None:
+                X = np.zeros((p.unknowns.size, B.shape[1]))
+                X[:p.interior] = b
+                p.panels.forward(X)
+                out[k] = X[:p.interior]
+                r[p.lo:p.hi] += X[p.interior:]  # -L_BI y_k
+            else:
+                last = (k, self._solver(k))
+                out[k] = last[1](b)
+                r[p.lo:p.hi] -= p.coupling @ out[k]
+        return out, r, last
 
     def _solve_all(self, B: np.ndarray) -> np.ndarray:
         B2 = B.reshape(self.n, -1)
@@ -230,23 +263,28 @@ class SubblockFactor(Factor):
         X[self.plan.interface] = xb
         for k in self._order[::-1]:
             p = self.pieces[k]
-            panels = last[1] if last is not None and last[0] == k else self._panels(k)
-            last = None
-            Xl = np.vstack([ys.pop(k), xb[p.lo:p.hi]])
-            panels.backward(Xl)
-            X[p.unknowns[:p.interior]] = Xl[:p.interior]
+            inner = p.unknowns[:p.interior]
+            if p.panels is not None:  # x_k = L_k^-T (y_k - L_Bk^T x_B)
+                Xl = np.vstack([ys.pop(k), xb[p.lo:p.hi]])
+                p.panels.backward(Xl)
+                X[inner] = Xl[:p.interior]
+            else:  # x_k = N_II^-1 (b_k - N_IB x_B)
+                solve = last[1] if last is not None and last[0] == k else self._solver(k)
+                last = None
+                X[inner] = solve(B2[inner] - p.coupling.T @ xb[p.lo:p.hi])
         return X.reshape(B.shape)
 
     def quadratic(self, B: np.ndarray) -> np.ndarray:
-        """B^T N^-1 B = sum_k y_k^T y_k + y_B^T y_B: the forward sweeps only."""
+        """B^T N^-1 B = sum_k y_k^T y_k + y_B^T y_B: the forward sweep only."""
         B = np.asarray(B, dtype=float)
         if B.ndim != 2 or B.shape[0] != self.n:
             raise ValueError(f"need a matrix of {self.n} rows, not shape {B.shape}")
         ys, r, _ = self._forward(B)
         yb = self.interface.forward(r)
         Q = yb.T @ yb
-        for y in ys.values():
-            Q += y.T @ y
+        for k, y in ys.items():
+            p = self.pieces[k]
+            Q += y.T @ y if p.panels is not None else B[p.unknowns[:p.interior]].T @ y
         out: np.ndarray = 0.5 * (Q + Q.T)
         return out
 
