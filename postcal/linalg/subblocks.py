@@ -36,12 +36,12 @@ give the trailing block otherwise).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import blas
+from scipy.linalg import lapack
 
 from .base import Factor
 from .ordering import Ordering, SingularError, SubblockPlan, cholmod_options
@@ -51,12 +51,13 @@ from .supernodes import takahashi
 __all__ = ["KEEP_BYTES", "SubblockFactor", "factorize_subblocks"]
 
 
-# The interiors' factors held in memory at most (bytes of panels); the sub-blocks beyond are
-# factorised again (from N, which the factor then keeps) at each sweep through them: a solve
-# sweeps twice, B^T N^-1 B and the selected inverse once.  The factor of 100,000 models in
-# sub-blocks is about 5 GB of panels (measured, docs/validation.md section 7), the memory target
-# of the whole solve 6 GB, of which N itself takes 1.5 GB
-KEEP_BYTES = 2 * 2**30
+# The interiors' panels held in memory at most (bytes).  The sub-blocks beyond are solved by
+# factorising their interior again (CHOLMOD on the interior alone: about 1 s for 5,000 models)
+# at each sweep through them: a solve sweeps twice (less one), B^T N^-1 B once.  The factor of
+# 100,000 models in sub-blocks is about 5 GB of panels (docs/validation.md section 7), the
+# memory target of the whole solve 6 GB, of which N itself takes 1.5 GB and the factorisation of
+# one sub-block 1 GB while it runs; at 2 GiB the benchmark's peak was 6.1 GB
+KEEP_BYTES = 2**30
 
 
 @dataclass(frozen=True)
@@ -95,10 +96,12 @@ def _cholmod(N: sp.csc_matrix, loc: np.ndarray, k: int) -> Any:
     return F
 
 
-def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int) -> tuple[Piece, np.ndarray]:
-    """CHOLMOD's factor of sub-block k in its order (the interior, then its boundary), as
-    panels, and the Schur contribution of its interior onto the boundary, T T^T - N_BB (T:
-    the trailing block of the factor)."""
+def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int,
+                  room: float = np.inf) -> tuple[Piece, np.ndarray, np.ndarray]:
+    """CHOLMOD's factor of sub-block k in its order (the interior, then its boundary): the
+    piece (with the panels of its interior if they take at most ``room`` bytes), the pivots of
+    its interior and the Schur contribution of its interior onto the boundary, T T^T - N_BB
+    (T: the trailing block of the factor)."""
     lo, hi = plan.boundary(k)
     inner = plan.interiors[k]
     loc = np.concatenate([inner, plan.interface[lo:hi]])
@@ -106,18 +109,33 @@ def _factor_piece(N: sp.csc_matrix, plan: SubblockPlan, k: int) -> tuple[Piece, 
     L = cholmod_options().getfactor(_cholmod(N, loc, k))  # cvxopt's factor is symbolic after it
     indptr, indices, data = (np.asarray(x).ravel() for x in L.CCS)
     del L
-    panels = Panels.from_csc(indptr, indices, data, ni)
+    pivots = data[indptr[:ni]] ** 2  # the diagonal comes first in each column
+    # the panels take the interior's entries and the upper triangles of their diagonal blocks
+    panels = Panels.from_csc(indptr, indices, data, ni) if 8.2 * indptr[ni] <= room else None
     nb = m - ni
     T = np.zeros((nb, nb))
     cols = np.repeat(np.arange(nb), np.diff(indptr[ni:]))
     T[indices[indptr[ni]:] - ni, cols] = data[indptr[ni]:]
     del indptr, indices, data
-    delta = blas.dsyrk(1.0, T, lower=1) if nb else T  # T T^T, lower triangle
-    delta = np.tril(delta) + np.tril(delta, -1).T
+    delta = _outer(T)
     bnd = loc[ni:]
     delta -= N[bnd][:, bnd].toarray()
     coupling = sp.csr_matrix(N[bnd][:, inner])
-    return Piece(loc, ni, lo, hi, coupling, panels), delta
+    return Piece(loc, ni, lo, hi, coupling, panels), pivots, delta
+
+
+def _outer(T: np.ndarray) -> np.ndarray:
+    """T T^T of a lower triangular T, by LAPACK's dlauum (U U^T of an upper triangular U: a
+    third of the work of a general product) on T with its rows and columns reversed."""
+    if T.size == 0:
+        return T.copy()
+    U = np.asfortranarray(T[::-1, ::-1])  # upper triangular
+    c, info = lapack.dlauum(U, lower=0, overwrite_c=1)
+    if info:
+        raise SingularError(f"dlauum failed (info {info})")
+    full = np.triu(c) + np.triu(c, 1).T
+    out: np.ndarray = full[::-1, ::-1].copy()
+    return out
 
 
 def _interior_solver(N: sp.csc_matrix, piece: Piece, k: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -156,17 +174,12 @@ def factorize_subblocks(N: sp.csc_matrix, o: Ordering, diag: np.ndarray,
     piv = np.empty(o.n)
     held = 0
     for k in range(len(plan.interiors)):
-        piece, delta = _factor_piece(N, plan, k)
-        panels = piece.panels
-        assert panels is not None
-        piv[piece.unknowns[:piece.interior]] = panels.diagonal() ** 2
+        piece, pivots, delta = _factor_piece(N, plan, k, room=keep - held)
+        piv[piece.unknowns[:piece.interior]] = pivots
         _add(D, E, seps, piece, delta)
         del delta
-        if held + panels.nbytes > keep:
-            piece = replace(piece, panels=None)
-        else:
-            held += panels.nbytes
-        del panels
+        if piece.panels is not None:
+            held += piece.panels.nbytes
         pieces.append(piece)
     try:
         interface = BlockTridiagonal(D, E)
