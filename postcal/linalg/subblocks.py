@@ -128,7 +128,8 @@ def _outer(T: np.ndarray) -> np.ndarray:
     """T T^T of a lower triangular T, by LAPACK's dlauum (U U^T of an upper triangular U: a
     third of the work of a general product) on T with its rows and columns reversed."""
     if T.size == 0:
-        return T.copy()
+        empty: np.ndarray = np.zeros(T.shape)
+        return empty
     U = np.asfortranarray(T[::-1, ::-1])  # upper triangular
     c, info = lapack.dlauum(U, lower=0, overwrite_c=1)
     if info:
