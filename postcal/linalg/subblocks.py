@@ -302,46 +302,48 @@ class SubblockFactor(Factor):
         out: np.ndarray = 0.5 * (Q + Q.T)
         return out
 
-    def inverse_blocks(self, starts: np.ndarray, size: int) -> np.ndarray:
-        """Diagonal blocks of N^-1 (see :meth:`Factor.inverse_blocks`): Takahashi's recurrences
-        on each sub-block, started from the interface's selected inverse on its separators;
-        the blocks of the interface from that inverse; a block that straddles sub-blocks by
-        solves."""
-        starts = np.asarray(starts, dtype=np.int64).reshape(-1)
-        size = int(size)
-        if size < 1:
-            raise ValueError(f"block size must be at least 1, not {size}")
-        if starts.size and (starts.min() < 0 or starts.max() + size > self.n):
-            raise ValueError(f"blocks of {size} unknowns at {starts.min()}..{starts.max()} do not fit "
-                             f"in the {self.n} unknowns")
-        out = np.full((starts.size, size, size), np.nan)
-        if starts.size == 0:
+    def inverse_sets(self, U: np.ndarray) -> np.ndarray:
+        """Blocks N^-1[U_i, U_i] for sets of unknowns U (k, size) (see
+        :meth:`Factor.inverse_sets`): Takahashi's recurrences on the factor of the sub-block
+        that holds a set (its interior and the separators of its boundary), started from the
+        interface's selected inverse on those separators; sets in the interface (one separator
+        or two neighbouring ones) from that inverse; any other set by solves."""
+        U = np.asarray(U, dtype=np.int64)
+        k, size = U.shape
+        out = np.full((k, size, size), np.nan)
+        if k == 0:
             return out
-        U = starts[:, None] + np.arange(size)
-        owner = np.full(self.n, len(self.pieces), dtype=np.int64)  # K: the interface
-        at = np.empty(self.n, dtype=np.int64)  # place in the piece's local order / interface
-        for k, p in enumerate(self.pieces):
-            owner[p.unknowns[:p.interior]] = k
+        K = len(self.pieces)
+        owner = np.full(self.n, K, dtype=np.int64)  # K: the interface
+        at = np.empty(self.n, dtype=np.int64)  # place in its interior / in the interface
+        for j, p in enumerate(self.pieces):
+            owner[p.unknowns[:p.interior]] = j
             at[p.unknowns[:p.interior]] = np.arange(p.interior)
         at[self.plan.interface] = np.arange(self.plan.interface.size)
-        own = owner[U]
-        whole = (own == own[:, :1]).all(axis=1)
+        own, pos = owner[U], at[U]
+        piece = np.where(own < K, own, -1).max(axis=1)  # the sub-block of a set's interior part
+        alike = ((own == K) | (own == piece[:, None])).all(axis=1)
         Zd, Ze = self.interface.inverse()
         seps = self.plan.seps
-        for k, p in enumerate(self.pieces):
-            sel = np.flatnonzero(whole & (own[:, 0] == k))
+        for j, p in enumerate(self.pieces):
+            sel = np.flatnonzero(alike & (piece == j))
             if sel.size == 0:
                 continue
-            panels = self._panels(k)
+            inside = own[sel] == j
+            fits = (inside | ((pos[sel] >= p.lo) & (pos[sel] < p.hi))).all(axis=1)
+            sel = sel[fits]
+            if sel.size == 0:
+                continue
+            local = np.where(own[sel] == j, pos[sel], p.interior + pos[sel] - p.lo)
+            panels = self._panels(j)
             seed = {}
             if p.hi > p.lo:
                 seed[panels.bounds.size - 1] = _boundary_inverse(Zd, Ze, seps, p.lo, p.hi)
-            sn = panels.supernodes(p.unknowns)
-            got, ok = takahashi(sn, at[U[sel]], seed)
+            got, ok = takahashi(panels.supernodes(p.unknowns), local, seed)
             out[sel[ok]] = got[ok]
-        sel = np.flatnonzero(whole & (own[:, 0] == len(self.pieces)))
+        sel = np.flatnonzero((own == K).all(axis=1))
         if sel.size:
-            out[sel] = _interface_entries(Zd, seps, at[U[sel]])
+            out[sel] = _interface_sets(Zd, Ze, seps, pos[sel])
         todo = np.isnan(out).any(axis=(1, 2))
         if todo.any():
             out[todo] = self._inverse_by_solves(U[todo])
@@ -360,15 +362,19 @@ def _boundary_inverse(Zd: list[np.ndarray], Ze: list[np.ndarray], seps: np.ndarr
     return np.block([[Zd[j0], Ze[j0].T], [Ze[j0], Zd[j0 + 1]]])
 
 
-def _interface_entries(Zd: list[np.ndarray], seps: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Blocks Z[Q_i, Q_i] (interface positions) from the diagonal blocks of the interface's
-    inverse: NaN for a block whose unknowns are not all in one separator (a model's are)."""
+def _interface_sets(Zd: list[np.ndarray], Ze: list[np.ndarray], seps: np.ndarray,
+                    Q: np.ndarray) -> np.ndarray:
+    """Blocks Z[Q_i, Q_i] for sets of interface positions from the blocks of the interface's
+    inverse: NaN for a set that spans more than two neighbouring separators."""
     k, size = Q.shape
     out = np.full((k, size, size), np.nan)
-    j = np.searchsorted(seps, Q, side="right") - 1  # separator of each unknown
-    one = (j == j[:, :1]).all(axis=1)
-    for s in np.unique(j[one, 0]).tolist():
-        sel = np.flatnonzero(one & (j[:, 0] == s))
-        r = Q[sel] - seps[s]
-        out[sel] = Zd[s][r[:, :, None], r[:, None, :]]
+    j = np.searchsorted(seps, Q, side="right") - 1  # separator of each position
+    j0 = j.min(axis=1)
+    near = j.max(axis=1) - j0 <= 1
+    for first in np.unique(j0[near]).tolist():
+        sel = np.flatnonzero(near & (j0 == first))
+        lo, hi = int(seps[first]), int(seps[min(first + 2, seps.size - 1)])
+        Z = _boundary_inverse(Zd, Ze, seps, lo, hi)
+        r = Q[sel] - lo
+        out[sel] = Z[r[:, :, None], r[:, None, :]]
     return out

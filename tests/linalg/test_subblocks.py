@@ -145,3 +145,33 @@ def test_factors_not_held_are_made_again(monkeypatch):
     starts = np.arange(0, N.shape[0], 7)
     np.testing.assert_allclose(g.inverse_blocks(starts, 7), f.inverse_blocks(starts, 7), rtol=1e-10,
                                atol=1e-14)
+
+
+def test_inverse_sets_of_coupled_models():
+    """Blocks of N^-1 on the unknowns of two coupled models (as the control test asks for the
+    models that see a point): in an interior, across an interior and its separator, across two
+    separators, and two models far apart (by solves), against the dense inverse."""
+    N = strip_block(10, 20, overlap=True)
+    o, f = _factor(N)
+    plan = o.template
+    M = N.shape[0] // 7
+    C = (N[::7][:, ::7] != 0).tocoo()
+    pairs = np.array([(a, b) for a, b in zip(C.row, C.col) if a < b])
+    in_sep = np.zeros(M, dtype=bool)
+    in_sep[plan.interface // 7] = True
+    kinds = [pairs[~in_sep[pairs[:, 0]] & ~in_sep[pairs[:, 1]]][:8],
+             pairs[in_sep[pairs[:, 0]] != in_sep[pairs[:, 1]]][:8],
+             pairs[in_sep[pairs[:, 0]] & in_sep[pairs[:, 1]]][:8],
+             np.array([[0, M - 1]])]
+    assert all(len(k) for k in kinds)
+    Ninv = np.linalg.inv(N.toarray())
+    by_solves = []
+    solves = f._inverse_by_solves
+    f._inverse_by_solves = lambda U: by_solves.append(len(U)) or solves(U)
+    for chosen in kinds:
+        U = (7 * chosen[:, :, None] + np.arange(7)).reshape(len(chosen), 14)
+        Z = f.inverse_sets(U)
+        ref = Ninv[U[:, :, None], U[:, None, :]]
+        d = np.sqrt(np.einsum("kii->ki", ref))
+        assert np.abs((Z - ref) / d[:, :, None] / d[:, None, :]).max() < 1e-10
+    assert by_solves == [1]  # only the far pair: the others from the recurrences
