@@ -14,7 +14,7 @@ PIP     = $(BIN)/python -m pip install --quiet --disable-pip-version-check
 RUN = $(VENV)/.installed-plot
 DEV = $(VENV)/.installed-dev
 
-.PHONY: install test test-slow demo demo-loop bench bench-full bench-factor bench-batch accuracy lint samples clean
+.PHONY: install test test-slow demo demo-loop bench bench-full bench-factor bench-subblocks bench-batch accuracy lint samples clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -87,6 +87,11 @@ bench-full: $(RUN)
 # the factorisation candidates of postcal.linalg.sparse on the real reduced model system
 bench-factor: $(RUN)
 	$(BIN)/python bench/bench_factor.py
+
+# the sub-block factorisation on the real model systems of 100,000 models (1000 x 100 and
+# 100 x 1000; making the two blocks takes about an hour, docs/validation.md section 7)
+bench-subblocks: $(RUN)
+	$(BIN)/python bench/bench_subblocks.py --inverse
 
 bench-batch: $(RUN)
 	$(BIN)/python bench/bench_batch.py
