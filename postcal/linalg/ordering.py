@@ -48,12 +48,13 @@ EDGE_CM_BAND = 2**20  # band entries of RCM above which the edge-rooted order is
 
 
 # "auto": above this many unknowns one CHOLMOD factor of the whole model system does not fit the
-# memory target, and the system is factorised in sub-blocks (postcal.linalg.subblocks).  Measured
-# on the real reduced systems (12 unknowns per model, AMD, cvxopt 1.3.3): 20,000 models
-# (240,000 unknowns) 120 M entries in L, 1.9 GB resident with one factor alive and 3.6 GB while the
-# next is made; 100,000 models 9.8 GB with one factor.  The target: the whole solve of 100,000
-# models within 6 GB, of which the factor may take about 2 GB
-SUBBLOCKS_ABOVE = 240_000
+# memory target of a factor (2-3 GB: the whole solve of 100,000 models is to stay within 6 GB,
+# with N itself 1.5 GB), and the system is factorised in sub-blocks (postcal.linalg.subblocks).
+# Measured on the real reduced systems (12 unknowns per model, AMD, cvxopt 1.3.3, resident
+# memory above N): 20,000 models (240,000 unknowns) 1.55 GB with the factor, 2.0 GB while it is
+# made, 7.5 s; 30,000 models (360,000) 2.24 GB and 2.87 GB, 14.8 s; 100,000 models 9.8 GB.
+# Sub-blocks cost about twice CHOLMOD's time (16.7 s at 20,000 models), so only where needed
+SUBBLOCKS_ABOVE = 360_000
 
 
 # unknowns per sub-block: the size of one CHOLMOD factorisation of an interior.  Its factor
