@@ -141,6 +141,11 @@ class BlockTridiagonal:
         self.Ld: list[np.ndarray] = []
         self.Le: list[np.ndarray] = []
         for j, Dj in enumerate(D):
+            if Dj.shape[0] == 0:  # an empty separator (a run not coupled to the next)
+                self.Ld.append(Dj)
+                if j < len(E):
+                    self.Le.append(np.zeros((E[j].shape[0], 0)))
+                continue
             if j:
                 Dj -= self.Le[j - 1] @ self.Le[j - 1].T
             c, info = lapack.dpotrf(Dj, lower=1, overwrite_a=1, clean=1)
@@ -167,6 +172,8 @@ class BlockTridiagonal:
         b = self.bounds
         for j, c in enumerate(self.Ld):
             y = Y[b[j]:b[j + 1]]
+            if y.size == 0:
+                continue
             if j:
                 y -= self.Le[j - 1] @ Y[b[j - 1]:b[j]]
             Y[b[j]:b[j + 1]] = lapack.dtrtrs(c, y, lower=1)[0]
@@ -178,6 +185,8 @@ class BlockTridiagonal:
         b = self.bounds
         for j in range(len(self.Ld) - 1, -1, -1):
             x = X[b[j]:b[j + 1]]
+            if x.size == 0:
+                continue
             if j + 1 < len(self.Ld):
                 x -= self.Le[j].T @ X[b[j + 1]:b[j + 2]]
             X[b[j]:b[j + 1]] = lapack.dtrtrs(self.Ld[j], x, lower=1, trans=1)[0]
@@ -191,6 +200,11 @@ class BlockTridiagonal:
         Zd: list[np.ndarray] = [np.zeros((0, 0))] * J
         Ze: list[np.ndarray] = [np.zeros((0, 0))] * max(J - 1, 0)
         for j in range(J - 1, -1, -1):
+            if self.Ld[j].shape[0] == 0:
+                Zd[j] = self.Ld[j]
+                if j + 1 < J:
+                    Ze[j] = np.zeros((self.Ld[j + 1].shape[0], 0))
+                continue
             Linv, info = lapack.dtrtri(self.Ld[j], lower=1)
             Linv = np.tril(Linv)
             Z = Linv.T @ Linv

@@ -293,6 +293,8 @@ class SubblockFactor(Factor):
         B = np.asarray(B, dtype=float)
         if B.ndim != 2 or B.shape[0] != self.n:
             raise ValueError(f"need a matrix of {self.n} rows, not shape {B.shape}")
+        if B.size == 0:
+            return np.zeros((B.shape[1], B.shape[1]))
         ys, r, _ = self._forward(B)
         yb = self.interface.forward(r)
         Q = yb.T @ yb

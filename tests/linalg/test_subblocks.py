@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from postcal.linalg import ordering, sparse, subblocks
 
@@ -175,3 +176,29 @@ def test_inverse_sets_of_coupled_models():
         d = np.sqrt(np.einsum("kii->ki", ref))
         assert np.abs((Z - ref) / d[:, :, None] / d[:, None, :]).max() < 1e-10
     assert by_solves == [1]  # only the far pair: the others from the recurrences
+
+
+def test_no_columns():
+    N = strip_block(10, 20, overlap=True)
+    _, f = _factor(N)
+    assert f.solve(np.zeros((N.shape[0], 0))).shape == (N.shape[0], 0)
+    assert f.quadratic(np.zeros((N.shape[0], 0))).shape == (0, 0)
+
+
+def test_separate_strips_leave_empty_separators():
+    """Strips not tied to one another (the strips adjusted together as one block-diagonal
+    system): runs that end between two strips have no separator; the solves and the blocks of
+    N^-1 are still those of the dense matrix."""
+    blocks = [strip_block(1, 30, seed=s) for s in range(6)]
+    N = sp.block_diag(blocks).tocsc()
+    o, f = _factor(N, unknowns=7 * 30)
+    assert (np.diff(o.template.seps) == 0).any()
+    B = np.random.default_rng(4).normal(size=(N.shape[0], 2))
+    X0 = np.linalg.solve(N.toarray(), B)
+    assert np.abs(f.solve(B) - X0).max() <= 1e-10 * np.abs(X0).max()
+    starts = np.arange(0, N.shape[0], 7)
+    ref = np.linalg.inv(N.toarray())
+    Z = f.inverse_blocks(starts, 7)
+    R = np.stack([ref[s:s + 7, s:s + 7] for s in starts])
+    d = np.sqrt(np.einsum("kii->ki", R))
+    assert np.abs((Z - R) / d[:, :, None] / d[:, None, :]).max() < 1e-10
