@@ -59,6 +59,19 @@ class Reduced:
     n_obs: int
     groups: GroupSums | None = None  # datum "strips": the same, strip by strip
 
+    @property
+    def one_pass(self) -> bool:
+        """Whether every pass over the factor is dear (the sub-blocks re-make the factors they
+        do not keep at each pass): then the step and the normals share one solve of all the
+        columns, :attr:`solutions`."""
+        return self.lu.info.method == "subblocks"
+
+    @cached_property
+    def solutions(self) -> np.ndarray:
+        """N_mm^-1 [N_mu b_m] (free, K + 1), in one pass over the factor."""
+        out: np.ndarray = self.lu.solve(np.column_stack([self.N_mu, self.b_m]))
+        return out
+
     def group_normals(self) -> list[Normals]:
         """Datum "strips": the normal equations of u of every strip (its K parameters), the
         models eliminated, from one solve of K + 1 columns for all strips (the model system is
@@ -66,7 +79,7 @@ class Reduced:
         g = self.groups
         assert g is not None, "group normals need the datum 'strips'"
         K = self.N_mu.shape[1]
-        Y = self.lu.solve(np.column_stack([self.N_mu, self.b_m]))
+        Y = self.solutions
         nm = self.N_ap.shape[0] // g.model_group.size if K == 0 else \
             (self.N_ap.shape[0] - K) // g.model_group.size
         row_group = g.model_group[self.free // nm]
@@ -92,8 +105,13 @@ class Reduced:
         the elimination of the models from the u columns (a triangular solve per column) is
         needed at the last step alone."""
         n_u = self.N_uu.shape[0]
-        # [N_mu b_m]^T N_mm^-1 [N_mu b_m] in one go (one triangular solve per column, banded)
-        Q = self.lu.quadratic(np.column_stack([self.N_mu, self.b_m]))
+        B = np.column_stack([self.N_mu, self.b_m])
+        if self.one_pass:  # the solutions made for the step serve
+            Q = B.T @ self.solutions
+            Q = 0.5 * (Q + Q.T)
+        else:
+            # [N_mu b_m]^T N_mm^-1 [N_mu b_m] in one go (one triangular solve per column, banded)
+            Q = self.lu.quadratic(B)
         N_u = self.N_uu - Q[:n_u, :n_u]
         return Normals(0.5 * (N_u + N_u.T), self.b_u - Q[:n_u, n_u],
                        self.lPl0 - float(Q[n_u, n_u]), self.n_obs)
@@ -539,7 +557,13 @@ def _check_rank(lu: Factor, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol
 def back_substitute(red: Reduced, du: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
     """Model increments (M, 7 or 12) and point increments (P, 3) for a given du."""
     nm = (red.N_ap.shape[0] - du.size) // M
-    dm_free = red.lu.solve(red.b_m - red.N_mu @ du) if red.free.size else np.zeros(0)
+    if not red.free.size:
+        dm_free = np.zeros(0)
+    elif red.one_pass:  # N_mm^-1 (b_m - N_mu du) from the solutions of all columns
+        X = red.solutions
+        dm_free = X[:, -1] - X[:, :-1] @ du
+    else:
+        dm_free = red.lu.solve(red.b_m - red.N_mu @ du)
     da = np.zeros(nm * M + du.size)
     da[red.free] = dm_free
     da[nm * M:] = du
