@@ -25,13 +25,13 @@ from .errors import InputError
 
 ENV = "POSTCAL_THREADS"
 FACTOR_ENV = "POSTCAL_FACTOR"
-FACTOR_METHODS = ("auto", "banded", "superlu", "cholmod")  # postcal.linalg.ordering.METHODS
+FACTOR_METHODS = ("auto", "banded", "superlu", "cholmod", "subblocks")  # postcal.linalg.ordering.METHODS
 # every environment variable postcal reads, with what it sets
 ENVIRONMENT = {
     ENV: "BLAS threads when --threads is not given: an integer from 0 (all cores) to 4096, or "
          "auto (default 1)",
     FACTOR_ENV: "the factorisation of the model systems instead of the automatic choice: "
-                "auto, banded, superlu or cholmod (needs cvxopt)",
+                "auto, banded, superlu, cholmod or subblocks (both need cvxopt)",
 }
 # the variables the BLAS and threading libraries read at load time (OpenBLAS, OpenMP, MKL,
 # Accelerate, numexpr): set before numpy is imported, by the CLI and for batch workers
@@ -105,7 +105,8 @@ def factor_method() -> str:
     Raises
     ------
     InputError
-        Naming the variable: a value that is not a method, or "cholmod" without cvxopt.
+        Naming the variable: a value that is not a method, or "cholmod" or "subblocks"
+        without cvxopt.
     """
     raw = env_value(FACTOR_ENV)
     if raw is None:
@@ -113,8 +114,8 @@ def factor_method() -> str:
     if raw not in FACTOR_METHODS:
         raise InputError(f"${FACTOR_ENV} is {raw!r}; set it to one of {', '.join(FACTOR_METHODS)} "
                          "(the factorisation of the model systems), or unset it (auto)")
-    if raw == "cholmod" and importlib.util.find_spec("cvxopt") is None:
-        raise InputError(f"${FACTOR_ENV} is 'cholmod', which needs the cvxopt package (pip install "
+    if raw in ("cholmod", "subblocks") and importlib.util.find_spec("cvxopt") is None:
+        raise InputError(f"${FACTOR_ENV} is {raw!r}, which needs the cvxopt package (pip install "
                          "cvxopt; in a clone pip install -e '.[cholmod]'); install it, or unset "
                          f"${FACTOR_ENV}")
     return raw

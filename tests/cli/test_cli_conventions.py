@@ -250,7 +250,7 @@ def test_threads_variable_empty_is_unset(work, monkeypatch, value):
 
 
 def test_a_bad_factor_variable_is_named(work, monkeypatch):
-    """POSTCAL_FACTOR=bogus, or cholmod without cvxopt: exit 2 naming $POSTCAL_FACTOR (R11: a
+    """POSTCAL_FACTOR=bogus, or cholmod or subblocks without cvxopt: exit 2 naming $POSTCAL_FACTOR (R11: a
     ValueError or ImportError traceback); a valid one runs."""
     import importlib.util
 
@@ -258,14 +258,15 @@ def test_a_bad_factor_variable_is_named(work, monkeypatch):
     monkeypatch.setenv("POSTCAL_FACTOR", "bogus")
     r = run(*args)
     assert r.exit_code == 2 and "postcal: error: $POSTCAL_FACTOR is 'bogus'; set it to one of " \
-                                 "auto, banded, superlu, cholmod" in r.output, r.output
+                                 "auto, banded, superlu, cholmod, subblocks" in r.output, r.output
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *a: None if name == "cvxopt" else real(name, *a))
-    monkeypatch.setenv("POSTCAL_FACTOR", "cholmod")
-    r = run(*args)
-    assert r.exit_code == 2 and "$POSTCAL_FACTOR is 'cholmod', which needs the cvxopt package" \
-        in r.output, r.output
+    for method in ("cholmod", "subblocks"):
+        monkeypatch.setenv("POSTCAL_FACTOR", method)
+        r = run(*args)
+        assert r.exit_code == 2 and f"$POSTCAL_FACTOR is '{method}', which needs the cvxopt " \
+            "package" in r.output, r.output
     monkeypatch.setenv("POSTCAL_FACTOR", "superlu")
     assert run(*args).exit_code == 0
 
