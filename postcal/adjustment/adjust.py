@@ -31,11 +31,11 @@ from functools import cached_property
 import numpy as np
 
 from ..config import Adjustment
-from ..core.block import KIND_CHECK, KIND_CONTROL, Block
+from ..core.block import KIND_CHECK, KIND_CONTROL, Block, listing
 from ..core.block import Control as Control  # re-exported: users import it from here
 from ..errors import ComputationError
 from ..results.messages import Diagnostic
-from .control_datum import datum_check
+from .control_datum import control_geometry, datum_check
 from .stochastic import ImageNoise
 
 
@@ -65,6 +65,9 @@ class Observations:
     # datum "strips" (:func:`strip_observations`): every strip on its own; the models whose
     # similarity is held (the first of each strip without control of its own)
     held_models: np.ndarray | None = None  # (F,) local models
+    # datum "control": the directions its geometry leaves (all height control on a line: the
+    # roll about it), each held as a free datum holds a hinge: (kind, axis, point on it)
+    control_holds: tuple[tuple[str, np.ndarray, np.ndarray], ...] = ()
     block_point: np.ndarray | None = None  # (P,) block point of each local point (None: point_ids)
 
     @property
@@ -175,6 +178,7 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
     if datum == "free":
         has[:] = False
     centre = xyz[keep].mean(axis=0)
+    holds = control_holds(ctrl_xyz - centre, has, xyz[keep] - centre) if datum == "control" else ()
     w_ctrl = np.where(has, 1.0 / np.where(has, ctrl_sd, 1.0) ** 2, 0.0)
     w = 1.0 / np.array([sd[0], sd[0], sd[1]]) ** 2
     if exact is not None and exact[keep].any():
@@ -191,7 +195,30 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
         {"strip": model_strip[model_ids], "ground": ground[keep]}
     return Observations(keep, model, point, xyz[keep] - centre, model_ids.size, point_ids,
                         np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum,
-                        **ro, **hinge)
+                        **ro, **hinge, control_holds=holds)
+
+
+def control_holds(ref: np.ndarray, has: np.ndarray, x: np.ndarray
+                  ) -> tuple[tuple[str, np.ndarray, np.ndarray], ...]:
+    """The datum directions that control ``ref`` (P, 3, centred; ``has`` which coordinates
+    are controlled) leaves undetermined although it counts as a datum
+    (:func:`postcal.adjustment.control_datum.control_geometry`): all height control on a line
+    leaves the roll about it, at one point both tilts, all planimetric control at one point the
+    rotation about the vertical and the scale; each is held at the block's own coordinates, never
+    adjusted from the noise (``x``: the rows' coordinates, for the block's extent)."""
+    pts = has.any(axis=1)
+    extent = max(float(np.ptp(x[:, :2], axis=0).max()), 1.0) if x.size else 1.0
+    found = control_geometry(np.nan_to_num(ref[pts]), has[pts], extent)
+    out = []
+    for u in found:
+        q = np.array(u.point if u.point is not None else (0.0, 0.0, 0.0))
+        if u.kind == "roll" and u.direction is not None:
+            out.append(("roll", np.array(u.direction), q))
+        elif u.kind == "tilts":
+            out += [("tilt", np.array([1.0, 0.0, 0.0]), q), ("tilt", np.array([0.0, 1.0, 0.0]), q)]
+        elif u.kind == "rotation_scale":
+            out += [("yaw", np.array([0.0, 0.0, 1.0]), q), ("scale", np.zeros(3), q)]
+    return tuple(out)
 
 
 def strip_observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
@@ -229,6 +256,7 @@ def strip_observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.nda
     firsts = order[np.searchsorted(strip[order], seen)]
     held = np.sort(firsts[~fixed[seen]])
     return replace(obs, ctrl_w=w, ctrl_xyz=ref, datum="strips", strip=strip, held_models=held,
+                   control_holds=(),
                    block_point=uniq[obs.point_ids] % P)
 
 
@@ -328,7 +356,34 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
         elif kind_of[p] == KIND_CHECK:
             check[p] = xyz
     found = datum_check(block, ctrl, control.source)  # another datum, an offset: an error or a finding
-    return ctrl, check, found
+    return ctrl, check, found + _geometry_findings(block, ctrl, control.source)
+
+
+def _geometry_findings(block: Block, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
+                       source: str) -> tuple[Diagnostic, ...]:
+    """What the control's geometry leaves undetermined although it counts as a datum (all
+    height control on a line, ...), named with its points: each such direction is held at the
+    block's own coordinates in every adjustment (:func:`control_holds`)."""
+    if not ctrl:
+        return ()
+    ids = list(ctrl)
+    ref = np.array([ctrl[p][0] for p in ids])
+    has = np.isfinite(np.array([ctrl[p][1] for p in ids])) & np.isfinite(ref)
+    if not (has[:, :2].all(axis=1).sum() >= 2 and has[:, 2].sum() >= 3):
+        return ()  # not a datum at all: a free datum (said elsewhere)
+    extent = max(float(np.ptp(block.xyz[:, :2], axis=0).max()), 1.0)
+    out = []
+    for u in control_geometry(np.nan_to_num(ref), has, extent):
+        if u.kind not in ("roll", "tilts", "rotation_scale"):
+            continue
+        plan = u.kind == "rotation_scale"
+        which = [str(block.point_ids[p]) for p, h in zip(ids, has) if (h[:2].all() if plan else h[2])]
+        out.append(Diagnostic(
+            "data.control-geometry", f"{source}: the control leaves {u.what} undetermined "
+            f"(control points {listing(which)}): held at the block's own coordinates, as a free "
+            "datum holds it; control off that line (or point) would determine it",
+            tuple(which)))
+    return tuple(out)
 
 
 def transformed_rows(block: Block, obs: Observations, state: State) -> np.ndarray:

@@ -257,7 +257,7 @@ def hold_for(obs: Observations, hinges: list[Hinge], first_free: int) -> Hold | 
     the similarity (7 unknowns) of every model in ``obs.held_models`` held at 0 (the datum of
     each strip without control where the strips are adjusted together)."""
     held = obs.held_models if obs.held_models is not None else np.zeros(0, dtype=int)
-    if not hinges and held.size == 0:
+    if not hinges and held.size == 0 and not obs.control_holds:
         return None
     nm = obs.n_model_unknowns
     by_model: dict[int, list[np.ndarray]] = {}
@@ -265,11 +265,30 @@ def hold_for(obs: Observations, hinges: list[Hinge], first_free: int) -> Hold | 
         g = np.zeros(nm)
         g[3:6] = h.direction
         by_model.setdefault(h.holder, []).append(g)
+    if obs.control_holds:  # the directions the control leaves: held on the middle model
+        k = _middle_model(obs)
+        for kind, axis, _ in obs.control_holds:
+            g = np.zeros(nm)
+            if kind == "scale":
+                g[6] = 1.0
+            else:
+                g[3:6] = axis
+            by_model.setdefault(k, []).append(g)
     for k in held.tolist():
         by_model.setdefault(int(k), []).extend(np.eye(nm)[:7])
     models = np.array(sorted(by_model))
     Q = tuple(np.linalg.qr(np.column_stack(by_model[int(k)]))[0] for k in models)
-    return Hold(tuple(hinges), models, nm * models - first_free, Q, nm, 7 * int(held.size))
+    return Hold(tuple(hinges), models, nm * models - first_free, Q, nm,
+                7 * int(held.size) + len(obs.control_holds))
+
+
+def _middle_model(obs: Observations) -> int:
+    """The model nearest the middle of the block (its rows' centroid; the lowest index on a
+    tie): a rotation of the whole block turns every model alike, so one holds it."""
+    M = obs.n_models
+    cnt = np.maximum(np.bincount(obs.model, minlength=M), 1)
+    c = np.column_stack([np.bincount(obs.model, obs.x[:, i], M) for i in range(3)]) / cnt[:, None]
+    return int(np.argmin(np.linalg.norm(c[:, :2], axis=1)))
 
 
 class HeldFactor(Factor):

@@ -136,3 +136,40 @@ def test_a_similarity_slightly_off_is_a_diagnostic_on_the_result(turn, scale, sa
         assert said in d.text, d.text
     with pytest.raises(InputError, match="ctrl.csv: the control does not fit"):
         similarity_check(own, (own - c) * 1.05 + c, 0.05, EXTENT, "ctrl.csv")
+
+
+def test_control_on_one_line_holds_the_roll_about_it():
+    """All control on one straight line (the six control points along one edge of the block of
+    samples/photo/sim.yaml): the roll about that line is not determined by the control.  It is
+    held at the block's own coordinates, the summary says so by name, and the correction does
+    not tilt the block (check-point height RMSE after correction 1.3 m against 1.4 m before; it
+    was 11.1 m against 0.9 m, the roll adjusted from the noise)."""
+    import warnings
+    from pathlib import Path
+
+    import postcal
+    from postcal import simulation
+    from postcal.core.block import Control
+    from postcal.io.block import block_from_table
+    from postcal.io.configfile import read_yaml
+
+    warnings.simplefilter("ignore", postcal.PostcalWarning)
+    root = Path(__file__).resolve().parents[2]
+    spec = simulation.spec_from_mapping(read_yaml(root / "samples" / "photo" / "sim.yaml"))
+    sim = simulation.simulate(spec)
+    block = block_from_table(sim.block, "sim")
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
+    full = sim.control_points()
+    kinds = dict(zip(sim.block["point"], sim.block["kind"]))
+    keep = np.array([str(p).endswith("_01") or kinds.get(p) == "check" for p in full.point_ids])
+    line = Control("line.csv", full.point_ids[keep], full.xyz[keep], full.sd[keep])
+    res = postcal.solve(block, cfg, control=line)
+    said = [d for d in res.diagnostics if d.code == "data.control-geometry"]
+    assert len(said) == 1 and "roll about the line" in said[0].text
+    assert sorted(said[0].ids) == sorted(p for p in line.point_ids if str(p).endswith("_01"))
+    before = res.adjustment_before.check_rmse[2]
+    after = res.adjustment_after.check_rmse[2]
+    assert after <= 1.5 * before, (before, after)
+    # the full control: no such finding
+    assert not [d for d in postcal.solve(block, cfg, control=full).diagnostics
+                if d.code == "data.control-geometry"]
