@@ -218,10 +218,12 @@ def main() -> None:
                 rows.append(row(f"rigorous {n:,} models, {strips} strips of {per}, flat, {datum}",
                                 solve_cmd(folder, "rigorous", control=datum == "control"),
                                 folder / "block.csv", quick, target, datum=datum))
-        for datum in ("free", "control"):
-            rows.append(row(f"rigorous 5,000 models, 200 strips of 25, photo block (relief), {datum}",
-                            solve_cmd(r25, "rigorous", control=datum == "control"),
-                            r25 / "block.csv", quick, "<= 6 s", datum=datum))
+        # (the photo block with control only, as the scale table has it: in a free datum its
+        # edge strip floats on a direction its relief hardly determines, and the adjustment
+        # stops, naming it)
+        rows.append(row("rigorous 5,000 models, 200 strips of 25, photo block (relief), control",
+                        solve_cmd(r25, "rigorous"), r25 / "block.csv", quick, "<= 6 s",
+                        datum="control"))
         r100 = w / "rigorous-50x100"
         rigorous_block(50, 100, r100)
         rows.append(row("rigorous 5,000 models, 50 strips of 100, photo block (relief), control",
