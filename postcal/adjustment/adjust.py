@@ -68,6 +68,15 @@ class Observations:
     # datum "control": the directions its geometry leaves (all height control on a line: the
     # roll about it), each held as a free datum holds a hinge: (kind, axis, point on it)
     control_holds: tuple[tuple[str, np.ndarray, np.ndarray], ...] = ()
+    exact: np.ndarray | None = None  # (n,) bool: rows without an error of their own (centres)
+
+    def judged_points(self) -> np.ndarray:
+        """(P,) bool: the points whose increments the convergence rule judges, those with a
+        row of their own error (a projection centre moves with its model: judged there)."""
+        if self.exact is None:
+            return np.ones(self.point_ids.size, dtype=bool)
+        out: np.ndarray = np.bincount(self.point, ~self.exact, self.point_ids.size) > 0
+        return out
     block_point: np.ndarray | None = None  # (P,) block point of each local point (None: point_ids)
 
     @property
@@ -195,7 +204,8 @@ def observations(xyz: np.ndarray, row_model: np.ndarray, row_point: np.ndarray,
         {"strip": model_strip[model_ids], "ground": ground[keep]}
     return Observations(keep, model, point, xyz[keep] - centre, model_ids.size, point_ids,
                         np.where(has, ctrl_xyz - centre, np.nan), w_ctrl, w, centre, datum,
-                        **ro, **hinge, control_holds=holds)
+                        **ro, **hinge, control_holds=holds,
+                        exact=None if exact is None else exact[keep].copy())
 
 
 def control_holds(ref: np.ndarray, has: np.ndarray, x: np.ndarray

@@ -67,15 +67,21 @@ def largest_change(obs: Observations, radius: np.ndarray, dm: np.ndarray, dp: np
     return max(float(sim.max(initial=0)), float(np.abs(dp).max(initial=0)), ro)
 
 
-def relative_step(red: Reduced, dm: np.ndarray, dp: np.ndarray) -> float:
+def relative_step(red: Reduced, dm: np.ndarray, dp: np.ndarray,
+                  judged: np.ndarray | None = None) -> float:
     """The largest increment in units of its sd given the other unknowns (a priori, sigma0 = 1):
-    |dx_i| sqrt(N_ii) for the free model unknowns, |dX| / sqrt((D_p^-1)_ii) for the points."""
+    |dx_i| sqrt(N_ii) for the free model unknowns, |dX| / sqrt((D_p^-1)_ii) for the points
+    (those ``judged``: a projection centre, an exact point of its model, moves with the model,
+    and its sd given the model is its tiny weight's)."""
     model = 0.0
     if red.free.size:
         d = np.abs(dm.ravel()[red.free]) * np.sqrt(np.maximum(red.lu.diagonal(), 0.0))
         model = float(d.max(initial=0.0))
     sd_p = np.sqrt(np.maximum(np.einsum("pii->pi", red.d_inv), 1e-300))
-    return max(model, float((np.abs(dp) / sd_p).max(initial=0.0)))
+    rel = np.abs(dp) / sd_p
+    if judged is not None:
+        rel = rel[judged]
+    return max(model, float(rel.max(initial=0.0)))
 
 
 def _direction(dm: np.ndarray, radius: np.ndarray, k: int) -> str:
@@ -116,6 +122,7 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
     n_u = 0 if G is None else G.shape[2]
     steps: list[float] = []
     factorisations = 0
+    judged = obs.judged_points()
     with progress.stage(f"adjustment of {obs.n_models:,} models",
                         large=obs.n_models >= progress.LARGE) as say:
         it = 0
@@ -125,7 +132,7 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
             factorisations += 1
             dm, dp = back_substitute(red, np.zeros(n_u), obs.n_models)
             state, it = update(state, dm, dp), it + 1
-            rel = relative_step(red, dm, dp)
+            rel = relative_step(red, dm, dp, judged)
             if rel < convergence:
                 return Iterated(state, red, it, True, factorisations)
             steps.append(largest_change(obs, radius, dm, dp))
@@ -140,7 +147,7 @@ def iterate(obs: Observations, state: State | None = None, max_iter: int = 20,
                 # the deformation are wanted: those must be formed at the state itself)
                 simple = reduce(obs, state, None, hinges=hinges, factor=red.lu)
                 dm, dp = back_substitute(simple, np.zeros(0), obs.n_models)
-                if relative_step(simple, dm, dp) < convergence:
+                if relative_step(simple, dm, dp, judged) < convergence:
                     return Iterated(update(state, dm, dp), simple, it + 1, True, factorisations)
             del red  # not kept while the next is formed (the band of a large block is GBs)
         final = reduce(obs, state, G, hinges=hinges)

@@ -214,3 +214,21 @@ def test_update_composes_rotations():
     twice = update(update(s, dm, np.zeros_like(s.X)), dm, np.zeros_like(s.X))
     once = update(s, 2 * dm, np.zeros_like(s.X))
     np.testing.assert_allclose(twice.Q, once.Q, atol=1e-12)
+
+
+def test_projection_centres_are_judged_with_their_model(flat_12x8):
+    """A projection centre is an exact point of its model (weighted by exact_sd): its sd given
+    the model is that tiny weight's, so the convergence rule judges the ground points and the
+    models, and a centre with the model it moves with."""
+    block, cfg, _ = flat_12x8
+    pc = block.kind == KIND_PC
+    obs = observations(block.xyz, block.row_model, block.row_point, np.arange(block.kind.size),
+                       {}, model_sd(cfg), model_strip=block.model_strip, ground=~pc,
+                       exact=pc, exact_sd=1e-4)
+    judged = obs.judged_points()
+    centre_points = np.unique(obs.point[pc[obs.rows]])
+    ground_points = np.unique(obs.point[~pc[obs.rows]])
+    assert centre_points.size > 0 and not judged[centre_points].any()
+    assert judged[ground_points].all()
+    plain = _free_obs(block, cfg)
+    assert plain.judged_points().all()

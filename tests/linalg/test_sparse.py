@@ -289,6 +289,7 @@ def test_adjustment_names_the_model_of_a_breakdown(monkeypatch):
 
     class Obs:
         n_models, n_model_unknowns, datum, held_models = 4, 7, "free", None
+        control_holds: tuple[object, ...] = ()
 
     N = strip_block(1, 4)[7:, 7:]
     with pytest.raises(ComputationError, match="not tied.*local model number.s. 3"):
