@@ -90,28 +90,35 @@ def _congruency_as_a_whole(cong: Congruency | None, cfg: Config) -> tuple[Diagno
 
 
 def method_notes(method: str, controlled: bool, block_sol: Solution) -> tuple[Note, ...]:
-    """Which method ran and why; without control (``controlled`` False), what control would
-    add (naming the setting ``control``)."""
+    """Which method ran and why; the datum in the words of this run's estimability: the base
+    parameters it leaves undetermined, the estimates that absorb them (status ``combined``)
+    and, without control (``controlled`` False), that control could determine them (naming the
+    setting ``control``)."""
     if method == "direct":
         return (Note("method.direct", "method: direct (the paper's fit of the tie-pair "
                      "discrepancies; right for models that were not adjusted, biased after a "
                      "block adjustment)"),)
     notes = [Note("method.rigorous", "method: rigorous (the parameters estimated with the "
                   "independent-model adjustment, unbiased after a block adjustment)")]
+    lost = not_determined(block_sol)
+    held = ""
+    if lost:
+        combined = [p for p in block_sol.parameters if p.status is Status.COMBINED]
+        absorbed = [b for b in lost if any(b in p.absorbs for p in combined)]
+        held = f"{', '.join(lost)} {'is' if len(lost) == 1 else 'are'} not determined here (held at 0"
+        if absorbed:
+            held += (f"; {', '.join(p.name for p in combined)} absorb{'s' * (len(combined) == 1)} "
+                     f"{', '.join(absorbed)}: status combined")
+        held += ")"
     if not controlled:
-        lost = [p.name for p in block_sol.parameters if p.status is Status.NOT_ESTIMABLE
-                and p.name in DATUM_LIKE
-                or p.status is Status.NOT_ESTIMABLE and p.name.startswith("pa")]
-        notes.append(Note("datum.free", "datum: free (no {control}): the similarity-like part "
-                          "of the deformation is not estimable"
-                          + (f" ({', '.join(lost)} here)" if lost else "")
-                          + "; control at the strip ends ({control_file}) makes phi2, kappa2 "
-                          "and the common x-parallax estimable"))
-    elif lost := not_determined(block_sol):
-        notes.append(Note("datum.not-determined", f"with this control, {', '.join(lost)} cannot "
-                          "be determined (held at 0; the estimated parameters absorb them, see "
-                          "their notes): height control inside the strips, e.g. along the block "
-                          "edges every few models, would determine them"))
+        notes.append(Note("datum.free", "datum: free (no {control}): "
+                          + (f"{held}; control ({{control_file}}) that fixes the datum can "
+                             "determine what the tie points alone cannot" if lost else
+                             "the tie points alone determine every parameter of the set")))
+    elif lost:
+        notes.append(Note("datum.not-determined", f"with this control, {held}: height control "
+                          "inside the strips, e.g. along the block edges every few models, can "
+                          "determine them"))
     return tuple(notes)
 
 

@@ -25,7 +25,7 @@ from ..adjustment.adjust import (
 from ..adjustment.geometry_checks import not_converged
 from ..adjustment.hinges import find_hinges
 from ..adjustment.iteration import Iterated, iterate
-from ..adjustment.normals import Reduced
+from ..adjustment.normals import Reduced, reduce
 from ..adjustment.photo_noise import formed_from_photos, photo_noise, photo_normals
 from ..adjustment.result import adjust_result
 from ..adjustment.stochastic import exact_covariances, image_noise
@@ -91,6 +91,11 @@ class Rigorous:
         sd_xy, sd_z = model_sd(cfg)
         sigma_t = 0.0 if self.noise is None else (image_sd or START_IMAGE_SD) / self.f
         self.sd = (sd_xy, sd_z, sigma_t)  # the rows' sd: given or starting, then estimated
+        # the a priori sd (given or starting, never estimated): what is estimable is decided on
+        # the normal equations with these weights and the model-level image noise, so that the
+        # parameter set depends on the geometry and the control alone (not on the noise of the
+        # run, the estimated variance components or the photo-level model)
+        self.apriori = self.sd
         self.comp: Components | None = None  # the estimated variance components
         self.components: dict[str, ComponentsRecord] = {}
         self.state: State | None = None  # converged state of the whole block: a warm start (same rows)
@@ -108,6 +113,39 @@ class Rigorous:
                             (sd_xy, sd_z), self.noise, sigma_t,
                             exact=self.block.kind == KIND_PC, exact_sd=self.exact_sd,
                             **self._hinge_info)
+
+    def _ranked(self, neq: Normals, obs: Observations, state: State, G: np.ndarray) -> Normals:
+        """``neq`` with the normal matrix that decides what is estimable (:attr:`Normals.N_rank`):
+        that of the same adjustment at ``state`` with the a priori weights and the model-level
+        image noise, where ``neq`` has others (estimated variance components, or the
+        photo-level model): the parameter set is then the same for every noise realisation."""
+        if self._apriori_weights:
+            return neq
+        return replace(neq, N_rank=self._apriori_reduced(obs, state, G).normals.N)
+
+    @property
+    def _apriori_weights(self) -> bool:
+        """True where the normal equations are made with the a priori weights."""
+        return self.sd == self.apriori and self.photos is None
+
+    def _apriori_reduced(self, obs: Observations, state: State, G: np.ndarray) -> Reduced:
+        """The reduced system of the rows of ``obs`` at ``state`` with the a priori sd (one
+        factorisation, no iteration: the linearisation point moves the singular values by
+        the order of the deformation, 1e-4, far below any rank decision)."""
+        b = self.block
+        sd_xy, sd_z, sigma_t = self.apriori
+        if obs.datum == "strips":
+            prior = strip_observations(b.xyz, b.row_model, b.row_point, obs.rows, self.ctrl,
+                                       (sd_xy, sd_z), b.model_strip, self.noise, sigma_t,
+                                       exact=b.kind == KIND_PC, exact_sd=self.exact_sd)
+        else:
+            prior = self._observations(obs.rows, self.apriori)
+        red = reduce(prior, state, G, hinges=find_hinges(prior))
+        what = "the strips" if obs.datum == "strips" else "the block" if \
+            np.unique(self.row_strip[obs.rows]).size > 1 else \
+            f"strip {self.block.strip_ids[self.row_strip[obs.rows[0]]]}"
+        record_adjustment(f"the a priori normals of {what} (estimability)", 1, 0)
+        return red
 
     def estimate_variance(self) -> None:
         """Variance components of the model coordinates (those whose sd the configuration
@@ -311,6 +349,9 @@ class Rigorous:
             rebase(warm, obs, np.flatnonzero(obs.strip == s), np.flatnonzero(point_strip == s), k)
         done = self._iterate(obs, warm, self.J[obs.rows], "the adjustment of the strips")
         neqs = done.red.group_normals()
+        if not self._apriori_weights:
+            prior = self._apriori_reduced(obs, done.state, self.J[obs.rows]).group_normals()
+            neqs = [replace(n, N_rank=p.N) for n, p in zip(neqs, prior)]
         strip_rows = np.bincount(self.row_strip[obs.rows], minlength=b.n_strips)
         gp = np.zeros(obs.point_ids.size, dtype=np.int64)
         gp[obs.point] = obs.strip[obs.model] if obs.strip is not None else 0
@@ -436,7 +477,8 @@ class Rigorous:
         if every and (apply is None or bool(np.all(apply == 1))) and self.photos is None:
             obs, state, red = self._block_adjustment()  # made already: reused
             n_obs = 3 * obs.rows.size + int((obs.ctrl_w > 0).sum())
-            return red.normals, n_obs, (obs, state, red, 0, True)
+            return self._ranked(red.normals, obs, state, self.J[obs.rows]), n_obs, \
+                (obs, state, red, 0, True)
         obs = self._observations(rows)
         G = self.J[obs.rows]
         if apply is not None:
@@ -458,4 +500,5 @@ class Rigorous:
             c = self.sd
             neq = photo_normals(obs, state, G, self.photos, c[2], (c[0], c[1]),
                                 self.block.kind[obs.rows] == KIND_PC, self.exact_sd)
+        neq = self._ranked(neq, obs, state, G)
         return neq, n_obs, (obs, state, red0, it, converged)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, replace
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -27,7 +28,14 @@ from ..core.parameters import (
 from ..results.records import ParameterResult, Status
 from ..stats.distributions import t_critical, t_criticals
 from ..stats.estimability import describe_null, select_auto
-from ..stats.normals import Estimate, Normals, StackedEstimate, residual_ss, solve_normals
+from ..stats.normals import (
+    Estimate,
+    Normals,
+    StackedEstimate,
+    residual_ss,
+    solve_normals,
+    strength,
+)
 
 __all__ = ["Setup", "choose", "parameter_table", "parameter_tables", "with_leakage"]
 
@@ -111,8 +119,10 @@ def _chosen(est: Estimate, sigma0: float | None, cfg: Config, dof: int) -> list[
             sd = float(s0 * np.sqrt(est.cofactor[i, i])) if sigma0 is not None else None
             sig = (bool(abs(est.values[i]) > sd * t_crit) if sd and dof > 0 else None)
             tie = _tie_note(name)
-            out.append(ParameterResult(name, float(est.values[i]), sd, unit_of(name),
-                                       Status.TIED if tie else Status.ESTIMATED, tie, sig))
+            p = ParameterResult(name, float(est.values[i]), sd, unit_of(name),
+                                Status.TIED if tie else Status.ESTIMATED, tie, sig)
+            out.append(p if est.strength is None else
+                       weak(p, float(est.strength[i]), cfg.estimation.rank_tolerance))
         else:
             out.append(ParameterResult(name, None, None, unit_of(name), Status.NOT_ESTIMABLE,
                                        "the data do not determine: " + "; ".join(undetermined)))
@@ -127,11 +137,13 @@ def _left_out(est: Estimate, cfg: Config) -> list[ParameterResult]:
 # what a parameter of each kind typically amounts to (rad; um): leakages smaller than a fifth of
 # the estimate's own typical size per typical size of the missing one are not worth a note
 _TYPICAL = {"rad": 1e-4, "um": 5.0}
+WEAK = 3.0  # determined below this many rank tolerances: estimated, with a note that it is weak
 
 
 def with_leakage(table: tuple[ParameterResult, ...], est: Estimate, N: np.ndarray,
                  cfg: Config) -> tuple[ParameterResult, ...]:
-    """Note on every estimate how much of each base parameter held at 0 it absorbs.
+    """Mark every estimate that absorbs base parameters held at 0 as ``combined``, with its
+    estimand in named terms and a note of how much of each it absorbs.
 
     A base parameter b left out (not estimable, or not in the list) is assumed 0; if it is not,
     the estimates move by g b with g = Q T^T N e_b (Q the cofactor of the chosen parameters, N
@@ -145,6 +157,8 @@ def with_leakage(table: tuple[ParameterResult, ...], est: Estimate, N: np.ndarra
     T = est.param.T
     cols = np.column_stack([named_column(b, rows) for b in missing])
     G = est.cofactor @ (T.T @ N @ cols)  # (k, missing)
+    own = np.abs(T.T @ cols) > 0  # the rows a tied parameter stands for (pa13: pa1, pa3)
+    tie_of = _ties(est.param.names, missing, own)
     index = {n: i for i, n in enumerate(est.param.names)}
     out = []
     for p in table:
@@ -152,28 +166,80 @@ def with_leakage(table: tuple[ParameterResult, ...], est: Estimate, N: np.ndarra
         if not p.status.is_unknown or i is None or not est.estimable[i]:
             out.append(p)
             continue
-        parts = _leakages(p, G[i], missing, cfg.display.angle_unit)
-        if parts:
-            note = "absorbs the base parameters held at 0: " + ", ".join(parts)
-            p = replace(p, note=f"{p.note}; {note}" if p.note else note)
-        out.append(p)
+        out.append(combined(p, _absorbed(p.unit, G[i], missing, own[i]), cfg.display.angle_unit,
+                            tie_of))
     return tuple(out)
 
 
-def _leakages(p: ParameterResult, g_row: np.ndarray, missing: list[str], unit: str) -> list[str]:
-    """'g unit per unit of b' for the left-out base parameters b that ``p`` absorbs noticeably
-    (``g_row``: its row of G)."""
+def _ties(names: tuple[str, ...], missing: list[str], own: np.ndarray) -> dict[str, str]:
+    """The tied parameter of ``names`` that each left-out base parameter is a row of."""
+    return {missing[j]: names[i] for i, j in zip(*np.nonzero(own))}
+
+
+def _absorbed(unit: str, g_row: np.ndarray, missing: list[str],
+              own: np.ndarray) -> list[tuple[str, float]]:
+    """(b, g) for the left-out base parameters b that an estimate in ``unit`` absorbs
+    noticeably (``g_row``: its row of G, in base units per base unit), but for its own rows
+    (``own``: a tied pa13 stands for pa1 and pa3; it does not absorb them)."""
+    return [(b, float(g_row[j])) for j, b in enumerate(missing)
+            if not own[j] and abs(g_row[j]) * _TYPICAL[unit_of(b)] / _TYPICAL[unit] > 0.2]
+
+
+def combined(p: ParameterResult, parts: list[tuple[str, float]], unit: str,
+             tie_of: Mapping[str, str] | None = None) -> ParameterResult:
+    """``p`` as a combination (status ``combined``) of itself and the base parameters held at 0
+    that it absorbs (``parts``: (b, g), base units; ``tie_of``: the tied parameter of the set
+    whose row a left-out b is, pa13 of pa1), with the note of how much of each and the estimand
+    in named terms (display units: ``unit`` for angles, um); ``p`` where it absorbs none."""
+    if not parts:
+        return p
     scale = ANGLE_UNITS[unit]
-    parts = []
-    for j, b in enumerate(missing):
+    shown = unit if p.unit == "rad" else p.unit
+    terms = []
+    for b, g in parts:
         ub = unit_of(b)
-        rel = abs(g_row[j]) * _TYPICAL[ub] / _TYPICAL[p.unit]
-        if rel > 0.2:
-            g = g_row[j] * (scale if p.unit == "rad" else 1.0) / (scale if ub == "rad" else 1.0)
-            shown = unit if p.unit == "rad" else p.unit
-            per = unit if ub == "rad" else ub
-            parts.append(f"{g:+.2g} {shown} per {per} of {b}")
-    return parts
+        value = g * (scale if p.unit == "rad" else 1.0) / (scale if ub == "rad" else 1.0)
+        per = unit if ub == "rad" else ub
+        terms.append((b, value, f"{value:+.2g} {shown} per {per} of {b}",
+                      "" if per == shown else f" {shown}/{per}"))
+    note = "absorbs the base parameters held at 0: " + ", ".join(t[2] for t in terms)
+    estimand, held = _estimand(p.name, terms, tie_of or {})
+    return replace(p, status=Status.COMBINED, note=f"{p.note}; {note}" if p.note else note,
+                   estimand=estimand, absorbs=held)
+
+
+def _estimand(name: str, terms: list[tuple[str, float, str, str]],
+              tie_of: Mapping[str, str]) -> tuple[str, tuple[str, ...]]:
+    """'phi2 + 0.57 mgon/um x (pa1 + pa3)': the name and each absorbed parameter with its
+    coefficient (2 significant digits), the parameters of one printed coefficient together;
+    and what is held at 0 for it: the parameters, or for the rows of one tied parameter their
+    difference (pa13 in the set: omega2 - 0.58 mgon/um x (pa1 - pa3), pa1 - pa3 held at 0)."""
+    groups: dict[tuple[str, str, str], list[tuple[str, str]]] = {}
+    for b, value, _, per in terms:
+        coef, tie = f"{value:+.2g}", tie_of.get(b, "")
+        # the rows of one tie go together whatever their signs (they enter as a difference)
+        key = (coef[1:], per, tie) if tie else (coef, per, "")
+        groups.setdefault(key, []).append((coef[0], b))
+    out, held = name, []
+    for (coef, per, tie), members in groups.items():
+        mag = coef if tie else coef[1:]
+        lead = members[0][0]
+        inner = members[0][1] + "".join(
+            f" {'+' if sign == lead else '-'} {b}" for sign, b in members[1:])
+        what = inner if len(members) == 1 else f"({inner})"
+        out += f" {lead} {'' if mag == '1' and not per else mag + per + ' x '}{what}"
+        held += [inner] if tie and len(members) > 1 else [b for _, b in members]
+    return out, tuple(held)
+
+
+def weak(p: ParameterResult, strength: float, tol: float) -> ParameterResult:
+    """``p`` with a note where its direction is determined but weakly: a relative singular value
+    below :data:`WEAK` times the rank tolerance (estimated all the same: its sd says how well)."""
+    if not 0 < strength < WEAK * tol:
+        return p
+    note = (f"weakly determined by this geometry and control (relative singular value "
+            f"{strength:.2g}, rank tolerance {tol:g}): read it with its sd")
+    return replace(p, note=f"{p.note}; {note}" if p.note else note)
 
 
 def _tie_note(name: str) -> str:
@@ -230,31 +296,31 @@ def parameter_tables(est: StackedEstimate, sigma0: list[float | None], dof: np.n
     units = [unit_of(n) for n in names]
     left = _left_out_rows(names, cfg)
     missing = [p.name for p in left if p.name in base_names(cfg.p_field.rows)]
-    rel = G = None
+    rel = G = own = None
+    tie_of: dict[str, str] = {}
     if missing:
         cols = np.column_stack([named_column(b, cfg.p_field.rows) for b in missing])
         G = est.cofactor @ (T.T @ N @ cols)  # (S, k, missing)
+        own = np.abs(T.T @ cols) > 0  # (k, missing) the rows a tied parameter stands for
+        tie_of = _ties(names, missing, own)
         typical = np.array([[_TYPICAL[unit_of(b)] / _TYPICAL[u] for b in missing] for u in units])
-        rel = np.abs(G) * typical[None] > 0.2 * (1 - 1e-9)  # _leakages decides
+        rel = (np.abs(G) * typical[None] > 0.2 * (1 - 1e-9)) & ~own[None]  # _absorbed decides
     # the derived pd, ps of the row sets with pa and pb both estimated
     derived = [(name, names.index(name), names.index("pb" + name[2:])) for name in names
                if name.startswith("pa") and "pb" + name[2:] in names]
     values, sds, sigs = est.values.tolist(), sd.tolist(), sig.tolist()
-    unit = cfg.display.angle_unit
+    unit, tol = cfg.display.angle_unit, cfg.estimation.rank_tolerance
+    power = strength(est.vectors, est.singular_values, est.kept, est.estimable)
     for j in np.flatnonzero(ok):
         rows: list[ParameterResult] = []
         for i, name in enumerate(names):
             s_ij = sds[j][i] if have[j] else None
-            note = ties[i]
-            if rel is not None and G is not None and rel[j, i].any():
-                parts = _leakages(ParameterResult(name, None, None, units[i], Status.ESTIMATED),
-                                  G[j, i], missing, unit)
-                if parts:
-                    text = "absorbs the base parameters held at 0: " + ", ".join(parts)
-                    note = f"{note}; {text}" if note else text
-            rows.append(ParameterResult(
+            p = weak(ParameterResult(
                 name, values[j][i], s_ij, units[i], Status.TIED if ties[i] else Status.ESTIMATED,
-                note, bool(sigs[j][i]) if s_ij and dof[j] > 0 else None))
+                ties[i], bool(sigs[j][i]) if s_ij and dof[j] > 0 else None), power[j, i], tol)
+            if rel is not None and G is not None and own is not None and rel[j, i].any():
+                p = combined(p, _absorbed(units[i], G[j, i], missing, own[i]), unit, tie_of)
+            rows.append(p)
         rows += left
         for name, a, b in derived:
             for kind, sign in (("pd", 1.0), ("ps", -1.0)):

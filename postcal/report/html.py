@@ -16,10 +16,12 @@ from typing import Any
 from ..results.report import SolveReport
 from .plots import Figure, block_label, unit_scale
 from .text import (
+    COMBINED_LEGEND,
     as_report,
     decimals,
     plural,
     ratio,
+    reading,
     render_text,
     strip_flags,
     strip_table,
@@ -91,7 +93,9 @@ def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path,
         sig = "-" if p.significant is None else "yes" if p.significant else "no"
         rows.append(f"<tr><td>{esc(p.name)}</td><td class=n>{v}</td><td class=n>{s}</td>"
                     f"<td class=n>{t}</td><td>{sig}</td><td>{unit}</td>"
-                    f"<td>{esc(p.status.value)}</td><td>{esc(p.note)}</td></tr>")
+                    f"<td>{esc(p.status.value)}</td><td>{esc(reading(p))}</td></tr>")
+    legend = (f"<p>{esc(COMBINED_LEGEND)}.</p>" if any(p.status.value == "combined"
+                                                        for p in rep.block.parameters) else "")
     flags = strip_flags(rep)
     strips = ("<pre class=scroll>" + esc("\n".join(strip_table(rep, unit_a, list(flags), flags))) + "</pre>"
               + "<p>fails: F the congruency test, chi2 the strip's global test</p><pre class=scroll>"
@@ -140,6 +144,7 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 <table><tr><th>name</th><th>value</th><th>sd</th><th>t</th><th>significant</th><th>unit</th>
 <th>status</th><th>note</th></tr>
 {''.join(rows)}</table>
+{legend}
 <h2 id="warnings">Warnings</h2><ul>{warn}</ul>
 <h2 id="strips">Strips that fail a test</h2>
 {strips}

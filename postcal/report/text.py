@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import textwrap
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from ..config import ANGLE_UNITS
@@ -23,7 +23,7 @@ from ..core.parameters import RO_NAMES
 from ..errors import reword
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
-from ..results.records import ParameterResult, SolutionRecord
+from ..results.records import ParameterResult, SolutionRecord, Status
 from ..results.report import AdjustmentReport, CongruencyRecord, SolveReport
 from ..results.solve_result import SolveResult
 
@@ -129,8 +129,36 @@ def _note(text: str) -> str:
     return text.replace(" (", ", ").replace("(", "").replace(")", "")
 
 
+COMBINED_LEGEND = ("combined: the value estimates the combination its note names, not the "
+                   "parameter alone (the parameters it absorbs are held at 0)")
+
+
+def reading(p: ParameterResult, plain: Callable[[str], str] = str) -> str:
+    """The note of a parameter as the HTML page prints it (``plain`` applied to the note's own
+    text): for a combination what its value estimates in named terms (:func:`estimand_line`,
+    in place of the note of how much of each base parameter held at 0 it absorbs), then the
+    rest."""
+    if p.status is not Status.COMBINED or not p.estimand:
+        return plain(p.note)
+    return "; ".join([estimand_line(p)] + [plain(part) for part in _own_note(p)])
+
+
+def estimand_line(p: ParameterResult) -> str:
+    """'estimates phi2 + 0.57 mgon/um x (pa1 + pa3), not phi2 alone: pa1, pa3 are held at 0'."""
+    held = p.absorbs
+    return (f"estimates {p.estimand}, not {p.name} alone: {', '.join(held)} "
+            f"{'is' if len(held) == 1 else 'are'} held at 0")
+
+
+def _own_note(p: ParameterResult) -> list[str]:
+    """The parts of a combination's note besides how much it absorbs (a tie, a weak
+    determination)."""
+    return [part for part in p.note.split("; ") if part and not part.startswith("absorbs the base")]
+
+
 def render_parameters(params: tuple[ParameterResult, ...], angle_unit: str) -> list[str]:
-    """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing.
+    """[[Parameters]]: value, sd, t and status of every parameter, with why a number is missing
+    and, for a combination, what its value estimates.
 
     Value and sd have the decimals of the sd (two significant digits); t one decimal.
     """
@@ -146,13 +174,16 @@ def render_parameters(params: tuple[ParameterResult, ...], angle_unit: str) -> l
         ssd = "-" if sd is None else f"{sd:.{d}f}"
         st = "-" if t is None else f"{t:.1f}"
         first = f"  {p.name:<8}{sval:>11}{ssd:>10}{st:>8}{star} {unit:<6}{p.status.value}"
-        note = _note(p.note) if p.note else ""
-        if note and len(first) + 3 + len(note) <= WIDTH:
+        combined = p.status is Status.COMBINED and bool(p.estimand)
+        note = "; ".join(_note(t) for t in _own_note(p)) if combined else _note(p.note)
+        if note and not combined and len(first) + 3 + len(note) <= WIDTH:
             lines.append(f"{first} ({note})")
-        else:
-            lines.append(first)
-            if note:
-                lines += wrap(f"({note})", " " * 12, " " * 12)
+            continue
+        lines.append(first)
+        if combined:  # what the value estimates, on a line of its own (it has parentheses)
+            lines += wrap(estimand_line(p), " " * 12, " " * 12)
+        if note:
+            lines += wrap(f"({note})", " " * 12, " " * 12)
     return lines
 
 
@@ -266,6 +297,7 @@ def strip_table(report: SolveReport | Mapping[str, Any], angle_unit: str,
     chunks = [g[i:i + per_line] for g in groups for i in range(0, len(g), per_line) if g]
     flags = flags or {}
     lines = []
+    combined = False
     for ci, chunk in enumerate(chunks):
         if ci:
             lines.append("")
@@ -281,10 +313,16 @@ def strip_table(report: SolveReport | Mapping[str, Any], angle_unit: str,
                     continue
                 k, _ = display_scale(p.unit, angle_unit)
                 txt = value_sd(p.value * k, None if p.sigma is None else p.sigma * k)
+                combined |= p.status is Status.COMBINED
+                if p.status is Status.COMBINED:
+                    txt = "~" + txt
                 cells.append(f"{txt:>{cell}}")
             flag = ",".join(w.split(":")[0] for w in flags[sid].split("; ")) if sid in flags else "ok"
             lines.append(f"  {str(sid):<{idw}}{sol.tie_pairs:>6}{ratio(sol.sigma0):>8}"
                          f"{flag:>7}" + "".join(cells))
+    if combined:
+        lines += wrap("~ combined: the value absorbs parameters held at 0 (the block's "
+                      "parameter table names what it estimates)")
     return lines
 
 

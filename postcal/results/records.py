@@ -30,6 +30,9 @@ class Status(str, Enum):
 
     ESTIMATED = "estimated"  # an unknown of the solution, one row (phi1, pa2, ...)
     TIED = "tied"  # an unknown that stands for several rows held equal (pa13: pa1 = pa3)
+    # an unknown whose value absorbs base parameters held at 0: it estimates a combination
+    # (ParameterResult.estimand: phi2 + 0.57 mgon/um x (pa1 + pa3)), not the parameter alone
+    COMBINED = "combined"
     DERIVED = "derived"  # computed from estimated ones: pd = (pa + pb)/2, ps = (pa - pb)/2
     FIXED = "fixed"  # not in an explicit parameter list: held at 0
     NOT_ESTIMABLE = "not_estimable"  # the data do not determine it: held at 0
@@ -37,12 +40,12 @@ class Status(str, Enum):
     @property
     def has_value(self) -> bool:
         """True where the solution gives a value (estimated, tied or derived)."""
-        return self in (Status.ESTIMATED, Status.TIED, Status.DERIVED)
+        return self in (Status.ESTIMATED, Status.TIED, Status.COMBINED, Status.DERIVED)
 
     @property
     def is_unknown(self) -> bool:
-        """True for the unknowns of the least-squares solution (estimated or tied)."""
-        return self in (Status.ESTIMATED, Status.TIED)
+        """True for the unknowns of the least-squares solution (estimated, tied or combined)."""
+        return self in (Status.ESTIMATED, Status.TIED, Status.COMBINED)
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,10 @@ class ParameterResult:
     status: Status
     note: str = ""  # why a number is missing, or how the value was derived
     significant: bool | None = None  # t test: |value/sigma| above the two-sided t quantile at alpha
+    # combined: what the value estimates, in named terms and display units (the expectation
+    # of the estimate when the base parameters held at 0 are not 0)
+    estimand: str = ""
+    absorbs: tuple[str, ...] = ()  # combined: the base parameters held at 0 that it absorbs
 
     @property
     def t_value(self) -> float | None:
@@ -72,12 +79,16 @@ class ParameterResult:
             out["significant"] = self.significant
         if self.note:
             out["note"] = self.note
+        if self.estimand:
+            out["estimand"] = self.estimand
+            out["absorbs"] = list(self.absorbs)
         return out
 
     @classmethod
     def from_dict(cls, name: str, d: Mapping[str, Any]) -> ParameterResult:
         return cls(name, d["value"], d["sigma"], d["unit"], Status(d["status"]),
-                   d.get("note", ""), d.get("significant"))
+                   d.get("note", ""), d.get("significant"), d.get("estimand", ""),
+                   tuple(d.get("absorbs", ())))
 
 
 def parameters_from_dict(d: Mapping[str, Mapping[str, Any]]) -> tuple[ParameterResult, ...]:

@@ -31,6 +31,9 @@ class Estimate:
     rank: int  # number of determined directions
     null_space: np.ndarray  # (k, k - rank) undetermined directions in parameter units (shares < 0.02 dropped)
     singular_values: np.ndarray  # relative singular values of the column-scaled design, ascending
+    # (k,) how well each parameter is determined: 1 / sqrt(top (S^+)_ii) of the scaled a priori
+    # normals S (the singular value of the direction it lies in; 0 where not estimable)
+    strength: np.ndarray | None = None
 
     @property
     def base_values(self) -> np.ndarray:

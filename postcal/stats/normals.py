@@ -109,7 +109,19 @@ def solve_normals(neq: Normals, param: Parameterisation, f: float, tol: float) -
     share = np.sqrt((vec[:, ~keep] ** 2).sum(axis=1))
     estimable = (share < 0.02) & (np.diag(T.T @ Nr @ T) > 0)
     null = np.where(np.abs(vec[:, ~keep]) < 0.02, 0.0, vec[:, ~keep]) * d[:, None]
-    return Estimate(param, values, Q, estimable, int(keep.sum()), null, sv)
+    return Estimate(param, values, Q, estimable, int(keep.sum()), null, sv,
+                    strength(vec, sv, keep, estimable))
+
+
+def strength(vec: np.ndarray, sv: np.ndarray, keep: np.ndarray, estimable: np.ndarray) -> np.ndarray:
+    """How well each parameter is determined, as a relative singular value: s_i = (sum_j
+    V_ij^2 / s_j^2)^-1/2 over the determined directions j (V the eigenvectors, s their relative
+    singular values): the singular value of the direction a parameter lies in, the harmonic
+    mean where it shares several; 0 where it is not estimable.  ``...`` leading axes allowed."""
+    inv = np.where(keep, 1.0 / np.where(keep & (sv > 0), sv, 1.0) ** 2, 0.0)
+    total = (vec ** 2 * inv[..., None, :]).sum(axis=-1)
+    out: FloatArray = np.where(estimable & (total > 0), 1.0 / np.sqrt(np.where(total > 0, total, 1.0)), 0.0)
+    return out
 
 
 def residual_ss(neq: Normals, est: Estimate) -> float:
@@ -212,7 +224,9 @@ class StackedEstimate:
         free = self.vectors[i][:, ~self.kept[i]]
         null = np.where(np.abs(free) < 0.02, 0.0, free) * self.scale[:, None]
         return Estimate(self.param, self.values[i], self.cofactor[i], self.estimable[i],
-                        int(self.rank[i]), null, self.singular_values[i])
+                        int(self.rank[i]), null, self.singular_values[i],
+                        strength(self.vectors[i], self.singular_values[i], self.kept[i],
+                                 self.estimable[i]))
 
 
 def stacked_solve_normals(N: np.ndarray, n: np.ndarray, param: Parameterisation, f: float,

@@ -57,7 +57,7 @@ def test_the_notes_name_the_setting_and_the_command_line_its_flag(strip, tmp_pat
     free = next(n for n in res.notes if n.code == "datum.free")
     assert "--" not in free.text and "(no control given)" in free.text
     cli = free.worded(FLAGS)
-    assert "datum: free (no --control)" in cli and "(--control control.csv) makes phi2" in cli
+    assert "datum: free (no --control)" in cli and "(--control control.csv) that fixes" in cli
     assert res.to_dict()["notes"] == [n.text for n in res.notes]
     assert res.to_dict(words=FLAGS)["notes"] == [n.worded(FLAGS) for n in res.notes]
     out = tmp_path / "r.json"

@@ -163,9 +163,10 @@ def test_the_run_says_what_more_control_would_determine(control, lost):
     sim = simulation.simulate(spec)
     cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
     res = postcal.solve(block_from_table(sim.block, "sim"), cfg, control=sim.control_points())
-    notes = [n.text for n in res.notes if "cannot be determined" in n.text]
+    notes = [n.text for n in res.notes if "not determined here" in n.text]
     if lost:
-        assert len(notes) == 1 and f"{', '.join(lost)} cannot be determined" in notes[0]
+        assert len(notes) == 1 and f"with this control, {', '.join(lost)} are not determined" \
+            in notes[0]
         assert "height control inside the strips" in notes[0]
     else:
         assert notes == []

@@ -394,9 +394,9 @@ def test_with_leakage_closed_form_of_a_tied_pair():
     est = Setup(cfg, F).solve(neq, choose(neq, Setup(cfg, F)))
     table = with_leakage(parameter_table(est, 1.0, cfg, 50), est, neq.N, cfg)
     rows = _rows_of(table)
-    assert rows["pa13"].note == ("rows 1, 3 tied (pa1 = pa3 assumed); absorbs the base "
-                                 "parameters held at 0: +0.5 um per um of pa1, +0.5 um per um "
-                                 "of pa3")
+    # pa13 stands for its rows (it moves by 1/2 per unit of each): a tie, not a combination
+    assert rows["pa13"].note == "rows 1, 3 tied (pa1 = pa3 assumed)"
+    assert rows["pa13"].status is Status.TIED and rows["pa13"].estimand == ""
     assert all(rows[n].note == "" for n in RO + ["pa2", "pb1", "pb2", "pb3"])
 
 
@@ -426,7 +426,7 @@ def test_with_leakage_is_n_ee_inverse_n_eo():
             ub = "rad" if b in RO else "um"
             rel = abs(G[i, j]) * _TYP[ub] / _TYP[ui]
             assert abs(rel - 0.2) > 0.01  # no case at the threshold (the design is seeded)
-            if rel <= 0.2:
+            if rel <= 0.2 or (name, b) in (("pa13", "pa1"), ("pa13", "pa3")):  # or its own rows
                 assert b not in notes[name], (name, b)
                 continue
             shown.add((ui, ub))

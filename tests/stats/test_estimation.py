@@ -99,8 +99,11 @@ def test_paper_nine_reports_what_is_not_estimable():
     result = postcal.solve(block, config_for(spec, params="paper"), method="direct")
     sol = result.block
     for name in ("phi1", "kappa1", "phi2", "omega2", "kappa2"):
-        assert sol.parameter(name).status == "estimated"
+        assert sol.parameter(name).status == ("combined" if name == "omega2" else "estimated")
         assert sol.parameter(name).value == pytest.approx(TRUE[name], rel=0.01)
+    # rows 1 and 3 tied (pd13, ps13): omega2 takes pa1 - pa3 as 0 (true here: pa1 = pa3)
+    assert sol.parameter("omega2").estimand == "omega2 - 0.58 mgon/um x (pa1 - pa3)"
+    assert sol.parameter("omega2").absorbs == ("pa1 - pa3",)
     for name in ("pd13", "ps13", "pd2", "ps2"):
         p = sol.parameter(name)
         assert p.status == "not_estimable" and p.value is None and p.sigma is None
