@@ -60,18 +60,18 @@ demo-loop: $(RUN)
 	mkdir -p $(LOOP)
 	$(BIN)/postcal -q simulate --config samples/photo/sim.yaml --out $(LOOP)/sim --force
 	$(BIN)/postcal -q simulate --config samples/photo/sim.yaml --out $(LOOP)/reference --force \
-	    --without-systematic-errors > /dev/null
+	    --without-systematic-errors
 	$(BIN)/postcal -q adjust $(LOOP)/sim/block.csv --control $(LOOP)/sim/control.csv \
-	    --config $(LOOP)/sim/postcal.yaml --report $(LOOP)/adjust-input.json --force > /dev/null
+	    --config $(LOOP)/sim/postcal.yaml --report $(LOOP)/adjust-input.json --force
 	$(BIN)/postcal -q adjust $(LOOP)/reference/block.csv --control $(LOOP)/reference/control.csv \
-	    --config $(LOOP)/reference/postcal.yaml --report $(LOOP)/adjust-reference.json --force > /dev/null
+	    --config $(LOOP)/reference/postcal.yaml --report $(LOOP)/adjust-reference.json --force
 	for m in direct rigorous; do \
 	  $(BIN)/postcal -q solve $(LOOP)/sim/block.csv --config $(LOOP)/sim/postcal.yaml --method $$m \
 	      $$( [ $$m = rigorous ] && echo --control $(LOOP)/sim/control.csv ) \
-	      -o $(LOOP)/corrected-$$m.csv --report $(LOOP)/solve-$$m.json --force > /dev/null && \
+	      -o $(LOOP)/corrected-$$m.csv --report $(LOOP)/solve-$$m.json --force && \
 	  $(BIN)/postcal -q adjust $(LOOP)/corrected-$$m.csv --control $(LOOP)/sim/control.csv \
 	      --config $(LOOP)/sim/postcal.yaml -o $(LOOP)/readjusted-$$m.csv \
-	      --report $(LOOP)/adjust-$$m.json --force > /dev/null || exit 1; \
+	      --report $(LOOP)/adjust-$$m.json --force || exit 1; \
 	done
 	$(BIN)/python samples/loop_table.py $(LOOP)
 	@echo "loop outputs in $(LOOP)/ (solve-rigorous.json holds the rigorous parameters)"

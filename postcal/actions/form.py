@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+from ..core.block import FOCAL_LENGTH_COLUMN
 from ..errors import InputError
 from ..formation.camera import camera_from_mapping
 from ..formation.form import FormResult, FormSettings, form_block
@@ -103,7 +104,9 @@ def run(measurements: PathLike, camera: PathLike | None, settings: FormSettings,
         if strip_photos is not None:
             flight = replace(flight, source=str(strips), strips=strip_photos, inferred=False)
     kinds = read_control_kinds(control) if control else None
-    return form_block(meas, cam, flight, settings, kinds)
+    result = form_block(meas, cam, flight, settings, kinds)
+    # the camera constant the models were formed with, where postcal solve finds it
+    return replace(result, block=result.block.assign(**{FOCAL_LENGTH_COLUMN: cam.focal_length}))
 
 
 def write_outputs(result: FormResult, output: PathLike, models: PathLike,

@@ -26,9 +26,9 @@ from typing import IO, Any
 import pandas as pd
 
 from ..config import Config
-from ..core.block import KINDS, Block
+from ..core.block import FOCAL_LENGTH_COLUMN, KINDS, Block, Control
 from ..core.correction import FLAG_COLUMN, corrected_table, flag_counts
-from ..errors import naming
+from ..errors import InputError, naming
 from ..fit import solve as fit_solve
 from ..io import writers
 from ..io.block import read_block
@@ -75,19 +75,51 @@ class Corrected:
         data = report_figures(self.block, self.result) if figures else None
         return dict(self.result.to_dict(data, self.words), uncorrected_rows=self.uncorrected)
 
-    def summary(self, full: bool | None = None) -> str:
-        """The printed summary, with the rows left uncorrected."""
-        return render_text(self.report(figures=False), full, self.words)
+    def summary(self, full: bool | None = None, corrected_file: str | None = None) -> str:
+        """The printed summary, with the rows left uncorrected (``corrected_file``: the file that
+        flags them, where one is written)."""
+        return render_text(self.report(figures=False), full, self.words, corrected_file)
 
 
-def run(block: Source, cfg: Config, method: str = "rigorous", control: Source | None = None,
-        unconverged: bool = False, words: Mapping[str, str] | None = None) -> Corrected:
-    """Read ``block`` (and ``control``, rigorous method), solve and correct it.  Errors of the
-    computation name the block file; an adjustment that did not converge is one
+def with_recorded_camera(cfg: Config, block: Block) -> Config:
+    """``cfg`` with the camera constant that ``block`` records (the column
+    :data:`~postcal.core.block.FOCAL_LENGTH_COLUMN` of postcal form) where it gives none; an
+    InputError where it gives another one (the models were formed with the recorded one)."""
+    recorded = block.recorded_focal_length()
+    if recorded is None:
+        return cfg
+    given = cfg.camera.focal_length
+    if given is None:
+        return cfg.with_overrides(camera={"focal_length": recorded})
+    if abs(given - recorded) > 1e-9 * recorded:
+        raise InputError.with_settings(
+            f"{block.source}: its models were formed with the camera constant {recorded:g} mm "
+            f"(column {FOCAL_LENGTH_COLUMN}, the record of postcal form), but the focal length "
+            f"given is {given:g} mm; give {recorded:g} mm or none (camera.focal_length, "
+            "{focal_length})")
+    return cfg
+
+
+def read_inputs(block: Source, control: Source | None = None) -> tuple[Block, Control | None]:
+    """The block and its control (None without one), read and validated: the files before any
+    setting is checked, so that a missing file is the first thing named."""
+    data = read_block(block)
+    return data, (read_control(control, data) if control is not None else None)
+
+
+def run(block: Source | Block, cfg: Config, method: str = "rigorous",
+        control: Source | Control | None = None, unconverged: bool = False,
+        words: Mapping[str, str] | None = None) -> Corrected:
+    """Read ``block`` and ``control`` (rigorous method; either may be read already,
+    :func:`read_inputs`), solve and correct the block.  The camera constant is the
+    configuration's, or the one the block records (:func:`with_recorded_camera`).  Errors of
+    the computation name the block file; an adjustment that did not converge is one
     (``unconverged``: solved and corrected anyway, marked in the report).  ``words``: how the
     report and the summary name settings (:func:`postcal.errors.reword`)."""
-    data = read_block(block)
-    ctrl = read_control(control, data) if control is not None else None
+    data = block if isinstance(block, Block) else read_block(block)
+    cfg = with_recorded_camera(cfg, data)
+    ctrl = control if isinstance(control, Control) or control is None else \
+        read_control(control, data)
     with naming(data.source):
         result = fit_solve.solve(data, cfg, method=method, control=ctrl,
                                  **({"unconverged": True} if unconverged else {}))

@@ -15,7 +15,7 @@ from ..config import ANGLE_UNITS
 from ..core.parameters import RO_NAMES, unit_of
 from ..errors import printable
 from ..report.text import decimals
-from ..results.records import parameters_from_dict
+from ..results.records import Status, parameters_from_dict
 
 WIDTH = 100  # of the printed summary
 
@@ -40,10 +40,14 @@ def summary_of(report: dict[str, Any]) -> dict[str, Any]:
     for when in ("before", "after"):
         for k in "xyz":
             out[f"rms_{k}_{when}"] = report["discrepancies"][f"rms_{when}"][k]
+    combined = []
     for p in parameters_from_dict(blk["parameters"]):
         if p.status.is_unknown:
             out[p.name] = p.value
             out[f"{p.name}_sd"] = p.sigma
+        if p.status is Status.COMBINED:
+            combined.append(p.name)
+    out["combined"] = " ".join(combined)
     return out
 
 
@@ -64,6 +68,13 @@ def _param_order(name: str) -> tuple[Any, ...]:
 def _decimals_sig(x: float, digits: int) -> int:
     """Decimals that leave ``digits`` significant digits of x (the one rule, without a limit)."""
     return decimals(abs(x), digits, missing=digits, most=None)
+
+
+def _decimals_at_least(x: float, least: int) -> int:
+    """Decimals of a sigma0 (``least`` 3) or an RMS in mm (1) in summary.csv and the printed
+    table alike: at least ``least``, more where 3 significant digits need them (the table
+    prints the digits the file has: 1.597, not 1.60 printed 1.600)."""
+    return max(least, _decimals_sig(x, 3)) if x is not None and np.isfinite(x) else least
 
 
 def _decimals_sd(sd: float) -> int:
@@ -91,10 +102,11 @@ def summary_table(rows: list[dict[str, Any]], angle_unit: str = "mgon") -> pd.Da
     Returns
     -------
     pandas.DataFrame
-        block, status, models, tie_pairs, sigma0 (3 significant digits),
-        rms_{x,y,z}_{before,after}_mm (3 significant digits), every estimated parameter as
-        ``<name>_<unit>`` and ``<name>_sd_<unit>`` (two significant digits of the sd),
-        message, seconds (0.01 s).
+        block, status, models, tie_pairs, sigma0 (3 decimals, or 3 significant digits where
+        they need more), rms_{x,y,z}_{before,after}_mm (1 decimal, or 3 significant digits),
+        every estimated parameter as ``<name>_<unit>`` and ``<name>_sd_<unit>`` (two
+        significant digits of the sd), combined (the names of the estimates that absorb
+        parameters held at 0, space-separated), message, seconds (0.01 s).
     """
     scale_angle = ANGLE_UNITS[angle_unit]
     params = sorted({k for r in rows for k in r if k + "_sd" in r}, key=_param_order)
@@ -106,10 +118,10 @@ def summary_table(rows: list[dict[str, Any]], angle_unit: str = "mgon") -> pd.Da
         o["models"] = r.get("models", pd.NA)
         o["tie_pairs"] = r.get("tie_pairs", pd.NA)
         s0 = r.get("sigma0", np.nan)
-        o["sigma0"] = _round(s0, _decimals_sig(s0, 3))
+        o["sigma0"] = _round(s0, _decimals_at_least(s0, 3))
         for c in RMS:
             mm = 1000.0 * r.get(c, np.nan) if r.get(c) is not None else np.nan
-            o[f"{c}_mm"] = _round(mm, _decimals_sig(mm, 3))
+            o[f"{c}_mm"] = _round(mm, _decimals_at_least(mm, 1))
         for name in params:
             unit = angle_unit if unit_of(name) == "rad" else unit_of(name)
             scale = scale_angle if unit_of(name) == "rad" else 1.0
@@ -119,6 +131,7 @@ def summary_table(rows: list[dict[str, Any]], angle_unit: str = "mgon") -> pd.Da
             d = _decimals_sd(sd)
             o[f"{name}_{unit}"] = _round(v, d)
             o[f"{name}_sd_{unit}"] = _round(sd, d)
+        o["combined"] = r.get("combined", "")
         o["message"] = printable(str(r.get("message", "")))
         sec = r.get("seconds", np.nan)
         o["seconds"] = _round(sec, 2)
@@ -169,20 +182,23 @@ def format_summary(table: pd.DataFrame, width: int = WIDTH) -> str:
         ("status", [str(s) for s in table["status"]]),
         ("models", [_cell(v, 0) for v in table["models"]]),
         ("pairs", [_cell(v, 0) for v in table["tie_pairs"]]),
-        ("sigma0", [_cell(v, 3) for v in table["sigma0"]]),
-        ("RMS z mm", [_cell(v, 1) for v in table["rms_z_before_mm"]]),
-        ("after", [_cell(v, 1) for v in table["rms_z_after_mm"]]),
+        ("sigma0", [_cell(v, _decimals_at_least(v, 3)) for v in table["sigma0"]]),
+        ("RMS z mm", [_cell(v, _decimals_at_least(v, 1)) for v in table["rms_z_before_mm"]]),
+        ("after", [_cell(v, _decimals_at_least(v, 1)) for v in table["rms_z_after_mm"]]),
         ("s", [_cell(v, 2) for v in table["seconds"]]),
     ]
     params = []
+    combined = [set(str(c).split()) if isinstance(c, str) else set()
+                for c in table.get("combined", pd.Series([""] * len(table)))]
     for head, vc, sc in _param_columns(table):
         cells = []
-        for v, sd in zip(table[vc], table[sc]):
+        name = head.split(" ")[0]
+        for v, sd, comb in zip(table[vc], table[sc], combined):
             if pd.isna(v):
                 cells.append("-")
             else:
                 d = _decimals_sd(sd if not pd.isna(sd) else np.nan)
-                cells.append(f"{v:.{d}f} +- {_cell(sd, d)}")
+                cells.append(f"{'~' if name in comb else ''}{v:.{d}f} +- {_cell(sd, d)}")
         params.append((head, cells))
     columns = [(h, c, max(len(h), *(len(x) for x in c)) + 2) for h, c in fixed + params]
     panels: list[list[tuple[str, list[str], int]]] = [[]]
@@ -200,9 +216,12 @@ def format_summary(table: pd.DataFrame, width: int = WIDTH) -> str:
         lines.append(f"{'block':<{name_w}}" + "".join(f"{h:>{w}}"[-w:] for h, _, w in panel))
         for i, n in enumerate(names):
             lines.append(f"{n:<{name_w}}" + "".join(f"{c[i]:>{w}}" for _, c, w in panel))
+    if any(combined):
+        lines += ["", "~ combined: the value absorbs parameters held at 0 (the block's summary "
+                  "names what it estimates)"]
     bad = table[table["status"].isin(["failed", "error"])]
     if len(bad):
-        lines += ["", f"{len(bad)} block(s) failed:"]
+        lines += ["", f"{len(bad)} block{'s' * (len(bad) != 1)} failed:"]
         for _, r in bad.iterrows():
             lines += textwrap.wrap(f"{r['block']}: {r['message']}", width, initial_indent="  ",
                                    subsequent_indent="    ", break_long_words=True)

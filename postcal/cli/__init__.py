@@ -121,6 +121,14 @@ class PostcalGroup(click.Group):
             sys.exit(1)
         _exit_flushed(0)
 
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        """``postcal`` alone prints its help (usage, commands, examples) on stdout and exits 0,
+        as ``postcal -h`` does: nothing went wrong (docs/cli.md)."""
+        if not args:
+            click.echo(ctx.get_help())
+            ctx.exit(0)
+        return super().parse_args(ctx, args)
+
     def list_commands(self, ctx: click.Context) -> list[str]:
         return list(COMMANDS)
 

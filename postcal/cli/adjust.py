@@ -13,13 +13,13 @@ from ..report.text import summary
 from .errors import user_errors
 from .options import (
     config_opt,
+    echo_result,
     force_opt,
     one_stdin,
     quiet_opt,
     setup_logging,
     unconverged_opt,
     verbose_opt,
-    verbosity,
 )
 
 log = logging.getLogger("postcal")
@@ -76,8 +76,5 @@ def adjust_cmd(block: str, control_path: str | None, config_path: str | None, ou
                         result.iterations)
         with plan:  # outputs appear together at the end, or not at all
             adjust.write_outputs(adjusted, output, points_path, report_path)
-    if "-" not in (output, report_path):
-        click.echo(summary(result))
-    elif verbosity() >= 0:
-        click.echo(summary(result), err=True)
+    echo_result(summary(result), [output, points_path, report_path])
 

@@ -20,6 +20,7 @@ from ..io.configfile import read_config
 from ..io.outputs import OutputPlan
 from ..io.writers import write_csv
 from ..report.plots import require_matplotlib
+from . import options
 from .errors import InputProblem, user_errors
 from .options import (
     config_opt,
@@ -28,6 +29,7 @@ from .options import (
     quiet_opt,
     setup_logging,
     verbose_opt,
+    verbosity,
 )
 from .wording import FLAGS
 
@@ -35,8 +37,7 @@ from .wording import FLAGS
 class ProgressBar:
     """Blocks finished, on stderr, once the batch has run for ``delay`` seconds.
 
-    On a terminal one line redrawn in place; otherwise a line at most every ``every`` seconds
-    (and at the end).
+    Only on a terminal (nothing in a redirected stderr): one line redrawn in place.
 
     Parameters
     ----------
@@ -44,24 +45,18 @@ class ProgressBar:
         False (``-q``) to show nothing.
     delay : float
         Seconds before the first display.
-    every : float
-        Seconds between two lines when stderr is not a terminal.
     """
 
-    def __init__(self, enabled: bool = True, delay: float = 1.0, every: float = 5.0) -> None:
-        self.enabled, self.delay, self.every = enabled, delay, every
+    def __init__(self, enabled: bool = True, delay: float = 1.0) -> None:
+        self.enabled, self.delay = enabled, delay
         self.t0 = time.monotonic()
         self.last: float | None = None
         self.shown = (-1, -1)
-        self.tty = sys.stderr.isatty()
+        self.tty = options.on_terminal()
 
     def __call__(self, finished: int, total: int) -> None:
         now = time.monotonic()
-        if not self.enabled or now - self.t0 < self.delay:
-            return
-        if not self.tty and (finished, total) == self.shown and now - (self.last or 0) < self.every:
-            return
-        if not self.tty and self.last is not None and finished < total and now - self.last < self.every:
+        if not self.enabled or not self.tty or now - self.t0 < self.delay:
             return
         elapsed = now - self.t0
         bar_w = 30
@@ -69,10 +64,7 @@ class ProgressBar:
         eta = f", about {elapsed / finished * (total - finished):.0f} s left" if 0 < finished < total else ""
         text = (f"blocks [{'#' * fill}{'-' * (bar_w - fill)}] {finished}/{total}, {elapsed:.0f} s"
                 f"{eta}")
-        if self.tty:
-            sys.stderr.write("\r" + text.ljust(79)[:79])
-        else:
-            sys.stderr.write(text + "\n")
+        sys.stderr.write("\r" + text.ljust(79)[:79])
         sys.stderr.flush()
         self.last, self.shown = now, (finished, total)
 
@@ -148,16 +140,21 @@ def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, me
             bar.close()
         with OutputPlan(force=force or summary_before):
             write_csv(out / SUMMARY, table)
-    click.echo(format_summary(table))
     n = counts(table)
-    parts = [f"{n['ok']} ok"]
-    if n["skipped"]:
-        parts.append(f"{n['skipped']} skipped (up to date)")
-    if n["failed"]:
-        parts.append(f"{n['failed']} failed")
-    if n["error"]:
-        parts.append(f"{n['error']} internal error(s)")
-    click.echo(f"{len(table)} block(s): {', '.join(parts)}; summary: {out / SUMMARY}")
+    if verbosity() < 0:  # -q: nothing but errors (the blocks that failed)
+        for _, row in table[table["status"].isin(["failed", "error"])].iterrows():
+            click.echo(f"postcal: error: {row['block']}: {row['message']}", err=True)
+    else:
+        click.echo(format_summary(table))
+        parts = [f"{n['ok']} ok"]
+        if n["skipped"]:
+            parts.append(f"{n['skipped']} skipped (up to date)")
+        if n["failed"]:
+            parts.append(f"{n['failed']} failed")
+        if n["error"]:
+            parts.append(f"{n['error']} internal error{'s' * (n['error'] != 1)}")
+        click.echo(f"{len(table)} block{'s' * (len(table) != 1)}: {', '.join(parts)}; summary: "
+                   f"{out / SUMMARY}")
     conflicts = table.attrs.get("conflicts") or []
     if conflicts:  # two batches on one --out: a usage error, as for postcal solve (docs/cli.md)
         raise InputProblem(f"{out}: block {listing(conflicts)}: another run wrote into "

@@ -11,7 +11,7 @@ from ..actions import form
 from ..formation.form import FormSettings
 from ..io.outputs import OutputPlan
 from .errors import user_errors
-from .options import force_opt, one_stdin, quiet_opt, setup_logging, verbose_opt
+from .options import echo_result, force_opt, one_stdin, quiet_opt, setup_logging, verbose_opt
 
 
 @click.command("form", short_help="Form a block.csv from image measurements (CSV, COLMAP, OpenSfM, "
@@ -111,4 +111,4 @@ def form_cmd(measurements: str, camera_path: str | None, output: str, fmt: str,
         with plan:  # the outputs appear together at the end, or not at all
             form.write_outputs(result, output, models_path, residuals_path, report_path)
     if "-" not in (output, report_path):
-        click.echo(result.summary())
+        echo_result(result.summary(), [output, models_path, residuals_path, report_path])

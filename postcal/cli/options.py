@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import sys
+from collections.abc import Sequence
 
 import click
 
@@ -158,6 +160,25 @@ def setup_logging(verbose: int = 0, quiet: int = 0) -> None:
     handler = logging.StreamHandler()
     handler.setFormatter(_Formatter())
     logging.basicConfig(level=level, handlers=[handler], force=True)
+
+
+def echo_result(text: str, outputs: Sequence[str | None], nl: bool = True) -> None:
+    """A command's printed result (its summary): on stdout, on stderr where an output goes to
+    stdout (``-``); with ``-q`` only where it is the command's one result (``outputs``: the
+    output paths of the command, None where not asked for): ``-q`` with output files prints
+    nothing but errors (docs/cli.md)."""
+    asked = [o for o in outputs if o is not None]
+    if verbosity() < 0 and asked:
+        return
+    click.echo(text, nl=nl, err="-" in asked)
+
+
+def on_terminal() -> bool:
+    """True where stderr is a terminal: the only place progress is shown (nothing in a log)."""
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced or closed stream
+        return False
 
 
 def progress_enabled() -> bool:

@@ -17,12 +17,12 @@ from .errors import InputProblem, user_errors
 from .options import (
     check_focal_length,
     config_opt,
+    echo_result,
     force_opt,
     one_stdin,
     quiet_opt,
     setup_logging,
     verbose_opt,
-    verbosity,
 )
 
 # m: the range of sim.yaml's flight.height; below, above: a wrong unit or a typing error
@@ -66,11 +66,9 @@ def predict_cmd() -> None:
 
 
 def _result(text: str, json_path: str | None) -> None:
-    """The printed result on stdout, or on stderr (not with -q) when the JSON goes to stdout."""
-    if json_path != "-":
-        click.echo(text, nl=False)
-    elif verbosity() >= 0:
-        click.echo(text, nl=False, err=True)
+    """The printed result on stdout, or on stderr when the JSON goes to stdout; with -q only
+    without --json (then it is the result)."""
+    echo_result(text, [json_path], nl=False)
 
 
 def _terms(ctx: click.Context, param: click.Parameter, value: str | None) -> list[tuple[int, int]] | None:

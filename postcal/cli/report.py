@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -12,8 +11,9 @@ from ..io.outputs import FIGURE_NAMES, FIGURE_PATTERNS, OutputPlan
 from ..io.reportfile import load_report  # size, JSON, depth, schema, consistency (issue 24)
 from ..report.figures import write_report
 from ..report.plots import require_matplotlib
+from . import options
 from .errors import user_errors
-from .options import force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
+from .options import echo_result, force_opt, quiet_opt, setup_logging, verbose_opt, verbosity
 from .wording import FLAGS
 
 
@@ -54,18 +54,15 @@ def report_cmd(report_path: str, out_dir: str, per_strip: bool, force: bool, ver
         t0 = time.perf_counter()
         show = verbosity() >= 0
 
-        tty = sys.stderr.isatty()
+        tty = options.on_terminal()  # progress only on a terminal: nothing in a log file
 
         def progress(done: int, total: int, name: str) -> None:
-            if not show or time.perf_counter() - t0 <= 1.0:
+            if not show or not tty or time.perf_counter() - t0 <= 1.0:
                 return
             text = f"postcal: report: figure {done} of {total} ({name})"
-            if tty:  # one line, rewritten
-                click.echo("\r" + text.ljust(70), nl=done == total, err=True)
-            else:
-                click.echo(text, err=True)
+            click.echo("\r" + text.ljust(70), nl=done == total, err=True)  # one line, rewritten
 
         with plan, plan.staged_dir(out_dir) as stage:  # moved into --out when all are drawn
             page, figures = write_report(report, stage, per_strip=per_strip or None,
                                          progress=progress, words=FLAGS)
-        click.echo(f"{len(figures)} figures and {Path(out_dir) / page.name}")
+        echo_result(f"{len(figures)} figures and {Path(out_dir) / page.name}", [out_dir])

@@ -11,7 +11,7 @@ from ..actions.simulate import OUTPUTS
 from ..io.outputs import OutputPlan
 from ..report.text import summary
 from .errors import user_errors
-from .options import force_opt, quiet_opt, setup_logging, verbose_opt
+from .options import echo_result, force_opt, quiet_opt, setup_logging, verbose_opt
 
 
 @click.command("simulate", short_help="Simulate a block from photographs, with its truth.")
@@ -48,6 +48,6 @@ def simulate_cmd(config_path: str | None, out_dir: str, clean: bool, force: bool
     sim, spec = simulated.simulation, simulated.spec
     a = sim.adjustment
     strips = spec.flight.strips
-    click.echo(f"simulated {sim.block['model'].nunique()} models in {strips} "
-               f"strip{'s' if strips != 1 else ''}, {len(sim.block)} rows -> {out}/")
-    click.echo(summary(a))
+    echo_result(f"simulated {sim.block['model'].nunique()} models in {strips} "
+                f"strip{'s' if strips != 1 else ''}, {len(sim.block)} rows -> {out}/\n"
+                + summary(a), [out_dir])

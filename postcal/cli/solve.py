@@ -18,6 +18,7 @@ from ..report.text import COMPACT_STRIPS
 from .errors import user_errors
 from .options import (
     config_opt,
+    echo_result,
     focal_opt,
     force_opt,
     one_stdin,
@@ -27,7 +28,6 @@ from .options import (
     setup_logging,
     unconverged_opt,
     verbose_opt,
-    verbosity,
 )
 from .wording import FLAGS
 
@@ -99,23 +99,29 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
         est = {k: v for k, v in (("pairs", pairs), ("params", params)) if v is not None}
         if est:
             overrides["estimation"] = est
-        cfg = read_settings([config_path], overrides)
-        if cfg.camera.focal_length is None:
-            raise InputError(f"{config_path or 'no --config given'}: no focal length: give "
-                             "camera.focal_length (mm) in the configuration or --focal-length")
         if points_path is not None and method != "rigorous":
             raise click.UsageError("--points needs --method rigorous (the direct method does not "
                                    "adjust the points)")
         if control_path is not None and method != "rigorous":
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
-        done = solve_action.run(block, cfg, method=method, control=control_path,
+        cfg = read_settings([config_path], overrides)
+        # the files before the settings: a missing block is named before a missing focal length
+        data, control = solve_action.read_inputs(block, control_path)
+        cfg = solve_action.with_recorded_camera(cfg, data)  # postcal form's record of the camera
+        if cfg.camera.focal_length is None:
+            raise InputError(f"{config_path or 'no --config given'}: no focal length: give "
+                             "camera.focal_length (mm) in the configuration or --focal-length "
+                             "(a block from postcal form records it)")
+        done = solve_action.run(data, cfg, method=method, control=control,
                                 unconverged=write_unconverged, words=FLAGS)
         data, flags = done.block, done.uncorrected
         log.info("read %d rows, %d models in %d strips", data.kind.size, data.n_models,
                  data.n_strips)
         if output is not None and any(flags.values()):  # said of the file -o writes
-            log.warning("%d row(s) written uncorrected (%s); see the column %s", sum(flags.values()),
+            n = sum(flags.values())
+            log.warning("%d %s written uncorrected (%s); see the column %s", n,
+                        "row" if n == 1 else "rows",
                         ", ".join(f"{k}: {v}" for k, v in flags.items() if v), FLAG_COLUMN)
 
         def figures_staged(folder: PathLike, write: Any) -> None:
@@ -127,8 +133,8 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
                                  figures=plots_dir, put_folder=figures_staged)
         if page is not None:
             log.info("figures and %s", page)
-    text = done.summary(full=full or None)
-    if "-" not in (output, report_path):
-        click.echo(text, nl=False)
-    elif verbosity() >= 0:
-        click.echo(text, nl=False, err=True)
+    if done.result.solver is not None:  # how the model systems were solved: with -v
+        log.info("%s", done.result.solver.summary())
+    named = None if output is None else "standard output" if output == "-" else output
+    echo_result(done.summary(full=full or None, corrected_file=named),
+                [output, report_path, points_path, plots_dir], nl=False)

@@ -14,16 +14,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..errors import InputError
+
 if TYPE_CHECKING:  # the type of Block.table only: the reader makes the table
     import pandas as pd
 
 __all__ = ["KINDS", "KIND_CHECK", "KIND_CONTROL", "KIND_PC", "KIND_TIE", "MAX_LISTED", "Block", "listing",
-           "natural_key", "Control", "lines_of", "IMAGE_SD_COLUMN"]
+           "natural_key", "Control", "lines_of", "IMAGE_SD_COLUMN", "FOCAL_LENGTH_COLUMN"]
 
 KINDS = ("tie", "control", "check", "pc")
 KIND_TIE, KIND_CONTROL, KIND_CHECK, KIND_PC = range(4)
 MAX_LISTED = 5  # ids or lines listed in a message before "and N more"
 IMAGE_SD_COLUMN = "image_sd"  # the column postcal form writes: sd of the image coordinates, mm
+# the column postcal form writes: the camera constant its models were formed with, mm (what
+# postcal solve takes where no focal length is given)
+FOCAL_LENGTH_COLUMN = "focal_length_mm"
 
 def natural_key(text: str) -> list[tuple[int, int, str]]:
     """Sort key of an id: its runs of digits compared as numbers (S2 before S10).
@@ -98,6 +103,40 @@ class Block:
         ]
         more = f" and {rows.size - MAX_LISTED} more" if rows.size > MAX_LISTED else ""
         return f"{self.source}: {what}: {'; '.join(items)}{more}"
+
+
+    def recorded_focal_length(self) -> float | None:
+        """The camera constant (mm) of :data:`FOCAL_LENGTH_COLUMN`, the record of postcal form;
+        None without the column.  An InputError names the lines where it is not one positive
+        number for the whole block."""
+        if FOCAL_LENGTH_COLUMN not in self.table.columns:
+            return None
+        text = self.table[FOCAL_LENGTH_COLUMN].astype(str).str.strip().to_numpy()
+        with np.errstate(all="ignore"):
+            values = np.array([_number(t) for t in text])
+        bad = np.flatnonzero(~(values > 0) | ~np.isfinite(values))
+        if bad.size:
+            raise _bad_record(self, bad, "not a positive number of mm")
+        if values.size and np.ptp(values) > 1e-9 * values.max():
+            other = np.flatnonzero(np.abs(values - values[0]) > 1e-9 * values.max())
+            raise _bad_record(self, other, f"another value than {values[0]:g} mm (line "
+                              f"{self.line(0)}): one camera constant for the whole block")
+        return float(values[0]) if values.size else None
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
+
+
+def _bad_record(block: Block, rows: np.ndarray, what: str) -> InputError:
+    """The InputError of a bad value in :data:`FOCAL_LENGTH_COLUMN` at ``rows``."""
+    lines = ", ".join(str(block.line(int(r))) for r in rows[:MAX_LISTED])
+    more = f" and {rows.size - MAX_LISTED} more" if rows.size > MAX_LISTED else ""
+    return InputError(f"{block.source}: column {FOCAL_LENGTH_COLUMN} (the camera constant "
+                      f"postcal form recorded), line {lines}{more}: {what}")
 
 
 @dataclass(frozen=True)

@@ -124,6 +124,59 @@ def _p_nodes(pf: PFieldNodes, f: float, b_row: np.ndarray, h: np.ndarray, n: np.
     return x_node, row_positions(pf.rows, y_node)
 
 
+LARGEST_FORMAT = 230.0  # mm: the side of the largest aerial photograph (film)
+OVERLAP = 0.6  # the usual forward overlap, for the focal length a base-to-height ratio implies
+NODE_FACTOR = 3.0  # configured p-field nodes this many times off the image positions: an error
+
+
+def check_camera(block: Block, geom: Geometry, p_field: PFieldNodes) -> None:
+    """The focal length against the models: an InputError (naming the setting
+    ``{focal_length}``) where it puts the model points or the image base outside any aerial
+    photograph, or the configured p-field nodes far from the image positions of the points.
+
+    With f the camera constant, a point of tangents (m, n) is imaged at (-f m, -f n) and the
+    image base is f b / |h|.  No photograph is larger than :data:`LARGEST_FORMAT`: 95 % of the
+    points within 1.5 times half of it (max-norm), and an image base within it (the two photos
+    of a model overlap).  A ``p_field.x_node`` or ``y_node`` :data:`NODE_FACTOR` times the image
+    base or the median off-axis |y| of the tie points (or a third of it) was set for another
+    camera constant.  The message gives what the models imply: f = (1 - p) F / (b / h) for the
+    forward overlap p = :data:`OVERLAP` on a format F = :data:`LARGEST_FORMAT`.
+    """
+    act = geom.active
+    if not act.any():
+        return
+    f = geom.focal_length
+    extent = np.maximum.reduce([np.abs(geom.mL[act]), np.abs(geom.nL[act]),
+                                np.abs(geom.mR[act])])  # tangents, max-norm, both images
+    r95 = float(np.percentile(f * extent, 95))  # mm
+    bh = float(np.median(geom.base[block.row_model[act]] / np.abs(geom.h[act])))
+    image_base = f * bh
+    problems = []
+    if r95 > 0.75 * LARGEST_FORMAT or image_base > LARGEST_FORMAT:
+        problems.append(f"it puts 95 % of the model points within {r95:.0f} mm of the principal "
+                        f"point and the image base f b/h at {image_base:.0f} mm, beyond any "
+                        f"aerial photograph ({LARGEST_FORMAT:.0f} mm)")
+    ay = np.abs(f * geom.nL[act])
+    off = ay[ay > 0.3 * np.percentile(ay, 95)]
+    at = {"x_node": image_base, "y_node": float(np.median(off)) if off.size else 0.0}
+    nodes = {"x_node": p_field.x_node, "y_node": p_field.y_node}
+    wrong = [k for k, v in nodes.items() if v is not None and at[k] > 0
+             and not 1 / NODE_FACTOR <= v / at[k] <= NODE_FACTOR]
+    if wrong:
+        problems.append("it places " + " and ".join(
+            f"{'the image base' if k == 'x_node' else 'the off-axis tie points'} at {at[k]:.1f} mm"
+            for k in wrong) + ", where " + " and ".join(f"p_field.{k} is {nodes[k]:g} mm"
+                                                        for k in wrong))
+    if not problems:
+        return
+    raise InputError.with_settings(
+        f"{block.source}: the focal length {f:g} mm does not fit the models: "
+        + "; ".join(problems) + f". Their base-to-height ratio {bh:.2f} implies f = "
+        f"{(1 - OVERLAP) * LARGEST_FORMAT / bh:.0f} mm ({100 * OVERLAP:.0f} % forward overlap on "
+        f"a {LARGEST_FORMAT:.0f} mm photograph); give the calibrated camera constant (mm) in "
+        "camera.focal_length or {focal_length}")
+
+
 def flight_directions(block: Block) -> dict[str, dict[str, object]]:
     """Per strip the photo order found and the flight direction.
 

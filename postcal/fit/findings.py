@@ -23,6 +23,11 @@ __all__ = ["method_notes", "pair_diagnostics", "solution_diagnostics"]
 DATUM_LIKE = ("phi1", "kappa1", "phi2", "omega2", "kappa2")
 
 
+def _count(n: int, noun: str) -> str:
+    """'1 tie pair', '2 tie pairs'."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def pair_diagnostics(block: Block, pairs: TiePairs) -> tuple[Diagnostic, ...]:
     """The model points seen in one model only (kept in the output, not used)."""
     if not pairs.n_single:
@@ -30,7 +35,7 @@ def pair_diagnostics(block: Block, pairs: TiePairs) -> tuple[Diagnostic, ...]:
     counts = np.bincount(block.row_point, minlength=block.point_ids.size)
     lone = np.unique(block.row_point[(counts[block.row_point] == 1) & (block.kind != KIND_PC)])
     return (Diagnostic("data.single-model-points",
-                       f"{block.source}: {pairs.n_single} model point(s) seen in one model only: "
+                       f"{block.source}: {_count(pairs.n_single, 'model point')} seen in one model only: "
                        "kept in the output, not used for estimation",
                        tuple(str(p) for p in block.point_ids[lone])),)
 
@@ -64,7 +69,7 @@ def solution_diagnostics(block_sol: Solution, cong: Congruency | None, blunders:
                     f"{C[i, j]:+.3f} (above {limit}); read them together", (names[i], names[j])))
     if blunders:
         out.append(Diagnostic("blunder.tie-pairs-rejected",
-                              f"data snooping rejected {blunders} tie pair(s) as gross errors "
+                              f"data snooping rejected {_count(blunders, 'tie pair')} as gross errors "
                               f"(largest |w| {largest_w:.1f}); see [[Blunders]]"))
     test = block_sol.global_test
     if test is not None and test.failed:

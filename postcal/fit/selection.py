@@ -10,8 +10,8 @@ absorbs.  :class:`Setup` is what all of them take besides the normal equations.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, replace
 from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np

@@ -23,7 +23,13 @@ from ..config import Config, require_focal_length
 from ..core.block import KIND_CONTROL, Block, Control
 from ..core.correction import corrected_table, corrections
 from ..core.design import TiePairs
-from ..core.geometry import Geometry, build_geometry, describe_flights, flight_directions
+from ..core.geometry import (
+    Geometry,
+    build_geometry,
+    check_camera,
+    describe_flights,
+    flight_directions,
+)
 from ..errors import ComputationError
 from ..linalg.factors import recording
 from ..results.adjust_result import AdjustResult
@@ -154,6 +160,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
     geom = build_geometry(block, require_focal_length(config), config.p_field)
+    check_camera(block, geom, config.p_field)  # a focal length the models cannot have
     setup = Setup(config, geom.focal_length)
     after: AdjustResult | None = None
     with recording() as log:
@@ -187,7 +194,8 @@ def solve(block: Block, config: Config, method: str = "rigorous",
     found = fitter.findings()
     if found.unconverged and not unconverged:
         failed = found.unconverged
-        more = f"; and {len(failed) - 3} more adjustment(s)" if len(failed) > 3 else ""
+        n_more = len(failed) - 3
+        more = f"; and {n_more} more adjustment{'s' * (n_more != 1)}" if n_more > 0 else ""
         raise ComputationError.with_settings(
             f"{block.source}: {'; '.join(failed[:3])}{more}: nothing written; check these "
             "models (and the control), or write it anyway with {unconverged}")

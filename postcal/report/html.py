@@ -66,7 +66,7 @@ def headline(report: SolveReport | Mapping[str, Any]) -> list[tuple[str, str]]:
     rows.append(("strips that fail a test", f"{len(flags)} of {len(rep.strips)}"))
     rows.append(("tie pairs rejected as blunders", str(len(rep.blunders))))
     if left := uncorrected(rep):
-        rows.append(("corrected file", left + " (column correction_flag)"))
+        rows.append(("rows not corrected", left))
     return rows
 
 
@@ -107,7 +107,7 @@ def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path,
         f"<td class=n>{b.normalised_residual:.1f}</td>"
         + "".join(f"<td class=n>{1000 * v:.1f}</td>" for v in b.residual)
         + f"<td>{esc(b.found_in)}</td></tr>" for b in found[:50])
-    blunders = (f"<p>{len(found)} tie pairs rejected" + (", the worst 50 shown" if len(found) > 50
+    blunders = (f"<p>{plural(len(found), 'tie pair')} rejected" + (", the worst 50 shown" if len(found) > 50
                                                           else "") + "</p>"
                 + ("<table><tr><th>point</th><th>models</th><th>|w|</th><th>x (mm)</th>"
                    f"<th>y (mm)</th><th>z (mm)</th><th>found in</th></tr>{brows}</table>"
@@ -122,7 +122,7 @@ def html_page(report: dict[str, Any], figures: list[Figure], folder: str | Path,
                     f"<figcaption>{esc(f.caption)}</figcaption></figure>")
     n_strips = len(rep.strips)
     shown = sum(f.name.startswith("histograms_strip_") for f in figures)
-    strip_note = (f"<p>Per-strip figures of {shown} of {n_strips} strips (those that fail a test, "
+    strip_note = (f"<p>Per-strip figures of {shown} of {plural(n_strips, 'strip')} (those that fail a test, "
                   "worst first; <code>postcal report --per-strip</code> draws every strip).</p>"
                   if shown < n_strips else "")
     title = f"postcal: {block_label(report)} ({rep.method} method)"
@@ -153,6 +153,6 @@ figure {{ margin: 1.5em 0; }} img {{ max-width: 100%; border: 1px solid #ddd; }}
 <h2 id="figures">Figures</h2>
 {strip_note}
 {''.join(figs)}
-<h2 id="summary">Summary</h2><pre>{esc(render_text(rep, full=True, words=words))}</pre>
+<h2 id="summary">Summary</h2><pre>{esc(render_text(rep, full=True, words=words, solver=True))}</pre>
 </body></html>
 """

@@ -387,7 +387,8 @@ def summary(result: SolveResult | AdjustResult, full: bool | None = None,
 
 
 def render_text(report: SolveReport | Mapping[str, Any], full: bool | None = None,
-                words: Mapping[str, str] | None = None) -> str:
+                words: Mapping[str, str] | None = None, corrected_file: str | None = None,
+                solver: bool = False) -> str:
     """The printed summary of a solve report.
 
     Parameters
@@ -401,6 +402,13 @@ def render_text(report: SolveReport | Mapping[str, Any], full: bool | None = Non
     words : mapping or None
         How the summary names settings (:func:`postcal.errors.reword`; None: the library's
         words, the command line gives its flags).
+
+    corrected_file : str or None
+        The corrected file written (``-o``), which flags the rows left uncorrected; None: none
+        is written, and none is named.
+    solver : bool
+        Also the line of how the model systems were solved (library, ordering,
+        factorisations): the HTML page's full summary, the command line with ``-v``.
 
     Returns
     -------
@@ -452,7 +460,8 @@ def render_text(report: SolveReport | Mapping[str, Any], full: bool | None = Non
     lines += ["", f"[[Correction]] with the {rep.correct_with} parameters; largest |change| (mm): "
               + _xyz(rep.max_correction)]
     if left := uncorrected(rep):
-        lines += wrap(left + " (column correction_flag of the corrected file)")
+        lines += wrap(left + (f"; {corrected_file} flags them in its column correction_flag"
+                              if corrected_file else ""))
     lines += ["", "[[Blunders]] data snooping of the tie pairs"] + _blunders(rep, full)
     lines += control_lines(rep.control_tests)
     if rep.unconverged:
@@ -463,7 +472,7 @@ def render_text(report: SolveReport | Mapping[str, Any], full: bool | None = Non
     if rep.before is not None and rep.after is not None:
         lines += ["", "[[Adjustment]] independent models, before and after the correction"]
         lines += _before_after(rep.before, rep.after)
-        if rep.solver is not None:
+        if solver and rep.solver is not None:
             lines += wrap(rep.solver.summary())
     if rep.warnings:
         lines += ["", "[[Warnings]]"]
@@ -479,7 +488,7 @@ def uncorrected(report: SolveReport | Mapping[str, Any]) -> str:
     if not total:
         return ""
     parts = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in counts.items() if v)
-    return f"{plural(total, 'row')} left uncorrected: {parts}"
+    return f"{plural(total, 'row')} cannot be corrected: {parts}"
 
 
 def grouped_warnings(warnings: list[str], at_least: int = 4) -> list[str]:

@@ -388,6 +388,7 @@ class SolverRecord:
         if self.method is None:
             return "solver: no model system was factorised"
         band = f", band {self.bandwidth}" if self.bandwidth is not None else ""
+        many = "factorisation" if self.factorisations == 1 else "factorisations"
         return (f"solver: {self.library} ({self.method}; {self.ordering}), "
-                f"{self.factorisations} factorisation(s), largest system "
+                f"{self.factorisations} {many}, largest system "
                 f"{self.peak_unknowns:,} unknowns{band}")

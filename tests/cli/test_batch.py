@@ -79,7 +79,7 @@ def test_failure_is_isolated_and_exit_1(blocks, tmp_path):
     assert list(table["status"]) == ["ok", "failed", "ok"]
     assert "missing column" in table.loc[1, "message"]
     assert (out / "blockA" / "corrected.csv").is_file() and not (out / "broken").exists()
-    assert "1 block(s) failed" in r.output and "broken" in r.output
+    assert "1 block failed" in r.output and "broken" in r.output
     for col in ("models", "tie_pairs", "sigma0", "rms_z_before_mm", "rms_z_after_mm", "phi1_mgon",
                 "phi1_sd_mgon", "pa2_um", "pa2_sd_um", "seconds"):
         assert col in table
@@ -90,7 +90,7 @@ def test_all_good_exit_0_and_folder_config_overrides(blocks, tmp_path):
     r = run("batch", blocks / "blockA", blocks / "loose.csv", "--out", out,
             "--config", blocks / "stripB" / "postcal.yaml")
     assert r.exit_code == 0, r.output
-    assert "2 block(s): 2 ok" in r.output
+    assert "2 blocks: 2 ok" in r.output
 
 
 def test_usage_error_exit_2(blocks, tmp_path):
@@ -391,6 +391,9 @@ def test_progress_past_a_second_and_quiet(blocks, tmp_path, monkeypatch, capsys)
     monkeypatch.setattr("postcal.batch.run.RUNNER", slow_run)
     args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
             blocks / "stripB" / "postcal.yaml")
+    r = run(*args, "--out", tmp_path / "n")
+    assert r.exit_code == 0 and r.stderr == "", r.stderr  # not a terminal: no progress
+    monkeypatch.setattr("postcal.cli.options.on_terminal", lambda: True)
     r = run(*args, "--out", tmp_path / "a")
     assert r.exit_code == 0, r.output
     assert "blocks [" in r.stderr and "2/2" in r.stderr
@@ -408,6 +411,7 @@ def test_quiet_of_the_group_hides_the_progress_too(blocks, tmp_path, monkeypatch
     monkeypatch.setattr("postcal.batch.run.RUNNER", slow_run)
     args = ("batch", blocks / "stripB", blocks / "loose.csv", "--jobs", 1, "--config",
             blocks / "stripB" / "postcal.yaml")
+    monkeypatch.setattr("postcal.cli.options.on_terminal", lambda: True)
     r = run("-q", *args, "--out", tmp_path / "c")
     assert r.exit_code == 0, r.output
     assert r.stderr == "", r.stderr

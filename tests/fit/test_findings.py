@@ -38,7 +38,7 @@ def test_the_diagnostics_are_records_on_the_result(strip):
     lone = res.diagnostics[0]
     assert len(lone.ids) == res.counts["points_in_one_model"] == 6
     assert set(lone.ids) <= set(block.point_ids.astype(str))
-    assert lone.text.startswith(f"{block.source}: 6 model point(s) seen in one model only")
+    assert lone.text.startswith(f"{block.source}: 6 model points seen in one model only")
     assert lone.category is postcal.DataWarning
     assert all(d.code.split(".")[0] in ("data", "correlation", "estimability", "congruency",
                                        "blunder") for d in res.diagnostics)

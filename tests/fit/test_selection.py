@@ -527,3 +527,81 @@ def test_auto_significant_reports_the_undetermined_as_not_estimable(strip):
     for n in ("pb1", "pb2", "pb3"):
         assert table[n].status is Status.NOT_ESTIMABLE, (n, table[n])
     assert all("parameter list" not in p.note for p in table.values())
+
+
+# --- weak, combined -------------------------------------------------------------------------------
+
+def test_a_weak_parameter_is_estimated_with_a_note():
+    """pa3 a near copy of pa1 (their difference has a relative singular value of about 0.05):
+    both determined (above the rank tolerance 0.03), so both estimated, each with a note that
+    gives its strength 1 / sqrt(top (S^-1)_ii), computed here from the scaled normals."""
+    rng = np.random.default_rng(5)
+    A = _design(rng, m=400, zero=("pb1", "pb2", "pb3"))
+    A[:, AT["pa3"]] = A[:, AT["pa1"]] + 0.06 * rng.normal(size=400) / D_BASE[AT["pa1"]]
+    neq = _neq(A, np.zeros(400))
+    setup = _setup("auto")
+    param = choose(neq, setup)
+    assert {"pa1", "pa3"} <= set(param.names)
+    est = setup.solve(neq, param)
+    table = _rows_of(parameter_table(est, 1.0, setup.config, 300))
+    d = np.array([1.0 if n in RO else 1000.0 * F for n in BASE])
+    top = np.linalg.eigvalsh(neq.N * np.outer(d, d))[-1]
+    names = list(param.names)
+    dn = np.array([1.0 if n in RO else 1000.0 * F for n in names])
+    S = (param.T.T @ neq.N @ param.T) * np.outer(dn, dn)
+    want = 1.0 / np.sqrt(top * np.diag(np.linalg.inv(S)))
+    np.testing.assert_allclose(est.strength, want, rtol=1e-8)
+    weak = {n for n, s in zip(names, want) if s < 3 * 0.03}
+    assert weak == {"pa1", "pa3"}, dict(zip(names, want))
+    for n in names:
+        p = table[n]
+        assert p.status is Status.ESTIMATED and p.value is not None and p.sigma is not None
+        assert ("weakly determined" in p.note) == (n in weak), (n, p.note)
+    assert f"relative singular value {want[names.index('pa1')]:.2g}" in table["pa1"].note
+
+
+_TERM = re.compile(r"([+-]) (?:([0-9.e+-]+)(?: (\S+))? x )?(\([^)]*\)|\w+)")
+
+
+def estimand_terms(text: str) -> tuple[str, dict[str, float]]:
+    """The name and {base parameter: coefficient} of an estimand ('phi2 + 0.57 mgon/um x (pa1
+    + pa3)'), parsed independently of the code that writes it."""
+    name, _, rest = text.partition(" ")
+    out: dict[str, float] = {}
+    for sign, mag, _, what in _TERM.findall(rest):
+        g = (-1.0 if sign == "-" else 1.0) * (float(mag) if mag else 1.0)
+        inner = what.strip("()").split(" ")
+        out[inner[0]] = g
+        for op, b in zip(inner[1::2], inner[2::2]):
+            out[b] = g if op == "+" else -g
+    return name, out
+
+
+def test_the_estimand_names_what_each_combined_value_moves_with():
+    """Every parameter with a note of what it absorbs is combined, and its estimand names the
+    same coefficients (display units) as the note; one printed coefficient groups its names."""
+    rng = np.random.default_rng(4)
+    A = _design(rng)
+    A[:, AT["pb1"]] += 3.0 * A[:, AT["kappa1"]] / D_BASE[AT["pb1"]]
+    A[:, AT["pa1"]] += 1.0 * A[:, AT["pa2"]]
+    A[:, AT["kappa2"]] += 0.5 * A[:, AT["pa2"]] * D_BASE[AT["pa2"]] + 0.8 * A[:, AT["omega2"]]
+    names = ["phi1", "kappa1", "phi2", "omega2", "pa2", "pa13"]
+    neq = _neq(A, np.zeros(60))
+    cfg = _cfg(names)
+    est = Setup(cfg, F).solve(neq, choose(neq, Setup(cfg, F)))
+    table = with_leakage(parameter_table(est, 1.0, cfg, 50), est, neq.N, cfg)
+    notes = _notes(table)
+    seen = 0
+    for p in table:
+        if not notes.get(p.name):
+            assert p.status is not Status.COMBINED and p.estimand == ""
+            continue
+        seen += 1
+        assert p.status is Status.COMBINED and p.status.is_unknown and p.status.has_value
+        name, terms = estimand_terms(p.estimand)
+        assert name == p.name
+        shown = {b: v for b, (v, _, _) in notes[p.name].items()}
+        assert set(terms) == set(shown), (p.estimand, shown)
+        for b, g in terms.items():
+            assert g == pytest.approx(shown[b], rel=1e-9), (p.estimand, b)
+    assert seen >= 3

@@ -263,11 +263,12 @@ def test_a_blunder_10_km_off_is_written_uncorrected_and_flagged(work, method):
     report = json.loads((work / "r.json").read_text())
     assert report["uncorrected_rows"] == {"blunder": int(partner.sum()), "outside_model": 1}
     # the summary and the HTML headline count them too
-    assert f"{int(partner.sum()) + 1} rows left uncorrected: blunder {int(partner.sum())}, " \
+    assert f"{int(partner.sum()) + 1} rows cannot be corrected: blunder {int(partner.sum())}, " \
            "outside model 1" in " ".join(r.output.split())
     from postcal.report.html import headline
 
-    assert dict(headline(report))["corrected file"].startswith(f"{int(partner.sum()) + 1} rows left")
+    assert dict(headline(report))["rows not corrected"].startswith(
+        f"{int(partner.sum()) + 1} rows cannot be corrected")
 
 
 def test_the_uncorrected_rows_warning_only_when_a_file_is_written(work):

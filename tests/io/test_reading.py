@@ -171,7 +171,7 @@ def test_single_model_points_are_kept_and_noted():
     block = read(GOOD)
     result = postcal.solve(block, config_for(SPEC), method="direct")
     lone = [d for d in result.diagnostics if d.code == "data.single-model-points"]
-    assert len(lone) == 1 and "8 model point(s) seen in one model only" in lone[0].text
+    assert len(lone) == 1 and "8 model points seen in one model only" in lone[0].text
     assert len(lone[0].ids) == 8  # the points named
     # 3 rows at both ends of 2 strips, less the 2 x 2 side-overlap points seen by both strips
     assert result.counts["points_in_one_model"] == 8
