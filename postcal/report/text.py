@@ -13,121 +13,40 @@ test, the worst blunders, counts) unless ``full`` is asked for.
 from __future__ import annotations
 
 import math
-import textwrap
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from ..config import ANGLE_UNITS
 from ..core.block import listing
 from ..core.parameters import RO_NAMES
 from ..errors import reword
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
 from ..results.records import ParameterResult, SolutionRecord, Status
-from ..results.report import AdjustmentReport, CongruencyRecord, SolveReport
+from ..results.report import AdjustmentReport, SolveReport
 from ..results.solve_result import SolveResult
+from .congruency import congruency_lines
+from .lines import (
+    COMPACT_STRIPS,
+    CORRELATION_SHOWN,
+    SHOWN_BLUNDERS,
+    SHOWN_IDS,
+    SHOWN_STRIPS,
+    WIDTH,
+    decimals,
+    display_scale,
+    id_list,
+    in_brackets,
+    pack,
+    plural,
+    ratio,
+    value_sd,
+    wrap,
+    xyz_mm,
+)
 
-CORRELATION_SHOWN = 0.5
-WIDTH = 100  # screen width of every line of a summary
-COMPACT_STRIPS = 12  # more strips than this: compact summary unless full
-SHOWN_STRIPS = 10  # compact: at most this many flagged strips in the strip table
-SHOWN_BLUNDERS = 10  # compact: the worst blunders listed (full: 20)
-SHOWN_IDS = 8  # ids listed before "and N more"
-
-
-def display_scale(unit: str, angle_unit: str) -> tuple[float, str]:
-    return (ANGLE_UNITS[angle_unit], angle_unit) if unit == "rad" else (1.0, unit)
-
-
-def decimals(sd: float | None, digits: int = 2, missing: int = 3, most: int | None = 6) -> int:
-    """Decimals that show ``sd`` with ``digits`` significant digits: postcal's one rule for the
-    decimals of a value and its sd (the summary, the HTML page, the batch table).
-
-    Two cases:
-
-    - with an sd (finite, > 0): ``digits - 1 - floor(log10(sd))``, at least 0 and at most
-      ``most`` (6 on screen; None: no upper limit, as the batch table has it);
-    - without an sd (None, 0, negative, NaN or infinite): ``missing`` decimals, 3 on screen (a
-      value alone, as sigma0), 6 in the batch table (``missing=6``).
-
-    Parameters
-    ----------
-    sd : float or None
-        A standard deviation (display unit), or the value itself for ``digits`` significant
-        digits of it.
-    digits : int
-        Significant digits of the sd.
-    missing : int
-        Decimals without an sd.
-    most : int or None
-        Most decimals with an sd (None: no limit).
-
-    Returns
-    -------
-    int
-        Number of decimals for the sd and for the value it belongs to.
-    """
-    if sd is None or not math.isfinite(sd) or sd <= 0:
-        return missing
-    d = max(0, digits - 1 - math.floor(math.log10(sd)))
-    return d if most is None else min(most, d)
-
-
-def value_sd(value: float | None, sd: float | None) -> str:
-    """``value(sd)`` with the decimals of the sd (``-`` without a value).
-
-    Parameters
-    ----------
-    value, sd : float or None
-        In the display unit.
-
-    Returns
-    -------
-    str
-        E.g. ``19.10(0.11)``, ``-8.7(3.8)``, ``5.2`` without an sd.
-    """
-    if value is None:
-        return "-"
-    d = decimals(sd)
-    return f"{value:.{d}f}" + ("" if sd is None else f"({sd:.{d}f})")
-
-
-def ratio(v: float | None) -> str:
-    """sigma0 and other dimensionless ratios: three decimals (``-`` for None)."""
-    return "-" if v is None else f"{v:.3f}"
-
-
-def plural(n: int, word: str, many: str | None = None) -> str:
-    """``1 strip``, ``2 strips``."""
-    return f"{n} {word if n == 1 else (many or word + 's')}"
-
-
-def id_list(ids: list[str], shown: int = SHOWN_IDS) -> str:
-    """At most ``shown`` ids, then ``and N more``."""
-    ids = [str(i) for i in ids]
-    if len(ids) <= shown:
-        return ", ".join(ids)
-    return ", ".join(ids[:shown]) + f" and {len(ids) - shown} more"
-
-
-def wrap(text: str, indent: str = "  ", hang: str = "    ") -> list[str]:
-    """One logical line wrapped to :data:`WIDTH` (continuation lines indented further)."""
-    return textwrap.wrap(text, WIDTH, initial_indent=indent, subsequent_indent=hang,
-                         break_on_hyphens=False, break_long_words=True) or [indent]
-
-
-def _num(v: float | None, width: int = 10, digits: int = 3) -> str:
-    return f"{'-':>{width}}" if v is None else f"{v:>{width}.{digits}f}"
-
-
-def _xyz(d: Mapping[str, float]) -> str:
-    return "  ".join(f"{k} {1000 * v:8.1f}" for k, v in d.items())
-
-
-def _note(text: str) -> str:
-    """A note to be put in parentheses: its own parentheses become commas."""
-    return text.replace(" (", ", ").replace("(", "").replace(")", "")
-
+__all__ = ["COMPACT_STRIPS", "SHOWN_IDS", "WIDTH", "decimals", "display_scale", "id_list",
+           "pack", "plural", "ratio", "render_adjustment", "render_text", "summary",
+           "value_sd", "wrap"]
 
 COMBINED_LEGEND = ("combined: the value estimates the combination its note names, not the "
                    "parameter alone (the parameters it absorbs are held at 0)")
@@ -175,7 +94,7 @@ def render_parameters(params: tuple[ParameterResult, ...], angle_unit: str) -> l
         st = "-" if t is None else f"{t:.1f}"
         first = f"  {p.name:<8}{sval:>11}{ssd:>10}{st:>8}{star} {unit:<6}{p.status.value}"
         combined = p.status is Status.COMBINED and bool(p.estimand)
-        note = "; ".join(_note(t) for t in _own_note(p)) if combined else _note(p.note)
+        note = "; ".join(in_brackets(t) for t in _own_note(p)) if combined else in_brackets(p.note)
         if note and not combined and len(first) + 3 + len(note) <= WIDTH:
             lines.append(f"{first} ({note})")
             continue
@@ -197,18 +116,6 @@ def render_correlations(corr: dict[str, Any]) -> list[str]:
     return pack([f"C({a}, {b}) {c:+.2f}" for a, b, c in pairs])
 
 
-def pack(cells: list[str], sep: str = ";  ", indent: str = "  ") -> list[str]:
-    """Cells joined by ``sep`` into lines of at most :data:`WIDTH`, never breaking a cell."""
-    lines, cur = [], ""
-    for c in cells:
-        if cur and len(indent) + len(cur) + len(sep) + len(c) > WIDTH:
-            lines.append(indent + cur)
-            cur = c
-        else:
-            cur = c if not cur else cur + sep + c
-    return lines + ([indent + cur] if cur else [])
-
-
 def render_solution(label: str, rec: SolutionRecord, angle_unit: str) -> str:
     """A solution's statistics, parameters and correlations."""
     lines = [f"[[Statistics]] {label}",
@@ -216,8 +123,8 @@ def render_solution(label: str, rec: SolutionRecord, angle_unit: str) -> str:
              f"degrees of freedom {rec.dof}",
              f"  sigma0 a posteriori {ratio(rec.sigma0)} (unit weight: the a priori sd of DX, "
              "DY, DZ have weight 1)",
-             f"  discrepancy RMS before (mm)  {_xyz(rec.rms_before)}",
-             f"  discrepancy RMS after  (mm)  {_xyz(rec.rms_after)}"]
+             f"  discrepancy RMS before (mm)  {xyz_mm(rec.rms_before)}",
+             f"  discrepancy RMS after  (mm)  {xyz_mm(rec.rms_after)}"]
     if rec.global_test is not None:
         lines += wrap(rec.global_test.summary())
     if rec.message:
@@ -326,57 +233,6 @@ def strip_table(report: SolveReport | Mapping[str, Any], angle_unit: str,
     return lines
 
 
-def _congruency(c: CongruencyRecord | None, n_strips: int, full: bool) -> list[str]:
-    if c is None:
-        return ["  one strip: nothing to compare"]
-    o = c.overall
-    lines = wrap(f"common set {', '.join(c.parameters)}")
-    if o.F is None:
-        lines.append(f"  overall: not testable (df {o.df1}, {o.df2})")
-    else:
-        verdict = "congruent" if o.passed else "NOT congruent"
-        lines.append(f"  overall F({o.df1}, {o.df2}) = {o.F:.3f}, p = {o.p_value:.2g}: "
-                     f"{verdict} at alpha {o.alpha}")
-    mt = c.multiple_testing
-    if mt and mt.get("procedure"):
-        lines += wrap(f"each strip against the rest: {mt['controls']} at alpha {mt['alpha']} over "
-                      f"the strips tested, {plural(mt['rounds'], 'round')}; p adjusted in brackets")
-    tested = {sid: t for sid, t in c.per_strip.items() if t.F is not None}
-    bad = {sid: t for sid, t in tested.items() if not t.passed}
-    shown = tested if full else dict(sorted(bad.items(), key=lambda kv: kv[1].p_value or 0.0)
-                                     [:SHOWN_STRIPS])
-    for sid, t in shown.items():
-        verdict = "congruent" if t.passed else "NOT congruent"
-        adj = f" [{t.p_adjusted:.2g}]" if t.p_adjusted is not None else ""
-        lines.append(f"  strip {sid} against the rest: F({t.df1}, {t.df2}) = {t.F:.3f}, "
-                     f"p = {t.p_value:.2g}{adj}: {verdict}")
-    if not full and tested:
-        lines.append(f"  {plural(len(tested), 'strip')} tested one by one against the rest, "
-                     f"{len(bad)} not congruent" + (f", the worst {len(shown)} shown above"
-                                                    if len(shown) < len(bad) else ""))
-    if c.rejected:
-        fin = c.final
-        rest = "" if fin.F is None else (f"; the rest: F({fin.df1}, {fin.df2}) = "
-                                         f"{fin.F:.3f}, p = {fin.p_value:.2g}")
-        lines += wrap(f"rejected, least congruent first: {id_list(list(c.rejected))}{rest}")
-    by_reason: dict[str, list[str]] = {}
-    for sid, why in c.excluded.items():
-        by_reason.setdefault(why, []).append(sid)
-    for why, ids in by_reason.items():
-        if full:
-            lines += wrap(f"not tested ({why}): {', '.join(ids)}")
-        else:
-            lines += wrap(f"{plural(len(ids), 'strip')} not tested ({why}): {id_list(ids)}")
-    if len(c.used) == n_strips:
-        lines.append(f"  block-wide from all {plural(n_strips, 'strip')}")
-    else:
-        left = [s for s in list(c.tested) + list(c.excluded) if s not in c.used]
-        lines += wrap(f"block-wide from {len(c.used)} of {plural(n_strips, 'strip')}"
-                      + (f"; left out: {id_list(left) if not full else ', '.join(left)}"
-                         if left else ""))
-    return lines
-
-
 def summary(result: SolveResult | AdjustResult, full: bool | None = None,
             words: Mapping[str, str] | None = None) -> str:
     """The printed summary of a result: of a solve (``full`` and ``words`` as for
@@ -452,13 +308,14 @@ def render_text(report: SolveReport | Mapping[str, Any], full: bool | None = Non
                       + reword("; every strip: {every_strip}", words))
         if shown:
             lines += strip_table(rep, unit, shown, flags)
-    lines += ["", "[[Congruency]]"] + _congruency(rep.congruency, n_strips, full)
+    lines += ["", "[[Congruency]]"] + congruency_lines(rep.congruency, n_strips, full,
+                                                  str(rep.estimation.get("block_from", "")))
     lines += ["", render_solution("block", rep.block, unit)]
     vc = (rep.variance_components or {}).get("block")
     if vc:
         lines += wrap(vc.summary(), "")
     lines += ["", f"[[Correction]] with the {rep.correct_with} parameters; largest |change| (mm): "
-              + _xyz(rep.max_correction)]
+              + xyz_mm(rep.max_correction)]
     if left := uncorrected(rep):
         lines += wrap(left + (f"; {corrected_file} flags them in its column correction_flag"
                               if corrected_file else ""))
@@ -527,10 +384,10 @@ def render_adjustment(rep: AdjustmentReport | Mapping[str, Any]) -> str:
               f"  iterations {a.iterations}" + ("" if a.converged else ", NOT converged"),
               f"  sigma0 a posteriori {ratio(a.sigma0)}, degrees of freedom {a.dof}"]
     if a.residual_rms:
-        lines.append(f"  model-coordinate residual RMS (mm)  {_xyz(a.residual_rms)}")
+        lines.append(f"  model-coordinate residual RMS (mm)  {xyz_mm(a.residual_rms)}")
     chk = a.check_points
     if chk.rmse:
-        lines.append(f"  check-point RMSE (mm) over {chk.count}  {_xyz(chk.rmse)}")
+        lines.append(f"  check-point RMSE (mm) over {chk.count}  {xyz_mm(chk.rmse)}")
     else:
         lines.append("  check-point RMSE: no check points with reference coordinates")
     lines += control_lines(a.control_tests)

@@ -72,7 +72,8 @@ def strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float,
     Overall: F = ((Omega_c - sum Omega_s) / ((S - 1) k)) / (sum Omega_s / sum (n_s - k)).
     Strip s against the rest r (all other strips sharing one set, fitted on total - s):
     F_s = ((Omega_c - Omega_s - Omega_r) / k) / ((Omega_s + Omega_r) / (n_s - k + n_r - k)),
-    p_s = P(F(k, df2) > F_s), adjusted over the strips by ``procedure``.
+    p_s = P(F(k, df2) > F_s), adjusted over the strips by ``procedure``; with two strips
+    the two tests are the overall test itself, and their p is not adjusted.
     """
     S = omega_s.size
     if S == 0:
@@ -93,7 +94,9 @@ def strip_tests(fits: StackedNormals, omega_s: np.ndarray, k: int, alpha: float,
     p = np.ones(S)
     p[valid] = f_sf(F[valid], k, df2[valid])
     adj = np.ones(S)
-    adj[valid] = MULTIPLE_TESTS[procedure](p[valid])
+    # two strips: each against the rest is one and the same test (the overall one), a family of
+    # one, not two tests to adjust for
+    adj[valid] = p[valid] if S == 2 else MULTIPLE_TESTS[procedure](p[valid])
     out = [FTest(float(F[j]), k, int(df2[j]), float(p[j]), alpha, bool(adj[j] >= alpha),
                  float(adj[j])) if valid[j] else f_test(0, 0, k, int(df2[j]), alpha)
            for j in range(S)]

@@ -179,3 +179,35 @@ def test_rigorous_summary_fits_and_is_compact_for_many_strips():
     assert "only strips that fail a test" in compact
     assert len(compact.splitlines()) < len(full.splitlines())
     assert len(compact.splitlines()) < 150
+
+
+def test_congruency_in_the_words_of_the_test_made():
+    """Two of four strips testable: the summary says which, that each against the rest is then
+    the overall test, and why nothing was left out (the issue's 'NOT congruent' overall, then
+    'congruent' per strip with the same F, then 'block-wide from all 4 strips')."""
+    from postcal.report.congruency import congruency_lines
+    from postcal.results.report import CongruencyRecord
+    from postcal.results.solution import FTest
+
+    failed = FTest(2.127, 7, 100, 0.036, 0.05, False, 0.036)
+    why = "cannot determine the common parameter set on its own"
+    rec = CongruencyRecord(("phi1", "kappa1"), ("S1", "S2"), {"S3": why, "S4": why}, failed,
+                           {"S1": failed, "S2": failed}, (), failed, ("S1", "S2", "S3", "S4"),
+                           {"procedure": "holm", "alpha": 0.05, "rounds": 1,
+                            "controls": "family-wise error rate (Holm step-down)"})
+    text = " ".join(" ".join(congruency_lines(rec, 4, True)).split())
+    assert "strips tested: 2 of 4 strips: S1, S2" in text
+    assert f"not tested ({why}): S3, S4" in text
+    assert "overall F(7, 100) = 2.127, p = 0.036: NOT congruent" in text
+    assert "with two strips tested, each against the rest is the overall test" in text
+    assert "against the rest: F(" not in text and ": congruent" not in text
+    assert ("block-wide from all 4 strips (S3, S4 untested, used as they are): none left out, "
+            "the strips fail the overall test, but of two tested neither can be singled out") in text
+    # three strips tested, all congruent: each against the rest, and nothing to explain
+    ok = FTest(0.5, 7, 150, 0.83, 0.05, True, 1.0)
+    rec3 = CongruencyRecord(("phi1",), ("S1", "S2", "S3"), {}, ok, {s: ok for s in "S1 S2 S3".split()},
+                            (), ok, ("S1", "S2", "S3"), rec.multiple_testing)
+    text3 = " ".join(" ".join(congruency_lines(rec3, 3, True)).split())
+    assert "strips tested: all 3 strips" in text3
+    assert "strip S2 against the rest: F(7, 150) = 0.500" in text3
+    assert text3.endswith("block-wide from all 3 strips")

@@ -311,6 +311,24 @@ def test_strip_tests_equal_a_dense_computation():
     assert tests[2].passed is False and all(tests[s].passed for s in (0, 1, 3))
 
 
+def test_with_two_strips_each_against_the_rest_is_the_overall_test():
+    """Two strips: strip 1 against the rest (strip 2) is the overall test: the same F and p,
+    one test, so its p is not adjusted (Holm over two would double it and call congruent what
+    the overall test rejects)."""
+    A, l = _strips(odd=1)
+    A, l = A[:2], l[:2]
+    param = Parameterisation.of(["phi1", "kappa1", "phi2"], 3)
+    T = param.T
+    base = [Normals(T @ (a.T @ a) @ T.T, T @ (a.T @ y), float(y @ y), y.size) for a, y in zip(A, l)]
+    fits = StackedNormals.of(base, param)
+    overall, tests = strip_tests(fits, fits.residual_ss(), 3, 0.05, "holm")
+    assert overall.p_value < 0.05  # the odd strip makes the two incongruent
+    for t in tests:
+        assert t.F == pytest.approx(overall.F) and t.df2 == overall.df2
+        assert t.p_value == pytest.approx(overall.p_value) == pytest.approx(t.p_adjusted)
+        assert t.passed is overall.passed is False
+
+
 def test_holm_and_benjamini_hochberg_by_hand():
     p = np.array([0.01, 0.04, 0.03, 0.005])
     assert holm(p) == pytest.approx([0.03, 0.06, 0.06, 0.02])
