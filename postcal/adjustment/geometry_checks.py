@@ -35,12 +35,14 @@ class Stalled:
     models: tuple[int, ...]
     direction: str
 
-__all__ = ["COLLINEAR", "Stalled", "check_models", "degenerate_models", "not_converged", "worst_models"]
+__all__ = ["COLLINEAR", "Stalled", "check_models", "degenerate_models", "not_converged",
+           "weakest_models", "worst_models"]
 
 # the second principal extent of a model's points below COLLINEAR times the first: on a line
 # (a point 1 m off a line of 1 km); the first below COINCIDENT times the block extent: one place
 COLLINEAR = 1e-3
 COINCIDENT = 1e-9
+WEAK = 0.05  # s2/s1 below this (not yet on a line): the weakest models of an unconverged adjustment
 
 
 def degenerate_models(block: Block, rows: np.ndarray | None = None,
@@ -79,6 +81,7 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
     n_all, s_all = _extents(block, used)
     ground = used[block.kind[used] != KIND_PC]
     n_gnd, s_gnd = _extents(block, ground)
+    _, s_plan = _extents(block, ground, plan=True)
     # the other models each model shares ground points with: an end model of a strip shares one
     # line of points (and a projection centre) with its neighbour, which is how strips are
     # built; a model whose points on two or more sides lie on one line is degenerate
@@ -96,7 +99,30 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
         elif n_gnd[m] >= 3 and others[m] >= 2 and s_gnd[m, 1] <= COLLINEAR * s_gnd[m, 0]:
             out.append((int(m), "its points other than the projection centres lie on a line "
                                 f"(s2/s1 = {s_gnd[m, 1] / max(s_gnd[m, 0], 1e-300):.1e})"))
+        elif n_gnd[m] >= 3 and others[m] >= 2 and s_plan[m, 1] <= COLLINEAR * s_plan[m, 0]:
+            # in a vertical plane: only the terrain relief holds its roll about that line
+            out.append((int(m), "its points other than the projection centres lie on one line in "
+                                f"plan (s2/s1 = {s_plan[m, 1] / max(s_plan[m, 0], 1e-300):.1e}): "
+                                "only the terrain relief would hold its roll about it"))
     return out
+
+
+def weakest_models(block: Block, rows: np.ndarray, n: int = 3) -> list[tuple[str, float]]:
+    """The ``n`` models of ``rows`` whose points other than the projection centres come nearest
+    to one line, in space or in plan (model id, s2/s1 of those points), those below
+    :data:`WEAK`: where an adjustment that does not converge is weakest."""
+    used = rows[block.kind[rows] != KIND_PC]
+    pts = block.row_point[rows]
+    seen = np.bincount(pts, minlength=block.point_ids.size)
+    used = used[seen[block.row_point[used]] >= 2]
+    cnt, s3 = _extents(block, used)
+    _, s2 = _extents(block, used, plan=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.fmin(s3[:, 1] / s3[:, 0], s2[:, 1] / s2[:, 0])
+    models = np.unique(block.row_model[rows])
+    models = models[(cnt[models] >= 3) & (ratio[models] < WEAK)]
+    order = models[np.argsort(ratio[models], kind="stable")][:n]
+    return [(str(block.model_ids[m]), float(ratio[m])) for m in order]
 
 
 def _neighbours(block: Block, rows: np.ndarray) -> np.ndarray:
@@ -114,16 +140,17 @@ def _neighbours(block: Block, rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def _extents(block: Block, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of each model (M,) and the principal extents (M, 3) of their centred coordinates,
-    descending: the singular values s1 >= s2 >= s3, m."""
+def _extents(block: Block, rows: np.ndarray, plan: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of each model (M,) and the principal extents (M, 3; ``plan``: (M, 2) of x, y) of
+    their centred coordinates, descending: the singular values s1 >= s2 (>= s3), m."""
     M = block.n_models
     k = block.row_model[rows]
-    x = block.xyz[rows]
+    x = block.xyz[rows][:, :2] if plan else block.xyz[rows]
+    D = x.shape[1]
     cnt = np.bincount(k, minlength=M)
-    mean = np.column_stack([np.bincount(k, x[:, i], M) for i in range(3)]) / np.maximum(cnt, 1)[:, None]
+    mean = np.column_stack([np.bincount(k, x[:, i], M) for i in range(D)]) / np.maximum(cnt, 1)[:, None]
     d = x - mean[k]
-    S = np.zeros((M, 3, 3))
+    S = np.zeros((M, D, D))
     np.add.at(S, k, d[:, :, None] * d[:, None, :])
     s: np.ndarray = np.sqrt(np.clip(np.linalg.eigvalsh(S), 0.0, None))[:, ::-1]
     return cnt, s
@@ -163,10 +190,14 @@ def not_converged(what: str, iterations: int, block: Block, obs: Observations,
     """Why ``what`` did not converge, in words: where its steps did not shrink, the models that
     moved most, in which direction and what control would fix it; else (the iterations ran out)
     the models with the largest residual RMS."""
+    weak = weakest_models(block, obs.rows)
+    weakest = ("; the weakest geometry: " + ", ".join(
+        f"{m} (its points other than the projection centres within s2/s1 = {r:.2g} of a line)"
+        for m, r in weak)) if weak else ""
     if stalled is None:
         worst = ", ".join(f"{m} ({v:.3g} m)" for m, v in worst_models(block, obs, state))
         return (f"{what} did not converge in {iterations} iterations; largest residual RMS in "
-                f"model(s) {worst}")
+                f"model(s) {worst}{weakest}")
     ids = np.unique(block.row_model[obs.rows])  # block model index of each local model
     models = [int(ids[k]) for k in stalled.models]
     strips = sorted({int(block.model_strip[m]) for m in models})
@@ -176,7 +207,7 @@ def not_converged(what: str, iterations: int, block: Block, obs: Observations,
     fix = _remedy(stalled.direction, obs.datum, where)
     return (f"{what} stopped after {stalled.iterations} iterations: its steps did not shrink "
             f"(largest moves {steps} m); the models that move most are {names} (strip(s) "
-            f"{where}), by a {stalled.direction}; {fix}")
+            f"{where}), by a {stalled.direction}{weakest}; {fix}")
 
 
 STALL_SHOWN = 4  # the last steps named in the message

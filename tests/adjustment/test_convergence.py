@@ -170,3 +170,61 @@ def test_not_converged_names_the_setting_in_the_library_and_the_flag_on_the_comm
         text = str(err.value)
         assert "did not converge" in text and "unconverged=True" in text and "--" not in text
         assert err.value.worded(FLAGS).endswith("write it anyway with --write-unconverged")
+
+
+def _in_plan(table: pd.DataFrame, model: str, keep: float) -> pd.DataFrame:
+    """The points of ``model`` other than its projection centres moved towards one line in plan:
+    their offsets across it scaled by ``keep`` (0: on the line in plan, in a vertical plane with
+    the terrain relief; heights unchanged)."""
+    t = table.copy()
+    rows = np.flatnonzero(((t["model"] == model) & (t["kind"] != "pc")).to_numpy())
+    xy = t.loc[rows, ["x", "y"]].to_numpy(dtype=float)
+    c = xy.mean(axis=0)
+    _, _, vt = np.linalg.svd(xy - c)
+    a = (xy - c) @ vt.T
+    a[:, 1] *= keep
+    t.loc[rows, ["x", "y"]] = c + a @ vt
+    return t
+
+
+@pytest.fixture(scope="module")
+def sim_table():
+    """The block of samples/photo/sim.yaml (4 strips of 15 models, 6 tie points each, 30 m
+    relief), as postcal simulate writes it."""
+    from postcal import simulation
+    from postcal.io.configfile import read_yaml
+
+    spec = simulation.spec_from_mapping(read_yaml(ROOT / "samples" / "photo" / "sim.yaml"))
+    sim = simulation.simulate(spec)
+    return sim.block.astype({"x": float, "y": float, "z": float}), spec
+
+
+def test_tie_points_on_a_line_in_plan_are_refused_naming_the_model(sim_table):
+    """The issue's model: its tie points moved onto one line (its projection centres off it);
+    in space they still span the relief (s2/s1 0.01), so the check in space let it through and
+    the free adjustment stopped naming other models.  In plan they lie on a line: refused
+    before adjusting, by id."""
+    table, spec = sim_table
+    bad = "S1M0005"
+    block = postcal.read_block(io.StringIO(_in_plan(table, bad, 0.0).to_csv(index=False)))
+    cfg = postcal.config_from_mapping({"camera": {"focal_length": 152.0}})
+    with pytest.raises(postcal.ComputationError, match=f"model {bad}: its points other than the "
+                       "projection centres lie on one line in plan"):
+        adjust_block(block, None, cfg)
+
+
+def test_a_non_converged_adjustment_names_the_weakest_model(sim_table):
+    """The same model's tie points 2 % of their width off one line in plan (not degenerate):
+    the free adjustment does not converge, and the message names it as the weakest geometry
+    besides the models with the largest residuals."""
+    table, _ = sim_table
+    bad = "S1M0005"
+    block = postcal.read_block(io.StringIO(_in_plan(table, bad, 0.02).to_csv(index=False)))
+    assert degenerate_models(block) == []
+    cfg = postcal.config_from_mapping({"camera": {"focal_length": 152.0}})
+    with pytest.raises(postcal.ComputationError) as err:
+        adjust_block(block, None, cfg)
+    text = str(err.value)
+    assert f"the weakest geometry: {bad} (its points other than the projection centres" in text
+    # and only it: every other model spans its points
+    assert text.count("within s2/s1") == 1
