@@ -64,9 +64,23 @@ def _grouped_hists(values: np.ndarray, codes: np.ndarray, n_groups: int,
     return [_pack(row) for row in counts]
 
 
+def _rms(values: np.ndarray) -> float | None:
+    """RMS to 6 significant digits (None without values)."""
+    return float(f"{np.sqrt(np.mean(values * values)):.6g}") if values.size else None
+
+
 def _hist_cell(before: np.ndarray, after: np.ndarray, pred: np.ndarray, edges: np.ndarray) -> dict[str, Any]:
     return {"before": _hist(before, edges), "after": _hist(after, edges),
-            "predicted_mean": float(f"{pred.mean():.6g}") if pred.size else None}
+            "predicted_mean": float(f"{pred.mean():.6g}") if pred.size else None,
+            "rms_before": _rms(before), "rms_after": _rms(after)}
+
+
+def _grouped_rms(values: np.ndarray, codes: np.ndarray, sizes: np.ndarray) -> list[float | None]:
+    """:func:`_rms` of each group at once."""
+    ss = np.bincount(codes, weights=values * values, minlength=sizes.size) if values.size else \
+        np.zeros(sizes.size)
+    return [float(f"{np.sqrt(ss[i] / sizes[i]):.6g}") if sizes[i] and values.size else None
+            for i in range(sizes.size)]
 
 
 def junction_histograms(j: dict[str, Any]) -> dict[str, Any]:
@@ -122,9 +136,11 @@ def junction_histograms(j: dict[str, Any]) -> dict[str, Any]:
         hb = _grouped_hists(before, codes, n, edges)
         ha = _grouped_hists(after, codes, n, edges)
         sums = np.bincount(codes, weights=pred, minlength=n) if pred.size else np.zeros(n)
+        rb, ra = _grouped_rms(before, codes, sizes), _grouped_rms(after, codes, sizes)
         for i, s in enumerate(ids):
             mean = float(f"{sums[i] / sizes[i]:.6g}") if sizes[i] and pred.size else None
-            out["strips"][s][q] = {"before": hb[i], "after": ha[i], "predicted_mean": mean}
+            out["strips"][s][q] = {"before": hb[i], "after": ha[i], "predicted_mean": mean,
+                                   "rms_before": rb[i], "rms_after": ra[i]}
     return out
 
 
@@ -268,6 +284,38 @@ def parameter_value(sol: SolutionRecord, name: str) -> float:
 def report_junctions(report: dict[str, Any]) -> dict[str, Any]:
     """The junction histograms of a report (:func:`junction_histograms` of its figure data)."""
     return junction_histograms(report["figures"]["junctions"])
+
+
+def remove_similarity(X: np.ndarray, Y: np.ndarray, h: float, d: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The deformation ``d`` (n x 3, mm) of the model points (X, Y, h) (m) less the similarity
+    that fits it best (least squares over the points): what survives a block adjustment, which
+    gives every model a similarity of its own.
+
+    The similarity, linearised about the centroid c: d ~ t + w x (q - c) + l (q - c) with the
+    shift t (mm), the small rotation w (mm/m) and the scale l (mm/m): 7 unknowns, determined by
+    points that span a plane.
+
+    Returns
+    -------
+    rest, p
+        The deformation that survives (n x 3, mm) and the similarity (t, w, l: 7,).
+    """
+    q = np.column_stack([np.ravel(X), np.ravel(Y), np.full(np.size(X), h)])
+    q = q - q.mean(axis=0)
+    n = q.shape[0]
+    A = np.zeros((n, 3, 7))
+    A[:, :, :3] = np.eye(3)
+    x, y, z = q.T
+    # w x q = (wy z - wz y, wz x - wx z, wx y - wy x)
+    A[:, 0, 4], A[:, 0, 5] = z, -y
+    A[:, 1, 3], A[:, 1, 5] = -z, x
+    A[:, 2, 3], A[:, 2, 4] = y, -x
+    A[:, :, 6] = q
+    A2 = A.reshape(3 * n, 7)
+    p, *_ = np.linalg.lstsq(A2, d.ravel(), rcond=None)
+    rest: np.ndarray = d - (A2 @ p).reshape(n, 3)
+    return rest, p
 
 
 def deformation_field(report: dict[str, Any], strip: str | None = None

@@ -65,11 +65,14 @@ def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None =
     else:
         strips = []
     jobs: list[tuple[str, str, Callable[[], Drawing]]]
-    jobs = [("histograms_block.png", "Junction discrepancies, block", lambda: histograms(report))]
-    jobs += [("vectors_before.png", "Discrepancies before correction", lambda: vectors(report, "before")),
-             ("vectors_after.png", "Discrepancies after correction", lambda: vectors(report, "after")),
-             ("deformation_block.png", "Deformation of one model, block-wide",
-              lambda: deformation(report)),
+    jobs = [("histograms_block.png", "Junction discrepancies, block, before and after the "
+             "correction with their RMS", lambda: histograms(report))]
+    jobs += [("vectors_before.png", "Discrepancies before correction (the scales of after)",
+              lambda: vectors(report, "before")),
+             ("vectors_after.png", "Discrepancies after correction (the scales of before)",
+              lambda: vectors(report, "after")),
+             ("deformation_block.png", "Deformation of one model, block-wide: as estimated, and "
+              "what survives each model's best-fitting similarity", lambda: deformation(report)),
              ("parameters.png", "Parameters per strip and block-wide", lambda: parameters(report)),
              ("correlations.png", "Correlations", lambda: correlations(report))]
     if "adjustment" in report and report["adjustment"]["before"]["check_points"]["errors"]:
@@ -82,7 +85,8 @@ def render(report: dict[str, Any], out_dir: str | Path, per_strip: bool | None =
         jobs.append((f"histograms_strip_{names[s]}.png", f"Junction discrepancies, strip {s}",
                      functools.partial(histograms, report, s)))
         if SolutionRecord.from_dict(report["strips"][s]).unknowns:
-            jobs.append((f"deformation_strip_{names[s]}.png", f"Deformation of one model, strip {s}",
+            jobs.append((f"deformation_strip_{names[s]}.png", f"Deformation of one model, strip {s}: "
+                         "as estimated, and what survives each model's similarity",
                          functools.partial(deformation, report, s)))
     figures = []
     drawn = draw_all((out / name, make) for name, _, make in jobs)

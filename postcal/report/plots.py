@@ -25,6 +25,7 @@ from .figure_data import (
     deformation_field,
     grid_means,
     parameter_value,
+    remove_similarity,
     report_junctions,
     unpack_hist,
 )
@@ -127,8 +128,9 @@ def histograms(report: dict[str, Any], strip: str | None = None) -> Drawing:
         n = edges.size - 1
         c = cell.get(q, {"before": [0], "after": [0], "predicted_mean": None})
         hb, ha = unpack_hist(c["before"], n), unpack_hist(c["after"], n)
-        ax.stairs(hb, edges, fill=True, color="0.75", label="before")
-        ax.stairs(ha, edges, color="C0", linewidth=1.8, label="after")
+        rms = {w: _rms_mm(c.get(f"rms_{w}"), h, edges) for w, h in (("before", hb), ("after", ha))}
+        ax.stairs(hb, edges, fill=True, color="0.75", label=f"before, RMS {rms['before']}")
+        ax.stairs(ha, edges, color="C0", linewidth=1.8, label=f"after, RMS {rms['after']}")
         if c.get("predicted_mean") is not None:
             pm = 1000 * c["predicted_mean"]
             ax.axvline(pm, color="C3", linestyle="--", label=f"predicted mean {pm:.0f} mm")
@@ -136,7 +138,7 @@ def histograms(report: dict[str, Any], strip: str | None = None) -> Drawing:
         ax.set_ylabel("tie triplets (count)")
         _integer_counts(ax)
         ax.legend(fontsize=8, loc="upper right", framealpha=0.85, edgecolor="none")
-        counts[q] = {"before": int(hb.sum()), "after": int(ha.sum())}
+        counts[q] = {"before": int(hb.sum()), "after": int(ha.sum()), "rms_mm": rms}
     where = "block" if strip is None else f"strip {strip}"
     fig.suptitle(_title(report, f"Junction discrepancies, {where} ({n_trip} tie triplets; end bins "
                                 "hold the values outside)"), fontsize=11)
@@ -144,12 +146,37 @@ def histograms(report: dict[str, Any], strip: str | None = None) -> Drawing:
     return fig, {"counts": counts, "triplets": n_trip}
 
 
+def _rms_mm(rms: float | None, counts: np.ndarray, edges: np.ndarray) -> str:
+    """'12.3 mm' from the report's RMS (m); a report without it: from the bin centres ('~',
+    the end bins' values at their bin)."""
+    if rms is not None:
+        return f"{1000 * rms:.1f} mm"
+    if not counts.sum():
+        return "-"
+    mid = (edges[:-1] + edges[1:]) / 2
+    return f"~{float(np.sqrt((counts * mid * mid).sum() / counts.sum())):.1f} mm"
+
+
+def _plan_scales(report: dict[str, Any]) -> tuple[float, float]:
+    """One arrow length (the 90th percentile of the planimetric discrepancies before and after
+    together, mm) and one DZ range (their 98th percentile, mm) for the plan views before and
+    after the correction: compared by eye, they must share their scales."""
+    p = report["figures"]["pairs"]
+    V = [1000 * np.asarray(p[w], dtype=float).reshape(-1, 3) for w in ("before", "after")]
+    both = np.vstack(V)
+    if not both.size:
+        return 1.0, 1.0
+    plen = float(np.percentile(np.hypot(both[:, 0], both[:, 1]), 90)) or 1.0
+    zlim = float(np.percentile(np.abs(both[:, 2]), 98)) or 1.0
+    return plen, zlim
+
+
 def vectors(report: dict[str, Any], which: str) -> Drawing:
     """Tie-pair discrepancies over the block: planimetric arrows, height as colour (mm).
 
-    Each figure has its own arrow scale (the 90th percentile arrow is 4 % of the block) and
-    its own colour range, given in the key: after the correction the discrepancies are small
-    and would vanish at the scale of before."""
+    Before and after share one arrow scale and one colour range (:func:`_plan_scales`), given
+    in the key: the figures are compared by eye, and what the correction removed shows as
+    arrows that shrink."""
     plt = require_matplotlib()
     p = report["figures"]["pairs"]
     x, y = np.asarray(p["x"], dtype=float), np.asarray(p["y"], dtype=float)
@@ -157,10 +184,7 @@ def vectors(report: dict[str, Any], which: str) -> Drawing:
     n_drawn = x.size
     x, y, V, cells = grid_means(x, y, V)
     x0, y0 = (np.floor(x.min() / 1000) * 1000, np.floor(y.min() / 1000) * 1000) if x.size else (0, 0)
-    zlim = float(np.percentile(np.abs(V[:, 2]), 98)) if x.size else 1.0
-    zlim = zlim or 1.0
-    plen = float(np.percentile(np.hypot(V[:, 0], V[:, 1]), 90)) if x.size else 1.0
-    plen = plen or 1.0
+    plen, zlim = _plan_scales(report)
     fig, ax = plt.subplots(figsize=(9, _plan_height(x, y, 7.5)), dpi=DPI)
     q = ax.quiver(x - x0, y - y0, V[:, 0], V[:, 1], V[:, 2], cmap=CMAP, clim=(-zlim, zlim),
                   angles="uv", scale_units="inches", scale=plen / ARROW_INCHES, width=0.002,
@@ -177,35 +201,49 @@ def vectors(report: dict[str, Any], which: str) -> Drawing:
     if cells:
         shown += f"; mean in each of {cells} cells"
     ax.set_title(_title(report, f"Tie-pair discrepancies {which} correction ({shown}); "
-                                "own arrow scale"), fontsize=10, loc="left")
+                                "same scales"), fontsize=10, loc="left")
     fig.tight_layout()
     return fig, {"arrows": int(n_drawn), "drawn": int(x.size), "cells": cells, "scale_mm": key,
                  "dz_limit_mm": zlim}
 
 
 def deformation(report: dict[str, Any], strip: str | None = None) -> Drawing:
-    """The estimated deformation of one model (flat, nominal geometry) over the model area:
-    X, Y arrows and Z contours, in mm."""
+    """The estimated deformation of one model (flat, nominal geometry) over the model area,
+    X, Y arrows and Z contours in mm: as estimated, and beside it what survives the block
+    adjustment, the deformation less the similarity that fits it best
+    (:func:`~postcal.report.figure_data.remove_similarity`: each model gets its own).  Each
+    panel has its own colour range and arrow key: the similarity takes out most of it."""
     plt = require_matplotlib()
     X, Y, d, b = deformation_field(report, strip)
-    fig, ax = plt.subplots(figsize=(6.5, 8), dpi=DPI)
-    lim = float(np.abs(d[:, 2]).max()) or 1.0
-    cs = ax.contourf(X, Y, d[:, 2].reshape(X.shape), levels=15, cmap=CMAP, vmin=-lim, vmax=lim)
-    fig.colorbar(cs, ax=ax, shrink=0.8).set_label("dZ (mm)")
-    plen = float(np.hypot(d[:, 0], d[:, 1]).max()) or 1.0
-    qv = ax.quiver(X, Y, d[:, 0].reshape(X.shape), d[:, 1].reshape(X.shape), angles="xy",
-                   scale_units="xy", scale=plen / (0.08 * b))
-    key = float(f"{plen:.1g}")
-    ax.quiverkey(qv, 0.74, -0.085, key, f"{key:g} mm (X, Y)", labelpos="E", coordinates="axes",
-                 fontproperties={"size": 8})
-    ax.plot([0, b], [0, 0], "k^", markersize=9)
-    ax.set_aspect("equal")
-    ax.set_xlabel("model X along the base (m)")
-    ax.set_ylabel("model Y (m)")
+    h = float(report["figures"]["geometry"]["height"])
+    rest, _ = remove_similarity(X, Y, h, d)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 7.5), dpi=DPI)
+    out: dict[str, Any] = {}
+    panels = (("as estimated", d, "raw"), ("less each model's best-fitting similarity: what "
+                                            "survives the adjustment", rest, "survives"))
+    for ax, (label, D, key_name) in zip(axes, panels):
+        lim = float(np.abs(D[:, 2]).max()) or 1.0
+        cs = ax.contourf(X, Y, D[:, 2].reshape(X.shape), levels=15, cmap=CMAP, vmin=-lim, vmax=lim)
+        fig.colorbar(cs, ax=ax, shrink=0.8).set_label("dZ (mm)")
+        plen = float(np.hypot(D[:, 0], D[:, 1]).max()) or 1.0
+        qv = ax.quiver(X, Y, D[:, 0].reshape(X.shape), D[:, 1].reshape(X.shape), angles="xy",
+                       scale_units="xy", scale=plen / (0.08 * b))
+        key = float(f"{plen:.1g}")
+        ax.quiverkey(qv, 0.62, -0.085, key, f"{key:g} mm (X, Y)", labelpos="E",
+                     coordinates="axes", fontproperties={"size": 8})
+        ax.plot([0, b], [0, 0], "k^", markersize=9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("model X along the base (m)")
+        ax.set_ylabel("model Y (m)")
+        rms = float(np.sqrt(np.mean(D * D, axis=0))[2])
+        ax.set_title(f"{label}\nRMS dZ {rms:.1f} mm, |dZ| up to {lim:.1f} mm", fontsize=9)
+        out[key_name] = {"max_dz_mm": lim, "max_dxy_mm": plen, "rms_dz_mm": rms}
     where = "block-wide parameters" if strip is None else f"strip {strip}"
-    ax.set_title(_title(report, f"Deformation of one model, {where}"), fontsize=10)
-    fig.subplots_adjust(left=0.13, right=0.97, top=0.92, bottom=0.09)
-    return fig, {"max_dz_mm": float(np.abs(d[:, 2]).max()), "max_dxy_mm": plen}
+    fig.suptitle(_title(report, f"Deformation of one model, {where}; each panel its own scale"),
+                 fontsize=11)
+    fig.subplots_adjust(left=0.07, right=0.97, top=0.86, bottom=0.1, wspace=0.25)
+    return fig, {"max_dz_mm": out["raw"]["max_dz_mm"], "max_dxy_mm": out["raw"]["max_dxy_mm"],
+                 "survives": out["survives"]}
 
 
 def parameters(report: dict[str, Any]) -> Drawing:
@@ -352,12 +390,13 @@ def check_points(report: dict[str, Any], kind: str = "check") -> Drawing:
     x0, y0 = ((np.floor(P[:, 0].min() / 1000) * 1000, np.floor(P[:, 1].min() / 1000) * 1000)
               if P.size else (0.0, 0.0))
     keys = []
+    # one arrow scale for before and after (they are compared by eye)
+    plen = float(np.nanpercentile(np.hypot(both[:, 0], both[:, 1]), 90)) if Bp.size else 1.0
+    plen = plen if np.isfinite(plen) and plen > 0 else 1.0
     for col, (label, E) in enumerate((("before", Bp), ("after", Ap))):
         ax = fig.add_subplot(plan_cells[col])
         if P.size:
             gx, gy, E, cells = grid_means(P[:, 0], P[:, 1], E, 400)
-            plen = float(np.nanpercentile(np.hypot(E[:, 0], E[:, 1]), 90))
-            plen = plen if np.isfinite(plen) and plen > 0 else 1.0
             key = float(f"{plen:.1g}")
             keys.append(key)
             ax.plot(P[:, 0] - x0, P[:, 1] - y0, ".", color="0.6", markersize=1)

@@ -8,6 +8,7 @@ correlation cells.
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import shutil
@@ -46,7 +47,17 @@ def direct(tmp_path_factory):
     return d
 
 
-def simulated_report(strips: int) -> dict:
+@functools.cache
+def solved_block(strips: int):
+    """The block of the figures' report of ``strips`` strips and its direct solve (4: samples/block)."""
+    import warnings
+
+    if strips == 4:
+        block = postcal.read_block(SAMPLES / "block" / "block.csv")
+        cfg = postcal.read_config(SAMPLES / "block" / "postcal.yaml")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return block, postcal.solve(block, cfg, method="direct")
     spec = BlockSpec(strips=strips, photos=8, relief=20.0, noise=3.0, seed=strips,
                      params={"phi1": 3e-4, "kappa1": -2e-4, "phi2": 1.5e-4, "omega2": 2.5e-4,
                              "kappa2": -1.8e-4, "pa1": 8.0, "pa2": -5.0, "pa3": 8.0})
@@ -61,7 +72,11 @@ def simulated_report(strips: int) -> dict:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = postcal.solve(block, cfg, method="direct")
+        return block, postcal.solve(block, cfg, method="direct")
+
+
+def simulated_report(strips: int) -> dict:
+    block, res = solved_block(strips)
     report = res.to_dict(report_figures(block, res))  # the figure data built after the fit
     return json.loads(json.dumps(report))  # what report.json holds
 
@@ -172,19 +187,82 @@ def test_histograms_readable_with_integer_counts(reports, strips):
 
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
-def test_vectors_after_have_their_own_scale(reports, strips):
+def test_vectors_before_and_after_share_one_scale(reports, strips):
+    """One arrow scale and one colour range for before and after (compared by eye; they had
+    100 and 90 mm keys): the 90th percentile of the planimetric discrepancies of both, the 98th
+    of |DZ|, computed here from the report's pairs; the before arrows of a readable length, the
+    after arrows shorter by what the correction removed."""
     from postcal.report.figure_data import MAX_ARROWS
     from postcal.report.plots import vectors
 
+    p = reports[strips]["figures"]["pairs"]
+    both = 1000 * np.vstack([np.asarray(p[w], dtype=float).reshape(-1, 3) for w in ("before", "after")])
+    key = float(f"{np.percentile(np.hypot(both[:, 0], both[:, 1]), 90):.1g}")
+    zlim = float(np.percentile(np.abs(both[:, 2]), 98))
     figs = {w: vectors(reports[strips], w) for w in ("before", "after")}
+    scales = set()
     for w, (fig, data) in figs.items():
         _check_readable(fig, f"vectors {w} {strips}")
         assert data["drawn"] <= MAX_ARROWS
+        assert data["scale_mm"] == key and data["dz_limit_mm"] == pytest.approx(zlim)
         quiver = [c for c in fig.axes[0].collections if hasattr(c, "U")][0]
-        length = np.hypot(quiver.U, quiver.V) / quiver.scale  # inches on paper
-        assert 0.15 < np.percentile(length, 90) < 0.5, (w, "arrows not of a readable length")
-    # after the correction the discrepancies are smaller: a scale of their own, not the before one
-    assert figs["after"][1]["scale_mm"] <= figs["before"][1]["scale_mm"] or strips == 4
+        scales.add(quiver.scale)
+        assert quiver.get_clim() == pytest.approx((-zlim, zlim))
+    assert len(scales) == 1
+    quiver = [c for c in figs["before"][0].axes[0].collections if hasattr(c, "U")][0]
+    length = np.hypot(quiver.U, quiver.V) / quiver.scale  # inches on paper
+    assert 0.15 < np.percentile(length, 90) < 0.5, "before: arrows not of a readable length"
+    after = [c for c in figs["after"][0].axes[0].collections if hasattr(c, "U")][0]
+    assert np.percentile(np.hypot(after.U, after.V), 90) < np.percentile(np.hypot(quiver.U, quiver.V), 90)
+
+
+@pytest.mark.parametrize("strips", [4, 50])
+def test_every_histogram_panel_gives_the_rms_before_and_after(reports, strips):
+    """The RMS of each junction quantity before and after, block-wide and per strip, computed
+    here from the solve's junction values, in the legend of every panel."""
+    from postcal.report.figure_data import JUNCTION_QUANTITIES, figure_data
+    from postcal.report.plots import histograms
+
+    block, res = solved_block(strips)
+    j = figure_data(block, res)["junctions"]
+    fig, data = histograms(reports[strips])
+    for ax, q in zip(fig.axes, JUNCTION_QUANTITIES):
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        for w in ("before", "after"):
+            rms = 1000 * np.sqrt(np.mean(np.asarray(j[w][q]) ** 2))
+            assert f"{w}, RMS {rms:.1f} mm" in labels, (q, w, labels, rms)
+            assert data["counts"][q]["rms_mm"][w] == f"{rms:.1f} mm"
+    strip = str(block.strip_ids[0])
+    fig, data = histograms(reports[strips], strip)
+    sel = np.asarray(j["strip"]) == strip
+    for q in JUNCTION_QUANTITIES:
+        rms = 1000 * np.sqrt(np.mean(np.asarray(j["after"][q])[sel] ** 2))
+        assert data["counts"][q]["rms_mm"]["after"] == f"{rms:.1f} mm"
+
+
+def test_the_similarity_removed_is_the_best_fitting_one():
+    """A pure similarity (shift, small rotation, scale) leaves nothing; the rest of any field is
+    orthogonal to every similarity (the normal equations of the 7 unknowns, built here by
+    finite differences of an exact similarity, are satisfied)."""
+    from postcal.report.figure_data import remove_similarity
+
+    X, Y = np.meshgrid(np.linspace(-90, 1010, 9), np.linspace(-700, 700, 7))
+    h = -1500.0
+    q = np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, h)])
+    c = q - q.mean(axis=0)
+    w, t, lam = np.array([2e-5, -3e-5, 1e-5]), np.array([4.0, -2.0, 7.0]), 3e-5
+    d = 1000 * (t / 1000 + np.cross(w, c) + lam * c)  # mm
+    rest, p = remove_similarity(X, Y, h, d)
+    assert np.abs(rest).max() < 1e-9 * np.abs(d).max()
+    rng = np.random.default_rng(1)
+    field = rng.normal(size=d.shape) * 100 + d
+    rest, _ = remove_similarity(X, Y, h, field)
+    for k in range(7):  # each similarity direction, as a field of its own
+        e = np.zeros(7)
+        e[k] = 1.0
+        s = np.column_stack([np.full(X.size, e[0]), np.full(X.size, e[1]), np.full(X.size, e[2])]) \
+            + np.cross(e[3:6], c) + e[6] * c
+        assert abs((rest * s).sum()) < 1e-8 * np.abs(rest).sum() * np.abs(s).max()
 
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
@@ -233,11 +311,17 @@ def test_correlation_numbers_contrast_with_their_cells(reports, strips):
 
 @pytest.mark.parametrize("strips", [4, 50, 200])
 def test_deformation_readable(reports, strips):
+    """Two panels: as estimated, and less each model's best-fitting similarity (what survives
+    the adjustment): smaller, each with its RMS."""
     from postcal.report.plots import deformation
 
     fig, data = deformation(reports[strips])
     _check_readable(fig, "deformation")
     assert data["max_dxy_mm"] > 0
+    panels = [ax for ax in fig.axes if ax.get_xlabel().startswith("model X")]
+    assert len(panels) == 2
+    assert "what survives" in panels[1].get_title() and "RMS dZ" in panels[1].get_title()
+    assert 0 < data["survives"]["max_dz_mm"] < data["max_dz_mm"]
 
 
 @pytest.mark.parametrize("strips", [4, 200])
