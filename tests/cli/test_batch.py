@@ -441,7 +441,7 @@ def test_internal_error_is_distinct_from_input_error(blocks, tmp_path, monkeypat
     assert table.loc[0, "message"].startswith("internal error: KeyError:")
     assert "no such key" in table.loc[0, "message"]
     assert not table.loc[1, "message"].startswith("internal error")
-    assert "1 internal error(s)" in r.output and "1 failed" in r.output
+    assert "1 internal error;" in r.output and "1 failed" in r.output
 
 
 def test_results_do_not_depend_on_jobs(blocks, tmp_path):

@@ -177,7 +177,7 @@ def test_noise_free_csv_round_trip(tmp_path):
                 tmp_path / "control.csv", "--report", tmp_path / f"{name}.json")
         assert r.exit_code == 0, r.output
         params = json.loads((tmp_path / f"{name}.json").read_text())["block"]["parameters"]
-        reports.append({n: p for n, p in params.items() if p["status"] == "estimated"})
+        reports.append({n: p for n, p in params.items() if p["status"] in ("estimated", "combined")})
     got, own, photo = reports
     assert set(got) == set(own) and set(RO) <= set(got) and {"pa2", "pb2"} <= set(got)
     for n, p in got.items():

@@ -43,7 +43,7 @@ def test_the_record_reads_back_and_says_what_ran() -> None:
     rec = SolverRecord("LAPACK dpbtrf", "banded", "Cuthill-McKee", 9, 59993, 323)
     assert SolverRecord.from_dict(rec.to_dict()) == rec
     line = rec.summary()
-    assert "9 factorisation(s)" in line and "59,993 unknowns" in line and "band 323" in line
+    assert "9 factorisations" in line and "59,993 unknowns" in line and "band 323" in line
     none = SolverRecord.from_dict({"library": None, "method": None, "ordering": None,
                                    "factorisations": 0, "peak_unknowns": 0})
     assert "no model system" in none.summary()
