@@ -11,11 +11,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import pandas as pd
+import pyarrow as pa
 
 from ..adjustment.plain import adjust_block
 from ..config import Config
 from ..core.block import Block
+from ..core.table import with_column
 from ..errors import naming
 from ..io.block import read_block
 from ..io.control import read_control
@@ -48,12 +49,12 @@ def run(block: Source, cfg: Config, control: PathLike | None = None,
     return Adjusted(data, result)
 
 
-def adjusted_table(block: Block, result: AdjustResult) -> pd.DataFrame:
+def adjusted_table(block: Block, result: AdjustResult) -> pa.Table:
     """The input rows with transformed x, y, z and the residuals vx, vy, vz (empty: not adjusted)."""
-    table: pd.DataFrame = block.table.copy()
+    table = block.table
     for i, c in enumerate("xyz"):
-        table[c] = result.transformed[:, i]
-        table["v" + c] = result.residuals[:, i]
+        table = with_column(table, c, result.transformed[:, i])
+        table = with_column(table, "v" + c, result.residuals[:, i])
     return table
 
 

@@ -21,9 +21,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
-
-import pandas as pd
+from typing import IO, TYPE_CHECKING, Any
 
 from ..config import Config
 from ..core.block import KINDS, Block
@@ -39,6 +37,10 @@ from ..report.figures import write_report
 from ..report.text import render_text
 from ..results.adjust_result import AdjustResult
 from ..results.solve_result import SolveResult
+
+if TYPE_CHECKING:  # the tables' types: the direct path imports no pandas (0.5 s of a run)
+    import pandas as pd
+    import pyarrow as pa
 
 PathLike = str | os.PathLike[str]
 Source = PathLike | IO[str]
@@ -63,7 +65,7 @@ class Corrected:
 
     block: Block
     result: SolveResult
-    corrected: pd.DataFrame  # the input rows corrected (block.csv schema plus dx, dy, dz, flag)
+    corrected: pa.Table  # the input rows corrected (block.csv schema plus dx, dy, dz, flag)
     uncorrected: dict[str, int]  # rows written uncorrected, by reason
     # how the report and the summary name settings (None: the library's words; the command
     # line gives its flags)
@@ -92,12 +94,14 @@ def run(block: Source, cfg: Config, method: str = "rigorous", control: Source | 
         result = fit_solve.solve(data, cfg, method=method, control=ctrl,
                                  **({"unconverged": True} if unconverged else {}))
     corrected = corrected_table(data, result.corrections, result.blunders)
-    return Corrected(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()),
+    return Corrected(data, result, corrected, flag_counts(corrected.column(FLAG_COLUMN)),
                      words)
 
 
 def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:
     """The adjusted points (point, kind, models, x, y, z)."""
+    import pandas as pd  # the rigorous method's output only
+
     kind = pd.Series(block.kind).groupby(block.row_point).max().to_numpy()
     table: pd.DataFrame = pd.DataFrame({"point": result.point_ids, "kind": [KINDS[k] for k in kind],
                                         "models": result.n_models, "x": result.points[:, 0],

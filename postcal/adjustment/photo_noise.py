@@ -62,7 +62,7 @@ def formed_from_photos(block: Block) -> bool:
     """The block was formed from one measurement per photo and point (``postcal form`` wrote
     the column :data:`~postcal.core.block.IMAGE_SD_COLUMN`): two models whose pc rows name the same photo share its
     measurements."""
-    return IMAGE_SD_COLUMN in block.table.columns
+    return IMAGE_SD_COLUMN in block.table.column_names
 
 
 def model_photos(block: Block) -> tuple[np.ndarray, np.ndarray]:

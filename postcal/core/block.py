@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:  # the type of Block.table only: the reader makes the table
-    import pandas as pd
+    import pyarrow as pa
 
 __all__ = ["KINDS", "KIND_CHECK", "KIND_CONTROL", "KIND_PC", "KIND_TIE", "MAX_LISTED", "Block", "listing",
            "natural_key", "Control", "lines_of", "IMAGE_SD_COLUMN"]
@@ -62,7 +62,7 @@ class Block:
     """
 
     source: str  # file name used in messages
-    table: pd.DataFrame  # the rows as read; id and extra columns are strings, exactly as in the file
+    table: pa.Table  # the rows as read; id and extra columns are strings, exactly as in the file
     xyz: np.ndarray  # (n, 3) ground coordinates in metres, float64
     kind: np.ndarray  # (n,) kind code, index into KINDS
     row_model: np.ndarray  # (n,) model index of every row

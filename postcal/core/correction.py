@@ -11,13 +11,15 @@ uncorrected with the reason in the column ``correction_flag``: ``blunder`` or ``
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
-import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from ..errors import ComputationError
 from .block import KIND_PC, Block
+from .table import from_numpy, numbers, strings, to_numpy, with_column
 
 
 class RejectedPair(Protocol):
@@ -33,6 +35,7 @@ class RejectedPair(Protocol):
 
 FLAG_COLUMN = "correction_flag"
 BLUNDER, OUTSIDE = "blunder", "outside_model"
+FLAGS = ("", BLUNDER, OUTSIDE)  # the flag of each code of :func:`flag_codes`
 # rows farther than this many model bases outside the model's area (between the two nadirs
 # along the base, the block's typical half-width across it) are outside the model
 OUTSIDE_MARGIN = 0.5
@@ -73,61 +76,97 @@ def outside_model(block: Block, margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     d = xyz[rows, :2] - left[m, :2]
     s = (d * u[m]).sum(axis=1) / B  # 0 at the left nadir, 1 at the right one
     t = (d[:, 0] * -u[m, 1] + d[:, 1] * u[m, 0]) / B  # across the base, in bases
-    per_model = pd.Series(np.abs(t)).groupby(m).median()  # half-width of each model, robust
+    per_model = group_median(np.abs(t), m, block.n_models)  # half-width of each model, robust
     # twice the median |t|: the extent for evenly spread points, wider for the standard layout
-    half = 2.0 * float(np.median(per_model.to_numpy()))
-    z_ground = pd.Series(xyz[rows, 2]).groupby(m).median().reindex(range(block.n_models))
-    height = np.abs((left[:, 2] + right[:, 2]) / 2 - z_ground.to_numpy())
-    dz = np.abs(xyz[rows, 2] - z_ground.to_numpy()[m])
+    half = 2.0 * float(np.median(per_model[~np.isnan(per_model)]))
+    z_ground = group_median(xyz[rows, 2], m, block.n_models)
+    height = np.abs((left[:, 2] + right[:, 2]) / 2 - z_ground)
+    dz = np.abs(xyz[rows, 2] - z_ground[m])
     far = ((s < -margin) | (s > 1 + margin) | (np.abs(t) > half + margin)
            | (dz > np.maximum(height[m], 1.0)))
     out[rows] = far & ok[m]
     return out
 
 
+def group_median(values: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
+    """The median of the values of each group (NaN for a group without values): the mean of the
+    two middle values of an even count, as pandas' groupby median."""
+    order = np.lexsort((values, groups))
+    v = values[order]
+    count = np.bincount(groups, minlength=n_groups)
+    start = np.cumsum(count) - count
+    have = count > 0
+    out = np.full(n_groups, np.nan)
+    lo, hi = (start + (count - 1) // 2)[have], (start + count // 2)[have]
+    out[have] = (v[hi] + v[lo]) / 2
+    return out
+
+
+def flag_codes(block: Block, blunders: Iterable[RejectedPair] = (),
+               margin: float = OUTSIDE_MARGIN) -> np.ndarray:
+    """Per row the index into :data:`FLAGS`: 0 corrected, 1 a row of a rejected tie pair,
+    2 outside its model (the more specific reason).
+
+    A blunder names its point and two models; their rows are found without a dictionary of the
+    block's ids: the models' indices by one hashed look-up of the few names among the model
+    ids (arrow's index_in), then among the rows of those models the ones of the point."""
+    out = np.zeros(block.kind.size, dtype=np.int8)
+    blunders = list(blunders)
+    if blunders:
+        names = [str(name) for b in blunders for name in b.models]
+        where = to_numpy(pc.index_in(strings(names), value_set=strings(block.model_ids)))
+        code = np.where(np.isnan(where), -1, np.nan_to_num(where)).astype(np.int64)
+        wanted = [f"{c}:{b.point}" for b, pair in zip(blunders, code.reshape(-1, 2))
+                  for c in pair if c >= 0]
+        of_model = np.zeros(block.n_models, dtype=bool)
+        of_model[code[code >= 0]] = True
+        rows = np.flatnonzero(of_model[block.row_model])
+        keys = [f"{m}:{p}" for m, p in zip(block.row_model[rows].tolist(),
+                                           block.point_ids[block.row_point[rows]].tolist())]
+        out[rows[to_numpy(pc.is_in(strings(keys), value_set=strings(wanted)))]] = 1
+    out[outside_model(block, margin)] = 2
+    return out
+
+
 def correction_flags(block: Block, blunders: Iterable[RejectedPair] = (),
                      margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     """Per row: "" (corrected), "blunder" (a row of a rejected tie pair) or "outside_model"."""
-    flags = np.full(block.kind.size, "", dtype=object)
-    blunders = list(blunders)
-    if blunders:  # the ids looked up only where there is something to look up
-        models = {str(m): i for i, m in enumerate(block.model_ids)}
-        points = {str(p): i for i, p in enumerate(block.point_ids)}
-        keys = [points[b.point] * block.n_models + models[str(name)] for b in blunders
-                if b.point in points for name in b.models if str(name) in models]
-        row_key = block.row_point.astype(np.int64) * block.n_models + block.row_model
-        flags[np.isin(row_key, np.array(keys, dtype=np.int64))] = BLUNDER
-    flags[outside_model(block, margin)] = OUTSIDE  # the more specific reason
+    flags: np.ndarray = np.array(FLAGS, dtype=object)[flag_codes(block, blunders, margin)]
     return flags
 
 
-def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[RejectedPair] = ()) -> pd.DataFrame:
+def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[RejectedPair] = ()) -> pa.Table:
     """The input rows, in order, with corrected x, y, z, the correction dx, dy, dz and the
-    column ``correction_flag``.
+    column ``correction_flag`` (a pyarrow Table: ``.to_pandas()`` makes it a DataFrame).
 
     Every input column is kept.  If the input already carries dx, dy, dz (a corrected file
     corrected again) they accumulate, so they always give the total change from the original.
     Rows of rejected tie pairs (``blunders``, as in ``SolveResult.blunders``) and rows outside
     their model are written uncorrected (see the module docstring).
     """
-    flags = correction_flags(block, blunders)
-    corr = np.where((flags == "")[:, None], corr, 0.0)
+    flags = flag_codes(block, blunders)
+    corr = np.where((flags == 0)[:, None], corr, 0.0)
     bad = ~np.isfinite(corr).all(axis=1)
     if bad.any():  # an ill-conditioned solve: never write it
         raise ComputationError(block.describe_rows(np.flatnonzero(bad), "the correction is not "
                                                    "finite (an ill-conditioned solution)")
                                + "; check the settings (sd, p_field) and the data of these models")
-    table = block.table.copy()
-    xyz = block.xyz + corr
+    table = block.table
     for i, c in enumerate("xyz"):
-        table[c] = xyz[:, i]
+        table = with_column(table, c, block.xyz[:, i] + corr[:, i])
         d = "d" + c
-        prior = pd.to_numeric(table[d], errors="coerce").fillna(0.0).to_numpy() if d in table else 0.0
-        table[d] = prior + corr[:, i]
-    table[FLAG_COLUMN] = flags.astype(str)
-    return table
+        prior: Any = 0.0
+        if d in table.column_names:
+            values, _ = numbers(table.column(d))
+            prior = np.where(np.isnan(values), 0.0, values)
+        table = with_column(table, d, prior + corr[:, i])
+    return with_column(table, FLAG_COLUMN, pc.take(strings(FLAGS), from_numpy(flags)))
 
 
-def flag_counts(flags: np.ndarray) -> dict[str, int]:
-    """Rows written uncorrected, by reason (for the report)."""
+def flag_counts(flags: Any) -> dict[str, int]:
+    """Rows written uncorrected, by reason (for the report): ``flags`` the column
+    ``correction_flag`` (an array of its strings, or the table's column)."""
+    if isinstance(flags, (pa.Array, pa.ChunkedArray)):
+        return {f: int(pc.sum(pc.equal(flags, strings([f])[0])).as_py() or 0)
+                for f in (BLUNDER, OUTSIDE)}
     return {BLUNDER: int((flags == BLUNDER).sum()), OUTSIDE: int((flags == OUTSIDE).sum())}

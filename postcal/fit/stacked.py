@@ -26,7 +26,7 @@ from ..results.solution import Solution
 from ..stats.normals import Normals, Pieces, gather, stacked_solve_normals
 from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage
-from .statistics import global_test, variance_estimated
+from .statistics import global_tests, variance_estimated
 
 __all__ = ["AxisNormals", "axis_normals", "stacked_solutions"]
 
@@ -128,6 +128,7 @@ def stacked_solutions(labels: list[str], fits: list[Fit], strips: list[tuple[str
         D2 = rows.D[sel] ** 2
         before = np.sqrt(np.column_stack([np.bincount(which, D2[:, a], len(group))
                                           for a in range(3)]) / pairs[:, None]).tolist()
+        tests = global_tests(omega, dof, cfg.estimation.alpha, estimated, truncation)
         for j, i in enumerate(members):
             fit = group[j]
             est = sol.estimate(j)
@@ -140,6 +141,5 @@ def stacked_solutions(labels: list[str], fits: list[Fit], strips: list[tuple[str
                                      fit.normals.N, cfg)
             out[i] = Solution(labels[i], est, table, sigma0[j], int(dof[j]), fit.n_obs,
                               fit.pairs.size, tuple(before[j]), tuple(after[j]), strips[i],
-                              global_test=global_test(float(omega[j]), int(dof[j]),
-                                                      cfg.estimation.alpha, estimated, truncation))
+                              global_test=tests[j])
     return [s for s in out if s is not None]

@@ -19,13 +19,13 @@ from ..config import Config
 from ..results.records import GlobalTest
 from ..results.solution import Congruency
 from ..stats.congruency import f_test, step_down
-from ..stats.distributions import chi2_two_sided
+from ..stats.distributions import chi2_two_sided, chi2_two_sided_many
 from ..stats.estimability import stacked_rank
 from ..stats.normals import Normals, StackedNormals
 from ..stats.snooping import snooping_truncation
 from .selection import Setup, choose
 
-__all__ = ["congruency", "global_test", "truncation", "variance_estimated"]
+__all__ = ["congruency", "global_test", "global_tests", "truncation", "variance_estimated"]
 
 
 def truncation(cfg: Config, method: str) -> float:
@@ -66,6 +66,21 @@ def global_test(omega: float, dof: int, alpha: float, estimated: bool = False,
                               "coordinates, sigma0 = 1 by construction")
     p = chi2_two_sided(omega / truncation, dof)
     return replace(test, passed=bool(p >= alpha), p_value=p, truncation=truncation)
+
+
+def global_tests(omega: np.ndarray, dof: np.ndarray, alpha: float, estimated: bool = False,
+                 truncation: float = 1.0) -> list[GlobalTest | None]:
+    """:func:`global_test` of many solutions (``omega``, ``dof`` arrays), the p values in one
+    vectorised evaluation."""
+    if estimated:
+        return [global_test(o, d, alpha, True, truncation) for o, d in zip(omega.tolist(), dof.tolist())]
+    ok = dof > 0
+    p = np.ones(dof.size)
+    if ok.any():
+        p[ok] = chi2_two_sided_many(omega[ok] / truncation, dof[ok])
+    return [GlobalTest(True, bool(pv >= alpha), float(o), int(d), float(np.sqrt(o / d)), alpha,
+                       pv, truncation) if d > 0 else None
+            for o, d, pv in zip(omega.tolist(), dof.tolist(), p.tolist())]
 
 
 def congruency(strip_ids: np.ndarray, strip_neq: dict[int, Normals],

@@ -16,7 +16,7 @@ from typing import IO, Any
 
 import numpy as np
 import numpy.typing as npt
-import pandas as pd
+import pyarrow as pa
 
 from ..config import MEASUREMENT_SD
 from ..core.block import (
@@ -30,6 +30,7 @@ from ..core.block import (
 )
 from ..core.block import MAX_LISTED as _MAX_LISTED
 from ..core.block import lines_of as _lines_of
+from ..core.table import as_arrow, cell, codes, numbers, to_numpy
 from ..errors import InputError
 from .tables import fail_rows, fold_header
 from .text import (
@@ -74,10 +75,11 @@ def _check_header(columns: list[str], source: str) -> None:
         raise InputError(f"{source}: column {', '.join(dup)} appears more than once in the header")
 
 
-def _read_table(src: Any, source: str) -> pd.DataFrame:
+def _read_table(src: Any, source: str) -> tuple[pa.Table, np.ndarray | None]:
     """Parse the file: pyarrow's multi-threaded reader first, pandas to diagnose a failure.
 
-    Id and extra columns are read as text exactly as written, x, y, z as float64.
+    Id and extra columns are read as text exactly as written, x, y, z as float64.  Returns the
+    table and the physical line of every row (None: row + 2).
     """
     if isinstance(src, Path):  # pyarrow reads the file itself: no copy of it in memory
         with open(src, "rb") as handle:
@@ -94,13 +96,13 @@ def _read_table(src: Any, source: str) -> pd.DataFrame:
     spaced = any(c != c.lstrip() for c in raw[1:])  # ", " separators: pandas skips the spaces
     table = None if spaced else _read_arrow(str(src) if isinstance(src, Path) else data, raw)
     if table is None:  # pyarrow refused the file: pandas says why, or reads what it accepts
-        table = _read_pandas(src if isinstance(src, Path) else io.BytesIO(data), header, source,
-                             spaced)
-    table.columns = header
-    if table.empty:
+        table = as_arrow(_read_pandas(src if isinstance(src, Path) else io.BytesIO(data), header,
+                                      source, spaced))
+    table = table.rename_columns(header)
+    if table.num_rows == 0:
         raise InputError(f"{source}: the file has a header but no rows")
     lines = file_row_lines(src) if isinstance(src, Path) else row_lines(data)
-    return table, (lines if lines is not None and lines.size == len(table) else None)
+    return table, (lines if lines is not None and lines.size == table.num_rows else None)
 
 
 KNOWN_COLUMNS = frozenset(REQUIRED + ("kind", "sx", "sy", "sz", "id", "dx", "dy", "dz"))
@@ -115,8 +117,7 @@ def normal_header(columns: list[str]) -> list[str]:
 
 
 
-def _read_arrow(data: bytes | str, header: list[str]) -> pd.DataFrame | None:
-    import pyarrow as pa
+def _read_arrow(data: bytes | str, header: list[str]) -> pa.Table | None:
     import pyarrow.csv as pacsv
 
     types = {c: (pa.float64() if c.strip().lower() in ("x", "y", "z") else pa.string()) for c in header}
@@ -127,10 +128,13 @@ def _read_arrow(data: bytes | str, header: list[str]) -> pd.DataFrame | None:
                 column_types=types, strings_can_be_null=False, quoted_strings_can_be_null=False))
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         return None
-    return arrow.to_pandas()
+    return arrow
 
 
-def _read_pandas(src: Any, header: list[str], source: str, spaced: bool = False) -> pd.DataFrame:
+def _read_pandas(src: Any, header: list[str], source: str, spaced: bool = False) -> Any:
+    """The file read by pandas (a DataFrame): what pyarrow refused, or the reason why."""
+    import pandas as pd  # only for the files pyarrow refuses: its import costs 0.5 s
+
     dtypes: dict[str, type[str] | str] = {c: str for c in header}  # ids as text, xyz float64
     dtypes.update({"x": "float64", "y": "float64", "z": "float64"})
     try:
@@ -160,77 +164,61 @@ def _read_pandas(src: Any, header: list[str], source: str, spaced: bool = False)
     return table
 
 
-def _codes(values: pd.Series, sort: bool = False) -> tuple[np.ndarray, pd.Index]:
-    codes, uniques = pd.factorize(values, sort=sort)
-    return codes.astype(np.int64), pd.Index(uniques)
-
-
-def _natural_order(codes: np.ndarray, uniques: pd.Index) -> tuple[np.ndarray, pd.Index]:
-    values = uniques.tolist()  # plain str: an arrow-backed index is slow to index one by one
+def _natural_order(codes: np.ndarray, uniques: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    values = uniques.tolist()
     order = sorted(range(len(values)), key=lambda i: (natural_key(values[i]), str(values[i])))
     rank = np.empty(len(order), dtype=np.int64)
     rank[order] = np.arange(len(order))
-    return rank[codes], uniques[order]
+    return rank[codes], uniques[np.array(order, dtype=np.int64)]
 
 
-def _id_codes(table: pd.DataFrame, source: str,
+def _id_codes(table: pa.Table, source: str,
               row_line: np.ndarray | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Integer codes and distinct values of the id columns; strips in sorted id order (the
     result must not depend on the order of the file)."""
     out = {}
     for c in ("strip", "model", "point"):
-        codes, uniques = _same_ids(*_codes(table[c]))
+        # white space around an id is not part of it (the rule of every input,
+        # :func:`postcal.io.inputcheck.clean_id`): "P1 " and "P1" are one point
+        ids, uniques = codes(table.column(c), strip=True)
         if c == "strip":  # natural order (S2 before S10), whatever the order of the file
-            codes, uniques = _natural_order(codes, uniques)
-        empty = np.asarray(uniques.str.strip() == "", dtype=bool)
+            ids, uniques = _natural_order(ids, uniques)
+        empty = np.asarray(uniques == "", dtype=bool)
         if empty.any():
-            rows = np.flatnonzero(empty[codes])
+            rows = np.flatnonzero(empty[ids])
             raise fail_rows(source, rows, f"empty {c} id", f"give every row a {c} id", row_line)
-        out[c] = (codes, np.asarray(uniques, dtype=object))
+        out[c] = (ids, uniques)
     return out
-
-
-def _same_ids(codes: np.ndarray, uniques: pd.Index) -> tuple[np.ndarray, pd.Index]:
-    """Codes of the ids by the rule of every input (:func:`postcal.io.inputcheck.clean_id`): white
-    space around an id is not part of it, so ``"P1 "`` and ``"P1"`` are one point (as in
-    control.csv).  Works on the distinct values only."""
-    stripped = uniques.str.strip()
-    if bool((stripped == uniques).all()):
-        return codes, uniques
-    new, merged = pd.factorize(stripped)
-    return new.astype(np.int64)[codes], pd.Index(merged)
 
 
 CORRECTION_COLUMNS = ("dx", "dy", "dz")
 
 
-def _check_corrections(table: pd.DataFrame, source: str,
+def _check_corrections(table: pa.Table, source: str,
                        row_line: np.ndarray | None = None) -> None:
     """dx, dy, dz of an earlier correction (they accumulate): numbers in m, or empty."""
     for c in CORRECTION_COLUMNS:
-        if c not in table:
+        if c not in table.column_names:
             continue
-        text = table[c].astype(str).str.strip()
-        values = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype=float)
-        bad = (np.isnan(values) & (text != "").to_numpy()) | np.isinf(values)
+        values, empty = numbers(table.column(c))
+        bad = (np.isnan(values) & ~empty) | np.isinf(values)
         bad |= np.abs(np.nan_to_num(values)) > MAX_COORDINATE
         if bad.any():
             rows = np.flatnonzero(bad)
             raise fail_rows(source, rows, f"column {c} is not a finite number "
-                             f"({table[c].iloc[rows[0]]!r})", "dx, dy, dz hold the correction "
+                             f"({_text(table, c, rows[0])!r})", "dx, dy, dz hold the correction "
                              "of an earlier run in metres, to which this one is added: give "
                              "numbers, leave the cells empty, or remove the columns", row_line)
 
 
-def _check_image_sd(table: pd.DataFrame, source: str, row_line: np.ndarray | None = None) -> None:
+def _check_image_sd(table: pa.Table, source: str, row_line: np.ndarray | None = None) -> None:
     """The column image_sd of a block formed by postcal form: the sd of an image coordinate
     in mm within the range of a measurement's sd (:data:`postcal.config.MEASUREMENT_SD`), or
     empty."""
-    if IMAGE_SD_COLUMN not in table:
+    if IMAGE_SD_COLUMN not in table.column_names:
         return
-    text = table[IMAGE_SD_COLUMN].astype(str).str.strip()
-    given = (text != "").to_numpy()
-    values = pd.to_numeric(text.where(given), errors="coerce").to_numpy(dtype=float)
+    values, empty = numbers(table.column(IMAGE_SD_COLUMN))
+    given = ~empty
     lo, hi = MEASUREMENT_SD["lo"], MEASUREMENT_SD["hi"]
     with np.errstate(invalid="ignore"):
         bad = given & ~((values >= lo) & (values <= hi))  # NaN, inf, text, out of range
@@ -238,7 +226,7 @@ def _check_image_sd(table: pd.DataFrame, source: str, row_line: np.ndarray | Non
         rows = np.flatnonzero(bad)
         v = values[rows[0]]
         what = (f"is {v:g} mm, outside [{lo:g}, {hi:g}] mm" if np.isfinite(v)
-                else f"is not a finite number ({table[IMAGE_SD_COLUMN].iloc[rows[0]]!r})")
+                else f"is not a finite number ({_text(table, IMAGE_SD_COLUMN, rows[0])!r})")
         raise fail_rows(source, rows, f"column {IMAGE_SD_COLUMN} {what}",
                         f"{IMAGE_SD_COLUMN} (written by postcal form) is the sd of an image "
                         "coordinate in mm, a few micrometres (0.002 to 0.01 mm): give that, "
@@ -246,7 +234,13 @@ def _check_image_sd(table: pd.DataFrame, source: str, row_line: np.ndarray | Non
                         "were not formed from one measurement per photo and point", row_line)
 
 
-def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str,
+def _text(table: pa.Table, name: str, row: int) -> str:
+    """A cell as the file has it (for a message)."""
+    value = cell(table, name, row)
+    return "" if value is None else str(value)
+
+
+def _validate_values(table: pa.Table, xyz: np.ndarray, source: str,
                      row_line: np.ndarray | None = None) -> npt.NDArray[np.int8]:
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
@@ -260,20 +254,20 @@ def _validate_values(table: pd.DataFrame, xyz: np.ndarray, source: str,
                          f"{MAX_COORDINATE:g} m", "coordinates are ground coordinates in metres; "
                          "check for a typing error, a missing decimal point or a wrong unit",
                          row_line)
-    if "kind" not in table:
-        return np.zeros(len(table), dtype=np.int8)
-    codes, uniques = _codes(table["kind"])
+    if "kind" not in table.column_names:
+        return np.zeros(table.num_rows, dtype=np.int8)
+    ids, uniques = codes(table.column("kind"))
     known = {k: i for i, k in enumerate(KINDS)} | {"": KIND_TIE}
     kind: npt.NDArray[np.int8] = np.array([known.get(u.strip().lower(), -1) for u in uniques],
-                                          dtype=np.int8)[codes]
+                                          dtype=np.int8)[ids]
     if (kind < 0).any():
         rows = np.flatnonzero(kind < 0)
-        raise fail_rows(source, rows, f"unknown kind {table['kind'].iloc[rows[0]]!r}",
+        raise fail_rows(source, rows, f"unknown kind {_text(table, 'kind', rows[0])!r}",
                          f"kind must be one of {', '.join(KINDS)} (empty means tie)", row_line)
     return kind
 
 
-def _check_duplicates(table: pd.DataFrame, model_code: np.ndarray, point_code: np.ndarray,
+def _check_duplicates(table: pa.Table, model_code: np.ndarray, point_code: np.ndarray,
                       source: str, row_line: np.ndarray | None = None) -> None:
     key = model_code * (int(point_code.max()) + 1) + point_code
     _, first = np.unique(key, return_index=True)
@@ -284,7 +278,7 @@ def _check_duplicates(table: pd.DataFrame, model_code: np.ndarray, point_code: n
         r = rows[0]
         raise InputError(
             f"{source}: line {listing(_lines_of(rows, row_line))}: duplicate (model, point): model "
-            f"{table['model'].iloc[r]} point {table['point'].iloc[r]} appears more than once; "
+            f"{_text(table, 'model', r)} point {_text(table, 'point', r)} appears more than once; "
             "keep one row per model and point")
 
 
@@ -322,9 +316,11 @@ def _photo_chain(block_rows: dict[str, np.ndarray], model_ids: np.ndarray, model
     pc_rows = pc_rows[np.argsort(row_model[pc_rows], kind="stable")]
     pair = pc_rows.reshape(n_models, 2)  # two pc rows per model, models in order
     photo = row_point[pair]
-    strips_of_photo = pd.Series(model_strip[row_model[pair.ravel()]]).groupby(photo.ravel()).nunique()
+    # the distinct strips of each photo: distinct (photo, strip) keys counted per photo
+    key = np.unique(photo.ravel() * (int(model_strip.max()) + 1) + model_strip[row_model[pair.ravel()]])
+    strips_of_photo = np.bincount(key // (int(model_strip.max()) + 1), minlength=point_ids.size)
     if (strips_of_photo > 1).any():
-        bad = point_ids[strips_of_photo.index[strips_of_photo.to_numpy() > 1]]
+        bad = point_ids[np.flatnonzero(strips_of_photo > 1)]
         raise InputError(f"{source}: photo {listing(bad)} is a projection centre in models of "
                          "different strips; a photo belongs to one strip (check the strip ids)")
     sizes = np.bincount(model_strip, minlength=model_strip.max() + 1)
@@ -373,13 +369,17 @@ def read_block(src: str | os.PathLike[str] | IO[str]) -> Block:
     return block_from_table(table, source, row_line)
 
 
-def block_from_table(table: pd.DataFrame, source: str = "<table>",
+def block_from_table(table: Any, source: str = "<table>",
                      row_line: np.ndarray | None = None) -> Block:
-    """Validate a table in the block.csv schema (id columns as text) into a :class:`Block`.
+    """Validate a table in the block.csv schema (id columns as text; a pyarrow Table or a
+    pandas DataFrame) into a :class:`Block`.
 
     ``row_line``: the physical file line of every row, if not row + 2 (blank lines).
     """
-    xyz = table[["x", "y", "z"]].to_numpy(dtype=np.float64)
+    table = as_arrow(table, ("strip", "model", "point", "kind"))
+    xyz = np.empty((table.num_rows, 3))
+    for i, c in enumerate("xyz"):
+        xyz[:, i] = to_numpy(table.column(c).cast(pa.float64()))
     ids = _id_codes(table, source, row_line)
     kind = _validate_values(table, xyz, source, row_line)
     _check_corrections(table, source, row_line)

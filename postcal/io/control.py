@@ -5,14 +5,16 @@ predict`` (:func:`read_points`), read by :func:`postcal.io.tables.read_small_csv
 from __future__ import annotations
 
 import os
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from ..core.block import Block, Control, listing
 from .block import KNOWN_COLUMNS, MAX_COORDINATE
 from .tables import column_ids, column_numbers, fail_rows, read_small_csv, table_lines
+
+if TYPE_CHECKING:  # imported where a control file is read: solve without one needs no pandas
+    import pandas as pd
 
 __all__ = ["CONTROL_COLUMNS", "CONTROL_SD_RANGE", "read_control", "read_points"]
 
@@ -28,6 +30,8 @@ def read_control(src: str | os.PathLike[str] | IO[str], block: Block | None = No
     without the sd columns every coordinate is controlled with the configured default sd (NaN
     here, filled in by the adjustment).  With ``block``, every control point must be in it.
     """
+    import pandas as pd  # the small file's table is a DataFrame (read_small_csv)
+
     table, source = read_small_csv(src, CONTROL_COLUMNS, "a control file has columns point, "
                                    "x, y, z and optionally sx, sy, sz (metres)", fold=KNOWN_COLUMNS,
                                    strip=False)
@@ -65,6 +69,8 @@ def read_control(src: str | os.PathLike[str] | IO[str], block: Block | None = No
 
 def read_points(src: str | os.PathLike[str] | IO[str]) -> pd.DataFrame:
     """A point file for ``postcal predict``: columns x, y (numbers) and optionally id."""
+    import pandas as pd  # the small file's table is a DataFrame (read_small_csv)
+
     table, source = read_small_csv(src, ("x", "y"), "a point file has columns x, y (and "
                                    "optionally id)", fold=KNOWN_COLUMNS, strip=False)
     xy = np.column_stack([column_numbers(table, c, source, "m", limits=(-MAX_COORDINATE, MAX_COORDINATE),

@@ -15,14 +15,16 @@ import os
 import warnings
 from collections.abc import Iterable
 from pathlib import Path
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from ..core.block import lines_of, listing
 from ..errors import InputError
 from .text import check_text, csv_header, open_text, row_lines, stream_bytes
+
+if TYPE_CHECKING:  # the small files' tables are DataFrames; the block reader needs no pandas
+    import pandas as pd
 
 __all__ = ["column_ids", "column_numbers", "fail_rows", "fold_header", "read_small_csv", "table_lines"]
 
@@ -77,6 +79,8 @@ def read_small_csv(src: str | os.PathLike[str] | IO[str], required: tuple[str, .
         Compressed, binary or non-UTF-8 data; another delimiter; a missing or repeated column;
         a row with more fields than the header; a header but no rows.
     """
+    import pandas as pd  # here only: the block reader imports this module without pandas
+
     handle, source = open_text(src)
     data = handle.read_bytes() if isinstance(handle, Path) else stream_bytes(handle)
     check_text(data, source)
@@ -149,6 +153,8 @@ def column_numbers(table: pd.DataFrame, col: str, source: str, unit: str,
     an error naming the lines and what to do (``todo``, default: give ``col`` in ``unit``);
     outside ``limits`` (in ``unit``): an error naming the value.
     """
+    import pandas as pd  # the table is one: pandas is loaded
+
     cells = table[col]
     text = cells.str.strip()
     values: np.ndarray = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype=float)

@@ -11,10 +11,10 @@ from collections.abc import Iterator
 from typing import IO, Any
 
 import numpy as np
-import pandas as pd
 import yaml
 
 from ..core.block import listing
+from ..core.table import from_numpy, to_numpy
 from .atomic import atomic_write
 
 __all__ = ["CSV_DIGITS", "write_csv", "write_json", "write_yaml"]
@@ -26,8 +26,9 @@ def write_yaml(path: str | os.PathLike[str], data: Any) -> None:
     atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
 
 
-def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:
-    """Write a table as CSV (pyarrow's writer: about 6x faster than DataFrame.to_csv).
+def write_csv(path: str | os.PathLike[str], table: Any) -> None:
+    """Write a table (a pyarrow Table, or a pandas DataFrame) as CSV (pyarrow's writer: about
+    6x faster than DataFrame.to_csv).
 
     Values are written unquoted, as a person would type them; only if some text value holds a
     comma, quote or line break is every text value quoted (pyarrow knows no per-value choice).
@@ -42,9 +43,10 @@ def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:
 
     import pyarrow as pa
 
-    arrow = pa.Table.from_pandas(_rounded(table), preserve_index=False)
+    arrow = _rounded(table if isinstance(table, pa.Table)
+                     else pa.Table.from_pandas(table, preserve_index=False))
     line = io.StringIO()
-    csv.writer(line, lineterminator="\n").writerow(table.columns)
+    csv.writer(line, lineterminator="\n").writerow(arrow.column_names)
     header = line.getvalue().encode("utf-8")
 
     def write(handle: IO[bytes]) -> None:
@@ -92,19 +94,22 @@ def _needs_quotes(arrow: Any) -> bool:
 CSV_DIGITS = 14  # significant digits of a float column's largest magnitude in CSV outputs
 
 
-def _rounded(table: pd.DataFrame) -> pd.DataFrame:
-    """Float columns rounded to :data:`CSV_DIGITS` digits of their largest magnitude."""
-    floats = [c for c in table.columns if pd.api.types.is_float_dtype(table[c].dtype)]
-    if not floats:
-        return table
-    out = table.copy(deep=False)
-    for c in floats:
-        v = table[c].to_numpy()
+def _rounded(table: Any) -> Any:
+    """Float columns (of a pyarrow Table) rounded to :data:`CSV_DIGITS` digits of their largest
+    magnitude; empty cells (null, or NaN from pandas) stay empty."""
+    import pyarrow as pa
+
+    for i, field in enumerate(table.schema):
+        if not pa.types.is_floating(field.type):
+            continue
+        v = to_numpy(table.column(i))
         finite = np.abs(v[np.isfinite(v)])
         top = float(finite.max()) if finite.size else 0.0
         if top > 0:
-            out[c] = np.round(v, int(np.clip(CSV_DIGITS - np.ceil(np.log10(top)), 0, 300)))
-    return out
+            v = np.round(v, int(np.clip(CSV_DIGITS - np.ceil(np.log10(top)), 0, 300)))
+        if top > 0 or finite.size < v.size:  # NaN: an empty cell, as pandas writes it
+            table = table.set_column(i, field.name, from_numpy(v, np.isnan(v)))
+    return table
 
 
 def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> Iterator[bytes]:

@@ -91,13 +91,15 @@ def junction_histograms(j: dict[str, Any]) -> dict[str, Any]:
     """
     if j.get("form") == "histograms":
         return j
-    strips = np.asarray(j["strip"], dtype=object)
-    # each triplet's strip as an integer code in the order of first appearance (one pass)
-    import pandas as pd
-
-    codes, uniques = pd.factorize(strips)
-    codes = codes.astype(np.intp)
-    ids = [str(u) for u in uniques]
+    strips = np.asarray(j["strip"])
+    # each triplet's strip as an integer code in the order of first appearance: the sorted
+    # distinct ids (np.unique), ranked by where each first appears
+    distinct, first, inverse = np.unique(strips, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty(order.size, dtype=np.intp)
+    rank[order] = np.arange(order.size)
+    codes = rank[inverse.reshape(-1)]
+    ids = [str(u) for u in distinct[order]]
     n = len(ids)
     sizes = np.bincount(codes, minlength=n)
     out: dict[str, Any] = {"form": "histograms", "bins": {}, "block": {},

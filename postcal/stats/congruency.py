@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.special import fdtrc
 
 from ..results.solution import FTest as FTest  # re-exported: the record of a test
 from .distributions import f_sf
@@ -23,7 +22,7 @@ def f_test(omega_h: float, omega: float, df1: int, df2: int, alpha: float) -> FT
     if df1 <= 0 or df2 <= 0 or omega <= 0:
         return FTest(None, df1, df2, None, alpha, None)
     F = max(omega_h - omega, 0.0) / df1 / (omega / df2)
-    p = float(fdtrc(df1, df2, F))  # P(F(df1, df2) > F)
+    p = float(f_sf(F, df1, df2))  # P(F(df1, df2) > F)
     return FTest(float(F), df1, df2, p, alpha, bool(p >= alpha))
 
 

@@ -11,8 +11,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.special import ndtr
-
 from ..core.parameters import Parameterisation
 from ..results.records import Reliability
 from .components import (
@@ -23,6 +21,7 @@ from .components import (
 )
 from .distributions import baarda_delta0, snooping_critical_value
 from .multitest import sidak_level
+from .special import normal_cdf
 from .normals import Pieces, gather, hat_diagonal, normals, solve_normals
 from .whitening import pair_whitening, whiten_pairs
 
@@ -188,7 +187,7 @@ def snooping_truncation(alpha0: float, group: int = 3) -> float:
     """
     k = snooping_critical_value(alpha0, group)
     phi = np.exp(-0.5 * k * k) / np.sqrt(2 * np.pi)
-    return float(1.0 - 2.0 * k * phi / (2.0 * ndtr(k) - 1.0))
+    return float(1.0 - 2.0 * k * phi / (2.0 * normal_cdf(k) - 1.0))
 
 
 def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,

@@ -229,7 +229,7 @@ class SlowWrite:
 
         def slow(path, table):
             def write(handle):
-                handle.write(table.to_csv(index=False).encode())
+                handle.write(table.to_pandas().to_csv(index=False).encode())
                 for _ in range(3000):
                     handle.write(b"0,0,0\n" * 200)
                     handle.flush()
