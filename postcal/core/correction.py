@@ -19,6 +19,8 @@ import pyarrow.compute as pc
 
 from ..errors import ComputationError
 from .block import KIND_PC, Block
+from .design import ground_jacobian
+from .geometry import Geometry
 from .table import from_numpy, numbers, strings, to_numpy, with_column
 
 
@@ -50,6 +52,19 @@ def corrections(J_active: np.ndarray, u_model: np.ndarray, block: Block) -> np.n
     active = np.flatnonzero(block.kind != KIND_PC)
     out = np.zeros((block.kind.size, 3))
     out[active] = -np.einsum("nik,nk->ni", J_active, u_model[block.row_model[active]])
+    return out
+
+
+def corrections_of(geom: Geometry, block: Block, y_convention: str, u_model: np.ndarray,
+                   chunk: int = 4096) -> np.ndarray:
+    """:func:`corrections` with the Jacobian computed ``chunk`` rows at a time (the same
+    numbers, without the Jacobian of every row in memory: 1.6 GB at 1,000,000 models)."""
+    active = np.flatnonzero(block.kind != KIND_PC)
+    out = np.zeros((block.kind.size, 3))
+    for start in range(0, active.size, chunk):
+        rows = active[start:start + chunk]
+        J = ground_jacobian(geom, block, y_convention, rows=rows, chunk=chunk)
+        out[rows] = -np.einsum("nik,nk->ni", J, u_model[block.row_model[rows]])
     return out
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from ..adjustment.stochastic import image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block
-from ..core.design import TiePairs, ground_jacobian, pair_design, tie_pairs
+from ..core.design import TiePairs, ground_jacobian, pair_rows, tie_pairs
 from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
 from ..results.adjust_result import AdjustResult
@@ -99,10 +99,12 @@ class Rows:
         return slice(int(self.bounds[s]), int(self.bounds[s + 1]))
 
 
-def tie_rows(block: Block, geom: Geometry, cfg: Config,
-             image: bool = True) -> tuple[Rows, np.ndarray, TiePairs]:
+def tie_rows(block: Block, geom: Geometry, cfg: Config, image: bool = True,
+             jacobian: bool = True) -> tuple[Rows, np.ndarray | None, TiePairs]:
     """The whitened rows of the tie pairs, the ground Jacobian of the rows that are not
-    projection centres, and the tie pairs (in the order of the rows).
+    projection centres (``jacobian``; None without: the direct method needs it only for the
+    correction, :func:`postcal.core.correction.corrections_of`, which computes it again chunk
+    by chunk), and the tie pairs (in the order of the rows).
 
     Where image noise is modelled (``image``, camera.image_sd not 0 and some model with an
     overdetermined relative orientation, as the rigorous fitter decides it) each pair is
@@ -113,15 +115,15 @@ def tie_rows(block: Block, geom: Geometry, cfg: Config,
     group = np.where(pairs.same_strip, pairs.strip, S)  # cross-strip pairs last
     pairs = pairs.select(np.argsort(group, kind="stable"))
     bounds = np.searchsorted(np.sort(group), np.arange(S + 1))
-    active = np.flatnonzero(block.kind != KIND_PC)
-    row_pos = np.full(block.kind.size, -1)
-    row_pos[active] = np.arange(active.size)
-    J = ground_jacobian(geom, block, cfg.model.y_convention, rows=active)
-    A, D = pair_design(J, row_pos, pairs, block.xyz)
     # a discrepancy of two independent model coordinates has sqrt(2) times their sd
     sd_xy, sd_z = model_sd(cfg)
     sd = np.sqrt(2.0) * np.array([sd_xy, sd_xy, sd_z])
-    A *= (1.0 / sd)[None, :, None]  # whiten in place: no second copy of the design
+    # whitened as it is made, chunk by chunk of pairs: no Jacobian of every row, no copy
+    A, D = pair_rows(geom, block, cfg.model.y_convention, pairs, 1.0 / sd)
+    J = None
+    if jacobian:
+        J = ground_jacobian(geom, block, cfg.model.y_convention,
+                            rows=np.flatnonzero(block.kind != KIND_PC))
     Aw = A.reshape(-1, A.shape[2])
     lw = (D / sd[None, :]).reshape(-1)
     strip_b = block.model_strip[block.row_model[pairs.row_b]]

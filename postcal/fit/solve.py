@@ -21,7 +21,7 @@ import numpy as np
 from ..adjustment.geometry_checks import check_models
 from ..config import Config, require_focal_length
 from ..core.block import KIND_CONTROL, Block, Control
-from ..core.correction import corrected_table, corrections
+from ..core.correction import corrected_table, corrections, corrections_of
 from ..core.design import TiePairs
 from ..core.geometry import Geometry, build_geometry, describe_flights, flight_directions
 from ..errors import ComputationError
@@ -96,12 +96,13 @@ class _Solutions:
 
 
 def _make_fitter(method: str, block: Block, control: Control | None, geom: Geometry,
-                 J: np.ndarray, rows: Rows, pairs: TiePairs, setup: Setup,
+                 J: np.ndarray | None, rows: Rows, pairs: TiePairs, setup: Setup,
                  unconverged: bool = False) -> Fitter:
     if method == "direct":
         return Direct(rows, pairs, block, setup)
     from .rigorous import Rigorous  # the adjustment is imported only where it runs
 
+    assert J is not None  # tie_rows makes it for the rigorous method
     return Rigorous(block, control, setup.config, J, geom, rows, pairs, unconverged)
 
 
@@ -163,7 +164,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
             else None
         if method == "rigorous":
             check_models(block, controlled=held, few=False)
-        rows, J, pairs = tie_rows(block, geom, config)
+        rows, J, pairs = tie_rows(block, geom, config, jacobian=method == "rigorous")
         if method == "rigorous":
             check_models(block, controlled=held)
         fitter = _make_fitter(method, block, control, geom, J, rows, pairs, setup, unconverged)
@@ -171,7 +172,8 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         sols = _strips_then_block(fitter, block, rows, setup, truncation(config, method))
         if sols.block.estimate is not None:
             u_model = _correction_parameters(block, sols.block, sols.strips, config)
-            corr = corrections(J, u_model, block)
+            corr = (corrections(J, u_model, block) if J is not None
+                    else corrections_of(geom, block, config.model.y_convention, u_model))
             after = fitter.readjust(replace(block, xyz=block.xyz + corr))
     if sols.block.estimate is None:
         raise ComputationError(f"{block.source}: {sols.block.message} block-wide "
