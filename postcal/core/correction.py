@@ -21,7 +21,7 @@ from ..errors import ComputationError
 from .block import KIND_PC, Block
 from .design import ground_jacobian
 from .geometry import Geometry
-from .table import from_numpy, numbers, strings, to_numpy, with_column
+from .table import from_numpy, numbers, strings, with_column
 
 
 class RejectedPair(Protocol):
@@ -122,23 +122,21 @@ def flag_codes(block: Block, blunders: Iterable[RejectedPair] = (),
     """Per row the index into :data:`FLAGS`: 0 corrected, 1 a row of a rejected tie pair,
     2 outside its model (the more specific reason).
 
-    A blunder names its point and two models; their rows are found without a dictionary of the
-    block's ids: the models' indices by one hashed look-up of the few names among the model
-    ids (arrow's index_in), then among the rows of those models the ones of the point."""
+    A blunder names its point and two models.  Their rows are found without a dictionary of
+    the block's ids: one pass over the model ids asks whether each is one of the few models
+    named (a set of those names), and among the rows of those models the ones of the point."""
     out = np.zeros(block.kind.size, dtype=np.int8)
     blunders = list(blunders)
     if blunders:
-        names = [str(name) for b in blunders for name in b.models]
-        where = to_numpy(pc.index_in(strings(names), value_set=strings(block.model_ids)))
-        code = np.where(np.isnan(where), -1, np.nan_to_num(where)).astype(np.int64)
-        wanted = [f"{c}:{b.point}" for b, pair in zip(blunders, code.reshape(-1, 2))
-                  for c in pair if c >= 0]
-        of_model = np.zeros(block.n_models, dtype=bool)
-        of_model[code[code >= 0]] = True
+        named = {str(name) for b in blunders for name in b.models}
+        of_model = np.fromiter((str(m) in named for m in block.model_ids), dtype=bool,
+                               count=block.n_models)
         rows = np.flatnonzero(of_model[block.row_model])
-        keys = [f"{m}:{p}" for m, p in zip(block.row_model[rows].tolist(),
-                                           block.point_ids[block.row_point[rows]].tolist())]
-        out[rows[to_numpy(pc.is_in(strings(keys), value_set=strings(wanted)))]] = 1
+        wanted = {(str(name), b.point) for b in blunders for name in b.models}
+        models, points = block.model_ids[block.row_model[rows]], block.point_ids[block.row_point[rows]]
+        hit = np.fromiter(((str(m), str(p)) in wanted for m, p in zip(models, points)),
+                          dtype=bool, count=rows.size)
+        out[rows[hit]] = 1
     out[outside_model(block, margin)] = 2
     return out
 
