@@ -21,8 +21,15 @@ from ..stats.components import estimate_components as pair_components
 from ..stats.components import records as component_records
 from ..stats.distributions import snooping_critical_value
 from ..stats.estimability import stacked_select_auto
-from ..stats.normals import Normals, Pieces, normals, stacked_solve_normals
-from ..stats.snooping import Snooping, first_test, reliability, robust_weights, snoop
+from ..stats.normals import PIECE_PAIRS, Normals, Pieces, gather, normals, stacked_solve_normals
+from ..stats.snooping import (
+    Snooping,
+    first_test,
+    reliability,
+    robust_weights,
+    snoop,
+    stacked_snoop,
+)
 from ..stats.whitening import pair_whitening, whiten_pairs
 from .fitter import Findings, Fit, Rows
 from .selection import Setup, choose
@@ -76,6 +83,9 @@ class Direct:
         labels = [str(sid) for sid in self.blk.strip_ids]
         hints: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
         done = self._stacked(groups, labels, False, None, hints)
+        # the strips whose first test rejected a pair: their snooping batched too
+        done.update(self._resnooped([s for s, (_, s2) in hints.items() if s2 is not None],
+                                    groups, labels, hints))
         fits = [done[s] if s in done else self._snooped(groups[s], labels[s], False,
                                                         hints.get(s))
                 for s in range(S)]
@@ -243,6 +253,69 @@ class Direct:
                 neq = Normals(Nw[j], nw[j], float(lw_[j]), n_obs, N_rank=first.N)
                 out[g] = Fit(neq, n_obs, idx, prm, axes)
         return out
+
+    def _resnooped(self, which: list[int], groups: list[np.ndarray], labels: list[str],
+                   hints: dict[int, tuple[Parameterisation, np.ndarray | None]]) -> dict[int, Fit]:
+        """:meth:`_snooped` of the groups ``which`` (whose first test in :meth:`_stacked`
+        rejected a pair; ``hints``: their parameter set and components), batched: the whole
+        data snooping of many groups at once (:func:`~postcal.stats.snooping.stacked_snoop`),
+        in padded batches of about :data:`~postcal.stats.normals.PIECE_PAIRS` pairs of groups
+        of one parameter set.  The fits carry their per-axis normals and parameter set (chosen
+        from the kept pairs, as :func:`~postcal.fit.solve._estimate` would), so that they are
+        solved together too.  A noise-free group is left to :meth:`_snooped`."""
+        rows, est = self.rows, self.cfg.estimation
+        K = rows.Aw.shape[1]
+        p = rows.lw.size // 3
+        Aw3, lw3 = rows.Aw.reshape(p, 3, K), rows.lw.reshape(p, 3)
+        by: dict[tuple[str, ...], list[int]] = {}
+        for s in which:
+            by.setdefault(hints[s][0].names, []).append(s)
+        out: dict[int, Fit] = {}
+        for members in by.values():
+            prm = hints[members[0]][0]
+            for batch in _batches([groups[s].size for s in members]):
+                sel = [members[b] for b in batch]
+                index = np.full((len(sel), max(groups[s].size for s in sel)), -1, dtype=np.intp)
+                for j, s in enumerate(sel):
+                    index[j, :groups[s].size] = groups[s]
+                A, L, mask = gather(Aw3, lw3, index)
+                eligible = mask & ~self.tested[np.where(mask, index, 0)]
+                start = np.stack([np.asarray(hints[s][1], dtype=float) for s in sel])
+                found = stacked_snoop(A, L, mask, eligible, prm, self.f, est.rank_tolerance,
+                                      est.snooping_alpha, start)
+                for j, s in enumerate(sel):
+                    res = found[j]
+                    if res is None:
+                        continue  # noise-free: group by group
+                    size = groups[s].size
+                    res = replace(res, keep=res.keep[:size], redundancy=res.redundancy[:3 * size])
+                    self._record(res, groups[s], labels[s], False)
+                    assert res.components is not None
+                    out[s] = self._kept_fit(groups[s][res.keep], labels[s], A[j, :size][res.keep],
+                                            L[j, :size][res.keep], res.components)
+        if out:  # the parameter sets of the kept pairs' normals, chosen together
+            keys = list(out)
+            stack = np.stack([out[s].normals.rank_matrix for s in keys])
+            for s, prm in zip(keys, self._choose_many(stack, out[keys[0]].normals)):
+                out[s] = replace(out[s], param=prm)
+        return out
+
+    def _kept_fit(self, pairs: np.ndarray, label: str, A: np.ndarray, L: np.ndarray,
+                  vc: Components) -> Fit:
+        """:meth:`_weighted` of the kept ``pairs`` of a strip (their a priori whitened rows
+        A (g, 3, K), L (g, 3)), with the per-axis normals of the rows for the batched solve."""
+        K = A.shape[2]
+        fit = self._weighted(A.reshape(-1, K), L.reshape(-1), np.ones(pairs.size, dtype=bool),
+                             pairs, label, vc)
+        At = A.transpose(1, 2, 0)  # (3, K, g)
+        axes = (At @ A.transpose(1, 0, 2), (At @ L.T[..., None])[..., 0], (L * L).sum(axis=0))
+        return replace(fit, axes=axes)
+
+    def _choose_many(self, N: np.ndarray, sample: Normals) -> list[Parameterisation]:
+        """:func:`~postcal.fit.selection.choose` of a priori normal matrices N (S, K, K)."""
+        if self.cfg.estimation.params == "auto":
+            return stacked_select_auto(N, self.setup.rows, self.f, self.setup.tolerance)
+        return [choose(sample, self.setup)] * N.shape[0]
 
     def _choose_stacked(self, N: np.ndarray, ax: AxisNormals) -> list[Parameterisation]:
         """:func:`~postcal.fit.selection.choose` of the normal matrices N (S, K, K) (the
@@ -485,3 +558,20 @@ class Direct:
             return None
         pooled: np.ndarray = self._pool[0] / np.maximum(self._pool[1], 1e-300)
         return pooled
+
+
+def _batches(sizes: list[int]) -> list[list[int]]:
+    """Consecutive groups (their positions) padded to the largest of a batch, each batch of at
+    most :data:`~postcal.stats.normals.PIECE_PAIRS` padded pairs (or one group)."""
+    out: list[list[int]] = []
+    batch: list[int] = []
+    width = 0
+    for i, size in enumerate(sizes):
+        if batch and (len(batch) + 1) * max(width, size) > PIECE_PAIRS:
+            out.append(batch)
+            batch, width = [], 0
+        batch.append(i)
+        width = max(width, size)
+    if batch:
+        out.append(batch)
+    return out

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from ..core.parameters import Parameterisation
 from ..results.records import Reliability
 from .components import (
@@ -18,11 +19,12 @@ from .components import (
     component_sums,
     estimate_components,
     estimate_pair_components,
+    stacked_components,
 )
 from .distributions import baarda_delta0, snooping_critical_value
 from .multitest import sidak_level
+from .normals import Pieces, gather, hat_diagonal, normals, solve_normals, stacked_solve_normals
 from .special import normal_cdf
-from .normals import Pieces, gather, hat_diagonal, normals, solve_normals
 from .whitening import pair_whitening, whiten_pairs
 
 #: non-centrality of Baarda's B method for alpha0 = 0.001 and power 0.80 (4.13)
@@ -165,6 +167,122 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
         estimated = components is not None or pair_cov is not None
         if not estimated or len(rejected) == before or len(rejected) >= limit or rounds >= 20:
             return Snooping(keep, tuple(rejected), k, r, sigma0, vc, rounds, pc)
+
+
+def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.ndarray,
+                  param: Parameterisation, f: float, tol: float, alpha0: float,
+                  start: np.ndarray) -> list[Snooping | None]:
+    """:func:`snoop` of c groups of tie pairs at once, with the variance components xy (DX, DY
+    rows) and z (DZ rows) estimated from ``start`` (c, 2): the same rounds (estimate the
+    components, solve, reject the largest |w| above k one pair at a time with the
+    Sherman-Morrison-Woodbury downdate, estimate again after rejections, until a round rejects
+    nothing), each step batched over the groups still at it.
+
+    ``A`` (c, m, 3, K) and ``L`` (c, m, 3) are the a priori whitened rows of each group's pairs
+    (padding zero, ``mask`` (c, m) False), ``eligible`` (c, m) the pairs that may be tested.  The
+    components come from each group's normal equations split by component
+    (:func:`~postcal.stats.components.stacked_components`, to the ``rtol`` 1e-5 of
+    :func:`~postcal.stats.components.estimate_components`), the solution from the weighted sums
+    (:func:`~postcal.stats.normals.stacked_solve_normals`): the numbers of :func:`snoop` up to
+    rounding.  A group whose residuals are at the rounding level (noise-free) is None: it is
+    for :func:`snoop` to decide.
+    """
+    c, m, _, K = A.shape
+    n = 3 * m
+    A2, L2 = A.reshape(c, n, K), L.reshape(c, n)
+    z = np.tile([False, False, True], m)  # the DZ rows (component z; the others xy)
+    k = snooping_critical_value(alpha0, 3)
+    keep = mask.copy()
+    test_rows = np.repeat(eligible & mask, 3, axis=1)
+    s2 = np.array(start, dtype=float, copy=True)
+    red_c = np.zeros((c, 2))
+    rejected: list[list[Any]] = [[] for _ in range(c)]
+    out: list[Snooping | None] = [None] * c
+    live = np.ones(c, dtype=bool)
+    rounds = 0
+    while live.any() and rounds < 20:
+        rounds += 1
+        g = np.flatnonzero(live)
+        rows = np.repeat(keep[g], 3, axis=1)
+        Ak = A2[g] * rows[..., None]
+        Lk = L2[g] * rows
+        parts = [(Ak[:, ~z], Lk[:, ~z]), (Ak[:, z], Lk[:, z])]  # the rows of xy, of z
+        Nc = np.stack([At.transpose(0, 2, 1) @ At for At, _ in parts], axis=1)
+        nc = np.stack([(At.transpose(0, 2, 1) @ Lt[..., None])[..., 0] for At, Lt in parts], axis=1)
+        lc = np.stack([(Lt * Lt).sum(axis=1) for _, Lt in parts], axis=1)
+        kept = keep[g].sum(axis=1).astype(float)
+        sc, flat = stacked_components(Nc, nc, lc, np.stack([2 * kept, kept], axis=1), param, f,
+                                      tol, s2[g], rtol=1e-5)
+        s2[g], red_c[g] = sc.variance, sc.redundancy
+        live[g[flat]] = False  # noise-free: for snoop (out stays None)
+        w = 1.0 / s2[g]
+        sol = stacked_solve_normals((Nc * w[:, :, None, None]).sum(axis=1),
+                                    (nc * w[:, :, None]).sum(axis=1), param, f, tol)
+        w_row = np.where(z[None, :], np.sqrt(w[:, 1:2]), np.sqrt(w[:, 0:1]))  # (a, n)
+        Aw = A2[g] * w_row[..., None]
+        v = L2[g] * w_row - np.einsum("ank,ak->an", Aw, sol.base_values)
+        Qb = sol.base_cofactor
+        h = np.einsum("ank,ank->an", Aw @ Qb, Aw)
+        dof = rows.sum(axis=1) - sol.rank
+        for j in np.flatnonzero(~flat):
+            i = g[j]
+            before = len(rejected[i])
+            sigma0, dof_j = 0.0, int(dof[j])
+            if dof_j > 0:
+                sigma0, dof_j = _reject_rows(Aw[j], v[j], h[j], Qb[j], w_row[j], keep[i],
+                                             test_rows[i], z, k, dof_j, rejected[i])
+            if dof_j <= 0:  # no redundancy left: as snoop, without sigma0
+                rj = np.repeat(keep[i], 3)
+                out[i] = Snooping(keep[i].copy(), tuple(rejected[i]), k,
+                                  np.where(rj, 1.0 - h[j], 0.0), None,
+                                  Components(s2[i].copy(), red_c[i].copy()), rounds)
+                live[i] = False
+            elif len(rejected[i]) == before or rounds >= 20:
+                rj = np.repeat(keep[i], 3)
+                out[i] = Snooping(keep[i].copy(), tuple(rejected[i]), k,
+                                  np.where(rj, 1.0 - h[j], 0.0), sigma0,
+                                  Components(s2[i].copy(), red_c[i].copy()), rounds)
+                live[i] = False
+    return out
+
+
+def _reject_rows(A: np.ndarray, v: np.ndarray, h: np.ndarray, Qb: np.ndarray, w_row: np.ndarray,
+                 keep: np.ndarray, test_rows: np.ndarray, z: np.ndarray, k: float, dof: int,
+                 rejected: list[Any]) -> tuple[float, int]:
+    """The rejections of one round of :func:`snoop` on one group (its weighted rows ``A``,
+    residuals ``v``, hat diagonal ``h`` and base cofactor ``Qb``, updated in place, as
+    ``keep`` and ``rejected``): the largest |w| above k one pair at a time, each by the
+    Sherman-Morrison-Woodbury downdate.  Returns the last sigma0 and the dof left."""
+    comp = z.astype(int)
+    while True:
+        rows = np.repeat(keep, 3)
+        r = np.where(rows, 1.0 - h, 0.0)
+        vv, red = component_sums(np.where(rows, v, 0.0), r, comp, 2)
+        s2 = np.full(2, np.inf)
+        live = red > 1e-9
+        s2[live] = vv[live] / red[live]
+        sigma0 = float(np.sqrt(vv.sum() / dof))
+        testable = rows & (r > 0.05) & test_rows & np.isfinite(s2[comp]) & (s2[comp] > 0)
+        w = np.zeros_like(v)
+        w[testable] = v[testable] / np.sqrt(s2[comp[testable]] * r[testable])
+        worst = int(np.argmax(np.abs(w)))
+        if abs(w[worst]) <= k or sigma0 == 0:
+            return sigma0, dof
+        g = worst // 3
+        sl = slice(3 * g, 3 * g + 3)
+        rejected.append((g, float(abs(w[worst])), v[sl] / w_row[sl], r[sl].copy()))
+        keep[g] = False
+        ag = A[sl]
+        Qa = Qb @ ag.T  # (K, 3)
+        B = A @ Qa  # (n, 3)
+        Minv = np.linalg.inv(np.eye(3) - B[sl])  # 3 x 3
+        BM = B @ Minv
+        v += BM @ v[sl]
+        h += (BM * B).sum(axis=1)
+        Qb += (Qa @ Minv) @ Qa.T
+        dof -= 3
+        if dof <= 0:
+            return sigma0, dof
 
 
 def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float,

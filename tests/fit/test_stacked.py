@@ -15,7 +15,7 @@ from postcal.core.geometry import build_geometry
 from postcal.core.parameters import Parameterisation, base_names
 from postcal.fit.direct import Direct
 from postcal.fit.fitter import tie_rows
-from postcal.fit.selection import Setup, parameter_table, parameter_tables, with_leakage
+from postcal.fit.selection import Setup, choose, parameter_table, parameter_tables, with_leakage
 from postcal.simulation import BlockSpec, simulate_block
 from postcal.stats.components import estimate_components, stacked_components
 from postcal.stats.estimability import select_auto, stacked_select_auto
@@ -139,10 +139,12 @@ def _compare_fits(block, cfg):
         one = loop.strip_normals(s, rows.strip_slice(s))
         got = fits[s]
         np.testing.assert_array_equal(got.pairs, one.pairs)
-        # (a strip with a rejection leaves the choice to its solution: param None)
-        assert (got.param is None) == (one.param is None)
-        if one.param is not None and got.param is not None:
-            assert got.param.names == one.param.names
+        # a strip with a rejection leaves the choice to its solution (param None); snooped
+        # with the others it comes with the choice that solution makes of its kept pairs
+        if one.param is None:
+            assert got.param is None or got.param.names == choose(one.normals, loop.setup).names
+        else:
+            assert got.param is not None and got.param.names == one.param.names
         assert got.n_obs == one.n_obs
         scale = np.abs(one.normals.N).max()
         np.testing.assert_allclose(got.normals.N, one.normals.N, rtol=1e-5, atol=1e-6 * scale)
