@@ -192,24 +192,25 @@ def _pair_noise(block: Block, geom: Geometry, cfg: Config, pairs: TiePairs,
     involved = np.zeros(block.n_models, dtype=bool)
     involved[block.row_model[a]] = involved[block.row_model[b]] = True
     keep = np.flatnonzero(involved[block.row_model])  # the rows of those models
-    pos = np.full(block.kind.size, -1)
-    pos[keep] = np.arange(keep.size)
     g = geom if keep.size == block.kind.size else replace(
         geom, active=geom.active[keep], q=geom.q[keep], mL=geom.mL[keep], nL=geom.nL[keep],
         mR=geom.mR[keep], nR=geom.nR[keep], h=geom.h[keep], t=geom.t[keep])
-    row_model = block.row_model[keep]
-    noise = image_noise(g, row_model, block.n_models, cfg.model.y_convention)
+    # the models numbered among those involved: the per-model sums of a screen of a few
+    # thousand pairs then do not span the block's million models
+    models = np.flatnonzero(involved)
+    row_model = np.searchsorted(models, block.row_model[keep])
+    noise = image_noise(g, row_model, models.size, cfg.model.y_convention)
     if not noise.usable.any():
         return None  # no model has an overdetermined relative orientation
     f = geom.focal_length
     sigma_t = (image_sd or START_IMAGE_SD) / f
-    rows = pos[np.concatenate([a, b])]
+    rows = np.searchsorted(keep, np.concatenate([a, b]))  # positions among the rows kept
     m = row_model[rows]
     ok = noise.usable[m]
     prior = np.zeros((rows.size, 5, 5))  # Cov(rho) per unit sigma_t: W^-1
     prior[ok] = np.linalg.inv(noise.W[m[ok]])
     sd_xy, sd_z = sd[0] / np.sqrt(2.0), sd[2] / np.sqrt(2.0)
-    R_all, L_all = _similarity_free(noise.R, noise.L, block.xyz[keep], row_model, block.n_models,
+    R_all, L_all = _similarity_free(noise.R, noise.L, block.xyz[keep], row_model, models.size,
                                     np.array([1.0, 1.0, (sd_xy / sd_z) ** 2]))
     L = L_all[rows]
     C = R_all[rows] + np.einsum("nij,njk,nlk->nil", L, prior, L)
