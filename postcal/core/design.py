@@ -129,28 +129,36 @@ def tie_pairs(block: Block) -> TiePairs:
 
 
 def pair_rows(geom: Geometry, block: Block, y_convention: str, pairs: TiePairs,
-              scale: np.ndarray, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
-    """Design (p, 3, K) of tie pairs, the rows of DX, DY, DZ multiplied by ``scale`` (3,), and
-    their discrepancies (p, 3): :func:`pair_design` without the Jacobian of every row.
+              scale: np.ndarray, which: np.ndarray | None = None, out: np.ndarray | None = None,
+              chunk: int = 4096) -> np.ndarray:
+    """Design (g, 3, K) of the tie pairs ``which`` (default all), the rows of DX, DY, DZ
+    multiplied by ``scale`` (3,): :func:`pair_design` without the Jacobian of every row.
 
-    The Jacobians of the two rows of each pair are computed ``chunk`` pairs at a time (a row is
-    in at most two pairs: 16 % more work than once per row), so that the temporaries stay a few
-    MB and are reused; the numbers are those of :func:`pair_design` (the same operations on the
-    same values).
+    The Jacobians of the two rows of each pair are computed ``chunk`` pairs at a time (a row
+    is in at most two pairs: 16 % more work than once per row), so that the temporaries stay a
+    few MB; the numbers are those of :func:`pair_design` (the same operations on the same
+    values).  ``out``: an array (at least g, 3, K) to write into.
     """
+    idx = np.arange(pairs.size) if which is None else np.asarray(which)
+    K = 5 + 2 * geom.y_nodes.size
+    A = np.empty((idx.size, 3, K)) if out is None else out[:idx.size]
+    for start in range(0, idx.size, chunk):
+        part = idx[start:start + chunk]
+        Ja = ground_jacobian(geom, block, y_convention, rows=pairs.row_a[part], chunk=chunk)
+        Jb = ground_jacobian(geom, block, y_convention, rows=pairs.row_b[part], chunk=chunk)
+        piece = A[start:start + chunk]
+        np.subtract(Ja, Jb, out=piece)
+        piece *= scale[None, :, None]
+    return A
+
+
+def pair_discrepancies(pairs: TiePairs, xyz: np.ndarray) -> np.ndarray:
+    """Discrepancies D = P_a - P_b (p, 3) of the tie pairs (m)."""
     if pairs.size == 0:
         raise InputError("no tie pairs: no point is seen in two models; post-calibration needs "
                          "tie points shared by neighbouring models (same point id)")
-    K = 5 + 2 * geom.y_nodes.size
-    A = np.empty((pairs.size, 3, K))
-    for start in range(0, pairs.size, chunk):
-        part = slice(start, start + chunk)
-        Ja = ground_jacobian(geom, block, y_convention, rows=pairs.row_a[part], chunk=chunk)
-        Jb = ground_jacobian(geom, block, y_convention, rows=pairs.row_b[part], chunk=chunk)
-        np.subtract(Ja, Jb, out=A[part])
-        A[part] *= scale[None, :, None]
-    D = block.xyz[pairs.row_a] - block.xyz[pairs.row_b]
-    return A, D
+    D: np.ndarray = xyz[pairs.row_a] - xyz[pairs.row_b]
+    return D
 
 
 def pair_design(J_rows: np.ndarray, row_pos: np.ndarray, pairs: TiePairs,

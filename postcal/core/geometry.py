@@ -31,7 +31,6 @@ class Geometry:
     R: np.ndarray  # (M, 3, 3) rotation model -> ground, columns e_x, e_y, e_z
     base: np.ndarray  # (M,) base length b, m
     active: np.ndarray  # (n,) True for model points (every kind but pc)
-    q: np.ndarray  # (n, 3) model-frame coordinates, m
     mL: np.ndarray  # (n,) direction tangents of the left and right rays
     nL: np.ndarray
     mR: np.ndarray
@@ -63,6 +62,9 @@ def model_frames(c_left: np.ndarray, c_right: np.ndarray) -> tuple[np.ndarray, n
     return np.stack([ex, ey, ez], axis=2), b
 
 
+CHUNK_ROWS = 65536  # rows whose model frames are gathered at once (R[m]: 72 bytes a row)
+
+
 class PFieldNodes(Protocol):
     """Where the p-field nodes stand (the ``p_field`` section of the configuration)."""
 
@@ -92,19 +94,26 @@ def build_geometry(block: Block, f: float, p_field: PFieldNodes) -> Geometry:
                          "is steeper than 30 degrees; the pc rows are not those of an aerial model")
     m = block.row_model
     active = block.kind != KIND_PC
-    q = np.einsum("nji,nj->ni", R[m], block.xyz - c_left[m])  # R^T (P - C_L)
-    Z = q[:, 2]
-    above = active & (Z >= -1e-6 * b[m])
+    n = active.size
+    mL, nL, mR, h = (np.empty(n) for _ in range(4))
+    above = np.zeros(n, dtype=bool)
+    for start in range(0, n, CHUNK_ROWS):  # the model-frame coordinates a chunk at a time
+        rows = slice(start, start + CHUNK_ROWS)
+        mm, act = m[rows], active[rows]
+        q = np.einsum("nji,nj->ni", R[mm], block.xyz[rows] - c_left[mm])  # R^T (P - C_L)
+        Z = q[:, 2]
+        above[rows] = act & (Z >= -1e-6 * b[mm])
+        Zs = np.where(act, Z, -1.0)
+        mL[rows], nL[rows] = np.where(act, q[:, 0] / Zs, 0.0), np.where(act, q[:, 1] / Zs, 0.0)
+        mR[rows] = np.where(act, (q[:, 0] - b[mm]) / Zs, 0.0)
+        h[rows] = np.where(act, Z, 0.0)
     if above.any():
         raise InputError(block.describe_rows(np.flatnonzero(above), "point at or above the base "
                          "(model height >= 0); check its coordinates, its model or its kind"))
-    Zs = np.where(active, Z, -1.0)
-    mL, nL = np.where(active, q[:, 0] / Zs, 0.0), np.where(active, q[:, 1] / Zs, 0.0)
-    mR = np.where(active, (q[:, 0] - b[m]) / Zs, 0.0)
-    h = np.where(active, Z, 0.0)
     t = h * h / b[m]
     x_node, y_nodes = _p_nodes(p_field, f, b[m], h, nL, active)
-    return Geometry(f, c_left, R, b, active, q, mL, nL, mR, nL.copy(), h, t, x_node, y_nodes)
+    # n_R = n_L in this approximation: one array for both (read-only; 64 MB at 8 M rows)
+    return Geometry(f, c_left, R, b, active, mL, nL, mR, nL, h, t, x_node, y_nodes)
 
 
 def _p_nodes(pf: PFieldNodes, f: float, b_row: np.ndarray, h: np.ndarray, n: np.ndarray,
@@ -133,16 +142,23 @@ def flight_directions(block: Block) -> dict[str, dict[str, object]]:
     ground +y (north on a grid), and the photos are listed first and last.
     """
     out: dict[str, dict[str, object]] = {}
-    pid = block.point_ids[block.row_point]
-    for s, sid in enumerate(block.strip_ids):
-        models = np.flatnonzero(block.model_strip == s)
-        if models.size == 0:
-            continue
-        first, last = block.left_pc_row[models[0]], block.right_pc_row[models[-1]]
-        d = block.xyz[last] - block.xyz[first]
-        azimuth = float(np.degrees(np.arctan2(d[0], d[1])) % 360.0)
-        out[str(sid)] = {"first_photo": str(pid[first]), "last_photo": str(pid[last]),
-                         "photos": int(models.size + 1), "azimuth_deg": round(azimuth, 2)}
+    # the first and last model of every strip at once (a stable sort by strip keeps the model
+    # order: already sorted, as the reader numbers the models, it costs one pass)
+    order = np.argsort(block.model_strip, kind="stable")
+    count = np.bincount(block.model_strip, minlength=block.n_strips)
+    end = np.cumsum(count)
+    have = np.flatnonzero(count > 0)
+    first = block.left_pc_row[order[end[have] - count[have]]]
+    last = block.right_pc_row[order[end[have] - 1]]
+    d = block.xyz[last] - block.xyz[first]
+    azimuth = np.degrees(np.arctan2(d[:, 0], d[:, 1])) % 360.0
+    first_photo = block.point_ids[block.row_point[first]]
+    last_photo = block.point_ids[block.row_point[last]]
+    for i, s in enumerate(have):
+        out[str(block.strip_ids[s])] = {"first_photo": str(first_photo[i]),
+                                        "last_photo": str(last_photo[i]),
+                                        "photos": int(count[s] + 1),
+                                        "azimuth_deg": round(float(azimuth[i]), 2)}
     return out
 
 

@@ -54,21 +54,34 @@ def from_numpy(values: np.ndarray, null: np.ndarray | None = None) -> pa.Array:
                                  [validity, pa.py_buffer(values)])
 
 
-def to_numpy(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
-    """A numeric or bool arrow column as a numpy array (floats: NaN where a cell is empty)."""
-    array = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    n, offset = len(array), array.offset
-    validity, data = array.buffers()[:2]
-    if pa.types.is_boolean(array.type):
-        bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")
-        values: np.ndarray = bits[offset:offset + n].astype(bool)
-    else:
-        dtype = np.dtype(array.type.to_pandas_dtype())
-        values = np.frombuffer(data, dtype=dtype, count=offset + n)[offset:]
-    if validity is not None and array.null_count:
-        ok = np.unpackbits(np.frombuffer(validity, np.uint8), bitorder="little")[offset:offset + n]
-        values = np.where(ok.astype(bool), values, np.nan)
-    return values
+def to_numpy(column: pa.Array | pa.ChunkedArray, out: np.ndarray | None = None) -> np.ndarray:
+    """A numeric or bool arrow column as a numpy array (floats: NaN where a cell is empty),
+    chunk by chunk into ``out`` (a 1-d array or view of its length) where given."""
+    chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
+    if out is None:
+        if len(chunks) != 1:
+            return to_numpy(column.combine_chunks())
+        out = np.empty(len(chunks[0]), dtype=_dtype(column.type) if chunks[0].null_count == 0
+                       or not pa.types.is_integer(column.type) else float)
+    at = 0
+    for array in chunks:
+        n, offset = len(array), array.offset
+        validity, data = array.buffers()[:2]
+        if pa.types.is_boolean(array.type):
+            bits = np.unpackbits(np.frombuffer(data, np.uint8), bitorder="little")
+            values: np.ndarray = bits[offset:offset + n].astype(bool)
+        else:
+            values = np.frombuffer(data, dtype=_dtype(array.type), count=offset + n)[offset:]
+        if validity is not None and array.null_count:
+            ok = np.unpackbits(np.frombuffer(validity, np.uint8), bitorder="little")[offset:offset + n]
+            values = np.where(ok.astype(bool), values, np.nan)
+        out[at:at + n] = values
+        at += n
+    return out
+
+
+def _dtype(kind: pa.DataType) -> np.dtype:
+    return np.dtype(kind.to_pandas_dtype())
 
 
 def as_arrow(table: Any, text: tuple[str, ...] = ()) -> pa.Table:

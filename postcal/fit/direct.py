@@ -7,6 +7,7 @@ also screens the blunders for the rigorous fitter.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -21,7 +22,7 @@ from ..stats.components import estimate_components as pair_components
 from ..stats.components import records as component_records
 from ..stats.distributions import snooping_critical_value
 from ..stats.estimability import stacked_select_auto
-from ..stats.normals import PIECE_PAIRS, Normals, Pieces, gather, normals, stacked_solve_normals
+from ..stats.normals import PIECE_PAIRS, Normals, Pieces, normals, stacked_solve_normals
 from ..stats.snooping import (
     Snooping,
     first_test,
@@ -37,6 +38,9 @@ from .stacked import AxisNormals, axis_normals
 from .statistics import truncation, variance_estimated
 
 __all__ = ["Direct"]
+
+Take = Callable[[np.ndarray], tuple[np.ndarray, ...]]  # the rows of a padded piece of pairs
+WINDOW_PAIRS = 8 * PIECE_PAIRS  # pairs of strips whose rows are made at once (a design not kept)
 
 
 class Direct:
@@ -82,10 +86,18 @@ class Direct:
         groups = [np.arange(b[s], b[s + 1]) for s in range(S)]
         labels = [str(sid) for sid in self.blk.strip_ids]
         hints: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
-        done = self._stacked(groups, labels, False, None, hints)
-        # the strips whose first test rejected a pair: their snooping batched too
-        done.update(self._resnooped([s for s, (_, s2) in hints.items() if s2 is not None],
-                                    groups, labels, hints))
+        done: dict[int, Fit] = {}
+        for part, start, stop in self._windows(groups):
+            take = self.rows.window(start, stop)  # the rows of these strips, made once
+            found: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
+            got = self._stacked([groups[s] for s in part], [labels[s] for s in part], False,
+                                None, found, take)
+            done.update({part[j]: fit for j, fit in got.items()})
+            mine = {part[j]: hint for j, hint in found.items()}
+            hints.update(mine)
+            # the strips whose first test rejected a pair: their snooping batched too
+            done.update(self._resnooped([s for s, (_, s2) in mine.items() if s2 is not None],
+                                        groups, labels, hints, take))
         fits = [done[s] if s in done else self._snooped(groups[s], labels[s], False,
                                                         hints.get(s))
                 for s in range(S)]
@@ -156,8 +168,8 @@ class Direct:
 
     def _stacked(self, groups: list[np.ndarray], labels: list[str], record: bool,
                  start: np.ndarray | None,
-                 hints: dict[int, tuple[Parameterisation, np.ndarray | None]] | None = None
-                 ) -> dict[int, Fit]:
+                 hints: dict[int, tuple[Parameterisation, np.ndarray | None]] | None = None,
+                 take: Take | None = None) -> dict[int, Fit]:
         """:meth:`_snooped` of the tie pairs of many ``groups`` (all kept) at once.
 
         The per-axis normal equations of every group are accumulated in one pass over the
@@ -172,10 +184,12 @@ class Direct:
         :meth:`_snooped` (which re-estimates and re-tests only after a rejection).  The others
         are not in the result (and not recorded): :meth:`_snooped` solves them, from their
         parameter set and factors put in ``hints``.  ``start``: starting factors (2,) of the
-        components (None: 1)."""
+        components (None: 1); ``take``: the rows of a piece of pairs (default
+        :meth:`~postcal.fit.fitter.Rows.take`)."""
         rows, est = self.rows, self.cfg.estimation
         f, tol = self.f, est.rank_tolerance
-        ax = axis_normals(rows.Aw, rows.lw, Pieces.of(groups))
+        take = rows.take if take is None else take
+        ax = axis_normals(take, rows.K, Pieces.of(groups))
         N1 = ax.N.sum(axis=1)
         params = self._choose_stacked(N1, ax)
         estimated = variance_estimated(self.cfg)
@@ -218,7 +232,7 @@ class Direct:
                 sigma0 = np.sqrt(np.maximum(vv.sum(axis=1), 0.0) / np.where(dof > 0, dof, 1))
             axis = [0, 0, 1]
             worst, redundancy = first_test(
-                rows.Aw, rows.lw, Pieces.of([groups[g] for g in m]), x, sol.base_root(), s2[:, axis],
+                take, Pieces.of([groups[g] for g in m]), x, sol.base_root(), s2[:, axis],
                 post[:, axis], ~self.tested, np.full(m.size, record))
             ok = ~flat & (dof > 0) & ((worst <= k) | (sigma0 == 0))
             if hints is not None:
@@ -254,8 +268,39 @@ class Direct:
                 out[g] = Fit(neq, n_obs, idx, prm, axes)
         return out
 
+    def _windows(self, groups: list[np.ndarray]) -> list[tuple[list[int], int, int]]:
+        """The strips in windows of consecutive pairs (their positions, first and last pair + 1):
+        one for all where the design is kept; else runs of whole strips of about
+        :data:`WINDOW_PAIRS` pairs along the pieces of :class:`~postcal.stats.normals.Pieces`
+        (so that each window's pieces are those of all strips: the same numbers)."""
+        if not groups:
+            return []
+        sizes = [g.size for g in groups]
+        first = [int(g[0]) if g.size else -1 for g in groups]
+        if self.rows.Aw is not None:
+            return [(list(range(len(groups))), 0, int(self.rows.lw.size // 3))]
+        out: list[tuple[list[int], int, int]] = []
+        part: list[int] = []
+        count = 0
+        for members, _ in Pieces.of(groups).pieces:
+            new = [int(g) for g in members if not part or int(g) > part[-1]]
+            if part and new and count >= WINDOW_PAIRS:
+                out.append(part)
+                part, count = [], 0
+            part += new
+            count += sum(sizes[g] for g in new)
+        out.append(part)
+
+        def span(part: list[int]) -> tuple[int, int]:
+            starts = [first[g] for g in part if sizes[g]]
+            ends = [first[g] + sizes[g] for g in part if sizes[g]]
+            return (min(starts), max(ends)) if starts else (0, 0)
+
+        return [(p, *span(p)) for p in out]
+
     def _resnooped(self, which: list[int], groups: list[np.ndarray], labels: list[str],
-                   hints: dict[int, tuple[Parameterisation, np.ndarray | None]]) -> dict[int, Fit]:
+                   hints: dict[int, tuple[Parameterisation, np.ndarray | None]],
+                   take: Take) -> dict[int, Fit]:
         """:meth:`_snooped` of the groups ``which`` (whose first test in :meth:`_stacked`
         rejected a pair; ``hints``: their parameter set and components), batched: the whole
         data snooping of many groups at once (:func:`~postcal.stats.snooping.stacked_snoop`),
@@ -263,10 +308,7 @@ class Direct:
         of one parameter set.  The fits carry their per-axis normals and parameter set (chosen
         from the kept pairs, as :func:`~postcal.fit.solve._estimate` would), so that they are
         solved together too.  A noise-free group is left to :meth:`_snooped`."""
-        rows, est = self.rows, self.cfg.estimation
-        K = rows.Aw.shape[1]
-        p = rows.lw.size // 3
-        Aw3, lw3 = rows.Aw.reshape(p, 3, K), rows.lw.reshape(p, 3)
+        est = self.cfg.estimation
         by: dict[tuple[str, ...], list[int]] = {}
         for s in which:
             by.setdefault(hints[s][0].names, []).append(s)
@@ -278,7 +320,7 @@ class Direct:
                 index = np.full((len(sel), max(groups[s].size for s in sel)), -1, dtype=np.intp)
                 for j, s in enumerate(sel):
                     index[j, :groups[s].size] = groups[s]
-                A, L, mask = gather(Aw3, lw3, index)
+                A, L, mask = take(index)
                 eligible = mask & ~self.tested[np.where(mask, index, 0)]
                 start = np.stack([np.asarray(hints[s][1], dtype=float) for s in sel])
                 found = stacked_snoop(A, L, mask, eligible, prm, self.f, est.rank_tolerance,
@@ -335,8 +377,7 @@ class Direct:
         chosen where the snooping rejected nothing (it is still the choice for these normals).
         ``hint``: the parameter set already chosen for these pairs and the variance factors to
         start from (what :meth:`_stacked` found before its first test rejected a pair)."""
-        obs = (3 * idx[:, None] + np.arange(3)).ravel()
-        Aw, lw = self.rows.Aw[obs], self.rows.lw[obs]
+        Aw, lw = self.rows.design(idx)
         keep = ~self.rejected[idx]
         first = normals(Aw[np.repeat(keep, 3)], lw[np.repeat(keep, 3)])
         est = self.cfg.estimation
@@ -465,8 +506,7 @@ class Direct:
         for s, lab in labels.items():
             if lab in self.split_image:
                 pairs = self.split_image[lab][0]
-                obs = (3 * pairs[:, None] + np.arange(3)).ravel()
-                Ak, lk = self.rows.Aw[obs], self.rows.lw[obs]
+                Ak, lk = self.rows.design(pairs)
                 F, _ = pair_whitening(noise.components(pairs), s2)
                 A, l = whiten_pairs(F, Ak, lk)
                 out[s] = replace(normals(A, l), N_rank=Ak.T @ Ak)

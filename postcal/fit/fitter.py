@@ -10,6 +10,7 @@ equations it gives as one record (:class:`Findings`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -18,14 +19,14 @@ import numpy as np
 from ..adjustment.stochastic import image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block
-from ..core.design import TiePairs, ground_jacobian, pair_rows, tie_pairs
+from ..core.design import TiePairs, ground_jacobian, pair_discrepancies, pair_rows, tie_pairs
 from ..core.geometry import Geometry
 from ..core.parameters import Parameterisation
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
 from ..results.messages import Diagnostic, Note
 from ..results.records import Blunder, ComponentsRecord, Reliability
-from ..stats.normals import Normals, normals
+from ..stats.normals import Normals, gather, normals
 from ..stats.snooping import snoop
 from ..stats.whitening import cholesky3, inverse_lower3
 from .selection import Setup, choose
@@ -67,11 +68,39 @@ class PairNoise:
 
 
 @dataclass(frozen=True)
+class PairSource:
+    """How the rows of tie pairs are made where they are not kept (:attr:`Rows.Aw` None): the
+    design of the pairs (:func:`postcal.core.design.pair_rows`, the same numbers as kept) from
+    the geometry, whitened by ``scale`` = 1 / sd per axis."""
+
+    geom: Geometry
+    block: Block
+    y_convention: str
+    pairs: TiePairs
+    scale: np.ndarray  # (3,)
+
+    def rows(self, which: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The sd-whitened rows (g, 3, K) of the pairs ``which``."""
+        return pair_rows(self.geom, self.block, self.y_convention, self.pairs, self.scale,
+                         which, out)
+
+
+# the whitened design of the tie pairs is kept up to this size; a larger one (about 1.2 M
+# pairs, 400,000 models) is made chunk by chunk where it is used (Rows.take): 0.9 GB at
+# 1,000,000 models, which the memory target of such a block cannot hold
+KEPT_DESIGN_BYTES = 320 * 2 ** 20
+
+
+@dataclass(frozen=True)
 class Rows:
     """Whitened observation rows of the tie pairs (3 per pair), grouped: the same-strip pairs of
-    strip 0, of strip 1, ..., then the cross-strip pairs, so that each strip is one slice."""
+    strip 0, of strip 1, ..., then the cross-strip pairs, so that each strip is one slice.
 
-    Aw: np.ndarray  # (3p, K) whitened design in base parameters
+    The design is kept (``Aw``) or made where it is used from ``source`` (``Aw`` None, a large
+    block): :meth:`design`, :meth:`take` and :meth:`window` give the rows either way, the
+    same numbers."""
+
+    Aw: np.ndarray | None  # (3p, K) whitened design in base parameters (None: see source)
     lw: np.ndarray  # (3p,) whitened discrepancies
     D: np.ndarray  # (p, 3) discrepancies, m
     sd: np.ndarray  # (3,) a priori sd of DX, DY, DZ, m (the whitening)
@@ -82,6 +111,57 @@ class Rows:
     # the image noise of the pairs where it is modelled (Aw, lw then whitened pair by pair with
     # the Cholesky factor of each pair's covariance); None: the sd alone
     image: PairNoise | None = None
+    source: PairSource | None = None  # how the rows are made where Aw is None
+
+    @property
+    def K(self) -> int:
+        """Base parameters (columns of the design)."""
+        if self.Aw is not None:
+            return int(self.Aw.shape[1])
+        assert self.source is not None
+        return 5 + 2 * int(self.source.geom.y_nodes.size)
+
+    def design3(self, which: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The whitened rows (g, 3, K) of the tie pairs ``which`` (``out``: where to make them,
+        where they are not kept)."""
+        if self.Aw is not None:
+            rows: np.ndarray = self.Aw.reshape(-1, 3, self.K)[which]
+            return rows
+        assert self.source is not None
+        A = self.source.rows(np.asarray(which), out)
+        if self.image is not None:  # the pair-by-pair whitening of tie_rows
+            A = inverse_lower3(self.image.chol[which]) @ A
+        return A
+
+    def design(self, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The whitened rows (3g, K) and discrepancies (3g,) of the tie pairs ``which``."""
+        obs = (3 * np.asarray(which)[:, None] + np.arange(3)).ravel()
+        return self.design3(which).reshape(-1, self.K), self.lw[obs]
+
+    def take(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The rows (c, m, 3, K), discrepancies (c, m, 3) and mask (c, m) of a padded piece of
+        pairs ``index`` (-1: padding, zero rows), as :func:`~postcal.stats.normals.gather`."""
+        K, lw3 = self.K, self.lw.reshape(-1, 3)
+        if self.Aw is not None:
+            return gather(self.Aw.reshape(-1, 3, K), lw3, index)
+        mask = index >= 0
+        A = np.zeros(index.shape + (3, K))
+        L = np.zeros(index.shape + (3,))
+        A[mask] = self.design3(index[mask])
+        L[mask] = lw3[index[mask]]
+        return A, L, mask
+
+    def window(self, start: int, stop: int) -> Callable[[np.ndarray], tuple[np.ndarray, ...]]:
+        """:meth:`take` of pieces of the pairs ``start:stop`` only, their rows made once (or
+        a view of those kept)."""
+        K, lw3 = self.K, self.lw.reshape(-1, 3)[start:stop]
+        A3 = (self.Aw.reshape(-1, 3, K)[start:stop] if self.Aw is not None
+              else self.design3(np.arange(start, stop)))
+
+        def take(index: np.ndarray) -> tuple[np.ndarray, ...]:
+            return gather(A3, lw3, np.where(index >= 0, index - start, -1))
+
+        return take
 
     def unwhiten(self, pairs: np.ndarray, vw: np.ndarray) -> np.ndarray:
         """Residuals (g, 3) of DX, DY, DZ in m from whitened ones of the ``pairs``."""
@@ -100,11 +180,12 @@ class Rows:
 
 
 def tie_rows(block: Block, geom: Geometry, cfg: Config, image: bool = True,
-             jacobian: bool = True) -> tuple[Rows, np.ndarray | None, TiePairs]:
+             jacobian: bool = True, kept: bool | None = None) -> tuple[Rows, np.ndarray | None, TiePairs]:
     """The whitened rows of the tie pairs, the ground Jacobian of the rows that are not
     projection centres (``jacobian``; None without: the direct method needs it only for the
     correction, :func:`postcal.core.correction.corrections_of`, which computes it again chunk
-    by chunk), and the tie pairs (in the order of the rows).
+    by chunk), and the tie pairs (in the order of the rows).  ``kept``: whether the design is
+    kept in memory (None: up to :data:`KEPT_DESIGN_BYTES`; else made where it is used).
 
     Where image noise is modelled (``image``, camera.image_sd not 0 and some model with an
     overdetermined relative orientation, as the rigorous fitter decides it) each pair is
@@ -118,23 +199,28 @@ def tie_rows(block: Block, geom: Geometry, cfg: Config, image: bool = True,
     # a discrepancy of two independent model coordinates has sqrt(2) times their sd
     sd_xy, sd_z = model_sd(cfg)
     sd = np.sqrt(2.0) * np.array([sd_xy, sd_xy, sd_z])
+    D = pair_discrepancies(pairs, block.xyz)
+    source = PairSource(geom, block, cfg.model.y_convention, pairs, 1.0 / sd)
+    K = 5 + 2 * geom.y_nodes.size
+    if kept is None:
+        kept = pairs.size * 3 * K * 8 <= KEPT_DESIGN_BYTES
     # whitened as it is made, chunk by chunk of pairs: no Jacobian of every row, no copy
-    A, D = pair_rows(geom, block, cfg.model.y_convention, pairs, 1.0 / sd)
+    Aw = source.rows(np.arange(pairs.size)).reshape(-1, K) if kept else None
     J = None
     if jacobian:
         J = ground_jacobian(geom, block, cfg.model.y_convention,
                             rows=np.flatnonzero(block.kind != KIND_PC))
-    Aw = A.reshape(-1, A.shape[2])
     lw = (D / sd[None, :]).reshape(-1)
     strip_b = block.model_strip[block.row_model[pairs.row_b]]
-    rows = Rows(Aw, lw, D, sd, pairs.strip, strip_b, pairs.same_strip, bounds)
+    rows = Rows(Aw, lw, D, sd, pairs.strip, strip_b, pairs.same_strip, bounds, source=source)
     if image and _image_modelled(rows, block, geom, cfg, pairs):
         noise = _pair_noise(block, geom, cfg, pairs, sd, np.arange(pairs.size))
         if noise is not None:
             Li = inverse_lower3(noise.chol)
-            A3 = Li @ Aw.reshape(pairs.size, 3, -1)
+            if Aw is not None:
+                Aw = (Li @ Aw.reshape(pairs.size, 3, -1)).reshape(Aw.shape)
             l3 = (Li @ lw.reshape(-1, 3, 1))[:, :, 0]
-            rows = replace(rows, Aw=A3.reshape(Aw.shape), lw=l3.reshape(-1), image=noise)
+            rows = replace(rows, Aw=Aw, lw=l3.reshape(-1), image=noise)
     return rows, J, pairs
 
 
@@ -162,10 +248,10 @@ def _image_modelled(rows: Rows, block: Block, geom: Geometry, cfg: Config,
     noise = _pair_noise(block, geom, cfg, pairs, rows.sd, sub)
     if noise is None:
         return False
-    obs = (3 * sub[:, None] + np.arange(3)).ravel()
     Li = inverse_lower3(noise.chol)
-    A = (Li @ rows.Aw[obs].reshape(sub.size, 3, -1)).reshape(obs.size, -1)
-    l = (Li @ rows.lw[obs].reshape(-1, 3, 1)).reshape(-1)
+    A0, l0 = rows.design(sub)
+    A = (Li @ A0.reshape(sub.size, 3, -1)).reshape(A0.shape)
+    l = (Li @ l0.reshape(-1, 3, 1)).reshape(-1)
     setup = Setup(cfg, geom.focal_length)
     param = choose(normals(A, l), setup)
     if not param.names or sub.size * 3 <= len(param.names) + 3:
@@ -193,7 +279,7 @@ def _pair_noise(block: Block, geom: Geometry, cfg: Config, pairs: TiePairs,
     involved[block.row_model[a]] = involved[block.row_model[b]] = True
     keep = np.flatnonzero(involved[block.row_model])  # the rows of those models
     g = geom if keep.size == block.kind.size else replace(
-        geom, active=geom.active[keep], q=geom.q[keep], mL=geom.mL[keep], nL=geom.nL[keep],
+        geom, active=geom.active[keep], mL=geom.mL[keep], nL=geom.nL[keep],
         mR=geom.mR[keep], nR=geom.nR[keep], h=geom.h[keep], t=geom.t[keep])
     # the models numbered among those involved: the per-model sums of a screen of a few
     # thousand pairs then do not span the block's million models

@@ -76,8 +76,8 @@ def solution_of(label: str, fit: Fit, rows: Rows, setup: Setup, strips: tuple[st
     omega = residual_ss(neq, est)
     sigma0 = float(np.sqrt(omega / dof)) if dof > 0 else None
     table = with_leakage(parameter_table(est, sigma0, cfg, dof), est, neq.N, cfg)
-    obs = (3 * sel[:, None] + np.arange(3)).ravel()
-    vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
+    A, l = rows.design(sel)
+    vw = (l - A @ est.base_values).reshape(-1, 3)
     estimated = variance_estimated(cfg) or rows.image_estimated
     return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D),
                     _rms(rows.unwhiten(sel, vw)), strips,

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..results.solution import Solution
-from ..stats.normals import Normals, Pieces, gather, stacked_solve_normals
+from ..stats.normals import Normals, Pieces, stacked_solve_normals
 from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage
 from .statistics import global_tests, variance_estimated
@@ -56,18 +56,17 @@ class AxisNormals:
         return N, n, lPl, count
 
 
-def axis_normals(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces) -> AxisNormals:
-    """One pass over the rows: the per-axis normal equations of every group."""
-    K = Aw.shape[1]
-    p = lw.size // 3
-    Aw3, lw3 = Aw.reshape(p, 3, K), lw.reshape(p, 3)
+def axis_normals(take: Callable[[np.ndarray], tuple[np.ndarray, ...]], K: int,
+                 pieces: Pieces) -> AxisNormals:
+    """One pass over the rows: the per-axis normal equations of every group (``take``: the
+    rows of a piece, :meth:`postcal.fit.fitter.Rows.take`)."""
     S = pieces.n_groups
     N = np.zeros((S, 3, K, K))
     n = np.zeros((S, 3, K))
     lPl = np.zeros((S, 3))
     count = np.zeros(S, dtype=np.int64)
     for groups, index in pieces.pieces:
-        A, L, mask = gather(Aw3, lw3, index)
+        A, L, mask = take(index)
         At = A.transpose(0, 2, 3, 1)  # (c, 3, K, m)
         N[groups] += At @ A.transpose(0, 2, 1, 3)
         n[groups] += (At @ L.transpose(0, 2, 1)[..., None])[..., 0]

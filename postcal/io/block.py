@@ -316,11 +316,14 @@ def _photo_chain(block_rows: dict[str, np.ndarray], model_ids: np.ndarray, model
     pc_rows = pc_rows[np.argsort(row_model[pc_rows], kind="stable")]
     pair = pc_rows.reshape(n_models, 2)  # two pc rows per model, models in order
     photo = row_point[pair]
-    # the distinct strips of each photo: distinct (photo, strip) keys counted per photo
-    key = np.unique(photo.ravel() * (int(model_strip.max()) + 1) + model_strip[row_model[pair.ravel()]])
-    strips_of_photo = np.bincount(key // (int(model_strip.max()) + 1), minlength=point_ids.size)
-    if (strips_of_photo > 1).any():
-        bad = point_ids[np.flatnonzero(strips_of_photo > 1)]
+    # a photo in models of two strips: one of its rows in another strip than the row written
+    # last for it (any one of them is the reference)
+    strip_of = model_strip[row_model[pair.ravel()]]
+    ref = np.full(point_ids.size, -1, dtype=np.int64)
+    ref[photo.ravel()] = strip_of
+    other = strip_of != ref[photo.ravel()]
+    if other.any():
+        bad = point_ids[np.unique(photo.ravel()[other])]
         raise InputError(f"{source}: photo {listing(bad)} is a projection centre in models of "
                          "different strips; a photo belongs to one strip (check the strip ids)")
     sizes = np.bincount(model_strip, minlength=model_strip.max() + 1)
@@ -379,7 +382,9 @@ def block_from_table(table: Any, source: str = "<table>",
     table = as_arrow(table, ("strip", "model", "point", "kind"))
     xyz = np.empty((table.num_rows, 3))
     for i, c in enumerate("xyz"):
-        xyz[:, i] = to_numpy(table.column(c).cast(pa.float64()))
+        column = table.column(c)
+        to_numpy(column if pa.types.is_float64(column.type) else column.cast(pa.float64()),
+                 out=xyz[:, i])
     ids = _id_codes(table, source, row_line)
     kind = _validate_values(table, xyz, source, row_line)
     _check_corrections(table, source, row_line)
@@ -403,10 +408,14 @@ def _check_extent(block: Block) -> None:
     would reach the solvers only as overflow or a singular system.
     """
     xyz = block.xyz
-    centre = np.median(xyz, axis=0)
-    lo, hi = np.percentile(xyz[:, :2], [10, 90], axis=0)
+    # column by column (contiguous): the same numbers as along axis 0, 3 times faster
+    centre = np.array([np.median(xyz[:, i]) for i in range(3)])
+    lo, hi = np.array([np.percentile(xyz[:, i], [10, 90]) for i in range(2)]).T
     extent = max(float((hi - lo).max()), 1.0)  # robust: one wild row does not widen it
-    dist = np.sqrt(((xyz - centre) ** 2).sum(axis=1))
+    dist = (xyz[:, 0] - centre[0]) ** 2
+    dist += (xyz[:, 1] - centre[1]) ** 2
+    dist += (xyz[:, 2] - centre[2]) ** 2
+    np.sqrt(dist, out=dist)
     far = dist > FAR_FACTOR * extent
     if far.any():
         rows = np.flatnonzero(far)

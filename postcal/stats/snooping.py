@@ -7,6 +7,7 @@ detectable blunder and the reliability record of the tie pairs, and the robust a
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,7 +24,7 @@ from .components import (
 )
 from .distributions import baarda_delta0, snooping_critical_value
 from .multitest import sidak_level
-from .normals import Pieces, gather, hat_diagonal, normals, solve_normals, stacked_solve_normals
+from .normals import Pieces, hat_diagonal, normals, solve_normals, stacked_solve_normals
 from .special import normal_cdf
 from .whitening import pair_whitening, whiten_pairs
 
@@ -370,10 +371,12 @@ def reliability(sd: np.ndarray, idx: np.ndarray, res: Snooping, alpha0: float) -
         int((~np.isfinite(mdb)).any(axis=1).sum()), per_pair)
 
 
-def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, root: np.ndarray,
-               s2: np.ndarray, post: np.ndarray, eligible: np.ndarray,
+def first_test(take: Callable[[np.ndarray], tuple[np.ndarray, ...]], pieces: Pieces,
+               x: np.ndarray, root: np.ndarray, s2: np.ndarray, post: np.ndarray,
+               eligible: np.ndarray,
                keep_redundancy: np.ndarray) -> tuple[np.ndarray, dict[int, np.ndarray]]:
-    """The first test of the data snooping of every group, by one pass over the rows.
+    """The first test of the data snooping of every group, by one pass over the rows
+    (``take``: the rows of a piece of pairs, as :func:`~postcal.stats.normals.gather`).
 
     With group g's solution ``x`` (S, K) and base cofactor Q_b = R R^T (``root`` R (S, K, k)) of the rows
     weighted by 1/s2 per axis (``s2`` (S, 3)), the weighted residual v_i = (l_i - a_i x) / s_i,
@@ -384,9 +387,7 @@ def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, ro
     Returns the largest |w| of each group (S,) and the redundancy numbers (3 per pair, in the
     order of the group's pairs) of the groups in ``keep_redundancy`` (bool (S,)).
     """
-    K = Aw.shape[1]
-    p = lw.size // 3
-    Aw3, lw3 = Aw.reshape(p, 3, K), lw.reshape(p, 3)
+    K = x.shape[1]
     S = pieces.n_groups
     worst = np.zeros(S)
     red: dict[int, list[np.ndarray]] = {}
@@ -397,7 +398,7 @@ def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, ro
     # to a_i Q_b a_i^T
     XR = np.concatenate([x[:, :, None], root], axis=2)
     for groups, index in pieces.pieces:
-        A, L, mask = gather(Aw3, lw3, index)
+        A, L, mask = take(index)
         c, m = mask.shape
         flat = A.reshape(c, 3 * m, K)
         P = flat @ XR[groups]  # (c, 3m, 1 + K)
