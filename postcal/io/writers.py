@@ -43,8 +43,9 @@ def write_csv(path: str | os.PathLike[str], table: Any) -> None:
 
     import pyarrow as pa
 
-    arrow = _rounded(table if isinstance(table, pa.Table)
-                     else pa.Table.from_pandas(table, preserve_index=False))
+    arrow = table if isinstance(table, pa.Table) else pa.Table.from_pandas(table,
+                                                                          preserve_index=False)
+    rounding = _rounding(arrow)
     line = io.StringIO()
     csv.writer(line, lineterminator="\n").writerow(arrow.column_names)
     header = line.getvalue().encode("utf-8")
@@ -55,7 +56,7 @@ def write_csv(path: str | os.PathLike[str], table: Any) -> None:
         style = "needed" if _needs_quotes(arrow) else "none"
         try:
             handle.write(header)
-            for part in _csv_parts(arrow, style):
+            for part in _csv_parts(arrow, style, rounding):
                 handle.write(part)
         except pa.ArrowInvalid:
             if style == "needed" or not handle.seekable():
@@ -63,7 +64,7 @@ def write_csv(path: str | os.PathLike[str], table: Any) -> None:
             handle.seek(0)  # a value the scan let through: write it all again, quoted
             handle.truncate()
             handle.write(header)
-            for part in _csv_parts(arrow, "needed"):
+            for part in _csv_parts(arrow, "needed", rounding):
                 handle.write(part)
 
     atomic_write(path, write)
@@ -94,27 +95,47 @@ def _needs_quotes(arrow: Any) -> bool:
 CSV_DIGITS = 14  # significant digits of a float column's largest magnitude in CSV outputs
 
 
-def _rounded(table: Any) -> Any:
-    """Float columns (of a pyarrow Table) rounded to :data:`CSV_DIGITS` digits of their largest
-    magnitude; empty cells (null, or NaN from pandas) stay empty."""
+def _rounding(table: Any) -> dict[int, int | None]:
+    """The decimals each float column (by position) is rounded to: :data:`CSV_DIGITS` digits of
+    its largest finite magnitude (None: not rounded, a column of zeros or none finite, where only
+    a NaN is written as an empty cell, as pandas writes it); columns that need nothing left out.
+    One pass over each column's buffers, no copy of it."""
     import pyarrow as pa
 
+    out: dict[int, int | None] = {}
     for i, field in enumerate(table.schema):
         if not pa.types.is_floating(field.type):
             continue
-        v = to_numpy(table.column(i))
-        finite = np.abs(v[np.isfinite(v)])
-        top = float(finite.max()) if finite.size else 0.0
+        top, finite = 0.0, True
+        for chunk in table.column(i).chunks:
+            v = to_numpy(chunk)
+            ok = np.isfinite(v)
+            finite &= bool(ok.all())
+            if v.size:
+                top = max(top, float(np.maximum.reduce(v, where=ok, initial=-np.inf)),
+                          -float(np.minimum.reduce(v, where=ok, initial=np.inf)))
         if top > 0:
-            v = np.round(v, int(np.clip(CSV_DIGITS - np.ceil(np.log10(top)), 0, 300)))
-        if top > 0 or finite.size < v.size:  # NaN: an empty cell, as pandas writes it
-            table = table.set_column(i, field.name, from_numpy(v, np.isnan(v)))
+            out[i] = int(np.clip(CSV_DIGITS - np.ceil(np.log10(top)), 0, 300))
+        elif not finite:
+            out[i] = None
+    return out
+
+
+def _rounded(table: Any, rounding: dict[int, int | None]) -> Any:
+    """The float columns of ``table`` (a slice of rows) rounded as :func:`_rounding` says; a NaN
+    made an empty cell."""
+    for i, digits in rounding.items():
+        v = to_numpy(table.column(i))
+        if digits is not None:
+            v = np.round(v, digits)
+        table = table.set_column(i, table.schema.field(i).name, from_numpy(v, np.isnan(v)))
     return table
 
 
-def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> Iterator[bytes]:
-    """CSV bytes (no header) of consecutive row slices, formatted in parallel (at most a few
-    slices ahead of the one written), in order."""
+def _csv_parts(arrow: Any, style: str, rounding: dict[int, int | None],
+               rows_per_part: int = 100_000) -> Iterator[bytes]:
+    """CSV bytes (no header) of consecutive row slices, each rounded (:func:`_rounded`) and
+    formatted in parallel (at most a few slices ahead of the one written), in order."""
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
@@ -124,7 +145,7 @@ def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> Iterator
 
     def one(start: int) -> bytes:
         sink = io.BytesIO()
-        pacsv.write_csv(arrow.slice(start, rows_per_part), sink, options)
+        pacsv.write_csv(_rounded(arrow.slice(start, rows_per_part), rounding), sink, options)
         return sink.getvalue()
 
     starts = list(range(0, max(arrow.num_rows, 1), rows_per_part))
