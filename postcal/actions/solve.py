@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -71,11 +72,23 @@ class Corrected:
     # line gives its flags)
     words: Mapping[str, str] | None = None
 
+    @cached_property
+    def _document(self) -> dict[str, Any]:
+        """The report with its figure data, made once for report.json and the summary (1 s at
+        1,000,000 models)."""
+        return self.result.to_dict(report_figures(self.block, self.result), self.words)
+
     def report(self, figures: bool = True) -> dict[str, Any]:
         """The JSON report (report.json), with the figure data computed from the result
-        (``figures`` False: ``figures`` null, what a summary reads)."""
-        data = report_figures(self.block, self.result) if figures else None
-        return dict(self.result.to_dict(data, self.words), uncorrected_rows=self.uncorrected)
+        (``figures`` False: ``figures`` null, what a summary reads; the report made for
+        report.json, where it was, without its figure data)."""
+        if figures:
+            doc = self._document
+        elif "_document" in self.__dict__:
+            doc = dict(self._document, figures=None)
+        else:
+            doc = self.result.to_dict(None, self.words)
+        return dict(doc, uncorrected_rows=self.uncorrected)
 
     def summary(self, full: bool | None = None) -> str:
         """The printed summary, with the rows left uncorrected."""

@@ -103,17 +103,35 @@ def outside_model(block: Block, margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     return out
 
 
-def group_median(values: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
+def group_median(values: np.ndarray, groups: np.ndarray, n_groups: int,
+                 small: int = 16) -> np.ndarray:
     """The median of the values of each group (NaN for a group without values): the mean of the
-    two middle values of an even count, as pandas' groupby median."""
-    order = np.lexsort((values, groups))
-    v = values[order]
+    two middle values of an even count, as pandas' groupby median.
+
+    Groups of at most ``small`` values (a model's rows, as a rule) are sorted as the rows of a
+    padded matrix; the others by one sort of their values."""
     count = np.bincount(groups, minlength=n_groups)
-    start = np.cumsum(count) - count
-    have = count > 0
     out = np.full(n_groups, np.nan)
-    lo, hi = (start + (count - 1) // 2)[have], (start + count // 2)[have]
-    out[have] = (v[hi] + v[lo]) / 2
+    few = (count > 0) & (count <= small)
+    if few.any():
+        rows = np.flatnonzero(few[groups])
+        order = np.argsort(groups[rows], kind="stable")  # one pass where rows come model by model
+        g = (np.cumsum(few) - 1)[groups[rows[order]]]  # the group's place among the few
+        c = count[few]
+        start = np.cumsum(c) - c
+        pad = np.full((c.size, int(c.max())), np.inf)
+        pad[g, np.arange(g.size) - start[g]] = values[rows[order]]
+        pad.sort(axis=1)
+        i = np.arange(c.size)
+        out[few] = (pad[i, c // 2] + pad[i, (c - 1) // 2]) / 2
+    many = count > small
+    if many.any():
+        rows = np.flatnonzero(many[groups])
+        order = np.lexsort((values[rows], groups[rows]))
+        v = values[rows][order]
+        c = np.bincount(groups[rows], minlength=n_groups)
+        start = np.cumsum(c) - c
+        out[many] = (v[(start + c // 2)[many]] + v[(start + (c - 1) // 2)[many]]) / 2
     return out
 
 
