@@ -80,8 +80,10 @@ def to_numpy(column: pa.Array | pa.ChunkedArray, out: np.ndarray | None = None) 
     return out
 
 
-def _dtype(kind: pa.DataType) -> np.dtype:
-    return np.dtype(kind.to_pandas_dtype())
+def _dtype(kind: pa.DataType) -> np.dtype[Any]:
+    """The numpy type of an arrow type."""
+    dtype: np.dtype[Any] = np.dtype(kind.to_pandas_dtype())
+    return dtype
 
 
 def as_arrow(table: Any, text: tuple[str, ...] = ()) -> pa.Table:

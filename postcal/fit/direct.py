@@ -7,7 +7,6 @@ also screens the blunders for the rigorous fitter.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -34,12 +33,11 @@ from ..stats.snooping import (
 from ..stats.whitening import pair_whitening, whiten_pairs
 from .fitter import Findings, Fit, Rows
 from .selection import Setup, choose
-from .stacked import AxisNormals, axis_normals
+from .stacked import AxisNormals, Take, axis_normals, batches, windows
 from .statistics import truncation, variance_estimated
 
 __all__ = ["Direct"]
 
-Take = Callable[[np.ndarray], tuple[np.ndarray, ...]]  # the rows of a padded piece of pairs
 WINDOW_PAIRS = 8 * PIECE_PAIRS  # pairs of strips whose rows are made at once (a design not kept)
 
 
@@ -87,7 +85,8 @@ class Direct:
         labels = [str(sid) for sid in self.blk.strip_ids]
         hints: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
         done: dict[int, Fit] = {}
-        for part, start, stop in self._windows(groups):
+        kept = self.rows.Aw is not None
+        for part, start, stop in windows(groups, None if kept else WINDOW_PAIRS):
             take = self.rows.window(start, stop)  # the rows of these strips, made once
             found: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
             got = self._stacked([groups[s] for s in part], [labels[s] for s in part], False,
@@ -268,36 +267,6 @@ class Direct:
                 out[g] = Fit(neq, n_obs, idx, prm, axes)
         return out
 
-    def _windows(self, groups: list[np.ndarray]) -> list[tuple[list[int], int, int]]:
-        """The strips in windows of consecutive pairs (their positions, first and last pair + 1):
-        one for all where the design is kept; else runs of whole strips of about
-        :data:`WINDOW_PAIRS` pairs along the pieces of :class:`~postcal.stats.normals.Pieces`
-        (so that each window's pieces are those of all strips: the same numbers)."""
-        if not groups:
-            return []
-        sizes = [g.size for g in groups]
-        first = [int(g[0]) if g.size else -1 for g in groups]
-        if self.rows.Aw is not None:
-            return [(list(range(len(groups))), 0, int(self.rows.lw.size // 3))]
-        out: list[tuple[list[int], int, int]] = []
-        part: list[int] = []
-        count = 0
-        for members, _ in Pieces.of(groups).pieces:
-            new = [int(g) for g in members if not part or int(g) > part[-1]]
-            if part and new and count >= WINDOW_PAIRS:
-                out.append(part)
-                part, count = [], 0
-            part += new
-            count += sum(sizes[g] for g in new)
-        out.append(part)
-
-        def span(part: list[int]) -> tuple[int, int]:
-            starts = [first[g] for g in part if sizes[g]]
-            ends = [first[g] + sizes[g] for g in part if sizes[g]]
-            return (min(starts), max(ends)) if starts else (0, 0)
-
-        return [(p, *span(p)) for p in out]
-
     def _resnooped(self, which: list[int], groups: list[np.ndarray], labels: list[str],
                    hints: dict[int, tuple[Parameterisation, np.ndarray | None]],
                    take: Take) -> dict[int, Fit]:
@@ -315,7 +284,7 @@ class Direct:
         out: dict[int, Fit] = {}
         for members in by.values():
             prm = hints[members[0]][0]
-            for batch in _batches([groups[s].size for s in members]):
+            for batch in batches([groups[s].size for s in members]):
                 sel = [members[b] for b in batch]
                 index = np.full((len(sel), max(groups[s].size for s in sel)), -1, dtype=np.intp)
                 for j, s in enumerate(sel):
@@ -599,19 +568,3 @@ class Direct:
         pooled: np.ndarray = self._pool[0] / np.maximum(self._pool[1], 1e-300)
         return pooled
 
-
-def _batches(sizes: list[int]) -> list[list[int]]:
-    """Consecutive groups (their positions) padded to the largest of a batch, each batch of at
-    most :data:`~postcal.stats.normals.PIECE_PAIRS` padded pairs (or one group)."""
-    out: list[list[int]] = []
-    batch: list[int] = []
-    width = 0
-    for i, size in enumerate(sizes):
-        if batch and (len(batch) + 1) * max(width, size) > PIECE_PAIRS:
-            out.append(batch)
-            batch, width = [], 0
-        batch.append(i)
-        width = max(width, size)
-    if batch:
-        out.append(batch)
-    return out

@@ -23,12 +23,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..results.solution import Solution
-from ..stats.normals import Normals, Pieces, stacked_solve_normals
+from ..stats.normals import PIECE_PAIRS, Normals, Pieces, stacked_solve_normals
 from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage
 from .statistics import global_tests, variance_estimated
 
-__all__ = ["AxisNormals", "axis_normals", "stacked_solutions"]
+__all__ = ["AxisNormals", "Take", "axis_normals", "batches", "stacked_solutions", "windows"]
+
+Take = Callable[[np.ndarray], tuple[np.ndarray, ...]]  # the rows of a padded piece of pairs
 
 @dataclass(frozen=True)
 class AxisNormals:
@@ -56,8 +58,7 @@ class AxisNormals:
         return N, n, lPl, count
 
 
-def axis_normals(take: Callable[[np.ndarray], tuple[np.ndarray, ...]], K: int,
-                 pieces: Pieces) -> AxisNormals:
+def axis_normals(take: Take, K: int, pieces: Pieces) -> AxisNormals:
     """One pass over the rows: the per-axis normal equations of every group (``take``: the
     rows of a piece, :meth:`postcal.fit.fitter.Rows.take`)."""
     S = pieces.n_groups
@@ -75,6 +76,54 @@ def axis_normals(take: Callable[[np.ndarray], tuple[np.ndarray, ...]], K: int,
     return AxisNormals(N, n, lPl, count)
 
 
+
+
+def windows(groups: list[np.ndarray], size: int | None) -> list[tuple[list[int], int, int]]:
+    """The groups (each a contiguous range of pairs, in order) in windows of consecutive pairs:
+    their positions, first pair and last pair + 1.  ``size`` None: one window of all; else runs
+    of whole groups of about ``size`` pairs along the pieces of :class:`Pieces` (so that the
+    pieces of each window are those of all the groups: the same sums)."""
+    if not groups:
+        return []
+    sizes = [g.size for g in groups]
+    first = [int(g[0]) if g.size else -1 for g in groups]
+    parts: list[list[int]] = []
+    if size is None:
+        parts = [list(range(len(groups)))]
+    else:
+        part: list[int] = []
+        count = 0
+        for members, _ in Pieces.of(groups).pieces:
+            new = [int(g) for g in members if not part or int(g) > part[-1]]
+            if part and new and count >= size:
+                parts.append(part)
+                part, count = [], 0
+            part += new
+            count += sum(sizes[g] for g in new)
+        parts.append(part)
+    out = []
+    for part in parts:
+        starts = [first[g] for g in part if sizes[g]]
+        ends = [first[g] + sizes[g] for g in part if sizes[g]]
+        out.append((part, min(starts) if starts else 0, max(ends) if ends else 0))
+    return out
+
+
+def batches(sizes: list[int]) -> list[list[int]]:
+    """Consecutive groups (their positions) padded to the largest of a batch, each batch of at
+    most :data:`~postcal.stats.normals.PIECE_PAIRS` padded pairs (or one group)."""
+    out: list[list[int]] = []
+    batch: list[int] = []
+    width = 0
+    for i, size in enumerate(sizes):
+        if batch and (len(batch) + 1) * max(width, size) > PIECE_PAIRS:
+            out.append(batch)
+            batch, width = [], 0
+        batch.append(i)
+        width = max(width, size)
+    if batch:
+        out.append(batch)
+    return out
 
 
 def stacked_solutions(labels: list[str], fits: list[Fit], strips: list[tuple[str, ...]],

@@ -66,7 +66,7 @@ def _stirling_delta(z: np.ndarray) -> np.ndarray:
 
 def _log1pmx(d: np.ndarray) -> np.ndarray:
     """ln(1 + d) - d without the cancellation near 0 (a series below |d| = 0.1)."""
-    out = np.log1p(d) - d
+    out: np.ndarray = np.log1p(d) - d
     near = np.abs(d) < 0.1
     if near.any():
         x = d[near]
@@ -206,7 +206,7 @@ def t_upper_quantile(dof: np.ndarray | float, q: float) -> np.ndarray:
     g = ((z2 + 1) * z / 4, ((5 * z2 + 16) * z2 + 3) * z / 96,
          (((3 * z2 + 19) * z2 + 17) * z2 - 15) * z / 384,
          ((((79 * z2 + 776) * z2 + 1482) * z2 - 1920) * z2 - 945) * z / 92160)
-    t = z + g[0] / nu + g[1] / nu ** 2 + g[2] / nu ** 3 + g[3] / nu ** 4
+    t: np.ndarray = z + g[0] / nu + g[1] / nu ** 2 + g[2] / nu ** 3 + g[3] / nu ** 4
     refine = nu < 1e4  # beyond, the next term of the expansion is below 1e-16 of t (q >= 5e-7)
     if refine.any():
         t[refine] = _t_newton(nu[refine], np.maximum(t[refine], z), q)
