@@ -56,6 +56,9 @@ class Direct:
         # components (what the congruency tests reweight with one pooled set)
         self.split: dict[str, tuple[Normals, Normals, Components]] = {}
         self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
+        # while the strips are solved together, their terms of the sums by strip (added in
+        # strip order after, whatever order the windows and snooping rounds made them in)
+        self._terms: dict[str, np.ndarray] | None = None
         # with image noise: per strip the kept pairs and their components; sum of s_k r_k s_k
         # and of s_k r_k (the redundancy each component takes) over those strips
         self.split_image: dict[str, tuple[np.ndarray, Components]] = {}
@@ -85,6 +88,7 @@ class Direct:
         labels = [str(sid) for sid in self.blk.strip_ids]
         hints: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
         done: dict[int, Fit] = {}
+        self._terms = {}
         kept = self.rows.Aw is not None
         for part, start, stop in windows(groups, None if kept else WINDOW_PAIRS):
             take = self.rows.window(start, stop)  # the rows of these strips, made once
@@ -97,6 +101,10 @@ class Direct:
             # the strips whose first test rejected a pair: their snooping batched too
             done.update(self._resnooped([s for s, (_, s2) in mine.items() if s2 is not None],
                                         groups, labels, hints, take))
+        terms, self._terms = self._terms, None
+        for label in labels:  # the sums in strip order: the same for any windows
+            if label in terms:
+                self._pool += terms[label]
         fits = [done[s] if s in done else self._snooped(groups[s], labels[s], False,
                                                         hints.get(s))
                 for s in range(S)]
@@ -262,7 +270,7 @@ class Direct:
                     self.split[label] = (Normals(Nc[j, 0], nc[j, 0], float(lc[j, 0]), 2 * n_obs // 3),
                                          Normals(Nc[j, 1], nc[j, 1], float(lc[j, 1]), n_obs // 3),
                                          vc)
-                    self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])
+                    self._add_pool(label, vc)
                 neq = Normals(Nw[j], nw[j], float(lw_[j]), n_obs, N_rank=first.N)
                 out[g] = Fit(neq, n_obs, idx, prm, axes)
         return out
@@ -513,7 +521,7 @@ class Direct:
         z = np.tile([False, False, True], lw.size // 3)
         if label != "block":
             self.split[label] = (normals(Aw[~z], lw[~z]), normals(Aw[z], lw[z]), vc)
-            self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])  # running sums
+            self._add_pool(label, vc)  # running sums
         w = np.tile(self._factor(vc), lw.size // 3)
         neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return Fit(neq, neq.n_obs, idx[keep])
@@ -555,6 +563,15 @@ class Direct:
                        (str(blk.model_ids[blk.row_model[a]]), str(blk.model_ids[blk.row_model[b]])),
                        (float(res[0]), float(res[1]), float(res[2])), float(w),
                        (float(red[0]), float(red[1]), float(red[2])), label)
+
+    def _add_pool(self, label: str, vc: Components) -> None:
+        """Strip ``label``'s terms of the pooled sums (kept for strip order while the strips
+        are solved together)."""
+        term = np.array([vc.variance * vc.redundancy, vc.redundancy])
+        if self._terms is None:
+            self._pool += term
+        else:
+            self._terms[label] = term
 
     def _start(self) -> np.ndarray | None:
         """Starting variance factors: pooled from the strips done so far (only the iterations

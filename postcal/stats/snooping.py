@@ -192,6 +192,7 @@ def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.n
     n = 3 * m
     A2, L2 = A.reshape(c, n, K), L.reshape(c, n)
     z = np.tile([False, False, True], m)  # the DZ rows (component z; the others xy)
+    sizes = mask.sum(axis=1)  # each group's pairs first, then its padding
     k = snooping_critical_value(alpha0, 3)
     keep = mask.copy()
     test_rows = np.repeat(eligible & mask, 3, axis=1)
@@ -205,12 +206,18 @@ def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.n
         rounds += 1
         g = np.flatnonzero(live)
         rows = np.repeat(keep[g], 3, axis=1)
-        Ak = A2[g] * rows[..., None]
-        Lk = L2[g] * rows
-        parts = [(Ak[:, ~z], Lk[:, ~z]), (Ak[:, z], Lk[:, z])]  # the rows of xy, of z
-        Nc = np.stack([At.transpose(0, 2, 1) @ At for At, _ in parts], axis=1)
-        nc = np.stack([(At.transpose(0, 2, 1) @ Lt[..., None])[..., 0] for At, Lt in parts], axis=1)
-        lc = np.stack([(Lt * Lt).sum(axis=1) for _, Lt in parts], axis=1)
+        # each group's sums over its own rows, by einsum: the numbers do not depend on the
+        # groups it is batched with (BLAS's would, by the padding and the alignment)
+        Nc, nc, lc = np.zeros((g.size, 2, K, K)), np.zeros((g.size, 2, K)), np.zeros((g.size, 2))
+        for j, i in enumerate(g):
+            n_i = 3 * int(sizes[i])
+            Ak = A2[i, :n_i] * rows[j, :n_i, None]
+            Lk = L2[i, :n_i] * rows[j, :n_i]
+            for c_, sel in enumerate((~z[:n_i], z[:n_i])):  # the rows of xy, of z
+                At, Lt = Ak[sel], Lk[sel]
+                Nc[j, c_] = np.einsum("nk,nj->kj", At, At)
+                nc[j, c_] = np.einsum("nk,n->k", At, Lt)
+                lc[j, c_] = np.einsum("n,n->", Lt, Lt)
         kept = keep[g].sum(axis=1).astype(float)
         sc, flat = stacked_components(Nc, nc, lc, np.stack([2 * kept, kept], axis=1), param, f,
                                       tol, s2[g], rtol=1e-5)
@@ -223,7 +230,9 @@ def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.n
         Aw = A2[g] * w_row[..., None]
         v = L2[g] * w_row - np.einsum("ank,ak->an", Aw, sol.base_values)
         Qb = sol.base_cofactor
-        h = np.einsum("ank,ank->an", Aw @ Qb, Aw)
+        # row by row (einsum: a matrix product's rows would depend on the padding, BLAS's
+        # edge kernels)
+        h = np.einsum("ank,ank->an", np.einsum("ank,akj->anj", Aw, Qb), Aw)
         dof = rows.sum(axis=1) - sol.rank
         for j in np.flatnonzero(~flat):
             i = g[j]
@@ -275,10 +284,10 @@ def _reject_rows(A: np.ndarray, v: np.ndarray, h: np.ndarray, Qb: np.ndarray, w_
         keep[g] = False
         ag = A[sl]
         Qa = Qb @ ag.T  # (K, 3)
-        B = A @ Qa  # (n, 3)
+        B = np.einsum("nk,kj->nj", A, Qa)  # (n, 3), row by row
         Minv = np.linalg.inv(np.eye(3) - B[sl])  # 3 x 3
-        BM = B @ Minv
-        v += BM @ v[sl]
+        BM = np.einsum("nj,jk->nk", B, Minv)
+        v += np.einsum("nk,k->n", BM, v[sl].copy())
         h += (BM * B).sum(axis=1)
         Qb += (Qa @ Minv) @ Qa.T
         dof -= 3

@@ -3,9 +3,10 @@ regularised incomplete gamma and beta functions, Student's t quantile.
 
 postcal needs five distribution functions (:mod:`postcal.stats.distributions`); scipy.special
 has them, but importing it costs 0.15-0.2 s on every start, more than a direct solve of 10,000
-models spends in its tests.  These are the classical algorithms, vectorised over arrays and
-accurate to a few units in the 15th digit (tests/stats/test_special.py compares them with
-scipy.special at 1e-12 relative):
+models spends in its tests.  These are the classical algorithms, vectorised over arrays, accurate
+to 1e-12 relative where postcal uses them (tests/stats/test_special.py compares them with
+scipy.special and with 40-digit values); I_x(a, b) with a of 10^5 and more at x near 1 (the F
+tests of blocks of 100,000 models) to 1e-10, 5e-10 at 10^7:
 
 - the normal integral from ``math.erfc`` and its quantile from ``statistics.NormalDist``
   (Wichura's AS 241, 1e-16 relative);
@@ -219,13 +220,19 @@ def _t_newton(nu: np.ndarray, t: np.ndarray, q: float) -> np.ndarray:
     log_norm = (_lgamma((nu + 1) / 2).astype(float) - _lgamma(nu / 2).astype(float)
                 - 0.5 * np.log(nu * math.pi))
     log_q = math.log(q)
+    live = np.ones(t.size, dtype=bool)
     for _ in range(100):
-        s = nu + t * t
-        _, tail2 = beta_inc(0.5, nu / 2, t * t / s, nu / s)
-        tail = 0.5 * tail2
-        pdf = np.exp(log_norm - (nu + 1) / 2 * np.log1p(t * t / nu))
-        step = np.clip((np.log(tail) - log_q) * tail / (t * pdf), -2.0, 2.0)
-        t = t * np.exp(step)
-        if np.all(np.abs(step) < 1e-9):  # quadratic convergence: the next error < 1e-17
+        i = np.flatnonzero(live)
+        if i.size == 0:
             break
+        ti, ni = t[i], nu[i]
+        s = ni + ti * ti
+        _, tail2 = beta_inc(0.5, ni / 2, ti * ti / s, ni / s)
+        tail = 0.5 * tail2
+        pdf = np.exp(log_norm[i] - (ni + 1) / 2 * np.log1p(ti * ti / ni))
+        step = np.clip((np.log(tail) - log_q) * tail / (ti * pdf), -2.0, 2.0)
+        t[i] = ti * np.exp(step)
+        # quadratic convergence: after a step below 1e-9 the error is below 1e-17; each dof
+        # stops on its own (its quantile does not depend on the others of the array)
+        live[i[np.abs(step) < 1e-9]] = False
     return t

@@ -237,3 +237,66 @@ def test_parameter_tables_are_the_tables_one_by_one():
                 assert p.value == pytest.approx(q.value, rel=1e-12)
             if q.sigma is not None:
                 assert p.sigma == pytest.approx(q.sigma, rel=1e-12)
+
+
+def _numbers(doc, path="", out=None):
+    """The leaves of a report mapping by path."""
+    out = {} if out is None else out
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            _numbers(v, f"{path}/{k}", out)
+    elif isinstance(doc, (list, tuple)):
+        for i, v in enumerate(doc):
+            _numbers(v, f"{path}[{i}]", out)
+    else:
+        out[path] = doc
+    return out
+
+
+def test_a_design_made_where_it_is_used_gives_the_same_solution(monkeypatch):
+    """A design too large to keep (1,000,000 models: Rows.Aw None) is made window by window of
+    strips and piece by piece for the block: the result is that of the kept design (here with
+    pieces of 64 pairs and windows of 100, so that the strips fall in several windows and a
+    window's strips reject pairs).  The rows are the same numbers; the strips snooped together
+    are batched by window, which moves their sums at rounding (1e-16), and the F statistics of
+    the congruency tests, differences of sums 1e4 times larger, by up to 1e-10."""
+    import postcal.fit.direct
+    import postcal.fit.fitter
+    import postcal.fit.solve
+    import postcal.fit.stacked
+    import postcal.stats.normals
+
+    block = _block(blunders=4)
+    cfg = config_for(SPEC)
+    for module in (postcal.stats.normals, postcal.fit.stacked):
+        monkeypatch.setattr(module, "PIECE_PAIRS", 64)
+    monkeypatch.setattr(postcal.fit.direct, "WINDOW_PAIRS", 100)
+    made: list[bool] = []
+    real = postcal.fit.fitter.tie_rows
+
+    def tie_rows(*args, **kwargs):
+        rows, J, pairs = real(*args, **kwargs)
+        made.append(rows.Aw is None)
+        return rows, J, pairs
+
+    monkeypatch.setattr(postcal.fit.solve, "tie_rows", tie_rows)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        kept = postcal.solve(block, cfg, method="direct").to_dict()
+        monkeypatch.setattr(postcal.fit.fitter, "KEPT_DESIGN_BYTES", 0)
+        made_ = postcal.solve(block, cfg, method="direct").to_dict()
+    assert made == [False, True]
+    assert len(kept["blunders"]) >= 4
+    got, want = _numbers(made_), _numbers(kept)
+    assert got.keys() == want.keys()
+    for path, w in want.items():
+        if isinstance(w, float) and not isinstance(w, bool):
+            loose = "congruency" in path and path.rsplit("/", 1)[-1] in ("F", "p_value", "p_adjusted")
+            assert got[path] == pytest.approx(w, rel=1e-7 if loose else 1e-12, abs=1e-300), path
+        else:
+            assert got[path] == w, path
+    groups = [np.arange(b, e) for b, e in [(0, 120), (120, 170), (170, 171), (171, 380)]]
+    parts = postcal.fit.stacked.windows(groups, 100)
+    assert len(parts) > 1 and [g for p, _, _ in parts for g in p] == [0, 1, 2, 3]
+    assert [(a, b) for _, a, b in parts] == [(groups[p[0]][0], groups[p[-1]][-1] + 1)
+                                             for p, _, _ in parts]
