@@ -209,15 +209,15 @@ def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.n
         # each group's sums over its own rows, by einsum: the numbers do not depend on the
         # groups it is batched with (BLAS's would, by the padding and the alignment)
         Nc, nc, lc = np.zeros((g.size, 2, K, K)), np.zeros((g.size, 2, K)), np.zeros((g.size, 2))
-        for j, i in enumerate(g):
-            n_i = 3 * int(sizes[i])
-            Ak = A2[i, :n_i] * rows[j, :n_i, None]
-            Lk = L2[i, :n_i] * rows[j, :n_i]
+        for at, grp in enumerate(g.tolist()):
+            n_i = 3 * int(sizes[grp])
+            Ak = A2[grp, :n_i] * rows[at, :n_i, None]
+            Lk = L2[grp, :n_i] * rows[at, :n_i]
             for c_, sel in enumerate((~z[:n_i], z[:n_i])):  # the rows of xy, of z
                 At, Lt = Ak[sel], Lk[sel]
-                Nc[j, c_] = np.einsum("nk,nj->kj", At, At)
-                nc[j, c_] = np.einsum("nk,n->k", At, Lt)
-                lc[j, c_] = np.einsum("n,n->", Lt, Lt)
+                Nc[at, c_] = np.einsum("nk,nj->kj", At, At)
+                nc[at, c_] = np.einsum("nk,n->k", At, Lt)
+                lc[at, c_] = np.einsum("n,n->", Lt, Lt)
         kept = keep[g].sum(axis=1).astype(float)
         sc, flat = stacked_components(Nc, nc, lc, np.stack([2 * kept, kept], axis=1), param, f,
                                       tol, s2[g], rtol=1e-5)
