@@ -154,3 +154,28 @@ def test_closed_form_12_dy_strict():
     with_p = _triplet_discrepancies({**ro, "pa1": 8.0, "pa3": 8.0})
     phi2_p = (with_p["3"][1] - with_p["1"][1]) / (2 * t * n * m * m)
     assert abs(phi2_p - phi2) > 0.05 * abs(phi2)  # the p terms the paper drops do matter
+
+
+@pytest.mark.parametrize("y_convention", ["left", "mean"])
+def test_pair_rows_are_the_pair_design_of_every_row(y_convention):
+    """The direct method's design chunk by chunk of pairs (no Jacobian of every row) is the
+    design made from the Jacobian of every row, number for number (chunks of 7 pairs here),
+    for any subset of the pairs."""
+    from postcal.core.block import KIND_PC
+    from postcal.core.design import pair_rows
+
+    spec = BlockSpec(strips=2, photos=6, model_noise=(0.02, 0.03), seed=3)
+    block, _, _ = block_of(spec)
+    geom = build_geometry(block, F, config_for(spec).p_field)
+    pairs = tie_pairs(block)
+    active = np.flatnonzero(block.kind != KIND_PC)
+    pos = np.full(block.kind.size, -1)
+    pos[active] = np.arange(active.size)
+    J = ground_jacobian(geom, block, y_convention, rows=active)
+    A, D = pair_design(J, pos, pairs, block.xyz)
+    scale = np.array([0.5, 0.5, 0.25])
+    np.testing.assert_array_equal(pair_rows(geom, block, y_convention, pairs, scale, chunk=7),
+                                  A * scale[None, :, None])
+    some = np.array([5, 0, pairs.size - 1, 3])
+    np.testing.assert_array_equal(pair_rows(geom, block, y_convention, pairs, scale, some, chunk=3),
+                                  (A * scale[None, :, None])[some])

@@ -377,3 +377,30 @@ def test_one_atomic_writer():
     assert postcal.io.writers.atomic_write is postcal.io.atomic.atomic_write
     assert not hasattr(postcal.batch.run, "_replace_atomically")
     assert not hasattr(postcal.batch.run, "_replace_folder")
+
+
+def test_a_table_and_its_dataframe_write_the_same_csv(tmp_path):
+    """write_csv of a pyarrow Table (the direct method's corrected table) and of the same
+    table as a pandas DataFrame (the other outputs): the same bytes, the floats rounded slice
+    by slice to 14 digits of their column's largest value, NaN an empty cell, text unquoted."""
+    import numpy as np
+    import pandas as pd
+    import pyarrow as pa
+
+    from postcal.io.writers import write_csv
+
+    rng = np.random.default_rng(1)
+    n = 250_000  # three slices of rows
+    frame = pd.DataFrame({"point": [f"P{i}" for i in range(n)],
+                          "x": 5e6 + rng.normal(0, 100, n), "dx": rng.normal(0, 1e-3, n),
+                          "v": np.where(np.arange(n) % 7 == 0, np.nan, 1.4e-17),
+                          "none": np.full(n, np.nan), "k": np.arange(n)})
+    write_csv(tmp_path / "frame.csv", frame)
+    write_csv(tmp_path / "arrow.csv", pa.Table.from_pandas(frame, preserve_index=False))
+    a, b = (tmp_path / "frame.csv").read_bytes(), (tmp_path / "arrow.csv").read_bytes()
+    assert a == b
+    lines = a.decode().splitlines()
+    assert lines[0] == "point,x,dx,v,none,k"
+    assert lines[1].split(",")[3:5] == ["", ""]  # NaN: empty
+    back = pd.read_csv(tmp_path / "arrow.csv")
+    np.testing.assert_allclose(back["x"], frame["x"], rtol=0, atol=1e-7)
