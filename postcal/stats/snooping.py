@@ -206,8 +206,8 @@ def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.n
         rounds += 1
         g = np.flatnonzero(live)
         rows = np.repeat(keep[g], 3, axis=1)
-        # each group's sums over its own rows, by einsum: the numbers do not depend on the
-        # groups it is batched with (BLAS's would, by the padding and the alignment)
+        # each group's sums over its own rows: the numbers do not depend on the groups it is
+        # batched with (a batched product's would, by the padding)
         Nc, nc, lc = np.zeros((g.size, 2, K, K)), np.zeros((g.size, 2, K)), np.zeros((g.size, 2))
         for at, grp in enumerate(g.tolist()):
             n_i = 3 * int(sizes[grp])
@@ -215,9 +215,7 @@ def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.n
             Lk = L2[grp, :n_i] * rows[at, :n_i]
             for c_, sel in enumerate((~z[:n_i], z[:n_i])):  # the rows of xy, of z
                 At, Lt = Ak[sel], Lk[sel]
-                Nc[at, c_] = np.einsum("nk,nj->kj", At, At)
-                nc[at, c_] = np.einsum("nk,n->k", At, Lt)
-                lc[at, c_] = np.einsum("n,n->", Lt, Lt)
+                Nc[at, c_], nc[at, c_], lc[at, c_] = At.T @ At, At.T @ Lt, Lt @ Lt
         kept = keep[g].sum(axis=1).astype(float)
         sc, flat = stacked_components(Nc, nc, lc, np.stack([2 * kept, kept], axis=1), param, f,
                                       tol, s2[g], rtol=1e-5)
@@ -228,19 +226,22 @@ def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.n
                                     (nc * w[:, :, None]).sum(axis=1), param, f, tol)
         w_row = np.where(z[None, :], np.sqrt(w[:, 1:2]), np.sqrt(w[:, 0:1]))  # (a, n)
         Aw = A2[g] * w_row[..., None]
-        v = L2[g] * w_row - np.einsum("ank,ak->an", Aw, sol.base_values)
-        Qb = sol.base_cofactor
-        # row by row (einsum: a matrix product's rows would depend on the padding, BLAS's
-        # edge kernels)
-        h = np.einsum("ank,ank->an", np.einsum("ank,akj->anj", Aw, Qb), Aw)
+        x, Qb = sol.base_values, sol.base_cofactor
+        v, h = np.zeros(Aw.shape[:2]), np.zeros(Aw.shape[:2])
+        for j, i in enumerate(g.tolist()):  # each group's own rows (not its padding)
+            n_i = 3 * int(sizes[i])
+            v[j, :n_i] = L2[i, :n_i] * w_row[j, :n_i] - Aw[j, :n_i] @ x[j]
+            h[j, :n_i] = ((Aw[j, :n_i] @ Qb[j]) * Aw[j, :n_i]).sum(axis=1)
         dof = rows.sum(axis=1) - sol.rank
         for j in np.flatnonzero(~flat):
             i = g[j]
             before = len(rejected[i])
             sigma0, dof_j = 0.0, int(dof[j])
+            n_i = 3 * int(sizes[i])  # the group's own rows (views: updated in place)
             if dof_j > 0:
-                sigma0, dof_j = _reject_rows(Aw[j], v[j], h[j], Qb[j], w_row[j], keep[i],
-                                             test_rows[i], z, k, dof_j, rejected[i])
+                sigma0, dof_j = _reject_rows(Aw[j, :n_i], v[j, :n_i], h[j, :n_i], Qb[j],
+                                             w_row[j, :n_i], keep[i, :n_i // 3],
+                                             test_rows[i, :n_i], z[:n_i], k, dof_j, rejected[i])
             if dof_j <= 0:  # no redundancy left: as snoop, without sigma0
                 rj = np.repeat(keep[i], 3)
                 out[i] = Snooping(keep[i].copy(), tuple(rejected[i]), k,
@@ -284,10 +285,10 @@ def _reject_rows(A: np.ndarray, v: np.ndarray, h: np.ndarray, Qb: np.ndarray, w_
         keep[g] = False
         ag = A[sl]
         Qa = Qb @ ag.T  # (K, 3)
-        B = np.einsum("nk,kj->nj", A, Qa)  # (n, 3), row by row
+        B = A @ Qa  # (n, 3)
         Minv = np.linalg.inv(np.eye(3) - B[sl])  # 3 x 3
-        BM = np.einsum("nj,jk->nk", B, Minv)
-        v += np.einsum("nk,k->n", BM, v[sl].copy())
+        BM = B @ Minv
+        v += BM @ v[sl]
         h += (BM * B).sum(axis=1)
         Qb += (Qa @ Minv) @ Qa.T
         dof -= 3
