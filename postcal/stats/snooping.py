@@ -233,8 +233,8 @@ def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.n
             v[j, :n_i] = L2[i, :n_i] * w_row[j, :n_i] - Aw[j, :n_i] @ x[j]
             h[j, :n_i] = ((Aw[j, :n_i] @ Qb[j]) * Aw[j, :n_i]).sum(axis=1)
         dof = rows.sum(axis=1) - sol.rank
-        for j in np.flatnonzero(~flat):
-            i = g[j]
+        for j in np.flatnonzero(~flat).tolist():
+            i = int(g[j])
             before = len(rejected[i])
             sigma0, dof_j = 0.0, int(dof[j])
             n_i = 3 * int(sizes[i])  # the group's own rows (views: updated in place)
