@@ -41,6 +41,7 @@ FLAGS = ("", BLUNDER, OUTSIDE)  # the flag of each code of :func:`flag_codes`
 # rows farther than this many model bases outside the model's area (between the two nadirs
 # along the base, the block's typical half-width across it) are outside the model
 OUTSIDE_MARGIN = 0.5
+CHUNK_ROWS = 1 << 18  # rows of the outside-model test at a time
 
 
 def corrections(J_active: np.ndarray, u_model: np.ndarray, block: Block) -> np.ndarray:
@@ -82,25 +83,55 @@ def outside_model(block: Block, margin: float = OUTSIDE_MARGIN) -> np.ndarray:
     length = np.hypot(base[:, 0], base[:, 1])
     ok = length > 0
     u = np.where(ok[:, None], base / np.where(ok, length, 1.0)[:, None], [1.0, 0.0])
+    Bm = np.where(ok, length, 1.0)
     rows = np.flatnonzero(block.kind != KIND_PC)
     out = np.zeros(block.kind.size, dtype=bool)
     if rows.size == 0:
         return out
     m = block.row_model[rows]
-    B = np.where(ok, length, 1.0)[m]
-    d = xyz[rows, :2] - left[m, :2]
-    s = (d * u[m]).sum(axis=1) / B  # 0 at the left nadir, 1 at the right one
-    t = (d[:, 0] * -u[m, 1] + d[:, 1] * u[m, 0]) / B  # across the base, in bases
-    per_model = group_median(np.abs(t), m, block.n_models)  # half-width of each model, robust
+    if (m[1:] < m[:-1]).any():  # whole models in each chunk: the rows model by model
+        order = np.argsort(m, kind="stable")
+        rows, m = rows[order], m[order]
+
+    def along_across(part: slice) -> tuple[np.ndarray, np.ndarray]:
+        """s (0 at the left nadir, 1 at the right one) and |t| (across the base), in bases."""
+        mm = m[part]
+        d = xyz[rows[part], :2] - left[mm, :2]
+        B = Bm[mm]
+        return ((d * u[mm]).sum(axis=1) / B,
+                np.abs((d[:, 0] * -u[mm, 1] + d[:, 1] * u[mm, 0]) / B))
+
+    parts = _model_chunks(m)
+    per_model = np.full(block.n_models, np.nan)  # half-width of each model, robust
+    z_ground = np.full(block.n_models, np.nan)
+    for part in parts:
+        mm = m[part]
+        first, n_local = int(mm[0]), int(mm[-1]) - int(mm[0]) + 1
+        _, t = along_across(part)
+        per_model[first:first + n_local] = group_median(t, mm - first, n_local)
+        z_ground[first:first + n_local] = group_median(xyz[rows[part], 2], mm - first, n_local)
     # twice the median |t|: the extent for evenly spread points, wider for the standard layout
     half = 2.0 * float(np.median(per_model[~np.isnan(per_model)]))
-    z_ground = group_median(xyz[rows, 2], m, block.n_models)
-    height = np.abs((left[:, 2] + right[:, 2]) / 2 - z_ground)
-    dz = np.abs(xyz[rows, 2] - z_ground[m])
-    far = ((s < -margin) | (s > 1 + margin) | (np.abs(t) > half + margin)
-           | (dz > np.maximum(height[m], 1.0)))
-    out[rows] = far & ok[m]
+    height = np.maximum(np.abs((left[:, 2] + right[:, 2]) / 2 - z_ground), 1.0)
+    for part in parts:
+        mm = m[part]
+        s_, t = along_across(part)
+        far = (s_ < -margin) | (s_ > 1 + margin) | (t > half + margin)
+        far |= np.abs(xyz[rows[part], 2] - z_ground[mm]) > height[mm]
+        out[rows[part]] = far & ok[mm]
     return out
+
+
+def _model_chunks(m: np.ndarray) -> list[slice]:
+    """Slices of about :data:`CHUNK_ROWS` of the rows (sorted by model ``m``), each of whole
+    models."""
+    size = CHUNK_ROWS
+    cuts = [0]
+    while cuts[-1] < m.size:
+        end = cuts[-1] + size
+        cuts.append(m.size if end >= m.size else int(np.searchsorted(m, m[end], side="left"))
+                    if m[end] != m[cuts[-1]] else int(np.searchsorted(m, m[end], side="right")))
+    return [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
 
 
 def group_median(values: np.ndarray, groups: np.ndarray, n_groups: int,
@@ -176,21 +207,23 @@ def corrected_table(block: Block, corr: np.ndarray, blunders: Iterable[RejectedP
     their model are written uncorrected (see the module docstring).
     """
     flags = flag_codes(block, blunders)
-    corr = np.where((flags == 0)[:, None], corr, 0.0)
-    bad = ~np.isfinite(corr).all(axis=1)
+    applied = flags == 0
+    bad = applied & ~np.isfinite(corr).all(axis=1)
     if bad.any():  # an ill-conditioned solve: never write it
         raise ComputationError(block.describe_rows(np.flatnonzero(bad), "the correction is not "
                                                    "finite (an ill-conditioned solution)")
                                + "; check the settings (sd, p_field) and the data of these models")
     table = block.table
-    for i, c in enumerate("xyz"):
-        table = with_column(table, c, block.xyz[:, i] + corr[:, i])
+    for i, c in enumerate("xyz"):  # a column at a time (64 MB of temporaries at 8 M rows)
+        ci = np.where(applied, corr[:, i], 0.0)
+        table = with_column(table, c, block.xyz[:, i] + ci)
         d = "d" + c
-        prior: Any = 0.0
         if d in table.column_names:
             values, _ = numbers(table.column(d))
-            prior = np.where(np.isnan(values), 0.0, values)
-        table = with_column(table, d, prior + corr[:, i])
+            ci = np.where(np.isnan(values), 0.0, values) + ci
+        else:
+            ci = 0.0 + ci
+        table = with_column(table, d, ci)
     return with_column(table, FLAG_COLUMN, pc.take(strings(FLAGS), from_numpy(flags)))
 
 

@@ -21,8 +21,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-__all__ = ["SPACE", "as_arrow", "cell", "codes", "from_numpy", "numbers", "strings", "to_numpy",
-           "with_column"]
+__all__ = ["SPACE", "as_arrow", "cell", "codes", "encoded", "from_numpy", "numbers", "strings",
+           "to_numpy", "with_column"]
 
 # every character of Python's str.isspace (str.strip removes these): Unicode's White_Space
 # and the four information separators U+001C-U+001F
@@ -102,13 +102,11 @@ def codes(column: pa.ChunkedArray | pa.Array, strip: bool = False) -> tuple[np.n
     in the order of first appearance (as ``pandas.factorize``).  ``strip``: the values taken
     without the white space around them (``str.strip``: ``"P1 "`` is ``"P1"``), looked at only
     where one begins or ends with white space."""
-    enc = pc.dictionary_encode(column)
+    enc = encoded(column)
     chunks = enc.chunks if isinstance(enc, pa.ChunkedArray) else [enc]
     if not chunks:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=object)
-    dictionary = chunks[-1].dictionary  # the chunks of one encoding share its dictionary
-    if any(len(c.dictionary) != len(dictionary) for c in chunks):
-        return codes(pa.chunked_array(chunks).cast(dictionary.type).combine_chunks(), strip)
+    dictionary = chunks[-1].dictionary
     out = np.concatenate([to_numpy(c.indices) for c in chunks]).astype(np.int64)
     uniques = np.empty(len(dictionary), dtype=object)
     uniques[:] = dictionary.to_pylist()
@@ -124,6 +122,21 @@ def codes(column: pa.ChunkedArray | pa.Array, strip: bool = False) -> tuple[np.n
     clean[which] = [str(v).strip() for v in uniques[which]]
     new, merged = codes(strings(clean))
     return new[out], merged
+
+
+def encoded(column: pa.ChunkedArray | pa.Array) -> pa.ChunkedArray | pa.Array:
+    """A column dictionary-encoded, its chunks sharing one dictionary (the same values: the
+    CSV writer writes them as they were; the ids of 8 M rows in a third of the memory)."""
+    if not pa.types.is_dictionary(column.type):
+        column = pc.dictionary_encode(column)
+    chunks = column.chunks if isinstance(column, pa.ChunkedArray) else [column]
+    if not chunks:
+        return column
+    first = chunks[-1].dictionary  # the chunks of one encoding share it
+    if all(c.dictionary is first or c.dictionary.buffers()[-1].address == first.buffers()[-1].address
+           and len(c.dictionary) == len(first) for c in chunks):
+        return column
+    return pc.dictionary_encode(column.cast(first.type).combine_chunks())
 
 
 def cell(table: pa.Table, name: str, row: int) -> Any:

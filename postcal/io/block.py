@@ -30,7 +30,7 @@ from ..core.block import (
 )
 from ..core.block import MAX_LISTED as _MAX_LISTED
 from ..core.block import lines_of as _lines_of
-from ..core.table import as_arrow, cell, codes, numbers, to_numpy
+from ..core.table import as_arrow, cell, codes, encoded, numbers, to_numpy
 from ..errors import InputError
 from .tables import fail_rows, fold_header
 from .text import (
@@ -369,7 +369,12 @@ def read_block(src: str | os.PathLike[str] | IO[str]) -> Block:
     """
     handle, source = open_text(src)
     table, row_line = _read_table(handle, source)
-    return block_from_table(table, source, row_line)
+    block = block_from_table(table, source, row_line)
+    # the parsed string columns, now kept dictionary-encoded in the block, go back to the
+    # system (arrow's pool keeps freed memory: 0.4 GB at 8 M rows)
+    del table
+    pa.default_memory_pool().release_unused()
+    return block
 
 
 def block_from_table(table: Any, source: str = "<table>",
@@ -380,6 +385,9 @@ def block_from_table(table: Any, source: str = "<table>",
     ``row_line``: the physical file line of every row, if not row + 2 (blank lines).
     """
     table = as_arrow(table, ("strip", "model", "point", "kind"))
+    for c in ("strip", "model", "point", "kind"):  # the id columns kept dictionary-encoded
+        if c in table.column_names:
+            table = table.set_column(table.column_names.index(c), c, encoded(table.column(c)))
     xyz = np.empty((table.num_rows, 3))
     for i, c in enumerate("xyz"):
         column = table.column(c)

@@ -79,6 +79,9 @@ def _needs_quotes(arrow: Any) -> bool:
     special = np.zeros(256, dtype=bool)
     special[[ord(","), ord('"'), ord("\r"), ord("\n")]] = True
     for col in arrow.columns:
+        if pa.types.is_dictionary(col.type):  # its values: the dictionaries, each once
+            seen = {c.dictionary.buffers()[-1].address: c.dictionary for c in col.chunks}
+            col = pa.chunked_array(list(seen.values()), type=col.type.value_type)
         if not (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)):
             continue
         # the bytes of the text first (a byte table lookup); only where one of the four is

@@ -187,8 +187,11 @@ def figure_data(block: Block, result: SolveResult) -> dict[str, Any]:
     j = junctions(block, geom, pairs)
     Ra = geom.R[j.model_a]
 
-    def quantities(V: np.ndarray) -> dict[str, list[float]]:
-        top, mid, bot = (np.einsum("nji,nj->ni", Ra, V[k]) for k in (j.top, j.middle, j.bottom))
+    def quantities(V: np.ndarray, minus: np.ndarray | None = None) -> dict[str, list[float]]:
+        """The junction quantities of the discrepancies V (of V - ``minus``: only the rows
+        of the junctions formed)."""
+        top, mid, bot = (np.einsum("nji,nj->ni", Ra, V[k] if minus is None else V[k] - minus[k])
+                         for k in (j.top, j.middle, j.bottom))
         vals = {"DZ3-DZ1": bot[:, 2] - top[:, 2], "DX1-DX3": top[:, 0] - bot[:, 0],
                 "DY3-DY1": bot[:, 1] - top[:, 1], "DY2": mid[:, 1]}
         return {k: np.round(v, 5) for k, v in vals.items()}  # arrays: binned in the report
@@ -206,7 +209,7 @@ def figure_data(block: Block, result: SolveResult) -> dict[str, Any]:
         "junctions": {"strip": block.strip_ids.astype(str)[j.strip],
                       "model": block.model_ids[j.model_a].astype(str),
                       "before": quantities(D), "after": quantities(after),
-                      "predicted": quantities(D - after), "unit": "m"},
+                      "predicted": quantities(D, after), "unit": "m"},
         "pairs": {"x": np.round(pos[:, 0], 2).tolist(), "y": np.round(pos[:, 1], 2).tolist(),
                   "strip": block.strip_ids.astype(str)[block.model_strip[m[pairs.row_a[sample]]]].tolist(),
                   "before": np.round(D[sample], 5).tolist(), "after": np.round(after[sample], 5).tolist(),

@@ -54,3 +54,47 @@ def test_group_median_is_pandas_groupby_median():
     want = pd.Series(values).groupby(groups).median().reindex(range(305)).to_numpy()
     np.testing.assert_array_equal(got, want)
     assert np.isnan(got[300:]).all()
+
+
+def test_outside_model_by_chunks_of_models_is_the_whole_computation(monkeypatch):
+    """The outside-model test over chunks of whole models (rows in any order) flags the rows
+    that pandas' groupby medians of the whole block flag (a row put 3 km off its model)."""
+    import io
+    import warnings
+    from pathlib import Path
+
+    import postcal
+    from postcal.core import correction
+    from postcal.core.block import KIND_PC
+
+    path = Path(__file__).resolve().parents[2] / "samples" / "block" / "block.csv"
+    frame = pd.read_csv(path, dtype=str, keep_default_na=False)
+    last = frame.index[(frame["model"] != frame["model"].shift(-1)).to_numpy()]
+    frame = pd.concat([frame.drop(last), frame.loc[last]])  # each model's last row at the end
+    tie = np.flatnonzero((frame["kind"] == "tie").to_numpy())
+    frame.iloc[tie[5], frame.columns.get_loc("x")] = str(float(frame.iloc[tie[5]]["x"]) + 3000.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        block = postcal.read_block(io.StringIO(frame.to_csv(index=False)))
+    assert (np.diff(block.row_model[block.kind != KIND_PC]) < 0).any()  # rows out of model order
+    monkeypatch.setattr(correction, "CHUNK_ROWS", 7)
+    got = correction.outside_model(block)
+    xyz = block.xyz
+    left, right = xyz[block.left_pc_row], xyz[block.right_pc_row]
+    base = right[:, :2] - left[:, :2]
+    length = np.hypot(base[:, 0], base[:, 1])
+    u = base / length[:, None]
+    rows = np.flatnonzero(block.kind != KIND_PC)
+    m = block.row_model[rows]
+    d = xyz[rows, :2] - left[m, :2]
+    s = (d * u[m]).sum(axis=1) / length[m]
+    t = (d[:, 0] * -u[m, 1] + d[:, 1] * u[m, 0]) / length[m]
+    half = 2.0 * float(pd.Series(np.abs(t)).groupby(m).median().median())
+    ground = pd.Series(xyz[rows, 2]).groupby(m).median().reindex(range(block.n_models)).to_numpy()
+    height = np.abs((left[:, 2] + right[:, 2]) / 2 - ground)
+    far = ((s < -0.5) | (s > 1.5) | (np.abs(t) > half + 0.5)
+           | (np.abs(xyz[rows, 2] - ground[m]) > np.maximum(height[m], 1.0)))
+    want = np.zeros(block.kind.size, dtype=bool)
+    want[rows] = far
+    assert want.sum() >= 1
+    np.testing.assert_array_equal(got, want)
