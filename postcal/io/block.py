@@ -30,7 +30,7 @@ from ..core.block import (
 )
 from ..core.block import MAX_LISTED as _MAX_LISTED
 from ..core.block import lines_of as _lines_of
-from ..core.table import as_arrow, cell, codes, encoded, numbers, to_numpy
+from ..core.table import as_arrow, cell, codes, encoded, from_numpy, numbers, to_numpy
 from ..errors import InputError
 from .tables import fail_rows, fold_header
 from .text import (
@@ -388,11 +388,16 @@ def block_from_table(table: Any, source: str = "<table>",
     for c in ("strip", "model", "point", "kind"):  # the id columns kept dictionary-encoded
         if c in table.column_names:
             table = table.set_column(table.column_names.index(c), c, encoded(table.column(c)))
-    xyz = np.empty((table.num_rows, 3))
+    # x, y, z column by column into one array (n, 3) in column order, and the table's float
+    # columns made views of it: the coordinates once in memory (183 MB at 8 M rows), the same
+    # values in the table as read
+    xyz = np.empty((3, table.num_rows)).T
     for i, c in enumerate("xyz"):
         column = table.column(c)
-        to_numpy(column if pa.types.is_float64(column.type) else column.cast(pa.float64()),
-                 out=xyz[:, i])
+        plain = pa.types.is_float64(column.type) and column.null_count == 0
+        to_numpy(column if plain else column.cast(pa.float64()), out=xyz[:, i])
+        if plain:
+            table = table.set_column(table.column_names.index(c), c, from_numpy(xyz[:, i]))
     ids = _id_codes(table, source, row_line)
     kind = _validate_values(table, xyz, source, row_line)
     _check_corrections(table, source, row_line)

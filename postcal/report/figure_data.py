@@ -207,7 +207,6 @@ def figure_data(block: Block, result: SolveResult) -> dict[str, Any]:
                      "focal_length": geom.focal_length, "x_node": geom.x_node,
                      "y_nodes": geom.y_nodes.tolist(), "unit": "m, mm"},
         "junctions": {"strip": block.strip_ids.astype(str)[j.strip],
-                      "model": block.model_ids[j.model_a].astype(str),
                       "before": quantities(D), "after": quantities(after),
                       "predicted": quantities(D, after), "unit": "m"},
         "pairs": {"x": np.round(pos[:, 0], 2).tolist(), "y": np.round(pos[:, 1], 2).tolist(),
