@@ -20,10 +20,9 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
-from typing import IO, Any
-
-import pandas as pd
+from typing import IO, TYPE_CHECKING, Any
 
 from ..config import Config
 from ..core.block import FOCAL_LENGTH_COLUMN, KINDS, Block, Control
@@ -39,6 +38,10 @@ from ..report.figures import write_report
 from ..report.text import render_text
 from ..results.adjust_result import AdjustResult
 from ..results.solve_result import SolveResult
+
+if TYPE_CHECKING:  # the tables' types: the direct path imports no pandas (0.5 s of a run)
+    import pandas as pd
+    import pyarrow as pa
 
 PathLike = str | os.PathLike[str]
 Source = PathLike | IO[str]
@@ -63,17 +66,29 @@ class Corrected:
 
     block: Block
     result: SolveResult
-    corrected: pd.DataFrame  # the input rows corrected (block.csv schema plus dx, dy, dz, flag)
+    corrected: pa.Table  # the input rows corrected (block.csv schema plus dx, dy, dz, flag)
     uncorrected: dict[str, int]  # rows written uncorrected, by reason
     # how the report and the summary name settings (None: the library's words; the command
     # line gives its flags)
     words: Mapping[str, str] | None = None
 
+    @cached_property
+    def _document(self) -> dict[str, Any]:
+        """The report with its figure data, made once for report.json and the summary (1 s at
+        1,000,000 models)."""
+        return self.result.to_dict(report_figures(self.block, self.result), self.words)
+
     def report(self, figures: bool = True) -> dict[str, Any]:
         """The JSON report (report.json), with the figure data computed from the result
-        (``figures`` False: ``figures`` null, what a summary reads)."""
-        data = report_figures(self.block, self.result) if figures else None
-        return dict(self.result.to_dict(data, self.words), uncorrected_rows=self.uncorrected)
+        (``figures`` False: ``figures`` null, what a summary reads; the report made for
+        report.json, where it was, without its figure data)."""
+        if figures:
+            doc = self._document
+        elif "_document" in self.__dict__:
+            doc = dict(self._document, figures=None)
+        else:
+            doc = self.result.to_dict(None, self.words)
+        return dict(doc, uncorrected_rows=self.uncorrected)
 
     def summary(self, full: bool | None = None, corrected_file: str | None = None) -> str:
         """The printed summary, with the rows left uncorrected (``corrected_file``: the file that
@@ -124,12 +139,14 @@ def run(block: Source | Block, cfg: Config, method: str = "rigorous",
         result = fit_solve.solve(data, cfg, method=method, control=ctrl,
                                  **({"unconverged": True} if unconverged else {}))
     corrected = corrected_table(data, result.corrections, result.blunders)
-    return Corrected(data, result, corrected, flag_counts(corrected[FLAG_COLUMN].to_numpy()),
+    return Corrected(data, result, corrected, flag_counts(corrected.column(FLAG_COLUMN)),
                      words)
 
 
 def points_table(block: Block, result: AdjustResult) -> pd.DataFrame:
     """The adjusted points (point, kind, models, x, y, z)."""
+    import pandas as pd  # the rigorous method's output only
+
     kind = pd.Series(block.kind).groupby(block.row_point).max().to_numpy()
     table: pd.DataFrame = pd.DataFrame({"point": result.point_ids, "kind": [KINDS[k] for k in kind],
                                         "models": result.n_models, "x": result.points[:, 0],

@@ -21,15 +21,24 @@ from ..stats.components import estimate_components as pair_components
 from ..stats.components import records as component_records
 from ..stats.distributions import snooping_critical_value
 from ..stats.estimability import stacked_select_auto
-from ..stats.normals import Normals, Pieces, normals, stacked_solve_normals
-from ..stats.snooping import Snooping, first_test, reliability, robust_weights, snoop
+from ..stats.normals import PIECE_PAIRS, Normals, Pieces, normals, stacked_solve_normals
+from ..stats.snooping import (
+    Snooping,
+    first_test,
+    reliability,
+    robust_weights,
+    snoop,
+    stacked_snoop,
+)
 from ..stats.whitening import pair_whitening, whiten_pairs
 from .fitter import Findings, Fit, Rows
 from .selection import Setup, choose
-from .stacked import AxisNormals, axis_normals
+from .stacked import AxisNormals, Take, axis_normals, batches, windows
 from .statistics import truncation, variance_estimated
 
 __all__ = ["Direct"]
+
+WINDOW_PAIRS = 8 * PIECE_PAIRS  # pairs of strips whose rows are made at once (a design not kept)
 
 
 class Direct:
@@ -47,6 +56,9 @@ class Direct:
         # components (what the congruency tests reweight with one pooled set)
         self.split: dict[str, tuple[Normals, Normals, Components]] = {}
         self._pool = np.zeros((2, 2))  # sum of s_sc^2 r_sc and of r_sc over the strips in split
+        # while the strips are solved together, their terms of the sums by strip (added in
+        # strip order after, whatever order the windows and snooping rounds made them in)
+        self._terms: dict[str, np.ndarray] | None = None
         # with image noise: per strip the kept pairs and their components; sum of s_k r_k s_k
         # and of s_k r_k (the redundancy each component takes) over those strips
         self.split_image: dict[str, tuple[np.ndarray, Components]] = {}
@@ -75,7 +87,24 @@ class Direct:
         groups = [np.arange(b[s], b[s + 1]) for s in range(S)]
         labels = [str(sid) for sid in self.blk.strip_ids]
         hints: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
-        done = self._stacked(groups, labels, False, None, hints)
+        done: dict[int, Fit] = {}
+        self._terms = {}
+        kept = self.rows.Aw is not None
+        for part, start, stop in windows(groups, None if kept else WINDOW_PAIRS):
+            take = self.rows.window(start, stop)  # the rows of these strips, made once
+            found: dict[int, tuple[Parameterisation, np.ndarray | None]] = {}
+            got = self._stacked([groups[s] for s in part], [labels[s] for s in part], False,
+                                None, found, take)
+            done.update({part[j]: fit for j, fit in got.items()})
+            mine = {part[j]: hint for j, hint in found.items()}
+            hints.update(mine)
+            # the strips whose first test rejected a pair: their snooping batched too
+            done.update(self._resnooped([s for s, (_, s2) in mine.items() if s2 is not None],
+                                        groups, labels, hints, take))
+        terms, self._terms = self._terms, None
+        for label in labels:  # the sums in strip order: the same for any windows
+            if label in terms:
+                self._pool += terms[label]
         fits = [done[s] if s in done else self._snooped(groups[s], labels[s], False,
                                                         hints.get(s))
                 for s in range(S)]
@@ -146,8 +175,8 @@ class Direct:
 
     def _stacked(self, groups: list[np.ndarray], labels: list[str], record: bool,
                  start: np.ndarray | None,
-                 hints: dict[int, tuple[Parameterisation, np.ndarray | None]] | None = None
-                 ) -> dict[int, Fit]:
+                 hints: dict[int, tuple[Parameterisation, np.ndarray | None]] | None = None,
+                 take: Take | None = None) -> dict[int, Fit]:
         """:meth:`_snooped` of the tie pairs of many ``groups`` (all kept) at once.
 
         The per-axis normal equations of every group are accumulated in one pass over the
@@ -162,10 +191,12 @@ class Direct:
         :meth:`_snooped` (which re-estimates and re-tests only after a rejection).  The others
         are not in the result (and not recorded): :meth:`_snooped` solves them, from their
         parameter set and factors put in ``hints``.  ``start``: starting factors (2,) of the
-        components (None: 1)."""
+        components (None: 1); ``take``: the rows of a piece of pairs (default
+        :meth:`~postcal.fit.fitter.Rows.take`)."""
         rows, est = self.rows, self.cfg.estimation
         f, tol = self.f, est.rank_tolerance
-        ax = axis_normals(rows.Aw, rows.lw, Pieces.of(groups))
+        take = rows.take if take is None else take
+        ax = axis_normals(take, rows.K, Pieces.of(groups))
         N1 = ax.N.sum(axis=1)
         params = self._choose_stacked(N1, ax)
         estimated = variance_estimated(self.cfg)
@@ -208,7 +239,7 @@ class Direct:
                 sigma0 = np.sqrt(np.maximum(vv.sum(axis=1), 0.0) / np.where(dof > 0, dof, 1))
             axis = [0, 0, 1]
             worst, redundancy = first_test(
-                rows.Aw, rows.lw, Pieces.of([groups[g] for g in m]), x, sol.base_root(), s2[:, axis],
+                take, Pieces.of([groups[g] for g in m]), x, sol.base_root(), s2[:, axis],
                 post[:, axis], ~self.tested, np.full(m.size, record))
             ok = ~flat & (dof > 0) & ((worst <= k) | (sigma0 == 0))
             if hints is not None:
@@ -239,10 +270,71 @@ class Direct:
                     self.split[label] = (Normals(Nc[j, 0], nc[j, 0], float(lc[j, 0]), 2 * n_obs // 3),
                                          Normals(Nc[j, 1], nc[j, 1], float(lc[j, 1]), n_obs // 3),
                                          vc)
-                    self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])
+                    self._add_pool(label, vc)
                 neq = Normals(Nw[j], nw[j], float(lw_[j]), n_obs, N_rank=first.N)
                 out[g] = Fit(neq, n_obs, idx, prm, axes)
         return out
+
+    def _resnooped(self, which: list[int], groups: list[np.ndarray], labels: list[str],
+                   hints: dict[int, tuple[Parameterisation, np.ndarray | None]],
+                   take: Take) -> dict[int, Fit]:
+        """:meth:`_snooped` of the groups ``which`` (whose first test in :meth:`_stacked`
+        rejected a pair; ``hints``: their parameter set and components), batched: the whole
+        data snooping of many groups at once (:func:`~postcal.stats.snooping.stacked_snoop`),
+        in padded batches of about :data:`~postcal.stats.normals.PIECE_PAIRS` pairs of groups
+        of one parameter set.  The fits carry their per-axis normals and parameter set (chosen
+        from the kept pairs, as :func:`~postcal.fit.solve._estimate` would), so that they are
+        solved together too.  A noise-free group is left to :meth:`_snooped`."""
+        est = self.cfg.estimation
+        by: dict[tuple[str, ...], list[int]] = {}
+        for s in which:
+            by.setdefault(hints[s][0].names, []).append(s)
+        out: dict[int, Fit] = {}
+        for members in by.values():
+            prm = hints[members[0]][0]
+            for batch in batches([groups[s].size for s in members]):
+                sel = [members[b] for b in batch]
+                index = np.full((len(sel), max(groups[s].size for s in sel)), -1, dtype=np.intp)
+                for j, s in enumerate(sel):
+                    index[j, :groups[s].size] = groups[s]
+                A, L, mask = take(index)
+                eligible = mask & ~self.tested[np.where(mask, index, 0)]
+                start = np.stack([np.asarray(hints[s][1], dtype=float) for s in sel])
+                found = stacked_snoop(A, L, mask, eligible, prm, self.f, est.rank_tolerance,
+                                      est.snooping_alpha, start)
+                for j, s in enumerate(sel):
+                    res = found[j]
+                    if res is None:
+                        continue  # noise-free: group by group
+                    size = groups[s].size
+                    res = replace(res, keep=res.keep[:size], redundancy=res.redundancy[:3 * size])
+                    self._record(res, groups[s], labels[s], False)
+                    assert res.components is not None
+                    out[s] = self._kept_fit(groups[s][res.keep], labels[s], A[j, :size][res.keep],
+                                            L[j, :size][res.keep], res.components)
+        if out:  # the parameter sets of the kept pairs' normals, chosen together
+            keys = list(out)
+            stack = np.stack([out[s].normals.rank_matrix for s in keys])
+            for s, prm in zip(keys, self._choose_many(stack, out[keys[0]].normals)):
+                out[s] = replace(out[s], param=prm)
+        return out
+
+    def _kept_fit(self, pairs: np.ndarray, label: str, A: np.ndarray, L: np.ndarray,
+                  vc: Components) -> Fit:
+        """:meth:`_weighted` of the kept ``pairs`` of a strip (their a priori whitened rows
+        A (g, 3, K), L (g, 3)), with the per-axis normals of the rows for the batched solve."""
+        K = A.shape[2]
+        fit = self._weighted(A.reshape(-1, K), L.reshape(-1), np.ones(pairs.size, dtype=bool),
+                             pairs, label, vc)
+        At = A.transpose(1, 2, 0)  # (3, K, g)
+        axes = (At @ A.transpose(1, 0, 2), (At @ L.T[..., None])[..., 0], (L * L).sum(axis=0))
+        return replace(fit, axes=axes)
+
+    def _choose_many(self, N: np.ndarray, sample: Normals) -> list[Parameterisation]:
+        """:func:`~postcal.fit.selection.choose` of a priori normal matrices N (S, K, K)."""
+        if self.cfg.estimation.params == "auto":
+            return stacked_select_auto(N, self.setup.rows, self.f, self.setup.tolerance)
+        return [choose(sample, self.setup)] * N.shape[0]
 
     def _choose_stacked(self, N: np.ndarray, ax: AxisNormals) -> list[Parameterisation]:
         """:func:`~postcal.fit.selection.choose` of the normal matrices N (S, K, K) (the
@@ -262,8 +354,7 @@ class Direct:
         chosen where the snooping rejected nothing (it is still the choice for these normals).
         ``hint``: the parameter set already chosen for these pairs and the variance factors to
         start from (what :meth:`_stacked` found before its first test rejected a pair)."""
-        obs = (3 * idx[:, None] + np.arange(3)).ravel()
-        Aw, lw = self.rows.Aw[obs], self.rows.lw[obs]
+        Aw, lw = self.rows.design(idx)
         keep = ~self.rejected[idx]
         first = normals(Aw[np.repeat(keep, 3)], lw[np.repeat(keep, 3)])
         est = self.cfg.estimation
@@ -392,8 +483,7 @@ class Direct:
         for s, lab in labels.items():
             if lab in self.split_image:
                 pairs = self.split_image[lab][0]
-                obs = (3 * pairs[:, None] + np.arange(3)).ravel()
-                Ak, lk = self.rows.Aw[obs], self.rows.lw[obs]
+                Ak, lk = self.rows.design(pairs)
                 F, _ = pair_whitening(noise.components(pairs), s2)
                 A, l = whiten_pairs(F, Ak, lk)
                 out[s] = replace(normals(A, l), N_rank=Ak.T @ Ak)
@@ -431,7 +521,7 @@ class Direct:
         z = np.tile([False, False, True], lw.size // 3)
         if label != "block":
             self.split[label] = (normals(Aw[~z], lw[~z]), normals(Aw[z], lw[z]), vc)
-            self._pool += np.array([vc.variance * vc.redundancy, vc.redundancy])  # running sums
+            self._add_pool(label, vc)  # running sums
         w = np.tile(self._factor(vc), lw.size // 3)
         neq = replace(normals(Aw * w[:, None], lw * w), N_rank=Aw.T @ Aw)
         return Fit(neq, neq.n_obs, idx[keep])
@@ -474,6 +564,15 @@ class Direct:
                        (float(res[0]), float(res[1]), float(res[2])), float(w),
                        (float(red[0]), float(red[1]), float(red[2])), label)
 
+    def _add_pool(self, label: str, vc: Components) -> None:
+        """Strip ``label``'s terms of the pooled sums (kept for strip order while the strips
+        are solved together)."""
+        term = np.array([vc.variance * vc.redundancy, vc.redundancy])
+        if self._terms is None:
+            self._pool += term
+        else:
+            self._terms[label] = term
+
     def _start(self) -> np.ndarray | None:
         """Starting variance factors: pooled from the strips done so far (only the iterations
         needed depend on the start, not the converged components)."""
@@ -485,3 +584,4 @@ class Direct:
             return None
         pooled: np.ndarray = self._pool[0] / np.maximum(self._pool[1], 1e-300)
         return pooled
+

@@ -21,7 +21,7 @@ import numpy as np
 from ..adjustment.geometry_checks import check_models
 from ..config import Config, require_focal_length
 from ..core.block import KIND_CONTROL, Block, Control
-from ..core.correction import corrected_table, corrections
+from ..core.correction import corrected_table, corrections, corrections_of
 from ..core.design import TiePairs
 from ..core.geometry import (
     Geometry,
@@ -82,8 +82,8 @@ def solution_of(label: str, fit: Fit, rows: Rows, setup: Setup, strips: tuple[st
     omega = residual_ss(neq, est)
     sigma0 = float(np.sqrt(omega / dof)) if dof > 0 else None
     table = with_leakage(parameter_table(est, sigma0, cfg, dof), est, neq.N, cfg)
-    obs = (3 * sel[:, None] + np.arange(3)).ravel()
-    vw = (rows.lw[obs] - rows.Aw[obs] @ est.base_values).reshape(-1, 3)
+    A, l = rows.design(sel)
+    vw = (l - A @ est.base_values).reshape(-1, 3)
     estimated = variance_estimated(cfg) or rows.image_estimated
     return Solution(label, est, table, sigma0, dof, n_obs, n_pairs, _rms(D),
                     _rms(rows.unwhiten(sel, vw)), strips,
@@ -102,12 +102,13 @@ class _Solutions:
 
 
 def _make_fitter(method: str, block: Block, control: Control | None, geom: Geometry,
-                 J: np.ndarray, rows: Rows, pairs: TiePairs, setup: Setup,
+                 J: np.ndarray | None, rows: Rows, pairs: TiePairs, setup: Setup,
                  unconverged: bool = False) -> Fitter:
     if method == "direct":
         return Direct(rows, pairs, block, setup)
     from .rigorous import Rigorous  # the adjustment is imported only where it runs
 
+    assert J is not None  # tie_rows makes it for the rigorous method
     return Rigorous(block, control, setup.config, J, geom, rows, pairs, unconverged)
 
 
@@ -170,7 +171,7 @@ def solve(block: Block, config: Config, method: str = "rigorous",
             else None
         if method == "rigorous":
             check_models(block, controlled=held, few=False)
-        rows, J, pairs = tie_rows(block, geom, config)
+        rows, J, pairs = tie_rows(block, geom, config, jacobian=method == "rigorous")
         if method == "rigorous":
             check_models(block, controlled=held)
         fitter = _make_fitter(method, block, control, geom, J, rows, pairs, setup, unconverged)
@@ -178,7 +179,8 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         sols = _strips_then_block(fitter, block, rows, setup, truncation(config, method))
         if sols.block.estimate is not None:
             u_model = _correction_parameters(block, sols.block, sols.strips, config)
-            corr = corrections(J, u_model, block)
+            corr = (corrections(J, u_model, block) if J is not None
+                    else corrections_of(geom, block, config.model.y_convention, u_model))
             after = fitter.readjust(replace(block, xyz=block.xyz + corr))
     if sols.block.estimate is None:
         raise ComputationError(f"{block.source}: {sols.block.message} block-wide "

@@ -23,12 +23,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..results.solution import Solution
-from ..stats.normals import Normals, Pieces, gather, stacked_solve_normals
+from ..stats.normals import PIECE_PAIRS, Normals, Pieces, stacked_solve_normals
 from .fitter import Fit, Rows
 from .selection import Setup, parameter_table, parameter_tables, with_leakage
-from .statistics import global_test, variance_estimated
+from .statistics import global_tests, variance_estimated
 
-__all__ = ["AxisNormals", "axis_normals", "stacked_solutions"]
+__all__ = ["AxisNormals", "Take", "axis_normals", "batches", "stacked_solutions", "windows"]
+
+Take = Callable[[np.ndarray], tuple[np.ndarray, ...]]  # the rows of a padded piece of pairs
 
 @dataclass(frozen=True)
 class AxisNormals:
@@ -56,18 +58,16 @@ class AxisNormals:
         return N, n, lPl, count
 
 
-def axis_normals(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces) -> AxisNormals:
-    """One pass over the rows: the per-axis normal equations of every group."""
-    K = Aw.shape[1]
-    p = lw.size // 3
-    Aw3, lw3 = Aw.reshape(p, 3, K), lw.reshape(p, 3)
+def axis_normals(take: Take, K: int, pieces: Pieces) -> AxisNormals:
+    """One pass over the rows: the per-axis normal equations of every group (``take``: the
+    rows of a piece, :meth:`postcal.fit.fitter.Rows.take`)."""
     S = pieces.n_groups
     N = np.zeros((S, 3, K, K))
     n = np.zeros((S, 3, K))
     lPl = np.zeros((S, 3))
     count = np.zeros(S, dtype=np.int64)
     for groups, index in pieces.pieces:
-        A, L, mask = gather(Aw3, lw3, index)
+        A, L, mask = take(index)
         At = A.transpose(0, 2, 3, 1)  # (c, 3, K, m)
         N[groups] += At @ A.transpose(0, 2, 1, 3)
         n[groups] += (At @ L.transpose(0, 2, 1)[..., None])[..., 0]
@@ -76,6 +76,54 @@ def axis_normals(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces) -> AxisNormals:
     return AxisNormals(N, n, lPl, count)
 
 
+
+
+def windows(groups: list[np.ndarray], size: int | None) -> list[tuple[list[int], int, int]]:
+    """The groups (each a contiguous range of pairs, in order) in windows of consecutive pairs:
+    their positions, first pair and last pair + 1.  ``size`` None: one window of all; else runs
+    of whole groups of about ``size`` pairs along the pieces of :class:`Pieces` (so that the
+    pieces of each window are those of all the groups: the same sums)."""
+    if not groups:
+        return []
+    sizes = [g.size for g in groups]
+    first = [int(g[0]) if g.size else -1 for g in groups]
+    parts: list[list[int]] = []
+    if size is None:
+        parts = [list(range(len(groups)))]
+    else:
+        part: list[int] = []
+        count = 0
+        for members, _ in Pieces.of(groups).pieces:
+            new = [int(g) for g in members if not part or int(g) > part[-1]]
+            if part and new and count >= size:
+                parts.append(part)
+                part, count = [], 0
+            part += new
+            count += sum(sizes[g] for g in new)
+        parts.append(part)
+    out = []
+    for part in parts:
+        starts = [first[g] for g in part if sizes[g]]
+        ends = [first[g] + sizes[g] for g in part if sizes[g]]
+        out.append((part, min(starts) if starts else 0, max(ends) if ends else 0))
+    return out
+
+
+def batches(sizes: list[int]) -> list[list[int]]:
+    """Consecutive groups (their positions) padded to the largest of a batch, each batch of at
+    most :data:`~postcal.stats.normals.PIECE_PAIRS` padded pairs (or one group)."""
+    out: list[list[int]] = []
+    batch: list[int] = []
+    width = 0
+    for i, size in enumerate(sizes):
+        if batch and (len(batch) + 1) * max(width, size) > PIECE_PAIRS:
+            out.append(batch)
+            batch, width = [], 0
+        batch.append(i)
+        width = max(width, size)
+    if batch:
+        out.append(batch)
+    return out
 
 
 def stacked_solutions(labels: list[str], fits: list[Fit], strips: list[tuple[str, ...]],
@@ -128,6 +176,7 @@ def stacked_solutions(labels: list[str], fits: list[Fit], strips: list[tuple[str
         D2 = rows.D[sel] ** 2
         before = np.sqrt(np.column_stack([np.bincount(which, D2[:, a], len(group))
                                           for a in range(3)]) / pairs[:, None]).tolist()
+        tests = global_tests(omega, dof, cfg.estimation.alpha, estimated, truncation)
         for j, i in enumerate(members):
             fit = group[j]
             est = sol.estimate(j)
@@ -140,6 +189,5 @@ def stacked_solutions(labels: list[str], fits: list[Fit], strips: list[tuple[str
                                      fit.normals.N, cfg)
             out[i] = Solution(labels[i], est, table, sigma0[j], int(dof[j]), fit.n_obs,
                               fit.pairs.size, tuple(before[j]), tuple(after[j]), strips[i],
-                              global_test=global_test(float(omega[j]), int(dof[j]),
-                                                      cfg.estimation.alpha, estimated, truncation))
+                              global_test=tests[j])
     return [s for s in out if s is not None]

@@ -11,10 +11,10 @@ from collections.abc import Iterator
 from typing import IO, Any
 
 import numpy as np
-import pandas as pd
 import yaml
 
 from ..core.block import listing
+from ..core.table import from_numpy, to_numpy
 from .atomic import atomic_write
 
 __all__ = ["CSV_DIGITS", "write_csv", "write_json", "write_yaml"]
@@ -26,8 +26,9 @@ def write_yaml(path: str | os.PathLike[str], data: Any) -> None:
     atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
 
 
-def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:
-    """Write a table as CSV (pyarrow's writer: about 6x faster than DataFrame.to_csv).
+def write_csv(path: str | os.PathLike[str], table: Any) -> None:
+    """Write a table (a pyarrow Table, or a pandas DataFrame) as CSV (pyarrow's writer: about
+    6x faster than DataFrame.to_csv).
 
     Values are written unquoted, as a person would type them; only if some text value holds a
     comma, quote or line break is every text value quoted (pyarrow knows no per-value choice).
@@ -42,9 +43,11 @@ def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:
 
     import pyarrow as pa
 
-    arrow = pa.Table.from_pandas(_rounded(table), preserve_index=False)
+    arrow = table if isinstance(table, pa.Table) else pa.Table.from_pandas(table,
+                                                                          preserve_index=False)
+    rounding = _rounding(arrow)
     line = io.StringIO()
-    csv.writer(line, lineterminator="\n").writerow(table.columns)
+    csv.writer(line, lineterminator="\n").writerow(arrow.column_names)
     header = line.getvalue().encode("utf-8")
 
     def write(handle: IO[bytes]) -> None:
@@ -53,7 +56,7 @@ def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:
         style = "needed" if _needs_quotes(arrow) else "none"
         try:
             handle.write(header)
-            for part in _csv_parts(arrow, style):
+            for part in _csv_parts(arrow, style, rounding):
                 handle.write(part)
         except pa.ArrowInvalid:
             if style == "needed" or not handle.seekable():
@@ -61,7 +64,7 @@ def write_csv(path: str | os.PathLike[str], table: pd.DataFrame) -> None:
             handle.seek(0)  # a value the scan let through: write it all again, quoted
             handle.truncate()
             handle.write(header)
-            for part in _csv_parts(arrow, "needed"):
+            for part in _csv_parts(arrow, "needed", rounding):
                 handle.write(part)
 
     atomic_write(path, write)
@@ -76,6 +79,9 @@ def _needs_quotes(arrow: Any) -> bool:
     special = np.zeros(256, dtype=bool)
     special[[ord(","), ord('"'), ord("\r"), ord("\n")]] = True
     for col in arrow.columns:
+        if pa.types.is_dictionary(col.type):  # its values: the dictionaries, each once
+            seen = {c.dictionary.buffers()[-1].address: c.dictionary for c in col.chunks}
+            col = pa.chunked_array(list(seen.values()), type=col.type.value_type)
         if not (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)):
             continue
         # the bytes of the text first (a byte table lookup); only where one of the four is
@@ -92,24 +98,47 @@ def _needs_quotes(arrow: Any) -> bool:
 CSV_DIGITS = 14  # significant digits of a float column's largest magnitude in CSV outputs
 
 
-def _rounded(table: pd.DataFrame) -> pd.DataFrame:
-    """Float columns rounded to :data:`CSV_DIGITS` digits of their largest magnitude."""
-    floats = [c for c in table.columns if pd.api.types.is_float_dtype(table[c].dtype)]
-    if not floats:
-        return table
-    out = table.copy(deep=False)
-    for c in floats:
-        v = table[c].to_numpy()
-        finite = np.abs(v[np.isfinite(v)])
-        top = float(finite.max()) if finite.size else 0.0
+def _rounding(table: Any) -> dict[int, int | None]:
+    """The decimals each float column (by position) is rounded to: :data:`CSV_DIGITS` digits of
+    its largest finite magnitude (None: not rounded, a column of zeros or none finite, where only
+    a NaN is written as an empty cell, as pandas writes it); columns that need nothing left out.
+    One pass over each column's buffers, no copy of it."""
+    import pyarrow as pa
+
+    out: dict[int, int | None] = {}
+    for i, field in enumerate(table.schema):
+        if not pa.types.is_floating(field.type):
+            continue
+        top, finite = 0.0, True
+        for chunk in table.column(i).chunks:
+            v = to_numpy(chunk)
+            ok = np.isfinite(v)
+            finite &= bool(ok.all())
+            if v.size:
+                top = max(top, float(np.maximum.reduce(v, where=ok, initial=-np.inf)),
+                          -float(np.minimum.reduce(v, where=ok, initial=np.inf)))
         if top > 0:
-            out[c] = np.round(v, int(np.clip(CSV_DIGITS - np.ceil(np.log10(top)), 0, 300)))
+            out[i] = int(np.clip(CSV_DIGITS - np.ceil(np.log10(top)), 0, 300))
+        elif not finite:
+            out[i] = None
     return out
 
 
-def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> Iterator[bytes]:
-    """CSV bytes (no header) of consecutive row slices, formatted in parallel (at most a few
-    slices ahead of the one written), in order."""
+def _rounded(table: Any, rounding: dict[int, int | None]) -> Any:
+    """The float columns of ``table`` (a slice of rows) rounded as :func:`_rounding` says; a NaN
+    made an empty cell."""
+    for i, digits in rounding.items():
+        v = to_numpy(table.column(i))
+        if digits is not None:
+            v = np.round(v, digits)
+        table = table.set_column(i, table.schema.field(i).name, from_numpy(v, np.isnan(v)))
+    return table
+
+
+def _csv_parts(arrow: Any, style: str, rounding: dict[int, int | None],
+               rows_per_part: int = 100_000) -> Iterator[bytes]:
+    """CSV bytes (no header) of consecutive row slices, each rounded (:func:`_rounded`) and
+    formatted in parallel (at most a few slices ahead of the one written), in order."""
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
@@ -119,7 +148,7 @@ def _csv_parts(arrow: Any, style: str, rows_per_part: int = 100_000) -> Iterator
 
     def one(start: int) -> bytes:
         sink = io.BytesIO()
-        pacsv.write_csv(arrow.slice(start, rows_per_part), sink, options)
+        pacsv.write_csv(_rounded(arrow.slice(start, rows_per_part), rounding), sink, options)
         return sink.getvalue()
 
     starts = list(range(0, max(arrow.num_rows, 1), rows_per_part))

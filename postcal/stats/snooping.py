@@ -7,11 +7,11 @@ detectable blunder and the reliability record of the tie pairs, and the robust a
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.special import ndtr
 
 from ..core.parameters import Parameterisation
 from ..results.records import Reliability
@@ -20,10 +20,12 @@ from .components import (
     component_sums,
     estimate_components,
     estimate_pair_components,
+    stacked_components,
 )
 from .distributions import baarda_delta0, snooping_critical_value
 from .multitest import sidak_level
-from .normals import Pieces, gather, hat_diagonal, normals, solve_normals
+from .normals import Pieces, hat_diagonal, normals, solve_normals, stacked_solve_normals
+from .special import normal_cdf
 from .whitening import pair_whitening, whiten_pairs
 
 #: non-centrality of Baarda's B method for alpha0 = 0.001 and power 0.80 (4.13)
@@ -168,6 +170,132 @@ def snoop(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol
             return Snooping(keep, tuple(rejected), k, r, sigma0, vc, rounds, pc)
 
 
+def stacked_snoop(A: np.ndarray, L: np.ndarray, mask: np.ndarray, eligible: np.ndarray,
+                  param: Parameterisation, f: float, tol: float, alpha0: float,
+                  start: np.ndarray) -> list[Snooping | None]:
+    """:func:`snoop` of c groups of tie pairs at once, with the variance components xy (DX, DY
+    rows) and z (DZ rows) estimated from ``start`` (c, 2): the same rounds (estimate the
+    components, solve, reject the largest |w| above k one pair at a time with the
+    Sherman-Morrison-Woodbury downdate, estimate again after rejections, until a round rejects
+    nothing), each step batched over the groups still at it.
+
+    ``A`` (c, m, 3, K) and ``L`` (c, m, 3) are the a priori whitened rows of each group's pairs
+    (padding zero, ``mask`` (c, m) False), ``eligible`` (c, m) the pairs that may be tested.  The
+    components come from each group's normal equations split by component
+    (:func:`~postcal.stats.components.stacked_components`, to the ``rtol`` 1e-5 of
+    :func:`~postcal.stats.components.estimate_components`), the solution from the weighted sums
+    (:func:`~postcal.stats.normals.stacked_solve_normals`): the numbers of :func:`snoop` up to
+    rounding.  A group whose residuals are at the rounding level (noise-free) is None: it is
+    for :func:`snoop` to decide.
+    """
+    c, m, _, K = A.shape
+    n = 3 * m
+    A2, L2 = A.reshape(c, n, K), L.reshape(c, n)
+    z = np.tile([False, False, True], m)  # the DZ rows (component z; the others xy)
+    sizes = mask.sum(axis=1)  # each group's pairs first, then its padding
+    k = snooping_critical_value(alpha0, 3)
+    keep = mask.copy()
+    test_rows = np.repeat(eligible & mask, 3, axis=1)
+    s2 = np.array(start, dtype=float, copy=True)
+    red_c = np.zeros((c, 2))
+    rejected: list[list[Any]] = [[] for _ in range(c)]
+    out: list[Snooping | None] = [None] * c
+    live = np.ones(c, dtype=bool)
+    rounds = 0
+    while live.any() and rounds < 20:
+        rounds += 1
+        g = np.flatnonzero(live)
+        rows = np.repeat(keep[g], 3, axis=1)
+        # each group's sums over its own rows: the numbers do not depend on the groups it is
+        # batched with (a batched product's would, by the padding)
+        Nc, nc, lc = np.zeros((g.size, 2, K, K)), np.zeros((g.size, 2, K)), np.zeros((g.size, 2))
+        for at, grp in enumerate(g.tolist()):
+            n_i = 3 * int(sizes[grp])
+            Ak = A2[grp, :n_i] * rows[at, :n_i, None]
+            Lk = L2[grp, :n_i] * rows[at, :n_i]
+            for c_, sel in enumerate((~z[:n_i], z[:n_i])):  # the rows of xy, of z
+                At, Lt = Ak[sel], Lk[sel]
+                Nc[at, c_], nc[at, c_], lc[at, c_] = At.T @ At, At.T @ Lt, Lt @ Lt
+        kept = keep[g].sum(axis=1).astype(float)
+        sc, flat = stacked_components(Nc, nc, lc, np.stack([2 * kept, kept], axis=1), param, f,
+                                      tol, s2[g], rtol=1e-5)
+        s2[g], red_c[g] = sc.variance, sc.redundancy
+        live[g[flat]] = False  # noise-free: for snoop (out stays None)
+        w = 1.0 / s2[g]
+        sol = stacked_solve_normals((Nc * w[:, :, None, None]).sum(axis=1),
+                                    (nc * w[:, :, None]).sum(axis=1), param, f, tol)
+        w_row = np.where(z[None, :], np.sqrt(w[:, 1:2]), np.sqrt(w[:, 0:1]))  # (a, n)
+        Aw = A2[g] * w_row[..., None]
+        x, Qb = sol.base_values, sol.base_cofactor
+        v, h = np.zeros(Aw.shape[:2]), np.zeros(Aw.shape[:2])
+        for j, i in enumerate(g.tolist()):  # each group's own rows (not its padding)
+            n_i = 3 * int(sizes[i])
+            v[j, :n_i] = L2[i, :n_i] * w_row[j, :n_i] - Aw[j, :n_i] @ x[j]
+            h[j, :n_i] = ((Aw[j, :n_i] @ Qb[j]) * Aw[j, :n_i]).sum(axis=1)
+        dof = rows.sum(axis=1) - sol.rank
+        for j in np.flatnonzero(~flat).tolist():
+            i = int(g[j])
+            before = len(rejected[i])
+            sigma0, dof_j = 0.0, int(dof[j])
+            n_i = 3 * int(sizes[i])  # the group's own rows (views: updated in place)
+            if dof_j > 0:
+                sigma0, dof_j = _reject_rows(Aw[j, :n_i], v[j, :n_i], h[j, :n_i], Qb[j],
+                                             w_row[j, :n_i], keep[i, :n_i // 3],
+                                             test_rows[i, :n_i], z[:n_i], k, dof_j, rejected[i])
+            if dof_j <= 0:  # no redundancy left: as snoop, without sigma0
+                rj = np.repeat(keep[i], 3)
+                out[i] = Snooping(keep[i].copy(), tuple(rejected[i]), k,
+                                  np.where(rj, 1.0 - h[j], 0.0), None,
+                                  Components(s2[i].copy(), red_c[i].copy()), rounds)
+                live[i] = False
+            elif len(rejected[i]) == before or rounds >= 20:
+                rj = np.repeat(keep[i], 3)
+                out[i] = Snooping(keep[i].copy(), tuple(rejected[i]), k,
+                                  np.where(rj, 1.0 - h[j], 0.0), sigma0,
+                                  Components(s2[i].copy(), red_c[i].copy()), rounds)
+                live[i] = False
+    return out
+
+
+def _reject_rows(A: np.ndarray, v: np.ndarray, h: np.ndarray, Qb: np.ndarray, w_row: np.ndarray,
+                 keep: np.ndarray, test_rows: np.ndarray, z: np.ndarray, k: float, dof: int,
+                 rejected: list[Any]) -> tuple[float, int]:
+    """The rejections of one round of :func:`snoop` on one group (its weighted rows ``A``,
+    residuals ``v``, hat diagonal ``h`` and base cofactor ``Qb``, updated in place, as
+    ``keep`` and ``rejected``): the largest |w| above k one pair at a time, each by the
+    Sherman-Morrison-Woodbury downdate.  Returns the last sigma0 and the dof left."""
+    comp = z.astype(int)
+    while True:
+        rows = np.repeat(keep, 3)
+        r = np.where(rows, 1.0 - h, 0.0)
+        vv, red = component_sums(np.where(rows, v, 0.0), r, comp, 2)
+        s2 = np.full(2, np.inf)
+        live = red > 1e-9
+        s2[live] = vv[live] / red[live]
+        sigma0 = float(np.sqrt(vv.sum() / dof))
+        testable = rows & (r > 0.05) & test_rows & np.isfinite(s2[comp]) & (s2[comp] > 0)
+        w = np.zeros_like(v)
+        w[testable] = v[testable] / np.sqrt(s2[comp[testable]] * r[testable])
+        worst = int(np.argmax(np.abs(w)))
+        if abs(w[worst]) <= k or sigma0 == 0:
+            return sigma0, dof
+        g = worst // 3
+        sl = slice(3 * g, 3 * g + 3)
+        rejected.append((g, float(abs(w[worst])), v[sl] / w_row[sl], r[sl].copy()))
+        keep[g] = False
+        ag = A[sl]
+        Qa = Qb @ ag.T  # (K, 3)
+        B = A @ Qa  # (n, 3)
+        Minv = np.linalg.inv(np.eye(3) - B[sl])  # 3 x 3
+        BM = B @ Minv
+        v += BM @ v[sl]
+        h += (BM * B).sum(axis=1)
+        Qb += (Qa @ Minv) @ Qa.T
+        dof -= 3
+        if dof <= 0:
+            return sigma0, dof
+
+
 def minimal_detectable_blunder(redundancy: np.ndarray, sd: np.ndarray, s0: float,
                                delta0: float = DELTA0) -> np.ndarray:
     """Baarda's internal reliability: MDB = delta0 s0 sd / sqrt(r) (same unit as sd; inf where
@@ -188,7 +316,7 @@ def snooping_truncation(alpha0: float, group: int = 3) -> float:
     """
     k = snooping_critical_value(alpha0, group)
     phi = np.exp(-0.5 * k * k) / np.sqrt(2 * np.pi)
-    return float(1.0 - 2.0 * k * phi / (2.0 * ndtr(k) - 1.0))
+    return float(1.0 - 2.0 * k * phi / (2.0 * normal_cdf(k) - 1.0))
 
 
 def robust_weights(Aw: np.ndarray, lw: np.ndarray, param: Parameterisation, f: float, tol: float,
@@ -253,10 +381,12 @@ def reliability(sd: np.ndarray, idx: np.ndarray, res: Snooping, alpha0: float) -
         int((~np.isfinite(mdb)).any(axis=1).sum()), per_pair)
 
 
-def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, root: np.ndarray,
-               s2: np.ndarray, post: np.ndarray, eligible: np.ndarray,
+def first_test(take: Callable[[np.ndarray], tuple[np.ndarray, ...]], pieces: Pieces,
+               x: np.ndarray, root: np.ndarray, s2: np.ndarray, post: np.ndarray,
+               eligible: np.ndarray,
                keep_redundancy: np.ndarray) -> tuple[np.ndarray, dict[int, np.ndarray]]:
-    """The first test of the data snooping of every group, by one pass over the rows.
+    """The first test of the data snooping of every group, by one pass over the rows
+    (``take``: the rows of a piece of pairs, as :func:`~postcal.stats.normals.gather`).
 
     With group g's solution ``x`` (S, K) and base cofactor Q_b = R R^T (``root`` R (S, K, k)) of the rows
     weighted by 1/s2 per axis (``s2`` (S, 3)), the weighted residual v_i = (l_i - a_i x) / s_i,
@@ -267,9 +397,7 @@ def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, ro
     Returns the largest |w| of each group (S,) and the redundancy numbers (3 per pair, in the
     order of the group's pairs) of the groups in ``keep_redundancy`` (bool (S,)).
     """
-    K = Aw.shape[1]
-    p = lw.size // 3
-    Aw3, lw3 = Aw.reshape(p, 3, K), lw.reshape(p, 3)
+    K = x.shape[1]
     S = pieces.n_groups
     worst = np.zeros(S)
     red: dict[int, list[np.ndarray]] = {}
@@ -280,7 +408,7 @@ def first_test(Aw: np.ndarray, lw: np.ndarray, pieces: Pieces, x: np.ndarray, ro
     # to a_i Q_b a_i^T
     XR = np.concatenate([x[:, :, None], root], axis=2)
     for groups, index in pieces.pieces:
-        A, L, mask = gather(Aw3, lw3, index)
+        A, L, mask = take(index)
         c, m = mask.shape
         flat = A.reshape(c, 3 * m, K)
         P = flat @ XR[groups]  # (c, 3m, 1 + K)
