@@ -109,11 +109,11 @@ class Block:
         """The camera constant (mm) of :data:`FOCAL_LENGTH_COLUMN`, the record of postcal form;
         None without the column.  An InputError names the lines where it is not one positive
         number for the whole block."""
-        if FOCAL_LENGTH_COLUMN not in self.table.columns:
+        if FOCAL_LENGTH_COLUMN not in self.table.column_names:
             return None
-        text = self.table[FOCAL_LENGTH_COLUMN].astype(str).str.strip().to_numpy()
-        with np.errstate(all="ignore"):
-            values = np.array([_number(t) for t in text])
+        from .table import numbers  # lazy: pyarrow's compute functions
+
+        values, _ = numbers(self.table.column(FOCAL_LENGTH_COLUMN))  # NaN: empty, not a number
         bad = np.flatnonzero(~(values > 0) | ~np.isfinite(values))
         if bad.size:
             raise _bad_record(self, bad, "not a positive number of mm")
@@ -122,13 +122,6 @@ class Block:
             raise _bad_record(self, other, f"another value than {values[0]:g} mm (line "
                               f"{self.line(0)}): one camera constant for the whole block")
         return float(values[0]) if values.size else None
-
-
-def _number(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        return float("nan")
 
 
 def _bad_record(block: Block, rows: np.ndarray, what: str) -> InputError:

@@ -235,7 +235,7 @@ def deformation(report: dict[str, Any], strip: str | None = None) -> Drawing:
         ax.set_aspect("equal")
         ax.set_xlabel("model X along the base (m)")
         ax.set_ylabel("model Y (m)")
-        rms = float(np.sqrt(np.mean(D * D, axis=0))[2])
+        rms = lim * float(np.sqrt(np.mean((D[:, 2] / lim) ** 2)))  # scaled: no overflow
         ax.set_title(f"{label}\nRMS dZ {rms:.1f} mm, |dZ| up to {lim:.1f} mm", fontsize=9)
         out[key_name] = {"max_dz_mm": lim, "max_dxy_mm": plen, "rms_dz_mm": rms}
     where = "block-wide parameters" if strip is None else f"strip {strip}"

@@ -541,7 +541,9 @@ def test_geometry_mutants_are_refused_or_drawn(text):
             return
         fig, values = plots.deformation(report)
         plt.close(fig)
-        assert all(np.isfinite(v) for v in values.values()), values
+        flat = [*(v for v in values.values() if not isinstance(v, dict)),
+                *values["survives"].values()]  # the raw panel's and the surviving panel's
+        assert len(flat) == 5 and all(np.isfinite(v) for v in flat), values
     finally:
         shutil.rmtree(d, ignore_errors=True)
 

@@ -41,7 +41,7 @@ def _run(seed: int, noise: float = 3.0) -> dict[str, dict[str, tuple[float, floa
     with tempfile.TemporaryDirectory() as d:
         block, control = tf.formed_block(Path(d), spec, lay, table, sim.control, None)
     out = {}
-    plain = replace(block, table=block.table.drop(columns=IMAGE_SD_COLUMN))
+    plain = replace(block, table=block.table.drop_columns([IMAGE_SD_COLUMN]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for label, b in (("photo", block), ("model", plain)):
