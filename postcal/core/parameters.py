@@ -91,6 +91,10 @@ class Parameterisation:
     names: tuple[str, ...]
     T: np.ndarray  # (K_base, K_named)
     base: tuple[str, ...]
+    # the names the t tests of ``params: auto-significant`` removed from the estimable set, in
+    # the order they were removed (their rows are held at 0 for being insignificant, not
+    # for being undetermined)
+    dropped: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         self.T.setflags(write=False)

@@ -82,8 +82,9 @@ def significant(neq: Normals, param: Parameterisation, setup: Setup) -> Paramete
     significant at ``alpha`` (two-sided), re-solving after each removal."""
     alpha = setup.config.estimation.alpha
     names = list(param.names)
+    dropped: list[str] = []
     while names:
-        param = Parameterisation.of(names, setup.rows)
+        param = replace(Parameterisation.of(names, setup.rows), dropped=tuple(dropped))
         est = setup.solve(neq, param)
         dof = neq.n_obs - est.rank
         if dof <= 0:
@@ -94,8 +95,8 @@ def significant(neq: Normals, param: Parameterisation, setup: Setup) -> Paramete
         worst = int(np.argmin(t))
         if t[worst] >= t_critical(alpha, dof):
             return param
-        names.pop(worst)
-    return Parameterisation.of(names, setup.rows)
+        dropped.append(names.pop(worst))
+    return replace(Parameterisation.of(names, setup.rows), dropped=tuple(dropped))
 
 
 def parameter_table(est: Estimate, sigma0: float | None, cfg: Config,
@@ -131,7 +132,7 @@ def _chosen(est: Estimate, sigma0: float | None, cfg: Config, dof: int) -> list[
 
 def _left_out(est: Estimate, cfg: Config) -> list[ParameterResult]:
     """The rows of the base parameters the chosen set leaves out (held at 0)."""
-    return _left_out_rows(tuple(est.param.names), cfg)
+    return _left_out_rows(est.param, cfg)
 
 
 # what a parameter of each kind typically amounts to (rad; um): leakages smaller than a fifth of
@@ -294,7 +295,7 @@ def parameter_tables(est: StackedEstimate, sigma0: list[float | None], dof: np.n
     sig = np.abs(est.values) > sd * t_crit[:, None]
     ties = [_tie_note(n) for n in names]
     units = [unit_of(n) for n in names]
-    left = _left_out_rows(names, cfg)
+    left = _left_out_rows(param, cfg)
     missing = [p.name for p in left if p.name in base_names(cfg.p_field.rows)]
     rel = G = own = None
     tie_of: dict[str, str] = {}
@@ -334,7 +335,8 @@ def parameter_tables(est: StackedEstimate, sigma0: list[float | None], dof: np.n
 
 
 @functools.lru_cache(maxsize=64)
-def _left_out_cached(names: tuple[str, ...], rows: int, explicit: bool) -> tuple[ParameterResult, ...]:
+def _left_out_cached(names: tuple[str, ...], rows: int, explicit: bool,
+                     dropped: tuple[str, ...]) -> tuple[ParameterResult, ...]:
     param = Parameterisation.of(names, rows)
     out = []
     for base in base_names(rows):
@@ -342,10 +344,17 @@ def _left_out_cached(names: tuple[str, ...], rows: int, explicit: bool) -> tuple
             continue
         col = named_column(base, rows)
         carriers = [n for j, n in enumerate(names) if abs(param.T[:, j] @ col) > 0]
+        tested = [d for d in dropped if abs(named_column(d, rows) @ col) > 0]
         if explicit:
             note = (f"enters through {', '.join(carriers)}" if carriers
                     else "not in the parameter list: held at 0")
             out.append(ParameterResult(base, None, None, unit_of(base), Status.FIXED, note))
+        elif tested and not carriers:  # determined, but removed by the t tests
+            as_ = "" if tested == [base] else f" (as {', '.join(tested)})"
+            out.append(ParameterResult(
+                base, None, None, unit_of(base), Status.FIXED,
+                f"not significant{as_}: removed by the t tests of params auto-significant, "
+                "held at 0"))
         else:
             note = (f"not separable: estimated only as {', '.join(carriers)}" if carriers
                     else "not determined by these data: held at 0")
@@ -353,7 +362,10 @@ def _left_out_cached(names: tuple[str, ...], rows: int, explicit: bool) -> tuple
     return tuple(out)
 
 
-def _left_out_rows(names: tuple[str, ...], cfg: Config) -> list[ParameterResult]:
+def _left_out_rows(param: Parameterisation, cfg: Config) -> list[ParameterResult]:
     """:func:`_left_out` of a parameter set (made once per set: it does not depend on the
-    values)."""
-    return list(_left_out_cached(names, cfg.p_field.rows, cfg.estimation.params != "auto"))
+    values).  An explicit list holds what it leaves out (fixed); ``auto`` leaves out what the
+    data do not determine (not estimable), ``auto-significant`` also what its t tests removed
+    (fixed, with a note saying so)."""
+    explicit = cfg.estimation.params not in ("auto", "auto-significant")
+    return list(_left_out_cached(tuple(param.names), cfg.p_field.rows, explicit, param.dropped))

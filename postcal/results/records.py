@@ -34,7 +34,9 @@ class Status(str, Enum):
     # (ParameterResult.estimand: phi2 + 0.57 mgon/um x (pa1 + pa3)), not the parameter alone
     COMBINED = "combined"
     DERIVED = "derived"  # computed from estimated ones: pd = (pa + pb)/2, ps = (pa - pb)/2
-    FIXED = "fixed"  # not in an explicit parameter list: held at 0
+    # held at 0: not in an explicit parameter list, or removed by the t tests of
+    # params auto-significant (its note says which)
+    FIXED = "fixed"
     NOT_ESTIMABLE = "not_estimable"  # the data do not determine it: held at 0
 
     @property

@@ -129,6 +129,10 @@ def test_t_tests_and_auto_significant():
     assert all(auto.block.parameter(n).significant is False for n in dropped)
     assert all(p.significant for p in sig.block.parameters
                if p.status.is_unknown)
+    # the rows of what the t tests removed: fixed, saying why (not "not determined")
+    for n in ("pb1", "pb3"):
+        p = sig.block.parameter(n)
+        assert p.status == "fixed" and "not significant (as pb13)" in p.note, (n, p)
 
 
 def test_strong_correlation_is_a_warning():

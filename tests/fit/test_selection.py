@@ -510,12 +510,10 @@ def test_parameter_tables_are_the_per_strip_tables():
     assert any("absorbs" in p.note for t in tables if t for p in t)
 
 
-@pytest.mark.xfail(strict=True, reason="suspected bug: with params auto-significant the base "
-                   "parameters left out are labelled as an explicit list's (fixed, 'not in the "
-                   "parameter list'), although there is no list and pb1..pb3 are not determined "
-                   "by the data (records.Status.FIXED: 'not in an explicit parameter list'); "
-                   "_left_out_rows decides explicit by params != 'auto'")
 def test_auto_significant_reports_the_undetermined_as_not_estimable(strip):
+    """What the data do not determine is not_estimable also under auto-significant; what its
+    t tests removed is fixed, with a note that says so (the same parameter under auto is
+    estimated and not significant)."""
     _, _, neq, cfg, _ = strip
     cfg = replace(cfg, estimation=replace(cfg.estimation, params="auto-significant"))
     setup = Setup(cfg, F)
@@ -527,6 +525,16 @@ def test_auto_significant_reports_the_undetermined_as_not_estimable(strip):
     for n in ("pb1", "pb2", "pb3"):
         assert table[n].status is Status.NOT_ESTIMABLE, (n, table[n])
     assert all("parameter list" not in p.note for p in table.values())
+    assert est.param.dropped == ("pa2",)
+    assert table["pa2"].status is Status.FIXED and table["pa2"].value is None
+    assert table["pa2"].note.startswith("not significant: removed by the t tests")
+    auto = Setup(replace(cfg, estimation=replace(cfg.estimation, params="auto")), F)
+    plain = auto.solve(neq, choose(neq, auto))
+    dof = neq.n_obs - plain.rank
+    s0 = float(np.sqrt(residual_ss(neq, plain) / dof))
+    i = plain.param.index("pa2")
+    t = abs(plain.values[i]) / (s0 * np.sqrt(plain.cofactor[i, i]))
+    assert t < stats.t.ppf(1 - cfg.estimation.alpha / 2, dof), t  # two-sided
 
 
 # --- weak, combined -------------------------------------------------------------------------------
