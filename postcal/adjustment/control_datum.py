@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.block import Block
+from ..core.block import Block, plural
 from ..errors import InputError
 from ..results.messages import Diagnostic
 
@@ -275,7 +275,7 @@ def _plan_datum(xy: np.ndarray, axes: np.ndarray, extent: float,
                              f"all planimetric control at one point ({centre[0]:.1f}, "
                              f"{centre[1]:.1f})", (float(centre[0]), float(centre[1]), 0.0),
                              (0.0, 0.0, 1.0))]
-    return [Undetermined("plan_combination", k, f"{k} combination(s) of the planimetric shifts, "
+    return [Undetermined("plan_combination", k, f"{plural(k, 'combination')} of the planimetric shifts, "
                          "the rotation about the vertical and the scale (too few planimetric "
                          "control coordinates)", (float(centre[0]), float(centre[1]), 0.0))]
 

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.block import KIND_PC, Block, listing
+from ..core.block import KIND_PC, Block, listing, noun, plural
 from ..errors import InputError
 from ..results.control import ControlPoint, ControlTests
 from ..results.messages import Diagnostic
@@ -349,9 +349,11 @@ def snoop_control(fit: Callable[[dict[int, tuple[np.ndarray, np.ndarray]]], Fitt
             if chosen is not None or cands.size:
                 ids = [str(block.point_ids[obs.point_ids[pts[i]]]) for i in cands]
                 found.append(Diagnostic(
-                    "data.control-failing-kept", f"{source}: control point(s) {listing(ids)} "
-                    "fail the control test but stay in the datum (the rest would not fix it, "
-                    "or too many rounds); check them", tuple(ids)))
+                    "data.control-failing-kept", f"{source}: {noun(len(ids), 'control point')} {listing(ids)} "
+                    f"{'fails' if len(ids) == 1 else 'fail'} the control test but "
+                    f"{'stays' if len(ids) == 1 else 'stay'} in the datum (the rest would not fix "
+                    f"it, or too many rounds); check {'it' if len(ids) == 1 else 'them'}",
+                    tuple(ids)))
             live_any: np.ndarray = np.asarray((tested.w > 0).any(axis=1))
             testable: np.ndarray = np.asarray(ok.any(axis=1))
             untestable = [str(block.point_ids[obs.point_ids[p]])
@@ -404,9 +406,10 @@ def _record(source: str, adjustment: str, alpha0: float, crit: dict[str, float],
     if rejected:
         ids = ", ".join(f"{p.point} (|w| {p.normalised_residual:.1f})" for p in rejected)
         found.append(Diagnostic(
-            "data.control-rejected", f"{source}: the control test rejected {len(rejected)} "
-            f"control point(s): {ids}; left out of the datum, see [[Control]]; check their "
-            "coordinates", tuple(p.point for p in rejected)))
+            "data.control-rejected", f"{source}: the control test rejected "
+            f"{plural(len(rejected), 'control point')}: {ids}; left out of the datum, see "
+            f"[[Control]]; check {'its' if len(rejected) == 1 else 'their'} coordinates",
+            tuple(p.point for p in rejected)))
     return ControlTests(source, adjustment, alpha0, crit, sigma0, tested + len(rejected),
                         tuple(untestable), tuple(rejected), kept, mdb_m, tuple(found))
 

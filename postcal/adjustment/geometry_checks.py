@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.block import KIND_PC, MAX_LISTED, Block, listing
+from ..core.block import KIND_PC, MAX_LISTED, Block, listing, noun, plural
 from ..errors import ComputationError
 from .adjust import Observations, State  # no scipy.sparse there: the direct method imports this module
 
@@ -90,7 +90,7 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
     for m in np.unique(block.row_model[rows]):
         if n_all[m] < 3:
             if few:
-                    out.append((int(m), f"{int(n_all[m])} point(s) shared with other models or "
+                    out.append((int(m), f"{plural(int(n_all[m]), 'point')} shared with other models or "
                                     "controlled"))
         elif s_all[m, 0] <= COINCIDENT * extent:
             out.append((int(m), "its points coincide"))
@@ -167,7 +167,8 @@ def check_models(block: Block, rows: np.ndarray | None = None,
     listed = "; ".join(f"model {block.model_ids[m]}: {why}" for m, why in bad[:MAX_LISTED])
     more = f" and {len(bad) - MAX_LISTED} more" if len(bad) > MAX_LISTED else ""
     raise ComputationError(
-        f"{block.source}: the block adjustment is singular: {len(bad)} model(s) cannot fix their "
+        f"{block.source}: the block adjustment is singular: {plural(len(bad), 'model')} cannot fix "
+        f"{'its' if len(bad) == 1 else 'their'} "
         "similarity (at least three points shared with other models or controlled, not on one "
         f"line, are needed): {listed}{more}; check their coordinates and point ids, or remove "
         "these models from the block file")
@@ -195,19 +196,20 @@ def not_converged(what: str, iterations: int, block: Block, obs: Observations,
         f"{m} (its points other than the projection centres within s2/s1 = {r:.2g} of a line)"
         for m, r in weak)) if weak else ""
     if stalled is None:
-        worst = ", ".join(f"{m} ({v:.3g} m)" for m, v in worst_models(block, obs, state))
-        return (f"{what} did not converge in {iterations} iterations; largest residual RMS in "
-                f"model(s) {worst}{weakest}")
+        worst_list = worst_models(block, obs, state)
+        worst = ", ".join(f"{m} ({v:.3g} m)" for m, v in worst_list)
+        return (f"{what} did not converge in {plural(iterations, 'iteration')}; largest "
+                f"residual RMS in {noun(len(worst_list), 'model')} {worst}{weakest}")
     ids = np.unique(block.row_model[obs.rows])  # block model index of each local model
     models = [int(ids[k]) for k in stalled.models]
     strips = sorted({int(block.model_strip[m]) for m in models})
     names = listing([str(block.model_ids[m]) for m in models])
     where = listing([str(block.strip_ids[s]) for s in strips])
     steps = ", ".join(f"{x:.3g}" for x in stalled.steps[-STALL_SHOWN:])
-    fix = _remedy(stalled.direction, obs.datum, where)
-    return (f"{what} stopped after {stalled.iterations} iterations: its steps did not shrink "
-            f"(largest moves {steps} m); the models that move most are {names} (strip(s) "
-            f"{where}), by a {stalled.direction}{weakest}; {fix}")
+    fix = _remedy(stalled.direction, obs.datum, f"{noun(len(strips), 'strip')} {where}")
+    return (f"{what} stopped after {plural(stalled.iterations, 'iteration')}: its steps did "
+            f"not shrink (largest moves {steps} m); the models that move most are {names} "
+            f"({noun(len(strips), 'strip')} {where}), by a {stalled.direction}{weakest}; {fix}")
 
 
 STALL_SHOWN = 4  # the last steps named in the message
@@ -217,12 +219,12 @@ def _remedy(direction: str, datum: str, strips: str) -> str:
     """What would hold a direction that the data leave free."""
     if direction.startswith("turn about x") or direction.startswith("turn about y") \
             or direction == "shift in z":
-        need = f"height control on both sides of strip(s) {strips}"
+        need = f"height control on both sides of {strips}"
     elif direction == "relative orientation":
         return ("the models' relative orientation is not determined by their points: check "
                 "their image measurements, or set camera.image_sd to 0")
     else:
-        need = f"planimetric control in strip(s) {strips}"
+        need = f"planimetric control in {strips}"
     if datum == "free":
         return f"a free datum leaves that direction to the noise: {need} would fix it"
     return f"the control does not hold it: {need} would fix it"

@@ -19,6 +19,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from ..core.block import noun, plural
 from ..errors import ComputationError
 from ..linalg.factors import record_factorisation
 from ..linalg.ordering import SingularError, concat_ranges
@@ -292,7 +293,8 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
         record_factorisation(lu)
     except SingularError as exc:  # not positive definite
         models = sorted(set((free[exc.unknowns] // nm).tolist())) if exc.unknowns.size else []
-        where = f"; local model number(s) {', '.join(map(str, models[:5]))}" if models else ""
+        where = (f"; local {noun(len(models), 'model number')} "
+                 f"{', '.join(map(str, models[:5]))}") if models else ""
         raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
                                f"to the rest, or the control does not fix the datum{where}") from None
     _check_rank(lu, N_mm.diagonal(), free, nm)
@@ -548,9 +550,9 @@ def _check_rank(lu: Factor, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol
         cols = free[weak]
         models = sorted(set((cols // nm).tolist()))
         raise ComputationError(
-            f"the block adjustment is singular: {len(models)} model(s) not fixed by their tie "
-            "points (fewer than three well-spread points shared with the rest, or the control "
-            "does not fix the datum); local model number(s) "
+            f"the block adjustment is singular: {plural(len(models), 'model')} not fixed by "
+            "tie points (fewer than three well-spread points shared with the rest, or the "
+            f"control does not fix the datum); local {noun(len(models), 'model number')} "
             f"{', '.join(map(str, models[:5]))}")
 
 

@@ -20,7 +20,8 @@ if TYPE_CHECKING:  # the type of Block.table only: the reader makes the table
     import pyarrow as pa
 
 __all__ = ["KINDS", "KIND_CHECK", "KIND_CONTROL", "KIND_PC", "KIND_TIE", "MAX_LISTED", "Block", "listing",
-           "natural_key", "Control", "lines_of", "IMAGE_SD_COLUMN", "FOCAL_LENGTH_COLUMN"]
+           "natural_key", "Control", "lines_of", "IMAGE_SD_COLUMN", "FOCAL_LENGTH_COLUMN",
+           "plural", "noun"]
 
 KINDS = ("tie", "control", "check", "pc")
 KIND_TIE, KIND_CONTROL, KIND_CHECK, KIND_PC = range(4)
@@ -52,6 +53,16 @@ def listing(values: Any) -> str:
     values = list(values)
     more = f" and {len(values) - MAX_LISTED} more" if len(values) > MAX_LISTED else ""
     return ", ".join(str(v) for v in values[:MAX_LISTED]) + more
+
+
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """``1 strip``, ``2 strips`` (``many``: the plural where it is not ``word + "s"``)."""
+    return f"{n} {word if n == 1 else (many or word + 's')}"
+
+
+def noun(n: int, word: str, many: str | None = None) -> str:
+    """``word`` or its plural for ``n`` things, without the number (``strips S1, S2``)."""
+    return word if n == 1 else (many or word + "s")
 
 
 def lines_of(rows: Any, row_line: np.ndarray | None) -> Any:

@@ -30,7 +30,7 @@ from ..adjustment.photo_noise import formed_from_photos, photo_noise, photo_norm
 from ..adjustment.result import adjust_result
 from ..adjustment.stochastic import exact_covariances, image_noise
 from ..config import START_IMAGE_SD, Config, model_sd
-from ..core.block import KIND_PC, Block, Control, listing
+from ..core.block import KIND_PC, Block, Control, listing, plural
 from ..core.design import TiePairs
 from ..core.geometry import Geometry
 from ..errors import ComputationError
@@ -40,7 +40,7 @@ from ..results.control import ControlTests
 from ..results.messages import Diagnostic, Note
 from ..results.records import Blunder, ComponentsRecord
 from ..stats.components import Components, records
-from ..stats.normals import Normals
+from ..stats.normals import Normals, eliminate
 from .direct import Direct
 from .fitter import Findings, Fit, Rows
 from .selection import Setup, choose
@@ -371,6 +371,23 @@ class Rigorous:
         """The strips' normal equations as they are (one weighting for all strips already)."""
         return strip_neq
 
+    @staticmethod
+    def _own_columns(G: np.ndarray, strip: np.ndarray, apply: np.ndarray) -> np.ndarray:
+        """The deformation columns of the rows of strips ``strip`` where each strip takes
+        ``apply`` (1 the block-wide parameters; 0 left out of them): after the K block-wide
+        columns (G scaled by ``apply``) K more for each strip left out, its own parameters.
+
+        A strip left out of the block-wide solution (not congruent with the rest) keeps its
+        rows in the adjustment that ties its neighbours, but deformed by its own parameters
+        (eliminated as nuisance, :func:`~postcal.stats.normals.eliminate`): held undeformed it
+        would act as an undeformed reference and make block-wide parameters estimable that
+        the congruent strips alone do not determine (a free datum's phi2)."""
+        own = np.flatnonzero(apply == 0)
+        own = own[np.isin(own, np.unique(strip))]
+        cols = [G * apply[strip][:, None, None]]
+        cols += [G * (strip == s)[:, None, None] for s in own]
+        return np.concatenate(cols, axis=2)
+
     def block_normals(self, used: np.ndarray, pairs: np.ndarray) -> Fit:
         neq, n_obs, plain = self._reduce(np.arange(self.block.kind.size), used.astype(float))
         self.before = self.plain(self.block)
@@ -401,10 +418,12 @@ class Rigorous:
         ids = self.block.strip_ids[np.unique(self.block.model_strip[obs.block_models(
             self.block.row_model)])]
         far = sorted({str(ids[h.far]) for h in hinges}, key=lambda s: list(map(str, ids)).index(s))
-        return (Note("datum.hinges", f"datum: free, and {len(hinges)} strip junction(s) tied by "
-                     "one line of points each (the roll of the strips beyond it about that line "
-                     "is not determined by the data): each roll held at the block's own "
-                     f"coordinates (strips {listing(far)} beyond their lines); height control "
+        one = len(hinges) == 1
+        return (Note("datum.hinges", f"datum: free, and {plural(len(hinges), 'strip junction')} "
+                     f"tied by one line of points{'' if one else ' each'} (the roll of the "
+                     "strips beyond it about that line is not determined by the data): each roll "
+                     f"held at the block's own coordinates ({'strip' if len(far) == 1 else 'strips'}"
+                     f" {listing(far)} beyond {'its line' if one else 'their lines'}); height control "
                      "on both sides of the junctions ({control}) would determine them"),)
 
     # --- the steps ----------------------------------------------------------------------------
@@ -481,8 +500,9 @@ class Rigorous:
                 (obs, state, red, 0, True)
         obs = self._observations(rows)
         G = self.J[obs.rows]
+        K = G.shape[2]
         if apply is not None:
-            G = G * apply[self.row_strip[obs.rows]][:, None, None]
+            G = self._own_columns(G, self.row_strip[obs.rows], apply)
         # the reduced system at the converged plain adjustment, with the deformation columns;
         # its Omega and redundancy (u = 0) are those of the plain adjustment
         warm = self.state if self.state is not None and self.state.X.shape[0] == \
@@ -500,5 +520,6 @@ class Rigorous:
             c = self.sd
             neq = photo_normals(obs, state, G, self.photos, c[2], (c[0], c[1]),
                                 self.block.kind[obs.rows] == KIND_PC, self.exact_sd)
-        neq = self._ranked(neq, obs, state, G)
+        # the left-out strips' own parameters eliminated (their redundancy leaves neq.n_obs)
+        neq = eliminate(self._ranked(neq, obs, state, G), K)
         return neq, n_obs, (obs, state, red0, it, converged)

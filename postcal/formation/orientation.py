@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.block import noun
 from ..core.parameters import FloatArray
 from ..core.rotations import rodrigues
 from ..errors import InputError
@@ -74,7 +75,8 @@ def relative_orientation(model: np.ndarray, xl: np.ndarray, xr: np.ndarray, f: f
     seen = np.bincount(model, minlength=n_models)
     if (seen < 6).any():  # five unknowns per model: fewer points leave it undetermined
         bad = np.flatnonzero(seen < 6)
-        raise InputError(f"simulated model(s) {', '.join(map(str, bad[:5] + 1))} have fewer than 6 "
+        raise InputError(f"simulated {noun(bad.size, 'model')} {', '.join(map(str, bad[:5] + 1))} "
+                         f"{'has' if bad.size == 1 else 'have'} fewer than 6 "
                          "points seen in both photos; the attitudes or positions scatter the photos "
                          "too much for the overlap: lower flight.attitude_sd or flight.position_sd, "
                          "or raise flight.forward_overlap")

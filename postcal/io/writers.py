@@ -13,7 +13,7 @@ from typing import IO, Any
 import numpy as np
 import yaml
 
-from ..core.block import listing
+from ..core.block import listing, plural
 from ..core.table import from_numpy, to_numpy
 from .atomic import atomic_write
 
@@ -178,7 +178,7 @@ def write_json(path: str | os.PathLike[str], data: dict[str, Any]) -> None:
         import logging
 
         logging.getLogger("postcal").warning(
-            "%s: %d value(s) not finite, written as null: %s", path, len(bad), listing(bad))
+            "%s: %s not finite, written as null: %s", path, plural(len(bad), "value"), listing(bad))
     atomic_write(path, lambda handle: handle.write(text.encode("utf-8")))
 
 

@@ -12,6 +12,7 @@ import textwrap
 from collections.abc import Mapping
 
 from ..config import ANGLE_UNITS
+from ..core.block import plural as plural  # one rule for the report and the messages
 
 CORRELATION_SHOWN = 0.5
 WIDTH = 100  # screen width of every line of a summary
@@ -81,11 +82,6 @@ def value_sd(value: float | None, sd: float | None) -> str:
 def ratio(v: float | None) -> str:
     """sigma0 and other dimensionless ratios: three decimals (``-`` for None)."""
     return "-" if v is None else f"{v:.3f}"
-
-
-def plural(n: int, word: str, many: str | None = None) -> str:
-    """``1 strip``, ``2 strips``."""
-    return f"{n} {word if n == 1 else (many or word + 's')}"
 
 
 def id_list(ids: list[str], shown: int = SHOWN_IDS) -> str:

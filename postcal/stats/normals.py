@@ -57,6 +57,41 @@ def normals(Aw: np.ndarray, lw: np.ndarray) -> Normals:
     return Normals(Aw.T @ Aw, Aw.T @ lw, float(lw @ lw), int(lw.size))
 
 
+def eliminate(neq: Normals, keep: int) -> Normals:
+    """The normal equations of the first ``keep`` unknowns with the others (nuisance unknowns
+    u2) eliminated: N11 - N12 N22^+ N21, n1 - N12 N22^+ n2, l'Pl - n2' N22^+ n2, and as many
+    observations fewer as u2 has determined directions (they use that redundancy).
+
+    N22^+ is the pseudo-inverse on the diagonally scaled N22 (directions below 1e-10 of its
+    largest eigenvalue are numerically absent; for a positive semi-definite N the columns of
+    N21 lie in the range of N22, so the complement is the exact one).  N_rank is reduced with
+    its own blocks."""
+    if neq.N.shape[0] == keep:
+        return neq
+
+    def pinv22(N: np.ndarray) -> tuple[np.ndarray, int]:
+        N22 = N[keep:, keep:]
+        d = np.sqrt(np.clip(np.diag(N22), 0.0, None))
+        s = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)
+        ev, vec = np.linalg.eigh(N22 * s[:, None] * s[None, :])
+        big = ev > 1e-10 * max(float(ev.max(initial=0.0)), 1e-300)
+        inv = (vec[:, big] / ev[big]) @ vec[:, big].T
+        return inv * s[:, None] * s[None, :], int(big.sum())
+
+    P, r = pinv22(neq.N)
+    N12, n2 = neq.N[:keep, keep:], neq.n[keep:]
+    N = neq.N[:keep, :keep] - N12 @ P @ N12.T
+    n = neq.n[:keep] - N12 @ (P @ n2)
+    lPl = neq.lPl - float(n2 @ P @ n2)
+    N_rank = None
+    if neq.N_rank is not None:
+        Pr, _ = pinv22(neq.N_rank)
+        R12 = neq.N_rank[:keep, keep:]
+        N_rank = neq.N_rank[:keep, :keep] - R12 @ Pr @ R12.T
+        N_rank = 0.5 * (N_rank + N_rank.T)
+    return Normals(0.5 * (N + N.T), n, lPl, neq.n_obs - r, N_rank)
+
+
 def scaled_spectrum(N: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues (ascending, clipped at 0) and eigenvectors of diag(s) N diag(s)."""
     ev, vec = np.linalg.eigh(N * scale[:, None] * scale[None, :])

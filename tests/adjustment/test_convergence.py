@@ -91,7 +91,7 @@ def test_adjust_that_does_not_converge_is_exit_1_and_writes_nothing(work):
     r = run("adjust", path / "block.csv", "--config", cfg, "-o", path / "o.csv", "--report",
             path / "r.json")
     assert r.exit_code == 1, r.output
-    assert "did not converge in 1 iterations" in r.output and "largest residual RMS in model" in r.output
+    assert "did not converge in 1 iteration;" in r.output and "largest residual RMS in model" in r.output
     assert "--write-unconverged" in r.output
     assert not (path / "o.csv").exists() and not (path / "r.json").exists()
     r = run("adjust", path / "block.csv", "--config", cfg, "-o", path / "o.csv", "--report",
@@ -107,7 +107,8 @@ def test_solve_that_does_not_converge_is_exit_1_and_writes_nothing(work):
     r = run("solve", path / "block.csv", "--config", cfg, "-o", path / "o.csv", "--report",
             path / "r.json")
     assert r.exit_code == 1, r.output
-    assert "did not converge in 1 iterations" in r.output and "model(s)" in r.output
+    assert "did not converge in 1 iteration;" in r.output, r.output
+    assert "largest residual RMS in models " in r.output, r.output  # three named, a plural
     assert not (path / "o.csv").exists() and not (path / "r.json").exists()
     r = run("solve", path / "block.csv", "--config", cfg, "-o", path / "o.csv", "--report",
             path / "r.json", "--write-unconverged")

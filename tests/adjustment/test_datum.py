@@ -201,7 +201,7 @@ def test_a_stalled_adjustment_stops_at_once_naming_its_models(monkeypatch):
     msg = str(err.value)
     model = str(block.model_ids[np.unique(block.row_model[obs.rows])[3]])
     assert "did not shrink" in msg and model in msg
-    assert "turn about x (roll)" in msg and "height control on both sides of strip(s)" in msg
+    assert "turn about x (roll)" in msg and "height control on both sides of strip" in msg
 
 
 def test_update_composes_rotations():

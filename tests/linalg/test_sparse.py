@@ -292,7 +292,7 @@ def test_adjustment_names_the_model_of_a_breakdown(monkeypatch):
         control_holds: tuple[object, ...] = ()
 
     N = strip_block(1, 4)[7:, 7:]
-    with pytest.raises(ComputationError, match="not tied.*local model number.s. 3"):
+    with pytest.raises(ComputationError, match="not tied.*local model number 3"):
         adjustment._eliminate_models(Obs(), N, np.zeros((21, 0)), np.zeros((0, 0)), np.zeros(21),
                                      np.zeros(0), 0.0, 100, None, None, None, [])
 
