@@ -14,6 +14,8 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from ..core.block import FOCAL_LENGTH_COLUMN
 from ..errors import InputError
 from ..formation.camera import camera_from_mapping
@@ -60,6 +62,28 @@ class FormUsageError(InputError):
         self.param_hint = param_hint
 
 
+# |image radius| / f of the points of an aerial frame photograph: 1.85 at the corner of a
+# super-wide-angle camera (f 88 mm, 230 mm format); beyond this the focal length is wrong
+WIDEST = 2.5
+
+
+def _check_angle_of_view(xy: np.ndarray, f: float, principal: tuple[float, float],
+                         source: str) -> None:
+    """A focal length the image coordinates cannot have: 95 % of the points farther than
+    :data:`WIDEST` f from the principal point (an angle of view no frame camera has; a camera
+    constant in cm, or 10 times too small) is an InputError naming the camera file."""
+    if xy.shape[0] == 0:
+        return
+    r95 = float(np.percentile(np.hypot(xy[:, 0] - principal[0], xy[:, 1] - principal[1]), 95))
+    if r95 > WIDEST * f:
+        raise InputError(
+            f"{source}: focal_length {f:g} mm does not fit the image measurements: 95 % of "
+            f"them lie within {r95:.0f} mm of the principal point, {r95 / f:.1f} times f "
+            f"(an angle of view of +-{np.degrees(np.arctan(r95 / f)):.0f} deg; an aerial frame "
+            f"camera has at most {WIDEST:g} times f, so f of at least {r95 / WIDEST:.0f} mm); "
+            "give the calibrated camera constant in mm")
+
+
 def run(measurements: PathLike, camera: PathLike | None, settings: FormSettings,
         fmt: str = "auto", strips: PathLike | None = None, centres: PathLike | None = None,
         control: PathLike | None = None) -> FormResult:
@@ -86,6 +110,7 @@ def run(measurements: PathLike, camera: PathLike | None, settings: FormSettings,
                                  "point, distortion) for a CSV of image measurements")
         cam = camera_from_mapping(cam_data, source)
         meas = read_measurements(src)
+        _check_angle_of_view(meas.xy, cam.focal_length, cam.principal_point, source)
         flight = None
     centre_xyz = read_centres(centres) if centres else None
     strip_photos = read_strips(strips) if strips else None

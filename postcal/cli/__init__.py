@@ -71,6 +71,57 @@ def _exit_flushed(code: int) -> NoReturn:
     sys.exit(code)
 
 
+class _ClosedStdin:
+    """Standard input of a process started without one (``<&-``): reading it is an input
+    error that says so (``-`` names it)."""
+
+    buffer: _ClosedStdin
+
+    def __init__(self) -> None:
+        self.buffer = self
+
+    def read(self, *_: object) -> bytes:
+        raise InputError("<stdin>: standard input is closed (the command was started without "
+                         "one); give the file's name instead of -")
+
+    def isatty(self) -> bool:
+        return False
+
+
+class StdoutClosed(OSError):
+    """A write to the standard output of a process started without one."""
+
+
+class _ClosedStdout:
+    """Standard output of a process started without one (``>&-``): nothing printed is fine (the
+    results in files, ``-q``), writing a byte is the error of a closed output."""
+
+    buffer: _ClosedStdout
+
+    def __init__(self) -> None:
+        self.buffer = self
+
+    def write(self, _: object) -> int:
+        import errno
+
+        raise StdoutClosed(errno.EBADF, "standard output is closed (the command was started "
+                           "without one)")
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return False
+
+
+def _closed_streams() -> None:
+    """Stand-ins for the standard streams a process was started without."""
+    if sys.stdin is None:
+        sys.stdin = _ClosedStdin()  # type: ignore[assignment]
+    if sys.stdout is None:
+        sys.stdout = _ClosedStdout()  # type: ignore[assignment]
+
+
 class PostcalGroup(click.Group):
     """A click group that prints every error with the ``postcal: error:`` prefix and imports a
     command's module only when the command is used."""
@@ -97,6 +148,7 @@ class PostcalGroup(click.Group):
     def main(self, args: list[str] | None = None, prog_name: str | None = None,  # type: ignore[override]
              complete_var: str | None = None, standalone_mode: bool = True, **extra: object) -> object:
         """Run the command line; a click error becomes ``postcal: error: ...`` and its exit code."""
+        _closed_streams()
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         try:
@@ -111,6 +163,9 @@ class PostcalGroup(click.Group):
         except (click.exceptions.Abort, KeyboardInterrupt):
             click.echo("postcal: error: interrupted", file=sys.stderr)
             sys.exit(130)
+        except StdoutClosed as exc:  # the help or the summary of a process without stdout
+            click.echo(f"{PREFIX}: error: {exc.strerror}: nothing printed", file=sys.stderr)
+            sys.exit(1)
         except BrokenPipeError:  # e.g. postcal solve ... | head: the output is cut, an error
             # (normally caught in invoke, before click's own silent exit 1)
             from ..io.atomic import silence_stdout

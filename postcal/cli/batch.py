@@ -33,6 +33,10 @@ from .options import (
 )
 from .wording import FLAGS
 
+# batch has no --write-unconverged: a block that does not converge is one row of the summary,
+# and postcal solve writes it anyway
+BATCH_WORDS = {**FLAGS, "unconverged": "postcal solve --write-unconverged on that block"}
+
 
 class ProgressBar:
     """Blocks finished, on stderr, once the batch has run for ``delay`` seconds.
@@ -135,7 +139,7 @@ def batch_cmd(blocks: tuple[str, ...], out_dir: str, config_path: str | None, me
             # another run wrote meanwhile is not replaced without --force
             table = run_batch(jobs, str(out.resolve()), common, method,
                               n_jobs or os.cpu_count() or 1, scheduler, resume, bar, plots=plots,
-                              angle_unit=cfg.display.angle_unit, words=FLAGS, force=force)
+                              angle_unit=cfg.display.angle_unit, words=BATCH_WORDS, force=force)
         finally:
             bar.close()
         with OutputPlan(force=force or summary_before):

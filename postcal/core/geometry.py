@@ -161,16 +161,20 @@ def check_camera(block: Block, geom: Geometry, p_field: PFieldNodes) -> None:
     bh = float(np.median(geom.base[block.row_model[act]] / np.abs(geom.h[act])))
     image_base = f * bh
     problems = []
-    if r95 > 0.75 * LARGEST_FORMAT or image_base > LARGEST_FORMAT:
+    if r95 > 0.75 * LARGEST_FORMAT:
         problems.append(f"it puts 95 % of the model points within {r95:.0f} mm of the principal "
-                        f"point and the image base f b/h at {image_base:.0f} mm, beyond any "
-                        f"aerial photograph ({LARGEST_FORMAT:.0f} mm)")
+                        f"point, beyond any aerial photograph (at most {0.75 * LARGEST_FORMAT:.1f}"
+                        f" mm on a {LARGEST_FORMAT:.0f} mm format)")
+    if image_base > LARGEST_FORMAT:
+        problems.append(f"it puts the image base f b/h at {image_base:.0f} mm, beyond any aerial "
+                        f"photograph ({LARGEST_FORMAT:.0f} mm)")
     ay = np.abs(f * geom.nL[act])
     off = ay[ay > 0.3 * np.percentile(ay, 95)]
     at = {"x_node": image_base, "y_node": float(np.median(off)) if off.size else 0.0}
     nodes = {"x_node": p_field.x_node, "y_node": p_field.y_node}
     wrong = [k for k, v in nodes.items() if v is not None and at[k] > 0
-             and not 1 / NODE_FACTOR <= v / at[k] <= NODE_FACTOR]
+             and not 1 / NODE_FACTOR <= v / at[k] <= NODE_FACTOR
+             and not (k == "x_node" and image_base > LARGEST_FORMAT)]  # said once
     if wrong:
         problems.append("it places " + " and ".join(
             f"{'the image base' if k == 'x_node' else 'the off-axis tie points'} at {at[k]:.1f} mm"

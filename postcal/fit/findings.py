@@ -53,11 +53,13 @@ def solution_diagnostics(block_sol: Solution, cong: Congruency | None, blunders:
         out.append(Diagnostic("estimability.requested-not-estimable",
                               f"requested parameters not estimable block-wide: {', '.join(bad)}",
                               tuple(bad)))
+    kept = cfg.estimation.block_from == "all"
     for sid, f in ((s, cong.per_strip[s]) for s in cong.rejected) if cong is not None else ():
         out.append(Diagnostic("congruency.strip-rejected",
                               f"strip {sid} is not congruent with the rest (F = {f.F:.2f}, "
-                              f"p = {f.p_value:.3g}): left out of the block-wide solution",
-                              (sid,)))
+                              f"p = {f.p_value:.3g}): " + (
+                                  "kept in the block-wide solution (estimation.block_from is all)" if kept
+                                  else "left out of the block-wide solution"), (sid,)))
     names, C = block_sol.correlations()
     limit = cfg.estimation.correlation_warning
     for i in range(len(names)):
@@ -108,12 +110,12 @@ def method_notes(method: str, controlled: bool, block_sol: Solution) -> tuple[No
     lost = not_determined(block_sol)
     held = ""
     if lost:
-        combined = [p for p in block_sol.parameters if p.status is Status.COMBINED]
-        absorbed = [b for b in lost if any(b in p.absorbs for p in combined)]
         held = f"{', '.join(lost)} {'is' if len(lost) == 1 else 'are'} not determined here (held at 0"
-        if absorbed:
-            held += (f"; {', '.join(p.name for p in combined)} absorb{'s' * (len(combined) == 1)} "
-                     f"{', '.join(absorbed)}: status combined")
+        groups = _absorbing(block_sol)
+        if groups:
+            held += "; " + "; ".join(
+                f"{', '.join(names)} absorb{'s' * (len(names) == 1)} {', '.join(what)}"
+                for what, names in groups.items()) + ": status combined"
         held += ")"
     if not controlled:
         notes.append(Note("datum.free", "datum: free (no {control}): "
@@ -125,6 +127,15 @@ def method_notes(method: str, controlled: bool, block_sol: Solution) -> tuple[No
                           "inside the strips, e.g. along the block edges every few models, can "
                           "determine them"))
     return tuple(notes)
+
+
+def _absorbing(block_sol: Solution) -> dict[tuple[str, ...], list[str]]:
+    """The combined estimates grouped by what each absorbs (its own ``absorbs``)."""
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for p in block_sol.parameters:
+        if p.status is Status.COMBINED and p.absorbs:
+            groups.setdefault(tuple(p.absorbs), []).append(p.name)
+    return groups
 
 
 def not_determined(block_sol: Solution) -> list[str]:

@@ -164,12 +164,32 @@ def with_leakage(table: tuple[ParameterResult, ...], est: Estimate, N: np.ndarra
     out = []
     for p in table:
         i = index.get(p.name)
+        if p.status is Status.DERIVED:
+            out.append(_derived_leakage(p, index, est.estimable, G, own, missing, cfg, tie_of))
+            continue
         if not p.status.is_unknown or i is None or not est.estimable[i]:
             out.append(p)
             continue
         out.append(combined(p, _absorbed(p.unit, G[i], missing, own[i]), cfg.display.angle_unit,
                             tie_of))
     return tuple(out)
+
+
+def _derived_leakage(p: ParameterResult, index: Mapping[str, int], estimable: np.ndarray,
+                     G: np.ndarray, own: np.ndarray, missing: list[str], cfg: Config,
+                     tie_of: Mapping[str, str]) -> ParameterResult:
+    """A derived pd = (pa + pb)/2 or ps = (pa - pb)/2 of estimates that absorb parameters held
+    at 0 absorbs the same combination of them (g = (g_pa +- g_pb)/2): it stays ``derived``, with
+    that estimand and note, and without a significance (it is not the parameter alone)."""
+    a, b = index.get("pa" + p.name[2:]), index.get("pb" + p.name[2:])
+    if a is None or b is None or not (estimable[a] and estimable[b]):
+        return p
+    sign = 1.0 if p.name.startswith("pd") else -1.0
+    parts = _absorbed(p.unit, 0.5 * (G[a] + sign * G[b]), missing, own[a] | own[b])
+    if not parts:
+        return p
+    c = combined(p, parts, cfg.display.angle_unit, tie_of)
+    return replace(c, status=Status.DERIVED, significant=None)
 
 
 def _ties(names: tuple[str, ...], missing: list[str], own: np.ndarray) -> dict[str, str]:
@@ -328,8 +348,12 @@ def parameter_tables(est: StackedEstimate, sigma0: list[float | None], dof: np.n
                 g = np.zeros(k)
                 g[a], g[b] = 0.5, 0.5 * sign
                 s_d = float(s0[j] * np.sqrt(g @ est.cofactor[j] @ g)) if have[j] else None
-                rows.append(ParameterResult(kind + name[2:], float(g @ est.values[j]), s_d, "um",
-                                            Status.DERIVED, f"derived from {name} and pb{name[2:]}"))
+                d = ParameterResult(kind + name[2:], float(g @ est.values[j]), s_d, "um",
+                                    Status.DERIVED, f"derived from {name} and pb{name[2:]}")
+                if G is not None and own is not None:
+                    d = _derived_leakage(d, {name: a, "pb" + name[2:]: b}, np.ones(k, bool),
+                                         G[j], own, missing, cfg, tie_of)
+                rows.append(d)
         out[j] = tuple(rows)
     return out
 

@@ -57,7 +57,7 @@ def reading(p: ParameterResult, plain: Callable[[str], str] = str) -> str:
     text): for a combination what its value estimates in named terms (:func:`estimand_line`,
     in place of the note of how much of each base parameter held at 0 it absorbs), then the
     rest."""
-    if p.status is not Status.COMBINED or not p.estimand:
+    if not p.estimand:  # a combination (combined, or derived from combined ones)
         return plain(p.note)
     return "; ".join([estimand_line(p)] + [plain(part) for part in _own_note(p)])
 
@@ -93,7 +93,7 @@ def render_parameters(params: tuple[ParameterResult, ...], angle_unit: str) -> l
         ssd = "-" if sd is None else f"{sd:.{d}f}"
         st = "-" if t is None else f"{t:.1f}"
         first = f"  {p.name:<8}{sval:>11}{ssd:>10}{st:>8}{star} {unit:<6}{p.status.value}"
-        combined = p.status is Status.COMBINED and bool(p.estimand)
+        combined = bool(p.estimand)  # combined, or derived from combined estimates
         note = "; ".join(in_brackets(t) for t in _own_note(p)) if combined else in_brackets(p.note)
         if note and not combined and len(first) + 3 + len(note) <= WIDTH:
             lines.append(f"{first} ({note})")

@@ -552,3 +552,21 @@ def test_a_model_without_a_finite_orientation_says_why():
     with pytest.raises(InputError, match=r"no model could be formed: S1M001: the relative "
                                          r"orientation has no finite solution"):
         form.form_block(meas, InteriorOrientation("camera.yaml", 152.0), flight)
+
+
+@pytest.mark.parametrize("f", [15.2, 30.0])
+def test_a_focal_length_the_image_measurements_cannot_have_is_refused(tmp_path, f):
+    """focal_length 15.2 (or 30) in camera.yaml for 152 mm photos whose points reach 115 mm:
+    exit 2 naming the camera file and the least f the measurements allow (was a block 1370 m
+    too high, exit 0, that solve accepted since the block records the same f)."""
+    spec = _spec(3.0, True)
+    sim, lay, meas, _ = _simulated(spec)
+    _files(tmp_path, spec, sim, lay, meas)
+    (tmp_path / "camera.yaml").write_text(yaml.safe_dump({"focal_length": f, "sd": 0.003}))
+    r = run("form", tmp_path / "measurements.csv", "--camera", tmp_path / "camera.yaml",
+            "--centres", tmp_path / "centres.csv", "-o", tmp_path / "block.csv")
+    assert r.exit_code == 2, r.output
+    assert f"camera.yaml: focal_length {f:g} mm does not fit the image measurements" in r.output
+    least = float(re.search(r"f of at least (\d+) mm", r.output).group(1))
+    assert 40 <= least < spec.flight.focal_length, least  # the true 152 mm is allowed
+    assert not (tmp_path / "block.csv").exists()

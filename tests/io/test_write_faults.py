@@ -185,3 +185,40 @@ def test_into_a_closed_pipe(inputs, tmp_path, command, option):
     else:
         for p_ in tmp_path.rglob("*"):
             assert not p_.name.startswith("."), f"a temporary is left: {p_}"
+
+
+def _without(fd: int, argv: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    """The command line run in a process started without file descriptor ``fd`` (``<&-`` or
+    ``>&-``); its stderr."""
+    import os
+
+    def close() -> None:
+        os.close(fd)
+
+    return subprocess.run([sys.executable, "-c", "from postcal.cli import main; main()", *argv],
+                          stdin=None if fd == 0 else subprocess.DEVNULL,
+                          stdout=None if fd == 1 else subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, text=True, cwd=cwd, preexec_fn=close,
+                          timeout=600)
+
+
+@pytest.mark.parametrize("argv", [["-q", "solve", "-", "--config", "postcal.yaml"],
+                                  ["-q", "solve", "block.csv", "--config", "-"]])
+def test_a_closed_stdin_is_an_input_error(inputs, argv):
+    r = _without(0, argv, inputs)
+    assert r.returncode == 2, r.stderr
+    assert "standard input is closed" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_closed_stdout_fails_what_prints_and_nothing_else(inputs, tmp_path):
+    """Files written with -q: exit 0; the summary, the help or -o -: exit 1 saying so; never
+    a traceback."""
+    base = ["solve", str(inputs / "block.csv"), "--config", str(inputs / "postcal.yaml")]
+    r = _without(1, ["-q", *base, "-o", str(tmp_path / "c.csv"), "--report",
+                     str(tmp_path / "c.json")], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "c.csv").stat().st_size > 0 and (tmp_path / "c.json").stat().st_size > 0
+    for argv in (base, ["--help"], ["-q", *base, "-o", "-"]):
+        r = _without(1, argv, tmp_path)
+        assert r.returncode == 1, (argv, r.stderr)
+        assert "standard output is closed" in r.stderr and "Traceback" not in r.stderr, r.stderr
