@@ -117,9 +117,9 @@ class _ClosedStdout:
 def _closed_streams() -> None:
     """Stand-ins for the standard streams a process was started without."""
     if sys.stdin is None:
-        sys.stdin = _ClosedStdin()  # type: ignore[assignment]
+        sys.stdin = _ClosedStdin()
     if sys.stdout is None:
-        sys.stdout = _ClosedStdout()  # type: ignore[assignment]
+        sys.stdout = _ClosedStdout()
 
 
 class PostcalGroup(click.Group):

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import replace
-
 from pathlib import Path
 
 import numpy as np
