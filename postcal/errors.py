@@ -70,6 +70,18 @@ class ComputationError(PostcalError, RuntimeError):
     """Valid input for which the requested computation cannot be carried out."""
 
 
+
+class SingularModels(ComputationError):
+    """A singular model system, with the local numbers of the models where it broke down
+    (:func:`postcal.adjustment.geometry_checks.named` names them by id)."""
+
+    def __init__(self, head: str, models: tuple[int, ...]) -> None:
+        many = len(models) != 1
+        where = (f"; local model number{'s' if many else ''} "
+                 f"{', '.join(map(str, models[:5]))}") if models else ""
+        super().__init__(head + where)
+        self.head, self.models = head, models
+
 class PostcalWarning(UserWarning):
     """Base class of postcal warnings."""
 

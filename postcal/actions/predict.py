@@ -16,13 +16,14 @@ from typing import Any
 import numpy as np
 
 from ..adjustment.adjust import control_map, observations
+from ..adjustment.geometry_checks import named
 from ..adjustment.iteration import iterate
 from ..config import Config, config_from_mapping, require_focal_length
 from ..core.block import KIND_PC, Block, Control
 from ..core.design import displacement, ground_jacobian, pair_design
 from ..core.geometry import Geometry, build_geometry
 from ..core.parameters import UM_PER_MM, Parameterisation, base_names, paper_nine, parameterisation
-from ..errors import InputError
+from ..errors import InputError, SingularModels
 from ..fit.fitter import tie_rows as _rows
 from ..io.block import block_from_table, read_block
 from ..io.configfile import read_config, read_yaml
@@ -171,7 +172,10 @@ def predict_block(block: Block, config: Config, control: Control | None = None, 
                            np.arange(block.kind.size), ctrl, (sd_xy, sd_z))
         G = np.zeros((block.kind.size, 3, full.shape[2]))
         G[active] = full
-        red = iterate(obs, None, adj.max_iterations, adj.convergence, G[obs.rows]).red
+        try:
+            red = iterate(obs, None, adj.max_iterations, adj.convergence, G[obs.rows]).red
+        except SingularModels as exc:  # named by id
+            raise named(exc, block, obs) from None
         rig = _method_prediction("rigorous", red.normals.N, config, f, K)
     return BlockPrediction(block.source, direct, rig, config.to_dict())
 

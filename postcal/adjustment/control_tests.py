@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.block import KIND_PC, Block, listing, noun, plural
-from ..errors import InputError
+from ..errors import InputError, SingularModels
 from ..results.control import ControlPoint, ControlTests
 from ..results.messages import Diagnostic
 from ..results.records import as_xyz
@@ -46,7 +46,7 @@ from ..stats.distributions import baarda_delta0, snooping_critical_value
 from ..stats.normals import Estimate, Normals, residual_ss
 from ..stats.snooping import minimal_detectable_blunder
 from .adjust import Observations, State, observations
-from .geometry_checks import Stalled
+from .geometry_checks import Stalled, named
 from .iteration import iterate
 from .normals import Reduced, back_substitute
 
@@ -422,7 +422,10 @@ def plain_fit(block: Block, rows: np.ndarray, sd: tuple[float, float], max_itera
     def fit(ctrl: dict[int, tuple[np.ndarray, np.ndarray]]) -> Fitted:
         obs = observations(block.xyz, block.row_model, block.row_point, rows, ctrl, sd,
                            model_strip=block.model_strip, ground=block.kind != KIND_PC)
-        done = iterate(obs, None, max_iterations, convergence)
+        try:
+            done = iterate(obs, None, max_iterations, convergence)
+        except SingularModels as exc:  # named by id
+            raise named(exc, block, obs) from None
         return Fitted(obs, done.state, done.red, None, done.converged, done.iterations, done.stalled)
 
     return fit

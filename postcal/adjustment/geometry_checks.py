@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.block import KIND_PC, MAX_LISTED, Block, listing, noun, plural
-from ..errors import ComputationError
+from ..errors import ComputationError, SingularModels
 from .adjust import Observations, State  # no scipy.sparse there: the direct method imports this module
 
 
@@ -172,6 +172,16 @@ def check_models(block: Block, rows: np.ndarray | None = None,
         "similarity (at least three points shared with other models or controlled, not on one "
         f"line, are needed): {listed}{more}; check their coordinates and point ids, or remove "
         "these models from the block file")
+
+
+def named(exc: SingularModels, block: Block, obs: Observations) -> ComputationError:
+    """``exc`` with its models named by id (the model system numbers them locally)."""
+    ids = np.unique(block.row_model[obs.rows])  # block model index of each local model
+    names = [str(block.model_ids[ids[m]]) for m in exc.models if m < ids.size]
+    where = f"; {noun(len(names), 'model')} {listing(names)}" if names else ""
+    return ComputationError(f"{block.source}: {exc.head}{where}: check "
+                            f"{'its' if len(names) == 1 else 'their'} tie points (at least "
+                            "three, not on one line, shared with the neighbours)")
 
 
 def worst_models(block: Block, obs: Observations, state: State, n: int = 3) -> list[tuple[str, float]]:

@@ -19,8 +19,8 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from ..core.block import noun, plural
-from ..errors import ComputationError
+from ..core.block import plural
+from ..errors import SingularModels
 from ..linalg.factors import record_factorisation
 from ..linalg.ordering import SingularError, concat_ranges
 from ..linalg.sparse import Factor, factorize
@@ -293,10 +293,9 @@ def _eliminate_models(obs: Observations, N_mm: sp.spmatrix, N_mu: np.ndarray, N_
         record_factorisation(lu)
     except SingularError as exc:  # not positive definite
         models = sorted(set((free[exc.unknowns] // nm).tolist())) if exc.unknowns.size else []
-        where = (f"; local {noun(len(models), 'model number')} "
-                 f"{', '.join(map(str, models[:5]))}") if models else ""
-        raise ComputationError(f"the block adjustment is singular ({exc}): a model is not tied "
-                               f"to the rest, or the control does not fix the datum{where}") from None
+        raise SingularModels(f"the block adjustment is singular ({exc}): a model is not tied "
+                             "to the rest, or the control does not fix the datum",
+                             tuple(models)) from None
     _check_rank(lu, N_mm.diagonal(), free, nm)
     held = 0
     if hold is not None:
@@ -549,11 +548,10 @@ def _check_rank(lu: Factor, diag: np.ndarray, free: np.ndarray, nm: int = 7, tol
     if weak.size:
         cols = free[weak]
         models = sorted(set((cols // nm).tolist()))
-        raise ComputationError(
+        raise SingularModels(
             f"the block adjustment is singular: {plural(len(models), 'model')} not fixed by "
             "tie points (fewer than three well-spread points shared with the rest, or the "
-            f"control does not fix the datum); local {noun(len(models), 'model number')} "
-            f"{', '.join(map(str, models[:5]))}")
+            "control does not fix the datum)", tuple(models))
 
 
 def back_substitute(red: Reduced, du: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:

@@ -22,7 +22,7 @@ from ..adjustment.adjust import (
     strip_observations,
     warm_state,
 )
-from ..adjustment.geometry_checks import not_converged
+from ..adjustment.geometry_checks import named, not_converged
 from ..adjustment.hinges import find_hinges
 from ..adjustment.iteration import Iterated, iterate
 from ..adjustment.normals import Reduced, reduce
@@ -33,7 +33,7 @@ from ..config import START_IMAGE_SD, Config, model_sd
 from ..core.block import KIND_PC, Block, Control, listing, plural
 from ..core.design import TiePairs
 from ..core.geometry import Geometry
-from ..errors import ComputationError
+from ..errors import ComputationError, SingularModels
 from ..linalg.factors import record_adjustment
 from ..results.adjust_result import AdjustResult
 from ..results.control import ControlTests
@@ -477,7 +477,10 @@ class Rigorous:
         stops the solve at once (:mod:`postcal.adjustment.geometry_checks` says why), unless
         unconverged results were asked for (then it is kept: never a result)."""
         a = self.cfg.adjustment
-        done = iterate(obs, warm, a.max_iterations, a.convergence, G)
+        try:
+            done = iterate(obs, warm, a.max_iterations, a.convergence, G)
+        except SingularModels as exc:  # named by id
+            raise named(exc, self.block, obs) from None
         record_adjustment(what, done.factorisations, done.iterations)
         if not done.converged:
             msg = not_converged(what, done.iterations, self.block, obs, done.state, done.stalled)

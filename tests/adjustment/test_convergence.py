@@ -6,6 +6,7 @@ converges."""
 
 from __future__ import annotations
 
+import csv
 import io
 import json
 import shutil
@@ -24,6 +25,8 @@ from postcal.cli import main
 from postcal.simulation import BlockSpec, simulate_block
 
 from ..conftest import TRUE, config_for
+
+SAMPLES = Path(__file__).resolve().parents[2] / "samples"
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = ROOT / "samples" / "block"
@@ -229,3 +232,18 @@ def test_a_non_converged_adjustment_names_the_weakest_model(sim_table):
     assert f"the weakest geometry: {bad} (its points other than the projection centres" in text
     # and only it: every other model spans its points
     assert text.count("within s2/s1") == 1
+
+
+@pytest.mark.parametrize("command", ["solve", "adjust"])
+def test_a_model_held_only_by_points_on_a_line_is_named_by_id(tmp_path, command):
+    """samples/strip with model S1M03's tie points but those on its base line removed: the
+    singular model system names S1M03 (it said "local model number 2")."""
+    rows = list(csv.reader(io.StringIO((SAMPLES / "strip" / "block.csv").read_text())))
+    keep = [r for r in rows[1:] if not (r[1] == "S1M03" and r[3] != "pc"
+                                        and not r[2].endswith("+00"))]
+    with (tmp_path / "b.csv").open("w", newline="") as f:
+        csv.writer(f).writerows([rows[0], *keep])
+    r = run(command, tmp_path / "b.csv", "--config", SAMPLES / "strip" / "postcal.yaml")
+    assert r.exit_code == 1, r.output
+    assert "model S1M03: check its tie points" in r.output, r.output
+    assert "local model" not in r.output
