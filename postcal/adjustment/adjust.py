@@ -31,7 +31,7 @@ from functools import cached_property
 import numpy as np
 
 from ..config import Adjustment
-from ..core.block import KIND_CHECK, KIND_CONTROL, Block, listing
+from ..core.block import KIND_CHECK, KIND_CONTROL, Block, listing, plural
 from ..core.block import Control as Control  # re-exported: users import it from here
 from ..errors import ComputationError
 from ..results.messages import Diagnostic
@@ -366,7 +366,26 @@ def control_map(block: Block, control: Control | None, settings: Adjustment
         elif kind_of[p] == KIND_CHECK:
             check[p] = xyz
     found = datum_check(block, ctrl, control.source)  # another datum, an offset: an error or a finding
-    return ctrl, check, found + _geometry_findings(block, ctrl, control.source)
+    return ctrl, check, found + _missing(block, kind_of, ctrl, check, control.source) \
+        + _geometry_findings(block, ctrl, control.source)
+
+
+def _missing(block: Block, kind_of: np.ndarray, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
+             check: dict[int, np.ndarray], source: str) -> tuple[Diagnostic, ...]:
+    """Points of kind control or check in the block that the control file does not list:
+    adjusted as tie points (control) or not evaluated (check), said by id."""
+    out = []
+    for kind, word, given, what in ((KIND_CONTROL, "control", ctrl, "adjusted as tie points"),
+                                    (KIND_CHECK, "check", check, "not evaluated")):
+        lost = [str(block.point_ids[p]) for p in np.flatnonzero(kind_of == kind)
+                if int(p) not in given]
+        if lost:
+            out.append(Diagnostic(
+                f"data.{word}-not-in-control", f"{source}: {plural(len(lost), 'point')} of kind "
+                f"{word} in the block {'is' if len(lost) == 1 else 'are'} not in it "
+                f"({listing(lost)}): {what}; add {'it' if len(lost) == 1 else 'them'} to the "
+                "control file, or give the kind tie", tuple(lost)))
+    return tuple(out)
 
 
 def _geometry_findings(block: Block, ctrl: dict[int, tuple[np.ndarray, np.ndarray]],
@@ -379,8 +398,13 @@ def _geometry_findings(block: Block, ctrl: dict[int, tuple[np.ndarray, np.ndarra
     ids = list(ctrl)
     ref = np.array([ctrl[p][0] for p in ids])
     has = np.isfinite(np.array([ctrl[p][1] for p in ids])) & np.isfinite(ref)
-    if not (has[:, :2].all(axis=1).sum() >= 2 and has[:, 2].sum() >= 3):
-        return ()  # not a datum at all: a free datum (said elsewhere)
+    if not (has[:, :2].all(axis=1).sum() >= 2 and has[:, 2].sum() >= 3):  # a free datum
+        return (Diagnostic(
+            "data.control-not-a-datum", f"{source}: the control ({plural(len(ids), 'point')}: "
+            f"{int(has[:, :2].all(axis=1).sum())} planimetric, {int(has[:, 2].sum())} in height) "
+            "does not fix a datum (two planimetric and three height points are needed): not "
+            "used; the datum is free (the first model held fixed)", tuple(
+                str(block.point_ids[p]) for p in ids)),)
     extent = max(float(np.ptp(block.xyz[:, :2], axis=0).max()), 1.0)
     out = []
     for u in control_geometry(np.nan_to_num(ref), has, extent):

@@ -173,3 +173,40 @@ def test_control_on_one_line_holds_the_roll_about_it():
     # the full control: no such finding
     assert not [d for d in postcal.solve(block, cfg, control=full).diagnostics
                 if d.code == "data.control-geometry"]
+
+
+def test_control_the_file_lacks_or_that_fixes_no_datum_is_said_by_id():
+    """A point of kind control that control.csv does not list is adjusted as a tie point, one
+    of kind check is not evaluated, and control that cannot fix a datum (here 2 points) is not
+    used: each said by id (they were silent: '25 control points tested' for 26)."""
+    from pathlib import Path
+
+    import postcal
+    from postcal import simulation
+    from postcal.adjustment.adjust import control_map
+    from postcal.core.block import Control
+    from postcal.io.block import block_from_table
+    from postcal.io.configfile import read_yaml
+
+    root = Path(__file__).resolve().parents[2]
+    spec = simulation.spec_from_mapping(read_yaml(root / "samples" / "photo" / "sim.yaml"))
+    sim = simulation.simulate(spec)
+    block = block_from_table(sim.block, "sim")
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
+    full = sim.control_points()
+    _, _, found = control_map(block, full, cfg.adjustment)
+    assert not [d for d in found if d.code.endswith("-not-in-control")
+                or d.code == "data.control-not-a-datum"]
+    kinds = dict(zip(sim.block["point"], sim.block["kind"]))
+    gone = next(p for p in full.point_ids if kinds.get(p) == "control")
+    keep = full.point_ids != gone
+    less = Control("less.csv", full.point_ids[keep], full.xyz[keep], full.sd[keep])
+    ctrl, _, found = control_map(block, less, cfg.adjustment)
+    said = [d for d in found if d.code == "data.control-not-in-control"]
+    assert len(said) == 1 and said[0].ids == (str(gone),) and "adjusted as tie points" in said[0].text
+    assert len(ctrl) == int(sum(kinds.get(p) == "control" for p in full.point_ids)) - 1
+    two = [i for i, p in enumerate(full.point_ids) if kinds.get(p) == "control"][:2]
+    few = Control("two.csv", full.point_ids[two], full.xyz[two], full.sd[two])
+    _, _, found = control_map(block, few, cfg.adjustment)
+    said = [d for d in found if d.code == "data.control-not-a-datum"]
+    assert len(said) == 1 and "does not fix a datum" in said[0].text and len(said[0].ids) == 2
