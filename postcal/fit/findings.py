@@ -88,10 +88,17 @@ def _congruency_as_a_whole(cong: Congruency | None, cfg: Config) -> tuple[Diagno
     strips not rejected)."""
     if cong is None or cfg.estimation.block_from == "all" or cong.final.passed is not False:
         return ()
+    if len(cong.tested) == 2:  # the two tests against the rest are the overall test: one test
+        pair = " and ".join(map(str, cong.tested))
+        return (Diagnostic(
+            "congruency.not-congruent-as-a-whole",
+            f"strips {pair}, the only two testable, are not congruent (F test, p = "
+            f"{cong.overall.p_value:.2g}): one test, which cannot say which of the two differs; "
+            "block-wide from all strips (see [[Congruency]])"),)
     return (Diagnostic(
         "congruency.not-congruent-as-a-whole",
         "the strips are not congruent as a whole (overall F test of the remaining strips, "
-        f"p = {cong.final.p_value:.3g}) but no single strip is identified at "
+        f"p = {cong.final.p_value:.2g}) but no single strip is identified at "
         f"{cong.control['controls']} {cfg.estimation.alpha}: block-wide from the strips not "
         "rejected"),)
 

@@ -46,7 +46,7 @@ def congruency_lines(c: CongruencyRecord | None, n_strips: int, full: bool,
 def _tested_strips(c: CongruencyRecord, n_strips: int, full: bool) -> list[str]:
     """Which strips the tests compare, and why the others are not tested."""
     if not c.excluded:
-        return [f"  strips tested: all {plural(n_strips, 'strip')}"]
+        return [f"  strips tested: {'both strips' if n_strips == 2 else 'all ' + plural(n_strips, 'strip')}"]
     ids = list(c.tested)
     lines = wrap(f"strips tested: {len(ids)} of {plural(n_strips, 'strip')}"
                  + (f": {', '.join(ids) if full else id_list(ids)}" if ids else ""))
@@ -95,7 +95,7 @@ def _used(c: CongruencyRecord, n_strips: int, full: bool, block_from: str) -> li
                    f"alpha {c.final.alpha}")
         else:
             why = ""
-        text = f"block-wide from all {plural(n_strips, 'strip')}"
+        text = f"block-wide from {'both strips' if n_strips == 2 else 'all ' + plural(n_strips, 'strip')}"
         if untested:
             text += f" ({id_list(untested)} untested, used as they are)"
         return wrap(text + (f": none left out, {why}" if why else ""))
