@@ -41,7 +41,8 @@ log = logging.getLogger("postcal")
 @pairs_opt
 @params_opt
 @click.option("-o", "--output", type=click.Path(dir_okay=False, allow_dash=True),
-              help="Corrected block file (same rows and columns, plus dx, dy, dz); '-' = stdout.")
+              help="Corrected block file (same rows and columns, plus dx, dy, dz and "
+                   "correction_flag); '-' = stdout.")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False, allow_dash=True),
               help="Machine-readable report (JSON); '-' = stdout.")
 @click.option("--method", type=click.Choice(["direct", "rigorous"]), default="rigorous",
