@@ -301,6 +301,22 @@ def _model_order(strips: tuple[np.ndarray, np.ndarray], models: tuple[np.ndarray
     return strip_ids, model_raw[order], m_strip[order], rank[model_code]
 
 
+def _check_photo_ids(kind: np.ndarray, row_point: np.ndarray, point_ids: np.ndarray,
+                     source: str, row_line: np.ndarray | None) -> None:
+    """A point id is a photo (rows of kind pc) or a ground point, not both: merged, the
+    adjustment would tie a projection centre to a tie point and fail with another diagnosis."""
+    pc = kind == KIND_PC
+    photo = np.zeros(point_ids.size, dtype=bool)
+    photo[row_point[pc]] = True
+    both = ~pc & photo[row_point]
+    if both.any():
+        rows = np.flatnonzero(both)
+        p = str(point_ids[row_point[rows[0]]])
+        raise fail_rows(source, rows, f"point {p} (kind {KINDS[int(kind[rows[0]])]}) has the id "
+                        "of a photo (rows of kind pc)",
+                        "a photo's id names its projection centre only: rename the point", row_line)
+
+
 def _photo_chain(block_rows: dict[str, np.ndarray], model_ids: np.ndarray, model_strip: np.ndarray,
                  point_ids: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
     """Left and right projection-centre rows of every model from the chain of shared photos."""
@@ -404,6 +420,7 @@ def block_from_table(table: Any, source: str = "<table>",
     _check_image_sd(table, source, row_line)
     row_point, point_ids = ids["point"]
     _check_duplicates(table, ids["model"][0], row_point, source, row_line)
+    _check_photo_ids(kind, row_point, point_ids, source, row_line)
     strip_ids, model_ids, model_strip, row_model = _model_order(ids["strip"], ids["model"], source)
     rows = {"kind": kind, "row_model": row_model, "row_point": row_point}
     left, right = _photo_chain(rows, model_ids, model_strip, point_ids, source)

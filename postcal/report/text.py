@@ -228,8 +228,9 @@ def strip_table(report: SolveReport | Mapping[str, Any], angle_unit: str,
             lines.append(f"  {str(sid):<{idw}}{sol.tie_pairs:>6}{ratio(sol.sigma0):>8}"
                          f"{flag:>7}" + "".join(cells))
     if combined:
-        lines += wrap("~ combined: the value absorbs parameters held at 0 (the block's "
-                      "parameter table names what it estimates)")
+        lines += wrap("~ combined: the value absorbs parameters held at 0; what a strip's value "
+                      "estimates is its estimand in report.json (strips.<strip>.parameters), "
+                      "which can differ from the block's")
     return lines
 
 

@@ -190,3 +190,25 @@ def test_single_model_points_are_kept_and_noted():
 def test_config_errors(mapping, text):
     with pytest.raises(InputError, match=text):
         postcal.config_from_mapping(mapping)
+
+
+def test_a_ground_point_with_a_photo_id_is_refused_by_line():
+    """A tie point renamed to a photo's id would be merged with the projection centre (and the
+    adjustment fail with another diagnosis): refused, naming the point and its lines."""
+    rows = lines()
+    head = rows[0].split(",")
+    pk, kk = head.index("point"), head.index("kind")
+    mk = head.index("model")
+    photo = next(r.split(",")[pk] for r in rows[1:] if r.split(",")[kk] == "pc")
+    its = {r.split(",")[mk] for r in rows[1:] if r.split(",")[pk] == photo}
+    seen: dict[str, set[str]] = {}
+    for r in rows[1:]:
+        seen.setdefault(r.split(",")[pk], set()).add(r.split(",")[mk])
+    tie = next(r.split(",")[pk] for r in rows[1:] if r.split(",")[kk] in ("tie", "")
+               and not seen[r.split(",")[pk]] & its)  # not in the photo's models
+    swapped = [rows[0]] + [",".join(photo if i == pk and c == tie else c
+                                    for i, c in enumerate(r.split(","))) for r in rows[1:]]
+    msg = _error(join(swapped))
+    want = [i + 2 for i, r in enumerate(rows[1:]) if r.split(",")[pk] == tie]
+    assert f"point {photo} (kind " in msg and "has the id of a photo" in msg, msg
+    assert f"line {want[0]}" in msg, (msg, want)
