@@ -247,3 +247,21 @@ def test_a_model_held_only_by_points_on_a_line_is_named_by_id(tmp_path, command)
     assert r.exit_code == 1, r.output
     assert "model S1M03: check its tie points" in r.output, r.output
     assert "local model" not in r.output
+
+
+def test_a_model_with_two_points_besides_its_centres_is_refused_by_the_rigorous_solve(tmp_path):
+    """samples/block with model S2M05 left with two tie points (and its two projection
+    centres): its five orientation errors are not determined.  The rigorous solve refuses it
+    by id before adjusting (it named three healthy end models after 20 iterations); the plain
+    adjustment, with a similarity per model only, still converges."""
+    text = (SAMPLES / "block" / "block.csv").read_text().splitlines()
+    drop = ("S2M05,T006_+01,", "S2M05,T006_+03,", "S2M05,T007_+01,", "S2M05,T007_+03,")
+    kept = [ln for ln in text if not any(d in ln for d in drop)]
+    assert len(kept) == len(text) - 4
+    (tmp_path / "b.csv").write_text("\n".join(kept) + "\n")
+    cfg = SAMPLES / "block" / "postcal.yaml"
+    r = run("solve", tmp_path / "b.csv", "--config", cfg)
+    assert r.exit_code == 1, r.output
+    assert "model S2M05: 2 points besides its projection centres" in r.output, r.output
+    r = run("adjust", tmp_path / "b.csv", "--config", cfg)
+    assert r.exit_code == 0, r.output
