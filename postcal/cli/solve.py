@@ -4,6 +4,7 @@ and a report."""
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Any
 
 import click
@@ -106,6 +107,8 @@ def solve_cmd(block: str, config_path: str | None, focal_length: float | None, p
         if control_path is not None and method != "rigorous":
             raise click.UsageError("--control needs --method rigorous (the direct method uses "
                                    "only the tie-point discrepancies)")
+        if block != "-" and not Path(block).exists():  # the first input is named first
+            raise InputError(f"{block}: no such file")
         cfg = read_settings([config_path], overrides)
         # the files before the settings: a missing block is named before a missing focal length
         data, control = solve_action.read_inputs(block, control_path)

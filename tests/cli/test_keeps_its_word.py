@@ -77,6 +77,10 @@ def test_a_missing_block_is_named_before_a_missing_setting(tmp_path):
     assert r.exit_code == 2
     assert "nofile.csv: no such file" in r.stderr, r.stderr
     assert "focal length" not in r.stderr
+    # also before a missing configuration file: the first input is named first
+    r = run("solve", tmp_path / "nofile.csv", "--config", tmp_path / "nope.yaml")
+    assert r.exit_code == 2
+    assert "nofile.csv: no such file" in r.stderr and "nope.yaml" not in r.stderr, r.stderr
 
 
 @pytest.fixture(scope="module")
