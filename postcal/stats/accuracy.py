@@ -53,14 +53,23 @@ class Apriori:
         return out
 
 
+RANK_TOLERANCE = 1e-12  # smallest / largest eigenvalue of the scaled normals: rank deficient
+
+
 def cofactor(A: np.ndarray, P: np.ndarray | None = None) -> np.ndarray:
     """Q = (A^T P A)^-1 by a Cholesky factorisation; P is a weight vector or matrix (None: I)."""
     N = _normal(A, P, A)
+    # judged on the diagonally scaled matrix (unknowns of different units): a Cholesky succeeds
+    # in rounding on points on a line, with sd of 1e9
+    d = np.sqrt(np.clip(np.diag(N), 0.0, None))
+    ev = np.linalg.eigvalsh(N / np.outer(np.where(d > 0, d, 1.0), np.where(d > 0, d, 1.0)))
     try:
+        if (d == 0).any() or ev[0] <= RANK_TOLERANCE * ev[-1]:
+            raise np.linalg.LinAlgError
         c = sla.cho_factor(N)
     except np.linalg.LinAlgError:
         raise ComputationError("the design is rank deficient: the unknowns are not all "
-                               "determined by these points") from None
+                               "determined by these points (on a line, or too few)") from None
     Q: np.ndarray = sla.cho_solve(c, np.eye(N.shape[0]))
     return Q
 

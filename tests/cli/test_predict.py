@@ -293,3 +293,14 @@ def test_cli_polynomial_k_v_and_at(tmp_path):
         assert [corner["G"][t][u] for u in data["unmodelled"]] == pytest.approx(G[i])
     assert "[[At xi = 0.5, eta = 0]]" in r.stdout
     assert max(len(line) for line in r.stdout.splitlines()) <= 100
+
+
+def test_resection_of_points_on_a_line_is_refused(tmp_path):
+    """Image points on one line leave Ys and omega undetermined: exit 1 saying so (it printed
+    Ys 1.41e+09 mm and a table whose columns ran together, exit 0)."""
+    (tmp_path / "line.csv").write_text("id,x,y\n1,-90,0\n2,0,0\n3,90,0\n4,45,0\n")
+    r = CliRunner().invoke(main, ["predict", "resection", "--image-points",
+                                  str(tmp_path / "line.csv"), "--focal-length", "152",
+                                  "--height", "1520"])
+    assert r.exit_code == 1, r.output
+    assert "rank deficient" in r.output and "on a line" in r.output, r.output
