@@ -57,6 +57,9 @@ def check_text(data: bytes, source: str, partial: bool = False) -> None:
 
 
 def _check_magic(data: bytes, source: str) -> None:
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff"):  # the byte order mark of UTF-16
+        raise InputError(f"{source}: the text is UTF-16 (byte order mark {data[:2].hex()}), not "
+                         "UTF-8; save it as UTF-8 (e.g. iconv -f utf-16 -t utf-8)")
     if data[:2] == b"\x1f\x8b":
         raise InputError(f"{source}: the data are gzip-compressed; decompress them first (gunzip)")
     if data[:4] in (b"PK\x03\x04", b"BZh9") or data[:6] == b"\xfd7zXZ\x00":

@@ -165,6 +165,7 @@ def test_cr_only_line_endings(work):
 @pytest.mark.parametrize("mangle, words", [
     (lambda b: b.replace(b"S1", b"S\xe91", 3), ["<stdin>", "line 2", "UTF-8"]),
     (lambda b: __import__("gzip").compress(b), ["<stdin>", "gzip"]),
+    (lambda b: b.decode("utf-8").encode("utf-16"), ["<stdin>", "UTF-16", "iconv -f utf-16"]),
     (lambda b: bytes(range(256)) * 4, ["<stdin>"]),
 ])
 def test_non_utf8_stdin_is_a_message(work, mangle, words):
