@@ -180,8 +180,9 @@ def check_models(block: Block, rows: np.ndarray | None = None,
         f"{block.source}: the block adjustment is singular: {plural(len(bad), 'model')} cannot fix "
         f"{'its' if len(bad) == 1 else 'their'} "
         "similarity (at least three points shared with other models or controlled, not on one "
-        f"line, are needed): {listed}{more}; check their coordinates and point ids, or remove "
-        "these models from the block file")
+        f"line, are needed): {listed}{more}; check {'its' if len(bad) == 1 else 'their'} "
+        f"coordinates and point ids, or remove {'it' if len(bad) == 1 else 'these models'} "
+        "from the block file")
 
 
 def named(exc: SingularModels, block: Block, obs: Observations) -> ComputationError:

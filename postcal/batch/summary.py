@@ -217,8 +217,8 @@ def format_summary(table: pd.DataFrame, width: int = WIDTH) -> str:
         for i, n in enumerate(names):
             lines.append(f"{n:<{name_w}}" + "".join(f"{c[i]:>{w}}" for _, c, w in panel))
     if any(combined):
-        lines += ["", "~ combined: the value absorbs parameters held at 0 (what it estimates: "
-                  "its estimand in the block's report.json)"]
+        lines += ["", "~ combined: the value absorbs parameters held at 0 (what it estimates:",
+                  "  its estimand in the block's report.json)"]
     bad = table[table["status"].isin(["failed", "error"])]
     if len(bad):
         lines += ["", f"{len(bad)} block{'s' * (len(bad) != 1)} failed:"]

@@ -245,7 +245,11 @@ def test_a_model_held_only_by_points_on_a_line_is_named_by_id(tmp_path, command)
         csv.writer(f).writerows([rows[0], *keep])
     r = run(command, tmp_path / "b.csv", "--config", SAMPLES / "strip" / "postcal.yaml")
     assert r.exit_code == 1, r.output
-    assert "model S1M03: check its tie points" in r.output, r.output
+    # solve refuses it before adjusting (its orientation errors: two points besides the
+    # centres); adjust (a similarity per model) finds it singular
+    said = ("model S1M03: 2 points besides its projection centres" if command == "solve"
+            else "model S1M03: check its tie points")
+    assert said in r.output, r.output
     assert "local model" not in r.output
 
 
