@@ -3,16 +3,18 @@
 Each block is simulated from photographs (postcal.simulation): image noise (default 5 um), the
 x-parallax field of samples/photo/sim.yaml, a systematic orientation error, relative orientation
 estimated per model from the noisy image coordinates, intersection and the independent-model
-adjustment, control at the strip ends.  Each is solved with the default run (rigorous method,
-no sd given: variance components estimated, snooping on).  Printed, per parameter: the mean
-reported sd over the empirical sd of the estimates (should lie in 0.7-1.4), the bias in standard
-errors of the mean (|mean error| / (sd / sqrt(seeds)), within 4); the good tie pairs rejected
+adjustment, control at the strip ends (``--control``: perimeter, or none: the free datum).  Each
+is solved with the default run (rigorous method, no sd given: variance components estimated,
+snooping on).  Printed, per parameter: the mean reported sd over the empirical sd of the
+estimates (should lie in 0.7-1.4), the bias in standard errors of the mean (|mean error| /
+(sd / sqrt(seeds)), within 4; a combined estimate against what the noise-free block of the same
+flight estimates, over the blocks with that block's parameter set); the good tie pairs rejected
 (no blunders are injected: every rejection is a false alarm; at most 0.5 %); the check-point
 RMSE after correction and re-adjustment over that of the same block simulated without systematic
-errors (RMS over seeds; within 1.1).  With --noise-free: the largest relative error of the
-parameters on noise-free blocks (within 3 %).
+errors (RMS over seeds; within 1.1; not with the free datum, whose check points have no datum).
 
     python bench/trust.py [--seeds 16] [--strips 4] [--photos 16] [--noise 5] [--jobs 2]
+                          [--control ends|perimeter|none]
 """
 
 from __future__ import annotations
@@ -63,19 +65,36 @@ def one(args: tuple) -> dict:
     from postcal import simulation
     from postcal.io.block import block_from_table
 
-    spec = spec_for(*args[:6])
+    free = args[4] == "none"  # the free datum: the block simulated with control, solved without
+    spec = spec_for(*args[:4], "ends" if free else args[4], args[5])
     sim, clean = simulation.simulate(spec), simulation.simulate(spec.without_systematic_errors())
     cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec)).with_overrides(
         camera={"image_sd": args[6]}, estimation={"snooping": args[7]},
         model={"sd_xy": args[8], "sd_z": args[8]})
     block = block_from_table(sim.block, "sim")
     t = time.perf_counter()
-    r = postcal.solve(block, cfg, control=sim.control_points())
+    control = None if free else sim.control_points()
+    r = postcal.solve(block, cfg, control=control)
     seconds = time.perf_counter() - t
     truth = sim.truth["parameters"]
     est = {p.name: (p.value, p.sigma, true_value(p.name, truth)) for p in r.block.parameters
            if p.status.is_unknown}
-    return outcome(r, est, clean.adjustment.check_rmse, seconds)
+    # a combined estimate estimates its combination (its estimand), not the parameter: the
+    # true value of that is what the noise-free block of the same flight gives
+    quiet = simulation.simulate(spec_for(*args[:3], 0.0, spec.points.control, args[5]))
+    ref = postcal.solve(block_from_table(quiet.block, "noise-free"), cfg,
+                        control=None if free else quiet.control_points())
+    same = {p.name for p in ref.block.parameters if p.status.is_unknown} == set(est)
+    for p in r.block.parameters:
+        if p.status.is_unknown and p.estimand:
+            if same:
+                est[p.name] = (p.value, p.sigma, ref.block.parameter(p.name).value)
+            else:  # another parameter set than the noise-free block's: no truth for it
+                del est[p.name]
+    out = outcome(r, est, clean.adjustment.check_rmse, seconds)
+    out["same_set"] = same
+    out["left_out"] = len(r.congruency.rejected) if r.congruency is not None else 0
+    return out
 
 
 def outcome(r, est: dict, ref_rmse, seconds: float) -> dict:
@@ -97,7 +116,8 @@ def main() -> None:
     ap.add_argument("--photos", type=int, default=16)
     ap.add_argument("--noise", type=float, default=5.0)
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--control", choices=("ends", "perimeter"), default="ends")
+    ap.add_argument("--control", choices=("ends", "perimeter", "none"), default="ends",
+                    help="none: the free datum (no --control)")
     ap.add_argument("--field", choices=tuple(FIELDS), default="sample")
     ap.add_argument("--image-sd", type=float, default=None,
                     help="camera.image_sd in mm (default: estimated; 0: image noise not modelled)")
@@ -112,20 +132,29 @@ def main() -> None:
         rows = list(pool.map(one, jobs))
     print(f"{a.seeds} seeds, {a.strips} strips x {a.photos} photos, {a.noise} um image noise, "
           f"control: {a.control}, x-parallax field: {a.field}; default run (rigorous, no sd given)")
-    names = sorted(set.intersection(*(set(r["est"]) for r in rows)), key=list(rows[0]["est"]).index)
-    print(f"{'parameter':<10} {'sd rep/emp':>10} {'bias/SE':>8}")
-    for n in names:
-        err = np.array([r["est"][n][0] - r["est"][n][2] for r in rows])
-        rep = np.mean([r["est"][n][1] for r in rows])
+    names = list(dict.fromkeys(n for r in rows for n in r["est"]))
+    print(f"{'parameter':<10} {'sd rep/emp':>10} {'bias/SE':>8} {'blocks':>7}")
+    for n in names:  # over the blocks that estimate it (with a truth: see same_set)
+        have = [r["est"][n] for r in rows if n in r["est"]]
+        if len(have) < 3:
+            continue
+        err = np.array([v - t for v, _, t in have])
+        rep = np.mean([sd for _, sd, _ in have])
         emp = err.std(ddof=1)
-        print(f"{n:<10} {rep / emp:>10.2f} {abs(err.mean()) / (emp / np.sqrt(len(rows))):>8.2f}")
+        print(f"{n:<10} {rep / emp:>10.2f} {abs(err.mean()) / (emp / np.sqrt(len(have))):>8.2f} "
+              f"{len(have):>7}")
+    print(f"parameter set of the noise-free block: the same in {sum(r['same_set'] for r in rows)}"
+          f" of {len(rows)} blocks")
+    print(f"strips left out of the block-wide solution: {sum(r['left_out'] for r in rows)} in "
+          f"{sum(r['left_out'] > 0 for r in rows)} of {len(rows)} blocks")
     rej = sum(r["rejected"] for r in rows)
     pairs = sum(r["pairs"] for r in rows)
     print(f"good tie pairs rejected: {rej} of {pairs} ({100 * rej / pairs:.2f} %)")
-    after = np.sqrt(np.mean([r["after"] ** 2 for r in rows], axis=0))
-    ref = np.sqrt(np.mean([r["ref"] ** 2 for r in rows], axis=0))
-    print("check-point RMSE after / without systematic errors (x y z): "
-          + " ".join(f"{v:.2f}" for v in after / ref))
+    if all(r["after"].ndim for r in rows):  # check points need a datum: not in a free one
+        after = np.sqrt(np.mean([r["after"] ** 2 for r in rows], axis=0))
+        ref = np.sqrt(np.mean([r["ref"] ** 2 for r in rows], axis=0))
+        print("check-point RMSE after / without systematic errors (x y z): "
+              + " ".join(f"{v:.2f}" for v in after / ref))
     img = [r["image_sd_mm"] for r in rows if r["image_sd_mm"] is not None]
     if img:
         print(f"estimated image sd: median {1000 * np.median(img):.2f} um; sd X/Y "

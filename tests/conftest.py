@@ -50,3 +50,20 @@ def named_truth(name: str, truth: dict[str, float]) -> float:
 @pytest.fixture
 def strip_spec() -> BlockSpec:
     return BlockSpec(strips=1, photos=10, params=TRUE)
+
+
+@pytest.fixture(scope="session")
+def photo_sample():
+    """samples/photo/sim.yaml simulated (seed 1, 4 strips of 16 photos, control on the
+    perimeter): (sim, block, configuration).  Shared: do not modify."""
+    from pathlib import Path
+
+    from postcal import simulation
+    from postcal.io.block import block_from_table
+    from postcal.io.configfile import read_yaml
+
+    root = Path(__file__).resolve().parents[1]
+    spec = simulation.spec_from_mapping(read_yaml(root / "samples" / "photo" / "sim.yaml"))
+    sim = simulation.simulate(spec)
+    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
+    return sim, block_from_table(sim.block, "sim"), cfg

@@ -46,8 +46,8 @@ WEAK = 0.05  # s2/s1 below this (not yet on a line): the weakest models of an un
 
 
 def degenerate_models(block: Block, rows: np.ndarray | None = None,
-                      controlled: np.ndarray | None = None, few: bool = True, ro: bool = False
-                      ) -> list[tuple[int, str]]:
+                      controlled: np.ndarray | None = None, few: bool = True,
+                      need_ground: bool = False) -> list[tuple[int, str]]:
     """Models whose entering points cannot fix a similarity: (model index, reason).
 
     Parameters
@@ -60,11 +60,11 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
     few : bool
         Also the models with fewer than three such points (False: only the points on a line
         or coincident).
-    ro : bool
-        The errors of each model's relative orientation are unknowns (the image noise of the
-        rigorous method): also the models with fewer than three such points besides their
-        projection centres (two projection centres and two points fix a similarity, not five
-        orientation errors as well).
+    need_ground : bool
+        Also the models with fewer than three such points besides their projection centres:
+        the self-calibrating adjustments of the rigorous method (the strips' among them) do not
+        converge on them (measured: samples/block with a model left two tie points turns its
+        strip about z, with or without the image noise), while the plain adjustment does.
 
     Returns
     -------
@@ -97,11 +97,9 @@ def degenerate_models(block: Block, rows: np.ndarray | None = None,
             if few:
                     out.append((int(m), f"{plural(int(n_all[m]), 'point')} shared with other models or "
                                     "controlled"))
-        elif ro and n_gnd[m] < 3:
+        elif need_ground and n_gnd[m] < 3:
             out.append((int(m), f"{plural(int(n_gnd[m]), 'point')} besides its projection "
-                                "centres (the errors of its relative orientation, estimated with "
-                                "the image noise, need at least three; camera.image_sd 0 leaves "
-                                "them out)"))
+                                "centres (the self-calibrating adjustment needs at least three)"))
         elif s_all[m, 0] <= COINCIDENT * extent:
             out.append((int(m), "its points coincide"))
         elif s_all[m, 1] <= COLLINEAR * s_all[m, 0]:
@@ -167,11 +165,12 @@ def _extents(block: Block, rows: np.ndarray, plan: bool = False) -> tuple[np.nda
 
 
 def check_models(block: Block, rows: np.ndarray | None = None,
-                 controlled: np.ndarray | None = None, few: bool = True, ro: bool = False) -> None:
+                 controlled: np.ndarray | None = None, few: bool = True,
+                 need_ground: bool = False) -> None:
     """Refuse a block with a degenerate model (:func:`degenerate_models`): a
     :class:`~postcal.errors.ComputationError` (exit status 1, as every singular adjustment)
     naming the models by id and what to do."""
-    bad = degenerate_models(block, rows, controlled, few, ro)
+    bad = degenerate_models(block, rows, controlled, few, need_ground)
     if not bad:
         return
     listed = "; ".join(f"model {block.model_ids[m]}: {why}" for m, why in bad[:MAX_LISTED])

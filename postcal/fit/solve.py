@@ -169,9 +169,8 @@ def solve(block: Block, config: Config, method: str = "rigorous",
         # break the relative orientations of the pair covariances; too few after the tie pairs)
         held = np.unique(block.row_point[block.kind == KIND_CONTROL]) if control is not None \
             else None
-        if method == "rigorous":  # the RO errors are unknowns unless camera.image_sd is 0
-            check_models(block, controlled=held, few=False,
-                         ro=config.camera.image_sd is None or config.camera.image_sd > 0)
+        if method == "rigorous":
+            check_models(block, controlled=held, few=False, need_ground=True)
         rows, J, pairs = tie_rows(block, geom, config, jacobian=method == "rigorous")
         if method == "rigorous":
             check_models(block, controlled=held)

@@ -138,27 +138,19 @@ def test_a_similarity_slightly_off_is_a_diagnostic_on_the_result(turn, scale, sa
         similarity_check(own, (own - c) * 1.05 + c, 0.05, EXTENT, "ctrl.csv")
 
 
-def test_control_on_one_line_holds_the_roll_about_it():
+def test_control_on_one_line_holds_the_roll_about_it(photo_sample):
     """All control on one straight line (the six control points along one edge of the block of
     samples/photo/sim.yaml): the roll about that line is not determined by the control.  It is
     held at the block's own coordinates, the summary says so by name, and the correction does
     not tilt the block (check-point height RMSE after correction 1.3 m against 1.4 m before; it
     was 11.1 m against 0.9 m, the roll adjusted from the noise)."""
     import warnings
-    from pathlib import Path
 
     import postcal
-    from postcal import simulation
     from postcal.core.block import Control
-    from postcal.io.block import block_from_table
-    from postcal.io.configfile import read_yaml
 
     warnings.simplefilter("ignore", postcal.PostcalWarning)
-    root = Path(__file__).resolve().parents[2]
-    spec = simulation.spec_from_mapping(read_yaml(root / "samples" / "photo" / "sim.yaml"))
-    sim = simulation.simulate(spec)
-    block = block_from_table(sim.block, "sim")
-    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
+    sim, block, cfg = photo_sample
     full = sim.control_points()
     kinds = dict(zip(sim.block["point"], sim.block["kind"]))
     keep = np.array([str(p).endswith("_01") or kinds.get(p) == "check" for p in full.point_ids])
@@ -175,24 +167,14 @@ def test_control_on_one_line_holds_the_roll_about_it():
                 if d.code == "data.control-geometry"]
 
 
-def test_control_the_file_lacks_or_that_fixes_no_datum_is_said_by_id():
+def test_control_the_file_lacks_or_that_fixes_no_datum_is_said_by_id(photo_sample):
     """A point of kind control that control.csv does not list is adjusted as a tie point, one
     of kind check is not evaluated, and control that cannot fix a datum (here 2 points) is not
     used: each said by id (they were silent: '25 control points tested' for 26)."""
-    from pathlib import Path
-
-    import postcal
-    from postcal import simulation
     from postcal.adjustment.adjust import control_map
     from postcal.core.block import Control
-    from postcal.io.block import block_from_table
-    from postcal.io.configfile import read_yaml
 
-    root = Path(__file__).resolve().parents[2]
-    spec = simulation.spec_from_mapping(read_yaml(root / "samples" / "photo" / "sim.yaml"))
-    sim = simulation.simulate(spec)
-    block = block_from_table(sim.block, "sim")
-    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
+    sim, block, cfg = photo_sample
     full = sim.control_points()
     _, _, found = control_map(block, full, cfg.adjustment)
     assert not [d for d in found if d.code.endswith("-not-in-control")

@@ -255,9 +255,9 @@ def test_a_model_held_only_by_points_on_a_line_is_named_by_id(tmp_path, command)
 
 def test_a_model_with_two_points_besides_its_centres_is_refused_by_the_rigorous_solve(tmp_path):
     """samples/block with model S2M05 left with two tie points (and its two projection
-    centres): its five orientation errors are not determined.  The rigorous solve refuses it
-    by id before adjusting (it named three healthy end models after 20 iterations); the plain
-    adjustment, with a similarity per model only, still converges."""
+    centres): the rigorous solve refuses it by id before adjusting (its strips' adjustment
+    turned the strip about z and named three healthy end models after 20 iterations, with or
+    without the image noise); the plain adjustment still converges."""
     text = (SAMPLES / "block" / "block.csv").read_text().splitlines()
     drop = ("S2M05,T006_+01,", "S2M05,T006_+03,", "S2M05,T007_+01,", "S2M05,T007_+03,")
     kept = [ln for ln in text if not any(d in ln for d in drop)]

@@ -11,27 +11,19 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 import postcal
-from postcal import simulation
 from postcal.io.block import block_from_table
 
 warnings.simplefilter("ignore", postcal.PostcalWarning)
 
 
 @pytest.fixture(scope="module")
-def solved():
-    text = (Path(__file__).resolve().parents[2] / "samples" / "photo" / "sim.yaml").read_text()
-    spec = simulation.spec_from_mapping(yaml.safe_load(text))
-    assert spec.seed == 1 and spec.flight.strips == 4
-    sim = simulation.simulate(spec)
-    cfg = postcal.config_from_mapping(simulation.postcal_yaml(spec))
-    block = block_from_table(sim.block, "sim")
+def solved(photo_sample):
+    sim, block, cfg = photo_sample
     res = postcal.solve(block, cfg)  # free datum: no control
     table = sim.block
     rest = block_from_table(table[table["strip"].astype(str) != "S1"].reset_index(drop=True),
